@@ -1,0 +1,138 @@
+"""One agent's whole tick, as pure code: the same object runs in the reference loop and in a node.
+
+A tick ``k`` of agent ``i`` has two halves, split where the network is:
+
+1. :meth:`LinkAgent.measure` with ``y_i(k)``: returns the :class:`Outgoing` estimate its
+   neighbours need (``x_i(k|k-1)``, innovation, ``Sigma_i(k|k-1)``, ``lambda_max(Q_i)`` and its
+   last plan).
+2. :meth:`LinkAgent.decide` with every neighbour's :class:`Outgoing` for tick ``k`` (``None``
+   for one that is missing: the agent then uses its own prediction of that neighbour):
+   filtered estimates, the controller, then the DKF prediction to ``k+1`` (eq. 28).
+
+Because the node calls exactly these two methods with exactly the decoded message contents,
+a multi-process run reproduces the reference loop bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..plant.model import NX, Array, DiscreteChain
+from ..plant.uncertainty import NoiseSpec
+from .base import ControlDecision, LinkController, LocalObservation
+from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """What agent ``i`` publishes to its neighbours at tick ``k`` (the ``Estimate`` message)."""
+
+    k: int
+    x_prior: Array
+    innovation: Array
+    sigma: Array
+    q_lmax: float
+    plan: Array
+
+
+def initial_prior(chain: DiscreteChain, i: int, sigma0: float) -> tuple[Array, Array]:
+    """``x_i(0|-1)`` and ``Sigma_i(0|-1)``: the known initial state, with variance ``sigma0``.
+
+    The paper starts from a known ``x_i(0)``; ``sigma0`` says how much the filter trusts it.
+    """
+    x0 = chain.spec.x0_vector()[NX * i : NX * i + NX]
+    return x0.copy(), sigma0 * np.eye(NX)
+
+
+class LinkAgent:
+    """Agent ``i``: a distributed Kalman filter and a link controller."""
+
+    def __init__(self, chain: DiscreteChain, i: int, noise: NoiseSpec, controller: LinkController,
+                 *, dkf_form: str = "consistent", sigma0: float = 1e-4) -> None:
+        self.i = i
+        self.chain = chain
+        self.controller = controller
+        model = chain.nominal[i]
+        self.neighbours = model.neighbours
+        x0, S0 = initial_prior(chain, i, sigma0)
+        self.dkf = DistributedKalmanFilter(model, noise.Q_w, noise.R_v, tuple(noise.R_v for _ in self.neighbours),
+                                           x0, S0, form=dkf_form)
+        self._y: Array | None = None
+        self._k = -1
+        self._q_lmax = float("nan")
+        self._plan = np.zeros((0, NX))
+        # What this agent last heard from each neighbour, for its own prediction when one is missing.
+        self._last: dict[int, Outgoing] = {}
+        self.last_decision: ControlDecision | None = None
+
+    def measure(self, k: int, y: Array) -> Outgoing:
+        """First half of tick ``k``: take ``y_i(k)``, return the estimate to publish."""
+        self._k, self._y = k, np.asarray(y, dtype=float)
+        return Outgoing(k=k, x_prior=self.dkf.x_prior.copy(), innovation=self.dkf.innovation(self._y),
+                        sigma=self.dkf.sigma.copy(), q_lmax=self._q_lmax, plan=self._plan)
+
+    def substitute(self, j: int, k: int) -> Outgoing:
+        """Own prediction of neighbour ``j`` at tick ``k`` when its estimate is missing.
+
+        Its last plan's entry for ``k`` (or its last prior), a zero innovation (no news), and its
+        last covariance inflated by the plan's age, so the filter trusts it less.
+        """
+        last = self._last.get(j)
+        if last is None:  # never heard from it: start from the configured initial state
+            x0, S0 = initial_prior(self.chain, j, 1.0)
+            return Outgoing(k=k, x_prior=x0, innovation=np.zeros(1), sigma=S0, q_lmax=float("nan"),
+                            plan=np.zeros((0, NX)))
+        age = k - last.k
+        # plan[n] is x_j(last.k + n | last.k - 1)
+        x = last.plan[age] if 0 < age < last.plan.shape[0] else last.x_prior
+        return Outgoing(k=k, x_prior=np.array(x), innovation=np.zeros(1), sigma=last.sigma * (1.0 + age),
+                        q_lmax=last.q_lmax, plan=last.plan[age:] if age < last.plan.shape[0] else np.zeros((0, NX)))
+
+    def decide(self, neighbours: dict[int, Outgoing | None]) -> ControlDecision:
+        """Second half of tick ``k``: controller, then the DKF prediction to ``k+1``."""
+        if self._y is None:
+            raise RuntimeError("LinkAgent.decide: measure() must come first in a tick")
+        k = self._k
+        used: list[Outgoing] = []
+        for j in self.neighbours:
+            nb = neighbours.get(j)
+            if nb is None:
+                nb = self.substitute(j, k)
+            else:
+                self._last[j] = nb
+            used.append(nb)
+        nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in used)
+        x_hat = self.dkf.filtered(self._y)
+        z_hat = np.concatenate([self.dkf.neighbour_filtered(b, nb) for b, nb in enumerate(nbs)])
+        obs = LocalObservation(k=k, x_hat=x_hat, z_hat=z_hat, neighbour_plans=tuple(o.plan for o in used),
+                               neighbour_q_lmax=tuple(o.q_lmax for o in used))
+        decision = self.controller.step(obs)
+        self.dkf.update(self._y, decision.u, nbs)
+        cert = decision.certificate
+        if cert is not None and np.all(np.isfinite(cert.Q)):
+            self._q_lmax = float(np.linalg.eigvalsh(cert.Q).max())
+        self._plan = decision.plan
+        self._y = None
+        self.last_decision = decision
+        return decision
+
+
+class CentralAgent:
+    """C-MPC's single controller with a centralized Kalman predictor on all ``N`` measurements."""
+
+    def __init__(self, chain: DiscreteChain, noise: NoiseSpec, controller, *, sigma0: float = 1e-4) -> None:
+        spec = chain.spec
+        n = spec.n_links
+        Phi, Gam = chain.chain_nominal()
+        self.kf = KalmanPredictor(Phi, Gam, spec.output_matrix(), np.kron(np.eye(n), noise.Q_w),
+                                  np.kron(np.eye(n), noise.R_v), spec.x0_vector(), sigma0 * np.eye(2 * n))
+        self.controller = controller
+
+    def decide(self, k: int, y: Array) -> ControlDecision:
+        """All inputs for tick ``k`` from all measurements ``y(k)``."""
+        y = np.asarray(y, dtype=float)
+        decision = self.controller.step(k, self.kf.filtered(y))
+        self.kf.update(y, decision.u)
+        return decision

@@ -1,0 +1,161 @@
+"""What every controller takes and returns: one interface for RD-LMPC and the baselines.
+
+A *link controller* (RD-LMPC, D-MPC, L1) runs inside one agent and sees only local data:
+its own filtered estimate and what its neighbours sent. The *central controller* (C-MPC)
+sees the whole chain's estimate. Both return a :class:`ControlDecision` whose input is
+already saturated to the bound, and, for the LMI controllers, a :class:`Certificate`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+#: Certificate status values.
+STATUS_OPTIMAL = "optimal"  #: solved, and every LMI block checked by its eigenvalues
+STATUS_FALLBACK = "fallback"  #: solve failed or did not check out; last certified gains used
+STATUS_NONE = "none"  #: no certified gains exist yet (first step failed): u = 0
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """What one LMI solve proved, checked at the returned values.
+
+    Attributes
+    ----------
+    gamma : float
+        Upper bound ``gamma`` on the worst-case infinite-horizon cost (eq. 18), in the
+        original (unnormalised) coordinates.
+    Q, F, K : ndarray
+        Ellipsoid matrix ``Q`` (``{x : x' Q^-1 x <= 1}``), feedback ``F = Y Q^-1`` and
+        interaction feed-forward ``K`` (``u = F x + K z``, eq. 9). ``K`` is ``(m, 0)`` for C-MPC.
+    alpha, beta : float
+        The S-procedure multiplier and the bound on ``||z||^2`` used (eq. 20); 0 for C-MPC.
+    status : str
+        ``optimal``, ``fallback`` or ``none``.
+    fallback : bool
+        True when the applied gains are not this step's solution.
+    solver_status : str
+        What the solver said (e.g. ``optimal``, ``optimal_inaccurate``, ``infeasible``).
+    lmi_min_eig : tuple of float
+        Smallest eigenvalue of each LMI block evaluated with numpy at the returned values
+        (normalised coordinates), in the order of :attr:`lmi_names`.
+    lmi_names : tuple of str
+        Names of those blocks.
+    solve_time : float
+        Solver-reported time in seconds (LMI plus QP when there is one).
+    detail : str
+        Why a fallback happened, or ``""``.
+    """
+
+    gamma: float
+    Q: Array
+    F: Array
+    K: Array
+    alpha: float
+    beta: float
+    status: str
+    fallback: bool
+    solver_status: str
+    lmi_min_eig: tuple[float, ...]
+    lmi_names: tuple[str, ...]
+    solve_time: float
+    detail: str = ""
+
+    @property
+    def P(self) -> Array:
+        """Lyapunov matrix ``P = gamma Q^-1``."""
+        return self.gamma * np.linalg.inv(self.Q)
+
+
+@dataclass(frozen=True)
+class LocalObservation:
+    """Everything a link controller may use at tick ``k``.
+
+    Attributes
+    ----------
+    k : int
+        Tick.
+    x_hat : ndarray, shape (2,)
+        Own filtered estimate ``x_i(k|k)``.
+    z_hat : ndarray, shape (2 * deg,)
+        Neighbours' filtered estimates stacked in neighbour order (eq. 5).
+    neighbour_plans : tuple of ndarray
+        Per neighbour, its predicted states ``x_j(k+1 .. k+H | k-1)`` from its previous step,
+        shape ``(H, 2)``; shape ``(0, 2)`` when it sent none.
+    neighbour_q_lmax : tuple of float
+        Per neighbour, ``lambda_max(Q_j)`` of its last certificate (NaN when unknown).
+    """
+
+    k: int
+    x_hat: Array
+    z_hat: Array
+    neighbour_plans: tuple[Array, ...] = ()
+    neighbour_q_lmax: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class ControlDecision:
+    """A controller's output for one tick.
+
+    Attributes
+    ----------
+    u : ndarray, shape (m,)
+        Applied input, saturated to ``|u| <= u_max``.
+    certificate : Certificate or None
+        For the LMI controllers.
+    plan : ndarray, shape (H, 2)
+        Own predicted states ``x(k+1 .. k+H | k)`` for the neighbours; ``(0, 2)`` if none.
+    qp_status : str
+        Status of the finite-horizon QP, or ``""`` when there is none.
+    """
+
+    u: Array
+    certificate: Certificate | None = None
+    plan: Array = field(default_factory=lambda: np.zeros((0, 2)))
+    qp_status: str = ""
+
+
+class LinkController(Protocol):
+    """A controller inside one agent (RD-LMPC, D-MPC, L1 adaptive)."""
+
+    def step(self, obs: LocalObservation) -> ControlDecision:
+        """Compute the input for tick ``obs.k``."""
+        ...
+
+
+class CentralController(Protocol):
+    """A controller for the whole chain (C-MPC)."""
+
+    def step(self, k: int, x_hat: Array) -> ControlDecision:
+        """Compute all ``N`` inputs for tick ``k`` from the chain estimate ``x_hat`` (``2N``)."""
+        ...
+
+
+def saturate(u: Array, u_max: Array) -> Array:
+    """Clip ``u`` to ``[-u_max, u_max]``; NaN becomes 0 so a bad solve never reaches the plant."""
+    u = np.where(np.isfinite(u), u, 0.0)
+    return np.clip(u, -u_max, u_max)
+
+
+def predict_neighbours(obs: LocalObservation, H: int, nx: int) -> Array:
+    """Neighbour states ``z(k+n)``, ``n < H``, stacked: shape ``(H, p)``.
+
+    ``n = 0`` is the neighbours' filtered estimate (the freshest data); after that each
+    neighbour's last plan (``plan[n]`` is ``x_j(k+n | k-1)``), its last entry held past its
+    end; a neighbour without a plan is held at its estimate.
+    """
+    z = np.tile(np.asarray(obs.z_hat, dtype=float), (H, 1))
+    for b, plan in enumerate(obs.neighbour_plans):
+        plan = np.asarray(plan, dtype=float)
+        cols = slice(nx * b, nx * b + nx)
+        for n in range(1, min(H, plan.shape[0])):
+            z[n, cols] = plan[n]
+        if 0 < plan.shape[0] < H:
+            z[plan.shape[0]:, cols] = plan[-1]
+    return z

@@ -1,0 +1,183 @@
+"""The distributed Kalman filter of eq. 28-34, and the standard predictor it reduces to.
+
+Agent ``i`` keeps the one-step-ahead prior ``x_i(k|k-1)`` and ``Sigma_i(k|k-1)`` of its own
+link, on the nominal (polytope-centre) model of eq. 25. At tick ``k`` it needs, from every
+neighbour ``j``, exactly the :class:`NeighbourEstimate` ``(x_j(k|k-1), e_j(k), Sigma_j(k|k-1))``;
+with it (eq. 28)::
+
+    x_i(k+1|k) = A_ii x_i(k|k-1) + B_i u_i(k) + sum_j A_ij x_j(k|k-1)
+                 + L_ii e_i(k) + sum_j L_ij e_j(k)
+    L_ii = A_ii Sigma_i C_i' (R_vi + C_i Sigma_i C_i')^-1                         (eq. 33)
+    L_ij = A_ij C_j' (C_j C_j')^-1                                              (eq. 34)
+
+Here ``A_ij`` is the per-agent discrete coupling block (``D_i``'s block for ``j``). For the
+chain ``A_ij - L_ij C_j = 0``: the coupling uses the neighbour's measured angle.
+
+Covariance, eq. 30, in two forms (math notes, section 4):
+
+* ``"paper"``: ``A S A' + Q_w + sum_j A_ij S_j A_ij' + L C S C' L' + L R L' - (L C S A' + A S C' L')``
+  (the paper's ``-2 L C S A'`` made symmetric);
+* ``"consistent"``: the same own part, with each neighbour's term replaced by the error that is
+  left after the ``L_ij`` correction: ``(A_ij - L_ij C_j) S_j (A_ij - L_ij C_j)' + L_ij R_vj L_ij'``.
+
+Both use the neighbour's prior ``Sigma_j(k|k-1)`` (what it sends) where the paper writes
+``Sigma_j(k-1|k-1)``. With every ``A_ij = 0`` both reduce to the Riccati recursion of the
+standard Kalman predictor (:class:`KalmanPredictor`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..plant.model import AgentModel, Array, ConfigError
+
+COV_FORMS = ("paper", "consistent")
+
+
+@dataclass(frozen=True)
+class NeighbourEstimate:
+    """What agent ``j`` sends its neighbours at tick ``k`` (eq. 28-30)."""
+
+    x_prior: Array  #: ``x_j(k|k-1)``, shape (2,)
+    innovation: Array  #: ``y_j(k) - C_j x_j(k|k-1)``, shape (1,)
+    sigma: Array  #: ``Sigma_j(k|k-1)``, shape (2, 2)
+
+
+def filtered(x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array) -> Array:
+    """Measurement update ``x(k|k) = x(k|k-1) + Sigma C' (C Sigma C' + R)^-1 e``.
+
+    Agent ``i`` applies it to its own data and to each neighbour's, so both ``x_i(k|k)`` and
+    ``z_i(k|k)`` reach the controller without any further message.
+    """
+    S = C @ sigma @ C.T + R_v
+    return x_prior + sigma @ C.T @ np.linalg.solve(S, innovation)
+
+
+class KalmanPredictor:
+    """Standard one-step-ahead Kalman predictor ``x(k+1|k)`` for ``x+ = A x + B u + w``, ``y = C x + v``.
+
+    Used as the centralized filter of C-MPC, and as the reference the DKF must equal when
+    the couplings are zero.
+    """
+
+    def __init__(self, A: Array, B: Array, C: Array, Q_w: Array, R_v: Array, x0: Array, Sigma0: Array) -> None:
+        n = A.shape[0]
+        for name, m, shape in (("B", B, (n, B.shape[1])), ("C", C, (C.shape[0], n)), ("Q_w", Q_w, (n, n)),
+                               ("R_v", R_v, (C.shape[0],) * 2), ("x0", x0, (n,)), ("Sigma0", Sigma0, (n, n))):
+            if np.shape(m) != shape:
+                raise ConfigError(f"KalmanPredictor.{name}: expected shape {shape}, got {np.shape(m)}")
+        self.A, self.B, self.C, self.Q_w, self.R_v = A, B, C, Q_w, R_v
+        self.x_prior = np.array(x0, dtype=float)
+        self.sigma = np.array(Sigma0, dtype=float)
+
+    def innovation(self, y: Array) -> Array:
+        return y - self.C @ self.x_prior
+
+    def filtered(self, y: Array) -> Array:
+        return filtered(self.x_prior, self.sigma, self.innovation(y), self.C, self.R_v)
+
+    def gain(self) -> Array:
+        """Predictor gain ``L = A Sigma C' (R + C Sigma C')^-1`` (eq. 33)."""
+        S = self.R_v + self.C @ self.sigma @ self.C.T
+        return np.linalg.solve(S.T, (self.A @ self.sigma @ self.C.T).T).T
+
+    def update(self, y: Array, u: Array) -> None:
+        """Advance ``(x(k|k-1), Sigma(k|k-1))`` to ``k+1`` with measurement ``y(k)`` and input ``u(k)``."""
+        e = self.innovation(y)
+        L = self.gain()
+        A, C, S = self.A, self.C, self.sigma
+        self.x_prior = A @ self.x_prior + self.B @ u + L @ e
+        # Joseph-like expanded form (same terms as eq. 30), kept symmetric.
+        LC = L @ C
+        nxt = A @ S @ A.T + self.Q_w + LC @ S @ LC.T + L @ self.R_v @ L.T - (LC @ S @ A.T + A @ S @ LC.T)
+        self.sigma = 0.5 * (nxt + nxt.T)
+
+
+class DistributedKalmanFilter:
+    """Agent ``i``'s filter of eq. 28-34.
+
+    Parameters
+    ----------
+    model : AgentModel
+        Nominal per-agent model (``alpha_i = 0``); ``model.D`` holds one block per neighbour.
+    Q_w, R_v : ndarray
+        Own process (2x2) and measurement (1x1) noise covariances.
+    R_v_neighbours : tuple of ndarray
+        Each neighbour's measurement covariance, in neighbour order (the consistent form and the
+        neighbour measurement update need it).
+    x0, Sigma0 : ndarray
+        Initial prior.
+    form : {"consistent", "paper"}
+        Which covariance recursion (module docstring).
+    """
+
+    def __init__(
+        self,
+        model: AgentModel,
+        Q_w: Array,
+        R_v: Array,
+        R_v_neighbours: tuple[Array, ...],
+        x0: Array,
+        Sigma0: Array,
+        form: str = "consistent",
+    ) -> None:
+        if form not in COV_FORMS:
+            raise ConfigError(f"estimator.form: expected one of {list(COV_FORMS)}, got {form!r}")
+        if len(R_v_neighbours) != len(model.neighbours):
+            raise ConfigError(
+                f"DistributedKalmanFilter.R_v_neighbours: expected {len(model.neighbours)} entries, got {len(R_v_neighbours)}"
+            )
+        self.model = model
+        self.form = form
+        self.own = KalmanPredictor(model.A, model.B, model.C, Q_w, R_v, x0, Sigma0)
+        n = model.A.shape[0]
+        self.A_ij = tuple(model.D[:, n * b : n * b + n] for b in range(len(model.neighbours)))
+        C = model.C
+        # eq. 34: L_ij = A_ij C_j' (C_j C_j')^-1 (every link measures the same C).
+        pinv = C.T @ np.linalg.inv(C @ C.T)
+        self.L_ij = tuple(Aij @ pinv for Aij in self.A_ij)
+        self.R_v_neighbours = R_v_neighbours
+
+    # -- what this agent publishes / uses -------------------------------------------------
+    @property
+    def x_prior(self) -> Array:
+        return self.own.x_prior
+
+    @property
+    def sigma(self) -> Array:
+        return self.own.sigma
+
+    def innovation(self, y: Array) -> Array:
+        return self.own.innovation(y)
+
+    def filtered(self, y: Array) -> Array:
+        """Own ``x_i(k|k)``."""
+        return self.own.filtered(y)
+
+    def neighbour_filtered(self, b: int, nb: NeighbourEstimate) -> Array:
+        """Neighbour ``b``'s (position in neighbour order) ``x_j(k|k)`` from what it sent."""
+        return filtered(nb.x_prior, nb.sigma, nb.innovation, self.model.C, self.R_v_neighbours[b])
+
+    # -- eq. 28 and 30 ---------------------------------------------------------------------
+    def update(self, y: Array, u: Array, neighbours: tuple[NeighbourEstimate, ...]) -> None:
+        """Advance the prior to ``k+1`` with ``y_i(k)``, ``u_i(k)`` and the neighbours' tick-``k`` data."""
+        if len(neighbours) != len(self.A_ij):
+            raise ValueError(f"DistributedKalmanFilter.update: expected {len(self.A_ij)} neighbour estimates, got {len(neighbours)}")
+        own = self.own
+        e = own.innovation(y)
+        L = own.gain()
+        A, C, S = own.A, own.C, own.sigma
+        x_next = A @ own.x_prior + own.B @ u + L @ e
+        LC = L @ C
+        nxt = A @ S @ A.T + own.Q_w + LC @ S @ LC.T + L @ own.R_v @ L.T - (LC @ S @ A.T + A @ S @ LC.T)
+        for Aij, Lij, Rj, nb in zip(self.A_ij, self.L_ij, self.R_v_neighbours, neighbours):
+            x_next = x_next + Aij @ nb.x_prior + Lij @ nb.innovation
+            if self.form == "paper":
+                nxt = nxt + Aij @ nb.sigma @ Aij.T
+            else:
+                res = Aij - Lij @ C
+                nxt = nxt + res @ nb.sigma @ res.T + Lij @ Rj @ Lij.T
+        own.x_prior = x_next
+        own.sigma = 0.5 * (nxt + nxt.T)

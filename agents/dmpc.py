@@ -1,0 +1,59 @@
+"""D-MPC: non-robust distributed MPC (the paper's refs [12, 15]; math notes, section 5).
+
+Each agent solves a finite-horizon QP on its **nominal** model (``alpha_i = 0``), taking its
+neighbours' predicted trajectories from their previous step as known inputs, with the
+local LQR cost-to-go (discrete Riccati solution of the decoupled nominal link) as terminal
+cost and no terminal set. It knows nothing of the polytope: that is the point of comparing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from ..plant.model import AgentModel, Array, ConfigError
+from .base import ControlDecision, LocalObservation, predict_neighbours, saturate
+from .horizon_qp import HorizonQP
+
+
+@dataclass(frozen=True)
+class DMPCParams:
+    """Tuning of D-MPC: weights, Lasso weight (0: plain QP) and horizon ``H >= 1``."""
+
+    M: float = 1.0
+    R: float = 1.0
+    S: float = 0.0
+    horizon: int = 20
+
+    def __post_init__(self) -> None:
+        if not self.M > 0 or not self.R > 0:
+            raise ConfigError(f"d_mpc.M/R: weights must be > 0, got M={self.M}, R={self.R}")
+        if not self.S >= 0:
+            raise ConfigError(f"d_mpc.S: must be >= 0, got {self.S}")
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
+            raise ConfigError(f"d_mpc.horizon: expected an integer >= 1, got {self.horizon!r}")
+
+
+class DistributedMPC:
+    """Nominal D-MPC for one agent (implements :class:`~rdlmpc.agents.base.LinkController`)."""
+
+    def __init__(self, nominal: AgentModel, u_max: Array, params: DMPCParams = DMPCParams()) -> None:
+        n, m = nominal.B.shape
+        self.params = params
+        self.u_max = np.asarray(u_max, dtype=float)
+        M, R = params.M * np.eye(n), params.R * np.eye(m)
+        self.P = solve_discrete_are(nominal.A, nominal.B, M, R)
+        self.qp = HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon, terminal_set=False)
+        # LQR gain, used when the QP fails (the applied input is still saturated).
+        self.F = -np.linalg.solve(R + nominal.B.T @ self.P @ nominal.B, nominal.B.T @ self.P @ nominal.A)
+        self.n = n
+
+    def step(self, obs: LocalObservation) -> ControlDecision:
+        x = np.asarray(obs.x_hat, dtype=float)
+        z = predict_neighbours(obs, self.params.horizon, self.n)
+        qp = self.qp.solve(x, z, self.P)
+        if qp.ok:
+            return ControlDecision(u=saturate(qp.u[0], self.u_max), plan=qp.x[1:], qp_status=qp.status)
+        return ControlDecision(u=saturate(self.F @ x, self.u_max), plan=np.zeros((0, self.n)), qp_status=qp.status)

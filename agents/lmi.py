@@ -1,0 +1,225 @@
+"""The per-agent robust LMI of eq. 20, in the sound form of the math notes (section 2).
+
+For agent ``i`` with vertices ``[A_l B_l D_l]`` (``l = 1, 2``), the law ``u = F x + K z`` and
+``V(x) = x' P x``, ``P = gamma Q^-1``, ask for every ``x``, ``z`` and vertex::
+
+    V(x+) - V(x) <= -(x' M x + u' R u) + alpha (gamma ||z||^2 - beta V(x))          (*)
+
+With ``Y = F Q``, a congruence by ``diag(Q, I)``, a division by ``gamma`` and Schur
+complements, (*) is the 5x5 block LMI below (``V_l = A_l Q + B_l Y``, ``N_l = D_l + B_l K``)::
+
+    [ (1-ab)Q   0      V_l'    (R^.5 Y)'  (M^.5 Q)' ]
+    [ 0         a I    N_l'    (R^.5 K)'  0         ]
+    [ V_l       N_l    Q       0          0         ]  >= 0
+    [ R^.5 Y    R^.5 K 0       gamma I    0         ]
+    [ M^.5 Q    0      0       0          gamma I   ]
+
+plus ``[[1, x'], [x, Q]] >= 0`` (the estimate inside ``{x : x' Q^-1 x <= 1}``) and the input
+LMI ``[[rho, sqrt2 Y, sqrt2 K], [sqrt2 Y', Q, 0], [sqrt2 K', 0, beta^-1 I]] >= 0`` (the paper
+prints ``beta^-1/2``; with ``beta`` bounding ``||z||^2`` it must be ``beta^-1``).
+
+**Scaling.** The problem is solved on ``x / s`` with ``s = ||x||`` (and ``beta / s^2``,
+``u_max / s``, ``alpha s^2``). (*) is a quadratic form in ``(x, z)``, so this is exact:
+``Q, Y, gamma`` scale by ``s^2``, ``F`` and ``K`` do not, ``alpha beta`` is invariant. It keeps
+Clarabel accurate when ``||x|| < 1e-3`` (math notes, section 6).
+
+The cvxpy problem is built once (DPP, ``enforce_dpp=True``) with ``x / s``, ``alpha``,
+``1 - alpha beta``, ``beta^-1`` and ``rho`` as Parameters and re-solved with Clarabel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from ..plant.model import AgentModel, Array
+
+
+@dataclass(frozen=True)
+class LMISolution:
+    """Raw result of one solve, in **original** coordinates.
+
+    ``min_eig`` holds each block's smallest eigenvalue at the returned values, computed with
+    numpy on the normalised problem (where the blocks are of order one).
+    """
+
+    ok: bool
+    solver_status: str
+    gamma: float
+    Q: Array
+    Y: Array
+    K: Array
+    alpha: float
+    beta: float
+    min_eig: tuple[float, ...]
+    names: tuple[str, ...]
+    solve_time: float
+
+    @property
+    def F(self) -> Array:
+        return np.linalg.solve(self.Q.T, self.Y.T).T
+
+
+def _sym(m: cp.Expression) -> cp.Expression:
+    # The blocks are symmetric by construction; symmetrising makes that explicit to cvxpy.
+    return 0.5 * (m + m.T)
+
+
+class AgentLMI:
+    """Eq. 20 for one agent, built once and re-solved.
+
+    Parameters
+    ----------
+    vertices : sequence of AgentModel
+        The agent's vertex models (both share neighbours and shapes).
+    M, R : ndarray
+        State and input weights of eq. 14 (``M_i``, ``R_i``).
+    u_max : ndarray
+        Input bound per input.
+    tie_break : float
+        Weight of ``||K||_F^2`` added to ``gamma``: the min-``gamma`` optimum is not unique
+        (math notes, section 6), so a small regulariser makes the controller reproducible.
+    margin : float
+        Each LMI is imposed as ``>= margin I`` so the numpy eigenvalue check passes with room
+        left for solver tolerance.
+    cert_tol : float
+        A block counts as satisfied when its smallest eigenvalue is ``>= -cert_tol``.
+    """
+
+    def __init__(
+        self,
+        vertices: tuple[AgentModel, ...],
+        M: Array,
+        R: Array,
+        u_max: Array,
+        *,
+        tie_break: float = 1e-4,
+        margin: float = 1e-7,
+        cert_tol: float = 1e-7,
+    ) -> None:
+        n, m = vertices[0].B.shape
+        p = vertices[0].D.shape[1]
+        self.n, self.m, self.p = n, m, p
+        self.u_max = np.asarray(u_max, dtype=float)
+        self.cert_tol = cert_tol
+        self.vertices = vertices
+        self.M_half = sqrtm_psd(M)
+        self.R_half = sqrtm_psd(R)
+
+        self.x = cp.Parameter(n, name="x_normalised")
+        self.alpha = cp.Parameter(nonneg=True, name="alpha")
+        self.one_minus_ab = cp.Parameter(nonneg=True, name="one_minus_alpha_beta")
+        self.beta_inv = cp.Parameter(nonneg=True, name="beta_inv")
+        self.rho = cp.Parameter(m, nonneg=True, name="rho")
+
+        self.gamma = cp.Variable(name="gamma")
+        self.Q = cp.Variable((n, n), symmetric=True, name="Q")
+        self.Y = cp.Variable((m, n), name="Y")
+        self.K = cp.Variable((m, p), name="K")
+
+        Q, Y, K, g = self.Q, self.Y, self.K, self.gamma
+        Mh, Rh = self.M_half, self.R_half
+        In, Ip, Im = np.eye(n), np.eye(p), np.eye(m)
+        xcol = cp.reshape(self.x, (n, 1), order="F")
+        blocks = [cp.bmat([[np.ones((1, 1)), xcol.T], [xcol, Q]])]
+        for v in vertices:
+            V = v.A @ Q + v.B @ Y
+            N = v.D + v.B @ K
+            blocks.append(
+                cp.bmat(
+                    [
+                        [self.one_minus_ab * Q, np.zeros((n, p)), V.T, (Rh @ Y).T, (Mh @ Q).T],
+                        [np.zeros((p, n)), self.alpha * Ip, N.T, (Rh @ K).T, np.zeros((p, n))],
+                        [V, N, Q, np.zeros((n, m)), np.zeros((n, n))],
+                        [Rh @ Y, Rh @ K, np.zeros((m, n)), g * Im, np.zeros((m, n))],
+                        [Mh @ Q, np.zeros((n, p)), np.zeros((n, n)), np.zeros((n, m)), g * In],
+                    ]
+                )
+            )
+        r2 = np.sqrt(2.0)
+        blocks.append(
+            cp.bmat(
+                [
+                    [cp.diag(self.rho), r2 * Y, r2 * K],
+                    [r2 * Y.T, Q, np.zeros((n, p))],
+                    [r2 * K.T, np.zeros((p, n)), self.beta_inv * Ip],
+                ]
+            )
+        )
+        self.names = ("x_in_ellipsoid",) + tuple(f"decrease_vertex_{l}" for l in range(len(vertices))) + ("input_bound",)
+        cons = [_sym(b) >> margin * np.eye(b.shape[0]) for b in blocks]
+        self.problem = cp.Problem(cp.Minimize(g + tie_break * cp.sum_squares(K)), cons)
+        if not self.problem.is_dpp():
+            raise AssertionError("AgentLMI: the problem is not DPP")  # guarded by a test too
+
+    def solve(self, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
+        """Solve eq. 20 at estimate ``x_hat`` with ``alpha beta = alpha_beta`` and bound ``beta``.
+
+        ``beta`` is in original coordinates (a bound on ``||z||^2``); ``alpha = alpha_beta / beta``.
+        """
+        s = max(float(np.linalg.norm(x_hat)), 1e-12)
+        beta_n = beta / s**2
+        self.x.value = np.asarray(x_hat, dtype=float) / s
+        self.alpha.value = alpha_beta / beta_n
+        self.one_minus_ab.value = 1.0 - alpha_beta
+        self.beta_inv.value = 1.0 / beta_n
+        self.rho.value = (self.u_max / s) ** 2
+        status = "solver_error"
+        try:
+            self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
+            status = str(self.problem.status)
+        except cp.SolverError as exc:  # a numerical failure is an outcome, not a crash
+            status = f"solver_error: {exc}"[:200]
+        t = float(self.problem.solver_stats.solve_time or 0.0) if self.problem.solver_stats else 0.0
+        if self.Q.value is None or self.gamma.value is None:
+            nan = np.full((self.n, self.n), np.nan)
+            return LMISolution(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
+                               np.full((self.m, self.p), np.nan), np.nan, beta, (), self.names, t)
+        Qn, Yn, Kn, gn = self.Q.value, self.Y.value, self.K.value, float(self.gamma.value)
+        eig = self.check(Qn, Yn, Kn, gn, self.x.value, float(self.alpha.value), alpha_beta, beta_n, self.rho.value)
+        ok = status == cp.OPTIMAL and min(eig) >= -self.cert_tol
+        return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
+                           alpha_beta / beta, beta, eig, self.names, t)
+
+    def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
+              alpha_beta: float, beta: float, rho: Array) -> tuple[float, ...]:
+        """Smallest eigenvalue of each LMI block, evaluated with numpy at the given values.
+
+        All arguments are in the coordinates the blocks are written in (normalised when called
+        from :meth:`solve`; any consistent scaling when re-checking a recorded certificate).
+        """
+        return tuple(float(np.linalg.eigvalsh(b).min()) for b in
+                     lmi_blocks(self.vertices, self.M_half, self.R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho))
+
+
+def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
+               gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array) -> list[Array]:
+    """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised."""
+    n, m, p = Q.shape[0], Y.shape[0], K.shape[1]
+    Z = np.zeros
+    out = [np.block([[np.ones((1, 1)), x[None, :]], [x[:, None], Q]])]
+    for v in vertices:
+        V = v.A @ Q + v.B @ Y
+        N = v.D + v.B @ K
+        out.append(np.block([
+            [(1 - alpha_beta) * Q, Z((n, p)), V.T, (R_half @ Y).T, (M_half @ Q).T],
+            [Z((p, n)), alpha * np.eye(p), N.T, (R_half @ K).T, Z((p, n))],
+            [V, N, Q, Z((n, m)), Z((n, n))],
+            [R_half @ Y, R_half @ K, Z((m, n)), gamma * np.eye(m), Z((m, n))],
+            [M_half @ Q, Z((n, p)), Z((n, n)), Z((n, m)), gamma * np.eye(n)],
+        ]))
+    r2 = np.sqrt(2.0)
+    out.append(np.block([
+        [np.diag(rho), r2 * Y, r2 * K],
+        [r2 * Y.T, Q, Z((n, p))],
+        [r2 * K.T, Z((p, n)), (1.0 / beta) * np.eye(p)],
+    ]))
+    return [0.5 * (b + b.T) for b in out]
+
+
+def sqrtm_psd(M: Array) -> Array:
+    """Symmetric square root of a positive semidefinite matrix (weights ``M^1/2``, ``R^1/2``)."""
+    lam, vec = np.linalg.eigh(np.atleast_2d(np.asarray(M, dtype=float)))
+    return (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T

@@ -1,0 +1,200 @@
+"""RD-LMPC: the per-agent robust LMI (eq. 20) and the Lasso QP (eq. 11-12) in one controller.
+
+Each step, agent ``i``:
+
+1. predicts its neighbours' states ``z(k+n)`` over the horizon from what they sent (their
+   filtered estimate now, their last plan after that);
+2. fixes ``beta`` (a bound on ``||z||^2``) and ``alpha`` by the documented rules below and
+   solves the LMI of eq. 20 (:class:`~rdlmpc.agents.lmi.AgentLMI`) for ``gamma, Q, F, K``;
+   the solution is accepted only if every block's smallest eigenvalue, computed with numpy
+   at the returned values, is ``>= -cert_tol``; otherwise the last certified gains are used
+   and the certificate says so;
+3. with ``horizon > 0``, solves the l1-regularised QP (:class:`~rdlmpc.agents.horizon_qp.HorizonQP`)
+   with terminal cost ``x' P x`` (``P = gamma Q^-1``) and terminal set ``x' Q^-1 x <= 1``, and
+   applies its first input; with ``horizon = 0`` (or a failed QP) it applies the LMI law
+   ``u = F x + K z`` (eq. 9). Either way the input is saturated to ``|u| <= u_max``.
+
+The rules (math notes, section 2; ``docs/modelling.md``):
+
+* ``beta_rule = "predicted"``: ``beta = beta_margin * max_n ||z(k+n)||^2`` over the predicted
+  neighbour states, floored at ``epsilon * ||x(k|k)||^2`` (our reading of the paper's
+  ``epsilon = 0.01``: the interaction bound never falls below 1 % of the agent's own size);
+  ``"ellipsoid"``: ``beta = sum_j lambda_max(Q_j)`` from the neighbours' last certificates
+  (the invariant-ellipsoid contract), falling back to ``"predicted"`` while one is unknown.
+* ``alpha = alpha_beta / beta``: the product ``alpha beta`` is the scale-free knob (the
+  contraction the LMI demands), fixed, or chosen per step as the value in ``alpha_search``
+  that gives the smallest ``gamma``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..plant.model import AgentModel, Array, ConfigError
+from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, Certificate, ControlDecision, LocalObservation,
+                   predict_neighbours, saturate)
+from .horizon_qp import HorizonQP
+from .lmi import AgentLMI, LMISolution
+
+BETA_RULES = ("predicted", "ellipsoid")
+
+
+@dataclass(frozen=True)
+class RDLMPCParams:
+    """Tuning of RD-LMPC (every field a documented configuration value).
+
+    Parameters
+    ----------
+    M, R : float
+        Weights ``M_i = M I`` and ``R_i = R I`` of eq. 14 (paper: 1 and 1).
+    S : float
+        Lasso weight, ``S = S I`` in ``||S u||_1`` (eq. 12). 0 switches the l1 term off.
+    horizon : int
+        QP horizon ``H``; 0 applies the pure LMI law of eq. 9.
+    alpha_beta : float
+        ``alpha beta`` in ``(0, 1)`` when ``alpha_search`` is empty.
+    alpha_search : tuple of float
+        Candidate ``alpha beta`` values; the one with the smallest certified ``gamma`` wins.
+    beta_rule : str
+        ``predicted`` or ``ellipsoid`` (module docstring).
+    beta_margin : float
+        Factor ``>= 1`` on the predicted ``||z||^2``.
+    epsilon : float
+        Floor of ``beta`` relative to ``||x(k|k)||^2`` (the paper's ``epsilon = 0.01``).
+    tie_break : float
+        Weight of ``||K||_F^2`` in the LMI objective (reproducibility).
+    terminal_set : bool
+        Include the (soft) terminal set in the QP.
+    cert_tol : float
+        Smallest eigenvalue accepted for a block (normalised units, order-one blocks).
+    """
+
+    M: float = 1.0
+    R: float = 1.0
+    S: float = 0.01
+    horizon: int = 20
+    alpha_beta: float = 0.1
+    alpha_search: tuple[float, ...] = field(default_factory=tuple)
+    beta_rule: str = "predicted"
+    beta_margin: float = 2.0
+    epsilon: float = 0.01
+    tie_break: float = 1e-4
+    terminal_set: bool = True
+    cert_tol: float = 1e-7
+
+    def __post_init__(self) -> None:
+        p = "rd_lmpc"
+        if not self.M > 0 or not self.R > 0:
+            raise ConfigError(f"{p}.M/R: weights must be > 0, got M={self.M}, R={self.R}")
+        if not self.S >= 0:
+            raise ConfigError(f"{p}.S: Lasso weight must be >= 0, got {self.S}")
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 0:
+            raise ConfigError(f"{p}.horizon: expected an integer >= 0, got {self.horizon!r}")
+        for v in (self.alpha_beta, *self.alpha_search):
+            if not 0.0 < v < 1.0:
+                raise ConfigError(f"{p}.alpha_beta: alpha*beta must lie in (0, 1), got {v}")
+        if self.beta_rule not in BETA_RULES:
+            raise ConfigError(f"{p}.beta_rule: expected one of {list(BETA_RULES)}, got {self.beta_rule!r}")
+        if not self.beta_margin >= 1.0:
+            raise ConfigError(f"{p}.beta_margin: must be >= 1, got {self.beta_margin}")
+        if not self.epsilon > 0:
+            raise ConfigError(f"{p}.epsilon: must be > 0, got {self.epsilon}")
+
+
+class RDLMPCController:
+    """RD-LMPC for agent ``i`` (implements :class:`~rdlmpc.agents.base.LinkController`)."""
+
+    def __init__(self, nominal: AgentModel, vertices: tuple[AgentModel, ...], u_max: Array,
+                 params: RDLMPCParams = RDLMPCParams()) -> None:
+        self.params = params
+        self.nominal = nominal
+        n, m = nominal.B.shape
+        self.n, self.m, self.p = n, m, nominal.D.shape[1]
+        self.u_max = np.asarray(u_max, dtype=float)
+        M, R = params.M * np.eye(n), params.R * np.eye(m)
+        self.lmi = AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol)
+        self.qp = (HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon,
+                             terminal_set=params.terminal_set) if params.horizon > 0 else None)
+        self.last: LMISolution | None = None
+
+    # -- rules ---------------------------------------------------------------------------
+    def beta(self, obs: LocalObservation, z_pred: Array) -> float:
+        p = self.params
+        floor = p.epsilon * float(obs.x_hat @ obs.x_hat)
+        if p.beta_rule == "ellipsoid" and obs.neighbour_q_lmax and all(np.isfinite(obs.neighbour_q_lmax)):
+            return max(float(sum(obs.neighbour_q_lmax)), floor, 1e-300)
+        zz = float(np.max(np.sum(z_pred**2, axis=1))) if z_pred.size else 0.0
+        return max(p.beta_margin * zz, floor, 1e-300)
+
+    # -- step ----------------------------------------------------------------------------
+    def step(self, obs: LocalObservation) -> ControlDecision:
+        x = np.asarray(obs.x_hat, dtype=float)
+        zh = np.asarray(obs.z_hat, dtype=float)
+        z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.n)
+        beta = self.beta(obs, z_pred)
+        candidates = self.params.alpha_search or (self.params.alpha_beta,)
+        best: LMISolution | None = None
+        tried: LMISolution | None = None
+        solve_time = 0.0
+        for ab in candidates:
+            sol = self.lmi.solve(x, ab, beta)
+            solve_time += sol.solve_time
+            tried = sol if tried is None or (sol.min_eig and not tried.min_eig) else tried
+            if sol.ok and (best is None or sol.gamma < best.gamma):
+                best = sol
+        if best is not None:
+            self.last = best
+            status, fallback, detail = STATUS_OPTIMAL, False, ""
+            use = best
+        else:
+            assert tried is not None
+            detail = f"LMI not certified: solver {tried.solver_status}, min eig {min(tried.min_eig) if tried.min_eig else 'n/a'}"
+            status, fallback = (STATUS_FALLBACK, True) if self.last is not None else (STATUS_NONE, True)
+            use = self.last
+        u, plan, qp_status = self._input(x, zh, z_pred, use)
+        if self.qp is not None:
+            solve_time += self._qp_time
+        src = use if use is not None else tried
+        assert src is not None
+        cert = Certificate(
+            gamma=float(src.gamma) if use is not None else np.nan,
+            Q=src.Q if use is not None else np.full((self.n, self.n), np.nan),
+            F=src.F if use is not None else np.full((self.m, self.n), np.nan),
+            K=src.K if use is not None else np.full((self.m, self.p), np.nan),
+            alpha=float(src.alpha), beta=float(src.beta) if use is not None else beta,
+            status=status, fallback=fallback,
+            solver_status=(best or tried).solver_status,
+            lmi_min_eig=(best or tried).min_eig or tuple(np.nan for _ in self.lmi.names),
+            lmi_names=self.lmi.names, solve_time=solve_time, detail=detail,
+        )
+        return ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
+
+    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMISolution | None) -> tuple[Array, Array, str]:
+        self._qp_time = 0.0
+        if use is None:  # no certified gains have ever existed: do nothing rather than guess
+            return saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), ""
+        if self.qp is not None:
+            P = use.gamma * np.linalg.inv(use.Q)
+            qp = self.qp.solve(x, z_pred, P, use.Q)
+            self._qp_time = qp.solve_time
+            if qp.ok:
+                return saturate(qp.u[0], self.u_max), qp.x[1:], qp.status
+            qp_status = qp.status
+        else:
+            qp_status = ""
+        u = saturate(use.F @ x + use.K @ zh, self.u_max)
+        return u, self._rollout(x, z_pred, use), qp_status
+
+    def _rollout(self, x: Array, z_pred: Array, use: LMISolution) -> Array:
+        """Nominal prediction under the LMI law, the plan sent when there is no QP solution."""
+        H = self.params.horizon
+        out = np.zeros((H, self.n))
+        m = self.nominal
+        for n in range(H):
+            z = z_pred[n]
+            u = saturate(use.F @ x + use.K @ z, self.u_max)
+            x = m.A @ x + m.B @ u + m.D @ z
+            out[n] = x
+        return out

@@ -1,0 +1,279 @@
+"""Zenoh key expressions of one rdlmpc run.
+
+Layout (``<p>`` = ``rdlmpc/<run>/@v1``)::
+
+    <p>/link/<i>/{measurement,estimate,control,certificate,heartbeat}
+    <p>/plant/{truth,stats,heartbeat}
+    <p>/central/{certificate,heartbeat}      (the central controller, link -1)
+    <p>/node/<node>/heartbeat                (other nodes, e.g. the recorder)
+    <p>/events
+    <p>/alive/<node>                         (liveliness tokens)
+
+The run id in every key keeps two runs on one machine apart; the version chunk
+``@v1`` lets a reader refuse what it cannot read. Pure string handling: no zenoh.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import NamedTuple
+
+from .messages import (
+    Certificate,
+    Control,
+    Estimate,
+    Heartbeat,
+    Measurement,
+    Message,
+    PlantStats,
+    PlantTruth,
+    ProtocolError,
+    RunEvent,
+    validate_node,
+    validate_run,
+)
+
+__all__ = [
+    "ROOT",
+    "VERSION_CHUNK",
+    "LINK_TOPICS",
+    "PLANT_TOPICS",
+    "CENTRAL_TOPICS",
+    "KeyInfo",
+    "run_prefix",
+    "all_keys",
+    "link_key",
+    "link_wildcard",
+    "plant_key",
+    "central_key",
+    "heartbeat_key",
+    "events_key",
+    "alive_key",
+    "alive_all",
+    "key_for",
+    "parse_key",
+    "key_node",
+    "message_type_for_key",
+    "agent_node",
+]
+
+ROOT = "rdlmpc"
+VERSION_CHUNK = "@v1"
+LINK_TOPICS = ("measurement", "estimate", "control", "certificate", "heartbeat")
+PLANT_TOPICS = ("truth", "stats", "heartbeat")
+CENTRAL_TOPICS = ("certificate", "heartbeat")
+_AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]{0,8})")
+_INDEX_RE = re.compile(r"0|[1-9][0-9]{0,8}")  # canonical decimal, no sign/padding
+
+_LINK_TYPES: dict[str, type[Message]] = {
+    "measurement": Measurement,
+    "estimate": Estimate,
+    "control": Control,
+    "certificate": Certificate,
+    "heartbeat": Heartbeat,
+}
+_PLANT_TYPES: dict[str, type[Message]] = {
+    "truth": PlantTruth,
+    "stats": PlantStats,
+    "heartbeat": Heartbeat,
+}
+
+
+class KeyInfo(NamedTuple):
+    """Parsed key: ``kind`` is link, plant, central, node, events or alive."""
+
+    run: str
+    kind: str
+    link: int | None  # link index; -1 under central; None otherwise
+    topic: str
+
+
+def run_prefix(run: str) -> str:
+    """``rdlmpc/<run>/@v1``."""
+    return f"{ROOT}/{validate_run(run)}/{VERSION_CHUNK}"
+
+
+def all_keys(run: str) -> str:
+    """``rdlmpc/<run>/@v1/**``: everything of one run (the recorder's subscription)."""
+    return f"{run_prefix(run)}/**"
+
+
+def _check_link(link: object) -> int:
+    if not isinstance(link, int) or isinstance(link, bool) or link < 0:
+        raise ProtocolError("link", f"expected int >= 0, got {link!r}")
+    return link
+
+
+def link_key(run: str, link: int, topic: str) -> str:
+    """``rdlmpc/<run>/@v1/link/<link>/<topic>``."""
+    if topic not in LINK_TOPICS:
+        raise ProtocolError("topic", f"expected one of {LINK_TOPICS}, got {topic!r}")
+    return f"{run_prefix(run)}/link/{_check_link(link)}/{topic}"
+
+
+def link_wildcard(run: str, topic: str) -> str:
+    """``rdlmpc/<run>/@v1/link/*/<topic>``: one topic of every link."""
+    if topic not in LINK_TOPICS:
+        raise ProtocolError("topic", f"expected one of {LINK_TOPICS}, got {topic!r}")
+    return f"{run_prefix(run)}/link/*/{topic}"
+
+
+def plant_key(run: str, topic: str) -> str:
+    """``rdlmpc/<run>/@v1/plant/<topic>``."""
+    if topic not in PLANT_TOPICS:
+        raise ProtocolError("topic", f"expected one of {PLANT_TOPICS}, got {topic!r}")
+    return f"{run_prefix(run)}/plant/{topic}"
+
+
+def central_key(run: str, topic: str) -> str:
+    """``rdlmpc/<run>/@v1/central/<topic>``."""
+    if topic not in CENTRAL_TOPICS:
+        raise ProtocolError("topic", f"expected one of {CENTRAL_TOPICS}, got {topic!r}")
+    return f"{run_prefix(run)}/central/{topic}"
+
+
+def agent_node(link: int) -> str:
+    """Node name of the agent of `link`: ``agent-<link>``."""
+    return f"agent-{_check_link(link)}"
+
+
+def heartbeat_key(run: str, node: str) -> str:
+    """Heartbeat key of a node.
+
+    ``agent-<i>`` publishes under ``link/<i>``, ``plant`` and ``central``
+    under their own kind, any other node under ``node/<node>``.
+    """
+    validate_node(node)
+    m = _AGENT_RE.fullmatch(node)
+    if m:
+        return link_key(run, int(m.group(1)), "heartbeat")
+    if node == "plant":
+        return plant_key(run, "heartbeat")
+    if node == "central":
+        return central_key(run, "heartbeat")
+    return f"{run_prefix(run)}/node/{node}/heartbeat"
+
+
+def events_key(run: str) -> str:
+    """``rdlmpc/<run>/@v1/events``."""
+    return f"{run_prefix(run)}/events"
+
+
+def alive_key(run: str, node: str) -> str:
+    """Liveliness token ``rdlmpc/<run>/@v1/alive/<node>``."""
+    return f"{run_prefix(run)}/alive/{validate_node(node)}"
+
+
+def alive_all(run: str) -> str:
+    """``rdlmpc/<run>/@v1/alive/*``: the liveliness tokens of every node."""
+    return f"{run_prefix(run)}/alive/*"
+
+
+def key_for(msg: Message) -> str:
+    """Key expression on which `msg` is published.
+
+    Parameters
+    ----------
+    msg : Message
+
+    Returns
+    -------
+    str
+    """
+    run = msg.run
+    if isinstance(msg, Certificate):
+        if msg.link == -1:
+            return central_key(run, "certificate")
+        return link_key(run, msg.link, "certificate")
+    if isinstance(msg, (Measurement, Estimate, Control)):
+        return link_key(run, msg.link, msg.TOPIC)
+    if isinstance(msg, (PlantTruth, PlantStats)):
+        return plant_key(run, msg.TOPIC)
+    if isinstance(msg, Heartbeat):
+        return heartbeat_key(run, msg.node)
+    if isinstance(msg, RunEvent):
+        return events_key(run)
+    raise ProtocolError("key", f"no key for {type(msg).__name__}")
+
+
+def parse_key(key: str, run: str | None = None) -> KeyInfo:
+    """Parse an rdlmpc key expression (a concrete key, no wildcards).
+
+    Parameters
+    ----------
+    key : str
+    run : str, optional
+        Reject keys of another run.
+
+    Returns
+    -------
+    KeyInfo
+        ``(run, kind, link, topic)``; for ``alive`` keys the topic is
+        ``"alive"`` and :func:`key_node` gives the node.
+
+    Raises
+    ------
+    ProtocolError
+        Foreign root, run or version, or an unknown layout.
+    """
+    if not isinstance(key, str):
+        raise ProtocolError("key", f"expected str, got {type(key).__name__}")
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != ROOT:
+        raise ProtocolError("key", f"not an rdlmpc key: {key!r}")
+    key_run = validate_run(parts[1], "key.run")
+    if parts[2] != VERSION_CHUNK:
+        raise ProtocolError("key", f"unsupported version chunk {parts[2]!r} in {key!r}, expected {VERSION_CHUNK!r}")
+    if run is not None and key_run != run:
+        raise ProtocolError("key.run", f"expected run {run!r}, got {key_run!r}")
+    rest = parts[3:]
+    kind = rest[0]
+    if kind == "link" and len(rest) == 3:
+        if not _INDEX_RE.fullmatch(rest[1]):
+            raise ProtocolError("key", f"invalid link index {rest[1]!r} in {key!r}")
+        if rest[2] in LINK_TOPICS:
+            return KeyInfo(key_run, "link", int(rest[1]), rest[2])
+    elif kind == "plant" and len(rest) == 2 and rest[1] in PLANT_TOPICS:
+        return KeyInfo(key_run, "plant", None, rest[1])
+    elif kind == "central" and len(rest) == 2 and rest[1] in CENTRAL_TOPICS:
+        return KeyInfo(key_run, "central", -1, rest[1])
+    elif kind == "node" and len(rest) == 3 and rest[2] == "heartbeat":
+        validate_node(rest[1], "key.node")
+        return KeyInfo(key_run, "node", None, "heartbeat")
+    elif kind == "events" and len(rest) == 1:
+        return KeyInfo(key_run, "events", None, "events")
+    elif kind == "alive" and len(rest) == 2:
+        node = validate_node(rest[1], "key.node")
+        m = _AGENT_RE.fullmatch(node)
+        link = int(m.group(1)) if m else (-1 if node == "central" else None)
+        return KeyInfo(key_run, "alive", link, "alive")
+    raise ProtocolError("key", f"unknown key layout {key!r}")
+
+
+def key_node(key: str) -> str | None:
+    """Node behind a heartbeat or liveliness key, else None."""
+    info = parse_key(key)
+    parts = key.split("/")
+    if info.kind == "alive" or info.kind == "node":
+        return parts[4]
+    if info.topic != "heartbeat":
+        return None
+    if info.kind == "link":
+        return agent_node(info.link)  # type: ignore[arg-type]
+    return info.kind  # plant, central
+
+
+def message_type_for_key(key: str) -> type[Message] | None:
+    """Message type carried on `key` (None for liveliness keys)."""
+    info = parse_key(key)
+    if info.kind == "link":
+        return _LINK_TYPES[info.topic]
+    if info.kind == "plant":
+        return _PLANT_TYPES[info.topic]
+    if info.kind == "central":
+        return Certificate if info.topic == "certificate" else Heartbeat
+    if info.kind == "node":
+        return Heartbeat
+    if info.kind == "events":
+        return RunEvent
+    return None

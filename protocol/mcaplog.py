@@ -1,0 +1,510 @@
+"""MCAP recording and reading of an rdlmpc run (no zenoh).
+
+Layout of a recording
+---------------------
+* one Metadata record per entry of the `metadata` argument (config, versions...),
+  and ``rdlmpc.recorder`` (counters) at close;
+* per message type two schemas, both encoding ``jsonschema``: ``<SCHEMA>``
+  (the msgpack payload map) and ``<SCHEMA>.json`` (its JSON view);
+* per key expression, created on first use:
+  - raw channel, topic = the Zenoh key, message_encoding ``msgpack``, holding
+    the payload bytes exactly as received (metadata ``valid=true``);
+  - view channel ``/view/<key>``, message_encoding ``json``: ``to_json_dict()``
+    with NaN/Inf as null (for Foxglove and friends);
+* payloads that fail strict decoding (or sit on a key that does not match
+  their type) go, still byte-exact, to a schema-less raw channel with the same
+  topic and metadata ``valid=false``, and a JSON note (key, reason, size) to
+  ``/rejected``. Nothing received is dropped.
+
+Durability
+----------
+:meth:`McapRecorder.flush` closes the chunk in progress, so that everything
+written so far sits in complete records on disk; a reader of a file cut
+anywhere after that point (SIGKILL) recovers all of it, see :func:`read_run`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import IO, Any, Iterator, Mapping
+
+import msgpack  # noqa: F401  (the raw channels are msgpack; kept explicit)
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Chunk, Footer, Message as McapMessage, Metadata, Channel
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from .keys import key_for
+from .messages import MESSAGE_TYPES, Message, ProtocolError, decode_any
+
+__all__ = ["McapRecorder", "RunLog", "read_run", "VIEW_PREFIX", "REJECTED_TOPIC"]
+
+VIEW_PREFIX = "/view/"
+REJECTED_TOPIC = "/rejected"
+_MAGIC = b"\x89MCAP0\r\n"
+_PROFILE = ""  # no well-known profile fits (msgpack + json channels)
+_LIBRARY = "rdlmpc.protocol.mcaplog"
+
+
+def _default_compression() -> str:
+    try:
+        import zstandard  # noqa: F401
+
+        return "zstd"
+    except ImportError:
+        pass
+    try:
+        import lz4.frame  # noqa: F401
+
+        return "lz4"
+    except ImportError:
+        return "none"
+
+
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+
+def _check_metadata(name: object, data: object) -> dict[str, str]:
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"metadata name must be a non-empty str, got {name!r}")
+    if not isinstance(data, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in data.items()
+    ):
+        raise ValueError(f"metadata {name!r} must be a dict[str, str]")
+    return dict(data)
+
+
+class McapRecorder:
+    """Record the samples of a run to an MCAP file, as received.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        File to create (truncated if it exists).
+    metadata : dict[str, dict[str, str]]
+        Metadata records written first (e.g. ``{"config": {...}}``).
+    chunk_size : int
+        Uncompressed chunk size at which mcap closes a chunk by itself.
+    compression : {"zstd", "lz4", "none"}, optional
+        Default: zstd if available, else lz4, else none.
+    run : str, optional
+        If given, samples of another run are recorded as rejected.
+    n_links : int, optional
+        If given, out-of-range link indices are recorded as rejected.
+    flush_interval : float or None
+        :meth:`write` and :meth:`maybe_flush` flush when this many seconds
+        (monotonic) passed since the last flush; None disables it.
+    fsync : bool
+        Also ``os.fsync`` on flush (survives power loss, not only SIGKILL).
+
+    Notes
+    -----
+    :meth:`write` never raises: a payload that does not decode is recorded raw
+    and counted in ``rejected``; an I/O failure is counted in ``io_errors``.
+    Not thread-safe: call it from one thread (or hold a lock).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        metadata: Mapping[str, Mapping[str, str]],
+        chunk_size: int = 256 * 1024,
+        compression: str | None = None,
+        run: str | None = None,
+        n_links: int | None = None,
+        flush_interval: float | None = 1.0,
+        fsync: bool = True,
+    ) -> None:
+        compression = _default_compression() if compression is None else compression
+        if compression not in _COMPRESSION:
+            raise ValueError(
+                f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}"
+            )
+        checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
+        self.path = os.fspath(path)
+        self.compression = compression
+        self._run = run
+        self._n_links = n_links
+        self._flush_interval = flush_interval
+        self._fsync = fsync
+        self._file: IO[bytes] = open(self.path, "wb")
+        self._writer = Writer(
+            self._file,
+            chunk_size=chunk_size,
+            compression=_COMPRESSION[compression],
+        )
+        self._writer.start(profile=_PROFILE, library=_LIBRARY)
+        self._schemas: dict[type, tuple[int, int]] = {}
+        self._channels: dict[tuple[str, str], int] = {}  # (kind, topic) -> id
+        self._seq: Counter[int] = Counter()
+        self.counts: Counter[str] = Counter()  # messages per channel topic
+        self.written = 0
+        self.rejected = 0
+        self.io_errors = 0
+        self.last_error: str = ""
+        self._pending = False
+        self._closed = False
+        for name, data in checked.items():
+            self._writer.add_metadata(name, data)
+        self._last_flush = time.monotonic()
+        self.flush()
+
+    # -- context manager ------------------------------------------------------
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- registration -----------------------------------------------------------
+
+    def _schema_ids(self, cls: type[Message]) -> tuple[int, int]:
+        ids = self._schemas.get(cls)
+        if ids is None:
+            raw = self._writer.register_schema(
+                cls.SCHEMA, "jsonschema", json.dumps(cls.json_schema()).encode()
+            )
+            view = self._writer.register_schema(
+                cls.SCHEMA + ".json",
+                "jsonschema",
+                json.dumps(cls.json_schema(view=True)).encode(),
+            )
+            ids = self._schemas[cls] = (raw, view)
+        return ids
+
+    def _channel(self, kind: str, topic: str, cls: type[Message] | None) -> int:
+        cid = self._channels.get((kind, topic))
+        if cid is not None:
+            return cid
+        if kind == "raw":
+            assert cls is not None
+            cid = self._writer.register_channel(
+                topic, "msgpack", self._schema_ids(cls)[0], {"valid": "true"}
+            )
+        elif kind == "view":
+            assert cls is not None
+            cid = self._writer.register_channel(
+                topic, "json", self._schema_ids(cls)[1], {"view_of": topic[len(VIEW_PREFIX):]}
+            )
+        elif kind == "invalid":
+            cid = self._writer.register_channel(topic, "msgpack", 0, {"valid": "false"})
+        else:  # "note"
+            cid = self._writer.register_channel(topic, "json", 0, {})
+        self._channels[(kind, topic)] = cid
+        return cid
+
+    def _add(self, cid: int, topic: str, log_time: int, data: bytes, publish_time: int) -> None:
+        self._seq[cid] += 1
+        self._writer.add_message(
+            channel_id=cid,
+            log_time=log_time,
+            data=data,
+            publish_time=publish_time,
+            sequence=self._seq[cid] & 0xFFFFFFFF,
+        )
+        self.counts[topic] += 1
+        self._pending = True
+
+    # -- writing ----------------------------------------------------------------
+
+    def write(
+        self,
+        key: str,
+        payload: bytes,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> bool:
+        """Record one sample.
+
+        Parameters
+        ----------
+        key : str
+            Zenoh key expression it arrived on.
+        payload : bytes
+            Payload exactly as received.
+        log_time_ns : int
+            Reception time [ns].
+        publish_time_ns : int, optional
+            Publication time [ns]; defaults to `log_time_ns`.
+
+        Returns
+        -------
+        bool
+            True if the payload decoded and matched its key.
+        """
+        if self._closed:
+            self.io_errors += 1
+            self.last_error = "write after close"
+            return False
+        try:
+            payload = bytes(payload)
+            log_time = int(log_time_ns)
+            publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
+            key = str(key)
+        except Exception as exc:  # noqa: BLE001 - never raise into the node loop
+            self.io_errors += 1
+            self.last_error = f"bad arguments: {exc!r}"
+            return False
+        ok = False
+        try:
+            try:
+                msg = decode_any(payload, run=self._run, n_links=self._n_links)
+                expected = key_for(msg)
+                if expected != key:
+                    raise ProtocolError("key", f"expected {expected!r}, got {key!r}")
+                view = json.dumps(msg.to_json_dict(), allow_nan=False).encode()
+            except Exception as exc:  # noqa: BLE001 - anything undecodable is data
+                reason = str(exc) if isinstance(exc, ProtocolError) else repr(exc)
+                self._add(self._channel("invalid", key, None), key, log_time, payload, publish_time)
+                note = json.dumps({"key": key, "reason": reason, "size": len(payload)}).encode()
+                self._add(
+                    self._channel("note", REJECTED_TOPIC, None),
+                    REJECTED_TOPIC, log_time, note, publish_time,
+                )
+                self.rejected += 1
+            else:
+                cls = type(msg)
+                self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
+                vtopic = VIEW_PREFIX + key
+                self._add(self._channel("view", vtopic, cls), vtopic, log_time, view, publish_time)
+                self.written += 1
+                ok = True
+            self.maybe_flush()
+        except Exception as exc:  # noqa: BLE001 - e.g. disk full
+            self.io_errors += 1
+            self.last_error = repr(exc)
+        return ok
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write one more Metadata record (e.g. a result summary)."""
+        self._writer.add_metadata(name, _check_metadata(name, data))
+        self._pending = True
+
+    def maybe_flush(self, now: float | None = None) -> bool:
+        """Flush if `flush_interval` passed since the last flush.
+
+        Call it from a timer too: :meth:`write` only checks when data arrives.
+
+        Returns
+        -------
+        bool
+            Whether a flush happened.
+        """
+        if self._flush_interval is None or not self._pending or self._closed:
+            return False
+        now = time.monotonic() if now is None else now
+        if now - self._last_flush < self._flush_interval:
+            return False
+        self.flush()
+        return True
+
+    def flush(self) -> None:
+        """Make everything written so far durable as complete MCAP records.
+
+        Closes the chunk in progress (``Writer.flush()`` in mcap >= 1.2; on older
+        versions the name-mangled private ``Writer.__finalize_chunk``), then
+        flushes the file object and, if `fsync`, the OS buffers.
+        """
+        if self._closed:
+            return
+        w = self._writer
+        if hasattr(w, "flush"):
+            w.flush()
+        else:  # pragma: no cover - mcap < 1.2 has no public flush
+            w._Writer__finalize_chunk()  # type: ignore[attr-defined]
+            w._Writer__flush()  # type: ignore[attr-defined]
+        self._file.flush()
+        if self._fsync:
+            try:
+                os.fsync(self._file.fileno())
+            except (OSError, io.UnsupportedOperation):
+                pass
+        self._pending = False
+        self._last_flush = time.monotonic()
+
+    def stats(self) -> dict[str, int]:
+        """Counters, e.g. for a Heartbeat: written, rejected, io_errors, channels."""
+        return {
+            "written": self.written,
+            "rejected": self.rejected,
+            "io_errors": self.io_errors,
+            "channels": len(self._channels),
+        }
+
+    def close(self) -> None:
+        """Write the counters, the summary and the index, and close the file."""
+        if self._closed:
+            return
+        try:
+            summary = {k: str(v) for k, v in self.stats().items()}
+            summary.update({f"count:{t}": str(n) for t, n in sorted(self.counts.items())})
+            self._writer.add_metadata("rdlmpc.recorder", summary)
+            self._writer.finish()
+        finally:
+            self._closed = True
+            self._file.close()
+
+
+# ------------------------------------------------------------------------------
+# Reading
+# ------------------------------------------------------------------------------
+
+
+@dataclass
+class RunLog:
+    """Everything recovered from one recording.
+
+    Attributes
+    ----------
+    metadata : dict[str, dict[str, str]]
+    messages : list of (key, log_time_ns, Message)
+        Valid samples in file order, decoded with the current definitions.
+    counts : dict[str, int]
+        Messages per channel topic (raw keys, ``/view/...``, ``/rejected``).
+    truncated : bool
+        The file has no footer (recorder killed); read linearly.
+    lost_bytes : int
+        Bytes after the last complete record (0 if not truncated).
+    undecodable : int
+        Raw samples that do not decode (recorded as rejected, or failing now).
+    rejected : list of (key, log_time_ns, bytes)
+        Those raw payloads.
+    """
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    messages: list[tuple[str, int, Message]] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)
+    truncated: bool = False
+    lost_bytes: int = 0
+    undecodable: int = 0
+    rejected: list[tuple[str, int, bytes]] = field(default_factory=list)
+
+    def of_type(self, cls: type[Message]) -> list[tuple[str, int, Message]]:
+        """The messages of one type."""
+        return [m for m in self.messages if type(m[2]) is cls]
+
+
+def _is_raw(channel: Channel) -> bool:
+    return channel.message_encoding == "msgpack" and not channel.topic.startswith("/")
+
+
+def _collect(log: RunLog, channel: Channel, log_time: int, data: bytes) -> None:
+    log.counts[channel.topic] = log.counts.get(channel.topic, 0) + 1
+    if not _is_raw(channel):
+        return
+    if channel.metadata.get("valid") == "false":
+        log.rejected.append((channel.topic, log_time, bytes(data)))
+        return
+    try:
+        msg = decode_any(bytes(data))
+    except ProtocolError:
+        log.rejected.append((channel.topic, log_time, bytes(data)))
+        return
+    log.messages.append((channel.topic, log_time, msg))
+
+
+def _last_complete_record(data: bytes) -> tuple[int, bool]:
+    """End offset of the last complete top-level record, and whether a footer was seen."""
+    pos = len(_MAGIC)
+    n = len(data)
+    while pos + 9 <= n:
+        opcode = data[pos]
+        length = int.from_bytes(data[pos + 1 : pos + 9], "little")
+        end = pos + 9 + length
+        if end > n:
+            break
+        pos = end
+        if opcode == 0x02:  # Footer: the closing magic follows
+            return pos, pos + len(_MAGIC) <= n and data[pos : pos + 8] == _MAGIC
+    return pos, False
+
+
+def _read_linear(data: bytes, log: RunLog) -> None:
+    # Frame the top-level records by hand first: the mcap stream reader raises
+    # on the first short read and cannot tell us where the good part ends.
+    end, complete = _last_complete_record(data)
+    log.truncated = not complete
+    log.lost_bytes = 0 if complete else len(data) - end
+    channels: dict[int, Channel] = {}
+    reader = StreamReader(io.BytesIO(data[:end]), skip_magic=False, emit_chunks=True)
+    records: Iterator[Any] = reader.records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            break
+        except McapError:  # EndOfFile after the last complete record
+            break
+        try:
+            batch = breakup_chunk(record) if isinstance(record, Chunk) else [record]
+        except Exception:  # noqa: BLE001 - a damaged chunk: keep what came before
+            log.truncated = True
+            break
+        for r in batch:
+            if isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, McapMessage):
+                ch = channels.get(r.channel_id)
+                if ch is not None:
+                    _collect(log, ch, r.log_time, r.data)
+            elif isinstance(r, Metadata):
+                log.metadata[r.name] = dict(r.metadata)
+        if isinstance(record, Footer):
+            break
+
+
+def read_run(path: str | os.PathLike) -> RunLog:
+    """Read a recording, including one cut short by a killed recorder.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    RunLog
+
+    Notes
+    -----
+    A complete file is read with the indexed ``mcap.reader.make_reader``; if
+    that fails (no footer/summary) the file is read linearly and every message
+    in every complete chunk is returned.
+    """
+    log = RunLog()
+    with open(path, "rb") as f:
+        head = f.read(len(_MAGIC))
+        if len(head) < len(_MAGIC):
+            if _MAGIC.startswith(head):  # killed before the header was written
+                log.truncated = True
+                log.lost_bytes = len(head)
+                return log
+        if head != _MAGIC:
+            raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
+        f.seek(0)
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise McapError("no summary")
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                _collect(log, channel, message.log_time, message.data)
+            for md in reader.iter_metadata():
+                log.metadata[md.name] = dict(md.metadata)
+        except Exception:  # noqa: BLE001 - truncated/corrupt: fall back
+            log = RunLog()
+            f.seek(0)
+            _read_linear(f.read(), log)
+    log.undecodable = len(log.rejected)
+    return log

@@ -1,0 +1,970 @@
+"""Wire messages of one rdlmpc run: one frozen dataclass per type.
+
+Every message type is defined once. The field specs attached to the dataclass
+fields (``dataclasses.field(metadata={"spec": ...})``) drive construction-time
+validation, msgpack encoding, strict decoding, the JSON view and the JSON
+Schema, so the five can never disagree.
+
+Wire format: a msgpack map ``{"schema": <SCHEMA>, "v": <VERSION>, <field>: ...}``
+in field order. Floats are msgpack float64 (bit-exact round trip), arrays are
+nested lists of float64, lists of ints/strings are msgpack arrays.
+
+Notes
+-----
+This module imports msgpack and numpy only (no zenoh): it is shared by the
+nodes, the recorder and the offline readers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Mapping, Self
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "ProtocolError",
+    "Message",
+    "Measurement",
+    "Estimate",
+    "Control",
+    "Certificate",
+    "PlantTruth",
+    "PlantStats",
+    "Heartbeat",
+    "RunEvent",
+    "MESSAGE_TYPES",
+    "by_schema",
+    "decode_any",
+    "validate_run",
+    "validate_node",
+    "RUN_PATTERN",
+]
+
+#: Allowed run ids and node names: they become key-expression chunks, so no
+#: '/', wildcards ('*', '$*'), '#', '?' or whitespace can ever reach a key.
+RUN_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+_NAME_RE = re.compile(RUN_PATTERN)
+_JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+
+
+class ProtocolError(ValueError):
+    """A message, key or file that does not follow the rdlmpc protocol.
+
+    Parameters
+    ----------
+    field : str
+        What is wrong, e.g. ``"Estimate.sigma"`` or ``"key"``.
+    reason : str
+        Why, e.g. ``"expected shape (2, 2), got (2,)"``.
+    """
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+    def __reduce__(self):  # keep picklable across processes
+        return (type(self), (self.field, self.reason))
+
+
+def _is_name(value: object) -> bool:
+    return isinstance(value, str) and _NAME_RE.match(value) is not None
+
+
+def validate_run(run: object, where: str = "run") -> str:
+    """Return `run` if it is a valid run id, else raise ProtocolError.
+
+    Parameters
+    ----------
+    run : str
+        1 to 64 characters from ``[A-Za-z0-9_-]``.
+    where : str
+        Field name used in the error message.
+    """
+    if not isinstance(run, str):
+        raise ProtocolError(where, f"expected str, got {_tname(run)}")
+    if not _is_name(run):
+        raise ProtocolError(
+            where, f"invalid run id {run!r}: expected 1-64 characters from [A-Za-z0-9_-]"
+        )
+    return run
+
+
+def validate_node(node: object, where: str = "node") -> str:
+    """Return `node` if it is a valid node name (same alphabet as run ids)."""
+    if not isinstance(node, str):
+        raise ProtocolError(where, f"expected str, got {_tname(node)}")
+    if not _is_name(node):
+        raise ProtocolError(
+            where, f"invalid node name {node!r}: expected 1-64 characters from [A-Za-z0-9_-]"
+        )
+    return node
+
+
+def _tname(value: object) -> str:
+    if value is None:
+        return "nil"
+    if isinstance(value, (list, tuple)):
+        return "array"
+    if isinstance(value, dict):
+        return "map"
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return "bytes"
+    return type(value).__name__
+
+
+def _is_int(value: object) -> bool:
+    # bool is an int subclass in Python and msgpack has a distinct bool type:
+    # True must never be read as a link index or a tick.
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_real(value: object) -> bool:
+    return _is_int(value) or (isinstance(value, (float, np.floating)))
+
+
+def _fmt_shape(shape: tuple[int, ...]) -> str:
+    return str(tuple(int(s) for s in shape))
+
+
+# --------------------------------------------------------------------------
+# Field specs
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """Base field spec; subclasses implement coerce/encode/json/schema."""
+
+    def coerce(self, owner: str, value: Any, dims: dict[str, int]) -> Any:
+        raise NotImplementedError
+
+    def to_wire(self, value: Any) -> Any:
+        return value
+
+    def to_json(self, value: Any) -> Any:
+        return self.to_wire(value)
+
+    def schema(self, view: bool) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def same(self, a: Any, b: Any) -> bool:
+        return type(a) is type(b) and a == b
+
+
+@dataclass(frozen=True)
+class _Int(_Spec):
+    minimum: int | None = None
+    link: bool = False  # a link index: checked against n_links on decode
+
+    def coerce(self, owner, value, dims):
+        if not _is_int(value):
+            raise ProtocolError(owner, f"expected int, got {_tname(value)}")
+        value = int(value)
+        if self.minimum is not None and value < self.minimum:
+            raise ProtocolError(owner, f"expected >= {self.minimum}, got {value}")
+        return value
+
+    def schema(self, view):
+        s: dict[str, Any] = {"type": "integer"}
+        if self.minimum is not None:
+            s["minimum"] = self.minimum
+        return s
+
+
+@dataclass(frozen=True)
+class _Float(_Spec):
+    nan_ok: bool = False
+    minimum: float | None = None
+
+    def coerce(self, owner, value, dims):
+        if not _is_real(value):
+            raise ProtocolError(owner, f"expected float, got {_tname(value)}")
+        value = float(value)
+        if math.isnan(value):
+            if not self.nan_ok:
+                raise ProtocolError(owner, "expected a finite value, got NaN")
+        elif math.isinf(value):
+            what = "a finite value or NaN" if self.nan_ok else "a finite value"
+            raise ProtocolError(owner, f"expected {what}, got {value}")
+        elif self.minimum is not None and value < self.minimum:
+            raise ProtocolError(owner, f"expected >= {self.minimum}, got {value!r}")
+        return value
+
+    def to_json(self, value):
+        return value if math.isfinite(value) else None
+
+    def schema(self, view):
+        s: dict[str, Any] = {"type": ["number", "null"] if (view and self.nan_ok) else "number"}
+        if self.minimum is not None:
+            s["minimum"] = self.minimum
+        return s
+
+    def same(self, a, b):
+        return np.float64(a).view(np.uint64) == np.float64(b).view(np.uint64)
+
+
+@dataclass(frozen=True)
+class _Str(_Spec):
+    name: bool = False  # restricted to RUN_PATTERN (run ids, node names)
+
+    def coerce(self, owner, value, dims):
+        if not isinstance(value, str):
+            raise ProtocolError(owner, f"expected str, got {_tname(value)}")
+        if self.name and not _is_name(value):
+            raise ProtocolError(
+                owner, f"invalid name {value!r}: expected 1-64 characters from [A-Za-z0-9_-]"
+            )
+        return str(value)
+
+    def schema(self, view):
+        s: dict[str, Any] = {"type": "string"}
+        if self.name:
+            s["pattern"] = RUN_PATTERN
+        return s
+
+
+@dataclass(frozen=True)
+class _Bool(_Spec):
+    def coerce(self, owner, value, dims):
+        if not isinstance(value, (bool, np.bool_)):
+            raise ProtocolError(owner, f"expected bool, got {_tname(value)}")
+        return bool(value)
+
+    def schema(self, view):
+        return {"type": "boolean"}
+
+
+def _parse_dim(d: int | str | None) -> tuple[int, str | None] | int | None:
+    """``3 -> 3``, ``None -> None``, ``"n" -> (1, "n")``, ``"2N" -> (2, "N")``."""
+    if d is None or isinstance(d, int):
+        return d
+    m = re.fullmatch(r"(\d*)([A-Za-z_]\w*)", d)
+    if m is None:  # pragma: no cover - programming error in a spec
+        raise ValueError(f"bad dimension spec {d!r}")
+    return (int(m.group(1) or 1), m.group(2))
+
+
+def _bind(owner: str, dims: dict[str, int], spec_dim, actual: int) -> bool:
+    """Check one axis against its spec, binding symbols on first use."""
+    p = _parse_dim(spec_dim)
+    if p is None:
+        return True
+    if isinstance(p, int):
+        return actual == p
+    coef, sym = p
+    if sym in dims:
+        return actual == coef * dims[sym]
+    if actual % coef:
+        return False
+    dims[sym] = actual // coef
+    return True
+
+
+def _expected_shape(shape_spec, dims: dict[str, int]) -> str:
+    parts = []
+    for d in shape_spec:
+        p = _parse_dim(d)
+        if p is None:
+            parts.append("any")
+        elif isinstance(p, int):
+            parts.append(str(p))
+        else:
+            coef, sym = p
+            parts.append(str(coef * dims[sym]) if sym in dims else str(d))
+    return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
+
+
+def _nested_shape(obj: Any, ndim: int) -> tuple[int, ...]:
+    # Follow the first element down at most ndim+1 levels: enough to detect a
+    # wrong rank without recursing into hostile, deeply nested input.
+    shape = []
+    cur = obj
+    while isinstance(cur, (list, tuple)) and len(shape) <= ndim:
+        shape.append(len(cur))
+        if not cur:
+            break
+        cur = cur[0]
+    return tuple(shape)
+
+
+def _flatten(owner: str, obj: Any, shape: tuple[int, ...], out: list[float]) -> None:
+    if len(shape) == 1:
+        if len(obj) != shape[0]:
+            raise ProtocolError(owner, "ragged nested list")
+        for x in obj:
+            if not _is_real(x):
+                raise ProtocolError(owner, f"expected numeric elements, got {_tname(x)}")
+            out.append(float(x))
+        return
+    if len(obj) != shape[0]:
+        raise ProtocolError(owner, "ragged nested list")
+    for row in obj:
+        if not isinstance(row, (list, tuple)):
+            raise ProtocolError(owner, "ragged nested list")
+        _flatten(owner, row, shape[1:], out)
+
+
+@dataclass(frozen=True)
+class _Array(_Spec):
+    """float64 array; `shape` entries: int, None (any length) or a symbol
+    such as ``"n"`` / ``"2N"`` shared between fields of one message."""
+
+    shape: tuple[int | str | None, ...] = ()
+    nan_ok: bool = False
+
+    def coerce(self, owner, value, dims):
+        ndim = len(self.shape)
+        if isinstance(value, np.ndarray):
+            if value.dtype.kind not in "fiu":
+                raise ProtocolError(owner, f"expected a float array, got dtype {value.dtype}")
+            arr = np.array(value, dtype=np.float64, copy=True)
+        elif isinstance(value, (list, tuple)):
+            shape = _nested_shape(value, ndim)
+            if len(shape) < ndim and shape and shape[-1] == 0:
+                # An empty axis hides the lengths below it ([] for a (0, 2)
+                # plan): take them from the spec so (0, 2) round-trips.
+                fill = []
+                for d in self.shape[len(shape):]:
+                    p = _parse_dim(d)
+                    if isinstance(p, int):
+                        fill.append(p)
+                    elif isinstance(p, tuple) and p[1] in dims:
+                        fill.append(p[0] * dims[p[1]])
+                    else:
+                        fill.append(0)
+                shape = shape + tuple(fill)
+            if len(shape) != ndim:
+                raise ProtocolError(
+                    owner,
+                    f"expected shape {_expected_shape(self.shape, dims)}, got {_fmt_shape(shape)}",
+                )
+            flat: list[float] = []
+            if ndim and 0 not in shape:
+                _flatten(owner, value, shape, flat)
+            elif ndim and shape[0] != 0:
+                # some inner axis is empty: still reject ragged rows
+                _check_empty_rows(owner, value, shape)
+            arr = np.array(flat, dtype=np.float64).reshape(shape)
+        else:
+            raise ProtocolError(owner, f"expected array, got {_tname(value)}")
+        if arr.ndim != ndim:
+            raise ProtocolError(
+                owner,
+                f"expected shape {_expected_shape(self.shape, dims)}, got {_fmt_shape(arr.shape)}",
+            )
+        trial = dict(dims)
+        for spec_dim, actual in zip(self.shape, arr.shape):
+            if not _bind(owner, trial, spec_dim, actual):
+                raise ProtocolError(
+                    owner,
+                    f"expected shape {_expected_shape(self.shape, dims)}, got {_fmt_shape(arr.shape)}",
+                )
+        dims.update(trial)
+        if arr.size:
+            finite = np.isfinite(arr)
+            if not finite.all():
+                bad = arr[~finite]
+                if np.isinf(bad).any():
+                    what = "finite values or NaN" if self.nan_ok else "finite values"
+                    raise ProtocolError(owner, f"expected {what}, got inf")
+                if not self.nan_ok:
+                    raise ProtocolError(owner, "expected finite values, got NaN")
+        arr.setflags(write=False)
+        return arr
+
+    def to_wire(self, value):
+        return value.tolist()
+
+    def to_json(self, value):
+        if value.size and not np.isfinite(value).all():
+            obj = value.astype(object)
+            obj[~np.isfinite(value)] = None
+            return obj.tolist()
+        return value.tolist()
+
+    def schema(self, view):
+        item: dict[str, Any] = {"type": ["number", "null"] if (view and self.nan_ok) else "number"}
+        for d in reversed(self.shape):
+            s: dict[str, Any] = {"type": "array", "items": item}
+            p = _parse_dim(d)
+            if isinstance(p, int):
+                s["minItems"] = p
+                s["maxItems"] = p
+            item = s
+        item["description"] = "float64 array, shape (" + ", ".join(
+            "any" if d is None else str(d) for d in self.shape
+        ) + ("," if len(self.shape) == 1 else "") + ")"
+        return item
+
+    def same(self, a, b):
+        return (
+            a.shape == b.shape
+            and np.array_equal(a.view(np.uint64), b.view(np.uint64))
+        )
+
+
+def _check_empty_rows(owner: str, obj: Any, shape: tuple[int, ...]) -> None:
+    if len(obj) != shape[0]:
+        raise ProtocolError(owner, "ragged nested list")
+    for row in obj:
+        if not isinstance(row, (list, tuple)):
+            raise ProtocolError(owner, "ragged nested list")
+        if len(shape) > 1:
+            _check_empty_rows(owner, row, shape[1:])
+
+
+@dataclass(frozen=True)
+class _List(_Spec):
+    """List of ints or strs, stored as a tuple (messages are immutable)."""
+
+    item: _Spec = _Str()
+    length: str | None = None  # symbol shared with array dims
+    unique: bool = False
+
+    def coerce(self, owner, value, dims):
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        if not isinstance(value, (list, tuple)):
+            raise ProtocolError(owner, f"expected array, got {_tname(value)}")
+        if self.length is not None and not _bind(owner, dims, self.length, len(value)):
+            raise ProtocolError(
+                owner, f"expected {dims[self.length]} items, got {len(value)}"
+            )
+        out = tuple(self.item.coerce(f"{owner}[{i}]", x, dims) for i, x in enumerate(value))
+        if self.unique and len(set(out)) != len(out):
+            raise ProtocolError(owner, "expected unique items")
+        return out
+
+    def to_wire(self, value):
+        return list(value)
+
+    def schema(self, view):
+        s: dict[str, Any] = {"type": "array", "items": self.item.schema(view)}
+        if self.unique:
+            s["uniqueItems"] = True
+        return s
+
+
+@dataclass(frozen=True)
+class _Counters(_Spec):
+    """``dict[str, int]`` of non-negative counters."""
+
+    def coerce(self, owner, value, dims):
+        if not isinstance(value, Mapping):
+            raise ProtocolError(owner, f"expected map, got {_tname(value)}")
+        out: dict[str, int] = {}
+        for key, count in value.items():
+            if not isinstance(key, str) or not key:
+                raise ProtocolError(owner, f"expected non-empty str keys, got {key!r}")
+            if not _is_int(count):
+                raise ProtocolError(f"{owner}[{key!r}]", f"expected int, got {_tname(count)}")
+            if count < 0:
+                raise ProtocolError(f"{owner}[{key!r}]", f"expected >= 0, got {int(count)}")
+            out[key] = int(count)
+        return out
+
+    def to_wire(self, value):
+        return dict(value)
+
+    def schema(self, view):
+        return {
+            "type": "object",
+            "propertyNames": {"minLength": 1},
+            "additionalProperties": {"type": "integer", "minimum": 0},
+        }
+
+
+def _f(spec: _Spec, doc: str = "") -> Any:
+    return field(metadata={"spec": spec, "doc": doc})
+
+
+# --------------------------------------------------------------------------
+# Base class
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Message:
+    """Base of every rdlmpc message: the run id and the tick.
+
+    Construction validates and normalises every field (arrays become read-only
+    float64 copies, lists become tuples); an invalid value raises
+    ProtocolError. Equality is bit-exact (NaN equals NaN, ``-0.0 != 0.0``).
+    """
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    TOPIC: ClassVar[str] = ""
+    #: dimension symbol that must equal n_links when decode is given n_links
+    LINK_DIM: ClassVar[str | None] = None
+    #: minimum value of each dimension symbol
+    DIM_MIN: ClassVar[Mapping[str, int]] = {}
+
+    run: str = _f(_Str(name=True), "run id")
+    k: int = _f(_Int(minimum=0), "tick")
+
+    # -- validation -------------------------------------------------------
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        # "schema" and "v" are the envelope keys of the wire map
+        for reserved in ("schema", "v"):
+            if reserved in cls.__dict__.get("__annotations__", {}):
+                raise TypeError(f"{cls.__name__}: field name {reserved!r} is reserved")
+
+    @classmethod
+    def _name(cls) -> str:
+        return cls.__name__
+
+    @classmethod
+    def _specs(cls) -> tuple[tuple[str, _Spec], ...]:
+        cached = cls.__dict__.get("_SPECS_CACHE")
+        if cached is None:
+            cached = tuple((f.name, f.metadata["spec"]) for f in dataclasses.fields(cls))
+            setattr(cls, "_SPECS_CACHE", cached)
+        return cached
+
+    def __post_init__(self) -> None:
+        name = self._name()
+        dims: dict[str, int] = {}
+        deferred = []
+        for fname, spec in self._specs():
+            value = getattr(self, fname)
+            # Arrays given as empty lists cannot show their inner lengths:
+            # check them after the others have bound the symbols.
+            if isinstance(spec, _Array) and isinstance(value, (list, tuple)) and not value:
+                deferred.append((fname, spec))
+                continue
+            object.__setattr__(self, fname, spec.coerce(f"{name}.{fname}", value, dims))
+        for fname, spec in deferred:
+            object.__setattr__(
+                self, fname, spec.coerce(f"{name}.{fname}", getattr(self, fname), dims)
+            )
+        for sym, lo in self.DIM_MIN.items():
+            if sym in dims and dims[sym] < lo:
+                owner = next(
+                    f"{name}.{fn}"
+                    for fn, sp in self._specs()
+                    if (isinstance(sp, _Array) and any(
+                        isinstance(_parse_dim(d), tuple) and _parse_dim(d)[1] == sym
+                        for d in sp.shape
+                    )) or (isinstance(sp, _List) and sp.length == sym)
+                )
+                raise ProtocolError(owner, f"expected {sym} >= {lo}, got {sym} = {dims[sym]}")
+        object.__setattr__(self, "_dims", dims)
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field checks of one message type (override)."""
+
+    def check_context(self, *, run: str | None = None, n_links: int | None = None) -> Self:
+        """Check the message against what the receiver knows.
+
+        Parameters
+        ----------
+        run : str, optional
+            Expected run id.
+        n_links : int, optional
+            Number of links of the chain: link indices must lie in
+            ``[0, n_links)`` (``-1`` stays allowed where the spec allows it)
+            and the chain-sized arrays must have `n_links` entries.
+
+        Returns
+        -------
+        Message
+            `self`, for chaining.
+        """
+        name = self._name()
+        if run is not None and self.run != run:
+            raise ProtocolError(f"{name}.run", f"expected run {run!r}, got {self.run!r}")
+        if n_links is None:
+            return self
+        for fname, spec in self._specs():
+            value = getattr(self, fname)
+            if isinstance(spec, _Int) and spec.link:
+                values = [(f"{name}.{fname}", value)]
+            elif isinstance(spec, _List) and isinstance(spec.item, _Int) and spec.item.link:
+                values = [(f"{name}.{fname}[{i}]", v) for i, v in enumerate(value)]
+            else:
+                continue
+            for owner, v in values:
+                if v == -1 and _spec_min(spec) == -1:
+                    continue
+                if not 0 <= v < n_links:
+                    raise ProtocolError(
+                        owner, f"expected link index in [0, {n_links}), got {v}"
+                    )
+        if self.LINK_DIM is not None:
+            n = self._dims.get(self.LINK_DIM)  # type: ignore[attr-defined]
+            if n is not None and n != n_links:
+                owner = next(
+                    f"{name}.{fn}" for fn, sp in self._specs() if isinstance(sp, _Array)
+                )
+                raise ProtocolError(owner, f"expected {n_links} links, got {n}")
+        return self
+
+    # -- wire ---------------------------------------------------------------
+
+    def encode(self) -> bytes:
+        """Encode as a msgpack map (float64 kept bit-exact).
+
+        Returns
+        -------
+        bytes
+        """
+        payload: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
+        for fname, spec in self._specs():
+            payload[fname] = spec.to_wire(getattr(self, fname))
+        return msgpack.packb(payload, use_bin_type=True)
+
+    @classmethod
+    def decode(
+        cls, data: bytes, *, run: str | None = None, n_links: int | None = None
+    ) -> Self:
+        """Strictly decode a msgpack payload of this type.
+
+        Parameters
+        ----------
+        data : bytes
+            Payload as received.
+        run : str, optional
+            Reject messages of another run.
+        n_links : int, optional
+            Reject out-of-range link indices and chain-sized arrays of
+            another size.
+
+        Returns
+        -------
+        Message
+
+        Raises
+        ------
+        ProtocolError
+            Whatever is wrong; its ``field`` names the offending field.
+        """
+        payload = _unpack(cls._name(), data)
+        return cls._from_payload(payload, run=run, n_links=n_links)
+
+    @classmethod
+    def _from_payload(
+        cls, payload: dict, *, run: str | None, n_links: int | None
+    ) -> Self:
+        name = cls._name()
+        schema = payload.get("schema")
+        if "schema" not in payload:
+            raise ProtocolError(f"{name}.schema", "missing field")
+        if schema != cls.SCHEMA:
+            raise ProtocolError(f"{name}.schema", f"expected {cls.SCHEMA!r}, got {schema!r}")
+        if "v" not in payload:
+            raise ProtocolError(f"{name}.v", "missing field")
+        version = payload["v"]
+        if not _is_int(version):
+            raise ProtocolError(f"{name}.v", f"expected int, got {_tname(version)}")
+        if version != cls.VERSION:
+            raise ProtocolError(f"{name}.v", f"unsupported version {version}, expected {cls.VERSION}")
+        names = [fname for fname, _ in cls._specs()]
+        for key in payload:
+            if key not in ("schema", "v") and key not in names:
+                raise ProtocolError(f"{name}.{key}", "unknown field")
+        for fname in names:
+            if fname not in payload:
+                raise ProtocolError(f"{name}.{fname}", "missing field")
+        msg = cls(**{fname: payload[fname] for fname in names})
+        return msg.check_context(run=run, n_links=n_links)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """JSON-safe view: arrays as nested lists, NaN/Inf as None.
+
+        Returns
+        -------
+        dict
+        """
+        out: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
+        for fname, spec in self._specs():
+            out[fname] = spec.to_json(getattr(self, fname))
+        return out
+
+    @classmethod
+    def json_schema(cls, *, view: bool = False) -> dict[str, Any]:
+        """JSON Schema (draft 2020-12) of the payload map.
+
+        Parameters
+        ----------
+        view : bool
+            Describe the JSON view (NaN-capable numbers may be null)
+            instead of the msgpack payload.
+
+        Returns
+        -------
+        dict
+        """
+        props: dict[str, Any] = {
+            "schema": {"const": cls.SCHEMA},
+            "v": {"const": cls.VERSION},
+        }
+        for f in dataclasses.fields(cls):
+            s = dict(f.metadata["spec"].schema(view))
+            if f.metadata.get("doc"):
+                s["description"] = (
+                    f.metadata["doc"]
+                    if "description" not in s
+                    else f"{f.metadata['doc']}; {s['description']}"
+                )
+            props[f.name] = s
+        doc = (cls.__doc__ or "").strip().splitlines()
+        return {
+            "$schema": _JSON_SCHEMA_DIALECT,
+            "$id": f"urn:rdlmpc:{cls.__name__}:v{cls.VERSION}" + (":json" if view else ""),
+            "title": cls.SCHEMA,
+            "description": doc[0] if doc else cls.SCHEMA,
+            "type": "object",
+            "properties": props,
+            "required": list(props),
+            "additionalProperties": False,
+        }
+
+    # -- comparison ---------------------------------------------------------
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(
+            spec.same(getattr(self, fname), getattr(other, fname))
+            for fname, spec in self._specs()
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # holds arrays
+
+
+def _spec_min(spec: _Spec) -> int | None:
+    return getattr(spec, "minimum", None)
+
+
+def _unpack(name: str, data: bytes) -> dict:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError(name, f"expected bytes, got {type(data).__name__}")
+    try:
+        payload = msgpack.unpackb(
+            data, raw=False, strict_map_key=True, use_list=True, timestamp=0
+        )
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise ProtocolError(name, f"malformed msgpack ({type(exc).__name__})") from None
+    if not isinstance(payload, dict):
+        raise ProtocolError(name, f"expected a map, got {_tname(payload)}")
+    return payload
+
+
+# --------------------------------------------------------------------------
+# Message types
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement(Message):
+    """Output y_i(k) of link i, published by the plant."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.Measurement"
+    TOPIC: ClassVar[str] = "measurement"
+
+    link: int = _f(_Int(minimum=0, link=True), "link index")
+    y: np.ndarray = _f(_Array((1,)), "measured output")
+    t: float = _f(_Float(), "simulation time [s]")
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate(Message):
+    """What a neighbour needs from agent i for the distributed Kalman filter (eq. 28-30)."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.Estimate"
+    TOPIC: ClassVar[str] = "estimate"
+
+    link: int = _f(_Int(minimum=0, link=True), "link index")
+    x_prior: np.ndarray = _f(_Array((2,)), "prior state estimate x_i(k|k-1)")
+    innovation: np.ndarray = _f(_Array((1,)), "innovation y_i - C x_i(k|k-1)")
+    sigma: np.ndarray = _f(_Array((2, 2)), "prior covariance (symmetric)")
+    q_lmax: float = _f(_Float(nan_ok=True), "lambda_max(Q_i); NaN if unknown")
+    plan: np.ndarray = _f(_Array((None, 2)), "predicted state trajectory, shape (H, 2)")
+
+    #: relative tolerance of the symmetry check: a filter update in floating
+    #: point is symmetric only up to rounding unless the sender symmetrises.
+    SYM_RTOL: ClassVar[float] = 1e-9
+
+    def _check(self) -> None:
+        s = self.sigma
+        scale = max(1.0, float(np.max(np.abs(s))))
+        if float(np.max(np.abs(s - s.T))) > self.SYM_RTOL * scale:
+            raise ProtocolError("Estimate.sigma", "expected a symmetric matrix")
+
+
+@dataclass(frozen=True, eq=False)
+class Control(Message):
+    """Input u_i(k) computed by agent i."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.Control"
+    TOPIC: ClassVar[str] = "control"
+    DIM_MIN: ClassVar[Mapping[str, int]] = {"m": 1}
+
+    link: int = _f(_Int(minimum=0, link=True), "link index")
+    u: np.ndarray = _f(_Array(("m",)), "control input, shape (m,)")
+    status: str = _f(_Str(), "controller status ('' allowed)")
+
+
+_NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K")
+
+
+@dataclass(frozen=True, eq=False)
+class Certificate(Message):
+    """Per-tick robustness certificate of agent i (link -1: the central controller)."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.Certificate"
+    TOPIC: ClassVar[str] = "certificate"
+    DIM_MIN: ClassVar[Mapping[str, int]] = {"n": 1, "m": 1}
+
+    link: int = _f(_Int(minimum=-1, link=True), "link index, -1 for the central controller")
+    gamma: float = _f(_Float(nan_ok=True), "LMI objective gamma")
+    Q: np.ndarray = _f(_Array(("n", "n"), nan_ok=True), "Q, shape (n, n)")
+    F: np.ndarray = _f(_Array(("m", "n"), nan_ok=True), "feedback gain F, shape (m, n)")
+    K: np.ndarray = _f(_Array(("m", "p"), nan_ok=True), "coupling gain K, shape (m, p)")
+    alpha: float = _f(_Float(), "alpha")
+    beta: float = _f(_Float(), "beta")
+    status: str = _f(_Str(), "certificate status; 'none' when no certificate")
+    fallback: bool = _f(_Bool(), "a fallback controller was used")
+    solver_status: str = _f(_Str(), "solver status string")
+    lmi_min_eig: np.ndarray = _f(_Array(("L",)), "minimum eigenvalue of each LMI block")
+    lmi_names: tuple[str, ...] = _f(_List(_Str(), length="L"), "name of each LMI block")
+    solve_time: float = _f(_Float(minimum=0.0), "solver wall time [s]")
+    step_time: float = _f(_Float(minimum=0.0), "wall time of the whole agent step [s]")
+    detail: str = _f(_Str(), "free text")
+    neighbours_missing: tuple[int, ...] = _f(
+        _List(_Int(minimum=0, link=True), unique=True),
+        "neighbours whose estimate was missing at the deadline",
+    )
+
+    def _check(self) -> None:
+        if self.status == "none":
+            return
+        for fname in _NAN_ONLY_IF_NONE:
+            if np.isnan(getattr(self, fname)).any():
+                raise ProtocolError(
+                    f"Certificate.{fname}", "NaN allowed only when status is 'none'"
+                )
+
+
+@dataclass(frozen=True, eq=False)
+class PlantTruth(Message):
+    """True plant state and noises at tick k (analysis only)."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.PlantTruth"
+    TOPIC: ClassVar[str] = "truth"
+    LINK_DIM: ClassVar[str | None] = "N"
+    DIM_MIN: ClassVar[Mapping[str, int]] = {"N": 1}
+
+    x: np.ndarray = _f(_Array(("2N",)), "true state, shape (2N,)")
+    alpha: np.ndarray = _f(_Array(("N",)), "uncertain parameters alpha_i(k)")
+    w: np.ndarray = _f(_Array(("2N",)), "process noise applied")
+    # not `v`: that key carries the message version on the wire
+    v_noise: np.ndarray = _f(_Array(("N",)), "measurement noise applied")
+    t: float = _f(_Float(), "simulation time [s]")
+
+
+@dataclass(frozen=True, eq=False)
+class PlantStats(Message):
+    """What the plant applied at tick k and its deadline bookkeeping."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.PlantStats"
+    TOPIC: ClassVar[str] = "stats"
+    LINK_DIM: ClassVar[str | None] = "N"
+    DIM_MIN: ClassVar[Mapping[str, int]] = {"N": 1}
+
+    u_applied: np.ndarray = _f(_Array(("N",)), "inputs applied, one per link")
+    held: tuple[int, ...] = _f(
+        _List(_Int(minimum=0, link=True), unique=True), "links whose input was held"
+    )
+    zeroed: tuple[int, ...] = _f(
+        _List(_Int(minimum=0, link=True), unique=True), "links whose input was zeroed"
+    )
+    deadline_misses_total: int = _f(_Int(minimum=0), "deadline misses so far")
+    tick_wall: float = _f(_Float(), "wall time of the tick [s]")
+    stage_cost: float = _f(_Float(), "stage cost at tick k")
+
+
+@dataclass(frozen=True, eq=False)
+class Heartbeat(Message):
+    """Periodic liveness and counters of one node."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.Heartbeat"
+    TOPIC: ClassVar[str] = "heartbeat"
+
+    node: str = _f(_Str(name=True), "node name, e.g. 'agent-0'")
+    seq: int = _f(_Int(minimum=0), "heartbeat sequence number")
+    wall: float = _f(_Float(), "wall clock [s]")
+    stats: dict[str, int] = _f(_Counters(), "counters, e.g. rejected messages")
+
+
+@dataclass(frozen=True, eq=False)
+class RunEvent(Message):
+    """Life-cycle event of a node (started, ready, died, liveliness_lost, stopped)."""
+
+    SCHEMA: ClassVar[str] = "rdlmpc.RunEvent"
+    TOPIC: ClassVar[str] = "events"
+
+    node: str = _f(_Str(name=True), "node name")
+    event: str = _f(_Str(), "event name")
+    detail: str = _f(_Str(), "free text")
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    Measurement,
+    Estimate,
+    Control,
+    Certificate,
+    PlantTruth,
+    PlantStats,
+    Heartbeat,
+    RunEvent,
+)
+_BY_SCHEMA: dict[str, type[Message]] = {t.SCHEMA: t for t in MESSAGE_TYPES}
+
+
+def by_schema(name: str) -> type[Message]:
+    """Message type of a schema name, e.g. ``"rdlmpc.Estimate"``.
+
+    Raises
+    ------
+    ProtocolError
+        Unknown schema name.
+    """
+    try:
+        return _BY_SCHEMA[name]
+    except (KeyError, TypeError):
+        raise ProtocolError("schema", f"unknown schema {name!r}") from None
+
+
+def decode_any(
+    data: bytes, *, run: str | None = None, n_links: int | None = None
+) -> Message:
+    """Decode a payload of any type, dispatching on its ``"schema"`` key.
+
+    Parameters
+    ----------
+    data : bytes
+    run, n_links : optional
+        As in :meth:`Message.decode`.
+
+    Returns
+    -------
+    Message
+    """
+    payload = _unpack("Message", data)
+    if "schema" not in payload:
+        raise ProtocolError("Message.schema", "missing field")
+    schema = payload["schema"]
+    if not isinstance(schema, str) or schema not in _BY_SCHEMA:
+        raise ProtocolError("Message.schema", f"unknown schema {schema!r}")
+    return _BY_SCHEMA[schema]._from_payload(payload, run=run, n_links=n_links)

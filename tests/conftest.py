@@ -1,0 +1,126 @@
+"""Shared fixtures for process tests (real processes over localhost Zenoh).
+
+* ``run_id``: a unique namespace per test (``"t" + 12 hex digits``).
+* ``zenoh_router``: an :class:`EmbeddedRouter` on a free 127.0.0.1 port, per test.
+* ``zenoh_session``: an in-test client session connected to ``zenoh_router``.
+* ``supervisor``: a :class:`Supervisor` whose run directory is under ``tmp_path``;
+  shut down at teardown. When the test fails, the last lines of every child's log are
+  attached to the failure report (``pytest_runtest_makereport`` below).
+* ``spawn_python``: ``spawn_python(name, script_or_code, *args)`` starts
+  ``sys.executable <script> *args`` (or ``-c <code>``) under ``supervisor`` with
+  ``RDLMPC_ZENOH_CONNECT`` (router endpoint) and ``RDLMPC_RUN_ID`` in its environment.
+"""
+
+from __future__ import annotations
+
+import sys
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from rdlmpc.launch.supervisor import ProcessSpec, Supervisor
+from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config
+
+TESTS_DIR = Path(__file__).resolve().parent
+LOG_TAIL_LINES = 80
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):
+    outcome = yield
+    rep = outcome.get_result()
+    if not rep.failed:
+        return
+    for sup in getattr(item, "_rdlmpc_supervisors", ()):
+        for name in sup:
+            text = sup.tail(name, LOG_TAIL_LINES) or "(empty log)\n"
+            rep.sections.append((f"child {name} log ({rep.when}, last lines)", text))
+
+
+@pytest.fixture
+def run_id() -> str:
+    return "t" + uuid.uuid4().hex[:12]
+
+
+@pytest.fixture
+def zenoh_router() -> Iterator[EmbeddedRouter]:
+    with EmbeddedRouter() as router:
+        yield router
+
+
+@pytest.fixture
+def zenoh_session(zenoh_router: EmbeddedRouter) -> Iterator[zenoh.Session]:
+    with zenoh.open(client_config([zenoh_router.endpoint])) as session:
+        yield session
+
+
+def _supervisor(request: pytest.FixtureRequest, run_dir: Path) -> Iterator[Supervisor]:
+    sup = Supervisor(run_dir=run_dir)
+    request.node.__dict__.setdefault("_rdlmpc_supervisors", []).append(sup)
+    try:
+        yield sup
+    finally:
+        sup.shutdown(grace_int=1.0, grace_term=1.0)
+
+
+@pytest.fixture
+def supervisor(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Supervisor]:
+    yield from _supervisor(request, tmp_path / "run")
+
+
+@pytest.fixture
+def make_supervisor(
+    request: pytest.FixtureRequest, tmp_path: Path
+) -> Iterator[Callable[[str], Supervisor]]:
+    """Extra supervisors (``make_supervisor("b")``), each with its own run dir."""
+    gens: list[Iterator[Supervisor]] = []
+
+    def make(label: str) -> Supervisor:
+        gen = _supervisor(request, tmp_path / f"run-{label}")
+        gens.append(gen)
+        return next(gen)
+
+    yield make
+    for gen in reversed(gens):
+        next(gen, None)
+
+
+@pytest.fixture
+def spawn_python(
+    request: pytest.FixtureRequest, supervisor: Supervisor, run_id: str
+) -> Callable[..., int]:
+    def spawn(
+        name: str,
+        script_or_code: str | Path,
+        *args: str,
+        env: dict[str, str | None] | None = None,
+        required: bool = True,
+        restart: bool = False,
+        max_restarts: int = 3,
+    ) -> int:
+        path = Path(script_or_code)
+        if isinstance(script_or_code, Path) or (
+            str(script_or_code).endswith(".py") and path.exists()
+        ):
+            argv = [sys.executable, str(path), *args]
+        else:
+            argv = [sys.executable, "-c", str(script_or_code), *args]
+        full_env: dict[str, str | None] = {"RDLMPC_RUN_ID": run_id}
+        if "zenoh_router" in request.fixturenames:
+            full_env["RDLMPC_ZENOH_CONNECT"] = request.getfixturevalue("zenoh_router").endpoint
+        full_env.update(env or {})
+        spec = ProcessSpec(
+            name=name,
+            argv=argv,
+            env=full_env,
+            cwd=str(TESTS_DIR.parent),
+            required=required,
+            restart=restart,
+            max_restarts=max_restarts,
+        )
+        return supervisor.start(spec)
+
+    return spawn
