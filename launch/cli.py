@@ -1,2 +1,158 @@
-def main() -> int:
-    return 0
+"""The ``rdlmpc`` command: ``run`` (the main job), each node alone, ``replay`` and ``simulate``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from ..plant.model import ConfigError
+from ..protocol.config import METHODS, MODES, RunConfig, load, preset
+
+
+def _config(args: argparse.Namespace) -> RunConfig:
+    cfg = load(args.config) if getattr(args, "config", None) else preset(getattr(args, "preset", None) or "paper")
+    run: dict = {}
+    for name, key in (("method", "method"), ("duration", "duration"), ("mode", "mode"), ("seed", "seed"),
+                      ("Ts", "Ts")):
+        v = getattr(args, name, None)
+        if v is not None:
+            run[key] = v
+    chain = {"n_links": args.agents} if getattr(args, "agents", None) is not None else {}
+    return cfg.replace(run=run, chain=chain) if (run or chain) else cfg
+
+
+def _load_any(path: str) -> RunConfig:
+    if path.endswith(".json"):
+        import json
+
+        from ..protocol.config import from_dict
+
+        with open(path) as f:
+            return from_dict(json.load(f))
+    return load(path)
+
+
+def _node_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="the run's config (TOML, or the launcher's config.json)")
+    p.add_argument("--run", required=True, help="run id (the Zenoh namespace)")
+    p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file to start from (TLS, access control)")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="rdlmpc", description="Robust distributed Lasso-MPC over Zenoh")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("run", help="a real multi-process run over Zenoh, recorded to MCAP")
+    r.add_argument("--config", help="TOML config file")
+    r.add_argument("--preset", default=None, help="named preset (default: paper)")
+    r.add_argument("--method", choices=METHODS)
+    r.add_argument("--agents", type=int, help="number of links N")
+    r.add_argument("--duration", type=float, help="simulated seconds")
+    r.add_argument("--mode", choices=MODES)
+    r.add_argument("--seed", type=int)
+    r.add_argument("--out", default="runs/run.mcap", help="MCAP file to write (default runs/run.mcap)")
+    r.add_argument("--connect", help="use this Zenoh router instead of the embedded one")
+    r.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, access control)")
+    r.add_argument("--quiet", action="store_true")
+
+    s = sub.add_parser("simulate", help="the in-process reference loop (no network)")
+    s.add_argument("--config")
+    s.add_argument("--preset", default=None)
+    s.add_argument("--method", choices=METHODS)
+    s.add_argument("--agents", type=int)
+    s.add_argument("--duration", type=float)
+    s.add_argument("--seed", type=int)
+
+    for role, text in (("agent", "one link's agent"), ("plant", "the plant"), ("central", "the C-MPC controller"),
+                       ("record", "the MCAP recorder")):
+        p = sub.add_parser(role, help=f"run {text} alone against a router")
+        _node_common(p)
+        if role == "agent":
+            p.add_argument("--link", type=int, required=True)
+        if role == "record":
+            p.add_argument("--out", required=True)
+        if role == "plant":
+            p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
+
+    rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
+    rp.add_argument("file")
+    rp.add_argument("--plot", metavar="DIR")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except ConfigError as exc:
+        print(f"rdlmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    if args.cmd == "run":
+        from .replay import format_summary, summarise
+        from .run import launch
+
+        cfg = _config(args)
+        res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
+                     progress=not args.quiet)
+        if Path(args.out).exists():
+            print(format_summary(summarise(args.out)))
+        print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
+        if not res.completed:
+            print(f"rdlmpc: run did not complete: {res.reason}", file=sys.stderr)
+            return 1
+        return 0
+    if args.cmd == "simulate":
+        from ..agents.reference import simulate
+
+        cfg = _config(args)
+        t0 = time.perf_counter()
+        tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+        print(f"{cfg.run.method}: cost {tr.cost():.6f} over {cfg.scenario.n_ticks} ticks, "
+              f"max|u| {abs(tr.u).max():.3f}, {time.perf_counter() - t0:.1f} s")
+        return 0
+    if args.cmd == "replay":
+        from .replay import format_summary, plot, summarise
+
+        print(format_summary(summarise(args.file)))
+        if args.plot:
+            for f in plot(args.file, args.plot):
+                print(f"wrote {f}")
+        return 0
+    # A node alone.
+    from .transport import setup_logging
+
+    cfg = _load_any(args.config)
+    connect = [args.connect]
+    if args.cmd == "agent":
+        from ..agents.node import run_agent
+
+        setup_logging(f"agent-{args.link}")
+        return run_agent(cfg, args.link, args.run, connect, args.zenoh_config)
+    if args.cmd == "central":
+        from ..agents.node import run_central
+
+        setup_logging("central")
+        return run_central(cfg, args.run, connect, args.zenoh_config)
+    if args.cmd == "plant":
+        from ..plant.node import run_plant
+
+        setup_logging("plant")
+        return run_plant(cfg, args.run, connect, zenoh_config=args.zenoh_config, with_recorder=not args.no_recorder)
+    if args.cmd == "record":
+        from .recorder import run_recorder
+
+        setup_logging("recorder")
+        return run_recorder(cfg, args.run, connect, args.out, zenoh_config=args.zenoh_config)
+    raise AssertionError(args.cmd)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -41,7 +41,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from .keys import key_for
-from .messages import MESSAGE_TYPES, Message, ProtocolError, decode_any
+from .messages import Message, ProtocolError, decode_any
 
 __all__ = ["McapRecorder", "RunLog", "read_run", "VIEW_PREFIX", "REJECTED_TOPIC"]
 
@@ -446,6 +446,9 @@ def _read_linear(data: bytes, log: RunLog) -> None:
         except StopIteration:
             break
         except McapError:  # EndOfFile after the last complete record
+            break
+        except Exception:  # noqa: BLE001 - a damaged record: keep what came before
+            log.truncated = True
             break
         try:
             batch = breakup_chunk(record) if isinstance(record, Chunk) else [record]

@@ -50,6 +50,7 @@ __all__ = [
 RUN_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 _NAME_RE = re.compile(RUN_PATTERN)
 _JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 
 class ProtocolError(ValueError):
@@ -73,7 +74,13 @@ class ProtocolError(ValueError):
 
 
 def _is_name(value: object) -> bool:
-    return isinstance(value, str) and _NAME_RE.match(value) is not None
+    # fullmatch: `$` in a pattern would also accept a trailing newline
+    return isinstance(value, str) and _NAME_RE.fullmatch(value) is not None
+
+
+def _is_seq(value: object) -> bool:
+    # msgpack's ExtType is a namedtuple: never mistake it for an array
+    return isinstance(value, (list, tuple)) and not isinstance(value, msgpack.ExtType)
 
 
 def validate_run(run: object, where: str = "run") -> str:
@@ -109,6 +116,8 @@ def validate_node(node: object, where: str = "node") -> str:
 def _tname(value: object) -> str:
     if value is None:
         return "nil"
+    if isinstance(value, msgpack.ExtType):
+        return "ExtType"
     if isinstance(value, (list, tuple)):
         return "array"
     if isinstance(value, dict):
@@ -166,6 +175,8 @@ class _Int(_Spec):
         if not _is_int(value):
             raise ProtocolError(owner, f"expected int, got {_tname(value)}")
         value = int(value)
+        if not _INT64_MIN <= value <= _INT64_MAX:  # other readers decode into int64
+            raise ProtocolError(owner, f"expected a 64-bit int, got {value}")
         if self.minimum is not None and value < self.minimum:
             raise ProtocolError(owner, f"expected >= {self.minimum}, got {value}")
         return value
@@ -285,7 +296,7 @@ def _nested_shape(obj: Any, ndim: int) -> tuple[int, ...]:
     # wrong rank without recursing into hostile, deeply nested input.
     shape = []
     cur = obj
-    while isinstance(cur, (list, tuple)) and len(shape) <= ndim:
+    while _is_seq(cur) and len(shape) <= ndim:
         shape.append(len(cur))
         if not cur:
             break
@@ -305,7 +316,7 @@ def _flatten(owner: str, obj: Any, shape: tuple[int, ...], out: list[float]) -> 
     if len(obj) != shape[0]:
         raise ProtocolError(owner, "ragged nested list")
     for row in obj:
-        if not isinstance(row, (list, tuple)):
+        if not _is_seq(row):
             raise ProtocolError(owner, "ragged nested list")
         _flatten(owner, row, shape[1:], out)
 
@@ -324,7 +335,7 @@ class _Array(_Spec):
             if value.dtype.kind not in "fiu":
                 raise ProtocolError(owner, f"expected a float array, got dtype {value.dtype}")
             arr = np.array(value, dtype=np.float64, copy=True)
-        elif isinstance(value, (list, tuple)):
+        elif _is_seq(value):
             shape = _nested_shape(value, ndim)
             if len(shape) < ndim and shape and shape[-1] == 0:
                 # An empty axis hides the lengths below it ([] for a (0, 2)
@@ -413,7 +424,7 @@ def _check_empty_rows(owner: str, obj: Any, shape: tuple[int, ...]) -> None:
     if len(obj) != shape[0]:
         raise ProtocolError(owner, "ragged nested list")
     for row in obj:
-        if not isinstance(row, (list, tuple)):
+        if not _is_seq(row):
             raise ProtocolError(owner, "ragged nested list")
         if len(shape) > 1:
             _check_empty_rows(owner, row, shape[1:])
@@ -430,7 +441,7 @@ class _List(_Spec):
     def coerce(self, owner, value, dims):
         if isinstance(value, np.ndarray):
             value = value.tolist()
-        if not isinstance(value, (list, tuple)):
+        if not _is_seq(value):
             raise ProtocolError(owner, f"expected array, got {_tname(value)}")
         if self.length is not None and not _bind(owner, dims, self.length, len(value)):
             raise ProtocolError(
@@ -464,7 +475,9 @@ class _Counters(_Spec):
                 raise ProtocolError(owner, f"expected non-empty str keys, got {key!r}")
             if not _is_int(count):
                 raise ProtocolError(f"{owner}[{key!r}]", f"expected int, got {_tname(count)}")
-            if count < 0:
+            if not 0 <= count <= _INT64_MAX:
+                if count > _INT64_MAX:
+                    raise ProtocolError(f"{owner}[{key!r}]", f"expected a 64-bit int, got {int(count)}")
                 raise ProtocolError(f"{owner}[{key!r}]", f"expected >= 0, got {int(count)}")
             out[key] = int(count)
         return out
@@ -538,7 +551,7 @@ class Message:
             value = getattr(self, fname)
             # Arrays given as empty lists cannot show their inner lengths:
             # check them after the others have bound the symbols.
-            if isinstance(spec, _Array) and isinstance(value, (list, tuple)) and not value:
+            if isinstance(spec, _Array) and _is_seq(value) and not value:
                 deferred.append((fname, spec))
                 continue
             object.__setattr__(self, fname, spec.coerce(f"{name}.{fname}", value, dims))
@@ -836,7 +849,7 @@ class Certificate(Message):
     status: str = _f(_Str(), "certificate status; 'none' when no certificate")
     fallback: bool = _f(_Bool(), "a fallback controller was used")
     solver_status: str = _f(_Str(), "solver status string")
-    lmi_min_eig: np.ndarray = _f(_Array(("L",)), "minimum eigenvalue of each LMI block")
+    lmi_min_eig: np.ndarray = _f(_Array(("L",), nan_ok=True), "minimum eigenvalue of each LMI block (NaN: not solved)")
     lmi_names: tuple[str, ...] = _f(_List(_Str(), length="L"), "name of each LMI block")
     solve_time: float = _f(_Float(minimum=0.0), "solver wall time [s]")
     step_time: float = _f(_Float(minimum=0.0), "wall time of the whole agent step [s]")

@@ -221,8 +221,7 @@ def test_two_routers_are_isolated() -> None:
                 wait_for_liveliness(sa, f"rdlmpc/{rb}/@v1/alive/*", {"nodeb"}, 0.3)
             assert got_a.empty(), list(got_a.queue)
             assert str(b.session.zid()) not in {str(z) for z in sa.info.routers_zid()}
-            assert not a.session.info.routers_zid() or str(b.session.zid()) not in {
-                str(z) for z in a.session.info.routers_zid()}
+            assert str(b.session.zid()) not in {str(z) for z in a.session.info.routers_zid()}
             tok_b.undeclare()
 
 

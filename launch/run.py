@@ -1,0 +1,205 @@
+"""``rdlmpc run``: a launch described (:func:`describe`), then supervised (:func:`launch`).
+
+The launcher opens the run's Zenoh router in-process (``tcp/127.0.0.1:<free port>``,
+scouting off) unless ``--connect`` names an existing one, spawns the plant, one agent per
+link (or the central controller) and the recorder as separate OS processes, waits for every
+liveliness token, shows progress from the plant's stats, and stops everything on SIGINT
+(SIGINT, then SIGTERM, then SIGKILL). At the end it prints the cost table read back from the
+MCAP file. The exit code says whether the run completed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from ..plant.node import expected_nodes
+from ..protocol.config import RunConfig
+from ..protocol.keys import alive_all, plant_key
+from ..protocol.messages import PlantStats
+from .supervisor import ProcessSpec, Supervisor, shutdown_signals
+from .zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
+
+
+def new_run_id() -> str:
+    """A fresh run namespace: time plus randomness, so two runs on one machine never collide."""
+    return time.strftime("r%Y%m%d%H%M%S") + secrets.token_hex(3)
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    """Everything :func:`launch` starts, decided up front (pure: no process is started here)."""
+
+    run: str
+    config_path: Path
+    out: Path
+    run_dir: Path
+    processes: tuple[ProcessSpec, ...]
+    expected: frozenset[str]
+
+
+def node_argv(role: str, config_path: Path, run: str, connect: str, *extra: str,
+              zenoh_config: str | None = None) -> list[str]:
+    argv = [sys.executable, "-m", "rdlmpc.launch.cli", role, "--config", str(config_path), "--run", run,
+            "--connect", connect, *extra]
+    if zenoh_config:
+        argv += ["--zenoh-config", zenoh_config]
+    return argv
+
+
+def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None,
+             zenoh_config: str | None = None) -> LaunchPlan:
+    """The processes of one run: plant, recorder, and the agents or the central controller."""
+    run = run or new_run_id()
+    run_dir = out.with_suffix("").with_name(out.stem + ".logs")
+    config_path = run_dir / "config.json"
+    procs = [ProcessSpec("recorder", node_argv("record", config_path, run, endpoint, "--out", str(out),
+                                               zenoh_config=zenoh_config)),
+             ProcessSpec("plant", node_argv("plant", config_path, run, endpoint, zenoh_config=zenoh_config))]
+    if cfg.run.method == "c-mpc":
+        procs.append(ProcessSpec("central", node_argv("central", config_path, run, endpoint,
+                                                      zenoh_config=zenoh_config)))
+    else:
+        procs += [ProcessSpec(f"agent-{i}", node_argv("agent", config_path, run, endpoint, "--link", str(i),
+                                                      zenoh_config=zenoh_config))
+                  for i in range(cfg.chain.n_links)]
+    expected = frozenset(expected_nodes(cfg) | {"plant"})
+    return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
+                      expected=expected)
+
+
+@dataclass
+class LaunchResult:
+    """What happened: completed or not, why, and where the recording is."""
+
+    completed: bool
+    run: str
+    out: Path
+    reason: str = ""
+    ticks: int = 0
+    deadline_misses: int = 0
+    tick_walls: list[float] = field(default_factory=list)
+    wall: float = 0.0
+    died: list[str] = field(default_factory=list)
+
+
+def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
+           progress: bool = True, ready_timeout: float = 120.0, run: str | None = None) -> LaunchResult:
+    """Run ``cfg`` as separate processes over Zenoh, recording to ``out``."""
+    out = Path(out).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    router = None if connect else EmbeddedRouter(zenoh_config_file=zenoh_config).open()
+    try:
+        endpoint = connect or router.endpoint  # type: ignore[union-attr]
+        plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config)
+        plan.run_dir.mkdir(parents=True, exist_ok=True)
+        plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
+        session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=zenoh_config))
+        try:
+            return _supervise(cfg, plan, session, progress, ready_timeout)
+        finally:
+            if router is None:
+                session.close()
+    finally:
+        if router is not None:
+            router.close()
+
+
+def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress: bool,
+               ready_timeout: float) -> LaunchResult:
+    T = cfg.scenario.n_ticks
+    res = LaunchResult(completed=False, run=plan.run, out=plan.out)
+    stats: list[PlantStats] = []
+
+    def on_stats(sample: zenoh.Sample) -> None:
+        try:
+            stats.append(PlantStats.decode(sample.payload.to_bytes(), run=plan.run))
+        except Exception:
+            pass
+
+    sub = session.declare_subscriber(plant_key(plan.run, "stats"), on_stats)
+    t_start = time.monotonic()
+    with shutdown_signals(raise_on_repeat=False) as stop, \
+            LivelinessWatcher(session, alive_all(plan.run)) as alive, \
+            Supervisor(plan.processes, run_dir=plan.run_dir) as sup:
+        _say(progress, f"run {plan.run}: {cfg.run.method}, {cfg.chain.n_links} links, {T} ticks, "
+                       f"{cfg.run.mode}; logs in {plan.run_dir}")
+        ready_deadline = time.monotonic() + ready_timeout
+        while not stop.is_set() and not plan.expected <= alive.alive:
+            if _dead(sup, res) or time.monotonic() > ready_deadline:
+                break
+            stop.wait(0.05)
+        if plan.expected <= alive.alive:
+            _say(progress, f"all {len(plan.expected)} nodes ready in {time.monotonic() - t_start:.1f} s")
+        last_print = 0.0
+        while not stop.is_set() and not res.died and not res.reason:
+            if not sup.is_running("plant"):
+                rc = sup.returncode("plant")
+                if rc != 0:
+                    res.died.append(f"plant ({rc})")
+                break
+            if _dead(sup, res):
+                break
+            if time.monotonic() > ready_deadline and not plan.expected <= alive.alive:
+                res.reason = f"nodes not ready after {ready_timeout:.0f} s: {sorted(plan.expected - alive.alive)}"
+                break
+            if progress and stats and time.monotonic() - last_print > 1.0:
+                last_print = time.monotonic()
+                _bar(len(stats), T, stats[-1].deadline_misses_total)
+            stop.wait(0.05)
+        # The plant is done (or something failed): let the recorder finish the file by itself.
+        end = time.monotonic() + 15.0
+        while sup.is_running("recorder") and time.monotonic() < end and not stop.is_set() and not res.died:
+            stop.wait(0.05)
+        if stop.is_set():
+            res.reason = "interrupted"
+        reports = sup.shutdown()
+        if progress and stats:
+            _bar(len(stats), T, stats[-1].deadline_misses_total)
+            print(file=sys.stderr)
+        for name, rep in reports.items():
+            if rep.returncode not in (0, None) and rep.signal_needed is None:
+                if not any(d.startswith(name) for d in res.died):
+                    res.died.append(f"{name} ({rep.describe()})")
+        if res.died:
+            for d in res.died:
+                name = d.split(" ")[0]
+                _say(True, f"--- {d}; last lines of its log:\n{sup.tail(name, 20)}")
+    sub.undeclare()
+    res.wall = time.monotonic() - t_start
+    res.ticks = len(stats)
+    res.deadline_misses = stats[-1].deadline_misses_total if stats else 0
+    res.tick_walls = [s.tick_wall for s in stats]
+    res.completed = res.ticks == T and not res.died and not res.reason
+    if not res.completed and not res.reason:
+        res.reason = "a node died: " + ", ".join(res.died) if res.died else f"only {res.ticks} of {T} ticks ran"
+    return res
+
+
+def _dead(sup: Supervisor, res: LaunchResult) -> bool:
+    for ev in sup.poll():
+        if ev.failed:
+            res.died.append(f"{ev.name} ({ev.describe()})")
+    return bool(res.died)
+
+
+def _say(on: bool, text: str) -> None:
+    if on:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _bar(k: int, T: int, misses: int) -> None:
+    width = 30
+    filled = int(width * k / max(T, 1))
+    print(f"\r[{'#' * filled}{'.' * (width - filled)}] tick {k}/{T}  deadline misses {misses}",
+          end="", file=sys.stderr, flush=True)
+
+
+__all__ = ["LaunchPlan", "LaunchResult", "describe", "launch", "new_run_id", "os"]

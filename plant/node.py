@@ -1,0 +1,120 @@
+"""The plant node: owns the true state and ``alpha(t)``; publishes ``y_i(k)``, applies ``u_i(k)``.
+
+Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
+Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for
+the tick. Either way a link whose input is missing gets its last input held (counted,
+published in the stats), and after ``zero_after`` consecutive misses zero: the documented
+fallback for a dead agent. The input is always saturated to the bound before it is applied.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+
+import numpy as np
+
+from ..launch.transport import NodeTransport
+from ..launch.zenohcfg import LivelinessWatcher
+from ..protocol.config import RunConfig
+from ..protocol.keys import alive_all, link_key, link_wildcard
+from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth
+from .plant import ChainPlant
+
+log = logging.getLogger("rdlmpc")
+
+
+def expected_nodes(cfg: RunConfig, with_recorder: bool = True) -> set[str]:
+    """Nodes the plant waits for before tick 0."""
+    nodes = {"central"} if cfg.run.method == "c-mpc" else {f"agent-{i}" for i in range(cfg.chain.n_links)}
+    return nodes | ({"recorder"} if with_recorder else set())
+
+
+def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str | None = None,
+              with_recorder: bool = True, ready_timeout: float = 120.0) -> int:
+    """The plant process. Returns 0 when every tick ran."""
+    sc = cfg.scenario
+    N, T, Ts = cfg.chain.n_links, sc.n_ticks, cfg.run.Ts
+    plant = ChainPlant(sc.chain, Ts, sc.uncertainty, sc.noise, T, sc.seed)
+    realtime = cfg.run.mode == "realtime"
+    with NodeTransport("plant", run, connect, N, zenoh_config=zenoh_config) as tr:
+        current = {"k": 0}
+        tr.subscribe(link_wildcard(run, "control"), Control,
+                     lambda m: "stale_tick" if m.k < current["k"] else ("future_tick" if m.k > current["k"] else None))
+        for i in range(N):
+            tr.publisher(link_key(run, i, "measurement"))
+        tr.ready()
+        assert tr.session is not None
+        with LivelinessWatcher(tr.session, alive_all(run)) as alive:
+            alive.wait_for(expected_nodes(cfg, with_recorder), ready_timeout)
+        for i in range(N):
+            if not tr.wait_matching(link_key(run, i, "measurement"), 5.0):
+                log.warning("measurement of link %d has no subscriber yet", i)
+        tr.event("started", f"{T} ticks, mode {cfg.run.mode}")
+        last_u = np.zeros(N)
+        silent = np.zeros(N, dtype=int)
+        misses = 0
+        t_next = time.monotonic()
+        for k in range(T):
+            current["k"] = k
+            t_tick = time.monotonic()
+            y = plant.measure()
+            x = plant.x.copy()
+            d = plant.disturbances
+            tr.publish(PlantTruth(run=run, k=k, x=x, alpha=d.alpha[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
+            for i in range(N):
+                tr.publish(Measurement(run=run, k=k, link=i, y=y[i:i + 1], t=k * Ts))
+            t_next = (t_next + Ts) if realtime else t_tick + cfg.run.input_deadline
+            got = _collect(tr, k, N, t_next, stop_early=not realtime)
+            u = last_u.copy()
+            held, zeroed = [], []
+            for i in range(N):
+                if i in got:
+                    u[i] = got[i]
+                    silent[i] = 0
+                    continue
+                silent[i] += 1
+                misses += 1
+                if silent[i] > cfg.run.zero_after:
+                    u[i] = 0.0
+                    zeroed.append(i)
+                else:
+                    held.append(i)
+            if held or zeroed:
+                log.warning("tick %d: no input from links %s by the deadline (held %s, zeroed %s)", k,
+                            held + zeroed, held, zeroed)
+            applied = plant.apply(u)
+            last_u = applied
+            tick_wall = time.monotonic() - t_tick
+            tr.publish(PlantStats(run=run, k=k, u_applied=applied, held=tuple(held), zeroed=tuple(zeroed),
+                                  deadline_misses_total=misses, tick_wall=tick_wall,
+                                  stage_cost=float(x @ x + applied @ applied)))
+        current["k"] = T
+        tr.event("finished", f"{T} ticks, {misses} deadline misses", k=T)
+        tr.count("deadline_misses", misses)
+        # Let the last samples leave this process before the session closes.
+        time.sleep(0.2)
+    return 0
+
+
+def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool) -> dict[int, float]:
+    """Inputs of tick ``k`` received before ``until`` (monotonic); in lockstep, stop when all are in."""
+    got: dict[int, float] = {}
+    while True:
+        if stop_early and len(got) == N:
+            return got
+        left = until - time.monotonic()
+        if left <= 0:
+            return got
+        try:
+            msg = tr.inbox.get(timeout=left)
+        except queue.Empty:
+            return got
+        if not isinstance(msg, Control) or msg.k != k:
+            tr.reject("stale_tick", f"Control k={msg.k} during tick {k}")
+            continue
+        if msg.link in got:
+            tr.reject("duplicate_tick", f"Control link={msg.link} k={k} twice")
+            continue
+        got[msg.link] = float(msg.u[0])

@@ -1,0 +1,348 @@
+"""MCAP recording and reading: bit-exact, readable by the official reader, survives SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from rdlmpc.protocol.keys import key_for
+from rdlmpc.protocol.mcaplog import REJECTED_TOPIC, VIEW_PREFIX, McapRecorder, read_run
+from rdlmpc.protocol.messages import (
+    MESSAGE_TYPES,
+    Certificate,
+    Control,
+    Estimate,
+    Heartbeat,
+    Measurement,
+    Message,
+    PlantStats,
+    PlantTruth,
+    ProtocolError,
+    RunEvent,
+    by_schema,
+)
+
+RUN = "rec-1"
+N = 3
+NAN = float("nan")
+META = {"config": {"n_links": str(N), "preset": "test"}, "versions": {"rdlmpc": "0.1.0"}}
+
+
+def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
+    """One tick's worth of every message type (NaN where allowed, tricky bits)."""
+
+    def a(*shape: int) -> np.ndarray:
+        x = rng.standard_normal(shape) * 10.0 ** rng.integers(-30, 30, size=shape)
+        if x.size:
+            x.reshape(-1)[0] = [0.1, -0.0, 5e-324, 1 / 3][k % 4]
+        return x
+
+    out: list[Message] = []
+    for i in range(N):
+        s = a(2, 2)
+        out += [
+            Measurement(run=RUN, k=k, link=i, y=a(1), t=0.01 * k),
+            Estimate(run=RUN, k=k, link=i, x_prior=a(2), innovation=a(1), sigma=s @ s.T,
+                     q_lmax=NAN if k % 3 == 0 else float(rng.random()),
+                     plan=a(k % 4, 2)),
+            Control(run=RUN, k=k, link=i, u=a(1), status="optimal"),
+            Certificate(run=RUN, k=k, link=i, gamma=NAN if k == 0 else 2.0,
+                        Q=np.full((2, 2), NAN) if k == 0 else a(2, 2), F=a(1, 2), K=a(1, 2),
+                        alpha=0.1, beta=0.2, status="none" if k == 0 else "optimal",
+                        fallback=k == 0, solver_status="optimal", lmi_min_eig=a(2),
+                        lmi_names=["lyap", "cost"], solve_time=1e-3, step_time=2e-3,
+                        detail="", neighbours_missing=[j for j in (i - 1, i + 1) if 0 <= j < N][: k % 2]),
+            Heartbeat(run=RUN, k=k, node=f"agent-{i}", seq=k, wall=1.7e9 + k, stats={"rejected": k}),
+        ]
+    out += [
+        PlantTruth(run=RUN, k=k, x=a(2 * N), alpha=a(N), w=a(2 * N), v_noise=a(N), t=0.01 * k),
+        PlantStats(run=RUN, k=k, u_applied=a(N), held=[k % N] if k % 5 == 0 else [], zeroed=[],
+                   deadline_misses_total=k // 5, tick_wall=1e-3, stage_cost=float(k)),
+        Certificate(run=RUN, k=k, link=-1, gamma=1.0, Q=a(2 * N, 2 * N), F=a(N, 2 * N),
+                    K=np.zeros((N, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,
+                    solver_status="optimal", lmi_min_eig=a(1), lmi_names=["lyap"],
+                    solve_time=0.0, step_time=0.0, detail="central", neighbours_missing=[]),
+        Heartbeat(run=RUN, k=k, node="recorder", seq=k, wall=0.0, stats={}),
+        RunEvent(run=RUN, k=k, node="plant", event="ready" if k == 0 else "tick", detail=str(k)),
+    ]
+    return out
+
+
+def stream(ticks: range, seed: int = 0) -> list[tuple[str, bytes, int]]:
+    rng = np.random.default_rng(seed)
+    items = []
+    t = 1_000_000_000
+    for k in ticks:
+        for m in tick_messages(k, rng):
+            t += 1000
+            items.append((key_for(m), m.encode(), t))
+    return items
+
+
+ALL = stream(range(40))
+
+
+def record(path: Path, items, **kw) -> McapRecorder:
+    rec = McapRecorder(path, metadata=META, **kw)
+    for key, payload, t in items:
+        assert rec.write(key, payload, t) is True
+    return rec
+
+
+def test_every_type_present():
+    seen = {by_schema(_schema_of(p)) for _, p, _ in ALL}
+    assert seen == set(MESSAGE_TYPES)
+    assert len(ALL) == 40 * (5 * N + 5)
+
+
+def _schema_of(payload: bytes) -> str:
+    import msgpack
+
+    return msgpack.unpackb(payload)["schema"]
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_round_trip_bit_exact(tmp_path, compression):
+    path = tmp_path / "run.mcap"
+    with record(path, ALL, compression=compression, chunk_size=16 * 1024) as rec:
+        assert rec.written == len(ALL) and rec.rejected == 0
+    log = read_run(path)
+    assert not log.truncated and log.lost_bytes == 0 and log.undecodable == 0
+    assert len(log.messages) == len(ALL)
+    for (key, payload, t), (rkey, rt, msg) in zip(ALL, log.messages):
+        assert (rkey, rt) == (key, t)
+        assert msg.encode() == payload  # deterministic encoding => every float64 bit kept
+        assert msg == type(msg).decode(payload)
+    assert log.metadata["config"] == META["config"]
+    assert log.metadata["versions"] == META["versions"]
+    assert log.metadata["rdlmpc.recorder"]["written"] == str(len(ALL))
+    for key in {k for k, _, _ in ALL}:
+        n = sum(1 for k, _, _ in ALL if k == key)
+        assert log.counts[key] == n and log.counts[VIEW_PREFIX + key] == n
+    assert len(log.of_type(PlantTruth)) == 40
+
+
+def _strict_json(data: bytes):
+    def no_constant(name):
+        raise ValueError(f"non-JSON constant {name}")
+
+    return json.loads(data, parse_constant=no_constant)
+
+
+def test_official_reader_schemas_and_encodings(tmp_path):
+    path = tmp_path / "run.mcap"
+    with record(path, ALL, chunk_size=32 * 1024):
+        pass
+    payloads = {(k, t): p for k, p, t in ALL}
+    seen_raw = seen_view = 0
+    nan_nulls = 0
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == 2 * len(ALL)
+        assert len(summary.chunk_indexes) > 1
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema"
+            if channel.topic.startswith(VIEW_PREFIX):
+                key = channel.topic[len(VIEW_PREFIX):]
+                assert channel.message_encoding == "json"
+                cls = by_schema(schema.name.removesuffix(".json"))
+                assert schema.name == cls.SCHEMA + ".json"
+                assert _strict_json(schema.data) == cls.json_schema(view=True)
+                view = _strict_json(message.data)
+                expected = cls.decode(payloads[(key, message.log_time)]).to_json_dict()
+                assert json.dumps(view, sort_keys=True) == json.dumps(expected, sort_keys=True)
+                if cls is Estimate and view["q_lmax"] is None:
+                    nan_nulls += 1
+                seen_view += 1
+            else:
+                assert channel.message_encoding == "msgpack"
+                assert channel.metadata == {"valid": "true"}
+                cls = by_schema(schema.name)
+                assert _strict_json(schema.data) == cls.json_schema()
+                assert message.data == payloads[(channel.topic, message.log_time)]
+                assert message.publish_time == message.log_time
+                seen_raw += 1
+        names = {m.name for m in reader.iter_metadata()}
+    assert seen_raw == seen_view == len(ALL)
+    assert nan_nulls > 0
+    assert names == {"config", "versions", "rdlmpc.recorder"}
+
+
+def test_truncated_file_recovers_everything_flushed(tmp_path):
+    first, second = ALL[:500], ALL[500:]
+    path = tmp_path / "run.mcap"
+    # big chunks: without the explicit flush nothing of `first` would be on disk
+    rec = record(path, first, chunk_size=64 * 1024 * 1024, flush_interval=None)
+    rec.flush()
+    flushed = path.stat().st_size
+    for key, payload, t in second:
+        rec.write(key, payload, t)
+    assert path.stat().st_size == flushed  # still buffered in the open chunk
+    rec.close()
+    data = path.read_bytes()
+    cut_dir = tmp_path / "cuts"
+    cut_dir.mkdir()
+    for cut in [flushed, flushed + 1, flushed + 9, (flushed + len(data)) // 2, len(data) - 8,
+                len(data) - 1]:
+        p = cut_dir / f"cut{cut}.mcap"
+        p.write_bytes(data[:cut])
+        log = read_run(p)
+        assert log.truncated, cut
+        assert log.metadata["config"] == META["config"]
+        got = [(k, t, m.encode()) for k, t, m in log.messages]
+        assert got[: len(first)] == [(k, t, pl) for k, pl, t in first], cut
+        assert got == [(k, t, pl) for k, pl, t in ALL[: len(got)]], cut
+        assert 0 <= log.lost_bytes <= cut - 8
+        if cut == flushed:
+            assert log.lost_bytes == 0 and len(got) == len(first)
+
+
+def test_any_cut_reads_a_prefix(tmp_path):
+    path = tmp_path / "run.mcap"
+    items = ALL[:300]
+    with record(path, items, chunk_size=4 * 1024):
+        pass
+    data = path.read_bytes()
+    expected = [(k, t, pl) for k, pl, t in items]
+    previous = 0
+    p = tmp_path / "cut.mcap"
+    for cut in list(range(0, len(data), max(1, len(data) // 97))) + [len(data)]:
+        p.write_bytes(data[:cut])
+        log = read_run(p)
+        got = [(k, t, m.encode()) for k, t, m in log.messages]
+        assert got == expected[: len(got)]
+        assert len(got) >= previous  # more file never means fewer messages
+        previous = len(got)
+        assert log.truncated == (cut != len(data))
+    assert previous == len(items)
+
+
+CHILD = r"""
+import sys, time
+from rdlmpc.protocol.mcaplog import McapRecorder
+sys.path.insert(0, sys.argv[2])
+import test_mcaplog as t
+first, second = t.ALL[:400], t.ALL[400:]
+rec = McapRecorder(sys.argv[1], metadata=t.META, chunk_size=64 * 1024 * 1024, flush_interval=None)
+for key, payload, ts in first:
+    rec.write(key, payload, ts)
+rec.flush()
+for key, payload, ts in second[:300]:
+    rec.write(key, payload, ts)
+print("flushed", flush=True)
+time.sleep(60)
+"""
+
+
+def test_sigkill_after_flush(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(path), str(Path(__file__).parent)],
+        stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "flushed"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    log = read_run(path)
+    assert log.truncated and log.lost_bytes == 0
+    got = [(k, t, m.encode()) for k, t, m in log.messages]
+    assert got == [(k, t, pl) for k, pl, t in ALL[:400]]
+    assert log.metadata["config"] == META["config"]
+
+
+def test_undecodable_recorded_raw_and_counted(tmp_path):
+    path = tmp_path / "run.mcap"
+    good = ALL[:20]
+    est_key = key_for(Estimate.decode(next(p for k, p, t in ALL if k.endswith("/estimate"))))
+    meas = Measurement(run=RUN, k=0, link=1, y=[1.0], t=0.0)
+    other_run = Measurement(run="other", k=0, link=1, y=[1.0], t=0.0)
+    bad = [
+        (est_key, b"\x00garbage\xc1", 10**12),  # not msgpack
+        (est_key, meas.encode(), 10**12 + 1),  # valid message on the wrong key
+        (key_for(meas), other_run.encode(), 10**12 + 2),  # another run
+        ("some/foreign/key", b"", 10**12 + 3),  # empty payload, foreign key
+    ]
+    with McapRecorder(path, metadata=META, run=RUN, n_links=N) as rec:
+        for key, payload, t in good:
+            rec.write(key, payload, t)
+        for key, payload, t in bad:
+            assert rec.write(key, payload, t) is False
+        assert rec.write(est_key, None, 1) is False  # type: ignore[arg-type]  # never raises
+        assert rec.rejected == len(bad) and rec.written == len(good)
+        assert rec.io_errors == 1
+        assert rec.stats()["rejected"] == len(bad)
+    log = read_run(path)
+    assert log.undecodable == len(bad)
+    assert log.rejected == [(k, t, p) for k, p, t in bad]
+    assert len(log.messages) == len(good)
+    assert log.counts[REJECTED_TOPIC] == len(bad)
+    notes = []
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.metadata.get("valid") == "false":
+                assert schema is None and channel.message_encoding == "msgpack"
+            if channel.topic == REJECTED_TOPIC:
+                notes.append(_strict_json(message.data))
+    assert [n["key"] for n in notes] == [k for k, _, _ in bad]
+    assert notes[0]["reason"].startswith("Message: malformed msgpack")
+    assert notes[1]["reason"].startswith("key: expected 'rdlmpc/rec-1/@v1/link/1/measurement'")
+    assert notes[2]["reason"] == "Measurement.run: expected run 'rec-1', got 'other'"
+
+
+def test_periodic_flush(tmp_path):
+    path = tmp_path / "run.mcap"
+    rec = McapRecorder(path, metadata=META, chunk_size=64 * 1024 * 1024, flush_interval=1.0)
+    size0 = path.stat().st_size
+    key, payload, t = ALL[0]
+    rec.write(key, payload, t)
+    assert not rec.maybe_flush(now=time.monotonic())  # interval not over yet
+    assert path.stat().st_size == size0
+    assert rec.maybe_flush(now=time.monotonic() + 1.5)
+    assert path.stat().st_size > size0
+    assert not rec.maybe_flush(now=time.monotonic() + 3.0)  # nothing pending
+    rec.close()
+    rec.close()  # idempotent
+    assert len(read_run(path).messages) == 1
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="compression must be one of"):
+        McapRecorder(tmp_path / "a.mcap", metadata={}, compression="brotli")
+    with pytest.raises(ValueError, match=r"metadata 'x' must be a dict\[str, str\]"):
+        McapRecorder(tmp_path / "b.mcap", metadata={"x": {"n": 3}})  # type: ignore[dict-item]
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    log = read_run(tmp_path / "empty.mcap")
+    assert log.truncated and not log.messages
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
+    with pytest.raises(ProtocolError, match=r"^mcap: not an MCAP file"):
+        read_run(tmp_path / "junk.mcap")
+
+
+def test_nan_view_is_null(tmp_path):
+    path = tmp_path / "run.mcap"
+    cert = Certificate(run=RUN, k=0, link=0, gamma=NAN, Q=np.full((2, 2), NAN),
+                       F=np.full((1, 2), NAN), K=np.zeros((1, 0)), alpha=0.0, beta=0.0,
+                       status="none", fallback=True, solver_status="infeasible",
+                       lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
+                       detail="", neighbours_missing=[])
+    with McapRecorder(path, metadata={}) as rec:
+        assert rec.write(key_for(cert), cert.encode(), 5)
+    with open(path, "rb") as f:
+        views = [_strict_json(m.data) for _, c, m in make_reader(f).iter_messages()
+                 if c.message_encoding == "json"]
+    assert views[0]["gamma"] is None and views[0]["Q"] == [[None, None], [None, None]]
+    back = read_run(path).messages[0][2]
+    assert math.isnan(back.gamma) and back == cert

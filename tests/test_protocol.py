@@ -1,0 +1,665 @@
+"""Wire messages and key expressions: round trips, strict rejection, schemas."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+import pytest
+
+from rdlmpc.protocol import keys
+from rdlmpc.protocol.messages import (
+    MESSAGE_TYPES,
+    Certificate,
+    Control,
+    Estimate,
+    Heartbeat,
+    Measurement,
+    Message,
+    PlantStats,
+    PlantTruth,
+    ProtocolError,
+    RunEvent,
+    by_schema,
+    decode_any,
+)
+
+RUN = "run-1"
+NAN = float("nan")
+# values whose float64 bits a lossy path would change
+TRICKY = [0.1, -0.0, 5e-324, 1.7976931348623157e308, 1 / 3, -2.5e-300, math.pi]
+
+
+def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
+    """At least one message of every type, with awkward float64 values."""
+    rng = rng or np.random.default_rng(0)
+
+    def arr(*shape: int) -> np.ndarray:
+        a = rng.standard_normal(shape) * 10.0 ** rng.integers(-300, 300, size=shape)
+        flat = a.reshape(-1)
+        for i, t in zip(range(flat.size), TRICKY):
+            flat[i] = t
+        return a
+
+    sig = np.array([[TRICKY[0], TRICKY[4]], [TRICKY[4], TRICKY[2]]])  # symmetric
+    return [
+        Measurement(run=RUN, k=0, link=0, y=arr(1), t=0.1),
+        Measurement(run=RUN, k=2**40, link=7, y=[-0.0], t=5e-324),
+        Estimate(run=RUN, k=3, link=1, x_prior=arr(2), innovation=arr(1), sigma=sig,
+                 q_lmax=NAN, plan=np.zeros((0, 2))),
+        Estimate(run=RUN, k=4, link=2, x_prior=arr(2), innovation=arr(1), sigma=np.eye(2),
+                 q_lmax=1 / 3, plan=arr(5, 2)),
+        Control(run=RUN, k=3, link=1, u=arr(1), status=""),
+        Control(run=RUN, k=3, link=1, u=arr(3), status="optimal"),
+        Certificate(run=RUN, k=5, link=2, gamma=12.5, Q=arr(2, 2), F=arr(1, 2), K=arr(1, 2),
+                    alpha=0.5, beta=1e-3, status="optimal", fallback=False,
+                    solver_status="optimal", lmi_min_eig=arr(3), lmi_names=["a", "b", "c"],
+                    solve_time=0.01, step_time=0.02, detail="", neighbours_missing=[1, 3]),
+        Certificate(run=RUN, k=0, link=-1, gamma=NAN, Q=np.full((4, 4), NAN),
+                    F=np.full((2, 4), NAN), K=np.zeros((2, 0)), alpha=0.0, beta=0.0,
+                    status="none", fallback=True, solver_status="infeasible",
+                    lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
+                    detail="first step failed", neighbours_missing=[]),
+        PlantTruth(run=RUN, k=9, x=arr(6), alpha=arr(3), w=arr(6), v_noise=arr(3), t=0.9),
+        PlantStats(run=RUN, k=9, u_applied=arr(3), held=[2], zeroed=[], deadline_misses_total=4,
+                   tick_wall=0.003, stage_cost=2.25),
+        Heartbeat(run=RUN, k=9, node="agent-0", seq=17, wall=1.7e9, stats={"rejected": 2}),
+        Heartbeat(run=RUN, k=0, node="plant", seq=0, wall=0.0, stats={}),
+        Heartbeat(run=RUN, k=0, node="recorder", seq=0, wall=0.0, stats={}),
+        Heartbeat(run=RUN, k=0, node="central", seq=1, wall=0.0, stats={"x": 0}),
+        RunEvent(run=RUN, k=0, node="agent-3", event="started", detail="pid 42"),
+    ]
+
+
+SAMPLES = make_samples()
+
+
+def bits(value: Any) -> Any:
+    """float64 bits of every float inside `value` (for bit-exact comparisons)."""
+    if isinstance(value, np.ndarray):
+        return (value.shape, value.dtype.str, value.view(np.uint64).tolist())
+    if isinstance(value, float):
+        return ("f", np.float64(value).view(np.uint64).item())
+    if isinstance(value, (list, tuple)):
+        return [bits(v) for v in value]
+    if isinstance(value, dict):
+        return {k: bits(v) for k, v in value.items()}
+    return value
+
+
+def field_names(cls: type[Message]) -> list[str]:
+    import dataclasses
+
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+def payload_of(msg: Message) -> dict:
+    return msgpack.unpackb(msg.encode(), raw=False)
+
+
+def repack(payload: dict) -> bytes:
+    return msgpack.packb(payload, use_bin_type=True)
+
+
+# --------------------------------------------------------------------------
+# Round trips
+# --------------------------------------------------------------------------
+
+
+def test_every_type_has_samples_and_unique_schema():
+    assert {type(m) for m in SAMPLES} == set(MESSAGE_TYPES)
+    assert len({t.SCHEMA for t in MESSAGE_TYPES}) == len(MESSAGE_TYPES)
+    for t in MESSAGE_TYPES:
+        assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == 1 and t.TOPIC
+        assert by_schema(t.SCHEMA) is t
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip_bit_exact(msg: Message):
+    data = msg.encode()
+    n_links = 3 if isinstance(msg, (PlantTruth, PlantStats)) else 8
+    for back in (type(msg).decode(data), decode_any(data), decode_any(bytearray(data)),
+                 type(msg).decode(memoryview(data), run=RUN, n_links=n_links)):
+        assert type(back) is type(msg)
+        assert back == msg
+        for name in field_names(type(msg)):
+            assert bits(getattr(back, name)) == bits(getattr(msg, name)), name
+        for name in field_names(type(msg)):
+            v = getattr(back, name)
+            if isinstance(v, np.ndarray):
+                assert v.dtype == np.float64 and not v.flags.writeable
+    # deterministic encoding: re-encoding the decoded message gives the same bytes
+    assert type(msg).decode(data).encode() == data
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_wire_map_has_envelope_and_fields(msg: Message):
+    payload = payload_of(msg)
+    assert list(payload)[:2] == ["schema", "v"]
+    assert payload["schema"] == type(msg).SCHEMA and payload["v"] == 1
+    assert set(payload) == {"schema", "v", *field_names(type(msg))}
+
+
+def test_tricky_floats_survive():
+    m = Control(run=RUN, k=0, link=0, u=np.array(TRICKY), status="")
+    back = Control.decode(m.encode())
+    assert back.u.view(np.uint64).tolist() == np.array(TRICKY).view(np.uint64).tolist()
+    assert math.copysign(1.0, back.u[1]) == -1.0  # -0.0 kept
+
+
+def test_construction_copies_and_freezes():
+    u = np.array([1.0, 2.0])
+    m = Control(run=RUN, k=0, link=0, u=u, status="")
+    u[0] = 99.0
+    assert m.u[0] == 1.0
+    with pytest.raises(ValueError):
+        m.u[0] = 3.0
+    with pytest.raises(AttributeError):
+        m.k = 3  # type: ignore[misc]
+    # numpy scalars are accepted and normalised to Python types
+    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="")
+    assert type(m2.k) is int and type(m2.link) is int
+    assert Control.decode(m2.encode()) == m2
+
+
+def test_equality_is_bit_exact():
+    a = Measurement(run=RUN, k=0, link=0, y=[0.0], t=0.0)
+    assert a == Measurement(run=RUN, k=0, link=0, y=[0.0], t=0.0)
+    assert a != Measurement(run=RUN, k=0, link=0, y=[-0.0], t=0.0)
+    assert a != Measurement(run=RUN, k=1, link=0, y=[0.0], t=0.0)
+
+
+def test_int_accepted_for_float():
+    p = payload_of(SAMPLES[0])
+    p["t"] = 3
+    m = Measurement.decode(repack(p))
+    assert type(m.t) is float and m.t == 3.0
+    p["y"] = [2]
+    assert Measurement.decode(repack(p)).y.dtype == np.float64
+
+
+def test_empty_plan_keeps_shape():
+    est = SAMPLES[2]
+    assert payload_of(est)["plan"] == []
+    assert Estimate.decode(est.encode()).plan.shape == (0, 2)
+    cert = SAMPLES[7]
+    assert Certificate.decode(cert.encode()).K.shape == (2, 0)
+
+
+# --------------------------------------------------------------------------
+# Rejections: (sample index, mutation, exact message or regex)
+# --------------------------------------------------------------------------
+
+Mut = Callable[[dict], Any]
+
+
+def setf(name: str, value: Any) -> Mut:
+    def f(p: dict) -> None:
+        p[name] = value
+
+    return f
+
+
+def delf(name: str) -> Mut:
+    def f(p: dict) -> None:
+        del p[name]
+
+    return f
+
+
+EST, MEAS, CTRL, CERT, CERT_NONE, TRUTH, STATS, HB, EV = 2, 0, 5, 6, 7, 8, 9, 10, 14
+
+REJECTIONS: list[tuple[str, int, Mut, str]] = [
+    ("missing", EST, delf("sigma"), "Estimate.sigma: missing field"),
+    ("missing-schema", EST, delf("schema"), "Estimate.schema: missing field"),
+    ("missing-v", EST, delf("v"), "Estimate.v: missing field"),
+    ("unknown", EST, setf("foo", 1), "Estimate.foo: unknown field"),
+    ("schema", EST, setf("schema", "rdlmpc.Control"),
+     "Estimate.schema: expected 'rdlmpc.Estimate', got 'rdlmpc.Control'"),
+    ("version", EST, setf("v", 2), "Estimate.v: unsupported version 2, expected 1"),
+    ("version-bool", EST, setf("v", True), "Estimate.v: expected int, got bool"),
+    ("bool-int", EST, setf("link", True), "Estimate.link: expected int, got bool"),
+    ("float-int", EST, setf("k", 1.0), "Estimate.k: expected int, got float"),
+    ("str-float", MEAS, setf("t", "0.1"), "Measurement.t: expected float, got str"),
+    ("bool-float", MEAS, setf("t", False), "Measurement.t: expected float, got bool"),
+    ("nil-float", MEAS, setf("t", None), "Measurement.t: expected float, got nil"),
+    ("bytes-str", EST, setf("run", b"run-1"), "Estimate.run: expected str, got bytes"),
+    ("shape", EST, setf("sigma", [1.0, 2.0]), "Estimate.sigma: expected shape (2, 2), got (2,)"),
+    ("shape-3d", EST, setf("sigma", [[[1.0]]]), "Estimate.sigma: expected shape (2, 2), got (1, 1, 1)"),
+    ("shape-len", EST, setf("x_prior", [1.0, 2.0, 3.0]), "Estimate.x_prior: expected shape (2,), got (3,)"),
+    ("shape-empty", EST, setf("sigma", []), "Estimate.sigma: expected shape (2, 2), got (0, 2)"),
+    ("scalar-array", EST, setf("x_prior", 1.0), "Estimate.x_prior: expected array, got float"),
+    ("plan-cols", EST, setf("plan", [[1.0, 2.0, 3.0]]), "Estimate.plan: expected shape (any, 2), got (1, 3)"),
+    ("ragged", EST, setf("sigma", [[1.0, 0.0], [0.0]]), "Estimate.sigma: ragged nested list"),
+    ("ragged-row", EST, setf("sigma", [[1.0, 0.0], 0.0]), "Estimate.sigma: ragged nested list"),
+    ("elem-str", EST, setf("x_prior", [1.0, "a"]), "Estimate.x_prior: expected numeric elements, got str"),
+    ("elem-bool", EST, setf("x_prior", [True, 1.0]), "Estimate.x_prior: expected numeric elements, got bool"),
+    ("elem-list", EST, setf("x_prior", [1.0, [2.0]]), "Estimate.x_prior: expected numeric elements, got array"),
+    ("nan", EST, setf("x_prior", [NAN, 0.0]), "Estimate.x_prior: expected finite values, got NaN"),
+    ("inf", EST, setf("sigma", [[math.inf, 0.0], [0.0, 1.0]]), "Estimate.sigma: expected finite values, got inf"),
+    ("q-inf", EST, setf("q_lmax", -math.inf), "Estimate.q_lmax: expected a finite value or NaN, got -inf"),
+    ("t-nan", MEAS, setf("t", NAN), "Measurement.t: expected a finite value, got NaN"),
+    ("asym", EST, setf("sigma", [[1.0, 0.5], [0.0, 1.0]]), "Estimate.sigma: expected a symmetric matrix"),
+    ("neg-tick", EST, setf("k", -1), "Estimate.k: expected >= 0, got -1"),
+    ("big-tick", EST, setf("k", 2**64 - 1), "Estimate.k: expected a 64-bit int, got 18446744073709551615"),
+    ("hb-big", HB, setf("stats", {"n": 2**63}), "Heartbeat.stats['n']: expected a 64-bit int, got 9223372036854775808"),
+    ("neg-link", EST, setf("link", -1), "Estimate.link: expected >= 0, got -1"),
+    ("run-slash", EST, setf("run", "a/b"),
+     "Estimate.run: invalid name 'a/b': expected 1-64 characters from [A-Za-z0-9_-]"),
+    ("run-empty", EST, setf("run", ""),
+     "Estimate.run: invalid name '': expected 1-64 characters from [A-Za-z0-9_-]"),
+    ("run-long", EST, setf("run", "r" * 65),
+     f"Estimate.run: invalid name '{'r' * 65}': expected 1-64 characters from [A-Za-z0-9_-]"),
+    ("u-empty", CTRL, setf("u", []), "Control.u: expected m >= 1, got m = 0"),
+    ("status-int", CTRL, setf("status", 0), "Control.status: expected str, got int"),
+    ("cert-nan", CERT, setf("gamma", NAN), "Certificate.gamma: NaN allowed only when status is 'none'"),
+    ("cert-nan-Q", CERT, setf("Q", [[NAN, 0.0], [0.0, 1.0]]),
+     "Certificate.Q: NaN allowed only when status is 'none'"),
+    ("cert-status", CERT_NONE, setf("status", "fallback"),
+     "Certificate.gamma: NaN allowed only when status is 'none'"),
+    ("cert-alpha-nan", CERT, setf("alpha", NAN), "Certificate.alpha: expected a finite value, got NaN"),
+    ("cert-F", CERT, setf("F", [[1.0, 2.0, 3.0]]), "Certificate.F: expected shape (m, 2), got (1, 3)"),
+    ("cert-K", CERT, setf("K", [[1.0], [2.0]]), "Certificate.K: expected shape (1, p), got (2, 1)"),
+    ("cert-names", CERT, setf("lmi_names", ["a"]), "Certificate.lmi_names: expected 3 items, got 1"),
+    ("cert-name-type", CERT, setf("lmi_names", ["a", 1, "c"]),
+     "Certificate.lmi_names[1]: expected str, got int"),
+    ("cert-link", CERT, setf("link", -2), "Certificate.link: expected >= -1, got -2"),
+    ("cert-fallback", CERT, setf("fallback", 0), "Certificate.fallback: expected bool, got int"),
+    ("cert-solve", CERT, setf("solve_time", -1.0), "Certificate.solve_time: expected >= 0.0, got -1.0"),
+    ("cert-miss-dup", CERT, setf("neighbours_missing", [1, 1]),
+     "Certificate.neighbours_missing: expected unique items"),
+    ("cert-miss-neg", CERT, setf("neighbours_missing", [-1]),
+     "Certificate.neighbours_missing[0]: expected >= 0, got -1"),
+    ("truth-N", TRUTH, setf("alpha", [1.0, 2.0]), "PlantTruth.alpha: expected shape (3,), got (2,)"),
+    ("truth-odd", TRUTH, setf("x", [1.0, 2.0, 3.0]), "PlantTruth.x: expected shape (2N,), got (3,)"),
+    ("truth-w", TRUTH, setf("w", [1.0, 2.0]), "PlantTruth.w: expected shape (6,), got (2,)"),
+    ("stats-held", STATS, setf("held", [2, 2]), "PlantStats.held: expected unique items"),
+    ("stats-held-type", STATS, setf("held", 2), "PlantStats.held: expected array, got int"),
+    ("stats-misses", STATS, setf("deadline_misses_total", -3),
+     "PlantStats.deadline_misses_total: expected >= 0, got -3"),
+    ("hb-neg", HB, setf("stats", {"rejected": -1}), "Heartbeat.stats['rejected']: expected >= 0, got -1"),
+    ("hb-bool", HB, setf("stats", {"rejected": True}), "Heartbeat.stats['rejected']: expected int, got bool"),
+    ("hb-map", HB, setf("stats", [1]), "Heartbeat.stats: expected map, got array"),
+    ("hb-key", HB, setf("stats", {"": 1}), "Heartbeat.stats: expected non-empty str keys, got ''"),
+    ("hb-seq", HB, setf("seq", -1), "Heartbeat.seq: expected >= 0, got -1"),
+    ("hb-node", HB, setf("node", "agent 0"),
+     "Heartbeat.node: invalid name 'agent 0': expected 1-64 characters from [A-Za-z0-9_-]"),
+    ("ev-node", EV, setf("node", "a*"),
+     "RunEvent.node: invalid name 'a*': expected 1-64 characters from [A-Za-z0-9_-]"),
+    ("ev-ext", EV, setf("detail", msgpack.ExtType(5, b"x")), "RunEvent.detail: expected str, got ExtType"),
+]
+
+
+# decode_any dispatches on "schema", so it reports these differently
+ANY_DIFFERS = {
+    "missing-schema": "Message.schema: missing field",
+    "schema": "Control.x_prior: unknown field",
+}
+
+
+@pytest.mark.parametrize("case", REJECTIONS, ids=[c[0] for c in REJECTIONS])
+def test_rejections(case):
+    _, idx, mutate, expected = case
+    msg = SAMPLES[idx]
+    payload = payload_of(msg)
+    mutate(payload)
+    data = repack(payload)
+    for decoder in (type(msg).decode, decode_any):
+        with pytest.raises(ProtocolError) as info:
+            decoder(data)
+        if decoder is decode_any and case[0] in ANY_DIFFERS:
+            assert str(info.value) == ANY_DIFFERS[case[0]]
+            continue
+        assert str(info.value) == expected
+        assert isinstance(info.value, ValueError)
+        assert expected.startswith(info.value.field + ": ")
+        assert info.value.reason == expected[len(info.value.field) + 2:]
+
+
+def test_decode_context_checks():
+    est = SAMPLES[2]
+    with pytest.raises(ProtocolError, match=r"^Estimate\.run: expected run 'other', got 'run-1'$"):
+        Estimate.decode(est.encode(), run="other")
+    with pytest.raises(ProtocolError, match=r"^Estimate\.link: expected link index in \[0, 1\), got 1$"):
+        decode_any(est.encode(), n_links=1)
+    Estimate.decode(est.encode(), run=RUN, n_links=2)
+    # the central certificate (-1) is in range for any chain
+    Certificate.decode(SAMPLES[CERT_NONE].encode(), n_links=1)
+    with pytest.raises(ProtocolError,
+                       match=r"^Certificate\.neighbours_missing\[1\]: expected link index in \[0, 3\), got 3$"):
+        Certificate.decode(SAMPLES[CERT].encode(), n_links=3)
+    with pytest.raises(ProtocolError, match=r"^PlantStats\.held\[0\]: expected link index in \[0, 2\), got 2$"):
+        PlantStats.decode(SAMPLES[STATS].encode(), n_links=2)
+    with pytest.raises(ProtocolError, match=r"^PlantTruth\.x: expected 4 links, got 3$"):
+        PlantTruth.decode(SAMPLES[TRUTH].encode(), n_links=4)
+    PlantTruth.decode(SAMPLES[TRUTH].encode(), n_links=3)
+
+
+@pytest.mark.parametrize(
+    "data, expected",
+    [
+        (b"", r"^Estimate: malformed msgpack \(\w+\)$"),
+        (b"\xc1", r"^Estimate: malformed msgpack \(\w+\)$"),
+        (b"\x81\xa1", r"^Estimate: malformed msgpack \(\w+\)$"),
+        (msgpack.packb({"a": 1}) + b"\x00", r"^Estimate: malformed msgpack \(\w+\)$"),
+        (b"\xa2\xff\xfe", r"^Estimate: malformed msgpack \(\w+\)$"),  # invalid utf-8
+        (msgpack.packb({1: 2}), r"^Estimate: malformed msgpack \(\w+\)$"),  # int map key
+        (msgpack.packb([1, 2]), r"^Estimate: expected a map, got array$"),
+        (msgpack.packb(3), r"^Estimate: expected a map, got int$"),
+        ("text", r"^Estimate: expected bytes, got str$"),
+    ],
+)
+def test_malformed(data, expected):
+    with pytest.raises(ProtocolError, match=expected):
+        Estimate.decode(data)  # type: ignore[arg-type]
+
+
+def test_decode_any_unknown_schema():
+    with pytest.raises(ProtocolError, match=r"^Message\.schema: unknown schema 'rdlmpc\.Nope'$"):
+        decode_any(repack({"schema": "rdlmpc.Nope", "v": 1}))
+    with pytest.raises(ProtocolError, match=r"^Message\.schema: missing field$"):
+        decode_any(repack({"v": 1}))
+    with pytest.raises(ProtocolError, match=r"^schema: unknown schema 'x'$"):
+        by_schema("x")
+
+
+def test_construction_validates_like_decode():
+    with pytest.raises(ProtocolError, match=r"^Estimate\.sigma: expected shape \(2, 2\), got \(2,\)$"):
+        Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0],
+                 sigma=np.zeros(2), q_lmax=1.0, plan=[])
+    with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype <U1$"):
+        Control(run=RUN, k=0, link=0, u=np.array(["a"]), status="")
+    with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype bool$"):
+        Control(run=RUN, k=0, link=0, u=np.array([True]), status="")
+
+
+def test_reserved_field_names():
+    import dataclasses
+
+    with pytest.raises(TypeError, match="reserved"):
+        @dataclasses.dataclass(frozen=True, eq=False)
+        class Bad(Message):  # noqa: F841
+            v: int = 0
+
+
+# --------------------------------------------------------------------------
+# JSON view and JSON Schema
+# --------------------------------------------------------------------------
+
+
+def validate(instance: Any, schema: dict, path: str = "$") -> None:
+    """Minimal JSON Schema validator for the keywords json_schema() emits."""
+    if "const" in schema:
+        assert instance == schema["const"], path
+    types = schema.get("type")
+    if types is not None:
+        types = [types] if isinstance(types, str) else types
+        ok = {
+            "object": isinstance(instance, dict),
+            "array": isinstance(instance, list),
+            "string": isinstance(instance, str),
+            "integer": isinstance(instance, int) and not isinstance(instance, bool),
+            "number": isinstance(instance, (int, float)) and not isinstance(instance, bool),
+            "boolean": isinstance(instance, bool),
+            "null": instance is None,
+        }
+        assert any(ok[t] for t in types), (path, types, instance)
+    if "minimum" in schema and isinstance(instance, (int, float)):
+        assert instance >= schema["minimum"], path
+    if "pattern" in schema:
+        assert re.search(schema["pattern"], instance), path
+    if isinstance(instance, list):
+        assert len(instance) >= schema.get("minItems", 0), path
+        assert len(instance) <= schema.get("maxItems", len(instance)), path
+        if schema.get("uniqueItems"):
+            assert len(set(map(json.dumps, instance))) == len(instance), path
+        for i, item in enumerate(instance):
+            validate(item, schema.get("items", {}), f"{path}[{i}]")
+    if isinstance(instance, dict):
+        props = schema.get("properties", {})
+        for name in schema.get("required", []):
+            assert name in instance, (path, name)
+        for name, value in instance.items():
+            if name in props:
+                validate(value, props[name], f"{path}.{name}")
+            elif schema.get("additionalProperties") is False:
+                raise AssertionError(f"{path}.{name} not allowed")
+            elif isinstance(schema.get("additionalProperties"), dict):
+                validate(value, schema["additionalProperties"], f"{path}.{name}")
+        if "propertyNames" in schema:
+            for name in instance:
+                assert len(name) >= schema["propertyNames"].get("minLength", 0)
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_json_schema_lists_every_field(cls):
+    for view in (False, True):
+        schema = cls.json_schema(view=view)
+        text = json.dumps(schema, allow_nan=False)
+        assert json.loads(text) == schema
+        assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+        assert schema["title"] == cls.SCHEMA
+        assert schema["type"] == "object" and schema["additionalProperties"] is False
+        names = ["schema", "v", *field_names(cls)]
+        assert list(schema["properties"]) == names
+        assert schema["required"] == names
+        for name in field_names(cls):
+            assert schema["properties"][name].get("description"), name
+
+
+def test_json_schema_nan_fields_are_nullable_in_view_only():
+    p = Estimate.json_schema()["properties"]
+    pv = Estimate.json_schema(view=True)["properties"]
+    assert p["q_lmax"]["type"] == "number" and pv["q_lmax"]["type"] == ["number", "null"]
+    assert pv["x_prior"]["items"]["type"] == "number"
+    assert p["sigma"]["minItems"] == p["sigma"]["maxItems"] == 2
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_payload_and_view_follow_their_schemas(msg: Message):
+    cls = type(msg)
+    payload = payload_of(msg)
+    # NaN travels in msgpack but is not JSON: check the payload schema on the
+    # finite samples and the view schema on all of them
+    view = msg.to_json_dict()
+    text = json.dumps(view, allow_nan=False)  # strict JSON: NaN written as null
+    validate(json.loads(text), cls.json_schema(view=True))
+    if not any(isinstance(v, float) and math.isnan(v) for v in _floats(payload)):
+        validate(payload, cls.json_schema())
+
+
+def _floats(obj: Any):
+    if isinstance(obj, float):
+        yield obj
+    elif isinstance(obj, list):
+        for x in obj:
+            yield from _floats(x)
+    elif isinstance(obj, dict):
+        for x in obj.values():
+            yield from _floats(x)
+
+
+def test_json_view_nan_is_null():
+    view = SAMPLES[CERT_NONE].to_json_dict()
+    assert view["gamma"] is None
+    assert view["Q"][0] == [None] * 4
+    assert view["K"] == [[], []]
+    assert SAMPLES[EST].to_json_dict()["q_lmax"] is None
+    assert SAMPLES[EST].to_json_dict()["plan"] == []
+
+
+# --------------------------------------------------------------------------
+# Keys
+# --------------------------------------------------------------------------
+
+EXPECTED_KEYS = {
+    0: ("link", 0, "measurement", "rdlmpc/run-1/@v1/link/0/measurement"),
+    2: ("link", 1, "estimate", "rdlmpc/run-1/@v1/link/1/estimate"),
+    4: ("link", 1, "control", "rdlmpc/run-1/@v1/link/1/control"),
+    6: ("link", 2, "certificate", "rdlmpc/run-1/@v1/link/2/certificate"),
+    7: ("central", -1, "certificate", "rdlmpc/run-1/@v1/central/certificate"),
+    8: ("plant", None, "truth", "rdlmpc/run-1/@v1/plant/truth"),
+    9: ("plant", None, "stats", "rdlmpc/run-1/@v1/plant/stats"),
+    10: ("link", 0, "heartbeat", "rdlmpc/run-1/@v1/link/0/heartbeat"),
+    11: ("plant", None, "heartbeat", "rdlmpc/run-1/@v1/plant/heartbeat"),
+    12: ("node", None, "heartbeat", "rdlmpc/run-1/@v1/node/recorder/heartbeat"),
+    13: ("central", -1, "heartbeat", "rdlmpc/run-1/@v1/central/heartbeat"),
+    14: ("events", None, "events", "rdlmpc/run-1/@v1/events"),
+}
+
+
+@pytest.mark.parametrize("idx", sorted(EXPECTED_KEYS))
+def test_keys_round_trip(idx):
+    msg = SAMPLES[idx]
+    kind, link, topic, key = EXPECTED_KEYS[idx]
+    assert keys.key_for(msg) == key
+    info = keys.parse_key(key, run=RUN)
+    assert info == (RUN, kind, link, topic)
+    assert (info.run, info.kind, info.link, info.topic) == (RUN, kind, link, topic)
+    assert keys.message_type_for_key(key) is type(msg)
+
+
+def test_every_sample_key_parses():
+    for msg in SAMPLES:
+        key = keys.key_for(msg)
+        assert key.startswith(keys.run_prefix(RUN) + "/")
+        assert keys.message_type_for_key(key) is type(msg)
+
+
+def test_key_helpers():
+    assert keys.run_prefix(RUN) == "rdlmpc/run-1/@v1"
+    assert keys.all_keys(RUN) == "rdlmpc/run-1/@v1/**"
+    assert keys.alive_key(RUN, "agent-2") == "rdlmpc/run-1/@v1/alive/agent-2"
+    assert keys.alive_all(RUN) == "rdlmpc/run-1/@v1/alive/*"
+    assert keys.link_wildcard(RUN, "estimate") == "rdlmpc/run-1/@v1/link/*/estimate"
+    assert keys.parse_key("rdlmpc/run-1/@v1/alive/agent-2") == (RUN, "alive", 2, "alive")
+    assert keys.parse_key("rdlmpc/run-1/@v1/alive/recorder") == (RUN, "alive", None, "alive")
+    assert keys.key_node("rdlmpc/run-1/@v1/alive/recorder") == "recorder"
+    assert keys.key_node("rdlmpc/run-1/@v1/link/4/heartbeat") == "agent-4"
+    assert keys.key_node("rdlmpc/run-1/@v1/plant/heartbeat") == "plant"
+    assert keys.key_node("rdlmpc/run-1/@v1/node/recorder/heartbeat") == "recorder"
+    assert keys.key_node("rdlmpc/run-1/@v1/link/4/estimate") is None
+    assert keys.message_type_for_key("rdlmpc/run-1/@v1/alive/plant") is None
+    assert keys.heartbeat_key(RUN, "agent-01") == "rdlmpc/run-1/@v1/node/agent-01/heartbeat"
+
+
+def test_foreign_run_and_version_rejected():
+    key = keys.key_for(SAMPLES[EST])
+    with pytest.raises(ProtocolError, match=r"^key\.run: expected run 'other', got 'run-1'$"):
+        keys.parse_key(key, run="other")
+    with pytest.raises(ProtocolError, match=r"^key: unsupported version chunk '@v2'"):
+        keys.parse_key("rdlmpc/run-1/@v2/link/1/estimate")
+    with pytest.raises(ProtocolError, match=r"^key: not an rdlmpc key"):
+        keys.parse_key("other/run-1/@v1/link/1/estimate")
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "rdlmpc/run-1/@v1",
+        "rdlmpc/run-1/@v1/link/01/estimate",
+        "rdlmpc/run-1/@v1/link/-1/estimate",
+        "rdlmpc/run-1/@v1/link/x/estimate",
+        "rdlmpc/run-1/@v1/link/1/truth",
+        "rdlmpc/run-1/@v1/link/1/estimate/extra",
+        "rdlmpc/run-1/@v1/plant/estimate",
+        "rdlmpc/run-1/@v1/central/control",
+        "rdlmpc/run-1/@v1/events/x",
+        "rdlmpc/run-1/@v1/alive/a*b",
+        "rdlmpc/run-1/@v1/link/*/estimate",
+        "rdlmpc/r*/@v1/events",
+        "rdlmpc/**",
+    ],
+)
+def test_bad_keys_rejected(key):
+    with pytest.raises(ProtocolError):
+        keys.parse_key(key)
+
+
+@pytest.mark.parametrize(
+    "run", ["a/b", "a*", "$*", "a#b", "a?", "a b", "a\tb", "", "x" * 65, "ü", "a\n"]
+)
+def test_bad_run_ids_rejected(run):
+    with pytest.raises(ProtocolError, match=r"^run: "):
+        keys.run_prefix(run)
+    with pytest.raises(ProtocolError):
+        Measurement(run=run, k=0, link=0, y=[0.0], t=0.0)
+
+
+def test_good_run_ids():
+    for run in ["a", "x" * 64, "t0123abcdef", "A-b_c"]:
+        assert keys.parse_key(keys.all_keys(run)[:-3] + "/events").run == run
+
+
+# --------------------------------------------------------------------------
+# Fuzzing: nothing but ProtocolError escapes a decoder
+# --------------------------------------------------------------------------
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+DECODERS = [t.decode for t in MESSAGE_TYPES] + [decode_any]
+FUZZ = settings(max_examples=2000, deadline=None, suppress_health_check=list(HealthCheck),
+                derandomize=True)
+
+leaf = (
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats()
+    | st.text(max_size=8) | st.binary(max_size=8)
+)
+values = st.recursive(
+    leaf,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
+    max_leaves=12,
+)
+
+
+def _only_protocol_errors(data: bytes, decoders=DECODERS) -> None:
+    for decode in decoders:
+        try:
+            decode(data)
+        except ProtocolError:
+            pass
+
+
+@FUZZ
+@given(st.binary(max_size=256))
+def test_fuzz_random_bytes(data):
+    _only_protocol_errors(data)
+
+
+@FUZZ
+@given(st.integers(0, len(SAMPLES) - 1), st.data())
+def test_fuzz_mutated_payloads(idx, data):
+    msg = SAMPLES[idx]
+    payload = payload_of(msg)
+    how = data.draw(st.sampled_from(["set", "del", "add", "flip", "cut", "nest"]))
+    names = sorted(payload)
+    if how == "set":
+        payload[data.draw(st.sampled_from(names))] = data.draw(values)
+    elif how == "del":
+        del payload[data.draw(st.sampled_from(names))]
+    elif how == "add":
+        payload[data.draw(st.text(max_size=6))] = data.draw(values)
+    elif how == "nest":  # mutate one element inside an array field
+        arrays = [n for n in names if isinstance(payload[n], list) and payload[n]]
+        if arrays:
+            name = data.draw(st.sampled_from(arrays))
+            i = data.draw(st.integers(0, len(payload[name]) - 1))
+            payload[name][i] = data.draw(values)
+    raw = repack(payload)
+    if how == "flip" and raw:
+        pos = data.draw(st.integers(0, len(raw) - 1))
+        raw = raw[:pos] + bytes([raw[pos] ^ data.draw(st.integers(1, 255))]) + raw[pos + 1:]
+    elif how == "cut":
+        raw = raw[: data.draw(st.integers(0, len(raw)))]
+    _only_protocol_errors(raw, [type(msg).decode, decode_any])
+    # and with context given
+    try:
+        decode_any(raw, run=RUN, n_links=3)
+    except ProtocolError:
+        pass
