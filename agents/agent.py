@@ -90,6 +90,21 @@ class LinkAgent:
         return Outgoing(k=k, x_prior=np.array(x), innovation=np.zeros(1), sigma=last.sigma * (1.0 + age),
                         q_lmax=last.q_lmax, plan=last.plan[age:] if age < last.plan.shape[0] else np.zeros((0, NX)))
 
+    def warm_up(self) -> None:
+        """Solve once at the initial state and forget it, so the first real tick is not the slow one.
+
+        cvxpy compiles a problem on its first solve (~0.1-1 s); a node does this before it says it
+        is ready. The controller's state is restored, and Clarabel starts every solve cold, so the
+        run is bit-identical to one without a warm-up (the runtime tests check it).
+        """
+        warm = getattr(self.controller, "warm_up", None)
+        if warm is None:
+            return
+        z = np.concatenate([initial_prior(self.chain, j, 1.0)[0] for j in self.neighbours])
+        warm(LocalObservation(k=0, x_hat=self.dkf.x_prior.copy(), z_hat=z,
+                              neighbour_plans=tuple(np.zeros((0, NX)) for _ in self.neighbours),
+                              neighbour_q_lmax=tuple(float("nan") for _ in self.neighbours)))
+
     def decide(self, neighbours: dict[int, Outgoing | None]) -> ControlDecision:
         """Second half of tick ``k``: controller, then the DKF prediction to ``k+1``."""
         if self._y is None:
@@ -129,6 +144,10 @@ class CentralAgent:
         self.kf = KalmanPredictor(Phi, Gam, spec.output_matrix(), np.kron(np.eye(n), noise.Q_w),
                                   np.kron(np.eye(n), noise.R_v), spec.x0_vector(), sigma0 * np.eye(2 * n))
         self.controller = controller
+
+    def warm_up(self) -> None:
+        """See :meth:`LinkAgent.warm_up`."""
+        self.controller.warm_up(self.kf.x_prior.copy())
 
     def decide(self, k: int, y: Array) -> ControlDecision:
         """All inputs for tick ``k`` from all measurements ``y(k)``."""

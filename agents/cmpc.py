@@ -6,7 +6,7 @@ chain ZOH, and a centralized Kalman predictor on every measurement. Each step::
     min gamma  s.t.  [[1, x'], [x, Q]] >= 0,
                      [[Q, (Phi_l Q + Gamma_l Y)', (M^.5 Q)', (R^.5 Y)'],
                       [Phi_l Q + Gamma_l Y, Q, 0, 0], [M^.5 Q, 0, gamma I, 0], [R^.5 Y, 0, 0, gamma I]] >= 0  (all l)
-                     [[X, Y], [Y', Q]] >= 0,  X_hh <= u_max_h^2
+                     [[X, D Y], [Y' D, Q]] >= 0,  X_hh <= 1,  D = diag(1/u_max)   (input bound)
 
 and ``u = Y Q^-1 x``. Solved on ``x / ||x||`` like the agents' LMI (exact rescaling). The
 number of vertex blocks, ``2^N``, is why this does not scale (math notes, section 1).
@@ -21,7 +21,7 @@ import numpy as np
 
 from ..plant.model import Array, ConfigError, DiscreteChain
 from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, Certificate, ControlDecision, saturate
-from .lmi import sqrtm_psd
+from .lmi import certified, sqrtm_psd
 
 
 @dataclass(frozen=True)
@@ -39,10 +39,11 @@ class CMPCParams:
 
 
 def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array, Q: Array, Y: Array, X: Array,
-               gamma: float, x: Array, u_max2: Array) -> list[Array]:
+               gamma: float, x: Array, u_inv: Array) -> list[Array]:
     """The numeric KBM blocks, in the order of :attr:`CentralizedMPC.names`, symmetrised.
 
-    The input bound ``X_hh <= u_max_h^2`` is returned as the diagonal block ``diag(u_max^2 - X_hh)``.
+    The input LMI is written after the congruence ``diag(1/u_max, I)``: ``[[X, D Y], [Y' D, Q]] >= 0``
+    with ``D = diag(u_inv)`` and ``X_hh <= 1``, returned as the diagonal block ``diag(1 - X_hh)``.
     """
     n, m = Q.shape[0], Y.shape[0]
     Z = np.zeros
@@ -55,8 +56,9 @@ def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array
             [M_half @ Q, Z((n, n)), gamma * np.eye(n), Z((n, m))],
             [R_half @ Y, Z((m, n)), Z((m, n)), gamma * np.eye(m)],
         ]))
-    out.append(np.block([[X, Y], [Y.T, Q]]))
-    out.append(np.diag(u_max2 - np.diag(X)))
+    DY = np.diag(u_inv) @ Y
+    out.append(np.block([[X, DY], [DY.T, Q]]))
+    out.append(np.diag(1.0 - np.diag(X)))
     return [0.5 * (b + b.T) for b in out]
 
 
@@ -73,7 +75,8 @@ class CentralizedMPC:
         self.M_half = sqrtm_psd(params.M * np.eye(n))
         self.R_half = sqrtm_psd(params.R * np.eye(m))
         self.x = cp.Parameter(n, name="x_normalised")
-        self.u_max2 = cp.Parameter(m, nonneg=True, name="u_max_squared")
+        # Input LMI after the congruence diag(1/u_max, I): data of order one at any ||x||.
+        self.u_inv = cp.Parameter(m, nonneg=True, name="inverse_input_bound")
         self.gamma = cp.Variable(name="gamma")
         self.Q = cp.Variable((n, n), symmetric=True, name="Q")
         self.Y = cp.Variable((m, n), name="Y")
@@ -91,8 +94,9 @@ class CentralizedMPC:
                 [Mh @ Q, np.zeros((n, n)), g * np.eye(n), np.zeros((n, m))],
                 [Rh @ Y, np.zeros((m, n)), np.zeros((m, n)), g * np.eye(m)],
             ]), eps))
-        cons.append(_psd(cp.bmat([[X, Y], [Y.T, Q]]), eps))
-        cons.append(cp.diag(X) <= self.u_max2 - eps)
+        DY = cp.diag(self.u_inv) @ Y
+        cons.append(_psd(cp.bmat([[X, DY], [DY.T, Q]]), eps))
+        cons.append(cp.diag(X) <= 1 - eps)
         self.names = ("x_in_ellipsoid",) + tuple(f"decrease_vertex_{l}" for l in range(len(self.vertices))) + (
             "input_bound", "input_diag")
         self.problem = cp.Problem(cp.Minimize(g), cons)
@@ -100,25 +104,33 @@ class CentralizedMPC:
             raise AssertionError("CentralizedMPC: the problem is not DPP")
         self.last: tuple[float, Array, Array] | None = None  # (gamma, Q, F) last certified
 
+    def warm_up(self, x_hat: Array) -> None:
+        """Compile the problem with one solve, then forget the result."""
+        last = self.last
+        self.step(0, x_hat)
+        self.last = last
+
     def step(self, k: int, x_hat: Array) -> ControlDecision:
         x_hat = np.asarray(x_hat, dtype=float)
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
         self.x.value = x_hat / s
-        self.u_max2.value = (self.u_max / s) ** 2
+        self.u_inv.value = s / self.u_max
         status = "solver_error"
+        failed = False
         try:
             self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
             status = str(self.problem.status)
         except cp.SolverError as exc:
             status = f"solver_error: {exc}"[:200]
+            failed = True
         t = float(self.problem.solver_stats.solve_time or 0.0) if self.problem.solver_stats else 0.0
         eig: tuple[float, ...] = tuple(np.nan for _ in self.names)
         ok = False
-        if self.Q.value is not None and self.gamma.value is not None:
+        if not failed and self.Q.value is not None and self.gamma.value is not None:
             Qn, Yn, Xn, gn = self.Q.value, self.Y.value, self.X.value, float(self.gamma.value)
-            eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in
-                        kbm_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Xn, gn, self.x.value, self.u_max2.value))
-            ok = status == cp.OPTIMAL and min(eig) >= -self.params.cert_tol
+            blocks = kbm_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Xn, gn, self.x.value, self.u_inv.value)
+            eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
+            ok = status == cp.OPTIMAL and certified(blocks, eig, self.params.cert_tol)
         detail = ""
         if ok:
             Q = 0.5 * (Qn + Qn.T) * s**2

@@ -51,8 +51,23 @@ def filtered(x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Arr
     Agent ``i`` applies it to its own data and to each neighbour's, so both ``x_i(k|k)`` and
     ``z_i(k|k)`` reach the controller without any further message.
     """
-    S = C @ sigma @ C.T + R_v
-    return x_prior + sigma @ C.T @ np.linalg.solve(S, innovation)
+    return x_prior + sigma @ C.T @ (inv_psd(C @ sigma @ C.T + R_v) @ innovation)
+
+
+#: Eigenvalues of an innovation covariance below this are treated as exactly zero.
+S_FLOOR = 1e-200
+
+
+def inv_psd(S: Array) -> Array:
+    """Inverse of a PSD innovation covariance, with directions below :data:`S_FLOOR` treated as zero.
+
+    With ``R_v = 0`` the covariance of a converged filter decays to denormals and ``0/0`` would
+    give NaN; in a null direction there is nothing left to correct, so the gain is zero there.
+    A relative cut-off (``pinv``) does not help: it still inverts a 1x1 denormal.
+    """
+    lam, vec = np.linalg.eigh(0.5 * (S + S.T))
+    keep = lam > S_FLOOR
+    return (vec[:, keep] / lam[keep]) @ vec[:, keep].T
 
 
 class KalmanPredictor:
@@ -81,7 +96,7 @@ class KalmanPredictor:
     def gain(self) -> Array:
         """Predictor gain ``L = A Sigma C' (R + C Sigma C')^-1`` (eq. 33)."""
         S = self.R_v + self.C @ self.sigma @ self.C.T
-        return np.linalg.solve(S.T, (self.A @ self.sigma @ self.C.T).T).T
+        return self.A @ self.sigma @ self.C.T @ inv_psd(S)
 
     def update(self, y: Array, u: Array) -> None:
         """Advance ``(x(k|k-1), Sigma(k|k-1))`` to ``k+1`` with measurement ``y(k)`` and input ``u(k)``."""

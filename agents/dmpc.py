@@ -50,6 +50,10 @@ class DistributedMPC:
         self.F = -np.linalg.solve(R + nominal.B.T @ self.P @ nominal.B, nominal.B.T @ self.P @ nominal.A)
         self.n = n
 
+    def warm_up(self, obs: LocalObservation) -> None:
+        """Compile the QP with one solve (D-MPC keeps no state between steps)."""
+        self.step(obs)
+
     def step(self, obs: LocalObservation) -> ControlDecision:
         x = np.asarray(obs.x_hat, dtype=float)
         z = predict_neighbours(obs, self.params.horizon, self.n)

@@ -13,7 +13,8 @@ feasible; the LMI law remains the certified fallback.
 **Scaling.** Like the LMI, the problem is solved on ``x / s`` (``s = ||x(k|k)||``); the
 quadratic terms are homogeneous, the l1 term is not, so it enters as ``||(S / s) u||_1``: an
 exact rescaling (the objective is divided by ``s^2``). Everything that changes between steps
-is a cvxpy Parameter; the problem is built once (DPP) and re-solved with Clarabel.
+is a cvxpy Parameter; the problem is built once (DPP) and re-solved with Clarabel (directly,
+``backend="fast"``, or through ``problem.solve``, ``backend="cvxpy"``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import cvxpy as cp
 import numpy as np
 
 from ..plant.model import AgentModel, Array
-from .lmi import sqrtm_psd
+from .fastsolve import FastProblem
+from .lmi import BACKENDS, solver_time, sqrtm_psd
 
 
 @dataclass(frozen=True)
@@ -57,10 +59,15 @@ class HorizonQP:
         Whether to include the (soft) terminal set.
     terminal_penalty : float
         ``w_T``, the exact-penalty weight of the terminal-set slack (normalised units).
+    backend : str
+        ``fast`` (Clarabel called directly, :class:`~rdlmpc.agents.fastsolve.FastProblem`) or
+        ``cvxpy`` (``problem.solve``); same formulation, same solver and settings.
     """
 
     def __init__(self, model: AgentModel, M: Array, R: Array, S: Array, u_max: Array, horizon: int,
-                 *, terminal_set: bool = True, terminal_penalty: float = 1e4) -> None:
+                 *, terminal_set: bool = True, terminal_penalty: float = 1e4, backend: str = "fast") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"HorizonQP.backend: expected one of {list(BACKENDS)}, got {backend!r}")
         if horizon < 1:
             raise ValueError(f"HorizonQP.horizon: must be >= 1, got {horizon}")
         n, m = model.B.shape
@@ -100,6 +107,8 @@ class HorizonQP:
         self.problem = cp.Problem(cp.Minimize(cost), cons)
         if not self.problem.is_dpp():
             raise AssertionError("HorizonQP: the problem is not DPP")
+        self.backend = backend
+        self._fast = FastProblem(self.problem) if backend == "fast" else None
 
     def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None) -> QPSolution:
         """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``."""
@@ -119,12 +128,17 @@ class HorizonQP:
         self.S.value = self._S_value / s
         self.umax.value = self.u_max / s
         status = "solver_error"
+        failed = False
         try:
-            self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
-            status = str(self.problem.status)
+            if self._fast is not None:
+                status = self._fast.solve()
+            else:
+                self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
+                status = str(self.problem.status)
         except cp.SolverError as exc:
             status = f"solver_error: {exc}"[:200]
-        t = float(self.problem.solver_stats.solve_time or 0.0) if self.problem.solver_stats else 0.0
-        if self.u.value is None or status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            failed = True  # stale values from the previous solve must not be read
+        t = solver_time(self.problem, self._fast)
+        if failed or self.u.value is None or status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
             return QPSolution(False, status, np.full((self.H, self.m), np.nan), np.full((self.H + 1, self.n), np.nan), t)
         return QPSolution(status == cp.OPTIMAL, status, self.u.value * s, self.xs.value * s, t)

@@ -16,7 +16,8 @@ complements, (*) is the 5x5 block LMI below (``V_l = A_l Q + B_l Y``, ``N_l = D_
 
 plus ``[[1, x'], [x, Q]] >= 0`` (the estimate inside ``{x : x' Q^-1 x <= 1}``) and the input
 LMI ``[[rho, sqrt2 Y, sqrt2 K], [sqrt2 Y', Q, 0], [sqrt2 K', 0, beta^-1 I]] >= 0`` (the paper
-prints ``beta^-1/2``; with ``beta`` bounding ``||z||^2`` it must be ``beta^-1``).
+prints ``beta^-1/2``; with ``beta`` bounding ``||z||^2`` it must be ``beta^-1``), imposed after
+the congruence ``diag(rho^-1/2, I, I)``: ``[[I, sqrt2 D Y, sqrt2 D K], ...]`` with ``D = diag(1/u_max)``.
 
 **Scaling.** The problem is solved on ``x / s`` with ``s = ||x||`` (and ``beta / s^2``,
 ``u_max / s``, ``alpha s^2``). (*) is a quadratic form in ``(x, z)``, so this is exact:
@@ -24,7 +25,10 @@ prints ``beta^-1/2``; with ``beta`` bounding ``||z||^2`` it must be ``beta^-1``)
 Clarabel accurate when ``||x|| < 1e-3`` (math notes, section 6).
 
 The cvxpy problem is built once (DPP, ``enforce_dpp=True``) with ``x / s``, ``alpha``,
-``1 - alpha beta``, ``beta^-1`` and ``rho`` as Parameters and re-solved with Clarabel.
+``1 - alpha beta``, ``beta^-1`` and ``rho`` as Parameters and re-solved with Clarabel: with
+``backend="fast"`` (default) through :class:`~rdlmpc.agents.fastsolve.FastProblem`, which
+calls Clarabel directly on the same canonicalised data; with ``backend="cvxpy"`` through
+``problem.solve``.
 """
 
 from __future__ import annotations
@@ -35,6 +39,17 @@ import cvxpy as cp
 import numpy as np
 
 from ..plant.model import AgentModel, Array
+from .fastsolve import FastProblem
+
+#: Solve paths for the cvxpy problems: ``fast`` (Clarabel called directly) or ``cvxpy``.
+BACKENDS = ("fast", "cvxpy")
+
+
+def solver_time(problem: cp.Problem, fast: FastProblem | None) -> float:
+    """Clarabel's reported solve time of the last solve, by either backend."""
+    if fast is not None:
+        return float(fast.solve_time)
+    return float(problem.solver_stats.solve_time or 0.0) if problem.solver_stats else 0.0
 
 
 @dataclass(frozen=True)
@@ -85,7 +100,11 @@ class AgentLMI:
         Each LMI is imposed as ``>= margin I`` so the numpy eigenvalue check passes with room
         left for solver tolerance.
     cert_tol : float
-        A block counts as satisfied when its smallest eigenvalue is ``>= -cert_tol``.
+        A block counts as satisfied when its smallest eigenvalue is ``>= -cert_tol`` times
+        ``max(1, max |entry|)`` (:func:`certified`).
+    backend : str
+        ``fast`` (Clarabel called directly on the canonicalised data) or ``cvxpy``
+        (``problem.solve``); same formulation, same solver and settings.
     """
 
     def __init__(
@@ -98,7 +117,10 @@ class AgentLMI:
         tie_break: float = 1e-4,
         margin: float = 1e-7,
         cert_tol: float = 1e-7,
+        backend: str = "fast",
     ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"AgentLMI.backend: expected one of {list(BACKENDS)}, got {backend!r}")
         n, m = vertices[0].B.shape
         p = vertices[0].D.shape[1]
         self.n, self.m, self.p = n, m, p
@@ -112,7 +134,9 @@ class AgentLMI:
         self.alpha = cp.Parameter(nonneg=True, name="alpha")
         self.one_minus_ab = cp.Parameter(nonneg=True, name="one_minus_alpha_beta")
         self.beta_inv = cp.Parameter(nonneg=True, name="beta_inv")
-        self.rho = cp.Parameter(m, nonneg=True, name="rho")
+        # 1 / u_max (normalised): the input LMI is written after the congruence diag(1/u_max, I, I),
+        # so its data stay of order one however small ||x|| is (rho = u_max^2 / s^2 would not).
+        self.u_inv = cp.Parameter(m, nonneg=True, name="inverse_input_bound")
 
         self.gamma = cp.Variable(name="gamma")
         self.Q = cp.Variable((n, n), symmetric=True, name="Q")
@@ -139,12 +163,13 @@ class AgentLMI:
                 )
             )
         r2 = np.sqrt(2.0)
+        DY, DK = cp.diag(self.u_inv) @ Y, cp.diag(self.u_inv) @ K
         blocks.append(
             cp.bmat(
                 [
-                    [cp.diag(self.rho), r2 * Y, r2 * K],
-                    [r2 * Y.T, Q, np.zeros((n, p))],
-                    [r2 * K.T, np.zeros((p, n)), self.beta_inv * Ip],
+                    [np.eye(m), r2 * DY, r2 * DK],
+                    [r2 * DY.T, Q, np.zeros((n, p))],
+                    [r2 * DK.T, np.zeros((p, n)), self.beta_inv * Ip],
                 ]
             )
         )
@@ -153,6 +178,8 @@ class AgentLMI:
         self.problem = cp.Problem(cp.Minimize(g + tie_break * cp.sum_squares(K)), cons)
         if not self.problem.is_dpp():
             raise AssertionError("AgentLMI: the problem is not DPP")  # guarded by a test too
+        self.backend = backend
+        self._fast = FastProblem(self.problem) if backend == "fast" else None
 
     def solve(self, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
         """Solve eq. 20 at estimate ``x_hat`` with ``alpha beta = alpha_beta`` and bound ``beta``.
@@ -165,21 +192,28 @@ class AgentLMI:
         self.alpha.value = alpha_beta / beta_n
         self.one_minus_ab.value = 1.0 - alpha_beta
         self.beta_inv.value = 1.0 / beta_n
-        self.rho.value = (self.u_max / s) ** 2
+        self.u_inv.value = s / self.u_max
         status = "solver_error"
+        failed = False
         try:
-            self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
-            status = str(self.problem.status)
+            if self._fast is not None:
+                status = self._fast.solve()
+            else:
+                self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
+                status = str(self.problem.status)
         except cp.SolverError as exc:  # a numerical failure is an outcome, not a crash
             status = f"solver_error: {exc}"[:200]
-        t = float(self.problem.solver_stats.solve_time or 0.0) if self.problem.solver_stats else 0.0
-        if self.Q.value is None or self.gamma.value is None:
+            failed = True  # the variables still hold the previous solve's values: do not read them
+        t = solver_time(self.problem, self._fast)
+        if failed or self.Q.value is None or self.gamma.value is None:
             nan = np.full((self.n, self.n), np.nan)
             return LMISolution(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
                                np.full((self.m, self.p), np.nan), np.nan, beta, (), self.names, t)
         Qn, Yn, Kn, gn = self.Q.value, self.Y.value, self.K.value, float(self.gamma.value)
-        eig = self.check(Qn, Yn, Kn, gn, self.x.value, float(self.alpha.value), alpha_beta, beta_n, self.rho.value)
-        ok = status == cp.OPTIMAL and min(eig) >= -self.cert_tol
+        blocks = lmi_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Kn, gn, self.x.value,
+                            float(self.alpha.value), alpha_beta, beta_n, (self.u_max / s) ** 2)
+        eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
+        ok = status == cp.OPTIMAL and certified(blocks, eig, self.cert_tol)
         return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
                            alpha_beta / beta, beta, eig, self.names, t)
 
@@ -211,12 +245,22 @@ def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q
             [M_half @ Q, Z((n, p)), Z((n, n)), Z((n, m)), gamma * np.eye(n)],
         ]))
     r2 = np.sqrt(2.0)
+    Dinv = np.diag(1.0 / np.sqrt(rho))  # the congruence diag(1/u_max, I, I) of the input LMI
     out.append(np.block([
-        [np.diag(rho), r2 * Y, r2 * K],
-        [r2 * Y.T, Q, Z((n, p))],
-        [r2 * K.T, Z((p, n)), (1.0 / beta) * np.eye(p)],
+        [np.eye(m), r2 * Dinv @ Y, r2 * Dinv @ K],
+        [r2 * (Dinv @ Y).T, Q, Z((n, p))],
+        [r2 * (Dinv @ K).T, Z((p, n)), (1.0 / beta) * np.eye(p)],
     ]))
     return [0.5 * (b + b.T) for b in out]
+
+
+def certified(blocks: list[Array], min_eig: tuple[float, ...], tol: float) -> bool:
+    """Every block PSD up to ``tol`` relative to its size: ``lambda_min >= -tol * max(1, max|B_ij|)``.
+
+    Relative, because a block carrying ``gamma I`` with ``gamma ~ 1e2`` has round-off of that order
+    times machine epsilon times the solver's tolerance; an absolute 1e-7 would reject sound solutions.
+    """
+    return all(np.isfinite(e) and e >= -tol * max(1.0, float(np.abs(b).max())) for b, e in zip(blocks, min_eig))
 
 
 def sqrtm_psd(M: Array) -> Array:

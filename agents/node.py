@@ -32,7 +32,9 @@ from .methods import central_agent, link_agent
 log = logging.getLogger("rdlmpc")
 
 #: Ticks ahead of the one in progress that a message may be for; anything further is rejected.
-FAR_FUTURE = 2
+#: Generous, because in real time a slow agent may be several samples behind and must catch up
+#: tick by tick (its filter needs every sample), while a tick id far ahead is surely corrupt.
+FAR_FUTURE = 100
 
 
 @dataclass
@@ -72,13 +74,20 @@ def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                        neighbours_missing=tuple(missing))
 
 
+def effective_neighbour_deadline(cfg: RunConfig) -> float:
+    """``neighbour_deadline``; in real time at most half a sample, so the input still makes its tick."""
+    d = cfg.run.neighbour_deadline
+    return min(d, 0.5 * cfg.run.Ts) if cfg.run.mode == "realtime" else d
+
+
 def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_config: str | None = None) -> int:
     """The agent process of ``link``; returns when the plant says the run is finished."""
     chain = discretise(cfg.chain, cfg.run.Ts)
     agent = link_agent(cfg.run.method, chain, link, cfg.noise, cfg.method_params)
     node = agent_node(link)
+    agent.warm_up()
     st = TickState()
-    deadline = cfg.run.neighbour_deadline
+    deadline = effective_neighbour_deadline(cfg)
     with NodeTransport(node, run, connect, cfg.chain.n_links, zenoh_config=zenoh_config) as tr:
         accept = lambda m: st.window(m.k)  # noqa: E731  (read-only check in the Zenoh thread)
         tr.subscribe(link_key(run, link, "measurement"), Measurement, accept)
@@ -161,6 +170,7 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
     """The C-MPC process: all measurements in, all inputs out, one certificate (link -1)."""
     chain = discretise(cfg.chain, cfg.run.Ts)
     central = central_agent(chain, cfg.noise, cfg.method_params)
+    central.warm_up()
     N = cfg.chain.n_links
     st = TickState()
     with NodeTransport("central", run, connect, N, zenoh_config=zenoh_config) as tr:

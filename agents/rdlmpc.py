@@ -36,7 +36,7 @@ from ..plant.model import AgentModel, Array, ConfigError
 from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, Certificate, ControlDecision, LocalObservation,
                    predict_neighbours, saturate)
 from .horizon_qp import HorizonQP
-from .lmi import AgentLMI, LMISolution
+from .lmi import BACKENDS, AgentLMI, LMISolution
 
 BETA_RULES = ("predicted", "ellipsoid")
 
@@ -69,6 +69,9 @@ class RDLMPCParams:
         Include the (soft) terminal set in the QP.
     cert_tol : float
         Smallest eigenvalue accepted for a block (normalised units, order-one blocks).
+    backend : str
+        How the LMI and the QP are solved: ``fast`` (Clarabel called directly on the
+        canonicalised cvxpy data) or ``cvxpy`` (``problem.solve``). Same maths, same solver.
     """
 
     M: float = 1.0
@@ -83,6 +86,7 @@ class RDLMPCParams:
     tie_break: float = 1e-4
     terminal_set: bool = True
     cert_tol: float = 1e-7
+    backend: str = "fast"
 
     def __post_init__(self) -> None:
         p = "rd_lmpc"
@@ -101,6 +105,8 @@ class RDLMPCParams:
             raise ConfigError(f"{p}.beta_margin: must be >= 1, got {self.beta_margin}")
         if not self.epsilon > 0:
             raise ConfigError(f"{p}.epsilon: must be > 0, got {self.epsilon}")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"{p}.backend: expected one of {list(BACKENDS)}, got {self.backend!r}")
 
 
 class RDLMPCController:
@@ -114,9 +120,10 @@ class RDLMPCController:
         self.n, self.m, self.p = n, m, nominal.D.shape[1]
         self.u_max = np.asarray(u_max, dtype=float)
         M, R = params.M * np.eye(n), params.R * np.eye(m)
-        self.lmi = AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol)
+        self.lmi = AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol,
+                            backend=params.backend)
         self.qp = (HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon,
-                             terminal_set=params.terminal_set) if params.horizon > 0 else None)
+                             terminal_set=params.terminal_set, backend=params.backend) if params.horizon > 0 else None)
         self.last: LMISolution | None = None
 
     # -- rules ---------------------------------------------------------------------------
@@ -127,6 +134,12 @@ class RDLMPCController:
             return max(float(sum(obs.neighbour_q_lmax)), floor, 1e-300)
         zz = float(np.max(np.sum(z_pred**2, axis=1))) if z_pred.size else 0.0
         return max(p.beta_margin * zz, floor, 1e-300)
+
+    def warm_up(self, obs: LocalObservation) -> None:
+        """Compile both problems with one solve at ``obs``, then forget the result."""
+        last = self.last
+        self.step(obs)
+        self.last = last
 
     # -- step ----------------------------------------------------------------------------
     def step(self, obs: LocalObservation) -> ControlDecision:

@@ -67,6 +67,7 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
     times = np.zeros((T, N))
     if method == "c-mpc":
         central = central_agent(chain, scenario.noise, params)
+        central.warm_up()  # exactly as the node does before it is ready
         for k in range(T):
             y = plant.measure()
             d = central.decide(k, y)
@@ -76,6 +77,8 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
             times[k, :] = d.certificate.solve_time if d.certificate else 0.0
     else:
         agents = [link_agent(method, chain, i, scenario.noise, params) for i in range(N)]
+        for a in agents:
+            a.warm_up()  # exactly as the node does before it is ready
         for k in range(T):
             y = plant.measure()
             out = [a.measure(k, y[i : i + 1]) for i, a in enumerate(agents)]

@@ -77,6 +77,11 @@ def parser() -> argparse.ArgumentParser:
         if role == "plant":
             p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
 
+    ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
+    ro.add_argument("--port", type=int, default=7447, help="TCP port on 127.0.0.1 (0: a free one)")
+    ro.add_argument("--host", default="127.0.0.1", help="address to listen on (a LAN address for many machines)")
+    ro.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, access control)")
+
     rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
     rp.add_argument("file")
     rp.add_argument("--plot", metavar="DIR")
@@ -125,6 +130,16 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.plot:
             for f in plot(args.file, args.plot):
                 print(f"wrote {f}")
+        return 0
+    if args.cmd == "router":
+        from .supervisor import shutdown_signals
+        from .zenohcfg import EmbeddedRouter
+
+        with shutdown_signals(raise_on_repeat=False) as stop, \
+                EmbeddedRouter(args.port or None, host=args.host, zenoh_config_file=args.zenoh_config) as router:
+            print(f"router listening on {router.endpoint}", flush=True)
+            while not stop.wait(0.5):
+                pass
         return 0
     # A node alone.
     from .transport import setup_logging

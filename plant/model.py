@@ -112,6 +112,19 @@ class ChainSpec:
         x0f = _per_link("chain.x0", list(x0), len(x0))
         object.__setattr__(self, "x0", x0f * n if len(x0f) == NX else x0f)
 
+    def as_config(self) -> dict:
+        """The config table of this chain, per-link values collapsed to one where all agree.
+
+        So a config read back with another ``n_links`` (``rdlmpc run --agents 8``) broadcasts.
+        """
+        out: dict = {"n_links": self.n_links}
+        for name in ("J_L", "K_s", "B_L", "coupling", "uncertainty", "u_max"):
+            v = getattr(self, name)
+            out[name] = v[0] if len(set(v)) == 1 else list(v)
+        x0 = list(self.x0)
+        out["x0"] = x0[:NX] if x0 == x0[:NX] * self.n_links else x0
+        return out
+
     # -- structure -------------------------------------------------------------
     @property
     def n_states(self) -> int:

@@ -137,6 +137,8 @@ class RunConfig:
 
 
 def _to_plain(obj: Any) -> Any:
+    if hasattr(obj, "as_config"):
+        return obj.as_config()
     if dataclasses.is_dataclass(obj):
         return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, tuple):

@@ -183,10 +183,7 @@ def test_bad_form_raises() -> None:
         KalmanPredictor(dc.nominal[0].A, dc.nominal[0].B, dc.nominal[0].C, QW, RV, np.zeros(3), np.eye(2))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: NoiseSpec accepts measurement=0 with process=0, but then Sigma(k|k-1) decays to 0 (deadbeat "
-    "observer) and KalmanPredictor.gain divides 0/0 (C Sigma C' + R_v = 0) at k = 42: NaN estimates. "
-    "The noise-free preset NoiseSpec(0, 0) thus makes L1 diverge (cost ~2e10) and the MPCs fail."))
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_noise_free_filter_stays_finite() -> None:
     noise = NoiseSpec(process=0.0, measurement=0.0)  # accepted by the config
     dc = discretise(ChainSpec(), TS)

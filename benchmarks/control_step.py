@@ -1,0 +1,185 @@
+"""Per-agent RD-LMPC control step (``LinkAgent.decide``: DKF + LMI + Lasso QP), three ways, and C-MPC vs N.
+
+Run::
+
+    python benchmarks/control_step.py                 # everything, ~5-10 minutes
+    python benchmarks/control_step.py --cmpc-budget 0 # skip C-MPC
+
+In one invocation, on the reference loop of ``benchmarks/core.py`` (paper preset, real closed
+loop, plant and noise included, only ``decide`` timed, after a warm-up of 3 ticks):
+
+(a) ``backend="fast"``: Clarabel called directly on the canonicalised data (``agents/fastsolve.py``);
+(b) ``backend="cvxpy"``: the same problems built once, re-solved through ``problem.solve`` (DPP);
+(c) the cvxpy problems rebuilt every step: a new ``RDLMPCController`` (so a new ``AgentLMI`` and
+    ``HorizonQP``, ``backend="cvxpy"``) constructed inside each timed step, carrying over only
+    its last certified gains -- what a direct transcription of the paper does.
+
+Then the fast per-agent step on a chain of N = 3 and N = 64 links (every agent's problem has
+the same size, so the ratio should be ~1), and C-MPC's whole-chain step for N = 3, 4, ... under
+a wall-clock budget: the next N is attempted only if the time it is predicted to take (from
+the growth so far) fits in what is left of the budget and memory is available.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import resource
+import time
+
+import numpy as np
+
+from rdlmpc.agents.methods import MethodParams, central_agent, link_agent
+from rdlmpc.agents.rdlmpc import RDLMPCController
+from rdlmpc.plant.model import discretise
+from rdlmpc.plant.plant import ChainPlant
+from rdlmpc.protocol.config import preset
+
+WARM_TICKS = 3
+
+
+def _mem_available_gb() -> float:
+    with open("/proc/meminfo") as f:
+        for line in f:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
+
+def _rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def scenario(n_links: int, duration: float, seed: int = 0):
+    sc = preset("paper").replace(run={"seed": seed, "duration": duration}).scenario
+    ch = sc.chain  # the paper's link, repeated (every per-link value of the preset is the same)
+    per_link = {f: getattr(ch, f)[0] for f in ("J_L", "K_s", "B_L", "coupling", "uncertainty", "u_max")}
+    return dataclasses.replace(sc, chain=dataclasses.replace(ch, n_links=n_links, x0=ch.x0[:2], **per_link))
+
+
+def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False) -> tuple[list[float], float]:
+    """Per-agent ``decide`` times after the warm-up, and the agents' construction time (s)."""
+    chain = discretise(sc.chain, sc.Ts)
+    plant = ChainPlant(sc.chain, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+    N = sc.chain.n_links
+    t0 = time.perf_counter()
+    agents = [link_agent("rd-lmpc", chain, i, sc.noise, params) for i in range(N)]
+    build = time.perf_counter() - t0
+    times: list[float] = []
+    for k in range(sc.n_ticks):
+        y = plant.measure()
+        out = [a.measure(k, y[i:i + 1]) for i, a in enumerate(agents)]
+        decisions = []
+        for a in agents:
+            t0 = time.perf_counter()
+            if rebuild:
+                old = a.controller
+                a.controller = RDLMPCController(old.nominal, old.lmi.vertices, old.u_max, old.params)
+                a.controller.last = old.last
+            decisions.append(a.decide({j: out[j] for j in a.neighbours}))
+            dt = time.perf_counter() - t0
+            if k >= WARM_TICKS:
+                times.append(dt)
+        plant.apply(np.concatenate([d.u for d in decisions]))
+    return times, build
+
+
+def stats(t: list[float]) -> tuple[float, float, int]:
+    return float(np.median(t)) * 1e3, float(np.percentile(t, 99)) * 1e3, len(t)
+
+
+def cmpc_steps(n_links: int, n_steps: int) -> tuple[list[float], float, float]:
+    """C-MPC step times (after one warm-up step), construction time, first-step time."""
+    sc = scenario(n_links, (n_steps + 1) * 0.1)
+    chain = discretise(sc.chain, sc.Ts)
+    plant = ChainPlant(sc.chain, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+    t0 = time.perf_counter()
+    central = central_agent(chain, sc.noise, preset("paper").method_params)
+    build = time.perf_counter() - t0
+    times = []
+    for k in range(sc.n_ticks):
+        y = plant.measure()
+        t0 = time.perf_counter()
+        d = central.decide(k, y)
+        times.append(time.perf_counter() - t0)
+        plant.apply(d.u)
+    return times[1:], build, times[0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds for (a) and (b)")
+    ap.add_argument("--rebuild-duration", type=float, default=2.0, help="simulated seconds for (c)")
+    ap.add_argument("--chain-duration", type=float, default=3.0, help="simulated seconds for N = 3 vs 64")
+    ap.add_argument("--big-n", type=int, default=64)
+    ap.add_argument("--cmpc-n", type=int, nargs="*", default=[3, 4, 5, 6])
+    ap.add_argument("--cmpc-steps", type=int, default=4)
+    ap.add_argument("--cmpc-budget", type=float, default=300.0, help="wall seconds for the C-MPC sweep")
+    args = ap.parse_args()
+    base = preset("paper").method_params
+
+    def with_backend(b: str) -> MethodParams:
+        return dataclasses.replace(base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b))
+
+    sc3 = scenario(3, args.duration)
+    rows = {}
+    ta, ba = distributed_steps(sc3, with_backend("fast"))
+    rows["(a) fast backend"] = stats(ta)
+    tb, bb = distributed_steps(sc3, with_backend("cvxpy"))
+    rows["(b) cvxpy, built once (DPP)"] = stats(tb)
+    tc, _ = distributed_steps(scenario(3, args.rebuild_duration), with_backend("cvxpy"), rebuild=True)
+    rows["(c) cvxpy, rebuilt every step"] = stats(tc)
+    print(f"\nRD-LMPC per-agent step (LinkAgent.decide: DKF + LMI + QP), paper preset N = 3, "
+          f"warm-up {WARM_TICKS} ticks")
+    print(f"{'variant':32s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
+    for name, (med, p99, n) in rows.items():
+        print(f"{name:32s} {med:10.3f} {p99:8.3f} {n:6d}")
+    a, b, c = rows["(a) fast backend"], rows["(b) cvxpy, built once (DPP)"], rows["(c) cvxpy, rebuilt every step"]
+    print(f"ratio (c)/(a): median {c[0] / a[0]:.1f}x, p99 {c[1] / a[1]:.1f}x")
+    print(f"ratio (b)/(a): median {b[0] / a[0]:.2f}x, p99 {b[1] / a[1]:.2f}x")
+    print(f"construction of 3 agents: fast {ba:.2f} s, cvxpy {bb:.2f} s")
+
+    t3, _ = distributed_steps(scenario(3, args.chain_duration), with_backend("fast"))
+    tN, bN = distributed_steps(scenario(args.big_n, args.chain_duration), with_backend("fast"))
+    m3, mN = stats(t3), stats(tN)
+    print(f"\nfast per-agent step vs chain length ({args.chain_duration:g} s simulated)")
+    print(f"{'N':>4s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
+    print(f"{3:4d} {m3[0]:10.3f} {m3[1]:8.3f} {m3[2]:6d}")
+    print(f"{args.big_n:4d} {mN[0]:10.3f} {mN[1]:8.3f} {mN[2]:6d}")
+    print(f"ratio N={args.big_n} / N=3: median {mN[0] / m3[0]:.2f}, p99 {mN[1] / m3[1]:.2f}; "
+          f"building {args.big_n} agents took {bN:.1f} s")
+
+    if args.cmpc_budget <= 0:
+        return
+    print(f"\nC-MPC whole-chain step vs N (cvxpy DPP re-solve, {args.cmpc_steps} steps after 1 warm-up step, "
+          f"budget {args.cmpc_budget:g} s)")
+    print(f"{'N':>4s} {'build s':>8s} {'first s':>8s} {'median s':>9s} {'p99 s':>8s} {'max RSS GB':>10s}")
+    t_start = time.perf_counter()
+    prev_total: list[tuple[int, float]] = []
+    for n in args.cmpc_n:
+        left = args.cmpc_budget - (time.perf_counter() - t_start)
+        if len(prev_total) >= 2:
+            growth = prev_total[-1][1] / max(prev_total[-2][1], 1e-9)
+            predicted = prev_total[-1][1] * growth
+        elif prev_total:
+            predicted = prev_total[-1][1] * 10.0
+        else:
+            predicted = 0.0
+        if predicted > left:
+            print(f"stopped before N = {n}: predicted {predicted:.0f} s > {left:.0f} s left of the budget")
+            break
+        if _mem_available_gb() < 4.0:
+            print(f"stopped before N = {n}: only {_mem_available_gb():.1f} GB available")
+            break
+        t0 = time.perf_counter()
+        times, build, first = cmpc_steps(n, args.cmpc_steps)
+        total = time.perf_counter() - t0
+        prev_total.append((n, total))
+        print(f"{n:4d} {build:8.2f} {first:8.2f} {np.median(times):9.3f} {np.percentile(times, 99):8.3f} "
+              f"{_rss_gb():10.2f}", flush=True)
+    else:
+        print(f"all N in {args.cmpc_n} done within the budget")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,212 @@
+"""The distributed runtime over localhost Zenoh: real processes, real router, real MCAP files.
+
+Each test starts ``rdlmpc`` as a subprocess. The launcher picks a free port for its
+embedded router and a fresh run id, so tests never see each other. Readiness is by
+liveliness tokens inside the launcher and the plant (no sleeps). Everything a test's
+processes printed is printed by the test (pytest shows it when the test fails).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from rdlmpc.agents.reference import simulate
+from rdlmpc.launch.replay import format_summary, summarise, trajectories
+from rdlmpc.launch.zenohcfg import free_port
+from rdlmpc.protocol.config import preset
+
+pytestmark = pytest.mark.network
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def rdlmpc(*args: str, timeout: float = 240.0, check: bool = True) -> subprocess.CompletedProcess:
+    """Run the CLI as a real process; print its output (shown by pytest on failure)."""
+    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", *args], capture_output=True, text=True,
+                       timeout=timeout, cwd=ROOT, stdin=subprocess.DEVNULL)
+    print(f"$ rdlmpc {' '.join(args)}\n--- stdout\n{p.stdout}\n--- stderr\n{p.stderr[-6000:]}")
+    if check and p.returncode != 0:
+        dump_logs(next((Path(a) for a in args if a.endswith(".mcap")), None))
+        pytest.fail(f"rdlmpc {' '.join(args)} exited {p.returncode}")
+    return p
+
+
+def dump_logs(mcap: Path | None) -> None:
+    if mcap is None:
+        return
+    logs = mcap.with_name(mcap.stem + ".logs") / "logs"
+    for f in sorted(logs.glob("*.log")) if logs.exists() else []:
+        print(f"--- {f.name}\n{f.read_text()[-3000:]}")
+
+
+def assert_matches_reference(path: Path, tol: float = 1e-9) -> None:
+    """The recorded true trajectory equals the in-process reference loop for the same config.
+
+    Tolerance 1e-9 (the issue's bound); in practice both run the same float64 operations in the
+    same order on bit-identical inputs (msgpack keeps float64 exactly), so the difference is 0.
+    """
+    cfg, x, u = trajectories(str(path))
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    assert x.shape == ref.x[:-1].shape
+    assert np.abs(x - ref.x[:-1]).max() <= tol
+    assert np.abs(u - ref.u).max() <= tol
+
+
+@pytest.mark.timeout(240)
+def test_lockstep_n3_every_message_once_and_equal_to_reference(tmp_path: Path) -> None:
+    out = tmp_path / "run.mcap"
+    p = rdlmpc("run", "--duration", "3", "--seed", "4", "--out", str(out), "--quiet")
+    assert "total" in p.stdout  # the cost table is printed at the end
+    s = summarise(str(out))
+    T = s.config.scenario.n_ticks
+    assert s.ticks == T == 30
+    for name in ("Measurement", "Estimate", "Control", "Certificate"):
+        assert s.missing[name] == 0, name
+        assert s.duplicated[name] == 0, name
+    assert s.certificates == 3 * T and s.certificates_ok == 3 * T
+    assert s.deadline_misses == 0 and s.bound_violations == 0
+    assert_matches_reference(out)
+
+    # The official reader opens it; the JSON view topics decode as JSON; raw ones are msgpack.
+    encodings: dict[str, str] = {}
+    n_json = 0
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            encodings[channel.topic] = channel.message_encoding
+            if channel.message_encoding == "json":
+                json.loads(message.data)
+                n_json += 1
+            assert schema is None or schema.encoding == "jsonschema"
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert n_json > 0
+    assert any(t.startswith("/view/") for t in encodings)
+    assert {e for t, e in encodings.items() if not t.startswith("/")} == {"msgpack"}
+    assert {"rdlmpc.config", "rdlmpc.model", "rdlmpc.versions"} <= set(meta)
+
+    # Replay reproduces the summary.
+    r = rdlmpc("replay", str(out))
+    assert format_summary(s) in r.stdout
+
+
+@pytest.mark.timeout(240)
+def test_central_mpc_runs_through_the_same_protocol(tmp_path: Path) -> None:
+    out = tmp_path / "c.mcap"
+    rdlmpc("run", "--method", "c-mpc", "--duration", "1.5", "--out", str(out), "--quiet")
+    s = summarise(str(out))
+    assert s.ticks == 15 and s.missing["Control"] == 0 and s.missing["Certificate"] == 0
+    assert_matches_reference(out)
+
+
+@pytest.mark.timeout(240)
+def test_realtime_n3_ten_seconds_without_deadline_miss(tmp_path: Path) -> None:
+    out = tmp_path / "rt.mcap"
+    rdlmpc("run", "--mode", "realtime", "--duration", "10", "--out", str(out), "--quiet")
+    s = summarise(str(out))
+    assert s.ticks == 100
+    assert s.deadline_misses == 0
+    assert s.bound_violations == 0
+
+
+@pytest.mark.timeout(300)
+def test_n8_run_completes(tmp_path: Path) -> None:
+    out = tmp_path / "n8.mcap"
+    rdlmpc("run", "--agents", "8", "--duration", "2", "--out", str(out), "--quiet", timeout=280)
+    s = summarise(str(out))
+    assert s.ticks == 20 and s.missing["Control"] == 0
+    assert_matches_reference(out)
+
+
+@pytest.mark.timeout(240)
+def test_nodes_started_by_hand_against_a_router(tmp_path: Path) -> None:
+    """`rdlmpc router`, then recorder, agents and plant each started alone: same run, same result."""
+    cfg = preset("paper").replace(run={"duration": 2.0, "seed": 7})
+    conf = tmp_path / "config.json"
+    conf.write_text(json.dumps(cfg.to_dict()))
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run = f"hand{os.getpid()}"
+    out = tmp_path / "hand.mcap"
+    procs: dict[str, subprocess.Popen] = {}
+
+    def start(name: str, *args: str) -> None:
+        log = open(tmp_path / f"{name}.log", "w")
+        procs[name] = subprocess.Popen([sys.executable, "-m", "rdlmpc.launch.cli", *args], stdout=log,
+                                       stderr=subprocess.STDOUT, cwd=ROOT, stdin=subprocess.DEVNULL)
+
+    try:
+        start("router", "router", "--port", str(port))
+        common = ["--config", str(conf), "--run", run, "--connect", endpoint]
+        start("recorder", "record", *common, "--out", str(out))
+        for i in range(3):
+            start(f"agent-{i}", "agent", *common, "--link", str(i))
+        start("plant", "plant", *common)  # waits for every node's liveliness token
+        assert procs["plant"].wait(timeout=200) == 0
+        for name in ("recorder", "agent-0", "agent-1", "agent-2"):
+            assert procs[name].wait(timeout=30) == 0, name
+    finally:
+        for name, p in procs.items():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for name, p in procs.items():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in sorted(tmp_path.glob("*.log")):
+            print(f"--- {f.name}\n{f.read_text()[-3000:]}")
+    s = summarise(str(out))
+    assert s.ticks == 20 and s.missing["Estimate"] == 0
+    assert_matches_reference(out)
+
+
+@pytest.mark.timeout(120)
+def test_sigint_stops_everything_and_keeps_the_recording(tmp_path: Path) -> None:
+    out = tmp_path / "int.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "rdlmpc.launch.cli", "run", "--duration", "600", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                         stdin=subprocess.DEVNULL)
+    try:
+        # Wait until ticks are being recorded (the recorder flushes at least once a second).
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if out.exists() and out.stat().st_size > 20_000:
+                break
+            time.sleep(0.2)
+        assert p.poll() is None
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    print(stdout, stderr[-5000:])
+    assert p.returncode == 1
+    assert "interrupted" in stderr
+    s = summarise(str(out))
+    assert not s.truncated  # finished cleanly: summary and index written
+    assert 0 < s.ticks < 6000
+    # No node of that run is left: every child was reaped by the launcher.
+    leftover = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
+    assert leftover == []
+
+
+@pytest.mark.timeout(60)
+def test_bad_cli_input_is_one_clear_line_and_starts_nothing(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[chain]\nn_links = 1\n")
+    p = rdlmpc("run", "--config", str(bad), "--out", str(tmp_path / "x.mcap"), check=False)
+    assert p.returncode == 2
+    assert p.stderr.strip() == "rdlmpc: error: chain.n_links: a chain needs at least 2 links, got 1"
+    assert not (tmp_path / "x.logs").exists()
+    bad.write_text("[run]\nspeed = 3\n")
+    p = rdlmpc("run", "--config", str(bad), "--out", str(tmp_path / "x.mcap"), check=False)
+    assert p.returncode == 2 and "run.speed: unknown key" in p.stderr
