@@ -16,17 +16,20 @@ The cvxpy problem stays the one source of truth. :class:`FastProblem` canonicali
   through the chain's inverse, once, gives a sparse matrix per variable.
 
 Each :meth:`FastProblem.solve` then reads the Parameters' current values, forms the data by
-one sparse product, builds ``clarabel.DefaultSolver`` with cvxpy's default settings (or, when
-Clarabel allows it, ``update``s the previous solver in place, keeping its symbolic
-factorisation) and writes the variables' ``.value`` as ``problem.solve`` would. Explicit zeros
-are dropped from ``P`` and ``A`` before a fresh build, as cvxpy does, so Clarabel sees the same
-sparsity (hence the same chordal decomposition and KKT ordering) as through cvxpy.
+one sparse product, builds a new ``clarabel.DefaultSolver`` with cvxpy's default settings and
+writes the variables' ``.value`` as ``problem.solve`` would. Explicit zeros are dropped from
+``P`` and ``A``, as cvxpy does, so Clarabel sees the same sparsity (hence the same chordal
+decomposition and KKT ordering) as through cvxpy: in practice both paths give the same bits.
+``reuse=True`` instead ``update``s the previous solver in place when Clarabel allows it (not
+for the LMI: chordal decomposition forbids it); that saves ~0.1 ms on the QP but the result
+then depends on the previous solve in the last bits, so it is off by default.
 
 Status mapping and side effects follow cvxpy: a solution is written for ``optimal``,
 ``optimal_inaccurate`` and ``user_limit``; the variables become ``None`` for the infeasible and
 unbounded statuses; ``solver_error`` raises :class:`cvxpy.SolverError` and leaves the values
-untouched. The solve is a pure function of the parameter values: the same input gives the
-same bits (no warm start; Clarabel's interior-point method has none).
+untouched. With ``reuse=False`` (default) a solve is a pure function of the parameter values:
+the same input gives the same bits, whatever was solved before (no warm start; Clarabel's
+interior-point method has none), so a node reproduces the in-process reference loop.
 """
 
 from __future__ import annotations
@@ -93,7 +96,8 @@ class FastProblem:
         ``problem.solve(solver=cp.CLARABEL, **solver_opts)`` would.
     reuse : bool
         Update the previous Clarabel solver in place when Clarabel allows it (no presolve
-        reduction, no chordal decomposition); otherwise build a new one each solve.
+        reduction, no chordal decomposition). Off by default: an updated solver's answer
+        differs from a fresh one's in the last bits, so results would depend on history.
 
     Attributes (after :meth:`solve`)
     --------------------------------
@@ -129,7 +133,6 @@ class FastProblem:
         self._n_theta = int(pprob.total_param_size)
 
         # -- probe the affine map theta -> (P, q, d, A, b) -------------------------------------
-        ids = [p.id for p, _, _ in self._params]
         shapes = {p.id: p.shape for p, _, _ in self._params}
 
         def probe(theta: np.ndarray):
@@ -149,7 +152,6 @@ class FastProblem:
             e = np.zeros(self._n_theta)
             e[j] = 1.0
             probes.append(probe(e))
-        assert len(ids) == len(self._params)
         n_x = probes[0][1].size
         self.n_x = n_x
         self._P_idx, self._P_ptr, self._GP = _pattern_map([pr[0] for pr in probes], (n_x, n_x), upper=True)

@@ -156,7 +156,8 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
         log.warning("tick %d: no estimate from %s by the deadline; using own prediction", k, missing)
     d = agent.decide({j: got.get(j) for j in agent.neighbours})
     step_time = time.perf_counter() - st.t0
-    tr.publish(Control(run=run, k=k, link=link, u=d.u, status=d.certificate.status if d.certificate else d.qp_status))
+    tr.publish(Control(run=run, k=k, link=link, u=d.u, status=d.certificate.status if d.certificate else d.qp_status,
+                       step_time=step_time))
     cert = certificate_message(run, k, link, d, step_time, missing)
     if cert is not None:
         tr.publish(cert)
@@ -203,7 +204,8 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
                 d = central.decide(k, y)
                 step_time = time.perf_counter() - t0
                 for i in range(N):
-                    tr.publish(Control(run=run, k=k, link=i, u=d.u[i:i + 1], status=d.certificate.status))
+                    tr.publish(Control(run=run, k=k, link=i, u=d.u[i:i + 1], status=d.certificate.status,
+                                       step_time=step_time))
                 cert = certificate_message(run, k, -1, d, step_time, [])
                 if cert is not None:
                     tr.publish(cert)

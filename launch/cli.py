@@ -77,6 +77,15 @@ def parser() -> argparse.ArgumentParser:
         if role == "plant":
             p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
 
+    c = sub.add_parser("compare", help="all four methods through the real runtime: Table 1, Figs 2-5, results.md")
+    c.add_argument("--config")
+    c.add_argument("--preset", default=None)
+    c.add_argument("--seeds", type=int, default=5, help="seeds 0..M-1 (default 5)")
+    c.add_argument("--duration", type=float)
+    c.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    c.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
+    c.add_argument("--quiet", action="store_true")
+
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
     ro.add_argument("--port", type=int, default=7447, help="TCP port on 127.0.0.1 (0: a free one)")
     ro.add_argument("--host", default="127.0.0.1", help="address to listen on (a LAN address for many machines)")
@@ -84,7 +93,11 @@ def parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
     rp.add_argument("file")
-    rp.add_argument("--plot", metavar="DIR")
+    rp.add_argument("--plot", metavar="DIR", help="write PNG figures of states and inputs per subsystem")
+    rp.add_argument("--republish", action="store_true", help="put the recorded messages back on Zenoh")
+    rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
+    rp.add_argument("--connect", help="router for --republish (default: an embedded one)")
+    rp.add_argument("--zenoh-config", help="Zenoh JSON5 config file for --republish")
     return ap
 
 
@@ -94,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
         return _dispatch(args)
     except ConfigError as exc:
         print(f"rdlmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"rdlmpc: error: no such file: {exc.filename}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
@@ -114,6 +130,18 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(f"rdlmpc: run did not complete: {res.reason}", file=sys.stderr)
             return 1
         return 0
+    if args.cmd == "compare":
+        from .compare import run_all, table1, write_results
+
+        cfg = _config(args)
+        out = Path(args.out)
+        seeds = list(range(args.seeds))
+        if args.seeds < 1:
+            raise ConfigError(f"--seeds: need at least 1, got {args.seeds}")
+        rows = run_all(cfg, seeds, out, tuple(args.methods), progress=not args.quiet)
+        print(table1(rows))
+        print(f"wrote {write_results(rows, cfg, seeds, out)}")
+        return 0 if all(r.completed for r in rows) else 1
     if args.cmd == "simulate":
         from ..agents.reference import simulate
 
@@ -130,6 +158,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.plot:
             for f in plot(args.file, args.plot):
                 print(f"wrote {f}")
+        if args.republish:
+            from .replay import republish
+
+            n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
+            print(f"republished {n} samples")
         return 0
     if args.cmd == "router":
         from .supervisor import shutdown_signals

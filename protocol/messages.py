@@ -826,6 +826,7 @@ class Control(Message):
     link: int = _f(_Int(minimum=0, link=True), "link index")
     u: np.ndarray = _f(_Array(("m",)), "control input, shape (m,)")
     status: str = _f(_Str(), "controller status ('' allowed)")
+    step_time: float = _f(_Float(minimum=0.0), "wall time of the agent's step that produced u [s]")
 
 
 _NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K")

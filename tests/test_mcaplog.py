@@ -55,7 +55,7 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
             Estimate(run=RUN, k=k, link=i, x_prior=a(2), innovation=a(1), sigma=s @ s.T,
                      q_lmax=NAN if k % 3 == 0 else float(rng.random()),
                      plan=a(k % 4, 2)),
-            Control(run=RUN, k=k, link=i, u=a(1), status="optimal"),
+            Control(run=RUN, k=k, link=i, u=a(1), status="optimal", step_time=0.0),
             Certificate(run=RUN, k=k, link=i, gamma=NAN if k == 0 else 2.0,
                         Q=np.full((2, 2), NAN) if k == 0 else a(2, 2), F=a(1, 2), K=a(1, 2),
                         alpha=0.1, beta=0.2, status="none" if k == 0 else "optimal",

@@ -53,8 +53,8 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
                  q_lmax=NAN, plan=np.zeros((0, 2))),
         Estimate(run=RUN, k=4, link=2, x_prior=arr(2), innovation=arr(1), sigma=np.eye(2),
                  q_lmax=1 / 3, plan=arr(5, 2)),
-        Control(run=RUN, k=3, link=1, u=arr(1), status=""),
-        Control(run=RUN, k=3, link=1, u=arr(3), status="optimal"),
+        Control(run=RUN, k=3, link=1, u=arr(1), status="", step_time=0.0),
+        Control(run=RUN, k=3, link=1, u=arr(3), status="optimal", step_time=0.0),
         Certificate(run=RUN, k=5, link=2, gamma=12.5, Q=arr(2, 2), F=arr(1, 2), K=arr(1, 2),
                     alpha=0.5, beta=1e-3, status="optimal", fallback=False,
                     solver_status="optimal", lmi_min_eig=arr(3), lmi_names=["a", "b", "c"],
@@ -145,7 +145,7 @@ def test_wire_map_has_envelope_and_fields(msg: Message):
 
 
 def test_tricky_floats_survive():
-    m = Control(run=RUN, k=0, link=0, u=np.array(TRICKY), status="")
+    m = Control(run=RUN, k=0, link=0, u=np.array(TRICKY), status="", step_time=0.0)
     back = Control.decode(m.encode())
     assert back.u.view(np.uint64).tolist() == np.array(TRICKY).view(np.uint64).tolist()
     assert math.copysign(1.0, back.u[1]) == -1.0  # -0.0 kept
@@ -153,7 +153,7 @@ def test_tricky_floats_survive():
 
 def test_construction_copies_and_freezes():
     u = np.array([1.0, 2.0])
-    m = Control(run=RUN, k=0, link=0, u=u, status="")
+    m = Control(run=RUN, k=0, link=0, u=u, status="", step_time=0.0)
     u[0] = 99.0
     assert m.u[0] == 1.0
     with pytest.raises(ValueError):
@@ -161,7 +161,7 @@ def test_construction_copies_and_freezes():
     with pytest.raises(AttributeError):
         m.k = 3  # type: ignore[misc]
     # numpy scalars are accepted and normalised to Python types
-    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="")
+    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0)
     assert type(m2.k) is int and type(m2.link) is int
     assert Control.decode(m2.encode()) == m2
 
@@ -372,9 +372,9 @@ def test_construction_validates_like_decode():
         Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0],
                  sigma=np.zeros(2), q_lmax=1.0, plan=[])
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype <U1$"):
-        Control(run=RUN, k=0, link=0, u=np.array(["a"]), status="")
+        Control(run=RUN, k=0, link=0, u=np.array(["a"]), status="", step_time=0.0)
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype bool$"):
-        Control(run=RUN, k=0, link=0, u=np.array([True]), status="")
+        Control(run=RUN, k=0, link=0, u=np.array([True]), status="", step_time=0.0)
 
 
 def test_reserved_field_names():

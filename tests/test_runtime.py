@@ -22,7 +22,9 @@ from mcap.reader import make_reader
 
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import format_summary, summarise, trajectories
-from rdlmpc.launch.zenohcfg import free_port
+import zenoh
+
+from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, free_port
 from rdlmpc.protocol.config import preset
 
 pytestmark = pytest.mark.network
@@ -96,6 +98,19 @@ def test_lockstep_n3_every_message_once_and_equal_to_reference(tmp_path: Path) -
     # Replay reproduces the summary.
     r = rdlmpc("replay", str(out))
     assert format_summary(s) in r.stdout
+
+    # --republish puts every raw sample back on Zenoh, on its recorded key.
+    raw_total = sum(v for k, v in s.counts.items() if not k.startswith("/"))
+    got: list[str] = []
+    with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as session:
+        sub = session.declare_subscriber(f"rdlmpc/{s.run}/@v1/**", lambda smp: got.append(str(smp.key_expr)))
+        r = rdlmpc("replay", str(out), "--republish", "--speed", "0", "--connect", router.endpoint)
+        deadline = time.monotonic() + 10
+        while len(got) < raw_total and time.monotonic() < deadline:
+            time.sleep(0.05)  # delivery is asynchronous; bounded wait for the last samples
+        sub.undeclare()
+    assert f"republished {raw_total} samples" in r.stdout
+    assert len(got) == raw_total
 
 
 @pytest.mark.timeout(240)

@@ -1,0 +1,206 @@
+"""``rdlmpc compare``: every method through the real runtime, per seed, then Table 1 and Figs 2-5.
+
+Each (method, seed) is one ``rdlmpc run`` (separate processes over Zenoh, lockstep) into its
+own MCAP file; for a given seed every method sees the same ``alpha(t)`` and noise (they are
+drawn up front from the seed). Everything reported is read back from those files through the
+replay code. Definitions (also in ``results.md``):
+
+* **cost** ``J = sum_k sum_i x_i(k)' M_i x_i(k) + u_i(k)' R_i u_i(k)`` over the run, on the
+  true state (eq. 14 summed over links, without the l1 term so every method is scored alike);
+  **per-step** ``J / T``;
+* **peak |u|**: ``max_k,i |u_i(k)|``;
+* **settling time**: the first ``t`` after which ``||x(t')|| <= 0.1 ||x(0)||`` for all ``t' >= t``;
+* **TV(u_1)**: total variation ``sum_k |u_1(k+1) - u_1(k)|`` of link 1's input, the smoothness measure;
+* **step time**: wall time of one controller step as measured by the node (per agent for the
+  distributed methods, for the whole chain for C-MPC), median and p99 over all steps.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..agents.methods import METHODS
+from ..protocol.config import RunConfig
+from ..protocol.mcaplog import read_run
+from ..protocol.messages import Control
+from .replay import summarise, trajectories
+from .run import launch
+
+LABELS = {"rd-lmpc": "RD-LMPC", "c-mpc": "C-MPC", "d-mpc": "D-MPC", "l1": "L1 adaptive"}
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """What one recorded run scored (see module docstring for the definitions)."""
+
+    method: str
+    seed: int
+    path: str
+    completed: bool
+    cost: float
+    per_step: float
+    peak_u: float
+    settling: float
+    tv_u1: float
+    step_times: tuple[float, ...]
+    fallbacks: int
+    certificates_ok: int
+    certificates: int
+    bound_violations: int
+    deadline_misses: int
+
+
+def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMetrics:
+    s = summarise(path)
+    cfg, x, u = trajectories(path)
+    norms = np.linalg.norm(x, axis=1)
+    outside = np.nonzero(norms > 0.1 * norms[0])[0]
+    settle = (outside[-1] + 1) * cfg.run.Ts if outside.size else 0.0
+    if outside.size and outside[-1] == len(norms) - 1:
+        settle = float("nan")  # never settled within the run
+    log = read_run(path)
+    steps = tuple(m.step_time for _, _, m in log.of_type(Control))
+    if method == "c-mpc":  # one step for the whole chain is published as N controls
+        steps = steps[:: cfg.chain.n_links]
+    return RunMetrics(method=method, seed=seed, path=path, completed=completed, cost=s.cost,
+                      per_step=s.cost / max(s.ticks, 1), peak_u=float(np.abs(u).max()) if u.size else float("nan"),
+                      settling=settle, tv_u1=float(np.abs(np.diff(u[:, 0])).sum()) if len(u) > 1 else 0.0,
+                      step_times=steps, fallbacks=s.fallbacks, certificates_ok=s.certificates_ok,
+                      certificates=s.certificates, bound_violations=s.bound_violations,
+                      deadline_misses=s.deadline_misses)
+
+
+def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str, ...] = METHODS,
+            progress: bool = True, tag: str = "") -> list[RunMetrics]:
+    """One real run per (method, seed); returns their metrics."""
+    runs = [(m, s) for s in seeds for m in methods]
+    out: list[RunMetrics] = []
+    (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    for n, (method, seed) in enumerate(runs):
+        _bar(n, len(runs), f"{method} seed {seed}", progress)
+        path = out_dir / "runs" / f"{tag}{method}-seed{seed}.mcap"
+        res = launch(cfg.replace(run={"method": method, "seed": seed}), path, progress=False)
+        if not res.completed:
+            print(f"\nrdlmpc compare: {method} seed {seed} did not complete: {res.reason}", file=sys.stderr)
+        out.append(metrics(str(path), method, seed, res.completed))
+    _bar(len(runs), len(runs), "done", progress)
+    if progress:
+        print(file=sys.stderr)
+    return out
+
+
+def table1(rows: list[RunMetrics]) -> str:
+    """Table 1 in Markdown: mean +- std over seeds, ratio to C-MPC."""
+    by = {m: [r for r in rows if r.method == m] for m in METHODS if any(r.method == m for r in rows)}
+    ref = np.mean([r.cost for r in by["c-mpc"]]) if "c-mpc" in by else float("nan")
+    lines = ["| method | cost J (mean ± std) | per step | ratio to C-MPC | peak abs(u) | settling [s] | TV(u_1) "
+             "| step median [ms] | step p99 [ms] | fallbacks | certificates OK |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m, rs in by.items():
+        c = np.array([r.cost for r in rs])
+        st = np.concatenate([np.array(r.step_times) for r in rs]) * 1e3 if rs else np.array([np.nan])
+        cert = sum(r.certificates for r in rs)
+        ok = f"{sum(r.certificates_ok for r in rs)}/{cert}" if cert else "n/a"
+        lines.append(
+            f"| {LABELS[m]} | {c.mean():.4f} ± {c.std():.4f} | {np.mean([r.per_step for r in rs]):.5f} "
+            f"| {c.mean() / ref:.4f} | {max(r.peak_u for r in rs):.3f} | {_nanmean([r.settling for r in rs]):.1f} "
+            f"| {np.mean([r.tv_u1 for r in rs]):.3f} | {np.median(st):.2f} | {np.percentile(st, 99):.2f} "
+            f"| {sum(r.fallbacks for r in rs)} | {ok} |")
+    return "\n".join(lines)
+
+
+def figures(rows: list[RunMetrics], out_dir: Path, seed: int) -> list[Path]:
+    """Figs 2-4 (RD-LMPC, D-MPC, C-MPC per subsystem) and Fig 5 (RD-LMPC vs L1, subsystem 1)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = {r.method: r.path for r in rows if r.seed == seed}
+    data = {m: trajectories(p) for m, p in paths.items()}
+    files = []
+    if not data:
+        return files
+    cfg = next(iter(data.values()))[0]
+
+    def panel(methods: tuple[str, ...], i: int, name: str, title: str) -> None:
+        fig, ax = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+        for m in methods:
+            if m not in data:
+                continue
+            _, x, u = data[m]
+            t = np.arange(len(u)) * cfg.run.Ts
+            ax[0].plot(t, x[:, 2 * i], label=LABELS[m])
+            ax[1].plot(t, x[:, 2 * i + 1], label=LABELS[m])
+            ax[2].step(t, u[:, i], where="post", label=LABELS[m])
+        ax[0].set_ylabel(f"$x_{{{i + 1},1}}$ (angle)")
+        ax[1].set_ylabel(f"$x_{{{i + 1},2}}$ (rate)")
+        ax[2].set_ylabel(f"$u_{i + 1}$")
+        ax[2].set_xlabel("t [s]")
+        ax[0].legend(loc="upper right")
+        for a in ax:
+            a.grid(alpha=0.3)
+        fig.suptitle(title)
+        fig.tight_layout()
+        f = out_dir / name
+        fig.savefig(f, dpi=90)
+        plt.close(fig)
+        files.append(f)
+
+    for i in range(min(cfg.chain.n_links, 3)):
+        panel(("rd-lmpc", "d-mpc", "c-mpc"), i, f"fig{i + 2}_subsystem{i + 1}.png",
+              f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i + 1} (seed {seed})")
+    panel(("rd-lmpc", "l1"), 0, "fig5_rdlmpc_vs_l1.png", f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 1 (seed {seed})")
+    return files
+
+
+def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_dir: Path) -> Path:
+    figs = figures(rows, out_dir, seeds[0])
+    by = {m: np.mean([r.cost for r in rows if r.method == m]) for m in METHODS if any(r.method == m for r in rows)}
+    tv = {m: np.mean([r.tv_u1 for r in rows if r.method == m]) for m in by}
+    claims = []
+    if "c-mpc" in by:
+        if "rd-lmpc" in by:
+            claims.append(f"- RD-LMPC / C-MPC = {by['rd-lmpc'] / by['c-mpc']:.4f} (paper: 6.21 / 6.17 = 1.0065).")
+        if "d-mpc" in by:
+            claims.append(f"- D-MPC / C-MPC = {by['d-mpc'] / by['c-mpc']:.4f} (paper: 6.67 / 6.17 = 1.081).")
+    if "rd-lmpc" in tv and "l1" in tv:
+        claims.append(f"- TV(u_1): RD-LMPC {tv['rd-lmpc']:.4f}, L1 {tv['l1']:.4f} "
+                      f"({'smoother' if tv['rd-lmpc'] < tv['l1'] else 'not smoother'}; the paper says smoother).")
+    text = [
+        "# Results: RD-LMPC against C-MPC, D-MPC and L1 adaptive control",
+        "",
+        f"Preset: {cfg.chain.n_links} links, Ts = {cfg.run.Ts} s, {cfg.run.duration:g} s per run, "
+        f"alpha(t) `{cfg.uncertainty.kind}`, seeds {seeds[0]}..{seeds[-1]} ({len(seeds)}), lockstep, "
+        "every method through the real multi-process runtime over Zenoh.",
+        "",
+        table1(rows),
+        "",
+        "Definitions: " + " ".join(__doc__.split("Definitions (also in ``results.md``):")[1].split()),
+        "",
+        "What the paper claims, as measured here:",
+        *claims,
+        "",
+        *[f"![{f.stem}]({f.name})" for f in figs],
+        "",
+    ]
+    path = out_dir / "results.md"
+    path.write_text("\n".join(text))
+    return path
+
+
+def _bar(k: int, n: int, what: str, on: bool) -> None:
+    if on:
+        w = 30
+        f = int(w * k / max(n, 1))
+        print(f"\r[{'#' * f}{'.' * (w - f)}] run {k}/{n} {what:28s}", end="", file=sys.stderr, flush=True)
+
+
+def _nanmean(v: list[float]) -> float:
+    """Mean over the runs that settled; NaN (printed as nan) when none did."""
+    a = np.array(v, dtype=float)
+    return float(a[np.isfinite(a)].mean()) if np.isfinite(a).any() else float("nan")
