@@ -204,3 +204,81 @@ def _nanmean(v: list[float]) -> float:
     """Mean over the runs that settled; NaN (printed as nan) when none did."""
     a = np.array(v, dtype=float)
     return float(a[np.isfinite(a)].mean()) if np.isfinite(a).any() else float("nan")
+
+
+@dataclass(frozen=True)
+class ScaleRow:
+    """One (N, method) point of the scale study."""
+
+    n_links: int
+    method: str
+    completed: bool
+    cost: float
+    step_median_ms: float
+    step_p99_ms: float
+    tick_median_ms: float
+    tick_p99_ms: float
+    rss_mb: float
+    note: str = ""
+
+
+def central_step_time(n_links: int, cfg: RunConfig) -> float:
+    """Wall time of one C-MPC step (LMI with 2^N vertices) at the initial state, after warm-up."""
+    import time
+
+    from ..agents.methods import central_agent
+    from ..plant.model import discretise
+
+    c = cfg.replace(chain={"n_links": n_links})
+    agent = central_agent(discretise(c.chain, c.run.Ts), c.noise, c.method_params)
+    agent.warm_up()
+    t0 = time.perf_counter()
+    agent.decide(0, c.chain.output_matrix() @ c.chain.x0_vector())
+    return time.perf_counter() - t0
+
+
+def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[str, ...] = METHODS,
+              central_budget: float = 10.0, central_duration: float = 2.0, progress: bool = True) -> list[ScaleRow]:
+    """The scale study: each N through the real runtime (one process per link); C-MPC while its
+    2^N-vertex LMI takes at most ``central_budget`` seconds per step (run for ``central_duration``)."""
+    rows: list[ScaleRow] = []
+    (out_dir / "scale").mkdir(parents=True, exist_ok=True)
+    central_ok = True
+    for n in sizes:
+        for method in methods:
+            c = cfg.replace(chain={"n_links": n}, run={"method": method})
+            note = ""
+            if method == "c-mpc":
+                if not central_ok:
+                    continue
+                t1 = central_step_time(n, cfg)
+                if t1 > central_budget:
+                    central_ok = False
+                    rows.append(ScaleRow(n, method, False, float("nan"), t1 * 1e3, float("nan"), float("nan"),
+                                         float("nan"), float("nan"), f"one step took {t1:.1f} s > {central_budget:g} s: stopped"))
+                    continue
+                c = c.replace(run={"duration": min(c.run.duration, central_duration)})
+                note = f"{c.run.duration:g} s run"
+            _bar(len(rows), len(sizes) * len(methods), f"N={n} {method}", progress)
+            path = out_dir / "scale" / f"n{n}-{method}.mcap"
+            res = launch(c, path, progress=False)
+            m = metrics(str(path), method, c.run.seed, res.completed)
+            st = np.array(m.step_times) * 1e3
+            tw = np.array(res.tick_walls) * 1e3
+            rss = [v for k, v in getattr(res, "peak_rss_mb", {}).items() if k.startswith("agent-") or k == "central"]
+            rows.append(ScaleRow(n, method, res.completed, m.cost, float(np.median(st)), float(np.percentile(st, 99)),
+                                 float(np.median(tw)), float(np.percentile(tw, 99)),
+                                 float(np.mean(rss)) if rss else float("nan"), note or res.reason))
+    if progress:
+        print(file=sys.stderr)
+    return rows
+
+
+def scale_table(rows: list[ScaleRow]) -> str:
+    lines = ["| N | method | completed | cost J | step median [ms] | step p99 [ms] | tick median [ms] | tick p99 [ms] "
+             "| RSS per controller process [MB] | note |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.n_links} | {LABELS[r.method]} | {'yes' if r.completed else 'no'} | {r.cost:.4f} "
+                     f"| {r.step_median_ms:.2f} | {r.step_p99_ms:.2f} | {r.tick_median_ms:.2f} | {r.tick_p99_ms:.2f} "
+                     f"| {r.rss_mb:.0f} | {r.note} |")
+    return "\n".join(lines)
