@@ -221,11 +221,20 @@ def load(path: str) -> RunConfig:
     return from_dict(data)
 
 
+PRESETS = ("paper",)
+
+
 def preset(name: str) -> RunConfig:
-    """A named preset. ``paper``: the 3-link case of eq. 37 with the paper's weights and bounds."""
-    if name == "paper":
-        return RunConfig()
-    raise ConfigError(f"preset: unknown preset {name!r}; known: ['paper']")
+    """A named preset, shipped as TOML in ``rdlmpc.launch/presets``.
+
+    ``paper``: the 3-link case of eq. 37 with the paper's weights and bounds (equal to the
+    defaults of every section; a test keeps the two in step).
+    """
+    if name not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {name!r}; known: {list(PRESETS)}")
+    from importlib.resources import files
+
+    return loads(files("rdlmpc.launch").joinpath("presets", f"{name}.toml").read_text())
 
 
 __all__ = ["RunConfig", "RunSection", "EstimatorSection", "load", "loads", "from_dict", "preset", "METHODS", "MODES"]
