@@ -21,6 +21,7 @@ import numpy as np
 
 from ..plant.model import Array, ConfigError, DiscreteChain
 from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, Certificate, ControlDecision, saturate
+from .fastsolve import FastProblem, solve_with
 from .lmi import certified, sqrtm_psd
 
 
@@ -32,10 +33,13 @@ class CMPCParams:
     R: float = 1.0
     margin: float = 1e-7
     cert_tol: float = 1e-7
+    backend: str = "cvxpy"
 
     def __post_init__(self) -> None:
         if not self.M > 0 or not self.R > 0:
             raise ConfigError(f"c_mpc.M/R: weights must be > 0, got M={self.M}, R={self.R}")
+        if self.backend not in ("fast", "cvxpy"):
+            raise ConfigError(f"c_mpc.backend: expected one of ['fast', 'cvxpy'], got {self.backend!r}")
 
 
 def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array, Q: Array, Y: Array, X: Array,
@@ -103,6 +107,7 @@ class CentralizedMPC:
         if not self.problem.is_dpp():
             raise AssertionError("CentralizedMPC: the problem is not DPP")
         self.last: tuple[float, Array, Array] | None = None  # (gamma, Q, F) last certified
+        self._fast = FastProblem(self.problem) if params.backend == "fast" else None
 
     def warm_up(self, x_hat: Array) -> None:
         """Compile the problem with one solve, then forget the result."""
@@ -115,15 +120,7 @@ class CentralizedMPC:
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
         self.x.value = x_hat / s
         self.u_inv.value = s / self.u_max
-        status = "solver_error"
-        failed = False
-        try:
-            self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
-            status = str(self.problem.status)
-        except cp.SolverError as exc:
-            status = f"solver_error: {exc}"[:200]
-            failed = True
-        t = float(self.problem.solver_stats.solve_time or 0.0) if self.problem.solver_stats else 0.0
+        status, failed, t = solve_with(self.problem, self._fast)
         eig: tuple[float, ...] = tuple(np.nan for _ in self.names)
         ok = False
         if not failed and self.Q.value is not None and self.gamma.value is not None:

@@ -260,3 +260,25 @@ class FastProblem:
         except Exception:
             return None
         return s
+
+
+def solve_with(problem: cp.Problem, fast: "FastProblem | None") -> tuple[str, bool, float]:
+    """Solve ``problem`` with Clarabel, directly (``fast``) or through cvxpy; never raises.
+
+    Returns ``(status, failed, solve_time)``. ``failed`` is True after a solver error: the
+    variables then still hold the previous solve's values, which must not be read.
+    """
+    failed = False
+    try:
+        if fast is not None:
+            status = fast.solve()
+        else:
+            problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
+            status = str(problem.status)
+    except cp.SolverError as exc:  # a numerical failure is an outcome, not a crash
+        status, failed = f"solver_error: {exc}"[:200], True
+    if fast is not None:
+        t = float(fast.solve_time)
+    else:
+        t = float(problem.solver_stats.solve_time or 0.0) if problem.solver_stats else 0.0
+    return status, failed, t

@@ -25,8 +25,8 @@ import cvxpy as cp
 import numpy as np
 
 from ..plant.model import AgentModel, Array
-from .fastsolve import FastProblem
-from .lmi import BACKENDS, solver_time, sqrtm_psd
+from .fastsolve import FastProblem, solve_with
+from .lmi import BACKENDS, sqrtm_psd
 
 
 @dataclass(frozen=True)
@@ -127,18 +127,7 @@ class HorizonQP:
             self.L_T.value = np.zeros((self.n, self.n))
         self.S.value = self._S_value / s
         self.umax.value = self.u_max / s
-        status = "solver_error"
-        failed = False
-        try:
-            if self._fast is not None:
-                status = self._fast.solve()
-            else:
-                self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
-                status = str(self.problem.status)
-        except cp.SolverError as exc:
-            status = f"solver_error: {exc}"[:200]
-            failed = True  # stale values from the previous solve must not be read
-        t = solver_time(self.problem, self._fast)
+        status, failed, t = solve_with(self.problem, self._fast)
         if failed or self.u.value is None or status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
             return QPSolution(False, status, np.full((self.H, self.m), np.nan), np.full((self.H + 1, self.n), np.nan), t)
         return QPSolution(status == cp.OPTIMAL, status, self.u.value * s, self.xs.value * s, t)

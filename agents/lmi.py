@@ -39,17 +39,10 @@ import cvxpy as cp
 import numpy as np
 
 from ..plant.model import AgentModel, Array
-from .fastsolve import FastProblem
+from .fastsolve import FastProblem, solve_with
 
 #: Solve paths for the cvxpy problems: ``fast`` (Clarabel called directly) or ``cvxpy``.
 BACKENDS = ("fast", "cvxpy")
-
-
-def solver_time(problem: cp.Problem, fast: FastProblem | None) -> float:
-    """Clarabel's reported solve time of the last solve, by either backend."""
-    if fast is not None:
-        return float(fast.solve_time)
-    return float(problem.solver_stats.solve_time or 0.0) if problem.solver_stats else 0.0
 
 
 @dataclass(frozen=True)
@@ -193,18 +186,7 @@ class AgentLMI:
         self.one_minus_ab.value = 1.0 - alpha_beta
         self.beta_inv.value = 1.0 / beta_n
         self.u_inv.value = s / self.u_max
-        status = "solver_error"
-        failed = False
-        try:
-            if self._fast is not None:
-                status = self._fast.solve()
-            else:
-                self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
-                status = str(self.problem.status)
-        except cp.SolverError as exc:  # a numerical failure is an outcome, not a crash
-            status = f"solver_error: {exc}"[:200]
-            failed = True  # the variables still hold the previous solve's values: do not read them
-        t = solver_time(self.problem, self._fast)
+        status, failed, t = solve_with(self.problem, self._fast)
         if failed or self.Q.value is None or self.gamma.value is None:
             nan = np.full((self.n, self.n), np.nan)
             return LMISolution(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),

@@ -10,21 +10,38 @@ Per tick ``k`` an agent node (architecture, "one lockstep tick"):
 The maths is :class:`~rdlmpc.agents.agent.LinkAgent`, the same object the reference loop
 drives; this module only moves messages. Stale ticks (older than the one in progress) and
 far-future ticks are rejected and counted; the node never crashes on input.
+
+Robustness rules (``docs/reliability.md``):
+
+* **Duplicates: first wins.** The first well-formed message for a (link, tick) is kept; any
+  later one for the same slot is rejected as ``duplicate_tick`` (or ``stale_tick`` once the
+  tick is over). A well-formed forgery that arrives *before* the real message cannot be told
+  apart from it (that is what access control is for, see the docs).
+* **Dead neighbours are not waited for.** Each neighbour is watched (liveliness token and
+  heartbeat, :class:`~rdlmpc.launch.transport.PeerMonitor`); once one is down the agent decides
+  at once with its own prediction of it (``neighbours_missing`` in the certificate) instead of
+  waiting for ``neighbour_deadline``.
+* **Rejoin.** A restarted agent (``RDLMPC_RESTARTS`` > 0 in its environment, set by the
+  supervisor) does not wait for tick 0: it adopts the tick of the newest measurement it sees
+  and restarts its filter from that measurement (:func:`restart_filter`). An agent that falls
+  more than :data:`RESYNC_LAG` ticks behind the measurements (e.g. resumed after SIGSTOP) does
+  the same.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..launch.transport import NodeTransport
+from ..launch.transport import NodeTransport, PeerChange
 from ..plant.model import discretise
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, Message, RunEvent
+from ..protocol.messages import Certificate, Control, Estimate, Measurement, Message, ProtocolError, RunEvent
 from .agent import Outgoing
 from .base import ControlDecision
 from .methods import central_agent, link_agent
@@ -35,23 +52,48 @@ log = logging.getLogger("rdlmpc")
 #: Generous, because in real time a slow agent may be several samples behind and must catch up
 #: tick by tick (its filter needs every sample), while a tick id far ahead is surely corrupt.
 FAR_FUTURE = 100
+#: Ticks an agent may lag behind the newest measurement it holds before it gives up on the
+#: missed ones and resynchronises (filter restarted from the newest measurement).
+RESYNC_LAG = 5
+#: Prior variance of the unmeasured rate when a filter restarts from a measurement.
+REJOIN_RATE_VAR = 1e-2
+#: Set by the supervisor in a restarted child's environment (number of restarts so far).
+RESTARTS_ENV = "RDLMPC_RESTARTS"
+
+
+def restarts_from_env() -> int:
+    try:
+        return max(0, int(os.environ.get(RESTARTS_ENV, "0")))
+    except ValueError:
+        return 0
 
 
 @dataclass
 class TickState:
     """Messages gathered for the ticks an agent has not finished yet."""
 
-    next_k: int = 0
+    next_k: int | None = 0  #: None: not synchronised yet (a rejoining agent)
     measurements: dict[int, Measurement] = field(default_factory=dict)
     estimates: dict[int, dict[int, Outgoing]] = field(default_factory=dict)
     measured_at: float | None = None  # monotonic time the current tick's measurement was processed
     t0: float = 0.0  # perf_counter at that moment, for the step time
 
-    def window(self, k: int) -> str | None:
-        """Why a message for tick ``k`` is unusable now, or None."""
+    n_ticks: int | None = None  #: ticks of the run: no message can be for a later one
+
+    def window(self, k: int, kind: str = "estimate") -> str | None:
+        """Why a message for tick ``k`` is unusable now, or None.
+
+        Any message for a tick at or beyond the end of the run is ``future_tick``. An estimate
+        more than :data:`FAR_FUTURE` ticks ahead is too; a measurement is not, so an agent that
+        fell far behind (resumed after SIGSTOP) still sees where the plant is and resynchronises.
+        """
+        if self.n_ticks is not None and k >= self.n_ticks:
+            return "future_tick"
+        if self.next_k is None:
+            return None  # not synchronised: anything may be the current tick (pruned on sync)
         if k < self.next_k:
             return "stale_tick"
-        if k > self.next_k + FAR_FUTURE:
+        if kind != "measurement" and k > self.next_k + FAR_FUTURE:
             return "future_tick"
         return None
 
@@ -74,6 +116,22 @@ def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                        neighbours_missing=tuple(missing))
 
 
+def restart_filter(agent, k: int, y: np.ndarray) -> None:
+    """Restart ``agent``'s filter at tick ``k`` from the measurement ``y`` alone.
+
+    The prior becomes ``x(k|k-1) = C' y`` (the measured angle, rate 0) with covariance
+    ``C' R_v C`` on the measured direction and :data:`REJOIN_RATE_VAR` on the other one;
+    the filter's own recursion then takes over. The controller keeps its state.
+    """
+    own = agent.dkf.own
+    C = own.C
+    x = C.T @ np.linalg.solve(C @ C.T, np.asarray(y, dtype=float))
+    P = C.T @ np.linalg.solve(C @ C.T, C)  # projector on the measured direction
+    own.x_prior = x
+    own.sigma = P @ (C.T @ own.R_v @ C) @ P + REJOIN_RATE_VAR * (np.eye(P.shape[0]) - P)
+    log.warning("synchronised at tick %d: filter restarted from the measurement y=%s", k, np.asarray(y).tolist())
+
+
 def effective_neighbour_deadline(cfg: RunConfig) -> float:
     """``neighbour_deadline``; in real time at most half a sample, so the input still makes its tick."""
     d = cfg.run.neighbour_deadline
@@ -86,40 +144,52 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
     agent = link_agent(cfg.run.method, chain, link, cfg.noise, cfg.method_params)
     node = agent_node(link)
     agent.warm_up()
-    st = TickState()
+    rejoin = restarts_from_env() > 0
+    st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks)
     deadline = effective_neighbour_deadline(cfg)
     with NodeTransport(node, run, connect, cfg.chain.n_links, zenoh_config=zenoh_config) as tr:
-        accept = lambda m: st.window(m.k)  # noqa: E731  (read-only check in the Zenoh thread)
+        accept = lambda m: st.window(m.k, m.TOPIC)  # noqa: E731  (read-only check in the Zenoh thread)
         tr.subscribe(link_key(run, link, "measurement"), Measurement, accept)
         for j in agent.neighbours:
             tr.subscribe(link_key(run, j, "estimate"), Estimate, accept)
         tr.subscribe(events_key(run), RunEvent)
         for topic in ("estimate", "control", "certificate"):
             tr.publisher(link_key(run, link, topic))
+        peers = tr.monitor({agent_node(j) for j in agent.neighbours})
         tr.ready()
+        if rejoin:
+            tr.event("rejoining", f"restart {restarts_from_env()}: waiting for the current measurement")
         finished = False
         while not finished:
             timeout = 0.5 if st.measured_at is None else max(0.0, st.measured_at + deadline - time.monotonic())
-            msg: Message | None
+            msg: Message | PeerChange | None
             try:
                 msg = tr.inbox.get(timeout=timeout)
             except Exception:
                 msg = None
             finished = _take(msg, st, agent, tr)
-            _advance(st, agent, tr, run, link, deadline)
-        tr.event("stopped", f"counters {dict(tr.counters)}")
+            _advance(st, agent, tr, run, link, deadline, peers.is_down)
+            tr.tick = st.next_k or 0
+        tr.stopped(k=st.next_k or 0)
     return 0
 
 
-def _take(msg: Message | None, st: TickState, agent, tr: NodeTransport) -> bool:
+def _take(msg: Message | PeerChange | None, st: TickState, agent, tr: NodeTransport) -> bool:
     """File one incoming message; True when the run is over."""
     if msg is None:
         return False
+    if isinstance(msg, PeerChange):  # recorded; _advance re-decides whether to wait for it
+        tr.event("peer_up" if msg.up else "peer_down", f"{msg.node} {msg.why}", k=st.next_k or 0)
+        return False
     if isinstance(msg, RunEvent):
         return msg.node == "plant" and msg.event == "finished"
-    why = st.window(msg.k)  # re-check: the tick may have moved on since the callback
+    why = st.window(msg.k, msg.TOPIC)  # re-check: the tick may have moved on since the callback
     if why is not None:
         tr.reject(why, f"{type(msg).__name__} k={msg.k} while at {st.next_k}")
+        return False
+    if (isinstance(msg, Measurement) and msg.link != agent.i) or \
+            (isinstance(msg, Estimate) and msg.link not in agent.neighbours):
+        tr.reject("link", f"{type(msg).__name__} of link {msg.link} is not for agent {agent.i}")
         return False
     if isinstance(msg, Measurement):
         if msg.k in st.measurements:
@@ -135,9 +205,31 @@ def _take(msg: Message | None, st: TickState, agent, tr: NodeTransport) -> bool:
     return False
 
 
-def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadline: float) -> None:
+def _sync(st: TickState, agent, tr: NodeTransport) -> None:
+    """Adopt the newest measurement's tick when not synchronised or too far behind."""
+    if st.measured_at is not None or not st.measurements:
+        return
+    newest = max(st.measurements)
+    if st.next_k is not None and newest <= st.next_k + RESYNC_LAG:
+        return
+    behind = "" if st.next_k is None else f" ({newest - st.next_k} ticks behind)"
+    for k in [k for k in st.measurements if k < newest]:
+        st.measurements.pop(k)
+    for k in [k for k in st.estimates if k < newest]:
+        st.estimates.pop(k)
+    restart_filter(agent, newest, np.array(st.measurements[newest].y))
+    tr.count("resync")
+    tr.event("synchronised", f"at tick {newest}{behind}", k=newest)
+    st.next_k = newest
+
+
+def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadline: float,
+             is_down=lambda node: False) -> None:
     """Do every step of the current tick whose inputs are in."""
+    _sync(st, agent, tr)
     k = st.next_k
+    if k is None:
+        return
     if st.measured_at is None and k in st.measurements:
         m = st.measurements[k]
         out = agent.measure(k, np.array(m.y))
@@ -148,17 +240,31 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
     if st.measured_at is None:
         return
     got = st.estimates.get(k, {})
-    if len(got) < len(agent.neighbours) and time.monotonic() < st.measured_at + deadline:
-        return
     missing = [j for j in agent.neighbours if j not in got]
+    dead = [j for j in missing if is_down(agent_node(j))]
+    if len(dead) < len(missing) and time.monotonic() < st.measured_at + deadline:
+        return
     if missing:
         tr.count("neighbour_missing", len(missing))
-        log.warning("tick %d: no estimate from %s by the deadline; using own prediction", k, missing)
+        if dead:
+            tr.count("neighbour_down", len(dead))
+        log.warning("tick %d: no estimate from %s (%s); using own prediction", k, missing,
+                    f"down: {dead}" if dead else "deadline")
     d = agent.decide({j: got.get(j) for j in agent.neighbours})
     step_time = time.perf_counter() - st.t0
-    tr.publish(Control(run=run, k=k, link=link, u=d.u, status=d.certificate.status if d.certificate else d.qp_status,
-                       step_time=step_time))
-    cert = certificate_message(run, k, link, d, step_time, missing)
+    status = d.certificate.status if d.certificate else d.qp_status
+    u = np.asarray(d.u, dtype=float)
+    if not np.all(np.isfinite(u)):  # never put a non-finite input on the wire: zero, flagged
+        tr.count("nonfinite_input")
+        log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
+        u, status = np.zeros_like(u), "nonfinite_input"
+    tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time))
+    try:
+        cert = certificate_message(run, k, link, d, step_time, missing)
+    except ProtocolError as exc:  # e.g. NaN in a solver answer: the input went out, the certificate cannot
+        tr.count("certificate_invalid")
+        log.error("tick %d: certificate not publishable: %s", k, exc)
+        cert = None
     if cert is not None:
         tr.publish(cert)
     st.measurements.pop(k, None)
@@ -211,5 +317,6 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
                     tr.publish(cert)
                 got.pop(k)
                 st.next_k = k + 1
-        tr.event("stopped", f"counters {dict(tr.counters)}")
+                tr.tick = st.next_k
+        tr.stopped(k=st.next_k or 0)
     return 0

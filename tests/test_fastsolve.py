@@ -151,3 +151,22 @@ def test_closed_loop_same_with_both_backends():
     b = simulate(sc, "rd-lmpc", MethodParams(rd_lmpc=RDLMPCParams(backend="cvxpy")))
     assert np.max(np.abs(a.x - b.x)) <= 1e-6 and np.max(np.abs(a.u - b.u)) <= 1e-6
     assert [[c.status for c in r] for r in a.certificates] == [[c.status for c in r] for r in b.certificates]
+
+
+@pytest.mark.timeout(120)
+def test_central_mpc_backends_agree() -> None:
+    """C-MPC through Clarabel directly equals C-MPC through cvxpy on one step (1e-6 relative:
+    the same data reach Clarabel up to float64 round-off, with its 1e-8 stopping tolerances)."""
+    from rdlmpc.agents.methods import central_agent
+    from rdlmpc.plant.model import discretise
+    from rdlmpc.protocol.config import preset
+
+    out = {}
+    for backend in ("cvxpy", "fast"):
+        c = preset("paper").replace(c_mpc={"backend": backend})
+        agent = central_agent(discretise(c.chain, c.run.Ts), c.noise, c.method_params)
+        out[backend] = agent.decide(0, c.chain.output_matrix() @ c.chain.x0_vector())
+    a, b = out["cvxpy"], out["fast"]
+    assert a.certificate.status == b.certificate.status == "optimal"
+    np.testing.assert_allclose(b.u, a.u, rtol=1e-6)
+    np.testing.assert_allclose(b.certificate.gamma, a.certificate.gamma, rtol=1e-6)
