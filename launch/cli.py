@@ -84,6 +84,10 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=float)
     c.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     c.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
+    c.add_argument("--robustness", action="store_true",
+                   help="RD-LMPC and C-MPC over every alpha(t) family: bound, certificates, fallbacks")
+    c.add_argument("--scale", action="store_true", help="the scale study: N = 3, 6, 12, 24, 48")
+    c.add_argument("--sizes", type=int, nargs="+", default=[3, 6, 12, 24, 48], help="N for --scale")
     c.add_argument("--quiet", action="store_true")
 
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
@@ -138,6 +142,29 @@ def _dispatch(args: argparse.Namespace) -> int:
         seeds = list(range(args.seeds))
         if args.seeds < 1:
             raise ConfigError(f"--seeds: need at least 1, got {args.seeds}")
+        if args.scale:
+            from .compare import run_scale, scale_table
+
+            srows = run_scale(cfg, args.sizes, out, tuple(args.methods), progress=not args.quiet)
+            text = scale_table(srows)
+            (out / "scale.md").write_text(text + "\n")
+            print(text)
+            return 0
+        if args.robustness:
+            from ..plant.uncertainty import ALPHA_KINDS
+            from .compare import robustness_table
+
+            fams = {}
+            for kind in ALPHA_KINDS:
+                # constant at a vertex (alpha = 1), switching at every sample: the hard cases of each family
+                fam = {"kind": kind, "hold": 1 if kind == "switching" else cfg.uncertainty.hold,
+                       "value": 1.0 if kind == "constant" else cfg.uncertainty.value}
+                fcfg = cfg.replace(uncertainty=fam)
+                fams[kind] = run_all(fcfg, seeds, out / kind, ("rd-lmpc", "c-mpc"), progress=not args.quiet)
+            text = robustness_table(fams, max(cfg.chain.u_max))
+            (out / "robustness.md").write_text(text + "\n")
+            print(text)
+            return 0 if all(r.completed for rs in fams.values() for r in rs) else 1
         rows = run_all(cfg, seeds, out, tuple(args.methods), progress=not args.quiet)
         print(table1(rows))
         print(f"wrote {write_results(rows, cfg, seeds, out)}")

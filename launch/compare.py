@@ -282,3 +282,18 @@ def scale_table(rows: list[ScaleRow]) -> str:
                      f"| {r.step_median_ms:.2f} | {r.step_p99_ms:.2f} | {r.tick_median_ms:.2f} | {r.tick_p99_ms:.2f} "
                      f"| {r.rss_mb:.0f} | {r.note} |")
     return "\n".join(lines)
+
+
+def robustness_table(rows_by_family: dict[str, list[RunMetrics]], u_max: float) -> str:
+    """Per alpha(t) family and method: peak |u| against the bound, certificates re-checked, fallbacks."""
+    lines = ["| alpha(t) family | method | runs | peak abs(u) | within bound | certificates OK | fallbacks | "
+             "bound violations | deadline misses |", "|---|---|---|---|---|---|---|---|---|"]
+    for fam, rows in rows_by_family.items():
+        for m in sorted({r.method for r in rows}):
+            rs = [r for r in rows if r.method == m]
+            peak = max(r.peak_u for r in rs)
+            lines.append(f"| {fam} | {LABELS[m]} | {len(rs)} | {peak:.3f} | {'yes' if peak <= u_max else 'NO'} "
+                         f"| {sum(r.certificates_ok for r in rs)}/{sum(r.certificates for r in rs)} "
+                         f"| {sum(r.fallbacks for r in rs)} | {sum(r.bound_violations for r in rs)} "
+                         f"| {sum(r.deadline_misses for r in rs)} |")
+    return "\n".join(lines)

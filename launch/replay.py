@@ -44,8 +44,9 @@ class Summary:
     bound_violations: int = 0
     certificates: int = 0
     certificates_ok: int = 0
+    certificates_unchecked: int = 0
     fallbacks: int = 0
-    worst_recheck: float = 0.0
+    worst_recheck: float = float("inf")
     truncated: bool = False
     lost_bytes: int = 0
     tick_walls: list[float] = field(default_factory=list)
@@ -90,11 +91,34 @@ def recheck(cert: Certificate, vertices: tuple[AgentModel, ...], M: float, R: fl
     n, m = Q.shape[0], Yn.shape[0]
     blocks = lmi_blocks(vertices, np.sqrt(M) * np.eye(n), np.sqrt(R) * np.eye(m), Qn, Yn, np.array(cert.K), gn,
                         np.zeros(n), an, ab, bn, np.full(m, u_max**2 / c))
-    worst = 0.0
-    for b in blocks[1:]:
-        lam = float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max()))
-        worst = min(worst, lam)
-    return worst
+    return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks[1:])
+
+
+def chain_vertices_of(log: RunLog) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    text = log.metadata.get("rdlmpc.model", {}).get("chain_vertices")
+    return None if text is None else [(np.array(P), np.array(G)) for P, G in json.loads(text)]
+
+
+def recheck_central(cert: Certificate, vertices: list[tuple[np.ndarray, np.ndarray]], M: float, R: float,
+                    u_max: np.ndarray) -> float:
+    """KBM certificate re-checked from the recorded ``gamma, Q, F`` and the 2^N vertex matrices.
+
+    Decrease LMIs as in :func:`~rdlmpc.agents.cmpc.kbm_blocks` (rescaled by ``c = lambda_max(Q)``),
+    and the input bound in its equivalent form ``(F Q F')_hh <= u_max_h^2`` (``max |F x|`` over the
+    ellipsoid), since the slack matrix ``X`` is not recorded. Returns the worst relative eigenvalue.
+    """
+    from ..agents.cmpc import kbm_blocks
+
+    Q = np.array(cert.Q)
+    c = float(np.linalg.eigvalsh(Q).max())
+    Qn, gn = Q / c, cert.gamma / c
+    F = np.array(cert.F)
+    Yn = F @ Qn
+    n, m = Q.shape[0], F.shape[0]
+    blocks = kbm_blocks(vertices, np.sqrt(M) * np.eye(n), np.sqrt(R) * np.eye(m), Qn, Yn, np.eye(m), gn,
+                        np.zeros(n), np.ones(m))[1:-2]
+    blocks.append(np.diag(1.0 - np.diag(F @ Q @ F.T) / u_max**2))
+    return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks)
 
 
 def summarise(path: str) -> Summary:
@@ -124,7 +148,14 @@ def summarise(path: str) -> Summary:
                 s.worst_recheck = min(s.worst_recheck, w)
                 s.certificates_ok += w >= -RECHECK_TOL
             elif msg.status == "optimal":
-                s.certificates_ok += 1  # central KBM certificate: checked at solve time (see docs)
+                if "chain" not in verts:
+                    verts["chain"] = chain_vertices_of(log)
+                if verts["chain"] is None:  # N > 10: the 2^N vertices are not in the metadata
+                    s.certificates_unchecked += 1
+                    continue
+                w = recheck_central(msg, verts["chain"], cfg.c_mpc.M, cfg.c_mpc.R, np.array(cfg.chain.u_max))
+                s.worst_recheck = min(s.worst_recheck, w)
+                s.certificates_ok += w >= -RECHECK_TOL
         elif isinstance(msg, PlantTruth):
             x_by_k[msg.k] = np.array(msg.x)
         elif isinstance(msg, PlantStats):
@@ -165,7 +196,9 @@ def format_summary(s: Summary) -> str:
     lines.append(f"deadline misses: {s.deadline_misses}   input bound violations: {s.bound_violations}")
     if s.certificates:
         lines.append(f"certificates: {s.certificates}, re-checked OK {s.certificates_ok}, fallbacks {s.fallbacks}, "
-                     f"worst relative min eigenvalue {s.worst_recheck:.2e}")
+                     f"worst relative min eigenvalue {s.worst_recheck:.2e}"
+                     + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
+                        if s.certificates_unchecked else ""))
     if s.tick_walls:
         tw = np.array(s.tick_walls) * 1e3
         lines.append(f"tick latency ms: median {np.median(tw):.2f}  p99 {np.percentile(tw, 99):.2f}")

@@ -119,6 +119,8 @@ def test_central_mpc_runs_through_the_same_protocol(tmp_path: Path) -> None:
     rdlmpc("run", "--method", "c-mpc", "--duration", "1.5", "--out", str(out), "--quiet")
     s = summarise(str(out))
     assert s.ticks == 15 and s.missing["Control"] == 0 and s.missing["Certificate"] == 0
+    # KBM certificates re-checked offline from the recorded gains and the 2^N vertex matrices.
+    assert s.certificates == 15 and s.certificates_ok == 15 and s.certificates_unchecked == 0
     assert_matches_reference(out)
 
 
