@@ -78,10 +78,10 @@ class RDLMPCParams:
     R: float = 1.0
     S: float = 0.01
     horizon: int = 20
-    alpha_beta: float = 0.1
+    alpha_beta: float = 0.15
     alpha_search: tuple[float, ...] = field(default_factory=tuple)
     beta_rule: str = "predicted"
-    beta_margin: float = 2.0
+    beta_margin: float = 1.0
     epsilon: float = 0.01
     tie_break: float = 1e-4
     terminal_set: bool = True
