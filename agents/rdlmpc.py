@@ -147,58 +147,44 @@ class RDLMPCController:
         zh = np.asarray(obs.z_hat, dtype=float)
         z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.n)
         beta = self.beta(obs, z_pred)
-        candidates = self.params.alpha_search or (self.params.alpha_beta,)
-        best: LMISolution | None = None
-        tried: LMISolution | None = None
-        solve_time = 0.0
-        for ab in candidates:
-            sol = self.lmi.solve(x, ab, beta)
-            solve_time += sol.solve_time
-            tried = sol if tried is None or (sol.min_eig and not tried.min_eig) else tried
-            if sol.ok and (best is None or sol.gamma < best.gamma):
-                best = sol
+        sols = [self.lmi.solve(x, ab, beta) for ab in (self.params.alpha_search or (self.params.alpha_beta,))]
+        best = min((s for s in sols if s.ok), key=lambda s: s.gamma, default=None)
         if best is not None:
             self.last = best
-            status, fallback, detail = STATUS_OPTIMAL, False, ""
-            use = best
+        use = self.last  # this step's certified solution, else the last certified gains, else None
+        shown = best or sols[-1]  # what the solver said this step (why it failed, if it did)
+        if best is not None:
+            status, detail = STATUS_OPTIMAL, ""
         else:
-            assert tried is not None
-            detail = f"LMI not certified: solver {tried.solver_status}, min eig {min(tried.min_eig) if tried.min_eig else 'n/a'}"
-            status, fallback = (STATUS_FALLBACK, True) if self.last is not None else (STATUS_NONE, True)
-            use = self.last
-        u, plan, qp_status = self._input(x, zh, z_pred, use)
-        if self.qp is not None:
-            solve_time += self._qp_time
-        src = use if use is not None else tried
-        assert src is not None
+            eig = f"{min(shown.min_eig):.3g}" if shown.min_eig else "n/a"
+            status = STATUS_FALLBACK if use is not None else STATUS_NONE
+            detail = f"LMI not certified: solver {shown.solver_status}, min eig {eig}"
+        u, plan, qp_status, qp_time = self._input(x, zh, z_pred, use)
+        nan = np.nan
         cert = Certificate(
-            gamma=float(src.gamma) if use is not None else np.nan,
-            Q=src.Q if use is not None else np.full((self.n, self.n), np.nan),
-            F=src.F if use is not None else np.full((self.m, self.n), np.nan),
-            K=src.K if use is not None else np.full((self.m, self.p), np.nan),
-            alpha=float(src.alpha), beta=float(src.beta) if use is not None else beta,
-            status=status, fallback=fallback,
-            solver_status=(best or tried).solver_status,
-            lmi_min_eig=(best or tried).min_eig or tuple(np.nan for _ in self.lmi.names),
-            lmi_names=self.lmi.names, solve_time=solve_time, detail=detail,
+            gamma=use.gamma if use else nan,
+            Q=use.Q if use else np.full((self.n, self.n), nan),
+            F=use.F if use else np.full((self.m, self.n), nan),
+            K=use.K if use else np.full((self.m, self.p), nan),
+            alpha=(use or shown).alpha, beta=use.beta if use else beta,
+            status=status, fallback=best is None, solver_status=shown.solver_status,
+            lmi_min_eig=shown.min_eig or tuple(nan for _ in self.lmi.names), lmi_names=self.lmi.names,
+            solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
         )
         return ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
 
-    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMISolution | None) -> tuple[Array, Array, str]:
-        self._qp_time = 0.0
+    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMISolution | None) -> tuple[Array, Array, str, float]:
+        """``(u, plan, qp_status, qp_solve_time)`` from the QP, else the LMI law, else zero."""
         if use is None:  # no certified gains have ever existed: do nothing rather than guess
-            return saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), ""
+            return saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), "", 0.0
+        qp_status, qp_time = "", 0.0
         if self.qp is not None:
-            P = use.gamma * np.linalg.inv(use.Q)
-            qp = self.qp.solve(x, z_pred, P, use.Q)
-            self._qp_time = qp.solve_time
+            qp = self.qp.solve(x, z_pred, use.gamma * np.linalg.inv(use.Q), use.Q)
+            qp_status, qp_time = qp.status, qp.solve_time
             if qp.ok:
-                return saturate(qp.u[0], self.u_max), qp.x[1:], qp.status
-            qp_status = qp.status
-        else:
-            qp_status = ""
+                return saturate(qp.u[0], self.u_max), qp.x[1:], qp_status, qp_time
         u = saturate(use.F @ x + use.K @ zh, self.u_max)
-        return u, self._rollout(x, z_pred, use), qp_status
+        return u, self._rollout(x, z_pred, use), qp_status, qp_time
 
     def _rollout(self, x: Array, z_pred: Array, use: LMISolution) -> Array:
         """Nominal prediction under the LMI law, the plan sent when there is no QP solution."""
