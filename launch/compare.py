@@ -54,8 +54,21 @@ class RunMetrics:
     deadline_misses: int
 
 
+def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
+    """A run that left no usable recording: every figure NaN, so it shows in the table."""
+    nan = float("nan")
+    return RunMetrics(method=method, seed=seed, path=path, completed=False, cost=nan, per_step=nan, peak_u=nan,
+                      settling=nan, tv_u1=nan, step_times=(), fallbacks=0, certificates_ok=0, certificates=0,
+                      bound_violations=0, deadline_misses=0)
+
+
 def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMetrics:
-    s = summarise(path)
+    try:
+        s = summarise(path)
+    except (OSError, ValueError):
+        return failed_metrics(path, method, seed)
+    if s.ticks == 0:
+        return failed_metrics(path, method, seed)
     cfg, x, u = trajectories(path)
     norms = np.linalg.norm(x, axis=1)
     outside = np.nonzero(norms > 0.1 * norms[0])[0]

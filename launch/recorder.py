@@ -5,7 +5,9 @@ plus a JSON view copy for Foxglove (:class:`~rdlmpc.protocol.mcaplog.McapRecorde
 run's config, the discrete model (every vertex matrix) and the versions go in as metadata
 first, so a replay can re-check everything offline. Flushed at least once a second; on
 SIGINT/SIGTERM, or once the plant has finished and every node has said it stopped, the file
-is finished cleanly (summary and index).
+is finished cleanly (summary and index). The recorder's own ``stopped`` event (its counters) is
+the last message it records. A SIGKILL leaves every chunk flushed so far readable; ``rdlmpc
+replay`` reads such a file linearly and prints a ``TRUNCATED`` line with the bytes lost.
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
     lock = threading.Lock()
     waiting = expected_nodes(cfg, with_recorder=False) | {"plant"}
     done = threading.Event()
+    own_stop = threading.Event()
     finished_at: list[float] = []
 
     with McapRecorder(out, metadata=meta, run=run, n_links=cfg.chain.n_links) as rec, \
@@ -81,6 +84,8 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
                     ev = RunEvent.decode(data, run=run)
                 except Exception:
                     return
+                if ev.event == "stopped" and ev.node == "recorder":
+                    own_stop.set()
                 if ev.event == "finished" and ev.node == "plant":
                     finished_at.append(time.monotonic())
                 if ev.event == "stopped":
@@ -99,6 +104,9 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
             if finished_at and time.monotonic() - finished_at[0] > linger:
                 log.warning("run finished but %s never said they stopped; closing the file", sorted(waiting))
                 break
+        # Our own last message (counters as JSON) goes into the file too: local delivery, bounded wait.
+        tr.stopped()
+        own_stop.wait(2.0)
         sub.undeclare()
         with lock:
             rec.add_metadata("rdlmpc.stop", {"reason": "signal" if stop.is_set() else "run finished",

@@ -6,12 +6,22 @@ link (or the central controller) and the recorder as separate OS processes, wait
 liveliness token, shows progress from the plant's stats, and stops everything on SIGINT
 (SIGINT, then SIGTERM, then SIGKILL). At the end it prints the cost table read back from the
 MCAP file. The exit code says whether the run completed.
+
+Faults (``docs/reliability.md``): the recorder is started first and the others only once its
+liveliness token is up, so nothing published by a node is missed by the recording. Every node
+is watched (:class:`~rdlmpc.launch.transport.PeerMonitor`: liveliness token and heartbeat); a
+node going down or coming back is reported and published as a ``RunEvent`` of node
+``launcher`` (``liveliness_lost``, ``heartbeat_stale``, ``up``), which the recorder logs. Agents
+are restarted when they die (``ProcessSpec(restart=True)``, at most :data:`AGENT_RESTARTS`
+times); a restart is reported (``restarted``) and does not fail the run. The plant, the central
+controller and the recorder are not restarted: their death ends the run.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import queue
 import secrets
 import sys
 import time
@@ -22,10 +32,14 @@ import zenoh
 
 from ..plant.node import expected_nodes
 from ..protocol.config import RunConfig
-from ..protocol.keys import alive_all, plant_key
-from ..protocol.messages import PlantStats
+from ..protocol.keys import alive_all, events_key, plant_key
+from ..protocol.messages import PlantStats, RunEvent
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
+from .transport import PeerChange, PeerMonitor
 from .zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
+
+#: Automatic restarts of one agent within a run.
+AGENT_RESTARTS = 3
 
 
 def new_run_id() -> str:
@@ -55,7 +69,7 @@ def node_argv(role: str, config_path: Path, run: str, connect: str, *extra: str,
 
 
 def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None,
-             zenoh_config: str | None = None) -> LaunchPlan:
+             zenoh_config: str | None = None, restart_agents: bool = True) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller."""
     run = run or new_run_id()
     run_dir = out.with_suffix("").with_name(out.stem + ".logs")
@@ -68,7 +82,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
                                                       zenoh_config=zenoh_config)))
     else:
         procs += [ProcessSpec(f"agent-{i}", node_argv("agent", config_path, run, endpoint, "--link", str(i),
-                                                      zenoh_config=zenoh_config))
+                                                      zenoh_config=zenoh_config),
+                              restart=restart_agents, max_restarts=AGENT_RESTARTS)
                   for i in range(cfg.chain.n_links)]
     expected = frozenset(expected_nodes(cfg) | {"plant"})
     return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
@@ -88,17 +103,22 @@ class LaunchResult:
     tick_walls: list[float] = field(default_factory=list)
     wall: float = 0.0
     died: list[str] = field(default_factory=list)
+    restarted: list[str] = field(default_factory=list)  #: "agent-1 (pid 123): killed by SIGKILL, restarted (1)"
+    #: (seconds since launch, node, "liveliness_lost" | "heartbeat_stale" | "up")
+    peer_events: list[tuple[float, str, str]] = field(default_factory=list)
+    sent: int = 0  #: RunEvents the launcher published
 
 
 def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
-           progress: bool = True, ready_timeout: float = 120.0, run: str | None = None) -> LaunchResult:
+           progress: bool = True, ready_timeout: float = 120.0, run: str | None = None,
+           restart_agents: bool = True) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``."""
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     router = None if connect else EmbeddedRouter(zenoh_config_file=zenoh_config).open()
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
-        plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config)
+        plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents)
         plan.run_dir.mkdir(parents=True, exist_ok=True)
         plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=zenoh_config))
@@ -125,29 +145,57 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             pass
 
     sub = session.declare_subscriber(plant_key(plan.run, "stats"), on_stats)
+    events_pub = session.declare_publisher(events_key(plan.run))
+    changes: queue.Queue[PeerChange] = queue.Queue()
     t_start = time.monotonic()
+
+    def publish(event: str, detail: str) -> None:
+        k = len(stats)
+        events_pub.put(RunEvent(run=plan.run, k=k, node="launcher", event=event, detail=detail).encode())
+        res.sent += 1
+
     with shutdown_signals(raise_on_repeat=False) as stop, \
             LivelinessWatcher(session, alive_all(plan.run)) as alive, \
-            Supervisor(plan.processes, run_dir=plan.run_dir) as sup:
+            PeerMonitor(session, plan.run, plan.expected, changes.put), \
+            Supervisor(run_dir=plan.run_dir) as sup:
         _say(progress, f"run {plan.run}: {cfg.run.method}, {cfg.chain.n_links} links, {T} ticks, "
                        f"{cfg.run.mode}; logs in {plan.run_dir}")
         ready_deadline = time.monotonic() + ready_timeout
-        while not stop.is_set() and not plan.expected <= alive.alive:
-            if _dead(sup, res) or time.monotonic() > ready_deadline:
+        # The recorder first: once its token is up, everything the others publish is recorded.
+        rec = [p for p in plan.processes if p.name == "recorder"]
+        for p in rec:
+            sup.start(p)
+        while rec and not stop.is_set() and "recorder" not in alive.alive:
+            if _dead(sup, res, publish) or time.monotonic() > ready_deadline:
+                break
+            stop.wait(0.02)
+        if rec and "recorder" not in alive.alive and not res.died and not stop.is_set():
+            res.reason = f"recorder not ready after {ready_timeout:.0f} s"
+        if not res.died and not res.reason and not stop.is_set():
+            for p in plan.processes:
+                if p.name != "recorder":
+                    sup.start(p)
+        while not stop.is_set() and not plan.expected <= alive.alive and not res.died and not res.reason:
+            if _dead(sup, res, publish) or time.monotonic() > ready_deadline:
                 break
             stop.wait(0.05)
         if plan.expected <= alive.alive:
             _say(progress, f"all {len(plan.expected)} nodes ready in {time.monotonic() - t_start:.1f} s")
         last_print = 0.0
+        was_ready = False
         while not stop.is_set() and not res.died and not res.reason:
+            if len(stats) >= T:
+                break  # every tick ran: what follows is the normal shutdown
             if not sup.is_running("plant"):
                 rc = sup.returncode("plant")
                 if rc != 0:
                     res.died.append(f"plant ({rc})")
                 break
-            if _dead(sup, res):
+            if _dead(sup, res, publish):
                 break
-            if time.monotonic() > ready_deadline and not plan.expected <= alive.alive:
+            _peer_changes(changes, res, publish, progress, t_start)
+            was_ready = was_ready or plan.expected <= alive.alive
+            if not was_ready and time.monotonic() > ready_deadline:
                 res.reason = f"nodes not ready after {ready_timeout:.0f} s: {sorted(plan.expected - alive.alive)}"
                 break
             if progress and stats and time.monotonic() - last_print > 1.0:
@@ -160,6 +208,8 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             stop.wait(0.05)
         if stop.is_set():
             res.reason = "interrupted"
+        if len(stats) < T:
+            _peer_changes(changes, res, publish, progress, t_start)
         reports = sup.shutdown()
         if progress and stats:
             _bar(len(stats), T, stats[-1].deadline_misses_total)
@@ -173,6 +223,7 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
                 name = d.split(" ")[0]
                 _say(True, f"--- {d}; last lines of its log:\n{sup.tail(name, 20)}")
     sub.undeclare()
+    events_pub.undeclare()
     res.wall = time.monotonic() - t_start
     res.ticks = len(stats)
     res.deadline_misses = stats[-1].deadline_misses_total if stats else 0
@@ -183,11 +234,32 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
     return res
 
 
-def _dead(sup: Supervisor, res: LaunchResult) -> bool:
+def _dead(sup: Supervisor, res: LaunchResult, publish=lambda event, detail: None) -> bool:
+    """Collect exits; a restarted agent is reported, anything else that failed ends the run."""
     for ev in sup.poll():
-        if ev.failed:
+        if not ev.failed:
+            continue
+        if ev.restarted:
+            res.restarted.append(ev.describe())
+            publish("restarted", ev.describe())
+            _say(True, f"{ev.describe()}")
+        else:
             res.died.append(f"{ev.name} ({ev.describe()})")
+            publish("died", ev.describe())
     return bool(res.died)
+
+
+def _peer_changes(changes: "queue.Queue[PeerChange]", res: LaunchResult, publish, progress: bool,
+                  t_start: float) -> None:
+    while True:
+        try:
+            ch = changes.get_nowait()
+        except queue.Empty:
+            return
+        event = "up" if ch.up else ch.why
+        res.peer_events.append((time.monotonic() - t_start, ch.node, event))
+        publish(event, ch.node)
+        _say(progress or not ch.up, f"{ch.node}: {event}")
 
 
 def _say(on: bool, text: str) -> None:

@@ -19,7 +19,9 @@ Design (POSIX only)
 * stdout and stderr of a child go, interleaved, to ``<run_dir>/logs/<name>.log``
   (appended across restarts, with a header line per start); :meth:`Supervisor.tail`
   returns the last lines for error reports. ``PYTHONUNBUFFERED=1`` is set so Python
-  children's logs are current.
+  children's logs are current. The pid of the current start is in ``<name>.pid`` next to
+  the log (for tests and operators that need to signal one node), and every child gets
+  ``RDLMPC_RESTARTS=<n>`` (0 on the first start) so it can tell a restart from a first start.
 * If the launcher itself is SIGKILLed its children are orphaned (nothing can run).
   Children may watch ``os.getppid()`` against ``RDLMPC_SUPERVISOR_PID`` (set in their
   environment), or their Zenoh link to the launcher's router, and exit.
@@ -55,6 +57,7 @@ __all__ = [
 ]
 
 SUPERVISOR_PID_ENV = "RDLMPC_SUPERVISOR_PID"
+RESTARTS_ENV = "RDLMPC_RESTARTS"
 _HEADER = "=== rdlmpc.supervisor "  # starts the line written to a log before each start
 
 
@@ -240,6 +243,7 @@ class Supervisor:
         env = dict(os.environ)
         env["PYTHONUNBUFFERED"] = "1"
         env[SUPERVISOR_PID_ENV] = str(os.getpid())
+        env[RESTARTS_ENV] = str(restarts)
         for key, value in spec.env.items():
             if value is None:
                 env.pop(key, None)
@@ -259,6 +263,10 @@ class Supervisor:
         except BaseException:
             log.close()
             raise
+        try:
+            (self.log_dir / f"{spec.name}.pid").write_text(f"{proc.pid}\n")
+        except OSError:
+            pass
         return _Child(spec=spec, proc=proc, log=log, restarts=restarts)
 
     def start(self, name_or_spec: str | ProcessSpec) -> int:

@@ -7,12 +7,26 @@ samples are decoded strictly in the Zenoh callback with the one message definiti
 (rate-limited) and dropped, so it never reaches the estimator or the controller and never
 raises in the node. Good ones land in :attr:`NodeTransport.inbox`, which the node's main
 loop drains: all control logic runs in one thread.
+
+Peers are watched by :class:`PeerMonitor`: a node is *up* while its liveliness token is alive
+and its application heartbeat (published every ``heartbeat_period`` by every node) is younger
+than :data:`HEARTBEAT_TIMEOUT`; so a frozen process (SIGSTOP), whose Zenoh lease is still
+alive, is seen as down too.
+
+Test-only fault injection: ``RDLMPC_FAULTS='{"drop": 0.1, "delay_ms": 5, "keys": "estimate",
+"seed": 1}'`` makes the receive path drop (probability ``drop``) and delay (``delay_ms``) the
+samples whose key contains ``keys``, before decoding (see :class:`FaultInjector`). It is read
+from the environment only, so it never activates by accident; never set it in production.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
+import os
 import queue
+import random
 import threading
 import time
 from collections import Counter
@@ -21,16 +35,213 @@ from typing import Any
 
 import zenoh
 
-from ..protocol.keys import alive_key, heartbeat_key, key_for
-from ..protocol.messages import Heartbeat, Message, ProtocolError, RunEvent
-from .zenohcfg import client_config, declare_ready, wait_matching
+from ..protocol.keys import alive_all, alive_key, heartbeat_key, key_for
+from ..protocol.messages import MESSAGE_TYPES, Heartbeat, Message, ProtocolError, RunEvent
+from .zenohcfg import LivelinessWatcher, client_config, declare_ready, wait_matching
+
+#: Seconds after which a node whose heartbeat stopped is treated as down (three periods).
+HEARTBEAT_TIMEOUT = 1.5
+#: Environment variable of the test-only receive-path fault injector.
+FAULTS_ENV = "RDLMPC_FAULTS"
 
 log = logging.getLogger("rdlmpc")
+
+
+_FIELDS = {t.__name__: {"schema", "v", *(f.name for f in dataclasses.fields(t))} for t in MESSAGE_TYPES}
+
+
+def reject_bucket(field: str) -> str:
+    """The counter name (after ``rejected.``) of a rejection whose :class:`ProtocolError` names ``field``.
+
+    A field the message type does not have (an unknown key sent by someone) is counted as
+    ``<Type>.unknown_field``: counter names never come from the sender, so hostile input cannot
+    grow the counters (and the heartbeats that carry them) without bound.
+    """
+    cls, dot, rest = field.partition(".")
+    if not dot or cls not in _FIELDS:
+        return field
+    name = rest.split("[", 1)[0]
+    return field if name in _FIELDS[cls] else f"{cls}.unknown_field"
 
 
 def setup_logging(node: str, level: int = logging.INFO) -> None:
     """One line per record on stderr, prefixed with the node name (the supervisor keeps it)."""
     logging.basicConfig(level=level, format=f"%(asctime)s {node} %(levelname)s %(message)s", force=True)
+
+
+class FaultInjector:
+    """Test-only: drop and delay received samples (configured by ``RDLMPC_FAULTS``, JSON).
+
+    ``drop`` (probability), ``delay_ms`` (extra latency added in a delivery thread, order kept),
+    ``keys`` (substring a key must contain, default every key) and ``seed`` (of the drop draws).
+    The drop decisions come from one seeded RNG per process, so a run with faults is repeatable
+    up to thread timing. Dropped samples are counted as ``faults.dropped``.
+    """
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        unknown = set(spec) - {"drop", "delay_ms", "keys", "seed"}
+        if unknown:
+            raise ValueError(f"{FAULTS_ENV}: unknown keys {sorted(unknown)}")
+        self.drop = float(spec.get("drop", 0.0))
+        self.delay = float(spec.get("delay_ms", 0.0)) / 1000.0
+        self.keys = str(spec.get("keys", ""))
+        if not 0.0 <= self.drop <= 1.0 or self.delay < 0:
+            raise ValueError(f"{FAULTS_ENV}: drop must be in [0, 1] and delay_ms >= 0, got {spec}")
+        self._rng = random.Random(int(spec.get("seed", 0)))
+        self._lock = threading.Lock()
+        self._q: queue.Queue[tuple[float, Callable[[], None]]] | None = None
+        if self.delay > 0:
+            self._q = queue.Queue()
+            threading.Thread(target=self._deliver, name="fault-delay", daemon=True).start()
+
+    @classmethod
+    def from_env(cls) -> "FaultInjector | None":
+        raw = os.environ.get(FAULTS_ENV, "").strip()
+        if not raw:
+            return None
+        inj = cls(json.loads(raw))
+        log.warning("TEST-ONLY fault injector active: %s", raw)
+        return inj
+
+    def applies(self, key: str) -> bool:
+        return self.keys in key
+
+    def dropped(self) -> bool:
+        with self._lock:
+            return self._rng.random() < self.drop
+
+    def later(self, fn: Callable[[], None]) -> None:
+        assert self._q is not None
+        self._q.put((time.monotonic() + self.delay, fn))
+
+    def _deliver(self) -> None:
+        assert self._q is not None
+        while True:
+            due, fn = self._q.get()
+            wait = due - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)  # the injected latency itself
+            try:
+                fn()
+            except Exception as exc:  # a closing session: nothing left to deliver to
+                log.debug("delayed delivery failed: %s", exc)
+
+
+class PeerChange:
+    """Put on a node's inbox when a watched peer goes down or comes back (wakes the main loop)."""
+
+    def __init__(self, node: str, up: bool, why: str) -> None:
+        self.node, self.up, self.why = node, up, why
+        self.k = -1
+
+    def __repr__(self) -> str:
+        return f"PeerChange({self.node!r}, up={self.up}, {self.why!r})"
+
+
+class PeerMonitor:
+    """Which of ``nodes`` are up: liveliness token alive and heartbeat younger than ``timeout``.
+
+    The appearance of a node's token counts as its first heartbeat (the real first one comes
+    ``heartbeat_period`` after the token); a node is down when its token is lost
+    (``liveliness_lost``: crash, SIGKILL, network cut, detected by the router at once for a
+    closed TCP link) or when its last heartbeat is older than ``timeout`` (``heartbeat_stale``:
+    a frozen or wedged process whose Zenoh lease is still alive). ``on_change(PeerChange)`` runs
+    on a Zenoh or checker thread. Usable from any session (a node's, or the launcher's router).
+    """
+
+    def __init__(self, session: zenoh.Session, run: str, nodes: set[str] | frozenset[str],
+                 on_change: Callable[[PeerChange], Any] | None = None, *,
+                 timeout: float = HEARTBEAT_TIMEOUT, period: float = 0.1) -> None:
+        self.nodes = set(nodes)
+        self.timeout = timeout
+        self._on_change = on_change
+        self._lock = threading.Lock()
+        self._beat: dict[str, float] = {}
+        self._up: dict[str, bool] = {}
+        self._stop = threading.Event()
+        self.events: list[tuple[float, PeerChange]] = []  #: (monotonic time, change), in order
+        self._hb_subs = []
+        for n in self.nodes:
+            self._hb_subs.append(session.declare_subscriber(heartbeat_key(run, n), self._beat_cb(n)))
+        self._alive = LivelinessWatcher(session, alive_all(run), on_alive=self._changed, on_lost=self._changed)
+        self._thread = threading.Thread(target=self._check, name="peer-monitor", daemon=True)
+        self._thread.start()
+
+    def _beat_cb(self, node: str) -> Callable[[zenoh.Sample], None]:
+        def cb(_sample: zenoh.Sample) -> None:
+            with self._lock:
+                self._beat[node] = time.monotonic()
+            self._evaluate(node)
+        return cb
+
+    def _changed(self, node: str) -> None:
+        if node in self.nodes and hasattr(self, "_alive"):  # history replies may come before __init__ ends
+            with self._lock:
+                if node in self._alive.alive:
+                    # A new incarnation: its token counts as its first sign of life, so a node that
+                    # freezes before its first heartbeat is caught too.
+                    self._beat[node] = time.monotonic()
+            self._evaluate(node)
+
+    def _state(self, node: str) -> tuple[bool, str]:
+        if not hasattr(self, "_alive") or node not in self._alive.alive:
+            return False, "liveliness_lost"
+        with self._lock:
+            beat = self._beat.get(node)
+        if beat is not None and time.monotonic() - beat > self.timeout:
+            return False, "heartbeat_stale"
+        return True, "alive"
+
+    def _evaluate(self, node: str) -> None:
+        up, why = self._state(node)
+        with self._lock:
+            was = self._up.get(node)
+            if was is None and not up and why == "liveliness_lost":
+                return  # never seen: not a loss
+            if was == up:
+                return
+            self._up[node] = up
+            ch = PeerChange(node, up, why)
+            self.events.append((time.monotonic(), ch))
+        if was is None and up:
+            return  # first sighting: nothing changed for the caller
+        if self._on_change is not None:
+            self._on_change(ch)
+
+    def _check(self) -> None:
+        while not self._stop.wait(0.1):
+            for n in self.nodes:
+                self._evaluate(n)
+
+    def up(self, node: str) -> bool:
+        """True while ``node`` is up (see the class docstring); False before its first token."""
+        return self._state(node)[0]
+
+    def is_down(self, node: str) -> bool:
+        """True once ``node`` was up and is not any more (never seen is not down: it may be starting)."""
+        with self._lock:
+            seen = node in self._up
+        return seen and not self._state(node)[0]
+
+    def down(self) -> set[str]:
+        return {n for n in self.nodes if self.is_down(n)}
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._alive.close()
+        for sub in self._hb_subs:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - session already closing
+                pass
+        self._hb_subs = []
+
+    def __enter__(self) -> "PeerMonitor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class NodeTransport:
@@ -67,6 +278,9 @@ class NodeTransport:
         self._hb_thread: threading.Thread | None = None
         self._last_log: dict[str, float] = {}
         self.session: zenoh.Session | None = None
+        self.tick = 0  #: carried by the heartbeat (the node's current tick)
+        self.faults = FaultInjector.from_env()
+        self._monitors: list[PeerMonitor] = []
 
     # -- life cycle -------------------------------------------------------------------
     def __enter__(self) -> "NodeTransport":
@@ -74,14 +288,47 @@ class NodeTransport:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._hb_stop.set()
-        if self._hb_thread is not None:
-            self._hb_thread.join(timeout=2.0)
+        self.stop_heartbeat()
+        for m in self._monitors:
+            m.close()
         try:
             if self.session is not None:
                 self.session.close()
         finally:
             self.session = None
+
+    def stop_heartbeat(self) -> None:
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(timeout=2.0)
+
+    def monitor(self, nodes: set[str], on_change: Callable[[PeerChange], Any] | None = None) -> PeerMonitor:
+        """A :class:`PeerMonitor` on ``nodes`` whose changes are also put on :attr:`inbox`."""
+        assert self.session is not None
+
+        def changed(ch: PeerChange) -> None:
+            self.count(f"peer.{ch.why}")
+            log.warning("peer %s is %s (%s)", ch.node, "up" if ch.up else "down", ch.why)
+            self.inbox.put(ch)  # type: ignore[arg-type]
+            if on_change is not None:
+                on_change(ch)
+
+        m = PeerMonitor(self.session, self.run, nodes, changed)
+        self._monitors.append(m)
+        return m
+
+    def stopped(self, k: int = 0) -> None:
+        """The node's last message: a ``stopped`` RunEvent whose detail is its counters as JSON.
+
+        The heartbeat is stopped first, so ``sent.*`` in the detail counts every message this
+        node published, this one included (what a clean recording must hold).
+        """
+        self.stop_heartbeat()
+        with self._lock:
+            self.counters["sent.RunEvent"] += 1
+            detail = json.dumps({k_: int(v) for k_, v in sorted(self.counters.items())})
+        self.publisher(key_for(RunEvent(run=self.run, k=k, node=self.node, event="stopped", detail=""))).put(
+            RunEvent(run=self.run, k=k, node=self.node, event="stopped", detail=detail).encode())
 
     def ready(self) -> None:
         """Declare this node's liveliness token (after its subscribers) and start the heartbeat."""
@@ -129,8 +376,20 @@ class NodeTransport:
         assert self.session is not None
         classes = cls if isinstance(cls, tuple) else (cls,)
 
+        faults = self.faults
+
         def on_sample(sample: zenoh.Sample) -> None:
-            data = sample.payload.to_bytes()
+            if faults is not None and faults.applies(str(sample.key_expr)):
+                if faults.dropped():
+                    self.count("faults.dropped")
+                    return
+                if faults.delay > 0:
+                    data_, key_ = sample.payload.to_bytes(), str(sample.key_expr)
+                    faults.later(lambda: handle(data_, key_))
+                    return
+            handle(sample.payload.to_bytes(), str(sample.key_expr))
+
+        def handle(data: bytes, key: str) -> None:
             msg = None
             err: ProtocolError | None = None
             for c in classes:
@@ -140,11 +399,15 @@ class NodeTransport:
                 except ProtocolError as exc:
                     err = exc
             if msg is None:
-                self.reject(err.field if err else "payload", str(err), str(sample.key_expr))
+                self.reject(reject_bucket(err.field) if err else "payload", str(err), key)
+                return
+            link = getattr(msg, "link", None)
+            if link is not None and link >= 0 and f"/link/{link}/" not in key:
+                self.reject("key_link", f"{type(msg).__name__} of link {link} on {key}", key)
                 return
             reason = accept(msg) if accept is not None else None
             if reason is not None:
-                self.reject(reason, f"{type(msg).__name__} k={msg.k}: {reason}", str(sample.key_expr))
+                self.reject(reason, f"{type(msg).__name__} k={msg.k}: {reason}", key)
                 return
             self.inbox.put(msg)
 
@@ -171,10 +434,13 @@ class NodeTransport:
         key = heartbeat_key(self.run, self.node)
         while not self._hb_stop.wait(self._hb_period):
             with self._lock:
+                if self._hb_stop.is_set():
+                    return
+                self.counters["sent.Heartbeat"] += 1
                 stats = {k: int(v) for k, v in self.counters.items()}
             try:
-                self.publisher(key).put(Heartbeat(run=self.run, k=0, node=self.node, seq=seq, wall=time.time(),
-                                                  stats=stats).encode())
+                self.publisher(key).put(Heartbeat(run=self.run, k=max(0, int(self.tick)), node=self.node, seq=seq,
+                                                  wall=time.time(), stats=stats).encode())
             except Exception as exc:  # a closing session must not kill the node from this thread
                 log.debug("heartbeat stopped: %s", exc)
                 return

@@ -5,6 +5,13 @@ Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs a
 the tick. Either way a link whose input is missing gets its last input held (counted,
 published in the stats), and after ``zero_after`` consecutive misses zero: the documented
 fallback for a dead agent. The input is always saturated to the bound before it is applied.
+
+The plant watches its controllers (liveliness token and heartbeat,
+:class:`~rdlmpc.launch.transport.PeerMonitor`) and logs and counts when one goes down, but in
+lockstep it still waits ``input_deadline`` for a missing input: simulated time must not race
+ahead of a restarting agent (hundreds of open-loop ticks in the few seconds a restart takes
+would let an unstable chain diverge), so an outage lasts about ``wall time / input_deadline``
+ticks, as it would in real time with ``Ts = input_deadline``.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ import time
 
 import numpy as np
 
-from ..launch.transport import NodeTransport
+from ..launch.transport import NodeTransport, PeerChange
 from ..launch.zenohcfg import LivelinessWatcher
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key, link_wildcard
@@ -44,6 +51,9 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
                      lambda m: "stale_tick" if m.k < current["k"] else ("future_tick" if m.k > current["k"] else None))
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
+        central = cfg.run.method == "c-mpc"
+        peers = tr.monitor({"central"} if central else {f"agent-{i}" for i in range(N)})
+        controller_of = (lambda i: "central") if central else (lambda i: f"agent-{i}")
         tr.ready()
         assert tr.session is not None
         with LivelinessWatcher(tr.session, alive_all(run)) as alive:
@@ -66,7 +76,12 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
             for i in range(N):
                 tr.publish(Measurement(run=run, k=k, link=i, y=y[i:i + 1], t=k * Ts))
             t_next = (t_next + Ts) if realtime else t_tick + cfg.run.input_deadline
+            tr.tick = k
             got = _collect(tr, k, N, t_next, stop_early=not realtime)
+            if len(got) < N:
+                down = [i for i in range(N) if i not in got and peers.is_down(controller_of(i))]
+                if down:
+                    tr.count("input_from_down_controller_missing", len(down))
             u = last_u.copy()
             held, zeroed = [], []
             for i in range(N):
@@ -93,6 +108,7 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         current["k"] = T
         tr.event("finished", f"{T} ticks, {misses} deadline misses", k=T)
         tr.count("deadline_misses", misses)
+        tr.stopped(k=T)
         # Let the last samples leave this process before the session closes.
         time.sleep(0.2)
     return 0
@@ -111,6 +127,8 @@ def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: boo
             msg = tr.inbox.get(timeout=left)
         except queue.Empty:
             return got
+        if isinstance(msg, PeerChange):
+            continue  # re-check who is down
         if not isinstance(msg, Control) or msg.k != k:
             tr.reject("stale_tick", f"Control k={msg.k} during tick {k}")
             continue

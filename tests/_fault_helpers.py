@@ -1,0 +1,155 @@
+"""Helpers of tests/test_reliability.py: bad payloads, reading counters back from a recording,
+running the launcher in-process next to a test thread."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from rdlmpc.launch.transport import reject_bucket
+from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.messages import Estimate, Measurement, Message, ProtocolError, RunEvent
+
+OTHER_RUN = "someotherrun"
+
+
+def repack(payload: dict) -> bytes:
+    return msgpack.packb(payload, use_bin_type=True)
+
+
+def sample_measurement(run: str, link: int, k: int) -> Measurement:
+    return Measurement(run=run, k=k, link=link, y=[0.01 * (link + 1)], t=0.1 * k)
+
+
+def sample_estimate(run: str, link: int, k: int) -> Estimate:
+    return Estimate(run=run, k=k, link=link, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
+                    q_lmax=1.0, plan=np.zeros((3, 2)))
+
+
+_JUNK: list[Any] = [None, True, "x", b"\x00", 1.5, -1, 2**70 % 2**63, [], {}, [[1.0]], [1.0, 2.0], float("nan"),
+                    float("inf"), {"a": 1}, [None], "1"]
+
+
+def mutate(rng: random.Random, msg: Message) -> bytes:
+    """One bad payload derived from ``msg`` (or random bytes): schema, version, shapes, NaN/Inf,
+    types, missing/unknown fields, another run, cut or flipped bytes."""
+    payload = msgpack.unpackb(msg.encode(), raw=False)
+    how = rng.choice(["bytes", "cut", "flip", "schema", "version", "shape", "nonfinite", "set", "del", "add",
+                      "run", "link"])
+    arrays = [n for n, v in payload.items() if isinstance(v, list)]
+    if how in ("shape", "nonfinite") and not arrays:
+        how = "set"
+    if how == "bytes":
+        return rng.randbytes(rng.randrange(0, 96))
+    if how == "schema":
+        payload["schema"] = rng.choice(["rdlmpc.Control", "rdlmpc.Other", "", 7, None])
+    elif how == "version":
+        payload["v"] = rng.choice([0, 2, 99, "1", 1.0, None, True])
+    elif how == "shape":
+        payload[rng.choice(arrays)] = rng.choice([[], [1.0, 2.0, 3.0], [[1.0, 2.0]], [[[0.0]]], "a", 3.0])
+    elif how == "nonfinite":
+        name = rng.choice(arrays)
+        bad = rng.choice([float("nan"), float("inf"), -float("inf")])
+        val = payload[name]
+        payload[name] = [[bad] * len(val[0]) for _ in val] if val and isinstance(val[0], list) else (
+            [bad] * max(1, len(val)))
+        if name == "plan" and not val:
+            payload[name] = [[bad, bad]]
+    elif how == "set":
+        payload[rng.choice(sorted(payload))] = rng.choice(_JUNK)
+    elif how == "del":
+        del payload[rng.choice(sorted(payload))]
+    elif how == "add":
+        payload["extra_" + str(rng.randrange(100))] = rng.choice(_JUNK)
+    elif how == "run":
+        payload["run"] = OTHER_RUN
+    elif how == "link":
+        payload["link"] = rng.choice([99, -3, 3])
+    raw = repack(payload)
+    if how == "cut":
+        return raw[: rng.randrange(0, len(raw))]
+    if how == "flip":
+        pos = rng.randrange(len(raw))
+        return raw[:pos] + bytes([raw[pos] ^ rng.randrange(1, 256)]) + raw[pos + 1:]
+    return raw
+
+
+def rejection_field(cls: type[Message], data: bytes, run: str, n_links: int) -> str | None:
+    """The counter a node's transport increments for ``data`` (``rejected.<field>``), None if it decodes."""
+    try:
+        cls.decode(data, run=run, n_links=n_links)
+    except ProtocolError as exc:
+        return reject_bucket(exc.field)
+    return None
+
+
+def stopped_counters(path: str | Path) -> dict[str, dict[str, int]]:
+    """Each node's last ``stopped`` RunEvent detail (its counters, JSON), by node."""
+    out: dict[str, dict[str, int]] = {}
+    for _, _, m in read_run(str(path)).of_type(RunEvent):
+        if m.event == "stopped" and m.detail.startswith("{"):
+            out[m.node] = json.loads(m.detail)
+    return out
+
+
+def events(path: str | Path) -> list[tuple[int, RunEvent]]:
+    """Every RunEvent with the recorder's receive time (ns)."""
+    return [(t, m) for _, t, m in read_run(str(path)).of_type(RunEvent)]
+
+
+def dump_run_logs(out: Path) -> None:
+    logs = out.with_name(out.stem + ".logs") / "logs"
+    for f in sorted(logs.glob("*.log")) if logs.exists() else []:
+        print(f"--- {f.name}\n{f.read_text(errors='replace')[-4000:]}")
+
+
+def wait_until(cond: Callable[[], bool], timeout: float, what: str, step: float = 0.02) -> None:
+    """Bounded polling of a condition (never a bare sleep)."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(step)
+
+
+class Background:
+    """Run ``fn`` in a thread next to the (main-thread) launcher; re-raise its error on ``join``."""
+
+    def __init__(self, fn: Callable[[], Any]) -> None:
+        self.error: BaseException | None = None
+        self.result: Any = None
+
+        def body() -> None:
+            try:
+                self.result = fn()
+            except BaseException as exc:  # noqa: BLE001 - reported by join()
+                self.error = exc
+
+        self.thread = threading.Thread(target=body, daemon=True)
+        self.thread.start()
+
+    def join(self, timeout: float = 30.0) -> Any:
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            raise TimeoutError("background helper did not finish")
+        if self.error is not None:
+            raise self.error
+        return self.result
+
+
+def finite(x: float) -> bool:
+    return math.isfinite(x)
+
+
+__all__ = ["Background", "OTHER_RUN", "dump_run_logs", "events", "mutate", "rejection_field", "repack",
+           "sample_estimate", "sample_measurement", "stopped_counters", "wait_until", "Counter"]

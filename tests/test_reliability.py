@@ -1,0 +1,475 @@
+"""Reliability over real processes on localhost Zenoh (issue 6): bad input to live agents, a killed
+recorder, dead and frozen agents, lost and late messages, two runs at once.
+
+Every test gets its own router on a free 127.0.0.1 port and a fresh run id (multicast scouting
+is off in every config :mod:`rdlmpc.launch.zenohcfg` builds); readiness is by liveliness tokens
+(inside the launcher and the plant) and bounded polling of conditions. The launcher runs
+in-process (it must own the main thread for its signal handlers) while a helper thread
+observes or injects; every child's log is printed at the end of a test (pytest shows it when
+the test fails). ``docs/reliability.md`` lists each fault and the test that shows it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from rdlmpc.agents.reference import simulate
+from rdlmpc.launch.replay import summarise, trajectories
+from rdlmpc.launch.run import launch
+from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, wait_matching
+from rdlmpc.plant.model import discretise
+from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.keys import link_key, plant_key
+from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Estimate, Measurement, PlantStats, ProtocolError,
+                                      RunEvent, decode_any)
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import (Background, dump_run_logs, events, mutate, rejection_field,  # noqa: E402
+                            sample_estimate, sample_measurement, stopped_counters, wait_until)
+
+pytestmark = pytest.mark.network
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def assert_matches_reference(path: Path) -> None:
+    cfg, x, u = trajectories(str(path))
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    assert x.shape == ref.x[:-1].shape
+    assert np.abs(x - ref.x[:-1]).max() == 0.0
+    assert np.abs(u - ref.u).max() == 0.0
+
+
+def stats_watcher(session: zenoh.Session, run: str) -> tuple[list[PlantStats], object]:
+    got: list[PlantStats] = []
+
+    def cb(sample: zenoh.Sample) -> None:
+        try:
+            got.append(PlantStats.decode(sample.payload.to_bytes(), run=run))
+        except ProtocolError:
+            pass
+
+    return got, session.declare_subscriber(plant_key(run, "stats"), cb)
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. Bad input to live agents
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(150)
+def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path, zenoh_router: EmbeddedRouter,
+                                                                  run_id: str) -> None:
+    """~3000 bad messages on the agents' measurement and neighbour-estimate keys during a lockstep
+    run: random bytes, mutated valid payloads (schema, version, shapes, NaN/Inf, types, missing or
+    unknown fields, another run, cut or flipped bytes), well-formed ones for stale, far-future or
+    after-the-end ticks, for the wrong link, and exact copies of the real measurements (first
+    wins). The run completes, equals the reference loop bit for bit, and each agent's counters
+    hold exactly the rejections its keys received, field by field."""
+    cfg = preset("paper").replace(run={"duration": 8.0, "seed": 2})
+    T, N, Ts = cfg.scenario.n_ticks, cfg.chain.n_links, cfg.run.Ts
+    neighbours = {i: discretise(cfg.chain, Ts).nominal[i].neighbours for i in range(N)}
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    out = tmp_path / "bad.mcap"
+    run = run_id
+
+    def inject() -> tuple[list[tuple[str, bytes, str]], int, int]:
+        rng = random.Random(1234)
+        with zenoh.open(client_config([zenoh_router.endpoint])) as s:
+            ticks, sub = stats_watcher(s, run)
+            wait_until(lambda: len(ticks) >= 6, 120, "tick 5 of the run")
+            k_now = ticks[-1].k
+            plan: list[tuple[str, bytes, str]] = []
+            for i in range(N):
+                mkey, ekey = link_key(run, i, "measurement"), link_key(run, i, "estimate")
+                for key, cls, sample in ((mkey, Measurement, sample_measurement), (ekey, Estimate, sample_estimate)):
+                    n = 0
+                    while n < 440:
+                        data = mutate(rng, sample(run, i, rng.randrange(T)))
+                        f = rejection_field(cls, data, run, N)
+                        if f is not None:  # only what can never be mistaken for a good message
+                            plan.append((key, data, f))
+                            n += 1
+                    for k in range(3):  # well-formed, stale
+                        plan.append((key, sample(run, i, k).encode(), "stale"))
+                    for j in range(10):  # well-formed, far future (beyond the run's end)
+                        plan.append((key, sample(run, i, T + 1000 * j + 17).encode(), "future_tick"))
+                    for j in range(5):  # well-formed, of another link on this link's key
+                        plan.append((key, sample(run, (i + 1) % N, k_now + 3).encode(), "key_link"))
+                # Exact copies of the real measurement, at most 5 ticks ahead of the agent (further
+                # ahead, a held measurement makes the agent resynchronise: see agents/node.py).
+                for k in range(k_now + 2, min(T, k_now + 7)):
+                    m = Measurement(run=run, k=k, link=i, y=ref.y[k, i:i + 1], t=k * Ts)
+                    plan.append((mkey, m.encode(), "stale"))  # a duplicate, or stale once the tick is over
+            rng.shuffle(plan)
+            pubs = {}
+            for key in {p[0] for p in plan}:
+                # BLOCK, not the default DROP: a burst must not be thinned out by congestion control,
+                # or the counts below would not be determinable.
+                pubs[key] = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                wait_matching(pubs[key], 10.0)  # first-put-lost trap: the agent must be subscribed
+            for key, data, _ in plan:
+                pubs[key].put(data)
+            k_end = ticks[-1].k
+            sub.undeclare()
+            return plan, k_now, k_end
+
+    helper = Background(inject)
+    try:
+        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run, progress=False)
+        plan, k_now, k_end = helper.join()
+    finally:
+        dump_run_logs(out)
+    print(f"injected {len(plan)} messages between ticks {k_now} and {k_end} of {T}")
+    assert res.completed, res.reason
+    assert k_end < T - 20, "the burst must end well before the run does (raise the duration)"
+    assert_matches_reference(out)
+    counters = stopped_counters(out)
+    for i in range(N):
+        keys = {link_key(run, i, "measurement")} | {link_key(run, j, "estimate") for j in neighbours[i]}
+        want = Counter(label for key, _, label in plan if key in keys)
+        got = counters[f"agent-{i}"]
+        print(f"agent-{i}: expected {sum(want.values())} rejections, counted {got['rejected']}: "
+              f"{ {k: v for k, v in sorted(got.items()) if k.startswith('rejected.')} }")
+        assert got["rejected"] == sum(want.values())
+        assert got.get("rejected.stale_tick", 0) + got.get("rejected.duplicate_tick", 0) == want.pop("stale")
+        for field, n in want.items():
+            assert got.get(f"rejected.{field}", 0) == n, field
+    # The recorder kept every injected payload too, next to the real messages (raw, as received).
+    log = read_run(str(out))
+    keys = {p[0] for p in plan}
+    assert sum(log.counts.get(k, 0) for k in keys) == len(plan) + 2 * T * N
+
+
+# ----------------------------------------------------------------------------------------------
+# Decoders alone, heavier than tests/test_protocol.py (>= 10,000 examples each)
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_every_decoder_rejects_10000_bad_payloads_with_protocol_errors_only() -> None:
+    """Seeded, so repeatable: 10,000 payloads per message type (random bytes and mutations of a
+    valid message of that type), each fed to its type's decoder and to ``decode_any``; nothing
+    but :class:`ProtocolError` may escape, and each call is fast (no hang)."""
+    from test_protocol import SAMPLES  # one valid sample of every type
+
+    rng = random.Random(6)
+    by_type = {type(m): m for m in SAMPLES}
+    assert set(by_type) == set(MESSAGE_TYPES)
+    worst = 0.0
+    for cls, msg in by_type.items():
+        rejected = 0
+        for _ in range(10_000):
+            data = mutate(rng, msg)
+            for decode in (cls.decode, decode_any):
+                t0 = time.perf_counter()
+                try:
+                    decode(data, run=msg.run, n_links=3)
+                except ProtocolError:
+                    rejected += decode is decode_any
+                worst = max(worst, time.perf_counter() - t0)
+        print(f"{cls.__name__}: 10000 payloads, {rejected} rejected by decode_any")
+        assert rejected > 9000
+    assert worst < 0.5, f"slowest decode took {worst:.3f} s"
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. Crash-safe recording
+# ----------------------------------------------------------------------------------------------
+
+def _pid(out: Path, name: str) -> int:
+    return int((out.with_name(out.stem + ".logs") / "logs" / f"{name}.pid").read_text())
+
+
+@pytest.mark.timeout(150)
+def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: Path,
+                                                                       zenoh_router: EmbeddedRouter,
+                                                                       run_id: str) -> None:
+    cfg = preset("paper").replace(run={"duration": 300.0})
+    out = tmp_path / "killed.mcap"
+    killed_at: list[int] = []
+
+    def kill_recorder() -> None:
+        with zenoh.open(client_config([zenoh_router.endpoint])) as s:
+            ticks, sub = stats_watcher(s, run_id)
+            # Past several flushes (at least once a second): complete chunks are on disk.
+            wait_until(lambda: len(ticks) >= 80 and out.exists() and out.stat().st_size > 50_000, 120,
+                       "ticks being recorded")
+            killed_at.append(ticks[-1].k)
+            os.kill(_pid(out, "recorder"), signal.SIGKILL)
+            sub.undeclare()
+
+    helper = Background(kill_recorder)
+    try:
+        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
+        helper.join()
+    finally:
+        dump_run_logs(out)
+    assert not res.completed and any(d.startswith("recorder") and "SIGKILL" in d for d in res.died), res.died
+    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "replay", str(out)], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT)
+    print(p.stdout, p.stderr[-3000:])
+    assert p.returncode == 0
+    assert "TRUNCATED recording: recovered every complete chunk" in p.stdout
+    s = summarise(str(out))
+    log = read_run(str(out))
+    recovered = sorted(m.k for _, _, m in log.of_type(PlantStats))
+    assert recovered == list(range(len(recovered)))  # a prefix of the run, nothing missing inside it
+    assert s.truncated and len(recovered) >= 40
+    print(f"recorder killed at tick {killed_at[0]}; the plant ran {res.ticks} ticks; recovered "
+          f"{len(recovered)} ticks, {s.lost_bytes} bytes after the last complete record lost")
+    assert len(recovered) <= res.ticks
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. Dead agent (SIGKILL, restarted) and frozen agent (SIGSTOP)
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(170)
+def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zenoh_router: EmbeddedRouter,
+                                                            run_id: str) -> None:
+    zero_after = 1
+    # The plant waits input_deadline per tick for a missing input, so the outage lasts about
+    # (restart time) / input_deadline ticks.
+    cfg = preset("paper").replace(run={"duration": 12.0, "zero_after": zero_after, "input_deadline": 0.5,
+                                       "neighbour_deadline": 0.2})
+    T = cfg.scenario.n_ticks
+    out = tmp_path / "dead.mcap"
+    kill: dict[str, float] = {}
+
+    def kill_agent() -> None:
+        with zenoh.open(client_config([zenoh_router.endpoint])) as s:
+            ticks, sub = stats_watcher(s, run_id)
+            wait_until(lambda: len(ticks) >= 20, 120, "tick 20")
+            pid = _pid(out, "agent-1")
+            kill["k"] = ticks[-1].k
+            kill["t"] = time.time_ns()
+            os.kill(pid, signal.SIGKILL)
+            wait_until(lambda: _pid(out, "agent-1") != pid, 10, "a new agent-1")
+            sub.undeclare()
+
+    helper = Background(kill_agent)
+    try:
+        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
+        helper.join()
+    finally:
+        dump_run_logs(out)
+    print(res.restarted, res.peer_events)
+    assert res.completed, res.reason
+    assert any(r.startswith("agent-1") and "SIGKILL" in r for r in res.restarted)
+    assert any(node == "agent-1" and ev == "liveliness_lost" for _, node, ev in res.peer_events)
+
+    log = read_run(str(out))
+    stats = sorted((m for _, _, m in log.of_type(PlantStats)), key=lambda m: m.k)
+    assert len(stats) == T
+    out_ticks = [m.k for m in stats if 1 in m.held or 1 in m.zeroed]
+    first, last = out_ticks[0], out_ticks[-1]
+    assert out_ticks == list(range(first, last + 1)), "one outage, no gap"
+    # The plant's fallback: hold for zero_after ticks, then zero.
+    for m in stats[first:last + 1]:
+        n = m.k - first + 1
+        assert (1 in m.held) == (n <= zero_after) and (1 in m.zeroed) == (n > zero_after)
+        if n > zero_after:
+            assert m.u_applied[1] == 0.0
+    # Neighbours noticed through liveliness within a second, and decided with their own prediction.
+    evs = [(t, m) for _, t, m in log.of_type(RunEvent)]
+    for j in (0, 2):
+        t_down = min(t for t, m in evs if m.node == f"agent-{j}" and m.event == "peer_down"
+                     and m.detail.startswith("agent-1") and t >= kill["t"])
+        latency = (t_down - kill["t"]) / 1e9
+        print(f"agent-{j} noticed the death of agent-1 after {latency * 1e3:.1f} ms (recorded time)")
+        assert latency < 1.0
+        certs = {m.k: m for _, _, m in log.of_type(Certificate) if m.link == j}
+        assert all(certs[k].neighbours_missing == (1,) for k in range(first + 1, last))
+    launcher = {m.event for _, m in evs if m.node == "launcher"}
+    assert {"liveliness_lost", "restarted"} <= launcher
+    # The new agent-1 rejoined from the current measurement and the loop settled again.
+    sync = [m for _, m in evs if m.node == "agent-1" and m.event == "synchronised"]
+    assert len(sync) == 1 and first < sync[0].k <= last + 1
+    assert last - first + 1 > zero_after, "the outage should reach the zero fallback"
+    assert T - last > 40, "the rejoined agent should run for a while (raise the duration)"
+    x = {m.k: np.array(m.x) for _, _, m in log.of_type(__import__("rdlmpc.protocol.messages",
+                                                                      fromlist=["PlantTruth"]).PlantTruth)}
+    print(f"outage ticks {first}..{last} ({last - first + 1}), rejoined at {sync[0].k}; "
+          f"|x| at rejoin {np.abs(x[last]).max():.2e}, at the end {np.abs(x[T - 1]).max():.2e}")
+    assert np.abs(x[T - 1]).max() < 0.02
+    assert all(1 not in m.held and 1 not in m.zeroed for m in stats[last + 1:])
+
+
+@pytest.mark.timeout(150)
+def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, zenoh_router: EmbeddedRouter,
+                                                               run_id: str) -> None:
+    cfg = preset("paper").replace(run={"duration": 12.0, "input_deadline": 0.5, "neighbour_deadline": 0.2})
+    out = tmp_path / "frozen.mcap"
+    marks: dict[str, float] = {}
+
+    def freeze_agent() -> None:
+        with zenoh.open(client_config([zenoh_router.endpoint])) as s:
+            launcher_events: list[tuple[float, RunEvent]] = []
+
+            def on_event(sample: zenoh.Sample) -> None:
+                try:
+                    ev = RunEvent.decode(sample.payload.to_bytes(), run=run_id)
+                except ProtocolError:
+                    return
+                if (ev.node == "launcher" and ev.detail == "agent-1") or ev.detail == "agent-1 heartbeat_stale":
+                    launcher_events.append((time.monotonic(), ev))
+
+            ev_sub = s.declare_subscriber(f"rdlmpc/{run_id}/@v1/events", on_event)
+            ticks, sub = stats_watcher(s, run_id)
+            wait_until(lambda: len(ticks) >= 20, 120, "tick 20")
+            pid = _pid(out, "agent-1")
+            marks["t_stop"] = time.monotonic()
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                wait_until(lambda: any(e.event == "heartbeat_stale" for _, e in launcher_events), 5.0,
+                           "the launcher to see a stale heartbeat")
+                marks["t_stale"] = next(t for t, e in launcher_events if e.event == "heartbeat_stale")
+                marks["k_stop"] = ticks[-1].k
+                wait_until(lambda: {e.node for _, e in launcher_events if e.event == "peer_down"}
+                           >= {"agent-0", "agent-2"}, 3.0, "the neighbours to see it down")
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            marks["t_cont"] = time.monotonic()
+            wait_until(lambda: any(e.event == "up" for _, e in launcher_events), 10.0, "agent-1 up again")
+            sub.undeclare()
+            ev_sub.undeclare()
+
+    helper = Background(freeze_agent)
+    try:
+        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
+        helper.join()
+    finally:
+        dump_run_logs(out)
+    detect = marks["t_stale"] - marks["t_stop"]
+    print(f"frozen agent seen as down after {detect:.2f} s (heartbeat timeout 1.5 s, period 0.5 s); "
+          f"events {res.peer_events}")
+    assert 1.0 <= detect <= 2.5
+    assert res.completed and not res.died and not res.restarted, res
+    log = read_run(str(out))
+    stats = sorted((m for _, _, m in log.of_type(PlantStats)), key=lambda m: m.k)
+    assert any(1 in m.held or 1 in m.zeroed for m in stats)
+    assert all(1 not in m.held and 1 not in m.zeroed for m in stats[-50:])  # back in the loop
+    evs = [m for _, _, m in log.of_type(RunEvent)]
+    for j in (0, 2):  # the neighbours saw it too, and stopped waiting for it
+        assert any(m.node == f"agent-{j}" and m.event == "peer_down" and m.detail == "agent-1 heartbeat_stale"
+                   for m in evs), j
+    assert {m.node for m in evs if m.event == "stopped"} >= {"agent-0", "agent-1", "agent-2", "plant"}
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. Lost and late messages (test-only fault injector, RDLMPC_FAULTS)
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(150)
+def test_rd_lmpc_stays_stable_with_10_percent_of_neighbour_estimates_dropped(
+        tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = preset("paper").replace(run={"duration": 10.0, "seed": 1, "neighbour_deadline": 0.05})
+    T = cfg.scenario.n_ticks
+    monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"drop": 0.1, "delay_ms": 2, "keys": "estimate", "seed": 1}))
+    out = tmp_path / "drops.mcap"
+    try:
+        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
+    finally:
+        dump_run_logs(out)
+    assert res.completed, res.reason
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)  # the same seed, no faults
+    s = summarise(str(out))
+    counters = stopped_counters(out)
+    dropped = sum(counters[f"agent-{i}"].get("faults.dropped", 0) for i in range(3))
+    missing = sum(counters[f"agent-{i}"].get("neighbour_missing", 0) for i in range(3))
+    received = 4 * T  # agent 0 and 2 hear one neighbour, agent 1 two
+    _, x, u = trajectories(str(out))
+    penalty = s.cost / ref.cost() - 1
+    print(f"dropped {dropped} of {received} neighbour estimates ({dropped / received:.1%}), "
+          f"{missing} neighbour slots bridged by own prediction; cost {s.cost:.6f} vs {ref.cost():.6f} "
+          f"without faults: penalty {penalty:+.2%}; final max|x| {np.abs(x[-1]).max():.2e}")
+    assert 0.05 * received <= dropped <= 0.15 * received
+    assert missing >= dropped
+    assert s.bound_violations == 0
+    assert np.isfinite(s.cost) and penalty < 0.25
+    assert np.abs(x[-1]).max() < 0.02  # settled, as without faults
+    assert np.abs(x[-1]).max() <= 10 * max(np.abs(ref.x[-2]).max(), 1e-3)
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. Isolation, and a clean stop loses nothing
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(170)
+def test_two_runs_at_once_never_see_each_other_and_record_everything(tmp_path: Path) -> None:
+    outs = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
+    procs = [subprocess.Popen([sys.executable, "-m", "rdlmpc.launch.cli", "run", "--duration", "2", "--seed", str(i),
+                               "--out", str(o), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              cwd=ROOT, stdin=subprocess.DEVNULL) for i, o in enumerate(outs)]
+    try:
+        results = [p.communicate(timeout=150) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for o in outs:
+            dump_run_logs(o)
+    for p, (so, se) in zip(procs, results):
+        print(so, se[-3000:])
+        assert p.returncode == 0
+    runs = []
+    for o in outs:
+        log = read_run(str(o))
+        run = log.metadata["rdlmpc.config"]["run"]
+        runs.append(run)
+        assert all(key.startswith(f"rdlmpc/{run}/@v1/") for key in log.counts if not key.startswith("/")), run
+        assert {m.run for _, _, m in log.messages} == {run}
+        assert log.undecodable == 0
+        # A clean stop loses nothing: every node's sent.* (its last event) == what the file holds.
+        sent: Counter = Counter()
+        for node, c in stopped_counters(o).items():
+            for k, v in c.items():
+                if k.startswith("sent."):
+                    sent[k[5:]] += v
+        recorded = Counter(type(m).__name__ for _, _, m in log.messages)
+        print(f"{run}: published {sum(sent.values())}, recorded {sum(recorded.values())}: {dict(recorded)}")
+        assert set(stopped_counters(o)) == {"plant", "recorder", "agent-0", "agent-1", "agent-2"}
+        assert recorded == sent
+        assert_matches_reference(o)
+    assert runs[0] != runs[1]
+
+
+try:
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as hst
+except ImportError:  # pragma: no cover - hypothesis is in the test extras
+    given = None
+
+if given is not None:
+    import test_protocol as _tp
+
+    HEAVY = settings(max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck),
+                     derandomize=True, database=None)
+
+    @pytest.mark.slow
+    @pytest.mark.timeout(600)
+    @HEAVY
+    @given(hst.binary(max_size=256))
+    def test_hypothesis_random_bytes_to_every_decoder_10000_examples(data: bytes) -> None:
+        """tests/test_protocol.py's random-bytes fuzzer with 10,000 examples, each to every decoder."""
+        _tp._only_protocol_errors(data)
+
+    @pytest.mark.slow
+    @pytest.mark.timeout(600)
+    @HEAVY
+    @given(hst.integers(0, len(_tp.SAMPLES) - 1), hst.data())
+    def test_hypothesis_mutated_payloads_to_every_decoder_10000_examples(idx, data) -> None:
+        """tests/test_protocol.py's mutation fuzzer with 10,000 examples."""
+        _tp.test_fuzz_mutated_payloads.hypothesis.inner_test(idx, data)
