@@ -7,8 +7,8 @@ Run::
 For each N it runs ``rdlmpc run`` (plant, N agents and the recorder as processes over the
 embedded Zenoh router) in lockstep and prints: the tick rate (ticks per wall second, from
 tick 0 to the last), the per-tick latency measured by the plant (``y(k)`` published to every
-``u_i(k)`` received and applied: median and p99), startup to ready, and the MCAP size per
-simulated second. The runs are made one after the other in one invocation.
+``u_i(k)`` received and applied: median and p99), launch to every node ready, the MCAP size per
+simulated second, and the peak resident memory of an agent process and of all processes. The runs are made one after the other in one invocation.
 """
 
 from __future__ import annotations
@@ -41,15 +41,17 @@ def main() -> None:
             wall = time.monotonic() - t0
             tw = np.array(res.tick_walls)
             size = out.stat().st_size if out.exists() else 0
+            agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent-")]
             rows.append((n, res.completed, res.ticks, res.ticks / max(tw.sum(), 1e-9), np.median(tw) * 1e3,
-                         np.percentile(tw, 99) * 1e3, wall - tw.sum(), size / args.duration / 1024, res.deadline_misses))
+                         np.percentile(tw, 99) * 1e3, res.ready_s, size / args.duration / 1024, res.deadline_misses,
+                         max(agents) if agents else float("nan"), sum(res.peak_rss_mb.values())))
             print(f"  done N={n}: {res.reason or 'completed'}", flush=True)
     print(f"\n{args.method}, lockstep, {args.duration:g} s simulated per run")
     print(f"{'N':>4s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
-          f"{'start+stop s':>12s} {'MCAP KiB/sim s':>15s} {'misses':>7s}")
-    for n, ok, ticks, rate, med, p99, overhead, kib, misses in rows:
-        print(f"{n:4d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {overhead:12.1f} "
-              f"{kib:15.1f} {misses:7d}")
+          f"{'ready s':>8s} {'MCAP KiB/sim s':>15s} {'misses':>7s} {'agent RSS MB':>13s} {'total RSS MB':>13s}")
+    for n, ok, ticks, rate, med, p99, ready, kib, misses, rss, total in rows:
+        print(f"{n:4d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {ready:8.1f} "
+              f"{kib:15.1f} {misses:7d} {rss:13.0f} {total:13.0f}")
 
 
 if __name__ == "__main__":

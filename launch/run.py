@@ -107,6 +107,8 @@ class LaunchResult:
     #: (seconds since launch, node, "liveliness_lost" | "heartbeat_stale" | "up")
     peer_events: list[tuple[float, str, str]] = field(default_factory=list)
     sent: int = 0  #: RunEvents the launcher published
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)  #: per process, sampled once a second
+    ready_s: float = float("nan")  #: launch to every node's liveliness token
 
 
 def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
@@ -180,8 +182,10 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
                 break
             stop.wait(0.05)
         if plan.expected <= alive.alive:
-            _say(progress, f"all {len(plan.expected)} nodes ready in {time.monotonic() - t_start:.1f} s")
+            res.ready_s = time.monotonic() - t_start
+            _say(progress, f"all {len(plan.expected)} nodes ready in {res.ready_s:.1f} s")
         last_print = 0.0
+        last_rss = 0.0
         was_ready = False
         while not stop.is_set() and not res.died and not res.reason:
             if len(stats) >= T:
@@ -198,6 +202,9 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             if not was_ready and time.monotonic() > ready_deadline:
                 res.reason = f"nodes not ready after {ready_timeout:.0f} s: {sorted(plan.expected - alive.alive)}"
                 break
+            if time.monotonic() - last_rss > 1.0:
+                last_rss = time.monotonic()
+                _sample_rss(sup, res.peak_rss_mb)
             if progress and stats and time.monotonic() - last_print > 1.0:
                 last_print = time.monotonic()
                 _bar(len(stats), T, stats[-1].deadline_misses_total)
@@ -260,6 +267,19 @@ def _peer_changes(changes: "queue.Queue[PeerChange]", res: LaunchResult, publish
         res.peer_events.append((time.monotonic() - t_start, ch.node, event))
         publish(event, ch.node)
         _say(progress or not ch.up, f"{ch.node}: {event}")
+
+
+def _sample_rss(sup: Supervisor, peak: dict[str, float]) -> None:
+    """Resident memory of every running child (Linux ``/proc``), keeping each one's maximum."""
+    for name in sup.names:
+        try:
+            if not sup.is_running(name):
+                continue
+            with open(f"/proc/{sup.pid(name)}/status") as f:
+                kb = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+        except (OSError, StopIteration, KeyError, ValueError):
+            continue  # exited in between, or not Linux
+        peak[name] = max(peak.get(name, 0.0), kb / 1024.0)
 
 
 def _say(on: bool, text: str) -> None:
