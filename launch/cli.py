@@ -93,6 +93,8 @@ def parser() -> argparse.ArgumentParser:
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
     ro.add_argument("--port", type=int, default=7447, help="TCP port on 127.0.0.1 (0: a free one)")
     ro.add_argument("--host", default="127.0.0.1", help="address to listen on (a LAN address for many machines)")
+    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help="explicit listen endpoint(s), e.g. tls/10.0.0.1:7447 (overrides --host/--port)")
     ro.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, access control)")
 
     rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
@@ -115,6 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"rdlmpc: error: no such file: {exc.filename}", file=sys.stderr)
         return 2
+    except Exception as exc:  # a refused or unreachable router is a one-line error, not a traceback
+        if type(exc).__name__ == "ZError":
+            print(f"rdlmpc: error: zenoh: {exc}", file=sys.stderr)
+            return 3
+        raise
     except KeyboardInterrupt:
         return 130
 
@@ -195,6 +202,17 @@ def _dispatch(args: argparse.Namespace) -> int:
         from .supervisor import shutdown_signals
         from .zenohcfg import EmbeddedRouter
 
+        if args.listen:
+            import zenoh
+
+            from .zenohcfg import router_config
+
+            with shutdown_signals(raise_on_repeat=False) as stop, \
+                    zenoh.open(router_config(args.listen, zenoh_config_file=args.zenoh_config)):
+                print(f"router listening on {', '.join(args.listen)}", flush=True)
+                while not stop.wait(0.5):
+                    pass
+            return 0
         with shutdown_signals(raise_on_repeat=False) as stop, \
                 EmbeddedRouter(args.port or None, host=args.host, zenoh_config_file=args.zenoh_config) as router:
             print(f"router listening on {router.endpoint}", flush=True)

@@ -1,0 +1,470 @@
+"""Deployment on several machines: credentials, access control, TLS, network namespaces.
+
+The example configs under ``docs/deploy/`` are the ones tested: each test copies them to its
+``tmp_path`` and only rewrites ``/etc/rdlmpc/`` (where the files would live on a real machine)
+to that folder, and ``CHANGE-ME`` passwords to fresh random ones.
+
+* credentials (``transport/auth/usrpwd``): a node with the right user and password opens its
+  session and a pub/sub round trip works; a wrong password, an unknown user or no credentials at
+  all is refused during the handshake, so ``zenoh.open`` raises ``zenoh.ZError`` ("Unable to
+  connect ... Timeout!") once ``connect/timeout_ms`` is over, and ``rdlmpc agent`` exits non-zero;
+* access control (``access_control``, default deny): a subscribe-only user's puts and an agent's
+  puts on another link's keys are dropped by the router (the publisher gets no error);
+* TLS with client certificates (``tls/`` endpoints, ``enable_mtls``): a node with a certificate
+  signed by the run's CA connects, one without a certificate, or with one from another CA, is
+  refused (needs ``openssl``);
+* many machines: the three agents each run in their own network namespace (veth to a bridge the
+  test creates) and reach the plant only through the router on the bridge address; the run,
+  with credentials and access control on, equals the in-process reference (needs root and
+  ``ip netns``; skipped otherwise).
+
+Every wait is bounded; every process a test starts is stopped and its log printed at the end
+(pytest shows it when the test fails).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from rdlmpc.agents.reference import simulate
+from rdlmpc.launch.replay import summarise, trajectories
+from rdlmpc.launch.zenohcfg import client_config, free_port, router_config
+from rdlmpc.protocol.config import preset
+
+pytestmark = pytest.mark.network
+ROOT = Path(__file__).resolve().parent.parent
+DEPLOY = ROOT / "docs" / "deploy"
+USERS = ("plant", "recorder", "agent-0", "agent-1", "agent-2", "monitor")
+REFUSED = "Unable to connect"  # zenoh.ZError text when every handshake with the router failed
+
+
+# ---------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------
+
+
+def install_configs(dst: Path, passwords: dict[str, str] | None = None) -> dict[str, str]:
+    """Copy docs/deploy/ to ``dst`` with fresh passwords; write one node file per user.
+
+    Returns the passwords. ``dst/router.json5`` is the router's file, ``dst/<user>.json5`` the
+    node file of ``<user>`` (``docs/deploy/node.json5`` with that user and password).
+    """
+    pw = passwords or {u: secrets.token_hex(12) for u in USERS}
+    (dst / "users.txt").write_text("".join(f"{u}:{pw[u]}\n" for u in USERS))
+    for name in ("router.json5", "tls-router.json5", "tls-node.json5"):
+        text = (DEPLOY / name).read_text().replace("/etc/rdlmpc/", f"{dst}/")
+        (dst / name).write_text(text)
+    node = (DEPLOY / "node.json5").read_text()
+    assert '"agent-0"' in node and '"CHANGE-ME"' in node
+    for u in USERS:
+        (dst / f"{u}.json5").write_text(node.replace('"agent-0"', json.dumps(u)).replace('"CHANGE-ME"',
+                                                                                       json.dumps(pw[u])))
+    return pw
+
+
+def credentials_file(dst: Path, name: str, user: str | None, password: str | None) -> Path:
+    """A node file with these credentials (``None``: no ``usrpwd`` section at all)."""
+    f = dst / f"{name}.json5"
+    auth = {} if user is None else {"usrpwd": {"user": user, "password": password}}
+    f.write_text(json.dumps({"transport": {"auth": auth}}))
+    return f
+
+
+class Procs:
+    """Processes of one test, each logging to ``<dir>/<name>.log``; stopped and printed at close."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.dir = log_dir
+        self.p: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+        log = open(self.dir / f"{name}.log", "w")
+        self.p[name] = subprocess.Popen([*prefix, sys.executable, "-m", "rdlmpc.launch.cli", *args], stdout=log,
+                                        stderr=subprocess.STDOUT, cwd=ROOT, stdin=subprocess.DEVNULL)
+        log.close()
+        return self.p[name]
+
+    def log(self, name: str) -> str:
+        f = self.dir / f"{name}.log"
+        return f.read_text() if f.exists() else ""
+
+    def wait_line(self, name: str, text: str, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            out = self.log(name)
+            for line in out.splitlines():
+                if text in line:
+                    return line
+            if self.p[name].poll() is not None:
+                break
+            time.sleep(0.05)
+        pytest.fail(f"{name}: no line with {text!r} within {timeout:g}s (exit {self.p[name].poll()})")
+
+    def close(self) -> None:
+        for p in self.p.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in self.p.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+        for name in self.p:
+            print(f"--- {name}.log\n{self.log(name)[-3000:]}")
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    ps = Procs(tmp_path)
+    try:
+        yield ps
+    finally:
+        ps.close()
+
+
+def start_router(procs: Procs, conf: Path, host: str = "127.0.0.1") -> str:
+    port = free_port(host)
+    procs.start("router", "router", "--host", host, "--port", str(port), "--zenoh-config", str(conf))
+    line = procs.wait_line("router", "router listening on", timeout=30)
+    endpoint = line.split()[-1]
+    assert endpoint == f"tcp/{host}:{port}"
+    return endpoint
+
+
+def session(endpoint: str, conf: Path, timeout: float = 2.0) -> zenoh.Session:
+    return zenoh.open(client_config([endpoint], zenoh_config_file=conf, connect_timeout=timeout))
+
+
+def refused(endpoint: str, conf: Path, timeout: float = 1.0) -> str:
+    """Open a session that must be refused; return the error text."""
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError) as err:
+        zenoh.open(client_config([endpoint], zenoh_config_file=conf, connect_timeout=timeout)).close()
+    assert time.monotonic() - t0 < timeout + 5
+    assert REFUSED in str(err.value)
+    return str(err.value)
+
+
+class Inbox:
+    """What a subscriber received, with a bounded wait for a given payload."""
+
+    def __init__(self) -> None:
+        self.got: list[tuple[str, str]] = []
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self.got.append((str(sample.key_expr), sample.payload.to_string()))
+
+    def wait_for(self, payload: str, timeout: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(p == payload for _, p in self.got):
+                return
+            time.sleep(0.02)
+        pytest.fail(f"{payload!r} not received within {timeout:g}s (got {self.got})")
+
+    def payloads(self) -> list[str]:
+        return [p for _, p in self.got]
+
+
+def wait_until(cond: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout:g}s waiting for {what}")
+        time.sleep(0.02)
+
+
+def assert_matches_reference(path: Path, tol: float = 1e-9) -> None:
+    cfg, x, u = trajectories(str(path))
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    assert x.shape == ref.x[:-1].shape
+    assert np.abs(x - ref.x[:-1]).max() <= tol
+    assert np.abs(u - ref.u).max() <= tol
+
+
+# ---------------------------------------------------------------------------
+# Credentials and access control (127.0.0.1)
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(120)
+def test_router_admits_the_right_credentials_and_refuses_others(tmp_path: Path, procs: Procs) -> None:
+    pw = install_configs(tmp_path)
+    # client_config keeps the file's credentials (it overrides mode, endpoints, scouting, timeout).
+    conf = client_config(["tcp/127.0.0.1:1"], zenoh_config_file=tmp_path / "agent-0.json5")
+    assert json.loads(conf.get_json("transport/auth/usrpwd"))["user"] == "agent-0"
+    assert json.loads(conf.get_json("transport/auth/usrpwd"))["password"] == pw["agent-0"]
+    assert json.loads(conf.get_json("mode")) == "client"
+
+    endpoint = start_router(procs, tmp_path / "router.json5")
+    run = f"dep{os.getpid()}"
+    key = f"rdlmpc/{run}/@v1/link/0/estimate"
+    inbox = Inbox()
+    with session(endpoint, tmp_path / "agent-0.json5") as agent, \
+            session(endpoint, tmp_path / "monitor.json5") as monitor:
+        sub = monitor.declare_subscriber(f"rdlmpc/{run}/@v1/**", inbox)
+        pub = agent.declare_publisher(key)
+        wait_until(lambda: pub.matching_status.matching, 5, "the monitor's subscription at the agent")
+        pub.put("hello")
+        inbox.wait_for("hello")
+        assert inbox.got == [(key, "hello")]
+        sub.undeclare()
+
+    # Wrong password, unknown user, no credentials: refused at the handshake.
+    refused(endpoint, credentials_file(tmp_path, "wrong", "agent-0", pw["agent-0"] + "x"))
+    refused(endpoint, credentials_file(tmp_path, "unknown", "intruder", pw["agent-0"]))
+    refused(endpoint, credentials_file(tmp_path, "none", None, None))
+
+    # A real agent process with a wrong password: exits non-zero, naming the failure.
+    cfg = preset("paper").replace(run={"duration": 1.0})
+    (tmp_path / "config.json").write_text(json.dumps(cfg.to_dict()))
+    p = procs.start("bad-agent", "agent", "--config", str(tmp_path / "config.json"), "--run", run,
+                    "--connect", endpoint, "--link", "0", "--zenoh-config", str(tmp_path / "wrong.json5"))
+    assert p.wait(timeout=60) != 0
+    assert REFUSED in procs.log("bad-agent")
+    assert procs.p["router"].poll() is None  # the router is unaffected
+
+
+@pytest.mark.timeout(120)
+def test_access_control_drops_puts_a_user_is_not_allowed(tmp_path: Path, procs: Procs) -> None:
+    install_configs(tmp_path)
+    endpoint = start_router(procs, tmp_path / "router.json5")
+    run = f"acl{os.getpid()}"
+    p = f"rdlmpc/{run}/@v1"
+    at_plant, at_monitor = Inbox(), Inbox()
+    with session(endpoint, tmp_path / "plant.json5") as plant, \
+            session(endpoint, tmp_path / "monitor.json5") as monitor, \
+            session(endpoint, tmp_path / "agent-0.json5") as agent0, \
+            session(endpoint, tmp_path / "agent-1.json5") as agent1:
+        plant.declare_subscriber(f"{p}/**", at_plant)
+        monitor.declare_subscriber(f"{p}/**", at_monitor)  # a subscribe-only user may subscribe
+        forged_est = agent1.declare_publisher(f"{p}/link/0/estimate")
+        forged_meas = monitor.declare_publisher(f"{p}/link/0/measurement")
+        real = agent0.declare_publisher(f"{p}/link/0/estimate")
+        # The router forwards subscriptions to every publisher, so each sees a match ...
+        for pub in (forged_est, forged_meas, real):
+            wait_until(lambda pub=pub: pub.matching_status.matching, 5, f"a match for {pub.key_expr}")
+        # ... but drops the puts of a user on keys no rule allows it: silently, no error.
+        forged_meas.put("forged by monitor")
+        forged_est.put("forged by agent-1")
+        agent1.put(f"{p}/link/1/estimate", "agent-1 on its own link")
+        real.put("agent-0 on its own link")
+        at_plant.wait_for("agent-0 on its own link")
+        at_plant.wait_for("agent-1 on its own link")
+        at_monitor.wait_for("agent-0 on its own link")
+        time.sleep(0.5)  # the forged puts were sent first on their sessions; give them every chance
+    assert sorted(at_plant.payloads()) == ["agent-0 on its own link", "agent-1 on its own link"]
+    # The monitor's own put reaches its own subscriber in-process (never through the router).
+    assert "forged by agent-1" not in at_monitor.payloads()
+    assert sorted(at_monitor.payloads()) == ["agent-0 on its own link", "agent-1 on its own link",
+                                             "forged by monitor"]
+
+
+# ---------------------------------------------------------------------------
+# TLS with client certificates (127.0.0.1)
+# ---------------------------------------------------------------------------
+
+
+def make_ca(d: Path, name: str) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+                    "-keyout", str(d / f"{name}.key"), "-out", str(d / f"{name}.pem"), "-days", "2",
+                    "-subj", f"/CN={name}"], check=True, capture_output=True, timeout=30)
+
+
+def make_cert(d: Path, ca: str, name: str, cn: str, san: str) -> None:
+    key, csr, pem, ext = (d / f"{name}.{s}" for s in ("key", "csr", "pem", "ext"))
+    ext.write_text(f"subjectAltName={san}\nbasicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n"
+                   "extendedKeyUsage=serverAuth,clientAuth\n")
+    subprocess.run(["openssl", "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+                    "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={cn}"],
+                   check=True, capture_output=True, timeout=30)
+    subprocess.run(["openssl", "x509", "-req", "-in", str(csr), "-CA", str(d / f"{ca}.pem"), "-CAkey",
+                    str(d / f"{ca}.key"), "-CAcreateserial", "-out", str(pem), "-days", "2", "-extfile", str(ext)],
+                   check=True, capture_output=True, timeout=30)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not available to make test certificates")
+def test_tls_with_client_certificates_admits_only_the_runs_ca(tmp_path: Path) -> None:
+    pw = install_configs(tmp_path)
+    tls = tmp_path / "tls"
+    make_ca(tls, "ca")
+    make_cert(tls, "ca", "router", "router", "IP:127.0.0.1,DNS:localhost")
+    make_cert(tls, "ca", "node", "agent-0", "DNS:agent-0")
+    make_ca(tls, "other-ca")
+    make_cert(tls, "other-ca", "stranger", "agent-0", "DNS:agent-0")
+
+    node = tmp_path / "tls-node.json5"
+    text = node.read_text()
+    assert '"CHANGE-ME"' in text
+    node.write_text(text.replace('"CHANGE-ME"', json.dumps(pw["agent-0"])))
+    stranger = tmp_path / "tls-stranger.json5"
+    stranger.write_text(node.read_text().replace(f"{tmp_path}/tls/node.", f"{tmp_path}/tls/stranger."))
+    no_cert = tmp_path / "tls-nocert.json5"
+    no_cert.write_text(json.dumps({"transport": {
+        "auth": {"usrpwd": {"user": "agent-0", "password": pw["agent-0"]}},
+        "link": {"tls": {"root_ca_certificate": f"{tls}/ca.pem"}}}}))
+
+    # `rdlmpc router` listens on tcp/ only: the router's session is opened here with a tls/ endpoint.
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    inbox = Inbox()
+    with zenoh.open(router_config([endpoint], zenoh_config_file=tmp_path / "tls-router.json5")) as router:
+        router.declare_subscriber("rdlmpc/tls/@v1/**", inbox)
+        with session(endpoint, node) as s:
+            pub = s.declare_publisher("rdlmpc/tls/@v1/link/0/estimate")
+            wait_until(lambda: pub.matching_status.matching, 5, "the router's subscription")
+            pub.put("over tls")
+            inbox.wait_for("over tls")
+        refused(endpoint, no_cert)
+        refused(endpoint, stranger)
+        # A plain-TCP client cannot talk to a tls/ listener either.
+        refused(f"tcp/127.0.0.1:{port}", tmp_path / "agent-0.json5")
+
+
+# ---------------------------------------------------------------------------
+# Many machines: agents in network namespaces
+# ---------------------------------------------------------------------------
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20, check=check)
+
+
+def _netns_or_skip(tag: str) -> None:
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces need root")
+    if shutil.which("ip") is None:
+        pytest.skip("`ip` (iproute2) not available")
+    probe = f"rdl{tag}probe"
+    p = _ip("netns", "add", probe, check=False)
+    if p.returncode != 0:
+        pytest.skip(f"`ip netns add` not permitted here: {p.stderr.strip()}")
+    _ip("netns", "del", probe, check=False)
+
+
+def _free_subnet() -> str:
+    """A 10.213.N.0/24 that no address or route on this machine uses: returns '10.213.N'."""
+    used = _ip("-4", "addr").stdout + _ip("-4", "route").stdout
+    for n in range(10, 250):
+        if f"10.213.{n}." not in used:
+            return f"10.213.{n}"
+    pytest.skip("no free 10.213.N.0/24 subnet")
+
+
+@pytest.fixture
+def namespaces(request: pytest.FixtureRequest) -> Iterator[tuple[str, list[str]]]:
+    """A bridge in the root namespace and one namespace per agent, each with a veth on it.
+
+    Yields (router address on the bridge, [namespace names]). Everything is removed at the end,
+    whatever happened.
+    """
+    tag = f"{os.getpid() % 100000}"
+    _netns_or_skip(tag)
+    net = _free_subnet()
+    bridge = f"rdb{tag}"
+    names = [f"rdl{tag}a{i}" for i in range(3)]
+    made_ns: list[str] = []
+    made_links: list[str] = []
+    try:
+        _ip("link", "add", bridge, "type", "bridge")
+        made_links.append(bridge)
+        _ip("addr", "add", f"{net}.1/24", "dev", bridge)
+        _ip("link", "set", bridge, "up")
+        for i, ns in enumerate(names):
+            _ip("netns", "add", ns)
+            made_ns.append(ns)
+            host, inner = f"rdh{tag}{i}", f"rdn{tag}{i}"
+            _ip("link", "add", host, "type", "veth", "peer", "name", inner)
+            made_links.append(host)
+            _ip("link", "set", inner, "netns", ns)
+            _ip("link", "set", host, "master", bridge)
+            _ip("link", "set", host, "up")
+            _ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+            _ip("netns", "exec", ns, "ip", "addr", "add", f"{net}.{10 + i}/24", "dev", inner)
+            _ip("netns", "exec", ns, "ip", "link", "set", inner, "up")
+            # Inside: only the namespace's own link, no default route (nothing else is reachable).
+            routes = _ip("netns", "exec", ns, "ip", "-4", "route").stdout
+            assert "default" not in routes, routes
+        yield f"{net}.1", names
+    finally:
+        for ns in made_ns:
+            # Processes still inside (there should be none: the test stopped them) would keep it alive.
+            pids = _ip("netns", "pids", ns, check=False).stdout.split()
+            for pid in pids:
+                try:
+                    os.kill(int(pid), signal.SIGKILL)
+                except (ProcessLookupError, ValueError):
+                    pass
+            _ip("netns", "del", ns, check=False)  # deletes its veth end, hence the pair
+        for link in reversed(made_links):
+            _ip("link", "del", link, check=False)  # already gone for the veths: ignore the error
+        left = _ip("netns", "list").stdout
+        assert not any(ns in left for ns in names), left
+
+
+UNREACHABLE = """
+import errno, socket, sys
+for addr in (("127.0.0.1", int(sys.argv[1])), ("198.51.100.1", 9)):
+    s = socket.socket()
+    s.settimeout(2)
+    try:
+        s.connect(addr)
+        print("CONNECTED")
+    except OSError as e:
+        print(errno.errorcode.get(e.errno, str(e)))
+"""
+
+
+@pytest.mark.timeout(300)
+def test_agents_in_network_namespaces_reach_the_plant_only_through_the_router(
+        tmp_path: Path, procs: Procs, namespaces: tuple[str, list[str]]) -> None:
+    address, names = namespaces
+    install_configs(tmp_path)
+    cfg = preset("paper").replace(run={"duration": 2.0, "seed": 7})
+    conf = tmp_path / "config.json"
+    conf.write_text(json.dumps(cfg.to_dict()))
+    endpoint = start_router(procs, tmp_path / "router.json5", host=address)  # credentials + access control
+    run = f"ns{os.getpid()}"
+    out = tmp_path / "ns.mcap"
+    common = ["--config", str(conf), "--run", run, "--connect", endpoint]
+    t0 = time.monotonic()
+    procs.start("recorder", "record", *common, "--out", str(out), "--zenoh-config", str(tmp_path / "recorder.json5"))
+    for i, ns in enumerate(names):
+        procs.start(f"agent-{i}", "agent", *common, "--link", str(i),
+                    "--zenoh-config", str(tmp_path / f"agent-{i}.json5"), prefix=("ip", "netns", "exec", ns))
+    procs.start("plant", "plant", *common, "--zenoh-config", str(tmp_path / "plant.json5"))
+    port = endpoint.rsplit(":", 1)[1]
+    for i, ns in enumerate(names):
+        # The agent runs inside its namespace, where the router is not on loopback and nothing
+        # but the bridge's subnet is routed (connect() fails at once, no packet leaves).
+        assert str(procs.p[f"agent-{i}"].pid) in _ip("netns", "pids", ns).stdout.split()
+        p = subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-c", UNREACHABLE, port],
+                           capture_output=True, text=True, timeout=30)
+        assert p.stdout.split() == ["ECONNREFUSED", "ENETUNREACH"], p.stdout + p.stderr
+    assert procs.p["plant"].wait(timeout=240) == 0
+    for name in ("recorder", "agent-0", "agent-1", "agent-2"):
+        assert procs.p[name].wait(timeout=30) == 0, name
+    print(f"run over namespaces: {time.monotonic() - t0:.1f} s wall")
+
+    s = summarise(str(out))
+    assert s.ticks == 20
+    for name in ("Measurement", "Estimate", "Control", "Certificate"):
+        assert s.missing[name] == 0 and s.duplicated[name] == 0, name
+    assert s.deadline_misses == 0
+    assert_matches_reference(out)
