@@ -84,6 +84,8 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--duration", type=float)
     c.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     c.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
+    c.add_argument("--reuse", action="store_true",
+                   help="read recordings of the same config already in OUT/runs instead of running them again")
     c.add_argument("--robustness", action="store_true",
                    help="RD-LMPC and C-MPC over every alpha(t) family: bound, certificates, fallbacks")
     c.add_argument("--scale", action="store_true", help="the scale study: N = 3, 6, 12, 24, 48")
@@ -167,12 +169,13 @@ def _dispatch(args: argparse.Namespace) -> int:
                 fam = {"kind": kind, "hold": 1 if kind == "switching" else cfg.uncertainty.hold,
                        "value": 1.0 if kind == "constant" else cfg.uncertainty.value}
                 fcfg = cfg.replace(uncertainty=fam)
-                fams[kind] = run_all(fcfg, seeds, out / kind, ("rd-lmpc", "c-mpc"), progress=not args.quiet)
+                fams[kind] = run_all(fcfg, seeds, out / kind, ("rd-lmpc", "c-mpc"), progress=not args.quiet,
+                                     reuse=args.reuse)
             text = robustness_table(fams, max(cfg.chain.u_max))
             (out / "robustness.md").write_text(text + "\n")
             print(text)
             return 0 if all(r.completed for rs in fams.values() for r in rs) else 1
-        rows = run_all(cfg, seeds, out, tuple(args.methods), progress=not args.quiet)
+        rows = run_all(cfg, seeds, out, tuple(args.methods), progress=not args.quiet, reuse=args.reuse)
         print(table1(rows))
         print(f"wrote {write_results(rows, cfg, seeds, out)}")
         return 0 if all(r.completed for r in rows) else 1

@@ -88,15 +88,23 @@ def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMet
 
 
 def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str, ...] = METHODS,
-            progress: bool = True, tag: str = "") -> list[RunMetrics]:
-    """One real run per (method, seed); returns their metrics."""
+            progress: bool = True, tag: str = "", reuse: bool = False) -> list[RunMetrics]:
+    """One real run per (method, seed); returns their metrics.
+
+    ``reuse``: a recording already in ``out_dir/runs`` whose config equals this run's is read
+    instead of run again (to redo the report, or to resume an interrupted comparison).
+    """
     runs = [(m, s) for s in seeds for m in methods]
     out: list[RunMetrics] = []
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
     for n, (method, seed) in enumerate(runs):
         _bar(n, len(runs), f"{method} seed {seed}", progress)
         path = out_dir / "runs" / f"{tag}{method}-seed{seed}.mcap"
-        res = launch(cfg.replace(run={"method": method, "seed": seed}), path, progress=False)
+        run_cfg = cfg.replace(run={"method": method, "seed": seed})
+        if reuse and _recorded(path, run_cfg):
+            out.append(metrics(str(path), method, seed, True))
+            continue
+        res = launch(run_cfg, path, progress=False)
         if not res.completed:
             print(f"\nrdlmpc compare: {method} seed {seed} did not complete: {res.reason}", file=sys.stderr)
         out.append(metrics(str(path), method, seed, res.completed))
@@ -104,6 +112,15 @@ def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str,
     if progress:
         print(file=sys.stderr)
     return out
+
+
+def _recorded(path: Path, cfg: RunConfig) -> bool:
+    """Whether ``path`` is a complete recording of exactly ``cfg``."""
+    try:
+        s = summarise(str(path))
+    except (OSError, ValueError):
+        return False
+    return s.config == cfg and s.ticks == cfg.scenario.n_ticks and not s.truncated
 
 
 def table1(rows: list[RunMetrics]) -> str:
@@ -171,6 +188,13 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int) -> list[Path]:
     return files
 
 
+def _definitions() -> list[str]:
+    """The module docstring's definition bullets, one Markdown bullet each."""
+    text = __doc__.split("Definitions (also in ``results.md``):")[1]
+    items = [" ".join(b.split()) for b in text.split("\n* ") if b.strip()]
+    return [f"- {b[2:] if b.startswith('* ') else b}".replace('``', '`') for b in items]
+
+
 def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_dir: Path) -> Path:
     figs = figures(rows, out_dir, seeds[0])
     by = {m: np.mean([r.cost for r in rows if r.method == m]) for m in METHODS if any(r.method == m for r in rows)}
@@ -193,7 +217,8 @@ def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_
         "",
         table1(rows),
         "",
-        "Definitions: " + " ".join(__doc__.split("Definitions (also in ``results.md``):")[1].split()),
+        "Definitions:",
+        *_definitions(),
         "",
         "What the paper claims, as measured here:",
         *claims,
