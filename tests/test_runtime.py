@@ -227,3 +227,23 @@ def test_bad_cli_input_is_one_clear_line_and_starts_nothing(tmp_path: Path) -> N
     bad.write_text("[run]\nspeed = 3\n")
     p = rdlmpc("run", "--config", str(bad), "--out", str(tmp_path / "x.mcap"), check=False)
     assert p.returncode == 2 and "run.speed: unknown key" in p.stderr
+
+
+@pytest.mark.timeout(240)
+def test_compare_writes_table_figures_and_results_from_real_runs(tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    p = rdlmpc("compare", "--seeds", "1", "--duration", "0.5", "--methods", "rd-lmpc", "d-mpc", "l1",
+               "--out", str(out), "--quiet")
+    assert "| RD-LMPC |" in p.stdout and "| D-MPC |" in p.stdout
+    text = (out / "results.md").read_text()
+    assert "TV(u_1): RD-LMPC" in text
+    for f in ("fig2_subsystem1.png", "fig5_rdlmpc_vs_l1.png"):
+        assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Each run is its own MCAP, equal to the reference loop for that method and seed.
+    assert_matches_reference(out / "runs" / "d-mpc-seed0.mcap")
+    # --reuse reads the recordings instead of running again: same table, no new run directory.
+    before = sorted(x.name for x in (out / "runs").iterdir())
+    again = rdlmpc("compare", "--seeds", "1", "--duration", "0.5", "--methods", "rd-lmpc", "d-mpc", "l1",
+                   "--out", str(out), "--quiet", "--reuse")
+    assert sorted(x.name for x in (out / "runs").iterdir()) == before
+    assert again.stdout.split("wrote")[0] == p.stdout.split("wrote")[0]
