@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..plant.model import NX, Array, ChainSpec, discretise
+from ..plant.model import Array, ChainSpec, discretise
 from ..plant.plant import ChainPlant
 from ..plant.uncertainty import AlphaSignal, NoiseSpec
 from .base import Certificate
@@ -91,4 +91,4 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
                       certificates=certs, solve_time=times)
 
 
-__all__ = ["Scenario", "Trajectory", "simulate", "NX"]
+__all__ = ["Scenario", "Trajectory", "simulate"]

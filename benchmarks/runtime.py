@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,9 +35,7 @@ def main() -> None:
             cfg = preset("paper").replace(run={"duration": args.duration, "method": args.method},
                                           chain={"n_links": n})
             out = Path(tmp) / f"n{n}.mcap"
-            t0 = time.monotonic()
             res = launch(cfg, out, progress=False)
-            wall = time.monotonic() - t0
             tw = np.array(res.tick_walls)
             size = out.stat().st_size if out.exists() else 0
             agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent-")]

@@ -20,7 +20,6 @@ controller and the recorder are not restarted: their death ends the run.
 from __future__ import annotations
 
 import json
-import os
 import queue
 import secrets
 import sys
@@ -294,4 +293,4 @@ def _bar(k: int, T: int, misses: int) -> None:
           end="", file=sys.stderr, flush=True)
 
 
-__all__ = ["LaunchPlan", "LaunchResult", "describe", "launch", "new_run_id", "os"]
+__all__ = ["LaunchPlan", "LaunchResult", "describe", "launch", "new_run_id"]

@@ -301,7 +301,6 @@ def held_input_error(spec: ChainSpec, Ts: float) -> float:
     """
     dc = discretise(spec, Ts)
     Phi, Gam = dc.chain_nominal()
-    n = spec.n_links
     approx_phi = np.zeros_like(Phi)
     approx_gam = np.zeros_like(Gam)
     for i, m in enumerate(dc.nominal):
