@@ -20,6 +20,9 @@ Array = NDArray[np.float64]
 STATUS_OPTIMAL = "optimal"  #: solved, and every LMI block checked by its eigenvalues
 STATUS_FALLBACK = "fallback"  #: solve failed or did not check out; last certified gains used
 STATUS_NONE = "none"  #: no certified gains exist yet (first step failed): u = 0
+STATUS_REUSED = "reused"  #: an earlier solution, re-checked by its eigenvalues at this step's data
+#: Statuses whose gains satisfy eq. 20 at this step's data (what replay re-checks).
+CERTIFIED_STATUSES = (STATUS_OPTIMAL, STATUS_REUSED)
 
 
 @dataclass(frozen=True)
@@ -37,7 +40,7 @@ class Certificate:
     alpha, beta : float
         The S-procedure multiplier and the bound on ``||z||^2`` used (eq. 20); 0 for C-MPC.
     status : str
-        ``optimal``, ``fallback`` or ``none``.
+        ``optimal``, ``reused``, ``fallback`` or ``none``.
     fallback : bool
         True when the applied gains are not this step's solution.
     solver_status : str

@@ -15,14 +15,16 @@ number of vertex blocks, ``2^N``, is why this does not scale (math notes, sectio
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import cvxpy as cp
 import numpy as np
 
 from ..plant.model import Array, ConfigError, DiscreteChain
 from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, Certificate, ControlDecision, saturate
-from .fastsolve import FastProblem, solve_with
 from .lmi import certified, sqrtm_psd
+
+if TYPE_CHECKING:
+    import cvxpy as cp
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,12 @@ class CentralizedMPC:
     """KBM robust MPC for the whole chain (implements :class:`~rdlmpc.agents.base.CentralController`)."""
 
     def __init__(self, chain: DiscreteChain, params: CMPCParams = CMPCParams()) -> None:
+        # Imported here, not at module level: the configuration imports CMPCParams, and an agent
+        # process, which never builds this, should not pay cvxpy's import.
+        import cvxpy as cp
+
+        from .fastsolve import FastProblem
+
         spec = chain.spec
         self.params = params
         self.vertices = chain.chain_vertices()
@@ -120,6 +128,8 @@ class CentralizedMPC:
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
         self.x.value = x_hat / s
         self.u_inv.value = s / self.u_max
+        from .fastsolve import solve_with
+
         status, failed, t = solve_with(self.problem, self._fast)
         eig: tuple[float, ...] = tuple(np.nan for _ in self.names)
         ok = False
@@ -127,7 +137,7 @@ class CentralizedMPC:
             Qn, Yn, Xn, gn = self.Q.value, self.Y.value, self.X.value, float(self.gamma.value)
             blocks = kbm_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Xn, gn, self.x.value, self.u_inv.value)
             eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
-            ok = status == cp.OPTIMAL and certified(blocks, eig, self.params.cert_tol)
+            ok = status == "optimal" and certified(blocks, eig, self.params.cert_tol)
         detail = ""
         if ok:
             Q = 0.5 * (Qn + Qn.T) * s**2

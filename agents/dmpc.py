@@ -15,6 +15,7 @@ from scipy.linalg import solve_discrete_are
 
 from ..plant.model import AgentModel, Array, ConfigError
 from .base import ControlDecision, LocalObservation, predict_neighbours, saturate
+from .compiled import ProblemCache
 from .horizon_qp import HorizonQP
 
 
@@ -39,13 +40,15 @@ class DMPCParams:
 class DistributedMPC:
     """Nominal D-MPC for one agent (implements :class:`~rdlmpc.agents.base.LinkController`)."""
 
-    def __init__(self, nominal: AgentModel, u_max: Array, params: DMPCParams = DMPCParams()) -> None:
+    def __init__(self, nominal: AgentModel, u_max: Array, params: DMPCParams = DMPCParams(),
+                 cache: ProblemCache | None = None) -> None:
         n, m = nominal.B.shape
         self.params = params
         self.u_max = np.asarray(u_max, dtype=float)
         M, R = params.M * np.eye(n), params.R * np.eye(m)
         self.P = solve_discrete_are(nominal.A, nominal.B, M, R)
-        self.qp = HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon, terminal_set=False)
+        self.qp = HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon, terminal_set=False,
+                            cache=cache)
         # LQR gain, used when the QP fails (the applied input is still saturated).
         self.F = -np.linalg.solve(R + nominal.B.T @ self.P @ nominal.B, nominal.B.T @ self.P @ nominal.A)
         self.n = n

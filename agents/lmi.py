@@ -24,10 +24,11 @@ the congruence ``diag(rho^-1/2, I, I)``: ``[[I, sqrt2 D Y, sqrt2 D K], ...]`` wi
 ``Q, Y, gamma`` scale by ``s^2``, ``F`` and ``K`` do not, ``alpha beta`` is invariant. It keeps
 Clarabel accurate when ``||x|| < 1e-3`` (math notes, section 6).
 
-The cvxpy problem is built once (DPP, ``enforce_dpp=True``) with ``x / s``, ``alpha``,
-``1 - alpha beta``, ``beta^-1`` and ``rho`` as Parameters and re-solved with Clarabel: with
-``backend="fast"`` (default) through :class:`~rdlmpc.agents.fastsolve.FastProblem`, which
-calls Clarabel directly on the same canonicalised data; with ``backend="cvxpy"`` through
+The cvxpy problem (:func:`lmi_problem`) is the one formulation. Everything in it is a
+Parameter: ``x / s``, ``alpha``, ``1 - alpha beta``, ``beta^-1``, ``1 / u_max``, and also the
+vertex models and the weights, so one DPP problem serves every agent with the same
+``(n, m, p)``. It is re-solved with Clarabel: with ``backend="fast"`` (default) from its compiled
+form (:mod:`~rdlmpc.agents.compiled`; no cvxpy at run time), with ``backend="cvxpy"`` through
 ``problem.solve``.
 """
 
@@ -35,11 +36,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cvxpy as cp
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ..plant.model import AgentModel, Array
-from .fastsolve import FastProblem, solve_with
+from .compiled import ParametricSolver, ProblemCache, problem_key
+
+if TYPE_CHECKING:
+    import cvxpy as cp
 
 #: Solve paths for the cvxpy problems: ``fast`` (Clarabel called directly) or ``cvxpy``.
 BACKENDS = ("fast", "cvxpy")
@@ -75,6 +80,59 @@ def _sym(m: cp.Expression) -> cp.Expression:
     return 0.5 * (m + m.T)
 
 
+def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margin: float) -> cp.Problem:
+    """Eq. 20 as one DPP cvxpy problem, every datum a named Parameter (module docstring).
+
+    Parameters: ``x_normalised`` (n), ``alpha``, ``one_minus_alpha_beta``, ``beta_inv``,
+    ``inverse_input_bound`` (m), ``M_half`` (n, n), ``R_half`` (m, m) and, per vertex ``l``,
+    ``A_l`` (n, n), ``B_l`` (n, m), ``D_l`` (n, p). Variables: ``gamma``, ``Q`` (symmetric),
+    ``Y``, ``K``. Constraint ``j`` is block ``j`` of :attr:`AgentLMI.names`, imposed ``>= margin I``.
+    """
+    import cvxpy as cp
+
+    x = cp.Parameter(n, name="x_normalised")
+    alpha = cp.Parameter(nonneg=True, name="alpha")
+    one_minus_ab = cp.Parameter(nonneg=True, name="one_minus_alpha_beta")
+    beta_inv = cp.Parameter(nonneg=True, name="beta_inv")
+    # 1 / u_max (normalised): the input LMI is written after the congruence diag(1/u_max, I, I),
+    # so its data stay of order one however small ||x|| is (rho = u_max^2 / s^2 would not).
+    u_inv = cp.Parameter(m, nonneg=True, name="inverse_input_bound")
+    Mh = cp.Parameter((n, n), name="M_half")
+    Rh = cp.Parameter((m, m), name="R_half")
+    g = cp.Variable(name="gamma")
+    Q = cp.Variable((n, n), symmetric=True, name="Q")
+    Y = cp.Variable((m, n), name="Y")
+    K = cp.Variable((m, p), name="K")
+    Ip, Im, In = np.eye(p), np.eye(m), np.eye(n)
+    xcol = cp.reshape(x, (n, 1), order="F")
+    blocks = [cp.bmat([[np.ones((1, 1)), xcol.T], [xcol, Q]])]
+    for l in range(n_vertices):
+        A = cp.Parameter((n, n), name=f"A_{l}")
+        B = cp.Parameter((n, m), name=f"B_{l}")
+        D = cp.Parameter((n, p), name=f"D_{l}")
+        V = A @ Q + B @ Y
+        N = D + B @ K
+        blocks.append(cp.bmat([
+            [one_minus_ab * Q, np.zeros((n, p)), V.T, (Rh @ Y).T, (Mh @ Q).T],
+            [np.zeros((p, n)), alpha * Ip, N.T, (Rh @ K).T, np.zeros((p, n))],
+            [V, N, Q, np.zeros((n, m)), np.zeros((n, n))],
+            [Rh @ Y, Rh @ K, np.zeros((m, n)), g * Im, np.zeros((m, n))],
+            [Mh @ Q, np.zeros((n, p)), np.zeros((n, n)), np.zeros((n, m)), g * In],
+        ]))
+    r2 = np.sqrt(2.0)
+    DY, DK = cp.diag(u_inv) @ Y, cp.diag(u_inv) @ K
+    blocks.append(cp.bmat([
+        [np.eye(m), r2 * DY, r2 * DK],
+        [r2 * DY.T, Q, np.zeros((n, p))],
+        [r2 * DK.T, np.zeros((p, n)), beta_inv * Ip],
+    ]))
+    cons = [_sym(b) >> margin * np.eye(b.shape[0]) for b in blocks]
+    problem = cp.Problem(cp.Minimize(g + tie_break * cp.sum_squares(K)), cons)
+    if not problem.is_dpp():
+        raise AssertionError("AgentLMI: the problem is not DPP")  # guarded by a test too
+    return problem
+
+
 class AgentLMI:
     """Eq. 20 for one agent, built once and re-solved.
 
@@ -96,8 +154,10 @@ class AgentLMI:
         A block counts as satisfied when its smallest eigenvalue is ``>= -cert_tol`` times
         ``max(1, max |entry|)`` (:func:`certified`).
     backend : str
-        ``fast`` (Clarabel called directly on the canonicalised data) or ``cvxpy``
+        ``fast`` (the compiled problem, Clarabel called directly) or ``cvxpy``
         (``problem.solve``); same formulation, same solver and settings.
+    cache : ProblemCache, optional
+        Where the compiled problem is found or put (shared by agents of the same shape).
     """
 
     def __init__(
@@ -111,6 +171,7 @@ class AgentLMI:
         margin: float = 1e-7,
         cert_tol: float = 1e-7,
         backend: str = "fast",
+        cache: ProblemCache | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"AgentLMI.backend: expected one of {list(BACKENDS)}, got {backend!r}")
@@ -122,57 +183,15 @@ class AgentLMI:
         self.vertices = vertices
         self.M_half = sqrtm_psd(M)
         self.R_half = sqrtm_psd(R)
-
-        self.x = cp.Parameter(n, name="x_normalised")
-        self.alpha = cp.Parameter(nonneg=True, name="alpha")
-        self.one_minus_ab = cp.Parameter(nonneg=True, name="one_minus_alpha_beta")
-        self.beta_inv = cp.Parameter(nonneg=True, name="beta_inv")
-        # 1 / u_max (normalised): the input LMI is written after the congruence diag(1/u_max, I, I),
-        # so its data stay of order one however small ||x|| is (rho = u_max^2 / s^2 would not).
-        self.u_inv = cp.Parameter(m, nonneg=True, name="inverse_input_bound")
-
-        self.gamma = cp.Variable(name="gamma")
-        self.Q = cp.Variable((n, n), symmetric=True, name="Q")
-        self.Y = cp.Variable((m, n), name="Y")
-        self.K = cp.Variable((m, p), name="K")
-
-        Q, Y, K, g = self.Q, self.Y, self.K, self.gamma
-        Mh, Rh = self.M_half, self.R_half
-        In, Ip, Im = np.eye(n), np.eye(p), np.eye(m)
-        xcol = cp.reshape(self.x, (n, 1), order="F")
-        blocks = [cp.bmat([[np.ones((1, 1)), xcol.T], [xcol, Q]])]
-        for v in vertices:
-            V = v.A @ Q + v.B @ Y
-            N = v.D + v.B @ K
-            blocks.append(
-                cp.bmat(
-                    [
-                        [self.one_minus_ab * Q, np.zeros((n, p)), V.T, (Rh @ Y).T, (Mh @ Q).T],
-                        [np.zeros((p, n)), self.alpha * Ip, N.T, (Rh @ K).T, np.zeros((p, n))],
-                        [V, N, Q, np.zeros((n, m)), np.zeros((n, n))],
-                        [Rh @ Y, Rh @ K, np.zeros((m, n)), g * Im, np.zeros((m, n))],
-                        [Mh @ Q, np.zeros((n, p)), np.zeros((n, n)), np.zeros((n, m)), g * In],
-                    ]
-                )
-            )
-        r2 = np.sqrt(2.0)
-        DY, DK = cp.diag(self.u_inv) @ Y, cp.diag(self.u_inv) @ K
-        blocks.append(
-            cp.bmat(
-                [
-                    [np.eye(m), r2 * DY, r2 * DK],
-                    [r2 * DY.T, Q, np.zeros((n, p))],
-                    [r2 * DK.T, np.zeros((p, n)), self.beta_inv * Ip],
-                ]
-            )
-        )
         self.names = ("x_in_ellipsoid",) + tuple(f"decrease_vertex_{l}" for l in range(len(vertices))) + ("input_bound",)
-        cons = [_sym(b) >> margin * np.eye(b.shape[0]) for b in blocks]
-        self.problem = cp.Problem(cp.Minimize(g + tie_break * cp.sum_squares(K)), cons)
-        if not self.problem.is_dpp():
-            raise AssertionError("AgentLMI: the problem is not DPP")  # guarded by a test too
+        structure = {"n": n, "m": m, "p": p, "n_vertices": len(vertices), "tie_break": tie_break, "margin": margin}
+        self.solver = ParametricSolver(problem_key("lmi", structure, lmi_problem),
+                                       lambda: lmi_problem(**structure), backend, cache)
         self.backend = backend
-        self._fast = FastProblem(self.problem) if backend == "fast" else None
+        # The data that do not change between steps.
+        self._fixed: dict[str, Array] = {"M_half": self.M_half, "R_half": self.R_half}
+        for l, v in enumerate(vertices):
+            self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
 
     def solve(self, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
         """Solve eq. 20 at estimate ``x_hat`` with ``alpha beta = alpha_beta`` and bound ``beta``.
@@ -181,23 +200,41 @@ class AgentLMI:
         """
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
         beta_n = beta / s**2
-        self.x.value = np.asarray(x_hat, dtype=float) / s
-        self.alpha.value = alpha_beta / beta_n
-        self.one_minus_ab.value = 1.0 - alpha_beta
-        self.beta_inv.value = 1.0 / beta_n
-        self.u_inv.value = s / self.u_max
-        status, failed, t = solve_with(self.problem, self._fast)
-        if failed or self.Q.value is None or self.gamma.value is None:
+        x_n = np.asarray(x_hat, dtype=float) / s
+        alpha_n = alpha_beta / beta_n
+        res = self.solver.solve({**self._fixed, "x_normalised": x_n, "alpha": alpha_n,
+                                 "one_minus_alpha_beta": 1.0 - alpha_beta, "beta_inv": 1.0 / beta_n,
+                                 "inverse_input_bound": s / self.u_max})
+        status, t, val = res.status, res.solve_time, res.values
+        if res.failed or val is None:
             nan = np.full((self.n, self.n), np.nan)
             return LMISolution(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
                                np.full((self.m, self.p), np.nan), np.nan, beta, (), self.names, t)
-        Qn, Yn, Kn, gn = self.Q.value, self.Y.value, self.K.value, float(self.gamma.value)
-        blocks = lmi_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Kn, gn, self.x.value,
-                            float(self.alpha.value), alpha_beta, beta_n, (self.u_max / s) ** 2)
+        Qn, Yn, Kn, gn = val["Q"], val["Y"], val["K"], float(val["gamma"])
+        blocks = lmi_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Kn, gn, x_n,
+                            alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2)
         eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
-        ok = status == cp.OPTIMAL and certified(blocks, eig, self.cert_tol)
+        ok = status == "optimal" and certified(blocks, eig, self.cert_tol)
         return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
                            alpha_beta / beta, beta, eig, self.names, t)
+
+    def recheck(self, sol: LMISolution, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
+        """``sol`` re-checked at new data ``(x_hat, alpha_beta, beta)``, by eigenvalues, without solving.
+
+        The blocks are evaluated in the normalised coordinates of :meth:`solve` at this data
+        (``Q, Y, gamma`` divided by ``s^2``). The result has ``ok`` True when every block is
+        certified (the same acceptance as a fresh solve), ``solver_status = "reused"`` and the
+        new ``alpha``, ``beta``. A certified result satisfies eq. 20 at this step exactly as a
+        fresh solution would; it is only not the smallest ``gamma``.
+        """
+        s = max(float(np.linalg.norm(x_hat)), 1e-12)
+        beta_n = beta / s**2
+        blocks = lmi_blocks(self.vertices, self.M_half, self.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
+                            sol.gamma / s**2, np.asarray(x_hat, dtype=float) / s, alpha_beta / beta_n, alpha_beta,
+                            beta_n, (self.u_max / s) ** 2)
+        eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
+        return LMISolution(certified(blocks, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
+                           alpha_beta / beta, beta, eig, self.names, 0.0)
 
     def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
               alpha_beta: float, beta: float, rho: Array) -> tuple[float, ...]:

@@ -14,6 +14,7 @@ from ..plant.model import ConfigError, DiscreteChain
 from ..plant.uncertainty import NoiseSpec
 from .agent import CentralAgent, LinkAgent
 from .cmpc import CentralizedMPC, CMPCParams
+from .compiled import ProblemCache
 from .dmpc import DistributedMPC, DMPCParams
 from .l1 import L1AdaptiveController, L1Params
 from .rdlmpc import RDLMPCController, RDLMPCParams
@@ -40,16 +41,21 @@ def check_method(method: str) -> str:
     return method
 
 
-def link_agent(method: str, chain: DiscreteChain, i: int, noise: NoiseSpec, params: MethodParams) -> LinkAgent:
-    """Agent ``i`` of a distributed method: its DKF and its controller."""
+def link_agent(method: str, chain: DiscreteChain, i: int, noise: NoiseSpec, params: MethodParams,
+               cache: ProblemCache | None = None) -> LinkAgent:
+    """Agent ``i`` of a distributed method: its DKF and its controller.
+
+    ``cache`` shares the compiled optimisation problems between agents of the same shape (and,
+    persisted, between processes: :mod:`rdlmpc.launch.problemcache`).
+    """
     check_method(method)
     if method not in DISTRIBUTED:
         raise ConfigError(f"run.method: {method!r} is centralized; it has no per-link agents")
     u_max = np.array([chain.spec.u_max[i]])
     if method == "rd-lmpc":
-        ctrl = RDLMPCController(chain.nominal[i], chain.vertices[i], u_max, params.rd_lmpc)
+        ctrl = RDLMPCController(chain.nominal[i], chain.vertices[i], u_max, params.rd_lmpc, cache)
     elif method == "d-mpc":
-        ctrl = DistributedMPC(chain.nominal[i], u_max, params.d_mpc)
+        ctrl = DistributedMPC(chain.nominal[i], u_max, params.d_mpc, cache)
     else:
         ctrl = L1AdaptiveController(chain.spec, i, chain.Ts, params.l1)
     return LinkAgent(chain, i, noise, ctrl, dkf_form=params.dkf_form, sigma0=params.sigma0)

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..launch.problemcache import DiskProblemCache, cache_dir
 from ..launch.transport import NodeTransport, PeerChange
 from ..plant.model import discretise
 from ..protocol.config import RunConfig
@@ -141,7 +142,10 @@ def effective_neighbour_deadline(cfg: RunConfig) -> float:
 def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_config: str | None = None) -> int:
     """The agent process of ``link``; returns when the plant says the run is finished."""
     chain = discretise(cfg.chain, cfg.run.Ts)
-    agent = link_agent(cfg.run.method, chain, link, cfg.noise, cfg.method_params)
+    problems = DiskProblemCache(cache_dir())  # filled by the launcher: no cvxpy import here
+    agent = link_agent(cfg.run.method, chain, link, cfg.noise, cfg.method_params, problems)
+    if problems.compiled:
+        log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     node = agent_node(link)
     agent.warm_up()
     rejoin = restarts_from_env() > 0

@@ -8,7 +8,9 @@ Each step, agent ``i``:
    solves the LMI of eq. 20 (:class:`~rdlmpc.agents.lmi.AgentLMI`) for ``gamma, Q, F, K``;
    the solution is accepted only if every block's smallest eigenvalue, computed with numpy
    at the returned values, is ``>= -cert_tol``; otherwise the last certified gains are used
-   and the certificate says so;
+   and the certificate says so. With ``lmi_reuse`` the last certified solution is first
+   re-checked, by the same eigenvalues, at this step's data; if it still certifies it is kept
+   (status ``reused``) and eq. 20 is not solved (see "Reuse" below);
 3. with ``horizon > 0``, solves the l1-regularised QP (:class:`~rdlmpc.agents.horizon_qp.HorizonQP`)
    with terminal cost ``x' P x`` (``P = gamma Q^-1``) and terminal set ``x' Q^-1 x <= 1``, and
    applies its first input; with ``horizon = 0`` (or a failed QP) it applies the LMI law
@@ -24,6 +26,16 @@ The rules (math notes, section 2; ``docs/modelling.md``):
 * ``alpha = alpha_beta / beta``: the product ``alpha beta`` is the scale-free knob (the
   contraction the LMI demands), fixed, or chosen per step as the value in ``alpha_search``
   that gives the smallest ``gamma``.
+
+**Reuse** (``lmi_reuse = True``; off in the paper preset). What the stability argument needs at
+step ``k`` is *a* solution of eq. 20 at this step's data (``x(k|k)``, ``alpha``, ``beta``), not
+the smallest ``gamma``: then ``V = x' P x`` decreases as (*) of :mod:`~rdlmpc.agents.lmi` says
+for every vertex. The last certified ``(gamma, Q, Y, K)`` is such a solution whenever its blocks,
+evaluated at the new data, pass the same eigenvalue check a fresh solve must pass; that check
+costs four small ``eigvalsh`` (~0.1 ms) against a ~4 ms SDP solve. Eq. 20 is solved afresh
+when the check fails (e.g. ``beta`` grew) or, if ``lmi_max_age > 0``, the solution is that
+many steps old. On the paper preset (3 seeds) this solves 1.1 % of the steps and changes the
+closed-loop cost by -0.07 % (``docs/performance.md``).
 """
 
 from __future__ import annotations
@@ -33,8 +45,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..plant.model import AgentModel, Array, ConfigError
-from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, Certificate, ControlDecision, LocalObservation,
+from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, Certificate, ControlDecision, LocalObservation,
                    predict_neighbours, saturate)
+from .compiled import ProblemCache
 from .horizon_qp import HorizonQP
 from .lmi import BACKENDS, AgentLMI, LMISolution
 
@@ -72,6 +85,14 @@ class RDLMPCParams:
     backend : str
         How the LMI and the QP are solved: ``fast`` (Clarabel called directly on the
         canonicalised cvxpy data) or ``cvxpy`` (``problem.solve``). Same maths, same solver.
+    lmi_reuse : bool
+        Keep the last certified LMI solution while it still certifies at this step's data,
+        instead of solving eq. 20 every step (module docstring, "Reuse"). False: the paper.
+    lmi_max_age : int
+        With ``lmi_reuse``: solve eq. 20 afresh at least every ``lmi_max_age`` steps; 0 (default)
+        sets no limit. A fresh minimum-``gamma`` solution is tight at ``x(k|k)`` (the estimate on
+        the ellipsoid's boundary), so the next check often fails: forcing refreshes makes
+        re-solves cascade (max age 50: 28 % of steps solved, against 1 % with no limit).
     """
 
     M: float = 1.0
@@ -87,6 +108,8 @@ class RDLMPCParams:
     terminal_set: bool = True
     cert_tol: float = 1e-7
     backend: str = "fast"
+    lmi_reuse: bool = False
+    lmi_max_age: int = 0
 
     def __post_init__(self) -> None:
         p = "rd_lmpc"
@@ -107,13 +130,17 @@ class RDLMPCParams:
             raise ConfigError(f"{p}.epsilon: must be > 0, got {self.epsilon}")
         if self.backend not in BACKENDS:
             raise ConfigError(f"{p}.backend: expected one of {list(BACKENDS)}, got {self.backend!r}")
+        if not isinstance(self.lmi_reuse, bool):
+            raise ConfigError(f"{p}.lmi_reuse: expected true or false, got {self.lmi_reuse!r}")
+        if not isinstance(self.lmi_max_age, int) or isinstance(self.lmi_max_age, bool) or self.lmi_max_age < 0:
+            raise ConfigError(f"{p}.lmi_max_age: expected an integer >= 0 (0: no limit), got {self.lmi_max_age!r}")
 
 
 class RDLMPCController:
     """RD-LMPC for agent ``i`` (implements :class:`~rdlmpc.agents.base.LinkController`)."""
 
     def __init__(self, nominal: AgentModel, vertices: tuple[AgentModel, ...], u_max: Array,
-                 params: RDLMPCParams = RDLMPCParams()) -> None:
+                 params: RDLMPCParams = RDLMPCParams(), cache: ProblemCache | None = None) -> None:
         self.params = params
         self.nominal = nominal
         n, m = nominal.B.shape
@@ -121,10 +148,11 @@ class RDLMPCController:
         self.u_max = np.asarray(u_max, dtype=float)
         M, R = params.M * np.eye(n), params.R * np.eye(m)
         self.lmi = AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol,
-                            backend=params.backend)
+                            backend=params.backend, cache=cache)
         self.qp = (HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon,
-                             terminal_set=params.terminal_set, backend=params.backend) if params.horizon > 0 else None)
+                             terminal_set=params.terminal_set, backend=params.backend, cache=cache) if params.horizon > 0 else None)
         self.last: LMISolution | None = None
+        self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
 
     # -- rules ---------------------------------------------------------------------------
     def beta(self, obs: LocalObservation, z_pred: Array) -> float:
@@ -137,9 +165,9 @@ class RDLMPCController:
 
     def warm_up(self, obs: LocalObservation) -> None:
         """Compile both problems with one solve at ``obs``, then forget the result."""
-        last = self.last
+        last, age = self.last, self.age
         self.step(obs)
-        self.last = last
+        self.last, self.age = last, age
 
     # -- step ----------------------------------------------------------------------------
     def step(self, obs: LocalObservation) -> ControlDecision:
@@ -147,14 +175,19 @@ class RDLMPCController:
         zh = np.asarray(obs.z_hat, dtype=float)
         z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.n)
         beta = self.beta(obs, z_pred)
-        sols = [self.lmi.solve(x, ab, beta) for ab in (self.params.alpha_search or (self.params.alpha_beta,))]
+        reused = self._reuse(x, beta)
+        if reused is not None:
+            sols, self.age = [reused], self.age + 1
+        else:
+            sols = [self.lmi.solve(x, ab, beta) for ab in (self.params.alpha_search or (self.params.alpha_beta,))]
+            self.age = 0
         best = min((s for s in sols if s.ok), key=lambda s: s.gamma, default=None)
         if best is not None:
             self.last = best
         use = self.last  # this step's certified solution, else the last certified gains, else None
         shown = best or sols[-1]  # what the solver said this step (why it failed, if it did)
         if best is not None:
-            status, detail = STATUS_OPTIMAL, ""
+            status, detail = (STATUS_REUSED if reused is not None else STATUS_OPTIMAL), ""
         else:
             eig = f"{min(shown.min_eig):.3g}" if shown.min_eig else "n/a"
             status = STATUS_FALLBACK if use is not None else STATUS_NONE
@@ -172,6 +205,15 @@ class RDLMPCController:
             solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
         )
         return ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
+
+    def _reuse(self, x: Array, beta: float) -> LMISolution | None:
+        """The last certified solution if ``lmi_reuse`` is on and it certifies at this data, else None."""
+        last = self.last
+        max_age = self.params.lmi_max_age
+        if not self.params.lmi_reuse or last is None or (max_age and self.age >= max_age):
+            return None
+        r = self.lmi.recheck(last, x, last.alpha * last.beta, beta)
+        return r if r.ok else None
 
     def _input(self, x: Array, zh: Array, z_pred: Array, use: LMISolution | None) -> tuple[Array, Array, str, float]:
         """``(u, plan, qp_status, qp_solve_time)`` from the QP, else the LMI law, else zero."""

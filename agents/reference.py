@@ -15,6 +15,7 @@ from ..plant.model import Array, ChainSpec, discretise
 from ..plant.plant import ChainPlant
 from ..plant.uncertainty import AlphaSignal, NoiseSpec
 from .base import Certificate
+from .compiled import ProblemCache
 from .methods import MethodParams, central_agent, check_method, link_agent
 
 
@@ -76,7 +77,8 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
             certs.append([d.certificate])
             times[k, :] = d.certificate.solve_time if d.certificate else 0.0
     else:
-        agents = [link_agent(method, chain, i, scenario.noise, params) for i in range(N)]
+        cache = ProblemCache()  # agents of the same shape share one compiled problem
+        agents = [link_agent(method, chain, i, scenario.noise, params, cache) for i in range(N)]
         for a in agents:
             a.warm_up()  # exactly as the node does before it is ready
         for k in range(T):

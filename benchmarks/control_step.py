@@ -8,7 +8,10 @@ Run::
 In one invocation, on the reference loop of ``benchmarks/core.py`` (paper preset, real closed
 loop, plant and noise included, only ``decide`` timed, after a warm-up of 3 ticks):
 
-(a) ``backend="fast"``: Clarabel called directly on the canonicalised data (``agents/fastsolve.py``);
+(a) ``backend="fast"``: Clarabel called directly on the compiled problem (``agents/compiled.py``),
+    eq. 20 solved every step, as the paper does;
+(a') the same with ``lmi_reuse = true``: eq. 20 solved only when the last solution no longer
+    certifies at this step's data (``agents/rdlmpc.py``, "Reuse");
 (b) ``backend="cvxpy"``: the same problems built once, re-solved through ``problem.solve`` (DPP);
 (c) the cvxpy problems rebuilt every step: a new ``RDLMPCController`` (so a new ``AgentLMI`` and
     ``HorizonQP``, ``backend="cvxpy"``) constructed inside each timed step, carrying over only
@@ -29,6 +32,7 @@ import time
 
 import numpy as np
 
+from rdlmpc.agents.compiled import ProblemCache
 from rdlmpc.agents.methods import MethodParams, central_agent, link_agent
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.plant.model import discretise
@@ -63,7 +67,8 @@ def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False) -> tup
     plant = ChainPlant(sc.chain, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
     N = sc.chain.n_links
     t0 = time.perf_counter()
-    agents = [link_agent("rd-lmpc", chain, i, sc.noise, params) for i in range(N)]
+    cache = ProblemCache()  # as in the runtime: agents of one shape share their compiled problems
+    agents = [link_agent("rd-lmpc", chain, i, sc.noise, params, cache) for i in range(N)]
     build = time.perf_counter() - t0
     times: list[float] = []
     for k in range(sc.n_ticks):
@@ -118,13 +123,15 @@ def main() -> None:
     args = ap.parse_args()
     base = preset("paper").method_params
 
-    def with_backend(b: str) -> MethodParams:
-        return dataclasses.replace(base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b))
+    def with_backend(b: str, reuse: bool = False) -> MethodParams:
+        return dataclasses.replace(base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b, lmi_reuse=reuse))
 
     sc3 = scenario(3, args.duration)
     rows = {}
     ta, ba = distributed_steps(sc3, with_backend("fast"))
     rows["(a) fast backend"] = stats(ta)
+    tr, _ = distributed_steps(sc3, with_backend("fast", reuse=True))
+    rows["(a') fast, lmi_reuse"] = stats(tr)
     tb, bb = distributed_steps(sc3, with_backend("cvxpy"))
     rows["(b) cvxpy, built once (DPP)"] = stats(tb)
     tc, _ = distributed_steps(scenario(3, args.rebuild_duration), with_backend("cvxpy"), rebuild=True)
@@ -135,12 +142,16 @@ def main() -> None:
     for name, (med, p99, n) in rows.items():
         print(f"{name:32s} {med:10.3f} {p99:8.3f} {n:6d}")
     a, b, c = rows["(a) fast backend"], rows["(b) cvxpy, built once (DPP)"], rows["(c) cvxpy, rebuilt every step"]
+    r = rows["(a') fast, lmi_reuse"]
     print(f"ratio (c)/(a): median {c[0] / a[0]:.1f}x, p99 {c[1] / a[1]:.1f}x")
+    print(f"ratio (c)/(a'): median {c[0] / r[0]:.1f}x, p99 {c[1] / r[1]:.1f}x")
     print(f"ratio (b)/(a): median {b[0] / a[0]:.2f}x, p99 {b[1] / a[1]:.2f}x")
     print(f"construction of 3 agents: fast {ba:.2f} s, cvxpy {bb:.2f} s")
 
     t3, _ = distributed_steps(scenario(3, args.chain_duration), with_backend("fast"))
     tN, bN = distributed_steps(scenario(args.big_n, args.chain_duration), with_backend("fast"))
+    t3r, _ = distributed_steps(scenario(3, args.chain_duration), with_backend("fast", reuse=True))
+    tNr, _ = distributed_steps(scenario(args.big_n, args.chain_duration), with_backend("fast", reuse=True))
     m3, mN = stats(t3), stats(tN)
     print(f"\nfast per-agent step vs chain length ({args.chain_duration:g} s simulated)")
     print(f"{'N':>4s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
@@ -148,6 +159,9 @@ def main() -> None:
     print(f"{args.big_n:4d} {mN[0]:10.3f} {mN[1]:8.3f} {mN[2]:6d}")
     print(f"ratio N={args.big_n} / N=3: median {mN[0] / m3[0]:.2f}, p99 {mN[1] / m3[1]:.2f}; "
           f"building {args.big_n} agents took {bN:.1f} s")
+    m3r, mNr = stats(t3r), stats(tNr)
+    print(f"with lmi_reuse: N=3 {m3r[0]:.3f} / {m3r[1]:.3f} ms, N={args.big_n} {mNr[0]:.3f} / {mNr[1]:.3f} ms "
+          f"(median / p99), ratio {mNr[0] / m3r[0]:.2f}")
 
     if args.cmpc_budget <= 0:
         return

@@ -16,11 +16,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..agents.base import CERTIFIED_STATUSES
 from ..agents.lmi import lmi_blocks
 from ..plant.model import AgentModel
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.mcaplog import RunLog, read_run
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, PlantStats, PlantTruth
+from ..protocol.messages import Certificate, Control, Estimate, Measurement, PlantStats, PlantTruth, RunEvent
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the
@@ -51,10 +52,20 @@ class Summary:
     lost_bytes: int = 0
     tick_walls: list[float] = field(default_factory=list)
     step_times: list[float] = field(default_factory=list)
+    #: Per message type: what the nodes say they published (``sent.*`` in their ``stopped``
+    #: events) and what the file holds. Equal for a recording that lost nothing.
+    published: dict[str, int] = field(default_factory=dict)
+    recorded: dict[str, int] = field(default_factory=dict)
+    nodes_reporting: tuple[str, ...] = ()
 
     @property
     def cost(self) -> float:
         return float(sum(self.cost_per_link))
+
+    @property
+    def lost_messages(self) -> int:
+        """Published but not in the file (``sum published - sum recorded``; 0 when nothing was lost)."""
+        return sum(self.published.values()) - sum(self.recorded.values())
 
 
 def config_of(log: RunLog) -> tuple[str, RunConfig]:
@@ -141,7 +152,7 @@ def summarise(path: str) -> Summary:
             s.step_times.append(msg.step_time)
             if msg.fallback:
                 s.fallbacks += 1
-            if msg.status == "optimal" and msg.link >= 0:
+            if msg.status in CERTIFIED_STATUSES and msg.link >= 0:
                 if msg.link not in verts:
                     verts[msg.link] = vertices_of(log, msg.link)
                 w = recheck(msg, verts[msg.link], cfg.rd_lmpc.M, cfg.rd_lmpc.R, cfg.chain.u_max[msg.link])
@@ -180,7 +191,31 @@ def summarise(path: str) -> Summary:
             x = x_by_k[k].reshape(N, 2)
             cost += cfg.rd_lmpc.M * np.sum(x**2, axis=1) + cfg.rd_lmpc.R * u_by_k[k] ** 2
     s.cost_per_link = cost.tolist()
+    s.published, s.recorded, s.nodes_reporting = delivery(log)
     return s
+
+
+def delivery(log: RunLog) -> tuple[dict[str, int], dict[str, int], tuple[str, ...]]:
+    """``(published, recorded, nodes)``: the nodes' own ``sent.<Type>`` counts (from their last
+    ``stopped`` event, which counts itself) against the messages of each type in the file.
+
+    Events the launcher publishes (restarts, shutdown) are recorded but in no node's count, so
+    with incidents ``recorded`` can exceed ``published`` by those.
+    """
+    stopped: dict[str, dict[str, int]] = {}
+    for _, _, m in log.of_type(RunEvent):
+        if m.event == "stopped" and m.detail.startswith("{"):
+            try:
+                stopped[m.node] = {k: int(v) for k, v in json.loads(m.detail).items()}
+            except (ValueError, AttributeError, TypeError):
+                continue
+    published: Counter = Counter()
+    for counters in stopped.values():
+        for k, v in counters.items():
+            if k.startswith("sent."):
+                published[k[len("sent."):]] += v
+    recorded = Counter(type(m).__name__ for _, _, m in log.messages)
+    return dict(published), dict(recorded), tuple(sorted(stopped))
 
 
 def format_summary(s: Summary) -> str:
@@ -193,6 +228,9 @@ def format_summary(s: Summary) -> str:
     lines.append(f"channels: {len(raw)} raw (+ JSON views), messages: {sum(raw.values())}")
     for name in sorted(s.missing):
         lines.append(f"  {name:12s} missing {s.missing[name]:5d}  duplicated {s.duplicated[name]:5d}")
+    if s.nodes_reporting:
+        lines.append(f"delivery: published {sum(s.published.values())}, recorded {sum(s.recorded.values())}, "
+                     f"lost {s.lost_messages} ({len(s.nodes_reporting)} nodes reported their counts)")
     lines.append(f"deadline misses: {s.deadline_misses}   input bound violations: {s.bound_violations}")
     if s.certificates:
         lines.append(f"certificates: {s.certificates}, re-checked OK {s.certificates_ok}, fallbacks {s.fallbacks}, "

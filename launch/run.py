@@ -20,6 +20,7 @@ controller and the recorder are not restarted: their death ends the run.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import secrets
 import sys
@@ -33,6 +34,7 @@ from ..plant.node import expected_nodes
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.messages import PlantStats, RunEvent
+from .problemcache import DiskProblemCache, cache_dir, precompile
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
 from .transport import PeerChange, PeerMonitor
 from .zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
@@ -58,6 +60,17 @@ class LaunchPlan:
     expected: frozenset[str]
 
 
+#: Thread pools of the numerical libraries, one thread per node process. Every node is
+#: single-threaded by design (N processes already share the cores), and an idle OpenBLAS pool
+#: spins: without this the plant process alone burnt 0.44 cores at N = 3 (0.11 with it).
+SINGLE_THREADED = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def node_env() -> dict[str, str]:
+    """:data:`SINGLE_THREADED`, except what the user set in the environment (theirs wins)."""
+    return {k: v for k, v in SINGLE_THREADED.items() if k not in os.environ}
+
+
 def node_argv(role: str, config_path: Path, run: str, connect: str, *extra: str,
               zenoh_config: str | None = None) -> list[str]:
     argv = [sys.executable, "-m", "rdlmpc.launch.cli", role, "--config", str(config_path), "--run", run,
@@ -73,16 +86,18 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     run = run or new_run_id()
     run_dir = out.with_suffix("").with_name(out.stem + ".logs")
     config_path = run_dir / "config.json"
+    env = node_env()
     procs = [ProcessSpec("recorder", node_argv("record", config_path, run, endpoint, "--out", str(out),
-                                               zenoh_config=zenoh_config)),
-             ProcessSpec("plant", node_argv("plant", config_path, run, endpoint, zenoh_config=zenoh_config))]
+                                               zenoh_config=zenoh_config), env=env),
+             ProcessSpec("plant", node_argv("plant", config_path, run, endpoint, zenoh_config=zenoh_config),
+                         env=env)]
     if cfg.run.method == "c-mpc":
         procs.append(ProcessSpec("central", node_argv("central", config_path, run, endpoint,
-                                                      zenoh_config=zenoh_config)))
+                                                      zenoh_config=zenoh_config), env=env))
     else:
         procs += [ProcessSpec(f"agent-{i}", node_argv("agent", config_path, run, endpoint, "--link", str(i),
                                                       zenoh_config=zenoh_config),
-                              restart=restart_agents, max_restarts=AGENT_RESTARTS)
+                              restart=restart_agents, max_restarts=AGENT_RESTARTS, env=env)
                   for i in range(cfg.chain.n_links)]
     expected = frozenset(expected_nodes(cfg) | {"plant"})
     return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
@@ -122,6 +137,12 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents)
         plan.run_dir.mkdir(parents=True, exist_ok=True)
         plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
+        # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
+        problems = DiskProblemCache(cache_dir())
+        if problems.directory is not None:
+            n, dt = precompile(cfg, problems)
+            if n:
+                _say(progress, f"compiled {n} optimisation problem(s) in {dt:.1f} s into {problems.directory}")
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=zenoh_config))
         try:
             return _supervise(cfg, plan, session, progress, ready_timeout)

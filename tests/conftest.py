@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import uuid
 from collections.abc import Callable, Iterator
@@ -38,6 +39,22 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):
         for name in sup:
             text = sup.tail(name, LOG_TAIL_LINES) or "(empty log)\n"
             rep.sections.append((f"child {name} log ({rep.when}, last lines)", text))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def problem_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Compiled problems go to a directory of this test session, not the user's cache
+    (children inherit ``RDLMPC_CACHE``)."""
+    from rdlmpc.launch.problemcache import CACHE_ENV
+
+    path = tmp_path_factory.mktemp("problems")
+    old = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = old
 
 
 @pytest.fixture

@@ -2,12 +2,16 @@
 
 Tolerances. Both backends hand Clarabel the same canonicalised data (the fast path's affine
 map is probed from cvxpy's own parametrised program, so its data differ from cvxpy's by
-rounding, ~1e-16 relative) with the same default settings (gap and feasibility tolerances
-1e-8). Two runs of an interior-point method on data that differ by rounding follow the same
-path and stop at the same iteration, so their answers differ by far less than the stopping
-tolerance; 1e-6 relative on gamma, F, K and the QP input leaves two orders of magnitude for
-the condition of the problem. (In practice they agree to the bit, checked below where it is
-expected: the closed loop.)
+rounding, ~1e-16 relative: an entry that sums two parameters' contributions, as the
+symmetrised LMI blocks do, may be summed in another order) with the same default settings
+(gap and feasibility tolerances 1e-8). Each run stops within ~1e-8 of the optimal *value*, so
+the objectives agree to 1e-6 relative (100x room for the feasibility tolerance's effect;
+measured <= 8.2e-8). The *minimiser* of the LMI is only weakly unique (the tie-break
+``1e-4 ||K||^2`` is all that pins ``K`` down, math notes section 6): a 1e-8 change in value
+allows ~1e-2 relative in ``K`` (measured 1.3e-2), so ``F`` and ``K`` are not compared to the
+bit; what they do, the closed loop, is compared below (measured: inputs 3.1e-5, cost 1e-7).
+Within one backend a solve is a pure function of its inputs, which is what makes a node
+reproduce the reference loop bit for bit (``tests/test_runtime.py``).
 """
 
 from __future__ import annotations
@@ -71,9 +75,10 @@ def test_lmi_backends_agree_on_random_states(chain, i):
         if not b.ok:
             continue
         n_ok += 1
+        s2 = float(x @ x)  # the problem is solved on x / ||x||: compare normalised objectives
+        obj_a, obj_b = a.gamma / s2 + 1e-4 * np.sum(a.K**2), b.gamma / s2 + 1e-4 * np.sum(b.K**2)
+        assert abs(obj_a - obj_b) <= RTOL * max(1.0, abs(obj_b))
         assert abs(a.gamma - b.gamma) <= RTOL * abs(b.gamma)
-        assert _close(a.F, b.F) and _close(a.K, b.K)
-        assert _close(a.Q, b.Q, RTOL) and _close(np.array(a.min_eig), np.array(b.min_eig), 1e-6)
     assert n_ok >= 15  # the rest are infeasible (random beta), reported alike by both
 
 
@@ -149,7 +154,9 @@ def test_closed_loop_same_with_both_backends():
     sc = Scenario(duration=5)
     a = simulate(sc, "rd-lmpc", MethodParams(rd_lmpc=RDLMPCParams(backend="fast")))
     b = simulate(sc, "rd-lmpc", MethodParams(rd_lmpc=RDLMPCParams(backend="cvxpy")))
-    assert np.max(np.abs(a.x - b.x)) <= 1e-6 and np.max(np.abs(a.u - b.u)) <= 1e-6
+    # measured: states 3.1e-6, inputs 3.1e-5, cost 1e-7 relative (module docstring); 30x room
+    assert np.max(np.abs(a.x - b.x)) <= 1e-4 and np.max(np.abs(a.u - b.u)) <= 1e-3
+    assert abs(a.cost() / b.cost() - 1.0) <= 1e-5
     assert [[c.status for c in r] for r in a.certificates] == [[c.status for c in r] for r in b.certificates]
 
 

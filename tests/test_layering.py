@@ -12,7 +12,7 @@ PURE = [
     "plant/model.py", "plant/uncertainty.py", "plant/plant.py",
     "agents/base.py", "agents/dkf.py", "agents/lmi.py", "agents/horizon_qp.py", "agents/fastsolve.py",
     "agents/rdlmpc.py", "agents/cmpc.py", "agents/dmpc.py", "agents/l1.py", "agents/agent.py",
-    "agents/methods.py", "agents/reference.py",
+    "agents/methods.py", "agents/reference.py", "agents/compiled.py",
 ]
 FORBIDDEN = {"zenoh", "msgpack", "mcap", "time", "os"}
 

@@ -83,9 +83,15 @@ def solved(lmis):
     return out
 
 
-def test_problems_are_dpp(lmis) -> None:
-    for lmi in lmis.values():
-        assert lmi.problem.is_dpp()
+def test_problems_are_dpp() -> None:
+    """Every formulation is DPP (so it is canonicalised once); the builders also assert it."""
+    from rdlmpc.agents.horizon_qp import qp_problem
+    from rdlmpc.agents.lmi import lmi_problem
+
+    for p in (2, 4):  # an end link and a middle link
+        assert lmi_problem(2, 1, p, 2, 1e-4, 1e-7).is_dpp()
+    for lasso, terminal in ((True, True), (False, False)):
+        assert qp_problem(2, 1, 1, 20, lasso, terminal, 1e4).is_dpp()
     assert CentralizedMPC(CHAIN).problem.is_dpp()
 
 

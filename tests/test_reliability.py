@@ -241,9 +241,10 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
                                                             run_id: str) -> None:
     zero_after = 1
     # The plant waits input_deadline per tick for a missing input, so the outage lasts about
-    # (restart time) / input_deadline ticks.
-    cfg = preset("paper").replace(run={"duration": 12.0, "zero_after": zero_after, "input_deadline": 0.5,
-                                       "neighbour_deadline": 0.2})
+    # (restart time) / input_deadline ticks: a restarted agent is ready in ~0.5-1 s (its
+    # problems come from the disk cache), so 0.2 s gives several ticks, enough to reach zero.
+    cfg = preset("paper").replace(run={"duration": 12.0, "zero_after": zero_after, "input_deadline": 0.2,
+                                       "neighbour_deadline": 0.1})
     T = cfg.scenario.n_ticks
     out = tmp_path / "dead.mcap"
     kill: dict[str, float] = {}

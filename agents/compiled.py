@@ -1,0 +1,324 @@
+"""A parametrised conic program as plain arrays, solved with Clarabel without cvxpy.
+
+The cvxpy problems of :mod:`~rdlmpc.agents.lmi` and :mod:`~rdlmpc.agents.horizon_qp` are the
+one source of truth. :func:`rdlmpc.agents.fastsolve.compile_problem` canonicalises such a
+problem once, with cvxpy, into a :class:`CompiledProblem`: the exact affine map from the
+parameter vector ``theta`` to Clarabel's data ``(P, q, A, b)`` and the linear map from
+Clarabel's ``x`` back to the named variables (module docstring of
+:mod:`~rdlmpc.agents.fastsolve`). After that, solving needs numpy, scipy.sparse and Clarabel
+only: an agent process that loads a compiled problem never imports cvxpy, which saves it
+~0.7 s of start-up and ~70 MB of memory.
+
+Everything that differs between agents of the same shape (the vertex models, the weights) is
+a Parameter, so one compiled problem serves every agent with the same ``(n, m, p, H, ...)``;
+:class:`ProblemCache` shares it, keyed by :func:`problem_key` (the structure, the source of
+the builder and of the compiler, and the cvxpy and Clarabel versions). Persisting the cache
+to disk is process code (:mod:`rdlmpc.launch.problemcache`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import importlib.util
+import inspect
+import io
+import json
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+#: Clarabel status name -> cvxpy status string (cvxpy's own table; a test checks they agree).
+STATUS_MAP: dict[str, str] = {
+    "Solved": "optimal",
+    "PrimalInfeasible": "infeasible",
+    "DualInfeasible": "unbounded",
+    "AlmostSolved": "optimal_inaccurate",
+    "AlmostPrimalInfeasible": "infeasible_inaccurate",
+    "AlmostDualInfeasible": "unbounded_inaccurate",
+    "MaxIterations": "user_limit",
+    "MaxTime": "user_limit",
+    "NumericalError": "solver_error",
+    "InsufficientProgress": "solver_error",
+    "Unsolved": "solver_error",
+}
+SOLVER_ERROR = "solver_error"
+#: Statuses with a primal solution (as in cvxpy: the variables get values).
+SOLUTION_PRESENT = ("optimal", "optimal_inaccurate", "user_limit")
+
+_CONES: dict[str, Callable[[Any], Any]] = {
+    "zero": clarabel.ZeroConeT,
+    "nonneg": clarabel.NonnegativeConeT,
+    "soc": clarabel.SecondOrderConeT,
+    "psd": clarabel.PSDTriangleConeT,
+    "exp": lambda _: clarabel.ExponentialConeT(),
+    "pow": clarabel.PowerConeT,
+}
+
+
+@dataclass(frozen=True)
+class ParamSlot:
+    """Where parameter ``name`` sits in ``theta`` (column-major, as cvxpy orders it)."""
+
+    name: str
+    col: int
+    shape: tuple[int, ...]
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape)) if self.shape else 1
+
+
+@dataclass(frozen=True)
+class CompiledSolution:
+    """One solve: cvxpy's status string, the named variables (``None`` without a solution)."""
+
+    status: str
+    values: dict[str, Any] | None
+    objective: float
+    solve_time: float
+    iterations: int
+    error: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class CompiledProblem:
+    """Clarabel's data as an affine function of the parameters; see the module docstring.
+
+    ``data = G [theta; 1]`` for each of ``P`` (upper triangle, CSC pattern ``P_idx, P_ptr``),
+    ``A`` (pattern ``A_idx, A_ptr``), ``q``, ``b`` and the objective offset ``d``; variable
+    ``v`` is ``X_v x`` reshaped (column-major) to its shape.
+    """
+
+    params: tuple[ParamSlot, ...]
+    variables: tuple[tuple[str, tuple[int, ...]], ...]
+    n_x: int
+    A_shape: tuple[int, int]
+    cones: tuple[tuple[str, Any], ...]
+    settings: tuple[tuple[str, Any], ...]
+    arrays: Mapping[str, Any] = field(repr=False)
+    key: str = ""
+
+    def __post_init__(self) -> None:
+        a = self.arrays
+        object.__setattr__(self, "_slots", {p.name: p for p in self.params})
+        object.__setattr__(self, "_n_theta", sum(p.size for p in self.params))
+        object.__setattr__(self, "_G", {k: a[k] for k in ("GP", "GA", "Gq", "Gb", "Gd")})
+        object.__setattr__(self, "_X", [(name, shape, a[f"X.{name}"]) for name, shape in self.variables])
+
+    # -- data ----------------------------------------------------------------------------
+    def theta(self, values: Mapping[str, Any]) -> np.ndarray:
+        """``[theta; 1]`` from one value per parameter name (every parameter is required)."""
+        th = np.empty(self._n_theta + 1)
+        for p in self.params:
+            v = values.get(p.name)
+            if v is None:
+                raise ValueError(f"CompiledProblem: parameter {p.name!r} has no value")
+            v = np.asarray(v, dtype=float)
+            if v.shape != p.shape:
+                raise ValueError(f"CompiledProblem: parameter {p.name!r} expects shape {p.shape}, got {v.shape}")
+            th[p.col:p.col + p.size] = v.ravel(order="F")
+        th[-1] = 1.0
+        return th
+
+    def data(self, theta: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, float]:
+        """Clarabel's ``(P, q, A, b)`` (``P`` upper triangle) and the offset ``d`` at ``[theta; 1]``."""
+        a, G = self.arrays, self._G
+        P = sp.csc_matrix((G["GP"] @ theta, a["P_idx"].copy(), a["P_ptr"].copy()), shape=(self.n_x, self.n_x))
+        A = sp.csc_matrix((G["GA"] @ theta, a["A_idx"].copy(), a["A_ptr"].copy()), shape=self.A_shape)
+        return P, G["Gq"] @ theta, A, G["Gb"] @ theta, float((G["Gd"] @ theta)[0])
+
+    def clarabel_settings(self) -> clarabel.DefaultSettings:
+        """Clarabel's defaults with :attr:`settings` applied, as cvxpy applies ``solver_opts``."""
+        s = clarabel.DefaultSettings()
+        s.verbose = False
+        for name, value in self.settings:
+            setattr(s, name, value)
+        return s
+
+    def solver_cones(self) -> list[Any]:
+        return [_CONES[kind](arg) for kind, arg in self.cones]
+
+    # -- solve ---------------------------------------------------------------------------
+    def solve(self, values: Mapping[str, Any]) -> CompiledSolution:
+        """Solve at the given parameter values; a pure function of them (no warm start)."""
+        return self.solve_theta(self.theta(values))
+
+    def solve_theta(self, theta: np.ndarray) -> CompiledSolution:
+        P, q, A, b, d = self.data(theta)
+        # The sparsity cvxpy passes: it drops explicit zeros, so Clarabel sees the same
+        # pattern (hence the same chordal decomposition and KKT ordering) on both paths.
+        P.eliminate_zeros()
+        A.eliminate_zeros()
+        try:
+            sol = clarabel.DefaultSolver(P, q, A, b, self.solver_cones(), self.clarabel_settings()).solve()
+        except Exception as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
+            return CompiledSolution(SOLVER_ERROR, None, float("nan"), 0.0, 0, error=str(exc))
+        status = STATUS_MAP.get(str(sol.status), SOLVER_ERROR)
+        values = None
+        if status in SOLUTION_PRESENT:
+            x = np.asarray(sol.x, dtype=float)
+            values = {}
+            for name, shape, X in self._X:
+                v = X @ x
+                values[name] = v.reshape(shape, order="F") if shape else float(v[0])
+        objective = float(sol.obj_val) + d if status in SOLUTION_PRESENT or status.startswith(("infeasible", "unbounded")) \
+            else float("nan")
+        return CompiledSolution(status, values, objective, float(sol.solve_time), int(sol.iterations))
+
+    # -- persistence -----------------------------------------------------------------------
+    def to_bytes(self) -> bytes:
+        """An ``.npz`` image: the arrays plus a JSON header (no pickle)."""
+        sparse = sorted(k for k, v in self.arrays.items() if sp.issparse(v))
+        header = {"params": [[p.name, p.col, list(p.shape)] for p in self.params],
+                  "variables": [[n, list(s)] for n, s in self.variables], "n_x": self.n_x,
+                  "A_shape": list(self.A_shape), "cones": [list(c) for c in self.cones],
+                  "settings": [list(s) for s in self.settings], "key": self.key, "sparse": sparse}
+        out: dict[str, np.ndarray] = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)}
+        for name, arr in self.arrays.items():
+            if name in sparse:
+                m = sp.csr_matrix(arr)
+                out[f"{name}:data"], out[f"{name}:indices"], out[f"{name}:indptr"] = m.data, m.indices, m.indptr
+                out[f"{name}:shape"] = np.array(m.shape)
+            else:
+                out[name] = np.asarray(arr)
+        buf = io.BytesIO()
+        np.savez(buf, **out)
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> CompiledProblem:
+        """Inverse of :meth:`to_bytes`."""
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            files = {k: z[k] for k in z.files}
+        h = json.loads(files.pop("header").tobytes().decode())
+        arrays: dict[str, Any] = {k: v for k, v in files.items() if ":" not in k}
+        for name in h["sparse"]:
+            arrays[name] = sp.csr_matrix((files[f"{name}:data"], files[f"{name}:indices"], files[f"{name}:indptr"]),
+                                         shape=tuple(int(s) for s in files[f"{name}:shape"]))
+        return cls(params=tuple(ParamSlot(n, int(c), tuple(s)) for n, c, s in h["params"]),
+                   variables=tuple((n, tuple(s)) for n, s in h["variables"]), n_x=int(h["n_x"]),
+                   A_shape=(int(h["A_shape"][0]), int(h["A_shape"][1])),
+                   cones=tuple((c[0], c[1]) for c in h["cones"]),
+                   settings=tuple((s[0], s[1]) for s in h["settings"]), arrays=arrays, key=h["key"])
+
+
+# ----------------------------------------------------------------------------------------------
+def _source_digest(module: str) -> str:
+    """SHA-256 of a module's source file, found without importing it (so without cvxpy)."""
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        return "unknown"
+    with open(spec.origin, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "none"
+
+
+def problem_key(kind: str, structure: Mapping[str, Any], builder: Callable[..., Any]) -> str:
+    """Content address of a compiled problem.
+
+    Two problems get the same key only if they come from the same builder source with the same
+    structure, compiled by the same compiler source with the same cvxpy and Clarabel, so a
+    cached problem can never be stale.
+    """
+    recipe = {"kind": kind, "structure": dict(structure), "builder": inspect.getsource(builder),
+              "compiler": _source_digest("rdlmpc.agents.fastsolve"), "this": _source_digest(__name__),
+              "cvxpy": _version("cvxpy"), "clarabel": _version("clarabel")}
+    blob = json.dumps(recipe, sort_keys=True, default=repr).encode()
+    return f"{kind}-{hashlib.sha256(blob).hexdigest()[:24]}"
+
+
+class ProblemCache:
+    """Compiled problems by key, compiled on first use and shared after that.
+
+    Subclasses may persist them (:meth:`load` / :meth:`store`); this one keeps them in memory.
+    """
+
+    def __init__(self) -> None:
+        self._mem: dict[str, CompiledProblem] = {}
+        self.compiled = 0  #: how many problems this cache had to compile (the rest were found)
+
+    def get(self, key: str, build: Callable[[], CompiledProblem]) -> CompiledProblem:
+        cp_ = self._mem.get(key)
+        if cp_ is None:
+            cp_ = self.load(key)
+            if cp_ is None:
+                cp_ = build()
+                self.compiled += 1
+                self.store(key, cp_)
+            self._mem[key] = cp_
+        return cp_
+
+    def load(self, key: str) -> CompiledProblem | None:  # noqa: ARG002  (persistence hook)
+        return None
+
+    def store(self, key: str, problem: CompiledProblem) -> None:  # noqa: ARG002  (persistence hook)
+        return None
+
+
+@dataclass(frozen=True)
+class Solved:
+    """What a :class:`ParametricSolver` solve gives: cvxpy's status, the variables, Clarabel's time."""
+
+    status: str
+    failed: bool
+    solve_time: float
+    values: dict[str, Any] | None
+
+
+class ParametricSolver:
+    """One cvxpy formulation solved either from its compiled form (``fast``) or by cvxpy.
+
+    Parameters
+    ----------
+    key : str
+        :func:`problem_key` of the formulation.
+    build : callable
+        Returns the cvxpy problem (imports cvxpy; called only when compiling or for ``cvxpy``).
+    backend : str
+        ``fast``: the :class:`CompiledProblem` from ``cache`` (compiled on first use);
+        ``cvxpy``: the problem built here and re-solved by ``problem.solve`` (DPP).
+    cache : ProblemCache, optional
+        Where compiled problems are shared; a private one if omitted.
+    """
+
+    def __init__(self, key: str, build: Callable[[], Any], backend: str, cache: ProblemCache | None = None) -> None:
+        self.key, self.backend = key, backend
+        self.compiled: CompiledProblem | None = None
+        self.problem: Any = None
+        if backend == "fast":
+            def compile_() -> CompiledProblem:
+                from .fastsolve import compile_problem  # cvxpy: only when nothing is cached
+
+                return compile_problem(build(), key=key)
+
+            self.compiled = (cache if cache is not None else ProblemCache()).get(key, compile_)
+        else:
+            self.problem = build()
+            self._params = {p.name(): p for p in self.problem.parameters()}
+            self._vars = {v.name(): v for v in self.problem.variables()}
+
+    def solve(self, values: Mapping[str, Any]) -> Solved:
+        """Solve at ``values`` (one per parameter name); never raises on a numerical failure."""
+        if self.compiled is not None:
+            s = self.compiled.solve(values)
+            failed = s.status == SOLVER_ERROR
+            status = f"solver_error: {s.error}"[:200] if failed else s.status
+            return Solved(status, failed, s.solve_time, s.values)
+        from .fastsolve import solve_cvxpy
+
+        return solve_cvxpy(self.problem, self._params, self._vars, values)
+
+
+__all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ParametricSolver", "ProblemCache", "STATUS_MAP",
+           "Solved", "problem_key"]

@@ -1,0 +1,99 @@
+"""Compiled problems (``agents/compiled.py``) and their disk cache (``launch/problemcache.py``).
+
+What must hold: a compiled problem saved and loaded solves to the same bits; agents of the same
+shape share one problem (three for any chain of three links or more); an agent process that
+finds its problems on disk never imports cvxpy; a corrupt cache file is compiled again, never
+trusted; the status table is cvxpy's.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rdlmpc.agents.compiled import STATUS_MAP, CompiledProblem, ProblemCache
+from rdlmpc.agents.lmi import AgentLMI
+from rdlmpc.agents.methods import link_agent
+from rdlmpc.launch.problemcache import DiskProblemCache, precompile
+from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.protocol.config import preset
+
+CHAIN = discretise(ChainSpec(), 0.1)
+
+
+def test_status_table_is_cvxpys() -> None:
+    from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
+
+    assert STATUS_MAP == dict(CLARABEL.STATUS_MAP)
+
+
+@pytest.mark.timeout(60)
+def test_round_trip_solves_to_the_same_bits() -> None:
+    """to_bytes / from_bytes keeps every array exactly, so the same Clarabel call gives the same x."""
+    cache = ProblemCache()
+    lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]), cache=cache)
+    again = CompiledProblem.from_bytes(lmi.solver.compiled.to_bytes())
+    assert again.key == lmi.solver.compiled.key and again.params == lmi.solver.compiled.params
+    first = lmi.solve(np.array([0.07, -0.02]), 0.15, 0.005)
+    lmi.solver.compiled = again
+    second = lmi.solve(np.array([0.07, -0.02]), 0.15, 0.005)
+    assert first.ok and second.ok
+    for f in ("gamma", "Q", "Y", "K"):
+        assert np.array_equal(getattr(first, f), getattr(second, f)), f
+
+
+@pytest.mark.timeout(120)
+def test_agents_of_one_shape_share_a_problem(tmp_path) -> None:
+    """N = 6: end links (one neighbour) and middle links (two) need two LMIs, all share one QP;
+    a second cache on the same directory compiles nothing and loads the three."""
+    cfg = preset("paper").replace(chain={"n_links": 6, "x0": [0.1, 0.0]})
+    disk = DiskProblemCache(tmp_path)
+    n, _ = precompile(cfg, disk)
+    assert n == 3 and disk.compiled == 3 and len(list(tmp_path.glob("*.npz"))) == 3
+    other = DiskProblemCache(tmp_path)
+    assert precompile(cfg, other)[0] == 0 and other.loaded == 3 and not other.errors
+
+
+@pytest.mark.timeout(120)
+def test_corrupt_cache_file_is_compiled_again(tmp_path) -> None:
+    cfg = preset("paper")
+    precompile(cfg, DiskProblemCache(tmp_path))
+    victim = sorted(tmp_path.glob("lmi-*.npz"))[0]
+    victim.write_bytes(victim.read_bytes()[:100])  # truncated, as by a crash mid-write elsewhere
+    cache = DiskProblemCache(tmp_path)
+    chain = discretise(cfg.chain, cfg.run.Ts)
+    agents = [link_agent("rd-lmpc", chain, i, cfg.noise, cfg.method_params, cache) for i in range(3)]
+    assert cache.compiled == 1 and len(cache.errors) == 1 and victim.name in cache.errors[0]
+    d = agents[0].controller.lmi.solve(np.array([0.1, 0.0]), 0.15, 0.001)
+    assert d.ok
+    assert DiskProblemCache(tmp_path).load(victim.stem) is not None  # rewritten whole
+
+
+@pytest.mark.timeout(120)
+def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path) -> None:
+    """In a fresh interpreter: build and step an RD-LMPC agent from the disk cache; cvxpy must
+    not be in sys.modules afterwards (it costs ~0.7 s and ~70 MB per agent process)."""
+    precompile(preset("paper"), DiskProblemCache(tmp_path))
+    code = (
+        "import sys, numpy as np\n"
+        "from rdlmpc.launch.problemcache import DiskProblemCache\n"
+        "from rdlmpc.agents.methods import link_agent\n"
+        "from rdlmpc.plant.model import discretise\n"
+        "from rdlmpc.protocol.config import preset\n"
+        "import rdlmpc.agents.node\n"
+        f"cache = DiskProblemCache(__import__('pathlib').Path({str(tmp_path)!r}))\n"
+        "cfg = preset('paper')\n"
+        "a = link_agent('rd-lmpc', discretise(cfg.chain, cfg.run.Ts), 1, cfg.noise, cfg.method_params, cache)\n"
+        "a.warm_up()\n"
+        "out = a.measure(0, np.array([0.1]))\n"
+        "d = a.decide({0: None, 2: None})\n"
+        "assert cache.compiled == 0 and cache.loaded == 2, (cache.compiled, cache.loaded)\n"
+        "assert d.certificate.status == 'optimal', d.certificate\n"
+        "print('cvxpy' in sys.modules)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=100)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"

@@ -1,0 +1,128 @@
+"""LMI reuse (``rd_lmpc.lmi_reuse``): keep the last solution while it certifies at the new data.
+
+What must hold: a reused solution satisfies every block of eq. 20 at *this* step's data,
+checked here independently of :meth:`AgentLMI.recheck` by rebuilding the blocks in original
+coordinates; a solution that no longer certifies is not reused; the closed loop with reuse
+matches the every-step loop's cost.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rdlmpc.agents.base import STATUS_OPTIMAL, STATUS_REUSED
+from rdlmpc.agents.lmi import certified, lmi_blocks
+from rdlmpc.agents.rdlmpc import RDLMPCController, RDLMPCParams
+from rdlmpc.agents.reference import simulate
+from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
+from rdlmpc.protocol.config import preset
+
+CHAIN = discretise(ChainSpec(), 0.1)
+UMAX = np.array([4.0])
+I = 1  # the middle link: two neighbours, the largest LMI
+
+
+def _ctrl(**kw) -> RDLMPCController:
+    return RDLMPCController(CHAIN.nominal[I], CHAIN.vertices[I], UMAX, RDLMPCParams(**kw))
+
+
+def _min_eigs_original(ctrl: RDLMPCController, sol, x: np.ndarray) -> tuple[float, ...]:
+    """Smallest eigenvalue of each block of eq. 20 in original coordinates (no normalisation)."""
+    lmi = ctrl.lmi
+    blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q, sol.Y, sol.K, sol.gamma, x, sol.alpha,
+                        sol.alpha * sol.beta, sol.beta, lmi.u_max**2)
+    return tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks), blocks
+
+
+@pytest.mark.timeout(60)
+def test_recheck_at_own_data_equals_solve() -> None:
+    """At the data it was solved for, the re-check computes the same blocks as the solve's own
+    check (same arithmetic after the same rescaling): eigenvalues equal to 1e-12 relative."""
+    c = _ctrl()
+    x, ab, beta = np.array([0.08, -0.03]), 0.15, 0.02
+    sol = c.lmi.solve(x, ab, beta)
+    assert sol.ok
+    r = c.lmi.recheck(sol, x, ab, beta)
+    assert r.ok and r.solver_status == "reused" and r.solve_time == 0.0
+    np.testing.assert_allclose(r.min_eig, sol.min_eig, rtol=1e-9, atol=1e-12)
+    assert r.gamma == sol.gamma and np.array_equal(r.Q, sol.Q) and np.array_equal(r.K, sol.K)
+
+
+@pytest.mark.timeout(60)
+def test_recheck_rejects_what_no_longer_holds() -> None:
+    """Outside the ellipsoid, or with a larger interaction bound beta, the old solution fails:
+    the named block's smallest eigenvalue is negative by far more than the tolerance."""
+    c = _ctrl()
+    x, ab, beta = np.array([0.08, -0.03]), 0.15, 0.02
+    sol = c.lmi.solve(x, ab, beta)
+    assert sol.ok
+    xin = c.lmi.recheck(sol, 0.5 * x, ab, beta)  # well inside: x' Q^-1 x shrinks by 4
+    assert xin.ok
+    out = c.lmi.recheck(sol, 3.0 * x, ab, beta)  # x' Q^-1 x grows by 9: outside {x' Q^-1 x <= 1}
+    assert not out.ok
+    assert out.min_eig[c.lmi.names.index("x_in_ellipsoid")] < -1e-3
+    big = c.lmi.recheck(sol, x, ab, 1e3 * beta)  # ||z||^2 <= beta far larger: the input LMI must fail
+    assert not big.ok
+    assert min(big.min_eig[1:]) < -1e-3
+
+
+@pytest.mark.timeout(180)
+def test_closed_loop_reused_certificates_hold_at_their_step() -> None:
+    """Paper preset, seed 0, 20 s, lmi_reuse on: most steps reuse, and every reused (and every
+    fresh) certificate's blocks, rebuilt in original coordinates at that step's x(k|k), alpha,
+    beta, are PSD to the certification tolerance (1e-7 relative, :func:`certified`)."""
+    cfg = preset("paper").replace(rd_lmpc={"lmi_reuse": True}, run={"duration": 20.0})
+    seen = []
+    import rdlmpc.agents.rdlmpc as rd
+
+    orig = rd.RDLMPCController.step
+
+    def spy(self, obs):
+        d = orig(self, obs)
+        seen.append((self, np.array(obs.x_hat), d.certificate, self.last))
+        return d
+
+    rd.RDLMPCController.step = spy
+    try:
+        traj = simulate(cfg.scenario, "rd-lmpc", cfg.method_params)
+    finally:
+        rd.RDLMPCController.step = orig
+    statuses = [cert.status for _, _, cert, _ in seen]
+    n_reused = statuses.count(STATUS_REUSED)
+    assert set(statuses) <= {STATUS_OPTIMAL, STATUS_REUSED}
+    assert n_reused >= 0.9 * len(statuses), f"only {n_reused} of {len(statuses)} steps reused"
+    for ctrl, x, cert, last in seen:
+        if ctrl.params.lmi_reuse and cert.status in (STATUS_OPTIMAL, STATUS_REUSED):
+            eig, blocks = _min_eigs_original(ctrl, last, x)
+            # original coordinates: blocks of size ~||x||^2, so the tolerance is relative to each block
+            scale = [max(float(np.abs(b).max()), 1e-300) for b in blocks]
+            assert all(e >= -1e-7 * s for e, s in zip(eig, scale)), (cert.status, eig)
+            assert certified([b / s for b, s in zip(blocks, scale)], tuple(e / s for e, s in zip(eig, scale)), 1e-7)
+    assert np.all(np.abs(traj.u) <= 4.0)
+
+
+@pytest.mark.timeout(240)
+def test_reuse_keeps_the_closed_loop_cost() -> None:
+    """Reuse against solving every step on the paper preset, 2 seeds x 20 s: the cost ratio is
+    within 1 % (the paper's RD-LMPC vs C-MPC claim; measured -0.07 % over 3 seeds), and fewer
+    than 5 % of the steps solve eq. 20 (measured 1.1 %)."""
+    ratios, solved, steps = [], 0, 0
+    for seed in (0, 1):
+        base = preset("paper").replace(run={"seed": seed})
+        every = simulate(base.scenario, "rd-lmpc", base.method_params).cost()
+        r = base.replace(rd_lmpc={"lmi_reuse": True})
+        tr = simulate(r.scenario, "rd-lmpc", r.method_params)
+        ratios.append(tr.cost() / every)
+        for row in tr.certificates:
+            steps += len(row)
+            solved += sum(c.status == STATUS_OPTIMAL for c in row)
+    assert all(abs(q - 1.0) <= 0.01 for q in ratios), ratios
+    assert solved < 0.05 * steps, (solved, steps)
+
+
+def test_reuse_config_errors_name_the_field() -> None:
+    with pytest.raises(ConfigError, match=r"rd_lmpc\.lmi_max_age"):
+        RDLMPCParams(lmi_max_age=-1)
+    with pytest.raises(ConfigError, match=r"rd_lmpc\.lmi_reuse"):
+        RDLMPCParams(lmi_reuse="yes")  # type: ignore[arg-type]
