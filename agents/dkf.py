@@ -65,6 +65,9 @@ def inv_psd(S: Array) -> Array:
     give NaN; in a null direction there is nothing left to correct, so the gain is zero there.
     A relative cut-off (``pinv``) does not help: it still inverts a 1x1 denormal.
     """
+    if S.shape == (1, 1):  # one output per link: the same value as below, without an eigh call
+        s = float(S[0, 0])
+        return np.array([[1.0 / s]]) if s > S_FLOOR else np.zeros((1, 1))
     lam, vec = np.linalg.eigh(0.5 * (S + S.T))
     keep = lam > S_FLOOR
     return (vec[:, keep] / lam[keep]) @ vec[:, keep].T

@@ -18,10 +18,13 @@ nodes, the recorder and the offline readers.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
 import re
+import sys
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping, Self
+from typing import Any, Callable, ClassVar, Mapping, NamedTuple, Self
 
 import msgpack
 import numpy as np
@@ -51,6 +54,14 @@ RUN_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 _NAME_RE = re.compile(RUN_PATTERN)
 _JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+_FLOAT_MAX = sys.float_info.max
+_F64 = np.dtype(np.float64)
+# Exact types of the fast paths: subclasses (np.float64 is a float, ExtType a
+# tuple) and everything else take the exact path, which gives the errors.
+_FLOATS = frozenset({float})
+_ROWS = frozenset({list, tuple})
+_INTS = frozenset({int})
+_STRS = frozenset({str})
 
 
 class ProtocolError(ValueError):
@@ -148,9 +159,18 @@ def _fmt_shape(shape: tuple[int, ...]) -> str:
 
 @dataclass(frozen=True)
 class _Spec:
-    """Base field spec; subclasses implement coerce/encode/json/schema."""
+    """Base field spec; subclasses implement coerce/encode/json/schema.
+
+    ``_coerce_exact`` is the reference validation. ``coerce`` may first try a
+    fast path for the common well-formed value; whatever that path does not
+    accept outright goes to ``_coerce_exact``, so both accept the same values,
+    give the same results and raise the same errors.
+    """
 
     def coerce(self, owner: str, value: Any, dims: dict[str, int]) -> Any:
+        return self._coerce_exact(owner, value, dims)
+
+    def _coerce_exact(self, owner: str, value: Any, dims: dict[str, int]) -> Any:
         raise NotImplementedError
 
     def to_wire(self, value: Any) -> Any:
@@ -171,7 +191,17 @@ class _Int(_Spec):
     minimum: int | None = None
     link: bool = False  # a link index: checked against n_links on decode
 
+    def __post_init__(self) -> None:
+        lo = _INT64_MIN if self.minimum is None else max(self.minimum, _INT64_MIN)
+        object.__setattr__(self, "_lo", lo)  # lowest value the fast path takes
+
     def coerce(self, owner, value, dims):
+        # exact type: bool (an int subclass) and numpy ints take the exact path
+        if type(value) is int and self._lo <= value <= _INT64_MAX:
+            return value
+        return self._coerce_exact(owner, value, dims)
+
+    def _coerce_exact(self, owner, value, dims):
         if not _is_int(value):
             raise ProtocolError(owner, f"expected int, got {_tname(value)}")
         value = int(value)
@@ -193,7 +223,17 @@ class _Float(_Spec):
     nan_ok: bool = False
     minimum: float | None = None
 
+    def __post_init__(self) -> None:
+        lo = -_FLOAT_MAX if self.minimum is None else max(self.minimum, -_FLOAT_MAX)
+        object.__setattr__(self, "_lo", lo)  # lowest value the fast path takes
+
     def coerce(self, owner, value, dims):
+        # finite and >= minimum: NaN fails both comparisons, +-inf one of them
+        if type(value) is float and self._lo <= value <= _FLOAT_MAX:
+            return value
+        return self._coerce_exact(owner, value, dims)
+
+    def _coerce_exact(self, owner, value, dims):
         if not _is_real(value):
             raise ProtocolError(owner, f"expected float, got {_tname(value)}")
         value = float(value)
@@ -225,6 +265,11 @@ class _Str(_Spec):
     name: bool = False  # restricted to RUN_PATTERN (run ids, node names)
 
     def coerce(self, owner, value, dims):
+        if type(value) is str and (not self.name or _NAME_RE.fullmatch(value) is not None):
+            return value
+        return self._coerce_exact(owner, value, dims)
+
+    def _coerce_exact(self, owner, value, dims):
         if not isinstance(value, str):
             raise ProtocolError(owner, f"expected str, got {_tname(value)}")
         if self.name and not _is_name(value):
@@ -243,6 +288,11 @@ class _Str(_Spec):
 @dataclass(frozen=True)
 class _Bool(_Spec):
     def coerce(self, owner, value, dims):
+        if type(value) is bool:
+            return value
+        return self._coerce_exact(owner, value, dims)
+
+    def _coerce_exact(self, owner, value, dims):
         if not isinstance(value, (bool, np.bool_)):
             raise ProtocolError(owner, f"expected bool, got {_tname(value)}")
         return bool(value)
@@ -251,6 +301,7 @@ class _Bool(_Spec):
         return {"type": "boolean"}
 
 
+@functools.lru_cache(maxsize=None)  # a handful of spec strings, parsed once each
 def _parse_dim(d: int | str | None) -> tuple[int, str | None] | int | None:
     """``3 -> 3``, ``None -> None``, ``"n" -> (1, "n")``, ``"2N" -> (2, "N")``."""
     if d is None or isinstance(d, int):
@@ -329,7 +380,51 @@ class _Array(_Spec):
     shape: tuple[int | str | None, ...] = ()
     nan_ok: bool = False
 
+    def __post_init__(self) -> None:
+        # parsed once per spec instead of once per message
+        parsed = tuple(_parse_dim(d) for d in self.shape)
+        object.__setattr__(self, "_ndim", len(parsed))
+        object.__setattr__(self, "_parsed", parsed)
+        object.__setattr__(self, "_fixed", parsed if all(type(p) is int for p in parsed) else None)
+
     def coerce(self, owner, value, dims):
+        # Fast path: a float64 ndarray of the right rank, or a non-empty
+        # rectangular (nested) list of Python floats; the rest goes exact.
+        kind = type(value)
+        if kind is np.ndarray and value.dtype is _F64 and value.ndim == self._ndim:
+            arr = value.copy(order="K")  # as np.array(value, copy=True)
+            hint = _finite_hint(arr)
+        elif (kind is list or kind is tuple) and value:
+            flat = self._flat_floats(value)
+            if flat is None:
+                return self._coerce_exact(owner, value, dims)
+            arr = np.array(flat, dtype=np.float64)
+            if self._ndim == 2:
+                arr = arr.reshape(len(value), len(value[0]))
+            hint = sum(flat)  # finite only if every element is
+        else:
+            return self._coerce_exact(owner, value, dims)
+        if arr.shape != self._fixed and not _bind_parsed(self._parsed, dims, arr.shape):
+            return self._coerce_exact(owner, value, dims)  # for its error message
+        if not math.isfinite(hint):
+            _check_finite(owner, arr, self.nan_ok)
+        arr.setflags(write=False)
+        return arr
+
+    def _flat_floats(self, value: list | tuple) -> list | tuple | None:
+        """The elements of a non-empty `value` in C order if it is a rectangular
+        list of Python floats of rank 1 or 2, else None."""
+        if self._ndim == 1:
+            return value if _FLOATS.issuperset(map(type, value)) else None
+        if self._ndim != 2 or not _ROWS.issuperset(map(type, value)):
+            return None
+        cols = len(value[0])
+        if not cols or set(map(len, value)) != {cols}:
+            return None  # ragged or an empty inner axis
+        flat = list(itertools.chain.from_iterable(value))
+        return flat if _FLOATS.issuperset(map(type, flat)) else None
+
+    def _coerce_exact(self, owner, value, dims):
         ndim = len(self.shape)
         if isinstance(value, np.ndarray):
             if value.dtype.kind not in "fiu":
@@ -377,15 +472,7 @@ class _Array(_Spec):
                     f"expected shape {_expected_shape(self.shape, dims)}, got {_fmt_shape(arr.shape)}",
                 )
         dims.update(trial)
-        if arr.size:
-            finite = np.isfinite(arr)
-            if not finite.all():
-                bad = arr[~finite]
-                if np.isinf(bad).any():
-                    what = "finite values or NaN" if self.nan_ok else "finite values"
-                    raise ProtocolError(owner, f"expected {what}, got inf")
-                if not self.nan_ok:
-                    raise ProtocolError(owner, "expected finite values, got NaN")
+        _check_finite(owner, arr, self.nan_ok)
         arr.setflags(write=False)
         return arr
 
@@ -393,7 +480,8 @@ class _Array(_Spec):
         return value.tolist()
 
     def to_json(self, value):
-        if value.size and not np.isfinite(value).all():
+        # a finite hint means all elements are finite: skip isfinite
+        if value.size and not math.isfinite(_finite_hint(value)) and not np.isfinite(value).all():
             obj = value.astype(object)
             obj[~np.isfinite(value)] = None
             return obj.tolist()
@@ -420,6 +508,54 @@ class _Array(_Spec):
         )
 
 
+def _bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) -> bool:
+    """`_bind` over all axes with pre-parsed dims; binds `dims` only on success."""
+    new: dict[str, int] = {}
+    for p, actual in zip(parsed, shape):
+        if p is None:
+            continue
+        if type(p) is int:
+            if actual != p:
+                return False
+            continue
+        coef, sym = p
+        bound = dims.get(sym, new.get(sym))
+        if bound is not None:
+            if actual != coef * bound:
+                return False
+        elif actual % coef:
+            return False
+        else:
+            new[sym] = actual // coef
+    if new:
+        dims.update(new)
+    return True
+
+
+def _finite_hint(arr: np.ndarray) -> float:
+    """A number that is finite only if every element of float64 `arr` is.
+
+    NaN and inf propagate through a sum (a sum of squares for big arrays,
+    where numpy beats a Python sum); a finite overflow only costs the exact
+    check that follows a non-finite hint.
+    """
+    if arr.size > 16:
+        return np.vdot(arr, arr)
+    return sum(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist())
+
+
+def _check_finite(owner: str, arr: np.ndarray, nan_ok: bool) -> None:
+    if arr.size:
+        finite = np.isfinite(arr)
+        if not finite.all():
+            bad = arr[~finite]
+            if np.isinf(bad).any():
+                what = "finite values or NaN" if nan_ok else "finite values"
+                raise ProtocolError(owner, f"expected {what}, got inf")
+            if not nan_ok:
+                raise ProtocolError(owner, "expected finite values, got NaN")
+
+
 def _check_empty_rows(owner: str, obj: Any, shape: tuple[int, ...]) -> None:
     if len(obj) != shape[0]:
         raise ProtocolError(owner, "ragged nested list")
@@ -439,6 +575,28 @@ class _List(_Spec):
     unique: bool = False
 
     def coerce(self, owner, value, dims):
+        kind = type(value)
+        if (kind is list or kind is tuple) and self._items_ok(value):
+            out = tuple(value)
+            if (self.length is None or _bind(owner, dims, self.length, len(out))) and (
+                not self.unique or len(set(out)) == len(out)
+            ):
+                return out
+        return self._coerce_exact(owner, value, dims)
+
+    def _items_ok(self, value: list | tuple) -> bool:
+        """Every item is what `item.coerce` returns unchanged (plain str, or
+        plain in-range int); other item specs always take the exact path."""
+        item = self.item
+        if type(item) is _Str and not item.name:
+            return _STRS.issuperset(map(type, value))
+        if type(item) is _Int:
+            return _INTS.issuperset(map(type, value)) and (
+                not value or (min(value) >= item._lo and max(value) <= _INT64_MAX)
+            )
+        return False
+
+    def _coerce_exact(self, owner, value, dims):
         if isinstance(value, np.ndarray):
             value = value.tolist()
         if not _is_seq(value):
@@ -466,7 +624,7 @@ class _List(_Spec):
 class _Counters(_Spec):
     """``dict[str, int]`` of non-negative counters."""
 
-    def coerce(self, owner, value, dims):
+    def _coerce_exact(self, owner, value, dims):
         if not isinstance(value, Mapping):
             raise ProtocolError(owner, f"expected map, got {_tname(value)}")
         out: dict[str, int] = {}
@@ -495,6 +653,21 @@ class _Counters(_Spec):
 
 def _f(spec: _Spec, doc: str = "") -> Any:
     return field(metadata={"spec": spec, "doc": doc})
+
+
+class _Layout(NamedTuple):
+    """What the per-message loops need of one message type, derived once."""
+
+    #: (field, "Type.field", spec.coerce, is an array) in field order
+    coerce: tuple[tuple[str, str, Callable[[str, Any, dict[str, int]], Any], bool], ...]
+    #: (field, spec.to_wire or None for the identity)
+    wire: tuple[tuple[str, Callable[[Any], Any] | None], ...]
+    #: (field, spec.to_json or None for the identity)
+    json: tuple[tuple[str, Callable[[Any], Any] | None], ...]
+    #: every key of a well-formed payload: the envelope and the fields
+    keys: frozenset[str]
+    #: link-index fields: (field, "Type.field", is a list, -1 allowed)
+    links: tuple[tuple[str, str, bool, bool], ...]
 
 
 # --------------------------------------------------------------------------
@@ -543,24 +716,62 @@ class Message:
             setattr(cls, "_SPECS_CACHE", cached)
         return cached
 
+    @classmethod
+    def _layout(cls) -> _Layout:
+        cached = cls.__dict__.get("_LAYOUT_CACHE")
+        if cached is None:
+            name = cls._name()
+            specs = cls._specs()
+
+            def identity(method: str, spec: _Spec) -> bool:
+                return getattr(type(spec), method) is getattr(_Spec, method)
+
+            links = []
+            for fname, spec in specs:
+                if isinstance(spec, _Int) and spec.link:
+                    links.append((fname, f"{name}.{fname}", False, _spec_min(spec) == -1))
+                elif isinstance(spec, _List) and isinstance(spec.item, _Int) and spec.item.link:
+                    links.append((fname, f"{name}.{fname}", True, _spec_min(spec) == -1))
+            cached = _Layout(
+                coerce=tuple(
+                    (fname, f"{name}.{fname}", spec.coerce, isinstance(spec, _Array))
+                    for fname, spec in specs
+                ),
+                wire=tuple(
+                    (fname, None if identity("to_wire", spec) else spec.to_wire)
+                    for fname, spec in specs
+                ),
+                json=tuple(
+                    (fname, None if identity("to_json", spec) and identity("to_wire", spec)
+                     else spec.to_json)
+                    for fname, spec in specs
+                ),
+                keys=frozenset(("schema", "v", *(fname for fname, _ in specs))),
+                links=tuple(links),
+            )
+            setattr(cls, "_LAYOUT_CACHE", cached)
+        return cached
+
     def __post_init__(self) -> None:
-        name = self._name()
         dims: dict[str, int] = {}
         deferred = []
-        for fname, spec in self._specs():
-            value = getattr(self, fname)
+        # Frozen: store the coerced values straight into the instance dict,
+        # which is what object.__setattr__ does for these plain fields.
+        values = self.__dict__
+        layout = type(self).__dict__.get("_LAYOUT_CACHE") or self._layout()
+        for fname, owner, coerce, is_array in layout.coerce:
+            value = values[fname]
             # Arrays given as empty lists cannot show their inner lengths:
             # check them after the others have bound the symbols.
-            if isinstance(spec, _Array) and _is_seq(value) and not value:
-                deferred.append((fname, spec))
+            if is_array and type(value) is not np.ndarray and _is_seq(value) and not value:
+                deferred.append((fname, owner, coerce))
                 continue
-            object.__setattr__(self, fname, spec.coerce(f"{name}.{fname}", value, dims))
-        for fname, spec in deferred:
-            object.__setattr__(
-                self, fname, spec.coerce(f"{name}.{fname}", getattr(self, fname), dims)
-            )
+            values[fname] = coerce(owner, value, dims)
+        for fname, owner, coerce in deferred:
+            values[fname] = coerce(owner, values[fname], dims)
         for sym, lo in self.DIM_MIN.items():
             if sym in dims and dims[sym] < lo:
+                name = self._name()
                 owner = next(
                     f"{name}.{fn}"
                     for fn, sp in self._specs()
@@ -570,7 +781,7 @@ class Message:
                     )) or (isinstance(sp, _List) and sp.length == sym)
                 )
                 raise ProtocolError(owner, f"expected {sym} >= {lo}, got {sym} = {dims[sym]}")
-        object.__setattr__(self, "_dims", dims)
+        values["_dims"] = dims
         self._check()
 
     def _check(self) -> None:
@@ -598,20 +809,15 @@ class Message:
             raise ProtocolError(f"{name}.run", f"expected run {run!r}, got {self.run!r}")
         if n_links is None:
             return self
-        for fname, spec in self._specs():
+        for fname, owner, is_list, minus_one_ok in self._layout().links:
             value = getattr(self, fname)
-            if isinstance(spec, _Int) and spec.link:
-                values = [(f"{name}.{fname}", value)]
-            elif isinstance(spec, _List) and isinstance(spec.item, _Int) and spec.item.link:
-                values = [(f"{name}.{fname}[{i}]", v) for i, v in enumerate(value)]
-            else:
-                continue
-            for owner, v in values:
-                if v == -1 and _spec_min(spec) == -1:
+            for i, v in enumerate(value) if is_list else ((None, value),):
+                if v == -1 and minus_one_ok:
                     continue
                 if not 0 <= v < n_links:
                     raise ProtocolError(
-                        owner, f"expected link index in [0, {n_links}), got {v}"
+                        owner if i is None else f"{owner}[{i}]",
+                        f"expected link index in [0, {n_links}), got {v}",
                     )
         if self.LINK_DIM is not None:
             n = self._dims.get(self.LINK_DIM)  # type: ignore[attr-defined]
@@ -632,8 +838,9 @@ class Message:
         bytes
         """
         payload: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
-        for fname, spec in self._specs():
-            payload[fname] = spec.to_wire(getattr(self, fname))
+        values = self.__dict__
+        for fname, to_wire in self._layout().wire:
+            payload[fname] = values[fname] if to_wire is None else to_wire(values[fname])
         return msgpack.packb(payload, use_bin_type=True)
 
     @classmethod
@@ -668,6 +875,18 @@ class Message:
     def _from_payload(
         cls, payload: dict, *, run: str | None, n_links: int | None
     ) -> Self:
+        version = payload.get("v")
+        # The envelope and key set of a well-formed payload of this type (bool
+        # is no int here); anything else is checked below, in order.
+        if (
+            type(version) is int
+            and version == cls.VERSION
+            and payload.get("schema") == cls.SCHEMA
+            and payload.keys() == cls._layout().keys
+        ):
+            kwargs = payload.copy()
+            del kwargs["schema"], kwargs["v"]
+            return cls(**kwargs).check_context(run=run, n_links=n_links)
         name = cls._name()
         schema = payload.get("schema")
         if "schema" not in payload:
@@ -699,8 +918,9 @@ class Message:
         dict
         """
         out: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
-        for fname, spec in self._specs():
-            out[fname] = spec.to_json(getattr(self, fname))
+        values = self.__dict__
+        for fname, to_json in self._layout().json:
+            out[fname] = values[fname] if to_json is None else to_json(values[fname])
         return out
 
     @classmethod
@@ -809,9 +1029,12 @@ class Estimate(Message):
     SYM_RTOL: ClassVar[float] = 1e-9
 
     def _check(self) -> None:
-        s = self.sigma
-        scale = max(1.0, float(np.max(np.abs(s))))
-        if float(np.max(np.abs(s - s.T))) > self.SYM_RTOL * scale:
+        # max|s| and max|s - s.T| of the (2, 2) sigma in Python floats: the
+        # same IEEE operations as numpy's (s is finite and |b - c| == |c - b|)
+        # at a fraction of the cost of four ufunc calls
+        (a, b), (c, d) = self.sigma.tolist()
+        scale = max(1.0, abs(a), abs(b), abs(c), abs(d))
+        if abs(b - c) > self.SYM_RTOL * scale:
             raise ProtocolError("Estimate.sigma", "expected a symmetric matrix")
 
 
@@ -830,6 +1053,12 @@ class Control(Message):
 
 
 _NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K")
+
+
+def _has_nan(value: float | np.ndarray) -> bool:
+    if type(value) is float:
+        return math.isnan(value)
+    return not math.isfinite(_finite_hint(value)) and bool(np.isnan(value).any())
 
 
 @dataclass(frozen=True, eq=False)
@@ -864,7 +1093,7 @@ class Certificate(Message):
         if self.status == "none":
             return
         for fname in _NAN_ONLY_IF_NONE:
-            if np.isnan(getattr(self, fname)).any():
+            if _has_nan(getattr(self, fname)):
                 raise ProtocolError(
                     f"Certificate.{fname}", "NaN allowed only when status is 'none'"
                 )

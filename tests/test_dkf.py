@@ -192,3 +192,16 @@ def test_noise_free_filter_stays_finite() -> None:
     for _ in range(100):
         kp.update(m.C @ kp.x_prior, np.zeros(1))
     assert np.all(np.isfinite(kp.sigma)) and np.all(np.isfinite(kp.x_prior))
+
+
+def test_inv_psd_scalar_fast_path_is_the_eigh_formula() -> None:
+    """The 1x1 shortcut gives the bits of the general formula (one output per link is the common
+    case), across 255 decades and at the floor."""
+    from rdlmpc.agents.dkf import S_FLOOR, inv_psd
+
+    rng = np.random.default_rng(1)
+    for s in [*10.0 ** rng.uniform(-250, 5, 500), 0.0, S_FLOOR, 2 * S_FLOOR]:
+        S = np.array([[s]])
+        lam, vec = np.linalg.eigh(S)
+        keep = lam > S_FLOOR
+        assert np.array_equal(inv_psd(S), (vec[:, keep] / lam[keep]) @ vec[:, keep].T), s

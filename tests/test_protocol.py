@@ -493,6 +493,176 @@ def test_json_view_nan_is_null():
 
 
 # --------------------------------------------------------------------------
+# Fast paths: coerce() gives what the exact validation gives
+# --------------------------------------------------------------------------
+
+FLOAT_EDGES = [0.0, -0.0, 1.0, -2.5, 5e-324, 1.7976931348623157e308, -1.7976931348623157e308,
+               1e200, NAN, math.inf, -math.inf]
+ODD = [True, False, np.bool_(True), 3, -1, 2**63, -(2**63) - 1, np.int64(7), np.float32(0.5),
+       np.float64(0.25), "a", "run-1", "a/b", "", b"x", None, {}, {"a": 1}, [], (),
+       msgpack.ExtType(1, b"x"), 1.5, NAN]
+
+
+class _SubArray(np.ndarray):
+    pass
+
+
+def _json_ref(a: np.ndarray) -> Any:
+    """_Array.to_json before its fast path."""
+    if a.size and not np.isfinite(a).all():
+        obj = a.astype(object)
+        obj[~np.isfinite(a)] = None
+        return obj.tolist()
+    return a.tolist()
+
+
+def _typed(value: Any) -> Any:
+    """Value, type and float64 bits, recursively (True and 1 differ)."""
+    if isinstance(value, np.ndarray):
+        return ("ndarray", value.shape, value.strides, value.dtype.str, value.flags.writeable,
+                value.view(np.uint64).tolist())
+    if isinstance(value, (list, tuple)):
+        return (type(value).__name__, [_typed(v) for v in value])
+    return (type(value).__name__, bits(value))
+
+
+def _outcome(fn: Callable, value: Any, dims: dict) -> Any:
+    try:
+        out = ("ok", _typed(fn("T.f", value, dims)))
+    except ProtocolError as exc:
+        out = ("error", exc.field, exc.reason)
+    except Exception as exc:  # noqa: BLE001 - must match too (e.g. OverflowError)
+        out = ("raised", type(exc).__name__, str(exc))
+    return out, dims
+
+
+def _random_array_value(rng: np.random.Generator, spec: Any) -> Any:
+    """A well-formed value for `spec` most of the time, often damaged."""
+    ndim = len(spec.shape)
+    shape = [int(rng.integers(0, 4)) if rng.random() < 0.3 else
+             (d if isinstance(d, int) else int(rng.integers(1, 4))) for d in spec.shape]
+    if rng.random() < 0.1:
+        shape = [int(rng.integers(0, 4)) for _ in range(int(rng.integers(0, 4)))]
+    if rng.random() < 0.05:
+        shape = [20, 2] if ndim == 2 else [20]  # the hint switches at 16 elements
+    a = rng.standard_normal(shape) * 10.0 ** rng.integers(-300, 300, size=shape)
+    flat = a.reshape(-1)
+    for _ in range(int(rng.integers(0, 3))):
+        if flat.size:
+            flat[rng.integers(flat.size)] = FLOAT_EDGES[rng.integers(len(FLOAT_EDGES))]
+    kind = rng.integers(6)
+    if kind == 0:
+        dtype = ["<f8", ">f8", "<f4", "<i8", "<u2", "?", "c16", "U1", "O"][rng.integers(9)]
+        with np.errstate(invalid="ignore", over="ignore"):
+            return a.astype(dtype) if dtype != "U1" else a.astype(str).astype("U1")
+    if kind == 1:  # non-contiguous, Fortran order, transposed, a subclass
+        return [a[::2] if a.ndim else a, np.asfortranarray(a), a.T, a.view(_SubArray)][rng.integers(4)]
+    lst: Any = a.tolist()
+    if kind >= 3 and isinstance(lst, list):
+        # damage: an odd element, a ragged or odd row, tuples, deeper nesting
+        for _ in range(int(rng.integers(1, 3))):
+            target = lst
+            while target and rng.random() < 0.7:
+                row = target[int(rng.integers(len(target)))]
+                if not isinstance(row, list):
+                    break
+                target = row
+            if not target:
+                target.append(ODD[rng.integers(len(ODD))])
+                continue
+            i = int(rng.integers(len(target)))
+            choice = rng.integers(5)
+            if choice == 0:
+                target[i] = ODD[rng.integers(len(ODD))]
+            elif choice == 1:
+                del target[i]
+            elif choice == 2:
+                target[i] = [target[i]] if not isinstance(target[i], list) else tuple(target[i])
+            elif choice == 3:
+                target.append(target[i])
+            elif isinstance(target[i], float):
+                target[i] = np.float64(target[i])  # a float subclass: the exact path
+        if rng.random() < 0.2:
+            lst = tuple(lst)
+    return lst
+
+
+def _random_scalar(rng: np.random.Generator) -> Any:
+    pool = FLOAT_EDGES + ODD + [int(rng.integers(-5, 5)), float(rng.standard_normal())]
+    return pool[rng.integers(len(pool))]
+
+
+def _all_specs() -> list[Any]:
+    seen: dict[str, Any] = {}
+    for cls in MESSAGE_TYPES:
+        for _, spec in cls._specs():
+            seen.setdefault(repr(spec), spec)
+    return list(seen.values())
+
+
+@pytest.mark.parametrize("spec", _all_specs(), ids=repr)
+def test_fast_coerce_matches_exact(spec):
+    from rdlmpc.protocol.messages import _Array, _List, _Str
+
+    rng = np.random.default_rng(len(repr(spec)))
+    for _ in range(1500):
+        if isinstance(spec, _Array):
+            value = _random_array_value(rng, spec)
+        elif isinstance(spec, _List) and rng.random() < 0.8:
+            value = [_random_scalar(rng) if rng.random() < 0.2 else
+                     (f"n{rng.integers(3)}" if isinstance(spec.item, _Str)
+                      else int(rng.integers(-2, 4)))
+                     for _ in range(int(rng.integers(0, 4)))]
+            value = tuple(value) if rng.random() < 0.2 else value
+        else:
+            value = _random_scalar(rng)
+        dims = {s: int(rng.integers(0, 4)) for s in ("n", "m", "p", "L", "N") if rng.random() < 0.4}
+        fast = _outcome(spec.coerce, value, dict(dims))
+        exact = _outcome(spec._coerce_exact, value, dict(dims))
+        assert fast == exact, (value, dims)
+
+
+def test_fast_checks_match_numpy():
+    """Estimate's symmetry test and Certificate's NaN test equal the numpy formulas."""
+    rng = np.random.default_rng(1)
+    for _ in range(3000):
+        s = rng.standard_normal((2, 2)) * 10.0 ** rng.integers(-300, 300, size=(2, 2))
+        if rng.random() < 0.5:  # symmetric up to a few ulps, or exactly
+            s[1, 0] = s[0, 1] * (1 + rng.integers(-3, 4) * 2.0**-52)
+        s[rng.integers(2), rng.integers(2)] = rng.choice([0.0, -0.0, 5e-324, 1.7976931348623157e308,
+                                                          -1.7976931348623157e308])
+        if not np.isfinite(s).all():
+            continue
+        scale = max(1.0, float(np.max(np.abs(s))))
+        with np.errstate(over="ignore", invalid="ignore"):
+            asym = float(np.max(np.abs(s - s.T))) > Estimate.SYM_RTOL * scale
+        try:
+            Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0], sigma=s,
+                     q_lmax=0.0, plan=[])
+            assert not asym, s
+        except ProtocolError as exc:
+            assert asym and str(exc) == "Estimate.sigma: expected a symmetric matrix", s
+    for _ in range(2000):
+        n = int(rng.integers(1, 6)) if rng.random() < 0.8 else 6  # 36 > 16: the vdot hint
+        q = rng.standard_normal((n, n)) * 10.0 ** rng.integers(-300, 300, size=(n, n))
+        for _ in range(int(rng.integers(0, 3))):
+            q[rng.integers(n), rng.integers(n)] = rng.choice([NAN, 1.7976931348623157e308, -0.0])
+        gamma = NAN if rng.random() < 0.1 else 1.0
+        expected = bool(np.isnan(q).any()) or math.isnan(gamma)
+        payload = dict(run=RUN, k=0, link=0, gamma=gamma, Q=q, F=np.zeros((1, n)),
+                       K=np.zeros((1, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,
+                       solver_status="", lmi_min_eig=[], lmi_names=[], solve_time=0.0,
+                       step_time=0.0, detail="", neighbours_missing=[])
+        try:
+            Certificate(**payload)
+            assert not expected
+        except ProtocolError as exc:
+            assert expected and exc.reason == "NaN allowed only when status is 'none'"
+        view = Certificate(**{**payload, "status": "none"}).to_json_dict()["Q"]
+        assert bits(view) == bits(_json_ref(q))
+
+
+# --------------------------------------------------------------------------
 # Keys
 # --------------------------------------------------------------------------
 
