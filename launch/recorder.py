@@ -2,6 +2,11 @@
 
 Subscribes ``rdlmpc/<run>/@v1/**``; each sample is written raw (msgpack, schema jsonschema)
 plus a JSON view copy for Foxglove (:class:`~rdlmpc.protocol.mcaplog.McapRecorder`). The
+Zenoh callback only appends ``(key, bytes, receive time)`` to an in-process queue; the main
+thread decodes and writes. A callback that wrote itself (decode, JSON view, compression) let
+the router's queue towards the recorder fill whenever the recorder was short of CPU, and the
+router drops what does not fit: at N = 64 on 2 cores a 5 s burst of every message type was
+lost. The queue absorbs such bursts; the recorder catches up after the run if it must. The
 run's config, the discrete model (every vertex matrix) and the versions go in as metadata
 first, so a replay can re-check everything offline. Flushed at least once a second; on
 SIGINT/SIGTERM, or once the plant has finished and every node has said it stopped, the file
@@ -16,6 +21,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from importlib import metadata as importlib_metadata
 
 import zenoh
@@ -65,52 +71,65 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         "rdlmpc.versions": versions(),
         "rdlmpc.schemas": {t.SCHEMA: str(t.VERSION) for t in MESSAGE_TYPES},
     }
-    lock = threading.Lock()
     waiting = expected_nodes(cfg, with_recorder=False) | {"plant"}
-    done = threading.Event()
-    own_stop = threading.Event()
-    finished_at: list[float] = []
+    inbox: deque[tuple[str, bytes, int]] = deque()  # append/popleft are atomic: no lock needed
+    wake = threading.Event()
+    state = {"finished_at": None, "own_stop": False}
+
+    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
+        inbox.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        wake.set()
 
     with McapRecorder(out, metadata=meta, run=run, n_links=cfg.chain.n_links) as rec, \
             shutdown_signals(raise_on_repeat=False) as stop, \
             NodeTransport("recorder", run, connect, cfg.chain.n_links, zenoh_config=zenoh_config) as tr:
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            data = sample.payload.to_bytes()
-            with lock:
-                rec.write(str(sample.key_expr), data, time.time_ns())
-            if str(sample.key_expr).endswith("/events"):
-                try:
-                    ev = RunEvent.decode(data, run=run)
-                except Exception:
-                    return
-                if ev.event == "stopped" and ev.node == "recorder":
-                    own_stop.set()
-                if ev.event == "finished" and ev.node == "plant":
-                    finished_at.append(time.monotonic())
-                if ev.event == "stopped":
-                    waiting.discard(ev.node)
-                if finished_at and not waiting:
-                    done.set()
+        def drain() -> None:
+            """Write everything queued, in arrival order; follow the run's events."""
+            while inbox:
+                key, data, t = inbox.popleft()
+                rec.write(key, data, t)
+                if key.endswith("/events"):
+                    try:
+                        ev = RunEvent.decode(data, run=run)
+                    except Exception:
+                        continue  # recorded as received; rejected ones are counted by the writer
+                    if ev.event == "stopped" and ev.node == "recorder":
+                        state["own_stop"] = True
+                    if ev.event == "finished" and ev.node == "plant" and state["finished_at"] is None:
+                        state["finished_at"] = time.monotonic()
+                    if ev.event == "stopped":
+                        waiting.discard(ev.node)
+
+        def idle(timeout: float) -> None:
+            wake.wait(timeout)
+            wake.clear()
+            rec.maybe_flush()
+            tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
+            tr.counters["recorded.queued"] = len(inbox)
 
         assert tr.session is not None
         sub = tr.session.declare_subscriber(all_keys(run), on_sample)
         tr.ready()
-        while not stop.is_set() and not done.is_set():
-            stop.wait(0.25)
-            with lock:
-                rec.maybe_flush()
-                tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
-            if finished_at and time.monotonic() - finished_at[0] > linger:
+        while not stop.is_set():
+            drain()
+            fin = state["finished_at"]
+            if fin is not None and not waiting:
+                break  # every node said it stopped, and all it sent before is written
+            if fin is not None and time.monotonic() - fin > linger:
                 log.warning("run finished but %s never said they stopped; closing the file", sorted(waiting))
                 break
+            idle(0.25)
         # Our own last message (counters as JSON) goes into the file too: local delivery, bounded wait.
         tr.stopped()
-        own_stop.wait(2.0)
+        deadline = time.monotonic() + 2.0
+        while not state["own_stop"] and time.monotonic() < deadline:
+            idle(0.05)
+            drain()
         sub.undeclare()
-        with lock:
-            rec.add_metadata("rdlmpc.stop", {"reason": "signal" if stop.is_set() else "run finished",
-                                             "missing_stops": ",".join(sorted(waiting))})
+        drain()
+        rec.add_metadata("rdlmpc.stop", {"reason": "signal" if stop.is_set() else "run finished",
+                                         "missing_stops": ",".join(sorted(waiting))})
     log.info("recorded %d messages (%d rejected) to %s", rec.written, rec.rejected, out)
     return 0
 

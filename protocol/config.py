@@ -221,14 +221,15 @@ def load(path: str) -> RunConfig:
     return from_dict(data)
 
 
-PRESETS = ("paper",)
+PRESETS = ("paper", "fast")
 
 
 def preset(name: str) -> RunConfig:
     """A named preset, shipped as TOML in ``rdlmpc.launch/presets``.
 
     ``paper``: the 3-link case of eq. 37 with the paper's weights and bounds (equal to the
-    defaults of every section; a test keeps the two in step).
+    defaults of every section; a test keeps the two in step). ``fast``: the same with
+    ``rd_lmpc.lmi_reuse = true`` (eq. 20 solved only when the last solution stops certifying).
     """
     if name not in PRESETS:
         raise ConfigError(f"preset: unknown preset {name!r}; known: {list(PRESETS)}")

@@ -13,6 +13,10 @@ def test_paper_preset_file_equals_the_defaults() -> None:
     assert preset("paper") == RunConfig()
 
 
+def test_fast_preset_is_the_paper_with_lmi_reuse() -> None:
+    assert preset("fast") == preset("paper").replace(rd_lmpc={"lmi_reuse": True})
+
+
 def test_round_trip_through_a_plain_dict() -> None:
     cfg = loads('[run]\nmethod = "d-mpc"\nseed = 3\n[chain]\nn_links = 5\nJ_L = [1, 1, 1, 1, 2]\n'
                 "[rd_lmpc]\nalpha_search = [0.1, 0.2]\n")

@@ -135,11 +135,16 @@ def test_realtime_n3_ten_seconds_without_deadline_miss(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_n8_run_completes(tmp_path: Path) -> None:
-    out = tmp_path / "n8.mcap"
-    rdlmpc("run", "--agents", "8", "--duration", "2", "--out", str(out), "--quiet", timeout=280)
+def test_n16_run_completes_and_records_everything(tmp_path: Path) -> None:
+    """18 processes on 2 cores: the run matches the reference, and the recorder, short of CPU,
+    still has every message the nodes say they published (its queue, not the router's, absorbs
+    the backlog)."""
+    out = tmp_path / "n16.mcap"
+    rdlmpc("run", "--agents", "16", "--duration", "2", "--out", str(out), "--quiet", timeout=280)
     s = summarise(str(out))
     assert s.ticks == 20 and s.missing["Control"] == 0
+    assert len(s.nodes_reporting) == 16 + 2 and sum(s.published.values()) > 16 * 20 * 4
+    assert s.published == s.recorded and s.lost_messages == 0
     assert_matches_reference(out)
 
 
