@@ -164,10 +164,18 @@ class RDLMPCController:
         return max(p.beta_margin * zz, floor, 1e-300)
 
     def warm_up(self, obs: LocalObservation) -> None:
-        """Compile both problems with one solve at ``obs``, then forget the result."""
+        """One solve at ``obs`` (the initial estimate), before the run starts.
+
+        Without ``lmi_reuse`` the result is forgotten, so the run is the same as one without a
+        warm-up. With ``lmi_reuse`` its certified solution is kept: it solves eq. 20 at the
+        initial data, and tick 0 re-checks it at its own data like any other, so the first ticks
+        (when every agent would otherwise solve the SDP at once) cost what later ones do. In real
+        time with 24 links that start-up burst was the only source of deadline misses.
+        """
         last, age = self.last, self.age
         self.step(obs)
-        self.last, self.age = last, age
+        if not self.params.lmi_reuse:
+            self.last, self.age = last, age
 
     # -- step ----------------------------------------------------------------------------
     def step(self, obs: LocalObservation) -> ControlDecision:

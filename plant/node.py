@@ -2,9 +2,13 @@
 
 Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
 Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for
-the tick. Either way a link whose input is missing gets its last input held (counted,
-published in the stats), and after ``zero_after`` consecutive misses zero: the documented
-fallback for a dead agent. The input is always saturated to the bound before it is applied.
+the tick. Either way a link whose input is missing is counted as a deadline miss and held
+(published in the stats): with the input it sent for the previous tick if that arrived late,
+during this tick (the link is alive, one sample behind: counted ``late_input``), else with its
+last input, and after ``zero_after`` consecutive ticks without any input from it, zero: the
+documented fallback for a dead agent. Holding an older input or zeroing a link that is only
+late turned one overloaded tick of an unstable chain into a divergence. The input is always
+saturated to the bound before it is applied.
 
 The plant watches its controllers (liveliness token and heartbeat,
 :class:`~rdlmpc.launch.transport.PeerMonitor`) and logs and counts when one goes down, but in
@@ -47,8 +51,10 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
     realtime = cfg.run.mode == "realtime"
     with NodeTransport("plant", run, connect, N, zenoh_config=zenoh_config) as tr:
         current = {"k": 0}
+        # The previous tick's inputs are let through too: one that missed its deadline is still
+        # the freshest input of its link, better than holding an older one (see _collect).
         tr.subscribe(link_wildcard(run, "control"), Control,
-                     lambda m: "stale_tick" if m.k < current["k"] else ("future_tick" if m.k > current["k"] else None))
+                     lambda m: "stale_tick" if m.k < current["k"] - 1 else ("future_tick" if m.k > current["k"] else None))
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
         central = cfg.run.method == "c-mpc"
@@ -64,6 +70,7 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         tr.event("started", f"{T} ticks, mode {cfg.run.mode}")
         last_u = np.zeros(N)
         silent = np.zeros(N, dtype=int)
+        missed_last: set[int] = set()  # links whose input missed the previous tick
         misses = 0
         t_next = time.monotonic()
         for k in range(T):
@@ -77,7 +84,8 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
                 tr.publish(Measurement(run=run, k=k, link=i, y=y[i:i + 1], t=k * Ts))
             t_next = (t_next + Ts) if realtime else t_tick + cfg.run.input_deadline
             tr.tick = k
-            got = _collect(tr, k, N, t_next, stop_early=not realtime)
+            got, late = _collect(tr, k, N, t_next, stop_early=not realtime, missed_last=missed_last)
+            missed_last = {i for i in range(N) if i not in got}
             if len(got) < N:
                 down = [i for i in range(N) if i not in got and peers.is_down(controller_of(i))]
                 if down:
@@ -89,8 +97,13 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
                     u[i] = got[i]
                     silent[i] = 0
                     continue
-                silent[i] += 1
                 misses += 1
+                if i in late:  # alive but one tick late: apply its newest input (one-sample delay)
+                    u[i] = late[i]
+                    silent[i] = 0
+                    held.append(i)
+                    continue
+                silent[i] += 1
                 if silent[i] > cfg.run.zero_after:
                     u[i] = 0.0
                     zeroed.append(i)
@@ -114,21 +127,29 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
     return 0
 
 
-def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool) -> dict[int, float]:
-    """Inputs of tick ``k`` received before ``until`` (monotonic); in lockstep, stop when all are in."""
+def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool,
+             missed_last: set[int] | frozenset[int] = frozenset()) -> tuple[dict[int, float], dict[int, float]]:
+    """Inputs of tick ``k`` received before ``until`` (monotonic), and the late inputs of tick
+    ``k - 1`` from the links in ``missed_last`` received meanwhile (counted ``late_input``); in
+    lockstep, stop when all of ``k`` are in."""
     got: dict[int, float] = {}
+    late: dict[int, float] = {}
     while True:
         if stop_early and len(got) == N:
-            return got
+            return got, late
         left = until - time.monotonic()
         if left <= 0:
-            return got
+            return got, late
         try:
             msg = tr.inbox.get(timeout=left)
         except queue.Empty:
-            return got
+            return got, late
         if isinstance(msg, PeerChange):
             continue  # re-check who is down
+        if isinstance(msg, Control) and msg.k == k - 1 and msg.link in missed_last and msg.link not in late:
+            late[msg.link] = float(msg.u[0])
+            tr.count("late_input")
+            continue
         if not isinstance(msg, Control) or msg.k != k:
             tr.reject("stale_tick", f"Control k={msg.k} during tick {k}")
             continue

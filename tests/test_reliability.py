@@ -474,3 +474,34 @@ if given is not None:
     def test_hypothesis_mutated_payloads_to_every_decoder_10000_examples(idx, data) -> None:
         """tests/test_protocol.py's mutation fuzzer with 10,000 examples."""
         _tp.test_fuzz_mutated_payloads.hypothesis.inner_test(idx, data)
+
+
+@pytest.mark.timeout(150)
+def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
+        tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Real time, Ts = 0.1 s: the plant receives link 1's input 150 ms late, every tick (test-only
+    injector on the plant's receive path). Each one misses its deadline (counted) but is the
+    freshest input of a live link: it is applied one sample late (``late_input``), link 1 is
+    never zeroed (the fallback for a *dead* link, which made an overloaded run diverge), and the
+    chain settles."""
+    cfg = preset("paper").replace(run={"duration": 8.0, "mode": "realtime", "seed": 2})
+    T = cfg.scenario.n_ticks
+    monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"delay_ms": 150, "keys": "link/1/control"}))
+    out = tmp_path / "late.mcap"
+    try:
+        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
+    finally:
+        dump_run_logs(out)
+    assert res.completed, res.reason
+    stats = sorted((m for _, _, m in read_run(str(out)).of_type(PlantStats)), key=lambda m: m.k)
+    assert len(stats) == T
+    late = stopped_counters(out)["plant"].get("late_input", 0)
+    print(f"link 1 late every tick: {late} late inputs applied of {T} ticks; "
+          f"misses {stats[-1].deadline_misses_total}")
+    assert late >= T - 3  # every tick but the first (and the last, whose input comes after the end)
+    assert all(1 not in m.zeroed for m in stats)
+    assert all(1 in m.held for m in stats[2:])
+    assert not any(0 in m.held or 2 in m.held for m in stats[2:])  # the others are on time
+    _, x, u = trajectories(str(out))
+    assert np.all(np.abs(u) <= 4.0)
+    assert np.abs(x[-1]).max() < 0.05, np.abs(x[-1]).max()  # settled with a one-sample delay on link 1

@@ -126,3 +126,17 @@ def test_reuse_config_errors_name_the_field() -> None:
         RDLMPCParams(lmi_max_age=-1)
     with pytest.raises(ConfigError, match=r"rd_lmpc\.lmi_reuse"):
         RDLMPCParams(lmi_reuse="yes")  # type: ignore[arg-type]
+
+
+@pytest.mark.timeout(60)
+def test_warm_up_solution_kept_only_with_reuse() -> None:
+    """With lmi_reuse the warm-up's certified solution serves tick 0 (no burst of SDP solves when
+    every agent starts at once); without it the warm-up leaves no trace."""
+    from rdlmpc.agents.base import LocalObservation
+
+    obs = LocalObservation(k=0, x_hat=np.array([0.1, 0.0]), z_hat=np.array([0.1, 0.0, 0.1, 0.0]))
+    for reuse, want in ((True, STATUS_REUSED), (False, STATUS_OPTIMAL)):
+        c = _ctrl(lmi_reuse=reuse)
+        c.warm_up(obs)
+        assert (c.last is not None) == reuse
+        assert c.step(obs).certificate.status == want
