@@ -120,12 +120,20 @@ def main() -> None:
     ap.add_argument("--cmpc-n", type=int, nargs="*", default=[3, 4, 5, 6])
     ap.add_argument("--cmpc-steps", type=int, default=4)
     ap.add_argument("--cmpc-budget", type=float, default=300.0, help="wall seconds for the C-MPC sweep")
+    ap.add_argument("--cmpc-only", action="store_true", help="only the C-MPC sweep (it can take an hour to N = 8)")
     args = ap.parse_args()
     base = preset("paper").method_params
 
     def with_backend(b: str, reuse: bool = False) -> MethodParams:
         return dataclasses.replace(base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b, lmi_reuse=reuse))
 
+    if not args.cmpc_only:
+        distributed(args, with_backend)
+    cmpc_sweep(args)
+
+
+def distributed(args: argparse.Namespace, with_backend) -> None:
+    """(a), (a'), (b), (c) on N = 3, then the fast step on N = 3 vs ``--big-n``."""
     sc3 = scenario(3, args.duration)
     rows = {}
     ta, ba = distributed_steps(sc3, with_backend("fast"))
@@ -163,6 +171,10 @@ def main() -> None:
     print(f"with lmi_reuse: N=3 {m3r[0]:.3f} / {m3r[1]:.3f} ms, N={args.big_n} {mNr[0]:.3f} / {mNr[1]:.3f} ms "
           f"(median / p99), ratio {mNr[0] / m3r[0]:.2f}")
 
+
+
+def cmpc_sweep(args: argparse.Namespace) -> None:
+    """C-MPC's whole-chain step for each N of ``--cmpc-n`` while the predicted time fits the budget."""
     if args.cmpc_budget <= 0:
         return
     print(f"\nC-MPC whole-chain step vs N (cvxpy DPP re-solve, {args.cmpc_steps} steps after 1 warm-up step, "
