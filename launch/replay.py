@@ -57,6 +57,10 @@ class Summary:
     published: dict[str, int] = field(default_factory=dict)
     recorded: dict[str, int] = field(default_factory=dict)
     nodes_reporting: tuple[str, ...] = ()
+    #: Per tick, seconds from the first y_i(k) to the last u_i(k) as the recorder received them.
+    #: Informative in real time, where the plant's tick wall is always ~Ts; but it is the
+    #: recorder's clock: a recorder short of CPU receives late, so it can exceed what the plant saw.
+    input_latency: list[float] = field(default_factory=list)
 
     @property
     def cost(self) -> float:
@@ -143,7 +147,13 @@ def summarise(path: str) -> Summary:
     x_by_k: dict[int, np.ndarray] = {}
     u_by_k: dict[int, np.ndarray] = {}
     verts = {}
-    for key, _, msg in log.messages:
+    t_meas: dict[int, int] = {}
+    t_ctrl: dict[int, int] = {}
+    for key, t_rx, msg in log.messages:
+        if isinstance(msg, Measurement):
+            t_meas[msg.k] = min(t_meas.get(msg.k, t_rx), t_rx)
+        elif isinstance(msg, Control):
+            t_ctrl[msg.k] = max(t_ctrl.get(msg.k, t_rx), t_rx)
         if isinstance(msg, (Measurement, Estimate, Control)):
             seen[type(msg).__name__][(msg.link, msg.k)] += 1
         elif isinstance(msg, Certificate):
@@ -192,6 +202,7 @@ def summarise(path: str) -> Summary:
             cost += cfg.rd_lmpc.M * np.sum(x**2, axis=1) + cfg.rd_lmpc.R * u_by_k[k] ** 2
     s.cost_per_link = cost.tolist()
     s.published, s.recorded, s.nodes_reporting = delivery(log)
+    s.input_latency = [(t_ctrl[k] - t_meas[k]) / 1e9 for k in sorted(t_meas) if k in t_ctrl]
     return s
 
 
@@ -240,6 +251,10 @@ def format_summary(s: Summary) -> str:
     if s.tick_walls:
         tw = np.array(s.tick_walls) * 1e3
         lines.append(f"tick latency ms: median {np.median(tw):.2f}  p99 {np.percentile(tw, 99):.2f}")
+    if s.input_latency:
+        il = np.array(s.input_latency) * 1e3
+        lines.append(f"input latency ms (first y(k) to last u(k), recorder clock): median {np.median(il):.2f}  "
+                     f"p99 {np.percentile(il, 99):.2f}  max {il.max():.2f}")
     lines.append("cost J = sum_k sum_i x_i'M x_i + u_i'R u_i (true state):")
     for i, c in enumerate(s.cost_per_link):
         lines.append(f"  link {i}: {c:.6f}")

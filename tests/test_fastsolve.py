@@ -141,7 +141,7 @@ def test_repeated_solves_are_bitwise_identical(chain):
     first = fast.solve(x, 0.1, 0.01)
     P = first.gamma * np.linalg.inv(first.Q)
     q1 = qp.solve(x, z, P, first.Q)
-    fast.solve(np.array([0.3, 0.2]), 0.2, 0.5)  # something else in between (the QP updates in place)
+    fast.solve(np.array([0.3, 0.2]), 0.2, 0.5)  # something else in between: no state may carry over
     qp.solve(np.array([0.3, 0.2]), z * 3, 2 * P, first.Q)
     again = fast.solve(x, 0.1, 0.01)
     q2 = qp.solve(x, z, P, first.Q)

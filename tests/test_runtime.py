@@ -132,6 +132,7 @@ def test_realtime_n3_ten_seconds_without_deadline_miss(tmp_path: Path) -> None:
     assert s.ticks == 100
     assert s.deadline_misses == 0
     assert s.bound_violations == 0
+    assert len(s.input_latency) == 100  # informational: the recorder's clock, itself delayed under load
 
 
 @pytest.mark.timeout(300)
