@@ -479,14 +479,16 @@ if given is not None:
 @pytest.mark.timeout(150)
 def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
         tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Real time, Ts = 0.1 s: the plant receives link 1's input 150 ms late, every tick (test-only
+    """Real time, Ts = 0.1 s: the plant receives link 1's input 120 ms late, every tick (test-only
     injector on the plant's receive path). Each one misses its deadline (counted) but is the
     freshest input of a live link: it is applied one sample late (``late_input``), link 1 is
     never zeroed (the fallback for a *dead* link, which made an overloaded run diverge), and the
     chain settles."""
     cfg = preset("paper").replace(run={"duration": 8.0, "mode": "realtime", "seed": 2})
     T = cfg.scenario.n_ticks
-    monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"delay_ms": 150, "keys": "link/1/control"}))
+    # 120 ms: always past its own tick's end, and (with up to 80 ms for the step and the network,
+    # on a loaded machine) still inside the next tick, where a late input is taken
+    monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"delay_ms": 120, "keys": "link/1/control"}))
     out = tmp_path / "late.mcap"
     try:
         res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
@@ -498,7 +500,7 @@ def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
     late = stopped_counters(out)["plant"].get("late_input", 0)
     print(f"link 1 late every tick: {late} late inputs applied of {T} ticks; "
           f"misses {stats[-1].deadline_misses_total}")
-    assert late >= T - 3  # every tick but the first (and the last, whose input comes after the end)
+    assert late >= 0.9 * T  # nearly every tick (a step slower than 80 ms on a loaded machine is 2 late)
     assert all(1 not in m.zeroed for m in stats)
     assert all(1 in m.held for m in stats[2:])
     assert not any(0 in m.held or 2 in m.held for m in stats[2:])  # the others are on time
