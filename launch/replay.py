@@ -68,8 +68,13 @@ class Summary:
 
     @property
     def lost_messages(self) -> int:
-        """Published but not in the file (``sum published - sum recorded``; 0 when nothing was lost)."""
-        return sum(self.published.values()) - sum(self.recorded.values())
+        """Published but not in the file, summed over message types (0 when nothing was lost).
+
+        Per type, ``max(0, published - recorded)``: the launcher's own RunEvents (restarts,
+        peers it saw go down) are recorded but counted by no node, so ``recorded`` may exceed
+        ``published`` for RunEvent without anything being lost.
+        """
+        return sum(max(0, n - self.recorded.get(t, 0)) for t, n in self.published.items())
 
 
 def config_of(log: RunLog) -> tuple[str, RunConfig]:

@@ -145,7 +145,12 @@ def test_n16_run_completes_and_records_everything(tmp_path: Path) -> None:
     s = summarise(str(out))
     assert s.ticks == 20 and s.missing["Control"] == 0
     assert len(s.nodes_reporting) == 16 + 2 and sum(s.published.values()) > 16 * 20 * 4
-    assert s.published == s.recorded and s.lost_messages == 0
+    assert s.lost_messages == 0
+    # every type as published; RunEvent may have more: the launcher's own (e.g. a peer it saw
+    # stall on the loaded machine) are recorded but in no node's count
+    assert {t: n for t, n in s.published.items() if t != "RunEvent"} == \
+        {t: n for t, n in s.recorded.items() if t != "RunEvent"}
+    assert s.recorded.get("RunEvent", 0) >= s.published.get("RunEvent", 0)
     assert_matches_reference(out)
 
 
