@@ -31,9 +31,9 @@ from rdlmpc.launch.run import launch
 from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, wait_matching
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.keys import link_key, plant_key
+from rdlmpc.protocol.keys import heartbeat_key, link_key, plant_key
 from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Estimate, Measurement, PlantStats, ProtocolError,
+from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Estimate, Heartbeat, Measurement, PlantStats, ProtocolError,
                                       RunEvent, decode_any)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -77,7 +77,8 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
     after-the-end ticks, for the wrong link, and exact copies of the real measurements (first
     wins). The run completes, equals the reference loop bit for bit, and each agent's counters
     hold exactly the rejections its keys received, field by field."""
-    cfg = preset("paper").replace(run={"duration": 8.0, "seed": 2})
+    # 30 s: the burst must be handled while the run goes on (~60 ticks/s here, fewer when loaded)
+    cfg = preset("paper").replace(run={"duration": 30.0, "seed": 2})
     T, N, Ts = cfg.scenario.n_ticks, cfg.chain.n_links, cfg.run.Ts
     neighbours = {i: discretise(cfg.chain, Ts).nominal[i].neighbours for i in range(N)}
     ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
@@ -119,9 +120,25 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
                 # or the counts below would not be determinable.
                 pubs[key] = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
                 wait_matching(pubs[key], 10.0)  # first-put-lost trap: the agent must be subscribed
+            # Each agent's own rejected count, from its heartbeats: the burst is over for the test only
+            # once every agent has handled its share (a faster run could otherwise end first).
+            beats: dict[str, int] = {}
+
+            def on_beat(sample: zenoh.Sample) -> None:
+                hb = Heartbeat.decode(sample.payload.to_bytes())
+                beats[hb.node] = int(hb.stats.get("rejected", 0))
+
+            hb_subs = [s.declare_subscriber(heartbeat_key(run, f"agent-{i}"), on_beat) for i in range(N)]
             for key, data, _ in plan:
                 pubs[key].put(data)
+            want = {f"agent-{i}": sum(1 for key, _, _ in plan
+                                      if key in {link_key(run, i, "measurement")}
+                                      | {link_key(run, j, "estimate") for j in neighbours[i]}) for i in range(N)}
+            wait_until(lambda: all(beats.get(n, 0) >= w for n, w in want.items()), 30,
+                       "every agent to count its share of the burst")
             k_end = ticks[-1].k
+            for h in hb_subs:
+                h.undeclare()
             sub.undeclare()
             return plan, k_now, k_end
 
