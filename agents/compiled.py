@@ -109,6 +109,9 @@ class CompiledProblem:
         object.__setattr__(self, "_n_theta", sum(p.size for p in self.params))
         object.__setattr__(self, "_G", {k: a[k] for k in ("GP", "GA", "Gq", "Gb", "Gd")})
         object.__setattr__(self, "_X", [(name, shape, a[f"X.{name}"]) for name, shape in self.variables])
+        # Built once: Clarabel copies both into the solver, and this runs every control step.
+        object.__setattr__(self, "_settings", self.clarabel_settings())
+        object.__setattr__(self, "_cones", self.solver_cones())
 
     # -- data ----------------------------------------------------------------------------
     def theta(self, values: Mapping[str, Any]) -> np.ndarray:
@@ -155,7 +158,7 @@ class CompiledProblem:
         P.eliminate_zeros()
         A.eliminate_zeros()
         try:
-            sol = clarabel.DefaultSolver(P, q, A, b, self.solver_cones(), self.clarabel_settings()).solve()
+            sol = clarabel.DefaultSolver(P, q, A, b, self._cones, self._settings).solve()
         except Exception as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
             return CompiledSolution(SOLVER_ERROR, None, float("nan"), 0.0, 0, error=str(exc))
         status = STATUS_MAP.get(str(sol.status), SOLVER_ERROR)

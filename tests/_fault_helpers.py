@@ -16,6 +16,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from rdlmpc.agents.reference import simulate
+from rdlmpc.launch.replay import trajectories
 from rdlmpc.launch.transport import reject_bucket
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import Estimate, Measurement, Message, ProtocolError, RunEvent
@@ -111,6 +113,20 @@ def dump_run_logs(out: Path) -> None:
     logs = out.with_name(out.stem + ".logs") / "logs"
     for f in sorted(logs.glob("*.log")) if logs.exists() else []:
         print(f"--- {f.name}\n{f.read_text(errors='replace')[-4000:]}")
+
+
+def assert_matches_reference(path: str | Path, tol: float = 1e-9) -> None:
+    """The recorded true trajectory equals the in-process reference loop for the same config.
+
+    Tolerance 1e-9 (the issue's bound); in practice both run the same float64 operations in the
+    same order on bit-identical inputs (msgpack keeps float64 exactly), so the difference is 0,
+    and ``tol=0.0`` asks for exactly that.
+    """
+    cfg, x, u = trajectories(str(path))
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    assert x.shape == ref.x[:-1].shape
+    assert np.abs(x - ref.x[:-1]).max() <= tol
+    assert np.abs(u - ref.u).max() <= tol
 
 
 def wait_until(cond: Callable[[], bool], timeout: float, what: str, step: float = 0.02) -> None:

@@ -32,17 +32,18 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
-from rdlmpc.agents.reference import simulate
-from rdlmpc.launch.replay import summarise, trajectories
+from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.zenohcfg import client_config, free_port, router_config
 from rdlmpc.protocol.config import preset
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parent.parent
@@ -178,22 +179,6 @@ class Inbox:
 
     def payloads(self) -> list[str]:
         return [p for _, p in self.got]
-
-
-def wait_until(cond: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout:g}s waiting for {what}")
-        time.sleep(0.02)
-
-
-def assert_matches_reference(path: Path, tol: float = 1e-9) -> None:
-    cfg, x, u = trajectories(str(path))
-    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
-    assert x.shape == ref.x[:-1].shape
-    assert np.abs(x - ref.x[:-1]).max() <= tol
-    assert np.abs(u - ref.u).max() <= tol
 
 
 # ---------------------------------------------------------------------------

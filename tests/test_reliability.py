@@ -37,6 +37,7 @@ from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Estimate, Hear
                                       RunEvent, decode_any)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import assert_matches_reference as _assert_matches_reference  # noqa: E402
 from _fault_helpers import (Background, dump_run_logs, events, mutate, rejection_field,  # noqa: E402
                             sample_estimate, sample_measurement, stopped_counters, wait_until)
 
@@ -45,11 +46,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def assert_matches_reference(path: Path) -> None:
-    cfg, x, u = trajectories(str(path))
-    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
-    assert x.shape == ref.x[:-1].shape
-    assert np.abs(x - ref.x[:-1]).max() == 0.0
-    assert np.abs(u - ref.u).max() == 0.0
+    """Bit for bit: the shared check with no tolerance."""
+    _assert_matches_reference(path, tol=0.0)
 
 
 def stats_watcher(session: zenoh.Session, run: str) -> tuple[list[PlantStats], object]:

@@ -16,16 +16,17 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from rdlmpc.agents.reference import simulate
-from rdlmpc.launch.replay import format_summary, summarise, trajectories
+from rdlmpc.launch.replay import format_summary, summarise
 import zenoh
 
 from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, free_port
 from rdlmpc.protocol.config import preset
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import assert_matches_reference  # noqa: E402
 
 pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,19 +49,6 @@ def dump_logs(mcap: Path | None) -> None:
     logs = mcap.with_name(mcap.stem + ".logs") / "logs"
     for f in sorted(logs.glob("*.log")) if logs.exists() else []:
         print(f"--- {f.name}\n{f.read_text()[-3000:]}")
-
-
-def assert_matches_reference(path: Path, tol: float = 1e-9) -> None:
-    """The recorded true trajectory equals the in-process reference loop for the same config.
-
-    Tolerance 1e-9 (the issue's bound); in practice both run the same float64 operations in the
-    same order on bit-identical inputs (msgpack keeps float64 exactly), so the difference is 0.
-    """
-    cfg, x, u = trajectories(str(path))
-    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
-    assert x.shape == ref.x[:-1].shape
-    assert np.abs(x - ref.x[:-1]).max() <= tol
-    assert np.abs(u - ref.u).max() <= tol
 
 
 @pytest.mark.timeout(240)
