@@ -197,11 +197,17 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             for p in plan.processes:
                 if p.name != "recorder":
                     sup.start(p)
-        while not stop.is_set() and not plan.expected <= alive.alive and not res.died and not res.reason:
+        # "Ready" is every node's token seen, not seen at the same poll: a 0.5 s run can start
+        # (the plant saw them all), finish and take its tokens away between two polls here,
+        # which left the launcher waiting out ready_timeout (2 min) after a completed run.
+        def all_seen() -> bool:
+            return plan.expected <= (alive.alive | set(alive.lost))
+
+        while not stop.is_set() and not all_seen() and not res.died and not res.reason:
             if _dead(sup, res, publish) or time.monotonic() > ready_deadline:
                 break
             stop.wait(0.05)
-        if plan.expected <= alive.alive:
+        if all_seen():
             res.ready_s = time.monotonic() - t_start
             _say(progress, f"all {len(plan.expected)} nodes ready in {res.ready_s:.1f} s")
         last_print = 0.0
@@ -218,7 +224,7 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             if _dead(sup, res, publish):
                 break
             _peer_changes(changes, res, publish, progress, t_start)
-            was_ready = was_ready or plan.expected <= alive.alive
+            was_ready = was_ready or all_seen()
             if not was_ready and time.monotonic() > ready_deadline:
                 res.reason = f"nodes not ready after {ready_timeout:.0f} s: {sorted(plan.expected - alive.alive)}"
                 break

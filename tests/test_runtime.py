@@ -228,13 +228,11 @@ def test_bad_cli_input_is_one_clear_line_and_starts_nothing(tmp_path: Path) -> N
     assert p.returncode == 2 and "run.speed: unknown key" in p.stderr
 
 
-# 10 s alone, but inside the full suite a stall of ~2 min between two of its runs has been seen
-# (not reproduced alone; an open defect, see docs/performance.md), so it gets room for one.
-@pytest.mark.timeout(480)
+@pytest.mark.timeout(240)
 def test_compare_writes_table_figures_and_results_from_real_runs(tmp_path: Path) -> None:
     out = tmp_path / "cmp"
     p = rdlmpc("compare", "--seeds", "1", "--duration", "0.5", "--methods", "rd-lmpc", "d-mpc", "l1",
-               "--out", str(out), "--quiet", timeout=400)
+               "--out", str(out), "--quiet")
     assert "| RD-LMPC |" in p.stdout and "| D-MPC |" in p.stdout
     text = (out / "results.md").read_text()
     assert "TV(u_1): RD-LMPC" in text
