@@ -29,6 +29,8 @@ from rdlmpc.agents.reference import Scenario, simulate
 from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
 
 RTOL = 1e-6
+#: cvxpy statuses of a solve that gives no certified answer.
+NOT_SOLVED = ("infeasible", "infeasible_inaccurate", "solver_error", "user_limit", "unbounded", "unbounded_inaccurate")
 
 
 @pytest.fixture(scope="module")
@@ -64,22 +66,29 @@ def test_backend_is_validated(chain):
 def test_lmi_backends_agree_on_random_states(chain, i):
     fast, ref = _lmis(chain, i)
     rng = np.random.default_rng(i)
-    n_ok = 0
+    n_ok = n_bad = n_agree = 0
     for _ in range(25):
         x = rng.normal(size=2) * 10.0 ** rng.uniform(-4, 0)
         beta = float(rng.uniform(0.01, 2.0)) * float(x @ x) + 1e-12
         ab = float(rng.uniform(0.02, 0.5))
         a, b = fast.solve(x, ab, beta), ref.solve(x, ab, beta)
-        assert a.solver_status == b.solver_status
-        assert a.ok == b.ok
+        assert a.ok == b.ok, (a.solver_status, b.solver_status)
         if not b.ok:
+            # An infeasible instance: the interior-point method ends with a certificate of
+            # infeasibility or, rounding ~1e-16 apart, with a numerical error (seen with
+            # scipy 1.17 / numpy 2.4: infeasible on one path, NumericalError on the other).
+            # Both refuse the instance; which one is not part of the contract.
+            assert a.solver_status.split(":")[0] in NOT_SOLVED and b.solver_status.split(":")[0] in NOT_SOLVED
+            n_agree += a.solver_status == b.solver_status
+            n_bad += 1
             continue
         n_ok += 1
         s2 = float(x @ x)  # the problem is solved on x / ||x||: compare normalised objectives
         obj_a, obj_b = a.gamma / s2 + 1e-4 * np.sum(a.K**2), b.gamma / s2 + 1e-4 * np.sum(b.K**2)
         assert abs(obj_a - obj_b) <= RTOL * max(1.0, abs(obj_b))
         assert abs(a.gamma - b.gamma) <= RTOL * abs(b.gamma)
-    assert n_ok >= 15  # the rest are infeasible (random beta), reported alike by both
+    assert n_ok >= 15  # the rest are infeasible (random beta), refused by both
+    assert n_agree >= n_bad - 2  # and nearly always with the same status
 
 
 def test_qp_backends_agree_on_random_states(chain):
