@@ -21,6 +21,7 @@ import numpy as np
 
 from ..plant.model import Array, ConfigError, DiscreteChain
 from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, Certificate, ControlDecision, saturate
+from .compiled import SOLVER_SETTINGS
 from .lmi import certified, sqrtm_psd
 
 if TYPE_CHECKING:
@@ -115,7 +116,7 @@ class CentralizedMPC:
         if not self.problem.is_dpp():
             raise AssertionError("CentralizedMPC: the problem is not DPP")
         self.last: tuple[float, Array, Array] | None = None  # (gamma, Q, F) last certified
-        self._fast = FastProblem(self.problem) if params.backend == "fast" else None
+        self._fast = FastProblem(self.problem, dict(SOLVER_SETTINGS)) if params.backend == "fast" else None
 
     def warm_up(self, x_hat: Array) -> None:
         """Compile the problem with one solve, then forget the result."""
@@ -130,7 +131,7 @@ class CentralizedMPC:
         self.u_inv.value = s / self.u_max
         from .fastsolve import solve_with
 
-        status, failed, t = solve_with(self.problem, self._fast)
+        status, failed, t = solve_with(self.problem, self._fast, dict(SOLVER_SETTINGS))
         eig: tuple[float, ...] = tuple(np.nan for _ in self.names)
         ok = False
         if not failed and self.Q.value is not None and self.gamma.value is not None:

@@ -47,6 +47,15 @@ STATUS_MAP: dict[str, str] = {
     "Unsolved": "solver_error",
 }
 SOLVER_ERROR = "solver_error"
+#: Clarabel settings of every problem of this package, on both backends (over Clarabel's
+#: defaults, as ``problem.solve(solver=cp.CLARABEL, **settings)`` applies them).
+#: Iterative refinement off: on the Lasso QP and the LMIs of the paper preset it changes
+#: neither the iteration count nor the accuracy (objective within 1e-8 relative of a 1e-12
+#: solve either way, 50 QPs and 51 LMIs) and saves 28 % (QP) and 16 % (LMI) of Clarabel's time
+#: (``docs/performance.md``). The interior-point iterates are checked against the true
+#: residuals at every iteration whatever the linear solves' accuracy, so the termination
+#: tolerances (1e-8) still hold.
+SOLVER_SETTINGS: tuple[tuple[str, Any], ...] = (("iterative_refinement_enable", False),)
 #: Statuses with a primal solution (as in cvxpy: the variables get values).
 SOLUTION_PRESENT = ("optimal", "optimal_inaccurate", "user_limit")
 
@@ -83,6 +92,38 @@ class CompiledSolution:
     solve_time: float
     iterations: int
     error: str = ""
+
+
+class _Csc:
+    """A CSC matrix as the lists Clarabel's Python binding reads (``data``, ``indices``, ``indptr``).
+
+    Clarabel copies them into Rust vectors element by element, ~70 ns per entry faster from
+    Python lists than from numpy arrays (a third of the set-up of a 1,300-entry problem), and
+    no ``scipy.sparse`` object, with its format checks, is built per solve. The pattern must be
+    canonical (sorted row indices, no duplicates), as every pattern here is.
+    """
+
+    __slots__ = ("shape", "indptr", "indices", "data")
+    has_canonical_format = True
+
+    def __init__(self, shape: tuple[int, int], indptr: list[int], indices: list[int], data: list[float]) -> None:
+        self.shape, self.indptr, self.indices, self.data = shape, indptr, indices, data
+
+
+def _csc_dropzeros(values: np.ndarray, idx: np.ndarray, ptr: np.ndarray, shape: tuple[int, int]) -> _Csc:
+    """The CSC matrix ``(values, idx, ptr)`` without its explicit zeros, as cvxpy passes it.
+
+    cvxpy drops them, so Clarabel sees the same pattern (hence the same chordal decomposition and
+    KKT ordering) on both paths.
+    """
+    keep = values != 0.0
+    if keep.all():
+        return _Csc(shape, ptr.tolist(), idx.tolist(), values.tolist())
+    n_cols = shape[1]
+    cols = np.repeat(np.arange(n_cols), np.diff(ptr))[keep]
+    new_ptr = np.zeros(n_cols + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cols, minlength=n_cols), out=new_ptr[1:])
+    return _Csc(shape, new_ptr.tolist(), idx[keep].tolist(), values[keep].tolist())
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,11 +193,10 @@ class CompiledProblem:
         return self.solve_theta(self.theta(values))
 
     def solve_theta(self, theta: np.ndarray) -> CompiledSolution:
-        P, q, A, b, d = self.data(theta)
-        # The sparsity cvxpy passes: it drops explicit zeros, so Clarabel sees the same
-        # pattern (hence the same chordal decomposition and KKT ordering) on both paths.
-        P.eliminate_zeros()
-        A.eliminate_zeros()
+        a, G = self.arrays, self._G
+        P = _csc_dropzeros(G["GP"] @ theta, a["P_idx"], a["P_ptr"], (self.n_x, self.n_x))
+        A = _csc_dropzeros(G["GA"] @ theta, a["A_idx"], a["A_ptr"], self.A_shape)
+        q, b, d = G["Gq"] @ theta, G["Gb"] @ theta, float((G["Gd"] @ theta)[0])
         try:
             sol = clarabel.DefaultSolver(P, q, A, b, self._cones, self._settings).solve()
         except Exception as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
@@ -303,7 +343,7 @@ class ParametricSolver:
             def compile_() -> CompiledProblem:
                 from .fastsolve import compile_problem  # cvxpy: only when nothing is cached
 
-                return compile_problem(build(), key=key)
+                return compile_problem(build(), dict(SOLVER_SETTINGS), key=key)
 
             self.compiled = (cache if cache is not None else ProblemCache()).get(key, compile_)
         else:
@@ -320,8 +360,8 @@ class ParametricSolver:
             return Solved(status, failed, s.solve_time, s.values)
         from .fastsolve import solve_cvxpy
 
-        return solve_cvxpy(self.problem, self._params, self._vars, values)
+        return solve_cvxpy(self.problem, self._params, self._vars, values, dict(SOLVER_SETTINGS))
 
 
-__all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ParametricSolver", "ProblemCache", "STATUS_MAP",
-           "Solved", "problem_key"]
+__all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ParametricSolver", "ProblemCache", "SOLVER_SETTINGS",
+           "STATUS_MAP", "Solved", "problem_key"]

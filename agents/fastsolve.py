@@ -238,11 +238,11 @@ class FastProblem:
 
 
 def solve_cvxpy(problem: cp.Problem, params: dict[str, cp.Parameter], variables: dict[str, cp.Variable],
-                values: dict) -> Solved:
+                values: dict, solver_opts: dict | None = None) -> Solved:
     """``problem.solve`` (Clarabel, DPP) at named parameter ``values``; the variables by name."""
     for name, p in params.items():
         p.value = values[name]
-    status, failed, t = solve_with(problem, None)
+    status, failed, t = solve_with(problem, None, solver_opts)
     out = None
     if not failed and status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE, cp.USER_LIMIT):
         out = {name: v.value for name, v in variables.items()}
@@ -251,8 +251,12 @@ def solve_cvxpy(problem: cp.Problem, params: dict[str, cp.Parameter], variables:
     return Solved(status, failed, t, out)
 
 
-def solve_with(problem: cp.Problem, fast: "FastProblem | None") -> tuple[str, bool, float]:
+def solve_with(problem: cp.Problem, fast: "FastProblem | None", solver_opts: dict | None = None
+               ) -> tuple[str, bool, float]:
     """Solve ``problem`` with Clarabel, directly (``fast``) or through cvxpy; never raises.
+
+    ``solver_opts`` are the Clarabel settings of the cvxpy path; ``fast`` carries its own (the
+    ones it was compiled with).
 
     Returns ``(status, failed, solve_time)``. ``failed`` is True after a solver error: the
     variables then still hold the previous solve's values, which must not be read.
@@ -262,7 +266,7 @@ def solve_with(problem: cp.Problem, fast: "FastProblem | None") -> tuple[str, bo
         if fast is not None:
             status = fast.solve()
         else:
-            problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
+            problem.solve(solver=cp.CLARABEL, enforce_dpp=True, **(solver_opts or {}))
             status = str(problem.status)
     except cp.SolverError as exc:  # a numerical failure is an outcome, not a crash
         status, failed = f"solver_error: {exc}"[:200], True

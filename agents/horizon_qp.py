@@ -74,12 +74,13 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
     umax = cp.Parameter(m, nonneg=True, name="u_max")
     U = cp.Variable(Hm, name="U")
     cost = cp.sum_squares(L @ U + c)
-    cons = []
-    for k in range(H):
-        uk = U[k * m:(k + 1) * m]
-        cons.append(cp.abs(uk) <= umax)
-        if lasso:
-            cost += cp.norm1(S @ uk)
+    # |u_n| <= u_max as two linear inequalities: cp.abs would add H m epigraph variables and
+    # 3 H m rows for the same set (a fifth of the Clarabel solve time).
+    tile = np.kron(np.ones((H, 1)), np.eye(m))  # U-shaped copy of u_max
+    cons = [U <= tile @ umax, -U <= tile @ umax]
+    if lasso:
+        for k in range(H):
+            cost += cp.norm1(S @ U[k * m:(k + 1) * m])
     if terminal_set:
         G = cp.Parameter((n, Hm), name="terminal_set_map")
         d = cp.Parameter(n, name="terminal_set_offset")

@@ -14,7 +14,8 @@ import sys
 import numpy as np
 import pytest
 
-from rdlmpc.agents.compiled import STATUS_MAP, CompiledProblem, ProblemCache
+from rdlmpc.agents.compiled import SOLVER_SETTINGS, STATUS_MAP, CompiledProblem, ProblemCache
+from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.methods import link_agent
 from rdlmpc.launch.problemcache import DiskProblemCache, precompile
@@ -43,6 +44,39 @@ def test_round_trip_solves_to_the_same_bits() -> None:
     assert first.ok and second.ok
     for f in ("gamma", "Q", "Y", "K"):
         assert np.array_equal(getattr(first, f), getattr(second, f)), f
+
+
+@pytest.mark.timeout(60)
+def test_list_hand_off_is_the_scipy_hand_off(monkeypatch) -> None:
+    """Clarabel given the data as lists (``_Csc``, zeros dropped by us) returns the bits it returns
+    given ``scipy.sparse`` matrices with ``eliminate_zeros`` (the path cvxpy takes), for the LMI
+    (its pattern holds explicit zeros at these values) and the QP; both carry :data:`SOLVER_SETTINGS`."""
+    import clarabel
+
+    cache = ProblemCache()
+    lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]), cache=cache)
+    qp = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 0.01 * np.eye(1), np.array([4.0]), 20, cache=cache)
+    seen: list[tuple[CompiledProblem, np.ndarray]] = []
+    solve_theta = CompiledProblem.solve_theta
+    monkeypatch.setattr(CompiledProblem, "solve_theta", lambda self, th: seen.append((self, th)) or solve_theta(self, th))
+    sol = lmi.solve(np.array([0.07, -0.02]), 0.15, 0.005)
+    assert sol.ok
+    qp.solve(np.array([0.07, -0.02]), np.zeros((20, qp.p)), sol.gamma * np.linalg.inv(sol.Q), sol.Q)
+    monkeypatch.undo()
+    assert [c.key for c, _ in seen] == [lmi.solver.compiled.key, qp.solver.compiled.key]
+    for cp_, th in seen:
+        assert cp_.settings == SOLVER_SETTINGS
+        P, q, A, b, _ = cp_.data(th)
+        zeros = int(np.sum(A.data == 0) + np.sum(P.data == 0))
+        P.eliminate_zeros()
+        A.eliminate_zeros()
+        via_scipy = clarabel.DefaultSolver(P, q, A, b, cp_.solver_cones(), cp_.clarabel_settings()).solve()
+        name = cp_.variables[0][0]
+        direct = cp_.solve_theta(th)
+        assert np.array_equal(np.asarray(direct.values[name]).ravel(order="F"),
+                              cp_.arrays[f"X.{name}"] @ np.asarray(via_scipy.x)), cp_.key
+        if cp_ is lmi.solver.compiled:
+            assert zeros > 0  # the zero-dropping branch is exercised
 
 
 @pytest.mark.timeout(120)
