@@ -218,6 +218,30 @@ class AgentLMI:
         return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
                            alpha_beta / beta, beta, eig, self.names, t)
 
+    def solve_with_headroom(self, x_hat: Array, alpha_beta: float, beta: float, rho: float) -> LMISolution:
+        """Eq. 20 solved at ``(rho x_hat, rho^2 beta)``, certified at ``(x_hat, beta)``.
+
+        A solution at the inflated data holds at the actual data: ``[1 x'; x Q] >= 0`` at
+        ``rho x`` implies it at ``x`` (``x' Q^-1 x <= rho^-2``), and with ``alpha beta`` fixed
+        a smaller ``beta`` only enlarges the ``alpha I`` and ``I / beta`` diagonal blocks. It then
+        keeps certifying while the estimate stays in its ellipsoid and ``beta`` grows by less
+        than ``rho^2``: what :meth:`recheck` finds at later steps (``lmi_reuse``). The returned
+        eigenvalues are those of the check at the actual data, the same acceptance as
+        :meth:`solve`; when the inflated problem has no certified solution (e.g. the input
+        bound over the larger ellipsoid) it is solved at the actual data instead.
+        """
+        if rho == 1.0:
+            return self.solve(x_hat, alpha_beta, beta)
+        wide = self.solve(rho * np.asarray(x_hat, dtype=float), alpha_beta, rho**2 * beta)
+        if wide.ok:
+            here = self.recheck(wide, x_hat, alpha_beta, beta)
+            if here.ok:
+                return LMISolution(True, wide.solver_status, wide.gamma, wide.Q, wide.Y, wide.K, here.alpha, here.beta,
+                                   here.min_eig, self.names, wide.solve_time)
+        tight = self.solve(x_hat, alpha_beta, beta)
+        return LMISolution(tight.ok, tight.solver_status, tight.gamma, tight.Q, tight.Y, tight.K, tight.alpha,
+                           tight.beta, tight.min_eig, self.names, wide.solve_time + tight.solve_time)
+
     def recheck(self, sol: LMISolution, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
         """``sol`` re-checked at new data ``(x_hat, alpha_beta, beta)``, by eigenvalues, without solving.
 

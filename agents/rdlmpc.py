@@ -36,6 +36,19 @@ costs four small ``eigvalsh`` (~0.1 ms) against a ~4 ms SDP solve. Eq. 20 is sol
 when the check fails (e.g. ``beta`` grew) or, if ``lmi_max_age > 0``, the solution is that
 many steps old. On the paper preset (3 seeds) this solves 1.1 % of the steps and changes the
 closed-loop cost by -0.07 % (``docs/performance.md``).
+
+**Headroom** (``lmi_headroom = rho > 1``, with ``lmi_reuse`` only). The minimum-``gamma``
+solution is tight: ``x(k|k)`` lies on its ellipsoid's boundary, so the next step's check fails
+as soon as the estimate grows a little (the start-up transient) or ``beta`` does. A fresh solve
+is therefore made at ``(rho x, rho^2 beta)`` and certified at the actual data
+(:meth:`~rdlmpc.agents.lmi.AgentLMI.solve_with_headroom`): a solution of eq. 20 at this step,
+not the smallest ``gamma``, that keeps certifying while ``x' Q^-1 x`` and ``beta`` grow by up to
+``rho^2``. The feedback law it gives is the one a tight solution would give at that data, up to
+the solver's optimum. With ``rho = 1.1`` (the ``fast`` preset) the warm-up's solution certifies
+every step of the paper preset (3 seeds, and N = 32 for 10 s): eq. 20 is solved once per
+agent, before the run. Without headroom 20 solves in 1,800 steps, 23 to 29 agents of 32 at
+each of ticks 0 and 1: in real time that burst was the only source of deadline misses at
+N = 32 (``docs/performance.md``).
 """
 
 from __future__ import annotations
@@ -93,6 +106,10 @@ class RDLMPCParams:
         sets no limit. A fresh minimum-``gamma`` solution is tight at ``x(k|k)`` (the estimate on
         the ellipsoid's boundary), so the next check often fails: forcing refreshes makes
         re-solves cascade (max age 50: 28 % of steps solved, against 1 % with no limit).
+    lmi_headroom : float
+        With ``lmi_reuse``: ``rho >= 1``; eq. 20 is solved at ``(rho x, rho^2 beta)`` and certified
+        at the actual data, so the solution keeps certifying while the data grow (module
+        docstring, "Headroom"). 1 (default): the tight solution.
     """
 
     M: float = 1.0
@@ -110,6 +127,7 @@ class RDLMPCParams:
     backend: str = "fast"
     lmi_reuse: bool = False
     lmi_max_age: int = 0
+    lmi_headroom: float = 1.0
 
     def __post_init__(self) -> None:
         p = "rd_lmpc"
@@ -134,6 +152,12 @@ class RDLMPCParams:
             raise ConfigError(f"{p}.lmi_reuse: expected true or false, got {self.lmi_reuse!r}")
         if not isinstance(self.lmi_max_age, int) or isinstance(self.lmi_max_age, bool) or self.lmi_max_age < 0:
             raise ConfigError(f"{p}.lmi_max_age: expected an integer >= 0 (0: no limit), got {self.lmi_max_age!r}")
+        if isinstance(self.lmi_headroom, bool) or not isinstance(self.lmi_headroom, (int, float)) \
+                or not 1.0 <= self.lmi_headroom <= 10.0:
+            raise ConfigError(f"{p}.lmi_headroom: expected a number in [1, 10], got {self.lmi_headroom!r}")
+        if self.lmi_headroom != 1.0 and not self.lmi_reuse:
+            raise ConfigError(f"{p}.lmi_headroom: {self.lmi_headroom} needs lmi_reuse = true (without reuse every "
+                              "step solves eq. 20 at its own data, as the paper does)")
 
 
 class RDLMPCController:
@@ -187,7 +211,9 @@ class RDLMPCController:
         if reused is not None:
             sols, self.age = [reused], self.age + 1
         else:
-            sols = [self.lmi.solve(x, ab, beta) for ab in (self.params.alpha_search or (self.params.alpha_beta,))]
+            rho = float(self.params.lmi_headroom)
+            sols = [self.lmi.solve_with_headroom(x, ab, beta, rho)
+                    for ab in (self.params.alpha_search or (self.params.alpha_beta,))]
             self.age = 0
         best = min((s for s in sols if s.ok), key=lambda s: s.gamma, default=None)
         if best is not None:

@@ -37,7 +37,7 @@ import zenoh
 
 from ..protocol.keys import alive_all, alive_key, heartbeat_key, key_for
 from ..protocol.messages import MESSAGE_TYPES, Heartbeat, Message, ProtocolError, RunEvent
-from .zenohcfg import LivelinessWatcher, client_config, declare_ready, wait_matching
+from .zenohcfg import LivelinessWatcher, client_config, declare_ready, direct, wait_matching
 
 #: Seconds after which a node whose heartbeat stopped is treated as down (three periods).
 HEARTBEAT_TIMEOUT = 1.5
@@ -162,7 +162,7 @@ class PeerMonitor:
         self.events: list[tuple[float, PeerChange]] = []  #: (monotonic time, change), in order
         self._hb_subs = []
         for n in self.nodes:
-            self._hb_subs.append(session.declare_subscriber(heartbeat_key(run, n), self._beat_cb(n)))
+            self._hb_subs.append(session.declare_subscriber(heartbeat_key(run, n), direct(self._beat_cb(n))))
         self._alive = LivelinessWatcher(session, alive_all(run), on_alive=self._changed, on_lost=self._changed)
         self._thread = threading.Thread(target=self._check, name="peer-monitor", daemon=True)
         self._thread.start()
@@ -411,7 +411,7 @@ class NodeTransport:
                 return
             self.inbox.put(msg)
 
-        self._subs.append(self.session.declare_subscriber(key_expr, on_sample))
+        self._subs.append(self.session.declare_subscriber(key_expr, direct(on_sample)))
 
     def reject(self, field: str, why: str, key: str = "") -> None:
         """Count and (at most once a second per field) log a rejected message."""

@@ -244,6 +244,17 @@ def key_suffix(key_expr: str, key: str) -> str:
     return "/".join(parts[len(prefix):]) if prefix == parts[: len(prefix)] else key
 
 
+def direct(callback: Callable[[Any], Any]) -> Any:
+    """``callback`` run on the Zenoh thread that received the sample (not on a Python thread of its own).
+
+    zenoh-python's default (``indirect=True``) hands every sample to a dedicated Python thread:
+    one more wake-up and GIL hand-over per message. Every callback here only decodes, checks and
+    queues, so it runs where the sample arrives (measured at N = 32: ~0.3 ms of CPU per agent
+    and tick less, ``docs/performance.md``).
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 def declare_ready(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     """Declare the liveliness token ``key``; keep the returned token alive (it is
     undeclared when dropped, undeclared explicitly, or when the session closes)."""
@@ -275,7 +286,7 @@ class LivelinessWatcher:
         self._alive: set[str] = set()
         self._lost: list[str] = []
         self._sub = session.liveliness().declare_subscriber(
-            key_expr, self._callback, history=history
+            key_expr, direct(self._callback), history=history
         )
 
     def _callback(self, sample: zenoh.Sample) -> None:

@@ -229,7 +229,8 @@ def preset(name: str) -> RunConfig:
 
     ``paper``: the 3-link case of eq. 37 with the paper's weights and bounds (equal to the
     defaults of every section; a test keeps the two in step). ``fast``: the same with
-    ``rd_lmpc.lmi_reuse = true`` (eq. 20 solved only when the last solution stops certifying).
+    ``rd_lmpc.lmi_reuse = true`` (eq. 20 solved only when the last solution stops certifying)
+    and ``rd_lmpc.lmi_headroom = 1.1`` (solved with room to keep certifying).
     """
     if name not in PRESETS:
         raise ConfigError(f"preset: unknown preset {name!r}; known: {list(PRESETS)}")

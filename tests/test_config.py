@@ -13,8 +13,8 @@ def test_paper_preset_file_equals_the_defaults() -> None:
     assert preset("paper") == RunConfig()
 
 
-def test_fast_preset_is_the_paper_with_lmi_reuse() -> None:
-    assert preset("fast") == preset("paper").replace(rd_lmpc={"lmi_reuse": True})
+def test_fast_preset_is_the_paper_with_lmi_reuse_and_headroom() -> None:
+    assert preset("fast") == preset("paper").replace(rd_lmpc={"lmi_reuse": True, "lmi_headroom": 1.1})
 
 
 def test_round_trip_through_a_plain_dict() -> None:

@@ -3,7 +3,8 @@
 What must hold: a reused solution satisfies every block of eq. 20 at *this* step's data,
 checked here independently of :meth:`AgentLMI.recheck` by rebuilding the blocks in original
 coordinates; a solution that no longer certifies is not reused; the closed loop with reuse
-matches the every-step loop's cost.
+matches the every-step loop's cost. With headroom (``rd_lmpc.lmi_headroom``) a fresh solution
+is certified at its own step's data and keeps certifying where the tight one already fails.
 """
 
 from __future__ import annotations
@@ -67,12 +68,32 @@ def test_recheck_rejects_what_no_longer_holds() -> None:
     assert min(big.min_eig[1:]) < -1e-3
 
 
+@pytest.mark.timeout(60)
+def test_headroom_solution_holds_where_the_tight_one_fails() -> None:
+    """Solved at (1.1 x, 1.21 beta): certified at the actual data (blocks rebuilt in original
+    coordinates, 1e-7 relative), and still certified after x grows by 5 % or beta by 10 %, where
+    the tight minimum-gamma solution (x on its ellipsoid's boundary) already fails."""
+    c = _ctrl(lmi_reuse=True, lmi_headroom=1.1)
+    x, ab, beta = np.array([0.08, -0.03]), 0.15, 0.02
+    tight, wide = c.lmi.solve(x, ab, beta), c.lmi.solve_with_headroom(x, ab, beta, 1.1)
+    assert tight.ok and wide.ok and wide.beta == beta
+    eig, blocks = _min_eigs_original(c, wide, x)
+    scale = [max(float(np.abs(b).max()), 1e-300) for b in blocks]
+    assert all(e >= -1e-7 * sc for e, sc in zip(eig, scale)), eig
+    for x2, beta2 in ((1.05 * x, beta), (x, 1.1 * beta)):
+        assert c.lmi.recheck(wide, x2, ab, beta2).ok
+    assert not all(c.lmi.recheck(tight, x2, ab, beta2).ok for x2, beta2 in ((1.05 * x, beta), (x, 1.1 * beta)))
+    assert c.lmi.solve_with_headroom(x, ab, beta, 1.0).gamma == tight.gamma  # rho = 1: the tight solve
+
+
 @pytest.mark.timeout(180)
-def test_closed_loop_reused_certificates_hold_at_their_step() -> None:
-    """Paper preset, seed 0, 20 s, lmi_reuse on: most steps reuse, and every reused (and every
-    fresh) certificate's blocks, rebuilt in original coordinates at that step's x(k|k), alpha,
-    beta, are PSD to the certification tolerance (1e-7 relative, :func:`certified`)."""
-    cfg = preset("paper").replace(rd_lmpc={"lmi_reuse": True}, run={"duration": 20.0})
+@pytest.mark.parametrize("headroom", [1.0, 1.1])
+def test_closed_loop_reused_certificates_hold_at_their_step(headroom: float) -> None:
+    """Paper preset, seed 0, 20 s, lmi_reuse on (with and without headroom): most steps reuse, and
+    every reused (and every fresh) certificate's blocks, rebuilt in original coordinates at that
+    step's x(k|k), alpha, beta, are PSD to the certification tolerance (1e-7 relative,
+    :func:`certified`)."""
+    cfg = preset("paper").replace(rd_lmpc={"lmi_reuse": True, "lmi_headroom": headroom}, run={"duration": 20.0})
     seen = []
     import rdlmpc.agents.rdlmpc as rd
 
@@ -104,21 +125,25 @@ def test_closed_loop_reused_certificates_hold_at_their_step() -> None:
 
 @pytest.mark.timeout(240)
 def test_reuse_keeps_the_closed_loop_cost() -> None:
-    """Reuse against solving every step on the paper preset, 2 seeds x 20 s: the cost ratio is
-    within 1 % (the paper's RD-LMPC vs C-MPC claim; measured -0.07 % over 3 seeds), and fewer
-    than 5 % of the steps solve eq. 20 (measured 1.1 %)."""
-    ratios, solved, steps = [], 0, 0
+    """Reuse (with and without headroom) against solving every step on the paper preset, 2 seeds
+    x 20 s: the cost ratio is within 1 % (the paper's RD-LMPC vs C-MPC claim; measured -0.07 % and
+    -0.10 % over 3 seeds), fewer than 5 % of the steps solve eq. 20 (measured 1.1 %), and fewer
+    still with headroom."""
+    ratios, solved, steps = [], {1.0: 0, 1.1: 0}, 0
     for seed in (0, 1):
         base = preset("paper").replace(run={"seed": seed})
         every = simulate(base.scenario, "rd-lmpc", base.method_params).cost()
-        r = base.replace(rd_lmpc={"lmi_reuse": True})
-        tr = simulate(r.scenario, "rd-lmpc", r.method_params)
-        ratios.append(tr.cost() / every)
-        for row in tr.certificates:
-            steps += len(row)
-            solved += sum(c.status == STATUS_OPTIMAL for c in row)
+        for headroom in solved:
+            r = base.replace(rd_lmpc={"lmi_reuse": True, "lmi_headroom": headroom})
+            tr = simulate(r.scenario, "rd-lmpc", r.method_params)
+            ratios.append(tr.cost() / every)
+            for row in tr.certificates:
+                steps += len(row) * (headroom == 1.0)
+                solved[headroom] += sum(c.status == STATUS_OPTIMAL for c in row)
     assert all(abs(q - 1.0) <= 0.01 for q in ratios), ratios
-    assert solved < 0.05 * steps, (solved, steps)
+    assert solved[1.0] < 0.05 * steps, (solved, steps)
+    # headroom: the warm-up's solution lasts (measured: no solve in the run, against 1.1 %)
+    assert solved[1.1] < solved[1.0], solved
 
 
 def test_reuse_config_errors_name_the_field() -> None:
@@ -126,6 +151,11 @@ def test_reuse_config_errors_name_the_field() -> None:
         RDLMPCParams(lmi_max_age=-1)
     with pytest.raises(ConfigError, match=r"rd_lmpc\.lmi_reuse"):
         RDLMPCParams(lmi_reuse="yes")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"rd_lmpc\.lmi_headroom: 1.1 needs lmi_reuse"):
+        RDLMPCParams(lmi_headroom=1.1)
+    for bad in (0.9, float("nan"), "1.1", True, 11.0):
+        with pytest.raises(ConfigError, match=r"rd_lmpc\.lmi_headroom: expected a number in \[1, 10\]"):
+            RDLMPCParams(lmi_reuse=True, lmi_headroom=bad)  # type: ignore[arg-type]
 
 
 @pytest.mark.timeout(60)
