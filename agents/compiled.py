@@ -148,6 +148,7 @@ class CompiledProblem:
         a = self.arrays
         object.__setattr__(self, "_slots", {p.name: p for p in self.params})
         object.__setattr__(self, "_n_theta", sum(p.size for p in self.params))
+        object.__setattr__(self, "_slot_spans", tuple((p.name, p.col, p.col + p.size, p.shape) for p in self.params))
         object.__setattr__(self, "_G", {k: a[k] for k in ("GP", "GA", "Gq", "Gb", "Gd")})
         object.__setattr__(self, "_X", [(name, shape, a[f"X.{name}"]) for name, shape in self.variables])
         # Built once: Clarabel copies both into the solver, and this runs every control step.
@@ -158,14 +159,15 @@ class CompiledProblem:
     def theta(self, values: Mapping[str, Any]) -> np.ndarray:
         """``[theta; 1]`` from one value per parameter name (every parameter is required)."""
         th = np.empty(self._n_theta + 1)
-        for p in self.params:
-            v = values.get(p.name)
+        for name, col, end, shape in self._slot_spans:  # runs every solve: no per-slot property calls
+            v = values.get(name)
             if v is None:
-                raise ValueError(f"CompiledProblem: parameter {p.name!r} has no value")
-            v = np.asarray(v, dtype=float)
-            if v.shape != p.shape:
-                raise ValueError(f"CompiledProblem: parameter {p.name!r} expects shape {p.shape}, got {v.shape}")
-            th[p.col:p.col + p.size] = v.ravel(order="F")
+                raise ValueError(f"CompiledProblem: parameter {name!r} has no value")
+            if type(v) is not np.ndarray or v.dtype != np.float64:
+                v = np.asarray(v, dtype=float)
+            if v.shape != shape:
+                raise ValueError(f"CompiledProblem: parameter {name!r} expects shape {shape}, got {v.shape}")
+            th[col:end] = v.ravel(order="F") if v.ndim > 1 else v.ravel()
         th[-1] = 1.0
         return th
 

@@ -169,6 +169,29 @@ class HorizonQP:
         Wm[(H - 1) * n:, (H - 1) * n:] = 0.0  # x_H is weighted by P, per step
         self._Wm = Wm  # stage weights on X = [x_1..x_H] (x_0's term is a constant)
         self._H0 = self.Gamma.T @ Wm @ self.Gamma + np.kron(np.eye(H), Rh.T @ Rh)
+        self._pq_key: tuple[bytes, bytes | None] | None = None
+        self._pq: tuple = ()
+
+    def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array, Array | None, Array | None]:
+        """What depends on ``(P, Q)`` alone: ``P`` symmetrised, the Cholesky factor of ``H_k`` (and its
+        transpose), the terminal set's ``L_T`` (``L_T' L_T = Q^-1``) and ``L_T Gamma_H``.
+
+        Kept for the last ``(P, Q)`` seen: with ``lmi_reuse`` they stay the same for many steps.
+        The same arithmetic either way, so a step's result does not depend on what came before.
+        """
+        key = (P.tobytes(), None if Q is None else Q.tobytes())
+        if self._pq_key != key:
+            Pn = 0.5 * (P + P.T)  # x' P x is scale-free
+            GH = self._GH
+            Hk = self._H0 + GH.T @ Pn @ GH
+            Lc = np.linalg.cholesky(0.5 * (Hk + Hk.T))  # Hk = Lc Lc', Hk >= R > 0
+            L_T = L_T_GH = None
+            if self.terminal_set and Q is not None:
+                Qi = np.linalg.inv(0.5 * (Q + Q.T))
+                L_T = np.linalg.cholesky(0.5 * (Qi + Qi.T)).T
+                L_T_GH = L_T @ GH
+            self._pq_key, self._pq = key, (Pn, Lc, np.ascontiguousarray(Lc.T), L_T, L_T_GH)
+        return self._pq
 
     def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None) -> QPSolution:
         """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``."""
@@ -181,20 +204,15 @@ class HorizonQP:
             W = np.zeros(H * n)
         Xf = self.Phi @ x0n + self.Psi @ W  # free response, normalised
         Xf_H = Xf[(H - 1) * n:]
-        Pn = 0.5 * (P + P.T)  # x' P x is scale-free
-        GH = self._GH
-        Hk = self._H0 + GH.T @ Pn @ GH
-        f = self.Gamma.T @ (self._Wm @ Xf) + GH.T @ (Pn @ Xf_H)
-        Lc = np.linalg.cholesky(0.5 * (Hk + Hk.T))  # Hk = Lc Lc', Hk >= R > 0
-        values = {"cost_factor": Lc.T, "cost_offset": np.linalg.solve(Lc, f),  # ||Lc' U + Lc^-1 f||^2
+        if self.terminal_set and Q is None:
+            raise ValueError("HorizonQP.solve: this QP has a terminal set, so Q is required")
+        Pn, Lc, LcT, L_T, L_T_GH = self._terminal(P, Q)
+        f = self.Gamma.T @ (self._Wm @ Xf) + self._GH.T @ (Pn @ Xf_H)
+        values = {"cost_factor": LcT, "cost_offset": np.linalg.solve(Lc, f),  # ||Lc' U + Lc^-1 f||^2
                   "lasso_weight": self._S_value / s, "u_max": self.u_max / s}
         if self.terminal_set:
-            if Q is None:
-                raise ValueError("HorizonQP.solve: this QP has a terminal set, so Q is required")
-            Qi = np.linalg.inv(0.5 * (Q + Q.T))
-            L_T = s * np.linalg.cholesky(0.5 * (Qi + Qi.T)).T
-            values["terminal_set_map"] = L_T @ GH
-            values["terminal_set_offset"] = L_T @ Xf_H
+            values["terminal_set_map"] = s * L_T_GH
+            values["terminal_set_offset"] = s * (L_T @ Xf_H)
         res = self.solver.solve(values)
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None or status not in ("optimal", "optimal_inaccurate"):
