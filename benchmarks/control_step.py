@@ -12,6 +12,8 @@ loop, plant and noise included, only ``decide`` timed, after a warm-up of 3 tick
     eq. 20 solved every step, as the paper does;
 (a') the same with ``lmi_reuse = true``: eq. 20 solved only when the last solution no longer
     certifies at this step's data (``agents/rdlmpc.py``, "Reuse");
+(a'') the ``fast`` preset: ``lmi_reuse`` and ``lmi_headroom = 1.1`` (a fresh solve made with room
+    to keep certifying, "Headroom"): on this case no step solves eq. 20 after the warm-up;
 (b) ``backend="cvxpy"``: the same problems built once, re-solved through ``problem.solve`` (DPP);
 (c) the cvxpy problems rebuilt every step: a new ``RDLMPCController`` (so a new ``AgentLMI`` and
     ``HorizonQP``, ``backend="cvxpy"``) constructed inside each timed step, carrying over only
@@ -40,6 +42,7 @@ from rdlmpc.plant.plant import ChainPlant
 from rdlmpc.protocol.config import preset
 
 WARM_TICKS = 3
+FAST_HEADROOM = preset("fast").rd_lmpc.lmi_headroom
 
 
 def _mem_available_gb() -> float:
@@ -124,8 +127,9 @@ def main() -> None:
     args = ap.parse_args()
     base = preset("paper").method_params
 
-    def with_backend(b: str, reuse: bool = False) -> MethodParams:
-        return dataclasses.replace(base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b, lmi_reuse=reuse))
+    def with_backend(b: str, reuse: bool = False, headroom: float = 1.0) -> MethodParams:
+        return dataclasses.replace(base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b, lmi_reuse=reuse,
+                                                                     lmi_headroom=headroom))
 
     if not args.cmpc_only:
         distributed(args, with_backend)
@@ -140,26 +144,30 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
     rows["(a) fast backend"] = stats(ta)
     tr, _ = distributed_steps(sc3, with_backend("fast", reuse=True))
     rows["(a') fast, lmi_reuse"] = stats(tr)
+    th, _ = distributed_steps(sc3, with_backend("fast", reuse=True, headroom=FAST_HEADROOM))
+    rows["(a'') fast preset (+ headroom)"] = stats(th)
     tb, bb = distributed_steps(sc3, with_backend("cvxpy"))
     rows["(b) cvxpy, built once (DPP)"] = stats(tb)
     tc, _ = distributed_steps(scenario(3, args.rebuild_duration), with_backend("cvxpy"), rebuild=True)
     rows["(c) cvxpy, rebuilt every step"] = stats(tc)
     print(f"\nRD-LMPC per-agent step (LinkAgent.decide: DKF + LMI + QP), paper preset N = 3, "
           f"warm-up {WARM_TICKS} ticks")
-    print(f"{'variant':32s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
+    print(f"{'variant':34s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
     for name, (med, p99, n) in rows.items():
-        print(f"{name:32s} {med:10.3f} {p99:8.3f} {n:6d}")
+        print(f"{name:34s} {med:10.3f} {p99:8.3f} {n:6d}")
     a, b, c = rows["(a) fast backend"], rows["(b) cvxpy, built once (DPP)"], rows["(c) cvxpy, rebuilt every step"]
-    r = rows["(a') fast, lmi_reuse"]
+    r, h = rows["(a') fast, lmi_reuse"], rows["(a'') fast preset (+ headroom)"]
     print(f"ratio (c)/(a): median {c[0] / a[0]:.1f}x, p99 {c[1] / a[1]:.1f}x")
     print(f"ratio (c)/(a'): median {c[0] / r[0]:.1f}x, p99 {c[1] / r[1]:.1f}x")
+    print(f"ratio (c)/(a''): median {c[0] / h[0]:.1f}x, p99 {c[1] / h[1]:.1f}x")
     print(f"ratio (b)/(a): median {b[0] / a[0]:.2f}x, p99 {b[1] / a[1]:.2f}x")
     print(f"construction of 3 agents: fast {ba:.2f} s, cvxpy {bb:.2f} s")
 
     t3, _ = distributed_steps(scenario(3, args.chain_duration), with_backend("fast"))
     tN, bN = distributed_steps(scenario(args.big_n, args.chain_duration), with_backend("fast"))
-    t3r, _ = distributed_steps(scenario(3, args.chain_duration), with_backend("fast", reuse=True))
-    tNr, _ = distributed_steps(scenario(args.big_n, args.chain_duration), with_backend("fast", reuse=True))
+    fast = with_backend("fast", reuse=True, headroom=FAST_HEADROOM)
+    t3r, _ = distributed_steps(scenario(3, args.chain_duration), fast)
+    tNr, _ = distributed_steps(scenario(args.big_n, args.chain_duration), fast)
     m3, mN = stats(t3), stats(tN)
     print(f"\nfast per-agent step vs chain length ({args.chain_duration:g} s simulated)")
     print(f"{'N':>4s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
@@ -168,7 +176,7 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
     print(f"ratio N={args.big_n} / N=3: median {mN[0] / m3[0]:.2f}, p99 {mN[1] / m3[1]:.2f}; "
           f"building {args.big_n} agents took {bN:.1f} s")
     m3r, mNr = stats(t3r), stats(tNr)
-    print(f"with lmi_reuse: N=3 {m3r[0]:.3f} / {m3r[1]:.3f} ms, N={args.big_n} {mNr[0]:.3f} / {mNr[1]:.3f} ms "
+    print(f"fast preset: N=3 {m3r[0]:.3f} / {m3r[1]:.3f} ms, N={args.big_n} {mNr[0]:.3f} / {mNr[1]:.3f} ms "
           f"(median / p99), ratio {mNr[0] / m3r[0]:.2f}")
 
 

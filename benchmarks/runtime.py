@@ -90,7 +90,8 @@ def main() -> None:
     ap.add_argument("--agents", type=int, nargs="+", default=[3, 8])
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--method", default="rd-lmpc")
-    ap.add_argument("--lmi-reuse", action="store_true", help="rd_lmpc.lmi_reuse = true (docs/performance.md)")
+    ap.add_argument("--preset", choices=["paper", "fast"], default="paper",
+                    help="paper: eq. 20 every step; fast: lmi_reuse + lmi_headroom (docs/performance.md)")
     ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     ap.add_argument("--startup", type=int, default=0, metavar="K",
                     help="measure one agent's start-up K times (cache on/off) instead of runs")
@@ -101,8 +102,8 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.agents:
-            cfg = preset("paper").replace(run={"duration": args.duration, "method": args.method, "mode": args.mode},
-                                          chain={"n_links": n}, rd_lmpc={"lmi_reuse": args.lmi_reuse})
+            cfg = preset(args.preset).replace(run={"duration": args.duration, "method": args.method, "mode": args.mode},
+                                              chain={"n_links": n})
             out = Path(tmp) / f"n{n}.mcap"
             res = launch(cfg, out, progress=False)
             tw = np.array(res.tick_walls)
@@ -115,7 +116,7 @@ def main() -> None:
                          np.percentile(tw, 99) * 1e3, res.ready_s, size / args.duration / 1024, res.deadline_misses,
                          max(agents) if agents else float("nan"), sum(res.peak_rss_mb.values()), pub, lost))
             print(f"  done N={n}: {res.reason or 'completed'}", flush=True)
-    print(f"\n{args.method}{' (lmi_reuse)' if args.lmi_reuse else ''}, {args.mode}, {args.duration:g} s simulated per run")
+    print(f"\n{args.method}, preset {args.preset}, {args.mode}, {args.duration:g} s simulated per run")
     print(f"{'N':>4s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
           f"{'ready s':>8s} {'MCAP KiB/sim s':>15s} {'misses':>7s} {'agent RSS MB':>13s} {'total RSS MB':>13s} "
           f"{'published':>10s} {'lost':>5s}")
