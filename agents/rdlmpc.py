@@ -43,8 +43,7 @@ as soon as the estimate grows a little (the start-up transient) or ``beta`` does
 is therefore made at ``(rho x, rho^2 beta)`` and certified at the actual data
 (:meth:`~rdlmpc.agents.lmi.AgentLMI.solve_with_headroom`): a solution of eq. 20 at this step,
 not the smallest ``gamma``, that keeps certifying while ``x' Q^-1 x`` and ``beta`` grow by up to
-``rho^2``. The feedback law it gives is the one a tight solution would give at that data, up to
-the solver's optimum. With ``rho = 1.1`` (the ``fast`` preset) the warm-up's solution certifies
+``rho^2``. With ``rho = 1.1`` (the ``fast`` preset) the warm-up's solution certifies
 every step of the paper preset (3 seeds, and N = 32 for 10 s): eq. 20 is solved once per
 agent, before the run. Without headroom 20 solves in 1,800 steps, 23 to 29 agents of 32 at
 each of ticks 0 and 1: in real time that burst was the only source of deadline misses at
