@@ -102,6 +102,25 @@ def test_lockstep_n3_every_message_once_and_equal_to_reference(tmp_path: Path) -
 
 
 @pytest.mark.timeout(240)
+def test_fast_preset_reuses_the_warm_up_certificate_and_equals_the_reference(tmp_path: Path) -> None:
+    """``--preset fast`` (lmi_reuse + lmi_headroom): the processes reproduce the reference loop bit
+    for bit, every certificate re-checks offline, and no agent solves eq. 20 during the run (its
+    warm-up solution, made with headroom, certifies every step of this case)."""
+    out = tmp_path / "fast.mcap"
+    rdlmpc("run", "--preset", "fast", "--duration", "3", "--seed", "4", "--out", str(out), "--quiet")
+    s = summarise(str(out))
+    assert s.ticks == 30 and s.certificates == 90 and s.certificates_ok == 90
+    assert_matches_reference(out)
+    statuses: dict[str, int] = {}
+    with open(out, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding == "json" and channel.topic.endswith("/certificate"):
+                st = json.loads(message.data)["status"]
+                statuses[st] = statuses.get(st, 0) + 1
+    assert statuses == {"reused": 90}, statuses
+
+
+@pytest.mark.timeout(240)
 def test_central_mpc_runs_through_the_same_protocol(tmp_path: Path) -> None:
     out = tmp_path / "c.mcap"
     rdlmpc("run", "--method", "c-mpc", "--duration", "1.5", "--out", str(out), "--quiet")
