@@ -18,9 +18,12 @@ The cvxpy problem stays the one source of truth. :class:`FastProblem` canonicali
 :func:`compile_problem` stores both maps in a :class:`~rdlmpc.agents.compiled.CompiledProblem`,
 which solves without cvxpy. Each :meth:`FastProblem.solve` reads the Parameters' current
 values, forms the data by one sparse product, builds a new ``clarabel.DefaultSolver`` with
-cvxpy's default settings and writes the variables' ``.value`` as ``problem.solve`` would. Explicit zeros are dropped from
-``P`` and ``A``, as cvxpy does, so Clarabel sees the same sparsity (hence the same chordal
-decomposition and KKT ordering) as through cvxpy: in practice both paths give the same bits.
+the settings it was compiled with (Clarabel's defaults updated by ``solver_opts``, as
+``problem.solve(solver=cp.CLARABEL, **solver_opts)`` would) and writes the variables'
+``.value`` as ``problem.solve`` would. Explicit zeros are dropped from ``P`` and ``A``, as cvxpy
+does, so Clarabel sees the same sparsity (hence the same chordal decomposition and KKT
+ordering) as through cvxpy. The data are summed in another order than cvxpy sums them, so the
+two paths agree to rounding, not bit for bit (``tests/test_fastsolve.py``).
 
 Status mapping and side effects follow cvxpy: a solution is written for ``optimal``,
 ``optimal_inaccurate`` and ``user_limit``; the variables become ``None`` for the infeasible and
