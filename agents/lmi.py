@@ -34,7 +34,7 @@ form (:mod:`~rdlmpc.agents.compiled`; no cvxpy at run time), with ``backend="cvx
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from typing import TYPE_CHECKING
 
@@ -236,11 +236,9 @@ class AgentLMI:
         if wide.ok:
             here = self.recheck(wide, x_hat, alpha_beta, beta)
             if here.ok:
-                return LMISolution(True, wide.solver_status, wide.gamma, wide.Q, wide.Y, wide.K, here.alpha, here.beta,
-                                   here.min_eig, self.names, wide.solve_time)
+                return replace(wide, alpha=here.alpha, beta=here.beta, min_eig=here.min_eig)
         tight = self.solve(x_hat, alpha_beta, beta)
-        return LMISolution(tight.ok, tight.solver_status, tight.gamma, tight.Q, tight.Y, tight.K, tight.alpha,
-                           tight.beta, tight.min_eig, self.names, wide.solve_time + tight.solve_time)
+        return replace(tight, solve_time=wide.solve_time + tight.solve_time)
 
     def recheck(self, sol: LMISolution, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
         """``sol`` re-checked at new data ``(x_hat, alpha_beta, beta)``, by eigenvalues, without solving.
