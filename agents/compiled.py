@@ -110,20 +110,70 @@ class _Csc:
         self.shape, self.indptr, self.indices, self.data = shape, indptr, indices, data
 
 
-def _csc_dropzeros(values: np.ndarray, idx: np.ndarray, ptr: np.ndarray, shape: tuple[int, int]) -> _Csc:
-    """The CSC matrix ``(values, idx, ptr)`` without its explicit zeros, as cvxpy passes it.
+class _RowMap:
+    """``y = G v`` for a fixed sparse ``G``, one ``bincount`` instead of a ``scipy.sparse`` product.
+
+    Built from one or more CSR matrices stacked by rows, so every Clarabel datum (or every
+    variable) comes from one call (~5 us, against ~10 us per ``scipy.sparse`` product for its
+    format checks). Each row is summed in the CSR's own entry order, from 0.0, as
+    ``csr_matvec`` sums it: the bits are those of ``G @ v`` (a test checks it).
+    """
+
+    __slots__ = ("rows", "cols", "vals", "n_rows", "spans")
+
+    def __init__(self, blocks: list[Any]) -> None:
+        rows, cols, vals, spans, r0 = [], [], [], [], 0
+        for G in blocks:
+            G = sp.csr_matrix(G)
+            m = G.shape[0]
+            rows.append(r0 + np.repeat(np.arange(m), np.diff(G.indptr)))
+            cols.append(G.indices)
+            vals.append(G.data.astype(float))
+            spans.append((r0, r0 + m))
+            r0 += m
+        self.rows = np.concatenate(rows).astype(np.intp)
+        self.cols = np.concatenate(cols).astype(np.intp)
+        self.vals = np.concatenate(vals)
+        self.n_rows, self.spans = r0, tuple(spans)
+
+    def __call__(self, v: np.ndarray) -> list[np.ndarray]:
+        y = np.bincount(self.rows, weights=self.vals * v[self.cols], minlength=self.n_rows)
+        return [y[a:b] for a, b in self.spans]
+
+
+class _DropZeros:
+    """CSC matrices of one pattern ``(idx, ptr)`` without their explicit zeros, as cvxpy passes them.
 
     cvxpy drops them, so Clarabel sees the same pattern (hence the same chordal decomposition and
-    KKT ordering) on both paths.
+    KKT ordering) on both paths. Which entries are zero depends on the data (e.g. a zero in a
+    vertex matrix), so the reduced pattern is kept per zero mask: the same mask every step, so
+    it is computed once. A pure function of the values either way.
     """
-    keep = values != 0.0
-    if keep.all():
-        return _Csc(shape, ptr.tolist(), idx.tolist(), values.tolist())
-    n_cols = shape[1]
-    cols = np.repeat(np.arange(n_cols), np.diff(ptr))[keep]
-    new_ptr = np.zeros(n_cols + 1, dtype=np.int64)
-    np.cumsum(np.bincount(cols, minlength=n_cols), out=new_ptr[1:])
-    return _Csc(shape, new_ptr.tolist(), idx[keep].tolist(), values[keep].tolist())
+
+    __slots__ = ("idx", "ptr", "shape", "_by_mask")
+
+    def __init__(self, idx: np.ndarray, ptr: np.ndarray, shape: tuple[int, int]) -> None:
+        self.idx, self.ptr, self.shape = np.asarray(idx), np.asarray(ptr), shape
+        self._by_mask: dict[bytes, tuple[np.ndarray | None, list[int], list[int]]] = {}
+
+    def __call__(self, values: np.ndarray) -> _Csc:
+        keep = values != 0.0
+        key = keep.tobytes()
+        hit = self._by_mask.get(key)
+        if hit is None:
+            if len(self._by_mask) >= 64:  # bounded: a pathological sequence of masks costs a recompute
+                self._by_mask.clear()
+            if keep.all():
+                hit = (None, self.ptr.tolist(), self.idx.tolist())
+            else:
+                n_cols = self.shape[1]
+                cols = np.repeat(np.arange(n_cols), np.diff(self.ptr))[keep]
+                new_ptr = np.zeros(n_cols + 1, dtype=np.int64)
+                np.cumsum(np.bincount(cols, minlength=n_cols), out=new_ptr[1:])
+                hit = (keep, new_ptr.tolist(), self.idx[keep].tolist())
+            self._by_mask[key] = hit
+        mask, ptr, idx = hit
+        return _Csc(self.shape, ptr, idx, (values if mask is None else values[mask]).tolist())
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,6 +201,11 @@ class CompiledProblem:
         object.__setattr__(self, "_slot_spans", tuple((p.name, p.col, p.col + p.size, p.shape) for p in self.params))
         object.__setattr__(self, "_G", {k: a[k] for k in ("GP", "GA", "Gq", "Gb", "Gd")})
         object.__setattr__(self, "_X", [(name, shape, a[f"X.{name}"]) for name, shape in self.variables])
+        # The per-solve maps (bit-identical to the scipy.sparse products above, fewer calls).
+        object.__setattr__(self, "_data_map", _RowMap([a[k] for k in ("GP", "GA", "Gq", "Gb", "Gd")]))
+        object.__setattr__(self, "_x_map", _RowMap([X for _, _, X in self._X]))
+        object.__setattr__(self, "_P_drop", _DropZeros(a["P_idx"], a["P_ptr"], (self.n_x, self.n_x)))
+        object.__setattr__(self, "_A_drop", _DropZeros(a["A_idx"], a["A_ptr"], self.A_shape))
         # Built once: Clarabel copies both into the solver, and this runs every control step.
         object.__setattr__(self, "_settings", self.clarabel_settings())
         object.__setattr__(self, "_cones", self.solver_cones())
@@ -195,10 +250,8 @@ class CompiledProblem:
         return self.solve_theta(self.theta(values))
 
     def solve_theta(self, theta: np.ndarray) -> CompiledSolution:
-        a, G = self.arrays, self._G
-        P = _csc_dropzeros(G["GP"] @ theta, a["P_idx"], a["P_ptr"], (self.n_x, self.n_x))
-        A = _csc_dropzeros(G["GA"] @ theta, a["A_idx"], a["A_ptr"], self.A_shape)
-        q, b, d = G["Gq"] @ theta, G["Gb"] @ theta, float((G["Gd"] @ theta)[0])
+        vP, vA, q, b, vd = self._data_map(theta)
+        P, A, d = self._P_drop(vP), self._A_drop(vA), float(vd[0])
         try:
             sol = clarabel.DefaultSolver(P, q, A, b, self._cones, self._settings).solve()
         except Exception as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
@@ -206,11 +259,9 @@ class CompiledProblem:
         status = STATUS_MAP.get(str(sol.status), SOLVER_ERROR)
         values = None
         if status in SOLUTION_PRESENT:
-            x = np.asarray(sol.x, dtype=float)
             values = {}
-            for name, shape, X in self._X:
-                v = X @ x
-                values[name] = v.reshape(shape, order="F") if shape else float(v[0])
+            for (name, shape, _), v in zip(self._X, self._x_map(np.asarray(sol.x, dtype=float))):
+                values[name] = v.reshape(shape, order="F").copy() if shape else float(v[0])
         objective = float(sol.obj_val) + d if status in SOLUTION_PRESENT or status.startswith(("infeasible", "unbounded")) \
             else float("nan")
         return CompiledSolution(status, values, objective, float(sol.solve_time), int(sol.iterations))

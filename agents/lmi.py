@@ -189,6 +189,7 @@ class AgentLMI:
                                        lambda: lmi_problem(**structure), backend, cache)
         self.backend = backend
         # The data that do not change between steps.
+        self._ABD = _stack(vertices)
         self._fixed: dict[str, Array] = {"M_half": self.M_half, "R_half": self.R_half}
         for l, v in enumerate(vertices):
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
@@ -211,10 +212,9 @@ class AgentLMI:
             return LMISolution(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
                                np.full((self.m, self.p), np.nan), np.nan, beta, (), self.names, t)
         Qn, Yn, Kn, gn = val["Q"], val["Y"], val["K"], float(val["gamma"])
-        blocks = lmi_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Kn, gn, x_n,
-                            alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2)
-        eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
-        ok = status == "optimal" and certified(blocks, eig, self.cert_tol)
+        eig, size = _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Qn, Yn, Kn, gn, x_n,
+                                            alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2))
+        ok = status == "optimal" and _certified(size, eig, self.cert_tol)
         return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
                            alpha_beta / beta, beta, eig, self.names, t)
 
@@ -251,11 +251,10 @@ class AgentLMI:
         """
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
         beta_n = beta / s**2
-        blocks = lmi_blocks(self.vertices, self.M_half, self.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
-                            sol.gamma / s**2, np.asarray(x_hat, dtype=float) / s, alpha_beta / beta_n, alpha_beta,
-                            beta_n, (self.u_max / s) ** 2)
-        eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
-        return LMISolution(certified(blocks, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
+        eig, size = _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
+                                            sol.gamma / s**2, np.asarray(x_hat, dtype=float) / s, alpha_beta / beta_n,
+                                            alpha_beta, beta_n, (self.u_max / s) ** 2))
+        return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0)
 
     def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
@@ -265,41 +264,56 @@ class AgentLMI:
         All arguments are in the coordinates the blocks are written in (normalised when called
         from :meth:`solve`; any consistent scaling when re-checking a recorded certificate).
         """
-        return tuple(float(np.linalg.eigvalsh(b).min()) for b in
-                     lmi_blocks(self.vertices, self.M_half, self.R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho))
+        return _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Q, Y, K, gamma, x, alpha, alpha_beta,
+                                       beta, rho))[0]
 
 
 def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
                gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array) -> list[Array]:
-    """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised.
+    """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised."""
+    e0, dec, inp = _block_groups(_stack(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho)
+    return [e0, *dec, inp]
 
-    Filled into preallocated arrays rather than ``np.block`` (5x faster, same values): this runs
+
+def _stack(vertices: tuple[AgentModel, ...]) -> tuple[Array, Array, Array]:
+    """The vertices' ``A, B, D`` as arrays ``(L, n, n)``, ``(L, n, m)``, ``(L, n, p)``."""
+    return (np.stack([v.A for v in vertices]), np.stack([v.B for v in vertices]), np.stack([v.D for v in vertices]))
+
+
+def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
+                  gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array
+                  ) -> tuple[Array, Array, Array]:
+    """:func:`lmi_blocks` grouped by size: the ellipsoid block, the ``L`` decrease blocks stacked
+    ``(L, d, d)``, the input block.
+
+    Every vertex's block is filled at once into one stacked array (the same values as one block
+    at a time, with fewer numpy calls), and the stack goes to ``eigvalsh`` in one call: this runs
     every step, twice with ``lmi_reuse``.
     """
+    As, Bs, Ds = ABD
+    L = As.shape[0]
     n, m, p = Q.shape[0], Y.shape[0], K.shape[1]
     e0 = np.empty((1 + n, 1 + n))
     e0[0, 0] = 1.0
     e0[0, 1:], e0[1:, 0], e0[1:, 1:] = x, x, Q
-    out = [e0]
     RY, RK, MQ = R_half @ Y, R_half @ K, M_half @ Q
     # offsets of the row/column groups (x, z, x+, u, x) of the decrease block
     o1, o2, o3, o4 = n, n + p, 2 * n + p, 2 * n + p + m
     d = 3 * n + p + m
-    for v in vertices:
-        V = v.A @ Q + v.B @ Y
-        N = v.D + v.B @ K
-        blk = np.zeros((d, d))
-        blk[:o1, :o1] = (1 - alpha_beta) * Q
-        blk[o1:o2, o1:o2] = alpha * np.eye(p)
-        blk[o2:o3, :o1], blk[:o1, o2:o3] = V, V.T
-        blk[o2:o3, o1:o2], blk[o1:o2, o2:o3] = N, N.T
-        blk[o2:o3, o2:o3] = Q
-        blk[o3:o4, :o1], blk[:o1, o3:o4] = RY, RY.T
-        blk[o3:o4, o1:o2], blk[o1:o2, o3:o4] = RK, RK.T
-        blk[o3:o4, o3:o4] = gamma * np.eye(m)
-        blk[o4:, :o1], blk[:o1, o4:] = MQ, MQ.T
-        blk[o4:, o4:] = gamma * np.eye(n)
-        out.append(blk)
+    V = As @ Q + Bs @ Y  # (L, n, n): A_l Q + B_l Y
+    N = Ds + Bs @ K  # (L, n, p): D_l + B_l K
+    blk = np.zeros((L, d, d))
+    blk[:, :o1, :o1] = (1 - alpha_beta) * Q
+    idx_z = np.arange(o1, o2)
+    blk[:, idx_z, idx_z] = alpha
+    blk[:, o2:o3, :o1], blk[:, :o1, o2:o3] = V, V.transpose(0, 2, 1)
+    blk[:, o2:o3, o1:o2], blk[:, o1:o2, o2:o3] = N, N.transpose(0, 2, 1)
+    blk[:, o2:o3, o2:o3] = Q
+    blk[:, o3:o4, :o1], blk[:, :o1, o3:o4] = RY, RY.T
+    blk[:, o3:o4, o1:o2], blk[:, o1:o2, o3:o4] = RK, RK.T
+    idx_g = np.arange(o3, d)
+    blk[:, idx_g, idx_g] = gamma
+    blk[:, o4:, :o1], blk[:, :o1, o4:] = MQ, MQ.T
     r2 = np.sqrt(2.0)
     Dinv = np.diag(1.0 / np.sqrt(rho))  # the congruence diag(1/u_max, I, I) of the input LMI
     DY, DK = r2 * Dinv @ Y, r2 * Dinv @ K
@@ -308,9 +322,18 @@ def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q
     inp[:m, m:m + n], inp[m:m + n, :m] = DY, DY.T
     inp[:m, m + n:], inp[m + n:, :m] = DK, DK.T
     inp[m:m + n, m:m + n] = Q
-    inp[m + n:, m + n:] = (1.0 / beta) * np.eye(p)
-    out.append(inp)
-    return [0.5 * (b + b.T) for b in out]
+    idx_b = np.arange(m + n, m + n + p)
+    inp[idx_b, idx_b] = 1.0 / beta
+    return 0.5 * (e0 + e0.T), 0.5 * (blk + blk.transpose(0, 2, 1)), 0.5 * (inp + inp.T)
+
+
+def _min_eigs(groups: tuple[Array, Array, Array]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Each block's smallest eigenvalue and largest ``|entry|``, in :attr:`AgentLMI.names` order."""
+    e0, dec, inp = groups
+    eig = (float(np.linalg.eigvalsh(e0).min()), *np.linalg.eigvalsh(dec).min(axis=1).tolist(),
+           float(np.linalg.eigvalsh(inp).min()))
+    size = (float(np.abs(e0).max()), *np.abs(dec).max(axis=(1, 2)).tolist(), float(np.abs(inp).max()))
+    return eig, size
 
 
 def certified(blocks: list[Array], min_eig: tuple[float, ...], tol: float) -> bool:
@@ -319,7 +342,12 @@ def certified(blocks: list[Array], min_eig: tuple[float, ...], tol: float) -> bo
     Relative, because a block carrying ``gamma I`` with ``gamma ~ 1e2`` has round-off of that order
     times machine epsilon times the solver's tolerance; an absolute 1e-7 would reject sound solutions.
     """
-    return all(np.isfinite(e) and e >= -tol * max(1.0, float(np.abs(b).max())) for b, e in zip(blocks, min_eig))
+    return _certified([float(np.abs(b).max()) for b in blocks], min_eig, tol)
+
+
+def _certified(sizes: list[float] | tuple[float, ...], min_eig: tuple[float, ...], tol: float) -> bool:
+    """:func:`certified` from each block's largest ``|entry|``."""
+    return all(np.isfinite(e) and e >= -tol * max(1.0, s) for s, e in zip(sizes, min_eig))
 
 
 def sqrtm_psd(M: Array) -> Array:

@@ -79,6 +79,75 @@ def test_list_hand_off_is_the_scipy_hand_off(monkeypatch) -> None:
             assert zeros > 0  # the zero-dropping branch is exercised
 
 
+@pytest.mark.timeout(60)
+def test_data_map_is_the_sparse_product_bit_for_bit() -> None:
+    """The per-solve affine map (one ``bincount``) gives the bits of ``G @ theta`` through
+    ``scipy.sparse`` for every datum, and the variables those of ``X @ x``, on random vectors
+    whose entries span 16 orders of magnitude (so a changed summation order would show)."""
+    cache = ProblemCache()
+    lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]), cache=cache)
+    qp = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 0.01 * np.eye(1), np.array([4.0]), 20, cache=cache)
+    rng = np.random.default_rng(7)
+    for cp_ in (lmi.solver.compiled, qp.solver.compiled):
+        G, X = cp_.arrays, [cp_.arrays[f"X.{name}"] for name, _ in cp_.variables]
+        for _ in range(50):
+            th = np.append(rng.standard_normal(G["GA"].shape[1] - 1) * 10.0 ** rng.uniform(-8, 8, G["GA"].shape[1] - 1), 1.0)
+            got = cp_._data_map(th)
+            for k, v in zip(("GP", "GA", "Gq", "Gb", "Gd"), got):
+                assert np.array_equal(v, G[k] @ th), k
+            x = rng.standard_normal(cp_.n_x)
+            for Xv, v in zip(X, cp_._x_map(x)):
+                assert np.array_equal(v, Xv @ x)
+
+
+def test_row_map_sums_each_row_in_the_csr_order() -> None:
+    """On random matrices with up to 30 terms per row (the compiled problems have one or two), the
+    bincount map equals ``scipy.sparse``'s product to the bit: same terms, same order, from 0.0."""
+    import scipy.sparse as sp
+
+    from rdlmpc.agents.compiled import _RowMap
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        A = sp.random(40, 60, density=0.5, format="csr", random_state=rng)
+        A.data *= 10.0 ** rng.uniform(-8, 8, A.nnz)
+        B = sp.random(7, 60, density=0.2, format="csr", random_state=rng)
+        v = rng.standard_normal(60) * 10.0 ** rng.uniform(-8, 8, 60)
+        a, b = _RowMap([A, B])(v)
+        assert np.array_equal(a, A @ v) and np.array_equal(b, B @ v)
+
+
+def test_zero_dropping_is_a_pure_function_of_the_values() -> None:
+    """The reduced pattern kept per zero mask: the same lists as computed afresh, whatever came before."""
+    cache = ProblemCache()
+    lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]), cache=cache)
+    cp_ = lmi.solver.compiled
+    vA = cp_._data_map(cp_.theta({**lmi._fixed, "x_normalised": np.array([0.6, -0.8]), "alpha": 2.0,
+                                   "one_minus_alpha_beta": 0.85, "beta_inv": 10.0,
+                                   "inverse_input_bound": np.array([0.5])}))[1]
+    assert np.any(vA == 0.0)
+    other = vA.copy()
+    other[other == 0.0] = 1.0  # another mask: no zeros at all
+    drop = cp_._A_drop
+    first = drop(vA)
+    drop(other)
+    again = drop(vA)
+    fresh = type(drop)(cp_.arrays["A_idx"], cp_.arrays["A_ptr"], cp_.A_shape)(vA)
+    for a in (first, again):
+        assert (a.indptr, a.indices, a.data) == (fresh.indptr, fresh.indices, fresh.data)
+    A = sp_csc(vA, cp_)
+    A.eliminate_zeros()
+    assert fresh.indptr == A.indptr.tolist() and fresh.indices == A.indices.tolist() and fresh.data == A.data.tolist()
+    full = drop(other)
+    assert len(full.data) == len(other) and full.indices == cp_.arrays["A_idx"].tolist()
+
+
+def sp_csc(values: np.ndarray, cp_: CompiledProblem):
+    import scipy.sparse as sp
+
+    return sp.csc_matrix((values, cp_.arrays["A_idx"].copy(), cp_.arrays["A_ptr"].copy()), shape=cp_.A_shape)
+
+
 @pytest.mark.timeout(120)
 def test_agents_of_one_shape_share_a_problem(tmp_path) -> None:
     """N = 6: end links (one neighbour) and middle links (two) need two LMIs, all share one QP;
