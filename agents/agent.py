@@ -62,6 +62,7 @@ class LinkAgent:
         self._y: Array | None = None
         self._k = -1
         self._q_lmax = float("nan")
+        self._q_key = b""
         self._plan = np.zeros((0, NX))
         # What this agent last heard from each neighbour, for its own prediction when one is missing.
         self._last: dict[int, Outgoing] = {}
@@ -127,7 +128,9 @@ class LinkAgent:
         self.dkf.update(self._y, decision.u, nbs)
         cert = decision.certificate
         if cert is not None and np.all(np.isfinite(cert.Q)):
-            self._q_lmax = float(np.linalg.eigvalsh(cert.Q).max())
+            key = cert.Q.tobytes()  # the same Q for many steps with lmi_reuse: one eigvalsh per Q
+            if key != self._q_key:
+                self._q_key, self._q_lmax = key, float(np.linalg.eigvalsh(cert.Q).max())
         self._plan = decision.plan
         self._y = None
         self.last_decision = decision

@@ -169,12 +169,15 @@ class HorizonQP:
         Wm[(H - 1) * n:, (H - 1) * n:] = 0.0  # x_H is weighted by P, per step
         self._Wm = Wm  # stage weights on X = [x_1..x_H] (x_0's term is a constant)
         self._H0 = self.Gamma.T @ Wm @ self.Gamma + np.kron(np.eye(H), Rh.T @ Rh)
+        self._GtW = self.Gamma.T @ Wm  # f = Gamma' Wm Xf + Gamma_H' P Xf_H
+        self._PsiD = self.Psi @ np.kron(np.eye(H), model.D) if p else np.zeros((H * n, 0))  # Psi W = PsiD z
         self._pq_key: tuple[bytes, bytes | None] | None = None
         self._pq: tuple = ()
 
-    def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array, Array | None, Array | None]:
-        """What depends on ``(P, Q)`` alone: ``P`` symmetrised, the Cholesky factor of ``H_k`` (and its
-        transpose), the terminal set's ``L_T`` (``L_T' L_T = Q^-1``) and ``L_T Gamma_H``.
+    def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array | None, Array | None]:
+        """What depends on ``(P, Q)`` alone: the transposed Cholesky factor ``L_c'`` of ``H_k``, the map
+        ``C_f = L_c^-1 [Gamma' W_m + Gamma_H' P E_H]`` from the free response ``X_f`` to the cost
+        offset ``c = L_c^-1 f``, the terminal set's ``L_T`` (``L_T' L_T = Q^-1``) and ``L_T Gamma_H``.
 
         Kept for the last ``(P, Q)`` seen: with ``lmi_reuse`` they stay the same for many steps.
         The same arithmetic either way, so a step's result does not depend on what came before.
@@ -185,12 +188,15 @@ class HorizonQP:
             GH = self._GH
             Hk = self._H0 + GH.T @ Pn @ GH
             Lc = np.linalg.cholesky(0.5 * (Hk + Hk.T))  # Hk = Lc Lc', Hk >= R > 0
+            Mf = self._GtW.copy()
+            Mf[:, -self.n:] += GH.T @ Pn
+            Cf = np.linalg.solve(Lc, Mf)
             L_T = L_T_GH = None
             if self.terminal_set and Q is not None:
                 Qi = np.linalg.inv(0.5 * (Q + Q.T))
                 L_T = np.linalg.cholesky(0.5 * (Qi + Qi.T)).T
                 L_T_GH = L_T @ GH
-            self._pq_key, self._pq = key, (Pn, Lc, np.ascontiguousarray(Lc.T), L_T, L_T_GH)
+            self._pq_key, self._pq = key, (np.ascontiguousarray(Lc.T), Cf, L_T, L_T_GH)
         return self._pq
 
     def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None) -> QPSolution:
@@ -198,17 +204,14 @@ class HorizonQP:
         s = max(float(np.linalg.norm(x0)), 1e-12)
         H, n, m = self.H, self.n, self.m
         x0n = np.asarray(x0, dtype=float) / s
+        Xf = self.Phi @ x0n  # free response, normalised: Phi x0 + Psi W, W the stacked D z_n
         if self.p:
-            W = ((np.asarray(z, dtype=float).reshape(H, self.p) / s) @ self.model.D.T).ravel()
-        else:
-            W = np.zeros(H * n)
-        Xf = self.Phi @ x0n + self.Psi @ W  # free response, normalised
+            Xf += self._PsiD @ (np.asarray(z, dtype=float).reshape(H * self.p) / s)
         Xf_H = Xf[(H - 1) * n:]
         if self.terminal_set and Q is None:
             raise ValueError("HorizonQP.solve: this QP has a terminal set, so Q is required")
-        Pn, Lc, LcT, L_T, L_T_GH = self._terminal(P, Q)
-        f = self.Gamma.T @ (self._Wm @ Xf) + self._GH.T @ (Pn @ Xf_H)
-        values = {"cost_factor": LcT, "cost_offset": np.linalg.solve(Lc, f),  # ||Lc' U + Lc^-1 f||^2
+        LcT, Cf, L_T, L_T_GH = self._terminal(P, Q)
+        values = {"cost_factor": LcT, "cost_offset": Cf @ Xf,  # ||Lc' U + Lc^-1 f||^2
                   "lasso_weight": self._S_value / s, "u_max": self.u_max / s}
         if self.terminal_set:
             values["terminal_set_map"] = s * L_T_GH

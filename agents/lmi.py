@@ -190,6 +190,8 @@ class AgentLMI:
         self.backend = backend
         # The data that do not change between steps.
         self._ABD = _stack(vertices)
+        self._tpl_key: tuple | None = None
+        self._tpl: tuple = ()
         self._fixed: dict[str, Array] = {"M_half": self.M_half, "R_half": self.R_half}
         for l, v in enumerate(vertices):
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
@@ -248,14 +250,55 @@ class AgentLMI:
         certified (the same acceptance as a fresh solve), ``solver_status = "reused"`` and the
         new ``alpha``, ``beta``. A certified result satisfies eq. 20 at this step exactly as a
         fresh solution would; it is only not the smallest ``gamma``.
+
+        **How, cheaply.** The normalised blocks are congruences of the blocks in original
+        coordinates by diagonal scalings (``B_s = T B T``; decrease block ``T = diag(I/s, s I,
+        I/s, I/s, I/s)`` over its ``(x, z, x+, u, x)`` groups, input block ``diag(I, I/s, s I)``,
+        ellipsoid block ``diag(1, I/s)``), and in original coordinates only the ``alpha I``, the
+        ``I / beta`` and the ``x`` entries change from step to step. So the blocks of a solution
+        are built once (:meth:`_template`) and each re-check fills three entries groups and
+        multiplies by ``t t'``: a dozen numpy calls instead of some forty. The values equal
+        :func:`lmi_blocks` at the normalised data up to rounding (a test bounds the difference).
         """
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
-        beta_n = beta / s**2
-        eig, size = _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
-                                            sol.gamma / s**2, np.asarray(x_hat, dtype=float) / s, alpha_beta / beta_n,
-                                            alpha_beta, beta_n, (self.u_max / s) ** 2))
+        dec0, inp0, e00, t_dec, t_inp, t_e0, iz, ib = self._template(sol, alpha_beta)
+        dec = dec0.copy()
+        dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
+        dec *= np.outer(*(t_dec(s),) * 2)
+        inp = inp0.copy()
+        inp[ib, ib] = 1.0 / beta
+        inp *= np.outer(*(t_inp(s),) * 2)
+        e0 = e00.copy()
+        e0[0, 1:] = e0[1:, 0] = np.asarray(x_hat, dtype=float)
+        e0 *= np.outer(*(t_e0(s),) * 2)
+        eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0)
+
+    def _template(self, sol: LMISolution, alpha_beta: float) -> tuple:
+        """The blocks of ``sol`` in original coordinates, with the per-step entries left for
+        :meth:`recheck` to fill, and the scalings ``t(s)`` of the three groups; kept for the last
+        solution seen (keyed by its bits: a reused solution is re-checked every step)."""
+        key = (float(sol.gamma), float(alpha_beta), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
+        if self._tpl_key != key:
+            n, m, p = self.n, self.m, self.p
+            one = np.ones(m)
+            # alpha = 0, beta = inf, x = 0: the entries recheck fills are zero in the template.
+            e0, dec, inp = _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K, sol.gamma,
+                                         np.zeros(n), 0.0, alpha_beta, np.inf, self.u_max**2)
+            iz, ib = np.arange(n, n + p), np.arange(m + n, m + n + p)
+
+            def t_dec(s: float) -> Array:
+                return np.concatenate((np.full(n, 1 / s), np.full(p, s), np.full(2 * n + m, 1 / s)))
+
+            def t_inp(s: float) -> Array:
+                return np.concatenate((one, np.full(n, 1 / s), np.full(p, s)))
+
+            def t_e0(s: float) -> Array:
+                return np.concatenate(((1.0,), np.full(n, 1 / s)))
+
+            self._tpl_key, self._tpl = key, (dec, inp, e0, t_dec, t_inp, t_e0, iz, ib)
+        return self._tpl
 
     def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
               alpha_beta: float, beta: float, rho: Array) -> tuple[float, ...]:

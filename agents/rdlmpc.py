@@ -176,6 +176,8 @@ class RDLMPCController:
                              terminal_set=params.terminal_set, backend=params.backend, cache=cache) if params.horizon > 0 else None)
         self.last: LMISolution | None = None
         self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
+        self._gains_key: tuple | None = None
+        self._gains: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros((0, 0)))
 
     # -- rules ---------------------------------------------------------------------------
     def beta(self, obs: LocalObservation, z_pred: Array) -> float:
@@ -230,7 +232,7 @@ class RDLMPCController:
         cert = Certificate(
             gamma=use.gamma if use else nan,
             Q=use.Q if use else np.full((self.n, self.n), nan),
-            F=use.F if use else np.full((self.m, self.n), nan),
+            F=self.gains(use)[0] if use else np.full((self.m, self.n), nan),
             K=use.K if use else np.full((self.m, self.p), nan),
             alpha=(use or shown).alpha, beta=use.beta if use else beta,
             status=status, fallback=best is None, solver_status=shown.solver_status,
@@ -253,22 +255,35 @@ class RDLMPCController:
         if use is None:  # no certified gains have ever existed: do nothing rather than guess
             return saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), "", 0.0
         qp_status, qp_time = "", 0.0
+        F, P = self.gains(use)
         if self.qp is not None:
-            qp = self.qp.solve(x, z_pred, use.gamma * np.linalg.inv(use.Q), use.Q)
+            qp = self.qp.solve(x, z_pred, P, use.Q)
             qp_status, qp_time = qp.status, qp.solve_time
             if qp.ok:
                 return saturate(qp.u[0], self.u_max), qp.x[1:], qp_status, qp_time
-        u = saturate(use.F @ x + use.K @ zh, self.u_max)
+        u = saturate(F @ x + use.K @ zh, self.u_max)
         return u, self._rollout(x, z_pred, use), qp_status, qp_time
+
+    def gains(self, use: LMISolution) -> tuple[Array, Array]:
+        """``(F, P)`` of a solution: ``F = Y Q^-1`` (eq. 9) and the terminal weight ``P = gamma Q^-1``.
+
+        Kept for the last solution (keyed by its bits): with ``lmi_reuse`` it is the same one for
+        many steps, and both cost a LAPACK call each. The same arithmetic either way.
+        """
+        key = (float(use.gamma), use.Q.tobytes(), use.Y.tobytes())
+        if self._gains_key != key:
+            self._gains_key, self._gains = key, (use.F, use.gamma * np.linalg.inv(use.Q))
+        return self._gains
 
     def _rollout(self, x: Array, z_pred: Array, use: LMISolution) -> Array:
         """Nominal prediction under the LMI law, the plan sent when there is no QP solution."""
         H = self.params.horizon
         out = np.zeros((H, self.n))
         m = self.nominal
+        F = self.gains(use)[0]
         for n in range(H):
             z = z_pred[n]
-            u = saturate(use.F @ x + use.K @ z, self.u_max)
+            u = saturate(F @ x + use.K @ z, self.u_max)
             x = m.A @ x + m.B @ u + m.D @ z
             out[n] = x
         return out

@@ -50,6 +50,40 @@ def test_recheck_at_own_data_equals_solve() -> None:
     assert r.gamma == sol.gamma and np.array_equal(r.Q, sol.Q) and np.array_equal(r.K, sol.K)
 
 
+@pytest.mark.timeout(120)
+def test_recheck_equals_the_blocks_built_at_the_normalised_data() -> None:
+    """The re-check scales blocks built once per solution (its docstring); it must give the
+    eigenvalues of :func:`lmi_blocks` evaluated afresh at the normalised data of each step, to
+    rounding (1e-13 of the block's size: a few ulps of order-one entries, measured 8e-16), and the
+    same verdict. Solutions alternate, so a template kept for the wrong solution would show."""
+    c = _ctrl()
+    lmi = c.lmi
+    rng = np.random.default_rng(5)
+    sols = []
+    while len(sols) < 6:
+        x = rng.standard_normal(2) * 10 ** rng.uniform(-4, 0)
+        sol = lmi.solve(x, 0.15, float(x @ x) * rng.uniform(0.05, 2.0))
+        if sol.ok:
+            sols.append((x, sol))
+    verdicts = set()
+    for t in range(120):
+        x, sol = sols[t % len(sols)]
+        x2 = x * rng.uniform(0.5, 1.3) + rng.standard_normal(2) * 0.1 * np.linalg.norm(x)
+        b2 = sol.beta * rng.uniform(0.5, 1.5)
+        ab = sol.alpha * sol.beta
+        r = lmi.recheck(sol, x2, ab, b2)
+        s = np.linalg.norm(x2)
+        bn = b2 / s**2
+        blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
+                            sol.gamma / s**2, x2 / s, ab / bn, ab, bn, (lmi.u_max / s) ** 2)
+        eig = [float(np.linalg.eigvalsh(b).min()) for b in blocks]
+        for b, e, got in zip(blocks, eig, r.min_eig):
+            assert abs(got - e) <= 1e-13 * max(1.0, float(np.abs(b).max())), (t, got, e)
+        assert r.ok == certified(blocks, tuple(eig), lmi.cert_tol)
+        verdicts.add(r.ok)
+    assert verdicts == {True, False}  # both outcomes exercised
+
+
 @pytest.mark.timeout(60)
 def test_recheck_rejects_what_no_longer_holds() -> None:
     """Outside the ellipsoid, or with a larger interaction bound beta, the old solution fails:
