@@ -69,6 +69,16 @@ _CONES: dict[str, Callable[[Any], Any]] = {
 }
 
 
+def is_solver_panic(exc: BaseException) -> bool:
+    """True for a Rust panic inside Clarabel, raised as pyo3's ``PanicException``.
+
+    It derives from ``BaseException``, not ``Exception``, so ``except Exception`` lets it through
+    and it would end the node. Seen with tight tolerances on an LMI (``Eigval error`` in the PSD
+    cone's step length); it is a solver failure like any other.
+    """
+    return type(exc).__name__ == "PanicException"
+
+
 @dataclass(frozen=True)
 class ParamSlot:
     """Where parameter ``name`` sits in ``theta`` (column-major, as cvxpy orders it)."""
@@ -254,8 +264,10 @@ class CompiledProblem:
         P, A, d = self._P_drop(vP), self._A_drop(vA), float(vd[0])
         try:
             sol = clarabel.DefaultSolver(P, q, A, b, self._cones, self._settings).solve()
-        except Exception as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
-            return CompiledSolution(SOLVER_ERROR, None, float("nan"), 0.0, 0, error=str(exc))
+        except BaseException as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
+            if not is_solver_panic(exc) and not isinstance(exc, Exception):
+                raise  # KeyboardInterrupt, SystemExit
+            return CompiledSolution(SOLVER_ERROR, None, float("nan"), 0.0, 0, error=f"{type(exc).__name__}: {exc}")
         status = STATUS_MAP.get(str(sol.status), SOLVER_ERROR)
         values = None
         if status in SOLUTION_PRESENT:
@@ -417,4 +429,4 @@ class ParametricSolver:
 
 
 __all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ParametricSolver", "ProblemCache", "SOLVER_SETTINGS",
-           "STATUS_MAP", "Solved", "problem_key"]
+           "STATUS_MAP", "Solved", "is_solver_panic", "problem_key"]

@@ -42,7 +42,7 @@ from cvxpy.lin_ops import lin_op
 from cvxpy.reductions.solution import Solution
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 
-from .compiled import CompiledProblem, ParamSlot, Solved
+from .compiled import CompiledProblem, ParamSlot, Solved, is_solver_panic
 
 _CONSTANT_ID = lin_op.CONSTANT_ID
 _FAILED_MSG = ("Solver 'CLARABEL' failed. Try another solver, or solve with verbose=True for more "
@@ -273,6 +273,10 @@ def solve_with(problem: cp.Problem, fast: "FastProblem | None", solver_opts: dic
             status = str(problem.status)
     except cp.SolverError as exc:  # a numerical failure is an outcome, not a crash
         status, failed = f"solver_error: {exc}"[:200], True
+    except BaseException as exc:
+        if not is_solver_panic(exc):
+            raise
+        status, failed = f"solver_error: {type(exc).__name__}: {exc}"[:200], True
     if fast is not None:
         t = float(fast.solve_time)
     else:

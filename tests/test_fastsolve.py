@@ -186,3 +186,47 @@ def test_central_mpc_backends_agree() -> None:
     assert a.certificate.status == b.certificate.status == "optimal"
     np.testing.assert_allclose(b.u, a.u, rtol=1e-6)
     np.testing.assert_allclose(b.certificate.gamma, a.certificate.gamma, rtol=1e-6)
+
+
+#: An end link's LMI on which Clarabel 0.11 panics ("Eigval error" in the PSD cone's step length)
+#: when asked for 1e-12 tolerances: found by a tolerance study of the paper preset. Exact floats.
+PANIC_VALUES = {"x_normalised": [0.8420650268890263, -0.5393760195729723], "one_minus_alpha_beta": 0.85,
+                "alpha": 0.17182025381822064, "inverse_input_bound": [0.0224563109476436],
+                "beta_inv": 1.1454683587881378}
+TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10, "max_iter": 400}
+
+
+def test_a_solver_panic_is_a_solver_error_on_both_backends(chain, monkeypatch):
+    """pyo3's PanicException is a BaseException: ``except Exception`` would let it end the node.
+    Both paths must report it as ``solver_error`` and return. The compiled path meets a real
+    panic (if a later Clarabel no longer panics here, the test says so rather than passing);
+    the cvxpy path, whose data this panic does not reproduce, is given the same exception."""
+    import dataclasses
+
+    import clarabel
+
+    from rdlmpc.agents.fastsolve import solve_cvxpy
+
+    fast, ref = _lmis(chain, 0)
+    values = {**fast._fixed, **{k: np.asarray(v) if isinstance(v, list) else v for k, v in PANIC_VALUES.items()}}
+    cp_ = dataclasses.replace(fast.solver.compiled, settings=fast.solver.compiled.settings + tuple(TIGHT.items()))
+    got = cp_.solve(values)
+    if got.status != "solver_error":
+        pytest.fail(f"Clarabel no longer panics on this instance (status {got.status}): find another one")
+    assert got.error.startswith("PanicException")
+    try:  # the real exception type, for the cvxpy path
+        vP, vA, q, b, _ = cp_._data_map(cp_.theta(values))
+        clarabel.DefaultSolver(cp_._P_drop(vP), q, cp_._A_drop(vA), b, cp_._cones, cp_._settings).solve()
+    except BaseException as exc:  # noqa: BLE001
+        panic = exc
+    assert type(panic).__name__ == "PanicException" and not isinstance(panic, Exception)
+
+    def boom(*_a, **_k):
+        raise panic
+
+    monkeypatch.setattr(cp.Problem, "solve", boom)
+    res = solve_cvxpy(ref.solver.problem, ref.solver._params, ref.solver._vars, values, TIGHT)
+    assert res.failed and res.status.startswith("solver_error: PanicException")
+    monkeypatch.setattr(cp.Problem, "solve", lambda *_a, **_k: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):  # only the panic is caught
+        solve_cvxpy(ref.solver.problem, ref.solver._params, ref.solver._vars, values, TIGHT)
