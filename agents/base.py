@@ -143,7 +143,7 @@ class CentralController(Protocol):
 def saturate(u: Array, u_max: Array) -> Array:
     """Clip ``u`` to ``[-u_max, u_max]``; NaN becomes 0 so a bad solve never reaches the plant."""
     u = np.where(np.isfinite(u), u, 0.0)
-    return np.clip(u, -u_max, u_max)
+    return np.minimum(np.maximum(u, -u_max), u_max)  # np.clip's values, without its dispatch cost
 
 
 def predict_neighbours(obs: LocalObservation, H: int, nx: int) -> Array:
@@ -157,8 +157,9 @@ def predict_neighbours(obs: LocalObservation, H: int, nx: int) -> Array:
     for b, plan in enumerate(obs.neighbour_plans):
         plan = np.asarray(plan, dtype=float)
         cols = slice(nx * b, nx * b + nx)
-        for n in range(1, min(H, plan.shape[0])):
-            z[n, cols] = plan[n]
+        end = min(H, plan.shape[0])
+        if end > 1:
+            z[1:end, cols] = plan[1:end]
         if 0 < plan.shape[0] < H:
             z[plan.shape[0]:, cols] = plan[-1]
     return z

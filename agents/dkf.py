@@ -157,6 +157,9 @@ class DistributedKalmanFilter:
         pinv = C.T @ np.linalg.inv(C @ C.T)
         self.L_ij = tuple(Aij @ pinv for Aij in self.A_ij)
         self.R_v_neighbours = R_v_neighbours
+        # Fixed per neighbour in the consistent form: (A_ij - L_ij C_j) and L_ij R_j L_ij'.
+        self._res = tuple(Aij - Lij @ C for Aij, Lij in zip(self.A_ij, self.L_ij))
+        self._LRL = tuple(Lij @ Rj @ Lij.T for Lij, Rj in zip(self.L_ij, R_v_neighbours))
 
     # -- what this agent publishes / uses -------------------------------------------------
     @property
@@ -190,12 +193,11 @@ class DistributedKalmanFilter:
         x_next = A @ own.x_prior + own.B @ u + L @ e
         LC = L @ C
         nxt = A @ S @ A.T + own.Q_w + LC @ S @ LC.T + L @ own.R_v @ L.T - (LC @ S @ A.T + A @ S @ LC.T)
-        for Aij, Lij, Rj, nb in zip(self.A_ij, self.L_ij, self.R_v_neighbours, neighbours):
+        for Aij, Lij, res, LRL, nb in zip(self.A_ij, self.L_ij, self._res, self._LRL, neighbours):
             x_next = x_next + Aij @ nb.x_prior + Lij @ nb.innovation
             if self.form == "paper":
                 nxt = nxt + Aij @ nb.sigma @ Aij.T
             else:
-                res = Aij - Lij @ C
-                nxt = nxt + res @ nb.sigma @ res.T + Lij @ Rj @ Lij.T
+                nxt = nxt + res @ nb.sigma @ res.T + LRL
         own.x_prior = x_next
         own.sigma = 0.5 * (nxt + nxt.T)
