@@ -256,7 +256,7 @@ class AgentLMI:
         I/s, I/s, I/s)`` over its ``(x, z, x+, u, x)`` groups, input block ``diag(I, I/s, s I)``,
         ellipsoid block ``diag(1, I/s)``), and in original coordinates only the ``alpha I``, the
         ``I / beta`` and the ``x`` entries change from step to step. So the blocks of a solution
-        are built once (:meth:`_template`) and each re-check fills three entries groups and
+        are built once (:meth:`_template`) and each re-check fills three groups of entries and
         multiplies by ``t t'``: a dozen numpy calls instead of some forty. The values equal
         :func:`lmi_blocks` at the normalised data up to rounding (a test bounds the difference).
         """

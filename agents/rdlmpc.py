@@ -32,7 +32,7 @@ step ``k`` is *a* solution of eq. 20 at this step's data (``x(k|k)``, ``alpha``,
 the smallest ``gamma``: then ``V = x' P x`` decreases as (*) of :mod:`~rdlmpc.agents.lmi` says
 for every vertex. The last certified ``(gamma, Q, Y, K)`` is such a solution whenever its blocks,
 evaluated at the new data, pass the same eigenvalue check a fresh solve must pass; that check
-costs four small ``eigvalsh`` (~0.1 ms) against a ~4 ms SDP solve. Eq. 20 is solved afresh
+costs three small ``eigvalsh`` calls (~0.1 ms) against a ~3 ms SDP solve. Eq. 20 is solved afresh
 when the check fails (e.g. ``beta`` grew) or, if ``lmi_max_age > 0``, the solution is that
 many steps old. On the paper preset (3 seeds) this solves 1.1 % of the steps and changes the
 closed-loop cost by -0.07 % (``docs/performance.md``).
