@@ -12,6 +12,15 @@ simulated second, the peak resident memory of an agent process and of all proces
 recorder's delivery: messages the nodes say they published against messages in the file
 (``lost`` must be 0). The runs are made one after the other in one invocation.
 
+``--repeat K`` runs every N K times (interleaved: all N once, then again) and adds, per N, the
+median, min and max of the K tick-latency medians: on a shared machine one run says little.
+
+``--cpu`` also samples, twice a second, the CPU time of every thread of the run's processes
+(``/proc/<pid>/task/*/stat``) and prints, per role (agent, plant, recorder, and this process,
+which hosts the embedded router) and per thread kind (``main``, other Python threads, Zenoh's
+``rx``/``tx``/``app``/... runtimes), the CPU per tick over the middle of the run: where a tick's
+CPU goes, without instrumenting anything.
+
 ``--startup K`` instead measures one agent process, K times each way: from ``Popen`` to its
 liveliness token (ready: problems loaded or compiled, warmed up, subscribed), with the compiled
 problems found in the disk cache (what ``rdlmpc run`` gives its agents) and with the disk cache
@@ -26,6 +35,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -85,6 +95,99 @@ def startup(samples: int) -> None:
         print(f"{label:34s} {med:9.2f} {p99:7.2f} {mb:7.0f}")
 
 
+_CLK = os.sysconf("SC_CLK_TCK")
+
+
+def _role(argv: list[str]) -> str | None:
+    """``agent``, ``plant``, ``record`` or ``central`` from a node's command line."""
+    for r in ("agent", "plant", "record", "central"):
+        if r in argv:
+            return r
+    return None
+
+
+class CpuSampler:
+    """Per-thread CPU of this process and of every process whose command line holds ``run``.
+
+    Snapshots twice a second in a thread; :meth:`per_tick` turns the middle of the run into
+    milliseconds of CPU per tick by role and thread kind.
+    """
+
+    def __init__(self, run: str, period: float = 0.5) -> None:
+        self.run, self.period = run, period
+        self.snaps: list[tuple[float, dict[tuple[str, str], float], dict[str, int]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="cpu-sampler", daemon=True)
+
+    def __enter__(self) -> "CpuSampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period):
+            self.snaps.append(self._snap())
+
+    def _snap(self) -> tuple[float, dict[tuple[str, str], float], dict[str, int]]:
+        cpu: dict[tuple[str, str], float] = {}
+        procs: dict[str, int] = {}
+        me = os.getpid()
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    argv = [a.decode(errors="replace") for a in f.read().split(b"\0")]
+                role = "launcher+router" if int(pid) == me else (_role(argv) if self.run in argv else None)
+                if role is None:
+                    continue
+                procs[role] = procs.get(role, 0) + 1
+                for tid in os.listdir(f"/proc/{pid}/task"):
+                    with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                        st = f.read()
+                    comm = st[st.index("(") + 1:st.rindex(")")]
+                    fields = st.rsplit(")", 1)[1].split()
+                    kind = "main" if tid == pid else ("python" if comm.startswith("python") else comm.rstrip("0123456789-"))
+                    key = (role, kind)
+                    cpu[key] = cpu.get(key, 0.0) + (int(fields[11]) + int(fields[12])) / _CLK
+            except (OSError, ValueError):
+                continue  # a process or thread that ended between listdir and open
+        return time.monotonic(), cpu, procs
+
+    def per_tick(self, start: float, end: float, tick_s: float) -> tuple[list[tuple[str, str, int, float]], float]:
+        """``[(role, thread kind, processes, ms of CPU per tick)]`` between the first and the last
+        snapshot inside ``[start, end]`` (monotonic seconds), and that window's length."""
+        inside = [sn for sn in self.snaps if start <= sn[0] <= end]
+        if len(inside) < 2 or tick_s <= 0:
+            return [], 0.0
+        a, b = inside[0], inside[-1]
+        wall = b[0] - a[0]
+        rows = [(role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / wall * tick_s * 1e3)
+                for (role, kind), v in b[1].items()]
+        return sorted(rows, key=lambda r: (r[0], -r[3])), wall
+
+
+def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, n: int, tick_ms: float) -> None:
+    if not rows:
+        print(f"\nCPU per tick, N = {n}: the run is too short to sample (make --duration longer)")
+        return
+    print(f"\nCPU per tick, N = {n}, over {wall:.1f} s in the middle of the ticks "
+          "(ms per tick; for the agents, per agent process)")
+    print(f"{'role':>16s} {'thread':>8s} {'procs':>6s} {'ms/tick':>9s}")
+    total = 0.0
+    for role, kind, procs, ms in rows:
+        total += ms
+        per = ms / procs if role == "agent" and procs else ms
+        if per >= 0.005:
+            print(f"{role:>16s} {kind:>8s} {procs:6d} {per:9.3f}")
+    cores = os.cpu_count() or 1
+    print(f"{'all processes':>16s} {'':>8s} {'':>6s} {total:9.1f}  of {cores * tick_ms:.1f} ms that {cores} cores "
+          f"offer in a {tick_ms:.1f} ms tick")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, nargs="+", default=[3, 8])
@@ -95,18 +198,30 @@ def main() -> None:
     ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     ap.add_argument("--startup", type=int, default=0, metavar="K",
                     help="measure one agent's start-up K times (cache on/off) instead of runs")
+    ap.add_argument("--repeat", type=int, default=1, metavar="K", help="run every N K times, interleaved")
+    ap.add_argument("--cpu", action="store_true", help="print each run's CPU per tick by process role and thread")
     args = ap.parse_args()
     if args.startup:
         startup(args.startup)
         return
+    if args.repeat < 1:
+        ap.error(f"--repeat: expected K >= 1, got {args.repeat}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n in args.agents:
+        for n in [n for _ in range(args.repeat) for n in args.agents]:
             cfg = preset(args.preset).replace(run={"duration": args.duration, "method": args.method, "mode": args.mode},
                                               chain={"n_links": n})
             out = Path(tmp) / f"n{n}.mcap"
-            res = launch(cfg, out, progress=False)
+            run = new_run_id()
+            with CpuSampler(run) as sampler:
+                t0 = time.monotonic()
+                res = launch(cfg, out, progress=False, run=run)
             tw = np.array(res.tick_walls)
+            if args.cpu and tw.size:
+                ticking = float(tw.sum())  # the ticks start about when every node is ready
+                start = t0 + res.ready_s + 0.25 * ticking
+                _print_cpu(*sampler.per_tick(start, start + 0.5 * ticking, float(np.mean(tw))), n,
+                           float(np.mean(tw)) * 1e3)
             size = out.stat().st_size if out.exists() else 0
             agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent-")]
             summ = summarise(str(out)) if out.exists() else None
@@ -123,6 +238,12 @@ def main() -> None:
     for n, ok, ticks, rate, med, p99, ready, kib, misses, rss, total, pub, lost in rows:
         print(f"{n:4d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {ready:8.1f} "
               f"{kib:15.1f} {misses:7d} {rss:13.0f} {total:13.0f} {pub:10d} {lost:5d}")
+    if args.repeat > 1:
+        print(f"\ntick latency median ms over {args.repeat} runs per N")
+        print(f"{'N':>4s} {'median':>8s} {'min':>8s} {'max':>8s}")
+        for n in args.agents:
+            meds = [r[4] for r in rows if r[0] == n]
+            print(f"{n:4d} {np.median(meds):8.2f} {min(meds):8.2f} {max(meds):8.2f}")
 
 
 if __name__ == "__main__":
