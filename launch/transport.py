@@ -267,7 +267,8 @@ class NodeTransport:
                  zenoh_config: str | None = None, heartbeat_period: float = 0.5) -> None:
         self.node, self.run, self.n_links = node, run, n_links
         self._conf = client_config(connect, zenoh_config_file=zenoh_config)
-        self.inbox: queue.Queue[Message] = queue.Queue()
+        # SimpleQueue: the C implementation (put and get with timeout, no Python-level locking).
+        self.inbox: queue.SimpleQueue[Message] = queue.SimpleQueue()
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._pubs: dict[str, Any] = {}
