@@ -15,11 +15,13 @@ recorder's delivery: messages the nodes say they published against messages in t
 ``--repeat K`` runs every N K times (interleaved: all N once, then again) and adds, per N, the
 median, min and max of the K tick-latency medians: on a shared machine one run says little.
 
-``--cpu`` also samples, twice a second, the CPU time of every thread of the run's processes
+``--cpu`` also samples, once a second, the CPU time of every thread of the run's processes
 (``/proc/<pid>/task/*/stat``) and prints, per role (agent, plant, recorder, and this process,
 which hosts the embedded router) and per thread kind (``main``, other Python threads, Zenoh's
 ``rx``/``tx``/``app``/... runtimes), the CPU per tick over the middle of the run: where a tick's
-CPU goes, without instrumenting anything.
+CPU goes, without instrumenting anything. The sampler thread itself (reading /proc for every
+thread of every process: ~1 ms of CPU per tick at N = 32, 2 ms at N = 64) is shown apart and
+not counted.
 
 ``--startup K`` instead measures one agent process, K times each way: from ``Popen`` to its
 liveliness token (ready: problems loaded or compiled, warmed up, subscribed), with the compiled
@@ -109,14 +111,15 @@ def _role(argv: list[str]) -> str | None:
 class CpuSampler:
     """Per-thread CPU of this process and of every process whose command line holds ``run``.
 
-    Snapshots twice a second in a thread; :meth:`per_tick` turns the middle of the run into
+    Snapshots once a second in a thread; :meth:`per_tick` turns the middle of the run into
     milliseconds of CPU per tick by role and thread kind.
     """
 
-    def __init__(self, run: str, period: float = 0.5) -> None:
+    def __init__(self, run: str, period: float = 1.0) -> None:
         self.run, self.period = run, period
         self.snaps: list[tuple[float, dict[tuple[str, str], float], dict[str, int]]] = []
         self._stop = threading.Event()
+        self.own_tid = -1
         self._thread = threading.Thread(target=self._loop, name="cpu-sampler", daemon=True)
 
     def __enter__(self) -> "CpuSampler":
@@ -128,6 +131,7 @@ class CpuSampler:
         self._thread.join(timeout=5.0)
 
     def _loop(self) -> None:
+        self.own_tid = threading.get_native_id()  # this sampler: not part of the run's CPU
         while not self._stop.wait(self.period):
             self.snaps.append(self._snap())
 
@@ -150,7 +154,10 @@ class CpuSampler:
                         st = f.read()
                     comm = st[st.index("(") + 1:st.rindex(")")]
                     fields = st.rsplit(")", 1)[1].split()
-                    kind = "main" if tid == pid else ("python" if comm.startswith("python") else comm.rstrip("0123456789-"))
+                    if int(tid) == self.own_tid:
+                        kind = "sampler"  # reading /proc for every thread: reported apart
+                    else:
+                        kind = "main" if tid == pid else ("python" if comm.startswith("python") else comm.rstrip("0123456789-"))
                     key = (role, kind)
                     cpu[key] = cpu.get(key, 0.0) + (int(fields[11]) + int(fields[12])) / _CLK
             except (OSError, ValueError):
@@ -179,6 +186,9 @@ def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, n: int, tic
     print(f"{'role':>16s} {'thread':>8s} {'procs':>6s} {'ms/tick':>9s}")
     total = 0.0
     for role, kind, procs, ms in rows:
+        if kind == "sampler":
+            print(f"{'(this sampler)':>16s} {'':>8s} {'':>6s} {ms:9.3f}  not counted below")
+            continue
         total += ms
         per = ms / procs if role == "agent" and procs else ms
         if per >= 0.005:

@@ -177,14 +177,14 @@ class PeerMonitor:
     def _changed(self, node: str) -> None:
         if node in self.nodes and hasattr(self, "_alive"):  # history replies may come before __init__ ends
             with self._lock:
-                if node in self._alive.alive:
+                if self._alive.is_alive(node):
                     # A new incarnation: its token counts as its first sign of life, so a node that
                     # freezes before its first heartbeat is caught too.
                     self._beat[node] = time.monotonic()
             self._evaluate(node)
 
     def _state(self, node: str) -> tuple[bool, str]:
-        if not hasattr(self, "_alive") or node not in self._alive.alive:
+        if not hasattr(self, "_alive") or not self._alive.is_alive(node):
             return False, "liveliness_lost"
         with self._lock:
             beat = self._beat.get(node)
