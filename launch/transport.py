@@ -177,14 +177,14 @@ class PeerMonitor:
     def _changed(self, node: str) -> None:
         if node in self.nodes and hasattr(self, "_alive"):  # history replies may come before __init__ ends
             with self._lock:
-                if self._alive.is_alive(node):
+                if node in self._alive.alive:
                     # A new incarnation: its token counts as its first sign of life, so a node that
                     # freezes before its first heartbeat is caught too.
                     self._beat[node] = time.monotonic()
             self._evaluate(node)
 
     def _state(self, node: str) -> tuple[bool, str]:
-        if not hasattr(self, "_alive") or not self._alive.is_alive(node):
+        if not hasattr(self, "_alive") or node not in self._alive.alive:
             return False, "liveliness_lost"
         with self._lock:
             beat = self._beat.get(node)
@@ -267,8 +267,7 @@ class NodeTransport:
                  zenoh_config: str | None = None, heartbeat_period: float = 0.5) -> None:
         self.node, self.run, self.n_links = node, run, n_links
         self._conf = client_config(connect, zenoh_config_file=zenoh_config)
-        # SimpleQueue: the C implementation (put and get with timeout, no Python-level locking).
-        self.inbox: queue.SimpleQueue[Message] = queue.SimpleQueue()
+        self.inbox: queue.Queue[Message] = queue.Queue()
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._pubs: dict[str, Any] = {}

@@ -311,11 +311,6 @@ class LivelinessWatcher:
         with self._cond:
             return frozenset(self._alive)
 
-    def is_alive(self, suffix: str) -> bool:
-        """``suffix in alive``, without copying the set (a peer monitor asks this per node and check)."""
-        with self._cond:
-            return suffix in self._alive
-
     @property
     def lost(self) -> tuple[str, ...]:
         """Every suffix whose token disappeared, in order (a node may appear twice)."""
