@@ -167,10 +167,10 @@ class HorizonQP:
         Ms = Mh.T @ Mh
         Wm = np.kron(np.eye(H), Ms)
         Wm[(H - 1) * n:, (H - 1) * n:] = 0.0  # x_H is weighted by P, per step
-        self._Wm = Wm  # stage weights on X = [x_1..x_H] (x_0's term is a constant)
+        # Wm: the stage weights on X = [x_1..x_H] (x_0's term is a constant)
         self._H0 = self.Gamma.T @ Wm @ self.Gamma + np.kron(np.eye(H), Rh.T @ Rh)
         self._GtW = self.Gamma.T @ Wm  # f = Gamma' Wm Xf + Gamma_H' P Xf_H
-        self._PsiD = self.Psi @ np.kron(np.eye(H), model.D) if p else np.zeros((H * n, 0))  # Psi W = PsiD z
+        self._PsiD = self.Psi @ np.kron(np.eye(H), model.D) if p else None  # Psi W = PsiD z (W = D z_n stacked)
         self._pq_key: tuple[bytes, bytes | None] | None = None
         self._pq: tuple = ()
 
@@ -205,7 +205,7 @@ class HorizonQP:
         H, n, m = self.H, self.n, self.m
         x0n = np.asarray(x0, dtype=float) / s
         Xf = self.Phi @ x0n  # free response, normalised: Phi x0 + Psi W, W the stacked D z_n
-        if self.p:
+        if self._PsiD is not None:
             Xf += self._PsiD @ (np.asarray(z, dtype=float).reshape(H * self.p) / s)
         Xf_H = Xf[(H - 1) * n:]
         if self.terminal_set and Q is None:

@@ -264,13 +264,16 @@ class AgentLMI:
         dec0, inp0, e00, t_dec, t_inp, t_e0, iz, ib = self._template(sol, alpha_beta)
         dec = dec0.copy()
         dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
-        dec *= np.outer(*(t_dec(s),) * 2)
+        t = t_dec(s)
+        dec *= np.outer(t, t)
         inp = inp0.copy()
         inp[ib, ib] = 1.0 / beta
-        inp *= np.outer(*(t_inp(s),) * 2)
+        t = t_inp(s)
+        inp *= np.outer(t, t)
         e0 = e00.copy()
         e0[0, 1:] = e0[1:, 0] = np.asarray(x_hat, dtype=float)
-        e0 *= np.outer(*(t_e0(s),) * 2)
+        t = t_e0(s)
+        e0 *= np.outer(t, t)
         eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0)
