@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -36,6 +37,13 @@ from .supervisor import shutdown_signals
 from .transport import NodeTransport
 
 log = logging.getLogger("rdlmpc")
+
+#: GIL switch interval of the recorder process [s] (Python's default: 5 ms). While the main thread
+#: writes, the Zenoh callback waits for the GIL up to one interval per sample: with 5 ms a busy
+#: writer let a test callback take 3,000 samples in 4.7 s that had been published in 0.3 s; with
+#: 0.5 ms it had them all after 0.35 s. The callback must keep pace with the router, or the router's
+#: queue towards the recorder fills and drops what does not fit.
+SWITCH_INTERVAL = 5e-4
 
 
 def model_metadata(spec: ChainSpec, Ts: float) -> dict[str, str]:
@@ -71,6 +79,7 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         "rdlmpc.versions": versions(),
         "rdlmpc.schemas": {t.SCHEMA: str(t.VERSION) for t in MESSAGE_TYPES},
     }
+    sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
     waiting = expected_nodes(cfg, with_recorder=False) | {"plant"}
     inbox: deque[tuple[str, bytes, int]] = deque()  # append/popleft are atomic: no lock needed
     wake = threading.Event()
