@@ -40,9 +40,9 @@ log = logging.getLogger("rdlmpc")
 
 #: GIL switch interval of the recorder process [s] (Python's default: 5 ms). While the main thread
 #: writes, the Zenoh callback waits for the GIL up to one interval per sample: with 5 ms a busy
-#: writer let a test callback take 3,000 samples in 4.7 s that had been published in 0.3 s; with
-#: 0.5 ms it had them all after 0.35 s. The callback must keep pace with the router, or the router's
-#: queue towards the recorder fills and drops what does not fit.
+#: main thread let a callback take 3,000 samples in 3.6-4.7 s that had been published in 0.3 s;
+#: with 0.5 ms it had them all after 0.36 s (``benchmarks/callback_gil.py``). The callback must keep
+#: pace with the router, or the router's queue towards the recorder fills and drops what does not fit.
 SWITCH_INTERVAL = 5e-4
 
 
