@@ -191,7 +191,15 @@ class AgentLMI:
         # The data that do not change between steps.
         self._ABD = _stack(vertices)
         self._tpl_key: tuple | None = None
-        self._tpl: tuple = ()
+        self._tpl: tuple[Array, Array, Array] = (np.zeros(0), np.zeros(0), np.zeros(0))
+        # recheck's congruence t = s**e of each block group: the exponents of s per row (module
+        # docstring's scaling), and where the decrease and input blocks hold alpha I and I / beta.
+        ones = lambda k, e: np.full(k, float(e))  # noqa: E731
+        self._scaling = (
+            (np.arange(n, n + p), np.concatenate((ones(n, -1), ones(p, 1), ones(2 * n + m, -1)))),
+            (np.arange(m + n, m + n + p), np.concatenate((ones(m, 0), ones(n, -1), ones(p, 1)))),
+            np.concatenate((ones(1, 0), ones(n, -1))),
+        )
         self._fixed: dict[str, Array] = {"M_half": self.M_half, "R_half": self.R_half}
         for l, v in enumerate(vertices):
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
@@ -261,46 +269,34 @@ class AgentLMI:
         :func:`lmi_blocks` at the normalised data up to rounding (a test bounds the difference).
         """
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
-        dec0, inp0, e00, t_dec, t_inp, t_e0, iz, ib = self._template(sol, alpha_beta)
+        e00, dec0, inp0 = self._template(sol, alpha_beta)
+        (iz, t_dec), (ib, t_inp), t_e0 = self._scaling
+        e0 = e00.copy()
+        e0[0, 1:] = e0[1:, 0] = np.asarray(x_hat, dtype=float)
+        t = s**t_e0
+        e0 *= np.outer(t, t)
         dec = dec0.copy()
         dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
-        t = t_dec(s)
+        t = s**t_dec
         dec *= np.outer(t, t)
         inp = inp0.copy()
         inp[ib, ib] = 1.0 / beta
-        t = t_inp(s)
+        t = s**t_inp
         inp *= np.outer(t, t)
-        e0 = e00.copy()
-        e0[0, 1:] = e0[1:, 0] = np.asarray(x_hat, dtype=float)
-        t = t_e0(s)
-        e0 *= np.outer(t, t)
         eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0)
 
-    def _template(self, sol: LMISolution, alpha_beta: float) -> tuple:
-        """The blocks of ``sol`` in original coordinates, with the per-step entries left for
-        :meth:`recheck` to fill, and the scalings ``t(s)`` of the three groups; kept for the last
-        solution seen (keyed by its bits: a reused solution is re-checked every step)."""
+    def _template(self, sol: LMISolution, alpha_beta: float) -> tuple[Array, Array, Array]:
+        """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at
+        zero; kept for the last solution seen (keyed by its bits: a reused solution is re-checked
+        every step)."""
         key = (float(sol.gamma), float(alpha_beta), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
         if self._tpl_key != key:
-            n, m, p = self.n, self.m, self.p
-            one = np.ones(m)
             # alpha = 0, beta = inf, x = 0: the entries recheck fills are zero in the template.
-            e0, dec, inp = _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K, sol.gamma,
-                                         np.zeros(n), 0.0, alpha_beta, np.inf, self.u_max**2)
-            iz, ib = np.arange(n, n + p), np.arange(m + n, m + n + p)
-
-            def t_dec(s: float) -> Array:
-                return np.concatenate((np.full(n, 1 / s), np.full(p, s), np.full(2 * n + m, 1 / s)))
-
-            def t_inp(s: float) -> Array:
-                return np.concatenate((one, np.full(n, 1 / s), np.full(p, s)))
-
-            def t_e0(s: float) -> Array:
-                return np.concatenate(((1.0,), np.full(n, 1 / s)))
-
-            self._tpl_key, self._tpl = key, (dec, inp, e0, t_dec, t_inp, t_e0, iz, ib)
+            self._tpl_key, self._tpl = key, _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K,
+                                                          sol.gamma, np.zeros(self.n), 0.0, alpha_beta, np.inf,
+                                                          self.u_max**2)
         return self._tpl
 
     def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
