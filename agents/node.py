@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..launch.problemcache import DiskProblemCache, cache_dir
-from ..launch.transport import NodeTransport, PeerChange
+from ..launch.transport import NodeTransport, PeerChange, limits_for
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
@@ -161,11 +161,12 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
     st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks)
     deadline = effective_neighbour_deadline(cfg)
     dims = system_dims(system)
-    with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config) as tr:
-        accept = lambda m: st.window(m.k, m.TOPIC)  # noqa: E731  (read-only check in the Zenoh thread)
-        tr.subscribe(link_key(run, link, "measurement"), Measurement, accept, dims=dims)
+    with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
+                       limits=limits_for(cfg)) as tr:
+        # read-only checks in the Zenoh thread
+        tr.subscribe(link_key(run, link, "measurement"), Measurement, lambda k: st.window(k, "measurement"), dims=dims)
         for j in agent.neighbours:
-            tr.subscribe(link_key(run, j, "estimate"), Estimate, accept, dims=dims)
+            tr.subscribe(link_key(run, j, "estimate"), Estimate, st.window, dims=dims)
         tr.subscribe(events_key(run, "plant"), RunEvent)  # only the plant says when the run is over
         for topic in ("estimate", "control", "certificate"):
             tr.publisher(link_key(run, link, topic))
@@ -310,9 +311,9 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
     N = system.n_agents
     us = system.input_slices
     st = TickState()
-    with NodeTransport("central", run, connect, N, zenoh_config=zenoh_config) as tr:
+    with NodeTransport("central", run, connect, N, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
         tr.subscribe(link_wildcard(run, "measurement"), Measurement,
-                     lambda m: st.window(m.k), dims=system_dims(system))
+                     st.window, dims=system_dims(system))
         tr.subscribe(events_key(run, "plant"), RunEvent)
         tr.ready()
         got: dict[int, dict[int, np.ndarray]] = {}

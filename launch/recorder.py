@@ -35,7 +35,7 @@ from ..protocol.mcaplog import McapRecorder
 from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
 from .security import mode_from_env
 from .supervisor import shutdown_signals
-from .transport import NodeTransport
+from .transport import NodeTransport, limits_for
 
 log = logging.getLogger("rdlmpc")
 
@@ -110,13 +110,17 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
     wake = threading.Event()
     state = {"finished_at": None, "own_stop": False}
 
-    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
-        inbox.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-        wake.set()
-
     with McapRecorder(out, metadata=meta, run=run, n_links=cfg.n_agents) as rec, \
             shutdown_signals(raise_on_repeat=False) as stop, \
-            NodeTransport("recorder", run, connect, cfg.n_agents, zenoh_config=zenoh_config) as tr:
+            NodeTransport("recorder", run, connect, cfg.n_agents, zenoh_config=zenoh_config,
+                          limits=limits_for(cfg)) as tr:
+
+        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
+            key, data = str(sample.key_expr), sample.payload.to_bytes()
+            if tr.limits is not None and tr.rate_limited(key, data):
+                return  # over its key's budget and not a new tick: not recorded, counted
+            inbox.append((key, data, time.time_ns()))
+            wake.set()
 
         def drain() -> None:
             """Write everything queued, in arrival order; follow the run's events."""

@@ -38,6 +38,7 @@ import zenoh
 
 from ..protocol.keys import alive_all, alive_key, heartbeat_key, key_for, key_node
 from ..protocol.messages import MESSAGE_TYPES, Heartbeat, Message, ProtocolError, RunEvent
+from ..protocol.ratelimit import RateLimits
 from .security import client_extra, credentials_from_env
 from .zenohcfg import LivelinessWatcher, client_config, declare_ready, direct, wait_matching
 
@@ -73,6 +74,20 @@ def _key_node(key: str) -> str | None:
         return key_node(key)
     except ProtocolError:
         return None
+
+
+#: ``RDLMPC_RATE_LIMITS=off`` in a node's environment turns the per-key rate limits off (to
+#: measure what they cost or save: ``benchmarks/flood.py``); on by default.
+RATE_LIMITS_ENV = "RDLMPC_RATE_LIMITS"
+
+
+def limits_for(cfg: Any) -> RateLimits | None:
+    """The per-key rate limits of the run ``cfg`` (a :class:`~rdlmpc.protocol.config.RunConfig`);
+    ``None`` if :data:`RATE_LIMITS_ENV` turns them off."""
+    if os.environ.get(RATE_LIMITS_ENV, "").strip().lower() in ("off", "0", "false", "no"):
+        return None
+    return RateLimits.for_run(cfg.n_agents, cfg.scenario.n_ticks, cfg.run.Ts, cfg.run.mode == "realtime",
+                              central=cfg.run.method == "c-mpc")
 
 
 def setup_logging(node: str, level: int = logging.INFO) -> None:
@@ -272,11 +287,17 @@ class NodeTransport:
         A Zenoh JSON5 config file to start from (TLS, access control).
     heartbeat_period : float
         Seconds between heartbeats (0: none).
+    limits : RateLimits, optional
+        Per-sender rate limits applied to every subscription before decoding
+        (:mod:`~rdlmpc.protocol.ratelimit`); a refused sample is counted as
+        ``rate_limited.<sender>``.
     """
 
     def __init__(self, node: str, run: str, connect: list[str], n_links: int, *,
-                 zenoh_config: str | None = None, heartbeat_period: float = 0.5) -> None:
+                 zenoh_config: str | None = None, heartbeat_period: float = 0.5,
+                 limits: RateLimits | None = None) -> None:
         self.node, self.run, self.n_links = node, run, n_links
+        self.limits = limits
         creds = credentials_from_env()  # given by the launcher, per node and per run (launch.security)
         self._conf = client_config(connect, zenoh_config_file=zenoh_config,
                                    extra=client_extra(*creds) if creds else None)
@@ -380,30 +401,35 @@ class NodeTransport:
 
     # -- subscribe --------------------------------------------------------------------
     def subscribe(self, key_expr: str, cls: type[Message] | tuple[type[Message], ...],
-                  accept: Callable[[Message], str | None] | None = None,
+                  window: Callable[[int], str | None] | None = None,
                   dims: Callable[[Message], Mapping[str, int]] | None = None) -> None:
         """Decode samples on ``key_expr`` as ``cls`` into :attr:`inbox`.
 
         ``dims(msg)`` gives the sizes the run's system expects of the message's arrays
         (:func:`~rdlmpc.protocol.messages.system_dims`); one of another size is rejected.
-        ``accept(msg)`` may return a reason to reject a well-formed message (e.g. a stale tick);
-        it runs in the Zenoh thread, so it must only read.
+        ``window(k)`` may return a reason to reject a well-formed message for tick ``k`` (e.g.
+        ``stale_tick``); it runs in the Zenoh thread, so it must only read. Under a flood it is
+        also the triage's notion of a wanted tick (:meth:`RateLimits.triage`).
         """
         assert self.session is not None
         classes = cls if isinstance(cls, tuple) else (cls,)
 
         faults = self.faults
 
+        wanted = None if window is None else (lambda k: window(k) is None)
+
         def on_sample(sample: zenoh.Sample) -> None:
-            if faults is not None and faults.applies(str(sample.key_expr)):
+            key, data = str(sample.key_expr), sample.payload.to_bytes()
+            if self.limits is not None and self.rate_limited(key, data, wanted):
+                return  # over its key's budget and not a wanted new tick: never decoded
+            if faults is not None and faults.applies(key):
                 if faults.dropped():
                     self.count("faults.dropped")
                     return
                 if faults.delay > 0:
-                    data_, key_ = sample.payload.to_bytes(), str(sample.key_expr)
-                    faults.later(lambda: handle(data_, key_))
+                    faults.later(lambda: handle(data, key))
                     return
-            handle(sample.payload.to_bytes(), str(sample.key_expr))
+            handle(data, key)
 
         def handle(data: bytes, key: str) -> None:
             msg = None
@@ -432,7 +458,7 @@ class NodeTransport:
                 except ProtocolError as exc:
                     self.reject(reject_bucket(exc.field), str(exc), key)
                     return
-            reason = accept(msg) if accept is not None else None
+            reason = window(msg.k) if window is not None else None
             if reason is not None:
                 self.reject(reason, f"{type(msg).__name__} k={msg.k}: {reason}", key)
                 return
@@ -450,6 +476,24 @@ class NodeTransport:
                 return
             self._last_log[field] = now
         log.warning("rejected message on %s: %s", key, why)
+
+    def rate_limited(self, key: str, data: bytes, wanted: Callable[[int], bool] | None = None) -> bool:
+        """True (counted, logged at most once a second per sender) if the sample is to be refused:
+        over its key's budget, and not let through by the triage (:class:`RateLimits`)."""
+        assert self.limits is not None
+        who = self.limits.over_budget(key, time.monotonic())
+        if who is None or (who != "unknown" and self.limits.triage(key, data, wanted)):
+            return False
+        with self._lock:
+            self.counters[f"rate_limited.{who}"] += 1
+            self.counters["rate_limited"] += 1
+            now = time.monotonic()
+            if now - self._last_log.get(f"rate:{who}", -1e9) < 1.0:
+                return True
+            self._last_log[f"rate:{who}"] = now
+        log.warning("refusing messages from %s: over its rate limit (%s so far; on %s)", who,
+                    self.counters[f"rate_limited.{who}"], key)
+        return True
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:

@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from ..launch.transport import NodeTransport, PeerChange
+from ..launch.transport import NodeTransport, PeerChange, limits_for
 from ..launch.zenohcfg import LivelinessWatcher
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key, link_wildcard
@@ -51,12 +51,12 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
     plant = SystemPlant(system, Ts, sc.uncertainty, sc.noise, T, sc.seed)
     ys, us = system.output_slices, system.input_slices
     realtime = cfg.run.mode == "realtime"
-    with NodeTransport("plant", run, connect, N, zenoh_config=zenoh_config) as tr:
+    with NodeTransport("plant", run, connect, N, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
         current = {"k": 0}
         # The previous tick's inputs are let through too: one that missed its deadline is still
         # the freshest input of its link, better than holding an older one (see _collect).
         tr.subscribe(link_wildcard(run, "control"), Control,
-                     lambda m: "stale_tick" if m.k < current["k"] - 1 else ("future_tick" if m.k > current["k"] else None),
+                     lambda k: "stale_tick" if k < current["k"] - 1 else ("future_tick" if k > current["k"] else None),
                      dims=system_dims(system))
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))

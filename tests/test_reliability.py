@@ -28,6 +28,7 @@ import zenoh
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import summarise, trajectories
 from rdlmpc.launch.run import launch
+from rdlmpc.launch.transport import RATE_LIMITS_ENV
 from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, wait_matching
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
@@ -68,13 +69,17 @@ def stats_watcher(session: zenoh.Session, run: str) -> tuple[list[PlantStats], o
 
 @pytest.mark.timeout(150)
 def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path, zenoh_router: EmbeddedRouter,
-                                                                  run_id: str) -> None:
+                                                                  run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """~3000 bad messages on the agents' measurement and neighbour-estimate keys during a lockstep
     run: random bytes, mutated valid payloads (schema, version, shapes, NaN/Inf, types, missing or
     unknown fields, another run, cut or flipped bytes), well-formed ones for stale, far-future or
     after-the-end ticks, for the wrong link, and exact copies of the real measurements (first
     wins). The run completes, equals the reference loop bit for bit, and each agent's counters
     hold exactly the rejections its keys received, field by field."""
+    # The burst is ~900 messages per key at once: the per-key rate limits would refuse most of
+    # them before decoding (tests/test_ratelimit.py, and the flood test in tests/test_security.py).
+    # Here every message must reach the decoders, whose rejections are counted field by field.
+    monkeypatch.setenv(RATE_LIMITS_ENV, "off")  # the launcher's children inherit it
     # 30 s: the burst must be handled while the run goes on (~60 ticks/s here, fewer when loaded)
     cfg = preset("paper").replace(run={"duration": 30.0, "seed": 2})
     system = cfg.system_spec

@@ -10,6 +10,7 @@ signal handlers) on a free localhost port, with a fresh run id; the attacker is 
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +24,16 @@ from rdlmpc.launch.zenohcfg import client_config, free_port
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import events_key, link_key, plant_key
 from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.messages import Control, PlantStats, RunEvent
+from rdlmpc.protocol.messages import Control, Estimate, Measurement, PlantStats, RunEvent
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fault_helpers import Background, assert_matches_reference, dump_run_logs, wait_until  # noqa: E402
+from _fault_helpers import (  # noqa: E402
+    Background,
+    assert_matches_reference,
+    dump_run_logs,
+    stopped_counters,
+    wait_until,
+)
 
 ATTEMPTS = 10  #: forged messages of each kind, one per tick
 
@@ -105,3 +112,65 @@ def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_no
     log = read_run(str(out))
     assert not [m for _, _, m in log.of_type(RunEvent) if m.detail == "forged"]
     assert log.metadata["rdlmpc.security"]["mode"] == "acl"
+
+
+FLOOD = 20_000  #: stale estimates in the flood, at about 10,000 a second (the issue's rate)
+
+
+@pytest.mark.network
+@pytest.mark.timeout(300)
+def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_nothing(tmp_path: Path) -> None:
+    """A holder of agent 0's credentials floods agent 0's own estimate key with stale copies and
+    tries a measurement for tick k + 60. The per-key rate limit and its triage drop the flood
+    before decoding, the real estimate of every tick still gets through (the run equals the
+    undisturbed reference loop bit for bit), the recorder keeps every real message, and the
+    ACL drops the measurement (only the plant may publish measurements)."""
+    cfg = preset("paper").replace(run={"duration": 8.0, "seed": 4})  # 80 ticks: k + 60 is inside the run
+    run, port = "t" + np.random.default_rng().bytes(6).hex(), free_port()
+    out = tmp_path / "run.mcap"
+    sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "run.logs")
+    endpoint = f"tcp/127.0.0.1:{port}"
+    seen: dict[str, object] = {}
+
+    def attack() -> None:
+        with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0"))
+                                      )) as s:
+            ticks: list[int] = []
+            sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: ticks.append(len(ticks)))
+            wait_until(lambda: len(ticks) >= 3, 120, "tick 3")
+            est = s.declare_publisher(link_key(run, 0, "estimate"), congestion_control=zenoh.CongestionControl.BLOCK)
+            meas = s.declare_publisher(link_key(run, 0, "measurement"))
+            stale = Estimate(run=run, k=0, link=0, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
+                             q_lmax=1.0, plan=np.zeros((3, 2))).encode()
+            k = len(ticks)
+            meas.put(Measurement(run=run, k=k + 60, link=0, y=[0.5], t=0.1 * (k + 60)).encode())
+            start = time.monotonic()
+            for n in range(FLOOD):
+                est.put(stale)
+                if n % 500 == 499:  # paced at about 10,000 a second
+                    time.sleep(max(0.0, start + (n + 1) / 10_000 - time.monotonic()))
+            seen["flooded"] = FLOOD
+            sub.undeclare()
+
+    helper = Background(attack)
+    try:
+        res = launch(cfg, out, run=run, progress=False, security=sec, port=port)
+    finally:
+        helper.join(120)
+        dump_run_logs(out)
+    assert seen.get("flooded") == FLOOD
+    assert res.completed, res.reason
+    assert_matches_reference(out, tol=0.0)  # bit for bit: the real estimates got through
+    s = summarise(str(out))
+    assert s.ticks == cfg.scenario.n_ticks and s.deadline_misses == 0
+    for kind, n in s.published.items():  # every real message is in the file
+        assert s.recorded.get(kind, 0) >= n, (kind, n, s.recorded)
+    log = read_run(str(out))
+    real = {(m.link, m.k) for _, _, m in log.of_type(Estimate) if m.k > 0 or m.link != 0}
+    assert len(real) == cfg.n_agents * cfg.scenario.n_ticks - 1  # every (link, tick) but the flood's (0, 0)
+    assert not [m for _, _, m in log.of_type(Measurement) if m.k >= cfg.scenario.n_ticks or m.y[0] == 0.5]
+    counters = stopped_counters(out)
+    # the flood was refused before decoding by agent 0's neighbour and by the recorder, mostly
+    assert counters["agent-1"]["rate_limited.agent-0"] > FLOOD // 2
+    assert counters["recorder"]["rate_limited.agent-0"] > FLOOD // 2
+    assert "rejected" not in counters["agent-0"]  # agent 0 never saw the measurement
