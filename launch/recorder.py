@@ -92,6 +92,10 @@ def versions() -> dict[str, str]:
     return out
 
 
+#: the recorder's exit code when it cannot write its file (disk full, file too large)
+RECORDER_IO_FAILED = 3
+
+
 def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zenoh_config: str | None = None,
                  linger: float = 3.0) -> int:
     """Record the run to ``out`` until it is over (or a signal arrives)."""
@@ -153,6 +157,9 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         tr.ready()
         while not stop.is_set():
             drain()
+            if rec.failed is not None:
+                tr.event("failed", rec.failed)  # the launcher ends the run with this line
+                break  # disk full or the like: the run cannot be recorded, so it must not go on
             fin = state["finished_at"]
             if fin is not None and not waiting:
                 break  # every node said it stopped, and all it sent before is written
@@ -170,6 +177,11 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         drain()
         rec.add_metadata("rdlmpc.stop", {"reason": "signal" if stop.is_set() else "run finished",
                                          "missing_stops": ",".join(sorted(waiting))})
+    if rec.failed is not None:
+        # one line, the launcher shows it and ends the run; what was flushed before stays readable
+        log.error("%s; stopping the run (%d messages recorded before, %d lost)", rec.failed, rec.written,
+                  rec.io_errors)
+        return RECORDER_IO_FAILED
     log.info("recorded %d messages (%d rejected) to %s", rec.written, rec.rejected, out)
     return 0
 

@@ -271,7 +271,18 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
         except Exception:
             pass
 
+    failures: dict[str, str] = {}  # node -> what it said when it gave up (a ``failed`` RunEvent)
+
+    def on_failure(sample: zenoh.Sample) -> None:
+        try:
+            ev = RunEvent.decode(sample.payload.to_bytes(), run=plan.run)
+        except Exception:
+            return
+        if ev.event == "failed" and ev.node == "recorder":  # its own key: only the recorder may publish it
+            failures.setdefault(ev.node, ev.detail)
+
     sub = session.declare_subscriber(plant_key(plan.run, "stats"), on_stats)
+    fail_sub = session.declare_subscriber(events_key(plan.run, "recorder"), on_failure)
     events_pub = session.declare_publisher(events_key(plan.run, "launcher"))
     changes: queue.Queue[PeerChange] = queue.Queue()
     t_start = time.monotonic()
@@ -365,12 +376,15 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
                 name = d.split(" ")[0]
                 _say(True, f"--- {d}; last lines of its log:\n{sup.tail(name, 20)}")
     sub.undeclare()
+    fail_sub.undeclare()
     events_pub.undeclare()
     res.wall = time.monotonic() - t_start
     res.ticks = len(stats)
     res.deadline_misses = stats[-1].deadline_misses_total if stats else 0
     res.tick_walls = [s.tick_wall for s in stats]
     res.completed = res.ticks == T and not res.died and not res.reason
+    if not res.completed and not res.reason and "recorder" in failures:
+        res.reason = f"the recorder stopped the run: {failures['recorder']}"
     if not res.completed and not res.reason:
         res.reason = "a node died: " + ", ".join(res.died) if res.died else f"only {res.ticks} of {T} ticks ran"
     return res

@@ -110,7 +110,12 @@ class McapRecorder:
     Notes
     -----
     :meth:`write` never raises: a payload that does not decode is recorded raw
-    and counted in ``rejected``; an I/O failure is counted in ``io_errors``.
+    and counted in ``rejected``. The first I/O failure (disk full, file too large,
+    a vanished mount) sets :attr:`failed` to one line naming the file and the
+    error; from then on nothing more is written (each write counts in
+    ``io_errors``), since a writer whose chunk was cut mid-record cannot append
+    anything readable. Every chunk flushed before stays readable, and
+    :meth:`close` never raises.
     Not thread-safe: call it from one thread (or hold a lock).
     """
 
@@ -153,6 +158,7 @@ class McapRecorder:
         self.rejected = 0
         self.io_errors = 0
         self.last_error: str = ""
+        self.failed: str | None = None  #: the first I/O failure, one line (see the class notes)
         self._pending = False
         self._closed = False
         for name, data in checked.items():
@@ -244,9 +250,9 @@ class McapRecorder:
         bool
             True if the payload decoded and matched its key.
         """
-        if self._closed:
+        if self._closed or self.failed is not None:
             self.io_errors += 1
-            self.last_error = "write after close"
+            self.last_error = self.failed or "write after close"
             return False
         try:
             payload = bytes(payload)
@@ -282,14 +288,30 @@ class McapRecorder:
                 self.written += 1
                 ok = True
             self.maybe_flush()
-        except Exception as exc:  # noqa: BLE001 - e.g. disk full
+        except OSError as exc:  # disk full, file too large: the recording cannot go on
+            self._fail(exc)
+            return False
+        except Exception as exc:  # noqa: BLE001 - never raise into the node loop
             self.io_errors += 1
             self.last_error = repr(exc)
         return ok
 
+    def _fail(self, exc: OSError) -> None:
+        self.io_errors += 1
+        if self.failed is None:
+            self.failed = f"cannot write {self.path}: {exc.strerror or exc}"
+        self.last_error = self.failed
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        """Write one more Metadata record (e.g. a result summary)."""
-        self._writer.add_metadata(name, _check_metadata(name, data))
+        """Write one more Metadata record (e.g. a result summary); nothing after an I/O failure."""
+        checked = _check_metadata(name, data)
+        if self.failed is not None or self._closed:
+            return
+        try:
+            self._writer.add_metadata(name, checked)
+        except OSError as exc:
+            self._fail(exc)
+            return
         self._pending = True
 
     def maybe_flush(self, now: float | None = None) -> bool:
@@ -302,7 +324,7 @@ class McapRecorder:
         bool
             Whether a flush happened.
         """
-        if self._flush_interval is None or not self._pending or self._closed:
+        if self._flush_interval is None or not self._pending or self._closed or self.failed is not None:
             return False
         now = time.monotonic() if now is None else now
         if now - self._last_flush < self._flush_interval:
@@ -317,15 +339,19 @@ class McapRecorder:
         versions the name-mangled private ``Writer.__finalize_chunk``), then
         flushes the file object and, if `fsync`, the OS buffers.
         """
-        if self._closed:
+        if self._closed or self.failed is not None:
             return
         w = self._writer
-        if hasattr(w, "flush"):
-            w.flush()
-        else:  # pragma: no cover - mcap < 1.2 has no public flush
-            w._Writer__finalize_chunk()  # type: ignore[attr-defined]
-            w._Writer__flush()  # type: ignore[attr-defined]
-        self._file.flush()
+        try:
+            if hasattr(w, "flush"):
+                w.flush()
+            else:  # pragma: no cover - mcap < 1.2 has no public flush
+                w._Writer__finalize_chunk()  # type: ignore[attr-defined]
+                w._Writer__flush()  # type: ignore[attr-defined]
+            self._file.flush()
+        except OSError as exc:
+            self._fail(exc)
+            return
         if self._fsync:
             try:
                 os.fsync(self._file.fileno())
@@ -348,13 +374,19 @@ class McapRecorder:
         if self._closed:
             return
         try:
-            summary = {k: str(v) for k, v in self.stats().items()}
-            summary.update({f"count:{t}": str(n) for t, n in sorted(self.counts.items())})
-            self._writer.add_metadata("rdlmpc.recorder", summary)
-            self._writer.finish()
+            if self.failed is None:
+                summary = {k: str(v) for k, v in self.stats().items()}
+                summary.update({f"count:{t}": str(n) for t, n in sorted(self.counts.items())})
+                self._writer.add_metadata("rdlmpc.recorder", summary)
+                self._writer.finish()
+        except OSError as exc:  # the footer did not fit: the chunks before it are still readable
+            self._fail(exc)
         finally:
             self._closed = True
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError as exc:  # the buffer's last bytes did not fit either
+                self._fail(exc)
 
 
 # ------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Integrity over real processes: no orphans when the launcher is SIGKILLed, one run per --out,
 unwritable places refused before anything starts, a frozen agent resynchronises instead of
-replaying its backlog.
+replaying its backlog, a full disk stops the run with one line.
 
 Each test starts ``rdlmpc run`` as a real process (embedded router on a free localhost port,
 scouting off, a fresh run id, readiness by liveliness inside the launcher). Waits are bounded
@@ -11,6 +11,7 @@ by the test (pytest shows it on failure).
 from __future__ import annotations
 
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -229,3 +230,35 @@ def test_losing_the_router_ends_the_run_and_says_so(tmp_path: Path) -> None:
     children = seen["children"]
     wait_until(lambda: not any(alive(q) for q in children.values()), 20, f"every node to end: {children}")
     assert 20 <= res.ticks < cfg.scenario.n_ticks
+
+
+FILE_LIMIT = 200_000  #: bytes the run may write per file: the recording passes it after ~20 ticks
+
+
+def _limit_file_size() -> None:
+    # The kernel's per-process file-size limit, inherited by every node: a write past it fails
+    # with EFBIG (Python ignores SIGXFSZ), as a full disk fails with ENOSPC: the same code path
+    # (an OSError from the file), on any machine and without filling a real disk.
+    resource.setrlimit(resource.RLIMIT_FSIZE, (FILE_LIMIT, FILE_LIMIT))
+
+
+@pytest.mark.timeout(180)
+def test_a_full_disk_stops_the_run_with_one_line_and_keeps_every_complete_chunk(tmp_path: Path) -> None:
+    out = tmp_path / "full.mcap"
+    p = subprocess.Popen([*CLI, "run", "--duration", "20", "--out", str(out), "--quiet"], cwd=ROOT,
+                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True, preexec_fn=_limit_file_size)
+    rc, _, err = finish(p, 150)
+    assert rc == 1
+    assert err.strip().splitlines()[-1] == (
+        f"rdlmpc: run did not complete: the recorder stopped the run: cannot write {out}: File too large")
+    logs = out.with_name(out.stem + ".logs") / "logs"
+    for f in [*logs.glob("*.log")]:
+        assert "Traceback" not in f.read_text(), f.name
+    assert "Traceback" not in err
+    assert out.stat().st_size <= FILE_LIMIT
+    s = summarise(str(out))  # every complete chunk, read back linearly
+    assert s.truncated and 0 < s.ticks < s.config.scenario.n_ticks
+    ticks = sorted(m.k for _, _, m in read_run(str(out)).of_type(PlantStats))
+    assert ticks == list(range(len(ticks)))  # a gap-free prefix of the run
+    assert not any(alive(q) for q in pids(out).values())
