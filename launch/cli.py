@@ -87,6 +87,9 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="runs/run.mcap", help="MCAP file to write (default runs/run.mcap)")
     r.add_argument("--connect", help="use this Zenoh router instead of the embedded one")
     r.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, access control)")
+    r.add_argument("--deploy", metavar="DIR",
+                   help="with --connect: the folder `rdlmpc deploy` wrote; each node logs in with its own "
+                        "DIR/<node>.json5")
     r.add_argument("--insecure", action="store_true",
                    help="no authentication or access control on the embedded router (anybody who reaches it can "
                         "steer the run); default: per-run credentials and an ACL")
@@ -176,7 +179,8 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         cfg = _config(args)
         res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
-                     progress=not args.quiet, insecure=args.insecure)
+                     progress=not args.quiet, insecure=args.insecure,
+                     deploy=Path(args.deploy) if args.deploy else None)
         if Path(args.out).exists():
             print(format_summary(summarise(args.out)))
         print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
@@ -251,7 +255,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         for f in files:
             print(f"wrote {f}")
         print(f"start the router with: rdlmpc router --host <address> --zenoh-config {Path(args.out) / 'router.json5'}; "
-              "give each node its own <node>.json5 (--zenoh-config)")
+              f"then: rdlmpc run --connect tcp/<address>:<port> --deploy {args.out} (or give each node its own "
+              "<node>.json5 with --zenoh-config)")
         return 0
     if args.cmd == "router":
         from .supervisor import shutdown_signals

@@ -36,7 +36,8 @@ from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.mcaplog import recorded_count
 from ..protocol.messages import PlantStats, RunEvent
 from .problemcache import DiskProblemCache, cache_dir, precompile
-from .security import MODE_ENV, RunSecurity
+from ..plant.system import ConfigError
+from .security import LAUNCHER, MODE_ENV, RunSecurity, node_names
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
 from .transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
 from .zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
@@ -89,12 +90,17 @@ def run_dir_of(out: Path) -> Path:
 
 def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None,
              zenoh_config: str | None = None, restart_agents: bool = True,
-             security: RunSecurity | None = None, mode: str = "external") -> LaunchPlan:
+             security: RunSecurity | None = None, mode: str = "external",
+             node_files: dict[str, str] | None = None) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
 
     With ``security`` each process gets its own credentials in its environment; ``mode`` (what
-    the recording's metadata says of the run's security) otherwise.
+    the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
+    config per node (``--deploy``), instead of ``zenoh_config`` for all.
     """
+    def zc(name: str) -> str | None:
+        return node_files[name] if node_files else zenoh_config
+
     run = run or new_run_id()
     run_dir = run_dir_of(out)
     config_path = run_dir / "config.json"
@@ -104,15 +110,15 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
         return {**base, **(security.env(name) if security is not None else {MODE_ENV: mode})}
 
     procs = [ProcessSpec("recorder", node_argv("record", config_path, run, endpoint, "--out", str(out),
-                                               zenoh_config=zenoh_config), env=env("recorder")),
-             ProcessSpec("plant", node_argv("plant", config_path, run, endpoint, zenoh_config=zenoh_config),
+                                               zenoh_config=zc("recorder")), env=env("recorder")),
+             ProcessSpec("plant", node_argv("plant", config_path, run, endpoint, zenoh_config=zc("plant")),
                          env=env("plant"))]
     if cfg.run.method == "c-mpc":
         procs.append(ProcessSpec("central", node_argv("central", config_path, run, endpoint,
-                                                      zenoh_config=zenoh_config), env=env("central")))
+                                                      zenoh_config=zc("central")), env=env("central")))
     else:
         procs += [ProcessSpec(f"agent-{i}", node_argv("agent", config_path, run, endpoint, "--link", str(i),
-                                                      zenoh_config=zenoh_config),
+                                                      zenoh_config=zc(f"agent-{i}")),
                               restart=restart_agents, max_restarts=AGENT_RESTARTS, env=env(f"agent-{i}"))
                   for i in range(cfg.n_agents)]
     expected = frozenset(expected_nodes(cfg) | {"plant"})
@@ -144,20 +150,28 @@ class LaunchResult:
 def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
            progress: bool = True, ready_timeout: float = 120.0, run: str | None = None,
            restart_agents: bool = True, insecure: bool = False,
-           security: RunSecurity | None = None, port: int | None = None) -> LaunchResult:
+           security: RunSecurity | None = None, port: int | None = None,
+           deploy: Path | None = None) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
     credentials and applies the run's access-control list (:mod:`~rdlmpc.launch.security`;
     ``security`` to choose them, e.g. in a test); ``insecure`` turns that off, loudly. ``port``:
-    the embedded router's TCP port on 127.0.0.1 (default: a free one).
+    the embedded router's TCP port on 127.0.0.1 (default: a free one). ``deploy``: with
+    ``connect``, the folder ``rdlmpc deploy`` wrote; each node (and the launcher) then logs in
+    with its own ``<node>.json5`` from it, as the router's access-control list expects.
     """
+    if deploy is not None:
+        node_files = deploy_files(cfg, deploy, connect)  # checked before anything starts
+        zenoh_config = None
+    else:
+        node_files = None
     out = Path(out).resolve()
     lock = claim_out(out)  # held until this function returns: one run per --out at a time
     try:
         return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
-                       security=security, port=port)
+                       security=security, port=port, node_files=node_files)
     finally:
         lock.close()
 
@@ -171,7 +185,6 @@ def claim_out(out: Path):
     """
     import fcntl
 
-    from ..plant.system import ConfigError
 
     if out.is_dir():
         raise ConfigError(f"--out: {out} is a directory; give a file path such as {out / 'run.mcap'}")
@@ -189,9 +202,24 @@ def claim_out(out: Path):
     return lock
 
 
+def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None) -> dict[str, str]:
+    """Each node's (and the launcher's) Zenoh config in ``deploy``, checked: one line if any is missing."""
+    if not connect:
+        raise ConfigError("--deploy: only with --connect (the embedded router makes its own credentials)")
+    deploy = Path(deploy)
+    if not deploy.is_dir():
+        raise ConfigError(f"--deploy: {deploy} is not a directory (write one with: rdlmpc deploy --out {deploy})")
+    files = {n: deploy / f"{n}.json5" for n in (*node_names(cfg.n_agents, cfg.run.method == "c-mpc"), LAUNCHER)}
+    missing = sorted(n for n, f in files.items() if not f.is_file())
+    if missing:
+        raise ConfigError(f"--deploy: {deploy} has no {', '.join(f'{n}.json5' for n in missing)} "
+                          f"(rdlmpc deploy writes one per node of the config it is given)")
+    return {n: str(f.resolve()) for n, f in files.items()}
+
+
 def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str | None, progress: bool,
             ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
-            security: RunSecurity | None, port: int | None) -> LaunchResult:
+            security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None) -> LaunchResult:
     run = run or new_run_id()
     mode = "external" if connect else ("insecure" if insecure else "acl")
     if mode == "acl":
@@ -207,7 +235,7 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
-                        security=security, mode=mode)
+                        security=security, mode=mode, node_files=node_files)
         plan.run_dir.mkdir(parents=True, exist_ok=True)
         plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
         # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
@@ -216,7 +244,8 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
             n, dt = precompile(cfg, problems)
             if n:
                 _say(progress, f"compiled {n} optimisation problem(s) in {dt:.1f} s into {problems.directory}")
-        session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=zenoh_config))
+        own = node_files[LAUNCHER] if node_files else zenoh_config
+        session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
         try:
             res = _supervise(cfg, plan, session, progress, ready_timeout,
                              router_watch=None if router else _router_watch(session))

@@ -36,7 +36,7 @@ from typing import Any
 
 import zenoh
 
-from ..protocol.keys import alive_all, alive_key, heartbeat_key, key_for, key_node
+from ..protocol.keys import EVENTS_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node
 from ..protocol.messages import MESSAGE_TYPES, Heartbeat, Message, ProtocolError, RunEvent
 from ..protocol.ratelimit import RateLimits
 from .security import client_extra, credentials_from_env
@@ -375,10 +375,24 @@ class NodeTransport:
 
     # -- publish ---------------------------------------------------------------------
     def publisher(self, key: str) -> Any:
+        """The publisher of ``key``, declared once.
+
+        Data keeps Zenoh's default congestion control (``DROP`` when a link's queue is full), so
+        a frozen subscriber can never block the loop. Run events are the control plane (``ready``,
+        ``finished``, ``stopped`` with the node's counters): they block instead of being dropped,
+        on their own priority queue (``INTERACTIVE_HIGH``, sent at once: ``express``), which
+        data never fills; a node publishes a handful of them per run, so a frozen peer's queue
+        of events cannot fill either (docs/reliability.md).
+        """
         assert self.session is not None
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(key)
+            if key.endswith(f"/{EVENTS_TOPIC}"):
+                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                     priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+            else:
+                pub = self.session.declare_publisher(key)
+            self._pubs[key] = pub
         return pub
 
     def publish(self, msg: Message) -> None:

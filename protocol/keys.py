@@ -39,6 +39,7 @@ __all__ = [
     "LINK_TOPICS",
     "PLANT_TOPICS",
     "CENTRAL_TOPICS",
+    "EVENTS_TOPIC",
     "KeyInfo",
     "run_prefix",
     "all_keys",
@@ -63,6 +64,7 @@ VERSION_CHUNK = "@v1"
 LINK_TOPICS = ("measurement", "estimate", "control", "certificate", "heartbeat")
 PLANT_TOPICS = ("truth", "stats", "heartbeat")
 CENTRAL_TOPICS = ("certificate", "heartbeat")
+EVENTS_TOPIC = "events"
 _AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]{0,8})")
 _INDEX_RE = re.compile(r"0|[1-9][0-9]{0,8}")  # canonical decimal, no sign/padding
 
@@ -161,7 +163,7 @@ def events_key(run: str, node: str) -> str:
     The key names the sender, so the router's access-control list can let each node publish
     only its own (:mod:`rdlmpc.launch.security`), and a receiver knows who spoke from the key.
     """
-    return f"{run_prefix(run)}/node/{validate_node(node)}/events"
+    return f"{run_prefix(run)}/node/{validate_node(node)}/{EVENTS_TOPIC}"
 
 
 def events_all(run: str) -> str:

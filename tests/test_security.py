@@ -174,3 +174,51 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
     assert counters["agent-1"]["rate_limited.agent-0"] > FLOOD // 2
     assert counters["recorder"]["rate_limited.agent-0"] > FLOOD // 2
     assert "rejected" not in counters["agent-0"]  # agent 0 never saw the measurement
+
+
+@pytest.mark.network
+@pytest.mark.timeout(240)
+def test_run_against_a_router_of_your_own_with_the_deploy_folder(tmp_path: Path) -> None:
+    """``rdlmpc deploy`` then ``rdlmpc router --zenoh-config router.json5`` then ``rdlmpc run
+    --connect ... --deploy DIR``: each node logs in as itself, the ACL admits exactly that, and
+    the run completes. A folder without some node's file is refused in one line first."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    cli = [sys.executable, "-m", "rdlmpc.launch.cli"]
+    deploy = tmp_path / "deploy"
+    subprocess.run([*cli, "deploy", "--preset", "paper", "--out", str(deploy)], check=True, cwd=root,
+                   capture_output=True, timeout=60)
+    port = free_port()
+    router = subprocess.Popen([*cli, "router", "--port", str(port), "--zenoh-config", str(deploy / "router.json5")],
+                              cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    try:
+        assert router.stdout is not None
+        line = router.stdout.readline()  # blocks until the router has opened its session and listens
+        assert "router listening" in line, line
+        (deploy / "agent-2.json5").rename(tmp_path / "agent-2.json5")
+        bad = subprocess.run([*cli, "run", "--connect", f"tcp/127.0.0.1:{port}", "--deploy", str(deploy),
+                              "--duration", "1", "--out", str(tmp_path / "bad.mcap")], cwd=root, capture_output=True,
+                             text=True, timeout=60)
+        assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [
+            f"rdlmpc: error: --deploy: {deploy} has no agent-2.json5 (rdlmpc deploy writes one per node of the "
+            "config it is given)"]
+        (tmp_path / "agent-2.json5").rename(deploy / "agent-2.json5")
+        out = tmp_path / "own.mcap"
+        ok = subprocess.run([*cli, "run", "--connect", f"tcp/127.0.0.1:{port}", "--deploy", str(deploy),
+                             "--duration", "2", "--out", str(out), "--quiet"], cwd=root, capture_output=True,
+                            text=True, timeout=180)
+        print(ok.stdout, ok.stderr)
+        assert ok.returncode == 0
+    finally:
+        router.terminate()
+        try:
+            _, err = router.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            _, err = router.communicate()
+        print("router:", err[-2000:])
+    log = read_run(str(out))
+    assert log.metadata["rdlmpc.security"]["mode"] == "external"
+    assert summarise(str(out)).ticks == 20
