@@ -1,6 +1,6 @@
 """The recorder node: every sample of the run into one MCAP file, as received.
 
-Subscribes ``rdlmpc/<run>/@v1/**``; each sample is written raw (msgpack, schema jsonschema)
+Subscribes ``rdlmpc/<run>/v1/**``; each sample is written raw (msgpack, schema jsonschema)
 plus a JSON view copy for Foxglove (:class:`~rdlmpc.protocol.mcaplog.McapRecorder`). The
 Zenoh callback only appends ``(key, bytes, receive time)`` to an in-process queue; the main
 thread decodes and writes. A callback that wrote itself (decode, JSON view, compression) let

@@ -9,7 +9,8 @@ that denies by default and lets each node publish on its own keys only:
 * ``plant``: ``link/*/measurement`` and ``plant/**`` (truth, stats, heartbeat);
 * ``central``: ``link/*/control`` and ``central/**``;
 * ``recorder``: its heartbeat;
-* every node: its own ``node/<name>/**`` (events, heartbeat) and its liveliness token ``alive/<name>``;
+* every node: its own ``node/<name>/**`` (events, heartbeat) and its liveliness token
+  ``@rdlmpc_lv/<run>/<name>``;
 * ``monitor`` (a viewer: Foxglove bridge, a notebook): subscribe only.
 
 Every authenticated user may subscribe, query liveliness and be sent what others publish. A
@@ -38,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..protocol.keys import run_prefix
+from ..protocol.keys import LIVELINESS_ROOT, ROOT, VERSION_CHUNK
 
 #: Environment variables that carry a node's credentials from the launcher to the node process.
 USER_ENV = "RDLMPC_ZENOH_USER"
@@ -68,18 +69,19 @@ def _allow(rule_id: str, keys: list[str], messages: tuple[str, ...] = ("put", "l
             "key_exprs": keys}
 
 
-def access_control(prefix: str, n_agents: int, central: bool) -> dict[str, Any]:
-    """The ``access_control`` section for a run under ``prefix`` (``rdlmpc/<run>/@v1``, or with ``*``).
+def access_control(run: str, n_agents: int, central: bool) -> dict[str, Any]:
+    """The ``access_control`` section for the run ``run`` (an id, or ``*`` for any run).
 
     Generated for any number of agents; each node's rule lists exactly its own keys.
     """
-    p = prefix
+    p = f"{ROOT}/{run}/{VERSION_CHUNK}"
+    lv = f"{LIVELINESS_ROOT}/{run}"
     rules = [
-        _allow("subscribe", [f"{p}/**"], ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"),
-               ("ingress", "egress")),
-        _allow("deliver", [f"{p}/**"], ("put", "delete", "liveliness_token", "reply"), ("egress",)),
-        _allow("plant", [f"{p}/link/*/measurement", f"{p}/plant/**", f"{p}/node/plant/**", f"{p}/alive/plant"]),
-        _allow("recorder", [f"{p}/node/recorder/**", f"{p}/alive/recorder"]),
+        _allow("subscribe", [f"{p}/**", f"{lv}/*"],
+               ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"), ("ingress", "egress")),
+        _allow("deliver", [f"{p}/**", f"{lv}/*"], ("put", "delete", "liveliness_token", "reply"), ("egress",)),
+        _allow("plant", [f"{p}/link/*/measurement", f"{p}/plant/**", f"{p}/node/plant/**", f"{lv}/plant"]),
+        _allow("recorder", [f"{p}/node/recorder/**", f"{lv}/recorder"]),
         # the launcher's events (restarts, peers down); with the embedded router it is the router itself
         _allow("launcher", [f"{p}/node/launcher/**"], ("put",)),
     ]
@@ -89,14 +91,14 @@ def access_control(prefix: str, n_agents: int, central: bool) -> dict[str, Any]:
                 {"rules": ["launcher"], "subjects": [LAUNCHER]}]
     if central:
         rules.append(_allow("central", [f"{p}/link/*/control", f"{p}/central/**", f"{p}/node/central/**",
-                                        f"{p}/alive/central"]))
+                                        f"{lv}/central"]))
         subjects.append({"id": "central", "usernames": ["central"]})
         policies.append({"rules": ["central"], "subjects": ["central"]})
     else:
         for i in range(n_agents):
             name = f"agent-{i}"
             rules.append(_allow(name, [f"{p}/link/{i}/estimate", f"{p}/link/{i}/control", f"{p}/link/{i}/certificate",
-                                       f"{p}/link/{i}/heartbeat", f"{p}/node/{name}/**", f"{p}/alive/{name}"]))
+                                       f"{p}/link/{i}/heartbeat", f"{p}/node/{name}/**", f"{lv}/{name}"]))
             subjects.append({"id": name, "usernames": [name]})
             policies.append({"rules": [name], "subjects": [name]})
     everyone = [s["id"] for s in subjects]
@@ -136,7 +138,7 @@ class RunSecurity:
     def router_extra(self) -> dict[str, Any]:
         """Keys of the embedded router's config: authentication and the run's access-control list."""
         return {"transport/auth/usrpwd/dictionary_file": str(self.users_file),
-                "access_control": access_control(run_prefix(self.run), self.n_agents, self.central)}
+                "access_control": access_control(self.run, self.n_agents, self.central)}
 
     def credentials(self, node: str) -> tuple[str, str]:
         return node, self.passwords[node]
@@ -165,7 +167,7 @@ def mode_from_env() -> str:
 
 
 def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path]:
-    """A router config (authentication, access control for ``rdlmpc/*/@v1``), its user file and one
+    """A router config (authentication, access control for ``rdlmpc/*/v1`` and ``@rdlmpc_lv/*``), its user file and one
     client config per node (each with its own user), for a router of your own: ``rdlmpc deploy``.
 
     Passwords are fresh; every file is written 0600. The user file's path in the router config is
@@ -185,7 +187,7 @@ def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path
 
     put(users, "".join(f"{u}:{p}\n" for u, p in sec.passwords.items()))
     router = {"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
-              "access_control": access_control("rdlmpc/*/@v1", n_agents, central)}
+              "access_control": access_control("*", n_agents, central)}
     put(directory / "router.json5", "// rdlmpc router --zenoh-config router.json5 (generated by rdlmpc deploy)\n"
         + json.dumps(router, indent=1) + "\n")
     for name, password in sec.passwords.items():

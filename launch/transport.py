@@ -278,7 +278,7 @@ class NodeTransport:
     node : str
         Node name (``plant``, ``agent-3``, ``central``, ``recorder``).
     run : str
-        Run id; every key lives under ``rdlmpc/<run>/@v1``.
+        Run id; every key lives under ``rdlmpc/<run>/v1``.
     connect : list of str
         Router endpoints.
     n_links : int

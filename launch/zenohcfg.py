@@ -245,8 +245,8 @@ def _is_wild(chunk: str) -> bool:
 def key_suffix(key_expr: str, key: str) -> str:
     """The part of ``key`` matched by the wildcard part of ``key_expr``.
 
-    ``key_suffix("rdlmpc/r1/@v1/alive/*", "rdlmpc/r1/@v1/alive/agent0") == "agent0"``;
-    with ``.../alive/**`` a multi-chunk suffix such as ``"agent/0"`` is returned.
+    ``key_suffix("@rdlmpc_lv/r1/*", "@rdlmpc_lv/r1/agent0") == "agent0"``;
+    with ``.../**`` a multi-chunk suffix such as ``"agent/0"`` is returned.
     """
     prefix: list[str] = []
     for chunk in key_expr.split("/"):
@@ -375,7 +375,7 @@ def wait_for_liveliness(
     session: zenoh.Session, key_expr: str, expected: Iterable[str], timeout: float
 ) -> set[str]:
     """Readiness barrier: return once every ``expected`` token suffix under
-    ``key_expr`` (e.g. ``rdlmpc/<run>/@v1/alive/*``) is alive.
+    ``key_expr`` (e.g. ``@rdlmpc_lv/<run>/*``) is alive.
 
     Returns the alive suffixes (a superset of ``expected``). Raises
     :class:`TimeoutError` whose message names the missing ones.

@@ -1,16 +1,21 @@
 """Zenoh key expressions of one rdlmpc run.
 
-Layout (``<p>`` = ``rdlmpc/<run>/@v1``)::
+Layout (``<p>`` = ``rdlmpc/<run>/v1``)::
 
     <p>/link/<i>/{measurement,estimate,control,certificate,heartbeat}
     <p>/plant/{truth,stats,heartbeat}
     <p>/central/{certificate,heartbeat}      (the central controller, link -1)
     <p>/node/<node>/heartbeat                (other nodes, e.g. the recorder)
     <p>/node/<node>/events                   (every node's run events; the key names the sender)
-    <p>/alive/<node>                         (liveliness tokens)
+    @rdlmpc_lv/<run>/<node>                  (liveliness tokens, under a reserved root)
 
 The run id in every key keeps two runs on one machine apart; the version chunk
-``@v1`` lets a reader refuse what it cannot read. Pure string handling: no zenoh.
+``v1`` lets a reader refuse what it cannot read. Every chunk is an ordinary one, so a
+generic subscriber or storage on ``rdlmpc/**`` sees every run's data (a chunk starting
+with ``@`` is verbatim: no wildcard matches it). The liveliness tokens live apart, under
+the verbatim root ``@rdlmpc_lv`` (as rmw_zenoh keeps its under ``@ros2_lv``), so that
+such a subscriber or a liveliness query on ``rdlmpc/**`` never mixes them with data.
+Pure string handling: no zenoh.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from .messages import (
 __all__ = [
     "ROOT",
     "VERSION_CHUNK",
+    "LIVELINESS_ROOT",
     "LINK_TOPICS",
     "PLANT_TOPICS",
     "CENTRAL_TOPICS",
@@ -60,7 +66,8 @@ __all__ = [
 ]
 
 ROOT = "rdlmpc"
-VERSION_CHUNK = "@v1"
+VERSION_CHUNK = "v1"
+LIVELINESS_ROOT = "@rdlmpc_lv"
 LINK_TOPICS = ("measurement", "estimate", "control", "certificate", "heartbeat")
 PLANT_TOPICS = ("truth", "stats", "heartbeat")
 CENTRAL_TOPICS = ("certificate", "heartbeat")
@@ -92,12 +99,12 @@ class KeyInfo(NamedTuple):
 
 
 def run_prefix(run: str) -> str:
-    """``rdlmpc/<run>/@v1``."""
+    """``rdlmpc/<run>/v1``."""
     return f"{ROOT}/{validate_run(run)}/{VERSION_CHUNK}"
 
 
 def all_keys(run: str) -> str:
-    """``rdlmpc/<run>/@v1/**``: everything of one run (the recorder's subscription)."""
+    """``rdlmpc/<run>/v1/**``: everything of one run (the recorder's subscription)."""
     return f"{run_prefix(run)}/**"
 
 
@@ -108,28 +115,28 @@ def _check_link(link: object) -> int:
 
 
 def link_key(run: str, link: int, topic: str) -> str:
-    """``rdlmpc/<run>/@v1/link/<link>/<topic>``."""
+    """``rdlmpc/<run>/v1/link/<link>/<topic>``."""
     if topic not in LINK_TOPICS:
         raise ProtocolError("topic", f"expected one of {LINK_TOPICS}, got {topic!r}")
     return f"{run_prefix(run)}/link/{_check_link(link)}/{topic}"
 
 
 def link_wildcard(run: str, topic: str) -> str:
-    """``rdlmpc/<run>/@v1/link/*/<topic>``: one topic of every link."""
+    """``rdlmpc/<run>/v1/link/*/<topic>``: one topic of every link."""
     if topic not in LINK_TOPICS:
         raise ProtocolError("topic", f"expected one of {LINK_TOPICS}, got {topic!r}")
     return f"{run_prefix(run)}/link/*/{topic}"
 
 
 def plant_key(run: str, topic: str) -> str:
-    """``rdlmpc/<run>/@v1/plant/<topic>``."""
+    """``rdlmpc/<run>/v1/plant/<topic>``."""
     if topic not in PLANT_TOPICS:
         raise ProtocolError("topic", f"expected one of {PLANT_TOPICS}, got {topic!r}")
     return f"{run_prefix(run)}/plant/{topic}"
 
 
 def central_key(run: str, topic: str) -> str:
-    """``rdlmpc/<run>/@v1/central/<topic>``."""
+    """``rdlmpc/<run>/v1/central/<topic>``."""
     if topic not in CENTRAL_TOPICS:
         raise ProtocolError("topic", f"expected one of {CENTRAL_TOPICS}, got {topic!r}")
     return f"{run_prefix(run)}/central/{topic}"
@@ -158,7 +165,7 @@ def heartbeat_key(run: str, node: str) -> str:
 
 
 def events_key(run: str, node: str) -> str:
-    """``rdlmpc/<run>/@v1/node/<node>/events``: ``node``'s run events.
+    """``rdlmpc/<run>/v1/node/<node>/events``: ``node``'s run events.
 
     The key names the sender, so the router's access-control list can let each node publish
     only its own (:mod:`rdlmpc.launch.security`), and a receiver knows who spoke from the key.
@@ -167,18 +174,18 @@ def events_key(run: str, node: str) -> str:
 
 
 def events_all(run: str) -> str:
-    """``rdlmpc/<run>/@v1/node/*/events``: every node's run events."""
+    """``rdlmpc/<run>/v1/node/*/events``: every node's run events."""
     return f"{run_prefix(run)}/node/*/events"
 
 
 def alive_key(run: str, node: str) -> str:
-    """Liveliness token ``rdlmpc/<run>/@v1/alive/<node>``."""
-    return f"{run_prefix(run)}/alive/{validate_node(node)}"
+    """Liveliness token ``@rdlmpc_lv/<run>/<node>``."""
+    return f"{LIVELINESS_ROOT}/{validate_run(run)}/{validate_node(node)}"
 
 
 def alive_all(run: str) -> str:
-    """``rdlmpc/<run>/@v1/alive/*``: the liveliness tokens of every node."""
-    return f"{run_prefix(run)}/alive/*"
+    """``@rdlmpc_lv/<run>/*``: the liveliness tokens of every node."""
+    return f"{LIVELINESS_ROOT}/{validate_run(run)}/*"
 
 
 def key_for(msg: Message) -> str:
@@ -231,6 +238,14 @@ def parse_key(key: str, run: str | None = None) -> KeyInfo:
     if not isinstance(key, str):
         raise ProtocolError("key", f"expected str, got {type(key).__name__}")
     parts = key.split("/")
+    if len(parts) == 3 and parts[0] == LIVELINESS_ROOT:
+        key_run = validate_run(parts[1], "key.run")
+        if run is not None and key_run != run:
+            raise ProtocolError("key.run", f"expected run {run!r}, got {key_run!r}")
+        node = validate_node(parts[2], "key.node")
+        m = _AGENT_RE.fullmatch(node)
+        link = int(m.group(1)) if m else (-1 if node == "central" else None)
+        return KeyInfo(key_run, "alive", link, "alive")
     if len(parts) < 4 or parts[0] != ROOT:
         raise ProtocolError("key", f"not an rdlmpc key: {key!r}")
     key_run = validate_run(parts[1], "key.run")
@@ -252,11 +267,6 @@ def parse_key(key: str, run: str | None = None) -> KeyInfo:
     elif kind == "node" and len(rest) == 3 and rest[2] in ("heartbeat", "events"):
         validate_node(rest[1], "key.node")
         return KeyInfo(key_run, "node", None, rest[2])
-    elif kind == "alive" and len(rest) == 2:
-        node = validate_node(rest[1], "key.node")
-        m = _AGENT_RE.fullmatch(node)
-        link = int(m.group(1)) if m else (-1 if node == "central" else None)
-        return KeyInfo(key_run, "alive", link, "alive")
     raise ProtocolError("key", f"unknown key layout {key!r}")
 
 
@@ -264,7 +274,9 @@ def key_node(key: str) -> str | None:
     """Node behind a heartbeat, events or liveliness key, else None."""
     info = parse_key(key)
     parts = key.split("/")
-    if info.kind == "alive" or info.kind == "node":
+    if info.kind == "alive":
+        return parts[2]
+    if info.kind == "node":
         return parts[4]
     if info.topic != "heartbeat":
         return None

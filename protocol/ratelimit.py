@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import msgpack
 
-from .keys import VERSION_CHUNK
+from .keys import ROOT, VERSION_CHUNK
 
 __all__ = [
     "RATE_HEADROOM",
@@ -73,10 +73,9 @@ def sender_of(key: str, central: bool = False) -> str | None:
     agent *i*'s; ``plant/**``, ``central/**`` and ``node/<name>/**`` name their sender.
     ``None`` for a key outside the layout (a receiver refuses it).
     """
-    head, sep, rest = key.partition(f"/{VERSION_CHUNK}/")
-    if not sep:
+    parts = _rest(key)
+    if not parts:
         return None
-    parts = rest.split("/")
     if parts[0] == "link" and len(parts) == 3:
         if parts[2] in _PLANT_LINK_TOPICS:
             return "plant"
@@ -105,10 +104,18 @@ def budget_of(key: str, central: bool = False) -> tuple[str, str, float] | None:
     sender = sender_of(key, central)
     if sender is None:
         return None
-    rest = key.partition(f"/{VERSION_CHUNK}/")[2]
-    if rest.startswith("node/"):
+    parts = _rest(key)
+    if parts[0] == "node":
         return f"node/{sender}", sender, 0.0
-    return rest, sender, 1.0 if rest.rsplit("/", 1)[-1] in TICK_TOPICS else 0.0
+    return "/".join(parts), sender, 1.0 if parts[-1] in TICK_TOPICS else 0.0
+
+
+def _rest(key: str) -> list[str]:
+    """The chunks of ``key`` after ``rdlmpc/<run>/v1``, or ``[]`` for a key outside the layout."""
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != ROOT or parts[2] != VERSION_CHUNK:
+        return []
+    return parts[3:]
 
 
 def peek_tick(data: bytes) -> int | None:

@@ -2,7 +2,7 @@
 
 Order of readiness: echo publisher declared and matched (the test's subscriber
 exists before this node starts), ping subscriber declared, then the liveliness token
-``<ns>/@v1/alive/<name>``. A ping payload ``stop`` or SIGINT ends the node: the
+``<ns>/v1/alive/<name>``. A ping payload ``stop`` or SIGINT ends the node: the
 session is closed (``with`` block) and ``closed=True`` is printed before exit 0.
 
     python tests/_ping_node.py --connect tcp/127.0.0.1:7447 --ns rdlmpc/t123 --name echo
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
                 echo.put(payload)
 
         session.declare_subscriber(f"{args.ns}/ping", on_ping)
-        token = declare_ready(session, f"{args.ns}/@v1/alive/{args.name}")
+        token = declare_ready(session, f"{args.ns}/v1/alive/{args.name}")
         print("ready", flush=True)
         if not stop.wait(args.timeout):
             print("timed out waiting for stop", flush=True)

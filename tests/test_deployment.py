@@ -195,11 +195,11 @@ def test_router_admits_the_right_credentials_and_refuses_others(tmp_path: Path, 
 
     endpoint = start_router(procs, tmp_path / "router.json5")
     run = f"dep{os.getpid()}"
-    key = f"rdlmpc/{run}/@v1/link/0/estimate"
+    key = f"rdlmpc/{run}/v1/link/0/estimate"
     inbox = Inbox()
     with session(endpoint, tmp_path / "agent-0.json5") as agent, \
             session(endpoint, tmp_path / "monitor.json5") as monitor:
-        sub = monitor.declare_subscriber(f"rdlmpc/{run}/@v1/**", inbox)
+        sub = monitor.declare_subscriber(f"rdlmpc/{run}/v1/**", inbox)
         pub = agent.declare_publisher(key)
         wait_until(lambda: pub.matching_status.matching, 5, "the monitor's subscription at the agent")
         pub.put("hello")
@@ -227,7 +227,7 @@ def test_access_control_drops_puts_a_user_is_not_allowed(tmp_path: Path, procs: 
     install_configs(tmp_path)
     endpoint = start_router(procs, tmp_path / "router.json5")
     run = f"acl{os.getpid()}"
-    p = f"rdlmpc/{run}/@v1"
+    p = f"rdlmpc/{run}/v1"
     at_plant, at_monitor = Inbox(), Inbox()
     with session(endpoint, tmp_path / "plant.json5") as plant, \
             session(endpoint, tmp_path / "monitor.json5") as monitor, \
@@ -308,9 +308,9 @@ def test_tls_with_client_certificates_admits_only_the_runs_ca(tmp_path: Path) ->
     endpoint = f"tls/127.0.0.1:{port}"
     inbox = Inbox()
     with zenoh.open(router_config([endpoint], zenoh_config_file=tmp_path / "tls-router.json5")) as router:
-        router.declare_subscriber("rdlmpc/tls/@v1/**", inbox)
+        router.declare_subscriber("rdlmpc/tls/v1/**", inbox)
         with session(endpoint, node) as s:
-            pub = s.declare_publisher("rdlmpc/tls/@v1/link/0/estimate")
+            pub = s.declare_publisher("rdlmpc/tls/v1/link/0/estimate")
             wait_until(lambda: pub.matching_status.matching, 5, "the router's subscription")
             pub.put("over tls")
             inbox.wait_for("over tls")

@@ -298,7 +298,7 @@ def test_undecodable_recorded_raw_and_counted(tmp_path):
                 notes.append(_strict_json(message.data))
     assert [n["key"] for n in notes] == [k for k, _, _ in bad]
     assert notes[0]["reason"].startswith("Message: malformed msgpack")
-    assert notes[1]["reason"].startswith("key: expected 'rdlmpc/rec-1/@v1/link/1/measurement'")
+    assert notes[1]["reason"].startswith("key: expected 'rdlmpc/rec-1/v1/link/1/measurement'")
     assert notes[2]["reason"] == "Measurement.run: expected run 'rec-1', got 'other'"
 
 

@@ -812,18 +812,18 @@ def test_fast_checks_match_numpy():
 # --------------------------------------------------------------------------
 
 EXPECTED_KEYS = {
-    0: ("link", 0, "measurement", "rdlmpc/run-1/@v1/link/0/measurement"),
-    2: ("link", 1, "estimate", "rdlmpc/run-1/@v1/link/1/estimate"),
-    4: ("link", 1, "control", "rdlmpc/run-1/@v1/link/1/control"),
-    6: ("link", 2, "certificate", "rdlmpc/run-1/@v1/link/2/certificate"),
-    7: ("central", -1, "certificate", "rdlmpc/run-1/@v1/central/certificate"),
-    8: ("plant", None, "truth", "rdlmpc/run-1/@v1/plant/truth"),
-    9: ("plant", None, "stats", "rdlmpc/run-1/@v1/plant/stats"),
-    10: ("link", 0, "heartbeat", "rdlmpc/run-1/@v1/link/0/heartbeat"),
-    11: ("plant", None, "heartbeat", "rdlmpc/run-1/@v1/plant/heartbeat"),
-    12: ("node", None, "heartbeat", "rdlmpc/run-1/@v1/node/recorder/heartbeat"),
-    13: ("central", -1, "heartbeat", "rdlmpc/run-1/@v1/central/heartbeat"),
-    14: ("node", None, "events", "rdlmpc/run-1/@v1/node/agent-3/events"),
+    0: ("link", 0, "measurement", "rdlmpc/run-1/v1/link/0/measurement"),
+    2: ("link", 1, "estimate", "rdlmpc/run-1/v1/link/1/estimate"),
+    4: ("link", 1, "control", "rdlmpc/run-1/v1/link/1/control"),
+    6: ("link", 2, "certificate", "rdlmpc/run-1/v1/link/2/certificate"),
+    7: ("central", -1, "certificate", "rdlmpc/run-1/v1/central/certificate"),
+    8: ("plant", None, "truth", "rdlmpc/run-1/v1/plant/truth"),
+    9: ("plant", None, "stats", "rdlmpc/run-1/v1/plant/stats"),
+    10: ("link", 0, "heartbeat", "rdlmpc/run-1/v1/link/0/heartbeat"),
+    11: ("plant", None, "heartbeat", "rdlmpc/run-1/v1/plant/heartbeat"),
+    12: ("node", None, "heartbeat", "rdlmpc/run-1/v1/node/recorder/heartbeat"),
+    13: ("central", -1, "heartbeat", "rdlmpc/run-1/v1/central/heartbeat"),
+    14: ("node", None, "events", "rdlmpc/run-1/v1/node/agent-3/events"),
 }
 
 
@@ -846,47 +846,47 @@ def test_every_sample_key_parses():
 
 
 def test_key_helpers():
-    assert keys.run_prefix(RUN) == "rdlmpc/run-1/@v1"
-    assert keys.all_keys(RUN) == "rdlmpc/run-1/@v1/**"
-    assert keys.alive_key(RUN, "agent-2") == "rdlmpc/run-1/@v1/alive/agent-2"
-    assert keys.alive_all(RUN) == "rdlmpc/run-1/@v1/alive/*"
-    assert keys.link_wildcard(RUN, "estimate") == "rdlmpc/run-1/@v1/link/*/estimate"
-    assert keys.parse_key("rdlmpc/run-1/@v1/alive/agent-2") == (RUN, "alive", 2, "alive")
-    assert keys.parse_key("rdlmpc/run-1/@v1/alive/recorder") == (RUN, "alive", None, "alive")
-    assert keys.key_node("rdlmpc/run-1/@v1/alive/recorder") == "recorder"
-    assert keys.key_node("rdlmpc/run-1/@v1/link/4/heartbeat") == "agent-4"
-    assert keys.key_node("rdlmpc/run-1/@v1/plant/heartbeat") == "plant"
-    assert keys.key_node("rdlmpc/run-1/@v1/node/recorder/heartbeat") == "recorder"
-    assert keys.key_node("rdlmpc/run-1/@v1/link/4/estimate") is None
-    assert keys.message_type_for_key("rdlmpc/run-1/@v1/alive/plant") is None
-    assert keys.heartbeat_key(RUN, "agent-01") == "rdlmpc/run-1/@v1/node/agent-01/heartbeat"
+    assert keys.run_prefix(RUN) == "rdlmpc/run-1/v1"
+    assert keys.all_keys(RUN) == "rdlmpc/run-1/v1/**"
+    assert keys.alive_key(RUN, "agent-2") == "@rdlmpc_lv/run-1/agent-2"
+    assert keys.alive_all(RUN) == "@rdlmpc_lv/run-1/*"
+    assert keys.link_wildcard(RUN, "estimate") == "rdlmpc/run-1/v1/link/*/estimate"
+    assert keys.parse_key("@rdlmpc_lv/run-1/agent-2") == (RUN, "alive", 2, "alive")
+    assert keys.parse_key("@rdlmpc_lv/run-1/recorder") == (RUN, "alive", None, "alive")
+    assert keys.key_node("@rdlmpc_lv/run-1/recorder") == "recorder"
+    assert keys.key_node("rdlmpc/run-1/v1/link/4/heartbeat") == "agent-4"
+    assert keys.key_node("rdlmpc/run-1/v1/plant/heartbeat") == "plant"
+    assert keys.key_node("rdlmpc/run-1/v1/node/recorder/heartbeat") == "recorder"
+    assert keys.key_node("rdlmpc/run-1/v1/link/4/estimate") is None
+    assert keys.message_type_for_key("@rdlmpc_lv/run-1/plant") is None
+    assert keys.heartbeat_key(RUN, "agent-01") == "rdlmpc/run-1/v1/node/agent-01/heartbeat"
 
 
 def test_foreign_run_and_version_rejected():
     key = keys.key_for(SAMPLES[EST])
     with pytest.raises(ProtocolError, match=r"^key\.run: expected run 'other', got 'run-1'$"):
         keys.parse_key(key, run="other")
-    with pytest.raises(ProtocolError, match=r"^key: unsupported version chunk '@v2'"):
-        keys.parse_key("rdlmpc/run-1/@v2/link/1/estimate")
+    with pytest.raises(ProtocolError, match=r"^key: unsupported version chunk 'v2'"):
+        keys.parse_key("rdlmpc/run-1/v2/link/1/estimate")
     with pytest.raises(ProtocolError, match=r"^key: not an rdlmpc key"):
-        keys.parse_key("other/run-1/@v1/link/1/estimate")
+        keys.parse_key("other/run-1/v1/link/1/estimate")
 
 
 @pytest.mark.parametrize(
     "key",
     [
-        "rdlmpc/run-1/@v1",
-        "rdlmpc/run-1/@v1/link/01/estimate",
-        "rdlmpc/run-1/@v1/link/-1/estimate",
-        "rdlmpc/run-1/@v1/link/x/estimate",
-        "rdlmpc/run-1/@v1/link/1/truth",
-        "rdlmpc/run-1/@v1/link/1/estimate/extra",
-        "rdlmpc/run-1/@v1/plant/estimate",
-        "rdlmpc/run-1/@v1/central/control",
-        "rdlmpc/run-1/@v1/events/x",
-        "rdlmpc/run-1/@v1/alive/a*b",
-        "rdlmpc/run-1/@v1/link/*/estimate",
-        "rdlmpc/r*/@v1/events",
+        "rdlmpc/run-1/v1",
+        "rdlmpc/run-1/v1/link/01/estimate",
+        "rdlmpc/run-1/v1/link/-1/estimate",
+        "rdlmpc/run-1/v1/link/x/estimate",
+        "rdlmpc/run-1/v1/link/1/truth",
+        "rdlmpc/run-1/v1/link/1/estimate/extra",
+        "rdlmpc/run-1/v1/plant/estimate",
+        "rdlmpc/run-1/v1/central/control",
+        "rdlmpc/run-1/v1/events/x",
+        "rdlmpc/run-1/v1/alive/a*b",
+        "rdlmpc/run-1/v1/link/*/estimate",
+        "rdlmpc/r*/v1/events",
         "rdlmpc/**",
     ],
 )

@@ -30,9 +30,9 @@ def test_each_key_names_the_sender_the_acl_allows() -> None:
     assert sender_of(plant_key(RUN, "stats")) == "plant"
     assert sender_of(events_key(RUN, "launcher")) == "launcher"
     assert sender_of(heartbeat_key(RUN, "recorder")) == "recorder"
-    assert sender_of("rdlmpc/r1/elsewhere") is None and sender_of("rdlmpc/r1/@v1/bogus") is None
+    assert sender_of("rdlmpc/r1/elsewhere") is None and sender_of("rdlmpc/r1/v1/bogus") is None
     # a node's invented keys share one bucket; tick topics have their own, heartbeats are time-based
-    assert budget_of(f"rdlmpc/{RUN}/@v1/node/agent-0/x1")[0] == budget_of(events_key(RUN, "agent-0"))[0]
+    assert budget_of(f"rdlmpc/{RUN}/v1/node/agent-0/x1")[0] == budget_of(events_key(RUN, "agent-0"))[0]
     assert budget_of(link_key(RUN, 0, "estimate"))[2] == 1.0
     assert budget_of(link_key(RUN, 0, "heartbeat"))[2] == 0.0
 
@@ -69,8 +69,8 @@ def test_a_flood_is_cut_to_the_budget() -> None:
 def test_invented_keys_cannot_grow_the_limiter_without_bound() -> None:
     lim = RateLimits.for_run(2, 100, 0.1, realtime=True)
     for n in range(10_000):
-        lim.over_budget(f"rdlmpc/{RUN}/@v1/node/n{n}/events", 0.0)
-        lim.triage(f"rdlmpc/{RUN}/@v1/node/n{n}/events", b"")
+        lim.over_budget(f"rdlmpc/{RUN}/v1/node/n{n}/events", 0.0)
+        lim.triage(f"rdlmpc/{RUN}/v1/node/n{n}/events", b"")
     assert len(lim._buckets) <= lim._max_buckets() + 1 and len(lim._keys) <= 4 * lim._max_buckets()
     assert len(lim._seen) <= lim._max_buckets()
 

@@ -351,7 +351,7 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
                 if (ev.node == "launcher" and ev.detail == "agent-1") or ev.detail == "agent-1 heartbeat_stale":
                     launcher_events.append((time.monotonic(), ev))
 
-            ev_sub = s.declare_subscriber(f"rdlmpc/{run_id}/@v1/node/*/events", on_event)
+            ev_sub = s.declare_subscriber(f"rdlmpc/{run_id}/v1/node/*/events", on_event)
             ticks, sub = stats_watcher(s, run_id)
             wait_until(lambda: len(ticks) >= 20, 120, "tick 20")
             pid = _pid(out, "agent-1")
@@ -454,7 +454,7 @@ def test_two_runs_at_once_never_see_each_other_and_record_everything(tmp_path: P
         log = read_run(str(o))
         run = log.metadata["rdlmpc.config"]["run"]
         runs.append(run)
-        assert all(key.startswith(f"rdlmpc/{run}/@v1/") for key in log.counts if not key.startswith("/")), run
+        assert all(key.startswith(f"rdlmpc/{run}/v1/") for key in log.counts if not key.startswith("/")), run
         assert {m.run for _, _, m in log.messages} == {run}
         assert log.undecodable == 0
         # A clean stop loses nothing: every node's sent.* (its last event) == what the file holds.

@@ -139,7 +139,7 @@ def test_lockstep_n3_every_message_once_and_equal_to_reference(tmp_path: Path) -
     raw_total = sum(v for k, v in s.counts.items() if not k.startswith("/"))
     got: list[str] = []
     with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as session:
-        sub = session.declare_subscriber(f"rdlmpc/{s.run}/@v1/**", lambda smp: got.append(str(smp.key_expr)))
+        sub = session.declare_subscriber(f"rdlmpc/{s.run}/v1/**", lambda smp: got.append(str(smp.key_expr)))
         r = rdlmpc("replay", str(out), "--republish", "--speed", "0", "--connect", router.endpoint)
         deadline = time.monotonic() + 10
         while len(got) < raw_total and time.monotonic() < deadline:

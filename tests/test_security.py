@@ -40,13 +40,13 @@ ATTEMPTS = 10  #: forged messages of each kind, one per tick
 
 def test_the_acl_is_generated_for_any_system() -> None:
     """Each agent's rule lists exactly its own link's keys; N = 40 agents: 40 agent rules, no hand list."""
-    acl = access_control("rdlmpc/r1/@v1", 40, central=False)
+    acl = access_control("r1", 40, central=False)
     rules = {r["id"]: r for r in acl["rules"]}
     assert acl["default_permission"] == "deny" and len([r for r in rules if r.startswith("agent-")]) == 40
-    assert "rdlmpc/r1/@v1/link/17/control" in rules["agent-17"]["key_exprs"]
+    assert "rdlmpc/r1/v1/link/17/control" in rules["agent-17"]["key_exprs"]
     assert not any("link/18/" in k for k in rules["agent-17"]["key_exprs"])
-    assert "rdlmpc/r1/@v1/link/*/measurement" in rules["plant"]["key_exprs"]
-    central = {r["id"] for r in access_control("rdlmpc/r1/@v1", 5, central=True)["rules"]}
+    assert "rdlmpc/r1/v1/link/*/measurement" in rules["plant"]["key_exprs"]
+    central = {r["id"] for r in access_control("r1", 5, central=True)["rules"]}
     assert "central" in central and not any(r.startswith("agent-") for r in central)
 
 

@@ -76,8 +76,8 @@ def test_configs_override_only_what_they_must(tmp_path: Path) -> None:
     assert json.loads(rconf.get_json("mode")) == "router"
     assert json.loads(rconf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:2"]
     assert json.loads(rconf.get_json("scouting/multicast/enabled")) is False
-    assert key_suffix("rdlmpc/r/@v1/alive/*", "rdlmpc/r/@v1/alive/agent0") == "agent0"
-    assert key_suffix("rdlmpc/r/@v1/alive/**", "rdlmpc/r/@v1/alive/a/0") == "a/0"
+    assert key_suffix("rdlmpc/r/v1/alive/*", "rdlmpc/r/v1/alive/agent0") == "agent0"
+    assert key_suffix("rdlmpc/r/v1/alive/**", "rdlmpc/r/v1/alive/a/0") == "a/0"
     p = free_port()
     assert 0 < p < 65536
 
@@ -120,7 +120,7 @@ def test_echo_node_roundtrip_and_clean_stop(
                  "--name", "echo")
     t0 = time.perf_counter()
     assert "echo" in wait_for_liveliness(
-        zenoh_session, f"{ns}/@v1/alive/*", {"echo"}, timeout=15.0
+        zenoh_session, f"{ns}/v1/alive/*", {"echo"}, timeout=15.0
     )
     ready_s = time.perf_counter() - t0
     wait_matching(ping, timeout=5.0)  # liveliness implies it; cheap to check anyway
@@ -134,7 +134,7 @@ def test_echo_node_roundtrip_and_clean_stop(
         got.append(echoes.get(timeout=max(0.01, deadline - time.monotonic())))
     assert got == [f"m{i}".encode() for i in range(n)]
 
-    with LivelinessWatcher(zenoh_session, f"{ns}/@v1/alive/*") as watcher:
+    with LivelinessWatcher(zenoh_session, f"{ns}/v1/alive/*") as watcher:
         watcher.wait_for({"echo"}, timeout=5.0)
         ping.put(b"stop")
         watcher.wait_lost("echo", timeout=10.0)
@@ -155,7 +155,7 @@ def test_echo_node_roundtrip_and_clean_stop(
 def test_wait_for_liveliness_names_missing(
     zenoh_router: EmbeddedRouter, zenoh_session: zenoh.Session, run_id: str
 ) -> None:
-    key = f"rdlmpc/{run_id}/@v1/alive"
+    key = f"rdlmpc/{run_id}/v1/alive"
     with zenoh.open(client_config([zenoh_router.endpoint])) as other:
         token = declare_ready(other, f"{key}/agent0")
         assert wait_for_liveliness(zenoh_session, f"{key}/*", {"agent0"}, 5.0) == {"agent0"}
@@ -201,7 +201,7 @@ def test_two_routers_are_isolated() -> None:
             got_b: queue.Queue[str] = queue.Queue()
             sa.declare_subscriber("rdlmpc/**", lambda s: got_a.put(str(s.key_expr)))
             sb.declare_subscriber("rdlmpc/**", lambda s: got_b.put(str(s.key_expr)))
-            tok_b = declare_ready(sb, f"rdlmpc/{rb}/@v1/alive/nodeb")
+            tok_b = declare_ready(sb, f"rdlmpc/{rb}/v1/alive/nodeb")
             pub_a = sa.declare_publisher(f"rdlmpc/{ra}/data")
             pub_b = sb.declare_publisher(f"rdlmpc/{rb}/data")
             wait_matching(pub_a, 5.0)
@@ -218,7 +218,7 @@ def test_two_routers_are_isolated() -> None:
             seen_b = [got_b.get(timeout=5.0) for _ in range(10)]
             assert sorted(set(seen_b)) == sorted({f"rdlmpc/{rb}/data", f"rdlmpc/{ra}/data"})
             with pytest.raises(TimeoutError, match="nodeb"):
-                wait_for_liveliness(sa, f"rdlmpc/{rb}/@v1/alive/*", {"nodeb"}, 0.3)
+                wait_for_liveliness(sa, f"rdlmpc/{rb}/v1/alive/*", {"nodeb"}, 0.3)
             assert got_a.empty(), list(got_a.queue)
             assert str(b.session.zid()) not in {str(z) for z in sa.info.routers_zid()}
             assert str(b.session.zid()) not in {str(z) for z in a.session.info.routers_zid()}
@@ -360,7 +360,7 @@ with shutdown_signals() as flag, EmbeddedRouter() as router:
     specs = [ProcessSpec(n, [sys.executable, node, "--connect", router.endpoint,
                              "--ns", ns, "--name", n]) for n in names]
     with Supervisor(specs, run_dir=run_dir) as sup:   # Popen with the router open
-        wait_for_liveliness(router.session, f"{ns}/@v1/alive/*", set(names), 15.0)
+        wait_for_liveliness(router.session, f"{ns}/v1/alive/*", set(names), 15.0)
         print("pids", *[sup.pid(n) for n in names], flush=True)
         while not flag.wait(0.05):
             sup.poll(raise_on_required=True)
