@@ -49,9 +49,9 @@ class CMPCParams:
     Parameters
     ----------
     margin : float
-        Each LMI is imposed as ``>= margin I``.
+        Each LMI is imposed as ``>= margin I`` [-].
     cert_tol : float
-        Smallest eigenvalue accepted for a block (normalised units).
+        Smallest eigenvalue accepted for a block [-] (normalised units).
     backend : str
         ``cvxpy`` (``problem.solve``) or ``fast`` (Clarabel called directly).
     max_vertices : int

@@ -21,7 +21,15 @@ from .horizon_qp import HorizonQP
 
 @dataclass(frozen=True)
 class DMPCParams:
-    """Tuning of D-MPC: Lasso weight (0: plain QP) and horizon ``H >= 1``; the weights are the system's."""
+    """Tuning of D-MPC; the weights are the system's.
+
+    Parameters
+    ----------
+    S : float
+        Lasso weight [1/input] of ``||S u||_1``; 0: the plain QP.
+    horizon : int
+        QP horizon ``H >= 1`` [ticks].
+    """
 
     S: float = 0.0
     horizon: int = 20

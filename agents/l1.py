@@ -146,16 +146,16 @@ class L1Params:
     Parameters
     ----------
     q_weights : tuple of float or None
-        Diagonal of the LQR state weight (``n_x`` entries, >= 0, not all 0) for ``k_m``;
+        Diagonal of the LQR state weight [1/state^2] (``n_x`` entries, >= 0, not all 0) for ``k_m``;
         None: the agent's ``M``.
     r_weight : float or None
-        LQR input weight (> 0), times ``I``; None: the agent's ``R``.
+        LQR input weight [1/input^2] (> 0), times ``I``; None: the agent's ``R``.
     poles : tuple of complex or None
-        If given, the ``n_x`` poles of ``A_m`` (rad/s in continuous time, ``z`` in discrete
+        If given, the ``n_x`` poles of ``A_m`` [rad/s or z] (rad/s in continuous time, ``z`` in discrete
         time; real or conjugate pairs), placed by Ackermann's formula instead of the LQR.
         Single-input agents only.
     omega_c : float
-        Bandwidth of the low-pass filter ``C(s) = omega_c / (s + omega_c)`` (rad/s, > 0).
+        Bandwidth of the low-pass filter ``C(s) = omega_c / (s + omega_c)`` [rad/s] (> 0).
     compensate_unmatched : bool
         Add ``H_m(0)^{-1} H_um(0) sigma_hat_um`` to the filtered input (needs ``n_y = n_u``
         and ``H_m(0)`` invertible when the agent has an unmatched part).

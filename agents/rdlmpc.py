@@ -75,26 +75,26 @@ class RDLMPCParams:
     Parameters
     ----------
     S : float
-        Lasso weight, ``S = S I`` in ``||S u||_1`` (eq. 12), for agents without their own ``S``
+        Lasso weight [1/input], ``S = S I`` in ``||S u||_1`` (eq. 12), for agents without their own ``S``
         in the system. 0 switches the l1 term off.
     horizon : int
         QP horizon ``H``; 0 applies the pure LMI law of eq. 9.
     alpha_beta : float
-        ``alpha beta`` in ``(0, 1)`` when ``alpha_search`` is empty.
+        ``alpha beta`` [-] in ``(0, 1)`` when ``alpha_search`` is empty.
     alpha_search : tuple of float
-        Candidate ``alpha beta`` values; the one with the smallest certified ``gamma`` wins.
+        Candidate ``alpha beta`` values [-]; the one with the smallest certified ``gamma`` wins.
     beta_rule : str
         ``predicted`` or ``ellipsoid`` (module docstring).
     beta_margin : float
-        Factor ``>= 1`` on the predicted ``||z||^2``.
+        Factor ``>= 1`` on the predicted ``||z||^2`` [-].
     epsilon : float
-        Floor of ``beta`` relative to ``||x(k|k)||^2`` (the paper's ``epsilon = 0.01``).
+        Floor of ``beta`` relative to ``||x(k|k)||^2`` [-] (the paper's ``epsilon = 0.01``).
     tie_break : float
-        Weight of ``||K||_F^2`` in the LMI objective (reproducibility).
+        Weight of ``||K||_F^2`` in the LMI objective [-] (reproducibility).
     terminal_set : bool
         Include the (soft) terminal set in the QP.
     cert_tol : float
-        Smallest eigenvalue accepted for a block (normalised units, order-one blocks).
+        Smallest eigenvalue accepted for a block [-] (normalised units, order-one blocks).
     backend : str
         How the LMI and the QP are solved: ``fast`` (Clarabel called directly on the
         canonicalised cvxpy data) or ``cvxpy`` (``problem.solve``). Same maths, same solver.
@@ -107,7 +107,7 @@ class RDLMPCParams:
         the ellipsoid's boundary), so the next check often fails: forcing refreshes makes
         re-solves cascade (max age 50: 28 % of steps solved, against 1 % with no limit).
     lmi_headroom : float
-        With ``lmi_reuse``: ``rho >= 1``; eq. 20 is solved at ``(rho x, rho^2 beta)`` and certified
+        With ``lmi_reuse``: ``rho >= 1`` [-]; eq. 20 is solved at ``(rho x, rho^2 beta)`` and certified
         at the actual data, so the solution keeps certifying while the data grow (module
         docstring, "Headroom"). 1 (default): the tight solution.
     """

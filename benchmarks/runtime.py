@@ -225,7 +225,7 @@ def main() -> None:
             run = new_run_id()
             with CpuSampler(run) as sampler:
                 t0 = time.monotonic()
-                res = launch(cfg, out, progress=False, run=run)
+                res = launch(cfg, out, progress=False, run=run, overwrite=True)  # --repeat reuses n<N>.mcap
             tw = np.array(res.tick_walls)
             if args.cpu and tw.size:
                 ticking = float(tw.sum())  # the ticks start about when every node is ready

@@ -45,12 +45,14 @@ def simulate(cfg: RunConfig) -> Trajectory:
     return _simulate(cfg.scenario, cfg.run.method, cfg.method_params)
 
 
-def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress: bool = False) -> Trajectory:
+def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress: bool = False,
+        overwrite: bool = False) -> Trajectory:
     """``cfg`` as a real multi-process run recorded to ``out``; the recorded trajectory.
 
-    Raises RuntimeError (with the launcher's reason) when the run did not complete.
+    An existing ``out`` is refused (ConfigError) unless ``overwrite``. Raises RuntimeError (with
+    the launcher's reason) when the run did not complete.
     """
-    res = launch(cfg, Path(out), connect=connect, progress=progress)
+    res = launch(cfg, Path(out), connect=connect, progress=progress, overwrite=overwrite)
     if not res.completed:
         raise RuntimeError(f"run did not complete: {res.reason} (recording: {res.out})")
     return load_trajectory(str(res.out))

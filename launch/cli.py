@@ -1,17 +1,50 @@
-"""The ``rdlmpc`` command: ``run`` (the main job), each node alone, ``replay`` and ``simulate``."""
+"""The ``rdlmpc`` command: ``run`` (the main job), each node alone, ``replay``, ``simulate`` and ``config``.
+
+Bad input never ends in a traceback: every path and option is checked before any node starts,
+and each error is one line on stderr naming what is wrong, with exit code :data:`EXIT_USAGE`
+(2: the command line, a config or an input file is wrong) or :data:`EXIT_FAILED` (1: the run
+itself failed, e.g. a router could not be reached). ``--preset`` and ``--config`` are refused
+together: a config file is complete on its own (every key it leaves out takes the default, which
+is the ``paper`` preset), so layering it over another preset would make one file mean different
+runs; ``rdlmpc config show --preset P --toml`` prints a preset as a file to start from.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import sys
 import time
 from pathlib import Path
 
 from ..plant.system import ConfigError
-from ..protocol.config import METHODS, MODES, RunConfig, load, preset
+from ..protocol.config import METHODS, MODES, PRESETS, RunConfig, load, preset
+
+#: Exit codes: a wrong command line, config or input file; a run (or router) that failed.
+EXIT_USAGE = 2
+EXIT_FAILED = 1
+#: Set to anything to get the traceback of an unexpected error instead of its one line.
+DEBUG_ENV = "RDLMPC_DEBUG"
+
+
+class RunFailed(RuntimeError):
+    """The input was right but the run (or the router) failed: exit code 1."""
+
+
+def _one_line(text: str) -> str:
+    """An error message as one line, without the Rust source locations Zenoh appends (`` at /...rs:12.``)."""
+    m = re.search(r'msg: "(.*?)(?<!\\)"', text)  # zenoh's Json5Err(Message { msg: "..." }) wrapper
+    if m:
+        text = m.group(1)
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", text)
+    return "; ".join(part.strip() for part in text.splitlines() if part.strip()) or "(no message)"
 
 
 def _config(args: argparse.Namespace) -> RunConfig:
+    if getattr(args, "config", None) and getattr(args, "preset", None):
+        raise ConfigError("--config and --preset: give one of them (a config file is complete on its own; "
+                          "start one from a preset with `rdlmpc config show --preset P --toml`)")
     cfg = load(args.config) if getattr(args, "config", None) else preset(getattr(args, "preset", None) or "paper")
     run: dict = {}
     for name, key in (("method", "method"), ("duration", "duration"), ("mode", "mode"), ("seed", "seed"),
@@ -22,6 +55,81 @@ def _config(args: argparse.Namespace) -> RunConfig:
     if getattr(args, "agents", None) is not None:
         cfg = cfg.with_agents(args.agents)
     return cfg.replace(run=run) if run else cfg
+
+
+def _input_file(path: str, flag: str) -> Path:
+    """``path`` as a readable file, or a one-line ConfigError naming ``flag``."""
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"{flag}: no such file: {path}")
+    if p.is_dir():
+        raise ConfigError(f"{flag}: {path} is a directory, not a file")
+    if not os.access(p, os.R_OK):
+        raise ConfigError(f"{flag}: cannot read {path}: permission denied")
+    return p
+
+
+def _output_dir(path: str, flag: str) -> Path:
+    """``path`` as a directory to write into (made if missing), or a one-line ConfigError."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{flag}: {path} exists and is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{flag}: cannot make the directory {path}: {exc.strerror or exc}") from None
+    if not os.access(p, os.W_OK):
+        raise ConfigError(f"{flag}: cannot write in {path}: permission denied")
+    return p
+
+
+def _zenoh_config(path: str | None) -> None:
+    """A ``--zenoh-config`` that exists and that Zenoh parses, checked before anything opens."""
+    if path is None:
+        return
+    _input_file(path, "--zenoh-config")
+    import zenoh
+
+    try:
+        zenoh.Config.from_file(path)
+    except Exception as exc:  # zenoh.ZError: JSON5 syntax, unknown keys
+        text = str(exc)
+        # A JSON5 syntax error comes as a multi-line pest report: keep its position and its verdict.
+        where, what = re.search(r"--> (\d+):(\d+)", text), re.search(r"^\s*= (.+)$", text, re.M)
+        if where and what:
+            text = f"not valid JSON5 at line {where[1]}, column {where[2]}: {what[1]}"
+        raise ConfigError(f"--zenoh-config: {path}: {_one_line(text)}") from None
+
+
+def _endpoints(endpoints: list[str] | None, flag: str) -> None:
+    """Endpoints of the form ``<protocol>/<address>``, checked by Zenoh's own parser (no connection made)."""
+    if not endpoints:
+        return
+    from .zenohcfg import client_config
+
+    for ep in endpoints:
+        try:
+            client_config([ep])
+        except Exception as exc:  # zenoh.ZError
+            raise ConfigError(f"{flag}: {ep!r}: {_one_line(str(exc))}") from None
+
+
+#: The first bytes of every MCAP file (``mcap`` spec: magic).
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _recording(path: str) -> Path:
+    """A file that is (the start of) an MCAP recording, or a one-line ConfigError saying what it is."""
+    p = _input_file(path, "replay")
+    size = p.stat().st_size
+    if size == 0:
+        raise ConfigError(f"replay: {path} is empty (0 bytes), not an MCAP recording")
+    with open(p, "rb") as f:
+        head = f.read(len(_MCAP_MAGIC))
+    # A prefix of the magic is a recorder killed before its header: read_run reports it as truncated.
+    if not _MCAP_MAGIC.startswith(head) and head != _MCAP_MAGIC:
+        raise ConfigError(f"replay: {path} is not an MCAP file (it does not start with the MCAP magic bytes)")
+    return p
 
 
 #: ``prctl`` option: the signal this process gets when its parent dies (Linux).
@@ -60,8 +168,13 @@ def _load_any(path: str) -> RunConfig:
 
         from ..protocol.config import from_dict
 
-        with open(path) as f:
-            return from_dict(json.load(f))
+        _input_file(path, "--config")
+        try:
+            with open(path) as f:
+                data = json.load(f)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"--config: {path} is not valid JSON: {exc}") from None
+        return from_dict(data)
     return load(path)
 
 
@@ -72,19 +185,45 @@ def _node_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file to start from (TLS, access control)")
 
 
+#: What ``replay --plot --format`` and ``replay --export`` write.
+FIGURE_FORMATS = ("png", "svg", "pdf")
+EXPORT_FORMATS = ("csv", "parquet")
+
+
+class _ExportAction(argparse.Action):
+    """``--export FORMAT DIR`` with FORMAT checked like a ``choices`` option."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        fmt, _ = values
+        if fmt not in EXPORT_FORMATS:
+            parser.error(f"argument --export: invalid choice: {fmt!r} (choose from "
+                         f"{', '.join(repr(f) for f in EXPORT_FORMATS)})")
+        setattr(namespace, self.dest, tuple(values))
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a usage error as one line (argparse prints the whole usage block first)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="rdlmpc", description="Robust distributed Lasso-MPC over Zenoh")
+    ap = _Parser(prog="rdlmpc", description="Robust distributed Lasso-MPC over Zenoh")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("run", help="a real multi-process run over Zenoh, recorded to MCAP")
     r.add_argument("--config", help="TOML config file")
-    r.add_argument("--preset", default=None, help="named preset (default: paper)")
+    r.add_argument("--preset", default=None, help=f"named preset, one of {', '.join(PRESETS)} (default: paper); "
+                                                  "not with --config")
     r.add_argument("--method", choices=METHODS)
     r.add_argument("--agents", type=int, help="number of agents N (scales the preset's generator)")
     r.add_argument("--duration", type=float, help="simulated seconds")
     r.add_argument("--mode", choices=MODES)
     r.add_argument("--seed", type=int)
     r.add_argument("--out", default="runs/run.mcap", help="MCAP file to write (default runs/run.mcap)")
+    r.add_argument("--overwrite", action="store_true", help="replace --out if it exists (default: refuse)")
     r.add_argument("--connect", help="use this Zenoh router instead of the embedded one")
     r.add_argument("--zenoh-config", help="Zenoh JSON5 config file (TLS, access control)")
     r.add_argument("--insecure", action="store_true",
@@ -140,9 +279,28 @@ def parser() -> argparse.ArgumentParser:
     dp.add_argument("--agents", type=int)
     dp.add_argument("--out", required=True, help="directory to write router.json5, users.txt and <node>.json5 into")
 
+    cf = sub.add_parser("config", help="the configuration: every key with its value, unit and help; the JSON Schema")
+    csub = cf.add_subparsers(dest="config_cmd", required=True)
+    sh = csub.add_parser("show", help="the complete effective config of a run: every key, value, unit, help")
+    sh.add_argument("--config", help="TOML config file")
+    sh.add_argument("--preset", default=None, help=f"named preset, one of {', '.join(PRESETS)} (default: paper)")
+    sh.add_argument("--agents", type=int, help="scale the generator to N agents, as `rdlmpc run --agents N`")
+    form = sh.add_mutually_exclusive_group()
+    form.add_argument("--toml", action="store_true", help="as a TOML file that `--config` reads back")
+    form.add_argument("--markdown", action="store_true",
+                      help="the reference of every table with defaults (docs/config.md)")
+    sc = csub.add_parser("schema", help="the JSON Schema of a config file, for editors (docs/config.schema.json)")
+    sc.add_argument("--out", help="write it to this file instead of stdout")
+
     rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
     rp.add_argument("file")
-    rp.add_argument("--plot", metavar="DIR", help="write PNG figures of states and inputs per subsystem")
+    rp.add_argument("--plot", metavar="DIR", help="write figures: per agent true and estimated state, input with "
+                                                 "its bounds, gamma(t) and V(t); an all-agents overview")
+    rp.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
+                    help="figure file format(s) for --plot (default png)")
+    rp.add_argument("--export", nargs=2, metavar=("FORMAT", "DIR"), action=_ExportAction,
+                    help=f"write the recorded arrays as {' or '.join(EXPORT_FORMATS)} files into DIR (parquet needs "
+                         "the optional extra rdlmpc[parquet])")
     rp.add_argument("--republish", action="store_true", help="put the recorded messages back on Zenoh")
     rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
     rp.add_argument("--connect", help="router for --republish (default: an embedded one)")
@@ -151,22 +309,38 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    try:
+        args = parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error, already printed as one line
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     try:
         return _dispatch(args)
     except ConfigError as exc:
-        print(f"rdlmpc: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc, EXIT_USAGE)
+    except RunFailed as exc:
+        return _error(exc, EXIT_FAILED)
     except FileNotFoundError as exc:
-        print(f"rdlmpc: error: no such file: {exc.filename}", file=sys.stderr)
-        return 2
-    except Exception as exc:  # a refused or unreachable router is a one-line error, not a traceback
-        if type(exc).__name__ == "ZError":
-            print(f"rdlmpc: error: zenoh: {exc}", file=sys.stderr)
-            return 3
-        raise
+        return _error(f"no such file: {exc.filename}", EXIT_USAGE)
+    except OSError as exc:  # a file that vanished or filled the disk mid-run
+        return _error(f"{exc.filename + ': ' if exc.filename else ''}{exc.strerror or exc}", EXIT_FAILED)
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        if type(exc).__name__ == "ZError":  # a refused or unreachable router
+            return _error(f"zenoh: {exc}", EXIT_FAILED)
+        if os.environ.get(DEBUG_ENV):
+            raise
+        return _error(f"unexpected {type(exc).__name__}: {exc} (set {DEBUG_ENV}=1 for the traceback)", EXIT_FAILED)
+    except BaseException as exc:
+        # A Rust panic inside Zenoh surfaces as pyo3's PanicException, a BaseException.
+        if type(exc).__name__ != "PanicException" or os.environ.get(DEBUG_ENV):
+            raise
+        return _error(f"zenoh panicked: {exc}", EXIT_FAILED)
+
+
+def _error(exc: BaseException | str, code: int) -> int:
+    print(f"rdlmpc: error: {_one_line(str(exc))}", file=sys.stderr)
+    return code
 
 
 def _dispatch(args: argparse.Namespace) -> int:
@@ -175,8 +349,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         from .run import launch
 
         cfg = _config(args)
+        _zenoh_config(args.zenoh_config)
+        _endpoints([args.connect] if args.connect else None, "--connect")
         res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
-                     progress=not args.quiet, insecure=args.insecure)
+                     progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite)
         if Path(args.out).exists():
             print(format_summary(summarise(args.out)))
         print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
@@ -188,10 +364,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         from .compare import run_all, table1, write_results
 
         cfg = _config(args)
-        out = Path(args.out)
-        seeds = list(range(args.seeds))
         if args.seeds < 1:
             raise ConfigError(f"--seeds: need at least 1, got {args.seeds}")
+        if args.scale and any(n < 1 for n in args.sizes):
+            raise ConfigError(f"--sizes: every N must be >= 1, got {args.sizes}")
+        out = _output_dir(args.out, "--out")
+        seeds = list(range(args.seeds))
         if args.scale:
             from .compare import run_scale, scale_table
 
@@ -233,9 +411,34 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.cmd == "replay":
         from .replay import format_summary, plot, summarise
 
-        print(format_summary(summarise(args.file)))
+        _recording(args.file)
         if args.plot:
-            for f in plot(args.file, args.plot):
+            _output_dir(args.plot, "--plot")
+        if args.export:
+            if args.export[0] == "parquet":
+                try:
+                    import pyarrow  # noqa: F401
+                except ImportError:
+                    raise ConfigError("--export parquet: needs pyarrow (pip install 'rdlmpc[parquet]'); "
+                                      "--export csv needs nothing") from None
+            _output_dir(args.export[1], "--export")
+        if args.republish:
+            if args.speed < 0:
+                raise ConfigError(f"--speed: must be >= 0, got {args.speed:g}")
+            _zenoh_config(args.zenoh_config)
+            _endpoints([args.connect] if args.connect else None, "--connect")
+        try:
+            summary = summarise(args.file)
+        except ValueError as exc:  # ProtocolError too: a file that is MCAP but not an rdlmpc recording
+            raise ConfigError(f"replay: {args.file}: {exc}") from None
+        print(format_summary(summary))
+        if args.plot:
+            for f in plot(args.file, args.plot, formats=tuple(args.format)):
+                print(f"wrote {f}")
+        if args.export:
+            from .replay import export
+
+            for f in export(args.file, args.export[1], args.export[0]):
                 print(f"wrote {f}")
         if args.republish:
             from .replay import republish
@@ -243,42 +446,27 @@ def _dispatch(args: argparse.Namespace) -> int:
             n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
             print(f"republished {n} samples")
         return 0
+    if args.cmd == "config":
+        return _config_cmd(args)
     if args.cmd == "deploy":
         from .security import deployment_files
 
         cfg = _config(args)
-        files = deployment_files(Path(args.out), cfg.n_agents, cfg.run.method == "c-mpc")
+        files = deployment_files(_output_dir(args.out, "--out"), cfg.n_agents, cfg.run.method == "c-mpc")
         for f in files:
             print(f"wrote {f}")
         print(f"start the router with: rdlmpc router --host <address> --zenoh-config {Path(args.out) / 'router.json5'}; "
               "give each node its own <node>.json5 (--zenoh-config)")
         return 0
     if args.cmd == "router":
-        from .supervisor import shutdown_signals
-        from .zenohcfg import EmbeddedRouter
-
-        if args.listen:
-            import zenoh
-
-            from .zenohcfg import router_config
-
-            with shutdown_signals(raise_on_repeat=False) as stop, \
-                    zenoh.open(router_config(args.listen, zenoh_config_file=args.zenoh_config)):
-                print(f"router listening on {', '.join(args.listen)}", flush=True)
-                while not stop.wait(0.5):
-                    pass
-            return 0
-        with shutdown_signals(raise_on_repeat=False) as stop, \
-                EmbeddedRouter(args.port or None, host=args.host, zenoh_config_file=args.zenoh_config) as router:
-            print(f"router listening on {router.endpoint}", flush=True)
-            while not stop.wait(0.5):
-                pass
-        return 0
+        return _router(args)
     # A node alone.
     from .transport import setup_logging
 
     _die_with_launcher()
 
+    _zenoh_config(args.zenoh_config)
+    _endpoints([args.connect], "--connect")
     cfg = _load_any(args.config)
     connect = [args.connect]
     if args.cmd == "agent":
@@ -302,6 +490,67 @@ def _dispatch(args: argparse.Namespace) -> int:
         setup_logging("recorder")
         return run_recorder(cfg, args.run, connect, args.out, zenoh_config=args.zenoh_config)
     raise AssertionError(args.cmd)
+
+
+def _config_cmd(args: argparse.Namespace) -> int:
+    import json
+
+    from ..protocol import configref
+
+    if args.config_cmd == "schema":
+        text = json.dumps(configref.json_schema(), indent=2) + "\n"
+        if args.out:
+            try:
+                Path(args.out).write_text(text)
+            except OSError as exc:
+                raise ConfigError(f"--out: cannot write {args.out}: {exc.strerror or exc}") from None
+            print(f"wrote {args.out}")
+        else:
+            sys.stdout.write(text)
+        return 0
+    if args.markdown:
+        print(configref.markdown())
+        return 0
+    cfg = _config(args)
+    print(configref.to_toml(cfg) if args.toml else configref.format_reference(configref.reference(cfg)))
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    """``rdlmpc router``: listen until SIGINT/SIGTERM; a busy port is one line, not a Zenoh error."""
+    from .supervisor import shutdown_signals
+    from .zenohcfg import EmbeddedRouter
+
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port: expected 0..65535, got {args.port}")
+    _zenoh_config(args.zenoh_config)
+    _endpoints(args.listen, "--listen")
+    where = ", ".join(args.listen) if args.listen else f"{args.host}:{args.port}"
+    try:
+        if args.listen:
+            import zenoh
+
+            from .zenohcfg import router_config
+
+            session = zenoh.open(router_config(args.listen, zenoh_config_file=args.zenoh_config))
+            endpoint = ", ".join(args.listen)
+        else:
+            router = EmbeddedRouter(args.port or None, host=args.host, zenoh_config_file=args.zenoh_config).open()
+            session, endpoint = router.session, router.endpoint
+    except Exception as exc:  # zenoh.ZError, or EmbeddedRouter's RuntimeError after its attempts
+        text = str(exc)
+        if "Address already in use" in text:
+            raise RunFailed(f"router: {where} is already in use (another rdlmpc router, zenohd or rmw_zenoh's "
+                            "router listens there); choose another --port, or --port 0 for a free one") from None
+        raise RunFailed(f"router: could not listen on {where}: {_one_line(text)}") from None
+    with shutdown_signals(raise_on_repeat=False) as stop:
+        try:
+            print(f"router listening on {endpoint}", flush=True)
+            while not stop.wait(0.5):
+                pass
+        finally:
+            session.close()
+    return 0
 
 
 if __name__ == "__main__":

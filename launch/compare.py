@@ -105,7 +105,7 @@ def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str,
         if reuse and _recorded(path, run_cfg):
             out.append(metrics(str(path), method, seed, True))
             continue
-        res = launch(run_cfg, path, progress=False)
+        res = launch(run_cfg, path, progress=False, overwrite=True)  # compare owns OUT/runs
         if not res.completed:
             print(f"\nrdlmpc compare: {method} seed {seed} did not complete: {res.reason}", file=sys.stderr)
         out.append(metrics(str(path), method, seed, res.completed))
@@ -364,7 +364,7 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
                 note = f"{c.run.duration:g} s run"
             _bar(len(rows), len(sizes) * len(methods), f"N={n} {method}", progress)
             path = out_dir / "scale" / f"n{n}-{method}.mcap"
-            res = launch(c, path, progress=False)
+            res = launch(c, path, progress=False, overwrite=True)
             m = metrics(str(path), method, c.run.seed, res.completed)
             st = np.array(m.step_times) * 1e3
             tw = np.array(res.tick_walls) * 1e3

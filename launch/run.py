@@ -144,16 +144,17 @@ class LaunchResult:
 def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
            progress: bool = True, ready_timeout: float = 120.0, run: str | None = None,
            restart_agents: bool = True, insecure: bool = False,
-           security: RunSecurity | None = None, port: int | None = None) -> LaunchResult:
+           security: RunSecurity | None = None, port: int | None = None, overwrite: bool = False) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
     credentials and applies the run's access-control list (:mod:`~rdlmpc.launch.security`;
     ``security`` to choose them, e.g. in a test); ``insecure`` turns that off, loudly. ``port``:
-    the embedded router's TCP port on 127.0.0.1 (default: a free one).
+    the embedded router's TCP port on 127.0.0.1 (default: a free one). An existing ``out`` is
+    refused (ConfigError) unless ``overwrite``.
     """
     out = Path(out).resolve()
-    lock = claim_out(out)  # held until this function returns: one run per --out at a time
+    lock = claim_out(out, overwrite=overwrite)  # held until this function returns: one run per --out at a time
     try:
         return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
@@ -162,12 +163,15 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         lock.close()
 
 
-def claim_out(out: Path):
+def claim_out(out: Path, *, overwrite: bool = False):
     """Check ``out`` can be written and take its lock (``<out>.lock``, an exclusive ``flock``).
 
-    Raises ConfigError with one line when the place is not writable, ``out`` is a directory, or
+    Raises ConfigError with one line when the place is not writable, ``out`` is a directory,
     another run holds the lock (two runs on one path would truncate each other's recording and
-    share their logs). The lock is released when the returned file is closed, or the process ends.
+    share their logs), or ``out`` exists and ``overwrite`` is not set (the default
+    ``runs/run.mcap`` was silently replaced by every run). The lock is taken before the
+    existence check, so a run refused because another is writing says that, not "exists".
+    The lock is released when the returned file is closed, or the process ends.
     """
     import fcntl
 
@@ -186,6 +190,9 @@ def claim_out(out: Path):
         lock.close()
         raise ConfigError(f"--out: another run is writing {out} now (it holds {out.name}.lock); "
                           "choose another path or wait for it") from None
+    if out.exists() and not overwrite:
+        lock.close()
+        raise ConfigError(f"--out: {out} exists; give --overwrite to replace it, or another path")
     return lock
 
 

@@ -180,12 +180,12 @@ class PlatoonSpec:
         Bound on the force command ``|u_i|`` [kN], > 0. Default 3.0 (2.5 to 3.3 m/s^2 for these
         masses: firm but not emergency acceleration or braking).
     x0 : list of float
-        Initial ``[gap_error, speed_error, force]`` of every vehicle (3 values) or a pattern of
+        Initial ``[gap_error, speed_error, force]`` [m, m/s, kN] of every vehicle (3 values) or a pattern of
         ``k`` vehicles cycled (3k). Default ``[0, 2, 0.04]``: the reference speed has just dropped
         by 2 m/s (the platoon is asked to slow down), every car at its desired gap in steady
         cruise at the old speed (force ``c * 2 m/s = 0.04 kN`` above the new cruise force).
     M : float or list of float
-        Diagonal state weight (``[gap, speed, force]``), >= 0. Default ``[1, 1, 0]``.
+        Diagonal state weight (``[gap, speed, force]``) [1/state^2], >= 0. Default ``[1, 1, 0]``.
     R : float
         Input weight [1/kN^2], > 0. Default 10: the centralised LQR at ``Ts = 0.1 s`` on the
         default case then peaks at about half of ``u_max`` (a 1.3 to 1.8 m/s^2 brake).
@@ -317,7 +317,7 @@ class GridSpec:
         Nominal mass [kg], > 0; a list is a pattern cycled over the robots (row-major).
         Default 2.0.
     mass_uncertainty : float
-        ``delta`` in ``[0, 1)``. Default 0.25 (1.5 to 2.5 kg).
+        Relative mass uncertainty ``delta`` [-] in ``[0, 1)``. Default 0.25 (1.5 to 2.5 kg).
     stiffness, damping : float
         Spring constant ``k`` [N/m] (> 0) and damper ``b`` [N s/m] (>= 0) of each link.
         Default 1.0 and 0.5.
@@ -330,7 +330,7 @@ class GridSpec:
         (row-major) in the direction ``k * 137.5 deg`` (the golden angle: a deterministic,
         well-spread pattern, the same for every run). Default 0.3.
     M : float or list of float
-        Diagonal state weight ``[px, py, vx, vy]``. Default ``[1, 1, 0.1, 0.1]``.
+        Diagonal state weight ``[px, py, vx, vy]`` [1/state^2]. Default ``[1, 1, 0.1, 0.1]``.
     R : float
         Input weight [1/N^2], > 0. Default 0.3: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a quarter of ``u_max``.
@@ -470,11 +470,11 @@ class RingSpec:
     mass : float or list of float
         Nominal effective mass [kg], > 0 (pattern cycled). Default 30.0 (a ~1.3 m vessel).
     mass_uncertainty : float
-        In ``[0, 1)``. Default 0.2.
+        Relative mass uncertainty [-] in ``[0, 1)``. Default 0.2.
     drag : list of float
         ``[c_surge, c_sway]`` [N s/m], each > 0. Default ``[10, 25]``.
     drag_uncertainty : float
-        In ``[0, 1)``. Default 0.5.
+        Relative drag uncertainty [-] in ``[0, 1)``. Default 0.5.
     stiffness, damping : float
         Boom ``k`` [N/m] (> 0) and ``b`` [N s/m] (>= 0). Default 20.0 and 5.0.
     thruster_angle : float
@@ -485,7 +485,7 @@ class RingSpec:
         Initial elliptic deformation [m], >= 0: vessel ``k`` displaced radially by
         ``displacement * cos(2 phi_k)``, at rest. Default 0.2.
     M : float or list of float
-        Diagonal state weight ``[px, py, vx, vy]``. Default ``[1, 1, 0.1, 0.1]``.
+        Diagonal state weight ``[px, py, vx, vy]`` [1/state^2]. Default ``[1, 1, 0.1, 0.1]``.
     R : float
         Input weight [1/N^2], > 0. Default 0.003: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a third of ``u_max``.

@@ -62,17 +62,20 @@ class ChainSpec:
     n_links : int
         Number of links ``N`` (at least 2: a chain needs a neighbour).
     J_L, K_s, B_L : float or list of float
-        Link inertia (> 0), spring stiffness (>= 0) and damping (>= 0), eq. 35.
+        Link inertia [kg m^2] (> 0), spring stiffness [N m/rad] (>= 0) and damping [N m s/rad]
+        (>= 0), eq. 35.
     coupling : float or list of float
-        Gain ``c_i`` of ``A_ij = c_i [[0, 0], [1, 0]]`` for both neighbours of link ``i``.
+        Gain ``c_i`` of ``A_ij = c_i [[0, 0], [1, 0]]`` for both neighbours of link ``i`` [1/s^2].
     uncertainty : float or list of float
-        Amplitude ``delta_i`` of ``alpha_i`` on the ``A_ii[0, 1]`` entry (0.2 = 20 %).
+        Amplitude ``delta_i`` of ``alpha_i`` on the ``A_ii[0, 1]`` entry [-] (0.2 = 20 %).
     x0 : list of float
-        Initial state of every link (length 2), or of the whole chain (length ``2N``).
+        Initial state ``[angle, rate]`` of every link (length 2) [rad, rad/s], or of the whole
+        chain (length ``2N``).
     u_max : float or list of float
-        Input bound ``|u_i| <= u_max_i`` (> 0), eq. 7.
+        Input (torque) bound ``|u_i| <= u_max_i`` [N m] (> 0), eq. 7.
     M, R : float
-        Cost weights ``M_i = M I`` and ``R_i = R I`` of eq. 14 (paper: 1 and 1).
+        Cost weights ``M_i = M I`` [1/state^2] and ``R_i = R I`` [1/(N m)^2] of eq. 14 (paper: 1
+        and 1).
     """
 
     n_links: int = 3

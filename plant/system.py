@@ -277,6 +277,15 @@ class Coupling:
     """``x_to(k+1) += A x_from(k)``: agent ``src`` is an (in-)neighbour of ``dst``.
 
     ``A`` is one ``(n_x[dst], n_x[src])`` matrix for every vertex of ``dst``, or one per vertex.
+
+    Parameters
+    ----------
+    src : str
+        The neighbour whose state enters (``from`` in a file).
+    dst : str
+        The agent whose dynamics it enters (``to`` in a file).
+    A : matrix or sequence of matrices
+        ``A_ij``: one ``(n_x[dst], n_x[src])`` matrix for every vertex of ``dst``, or one per vertex.
     """
 
     src: str

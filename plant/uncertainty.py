@@ -51,19 +51,19 @@ class UncertaintySpec:
         ``switching``: a seeded vertex, redrawn every ``hold`` ticks (``hold = 1``: every sample,
         the worst case for a controller that assumes a slowly varying parameter).
     value : float
-        ``constant``, two-vertex agents: ``alpha`` in ``[-1, 1]`` (0: the centre).
+        ``constant``, two-vertex agents: ``alpha`` [-] in ``[-1, 1]`` (0: the centre).
     weights : tuple of float, optional
-        ``constant``: the weights themselves (``>= 0``, sum 1), for every agent with that many
+        ``constant``: the weights themselves [-] (``>= 0``, sum 1), for every agent with that many
         vertices; an agent with another count needs its own ``[agent.uncertainty]``.
     vertex : int, optional
         ``constant``: every agent at this one vertex (Python indexing: ``-1`` is each agent's last,
         the chain's ``alpha = +1``), whatever its vertex count.
     hold : int
-        Ticks between redraws for ``random`` and ``switching``.
+        Ticks between redraws for ``random`` and ``switching`` [ticks].
     period : float
         ``sinusoid``: period [s].
     amplitude : float
-        ``sinusoid``: in ``[0, 1]``.
+        ``sinusoid``: amplitude [-] in ``[0, 1]``.
     """
 
     kind: str = "random"
@@ -185,9 +185,9 @@ class NoiseSpec:
     Parameters
     ----------
     process : float, list or matrix
-        ``Q_w`` of eq. 26 (``E_i = I``).
+        Variance ``Q_w`` of the process noise, eq. 26 (``E_i = I``) [state^2].
     measurement : float, list or matrix
-        ``R_v`` of eq. 27.
+        Variance ``R_v`` of the measurement noise, eq. 27 [output^2].
     """
 
     process: float | tuple = 1e-6

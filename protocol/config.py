@@ -57,20 +57,20 @@ class RunSection:
     method : str
         ``rd-lmpc``, ``c-mpc``, ``d-mpc`` or ``l1``.
     Ts : float
-        Sample time in seconds (our assumption: the paper gives none).
+        Sample time [s] (our assumption: the paper gives none).
     duration : float
-        Simulated seconds.
+        Simulated time of the run [s].
     seed : int
         Seed of ``alpha(t)`` and the noise.
     mode : str
         ``lockstep`` (the plant waits for every input up to ``input_deadline``) or ``realtime``
         (the plant ticks on the wall clock every ``Ts``).
     input_deadline : float
-        Lockstep: seconds the plant waits for the inputs of a tick before holding the last ones.
+        Lockstep: how long the plant waits for the inputs of a tick before holding the last ones [s].
     neighbour_deadline : float
-        Seconds an agent waits for its neighbours' estimates before using its own prediction.
+        How long an agent waits for its neighbours' estimates before using its own prediction [s].
     zero_after : int
-        Ticks of held input after which the plant applies zero to a silent link.
+        Ticks of held input after which the plant applies zero to a silent link [ticks].
     """
 
     method: str = "rd-lmpc"
@@ -100,7 +100,16 @@ class RunSection:
 
 @dataclass(frozen=True)
 class EstimatorSection:
-    """``[estimator]``: the DKF's covariance form and the initial prior variance."""
+    """``[estimator]``: the DKF's covariance form and the initial prior variance.
+
+    Parameters
+    ----------
+    form : str
+        Covariance update of the DKF: ``consistent`` (the neighbour term is the error left after
+        the ``L_ij`` correction) or ``paper`` (eq. 28-34, made symmetric); ``docs/modelling.md``.
+    sigma0 : float
+        Variance of the initial prior, ``Sigma_i(0|-1) = sigma0 I`` around the known ``x(0)`` [state^2].
+    """
 
     form: str = "consistent"
     sigma0: float = 1e-4
