@@ -237,8 +237,10 @@ def main() -> None:
             summ = summarise(str(out)) if out.exists() else None
             pub = sum(summ.published.values()) if summ else 0
             lost = summ.lost_messages if summ else -1
-            rows.append((n, res.completed, res.ticks, res.ticks / max(tw.sum(), 1e-9), np.median(tw) * 1e3,
-                         np.percentile(tw, 99) * 1e3, res.ready_s, size / args.duration / 1024, res.deadline_misses,
+            # in real time a tick's wall is the period: the latency is first y(k) to last u(k) (recorder clock)
+            lat = np.array(summ.input_latency) if args.mode == "realtime" and summ and summ.input_latency else tw
+            rows.append((n, res.completed, res.ticks, res.ticks / max(tw.sum(), 1e-9), np.median(lat) * 1e3,
+                         np.percentile(lat, 99) * 1e3, res.ready_s, size / args.duration / 1024, res.deadline_misses,
                          max(agents) if agents else float("nan"), sum(res.peak_rss_mb.values()), pub, lost))
             print(f"  done N={n}: {res.reason or 'completed'}", flush=True)
     print(f"\n{args.method}, preset {args.preset}, {args.mode}, {args.duration:g} s simulated per run")

@@ -187,7 +187,9 @@ def _node_common(p: argparse.ArgumentParser) -> None:
 
 #: What ``replay --plot --format`` and ``replay --export`` write.
 FIGURE_FORMATS = ("png", "svg", "pdf")
-EXPORT_FORMATS = ("csv", "parquet")
+#: CSV only: Parquet would need pyarrow, a 55 MB wheel, for what ``pandas.read_csv(f).to_parquet(...)``
+#: does in one line where pyarrow is installed anyway.
+EXPORT_FORMATS = ("csv",)
 
 
 class _ExportAction(argparse.Action):
@@ -263,6 +265,8 @@ def parser() -> argparse.ArgumentParser:
                    help="RD-LMPC and C-MPC over every alpha(t) family: bound, certificates, fallbacks")
     c.add_argument("--scale", action="store_true", help="the scale study: N = 3, 6, 12, 24, 48")
     c.add_argument("--sizes", type=int, nargs="+", default=[3, 6, 12, 24, 48], help="N for --scale")
+    c.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
+                   help="figure formats besides the PNGs results.md shows (svg, pdf)")
     c.add_argument("--quiet", action="store_true")
 
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
@@ -299,8 +303,8 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
                     help="figure file format(s) for --plot (default png)")
     rp.add_argument("--export", nargs=2, metavar=("FORMAT", "DIR"), action=_ExportAction,
-                    help=f"write the recorded arrays as {' or '.join(EXPORT_FORMATS)} files into DIR (parquet needs "
-                         "the optional extra rdlmpc[parquet])")
+                    help="write the recorded arrays (every state, estimate, input, certificate per tick) as CSV "
+                         "into DIR: FORMAT is csv")
     rp.add_argument("--republish", action="store_true", help="put the recorded messages back on Zenoh")
     rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
     rp.add_argument("--connect", help="router for --republish (default: an embedded one)")
@@ -397,7 +401,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             return 0 if all(r.completed for rs in fams.values() for r in rs) else 1
         rows = run_all(cfg, seeds, out, tuple(args.methods), progress=not args.quiet, reuse=args.reuse)
         print(table1(rows))
-        print(f"wrote {write_results(rows, cfg, seeds, out)}")
+        print(f"wrote {write_results(rows, cfg, seeds, out, tuple(args.format))}")
         return 0 if all(r.completed for r in rows) else 1
     if args.cmd == "simulate":
         from ..agents.reference import simulate
@@ -415,12 +419,6 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.plot:
             _output_dir(args.plot, "--plot")
         if args.export:
-            if args.export[0] == "parquet":
-                try:
-                    import pyarrow  # noqa: F401
-                except ImportError:
-                    raise ConfigError("--export parquet: needs pyarrow (pip install 'rdlmpc[parquet]'); "
-                                      "--export csv needs nothing") from None
             _output_dir(args.export[1], "--export")
         if args.republish:
             if args.speed < 0:

@@ -28,10 +28,11 @@ from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.mcaplog import read_run
 from ..protocol.messages import Control
+from . import figstyle as fs
+from .figstyle import LABELS
 from .replay import summarise, trajectories
+from .progress import Progress
 from .run import launch
-
-LABELS = {"rd-lmpc": "RD-LMPC", "c-mpc": "C-MPC", "d-mpc": "D-MPC", "l1": "L1 adaptive"}
 
 
 @dataclass(frozen=True)
@@ -98,8 +99,9 @@ def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str,
     runs = [(m, s) for s in seeds for m in methods]
     out: list[RunMetrics] = []
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    bar = Progress(len(runs), "run", enabled=progress)
     for n, (method, seed) in enumerate(runs):
-        _bar(n, len(runs), f"{method} seed {seed}", progress)
+        bar.update(n, f"{method} seed {seed}")
         path = out_dir / "runs" / f"{tag}{method}-seed{seed}.mcap"
         run_cfg = cfg.replace(run={"method": method, "seed": seed})
         if reuse and _recorded(path, run_cfg):
@@ -109,9 +111,8 @@ def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str,
         if not res.completed:
             print(f"\nrdlmpc compare: {method} seed {seed} did not complete: {res.reason}", file=sys.stderr)
         out.append(metrics(str(path), method, seed, res.completed))
-    _bar(len(runs), len(runs), "done", progress)
-    if progress:
-        print(file=sys.stderr)
+    bar.update(len(runs), "done")
+    bar.close()
     return out
 
 
@@ -144,21 +145,17 @@ def table1(rows: list[RunMetrics]) -> str:
     return "\n".join(lines)
 
 
-def figures(rows: list[RunMetrics], out_dir: Path, seed: int) -> list[Path]:
-    """Figs 2-4 (RD-LMPC, D-MPC, C-MPC per subsystem) and Fig 5 (RD-LMPC vs L1, subsystem 1)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str, ...] = ("png",)) -> list[Path]:
+    """Figs 2-4 (RD-LMPC, D-MPC, C-MPC per subsystem) and Fig 5 (RD-LMPC vs L1, subsystem 1), in the
+    style of ``rdlmpc replay --plot`` (:mod:`~rdlmpc.launch.figstyle`); the PNGs first of each."""
     paths = {r.method: r.path for r in rows if r.seed == seed}
     data = {m: trajectories(p) for m, p in paths.items()}
-    files = []
+    files: list[Path] = []
     if not data:
         return files
     cfg = next(iter(data.values()))[0]
 
-    def panel(methods: tuple[str, ...], i: int, name: str, title: str) -> None:
+    def panel(plt, methods: tuple[str, ...], i: int, name: str, title: str) -> None:
         system = cfg.system_spec
         a = system.agents[i]
         sx, su = system.state_slices[i], system.input_slices[i]
@@ -170,79 +167,65 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int) -> list[Path]:
             _, x, u = data[m]
             t = np.arange(len(u)) * cfg.run.Ts
             for h in range(nplot):
-                ax[h].plot(t, x[:, sx][:, h], label=LABELS[m])
-            ax[-1].step(t, u[:, su][:, 0], where="post", label=LABELS[m])
+                ax[h].plot(t, x[:, sx][:, h], color=fs.COLOURS[m], label=LABELS[m])
+            ax[-1].step(t, u[:, su][:, 0], where="post", color=fs.COLOURS[m], label=LABELS[m])
         for h in range(nplot):
-            ax[h].set_ylabel(f"$x_{{{i + 1},{h + 1}}}$ ({a.state_names[h]})")
-        ax[-1].set_ylabel(f"$u_{{{i + 1},1}}$ ({a.input_names[0]})")
+            ax[h].set_ylabel(fs.label(a.state_names[h], f"$x_{{{i + 1},{h + 1}}}$"))
+        ax[-1].set_ylabel(fs.label(a.input_names[0], f"$u_{{{i + 1},1}}$"))
         ax[-1].set_xlabel("t [s]")
-        ax[0].legend(loc="upper right")
-        for a in ax:
-            a.grid(alpha=0.3)
         fig.suptitle(title)
-        fig.tight_layout()
-        f = out_dir / name
-        fig.savefig(f, dpi=90)
-        plt.close(fig)
-        files.append(f)
+        fs.finish(fig, ax)
+        files.extend(fs.save(fig, out_dir / name, formats))
 
-    files.append(overview_figure(data, out_dir / "overview.png", f"{cfg.system_spec.name}: every agent (seed {seed})"))
-    for i in range(min(cfg.n_agents, 3)):
-        panel(("rd-lmpc", "d-mpc", "c-mpc"), i, f"fig{i + 2}_subsystem{i + 1}.png",
-              f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i + 1} (seed {seed})")
-    panel(("rd-lmpc", "l1"), 0, "fig5_rdlmpc_vs_l1.png", f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 1 (seed {seed})")
+    with fs.style() as plt:
+        files.extend(overview_figure(data, out_dir / "overview", f"{cfg.system_spec.name}: every agent (seed {seed})",
+                                     formats))
+        for i in range(min(cfg.n_agents, 3)):
+            panel(plt, ("rd-lmpc", "d-mpc", "c-mpc"), i, f"fig{i + 2}_subsystem{i + 1}",
+                  f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i + 1} (seed {seed})")
+        panel(plt, ("rd-lmpc", "l1"), 0, "fig5_rdlmpc_vs_l1",
+              f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 1 (seed {seed})")
     return files
 
 
-#: Line style per method in the overview (colour is the agent).
-_STYLES = {"rd-lmpc": "-", "c-mpc": ":", "d-mpc": "--", "l1": "-."}
-
-
-def overview_figure(data: dict, out: Path, title: str) -> Path:
+def overview_figure(data: dict, out: Path, title: str, formats: tuple[str, ...] = ("png",)) -> list[Path]:
     """Every agent of one seed, every method: the whole system at a glance, for any system.
 
     Planar robots (states ``px``, ``py``): their paths in the plane, relative to their slots
     (a dot at the start). Otherwise each agent's first state over time. Beside it: the whole state
     norm ``||x(t)||`` and the largest ``|u_h| / u_max_h`` over the agents, per method (one panel each).
+    ``out`` without its suffix: one file per format.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     cfg = next(iter(data.values()))[0]
     system = cfg.system_spec
     planar = all(a.state_names[:2] == ("px", "py") for a in system.agents)
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
-    colours = plt.cm.viridis(np.linspace(0, 0.9, system.n_agents))
-    umax = system.u_max_vector()
-    for m, (_, x, u) in data.items():
-        t = np.arange(len(u)) * cfg.run.Ts
-        for i, sx in enumerate(system.state_slices):
-            xi = x[:, sx]
-            label = LABELS[m] if i == 0 else None
-            if planar:
-                ax[0].plot(xi[:, 0], xi[:, 1], _STYLES[m], color=colours[i], lw=1, label=label)
-                ax[0].plot(xi[:1, 0], xi[:1, 1], "o", color=colours[i], ms=3)
-            else:
-                ax[0].plot(t, xi[:, 0], _STYLES[m], color=colours[i], lw=1, label=label)
-        ax[1].semilogy(t, np.linalg.norm(x, axis=1), _STYLES[m], color="k", label=LABELS[m])
-        ax[2].step(t, np.abs(u / umax).max(axis=1), _STYLES[m], where="post", lw=0.8, label=LABELS[m])
-    a0 = system.agents[0]
-    if planar:
-        ax[0].set_xlabel("px - slot [m]"); ax[0].set_ylabel("py - slot [m]"); ax[0].set_aspect("equal", "datalim")
-    else:
-        ax[0].set_xlabel("t [s]"); ax[0].set_ylabel(f"{a0.state_names[0]} of every agent")
-    ax[1].set_xlabel("t [s]"); ax[1].set_ylabel("||x(t)|| (every agent's true state)")
-    ax[2].set_xlabel("t [s]"); ax[2].set_ylabel("max over inputs of |u| / u_max"); ax[2].set_ylim(0, 1.05)
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=7, loc="best")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    with fs.style() as plt:
+        fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
+        colours = plt.cm.viridis(np.linspace(0, 0.9, system.n_agents))
+        umax = system.u_max_vector()
+        for m, (_, x, u) in data.items():
+            t = np.arange(len(u)) * cfg.run.Ts
+            for i, sx in enumerate(system.state_slices):
+                xi = x[:, sx]
+                label = LABELS[m] if i == 0 else None
+                if planar:
+                    ax[0].plot(xi[:, 0], xi[:, 1], fs.STYLES[m], color=colours[i], lw=1, label=label)
+                    ax[0].plot(xi[:1, 0], xi[:1, 1], "o", color=colours[i], ms=3)
+                else:
+                    ax[0].plot(t, xi[:, 0], fs.STYLES[m], color=colours[i], lw=1, label=label)
+            ax[1].semilogy(t, np.linalg.norm(x, axis=1), fs.STYLES[m], color=fs.COLOURS[m], label=LABELS[m])
+            ax[2].step(t, np.abs(u / umax).max(axis=1), fs.STYLES[m], where="post", lw=0.8, color=fs.COLOURS[m],
+                       label=LABELS[m])
+        a0 = system.agents[0]
+        if planar:
+            ax[0].set_xlabel("px - slot [m]"); ax[0].set_ylabel("py - slot [m]"); ax[0].set_aspect("equal", "datalim")
+        else:
+            ax[0].set_xlabel("t [s]"); ax[0].set_ylabel(f"{fs.label(a0.state_names[0])} of every agent")
+        ax[1].set_xlabel("t [s]"); ax[1].set_ylabel("$\\|x(t)\\|$ (every agent's true state) [state units]")
+        ax[2].set_xlabel("t [s]"); ax[2].set_ylabel("max over inputs of $|u|/u_{max}$ [-]"); ax[2].set_ylim(0, 1.05)
+        fig.suptitle(title)
+        fs.finish(fig, ax)
+        return fs.save(fig, Path(out).with_suffix(""), formats)
 
 
 def _definitions() -> list[str]:
@@ -252,8 +235,9 @@ def _definitions() -> list[str]:
     return [f"- {b[2:] if b.startswith('* ') else b}".replace('``', '`') for b in items]
 
 
-def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_dir: Path) -> Path:
-    figs = figures(rows, out_dir, seeds[0])
+def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_dir: Path,
+                  formats: tuple[str, ...] = ("png",)) -> Path:
+    figs = figures(rows, out_dir, seeds[0], formats if "png" in formats else ("png", *formats))
     by = {m: np.mean([r.cost for r in rows if r.method == m]) for m in METHODS if any(r.method == m for r in rows)}
     tv = {m: np.mean([r.tv_u1 for r in rows if r.method == m]) for m in by}
     claims = []
@@ -280,19 +264,12 @@ def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_
         "What the paper claims, as measured here:",
         *claims,
         "",
-        *[f"![{f.stem}]({f.name})" for f in figs],
+        *[f"![{f.stem}]({f.name})" for f in figs if f.suffix == ".png"],
         "",
     ]
     path = out_dir / "results.md"
     path.write_text("\n".join(text))
     return path
-
-
-def _bar(k: int, n: int, what: str, on: bool) -> None:
-    if on:
-        w = 30
-        f = int(w * k / max(n, 1))
-        print(f"\r[{'#' * f}{'.' * (w - f)}] run {k}/{n} {what:28s}", end="", file=sys.stderr, flush=True)
 
 
 def _nanmean(v: list[float]) -> float:
@@ -340,6 +317,7 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
     rows: list[ScaleRow] = []
     (out_dir / "scale").mkdir(parents=True, exist_ok=True)
     central_ok = True
+    bar = Progress(len(sizes) * len(methods), "run", enabled=progress)
     for n in sizes:
         for method in methods:
             c = cfg.with_agents(n).replace(run={"method": method}) if method != "c-mpc" else None
@@ -362,7 +340,7 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
                     continue
                 c = c.replace(run={"duration": min(c.run.duration, central_duration)})
                 note = f"{c.run.duration:g} s run"
-            _bar(len(rows), len(sizes) * len(methods), f"N={n} {method}", progress)
+            bar.update(len(rows), f"N={n} {method}")
             path = out_dir / "scale" / f"n{n}-{method}.mcap"
             res = launch(c, path, progress=False, overwrite=True)
             m = metrics(str(path), method, c.run.seed, res.completed)
@@ -372,8 +350,8 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
             rows.append(ScaleRow(n, method, res.completed, m.cost, float(np.median(st)), float(np.percentile(st, 99)),
                                  float(np.median(tw)), float(np.percentile(tw, 99)),
                                  float(np.mean(rss)) if rss else float("nan"), note or res.reason))
-    if progress:
-        print(file=sys.stderr)
+    bar.update(len(rows), "done")
+    bar.close()
     return rows
 
 

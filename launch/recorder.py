@@ -33,6 +33,7 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
 from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
+from .provenance import from_env as provenance_from_env
 from .security import mode_from_env
 from .supervisor import shutdown_signals
 from .transport import NodeTransport
@@ -103,6 +104,7 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         # acl: the launcher's router with per-run credentials and access control; external: a router
         # the user brought; insecure: anybody who reached the router could publish (--insecure)
         "rdlmpc.security": {"mode": mode_from_env()},
+        "rdlmpc.provenance": provenance_from_env(),  # command line, git commit, host, CPU (launch.provenance)
     }
     sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
     waiting = expected_nodes(cfg, with_recorder=False) | {"plant"}

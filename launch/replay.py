@@ -5,7 +5,8 @@ the metadata the recorder wrote): channels and counts, ticks, missing or duplica
 messages, deadline misses, per-link cost, bound violations, and every recorded LMI
 certificate re-checked by eigenvalues from the recorded gains and the recorded vertex
 matrices. ``--plot DIR`` draws states and inputs per subsystem; ``--republish`` puts the
-recorded messages back on Zenoh with their original timing.
+recorded messages back on Zenoh with their original timing. :func:`load` gives a recording as
+arrays with a time vector, :func:`export` writes them as CSV.
 """
 
 from __future__ import annotations
@@ -281,9 +282,15 @@ def format_summary(s: Summary) -> str:
                      f"worst relative min eigenvalue {s.worst_recheck:.2e}"
                      + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
                         if s.certificates_unchecked else ""))
-    if s.tick_walls:
+    if s.tick_walls and cfg.run.mode == "realtime":
+        # in real time a tick lasts until the wall clock reaches the next sample: its wall is the period
         tw = np.array(s.tick_walls) * 1e3
-        lines.append(f"tick latency ms: median {np.median(tw):.2f}  p99 {np.percentile(tw, 99):.2f}")
+        lines.append(f"tick period ms (real time, Ts = {cfg.run.Ts * 1e3:g}): median {np.median(tw):.2f}  "
+                     f"p99 {np.percentile(tw, 99):.2f}")
+    elif s.tick_walls:
+        tw = np.array(s.tick_walls) * 1e3
+        lines.append(f"tick latency ms (y(k) out to every u(k) in, plant clock): median {np.median(tw):.2f}  "
+                     f"p99 {np.percentile(tw, 99):.2f}")
     if s.input_latency:
         il = np.array(s.input_latency) * 1e3
         lines.append(f"input latency ms (first y(k) to last u(k), recorder clock): median {np.median(il):.2f}  "
@@ -312,12 +319,17 @@ def load_trajectory(path: str):
     ``t`` [s], true ``x`` and the measurements from ``PlantTruth`` / ``Measurement``, applied ``u``
     from ``PlantStats``, over the ticks the file holds completely; the certificates are not
     loaded (``solve_time`` holds each agent's step time from its ``Control``). Raises
-    ValueError for a file that is not an rdlmpc recording.
+    ValueError for a file that is not an rdlmpc recording. :func:`load` gives these and the
+    estimates and certificates as arrays.
     """
-    from ..agents.reference import Trajectory
-
     log = read_run(path)
     _, cfg = config_of(log)
+    return _trajectory(log, cfg)
+
+
+def _trajectory(log: RunLog, cfg: RunConfig):
+    from ..agents.reference import Trajectory
+
     system = cfg.system_spec
     xs, ws = {}, {}
     for _, _, m in log.of_type(PlantTruth):
@@ -336,7 +348,7 @@ def load_trajectory(path: str):
     x = np.array([xs[k] for k in ks] + ([xs[T]] if T in xs else []))
     if x.shape[0] == T:  # no state after the last input recorded: the trajectory ends at x(T-1)
         ks, T = ks[:-1], T - 1
-    return Trajectory(system=system, t=np.arange(T + 1) * cfg.run.Ts, x=x[:T + 1],
+    return Trajectory(system=system, t=np.arange(T + 1) * cfg.run.Ts, x=x[:T + 1].reshape(T + 1, system.n_states),
                       u=np.array([us[k] for k in ks]).reshape(T, system.n_inputs),
                       weights=np.array([ws[k] for k in ks]).reshape(T, system.n_weights),
                       y=np.array([np.concatenate([ys[k][i] for i in range(N)]) for k in ks]).reshape(T, system.n_outputs),
@@ -344,36 +356,261 @@ def load_trajectory(path: str):
                                                            ).reshape(T, N))
 
 
-def plot(path: str, out_dir: str) -> list[str]:
-    """PNG figures of states and inputs per subsystem (as the paper's Figs 2-4)."""
-    import matplotlib
+@dataclass
+class Recording:
+    """A recorded run as arrays over its complete ticks ``k = 0..T-1`` (what :func:`load` returns).
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    ``t`` ``(T + 1,)`` [s] and the true state ``x`` ``(T + 1, n_states)`` include the state after the
+    last input; everything else is per tick ``(T, ...)``. Stacked columns follow the system
+    (``system.state_slices[i]`` and friends); a value that is not in the file is NaN.
+    """
+
+    config: RunConfig
+    run: str
+    t: np.ndarray  #: (T + 1,) simulated time [s]
+    x: np.ndarray  #: (T + 1, n_states) true state (``plant/truth``)
+    u: np.ndarray  #: (T, n_inputs) applied input (``plant/stats``), saturated to ``|u| <= u_max``
+    y: np.ndarray  #: (T, n_outputs) measurements
+    weights: np.ndarray  #: (T, n_weights) true uncertainty weights lambda_i(k) over each agent's vertices
+    x_hat: np.ndarray  #: (T, n_states) each agent's prior estimate x_i(k|k-1) (``link/<i>/estimate``)
+    #: Certificate owners: the agents' names, or ``("central",)`` for C-MPC; none for D-MPC and L1.
+    certifiers: tuple[str, ...]
+    gamma: np.ndarray  #: (T, len(certifiers)) LMI objective gamma(k) (an upper bound on the cost-to-go)
+    #: (T, len(certifiers)) Lyapunov function ``V(k) = gamma x' Q^-1 x`` at the true state and that tick's certificate
+    V: np.ndarray
+    fallback: np.ndarray  #: (T, len(certifiers)) the certificate's controller fell back to the last certified gains
+    u_max: np.ndarray  #: (n_inputs,) the input bounds
+    deadline_misses: np.ndarray  #: (T,) deadline misses so far, as the plant counts them
+    tick_wall: np.ndarray  #: (T,) wall time of each tick [s]
+    step_time: np.ndarray  #: (T, N) wall time of each agent's step [s] (C-MPC: the whole step in every column)
+    trajectory: object = None  #: the same as a :class:`~rdlmpc.agents.reference.Trajectory` (``cost()``)
+
+    @property
+    def system(self):
+        return self.config.system_spec
+
+    @property
+    def T(self) -> int:
+        return len(self.u)
+
+    def cost(self) -> float:
+        return self.trajectory.cost()  # type: ignore[union-attr]
+
+
+def load(path: str) -> Recording:
+    """A recording as arrays with a time vector (for notebooks): states, estimates, inputs, certificates.
+
+    Raises ValueError (ProtocolError) for a file that is not an rdlmpc recording.
+    """
+    log = read_run(path)
+    run, cfg = config_of(log)
+    tr = _trajectory(log, cfg)
+    system = cfg.system_spec
+    T, N = len(tr.u), system.n_agents
+    central = cfg.run.method == "c-mpc"
+    certified = cfg.run.method in ("rd-lmpc", "c-mpc")
+    certifiers = ("central",) if central else tuple(a.name for a in system.agents) if certified else ()
+    x_hat = np.full((T, system.n_states), np.nan)
+    gamma = np.full((T, len(certifiers)), np.nan)
+    V = np.full((T, len(certifiers)), np.nan)
+    fallback = np.zeros((T, len(certifiers)), dtype=bool)
+    for _, _, m in log.of_type(Estimate):
+        if m.k < T and 0 <= m.link < N and m.x_prior.shape == (system.agents[m.link].n_x,):
+            x_hat[m.k, system.state_slices[m.link]] = m.x_prior
+    for _, _, m in log.of_type(Certificate):
+        col = 0 if central else m.link
+        if not (m.k < T and 0 <= col < len(certifiers)) or (m.link == -1) != central:
+            continue
+        gamma[m.k, col] = m.gamma
+        fallback[m.k, col] = m.fallback
+        xi = tr.x[m.k] if central else tr.x[m.k, system.state_slices[m.link]]
+        Q = np.asarray(m.Q, dtype=float)
+        if Q.shape == (xi.size, xi.size) and np.all(np.isfinite(Q)) and np.isfinite(m.gamma):
+            try:
+                V[m.k, col] = m.gamma * float(xi @ np.linalg.solve(Q, xi))
+            except np.linalg.LinAlgError:
+                pass  # a singular Q certifies nothing: V stays NaN
+    stats = {m.k: m for _, _, m in log.of_type(PlantStats)}
+    misses = np.array([stats[k].deadline_misses_total for k in range(T)], dtype=int)
+    walls = np.array([stats[k].tick_wall for k in range(T)], dtype=float)
+    return Recording(config=cfg, run=run, t=tr.t, x=tr.x, u=tr.u, y=tr.y, weights=tr.weights, x_hat=x_hat,
+                     certifiers=certifiers, gamma=gamma, V=V, fallback=fallback, u_max=system.u_max_vector(),
+                     deadline_misses=misses, tick_wall=walls, step_time=tr.solve_time, trajectory=tr)
+
+
+def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
+    """The export's columns, one row per tick ``k = 0..T`` (the last row: the final state, inputs NaN):
+    ``(name, unit, description, values)``."""
+    from .figstyle import unit_of
+
+    system = rec.system
+    T = rec.T
+
+    def per_tick(a: np.ndarray) -> np.ndarray:  # (T, ...) -> (T + 1, ...), NaN after the last input
+        pad = np.full((1, *a.shape[1:]), np.nan)
+        return np.concatenate([a.astype(float), pad])
+
+    cols = [("k", "", "tick", np.arange(T + 1, dtype=float)), ("t", "s", "simulated time", rec.t)]
+    for i, a in enumerate(system.agents):
+        for h, name in enumerate(a.state_names):
+            j = system.state_slices[i].start + h
+            cols.append((f"x.{a.name}.{name}", unit_of(name), f"true state {name} of {a.name}", rec.x[:, j]))
+            cols.append((f"xhat.{a.name}.{name}", unit_of(name), f"prior estimate x(k|k-1) of {name} by {a.name}",
+                         per_tick(rec.x_hat[:, j])))
+        for h, name in enumerate(a.input_names):
+            j = system.input_slices[i].start + h
+            cols.append((f"u.{a.name}.{name}", unit_of(name), f"applied input {name} of {a.name} "
+                         f"(|u| <= {rec.u_max[j]:g})", per_tick(rec.u[:, j])))
+        for h in range(system.output_slices[i].stop - system.output_slices[i].start):
+            j = system.output_slices[i].start + h
+            cols.append((f"y.{a.name}.{h}", "", f"measurement {h} of {a.name}", per_tick(rec.y[:, j])))
+        for h in range(system.weight_slices[i].stop - system.weight_slices[i].start):
+            j = system.weight_slices[i].start + h
+            cols.append((f"lambda.{a.name}.{h}", "-", f"true weight of vertex {h} of {a.name}",
+                         per_tick(rec.weights[:, j])))
+    for c, name in enumerate(rec.certifiers):
+        cols.append((f"gamma.{name}", "-", f"LMI objective gamma of {name}'s certificate", per_tick(rec.gamma[:, c])))
+        cols.append((f"V.{name}", "-", f"V = gamma x'Q^-1 x of {name} at the true state", per_tick(rec.V[:, c])))
+        cols.append((f"fallback.{name}", "", f"1: {name} fell back to its last certified gains",
+                     per_tick(rec.fallback[:, c])))
+    cols.append(("deadline_misses", "", "deadline misses so far (plant)", per_tick(rec.deadline_misses)))
+    cols.append(("tick_wall", "s", "wall time of the tick", per_tick(rec.tick_wall)))
+    return cols
+
+
+def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
+    """Write the recording's arrays (:func:`columns`) as ``<stem>.csv`` and ``<stem>.columns.csv``
+    (each column's unit and meaning) into ``out_dir``; the files written.
+
+    Every number is written with 17 significant digits (reads back bit for bit); NaN is ``nan``.
+    """
     from pathlib import Path
 
-    cfg, x, u = trajectories(path)
-    system = cfg.system_spec
-    t = np.arange(len(u)) * cfg.run.Ts
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    files = []
-    for i, a in enumerate(system.agents):
-        sx, su = system.state_slices[i], system.input_slices[i]
-        fig, ax = plt.subplots(a.n_x + 1, 1, figsize=(6, 2 + 1.3 * a.n_x), sharex=True)
-        for h in range(a.n_x):
-            ax[h].plot(t, x[:, sx][:, h]); ax[h].set_ylabel(a.state_names[h]); ax[h].grid(True, alpha=0.3)
-        for h in range(a.n_u):
-            ax[-1].step(t, u[:, su][:, h], where="post", label=a.input_names[h])
-        ax[-1].set_ylabel("input"); ax[-1].set_xlabel("t [s]"); ax[-1].grid(True, alpha=0.3)
-        if a.n_u > 1:
-            ax[-1].legend(loc="upper right")
-        fig.suptitle(f"{cfg.run.method}: subsystem {i + 1} ({a.name})")
-        fig.tight_layout()
-        f = str(Path(out_dir) / f"subsystem{i + 1}.png")
-        fig.savefig(f, dpi=90)
-        plt.close(fig)
-        files.append(f)
-    return files
+    if fmt != "csv":
+        raise ValueError(f"--export: expected csv, got {fmt!r}")
+    rec = load(path)
+    cols = columns(rec)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = Path(path).stem
+    data = out / f"{stem}.csv"
+    np.savetxt(data, np.column_stack([c[3] for c in cols]), delimiter=",", fmt="%.17g",
+               header=",".join(c[0] for c in cols), comments="")
+    meta = out / f"{stem}.columns.csv"
+    import csv
+
+    with open(meta, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["column", "unit", "description"])
+        w.writerows([(name, unit, text) for name, unit, text, _ in cols])
+    return [str(data), str(meta)]
+
+
+#: Above this many agents the overview's heat map has no per-agent tick labels (they would overlap).
+HEATMAP_TICK_LIMIT = 24
+
+
+def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[str]:
+    """Figures of a recording: one per agent, and an all-agents overview.
+
+    Per agent ``subsystem<i>``: each state, true and estimated (the agent's prior ``x(k|k-1)``);
+    the applied input with its bounds ``+-u_max``; the true uncertainty (``alpha_i(t)`` for two
+    vertices, else each weight); ``gamma(t)`` and ``V(t)`` of its certificates where recorded.
+    ``overview``: a heat map of ``||x_i(t)||`` over agent and time, the whole ``||x(t)||``, the
+    largest ``|u| / u_max``, and C-MPC's ``gamma``, ``V``. Written in each of ``formats``.
+    """
+    from pathlib import Path
+
+    from . import figstyle as fs
+
+    rec = load(path)
+    cfg, system = rec.config, rec.system
+    method = cfg.run.method
+    t, tk = rec.t, rec.t[:-1]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    with fs.style() as plt:
+        for i, a in enumerate(system.agents):
+            sx, su, sw = system.state_slices[i], system.input_slices[i], system.weight_slices[i]
+            cert = i if rec.certifiers and rec.certifiers[0] != "central" else None
+            has_cert = cert is not None and np.isfinite(rec.gamma[:, cert]).any()
+            n = a.n_x + 2 + has_cert
+            fig, ax = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
+            ax = ax[:, 0]
+            for h, name in enumerate(a.state_names):
+                ax[h].plot(t, rec.x[:, sx][:, h], color=fs.COLOURS[method], label="true")
+                if np.isfinite(rec.x_hat[:, sx][:, h]).any():
+                    ax[h].plot(tk, rec.x_hat[:, sx][:, h], color="k", **fs.ESTIMATE_STYLE,
+                               label="estimate x(k|k-1)")
+                ax[h].set_ylabel(fs.label(name, f"$x_{{{i + 1},{h + 1}}}$"))
+            au = ax[a.n_x]
+            for h, name in enumerate(a.input_names):
+                au.step(tk, rec.u[:, su][:, h], where="post", label=f"{name} $u_{{{i + 1},{h + 1}}}$")
+            umax = rec.u_max[su]
+            for h, b in enumerate(np.unique(umax)):
+                au.axhline(b, **fs.BOUND_STYLE, label="$\\pm u_{max}$" if h == 0 else None)
+                au.axhline(-b, **fs.BOUND_STYLE)
+            units = {fs.unit_of(nm) for nm in a.input_names}
+            au.set_ylabel(f"input [{units.pop() if len(units) == 1 else 'see legend'}]")
+            aw = ax[a.n_x + 1]
+            w = rec.weights[:, sw]
+            if w.shape[1] == 2:
+                aw.step(tk, w[:, 1] - w[:, 0], where="post", color="tab:purple", label="$\\alpha_i(t)$ (true)")
+                aw.set_ylabel("uncertainty $\\alpha$ [-]")
+                aw.set_ylim(-1.05, 1.05)
+            else:
+                for h in range(w.shape[1]):
+                    aw.step(tk, w[:, h], where="post", label=f"$\\lambda_{{{h}}}$")
+                aw.set_ylabel("vertex weights [-]")
+            if has_cert:
+                ac = ax[-1]
+                ac.semilogy(tk, rec.gamma[:, cert], color="tab:brown", label="$\\gamma(t)$")
+                ac.semilogy(tk, rec.V[:, cert], color="tab:cyan", label="$V(t) = \\gamma x'Q^{-1}x$")
+                fb = np.nonzero(rec.fallback[:, cert])[0]
+                if fb.size:
+                    ac.plot(tk[fb], rec.gamma[fb, cert], "x", color="k", label="fallback")
+                ac.set_ylabel("certificate [-]")
+            ax[-1].set_xlabel("t [s]")
+            fig.suptitle(f"{fs.LABELS[method]}: subsystem {i + 1} ({a.name})")
+            fs.finish(fig, ax)
+            files += fs.save(fig, out / f"subsystem{i + 1}", formats)
+        files += fs.save(_overview(plt, fs, rec), out / "overview", formats)
+    return [str(f) for f in files]
+
+
+def _overview(plt, fs, rec: Recording):
+    """Every agent at a glance: heat map of ``||x_i(t)||``, ``||x(t)||``, ``max |u|/u_max``, C-MPC's certificate."""
+    system, method = rec.system, rec.config.run.method
+    tk, Ts = rec.t[:-1], rec.config.run.Ts
+    norms = np.array([np.linalg.norm(rec.x[:, s], axis=1) for s in system.state_slices])  # (N, T + 1)
+    central = bool(rec.certifiers) and rec.certifiers[0] == "central"
+    n = 3 + central
+    fig, ax = plt.subplots(n, 1, figsize=(8, 2.2 * n + 1.2), sharex=True,
+                           gridspec_kw={"height_ratios": [max(2.0, system.n_agents / 8)] + [1] * (n - 1)})
+    im = ax[0].imshow(norms, aspect="auto", origin="lower", interpolation="nearest", cmap="viridis",
+                      extent=(rec.t[0] - Ts / 2, rec.t[-1] + Ts / 2, -0.5, system.n_agents - 0.5))  # cells centred on ticks
+    cb = fig.colorbar(im, ax=ax[0], pad=0.01)
+    cb.set_label("$\\|x_i(t)\\|$ [state units]")
+    ax[0].set_ylabel("agent")
+    if system.n_agents <= HEATMAP_TICK_LIMIT:
+        ax[0].set_yticks(range(system.n_agents), [a.name for a in system.agents])
+    ax[0].grid(False)
+    ax[1].semilogy(rec.t, np.linalg.norm(rec.x, axis=1), color=fs.COLOURS[method], label="$\\|x(t)\\|$, every agent")
+    ax[1].set_ylabel("$\\|x\\|$ [state units]")
+    ax[2].step(tk, np.abs(rec.u / rec.u_max).max(axis=1), where="post", color=fs.COLOURS[method],
+               label="max over inputs of $|u|/u_{max}$")
+    ax[2].axhline(1.0, **fs.BOUND_STYLE, label="bound")
+    ax[2].set_ylabel("$|u|/u_{max}$ [-]")
+    ax[2].set_ylim(0, 1.1)
+    if central:
+        ax[3].semilogy(tk, rec.gamma[:, 0], color="tab:brown", label="$\\gamma(t)$")
+        ax[3].semilogy(tk, rec.V[:, 0], color="tab:cyan", label="$V(t)$")
+        ax[3].set_ylabel("certificate [-]")
+    ax[-1].set_xlabel("t [s]")
+    fig.suptitle(f"{fs.LABELS[method]}: {system.name} of {system.n_agents} agents")
+    fs.finish(fig, ax[1:])
+    return fig
 
 
 def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_config: str | None = None,

@@ -36,6 +36,8 @@ from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.mcaplog import recorded_count
 from ..protocol.messages import PlantStats, RunEvent
 from .problemcache import DiskProblemCache, cache_dir, precompile
+from .progress import Progress
+from .provenance import PROVENANCE_ENV, provenance
 from .security import MODE_ENV, RunSecurity
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
 from .transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
@@ -89,16 +91,20 @@ def run_dir_of(out: Path) -> Path:
 
 def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None,
              zenoh_config: str | None = None, restart_agents: bool = True,
-             security: RunSecurity | None = None, mode: str = "external") -> LaunchPlan:
+             security: RunSecurity | None = None, mode: str = "external",
+             origin: dict[str, str] | None = None) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
 
     With ``security`` each process gets its own credentials in its environment; ``mode`` (what
-    the recording's metadata says of the run's security) otherwise.
+    the recording's metadata says of the run's security) otherwise. ``origin``: the launcher's
+    :func:`~rdlmpc.launch.provenance.provenance`, which the recorder writes into the metadata.
     """
     run = run or new_run_id()
     run_dir = run_dir_of(out)
     config_path = run_dir / "config.json"
     base = node_env()
+    if origin is not None:
+        base[PROVENANCE_ENV] = json.dumps(origin)
 
     def env(name: str) -> dict[str, str]:
         return {**base, **(security.env(name) if security is not None else {MODE_ENV: mode})}
@@ -214,7 +220,7 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
-                        security=security, mode=mode)
+                        security=security, mode=mode, origin=provenance())
         plan.run_dir.mkdir(parents=True, exist_ok=True)
         plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
         # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
@@ -322,7 +328,7 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
         if all_seen():
             res.ready_s = time.monotonic() - t_start
             _say(progress, f"all {len(plan.expected)} nodes ready in {res.ready_s:.1f} s")
-        last_print = 0.0
+        bar = Progress(T, "tick", enabled=progress)
         last_rss = 0.0
         was_ready = False
         while not stop.is_set() and not res.died and not res.reason:
@@ -347,9 +353,8 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             if time.monotonic() - last_rss > 1.0:
                 last_rss = time.monotonic()
                 _sample_rss(sup, res.peak_rss_mb)
-            if progress and stats and time.monotonic() - last_print > 1.0:
-                last_print = time.monotonic()
-                _bar(len(stats), T, stats[-1].deadline_misses_total)
+            if stats:
+                bar.update(len(stats), f"deadline misses {stats[-1].deadline_misses_total}")
             stop.wait(0.05)
         # The plant is done (or something failed): let the recorder finish the file by itself.
         end = time.monotonic() + 15.0
@@ -360,9 +365,9 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
         if len(stats) < T:
             _peer_changes(changes, res, publish, progress, t_start)
         reports = sup.shutdown()
-        if progress and stats:
-            _bar(len(stats), T, stats[-1].deadline_misses_total)
-            print(file=sys.stderr)
+        if stats:
+            bar.update(len(stats), f"deadline misses {stats[-1].deadline_misses_total}")
+        bar.close()
         for name, rep in reports.items():
             if rep.returncode not in (0, None) and rep.signal_needed is None:
                 if not any(d.startswith(name) for d in res.died):
@@ -427,13 +432,6 @@ def _sample_rss(sup: Supervisor, peak: dict[str, float]) -> None:
 def _say(on: bool, text: str) -> None:
     if on:
         print(text, file=sys.stderr, flush=True)
-
-
-def _bar(k: int, T: int, misses: int) -> None:
-    width = 30
-    filled = int(width * k / max(T, 1))
-    print(f"\r[{'#' * filled}{'.' * (width - filled)}] tick {k}/{T}  deadline misses {misses}",
-          end="", file=sys.stderr, flush=True)
 
 
 __all__ = ["LaunchPlan", "LaunchResult", "describe", "launch", "new_run_id"]

@@ -1,0 +1,89 @@
+"""One figure style for ``rdlmpc replay --plot`` and ``rdlmpc compare``: units, grid and legend on
+every axis, one colour per method, the same sizes, saved as PNG, SVG and/or PDF.
+
+Matplotlib is used headless (``Agg``); nothing here is imported by the pure maths.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Sequence
+
+#: Figure formats :func:`save` writes (matplotlib's own backends: no extra dependency).
+FORMATS = ("png", "svg", "pdf")
+#: Raster resolution of PNGs [dots per inch]; vector formats ignore it.
+PNG_DPI = 110
+
+LABELS = {"rd-lmpc": "RD-LMPC", "c-mpc": "C-MPC", "d-mpc": "D-MPC", "l1": "L1 adaptive"}
+#: One colour per method in every figure (matplotlib's tab10, colour-blind-safe order).
+COLOURS = {"rd-lmpc": "tab:blue", "c-mpc": "tab:orange", "d-mpc": "tab:green", "l1": "tab:red"}
+#: Line style per method where colour is taken by the agent (the overview).
+STYLES = {"rd-lmpc": "-", "c-mpc": ":", "d-mpc": "--", "l1": "-."}
+BOUND_STYLE = {"color": "0.35", "ls": "--", "lw": 0.9}  #: the input bounds +-u_max
+ESTIMATE_STYLE = {"ls": "--", "lw": 1.0}  #: an estimate drawn over its true value
+
+#: Units of the state and input names the shipped generators and presets give (``plant.model``,
+#: ``plant.cases``, the ``kbm`` preset). A system file's own names have no unit recorded, so their
+#: axes say "(units of the system file)".
+NAME_UNITS = {
+    "angle": "rad", "rate": "rad/s", "torque": "N m",                                   # chain
+    "gap_error": "m", "speed_error": "m/s", "force": "kN", "force_cmd": "kN",           # platoon
+    "px": "m", "py": "m", "vx": "m/s", "vy": "m/s", "Fx": "N", "Fy": "N",              # grid, ring
+    "thrust_port": "N", "thrust_stbd": "N",
+    "theta": "rad", "theta_rate": "rad/s", "voltage": "V",                              # kbm
+}
+UNKNOWN_UNIT = "units of the system file"
+
+_RC = {"axes.grid": True, "grid.alpha": 0.3, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8,
+       "xtick.labelsize": 8, "ytick.labelsize": 8, "figure.titlesize": 11, "legend.framealpha": 0.8,
+       "svg.fonttype": "none", "pdf.fonttype": 42}
+
+
+def unit_of(name: str) -> str:
+    return NAME_UNITS.get(name, UNKNOWN_UNIT)
+
+
+def label(name: str, symbol: str | None = None) -> str:
+    """An axis label with its unit: ``angle x_1,1 [rad]``."""
+    return f"{name}{' ' + symbol if symbol else ''} [{unit_of(name)}]"
+
+
+@contextmanager
+def style() -> Iterator[object]:
+    """``matplotlib.pyplot`` under the shared style (headless)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with plt.rc_context(_RC):
+        yield plt
+
+
+def finish(fig, axes: Sequence, *, legend: bool = True) -> None:
+    """Grid and legend on every axis that has labelled artists; a tight layout."""
+    for ax in axes:
+        ax.grid(True, alpha=_RC["grid.alpha"])
+        if legend and ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best")
+    fig.tight_layout()
+
+
+def save(fig, base: Path, formats: Sequence[str] = ("png",)) -> list[Path]:
+    """Write ``fig`` as ``base.<fmt>`` for each format; close it; the paths written."""
+    import matplotlib.pyplot as plt
+
+    out = []
+    for fmt in formats:
+        if fmt not in FORMATS:
+            raise ValueError(f"figure format: expected one of {list(FORMATS)}, got {fmt!r}")
+        path = base.with_suffix(f".{fmt}")
+        fig.savefig(path, dpi=PNG_DPI if fmt == "png" else None)
+        out.append(path)
+    plt.close(fig)
+    return out
+
+
+__all__ = ["BOUND_STYLE", "COLOURS", "ESTIMATE_STYLE", "FORMATS", "LABELS", "NAME_UNITS", "STYLES", "finish",
+           "label", "save", "style", "unit_of"]
