@@ -1,0 +1,193 @@
+"""Data out of a recording: ``replay.load`` arrays, ``--export csv``, the figures, the provenance
+metadata, the progress line and the real-time summary.
+
+One real run (RD-LMPC on the paper's chain, 3 s, separate processes over the launcher's embedded
+router: a fresh run namespace, a free port, scouting off, readiness by liveliness) serves the
+module; everything else reads its file.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import re
+import socket
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rdlmpc.launch import figstyle
+from rdlmpc.launch.cli import main
+from rdlmpc.launch.progress import PLAIN_STEPS, Progress, format_eta
+from rdlmpc.launch.provenance import git_commit
+from rdlmpc.launch.replay import columns, format_summary, load, load_trajectory, plot, summarise
+from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.messages import Certificate, Estimate
+
+DURATION = 3.0
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from rdlmpc.launch.run import launch
+
+    out = tmp_path_factory.mktemp("replaydata") / "run.mcap"
+    res = launch(preset("paper").replace(run={"duration": DURATION, "seed": 2}), out, progress=False)
+    assert res.completed, res.reason
+    return out
+
+
+@pytest.mark.timeout(240)
+def test_load_gives_every_array_with_a_time_vector(recording: Path) -> None:
+    rec = load(str(recording))
+    cfg, system = rec.config, rec.system
+    T = cfg.scenario.n_ticks
+    assert rec.T == T and rec.t.shape == (T + 1,) and np.array_equal(rec.t, np.arange(T + 1) * cfg.run.Ts)
+    tr = load_trajectory(str(recording))  # load wraps load_trajectory: the same arrays
+    assert np.array_equal(rec.x, tr.x) and np.array_equal(rec.u, tr.u) and np.array_equal(rec.y, tr.y)
+    assert rec.cost() == tr.cost()
+    assert rec.certifiers == ("link0", "link1", "link2") and rec.gamma.shape == rec.V.shape == (T, 3)
+    assert np.isfinite(rec.gamma).all() and np.isfinite(rec.V).all()  # RD-LMPC certifies every step
+    log = read_run(str(recording))
+    for _, _, m in log.of_type(Estimate):
+        assert np.array_equal(rec.x_hat[m.k, system.state_slices[m.link]], m.x_prior)
+    for _, _, m in log.of_type(Certificate):
+        xi = rec.x[m.k, system.state_slices[m.link]]
+        assert rec.gamma[m.k, m.link] == m.gamma and rec.fallback[m.k, m.link] == m.fallback
+        assert rec.V[m.k, m.link] == pytest.approx(m.gamma * xi @ np.linalg.inv(np.array(m.Q)) @ xi, rel=1e-9)
+    assert np.array_equal(rec.u_max, [4.0, 4.0, 4.0]) and rec.deadline_misses[-1] == 0
+
+
+@pytest.mark.timeout(240)
+def test_export_csv_reads_back_bit_for_bit(recording: Path, tmp_path: Path, capsys) -> None:
+    assert main(["replay", str(recording), "--export", "csv", str(tmp_path / "out")]) == 0
+    assert f"wrote {tmp_path / 'out' / 'run.csv'}" in capsys.readouterr().out
+    expect = columns(load(str(recording)))
+    with open(tmp_path / "out" / "run.csv") as f:
+        header = f.readline().strip().split(",")
+    data = np.loadtxt(tmp_path / "out" / "run.csv", delimiter=",", skiprows=1)
+    assert header == [c[0] for c in expect] and data.shape == (len(expect[0][3]), len(expect))
+    for j, (name, _, _, values) in enumerate(expect):
+        assert np.array_equal(data[:, j], values, equal_nan=True), name
+    with open(tmp_path / "out" / "run.columns.csv") as f:
+        meta = {r["column"]: r for r in csv.DictReader(f)}
+    assert list(meta) == header
+    assert meta["t"]["unit"] == "s" and meta["x.link0.angle"]["unit"] == "rad" and meta["u.link2.torque"]["unit"] == "N m"
+    assert meta["V.link1"]["description"] == "V = gamma x'Q^-1 x of link1 at the true state"
+
+
+@pytest.mark.timeout(240)
+def test_every_figure_axis_has_units_a_grid_and_a_legend(recording: Path, tmp_path: Path, monkeypatch) -> None:
+    seen = []
+    save = figstyle.save
+
+    def capture(fig, base, formats=("png",)):
+        seen.append((base.name, fig))
+        for ax in fig.axes:  # inspect before save() closes the figure
+            if ax.get_label() == "<colorbar>":
+                assert re.search(r"\[.+\]", ax.get_ylabel()), (base.name, "colorbar")
+                continue
+            heat = bool(ax.images)
+            assert re.search(r"\[.+\]", ax.get_ylabel()) or ax.get_ylabel() == "agent", (base.name, ax.get_ylabel())
+            if heat:
+                continue
+            assert any(g.get_visible() for g in ax.get_xgridlines()), (base.name, ax.get_ylabel())
+            assert ax.get_legend() is not None, (base.name, ax.get_ylabel())
+        assert re.search(r"\[s\]", fig.axes[-1 if base.name != "overview" else -2].get_xlabel() or
+                         [a for a in fig.axes if a.get_xlabel()][0].get_xlabel())
+        return save(fig, base, formats)
+
+    monkeypatch.setattr(figstyle, "save", capture)
+    files = plot(str(recording), str(tmp_path / "figs"), formats=("png", "svg", "pdf"))
+    names = [n for n, _ in seen]
+    assert names == ["subsystem1", "subsystem2", "subsystem3", "overview"]
+    assert sorted(Path(f).name for f in files) == sorted(f"{n}.{x}" for n in names for x in ("png", "svg", "pdf"))
+    assert all(Path(f).stat().st_size > 1000 for f in files)
+    sub1 = dict(seen)["subsystem1"]
+    labels = [ax.get_ylabel() for ax in sub1.axes]
+    assert labels[:3] == ["angle $x_{1,1}$ [rad]", "rate $x_{1,2}$ [rad/s]", "input [N m]"]
+    levels = {round(float(line.get_ydata()[0]), 12) for line in sub1.axes[2].lines if len(set(line.get_ydata())) == 1}
+    assert levels == {4.0, -4.0}  # the bounds +-u_max
+    legends = [t.get_text() for ax in sub1.axes for t in ax.get_legend().get_texts()]
+    assert "estimate x(k|k-1)" in legends and "$\\gamma(t)$" in legends and "$\\alpha_i(t)$ (true)" in legends
+    heat = dict(seen)["overview"].axes[0].images[0].get_array()
+    rec = load(str(recording))
+    assert heat.shape == (3, rec.T + 1)
+    assert np.allclose(heat[1], np.linalg.norm(rec.x[:, rec.system.state_slices[1]], axis=1))
+
+
+@pytest.mark.timeout(240)
+def test_the_recording_says_where_it_comes_from(recording: Path) -> None:
+    meta = read_run(str(recording)).metadata["rdlmpc.provenance"]
+    assert meta["host"] == socket.gethostname() and meta["cpu_count"] == str(os.cpu_count())
+    assert meta["cpu"] and meta["python"] and re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", meta["started_utc"])
+    assert "pytest" in meta["command"]  # the launcher ran in this process: its command line is pytest's
+    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", meta["git_commit"])
+
+
+def test_git_commit_is_unknown_outside_an_rdlmpc_checkout(tmp_path: Path) -> None:
+    assert git_commit(tmp_path) == "unknown"  # not a repository
+    try:
+        subprocess.run(["git", "init", "-q", str(tmp_path)], check=True, capture_output=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("git is not available")
+    (tmp_path / "pyproject.toml").write_text('[project]\nname = "other"\n')
+    assert git_commit(tmp_path) == "unknown"  # someone else's repository
+
+
+def test_the_realtime_summary_reports_the_period_and_the_input_latency(recording: Path) -> None:
+    s = summarise(str(recording))
+    assert "tick latency ms (y(k) out to every u(k) in, plant clock): median" in format_summary(s)
+    s.config = s.config.replace(run={"mode": "realtime"})
+    text = format_summary(s)
+    assert "tick latency" not in text and "tick period ms (real time, Ts = 100): median" in text
+    assert "input latency ms (first y(k) to last u(k), recorder clock): median" in text
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_progress_in_a_log_is_plain_lines_with_an_eta() -> None:
+    out, clock = io.StringIO(), _Clock()
+    bar = Progress(100, "tick", stream=out, clock=clock)
+    assert not bar.tty  # a StringIO is no terminal
+    for k in range(101):
+        bar.update(k, "deadline misses 0")
+        clock.t += 0.1
+    bar.close()
+    text = out.getvalue()
+    lines = text.splitlines()
+    assert "\r" not in text and len(lines) == PLAIN_STEPS + 1
+    assert lines[1] == "tick 10/100 ( 10 %)  ETA 00:09  deadline misses 0"  # 10 ticks per second, 90 left
+    assert lines[-1].startswith("tick 100/100 (100 %)  ETA 00:00")
+
+
+def test_progress_on_a_terminal_redraws_one_line() -> None:
+    out, clock = io.StringIO(), _Clock()
+    bar = Progress(40, "run", stream=out, tty=True, clock=clock)
+    for k in range(41):
+        bar.update(k)
+        clock.t += 1.0
+    bar.close()
+    text = out.getvalue()
+    assert text.count("\n") == 1 and text.endswith("\n") and text.count("\r") >= 40
+    assert text.rstrip("\n").split("\r")[-1].startswith("[" + "#" * 30 + "] run 40/40 (100 %)  ETA 00:00")
+
+
+def test_progress_stopped_short_says_where_and_eta_formats() -> None:
+    out = io.StringIO()
+    bar = Progress(60, "tick", stream=out, clock=_Clock())
+    bar.update(0)
+    bar.update(37)
+    bar.close()
+    assert out.getvalue().splitlines()[-1].startswith("tick 37/60 ( 62 %)")
+    assert (format_eta(float("nan")), format_eta(59.6), format_eta(3725)) == ("--:--", "01:00", "1:02:05")
