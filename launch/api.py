@@ -7,6 +7,7 @@
     cfg = load_config(preset="grid")                  # or load_config("my_system.toml")
     tr = run(cfg, "runs/grid.mcap")                   # real processes over Zenoh, recorded
     tr.t, tr.x, tr.u                                  # time [s], true states, applied inputs
+    rec = load("runs/grid.mcap")                      # and the estimates, gamma, V, deadline misses
     ref = simulate(cfg)                               # the same run in this process
 
 ``run`` is :func:`rdlmpc.launch.run.launch` (every node its own OS process, the embedded
@@ -23,7 +24,7 @@ from ..agents.reference import simulate as _simulate
 from ..plant.system import Agent, ConfigError, Coupling, System
 from ..protocol.config import RunConfig, from_dict, load
 from ..protocol.config import preset as _named_preset
-from .replay import load_trajectory
+from .replay import Recording, load, load_trajectory
 from .run import launch
 
 
@@ -58,5 +59,5 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
     return load_trajectory(str(res.out))
 
 
-__all__ = ["Agent", "ConfigError", "Coupling", "RunConfig", "Scenario", "System", "Trajectory", "config_for",
-           "load_config", "load_trajectory", "run", "simulate"]
+__all__ = ["Agent", "ConfigError", "Coupling", "Recording", "RunConfig", "Scenario", "System", "Trajectory",
+           "config_for", "load", "load_config", "load_trajectory", "run", "simulate"]
