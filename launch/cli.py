@@ -355,8 +355,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         cfg = _config(args)
         _zenoh_config(args.zenoh_config)
         _endpoints([args.connect] if args.connect else None, "--connect")
-        res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
-                     progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite)
+        try:
+            res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
+                         progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite)
+        except RuntimeError as exc:  # the embedded router could not listen (EmbeddedRouter, after its attempts)
+            if "could not open a Zenoh router" not in str(exc):
+                raise
+            raise RunFailed(f"run: {exc}") from None
         if Path(args.out).exists():
             print(format_summary(summarise(args.out)))
         print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
