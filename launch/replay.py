@@ -87,7 +87,9 @@ class Summary:
 def config_of(log: RunLog) -> tuple[str, RunConfig]:
     meta = log.metadata.get("rdlmpc.config")
     if not meta:
-        raise ValueError("not an rdlmpc recording: no rdlmpc.config metadata")
+        raise ValueError("not an rdlmpc recording: no rdlmpc.config metadata"
+                         + (f" (the file is cut short, {log.lost_bytes} bytes unreadable: its recorder was killed "
+                            "before it wrote the metadata)" if log.truncated else ""))
     return meta.get("run", ""), from_dict(json.loads(meta["json"]))
 
 

@@ -37,6 +37,7 @@ def _setup(tmp: Path) -> None:
     (tmp / "empty.mcap").write_bytes(b"")
     (tmp / "adir").mkdir()
     _not_rdlmpc_mcap(tmp / "other.mcap")
+    (tmp / "cut.mcap").write_bytes(b"\x89MCAP")  # a recorder killed while writing the magic
     (tmp / "bad.toml").write_text("[run\n")
     (tmp / "unknown.toml").write_text("[run]\nspeed = 3\n")
     (tmp / "links.toml").write_text("[chain]\nn_links = 1\n")
@@ -58,6 +59,9 @@ CASES = [
     (["replay", "{tmp}/missing.mcap"], EXIT_USAGE, "rdlmpc: error: replay: no such file: {tmp}/missing.mcap"),
     (["replay", "{tmp}/other.mcap"], EXIT_USAGE,
      "rdlmpc: error: replay: {tmp}/other.mcap: not an rdlmpc recording: no rdlmpc.config metadata"),
+    (["replay", "{tmp}/cut.mcap"], EXIT_USAGE,
+     "rdlmpc: error: replay: {tmp}/cut.mcap: not an rdlmpc recording: no rdlmpc.config metadata (the file is cut "
+     "short, 5 bytes unreadable: its recorder was killed before it wrote the metadata)"),
     (["replay", "{tmp}/other.mcap", "--plot", "{tmp}/notes.txt"], EXIT_USAGE,
      "rdlmpc: error: --plot: {tmp}/notes.txt exists and is not a directory"),
     (["replay", "{tmp}/other.mcap", "--export", "csv", "{tmp}/notes.txt"], EXIT_USAGE,
