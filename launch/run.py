@@ -31,12 +31,14 @@ from pathlib import Path
 import zenoh
 
 from ..plant.node import expected_nodes
+from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.mcaplog import recorded_count
 from ..protocol.messages import PlantStats, RunEvent
 from .problemcache import DiskProblemCache, cache_dir, precompile
-from ..plant.system import ConfigError
+from .progress import Progress
+from .provenance import PROVENANCE_ENV, provenance
 from .security import LAUNCHER, MODE_ENV, RunSecurity, node_names
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
 from .transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
@@ -91,12 +93,13 @@ def run_dir_of(out: Path) -> Path:
 def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None,
              zenoh_config: str | None = None, restart_agents: bool = True,
              security: RunSecurity | None = None, mode: str = "external",
-             node_files: dict[str, str] | None = None) -> LaunchPlan:
+             node_files: dict[str, str] | None = None, origin: dict[str, str] | None = None) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
 
     With ``security`` each process gets its own credentials in its environment; ``mode`` (what
     the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
-    config per node (``--deploy``), instead of ``zenoh_config`` for all.
+    config per node (``--deploy``), instead of ``zenoh_config`` for all. ``origin``: the launcher's
+    :func:`~rdlmpc.launch.provenance.provenance`, which the recorder writes into the metadata.
     """
     def zc(name: str) -> str | None:
         return node_files[name] if node_files else zenoh_config
@@ -105,6 +108,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     run_dir = run_dir_of(out)
     config_path = run_dir / "config.json"
     base = node_env()
+    if origin is not None:
+        base[PROVENANCE_ENV] = json.dumps(origin)
 
     def env(name: str) -> dict[str, str]:
         return {**base, **(security.env(name) if security is not None else {MODE_ENV: mode})}
@@ -151,7 +156,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
            progress: bool = True, ready_timeout: float = 120.0, run: str | None = None,
            restart_agents: bool = True, insecure: bool = False,
            security: RunSecurity | None = None, port: int | None = None,
-           deploy: Path | None = None) -> LaunchResult:
+           deploy: Path | None = None, overwrite: bool = False) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
@@ -159,7 +164,8 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     ``security`` to choose them, e.g. in a test); ``insecure`` turns that off, loudly. ``port``:
     the embedded router's TCP port on 127.0.0.1 (default: a free one). ``deploy``: with
     ``connect``, the folder ``rdlmpc deploy`` wrote; each node (and the launcher) then logs in
-    with its own ``<node>.json5`` from it, as the router's access-control list expects.
+    with its own ``<node>.json5`` from it, as the router's access-control list expects. An
+    existing ``out`` is refused (ConfigError) unless ``overwrite``.
     """
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect)  # checked before anything starts
@@ -167,7 +173,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     else:
         node_files = None
     out = Path(out).resolve()
-    lock = claim_out(out)  # held until this function returns: one run per --out at a time
+    lock = claim_out(out, overwrite=overwrite)  # held until this function returns: one run per --out at a time
     try:
         return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
@@ -176,12 +182,15 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         lock.close()
 
 
-def claim_out(out: Path):
+def claim_out(out: Path, *, overwrite: bool = False):
     """Check ``out`` can be written and take its lock (``<out>.lock``, an exclusive ``flock``).
 
-    Raises ConfigError with one line when the place is not writable, ``out`` is a directory, or
+    Raises ConfigError with one line when the place is not writable, ``out`` is a directory,
     another run holds the lock (two runs on one path would truncate each other's recording and
-    share their logs). The lock is released when the returned file is closed, or the process ends.
+    share their logs), or ``out`` exists and ``overwrite`` is not set (the default
+    ``runs/run.mcap`` was silently replaced by every run). The lock is taken before the
+    existence check, so a run refused because another is writing says that, not "exists".
+    The lock is released when the returned file is closed, or the process ends.
     """
     import fcntl
 
@@ -199,6 +208,9 @@ def claim_out(out: Path):
         lock.close()
         raise ConfigError(f"--out: another run is writing {out} now (it holds {out.name}.lock); "
                           "choose another path or wait for it") from None
+    if out.exists() and not overwrite:
+        lock.close()
+        raise ConfigError(f"--out: {out} exists; give --overwrite to replace it, or another path")
     return lock
 
 
@@ -235,7 +247,7 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
-                        security=security, mode=mode, node_files=node_files)
+                        security=security, mode=mode, node_files=node_files, origin=provenance())
         plan.run_dir.mkdir(parents=True, exist_ok=True)
         plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
         # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
@@ -355,7 +367,7 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
         if all_seen():
             res.ready_s = time.monotonic() - t_start
             _say(progress, f"all {len(plan.expected)} nodes ready in {res.ready_s:.1f} s")
-        last_print = 0.0
+        bar = Progress(T, "tick", enabled=progress)
         last_rss = 0.0
         was_ready = False
         while not stop.is_set() and not res.died and not res.reason:
@@ -380,9 +392,8 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             if time.monotonic() - last_rss > 1.0:
                 last_rss = time.monotonic()
                 _sample_rss(sup, res.peak_rss_mb)
-            if progress and stats and time.monotonic() - last_print > 1.0:
-                last_print = time.monotonic()
-                _bar(len(stats), T, stats[-1].deadline_misses_total)
+            if stats:
+                bar.update(len(stats), f"deadline misses {stats[-1].deadline_misses_total}")
             stop.wait(0.05)
         # The plant is done (or something failed): let the recorder finish the file by itself.
         end = time.monotonic() + 15.0
@@ -393,9 +404,9 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
         if len(stats) < T:
             _peer_changes(changes, res, publish, progress, t_start)
         reports = sup.shutdown()
-        if progress and stats:
-            _bar(len(stats), T, stats[-1].deadline_misses_total)
-            print(file=sys.stderr)
+        if stats:
+            bar.update(len(stats), f"deadline misses {stats[-1].deadline_misses_total}")
+        bar.close()
         for name, rep in reports.items():
             if rep.returncode not in (0, None) and rep.signal_needed is None:
                 if not any(d.startswith(name) for d in res.died):
@@ -463,13 +474,6 @@ def _sample_rss(sup: Supervisor, peak: dict[str, float]) -> None:
 def _say(on: bool, text: str) -> None:
     if on:
         print(text, file=sys.stderr, flush=True)
-
-
-def _bar(k: int, T: int, misses: int) -> None:
-    width = 30
-    filled = int(width * k / max(T, 1))
-    print(f"\r[{'#' * filled}{'.' * (width - filled)}] tick {k}/{T}  deadline misses {misses}",
-          end="", file=sys.stderr, flush=True)
 
 
 __all__ = ["LaunchPlan", "LaunchResult", "describe", "launch", "new_run_id"]
