@@ -84,10 +84,16 @@ def _output_dir(path: str, flag: str) -> Path:
 
 
 def _zenoh_config(path: str | None) -> None:
-    """A ``--zenoh-config`` that exists and that Zenoh parses, checked before anything opens."""
+    """A ``--zenoh-config`` (else ``$ZENOH_CONFIG``, Zenoh's own convention) that exists and that
+    Zenoh parses, checked before anything opens."""
+    from .zenohcfg import ZENOH_CONFIG_ENV
+
+    flag = "--zenoh-config"
+    if path is None:
+        path, flag = os.environ.get(ZENOH_CONFIG_ENV) or None, ZENOH_CONFIG_ENV
     if path is None:
         return
-    _input_file(path, "--zenoh-config")
+    _input_file(path, flag)
     import zenoh
 
     try:
@@ -98,7 +104,7 @@ def _zenoh_config(path: str | None) -> None:
         where, what = re.search(r"--> (\d+):(\d+)", text), re.search(r"^\s*= (.+)$", text, re.M)
         if where and what:
             text = f"not valid JSON5 at line {where[1]}, column {where[2]}: {what[1]}"
-        raise ConfigError(f"--zenoh-config: {path}: {_one_line(text)}") from None
+        raise ConfigError(f"{flag}: {path}: {_one_line(text)}") from None
 
 
 def _endpoints(endpoints: list[str] | None, flag: str) -> None:
@@ -298,6 +304,11 @@ def parser() -> argparse.ArgumentParser:
                       help="the reference of every table with defaults (docs/config.md)")
     sc = csub.add_parser("schema", help="the JSON Schema of a config file, for editors (docs/config.schema.json)")
     sc.add_argument("--out", help="write it to this file instead of stdout")
+    ly = csub.add_parser("layout", help="a Foxglove layout for the config's recordings (docs/foxglove/)")
+    ly.add_argument("--config", help="TOML config file")
+    ly.add_argument("--preset", default=None, help=f"named preset, one of {', '.join(PRESETS)} (default: paper)")
+    ly.add_argument("--agents", type=int, help="scale the generator to N agents, as `rdlmpc run --agents N`")
+    ly.add_argument("--out", help="write it to this file instead of stdout")
 
     rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
     rp.add_argument("file")
@@ -505,8 +516,13 @@ def _config_cmd(args: argparse.Namespace) -> int:
 
     from ..protocol import configref
 
-    if args.config_cmd == "schema":
-        text = json.dumps(configref.json_schema(), indent=2) + "\n"
+    if args.config_cmd in ("schema", "layout"):
+        if args.config_cmd == "layout":
+            from .foxglove import layout
+
+            text = json.dumps(layout(_config(args).system_spec), indent=1) + "\n"
+        else:
+            text = json.dumps(configref.json_schema(), indent=2) + "\n"
         if args.out:
             try:
                 Path(args.out).write_text(text)

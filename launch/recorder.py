@@ -116,7 +116,9 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
     wake = threading.Event()
     state = {"finished_at": None, "own_stop": False}
 
-    with McapRecorder(out, metadata=meta, run=run, n_links=cfg.n_agents) as rec, \
+    # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
+    sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
+    with McapRecorder(out, metadata=meta, run=run, n_links=cfg.n_agents, sim_clock=sim_clock) as rec, \
             shutdown_signals(raise_on_repeat=False) as stop, \
             NodeTransport("recorder", run, connect, cfg.n_agents, zenoh_config=zenoh_config,
                           limits=limits_for(cfg)) as tr:

@@ -36,7 +36,7 @@ from typing import Any
 
 import zenoh
 
-from ..protocol.keys import EVENTS_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node
+from ..protocol.keys import EVENTS_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node, message_type_for_key
 from ..protocol.messages import MESSAGE_TYPES, Heartbeat, Message, ProtocolError, RunEvent
 from ..protocol.ratelimit import RateLimits
 from .security import client_extra, credentials_from_env
@@ -79,6 +79,17 @@ def _key_node(key: str) -> str | None:
 #: ``RDLMPC_RATE_LIMITS=off`` in a node's environment turns the per-key rate limits off (to
 #: measure what they cost or save: ``benchmarks/flood.py``); on by default.
 RATE_LIMITS_ENV = "RDLMPC_RATE_LIMITS"
+
+
+#: what every payload is: msgpack, with the message's schema name (``rdlmpc.Estimate``, ...)
+WIRE_ENCODING = "application/msgpack"
+
+
+def wire_encoding(cls: type[Message] | None) -> zenoh.Encoding:
+    """The Zenoh encoding of a put of ``cls``: ``application/msgpack;<SCHEMA>``, so a generic
+    subscriber or storage knows what it holds without decoding it."""
+    base = zenoh.Encoding(WIRE_ENCODING)
+    return base if cls is None else base.with_schema(cls.SCHEMA)
 
 
 def limits_for(cfg: Any) -> RateLimits | None:
@@ -387,11 +398,13 @@ class NodeTransport:
         assert self.session is not None
         pub = self._pubs.get(key)
         if pub is None:
+            encoding = wire_encoding(message_type_for_key(key))
             if key.endswith(f"/{EVENTS_TOPIC}"):
-                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                pub = self.session.declare_publisher(key, encoding=encoding,
+                                                     congestion_control=zenoh.CongestionControl.BLOCK,
                                                      priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
             else:
-                pub = self.session.declare_publisher(key)
+                pub = self.session.declare_publisher(key, encoding=encoding)
             self._pubs[key] = pub
         return pub
 

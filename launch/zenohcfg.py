@@ -47,6 +47,7 @@ Traps (zenoh-python 1.10)
 from __future__ import annotations
 
 import json
+import os
 import socket
 import threading
 import time
@@ -76,7 +77,14 @@ def _set(conf: zenoh.Config, key: str, value: Any) -> None:
     conf.insert_json5(key, json.dumps(value))
 
 
+#: Zenoh's environment variable for a config file (zenohd and the Zenoh tools read it too); an
+#: explicit ``--zenoh-config`` wins over it. rdlmpc still sets mode, endpoints and scouting.
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+
+
 def _base(zenoh_config_file: str | Path | None) -> zenoh.Config:
+    if zenoh_config_file is None:
+        zenoh_config_file = os.environ.get(ZENOH_CONFIG_ENV) or None
     if zenoh_config_file is None:
         return zenoh.Config()
     return zenoh.Config.from_file(str(zenoh_config_file))

@@ -9,12 +9,25 @@ Layout of a recording
 * per key expression, created on first use:
   - raw channel, topic = the Zenoh key, message_encoding ``msgpack``, holding
     the payload bytes exactly as received (metadata ``valid=true``);
-  - view channel ``/view/<key>``, message_encoding ``json``: ``to_json_dict()``
-    with NaN/Inf as null (for Foxglove and friends);
+  - view channel :func:`view_topic` (``/link/0/estimate``, ``/plant/truth``: the key
+    without ``rdlmpc/<run>/v1``, so a Foxglove layout works for every run; the run id is
+    in the metadata and in the channel's ``view_of``), message_encoding ``json``:
+    ``to_json_dict()`` with NaN/Inf as null (for Foxglove and friends);
+* every run event also as a ``foxglove.Log`` on ``/log`` (Foxglove's log panel): the
+  node as ``name``, ``event: detail`` as ``message``, a level from the event;
 * payloads that fail strict decoding (or sit on a key that does not match
   their type) go, still byte-exact, to a schema-less raw channel with the same
   topic and metadata ``valid=false``, and a JSON note (key, reason, size) to
   ``/rejected``. Nothing received is dropped.
+
+Times
+-----
+``publish_time`` is when the recorder received the sample (its wall clock, ns), always.
+``log_time`` is the same in real time; in lockstep (``sim_clock``) it is simulated time,
+``t0 + k Ts`` for a message of tick ``k``, so Foxglove's timeline shows the simulated
+seconds evenly (a lockstep run computes 20 s of simulation in a few wall seconds, unevenly).
+A sample without a tick (one that does not decode) gets the newest tick's time.
+:func:`read_run` returns the receive times.
 
 Durability
 ----------
@@ -40,13 +53,63 @@ from mcap.records import Chunk, Footer, Message as McapMessage, Metadata, Channe
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from .keys import key_for
-from .messages import Message, ProtocolError, decode_any
+from .keys import ROOT, VERSION_CHUNK, key_for
+from .messages import Message, ProtocolError, RunEvent, decode_any
 
-__all__ = ["McapRecorder", "RunLog", "read_run", "VIEW_PREFIX", "REJECTED_TOPIC"]
+__all__ = ["McapRecorder", "RunLog", "read_run", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA"]
 
-VIEW_PREFIX = "/view/"
 REJECTED_TOPIC = "/rejected"
+LOG_TOPIC = "/log"
+#: Foxglove's log message, as JSON Schema (https://docs.foxglove.dev/docs/sdk/schemas/log)
+LOG_SCHEMA = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "title": "time", "description": "Timestamp of log message",
+                      "properties": {"sec": {"type": "integer", "minimum": 0},
+                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
+        "level": {"type": "integer", "title": "foxglove.LogLevel", "description": "Log level",
+                  "oneOf": [{"title": t, "const": i} for i, t in
+                            enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
+        "message": {"type": "string", "description": "Log message"},
+        "name": {"type": "string", "description": "Process or node name"},
+        "file": {"type": "string", "description": "Filename"},
+        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
+    },
+}
+LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
+#: run events that say something went wrong (the others are INFO)
+_WARNING_EVENTS = frozenset({"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised"})
+_ERROR_EVENTS = frozenset({"failed", "died"})
+
+
+def view_topic(key: str) -> str:
+    """The JSON view's topic of Zenoh key ``key``: ``/`` + the key after ``rdlmpc/<run>/v1``.
+
+    Stable across runs (a saved Foxglove layout keeps working); a key outside that layout
+    keeps its whole name.
+    """
+    parts = key.split("/")
+    if len(parts) > 3 and parts[0] == ROOT and parts[2] == VERSION_CHUNK:
+        return "/" + "/".join(parts[3:])
+    return "/" + key
+
+
+def _log_record(ev: RunEvent, t_ns: int) -> bytes:
+    """``ev`` as a foxglove.Log (JSON)."""
+    text = f"{ev.event}: {ev.detail}" if ev.detail else ev.event
+    return json.dumps({"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
+                       "level": _log_level(ev.event), "message": text, "name": ev.node, "file": "",
+                       "line": 0}).encode()
+
+
+def _log_level(event: str) -> int:
+    if event in _ERROR_EVENTS or event.startswith("log.error"):
+        return LOG_ERROR
+    if event in _WARNING_EVENTS or event.startswith("log.warning"):
+        return LOG_WARNING
+    return LOG_INFO
 _MAGIC = b"\x89MCAP0\r\n"
 _PROFILE = ""  # no well-known profile fits (msgpack + json channels)
 _LIBRARY = "rdlmpc.protocol.mcaplog"
@@ -106,6 +169,8 @@ class McapRecorder:
         (monotonic) passed since the last flush; None disables it.
     fsync : bool
         Also ``os.fsync`` on flush (survives power loss, not only SIGKILL).
+    sim_clock : (int, float), optional
+        ``(t0_ns, Ts)``: in lockstep, ``log_time`` is ``t0 + k Ts`` (module notes).
 
     Notes
     -----
@@ -130,6 +195,7 @@ class McapRecorder:
         n_links: int | None = None,
         flush_interval: float | None = 1.0,
         fsync: bool = True,
+        sim_clock: tuple[int, float] | None = None,
     ) -> None:
         compression = _default_compression() if compression is None else compression
         if compression not in _COMPRESSION:
@@ -143,6 +209,8 @@ class McapRecorder:
         self._n_links = n_links
         self._flush_interval = flush_interval
         self._fsync = fsync
+        self._sim_clock = sim_clock
+        self._sim_now: int | None = None  # the newest tick's simulated time (ns), for samples without one
         self._file: IO[bytes] = open(self.path, "wb")
         self._writer = Writer(
             self._file,
@@ -190,7 +258,7 @@ class McapRecorder:
             ids = self._schemas[cls] = (raw, view)
         return ids
 
-    def _channel(self, kind: str, topic: str, cls: type[Message] | None) -> int:
+    def _channel(self, kind: str, topic: str, cls: type[Message] | None, of: str = "") -> int:
         cid = self._channels.get((kind, topic))
         if cid is not None:
             return cid
@@ -202,8 +270,11 @@ class McapRecorder:
         elif kind == "view":
             assert cls is not None
             cid = self._writer.register_channel(
-                topic, "json", self._schema_ids(cls)[1], {"view_of": topic[len(VIEW_PREFIX):]}
+                topic, "json", self._schema_ids(cls)[1], {"view_of": of}
             )
+        elif kind == "log":
+            schema = self._writer.register_schema("foxglove.Log", "jsonschema", json.dumps(LOG_SCHEMA).encode())
+            cid = self._writer.register_channel(topic, "json", schema, {})
         elif kind == "invalid":
             cid = self._writer.register_channel(topic, "msgpack", 0, {"valid": "false"})
         else:  # "note"
@@ -241,9 +312,10 @@ class McapRecorder:
         payload : bytes
             Payload exactly as received.
         log_time_ns : int
-            Reception time [ns].
+            Reception time [ns]: the record's ``publish_time``, and its ``log_time`` unless
+            the recorder has a ``sim_clock``.
         publish_time_ns : int, optional
-            Publication time [ns]; defaults to `log_time_ns`.
+            Overrides the record's ``publish_time`` (defaults to `log_time_ns`).
 
         Returns
         -------
@@ -273,6 +345,8 @@ class McapRecorder:
                 view = json.dumps(msg.to_json_dict(), allow_nan=False).encode()
             except Exception as exc:  # noqa: BLE001 - anything undecodable is data
                 reason = str(exc) if isinstance(exc, ProtocolError) else repr(exc)
+                if self._sim_now is not None:
+                    log_time = self._sim_now
                 self._add(self._channel("invalid", key, None), key, log_time, payload, publish_time)
                 note = json.dumps({"key": key, "reason": reason, "size": len(payload)}).encode()
                 self._add(
@@ -282,9 +356,16 @@ class McapRecorder:
                 self.rejected += 1
             else:
                 cls = type(msg)
+                if self._sim_clock is not None:
+                    t0, Ts = self._sim_clock
+                    log_time = t0 + round(max(msg.k, 0) * Ts * 1e9)
+                    self._sim_now = max(self._sim_now or log_time, log_time)
                 self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
-                vtopic = VIEW_PREFIX + key
-                self._add(self._channel("view", vtopic, cls), vtopic, log_time, view, publish_time)
+                vtopic = view_topic(key)
+                self._add(self._channel("view", vtopic, cls, of=key), vtopic, log_time, view, publish_time)
+                if isinstance(msg, RunEvent):
+                    self._add(self._channel("log", LOG_TOPIC, None), LOG_TOPIC, log_time,
+                              _log_record(msg, log_time), publish_time)
                 self.written += 1
                 ok = True
             self.maybe_flush()
@@ -401,17 +482,19 @@ class RunLog:
     Attributes
     ----------
     metadata : dict[str, dict[str, str]]
-    messages : list of (key, log_time_ns, Message)
-        Valid samples in file order, decoded with the current definitions.
+    messages : list of (key, received_ns, Message)
+        Valid samples in file order, decoded with the current definitions, with the
+        recorder's receive time (the record's ``publish_time``).
     counts : dict[str, int]
-        Messages per channel topic (raw keys, ``/view/...``, ``/rejected``).
+        Messages per channel topic (raw keys, views such as ``/link/0/estimate``,
+        ``/log``, ``/rejected``).
     truncated : bool
         The file has no footer (recorder killed); read linearly.
     lost_bytes : int
         Bytes after the last complete record (0 if not truncated).
     undecodable : int
         Raw samples that do not decode (recorded as rejected, or failing now).
-    rejected : list of (key, log_time_ns, bytes)
+    rejected : list of (key, received_ns, bytes)
         Those raw payloads.
     """
 
@@ -493,7 +576,7 @@ def _read_linear(data: bytes, log: RunLog) -> None:
             elif isinstance(r, McapMessage):
                 ch = channels.get(r.channel_id)
                 if ch is not None:
-                    _collect(log, ch, r.log_time, r.data)
+                    _collect(log, ch, r.publish_time, r.data)
             elif isinstance(r, Metadata):
                 log.metadata[r.name] = dict(r.metadata)
         if isinstance(record, Footer):
@@ -534,7 +617,7 @@ def read_run(path: str | os.PathLike) -> RunLog:
             if summary is None:
                 raise McapError("no summary")
             for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                _collect(log, channel, message.log_time, message.data)
+                _collect(log, channel, message.publish_time, message.data)
             for md in reader.iter_metadata():
                 log.metadata[md.name] = dict(md.metadata)
         except Exception:  # noqa: BLE001 - truncated/corrupt: fall back

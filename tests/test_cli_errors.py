@@ -205,3 +205,18 @@ def test_the_overwrite_flag_passes_the_existence_check(tmp_path: Path) -> None:
             claim_out(out, overwrite=True)
     finally:
         lock.close()
+
+
+def test_zenoh_config_from_the_environment_is_honoured_and_checked(tmp_path: Path, capsys, monkeypatch) -> None:
+    """``$ZENOH_CONFIG`` (Zenoh's convention) is the base of every session when no
+    ``--zenoh-config`` is given; a missing one is one line naming the variable."""
+    from rdlmpc.launch.zenohcfg import ZENOH_CONFIG_ENV, client_config
+
+    conf = tmp_path / "site.json5"
+    conf.write_text('{ transport: { auth: { usrpwd: { user: "site-user", password: "pw" } } } }')
+    monkeypatch.setenv(ZENOH_CONFIG_ENV, str(conf))
+    assert client_config(["tcp/127.0.0.1:1"]).get_json("transport/auth/usrpwd/user") == '"site-user"'
+    monkeypatch.setenv(ZENOH_CONFIG_ENV, str(tmp_path / "nope.json5"))
+    rc = main(["run", "--out", str(tmp_path / "x.mcap")])
+    _check(capsys.readouterr().err, rc, EXIT_USAGE,
+           f"rdlmpc: error: ZENOH_CONFIG: no such file: {tmp_path / 'nope.json5'}", tmp_path)

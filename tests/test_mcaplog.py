@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from rdlmpc.protocol.keys import key_for
-from rdlmpc.protocol.mcaplog import REJECTED_TOPIC, VIEW_PREFIX, McapRecorder, read_run
+from rdlmpc.protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, McapRecorder, read_run, view_topic
 from rdlmpc.protocol.messages import (
     MESSAGE_TYPES,
     Certificate,
@@ -30,6 +30,7 @@ from rdlmpc.protocol.messages import (
     ProtocolError,
     RunEvent,
     by_schema,
+    decode_any,
 )
 
 RUN = "rec-1"
@@ -128,7 +129,7 @@ def test_round_trip_bit_exact(tmp_path, compression):
     assert log.metadata["rdlmpc.recorder"]["written"] == str(len(ALL))
     for key in {k for k, _, _ in ALL}:
         n = sum(1 for k, _, _ in ALL if k == key)
-        assert log.counts[key] == n and log.counts[VIEW_PREFIX + key] == n
+        assert log.counts[key] == n and log.counts[view_topic(key)] == n
     assert len(log.of_type(PlantTruth)) == 40
 
 
@@ -149,12 +150,19 @@ def test_official_reader_schemas_and_encodings(tmp_path):
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
-        assert summary is not None and summary.statistics.message_count == 2 * len(ALL)
+        n_events = sum(1 for k, _, _ in ALL if k.endswith("/events"))
+        assert summary is not None and summary.statistics.message_count == 2 * len(ALL) + n_events
         assert len(summary.chunk_indexes) > 1
+        logs = []
         for schema, channel, message in reader.iter_messages():
             assert schema is not None and schema.encoding == "jsonschema"
-            if channel.topic.startswith(VIEW_PREFIX):
-                key = channel.topic[len(VIEW_PREFIX):]
+            if channel.topic == LOG_TOPIC:  # run events as foxglove.Log
+                assert schema.name == "foxglove.Log" and _strict_json(schema.data) == LOG_SCHEMA
+                logs.append(_strict_json(message.data))
+                continue
+            if channel.message_encoding == "json":
+                key = channel.metadata["view_of"]
+                assert channel.topic == view_topic(key) and "rdlmpc/" not in channel.topic  # no run id
                 assert channel.message_encoding == "json"
                 cls = by_schema(schema.name.removesuffix(".json"))
                 assert schema.name == cls.SCHEMA + ".json"
@@ -177,6 +185,32 @@ def test_official_reader_schemas_and_encodings(tmp_path):
     assert seen_raw == seen_view == len(ALL)
     assert nan_nulls > 0
     assert names == {"config", "versions", "rdlmpc.recorder"}
+    assert len(logs) == n_events and logs[0]["name"] == "plant" and logs[0]["message"] == "ready: 0"
+    t_first = next(t for k, _, t in ALL if k.endswith("/events"))
+    assert logs[0]["level"] == 2 and logs[0]["timestamp"] == {"sec": t_first // 10**9, "nsec": t_first % 10**9}
+
+
+def test_lockstep_log_time_is_simulated_time_and_readers_get_receive_times(tmp_path):
+    """With a sim clock (t0, Ts), log_time = t0 + k Ts exactly (integer ns: the rounding of
+    k Ts * 1e9 to the nearest ns is the only approximation, < 1 ns), publish_time = receive time;
+    read_run returns the receive times; a sample that does not decode gets the newest tick's time."""
+    path = tmp_path / "sim.mcap"
+    t0, Ts = 1_700_000_000_000_000_000, 0.1
+    items = ALL[:200]
+    with McapRecorder(path, metadata=META, sim_clock=(t0, Ts)) as rec:
+        for key, payload, t in items:
+            assert rec.write(key, payload, t)
+        assert not rec.write(items[-1][0], b"\x00junk", 123)
+    newest = max(decode_any(p).k for _, p, _ in items)
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.metadata.get("valid") == "false":
+                assert message.log_time == t0 + round(newest * Ts * 1e9) and message.publish_time == 123
+            elif channel.topic != REJECTED_TOPIC and channel.message_encoding == "msgpack":
+                k = by_schema(_schema.name).decode(message.data).k
+                assert message.log_time == t0 + round(k * Ts * 1e9)
+    log = read_run(path)
+    assert [(key, t) for key, t, _ in log.messages] == [(key, t) for key, _, t in items]
 
 
 def test_truncated_file_recovers_everything_flushed(tmp_path):

@@ -126,7 +126,7 @@ def test_lockstep_n3_every_message_once_and_equal_to_reference(tmp_path: Path) -
             assert schema is None or schema.encoding == "jsonschema"
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert n_json > 0
-    assert any(t.startswith("/view/") for t in encodings)
+    assert "/plant/truth" in encodings and "/link/0/estimate" in encodings  # stable view topics: no run id
     assert {e for t, e in encodings.items() if not t.startswith("/")} == {"msgpack"}
     assert {"rdlmpc.config", "rdlmpc.model", "rdlmpc.versions"} <= set(meta)
     check_model_metadata(out, meta["rdlmpc.model"], s)

@@ -136,7 +136,8 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
         with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0"))
                                       )) as s:
             ticks: list[int] = []
-            sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: ticks.append(len(ticks)))
+            sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: ticks.append(len(ticks)) or seen.setdefault(
+                "encoding", str(smp.encoding)))
             wait_until(lambda: len(ticks) >= 3, 120, "tick 3")
             est = s.declare_publisher(link_key(run, 0, "estimate"), congestion_control=zenoh.CongestionControl.BLOCK)
             meas = s.declare_publisher(link_key(run, 0, "measurement"))
@@ -159,6 +160,7 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
         helper.join(120)
         dump_run_logs(out)
     assert seen.get("flooded") == FLOOD
+    assert seen.get("encoding") == "application/msgpack;rdlmpc.PlantStats"  # Zenoh's encoding on every put
     assert res.completed, res.reason
     assert_matches_reference(out, tol=0.0)  # bit for bit: the real estimates got through
     s = summarise(str(out))

@@ -1,0 +1,75 @@
+"""A Foxglove layout for a run's system: per agent, x against x-hat, u, gamma; the deadline misses.
+
+The recording's JSON views have stable topics (``/plant/truth``, ``/link/<i>/estimate``,
+:func:`~rdlmpc.protocol.mcaplog.view_topic`), so one layout serves every run of a system:
+``rdlmpc config layout [--preset P | --config F] --out layout.json``, then *Import layout* in
+Foxglove and open any recording of that system. ``docs/foxglove/paper.json`` is the paper
+preset's. Plots use the message's log time (simulated time in lockstep).
+
+Panels: for each agent a plot of its true state (``/plant/truth.x``) with its prior estimate
+(``/link/<i>/estimate.x_prior``), a plot of its input (``/link/<i>/control.u``) and a plot of
+its certificate's ``gamma``; one plot of the plant's deadline misses; the log panel on ``/log``
+(the run events). Large systems get the first :data:`MAX_AGENTS_SHOWN` agents (a layout of 64
+agents' plots is unreadable; the overview figure of ``rdlmpc replay --plot`` covers them).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..plant.system import System
+
+__all__ = ["layout", "MAX_AGENTS_SHOWN", "paths"]
+
+MAX_AGENTS_SHOWN = 8
+
+
+def _plot(title: str, series: list[tuple[str, str]]) -> dict[str, Any]:
+    return {
+        "foxglovePanelTitle": title,
+        "paths": [{"value": v, "label": label, "enabled": True, "timestampMethod": "receiveTime"}
+                  for v, label in series],
+        "showXAxisLabels": True,
+        "showYAxisLabels": True,
+        "showLegend": True,
+        "legendDisplay": "floating",
+        "isSynced": True,
+        "xAxisVal": "timestamp",
+    }
+
+
+def _tree(ids: list[Any], direction: str = "column") -> Any:
+    """A balanced split tree of the panels (Foxglove's mosaic layout)."""
+    if len(ids) == 1:
+        return ids[0]
+    half = len(ids) // 2
+    other = "row" if direction == "column" else "column"
+    return {"direction": direction, "first": _tree(ids[:half], other), "second": _tree(ids[half:], other),
+            "splitPercentage": 100.0 * half / len(ids)}
+
+
+def layout(system: System) -> dict[str, Any]:
+    """The layout (Foxglove's JSON) for ``system``'s recordings."""
+    panels: dict[str, dict[str, Any]] = {}
+    xs = system.state_slices
+    rows: list[Any] = []
+    for i, agent in enumerate(system.agents[:MAX_AGENTS_SHOWN]):
+        state = [(f"/plant/truth.x[{xs[i].start + h}]", f"{name} true") for h, name in enumerate(agent.state_names)]
+        state += [(f"/link/{i}/estimate.x_prior[{h}]", f"{name} estimate") for h, name in enumerate(agent.state_names)]
+        ids = [f"Plot!x{i}", f"Plot!u{i}", f"Plot!g{i}"]
+        panels[ids[0]] = _plot(f"{agent.name}: state, true and estimated", state)
+        panels[ids[1]] = _plot(f"{agent.name}: input", [(f"/link/{i}/control.u[{h}]", name)
+                                                        for h, name in enumerate(agent.input_names)])
+        panels[ids[2]] = _plot(f"{agent.name}: gamma", [(f"/link/{i}/certificate.gamma", "gamma")])
+        rows.append(_tree(ids, "row"))
+    panels["Plot!misses"] = _plot("deadline misses (total)", [("/plant/stats.deadline_misses_total", "misses")])
+    panels["RosOut!log"] = {"foxglovePanelTitle": "run events", "topicToRender": "/log", "searchTerms": [],
+                            "minLogLevel": 1}
+    tail = {"direction": "row", "first": "Plot!misses", "second": "RosOut!log", "splitPercentage": 50.0}
+    return {"configById": panels, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1.0},
+            "layout": _tree([*rows, tail], "column")}
+
+
+def paths(lay: dict[str, Any]) -> list[str]:
+    """Every message path the layout's plots read (for checking them against a recording)."""
+    return [p["value"] for c in lay["configById"].values() for p in c.get("paths", [])]
