@@ -61,17 +61,28 @@ def test_deployment_files_are_private_and_complete(tmp_path: Path) -> None:
     assert len(set(users.values())) == len(users)  # a password per user
 
 
+def secured_run(cfg, tmp_path: Path, attack) -> tuple:
+    """``cfg`` through the launcher's secured router on a free port, with ``attack(run, endpoint,
+    sec)`` in a helper thread; returns the launch result, the recording and the run id."""
+    run, port = "t" + np.random.default_rng().bytes(6).hex(), free_port()
+    out = tmp_path / "run.mcap"
+    sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "run.logs")
+    helper = Background(lambda: attack(run, f"tcp/127.0.0.1:{port}", sec))
+    try:
+        res = launch(cfg, out, run=run, progress=False, security=sec, port=port)
+    finally:
+        helper.join(120)
+        dump_run_logs(out)
+    return res, out, run
+
+
 @pytest.mark.network
 @pytest.mark.timeout(300)
 def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_nothing(tmp_path: Path) -> None:
     cfg = preset("paper").replace(run={"duration": 3.0, "seed": 4})
-    run, port = "t" + np.random.default_rng().bytes(6).hex(), free_port()
-    out = tmp_path / "run.mcap"
-    sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "run.logs")
-    endpoint = f"tcp/127.0.0.1:{port}"
     seen: dict[str, object] = {}
 
-    def attack() -> None:
+    def attack(run: str, endpoint: str, sec: RunSecurity) -> None:
         # An outsider: the handshake refuses it (its open retries until its timeout, then fails).
         with pytest.raises(zenoh.ZError):
             zenoh.open(client_config([endpoint], connect_timeout=1.0)).close()
@@ -98,12 +109,7 @@ def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_no
             seen["forged"] = ATTEMPTS
             sub.undeclare()
 
-    helper = Background(attack)
-    try:
-        res = launch(cfg, out, run=run, progress=False, security=sec, port=port)
-    finally:
-        helper.join(60)
-        dump_run_logs(out)
+    res, out, run = secured_run(cfg, tmp_path, attack)
     assert seen.get("outsider_refused") and seen.get("forged") == ATTEMPTS
     assert res.completed, res.reason
     s = summarise(str(out))
@@ -126,13 +132,9 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
     undisturbed reference loop bit for bit), the recorder keeps every real message, and the
     ACL drops the measurement (only the plant may publish measurements)."""
     cfg = preset("paper").replace(run={"duration": 8.0, "seed": 4})  # 80 ticks: k + 60 is inside the run
-    run, port = "t" + np.random.default_rng().bytes(6).hex(), free_port()
-    out = tmp_path / "run.mcap"
-    sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "run.logs")
-    endpoint = f"tcp/127.0.0.1:{port}"
     seen: dict[str, object] = {}
 
-    def attack() -> None:
+    def attack(run: str, endpoint: str, sec: RunSecurity) -> None:
         with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0"))
                                       )) as s:
             ticks: list[int] = []
@@ -153,12 +155,7 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
             seen["flooded"] = FLOOD
             sub.undeclare()
 
-    helper = Background(attack)
-    try:
-        res = launch(cfg, out, run=run, progress=False, security=sec, port=port)
-    finally:
-        helper.join(120)
-        dump_run_logs(out)
+    res, out, _ = secured_run(cfg, tmp_path, attack)
     assert seen.get("flooded") == FLOOD
     assert seen.get("encoding") == "application/msgpack;rdlmpc.PlantStats"  # Zenoh's encoding on every put
     assert res.completed, res.reason
