@@ -15,14 +15,14 @@ a multi-process run reproduces the reference loop bit for bit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import block_diag
 
 from ..plant.system import Array, DiscreteSystem, System
 from ..plant.uncertainty import NoiseSpec, noise_of
-from .base import ControlDecision, LinkController, LocalObservation
+from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
 
 
@@ -58,6 +58,7 @@ class LinkAgent:
         self.controller = controller
         model = discrete.nominal[i]
         self.neighbours = model.neighbours
+        self._neighbour_dims = tuple(system.agents[j].n_x for j in self.neighbours)
         x0, S0 = initial_prior(system, i, sigma0)
         Q_w, R_v = noise_of(system.agents[i], noise)
         others = [system.agents[j] for j in self.neighbours]
@@ -131,6 +132,11 @@ class LinkAgent:
         obs = LocalObservation(k=k, x_hat=x_hat, z_hat=z_hat, neighbour_plans=tuple(o.plan for o in used),
                                neighbour_q_lmax=tuple(o.q_lmax for o in used))
         decision = self.controller.step(obs)
+        if decision.u_plan.size == 0 and decision.certificate is not None and len(decision.plan):
+            # no inputs planned by the controller itself: its certified law on its own prediction
+            z_plan = predict_neighbours(obs, len(decision.plan) + 1, self._neighbour_dims)[1:]
+            decision = replace(decision, u_plan=law_plan(decision.certificate, decision.plan, z_plan,
+                                                         self.system.agents[self.i].u_max))
         self.dkf.update(self._y, decision.u, nbs)
         cert = decision.certificate
         if cert is not None and np.all(np.isfinite(cert.Q)):

@@ -117,12 +117,47 @@ class ControlDecision:
         (the default, ``(0, 0)``, is read as "no plan" by every receiver).
     qp_status : str
         Status of the finite-horizon QP, or ``""`` when there is none.
+    u_plan : ndarray, shape (H, m)
+        Planned inputs ``u(k+1 .. k+H | k)``, saturated: what the plant applies while this
+        controller's next inputs miss their deadline (packetized predictive control,
+        :mod:`~rdlmpc.plant.policy`); ``(0, m)`` or the default ``(0, 0)``: none.
     """
 
     u: Array
     certificate: Certificate | None = None
     plan: Array = field(default_factory=lambda: np.zeros((0, 0)))
     qp_status: str = ""
+    u_plan: Array = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+def law_plan(cert: Certificate, x_plan: Array, z_plan: Array, u_max: Array) -> Array:
+    """The certified law ``u = F x + K z`` rolled out on a predicted trajectory, saturated.
+
+    ``x_plan[n] = x(k+1+n | k)`` and ``z_plan[n] = z(k+1+n)``, ``n < H``: the input plan of a
+    controller that has a certificate but no finite-horizon inputs of its own (packetized
+    predictive control, :mod:`~rdlmpc.plant.policy`). Non-finite gains give a non-finite plan,
+    which :func:`input_plan` drops.
+    """
+    H = min(len(x_plan), len(z_plan))
+    F, K = np.asarray(cert.F), np.asarray(cert.K)
+    return np.array([saturate(F @ x_plan[n] + (K @ z_plan[n] if K.size else 0.0), u_max) for n in range(H)]
+                    ).reshape(H, F.shape[0])
+
+
+def input_plan(d: ControlDecision, m: int, cols: slice | None = None) -> Array:
+    """``d.u_plan`` (its columns ``cols``) as an ``(H, m)`` array of finite values; ``(0, m)`` if none.
+
+    A plan with a non-finite value or of another width is dropped whole (the plant then
+    holds), never sent.
+    """
+    p = np.asarray(d.u_plan, dtype=float)
+    if p.ndim != 2 or p.shape[0] == 0:
+        return np.zeros((0, m))
+    if cols is not None:
+        p = p[:, cols]
+    if p.shape[1] != m or not np.all(np.isfinite(p)):
+        return np.zeros((0, m))
+    return p
 
 
 class LinkController(Protocol):

@@ -69,5 +69,7 @@ class DistributedMPC:
         z = predict_neighbours(obs, self.params.horizon, self.neighbour_dims)
         qp = self.qp.solve(x, z, self.P)
         if qp.ok:
-            return ControlDecision(u=saturate(qp.u[0], self.u_max), plan=qp.x[1:], qp_status=qp.status)
+            u_plan = np.array([saturate(u, self.u_max) for u in qp.u[1:]]).reshape(-1, qp.u.shape[1])
+            return ControlDecision(u=saturate(qp.u[0], self.u_max), plan=qp.x[1:], qp_status=qp.status,
+                                   u_plan=u_plan)
         return ControlDecision(u=saturate(self.F @ x, self.u_max), plan=np.zeros((0, self.n)), qp_status=qp.status)

@@ -45,7 +45,7 @@ from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.messages import (Certificate, Control, Estimate, Measurement, Message, ProtocolError, RunEvent,
                                  system_dims)
 from .agent import Outgoing
-from .base import ControlDecision
+from .base import ControlDecision, input_plan
 from .methods import central_agent, link_agent
 
 log = logging.getLogger("rdlmpc")
@@ -287,7 +287,8 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
         tr.count("nonfinite_input")
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
-    tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time))
+    tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time,
+                       plan=input_plan(d, u.shape[0])))
     try:
         cert = certificate_message(run, k, link, d, step_time, missing)
     except ProtocolError as exc:  # e.g. NaN in a solver answer: the input went out, the certificate cannot
@@ -342,7 +343,7 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
                 step_time = time.perf_counter() - t0
                 for i in range(N):
                     tr.publish(Control(run=run, k=k, link=i, u=d.u[us[i]], status=d.certificate.status,
-                                       step_time=step_time))
+                                       step_time=step_time, plan=input_plan(d, us[i].stop - us[i].start, us[i])))
                 cert = certificate_message(run, k, -1, d, step_time, [])
                 if cert is not None:
                     tr.publish(cert)

@@ -43,6 +43,10 @@ class Summary:
     missing: dict[str, int] = field(default_factory=dict)
     duplicated: dict[str, int] = field(default_factory=dict)
     deadline_misses: int = 0
+    #: What the plant applied to a link whose input missed, summed over links and ticks:
+    #: ``planned`` (the next element of its last plan), ``held`` (its last input, or its late
+    #: input one sample behind), ``zeroed`` (plant/policy.py)
+    missed_inputs: dict[str, int] = field(default_factory=lambda: {"planned": 0, "held": 0, "zeroed": 0})
     cost_per_link: list[float] = field(default_factory=list)
     bound_violations: int = 0
     certificates: int = 0
@@ -204,6 +208,8 @@ def summarise(path: str) -> Summary:
         elif isinstance(msg, PlantStats):
             u_by_k[msg.k] = np.array(msg.u_applied)
             s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
+            for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
+                s.missed_inputs[policy] += len(links)
             s.tick_walls.append(msg.tick_wall)
             if msg.u_applied.shape == u_max_all.shape:
                 s.bound_violations += int(np.sum(np.abs(msg.u_applied) > u_max_all + 1e-12))
@@ -273,6 +279,8 @@ def format_summary(s: Summary) -> str:
         lines.append(f"delivery: published {sum(s.published.values())}, recorded {sum(s.recorded.values())}, "
                      f"lost {s.lost_messages} ({len(s.nodes_reporting)} nodes reported their counts)")
     lines.append(f"deadline misses: {s.deadline_misses}   input bound violations: {s.bound_violations}")
+    if s.deadline_misses:
+        lines.append("missed inputs replaced by: " + ", ".join(f"{n} {p}" for p, n in s.missed_inputs.items()))
     if s.undecodable_by_key:
         worst = sorted(s.undecodable_by_key.items(), key=lambda kv: -kv[1])[:3]
         lines.append(f"undecodable samples: {sum(s.undecodable_by_key.values())} on {len(s.undecodable_by_key)} keys "

@@ -2,10 +2,11 @@
 
 Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
 Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for
-the tick. Either way a link whose input is missing is counted as a deadline miss and held
-(published in the stats): with the input it sent for the previous tick if that arrived late,
-during this tick (the link is alive, one sample behind: counted ``late_input``), else with its
-last input, and after ``zero_after`` consecutive ticks without any input from it, zero: the
+the tick. Either way a link whose input is missing is counted as a deadline miss and gets the
+input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its late
+message for the previous tick planned for this one (the link is alive, one sample behind:
+counted ``late_input``), else the next element of the last plan it sent (``planned``), else
+its last input (``held``), and once that has lasted ``zero_after`` ticks, zero: the
 documented fallback for a dead agent. Holding an older input or zeroing a link that is only
 late turned one overloaded tick of an unstable chain into a divergence. The input is always
 saturated to the bound before it is applied.
@@ -32,6 +33,7 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key, link_wildcard
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from .plant import SystemPlant
+from .policy import FRESH, HELD, LATE, PLANNED, SOURCES, ZEROED, LinkInputs, Sent, next_input
 
 log = logging.getLogger("rdlmpc")
 
@@ -71,8 +73,7 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
             if not tr.wait_matching(link_key(run, i, "measurement"), 5.0):
                 log.warning("measurement of link %d has no subscriber yet", i)
         tr.event("started", f"{T} ticks, mode {cfg.run.mode}")
-        last_u = np.zeros(system.n_inputs)
-        silent = np.zeros(N, dtype=int)
+        links = [LinkInputs.start(us[i].stop - us[i].start) for i in range(N)]
         missed_last: set[int] = set()  # links whose input missed the previous tick
         misses = 0
         t_next = time.monotonic()
@@ -93,33 +94,21 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
                 down = [i for i in range(N) if i not in got and peers.is_down(controller_of(i))]
                 if down:
                     tr.count("input_from_down_controller_missing", len(down))
-            u = last_u.copy()
-            held, zeroed = [], []
+            u = np.zeros(system.n_inputs)
+            by: dict[str, list[int]] = {s_: [] for s_ in SOURCES}
             for i in range(N):
-                if i in got:
-                    u[us[i]] = got[i]
-                    silent[i] = 0
-                    continue
-                misses += 1
-                if i in late:  # alive but one tick late: apply its newest input (one-sample delay)
-                    u[us[i]] = late[i]
-                    silent[i] = 0
-                    held.append(i)
-                    continue
-                silent[i] += 1
-                if silent[i] > cfg.run.zero_after:
-                    u[us[i]] = 0.0
-                    zeroed.append(i)
-                else:
-                    held.append(i)
-            if held or zeroed:
-                log.warning("tick %d: no input from links %s by the deadline (held %s, zeroed %s)", k,
-                            held + zeroed, held, zeroed)
+                u[us[i]], source, links[i] = next_input(links[i], k, got.get(i), late.get(i), cfg.run.zero_after)
+                by[source].append(i)
+            misses += N - len(by[FRESH])
+            held = by[HELD] + by[LATE]  # a late input is one sample behind: held, as before plans existed
+            if len(by[FRESH]) < N:
+                log.warning("tick %d: no input from links %s by the deadline (late %s, planned %s, held %s, "
+                            "zeroed %s)", k, sorted(set(range(N)) - set(by[FRESH])), by[LATE], by[PLANNED],
+                            by[HELD], by[ZEROED])
             applied = plant.apply(u)
-            last_u = applied
             tick_wall = time.monotonic() - t_tick
-            tr.publish(PlantStats(run=run, k=k, u_applied=applied, held=tuple(held), zeroed=tuple(zeroed),
-                                  deadline_misses_total=misses, tick_wall=tick_wall,
+            tr.publish(PlantStats(run=run, k=k, u_applied=applied, held=tuple(sorted(held)), zeroed=tuple(by[ZEROED]),
+                                  planned=tuple(by[PLANNED]), deadline_misses_total=misses, tick_wall=tick_wall,
                                   stage_cost=system.stage_cost(x, applied)))
         current["k"] = T
         # The final state x(T), so a recording holds the whole trajectory x(0..T): nothing is applied
@@ -136,12 +125,12 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
 
 
 def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool,
-             missed_last: set[int] | frozenset[int] = frozenset()) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+             missed_last: set[int] | frozenset[int] = frozenset()) -> tuple[dict[int, Sent], dict[int, Sent]]:
     """Inputs of tick ``k`` received before ``until`` (monotonic), and the late inputs of tick
     ``k - 1`` from the links in ``missed_last`` received meanwhile (counted ``late_input``); in
     lockstep, stop when all of ``k`` are in."""
-    got: dict[int, np.ndarray] = {}
-    late: dict[int, np.ndarray] = {}
+    got: dict[int, Sent] = {}
+    late: dict[int, Sent] = {}
     while True:
         if stop_early and len(got) == N:
             return got, late
@@ -155,7 +144,7 @@ def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: boo
         if isinstance(msg, PeerChange):
             continue  # re-check who is down
         if isinstance(msg, Control) and msg.k == k - 1 and msg.link in missed_last and msg.link not in late:
-            late[msg.link] = np.array(msg.u)
+            late[msg.link] = Sent(np.array(msg.u), np.array(msg.plan))
             tr.count("late_input")
             continue
         if not isinstance(msg, Control) or msg.k != k:
@@ -164,4 +153,4 @@ def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: boo
         if msg.link in got:
             tr.reject("duplicate_tick", f"Control link={msg.link} k={k} twice")
             continue
-        got[msg.link] = np.array(msg.u)
+        got[msg.link] = Sent(np.array(msg.u), np.array(msg.plan))

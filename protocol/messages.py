@@ -1075,6 +1075,7 @@ class Control(Message):
     """Input u_i(k) computed by agent i."""
 
     SCHEMA: ClassVar[str] = "rdlmpc.Control"
+    VERSION: ClassVar[int] = 2
     TOPIC: ClassVar[str] = "control"
     DIM_MIN: ClassVar[Mapping[str, int]] = {"m": 1}
 
@@ -1082,6 +1083,8 @@ class Control(Message):
     u: np.ndarray = _f(_Array(("m",)), "control input, shape (m,)")
     status: str = _f(_Str(), "controller status ('' allowed)")
     step_time: float = _f(_Float(minimum=0.0), "wall time of the agent's step that produced u [s]")
+    plan: np.ndarray = _f(_Array((None, "m")), "planned inputs u_i(k+1..k+H | k), shape (H, m), saturated; "
+                                               "what the plant applies if the next inputs miss (H = 0: none)")
 
 
 _NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K")
@@ -1153,7 +1156,7 @@ class PlantStats(Message):
     """What the plant applied at tick k and its deadline bookkeeping."""
 
     SCHEMA: ClassVar[str] = "rdlmpc.PlantStats"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     TOPIC: ClassVar[str] = "stats"
     DIM_MIN: ClassVar[Mapping[str, int]] = {"U": 1}
 
@@ -1163,6 +1166,10 @@ class PlantStats(Message):
     )
     zeroed: tuple[int, ...] = _f(
         _List(_Int(minimum=0, link=True), unique=True), "links whose input was zeroed"
+    )
+    planned: tuple[int, ...] = _f(
+        _List(_Int(minimum=0, link=True), unique=True),
+        "links whose input missed and came from their last plan (Control.plan)",
     )
     deadline_misses_total: int = _f(_Int(minimum=0), "deadline misses so far")
     tick_wall: float = _f(_Float(), "wall time of the tick [s]")

@@ -171,8 +171,8 @@ def test_replay_counts_undecodable_samples_per_key_and_exact_copies(tmp_path: Pa
     cfg, run = preset("paper"), "t0integrity"
     path = tmp_path / "copies.mcap"
     meta = {"rdlmpc.config": {"json": json.dumps(cfg.to_dict()), "run": run}}
-    ctl = Control(run=run, k=0, link=1, u=[0.5], status="optimal", step_time=0.0)
-    stats = PlantStats(run=run, k=0, u_applied=[0.0, 0.5, 0.0], held=(), zeroed=(), deadline_misses_total=0,
+    ctl = Control(run=run, k=0, link=1, u=[0.5], status="optimal", step_time=0.0, plan=np.zeros((0, 1)))
+    stats = PlantStats(run=run, k=0, u_applied=[0.0, 0.5, 0.0], held=(), zeroed=(), planned=(), deadline_misses_total=0,
                        tick_wall=0.0, stage_cost=0.0)
     with McapRecorder(path, metadata=meta, run=run, n_links=3) as rec:
         for t, (key, data) in enumerate([(link_key(run, 1, "control"), ctl.encode()),

@@ -56,7 +56,7 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
             Estimate(run=RUN, k=k, link=i, x_prior=a(2), innovation=a(1), sigma=s @ s.T,
                      q_lmax=NAN if k % 3 == 0 else float(rng.random()),
                      plan=a(k % 4, 2)),
-            Control(run=RUN, k=k, link=i, u=a(1), status="optimal", step_time=0.0),
+            Control(run=RUN, k=k, link=i, u=a(1), status="optimal", step_time=0.0, plan=np.zeros((0, 1))),
             Certificate(run=RUN, k=k, link=i, gamma=NAN if k == 0 else 2.0,
                         Q=np.full((2, 2), NAN) if k == 0 else a(2, 2), F=a(1, 2), K=a(1, 2),
                         alpha=0.1, beta=0.2, status="none" if k == 0 else "optimal",
@@ -67,7 +67,7 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
         ]
     out += [
         PlantTruth(run=RUN, k=k, x=a(2 * N), weights=a(2 * N), w=a(2 * N), v_noise=a(N), t=0.01 * k),
-        PlantStats(run=RUN, k=k, u_applied=a(N), held=[k % N] if k % 5 == 0 else [], zeroed=[],
+        PlantStats(run=RUN, k=k, u_applied=a(N), held=[k % N] if k % 5 == 0 else [], zeroed=[], planned=(),
                    deadline_misses_total=k // 5, tick_wall=1e-3, stage_cost=float(k)),
         Certificate(run=RUN, k=k, link=-1, gamma=1.0, Q=a(2 * N, 2 * N), F=a(N, 2 * N),
                     K=np.zeros((N, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,

@@ -54,8 +54,8 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
                  q_lmax=NAN, plan=np.zeros((0, 2))),
         Estimate(run=RUN, k=4, link=2, x_prior=arr(2), innovation=arr(1), sigma=np.eye(2),
                  q_lmax=1 / 3, plan=arr(5, 2)),
-        Control(run=RUN, k=3, link=1, u=arr(1), status="", step_time=0.0),
-        Control(run=RUN, k=3, link=1, u=arr(3), status="optimal", step_time=0.0),
+        Control(run=RUN, k=3, link=1, u=arr(1), status="", step_time=0.0, plan=np.zeros((0, 1))),
+        Control(run=RUN, k=3, link=1, u=arr(3), status="optimal", step_time=0.0, plan=arr(2, 3)),
         Certificate(run=RUN, k=5, link=2, gamma=12.5, Q=arr(2, 2), F=arr(1, 2), K=arr(1, 2),
                     alpha=0.5, beta=1e-3, status="optimal", fallback=False,
                     solver_status="optimal", lmi_min_eig=arr(3), lmi_names=["a", "b", "c"],
@@ -66,7 +66,7 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
                     lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
                     detail="first step failed", neighbours_missing=[]),
         PlantTruth(run=RUN, k=9, x=arr(6), weights=arr(6), w=arr(6), v_noise=arr(3), t=0.9),
-        PlantStats(run=RUN, k=9, u_applied=arr(3), held=[2], zeroed=[], deadline_misses_total=4,
+        PlantStats(run=RUN, k=9, u_applied=arr(3), held=[2], zeroed=[], planned=(), deadline_misses_total=4,
                    tick_wall=0.003, stage_cost=2.25),
         Heartbeat(run=RUN, k=9, node="agent-0", seq=17, wall=1.7e9, stats={"rejected": 2}),
         Heartbeat(run=RUN, k=0, node="plant", seq=0, wall=0.0, stats={}),
@@ -118,10 +118,11 @@ def repack(payload: dict) -> bytes:
 def test_every_type_has_samples_and_unique_schema():
     assert {type(m) for m in SAMPLES} == set(MESSAGE_TYPES)
     assert len({t.SCHEMA for t in MESSAGE_TYPES}) == len(MESSAGE_TYPES)
-    # version 2: the types whose shapes follow the system (n_x, n_y per agent; whole-system sizes)
-    general = {Measurement, Estimate, PlantTruth, PlantStats}
+    # version 2: the types whose shapes follow the system (n_x, n_y per agent; whole-system sizes),
+    # and Control with its input plan; version 3: PlantStats with the planned links
+    versions = {Measurement: 2, Estimate: 2, PlantTruth: 2, Control: 2, PlantStats: 3}
     for t in MESSAGE_TYPES:
-        assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == (2 if t in general else 1) and t.TOPIC
+        assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == versions.get(t, 1) and t.TOPIC
         assert by_schema(t.SCHEMA) is t
 
 
@@ -152,7 +153,7 @@ def test_wire_map_has_envelope_and_fields(msg: Message):
 
 
 def test_tricky_floats_survive():
-    m = Control(run=RUN, k=0, link=0, u=np.array(TRICKY), status="", step_time=0.0)
+    m = Control(run=RUN, k=0, link=0, u=np.array(TRICKY), status="", step_time=0.0, plan=np.zeros((0, len(TRICKY))))
     back = Control.decode(m.encode())
     assert back.u.view(np.uint64).tolist() == np.array(TRICKY).view(np.uint64).tolist()
     assert math.copysign(1.0, back.u[1]) == -1.0  # -0.0 kept
@@ -160,7 +161,7 @@ def test_tricky_floats_survive():
 
 def test_construction_copies_and_freezes():
     u = np.array([1.0, 2.0])
-    m = Control(run=RUN, k=0, link=0, u=u, status="", step_time=0.0)
+    m = Control(run=RUN, k=0, link=0, u=u, status="", step_time=0.0, plan=np.zeros((0, 2)))
     u[0] = 99.0
     assert m.u[0] == 1.0
     with pytest.raises(ValueError):
@@ -168,7 +169,7 @@ def test_construction_copies_and_freezes():
     with pytest.raises(AttributeError):
         m.k = 3  # type: ignore[misc]
     # numpy scalars are accepted and normalised to Python types
-    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0)
+    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0, plan=np.zeros((0, 1)))
     assert type(m2.k) is int and type(m2.link) is int
     assert Control.decode(m2.encode()) == m2
 
@@ -229,7 +230,7 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
      "Estimate.schema: expected 'rdlmpc.Estimate', got 'rdlmpc.Control'"),
     ("version", EST, setf("v", 3), "Estimate.v: unsupported version 3, expected 2"),
     ("version-old", EST, setf("v", 1), "Estimate.v: unsupported version 1, expected 2"),
-    ("version-ctrl", CTRL, setf("v", 2), "Control.v: unsupported version 2, expected 1"),
+    ("version-ctrl", CTRL, setf("v", 1), "Control.v: unsupported version 1, expected 2"),
     ("version-bool", EST, setf("v", True), "Estimate.v: expected int, got bool"),
     ("bool-int", EST, setf("link", True), "Estimate.link: expected int, got bool"),
     ("float-int", EST, setf("k", 1.0), "Estimate.k: expected int, got float"),
@@ -266,7 +267,7 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
      "Estimate.run: invalid name '': expected 1-64 characters from [A-Za-z0-9_-]"),
     ("run-long", EST, setf("run", "r" * 65),
      f"Estimate.run: invalid name '{'r' * 65}': expected 1-64 characters from [A-Za-z0-9_-]"),
-    ("u-empty", CTRL, setf("u", []), "Control.u: expected m >= 1, got m = 0"),
+    ("u-empty", CTRL, setf("u", []), "Control.u: expected shape (3,), got (0,)"),  # m from the plan's width
     ("status-int", CTRL, setf("status", 0), "Control.status: expected str, got int"),
     ("cert-nan", CERT, setf("gamma", NAN), "Certificate.gamma: NaN allowed only when status is 'none'"),
     ("cert-nan-Q", CERT, setf("Q", [[NAN, 0.0], [0.0, 1.0]]),
@@ -313,7 +314,7 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
 # decode_any dispatches on "schema", so it reports these differently
 ANY_DIFFERS = {
     "missing-schema": "Message.schema: missing field",
-    "schema": "Control.v: unsupported version 2, expected 1",
+    "schema": "Control.x_prior: unknown field",  # an Estimate relabelled: same version, its fields unknown
 }
 
 
@@ -406,10 +407,10 @@ def test_check_dims_accepts_the_right_sizes():
         _est(0, 2, 1, H=4), _est(1, 3, 2), _est(1, 3, 2, H=5),
         Measurement(run=RUN, k=0, link=0, y=[0.1], t=0.0),
         Measurement(run=RUN, k=0, link=1, y=[0.1, 0.2], t=0.0),
-        Control(run=RUN, k=0, link=1, u=[0.0, 1.0], status="", step_time=0.0),
+        Control(run=RUN, k=0, link=1, u=[0.0, 1.0], status="", step_time=0.0, plan=np.zeros((0, 2))),
         _cert(0, 2, 1, 3), _cert(1, 3, 2, 2), _cert(-1, 5, 3, 0),
         PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5), v_noise=np.zeros(3), t=0.0),
-        PlantStats(run=RUN, k=0, u_applied=np.zeros(3), held=[], zeroed=[], deadline_misses_total=0,
+        PlantStats(run=RUN, k=0, u_applied=np.zeros(3), held=[], zeroed=[], planned=(), deadline_misses_total=0,
                    tick_wall=0.0, stage_cost=0.0),
         SAMPLES[HB], SAMPLES[EV],  # no sizes at all
     ]
@@ -426,7 +427,7 @@ def test_check_dims_accepts_the_right_sizes():
         (lambda: _est(1, 3, 1), "Estimate.innovation: expected ny = 2 for this system, got 1"),
         (lambda: Measurement(run=RUN, k=0, link=0, y=[0.1, 0.2], t=0.0),
          "Measurement.y: expected ny = 1 for this system, got 2"),
-        (lambda: Control(run=RUN, k=0, link=1, u=[0.0], status="", step_time=0.0),
+        (lambda: Control(run=RUN, k=0, link=1, u=[0.0], status="", step_time=0.0, plan=np.zeros((0, 1))),
          "Control.u: expected m = 2 for this system, got 1"),
         (lambda: _cert(0, 2, 1, 2), "Certificate.K: expected p = 3 for this system, got 2"),
         (lambda: _cert(-1, 2, 1, 0), "Certificate.Q: expected n = 5 for this system, got 2"),
@@ -436,7 +437,7 @@ def test_check_dims_accepts_the_right_sizes():
                             v_noise=np.zeros(3), t=0.0), "PlantTruth.weights: expected W = 3 for this system, got 2"),
         (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5),
                             v_noise=np.zeros(2), t=0.0), "PlantTruth.v_noise: expected Y = 3 for this system, got 2"),
-        (lambda: PlantStats(run=RUN, k=0, u_applied=np.zeros(2), held=[], zeroed=[], deadline_misses_total=0,
+        (lambda: PlantStats(run=RUN, k=0, u_applied=np.zeros(2), held=[], zeroed=[], planned=(), deadline_misses_total=0,
                             tick_wall=0.0, stage_cost=0.0), "PlantStats.u_applied: expected U = 3 for this system, got 2"),
     ],
     ids=["est-n", "est-n-plan", "est-ny", "meas-ny", "ctrl-m", "cert-p", "cert-central", "truth-X", "truth-W",
@@ -511,9 +512,9 @@ def test_construction_validates_like_decode():
         Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0],
                  sigma=np.zeros(2), q_lmax=1.0, plan=[])
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype <U1$"):
-        Control(run=RUN, k=0, link=0, u=np.array(["a"]), status="", step_time=0.0)
+        Control(run=RUN, k=0, link=0, u=np.array(["a"]), status="", step_time=0.0, plan=np.zeros((0, 1)))
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype bool$"):
-        Control(run=RUN, k=0, link=0, u=np.array([True]), status="", step_time=0.0)
+        Control(run=RUN, k=0, link=0, u=np.array([True]), status="", step_time=0.0, plan=np.zeros((0, 1)))
 
 
 def test_reserved_field_names():

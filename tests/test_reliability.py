@@ -34,7 +34,7 @@ from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import heartbeat_key, link_key, plant_key
 from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Estimate, Heartbeat, Measurement, PlantStats, ProtocolError,
+from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Control, Estimate, Heartbeat, Measurement, PlantStats, ProtocolError,
                                       RunEvent, decode_any, system_dims)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -298,14 +298,22 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
     log = read_run(str(out))
     stats = sorted((m for _, _, m in log.of_type(PlantStats)), key=lambda m: m.k)
     assert len(stats) == T
-    out_ticks = [m.k for m in stats if 1 in m.held or 1 in m.zeroed]
+    out_ticks = [m.k for m in stats if 1 in m.planned or 1 in m.held or 1 in m.zeroed]
     first, last = out_ticks[0], out_ticks[-1]
     assert out_ticks == list(range(first, last + 1)), "one outage, no gap"
-    # The plant's fallback: hold for zero_after ticks, then zero.
+    # The plant's fallback (plant/policy.py): the dead agent's last plan, element by element, then
+    # its last input for zero_after ticks, then zero. Exact: the plant only copies the plan's
+    # (already saturated) elements.
+    plan = {m.k: np.array(m.plan) for _, _, m in log.of_type(Control) if m.link == 1}[first - 1]
+    H = len(plan)
+    assert H > 0, "agent 1 sends an input plan"
     for m in stats[first:last + 1]:
         n = m.k - first + 1
-        assert (1 in m.held) == (n <= zero_after) and (1 in m.zeroed) == (n > zero_after)
-        if n > zero_after:
+        assert (1 in m.planned) == (n <= H), (m.k, n, H)
+        assert (1 in m.held) == (H < n <= H + zero_after) and (1 in m.zeroed) == (n > H + zero_after)
+        if n <= H:
+            assert m.u_applied[1] == plan[n - 1][0]
+        elif n > H + zero_after:
             assert m.u_applied[1] == 0.0
     # Neighbours noticed through liveliness within a second, and decided with their own prediction.
     evs = [(t, m) for _, t, m in log.of_type(RunEvent)]
@@ -322,14 +330,14 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
     # The new agent-1 rejoined from the current measurement and the loop settled again.
     sync = [m for _, m in evs if m.node == "agent-1" and m.event == "synchronised"]
     assert len(sync) == 1 and first < sync[0].k <= last + 1
-    assert last - first + 1 > zero_after, "the outage should reach the zero fallback"
+    assert last - first + 1 > 1, "the outage should last more than one tick"
     assert T - last > 40, "the rejoined agent should run for a while (raise the duration)"
     x = {m.k: np.array(m.x) for _, _, m in log.of_type(__import__("rdlmpc.protocol.messages",
                                                                       fromlist=["PlantTruth"]).PlantTruth)}
     print(f"outage ticks {first}..{last} ({last - first + 1}), rejoined at {sync[0].k}; "
           f"|x| at rejoin {np.abs(x[last]).max():.2e}, at the end {np.abs(x[T - 1]).max():.2e}")
     assert np.abs(x[T - 1]).max() < 0.02
-    assert all(1 not in m.held and 1 not in m.zeroed for m in stats[last + 1:])
+    assert all(1 not in m.held and 1 not in m.zeroed and 1 not in m.planned for m in stats[last + 1:])
 
 
 @pytest.mark.timeout(150)
