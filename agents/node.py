@@ -188,7 +188,7 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
             # than working through a backlog whose inputs are all too late.
             while not finished and (queued := _poll(tr, BACKLOG_SETTLE if len(st.measurements) > 1 else 0.0)):
                 finished = _take(queued, st, agent, tr)
-            while _advance(st, agent, tr, run, link, deadline, peers.is_down):
+            while _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans):
                 pass  # one tick per call: ticks whose messages are all in run back to back
             tr.tick = st.next_k or 0
         tr.stopped(k=st.next_k or 0)
@@ -253,7 +253,7 @@ def _sync(st: TickState, agent, tr: NodeTransport) -> None:
 
 
 def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadline: float,
-             is_down=lambda node: False) -> bool:
+             is_down=lambda node: False, *, plans: bool = True) -> bool:
     """Do every step of the current tick whose inputs are in; True when the tick was completed."""
     _sync(st, agent, tr)
     k = st.next_k
@@ -287,8 +287,8 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
         tr.count("nonfinite_input")
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
-    tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time,
-                       plan=input_plan(d, u.shape[0])))
+    plan = input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
+    tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time, plan=plan))
     try:
         cert = certificate_message(run, k, link, d, step_time, missing)
     except ProtocolError as exc:  # e.g. NaN in a solver answer: the input went out, the certificate cannot
@@ -342,8 +342,10 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
                 d = central.decide(k, y)
                 step_time = time.perf_counter() - t0
                 for i in range(N):
+                    m_i = us[i].stop - us[i].start
+                    plan = input_plan(d, m_i, us[i]) if cfg.run.input_plans else np.zeros((0, m_i))
                     tr.publish(Control(run=run, k=k, link=i, u=d.u[us[i]], status=d.certificate.status,
-                                       step_time=step_time, plan=input_plan(d, us[i].stop - us[i].start, us[i])))
+                                       step_time=step_time, plan=plan))
                 cert = certificate_message(run, k, -1, d, step_time, [])
                 if cert is not None:
                     tr.publish(cert)

@@ -210,6 +210,9 @@ def main() -> None:
                     help="measure one agent's start-up K times (cache on/off) instead of runs")
     ap.add_argument("--repeat", type=int, default=1, metavar="K", help="run every N K times, interleaved")
     ap.add_argument("--cpu", action="store_true", help="print each run's CPU per tick by process role and thread")
+    ap.add_argument("--input-plans", nargs="+", choices=["on", "off"], default=["on"],
+                    help="run.input_plans, alternated per N: `--input-plans on off` compares packetized "
+                         "predictive control with hold-then-zero under the same load")
     args = ap.parse_args()
     if args.startup:
         startup(args.startup)
@@ -217,10 +220,11 @@ def main() -> None:
     if args.repeat < 1:
         ap.error(f"--repeat: expected K >= 1, got {args.repeat}")
     rows = []
+    costs: list[tuple[int, str, float, int, dict[str, int]]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n in [n for _ in range(args.repeat) for n in args.agents]:
-            cfg = preset(args.preset).replace(run={"duration": args.duration, "method": args.method, "mode": args.mode},
-                                              chain={"n_links": n})
+        for n, plans in [(n, p) for _ in range(args.repeat) for n in args.agents for p in args.input_plans]:
+            cfg = preset(args.preset).replace(run={"duration": args.duration, "method": args.method, "mode": args.mode,
+                                                   "input_plans": plans == "on"}, chain={"n_links": n})
             out = Path(tmp) / f"n{n}.mcap"
             run = new_run_id()
             with CpuSampler(run) as sampler:
@@ -242,7 +246,9 @@ def main() -> None:
             rows.append((n, res.completed, res.ticks, res.ticks / max(tw.sum(), 1e-9), np.median(lat) * 1e3,
                          np.percentile(lat, 99) * 1e3, res.ready_s, size / args.duration / 1024, res.deadline_misses,
                          max(agents) if agents else float("nan"), sum(res.peak_rss_mb.values()), pub, lost))
-            print(f"  done N={n}: {res.reason or 'completed'}", flush=True)
+            if summ is not None:
+                costs.append((n, plans, summ.cost, res.deadline_misses, dict(summ.missed_inputs)))
+            print(f"  done N={n} input plans {plans}: {res.reason or 'completed'}", flush=True)
     print(f"\n{args.method}, preset {args.preset}, {args.mode}, {args.duration:g} s simulated per run")
     print(f"{'N':>4s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
           f"{'ready s':>8s} {'MCAP KiB/sim s':>15s} {'misses':>7s} {'agent RSS MB':>13s} {'total RSS MB':>13s} "
@@ -250,6 +256,9 @@ def main() -> None:
     for n, ok, ticks, rate, med, p99, ready, kib, misses, rss, total, pub, lost in rows:
         print(f"{n:4d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {ready:8.1f} "
               f"{kib:15.1f} {misses:7d} {rss:13.0f} {total:13.0f} {pub:10d} {lost:5d}")
+    print(f"\n{'N':>4s} {'plans':>6s} {'cost':>12s} {'misses':>7s}  missed inputs replaced by")
+    for n, plans, cost, misses, by in costs:
+        print(f"{n:4d} {plans:>6s} {cost:12.6g} {misses:7d}  " + ", ".join(f"{v} {k}" for k, v in by.items()))
     if args.repeat > 1:
         print(f"\ntick latency median ms over {args.repeat} runs per N")
         print(f"{'N':>4s} {'median':>8s} {'min':>8s} {'max':>8s}")

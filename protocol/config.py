@@ -70,7 +70,12 @@ class RunSection:
     neighbour_deadline : float
         How long an agent waits for its neighbours' estimates before using its own prediction [s].
     zero_after : int
-        Ticks of held input after which the plant applies zero to a silent link [ticks].
+        Ticks of held input, once a silent link's last plan has run out, after which the plant
+        applies zero to it [ticks].
+    input_plans : bool
+        Each input goes out with the controller's planned inputs for the next ticks, which the
+        plant applies while that link's inputs miss their deadline (packetized predictive
+        control, ``plant/policy.py``); false: the plant only holds, then zeroes [-].
     """
 
     method: str = "rd-lmpc"
@@ -81,6 +86,7 @@ class RunSection:
     input_deadline: float = 2.0
     neighbour_deadline: float = 1.0
     zero_after: int = 10
+    input_plans: bool = True
 
     def __post_init__(self) -> None:
         check_method(self.method)
@@ -96,6 +102,8 @@ class RunSection:
             raise ConfigError(f"run.seed: expected an integer >= 0, got {self.seed!r}")
         if not isinstance(self.zero_after, int) or self.zero_after < 0:
             raise ConfigError(f"run.zero_after: expected an integer >= 0, got {self.zero_after!r}")
+        if not isinstance(self.input_plans, bool):
+            raise ConfigError(f"run.input_plans: expected true or false, got {self.input_plans!r}")
 
 
 @dataclass(frozen=True)
