@@ -237,6 +237,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--deploy", metavar="DIR",
                    help="with --connect: the folder `rdlmpc deploy` wrote; each node logs in with its own "
                         "DIR/<node>.json5")
+    r.add_argument("--strict-realtime", action="store_true",
+                   help="refuse a real-time run that this machine cannot keep up with (default: a warning)")
     r.add_argument("--insecure", action="store_true",
                    help="no authentication or access control on the embedded router (anybody who reaches it can "
                         "steer the run); default: per-run credentials and an ACL")
@@ -372,7 +374,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         try:
             res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
                          progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite,
-                         deploy=Path(args.deploy) if args.deploy else None)
+                         deploy=Path(args.deploy) if args.deploy else None, strict_realtime=args.strict_realtime)
         except RuntimeError as exc:  # the embedded router could not listen (EmbeddedRouter, after its attempts)
             if "could not open a Zenoh router" not in str(exc):
                 raise

@@ -36,6 +36,7 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.mcaplog import recorded_count
 from ..protocol.messages import PlantStats, RunEvent
+from .admission import admit
 from .problemcache import DiskProblemCache, cache_dir, precompile
 from .progress import Progress
 from .provenance import PROVENANCE_ENV, provenance
@@ -156,7 +157,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
            progress: bool = True, ready_timeout: float = 120.0, run: str | None = None,
            restart_agents: bool = True, insecure: bool = False,
            security: RunSecurity | None = None, port: int | None = None,
-           deploy: Path | None = None, overwrite: bool = False) -> LaunchResult:
+           deploy: Path | None = None, overwrite: bool = False, strict_realtime: bool = False) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
@@ -165,7 +166,9 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     the embedded router's TCP port on 127.0.0.1 (default: a free one). ``deploy``: with
     ``connect``, the folder ``rdlmpc deploy`` wrote; each node (and the launcher) then logs in
     with its own ``<node>.json5`` from it, as the router's access-control list expects. An
-    existing ``out`` is refused (ConfigError) unless ``overwrite``.
+    existing ``out`` is refused (ConfigError) unless ``overwrite``. A real-time run is admitted
+    first (:mod:`~rdlmpc.launch.admission`): a warning if this machine cannot keep the period,
+    a refusal (ConfigError) with ``strict_realtime``.
     """
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect)  # checked before anything starts
@@ -177,7 +180,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     try:
         return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
-                       security=security, port=port, node_files=node_files)
+                       security=security, port=port, node_files=node_files, strict_realtime=strict_realtime)
     finally:
         lock.close()
 
@@ -231,7 +234,8 @@ def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None) -> dict[str,
 
 def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str | None, progress: bool,
             ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
-            security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None) -> LaunchResult:
+            security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None,
+            strict_realtime: bool = False) -> LaunchResult:
     run = run or new_run_id()
     mode = "external" if connect else ("insecure" if insecure else "acl")
     if mode == "acl":
@@ -256,6 +260,15 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
             n, dt = precompile(cfg, problems)
             if n:
                 _say(progress, f"compiled {n} optimisation problem(s) in {dt:.1f} s into {problems.directory}")
+        if cfg.run.mode == "realtime":
+            adm = admit(cfg, problems if problems.directory is not None else None)
+            if not adm.ok and strict_realtime:
+                raise ConfigError(f"--strict-realtime: {adm.message()}")
+            if not adm.ok:
+                _say(True, f"WARNING: {adm.message()}")
+            else:
+                _say(progress, f"real time: about {adm.need_s * 1e3:.0f} ms of CPU per tick, of "
+                               f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
         own = node_files[LAUNCHER] if node_files else zenoh_config
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
         try:
