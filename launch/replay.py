@@ -636,6 +636,7 @@ def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_confi
 
     import zenoh
     from mcap.reader import make_reader
+    from mcap.well_known import MessageEncoding
 
     from .zenohcfg import EmbeddedRouter, client_config, wait_matching
 
@@ -651,7 +652,7 @@ def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_confi
             t_wall0 = time.monotonic()
             t_log0 = None
             for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
-                if channel.message_encoding != "msgpack" or channel.topic.startswith("/"):
+                if channel.message_encoding != MessageEncoding.MessagePack or channel.topic.startswith("/"):
                     continue  # raw samples only: the JSON views are derived
                 t_log0 = message.log_time if t_log0 is None else t_log0
                 if speed > 0:

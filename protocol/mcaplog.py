@@ -51,6 +51,8 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Chunk, Footer, Message as McapMessage, Metadata, Channel
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.opcode import Opcode
+from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .keys import ROOT, VERSION_CHUNK, key_for
@@ -248,11 +250,11 @@ class McapRecorder:
         ids = self._schemas.get(cls)
         if ids is None:
             raw = self._writer.register_schema(
-                cls.SCHEMA, "jsonschema", json.dumps(cls.json_schema()).encode()
+                cls.SCHEMA, SchemaEncoding.JSONSchema, json.dumps(cls.json_schema()).encode()
             )
             view = self._writer.register_schema(
                 cls.SCHEMA + ".json",
-                "jsonschema",
+                SchemaEncoding.JSONSchema,
                 json.dumps(cls.json_schema(view=True)).encode(),
             )
             ids = self._schemas[cls] = (raw, view)
@@ -265,20 +267,20 @@ class McapRecorder:
         if kind == "raw":
             assert cls is not None
             cid = self._writer.register_channel(
-                topic, "msgpack", self._schema_ids(cls)[0], {"valid": "true"}
+                topic, MessageEncoding.MessagePack, self._schema_ids(cls)[0], {"valid": "true"}
             )
         elif kind == "view":
             assert cls is not None
             cid = self._writer.register_channel(
-                topic, "json", self._schema_ids(cls)[1], {"view_of": of}
+                topic, MessageEncoding.JSON, self._schema_ids(cls)[1], {"view_of": of}
             )
         elif kind == "log":
-            schema = self._writer.register_schema("foxglove.Log", "jsonschema", json.dumps(LOG_SCHEMA).encode())
-            cid = self._writer.register_channel(topic, "json", schema, {})
+            schema = self._writer.register_schema("foxglove.Log", SchemaEncoding.JSONSchema, json.dumps(LOG_SCHEMA).encode())
+            cid = self._writer.register_channel(topic, MessageEncoding.JSON, schema, {})
         elif kind == "invalid":
-            cid = self._writer.register_channel(topic, "msgpack", 0, {"valid": "false"})
+            cid = self._writer.register_channel(topic, MessageEncoding.MessagePack, 0, {"valid": "false"})
         else:  # "note"
-            cid = self._writer.register_channel(topic, "json", 0, {})
+            cid = self._writer.register_channel(topic, MessageEncoding.JSON, 0, {})
         self._channels[(kind, topic)] = cid
         return cid
 
@@ -512,7 +514,7 @@ class RunLog:
 
 
 def _is_raw(channel: Channel) -> bool:
-    return channel.message_encoding == "msgpack" and not channel.topic.startswith("/")
+    return channel.message_encoding == MessageEncoding.MessagePack and not channel.topic.startswith("/")
 
 
 def _collect(log: RunLog, channel: Channel, log_time: int, data: bytes) -> None:
@@ -541,7 +543,7 @@ def _last_complete_record(data: bytes) -> tuple[int, bool]:
         if end > n:
             break
         pos = end
-        if opcode == 0x02:  # Footer: the closing magic follows
+        if opcode == Opcode.FOOTER:  # the closing magic follows
             return pos, pos + len(_MAGIC) <= n and data[pos : pos + 8] == _MAGIC
     return pos, False
 
