@@ -12,6 +12,7 @@ runs; ``rdlmpc config show --preset P --toml`` prints a preset as a file to star
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import re
 import sys
@@ -209,6 +210,51 @@ class _ExportAction(argparse.Action):
         setattr(namespace, self.dest, tuple(values))
 
 
+#: The live view's defaults (``launch.live``): Foxglove's own default port, and this machine only
+#: (``--live-host`` to show it on a LAN).
+LIVE_PORT = 8765
+LIVE_HOST = "127.0.0.1"
+
+
+def _port(text: str) -> int:
+    """A TCP port 1..65535 (argparse type: a bad one is argparse's one-line error)."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 1..65535, got {text!r}") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 1..65535, got {port}")
+    return port
+
+
+def _live_port_free(host: str, port: int) -> None:
+    """``host:port`` can be listened on now, or a one-line ConfigError (checked before anything starts)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise ConfigError(f"--live-host: cannot resolve {host!r}: {exc.strerror or exc}") from None
+    family, kind, proto, _, addr = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will: TIME_WAIT is not "in use"
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise ConfigError(f"--live: {host}:{port} is already in use; choose another port "
+                                  f"(--live PORT)") from None
+            raise ConfigError(f"--live: cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+
+
+def _live_available() -> None:
+    """foxglove-sdk is installed (found, not imported: the launcher itself never imports it)."""
+    from importlib.util import find_spec
+
+    if find_spec("foxglove") is None:
+        raise ConfigError("--live: needs foxglove-sdk, which is not installed (pip install 'rdlmpc[live]')")
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, with a usage error as one line (argparse prints the whole usage block first)."""
 
@@ -240,6 +286,11 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--insecure", action="store_true",
                    help="no authentication or access control on the embedded router (anybody who reaches it can "
                         "steer the run); default: per-run credentials and an ACL")
+    r.add_argument("--live", nargs="?", type=_port, const=LIVE_PORT, metavar="PORT",
+                   help=f"serve the run's channels live over the Foxglove WebSocket protocol on PORT (default "
+                        f"{LIVE_PORT}), read-only; needs the `live` extra (pip install 'rdlmpc[live]')")
+    r.add_argument("--live-host", default=LIVE_HOST, metavar="HOST",
+                   help=f"address the live view listens on (default {LIVE_HOST}: this machine only)")
     r.add_argument("--quiet", action="store_true")
 
     s = sub.add_parser("simulate", help="the in-process reference loop (no network)")
@@ -251,13 +302,16 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int)
 
     for role, text in (("agent", "one link's agent"), ("plant", "the plant"), ("central", "the C-MPC controller"),
-                       ("record", "the MCAP recorder")):
+                       ("record", "the MCAP recorder"), ("live", "the live view (Foxglove WebSocket)")):
         p = sub.add_parser(role, help=f"run {text} alone against a router")
         _node_common(p)
         if role == "agent":
             p.add_argument("--link", type=int, required=True)
         if role == "record":
             p.add_argument("--out", required=True)
+        if role == "live":
+            p.add_argument("--port", type=_port, default=LIVE_PORT, help=f"WebSocket port (default {LIVE_PORT})")
+            p.add_argument("--host", default=LIVE_HOST, help=f"address to listen on (default {LIVE_HOST})")
         if role == "plant":
             p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
 
@@ -369,10 +423,15 @@ def _dispatch(args: argparse.Namespace) -> int:
         cfg = _config(args)
         _zenoh_config(args.zenoh_config)
         _endpoints([args.connect] if args.connect else None, "--connect")
+        live = None
+        if args.live is not None:
+            _live_available()
+            _live_port_free(args.live_host, args.live)
+            live = (args.live_host, args.live)
         try:
             res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
                          progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite,
-                         deploy=Path(args.deploy) if args.deploy else None)
+                         deploy=Path(args.deploy) if args.deploy else None, live=live)
         except RuntimeError as exc:  # the embedded router could not listen (EmbeddedRouter, after its attempts)
             if "could not open a Zenoh router" not in str(exc):
                 raise
@@ -508,6 +567,11 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         setup_logging("recorder")
         return run_recorder(cfg, args.run, connect, args.out, zenoh_config=args.zenoh_config)
+    if args.cmd == "live":
+        from .live import run_live
+
+        setup_logging("live")
+        return run_live(cfg, args.run, connect, host=args.host, port=args.port, zenoh_config=args.zenoh_config)
     raise AssertionError(args.cmd)
 
 

@@ -39,7 +39,7 @@ from ..protocol.messages import PlantStats, RunEvent
 from .problemcache import DiskProblemCache, cache_dir, precompile
 from .progress import Progress
 from .provenance import PROVENANCE_ENV, provenance
-from .security import LAUNCHER, MODE_ENV, RunSecurity, node_names
+from .security import LAUNCHER, MODE_ENV, MONITOR, RunSecurity, node_names
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
 from .transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
 from .zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
@@ -93,8 +93,14 @@ def run_dir_of(out: Path) -> Path:
 def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None,
              zenoh_config: str | None = None, restart_agents: bool = True,
              security: RunSecurity | None = None, mode: str = "external",
-             node_files: dict[str, str] | None = None, origin: dict[str, str] | None = None) -> LaunchPlan:
+             node_files: dict[str, str] | None = None, origin: dict[str, str] | None = None,
+             live: tuple[str, int] | None = None) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
+
+    ``live``: ``(host, port)`` of the live view (:mod:`~rdlmpc.launch.live`), one more process, logged
+    in as the read-only ``monitor`` user; not required (its end does not end the run) and not
+    among the expected nodes (it has no liveliness token: the monitor may not declare one).
+    Without it nothing of the live view is started (nor imported).
 
     With ``security`` each process gets its own credentials in its environment; ``mode`` (what
     the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
@@ -118,6 +124,11 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
                                                zenoh_config=zc("recorder")), env=env("recorder")),
              ProcessSpec("plant", node_argv("plant", config_path, run, endpoint, zenoh_config=zc("plant")),
                          env=env("plant"))]
+    if live is not None:
+        host, port = live
+        procs.append(ProcessSpec("live", node_argv("live", config_path, run, endpoint, "--host", host, "--port",
+                                                   str(port), zenoh_config=zc(MONITOR)),
+                                 env=env(MONITOR), required=False))
     if cfg.run.method == "c-mpc":
         procs.append(ProcessSpec("central", node_argv("central", config_path, run, endpoint,
                                                       zenoh_config=zc("central")), env=env("central")))
@@ -156,7 +167,8 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
            progress: bool = True, ready_timeout: float = 120.0, run: str | None = None,
            restart_agents: bool = True, insecure: bool = False,
            security: RunSecurity | None = None, port: int | None = None,
-           deploy: Path | None = None, overwrite: bool = False) -> LaunchResult:
+           deploy: Path | None = None, overwrite: bool = False,
+           live: tuple[str, int] | None = None) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
@@ -165,10 +177,11 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     the embedded router's TCP port on 127.0.0.1 (default: a free one). ``deploy``: with
     ``connect``, the folder ``rdlmpc deploy`` wrote; each node (and the launcher) then logs in
     with its own ``<node>.json5`` from it, as the router's access-control list expects. An
-    existing ``out`` is refused (ConfigError) unless ``overwrite``.
+    existing ``out`` is refused (ConfigError) unless ``overwrite``. ``live``: ``(host, port)`` of the
+    live view (:func:`describe`).
     """
     if deploy is not None:
-        node_files = deploy_files(cfg, deploy, connect)  # checked before anything starts
+        node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts
         zenoh_config = None
     else:
         node_files = None
@@ -177,7 +190,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     try:
         return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
-                       security=security, port=port, node_files=node_files)
+                       security=security, port=port, node_files=node_files, live=live)
     finally:
         lock.close()
 
@@ -214,14 +227,16 @@ def claim_out(out: Path, *, overwrite: bool = False):
     return lock
 
 
-def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None) -> dict[str, str]:
-    """Each node's (and the launcher's) Zenoh config in ``deploy``, checked: one line if any is missing."""
+def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None, *, live: bool = False) -> dict[str, str]:
+    """Each node's (and the launcher's; with ``live`` the monitor's) Zenoh config in ``deploy``, checked:
+    one line if any is missing."""
     if not connect:
         raise ConfigError("--deploy: only with --connect (the embedded router makes its own credentials)")
     deploy = Path(deploy)
     if not deploy.is_dir():
         raise ConfigError(f"--deploy: {deploy} is not a directory (write one with: rdlmpc deploy --out {deploy})")
-    files = {n: deploy / f"{n}.json5" for n in (*node_names(cfg.n_agents, cfg.run.method == "c-mpc"), LAUNCHER)}
+    names = (*node_names(cfg.n_agents, cfg.run.method == "c-mpc"), LAUNCHER, *((MONITOR,) if live else ()))
+    files = {n: deploy / f"{n}.json5" for n in names}
     missing = sorted(n for n, f in files.items() if not f.is_file())
     if missing:
         raise ConfigError(f"--deploy: {deploy} has no {', '.join(f'{n}.json5' for n in missing)} "
@@ -231,7 +246,8 @@ def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None) -> dict[str,
 
 def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str | None, progress: bool,
             ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
-            security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None) -> LaunchResult:
+            security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None,
+            live: tuple[str, int] | None = None) -> LaunchResult:
     run = run or new_run_id()
     mode = "external" if connect else ("insecure" if insecure else "acl")
     if mode == "acl":
@@ -247,9 +263,12 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
-                        security=security, mode=mode, node_files=node_files, origin=provenance())
+                        security=security, mode=mode, node_files=node_files, origin=provenance(), live=live)
         plan.run_dir.mkdir(parents=True, exist_ok=True)
         plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
+        if live is not None:
+            _say(progress, f"live view: ws://{live[0]}:{live[1]} (Foxglove: Open connection, Foxglove WebSocket; "
+                           "layout: rdlmpc config layout)")
         # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
         problems = DiskProblemCache(cache_dir())
         if problems.directory is not None:
@@ -340,10 +359,12 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
         _say(progress, f"run {plan.run}: {cfg.run.method}, {cfg.system_spec.name} of {cfg.n_agents} agents, {T} ticks, "
                        f"{cfg.run.mode}; logs in {plan.run_dir}")
         ready_deadline = time.monotonic() + ready_timeout
-        # The recorder first: once its token is up, everything the others publish is recorded.
+        # The recorder first: once its token is up, everything the others publish is recorded. The live
+        # view with it (not waited for: it has no token), so a viewer can connect before the run starts.
         rec = [p for p in plan.processes if p.name == "recorder"]
-        for p in rec:
-            sup.start(p)
+        for p in plan.processes:
+            if p.name in ("recorder", "live"):
+                sup.start(p)
         while rec and not stop.is_set() and "recorder" not in alive.alive:
             if _dead(sup, res, publish) or time.monotonic() > ready_deadline:
                 break
@@ -352,7 +373,7 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             res.reason = f"recorder not ready after {ready_timeout:.0f} s"
         if not res.died and not res.reason and not stop.is_set():
             for p in plan.processes:
-                if p.name != "recorder":
+                if p.name not in ("recorder", "live"):
                     sup.start(p)
         # "Ready" is every node's token seen, not seen at the same poll: a 0.5 s run can start
         # (the plant saw them all), finish and take its tokens away between two polls here,
@@ -407,7 +428,10 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
         if stats:
             bar.update(len(stats), f"deadline misses {stats[-1].deadline_misses_total}")
         bar.close()
+        optional = {p.name for p in plan.processes if not p.required}
         for name, rep in reports.items():
+            if name in optional:
+                continue  # the live view: how it ended is in its log, not the run's verdict
             if rep.returncode not in (0, None) and rep.signal_needed is None:
                 if not any(d.startswith(name) for d in res.died):
                     res.died.append(f"{name} ({rep.describe()})")
@@ -434,6 +458,9 @@ def _dead(sup: Supervisor, res: LaunchResult, publish=lambda event, detail: None
     """Collect exits; a restarted agent is reported, anything else that failed ends the run."""
     for ev in sup.poll():
         if not ev.failed:
+            continue
+        if not ev.required:  # the live view: a viewer's trouble never ends the run
+            _say(True, f"{ev.describe()}; the run goes on without it; last lines of its log:\n{sup.tail(ev.name, 5)}")
             continue
         if ev.restarted:
             res.restarted.append(ev.describe())

@@ -56,7 +56,8 @@ from mcap.writer import CompressionType, Writer
 from .keys import ROOT, VERSION_CHUNK, key_for
 from .messages import Message, ProtocolError, RunEvent, decode_any
 
-__all__ = ["McapRecorder", "RunLog", "read_run", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA"]
+__all__ = ["McapRecorder", "RunLog", "read_run", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA",
+           "decode_checked", "view_json", "log_json", "sim_time"]
 
 REJECTED_TOPIC = "/rejected"
 LOG_TOPIC = "/log"
@@ -96,8 +97,29 @@ def view_topic(key: str) -> str:
     return "/" + key
 
 
-def _log_record(ev: RunEvent, t_ns: int) -> bytes:
-    """``ev`` as a foxglove.Log (JSON)."""
+def decode_checked(key: str, payload: bytes, *, run: str | None = None, n_links: int | None = None) -> Message:
+    """The message of a sample received on ``key``; ProtocolError if it does not decode strictly or
+    does not belong on ``key`` (a message is valid only on its own key)."""
+    msg = decode_any(payload, run=run, n_links=n_links)
+    expected = key_for(msg)
+    if expected != key:
+        raise ProtocolError("key", f"expected {expected!r}, got {key!r}")
+    return msg
+
+
+def view_json(msg: Message) -> bytes:
+    """The JSON view of ``msg`` (its :meth:`to_json_dict`, NaN/Inf as null), as recorded on :func:`view_topic`."""
+    return json.dumps(msg.to_json_dict(), allow_nan=False).encode()
+
+
+def sim_time(sim_clock: tuple[int, float], k: int) -> int:
+    """Simulated time [ns] of tick ``k`` on the lockstep clock ``(t0_ns, Ts)`` (module notes: Times)."""
+    t0, Ts = sim_clock
+    return t0 + round(max(k, 0) * Ts * 1e9)
+
+
+def log_json(ev: RunEvent, t_ns: int) -> bytes:
+    """``ev`` as a foxglove.Log (JSON, :data:`LOG_SCHEMA`), as recorded on :data:`LOG_TOPIC`."""
     text = f"{ev.event}: {ev.detail}" if ev.detail else ev.event
     return json.dumps({"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
                        "level": _log_level(ev.event), "message": text, "name": ev.node, "file": "",
@@ -338,11 +360,8 @@ class McapRecorder:
         ok = False
         try:
             try:
-                msg = decode_any(payload, run=self._run, n_links=self._n_links)
-                expected = key_for(msg)
-                if expected != key:
-                    raise ProtocolError("key", f"expected {expected!r}, got {key!r}")
-                view = json.dumps(msg.to_json_dict(), allow_nan=False).encode()
+                msg = decode_checked(key, payload, run=self._run, n_links=self._n_links)
+                view = view_json(msg)
             except Exception as exc:  # noqa: BLE001 - anything undecodable is data
                 reason = str(exc) if isinstance(exc, ProtocolError) else repr(exc)
                 if self._sim_now is not None:
@@ -357,15 +376,14 @@ class McapRecorder:
             else:
                 cls = type(msg)
                 if self._sim_clock is not None:
-                    t0, Ts = self._sim_clock
-                    log_time = t0 + round(max(msg.k, 0) * Ts * 1e9)
+                    log_time = sim_time(self._sim_clock, msg.k)
                     self._sim_now = max(self._sim_now or log_time, log_time)
                 self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
                 vtopic = view_topic(key)
                 self._add(self._channel("view", vtopic, cls, of=key), vtopic, log_time, view, publish_time)
                 if isinstance(msg, RunEvent):
                     self._add(self._channel("log", LOG_TOPIC, None), LOG_TOPIC, log_time,
-                              _log_record(msg, log_time), publish_time)
+                              log_json(msg, log_time), publish_time)
                 self.written += 1
                 ok = True
             self.maybe_flush()
