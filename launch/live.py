@@ -57,8 +57,9 @@ def _schema(foxglove: Any, name: str, schema: dict) -> Any:
 class LiveView:
     """The Foxglove channels of one run, created on first use, as the recorder's view channels are."""
 
-    def __init__(self, foxglove: Any, run: str, n_links: int, sim_clock: tuple[int, float] | None) -> None:
-        self._fg = foxglove
+    def __init__(self, foxglove: Any, run: str, n_links: int, sim_clock: tuple[int, float] | None,
+                 context: Any = None) -> None:
+        self._fg, self._context = foxglove, context  # context: the SDK's (None: its global one)
         self._run, self._n_links, self._sim_clock = run, n_links, sim_clock
         self._sim_now: int | None = None
         self._channels: dict[str, Any] = {}
@@ -68,7 +69,8 @@ class LiveView:
         ch = self._channels.get(topic)
         if ch is None:
             ch = self._channels[topic] = self._fg.Channel(topic, schema=_schema(self._fg, schema_name, schema),
-                                                          message_encoding="json", metadata={"view_of": of})
+                                                          message_encoding="json", metadata={"view_of": of},
+                                                          context=self._context)
         return ch
 
     def publish(self, key: str, payload: bytes, received_ns: int) -> None:
