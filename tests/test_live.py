@@ -4,7 +4,7 @@ The client speaks the protocol itself (``websockets``; subprotocol ``foxglove.sd
 foxglove-sdk 0.30 accepts, or ``foxglove.websocket.v1``, the older name of the same messages):
 it reads ``serverInfo`` and ``advertise``, subscribes to ``/plant/truth``, ``/link/0/estimate``
 and ``/log``, and decodes the binary ``messageData`` frames (opcode 0x01, uint32 subscription
-id, uint64 timestamp, the JSON payload). Readiness is the port accepting a connection, polled
+id, uint64 timestamp, the JSON payload). Readiness is the server accepting a WebSocket handshake, polled
 while the launcher lives (each poll waits on the launcher's exit, never a bare sleep).
 
 The cheap cases: a bad port is one line; a run without ``--live`` imports no ``foxglove`` and
@@ -47,13 +47,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_listening(proc: subprocess.Popen, port: int) -> None:
-    """Until ``127.0.0.1:port`` accepts a connection; fails if the launcher ends first."""
+def open_live(proc: subprocess.Popen, port: int):
+    """A WebSocket connection to the live view, once it accepts one; fails if the launcher ends first.
+
+    The handshake itself is the readiness test (a bare TCP probe would show in the live node's log
+    as a failed handshake)."""
+    from websockets.sync.client import connect
+
     while True:
         try:
-            socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
-            return
-        except OSError:
+            return connect(f"ws://127.0.0.1:{port}", subprotocols=list(SUBPROTOCOLS), max_size=None)
+        except ConnectionRefusedError:
             pass
         try:
             proc.wait(timeout=POLL)
@@ -62,16 +66,15 @@ def wait_listening(proc: subprocess.Popen, port: int) -> None:
         pytest.fail(f"the launcher exited ({proc.returncode}) before the live view listened")
 
 
-def read_live(port: int) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict]]]]:
+def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict]]]]:
     """serverInfo, the advertised channels by topic and ``(timestamp, JSON)`` per wanted topic."""
     from websockets.exceptions import ConnectionClosed
-    from websockets.sync.client import connect
 
     info: dict = {}
     channels: dict[str, dict] = {}
     got: dict[str, list[tuple[int, dict]]] = {t: [] for t in WANTED}
     topic_of: dict[int, str] = {}  # subscription id -> topic
-    with connect(f"ws://127.0.0.1:{port}", subprotocols=list(SUBPROTOCOLS), max_size=None) as ws:
+    with ws:
         assert ws.subprotocol in SUBPROTOCOLS
         try:
             while min(len(got[t]) for t in ("/plant/truth", "/link/0/estimate")) < ENOUGH:
@@ -102,6 +105,8 @@ def read_live(port: int) -> tuple[dict, dict[str, dict], dict[str, list[tuple[in
 @pytest.mark.network
 @pytest.mark.timeout(240)
 def test_live_view_serves_the_run(tmp_path: Path) -> None:
+    pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install '.[test]' or '.[live]')")
+    pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
     port = free_port()
     out = tmp_path / "run.mcap"
     # real time, so the 3 s of the run are 3 s on the clock (lockstep would be over before a client looks)
@@ -109,8 +114,7 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
                              "--out", str(out), "--quiet"], cwd=ROOT, stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        wait_listening(proc, port)
-        info, channels, got = read_live(port)
+        info, channels, got = read_live(open_live(proc, port))
         stdout, stderr = proc.communicate()
     except BaseException:
         os.killpg(proc.pid, signal.SIGKILL)
@@ -137,10 +141,14 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
         ks = [body["k"] for _, body in msgs]
         assert ks == sorted(ks), f"{topic}: ticks out of order {ks}"
     assert got["/link/0/estimate"][0][1]["link"] == 0
-    # the recording is untouched by the live view: every tick recorded
-    from rdlmpc.protocol.mcaplog import read_run
+    # the same views as the recording's (the run completed, so the recording holds every tick)
+    from rdlmpc.protocol.mcaplog import read_run, view_json, view_topic
 
-    assert len(read_run(out).counts) > 0 and "live view stopped" in live_log
+    recorded = {(view_topic(key), msg.k): json.loads(view_json(msg)) for key, _t, msg in read_run(out).messages}
+    for topic in ("/plant/truth", "/link/0/estimate"):
+        for _stamp, body in got[topic]:
+            assert body == recorded[(topic, body["k"])], f"{topic} k={body['k']}: live view differs from the recording"
+    assert "live view stopped" in live_log  # it was stopped, cleanly, by the launcher
 
 
 def test_bad_live_port_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
@@ -153,6 +161,7 @@ def test_bad_live_port_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_busy_live_port_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("foxglove", reason="foxglove-sdk is not installed: --live stops at that first")
     from rdlmpc.launch.cli import EXIT_USAGE, main
 
     with socket.socket() as s:
@@ -163,6 +172,20 @@ def test_busy_live_port_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     err = capsys.readouterr().err
     assert err == f"rdlmpc: error: --live: 127.0.0.1:{port} is already in use; choose another port (--live PORT)\n"
     assert not (tmp_path / "r.mcap").exists()  # refused before anything started
+
+
+def test_live_without_foxglove_sdk_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    import importlib.util
+
+    from rdlmpc.launch.cli import EXIT_USAGE, main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "foxglove" else real(name, *a))
+    assert main(["run", "--live", "--duration", "1", "--out", str(tmp_path / "r.mcap")]) == EXIT_USAGE
+    assert capsys.readouterr().err == ("rdlmpc: error: --live: needs foxglove-sdk, which is not installed "
+                                       "(pip install 'rdlmpc[live]')\n")
+    assert not (tmp_path / "r.mcap").exists()
 
 
 def test_no_live_no_foxglove(tmp_path: Path) -> None:
