@@ -425,8 +425,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         _endpoints([args.connect] if args.connect else None, "--connect")
         live = None
         if args.live is not None:
-            _live_available()
             _live_port_free(args.live_host, args.live)
+            _live_available()
             live = (args.live_host, args.live)
         try:
             res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,

@@ -161,7 +161,6 @@ def test_bad_live_port_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_busy_live_port_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("foxglove", reason="foxglove-sdk is not installed: --live stops at that first")
     from rdlmpc.launch.cli import EXIT_USAGE, main
 
     with socket.socket() as s:
@@ -182,7 +181,7 @@ def test_live_without_foxglove_sdk_is_one_line(tmp_path: Path, monkeypatch: pyte
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "foxglove" else real(name, *a))
-    assert main(["run", "--live", "--duration", "1", "--out", str(tmp_path / "r.mcap")]) == EXIT_USAGE
+    assert main(["run", "--live", str(free_port()), "--duration", "1", "--out", str(tmp_path / "r.mcap")]) == EXIT_USAGE
     assert capsys.readouterr().err == ("rdlmpc: error: --live: needs foxglove-sdk, which is not installed "
                                        "(pip install 'rdlmpc[live]')\n")
     assert not (tmp_path / "r.mcap").exists()
