@@ -141,6 +141,9 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
         ks = [body["k"] for _, body in msgs]
         assert ks == sorted(ks), f"{topic}: ticks out of order {ks}"
     assert got["/link/0/estimate"][0][1]["link"] == 0
+    # run events as foxglove.Log (the first ones may come before the client subscribes: checked if any came)
+    assert channels["/log"]["schemaName"] == "foxglove.Log"
+    assert all(FIELDS["/log"] <= set(body) for _, body in got["/log"])
     # the same views as the recording's (the run completed, so the recording holds every tick)
     from rdlmpc.protocol.mcaplog import read_run, view_json, view_topic
 
@@ -149,6 +152,32 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
         for _stamp, body in got[topic]:
             assert body == recorded[(topic, body["k"])], f"{topic} k={body['k']}: live view differs from the recording"
     assert "live view stopped" in live_log  # it was stopped, cleanly, by the launcher
+
+
+@pytest.mark.network
+@pytest.mark.timeout(240)
+def test_run_goes_on_when_the_live_view_dies(tmp_path: Path) -> None:
+    """A viewer's trouble never ends a run: the live process SIGKILLed mid-run, the run completes."""
+    pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install '.[test]' or '.[live]')")
+    pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
+    port = free_port()
+    out = tmp_path / "run.mcap"
+    proc = subprocess.Popen([*CLI, "run", "--live", str(port), "--duration", "3", "--mode", "realtime",
+                             "--out", str(out), "--quiet"], cwd=ROOT, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with open_live(proc, port):
+            pass  # the live view listens (and has a client): now it dies
+        os.kill(int((tmp_path / "run.logs" / "logs" / "live.pid").read_text()), signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
+        raise
+    print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
+    assert proc.returncode == 0, "the run did not complete"
+    assert "killed by SIGKILL; the run goes on without it" in stderr
 
 
 def test_bad_live_port_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
