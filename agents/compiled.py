@@ -13,7 +13,7 @@ Everything that differs between agents of the same shape (the vertex models, the
 a Parameter, so one compiled problem serves every agent with the same ``(n, m, p, H, ...)``;
 :class:`ProblemCache` shares it, keyed by :func:`problem_key` (the structure, the source of
 the builder and of the compiler, and the cvxpy and Clarabel versions). Persisting the cache
-to disk is process code (:mod:`rdlmpc.launch.problemcache`).
+to disk is process code (:mod:`rdlmpc.protocol.problemcache`).
 """
 
 from __future__ import annotations
@@ -384,49 +384,5 @@ class Solved:
     values: dict[str, Any] | None
 
 
-class ParametricSolver:
-    """One cvxpy formulation solved either from its compiled form (``fast``) or by cvxpy.
-
-    Parameters
-    ----------
-    key : str
-        :func:`problem_key` of the formulation.
-    build : callable
-        Returns the cvxpy problem (imports cvxpy; called only when compiling or for ``cvxpy``).
-    backend : str
-        ``fast``: the :class:`CompiledProblem` from ``cache`` (compiled on first use);
-        ``cvxpy``: the problem built here and re-solved by ``problem.solve`` (DPP).
-    cache : ProblemCache, optional
-        Where compiled problems are shared; a private one if omitted.
-    """
-
-    def __init__(self, key: str, build: Callable[[], Any], backend: str, cache: ProblemCache | None = None) -> None:
-        self.key, self.backend = key, backend
-        self.compiled: CompiledProblem | None = None
-        self.problem: Any = None
-        if backend == "fast":
-            def compile_() -> CompiledProblem:
-                from .fastsolve import compile_problem  # cvxpy: only when nothing is cached
-
-                return compile_problem(build(), dict(SOLVER_SETTINGS), key=key)
-
-            self.compiled = (cache if cache is not None else ProblemCache()).get(key, compile_)
-        else:
-            self.problem = build()
-            self._params = {p.name(): p for p in self.problem.parameters()}
-            self._vars = {v.name(): v for v in self.problem.variables()}
-
-    def solve(self, values: Mapping[str, Any]) -> Solved:
-        """Solve at ``values`` (one per parameter name); never raises on a numerical failure."""
-        if self.compiled is not None:
-            s = self.compiled.solve(values)
-            failed = s.status == SOLVER_ERROR
-            status = f"solver_error: {s.error}"[:200] if failed else s.status
-            return Solved(status, failed, s.solve_time, s.values)
-        from .fastsolve import solve_cvxpy
-
-        return solve_cvxpy(self.problem, self._params, self._vars, values, dict(SOLVER_SETTINGS))
-
-
-__all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ParametricSolver", "ProblemCache", "SOLVER_SETTINGS",
+__all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ProblemCache", "SOLVER_SETTINGS",
            "STATUS_MAP", "Solved", "is_solver_panic", "problem_key"]

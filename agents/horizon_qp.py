@@ -38,7 +38,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .compiled import ParametricSolver, ProblemCache, problem_key
+from .compiled import ProblemCache, problem_key
+from .parametric import ParametricSolver
 from .lmi import BACKENDS, sqrtm_psd
 
 if TYPE_CHECKING:

@@ -41,7 +41,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .compiled import ParametricSolver, ProblemCache, problem_key
+from .compiled import ProblemCache, problem_key
+from .parametric import ParametricSolver
 
 if TYPE_CHECKING:
     import cvxpy as cp

@@ -48,7 +48,7 @@ def link_agent(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, 
     The weights ``M_i``, ``R_i``, the bound ``u_max_i`` and (when given) the Lasso weight
     ``S_i`` are the system's agent's. ``cache`` shares the compiled optimisation problems
     between agents of the same shape (and, persisted, between processes:
-    :mod:`rdlmpc.launch.problemcache`).
+    :mod:`rdlmpc.protocol.problemcache`).
     """
     check_method(method)
     if method not in DISTRIBUTED:

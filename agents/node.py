@@ -18,7 +18,7 @@ Robustness rules (``docs/reliability.md``):
   tick is over). A well-formed forgery that arrives *before* the real message cannot be told
   apart from it (that is what access control is for, see the docs).
 * **Dead neighbours are not waited for.** Each neighbour is watched (liveliness token and
-  heartbeat, :class:`~rdlmpc.launch.transport.PeerMonitor`); once one is down the agent decides
+  heartbeat, :class:`~rdlmpc.protocol.transport.PeerMonitor`); once one is down the agent decides
   at once with its own prediction of it (``neighbours_missing`` in the certificate) instead of
   waiting for ``neighbour_deadline``.
 * **Rejoin.** A restarted agent (``RDLMPC_RESTARTS`` > 0 in its environment, set by the
@@ -37,8 +37,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..launch.problemcache import DiskProblemCache, cache_dir
-from ..launch.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.problemcache import DiskProblemCache, cache_dir
+from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard

@@ -23,11 +23,11 @@ import time
 
 import zenoh
 
-from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, direct
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, direct
 
 PUBLISHER = """
 import sys, time, zenoh
-from rdlmpc.launch.zenohcfg import client_config, wait_matching
+from rdlmpc.protocol.zenohcfg import client_config, wait_matching
 endpoint, n = sys.argv[1], int(sys.argv[2])
 with zenoh.open(client_config([endpoint])) as s:
     p = s.declare_publisher("bench/callback")

@@ -45,9 +45,9 @@ import numpy as np
 import zenoh
 
 from rdlmpc.launch.replay import summarise
-from rdlmpc.launch.problemcache import CACHE_ENV, DiskProblemCache, precompile
+from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
 from rdlmpc.launch.run import launch, new_run_id, node_env
-from rdlmpc.launch.zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import alive_all
 

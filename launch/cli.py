@@ -87,7 +87,7 @@ def _output_dir(path: str, flag: str) -> Path:
 def _zenoh_config(path: str | None) -> None:
     """A ``--zenoh-config`` (else ``$ZENOH_CONFIG``, Zenoh's own convention) that exists and that
     Zenoh parses, checked before anything opens."""
-    from .zenohcfg import ZENOH_CONFIG_ENV
+    from ..protocol.zenohcfg import ZENOH_CONFIG_ENV
 
     flag = "--zenoh-config"
     if path is None:
@@ -112,7 +112,7 @@ def _endpoints(endpoints: list[str] | None, flag: str) -> None:
     """Endpoints of the form ``<protocol>/<address>``, checked by Zenoh's own parser (no connection made)."""
     if not endpoints:
         return
-    from .zenohcfg import client_config
+    from ..protocol.zenohcfg import client_config
 
     for ep in endpoints:
         try:
@@ -529,7 +529,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.cmd == "config":
         return _config_cmd(args)
     if args.cmd == "deploy":
-        from .security import deployment_files
+        from ..protocol.security import deployment_files
 
         cfg = _config(args)
         files = deployment_files(_output_dir(args.out, "--out"), cfg.n_agents, cfg.run.method == "c-mpc")
@@ -542,7 +542,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.cmd == "router":
         return _router(args)
     # A node alone.
-    from .transport import setup_logging
+    from ..protocol.transport import setup_logging
 
     _die_with_launcher()
 
@@ -610,7 +610,7 @@ def _config_cmd(args: argparse.Namespace) -> int:
 def _router(args: argparse.Namespace) -> int:
     """``rdlmpc router``: listen until SIGINT/SIGTERM; a busy port is one line, not a Zenoh error."""
     from .supervisor import shutdown_signals
-    from .zenohcfg import EmbeddedRouter
+    from ..protocol.zenohcfg import EmbeddedRouter
 
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port: expected 0..65535, got {args.port}")
@@ -621,7 +621,7 @@ def _router(args: argparse.Namespace) -> int:
         if args.listen:
             import zenoh
 
-            from .zenohcfg import router_config
+            from ..protocol.zenohcfg import router_config
 
             session = zenoh.open(router_config(args.listen, zenoh_config_file=args.zenoh_config))
             endpoint = ", ".join(args.listen)

@@ -1,7 +1,7 @@
 """The live view: a run's channels over the Foxglove WebSocket protocol (``rdlmpc run --live [PORT]``).
 
 A node of its own, not a part of the recorder: it subscribes ``rdlmpc/<run>/v1/**`` as the
-read-only ``monitor`` user (:mod:`~rdlmpc.launch.security`: the access-control list lets that
+read-only ``monitor`` user (:mod:`~rdlmpc.protocol.security`: the access-control list lets that
 user subscribe and nothing else) and serves every valid sample's JSON view with
 `foxglove-sdk <https://docs.foxglove.dev/docs/sdk>`_ (the ``live`` extra), on the same stable
 topics, schemas and times as the recording (:func:`~rdlmpc.protocol.mcaplog.view_topic`,
@@ -36,9 +36,9 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import all_keys
 from ..protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, decode_checked, log_json, sim_time, view_json, view_topic
 from ..protocol.messages import Message, RunEvent
-from .security import client_extra, credentials_from_env
+from ..protocol.security import client_extra, credentials_from_env
 from .supervisor import shutdown_signals
-from .zenohcfg import client_config
+from ..protocol.zenohcfg import client_config
 
 log = logging.getLogger("rdlmpc")
 

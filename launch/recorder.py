@@ -34,9 +34,9 @@ from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
 from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
 from .provenance import from_env as provenance_from_env
-from .security import mode_from_env
+from ..protocol.security import mode_from_env
 from .supervisor import shutdown_signals
-from .transport import NodeTransport, limits_for
+from ..protocol.transport import NodeTransport, limits_for
 
 log = logging.getLogger("rdlmpc")
 

@@ -638,7 +638,7 @@ def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_confi
     from mcap.reader import make_reader
     from mcap.well_known import MessageEncoding
 
-    from .zenohcfg import EmbeddedRouter, client_config, wait_matching
+    from ..protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
 
     if speed < 0:
         raise ValueError(f"--speed: must be >= 0, got {speed}")

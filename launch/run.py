@@ -9,7 +9,7 @@ MCAP file. The exit code says whether the run completed.
 
 Faults (``docs/reliability.md``): the recorder is started first and the others only once its
 liveliness token is up, so nothing published by a node is missed by the recording. Every node
-is watched (:class:`~rdlmpc.launch.transport.PeerMonitor`: liveliness token and heartbeat); a
+is watched (:class:`~rdlmpc.protocol.transport.PeerMonitor`: liveliness token and heartbeat); a
 node going down or coming back is reported and published as a ``RunEvent`` of node
 ``launcher`` (``liveliness_lost``, ``heartbeat_stale``, ``up``), which the recorder logs. Agents
 are restarted when they die (``ProcessSpec(restart=True)``, at most :data:`AGENT_RESTARTS`
@@ -37,13 +37,13 @@ from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.mcaplog import recorded_count
 from ..protocol.messages import PlantStats, RunEvent
 from .admission import admit
-from .problemcache import DiskProblemCache, cache_dir, precompile
+from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
 from .progress import Progress
 from .provenance import PROVENANCE_ENV, provenance
-from .security import LAUNCHER, MODE_ENV, MONITOR, RunSecurity, node_names
+from ..protocol.security import LAUNCHER, MODE_ENV, MONITOR, RunSecurity, node_names
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
-from .transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
-from .zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
+from ..protocol.transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
+from ..protocol.zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
 
 #: Automatic restarts of one agent within a run.
 AGENT_RESTARTS = 3
@@ -173,7 +173,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
-    credentials and applies the run's access-control list (:mod:`~rdlmpc.launch.security`;
+    credentials and applies the run's access-control list (:mod:`~rdlmpc.protocol.security`;
     ``security`` to choose them, e.g. in a test); ``insecure`` turns that off, loudly. ``port``:
     the embedded router's TCP port on 127.0.0.1 (default: a free one). ``deploy``: with
     ``connect``, the folder ``rdlmpc deploy`` wrote; each node (and the launcher) then logs in

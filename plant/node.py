@@ -12,7 +12,7 @@ late turned one overloaded tick of an unstable chain into a divergence. The inpu
 saturated to the bound before it is applied.
 
 The plant watches its controllers (liveliness token and heartbeat,
-:class:`~rdlmpc.launch.transport.PeerMonitor`) and logs and counts when one goes down, but in
+:class:`~rdlmpc.protocol.transport.PeerMonitor`) and logs and counts when one goes down, but in
 lockstep it still waits ``input_deadline`` for a missing input: simulated time must not race
 ahead of a restarting agent (hundreds of open-loop ticks in the few seconds a restart takes
 would let an unstable chain diverge), so an outage lasts about ``wall time / input_deadline``
@@ -27,8 +27,8 @@ import time
 
 import numpy as np
 
-from ..launch.transport import NodeTransport, PeerChange, limits_for
-from ..launch.zenohcfg import LivelinessWatcher
+from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.zenohcfg import LivelinessWatcher
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key, link_wildcard
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims

@@ -37,100 +37,14 @@ from itertools import product
 from typing import Any, Iterable
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.linalg import expm
 
-Array = NDArray[np.float64]
+from .validate import SYM_RTOL, Array, ConfigError, _frozen, _shape_str, _show, as_covariance, as_matrix, as_vector
+
 
 TIME_DOMAINS = ("discrete", "continuous")
 #: Agent names become labels in reports and node names: the alphabet of run ids.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
-#: Relative tolerance of the symmetry and definiteness checks of weights and covariances.
-SYM_RTOL = 1e-12
-
-
-class ConfigError(ValueError):
-    """A configuration value is wrong; the message names the field."""
-
-
-# -- validated matrices ---------------------------------------------------------------------
-def _frozen(a: Array) -> Array:
-    a = np.array(a, dtype=float)
-    a.setflags(write=False)
-    return a
-
-
-def as_matrix(where: str, value: Any, shape: tuple[int | None, int | None] | None = None) -> Array:
-    """A finite 2-D float matrix from nested lists, checked against ``shape`` (None: any length)."""
-    try:
-        a = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: expected a matrix (a list of rows of numbers), got {_show(value)}") from None
-    if a.ndim != 2:
-        raise ConfigError(f"{where}: expected a matrix (a list of rows), got an array of {a.ndim} dimension(s)")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{where}: entries must be finite")
-    if shape is not None:
-        for axis, (want, got) in enumerate(zip(shape, a.shape)):
-            if want is not None and want != got:
-                raise ConfigError(f"{where}: expected shape {_shape_str(shape)}, got {a.shape}")
-    return _frozen(a)
-
-
-def as_vector(where: str, value: Any, length: int | None = None) -> Array:
-    """A finite 1-D float vector; a scalar is broadcast to ``length``."""
-    if isinstance(value, bool):
-        raise ConfigError(f"{where}: expected numbers, got {value!r}")
-    if isinstance(value, (int, float)) and length is not None:
-        value = [float(value)] * length
-    try:
-        a = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: expected a list of numbers, got {_show(value)}") from None
-    if a.ndim != 1:
-        raise ConfigError(f"{where}: expected a list of numbers, got an array of {a.ndim} dimension(s)")
-    if length is not None and a.shape[0] != length:
-        raise ConfigError(f"{where}: expected {length} values, got {a.shape[0]}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{where}: entries must be finite")
-    return _frozen(a)
-
-
-def as_covariance(where: str, value: Any, size: int, *, definite: bool = False) -> Array:
-    """A symmetric PSD (PD with ``definite``) ``size x size`` matrix.
-
-    Given as a scalar (times ``I``), ``size`` variances (a diagonal) or the matrix itself.
-    """
-    if isinstance(value, bool):
-        raise ConfigError(f"{where}: expected a number or a matrix, got {value!r}")
-    if isinstance(value, (int, float, np.floating, np.integer)):
-        m = float(value) * np.eye(size)
-    else:
-        try:
-            a = np.array(value, dtype=float)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where}: expected a number, {size} variances or a {size}x{size} matrix, "
-                              f"got {_show(value)}") from None
-        if a.ndim == 1 and a.shape[0] == size:
-            m = np.diag(a)
-        elif a.ndim == 2 and a.shape == (size, size):
-            m = a
-        elif a.shape == (1, 1) or a.shape == (1,):
-            m = float(a.ravel()[0]) * np.eye(size)
-        else:
-            raise ConfigError(f"{where}: expected a number, {size} variances or a {size}x{size} matrix, "
-                              f"got shape {a.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ConfigError(f"{where}: entries must be finite")
-    scale = max(1.0, float(np.abs(m).max()) if m.size else 1.0)
-    if not np.allclose(m, m.T, rtol=0, atol=SYM_RTOL * scale):
-        raise ConfigError(f"{where}: must be symmetric")
-    lam = float(np.linalg.eigvalsh(0.5 * (m + m.T)).min()) if m.size else 1.0
-    if definite and not lam > SYM_RTOL * scale:
-        raise ConfigError(f"{where}: must be positive definite, smallest eigenvalue {lam:.3g}")
-    if lam < -SYM_RTOL * scale:
-        raise ConfigError(f"{where}: must be positive semidefinite, smallest eigenvalue {lam:.3g}")
-    return _frozen(0.5 * (m + m.T))
 
 
 def _vertex_list(where: str, value: Any, shape: tuple[int | None, int | None], count: int | None = None
@@ -148,15 +62,6 @@ def _vertex_list(where: str, value: Any, shape: tuple[int | None, int | None], c
             raise ConfigError(f"{where}: every vertex's matrix must have the same shape, got {sorted(shapes)}")
         return mats
     return (as_matrix(where, value, shape),)
-
-
-def _shape_str(shape: tuple[int | None, ...]) -> str:
-    return "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
-
-
-def _show(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
 # -- the description ------------------------------------------------------------------------

@@ -16,11 +16,14 @@ matrices are affine in ``alpha``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .system import Agent, Array, ConfigError, System, as_covariance
+from .validate import Array, ConfigError, as_covariance
+
+if TYPE_CHECKING:  # annotations only: the system module imports this one
+    from .system import Agent, System
 
 UNCERTAINTY_KINDS = ("constant", "random", "sinusoid", "switching")
 ALPHA_KINDS = UNCERTAINTY_KINDS  # the name before the general systems

@@ -168,7 +168,7 @@ def events_key(run: str, node: str) -> str:
     """``rdlmpc/<run>/v1/node/<node>/events``: ``node``'s run events.
 
     The key names the sender, so the router's access-control list can let each node publish
-    only its own (:mod:`rdlmpc.launch.security`), and a receiver knows who spoke from the key.
+    only its own (:mod:`rdlmpc.protocol.security`), and a receiver knows who spoke from the key.
     """
     return f"{run_prefix(run)}/node/{validate_node(node)}/{EVENTS_TOPIC}"
 

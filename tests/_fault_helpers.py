@@ -18,7 +18,7 @@ import numpy as np
 
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import trajectories
-from rdlmpc.launch.transport import reject_bucket
+from rdlmpc.protocol.transport import reject_bucket
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import Estimate, Measurement, Message, ProtocolError, RunEvent
 

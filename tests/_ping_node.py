@@ -18,7 +18,7 @@ import time
 
 import zenoh
 
-from rdlmpc.launch.zenohcfg import client_config, declare_ready, wait_matching
+from rdlmpc.protocol.zenohcfg import client_config, declare_ready, wait_matching
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from rdlmpc.launch.supervisor import ProcessSpec, Supervisor
-from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
 
 TESTS_DIR = Path(__file__).resolve().parent
 LOG_TAIL_LINES = 80
@@ -45,7 +45,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):
 def problem_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """Compiled problems go to a directory of this test session, not the user's cache
     (children inherit ``RDLMPC_CACHE``)."""
-    from rdlmpc.launch.problemcache import CACHE_ENV
+    from rdlmpc.protocol.problemcache import CACHE_ENV
 
     path = tmp_path_factory.mktemp("problems")
     old = os.environ.get(CACHE_ENV)

@@ -214,7 +214,7 @@ def test_the_overwrite_flag_passes_the_existence_check(tmp_path: Path) -> None:
 def test_zenoh_config_from_the_environment_is_honoured_and_checked(tmp_path: Path, capsys, monkeypatch) -> None:
     """``$ZENOH_CONFIG`` (Zenoh's convention) is the base of every session when no
     ``--zenoh-config`` is given; a missing one is one line naming the variable."""
-    from rdlmpc.launch.zenohcfg import ZENOH_CONFIG_ENV, client_config
+    from rdlmpc.protocol.zenohcfg import ZENOH_CONFIG_ENV, client_config
 
     conf = tmp_path / "site.json5"
     conf.write_text('{ transport: { auth: { usrpwd: { user: "site-user", password: "pw" } } } }')

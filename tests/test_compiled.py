@@ -1,4 +1,4 @@
-"""Compiled problems (``agents/compiled.py``) and their disk cache (``launch/problemcache.py``).
+"""Compiled problems (``agents/compiled.py``) and their disk cache (``protocol/problemcache.py``).
 
 What must hold: a compiled problem saved and loaded solves to the same bits; agents of the same
 shape share one problem (three for any chain of three links or more); an agent process that
@@ -18,7 +18,7 @@ from rdlmpc.agents.compiled import SOLVER_SETTINGS, STATUS_MAP, CompiledProblem,
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.methods import link_agent
-from rdlmpc.launch.problemcache import DiskProblemCache, precompile
+from rdlmpc.protocol.problemcache import DiskProblemCache, precompile
 from rdlmpc.plant.model import ChainSpec, discretise
 from rdlmpc.protocol.config import preset
 
@@ -182,7 +182,7 @@ def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path) -> None:
     precompile(preset("paper"), DiskProblemCache(tmp_path))
     code = (
         "import sys, numpy as np\n"
-        "from rdlmpc.launch.problemcache import DiskProblemCache\n"
+        "from rdlmpc.protocol.problemcache import DiskProblemCache\n"
         "from rdlmpc.agents.methods import link_agent\n"
         "from rdlmpc.plant.model import discretise\n"
         "from rdlmpc.protocol.config import preset\n"

@@ -39,7 +39,7 @@ import pytest
 import zenoh
 
 from rdlmpc.launch.replay import summarise
-from rdlmpc.launch.zenohcfg import client_config, free_port, router_config
+from rdlmpc.protocol.zenohcfg import client_config, free_port, router_config
 from rdlmpc.protocol.config import preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -196,7 +196,7 @@ def test_losing_the_router_ends_the_run_and_says_so(tmp_path: Path) -> None:
     import zenoh
 
     from rdlmpc.launch.run import launch
-    from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config
+    from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
     from rdlmpc.protocol.config import preset
     from rdlmpc.protocol.keys import plant_key
 

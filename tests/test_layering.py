@@ -1,4 +1,12 @@
-"""The pure maths imports no middleware, no clock and no OS: checked on the source, not by convention."""
+"""The layers, read off the folders and checked on the source (every import, at any depth):
+
+0. maths: ``plant/*`` and ``agents/*`` except the nodes: no middleware, no clock, no OS, no files;
+1. ``protocol/``: messages, keys, configuration, the transport, sessions and liveliness;
+2. nodes: ``plant/node.py``, ``agents/node.py``;
+3. ``launch/``: launcher, supervisor, recorder, replay, compare, the CLI. Nothing imports it.
+
+A module imports only from its own layer or below, and the modules import no cycle.
+"""
 
 from __future__ import annotations
 
@@ -8,32 +16,90 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PURE = [
-    "plant/system.py", "plant/model.py", "plant/cases.py", "plant/uncertainty.py", "plant/plant.py",
-    "agents/base.py", "agents/dkf.py", "agents/lmi.py", "agents/horizon_qp.py", "agents/fastsolve.py",
-    "agents/rdlmpc.py", "agents/cmpc.py", "agents/dmpc.py", "agents/l1.py", "agents/agent.py",
-    "agents/methods.py", "agents/reference.py", "agents/compiled.py",
-]
-FORBIDDEN = {"zenoh", "msgpack", "mcap", "time", "os"}
+PACKAGES = ("plant", "agents", "protocol", "launch")
+NODES = {"plant.node", "agents.node"}
+#: what the maths may not import: middleware, serialisation, clocks, the OS, files, introspection
+FORBIDDEN_IN_MATHS = {"zenoh", "msgpack", "mcap", "time", "os", "io", "json", "inspect", "pathlib", "socket",
+                      "subprocess", "threading", "signal", "tomllib", "logging"}
+#: What a maths module may import all the same, and why: the system file is data the system
+#: reads (``System.from_toml``); a compiled problem serialises itself to bytes in memory
+#: (``io.BytesIO``, a JSON header) and keys the cache by its builders' source (``inspect``).
+ALLOWED_IN_MATHS = {"plant.system": {"tomllib", "pathlib"}, "agents.compiled": {"io", "json", "inspect"}}
 
 
-def imported(path: Path) -> set[str]:
-    """Top-level names of every absolute import, and the rdlmpc-relative modules imported."""
-    names: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+def modules() -> dict[str, Path]:
+    return {f"{p.parent.name}.{p.stem}": p for pkg in PACKAGES for p in sorted((ROOT / pkg).glob("*.py"))
+            if p.stem != "__init__"}
+
+
+def layer(module: str) -> int:
+    pkg = module.split(".")[0]
+    if module in NODES:
+        return 2
+    return {"plant": 0, "agents": 0, "protocol": 1, "launch": 3}[pkg]
+
+
+def imports(module: str, path: Path) -> tuple[set[str], set[str]]:
+    """``(rdlmpc modules, top-level outside packages)`` imported anywhere in ``path``."""
+    pkg = module.split(".")[0]
+    inside, outside = set(), set()
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):  # imports for annotations only never run: not an edge
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            node.body = []
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
+            for a in node.names:
+                if a.name.startswith("rdlmpc."):
+                    inside.add(".".join(a.name.split(".")[1:3]))
+                else:
+                    outside.add(a.name.split(".")[0])
         elif isinstance(node, ast.ImportFrom):
             if node.level == 0 and node.module:
-                names.add(node.module.split(".")[0])
-            elif node.module:
-                names.add("." * node.level + node.module)
-    return names
+                if node.module.startswith("rdlmpc."):
+                    inside.add(".".join(node.module.split(".")[1:3]))
+                else:
+                    outside.add(node.module.split(".")[0])
+            elif node.level == 1:
+                inside.add(f"{pkg}.{node.module}" if node.module else pkg)
+            elif node.level == 2 and node.module:
+                inside.add(".".join(node.module.split(".")[:2]))
+    known = modules()
+    return {m for m in inside if m in known}, outside
 
 
-@pytest.mark.parametrize("module", PURE)
-def test_pure_module_imports_nothing_forbidden(module: str) -> None:
-    names = imported(ROOT / module)
-    assert not names & FORBIDDEN, f"{module} imports {sorted(names & FORBIDDEN)}"
-    # and nothing of the process layer (nodes, transport, launcher)
-    assert not {n for n in names if n.endswith(("node", "transport")) or "launch" in n}, f"{module}: {sorted(names)}"
+MODULES = modules()
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_each_module_imports_only_its_layer_or_below(module: str) -> None:
+    inside, outside = imports(module, MODULES[module])
+    up = {m for m in inside if layer(m) > layer(module)}
+    assert not up, f"{module} (layer {layer(module)}) imports upward: {sorted(up)}"
+    if layer(module) == 0:
+        bad = outside & (FORBIDDEN_IN_MATHS - ALLOWED_IN_MATHS.get(module, set()))
+        assert not bad, f"{module} is maths but imports {sorted(bad)}"
+
+
+def test_nothing_imports_launch_and_there_is_no_cycle() -> None:
+    graph = {m: imports(m, p)[0] - {m} for m, p in MODULES.items()}
+    assert not [m for m, deps in graph.items() if layer(m) < 3 and any(d.startswith("launch.") for d in deps)]
+    state: dict[str, int] = {}  # 1: on the path, 2: done
+
+    def visit(m: str, path: list[str]) -> None:
+        state[m] = 1
+        for d in sorted(graph[m]):
+            if state.get(d) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*path[path.index(d):], d]))
+            if d not in state:
+                visit(d, [*path, d])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+
+
+def test_the_layers_cover_every_module() -> None:
+    assert {"protocol.transport", "protocol.zenohcfg", "protocol.security", "plant.node", "agents.node",
+            "launch.run", "agents.lmi"} <= set(MODULES)

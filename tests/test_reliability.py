@@ -2,7 +2,7 @@
 recorder, dead and frozen agents, lost and late messages, two runs at once.
 
 Every test gets its own router on a free 127.0.0.1 port and a fresh run id (multicast scouting
-is off in every config :mod:`rdlmpc.launch.zenohcfg` builds); readiness is by liveliness tokens
+is off in every config :mod:`rdlmpc.protocol.zenohcfg` builds); readiness is by liveliness tokens
 (inside the launcher and the plant) and bounded polling of conditions. The launcher runs
 in-process (it must own the main thread for its signal handlers) while a helper thread
 observes or injects; every child's log is printed at the end of a test (pytest shows it when
@@ -28,8 +28,8 @@ import zenoh
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import summarise, trajectories
 from rdlmpc.launch.run import launch
-from rdlmpc.launch.transport import RATE_LIMITS_ENV
-from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, wait_matching
+from rdlmpc.protocol.transport import RATE_LIMITS_ENV
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import heartbeat_key, link_key, plant_key

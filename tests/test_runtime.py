@@ -23,7 +23,7 @@ from mcap.reader import make_reader
 from rdlmpc.launch.replay import format_summary, summarise
 import zenoh
 
-from rdlmpc.launch.zenohcfg import EmbeddedRouter, client_config, free_port
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 from rdlmpc.protocol.config import preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -19,8 +19,8 @@ import zenoh
 
 from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.run import launch
-from rdlmpc.launch.security import RunSecurity, access_control, client_extra, deployment_files
-from rdlmpc.launch.zenohcfg import client_config, free_port
+from rdlmpc.protocol.security import RunSecurity, access_control, client_extra, deployment_files
+from rdlmpc.protocol.zenohcfg import client_config, free_port
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import events_key, link_key, plant_key
 from rdlmpc.protocol.mcaplog import read_run

@@ -20,7 +20,7 @@ from rdlmpc.launch.supervisor import (
     Supervisor,
     shutdown_signals,
 )
-from rdlmpc.launch.zenohcfg import (
+from rdlmpc.protocol.zenohcfg import (
     EmbeddedRouter,
     LivelinessWatcher,
     client_config,
@@ -352,7 +352,7 @@ def test_shutdown_flag_turns_signals_into_a_flag() -> None:
 LAUNCHER = """
 import sys
 from rdlmpc.launch.supervisor import ProcessSpec, Supervisor, shutdown_signals
-from rdlmpc.launch.zenohcfg import EmbeddedRouter, wait_for_liveliness
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, wait_for_liveliness
 run_dir, node, ns = sys.argv[1:4]
 with shutdown_signals() as flag, EmbeddedRouter() as router:
     router.session.declare_subscriber(f"{ns}/echo", lambda s: None)

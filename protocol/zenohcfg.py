@@ -123,7 +123,7 @@ def client_config(
         (``None``: leave Zenoh's default, which fails at once if the router is absent).
     extra : mapping, optional
         More keys to set (path -> value), e.g. a node's credentials
-        (:meth:`rdlmpc.launch.security.RunSecurity.client_extra`).
+        (:meth:`rdlmpc.protocol.security.RunSecurity.client_extra`).
     """
     if not connect:
         raise ValueError("client_config needs at least one router endpoint")
@@ -151,7 +151,7 @@ def router_config(
     ``connect`` (default none) lets a router join another router explicitly; with
     scouting off, routers never find each other on their own. ``extra`` sets more keys
     (path -> value), e.g. the run's authentication and access control
-    (:meth:`rdlmpc.launch.security.RunSecurity.router_extra`).
+    (:meth:`rdlmpc.protocol.security.RunSecurity.router_extra`).
     """
     if not listen:
         raise ValueError("router_config needs at least one listen endpoint")

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..protocol.keys import LIVELINESS_ROOT, ROOT, VERSION_CHUNK
+from .keys import LIVELINESS_ROOT, ROOT, VERSION_CHUNK
 
 #: Environment variables that carry a node's credentials from the launcher to the node process.
 USER_ENV = "RDLMPC_ZENOH_USER"

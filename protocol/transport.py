@@ -36,9 +36,9 @@ from typing import Any
 
 import zenoh
 
-from ..protocol.keys import EVENTS_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node, message_type_for_key
-from ..protocol.messages import MESSAGE_TYPES, Heartbeat, Message, ProtocolError, RunEvent
-from ..protocol.ratelimit import RateLimits
+from .keys import EVENTS_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node, message_type_for_key
+from .messages import MESSAGE_TYPES, Heartbeat, Message, ProtocolError, RunEvent
+from .ratelimit import RateLimits
 from .security import client_extra, credentials_from_env
 from .zenohcfg import LivelinessWatcher, client_config, declare_ready, direct, wait_matching
 

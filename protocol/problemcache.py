@@ -23,7 +23,7 @@ from pathlib import Path
 from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.methods import DISTRIBUTED, link_agent
 from ..plant.model import discretise
-from ..protocol.config import RunConfig
+from .config import RunConfig
 
 log = logging.getLogger(__name__)
 
