@@ -49,12 +49,10 @@ STATUS_MAP: dict[str, str] = {
 SOLVER_ERROR = "solver_error"
 #: Clarabel settings of every problem of this package, on both backends (over Clarabel's
 #: defaults, as ``problem.solve(solver=cp.CLARABEL, **settings)`` applies them).
-#: Iterative refinement off: on 50 Lasso QPs and 51 LMIs of the paper preset it changes neither
-#: the iteration count nor the accuracy (objective above a 1e-12 solve's by at most 7e-9 (QP)
-#: and 4e-7 (LMI) relative, with refinement and without) and saves 28 % (QP) and 16 % (LMI) of
-#: Clarabel's time (``docs/performance.md``). The interior-point iterates are checked against the true
-#: residuals at every iteration whatever the linear solves' accuracy, so the termination
-#: tolerances (1e-8) still hold.
+#: Iterative refinement off: on the paper preset's QPs and LMIs it changes neither the iteration
+#: count nor the accuracy, and it saves a share of Clarabel's time (measured in
+#: ``docs/performance.md``). The interior-point iterates are checked against the true residuals
+#: at every iteration whatever the linear solves' accuracy, so the termination tolerances still hold.
 SOLVER_SETTINGS: tuple[tuple[str, Any], ...] = (("iterative_refinement_enable", False),)
 #: Statuses with a primal solution (as in cvxpy: the variables get values).
 SOLUTION_PRESENT = ("optimal", "optimal_inaccurate", "user_limit")

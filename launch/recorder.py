@@ -40,11 +40,10 @@ from ..protocol.transport import NodeTransport, limits_for
 
 log = logging.getLogger("rdlmpc")
 
-#: GIL switch interval of the recorder process [s] (Python's default: 5 ms). While the main thread
-#: writes, the Zenoh callback waits for the GIL up to one interval per sample: with 5 ms a busy
-#: main thread let a callback take 3,000 samples in 3.6-4.7 s that had been published in 0.3 s;
-#: with 0.5 ms it had them all after 0.36 s (``benchmarks/callback_gil.py``). The callback must keep
-#: pace with the router, or the router's queue towards the recorder fills and drops what does not fit.
+#: GIL switch interval of the recorder process [s] (Python's default is ten times longer). While
+#: the main thread writes, the Zenoh callback waits for the GIL up to one interval per sample, and
+#: the callback must keep pace with the router, or the router's queue towards the recorder fills
+#: and drops what does not fit (``benchmarks/callback_gil.py``; the figures in docs/performance.md).
 SWITCH_INTERVAL = 5e-4
 
 

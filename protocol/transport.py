@@ -260,9 +260,6 @@ class PeerMonitor:
             seen = node in self._up
         return seen and not self._state(node)[0]
 
-    def down(self) -> set[str]:
-        return {n for n in self.nodes if self.is_down(n)}
-
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)

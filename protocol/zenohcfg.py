@@ -270,8 +270,7 @@ def direct(callback: Callable[[Any], Any]) -> Any:
 
     zenoh-python's default (``indirect=True``) hands every sample to a dedicated Python thread:
     one more wake-up and GIL hand-over per message. Every callback here only decodes, checks and
-    queues, so it runs where the sample arrives (measured at N = 32: an agent's CPU per tick
-    3.49 -> 3.34 ms, one run each way).
+    queues, so it runs where the sample arrives (the saving is measured in docs/performance.md).
     """
     return zenoh.handlers.Callback(callback, indirect=False)
 
