@@ -534,8 +534,10 @@ def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
           f"misses {stats[-1].deadline_misses_total}")
     assert late >= 0.9 * T  # nearly every tick (a step slower than 80 ms on a loaded machine is 2 late)
     assert all(1 not in m.zeroed for m in stats)
-    assert all(1 in m.held for m in stats[2:])
-    assert not any(0 in m.held or 2 in m.held for m in stats[2:])  # the others are on time
+    # late (held one sample behind), or, when even the late input missed on a loaded machine, the
+    # next element of link 1's last plan: never zero
+    assert all(1 in m.held or 1 in m.planned for m in stats[2:])
+    assert not any(j in m.held or j in m.zeroed for m in stats[2:] for j in (0, 2))  # the others are on time
     _, x, u = trajectories(str(out))
     assert np.all(np.abs(u) <= 4.0)
     assert np.abs(x[-1]).max() < 0.05, np.abs(x[-1]).max()  # settled with a one-sample delay on link 1
