@@ -129,7 +129,8 @@ class LinkAgent:
         x_hat = self.dkf.filtered(self._y)
         z_hat = np.concatenate([self.dkf.neighbour_filtered(b, nb) for b, nb in enumerate(nbs)] or [np.zeros(0)])
         obs = LocalObservation(k=k, x_hat=x_hat, z_hat=z_hat, neighbour_plans=tuple(o.plan for o in used),
-                               neighbour_q_lmax=tuple(o.q_lmax for o in used))
+                               neighbour_q_lmax=tuple(o.q_lmax for o in used), x_cov=self.dkf.filtered_cov(),
+                               z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs)))
         decision = self.controller.step(obs)
         self.dkf.update(self._y, decision.u, nbs)
         cert = decision.certificate

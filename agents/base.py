@@ -54,6 +54,16 @@ class Certificate:
         Solver-reported time in seconds (LMI plus QP when there is one).
     detail : str
         Why a fallback happened, or ``""``.
+    applied : str
+        Which input was applied: ``qp`` (the QP's first input, passed the check of (*)), ``law``
+        (``u = F x + K z`` at the estimates) or ``none`` (no certified gains: ``u = 0``); ``""`` for C-MPC.
+    margin : float
+        Margin of (*) at the applied input, ``-max_l max_{||z||^2 <= beta} g_l(z)`` in units of ``V``
+        (:mod:`~rdlmpc.agents.certify`); ``>= 0`` when the applied input is certified. NaN when not evaluated.
+    x_hat, z_hat : ndarray
+        The estimates ``x(k|k)`` and ``z(k|k)`` the certificate is about (for the offline re-check).
+    chi2 : float
+        The chi-square quantile of the estimation-error ellipsoids in the certificate (0: not included).
     """
 
     gamma: float
@@ -69,6 +79,11 @@ class Certificate:
     lmi_names: tuple[str, ...]
     solve_time: float
     detail: str = ""
+    applied: str = ""
+    margin: float = float("nan")
+    x_hat: Array = field(default_factory=lambda: np.zeros(0))
+    z_hat: Array = field(default_factory=lambda: np.zeros(0))
+    chi2: float = 0.0
 
     @property
     def P(self) -> Array:
@@ -93,6 +108,10 @@ class LocalObservation:
         shape ``(H, n_x[j])``; ``(0, n_x[j])`` when it sent none.
     neighbour_q_lmax : tuple of float
         Per neighbour, ``lambda_max(Q_j)`` of its last certificate (NaN when unknown).
+    x_cov : ndarray, shape (n_x, n_x) or (0, 0)
+        Covariance of the error of ``x_hat`` (the DKF's ``Sigma_i(k|k)``); ``(0, 0)``: not known (zero).
+    z_cov : tuple of ndarray
+        Per neighbour, the covariance of the error of its block of ``z_hat``; empty: not known (zero).
     """
 
     k: int
@@ -100,6 +119,8 @@ class LocalObservation:
     z_hat: Array
     neighbour_plans: tuple[Array, ...] = ()
     neighbour_q_lmax: tuple[float, ...] = ()
+    x_cov: Array = field(default_factory=lambda: np.zeros((0, 0)))
+    z_cov: tuple[Array, ...] = ()
 
 
 @dataclass(frozen=True)

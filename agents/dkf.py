@@ -55,6 +55,16 @@ def filtered(x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Arr
     return x_prior + sigma @ C.T @ (inv_psd(C @ sigma @ C.T + R_v) @ innovation)
 
 
+def filtered_cov(sigma: Array, C: Array, R_v: Array) -> Array:
+    """Covariance of ``x(k|k)``'s error: ``Sigma - Sigma C' (C Sigma C' + R)^-1 C Sigma`` (the update above).
+
+    What the certificate's estimation-error ellipsoids are built from (``docs/modelling.md``).
+    """
+    G = sigma @ C.T
+    out = sigma - G @ inv_psd(C @ sigma @ C.T + R_v) @ G.T
+    return 0.5 * (out + out.T)
+
+
 #: Eigenvalues of an innovation covariance below this are treated as exactly zero.
 S_FLOOR = 1e-200
 
@@ -189,6 +199,14 @@ class DistributedKalmanFilter:
     def neighbour_filtered(self, b: int, nb: NeighbourEstimate) -> Array:
         """Neighbour ``b``'s (position in neighbour order) ``x_j(k|k)`` from what it sent."""
         return filtered(nb.x_prior, nb.sigma, nb.innovation, self.C_neighbours[b], self.R_v_neighbours[b])
+
+    def filtered_cov(self) -> Array:
+        """Covariance of own ``x_i(k|k)``'s error."""
+        return filtered_cov(self.own.sigma, self.own.C, self.own.R_v)
+
+    def neighbour_filtered_cov(self, b: int, nb: NeighbourEstimate) -> Array:
+        """Covariance of the error of neighbour ``b``'s ``x_j(k|k)`` as computed from what it sent."""
+        return filtered_cov(nb.sigma, self.C_neighbours[b], self.R_v_neighbours[b])
 
     # -- eq. 28 and 30 ---------------------------------------------------------------------
     def update(self, y: Array, u: Array, neighbours: tuple[NeighbourEstimate, ...]) -> None:

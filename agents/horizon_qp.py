@@ -56,14 +56,30 @@ class QPSolution:
     solve_time: float
 
 
-def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, terminal_penalty: float
-               ) -> cp.Problem:
+def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, terminal_penalty: float,
+               cert_vertices: int = 0, p: int = 0, cert_margin: float = 1e-7) -> cp.Problem:
     """The condensed Lasso QP (module docstring) as one DPP cvxpy problem.
 
     Parameters: ``cost_factor`` ``L`` (Hm, Hm) and ``cost_offset`` ``c`` (Hm) with
     ``||L U + c||^2 = U' H_k U + 2 f_k' U + const``; ``lasso_weight`` (q, m); ``u_max`` (m);
     ``terminal_set_map`` (n, Hm) and ``terminal_set_offset`` (n). Variables: ``U`` (Hm), stacked
     ``[u_0; ...; u_{H-1}]``, and with the terminal set ``terminal_slack``.
+
+    With ``cert_vertices = L > 0`` the first input ``u = u_0`` must satisfy (*) of the math notes for
+    every vertex and every ``||z||^2 <= beta`` (``docs/modelling.md``, "Certified applied input"): per
+    vertex ``l``, with a multiplier ``tau_l >= 0`` (S-procedure, lossless for one ball) and ``G' G = P``
+    (the Schur complement of the identity blocks is the S-lemma condition, ``docs/modelling.md``)::
+
+        [ (ag + tau_l) I   0                 (G D_l)'              0         ]
+        [ 0                s0 - tau_l beta   (G (A_l x + B_l u))'  (R^.5 u)' ]  >= cert_margin I
+        [ G D_l            G (A_l x + B_l u) I                     0         ]
+        [ 0                R^.5 u            0                     I         ]
+
+    ``ag = alpha gamma``, ``s0 = (1 - alpha beta) x'Px - x'Mx``; Parameters ``cert_GD_l`` (n, p),
+    ``cert_GB_l`` (n, m), ``cert_Gc_l`` (n) (``G A_l x``), ``cert_s0``, ``cert_ag``, ``cert_beta``, ``R_half``.
+    (Moving ``D'PD`` into the data and ``||G c||^2 + ||R^.5 u||^2`` into a second-order cone gives a
+    ``(p + 1)`` block instead: 17 % faster on the fast preset, but its input failed the exact check on
+    137 of 600 agent-ticks against 2, so this form is kept.)
     """
     import cvxpy as cp
 
@@ -87,6 +103,29 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
         slack = cp.Variable(nonneg=True, name="terminal_slack")
         cons.append(cp.norm(G @ U + d, 2) <= 1 + slack)
         cost += terminal_penalty * slack
+    if cert_vertices:
+        u0 = cp.reshape(U[:m], (m, 1), order="F")
+        Rh = cp.Parameter((m, m), name="R_half")
+        s0 = cp.Parameter(name="cert_s0")
+        ag = cp.Parameter(nonneg=True, name="cert_ag")
+        bt = cp.Parameter(nonneg=True, name="cert_beta")
+        taus = cp.Variable(cert_vertices, nonneg=True, name="cert_multiplier")
+        for l in range(cert_vertices):
+            GB = cp.Parameter((n, m), name=f"cert_GB_{l}")
+            Gc = cp.Parameter(n, name=f"cert_Gc_{l}")
+            top = cp.reshape(s0 - taus[l] * bt, (1, 1), order="F")
+            Gx = cp.reshape(Gc, (n, 1), order="F") + GB @ u0
+            Ru = Rh @ u0
+            if p:
+                GD = cp.Parameter((n, p), name=f"cert_GD_{l}")
+                zz = (ag + taus[l]) * np.eye(p)
+                blk = cp.bmat([[zz, np.zeros((p, 1)), GD.T, np.zeros((p, m))],
+                               [np.zeros((1, p)), top, Gx.T, Ru.T],
+                               [GD, Gx, np.eye(n), np.zeros((n, m))],
+                               [np.zeros((m, p)), Ru, np.zeros((m, n)), np.eye(m)]])
+            else:  # no neighbours: (*) is the decrease condition at u, no z and no multiplier
+                blk = cp.bmat([[top, Gx.T, Ru.T], [Gx, np.eye(n), np.zeros((n, m))], [Ru, np.zeros((m, n)), np.eye(m)]])
+            cons.append(0.5 * (blk + blk.T) >> cert_margin * np.eye(blk.shape[0]))
     problem = cp.Problem(cp.Minimize(cost), cons)
     if not problem.is_dpp():
         raise AssertionError("HorizonQP: the problem is not DPP")
@@ -141,7 +180,7 @@ class HorizonQP:
 
     def __init__(self, model: AgentModel, M: Array, R: Array, S: Array, u_max: Array, horizon: int,
                  *, terminal_set: bool = True, terminal_penalty: float = 1e4, backend: str = "fast",
-                 cache: ProblemCache | None = None) -> None:
+                 cache: ProblemCache | None = None, certify: tuple[AgentModel, ...] = ()) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"HorizonQP.backend: expected one of {list(BACKENDS)}, got {backend!r}")
         if horizon < 1:
@@ -157,6 +196,10 @@ class HorizonQP:
         self._S_value = S
         structure = {"n": n, "m": m, "q": S.shape[0], "H": H, "lasso": bool(S.any()), "terminal_set": terminal_set,
                      "terminal_penalty": terminal_penalty}
+        if certify:  # (*) at u_0 as a constraint, for these vertices (qp_problem)
+            structure.update(cert_vertices=len(certify), p=p)
+        self._cert = tuple((v.A, v.B, v.D) for v in certify)
+        self._M, self._R_half = np.asarray(M, dtype=float), sqrtm_psd(R)
         self.solver = ParametricSolver(problem_key("qp", structure, qp_problem), lambda: qp_problem(**structure),
                                        backend, cache)
         self.backend = backend
@@ -199,8 +242,13 @@ class HorizonQP:
             self._pq_key, self._pq = key, (np.ascontiguousarray(Lc.T), Cf, L_T, L_T_GH)
         return self._pq
 
-    def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None) -> QPSolution:
-        """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``."""
+    def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None,
+              cert: tuple[float, float, float] | None = None) -> QPSolution:
+        """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``.
+
+        ``cert = (gamma, alpha, beta)`` of the certificate whose (*) ``u_0`` must satisfy (required when
+        the QP was built with ``certify``); ``P`` is its ``gamma Q^-1``.
+        """
         s = max(float(np.linalg.norm(x0)), 1e-12)
         H, n, m = self.H, self.n, self.m
         x0n = np.asarray(x0, dtype=float) / s
@@ -216,6 +264,20 @@ class HorizonQP:
         if self.terminal_set:
             values["terminal_set_map"] = s * L_T_GH
             values["terminal_set_offset"] = s * (L_T @ Xf_H)
+        if self._cert:
+            if cert is None:
+                raise ValueError("HorizonQP.solve: this QP certifies its first input, so cert is required")
+            gamma, alpha, beta = cert
+            # all homogeneous of degree 2 in (x, u, z): on x / s, beta / s^2 and alpha gamma, P unchanged
+            Pn = 0.5 * (P + P.T)
+            G = np.linalg.cholesky(Pn).T  # G' G = P
+            values.update(R_half=self._R_half, cert_ag=alpha * gamma, cert_beta=beta / s**2,
+                          cert_s0=(1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n))
+            for l, (A, B, D) in enumerate(self._cert):
+                values[f"cert_GB_{l}"] = G @ B
+                values[f"cert_Gc_{l}"] = G @ (A @ x0n)
+                if self.p:
+                    values[f"cert_GD_{l}"] = G @ D
         res = self.solver.solve(values)
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None or status not in ("optimal", "optimal_inaccurate"):

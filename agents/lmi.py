@@ -69,6 +69,8 @@ class LMISolution:
     min_eig: tuple[float, ...]
     names: tuple[str, ...]
     solve_time: float
+    #: S-procedure multiplier of the containment block (the estimation-error ellipsoid in Q's).
+    lam: float = 0.0
 
     @property
     def F(self) -> Array:
@@ -80,17 +82,31 @@ def _sym(m: cp.Expression) -> cp.Expression:
     return 0.5 * (m + m.T)
 
 
-def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margin: float) -> cp.Problem:
+def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margin: float,
+                feedforward: bool = True) -> cp.Problem:
     """Eq. 20 as one DPP cvxpy problem, every datum a named Parameter (module docstring).
 
-    Parameters: ``x_normalised`` (n), ``alpha``, ``one_minus_alpha_beta``, ``beta_inv``,
-    ``inverse_input_bound`` (m), ``M_half`` (n, n), ``R_half`` (m, m) and, per vertex ``l``,
-    ``A_l`` (n, n), ``B_l`` (n, m), ``D_l`` (n, p). Variables: ``gamma``, ``Q`` (symmetric),
-    ``Y``, ``K``. Constraint ``j`` is block ``j`` of :attr:`AgentLMI.names`, imposed ``>= margin I``.
+    Parameters: ``x_normalised`` (n), ``error_shape`` (n, n), ``alpha``, ``one_minus_alpha_beta``,
+    ``beta_inv``, ``inverse_input_bound`` (m), ``M_half`` (n, n), ``R_half`` (m, m) and, per vertex
+    ``l``, ``A_l`` (n, n), ``B_l`` (n, m), ``D_l`` (n, p). Variables: ``gamma``, ``Q`` (symmetric),
+    ``Y``, ``K`` (absent, i.e. zero, without ``feedforward``), ``containment_multiplier``.
+    Constraint ``j`` is block ``j`` of :attr:`AgentLMI.names`, imposed ``>= margin I``.
+
+    The first block puts the estimation-error ellipsoid ``{x + E w : ||w|| <= 1}`` inside
+    ``{x : x' Q^-1 x <= 1}`` (S-procedure, lossless for one ellipsoid in another; ``docs/modelling.md``)::
+
+        [ 1 - lam   0      x' ]
+        [ 0         lam I  E' ]  >= 0        (E = 0: the estimate itself, [[1, x'], [x, Q]] >= 0)
+        [ x         E      Q  ]
+
+    Without ``feedforward`` the law is ``u = F x``: it does not depend on ``z``, so (*) holds at the
+    law's input for every ``z`` at once, which is what a certified *applied* input needs.
     """
     import cvxpy as cp
 
     x = cp.Parameter(n, name="x_normalised")
+    E = cp.Parameter((n, n), name="error_shape")
+    lam = cp.Variable(nonneg=True, name="containment_multiplier")
     one_minus_ab = cp.Parameter(nonneg=True, name="one_minus_alpha_beta")
     # 1 / u_max (normalised): the input LMI is written after the congruence diag(1/u_max, I, I),
     # so its data stay of order one however small ||x|| is (rho = u_max^2 / s^2 would not).
@@ -102,7 +118,10 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
     Y = cp.Variable((m, n), name="Y")
     Im, In = np.eye(m), np.eye(n)
     xcol = cp.reshape(x, (n, 1), order="F")
-    blocks = [cp.bmat([[np.ones((1, 1)), xcol.T], [xcol, Q]])]
+    one = np.ones((1, 1))
+    blocks = [cp.bmat([[one - cp.reshape(lam, (1, 1), order="F"), np.zeros((1, n)), xcol.T],
+                       [np.zeros((n, 1)), lam * In, E.T],
+                       [xcol, E, Q]])]
     r2 = np.sqrt(2.0)
     DY = cp.diag(u_inv) @ Y
     if p == 0:
@@ -123,7 +142,7 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
     else:
         alpha = cp.Parameter(nonneg=True, name="alpha")
         beta_inv = cp.Parameter(nonneg=True, name="beta_inv")
-        K = cp.Variable((m, p), name="K")
+        K = cp.Variable((m, p), name="K") if feedforward else cp.Constant(np.zeros((m, p)))
         Ip = np.eye(p)
         for l in range(n_vertices):
             A = cp.Parameter((n, n), name=f"A_{l}")
@@ -144,7 +163,7 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
             [r2 * DY.T, Q, np.zeros((n, p))],
             [r2 * DK.T, np.zeros((p, n)), beta_inv * Ip],
         ]))
-        objective = g + tie_break * cp.sum_squares(K)
+        objective = g + tie_break * cp.sum_squares(K) if feedforward else g
     cons = [_sym(b) >> margin * np.eye(b.shape[0]) for b in blocks]
     problem = cp.Problem(cp.Minimize(objective), cons)
     if not problem.is_dpp():
@@ -191,6 +210,7 @@ class AgentLMI:
         cert_tol: float = 1e-7,
         backend: str = "fast",
         cache: ProblemCache | None = None,
+        feedforward: bool = True,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"AgentLMI.backend: expected one of {list(BACKENDS)}, got {backend!r}")
@@ -203,7 +223,8 @@ class AgentLMI:
         self.M_half = sqrtm_psd(M)
         self.R_half = sqrtm_psd(R)
         self.names = ("x_in_ellipsoid",) + tuple(f"decrease_vertex_{l}" for l in range(len(vertices))) + ("input_bound",)
-        structure = {"n": n, "m": m, "p": p, "n_vertices": len(vertices), "tie_break": tie_break, "margin": margin}
+        structure = {"n": n, "m": m, "p": p, "n_vertices": len(vertices), "tie_break": tie_break, "margin": margin,
+                     "feedforward": bool(feedforward)}
         self.solver = ParametricSolver(problem_key("lmi", structure, lmi_problem),
                                        lambda: lmi_problem(**structure), backend, cache)
         self.backend = backend
@@ -217,16 +238,17 @@ class AgentLMI:
         self._scaling = (
             (np.arange(n, n + p), np.concatenate((ones(n, -1), ones(p, 1), ones(2 * n + m, -1)))),
             (np.arange(m + n, m + n + p), np.concatenate((ones(m, 0), ones(n, -1), ones(p, 1)))),
-            np.concatenate((ones(1, 0), ones(n, -1))),
+            np.concatenate((ones(1 + n, 0), ones(n, -1))),
         )
         self._fixed: dict[str, Array] = {"M_half": self.M_half, "R_half": self.R_half}
         for l, v in enumerate(vertices):
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
 
-    def solve(self, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
+    def solve(self, x_hat: Array, alpha_beta: float, beta: float, E: Array | None = None) -> LMISolution:
         """Solve eq. 20 at estimate ``x_hat`` with ``alpha beta = alpha_beta`` and bound ``beta``.
 
         ``beta`` is in original coordinates (a bound on ``||z||^2``); ``alpha = alpha_beta / beta``.
+        ``E`` (original coordinates, default 0): the certified set must contain ``{x_hat + E w : ||w|| <= 1}``.
         An agent without neighbours has no ``z``: ``alpha beta`` is 0 there (no interaction to trade
         the contraction against), and eq. 20 is KBM's LMI for the agent alone.
         """
@@ -235,8 +257,9 @@ class AgentLMI:
         s = max(float(np.linalg.norm(x_hat)), 1e-12)
         beta_n = beta / s**2
         x_n = np.asarray(x_hat, dtype=float) / s
+        E_n = (np.zeros((self.n, self.n)) if E is None else np.asarray(E, dtype=float)) / s
         alpha_n = alpha_beta / beta_n
-        res = self.solver.solve({**self._fixed, "x_normalised": x_n, "alpha": alpha_n,
+        res = self.solver.solve({**self._fixed, "x_normalised": x_n, "error_shape": E_n, "alpha": alpha_n,
                                  "one_minus_alpha_beta": 1.0 - alpha_beta, "beta_inv": 1.0 / beta_n,
                                  "inverse_input_bound": s / self.u_max})
         status, t, val = res.status, res.solve_time, res.values
@@ -245,14 +268,16 @@ class AgentLMI:
             return LMISolution(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
                                np.full((self.m, self.p), np.nan), np.nan, beta, (), self.names, t)
         Qn, Yn, gn = val["Q"], val["Y"], float(val["gamma"])
-        Kn = np.asarray(val["K"]) if self.p else np.zeros((self.m, 0))
+        lam = max(float(val["containment_multiplier"]), 0.0)
+        Kn = np.asarray(val["K"]) if "K" in val else np.zeros((self.m, self.p))
         eig, size = _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Qn, Yn, Kn, gn, x_n,
-                                            alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2))
+                                            alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2, E_n, lam))
         ok = status == "optimal" and _certified(size, eig, self.cert_tol)
         return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
-                           alpha_beta / beta, beta, eig, self.names, t)
+                           alpha_beta / beta, beta, eig, self.names, t, lam)
 
-    def solve_with_headroom(self, x_hat: Array, alpha_beta: float, beta: float, rho: float) -> LMISolution:
+    def solve_with_headroom(self, x_hat: Array, alpha_beta: float, beta: float, rho: float,
+                            E: Array | None = None) -> LMISolution:
         """Eq. 20 solved at ``(rho x_hat, rho^2 beta)``, certified at ``(x_hat, beta)``.
 
         A solution at the inflated data holds at the actual data: ``[1 x'; x Q] >= 0`` at
@@ -265,16 +290,19 @@ class AgentLMI:
         bound over the larger ellipsoid) it is solved at the actual data instead.
         """
         if rho == 1.0:
-            return self.solve(x_hat, alpha_beta, beta)
-        wide = self.solve(rho * np.asarray(x_hat, dtype=float), alpha_beta, rho**2 * beta)
+            return self.solve(x_hat, alpha_beta, beta, E)
+        # the error ellipsoid scaled with the estimate: rho (x + E ball) inside implies x + E ball inside
+        wide = self.solve(rho * np.asarray(x_hat, dtype=float), alpha_beta, rho**2 * beta,
+                          None if E is None else rho * np.asarray(E, dtype=float))
         if wide.ok:
-            here = self.recheck(wide, x_hat, alpha_beta, beta)
+            here = self.recheck(wide, x_hat, alpha_beta, beta, E)
             if here.ok:
                 return replace(wide, alpha=here.alpha, beta=here.beta, min_eig=here.min_eig)
-        tight = self.solve(x_hat, alpha_beta, beta)
+        tight = self.solve(x_hat, alpha_beta, beta, E)
         return replace(tight, solve_time=wide.solve_time + tight.solve_time)
 
-    def recheck(self, sol: LMISolution, x_hat: Array, alpha_beta: float, beta: float) -> LMISolution:
+    def recheck(self, sol: LMISolution, x_hat: Array, alpha_beta: float, beta: float,
+                E: Array | None = None) -> LMISolution:
         """``sol`` re-checked at new data ``(x_hat, alpha_beta, beta)``, by eigenvalues, without solving.
 
         The blocks are evaluated in the normalised coordinates of :meth:`solve` at this data
@@ -298,7 +326,11 @@ class AgentLMI:
         e00, dec0, inp0 = self._template(sol, alpha_beta)
         (iz, t_dec), (ib, t_inp), t_e0 = self._scaling
         e0 = e00.copy()
-        e0[0, 1:] = e0[1:, 0] = np.asarray(x_hat, dtype=float)
+        n = self.n
+        e0[0, 1 + n:] = e0[1 + n:, 0] = np.asarray(x_hat, dtype=float)
+        if E is not None:
+            e0[1 + n:, 1:1 + n] = E
+            e0[1:1 + n, 1 + n:] = np.asarray(E, dtype=float).T
         t = s**t_e0
         e0 *= np.outer(t, t)
         dec = dec0.copy()
@@ -311,35 +343,38 @@ class AgentLMI:
         inp *= np.outer(t, t)
         eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
-                           alpha_beta / beta, beta, eig, self.names, 0.0)
+                           alpha_beta / beta, beta, eig, self.names, 0.0, sol.lam)
 
     def _template(self, sol: LMISolution, alpha_beta: float) -> tuple[Array, Array, Array]:
         """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at
         zero; kept for the last solution seen (keyed by its bits: a reused solution is re-checked
         every step)."""
-        key = (float(sol.gamma), float(alpha_beta), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
+        key = (float(sol.gamma), float(alpha_beta), float(sol.lam), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
         if self._tpl_key != key:
             # alpha = 0, beta = inf, x = 0: the entries recheck fills are zero in the template.
             self._tpl_key, self._tpl = key, _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K,
                                                           sol.gamma, np.zeros(self.n), 0.0, alpha_beta, np.inf,
-                                                          self.u_max**2)
+                                                          self.u_max**2, None, sol.lam)
         return self._tpl
 
     def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
-              alpha_beta: float, beta: float, rho: Array) -> tuple[float, ...]:
+              alpha_beta: float, beta: float, rho: Array, E: Array | None = None, lam: float = 0.0
+              ) -> tuple[float, ...]:
         """Smallest eigenvalue of each LMI block, evaluated with numpy at the given values.
 
         All arguments are in the coordinates the blocks are written in (normalised when called
         from :meth:`solve`; any consistent scaling when re-checking a recorded certificate).
         """
         return _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Q, Y, K, gamma, x, alpha, alpha_beta,
-                                       beta, rho))[0]
+                                       beta, rho, E, lam))[0]
 
 
 def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
-               gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array) -> list[Array]:
+               gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array,
+               E: Array | None = None, lam: float = 0.0) -> list[Array]:
     """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised."""
-    e0, dec, inp = _block_groups(_stack(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho)
+    e0, dec, inp = _block_groups(_stack(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho,
+                                 E, lam)
     return [e0, *dec, inp]
 
 
@@ -349,8 +384,8 @@ def _stack(vertices: tuple[AgentModel, ...]) -> tuple[Array, Array, Array]:
 
 
 def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
-                  gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array
-                  ) -> tuple[Array, Array, Array]:
+                  gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array,
+                  E: Array | None = None, lam: float = 0.0) -> tuple[Array, Array, Array]:
     """:func:`lmi_blocks` grouped by size: the ellipsoid block, the ``L`` decrease blocks stacked
     ``(L, d, d)``, the input block.
 
@@ -361,9 +396,14 @@ def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array,
     As, Bs, Ds = ABD
     L = As.shape[0]
     n, m, p = Q.shape[0], Y.shape[0], K.shape[1]
-    e0 = np.empty((1 + n, 1 + n))
-    e0[0, 0] = 1.0
-    e0[0, 1:], e0[1:, 0], e0[1:, 1:] = x, x, Q
+    # the containment block [[1 - lam, 0, x'], [0, lam I, E'], [x, E, Q]]
+    e0 = np.zeros((1 + 2 * n, 1 + 2 * n))
+    e0[0, 0] = 1.0 - lam
+    idx_l = np.arange(1, 1 + n)
+    e0[idx_l, idx_l] = lam
+    e0[0, 1 + n:], e0[1 + n:, 0], e0[1 + n:, 1 + n:] = x, x, Q
+    if E is not None:
+        e0[1 + n:, 1:1 + n], e0[1:1 + n, 1 + n:] = E, np.asarray(E).T
     RY, RK, MQ = R_half @ Y, R_half @ K, M_half @ Q
     # offsets of the row/column groups (x, z, x+, u, x) of the decrease block
     o1, o2, o3, o4 = n, n + p, 2 * n + p, 2 * n + p + m

@@ -59,11 +59,16 @@ import numpy as np
 from ..plant.system import AgentModel, Array, ConfigError
 from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, Certificate, ControlDecision, LocalObservation,
                    predict_neighbours, saturate)
+from .certify import input_margin
 from .compiled import ProblemCache
 from .horizon_qp import HorizonQP
-from .lmi import BACKENDS, AgentLMI, LMISolution
+from .lmi import BACKENDS, AgentLMI, LMISolution, sqrtm_psd
 
 BETA_RULES = ("predicted", "ellipsoid")
+#: ``certify_input`` values (RDLMPCParams).
+CERTIFY_MODES = ("constraint", "check", "off")
+#: ``Certificate.applied``: which input went to the plant.
+APPLIED_QP, APPLIED_LAW, APPLIED_NONE = "qp", "law", "none"
 
 
 @dataclass(frozen=True)
@@ -110,6 +115,22 @@ class RDLMPCParams:
         With ``lmi_reuse``: ``rho >= 1``; eq. 20 is solved at ``(rho x, rho^2 beta)`` and certified
         at the actual data, so the solution keeps certifying while the data grow (module
         docstring, "Headroom"). 1 (default): the tight solution.
+    confidence : float
+        Probability (unitless, in ``[0, 1)``) with which the certified set contains the *true*
+        state and ``beta`` bounds the *true* ``||z||^2``: the estimation-error ellipsoids
+        ``{e : e' Sigma^-1 e <= chi2_n(confidence)}`` of the own and the neighbours' estimates enter
+        the LMI and ``beta`` (``docs/modelling.md``, "Estimation error inside the certificate").
+        0 leaves the estimation error out (the certificate is about the estimate).
+    feedforward : bool
+        The LMI law is ``u = F x + K z`` (true) or ``u = F x`` (false, ``K = 0``). Without
+        feed-forward the law's input does not depend on ``z``, so it satisfies (*) for every
+        ``||z||^2 <= beta``: the fallback of the applied-input check is then certified by construction.
+    certify_input : str
+        How the applied input is certified by (*) for every vertex and every ``||z||^2 <= beta``:
+        ``constraint`` ((*) at ``u_0`` is a constraint of the QP, then checked exactly), ``check`` (the
+        plain QP's input checked exactly, :mod:`~rdlmpc.agents.certify`); either way the LMI law is
+        applied when the check fails. ``off``: the QP's input unchecked (the behaviour before; for
+        comparison only). Measurements in ``docs/modelling.md``.
     """
 
     S: float = 0.01
@@ -126,6 +147,9 @@ class RDLMPCParams:
     lmi_reuse: bool = False
     lmi_max_age: int = 0
     lmi_headroom: float = 1.0
+    confidence: float = 0.99
+    feedforward: bool = True
+    certify_input: str = "constraint"
 
     def __post_init__(self) -> None:
         p = "rd_lmpc"
@@ -151,9 +175,26 @@ class RDLMPCParams:
         if isinstance(self.lmi_headroom, bool) or not isinstance(self.lmi_headroom, (int, float)) \
                 or not 1.0 <= self.lmi_headroom <= 10.0:
             raise ConfigError(f"{p}.lmi_headroom: expected a number in [1, 10], got {self.lmi_headroom!r}")
+        if isinstance(self.confidence, bool) or not isinstance(self.confidence, (int, float)) \
+                or not 0.0 <= self.confidence < 1.0:
+            raise ConfigError(f"{p}.confidence: expected a probability in [0, 1) (0: estimation error left out), "
+                              f"got {self.confidence!r}")
+        if self.certify_input not in CERTIFY_MODES:
+            raise ConfigError(f"{p}.certify_input: expected one of {list(CERTIFY_MODES)}, got {self.certify_input!r}")
+        if not isinstance(self.feedforward, bool):
+            raise ConfigError(f"{p}.feedforward: expected true or false, got {self.feedforward!r}")
         if self.lmi_headroom != 1.0 and not self.lmi_reuse:
             raise ConfigError(f"{p}.lmi_headroom: {self.lmi_headroom} needs lmi_reuse = true (without reuse every "
                               "step solves eq. 20 at its own data, as the paper does)")
+
+
+def chi2_quantile(confidence: float, dof: int) -> float:
+    """``q`` with ``P(chi2_dof <= q) = confidence``; 0 for ``confidence = 0`` or no degrees of freedom."""
+    if confidence <= 0.0 or dof <= 0:
+        return 0.0
+    from scipy.special import chdtri  # scipy.special, not scipy.stats: a fraction of the import time
+
+    return float(chdtri(dof, 1.0 - confidence))
 
 
 class RDLMPCController:
@@ -172,10 +213,16 @@ class RDLMPCController:
         M = np.eye(n) if M is None else np.asarray(M, dtype=float)
         R = np.eye(m) if R is None else np.asarray(R, dtype=float)
         S = params.S * np.eye(m) if S is None else np.asarray(S, dtype=float)
+        self.M, self.R = M, R
         self.lmi = AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol,
-                            backend=params.backend, cache=cache)
+                            backend=params.backend, cache=cache, feedforward=params.feedforward)
+        # chi-square quantiles of the own (n) and the stacked neighbours' (p) estimation errors
+        self.chi2_x = chi2_quantile(params.confidence, n)
+        self.chi2_z = chi2_quantile(params.confidence, self.p)
         self.qp = (HorizonQP(nominal, M, R, S, self.u_max, params.horizon,
-                             terminal_set=params.terminal_set, backend=params.backend, cache=cache) if params.horizon > 0 else None)
+                             terminal_set=params.terminal_set, backend=params.backend, cache=cache,
+                             certify=vertices if params.certify_input == "constraint" else ())
+                   if params.horizon > 0 else None)
         self.last: LMISolution | None = None
         self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
         self._gains_key: tuple | None = None
@@ -183,12 +230,27 @@ class RDLMPCController:
 
     # -- rules ---------------------------------------------------------------------------
     def beta(self, obs: LocalObservation, z_pred: Array) -> float:
+        """``beta`` by the rule; with ``confidence > 0`` the predicted norms are inflated by the
+        neighbours' error radius ``r_z`` (:meth:`error_bounds`): ``(||z_n|| + r_z)^2``."""
         p = self.params
         floor = p.epsilon * float(obs.x_hat @ obs.x_hat)
         if p.beta_rule == "ellipsoid" and obs.neighbour_q_lmax and all(np.isfinite(obs.neighbour_q_lmax)):
             return max(float(sum(obs.neighbour_q_lmax)), floor, 1e-300)
-        zz = float(np.max(np.sum(z_pred**2, axis=1))) if z_pred.size else 0.0
+        zn = float(np.sqrt(np.max(np.sum(z_pred**2, axis=1)))) if z_pred.size else 0.0
+        zz = (zn + self.error_bounds(obs)[1]) ** 2
         return max(p.beta_margin * zz, floor, 1e-300)
+
+    def error_bounds(self, obs: LocalObservation) -> tuple[Array | None, float]:
+        """``(E, r_z)``: ``{x_hat + E w : ||w|| <= 1} = {x_hat + e : e' Sigma_i^-1 e <= chi2_n}`` (None: no
+        error known) and ``r_z = sqrt(chi2_p max_j lambda_max(Sigma_j))``, the radius of the ball holding
+        the stacked neighbours' error ellipsoid ``{e : e' diag(Sigma_j)^-1 e <= chi2_p}``."""
+        E = None
+        if self.chi2_x > 0 and obs.x_cov.shape == (self.n, self.n):
+            E = np.sqrt(self.chi2_x) * sqrtm_psd(obs.x_cov)
+        r = 0.0
+        if self.chi2_z > 0 and obs.z_cov:
+            r = float(np.sqrt(self.chi2_z * max(float(np.linalg.eigvalsh(S).max()) for S in obs.z_cov)))
+        return E, max(r, 0.0)
 
     def warm_up(self, obs: LocalObservation) -> None:
         """One solve at ``obs`` (the initial estimate), before the run starts.
@@ -210,12 +272,13 @@ class RDLMPCController:
         zh = np.asarray(obs.z_hat, dtype=float)
         z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.neighbour_dims)
         beta = self.beta(obs, z_pred)
-        reused = self._reuse(x, beta)
+        E = self.error_bounds(obs)[0]
+        reused = self._reuse(x, beta, E)
         if reused is not None:
             sols, self.age = [reused], self.age + 1
         else:
             rho = float(self.params.lmi_headroom)
-            sols = [self.lmi.solve_with_headroom(x, ab, beta, rho)
+            sols = [self.lmi.solve_with_headroom(x, ab, beta, rho, E)
                     for ab in (self.params.alpha_search or (self.params.alpha_beta,))]
             self.age = 0
         best = min((s for s in sols if s.ok), key=lambda s: s.gamma, default=None)
@@ -229,7 +292,7 @@ class RDLMPCController:
             eig = f"{min(shown.min_eig):.3g}" if shown.min_eig else "n/a"
             status = STATUS_FALLBACK if use is not None else STATUS_NONE
             detail = f"LMI not certified: solver {shown.solver_status}, min eig {eig}"
-        u, plan, qp_status, qp_time = self._input(x, zh, z_pred, use)
+        u, plan, qp_status, qp_time, applied, margin = self._input(x, zh, z_pred, use)
         nan = np.nan
         cert = Certificate(
             gamma=use.gamma if use else nan,
@@ -240,31 +303,43 @@ class RDLMPCController:
             status=status, fallback=best is None, solver_status=shown.solver_status,
             lmi_min_eig=shown.min_eig or tuple(nan for _ in self.lmi.names), lmi_names=self.lmi.names,
             solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
+            applied=applied, margin=margin, x_hat=x, z_hat=zh, chi2=self.chi2_x if E is not None else 0.0,
         )
         return ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
 
-    def _reuse(self, x: Array, beta: float) -> LMISolution | None:
+    def _reuse(self, x: Array, beta: float, E: Array | None = None) -> LMISolution | None:
         """The last certified solution if ``lmi_reuse`` is on and it certifies at this data, else None."""
         last = self.last
         max_age = self.params.lmi_max_age
         if not self.params.lmi_reuse or last is None or (max_age and self.age >= max_age):
             return None
-        r = self.lmi.recheck(last, x, last.alpha * last.beta, beta)
+        r = self.lmi.recheck(last, x, last.alpha * last.beta, beta, E)
         return r if r.ok else None
 
-    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMISolution | None) -> tuple[Array, Array, str, float]:
-        """``(u, plan, qp_status, qp_solve_time)`` from the QP, else the LMI law, else zero."""
+    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMISolution | None
+               ) -> tuple[Array, Array, str, float, str, float]:
+        """``(u, plan, qp_status, qp_solve_time, applied, margin)``: the QP's first input if it satisfies (*)
+        for every vertex and every ``||z||^2 <= beta`` (:func:`~rdlmpc.agents.certify.input_margin`), else the
+        LMI law at the estimates, else zero when no certified gains exist."""
         if use is None:  # no certified gains have ever existed: do nothing rather than guess
-            return saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), "", 0.0
+            return saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), "", 0.0, APPLIED_NONE, np.nan
         qp_status, qp_time = "", 0.0
         F, P = self.gains(use)
         if self.qp is not None:
-            qp = self.qp.solve(x, z_pred, P, use.Q)
+            qp = self.qp.solve(x, z_pred, P, use.Q, (use.gamma, use.alpha, use.beta))
             qp_status, qp_time = qp.status, qp.solve_time
             if qp.ok:
-                return saturate(qp.u[0], self.u_max), qp.x[1:], qp_status, qp_time
+                u = saturate(qp.u[0], self.u_max)
+                margin = self.margin(use, x, u)
+                if margin >= 0.0 or self.params.certify_input == "off":
+                    return u, qp.x[1:], qp_status, qp_time, APPLIED_QP, margin
         u = saturate(F @ x + use.K @ zh, self.u_max)
-        return u, self._rollout(x, z_pred, use), qp_status, qp_time
+        return u, self._rollout(x, z_pred, use), qp_status, qp_time, APPLIED_LAW, self.margin(use, x, u)
+
+    def margin(self, use: LMISolution, x: Array, u: Array) -> float:
+        """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds)."""
+        P = self.gains(use)[1]
+        return input_margin(P, use.gamma, use.alpha, use.beta, self.M, self.R, self.lmi._ABD, x, u)[0]
 
     def gains(self, use: LMISolution) -> tuple[Array, Array]:
         """``(F, P)`` of a solution: ``F = Y Q^-1`` (eq. 9) and the terminal weight ``P = gamma Q^-1``.

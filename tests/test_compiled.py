@@ -122,7 +122,7 @@ def test_zero_dropping_is_a_pure_function_of_the_values() -> None:
     cache = ProblemCache()
     lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]), cache=cache)
     cp_ = lmi.solver.compiled
-    vA = cp_._data_map(cp_.theta({**lmi._fixed, "x_normalised": np.array([0.6, -0.8]), "alpha": 2.0,
+    vA = cp_._data_map(cp_.theta({**lmi._fixed, "x_normalised": np.array([0.6, -0.8]), "alpha": 2.0, "error_shape": np.zeros((2, 2)),
                                    "one_minus_alpha_beta": 0.85, "beta_inv": 10.0,
                                    "inverse_input_bound": np.array([0.5])}))[1]
     assert np.any(vA == 0.0)
@@ -150,14 +150,15 @@ def sp_csc(values: np.ndarray, cp_: CompiledProblem):
 
 @pytest.mark.timeout(120)
 def test_agents_of_one_shape_share_a_problem(tmp_path) -> None:
-    """N = 6: end links (one neighbour) and middle links (two) need two LMIs, all share one QP;
-    a second cache on the same directory compiles nothing and loads the three."""
+    """N = 6: end links (one neighbour) and middle links (two) need two LMIs and two QPs (the QP's
+    certified-input constraint has the neighbours' z); the four middle links share theirs, the two
+    ends theirs. A second cache on the same directory compiles nothing and loads the four."""
     cfg = preset("paper").replace(chain={"n_links": 6, "x0": [0.1, 0.0]})
     disk = DiskProblemCache(tmp_path)
     n, _ = precompile(cfg, disk)
-    assert n == 3 and disk.compiled == 3 and len(list(tmp_path.glob("*.npz"))) == 3
+    assert n == 4 and disk.compiled == 4 and len(list(tmp_path.glob("*.npz"))) == 4
     other = DiskProblemCache(tmp_path)
-    assert precompile(cfg, other)[0] == 0 and other.loaded == 3 and not other.errors
+    assert precompile(cfg, other)[0] == 0 and other.loaded == 4 and not other.errors
 
 
 @pytest.mark.timeout(120)

@@ -33,11 +33,18 @@ def _beta(z):
     return 2.0 * float(z @ z)  # the controller's "predicted" rule with margin 2
 
 
-def _my_blocks(verts, Q, Y, K, g, x, alpha, ab, beta, rho):
-    """Eq. 20 as written in the math notes (M = I, R = 1), in whatever consistent coordinates."""
+def _my_blocks(verts, Q, Y, K, g, x, alpha, ab, beta, rho, lam=0.0, E=None):
+    """Eq. 20 as written in the math notes (M = I, R = 1), in whatever consistent coordinates.
+
+    The first block is the containment of ``{x + E w : ||w|| <= 1}`` in ``{x : x'Q^-1 x <= 1}`` with
+    multiplier ``lam`` (docs/modelling.md); with ``E = 0`` it is the notes' ``[[1, x'], [x, Q]]``
+    bordered by ``lam I``.
+    """
     n, p, m = 2, K.shape[1], 1
     Z = np.zeros
-    out = {"x_in_ellipsoid": np.block([[np.ones((1, 1)), x[None, :]], [x[:, None], Q]])}
+    E = Z((n, n)) if E is None else E
+    out = {"x_in_ellipsoid": np.block([[np.full((1, 1), 1.0 - lam), Z((1, n)), x[None, :]],
+                                       [Z((n, 1)), lam * np.eye(n), E.T], [x[:, None], E, Q]])}
     for l, v in enumerate(verts):
         V = v.A @ Q + v.B @ Y
         N = v.D + v.B @ K
@@ -109,7 +116,7 @@ def test_certificate_blocks_psd(solved) -> None:
         s = np.linalg.norm(x)
         beta_n = sol.beta / s**2
         blocks = _my_blocks(CHAIN.vertices[i], sol.Q / s**2, sol.Y / s**2, sol.K, sol.gamma / s**2, x / s,
-                            AB / beta_n, AB, beta_n, (UMAX / s) ** 2)
+                            AB / beta_n, AB, beta_n, (UMAX / s) ** 2, sol.lam)
         eig = _min_eigs(blocks)
         assert min(eig.values()) >= -1e-7, eig
         # and the notes' unscaled input block is PSD too (congruence keeps the inertia; 1e-7 relative)
@@ -276,3 +283,31 @@ def test_kbm_invariance_and_input_bound(kbm) -> None:
     assert np.all(umax_in <= 4.0 * (1 + 1e-6))
     assert np.abs(xs @ F.T).max() <= 4.0 * (1 + 1e-6)
     assert x0 @ Qi @ x0 <= 1 + 1e-7
+
+
+@pytest.mark.timeout(60)
+def test_error_ellipsoid_inside_certified_set(lmis) -> None:
+    """With an error shape E the certified ellipsoid contains {x + E w : ||w|| <= 1}.
+
+    Checked geometrically, not by solver status: the farthest point of the error ellipsoid in Q's
+    metric, max_w ||Q^-1/2 (x + E w)||, is found by sampling 20,000 directions on the unit circle
+    (the maximum of a convex function over the ball is on its boundary); it must be <= 1 + 1e-6
+    (the solver imposes the block >= 1e-7 I on O(1) data; 1e-6 leaves room for the sampling, whose
+    angular step 3e-4 changes a smooth maximum by ~5e-8 relative). The containment block rebuilt from
+    docs/modelling.md has min eigenvalue >= -1e-7 at the returned (Q, lam).
+    """
+    i, x, z = CASES[0]
+    E = np.array([[0.02, 0.0], [0.01, 0.015]])
+    sol = lmis[i].solve(x, AB, _beta(z), E)
+    assert sol.ok and sol.lam > 0
+    s = np.linalg.norm(x)
+    blk = _my_blocks(CHAIN.vertices[i], sol.Q / s**2, sol.Y / s**2, sol.K, sol.gamma / s**2, x / s,
+                     AB * s**2 / sol.beta, AB, sol.beta / s**2, (UMAX / s) ** 2, sol.lam, E / s)["x_in_ellipsoid"]
+    assert np.linalg.eigvalsh(blk).min() >= -1e-7
+    t = np.linspace(0.0, 2 * np.pi, 20000, endpoint=False)
+    pts = x[:, None] + E @ np.vstack([np.cos(t), np.sin(t)])
+    far = np.sqrt(np.max(np.einsum("ik,ij,jk->k", pts, np.linalg.inv(sol.Q), pts)))
+    assert far <= 1 + 1e-6
+    # and without E the set is the tight one at x: strictly smaller gamma than with the error inside
+    bare = lmis[i].solve(x, AB, _beta(z))
+    assert bare.ok and bare.gamma < sol.gamma
