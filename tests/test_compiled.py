@@ -192,9 +192,13 @@ def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path) -> None:
         "cfg = preset('paper')\n"
         "a = link_agent('rd-lmpc', discretise(cfg.system_spec, cfg.run.Ts), 1, cfg.noise, cfg.method_params, cache)\n"
         "a.warm_up()\n"
+        # the neighbours' estimates as they would arrive (an agent that never heard from a neighbour
+        # holds it at variance 1, too uncertain for a certificate at 99 % confidence)
+        "nb = {j: link_agent('rd-lmpc', discretise(cfg.system_spec, cfg.run.Ts), j, cfg.noise, cfg.method_params,"
+        " cache).measure(0, np.array([0.1])) for j in (0, 2)}\n"
         "out = a.measure(0, np.array([0.1]))\n"
-        "d = a.decide({0: None, 2: None})\n"
-        "assert cache.compiled == 0 and cache.loaded == 2, (cache.compiled, cache.loaded)\n"
+        "d = a.decide(nb)\n"
+        "assert cache.compiled == 0 and cache.loaded == 4, (cache.compiled, cache.loaded)\n"
         "assert d.certificate.status == 'optimal', d.certificate\n"
         "print('cvxpy' in sys.modules)\n"
     )

@@ -32,7 +32,7 @@ def _min_eigs_original(ctrl: RDLMPCController, sol, x: np.ndarray) -> tuple[floa
     """Smallest eigenvalue of each block of eq. 20 in original coordinates (no normalisation)."""
     lmi = ctrl.lmi
     blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q, sol.Y, sol.K, sol.gamma, x, sol.alpha,
-                        sol.alpha * sol.beta, sol.beta, lmi.u_max**2)
+                        sol.alpha * sol.beta, sol.beta, lmi.u_max**2, None, sol.lam)
     return tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks), blocks
 
 
@@ -71,11 +71,14 @@ def test_recheck_equals_the_blocks_built_at_the_normalised_data() -> None:
         x2 = x * rng.uniform(0.5, 1.3) + rng.standard_normal(2) * 0.1 * np.linalg.norm(x)
         b2 = sol.beta * rng.uniform(0.5, 1.5)
         ab = sol.alpha * sol.beta
-        r = lmi.recheck(sol, x2, ab, b2)
+        # an estimation-error shape every other step (the containment block's E entries)
+        E = None if t % 2 else rng.standard_normal((2, 2)) * 0.05 * np.linalg.norm(x)
+        r = lmi.recheck(sol, x2, ab, b2, E)
         s = np.linalg.norm(x2)
         bn = b2 / s**2
         blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
-                            sol.gamma / s**2, x2 / s, ab / bn, ab, bn, (lmi.u_max / s) ** 2)
+                            sol.gamma / s**2, x2 / s, ab / bn, ab, bn, (lmi.u_max / s) ** 2,
+                            None if E is None else E / s, sol.lam)
         eig = [float(np.linalg.eigvalsh(b).min()) for b in blocks]
         for b, e, got in zip(blocks, eig, r.min_eig):
             assert abs(got - e) <= 1e-13 * max(1.0, float(np.abs(b).max())), (t, got, e)
@@ -160,9 +163,10 @@ def test_closed_loop_reused_certificates_hold_at_their_step(headroom: float) -> 
 @pytest.mark.timeout(240)
 def test_reuse_keeps_the_closed_loop_cost() -> None:
     """Reuse (with and without headroom) against solving every step on the paper preset, 2 seeds
-    x 20 s: the cost ratio is within 1 % (the paper's RD-LMPC vs C-MPC claim; measured -0.07 % and
-    -0.10 % over 3 seeds), fewer than 5 % of the steps solve eq. 20 (measured 1.1 %), and fewer
-    still with headroom."""
+    x 20 s: reuse costs at most 1 % more (the paper's RD-LMPC vs C-MPC claim). Measured before the
+    certified applied input: -0.07 % and -0.10 % over 3 seeds; with it (issue 14), -1.5 % to -2.5 %:
+    a reused certificate is not the tightest, and the QP's constraint (*) at u_0 is then less tight.
+    Fewer than 5 % of the steps solve eq. 20 (measured 1.1 %), and fewer still with headroom."""
     ratios, solved, steps = [], {1.0: 0, 1.1: 0}, 0
     for seed in (0, 1):
         base = preset("paper").replace(run={"seed": seed})
@@ -174,7 +178,7 @@ def test_reuse_keeps_the_closed_loop_cost() -> None:
             for row in tr.certificates:
                 steps += len(row) * (headroom == 1.0)
                 solved[headroom] += sum(c.status == STATUS_OPTIMAL for c in row)
-    assert all(abs(q - 1.0) <= 0.01 for q in ratios), ratios
+    assert all(q <= 1.01 for q in ratios), ratios
     assert solved[1.0] < 0.05 * steps, (solved, steps)
     # headroom: the warm-up's solution lasts (measured: no solve in the run, against 1.1 %)
     assert solved[1.1] < solved[1.0], solved
