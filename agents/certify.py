@@ -36,11 +36,19 @@ POLE_OFFSET = 1e-12
 
 def worst_case_excess(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
                       ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[Array, Array]:
+    """Per vertex, an upper bound of ``max_{||z||^2 <= beta} g_l(z)`` and the scale (:func:`dual_bound`)."""
+    excess, scale, _ = dual_bound(P, gamma, alpha, beta, M, R, ABD, x, u)
+    return excess, scale
+
+
+def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
+               ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[Array, Array, Array]:
     """Per vertex, an upper bound (exact at convergence) of ``max_{||z||^2 <= beta} g_l(z)``, and the scale.
 
     ``ABD``: the vertices' ``A, B, D`` stacked ``(L, n, n)``, ``(L, n, m)``, ``(L, n, p)``. Returns
-    ``(excess (L,), scale)`` where ``scale = x'Px + x'Mx + u'Ru + alpha gamma beta + max_l c_l'Pc_l`` is
-    the size of the terms summed (for a relative tolerance on round-off).
+    ``(excess (L,), scale, lam (L,))`` where ``scale = x'Px + x'Mx + u'Ru + alpha gamma beta + max_l c_l'Pc_l``
+    is the size of the terms summed (for a relative tolerance on round-off) and ``lam`` the multipliers
+    the bound was evaluated at (``inf`` without neighbours).
     """
     As, Bs, Ds = ABD
     x = np.asarray(x, dtype=float)
@@ -55,7 +63,7 @@ def worst_case_excess(P: Array, gamma: float, alpha: float, beta: float, M: Arra
     scale = xPx + stage + abs(alpha * gamma * beta) + float(np.max(cPc, initial=0.0))
     p = Ds.shape[2]
     if p == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
-        return g0, np.asarray(scale)
+        return g0, np.asarray(scale), np.full(len(g0), np.inf)
     H = np.einsum("lji,jk,lkm->lim", Ds, Ps, Ds) - alpha * gamma * np.eye(p)
     b = np.einsum("lji,lj->li", Ds, Pc)  # D' P c
     lam_H, V = np.linalg.eigh(0.5 * (H + H.transpose(0, 2, 1)))
@@ -82,7 +90,7 @@ def worst_case_excess(P: Array, gamma: float, alpha: float, beta: float, M: Arra
         lam = lam + np.maximum(step, 0.0)
     d = lam[:, None] - lam_H
     psi = np.sum(bt2 / d, axis=1) + lam * beta
-    return g0 + psi, np.asarray(scale)
+    return g0 + psi, np.asarray(scale), lam
 
 
 def input_margin(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,

@@ -195,7 +195,7 @@ class CentralizedMPC:
             u = saturate(F @ x_hat, self.u_max)
         cert = Certificate(gamma=gamma, Q=Q, F=F, K=np.zeros((self.m, 0)), alpha=0.0, beta=0.0, status=cstatus,
                            fallback=fallback, solver_status=status, lmi_min_eig=eig, lmi_names=self.names,
-                           solve_time=t, detail=detail)
+                           solve_time=t, detail=detail, x_hat=np.asarray(x_hat, dtype=float))
         return ControlDecision(u=u, certificate=cert)
 
 

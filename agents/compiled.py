@@ -398,17 +398,22 @@ class ParametricSolver:
         ``cvxpy``: the problem built here and re-solved by ``problem.solve`` (DPP).
     cache : ProblemCache, optional
         Where compiled problems are shared; a private one if omitted.
+    settings : tuple of (name, value), optional
+        Clarabel settings of this problem on both backends (default :data:`SOLVER_SETTINGS`); ``key``
+        must cover them (a compiled problem carries its settings).
     """
 
-    def __init__(self, key: str, build: Callable[[], Any], backend: str, cache: ProblemCache | None = None) -> None:
+    def __init__(self, key: str, build: Callable[[], Any], backend: str, cache: ProblemCache | None = None,
+                 settings: tuple[tuple[str, Any], ...] = SOLVER_SETTINGS) -> None:
         self.key, self.backend = key, backend
+        self.settings = dict(settings)
         self.compiled: CompiledProblem | None = None
         self.problem: Any = None
         if backend == "fast":
             def compile_() -> CompiledProblem:
                 from .fastsolve import compile_problem  # cvxpy: only when nothing is cached
 
-                return compile_problem(build(), dict(SOLVER_SETTINGS), key=key)
+                return compile_problem(build(), dict(self.settings), key=key)
 
             self.compiled = (cache if cache is not None else ProblemCache()).get(key, compile_)
         else:
@@ -425,7 +430,7 @@ class ParametricSolver:
             return Solved(status, failed, s.solve_time, s.values)
         from .fastsolve import solve_cvxpy
 
-        return solve_cvxpy(self.problem, self._params, self._vars, values, dict(SOLVER_SETTINGS))
+        return solve_cvxpy(self.problem, self._params, self._vars, values, dict(self.settings))
 
 
 __all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ParametricSolver", "ProblemCache", "SOLVER_SETTINGS",

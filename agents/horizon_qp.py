@@ -38,11 +38,18 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .compiled import ParametricSolver, ProblemCache, problem_key
+from .compiled import SOLVER_SETTINGS, ParametricSolver, ProblemCache, problem_key
 from .lmi import BACKENDS, sqrtm_psd
 
 if TYPE_CHECKING:
     import cvxpy as cp
+
+
+#: Room left in the ``soc`` form's right-hand side (normalised units, like the LMI's 1e-7), so that the
+#: exact check of (*) passes with the solver's tolerance (1e-8) to spare.
+CERT_SOC_MARGIN = 1e-7
+#: Clarabel settings of a QP with the certified-input constraint: iterative refinement on (its default).
+CERT_SOLVER_SETTINGS: tuple[tuple[str, bool], ...] = (("iterative_refinement_enable", True),)
 
 
 @dataclass(frozen=True)
@@ -57,7 +64,7 @@ class QPSolution:
 
 
 def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, terminal_penalty: float,
-               cert_vertices: int = 0, p: int = 0, cert_margin: float = 1e-7) -> cp.Problem:
+               cert_vertices: int = 0, p: int = 0, cert_margin: float = 1e-7, cert_form: str = "sdp") -> cp.Problem:
     """The condensed Lasso QP (module docstring) as one DPP cvxpy problem.
 
     Parameters: ``cost_factor`` ``L`` (Hm, Hm) and ``cost_offset`` ``c`` (Hm) with
@@ -77,6 +84,15 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
 
     ``ag = alpha gamma``, ``s0 = (1 - alpha beta) x'Px - x'Mx``; Parameters ``cert_GD_l`` (n, p),
     ``cert_GB_l`` (n, m), ``cert_Gc_l`` (n) (``G A_l x``), ``cert_s0``, ``cert_ag``, ``cert_beta``, ``R_half``.
+
+    ``cert_form = "soc"``: the multipliers are fixed beforehand (``tau_l``, from the exact dual at the LMI
+    law's input), and the Schur complement of the block above with respect to its ``z`` rows is a
+    second-order cone in ``u`` alone, an inner approximation of the certified set, exact at the optimal
+    ``tau_l`` (``docs/modelling.md``)::
+
+        || cert_c_l + cert_T_l u || <= cert_rhs_l,   cert_T_l = [G B_l; R^.5; W_l^.5 D_l'P B_l],
+        cert_c_l = [G A_l x; 0; W_l^.5 D_l'P A_l x],  W_l = (tau_l I - D_l'P D_l + alpha gamma I)^-1,
+        cert_rhs_l = sqrt(max(0, s0 - tau_l beta - cert_margin))
     (Moving ``D'PD`` into the data and ``||G c||^2 + ||R^.5 u||^2`` into a second-order cone gives a
     ``(p + 1)`` block instead: 17 % faster on the fast preset, but its input failed the exact check on
     137 of 600 agent-ticks against 2, so this form is kept.)
@@ -103,7 +119,12 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
         slack = cp.Variable(nonneg=True, name="terminal_slack")
         cons.append(cp.norm(G @ U + d, 2) <= 1 + slack)
         cost += terminal_penalty * slack
-    if cert_vertices:
+    if cert_vertices and cert_form == "soc":
+        for l in range(cert_vertices):
+            T = cp.Parameter((n + m + p, m), name=f"cert_T_{l}")
+            c0 = cp.Parameter(n + m + p, name=f"cert_c_{l}")
+            cons.append(cp.norm(c0 + T @ U[:m], 2) <= 1.0)
+    elif cert_vertices:
         u0 = cp.reshape(U[:m], (m, 1), order="F")
         Rh = cp.Parameter((m, m), name="R_half")
         s0 = cp.Parameter(name="cert_s0")
@@ -180,7 +201,8 @@ class HorizonQP:
 
     def __init__(self, model: AgentModel, M: Array, R: Array, S: Array, u_max: Array, horizon: int,
                  *, terminal_set: bool = True, terminal_penalty: float = 1e4, backend: str = "fast",
-                 cache: ProblemCache | None = None, certify: tuple[AgentModel, ...] = ()) -> None:
+                 cache: ProblemCache | None = None, certify: tuple[AgentModel, ...] = (),
+                 cert_form: str = "sdp") -> None:
         if backend not in BACKENDS:
             raise ValueError(f"HorizonQP.backend: expected one of {list(BACKENDS)}, got {backend!r}")
         if horizon < 1:
@@ -197,11 +219,16 @@ class HorizonQP:
         structure = {"n": n, "m": m, "q": S.shape[0], "H": H, "lasso": bool(S.any()), "terminal_set": terminal_set,
                      "terminal_penalty": terminal_penalty}
         if certify:  # (*) at u_0 as a constraint, for these vertices (qp_problem)
-            structure.update(cert_vertices=len(certify), p=p)
+            structure.update(cert_vertices=len(certify), p=p, cert_form=cert_form)
+        self.cert_form = cert_form
         self._cert = tuple((v.A, v.B, v.D) for v in certify)
         self._M, self._R_half = np.asarray(M, dtype=float), sqrtm_psd(R)
-        self.solver = ParametricSolver(problem_key("qp", structure, qp_problem), lambda: qp_problem(**structure),
-                                       backend, cache)
+        # The certified-input cones are badly scaled near the origin (the certified set of u_0 can be a
+        # sliver): without iterative refinement Clarabel reported solver errors on 88 of 150 agent-ticks of
+        # the fast preset's first 5 s, with it none, so these problems keep Clarabel's default.
+        settings = CERT_SOLVER_SETTINGS if certify else SOLVER_SETTINGS
+        self.solver = ParametricSolver(problem_key("qp", {**structure, "settings": settings}, qp_problem),
+                                       lambda: qp_problem(**structure), backend, cache, settings)
         self.backend = backend
         # Fixed per agent: the prediction matrices and the stage part of the Hessian.
         self.Phi, self.Gamma, self.Psi = prediction_matrices(model.A, model.B, H)
@@ -216,6 +243,30 @@ class HorizonQP:
         self._PsiD = self.Psi @ np.kron(np.eye(H), model.D) if p else None  # Psi W = PsiD z (W = D z_n stacked)
         self._pq_key: tuple[bytes, bytes | None] | None = None
         self._pq: tuple = ()
+
+    def _soc_values(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array
+                    ) -> dict[str, Array]:
+        """The ``soc`` form's data (:func:`qp_problem`) at fixed multipliers ``tau`` (normalised coordinates)."""
+        n, m, p = self.n, self.m, self.p
+        out: dict[str, Array] = {}
+        for l, (A, B, D) in enumerate(self._cert):
+            T = np.zeros((n + m + p, m))
+            c = np.zeros(n + m + p)
+            T[:n], c[:n] = G @ B, G @ (A @ x)
+            T[n:n + m] = self._R_half
+            t = float(tau[l]) if p else 0.0
+            if p:
+                DP = D.T @ P
+                lam, V = np.linalg.eigh(DP @ D - ag * np.eye(p))  # H_l of agents/certify.py
+                t = max(t, float(lam[-1]) * (1 + 1e-9) + 1e-300, 0.0)  # an admissible multiplier
+                Wh = (V / np.sqrt(t - lam)) @ V.T  # (tau I - H)^-1/2
+                T[n + m:], c[n + m:] = Wh @ (DP @ B), Wh @ (DP @ (A @ x))
+            # divided by the right-hand side, so the cone is ||.|| <= 1 whatever the scale; an empty set
+            # (no room left) becomes an infeasible cone, and the law is applied
+            r = np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN))
+            r = max(r, 1e-300)
+            out[f"cert_T_{l}"], out[f"cert_c_{l}"] = T / r, c / r
+        return out
 
     def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array | None, Array | None]:
         """What depends on ``(P, Q)`` alone: the transposed Cholesky factor ``L_c'`` of ``H_k``, the map
@@ -243,11 +294,12 @@ class HorizonQP:
         return self._pq
 
     def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None,
-              cert: tuple[float, float, float] | None = None) -> QPSolution:
+              cert: tuple[float, float, float, Array] | None = None) -> QPSolution:
         """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``.
 
-        ``cert = (gamma, alpha, beta)`` of the certificate whose (*) ``u_0`` must satisfy (required when
-        the QP was built with ``certify``); ``P`` is its ``gamma Q^-1``.
+        ``cert = (gamma, alpha, beta, tau)`` of the certificate whose (*) ``u_0`` must satisfy (required
+        when the QP was built with ``certify``; ``tau`` per vertex, used by the ``soc`` form); ``P`` is its
+        ``gamma Q^-1``.
         """
         s = max(float(np.linalg.norm(x0)), 1e-12)
         H, n, m = self.H, self.n, self.m
@@ -267,17 +319,20 @@ class HorizonQP:
         if self._cert:
             if cert is None:
                 raise ValueError("HorizonQP.solve: this QP certifies its first input, so cert is required")
-            gamma, alpha, beta = cert
+            gamma, alpha, beta, tau = cert
             # all homogeneous of degree 2 in (x, u, z): on x / s, beta / s^2 and alpha gamma, P unchanged
             Pn = 0.5 * (P + P.T)
             G = np.linalg.cholesky(Pn).T  # G' G = P
-            values.update(R_half=self._R_half, cert_ag=alpha * gamma, cert_beta=beta / s**2,
-                          cert_s0=(1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n))
-            for l, (A, B, D) in enumerate(self._cert):
-                values[f"cert_GB_{l}"] = G @ B
-                values[f"cert_Gc_{l}"] = G @ (A @ x0n)
-                if self.p:
-                    values[f"cert_GD_{l}"] = G @ D
+            s0 = (1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n)
+            if self.cert_form == "soc":
+                values.update(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau)))
+            else:
+                values.update(R_half=self._R_half, cert_ag=alpha * gamma, cert_beta=beta / s**2, cert_s0=s0)
+                for l, (A, B, D) in enumerate(self._cert):
+                    values[f"cert_GB_{l}"] = G @ B
+                    values[f"cert_Gc_{l}"] = G @ (A @ x0n)
+                    if self.p:
+                        values[f"cert_GD_{l}"] = G @ D
         res = self.solver.solve(values)
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None or status not in ("optimal", "optimal_inaccurate"):

@@ -119,7 +119,9 @@ def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                        lmi_min_eig=np.array(c.lmi_min_eig),
                        lmi_names=c.lmi_names, solve_time=c.solve_time, step_time=step_time,
                        detail=(c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "")).strip(),
-                       neighbours_missing=tuple(missing))
+                       neighbours_missing=tuple(missing), applied=c.applied, margin=c.margin,
+                       x_hat=c.x_hat if c.x_hat.shape == (c.Q.shape[0],) else np.full(c.Q.shape[0], np.nan),
+                       z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2)
 
 
 def restart_filter(agent, k: int, y: np.ndarray) -> None:

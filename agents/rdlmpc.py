@@ -59,14 +59,14 @@ import numpy as np
 from ..plant.system import AgentModel, Array, ConfigError
 from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, Certificate, ControlDecision, LocalObservation,
                    predict_neighbours, saturate)
-from .certify import input_margin
+from .certify import dual_bound, input_margin
 from .compiled import ProblemCache
 from .horizon_qp import HorizonQP
 from .lmi import BACKENDS, AgentLMI, LMISolution, sqrtm_psd
 
 BETA_RULES = ("predicted", "ellipsoid")
 #: ``certify_input`` values (RDLMPCParams).
-CERTIFY_MODES = ("constraint", "check", "off")
+CERTIFY_MODES = ("constraint", "sdp", "check", "off")
 #: ``Certificate.applied``: which input went to the plant.
 APPLIED_QP, APPLIED_LAW, APPLIED_NONE = "qp", "law", "none"
 
@@ -127,7 +127,9 @@ class RDLMPCParams:
         ``||z||^2 <= beta``: the fallback of the applied-input check is then certified by construction.
     certify_input : str
         How the applied input is certified by (*) for every vertex and every ``||z||^2 <= beta``:
-        ``constraint`` ((*) at ``u_0`` is a constraint of the QP, then checked exactly), ``check`` (the
+        ``constraint`` ((*) at ``u_0`` a second-order-cone constraint of the QP at the multipliers that are
+        exact at the LMI law's input, then checked exactly), ``sdp`` ((*) at ``u_0`` with its multipliers as
+        variables: the exact certified set, as small semidefinite blocks), ``check`` (the
         plain QP's input checked exactly, :mod:`~rdlmpc.agents.certify`); either way the LMI law is
         applied when the check fails. ``off``: the QP's input unchecked (the behaviour before; for
         comparison only). Measurements in ``docs/modelling.md``.
@@ -221,7 +223,8 @@ class RDLMPCController:
         self.chi2_z = chi2_quantile(params.confidence, self.p)
         self.qp = (HorizonQP(nominal, M, R, S, self.u_max, params.horizon,
                              terminal_set=params.terminal_set, backend=params.backend, cache=cache,
-                             certify=vertices if params.certify_input == "constraint" else ())
+                             certify=vertices if params.certify_input in ("constraint", "sdp") else (),
+                             cert_form="soc" if params.certify_input == "constraint" else "sdp")
                    if params.horizon > 0 else None)
         self.last: LMISolution | None = None
         self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
@@ -325,16 +328,23 @@ class RDLMPCController:
             return saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), "", 0.0, APPLIED_NONE, np.nan
         qp_status, qp_time = "", 0.0
         F, P = self.gains(use)
+        u_law = saturate(F @ x + use.K @ zh, self.u_max)
         if self.qp is not None:
-            qp = self.qp.solve(x, z_pred, P, use.Q, (use.gamma, use.alpha, use.beta))
+            tau = np.zeros(len(self.lmi.vertices))
+            if self.params.certify_input == "constraint":  # the multipliers exact at the law's input
+                tau = dual_bound(P, use.gamma, use.alpha, use.beta, self.M, self.R, self.lmi._ABD, x, u_law)[2]
+            qp = self.qp.solve(x, z_pred, P, use.Q, (use.gamma, use.alpha, use.beta, tau))
             qp_status, qp_time = qp.status, qp.solve_time
-            if qp.ok:
+            # An inaccurate solve (the constrained QP is a small SDP) is applied only if the exact check
+            # passes: the check, not the solver's status, is what certifies the input.
+            usable = qp.ok or (self.params.certify_input != "off" and qp.status == "optimal_inaccurate"
+                               and bool(np.all(np.isfinite(qp.u))))
+            if usable:
                 u = saturate(qp.u[0], self.u_max)
                 margin = self.margin(use, x, u)
                 if margin >= 0.0 or self.params.certify_input == "off":
                     return u, qp.x[1:], qp_status, qp_time, APPLIED_QP, margin
-        u = saturate(F @ x + use.K @ zh, self.u_max)
-        return u, self._rollout(x, z_pred, use), qp_status, qp_time, APPLIED_LAW, self.margin(use, x, u)
+        return u_law, self._rollout(x, z_pred, use), qp_status, qp_time, APPLIED_LAW, self.margin(use, x, u_law)
 
     def margin(self, use: LMISolution, x: Array, u: Array) -> float:
         """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds)."""

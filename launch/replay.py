@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..agents.base import CERTIFIED_STATUSES
-from ..agents.lmi import lmi_blocks
+from ..agents.certify import input_margin
+from ..agents.lmi import _stack, lmi_blocks
 from ..agents.lmi import sqrtm_psd
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig, from_dict
@@ -28,6 +29,14 @@ from ..protocol.messages import Certificate, Control, Estimate, Measurement, Pla
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the
 #: offline check is exact, so only round-off of the recorded float64 values is left.
 RECHECK_TOL = 1e-6
+#: Relative tolerance of the offline re-check of (*) at the applied input: ``margin >= -tol * scale``
+#: (:func:`~rdlmpc.agents.certify.input_margin`). The agent accepts the QP's input at ``margin >= 0``
+#: computed by the same function, with ``P = gamma Q^-1`` by the same arithmetic, from the same float64
+#: values (the recording is bit-exact), so the re-check repeats the agent's; the tolerance only covers a
+#: different BLAS summation order on another machine (a few ulps times ``cond(Q)`` per term).
+MARGIN_TOL = 1e-9
+#: Tolerance of ``x' Q^-1 x <= 1`` for the true state (round-off of the solve; the LMI imposes 1e-7).
+INSIDE_TOL = 1e-9
 
 
 @dataclass
@@ -67,6 +76,21 @@ class Summary:
     #: Messages recorded more than once, counted per extra copy and per type (an exact copy of a
     #: real message is one of them; a forgery with other contents is a second message for its slot).
     extra_copies: dict[str, int] = field(default_factory=dict)
+    #: RD-LMPC: agent-ticks whose applied input (``Control.u``) satisfies (*) at the recorded ``x(k|k)``,
+    #: re-checked from the file (:func:`recheck_input`), of those with a certificate; and by ``applied``.
+    inputs_certified: int = 0
+    inputs_checked: int = 0
+    applied: dict[str, int] = field(default_factory=dict)
+    worst_margin: float = float("inf")
+    #: RD-LMPC: agent-ticks with the *true* x_i(k) (``plant/truth``) in ``{x : x'Q^-1 x <= 1}``, of those with gains.
+    inside: int = 0
+    inside_total: int = 0
+    worst_inside: float = 0.0
+    #: RD-LMPC: agent-ticks with the *true* ||z_i(k)||^2 <= beta, and with ||z_i(k+n)||^2 <= beta for
+    #: every n <= H that the file holds (beta bounds the interaction for the future, math notes section 2).
+    bound_held: int = 0
+    bound_held_horizon: int = 0
+    bound_total: int = 0
 
     @property
     def cost(self) -> float:
@@ -125,6 +149,15 @@ def recheck(cert: Certificate, vertices: tuple[AgentModel, ...], M: np.ndarray, 
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks[1:])
 
 
+def recheck_input(cert: Certificate, u: np.ndarray, vertices: tuple[AgentModel, ...], M: np.ndarray,
+                  R: np.ndarray) -> tuple[float, float]:
+    """``(margin, scale)`` of (*) at the applied input ``u``, recomputed from the recorded certificate:
+    ``P = gamma Q^-1``, ``alpha``, ``beta`` and ``x(k|k)`` from ``cert``, the vertices from the metadata."""
+    P = cert.gamma * np.linalg.inv(np.array(cert.Q))  # the agent's arithmetic (RDLMPCController.gains)
+    return input_margin(P, cert.gamma, cert.alpha, cert.beta, M, R, _stack(vertices), np.array(cert.x_hat),
+                        np.asarray(u, dtype=float))
+
+
 def whole_vertices_of(log: RunLog) -> list[tuple[np.ndarray, np.ndarray]] | None:
     text = log.metadata.get("rdlmpc.model", {}).get("whole_vertices")
     return None if text is None else [(np.array(P), np.array(G)) for P, G in json.loads(text)]
@@ -165,6 +198,8 @@ def summarise(path: str) -> Summary:
     x_by_k: dict[int, np.ndarray] = {}
     u_by_k: dict[int, np.ndarray] = {}
     verts = {}
+    rd_certs: list[Certificate] = []
+    u_of: dict[tuple[int, int], np.ndarray] = {}
     t_meas: dict[int, int] = {}
     t_ctrl: dict[int, int] = {}
     for key, t_rx, msg in log.messages:
@@ -172,6 +207,7 @@ def summarise(path: str) -> Summary:
             t_meas[msg.k] = min(t_meas.get(msg.k, t_rx), t_rx)
         elif isinstance(msg, Control):
             t_ctrl[msg.k] = max(t_ctrl.get(msg.k, t_rx), t_rx)
+            u_of.setdefault((msg.link, msg.k), np.array(msg.u))
         if isinstance(msg, (Measurement, Estimate, Control)):
             seen[type(msg).__name__][(msg.link, msg.k)] += 1
         elif isinstance(msg, Certificate):
@@ -180,6 +216,8 @@ def summarise(path: str) -> Summary:
             s.step_times.append(msg.step_time)
             if msg.fallback:
                 s.fallbacks += 1
+            if msg.link >= 0 and cfg.run.method == "rd-lmpc":
+                rd_certs.append(msg)
             if msg.status in CERTIFIED_STATUSES and msg.link >= 0:
                 if msg.link not in verts:
                     verts[msg.link] = vertices_of(log, msg.link)
@@ -229,7 +267,52 @@ def summarise(path: str) -> Summary:
         if n > 1:
             s.extra_copies[name] = s.extra_copies.get(name, 0) + n - 1
     s.input_latency = [(t_ctrl[k] - t_meas[k]) / 1e9 for k in sorted(t_meas) if k in t_ctrl]
+    _check_applied(s, log, system, rd_certs, u_of, x_by_k, verts, cfg.rd_lmpc.horizon)
     return s
+
+
+def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], u_of: dict, x_by_k: dict,
+                   verts: dict, horizon: int) -> None:
+    """The applied-input, inside-set and interaction-bound counts of :class:`Summary` (RD-LMPC)."""
+    slices = system.state_slices
+    seen: set[tuple[int, int]] = set()
+    for c in certs:
+        if (c.link, c.k) in seen:
+            continue  # a duplicate is counted once
+        seen.add((c.link, c.k))
+        s.inputs_checked += 1
+        s.applied[c.applied] = s.applied.get(c.applied, 0) + 1
+        if c.status == "none" or c.link >= system.n_agents:
+            continue  # no gains: u = 0 is not certified, nor is any set
+        if c.link not in verts:
+            verts[c.link] = vertices_of(log, c.link)
+        a = system.agents[c.link]
+        u = u_of.get((c.link, c.k))
+        if u is not None and u.shape == (a.n_u,) and c.applied in ("qp", "law") and np.all(np.isfinite(c.x_hat)):
+            margin, scale = recheck_input(c, u, verts[c.link], a.M, a.R)
+            s.worst_margin = min(s.worst_margin, margin / max(scale, 1e-300))
+            s.inputs_certified += margin >= -MARGIN_TOL * scale
+        x = x_by_k.get(c.k)
+        if x is None or x.shape != (system.n_states,):
+            continue
+        Qi = np.linalg.inv(np.array(c.Q))
+        xi = x[slices[c.link]]
+        v = float(xi @ Qi @ xi)
+        s.inside_total += 1
+        s.inside += v <= 1.0 + INSIDE_TOL
+        s.worst_inside = max(s.worst_inside, v)
+        nbs = verts[c.link][0].neighbours
+
+        def zz(k: int) -> float | None:
+            xk = x_by_k.get(k)
+            if xk is None or xk.shape != (system.n_states,):
+                return None
+            return float(sum(xk[slices[j]] @ xk[slices[j]] for j in nbs))
+
+        s.bound_total += 1
+        s.bound_held += zz(c.k) <= c.beta
+        ahead = [zz(c.k + n) for n in range(horizon + 1)]
+        s.bound_held_horizon += all(v2 <= c.beta for v2 in ahead if v2 is not None)
 
 
 def delivery(log: RunLog) -> tuple[dict[str, int], dict[str, int], tuple[str, ...]]:
@@ -281,6 +364,17 @@ def format_summary(s: Summary) -> str:
                      f"worst relative min eigenvalue {s.worst_recheck:.2e}"
                      + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
                         if s.certificates_unchecked else ""))
+    if s.inputs_checked:
+        kinds = ", ".join(f"{k or 'n/a'} {n}" for k, n in sorted(s.applied.items()))
+        lines.append(f"applied inputs certified: {s.inputs_certified}/{s.inputs_checked} ({kinds}; worst relative "
+                     f"margin of (*) {s.worst_margin:.2e})")
+    if s.inside_total:
+        lines.append(f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
+                     f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})")
+    if s.bound_total:
+        lines.append(f"interaction bound held: {100.0 * s.bound_held / s.bound_total:.2f} % "
+                     f"(true ||z(k)||^2 <= beta; {100.0 * s.bound_held_horizon / s.bound_total:.2f} % for every "
+                     f"tick of the horizon)")
     if s.tick_walls:
         tw = np.array(s.tick_walls) * 1e3
         lines.append(f"tick latency ms: median {np.median(tw):.2f}  p99 {np.percentile(tw, 99):.2f}")

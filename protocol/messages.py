@@ -1098,6 +1098,7 @@ class Certificate(Message):
     """Per-tick robustness certificate of agent i (link -1: the central controller)."""
 
     SCHEMA: ClassVar[str] = "rdlmpc.Certificate"
+    VERSION: ClassVar[int] = 2
     TOPIC: ClassVar[str] = "certificate"
     DIM_MIN: ClassVar[Mapping[str, int]] = {"n": 1, "m": 1}
 
@@ -1120,6 +1121,15 @@ class Certificate(Message):
         _List(_Int(minimum=0, link=True), unique=True),
         "neighbours whose estimate was missing at the deadline",
     )
+    applied: str = _f(_Str(), "input applied: 'qp', 'law' (u = F x + K z), 'none' (u = 0); '' for C-MPC")
+    margin: float = _f(_Float(nan_ok=True),
+                       "margin of inequality (*) at the applied input, worst vertex and ||z||^2 <= beta "
+                       "(units of V = x'Px; >= 0: certified; NaN: not evaluated)")
+    x_hat: np.ndarray = _f(_Array(("n",), nan_ok=True), "estimate x(k|k) the certificate is about, shape (n,) (NaN: not known)")
+    z_hat: np.ndarray = _f(_Array(("p",)), "neighbours' estimates z(k|k) used, stacked, shape (p,)")
+    chi2: float = _f(_Float(minimum=0.0),
+                     "chi-square quantile of the own estimation-error ellipsoid inside the certified set "
+                     "(0: the estimate only)")
 
     def _check(self) -> None:
         if self.status == "none":

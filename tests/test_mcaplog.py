@@ -61,7 +61,9 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
                         alpha=0.1, beta=0.2, status="none" if k == 0 else "optimal",
                         fallback=k == 0, solver_status="optimal", lmi_min_eig=a(2),
                         lmi_names=["lyap", "cost"], solve_time=1e-3, step_time=2e-3,
-                        detail="", neighbours_missing=[j for j in (i - 1, i + 1) if 0 <= j < N][: k % 2]),
+                        detail="", neighbours_missing=[j for j in (i - 1, i + 1) if 0 <= j < N][: k % 2],
+                        applied="none" if k == 0 else "qp", margin=NAN if k == 0 else 1e-4, x_hat=a(2),
+                        z_hat=a(2), chi2=9.21),
             Heartbeat(run=RUN, k=k, node=f"agent-{i}", seq=k, wall=1.7e9 + k, stats={"rejected": k}),
         ]
     out += [
@@ -71,7 +73,8 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
         Certificate(run=RUN, k=k, link=-1, gamma=1.0, Q=a(2 * N, 2 * N), F=a(N, 2 * N),
                     K=np.zeros((N, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,
                     solver_status="optimal", lmi_min_eig=a(1), lmi_names=["lyap"],
-                    solve_time=0.0, step_time=0.0, detail="central", neighbours_missing=[]),
+                    solve_time=0.0, step_time=0.0, detail="central", neighbours_missing=[],
+                    applied="", margin=NAN, x_hat=a(2 * N), z_hat=np.zeros(0), chi2=0.0),
         Heartbeat(run=RUN, k=k, node="recorder", seq=k, wall=0.0, stats={}),
         RunEvent(run=RUN, k=k, node="plant", event="ready" if k == 0 else "tick", detail=str(k)),
     ]
@@ -337,7 +340,8 @@ def test_nan_view_is_null(tmp_path):
                        F=np.full((1, 2), NAN), K=np.zeros((1, 0)), alpha=0.0, beta=0.0,
                        status="none", fallback=True, solver_status="infeasible",
                        lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
-                       detail="", neighbours_missing=[])
+                       detail="", neighbours_missing=[], applied="none", margin=NAN, x_hat=np.full(2, NAN),
+                       z_hat=np.zeros(0), chi2=0.0)
     with McapRecorder(path, metadata={}) as rec:
         assert rec.write(key_for(cert), cert.encode(), 5)
     with open(path, "rb") as f:

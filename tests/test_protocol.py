@@ -59,12 +59,14 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
         Certificate(run=RUN, k=5, link=2, gamma=12.5, Q=arr(2, 2), F=arr(1, 2), K=arr(1, 2),
                     alpha=0.5, beta=1e-3, status="optimal", fallback=False,
                     solver_status="optimal", lmi_min_eig=arr(3), lmi_names=["a", "b", "c"],
-                    solve_time=0.01, step_time=0.02, detail="", neighbours_missing=[1, 3]),
+                    solve_time=0.01, step_time=0.02, detail="", neighbours_missing=[1, 3], applied="qp",
+                    margin=1e-3, x_hat=arr(2), z_hat=arr(2), chi2=9.21),
         Certificate(run=RUN, k=0, link=-1, gamma=NAN, Q=np.full((4, 4), NAN),
                     F=np.full((2, 4), NAN), K=np.zeros((2, 0)), alpha=0.0, beta=0.0,
                     status="none", fallback=True, solver_status="infeasible",
                     lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
-                    detail="first step failed", neighbours_missing=[]),
+                    detail="first step failed", neighbours_missing=[], applied="",
+                    margin=NAN, x_hat=arr(4), z_hat=np.zeros(0), chi2=0.0),
         PlantTruth(run=RUN, k=9, x=arr(6), weights=arr(6), w=arr(6), v_noise=arr(3), t=0.9),
         PlantStats(run=RUN, k=9, u_applied=arr(3), held=[2], zeroed=[], deadline_misses_total=4,
                    tick_wall=0.003, stage_cost=2.25),
@@ -118,8 +120,9 @@ def repack(payload: dict) -> bytes:
 def test_every_type_has_samples_and_unique_schema():
     assert {type(m) for m in SAMPLES} == set(MESSAGE_TYPES)
     assert len({t.SCHEMA for t in MESSAGE_TYPES}) == len(MESSAGE_TYPES)
-    # version 2: the types whose shapes follow the system (n_x, n_y per agent; whole-system sizes)
-    general = {Measurement, Estimate, PlantTruth, PlantStats}
+    # version 2: the types whose shapes follow the system (n_x, n_y per agent; whole-system sizes), and
+    # the Certificate with the applied input's margin and the estimates it is about (issue 14)
+    general = {Measurement, Estimate, PlantTruth, PlantStats, Certificate}
     for t in MESSAGE_TYPES:
         assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == (2 if t in general else 1) and t.TOPIC
         assert by_schema(t.SCHEMA) is t
@@ -385,7 +388,8 @@ def _cert(link: int, n: int, m: int, p: int) -> Certificate:
     return Certificate(run=RUN, k=0, link=link, gamma=1.0, Q=np.eye(n), F=np.zeros((m, n)), K=np.zeros((m, p)),
                        alpha=0.1, beta=0.0, status="optimal", fallback=False, solver_status="optimal",
                        lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0, detail="",
-                       neighbours_missing=[])
+                       neighbours_missing=[], applied="law", margin=0.0, x_hat=np.zeros(n), z_hat=np.zeros(p),
+                       chi2=0.0)
 
 
 def test_system_dims_per_agent_and_whole():
@@ -797,7 +801,8 @@ def test_fast_checks_match_numpy():
         payload = dict(run=RUN, k=0, link=0, gamma=gamma, Q=q, F=np.zeros((1, n)),
                        K=np.zeros((1, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,
                        solver_status="", lmi_min_eig=[], lmi_names=[], solve_time=0.0,
-                       step_time=0.0, detail="", neighbours_missing=[])
+                       step_time=0.0, detail="", neighbours_missing=[],
+                       applied="qp", margin=0.0, x_hat=np.zeros(n), z_hat=np.zeros(0), chi2=0.0)
         try:
             Certificate(**payload)
             assert not expected
