@@ -29,6 +29,9 @@ from ..plant.system import Array
 #: Newton steps on the secular equation; it converges quadratically from the left of the root, so a
 #: handful suffices, and a non-converged ``lambda`` still gives a sound (slightly loose) margin.
 NEWTON_STEPS = 30
+#: Newton stops once ``||z(lambda)||^2 <= beta (1 + NEWTON_RTOL)``: the dual is then within
+#: ``~beta * NEWTON_RTOL^2``-order of its minimum (psi is flat there), far below round-off of the margin.
+NEWTON_RTOL = 1e-10
 #: Relative step off ``lambda_max(H)`` where the dual is evaluated when the optimum sits on that pole
 #: (the interior or "hard" case): keeps ``psi`` finite, and any admissible lambda is an upper bound.
 POLE_OFFSET = 1e-12
@@ -50,47 +53,75 @@ def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: A
     is the size of the terms summed (for a relative tolerance on round-off) and ``lam`` the multipliers
     the bound was evaluated at (``inf`` without neighbours).
     """
-    As, Bs, Ds = ABD
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    Ps = 0.5 * (P + P.T)
-    c = As @ x + Bs @ u  # (L, n)
-    Pc = c @ Ps  # (L, n)
-    cPc = np.einsum("li,li->l", Pc, c)
-    xPx = float(x @ Ps @ x)
-    stage = float(x @ M @ x + u @ R @ u)
-    g0 = cPc - (1.0 - alpha * beta) * xPx + stage
-    scale = xPx + stage + abs(alpha * gamma * beta) + float(np.max(cPc, initial=0.0))
-    p = Ds.shape[2]
-    if p == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
-        return g0, np.asarray(scale), np.full(len(g0), np.inf)
-    H = np.einsum("lji,jk,lkm->lim", Ds, Ps, Ds) - alpha * gamma * np.eye(p)
-    b = np.einsum("lji,lj->li", Ds, Pc)  # D' P c
-    lam_H, V = np.linalg.eigh(0.5 * (H + H.transpose(0, 2, 1)))
-    bt2 = np.einsum("lji,lj->li", V, b) ** 2  # (V' b)^2
-    top = lam_H[:, -1]
-    lo = np.maximum(top, 0.0)
-    lam = lo + POLE_OFFSET * np.maximum(1.0, np.abs(lo))
-    lam = np.maximum(lam, np.nextafter(top, np.inf))  # strictly right of the pole
-    # psi'(lam) = beta - sum bt2 / (lam - Lambda)^2; if >= 0 at the left end, the minimiser is there.
-    # Otherwise Newton on phi(lam) = 1/||z(lam)|| - 1/sqrt(beta) (Moré-Sorensen), which is concave and
-    # increasing, so from the left of the root every iterate stays left of it and increases.
-    sb = np.sqrt(beta)
-    for _ in range(NEWTON_STEPS):
+    return InputCertifier(ABD, M, R).bound(P, gamma, alpha, beta, x, u)
+
+
+class InputCertifier:
+    """:func:`dual_bound` for one agent, keeping what depends on ``(P, alpha gamma)`` alone.
+
+    ``H_l = D_l'P D_l - alpha gamma I``, its eigendecomposition and ``V_l' D_l' P`` change only when the
+    certificate does (with ``lmi_reuse``, rarely), and each step evaluates two inputs (the law's and the
+    QP's) at the same certificate. Kept for the last ``(P, alpha gamma)`` seen; the same arithmetic either way.
+    """
+
+    def __init__(self, ABD: tuple[Array, Array, Array], M: Array, R: Array) -> None:
+        self.As, self.Bs, self.Ds = (np.asarray(a, dtype=float) for a in ABD)
+        self.M, self.R = np.asarray(M, dtype=float), np.asarray(R, dtype=float)
+        self._key: tuple | None = None
+        self._h: tuple[Array, Array, Array] = (np.zeros(0), np.zeros(0), np.zeros(0))
+
+    def _H(self, Ps: Array, ag: float) -> tuple[Array, Array, Array]:
+        """``(Lambda (L, p), V' D' P (L, p, n), Ps)`` of ``H_l = D_l'P D_l - ag I``."""
+        key = (Ps.tobytes(), ag)
+        if key != self._key:
+            Ds = self.Ds
+            p = Ds.shape[2]
+            DP = Ds.transpose(0, 2, 1) @ Ps  # (L, p, n)
+            H = DP @ Ds - ag * np.eye(p)
+            lam_H, V = np.linalg.eigh(0.5 * (H + H.transpose(0, 2, 1)))
+            self._key, self._h = key, (lam_H, V.transpose(0, 2, 1) @ DP, Ps)
+        return self._h
+
+    def bound(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array
+              ) -> tuple[Array, Array, Array]:
+        """``(excess, scale, lam)`` of :func:`dual_bound`."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        Ps = 0.5 * (P + P.T)
+        c = self.As @ x + self.Bs @ u  # (L, n)
+        Pc = c @ Ps  # (L, n)
+        cPc = np.sum(Pc * c, axis=1)
+        xPx = float(x @ Ps @ x)
+        stage = float(x @ self.M @ x + u @ self.R @ u)
+        g0 = cPc - (1.0 - alpha * beta) * xPx + stage
+        scale = xPx + stage + abs(alpha * gamma * beta) + float(np.max(cPc, initial=0.0))
+        if self.Ds.shape[2] == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
+            return g0, np.asarray(scale), np.full(len(g0), np.inf)
+        lam_H, VDP, _ = self._H(Ps, alpha * gamma)
+        bt2 = (VDP @ c[:, :, None])[:, :, 0] ** 2  # (V' D' P c)^2
+        top = lam_H[:, -1]
+        lo = np.maximum(top, 0.0)
+        lam = lo + POLE_OFFSET * np.maximum(1.0, np.abs(lo))
+        lam = np.maximum(lam, np.nextafter(top, np.inf))  # strictly right of the pole
+        # psi'(lam) = beta - sum bt2 / (lam - Lambda)^2; if >= 0 at the left end, the minimiser is there.
+        # Otherwise Newton on phi(lam) = 1/||z(lam)|| - 1/sqrt(beta) (Moré-Sorensen), which is concave and
+        # increasing, so from the left of the root every iterate stays left of it and increases.
+        sb = np.sqrt(beta)
+        for _ in range(NEWTON_STEPS):
+            d = lam[:, None] - lam_H
+            n2 = np.sum(bt2 / d**2, axis=1)
+            need = n2 > beta * (1.0 + NEWTON_RTOL)
+            if not need.any():
+                break
+            nz = np.sqrt(n2)
+            dn2 = -2.0 * np.sum(bt2 / d**3, axis=1)  # d ||z||^2 / d lam
+            phi = 1.0 / nz - 1.0 / sb
+            dphi = -0.5 * dn2 / nz**3
+            step = np.where(need, -phi / np.where(dphi > 0, dphi, 1.0), 0.0)
+            lam = lam + np.maximum(step, 0.0)
         d = lam[:, None] - lam_H
-        n2 = np.sum(bt2 / d**2, axis=1)
-        need = n2 > beta * (1.0 + 1e-14)
-        if not need.any():
-            break
-        nz = np.sqrt(n2)
-        dn2 = -2.0 * np.sum(bt2 / d**3, axis=1)  # d ||z||^2 / d lam
-        phi = 1.0 / nz - 1.0 / sb
-        dphi = -0.5 * dn2 / nz**3
-        step = np.where(need, -phi / np.where(dphi > 0, dphi, 1.0), 0.0)
-        lam = lam + np.maximum(step, 0.0)
-    d = lam[:, None] - lam_H
-    psi = np.sum(bt2 / d, axis=1) + lam * beta
-    return g0 + psi, np.asarray(scale), lam
+        psi = np.sum(bt2 / d, axis=1) + lam * beta
+        return g0 + psi, np.asarray(scale), lam
 
 
 def input_margin(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,

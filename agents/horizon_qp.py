@@ -93,6 +93,9 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
         || cert_c_l + cert_T_l u || <= cert_rhs_l,   cert_T_l = [G B_l; R^.5; W_l^.5 D_l'P B_l],
         cert_c_l = [G A_l x; 0; W_l^.5 D_l'P A_l x],  W_l = (tau_l I - D_l'P D_l + alpha gamma I)^-1,
         cert_rhs_l = sqrt(max(0, s0 - tau_l beta - cert_margin))
+
+    ``cert_form = "interval"`` (one input, ``m = 1``): the same cones are intervals of ``u``, intersected over
+    the vertices in numpy: two linear constraints ``cert_lo <= u_0 <= cert_hi``, the same set, no cone.
     (Moving ``D'PD`` into the data and ``||G c||^2 + ||R^.5 u||^2`` into a second-order cone gives a
     ``(p + 1)`` block instead: 17 % faster on the fast preset, but its input failed the exact check on
     137 of 600 agent-ticks against 2, so this form is kept.)
@@ -119,7 +122,11 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
         slack = cp.Variable(nonneg=True, name="terminal_slack")
         cons.append(cp.norm(G @ U + d, 2) <= 1 + slack)
         cost += terminal_penalty * slack
-    if cert_vertices and cert_form == "soc":
+    if cert_vertices and cert_form == "interval":
+        lo = cp.Parameter(name="cert_lo")
+        hi = cp.Parameter(name="cert_hi")
+        cons += [U[0] >= lo, U[0] <= hi]
+    elif cert_vertices and cert_form == "soc":
         for l in range(cert_vertices):
             T = cp.Parameter((n + m + p, m), name=f"cert_T_{l}")
             c0 = cp.Parameter(n + m + p, name=f"cert_c_{l}")
@@ -173,6 +180,23 @@ def prediction_matrices(A: Array, B: Array, H: int) -> tuple[Array, Array, Array
     return Phi, Gamma, Psi
 
 
+def _interval(cones: dict[str, Array]) -> tuple[float, float]:
+    """``[lo, hi]``: the ``u`` (one input) with ``||c_l + T_l u|| <= 1`` for every vertex ``l`` (``lo > hi``: none)."""
+    lo, hi = -np.inf, np.inf
+    for key, T in cones.items():
+        if not key.startswith("cert_T_"):
+            continue
+        c = cones["cert_c_" + key[len("cert_T_"):]]
+        t = T[:, 0]
+        a, b, cc = float(t @ t), float(t @ c), float(c @ c) - 1.0  # a u^2 + 2 b u + cc <= 0, a >= R > 0
+        disc = b * b - a * cc
+        if disc < 0:
+            return np.inf, -np.inf
+        r = np.sqrt(disc)
+        lo, hi = max(lo, (-b - r) / a), min(hi, (-b + r) / a)
+    return lo, hi
+
+
 class HorizonQP:
     """Build once; :meth:`solve` per step.
 
@@ -219,14 +243,18 @@ class HorizonQP:
         structure = {"n": n, "m": m, "q": S.shape[0], "H": H, "lasso": bool(S.any()), "terminal_set": terminal_set,
                      "terminal_penalty": terminal_penalty}
         if certify:  # (*) at u_0 as a constraint, for these vertices (qp_problem)
+            if cert_form == "soc" and m == 1:
+                cert_form = "interval"  # the same set, as two linear constraints
             structure.update(cert_vertices=len(certify), p=p, cert_form=cert_form)
         self.cert_form = cert_form
+        self._soc_key: tuple | None = None
+        self._soc: list[tuple[Array, ...]] = []
         self._cert = tuple((v.A, v.B, v.D) for v in certify)
         self._M, self._R_half = np.asarray(M, dtype=float), sqrtm_psd(R)
         # The certified-input cones are badly scaled near the origin (the certified set of u_0 can be a
         # sliver): without iterative refinement Clarabel reported solver errors on 88 of 150 agent-ticks of
         # the fast preset's first 5 s, with it none, so these problems keep Clarabel's default.
-        settings = CERT_SOLVER_SETTINGS if certify else SOLVER_SETTINGS
+        settings = CERT_SOLVER_SETTINGS if certify and cert_form != "interval" else SOLVER_SETTINGS
         self.solver = ParametricSolver(problem_key("qp", {**structure, "settings": settings}, qp_problem),
                                        lambda: qp_problem(**structure), backend, cache, settings)
         self.backend = backend
@@ -249,24 +277,37 @@ class HorizonQP:
         """The ``soc`` form's data (:func:`qp_problem`) at fixed multipliers ``tau`` (normalised coordinates)."""
         n, m, p = self.n, self.m, self.p
         out: dict[str, Array] = {}
-        for l, (A, B, D) in enumerate(self._cert):
+        for l, (GB, GA, lam, V, DPB, DPA) in enumerate(self._soc_fixed(P, G, ag)):
             T = np.zeros((n + m + p, m))
             c = np.zeros(n + m + p)
-            T[:n], c[:n] = G @ B, G @ (A @ x)
+            T[:n], c[:n] = GB, GA @ x
             T[n:n + m] = self._R_half
-            t = float(tau[l]) if p else 0.0
+            t = 0.0
             if p:
-                DP = D.T @ P
-                lam, V = np.linalg.eigh(DP @ D - ag * np.eye(p))  # H_l of agents/certify.py
-                t = max(t, float(lam[-1]) * (1 + 1e-9) + 1e-300, 0.0)  # an admissible multiplier
+                t = max(float(tau[l]), float(lam[-1]) * (1 + 1e-9) + 1e-300, 0.0)  # an admissible multiplier
                 Wh = (V / np.sqrt(t - lam)) @ V.T  # (tau I - H)^-1/2
-                T[n + m:], c[n + m:] = Wh @ (DP @ B), Wh @ (DP @ (A @ x))
-            # divided by the right-hand side, so the cone is ||.|| <= 1 whatever the scale; an empty set
-            # (no room left) becomes an infeasible cone, and the law is applied
-            r = np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN))
-            r = max(r, 1e-300)
+                T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x)
+            # divided by the right-hand side, so the cone is ||.|| <= 1 whatever the scale; no room left
+            # (an empty set) becomes an infeasible cone, and the law is applied
+            r = max(np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN)), 1e-300)
             out[f"cert_T_{l}"], out[f"cert_c_{l}"] = T / r, c / r
         return out
+
+    def _soc_fixed(self, P: Array, G: Array, ag: float) -> list[tuple[Array, ...]]:
+        """Per vertex ``(G B, G A, Lambda, V, D'P B, D'P A)`` with ``V Lambda V' = D'P D - ag I``; kept for
+        the last ``(P, ag)`` (with ``lmi_reuse`` the same for many steps)."""
+        key = (P.tobytes(), ag)
+        if key != self._soc_key:
+            rows = []
+            for A, B, D in self._cert:
+                lam = V = DPB = DPA = np.zeros(0)
+                if self.p:
+                    DP = D.T @ P
+                    lam, V = np.linalg.eigh(DP @ D - ag * np.eye(self.p))
+                    DPB, DPA = DP @ B, DP @ A
+                rows.append((G @ B, G @ A, lam, V, DPB, DPA))
+            self._soc_key, self._soc = key, rows
+        return self._soc
 
     def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array | None, Array | None]:
         """What depends on ``(P, Q)`` alone: the transposed Cholesky factor ``L_c'`` of ``H_k``, the map
@@ -324,7 +365,12 @@ class HorizonQP:
             Pn = 0.5 * (P + P.T)
             G = np.linalg.cholesky(Pn).T  # G' G = P
             s0 = (1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n)
-            if self.cert_form == "soc":
+            if self.cert_form == "interval":
+                lo, hi = _interval(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau)))
+                if not lo <= hi:  # no certified input at these multipliers: the law is applied
+                    return QPSolution(False, "infeasible", np.full((H, m), np.nan), np.full((H + 1, n), np.nan), 0.0)
+                values.update(cert_lo=lo, cert_hi=hi)
+            elif self.cert_form == "soc":
                 values.update(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau)))
             else:
                 values.update(R_half=self._R_half, cert_ag=alpha * gamma, cert_beta=beta / s**2, cert_s0=s0)

@@ -59,7 +59,7 @@ import numpy as np
 from ..plant.system import AgentModel, Array, ConfigError
 from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, Certificate, ControlDecision, LocalObservation,
                    predict_neighbours, saturate)
-from .certify import dual_bound, input_margin
+from .certify import InputCertifier
 from .compiled import ProblemCache
 from .horizon_qp import HorizonQP
 from .lmi import BACKENDS, AgentLMI, LMISolution, sqrtm_psd
@@ -218,6 +218,7 @@ class RDLMPCController:
         self.M, self.R = M, R
         self.lmi = AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol,
                             backend=params.backend, cache=cache, feedforward=params.feedforward)
+        self.certifier = InputCertifier(self.lmi._ABD, M, R)
         # chi-square quantiles of the own (n) and the stacked neighbours' (p) estimation errors
         self.chi2_x = chi2_quantile(params.confidence, n)
         self.chi2_z = chi2_quantile(params.confidence, self.p)
@@ -228,32 +229,38 @@ class RDLMPCController:
                    if params.horizon > 0 else None)
         self.last: LMISolution | None = None
         self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
+        self._err_key: tuple | None = None
+        self._err: tuple[Array | None, float] = (None, 0.0)
         self._gains_key: tuple | None = None
         self._gains: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros((0, 0)))
 
     # -- rules ---------------------------------------------------------------------------
-    def beta(self, obs: LocalObservation, z_pred: Array) -> float:
+    def beta(self, obs: LocalObservation, z_pred: Array, r_z: float | None = None) -> float:
         """``beta`` by the rule; with ``confidence > 0`` the predicted norms are inflated by the
-        neighbours' error radius ``r_z`` (:meth:`error_bounds`): ``(||z_n|| + r_z)^2``."""
+        neighbours' error radius ``r_z`` (:meth:`error_bounds`, computed if not given): ``(||z_n|| + r_z)^2``."""
         p = self.params
         floor = p.epsilon * float(obs.x_hat @ obs.x_hat)
         if p.beta_rule == "ellipsoid" and obs.neighbour_q_lmax and all(np.isfinite(obs.neighbour_q_lmax)):
             return max(float(sum(obs.neighbour_q_lmax)), floor, 1e-300)
         zn = float(np.sqrt(np.max(np.sum(z_pred**2, axis=1)))) if z_pred.size else 0.0
-        zz = (zn + self.error_bounds(obs)[1]) ** 2
+        zz = (zn + (self.error_bounds(obs)[1] if r_z is None else r_z)) ** 2
         return max(p.beta_margin * zz, floor, 1e-300)
 
     def error_bounds(self, obs: LocalObservation) -> tuple[Array | None, float]:
         """``(E, r_z)``: ``{x_hat + E w : ||w|| <= 1} = {x_hat + e : e' Sigma_i^-1 e <= chi2_n}`` (None: no
         error known) and ``r_z = sqrt(chi2_p max_j lambda_max(Sigma_j))``, the radius of the ball holding
         the stacked neighbours' error ellipsoid ``{e : e' diag(Sigma_j)^-1 e <= chi2_p}``."""
+        key = (obs.x_cov.tobytes(), tuple(S.tobytes() for S in obs.z_cov))
+        if key == self._err_key:  # the filter's covariances converge: the same bits for most steps
+            return self._err
         E = None
         if self.chi2_x > 0 and obs.x_cov.shape == (self.n, self.n):
             E = np.sqrt(self.chi2_x) * sqrtm_psd(obs.x_cov)
         r = 0.0
         if self.chi2_z > 0 and obs.z_cov:
             r = float(np.sqrt(self.chi2_z * max(float(np.linalg.eigvalsh(S).max()) for S in obs.z_cov)))
-        return E, max(r, 0.0)
+        self._err_key, self._err = key, (E, max(r, 0.0))
+        return self._err
 
     def warm_up(self, obs: LocalObservation) -> None:
         """One solve at ``obs`` (the initial estimate), before the run starts.
@@ -274,8 +281,8 @@ class RDLMPCController:
         x = np.asarray(obs.x_hat, dtype=float)
         zh = np.asarray(obs.z_hat, dtype=float)
         z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.neighbour_dims)
-        beta = self.beta(obs, z_pred)
-        E = self.error_bounds(obs)[0]
+        E, r_z = self.error_bounds(obs)
+        beta = self.beta(obs, z_pred, r_z)
         reused = self._reuse(x, beta, E)
         if reused is not None:
             sols, self.age = [reused], self.age + 1
@@ -332,7 +339,7 @@ class RDLMPCController:
         if self.qp is not None:
             tau = np.zeros(len(self.lmi.vertices))
             if self.params.certify_input == "constraint":  # the multipliers exact at the law's input
-                tau = dual_bound(P, use.gamma, use.alpha, use.beta, self.M, self.R, self.lmi._ABD, x, u_law)[2]
+                tau = self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u_law)[2]
             qp = self.qp.solve(x, z_pred, P, use.Q, (use.gamma, use.alpha, use.beta, tau))
             qp_status, qp_time = qp.status, qp.solve_time
             # An inaccurate solve (the constrained QP is a small SDP) is applied only if the exact check
@@ -349,7 +356,7 @@ class RDLMPCController:
     def margin(self, use: LMISolution, x: Array, u: Array) -> float:
         """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds)."""
         P = self.gains(use)[1]
-        return input_margin(P, use.gamma, use.alpha, use.beta, self.M, self.R, self.lmi._ABD, x, u)[0]
+        return -float(np.max(self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u)[0]))
 
     def gains(self, use: LMISolution) -> tuple[Array, Array]:
         """``(F, P)`` of a solution: ``F = Y Q^-1`` (eq. 9) and the terminal weight ``P = gamma Q^-1``.
