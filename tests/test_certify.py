@@ -1,0 +1,197 @@
+"""Inequality (*) at a given input for every ``||z||^2 <= beta`` (agents/certify.py), the QP's certified-input
+constraint (agents/horizon_qp.py) and the estimation error inside the certificate (agents/rdlmpc.py).
+
+Every check here evaluates (*) itself, ``g_l(z) = V(A x + B u + D z) - V(x) + x'Mx + u'Ru - alpha (gamma ||z||^2
+- beta V(x))``, at sampled or gridded ``z``, not the module's formulas (docs/modelling.md, "Certified applied input").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rdlmpc.agents.base import LocalObservation
+from rdlmpc.agents.certify import InputCertifier, dual_bound, input_margin
+from rdlmpc.agents.horizon_qp import _interval
+from rdlmpc.agents.rdlmpc import RDLMPCController, RDLMPCParams, chi2_quantile
+from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.system import ConfigError
+
+CHAIN = discretise(ChainSpec(), 0.1)
+
+
+def _g(P, gamma, alpha, beta, M, R, A, B, D, x, u, Z):
+    """(*)'s left minus right side at each row of ``Z`` (the definition, for the tests)."""
+    xp = (A @ x + B @ u)[None, :] + Z @ D.T
+    return (np.einsum("ki,ij,kj->k", xp, P, xp) - x @ P @ x + x @ M @ x + u @ R @ u
+            - alpha * (gamma * np.sum(Z**2, axis=1) - beta * x @ P @ x))
+
+
+def _instance(rng, n, m, p, L):
+    As = rng.normal(size=(L, n, n))
+    Bs = rng.normal(size=(L, n, m))
+    Ds = rng.normal(size=(L, n, p)) * rng.choice([0.05, 1.0, 3.0])
+    G = rng.normal(size=(n, n))
+    P = G @ G.T + 0.1 * np.eye(n)
+    return P, rng.uniform(0.1, 5), rng.uniform(0, 3), rng.uniform(0.01, 3), (As, Bs, Ds)
+
+
+def test_bound_is_exact_for_one_and_two_neighbour_states() -> None:
+    """The dual value equals the maximum over the ball found on a fine grid (p = 1: 400,001 points on
+    [-sqrt(beta), sqrt(beta)]; p = 2: 1,000 radii x 1,000 angles and 10^6 angles on the boundary). g is
+    a quadratic with Hessian norm h, so a grid of step d misses a stationary maximum by at most h d^2 / 2
+    (d = 6e-6 sqrt(beta) on the boundary: < 1e-9 relative here), and an interior maximum is added exactly
+    (the stationary point): tolerance 1e-8 relative to max(scale, |max g|). The hard case (b = 0:
+    x = u = 0) is among the instances."""
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        p = 1 + trial % 2
+        P, gamma, alpha, beta, (As, Bs, Ds) = _instance(rng, 2, 1, p, 2)
+        M, R = np.eye(2), np.eye(1)
+        x, u = (np.zeros(2), np.zeros(1)) if trial % 7 == 0 else (rng.normal(size=2), rng.normal(size=1))
+        ex, scale = dual_bound(P, gamma, alpha, beta, M, R, (As, Bs, Ds), x, u)[:2]
+        if p == 1:
+            Z = np.linspace(-np.sqrt(beta), np.sqrt(beta), 400001)[:, None]
+        else:
+            r, t = np.meshgrid(np.sqrt(beta) * np.sqrt(np.linspace(0, 1, 1000)), np.linspace(0, 2 * np.pi, 1000))
+            t1 = np.linspace(0, 2 * np.pi, 1_000_000)  # the boundary, where a nonconcave maximum lies, finer
+            Z = np.vstack([np.column_stack([(r * np.cos(t)).ravel(), (r * np.sin(t)).ravel()]),
+                           np.sqrt(beta) * np.column_stack([np.cos(t1), np.sin(t1)])])
+        for l in range(2):
+            # an interior maximum is the stationary point of the quadratic: added exactly to the grid
+            H = Ds[l].T @ P @ Ds[l] - alpha * gamma * np.eye(p)
+            zs = -np.linalg.solve(H, Ds[l].T @ P @ (As[l] @ x + Bs[l] @ u))
+            Zl = np.vstack([Z, zs[None, :]]) if zs @ zs <= beta else Z
+            brute = _g(P, gamma, alpha, beta, M, R, As[l], Bs[l], Ds[l], x, u, Zl).max()
+            assert ex[l] >= brute - 1e-12 * scale  # sound: an upper bound
+            assert ex[l] - brute <= 1e-8 * max(float(scale), abs(brute), 1.0), (trial, l, ex[l], brute)
+
+
+def test_bound_is_sound_in_any_dimensions_and_without_neighbours() -> None:
+    """Random (n, m, p, L) up to (3, 2, 3, 3): the bound is >= (*) at 20,000 sampled z of the ball (boundary
+    and interior) for every vertex, to 1e-12 of the scale (float64 round-off of sums of O(scale) terms).
+    Without neighbours (p = 0) it is (*) itself."""
+    rng = np.random.default_rng(11)
+    for _ in range(150):
+        n, m, p, L = (int(v) for v in (rng.integers(1, 4), rng.integers(1, 3), rng.integers(1, 4), rng.integers(1, 4)))
+        P, gamma, alpha, beta, (As, Bs, Ds) = _instance(rng, n, m, p, L)
+        M, R = np.eye(n), np.eye(m)
+        x, u = rng.normal(size=n), rng.normal(size=m)
+        ex, scale = dual_bound(P, gamma, alpha, beta, M, R, (As, Bs, Ds), x, u)[:2]
+        Z = rng.normal(size=(10000, p))
+        Z /= np.linalg.norm(Z, axis=1)[:, None]
+        Z = np.vstack([Z, Z * rng.uniform(size=(10000, 1)) ** (1 / p)]) * np.sqrt(beta)
+        for l in range(L):
+            assert ex[l] >= _g(P, gamma, alpha, beta, M, R, As[l], Bs[l], Ds[l], x, u, Z).max() - 1e-12 * scale
+        ex0 = dual_bound(P, gamma, alpha, beta, M, R, (As, Bs, np.zeros((L, n, 0))), x, u)[0]
+        for l in range(L):
+            assert ex0[l] == pytest.approx(_g(P, gamma, alpha, beta, M, R, As[l], Bs[l], np.zeros((n, 0)), x, u,
+                                              np.zeros((1, 0)))[0], rel=1e-12, abs=1e-12 * float(scale))
+
+
+def test_certifier_keeps_its_cache_consistent() -> None:
+    """The cached (P, alpha gamma) part gives the same bits as a fresh computation, whatever came before."""
+    rng = np.random.default_rng(2)
+    P1, g1, a1, b1, ABD = _instance(rng, 2, 1, 4, 2)
+    P2 = P1 + 0.3 * np.eye(2)
+    cert = InputCertifier(ABD, np.eye(2), np.eye(1))
+    x, u = rng.normal(size=2), rng.normal(size=1)
+    for P in (P1, P2, P1, P1, P2):
+        got = cert.bound(P, g1, a1, b1, x, u)
+        ref = dual_bound(P, g1, a1, b1, np.eye(2), np.eye(1), ABD, x, u)
+        assert all(np.array_equal(a, b) for a, b in zip(got, ref))
+
+
+def test_interval_is_the_cone_for_one_input() -> None:
+    """``_interval``: its ends lie on the cones' boundaries (||c + T u|| = 1 at the binding vertex, 1e-9:
+    the quadratic formula's round-off on O(1) data), points inside satisfy every cone, points just
+    outside violate one; disjoint cones give an empty interval."""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        cones = {}
+        for l in range(2):
+            cones[f"cert_T_{l}"] = rng.normal(size=(5, 1))
+            cones[f"cert_c_{l}"] = rng.normal(size=5) * 0.4
+        lo, hi = _interval(cones)
+        norm = lambda u, l: float(np.linalg.norm(cones[f"cert_c_{l}"] + cones[f"cert_T_{l}"][:, 0] * u))  # noqa: E731
+        if lo <= hi:
+            assert max(norm(lo, l) for l in range(2)) == pytest.approx(1.0, abs=1e-9)
+            assert max(norm(hi, l) for l in range(2)) == pytest.approx(1.0, abs=1e-9)
+            for u in np.linspace(lo, hi, 7)[1:-1]:
+                assert all(norm(u, l) <= 1.0 + 1e-12 for l in range(2))
+            w = max(hi - lo, 1e-6) * 1e-3
+            assert max(norm(lo - w, l) for l in range(2)) > 1.0 and max(norm(hi + w, l) for l in range(2)) > 1.0
+        else:  # empty: no point of a fine grid is in both cones
+            grid = np.linspace(-50, 50, 20001)
+            assert not any(all(norm(u, l) <= 1.0 for l in range(2)) for u in grid)
+
+
+def _controller(params: RDLMPCParams, i: int = 1) -> RDLMPCController:
+    return RDLMPCController(CHAIN.nominal[i], CHAIN.vertices[i], np.array([4.0]), params)
+
+
+@pytest.mark.parametrize("mode", ["constraint", "sdp"])
+def test_applied_input_satisfies_star_on_the_whole_ball(mode: str) -> None:
+    """One step of a middle link at a few states: the applied input (the QP's, both constraint forms) has
+    margin >= 0, and (*) at it holds at 20,000 sampled z of the ball for both vertices, to 1e-12 of the
+    scale (round-off; the constraint leaves 1e-7 normalised room)."""
+    rng = np.random.default_rng(0)
+    c = _controller(RDLMPCParams(certify_input=mode))
+    for x, z in ((np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])),
+                 (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0]))):
+        d = c.step(LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=1e-6 * np.eye(2),
+                                    z_cov=(1e-6 * np.eye(2), 1e-6 * np.eye(2))))
+        cert = d.certificate
+        assert cert.applied == "qp" and cert.margin >= 0.0
+        Z = rng.normal(size=(10000, 4))
+        Z /= np.linalg.norm(Z, axis=1)[:, None]
+        Z = np.vstack([Z, Z * rng.uniform(size=(10000, 1)) ** 0.25]) * np.sqrt(cert.beta)
+        P = cert.P
+        margin, scale = input_margin(P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1),
+                                     c.lmi._ABD, x, d.u)
+        assert margin == pytest.approx(cert.margin, rel=1e-9, abs=1e-15)
+        for v in CHAIN.vertices[1]:
+            assert _g(P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), v.A, v.B, v.D, x, d.u, Z).max() \
+                <= 1e-12 * scale
+
+
+def test_unchecked_qp_input_can_violate_star() -> None:
+    """The check is not vacuous: at this state the plain QP's first input violates (*) for some z of the
+    ball (measured: margin -2.6e-2), and with the check the law is applied."""
+    x, z = np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0])
+    obs = LocalObservation(k=0, x_hat=x, z_hat=z)
+    off = _controller(RDLMPCParams(certify_input="off")).step(obs).certificate
+    assert off.applied == "qp" and off.margin < 0
+    chk = _controller(RDLMPCParams(certify_input="check")).step(obs).certificate
+    assert chk.applied == "law"
+
+
+def test_error_ellipsoids_enter_beta_and_the_set() -> None:
+    """beta grows by the neighbours' error radius: beta = (max_n ||z_n|| + sqrt(chi2_4(0.99) lambda_max))^2
+    exactly (no margin, floor inactive here); the certificate records chi2_2(0.99) = 9.2103 (scipy's
+    quantile, 1e-4), and the true-state set holds the own error ellipsoid (checked on its boundary)."""
+    x, z = np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])
+    Sx, Sz = np.diag([4e-6, 1e-6]), 9e-6 * np.eye(2)
+    c = _controller(RDLMPCParams())
+    obs = LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=Sx, z_cov=(Sz, 0.5 * Sz))
+    d = c.step(obs)
+    r = np.sqrt(chi2_quantile(0.99, 4) * 9e-6)
+    zn = float(np.max(np.linalg.norm(np.tile(z, (20, 1)), axis=1)))
+    assert d.certificate.beta == pytest.approx((zn + r) ** 2, rel=1e-12)
+    assert d.certificate.chi2 == pytest.approx(9.2103, abs=1e-4)
+    t = np.linspace(0, 2 * np.pi, 4000)
+    pts = x[:, None] + np.sqrt(d.certificate.chi2) * np.sqrt(Sx) @ np.vstack([np.cos(t), np.sin(t)])
+    Qi = np.linalg.inv(d.certificate.Q)
+    assert np.max(np.einsum("ik,ij,jk->k", pts, Qi, pts)) <= 1 + 1e-6
+    bare = _controller(RDLMPCParams(confidence=0.0)).step(obs).certificate
+    assert bare.chi2 == 0.0 and bare.beta == pytest.approx(zn**2, rel=1e-12)
+
+
+def test_config_errors_name_the_field() -> None:
+    for bad in (1.0, -0.1, True, "high"):
+        with pytest.raises(ConfigError, match=r"rd_lmpc\.confidence"):
+            RDLMPCParams(confidence=bad)
+    with pytest.raises(ConfigError, match=r"rd_lmpc\.certify_input"):
+        RDLMPCParams(certify_input="maybe")
+    with pytest.raises(ConfigError, match=r"rd_lmpc\.feedforward"):
+        RDLMPCParams(feedforward=1)
