@@ -98,6 +98,45 @@ def check_model_metadata(out: Path, model: dict[str, str], s) -> None:
     assert np.array_equal(tr.t, ref.t) and tr.cost() == ref.cost()
 
 
+def check_applied_inputs(out: Path, s) -> None:
+    """Replay's applied-input, inside-set and interaction-bound counts, recomputed here from the file:
+    (*) at each agent's Control.u evaluated at 4,000 sampled z of its beta-ball per vertex (it must not
+    exceed 1e-12 of the terms' size where replay says certified), x'Q^-1 x and ||z||^2 of the true state.
+    Seed 4 for 3 s: every input certified (measured 600/600 over 20 s); the true state inside on at
+    least 90 % (measured 99.8 % over 20 s; more than 9 misses of 90 at a 1 % rate has probability 1e-7)."""
+    from rdlmpc.launch.replay import vertices_of
+    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.messages import Certificate, Control, PlantTruth
+
+    log = read_run(str(out))
+    system = s.config.system_spec
+    xs = {m.k: np.array(m.x) for _, _, m in log.of_type(PlantTruth)}
+    us = {(m.link, m.k): np.array(m.u) for _, _, m in log.of_type(Control)}
+    rng = np.random.default_rng(0)
+    inside = held = 0
+    certs = [m for _, _, m in log.of_type(Certificate)]
+    for c in certs:
+        a, verts = system.agents[c.link], vertices_of(log, c.link)
+        P, x, u = c.gamma * np.linalg.inv(np.array(c.Q)), np.array(c.x_hat), us[(c.link, c.k)]
+        Z = rng.normal(size=(4000, c.K.shape[1]))
+        Z *= np.sqrt(c.beta) * rng.uniform(size=(4000, 1)) ** 0.25 / np.linalg.norm(Z, axis=1)[:, None]
+        for v in verts:
+            xp = (v.A @ x + v.B @ u)[None, :] + Z @ v.D.T
+            g = (np.einsum("ki,ij,kj->k", xp, P, xp) - x @ P @ x + x @ a.M @ x + u @ a.R @ u
+                 - c.alpha * (c.gamma * np.sum(Z**2, axis=1) - c.beta * x @ P @ x))
+            assert g.max() <= 1e-12 * (x @ P @ x + c.alpha * c.gamma * c.beta + float(np.max(np.sum(xp * (xp @ P), 1))))
+        xt = xs[c.k]
+        xi = xt[system.state_slices[c.link]]
+        inside += float(xi @ np.linalg.solve(np.array(c.Q), xi)) <= 1.0 + 1e-9
+        held += sum(float(xt[system.state_slices[j]] @ xt[system.state_slices[j]]) for j in verts[0].neighbours) <= c.beta
+    assert s.inputs_checked == s.inputs_certified == len(certs)
+    assert s.inside == inside and s.inside_total == len(certs) and inside >= 0.9 * len(certs)
+    assert s.bound_held == held and s.bound_total == len(certs)
+    text = format_summary(s)
+    assert f"applied inputs certified: {len(certs)}/{len(certs)}" in text
+    assert "true state inside certified set: " in text and "interaction bound held: " in text
+
+
 @pytest.mark.timeout(240)
 def test_lockstep_n3_every_message_once_and_equal_to_reference(tmp_path: Path) -> None:
     out = tmp_path / "run.mcap"
@@ -112,6 +151,7 @@ def test_lockstep_n3_every_message_once_and_equal_to_reference(tmp_path: Path) -
     assert s.certificates == 3 * T and s.certificates_ok == 3 * T
     assert s.deadline_misses == 0 and s.bound_violations == 0
     assert_matches_reference(out)
+    check_applied_inputs(out, s)
 
     # The official reader opens it; the JSON view topics decode as JSON; raw ones are msgpack.
     encodings: dict[str, str] = {}
