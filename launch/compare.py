@@ -53,6 +53,13 @@ class RunMetrics:
     certificates: int
     bound_violations: int
     deadline_misses: int
+    #: RD-LMPC (replay's counts): applied inputs satisfying (*) re-checked from the file, of those with a
+    #: certificate; agent-ticks with the true state inside the certified set, and with ||z||^2 <= beta.
+    inputs_certified: int = 0
+    inputs_checked: int = 0
+    inside: int = 0
+    inside_total: int = 0
+    bound_held: int = 0
 
 
 def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
@@ -85,7 +92,9 @@ def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMet
                       settling=settle, tv_u1=float(np.abs(np.diff(u[:, 0])).sum()) if len(u) > 1 else 0.0,
                       step_times=steps, fallbacks=s.fallbacks, certificates_ok=s.certificates_ok,
                       certificates=s.certificates, bound_violations=s.bound_violations,
-                      deadline_misses=s.deadline_misses)
+                      deadline_misses=s.deadline_misses, inputs_certified=s.inputs_certified,
+                      inputs_checked=s.inputs_checked, inside=s.inside, inside_total=s.inside_total,
+                      bound_held=s.bound_held)
 
 
 def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str, ...] = METHODS,
@@ -129,18 +138,23 @@ def table1(rows: list[RunMetrics]) -> str:
     by = {m: [r for r in rows if r.method == m] for m in METHODS if any(r.method == m for r in rows)}
     ref = np.mean([r.cost for r in by["c-mpc"]]) if "c-mpc" in by else float("nan")
     lines = ["| method | cost J (mean ± std) | per step | ratio to C-MPC | peak abs(u) | settling [s] | TV(u_1) "
-             "| step median [ms] | step p99 [ms] | fallbacks | certificates OK |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| step median [ms] | step p99 [ms] | fallbacks | certificates OK | applied inputs certified "
+             "| true state inside [%] | interaction bound held [%] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for m, rs in by.items():
         c = np.array([r.cost for r in rs])
         st = np.concatenate([np.array(r.step_times) for r in rs]) * 1e3 if rs else np.array([np.nan])
         cert = sum(r.certificates for r in rs)
         ok = f"{sum(r.certificates_ok for r in rs)}/{cert}" if cert else "n/a"
+        checked, total = sum(r.inputs_checked for r in rs), sum(r.inside_total for r in rs)
+        applied = f"{sum(r.inputs_certified for r in rs)}/{checked}" if checked else "n/a"
+        inside = f"{100.0 * sum(r.inside for r in rs) / total:.2f}" if total else "n/a"
+        held = f"{100.0 * sum(r.bound_held for r in rs) / total:.2f}" if total else "n/a"
         lines.append(
             f"| {LABELS[m]} | {c.mean():.4f} ± {c.std():.4f} | {np.mean([r.per_step for r in rs]):.5f} "
             f"| {c.mean() / ref:.4f} | {max(r.peak_u for r in rs):.3f} | {_nanmean([r.settling for r in rs]):.1f} "
             f"| {np.mean([r.tv_u1 for r in rs]):.3f} | {np.median(st):.2f} | {np.percentile(st, 99):.2f} "
-            f"| {sum(r.fallbacks for r in rs)} | {ok} |")
+            f"| {sum(r.fallbacks for r in rs)} | {ok} | {applied} | {inside} | {held} |")
     return "\n".join(lines)
 
 
