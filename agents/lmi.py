@@ -19,8 +19,8 @@ LMI ``[[rho, sqrt2 Y, sqrt2 K], [sqrt2 Y', Q, 0], [sqrt2 K', 0, beta^-1 I]] >= 0
 prints ``beta^-1/2``; with ``beta`` bounding ``||z||^2`` it must be ``beta^-1``), imposed after
 the congruence ``diag(rho^-1/2, I, I)``: ``[[I, sqrt2 D Y, sqrt2 D K], ...]`` with ``D = diag(1/u_max)``.
 
-**Scaling.** The problem is solved on ``x / s`` with ``s = ||x||`` (and ``beta / s^2``,
-``u_max / s``, ``alpha s^2``). (*) is a quadratic form in ``(x, z)``, so this is exact:
+**Scaling.** The problem is solved on ``x / s`` with ``s = max(||x||, ||E||_2)`` (and ``E / s``,
+``beta / s^2``, ``u_max / s``, ``alpha s^2``; :func:`_scale`). (*) is a quadratic form in ``(x, z)``, so this is exact:
 ``Q, Y, gamma`` scale by ``s^2``, ``F`` and ``K`` do not, ``alpha beta`` is invariant. It keeps
 Clarabel accurate when ``||x|| < 1e-3`` (math notes, section 6).
 
@@ -254,7 +254,7 @@ class AgentLMI:
         """
         if self.p == 0:
             alpha_beta = 0.0
-        s = max(float(np.linalg.norm(x_hat)), 1e-12)
+        s = _scale(x_hat, E)
         beta_n = beta / s**2
         x_n = np.asarray(x_hat, dtype=float) / s
         E_n = (np.zeros((self.n, self.n)) if E is None else np.asarray(E, dtype=float)) / s
@@ -322,7 +322,7 @@ class AgentLMI:
         """
         if self.p == 0:
             alpha_beta = 0.0
-        s = max(float(np.linalg.norm(x_hat)), 1e-12)
+        s = _scale(x_hat, E)
         e00, dec0, inp0 = self._template(sol, alpha_beta)
         (iz, t_dec), (ib, t_inp), t_e0 = self._scaling
         e0 = e00.copy()
@@ -367,6 +367,20 @@ class AgentLMI:
         """
         return _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Q, Y, K, gamma, x, alpha, alpha_beta,
                                        beta, rho, E, lam))[0]
+
+
+def _scale(x_hat: Array, E: Array | None) -> float:
+    """The normalisation ``s`` of the module docstring: ``max(||x_hat||, ||E||_2)``.
+
+    Q must hold the estimate and its error ellipsoid, so its size is set by the larger of the two. With
+    ``||x_hat||`` alone, a state ten times smaller than its error ellipsoid (the noise floor) gave
+    normalised blocks with entries ~1e5, where the relative acceptance admitted eigenvalues of -1e-5 that
+    the offline re-check rejected (7 of 600 certificates, paper preset seed 0).
+    """
+    s = float(np.linalg.norm(x_hat))
+    if E is not None:
+        s = max(s, float(np.linalg.norm(E, 2)))
+    return max(s, 1e-12)
 
 
 def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
