@@ -57,11 +57,11 @@ def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: A
 
 
 class InputCertifier:
-    """:func:`dual_bound` for one agent, keeping what depends on ``(P, alpha gamma)`` alone.
+    """:func:`dual_bound` for one agent, keeping what depends on ``P`` alone.
 
-    ``H_l = D_l'P D_l - alpha gamma I``, its eigendecomposition and ``V_l' D_l' P`` change only when the
-    certificate does (with ``lmi_reuse``, rarely), and each step evaluates two inputs (the law's and the
-    QP's) at the same certificate. Kept for the last ``(P, alpha gamma)`` seen; the same arithmetic either way.
+    The eigendecomposition of ``D_l'P D_l`` and ``V_l' D_l' P`` change only when the certificate's ``P``
+    does (with ``lmi_reuse``, rarely), and each step evaluates two inputs (the law's and the QP's).
+    Kept for the last ``P`` seen; the same arithmetic either way.
     """
 
     def __init__(self, ABD: tuple[Array, Array, Array], M: Array, R: Array) -> None:
@@ -71,16 +71,20 @@ class InputCertifier:
         self._h: tuple[Array, Array, Array] = (np.zeros(0), np.zeros(0), np.zeros(0))
 
     def _H(self, Ps: Array, ag: float) -> tuple[Array, Array, Array]:
-        """``(Lambda (L, p), V' D' P (L, p, n), Ps)`` of ``H_l = D_l'P D_l - ag I``."""
-        key = (Ps.tobytes(), ag)
+        """``(Lambda (L, p), V' D' P (L, p, n), Ps)`` of ``H_l = D_l'P D_l - ag I``.
+
+        ``D'PD`` is decomposed once per ``P`` and shifted by ``-ag`` (same eigenvectors): with ``lmi_reuse``
+        ``P`` stays while ``alpha = alpha beta / beta`` changes every step.
+        """
+        key = Ps.tobytes()
         if key != self._key:
             Ds = self.Ds
-            p = Ds.shape[2]
             DP = Ds.transpose(0, 2, 1) @ Ps  # (L, p, n)
-            H = DP @ Ds - ag * np.eye(p)
-            lam_H, V = np.linalg.eigh(0.5 * (H + H.transpose(0, 2, 1)))
-            self._key, self._h = key, (lam_H, V.transpose(0, 2, 1) @ DP, Ps)
-        return self._h
+            H0 = DP @ Ds
+            lam0, V = np.linalg.eigh(0.5 * (H0 + H0.transpose(0, 2, 1)))
+            self._key, self._h = key, (lam0, V.transpose(0, 2, 1) @ DP, Ps)
+        lam0, VDP, _ = self._h
+        return lam0 - ag, VDP, Ps
 
     def bound(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array
               ) -> tuple[Array, Array, Array]:

@@ -294,20 +294,21 @@ class HorizonQP:
         return out
 
     def _soc_fixed(self, P: Array, G: Array, ag: float) -> list[tuple[Array, ...]]:
-        """Per vertex ``(G B, G A, Lambda, V, D'P B, D'P A)`` with ``V Lambda V' = D'P D - ag I``; kept for
-        the last ``(P, ag)`` (with ``lmi_reuse`` the same for many steps)."""
-        key = (P.tobytes(), ag)
+        """Per vertex ``(G B, G A, Lambda, V, D'P B, D'P A)`` with ``V Lambda V' = D'P D - ag I``. Everything but
+        the shift ``-ag`` is kept for the last ``P`` (with ``lmi_reuse`` the same for many steps, while
+        ``alpha`` changes with ``beta`` every step)."""
+        key = P.tobytes()
         if key != self._soc_key:
             rows = []
             for A, B, D in self._cert:
                 lam = V = DPB = DPA = np.zeros(0)
                 if self.p:
                     DP = D.T @ P
-                    lam, V = np.linalg.eigh(DP @ D - ag * np.eye(self.p))
+                    lam, V = np.linalg.eigh(DP @ D)
                     DPB, DPA = DP @ B, DP @ A
                 rows.append((G @ B, G @ A, lam, V, DPB, DPA))
             self._soc_key, self._soc = key, rows
-        return self._soc
+        return [(GB, GA, lam - ag, V, DPB, DPA) for GB, GA, lam, V, DPB, DPA in self._soc]
 
     def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array | None, Array | None]:
         """What depends on ``(P, Q)`` alone: the transposed Cholesky factor ``L_c'`` of ``H_k``, the map
