@@ -272,7 +272,8 @@ class AgentLMI:
         Kn = np.asarray(val["K"]) if "K" in val else np.zeros((self.m, self.p))
         eig, size = _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Qn, Yn, Kn, gn, x_n,
                                             alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2, E_n, lam))
-        ok = status == "optimal" and _certified(size, eig, self.cert_tol)
+        # the eigenvalues at the returned values certify, not the status: an inaccurate solve that passes counts
+        ok = status in ("optimal", "optimal_inaccurate") and _certified(size, eig, self.cert_tol)
         return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
                            alpha_beta / beta, beta, eig, self.names, t, lam)
 
