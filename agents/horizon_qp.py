@@ -38,12 +38,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .compiled import ProblemCache, problem_key
+from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .parametric import ParametricSolver
 from .lmi import BACKENDS, sqrtm_psd
 
 if TYPE_CHECKING:
     import cvxpy as cp
+
+
+#: Room left in the ``soc`` form's right-hand side (normalised units, like the LMI's 1e-7), so that the
+#: exact check of (*) passes with the solver's tolerance (1e-8) to spare.
+CERT_SOC_MARGIN = 1e-7
+#: Clarabel settings of a QP with the certified-input constraint: iterative refinement on (its default).
+CERT_SOLVER_SETTINGS: tuple[tuple[str, bool], ...] = (("iterative_refinement_enable", True),)
 
 
 @dataclass(frozen=True)
@@ -57,14 +64,42 @@ class QPSolution:
     solve_time: float
 
 
-def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, terminal_penalty: float
-               ) -> cp.Problem:
+def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, terminal_penalty: float,
+               cert_vertices: int = 0, p: int = 0, cert_margin: float = 1e-7, cert_form: str = "sdp") -> cp.Problem:
     """The condensed Lasso QP (module docstring) as one DPP cvxpy problem.
 
     Parameters: ``cost_factor`` ``L`` (Hm, Hm) and ``cost_offset`` ``c`` (Hm) with
     ``||L U + c||^2 = U' H_k U + 2 f_k' U + const``; ``lasso_weight`` (q, m); ``u_max`` (m);
     ``terminal_set_map`` (n, Hm) and ``terminal_set_offset`` (n). Variables: ``U`` (Hm), stacked
     ``[u_0; ...; u_{H-1}]``, and with the terminal set ``terminal_slack``.
+
+    With ``cert_vertices = L > 0`` the first input ``u = u_0`` must satisfy (*) of the math notes for
+    every vertex and every ``||z||^2 <= beta`` (``docs/modelling.md``, "Certified applied input"): per
+    vertex ``l``, with a multiplier ``tau_l >= 0`` (S-procedure, lossless for one ball) and ``G' G = P``
+    (the Schur complement of the identity blocks is the S-lemma condition, ``docs/modelling.md``)::
+
+        [ (ag + tau_l) I   0                 (G D_l)'              0         ]
+        [ 0                s0 - tau_l beta   (G (A_l x + B_l u))'  (R^.5 u)' ]  >= cert_margin I
+        [ G D_l            G (A_l x + B_l u) I                     0         ]
+        [ 0                R^.5 u            0                     I         ]
+
+    ``ag = alpha gamma``, ``s0 = (1 - alpha beta) x'Px - x'Mx``; Parameters ``cert_GD_l`` (n, p),
+    ``cert_GB_l`` (n, m), ``cert_Gc_l`` (n) (``G A_l x``), ``cert_s0``, ``cert_ag``, ``cert_beta``, ``R_half``.
+
+    ``cert_form = "soc"``: the multipliers are fixed beforehand (``tau_l``, from the exact dual at the LMI
+    law's input), and the Schur complement of the block above with respect to its ``z`` rows is a
+    second-order cone in ``u`` alone, an inner approximation of the certified set, exact at the optimal
+    ``tau_l`` (``docs/modelling.md``)::
+
+        || cert_c_l + cert_T_l u || <= cert_rhs_l,   cert_T_l = [G B_l; R^.5; W_l^.5 D_l'P B_l],
+        cert_c_l = [G A_l x; 0; W_l^.5 D_l'P A_l x],  W_l = (tau_l I - D_l'P D_l + alpha gamma I)^-1,
+        cert_rhs_l = sqrt(max(0, s0 - tau_l beta - cert_margin))
+
+    ``cert_form = "interval"`` (one input, ``m = 1``): the same cones are intervals of ``u``, intersected over
+    the vertices in numpy: two linear constraints ``cert_lo <= u_0 <= cert_hi``, the same set, no cone.
+    (Moving ``D'PD`` into the data and ``||G c||^2 + ||R^.5 u||^2`` into a second-order cone gives a
+    ``(p + 1)`` block instead: 17 % faster on the fast preset, but its input failed the exact check on
+    137 of 600 agent-ticks against 2, so this form is kept.)
     """
     import cvxpy as cp
 
@@ -88,6 +123,38 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
         slack = cp.Variable(nonneg=True, name="terminal_slack")
         cons.append(cp.norm(G @ U + d, 2) <= 1 + slack)
         cost += terminal_penalty * slack
+    if cert_vertices and cert_form == "interval":
+        lo = cp.Parameter(name="cert_lo")
+        hi = cp.Parameter(name="cert_hi")
+        cons += [U[0] >= lo, U[0] <= hi]
+    elif cert_vertices and cert_form == "soc":
+        for l in range(cert_vertices):
+            T = cp.Parameter((n + m + p, m), name=f"cert_T_{l}")
+            c0 = cp.Parameter(n + m + p, name=f"cert_c_{l}")
+            cons.append(cp.norm(c0 + T @ U[:m], 2) <= 1.0)
+    elif cert_vertices:
+        u0 = cp.reshape(U[:m], (m, 1), order="F")
+        Rh = cp.Parameter((m, m), name="R_half")
+        s0 = cp.Parameter(name="cert_s0")
+        ag = cp.Parameter(nonneg=True, name="cert_ag")
+        bt = cp.Parameter(nonneg=True, name="cert_beta")
+        taus = cp.Variable(cert_vertices, nonneg=True, name="cert_multiplier")
+        for l in range(cert_vertices):
+            GB = cp.Parameter((n, m), name=f"cert_GB_{l}")
+            Gc = cp.Parameter(n, name=f"cert_Gc_{l}")
+            top = cp.reshape(s0 - taus[l] * bt, (1, 1), order="F")
+            Gx = cp.reshape(Gc, (n, 1), order="F") + GB @ u0
+            Ru = Rh @ u0
+            if p:
+                GD = cp.Parameter((n, p), name=f"cert_GD_{l}")
+                zz = (ag + taus[l]) * np.eye(p)
+                blk = cp.bmat([[zz, np.zeros((p, 1)), GD.T, np.zeros((p, m))],
+                               [np.zeros((1, p)), top, Gx.T, Ru.T],
+                               [GD, Gx, np.eye(n), np.zeros((n, m))],
+                               [np.zeros((m, p)), Ru, np.zeros((m, n)), np.eye(m)]])
+            else:  # no neighbours: (*) is the decrease condition at u, no z and no multiplier
+                blk = cp.bmat([[top, Gx.T, Ru.T], [Gx, np.eye(n), np.zeros((n, m))], [Ru, np.zeros((m, n)), np.eye(m)]])
+            cons.append(0.5 * (blk + blk.T) >> cert_margin * np.eye(blk.shape[0]))
     problem = cp.Problem(cp.Minimize(cost), cons)
     if not problem.is_dpp():
         raise AssertionError("HorizonQP: the problem is not DPP")
@@ -112,6 +179,23 @@ def prediction_matrices(A: Array, B: Array, H: int) -> tuple[Array, Array, Array
             Gamma[k * n:(k + 1) * n, j * m:(j + 1) * m] = powers[k - j] @ B
             Psi[k * n:(k + 1) * n, j * n:(j + 1) * n] = powers[k - j]
     return Phi, Gamma, Psi
+
+
+def _interval(cones: dict[str, Array]) -> tuple[float, float]:
+    """``[lo, hi]``: the ``u`` (one input) with ``||c_l + T_l u|| <= 1`` for every vertex ``l`` (``lo > hi``: none)."""
+    lo, hi = -np.inf, np.inf
+    for key, T in cones.items():
+        if not key.startswith("cert_T_"):
+            continue
+        c = cones["cert_c_" + key[len("cert_T_"):]]
+        t = T[:, 0]
+        a, b, cc = float(t @ t), float(t @ c), float(c @ c) - 1.0  # a u^2 + 2 b u + cc <= 0, a >= R > 0
+        disc = b * b - a * cc
+        if disc < 0:
+            return np.inf, -np.inf
+        r = np.sqrt(disc)
+        lo, hi = max(lo, (-b - r) / a), min(hi, (-b + r) / a)
+    return lo, hi
 
 
 class HorizonQP:
@@ -142,7 +226,8 @@ class HorizonQP:
 
     def __init__(self, model: AgentModel, M: Array, R: Array, S: Array, u_max: Array, horizon: int,
                  *, terminal_set: bool = True, terminal_penalty: float = 1e4, backend: str = "fast",
-                 cache: ProblemCache | None = None) -> None:
+                 cache: ProblemCache | None = None, certify: tuple[AgentModel, ...] = (),
+                 cert_form: str = "sdp") -> None:
         if backend not in BACKENDS:
             raise ValueError(f"HorizonQP.backend: expected one of {list(BACKENDS)}, got {backend!r}")
         if horizon < 1:
@@ -158,8 +243,21 @@ class HorizonQP:
         self._S_value = S
         structure = {"n": n, "m": m, "q": S.shape[0], "H": H, "lasso": bool(S.any()), "terminal_set": terminal_set,
                      "terminal_penalty": terminal_penalty}
-        self.solver = ParametricSolver(problem_key("qp", structure, qp_problem), lambda: qp_problem(**structure),
-                                       backend, cache)
+        if certify:  # (*) at u_0 as a constraint, for these vertices (qp_problem)
+            if cert_form == "soc" and m == 1:
+                cert_form = "interval"  # the same set, as two linear constraints
+            structure.update(cert_vertices=len(certify), p=p, cert_form=cert_form)
+        self.cert_form = cert_form
+        self._soc_key: tuple | None = None
+        self._soc: list[tuple[Array, ...]] = []
+        self._cert = tuple((v.A, v.B, v.D) for v in certify)
+        self._M, self._R_half = np.asarray(M, dtype=float), sqrtm_psd(R)
+        # The certified-input cones are badly scaled near the origin (the certified set of u_0 can be a
+        # sliver): without iterative refinement Clarabel reported solver errors on 88 of 150 agent-ticks of
+        # the fast preset's first 5 s, with it none, so these problems keep Clarabel's default.
+        settings = CERT_SOLVER_SETTINGS if certify and cert_form != "interval" else SOLVER_SETTINGS
+        self.solver = ParametricSolver(problem_key("qp", {**structure, "settings": settings}, qp_problem),
+                                       lambda: qp_problem(**structure), backend, cache, settings)
         self.backend = backend
         # Fixed per agent: the prediction matrices and the stage part of the Hessian.
         self.Phi, self.Gamma, self.Psi = prediction_matrices(model.A, model.B, H)
@@ -174,6 +272,44 @@ class HorizonQP:
         self._PsiD = self.Psi @ np.kron(np.eye(H), model.D) if p else None  # Psi W = PsiD z (W = D z_n stacked)
         self._pq_key: tuple[bytes, bytes | None] | None = None
         self._pq: tuple = ()
+
+    def _soc_values(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array
+                    ) -> dict[str, Array]:
+        """The ``soc`` form's data (:func:`qp_problem`) at fixed multipliers ``tau`` (normalised coordinates)."""
+        n, m, p = self.n, self.m, self.p
+        out: dict[str, Array] = {}
+        for l, (GB, GA, lam, V, DPB, DPA) in enumerate(self._soc_fixed(P, G, ag)):
+            T = np.zeros((n + m + p, m))
+            c = np.zeros(n + m + p)
+            T[:n], c[:n] = GB, GA @ x
+            T[n:n + m] = self._R_half
+            t = 0.0
+            if p:
+                t = max(float(tau[l]), float(lam[-1]) * (1 + 1e-9) + 1e-300, 0.0)  # an admissible multiplier
+                Wh = (V / np.sqrt(t - lam)) @ V.T  # (tau I - H)^-1/2
+                T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x)
+            # divided by the right-hand side, so the cone is ||.|| <= 1 whatever the scale; no room left
+            # (an empty set) becomes an infeasible cone, and the law is applied
+            r = max(np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN)), 1e-300)
+            out[f"cert_T_{l}"], out[f"cert_c_{l}"] = T / r, c / r
+        return out
+
+    def _soc_fixed(self, P: Array, G: Array, ag: float) -> list[tuple[Array, ...]]:
+        """Per vertex ``(G B, G A, Lambda, V, D'P B, D'P A)`` with ``V Lambda V' = D'P D - ag I``. Everything but
+        the shift ``-ag`` is kept for the last ``P`` (with ``lmi_reuse`` the same for many steps, while
+        ``alpha`` changes with ``beta`` every step)."""
+        key = P.tobytes()
+        if key != self._soc_key:
+            rows = []
+            for A, B, D in self._cert:
+                lam = V = DPB = DPA = np.zeros(0)
+                if self.p:
+                    DP = D.T @ P
+                    lam, V = np.linalg.eigh(DP @ D)
+                    DPB, DPA = DP @ B, DP @ A
+                rows.append((G @ B, G @ A, lam, V, DPB, DPA))
+            self._soc_key, self._soc = key, rows
+        return [(GB, GA, lam - ag, V, DPB, DPA) for GB, GA, lam, V, DPB, DPA in self._soc]
 
     def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array | None, Array | None]:
         """What depends on ``(P, Q)`` alone: the transposed Cholesky factor ``L_c'`` of ``H_k``, the map
@@ -200,8 +336,14 @@ class HorizonQP:
             self._pq_key, self._pq = key, (np.ascontiguousarray(Lc.T), Cf, L_T, L_T_GH)
         return self._pq
 
-    def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None) -> QPSolution:
-        """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``."""
+    def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None,
+              cert: tuple[float, float, float, Array] | None = None) -> QPSolution:
+        """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``.
+
+        ``cert = (gamma, alpha, beta, tau)`` of the certificate whose (*) ``u_0`` must satisfy (required
+        when the QP was built with ``certify``; ``tau`` per vertex, used by the ``soc`` form); ``P`` is its
+        ``gamma Q^-1``.
+        """
         s = max(float(np.linalg.norm(x0)), 1e-12)
         H, n, m = self.H, self.n, self.m
         x0n = np.asarray(x0, dtype=float) / s
@@ -217,6 +359,28 @@ class HorizonQP:
         if self.terminal_set:
             values["terminal_set_map"] = s * L_T_GH
             values["terminal_set_offset"] = s * (L_T @ Xf_H)
+        if self._cert:
+            if cert is None:
+                raise ValueError("HorizonQP.solve: this QP certifies its first input, so cert is required")
+            gamma, alpha, beta, tau = cert
+            # all homogeneous of degree 2 in (x, u, z): on x / s, beta / s^2 and alpha gamma, P unchanged
+            Pn = 0.5 * (P + P.T)
+            G = np.linalg.cholesky(Pn).T  # G' G = P
+            s0 = (1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n)
+            if self.cert_form == "interval":
+                lo, hi = _interval(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau)))
+                if not lo <= hi:  # no certified input at these multipliers: the law is applied
+                    return QPSolution(False, "infeasible", np.full((H, m), np.nan), np.full((H + 1, n), np.nan), 0.0)
+                values.update(cert_lo=lo, cert_hi=hi)
+            elif self.cert_form == "soc":
+                values.update(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau)))
+            else:
+                values.update(R_half=self._R_half, cert_ag=alpha * gamma, cert_beta=beta / s**2, cert_s0=s0)
+                for l, (A, B, D) in enumerate(self._cert):
+                    values[f"cert_GB_{l}"] = G @ B
+                    values[f"cert_Gc_{l}"] = G @ (A @ x0n)
+                    if self.p:
+                        values[f"cert_GD_{l}"] = G @ D
         res = self.solver.solve(values)
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None or status not in ("optimal", "optimal_inaccurate"):

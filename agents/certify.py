@@ -1,0 +1,135 @@
+"""Inequality (*) of the math notes (section 2) at a *given* input, for every ``z`` in the ball ``||z||^2 <= beta``.
+
+The LMI of eq. 20 certifies the law ``u = F x + K z``. An applied input ``u`` that is fixed before the
+neighbours' true state ``z`` is known (the QP's first input, or the law at the estimate) is certified
+by (*) at ``u`` for every vertex ``l`` and every ``z`` with ``||z||^2 <= beta``::
+
+    g_l(z) = V(A_l x + B_l u + D_l z) - V(x) + x'Mx + u'Ru - alpha (gamma ||z||^2 - beta V(x)) <= 0
+
+``g_l`` is a quadratic in ``z``: ``g_l(z) = z' H z + 2 b' z + g0`` with ``H = D'PD - alpha gamma I``,
+``b = D'P c``, ``c = A x + B u``, ``g0 = c'Pc - (1 - alpha beta) x'Px + x'Mx + u'Ru``. Its maximum over
+the ball is a trust-region problem; by the S-lemma (one quadratic constraint, Slater's point ``z = 0``)
+its Lagrangian dual is exact::
+
+    max_{||z||^2 <= beta} g_l(z) = g0 + min_{lambda >= max(0, lambda_max(H)), lambda > lambda_max(H)}
+                                        psi(lambda),   psi(lambda) = b' (lambda I - H)^-1 b + lambda beta
+
+``psi`` is convex; every admissible ``lambda`` gives an *upper bound* of the maximum (weak duality), so
+the margin computed at whatever ``lambda`` the 1-D search returns is sound, and at the minimiser it is
+exact. The margin of (*) at ``u`` is ``-max_l max_z g_l(z)`` (``>= 0``: certified). Derivation in
+``docs/modelling.md`` ("Certified applied input").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..plant.system import Array
+
+#: Newton steps on the secular equation; it converges quadratically from the left of the root, so a
+#: handful suffices, and a non-converged ``lambda`` still gives a sound (slightly loose) margin.
+NEWTON_STEPS = 30
+#: Newton stops once ``||z(lambda)||^2 <= beta (1 + NEWTON_RTOL)``: the dual is then within
+#: ``~beta * NEWTON_RTOL^2``-order of its minimum (psi is flat there), far below round-off of the margin.
+NEWTON_RTOL = 1e-10
+#: Relative step off ``lambda_max(H)`` where the dual is evaluated when the optimum sits on that pole
+#: (the interior or "hard" case): keeps ``psi`` finite, and any admissible lambda is an upper bound.
+POLE_OFFSET = 1e-12
+
+
+def worst_case_excess(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
+                      ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[Array, Array]:
+    """Per vertex, an upper bound of ``max_{||z||^2 <= beta} g_l(z)`` and the scale (:func:`dual_bound`)."""
+    excess, scale, _ = dual_bound(P, gamma, alpha, beta, M, R, ABD, x, u)
+    return excess, scale
+
+
+def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
+               ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[Array, Array, Array]:
+    """Per vertex, an upper bound (exact at convergence) of ``max_{||z||^2 <= beta} g_l(z)``, and the scale.
+
+    ``ABD``: the vertices' ``A, B, D`` stacked ``(L, n, n)``, ``(L, n, m)``, ``(L, n, p)``. Returns
+    ``(excess (L,), scale, lam (L,))`` where ``scale = x'Px + x'Mx + u'Ru + alpha gamma beta + max_l c_l'Pc_l``
+    is the size of the terms summed (for a relative tolerance on round-off) and ``lam`` the multipliers
+    the bound was evaluated at (``inf`` without neighbours).
+    """
+    return InputCertifier(ABD, M, R).bound(P, gamma, alpha, beta, x, u)
+
+
+class InputCertifier:
+    """:func:`dual_bound` for one agent, keeping what depends on ``P`` alone.
+
+    The eigendecomposition of ``D_l'P D_l`` and ``V_l' D_l' P`` change only when the certificate's ``P``
+    does (with ``lmi_reuse``, rarely), and each step evaluates two inputs (the law's and the QP's).
+    Kept for the last ``P`` seen; the same arithmetic either way.
+    """
+
+    def __init__(self, ABD: tuple[Array, Array, Array], M: Array, R: Array) -> None:
+        self.As, self.Bs, self.Ds = (np.asarray(a, dtype=float) for a in ABD)
+        self.M, self.R = np.asarray(M, dtype=float), np.asarray(R, dtype=float)
+        self._key: tuple | None = None
+        self._h: tuple[Array, Array, Array] = (np.zeros(0), np.zeros(0), np.zeros(0))
+
+    def _H(self, Ps: Array, ag: float) -> tuple[Array, Array, Array]:
+        """``(Lambda (L, p), V' D' P (L, p, n), Ps)`` of ``H_l = D_l'P D_l - ag I``.
+
+        ``D'PD`` is decomposed once per ``P`` and shifted by ``-ag`` (same eigenvectors): with ``lmi_reuse``
+        ``P`` stays while ``alpha = alpha beta / beta`` changes every step.
+        """
+        key = Ps.tobytes()
+        if key != self._key:
+            Ds = self.Ds
+            DP = Ds.transpose(0, 2, 1) @ Ps  # (L, p, n)
+            H0 = DP @ Ds
+            lam0, V = np.linalg.eigh(0.5 * (H0 + H0.transpose(0, 2, 1)))
+            self._key, self._h = key, (lam0, V.transpose(0, 2, 1) @ DP, Ps)
+        lam0, VDP, _ = self._h
+        return lam0 - ag, VDP, Ps
+
+    def bound(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array
+              ) -> tuple[Array, Array, Array]:
+        """``(excess, scale, lam)`` of :func:`dual_bound`."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        Ps = 0.5 * (P + P.T)
+        c = self.As @ x + self.Bs @ u  # (L, n)
+        Pc = c @ Ps  # (L, n)
+        cPc = np.sum(Pc * c, axis=1)
+        xPx = float(x @ Ps @ x)
+        stage = float(x @ self.M @ x + u @ self.R @ u)
+        g0 = cPc - (1.0 - alpha * beta) * xPx + stage
+        scale = xPx + stage + abs(alpha * gamma * beta) + float(np.max(cPc, initial=0.0))
+        if self.Ds.shape[2] == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
+            return g0, np.asarray(scale), np.full(len(g0), np.inf)
+        lam_H, VDP, _ = self._H(Ps, alpha * gamma)
+        bt2 = (VDP @ c[:, :, None])[:, :, 0] ** 2  # (V' D' P c)^2
+        top = lam_H[:, -1]
+        lo = np.maximum(top, 0.0)
+        lam = lo + POLE_OFFSET * np.maximum(1.0, np.abs(lo))
+        lam = np.maximum(lam, np.nextafter(top, np.inf))  # strictly right of the pole
+        # psi'(lam) = beta - sum bt2 / (lam - Lambda)^2; if >= 0 at the left end, the minimiser is there.
+        # Otherwise Newton on phi(lam) = 1/||z(lam)|| - 1/sqrt(beta) (Moré-Sorensen), which is concave and
+        # increasing, so from the left of the root every iterate stays left of it and increases.
+        sb = np.sqrt(beta)
+        for _ in range(NEWTON_STEPS):
+            d = lam[:, None] - lam_H
+            n2 = np.sum(bt2 / d**2, axis=1)
+            need = n2 > beta * (1.0 + NEWTON_RTOL)
+            if not need.any():
+                break
+            nz = np.sqrt(n2)
+            dn2 = -2.0 * np.sum(bt2 / d**3, axis=1)  # d ||z||^2 / d lam
+            phi = 1.0 / nz - 1.0 / sb
+            dphi = -0.5 * dn2 / nz**3
+            step = np.where(need, -phi / np.where(dphi > 0, dphi, 1.0), 0.0)
+            lam = lam + np.maximum(step, 0.0)
+        d = lam[:, None] - lam_H
+        psi = np.sum(bt2 / d, axis=1) + lam * beta
+        return g0 + psi, np.asarray(scale), lam
+
+
+def input_margin(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
+                 ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[float, float]:
+    """``(margin, scale)``: ``margin = -max_l max_{||z||^2 <= beta} g_l(z)`` at input ``u`` (>= 0: (*) holds)."""
+    excess, scale = worst_case_excess(P, gamma, alpha, beta, M, R, ABD, x, u)
+    return -float(np.max(excess)), float(scale)
