@@ -116,7 +116,7 @@ class RDLMPCParams:
         at the actual data, so the solution keeps certifying while the data grow (module
         docstring, "Headroom"). 1 (default): the tight solution.
     confidence : float
-        Probability (unitless, in ``[0, 1)``) with which the certified set contains the *true*
+        Probability [-], in ``[0, 1)``, with which the certified set contains the *true*
         state and ``beta`` bounds the *true* ``||z||^2``: the estimation-error ellipsoids
         ``{e : e' Sigma^-1 e <= chi2_n(confidence)}`` of the own and the neighbours' estimates enter
         the LMI and ``beta`` (``docs/modelling.md``, "Estimation error inside the certificate").

@@ -392,7 +392,7 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
     assert res.completed and not res.died and not res.restarted, res
     log = read_run(str(out))
     stats = sorted((m for _, _, m in log.of_type(PlantStats)), key=lambda m: m.k)
-    assert any(1 in m.held or 1 in m.zeroed for m in stats)
+    assert any(1 in m.planned or 1 in m.held or 1 in m.zeroed for m in stats)  # its plan first (plant/policy.py)
     assert all(1 not in m.held and 1 not in m.zeroed for m in stats[-50:])  # back in the loop
     evs = [m for _, _, m in log.of_type(RunEvent)]
     for j in (0, 2):  # the neighbours saw it too, and stopped waiting for it
