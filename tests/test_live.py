@@ -102,17 +102,25 @@ def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict
     return info, channels, got
 
 
-@pytest.mark.network
-@pytest.mark.timeout(240)
-def test_live_view_serves_the_run(tmp_path: Path) -> None:
+def start_live_run(tmp_path: Path) -> tuple[int, Path, subprocess.Popen]:
+    """A 3 s real-time ``rdlmpc run --live <free port>`` (skipped without foxglove-sdk or websockets).
+
+    Real time, so the 3 s of the run are 3 s on the clock (lockstep would be over before a client looks).
+    """
     pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install '.[test]' or '.[live]')")
     pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
     port = free_port()
     out = tmp_path / "run.mcap"
-    # real time, so the 3 s of the run are 3 s on the clock (lockstep would be over before a client looks)
     proc = subprocess.Popen([*CLI, "run", "--live", str(port), "--duration", "3", "--mode", "realtime",
                              "--out", str(out), "--quiet"], cwd=ROOT, stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return port, out, proc
+
+
+@pytest.mark.network
+@pytest.mark.timeout(240)
+def test_live_view_serves_the_run(tmp_path: Path) -> None:
+    port, out, proc = start_live_run(tmp_path)
     try:
         info, channels, got = read_live(open_live(proc, port))
         stdout, stderr = proc.communicate()
@@ -158,13 +166,7 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
 @pytest.mark.timeout(240)
 def test_run_goes_on_when_the_live_view_dies(tmp_path: Path) -> None:
     """A viewer's trouble never ends a run: the live process SIGKILLed mid-run, the run completes."""
-    pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install '.[test]' or '.[live]')")
-    pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
-    port = free_port()
-    out = tmp_path / "run.mcap"
-    proc = subprocess.Popen([*CLI, "run", "--live", str(port), "--duration", "3", "--mode", "realtime",
-                             "--out", str(out), "--quiet"], cwd=ROOT, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    port, out, proc = start_live_run(tmp_path)
     try:
         with open_live(proc, port):
             pass  # the live view listens (and has a client): now it dies
