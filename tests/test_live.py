@@ -14,6 +14,7 @@ starts no live process; the recorder never imports it, even with ``--live``.
 from __future__ import annotations
 
 import ast
+import contextlib
 import json
 import os
 import signal
@@ -102,6 +103,18 @@ def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict
     return info, channels, got
 
 
+@contextlib.contextmanager
+def killed_on_failure(proc: subprocess.Popen):
+    """On any failure inside: kill the run's process group and print what it said, then re-raise."""
+    try:
+        yield
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
+        raise
+
+
 def start_live_run(tmp_path: Path) -> tuple[int, Path, subprocess.Popen]:
     """A 3 s real-time ``rdlmpc run --live <free port>`` (skipped without foxglove-sdk or websockets).
 
@@ -121,14 +134,9 @@ def start_live_run(tmp_path: Path) -> tuple[int, Path, subprocess.Popen]:
 @pytest.mark.timeout(240)
 def test_live_view_serves_the_run(tmp_path: Path) -> None:
     port, out, proc = start_live_run(tmp_path)
-    try:
+    with killed_on_failure(proc):
         info, channels, got = read_live(open_live(proc, port))
         stdout, stderr = proc.communicate()
-    except BaseException:
-        os.killpg(proc.pid, signal.SIGKILL)
-        stdout, stderr = proc.communicate()
-        print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
-        raise
     live_log = (tmp_path / "run.logs" / "logs" / "live.log").read_text()
     print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}\n--- live.log\n{live_log[-2000:]}")
     assert proc.returncode == 0, "the run did not complete"
@@ -167,16 +175,11 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
 def test_run_goes_on_when_the_live_view_dies(tmp_path: Path) -> None:
     """A viewer's trouble never ends a run: the live process SIGKILLed mid-run, the run completes."""
     port, out, proc = start_live_run(tmp_path)
-    try:
+    with killed_on_failure(proc):
         with open_live(proc, port):
             pass  # the live view listens (and has a client): now it dies
         os.kill(int((tmp_path / "run.logs" / "logs" / "live.pid").read_text()), signal.SIGKILL)
         stdout, stderr = proc.communicate()
-    except BaseException:
-        os.killpg(proc.pid, signal.SIGKILL)
-        stdout, stderr = proc.communicate()
-        print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
-        raise
     print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
     assert proc.returncode == 0, "the run did not complete"
     assert "killed by SIGKILL; the run goes on without it" in stderr
