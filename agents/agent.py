@@ -73,6 +73,9 @@ class LinkAgent:
         # What this agent last heard from each neighbour, for its own prediction when one is missing.
         self._last: dict[int, Outgoing] = {}
         self.last_decision: ControlDecision | None = None
+        #: roll the certified law out as the input plan when the controller has none (the node turns
+        #: it off with ``run.input_plans = false``: nobody would read it)
+        self.plan_inputs = True
 
     def measure(self, k: int, y: Array) -> Outgoing:
         """First half of tick ``k``: take ``y_i(k)``, return the estimate to publish."""
@@ -141,7 +144,7 @@ class LinkAgent:
                                neighbour_q_lmax=tuple(o.q_lmax for o in used), x_cov=self.dkf.filtered_cov(),
                                z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs)))
         decision = self.controller.step(obs)
-        if decision.u_plan.size == 0 and decision.certificate is not None and len(decision.plan):
+        if self.plan_inputs and decision.u_plan.size == 0 and decision.certificate is not None and len(decision.plan):
             # no inputs planned by the controller itself: its certified law on its own prediction
             z_plan = predict_neighbours(obs, len(decision.plan) + 1, self._neighbour_dims)[1:]
             decision = replace(decision, u_plan=law_plan(decision.certificate, decision.plan, z_plan,

@@ -157,6 +157,7 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
                        problems)
     if problems.compiled:
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
+    agent.plan_inputs = cfg.run.input_plans
     node = agent_node(link)
     agent.warm_up()
     rejoin = restarts_from_env() > 0
