@@ -87,6 +87,7 @@ class LinkAgent:
         # What this agent last heard from each neighbour, for its own prediction when one is missing.
         self._last: dict[int, Outgoing] = {}
         self.last_decision: ControlDecision | None = None
+        self._decided_at = -1  # the tick of last_decision
         # the tick between propose() and commit(): its observation, neighbour estimates and current iterate
         self._obs: LocalObservation | None = None
         self._nbs: tuple[NeighbourEstimate, ...] = ()
@@ -158,14 +159,7 @@ class LinkAgent:
         if self._y is None:
             raise RuntimeError("LinkAgent.propose: measure() must come first in a tick")
         k = self._k
-        used: list[Outgoing] = []
-        for j in self.neighbours:
-            nb = neighbours.get(j)
-            if nb is None:
-                nb = self.substitute(j, k)
-            else:
-                self._last[j] = nb
-            used.append(nb)
+        used = self._heard(neighbours)
         nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in used)
         x_hat = self.dkf.filtered(self._y)
         z_hat = np.concatenate([self.dkf.neighbour_filtered(b, nb) for b, nb in enumerate(nbs)] or [np.zeros(0)])
@@ -176,6 +170,45 @@ class LinkAgent:
         self._decision = self.controller.step(obs)
         self.iterations_moved = 0
         return self._decision
+
+    def _heard(self, neighbours: dict[int, Outgoing | None]) -> list[Outgoing]:
+        """Each neighbour's estimate of this tick, or this agent's own prediction of it (:meth:`substitute`)."""
+        used: list[Outgoing] = []
+        for j in self.neighbours:
+            nb = neighbours.get(j)
+            if nb is None:
+                nb = self.substitute(j, self._k)
+            else:
+                self._last[j] = nb
+            used.append(nb)
+        return used
+
+    def applied_guess(self, k: int) -> Array:
+        """The input the plant applies to this link at tick ``k`` when this agent sent nothing for it: the row
+        of its last input plan for ``k`` (plant/policy.py), else its last input (held), else zero."""
+        d = self.last_decision
+        if d is None:
+            return np.zeros(self.system.agents[self.i].n_u)
+        row = k - self._decided_at - 1
+        plan = np.asarray(d.u_plan, dtype=float)
+        return plan[row].copy() if plan.ndim == 2 and 0 <= row < plan.shape[0] else np.asarray(d.u, dtype=float)
+
+    def coast(self, neighbours: dict[int, Outgoing | None]) -> Array:
+        """Tick ``k`` without the controller (second half, instead of :meth:`decide`): for an agent that fell
+        behind in real time, whose input for ``k`` would reach the plant too late to matter.
+
+        The filter takes ``y_i(k)`` as always and predicts with :meth:`applied_guess`, what the plant
+        applies from this agent's last plan; the own state plan shifts by one tick. Costs the DKF only.
+        Returns the input assumed applied.
+        """
+        if self._y is None:
+            raise RuntimeError("LinkAgent.coast: measure() must come first in a tick")
+        nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in self._heard(neighbours))
+        u = self.applied_guess(self._k)
+        self.dkf.update(self._y, u, nbs)
+        self._plan = self._plan[1:]
+        self._y = None
+        return u
 
     def outgoing_iterate(self, q: int) -> PlanIterate:
         """The plan of the current iterate ``q`` for the neighbours, with the terminal weight."""
@@ -230,7 +263,7 @@ class LinkAgent:
         self._plan = decision.plan
         self._y = None
         self._decision = None
-        self.last_decision = decision
+        self.last_decision, self._decided_at = decision, self._k
         return decision
 
 

@@ -64,6 +64,11 @@ RESYNC_LAG = 5
 BACKLOG_SETTLE = 0.05
 #: Prior variance of the unmeasured rate when a filter restarts from a measurement.
 REJOIN_RATE_VAR = 1e-2
+#: Niceness an agent (and C-MPC's process) adds to itself in real time. The plant is the clock of a
+#: real-time run and the recorder must not lose data: when the CPU falls short, the controllers are
+#: the ones to wait (they coast through the ticks they fall behind on, the plant applies their plans),
+#: not the plant, whose stretched ticks would slow every link's control at once.
+REALTIME_NICENESS = 10
 #: Set by the supervisor in a restarted child's environment (number of restarts so far).
 RESTARTS_ENV = "RDLMPC_RESTARTS"
 
@@ -195,12 +200,15 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     agent.plan_inputs = cfg.run.input_plans
     node = agent_node(link)
+    if cfg.run.mode == "realtime":
+        yield_cpu()
     agent.warm_up()
     rejoin = restarts_from_env() > 0
     st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks)
     deadline = effective_neighbour_deadline(cfg)
     iterations = iterations_of(cfg.run.method, cfg.method_params)
     it_deadline = iteration_deadline(cfg)
+    coast = cfg.run.mode == "realtime"  # in lockstep the plant waits: no tick is ever too late
     dims = system_dims(system)
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
                        limits=limits_for(cfg)) as tr:
@@ -233,11 +241,19 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
             while not finished and (queued := _poll(tr, BACKLOG_SETTLE if len(st.measurements) > 1 else 0.0)):
                 finished = _take(queued, st, agent, tr, iterations)
             while _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
-                           iterations=iterations, iteration_deadline=it_deadline):
+                           iterations=iterations, iteration_deadline=it_deadline, coast=coast):
                 pass  # one tick per call: ticks whose messages are all in run back to back
             tr.tick = st.next_k or 0
         tr.stopped(k=st.next_k or 0)
     return 0
+
+
+def yield_cpu(niceness: int = REALTIME_NICENESS) -> None:
+    """Lower this process's CPU priority (:data:`REALTIME_NICENESS`); where the OS refuses, carry on."""
+    try:
+        os.nice(niceness)
+    except (AttributeError, OSError) as exc:  # not POSIX, or a sandbox that forbids it
+        log.info("could not lower the process priority: %s", exc)
 
 
 def _poll(tr: NodeTransport, settle: float = 0.0) -> Message | PeerChange | None:
@@ -310,8 +326,13 @@ def _sync(st: TickState, agent, tr: NodeTransport) -> None:
 
 def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadline: float,
              is_down=lambda node: False, *, plans: bool = True, iterations: int = 1,
-             iteration_deadline: float = 1.0) -> bool:
-    """Do every step of the current tick whose inputs are in; True when the tick was completed."""
+             iteration_deadline: float = 1.0, coast: bool = False) -> bool:
+    """Do every step of the current tick whose inputs are in; True when the tick was completed.
+
+    ``coast`` (real time): a tick whose successor's measurement is already in is done without the
+    controller (:meth:`~rdlmpc.agents.agent.LinkAgent.coast`, counted ``coasted``): the plant is
+    applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead.
+    """
     _sync(st, agent, tr)
     k = st.next_k
     if k is None:
@@ -326,6 +347,10 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
         return False
     if st.waiting_q is None:
         got = st.estimates.get(k, {})
+        if coast and max(st.measurements) > k:  # behind: this tick's input would come too late to matter
+            agent.coast({j: got.get(j) for j in agent.neighbours})
+            tr.count("coasted")
+            return _next_tick(st, k)
         missing = [j for j in agent.neighbours if j not in got]
         dead = [j for j in missing if is_down(agent_node(j))]
         if len(dead) < len(missing) and time.monotonic() < st.measured_at + deadline:
@@ -397,6 +422,11 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
         cert = None
     if cert is not None:
         tr.publish(cert)
+    return _next_tick(st, k)
+
+
+def _next_tick(st: TickState, k: int) -> bool:
+    """Forget tick ``k``'s messages and move to ``k + 1``; True."""
     st.measurements.pop(k, None)
     st.estimates.pop(k, None)
     for kq in [kq for kq in st.plans if kq[0] <= k]:
@@ -411,6 +441,8 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
     system = cfg.system_spec
     central = central_agent(discretise(system, cfg.run.Ts), cfg.noise, cfg.method_params)
     central.warm_up()
+    if cfg.run.mode == "realtime":
+        yield_cpu()
     N = system.n_agents
     us = system.input_slices
     st = TickState()

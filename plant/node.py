@@ -3,9 +3,9 @@
 Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
 Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for
 the tick. Either way a link whose input is missing is counted as a deadline miss and gets the
-input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its late
-message for the previous tick planned for this one (the link is alive, one sample behind:
-counted ``late_input``), else the next element of the last plan it sent (``planned``), else
+input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its newest
+late message planned for this one (the link is alive, some samples behind: counted
+``late_input``), else the next element of the last plan it sent (``planned``), else
 its last input (``held``), and once that has lasted ``zero_after`` ticks, zero: the
 documented fallback for a dead agent. Holding an older input or zeroing a link that is only
 late turned one overloaded tick of an unstable chain into a divergence. The input is always
@@ -57,10 +57,11 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
     realtime = cfg.run.mode == "realtime"
     with NodeTransport(PLANT, run, connect, N, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
         current = {"k": 0}
-        # The previous tick's inputs are let through too: one that missed its deadline is still
-        # the freshest input of its link, better than holding an older one (see _collect).
+        # Inputs of earlier ticks are let through too, while a plan could still reach this tick: one
+        # that missed its deadline is still the freshest input of its link (see _collect).
+        window = late_window(cfg)
         tr.subscribe(link_wildcard(run, "control"), Control,
-                     lambda k: "stale_tick" if k < current["k"] - 1 else ("future_tick" if k > current["k"] else None),
+                     lambda k: "stale_tick" if k < current["k"] - window else ("future_tick" if k > current["k"] else None),
                      dims=system_dims(system))
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
@@ -100,7 +101,6 @@ class _Ticks:
         self.central = cfg.run.method.centralized
         us = self.system.input_slices
         self.links = [LinkInputs.start(us[i].stop - us[i].start) for i in range(self.N)]
-        self.missed_last: set[int] = set()  # links whose input missed the previous tick
         self.misses = 0
 
     def tick(self, k: int, t_next: float, realtime: bool) -> float:
@@ -116,8 +116,8 @@ class _Ticks:
             tr.publish(Measurement(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         tr.tick = k
-        got, late = _collect(tr, k, N, t_next, stop_early=not realtime, missed_last=self.missed_last)
-        self.missed_last = {i for i in range(N) if i not in got}
+        got, late = _collect(tr, k, N, t_next, stop_early=not realtime,
+                             made_at=[link.made_at for link in self.links])
         if len(got) < N:
             down = [i for i in range(N) if i not in got and self.peers.is_down(controller_of(i, self.central))]
             if down:
@@ -141,11 +141,20 @@ class _Ticks:
         return t_next
 
 
+def late_window(cfg: RunConfig) -> int:
+    """How many ticks late a link's input may be and still be applied: one, or with plans the longest
+    plan a controller of this config sends (its horizon)."""
+    if not cfg.run.input_plans:
+        return 1
+    return max(1, cfg.rd_lmpc.horizon, cfg.d_mpc.horizon)
+
+
 def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool,
-             missed_last: set[int] | frozenset[int] = frozenset()) -> tuple[dict[int, Sent], dict[int, Sent]]:
-    """Inputs of tick ``k`` received before ``until`` (monotonic), and the late inputs of tick
-    ``k - 1`` from the links in ``missed_last`` received meanwhile (counted ``late_input``); in
-    lockstep, stop when all of ``k`` are in."""
+             made_at: list[int] | None = None) -> tuple[dict[int, Sent], dict[int, Sent]]:
+    """Inputs of tick ``k`` received before ``until`` (monotonic), and per link the newest input for
+    an earlier tick received meanwhile, if newer than ``made_at[link]`` (the tick of the last
+    message the plant applied from; counted ``late_input``); in lockstep, stop when all of ``k``
+    are in."""
     got: dict[int, Sent] = {}
     late: dict[int, Sent] = {}
     while True:
@@ -160,8 +169,9 @@ def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: boo
             return got, late
         if isinstance(msg, PeerChange):
             continue  # re-check who is down
-        if isinstance(msg, Control) and msg.k == k - 1 and msg.link in missed_last and msg.link not in late:
-            late[msg.link] = Sent(np.array(msg.u), np.array(msg.plan))
+        if isinstance(msg, Control) and msg.k < k and made_at is not None and 0 <= msg.link < len(made_at) and \
+                max(made_at[msg.link], late[msg.link].k if msg.link in late else -1) < msg.k:
+            late[msg.link] = Sent(np.array(msg.u), np.array(msg.plan), msg.k)
             tr.count("late_input")
             continue
         if not isinstance(msg, Control) or msg.k != k:
@@ -170,4 +180,4 @@ def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: boo
         if msg.link in got:
             tr.reject("duplicate_tick", f"Control link={msg.link} k={k} twice")
             continue
-        got[msg.link] = Sent(np.array(msg.u), np.array(msg.plan))
+        got[msg.link] = Sent(np.array(msg.u), np.array(msg.plan), k)

@@ -6,14 +6,17 @@ Packetized predictive control: every ``Control`` carries the agent's planned inp
 next ticks (``plan``, shape ``(H, m)``: ``u(k+1..k+H | k)``). When a link's input for tick
 ``k`` misses its deadline, the plant
 
-1. applies the link's input for ``k - 1`` if that arrived late, during this tick (the link is
-   alive, one sample behind): the input that message *planned* for ``k`` (``plan[0]``) when it
-   has a plan, else its own input one sample late (``late``);
+1. applies the newest input for an earlier tick ``j < k`` that arrived during this tick, if it is
+   newer than any it applied before (the link is alive, ``k - j`` samples behind): the input that
+   message *planned* for ``k`` (``plan[k - j - 1]``) while its plan reaches ``k``; without a plan,
+   only a message one sample late is applied, as its own input (``late``);
 2. else applies the next element of the last plan it received, for up to the plan's length
    (``planned``);
 3. only then holds the last applied input (``held``), for ``zero_after`` ticks;
 4. and then applies zero (``zeroed``): the fallback for a dead link.
 
+A link that falls several samples behind (an agent starved of CPU) thus still steers its link
+with what it planned for the tick at hand, however late its messages are, while the plan reaches.
 Without plans (``H = 0``) this is exactly the plant of before: late, held, zeroed. A plan is
 what the controller itself would have applied from its own prediction, so the loop keeps its
 feedback structure through a few missed samples; holding an input on an open-loop unstable
@@ -34,10 +37,11 @@ SOURCES = (FRESH, LATE, PLANNED, HELD, ZEROED)
 
 @dataclass(frozen=True)
 class Sent:
-    """What a link's controller sent for one tick: its input and its plan ``(H, m)``."""
+    """What a link's controller sent for tick ``k``: its input and its plan ``(H, m)`` for ``k + 1 ..``."""
 
     u: np.ndarray
     plan: np.ndarray
+    k: int
 
 
 @dataclass(frozen=True)
@@ -59,15 +63,21 @@ def next_input(state: LinkInputs, k: int, fresh: Sent | None, late: Sent | None,
                zero_after: int) -> tuple[np.ndarray, str, LinkInputs]:
     """The input to apply at tick ``k``, where it came from (:data:`SOURCES`), and the new state.
 
-    ``fresh``: the link's message for ``k``, if it arrived in time; ``late``: its message for
-    ``k - 1``, if that arrived during tick ``k``; ``zero_after``: ticks to hold the last input
-    once the plan has run out, before zeroing it.
+    ``fresh``: the link's message for ``k``, if it arrived in time; ``late``: its newest message
+    for an earlier tick that arrived during tick ``k`` (ignored unless newer than the last one
+    applied); ``zero_after``: ticks to hold the last input once the plan has run out, before
+    zeroing it.
     """
     if fresh is not None:
         return fresh.u, FRESH, LinkInputs(last=fresh.u, plan=fresh.plan, made_at=k, received_at=k)
-    if late is not None:
-        u = late.plan[0] if len(late.plan) else late.u
-        return u, LATE, LinkInputs(last=u, plan=late.plan, made_at=k - 1, received_at=k)
+    if late is not None and state.made_at < late.k < k:
+        row = k - late.k - 1  # this tick's row of the late message's plan
+        if row < len(late.plan):
+            u = late.plan[row]
+            return u, LATE, LinkInputs(last=u, plan=late.plan, made_at=late.k, received_at=k)
+        if row == 0:  # no plan: the link's own input, one sample late
+            return late.u, LATE, LinkInputs(last=late.u, plan=late.plan, made_at=late.k, received_at=k)
+        state = replace(state, plan=late.plan, made_at=late.k, received_at=k)  # alive, but its plan is spent
     if state.made_at >= 0:
         i = k - state.made_at - 1  # this tick's row of the last plan
         if 0 <= i < len(state.plan):

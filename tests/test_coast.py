@@ -1,0 +1,74 @@
+"""An agent that fell behind in real time coasts through a tick (agents/agent.py, ``LinkAgent.coast``):
+the filter takes the measurement, predicts with the input the plant applies from the agent's last plan,
+and the controller is not run. Pure: no Zenoh. Exact comparisons: coasting calls the same filter
+update with the same arguments as a hand-made reference, so the bits must agree."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from rdlmpc.agents.dkf import NeighbourEstimate
+from rdlmpc.agents.methods import link_agent
+from rdlmpc.plant.system import discretise
+from rdlmpc.protocol.config import preset
+
+
+def _chain(n_links: int = 3):
+    cfg = preset("fast").replace(chain={"n_links": n_links})
+    d = discretise(cfg.system_spec, cfg.run.Ts)
+    return cfg, [link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params) for i in range(n_links)]
+
+
+def _tick(agents, k, y):
+    out = [a.measure(k, y[i:i + 1]) for i, a in enumerate(agents)]
+    return out, [a.decide({j: out[j] for j in a.neighbours}) for a in agents]
+
+
+def test_the_applied_guess_is_the_row_of_the_last_plan_then_the_last_input() -> None:
+    _, agents = _chain()
+    y = np.array([0.3, -0.2, 0.1])
+    _, decisions = _tick(agents, 0, y)
+    a, d = agents[1], decisions[1]
+    assert d.u_plan.shape[0] >= 2, "the certified law's plan covers the horizon"
+    assert np.array_equal(a.applied_guess(1), d.u_plan[0])  # u(1 | 0)
+    assert np.array_equal(a.applied_guess(3), d.u_plan[2])  # u(3 | 0)
+    past = d.u_plan.shape[0] + 1  # beyond the plan: the plant holds the last input
+    assert np.array_equal(a.applied_guess(past), np.asarray(d.u))
+
+
+def test_coasting_is_the_filter_update_with_the_planned_input_and_no_controller_step() -> None:
+    _, agents = _chain()
+    y0, y1 = np.array([0.3, -0.2, 0.1]), np.array([0.29, -0.19, 0.1])
+    out0, _ = _tick(agents, 0, y0)
+    a = agents[1]
+    ref = copy.deepcopy(a)
+    out1 = [b.measure(1, y1[i:i + 1]) for i, b in enumerate(agents)]
+    heard = {j: out1[j] for j in a.neighbours}
+    ref.measure(1, y1[1:2])
+    calls = []
+    a.controller.step = lambda obs: calls.append(obs)  # the controller must not run
+    plan_before = a._plan.copy()
+    u = a.coast(heard)
+    assert calls == []
+    assert np.array_equal(u, ref.applied_guess(1))
+    nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in (heard[j] for j in a.neighbours))
+    ref.dkf.update(y1[1:2], u, nbs)
+    assert np.array_equal(a.dkf.x_prior, ref.dkf.x_prior)
+    assert np.array_equal(a.dkf.sigma, ref.dkf.sigma)
+    assert np.array_equal(a._plan, plan_before[1:])
+    # the next tick runs normally from the coasted filter
+    out2 = [b.measure(2, y1[i:i + 1]) for i, b in enumerate(agents)]
+    a.controller.step = type(a.controller).step.__get__(a.controller)
+    d = a.decide({j: out2[j] for j in a.neighbours})
+    assert np.all(np.isfinite(d.u))
+
+
+def test_a_missing_neighbour_is_bridged_by_the_own_prediction_while_coasting() -> None:
+    _, agents = _chain()
+    _tick(agents, 0, np.array([0.3, -0.2, 0.1]))
+    a = agents[1]
+    a.measure(1, np.array([-0.19]))
+    u = a.coast({})  # nobody heard: each neighbour is its own prediction (substitute)
+    assert np.all(np.isfinite(u)) and np.all(np.isfinite(a.dkf.x_prior))
