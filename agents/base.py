@@ -165,8 +165,10 @@ def law_plan(cert: LMICertificate, x_plan: Array, z_plan: Array, u_max: Array) -
     """
     H = min(len(x_plan), len(z_plan))
     F, K = np.asarray(cert.F), np.asarray(cert.K)
-    return np.array([saturate(F @ x_plan[n] + (K @ z_plan[n] if K.size else 0.0), u_max) for n in range(H)]
-                    ).reshape(H, F.shape[0])
+    u = np.asarray(x_plan[:H], dtype=float) @ F.T  # every row at once: one product, not H of them
+    if K.size:
+        u = u + np.asarray(z_plan[:H], dtype=float) @ K.T
+    return saturate(u.reshape(H, F.shape[0]), u_max)
 
 
 def input_plan(d: ControlDecision, m: int, cols: slice | None = None) -> Array:

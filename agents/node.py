@@ -58,9 +58,9 @@ FAR_FUTURE = 100
 #: Ticks an agent may lag behind the newest measurement it holds before it gives up on the
 #: missed ones and resynchronises (filter restarted from the newest measurement).
 RESYNC_LAG = 5
-#: Seconds to wait for more of a backlog while more than one tick's measurement is queued: a process
-#: resumed after SIGSTOP gets its backlog from the router over a few milliseconds, not at once, and it
-#: must see the newest measurement before it steps, or it publishes inputs that are all too late.
+#: Seconds, at most, to wait for more of a backlog while more than one tick's measurement is queued: a
+#: process resumed after SIGSTOP gets its backlog from the router over a few milliseconds, not at once,
+#: and it must see the newest measurement before it steps, or it publishes inputs that are all too late.
 BACKLOG_SETTLE = 0.05
 #: Prior variance of the unmeasured rate when a filter restarts from a measurement.
 REJOIN_RATE_VAR = 1e-2
@@ -238,7 +238,11 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
             # Everything already queued is filed before any step, so an agent that fell behind (resumed
             # after SIGSTOP, starved of CPU) sees the newest measurement and resynchronises to it rather
             # than working through a backlog whose inputs are all too late.
-            while not finished and (queued := _poll(tr, BACKLOG_SETTLE if len(st.measurements) > 1 else 0.0)):
+            # The wait for more of a backlog is bounded as a whole: with messages arriving every few
+            # milliseconds a wait restarted per message would never end, and the agent would fall behind.
+            settle_until = time.monotonic() + BACKLOG_SETTLE
+            while not finished and (queued := _poll(tr, settle_until - time.monotonic() if len(st.measurements) > 1
+                                                    else 0.0)):
                 finished = _take(queued, st, agent, tr, iterations)
             while _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
                            iterations=iterations, iteration_deadline=it_deadline, coast=coast):
