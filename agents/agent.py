@@ -52,6 +52,10 @@ class PlanIterate:
     P: Array
 
 
+#: Variance given to the configured initial state of a neighbour never heard from after tick 0.
+UNHEARD_SIGMA = 1.0
+
+
 def initial_prior(system: System, i: int, sigma0: float) -> tuple[Array, Array]:
     """``x_i(0|-1)`` and ``Sigma_i(0|-1)``: the known initial state, with variance ``sigma0``.
 
@@ -113,7 +117,9 @@ class LinkAgent:
         last = self._last.get(j)
         nb = self.system.agents[j]
         if last is None:  # never heard from it: start from the configured initial state
-            x0, S0 = initial_prior(self.system, j, 1.0)
+            # At tick 0 that prior is what the neighbour itself starts from (common knowledge, bar its
+            # innovation); later, or for an agent that rejoins a run, x0 is stale: trusted far less.
+            x0, S0 = initial_prior(self.system, j, self.sigma0 if k == 0 else UNHEARD_SIGMA)
             return Outgoing(k=k, x_prior=x0, innovation=np.zeros(nb.n_y), sigma=S0, q_lmax=float("nan"),
                             plan=np.zeros((0, nb.n_x)))
         age = k - last.k
