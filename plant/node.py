@@ -151,20 +151,20 @@ def late_window(cfg: RunConfig) -> int:
 
 def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool,
              made_at: list[int] | None = None) -> tuple[dict[int, Sent], dict[int, Sent]]:
-    """Inputs of tick ``k`` received before ``until`` (monotonic), and per link the newest input for
-    an earlier tick received meanwhile, if newer than ``made_at[link]`` (the tick of the last
-    message the plant applied from; counted ``late_input``); in lockstep, stop when all of ``k``
-    are in."""
+    """Inputs of tick ``k`` received before ``until`` (monotonic) or already queued then, and per link
+    the newest input for an earlier tick received meanwhile, if newer than ``made_at[link]`` (the
+    tick of the last message the plant applied from; counted ``late_input``); in lockstep, stop
+    when all of ``k`` are in."""
     got: dict[int, Sent] = {}
     late: dict[int, Sent] = {}
     while True:
         if stop_early and len(got) == N:
             return got, late
         left = until - time.monotonic()
-        if left <= 0:
-            return got, late
         try:
-            msg = tr.inbox.get(timeout=left)
+            # past the deadline, what is already queued is still taken: a plant behind its schedule
+            # (ticks back to back to catch up) would otherwise never read an input again
+            msg = tr.inbox.get(timeout=left) if left > 0 else tr.inbox.get_nowait()
         except queue.Empty:
             return got, late
         if isinstance(msg, PeerChange):
