@@ -16,6 +16,9 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
+#: Solve paths for the cvxpy problems: ``fast`` (Clarabel called directly) or ``cvxpy``.
+BACKENDS = ("fast", "cvxpy")
+
 #: LMICertificate status values.
 STATUS_OPTIMAL = "optimal"  #: solved, and every LMI block checked by its eigenvalues
 STATUS_FALLBACK = "fallback"  #: solve failed or did not check out; last certified gains used

@@ -13,74 +13,23 @@ predictor on every measurement. With one agent this is KBM's robust MPC itself. 
 and ``u = Y Q^-1 x``, with ``M = blockdiag(M_i)`` and ``R = blockdiag(R_i)`` (the system's
 weights). Solved on ``x / ||x||`` like the agents' LMI (exact rescaling). The number of vertex
 blocks is why this does not scale (math notes, section 1): past ``max_vertices`` it refuses,
-with the count and an estimate of the time per step (:func:`estimated_step_time`).
+with the count and an estimate of the time per step (:func:`~rdlmpc.agents.cmpc_params.estimated_step_time`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..plant.system import Array, ConfigError, DiscreteSystem
+from ..plant.system import Array, DiscreteSystem
 from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, LMICertificate, ControlDecision, saturate
+from .cmpc_params import CMPCParams, check_size
 from .compiled import SOLVER_SETTINGS
 from .lmi import certified, sqrtm_psd
 
 if TYPE_CHECKING:
     import cvxpy as cp
-
-
-#: Measured C-MPC step (Clarabel through cvxpy, this repository's 2-core machine): 0.14 s for
-#: the paper's chain (8 vertices, 6 states); ``docs/performance.md`` has the series it was fitted on.
-_T_REF, _SIZE_REF, _EXPONENT = 0.14, 8 * 6**2, 1.6
-
-
-def estimated_step_time(n_vertices: int, n_states: int) -> float:
-    """Rough seconds per C-MPC step: ``0.14 s * (V n^2 / 288)^1.6`` (fitted on N = 3, 5, 8 chains)."""
-    return _T_REF * (n_vertices * n_states**2 / _SIZE_REF) ** _EXPONENT
-
-
-@dataclass(frozen=True)
-class CMPCParams:
-    """Tuning of C-MPC; the weights of eq. 14 are the system's (``blockdiag(M_i)``, ``blockdiag(R_i)``).
-
-    Parameters
-    ----------
-    margin : float
-        Each LMI is imposed as ``>= margin I`` [-].
-    cert_tol : float
-        Smallest eigenvalue accepted for a block [-] (normalised units).
-    backend : str
-        ``cvxpy`` (``problem.solve``) or ``fast`` (Clarabel called directly).
-    max_vertices : int
-        Refuse a system whose polytope has more vertices than this (one LMI block each).
-    """
-
-    margin: float = 1e-7
-    cert_tol: float = 1e-7
-    backend: str = "cvxpy"
-    max_vertices: int = 256
-
-    def __post_init__(self) -> None:
-        if self.backend not in ("fast", "cvxpy"):
-            raise ConfigError(f"c_mpc.backend: expected one of ['fast', 'cvxpy'], got {self.backend!r}")
-        if not isinstance(self.max_vertices, int) or isinstance(self.max_vertices, bool) or self.max_vertices < 1:
-            raise ConfigError(f"c_mpc.max_vertices: expected an integer >= 1, got {self.max_vertices!r}")
-
-
-def check_size(discrete: DiscreteSystem, params: CMPCParams) -> None:
-    """Refuse (ConfigError) a system whose vertex count exceeds ``params.max_vertices``."""
-    system = discrete.system
-    V = system.n_whole_vertices
-    if V > params.max_vertices:
-        per = " x ".join(str(a.n_vertices) for a in system.agents) if system.n_agents <= 8 else \
-            f"{system.n_agents} agents"
-        raise ConfigError(
-            f"c_mpc.max_vertices: the whole system has {V} vertices ({per}), more than {params.max_vertices}; one "
-            f"KBM step would take about {estimated_step_time(V, system.n_states):.3g} s. Raise c_mpc.max_vertices "
-            "to run it anyway, or use a distributed method")
 
 
 def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array, Q: Array, Y: Array, X: Array,
@@ -111,8 +60,8 @@ class CentralizedMPC:
     """KBM robust MPC for the whole system (implements :class:`~rdlmpc.agents.base.CentralController`)."""
 
     def __init__(self, discrete: DiscreteSystem, params: CMPCParams = CMPCParams()) -> None:
-        # Imported here, not at module level: the configuration imports CMPCParams, and an agent
-        # process, which never builds this, should not pay cvxpy's import.
+        # Imported here, not at module level: an agent process imports this module (the factory,
+        # agents/build.py, builds every method) but never builds this, and should not pay cvxpy's import.
         import cvxpy as cp
 
         from .fastsolve import FastProblem

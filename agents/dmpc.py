@@ -8,37 +8,14 @@ cost and no terminal set. It knows nothing of the polytope: that is the point of
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from ..plant.system import AgentModel, Array, ConfigError
+from ..plant.system import AgentModel, Array
 from .base import ControlDecision, LocalObservation, predict_neighbours, saturate
 from .compiled import ProblemCache
+from .dmpc_params import DMPCParams
 from .horizon_qp import HorizonQP
-
-
-@dataclass(frozen=True)
-class DMPCParams:
-    """Tuning of D-MPC; the weights are the system's.
-
-    Parameters
-    ----------
-    S : float
-        Lasso weight [1/input] of ``||S u||_1``; 0: the plain QP.
-    horizon : int
-        QP horizon ``H >= 1`` [ticks].
-    """
-
-    S: float = 0.0
-    horizon: int = 20
-
-    def __post_init__(self) -> None:
-        if not self.S >= 0:
-            raise ConfigError(f"d_mpc.S: must be >= 0, got {self.S}")
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
-            raise ConfigError(f"d_mpc.horizon: expected an integer >= 1, got {self.horizon!r}")
 
 
 class DistributedMPC:

@@ -41,7 +41,8 @@ import numpy as np
 from ..plant.system import AgentModel, Array
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .parametric import ParametricSolver
-from .lmi import BACKENDS, sqrtm_psd
+from .base import BACKENDS
+from .lmi import sqrtm_psd
 
 if TYPE_CHECKING:
     import cvxpy as cp

@@ -41,15 +41,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.system import AgentModel, Array
+from .base import BACKENDS
 from .compiled import ProblemCache, problem_key
 from .parametric import ParametricSolver
 
 if TYPE_CHECKING:
     import cvxpy as cp
-
-#: Solve paths for the cvxpy problems: ``fast`` (Clarabel called directly) or ``cvxpy``.
-BACKENDS = ("fast", "cvxpy")
-
 
 @dataclass(frozen=True)
 class LMISolution:

@@ -47,7 +47,8 @@ from ..protocol.messages import (Certificate, Control, Estimate, Measurement, Me
                                  system_dims)
 from .agent import Outgoing, PlanIterate
 from .base import ControlDecision, input_plan
-from .methods import central_agent, iterations_of, link_agent
+from .build import central_agent, link_agent
+from .methods import iterations_of
 
 log = logging.getLogger("rdlmpc")
 

@@ -8,46 +8,16 @@ product's main job: ``rdlmpc run`` runs every agent as its own process over Zeno
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..plant.model import ChainSpec
-from ..plant.plant import SystemPlant
+from ..plant.plant import Scenario, SystemPlant
 from ..plant.system import Array, System, discretise
-from ..plant.uncertainty import NoiseSpec, UncertaintySpec
 from .base import LMICertificate
+from .build import central_agent, link_agent
 from .compiled import ProblemCache
-from .methods import MethodParams, central_agent, check_method, iterations_of, link_agent
-
-
-def as_system(system: Any) -> System:
-    """A :class:`System`, or a generator of one (``ChainSpec``, the case studies), as a System."""
-    if isinstance(system, System):
-        return system
-    if hasattr(system, "system"):
-        return system.system()
-    raise TypeError(f"expected a System or a generator with .system(), got {type(system).__name__}")
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """What is simulated: the system (or a generator), ``Ts``, ``lambda(t)``, the noise, the length, the seed."""
-
-    system: Any = field(default_factory=ChainSpec)
-    Ts: float = 0.1
-    uncertainty: UncertaintySpec = field(default_factory=UncertaintySpec)
-    noise: NoiseSpec = field(default_factory=NoiseSpec)
-    duration: float = 20.0
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "system", as_system(self.system))
-
-    @property
-    def n_ticks(self) -> int:
-        return int(round(self.duration / self.Ts))
+from .methods import MethodParams, check_method, iterations_of
 
 
 @dataclass
@@ -171,4 +141,4 @@ def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: 
     return decisions
 
 
-__all__ = ["Scenario", "Trajectory", "as_system", "simulate"]
+__all__ = ["Trajectory", "simulate"]

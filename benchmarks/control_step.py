@@ -35,7 +35,8 @@ import time
 import numpy as np
 
 from rdlmpc.agents.compiled import ProblemCache
-from rdlmpc.agents.methods import Method, MethodParams, central_agent, link_agent
+from rdlmpc.agents.build import central_agent, link_agent
+from rdlmpc.agents.methods import Method, MethodParams
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.system import discretise

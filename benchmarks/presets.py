@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from rdlmpc.agents.cmpc import estimated_step_time
+from rdlmpc.agents.cmpc_params import estimated_step_time
 from rdlmpc.agents.methods import METHODS, Method
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.system import ConfigError

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..agents.compiled import ProblemCache
-from ..agents.methods import DISTRIBUTED, central_agent, link_agent
+from ..agents.build import central_agent, link_agent
+from ..agents.methods import DISTRIBUTED
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
 

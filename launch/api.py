@@ -19,8 +19,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..agents.reference import Scenario, Trajectory
+from ..agents.reference import Trajectory
 from ..agents.reference import simulate as _simulate
+from ..plant.plant import Scenario
 from ..plant.system import Agent, ConfigError, Coupling, System
 from ..protocol.config import RunConfig, from_dict, load
 from ..protocol.config import preset as _named_preset

@@ -324,7 +324,7 @@ def central_step_time(n_links: int, cfg: RunConfig) -> float:
     """Wall time of one C-MPC step (one LMI block per vertex) at the initial state, after warm-up."""
     import time
 
-    from ..agents.methods import central_agent
+    from ..agents.build import central_agent
     from ..plant.system import discretise
 
     c = cfg.with_agents(n_links)

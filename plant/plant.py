@@ -9,8 +9,12 @@ discrete matrices at those weights), adds the process noise ``w(k)`` and moves t
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from typing import Any
+
 import numpy as np
 
+from .model import ChainSpec
 from .system import Array, System, discretise
 from .uncertainty import Disturbances, NoiseSpec, UncertaintySpec, realise
 
@@ -70,6 +74,34 @@ class SystemPlant:
         return np.array(self._xs)
 
 
+def as_system(system: Any) -> System:
+    """A :class:`System`, or a generator of one (``ChainSpec``, the case studies), as a System."""
+    if isinstance(system, System):
+        return system
+    if hasattr(system, "system"):
+        return system.system()
+    raise TypeError(f"expected a System or a generator with .system(), got {type(system).__name__}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What is simulated: the system (or a generator), ``Ts``, ``lambda(t)``, the noise, the length, the seed."""
+
+    system: Any = field(default_factory=ChainSpec)
+    Ts: float = 0.1
+    uncertainty: UncertaintySpec = field(default_factory=UncertaintySpec)
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    duration: float = 20.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "system", as_system(self.system))
+
+    @property
+    def n_ticks(self) -> int:
+        return int(round(self.duration / self.Ts))
+
+
 ChainPlant = SystemPlant  # the name before the general systems
 
-__all__ = ["ChainPlant", "SystemPlant"]
+__all__ = ["ChainPlant", "Scenario", "SystemPlant", "as_system"]

@@ -28,15 +28,14 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
-from ..agents.cmpc import CMPCParams
-from ..agents.dmpc import DMPCParams
-from ..agents.l1 import L1Params
+from ..agents.cmpc_params import CMPCParams, check_size
+from ..agents.dmpc_params import DMPCParams
+from ..agents.l1_params import L1Params
 from ..agents.methods import METHODS, Method, MethodParams, check_method, iterations_of
-from ..agents.rdlmpc import RDLMPCParams
-from ..agents.cmpc import check_size
-from ..agents.reference import Scenario
+from ..agents.rdlmpc_params import RDLMPCParams
 from ..plant.cases import GridSpec, PlatoonSpec, RingSpec
 from ..plant.model import ChainSpec
+from ..plant.plant import Scenario
 from ..plant.system import ConfigError, System, discretise
 from ..plant.uncertainty import NoiseSpec, UncertaintySpec, check_uncertainty
 

@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 from ..agents.compiled import CompiledProblem, ProblemCache
-from ..agents.methods import DISTRIBUTED, link_agent
+from ..agents.build import link_agent
+from ..agents.methods import DISTRIBUTED
 from ..plant.model import discretise
 from .config import RunConfig
 

@@ -13,7 +13,8 @@ import pytest
 from rdlmpc.agents.base import LocalObservation
 from rdlmpc.agents.certify import InputCertifier, dual_bound, input_margin
 from rdlmpc.agents.horizon_qp import _interval
-from rdlmpc.agents.rdlmpc import RDLMPCController, RDLMPCParams, chi2_quantile
+from rdlmpc.agents.rdlmpc import RDLMPCController, chi2_quantile
+from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.plant.model import ChainSpec, discretise
 from rdlmpc.plant.system import ConfigError
 

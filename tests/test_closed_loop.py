@@ -13,7 +13,8 @@ import warnings
 import numpy as np
 import pytest
 
-from rdlmpc.agents.reference import Scenario, simulate
+from rdlmpc.agents.reference import simulate
+from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.uncertainty import NoiseSpec
 
 DURATION = {"rd-lmpc": 20.0, "d-mpc": 20.0, "l1": 20.0, "c-mpc": 10.0}  # c-mpc is ~0.13 s per step

@@ -17,7 +17,7 @@ import pytest
 from rdlmpc.agents.compiled import SOLVER_SETTINGS, STATUS_MAP, CompiledProblem, ProblemCache
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
-from rdlmpc.agents.methods import link_agent
+from rdlmpc.agents.build import link_agent
 from rdlmpc.protocol.problemcache import DiskProblemCache, precompile
 from rdlmpc.plant.model import ChainSpec, discretise
 from rdlmpc.protocol.config import preset
@@ -186,7 +186,7 @@ def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path) -> None:
     code = (
         "import sys, numpy as np\n"
         "from rdlmpc.protocol.problemcache import DiskProblemCache\n"
-        "from rdlmpc.agents.methods import link_agent\n"
+        "from rdlmpc.agents.build import link_agent\n"
         "from rdlmpc.plant.model import discretise\n"
         "from rdlmpc.protocol.config import preset\n"
         "import rdlmpc.agents.node\n"

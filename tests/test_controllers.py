@@ -12,8 +12,10 @@ from rdlmpc.agents.base import LocalObservation, saturate
 from rdlmpc.agents.dmpc import DistributedMPC
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI, LMISolution
-from rdlmpc.agents.rdlmpc import RDLMPCController, RDLMPCParams
-from rdlmpc.agents.reference import Scenario, simulate
+from rdlmpc.agents.rdlmpc import RDLMPCController
+from rdlmpc.agents.rdlmpc_params import RDLMPCParams
+from rdlmpc.agents.reference import simulate
+from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.model import ChainSpec, discretise
 from rdlmpc.plant.uncertainty import AlphaSignal
 

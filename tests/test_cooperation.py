@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.horizon_qp import prediction_matrices
-from rdlmpc.agents.methods import link_agent
+from rdlmpc.agents.build import link_agent
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset

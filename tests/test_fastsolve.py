@@ -26,8 +26,9 @@ from rdlmpc.agents.fastsolve import FastProblem
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.methods import MethodParams
-from rdlmpc.agents.rdlmpc import RDLMPCParams
-from rdlmpc.agents.reference import Scenario, simulate
+from rdlmpc.agents.rdlmpc_params import RDLMPCParams
+from rdlmpc.agents.reference import simulate
+from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
 
 RTOL = 1e-6
@@ -175,7 +176,7 @@ def test_closed_loop_same_with_both_backends():
 def test_central_mpc_backends_agree() -> None:
     """C-MPC through Clarabel directly equals C-MPC through cvxpy on one step (1e-6 relative:
     the same data reach Clarabel up to float64 round-off, with its 1e-8 stopping tolerances)."""
-    from rdlmpc.agents.methods import central_agent
+    from rdlmpc.agents.build import central_agent
     from rdlmpc.plant.model import discretise
     from rdlmpc.protocol.config import preset
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.base import LocalObservation
-from rdlmpc.agents.l1 import L1AdaptiveController, L1Params, design
+from rdlmpc.agents.l1 import L1AdaptiveController, design
+from rdlmpc.agents.l1_params import L1Params
 from rdlmpc.plant.model import ChainSpec, ConfigError, true_step, zoh
 
 SIGMA = np.array([0.3, -0.2])  # constant [matched, unmatched] disturbance

@@ -10,7 +10,8 @@ import pytest
 from scipy.linalg import expm, solve_continuous_are, solve_discrete_are
 
 from rdlmpc.agents.base import LocalObservation
-from rdlmpc.agents.l1 import L1AdaptiveController, L1Params, design, unmatched_basis
+from rdlmpc.agents.l1 import L1AdaptiveController, design, unmatched_basis
+from rdlmpc.agents.l1_params import L1Params
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.system import Agent, ConfigError, System, zoh
 

@@ -11,6 +11,9 @@ A module imports only from its own layer or below, and the modules import no cyc
 from __future__ import annotations
 
 import ast
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -124,3 +127,23 @@ def test_modules_and_functions_are_small() -> None:
                     long_.append(f"{name}.{node.name}: {n} lines")
     assert not big, f"modules of {MODULE_LINES} lines or more: {big}"
     assert not long_, f"functions over {FUNCTION_LINES} lines whose docstring does not say why: {long_}"
+
+
+#: The agents modules the configuration may load: the methods' names, the controllers' common types
+#: (``BACKENDS``) and each controller's params-only module. Any other (a controller, its solvers) it must not.
+CONFIG_MAY_LOAD = {"agents.methods", "agents.base"} | {m for m in MODULES if m.startswith("agents.")
+                                                         and m.endswith("_params")}
+
+
+@pytest.mark.timeout(60)
+def test_the_configuration_does_not_import_the_controllers() -> None:
+    """Checked in a fresh interpreter: what ``import rdlmpc.protocol.config`` leaves in ``sys.modules``."""
+    code = ("import json, sys; import rdlmpc.protocol.config; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('rdlmpc', 'cvxpy', 'clarabel'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
+    assert out.returncode == 0, out.stderr
+    loaded = json.loads(out.stdout)
+    assert not [m for m in loaded if m.split(".")[0] in ("cvxpy", "clarabel")], loaded
+    agents = {m.removeprefix("rdlmpc.") for m in loaded if m.startswith("rdlmpc.agents.")}
+    assert agents - CONFIG_MAY_LOAD == set(), f"the configuration imports controller modules: {sorted(agents - CONFIG_MAY_LOAD)}"
+    assert {"agents.rdlmpc_params", "agents.cmpc_params", "agents.dmpc_params", "agents.l1_params"} <= agents

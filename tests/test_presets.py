@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.base import CERTIFIED_STATUSES
-from rdlmpc.agents.cmpc import CMPCParams, CentralizedMPC
+from rdlmpc.agents.cmpc import CentralizedMPC
+from rdlmpc.agents.cmpc_params import CMPCParams
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import RECHECK_TOL, recheck
 from rdlmpc.plant.system import ConfigError, discretise

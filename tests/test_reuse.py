@@ -14,7 +14,8 @@ import pytest
 
 from rdlmpc.agents.base import STATUS_OPTIMAL, STATUS_REUSED
 from rdlmpc.agents.lmi import certified, lmi_blocks
-from rdlmpc.agents.rdlmpc import RDLMPCController, RDLMPCParams
+from rdlmpc.agents.rdlmpc import RDLMPCController
+from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
 from rdlmpc.protocol.config import preset

@@ -13,12 +13,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rdlmpc.agents.agent import LinkAgent
-from rdlmpc.agents.cmpc import CMPCParams, CentralizedMPC
+from rdlmpc.agents.cmpc import CentralizedMPC
+from rdlmpc.agents.cmpc_params import CMPCParams
 from rdlmpc.agents.dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
 from rdlmpc.agents.lmi import AgentLMI, lmi_blocks
 from rdlmpc.agents.methods import MethodParams
-from rdlmpc.agents.rdlmpc import RDLMPCParams
-from rdlmpc.agents.reference import Scenario, simulate
+from rdlmpc.agents.rdlmpc_params import RDLMPCParams
+from rdlmpc.agents.reference import simulate
+from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.system import Agent, ConfigError, Coupling, System, discretise, system_from_tables
 from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec, realise
