@@ -17,6 +17,7 @@ nodes, the recorder and the offline readers.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, ClassVar, Mapping
@@ -272,12 +273,35 @@ class Heartbeat(Message):
     stats: dict[str, int] = _f(_Counters(), "counters, e.g. rejected messages")
 
 
+def _run_event_v1(payload: dict) -> dict:
+    """A version-1 RunEvent payload as version 2. Version 1 had no ``counters``: a ``stopped`` event
+    carried them as a JSON object in its ``detail`` (``{"sent.Control": 30, ...}``); they are parsed
+    here, once, strictly (a detail that is not such an object is a ProtocolError naming it)."""
+    if "counters" in payload:
+        raise ProtocolError("RunEvent.counters", "unknown field in version 1")
+    detail = payload.get("detail")
+    out = {**payload, "v": RunEvent.VERSION, "counters": {}}
+    if payload.get("event") == "stopped" and isinstance(detail, str) and detail.startswith("{"):
+        where = "RunEvent.detail"
+        try:
+            counters = json.loads(detail)
+        except json.JSONDecodeError as exc:
+            raise ProtocolError(where, f"version 1 counters are not valid JSON ({exc.msg} at {exc.pos})") from None
+        except (ValueError, RecursionError) as exc:  # a number too long to convert; nesting too deep
+            raise ProtocolError(where, f"version 1 counters are not valid JSON ({type(exc).__name__})") from None
+        # the entries checked as the field's own (non-empty names, 64-bit ints >= 0), named as the detail
+        out["counters"] = _Counters().coerce(where, counters, {})
+        out["detail"] = ""
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class RunEvent(Message):
     """Life-cycle event of a node (started, ready, died, liveliness_lost, stopped)."""
 
     SCHEMA: ClassVar[str] = "rdlmpc.RunEvent"
     VERSION: ClassVar[int] = 2  # 2: the counters as their own field, not JSON in the detail
+    UPGRADES: ClassVar[Mapping[int, Callable[[dict], dict]]] = {1: _run_event_v1}
     TOPIC: ClassVar[str] = "events"
 
     node: str = _f(_Str(name=True), "node name")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping, Self
+from typing import Any, Callable, ClassVar, Mapping, Self
 
 import msgpack
 import numpy as np
@@ -50,6 +50,10 @@ class Message:
     LINK_DIM: ClassVar[str | None] = None
     #: minimum value of each dimension symbol
     DIM_MIN: ClassVar[Mapping[str, int]] = {}
+    #: The older versions this type still decodes (old recordings replay): version -> a function from
+    #: that version's payload to this version's, which raises ProtocolError on what it cannot convert.
+    #: The one place a version is upgraded; the result is then checked like any payload.
+    UPGRADES: ClassVar[Mapping[int, Callable[[dict], dict]]] = {}
 
     run: str = _f(_Str(name=True), "run id")
     k: int = _f(_Int(minimum=0), "tick")
@@ -279,7 +283,9 @@ class Message:
         if not _is_int(version):
             raise ProtocolError(f"{name}.v", f"expected int, got {_tname(version)}")
         if version != cls.VERSION:
-            raise ProtocolError(f"{name}.v", f"unsupported version {version}, expected {cls.VERSION}")
+            if version not in cls.UPGRADES:
+                raise ProtocolError(f"{name}.v", f"unsupported version {version}, expected {cls.VERSION}")
+            payload = cls.UPGRADES[version](payload)
         names = [fname for fname, _ in cls._specs()]
         for key in payload:
             if key not in ("schema", "v") and key not in names:

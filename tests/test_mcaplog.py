@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -393,3 +394,36 @@ def test_nan_view_is_null(tmp_path):
     assert views[0]["gamma"] is None and views[0]["Q"] == [[None, None], [None, None]]
     back = read_run(path).messages[0][2]
     assert math.isnan(back.gamma) and back == cert
+
+
+def test_a_version_1_recording_replays_its_run_events_counters(tmp_path):
+    """A file written before RunEvent v2 (its events on plain msgpack channels, valid, the stopped
+    events' counters as JSON in the detail) reads with the counters in their field, once, at decode;
+    a malformed v1 detail is one undecodable sample, counted, and the rest of the file reads."""
+    from mcap.writer import Writer
+
+    from rdlmpc.launch.replay import delivery
+
+    def v1(node: str, detail: str) -> bytes:
+        return msgpack.packb({"schema": "rdlmpc.RunEvent", "v": 1, "run": RUN, "k": 2, "node": node,
+                              "event": "stopped", "detail": detail}, use_bin_type=True)
+
+    ctrl = Control(run=RUN, k=0, link=0, u=[0.5], status="optimal", step_time=0.01, plan=np.zeros((0, 1)))
+    path = tmp_path / "v1.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        events = w.register_channel(key_for(RunEvent(run=RUN, k=2, node="agent-0", event="stopped", detail="")),
+                                   "msgpack", 0)
+        control = w.register_channel(key_for(ctrl), "msgpack", 0)
+        w.add_message(control, 1, ctrl.encode(), 1)
+        w.add_message(events, 2, v1("agent-0", json.dumps({"sent.Control": 1, "sent.RunEvent": 1})), 2)
+        w.add_message(events, 3, v1("agent-1", '{"sent.Control": "one"}'), 3)  # a malformed detail
+        w.finish()
+    log = read_run(path)
+    (_, _, ev), = log.of_type(RunEvent)
+    assert ev.node == "agent-0" and ev.counters == {"sent.Control": 1, "sent.RunEvent": 1} and ev.detail == ""
+    assert log.undecodable == 1 and len(log.messages) == 2
+    with pytest.raises(ProtocolError, match=r"^RunEvent\.detail\['sent\.Control'\]: expected int, got str$"):
+        decode_any(log.rejected[0][2])
+    assert delivery(log) == ({"Control": 1, "RunEvent": 1}, {"Control": 1, "RunEvent": 1}, ("agent-0",))

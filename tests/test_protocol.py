@@ -1017,3 +1017,44 @@ def test_an_estimate_converts_to_the_agents_outgoing_and_back_at_one_point() -> 
     assert {f.name for f in fields(Outgoing)} == {f.name for f in fields(Estimate)} - {"run", "link"}
     back = estimate_message(est.run, est.link, outgoing(est))
     assert back == est and bits(back.to_json_dict()) == bits(est.to_json_dict())
+
+
+# -- RunEvent version 1 (old recordings) -------------------------------------------------------
+#: A version-1 RunEvent as the transport wrote it before the counters had their own field
+#: (git show 8d932cb^:protocol/transport.py): no ``counters`` key, and a ``stopped`` event's
+#: counters as sorted JSON in its detail.
+V1_COUNTERS = {"rejected": 0, "sent.Control": 30, "sent.RunEvent": 1}
+
+
+def v1_event(**fields: Any) -> bytes:
+    payload = {"schema": "rdlmpc.RunEvent", "v": 1, "run": RUN, "k": 30, "node": "agent-0", "event": "stopped",
+               "detail": json.dumps(V1_COUNTERS, sort_keys=True)}
+    return msgpack.packb({**payload, **fields}, use_bin_type=True)
+
+
+def test_a_version_1_run_event_decodes_as_version_2_with_its_counters_parsed_once():
+    m = decode_any(v1_event())
+    assert type(m) is RunEvent and m.counters == V1_COUNTERS and m.detail == ""
+    assert m.sent() == {"Control": 30, "RunEvent": 1}
+    assert RunEvent.decode(v1_event()) == m  # the same upgrade point for a typed decode
+    assert msgpack.unpackb(m.encode())["v"] == 2  # re-encoded in today's version
+    other = decode_any(v1_event(event="died", detail="{exit code 3}"))  # other events: free text as it was
+    assert other.detail == "{exit code 3}" and other.counters == {}
+    assert decode_any(v1_event(detail="")).counters == {}  # a stopped event without counters
+
+
+@pytest.mark.parametrize("fields, expected", [
+    ({"detail": '{"sent.Control": 3'}, "RunEvent.detail: version 1 counters are not valid JSON ("),
+    ({"detail": '{"sent.Control": 3.5}'}, "RunEvent.detail['sent.Control']: expected int, got float"),
+    ({"detail": '{"sent.Control": -1}'}, "RunEvent.detail['sent.Control']: expected >= 0, got -1"),
+    ({"detail": '{"sent.Control": true}'}, "RunEvent.detail['sent.Control']: expected int, got bool"),
+    ({"detail": "{" * 100_000}, "RunEvent.detail: version 1 counters are not valid JSON ("),
+    ({"counters": {}}, "RunEvent.counters: unknown field in version 1"),
+    ({"detail": 7}, "RunEvent.detail: expected str, got int"),
+    ({"extra": 1}, "RunEvent.extra: unknown field"),
+    ({"v": 0}, "RunEvent.v: unsupported version 0, expected 2"),
+])
+def test_a_malformed_version_1_run_event_is_one_line_naming_the_field(fields, expected):
+    with pytest.raises(ProtocolError) as info:
+        decode_any(v1_event(**fields))
+    assert str(info.value).startswith(expected) and "\n" not in str(info.value)
