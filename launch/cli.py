@@ -422,60 +422,54 @@ def _error(exc: BaseException | str, code: int) -> int:
 
 
 def _dispatch(args: argparse.Namespace) -> int:
-    """Run the command ``args.cmd``."""
-    if args.cmd == "run":
-        return _run(args)
-    if args.cmd == "compare":
-        return _compare(args)
-    if args.cmd == "simulate":
-        return _simulate(args)
-    if args.cmd == "replay":
-        from .replay import format_summary, summarise
-        from .replay_plot import plot
+    """Run the command ``args.cmd``; anything else is one of the nodes."""
+    commands = {"run": _run, "compare": _compare, "simulate": _simulate, "replay": _replay, "config": _config_cmd,
+                "deploy": _deploy, "router": _router}
+    return commands.get(args.cmd, _node)(args)
 
-        _recording(args.file)
-        if args.plot:
-            _output_dir(args.plot, "--plot")
-        if args.export:
-            if args.export[0] == "parquet":  # before the directory is made: nothing is done without it
-                from .export import parquet_module
 
-                try:
-                    parquet_module()
-                except ImportError as exc:
-                    raise ConfigError(str(exc)) from None
-            _output_dir(args.export[1], "--export")
-        if args.republish:
-            if args.speed < 0:
-                raise ConfigError(f"--speed: must be >= 0, got {args.speed:g}")
-            _zenoh_config(args.zenoh_config)
-            _endpoints([args.connect] if args.connect else None, "--connect")
-        try:
-            summary = summarise(args.file)
-        except ValueError as exc:  # ProtocolError too: a file that is MCAP but not an rdlmpc recording
-            raise ConfigError(f"replay: {args.file}: {exc}") from None
-        print(format_summary(summary))
-        if args.plot:
-            for f in plot(args.file, args.plot, formats=tuple(args.format)):
-                print(f"wrote {f}")
-        if args.export:
-            from .export import export
+def _replay(args: argparse.Namespace) -> int:
+    """``rdlmpc replay``: every argument checked before the file is read, then the summary and
+    what was asked for (figures, export, republishing)."""
+    from .replay import format_summary, summarise
+    from .replay_plot import plot
 
-            for f in export(args.file, args.export[1], args.export[0]):
-                print(f"wrote {f}")
-        if args.republish:
-            from .replay import republish
+    _recording(args.file)
+    if args.plot:
+        _output_dir(args.plot, "--plot")
+    if args.export:
+        if args.export[0] == "parquet":  # before the directory is made: nothing is done without it
+            from .export import parquet_module
 
-            n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
-            print(f"republished {n} samples")
-        return 0
-    if args.cmd == "config":
-        return _config_cmd(args)
-    if args.cmd == "deploy":
-        return _deploy(args)
-    if args.cmd == "router":
-        return _router(args)
-    return _node(args)
+            try:
+                parquet_module()
+            except ImportError as exc:
+                raise ConfigError(str(exc)) from None
+        _output_dir(args.export[1], "--export")
+    if args.republish:
+        if args.speed < 0:
+            raise ConfigError(f"--speed: must be >= 0, got {args.speed:g}")
+        _zenoh_config(args.zenoh_config)
+        _endpoints([args.connect] if args.connect else None, "--connect")
+    try:
+        summary = summarise(args.file)
+    except ValueError as exc:  # ProtocolError too: a file that is MCAP but not an rdlmpc recording
+        raise ConfigError(f"replay: {args.file}: {exc}") from None
+    print(format_summary(summary))
+    if args.plot:
+        for f in plot(args.file, args.plot, formats=tuple(args.format)):
+            print(f"wrote {f}")
+    if args.export:
+        from .export import export
+
+        for f in export(args.file, args.export[1], args.export[0]):
+            print(f"wrote {f}")
+    if args.republish:
+        from .replay import republish
+
+        n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
+        print(f"republished {n} samples")
+    return 0
 
 
 def _node(args: argparse.Namespace) -> int:

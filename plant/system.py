@@ -34,7 +34,7 @@ import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
 from itertools import product
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
@@ -216,6 +216,23 @@ class Coupling:
     __hash__ = None  # type: ignore[assignment]
 
 
+def _stacked(size: str) -> tuple[cached_property, property]:
+    """For a :class:`System`: the slices of every agent's ``size`` (``n_x``, ``n_u``, ...) in the
+    stacked vector, computed once, and the stacked vector's length."""
+
+    def slices(self: "System") -> tuple[slice, ...]:
+        out, at = [], 0
+        for a in self.agents:
+            out.append(slice(at, at + getattr(a, size)))
+            at += getattr(a, size)
+        return tuple(out)
+
+    def total(self: "System") -> int:
+        return sum(getattr(a, size) for a in self.agents)
+
+    return cached_property(slices), property(total)
+
+
 @dataclass(frozen=True, eq=False)
 class System:
     """Agents, directed couplings and the time domain; validated on construction.
@@ -306,44 +323,11 @@ class System:
                 return mats[l] if len(mats) > 1 else mats[0]
         return np.zeros((self.agents[i].n_x, self.agents[j].n_x))
 
-    def _offsets(self, sizes: Iterable[int]) -> tuple[slice, ...]:
-        out, at = [], 0
-        for s in sizes:
-            out.append(slice(at, at + s))
-            at += s
-        return tuple(out)
-
-    @cached_property
-    def state_slices(self) -> tuple[slice, ...]:
-        return self._offsets(a.n_x for a in self.agents)
-
-    @cached_property
-    def input_slices(self) -> tuple[slice, ...]:
-        return self._offsets(a.n_u for a in self.agents)
-
-    @cached_property
-    def output_slices(self) -> tuple[slice, ...]:
-        return self._offsets(a.n_y for a in self.agents)
-
-    @cached_property
-    def weight_slices(self) -> tuple[slice, ...]:
-        return self._offsets(a.n_vertices for a in self.agents)
-
-    @property
-    def n_states(self) -> int:
-        return sum(a.n_x for a in self.agents)
-
-    @property
-    def n_inputs(self) -> int:
-        return sum(a.n_u for a in self.agents)
-
-    @property
-    def n_outputs(self) -> int:
-        return sum(a.n_y for a in self.agents)
-
-    @property
-    def n_weights(self) -> int:
-        return sum(a.n_vertices for a in self.agents)
+    # Where each agent's entries stand in the stacked vectors, and their lengths, per agent dimension.
+    state_slices, n_states = _stacked("n_x")
+    input_slices, n_inputs = _stacked("n_u")
+    output_slices, n_outputs = _stacked("n_y")
+    weight_slices, n_weights = _stacked("n_vertices")
 
     @property
     def n_whole_vertices(self) -> int:

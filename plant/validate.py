@@ -30,16 +30,27 @@ def _frozen(a: Array) -> Array:
     return a
 
 
-def as_matrix(where: str, value: Any, shape: tuple[int | None, int | None] | None = None) -> Array:
-    """A finite 2-D float matrix from nested lists, checked against ``shape`` (None: any length)."""
+def _floats(where: str, value: Any, ndim: int, what: str, what_ndim: str) -> Array:
+    """``value`` as a float array of ``ndim`` dimensions; the errors say ``what`` was expected
+    (``what_ndim`` when it has the wrong number of dimensions)."""
     try:
         a = np.array(value, dtype=float)
     except (TypeError, ValueError):
-        raise ConfigError(f"{where}: expected a matrix (a list of rows of numbers), got {_show(value)}") from None
-    if a.ndim != 2:
-        raise ConfigError(f"{where}: expected a matrix (a list of rows), got an array of {a.ndim} dimension(s)")
+        raise ConfigError(f"{where}: expected {what}, got {_show(value)}") from None
+    if a.ndim != ndim:
+        raise ConfigError(f"{where}: expected {what_ndim}, got an array of {a.ndim} dimension(s)")
+    return a
+
+
+def _finite(where: str, a: Array) -> Array:
     if not np.all(np.isfinite(a)):
         raise ConfigError(f"{where}: entries must be finite")
+    return a
+
+
+def as_matrix(where: str, value: Any, shape: tuple[int | None, int | None] | None = None) -> Array:
+    """A finite 2-D float matrix from nested lists, checked against ``shape`` (None: any length)."""
+    a = _finite(where, _floats(where, value, 2, "a matrix (a list of rows of numbers)", "a matrix (a list of rows)"))
     if shape is not None:
         for axis, (want, got) in enumerate(zip(shape, a.shape)):
             if want is not None and want != got:
@@ -53,17 +64,10 @@ def as_vector(where: str, value: Any, length: int | None = None) -> Array:
         raise ConfigError(f"{where}: expected numbers, got {value!r}")
     if isinstance(value, (int, float)) and length is not None:
         value = [float(value)] * length
-    try:
-        a = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: expected a list of numbers, got {_show(value)}") from None
-    if a.ndim != 1:
-        raise ConfigError(f"{where}: expected a list of numbers, got an array of {a.ndim} dimension(s)")
+    a = _floats(where, value, 1, "a list of numbers", "a list of numbers")
     if length is not None and a.shape[0] != length:
         raise ConfigError(f"{where}: expected {length} values, got {a.shape[0]}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{where}: entries must be finite")
-    return _frozen(a)
+    return _frozen(_finite(where, a))
 
 
 def as_covariance(where: str, value: Any, size: int, *, definite: bool = False) -> Array:
@@ -90,8 +94,7 @@ def as_covariance(where: str, value: Any, size: int, *, definite: bool = False) 
         else:
             raise ConfigError(f"{where}: expected a number, {size} variances or a {size}x{size} matrix, "
                               f"got shape {a.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ConfigError(f"{where}: entries must be finite")
+    _finite(where, m)
     scale = max(1.0, float(np.abs(m).max()) if m.size else 1.0)
     if not np.allclose(m, m.T, rtol=0, atol=SYM_RTOL * scale):
         raise ConfigError(f"{where}: must be symmetric")

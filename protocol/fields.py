@@ -17,7 +17,7 @@ import math
 import re
 import sys
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, NamedTuple
+from typing import Any, Callable, ClassVar, Mapping, NamedTuple
 
 import msgpack
 import numpy as np
@@ -162,19 +162,48 @@ class _Spec:
 
 
 @dataclass(frozen=True)
-class _Int(_Spec):
-    minimum: int | None = None
-    link: bool = False  # a link index: checked against n_links on decode
+class _Number(_Spec):
+    """A scalar of one exact type with an optional lower bound (``minimum``).
+
+    The fast path takes a value of exactly ``_TYPE`` (bool, an int subclass, and numpy scalars
+    take the exact path) in ``[max(minimum, _LOW), _HIGH]``: for floats NaN fails both
+    comparisons and +-inf one of them, so it takes finite values only.
+    """
+
+    _TYPE: ClassVar[type]
+    _LOW: ClassVar[float]
+    _HIGH: ClassVar[float]
+
+    minimum: float | None = None
 
     def __post_init__(self) -> None:
-        lo = _INT64_MIN if self.minimum is None else max(self.minimum, _INT64_MIN)
+        lo = self._LOW if self.minimum is None else max(self.minimum, self._LOW)
         object.__setattr__(self, "_lo", lo)  # lowest value the fast path takes
+        object.__setattr__(self, "_exact", self._TYPE)  # an instance attribute: as fast to read as _lo
 
     def coerce(self, owner, value, dims):
-        # exact type: bool (an int subclass) and numpy ints take the exact path
-        if type(value) is int and self._lo <= value <= _INT64_MAX:
+        if type(value) is self._exact and self._lo <= value <= self._HIGH:
             return value
         return self._coerce_exact(owner, value, dims)
+
+    def _json_type(self, view: bool) -> Any:
+        raise NotImplementedError
+
+    def schema(self, view):
+        s: dict[str, Any] = {"type": self._json_type(view)}
+        if self.minimum is not None:
+            s["minimum"] = self.minimum
+        return s
+
+
+@dataclass(frozen=True)
+class _Int(_Number):
+    _TYPE: ClassVar[type] = int
+    _LOW: ClassVar[float] = _INT64_MIN
+    _HIGH: ClassVar[float] = _INT64_MAX
+
+    minimum: int | None = None
+    link: bool = False  # a link index: checked against n_links on decode
 
     def _coerce_exact(self, owner, value, dims):
         if not _is_int(value):
@@ -186,27 +215,17 @@ class _Int(_Spec):
             raise ProtocolError(owner, f"expected >= {self.minimum}, got {value}")
         return value
 
-    def schema(self, view):
-        s: dict[str, Any] = {"type": "integer"}
-        if self.minimum is not None:
-            s["minimum"] = self.minimum
-        return s
+    def _json_type(self, view):
+        return "integer"
 
 
 @dataclass(frozen=True)
-class _Float(_Spec):
+class _Float(_Number):
+    _TYPE: ClassVar[type] = float
+    _LOW: ClassVar[float] = -_FLOAT_MAX
+    _HIGH: ClassVar[float] = _FLOAT_MAX
+
     nan_ok: bool = False
-    minimum: float | None = None
-
-    def __post_init__(self) -> None:
-        lo = -_FLOAT_MAX if self.minimum is None else max(self.minimum, -_FLOAT_MAX)
-        object.__setattr__(self, "_lo", lo)  # lowest value the fast path takes
-
-    def coerce(self, owner, value, dims):
-        # finite and >= minimum: NaN fails both comparisons, +-inf one of them
-        if type(value) is float and self._lo <= value <= _FLOAT_MAX:
-            return value
-        return self._coerce_exact(owner, value, dims)
 
     def _coerce_exact(self, owner, value, dims):
         if not _is_real(value):
@@ -225,11 +244,8 @@ class _Float(_Spec):
     def to_json(self, value):
         return value if math.isfinite(value) else None
 
-    def schema(self, view):
-        s: dict[str, Any] = {"type": ["number", "null"] if (view and self.nan_ok) else "number"}
-        if self.minimum is not None:
-            s["minimum"] = self.minimum
-        return s
+    def _json_type(self, view):
+        return ["number", "null"] if (view and self.nan_ok) else "number"
 
     def same(self, a, b):
         return np.float64(a).view(np.uint64) == np.float64(b).view(np.uint64)

@@ -124,32 +124,30 @@ def _check_link(link: object) -> int:
     return link
 
 
+def _check_topic(topic: str, topics: tuple[str, ...]) -> str:
+    if topic not in topics:
+        raise ProtocolError("topic", f"expected one of {topics}, got {topic!r}")
+    return topic
+
+
 def link_key(run: str, link: int, topic: str) -> str:
     """``rdlmpc/<run>/v1/link/<link>/<topic>``."""
-    if topic not in LINK_TOPICS:
-        raise ProtocolError("topic", f"expected one of {LINK_TOPICS}, got {topic!r}")
-    return f"{run_prefix(run)}/link/{_check_link(link)}/{topic}"
+    return f"{run_prefix(run)}/link/{_check_link(link)}/{_check_topic(topic, LINK_TOPICS)}"
 
 
 def link_wildcard(run: str, topic: str) -> str:
     """``rdlmpc/<run>/v1/link/*/<topic>``: one topic of every link."""
-    if topic not in LINK_TOPICS:
-        raise ProtocolError("topic", f"expected one of {LINK_TOPICS}, got {topic!r}")
-    return f"{run_prefix(run)}/link/*/{topic}"
+    return f"{run_prefix(run)}/link/*/{_check_topic(topic, LINK_TOPICS)}"
 
 
 def plant_key(run: str, topic: str) -> str:
     """``rdlmpc/<run>/v1/plant/<topic>``."""
-    if topic not in PLANT_TOPICS:
-        raise ProtocolError("topic", f"expected one of {PLANT_TOPICS}, got {topic!r}")
-    return f"{run_prefix(run)}/plant/{topic}"
+    return f"{run_prefix(run)}/plant/{_check_topic(topic, PLANT_TOPICS)}"
 
 
 def central_key(run: str, topic: str) -> str:
     """``rdlmpc/<run>/v1/central/<topic>``."""
-    if topic not in CENTRAL_TOPICS:
-        raise ProtocolError("topic", f"expected one of {CENTRAL_TOPICS}, got {topic!r}")
-    return f"{run_prefix(run)}/central/{topic}"
+    return f"{run_prefix(run)}/central/{_check_topic(topic, CENTRAL_TOPICS)}"
 
 
 def agent_node(link: int) -> str:

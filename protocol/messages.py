@@ -19,8 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
-from typing import Any, Callable, ClassVar, Mapping
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 
@@ -61,10 +60,7 @@ from .fields import (
     validate_node,
     validate_run,
 )
-from .wire import (
-    Message,
-    _unpack,
-)
+from .wire import Message, _unpack, link_field, links_field, message_type
 
 
 # --------------------------------------------------------------------------
@@ -72,30 +68,22 @@ from .wire import (
 # --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("measurement", version=2, dims={"ny": 1})
 class Measurement(Message):
     """Output y_i(k) of link i, published by the plant."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.Measurement"
-    VERSION: ClassVar[int] = 2
-    TOPIC: ClassVar[str] = "measurement"
-    DIM_MIN: ClassVar[Mapping[str, int]] = {"ny": 1}
 
-    link: int = _f(_Int(minimum=0, link=True), "link index")
+    link: int = link_field()
     y: np.ndarray = _f(_Array(("ny",)), "measured output y_i(k), shape (n_y,)")
     t: float = _f(_Float(), "simulation time [s]")
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("estimate", version=2, dims={"n": 1, "ny": 1})
 class Estimate(Message):
     """What a neighbour needs from agent i for the distributed Kalman filter (eq. 28-30)."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.Estimate"
-    VERSION: ClassVar[int] = 2
-    TOPIC: ClassVar[str] = "estimate"
-    DIM_MIN: ClassVar[Mapping[str, int]] = {"n": 1, "ny": 1}
 
-    link: int = _f(_Int(minimum=0, link=True), "link index")
+    link: int = link_field()
     x_prior: np.ndarray = _f(_Array(("n",)), "prior state estimate x_i(k|k-1), shape (n_x,)")
     innovation: np.ndarray = _f(_Array(("ny",)), "innovation y_i - C x_i(k|k-1), shape (n_y,)")
     sigma: np.ndarray = _f(_Array(("n", "n")), "prior covariance (symmetric), shape (n_x, n_x)")
@@ -122,16 +110,12 @@ class Estimate(Message):
             raise ProtocolError("Estimate.sigma", "expected a symmetric matrix")
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("control", version=2, dims={"m": 1})
 class Control(Message):
     """Input u_i(k) computed by agent i."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.Control"
-    VERSION: ClassVar[int] = 2
-    TOPIC: ClassVar[str] = "control"
-    DIM_MIN: ClassVar[Mapping[str, int]] = {"m": 1}
 
-    link: int = _f(_Int(minimum=0, link=True), "link index")
+    link: int = link_field()
     u: np.ndarray = _f(_Array(("m",)), "control input, shape (m,)")
     status: str = _f(_Str(), "controller status ('' allowed)")
     step_time: float = _f(_Float(minimum=0.0), "wall time of the agent's step that produced u [s]")
@@ -139,7 +123,7 @@ class Control(Message):
                                                "what the plant applies if the next inputs miss (H = 0: none)")
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("plan", version=1, dims={"n": 1})
 class Plan(Message):
     """Agent i's plan after cooperative iterate q of tick k (``rd_lmpc.iterations > 1``).
 
@@ -148,12 +132,8 @@ class Plan(Message):
     iterates within tick k, told apart by ``iteration``.
     """
 
-    SCHEMA: ClassVar[str] = "rdlmpc.Plan"
-    VERSION: ClassVar[int] = 1
-    TOPIC: ClassVar[str] = "plan"
-    DIM_MIN: ClassVar[Mapping[str, int]] = {"n": 1}
 
-    link: int = _f(_Int(minimum=0, link=True), "link index")
+    link: int = link_field()
     iteration: int = _f(_Int(minimum=0), "cooperative iterate q of tick k this plan is (0: the first plan)")
     plan: np.ndarray = _f(_Array((None, "n")), "predicted states x_i(k+1..k+H | k) of the iterate, shape (H, n_x)")
     terminal_weight: np.ndarray = _f(_Array(("n", "n"), nan_ok=True),
@@ -170,16 +150,12 @@ def _has_nan(value: float | np.ndarray) -> bool:
     return not math.isfinite(_finite_hint(value)) and bool(np.isnan(value).any())
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("certificate", version=2, dims={"n": 1, "m": 1})
 class Certificate(Message):
     """Per-tick robustness certificate of agent i (link -1: the central controller)."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.Certificate"
-    VERSION: ClassVar[int] = 2
-    TOPIC: ClassVar[str] = "certificate"
-    DIM_MIN: ClassVar[Mapping[str, int]] = {"n": 1, "m": 1}
 
-    link: int = _f(_Int(minimum=-1, link=True), "link index, -1 for the central controller")
+    link: int = link_field("link index, -1 for the central controller", minimum=-1)
     gamma: float = _f(_Float(nan_ok=True), "LMI objective gamma")
     Q: np.ndarray = _f(_Array(("n", "n"), nan_ok=True), "Q, shape (n, n)")
     F: np.ndarray = _f(_Array(("m", "n"), nan_ok=True), "feedback gain F, shape (m, n)")
@@ -194,10 +170,7 @@ class Certificate(Message):
     solve_time: float = _f(_Float(minimum=0.0), "solver wall time [s]")
     step_time: float = _f(_Float(minimum=0.0), "wall time of the whole agent step [s]")
     detail: str = _f(_Str(), "free text")
-    neighbours_missing: tuple[int, ...] = _f(
-        _List(_Int(minimum=0, link=True), unique=True),
-        "neighbours whose estimate was missing at the deadline",
-    )
+    neighbours_missing: tuple[int, ...] = links_field("neighbours whose estimate was missing at the deadline")
     applied: str = _f(_Str(), "input applied: 'qp', 'law' (u = F x + K z), 'none' (u = 0); '' for C-MPC")
     margin: float = _f(_Float(nan_ok=True),
                        "margin of inequality (*) at the applied input, worst vertex and ||z||^2 <= beta "
@@ -218,14 +191,10 @@ class Certificate(Message):
                 )
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("truth", version=2, dims={"X": 1, "W": 1, "Y": 1})
 class PlantTruth(Message):
     """True plant state and noises at tick k (analysis only)."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.PlantTruth"
-    VERSION: ClassVar[int] = 2
-    TOPIC: ClassVar[str] = "truth"
-    DIM_MIN: ClassVar[Mapping[str, int]] = {"X": 1, "W": 1, "Y": 1}
 
     x: np.ndarray = _f(_Array(("X",)), "true state of every agent, stacked, shape (n_states,)")
     weights: np.ndarray = _f(_Array(("W",)), "uncertainty weights lambda_i(k) of every agent, stacked")
@@ -235,37 +204,24 @@ class PlantTruth(Message):
     t: float = _f(_Float(), "simulation time [s]")
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("stats", version=3, dims={"U": 1})
 class PlantStats(Message):
     """What the plant applied at tick k and its deadline bookkeeping."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.PlantStats"
-    VERSION: ClassVar[int] = 3
-    TOPIC: ClassVar[str] = "stats"
-    DIM_MIN: ClassVar[Mapping[str, int]] = {"U": 1}
 
     u_applied: np.ndarray = _f(_Array(("U",)), "inputs applied, every agent's stacked, shape (n_inputs,)")
-    held: tuple[int, ...] = _f(
-        _List(_Int(minimum=0, link=True), unique=True), "links whose input was held"
-    )
-    zeroed: tuple[int, ...] = _f(
-        _List(_Int(minimum=0, link=True), unique=True), "links whose input was zeroed"
-    )
-    planned: tuple[int, ...] = _f(
-        _List(_Int(minimum=0, link=True), unique=True),
-        "links whose input missed and came from their last plan (Control.plan)",
-    )
+    held: tuple[int, ...] = links_field("links whose input was held")
+    zeroed: tuple[int, ...] = links_field("links whose input was zeroed")
+    planned: tuple[int, ...] = links_field("links whose input missed and came from their last plan (Control.plan)")
     deadline_misses_total: int = _f(_Int(minimum=0), "deadline misses so far")
     tick_wall: float = _f(_Float(), "wall time of the tick [s]")
     stage_cost: float = _f(_Float(), "stage cost at tick k")
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("heartbeat")
 class Heartbeat(Message):
     """Periodic liveness and counters of one node."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.Heartbeat"
-    TOPIC: ClassVar[str] = "heartbeat"
 
     node: str = _f(_Str(name=True), "node name, e.g. 'agent-0'")
     seq: int = _f(_Int(minimum=0), "heartbeat sequence number")
@@ -295,14 +251,11 @@ def _run_event_v1(payload: dict) -> dict:
     return out
 
 
-@dataclass(frozen=True, eq=False)
+# version 2: the counters as their own field, not JSON in the detail
+@message_type("events", version=2, upgrades={1: _run_event_v1})
 class RunEvent(Message):
     """Life-cycle event of a node (started, ready, died, liveliness_lost, stopped)."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.RunEvent"
-    VERSION: ClassVar[int] = 2  # 2: the counters as their own field, not JSON in the detail
-    UPGRADES: ClassVar[Mapping[int, Callable[[dict], dict]]] = {1: _run_event_v1}
-    TOPIC: ClassVar[str] = "events"
 
     node: str = _f(_Str(name=True), "node name")
     event: str = _f(_Str(), "event name")
@@ -315,12 +268,10 @@ class RunEvent(Message):
         return {name[len("sent."):]: int(n) for name, n in self.counters.items() if name.startswith("sent.")}
 
 
-@dataclass(frozen=True, eq=False)
+@message_type("log")
 class NodeLog(Message):
     """A log record of a node (WARNING and above), forwarded by its handler (protocol/nodelog.py)."""
 
-    SCHEMA: ClassVar[str] = "rdlmpc.NodeLog"
-    TOPIC: ClassVar[str] = "log"
 
     node: str = _f(_Str(name=True), "node name")
     level: int = _f(_Int(minimum=0), "Python logging level (30 WARNING, 40 ERROR, 50 CRITICAL)")

@@ -221,11 +221,7 @@ class Message:
         -------
         bytes
         """
-        payload: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
-        values = self.__dict__
-        for fname, to_wire in self._layout().wire:
-            payload[fname] = values[fname] if to_wire is None else to_wire(values[fname])
-        return msgpack.packb(payload, use_bin_type=True)
+        return msgpack.packb(self._mapped(self._layout().wire), use_bin_type=True)
 
     @classmethod
     def decode(
@@ -303,10 +299,14 @@ class Message:
         -------
         dict
         """
+        return self._mapped(self._layout().json)
+
+    def _mapped(self, converters: tuple[tuple[str, Callable[[Any], Any] | None], ...]) -> dict[str, Any]:
+        """The envelope and every field through its converter (None: as held), in field order."""
         out: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
         values = self.__dict__
-        for fname, to_json in self._layout().json:
-            out[fname] = values[fname] if to_json is None else to_json(values[fname])
+        for fname, convert in converters:
+            out[fname] = values[fname] if convert is None else convert(values[fname])
         return out
 
     @classmethod
@@ -359,6 +359,36 @@ class Message:
         )
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
+
+
+def message_type(topic: str, *, version: int = 1, dims: Mapping[str, int] | None = None,
+                 upgrades: Mapping[int, Callable[[dict], dict]] | None = None) -> Callable[[type], type]:
+    """Declare a :class:`Message` subclass: what every type says, said once.
+
+    It becomes a frozen dataclass with the base's bit-exact equality (``eq=False``), whose schema is
+    ``rdlmpc.<ClassName>``; ``topic`` is the last chunk of its key, ``version`` its wire version,
+    ``dims`` the minimum of each dimension symbol and ``upgrades`` its older versions' converters
+    (:attr:`Message.UPGRADES`).
+    """
+
+    def declare(cls: type) -> type:
+        cls.SCHEMA = f"rdlmpc.{cls.__name__}"
+        cls.VERSION, cls.TOPIC = version, topic
+        cls.DIM_MIN = dict(dims or {})
+        cls.UPGRADES = dict(upgrades or {})
+        return dataclass(frozen=True, eq=False)(cls)
+
+    return declare
+
+
+def link_field(doc: str = "link index", *, minimum: int = 0) -> Any:
+    """A message's link index (checked against the run's links on decode)."""
+    return _f(_Int(minimum=minimum, link=True), doc)
+
+
+def links_field(doc: str) -> Any:
+    """A list of distinct link indices."""
+    return _f(_List(_Int(minimum=0, link=True), unique=True), doc)
 
 
 def _spec_min(spec: _Spec) -> int | None:

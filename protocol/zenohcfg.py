@@ -90,10 +90,20 @@ def _base(zenoh_config_file: str | Path | None) -> zenoh.Config:
     return zenoh.Config.from_file(str(zenoh_config_file))
 
 
-def _no_scouting(conf: zenoh.Config) -> None:
-    _set(conf, "scouting/multicast/enabled", False)
-    _set(conf, "scouting/gossip/enabled", False)
-    _set(conf, "scouting/delay", 0)
+#: Scouting off in every config: no multicast, no gossip, no delay (the endpoints are explicit).
+NO_SCOUTING: dict[str, Any] = {"scouting/multicast/enabled": False, "scouting/gossip/enabled": False,
+                               "scouting/delay": 0}
+
+
+def _config(zenoh_config_file: str | Path | None, extra: Mapping[str, Any] | None,
+            ours: Mapping[str, Any]) -> zenoh.Config:
+    """The base config (file or default), then ``extra``, then ``ours`` and :data:`NO_SCOUTING`,
+    which win over both."""
+    conf = _base(zenoh_config_file)
+    for settings in (extra or {}, ours, NO_SCOUTING):  # in this order: a later key wins
+        for key, value in settings.items():
+            _set(conf, key, value)
+    return conf
 
 
 def client_config(
@@ -127,16 +137,10 @@ def client_config(
     """
     if not connect:
         raise ValueError("client_config needs at least one router endpoint")
-    conf = _base(zenoh_config_file)
-    for key, value in (extra or {}).items():
-        _set(conf, key, value)
-    _set(conf, "mode", mode)
-    _set(conf, "connect/endpoints", list(connect))
-    _set(conf, "listen/endpoints", [])
+    ours: dict[str, Any] = {"mode": mode, "connect/endpoints": list(connect), "listen/endpoints": []}
     if connect_timeout is not None:
-        _set(conf, "connect/timeout_ms", max(0, int(connect_timeout * 1000)))
-    _no_scouting(conf)
-    return conf
+        ours["connect/timeout_ms"] = max(0, int(connect_timeout * 1000))
+    return _config(zenoh_config_file, extra, ours)
 
 
 def router_config(
@@ -155,14 +159,8 @@ def router_config(
     """
     if not listen:
         raise ValueError("router_config needs at least one listen endpoint")
-    conf = _base(zenoh_config_file)
-    for key, value in (extra or {}).items():
-        _set(conf, key, value)
-    _set(conf, "mode", "router")
-    _set(conf, "listen/endpoints", list(listen))
-    _set(conf, "connect/endpoints", list(connect or []))
-    _no_scouting(conf)
-    return conf
+    return _config(zenoh_config_file, extra,
+                   {"mode": "router", "listen/endpoints": list(listen), "connect/endpoints": list(connect or [])})
 
 
 def free_port(host: str = "127.0.0.1") -> int:
