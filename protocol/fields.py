@@ -161,6 +161,16 @@ class _Spec:
         return type(a) is type(b) and a == b
 
 
+def _json_schema(json_type: Any, **optional: Any) -> dict[str, Any]:
+    """A field's JSON Schema: ``{"type": json_type}`` and the ``optional`` keywords that are not None."""
+    return {"type": json_type, **{key: value for key, value in optional.items() if value is not None}}
+
+
+def _json_number(nullable: bool) -> Any:
+    """A float's JSON type: NaN is ``null`` in the JSON view of a NaN-capable field."""
+    return ["number", "null"] if nullable else "number"
+
+
 @dataclass(frozen=True)
 class _Number(_Spec):
     """A scalar of one exact type with an optional lower bound (``minimum``).
@@ -178,11 +188,13 @@ class _Number(_Spec):
 
     def __post_init__(self) -> None:
         lo = self._LOW if self.minimum is None else max(self.minimum, self._LOW)
-        object.__setattr__(self, "_lo", lo)  # lowest value the fast path takes
-        object.__setattr__(self, "_exact", self._TYPE)  # an instance attribute: as fast to read as _lo
+        # the fast path's bounds and type as instance attributes: read as fast as a module constant
+        object.__setattr__(self, "_lo", lo)
+        object.__setattr__(self, "_hi", self._HIGH)
+        object.__setattr__(self, "_exact", self._TYPE)
 
     def coerce(self, owner, value, dims):
-        if type(value) is self._exact and self._lo <= value <= self._HIGH:
+        if type(value) is self._exact and self._lo <= value <= self._hi:
             return value
         return self._coerce_exact(owner, value, dims)
 
@@ -190,10 +202,7 @@ class _Number(_Spec):
         raise NotImplementedError
 
     def schema(self, view):
-        s: dict[str, Any] = {"type": self._json_type(view)}
-        if self.minimum is not None:
-            s["minimum"] = self.minimum
-        return s
+        return _json_schema(self._json_type(view), minimum=self.minimum)
 
 
 @dataclass(frozen=True)
@@ -245,7 +254,7 @@ class _Float(_Number):
         return value if math.isfinite(value) else None
 
     def _json_type(self, view):
-        return ["number", "null"] if (view and self.nan_ok) else "number"
+        return _json_number(view and self.nan_ok)
 
     def same(self, a, b):
         return np.float64(a).view(np.uint64) == np.float64(b).view(np.uint64)
@@ -270,10 +279,7 @@ class _Str(_Spec):
         return str(value)
 
     def schema(self, view):
-        s: dict[str, Any] = {"type": "string"}
-        if self.name:
-            s["pattern"] = RUN_PATTERN
-        return s
+        return _json_schema("string", pattern=RUN_PATTERN if self.name else None)
 
 
 @dataclass(frozen=True)
@@ -289,7 +295,7 @@ class _Bool(_Spec):
         return bool(value)
 
     def schema(self, view):
-        return {"type": "boolean"}
+        return _json_schema("boolean")
 
 
 @functools.lru_cache(maxsize=None)  # a handful of spec strings, parsed once each
@@ -479,14 +485,11 @@ class _Array(_Spec):
         return value.tolist()
 
     def schema(self, view):
-        item: dict[str, Any] = {"type": ["number", "null"] if (view and self.nan_ok) else "number"}
+        item = _json_schema(_json_number(view and self.nan_ok))
         for d in reversed(self.shape):
-            s: dict[str, Any] = {"type": "array", "items": item}
             p = _parse_dim(d)
-            if isinstance(p, int):
-                s["minItems"] = p
-                s["maxItems"] = p
-            item = s
+            fixed = p if isinstance(p, int) else None
+            item = _json_schema("array", items=item, minItems=fixed, maxItems=fixed)
         item["description"] = "float64 array, shape (" + ", ".join(
             "any" if d is None else str(d) for d in self.shape
         ) + ("," if len(self.shape) == 1 else "") + ")"
@@ -605,10 +608,7 @@ class _List(_Spec):
         return list(value)
 
     def schema(self, view):
-        s: dict[str, Any] = {"type": "array", "items": self.item.schema(view)}
-        if self.unique:
-            s["uniqueItems"] = True
-        return s
+        return _json_schema("array", items=self.item.schema(view), uniqueItems=True if self.unique else None)
 
 
 @dataclass(frozen=True)
