@@ -24,7 +24,7 @@ Pure code: numpy only (besides :mod:`.system`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -137,6 +137,51 @@ def _pull(K: Array, D: Array, m: float) -> Array:
     return A
 
 
+#: The checks the generators share, by field: ``(where, value, spec) -> the value held``.
+_SHARED_CHECKS = {
+    "mass": lambda where, v, spec: _pattern(where, v, "mass"),
+    "mass_uncertainty": lambda where, v, spec: _fraction(where, v),
+    "damping": lambda where, v, spec: _nonnegative(where, v, "damping"),
+    "u_max": lambda where, v, spec: _positive(where, v, "the input bound"),
+    "displacement": lambda where, v, spec: _nonnegative(where, v, "the displacement"),
+    "M": lambda where, v, spec: _weights(where, v, spec.NX),
+    "R": lambda where, v, spec: _positive(where, v, "the input weight"),
+}
+
+
+class _Generator:
+    """What the three generators share: their table, the shared checks, the table back, an agent."""
+
+    TABLE: str  # the config table, e.g. "grid"
+    NX: int
+    NU: int
+    #: Fields given as a number or a pattern cycled over the agents, written back as given.
+    PATTERNS = ("mass",)
+
+    def _set(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)  # a frozen dataclass, normalised in __post_init__
+
+    def _check(self, *names: str) -> None:
+        """The shared checks of ``names``, in that order (the first wrong field is the one named)."""
+        for name in names:
+            self._set(name, _SHARED_CHECKS[name](f"{self.TABLE}.{name}", getattr(self, name), self))
+
+    def as_config(self) -> dict:
+        """The config table (patterns as given, so another count cycles them), in field order."""
+        out: dict[str, Any] = {}
+        for f in fields(self):  # type: ignore[arg-type]  # every subclass is a dataclass
+            v = getattr(self, f.name)
+            out[f.name] = _scalar_or_list(v) if f.name in self.PATTERNS else list(v) if isinstance(v, tuple) else v
+        return out
+
+    def _agent(self, name: str, A: tuple[Array, ...], B: tuple[Array, ...], x0: list[float], *, C: Array,
+               state_names: tuple[str, ...], input_names: tuple[str, ...]) -> Agent:
+        """An agent with this generator's weights ``diag(M)``, ``R I`` and bound ``u_max`` on every input."""
+        return Agent(name=name, A=A, B=B, C=C, M=np.diag(self.M), R=self.R * np.eye(self.NU),  # type: ignore[attr-defined]
+                     u_max=[self.u_max] * self.NU, x0=x0, state_names=state_names,  # type: ignore[attr-defined]
+                     input_names=input_names)
+
+
 # -- 1. vehicle platoon ------------------------------------------------------------------------
 PLATOON_STATES = ("gap_error", "speed_error", "force")
 PLATOON_INPUTS = ("force_cmd",)
@@ -145,7 +190,7 @@ C_PLATOON = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 @dataclass(frozen=True)
-class PlatoonSpec:
+class PlatoonSpec(_Generator):
     """A platoon of ``n`` cars on a straight road, predecessor-follower, constant desired gap.
 
     Units: mass in tonnes (1000 kg), force in kN, so ``kN / t = m/s^2``; lengths in m, speeds in
@@ -201,28 +246,21 @@ class PlatoonSpec:
     M: tuple[float, ...] | float = (1.0, 1.0, 0.0)
     R: float = 10.0
 
+    TABLE = "platoon"
     NX = 3
     NU = 1
 
     def __post_init__(self) -> None:
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         _count("platoon.n_vehicles", self.n_vehicles, 2, "a platoon")
-        set_("mass", _pattern("platoon.mass", self.mass, "mass"))
-        set_("drag", _nonnegative("platoon.drag", self.drag, "drag"))
-        set_("lag_min", _positive("platoon.lag_min", self.lag_min, "the lag"))
-        set_("lag_max", _positive("platoon.lag_max", self.lag_max, "the lag"))
+        self._check("mass")
+        self._set("drag", _nonnegative("platoon.drag", self.drag, "drag"))
+        self._set("lag_min", _positive("platoon.lag_min", self.lag_min, "the lag"))
+        self._set("lag_max", _positive("platoon.lag_max", self.lag_max, "the lag"))
         if self.lag_max < self.lag_min:
             raise ConfigError(f"platoon.lag_max: must be >= lag_min = {self.lag_min}, got {self.lag_max}")
-        set_("u_max", _positive("platoon.u_max", self.u_max, "the input bound"))
-        set_("x0", _x0_pattern("platoon.x0", self.x0, self.NX))
-        set_("M", _weights("platoon.M", self.M, self.NX))
-        set_("R", _positive("platoon.R", self.R, "the input weight"))
-
-    def as_config(self) -> dict:
-        """The ``[platoon]`` table (patterns as given, so another ``n_vehicles`` cycles them)."""
-        return {"n_vehicles": self.n_vehicles, "mass": _scalar_or_list(self.mass), "drag": self.drag,
-                "lag_min": self.lag_min, "lag_max": self.lag_max, "u_max": self.u_max, "x0": list(self.x0),
-                "M": list(self.M), "R": self.R}
+        self._check("u_max")
+        self._set("x0", _x0_pattern("platoon.x0", self.x0, self.NX))
+        self._check("M", "R")
 
     def with_count(self, n: int) -> "PlatoonSpec":
         """A copy with ``n`` vehicles (the patterns cycled over them)."""
@@ -265,11 +303,9 @@ class PlatoonSpec:
     def system(self) -> System:
         agents = []
         for i in range(self.n_vehicles):
-            agents.append(Agent(
-                name=f"v{i}", A=tuple(self.A_ii(i, t) for t in self.lags()),
-                B=tuple(self.B_i(i, t) for t in self.lags()), C=C_PLATOON,
-                M=np.diag(self.M), R=self.R * np.eye(self.NU), u_max=[self.u_max], x0=self.x0_of(i),
-                state_names=PLATOON_STATES, input_names=PLATOON_INPUTS))
+            agents.append(self._agent(f"v{i}", tuple(self.A_ii(i, t) for t in self.lags()),
+                                      tuple(self.B_i(i, t) for t in self.lags()), self.x0_of(i), C=C_PLATOON,
+                                      state_names=PLATOON_STATES, input_names=PLATOON_INPUTS))
         couplings = [Coupling(src=f"v{i - 1}", dst=f"v{i}", A=self.A_ij(i, i - 1)) for i in range(1, self.n_vehicles)]
         return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name="platoon")
 
@@ -291,8 +327,65 @@ def squarest(n: int) -> tuple[int, int]:
     return rows, n // rows
 
 
+class _Formation(_Generator):
+    """What the grid and the ring share: planar bodies (state ``[px, py, vx, vy]``, positions
+    measured) tied to their neighbours by spring-dampers acting along a 2 x 2 matrix ``E_kj``
+    (:meth:`link`: ``I`` on the grid, the chord's ``e e'`` on the ring)::
+
+        m p'' = G_k u - D_k p' - sum_j E_kj [stiffness (p - p_j) + damping (p' - p_j')]
+
+    with the body's own damping ``D_k`` at the vertex (:meth:`own_damping`) and its input matrix
+    (:meth:`B_i`). A vertex is a tuple whose first entry is the mass (:meth:`vertex_params`).
+    """
+
+    INPUTS: tuple[str, str]
+    NX = 4  # [px, py, vx, vy]
+    NU = 2  # a planar force, in two components
+
+    def link(self, k: int, j: int) -> Array:
+        raise NotImplementedError
+
+    def own_damping(self, k: int, *vertex: float) -> Array:
+        raise NotImplementedError
+
+    def B_i(self, k: int, m: float) -> Array:
+        raise NotImplementedError
+
+    def vertex_params(self, k: int) -> tuple[tuple[float, ...], ...]:
+        raise NotImplementedError
+
+    def agent_name(self, k: int) -> str:
+        raise NotImplementedError
+
+    # -- continuous-time matrices at a vertex ---------------------------------------------------
+    def A_ii(self, k: int, *vertex: float) -> Array:
+        K = np.zeros((2, 2))
+        for j in self.neighbours(k):  # type: ignore[attr-defined]
+            K += self.link(k, j)
+        return _second_order(self.stiffness * K, self.own_damping(k, *vertex) + self.damping * K,  # type: ignore[attr-defined]
+                             vertex[0])
+
+    def A_ij(self, k: int, j: int, m: float) -> Array:
+        if j not in self.neighbours(k):  # type: ignore[attr-defined]
+            return np.zeros((self.NX, self.NX))
+        E = self.link(k, j)
+        return _pull(self.stiffness * E, self.damping * E, m)  # type: ignore[attr-defined]
+
+    def system(self) -> System:
+        agents, couplings = [], []
+        for k in range(self.n_agents):  # type: ignore[attr-defined]
+            vs = self.vertex_params(k)
+            agents.append(self._agent(self.agent_name(k), tuple(self.A_ii(k, *v) for v in vs),
+                                      tuple(self.B_i(k, v[0]) for v in vs), self.x0_of(k), C=C_POSITION,  # type: ignore[attr-defined]
+                                      state_names=PLANAR_STATES, input_names=self.INPUTS))
+            for j in self.neighbours(k):  # type: ignore[attr-defined]
+                couplings.append(Coupling(src=self.agent_name(j), dst=self.agent_name(k),
+                                          A=tuple(self.A_ij(k, j, v[0]) for v in vs)))
+        return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name=self.TABLE)
+
+
 @dataclass(frozen=True)
-class GridSpec:
+class GridSpec(_Formation):
     """A ``rows x cols`` formation of planar mobile robots tied by spring-dampers to their grid neighbours.
 
     SI units: kg, N, m, s. Robot ``(r, c)`` (agent ``r<r>_<c>``, row-major) has the state
@@ -348,31 +441,20 @@ class GridSpec:
     M: tuple[float, ...] | float = (1.0, 1.0, 0.1, 0.1)
     R: float = 0.3
 
-    NX = 4
-    NU = 2
+    TABLE = "grid"
+    INPUTS = GRID_INPUTS
 
     def __post_init__(self) -> None:
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         _count("grid.rows", self.rows, 1, "a grid")
         _count("grid.cols", self.cols, 1, "a grid")
         if self.rows * self.cols < 2:
             raise ConfigError(f"grid.cols: a formation needs at least 2 robots, got rows x cols = "
                               f"{self.rows} x {self.cols}")
-        set_("mass", _pattern("grid.mass", self.mass, "mass"))
-        set_("mass_uncertainty", _fraction("grid.mass_uncertainty", self.mass_uncertainty))
-        set_("stiffness", _positive("grid.stiffness", self.stiffness, "the spring constant"))
-        set_("damping", _nonnegative("grid.damping", self.damping, "damping"))
-        set_("friction", _nonnegative("grid.friction", self.friction, "friction"))
-        set_("u_max", _positive("grid.u_max", self.u_max, "the input bound"))
-        set_("displacement", _nonnegative("grid.displacement", self.displacement, "the displacement"))
-        set_("M", _weights("grid.M", self.M, self.NX))
-        set_("R", _positive("grid.R", self.R, "the input weight"))
-
-    def as_config(self) -> dict:
-        return {"rows": self.rows, "cols": self.cols, "mass": _scalar_or_list(self.mass),
-                "mass_uncertainty": self.mass_uncertainty, "stiffness": self.stiffness, "damping": self.damping,
-                "friction": self.friction, "u_max": self.u_max, "displacement": self.displacement,
-                "M": list(self.M), "R": self.R}
+        self._check("mass", "mass_uncertainty")
+        self._set("stiffness", _positive("grid.stiffness", self.stiffness, "the spring constant"))
+        self._check("damping")
+        self._set("friction", _nonnegative("grid.friction", self.friction, "friction"))
+        self._check("u_max", "displacement", "M", "R")
 
     def with_count(self, n: int) -> "GridSpec":
         """A copy with ``n`` robots, in the most square grid ``rows <= cols``, ``rows * cols = n``."""
@@ -398,37 +480,24 @@ class GridSpec:
         m = _cycled(self.mass, k)
         return (m * (1.0 - self.mass_uncertainty), m * (1.0 + self.mass_uncertainty))
 
-    # -- continuous-time matrices at a given mass -------------------------------------------
-    def A_ii(self, k: int, m: float) -> Array:
-        deg = len(self.neighbours(k))
-        I2 = np.eye(2)
-        return _second_order(self.stiffness * deg * I2, (self.damping * deg + self.friction) * I2, m)
+    def vertex_params(self, k: int) -> tuple[tuple[float, ...], ...]:
+        """``(m,)`` of the 2 vertices, light then heavy."""
+        return tuple((m,) for m in self.vertex_masses(k))
+
+    def link(self, k: int, j: int) -> Array:
+        """Springs act in both directions alike: ``E_kj = I``."""
+        return np.eye(2)
+
+    def own_damping(self, k: int, m: float) -> Array:
+        """Friction with the floor."""
+        return self.friction * np.eye(2)
 
     def B_i(self, k: int, m: float) -> Array:
         return np.vstack([np.zeros((2, 2)), np.eye(2) / m])
 
-    def A_ij(self, k: int, j: int, m: float) -> Array:
-        if j not in self.neighbours(k):
-            return np.zeros((self.NX, self.NX))
-        I2 = np.eye(2)
-        return _pull(self.stiffness * I2, self.damping * I2, m)
-
     def x0_of(self, k: int) -> list[float]:
         a = self.displacement
         return [a * math.cos(GOLDEN_ANGLE * k), a * math.sin(GOLDEN_ANGLE * k), 0.0, 0.0]
-
-    def system(self) -> System:
-        agents, couplings = [], []
-        for k in range(self.n_agents):
-            ms = self.vertex_masses(k)
-            agents.append(Agent(
-                name=self.agent_name(k), A=tuple(self.A_ii(k, m) for m in ms), B=tuple(self.B_i(k, m) for m in ms),
-                C=C_POSITION, M=np.diag(self.M), R=self.R * np.eye(self.NU), u_max=[self.u_max] * self.NU,
-                x0=self.x0_of(k), state_names=PLANAR_STATES, input_names=GRID_INPUTS))
-            for j in self.neighbours(k):
-                couplings.append(Coupling(src=self.agent_name(j), dst=self.agent_name(k),
-                                          A=tuple(self.A_ij(k, j, m) for m in ms)))
-        return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name="grid")
 
 
 # -- 3. ring of surface vessels ----------------------------------------------------------------
@@ -436,7 +505,7 @@ RING_INPUTS = ("thrust_port", "thrust_stbd")
 
 
 @dataclass(frozen=True)
-class RingSpec:
+class RingSpec(_Formation):
     """``n`` small autonomous surface vessels holding a closed ring of elastic booms (e.g. a containment boom).
 
     SI units: kg, N, m, s, angles in degrees. Vessel ``k`` (agent ``b<k>``) has its slot at the
@@ -504,35 +573,24 @@ class RingSpec:
     M: tuple[float, ...] | float = (1.0, 1.0, 0.1, 0.1)
     R: float = 0.003
 
-    NX = 4
-    NU = 2
+    TABLE = "ring"
+    INPUTS = RING_INPUTS
 
     def __post_init__(self) -> None:
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         _count("ring.n", self.n, 3, "a ring")
-        set_("mass", _pattern("ring.mass", self.mass, "mass"))
-        set_("mass_uncertainty", _fraction("ring.mass_uncertainty", self.mass_uncertainty))
+        self._check("mass", "mass_uncertainty")
         if not isinstance(self.drag, (list, tuple)) or len(self.drag) != 2:
             raise ConfigError(f"ring.drag: expected [c_surge, c_sway], got {self.drag!r}")
-        set_("drag", tuple(_positive(f"ring.drag[{h}]", v, "drag") for h, v in enumerate(self.drag)))
-        set_("drag_uncertainty", _fraction("ring.drag_uncertainty", self.drag_uncertainty))
-        set_("stiffness", _positive("ring.stiffness", self.stiffness, "the boom stiffness"))
-        set_("damping", _nonnegative("ring.damping", self.damping, "damping"))
+        self._set("drag", tuple(_positive(f"ring.drag[{h}]", v, "drag") for h, v in enumerate(self.drag)))
+        self._set("drag_uncertainty", _fraction("ring.drag_uncertainty", self.drag_uncertainty))
+        self._set("stiffness", _positive("ring.stiffness", self.stiffness, "the boom stiffness"))
+        self._check("damping")
         theta = _number("ring.thruster_angle", self.thruster_angle)
         if not 0.0 < theta < 90.0:
             raise ConfigError(f"ring.thruster_angle: must lie in (0, 90) degrees (else the thrusters cannot push "
                               f"sideways and forwards), got {theta}")
-        set_("thruster_angle", theta)
-        set_("u_max", _positive("ring.u_max", self.u_max, "the input bound"))
-        set_("displacement", _nonnegative("ring.displacement", self.displacement, "the displacement"))
-        set_("M", _weights("ring.M", self.M, self.NX))
-        set_("R", _positive("ring.R", self.R, "the input weight"))
-
-    def as_config(self) -> dict:
-        return {"n": self.n, "mass": _scalar_or_list(self.mass), "mass_uncertainty": self.mass_uncertainty,
-                "drag": list(self.drag), "drag_uncertainty": self.drag_uncertainty, "stiffness": self.stiffness,
-                "damping": self.damping, "thruster_angle": self.thruster_angle, "u_max": self.u_max,
-                "displacement": self.displacement, "M": list(self.M), "R": self.R}
+        self._set("thruster_angle", theta)
+        self._check("u_max", "displacement", "M", "R")
 
     def with_count(self, n: int) -> "RingSpec":
         return replace(self, n=n)
@@ -570,41 +628,26 @@ class RingSpec:
         dm, ds = self.mass_uncertainty, self.drag_uncertainty
         return tuple((m * fm, fs) for fm in (1.0 - dm, 1.0 + dm) for fs in (1.0 - ds, 1.0 + ds))
 
-    # -- continuous-time matrices at given (m, s) ---------------------------------------------
-    def A_ii(self, k: int, m: float, s: float) -> Array:
+    def agent_name(self, k: int) -> str:
+        return f"b{k}"
+
+    def link(self, k: int, j: int) -> Array:
+        """A boom resists stretch along its chord only: ``E_kj = e e'``."""
+        e = self.chord(k, j)
+        return np.outer(e, e)
+
+    def own_damping(self, k: int, m: float, s: float) -> Array:
+        """The hull's drag at scale ``s``, rotated into the world frame."""
         Rk = _rot(self.heading(k))
-        hull = s * Rk @ np.diag(self.drag) @ Rk.T
-        K = np.zeros((2, 2))
-        for j in self.neighbours(k):
-            e = self.chord(k, j)
-            K += np.outer(e, e)
-        return _second_order(self.stiffness * K, hull + self.damping * K, m)
+        return s * Rk @ np.diag(self.drag) @ Rk.T
 
     def B_i(self, k: int, m: float) -> Array:
         return np.vstack([np.zeros((2, 2)), self.allocation(k) / m])
-
-    def A_ij(self, k: int, j: int, m: float) -> Array:
-        if j not in self.neighbours(k):
-            return np.zeros((self.NX, self.NX))
-        E = np.outer(self.chord(k, j), self.chord(k, j))
-        return _pull(self.stiffness * E, self.damping * E, m)
 
     def x0_of(self, k: int) -> list[float]:
         phi = self.slot_angle(k)
         r = self.displacement * math.cos(2.0 * phi)
         return [r * math.cos(phi), r * math.sin(phi), 0.0, 0.0]
-
-    def system(self) -> System:
-        agents, couplings = [], []
-        for k in range(self.n):
-            ps = self.vertex_params(k)
-            agents.append(Agent(
-                name=f"b{k}", A=tuple(self.A_ii(k, m, s) for m, s in ps), B=tuple(self.B_i(k, m) for m, _ in ps),
-                C=C_POSITION, M=np.diag(self.M), R=self.R * np.eye(self.NU), u_max=[self.u_max] * self.NU,
-                x0=self.x0_of(k), state_names=PLANAR_STATES, input_names=RING_INPUTS))
-            for j in self.neighbours(k):
-                couplings.append(Coupling(src=f"b{j}", dst=f"b{k}", A=tuple(self.A_ij(k, j, m) for m, _ in ps)))
-        return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name="ring")
 
 
 #: Config table name -> generator.

@@ -79,24 +79,20 @@ def validate_run(run: object, where: str = "run") -> str:
     where : str
         Field name used in the error message.
     """
-    if not isinstance(run, str):
-        raise ProtocolError(where, f"expected str, got {_tname(run)}")
-    if not _is_name(run):
-        raise ProtocolError(
-            where, f"invalid run id {run!r}: expected 1-64 characters from [A-Za-z0-9_-]"
-        )
-    return run
+    return _valid_name(run, where, "run id")
 
 
 def validate_node(node: object, where: str = "node") -> str:
     """Return `node` if it is a valid node name (same alphabet as run ids)."""
-    if not isinstance(node, str):
-        raise ProtocolError(where, f"expected str, got {_tname(node)}")
-    if not _is_name(node):
-        raise ProtocolError(
-            where, f"invalid node name {node!r}: expected 1-64 characters from [A-Za-z0-9_-]"
-        )
-    return node
+    return _valid_name(node, where, "node name")
+
+
+def _valid_name(value: object, where: str, what: str) -> str:
+    if not isinstance(value, str):
+        raise ProtocolError(where, f"expected str, got {_tname(value)}")
+    if not _is_name(value):
+        raise ProtocolError(where, f"invalid {what} {value!r}: expected 1-64 characters from [A-Za-z0-9_-]")
+    return value
 
 
 def _tname(value: object) -> str:
@@ -270,12 +266,10 @@ class _Str(_Spec):
         return self._coerce_exact(owner, value, dims)
 
     def _coerce_exact(self, owner, value, dims):
+        if self.name:
+            return str(_valid_name(value, owner, "name"))
         if not isinstance(value, str):
             raise ProtocolError(owner, f"expected str, got {_tname(value)}")
-        if self.name and not _is_name(value):
-            raise ProtocolError(
-                owner, f"invalid name {value!r}: expected 1-64 characters from [A-Za-z0-9_-]"
-            )
         return str(value)
 
     def schema(self, view):
