@@ -172,9 +172,29 @@ class Background:
         return self.result
 
 
+def launch_logged(cfg: Any, out: Path, **launch_kw: Any) -> Any:
+    """``launch(cfg, out, progress=False, **launch_kw)``; the run's node logs are printed whatever
+    happens (pytest shows them on failure)."""
+    from rdlmpc.launch.run import launch
+
+    try:
+        return launch(cfg, out, progress=False, **launch_kw)
+    finally:
+        dump_run_logs(out)
+
+
+def launch_beside(fn: Callable[[], Any], cfg: Any, out: Path, *, join_timeout: float = 30.0,
+                  **launch_kw: Any) -> tuple[Any, Any]:
+    """:func:`launch_logged` with ``fn`` in a :class:`Background` thread beside it; returns the
+    launch result and what ``fn`` returned (its error re-raised)."""
+    helper = Background(fn)
+    res = launch_logged(cfg, out, **launch_kw)
+    return res, helper.join(join_timeout)
+
+
 def finite(x: float) -> bool:
     return math.isfinite(x)
 
 
-__all__ = ["Background", "OTHER_RUN", "dump_run_logs", "events", "mutate", "rejection_field", "repack",
+__all__ = ["Background", "OTHER_RUN", "dump_run_logs", "events", "launch_beside", "launch_logged", "mutate", "rejection_field", "repack",
            "sample_estimate", "sample_measurement", "stopped_counters", "wait_until", "Counter"]

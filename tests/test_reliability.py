@@ -27,7 +27,6 @@ import zenoh
 
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import summarise, trajectories
-from rdlmpc.launch.run import launch
 from rdlmpc.protocol.transport import RATE_LIMITS_ENV
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
 from rdlmpc.plant.model import discretise
@@ -39,7 +38,7 @@ from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Control, Estim
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference as _assert_matches_reference  # noqa: E402
-from _fault_helpers import (Background, dump_run_logs, events, mutate, rejection_field,  # noqa: E402
+from _fault_helpers import (dump_run_logs, launch_beside, launch_logged, mutate, rejection_field,  # noqa: E402
                             sample_estimate, sample_measurement, stopped_counters, wait_until)
 
 pytestmark = pytest.mark.network
@@ -147,12 +146,7 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
             sub.undeclare()
             return plan, k_now, k_end
 
-    helper = Background(inject)
-    try:
-        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run, progress=False)
-        plan, k_now, k_end = helper.join()
-    finally:
-        dump_run_logs(out)
+    res, (plan, k_now, k_end) = launch_beside(inject, cfg, out, connect=zenoh_router.endpoint, run=run)
     print(f"injected {len(plan)} messages between ticks {k_now} and {k_end} of {T}")
     assert res.completed, res.reason
     assert k_end < T - 20, "the burst must end well before the run does (raise the duration)"
@@ -234,12 +228,7 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
             os.kill(_pid(out, "recorder"), signal.SIGKILL)
             sub.undeclare()
 
-    helper = Background(kill_recorder)
-    try:
-        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
-        helper.join()
-    finally:
-        dump_run_logs(out)
+    res, _ = launch_beside(kill_recorder, cfg, out, connect=zenoh_router.endpoint, run=run_id)
     assert not res.completed and any(d.node == "recorder" and "SIGKILL" in d.how for d in res.died), res.died
     p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "replay", str(out)], capture_output=True,
                        text=True, timeout=120, cwd=ROOT)
@@ -284,12 +273,7 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
             wait_until(lambda: _pid(out, "agent-1") != pid, 10, "a new agent-1")
             sub.undeclare()
 
-    helper = Background(kill_agent)
-    try:
-        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
-        helper.join()
-    finally:
-        dump_run_logs(out)
+    res, _ = launch_beside(kill_agent, cfg, out, connect=zenoh_router.endpoint, run=run_id)
     print(res.restarted, res.peer_events)
     assert res.completed, res.reason
     assert any(r.startswith("agent-1") and "SIGKILL" in r for r in res.restarted)
@@ -379,12 +363,7 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
             sub.undeclare()
             ev_sub.undeclare()
 
-    helper = Background(freeze_agent)
-    try:
-        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
-        helper.join()
-    finally:
-        dump_run_logs(out)
+    res, _ = launch_beside(freeze_agent, cfg, out, connect=zenoh_router.endpoint, run=run_id)
     detect = marks["t_stale"] - marks["t_stop"]
     print(f"frozen agent seen as down after {detect:.2f} s (heartbeat timeout 1.5 s, period 0.5 s); "
           f"events {res.peer_events}")
@@ -412,10 +391,7 @@ def test_rd_lmpc_stays_stable_with_10_percent_of_neighbour_estimates_dropped(
     T = cfg.scenario.n_ticks
     monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"drop": 0.1, "delay_ms": 2, "keys": "estimate", "seed": 1}))
     out = tmp_path / "drops.mcap"
-    try:
-        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
-    finally:
-        dump_run_logs(out)
+    res = launch_logged(cfg, out, connect=zenoh_router.endpoint, run=run_id)
     assert res.completed, res.reason
     ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)  # the same seed, no faults
     s = summarise(str(out))
@@ -494,10 +470,7 @@ def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
     # on a loaded machine) still inside the next tick, where a late input is taken
     monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"delay_ms": 120, "keys": "link/1/control"}))
     out = tmp_path / "late.mcap"
-    try:
-        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
-    finally:
-        dump_run_logs(out)
+    res = launch_logged(cfg, out, connect=zenoh_router.endpoint, run=run_id)
     assert res.completed, res.reason
     stats = sorted((m for _, _, m in read_run(str(out)).of_type(PlantStats)), key=lambda m: m.k)
     assert len(stats) == T

@@ -42,7 +42,7 @@ from rdlmpc.protocol.security import RunSecurity, client_extra
 from rdlmpc.protocol.zenohcfg import client_config, free_port, wait_matching
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fault_helpers import Background, dump_run_logs, wait_until  # noqa: E402
+from _fault_helpers import launch_beside, wait_until  # noqa: E402
 
 DURATION = 3.0
 #: The helper's malformed input (a msgpack array, not a map) and what the plant says of it.
@@ -69,19 +69,13 @@ def _put_bad_control(run: str, endpoint: str, sec: RunSecurity) -> int:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from rdlmpc.launch.run import launch
-
     tmp = tmp_path_factory.mktemp("replaydata")
     out = tmp / "run.mcap"
     cfg = preset("paper").replace(run={"duration": DURATION, "seed": 2})
     run, port = "t" + uuid.uuid4().hex[:12], free_port()
     sec = RunSecurity.generate(run, cfg.n_agents, False, tmp / "run.logs")
-    helper = Background(lambda: _put_bad_control(run, f"tcp/127.0.0.1:{port}", sec))
-    try:
-        res = launch(cfg, out, run=run, progress=False, security=sec, port=port)
-        k = helper.join(120)
-    finally:
-        dump_run_logs(out)
+    res, k = launch_beside(lambda: _put_bad_control(run, f"tcp/127.0.0.1:{port}", sec), cfg, out, join_timeout=120,
+                           run=run, security=sec, port=port)
     assert res.completed, res.reason
     assert k < cfg.scenario.n_ticks, "the bad input must arrive while the plant runs"
     return out
