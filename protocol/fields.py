@@ -17,7 +17,7 @@ import math
 import re
 import sys
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, NamedTuple
+from typing import Any, Callable, ClassVar, Mapping, NamedTuple
 
 import msgpack
 import numpy as np
@@ -79,24 +79,20 @@ def validate_run(run: object, where: str = "run") -> str:
     where : str
         Field name used in the error message.
     """
-    if not isinstance(run, str):
-        raise ProtocolError(where, f"expected str, got {_tname(run)}")
-    if not _is_name(run):
-        raise ProtocolError(
-            where, f"invalid run id {run!r}: expected 1-64 characters from [A-Za-z0-9_-]"
-        )
-    return run
+    return _valid_name(run, where, "run id")
 
 
 def validate_node(node: object, where: str = "node") -> str:
     """Return `node` if it is a valid node name (same alphabet as run ids)."""
-    if not isinstance(node, str):
-        raise ProtocolError(where, f"expected str, got {_tname(node)}")
-    if not _is_name(node):
-        raise ProtocolError(
-            where, f"invalid node name {node!r}: expected 1-64 characters from [A-Za-z0-9_-]"
-        )
-    return node
+    return _valid_name(node, where, "node name")
+
+
+def _valid_name(value: object, where: str, what: str) -> str:
+    if not isinstance(value, str):
+        raise ProtocolError(where, f"expected str, got {_tname(value)}")
+    if not _is_name(value):
+        raise ProtocolError(where, f"invalid {what} {value!r}: expected 1-64 characters from [A-Za-z0-9_-]")
+    return value
 
 
 def _tname(value: object) -> str:
@@ -161,20 +157,58 @@ class _Spec:
         return type(a) is type(b) and a == b
 
 
+def _json_schema(json_type: Any, **optional: Any) -> dict[str, Any]:
+    """A field's JSON Schema: ``{"type": json_type}`` and the ``optional`` keywords that are not None."""
+    return {"type": json_type, **{key: value for key, value in optional.items() if value is not None}}
+
+
+def _json_number(nullable: bool) -> Any:
+    """A float's JSON type: NaN is ``null`` in the JSON view of a NaN-capable field."""
+    return ["number", "null"] if nullable else "number"
+
+
 @dataclass(frozen=True)
-class _Int(_Spec):
-    minimum: int | None = None
-    link: bool = False  # a link index: checked against n_links on decode
+class _Number(_Spec):
+    """A scalar of one exact type with an optional lower bound (``minimum``).
+
+    The fast path takes a value of exactly ``_TYPE`` (bool, an int subclass, and numpy scalars
+    take the exact path) in ``[max(minimum, _LOW), _HIGH]``: for floats NaN fails both
+    comparisons and +-inf one of them, so it takes finite values only.
+    """
+
+    _TYPE: ClassVar[type]
+    _LOW: ClassVar[float]
+    _HIGH: ClassVar[float]
+
+    minimum: float | None = None
 
     def __post_init__(self) -> None:
-        lo = _INT64_MIN if self.minimum is None else max(self.minimum, _INT64_MIN)
-        object.__setattr__(self, "_lo", lo)  # lowest value the fast path takes
+        lo = self._LOW if self.minimum is None else max(self.minimum, self._LOW)
+        # the fast path's bounds and type as instance attributes: read as fast as a module constant
+        object.__setattr__(self, "_lo", lo)
+        object.__setattr__(self, "_hi", self._HIGH)
+        object.__setattr__(self, "_exact", self._TYPE)
 
     def coerce(self, owner, value, dims):
-        # exact type: bool (an int subclass) and numpy ints take the exact path
-        if type(value) is int and self._lo <= value <= _INT64_MAX:
+        if type(value) is self._exact and self._lo <= value <= self._hi:
             return value
         return self._coerce_exact(owner, value, dims)
+
+    def _json_type(self, view: bool) -> Any:
+        raise NotImplementedError
+
+    def schema(self, view):
+        return _json_schema(self._json_type(view), minimum=self.minimum)
+
+
+@dataclass(frozen=True)
+class _Int(_Number):
+    _TYPE: ClassVar[type] = int
+    _LOW: ClassVar[float] = _INT64_MIN
+    _HIGH: ClassVar[float] = _INT64_MAX
+
+    minimum: int | None = None
+    link: bool = False  # a link index: checked against n_links on decode
 
     def _coerce_exact(self, owner, value, dims):
         if not _is_int(value):
@@ -186,27 +220,17 @@ class _Int(_Spec):
             raise ProtocolError(owner, f"expected >= {self.minimum}, got {value}")
         return value
 
-    def schema(self, view):
-        s: dict[str, Any] = {"type": "integer"}
-        if self.minimum is not None:
-            s["minimum"] = self.minimum
-        return s
+    def _json_type(self, view):
+        return "integer"
 
 
 @dataclass(frozen=True)
-class _Float(_Spec):
+class _Float(_Number):
+    _TYPE: ClassVar[type] = float
+    _LOW: ClassVar[float] = -_FLOAT_MAX
+    _HIGH: ClassVar[float] = _FLOAT_MAX
+
     nan_ok: bool = False
-    minimum: float | None = None
-
-    def __post_init__(self) -> None:
-        lo = -_FLOAT_MAX if self.minimum is None else max(self.minimum, -_FLOAT_MAX)
-        object.__setattr__(self, "_lo", lo)  # lowest value the fast path takes
-
-    def coerce(self, owner, value, dims):
-        # finite and >= minimum: NaN fails both comparisons, +-inf one of them
-        if type(value) is float and self._lo <= value <= _FLOAT_MAX:
-            return value
-        return self._coerce_exact(owner, value, dims)
 
     def _coerce_exact(self, owner, value, dims):
         if not _is_real(value):
@@ -225,11 +249,8 @@ class _Float(_Spec):
     def to_json(self, value):
         return value if math.isfinite(value) else None
 
-    def schema(self, view):
-        s: dict[str, Any] = {"type": ["number", "null"] if (view and self.nan_ok) else "number"}
-        if self.minimum is not None:
-            s["minimum"] = self.minimum
-        return s
+    def _json_type(self, view):
+        return _json_number(view and self.nan_ok)
 
     def same(self, a, b):
         return np.float64(a).view(np.uint64) == np.float64(b).view(np.uint64)
@@ -245,19 +266,14 @@ class _Str(_Spec):
         return self._coerce_exact(owner, value, dims)
 
     def _coerce_exact(self, owner, value, dims):
+        if self.name:
+            return str(_valid_name(value, owner, "name"))
         if not isinstance(value, str):
             raise ProtocolError(owner, f"expected str, got {_tname(value)}")
-        if self.name and not _is_name(value):
-            raise ProtocolError(
-                owner, f"invalid name {value!r}: expected 1-64 characters from [A-Za-z0-9_-]"
-            )
         return str(value)
 
     def schema(self, view):
-        s: dict[str, Any] = {"type": "string"}
-        if self.name:
-            s["pattern"] = RUN_PATTERN
-        return s
+        return _json_schema("string", pattern=RUN_PATTERN if self.name else None)
 
 
 @dataclass(frozen=True)
@@ -273,7 +289,7 @@ class _Bool(_Spec):
         return bool(value)
 
     def schema(self, view):
-        return {"type": "boolean"}
+        return _json_schema("boolean")
 
 
 @functools.lru_cache(maxsize=None)  # a handful of spec strings, parsed once each
@@ -463,14 +479,11 @@ class _Array(_Spec):
         return value.tolist()
 
     def schema(self, view):
-        item: dict[str, Any] = {"type": ["number", "null"] if (view and self.nan_ok) else "number"}
+        item = _json_schema(_json_number(view and self.nan_ok))
         for d in reversed(self.shape):
-            s: dict[str, Any] = {"type": "array", "items": item}
             p = _parse_dim(d)
-            if isinstance(p, int):
-                s["minItems"] = p
-                s["maxItems"] = p
-            item = s
+            fixed = p if isinstance(p, int) else None
+            item = _json_schema("array", items=item, minItems=fixed, maxItems=fixed)
         item["description"] = "float64 array, shape (" + ", ".join(
             "any" if d is None else str(d) for d in self.shape
         ) + ("," if len(self.shape) == 1 else "") + ")"
@@ -589,10 +602,7 @@ class _List(_Spec):
         return list(value)
 
     def schema(self, view):
-        s: dict[str, Any] = {"type": "array", "items": self.item.schema(view)}
-        if self.unique:
-            s["uniqueItems"] = True
-        return s
+        return _json_schema("array", items=self.item.schema(view), uniqueItems=True if self.unique else None)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping, Self
+from typing import Any, Callable, ClassVar, Mapping, Self
 
 import msgpack
 import numpy as np
@@ -50,6 +50,10 @@ class Message:
     LINK_DIM: ClassVar[str | None] = None
     #: minimum value of each dimension symbol
     DIM_MIN: ClassVar[Mapping[str, int]] = {}
+    #: The older versions this type still decodes (old recordings replay): version -> a function from
+    #: that version's payload to this version's, which raises ProtocolError on what it cannot convert.
+    #: The one place a version is upgraded; the result is then checked like any payload.
+    UPGRADES: ClassVar[Mapping[int, Callable[[dict], dict]]] = {}
 
     run: str = _f(_Str(name=True), "run id")
     k: int = _f(_Int(minimum=0), "tick")
@@ -217,11 +221,7 @@ class Message:
         -------
         bytes
         """
-        payload: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
-        values = self.__dict__
-        for fname, to_wire in self._layout().wire:
-            payload[fname] = values[fname] if to_wire is None else to_wire(values[fname])
-        return msgpack.packb(payload, use_bin_type=True)
+        return msgpack.packb(self._mapped(self._layout().wire), use_bin_type=True)
 
     @classmethod
     def decode(
@@ -279,7 +279,9 @@ class Message:
         if not _is_int(version):
             raise ProtocolError(f"{name}.v", f"expected int, got {_tname(version)}")
         if version != cls.VERSION:
-            raise ProtocolError(f"{name}.v", f"unsupported version {version}, expected {cls.VERSION}")
+            if version not in cls.UPGRADES:
+                raise ProtocolError(f"{name}.v", f"unsupported version {version}, expected {cls.VERSION}")
+            payload = cls.UPGRADES[version](payload)
         names = [fname for fname, _ in cls._specs()]
         for key in payload:
             if key not in ("schema", "v") and key not in names:
@@ -297,10 +299,14 @@ class Message:
         -------
         dict
         """
+        return self._mapped(self._layout().json)
+
+    def _mapped(self, converters: tuple[tuple[str, Callable[[Any], Any] | None], ...]) -> dict[str, Any]:
+        """The envelope and every field through its converter (None: as held), in field order."""
         out: dict[str, Any] = {"schema": self.SCHEMA, "v": self.VERSION}
         values = self.__dict__
-        for fname, to_json in self._layout().json:
-            out[fname] = values[fname] if to_json is None else to_json(values[fname])
+        for fname, convert in converters:
+            out[fname] = values[fname] if convert is None else convert(values[fname])
         return out
 
     @classmethod
@@ -353,6 +359,36 @@ class Message:
         )
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
+
+
+def message_type(topic: str, *, version: int = 1, dims: Mapping[str, int] | None = None,
+                 upgrades: Mapping[int, Callable[[dict], dict]] | None = None) -> Callable[[type], type]:
+    """Declare a :class:`Message` subclass: what every type says, said once.
+
+    It becomes a frozen dataclass with the base's bit-exact equality (``eq=False``), whose schema is
+    ``rdlmpc.<ClassName>``; ``topic`` is the last chunk of its key, ``version`` its wire version,
+    ``dims`` the minimum of each dimension symbol and ``upgrades`` its older versions' converters
+    (:attr:`Message.UPGRADES`).
+    """
+
+    def declare(cls: type) -> type:
+        cls.SCHEMA = f"rdlmpc.{cls.__name__}"
+        cls.VERSION, cls.TOPIC = version, topic
+        cls.DIM_MIN = dict(dims or {})
+        cls.UPGRADES = dict(upgrades or {})
+        return dataclass(frozen=True, eq=False)(cls)
+
+    return declare
+
+
+def link_field(doc: str = "link index", *, minimum: int = 0) -> Any:
+    """A message's link index (checked against the run's links on decode)."""
+    return _f(_Int(minimum=minimum, link=True), doc)
+
+
+def links_field(doc: str) -> Any:
+    """A list of distinct link indices."""
+    return _f(_List(_Int(minimum=0, link=True), unique=True), doc)
 
 
 def _spec_min(spec: _Spec) -> int | None:
