@@ -65,10 +65,11 @@ RESYNC_LAG = 5
 BACKLOG_SETTLE = 0.05
 #: Prior variance of the unmeasured rate when a filter restarts from a measurement.
 REJOIN_RATE_VAR = 1e-2
-#: Niceness an agent (and C-MPC's process) adds to itself in real time. The plant is the clock of a
-#: real-time run and the recorder must not lose data: when the CPU falls short, the controllers are
-#: the ones to wait (they coast through the ticks they fall behind on, the plant applies their plans),
-#: not the plant, whose stretched ticks would slow every link's control at once.
+#: Niceness an agent adds to itself the first time it falls behind in real time. The plant is the
+#: clock of a real-time run and the recorder must not lose data: when the CPU falls short, the
+#: controllers are the ones to wait (they coast through the ticks they fall behind on, the plant
+#: applies their plans), not the plant, whose stretched ticks would slow every link at once. An agent
+#: that keeps up is never lowered, so it does not lose against other work on a shared machine.
 REALTIME_NICENESS = 10
 #: Set by the supervisor in a restarted child's environment (number of restarts so far).
 RESTARTS_ENV = "RDLMPC_RESTARTS"
@@ -99,6 +100,7 @@ class TickState:
     iterate_at: float = 0.0
     missing: list[int] = field(default_factory=list)  # neighbours whose estimate of this tick missed
     iteration_note: str = ""  # what the certificate's detail says about a missed iterate
+    yielded: bool = False  # lowered its CPU priority (the first time it fell behind, real time)
 
     def wake_at(self, deadline: float, iteration_deadline: float) -> float | None:
         """Monotonic time the current wait ends (estimates, or an iterate's plans); None: no wait running."""
@@ -201,8 +203,6 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     agent.plan_inputs = cfg.run.input_plans
     node = agent_node(link)
-    if cfg.run.mode == "realtime":
-        yield_cpu()
     agent.warm_up()
     rejoin = restarts_from_env() > 0
     st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks)
@@ -235,16 +235,7 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
                 msg = tr.inbox.get(timeout=timeout)
             except Exception:
                 msg = None
-            finished = _take(msg, st, agent, tr, iterations)
-            # Everything already queued is filed before any step, so an agent that fell behind (resumed
-            # after SIGSTOP, starved of CPU) sees the newest measurement and resynchronises to it rather
-            # than working through a backlog whose inputs are all too late.
-            # The wait for more of a backlog is bounded as a whole: with messages arriving every few
-            # milliseconds a wait restarted per message would never end, and the agent would fall behind.
-            settle_until = time.monotonic() + BACKLOG_SETTLE
-            while not finished and (queued := _poll(tr, settle_until - time.monotonic() if len(st.measurements) > 1
-                                                    else 0.0)):
-                finished = _take(queued, st, agent, tr, iterations)
+            finished = _take(msg, st, agent, tr, iterations) or _file_queued(st, agent, tr, iterations)
             while _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
                            iterations=iterations, iteration_deadline=it_deadline, coast=coast):
                 pass  # one tick per call: ticks whose messages are all in run back to back
@@ -257,8 +248,25 @@ def yield_cpu(niceness: int = REALTIME_NICENESS) -> None:
     """Lower this process's CPU priority (:data:`REALTIME_NICENESS`); where the OS refuses, carry on."""
     try:
         os.nice(niceness)
+        log.info("behind the plant: CPU priority lowered by %d so the plant keeps its period", niceness)
     except (AttributeError, OSError) as exc:  # not POSIX, or a sandbox that forbids it
         log.info("could not lower the process priority: %s", exc)
+
+
+def _file_queued(st: TickState, agent, tr: NodeTransport, iterations: int) -> bool:
+    """File everything already queued before any step; True when the run is over.
+
+    An agent that fell behind (resumed after SIGSTOP, starved of CPU) thus sees the newest
+    measurement and coasts or resynchronises to it rather than working through a backlog whose
+    inputs are all too late. While a backlog is queued it waits for more of it, up to
+    :data:`BACKLOG_SETTLE` in all: a wait restarted per message would never end with messages
+    arriving every few milliseconds, and the agent would fall further behind.
+    """
+    settle_until = time.monotonic() + BACKLOG_SETTLE
+    while queued := _poll(tr, settle_until - time.monotonic() if len(st.measurements) > 1 else 0.0):
+        if _take(queued, st, agent, tr, iterations):
+            return True
+    return False
 
 
 def _poll(tr: NodeTransport, settle: float = 0.0) -> Message | PeerChange | None:
@@ -355,6 +363,9 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
         if coast and max(st.measurements) > k:  # behind: this tick's input would come too late to matter
             agent.coast({j: got.get(j) for j in agent.neighbours})
             tr.count("coasted")
+            if not st.yielded:
+                st.yielded = True
+                yield_cpu()
             return _next_tick(st, k)
         missing = [j for j in agent.neighbours if j not in got]
         dead = [j for j in missing if is_down(agent_node(j))]
@@ -446,8 +457,6 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
     system = cfg.system_spec
     central = central_agent(discretise(system, cfg.run.Ts), cfg.noise, cfg.method_params)
     central.warm_up()
-    if cfg.run.mode == "realtime":
-        yield_cpu()
     N = system.n_agents
     us = system.input_slices
     st = TickState()

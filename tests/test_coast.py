@@ -10,7 +10,7 @@ import copy
 import numpy as np
 
 from rdlmpc.agents.dkf import NeighbourEstimate
-from rdlmpc.agents.methods import link_agent
+from rdlmpc.agents.build import link_agent
 from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset
 
@@ -41,22 +41,22 @@ def test_the_applied_guess_is_the_row_of_the_last_plan_then_the_last_input() -> 
 def test_coasting_is_the_filter_update_with_the_planned_input_and_no_controller_step() -> None:
     _, agents = _chain()
     y0, y1 = np.array([0.3, -0.2, 0.1]), np.array([0.29, -0.19, 0.1])
-    out0, _ = _tick(agents, 0, y0)
+    _tick(agents, 0, y0)
     a = agents[1]
-    ref = copy.deepcopy(a)
     out1 = [b.measure(1, y1[i:i + 1]) for i, b in enumerate(agents)]
     heard = {j: out1[j] for j in a.neighbours}
-    ref.measure(1, y1[1:2])
+    ref_dkf = copy.deepcopy(a.dkf)  # the filter before the tick's update (measure() does not change it)
+    guess = a.applied_guess(1)
     calls = []
     a.controller.step = lambda obs: calls.append(obs)  # the controller must not run
     plan_before = a._plan.copy()
     u = a.coast(heard)
     assert calls == []
-    assert np.array_equal(u, ref.applied_guess(1))
+    assert np.array_equal(u, guess)
     nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in (heard[j] for j in a.neighbours))
-    ref.dkf.update(y1[1:2], u, nbs)
-    assert np.array_equal(a.dkf.x_prior, ref.dkf.x_prior)
-    assert np.array_equal(a.dkf.sigma, ref.dkf.sigma)
+    ref_dkf.update(y1[1:2], u, nbs)
+    assert np.array_equal(a.dkf.x_prior, ref_dkf.x_prior)
+    assert np.array_equal(a.dkf.sigma, ref_dkf.sigma)
     assert np.array_equal(a._plan, plan_before[1:])
     # the next tick runs normally from the coasted filter
     out2 = [b.measure(2, y1[i:i + 1]) for i, b in enumerate(agents)]
