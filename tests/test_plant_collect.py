@@ -1,0 +1,59 @@
+"""The plant node's input collection (plant/node.py ``_collect``) with a stand-in transport: no Zenoh.
+
+What matters under overload: a plant behind its real-time schedule (its deadline already past when
+the tick starts) still takes the inputs already queued, and keeps per link only the newest late one.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections import Counter
+
+import numpy as np
+
+from rdlmpc.plant.node import _collect
+from rdlmpc.protocol.messages import Control
+
+
+class _Inbox:
+    """The two things ``_collect`` uses of a NodeTransport: its inbox and its counters."""
+
+    def __init__(self, messages) -> None:
+        self.inbox: queue.Queue = queue.Queue()
+        for m in messages:
+            self.inbox.put(m)
+        self.counters: Counter = Counter()
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.counters[name] += n
+
+    def reject(self, why: str, detail: str = "", key: str = "") -> None:
+        self.counters[f"rejected.{why}"] += 1
+
+
+def _control(k: int, link: int, u: float) -> Control:
+    return Control(run="r1", k=k, link=link, u=np.array([u]), status="", step_time=0.0,
+                   plan=np.array([[u + 0.1], [u + 0.2]]))
+
+
+def test_past_its_deadline_the_plant_still_takes_what_is_queued() -> None:
+    tr = _Inbox([_control(5, 0, 1.0), _control(5, 1, 2.0)])
+    already_past = time.monotonic() - 1.0
+    got, late = _collect(tr, 5, 3, already_past, stop_early=False, made_at=[-1, -1, -1])
+    assert sorted(got) == [0, 1] and late == {}
+    assert float(got[1].u[0]) == 2.0 and got[1].k == 5
+    assert tr.inbox.empty()
+
+
+def test_the_newest_late_input_per_link_is_kept_and_older_ones_ignored() -> None:
+    # link 0 sent for ticks 2 and 3 (both late at tick 5); link 1 for tick 1, older than the tick-2
+    # message the plant already applied from; link 2's tick-4 message then its tick-3 one
+    msgs = [_control(2, 0, 0.2), _control(3, 0, 0.3), _control(1, 1, 9.0), _control(4, 2, 2.4),
+            _control(3, 2, 2.3)]
+    tr = _Inbox(msgs)
+    got, late = _collect(tr, 5, 3, time.monotonic() - 1.0, stop_early=False, made_at=[-1, 2, -1])
+    assert got == {}
+    assert {i: s.k for i, s in late.items()} == {0: 3, 2: 4}
+    assert tr.counters["late_input"] == 3  # 0@2, 0@3, 2@4 were each the newest when they came
+    assert tr.counters["rejected.stale_tick"] == 2  # 1@1 (older than applied), 2@3 (older than 2@4)
