@@ -13,7 +13,8 @@ honest sender publishes on it per tick (one message), times the fastest tick rat
 time-based allowance for heartbeats and events. A sample over its key's budget is not decoded (about 50 us for an estimate); it goes through
 a triage that costs a tenth of that (:meth:`RateLimits.triage`): its tick is read with a bare
 msgpack unpack, and the sample goes on only if it is the first one on its key for that tick
-and the receiver wants that tick. Everything else is refused, counted
+(on a ``plan`` key: for that tick and cooperative iterate, so each of the ``rd_lmpc.iterations - 1``
+plans of a tick has its own place) and the receiver wants that tick. Everything else is refused, counted
 (``rate_limited.<sender>``) and never recorded. So a flood of stale or repeated messages is
 dropped cheaply, while the real message of the tick still gets through even if the flood
 shares its key (a holder of agent *i*'s credentials flooding agent *i*'s own estimates): the
@@ -45,6 +46,7 @@ __all__ = [
     "sender_of",
     "budget_of",
     "peek_tick",
+    "peek_ints",
     "RateLimits",
 ]
 
@@ -142,12 +144,19 @@ def peek_tick(data: bytes) -> int | None:
 
     A bare unpack: about a tenth of a full decode. Never raises.
     """
+    return peek_ints(data, "k")[0]
+
+
+def peek_ints(data: bytes, *names: str) -> tuple[int | None, ...]:
+    """The integer fields ``names`` of an encoded message (one bare unpack, nothing else validated);
+    ``None`` for one that is absent or not an int, all ``None`` for a malformed payload. Never raises."""
     try:
         obj = msgpack.unpackb(data, raw=False)
-    except Exception:  # any malformed payload: no tick
-        return None
-    k = obj.get("k") if isinstance(obj, dict) else None
-    return k if type(k) is int else None
+    except Exception:  # any malformed payload: no fields
+        return (None,) * len(names)
+    if not isinstance(obj, dict):
+        return (None,) * len(names)
+    return tuple(v if type(v := obj.get(n)) is int else None for n in names)
 
 
 @dataclass
@@ -237,17 +246,26 @@ class RateLimits:
 
         ``wanted(k)`` is the receiver's own window (e.g. an agent's current tick); without it
         every tick of the run is wanted. Each (key, tick) passes at most once, so the samples
-        a flood gets through are bounded by the run's length, whatever the flood.
+        a flood gets through are bounded by the run's length, whatever the flood. A ``plan`` key
+        carries :attr:`plans_per_tick` honest messages a tick, told apart by their ``iteration``
+        (``0 .. plans_per_tick - 1``): there each (key, tick, iteration) passes at most once, so a
+        flood of copies of one iterate cannot take the place of the next, and an iteration outside
+        that range never passes.
         """
-        k = peek_tick(data)
+        is_plan = _rest(key)[-1:] == [PLAN_TOPIC]
+        k, q = peek_ints(data, "k", "iteration") if is_plan else (peek_tick(data), 0)
         if k is None or not 0 <= k <= self.n_ticks or (wanted is not None and not wanted(k)):
+            return False
+        slots = max(1, self.plans_per_tick) if is_plan else 1
+        if q is None or not 0 <= q < slots:
             return False
         seen = self._seen.get(key)
         if seen is None:
             if len(self._seen) >= self._max_buckets():
                 return False
-            seen = self._seen[key] = bytearray(self.n_ticks + 1)
-        if seen[k]:
+            seen = self._seen[key] = bytearray((self.n_ticks + 1) * slots)
+        at = k * slots + q
+        if seen[at]:
             return False
-        seen[k] = 1
+        seen[at] = 1
         return True

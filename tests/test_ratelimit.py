@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import msgpack
 import numpy as np
 import pytest
 
 from rdlmpc.protocol.keys import events_key, heartbeat_key, link_key, log_key, plant_key
-from rdlmpc.protocol.messages import Estimate, Measurement
+from rdlmpc.protocol.messages import Estimate, Measurement, Plan
 from rdlmpc.protocol.ratelimit import (
     BURST_TICKS,
     EVENT_BURST,
@@ -129,6 +130,39 @@ def test_triage_lets_the_first_wanted_message_of_each_tick_through_once() -> Non
     assert lim.triage(link_key(RUN, 1, "estimate"), estimate(5), wanted)  # another key: its own record
     assert not lim.triage(key, estimate(51), None)  # past the end of the run
     assert not lim.triage(key, b"\x00\x01", None)
+
+
+def plan(k: int, q: int) -> bytes:
+    """A Plan of iterate ``q``; a negative one (which the message refuses) put in its encoding by hand."""
+    raw = Plan(run=RUN, k=k, link=0, iteration=max(q, 0), plan=np.zeros((3, 2)), terminal_weight=np.eye(2)).encode()
+    if q >= 0:
+        return raw
+    return msgpack.packb({**msgpack.unpackb(raw, raw=False), "iteration": q}, use_bin_type=True)
+
+
+def test_triage_lets_each_iterate_of_a_tick_through_once_on_a_plan_key() -> None:
+    """``rd_lmpc.iterations = p``: a tick has p - 1 plans on an agent's plan key (iterations 0 .. p - 2). Under a
+    flood each of them passes the triage once, whatever the copies of earlier iterates sent before it; an
+    iteration outside 0 .. p - 2 never passes; other keys still pass one message per tick."""
+    p = 4
+    lim = RateLimits.for_run(3, 50, 0.1, realtime=True, plans_per_tick=p - 1)
+    key = link_key(RUN, 0, "plan")
+    wanted = lambda k: k >= 5  # noqa: E731  (the receiver is at tick 5)
+    assert not lim.triage(key, plan(4, 0), wanted)  # stale
+    passed = []
+    for q in range(p - 1):  # the flood repeats each iterate before the next one is sent
+        passed += [lim.triage(key, plan(5, q), wanted) for _ in range(10)]
+        passed += [lim.triage(key, plan(5, r), wanted) for r in range(q + 1)]  # copies of the earlier ones
+    assert sum(passed) == p - 1  # each iterate exactly once
+    assert [lim.triage(key, plan(5, q), wanted) for q in (p - 1, p, -1)] == [False] * 3  # never sent
+    assert lim.triage(key, plan(6, p - 2), wanted)  # the next tick has its own places
+    assert lim.triage(link_key(RUN, 0, "estimate"), estimate(5), wanted)
+    assert not lim.triage(link_key(RUN, 0, "estimate"), estimate(5), wanted)  # one per tick there
+    # a plan without an iteration field is not one the agents send
+    assert not lim.triage(key, estimate(7), wanted)
+    # no iterations configured: the plan key has one place per tick (nothing honest is sent there)
+    one = RateLimits.for_run(3, 50, 0.1, realtime=True)
+    assert one.triage(key, plan(5, 0), wanted) and not one.triage(key, plan(5, 1), wanted)
 
 
 @pytest.mark.parametrize("Ts", [0.0, -0.1])
