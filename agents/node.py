@@ -382,7 +382,8 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
             return _finish(st, agent, tr, run, link, agent.decide({j: got.get(j) for j in agent.neighbours}), plans)
         agent.propose({j: got.get(j) for j in agent.neighbours})
         _publish_iterate(st, agent, tr, run, link, 0)
-        return False
+        # no return: the neighbours' plans of iterate 0 may be filed already (they were faster), and no
+        # further message would come to wake the loop before the deadline
     if not _iterate(st, agent, tr, run, link, iterations, iteration_deadline, is_down):
         return False
     return _finish(st, agent, tr, run, link, agent.commit(), plans)
@@ -400,22 +401,22 @@ def _iterate(st: TickState, agent, tr: NodeTransport, run: str, link: int, itera
     """Next iterate once the neighbours' plans of iterate ``st.waiting_q`` are in; True when the tick's
     iterations are over (the last one done, or a neighbour's plan missed its deadline: the agent keeps
     its last iterate, counted as ``iteration_missed``)."""
-    k, q = st.next_k, st.waiting_q
-    got = st.plans.get((k, q), {})
-    missing = [j for j in agent.neighbours if j not in got]
-    dead = [j for j in missing if is_down(agent_node(j))]
-    if len(dead) < len(missing):
-        if time.monotonic() < st.iterate_at + deadline:
-            return False
-        tr.count("iteration_missed")
-        st.iteration_note = f"iterate {q + 1} of {iterations - 1} not made: no plan from {missing}"
-        log.warning("tick %d: no plan of iterate %d from %s; keeping iterate %d", k, q, missing, q)
-        return True
-    agent.iterate(q + 1, {j: got.get(j) for j in agent.neighbours})  # a dead neighbour: its last plan
-    if q + 1 < iterations - 1:
+    while True:  # the plans of the next iterate may be filed already: then go on at once, not at the deadline
+        k, q = st.next_k, st.waiting_q
+        got = st.plans.get((k, q), {})
+        missing = [j for j in agent.neighbours if j not in got]
+        dead = [j for j in missing if is_down(agent_node(j))]
+        if len(dead) < len(missing):
+            if time.monotonic() < st.iterate_at + deadline:
+                return False
+            tr.count("iteration_missed")
+            st.iteration_note = f"iterate {q + 1} of {iterations - 1} not made: no plan from {missing}"
+            log.warning("tick %d: no plan of iterate %d from %s; keeping iterate %d", k, q, missing, q)
+            return True
+        agent.iterate(q + 1, {j: got.get(j) for j in agent.neighbours})  # a dead neighbour: its last plan
+        if q + 1 >= iterations - 1:
+            return True
         _publish_iterate(st, agent, tr, run, link, q + 1)
-        return False
-    return True
 
 
 def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: ControlDecision, plans: bool) -> bool:

@@ -6,13 +6,21 @@ the machine's cores give per tick (:func:`admit`):
 * the controllers' maths, measured here: a few agents of the system (the first, a middle one,
   the last: a generator's agents share their shapes) are built exactly as the nodes build
   them (compiled problems from the disk cache), warmed up, and stepped :data:`PROBE_TICKS`
-  times; their median CPU time per step (``time.process_time``) times the number of agents
-  (C-MPC: its one step);
+  times, each step a whole tick's work: with cooperative iterations (``rd_lmpc.iterations = p``)
+  the first plan and the ``p - 1`` iterates; their median CPU time per step
+  (``time.process_time``) times the number of agents (C-MPC: its one step);
 * plus what a tick costs besides the maths, per agent (its messages, its share of the
   recorder's and the router's work) and per run (the plant): :data:`OVERHEAD_PER_AGENT_S`
-  and :data:`OVERHEAD_PER_TICK_S`, from ``benchmarks/runtime.py --cpu`` (docs/performance.md);
+  and :data:`OVERHEAD_PER_TICK_S`, from ``benchmarks/runtime.py --cpu`` (docs/performance.md),
+  and per ``Plan`` message of the iterations :data:`OVERHEAD_PER_PLAN_S`;
+* the plan exchanges' waits (:data:`PLAN_EXCHANGE_S` each): an agent cannot start iterate ``q``
+  before its neighbours' iterate ``q - 1`` has reached it, so they add wall time to the tick
+  that no spare core recovers.
 
-against ``cores x Ts x`` :data:`UTILISATION`. When the estimate exceeds it the launcher prints
+The tick's wall time is then at least the CPU need spread over the cores (and never less than one
+agent's whole step, which runs on one core), plus the waits (:func:`estimate`), against
+``Ts x`` :data:`UTILISATION`; with one plan per sample that is the CPU need against
+``cores x Ts x`` :data:`UTILISATION`, as before. When the estimate exceeds it the launcher prints
 one warning with the figures and how to spread the agents over machines; with
 ``--strict-realtime`` it refuses the run instead. Lockstep runs need no admission: they take
 as long as they take.
@@ -28,17 +36,27 @@ import numpy as np
 
 from ..agents.compiled import ProblemCache
 from ..agents.build import central_agent, link_agent
-from ..agents.methods import DISTRIBUTED
+from ..agents.methods import DISTRIBUTED, iterations_of
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
 
-__all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_TICK_S", "UTILISATION", "Admission", "admit",
-           "cores_available", "estimate"]
+__all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHEAD_PER_TICK_S", "PLAN_EXCHANGE_S",
+           "UTILISATION", "Admission", "admit", "cores_available", "estimate"]
 
 PROBE_TICKS = 6
 #: CPU seconds per agent per tick outside its controller: its transport and messages, and its
 #: share of the recorder and of the router (``benchmarks/runtime.py --cpu``, docs/performance.md).
 OVERHEAD_PER_AGENT_S = 2.5e-3
+#: messages an agent sends per tick with one plan per sample (estimate, control, certificate): what
+#: :data:`OVERHEAD_PER_AGENT_S` was measured with.
+MESSAGES_PER_AGENT = 3
+#: CPU seconds of one more message per agent and tick (a cooperative iterate's ``Plan``: sent, received by
+#: its neighbours, recorded, routed): :data:`OVERHEAD_PER_AGENT_S`'s share of one of its messages. A model, not
+#: a measurement at p > 1: a Plan is smaller than a certificate and larger than an estimate.
+OVERHEAD_PER_PLAN_S = OVERHEAD_PER_AGENT_S / MESSAGES_PER_AGENT
+#: wall seconds one plan exchange adds to a tick (a message hop through the router, then the neighbours'
+#: decoding, ``docs/performance.md``, "Admission with cooperative iterations").
+PLAN_EXCHANGE_S = 2.0e-3
 #: CPU seconds per tick of the plant and of the recorder's fixed work.
 OVERHEAD_PER_TICK_S = 2.0e-3
 #: the share of the cores a real-time run may plan to use (the rest absorbs jitter and the OS)
@@ -50,22 +68,29 @@ class Admission:
     """The estimate for one real-time run (seconds of CPU per tick)."""
 
     n_agents: int
-    maths_per_agent_s: float  #: median CPU of one controller step (C-MPC: the central step)
+    maths_per_agent_s: float  #: median CPU of one controller's whole tick, every iterate (C-MPC: the central step)
     need_s: float  #: estimated CPU per tick, all processes
     budget_s: float  #: ``cores x Ts x UTILISATION``
     cores: int
     Ts: float
+    plans_per_tick: int = 0  #: ``Plan`` messages per agent and tick (``rd_lmpc.iterations - 1``)
+    wall_s: float = 0.0  #: estimated wall time of a tick: the need over the cores (or one step), plus the waits
 
     @property
     def ok(self) -> bool:
-        return self.need_s <= self.budget_s
+        return self.wall_s <= self.Ts * UTILISATION
 
     def message(self) -> str:
         """One line: the figures, and what to do."""
+        plans = ""
+        if self.plans_per_tick:
+            plans = (f", {self.plans_per_tick} plan exchange(s) per tick: {self.plans_per_tick} x "
+                     f"{PLAN_EXCHANGE_S * 1e3:.1f} ms waits and {OVERHEAD_PER_PLAN_S * 1e3:.2f} ms messaging per plan")
         return (f"real time: this run needs about {self.need_s * 1e3:.0f} ms of CPU per {self.Ts * 1e3:.0f} ms tick "
                 f"({self.n_agents} agents x ({self.maths_per_agent_s * 1e3:.2f} ms maths + "
-                f"{OVERHEAD_PER_AGENT_S * 1e3:.1f} ms messaging) + {OVERHEAD_PER_TICK_S * 1e3:.1f} ms), more than the "
-                f"{self.budget_s * 1e3:.0f} ms that {self.cores} core(s) give at {UTILISATION:.0%}; expect missed inputs. "
+                f"{OVERHEAD_PER_AGENT_S * 1e3:.1f} ms messaging) + {OVERHEAD_PER_TICK_S * 1e3:.1f} ms{plans}), "
+                f"about {self.wall_s * 1e3:.0f} ms of wall time on {self.cores} core(s), more than the "
+                f"{self.Ts * UTILISATION * 1e3:.0f} ms a tick gives at {UTILISATION:.0%}; expect missed inputs. "
                 "Spread the agents over machines (rdlmpc router --host <address>, then start agents there with "
                 "rdlmpc agent --connect tcp/<address>:<port>; docs/reliability.md), raise run.Ts, or use lockstep")
 
@@ -78,16 +103,21 @@ def cores_available() -> int:
         return os.cpu_count() or 1
 
 
-def estimate(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, central: bool = False) -> Admission:
-    """The arithmetic of the module docstring (pure)."""
+def estimate(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, central: bool = False,
+             plans_per_tick: int = 0) -> Admission:
+    """The arithmetic of the module docstring (pure). ``maths_per_agent_s`` is one agent's whole tick, all
+    ``plans_per_tick + 1`` plans; ``plans_per_tick`` also adds the plans' messaging and the exchanges' waits."""
     maths = maths_per_agent_s if central else n_agents * maths_per_agent_s
-    need = maths + n_agents * OVERHEAD_PER_AGENT_S + OVERHEAD_PER_TICK_S
+    need = maths + n_agents * (OVERHEAD_PER_AGENT_S + plans_per_tick * OVERHEAD_PER_PLAN_S) + OVERHEAD_PER_TICK_S
+    wall = max(need / cores, maths_per_agent_s) + plans_per_tick * PLAN_EXCHANGE_S
     return Admission(n_agents=n_agents, maths_per_agent_s=maths_per_agent_s, need_s=need,
-                     budget_s=cores * Ts * UTILISATION, cores=cores, Ts=Ts)
+                     budget_s=cores * Ts * UTILISATION, cores=cores, Ts=Ts, plans_per_tick=plans_per_tick,
+                     wall_s=wall)
 
 
 def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
-    """Median CPU seconds of one controller step (module docstring)."""
+    """Median CPU seconds of one controller's whole tick (module docstring): with cooperative iterations the
+    first plan and every iterate, each from the agent's own prediction of its neighbours (none is heard)."""
     system = cfg.system_spec
     dsys = discretise(system, cfg.run.Ts)
     steps: list[float] = []
@@ -101,6 +131,7 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
             steps.append(time.process_time() - t0)
         return float(np.median(steps))
     N = system.n_agents
+    p = iterations_of(cfg.run.method, cfg.method_params)
     for i in sorted({0, N // 2, N - 1}):
         agent = link_agent(cfg.run.method, dsys, i, cfg.noise, cfg.method_params, cache)
         agent.warm_up()
@@ -109,7 +140,10 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
         for k in range(PROBE_TICKS):
             t0 = time.process_time()
             agent.measure(k, y)
-            agent.decide({})  # no neighbour heard: each is bridged by the agent's own prediction
+            agent.propose({})  # no neighbour heard: each is bridged by the agent's own prediction
+            for q in range(1, p):
+                agent.iterate(q, {})  # an iterate's QP, on the neighbours' last plans
+            agent.commit()
             steps.append(time.process_time() - t0)
     return float(np.median(steps))
 
@@ -117,4 +151,4 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
 def admit(cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None = None) -> Admission:
     """Measure (:func:`_probe`) and estimate a real-time run of ``cfg``."""
     return estimate(cfg.n_agents, _probe(cfg, cache), cfg.run.Ts, cores or cores_available(),
-                    central=cfg.run.method not in DISTRIBUTED)
+                    central=cfg.run.method not in DISTRIBUTED, plans_per_tick=cfg.plans_per_tick)

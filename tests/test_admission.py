@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from rdlmpc.launch.admission import OVERHEAD_PER_AGENT_S, OVERHEAD_PER_TICK_S, UTILISATION, admit, estimate
+from rdlmpc.launch.admission import (OVERHEAD_PER_AGENT_S, OVERHEAD_PER_PLAN_S, OVERHEAD_PER_TICK_S, PLAN_EXCHANGE_S,
+                                     UTILISATION, admit, estimate)
 from rdlmpc.protocol.config import preset
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,6 +28,45 @@ def test_the_estimate_is_maths_plus_overhead_against_the_cores() -> None:
     assert estimate(3, 1e-3, 0.1, 2).ok and not estimate(3, 1e-3, 0.001, 1).ok
     msg = estimate(64, 1e-3, 0.1, 1).message()
     assert "\n" not in msg and "64 agents" in msg and "--connect" in msg
+
+
+def test_cooperative_iterations_add_their_plans_messaging_and_waits() -> None:
+    """``rd_lmpc.iterations = p``: the maths given is the whole tick's (all p plans); each of the p - 1 plans
+    adds its messaging per agent, and each exchange its wait to the tick's wall time, which no core recovers.
+    With one plan per sample the wall time is the CPU need over the cores, as before (exact arithmetic up to
+    round-off: rel 1e-12)."""
+    one = estimate(8, 4e-3, 0.1, 2)
+    assert one.wall_s == pytest.approx(one.need_s / 2, rel=1e-12) and one.ok == (one.need_s <= one.budget_s)
+    three = estimate(8, 12e-3, 0.1, 2, plans_per_tick=2)
+    assert three.need_s == pytest.approx(8 * (12e-3 + OVERHEAD_PER_AGENT_S + 2 * OVERHEAD_PER_PLAN_S)
+                                         + OVERHEAD_PER_TICK_S, rel=1e-12)
+    assert three.wall_s == pytest.approx(three.need_s / 2 + 2 * PLAN_EXCHANGE_S, rel=1e-12)
+    # the waits alone can refuse: a run whose CPU fits, with the exchanges on top of it not
+    fits = estimate(2, 1e-3, 0.01, 2)
+    waits = estimate(2, 1e-3, 0.01, 2, plans_per_tick=4)
+    assert fits.ok and fits.need_s + 2 * 4 * OVERHEAD_PER_PLAN_S <= fits.budget_s and not waits.ok
+    # one agent's whole step runs on one core, however many cores there are
+    lone = estimate(2, 0.075, 0.1, 16, plans_per_tick=4)
+    assert lone.need_s <= lone.budget_s and lone.wall_s == pytest.approx(0.075 + 4 * PLAN_EXCHANGE_S, rel=1e-12)
+    assert not lone.ok
+    msg = three.message()
+    assert "\n" not in msg and "2 plan exchange(s) per tick" in msg
+
+
+@pytest.mark.timeout(120)
+def test_the_probe_steps_every_iterate(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The probe's step is a whole tick's: with p = 3 each probed step solves the first plan and two iterates
+    (counted, not timed: 3 agents probed x PROBE_TICKS steps x 2 iterates), and none at p = 1."""
+    from rdlmpc.agents import rdlmpc as R
+    from rdlmpc.launch.admission import PROBE_TICKS
+
+    calls = []
+    real = R.RDLMPCController.iterate
+    monkeypatch.setattr(R.RDLMPCController, "iterate", lambda self, *a: calls.append(1) or real(self, *a))
+    cfg = preset("paper").replace(run={"mode": "realtime"})
+    assert admit(cfg, cores=2).plans_per_tick == 0 and calls == []
+    a = admit(cfg.replace(rd_lmpc={"iterations": 3}), cores=2)
+    assert len(calls) == 3 * PROBE_TICKS * 2 and a.plans_per_tick == 2 and a.maths_per_agent_s > 0
 
 
 def test_the_probe_measures_a_positive_step() -> None:

@@ -139,3 +139,62 @@ def test_one_iteration_is_the_single_plan_of_before(monkeypatch: pytest.MonkeyPa
     monkeypatch.setattr(R.RDLMPCController, "iterate", lambda self, obs, plans, P: (self._tick.decision, False))
     kept = simulate(cfg.scenario, "rd-lmpc", cfg.replace(rd_lmpc={"iterations": 2}).method_params)
     assert np.array_equal(one.x, kept.x) and np.array_equal(one.u, kept.u)
+
+
+class _Wire:
+    """What the node's tick functions need of a transport: what they publish and count, kept."""
+
+    def __init__(self) -> None:
+        self.sent: list = []
+        self.counts: dict[str, int] = {}
+
+    def publish(self, msg) -> None:
+        self.sent.append(msg)
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.counts[name] = self.counts.get(name, 0) + n
+
+    def reject(self, field: str, why: str, key: str = "") -> None:
+        self.count(f"rejected.{field}")
+
+    def event(self, *a, **kw) -> None:
+        pass
+
+
+@pytest.mark.timeout(180)
+def test_a_node_goes_on_at_once_when_its_neighbours_plans_are_already_in() -> None:
+    """p = 3, agent 1: its neighbours were faster, so their estimates and their plans of iterates 0 and 1 are
+    all filed before agent 1 steps. One ``_advance`` call must finish the tick (first plan, two iterates,
+    input out), with the deadlines infinite: no message would come to wake the loop (the neighbours are
+    waiting for agent 1's plans), so a node that stopped after publishing an iterate stalled until the
+    deadline (measured before the fix: 1 s ticks in lockstep, no miss counted). The input equals the
+    reference loop's order of the same calls (exactly: the same float64 operations)."""
+    from rdlmpc.agents.node import TickState, _advance
+    from rdlmpc.protocol.messages import Measurement
+
+    agent = _agents(3, iterations=3)[2][1]  # stepped by the node's functions
+    ref = _agents(3, iterations=3)[2]  # the reference loop's order of the same calls
+    y = np.array([0.1, 0.1, 0.1])
+    out = [r.measure(0, y[i:i + 1]) for i, r in enumerate(ref)]
+    for r in ref:
+        r.propose({j: out[j] for j in r.neighbours})
+    sent0 = [r.outgoing_iterate(0) for r in ref]
+    for r in ref:
+        r.iterate(1, {j: sent0[j] for j in r.neighbours})
+    sent1 = [r.outgoing_iterate(1) for r in ref]
+    for r in ref:
+        r.iterate(2, {j: sent1[j] for j in r.neighbours})
+    expected = ref[1].commit()
+
+    st = TickState(next_k=0, n_ticks=10)
+    st.measurements[0] = Measurement(run="r", k=0, link=1, y=y[1:2], t=0.0)
+    st.estimates[0] = {0: out[0], 2: out[2]}
+    st.plans[(0, 0)] = {j: sent0[j] for j in (0, 2)}
+    st.plans[(0, 1)] = {j: sent1[j] for j in (0, 2)}
+    wire = _Wire()
+    assert _advance(st, agent, wire, "r", 1, float("inf"), iterations=3, iteration_deadline=float("inf"))
+    kinds = [type(m).__name__ for m in wire.sent]
+    assert kinds == ["Estimate", "Plan", "Plan", "Control", "Certificate"], kinds
+    assert [m.iteration for m in wire.sent if type(m).__name__ == "Plan"] == [0, 1]
+    assert st.next_k == 1 and wire.counts == {}
+    assert np.array_equal(wire.sent[3].u, expected.u)

@@ -412,6 +412,62 @@ def test_rd_lmpc_stays_stable_with_10_percent_of_neighbour_estimates_dropped(
     assert np.abs(x[-1]).max() <= 10 * max(np.abs(ref.x[-2]).max(), 1e-3)
 
 
+@pytest.mark.timeout(150)
+def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
+        tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``rd_lmpc.iterations = 3``, lockstep, 5 ticks; agent 1's Plans never reach anyone (test-only injector,
+    every node's receive path). Each tick agents 0 and 2 wait for agent 1's iterate 0 up to the deadline,
+    miss it and keep their iterate 0; agent 1 makes iterate 1 from theirs, then misses their iterate 1 (they
+    stopped iterating) and keeps its iterate 1. Every miss is counted (``iteration_missed``, one per agent and
+    tick) and said in the certificate's detail, every applied input is certified (replay's count), and the
+    run equals the reference loop with the same iterates left out (exactly: the same float64 operations).
+    The input deadline is raised so that the plant never holds an input while the agents wait (1 s each)."""
+    from rdlmpc.agents.agent import LinkAgent
+    from rdlmpc.launch.replay import format_summary
+    from rdlmpc.protocol.messages import Plan
+    from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
+
+    cfg = preset("paper").replace(rd_lmpc={"iterations": 3}, run={"duration": 0.5, "input_deadline": 5.0})
+    T = cfg.scenario.n_ticks
+    monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"drop": 1.0, "keys": "/link/1/plan"}))
+    out = tmp_path / "missed.mcap"
+    try:
+        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
+    finally:
+        dump_run_logs(out)
+    assert res.completed, res.reason
+    counters = stopped_counters(out)
+    assert [counters[f"agent-{i}"].get("iteration_missed", 0) for i in range(3)] == [T, T, T], counters
+    assert [counters[f"agent-{i}"].get("faults.dropped", 0) for i in range(3)] == [2 * T, 0, 2 * T]
+    log = read_run(str(out))
+    details = {(m.link, m.k): m.detail for _, _, m in log.of_type(Certificate)}
+    assert len(details) == 3 * T
+    for (link, k), detail in details.items():
+        want = "iterate 2 of 2 not made: no plan from [0, 2]" if link == 1 else "iterate 1 of 2 not made: no plan from [1]"
+        assert want in detail, (link, k, detail)
+    # what was sent: agents 0 and 2 stopped after iterate 0, agent 1 after iterate 1 (the recorder heard all)
+    sent = sorted((m.link, m.k, m.iteration) for _, _, m in log.of_type(Plan))
+    assert sent == sorted([(j, k, 0) for j in (0, 2) for k in range(T)] + [(1, k, q) for k in range(T) for q in (0, 1)])
+    s = summarise(str(out))
+    assert s.inputs_checked == s.inputs_certified == 3 * T
+    assert f"applied inputs certified: {3 * T}/{3 * T}" in format_summary(s)
+
+    problems = DiskProblemCache(cache_dir())
+    _, x, u = trajectories(str(out))
+    free = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems)  # no faults
+    one = cfg.replace(rd_lmpc={"iterations": 1})  # no iterate at all (p = 1 is every iterate kept)
+    first = simulate(one.scenario, one.run.method, one.method_params, problems=problems)
+    assert not np.array_equal(u, free.u) and not np.array_equal(u, first.u)  # the comparison below can fail
+    real = LinkAgent.iterate  # the reference loop with the iterates the faults prevented left out
+
+    def iterate(self, q, neighbours):
+        return real(self, q, neighbours) if (self.i, q) == (1, 1) else self._decision
+
+    monkeypatch.setattr(LinkAgent, "iterate", iterate)
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems)
+    assert np.array_equal(x, ref.x[:-1]) and np.array_equal(u, ref.u)
+
+
 # ----------------------------------------------------------------------------------------------
 # 5. Isolation, and a clean stop loses nothing
 # ----------------------------------------------------------------------------------------------
