@@ -71,6 +71,9 @@ class LMICertificate:
         The estimates ``x(k|k)`` and ``z(k|k)`` the certificate is about (for the offline re-check).
     chi2 : float
         The chi-square quantile of the estimation-error ellipsoids in the certificate (0: not included).
+    z_radius : float
+        Radius ``r_z`` of the neighbours' estimation-error ball ``||z - z_hat|| <= r_z`` (0: not included); with
+        ``rd_lmpc.certify_ball = "error"`` :attr:`margin` is computed on that ball instead of the beta-ball.
     """
 
     gamma: float
@@ -91,6 +94,7 @@ class LMICertificate:
     x_hat: Array = field(default_factory=lambda: np.zeros(0))
     z_hat: Array = field(default_factory=lambda: np.zeros(0))
     chi2: float = 0.0
+    z_radius: float = 0.0
 
     @property
     def P(self) -> Array:

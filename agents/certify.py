@@ -18,6 +18,13 @@ its Lagrangian dual is exact::
 the margin computed at whatever ``lambda`` the 1-D search returns is sound, and at the minimiser it is
 exact. The margin of (*) at ``u`` is ``-max_l max_z g_l(z)`` (``>= 0``: certified). Derivation in
 ``docs/modelling.md`` ("Certified applied input").
+
+**A shifted ball** (``rd_lmpc.certify_ball = "error"``): (*) for every ``z`` with ``||z - z_c||^2 <= rho``
+(the neighbours' estimation-error ball around ``z_c = z_hat``) instead of ``||z||^2 <= beta``. With
+``z = z_c + w``, ``g_l`` is the same kind of quadratic in ``w``: ``H`` unchanged, ``b = D'P c - alpha gamma z_c``
+and ``g0 = c'Pc - alpha gamma ||z_c||^2 - (1 - alpha beta) x'Px + x'Mx + u'Ru`` with ``c = A x + B u + D z_c``,
+and ``rho`` in place of ``beta`` as the ball's radius (``beta`` stays where (*) has it). ``docs/modelling.md``,
+"Certifying on the estimation-error ball".
 """
 
 from __future__ import annotations
@@ -69,6 +76,7 @@ class InputCertifier:
         self.M, self.R = np.asarray(M, dtype=float), np.asarray(R, dtype=float)
         self._key: tuple | None = None
         self._h: tuple[Array, Array, Array] = (np.zeros(0), np.zeros(0), np.zeros(0))
+        self._Vt = np.zeros(0)  # V' of the same decomposition (the shifted ball's centre in its basis)
 
     def _H(self, Ps: Array, ag: float) -> tuple[Array, Array, Array]:
         """``(Lambda (L, p), V' D' P (L, p, n), Ps)`` of ``H_l = D_l'P D_l - ag I``.
@@ -83,16 +91,21 @@ class InputCertifier:
             H0 = DP @ Ds
             lam0, V = np.linalg.eigh(0.5 * (H0 + H0.transpose(0, 2, 1)))
             self._key, self._h = key, (lam0, V.transpose(0, 2, 1) @ DP, Ps)
+            self._Vt = V.transpose(0, 2, 1)
         lam0, VDP, _ = self._h
         return lam0 - ag, VDP, Ps
 
-    def bound(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array
-              ) -> tuple[Array, Array, Array]:
-        """``(excess, scale, lam)`` of :func:`dual_bound`."""
+    def bound(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array,
+              ball: tuple[Array, float] | None = None) -> tuple[Array, Array, Array]:
+        """``(excess, scale, lam)`` of :func:`dual_bound`; with ``ball = (z_c, rho)`` over ``||z - z_c||^2 <= rho``
+        instead of ``||z||^2 <= beta`` (module docstring)."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         Ps = 0.5 * (P + P.T)
         c = self.As @ x + self.Bs @ u  # (L, n)
+        if ball is not None and self.Ds.shape[2]:
+            zc = np.asarray(ball[0], dtype=float)
+            c = c + self.Ds @ zc
         Pc = c @ Ps  # (L, n)
         cPc = np.sum(Pc * c, axis=1)
         xPx = float(x @ Ps @ x)
@@ -102,7 +115,13 @@ class InputCertifier:
         if self.Ds.shape[2] == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
             return g0, np.asarray(scale), np.full(len(g0), np.inf)
         lam_H, VDP, _ = self._H(Ps, alpha * gamma)
-        bt2 = (VDP @ c[:, :, None])[:, :, 0] ** 2  # (V' D' P c)^2
+        if ball is None:
+            bt2 = (VDP @ c[:, :, None])[:, :, 0] ** 2  # (V' D' P c)^2
+        else:  # b = D'P c - alpha gamma z_c in the eigenbasis; the ball's radius rho in place of beta
+            ag = alpha * gamma
+            g0 = g0 - ag * float(zc @ zc)
+            bt2 = ((VDP @ c[:, :, None])[:, :, 0] - ag * (self._Vt @ zc)) ** 2
+            beta = max(float(ball[1]), 1e-300)  # a point (rho = 0) as the limit of a tiny ball
         top = lam_H[:, -1]
         lo = np.maximum(top, 0.0)
         lam = lo + POLE_OFFSET * np.maximum(1.0, np.abs(lo))

@@ -281,11 +281,18 @@ class HorizonQP:
         self._pq_key: tuple[bytes, bytes | None] | None = None
         self._pq: tuple = ()
 
-    def _soc_values(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array
-                    ) -> dict[str, Array]:
-        """The ``soc`` form's data (:func:`qp_problem`) at fixed multipliers ``tau`` (normalised coordinates)."""
+    def _soc_values(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array,
+                    ball: tuple[Array, float] | None = None) -> dict[str, Array]:
+        """The ``soc`` form's data (:func:`qp_problem`) at fixed multipliers ``tau`` (normalised coordinates).
+
+        ``ball = (z_c, rho)``: (*) on ``||z - z_c||^2 <= rho`` instead of ``||z||^2 <= beta``
+        (:mod:`~rdlmpc.agents.certify`): the constant parts become ``G (A x + D z_c)`` and
+        ``W^.5 (D'P (A x + D z_c) - ag z_c)``, the right-hand side ``s0 + ag ||z_c||^2 - tau rho``."""
         n, m, p = self.n, self.m, self.p
         out: dict[str, Array] = {}
+        if ball is not None and p:
+            zc, beta = np.asarray(ball[0], dtype=float), float(ball[1])
+            s0 = s0 + ag * float(zc @ zc)
         for l, (GB, GA, lam, V, DPB, DPA) in enumerate(self._soc_fixed(P, G, ag)):
             T = np.zeros((n + m + p, m))
             c = np.zeros(n + m + p)
@@ -295,7 +302,11 @@ class HorizonQP:
             if p:
                 t = max(float(tau[l]), float(lam[-1]) * (1 + 1e-9) + 1e-300, 0.0)  # an admissible multiplier
                 Wh = (V / np.sqrt(t - lam)) @ V.T  # (tau I - H)^-1/2
-                T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x)
+                if ball is None:
+                    T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x)
+                else:  # D'P D z_c - ag z_c = V diag(lam) V' z_c (lam: D'PD's eigenvalues shifted by -ag)
+                    c[:n] += G @ (self._cert[l][2] @ zc)
+                    T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x + (V * lam) @ (V.T @ zc))
             # divided by the right-hand side, so the cone is ||.|| <= 1 whatever the scale; no room left
             # (an empty set) becomes an infeasible cone, and the law is applied
             r = max(np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN)), 1e-300)
@@ -351,7 +362,8 @@ class HorizonQP:
 
         ``cert = (gamma, alpha, beta, tau)`` of the certificate whose (*) ``u_0`` must satisfy (required
         when the QP was built with ``certify``; ``tau`` per vertex, used by the ``soc`` form); ``P`` is its
-        ``gamma Q^-1``.
+        ``gamma Q^-1``. A fifth entry ``(z_c, rho)`` (``soc``/interval form only) certifies on the ball
+        ``||z - z_c||^2 <= rho`` instead of ``||z||^2 <= beta``.
         """
         s = max(float(np.linalg.norm(x0)), 1e-12)
         H, n = self.H, self.n
@@ -405,18 +417,24 @@ class HorizonQP:
         if self._cert:
             if cert is None:
                 raise ValueError("HorizonQP.solve: this QP certifies its first input, so cert is required")
-            gamma, alpha, beta, tau = cert
+            gamma, alpha, beta, tau, *rest = cert
             # all homogeneous of degree 2 in (x, u, z): on x / s, beta / s^2 and alpha gamma, P unchanged
+            ball = rest[0] if rest else None  # (z_c, rho): (*) on the shifted ball, z_c / s and rho / s^2
+            if ball is not None:
+                if self.cert_form not in ("interval", "soc"):
+                    raise ValueError("HorizonQP: a shifted certification ball needs the soc (or interval) form")
+                ball = (np.asarray(ball[0], dtype=float) / s, float(ball[1]) / s**2)
             Pn = 0.5 * (P + P.T)
             G = np.linalg.cholesky(Pn).T  # G' G = P
             s0 = (1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n)
             if self.cert_form == "interval":
-                lo, hi = _interval(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau)))
+                lo, hi = _interval(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau),
+                                                    ball))
                 if not lo <= hi:  # no certified input at these multipliers: the law is applied
                     return QPSolution(False, "infeasible", np.full((H, m), np.nan), np.full((H + 1, n), np.nan), 0.0)
                 values.update(cert_lo=lo, cert_hi=hi)
             elif self.cert_form == "soc":
-                values.update(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau)))
+                values.update(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau), ball))
             else:
                 values.update(R_half=self._R_half, cert_ag=alpha * gamma, cert_beta=beta / s**2, cert_s0=s0)
                 for l, (A, B, D) in enumerate(self._cert):

@@ -124,6 +124,8 @@ class RDLMPCController:
         self.neighbourhood = neighbourhood
         #: this tick's data for :meth:`iterate`: (x, certified solution, multipliers, input plan, decision)
         self._tick: _TickContext | None = None
+        #: ``certify_ball = "error"``: this tick's ``(z_hat, r_z^2)``, the ball (*) is certified on; None: the beta-ball
+        self._ball: tuple[Array, float] | None = None
 
     # -- rules ---------------------------------------------------------------------------
     def beta(self, obs: LocalObservation, z_pred: Array, r_z: float | None = None) -> float:
@@ -174,6 +176,7 @@ class RDLMPCController:
         z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.neighbour_dims)
         E, r_z = self.error_bounds(obs)
         beta = self.beta(obs, z_pred, r_z)
+        self._ball = (zh, r_z * r_z) if self.params.certify_ball == "error" and self.p else None
         reused = self._reuse(x, beta, E)
         if reused is not None:
             sols, self.age = [reused], self.age + 1
@@ -218,6 +221,7 @@ class RDLMPCController:
             lmi_min_eig=shown.min_eig or tuple(nan for _ in self.lmi.names), lmi_names=self.lmi.names,
             solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
             applied=applied, margin=margin, x_hat=x, z_hat=zh, chi2=self.chi2_x if E is not None else 0.0,
+            z_radius=r_z,
         )
         decision = ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
         self._tick = _TickContext(x, use, tau, U, decision) if use is not None and self.qp is not None else None
@@ -253,7 +257,7 @@ class RDLMPCController:
         hessian, linear, terminal = nb.cost(U_bar, tuple(X_bar), (P_own, *P), self.R)
         use = ctx.use
         qp = self.qp.solve_quadratic(ctx.x, hessian, linear, terminal, P_own, use.Q,
-                                     (use.gamma, use.alpha, use.beta, ctx.tau),
+                                     self._cert_data(use, ctx.tau),
                                      lambda U: rollout(self.nominal, ctx.x, U, z_pred))
         d = ctx.decision
         usable = qp.ok or (qp.status == "optimal_inaccurate" and bool(np.all(np.isfinite(qp.u))))
@@ -295,8 +299,8 @@ class RDLMPCController:
         u_law = saturate(F @ x + use.K @ zh, self.u_max)
         if self.qp is not None:
             if self.params.certify_input == "constraint":  # the multipliers exact at the law's input
-                tau = self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u_law)[2]
-            qp = self.qp.solve(x, z_pred, P, use.Q, (use.gamma, use.alpha, use.beta, tau))
+                tau = self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u_law, self._ball)[2]
+            qp = self.qp.solve(x, z_pred, P, use.Q, self._cert_data(use, tau))
             qp_status, qp_time = qp.status, qp.solve_time
             # An inaccurate solve (the constrained QP is a small SDP) is applied only if the exact check
             # passes: the check, not the solver's status, is what certifies the input.
@@ -311,9 +315,15 @@ class RDLMPCController:
         return u_law, plan, qp_status, qp_time, APPLIED_LAW, self.margin(use, x, u_law), U, tau
 
     def margin(self, use: LMISolution, x: Array, u: Array) -> float:
-        """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds)."""
+        """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds);
+        with ``certify_ball = "error"`` for every ``z`` of this tick's estimation-error ball instead."""
         P = self.gains(use)[1]
-        return -float(np.max(self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u)[0]))
+        return -float(np.max(self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u, self._ball)[0]))
+
+    def _cert_data(self, use: LMISolution, tau: Array) -> tuple:
+        """What the QP's certified-input constraint needs (:meth:`HorizonQP.solve`'s ``cert``)."""
+        base = (use.gamma, use.alpha, use.beta, tau)
+        return base if self._ball is None else (*base, self._ball)
 
     def gains(self, use: LMISolution) -> tuple[Array, Array]:
         """``(F, P)`` of a solution: ``F = Y Q^-1`` (eq. 9) and the terminal weight ``P = gamma Q^-1``.

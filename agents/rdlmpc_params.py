@@ -15,6 +15,8 @@ from .base import BACKENDS
 BETA_RULES = ("predicted", "ellipsoid")
 #: ``certify_input`` values (RDLMPCParams).
 CERTIFY_MODES = ("constraint", "sdp", "check", "off")
+#: ``certify_ball`` values (RDLMPCParams): the set of ``z`` the applied input is certified for.
+CERTIFY_BALLS = ("beta", "error")
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,13 @@ class RDLMPCParams:
         plain QP's input checked exactly, :mod:`~rdlmpc.agents.certify`); either way the LMI law is
         applied when the check fails. ``off``: the QP's input unchecked (the behaviour before; for
         comparison only). Measurements in ``docs/modelling.md``.
+    certify_ball : str
+        The set of neighbours' states ``z`` for which (*) must hold at the applied input: ``beta`` (default),
+        every ``||z||^2 <= beta``; ``error`` (opt-in, a weaker guarantee), every ``z`` of the neighbours'
+        estimation-error ball ``||z - z_hat|| <= r_z`` at ``confidence`` (the true ``z(k)`` is in it with that
+        probability), the same S-lemma on a shifted ball (``docs/modelling.md``, "Certifying on the
+        estimation-error ball"). ``error`` needs ``confidence > 0`` and ``certify_input`` ``constraint`` or
+        ``check``; the LMI (eq. 20) and ``beta`` are unchanged.
     """
 
     S: float = 0.01
@@ -104,6 +113,7 @@ class RDLMPCParams:
     feedforward: bool = True
     certify_input: str = "constraint"
     iterations: int = 1
+    certify_ball: str = "beta"
 
     def __post_init__(self) -> None:
         p = "rd_lmpc"
@@ -137,6 +147,12 @@ class RDLMPCParams:
             raise ConfigError(f"{p}.iterations: expected an integer >= 1 (1: one plan per sample), got {self.iterations!r}")
         if self.certify_input not in CERTIFY_MODES:
             raise ConfigError(f"{p}.certify_input: expected one of {list(CERTIFY_MODES)}, got {self.certify_input!r}")
+        if self.certify_ball not in CERTIFY_BALLS:
+            raise ConfigError(f"{p}.certify_ball: expected one of {list(CERTIFY_BALLS)}, got {self.certify_ball!r}")
+        if self.certify_ball == "error" and (self.confidence <= 0.0 or self.certify_input not in ("constraint", "check")):
+            raise ConfigError(f"{p}.certify_ball: 'error' needs confidence > 0 (the ball's radius) and certify_input "
+                              f"'constraint' or 'check', got confidence {self.confidence!r}, certify_input "
+                              f"{self.certify_input!r}")
         if not isinstance(self.feedforward, bool):
             raise ConfigError(f"{p}.feedforward: expected true or false, got {self.feedforward!r}")
         if self.lmi_headroom != 1.0 and not self.lmi_reuse:

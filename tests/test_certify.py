@@ -203,3 +203,65 @@ def test_config_errors_name_the_field() -> None:
         RDLMPCParams(certify_input="maybe")
     with pytest.raises(ConfigError, match=r"rd_lmpc\.feedforward"):
         RDLMPCParams(feedforward=1)
+
+
+def test_bound_on_a_shifted_ball_is_exact_and_the_centred_ball_is_the_beta_ball() -> None:
+    """``ball = (z_c, rho)``: (*) on ``||z - z_c||^2 <= rho`` (``certify_ball = "error"``). p = 1: the dual value
+    equals the maximum on 400,001 grid points of ``[z_c - sqrt(rho), z_c + sqrt(rho)]`` plus the stationary
+    point (tolerance as in the beta-ball's exactness test, 1e-8 relative); p = 2, 3: an upper bound of 20,000
+    sampled z of the shifted ball (1e-12 of the scale). Centred at 0 with rho = beta it is the beta-ball's
+    bound (1e-12 relative: the same sums in another order)."""
+    rng = np.random.default_rng(17)
+    for trial in range(40):
+        p = 1 + trial % 3
+        P, gamma, alpha, beta, (As, Bs, Ds) = _instance(rng, 2, 1, p, 2)
+        M, R = np.eye(2), np.eye(1)
+        x, u = rng.normal(size=2), rng.normal(size=1)
+        zc, rho = rng.normal(size=p), rng.uniform(1e-4, 2.0)
+        cert = InputCertifier((As, Bs, Ds), M, R)
+        ex, scale, _ = cert.bound(P, gamma, alpha, beta, x, u, (zc, rho))
+        centred = cert.bound(P, gamma, alpha, beta, x, u, (np.zeros(p), beta))[0]
+        np.testing.assert_allclose(centred, cert.bound(P, gamma, alpha, beta, x, u)[0], rtol=1e-12,
+                                   atol=1e-12 * float(scale))
+        if p == 1:
+            Z = zc + np.linspace(-np.sqrt(rho), np.sqrt(rho), 400001)[:, None]
+        else:
+            W = rng.normal(size=(10000, p))
+            W /= np.linalg.norm(W, axis=1)[:, None]
+            Z = zc + np.vstack([W, W * rng.uniform(size=(10000, 1)) ** (1 / p)]) * np.sqrt(rho)
+        for l in range(2):
+            H = Ds[l].T @ P @ Ds[l] - alpha * gamma * np.eye(p)
+            zs = -np.linalg.solve(H, Ds[l].T @ P @ (As[l] @ x + Bs[l] @ u))  # the quadratic's stationary point
+            Zl = np.vstack([Z, zs[None, :]]) if (zs - zc) @ (zs - zc) <= rho else Z
+            brute = _g(P, gamma, alpha, beta, M, R, As[l], Bs[l], Ds[l], x, u, Zl).max()
+            big = max(float(scale), abs(brute), 1.0)
+            assert ex[l] >= brute - 1e-12 * big
+            if p == 1:
+                assert ex[l] - brute <= 1e-8 * big, (trial, l, ex[l], brute)
+
+
+def test_applied_input_satisfies_star_on_the_error_ball() -> None:
+    """``certify_ball = "error"``: the applied input (the QP's, interval form) has margin >= 0 on the error ball
+    ``||z - z_hat|| <= r_z`` (r_z recorded), and (*) holds at 20,000 sampled z of that ball for both vertices
+    (1e-12 of the scale); the input differs from the beta-ball's, which the smaller set lets the QP move."""
+    rng = np.random.default_rng(1)
+    x, z = np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0])
+    obs = LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=1e-6 * np.eye(2), z_cov=(1e-5 * np.eye(2), 1e-5 * np.eye(2)))
+    c = _controller(RDLMPCParams(certify_ball="error"))
+    d = c.step(obs)
+    cert = d.certificate
+    assert cert.applied == "qp" and cert.margin >= 0.0
+    assert cert.z_radius == pytest.approx(np.sqrt(chi2_quantile(0.99, 4) * 1e-5), rel=1e-12)
+    W = rng.normal(size=(10000, 4))
+    W /= np.linalg.norm(W, axis=1)[:, None]
+    Z = z + np.vstack([W, W * rng.uniform(size=(10000, 1)) ** 0.25]) * cert.z_radius
+    scale = InputCertifier(c.lmi._ABD, np.eye(2), np.eye(1)).bound(cert.P, cert.gamma, cert.alpha, cert.beta, x, d.u)[1]
+    for v in CHAIN.vertices[1]:
+        assert _g(cert.P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), v.A, v.B, v.D, x, d.u, Z).max() \
+            <= 1e-12 * scale
+    beta_ball = _controller(RDLMPCParams()).step(obs)
+    assert not np.array_equal(beta_ball.u, d.u)
+    for bad in ({"certify_ball": "ball"}, {"certify_ball": "error", "confidence": 0.0},
+                {"certify_ball": "error", "certify_input": "sdp"}):
+        with pytest.raises(ConfigError, match=r"rd_lmpc\.certify_ball"):
+            RDLMPCParams(**bad)
