@@ -431,10 +431,7 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     T = cfg.scenario.n_ticks
     monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"drop": 1.0, "keys": "/link/1/plan"}))
     out = tmp_path / "missed.mcap"
-    try:
-        res = launch(cfg, out, connect=zenoh_router.endpoint, run=run_id, progress=False)
-    finally:
-        dump_run_logs(out)
+    res = launch_logged(cfg, out, connect=zenoh_router.endpoint, run=run_id)
     assert res.completed, res.reason
     counters = stopped_counters(out)
     assert [counters[f"agent-{i}"].get("iteration_missed", 0) for i in range(3)] == [T, T, T], counters
