@@ -18,7 +18,8 @@ the neighbours' estimation-error ball ``||z - z_hat|| <= r_z``), the true state 
 (``x_i' Q^-1 x_i <= 1`` on ``plant/truth``) and (*) at the true ``z(k)`` itself (every vertex, at the
 estimate ``x_hat`` the input was certified at). The rows are interleaved seed by seed, so a loaded machine
 slows them alike. C-MPC's costs are cached in ``--cache`` (keyed by the whole configuration), since they
-do not depend on ``[rd_lmpc]``.
+do not depend on ``[rd_lmpc]``; ``--cmpc-mean J`` gives the ratio of the means against a C-MPC mean measured before
+instead (C-MPC not run).
 """
 
 from __future__ import annotations
@@ -101,6 +102,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an [rd_lmpc] value, every row")
     ap.add_argument("--balls", nargs="+", default=[], choices=["beta", "error"],
                     help="rd_lmpc.certify_ball values, each a row (and the certified counts under both definitions)")
+    ap.add_argument("--cmpc-mean", type=float, default=0.0,
+                    help="C-MPC's mean J on these seeds, measured before: the ratio is then mean J / it, C-MPC not run")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/rdlmpc-cmpc-costs.json"))
     args = ap.parse_args()
     extra = {k: _value(v) for k, v in (s.split("=", 1) for s in args.set)}
@@ -112,7 +115,7 @@ def main() -> None:
             for b in balls for p in args.iterations}
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg_seed = base.replace(run={"seed": seed})
-        J_c = cmpc_cost(cfg_seed, args.cache)
+        J_c = args.cmpc_mean or cmpc_cost(cfg_seed, args.cache)
         for b, p in rows:
             cfg = cfg_seed.replace(rd_lmpc={**extra, "iterations": p, **({"certify_ball": b} if b else {})})
             tr = simulate(cfg.scenario, "rd-lmpc", cfg.method_params, clock=time.perf_counter)
@@ -137,7 +140,8 @@ def main() -> None:
         st = np.asarray(r["steps"]) * 1e3
         c = r["checks"]
         checks = (f"{b} | " if b else "", "".join(f"{v}/{c[4]} | " for v in c[:4]) if b else "")
-        print(f"| {checks[0]}{p} | {np.mean(r['J']):.5f} | {np.mean(r['ratio']):.4f} | {r['cert']}/{r['n']} | "
+        ratio = np.mean(r["J"]) / args.cmpc_mean if args.cmpc_mean else np.mean(r["ratio"])
+        print(f"| {checks[0]}{p} | {np.mean(r['J']):.5f} | {ratio:.4f} | {r['cert']}/{r['n']} | "
               f"{checks[1]}{np.median(st):.2f} | {np.percentile(st, 99):.2f} |", flush=True)
 
 
