@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rdlmpc.launch.admission import (OVERHEAD_PER_AGENT_S, OVERHEAD_PER_PLAN_S, OVERHEAD_PER_TICK_S, PLAN_EXCHANGE_S,
@@ -67,6 +68,26 @@ def test_the_probe_steps_every_iterate(monkeypatch: pytest.MonkeyPatch) -> None:
     assert admit(cfg, cores=2).plans_per_tick == 0 and calls == []
     a = admit(cfg.replace(rd_lmpc={"iterations": 3}), cores=2)
     assert len(calls) == 3 * PROBE_TICKS * 2 and a.plans_per_tick == 2 and a.maths_per_agent_s > 0
+
+
+def test_the_probe_hears_every_neighbour_as_at_the_start_of_a_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A neighbour left unheard would be bridged by a prediction whose variance grows each probe tick, and
+    eq. 20 would be solved again at every one of them: a probe ten times a run's step. Each probed step
+    hears every neighbour: its configured initial state with variance sigma0 (exact values)."""
+    from rdlmpc.agents.agent import LinkAgent
+
+    heard = []
+    real = LinkAgent.propose
+    monkeypatch.setattr(LinkAgent, "propose", lambda self, nbs: heard.append((self, dict(nbs))) or real(self, nbs))
+    cfg = preset("paper").replace(run={"mode": "realtime"}, estimator={"sigma0": 2e-4})
+    admit(cfg, cores=2)
+    assert heard
+    for agent, nbs in heard:
+        assert set(nbs) == set(agent.neighbours)
+        for j, o in nbs.items():
+            a = cfg.system_spec.agents[j]
+            assert np.array_equal(o.x_prior, a.x0) and np.array_equal(o.sigma, 2e-4 * np.eye(a.n_x))
+            assert not np.any(o.innovation)
 
 
 def test_the_probe_measures_a_positive_step() -> None:
