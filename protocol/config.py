@@ -362,7 +362,7 @@ PRESETS = ("paper", "fast", "platoon", "grid", "ring", "kbm")
 
 
 def preset(name: str) -> RunConfig:
-    """A named preset, shipped as TOML in ``rdlmpc.launch/presets``.
+    """A named preset, shipped as TOML in ``rdlmpc.protocol/presets`` (beside the config that reads them).
 
     ``paper``: the 3-link case of eq. 37 with the paper's weights and bounds (equal to the
     defaults of every section; a test keeps the two in step). ``fast``: the same with
@@ -375,7 +375,7 @@ def preset(name: str) -> RunConfig:
         raise ConfigError(f"preset: unknown preset {name!r}; known: {list(PRESETS)}")
     from importlib.resources import files
 
-    return loads(files("rdlmpc.launch").joinpath("presets", f"{name}.toml").read_text())
+    return loads(files("rdlmpc.protocol").joinpath("presets", f"{name}.toml").read_text())
 
 
 __all__ = ["RunConfig", "RunSection", "EstimatorSection", "load", "loads", "from_dict", "preset", "METHODS", "MODES"]

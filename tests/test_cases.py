@@ -38,7 +38,7 @@ RHO_MARGIN = 1e-3
 
 
 def preset_path(name: str) -> str:
-    return str(files("rdlmpc.launch").joinpath("presets", f"{name}.toml"))
+    return str(files("rdlmpc.protocol").joinpath("presets", f"{name}.toml"))
 
 
 def pbh_margin(A: np.ndarray, B: np.ndarray) -> float:
