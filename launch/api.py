@@ -23,7 +23,8 @@ from ..agents.reference import Trajectory
 from ..agents.reference import simulate as _simulate
 from ..plant.plant import Scenario
 from ..plant.system import Agent, ConfigError, Coupling, System
-from ..protocol.config import RunConfig, from_dict, load
+from ..protocol.config import RunConfig, from_dict
+from ..protocol.config import load as _load_toml
 from ..protocol.config import preset as _named_preset
 from ..protocol.problemcache import DiskProblemCache, cache_dir
 from .replay import Recording, load, load_trajectory
@@ -34,7 +35,7 @@ def load_config(path: str | None = None, *, preset: str | None = None) -> RunCon
     """A run configuration from a TOML file, or a named preset (``paper``, ``fast``, ``grid``, ...)."""
     if (path is None) == (preset is None):
         raise ConfigError("load_config: give a TOML path or a preset name, not both or neither")
-    return load(path) if path is not None else _named_preset(preset)
+    return _load_toml(path) if path is not None else _named_preset(preset)
 
 
 def config_for(system: System, **sections: dict) -> RunConfig:

@@ -156,7 +156,7 @@ def recheck(cert: Certificate, vertices: tuple[AgentModel, ...], M: np.ndarray, 
     Qn, gn, an, bn = Q / c, cert.gamma / c, cert.alpha * c, cert.beta / c
     Yn = np.array(cert.F) @ Qn
     ab = cert.alpha * cert.beta
-    n, m = Q.shape[0], Yn.shape[0]
+    n = Q.shape[0]
     blocks = lmi_blocks(vertices, sqrtm_psd(M), sqrtm_psd(R), Qn, Yn, np.array(cert.K), gn,
                         np.zeros(n), an, ab, bn, np.asarray(u_max, dtype=float) ** 2 / c)
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks[1:])

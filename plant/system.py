@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
-from .validate import SYM_RTOL, Array, ConfigError, _frozen, _shape_str, _show, as_covariance, as_matrix, as_vector
+from .validate import Array, ConfigError, _frozen, as_covariance, as_matrix, as_vector
 
 
 TIME_DOMAINS = ("discrete", "continuous")

@@ -46,8 +46,6 @@ class Message:
     SCHEMA: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
     TOPIC: ClassVar[str] = ""
-    #: dimension symbol that must equal n_links when decode is given n_links
-    LINK_DIM: ClassVar[str | None] = None
     #: minimum value of each dimension symbol
     DIM_MIN: ClassVar[Mapping[str, int]] = {}
     #: The older versions this type still decodes (old recordings replay): version -> a function from
@@ -182,13 +180,6 @@ class Message:
                         owner if i is None else f"{owner}[{i}]",
                         f"expected link index in [0, {n_links}), got {v}",
                     )
-        if self.LINK_DIM is not None:
-            n = self._dims.get(self.LINK_DIM)  # type: ignore[attr-defined]
-            if n is not None and n != n_links:
-                owner = next(
-                    f"{name}.{fn}" for fn, sp in self._specs() if isinstance(sp, _Array)
-                )
-                raise ProtocolError(owner, f"expected {n_links} links, got {n}")
         return self
 
     def check_dims(self, expected: Mapping[str, int]) -> Self:

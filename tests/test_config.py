@@ -139,3 +139,17 @@ def test_one_place_says_which_nodes_a_run_has() -> None:
     assert waited_for(cfg, "recorder") == {"plant", "agent-0", "agent-1", "agent-2"}
     central = cfg.replace(run={"method": "c-mpc"})
     assert run_nodes(central) == ("plant", "recorder", "central") and controllers(3, True) == ("central",)
+
+
+def test_the_api_loads_a_config_file_and_a_preset_and_refuses_both_or_neither(tmp_path) -> None:
+    """``rdlmpc.launch.api.load_config``: a TOML path is a run configuration (api.py once imported the
+    recording loader under the same name, so a path went to the MCAP reader), a name is a preset."""
+    from rdlmpc.launch.api import load_config
+
+    path = tmp_path / "run.toml"
+    path.write_text('[run]\nduration = 3.0\n')
+    assert load_config(str(path)).run.duration == 3.0
+    assert load_config(preset="fast").rd_lmpc.lmi_reuse is True
+    for args, kw in (((str(path),), {"preset": "fast"}), ((), {})):
+        with pytest.raises(ConfigError, match="give a TOML path or a preset name"):
+            load_config(*args, **kw)

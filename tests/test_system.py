@@ -12,7 +12,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rdlmpc.agents.agent import LinkAgent
 from rdlmpc.agents.cmpc import CentralizedMPC
 from rdlmpc.agents.cmpc_params import CMPCParams
 from rdlmpc.agents.dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate

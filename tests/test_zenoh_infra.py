@@ -6,7 +6,6 @@ import json
 import os
 import queue
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -14,7 +13,6 @@ import pytest
 import zenoh
 
 from rdlmpc.launch.supervisor import (
-    ProcessSpec,
     RequiredProcessDied,
     ShutdownRequested,
     Supervisor,
