@@ -19,6 +19,11 @@ queue. Variants, alternated in every round so that all see the same load:
 ``bare-direct``
     the same with the callback run on the Zenoh thread that received the sample
     (:func:`~rdlmpc.protocol.zenohcfg.direct`, what our transport uses).
+``bare-direct-pinned`` (an experiment, only when asked for with ``--variants``)
+    ``bare-direct`` whose callback, the first time it runs on a thread, takes one more
+    ``PyGILState_Ensure`` that it never releases: the Zenoh thread then keeps its Python thread
+    state between samples instead of creating and deleting one around every callback. What the
+    difference from ``bare-direct`` costs, not something the nodes do.
 ``ours``
     :class:`~rdlmpc.protocol.transport.NodeTransport` on both sides, as between two agents: the
     publisher builds a real :class:`~rdlmpc.protocol.messages.Estimate` each time and
@@ -40,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import ctypes
 import json
 import os
 import pstats
@@ -65,6 +71,8 @@ from rdlmpc.protocol.transport import NodeTransport
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, direct, wait_matching
 
 VARIANTS = ("bare", "bare-direct", "ours")
+#: an experiment, not in the default set (see the module docstring)
+EXPERIMENTS = ("bare-direct-pinned",)
 #: the paper preset's QP horizon (docs/config.md): an Estimate's plan is (H, n_x)
 PLAN_HORIZON = 20
 #: seconds the subscriber waits for a missing message before it reports what it got
@@ -223,10 +231,15 @@ def subscriber(variant: str, endpoint: str, run: str, m: int, wrap: Callable | N
         else:
             inbox = queue.Queue()
 
+            pinned: set[int] = set()
+
             def on_sample(sample: zenoh.Sample) -> None:
+                if variant == "bare-direct-pinned" and threading.get_ident() not in pinned:
+                    pinned.add(threading.get_ident())
+                    ctypes.pythonapi.PyGILState_Ensure()  # never released: this thread keeps its state
                 inbox.put(sample.payload.to_bytes())
             cb = hook(on_sample)
-            session.declare_subscriber(key, direct(cb) if variant == "bare-direct" else cb)
+            session.declare_subscriber(key, direct(cb) if variant.startswith("bare-direct") else cb)
         get = get_stamps.wrap(lambda: inbox.get(timeout=QUIET_TIMEOUT))
         if variant == "ours":
             def get_and_step() -> None:  # as the agent's loop: done with tick k, the window moves on
@@ -274,6 +287,122 @@ def _profile_rows(prof: cProfile.Profile) -> list[tuple[str, int, float, float]]
         where = f"{os.path.basename(file)}:{line}({fn})" if line else fn
         rows.append((where, nc, tt, ct))
     return sorted(rows, key=lambda r: -r[2])[:PROFILE_TOP]
+
+
+# -- our share by stage, in this process (no Zenoh: the same code on a stand-in session) ----------------
+
+
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Sample:
+    """What a callback reads of a zenoh.Sample: ``str(key_expr)`` and ``payload.to_bytes()``."""
+
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr, self.payload = key, _Payload(data)
+
+
+class _Session:
+    """A stand-in session: keeps the callbacks given to ``declare_subscriber``; puts go nowhere."""
+
+    def __init__(self) -> None:
+        self.callbacks: list[Callable] = []
+
+    def declare_subscriber(self, _key: str, cb: Callable) -> None:
+        self.callbacks.append(cb)
+
+    def declare_publisher(self, _key: str, **_kw: Any) -> "_Session":
+        return self
+
+    def put(self, _data: bytes) -> None:
+        pass
+
+
+#: ticks a second the stand-in's rate limits allow: calls back to back must all pass (the same arithmetic)
+UNLIMITED_TICK_RATE = 1e9
+
+
+def stand_in_transport(node: str, run: str, m: int) -> NodeTransport:
+    """A NodeTransport on a :class:`_Session` (never entered: no Zenoh session is opened)."""
+    n = preset("paper").n_agents
+    tr = NodeTransport(node, run, ["tcp/127.0.0.1:1"], n, heartbeat_period=0,
+                       limits=RateLimits(n_links=n, tick_rate=UNLIMITED_TICK_RATE, n_ticks=m + 1))
+    tr.session = _Session()  # type: ignore[assignment]
+    return tr
+
+
+def stages(m: int, repeats: int) -> list[tuple[str, float, float]]:
+    """(stage, median us, p99 us) per call of each piece of our per-message path, ``repeats`` x ``m`` calls."""
+    cfg = preset("paper")
+    run = new_run_id()
+    key = link_key(run, 0, "estimate")
+    fields = [estimate_fields(run, k) for k in range(m)]
+    msgs = [Estimate(**f) for f in fields]
+    payloads = [e.encode() for e in msgs]
+    dims = system_dims(cfg.system_spec)
+    st = TickState(next_k=0, n_ticks=m + 1)
+    orig = transport_mod.direct
+    transport_mod.direct = lambda cb: cb  # type: ignore[assignment]  # the stand-in session calls it as is
+    try:
+        pieces: dict[str, Callable[[int], Any]] = {}
+        q: queue.Queue = queue.Queue()
+        samples = [_Sample(key, d) for d in payloads]
+        bare_cb = pieces["bare callback: payload.to_bytes + Queue.put"] = lambda k: q.put(samples[k].payload.to_bytes())
+        get_queued = pieces["Queue.get"] = lambda k: q.get_nowait()
+        from rdlmpc.protocol.wire import _unpack
+        pieces["msgpack unpack only"] = lambda k: _unpack("Estimate", payloads[k])
+        pieces["Estimate.decode (unpack, validate)"] = lambda k: Estimate.decode(payloads[k], run=run,
+                                                                                  n_links=cfg.n_agents)
+        pieces["check_dims"] = lambda k: msgs[k].check_dims(dims(msgs[k]))
+        pieces["window"] = lambda k: st.window(k)
+        lim = RateLimits(n_links=cfg.n_agents, tick_rate=UNLIMITED_TICK_RATE, n_ticks=m + 1)
+        pieces["rate limit (over_budget)"] = lambda k: lim.over_budget(key, time.monotonic())
+        pieces["Estimate(...) (construct, validate)"] = lambda k: Estimate(**fields[k])
+        pieces["Estimate.encode"] = lambda k: msgs[k].encode()
+        pieces["key_for"] = lambda k: transport_mod.key_for(msgs[k])
+        pub = stand_in_transport("agent-0", run, m)
+        pieces["NodeTransport.publish (put to nowhere)"] = lambda k: pub.publish(msgs[k])
+        out: list[tuple[str, float, float]] = []
+        for name, fn in pieces.items():
+            if fn is get_queued:
+                continue  # timed with the callback that fills the queue
+            ns, ns_get = [], []
+            for _ in range(repeats):
+                ns.extend(_timed_calls(fn, m))
+                if fn is bare_cb:
+                    ns_get.extend(_timed_calls(get_queued, m))
+            out.append((name, float(np.median(ns)) / 1e3, float(np.percentile(ns, 99)) / 1e3))
+            if ns_get:
+                out.append(("Queue.get (an item waiting)", float(np.median(ns_get)) / 1e3,
+                            float(np.percentile(ns_get, 99)) / 1e3))
+        # the whole callback last: each repeat needs a fresh transport (rate limits, window) and a drained inbox
+        ns = []
+        for _ in range(repeats):
+            sub = stand_in_transport("agent-1", run, m)
+            tick = TickState(next_k=0, n_ticks=m + 1)
+            sub.subscribe(key, Estimate, tick.window, dims=dims)
+            cb = sub.session.callbacks[0]  # type: ignore[union-attr]
+            ns.extend(_timed_calls(lambda k: (cb(samples[k]), setattr(tick, "next_k", k)), m))  # as the loop moves
+            assert sub.inbox.qsize() == m, sub.counters
+        out.append(("ours callback (NodeTransport.subscribe)", float(np.median(ns)) / 1e3,
+                    float(np.percentile(ns, 99)) / 1e3))
+    finally:
+        transport_mod.direct = orig  # type: ignore[assignment]
+    return out
+
+
+def _timed_calls(fn: Callable[[int], Any], m: int) -> list[int]:
+    ns, clock = [], time.thread_time_ns
+    for k in range(m):
+        t0 = clock()
+        fn(k)
+        ns.append(clock() - t0)
+    return ns
 
 
 # -- the parent: router, rounds, tables ----------------------------------------------------------
@@ -362,12 +491,21 @@ def main() -> None:
     ap.add_argument("--messages", type=int, default=4000, help="messages per variant and round")
     ap.add_argument("--rate", type=float, default=800.0, help="messages per second the publisher paces")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of all the variants, alternated")
-    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", choices=VARIANTS + EXPERIMENTS, default=list(VARIANTS))
     ap.add_argument("--profile", action="store_true", help="then profile `ours` once (cProfile)")
+    ap.add_argument("--stages", action="store_true",
+                    help="only time each piece of our path in this process (no Zenoh), per call")
     ap.add_argument("--child", nargs=6, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(args)
+        return
+    if args.stages:
+        print(f"our per-message path by stage, in one process without Zenoh, {args.rounds} x {args.messages} calls;"
+              f" load average {os.getloadavg()[0]:.1f}")
+        print(f"  {'stage':44s} {'median us':>10s} {'p99 us':>8s}")
+        for name, med, p99 in stages(args.messages, args.rounds):
+            print(f"  {name:44s} {med:10.2f} {p99:8.2f}")
         return
     if args.messages < 1 or args.rounds < 1 or args.rate <= 0:
         ap.error("--messages and --rounds must be >= 1, --rate > 0")
