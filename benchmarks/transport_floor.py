@@ -455,13 +455,13 @@ def summarise(results: dict[str, list[dict]]) -> None:
             if max(c) >= 0.05:
                 print(f"    {h:>18s} {np.median(c):9.1f}   ({min(c):.1f}-{max(c):.1f})")
     print("\nper call, us of the calling thread's CPU: median / p99 (all rounds pooled)")
-    print(f"  {'variant':12s} {'put/publish':>16s} {'callback':>16s} {'get':>16s}")
+    print(f"  {'variant':19s} {'put/publish':>16s} {'callback':>16s} {'get':>16s}")
     for v, rs in results.items():
         cells = []
         for side, field in (("pub", "call_ns"), ("sub", "call_ns"), ("sub", "get_ns")):
             ns = np.concatenate([np.asarray(r[side][field], dtype=float) for r in rs]) / 1e3
             cells.append(f"{np.median(ns):7.1f} / {np.percentile(ns, 99):6.1f}")
-        print(f"  {v:12s} {cells[0]:>16s} {cells[1]:>16s} {cells[2]:>16s}")
+        print(f"  {v:19s} {cells[0]:>16s} {cells[1]:>16s} {cells[2]:>16s}")
     if "ours" in rows and "bare-direct" in rows:
         print("\nour share (ours - bare-direct), us per message, of the medians:")
         for h, a, b in zip(head, rows["ours"], rows["bare-direct"]):
