@@ -47,7 +47,7 @@ import zenoh
 from rdlmpc.launch.replay import summarise
 from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
 from rdlmpc.launch.run import launch, new_run_id, node_env
-from rdlmpc.protocol.zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
+from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher, client_config
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import alive_all
 
@@ -213,6 +213,9 @@ def main() -> None:
     ap.add_argument("--input-plans", nargs="+", choices=["on", "off"], default=["on"],
                     help="run.input_plans, alternated per N: `--input-plans on off` compares packetized "
                          "predictive control with hold-then-zero under the same load")
+    ap.add_argument("--callbacks", nargs="+", choices=["direct", "thread"], default=["direct"],
+                    help="where the nodes' Zenoh callbacks run, alternated per N: on the receiving Zenoh thread "
+                         "(direct, the default) or on zenoh-python's own Python thread")
     args = ap.parse_args()
     if args.startup:
         startup(args.startup)
@@ -222,7 +225,12 @@ def main() -> None:
     rows = []
     costs: list[tuple[int, str, float, int, dict[str, int]]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n, plans in [(n, p) for _ in range(args.repeat) for n in args.agents for p in args.input_plans]:
+        for n, plans, cb in [(n, p, c) for _ in range(args.repeat) for n in args.agents for p in args.input_plans
+                             for c in args.callbacks]:
+            if cb == "thread":  # inherited by every node the launcher starts
+                os.environ[CALLBACK_THREAD_ENV] = "1"
+            else:
+                os.environ.pop(CALLBACK_THREAD_ENV, None)
             cfg = preset(args.preset).replace(run={"duration": args.duration, "method": args.method, "mode": args.mode,
                                                    "input_plans": plans == "on"}, chain={"n_links": n})
             out = Path(tmp) / f"n{n}.mcap"
@@ -248,7 +256,7 @@ def main() -> None:
                          max(agents) if agents else float("nan"), sum(res.peak_rss_mb.values()), pub, lost))
             if summ is not None:
                 costs.append((n, plans, summ.cost, res.deadline_misses, dict(summ.missed_inputs)))
-            print(f"  done N={n} input plans {plans}: {res.reason or 'completed'}", flush=True)
+            print(f"  done N={n} input plans {plans}, callbacks {cb}: {res.reason or 'completed'}", flush=True)
     print(f"\n{args.method}, preset {args.preset}, {args.mode}, {args.duration:g} s simulated per run")
     print(f"{'N':>4s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
           f"{'ready s':>8s} {'MCAP KiB/sim s':>15s} {'misses':>7s} {'agent RSS MB':>13s} {'total RSS MB':>13s} "

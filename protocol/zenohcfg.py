@@ -263,6 +263,11 @@ def key_suffix(key_expr: str, key: str) -> str:
     return "/".join(parts[len(prefix):]) if prefix == parts[: len(prefix)] else key
 
 
+#: Set to ``1`` (benchmarks only: ``benchmarks/runtime.py --callbacks thread``) to run the nodes' callbacks on
+#: zenoh-python's own Python thread instead, for measuring one against the other in the same hour.
+CALLBACK_THREAD_ENV = "RDLMPC_CALLBACK_THREAD"
+
+
 def direct(callback: Callable[[Any], Any]) -> Any:
     """``callback`` run on the Zenoh thread that received the sample (not on a Python thread of its own).
 
@@ -270,7 +275,7 @@ def direct(callback: Callable[[Any], Any]) -> Any:
     one more wake-up and GIL hand-over per message. Every callback here only decodes, checks and
     queues, so it runs where the sample arrives (the saving is measured in docs/performance.md).
     """
-    return zenoh.handlers.Callback(callback, indirect=False)
+    return zenoh.handlers.Callback(callback, indirect=os.environ.get(CALLBACK_THREAD_ENV) == "1")
 
 
 def declare_ready(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
