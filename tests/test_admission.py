@@ -59,14 +59,16 @@ def test_the_probe_steps_every_iterate(monkeypatch: pytest.MonkeyPatch) -> None:
     """The probe's step is a whole tick's: with p = 3 each probed step solves the first plan and two iterates
     (counted, not timed: 3 agents probed x PROBE_TICKS steps x 2 iterates), and none at p = 1."""
     from rdlmpc.agents import rdlmpc as R
+    from rdlmpc.agents import reference
     from rdlmpc.launch.admission import PROBE_TICKS
 
     calls = []
     real = R.RDLMPCController.iterate
     monkeypatch.setattr(R.RDLMPCController, "iterate", lambda self, *a: calls.append(1) or real(self, *a))
     cfg = preset("paper").replace(run={"mode": "realtime"})
-    assert admit(cfg, cores=2).plans_per_tick == 0 and calls == []
-    a = admit(cfg.replace(rd_lmpc={"iterations": 3}), cores=2)
+    cache = reference.SHARED_PROBLEMS  # the session's (tests/conftest.py): compiled once per session
+    assert admit(cfg, cache, cores=2).plans_per_tick == 0 and calls == []
+    a = admit(cfg.replace(rd_lmpc={"iterations": 3}), cache, cores=2)
     assert len(calls) == 3 * PROBE_TICKS * 2 and a.plans_per_tick == 2 and a.maths_per_agent_s > 0
 
 
@@ -74,13 +76,15 @@ def test_the_probe_hears_every_neighbour_as_at_the_start_of_a_run(monkeypatch: p
     """A neighbour left unheard would be bridged by a prediction whose variance grows each probe tick, and
     eq. 20 would be solved again at every one of them: a probe ten times a run's step. Each probed step
     hears every neighbour: its configured initial state with variance sigma0 (exact values)."""
+    from rdlmpc.agents import reference
     from rdlmpc.agents.agent import LinkAgent
 
     heard = []
     real = LinkAgent.propose
     monkeypatch.setattr(LinkAgent, "propose", lambda self, nbs: heard.append((self, dict(nbs))) or real(self, nbs))
     cfg = preset("paper").replace(run={"mode": "realtime"}, estimator={"sigma0": 2e-4})
-    admit(cfg, cores=2)
+    a = admit(cfg, reference.SHARED_PROBLEMS, cores=2)
+    assert a.maths_per_agent_s > 0 and a.n_agents == 3 and a.cores == 2
     assert heard
     for agent, nbs in heard:
         assert set(nbs) == set(agent.neighbours)
@@ -88,12 +92,6 @@ def test_the_probe_hears_every_neighbour_as_at_the_start_of_a_run(monkeypatch: p
             a = cfg.system_spec.agents[j]
             assert np.array_equal(o.x_prior, a.x0) and np.array_equal(o.sigma, 2e-4 * np.eye(a.n_x))
             assert not np.any(o.innovation)
-
-
-def test_the_probe_measures_a_positive_step() -> None:
-    cfg = preset("paper").replace(run={"mode": "realtime"})
-    a = admit(cfg, cores=2)
-    assert a.maths_per_agent_s > 0 and a.n_agents == 3 and a.cores == 2
 
 
 @pytest.mark.timeout(180)

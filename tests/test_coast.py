@@ -10,6 +10,7 @@ import copy
 import numpy as np
 
 from rdlmpc.agents.dkf import NeighbourEstimate
+from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
 from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset
@@ -18,7 +19,9 @@ from rdlmpc.protocol.config import preset
 def _chain(n_links: int = 3):
     cfg = preset("fast").replace(chain={"n_links": n_links})
     d = discretise(cfg.system_spec, cfg.run.Ts)
-    return cfg, [link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params) for i in range(n_links)]
+    # the session's problem cache (tests/conftest.py): each structure compiled once per test session
+    return cfg, [link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS)
+                 for i in range(n_links)]
 
 
 def _tick(agents, k, y):
