@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.horizon_qp import prediction_matrices
+from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.system import discretise
@@ -21,7 +22,9 @@ from rdlmpc.protocol.config import preset
 def _agents(n_links: int, **rd):
     cfg = preset("paper").replace(chain={"n_links": n_links}, rd_lmpc=rd)
     d = discretise(cfg.system_spec, cfg.run.Ts)
-    agents = [link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params) for i in range(n_links)]
+    # the session's problem cache (tests/conftest.py): each structure compiled once per test session
+    agents = [link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS)
+              for i in range(n_links)]
     return cfg, d, agents
 
 
