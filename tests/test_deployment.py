@@ -28,7 +28,6 @@ import json
 import os
 import secrets
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -44,6 +43,7 @@ from rdlmpc.protocol.config import preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402
+from _netns import Procs, free_subnet, ip, network_namespaces, start_router, unavailable  # noqa: E402
 
 pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parent.parent
@@ -84,50 +84,6 @@ def credentials_file(dst: Path, name: str, user: str | None, password: str | Non
     return f
 
 
-class Procs:
-    """Processes of one test, each logging to ``<dir>/<name>.log``; stopped and printed at close."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.dir = log_dir
-        self.p: dict[str, subprocess.Popen] = {}
-
-    def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
-        log = open(self.dir / f"{name}.log", "w")
-        self.p[name] = subprocess.Popen([*prefix, sys.executable, "-m", "rdlmpc.launch.cli", *args], stdout=log,
-                                        stderr=subprocess.STDOUT, cwd=ROOT, stdin=subprocess.DEVNULL)
-        log.close()
-        return self.p[name]
-
-    def log(self, name: str) -> str:
-        f = self.dir / f"{name}.log"
-        return f.read_text() if f.exists() else ""
-
-    def wait_line(self, name: str, text: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            out = self.log(name)
-            for line in out.splitlines():
-                if text in line:
-                    return line
-            if self.p[name].poll() is not None:
-                break
-            time.sleep(0.05)
-        pytest.fail(f"{name}: no line with {text!r} within {timeout:g}s (exit {self.p[name].poll()})")
-
-    def close(self) -> None:
-        for p in self.p.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in self.p.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
-        for name in self.p:
-            print(f"--- {name}.log\n{self.log(name)[-3000:]}")
-
-
 @pytest.fixture
 def procs(tmp_path: Path) -> Iterator[Procs]:
     ps = Procs(tmp_path)
@@ -135,15 +91,6 @@ def procs(tmp_path: Path) -> Iterator[Procs]:
         yield ps
     finally:
         ps.close()
-
-
-def start_router(procs: Procs, conf: Path, host: str = "127.0.0.1") -> str:
-    port = free_port(host)
-    procs.start("router", "router", "--host", host, "--port", str(port), "--zenoh-config", str(conf))
-    line = procs.wait_line("router", "router listening on", timeout=30)
-    endpoint = line.split()[-1]
-    assert endpoint == f"tcp/{host}:{port}"
-    return endpoint
 
 
 def session(endpoint: str, conf: Path, timeout: float = 2.0) -> zenoh.Session:
@@ -325,80 +272,20 @@ def test_tls_with_client_certificates_admits_only_the_runs_ca(tmp_path: Path) ->
 # ---------------------------------------------------------------------------
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20, check=check)
-
-
-def _netns_or_skip(tag: str) -> None:
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
-    if shutil.which("ip") is None:
-        pytest.skip("`ip` (iproute2) not available")
-    probe = f"rdl{tag}probe"
-    p = _ip("netns", "add", probe, check=False)
-    if p.returncode != 0:
-        pytest.skip(f"`ip netns add` not permitted here: {p.stderr.strip()}")
-    _ip("netns", "del", probe, check=False)
-
-
-def _free_subnet() -> str:
-    """A 10.213.N.0/24 that no address or route on this machine uses: returns '10.213.N'."""
-    used = _ip("-4", "addr").stdout + _ip("-4", "route").stdout
-    for n in range(10, 250):
-        if f"10.213.{n}." not in used:
-            return f"10.213.{n}"
-    pytest.skip("no free 10.213.N.0/24 subnet")
-
-
 @pytest.fixture
 def namespaces(request: pytest.FixtureRequest) -> Iterator[tuple[str, list[str]]]:
-    """A bridge in the root namespace and one namespace per agent, each with a veth on it.
-
-    Yields (router address on the bridge, [namespace names]). Everything is removed at the end,
-    whatever happened.
-    """
+    """A bridge in the root namespace and one namespace per agent, each with a veth on it
+    (tests/_netns.py). Yields (router address on the bridge, [namespace names]); everything is
+    removed at the end, whatever happened."""
     tag = f"{os.getpid() % 100000}"
-    _netns_or_skip(tag)
-    net = _free_subnet()
-    bridge = f"rdb{tag}"
-    names = [f"rdl{tag}a{i}" for i in range(3)]
-    made_ns: list[str] = []
-    made_links: list[str] = []
-    try:
-        _ip("link", "add", bridge, "type", "bridge")
-        made_links.append(bridge)
-        _ip("addr", "add", f"{net}.1/24", "dev", bridge)
-        _ip("link", "set", bridge, "up")
-        for i, ns in enumerate(names):
-            _ip("netns", "add", ns)
-            made_ns.append(ns)
-            host, inner = f"rdh{tag}{i}", f"rdn{tag}{i}"
-            _ip("link", "add", host, "type", "veth", "peer", "name", inner)
-            made_links.append(host)
-            _ip("link", "set", inner, "netns", ns)
-            _ip("link", "set", host, "master", bridge)
-            _ip("link", "set", host, "up")
-            _ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
-            _ip("netns", "exec", ns, "ip", "addr", "add", f"{net}.{10 + i}/24", "dev", inner)
-            _ip("netns", "exec", ns, "ip", "link", "set", inner, "up")
-            # Inside: only the namespace's own link, no default route (nothing else is reachable).
-            routes = _ip("netns", "exec", ns, "ip", "-4", "route").stdout
-            assert "default" not in routes, routes
-        yield f"{net}.1", names
-    finally:
-        for ns in made_ns:
-            # Processes still inside (there should be none: the test stopped them) would keep it alive.
-            pids = _ip("netns", "pids", ns, check=False).stdout.split()
-            for pid in pids:
-                try:
-                    os.kill(int(pid), signal.SIGKILL)
-                except (ProcessLookupError, ValueError):
-                    pass
-            _ip("netns", "del", ns, check=False)  # deletes its veth end, hence the pair
-        for link in reversed(made_links):
-            _ip("link", "del", link, check=False)  # already gone for the veths: ignore the error
-        left = _ip("netns", "list").stdout
-        assert not any(ns in left for ns in names), left
+    reason = unavailable(tag)
+    if reason is not None:
+        pytest.skip(reason)
+    net = free_subnet()
+    if net is None:
+        pytest.skip("no free 10.213.N.0/24 subnet")
+    with network_namespaces(tag, 3, net) as (address, names):
+        yield address, names
 
 
 UNREACHABLE = """
@@ -436,7 +323,7 @@ def test_agents_in_network_namespaces_reach_the_plant_only_through_the_router(
     for i, ns in enumerate(names):
         # The agent runs inside its namespace, where the router is not on loopback and nothing
         # but the bridge's subnet is routed (connect() fails at once, no packet leaves).
-        assert str(procs.p[f"agent-{i}"].pid) in _ip("netns", "pids", ns).stdout.split()
+        assert str(procs.p[f"agent-{i}"].pid) in ip("netns", "pids", ns).stdout.split()
         p = subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-c", UNREACHABLE, port],
                            capture_output=True, text=True, timeout=30)
         assert p.stdout.split() == ["ECONNREFUSED", "ENETUNREACH"], p.stdout + p.stderr
