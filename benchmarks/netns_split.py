@@ -238,7 +238,7 @@ def main() -> int:
                 rows.append((layout, row))
                 print(f"  run {i} {layout:8s}: {row['ticks']} ticks, latency median {row['lat_med']:.1f} ms, "
                       f"CPU/tick host 0 {row['host 0']:.1f} A {row['host A']:.1f} B {row['host B']:.1f} ms "
-                      f"(window {row['window_s']:.2f} s)", flush=True)
+                      f"(window {row['window_s']:.2f} s), load {os.getloadavg()[0]:.1f}", flush=True)
     # network_namespaces raised if anything it made were left; say so when nothing was.
     print("cleanup: the bridge, veths and namespaces are removed (checked)")
     load1 = os.getloadavg()
