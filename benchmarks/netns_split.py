@@ -4,7 +4,8 @@ Run (as root, with iproute2)::
 
     python benchmarks/netns_split.py --agents 16 --duration 5 --repeat 2
 
-Two layouts of the same lockstep run (``fast`` preset, N agents), alternated ``--repeat`` times:
+Two layouts of the same lockstep run (``fast`` preset, N agents), alternated ``--repeat`` times
+(netns, loopback, then loopback, netns, ...):
 
 * ``netns``: "host 0" is the root namespace, with the router (``rdlmpc router --host`` on the
   address of a bridge the benchmark creates), the plant and the recorder; agents 0..N/2-1 run in
@@ -38,15 +39,16 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE), str(HERE.parent / "tests")]
 from _netns import Procs, free_subnet, network_namespaces, start_router, unavailable  # noqa: E402
+from runtime import CpuSampler  # noqa: E402
 
 from rdlmpc.launch.replay import summarise  # noqa: E402
 from rdlmpc.launch.run import node_env  # noqa: E402
@@ -83,36 +85,26 @@ def _netns_inode(path: str) -> int | None:
         return None
 
 
-class Sampler:
-    """CPU of each named process every ``SAMPLE_S`` (wall clock ns), and the namespace each runs in."""
+class Sampler(CpuSampler):
+    """:class:`runtime.CpuSampler`'s thread, every ``SAMPLE_S``: the CPU of each named process (all
+    its threads, wall clock ns), and the network namespace each runs in."""
 
-    def __init__(self, pids: dict[str, int]) -> None:
+    def __init__(self, run: str, pids: dict[str, int]) -> None:
+        super().__init__(run, period=SAMPLE_S)
         self.pids = pids
-        self.snaps: list[tuple[int, dict[str, float]]] = []
         self.netns: dict[str, int] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="cpu-sampler", daemon=True)
 
-    def __enter__(self) -> "Sampler":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-
-    def _loop(self) -> None:
-        while not self._stop.wait(SAMPLE_S):
-            t = time.time_ns()
-            cpu = {}
-            for name, pid in self.pids.items():
-                c = _cpu_s(pid)
-                if c is not None:
-                    cpu[name] = c
-                    ino = _netns_inode(f"/proc/{pid}/ns/net")  # read while it runs: `ip netns exec` has switched
-                    if ino is not None:
-                        self.netns[name] = ino
-            self.snaps.append((t, cpu))
+    def _snap(self) -> tuple[int, dict[str, float]]:  # type: ignore[override]
+        t = time.time_ns()
+        cpu = {}
+        for name, pid in self.pids.items():
+            c = _cpu_s(pid)
+            if c is not None:
+                cpu[name] = c
+                ino = _netns_inode(f"/proc/{pid}/ns/net")  # read while it runs: `ip netns exec` has switched
+                if ino is not None:
+                    self.netns[name] = ino
+        return t, cpu
 
     def window(self, start_ns: int, end_ns: int) -> tuple[float, dict[str, float]]:
         """Seconds between the first and last snapshot inside ``[start_ns, end_ns]``, and each process's CPU [s]."""
@@ -160,7 +152,7 @@ def one_run(layout: str, n: int, work: Path, deploy: Path, conf: Path, address: 
             procs.start(f"agent-{i}", "agent", *common, "--link", str(i),
                         "--zenoh-config", str(deploy / f"agent-{i}.json5"), prefix=prefix, env=env)
         procs.start("plant", "plant", *common, "--zenoh-config", str(deploy / "plant.json5"), env=env)
-        with Sampler({name: p.pid for name, p in procs.p.items()}) as sampler:
+        with Sampler(run, {name: p.pid for name, p in procs.p.items()}) as sampler:
             rc = procs.p["plant"].wait(timeout=PLANT_WAIT_S)
             for name, p in procs.p.items():
                 if name != "router":
@@ -232,7 +224,8 @@ def main() -> int:
         precompile(cfg, DiskProblemCache(cache_dir()))  # as `rdlmpc run` does: the agents only load the problems
         env = {**os.environ, **node_env()}
         with network_namespaces(tag, 2, net) as (address, names):
-            layouts = [lay for _ in range(args.repeat) for lay in ("netns", "loopback")]
+            # netns, loopback, loopback, netns, ...: a load that drifts during the invocation favours neither
+            layouts = [lay for k in range(args.repeat) for lay in (("netns", "loopback"), ("loopback", "netns"))[k % 2]]
             for i, layout in enumerate(layouts):
                 row = one_run(layout, args.agents, work, deploy, conf, address, names, env, i)
                 rows.append((layout, row))
