@@ -59,7 +59,7 @@ from rdlmpc.protocol.mcaplog import read_run  # noqa: E402
 from rdlmpc.protocol.messages import Measurement, PlantStats  # noqa: E402
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir, precompile  # noqa: E402
 
-SAMPLE_S = 0.05  # /proc sampling period: a lockstep run of 50 ticks at N = 16 ticks for ~1-2 s
+SAMPLE_S = 0.05  # /proc sampling period: fine against a ticking window of a few seconds (50 ticks at the default duration)
 PLANT_WAIT_S = 600.0  # the whole run, start-up of N agents included, on a loaded 2-core machine
 RECORDER_READY_S = 120.0  # its start-up (imports, session), on a loaded machine
 NODE_EXIT_S = 60.0  # the others after the plant finished (the recorder drains and closes its file)
