@@ -250,17 +250,23 @@ class LinkAgent:
         self.iterations_moved += int(moved)
         return self._decision
 
-    def commit(self) -> ControlDecision:
-        """Apply the current iterate: input plan, the DKF prediction to ``k+1``, the plan for the next tick."""
+    def commit(self, late: bool = False) -> ControlDecision:
+        """Apply the current iterate: input plan, the DKF prediction to ``k+1``, the plan for the next tick.
+
+        ``late`` (real time): the input comes too late for tick ``k``, so the plant applies there what this
+        agent's previous plan says (:meth:`applied_guess`), and the filter predicts with that, not with the
+        input decided now; the plant applies this decision's plan from the next tick on.
+        """
         if self._decision is None:
             raise RuntimeError("LinkAgent.commit: propose() must come first in a tick")
         decision, obs, nbs = self._decision, self._obs, self._nbs
+        applied = self.applied_guess(self._k) if late else decision.u
         if self.plan_inputs and decision.u_plan.size == 0 and decision.certificate is not None and len(decision.plan):
             # no inputs planned by the controller itself: its certified law on its own prediction
             z_plan = predict_neighbours(obs, len(decision.plan) + 1, self._neighbour_dims)[1:]
             decision = replace(decision, u_plan=law_plan(decision.certificate, decision.plan, z_plan,
                                                          self.system.agents[self.i].u_max))
-        self.dkf.update(self._y, decision.u, nbs)
+        self.dkf.update(self._y, applied, nbs)
         cert = decision.certificate
         if cert is not None and np.all(np.isfinite(cert.Q)):
             key = cert.Q.tobytes()  # the same Q for many steps with lmi_reuse: one eigvalsh per Q

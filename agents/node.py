@@ -63,6 +63,9 @@ RESYNC_LAG = 5
 #: process resumed after SIGSTOP gets its backlog from the router over a few milliseconds, not at once,
 #: and it must see the newest measurement before it steps, or it publishes inputs that are all too late.
 BACKLOG_SETTLE = 0.05
+#: Share of a period an agent assumes the measurement took to reach it and its input takes to reach the
+#: plant, when it judges whether its input is still in time (TickState.too_late).
+LATE_MARGIN = 0.1
 #: Prior variance of the unmeasured rate when a filter restarts from a measurement.
 REJOIN_RATE_VAR = 1e-2
 #: Niceness an agent adds to itself the first time it falls behind in real time. The plant is the
@@ -101,6 +104,20 @@ class TickState:
     missing: list[int] = field(default_factory=list)  # neighbours whose estimate of this tick missed
     iteration_note: str = ""  # what the certificate's detail says about a missed iterate
     yielded: bool = False  # lowered its CPU priority (the first time it fell behind, real time)
+    #: real time: the sample period, and when each tick's measurement arrived (monotonic), to tell
+    #: whether an input is still in time for its tick (:meth:`too_late`); None in lockstep
+    period: float | None = None
+    arrived: dict[int, float] = field(default_factory=dict)
+
+    def too_late(self, k: int) -> bool:
+        """Whether an input for tick ``k`` finished now misses the plant's deadline (real time): the next
+        measurement is in, or a period (less :data:`LATE_MARGIN` of it for the way here) has passed since
+        ``y(k)`` arrived."""
+        if self.period is None:
+            return False
+        t = self.arrived.get(k)
+        return (k + 1 in self.measurements or
+                (t is not None and time.monotonic() > t + (1.0 - LATE_MARGIN) * self.period))
 
     def wake_at(self, deadline: float, iteration_deadline: float) -> float | None:
         """Monotonic time the current wait ends (estimates, or an iterate's plans); None: no wait running."""
@@ -205,7 +222,8 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
     node = agent_node(link)
     agent.warm_up()
     rejoin = restarts_from_env() > 0
-    st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks)
+    st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks,
+                   period=cfg.run.Ts if cfg.run.mode == "realtime" else None)
     deadline = effective_neighbour_deadline(cfg)
     iterations = iterations_of(cfg.run.method, cfg.method_params)
     it_deadline = iteration_deadline(cfg)
@@ -299,6 +317,7 @@ def _take(msg: Message | PeerChange | None, st: TickState, agent, tr: NodeTransp
             tr.reject("duplicate_tick", f"Measurement k={msg.k} twice")
         else:
             st.measurements[msg.k] = msg
+            st.arrived[msg.k] = time.monotonic()
     elif isinstance(msg, Estimate):
         slot = st.estimates.setdefault(msg.k, {})
         if msg.link in slot:
@@ -327,6 +346,7 @@ def _sync(st: TickState, agent, tr: NodeTransport) -> None:
     behind = "" if st.next_k is None else f" ({newest - st.next_k} ticks behind)"
     for k in [k for k in st.measurements if k < newest]:
         st.measurements.pop(k)
+        st.arrived.pop(k, None)
     for k in [k for k in st.estimates if k < newest]:
         st.estimates.pop(k)
     for kq in [kq for kq in st.plans if kq[0] < newest]:
@@ -379,14 +399,15 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
                         f"down: {dead}" if dead else "deadline")
         st.missing = missing
         if iterations == 1:
-            return _finish(st, agent, tr, run, link, agent.decide({j: got.get(j) for j in agent.neighbours}), plans)
+            agent.propose({j: got.get(j) for j in agent.neighbours})
+            return _finish(st, agent, tr, run, link, agent.commit(late=st.too_late(k)), plans)
         agent.propose({j: got.get(j) for j in agent.neighbours})
         _publish_iterate(st, agent, tr, run, link, 0)
         # no return: the neighbours' plans of iterate 0 may be filed already (they were faster), and no
         # further message would come to wake the loop before the deadline
     if not _iterate(st, agent, tr, run, link, iterations, iteration_deadline, is_down):
         return False
-    return _finish(st, agent, tr, run, link, agent.commit(), plans)
+    return _finish(st, agent, tr, run, link, agent.commit(late=st.too_late(k)), plans)
 
 
 def _publish_iterate(st: TickState, agent, tr: NodeTransport, run: str, link: int, q: int) -> None:
@@ -445,6 +466,7 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
 def _next_tick(st: TickState, k: int) -> bool:
     """Forget tick ``k``'s messages and move to ``k + 1``; True."""
     st.measurements.pop(k, None)
+    st.arrived.pop(k, None)
     st.estimates.pop(k, None)
     for kq in [kq for kq in st.plans if kq[0] <= k]:
         st.plans.pop(kq)

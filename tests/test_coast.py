@@ -75,3 +75,41 @@ def test_a_missing_neighbour_is_bridged_by_the_own_prediction_while_coasting() -
     a.measure(1, np.array([-0.19]))
     u = a.coast({})  # nobody heard: each neighbour is its own prediction (substitute)
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(a.dkf.x_prior))
+
+
+def test_a_late_input_leaves_the_filter_on_what_the_plant_applied_from_the_previous_plan() -> None:
+    """``commit(late=True)``: the decision goes out (its plan takes over from the next tick), but the filter
+    predicts tick k with the previous plan's row for k, which is what the plant applies there."""
+    _, agents = _chain()
+    _tick(agents, 0, np.array([0.3, -0.2, 0.1]))
+    a = agents[1]
+    y1 = np.array([0.29, -0.19, 0.1])
+    out1 = [b.measure(1, y1[i:i + 1]) for i, b in enumerate(agents)]
+    heard = {j: out1[j] for j in a.neighbours}
+    ref_dkf = copy.deepcopy(a.dkf)
+    guess = a.applied_guess(1)
+    d = a.propose(heard)
+    d_late = a.commit(late=True)
+    assert np.array_equal(d_late.u, d.u)  # the decision itself is unchanged
+    assert not np.array_equal(guess, d.u)  # (a different input, or the test would prove nothing)
+    nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in (heard[j] for j in a.neighbours))
+    ref_dkf.update(y1[1:2], guess, nbs)
+    assert np.array_equal(a.dkf.x_prior, ref_dkf.x_prior)
+    assert np.array_equal(a.applied_guess(2), d_late.u_plan[0])  # from now on the new plan's rows
+
+
+def test_an_input_is_too_late_once_the_next_measurement_is_in_or_a_period_has_passed() -> None:
+    import time as _time
+
+    from rdlmpc.agents.node import LATE_MARGIN, TickState
+
+    assert not TickState(period=None).too_late(3)  # lockstep: the plant waits
+    st = TickState(period=0.1)
+    st.measurements[3] = object()
+    st.arrived[3] = _time.monotonic()
+    assert not st.too_late(3)
+    st.arrived[3] = _time.monotonic() - (1.0 - LATE_MARGIN) * 0.1 - 1e-3
+    assert st.too_late(3)
+    st.arrived[3] = _time.monotonic()
+    st.measurements[4] = object()
+    assert st.too_late(3)
