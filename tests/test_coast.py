@@ -106,10 +106,10 @@ def test_an_input_is_too_late_once_the_next_measurement_is_in_or_a_period_has_pa
     assert not TickState(period=None).too_late(3)  # lockstep: the plant waits
     st = TickState(period=0.1)
     st.measurements[3] = object()
-    st.arrived[3] = _time.monotonic()
+    st.arrived[3] = _time.monotonic() + 3600.0  # a period away whatever the machine's load (no timing)
     assert not st.too_late(3)
     st.arrived[3] = _time.monotonic() - (1.0 - LATE_MARGIN) * 0.1 - 1e-3
     assert st.too_late(3)
-    st.arrived[3] = _time.monotonic()
-    st.measurements[4] = object()
+    st.arrived[3] = _time.monotonic() + 3600.0
+    st.measurements[4] = object()  # the plant has moved on: late whatever the clock says
     assert st.too_late(3)
