@@ -68,12 +68,16 @@ BACKLOG_SETTLE = 0.05
 LATE_MARGIN = 0.1
 #: Prior variance of the unmeasured rate when a filter restarts from a measurement.
 REJOIN_RATE_VAR = 1e-2
-#: Niceness an agent adds to itself the first time it falls behind in real time. The plant is the
+#: Niceness the controllers of a real-time run add to themselves when the launcher's admission finds the
+#: CPU short of the period (it sets :data:`NICENESS_ENV` for every controller alike). The plant is the
 #: clock of a real-time run and the recorder must not lose data: when the CPU falls short, the
 #: controllers are the ones to wait (they coast through the ticks they fall behind on, the plant
-#: applies their plans), not the plant, whose stretched ticks would slow every link at once. An agent
-#: that keeps up is never lowered, so it does not lose against other work on a shared machine.
+#: applies their plans), not the plant, whose stretched ticks would slow every link at once. All alike:
+#: an agent lowered alone would starve beside the others. A run that fits is not lowered, so its agents
+#: do not lose against other work on a shared machine.
 REALTIME_NICENESS = 10
+#: Set by the launcher in a controller's environment: the niceness to add to itself (an integer).
+NICENESS_ENV = "RDLMPC_NICENESS"
 #: Set by the supervisor in a restarted child's environment (number of restarts so far).
 RESTARTS_ENV = "RDLMPC_RESTARTS"
 
@@ -103,7 +107,6 @@ class TickState:
     iterate_at: float = 0.0
     missing: list[int] = field(default_factory=list)  # neighbours whose estimate of this tick missed
     iteration_note: str = ""  # what the certificate's detail says about a missed iterate
-    yielded: bool = False  # lowered its CPU priority (the first time it fell behind, real time)
     #: real time: the sample period, and when each tick's measurement arrived (monotonic), to tell
     #: whether an input is still in time for its tick (:meth:`too_late`); None in lockstep
     period: float | None = None
@@ -220,6 +223,7 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     agent.plan_inputs = cfg.run.input_plans
     node = agent_node(link)
+    yield_cpu_if_asked()
     agent.warm_up()
     rejoin = restarts_from_env() > 0
     st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks,
@@ -262,11 +266,24 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
     return 0
 
 
+def yield_cpu_if_asked() -> None:
+    """:func:`yield_cpu` by :data:`NICENESS_ENV` when the launcher set it; a bad value is logged and ignored."""
+    value = os.environ.get(NICENESS_ENV)
+    if value is None:
+        return
+    try:
+        niceness = int(value)
+    except ValueError:
+        log.warning("%s: expected an integer, got %r; priority unchanged", NICENESS_ENV, value)
+        return
+    yield_cpu(niceness)
+
+
 def yield_cpu(niceness: int = REALTIME_NICENESS) -> None:
     """Lower this process's CPU priority (:data:`REALTIME_NICENESS`); where the OS refuses, carry on."""
     try:
         os.nice(niceness)
-        log.info("behind the plant: CPU priority lowered by %d so the plant keeps its period", niceness)
+        log.info("CPU priority lowered by %d: the machine is short of the period, the plant keeps it", niceness)
     except (AttributeError, OSError) as exc:  # not POSIX, or a sandbox that forbids it
         log.info("could not lower the process priority: %s", exc)
 
@@ -383,9 +400,6 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
         if coast and max(st.measurements) > k:  # behind: this tick's input would come too late to matter
             agent.coast({j: got.get(j) for j in agent.neighbours})
             tr.count("coasted")
-            if not st.yielded:
-                st.yielded = True
-                yield_cpu()
             return _next_tick(st, k)
         missing = [j for j in agent.neighbours if j not in got]
         dead = [j for j in missing if is_down(agent_node(j))]
@@ -480,6 +494,7 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
     system = cfg.system_spec
     central = central_agent(discretise(system, cfg.run.Ts), cfg.noise, cfg.method_params)
     central.warm_up()
+    yield_cpu_if_asked()
     N = system.n_agents
     us = system.input_slices
     st = TickState()

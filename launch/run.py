@@ -25,12 +25,13 @@ import queue
 import secrets
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 from pathlib import Path
 
 import zenoh
 
+from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, events_key, plant_key
@@ -306,6 +307,7 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
                 raise ConfigError(f"--strict-realtime: {adm.message()}")
             if not adm.ok:
                 _say(True, f"WARNING: {adm.message()}")
+                plan = yielding_controllers(plan)
             else:
                 _say(progress, f"real time: about {adm.need_s * 1e3:.0f} ms of CPU per tick, of "
                                f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
@@ -321,6 +323,16 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
         if router is not None:
             router.close()
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
+
+
+def yielding_controllers(plan: LaunchPlan) -> LaunchPlan:
+    """``plan`` with every controller process told to lower its CPU priority (:data:`NICENESS_ENV`): a real-time
+    run the machine cannot keep up with must slow its controllers, all alike, not the plant, which is
+    the run's clock, nor the recorder (agents/node.py, ``REALTIME_NICENESS``)."""
+    controllers = {CENTRAL} | {p.name for p in plan.processes if p.name.startswith("agent-")}
+    return replace(plan, processes=tuple(
+        replace(p, env={**p.env, NICENESS_ENV: str(REALTIME_NICENESS)}) if p.name in controllers else p
+        for p in plan.processes))
 
 
 def _check_recording(res: LaunchResult, out: Path, run: str, T: int) -> LaunchResult:

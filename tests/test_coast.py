@@ -113,3 +113,19 @@ def test_an_input_is_too_late_once_the_next_measurement_is_in_or_a_period_has_pa
     st.arrived[3] = _time.monotonic() + 3600.0
     st.measurements[4] = object()  # the plant has moved on: late whatever the clock says
     assert st.too_late(3)
+
+
+def test_a_controller_lowers_its_priority_only_when_the_launcher_asks(monkeypatch) -> None:
+    from rdlmpc.agents import node
+
+    calls = []
+    monkeypatch.setattr(node.os, "nice", lambda n: calls.append(n) or 0)
+    monkeypatch.delenv(node.NICENESS_ENV, raising=False)
+    node.yield_cpu_if_asked()
+    assert calls == []
+    monkeypatch.setenv(node.NICENESS_ENV, "not a number")
+    node.yield_cpu_if_asked()  # logged and ignored, never raised
+    assert calls == []
+    monkeypatch.setenv(node.NICENESS_ENV, "10")
+    node.yield_cpu_if_asked()
+    assert calls == [10]

@@ -203,3 +203,20 @@ def test_a_signal_stops_the_whole_comparison_not_just_its_run(tmp_path: Path, mo
     assert rc == 1 and len(calls) == 2  # the interrupted second run is the last one
     assert err == [f"rdlmpc: error: compare: interrupted after 1 of 3 runs; the finished runs are in "
                    f"{tmp_path / 'cmp'}/ (--reuse reads them instead of running them again)"]
+
+
+def test_a_run_the_machine_cannot_keep_lowers_every_controller_alike_and_nothing_else(tmp_path) -> None:
+    """Admission's answer to a short CPU (launch/run.py ``yielding_controllers``): every agent's process gets
+    the same niceness in its environment, the plant (the run's clock) and the recorder none."""
+    from rdlmpc.agents.node import NICENESS_ENV, REALTIME_NICENESS
+    from rdlmpc.launch.run import describe, yielding_controllers
+    from rdlmpc.protocol.config import preset as named
+
+    plan = describe(named("paper"), tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1")
+    assert all(NICENESS_ENV not in p.env for p in plan.processes)
+    lowered = yielding_controllers(plan)
+    by_name = {p.name: p for p in lowered.processes}
+    assert {n for n, p in by_name.items() if p.env.get(NICENESS_ENV) == str(REALTIME_NICENESS)} == \
+        {"agent-0", "agent-1", "agent-2"}
+    assert NICENESS_ENV not in by_name["plant"].env and NICENESS_ENV not in by_name["recorder"].env
+    assert [p.argv for p in lowered.processes] == [p.argv for p in plan.processes]
