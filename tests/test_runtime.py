@@ -251,10 +251,11 @@ def test_realtime_n3_ten_seconds_keeps_every_link_under_control(tmp_path: Path) 
     """Real time, 10 s. On a quiet machine no input misses its deadline (docs/performance.md); a
     loaded one may delay a few past 100 ms, which is timing, not behaviour, so it is not asserted.
     What is: every tick is recorded, every missed input was replaced by the link's late input or
-    its plan (never held past it, never zeroed), and the closed loop costs about what the same
-    seed costs in lockstep (the reference loop): within 1.5x, a bound that a handful of inputs
-    applied one sample late or from a plan stays far inside and a link left uncontrolled does
-    not (the chain is open-loop unstable: such runs cost 1e10 and more)."""
+    its plan (never zeroed), and the closed loop costs about what the same seed costs in lockstep
+    (the reference loop): within 3x, a bound that inputs applied some samples late or from a plan
+    stay inside (an overloaded N = 32 run, nearly every input late, cost 3.4x: docs/performance.md,
+    so a 3-link run is far inside) and a link left uncontrolled does not (the chain is open-loop
+    unstable: such runs cost 1e10 and more)."""
     out = tmp_path / "rt.mcap"
     rdlmpc("run", "--mode", "realtime", "--duration", "10", "--out", str(out), "--quiet")
     s = summarise(str(out))
@@ -264,7 +265,7 @@ def test_realtime_n3_ten_seconds_keeps_every_link_under_control(tmp_path: Path) 
     assert s.missed_inputs["zeroed"] == 0
     cfg = preset("paper").replace(run={"duration": 10.0})
     lockstep = simulate(cfg.scenario, cfg.run.method, cfg.method_params).cost()
-    assert s.cost <= 1.5 * lockstep, (s.cost, lockstep)
+    assert s.cost <= 3.0 * lockstep, (s.cost, lockstep)
     assert len(s.input_latency) == 100  # informational: the recorder's clock, itself delayed under load
 
 
