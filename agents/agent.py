@@ -65,6 +65,20 @@ def initial_prior(system: System, i: int, sigma0: float) -> tuple[Array, Array]:
     return np.array(a.x0, dtype=float), sigma0 * np.eye(a.n_x)
 
 
+def start_estimate(system: System, j: int, k: int, sigma: float) -> Outgoing:
+    """Agent ``j``'s estimate as it starts a run (its configured initial state with variance ``sigma``, no
+    innovation, no plan), stamped tick ``k``: what a neighbour never heard from is taken to be."""
+    x0, S0 = initial_prior(system, j, sigma)
+    nb = system.agents[j]
+    return Outgoing(k=k, x_prior=x0, innovation=np.zeros(nb.n_y), sigma=S0, q_lmax=float("nan"),
+                    plan=np.zeros((0, nb.n_x)))
+
+
+def _estimates(used: list[Outgoing]) -> tuple[NeighbourEstimate, ...]:
+    """What the DKF takes of each neighbour's estimate."""
+    return tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in used)
+
+
 class LinkAgent:
     """Agent ``i``: a distributed Kalman filter and a link controller."""
 
@@ -119,9 +133,7 @@ class LinkAgent:
         if last is None:  # never heard from it: start from the configured initial state
             # At tick 0 that prior is what the neighbour itself starts from (common knowledge, bar its
             # innovation); later, or for an agent that rejoins a run, x0 is stale: trusted far less.
-            x0, S0 = initial_prior(self.system, j, self.sigma0 if k == 0 else UNHEARD_SIGMA)
-            return Outgoing(k=k, x_prior=x0, innovation=np.zeros(nb.n_y), sigma=S0, q_lmax=float("nan"),
-                            plan=np.zeros((0, nb.n_x)))
+            return start_estimate(self.system, j, k, self.sigma0 if k == 0 else UNHEARD_SIGMA)
         age = k - last.k
         # plan[n] is x_j(last.k + n | last.k - 1)
         x = last.plan[age] if 0 < age < last.plan.shape[0] else last.x_prior
@@ -166,7 +178,7 @@ class LinkAgent:
             raise RuntimeError("LinkAgent.propose: measure() must come first in a tick")
         k = self._k
         used = self._heard(neighbours)
-        nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in used)
+        nbs = _estimates(used)
         x_hat = self.dkf.filtered(self._y)
         z_hat = np.concatenate([self.dkf.neighbour_filtered(b, nb) for b, nb in enumerate(nbs)] or [np.zeros(0)])
         obs = LocalObservation(k=k, x_hat=x_hat, z_hat=z_hat, neighbour_plans=tuple(o.plan for o in used),
@@ -209,7 +221,7 @@ class LinkAgent:
         """
         if self._y is None:
             raise RuntimeError("LinkAgent.coast: measure() must come first in a tick")
-        nbs = tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in self._heard(neighbours))
+        nbs = _estimates(self._heard(neighbours))
         u = self.applied_guess(self._k)
         self.dkf.update(self._y, u, nbs)
         self._plan = self._plan[1:]

@@ -231,7 +231,6 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
     deadline = effective_neighbour_deadline(cfg)
     iterations = iterations_of(cfg.run.method, cfg.method_params)
     it_deadline = iteration_deadline(cfg)
-    coast = cfg.run.mode == "realtime"  # in lockstep the plant waits: no tick is ever too late
     dims = system_dims(system)
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
                        limits=limits_for(cfg)) as tr:
@@ -259,7 +258,7 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
                 msg = None
             finished = _take(msg, st, agent, tr, iterations) or _file_queued(st, agent, tr, iterations)
             while _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
-                           iterations=iterations, iteration_deadline=it_deadline, coast=coast):
+                           iterations=iterations, iteration_deadline=it_deadline):
                 pass  # one tick per call: ticks whose messages are all in run back to back
             tr.tick = st.next_k or 0
         tr.stopped(k=st.next_k or 0)
@@ -376,10 +375,11 @@ def _sync(st: TickState, agent, tr: NodeTransport) -> None:
 
 def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadline: float,
              is_down=lambda node: False, *, plans: bool = True, iterations: int = 1,
-             iteration_deadline: float = 1.0, coast: bool = False) -> bool:
+             iteration_deadline: float = 1.0) -> bool:
     """Do every step of the current tick whose inputs are in; True when the tick was completed.
 
-    ``coast`` (real time): a tick whose successor's measurement is already in is done without the
+    In real time (``st.period`` set; in lockstep the plant waits, so no tick is ever too late) a tick
+    whose successor's measurement is already in is done without the
     controller (:meth:`~rdlmpc.agents.agent.LinkAgent.coast`, counted ``coasted``): the plant is
     applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead.
     """
@@ -397,7 +397,7 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
         return False
     if st.waiting_q is None:
         got = st.estimates.get(k, {})
-        if coast and max(st.measurements) > k:  # behind: this tick's input would come too late to matter
+        if st.period is not None and max(st.measurements) > k:  # behind: this tick's input would be too late
             agent.coast({j: got.get(j) for j in agent.neighbours})
             tr.count("coasted")
             return _next_tick(st, k)

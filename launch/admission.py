@@ -6,8 +6,8 @@ the machine's cores give per tick (:func:`admit`):
 * the controllers' maths, measured here: a few agents of the system (the first, a middle one,
   the last: a generator's agents share their shapes) are built exactly as the nodes build
   them (compiled problems from the disk cache), warmed up, and stepped :data:`PROBE_TICKS`
-  times with their neighbours heard as at the start of a run, each step a whole tick's work: with cooperative iterations (``rd_lmpc.iterations = p``)
-  the first plan and the ``p - 1`` iterates; their median CPU time per step
+  times with their neighbours heard as at the start of a run, each step a whole tick's work:
+  with cooperative iterations (``rd_lmpc.iterations = p``) the first plan and the ``p - 1`` iterates; their median CPU time per step
   (``time.process_time``) times the number of agents (C-MPC: its one step);
 * plus what a tick costs besides the maths, per agent (its messages, its share of the
   recorder's and the router's work) and per run (the plant): :data:`OVERHEAD_PER_AGENT_S`
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..agents.compiled import ProblemCache
-from ..agents.agent import Outgoing, initial_prior
+from ..agents.agent import start_estimate
 from ..agents.build import central_agent, link_agent
 from ..agents.methods import DISTRIBUTED, iterations_of
 from ..plant.system import discretise
@@ -118,7 +118,7 @@ def estimate(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, cen
 
 def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
     """Median CPU seconds of one controller's whole tick (module docstring): with cooperative iterations the
-    first plan and every iterate; the neighbours heard as at the start of a run (:func:`_at_start`)."""
+    first plan and every iterate; the neighbours heard as at the start of a run."""
     system = cfg.system_spec
     dsys = discretise(system, cfg.run.Ts)
     steps: list[float] = []
@@ -139,7 +139,11 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
         a = system.agents[i]
         y = a.C @ a.x0
         for k in range(PROBE_TICKS):
-            heard = {j: _at_start(system, j, k, cfg.estimator.sigma0) for j in agent.neighbours}
+            # the neighbours heard as at the start of a run: every probe tick sees the data of a run that
+            # keeps its state, as one in steady state does. Left unheard, each would be the agent's own
+            # prediction of a silent peer, whose growing variance has eq. 20 solved again at every probe
+            # tick: ten times a run's step (docs/performance.md)
+            heard = {j: start_estimate(system, j, k, cfg.estimator.sigma0) for j in agent.neighbours}
             t0 = time.process_time()
             agent.measure(k, y)
             agent.propose(heard)
@@ -148,17 +152,6 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
             agent.commit()
             steps.append(time.process_time() - t0)
     return float(np.median(steps))
-
-
-def _at_start(system, j: int, k: int, sigma0: float) -> Outgoing:
-    """Neighbour ``j``'s estimate as at the start of a run, stamped ``k``: every probe tick sees the data of
-    a run that keeps its state, as a run in steady state does. Without it each neighbour would be the
-    agent's own prediction of a silent peer, whose growing variance makes eq. 20 be solved again at
-    every probe tick: about ten times the CPU of a step in a run (docs/performance.md)."""
-    x0, S0 = initial_prior(system, j, sigma0)
-    nb = system.agents[j]
-    return Outgoing(k=k, x_prior=x0, innovation=np.zeros(nb.n_y), sigma=S0, q_lmax=float("nan"),
-                    plan=np.zeros((0, nb.n_x)))
 
 
 def admit(cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None = None) -> Admission:

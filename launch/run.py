@@ -41,7 +41,7 @@ from .admission import admit
 from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
 from .progress import Progress
 from .provenance import PROVENANCE_ENV, provenance
-from ..protocol.nodes import CENTRAL, PLANT, RECORDER, agent_node, run_nodes
+from ..protocol.nodes import CENTRAL, PLANT, RECORDER, agent_node, controllers, run_nodes
 from ..protocol.security import LAUNCHER, MODE_ENV, MONITOR, RunSecurity
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
 from ..protocol.transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
@@ -307,7 +307,7 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
                 raise ConfigError(f"--strict-realtime: {adm.message()}")
             if not adm.ok:
                 _say(True, f"WARNING: {adm.message()}")
-                plan = yielding_controllers(plan)
+                plan = yielding_controllers(plan, cfg)
             else:
                 _say(progress, f"real time: about {adm.need_s * 1e3:.0f} ms of CPU per tick, of "
                                f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
@@ -325,13 +325,13 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
 
 
-def yielding_controllers(plan: LaunchPlan) -> LaunchPlan:
+def yielding_controllers(plan: LaunchPlan, cfg: RunConfig) -> LaunchPlan:
     """``plan`` with every controller process told to lower its CPU priority (:data:`NICENESS_ENV`): a real-time
     run the machine cannot keep up with must slow its controllers, all alike, not the plant, which is
     the run's clock, nor the recorder (agents/node.py, ``REALTIME_NICENESS``)."""
-    controllers = {CENTRAL} | {p.name for p in plan.processes if p.name.startswith("agent-")}
+    ours = set(controllers(cfg.n_agents, cfg.run.method.centralized))
     return replace(plan, processes=tuple(
-        replace(p, env={**p.env, NICENESS_ENV: str(REALTIME_NICENESS)}) if p.name in controllers else p
+        replace(p, env={**p.env, NICENESS_ENV: str(REALTIME_NICENESS)}) if p.name in ours else p
         for p in plan.processes))
 
 

@@ -212,9 +212,10 @@ def test_a_run_the_machine_cannot_keep_lowers_every_controller_alike_and_nothing
     from rdlmpc.launch.run import describe, yielding_controllers
     from rdlmpc.protocol.config import preset as named
 
-    plan = describe(named("paper"), tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1")
+    cfg = named("paper")
+    plan = describe(cfg, tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1")
     assert all(NICENESS_ENV not in p.env for p in plan.processes)
-    lowered = yielding_controllers(plan)
+    lowered = yielding_controllers(plan, cfg)
     by_name = {p.name: p for p in lowered.processes}
     assert {n for n, p in by_name.items() if p.env.get(NICENESS_ENV) == str(REALTIME_NICENESS)} == \
         {"agent-0", "agent-1", "agent-2"}
