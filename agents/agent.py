@@ -202,14 +202,17 @@ class LinkAgent:
         return used
 
     def applied_guess(self, k: int) -> Array:
-        """The input the plant applies to this link at tick ``k`` when this agent sent nothing for it: the row
-        of its last input plan for ``k`` (plant/policy.py), else its last input (held), else zero."""
+        """The input the plant applies to this link at tick ``k`` when this agent sent nothing for it
+        (plant/policy.py): the row of its last input plan for ``k``; once the plan is spent the plant holds
+        what it applied last, the plan's last row (the input itself without a plan); zero before any."""
         d = self.last_decision
         if d is None:
             return np.zeros(self.system.agents[self.i].n_u)
         row = k - self._decided_at - 1
         plan = np.asarray(d.u_plan, dtype=float)
-        return plan[row].copy() if plan.ndim == 2 and 0 <= row < plan.shape[0] else np.asarray(d.u, dtype=float)
+        if plan.ndim != 2 or plan.shape[0] == 0 or row < 0:
+            return np.asarray(d.u, dtype=float)
+        return plan[min(row, plan.shape[0] - 1)].copy()
 
     def coast(self, neighbours: dict[int, Outgoing | None]) -> Array:
         """Tick ``k`` without the controller (second half, instead of :meth:`decide`): for an agent that fell

@@ -29,7 +29,7 @@ def _tick(agents, k, y):
     return out, [a.decide({j: out[j] for j in a.neighbours}) for a in agents]
 
 
-def test_the_applied_guess_is_the_row_of_the_last_plan_then_the_last_input() -> None:
+def test_the_applied_guess_is_the_row_of_the_last_plan_then_what_the_plant_holds() -> None:
     _, agents = _chain()
     y = np.array([0.3, -0.2, 0.1])
     _, decisions = _tick(agents, 0, y)
@@ -37,8 +37,8 @@ def test_the_applied_guess_is_the_row_of_the_last_plan_then_the_last_input() -> 
     assert d.u_plan.shape[0] >= 2, "the certified law's plan covers the horizon"
     assert np.array_equal(a.applied_guess(1), d.u_plan[0])  # u(1 | 0)
     assert np.array_equal(a.applied_guess(3), d.u_plan[2])  # u(3 | 0)
-    past = d.u_plan.shape[0] + 1  # beyond the plan: the plant holds the last input
-    assert np.array_equal(a.applied_guess(past), np.asarray(d.u))
+    past = d.u_plan.shape[0] + 1  # beyond the plan the plant holds what it applied last: the plan's last row
+    assert np.array_equal(a.applied_guess(past), d.u_plan[-1])
 
 
 def test_coasting_is_the_filter_update_with_the_planned_input_and_no_controller_step() -> None:
