@@ -213,6 +213,16 @@ def iteration_deadline(cfg: RunConfig) -> float:
 
 def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_config: str | None = None) -> int:
     """The agent process of ``link``; returns when the plant says the run is finished."""
+    agent = build_agent(cfg, link)
+    yield_cpu_if_asked()
+    agent.warm_up()
+    serve_agent(cfg, agent, link, run, connect, zenoh_config)
+    return 0
+
+
+def build_agent(cfg: RunConfig, link: int):
+    """``link``'s :class:`~rdlmpc.agents.agent.LinkAgent` as the run's config makes it, its problems from the
+    launcher's disk cache (not warmed up yet)."""
     system = cfg.system_spec
     if not 0 <= link < system.n_agents:
         raise ValueError(f"--link: this system has agents 0..{system.n_agents - 1}, got {link}")
@@ -222,9 +232,17 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
     if problems.compiled:
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     agent.plan_inputs = cfg.run.input_plans
+    return agent
+
+
+def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], zenoh_config: str | None = None,
+                *, hosted: bool = False, stop=None) -> bool:
+    """``agent``'s session and main loop, until the plant says the run is finished (True: its ``stopped``
+    event sent) or ``stop`` (an Event: the process hosting it is stopping; False, no ``stopped``, as an
+    agent process ends on a signal). ``hosted``: one of several agents of this process
+    (:class:`~rdlmpc.protocol.transport.NodeTransport`)."""
+    system = cfg.system_spec
     node = agent_node(link)
-    yield_cpu_if_asked()
-    agent.warm_up()
     rejoin = restarts_from_env() > 0
     st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks,
                    period=cfg.run.Ts if cfg.run.mode == "realtime" else None)
@@ -233,7 +251,7 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
     it_deadline = iteration_deadline(cfg)
     dims = system_dims(system)
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
-                       limits=limits_for(cfg)) as tr:
+                       limits=limits_for(cfg), hosted=hosted) as tr:
         # read-only checks in the Zenoh thread
         tr.subscribe(link_key(run, link, "measurement"), Measurement, lambda k: st.window(k, "measurement"), dims=dims)
         for j in agent.neighbours:
@@ -248,7 +266,7 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
         if rejoin:
             tr.event("rejoining", f"restart {restarts_from_env()}: waiting for the current measurement")
         finished = False
-        while not finished:
+        while not finished and not (stop is not None and stop.is_set()):
             wake = st.wake_at(deadline, it_deadline)
             timeout = 0.5 if wake is None else max(0.0, wake - time.monotonic())
             msg: Message | PeerChange | None
@@ -261,8 +279,9 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
                            iterations=iterations, iteration_deadline=it_deadline):
                 pass  # one tick per call: ticks whose messages are all in run back to back
             tr.tick = st.next_k or 0
-        tr.stopped(k=st.next_k or 0)
-    return 0
+        if finished:
+            tr.stopped(k=st.next_k or 0)
+    return finished
 
 
 def yield_cpu_if_asked() -> None:

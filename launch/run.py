@@ -15,6 +15,10 @@ node going down or coming back is reported and published as a ``RunEvent`` of no
 are restarted when they die (``ProcessSpec(restart=True)``, at most :data:`AGENT_RESTARTS`
 times); a restart is reported (``restarted``) and does not fail the run. The plant, the central
 controller and the recorder are not restarted: their death ends the run.
+
+``agents_per_process`` K > 1 (``rdlmpc run --agents-per-process K``, opt-in) starts the agents K to
+a process (:func:`agent_groups`, :mod:`~rdlmpc.agents.host`): each agent keeps its own session,
+credentials, token and loop; a host process is restarted as a whole (all its agents rejoin).
 """
 
 from __future__ import annotations
@@ -66,6 +70,21 @@ class LaunchPlan:
     run_dir: Path
     processes: tuple[ProcessSpec, ...]
     expected: frozenset[str]
+    #: the nodes each process runs, by process name, for the hosts of several agents (others: their name)
+    hosted: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+
+def agent_groups(n_agents: int, per_process: int) -> list[tuple[int, ...]]:
+    """The links of each agent process: consecutive links, ``per_process`` a process, the last one
+    holding what is left (``per_process`` >= 1; 1: one process per agent, the default layout)."""
+    if per_process < 1:
+        raise ConfigError(f"--agents-per-process: expected K >= 1, got {per_process}")
+    return [tuple(range(s, min(s + per_process, n_agents))) for s in range(0, n_agents, per_process)]
+
+
+def host_name(links: tuple[int, ...]) -> str:
+    """The process name of a host of the agents ``links`` (consecutive): ``agents-4-7``."""
+    return f"agents-{links[0]}-{links[-1]}"
 
 
 #: Thread pools of the numerical libraries, one thread per node process. Every node is
@@ -97,7 +116,7 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
              zenoh_config: str | None = None, restart_agents: bool = True,
              security: RunSecurity | None = None, mode: str = "external",
              node_files: dict[str, str] | None = None, origin: dict[str, str] | None = None,
-             live: tuple[str, int] | None = None) -> LaunchPlan:
+             live: tuple[str, int] | None = None, agents_per_process: int = 1) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
 
     ``live``: ``(host, port)`` of the live view (:mod:`~rdlmpc.launch.live`), one more process, logged
@@ -109,6 +128,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
     config per node (``--deploy``), instead of ``zenoh_config`` for all. ``origin``: the launcher's
     :func:`~rdlmpc.launch.provenance.provenance`, which the recorder writes into the metadata.
+    ``agents_per_process``: K > 1 runs the agents K to a host process (:func:`agent_groups`), each
+    host with every one of its agents' credentials and Zenoh configs.
     """
     def zc(name: str) -> str | None:
         return node_files[name] if node_files else zenoh_config
@@ -123,6 +144,7 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     def env(name: str) -> dict[str, str]:
         return {**base, **(security.env(name) if security is not None else {MODE_ENV: mode})}
 
+    hosted: dict[str, tuple[str, ...]] = {}
     procs = [ProcessSpec(RECORDER, node_argv("record", config_path, run, endpoint, "--out", str(out),
                                              zenoh_config=zc(RECORDER)), env=env(RECORDER)),
              ProcessSpec(PLANT, node_argv("plant", config_path, run, endpoint, zenoh_config=zc(PLANT)),
@@ -135,14 +157,26 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     if cfg.run.method.centralized:
         procs.append(ProcessSpec(CENTRAL, node_argv("central", config_path, run, endpoint,
                                                     zenoh_config=zc(CENTRAL)), env=env(CENTRAL)))
-    else:
+    elif agents_per_process == 1:
         procs += [ProcessSpec(agent_node(i), node_argv("agent", config_path, run, endpoint, "--link", str(i),
                                                        zenoh_config=zc(agent_node(i))),
                               restart=restart_agents, max_restarts=AGENT_RESTARTS, env=env(agent_node(i)))
                   for i in range(cfg.n_agents)]
+    else:
+        for links in agent_groups(cfg.n_agents, agents_per_process):
+            nodes = tuple(agent_node(i) for i in links)
+            argv = node_argv("agents", config_path, run, endpoint, "--links", *map(str, links))
+            if node_files:
+                argv += ["--zenoh-config", *(node_files[n] for n in nodes)]  # each agent its own login
+            elif zenoh_config:
+                argv += ["--zenoh-config", zenoh_config]
+            creds = security.host_env(nodes) if security is not None else {MODE_ENV: mode}
+            procs.append(ProcessSpec(host_name(links), argv, restart=restart_agents, max_restarts=AGENT_RESTARTS,
+                                     env={**base, **creds}))
+            hosted[host_name(links)] = nodes
     expected = frozenset(run_nodes(cfg))
     return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
-                      expected=expected)
+                      expected=expected, hosted=hosted)
 
 
 @dataclass(frozen=True)
@@ -191,7 +225,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
            restart_agents: bool = True, insecure: bool = False,
            security: RunSecurity | None = None, port: int | None = None,
            deploy: Path | None = None, overwrite: bool = False, strict_realtime: bool = False,
-           live: tuple[str, int] | None = None) -> LaunchResult:
+           live: tuple[str, int] | None = None, agents_per_process: int = 1) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
@@ -203,8 +237,10 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     existing ``out`` is refused (ConfigError) unless ``overwrite``. A real-time run is admitted
     first (:mod:`~rdlmpc.launch.admission`): a warning if this machine cannot keep the period,
     a refusal (ConfigError) with ``strict_realtime``. ``live``: ``(host, port)`` of the
-    live view (:func:`describe`).
+    live view (:func:`describe`). ``agents_per_process``: K agents to a process (:func:`describe`; 1, the
+    default: one each).
     """
+    check_agents_per_process(cfg, agents_per_process)
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts
         zenoh_config = None
@@ -216,9 +252,17 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
                        security=security, port=port, node_files=node_files, strict_realtime=strict_realtime,
-                       live=live)
+                       live=live, agents_per_process=agents_per_process)
     finally:
         lock.close()
+
+
+def check_agents_per_process(cfg: RunConfig, k: int) -> None:
+    """``--agents-per-process``: K >= 1, and 1 with C-MPC (one controller); a one-line ConfigError otherwise."""
+    if k < 1:
+        raise ConfigError(f"--agents-per-process: expected K >= 1, got {k}")
+    if k > 1 and cfg.run.method.centralized:
+        raise ConfigError(f"--agents-per-process: {cfg.run.method} has one controller process; give 1 (got {k})")
 
 
 def claim_out(out: Path, *, overwrite: bool = False):
@@ -273,7 +317,8 @@ def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None, *, live: boo
 def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str | None, progress: bool,
             ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
             security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None,
-            strict_realtime: bool = False, live: tuple[str, int] | None = None) -> LaunchResult:
+            strict_realtime: bool = False, live: tuple[str, int] | None = None,
+            agents_per_process: int = 1) -> LaunchResult:
     run = run or new_run_id()
     mode = "external" if connect else ("insecure" if insecure else "acl")
     if mode == "acl":
@@ -289,7 +334,8 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
-                        security=security, mode=mode, node_files=node_files, origin=provenance(), live=live)
+                        security=security, mode=mode, node_files=node_files, origin=provenance(), live=live,
+                        agents_per_process=agents_per_process)
         plan.run_dir.mkdir(parents=True, exist_ok=True)
         plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
         if live is not None:
@@ -331,7 +377,8 @@ def yielding_controllers(plan: LaunchPlan, cfg: RunConfig) -> LaunchPlan:
     the run's clock, nor the recorder (agents/node.py, ``REALTIME_NICENESS``)."""
     ours = set(controllers(cfg.n_agents, cfg.run.method.centralized))
     return replace(plan, processes=tuple(
-        replace(p, env={**p.env, NICENESS_ENV: str(REALTIME_NICENESS)}) if p.name in ours else p
+        replace(p, env={**p.env, NICENESS_ENV: str(REALTIME_NICENESS)})
+        if set(plan.hosted.get(p.name, (p.name,))) <= ours else p
         for p in plan.processes))
 
 

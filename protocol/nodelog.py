@@ -24,6 +24,12 @@ What a log handler in a control loop must never do, and how this one avoids it:
   one, and :meth:`close` sends the last such summary.
 
 No zenoh here: the handler is given a ``publish(NodeLog)`` callable (tests give it a list's append).
+
+**Several nodes in one process** (``rdlmpc run --agents-per-process K``): every node's handler sits on
+the same root logger, so each record must go to its own node's handler only. The code that runs for
+a node marks its thread with :func:`speak_as` (an agent's loop thread for its life; a transport's
+callbacks around each call); a handler made with ``own_only=True`` forwards the records of threads
+marked as its node and of unmarked threads (the host's own few records), and ignores the others.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from collections.abc import Callable
 from .messages import NodeLog
 from .ratelimit import LOG_BURST, LOG_RATE, TokenBucket
 
-__all__ = ["NodeLogHandler", "MAX_TEXT", "QUEUE_SIZE", "CLOSE_TIMEOUT", "SUMMARY_LOGGER"]
+__all__ = ["NodeLogHandler", "MAX_TEXT", "QUEUE_SIZE", "CLOSE_TIMEOUT", "SUMMARY_LOGGER", "speak_as", "speaker"]
 
 #: Characters of a record's message forwarded at most (a record dumping a huge object stays one
 #: small message; the node's stderr log keeps the whole text).
@@ -51,6 +57,20 @@ CLOSE_TIMEOUT = 1.0
 SUMMARY_LOGGER = "rdlmpc.nodelog"
 
 _STOP = object()
+_SPEAKER = threading.local()
+
+
+def speaker() -> str | None:
+    """The node this thread is marked as speaking for (:func:`speak_as`), or None."""
+    return getattr(_SPEAKER, "node", None)
+
+
+def speak_as(node: str | None) -> str | None:
+    """Mark this thread's records as ``node``'s (None: unmarked); returns the previous mark, to restore.
+    A plain function, not a context manager: it runs around every received sample of a hosted node."""
+    previous = getattr(_SPEAKER, "node", None)
+    _SPEAKER.node = node
+    return previous
 
 
 class NodeLogHandler(logging.Handler):
@@ -68,6 +88,9 @@ class NodeLogHandler(logging.Handler):
         The cap: records a second and burst (module notes).
     clock : callable
         Monotonic seconds, for the cap (tests pass their own).
+    own_only : bool
+        Forward only the records of threads marked as ``node`` or unmarked (:func:`speak_as`): for a
+        process that hosts several nodes, each with its handler on the same logger.
 
     Attributes
     ----------
@@ -78,9 +101,11 @@ class NodeLogHandler(logging.Handler):
 
     def __init__(self, node: str, run: str, publish: Callable[[NodeLog], object], *,
                  tick: Callable[[], int] = lambda: 0, rate: float = LOG_RATE, burst: float = LOG_BURST,
-                 clock: Callable[[], float] = time.monotonic, level: int = logging.WARNING) -> None:
+                 clock: Callable[[], float] = time.monotonic, level: int = logging.WARNING,
+                 own_only: bool = False) -> None:
         super().__init__(level)
         self.node, self.run = node, run
+        self.own_only = own_only
         self._publish, self._tick, self._clock = publish, tick, clock
         self._bucket = TokenBucket.full(rate, burst, clock())
         self._queue: queue.Queue[object] = queue.Queue(QUEUE_SIZE)
@@ -96,6 +121,8 @@ class NodeLogHandler(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         # logging.Handler.handle holds self.lock (an RLock) around emit: one thread at a time here,
         # and a record logged from inside emit on the same thread re-enters: the flag stops it.
+        if self.own_only and speaker() not in (None, self.node):
+            return  # another hosted node's record: its own handler forwards it
         if self._closed or threading.current_thread() is self._thread or getattr(self._local, "busy", False):
             self.skipped += 1
             return

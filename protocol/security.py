@@ -144,16 +144,35 @@ class RunSecurity:
         user, password = self.credentials(node)
         return {USER_ENV: user, PASSWORD_ENV: password, MODE_ENV: "acl"}
 
+    def host_env(self, nodes: tuple[str, ...]) -> dict[str, str]:
+        """The environment of a process that hosts ``nodes`` (``--agents-per-process``): each node's own
+        credentials under its own names (:func:`hosted_env_names`), none of its own: each node's session
+        logs in as that node, so the access-control list binds each one's keys to it as before."""
+        env = {MODE_ENV: "acl"}
+        for node in nodes:
+            user_var, password_var = hosted_env_names(node)
+            env[user_var], env[password_var] = self.credentials(node)
+        return env
+
 
 def client_extra(user: str, password: str) -> dict[str, Any]:
     """Keys of a client config that log in as ``user``."""
     return {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}
 
 
-def credentials_from_env(env: dict[str, str] | None = None) -> tuple[str, str] | None:
-    """The node's credentials, if the launcher gave it some."""
+def hosted_env_names(node: str) -> tuple[str, str]:
+    """The environment variables of ``node``'s user and password in a process hosting several nodes:
+    ``RDLMPC_ZENOH_USER_AGENT_3``, ``RDLMPC_ZENOH_PASSWORD_AGENT_3``."""
+    suffix = node.upper().replace("-", "_")
+    return f"{USER_ENV}_{suffix}", f"{PASSWORD_ENV}_{suffix}"
+
+
+def credentials_from_env(env: dict[str, str] | None = None, node: str | None = None) -> tuple[str, str] | None:
+    """The node's credentials, if the launcher gave it some; ``node``: those of one node hosted with others
+    (:meth:`RunSecurity.host_env`)."""
     env = os.environ if env is None else env
-    user, password = env.get(USER_ENV), env.get(PASSWORD_ENV)
+    user_var, password_var = (USER_ENV, PASSWORD_ENV) if node is None else hosted_env_names(node)
+    user, password = env.get(user_var), env.get(password_var)
     return (user, password) if user and password else None
 
 
@@ -194,4 +213,4 @@ def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path
 
 
 __all__ = ["MODES", "MONITOR", "PASSWORD_ENV", "RunSecurity", "USER_ENV", "access_control", "client_extra",
-           "credentials_from_env", "deployment_files", "mode_from_env", "node_names"]
+           "credentials_from_env", "deployment_files", "hosted_env_names", "mode_from_env", "node_names"]

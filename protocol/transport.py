@@ -39,7 +39,7 @@ from .faults import FaultInjector
 from .keys import EVENTS_TOPIC, LOG_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node, log_key, \
     message_type_for_key
 from .messages import MESSAGE_TYPES, Heartbeat, Message, NodeLog, ProtocolError, RunEvent
-from .nodelog import NodeLogHandler
+from .nodelog import NodeLogHandler, speak_as, speaker
 from .ratelimit import RateLimits
 from .security import client_extra, credentials_from_env
 from .zenohcfg import LivelinessWatcher, client_config, declare_ready, direct, wait_matching
@@ -101,13 +101,25 @@ def limits_for(cfg: Any) -> RateLimits | None:
                               central=cfg.run.method.centralized, plans_per_tick=cfg.plans_per_tick)
 
 
-def setup_logging(node: str, level: int = logging.INFO) -> None:
+def setup_logging(node: str, level: int = logging.INFO, *, hosted: bool = False) -> None:
     """One line per record on stderr, prefixed with the node name (the supervisor keeps it).
 
     The WARNING-and-above records also go into the recording: :class:`NodeTransport` adds a
     :class:`~rdlmpc.protocol.nodelog.NodeLogHandler` to the root logger while its session is open.
+    ``hosted``: a process of several nodes, ``node`` its name; each record is prefixed with the node
+    its thread speaks for (:func:`~rdlmpc.protocol.nodelog.speak_as`), else with ``node``.
     """
-    logging.basicConfig(level=level, format=f"%(asctime)s {node} %(levelname)s %(message)s", force=True)
+    if not hosted:
+        logging.basicConfig(level=level, format=f"%(asctime)s {node} %(levelname)s %(message)s", force=True)
+        return
+    logging.basicConfig(level=level, format="%(asctime)s %(rdlmpc_node)s %(levelname)s %(message)s", force=True)
+
+    def name(record: logging.LogRecord) -> bool:
+        record.rdlmpc_node = speaker() or node
+        return True
+
+    for h in logging.getLogger().handlers:
+        h.addFilter(name)
 
 
 class PeerChange:
@@ -245,14 +257,21 @@ class NodeTransport:
         Per-sender rate limits applied to every subscription before decoding
         (:mod:`~rdlmpc.protocol.ratelimit`); a refused sample is counted as
         ``rate_limited.<sender>``.
+    hosted : bool
+        This process hosts several nodes (``--agents-per-process``), each with its own transport: the
+        credentials are this node's own (:func:`~rdlmpc.protocol.security.credentials_from_env` with the
+        node), and the records logged in its callbacks and threads are marked as its
+        (:func:`~rdlmpc.protocol.nodelog.speak_as`), so only its own reach its ``node/<name>/log``.
     """
 
     def __init__(self, node: str, run: str, connect: list[str], n_links: int, *,
                  zenoh_config: str | None = None, heartbeat_period: float = 0.5,
-                 limits: RateLimits | None = None) -> None:
+                 limits: RateLimits | None = None, hosted: bool = False) -> None:
         self.node, self.run, self.n_links = node, run, n_links
         self.limits = limits
-        creds = credentials_from_env()  # given by the launcher, per node and per run (launch.security)
+        self.hosted = hosted
+        # given by the launcher, per node and per run (launch.security)
+        creds = credentials_from_env(node=node if hosted else None)
         self._conf = client_config(connect, zenoh_config_file=zenoh_config,
                                    extra=client_extra(*creds) if creds else None)
         self.inbox: queue.Queue[Message] = queue.Queue()
@@ -304,7 +323,7 @@ class NodeTransport:
             pub.put(msg.encode())
             self.count("log.forwarded")
 
-        self.log_handler = NodeLogHandler(self.node, self.run, publish, tick=lambda: self.tick)
+        self.log_handler = NodeLogHandler(self.node, self.run, publish, tick=lambda: self.tick, own_only=self.hosted)
         logging.getLogger().addHandler(self.log_handler)
 
     def _stop_forwarding_logs(self) -> None:
@@ -324,6 +343,15 @@ class NodeTransport:
         assert self.session is not None
 
         def changed(ch: PeerChange) -> None:
+            if self.hosted:
+                previous = speak_as(self.node)
+                try:
+                    return report(ch)
+                finally:
+                    speak_as(previous)
+            return report(ch)
+
+        def report(ch: PeerChange) -> None:
             self.count(f"peer.{ch.why}")
             # once the run is over (see _run_over), peers ending is its shutdown, not news for the recording
             log.log(logging.INFO if self._run_over else logging.WARNING, "peer %s is %s (%s)", ch.node,
@@ -467,8 +495,23 @@ class NodeTransport:
             self.inbox.put(msg)
 
         # the test-only fault injector, when RDLMPC_FAULTS sets one, sits in front of the decoder
-        deliver = handle if self.faults is None else self.faults.wrap(handle, self.count)
-        self._subs.append(self.session.declare_subscriber(key_expr, direct(on_sample)))
+        deliver = handle if self.faults is None else self.faults.wrap(self._as_own(handle), self.count)
+        self._subs.append(self.session.declare_subscriber(key_expr, direct(self._as_own(on_sample))))
+
+    def _as_own(self, fn: Callable[..., None]) -> Callable[..., None]:
+        """``fn`` with its thread marked as this node's while it runs, when hosted (Zenoh's threads serve
+        every session of the process); ``fn`` itself otherwise."""
+        if not self.hosted:
+            return fn
+        node = self.node
+
+        def marked(*args: Any) -> None:
+            previous = speak_as(node)
+            try:
+                fn(*args)
+            finally:
+                speak_as(previous)
+        return marked
 
     def reject(self, field: str, why: str, key: str = "") -> None:
         """Count and (at most once a second per field) log a rejected message."""
@@ -505,6 +548,8 @@ class NodeTransport:
 
     # -- heartbeat --------------------------------------------------------------------
     def _heartbeat(self) -> None:
+        if self.hosted:
+            speak_as(self.node)  # this thread is this node's alone
         seq = 0
         key = heartbeat_key(self.run, self.node)
         lost_since: float | None = None

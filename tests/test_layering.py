@@ -2,7 +2,7 @@
 
 0. maths: ``plant/*`` and ``agents/*`` except the nodes: no middleware, no clock, no OS, no files;
 1. ``protocol/``: messages, keys, configuration, the transport, sessions and liveliness;
-2. nodes: ``plant/node.py``, ``agents/node.py``;
+2. nodes: ``plant/node.py``, ``agents/node.py``, ``agents/host.py`` (several agents in one process);
 3. ``launch/``: launcher, supervisor, recorder, replay, compare, the CLI. Nothing imports it.
 
 A module imports only from its own layer or below, and the modules import no cycle.
@@ -20,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("plant", "agents", "protocol", "launch")
-NODES = {"plant.node", "agents.node"}
+NODES = {"plant.node", "agents.node", "agents.host"}  # host: several agents in one process
 #: what the maths may not import: middleware, serialisation, clocks, the OS, files, introspection
 FORBIDDEN_IN_MATHS = {"zenoh", "msgpack", "mcap", "time", "os", "io", "json", "inspect", "pathlib", "socket",
                       "subprocess", "threading", "signal", "tomllib", "logging"}

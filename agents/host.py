@@ -1,0 +1,89 @@
+"""Several agents in one OS process: the opt-in mode of ``rdlmpc run --agents-per-process K``.
+
+By default every link's agent is its own process (:func:`~rdlmpc.agents.node.run_agent`). A host
+process runs K of them instead, each exactly as its own process would: its own
+:class:`~rdlmpc.protocol.transport.NodeTransport` (Zenoh session, credentials, liveliness token,
+heartbeat, counters, ``stopped`` event, log key), its own
+:class:`~rdlmpc.agents.agent.LinkAgent` and its own main loop
+(:func:`~rdlmpc.agents.node.serve_agent`), on a thread of its own. The agents share what is per
+process: the interpreter and its imports, Zenoh's runtime threads, the process's CPU priority.
+Each agent logs in with its own user, so the router's access-control list binds each link's keys
+to its own identity as before; nothing is widened.
+
+What is per process, and how the host keeps today's behaviour:
+
+* **Signals** reach the main thread only. The caller (the CLI) turns SIGINT/SIGTERM into ``stop``
+  (a :class:`~rdlmpc.launch.supervisor.ShutdownFlag`, or any object with ``is_set``/``set``);
+  every agent's loop checks it and ends within one wait (at most 0.5 s), closing its session.
+* **Failure is shared.** An agent whose loop raises sets ``stop``: the others end too and the host
+  exits 1, so the supervisor restarts the whole host (``RDLMPC_RESTARTS`` > 0): all K agents then
+  rejoin from the current measurement, as one agent restarted alone does.
+* **Priority** (``RDLMPC_NICENESS``) is lowered once, by the main thread, before any agent thread
+  and any Zenoh thread exists (Linux applies ``nice`` per thread; threads inherit it).
+* **Logs**: each agent thread is marked as its node (:func:`~rdlmpc.protocol.nodelog.speak_as`),
+  so its records carry its name on stderr and reach its own ``node/<name>/log`` only.
+* **No fork**, and each session is closed by its own thread before the host exits.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+from ..protocol.config import RunConfig
+from ..protocol.keys import agent_node
+from ..protocol.nodelog import speak_as
+from .node import build_agent, serve_agent, yield_cpu_if_asked
+
+log = logging.getLogger("rdlmpc")
+
+#: Exit code of a host one of whose agents failed (the others were stopped): the supervisor restarts it.
+HOST_FAILED = 1
+#: Seconds between the main thread's checks of its agent threads (signals are handled in between).
+JOIN_POLL = 0.2
+#: Exit code base of a host stopped by a signal (128 + the signal's number, as a shell reports it).
+SIGNAL_EXIT_BASE = 128
+
+
+def run_host(cfg: RunConfig, links: list[int], run: str, connect: list[str],
+             zenoh_configs: list[str | None], stop: Any) -> int:
+    """The agents of ``links`` in this process, one thread each (module notes); returns the exit code:
+    0 when every one ran to the end of the run, :data:`HOST_FAILED` when one failed, 128 + the signal's
+    number when ``stop`` was set by a signal (``stop.signum``)."""
+    if len(set(links)) != len(links) or not links:
+        raise ValueError(f"--links: give distinct links, got {links}")
+    if len(zenoh_configs) != len(links):
+        raise ValueError(f"--zenoh-config: give one file for all the links or one per link, got "
+                         f"{len(zenoh_configs)} for {len(links)}")
+    agents = {i: build_agent(cfg, i) for i in links}
+    yield_cpu_if_asked()
+    for agent in agents.values():
+        agent.warm_up()
+    finished: dict[int, bool] = {}
+    failed: list[int] = []
+
+    def body(i: int, zenoh_config: str | None) -> None:
+        speak_as(agent_node(i))  # this thread is this agent's for its life
+        try:
+            finished[i] = serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop)
+        except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole
+            log.exception("agent %d failed; stopping the %d agents of this process", i, len(links))
+            failed.append(i)
+            stop.set()
+
+    threads = [threading.Thread(target=body, args=(i, zc), name=agent_node(i)) for i, zc in zip(links, zenoh_configs)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        while t.is_alive():
+            t.join(JOIN_POLL)  # bounded: the main thread must run its signal handlers
+    if failed:
+        return HOST_FAILED
+    if all(finished.get(i, False) for i in links):
+        return 0
+    signum = getattr(stop, "signum", None)
+    return SIGNAL_EXIT_BASE + signum if signum else HOST_FAILED
+
+
+__all__ = ["HOST_FAILED", "run_host"]
