@@ -51,11 +51,8 @@ def run_host(cfg: RunConfig, links: list[int], run: str, connect: list[str],
     """The agents of ``links`` in this process, one thread each (module notes); returns the exit code:
     0 when every one ran to the end of the run, :data:`HOST_FAILED` when one failed, 128 + the signal's
     number when ``stop`` was set by a signal (``stop.signum``)."""
-    if len(set(links)) != len(links) or not links:
-        raise ValueError(f"--links: give distinct links, got {links}")
-    if len(zenoh_configs) != len(links):
-        raise ValueError(f"--zenoh-config: give one file for all the links or one per link, got "
-                         f"{len(zenoh_configs)} for {len(links)}")
+    if not links or len(set(links)) != len(links) or len(zenoh_configs) != len(links):
+        raise ValueError(f"links {links} must be distinct, each with its Zenoh config (got {zenoh_configs})")
     agents = {i: build_agent(cfg, i) for i in links}
     yield_cpu_if_asked()
     for agent in agents.values():

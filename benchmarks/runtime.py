@@ -23,6 +23,11 @@ CPU goes, without instrumenting anything. The sampler thread itself (reading /pr
 thread of every process: ~1 ms of CPU per tick at N = 32, 2 ms at N = 64) is shown apart and
 not counted.
 
+``--agents-per-process K1 K2 ...`` runs every N once per K, alternated (``rdlmpc run
+--agents-per-process K``: K agents to a host process; 1 is one process per agent). The CPU rows of
+the agents are then per agent (a host's CPU over its agents), and the RSS columns give the largest
+agent process and the agents' processes' RSS per agent.
+
 ``--startup K`` instead measures one agent process, K times each way: from ``Popen`` to its
 liveliness token (ready: problems loaded or compiled, warmed up, subscribed), with the compiled
 problems found in the disk cache (what ``rdlmpc run`` gives its agents) and with the disk cache
@@ -101,11 +106,19 @@ _CLK = os.sysconf("SC_CLK_TCK")
 
 
 def _role(argv: list[str]) -> str | None:
-    """``agent``, ``plant``, ``record`` or ``central`` from a node's command line."""
+    """``agent``, ``plant``, ``record`` or ``central`` from a node's command line (a host of agents: ``agent``)."""
     for r in ("agent", "plant", "record", "central"):
         if r in argv:
             return r
-    return None
+    return "agent" if "agents" in argv else None
+
+
+def _agents_in(argv: list[str]) -> int:
+    """How many agents a node's command line runs: those after ``--links`` of a host, else 1."""
+    if "--links" not in argv:
+        return 1
+    rest = argv[argv.index("--links") + 1:]
+    return next((i for i, a in enumerate(rest) if not a.isdigit()), len(rest))
 
 
 class CpuSampler:
@@ -148,7 +161,7 @@ class CpuSampler:
                 role = "launcher+router" if int(pid) == me else (_role(argv) if self.run in argv else None)
                 if role is None:
                     continue
-                procs[role] = procs.get(role, 0) + 1
+                procs[role] = procs.get(role, 0) + (_agents_in(argv) if role == "agent" else 1)
                 for tid in os.listdir(f"/proc/{pid}/task"):
                     with open(f"/proc/{pid}/task/{tid}/stat") as f:
                         st = f.read()
@@ -177,12 +190,12 @@ class CpuSampler:
         return sorted(rows, key=lambda r: (r[0], -r[3])), wall
 
 
-def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, n: int, tick_ms: float) -> None:
+def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, n: int | str, tick_ms: float) -> None:
     if not rows:
         print(f"\nCPU per tick, N = {n}: the run is too short to sample (make --duration longer)")
         return
     print(f"\nCPU per tick, N = {n}, over {wall:.1f} s in the middle of the ticks "
-          "(ms per tick; for the agents, per agent process)")
+          "(ms per tick; for the agents, per agent; procs: agents for them)")
     print(f"{'role':>16s} {'thread':>8s} {'procs':>6s} {'ms/tick':>9s}")
     total = 0.0
     for role, kind, procs, ms in rows:
@@ -196,6 +209,15 @@ def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, n: int, tic
     cores = os.cpu_count() or 1
     print(f"{'all processes':>16s} {'':>8s} {'':>6s} {total:9.1f}  of {cores * tick_ms:.1f} ms that {cores} cores "
           f"offer in a {tick_ms:.1f} ms tick")
+
+
+def _neighbours_missed(out: Path) -> int:
+    """The agents' ``neighbour_missing`` counters in their ``stopped`` events, summed."""
+    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.messages import RunEvent
+
+    return sum(m.counters.get("neighbour_missing", 0) for _, _, m in read_run(str(out)).of_type(RunEvent)
+               if m.event == "stopped")
 
 
 def main() -> None:
@@ -213,6 +235,9 @@ def main() -> None:
     ap.add_argument("--input-plans", nargs="+", choices=["on", "off"], default=["on"],
                     help="run.input_plans, alternated per N: `--input-plans on off` compares packetized "
                          "predictive control with hold-then-zero under the same load")
+    ap.add_argument("--agents-per-process", type=int, nargs="+", default=[1], metavar="K",
+                    help="rdlmpc run --agents-per-process, alternated per N: `1 4` compares one process per agent "
+                         "with hosts of 4")
     ap.add_argument("--callbacks", nargs="+", choices=["direct", "thread"], default=["direct"],
                     help="where the nodes' Zenoh callbacks run, alternated per N: on the receiving Zenoh thread "
                          "(direct, the default) or on zenoh-python's own Python thread")
@@ -225,8 +250,8 @@ def main() -> None:
     rows = []
     costs: list[tuple[int, str, float, int, dict[str, int]]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n, plans, cb in [(n, p, c) for _ in range(args.repeat) for n in args.agents for p in args.input_plans
-                             for c in args.callbacks]:
+        for n, plans, cb, per in [(n, p, c, k) for _ in range(args.repeat) for n in args.agents
+                                  for p in args.input_plans for c in args.callbacks for k in args.agents_per_process]:
             if cb == "thread":  # inherited by every node the launcher starts
                 os.environ[CALLBACK_THREAD_ENV] = "1"
             else:
@@ -237,42 +262,51 @@ def main() -> None:
             run = new_run_id()
             with CpuSampler(run) as sampler:
                 t0 = time.monotonic()
-                res = launch(cfg, out, progress=False, run=run, overwrite=True)  # --repeat reuses n<N>.mcap
+                res = launch(cfg, out, progress=False, run=run, overwrite=True,  # --repeat reuses n<N>.mcap
+                             agents_per_process=per)
             tw = np.array(res.tick_walls)
             if args.cpu and tw.size:
                 ticking = float(tw.sum())  # the ticks start about when every node is ready
                 start = t0 + res.ready_s + 0.25 * ticking
-                _print_cpu(*sampler.per_tick(start, start + 0.5 * ticking, float(np.mean(tw))), n,
+                _print_cpu(*sampler.per_tick(start, start + 0.5 * ticking, float(np.mean(tw))), f"{n}, K = {per}",
                            float(np.mean(tw)) * 1e3)
             size = out.stat().st_size if out.exists() else 0
-            agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent-")]
+            agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent")]  # agent-i, agents-i-j
             summ = summarise(str(out)) if out.exists() else None
             pub = sum(summ.published.values()) if summ else 0
             lost = summ.lost_messages if summ else -1
             # in real time a tick's wall is the period: the latency is first y(k) to last u(k) (recorder clock)
             lat = np.array(summ.input_latency) if args.mode == "realtime" and summ and summ.input_latency else tw
-            rows.append((n, res.completed, res.ticks, res.ticks / max(tw.sum(), 1e-9), np.median(lat) * 1e3,
+            rows.append((n, per, sum(agents) / n if agents else float("nan"), res.completed, res.ticks,
+                         res.ticks / max(tw.sum(), 1e-9), np.median(lat) * 1e3,
                          np.percentile(lat, 99) * 1e3, res.ready_s, size / args.duration / 1024, res.deadline_misses,
                          max(agents) if agents else float("nan"), sum(res.peak_rss_mb.values()), pub, lost))
             if summ is not None:
-                costs.append((n, plans, summ.cost, res.deadline_misses, dict(summ.missed_inputs)))
-            print(f"  done N={n} input plans {plans}, callbacks {cb}: {res.reason or 'completed'}", flush=True)
+                costs.append((n, per, plans, summ.cost, res.deadline_misses, dict(summ.missed_inputs),
+                              _neighbours_missed(out)))
+            print(f"  done N={n} K={per} input plans {plans}, callbacks {cb}: {res.reason or 'completed'} "
+                  f"(load {os.getloadavg()[0]:.1f})", flush=True)
     print(f"\n{args.method}, preset {args.preset}, {args.mode}, {args.duration:g} s simulated per run")
-    print(f"{'N':>4s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
+    print(f"{'N':>4s} {'K':>3s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
           f"{'ready s':>8s} {'MCAP KiB/sim s':>15s} {'misses':>7s} {'agent RSS MB':>13s} {'total RSS MB':>13s} "
-          f"{'published':>10s} {'lost':>5s}")
-    for n, ok, ticks, rate, med, p99, ready, kib, misses, rss, total, pub, lost in rows:
-        print(f"{n:4d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {ready:8.1f} "
-              f"{kib:15.1f} {misses:7d} {rss:13.0f} {total:13.0f} {pub:10d} {lost:5d}")
-    print(f"\n{'N':>4s} {'plans':>6s} {'cost':>12s} {'misses':>7s}  missed inputs replaced by")
-    for n, plans, cost, misses, by in costs:
-        print(f"{n:4d} {plans:>6s} {cost:12.6g} {misses:7d}  " + ", ".join(f"{v} {k}" for k, v in by.items()))
+          f"{'RSS/agent MB':>13s} {'published':>10s} {'lost':>5s}")
+    for n, per, rss_agent, ok, ticks, rate, med, p99, ready, kib, misses, rss, total, pub, lost in rows:
+        print(f"{n:4d} {per:3d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {ready:8.1f} "
+              f"{kib:15.1f} {misses:7d} {rss:13.0f} {total:13.0f} {rss_agent:13.1f} {pub:10d} {lost:5d}")
+    print(f"\n{'N':>4s} {'K':>3s} {'plans':>6s} {'cost':>17s} {'misses':>7s} {'nbr late':>8s}  "
+          "missed inputs replaced by")
+    for n, per, plans, cost, misses, by, late in costs:
+        print(f"{n:4d} {per:3d} {plans:>6s} {cost!r:>17s} {misses:7d} {late:8d}  "
+              + ", ".join(f"{v} {k}" for k, v in by.items()))
+    print("(nbr late: neighbour estimates that missed neighbour_deadline, the agents' counters; a lockstep run with "
+          "none is deterministic, one with some decided those ticks on its own predictions)")
     if args.repeat > 1:
         print(f"\ntick latency median ms over {args.repeat} runs per N")
-        print(f"{'N':>4s} {'median':>8s} {'min':>8s} {'max':>8s}")
+        print(f"{'N':>4s} {'K':5s} {'median':>8s} {'min':>8s} {'max':>8s}")
         for n in args.agents:
-            meds = [r[4] for r in rows if r[0] == n]
-            print(f"{n:4d} {np.median(meds):8.2f} {min(meds):8.2f} {max(meds):8.2f}")
+            for per in args.agents_per_process:
+                meds = [r[6] for r in rows if r[0] == n and r[1] == per]
+                print(f"{n:4d} K={per:<3d} {np.median(meds):8.2f} {min(meds):8.2f} {max(meds):8.2f}")
 
 
 if __name__ == "__main__":

@@ -190,22 +190,7 @@ def _node_common(p: argparse.ArgumentParser, hosts: bool = False) -> None:
     p.add_argument("--config", required=True, help="the run's config (TOML, or the launcher's config.json)")
     p.add_argument("--run", required=True, help="run id (the Zenoh namespace)")
     p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    if hosts:
-        p.add_argument("--zenoh-config", nargs="+", help="Zenoh JSON5 config file(s) to start from: one for all "
-                                                         "the links, or one per link in the order of --links")
-    else:
-        p.add_argument("--zenoh-config", help="Zenoh JSON5 config file to start from (TLS, access control)")
-
-
-def _per_process(text: str) -> int:
-    """``--agents-per-process``: an integer K >= 1 (argparse type: a bad one is argparse's one-line error)."""
-    try:
-        k = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer K >= 1, got {text!r}") from None
-    if k < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer K >= 1, got {k}")
-    return k
+    p.add_argument("--zenoh-config", nargs="+" if hosts else None, help="Zenoh JSON5 config file(s) to start from")
 
 
 #: What ``replay --plot --format`` and ``replay --export`` write.
@@ -311,10 +296,8 @@ def parser() -> argparse.ArgumentParser:
                         f"{LIVE_PORT}), read-only; needs the `live` extra (pip install 'rdlmpc[live]')")
     r.add_argument("--live-host", default=LIVE_HOST, metavar="HOST",
                    help=f"address the live view listens on (default {LIVE_HOST}: this machine only)")
-    r.add_argument("--agents-per-process", type=_per_process, default=1, metavar="K",
-                   help="opt-in: run the agents K to an OS process, each with its own Zenoh session, credentials "
-                        "and loop on a thread of its own (default 1: one process per agent); see "
-                        "docs/performance.md")
+    r.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="opt-in: K agents to an OS process, "
+                   "each with its own Zenoh session and loop (default 1: one each; docs/performance.md)")
     r.add_argument("--quiet", action="store_true")
 
     s = sub.add_parser("simulate", help="the in-process reference loop (no network)")
@@ -326,14 +309,13 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int)
 
     for role, text in (("agent", "one link's agent"), ("agents", "several links' agents in one process"),
-                       ("plant", "the plant"), ("central", "the C-MPC controller"),
-                       ("record", "the MCAP recorder"), ("live", "the live view (Foxglove WebSocket)")):
+                       ("plant", "the plant"), ("central", "the C-MPC controller"), ("record", "the MCAP recorder"),
+                       ("live", "the live view (Foxglove WebSocket)")):
         p = sub.add_parser(role, help=f"run {text} alone against a router")
         _node_common(p, hosts=role == "agents")
-        if role == "agent":
-            p.add_argument("--link", type=int, required=True)
-        if role == "agents":
-            p.add_argument("--links", type=int, nargs="+", required=True, help="the links whose agents to run")
+        if role in ("agent", "agents"):  # agents: one process for several links (launch/hosts.py)
+            p.add_argument("--links" if role == "agents" else "--link", type=int, required=True,
+                           nargs="+" if role == "agents" else None)
         if role == "record":
             p.add_argument("--out", required=True)
         if role == "live":
@@ -506,7 +488,8 @@ def _node(args: argparse.Namespace) -> int:
     cfg = _load_any(args.config)
     connect = [args.connect]
     if args.cmd == "agents":
-        return _host(args, cfg, connect)
+        from .hosts import run_hosts
+        return run_hosts(cfg, args.links, args.run, connect, args.zenoh_config)
     if args.cmd == "agent":
         from ..agents.node import run_agent
 
@@ -533,25 +516,6 @@ def _node(args: argparse.Namespace) -> int:
         setup_logging("live")
         return run_live(cfg, args.run, connect, host=args.host, port=args.port, zenoh_config=args.zenoh_config)
     raise AssertionError(args.cmd)
-
-
-def _host(args: argparse.Namespace, cfg: RunConfig, connect: list[str]) -> int:
-    """``rdlmpc agents --links ...``: several agents in this process (``agents/host.py``), its signals a flag."""
-    from ..agents.host import run_host
-    from ..protocol.nodes import agent_node
-    from ..protocol.transport import setup_logging
-    from .supervisor import shutdown_signals
-
-    links, files = args.links, args.zenoh_config or [None]
-    bad = [i for i in links if not 0 <= i < cfg.n_agents]
-    if bad or len(set(links)) != len(links):
-        raise ConfigError(f"--links: expected distinct links of 0..{cfg.n_agents - 1}, got {links}")
-    if len(files) not in (1, len(links)):
-        raise ConfigError(f"--zenoh-config: give one file for all the links or one per link, got {len(files)} "
-                          f"for {len(links)}")
-    setup_logging(f"agents-{links[0]}-{links[-1]}" if len(links) > 1 else agent_node(links[0]), hosted=True)
-    with shutdown_signals(raise_on_repeat=False) as stop:
-        return run_host(cfg, links, args.run, connect, files * len(links) if len(files) == 1 else files, stop)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -164,19 +164,24 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
                   for i in range(cfg.n_agents)]
     else:
         for links in agent_groups(cfg.n_agents, agents_per_process):
-            nodes = tuple(agent_node(i) for i in links)
-            argv = node_argv("agents", config_path, run, endpoint, "--links", *map(str, links))
-            if node_files:
-                argv += ["--zenoh-config", *(node_files[n] for n in nodes)]  # each agent its own login
-            elif zenoh_config:
-                argv += ["--zenoh-config", zenoh_config]
-            creds = security.host_env(nodes) if security is not None else {MODE_ENV: mode}
-            procs.append(ProcessSpec(host_name(links), argv, restart=restart_agents, max_restarts=AGENT_RESTARTS,
-                                     env={**base, **creds}))
-            hosted[host_name(links)] = nodes
+            nodes = hosted[host_name(links)] = tuple(map(agent_node, links))
+            procs.append(_host_spec(host_name(links), node_argv("agents", config_path, run, endpoint, "--links",
+                                                                *map(str, links)), [zc(n) for n in nodes],
+                                    {**base, **(security.host_env(nodes) if security else {MODE_ENV: mode})},
+                                    restart_agents))
     expected = frozenset(run_nodes(cfg))
     return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
                       expected=expected, hosted=hosted)
+
+
+def _host_spec(name: str, argv: list[str], zenoh_configs: list[str | None], env: dict[str, str],
+               restart: bool) -> ProcessSpec:
+    """The process of a host of agents: ``argv`` with their Zenoh configs (each its own, ``--deploy``; or the
+    one they share, given once), ``env`` with their credentials; restarted as a whole, like an agent."""
+    files = [f for f in zenoh_configs if f]
+    if files:
+        argv = [*argv, "--zenoh-config", *(files if len(set(files)) > 1 else files[:1])]
+    return ProcessSpec(name, argv, restart=restart, max_restarts=AGENT_RESTARTS, env=env)
 
 
 @dataclass(frozen=True)

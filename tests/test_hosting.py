@@ -1,0 +1,161 @@
+"""Several agents in one process (``rdlmpc run --agents-per-process K``, ``agents/host.py``): how the links are
+grouped and what each host is given (pure), whose log records each agent forwards (pure), one short lockstep
+run with hosts of two in the secured layout, and a killed host whose agents all restart and rejoin."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from rdlmpc.launch.replay import summarise
+from rdlmpc.launch.run import agent_groups, describe, host_name, yielding_controllers
+from rdlmpc.plant.system import ConfigError
+from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.messages import PlantStats, ProtocolError, RunEvent
+from rdlmpc.protocol.nodelog import NodeLogHandler, speak_as
+from rdlmpc.protocol.security import PASSWORD_ENV, USER_ENV, RunSecurity, credentials_from_env
+from rdlmpc.protocol.keys import plant_key
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import assert_matches_reference, launch_beside, launch_logged, stopped_counters, wait_until  # noqa: E402
+
+
+@pytest.mark.timeout(30)
+def test_links_are_grouped_consecutively_k_to_a_process_the_last_one_holding_the_rest() -> None:
+    assert agent_groups(7, 3) == [(0, 1, 2), (3, 4, 5), (6,)]
+    assert agent_groups(4, 1) == [(0,), (1,), (2,), (3,)]
+    assert agent_groups(3, 8) == [(0, 1, 2)]
+    assert agent_groups(8, 4) == [(0, 1, 2, 3), (4, 5, 6, 7)]
+    assert [i for g in agent_groups(33, 8) for i in g] == list(range(33))
+    assert host_name((4, 5, 6, 7)) == "agents-4-7"
+    with pytest.raises(ConfigError, match="--agents-per-process"):
+        agent_groups(4, 0)
+
+
+@pytest.mark.timeout(30)
+def test_each_host_gets_each_of_its_agents_own_credentials_and_none_of_its_own(tmp_path: Path) -> None:
+    """A host logs each agent's session in as that agent (the ACL is not widened); K = 1 is today's layout;
+    a real-time run short of CPU lowers the hosts like the agents, not the plant nor the recorder."""
+    from rdlmpc.agents.node import NICENESS_ENV
+
+    cfg = preset("paper").with_agents(5)
+    sec = RunSecurity.generate("r1", 5, False, tmp_path / "r.logs")
+    one = describe(cfg, tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1", security=sec)
+    assert [p.name for p in one.processes] == ["recorder", "plant"] + [f"agent-{i}" for i in range(5)]
+    assert not one.hosted
+    plan = describe(cfg, tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1", security=sec, agents_per_process=2)
+    hosts = {p.name: p for p in plan.processes if p.name.startswith("agents-")}
+    assert list(hosts) == ["agents-0-1", "agents-2-3", "agents-4-4"]
+    assert plan.hosted == {"agents-0-1": ("agent-0", "agent-1"), "agents-2-3": ("agent-2", "agent-3"),
+                           "agents-4-4": ("agent-4",)}
+    assert plan.expected == one.expected  # every agent still declares its own token
+    for name, p in hosts.items():
+        argv = list(p.argv)
+        assert argv[argv.index("--links") + 1:] == [n.split("-")[1] for n in plan.hosted[name]]
+        assert USER_ENV not in p.env and PASSWORD_ENV not in p.env
+        for node in plan.hosted[name]:
+            assert credentials_from_env(dict(p.env), node) == sec.credentials(node)
+        others = {f"agent-{i}" for i in range(5)} - set(plan.hosted[name])
+        assert all(credentials_from_env(dict(p.env), node) is None for node in others)
+        assert p.restart  # restarted as a whole, like an agent
+    lowered = {p.name: p.env.get(NICENESS_ENV) for p in yielding_controllers(plan, cfg).processes}
+    assert {n for n, v in lowered.items() if v} == set(hosts)
+
+
+@pytest.mark.timeout(30)
+def test_a_hosted_agents_handler_forwards_its_own_records_and_the_hosts_not_the_other_agents() -> None:
+    got: dict[str, list[str]] = {"agent-0": [], "agent-1": []}
+    handlers = [NodeLogHandler(n, "r", lambda m, n=n: got[n].append(m.text), own_only=True) for n in got]
+    logger = logging.getLogger("rdlmpc.test_hosting")
+    logger.propagate = False
+    for h in handlers:
+        logger.addHandler(h)
+    try:
+        previous = speak_as("agent-1")
+        logger.warning("from agent 1")
+        speak_as(previous)
+        logger.warning("from the host")
+    finally:
+        for h in handlers:
+            logger.removeHandler(h)
+            h.close()  # sends what is queued
+    assert got == {"agent-0": ["from the host"], "agent-1": ["from agent 1", "from the host"]}
+
+
+@pytest.mark.network
+@pytest.mark.timeout(180)
+def test_hosts_of_two_record_every_tick_and_equal_the_reference_bit_for_bit(tmp_path: Path) -> None:
+    """N = 4 in two hosts, lockstep, 1 s, the embedded router with its credentials and ACL: every tick
+    recorded, nothing missing or lost, each agent's ``stopped`` event with its counters, and the trajectory
+    equal to the in-process reference loop's with no tolerance, as the default layout is held to
+    (test_runtime): lockstep is deterministic, so hosts of two equal one process per agent bit for bit."""
+    cfg = preset("paper").with_agents(4).replace(run={"duration": 1.0})
+    out = tmp_path / "hosted.mcap"
+    res = launch_logged(cfg, out, agents_per_process=2)
+    assert res.completed, res.reason
+    s = summarise(str(out))
+    assert s.ticks == 10 and s.deadline_misses == 0 and s.lost_messages == 0
+    assert all(v == 0 for v in s.missing.values()), s.missing
+    counters = stopped_counters(out)
+    assert {f"agent-{i}" for i in range(4)} <= set(counters), counters
+    assert all(counters[f"agent-{i}"]["sent.Control"] == 10 for i in range(4)), counters
+    assert not any(v for c in counters.values() for k, v in c.items() if k.startswith("rejected")), counters
+    assert set(res.peak_rss_mb) >= {"agents-0-1", "agents-2-3"}
+    assert_matches_reference(out, tol=0.0)
+
+
+def _pid(out: Path, name: str) -> int:
+    return int((out.with_name(out.stem + ".logs") / "logs" / f"{name}.pid").read_text())
+
+
+@pytest.mark.network
+@pytest.mark.timeout(200)
+def test_a_killed_host_is_restarted_and_all_its_agents_rejoin(tmp_path: Path, zenoh_router: EmbeddedRouter,
+                                                              run_id: str) -> None:
+    """SIGKILL to the host of agents 0 and 1 mid-run: the supervisor restarts it (``RDLMPC_RESTARTS`` = 1), both
+    agents rejoin from the current measurement, and the run completes with every agent's ``stopped`` event."""
+    cfg = preset("paper").with_agents(4).replace(run={"duration": 6.0, "input_deadline": 0.2,
+                                                      "neighbour_deadline": 0.1})
+    T = cfg.scenario.n_ticks
+    out = tmp_path / "killed.mcap"
+    kill: dict[str, int] = {}
+
+    def kill_host() -> None:
+        ticks: list[PlantStats] = []
+
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                ticks.append(PlantStats.decode(sample.payload.to_bytes(), run=run_id))
+            except ProtocolError:
+                pass
+
+        with zenoh.open(client_config([zenoh_router.endpoint])) as s:
+            sub = s.declare_subscriber(plant_key(run_id, "stats"), cb)
+            wait_until(lambda: len(ticks) >= 10, 120, "tick 10")
+            pid = _pid(out, "agents-0-1")
+            kill["k"] = ticks[-1].k
+            os.kill(pid, signal.SIGKILL)
+            wait_until(lambda: _pid(out, "agents-0-1") != pid, 10, "a new agents-0-1")
+            sub.undeclare()
+
+    res, _ = launch_beside(kill_host, cfg, out, connect=zenoh_router.endpoint, run=run_id, agents_per_process=2)
+    print(res.restarted, res.peer_events)
+    assert res.completed, res.reason
+    assert any(r.startswith("agents-0-1") and "SIGKILL" in r and "restarted (1)" in r for r in res.restarted)
+    lost = {node for _, node, ev in res.peer_events if ev == "liveliness_lost"}
+    assert {"agent-0", "agent-1"} <= lost and not lost & {"agent-2", "agent-3"}
+    evs = [m for _, _, m in read_run(str(out)).of_type(RunEvent)]
+    for node in ("agent-0", "agent-1"):
+        sync = [m.k for m in evs if m.node == node and m.event == "synchronised"]
+        assert len(sync) == 1 and kill["k"] < sync[0] < T, (node, sync, kill)
+    assert set(stopped_counters(out)) >= {f"agent-{i}" for i in range(4)}
+    assert summarise(str(out)).ticks == T
