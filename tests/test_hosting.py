@@ -8,7 +8,6 @@ import logging
 import os
 import signal
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -19,7 +18,7 @@ from rdlmpc.launch.run import agent_groups, describe, host_name, yielding_contro
 from rdlmpc.plant.system import ConfigError
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.messages import PlantStats, ProtocolError, RunEvent
+from rdlmpc.protocol.messages import NodeLog, PlantStats, ProtocolError, RunEvent
 from rdlmpc.protocol.nodelog import NodeLogHandler, speak_as
 from rdlmpc.protocol.security import PASSWORD_ENV, USER_ENV, RunSecurity, credentials_from_env
 from rdlmpc.protocol.keys import plant_key
@@ -159,3 +158,62 @@ def test_a_killed_host_is_restarted_and_all_its_agents_rejoin(tmp_path: Path, ze
         assert len(sync) == 1 and kill["k"] < sync[0] < T, (node, sync, kill)
     assert set(stopped_counters(out)) >= {f"agent-{i}" for i in range(4)}
     assert summarise(str(out)).ticks == T
+    # each hosted agent's records reach its own log key only: agent-3 shares agent-2's process, not its warnings
+    logs = [(m.node, m.text) for _, _, m in read_run(str(out)).of_type(NodeLog)]
+    assert any(n == "agent-2" and t.startswith("peer agent-1 is down") for n, t in logs), logs
+    assert not any(n == "agent-3" and "agent-1" in t for n, t in logs), logs
+
+
+class _Stop:
+    """The host's stop flag as the CLI's ShutdownFlag is: an event with the signal that set it."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self._event, self.signum = threading.Event(), None
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def set(self, signum: int = signal.SIGTERM) -> None:
+        self.signum = signum
+        self._event.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._event.wait(timeout)
+
+
+class _Agent:
+    def warm_up(self) -> None:
+        pass
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("what", ["finished", "one_fails", "signal"])
+def test_a_host_exits_0_when_all_finish_1_when_one_fails_and_128_plus_the_signal_when_stopped(
+        monkeypatch, what: str) -> None:
+    """``run_host``'s exit code, the supervisor's cue (agents stand-ins, no Zenoh): a failing agent stops the
+    others (each returns at the stop, without its ``stopped`` event), so the whole host is restarted."""
+    from rdlmpc.agents import host
+
+    stop = _Stop()
+    ended: list[int] = []
+
+    def serve(cfg, agent, link, run, connect, zenoh_config, *, hosted, stop):
+        assert hosted
+        if what == "finished":
+            return True
+        if what == "one_fails" and link == 1:
+            raise RuntimeError("agent 1 broke")
+        if what == "signal" and link == 0:
+            stop.set(signal.SIGINT)  # as the CLI's handler does in the main thread
+        assert stop.wait(10), "the host never stopped its other agents"
+        ended.append(link)
+        return False
+
+    monkeypatch.setattr(host, "build_agent", lambda cfg, link: _Agent())
+    monkeypatch.setattr(host, "serve_agent", serve)
+    monkeypatch.delenv("RDLMPC_NICENESS", raising=False)
+    rc = host.run_host(preset("paper"), [0, 1, 2], "r", ["tcp/127.0.0.1:1"], [None] * 3, stop)
+    assert rc == {"finished": 0, "one_fails": host.HOST_FAILED, "signal": 128 + signal.SIGINT}[what]
+    assert sorted(ended) == {"finished": [], "one_fails": [0, 2], "signal": [0, 1, 2]}[what]
