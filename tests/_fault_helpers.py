@@ -20,7 +20,8 @@ from rdlmpc.launch.replay import trajectories
 from rdlmpc.protocol.transport import reject_bucket
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
-from rdlmpc.protocol.messages import Estimate, Measurement, Message, ProtocolError, RunEvent
+from rdlmpc.protocol.keys import plant_key
+from rdlmpc.protocol.messages import Estimate, Measurement, Message, PlantStats, ProtocolError, RunEvent
 
 OTHER_RUN = "someotherrun"
 
@@ -192,9 +193,53 @@ def launch_beside(fn: Callable[[], Any], cfg: Any, out: Path, *, join_timeout: f
     return res, helper.join(join_timeout)
 
 
+def stats_watcher(session: Any, run: str) -> tuple[list[PlantStats], object]:
+    """The plant's stats of ``run`` as they come (a list), and the subscriber that fills it (undeclare it)."""
+    got: list[PlantStats] = []
+
+    def cb(sample: Any) -> None:
+        try:
+            got.append(PlantStats.decode(sample.payload.to_bytes(), run=run))
+        except ProtocolError:
+            pass
+
+    return got, session.declare_subscriber(plant_key(run, "stats"), cb)
+
+
+def node_pid(out: Path, name: str) -> int:
+    """The pid of process ``name`` of the run recording to ``out`` (the supervisor's ``<name>.pid``)."""
+    return int((out.with_name(out.stem + ".logs") / "logs" / f"{name}.pid").read_text())
+
+
+def killer(endpoint: str, run: str, out: Path, name: str, at_tick: int) -> tuple[Callable[[], None], dict[str, int]]:
+    """A function for :func:`launch_beside` that SIGKILLs process ``name`` once the plant has done ``at_tick``
+    ticks and waits for the supervisor's restart (a new pid); and what it fills: the tick (``k``) and the
+    time (``t``, ns) of the kill."""
+    import os
+    import signal
+
+    import zenoh
+
+    from rdlmpc.protocol.zenohcfg import client_config
+
+    kill: dict[str, int] = {}
+
+    def run_it() -> None:
+        with zenoh.open(client_config([endpoint])) as s:
+            ticks, sub = stats_watcher(s, run)
+            wait_until(lambda: len(ticks) >= at_tick, 120, f"tick {at_tick}")
+            pid = node_pid(out, name)
+            kill["k"], kill["t"] = ticks[-1].k, time.time_ns()
+            os.kill(pid, signal.SIGKILL)
+            wait_until(lambda: node_pid(out, name) != pid, 10, f"a new {name}")
+            sub.undeclare()
+
+    return run_it, kill
+
+
 def finite(x: float) -> bool:
     return math.isfinite(x)
 
 
 __all__ = ["Background", "OTHER_RUN", "dump_run_logs", "events", "launch_beside", "launch_logged", "mutate", "rejection_field", "repack",
-           "sample_estimate", "sample_measurement", "stopped_counters", "wait_until", "Counter"]
+           "sample_estimate", "sample_measurement", "stats_watcher", "node_pid", "killer", "stopped_counters", "wait_until", "Counter"]

@@ -5,27 +5,24 @@ run with hosts of two in the secured layout, and a killed host whose agents all 
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import sys
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.run import agent_groups, describe, host_name, yielding_controllers
 from rdlmpc.plant.system import ConfigError
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.messages import NodeLog, PlantStats, ProtocolError, RunEvent
+from rdlmpc.protocol.messages import NodeLog, RunEvent
 from rdlmpc.protocol.nodelog import NodeLogHandler, speak_as
 from rdlmpc.protocol.security import PASSWORD_ENV, USER_ENV, RunSecurity, credentials_from_env
-from rdlmpc.protocol.keys import plant_key
-from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fault_helpers import assert_matches_reference, launch_beside, launch_logged, stopped_counters, wait_until  # noqa: E402
+from _fault_helpers import assert_matches_reference, killer, launch_beside, launch_logged, stopped_counters  # noqa: E402
 
 
 @pytest.mark.timeout(30)
@@ -112,10 +109,6 @@ def test_hosts_of_two_record_every_tick_and_equal_the_reference_bit_for_bit(tmp_
     assert_matches_reference(out, tol=0.0)
 
 
-def _pid(out: Path, name: str) -> int:
-    return int((out.with_name(out.stem + ".logs") / "logs" / f"{name}.pid").read_text())
-
-
 @pytest.mark.network
 @pytest.mark.timeout(200)
 def test_a_killed_host_is_restarted_and_all_its_agents_rejoin(tmp_path: Path, zenoh_router: EmbeddedRouter,
@@ -126,26 +119,7 @@ def test_a_killed_host_is_restarted_and_all_its_agents_rejoin(tmp_path: Path, ze
                                                       "neighbour_deadline": 0.1})
     T = cfg.scenario.n_ticks
     out = tmp_path / "killed.mcap"
-    kill: dict[str, int] = {}
-
-    def kill_host() -> None:
-        ticks: list[PlantStats] = []
-
-        def cb(sample: zenoh.Sample) -> None:
-            try:
-                ticks.append(PlantStats.decode(sample.payload.to_bytes(), run=run_id))
-            except ProtocolError:
-                pass
-
-        with zenoh.open(client_config([zenoh_router.endpoint])) as s:
-            sub = s.declare_subscriber(plant_key(run_id, "stats"), cb)
-            wait_until(lambda: len(ticks) >= 10, 120, "tick 10")
-            pid = _pid(out, "agents-0-1")
-            kill["k"] = ticks[-1].k
-            os.kill(pid, signal.SIGKILL)
-            wait_until(lambda: _pid(out, "agents-0-1") != pid, 10, "a new agents-0-1")
-            sub.undeclare()
-
+    kill_host, kill = killer(zenoh_router.endpoint, run_id, out, "agents-0-1", at_tick=10)
     res, _ = launch_beside(kill_host, cfg, out, connect=zenoh_router.endpoint, run=run_id, agents_per_process=2)
     print(res.restarted, res.peer_events)
     assert res.completed, res.reason

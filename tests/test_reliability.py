@@ -31,7 +31,7 @@ from rdlmpc.protocol.transport import RATE_LIMITS_ENV
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.keys import heartbeat_key, link_key, plant_key
+from rdlmpc.protocol.keys import heartbeat_key, link_key
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Control, Estimate, Heartbeat, Measurement, PlantStats, ProtocolError,
                                       NodeLog, RunEvent, decode_any, system_dims)
@@ -39,7 +39,8 @@ from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Control, Estim
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference as _assert_matches_reference  # noqa: E402
 from _fault_helpers import (dump_run_logs, launch_beside, launch_logged, mutate, rejection_field,  # noqa: E402
-                            sample_estimate, sample_measurement, stopped_counters, wait_until)
+                            sample_estimate, sample_measurement, stats_watcher, stopped_counters, wait_until)
+from _fault_helpers import killer, node_pid as _pid  # noqa: E402
 
 pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,18 +49,6 @@ ROOT = Path(__file__).resolve().parent.parent
 def assert_matches_reference(path: Path) -> None:
     """Bit for bit: the shared check with no tolerance."""
     _assert_matches_reference(path, tol=0.0)
-
-
-def stats_watcher(session: zenoh.Session, run: str) -> tuple[list[PlantStats], object]:
-    got: list[PlantStats] = []
-
-    def cb(sample: zenoh.Sample) -> None:
-        try:
-            got.append(PlantStats.decode(sample.payload.to_bytes(), run=run))
-        except ProtocolError:
-            pass
-
-    return got, session.declare_subscriber(plant_key(run, "stats"), cb)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -206,10 +195,6 @@ def test_every_decoder_rejects_10000_bad_payloads_with_protocol_errors_only() ->
 # 2. Crash-safe recording
 # ----------------------------------------------------------------------------------------------
 
-def _pid(out: Path, name: str) -> int:
-    return int((out.with_name(out.stem + ".logs") / "logs" / f"{name}.pid").read_text())
-
-
 @pytest.mark.timeout(150)
 def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: Path,
                                                                        zenoh_router: EmbeddedRouter,
@@ -260,19 +245,7 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
                                        "neighbour_deadline": 0.1})
     T = cfg.scenario.n_ticks
     out = tmp_path / "dead.mcap"
-    kill: dict[str, float] = {}
-
-    def kill_agent() -> None:
-        with zenoh.open(client_config([zenoh_router.endpoint])) as s:
-            ticks, sub = stats_watcher(s, run_id)
-            wait_until(lambda: len(ticks) >= 20, 120, "tick 20")
-            pid = _pid(out, "agent-1")
-            kill["k"] = ticks[-1].k
-            kill["t"] = time.time_ns()
-            os.kill(pid, signal.SIGKILL)
-            wait_until(lambda: _pid(out, "agent-1") != pid, 10, "a new agent-1")
-            sub.undeclare()
-
+    kill_agent, kill = killer(zenoh_router.endpoint, run_id, out, "agent-1", at_tick=20)
     res, _ = launch_beside(kill_agent, cfg, out, connect=zenoh_router.endpoint, run=run_id)
     print(res.restarted, res.peer_events)
     assert res.completed, res.reason
