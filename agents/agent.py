@@ -179,11 +179,12 @@ class LinkAgent:
         k = self._k
         used = self._heard(neighbours)
         nbs = _estimates(used)
-        x_hat = self.dkf.filtered(self._y)
-        z_hat = np.concatenate([self.dkf.neighbour_filtered(b, nb) for b, nb in enumerate(nbs)] or [np.zeros(0)])
+        x_hat, x_cov = self.dkf.filtered_pair(self._y)
+        z = [self.dkf.neighbour_filtered_pair(b, nb) for b, nb in enumerate(nbs)]
+        z_hat = np.concatenate([zb for zb, _ in z] or [np.zeros(0)])
         obs = LocalObservation(k=k, x_hat=x_hat, z_hat=z_hat, neighbour_plans=tuple(o.plan for o in used),
-                               neighbour_q_lmax=tuple(o.q_lmax for o in used), x_cov=self.dkf.filtered_cov(),
-                               z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs)))
+                               neighbour_q_lmax=tuple(o.q_lmax for o in used), x_cov=x_cov,
+                               z_cov=tuple(cov for _, cov in z))
         self._obs, self._nbs = obs, nbs
         self._decision = self.controller.step(obs)
         self.iterations_moved = 0

@@ -225,7 +225,8 @@ def predict_neighbours(obs: LocalObservation, H: int, dims: tuple[int, ...]) -> 
     neighbour's last plan (``plan[n]`` is ``x_j(k+n | k-1)``), its last entry held past its
     end; a neighbour without a plan is held at its estimate.
     """
-    z = np.tile(np.asarray(obs.z_hat, dtype=float), (H, 1))
+    z = np.empty((H, np.size(obs.z_hat)))
+    z[:] = np.asarray(obs.z_hat, dtype=float)  # np.tile's values, without its reshaping layers
     at = 0
     for b, plan in enumerate(obs.neighbour_plans):
         plan = np.asarray(plan, dtype=float)

@@ -64,87 +64,136 @@ def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: A
 
 
 class InputCertifier:
-    """:func:`dual_bound` for one agent, keeping what depends on ``P`` alone.
+    """:func:`dual_bound` for one agent, keeping what depends on ``P`` alone and on ``(P, x)``.
 
     The eigendecomposition of ``D_l'P D_l`` and ``V_l' D_l' P`` change only when the certificate's ``P``
-    does (with ``lmi_reuse``, rarely), and each step evaluates two inputs (the law's and the QP's).
-    Kept for the last ``P`` seen; the same arithmetic either way.
+    does (with ``lmi_reuse``, rarely), and each step evaluates two inputs (the law's and the QP's) at
+    the same estimate ``x``: the terms of ``x`` alone (``A_l x``, ``x'Px``, ``x'Mx``) are kept for the
+    last ``(P, x)``. Each is the value the uncached expression computes (the same operations on the same
+    operands), so a step's result does not depend on what came before (``tests/test_certify.py``).
     """
 
     def __init__(self, ABD: tuple[Array, Array, Array], M: Array, R: Array) -> None:
         self.As, self.Bs, self.Ds = (np.asarray(a, dtype=float) for a in ABD)
         self.M, self.R = np.asarray(M, dtype=float), np.asarray(R, dtype=float)
-        self._key: tuple | None = None
+        self._key: bytes | None = None
         self._h: tuple[Array, Array, Array] = (np.zeros(0), np.zeros(0), np.zeros(0))
         self._Vt = np.zeros(0)  # V' of the same decomposition (the shifted ball's centre in its basis)
+        self._x_key: tuple[bytes, bytes] | None = None
+        self._x_terms: tuple = ()
 
-    def _H(self, Ps: Array, ag: float) -> tuple[Array, Array, Array]:
-        """``(Lambda (L, p), V' D' P (L, p, n), Ps)`` of ``H_l = D_l'P D_l - ag I``.
+    def _of_P(self, P: Array) -> tuple[Array, Array, Array]:
+        """``(Ps, Lambda_0 (L, p), V' D' P (L, p, n))``: ``Ps = (P + P')/2`` and the decomposition
+        ``V Lambda_0 V' = D_l'P D_l``, kept for the last ``P`` (keyed by its bits).
 
-        ``D'PD`` is decomposed once per ``P`` and shifted by ``-ag`` (same eigenvectors): with ``lmi_reuse``
-        ``P`` stays while ``alpha = alpha beta / beta`` changes every step.
+        ``D'PD`` is decomposed once per ``P`` and shifted by ``-alpha gamma`` per call (same eigenvectors):
+        with ``lmi_reuse`` ``P`` stays while ``alpha = alpha beta / beta`` changes every step.
         """
-        key = Ps.tobytes()
+        key = P.tobytes()
         if key != self._key:
+            Ps = 0.5 * (P + P.T)
             Ds = self.Ds
-            DP = Ds.transpose(0, 2, 1) @ Ps  # (L, p, n)
-            H0 = DP @ Ds
-            lam0, V = np.linalg.eigh(0.5 * (H0 + H0.transpose(0, 2, 1)))
-            self._key, self._h = key, (lam0, V.transpose(0, 2, 1) @ DP, Ps)
-            self._Vt = V.transpose(0, 2, 1)
-        lam0, VDP, _ = self._h
-        return lam0 - ag, VDP, Ps
+            if Ds.shape[2]:
+                DP = Ds.transpose(0, 2, 1) @ Ps  # (L, p, n)
+                H0 = DP @ Ds
+                lam0, V = np.linalg.eigh(0.5 * (H0 + H0.transpose(0, 2, 1)))
+                self._h, self._Vt = (Ps, lam0, V.transpose(0, 2, 1) @ DP), V.transpose(0, 2, 1)
+            else:
+                self._h = (Ps, np.zeros((len(Ds), 0)), np.zeros((len(Ds), 0, Ds.shape[1])))
+            self._key = key
+            self._x_key = None
+        return self._h
+
+    def _of_x(self, Ps: Array, x: Array) -> tuple:
+        """``(A_l x (L, n), x'Px, x'Mx)`` for the last ``x`` at this ``P``."""
+        key = x.tobytes()
+        if key != self._x_key:
+            self._x_key, self._x_terms = key, (self.As @ x, float(x @ Ps @ x), x @ self.M @ x)
+        return self._x_terms
 
     def bound(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array,
               ball: tuple[Array, float] | None = None) -> tuple[Array, Array, Array]:
         """``(excess, scale, lam)`` of :func:`dual_bound`; with ``ball = (z_c, rho)`` over ``||z - z_c||^2 <= rho``
         instead of ``||z||^2 <= beta`` (module docstring)."""
+        Ps, lam_H, c, bt2, radius, xPx, xMx = self._terms(P, gamma, alpha, x, u, ball)
+        u = np.asarray(u, dtype=float)
+        Pc = c @ Ps  # (L, n)
+        cPc = _add(Pc * c, axis=1)
+        stage = float(xMx + u @ self.R @ u)
+        g0 = cPc - (1.0 - alpha * beta) * xPx + stage
+        scale = xPx + stage + abs(alpha * gamma * beta) + float(_max(cPc, initial=0.0))
+        if self.Ds.shape[2] == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
+            return g0, np.asarray(scale), np.full(len(g0), np.inf)
+        if ball is not None:  # b = D'P c - alpha gamma z_c in the eigenbasis; the ball's radius rho in place of beta
+            zc = np.asarray(ball[0], dtype=float)
+            g0 = g0 - alpha * gamma * float(zc @ zc)
+        radius = beta if ball is None else radius
+        lam, d = _dual_minimiser(lam_H, bt2, radius)
+        psi = _add(bt2 / d, axis=1) + lam * radius
+        return g0 + psi, np.asarray(scale), lam
+
+    def multipliers(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array,
+                    ball: tuple[Array, float] | None = None) -> Array:
+        """``lam`` of :meth:`bound` (the same bits) without the bound itself: what the QP's certified-input
+        constraint takes from the law's input."""
+        if self.Ds.shape[2] == 0:
+            return np.full(len(self.As), np.inf)
+        _, lam_H, _, bt2, radius, _, _ = self._terms(P, gamma, alpha, x, u, ball)
+        return _dual_minimiser(lam_H, bt2, radius if ball is not None else beta)[0]
+
+    def _terms(self, P: Array, gamma: float, alpha: float, x: Array, u: Array, ball: tuple[Array, float] | None
+               ) -> tuple:
+        """``(Ps, Lambda (L, p), c (L, n), (V' b)^2 (L, p), the ball's radius^2 or None, x'Px, x'Mx)`` of
+        (*) at ``(x, u)``: ``Lambda`` the eigenvalues of ``H_l = D_l'P D_l - alpha gamma I``, ``b = D'P c`` (minus
+        ``alpha gamma z_c`` on a shifted ball)."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
-        Ps = 0.5 * (P + P.T)
-        c = self.As @ x + self.Bs @ u  # (L, n)
+        Ps, lam0, VDP = self._of_P(np.asarray(P, dtype=float))
+        Ax, xPx, xMx = self._of_x(Ps, x)
+        c = Ax + self.Bs @ u  # (L, n)
         if ball is not None and self.Ds.shape[2]:
             zc = np.asarray(ball[0], dtype=float)
             c = c + self.Ds @ zc
-        Pc = c @ Ps  # (L, n)
-        cPc = np.sum(Pc * c, axis=1)
-        xPx = float(x @ Ps @ x)
-        stage = float(x @ self.M @ x + u @ self.R @ u)
-        g0 = cPc - (1.0 - alpha * beta) * xPx + stage
-        scale = xPx + stage + abs(alpha * gamma * beta) + float(np.max(cPc, initial=0.0))
-        if self.Ds.shape[2] == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
-            return g0, np.asarray(scale), np.full(len(g0), np.inf)
-        lam_H, VDP, _ = self._H(Ps, alpha * gamma)
+        if self.Ds.shape[2] == 0:
+            return Ps, lam0, c, None, None, xPx, xMx
+        ag = alpha * gamma
+        lam_H = lam0 - ag
         if ball is None:
-            bt2 = (VDP @ c[:, :, None])[:, :, 0] ** 2  # (V' D' P c)^2
-        else:  # b = D'P c - alpha gamma z_c in the eigenbasis; the ball's radius rho in place of beta
-            ag = alpha * gamma
-            g0 = g0 - ag * float(zc @ zc)
-            bt2 = ((VDP @ c[:, :, None])[:, :, 0] - ag * (self._Vt @ zc)) ** 2
-            beta = max(float(ball[1]), 1e-300)  # a point (rho = 0) as the limit of a tiny ball
-        top = lam_H[:, -1]
-        lo = np.maximum(top, 0.0)
-        lam = lo + POLE_OFFSET * np.maximum(1.0, np.abs(lo))
-        lam = np.maximum(lam, np.nextafter(top, np.inf))  # strictly right of the pole
-        # psi'(lam) = beta - sum bt2 / (lam - Lambda)^2; if >= 0 at the left end, the minimiser is there.
-        # Otherwise Newton on phi(lam) = 1/||z(lam)|| - 1/sqrt(beta) (Moré-Sorensen), which is concave and
-        # increasing, so from the left of the root every iterate stays left of it and increases.
-        sb = np.sqrt(beta)
-        for _ in range(NEWTON_STEPS):
-            d = lam[:, None] - lam_H
-            n2 = np.sum(bt2 / d**2, axis=1)
-            need = n2 > beta * (1.0 + NEWTON_RTOL)
-            if not need.any():
-                break
-            nz = np.sqrt(n2)
-            dn2 = -2.0 * np.sum(bt2 / d**3, axis=1)  # d ||z||^2 / d lam
-            phi = 1.0 / nz - 1.0 / sb
-            dphi = -0.5 * dn2 / nz**3
-            step = np.where(need, -phi / np.where(dphi > 0, dphi, 1.0), 0.0)
-            lam = lam + np.maximum(step, 0.0)
+            return Ps, lam_H, c, (VDP @ c[:, :, None])[:, :, 0] ** 2, None, xPx, xMx  # (V' D' P c)^2
+        bt2 = ((VDP @ c[:, :, None])[:, :, 0] - ag * (self._Vt @ zc)) ** 2
+        return Ps, lam_H, c, bt2, max(float(ball[1]), 1e-300), xPx, xMx  # a point (rho = 0): a tiny ball
+
+
+def _dual_minimiser(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array]:
+    """``(lam, lam - Lambda)``: per vertex the minimiser of ``psi(lam) = sum bt2 / (lam - Lambda) + lam beta`` over
+    ``lam >= max(0, lambda_max(H))`` strictly right of the pole (module docstring)."""
+    top = lam_H[:, -1]
+    lo = np.maximum(top, 0.0)
+    lam = lo + POLE_OFFSET * np.maximum(1.0, np.abs(lo))
+    lam = np.maximum(lam, np.nextafter(top, np.inf))  # strictly right of the pole
+    # psi'(lam) = beta - sum bt2 / (lam - Lambda)^2; if >= 0 at the left end, the minimiser is there.
+    # Otherwise Newton on phi(lam) = 1/||z(lam)|| - 1/sqrt(beta) (Moré-Sorensen), which is concave and
+    # increasing, so from the left of the root every iterate stays left of it and increases.
+    sb = np.sqrt(beta)
+    for _ in range(NEWTON_STEPS):
         d = lam[:, None] - lam_H
-        psi = np.sum(bt2 / d, axis=1) + lam * beta
-        return g0 + psi, np.asarray(scale), lam
+        n2 = _add(bt2 / d**2, axis=1)
+        need = n2 > beta * (1.0 + NEWTON_RTOL)
+        if not need.any():
+            break
+        nz = np.sqrt(n2)
+        dn2 = -2.0 * _add(bt2 / d**3, axis=1)  # d ||z||^2 / d lam
+        phi = 1.0 / nz - 1.0 / sb
+        dphi = -0.5 * dn2 / nz**3
+        step = np.where(need, -phi / np.where(dphi > 0, dphi, 1.0), 0.0)
+        lam = lam + np.maximum(step, 0.0)
+    else:  # not converged: d at the last iterate (after a break, the d of the test is that one)
+        d = lam[:, None] - lam_H
+    return lam, d
+
+
+#: ``np.sum`` and ``np.max`` are these reductions behind a dispatch layer; called directly, the same values
+_add, _max = np.add.reduce, np.maximum.reduce
 
 
 def input_margin(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,

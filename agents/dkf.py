@@ -35,6 +35,9 @@ import numpy as np
 from ..plant.system import AgentModel, Array, ConfigError
 
 COV_FORMS = ("paper", "consistent")
+#: Covariance patterns each of the filter's caches keeps: its covariances depend on no measurement and
+#: converge, to a cycle of 2 bit patterns on the chain (docs/performance.md, issue 15); a few more cost nothing.
+COV_PATTERNS_KEPT = 4
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,23 @@ def filtered_cov(sigma: Array, C: Array, R_v: Array) -> Array:
     G = sigma @ C.T
     out = sigma - G @ inv_psd(C @ sigma @ C.T + R_v) @ G.T
     return 0.5 * (out + out.T)
+
+
+def filtered_pair(x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array) -> tuple[Array, Array]:
+    """``(filtered(...), filtered_cov(sigma, C, R_v))`` with their common ``Sigma C'`` and inverse innovation
+    covariance computed once: the same operations on the same operands, so the same bits as the two calls."""
+    G = sigma @ C.T
+    S_inv = inv_psd(C @ sigma @ C.T + R_v)
+    out = sigma - G @ S_inv @ G.T
+    return x_prior + G @ (S_inv @ innovation), 0.5 * (out + out.T)
+
+
+def _frozen(*arrays: Array) -> tuple[Array, ...]:
+    """The arrays, read-only: a cache hands out the same objects again, so writing into one would change
+    later results."""
+    for a in arrays:
+        a.flags.writeable = False
+    return arrays
 
 
 #: Eigenvalues of an innovation covariance below this are treated as exactly zero.
@@ -192,6 +212,11 @@ class DistributedKalmanFilter:
         # Fixed per neighbour in the consistent form: (A_ij - L_ij C_j) and L_ij R_j L_ij'.
         self._res = tuple(Aij - Lij @ Cj for Aij, Lij, Cj in zip(self.A_ij, self.L_ij, self.C_neighbours))
         self._LRL = tuple(Lij @ Rj @ Lij.T for Lij, Rj in zip(self.L_ij, R_v_neighbours))
+        # What depends on the covariances alone, by their bits: the gain and the next covariance
+        # (update), and per filter (own: None, neighbour b: b) Sigma C', the inverse innovation covariance
+        # and the filtered covariance (filtered_pair).
+        self._riccati: dict[tuple, tuple[Array, Array]] = {}
+        self._pairs: dict[int | None, dict[bytes, tuple[Array, Array, Array]]] = {}
 
     # -- what this agent publishes / uses -------------------------------------------------
     @property
@@ -213,6 +238,32 @@ class DistributedKalmanFilter:
         """Neighbour ``b``'s (position in neighbour order) ``x_j(k|k)`` from what it sent."""
         return filtered(nb.x_prior, nb.sigma, nb.innovation, self.C_neighbours[b], self.R_v_neighbours[b])
 
+    def filtered_pair(self, y: Array) -> tuple[Array, Array]:
+        """``(filtered(y), filtered_cov())`` at once (:func:`filtered_pair`)."""
+        own = self.own
+        return self._pair(None, own.x_prior, own.sigma, own.innovation(y), own.C, own.R_v)
+
+    def neighbour_filtered_pair(self, b: int, nb: NeighbourEstimate) -> tuple[Array, Array]:
+        """``(neighbour_filtered(b, nb), neighbour_filtered_cov(b, nb))`` at once (:func:`filtered_pair`)."""
+        return self._pair(b, nb.x_prior, nb.sigma, nb.innovation, self.C_neighbours[b], self.R_v_neighbours[b])
+
+    def _pair(self, who: int | None, x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array
+              ) -> tuple[Array, Array]:
+        """:func:`filtered_pair` with its covariance-only terms kept by ``sigma``'s bits (the same values)."""
+        sigma = np.asarray(sigma, dtype=float)
+        kept = self._pairs.setdefault(who, {})
+        key = sigma.tobytes() + bytes(str(sigma.shape), "ascii")
+        hit = kept.get(key)
+        if hit is None:
+            G = sigma @ C.T
+            S_inv = inv_psd(C @ sigma @ C.T + R_v)
+            out = sigma - G @ S_inv @ G.T
+            if len(kept) >= COV_PATTERNS_KEPT:
+                kept.clear()
+            hit = kept[key] = _frozen(G, S_inv, 0.5 * (out + out.T))
+        G, S_inv, cov = hit
+        return x_prior + G @ (S_inv @ innovation), cov
+
     def filtered_cov(self) -> Array:
         """Covariance of own ``x_i(k|k)``'s error."""
         return filtered_cov(self.own.sigma, self.own.C, self.own.R_v)
@@ -228,16 +279,31 @@ class DistributedKalmanFilter:
             raise ValueError(f"DistributedKalmanFilter.update: expected {len(self.A_ij)} neighbour estimates, got {len(neighbours)}")
         own = self.own
         e = own.innovation(y)
+        L, sigma_next = self._covariance_step(neighbours)
+        x_next = own.A @ own.x_prior + own.B @ u + L @ e
+        for Aij, Lij, nb in zip(self.A_ij, self.L_ij, neighbours):
+            x_next = x_next + Aij @ nb.x_prior + Lij @ nb.innovation
+        own.x_prior = x_next
+        own.sigma = sigma_next
+
+    def _covariance_step(self, neighbours: tuple[NeighbourEstimate, ...]) -> tuple[Array, Array]:
+        """``(L_ii, Sigma_i(k+1|k))`` (eq. 33, 30): functions of the covariances alone, kept by their bits."""
+        own = self.own
+        S = own.sigma
+        key = (S.tobytes(), *((np.shape(nb.sigma), np.asarray(nb.sigma, dtype=float).tobytes()) for nb in neighbours))
+        hit = self._riccati.get(key)
+        if hit is not None:
+            return hit
         L = own.gain()
-        A, C, S = own.A, own.C, own.sigma
-        x_next = A @ own.x_prior + own.B @ u + L @ e
+        A, C = own.A, own.C
         LC = L @ C
         nxt = A @ S @ A.T + own.Q_w + LC @ S @ LC.T + L @ own.R_v @ L.T - (LC @ S @ A.T + A @ S @ LC.T)
-        for Aij, Lij, res, LRL, nb in zip(self.A_ij, self.L_ij, self._res, self._LRL, neighbours):
-            x_next = x_next + Aij @ nb.x_prior + Lij @ nb.innovation
+        for Aij, res, LRL, nb in zip(self.A_ij, self._res, self._LRL, neighbours):
             if self.form == "paper":
                 nxt = nxt + Aij @ nb.sigma @ Aij.T
             else:
                 nxt = nxt + res @ nb.sigma @ res.T + LRL
-        own.x_prior = x_next
-        own.sigma = 0.5 * (nxt + nxt.T)
+        if len(self._riccati) >= COV_PATTERNS_KEPT:
+            self._riccati.clear()
+        hit = self._riccati[key] = _frozen(L, 0.5 * (nxt + nxt.T))
+        return hit

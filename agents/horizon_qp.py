@@ -42,6 +42,7 @@ from ..plant.system import AgentModel, Array
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .parametric import ParametricSolver
 from .base import BACKENDS
+from . import lapack
 from .lmi import sqrtm_psd
 
 if TYPE_CHECKING:
@@ -188,21 +189,24 @@ def prediction_matrices(A: Array, B: Array, H: int) -> tuple[Array, Array, Array
 
 def _interval(cones: dict[str, Array]) -> tuple[float, float]:
     """``[lo, hi]``: the ``u`` (one input) with ``||c_l + T_l u|| <= 1`` for every vertex ``l`` (``lo > hi``: none)."""
+    return _interval_of([(T, cones["cert_c_" + key[len("cert_T_"):]]) for key, T in cones.items()
+                         if key.startswith("cert_T_")])
+
+
+def _interval_of(cones: list[tuple[Array, Array]]) -> tuple[float, float]:
+    """:func:`_interval` of the cones ``(T_l, c_l)`` in vertex order."""
     lo, hi = -np.inf, np.inf
-    for key, T in cones.items():
-        if not key.startswith("cert_T_"):
-            continue
-        c = cones["cert_c_" + key[len("cert_T_"):]]
-        if not (np.all(np.isfinite(T)) and np.all(np.isfinite(c))):  # a cone with no room (rhs 0): empty
-            return np.inf, -np.inf
-        t = T[:, 0]
-        with np.errstate(over="ignore", invalid="ignore"):  # huge entries of a near-empty cone: inf, then empty
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries of a near-empty cone: inf, then empty
+        for T, c in cones:
+            if not (np.isfinite(T).all() and np.isfinite(c).all()):  # a cone with no room (rhs 0): empty
+                return np.inf, -np.inf
+            t = T[:, 0]
             a, b, cc = float(t @ t), float(t @ c), float(c @ c) - 1.0  # a u^2 + 2 b u + cc <= 0, a >= R > 0
             disc = b * b - a * cc
-        if not disc >= 0:
-            return np.inf, -np.inf
-        r = np.sqrt(disc)
-        lo, hi = max(lo, (-b - r) / a), min(hi, (-b + r) / a)
+            if not disc >= 0:
+                return np.inf, -np.inf
+            r = np.sqrt(disc)
+            lo, hi = max(lo, (-b - r) / a), min(hi, (-b + r) / a)
     return lo, hi
 
 
@@ -257,6 +261,8 @@ class HorizonQP:
             structure.update(cert_vertices=len(certify), p=p, cert_form=cert_form)
         self.cert_form = cert_form
         self._soc_key: tuple | None = None
+        self._factor_key: bytes | None = None
+        self._factor: tuple[Array, Array] = (np.zeros(0), np.zeros(0))
         self._soc: list[tuple[Array, ...]] = []
         self._cert = tuple((v.A, v.B, v.D) for v in certify)
         self._M, self._R_half = np.asarray(M, dtype=float), sqrtm_psd(R)
@@ -288,8 +294,16 @@ class HorizonQP:
         ``ball = (z_c, rho)``: (*) on ``||z - z_c||^2 <= rho`` instead of ``||z||^2 <= beta``
         (:mod:`~rdlmpc.agents.certify`): the constant parts become ``G (A x + D z_c)`` and
         ``W^.5 (D'P (A x + D z_c) - ag z_c)``, the right-hand side ``s0 + ag ||z_c||^2 - tau rho``."""
-        n, m, p = self.n, self.m, self.p
         out: dict[str, Array] = {}
+        for l, (T, c) in enumerate(self._soc_cones(P, G, x, s0, ag, beta, tau, ball)):
+            out[f"cert_T_{l}"], out[f"cert_c_{l}"] = T, c
+        return out
+
+    def _soc_cones(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array,
+                   ball: tuple[Array, float] | None = None) -> list[tuple[Array, Array]]:
+        """:meth:`_soc_values` as ``(cert_T_l, cert_c_l)`` in vertex order."""
+        n, m, p = self.n, self.m, self.p
+        out: list[tuple[Array, Array, float]] = []
         if ball is not None and p:
             zc, beta = np.asarray(ball[0], dtype=float), float(ball[1])
             s0 = s0 + ag * float(zc @ zc)
@@ -309,10 +323,9 @@ class HorizonQP:
                     T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x + (V * lam) @ (V.T @ zc))
             # divided by the right-hand side, so the cone is ||.|| <= 1 whatever the scale; no room left
             # (an empty set) becomes an infeasible cone, and the law is applied
-            r = max(np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN)), 1e-300)
-            with np.errstate(over="ignore"):  # r = 1e-300 (no room): inf entries, an empty set downstream
-                out[f"cert_T_{l}"], out[f"cert_c_{l}"] = T / r, c / r
-        return out
+            out.append((T, c, max(np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN)), 1e-300)))
+        with np.errstate(over="ignore"):  # r = 1e-300 (no room): inf entries, an empty set downstream
+            return [(T / r, c / r) for T, c, r in out]
 
     def _soc_fixed(self, P: Array, G: Array, ag: float) -> list[tuple[Array, ...]]:
         """Per vertex ``(G B, G A, Lambda, V, D'P B, D'P A)`` with ``V Lambda V' = D'P D - ag I``. Everything but
@@ -330,6 +343,15 @@ class HorizonQP:
                 rows.append((G @ B, G @ A, lam, V, DPB, DPA))
             self._soc_key, self._soc = key, rows
         return [(GB, GA, lam - ag, V, DPB, DPA) for GB, GA, lam, V, DPB, DPA in self._soc]
+
+    def _cert_factor(self, P: Array) -> tuple[Array, Array]:
+        """``(Pn, G)``: ``Pn = (P + P')/2`` and ``G' G = Pn`` (upper Cholesky factor), kept for the last ``P``
+        (keyed by its bits; with ``lmi_reuse`` the same for many steps)."""
+        key = P.tobytes()
+        if key != self._factor_key:
+            Pn = 0.5 * (P + P.T)
+            self._factor_key, self._factor = key, (Pn, lapack.cholesky(Pn).T)
+        return self._factor
 
     def _terminal(self, P: Array, Q: Array | None) -> tuple[Array, Array, Array | None, Array | None]:
         """What depends on ``(P, Q)`` alone: the transposed Cholesky factor ``L_c'`` of ``H_k``, the map
@@ -379,7 +401,8 @@ class HorizonQP:
         if self.terminal_set:
             values["terminal_set_map"] = s * L_T_GH
             values["terminal_set_offset"] = s * (L_T @ Xf_H)
-        return self._solve(values, s, x0n, P, cert, lambda U: np.vstack([x0n, (Xf + self.Gamma @ U).reshape(H, n)]))
+        return self._solve(values, s, x0n, P, cert,
+                           lambda U: np.concatenate((x0n[None, :], (Xf + self.Gamma @ U).reshape(H, n))))
 
     def solve_quadratic(self, x0: Array, hessian: Array, linear: Array, terminal: tuple[Array, Array] | None,
                         P: Array, Q: Array | None, cert: tuple[float, float, float, Array] | None,
@@ -424,12 +447,11 @@ class HorizonQP:
                 if self.cert_form not in ("interval", "soc"):
                     raise ValueError("HorizonQP: a shifted certification ball needs the soc (or interval) form")
                 ball = (np.asarray(ball[0], dtype=float) / s, float(ball[1]) / s**2)
-            Pn = 0.5 * (P + P.T)
-            G = np.linalg.cholesky(Pn).T  # G' G = P
+            Pn, G = self._cert_factor(np.asarray(P, dtype=float))  # G' G = P
             s0 = (1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n)
             if self.cert_form == "interval":
-                lo, hi = _interval(self._soc_values(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau),
-                                                    ball))
+                lo, hi = _interval_of(self._soc_cones(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau),
+                                                      ball))
                 if not lo <= hi:  # no certified input at these multipliers: the law is applied
                     return QPSolution(False, "infeasible", np.full((H, m), np.nan), np.full((H + 1, n), np.nan), 0.0)
                 values.update(cert_lo=lo, cert_hi=hi)

@@ -42,6 +42,7 @@ import numpy as np
 
 from ..plant.system import AgentModel, Array
 from .base import BACKENDS
+from . import lapack
 from .compiled import ProblemCache, problem_key
 from .parametric import ParametricSolver
 
@@ -240,6 +241,8 @@ class AgentLMI:
             (np.arange(m + n, m + n + p), np.concatenate((ones(m, 0), ones(n, -1), ones(p, 1)))),
             np.concatenate((ones(1 + n, 0), ones(n, -1))),
         )
+        self._enorm_key: bytes | None = None
+        self._enorm = 0.0
         self._fixed: dict[str, Array] = {"M_half": self.M_half, "R_half": self.R_half}
         for l, v in enumerate(vertices):
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
@@ -254,7 +257,7 @@ class AgentLMI:
         """
         if self.p == 0:
             alpha_beta = 0.0
-        s = _scale(x_hat, E)
+        s = self._scale(x_hat, E)
         beta_n = beta / s**2
         x_n = np.asarray(x_hat, dtype=float) / s
         E_n = (np.zeros((self.n, self.n)) if E is None else np.asarray(E, dtype=float)) / s
@@ -323,7 +326,7 @@ class AgentLMI:
         """
         if self.p == 0:
             alpha_beta = 0.0
-        s = _scale(x_hat, E)
+        s = self._scale(x_hat, E)
         e00, dec0, inp0 = self._template(sol, alpha_beta)
         (iz, t_dec), (ib, t_inp), t_e0 = self._scaling
         e0 = e00.copy()
@@ -345,6 +348,17 @@ class AgentLMI:
         eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0, sol.lam)
+
+    def _scale(self, x_hat: Array, E: Array | None) -> float:
+        """:func:`_scale`, with ``||E||_2`` (an SVD, the costliest call of a re-check) kept for the last ``E``:
+        the error ellipsoid changes only with the filter's covariance."""
+        if E is None:
+            return _scale(x_hat, None)
+        E = np.asarray(E, dtype=float)
+        key = E.tobytes()
+        if key != self._enorm_key:
+            self._enorm_key, self._enorm = key, lapack.norm2(E)
+        return max(float(np.linalg.norm(x_hat)), self._enorm, 1e-12)
 
     def _template(self, sol: LMISolution, alpha_beta: float) -> tuple[Array, Array, Array]:
         """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at
@@ -453,8 +467,8 @@ def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array,
 def _min_eigs(groups: tuple[Array, Array, Array]) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Each block's smallest eigenvalue and largest ``|entry|``, in :attr:`AgentLMI.names` order."""
     e0, dec, inp = groups
-    eig = (float(np.linalg.eigvalsh(e0).min()), *np.linalg.eigvalsh(dec).min(axis=1).tolist(),
-           float(np.linalg.eigvalsh(inp).min()))
+    eig = (float(lapack.eigvalsh(e0).min()), *lapack.eigvalsh(dec).min(axis=1).tolist(),
+           float(lapack.eigvalsh(inp).min()))
     size = (float(np.abs(e0).max()), *np.abs(dec).max(axis=(1, 2)).tolist(), float(np.abs(inp).max()))
     return eig, size
 
@@ -475,5 +489,5 @@ def _certified(sizes: list[float] | tuple[float, ...], min_eig: tuple[float, ...
 
 def sqrtm_psd(M: Array) -> Array:
     """Symmetric square root of a positive semidefinite matrix (weights ``M^1/2``, ``R^1/2``)."""
-    lam, vec = np.linalg.eigh(np.atleast_2d(np.asarray(M, dtype=float)))
+    lam, vec = lapack.eigh(np.atleast_2d(np.asarray(M, dtype=float)))
     return (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T

@@ -60,12 +60,16 @@ from ..plant.system import AgentModel, Array
 from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, ControlDecision, LocalObservation,
                    predict_neighbours, saturate)
 from .certify import InputCertifier
+from . import lapack
 from .compiled import ProblemCache
 from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
 from .lmi import AgentLMI, LMISolution, sqrtm_psd
 from .rdlmpc_params import RDLMPCParams
 
+#: How many covariance patterns :meth:`RDLMPCController.error_bounds` keeps (the converged filter cycles
+#: through 2 on the chain; a few more cost nothing).
+ERROR_BOUNDS_KEPT = 4
 #: ``LMICertificate.applied``: which input went to the plant.
 APPLIED_QP, APPLIED_LAW, APPLIED_NONE = "qp", "law", "none"
 
@@ -77,6 +81,18 @@ def chi2_quantile(confidence: float, dof: int) -> float:
     from scipy.special import chdtri  # scipy.special, not scipy.stats: a fraction of the import time
 
     return float(chdtri(dof, 1.0 - confidence))
+
+
+def error_bounds(x_cov: Array, z_cov: tuple[Array, ...], chi2_x: float, chi2_z: float, n: int
+                 ) -> tuple[Array | None, float]:
+    """:meth:`RDLMPCController.error_bounds` of these covariances and quantiles (uncached)."""
+    E = None
+    if chi2_x > 0 and x_cov.shape == (n, n):
+        E = np.sqrt(chi2_x) * sqrtm_psd(x_cov)
+    r = 0.0
+    if chi2_z > 0 and z_cov:
+        r = float(np.sqrt(chi2_z * max(float(lapack.eigvalsh(np.asarray(S, dtype=float)).max()) for S in z_cov)))
+    return E, max(r, 0.0)
 
 
 class RDLMPCController:
@@ -117,8 +133,8 @@ class RDLMPCController:
                    if params.horizon > 0 else None)
         self.last: LMISolution | None = None
         self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
-        self._err_key: tuple | None = None
-        self._err: tuple[Array | None, float] = (None, 0.0)
+        #: error_bounds' last results by the covariances' bits (a converged filter's cycle through a few values)
+        self._errs: dict[tuple, tuple[Array | None, float]] = {}
         self._gains_key: tuple | None = None
         self._gains: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros((0, 0)))
         self.neighbourhood = neighbourhood
@@ -135,7 +151,7 @@ class RDLMPCController:
         floor = p.epsilon * float(obs.x_hat @ obs.x_hat)
         if p.beta_rule == "ellipsoid" and obs.neighbour_q_lmax and all(np.isfinite(obs.neighbour_q_lmax)):
             return max(float(sum(obs.neighbour_q_lmax)), floor, 1e-300)
-        zn = float(np.sqrt(np.max(np.sum(z_pred**2, axis=1)))) if z_pred.size else 0.0
+        zn = float(np.sqrt(np.maximum.reduce(np.add.reduce(z_pred**2, axis=1)))) if z_pred.size else 0.0
         zz = (zn + (self.error_bounds(obs)[1] if r_z is None else r_z)) ** 2
         return max(p.beta_margin * zz, floor, 1e-300)
 
@@ -143,17 +159,14 @@ class RDLMPCController:
         """``(E, r_z)``: ``{x_hat + E w : ||w|| <= 1} = {x_hat + e : e' Sigma_i^-1 e <= chi2_n}`` (None: no
         error known) and ``r_z = sqrt(chi2_p max_j lambda_max(Sigma_j))``, the radius of the ball holding
         the stacked neighbours' error ellipsoid ``{e : e' diag(Sigma_j)^-1 e <= chi2_p}``."""
-        key = (obs.x_cov.tobytes(), tuple(S.tobytes() for S in obs.z_cov))
-        if key == self._err_key:  # the filter's covariances converge: the same bits for most steps
-            return self._err
-        E = None
-        if self.chi2_x > 0 and obs.x_cov.shape == (self.n, self.n):
-            E = np.sqrt(self.chi2_x) * sqrtm_psd(obs.x_cov)
-        r = 0.0
-        if self.chi2_z > 0 and obs.z_cov:
-            r = float(np.sqrt(self.chi2_z * max(float(np.linalg.eigvalsh(S).max()) for S in obs.z_cov)))
-        self._err_key, self._err = key, (E, max(r, 0.0))
-        return self._err
+        key = (obs.x_cov.shape, obs.x_cov.tobytes(), *(S.tobytes() for S in obs.z_cov))
+        hit = self._errs.get(key)
+        if hit is not None:  # the filter's covariances converge, to a cycle of a few bit patterns (2 on the chain)
+            return hit
+        if len(self._errs) >= ERROR_BOUNDS_KEPT:  # bounded: the transient's values are never seen again
+            self._errs.clear()
+        hit = self._errs[key] = error_bounds(obs.x_cov, obs.z_cov, self.chi2_x, self.chi2_z, self.n)
+        return hit
 
     def warm_up(self, obs: LocalObservation) -> None:
         """One solve at ``obs`` (the initial estimate), before the run starts.
@@ -299,7 +312,7 @@ class RDLMPCController:
         u_law = saturate(F @ x + use.K @ zh, self.u_max)
         if self.qp is not None:
             if self.params.certify_input == "constraint":  # the multipliers exact at the law's input
-                tau = self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u_law, self._ball)[2]
+                tau = self.certifier.multipliers(P, use.gamma, use.alpha, use.beta, x, u_law, self._ball)
             qp = self.qp.solve(x, z_pred, P, use.Q, self._cert_data(use, tau))
             qp_status, qp_time = qp.status, qp.solve_time
             # An inaccurate solve (the constrained QP is a small SDP) is applied only if the exact check

@@ -23,14 +23,29 @@ Then the fast per-agent step on a chain of N = 3 and N = 64 links (every agent's
 the same size, so the ratio should be ~1), and C-MPC's whole-chain step for N = 3, 4, ... under
 a wall-clock budget: the next N is attempted only if the time it is predicted to take (from
 the growth so far) fits in what is left of the budget and memory is available.
+
+Old against new (issue 15)::
+
+    git worktree add /tmp/old-tree main    # or any checkout of the code to compare with
+    python benchmarks/control_step.py --ab /tmp/old-tree --ab-n 3 16 --ab-reps 4
+
+times the ``fast`` preset's step (wall and the thread's CPU) with the ``rdlmpc`` of that tree
+and with the installed one, in child processes that alternate (old, new, new, old, ...), and
+prints each one's median and p99 with the load average before and after.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
 import resource
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -63,8 +78,10 @@ def scenario(n_links: int, duration: float, seed: int = 0):
     return preset("paper").replace(run={"seed": seed, "duration": duration}, chain={"n_links": n_links}).scenario
 
 
-def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False) -> tuple[list[float], float]:
-    """Per-agent ``decide`` times after the warm-up, and the agents' construction time (s)."""
+def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False, cpu: list[float] | None = None
+                      ) -> tuple[list[float], float]:
+    """Per-agent ``decide`` times after the warm-up, and the agents' construction time (s); with ``cpu`` the
+    thread's CPU time of each timed ``decide`` is appended to it."""
     system = sc.system
     dsys = discretise(system, sc.Ts)
     plant = SystemPlant(system, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
@@ -79,6 +96,7 @@ def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False) -> tup
         out = [a.measure(k, y[ys[i]]) for i, a in enumerate(agents)]
         decisions = []
         for a in agents:
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             if rebuild:
                 old = a.controller
@@ -88,8 +106,11 @@ def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False) -> tup
                 a.controller.last = old.last
             decisions.append(a.decide({j: out[j] for j in a.neighbours}))
             dt = time.perf_counter() - t0
+            dc = time.thread_time() - c0
             if k >= WARM_TICKS:
                 times.append(dt)
+                if cpu is not None:
+                    cpu.append(dc)
         plant.apply(np.concatenate([d.u for d in decisions]))
     return times, build
 
@@ -126,7 +147,19 @@ def main() -> None:
     ap.add_argument("--cmpc-steps", type=int, default=4)
     ap.add_argument("--cmpc-budget", type=float, default=300.0, help="wall seconds for the C-MPC sweep")
     ap.add_argument("--cmpc-only", action="store_true", help="only the C-MPC sweep (it can take an hour to N = 8)")
+    ap.add_argument("--ab", metavar="OLD_TREE", help="only old vs new: the fast preset's step with the rdlmpc of this "
+                    "source tree against the installed one, alternated in child processes")
+    ap.add_argument("--ab-n", type=int, nargs="*", default=[3, 16], help="chain lengths of --ab")
+    ap.add_argument("--ab-reps", type=int, default=4, help="child runs of each variant per N (--ab)")
+    ap.add_argument("--ab-duration", type=float, default=10.0, help="simulated seconds per child run (--ab)")
+    ap.add_argument("--ab-child", nargs=2, metavar=("N", "DURATION"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.ab_child:
+        ab_child(int(args.ab_child[0]), float(args.ab_child[1]))
+        return
+    if args.ab:
+        ab(args)
+        return
     base = preset("paper").method_params
 
     def with_backend(b: str, reuse: bool = False, headroom: float = 1.0) -> MethodParams:
@@ -181,6 +214,62 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
     print(f"fast preset: N=3 {m3r[0]:.3f} / {m3r[1]:.3f} ms, N={args.big_n} {mNr[0]:.3f} / {mNr[1]:.3f} ms "
           f"(median / p99), ratio {mNr[0] / m3r[0]:.2f}")
 
+
+
+def ab_child(n_links: int, duration: float) -> None:
+    """One ``--ab`` run: the fast preset's per-agent step on N links, times as JSON on stdout."""
+    import rdlmpc.agents.rdlmpc as impl
+
+    sc = preset("fast").replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links}).scenario
+    cpu: list[float] = []
+    wall, _ = distributed_steps(sc, preset("fast").method_params, cpu=cpu)
+    print(json.dumps({"impl": impl.__file__, "wall": wall, "cpu": cpu}))
+
+
+def _tree_path(tree: Path, root: Path) -> str:
+    """A directory that makes ``import rdlmpc`` load ``tree`` (the package maps its folders under ``rdlmpc.``,
+    as pyproject.toml's ``package-dir`` does)."""
+    pkg = root / "rdlmpc"
+    pkg.mkdir(parents=True)
+    for part in ("agents", "plant", "protocol", "launch"):
+        (pkg / part).symlink_to(tree.resolve() / part, target_is_directory=True)
+    return str(root)
+
+
+def ab(args: argparse.Namespace) -> None:
+    """Old (``--ab`` tree) vs new (installed) fast per-agent step, alternated, medians and p99 (wall and CPU)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        old_path = _tree_path(Path(args.ab), Path(tmp) / "old")
+        variants = {"old": {**os.environ, "PYTHONPATH": old_path},
+                    "new": {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}}
+        load0 = os.getloadavg()
+        res: dict[tuple[str, int], dict[str, list[float]]] = {}
+        impls: dict[str, str] = {}
+        for rep in range(args.ab_reps):
+            order = ("old", "new") if rep % 2 == 0 else ("new", "old")
+            for n in args.ab_n:
+                for name in order:
+                    out = subprocess.run([sys.executable, __file__, "--ab-child", str(n), str(args.ab_duration)],
+                                         env=variants[name], capture_output=True, text=True, check=True)
+                    got = json.loads(out.stdout.strip().splitlines()[-1])
+                    impls[name] = got["impl"]
+                    r = res.setdefault((name, n), {"wall": [], "cpu": []})
+                    r["wall"] += got["wall"]
+                    r["cpu"] += got["cpu"]
+                print(f"  rep {rep + 1}/{args.ab_reps} done, load {os.getloadavg()[0]:.1f}", flush=True)
+        load1 = os.getloadavg()
+    print(f"\nfast preset per-agent step (LinkAgent.decide), old vs new alternated, {args.ab_reps} x "
+          f"{args.ab_duration:g} s per variant and N; load average {load0[0]:.1f} before, {load1[0]:.1f} after")
+    for name, path in impls.items():
+        print(f"  {name}: {path}")
+    print(f"{'N':>4s} {'variant':8s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} {'cpu p99':>8s} {'steps':>6s}")
+    for n in args.ab_n:
+        for name in ("old", "new"):
+            r = res[(name, n)]
+            w, c = stats(r["wall"]), stats(r["cpu"])
+            print(f"{n:4d} {name:8s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d}")
+        o, nw = stats(res[("old", n)]["cpu"]), stats(res[("new", n)]["cpu"])
+        print(f"{n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}")
 
 
 def cmpc_sweep(args: argparse.Namespace) -> None:

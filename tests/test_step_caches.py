@@ -1,0 +1,166 @@
+"""The control step's caches (issue 15): a hit gives the bits the uncached computation gives, and a changed
+input (one entry moved by one ulp, or written in place) is recomputed, never served stale.
+
+Pure maths, no network and no solver: every comparison is ``np.array_equal`` (bit for bit), because each
+cache keeps the result of the very operations the uncached path performs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rdlmpc.agents import lapack
+from rdlmpc.agents.certify import InputCertifier
+from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate, filtered, filtered_cov
+from rdlmpc.agents.horizon_qp import HorizonQP
+from rdlmpc.agents.lmi import _scale
+from rdlmpc.agents.rdlmpc import RDLMPCController, error_bounds
+from rdlmpc.agents.rdlmpc_params import RDLMPCParams
+from rdlmpc.agents.base import LocalObservation
+from rdlmpc.plant.model import ChainSpec, discretise
+
+CHAIN = discretise(ChainSpec(), 0.1)
+
+
+def _ulp(a: np.ndarray, at: tuple[int, ...]) -> np.ndarray:
+    """``a`` with one entry moved to the next float: the smallest change a key must see."""
+    b = np.array(a, dtype=float)
+    b[at] = np.nextafter(b[at], np.inf)
+    return b
+
+
+def _spd(rng: np.random.Generator, n: int) -> np.ndarray:
+    G = rng.normal(size=(n, n))
+    return G @ G.T + 0.1 * np.eye(n)
+
+
+def test_lapack_wrappers_are_np_linalg_bit_for_bit_and_raise_as_it_does() -> None:
+    """Same gufuncs, same signatures: the same bits on random symmetric, stacked and SPD inputs; a matrix that
+    is not positive definite (Cholesky) and a NaN (eigvalsh) raise LinAlgError as np.linalg does."""
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 5, 11):
+        S = rng.normal(size=(3, n, n))
+        S = S + S.transpose(0, 2, 1)
+        assert np.array_equal(lapack.eigvalsh(S), np.linalg.eigvalsh(S))
+        assert np.array_equal(lapack.eigvalsh(S[0]), np.linalg.eigvalsh(S[0]))
+        for got, ref in zip(lapack.eigh(S[1]), np.linalg.eigh(S[1])):
+            assert np.array_equal(got, ref)
+        A = _spd(rng, n)
+        assert np.array_equal(lapack.cholesky(A), np.linalg.cholesky(A))
+        E = rng.normal(size=(n, n))
+        assert lapack.norm2(E) == float(np.linalg.norm(E, 2))
+    with pytest.raises(np.linalg.LinAlgError), pytest.warns(RuntimeWarning):
+        lapack.cholesky(-np.eye(3))
+    with pytest.raises(np.linalg.LinAlgError), pytest.warns(RuntimeWarning):
+        lapack.eigvalsh(np.full((3, 3), np.nan))
+
+
+def test_certifier_hit_equals_a_fresh_certifier_and_a_changed_x_or_P_is_recomputed() -> None:
+    """The (P, x) terms kept between the law's and the QP's input: every call equals a fresh certifier's; x
+    and P moved by one ulp, and x written in place, are seen."""
+    rng = np.random.default_rng(1)
+    ABD = (rng.normal(size=(2, 2, 2)), rng.normal(size=(2, 2, 1)), rng.normal(size=(2, 2, 4)))
+    M, R = np.eye(2), np.eye(1)
+    P, x = _spd(rng, 2), rng.normal(size=2)
+    cached = InputCertifier(ABD, M, R)
+
+    def check(P: np.ndarray, x: np.ndarray, u: np.ndarray, ball=None) -> None:
+        got = cached.bound(P, 2.0, 0.3, 0.5, x, u, ball)
+        ref = InputCertifier(ABD, M, R).bound(P, 2.0, 0.3, 0.5, x.copy(), u, ball)
+        assert all(np.array_equal(a, b) for a, b in zip(got, ref))
+
+    for u in (rng.normal(size=1), rng.normal(size=1)):  # the second call hits (P, x)
+        check(P, x, u)
+    check(P, _ulp(x, (0,)), np.ones(1))
+    check(_ulp(P, (0, 1)), x, np.ones(1))
+    x[1] += 0.25  # in place: the same object, other bits
+    check(P, x, np.ones(1))
+    check(P, x, np.ones(1), (rng.normal(size=4), 0.01))
+
+
+def test_error_bounds_and_the_scale_keep_their_values_per_covariance() -> None:
+    """``error_bounds`` (E, r_z) and the LMI's ``||E||_2`` kept per covariance pattern: each call equals the
+    uncached functions, a covariance moved by one ulp gives their value at it, and a cycle of patterns (the
+    converged filter's) is served from the cache with the same bits."""
+    ctrl = RDLMPCController(CHAIN.nominal[1], CHAIN.vertices[1], np.array([1.0]),
+                            RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"))
+    rng = np.random.default_rng(2)
+    covs = [(1e-6 * _spd(rng, 2), (1e-5 * _spd(rng, 2), 1e-5 * _spd(rng, 2))) for _ in range(2)]
+    covs.append((_ulp(covs[0][0], (1, 1)), covs[0][1]))
+    covs.append((covs[0][0], (covs[0][1][0], _ulp(covs[0][1][1], (0, 0)))))
+    x = np.array([0.02, -0.05])
+    for X, Z in covs + covs:  # the second round hits every pattern
+        obs = LocalObservation(k=0, x_hat=x, z_hat=np.zeros(4), x_cov=X, z_cov=Z)
+        (E, r), (E0, r0) = ctrl.error_bounds(obs), error_bounds(X, Z, ctrl.chi2_x, ctrl.chi2_z, 2)
+        assert np.array_equal(E, E0) and r == r0
+        assert ctrl.lmi._scale(x, E) == _scale(x, E0)
+    assert len(ctrl._errs) == 4
+
+
+def test_qp_factor_of_P_is_recomputed_when_P_changes() -> None:
+    """HorizonQP's ``(P + P')/2`` and its Cholesky factor, kept per P: equal to the direct computation, and
+    recomputed after a one-ulp change and after P is written in place."""
+    qp = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), np.eye(1), np.array([1.0]), 3, backend="cvxpy")
+    rng = np.random.default_rng(3)
+    P = _spd(rng, 2)
+    for Pk in (P, P, _ulp(P, (1, 0)), P):
+        Pn, G = qp._cert_factor(Pk)
+        ref = 0.5 * (Pk + Pk.T)
+        assert np.array_equal(Pn, ref) and np.array_equal(G, np.linalg.cholesky(ref).T)
+    P[0, 0] *= 2.0
+    assert np.array_equal(qp._cert_factor(P)[0], 0.5 * (P + P.T))
+
+
+def _step_uncached(f: DistributedKalmanFilter, y, u, nbs) -> None:
+    """The update with the caches emptied first: the uncached arithmetic."""
+    f._riccati.clear()
+    f._pairs.clear()
+    f.update(y, u, nbs)
+
+
+def test_dkf_caches_give_the_uncached_bits_over_a_cycle_and_see_a_changed_neighbour() -> None:
+    """Two filters fed the same data, one with its caches emptied before every call: the same bits at every
+    step, while the covariances converge (the cache then hits) and after a neighbour's covariance moves by
+    one ulp (it must miss). The filtered pair equals ``filtered`` and ``filtered_cov``."""
+    m = CHAIN.nominal[1]
+    Qw, Rv = np.diag([1e-4, 3e-4]), np.array([[2e-4]])
+    make = lambda: DistributedKalmanFilter(m, Qw, Rv, (Rv, Rv), np.zeros(2), 1e-2 * np.eye(2))  # noqa: E731
+    cached, plain = make(), make()
+    rng = np.random.default_rng(4)
+    S_nb = (1e-3 * np.eye(2), 2e-3 * np.eye(2))
+    hits = 0
+    for k in range(400):
+        if k == 300:
+            S_nb = (S_nb[0], _ulp(S_nb[1], (0, 1)))
+        nbs = tuple(NeighbourEstimate(rng.normal(size=2), rng.normal(size=1), S) for S in S_nb)
+        y, u = rng.normal(size=1), rng.normal(size=1)
+        x, X = cached.filtered_pair(y)
+        assert np.array_equal(x, filtered(plain.own.x_prior, plain.own.sigma, plain.own.innovation(y), m.C, Rv))
+        assert np.array_equal(X, filtered_cov(plain.own.sigma, m.C, Rv))
+        for b, nb in enumerate(nbs):
+            z, Z = cached.neighbour_filtered_pair(b, nb)
+            assert np.array_equal(z, plain.neighbour_filtered(b, nb))
+            assert np.array_equal(Z, plain.neighbour_filtered_cov(b, nb))
+        before = len(cached._riccati)
+        cached.update(y, u, nbs)
+        hits += len(cached._riccati) == before
+        _step_uncached(plain, y, u, nbs)
+        assert np.array_equal(cached.x_prior, plain.x_prior) and np.array_equal(cached.sigma, plain.sigma)
+    assert hits > 100  # the converged covariances were served from the cache
+    with pytest.raises(ValueError):  # what the cache hands out again is read-only
+        cached.sigma[0, 0] = 1.0
+
+
+def test_multipliers_are_the_bounds_lam() -> None:
+    """``multipliers`` skips the bound but not its multipliers: the same bits as ``bound(...)[2]``, on the beta-ball
+    and on a shifted ball, with and without neighbours."""
+    rng = np.random.default_rng(6)
+    for p in (0, 1, 4):
+        ABD = (rng.normal(size=(2, 2, 2)), rng.normal(size=(2, 2, 1)), rng.normal(size=(2, 2, p)))
+        cert = InputCertifier(ABD, np.eye(2), np.eye(1))
+        for trial in range(20):
+            P, x, u = _spd(rng, 2), rng.normal(size=2), rng.normal(size=1)
+            ball = None if trial % 2 else (rng.normal(size=p), rng.uniform(0, 0.1))
+            args = (P, rng.uniform(0.1, 5), rng.uniform(0, 3), rng.uniform(0.01, 3), x, u, ball)
+            assert np.array_equal(cert.multipliers(*args), InputCertifier(ABD, np.eye(2), np.eye(1)).bound(*args)[2])
