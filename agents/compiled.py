@@ -261,7 +261,8 @@ class CompiledProblem:
         vP, vA, q, b, vd = self._data_map(theta)
         P, A, d = self._P_drop(vP), self._A_drop(vA), float(vd[0])
         try:
-            sol = clarabel.DefaultSolver(P, q, A, b, self._cones, self._settings).solve()
+            # q and b as lists too (_Csc): Clarabel copies a list's floats faster than a numpy array's
+            sol = clarabel.DefaultSolver(P, q.tolist(), A, b.tolist(), self._cones, self._settings).solve()
         except BaseException as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
             if not is_solver_panic(exc) and not isinstance(exc, Exception):
                 raise  # KeyboardInterrupt, SystemExit

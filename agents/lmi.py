@@ -336,15 +336,15 @@ class AgentLMI:
             e0[1 + n:, 1:1 + n] = E
             e0[1:1 + n, 1 + n:] = np.asarray(E, dtype=float).T
         t = s**t_e0
-        e0 *= np.outer(t, t)
+        e0 *= t[:, None] * t  # np.outer(t, t), without its wrapper
         dec = dec0.copy()
         dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
         t = s**t_dec
-        dec *= np.outer(t, t)
+        dec *= t[:, None] * t
         inp = inp0.copy()
         inp[ib, ib] = 1.0 / beta
         t = s**t_inp
-        inp *= np.outer(t, t)
+        inp *= t[:, None] * t
         eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0, sol.lam)
