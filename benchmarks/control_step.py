@@ -27,21 +27,21 @@ the growth so far) fits in what is left of the budget and memory is available.
 Old against new (issue 15)::
 
     git worktree add /tmp/old-tree main    # or any checkout of the code to compare with
-    python benchmarks/control_step.py --ab /tmp/old-tree --ab-n 3 16 --ab-reps 4
+    python benchmarks/control_step.py --ab /tmp/old-tree --ab-n 3 16
 
 times the ``fast`` preset's step (wall and the thread's CPU) with the ``rdlmpc`` of that tree
-and with the installed one, in child processes that alternate (old, new, new, old, ...), and
-prints each one's median and p99 with the load average before and after.
+(imported as ``rdlmpc_old``) and with the installed one: two closed loops in this process that
+alternate tick by tick, so a machine whose load changes loads both alike. Prints each one's
+median and p99, its count of certified inputs and its cost (hex: equal bits when the arithmetic
+is the same), with the load average before and after.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -78,10 +78,8 @@ def scenario(n_links: int, duration: float, seed: int = 0):
     return preset("paper").replace(run={"seed": seed, "duration": duration}, chain={"n_links": n_links}).scenario
 
 
-def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False, cpu: list[float] | None = None
-                      ) -> tuple[list[float], float]:
-    """Per-agent ``decide`` times after the warm-up, and the agents' construction time (s); with ``cpu`` the
-    thread's CPU time of each timed ``decide`` is appended to it."""
+def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False) -> tuple[list[float], float]:
+    """Per-agent ``decide`` times after the warm-up, and the agents' construction time (s)."""
     system = sc.system
     dsys = discretise(system, sc.Ts)
     plant = SystemPlant(system, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
@@ -96,7 +94,6 @@ def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False, cpu: l
         out = [a.measure(k, y[ys[i]]) for i, a in enumerate(agents)]
         decisions = []
         for a in agents:
-            c0 = time.thread_time()
             t0 = time.perf_counter()
             if rebuild:
                 old = a.controller
@@ -106,11 +103,8 @@ def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False, cpu: l
                 a.controller.last = old.last
             decisions.append(a.decide({j: out[j] for j in a.neighbours}))
             dt = time.perf_counter() - t0
-            dc = time.thread_time() - c0
             if k >= WARM_TICKS:
                 times.append(dt)
-                if cpu is not None:
-                    cpu.append(dc)
         plant.apply(np.concatenate([d.u for d in decisions]))
     return times, build
 
@@ -148,15 +142,10 @@ def main() -> None:
     ap.add_argument("--cmpc-budget", type=float, default=300.0, help="wall seconds for the C-MPC sweep")
     ap.add_argument("--cmpc-only", action="store_true", help="only the C-MPC sweep (it can take an hour to N = 8)")
     ap.add_argument("--ab", metavar="OLD_TREE", help="only old vs new: the fast preset's step with the rdlmpc of this "
-                    "source tree against the installed one, alternated in child processes")
+                    "source tree against the installed one, alternated tick by tick in this process")
     ap.add_argument("--ab-n", type=int, nargs="*", default=[3, 16], help="chain lengths of --ab")
-    ap.add_argument("--ab-reps", type=int, default=4, help="child runs of each variant per N (--ab)")
-    ap.add_argument("--ab-duration", type=float, default=10.0, help="simulated seconds per child run (--ab)")
-    ap.add_argument("--ab-child", nargs=2, metavar=("N", "DURATION"), help=argparse.SUPPRESS)
+    ap.add_argument("--ab-duration", type=float, default=20.0, help="simulated seconds per N (--ab)")
     args = ap.parse_args()
-    if args.ab_child:
-        ab_child(int(args.ab_child[0]), float(args.ab_child[1]))
-        return
     if args.ab:
         ab(args)
         return
@@ -216,60 +205,84 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
 
 
 
-def ab_child(n_links: int, duration: float) -> None:
-    """One ``--ab`` run: the fast preset's per-agent step on N links, times as JSON on stdout."""
-    import rdlmpc.agents.rdlmpc as impl
+class _Loop:
+    """The fast preset's reference loop on N links with one implementation's modules, stepped a tick at a time."""
 
-    sc = preset("fast").replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links}).scenario
-    cpu: list[float] = []
-    wall, _ = distributed_steps(sc, preset("fast").method_params, cpu=cpu)
-    print(json.dumps({"impl": impl.__file__, "wall": wall, "cpu": cpu}))
+    def __init__(self, mods: dict, n_links: int, duration: float) -> None:
+        cfg = mods["preset"]("fast").replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links})
+        sc = cfg.scenario
+        self.system = sc.system
+        self.plant = mods["SystemPlant"](sc.system, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+        dsys = mods["discretise"](sc.system, sc.Ts)
+        cache = mods["ProblemCache"]()
+        self.agents = [mods["link_agent"]("rd-lmpc", dsys, i, sc.noise, cfg.method_params, cache)
+                       for i in range(n_links)]
+        self.n_ticks, self.cost = sc.n_ticks, 0.0
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+        self.certified = 0
+
+    def tick(self, k: int) -> None:
+        x = self.plant.x.copy()
+        y = self.plant.measure()
+        ys = self.system.output_slices
+        out = [a.measure(k, y[ys[i]]) for i, a in enumerate(self.agents)]
+        decisions = []
+        for a in self.agents:
+            nb = {j: out[j] for j in a.neighbours}
+            c0, t0 = time.thread_time(), time.perf_counter()
+            decisions.append(a.decide(nb))
+            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
+            if k >= WARM_TICKS:
+                self.wall.append(dt)
+                self.cpu.append(dc)
+        self.certified += sum(1 for d in decisions if d.certificate.margin >= 0.0)
+        u = self.plant.apply(np.concatenate([d.u for d in decisions]))
+        self.cost += self.system.stage_cost(x, u)
 
 
-def _tree_path(tree: Path, root: Path) -> str:
-    """A directory that makes ``import rdlmpc`` load ``tree`` (the package maps its folders under ``rdlmpc.``,
-    as pyproject.toml's ``package-dir`` does)."""
-    pkg = root / "rdlmpc"
+def _modules(prefix: str) -> dict:
+    """What a :class:`_Loop` needs, from the package ``prefix`` (``rdlmpc``, or the old tree's alias)."""
+    import importlib
+
+    mod = lambda name: importlib.import_module(f"{prefix}.{name}")  # noqa: E731
+    return {"preset": mod("protocol.config").preset, "SystemPlant": mod("plant.plant").SystemPlant,
+            "discretise": mod("plant.system").discretise, "ProblemCache": mod("agents.compiled").ProblemCache,
+            "link_agent": mod("agents.build").link_agent, "file": mod("agents.rdlmpc").__file__}
+
+
+def _alias_tree(tree: Path, root: Path, name: str) -> None:
+    """Make ``import <name>`` load the source tree ``tree`` (its folders mapped as pyproject.toml's
+    ``package-dir`` maps them under ``rdlmpc.``; the package's modules import each other relatively)."""
+    pkg = root / name
     pkg.mkdir(parents=True)
     for part in ("agents", "plant", "protocol", "launch"):
         (pkg / part).symlink_to(tree.resolve() / part, target_is_directory=True)
-    return str(root)
+    sys.path.insert(0, str(root))
 
 
 def ab(args: argparse.Namespace) -> None:
-    """Old (``--ab`` tree) vs new (installed) fast per-agent step, alternated, medians and p99 (wall and CPU)."""
+    """Old (``--ab`` tree) vs new (installed) fast per-agent step in one process, the two loops alternating
+    tick by tick (old first on even ticks), so both see the same load; medians and p99 (wall and CPU)."""
     with tempfile.TemporaryDirectory() as tmp:
-        old_path = _tree_path(Path(args.ab), Path(tmp) / "old")
-        variants = {"old": {**os.environ, "PYTHONPATH": old_path},
-                    "new": {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}}
-        load0 = os.getloadavg()
-        res: dict[tuple[str, int], dict[str, list[float]]] = {}
-        impls: dict[str, str] = {}
-        for rep in range(args.ab_reps):
-            order = ("old", "new") if rep % 2 == 0 else ("new", "old")
-            for n in args.ab_n:
-                for name in order:
-                    out = subprocess.run([sys.executable, __file__, "--ab-child", str(n), str(args.ab_duration)],
-                                         env=variants[name], capture_output=True, text=True, check=True)
-                    got = json.loads(out.stdout.strip().splitlines()[-1])
-                    impls[name] = got["impl"]
-                    r = res.setdefault((name, n), {"wall": [], "cpu": []})
-                    r["wall"] += got["wall"]
-                    r["cpu"] += got["cpu"]
-                print(f"  rep {rep + 1}/{args.ab_reps} done, load {os.getloadavg()[0]:.1f}", flush=True)
-        load1 = os.getloadavg()
-    print(f"\nfast preset per-agent step (LinkAgent.decide), old vs new alternated, {args.ab_reps} x "
-          f"{args.ab_duration:g} s per variant and N; load average {load0[0]:.1f} before, {load1[0]:.1f} after")
-    for name, path in impls.items():
-        print(f"  {name}: {path}")
-    print(f"{'N':>4s} {'variant':8s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} {'cpu p99':>8s} {'steps':>6s}")
-    for n in args.ab_n:
-        for name in ("old", "new"):
-            r = res[(name, n)]
-            w, c = stats(r["wall"]), stats(r["cpu"])
-            print(f"{n:4d} {name:8s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d}")
-        o, nw = stats(res[("old", n)]["cpu"]), stats(res[("new", n)]["cpu"])
-        print(f"{n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}")
+        _alias_tree(Path(args.ab), Path(tmp), "rdlmpc_old")
+        impl = {"old": _modules("rdlmpc_old"), "new": _modules("rdlmpc")}
+        print(f"old: {impl['old']['file']}\nnew: {impl['new']['file']}")
+        print(f"{'N':>4s} {'variant':8s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} {'cpu p99':>8s} "
+              f"{'steps':>6s} {'certified':>9s}  cost")
+        for n in args.ab_n:
+            load0 = os.getloadavg()[0]
+            loops = {name: _Loop(mods, n, args.ab_duration) for name, mods in impl.items()}
+            for k in range(loops["old"].n_ticks):
+                for name in (("old", "new") if k % 2 == 0 else ("new", "old")):
+                    loops[name].tick(k)
+            for name, lp in loops.items():
+                w, c = stats(lp.wall), stats(lp.cpu)
+                print(f"{n:4d} {name:8s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
+                      f"{lp.certified:9d}  {float(lp.cost).hex()}")
+            o, nw = stats(loops["old"].cpu), stats(loops["new"].cpu)
+            print(f"{n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f} "
+                  f"(load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
 
 
 def cmpc_sweep(args: argparse.Namespace) -> None:
