@@ -33,7 +33,9 @@ times the ``fast`` preset's step (wall and the thread's CPU) with the ``rdlmpc``
 (imported as ``rdlmpc_old``) and with the installed one: two closed loops in this process that
 alternate tick by tick, so a machine whose load changes loads both alike. Prints each one's
 median and p99, its count of certified inputs and its cost (hex: equal bits when the arithmetic
-is the same), with the load average before and after.
+is the same), with the load average before and after. ``--breakdown N`` prints where the step's
+CPU goes (each layer's inclusive time per ``decide``, Clarabel's set-up and solve apart); with
+``PYTHONPATH`` at a directory whose ``rdlmpc/`` links another tree's folders, that tree's.
 """
 
 from __future__ import annotations
@@ -145,7 +147,12 @@ def main() -> None:
                     "source tree against the installed one, alternated tick by tick in this process")
     ap.add_argument("--ab-n", type=int, nargs="*", default=[3, 16], help="chain lengths of --ab")
     ap.add_argument("--ab-duration", type=float, default=20.0, help="simulated seconds per N (--ab)")
+    ap.add_argument("--breakdown", type=int, metavar="N", help="only where the fast preset's step goes, on N links "
+                    "(--ab-duration simulated seconds), for the installed rdlmpc")
     args = ap.parse_args()
+    if args.breakdown:
+        breakdown(args.breakdown, args.ab_duration)
+        return
     if args.ab:
         ab(args)
         return
@@ -283,6 +290,69 @@ def ab(args: argparse.Namespace) -> None:
             o, nw = stats(loops["old"].cpu), stats(loops["new"].cpu)
             print(f"{n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f} "
                   f"(load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+
+
+#: The functions ``--breakdown`` times (inclusive), where the package has them: the step's layers, top down.
+BREAKDOWN = (("agents.agent", "LinkAgent", ("propose", "commit")),
+             ("agents.rdlmpc", "RDLMPCController", ("step", "error_bounds", "_reuse", "_input", "margin")),
+             ("agents.lmi", "AgentLMI", ("recheck",)),
+             ("agents.certify", "InputCertifier", ("bound", "multipliers")),
+             ("agents.horizon_qp", "HorizonQP", ("solve",)),
+             ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
+             ("agents.dkf", "DistributedKalmanFilter", ("update",)))
+
+
+def breakdown(n_links: int, duration: float) -> None:
+    """Where the fast preset's step goes: the thread's CPU inside each :data:`BREAKDOWN` function and inside
+    Clarabel (set-up and solve), per ``decide``, on the installed ``rdlmpc`` (``PYTHONPATH`` picks another)."""
+    import functools
+    import importlib
+
+    import clarabel
+
+    spent: dict[str, float] = {}
+
+    def timed(label: str, f):
+        @functools.wraps(f)
+        def g(*a, **k):
+            c0 = time.thread_time()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.thread_time() - c0
+        return g
+
+    for module, cls, names in BREAKDOWN:
+        owner = getattr(importlib.import_module(f"rdlmpc.{module}"), cls)
+        for name in names:
+            if hasattr(owner, name):
+                setattr(owner, name, timed(f"{cls}.{name}", getattr(owner, name)))
+    solver = clarabel.DefaultSolver
+
+    class Timed:  # Clarabel's constructor (the set-up) and solve, apart
+        def __init__(self, *a):
+            c0 = time.thread_time()
+            self.s = solver(*a)
+            spent["clarabel set-up"] = spent.get("clarabel set-up", 0.0) + time.thread_time() - c0
+
+        def solve(self):
+            c0 = time.thread_time()
+            try:
+                return self.s.solve()
+            finally:
+                spent["clarabel solve"] = spent.get("clarabel solve", 0.0) + time.thread_time() - c0
+
+    clarabel.DefaultSolver = Timed
+    loop = _Loop(_modules("rdlmpc"), n_links, duration)
+    for k in range(loop.n_ticks):
+        if k == WARM_TICKS:
+            spent.clear()
+        loop.tick(k)
+    steps = len(loop.cpu)
+    print(f"{_modules('rdlmpc')['file']}: N = {n_links}, {steps} steps, CPU median {stats(loop.cpu)[0]:.3f} ms, "
+          f"mean {1e3 * sum(loop.cpu) / steps:.3f} ms, load average {os.getloadavg()[0]:.1f}")
+    for label, t in sorted(spent.items(), key=lambda kv: -kv[1]):
+        print(f"  {label:34s} {1e3 * t / steps:7.3f} ms per decide")
 
 
 def cmpc_sweep(args: argparse.Namespace) -> None:
