@@ -146,27 +146,30 @@ class TickState:
         return None
 
 
+_OUTGOING_FIELDS = tuple(f.name for f in fields(Outgoing))
+
+
 def plan_iterate(msg: Plan) -> PlanIterate:
     return PlanIterate(k=msg.k, q=msg.iteration, plan=np.array(msg.plan), P=np.array(msg.terminal_weight))
 
 
 def outgoing(msg: Estimate) -> Outgoing:
-    """A neighbour's Estimate as the agent reads it, with its own copies of the arrays.
+    """A neighbour's Estimate as the agent reads it.
+
+    The arrays are the message's own: the decoder made them read-only copies of the payload, nothing
+    else holds them, and the agent only reads a neighbour's estimate (as in the reference loop, where
+    neighbours share one Outgoing), so a further copy per tick would buy nothing.
 
     With :func:`estimate_message`, the one conversion point between the two: field by name, so
     a field added to both needs no edit here (``Outgoing``'s fields are the Estimate's but the
     run and the link).
     """
-    return Outgoing(**{f.name: _copy(getattr(msg, f.name)) for f in fields(Outgoing)})
+    return Outgoing(**{name: getattr(msg, name) for name in _OUTGOING_FIELDS})
 
 
 def estimate_message(run: str, link: int, out: Outgoing) -> Estimate:
     """What an agent publishes to its neighbours: ``out`` as its Estimate."""
-    return Estimate(run=run, link=link, **{f.name: getattr(out, f.name) for f in fields(Outgoing)})
-
-
-def _copy(value):
-    return np.array(value) if isinstance(value, np.ndarray) else value
+    return Estimate(run=run, link=link, **{name: getattr(out, name) for name in _OUTGOING_FIELDS})
 
 
 def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_time: float,

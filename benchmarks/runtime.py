@@ -52,7 +52,8 @@ import zenoh
 from rdlmpc.launch.replay import summarise
 from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
 from rdlmpc.launch.run import launch, new_run_id, node_env
-from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher, client_config
+from rdlmpc.protocol.zenohcfg import (CALLBACK_KEEP_STATE_ENV, CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher,
+                                     client_config)
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import alive_all
 
@@ -238,9 +239,10 @@ def main() -> None:
     ap.add_argument("--agents-per-process", type=int, nargs="+", default=[1], metavar="K",
                     help="rdlmpc run --agents-per-process, alternated per N: `1 4` compares one process per agent "
                          "with hosts of 4")
-    ap.add_argument("--callbacks", nargs="+", choices=["direct", "thread"], default=["direct"],
+    ap.add_argument("--callbacks", nargs="+", choices=["direct", "unpinned", "thread"], default=["direct"],
                     help="where the nodes' Zenoh callbacks run, alternated per N: on the receiving Zenoh thread "
-                         "(direct, the default) or on zenoh-python's own Python thread")
+                         "(direct, the default), the same making a Python thread state per callback (unpinned), "
+                         "or on zenoh-python's own Python thread")
     args = ap.parse_args()
     if args.startup:
         startup(args.startup)
@@ -252,10 +254,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for n, plans, cb, per in [(n, p, c, k) for _ in range(args.repeat) for n in args.agents
                                   for p in args.input_plans for c in args.callbacks for k in args.agents_per_process]:
-            if cb == "thread":  # inherited by every node the launcher starts
+            # inherited by every node the launcher starts
+            os.environ.pop(CALLBACK_THREAD_ENV, None)
+            os.environ.pop(CALLBACK_KEEP_STATE_ENV, None)
+            if cb == "thread":
                 os.environ[CALLBACK_THREAD_ENV] = "1"
-            else:
-                os.environ.pop(CALLBACK_THREAD_ENV, None)
+            elif cb == "unpinned":
+                os.environ[CALLBACK_KEEP_STATE_ENV] = "0"
             cfg = preset(args.preset).replace(run={"duration": args.duration, "method": args.method, "mode": args.mode,
                                                    "input_plans": plans == "on"}, chain={"n_links": n})
             out = Path(tmp) / f"n{n}.mcap"

@@ -22,10 +22,12 @@ queue. Variants, alternated in every round so that all see the same load:
 ``bare-direct-pinned`` (an experiment, only when asked for with ``--variants``)
     ``bare-direct`` whose callback, the first time it runs on a thread, takes one more
     ``PyGILState_Ensure`` that it never releases: the Zenoh thread then keeps its Python thread
-    state between samples instead of creating and deleting one around every callback. What the
-    difference from ``bare-direct`` costs, not something the nodes do.
+    state between samples instead of creating and deleting one around every callback. What
+    ``direct`` itself now does (:func:`~rdlmpc.protocol.zenohcfg.direct`); ``bare-direct`` turns
+    it off (``RDLMPC_CALLBACK_KEEP_STATE=0``) to stay zenoh-python's own direct callback.
 ``ours``
-    :class:`~rdlmpc.protocol.transport.NodeTransport` on both sides, as between two agents: the
+    :class:`~rdlmpc.protocol.transport.NodeTransport` on both sides, as between two agents (``ours-unpinned``:
+    the same with ``RDLMPC_CALLBACK_KEEP_STATE=0``, each callback's thread state made anew): the
     publisher builds a real :class:`~rdlmpc.protocol.messages.Estimate` each time and
     ``publish``-es it (construction validation, encoding, counters); the subscriber
     ``subscribe``-s with the agent's window, dims and the run's rate limits (rate limit, strict
@@ -68,15 +70,20 @@ from rdlmpc.protocol.keys import link_key
 from rdlmpc.protocol.messages import Estimate, system_dims
 from rdlmpc.protocol.ratelimit import RateLimits
 from rdlmpc.protocol.transport import NodeTransport
-from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, direct, wait_matching
+from rdlmpc.protocol.zenohcfg import CALLBACK_KEEP_STATE_ENV, EmbeddedRouter, client_config, direct, wait_matching
 
 VARIANTS = ("bare", "bare-direct", "ours")
 #: an experiment, not in the default set (see the module docstring)
-EXPERIMENTS = ("bare-direct-pinned",)
+EXPERIMENTS = ("bare-direct-pinned", "ours-unpinned")
+#: variants whose subscriber's direct callbacks make a thread state per sample, as zenoh-python does
+UNPINNED = ("bare-direct", "bare-direct-pinned", "ours-unpinned")
 #: the paper preset's QP horizon (docs/config.md): an Estimate's plan is (H, n_x)
 PLAN_HORIZON = 20
 #: seconds the subscriber waits for a missing message before it reports what it got
 QUIET_TIMEOUT = 5.0
+#: seconds it waits for the first one: the publisher process starts after the subscriber is ready, and on a
+#: loaded machine its start-up alone can take longer than QUIET_TIMEOUT
+START_TIMEOUT = 60.0
 #: cProfile rows printed per side
 PROFILE_TOP = 14
 
@@ -240,7 +247,7 @@ def subscriber(variant: str, endpoint: str, run: str, m: int, wrap: Callable | N
                 inbox.put(sample.payload.to_bytes())
             cb = hook(on_sample)
             session.declare_subscriber(key, direct(cb) if variant.startswith("bare-direct") else cb)
-        get = get_stamps.wrap(lambda: inbox.get(timeout=QUIET_TIMEOUT))
+        get = get_stamps.wrap(lambda: inbox.get(timeout=QUIET_TIMEOUT if received else START_TIMEOUT))
         if variant == "ours":
             def get_and_step() -> None:  # as the agent's loop: done with tick k, the window moves on
                 st.next_k = get().k + 1
@@ -411,6 +418,9 @@ def _timed_calls(fn: Callable[[int], Any], m: int) -> list[int]:
 def one(router: EmbeddedRouter, variant: str, m: int, rate: float, profile: bool) -> dict:
     run = new_run_id()
     env = {**os.environ, **node_env()}
+    if variant in UNPINNED:
+        env[CALLBACK_KEEP_STATE_ENV] = "0"
+    variant = variant.removesuffix("-unpinned")
     argv = [sys.executable, __file__, *(["--profile"] if profile else []), "--child"]
     r0 = thread_cpu()
     sub = subprocess.Popen([*argv, "sub", variant, router.endpoint, run, str(m), str(rate)], env=env,

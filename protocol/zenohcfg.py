@@ -266,6 +266,38 @@ def key_suffix(key_expr: str, key: str) -> str:
 #: Set to ``1`` (benchmarks only: ``benchmarks/runtime.py --callbacks thread``) to run the nodes' callbacks on
 #: zenoh-python's own Python thread instead, for measuring one against the other in the same hour.
 CALLBACK_THREAD_ENV = "RDLMPC_CALLBACK_THREAD"
+#: Set to ``0`` (benchmarks only: ``benchmarks/runtime.py --callbacks unpinned``) to let each direct callback
+#: create and delete its Python thread state, as zenoh-python does by itself (see :func:`direct`).
+CALLBACK_KEEP_STATE_ENV = "RDLMPC_CALLBACK_KEEP_STATE"
+
+#: Zenoh threads (by native id) that hold a Python thread state of their own for the process's lifetime.
+_KEPT_STATE: set[int] = set()
+
+
+def _keep_thread_state(callback: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """``callback``, which on its first call on a thread takes one ``PyGILState_Ensure`` it never releases.
+
+    zenoh-python enters Python from its Rust threads through ``PyGILState_Ensure``/``Release``; a thread
+    that has no Python thread state gets a new one on every callback and loses it at the end, a good part
+    of a direct callback's fixed cost (docs/performance.md, "The floor of Python and Zenoh"). With one
+    unmatched ``Ensure`` the count never falls to zero, so the state is created once per thread and kept:
+    later callbacks only take and release the GIL. The threads are Zenoh's runtime threads, a handful per
+    process; their states live until the process ends. Sessions are closed before the interpreter ends
+    (the house rule, and a session with callbacks hangs at exit otherwise), so no callback runs on a kept
+    state after finalisation has freed it.
+    """
+    import ctypes  # here: only the nodes' callbacks need it
+
+    ensure = ctypes.pythonapi.PyGILState_Ensure  # the GIL is held here (PyDLL): a nested Ensure, counted
+    kept = _KEPT_STATE
+
+    def on_sample(sample: Any) -> Any:
+        if threading.get_native_id() not in kept:
+            kept.add(threading.get_native_id())
+            ensure()
+        return callback(sample)
+
+    return on_sample
 
 
 def direct(callback: Callable[[Any], Any]) -> Any:
@@ -273,9 +305,14 @@ def direct(callback: Callable[[Any], Any]) -> Any:
 
     zenoh-python's default (``indirect=True``) hands every sample to a dedicated Python thread:
     one more wake-up and GIL hand-over per message. Every callback here only decodes, checks and
-    queues, so it runs where the sample arrives (the saving is measured in docs/performance.md).
+    queues, so it runs where the sample arrives, on a thread that keeps its Python thread state
+    between callbacks (:func:`_keep_thread_state`; both savings are measured in docs/performance.md).
     """
-    return zenoh.handlers.Callback(callback, indirect=os.environ.get(CALLBACK_THREAD_ENV) == "1")
+    if os.environ.get(CALLBACK_THREAD_ENV) == "1":
+        return zenoh.handlers.Callback(callback, indirect=True)
+    if os.environ.get(CALLBACK_KEEP_STATE_ENV) != "0":
+        callback = _keep_thread_state(callback)
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 def declare_ready(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:

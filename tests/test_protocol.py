@@ -1015,8 +1015,14 @@ def test_an_estimate_converts_to_the_agents_outgoing_and_back_at_one_point() -> 
 
     est = SAMPLES[EST]
     assert {f.name for f in fields(Outgoing)} == {f.name for f in fields(Estimate)} - {"run", "link"}
-    back = estimate_message(est.run, est.link, outgoing(est))
+    out = outgoing(est)
+    back = estimate_message(est.run, est.link, out)
     assert back == est and bits(back.to_json_dict()) == bits(est.to_json_dict())
+    # no copy per tick: the agent reads the message's own arrays, which nothing can write to
+    for f in fields(Outgoing):
+        value = getattr(out, f.name)
+        if isinstance(value, np.ndarray):
+            assert value is getattr(est, f.name) and not value.flags.writeable
 
 
 # -- RunEvent version 1 (old recordings) -------------------------------------------------------

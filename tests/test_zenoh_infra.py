@@ -6,6 +6,7 @@ import json
 import os
 import queue
 import signal
+import threading
 import time
 from pathlib import Path
 
@@ -18,11 +19,13 @@ from rdlmpc.launch.supervisor import (
     Supervisor,
     shutdown_signals,
 )
+from rdlmpc.protocol import zenohcfg
 from rdlmpc.protocol.zenohcfg import (
     EmbeddedRouter,
     LivelinessWatcher,
     client_config,
     declare_ready,
+    direct,
     free_port,
     key_suffix,
     router_config,
@@ -185,6 +188,27 @@ def test_wait_matching_times_out_then_matches(
         wait_matching(pub, 5.0)
         pub.put(b"first")  # the first put after matching is not lost
         assert got.get(timeout=5.0) == b"first"
+
+
+@pytest.mark.network
+@pytest.mark.timeout(10)
+def test_direct_callbacks_keep_their_python_thread_state(
+    zenoh_router: EmbeddedRouter, zenoh_session: zenoh.Session, run_id: str
+) -> None:
+    """A direct callback runs on a Zenoh thread that keeps its Python thread state (one unmatched
+    PyGILState_Ensure per thread), and every sample still reaches it."""
+    got: queue.Queue[tuple[bytes, int]] = queue.Queue()
+    pub = zenoh_session.declare_publisher(f"rdlmpc/{run_id}/x")
+    with zenoh.open(client_config([zenoh_router.endpoint])) as other:
+        other.declare_subscriber(f"rdlmpc/{run_id}/x",
+                                 direct(lambda s: got.put((s.payload.to_bytes(), threading.get_native_id()))))
+        wait_matching(pub, 5.0)
+        for i in range(5):
+            pub.put(bytes([i]))
+        samples = [got.get(timeout=5.0) for _ in range(5)]
+    assert [p for p, _ in samples] == [bytes([i]) for i in range(5)]
+    threads = {t for _, t in samples}
+    assert threading.get_native_id() not in threads and threads <= zenohcfg._KEPT_STATE
 
 
 @pytest.mark.network

@@ -1,0 +1,107 @@
+"""Two checkouts of rdlmpc, old and new, through ``benchmarks/runtime.py --cpu``, alternated in one invocation.
+
+Run::
+
+    python benchmarks/ab_runtime.py --old-python /usr/bin/python3 --old-repo /work/main --repeat 3 -- \\
+        --agents 16 --duration 10 --preset fast
+
+Each checkout's own ``benchmarks/runtime.py`` runs under its own interpreter (one with that checkout
+installed), in the order old, new, new, old, old, new, ... (each pair reversed, so a load that drifts
+over the invocation weighs on both alike). From each run's output it takes the agents' CPU per tick
+by thread kind (per agent process), the plant's and the recorder's, and the tick latency median and
+p99; it prints every run with the load average at its start, then per checkout the median over its
+runs of each figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+#: a row of runtime.py's CPU table: role, thread kind, processes, ms per tick (per agent process)
+_CPU_ROW = re.compile(r"^\s*(agent|plant|record|launcher\+router)\s+(\S+)\s+(\d+)\s+([\d.]+)\s*$")
+#: runtime.py's results row: N ok ticks ticks/s lat-median p99 ...
+_RESULT_ROW = re.compile(r"^\s*(\d+)\s+([yn])\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s")
+
+
+def parse(out: str) -> dict[str, float]:
+    """The figures of one runtime.py run: ``agent.<thread>``, ``agent`` (all its threads), ``plant``,
+    ``record``, ``router`` in ms of CPU per tick; ``lat_median``, ``lat_p99`` in ms."""
+    fig: dict[str, float] = {}
+    for line in out.splitlines():
+        m = _CPU_ROW.match(line)
+        if m:
+            role, kind, ms = m.group(1), m.group(2), float(m.group(4))
+            role = "router" if role == "launcher+router" else role
+            if role == "agent":
+                fig[f"agent.{kind}"] = ms
+            fig[role] = fig.get(role, 0.0) + ms
+            continue
+        m = _RESULT_ROW.match(line)
+        if m:
+            fig["lat_median"], fig["lat_p99"] = float(m.group(5)), float(m.group(6))
+    return fig
+
+
+def run_one(python: str, repo: Path, env: list[str], args: list[str]) -> tuple[dict[str, float], str]:
+    cmd = [python, str(repo / "benchmarks" / "runtime.py"), "--cpu", *args]
+    res = subprocess.run(cmd, cwd=repo, capture_output=True, text=True,
+                         env={**os.environ, **dict(e.split("=", 1) for e in env)})
+    if res.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)}: rc {res.returncode}\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
+    return parse(res.stdout), res.stdout
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--old-python", required=True, help="interpreter with the old checkout installed")
+    ap.add_argument("--old-repo", type=Path, required=True, help="the old checkout (its benchmarks/runtime.py)")
+    ap.add_argument("--new-python", default=sys.executable)
+    ap.add_argument("--new-repo", type=Path, default=Path(__file__).resolve().parents[1])
+    ap.add_argument("--old-env", nargs="*", default=[], metavar="KEY=VALUE", help="environment of the old runs")
+    ap.add_argument("--new-env", nargs="*", default=[], metavar="KEY=VALUE", help="environment of the new runs")
+    ap.add_argument("--repeat", type=int, default=2, metavar="K", help="runs of each checkout")
+    ap.add_argument("--show", action="store_true", help="print every run's runtime.py output too")
+    ap.add_argument("runtime_args", nargs=argparse.REMAINDER, help="after --: the arguments of runtime.py")
+    args = ap.parse_args()
+    rest = [a for a in args.runtime_args if a != "--"]
+    for e in args.old_env + args.new_env:
+        if "=" not in e:
+            ap.error(f"--old-env/--new-env: expected KEY=VALUE, got {e!r}")
+    variants = {"old": (args.old_python, args.old_repo, args.old_env),
+                "new": (args.new_python, args.new_repo, args.new_env)}
+    order = [v for i in range(args.repeat) for v in (("old", "new") if i % 2 == 0 else ("new", "old"))]
+    runs: dict[str, list[dict[str, float]]] = {"old": [], "new": []}
+    print(f"runtime.py {' '.join(rest)} --cpu; order {' '.join(order)}", flush=True)
+    for v in order:
+        load = os.getloadavg()[0]
+        fig, out = run_one(*variants[v], rest)
+        fig["load"] = load
+        runs[v].append(fig)
+        if args.show:
+            print(out)
+        print(f"  {v}: load {load:4.1f}  agent {fig.get('agent', float('nan')):6.3f} ms/tick "
+              f"(main {fig.get('agent.main', 0.0):.3f}, rx {fig.get('agent.rx', 0.0):.3f}, "
+              f"tx {fig.get('agent.tx', 0.0):.3f})  plant {fig.get('plant', float('nan')):6.2f}  "
+              f"recorder {fig.get('record', float('nan')):6.2f}  router {fig.get('router', float('nan')):6.2f}  "
+              f"tick median {fig.get('lat_median', float('nan')):6.1f} p99 {fig.get('lat_p99', float('nan')):6.1f} ms",
+              flush=True)
+    keys = ["agent", "agent.main", "agent.rx", "agent.tx", "agent.python", "plant", "record", "router",
+            "lat_median", "lat_p99", "load"]
+    print(f"\nmedian over {args.repeat} runs each (CPU in ms per tick, agents per process; latency in ms)")
+    print(f"{'':14s} {'old':>9s} {'new':>9s} {'new/old':>8s}")
+    for key in keys:
+        old = [r.get(key, 0.0) for r in runs["old"]]
+        new = [r.get(key, 0.0) for r in runs["new"]]
+        mo, mn = float(np.median(old)), float(np.median(new))
+        print(f"{key:14s} {mo:9.3f} {mn:9.3f} {mn / mo if mo else float('nan'):8.2f}")
+
+
+if __name__ == "__main__":
+    main()
