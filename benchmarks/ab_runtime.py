@@ -1,13 +1,14 @@
-"""Two checkouts of rdlmpc, old and new, through ``benchmarks/runtime.py --cpu``, alternated in one invocation.
+"""Two installs of rdlmpc, old and new, through ``benchmarks/runtime.py --cpu``, alternated in one invocation.
 
 Run::
 
-    python benchmarks/ab_runtime.py --old-python /usr/bin/python3 --old-repo /work/main --repeat 3 -- \\
+    python benchmarks/ab_runtime.py --old-python /path/to/old/python --repeat 3 -- \\
         --agents 16 --duration 10 --preset fast
 
-Each checkout's own ``benchmarks/runtime.py`` runs under its own interpreter (one with that checkout
-installed), in the order old, new, new, old, old, new, ... (each pair reversed, so a load that drifts
-over the invocation weighs on both alike). From each run's output it takes the agents' CPU per tick
+This checkout's ``benchmarks/runtime.py`` (so both are measured alike) runs under each interpreter, each
+with its own rdlmpc installed (the nodes it launches run that interpreter too), in the order old, new,
+new, old, old, new, ... (each pair reversed, so a load that drifts over the invocation weighs on both
+alike); ``--old-env``/``--new-env`` add environment variables to one side (an experiment's switch). From each run's output it takes the agents' CPU per tick
 by thread kind (per agent process), the plant's and the recorder's, and the tick latency median and
 p99; it prints every run with the load average at its start, then per checkout the median over its
 runs of each figure.
@@ -26,8 +27,8 @@ import numpy as np
 
 #: a row of runtime.py's CPU table: role, thread kind, processes, ms per tick (per agent process)
 _CPU_ROW = re.compile(r"^\s*(agent|plant|record|launcher\+router)\s+(\S+)\s+(\d+)\s+([\d.]+)\s*$")
-#: runtime.py's results row: N ok ticks ticks/s lat-median p99 ...
-_RESULT_ROW = re.compile(r"^\s*(\d+)\s+([yn])\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s")
+#: runtime.py's results row: N [K] ok ticks ticks/s lat-median p99 ... (K: agents per process, newer runtime.py)
+_RESULT_ROW = re.compile(r"^\s*(\d+)\s+(?:\d+\s+)?([yn])\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s")
 
 
 def parse(out: str) -> dict[str, float]:
@@ -49,9 +50,12 @@ def parse(out: str) -> dict[str, float]:
     return fig
 
 
-def run_one(python: str, repo: Path, env: list[str], args: list[str]) -> tuple[dict[str, float], str]:
-    cmd = [python, str(repo / "benchmarks" / "runtime.py"), "--cpu", *args]
-    res = subprocess.run(cmd, cwd=repo, capture_output=True, text=True,
+RUNTIME = Path(__file__).resolve().with_name("runtime.py")
+
+
+def run_one(python: str, env: list[str], args: list[str]) -> tuple[dict[str, float], str]:
+    cmd = [python, str(RUNTIME), "--cpu", *args]
+    res = subprocess.run(cmd, capture_output=True, text=True,
                          env={**os.environ, **dict(e.split("=", 1) for e in env)})
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)}: rc {res.returncode}\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
@@ -60,10 +64,8 @@ def run_one(python: str, repo: Path, env: list[str], args: list[str]) -> tuple[d
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--old-python", required=True, help="interpreter with the old checkout installed")
-    ap.add_argument("--old-repo", type=Path, required=True, help="the old checkout (its benchmarks/runtime.py)")
-    ap.add_argument("--new-python", default=sys.executable)
-    ap.add_argument("--new-repo", type=Path, default=Path(__file__).resolve().parents[1])
+    ap.add_argument("--old-python", required=True, help="interpreter with the old rdlmpc installed")
+    ap.add_argument("--new-python", default=sys.executable, help="interpreter with the new one (default: this)")
     ap.add_argument("--old-env", nargs="*", default=[], metavar="KEY=VALUE", help="environment of the old runs")
     ap.add_argument("--new-env", nargs="*", default=[], metavar="KEY=VALUE", help="environment of the new runs")
     ap.add_argument("--repeat", type=int, default=2, metavar="K", help="runs of each checkout")
@@ -74,8 +76,7 @@ def main() -> None:
     for e in args.old_env + args.new_env:
         if "=" not in e:
             ap.error(f"--old-env/--new-env: expected KEY=VALUE, got {e!r}")
-    variants = {"old": (args.old_python, args.old_repo, args.old_env),
-                "new": (args.new_python, args.new_repo, args.new_env)}
+    variants = {"old": (args.old_python, args.old_env), "new": (args.new_python, args.new_env)}
     order = [v for i in range(args.repeat) for v in (("old", "new") if i % 2 == 0 else ("new", "old"))]
     runs: dict[str, list[dict[str, float]]] = {"old": [], "new": []}
     print(f"runtime.py {' '.join(rest)} --cpu; order {' '.join(order)}", flush=True)

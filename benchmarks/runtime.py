@@ -18,8 +18,9 @@ median, min and max of the K tick-latency medians: on a shared machine one run s
 ``--cpu`` also samples, once a second, the CPU time of every thread of the run's processes
 (``/proc/<pid>/task/*/stat``) and prints, per role (agent, plant, recorder, and this process,
 which hosts the embedded router) and per thread kind (``main``, other Python threads, Zenoh's
-``rx``/``tx``/``app``/... runtimes), the CPU per tick over the middle of the run: where a tick's
-CPU goes, without instrumenting anything. The sampler thread itself (reading /proc for every
+``rx``/``tx``/``app``/... runtimes), the CPU per tick over the middle half of the ticks (the CPU
+between two snapshots divided by the ticks whose PlantStats the recorder received between them): where
+a tick's CPU goes, without instrumenting anything. The sampler thread itself (reading /proc for every
 thread of every process: ~1 ms of CPU per tick at N = 32, 2 ms at N = 64) is shown apart and
 not counted.
 
@@ -50,10 +51,15 @@ import numpy as np
 import zenoh
 
 from rdlmpc.launch.replay import summarise
+from rdlmpc.protocol import zenohcfg
+from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.messages import PlantStats
 from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
 from rdlmpc.launch.run import launch, new_run_id, node_env
-from rdlmpc.protocol.zenohcfg import (CALLBACK_KEEP_STATE_ENV, CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher,
-                                     client_config)
+from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher, client_config
+
+#: runtime.py also runs under an older checkout (benchmarks/ab_runtime.py), which may not have the switch
+CALLBACK_KEEP_STATE_ENV = getattr(zenohcfg, "CALLBACK_KEEP_STATE_ENV", "RDLMPC_CALLBACK_KEEP_STATE")
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import alive_all
 
@@ -176,26 +182,37 @@ class CpuSampler:
                     cpu[key] = cpu.get(key, 0.0) + (int(fields[11]) + int(fields[12])) / _CLK
             except (OSError, ValueError):
                 continue  # a process or thread that ended between listdir and open
-        return time.monotonic(), cpu, procs
+        return time.time(), cpu, procs  # wall clock: the recorder's receive times are
 
-    def per_tick(self, start: float, end: float, tick_s: float) -> tuple[list[tuple[str, str, int, float]], float]:
-        """``[(role, thread kind, processes, ms of CPU per tick)]`` between the first and the last
-        snapshot inside ``[start, end]`` (monotonic seconds), and that window's length."""
-        inside = [sn for sn in self.snaps if start <= sn[0] <= end]
-        if len(inside) < 2 or tick_s <= 0:
-            return [], 0.0
+    def per_tick(self, tick_ends: list[float]) -> tuple[list[tuple[str, str, int, float]], float, int]:
+        """``[(role, thread kind, processes, ms of CPU per tick)]`` between the first and the last snapshot
+        inside the middle half of the ticks, the window's length [s] and the ticks that ended in it.
+
+        ``tick_ends`` are the wall times the recorder received each tick's PlantStats (the tick's end): the
+        CPU of the window is divided by the ticks counted in it, so a run whose ticks stall now and then on
+        a loaded machine is not charged a tick rate it did not have."""
+        ends = sorted(tick_ends)
+        if len(ends) < 4:
+            return [], 0.0, 0
+        lo, hi = ends[len(ends) // 4], ends[3 * len(ends) // 4]
+        inside = [sn for sn in self.snaps if lo <= sn[0] <= hi]
+        if len(inside) < 2:
+            return [], 0.0, 0
         a, b = inside[0], inside[-1]
-        wall = b[0] - a[0]
-        rows = [(role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / wall * tick_s * 1e3)
+        ticks = sum(1 for t in ends if a[0] < t <= b[0])
+        if ticks == 0:
+            return [], 0.0, 0
+        rows = [(role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / ticks * 1e3)
                 for (role, kind), v in b[1].items()]
-        return sorted(rows, key=lambda r: (r[0], -r[3])), wall
+        return sorted(rows, key=lambda r: (r[0], -r[3])), b[0] - a[0], ticks
 
 
-def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, n: int | str, tick_ms: float) -> None:
+def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int, n: int | str) -> None:
     if not rows:
         print(f"\nCPU per tick, N = {n}: the run is too short to sample (make --duration longer)")
         return
-    print(f"\nCPU per tick, N = {n}, over {wall:.1f} s in the middle of the ticks "
+    tick_ms = wall / ticks * 1e3
+    print(f"\nCPU per tick, N = {n}, over {wall:.1f} s and {ticks} ticks in the middle of the ticks "
           "(ms per tick; for the agents, per agent; procs: agents for them)")
     print(f"{'role':>16s} {'thread':>8s} {'procs':>6s} {'ms/tick':>9s}")
     total = 0.0
@@ -266,15 +283,12 @@ def main() -> None:
             out = Path(tmp) / f"n{n}.mcap"
             run = new_run_id()
             with CpuSampler(run) as sampler:
-                t0 = time.monotonic()
                 res = launch(cfg, out, progress=False, run=run, overwrite=True,  # --repeat reuses n<N>.mcap
                              agents_per_process=per)
             tw = np.array(res.tick_walls)
-            if args.cpu and tw.size:
-                ticking = float(tw.sum())  # the ticks start about when every node is ready
-                start = t0 + res.ready_s + 0.25 * ticking
-                _print_cpu(*sampler.per_tick(start, start + 0.5 * ticking, float(np.mean(tw))), f"{n}, K = {per}",
-                           float(np.mean(tw)) * 1e3)
+            if args.cpu and out.exists():
+                _print_cpu(*sampler.per_tick([t / 1e9 for _, t, m in read_run(out).messages
+                                              if isinstance(m, PlantStats)]), f"{n}, K = {per}")
             size = out.stat().st_size if out.exists() else 0
             agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent")]  # agent-i, agents-i-j
             summ = summarise(str(out)) if out.exists() else None

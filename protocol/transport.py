@@ -274,7 +274,9 @@ class NodeTransport:
         creds = credentials_from_env(node=node if hosted else None)
         self._conf = client_config(connect, zenoh_config_file=zenoh_config,
                                    extra=client_extra(*creds) if creds else None)
-        self.inbox: queue.Queue[Message] = queue.Queue()
+        #: what the callbacks deliver to the main loop; a SimpleQueue (in C: no Python lock or condition of its
+        #: own) costs a fraction of a Queue per put and get (docs/performance.md, issue 15)
+        self.inbox: queue.SimpleQueue[Message | PeerChange] = queue.SimpleQueue()
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._pubs: dict[str, Any] = {}

@@ -1,0 +1,86 @@
+"""Where one agent's main thread spends its CPU in a real lockstep run: the maths against the rest.
+
+Run::
+
+    python benchmarks/agent_profile.py --agents 16 --duration 10 --preset fast --link 1
+
+It runs ``rdlmpc run`` (lockstep) with ``RDLMPC_PROFILE`` set for one agent (protocol/profiling.py: cProfile
+of its main thread, CPU clock) and prints, per tick, the cumulative CPU of what the main loop calls: the
+maths (``LinkAgent.measure``/``propose``/``commit``), building the messages it sends, ``publish`` (encode
+and put), filing what arrives, waiting on the inbox; and the rest of the loop. cProfile slows Python
+calls several times over (numpy and the solvers, which make few calls, much less), so the messaging's
+share here is larger than without the profiler: read it next to ``benchmarks/runtime.py --cpu``, which
+splits the unprofiled CPU by thread. The Zenoh threads (the receive callbacks) are not in this profile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pstats
+import tempfile
+from pathlib import Path
+
+from rdlmpc.launch.run import launch, new_run_id
+from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.profiling import PROFILE_ENV
+
+#: (row, file suffix, function name) whose cumulative time is printed, in the loop's order; the maths
+#: first. A row's time includes what it calls (the messages' construction is inside the node's helpers).
+ROWS = (
+    ("maths: LinkAgent.measure", "agents/agent.py", "measure"),
+    ("maths: LinkAgent.propose", "agents/agent.py", "propose"),
+    ("maths: LinkAgent.commit", "agents/agent.py", "commit"),
+    ("Estimate built (estimate_message)", "agents/node.py", "estimate_message"),
+    ("Certificate built (certificate_message)", "agents/node.py", "certificate_message"),
+    ("NodeTransport.publish (encode, key, put)", "protocol/transport.py", "publish"),
+    ("  of which Message.encode", "protocol/wire.py", "encode"),
+    ("  of which Publisher.put", "~", "<method 'put' of 'builtins.Publisher' objects>"),
+    ("filing what arrives (_take)", "agents/node.py", "_take"),
+    ("inbox waits (Queue.get)", "queue.py", "get"),
+    ("one tick's steps (_advance, all of it)", "agents/node.py", "_advance"),
+    ("the main loop (run_agent less its start-up)", "agents/node.py", "run_agent"),
+)
+#: start-up inside run_agent, subtracted from its cumulative time
+STARTUP = (("agents/build.py", "link_agent"), ("agents/agent.py", "warm_up"))
+
+
+def _cum(stats: pstats.Stats, suffix: str, name: str) -> tuple[float, int]:
+    """Cumulative seconds and calls of the functions named ``name`` in files ending with ``suffix``."""
+    total, calls = 0.0, 0
+    for (file, _, func), (_, nc, _, ct, _) in stats.stats.items():  # type: ignore[attr-defined]
+        if func == name and file.endswith(suffix):
+            total += ct
+            calls += nc
+    return total, calls
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, default=16)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--preset", choices=["paper", "fast"], default="fast")
+    ap.add_argument("--link", type=int, default=1, help="the agent profiled")
+    args = ap.parse_args()
+    cfg = preset(args.preset).replace(run={"duration": args.duration}, chain={"n_links": args.agents})
+    node = f"agent-{args.link}"
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ[PROFILE_ENV] = f"{tmp}:{node}"  # inherited by the nodes the launcher starts
+        load = os.getloadavg()[0]
+        res = launch(cfg, Path(tmp) / "run.mcap", progress=False, run=new_run_id(), overwrite=True)
+        os.environ.pop(PROFILE_ENV)
+        stats = pstats.Stats(str(Path(tmp) / f"{node}.prof"))
+    ticks = max(res.ticks, 1)
+    print(f"{node} of N = {args.agents}, preset {args.preset}, lockstep, {res.ticks} ticks; load average {load:.1f} "
+          f"at the start, {os.getloadavg()[0]:.1f} at the end")
+    print(f"{'cumulative CPU of the main thread, profiled':48s} {'us/tick':>9s} {'calls/tick':>11s}")
+    startup = sum(_cum(stats, f, n)[0] for f, n in STARTUP)
+    for label, suffix, name in ROWS:
+        t, calls = _cum(stats, suffix, name)
+        if name == "run_agent":
+            t -= startup
+        print(f"{label:48s} {t / ticks * 1e6:9.1f} {calls / ticks:11.2f}")
+
+
+if __name__ == "__main__":
+    main()
