@@ -36,8 +36,9 @@ ROWS = (
     ("NodeTransport.publish (encode, key, put)", "protocol/transport.py", "publish"),
     ("  of which Message.encode", "protocol/wire.py", "encode"),
     ("  of which Publisher.put", "~", "<method 'put' of 'builtins.Publisher' objects>"),
+    ("input and certificate out (_finish, all of it)", "agents/node.py", "_finish"),
     ("filing what arrives (_take)", "agents/node.py", "_take"),
-    ("inbox waits (Queue.get)", "queue.py", "get"),
+    ("inbox gets (SimpleQueue.get, not its waits)", "~", "<method 'get' of '_queue.SimpleQueue' objects>"),
     ("one tick's steps (_advance, all of it)", "agents/node.py", "_advance"),
     ("the main loop (run_agent less its start-up)", "agents/node.py", "run_agent"),
 )
