@@ -98,8 +98,14 @@ def main() -> None:
     print(f"\nmedian over {args.repeat} runs each (CPU in ms per tick, agents per process; latency in ms)")
     print(f"{'':14s} {'old':>9s} {'new':>9s} {'new/old':>8s}")
     for key in keys:
-        old = [r.get(key, 0.0) for r in runs["old"]]
-        new = [r.get(key, 0.0) for r in runs["new"]]
+        # a run too short to sample has no CPU rows: left out of the CPU medians (a thread kind missing
+        # from a sampled run was under the print threshold: 0)
+        cpu = key not in ("lat_median", "lat_p99", "load")
+        old = [r.get(key, 0.0) for r in runs["old"] if not cpu or "agent" in r]
+        new = [r.get(key, 0.0) for r in runs["new"] if not cpu or "agent" in r]
+        if not old or not new:
+            print(f"{key:14s} {'-':>9s} {'-':>9s}  no sampled run on one side (make --duration longer)")
+            continue
         mo, mn = float(np.median(old)), float(np.median(new))
         print(f"{key:14s} {mo:9.3f} {mn:9.3f} {mn / mo if mo else float('nan'):8.2f}")
 
