@@ -38,6 +38,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from ..protocol.problemcache import DiskProblemCache, cache_dir
+from ..protocol.profiling import profiled
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
@@ -215,7 +216,12 @@ def iteration_deadline(cfg: RunConfig) -> float:
 
 
 def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_config: str | None = None) -> int:
-    """The agent process of ``link``; returns when the plant says the run is finished."""
+    """The agent process of ``link``; returns when the plant says the run is finished. Under cProfile when
+    ``RDLMPC_PROFILE`` asks for it (benchmarks: :mod:`~rdlmpc.protocol.profiling`)."""
+    return profiled(agent_node(link), lambda: _run_agent(cfg, link, run, connect, zenoh_config))
+
+
+def _run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_config: str | None) -> int:
     agent = build_agent(cfg, link)
     yield_cpu_if_asked()
     agent.warm_up()

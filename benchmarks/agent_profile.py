@@ -40,10 +40,10 @@ ROWS = (
     ("filing what arrives (_take)", "agents/node.py", "_take"),
     ("inbox gets (SimpleQueue.get, not its waits)", "~", "<method 'get' of '_queue.SimpleQueue' objects>"),
     ("one tick's steps (_advance, all of it)", "agents/node.py", "_advance"),
-    ("the main loop (run_agent less its start-up)", "agents/node.py", "run_agent"),
+    ("the main loop (the agent process less its start-up)", "agents/node.py", "_run_agent"),
 )
-#: start-up inside run_agent, subtracted from its cumulative time
-STARTUP = (("agents/build.py", "link_agent"), ("agents/agent.py", "warm_up"))
+#: start-up inside _run_agent, subtracted from its cumulative time
+STARTUP = (("agents/node.py", "build_agent"), ("agents/agent.py", "warm_up"))
 
 
 def _cum(stats: pstats.Stats, suffix: str, name: str) -> tuple[float, int]:
@@ -78,7 +78,7 @@ def main() -> None:
     startup = sum(_cum(stats, f, n)[0] for f, n in STARTUP)
     for label, suffix, name in ROWS:
         t, calls = _cum(stats, suffix, name)
-        if name == "run_agent":
+        if name == "_run_agent":
             t -= startup
         print(f"{label:48s} {t / ticks * 1e6:9.1f} {calls / ticks:11.2f}")
 

@@ -478,7 +478,6 @@ def _replay(args: argparse.Namespace) -> int:
 
 def _node(args: argparse.Namespace) -> int:
     """A node alone (``agent``, ``central``, ``plant``, ``record``, ``live``)."""
-    from ..protocol.profiling import profiled
     from ..protocol.transport import setup_logging
 
     _die_with_launcher()
@@ -495,7 +494,7 @@ def _node(args: argparse.Namespace) -> int:
         from ..agents.node import run_agent
 
         setup_logging(f"agent-{args.link}")
-        return profiled(f"agent-{args.link}", lambda: run_agent(cfg, args.link, args.run, connect, args.zenoh_config))
+        return run_agent(cfg, args.link, args.run, connect, args.zenoh_config)
     if args.cmd == "central":
         from ..agents.node import run_central
 
@@ -505,14 +504,12 @@ def _node(args: argparse.Namespace) -> int:
         from ..plant.node import run_plant
 
         setup_logging("plant")
-        return profiled("plant", lambda: run_plant(cfg, args.run, connect, zenoh_config=args.zenoh_config,
-                                                   with_recorder=not args.no_recorder))
+        return run_plant(cfg, args.run, connect, zenoh_config=args.zenoh_config, with_recorder=not args.no_recorder)
     if args.cmd == "record":
         from .recorder import run_recorder
 
         setup_logging("recorder")
-        return profiled("recorder", lambda: run_recorder(cfg, args.run, connect, args.out,
-                                                         zenoh_config=args.zenoh_config))
+        return run_recorder(cfg, args.run, connect, args.out, zenoh_config=args.zenoh_config)
     if args.cmd == "live":
         from .live import run_live
 
