@@ -74,13 +74,13 @@ def main() -> None:
     ticks = max(res.ticks, 1)
     print(f"{node} of N = {args.agents}, preset {args.preset}, lockstep, {res.ticks} ticks; load average {load:.1f} "
           f"at the start, {os.getloadavg()[0]:.1f} at the end")
-    print(f"{'cumulative CPU of the main thread, profiled':48s} {'us/tick':>9s} {'calls/tick':>11s}")
+    print(f"{'cumulative CPU of the main thread, profiled':52s} {'us/tick':>9s} {'calls/tick':>11s}")
     startup = sum(_cum(stats, f, n)[0] for f, n in STARTUP)
     for label, suffix, name in ROWS:
         t, calls = _cum(stats, suffix, name)
         if name == "_run_agent":
             t -= startup
-        print(f"{label:48s} {t / ticks * 1e6:9.1f} {calls / ticks:11.2f}")
+        print(f"{label:52s} {t / ticks * 1e6:9.1f} {calls / ticks:11.2f}")
 
 
 if __name__ == "__main__":
