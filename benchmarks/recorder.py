@@ -3,10 +3,17 @@
     python benchmarks/recorder.py RUN.mcap [--reps 3]
 
 Each repetition writes every raw (msgpack) message of ``RUN.mcap`` through ``McapRecorder.write`` into a
-scratch file, as the recorder node does with what it receives (decode and validation, the raw record,
-the JSON view and its record, flushes and compression), then times the pieces alone on the same
-messages: the strict decode, the JSON view, and msgpack's unpack by itself. CPU time
-(``time.process_time``) per message, median over the repetitions; no Zenoh. docs/performance.md.
+scratch file, as the recorder node does with what it receives, both ways, alternated:
+
+* ``views="live"`` (the recorder before issue 15): decode and validation, the raw record, the JSON view
+  and its record, flushes and compression, all in ``write``;
+* ``views="close"`` (the recorder now): ``write`` is the raw path (the receipt check, one raw record),
+  timed apart from the close-time pass (``make_views``: the strict decode, the views, their records)
+  and from ``close`` (summary and index);
+
+then times the pieces alone on the same messages: the strict decode, the JSON view, msgpack's unpack by
+itself, the receipt check's envelope comparison. CPU time (``time.process_time``) per message, median
+over the repetitions; no Zenoh. docs/performance.md.
 """
 
 from __future__ import annotations
@@ -43,16 +50,30 @@ def main() -> None:
         ap.error(f"{args.recording}: no raw (msgpack) messages in it")
     run = msgpack.unpackb(raw[0][1]).get("run")
     n_links = 1 + max((msgpack.unpackb(d).get("link", 0) for _, d, _ in raw), default=0)
-    per: dict[str, list[float]] = {"write (all of it)": [], "decode + validation": [], "JSON view": [],
-                                   "msgpack unpack alone": []}
+    per: dict[str, list[float]] = {"live: write (all of it)": [], "close: write (raw path)": [],
+                                   "close: view pass": [], "close: summary, index": [],
+                                   "decode + validation": [], "JSON view": [], "msgpack unpack alone": [],
+                                   "envelope compare alone": []}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.reps):
-            rec = McapRecorder(Path(tmp) / "scratch.mcap", metadata={}, run=run, n_links=n_links)
+            rec = McapRecorder(Path(tmp) / "live.mcap", metadata={}, run=run, n_links=n_links, views="live")
             t0 = time.process_time()
             for key, data, t in raw:
                 rec.write(key, data, t)
             rec.close()
-            per["write (all of it)"].append(time.process_time() - t0)
+            per["live: write (all of it)"].append(time.process_time() - t0)
+            rec = McapRecorder(Path(tmp) / "close.mcap", metadata={}, run=run, n_links=n_links, views="close")
+            t0 = time.process_time()
+            for key, data, t in raw:
+                rec.write(key, data, t)
+            t1 = time.process_time()
+            rec.make_views()
+            t2 = time.process_time()
+            rec.close()
+            per["close: write (raw path)"].append(t1 - t0)
+            per["close: view pass"].append(t2 - t1)
+            per["close: summary, index"].append(time.process_time() - t2)
+            assert rec.views == len(raw), (rec.views, len(raw))
             t0 = time.process_time()
             msgs = [decode_checked(key, data, run=run, n_links=n_links) for key, data, _ in raw]
             per["decode + validation"].append(time.process_time() - t0)
@@ -64,11 +85,16 @@ def main() -> None:
             for _, data, _ in raw:
                 msgpack.unpackb(data)
             per["msgpack unpack alone"].append(time.process_time() - t0)
+            heads = [type(m).wire_head(run) for m in msgs]
+            t0 = time.process_time()
+            for (_, data, _), head in zip(raw, heads):
+                data.startswith(head)
+            per["envelope compare alone"].append(time.process_time() - t0)
     print(f"{len(raw)} raw messages of {args.recording}, {args.reps} repetitions; CPU per message [us]")
-    print(f"{'piece':>22s} {'median':>8s} {'min':>8s} {'max':>8s}")
+    print(f"{'piece':>26s} {'median':>8s} {'min':>8s} {'max':>8s}")
     for name, v in per.items():
         us = np.array(v) / len(raw) * 1e6
-        print(f"{name:>22s} {np.median(us):8.1f} {us.min():8.1f} {us.max():8.1f}")
+        print(f"{name:>26s} {np.median(us):8.1f} {us.min():8.1f} {us.max():8.1f}")
 
 
 if __name__ == "__main__":

@@ -126,17 +126,17 @@ def _endpoints(endpoints: list[str] | None, flag: str) -> None:
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-def _recording(path: str) -> Path:
+def _recording(path: str, cmd: str = "replay") -> Path:
     """A file that is (the start of) an MCAP recording, or a one-line ConfigError saying what it is."""
-    p = _input_file(path, "replay")
+    p = _input_file(path, cmd)
     size = p.stat().st_size
     if size == 0:
-        raise ConfigError(f"replay: {path} is empty (0 bytes), not an MCAP recording")
+        raise ConfigError(f"{cmd}: {path} is empty (0 bytes), not an MCAP recording")
     with open(p, "rb") as f:
         head = f.read(len(_MCAP_MAGIC))
     # A prefix of the magic is a recorder killed before its header: read_run reports it as truncated.
     if not _MCAP_MAGIC.startswith(head) and head != _MCAP_MAGIC:
-        raise ConfigError(f"replay: {path} is not an MCAP file (it does not start with the MCAP magic bytes)")
+        raise ConfigError(f"{cmd}: {path} is not an MCAP file (it does not start with the MCAP magic bytes)")
     return p
 
 
@@ -383,6 +383,12 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
     rp.add_argument("--connect", help="router for --republish (default: an embedded one)")
     rp.add_argument("--zenoh-config", help="Zenoh JSON5 config file for --republish")
+
+    vw = sub.add_parser("views", help="a recording's JSON views (Foxglove) made afterwards: a file cut by SIGKILL, "
+                                      "or one the recorder closed without them (it says so)")
+    vw.add_argument("file")
+    vw.add_argument("--out", help="the complete copy to write (default: FILE's name with .views.mcap)")
+    vw.add_argument("--overwrite", action="store_true", help="replace --out if it exists (default: refuse)")
     return ap
 
 
@@ -424,8 +430,29 @@ def _error(exc: BaseException | str, code: int) -> int:
 def _dispatch(args: argparse.Namespace) -> int:
     """Run the command ``args.cmd``; anything else is one of the nodes."""
     commands = {"run": _run, "compare": _compare, "simulate": _simulate, "replay": _replay, "config": _config_cmd,
-                "deploy": _deploy, "router": _router}
+                "deploy": _deploy, "router": _router, "views": _views}
     return commands.get(args.cmd, _node)(args)
+
+
+def _views(args: argparse.Namespace) -> int:
+    """``rdlmpc views``: the recording copied with every JSON view (protocol.mcaplog.write_views)."""
+    from ..protocol.mcaplog import write_views
+
+    src = _recording(args.file, "views")
+    out = Path(args.out) if args.out else src.with_name(src.name.removesuffix(".mcap") + ".views.mcap")
+    if out.resolve() == src.resolve():
+        raise ConfigError(f"views: --out {out} is the recording itself: write the copy elsewhere")
+    if out.exists() and not args.overwrite:
+        raise ConfigError(f"views: {out} exists (--overwrite replaces it)")
+    _output_dir(str(out.parent), "--out")
+    try:
+        rec = write_views(src, out)
+    except ValueError as exc:  # ProtocolError: a file that is not an rdlmpc recording
+        raise ConfigError(f"views: {args.file}: {exc}") from None
+    if rec.failed is not None:
+        raise RunFailed(rec.failed)
+    print(f"wrote {out}: {rec.written} messages, {rec.views} views, {rec.rejected} rejected")
+    return 0
 
 
 def _replay(args: argparse.Namespace) -> int:

@@ -1,18 +1,30 @@
 """The recorder node: every sample of the run into one MCAP file, as received.
 
-Subscribes ``rdlmpc/<run>/v1/**``; each sample is written raw (msgpack, schema jsonschema)
-plus a JSON view copy for Foxglove (:class:`~rdlmpc.protocol.mcaplog.McapRecorder`). The
-Zenoh callback only appends ``(key, bytes, receive time)`` to an in-process queue; the main
-thread decodes and writes. A callback that wrote itself (decode, JSON view, compression) let
-the router's queue towards the recorder fill whenever the recorder was short of CPU, and the
-router drops what does not fit: at N = 64 on 2 cores a 5 s burst of every message type was
-lost. The queue absorbs such bursts; the recorder catches up after the run if it must. The
-run's config, the discrete model (every vertex matrix) and the versions go in as metadata
+Subscribes ``rdlmpc/<run>/v1/**``. The Zenoh callback only appends ``(key, bytes, receive time)``
+to an in-process queue; the main thread writes. A callback that wrote itself (decode, JSON view,
+compression) let the router's queue towards the recorder fill whenever the recorder was short of
+CPU, and the router drops what does not fit: at N = 64 on 2 cores a 5 s burst of every message
+type was lost. The queue absorbs such bursts; the recorder catches up after the run if it must.
+
+During the run each sample is one raw record (msgpack, as received), after the receipt check
+of :class:`~rdlmpc.protocol.mcaplog.McapRecorder` (its key, its envelope, its size): no decode,
+no JSON. The JSON views Foxglove reads (and ``/log``, and the strict decode's verdict on
+``/rejected``) are made once the run is over, from the raw records kept in memory, and appended
+to the same file (``views="close"``; the module notes of :mod:`~rdlmpc.protocol.mcaplog`, Views).
+That pass runs after the session is closed: nothing more arrives, and a signal (the launcher's,
+if the pass outlasts its wait) ends it with the file closed cleanly and a one-line warning that
+names ``rdlmpc views``, which makes the missing views afterwards; so does a file the recorder
+kept no views for (past :data:`~rdlmpc.protocol.mcaplog.VIEW_BUDGET`) or one cut by SIGKILL. The
+live view (``rdlmpc run --live``) is a process of its own, which decodes for itself: it needs
+nothing of the recorder. The run events the recorder follows (who stopped, what they sent) it
+decodes itself, as they come.
+
+The run's config, the discrete model (every vertex matrix) and the versions go in as metadata
 first, so a replay can re-check everything offline. Flushed at least once a second; on
 SIGINT/SIGTERM, or once the plant has finished and every node has said it stopped, the file
-is finished cleanly (summary and index). The recorder's own ``stopped`` event (its counters) is
-the last message it records. A SIGKILL leaves every chunk flushed so far readable; ``rdlmpc
-replay`` reads such a file linearly and prints a ``TRUNCATED`` line with the bytes lost.
+is finished cleanly (views, summary and index). The recorder's own ``stopped`` event (its
+counters) is the last message it records. A SIGKILL leaves every chunk flushed so far readable;
+``rdlmpc replay`` reads such a file linearly and prints a ``TRUNCATED`` line with the bytes lost.
 """
 
 from __future__ import annotations
@@ -112,11 +124,7 @@ OWN_STOP_POLL = 0.05
 
 def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zenoh_config: str | None = None,
                  linger: float = LINGER) -> int:
-    """Record the run to ``out`` until it is over (or a signal arrives).
-
-    One function, longer than most: the Zenoh callback, the drain and the loop share the queue
-    and the run's state (finished, who has stopped), which reads best in one place.
-    """
+    """Record the run to ``out`` until it is over (or a signal arrives), then make its views."""
     meta = {
         "rdlmpc.config": {"json": json.dumps(cfg.to_dict()), "run": run},
         "rdlmpc.model": model_metadata(cfg.system_spec, cfg.run.Ts),
@@ -128,18 +136,42 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         "rdlmpc.provenance": provenance_from_env(),  # command line, git commit, host, CPU (launch.provenance)
     }
     sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
+
+    # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
+    sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
+    with shutdown_signals(raise_on_repeat=False) as stop, \
+            McapRecorder(out, metadata=meta, run=run, n_links=cfg.n_agents, sim_clock=sim_clock) as rec:
+        _record(cfg, run, connect, zenoh_config, linger, rec, stop)
+        # The session is closed: the views, until done or a signal that comes during the pass (a
+        # signal that ended the run does not count: its views are still made). The file closes
+        # cleanly either way.
+        t0 = time.monotonic()
+        with shutdown_signals(raise_on_repeat=False) as again:
+            made = rec.make_views(should_stop=again.is_set)
+        log.info("views %s: %d in %.1f s", made, rec.views, time.monotonic() - t0)
+    if rec.failed is not None:
+        # one line, the launcher shows it and ends the run; what was flushed before stays readable
+        log.error("%s; stopping the run (%d messages recorded before, %d lost)", rec.failed, rec.written,
+                  rec.io_errors)
+        return RECORDER_IO_FAILED
+    log.info("recorded %d messages (%d rejected) to %s", rec.written, rec.rejected, out)
+    return 0
+
+
+def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None, linger: float,
+            rec: McapRecorder, stop) -> None:
+    """The run, recorded into ``rec`` until it is over or ``stop`` is set, and the session closed.
+
+    One function, longer than most: the Zenoh callback, the drain and the loop share the queue
+    and the run's state (finished, who has stopped), which reads best in one place.
+    """
     waiting = waited_for(cfg, RECORDER)
     expected: Counter[str] = Counter()  # data messages the stopped nodes say they sent, by type
     inbox: deque[tuple[str, bytes, int]] = deque()  # append/popleft are atomic: no lock needed
     wake = threading.Event()
     state = {"finished_at": None, "own_stop": False}
-
-    # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
-    sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
-    with McapRecorder(out, metadata=meta, run=run, n_links=cfg.n_agents, sim_clock=sim_clock) as rec, \
-            shutdown_signals(raise_on_repeat=False) as stop, \
-            NodeTransport(RECORDER, run, connect, cfg.n_agents, zenoh_config=zenoh_config,
-                          limits=limits_for(cfg)) as tr:
+    with NodeTransport(RECORDER, run, connect, cfg.n_agents, zenoh_config=zenoh_config,
+                       limits=limits_for(cfg)) as tr:
 
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
             key, data = str(sample.key_expr), sample.payload.to_bytes()
@@ -206,13 +238,6 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         drain()
         rec.add_metadata("rdlmpc.stop", {"reason": "signal" if stop.is_set() else "run finished",
                                          "missing_stops": ",".join(sorted(waiting))})
-    if rec.failed is not None:
-        # one line, the launcher shows it and ends the run; what was flushed before stays readable
-        log.error("%s; stopping the run (%d messages recorded before, %d lost)", rec.failed, rec.written,
-                  rec.io_errors)
-        return RECORDER_IO_FAILED
-    log.info("recorded %d messages (%d rejected) to %s", rec.written, rec.rejected, out)
-    return 0
 
 
 __all__ = ["run_recorder", "model_metadata", "versions"]

@@ -372,8 +372,13 @@ RECORDER_POLL = 0.02
 POLL = 0.05
 #: How often the children's resident memory is sampled [s].
 RSS_PERIOD = 1.0
-#: How long the recorder may take to finish its file once the plant is done [s].
+#: How long the recorder may take to finish recording once the plant is done [s] (its token goes
+#: when its session closes).
 RECORDER_FINISH = 15.0
+#: How long it may then take to make the file's JSON views and close it [s] (launch/recorder.py: about
+#: 0.1-0.2 ms a message on this machine, docs/performance.md); past it the launcher's SIGINT ends the
+#: pass and the file closes without the rest, which ``rdlmpc views`` makes.
+RECORDER_VIEWS = 120.0
 
 
 class _Feed:
@@ -504,10 +509,13 @@ class _Phases:
         return False
 
     def let_recorder_finish(self) -> None:
-        """The plant is done (or something failed): let the recorder finish the file by itself."""
-        end = time.monotonic() + RECORDER_FINISH
+        """The plant is done (or something failed): let the recorder finish the file by itself, first the
+        recording (:data:`RECORDER_FINISH`), then, once its token is gone, the views (:data:`RECORDER_VIEWS`)."""
+        end, views = time.monotonic() + RECORDER_FINISH, False
         while self.sup.is_running(RECORDER) and time.monotonic() < end and not self.stop.is_set() \
                 and not self.res.died:
+            if not views and RECORDER not in self.alive.alive:  # recording done, session closed: the views
+                end, views = time.monotonic() + RECORDER_VIEWS, True
             self.stop.wait(POLL)
         if self.stop.is_set():
             self.res.reason = INTERRUPTED

@@ -215,6 +215,17 @@ class Message:
         return msgpack.packb(self._mapped(self._layout().wire), use_bin_type=True)
 
     @classmethod
+    def wire_head(cls, run: str) -> bytes:
+        """The bytes every payload of this type and run begins with, up to the tick's value: the map
+        header, ``schema``, ``v``, ``run`` and the key ``k`` (:meth:`encode` writes the envelope,
+        then the fields in order, ``run`` and ``k`` first). A receiver that trusts a payload only
+        as far as its envelope (the recorder during the run, :mod:`~rdlmpc.protocol.mcaplog`)
+        compares these bytes instead of decoding; :func:`wire_tick` reads the tick after them."""
+        p = msgpack.Packer(use_bin_type=True)
+        return b"".join((p.pack_map_header(len(cls._layout().keys)), p.pack("schema"), p.pack(cls.SCHEMA),
+                         p.pack("v"), p.pack(cls.VERSION), p.pack("run"), p.pack(run), p.pack("k")))
+
+    @classmethod
     def decode(
         cls, data: bytes, *, run: str | None = None, n_links: int | None = None
     ) -> Self:
@@ -398,3 +409,22 @@ def _unpack(name: str, data: bytes) -> dict:
     if not isinstance(payload, dict):
         raise ProtocolError(name, f"expected a map, got {_tname(payload)}")
     return payload
+
+
+def wire_tick(data: bytes, pos: int) -> tuple[int, int] | None:
+    """The msgpack unsigned int at ``data[pos:]`` (a tick: ``k >= 0``) and the offset after it, or None
+    if there is none (another type, cut short). msgpack's shortest form is not required here: the
+    strict decode, which reads it again, decides."""
+    if pos >= len(data):
+        return None
+    tag = data[pos]
+    if tag <= 0x7F:  # positive fixint
+        return tag, pos + 1
+    size = _UINT_SIZES.get(tag)
+    if size is None or pos + 1 + size > len(data):
+        return None
+    return int.from_bytes(data[pos + 1:pos + 1 + size], "big"), pos + 1 + size
+
+
+#: msgpack's unsigned int tags and their sizes [bytes] (uint8, 16, 32, 64)
+_UINT_SIZES = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}

@@ -193,7 +193,7 @@ def test_official_reader_schemas_and_encodings(tmp_path):
         names = {m.name for m in reader.iter_metadata()}
     assert seen_raw == seen_view == len(ALL)
     assert nan_nulls > 0
-    assert names == {"config", "versions", "rdlmpc.recorder"}
+    assert names == {"config", "versions", "rdlmpc.recorder", "rdlmpc.views"}
     assert len(logs) == n_events and logs[0]["name"] == "plant" and logs[0]["message"] == "ready: 0"
     t_first = next(t for k, _, t in ALL if k.endswith("/events"))
     assert logs[0]["level"] == 2 and logs[0]["timestamp"] == {"sec": t_first // 10**9, "nsec": t_first % 10**9}
