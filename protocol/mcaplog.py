@@ -71,6 +71,8 @@ __all__ = ["McapRecorder", "RunLog", "read_run", "view_topic", "REJECTED_TOPIC",
            "decode_checked", "view_json", "log_json", "foxglove_level", "sim_time", "lockstep_time", "write_views",
            "raw_records", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
 
+log = logging.getLogger("rdlmpc")
+
 REJECTED_TOPIC = "/rejected"
 LOG_TOPIC = "/log"
 #: Foxglove's log message, as JSON Schema (https://docs.foxglove.dev/docs/sdk/schemas/log)
@@ -470,7 +472,7 @@ class McapRecorder:
         seq = self._seq[cid] & 0xFFFFFFFF
         if self._appender.ok:
             self._appender.add(cid, seq, log_time, publish_time, data)
-        else:  # pragma: no cover - an mcap whose Writer is not the one _Appender knows
+        else:  # an mcap whose Writer is not the one _Appender knows
             self._writer.add_message(channel_id=cid, log_time=log_time, data=data, publish_time=publish_time,
                                      sequence=seq)
         self.counts[topic] += 1
@@ -525,7 +527,7 @@ class McapRecorder:
             if len(payload) > MAX_PAYLOAD:
                 ok = self._reject(key, payload, log_time, publish_time,
                                   f"size: {len(payload)} bytes, more than {MAX_PAYLOAD}")
-            elif self._kept is not None and self._received(key, payload, log_time, publish_time):
+            elif not self.live_views and self._received(key, payload, log_time, publish_time):
                 ok = True
             else:
                 ok = self._write_decoded(key, payload, log_time, publish_time)
@@ -624,8 +626,9 @@ class McapRecorder:
             return self._views_made
         if self._closed or self.failed is not None:
             return VIEWS_NONE
-        kept, self._kept = self._kept, None  # written from now on: strictly, with its views
-        done = 0
+        kept, self._kept = self._kept, None
+        self.live_views = True  # what is written after the pass: strictly, with its views
+        done, t0, c0 = 0, time.monotonic(), time.process_time()
         if kept is not None:
             try:
                 for done, (key, payload, log_time, publish_time) in enumerate(kept):
@@ -654,7 +657,8 @@ class McapRecorder:
             log.warning("%s: %d of %d messages have no JSON view (%s); make them: %s %s", self.path, without,
                         self.written, why, VIEWS_COMMAND, self.path)
         self.add_metadata("rdlmpc.views", {"made": made, "views": str(self.views), "without_view": str(without),
-                                           "command": VIEWS_COMMAND})
+                                           "command": VIEWS_COMMAND, "seconds": f"{time.monotonic() - t0:.3f}",
+                                           "cpu_seconds": f"{time.process_time() - c0:.3f}"})
         return made
 
     def _fail(self, exc: OSError) -> None:

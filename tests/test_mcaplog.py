@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import signal
@@ -308,6 +309,16 @@ def test_sigkill_after_flush(tmp_path):
     got = [(k, t, m.encode()) for k, t, m in log.messages]
     assert got == [(k, t, pl) for k, pl, t in ALL[:400]]
     assert log.metadata["config"] == META["config"]
+    # `rdlmpc views` makes the killed file's views: a complete copy, every flushed record with its view
+    from rdlmpc.launch.cli import main
+
+    assert main(["views", str(path)]) == 0
+    copy = tmp_path / "killed.views.mcap"
+    records = _file_records(copy)
+    assert [(k, pt, d) for k, _lt, pt, d in records["msgpack"]] == [(k, t, pl) for k, pl, t in ALL[:400]]
+    assert sum(1 for topic, *_ in records["json"] if topic not in (LOG_TOPIC, REJECTED_TOPIC)) == 400
+    assert read_run(copy).metadata["rdlmpc.views.source"]["truncated"] == "true"
+    assert main(["views", str(path)]) == 2  # the copy exists: refused, one line
 
 
 def test_undecodable_recorded_raw_and_counted(tmp_path):
@@ -427,3 +438,171 @@ def test_a_version_1_recording_replays_its_run_events_counters(tmp_path):
     with pytest.raises(ProtocolError, match=r"^RunEvent\.detail\['sent\.Control'\]: expected int, got str$"):
         decode_any(log.rejected[0][2])
     assert delivery(log) == ({"Control": 1, "RunEvent": 1}, {"Control": 1, "RunEvent": 1}, ("agent-0",))
+
+
+# -- the raw path and the close-time views (issue 15) ------------------------------------------
+
+
+def _file_records(path: Path) -> dict[str, list[tuple[str, int, int, bytes]]]:
+    """Every record of a finished file by kind: raw (msgpack), json (views, /log, /rejected)."""
+    out: dict[str, list[tuple[str, int, int, bytes]]] = {"msgpack": [], "json": []}
+    with open(path, "rb") as f:
+        for _s, ch, m in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False):
+            out[ch.message_encoding].append((ch.topic, m.log_time, m.publish_time, bytes(m.data)))
+    return out
+
+
+def test_the_appender_writes_the_bytes_of_mcaps_add_message(tmp_path, monkeypatch):
+    """The raw path's message records (mcaplog._Appender) are byte for byte what mcap's Writer.add_message
+    writes, chunk boundaries, message indexes and statistics included."""
+    import types
+
+    import rdlmpc.protocol.mcaplog as mcaplog
+
+    # the view pass's timings (rdlmpc.views metadata) are the only bytes that may differ: fixed here
+    monkeypatch.setattr(mcaplog, "time", types.SimpleNamespace(monotonic=lambda: 0.0, process_time=lambda: 0.0))
+    paths = []
+    for fast in (True, False):
+        path = tmp_path / f"fast{fast}.mcap"
+        rec = McapRecorder(path, metadata=META, chunk_size=16 * 1024, flush_interval=None, fsync=False)
+        assert rec._appender.ok  # the installed mcap is the one it knows
+        rec._appender.ok = fast
+        for key, payload, t in ALL:
+            rec.write(key, payload, t)
+        rec.flush()  # a flush mid-stream: a short chunk
+        rec.close()
+        paths.append(path)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+
+
+def test_nothing_is_decoded_during_the_run_and_the_views_equal_the_live_ones(tmp_path, monkeypatch):
+    """views="close": no strict decode while writing valid samples (each passes the receipt check); the
+    file then holds the same raw and view records as views="live" (the recorder before), in another order."""
+    import rdlmpc.protocol.mcaplog as mcaplog
+
+    files = {}
+    for views in ("close", "live"):
+        path = tmp_path / f"{views}.mcap"
+        with McapRecorder(path, metadata=META, run=RUN, n_links=N, views=views) as rec:
+            decodes = []
+            real = mcaplog.decode_checked
+            monkeypatch.setattr(mcaplog, "decode_checked", lambda *a, **kw: decodes.append(1) or real(*a, **kw))
+            for key, payload, t in ALL:
+                assert rec.write(key, payload, t)
+            assert len(decodes) == (0 if views == "close" else len(ALL))
+            monkeypatch.setattr(mcaplog, "decode_checked", real)
+        assert rec.views == rec.written == len(ALL) and rec.rejected == 0
+        files[views] = _file_records(path)
+    for kind in ("msgpack", "json"):
+        assert sorted(files["close"][kind]) == sorted(files["live"][kind]), kind
+    assert read_run(tmp_path / "close.mcap").metadata["rdlmpc.views"]["made"] == "all"
+
+
+def test_wire_head_and_tick_read_every_payload():
+    """Every payload starts with its type's wire_head(run) and wire_tick reads its tick there, in each of
+    msgpack's int widths; another run's head differs."""
+    from rdlmpc.protocol.wire import wire_tick
+
+    for _key, payload, _t in ALL:
+        msg = decode_any(payload)
+        head = type(msg).wire_head(RUN)
+        assert payload.startswith(head) and wire_tick(payload, len(head))[0] == msg.k
+        assert not payload.startswith(type(msg).wire_head("rec-2"))
+    for k in (127, 128, 255, 256, 70_000, 2**33):
+        m = Measurement(run=RUN, k=k, link=0, y=[1.0], t=0.0)
+        head = Measurement.wire_head(RUN)
+        assert wire_tick(m.encode(), len(head))[0] == k
+    assert wire_tick(b"\xcd\x01", 0) is None and wire_tick(b"\xa1x", 0) is None and wire_tick(b"", 0) is None
+
+
+def _broken_body(msg: Message) -> bytes:
+    """``msg``'s payload with a body the strict decode refuses but its envelope intact."""
+    d = msgpack.unpackb(msg.encode())
+    d[list(d)[-1]] = "not a value of this field"
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def test_bad_input_at_receipt_and_at_close_is_counted_and_kept(tmp_path, monkeypatch):
+    """What the receipt check refuses (foreign key, another run, another link, too large, junk) is rejected
+    at once, on the invalid channel with its note; what passes it but not the strict decode (a broken
+    body, a payload cut after its tick) is written raw and rejected at close, noted with the decode's reason.
+    Nothing raises, nothing received is lost, the views of the rest are all there."""
+    import rdlmpc.protocol.mcaplog as mcaplog
+
+    monkeypatch.setattr(mcaplog, "MAX_PAYLOAD", 4096)
+    meas = Measurement(run=RUN, k=3, link=1, y=[1.0], t=0.0)
+    good = ALL[:30]
+    at_receipt = [
+        ("some/foreign/key", b"", 1),
+        (key_for(meas), Measurement(run="other", k=3, link=1, y=[1.0], t=0.0).encode(), 2),
+        (key_for(meas), Measurement(run=RUN, k=3, link=2, y=[1.0], t=0.0).encode(), 3),  # another link's
+        (key_for(meas).replace("/1/", f"/{N}/"), Measurement(run=RUN, k=3, link=N, y=[1.0], t=0.0).encode(), 4),
+        (key_for(meas), meas.encode()[:-1] + b"\x00" * 5000, 5),  # over MAX_PAYLOAD
+        (key_for(meas), b"\xc1\xc1", 6),
+    ]
+    cut = len(Measurement.wire_head(RUN)) + 1 + len(msgpack.packb("link")) + 1 + 2  # past its link: into y
+    at_close = [(key_for(meas), _broken_body(meas), 7), (key_for(meas), meas.encode()[:cut], 8)]
+    path = tmp_path / "bad.mcap"
+    with McapRecorder(path, metadata=META, run=RUN, n_links=N) as rec:
+        for key, payload, t in good:
+            assert rec.write(key, payload, t)
+        for key, payload, t in at_receipt:
+            assert rec.write(key, payload, t) is False
+        for key, payload, t in at_close:
+            assert rec.write(key, payload, t) is True  # its envelope is right: the close-time pass judges
+        n_meas = sum(1 for key, _p, _t in good if key.endswith("/measurement"))
+        assert rec.rejected == len(at_receipt) and rec.by_type["Measurement"] == n_meas + len(at_close)
+    assert rec.rejected == len(at_receipt) + len(at_close) and rec.rejected_late == len(at_close)
+    assert rec.views == len(good) and rec.io_errors == 0
+    log = read_run(path)
+    views = log.metadata["rdlmpc.views"]
+    assert float(views.pop("seconds")) >= 0 and float(views.pop("cpu_seconds")) >= 0
+    assert views == {"made": "all", "views": str(len(good)), "without_view": "0", "command": "rdlmpc views"}
+    assert sorted(log.rejected) == sorted((k, t, p) for k, p, t in at_receipt + at_close)
+    assert len(log.messages) == len(good)
+    notes = [json.loads(d) for topic, _lt, _pt, d in _file_records(path)["json"] if topic == REJECTED_TOPIC]
+    assert len(notes) == len(at_receipt) + len(at_close)
+    assert any(n["reason"] == f"size: {len(at_receipt[4][1])} bytes, more than 4096" for n in notes)
+    assert notes[-2]["size"] == len(at_close[0][1]) and notes[-2]["reason"].startswith("Measurement.")  # at close
+    assert notes[-1] == {"key": key_for(meas), "reason": "Message: malformed msgpack (ValueError)", "size": cut}
+
+
+def test_over_the_budget_no_views_then_rdlmpc_views_makes_them(tmp_path, caplog):
+    """Past view_budget the recorder keeps nothing: the file closes with its raw records and no views, says
+    so in its metadata and in one warning naming the command; write_views (rdlmpc views) then makes a
+    complete copy whose records equal those of a live-view recording."""
+    from rdlmpc.protocol.mcaplog import write_views
+
+    path = tmp_path / "big.mcap"
+    with caplog.at_level(logging.WARNING, logger="rdlmpc"):
+        with McapRecorder(path, metadata=META, run=RUN, n_links=N, view_budget=20_000) as rec:
+            for key, payload, t in ALL:
+                assert rec.write(key, payload, t)
+    assert rec.views == 0
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and f"rdlmpc views {path}" in warnings[0] and "MiB" in warnings[0]
+    assert _file_records(path)["json"] == []
+    assert read_run(path).metadata["rdlmpc.views"]["made"] == "none"
+    copy = write_views(path, tmp_path / "big.views.mcap")
+    assert copy.views == len(ALL) and copy.rejected == 0
+    live = tmp_path / "live.mcap"
+    with McapRecorder(live, metadata=META, run=RUN, n_links=N, views="live") as rec:
+        for key, payload, t in ALL:
+            rec.write(key, payload, t)
+    a, b = _file_records(tmp_path / "big.views.mcap"), _file_records(live)
+    assert a == b  # same records, same order: the copy writes as the live recorder did
+    assert read_run(tmp_path / "big.views.mcap").metadata["config"] == META["config"]
+
+
+def test_a_signal_ends_the_view_pass_and_the_file_still_closes(tmp_path):
+    path = tmp_path / "stopped.mcap"
+    rec = McapRecorder(path, metadata=META, run=RUN, n_links=N)
+    for key, payload, t in ALL:
+        rec.write(key, payload, t)
+    polls = []
+    made = rec.make_views(should_stop=lambda: polls.append(1) or len(polls) > 1)  # stops at the second poll
+    rec.close()
+    assert made == "partial" and rec.views == 256  # _STOP_POLL records, then the signal
+    log = read_run(path)
+    assert not log.truncated and len(log.messages) == len(ALL)
+    assert log.metadata["rdlmpc.views"]["without_view"] == str(len(ALL) - 256)
