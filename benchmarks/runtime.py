@@ -23,8 +23,9 @@ CPU goes, without instrumenting anything. The sampler thread itself (reading /pr
 thread of every process: ~1 ms of CPU per tick at N = 32, 2 ms at N = 64) is shown apart and
 not counted.
 
-With ``--cpu`` it also prints the recorder's CPU over the whole run (its first to its last sample:
-the ticks, the backlog it wrote after them, the close-time view pass and the close) per tick, and the
+With ``--cpu`` it also prints the recorder's CPU from the first tick to its exit (its samples from the
+first tick to its last: the ticks, the backlog it wrote after them, the close-time view pass and the
+close; not its start-up) per tick, and the
 view pass's own wall and CPU time as the file's ``rdlmpc.views`` metadata gives them.
 
 ``--startup K`` instead measures one agent process, K times each way: from ``Popen`` to its
@@ -180,20 +181,21 @@ class CpuSampler:
                 for (role, kind), v in b[1].items()]
         return sorted(rows, key=lambda r: (r[0], -r[3])), wall
 
-    def whole(self, role: str) -> tuple[float, float, float]:
-        """``role``'s CPU [s] (every thread) from its first snapshot to its last, and their times
-        (monotonic s): for the recorder, the run and its close, but the last second before it exits."""
+    def whole(self, role: str, start: float) -> tuple[float, float, float]:
+        """``role``'s CPU [s] (every thread) from its first snapshot at or after ``start`` (monotonic s) to
+        its last, and their times: for the recorder from the first tick, the run and its close, but the
+        last second before it exits."""
         seen = [(t, sum(v for (r, _k), v in cpu.items() if r == role)) for t, cpu, procs in self.snaps
-                if procs.get(role)]
+                if procs.get(role) and t >= start]
         if len(seen) < 2:
             return float("nan"), float("nan"), float("nan")
         return seen[-1][1] - seen[0][1], seen[0][0], seen[-1][0]
 
 
-def _print_recorder(sampler: CpuSampler, ticks: int, out: Path) -> None:
-    """The recorder's CPU over the whole run (ticking, views, close) per tick, and what the file says of its
-    view pass (``rdlmpc.views``, absent before issue 15)."""
-    cpu, first, last = sampler.whole("record")
+def _print_recorder(sampler: CpuSampler, ticks: int, out: Path, start: float) -> None:
+    """The recorder's CPU from the first tick (``start``) to its exit (ticking, backlog, views, close) per tick,
+    and what the file says of its view pass (``rdlmpc.views``, absent before issue 15)."""
+    cpu, first, last = sampler.whole("record", start)
     views: dict[str, str] = {}
     try:
         from mcap.reader import make_reader
@@ -202,7 +204,7 @@ def _print_recorder(sampler: CpuSampler, ticks: int, out: Path) -> None:
             views = next((dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "rdlmpc.views"), {})
     except Exception:  # noqa: BLE001 - no file, no summary: nothing to say
         pass
-    print(f"recorder, whole run: {cpu / max(ticks, 1) * 1e3:.3f} ms of CPU per tick ({cpu:.2f} s over {last - first:.1f} s "
+    print(f"recorder, first tick to exit: {cpu / max(ticks, 1) * 1e3:.3f} ms of CPU per tick ({cpu:.2f} s over {last - first:.1f} s "
           f"sampled, {ticks} ticks); view pass: " + (f"{views.get('seconds', '?')} s wall, {views.get('cpu_seconds', '?')} s "
                                                      f"CPU, {views.get('made')}" if views else "none (views made live)"))
 
@@ -274,7 +276,7 @@ def main() -> None:
                 start = t0 + res.ready_s + 0.25 * ticking
                 _print_cpu(*sampler.per_tick(start, start + 0.5 * ticking, float(np.mean(tw))), n,
                            float(np.mean(tw)) * 1e3)
-                _print_recorder(sampler, res.ticks, out)
+                _print_recorder(sampler, res.ticks, out, t0 + res.ready_s)
             size = out.stat().st_size if out.exists() else 0
             agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent-")]
             summ = summarise(str(out)) if out.exists() else None

@@ -22,6 +22,7 @@ from pathlib import Path
 from ..plant.system import ConfigError
 from ..agents.methods import Method
 from ..protocol.config import METHODS, MODES, PRESETS, RunConfig, load, preset
+from .views import add_parser as add_views_parser, command as views_command
 
 #: Exit codes: a wrong command line, config or input file; a run (or router) that failed.
 EXIT_USAGE = 2
@@ -384,11 +385,7 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--connect", help="router for --republish (default: an embedded one)")
     rp.add_argument("--zenoh-config", help="Zenoh JSON5 config file for --republish")
 
-    vw = sub.add_parser("views", help="a recording's JSON views (Foxglove) made afterwards: a file cut by SIGKILL, "
-                                      "or one the recorder closed without them (it says so)")
-    vw.add_argument("file")
-    vw.add_argument("--out", help="the complete copy to write (default: FILE's name with .views.mcap)")
-    vw.add_argument("--overwrite", action="store_true", help="replace --out if it exists (default: refuse)")
+    add_views_parser(sub)
     return ap
 
 
@@ -430,29 +427,8 @@ def _error(exc: BaseException | str, code: int) -> int:
 def _dispatch(args: argparse.Namespace) -> int:
     """Run the command ``args.cmd``; anything else is one of the nodes."""
     commands = {"run": _run, "compare": _compare, "simulate": _simulate, "replay": _replay, "config": _config_cmd,
-                "deploy": _deploy, "router": _router, "views": _views}
+                "deploy": _deploy, "router": _router, "views": lambda a: views_command(a, _recording)}
     return commands.get(args.cmd, _node)(args)
-
-
-def _views(args: argparse.Namespace) -> int:
-    """``rdlmpc views``: the recording copied with every JSON view (protocol.mcaplog.write_views)."""
-    from ..protocol.mcaplog import write_views
-
-    src = _recording(args.file, "views")
-    out = Path(args.out) if args.out else src.with_name(src.name.removesuffix(".mcap") + ".views.mcap")
-    if out.resolve() == src.resolve():
-        raise ConfigError(f"views: --out {out} is the recording itself: write the copy elsewhere")
-    if out.exists() and not args.overwrite:
-        raise ConfigError(f"views: {out} exists (--overwrite replaces it)")
-    _output_dir(str(out.parent), "--out")
-    try:
-        rec = write_views(src, out)
-    except ValueError as exc:  # ProtocolError: a file that is not an rdlmpc recording
-        raise ConfigError(f"views: {args.file}: {exc}") from None
-    if rec.failed is not None:
-        raise RunFailed(rec.failed)
-    print(f"wrote {out}: {rec.written} messages, {rec.views} views, {rec.rejected} rejected")
-    return 0
 
 
 def _replay(args: argparse.Namespace) -> int:

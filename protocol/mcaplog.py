@@ -8,7 +8,8 @@ Layout of a recording
   (the msgpack payload map) and ``<SCHEMA>.json`` (its JSON view);
 * per key expression, created on first use:
   - raw channel, topic = the Zenoh key, message_encoding ``msgpack``, holding
-    the payload bytes exactly as received (metadata ``valid=true``);
+    the payload bytes exactly as received (metadata ``valid=true``: it passed the
+    check at receipt, see Views; the strict decode's verdict is on ``/rejected``);
   - view channel :func:`view_topic` (``/link/0/estimate``, ``/plant/truth``: the key
     without ``rdlmpc/<run>/v1``, so a Foxglove layout works for every run; the run id is
     in the metadata and in the channel's ``view_of``), message_encoding ``json``:
@@ -17,10 +18,41 @@ Layout of a recording
   node as ``name``, ``event: detail`` as ``message``, a level from the event; and every
   node log record (:class:`~rdlmpc.protocol.messages.NodeLog`, a node's WARNING-and-above
   records, protocol/nodelog.py) there too, with its node, level, text, file and line;
-* payloads that fail strict decoding (or sit on a key that does not match
-  their type) go, still byte-exact, to a schema-less raw channel with the same
-  topic and metadata ``valid=false``, and a JSON note (key, reason, size) to
-  ``/rejected``. Nothing received is dropped.
+* payloads refused at receipt (a key no message is sent on, an envelope of another type,
+  run, link or node, more than :data:`MAX_PAYLOAD` bytes) and those that fail strict decoding
+  go, still byte-exact, to a schema-less raw channel with the same topic and metadata
+  ``valid=false``, and a JSON note (key, reason, size) to ``/rejected``; a payload that passed
+  the receipt check and fails the strict decode at close stays on its raw channel and gets
+  its note. Nothing received is dropped;
+* ``rdlmpc.views`` (metadata, at close): ``made`` (``all``, ``partial``, ``none``), ``views``,
+  ``without_view``, the command that makes the missing ones, the pass's ``seconds`` and
+  ``cpu_seconds``.
+
+Views
+-----
+During the run (``views="close"``, the recorder's) :meth:`McapRecorder.write` writes each
+payload as one raw record after a check that reads no further than its envelope: its key is
+one messages are sent on (parsed once per key), its first bytes are those every payload of
+the key's type, run and link or node begins with (:meth:`Message.wire_head`, one comparison),
+its tick reads (:func:`~rdlmpc.protocol.wire.wire_tick`: the lockstep ``log_time``), its size is
+at most :data:`MAX_PAYLOAD`. It is counted by type (``by_type``, what the recorder compares with
+the nodes' ``sent`` counts) and kept in memory. A payload that fails the check is strictly
+decoded there and then (rare: a malformed one is rejected with the decode's reason, a valid one
+gets its views at once). :meth:`McapRecorder.close` (or :meth:`McapRecorder.make_views` first,
+to pass a stop flag) decodes each kept payload strictly, in arrival order, and appends its views
+(and ``/log``, and the ``/rejected`` note of a body that does not decode) in chunks after the raw
+ones, with the raw record's times: MCAP allows chunks whose log times overlap, and the indexed
+readers (mcap's, Foxglove) merge them by log time. The views cost the same CPU as before, once
+the run is over, and the file keeps its guarantees: every raw record flushed at least once a
+second; every view of a complete run.
+
+The kept payloads may take :data:`VIEW_BUDGET` bytes; past it the recorder keeps none (all or
+none: views of a prefix would look complete) and the file closes with its raw records only,
+``made = none`` and a one-line warning. A file cut by SIGKILL has no views either. Both get
+theirs from ``rdlmpc views FILE`` (:func:`write_views`: a complete copy, every raw record with
+its views). ``views="live"`` makes each view as its raw record is written (the recorder before
+issue 15; ``rdlmpc views`` uses it); the live view (``rdlmpc run --live``) is a process of its own
+and needs neither.
 
 Times
 -----
@@ -46,132 +78,26 @@ import io
 import json
 import logging
 import os
-import struct
 import time
 from collections import Counter
-from dataclasses import dataclass, field
-from typing import IO, Any, Callable, Iterator, Mapping
+from typing import IO, Callable, Mapping
 
-import msgpack  # noqa: F401  (the raw channels are msgpack; kept explicit)
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap._chunk_builder import ChunkBuilder
-from mcap.data_stream import RecordBuilder
-from mcap.records import Chunk, Footer, Message as McapMessage, MessageIndex, Metadata, Channel, Statistics
-from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.opcode import Opcode
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from .keys import ROOT, VERSION_CHUNK, key_for, key_node, message_type_for_key, parse_key
-from .messages import Message, NodeLog, ProtocolError, RunEvent, decode_any
+from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
+from .mcapread import RunLog, raw_records, read_run, recorded_count
+from .mcapview import (LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, decode_checked, foxglove_level, lockstep_time,
+                       log_json, sim_time, tick_time, view_json, view_topic)
+from .messages import Message, NodeLog, ProtocolError, RunEvent
 from .wire import wire_tick
 
-__all__ = ["McapRecorder", "RunLog", "read_run", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA",
+__all__ = ["McapRecorder", "RunLog", "read_run", "recorded_count", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA",
            "decode_checked", "view_json", "log_json", "foxglove_level", "sim_time", "lockstep_time", "write_views",
            "raw_records", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
 
 log = logging.getLogger("rdlmpc")
 
-REJECTED_TOPIC = "/rejected"
-LOG_TOPIC = "/log"
-#: Foxglove's log message, as JSON Schema (https://docs.foxglove.dev/docs/sdk/schemas/log)
-LOG_SCHEMA = {
-    "title": "foxglove.Log",
-    "description": "A log message",
-    "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "title": "time", "description": "Timestamp of log message",
-                      "properties": {"sec": {"type": "integer", "minimum": 0},
-                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
-        "level": {"type": "integer", "title": "foxglove.LogLevel", "description": "Log level",
-                  "oneOf": [{"title": t, "const": i} for i, t in
-                            enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
-        "message": {"type": "string", "description": "Log message"},
-        "name": {"type": "string", "description": "Process or node name"},
-        "file": {"type": "string", "description": "Filename"},
-        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
-    },
-}
-LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
-#: run events that say something went wrong (the others are INFO)
-_WARNING_EVENTS = frozenset({"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised"})
-_ERROR_EVENTS = frozenset({"failed", "died"})
-
-
-def view_topic(key: str) -> str:
-    """The JSON view's topic of Zenoh key ``key``: ``/`` + the key after ``rdlmpc/<run>/v1``.
-
-    Stable across runs (a saved Foxglove layout keeps working); a key outside that layout
-    keeps its whole name.
-    """
-    parts = key.split("/")
-    if len(parts) > 3 and parts[0] == ROOT and parts[2] == VERSION_CHUNK:
-        return "/" + "/".join(parts[3:])
-    return "/" + key
-
-
-def decode_checked(key: str, payload: bytes, *, run: str | None = None, n_links: int | None = None) -> Message:
-    """The message of a sample received on ``key``; ProtocolError if it does not decode strictly or
-    does not belong on ``key`` (a message is valid only on its own key)."""
-    msg = decode_any(payload, run=run, n_links=n_links)
-    expected = key_for(msg)
-    if expected != key:
-        raise ProtocolError("key", f"expected {expected!r}, got {key!r}")
-    return msg
-
-
-def view_json(msg: Message) -> bytes:
-    """The JSON view of ``msg`` (its :meth:`to_json_dict`, NaN/Inf as null), as recorded on :func:`view_topic`."""
-    return json.dumps(msg.to_json_dict(), allow_nan=False).encode()
-
-
-def sim_time(sim_clock: tuple[int, float], k: int) -> int:
-    """Simulated time [ns] of tick ``k`` on the lockstep clock ``(t0_ns, Ts)`` (module notes: Times)."""
-    t0, Ts = sim_clock
-    return t0 + round(max(k, 0) * Ts * 1e9)
-
-
-def lockstep_time(sim_clock: tuple[int, float], msg: Message, newest: int | None) -> int:
-    """``log_time`` of ``msg`` on the lockstep clock, ``newest`` being the newest tick's time so far:
-    its tick's time; a node log record's never before ``newest`` (module notes: Times)."""
-    return _tick_time(sim_clock, type(msg), msg.k, newest)
-
-
-def _tick_time(sim_clock: tuple[int, float], cls: type[Message], k: int, newest: int | None) -> int:
-    t = sim_time(sim_clock, k)
-    return max(t, newest) if cls is NodeLog and newest is not None else t
-
-
-def log_json(msg: RunEvent | NodeLog, t_ns: int) -> bytes:
-    """A run event or a node's log record as a foxglove.Log (JSON, :data:`LOG_SCHEMA`), as recorded
-    on :data:`LOG_TOPIC`."""
-    if isinstance(msg, NodeLog):
-        level, text, file, line = foxglove_level(msg.level), msg.text, msg.file, msg.line
-    else:
-        # the counters shown as they read before they had their own field: ``stopped: {...}``
-        said = " ".join(p for p in (msg.detail, json.dumps(msg.counters) if msg.counters else "") if p)
-        level, text, file, line = _log_level(msg.event), f"{msg.event}: {said}" if said else msg.event, "", 0
-    return json.dumps({"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-                       "level": level, "message": text, "name": msg.node, "file": file, "line": line}).encode()
-
-
-def foxglove_level(levelno: int) -> int:
-    """foxglove.LogLevel of a Python logging level: a level between two named ones takes the lower."""
-    for floor, level in ((logging.CRITICAL, LOG_FATAL), (logging.ERROR, LOG_ERROR), (logging.WARNING, LOG_WARNING),
-                         (logging.INFO, LOG_INFO), (logging.DEBUG, LOG_DEBUG)):
-        if levelno >= floor:
-            return level
-    return 0  # UNKNOWN
-
-
-def _log_level(event: str) -> int:
-    if event in _ERROR_EVENTS or event.startswith("log.error"):
-        return LOG_ERROR
-    if event in _WARNING_EVENTS or event.startswith("log.warning"):
-        return LOG_WARNING
-    return LOG_INFO
-_MAGIC = b"\x89MCAP0\r\n"
 _PROFILE = ""  # no well-known profile fits (msgpack + json channels)
 _LIBRARY = "rdlmpc.protocol.mcaplog"
 
@@ -224,90 +150,6 @@ VIEWS_COMMAND = "rdlmpc views"
 _STOP_POLL = 256
 #: Views of a recording, ``rdlmpc.views`` metadata's ``made``: every raw record has its view, some, none.
 VIEWS_ALL, VIEWS_PARTIAL, VIEWS_NONE = "all", "partial", "none"
-
-_UNSEEN = object()  # a key not looked at yet (None: a key without a receipt check)
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
-_MESSAGE_FIXED = _MESSAGE_HEAD.size - 9  # a message record's length without its data
-
-
-class _Appender:
-    """Message records into mcap's Writer's open chunk, without its per-message Python.
-
-    ``Writer.add_message`` builds a record object and writes it field by field (about 4 µs a message
-    here, a third of the raw path, docs/performance.md); this writes the same bytes in one
-    ``struct.pack`` and updates the same statistics and message index, so the file is byte for byte
-    what ``add_message`` writes (``tests/test_mcaplog.py`` compares them). It reaches into the
-    Writer's private state (name-mangled attributes of mcap 1.x): :attr:`ok` is False when they are
-    not what it expects (another mcap), and the recorder then calls ``add_message``.
-    """
-
-    def __init__(self, writer: Writer, chunk_size: int) -> None:
-        self._writer, self._chunk_size = writer, chunk_size
-        self._stats = getattr(writer, "_Writer__statistics", None)
-        self._chunks = getattr(writer, "_Writer__chunk_builder", None)
-        rb = getattr(self._chunks, "record_writer", None)
-        self.ok = (isinstance(self._stats, Statistics) and type(self._chunks) is ChunkBuilder
-                   and type(rb) is RecordBuilder and isinstance(getattr(rb, "_buffer", None), io.BytesIO))
-
-    def add(self, cid: int, seq: int, log_time: int, publish_time: int, data: bytes) -> None:
-        st, cb = self._stats, self._chunks
-        assert st is not None and cb is not None
-        # Writer.add_message's statistics
-        if st.message_count == 0 or log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[cid] += 1
-        st.message_count += 1
-        # ChunkBuilder.add_message's chunk times and message index, then Message.write's bytes
-        if cb.num_messages == 0 or log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        buf = cb.record_writer._buffer
-        index = cb.message_indices.get(cid)
-        if index is None:
-            index = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
-        index.records.append((log_time, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), cid, seq, log_time, publish_time))
-        buf.write(data)
-        if buf.tell() > self._chunk_size:  # Writer.__maybe_finalize_chunk
-            self._writer.flush()
-
-
-class _Receipt:
-    """What every valid payload on one key begins with (:meth:`Message.wire_head`), and the bytes
-    after its tick (the link or node its key names), for the check at receipt."""
-
-    __slots__ = ("cls", "head", "after")
-
-    def __init__(self, cls: type[Message], head: bytes, after: bytes) -> None:
-        self.cls, self.head, self.after = cls, head, after
-
-
-def _receipt_for(key: str, run: str | None, n_links: int | None) -> _Receipt | None:
-    """The receipt check of ``key``; None for a key no valid message of run ``run`` is sent on (the
-    strict decode's to reject, with its reason)."""
-    try:
-        info = parse_key(key, run)
-        cls = message_type_for_key(key)
-        node = key_node(key)
-    except ProtocolError:
-        return None
-    if cls is None:
-        return None
-    pack = msgpack.Packer(use_bin_type=True).pack
-    if node is not None:  # heartbeats, events, log records: their node follows the tick
-        after = pack("node") + pack(node)
-    elif info.link is not None:  # a link's (or the central controller's, -1) data: its link follows the tick
-        if n_links is not None and info.link >= n_links:
-            return None
-        after = pack("link") + pack(info.link)
-    else:  # the plant's truth and stats
-        after = b""
-    return _Receipt(cls, cls.wire_head(info.run), after)
-
 
 class McapRecorder:
     """Record the samples of a run to an MCAP file, as received.
@@ -377,38 +219,29 @@ class McapRecorder:
         checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
         self.path = os.fspath(path)
         self.compression = compression
-        self._run = run
-        self._n_links = n_links
-        self._flush_interval = flush_interval
-        self._fsync = fsync
-        self._sim_clock = sim_clock
-        self._sim_now: int | None = None  # the newest tick's simulated time (ns), for samples without one
+        self._run, self._n_links = run, n_links
+        self._flush_interval, self._fsync = flush_interval, fsync
+        # the newest tick's simulated time (ns), for samples without one
+        self._sim_clock, self._sim_now = sim_clock, None
         self._file: IO[bytes] = open(self.path, "wb")
-        self._writer = Writer(
-            self._file,
-            chunk_size=chunk_size,
-            compression=_COMPRESSION[compression],
-        )
-        self._appender = _Appender(self._writer, chunk_size)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+        self._appender = Appender(self._writer, chunk_size)
         self._writer.start(profile=_PROFILE, library=_LIBRARY)
         self._schemas: dict[type, tuple[int, int]] = {}
         self._channels: dict[tuple[str, str], int] = {}  # (kind, topic) -> id
         self._seq: Counter[int] = Counter()
-        self._receipts: dict[str, _Receipt | None] = {}
-        self.live_views = views == "live"
-        self._view_budget = view_budget
-        #: the raw records waiting for their views (key, payload, log time, publish time); None once
-        #: over the budget
+        self._receipts: dict[str, Receipt | None] = {}
+        self.live_views, self._view_budget = views == "live", view_budget
+        #: (key, payload, log time, publish time) of the raw records waiting for their views; None past the budget
         self._kept: list[tuple[str, bytes, int, int]] | None = [] if views == "close" else None
-        self._kept_bytes = 0
-        self._views_made: str | None = None
+        self._kept_bytes, self._views_made = 0, None  # the payloads' bytes (and overhead); make_views's verdict
         self.counts: Counter[str] = Counter()  # messages per channel topic
         self.written = 0
         #: messages written, by type name (what the recorder compares with the nodes' ``sent.*``)
         self.by_type: Counter[str] = Counter()
         self.rejected = 0
-        self.views = 0  #: raw records with their view written
-        self.rejected_late = 0  #: of ``rejected``: raw records the close-time pass found invalid
+        #: raw records with their view written; of ``rejected``, those the close-time pass found invalid
+        self.views = self.rejected_late = 0
         self.io_errors = 0
         self.last_error: str = ""
         self.failed: str | None = None  #: the first I/O failure, one line (see the class notes)
@@ -544,9 +377,9 @@ class McapRecorder:
     def _received(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
         """The raw path: write and keep ``payload`` if its envelope is what its key's type, run and
         link or node say, and its tick reads; False (nothing written) for the strict path to judge."""
-        rc = self._receipts.get(key, _UNSEEN)
-        if rc is _UNSEEN:
-            rc = self._receipts[key] = _receipt_for(key, self._run, self._n_links)
+        rc = self._receipts.get(key, UNSEEN)
+        if rc is UNSEEN:
+            rc = self._receipts[key] = receipt_for(key, self._run, self._n_links)
         if rc is None or not payload.startswith(rc.head):  # type: ignore[union-attr]
             return False
         tick = wire_tick(payload, len(rc.head))  # type: ignore[union-attr]
@@ -554,7 +387,7 @@ class McapRecorder:
             return False
         cls = rc.cls  # type: ignore[union-attr]
         if self._sim_clock is not None:
-            log_time = _tick_time(self._sim_clock, cls, tick[0], self._sim_now)
+            log_time = tick_time(self._sim_clock, cls, tick[0], self._sim_now)
             self._sim_now = max(self._sim_now or log_time, log_time)
         self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
         self.written += 1
@@ -756,200 +589,6 @@ class McapRecorder:
                 self._file.close()
             except OSError as exc:  # the buffer's last bytes did not fit either
                 self._fail(exc)
-
-
-# ------------------------------------------------------------------------------
-# Reading
-# ------------------------------------------------------------------------------
-
-
-@dataclass
-class RunLog:
-    """Everything recovered from one recording.
-
-    Attributes
-    ----------
-    metadata : dict[str, dict[str, str]]
-    messages : list of (key, received_ns, Message)
-        Valid samples in file order, decoded with the current definitions, with the
-        recorder's receive time (the record's ``publish_time``).
-    counts : dict[str, int]
-        Messages per channel topic (raw keys, views such as ``/link/0/estimate``,
-        ``/log``, ``/rejected``).
-    truncated : bool
-        The file has no footer (recorder killed); read linearly.
-    lost_bytes : int
-        Bytes after the last complete record (0 if not truncated).
-    undecodable : int
-        Raw samples that do not decode (recorded as rejected, or failing now).
-    rejected : list of (key, received_ns, bytes)
-        Those raw payloads.
-    """
-
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    messages: list[tuple[str, int, Message]] = field(default_factory=list)
-    counts: dict[str, int] = field(default_factory=dict)
-    truncated: bool = False
-    lost_bytes: int = 0
-    undecodable: int = 0
-    rejected: list[tuple[str, int, bytes]] = field(default_factory=list)
-
-    def of_type(self, cls: type[Message]) -> list[tuple[str, int, Message]]:
-        """The messages of one type."""
-        return [m for m in self.messages if type(m[2]) is cls]
-
-
-def _is_raw(channel: Channel) -> bool:
-    return channel.message_encoding == MessageEncoding.MessagePack and not channel.topic.startswith("/")
-
-
-def _collect(log: RunLog, channel: Channel, log_time: int, data: bytes) -> None:
-    log.counts[channel.topic] = log.counts.get(channel.topic, 0) + 1
-    if not _is_raw(channel):
-        return
-    if channel.metadata.get("valid") == "false":
-        log.rejected.append((channel.topic, log_time, bytes(data)))
-        return
-    try:
-        msg = decode_any(bytes(data))
-    except ProtocolError:
-        log.rejected.append((channel.topic, log_time, bytes(data)))
-        return
-    log.messages.append((channel.topic, log_time, msg))
-
-
-def _last_complete_record(data: bytes) -> tuple[int, bool]:
-    """End offset of the last complete top-level record, and whether a footer was seen."""
-    pos = len(_MAGIC)
-    n = len(data)
-    while pos + 9 <= n:
-        opcode = data[pos]
-        length = int.from_bytes(data[pos + 1 : pos + 9], "little")
-        end = pos + 9 + length
-        if end > n:
-            break
-        pos = end
-        if opcode == Opcode.FOOTER:  # the closing magic follows
-            return pos, pos + len(_MAGIC) <= n and data[pos : pos + 8] == _MAGIC
-    return pos, False
-
-
-def _read_linear(data: bytes, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
-    # Frame the top-level records by hand first: the mcap stream reader raises
-    # on the first short read and cannot tell us where the good part ends.
-    end, complete = _last_complete_record(data)
-    log.truncated = not complete
-    log.lost_bytes = 0 if complete else len(data) - end
-    channels: dict[int, Channel] = {}
-    reader = StreamReader(io.BytesIO(data[:end]), skip_magic=False, emit_chunks=True)
-    records: Iterator[Any] = reader.records
-    while True:
-        try:
-            record = next(records)
-        except StopIteration:
-            break
-        except McapError:  # EndOfFile after the last complete record
-            break
-        except Exception:  # noqa: BLE001 - a damaged record: keep what came before
-            log.truncated = True
-            break
-        try:
-            batch = breakup_chunk(record) if isinstance(record, Chunk) else [record]
-        except Exception:  # noqa: BLE001 - a damaged chunk: keep what came before
-            log.truncated = True
-            break
-        for r in batch:
-            if isinstance(r, Channel):
-                channels[r.id] = r
-            elif isinstance(r, McapMessage):
-                ch = channels.get(r.channel_id)
-                if ch is not None:
-                    sink(ch, r)
-            elif isinstance(r, Metadata):
-                log.metadata[r.name] = dict(r.metadata)
-        if isinstance(record, Footer):
-            break
-
-
-def read_run(path: str | os.PathLike) -> RunLog:
-    """Read a recording, including one cut short by a killed recorder.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-
-    Returns
-    -------
-    RunLog
-
-    Notes
-    -----
-    A complete file is read with the indexed ``mcap.reader.make_reader``; if
-    that fails (no footer/summary) the file is read linearly and every message
-    in every complete chunk is returned.
-    """
-    log = RunLog()
-    _read(path, log, lambda channel, message: _collect(log, channel, message.publish_time, message.data))
-    log.undecodable = len(log.rejected)
-    return log
-
-
-def raw_records(path: str | os.PathLike) -> tuple[RunLog, list[tuple[str, int, int, bytes]]]:
-    """The raw records of a recording, complete or cut short, in file order: ``(key, log_time,
-    publish_time, payload)``, valid or not, nothing decoded; and a :class:`RunLog` with the file's
-    metadata and whether it was truncated (no messages)."""
-    log = RunLog()
-    out: list[tuple[str, int, int, bytes]] = []
-
-    def sink(channel: Channel, message: Any) -> None:
-        if _is_raw(channel):
-            out.append((channel.topic, message.log_time, message.publish_time, bytes(message.data)))
-
-    _read(path, log, sink)
-    return log, out
-
-
-def _read(path: str | os.PathLike, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
-    with open(path, "rb") as f:
-        head = f.read(len(_MAGIC))
-        if len(head) < len(_MAGIC):
-            if _MAGIC.startswith(head):  # killed before the header was written
-                log.truncated = True
-                log.lost_bytes = len(head)
-                return
-        if head != _MAGIC:
-            raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
-        f.seek(0)
-        seen: list[tuple[Channel, Any]] = []
-        try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            if summary is None:
-                raise McapError("no summary")
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                seen.append((channel, message))
-            metadata = {md.name: dict(md.metadata) for md in reader.iter_metadata()}
-        except Exception:  # noqa: BLE001 - truncated/corrupt: fall back (nothing given to `sink` yet)
-            f.seek(0)
-            _read_linear(f.read(), log, sink)
-            return
-    for channel, message in seen:
-        sink(channel, message)
-    log.metadata.update(metadata)
-
-
-def recorded_count(path: str | os.PathLike, topic: str) -> int | None:
-    """Messages recorded on raw channel ``topic``, from a finished file's summary (cheap: no message is
-    read); None when the file has no summary (the recorder did not close it)."""
-    try:
-        with open(path, "rb") as f:
-            summary = make_reader(f).get_summary()
-    except Exception:  # noqa: BLE001 - not MCAP, truncated, unreadable: no summary to trust
-        return None
-    if summary is None or summary.statistics is None:
-        return None
-    counts = summary.statistics.channel_message_counts
-    return sum(counts.get(cid, 0) for cid, ch in summary.channels.items() if ch.topic == topic and _is_raw(ch))
 
 
 def write_views(src: str | os.PathLike, dst: str | os.PathLike) -> McapRecorder:
