@@ -287,3 +287,33 @@ def test_a_nodes_warning_is_in_the_recording_as_a_foxglove_log(recording: Path) 
     line = next(x for x in format_summary(s).splitlines() if x.startswith("node logs:"))
     assert line.startswith(f"node logs: {warnings} warning{'' if warnings == 1 else 's'}, ")
     assert s.lost_messages == 0  # node logs are outside the delivery count
+
+
+@pytest.mark.timeout(240)
+def test_the_recorder_wrote_raw_records_during_the_run_and_every_view_at_close(recording: Path) -> None:
+    """Every message of a real run passed the recorder's receipt check (no view was written before the last
+    raw record of a valid message: the views come after them, from the close-time pass); there is one view
+    per valid raw record (``rdlmpc.views``: all); the malformed input is kept on the invalid channel with
+    its /rejected note; the file reads with the official reader in log-time order, CRCs checked, although
+    the views' chunks overlap the raw ones in log time."""
+    log = read_run(str(recording))
+    views = log.metadata["rdlmpc.views"]
+    assert views["made"] == "all" and views["views"] == str(len(log.messages)) and views["without_view"] == "0"
+    assert [p for _k, _t, p in log.rejected] == [BAD_CONTROL]
+    last_raw = first_view = None
+    n_views = 0
+    with open(recording, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        for i, (_s, ch, m) in enumerate(reader.iter_messages(log_time_order=False)):
+            if ch.metadata.get("valid") == "true":
+                last_raw = i
+            elif "view_of" in ch.metadata:
+                first_view = i if first_view is None else first_view
+                n_views += 1
+        times = [m.log_time for _s, _c, m in reader.iter_messages(log_time_order=True)]
+    assert n_views == len(log.messages) and last_raw < first_view
+    assert times == sorted(times)
+    with open(recording, "rb") as f:
+        notes = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=["/rejected"])]
+    assert notes == [{"key": link_key(log.metadata["rdlmpc.config"]["run"], 0, "control"),
+                      "reason": "Message: expected a map, got array", "size": len(BAD_CONTROL)}]
