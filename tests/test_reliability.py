@@ -243,6 +243,14 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
     print(f"recorder killed at tick {killed_at[0]}; the plant ran {res.ticks} ticks; recovered "
           f"{len(recovered)} ticks, {s.lost_bytes} bytes after the last complete record lost")
     assert len(recovered) <= res.ticks
+    # the views are made at close: the killed file has none, `rdlmpc views` writes a copy with every one
+    assert log.counts.get("/plant/stats", 0) == 0
+    v = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "views", str(out)], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT)
+    assert v.returncode == 0, v.stderr[-3000:]
+    copy = read_run(str(out.with_name("killed.views.mcap")))
+    assert [(k, t, m.encode()) for k, t, m in copy.messages] == [(k, t, m.encode()) for k, t, m in log.messages]
+    assert copy.metadata["rdlmpc.views"]["made"] == "all" and copy.counts["/plant/stats"] == len(recovered)
 
 
 # ----------------------------------------------------------------------------------------------
