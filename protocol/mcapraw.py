@@ -27,6 +27,16 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, s
 _MESSAGE_FIXED = _MESSAGE_HEAD.size - 9  # a message record's length without its data
 
 
+class _Index(MessageIndex):
+    """A chunk's message index of one channel, written in one ``struct.pack`` (``MessageIndex.write``
+    writes each entry's two numbers by two calls: a fifth of the raw path's cost); the same bytes."""
+
+    def write(self, stream: RecordBuilder) -> None:
+        flat = [v for entry in self.records for v in entry]
+        stream.write(struct.pack(f"<BQHI{len(flat)}Q", Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), self.channel_id,
+                                 8 * len(flat), *flat))
+
+
 class Appender:
     """Message records into mcap's Writer's open chunk, without its per-message Python.
 
@@ -64,7 +74,7 @@ class Appender:
         buf = cb.record_writer._buffer
         index = cb.message_indices.get(cid)
         if index is None:
-            index = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
+            index = cb.message_indices[cid] = _Index(channel_id=cid, records=[])
         index.records.append((log_time, buf.tell()))
         cb.num_messages += 1
         buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), cid, seq, log_time, publish_time))
