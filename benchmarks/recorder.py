@@ -1,6 +1,6 @@
 """Where the recorder's CPU per message goes, replaying the raw messages of a recording in one process.
 
-    python benchmarks/recorder.py RUN.mcap [--reps 3]
+    python benchmarks/recorder.py RUN.mcap [--reps 3] [--writers]
 
 Each repetition writes every raw (msgpack) message of ``RUN.mcap`` through ``McapRecorder.write`` into a
 scratch file, as the recorder node does with what it receives, both ways, alternated:
@@ -13,7 +13,9 @@ scratch file, as the recorder node does with what it receives, both ways, altern
 
 then times the pieces alone on the same messages: the strict decode, the JSON view, msgpack's unpack by
 itself, the receipt check's envelope comparison. CPU time (``time.process_time``) per message, median
-over the repetitions; no Zenoh. docs/performance.md.
+over the repetitions; no Zenoh. ``--writers`` also times the message records alone, mcap's
+``Writer.add_message`` against the recorder's ``Appender``, per compression, with the file's size.
+docs/performance.md.
 """
 
 from __future__ import annotations
@@ -26,8 +28,10 @@ from pathlib import Path
 import msgpack
 import numpy as np
 from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 
 from rdlmpc.protocol.mcaplog import McapRecorder, decode_checked, view_json
+from rdlmpc.protocol.mcapraw import Appender
 
 MSGPACK = "msgpack"  # the raw channels' message encoding (protocol/mcaplog.py)
 
@@ -38,10 +42,40 @@ def raw_messages(path: Path) -> list[tuple[str, bytes, int]]:
                 if ch.message_encoding == MSGPACK]
 
 
+def writers(raw: list[tuple[str, bytes, int]], reps: int, tmp: Path) -> None:
+    """The message records alone: one channel per key, every raw message, finished file; both ways alternated."""
+    print(f"\nmessage records alone, {len(raw)} messages, 256 KiB chunks; CPU per message [us], median of {reps}")
+    for comp in (CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE):
+        per: dict[str, list[float]] = {"Writer.add_message": [], "Appender": []}
+        size = 0
+        for _ in range(reps):
+            for name in per:
+                with (tmp / "w.mcap").open("wb") as f:
+                    w = Writer(f, chunk_size=256 * 1024, compression=comp)
+                    app = Appender(w, 256 * 1024)
+                    assert app.ok
+                    w.start()
+                    schema = w.register_schema("x", "jsonschema", b"{}")
+                    chans: dict[str, int] = {}
+                    t0 = time.process_time()
+                    for key, data, t in raw:
+                        cid = chans.get(key) or chans.setdefault(key, w.register_channel(key, MSGPACK, schema))
+                        if name == "Appender":
+                            app.add(cid, 0, t, t, data)
+                        else:
+                            w.add_message(cid, t, data, t)
+                    w.finish()
+                    per[name].append(time.process_time() - t0)
+                size = (tmp / "w.mcap").stat().st_size
+        print(f"  {comp.name.lower():5s} " + "  ".join(f"{n} {np.median(v) / len(raw) * 1e6:6.2f}" for n, v in per.items())
+              + f"  file {size / 1024:.0f} KiB")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("recording", type=Path)
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--writers", action="store_true", help="also time the message records alone, both ways")
     args = ap.parse_args()
     if not args.recording.is_file():
         ap.error(f"{args.recording}: no such recording")
@@ -95,6 +129,9 @@ def main() -> None:
     for name, v in per.items():
         us = np.array(v) / len(raw) * 1e6
         print(f"{name:>26s} {np.median(us):8.1f} {us.min():8.1f} {us.max():8.1f}")
+    if args.writers:
+        with tempfile.TemporaryDirectory() as tmp:
+            writers(raw, args.reps, Path(tmp))
 
 
 if __name__ == "__main__":
