@@ -123,15 +123,13 @@ def _endpoints(endpoints: list[str] | None, flag: str) -> None:
             raise ConfigError(f"{flag}: {ep!r}: {_one_line(str(exc))}") from None
 
 
-#: The first bytes of every MCAP file (``mcap`` spec: magic).
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_MCAP_MAGIC = b"\x89MCAP0\r\n"  #: the first bytes of every MCAP file (``mcap`` spec: magic)
 
 
 def _recording(path: str, cmd: str = "replay") -> Path:
     """A file that is (the start of) an MCAP recording, or a one-line ConfigError saying what it is."""
     p = _input_file(path, cmd)
-    size = p.stat().st_size
-    if size == 0:
+    if p.stat().st_size == 0:
         raise ConfigError(f"{cmd}: {path} is empty (0 bytes), not an MCAP recording")
     with open(p, "rb") as f:
         head = f.read(len(_MCAP_MAGIC))
@@ -187,11 +185,11 @@ def _load_any(path: str) -> RunConfig:
     return load(path)
 
 
-def _node_common(p: argparse.ArgumentParser) -> None:
+def _node_common(p: argparse.ArgumentParser, hosts: bool = False) -> None:
     p.add_argument("--config", required=True, help="the run's config (TOML, or the launcher's config.json)")
     p.add_argument("--run", required=True, help="run id (the Zenoh namespace)")
     p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file to start from (TLS, access control)")
+    p.add_argument("--zenoh-config", nargs="+" if hosts else None, help="Zenoh JSON5 config file(s) to start from")
 
 
 #: What ``replay --plot --format`` and ``replay --export`` write.
@@ -297,6 +295,8 @@ def parser() -> argparse.ArgumentParser:
                         f"{LIVE_PORT}), read-only; needs the `live` extra (pip install 'rdlmpc[live]')")
     r.add_argument("--live-host", default=LIVE_HOST, metavar="HOST",
                    help=f"address the live view listens on (default {LIVE_HOST}: this machine only)")
+    r.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="opt-in: K agents to an OS process, "
+                   "each with its own Zenoh session and loop (default 1: one each; docs/performance.md)")
     r.add_argument("--quiet", action="store_true")
 
     s = sub.add_parser("simulate", help="the in-process reference loop (no network)")
@@ -307,12 +307,14 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float)
     s.add_argument("--seed", type=int)
 
-    for role, text in (("agent", "one link's agent"), ("plant", "the plant"), ("central", "the C-MPC controller"),
-                       ("record", "the MCAP recorder"), ("live", "the live view (Foxglove WebSocket)")):
+    for role, text in (("agent", "one link's agent"), ("agents", "several links' agents in one process"),
+                       ("plant", "the plant"), ("central", "the C-MPC controller"), ("record", "the MCAP recorder"),
+                       ("live", "the live view (Foxglove WebSocket)")):
         p = sub.add_parser(role, help=f"run {text} alone against a router")
-        _node_common(p)
-        if role == "agent":
-            p.add_argument("--link", type=int, required=True)
+        _node_common(p, hosts=role == "agents")
+        if role in ("agent", "agents"):  # agents: one process for several links (launch/hosts.py)
+            p.add_argument("--links" if role == "agents" else "--link", type=int, required=True,
+                           nargs="+" if role == "agents" else None)
         if role == "record":
             p.add_argument("--out", required=True)
         if role == "live":
@@ -384,7 +386,6 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
     rp.add_argument("--connect", help="router for --republish (default: an embedded one)")
     rp.add_argument("--zenoh-config", help="Zenoh JSON5 config file for --republish")
-
     add_views_parser(sub)
     return ap
 
@@ -481,10 +482,14 @@ def _node(args: argparse.Namespace) -> int:
 
     _die_with_launcher()
 
-    _zenoh_config(args.zenoh_config)
+    for path in args.zenoh_config if isinstance(args.zenoh_config, list) else [args.zenoh_config]:
+        _zenoh_config(path)
     _endpoints([args.connect], "--connect")
     cfg = _load_any(args.config)
     connect = [args.connect]
+    if args.cmd == "agents":
+        from .hosts import run_hosts
+        return run_hosts(cfg, args.links, args.run, connect, args.zenoh_config)
     if args.cmd == "agent":
         from ..agents.node import run_agent
 
@@ -530,7 +535,7 @@ def _run(args: argparse.Namespace) -> int:
         res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
                      progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite,
                      deploy=Path(args.deploy) if args.deploy else None, strict_realtime=args.strict_realtime,
-                     live=live)
+                     live=live, agents_per_process=args.agents_per_process)
     except RuntimeError as exc:  # the embedded router could not listen (EmbeddedRouter, after its attempts)
         if "could not open a Zenoh router" not in str(exc):
             raise
