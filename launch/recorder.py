@@ -116,6 +116,9 @@ RECORDER_IO_FAILED = 3
 LINGER = 3.0
 #: Longest sleep of the recording loop between two drains when nothing arrives [s].
 IDLE = 0.25
+#: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
+#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes).
+DRAIN_BATCH = 0.01
 #: How long the recorder waits for its own ``stopped`` event to come back and be written [s],
 #: and its poll meanwhile.
 OWN_STOP_WAIT = 2.0
@@ -201,7 +204,8 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
                         expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
 
         def idle(timeout: float) -> None:
-            wake.wait(timeout)
+            if wake.wait(timeout):
+                time.sleep(DRAIN_BATCH)
             wake.clear()
             rec.maybe_flush()
             tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
