@@ -24,6 +24,11 @@ a tick's CPU goes, without instrumenting anything. The sampler thread itself (re
 thread of every process: ~1 ms of CPU per tick at N = 32, 2 ms at N = 64) is shown apart and
 not counted.
 
+With ``--cpu`` it also prints the recorder's CPU from the first tick to its exit (its samples from the
+first tick to its last: the ticks, the backlog it wrote after them, the close-time view pass and the
+close; not its start-up) per tick, and the
+view pass's own wall and CPU time as the file's ``rdlmpc.views`` metadata gives them.
+
 ``--agents-per-process K1 K2 ...`` runs every N once per K, alternated (``rdlmpc run
 --agents-per-process K``: K agents to a host process; 1 is one process per agent). The CPU rows of
 the agents are then per agent (a host's CPU over its agents), and the RSS columns give the largest
@@ -206,6 +211,33 @@ class CpuSampler:
                 for (role, kind), v in b[1].items()]
         return sorted(rows, key=lambda r: (r[0], -r[3])), b[0] - a[0], ticks
 
+    def whole(self, role: str, start: float) -> tuple[float, float, float]:
+        """``role``'s CPU [s] (every thread) from its first snapshot at or after ``start`` to
+        its last, and their times: for the recorder from the first tick, the run and its close, but the
+        last second before it exits. ``start`` is wall-clock seconds, like the snapshots."""
+        seen = [(t, sum(v for (r, _k), v in cpu.items() if r == role)) for t, cpu, procs in self.snaps
+                if procs.get(role) and t >= start]
+        if len(seen) < 2:
+            return float("nan"), float("nan"), float("nan")
+        return seen[-1][1] - seen[0][1], seen[0][0], seen[-1][0]
+
+
+def _print_recorder(sampler: CpuSampler, ticks: int, out: Path, start: float) -> None:
+    """The recorder's CPU from the first tick (``start``) to its exit (ticking, backlog, views, close) per tick,
+    and what the file says of its view pass (``rdlmpc.views``, absent before issue 15)."""
+    cpu, first, last = sampler.whole("record", start)
+    views: dict[str, str] = {}
+    try:
+        from mcap.reader import make_reader
+
+        with out.open("rb") as f:
+            views = next((dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "rdlmpc.views"), {})
+    except Exception:  # noqa: BLE001 - no file, no summary: nothing to say
+        pass
+    print(f"recorder, first tick to exit: {cpu / max(ticks, 1) * 1e3:.3f} ms of CPU per tick ({cpu:.2f} s over {last - first:.1f} s "
+          f"sampled, {ticks} ticks); view pass: " + (f"{views.get('seconds', '?')} s wall, {views.get('cpu_seconds', '?')} s "
+                                                     f"CPU, {views.get('made')}" if views else "none (views made live)"))
+
 
 def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int, n: int | str) -> None:
     if not rows:
@@ -287,8 +319,10 @@ def main() -> None:
                              agents_per_process=per)
             tw = np.array(res.tick_walls)
             if args.cpu and out.exists():
-                _print_cpu(*sampler.per_tick([t / 1e9 for _, t, m in read_run(out).messages
-                                              if isinstance(m, PlantStats)]), f"{n}, K = {per}")
+                ends = [t / 1e9 for _, t, m in read_run(out).messages if isinstance(m, PlantStats)]
+                _print_cpu(*sampler.per_tick(ends), f"{n}, K = {per}")
+                if ends:
+                    _print_recorder(sampler, res.ticks, out, min(ends))
             size = out.stat().st_size if out.exists() else 0
             agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent")]  # agent-i, agents-i-j
             summ = summarise(str(out)) if out.exists() else None

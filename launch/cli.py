@@ -22,6 +22,7 @@ from pathlib import Path
 from ..plant.system import ConfigError
 from ..agents.methods import Method
 from ..protocol.config import METHODS, MODES, PRESETS, RunConfig, load, preset
+from .views import add_parser as add_views_parser, command as views_command
 
 #: Exit codes: a wrong command line, config or input file; a run (or router) that failed.
 EXIT_USAGE = 2
@@ -122,21 +123,19 @@ def _endpoints(endpoints: list[str] | None, flag: str) -> None:
             raise ConfigError(f"{flag}: {ep!r}: {_one_line(str(exc))}") from None
 
 
-#: The first bytes of every MCAP file (``mcap`` spec: magic).
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_MCAP_MAGIC = b"\x89MCAP0\r\n"  #: the first bytes of every MCAP file (``mcap`` spec: magic)
 
 
-def _recording(path: str) -> Path:
+def _recording(path: str, cmd: str = "replay") -> Path:
     """A file that is (the start of) an MCAP recording, or a one-line ConfigError saying what it is."""
-    p = _input_file(path, "replay")
-    size = p.stat().st_size
-    if size == 0:
-        raise ConfigError(f"replay: {path} is empty (0 bytes), not an MCAP recording")
+    p = _input_file(path, cmd)
+    if p.stat().st_size == 0:
+        raise ConfigError(f"{cmd}: {path} is empty (0 bytes), not an MCAP recording")
     with open(p, "rb") as f:
         head = f.read(len(_MCAP_MAGIC))
     # A prefix of the magic is a recorder killed before its header: read_run reports it as truncated.
     if not _MCAP_MAGIC.startswith(head) and head != _MCAP_MAGIC:
-        raise ConfigError(f"replay: {path} is not an MCAP file (it does not start with the MCAP magic bytes)")
+        raise ConfigError(f"{cmd}: {path} is not an MCAP file (it does not start with the MCAP magic bytes)")
     return p
 
 
@@ -387,6 +386,7 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
     rp.add_argument("--connect", help="router for --republish (default: an embedded one)")
     rp.add_argument("--zenoh-config", help="Zenoh JSON5 config file for --republish")
+    add_views_parser(sub)
     return ap
 
 
@@ -428,7 +428,7 @@ def _error(exc: BaseException | str, code: int) -> int:
 def _dispatch(args: argparse.Namespace) -> int:
     """Run the command ``args.cmd``; anything else is one of the nodes."""
     commands = {"run": _run, "compare": _compare, "simulate": _simulate, "replay": _replay, "config": _config_cmd,
-                "deploy": _deploy, "router": _router}
+                "deploy": _deploy, "router": _router, "views": lambda a: views_command(a, _recording)}
     return commands.get(args.cmd, _node)(args)
 
 

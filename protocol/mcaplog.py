@@ -8,7 +8,8 @@ Layout of a recording
   (the msgpack payload map) and ``<SCHEMA>.json`` (its JSON view);
 * per key expression, created on first use:
   - raw channel, topic = the Zenoh key, message_encoding ``msgpack``, holding
-    the payload bytes exactly as received (metadata ``valid=true``);
+    the payload bytes exactly as received (metadata ``valid=true``: it passed the
+    check at receipt, see Views; the strict decode's verdict is on ``/rejected``);
   - view channel :func:`view_topic` (``/link/0/estimate``, ``/plant/truth``: the key
     without ``rdlmpc/<run>/v1``, so a Foxglove layout works for every run; the run id is
     in the metadata and in the channel's ``view_of``), message_encoding ``json``:
@@ -17,10 +18,41 @@ Layout of a recording
   node as ``name``, ``event: detail`` as ``message``, a level from the event; and every
   node log record (:class:`~rdlmpc.protocol.messages.NodeLog`, a node's WARNING-and-above
   records, protocol/nodelog.py) there too, with its node, level, text, file and line;
-* payloads that fail strict decoding (or sit on a key that does not match
-  their type) go, still byte-exact, to a schema-less raw channel with the same
-  topic and metadata ``valid=false``, and a JSON note (key, reason, size) to
-  ``/rejected``. Nothing received is dropped.
+* payloads refused at receipt (a key no message is sent on, an envelope of another type,
+  run, link or node, more than :data:`MAX_PAYLOAD` bytes) and those that fail strict decoding
+  go, still byte-exact, to a schema-less raw channel with the same topic and metadata
+  ``valid=false``, and a JSON note (key, reason, size) to ``/rejected``; a payload that passed
+  the receipt check and fails the strict decode at close stays on its raw channel and gets
+  its note. Nothing received is dropped;
+* ``rdlmpc.views`` (metadata, at close): ``made`` (``all``, ``partial``, ``none``), ``views``,
+  ``without_view``, the command that makes the missing ones, the pass's ``seconds`` and
+  ``cpu_seconds``.
+
+Views
+-----
+During the run (``views="close"``, the recorder's) :meth:`McapRecorder.write` writes each
+payload as one raw record after a check that reads no further than its envelope: its key is
+one messages are sent on (parsed once per key), its first bytes are those every payload of
+the key's type, run and link or node begins with (:meth:`Message.wire_head`, one comparison),
+its tick reads (:func:`~rdlmpc.protocol.wire.wire_tick`: the lockstep ``log_time``), its size is
+at most :data:`MAX_PAYLOAD`. It is counted by type (``by_type``, what the recorder compares with
+the nodes' ``sent`` counts) and kept in memory. A payload that fails the check is strictly
+decoded there and then (rare: a malformed one is rejected with the decode's reason, a valid one
+gets its views at once). :meth:`McapRecorder.close` (or :meth:`McapRecorder.make_views` first,
+to pass a stop flag) decodes each kept payload strictly, in arrival order, and appends its views
+(and ``/log``, and the ``/rejected`` note of a body that does not decode) in chunks after the raw
+ones, with the raw record's times: MCAP allows chunks whose log times overlap, and the indexed
+readers (mcap's, Foxglove) merge them by log time. The views cost the same CPU as before, once
+the run is over, and the file keeps its guarantees: every raw record flushed at least once a
+second; every view of a complete run.
+
+The kept payloads may take :data:`VIEW_BUDGET` bytes; past it the recorder keeps none (all or
+none: views of a prefix would look complete) and the file closes with its raw records only,
+``made = none`` and a one-line warning. A file cut by SIGKILL has no views either. Both get
+theirs from ``rdlmpc views FILE`` (:func:`write_views`: a complete copy, every raw record with
+its views). ``views="live"`` makes each view as its raw record is written (the recorder before
+issue 15; ``rdlmpc views`` uses it); the live view (``rdlmpc run --live``) is a process of its own
+and needs neither.
 
 Times
 -----
@@ -48,119 +80,24 @@ import logging
 import os
 import time
 from collections import Counter
-from dataclasses import dataclass, field
-from typing import IO, Any, Iterator, Mapping
+from typing import IO, Callable, Mapping
 
-import msgpack  # noqa: F401  (the raw channels are msgpack; kept explicit)
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Chunk, Footer, Message as McapMessage, Metadata, Channel
-from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.opcode import Opcode
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from .keys import ROOT, VERSION_CHUNK, key_for
-from .messages import Message, NodeLog, ProtocolError, RunEvent, decode_any
+from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
+from .mcapread import RunLog, raw_records, read_run, recorded_count
+from .mcapview import (LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, decode_checked, foxglove_level, lockstep_time,
+                       log_json, sim_time, tick_time, view_json, view_topic)
+from .messages import Message, NodeLog, ProtocolError, RunEvent
+from .wire import wire_tick
 
-__all__ = ["McapRecorder", "RunLog", "read_run", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA",
-           "decode_checked", "view_json", "log_json", "foxglove_level", "sim_time", "lockstep_time"]
+__all__ = ["McapRecorder", "RunLog", "read_run", "recorded_count", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA",
+           "decode_checked", "view_json", "log_json", "foxglove_level", "sim_time", "lockstep_time", "write_views",
+           "raw_records", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
 
-REJECTED_TOPIC = "/rejected"
-LOG_TOPIC = "/log"
-#: Foxglove's log message, as JSON Schema (https://docs.foxglove.dev/docs/sdk/schemas/log)
-LOG_SCHEMA = {
-    "title": "foxglove.Log",
-    "description": "A log message",
-    "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "title": "time", "description": "Timestamp of log message",
-                      "properties": {"sec": {"type": "integer", "minimum": 0},
-                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
-        "level": {"type": "integer", "title": "foxglove.LogLevel", "description": "Log level",
-                  "oneOf": [{"title": t, "const": i} for i, t in
-                            enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
-        "message": {"type": "string", "description": "Log message"},
-        "name": {"type": "string", "description": "Process or node name"},
-        "file": {"type": "string", "description": "Filename"},
-        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
-    },
-}
-LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
-#: run events that say something went wrong (the others are INFO)
-_WARNING_EVENTS = frozenset({"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised"})
-_ERROR_EVENTS = frozenset({"failed", "died"})
+log = logging.getLogger("rdlmpc")
 
-
-def view_topic(key: str) -> str:
-    """The JSON view's topic of Zenoh key ``key``: ``/`` + the key after ``rdlmpc/<run>/v1``.
-
-    Stable across runs (a saved Foxglove layout keeps working); a key outside that layout
-    keeps its whole name.
-    """
-    parts = key.split("/")
-    if len(parts) > 3 and parts[0] == ROOT and parts[2] == VERSION_CHUNK:
-        return "/" + "/".join(parts[3:])
-    return "/" + key
-
-
-def decode_checked(key: str, payload: bytes, *, run: str | None = None, n_links: int | None = None) -> Message:
-    """The message of a sample received on ``key``; ProtocolError if it does not decode strictly or
-    does not belong on ``key`` (a message is valid only on its own key)."""
-    msg = decode_any(payload, run=run, n_links=n_links)
-    expected = key_for(msg)
-    if expected != key:
-        raise ProtocolError("key", f"expected {expected!r}, got {key!r}")
-    return msg
-
-
-def view_json(msg: Message) -> bytes:
-    """The JSON view of ``msg`` (its :meth:`to_json_dict`, NaN/Inf as null), as recorded on :func:`view_topic`."""
-    return json.dumps(msg.to_json_dict(), allow_nan=False).encode()
-
-
-def sim_time(sim_clock: tuple[int, float], k: int) -> int:
-    """Simulated time [ns] of tick ``k`` on the lockstep clock ``(t0_ns, Ts)`` (module notes: Times)."""
-    t0, Ts = sim_clock
-    return t0 + round(max(k, 0) * Ts * 1e9)
-
-
-def lockstep_time(sim_clock: tuple[int, float], msg: Message, newest: int | None) -> int:
-    """``log_time`` of ``msg`` on the lockstep clock, ``newest`` being the newest tick's time so far:
-    its tick's time; a node log record's never before ``newest`` (module notes: Times)."""
-    t = sim_time(sim_clock, msg.k)
-    return max(t, newest) if isinstance(msg, NodeLog) and newest is not None else t
-
-
-def log_json(msg: RunEvent | NodeLog, t_ns: int) -> bytes:
-    """A run event or a node's log record as a foxglove.Log (JSON, :data:`LOG_SCHEMA`), as recorded
-    on :data:`LOG_TOPIC`."""
-    if isinstance(msg, NodeLog):
-        level, text, file, line = foxglove_level(msg.level), msg.text, msg.file, msg.line
-    else:
-        # the counters shown as they read before they had their own field: ``stopped: {...}``
-        said = " ".join(p for p in (msg.detail, json.dumps(msg.counters) if msg.counters else "") if p)
-        level, text, file, line = _log_level(msg.event), f"{msg.event}: {said}" if said else msg.event, "", 0
-    return json.dumps({"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-                       "level": level, "message": text, "name": msg.node, "file": file, "line": line}).encode()
-
-
-def foxglove_level(levelno: int) -> int:
-    """foxglove.LogLevel of a Python logging level: a level between two named ones takes the lower."""
-    for floor, level in ((logging.CRITICAL, LOG_FATAL), (logging.ERROR, LOG_ERROR), (logging.WARNING, LOG_WARNING),
-                         (logging.INFO, LOG_INFO), (logging.DEBUG, LOG_DEBUG)):
-        if levelno >= floor:
-            return level
-    return 0  # UNKNOWN
-
-
-def _log_level(event: str) -> int:
-    if event in _ERROR_EVENTS or event.startswith("log.error"):
-        return LOG_ERROR
-    if event in _WARNING_EVENTS or event.startswith("log.warning"):
-        return LOG_WARNING
-    return LOG_INFO
-_MAGIC = b"\x89MCAP0\r\n"
 _PROFILE = ""  # no well-known profile fits (msgpack + json channels)
 _LIBRARY = "rdlmpc.protocol.mcaplog"
 
@@ -197,6 +134,23 @@ def _check_metadata(name: object, data: object) -> dict[str, str]:
     return dict(data)
 
 
+#: What the views of the raw records the recorder keeps for its close-time pass may hold in memory
+#: [bytes] (payloads plus :data:`_KEPT_OVERHEAD` each); past it the recorder keeps none and the file
+#: closes without views, which :data:`VIEWS_COMMAND` makes afterwards (module notes: Views).
+VIEW_BUDGET = 512 * 1024 * 1024
+#: Python's cost of one kept record besides its payload (the tuple, the ints, the bytes header) [bytes]
+_KEPT_OVERHEAD = 200
+#: A payload larger than this is rejected at receipt, unread (recorded raw on the invalid channel and
+#: noted) [bytes]: far above the largest message of any run this machine can hold (a central
+#: certificate of N = 64: ~0.3 MiB), far below what would strain the recorder's memory.
+MAX_PAYLOAD = 16 * 1024 * 1024
+#: The command that makes a recording's views afterwards (a file cut by SIGKILL, over the budget).
+VIEWS_COMMAND = "rdlmpc views"
+#: The view pass looks at its stop flag once per this many records.
+_STOP_POLL = 256
+#: Views of a recording, ``rdlmpc.views`` metadata's ``made``: every raw record has its view, some, none.
+VIEWS_ALL, VIEWS_PARTIAL, VIEWS_NONE = "all", "partial", "none"
+
 class McapRecorder:
     """Record the samples of a run to an MCAP file, as received.
 
@@ -207,7 +161,7 @@ class McapRecorder:
     metadata : dict[str, dict[str, str]]
         Metadata records written first (e.g. ``{"config": {...}}``).
     chunk_size : int
-        Uncompressed chunk size at which mcap closes a chunk by itself.
+        Uncompressed chunk size at which mcap closes a chunk by itself [bytes].
     compression : {"zstd", "lz4", "none"}, optional
         Default: zstd if available, else lz4, else none.
     run : str, optional
@@ -221,6 +175,12 @@ class McapRecorder:
         Also ``os.fsync`` on flush (survives power loss, not only SIGKILL).
     sim_clock : (int, float), optional
         ``(t0_ns, Ts)``: in lockstep, ``log_time`` is ``t0 + k Ts`` (module notes).
+    views : {"close", "live"}
+        When the JSON views (and ``/log``, and the strict decode's ``/rejected`` notes) are made:
+        ``close``, from the raw records kept in memory, by :meth:`close` (module notes: Views);
+        ``live``, with each raw record (the recorder before issue 15; ``rdlmpc views`` uses it).
+    view_budget : int or None
+        With ``views="close"``: the memory the kept records may take [bytes]; None: no limit.
 
     Notes
     -----
@@ -246,36 +206,42 @@ class McapRecorder:
         flush_interval: float | None = 1.0,
         fsync: bool = True,
         sim_clock: tuple[int, float] | None = None,
+        views: str = "close",
+        view_budget: int | None = VIEW_BUDGET,
     ) -> None:
         compression = _default_compression() if compression is None else compression
         if compression not in _COMPRESSION:
             raise ValueError(
                 f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}"
             )
+        if views not in ("close", "live"):
+            raise ValueError(f"views must be 'close' or 'live', got {views!r}")
         checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
         self.path = os.fspath(path)
         self.compression = compression
-        self._run = run
-        self._n_links = n_links
-        self._flush_interval = flush_interval
-        self._fsync = fsync
-        self._sim_clock = sim_clock
-        self._sim_now: int | None = None  # the newest tick's simulated time (ns), for samples without one
+        self._run, self._n_links = run, n_links
+        self._flush_interval, self._fsync = flush_interval, fsync
+        # the newest tick's simulated time (ns), for samples without one
+        self._sim_clock, self._sim_now = sim_clock, None
         self._file: IO[bytes] = open(self.path, "wb")
-        self._writer = Writer(
-            self._file,
-            chunk_size=chunk_size,
-            compression=_COMPRESSION[compression],
-        )
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+        self._appender = Appender(self._writer, chunk_size)
         self._writer.start(profile=_PROFILE, library=_LIBRARY)
         self._schemas: dict[type, tuple[int, int]] = {}
         self._channels: dict[tuple[str, str], int] = {}  # (kind, topic) -> id
         self._seq: Counter[int] = Counter()
+        self._receipts: dict[str, Receipt | None] = {}
+        self.live_views, self._view_budget = views == "live", view_budget
+        #: (key, payload, log time, publish time) of the raw records waiting for their views; None past the budget
+        self._kept: list[tuple[str, bytes, int, int]] | None = [] if views == "close" else None
+        self._kept_bytes, self._views_made = 0, None  # the payloads' bytes (and overhead); make_views's verdict
         self.counts: Counter[str] = Counter()  # messages per channel topic
         self.written = 0
         #: messages written, by type name (what the recorder compares with the nodes' ``sent.*``)
         self.by_type: Counter[str] = Counter()
         self.rejected = 0
+        #: raw records with their view written; of ``rejected``, those the close-time pass found invalid
+        self.views = self.rejected_late = 0
         self.io_errors = 0
         self.last_error: str = ""
         self.failed: str | None = None  #: the first I/O failure, one line (see the class notes)
@@ -336,13 +302,12 @@ class McapRecorder:
 
     def _add(self, cid: int, topic: str, log_time: int, data: bytes, publish_time: int) -> None:
         self._seq[cid] += 1
-        self._writer.add_message(
-            channel_id=cid,
-            log_time=log_time,
-            data=data,
-            publish_time=publish_time,
-            sequence=self._seq[cid] & 0xFFFFFFFF,
-        )
+        seq = self._seq[cid] & 0xFFFFFFFF
+        if self._appender.ok:
+            self._appender.add(cid, seq, log_time, publish_time, data)
+        else:  # an mcap whose Writer is not the one _Appender knows
+            self._writer.add_message(channel_id=cid, log_time=log_time, data=data, publish_time=publish_time,
+                                     sequence=seq)
         self.counts[topic] += 1
         self._pending = True
 
@@ -357,9 +322,9 @@ class McapRecorder:
     ) -> bool:
         """Record one sample.
 
-        Longer than most: one sample's whole path (arguments, decode, its channels, the rejection
-        note, flush, the errors that must never reach the node) reads best in one place, and this
-        docstring is a third of it.
+        With ``views="close"`` a payload that passes the receipt check (module notes: Views) is
+        written raw and kept for :meth:`close`; anything else, and every payload with
+        ``views="live"``, is strictly decoded here (:meth:`_write_decoded`).
 
         Parameters
         ----------
@@ -376,7 +341,7 @@ class McapRecorder:
         Returns
         -------
         bool
-            True if the payload decoded and matched its key.
+            True if the payload passed the check (receipt or strict) and was written.
         """
         if self._closed or self.failed is not None:
             self.io_errors += 1
@@ -391,36 +356,14 @@ class McapRecorder:
             self.io_errors += 1
             self.last_error = f"bad arguments: {exc!r}"
             return False
-        ok = False
         try:
-            try:
-                msg = decode_checked(key, payload, run=self._run, n_links=self._n_links)
-                view = view_json(msg)
-            except Exception as exc:  # noqa: BLE001 - anything undecodable is data
-                reason = str(exc) if isinstance(exc, ProtocolError) else repr(exc)
-                if self._sim_now is not None:
-                    log_time = self._sim_now
-                self._add(self._channel("invalid", key, None), key, log_time, payload, publish_time)
-                note = json.dumps({"key": key, "reason": reason, "size": len(payload)}).encode()
-                self._add(
-                    self._channel("note", REJECTED_TOPIC, None),
-                    REJECTED_TOPIC, log_time, note, publish_time,
-                )
-                self.rejected += 1
-            else:
-                cls = type(msg)
-                if self._sim_clock is not None:
-                    log_time = lockstep_time(self._sim_clock, msg, self._sim_now)
-                    self._sim_now = max(self._sim_now or log_time, log_time)
-                self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
-                vtopic = view_topic(key)
-                self._add(self._channel("view", vtopic, cls, of=key), vtopic, log_time, view, publish_time)
-                if isinstance(msg, (RunEvent, NodeLog)):
-                    self._add(self._channel("log", LOG_TOPIC, None), LOG_TOPIC, log_time,
-                              log_json(msg, log_time), publish_time)
-                self.written += 1
-                self.by_type[cls.__name__] += 1
+            if len(payload) > MAX_PAYLOAD:
+                ok = self._reject(key, payload, log_time, publish_time,
+                                  f"size: {len(payload)} bytes, more than {MAX_PAYLOAD}")
+            elif not self.live_views and self._received(key, payload, log_time, publish_time):
                 ok = True
+            else:
+                ok = self._write_decoded(key, payload, log_time, publish_time)
             self.maybe_flush()
         except OSError as exc:  # disk full, file too large: the recording cannot go on
             self._fail(exc)
@@ -428,7 +371,128 @@ class McapRecorder:
         except Exception as exc:  # noqa: BLE001 - never raise into the node loop
             self.io_errors += 1
             self.last_error = repr(exc)
+            return False
         return ok
+
+    def _received(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
+        """The raw path: write and keep ``payload`` if its envelope is what its key's type, run and
+        link or node say, and its tick reads; False (nothing written) for the strict path to judge."""
+        rc = self._receipts.get(key, UNSEEN)
+        if rc is UNSEEN:
+            rc = self._receipts[key] = receipt_for(key, self._run, self._n_links)
+        if rc is None or not payload.startswith(rc.head):  # type: ignore[union-attr]
+            return False
+        tick = wire_tick(payload, len(rc.head))  # type: ignore[union-attr]
+        if tick is None or not payload.startswith(rc.after, tick[1]):  # type: ignore[union-attr]
+            return False
+        cls = rc.cls  # type: ignore[union-attr]
+        if self._sim_clock is not None:
+            log_time = tick_time(self._sim_clock, cls, tick[0], self._sim_now)
+            self._sim_now = max(self._sim_now or log_time, log_time)
+        self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
+        self.written += 1
+        self.by_type[cls.__name__] += 1
+        self._keep(key, payload, log_time, publish_time)
+        return True
+
+    def _keep(self, key: str, payload: bytes, log_time: int, publish_time: int) -> None:
+        kept = self._kept
+        if kept is None:
+            return
+        self._kept_bytes += len(payload) + _KEPT_OVERHEAD
+        if self._view_budget is not None and self._kept_bytes > self._view_budget:
+            self._kept = None  # all or none: a file with the views of a prefix would look complete
+            return
+        kept.append((key, payload, log_time, publish_time))
+
+    def _write_decoded(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
+        """The strict path: decode, then the raw record and its views, or the rejection."""
+        try:
+            msg = decode_checked(key, payload, run=self._run, n_links=self._n_links)
+            view = view_json(msg)
+        except Exception as exc:  # noqa: BLE001 - anything undecodable is data
+            reason = str(exc) if isinstance(exc, ProtocolError) else repr(exc)
+            return self._reject(key, payload, log_time, publish_time, reason)
+        cls = type(msg)
+        if self._sim_clock is not None:
+            log_time = lockstep_time(self._sim_clock, msg, self._sim_now)
+            self._sim_now = max(self._sim_now or log_time, log_time)
+        self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
+        self._add_views(key, msg, view, log_time, publish_time)
+        self.written += 1
+        self.by_type[cls.__name__] += 1
+        return True
+
+    def _reject(self, key: str, payload: bytes, log_time: int, publish_time: int, reason: str) -> bool:
+        if self._sim_now is not None:
+            log_time = self._sim_now
+        self._add(self._channel("invalid", key, None), key, log_time, payload, publish_time)
+        self._note(key, payload, log_time, publish_time, reason)
+        return False
+
+    def _note(self, key: str, payload: bytes, log_time: int, publish_time: int, reason: str) -> None:
+        note = json.dumps({"key": key, "reason": reason, "size": len(payload)}).encode()
+        self._add(self._channel("note", REJECTED_TOPIC, None), REJECTED_TOPIC, log_time, note, publish_time)
+        self.rejected += 1
+
+    def _add_views(self, key: str, msg: Message, view: bytes, log_time: int, publish_time: int) -> None:
+        vtopic = view_topic(key)
+        self._add(self._channel("view", vtopic, type(msg), of=key), vtopic, log_time, view, publish_time)
+        if isinstance(msg, (RunEvent, NodeLog)):
+            self._add(self._channel("log", LOG_TOPIC, None), LOG_TOPIC, log_time, log_json(msg, log_time),
+                      publish_time)
+        self.views += 1
+
+    def make_views(self, should_stop: Callable[[], bool] | None = None) -> str:
+        """The close-time pass: each kept raw record strictly decoded, its views written (or its
+        rejection noted on ``/rejected``), in arrival order; then the ``rdlmpc.views`` metadata.
+        :meth:`close` calls it; call it first to pass ``should_stop`` (checked every
+        :data:`_STOP_POLL` records: a signal ends the pass, the file still closes cleanly).
+
+        Returns
+        -------
+        str
+            :data:`VIEWS_ALL`, :data:`VIEWS_PARTIAL` or :data:`VIEWS_NONE` (also in the metadata); with
+            ``views="live"`` always :data:`VIEWS_ALL`.
+        """
+        if self._views_made is not None:  # close after make_views
+            return self._views_made
+        if self._closed or self.failed is not None:
+            return VIEWS_NONE
+        kept, self._kept = self._kept, None
+        self.live_views = True  # what is written after the pass: strictly, with its views
+        done, t0, c0 = 0, time.monotonic(), time.process_time()
+        if kept is not None:
+            try:
+                for done, (key, payload, log_time, publish_time) in enumerate(kept):
+                    if should_stop is not None and done % _STOP_POLL == 0 and should_stop():
+                        break
+                    try:
+                        msg = decode_checked(key, payload, run=self._run, n_links=self._n_links)
+                        view = view_json(msg)
+                    except Exception as exc:  # noqa: BLE001 - anything undecodable is data
+                        self._note(key, payload, log_time, publish_time,
+                                   str(exc) if isinstance(exc, ProtocolError) else repr(exc))
+                        self.rejected_late += 1
+                        continue
+                    self._add_views(key, msg, view, log_time, publish_time)
+                else:
+                    done = len(kept)
+            except OSError as exc:
+                self._fail(exc)
+                return VIEWS_NONE
+        without = self.written - self.views - self.rejected_late
+        made = VIEWS_ALL if without == 0 else VIEWS_NONE if self.views == 0 and self.written else VIEWS_PARTIAL
+        self._views_made = made
+        if made != VIEWS_ALL:
+            why = (f"the raw records took more than the recorder's {self._view_budget // 2**20} MiB for them"
+                   if kept is None else "stopped by a signal" if done < len(kept) else "")
+            log.warning("%s: %d of %d messages have no JSON view (%s); make them: %s %s", self.path, without,
+                        self.written, why, VIEWS_COMMAND, self.path)
+        self.add_metadata("rdlmpc.views", {"made": made, "views": str(self.views), "without_view": str(without),
+                                           "command": VIEWS_COMMAND, "seconds": f"{time.monotonic() - t0:.3f}",
+                                           "cpu_seconds": f"{time.process_time() - c0:.3f}"})
+        return made
 
     def _fail(self, exc: OSError) -> None:
         self.io_errors += 1
@@ -495,19 +559,23 @@ class McapRecorder:
         self._last_flush = time.monotonic()
 
     def stats(self) -> dict[str, int]:
-        """Counters, e.g. for a Heartbeat: written, rejected, io_errors, channels."""
+        """Counters, e.g. for a Heartbeat: written, rejected, views, io_errors, channels."""
         return {
             "written": self.written,
             "rejected": self.rejected,
+            "views": self.views,
             "io_errors": self.io_errors,
             "channels": len(self._channels),
         }
 
     def close(self) -> None:
-        """Write the counters, the summary and the index, and close the file."""
+        """Make the views (:meth:`make_views`, if not done), write the counters, the summary and the
+        index, and close the file."""
         if self._closed:
             return
         try:
+            if self.failed is None:
+                self.make_views()
             if self.failed is None:
                 summary = {k: str(v) for k, v in self.stats().items()}
                 summary.update({f"count:{t}": str(n) for t, n in sorted(self.counts.items())})
@@ -523,173 +591,25 @@ class McapRecorder:
                 self._fail(exc)
 
 
-# ------------------------------------------------------------------------------
-# Reading
-# ------------------------------------------------------------------------------
+def write_views(src: str | os.PathLike, dst: str | os.PathLike) -> McapRecorder:
+    """``rdlmpc views``: a complete copy of recording ``src`` at ``dst`` with every view.
 
-
-@dataclass
-class RunLog:
-    """Everything recovered from one recording.
-
-    Attributes
-    ----------
-    metadata : dict[str, dict[str, str]]
-    messages : list of (key, received_ns, Message)
-        Valid samples in file order, decoded with the current definitions, with the
-        recorder's receive time (the record's ``publish_time``).
-    counts : dict[str, int]
-        Messages per channel topic (raw keys, views such as ``/link/0/estimate``,
-        ``/log``, ``/rejected``).
-    truncated : bool
-        The file has no footer (recorder killed); read linearly.
-    lost_bytes : int
-        Bytes after the last complete record (0 if not truncated).
-    undecodable : int
-        Raw samples that do not decode (recorded as rejected, or failing now).
-    rejected : list of (key, received_ns, bytes)
-        Those raw payloads.
+    For a file without its views (cut by SIGKILL, or past the recorder's :data:`VIEW_BUDGET`, or
+    whose view pass a signal stopped): every raw record of ``src`` (all of them for a complete
+    file; every complete chunk's for a truncated one), byte for byte with its times, each strictly
+    decoded with its views, the rejected ones noted; the metadata of ``src`` but the recorder's
+    counters, which are the copy's. Returns the closed recorder (its counters); raises
+    ProtocolError for a file that is not MCAP and OSError for one it cannot read or write.
     """
-
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    messages: list[tuple[str, int, Message]] = field(default_factory=list)
-    counts: dict[str, int] = field(default_factory=dict)
-    truncated: bool = False
-    lost_bytes: int = 0
-    undecodable: int = 0
-    rejected: list[tuple[str, int, bytes]] = field(default_factory=list)
-
-    def of_type(self, cls: type[Message]) -> list[tuple[str, int, Message]]:
-        """The messages of one type."""
-        return [m for m in self.messages if type(m[2]) is cls]
-
-
-def _is_raw(channel: Channel) -> bool:
-    return channel.message_encoding == MessageEncoding.MessagePack and not channel.topic.startswith("/")
-
-
-def _collect(log: RunLog, channel: Channel, log_time: int, data: bytes) -> None:
-    log.counts[channel.topic] = log.counts.get(channel.topic, 0) + 1
-    if not _is_raw(channel):
-        return
-    if channel.metadata.get("valid") == "false":
-        log.rejected.append((channel.topic, log_time, bytes(data)))
-        return
-    try:
-        msg = decode_any(bytes(data))
-    except ProtocolError:
-        log.rejected.append((channel.topic, log_time, bytes(data)))
-        return
-    log.messages.append((channel.topic, log_time, msg))
-
-
-def _last_complete_record(data: bytes) -> tuple[int, bool]:
-    """End offset of the last complete top-level record, and whether a footer was seen."""
-    pos = len(_MAGIC)
-    n = len(data)
-    while pos + 9 <= n:
-        opcode = data[pos]
-        length = int.from_bytes(data[pos + 1 : pos + 9], "little")
-        end = pos + 9 + length
-        if end > n:
-            break
-        pos = end
-        if opcode == Opcode.FOOTER:  # the closing magic follows
-            return pos, pos + len(_MAGIC) <= n and data[pos : pos + 8] == _MAGIC
-    return pos, False
-
-
-def _read_linear(data: bytes, log: RunLog) -> None:
-    # Frame the top-level records by hand first: the mcap stream reader raises
-    # on the first short read and cannot tell us where the good part ends.
-    end, complete = _last_complete_record(data)
-    log.truncated = not complete
-    log.lost_bytes = 0 if complete else len(data) - end
-    channels: dict[int, Channel] = {}
-    reader = StreamReader(io.BytesIO(data[:end]), skip_magic=False, emit_chunks=True)
-    records: Iterator[Any] = reader.records
-    while True:
-        try:
-            record = next(records)
-        except StopIteration:
-            break
-        except McapError:  # EndOfFile after the last complete record
-            break
-        except Exception:  # noqa: BLE001 - a damaged record: keep what came before
-            log.truncated = True
-            break
-        try:
-            batch = breakup_chunk(record) if isinstance(record, Chunk) else [record]
-        except Exception:  # noqa: BLE001 - a damaged chunk: keep what came before
-            log.truncated = True
-            break
-        for r in batch:
-            if isinstance(r, Channel):
-                channels[r.id] = r
-            elif isinstance(r, McapMessage):
-                ch = channels.get(r.channel_id)
-                if ch is not None:
-                    _collect(log, ch, r.publish_time, r.data)
-            elif isinstance(r, Metadata):
-                log.metadata[r.name] = dict(r.metadata)
-        if isinstance(record, Footer):
-            break
-
-
-def read_run(path: str | os.PathLike) -> RunLog:
-    """Read a recording, including one cut short by a killed recorder.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-
-    Returns
-    -------
-    RunLog
-
-    Notes
-    -----
-    A complete file is read with the indexed ``mcap.reader.make_reader``; if
-    that fails (no footer/summary) the file is read linearly and every message
-    in every complete chunk is returned.
-    """
-    log = RunLog()
-    with open(path, "rb") as f:
-        head = f.read(len(_MAGIC))
-        if len(head) < len(_MAGIC):
-            if _MAGIC.startswith(head):  # killed before the header was written
-                log.truncated = True
-                log.lost_bytes = len(head)
-                return log
-        if head != _MAGIC:
-            raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
-        f.seek(0)
-        try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            if summary is None:
-                raise McapError("no summary")
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                _collect(log, channel, message.publish_time, message.data)
-            for md in reader.iter_metadata():
-                log.metadata[md.name] = dict(md.metadata)
-        except Exception:  # noqa: BLE001 - truncated/corrupt: fall back
-            log = RunLog()
-            f.seek(0)
-            _read_linear(f.read(), log)
-    log.undecodable = len(log.rejected)
-    return log
-
-
-def recorded_count(path: str | os.PathLike, topic: str) -> int | None:
-    """Messages recorded on raw channel ``topic``, from a finished file's summary (cheap: no message is
-    read); None when the file has no summary (the recorder did not close it)."""
-    try:
-        with open(path, "rb") as f:
-            summary = make_reader(f).get_summary()
-    except Exception:  # noqa: BLE001 - not MCAP, truncated, unreadable: no summary to trust
-        return None
-    if summary is None or summary.statistics is None:
-        return None
-    counts = summary.statistics.channel_message_counts
-    return sum(counts.get(cid, 0) for cid, ch in summary.channels.items() if ch.topic == topic and _is_raw(ch))
+    log, records = raw_records(src)
+    meta = {name: md for name, md in log.metadata.items() if name not in ("rdlmpc.recorder", "rdlmpc.views")}
+    run = log.metadata.get("rdlmpc.config", {}).get("run")
+    n_agents = log.metadata.get("rdlmpc.model", {}).get("n_agents", "")
+    rec = McapRecorder(dst, metadata=meta, run=run, n_links=int(n_agents) if n_agents.isdigit() else None,
+                       flush_interval=None, fsync=False, views="live")
+    with rec:
+        for key, log_time, publish_time, payload in records:
+            rec.write(key, payload, log_time, publish_time)
+        rec.add_metadata("rdlmpc.views.source", {"path": os.fspath(src), "truncated": str(log.truncated).lower(),
+                                                 "lost_bytes": str(log.lost_bytes)})
+    return rec
