@@ -40,6 +40,7 @@ import numpy as np
 from ..protocol.problemcache import DiskProblemCache, cache_dir
 from ..protocol.profiling import profiled
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..plant.policy import decides_at
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
@@ -112,6 +113,8 @@ class TickState:
     #: whether an input is still in time for its tick (:meth:`too_late`); None in lockstep
     period: float | None = None
     arrived: dict[int, float] = field(default_factory=dict)
+    #: ``run.decide_every``: the controller runs on this agent's ticks of the schedule only (:func:`decides_at`)
+    decide_every: int = 1
 
     def too_late(self, k: int) -> bool:
         """Whether an input for tick ``k`` finished now misses the plant's deadline (real time): the next
@@ -254,7 +257,7 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
     node = agent_node(link)
     rejoin = restarts_from_env() > 0
     st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks,
-                   period=cfg.run.Ts if cfg.run.mode == "realtime" else None)
+                   period=cfg.run.Ts if cfg.run.mode == "realtime" else None, decide_every=cfg.run.decide_every)
     deadline = effective_neighbour_deadline(cfg)
     iterations = iterations_of(cfg.run.method, cfg.method_params)
     it_deadline = iteration_deadline(cfg)
@@ -409,7 +412,9 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
     In real time (``st.period`` set; in lockstep the plant waits, so no tick is ever too late) a tick
     whose successor's measurement is already in is done without the
     controller (:meth:`~rdlmpc.agents.agent.LinkAgent.coast`, counted ``coasted``): the plant is
-    applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead.
+    applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead. A tick off this
+    agent's schedule (``run.decide_every``) waits for the neighbours' estimates as any other, then coasts
+    (counted ``scheduled_off``): its filter must see what the reference loop's does.
     """
     _sync(st, agent, tr)
     k = st.next_k
@@ -440,6 +445,10 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
             log.warning("tick %d: no estimate from %s (%s); using own prediction", k, missing,
                         f"down: {dead}" if dead else "deadline")
         st.missing = missing
+        if not decides_at(k, agent.i, st.decide_every):  # by the schedule: filter only, the plant applies the plan
+            agent.coast({j: got.get(j) for j in agent.neighbours})
+            tr.count("scheduled_off")
+            return _next_tick(st, k)
         if iterations == 1:
             agent.propose({j: got.get(j) for j in agent.neighbours})
             return _finish(st, agent, tr, run, link, agent.commit(late=st.too_late(k)), plans)

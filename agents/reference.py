@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..plant.plant import Scenario, SystemPlant
+from ..plant.policy import decides_at
 from ..plant.system import Array, System, discretise
 from .base import LMICertificate
 from .build import central_agent, link_agent
@@ -56,8 +57,14 @@ SHARED_PROBLEMS = ProblemCache()
 
 
 def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParams(), *,
-             clock: Callable[[], float] | None = None, problems: ProblemCache | None = None) -> Trajectory:
+             clock: Callable[[], float] | None = None, problems: ProblemCache | None = None,
+             decide_every: int = 1) -> Trajectory:
     """Run ``method`` on ``scenario`` in one process; deterministic for a given seed.
+
+    ``decide_every`` (``run.decide_every``, a distributed method): agent ``i`` decides only on the ticks
+    :func:`~rdlmpc.plant.policy.decides_at` says; on the others it only filters
+    (:meth:`~rdlmpc.agents.agent.LinkAgent.coast`) and its link gets the row of its last plan, as the
+    plant node applies it (``scheduled``); its certificate there is None and its solve time 0.
 
     ``clock`` (e.g. ``time.perf_counter``) times each agent's step into ``Trajectory.step_time``;
     the computation is the same with or without it. ``problems`` is where compiled problems are
@@ -76,6 +83,8 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
     steps = np.zeros((T, N)) if clock is not None else None
     tick = clock or (lambda: 0.0)
     if method.centralized:
+        if decide_every != 1:
+            raise ValueError(f"decide_every = {decide_every}: scheduled decisions are for the distributed methods")
         central = central_agent(dsys, scenario.noise, params)
         central.warm_up()  # exactly as the node does before it is ready
         for k in range(T):
@@ -97,32 +106,39 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
         p = iterations_of(method, params)
         for k in range(T):
             y = plant.measure()
-            decisions = _distributed_tick(agents, k, [y[sl] for sl in ys], p, tick,
-                                          steps[k] if steps is not None else None)
-            u = plant.apply(np.concatenate([d.u for d in decisions]))
+            inputs, decisions = _distributed_tick(agents, k, [y[sl] for sl in ys], p, tick,
+                                                  steps[k] if steps is not None else None, decide_every)
+            u = plant.apply(np.concatenate(inputs))
             u_hist[k], y_hist[k] = u, y
-            certs.append([d.certificate for d in decisions])
-            times[k] = [d.certificate.solve_time if d.certificate else 0.0 for d in decisions]
+            certs.append([d.certificate if d else None for d in decisions])
+            times[k] = [d.certificate.solve_time if d and d.certificate else 0.0 for d in decisions]
     return Trajectory(system=system, t=np.arange(T + 1) * scenario.Ts, x=plant.history(), u=u_hist,
                       weights=plant.disturbances.weights[:T], y=y_hist, certificates=certs, solve_time=times,
                       step_time=steps)
 
 
 def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: Callable[[], float],
-                      steps: np.ndarray | None) -> list:
+                      steps: np.ndarray | None, every: int = 1) -> tuple[list, list]:
     """One tick of the agents, in the nodes' order: every measure, every decide (or propose, then
-    ``p - 1`` cooperative iterations from the neighbours' previous iterate, then commit). An agent's
-    step time (into ``steps``, its row of the tick) is its measure half plus its decide half."""
+    ``p - 1`` cooperative iterations from the neighbours' previous iterate, then commit); with
+    ``every > 1`` an agent off its schedule coasts instead (config validation keeps ``p = 1`` then).
+    An agent's step time (into ``steps``, its row of the tick) is its measure half plus its decide half.
+    Returns each agent's input for the plant and its decision (None off its schedule)."""
     out, measure_time = [], []
     for i, a in enumerate(agents):
         t0 = tick()
         out.append(a.measure(k, ys[i]))
         measure_time.append(tick() - t0)
-    decisions = []
+    decisions, inputs = [], []
     for i, a in enumerate(agents):
         t0 = tick()
-        decisions.append(a.decide({j: out[j] for j in a.neighbours}) if p == 1
-                         else a.propose({j: out[j] for j in a.neighbours}))
+        heard = {j: out[j] for j in a.neighbours}
+        if not decides_at(k, i, every):
+            inputs.append(a.coast(heard))
+            decisions.append(None)
+        else:
+            decisions.append(a.decide(heard) if p == 1 else a.propose(heard))
+            inputs.append(decisions[-1].u)
         if steps is not None:
             steps[i] = measure_time[i] + tick() - t0
     for q in range(1, p):
@@ -136,9 +152,10 @@ def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: 
         for i, a in enumerate(agents):
             t0 = tick()
             decisions[i] = a.commit()
+            inputs[i] = decisions[i].u
             if steps is not None:
                 steps[i] += tick() - t0
-    return decisions
+    return inputs, decisions
 
 
 __all__ = ["Trajectory", "simulate"]

@@ -22,6 +22,7 @@ from ..agents.base import CERTIFIED_STATUSES
 from ..agents.certify import input_margin
 from ..agents.lmi import _stack, lmi_blocks
 from ..agents.lmi import sqrtm_psd
+from ..plant.policy import decides_at
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.mcaplog import RunLog, read_run
@@ -57,6 +58,9 @@ class Summary:
     #: ``planned`` (the next element of its last plan), ``held`` (its last input, or its late
     #: input one sample behind), ``zeroed`` (plant/policy.py)
     missed_inputs: dict[str, int] = field(default_factory=lambda: {"planned": 0, "held": 0, "zeroed": 0})
+    #: inputs the plant applied from a link's plan by its decision schedule (``run.decide_every``), links x
+    #: ticks: not misses
+    scheduled_inputs: int = 0
     cost_per_link: list[float] = field(default_factory=list)
     bound_violations: int = 0
     certificates: int = 0
@@ -237,12 +241,13 @@ def summarise(path: str) -> Summary:
             s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
             for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
                 s.missed_inputs[policy] += len(links)
+            s.scheduled_inputs += len(msg.scheduled)
             s.tick_walls.append(msg.tick_wall)
             if msg.u_applied.shape == u_max_all.shape:
                 s.bound_violations += int(np.sum(np.abs(msg.u_applied) > u_max_all + 1e-12))
     s.ticks = len(u_by_k)
     ticks = sorted(u_by_k)
-    _tally_missing(s, seen, ticks, N, cfg.run.method)
+    _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every)
     cost = np.zeros(N)
     for k in ticks:
         if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
@@ -256,16 +261,19 @@ def summarise(path: str) -> Summary:
     return s
 
 
-def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method) -> None:
+def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1) -> None:
     """Per message type, the (link, tick) slots of the ticks that ran with no message, and those with
-    more than one; a type the method does not publish is not counted."""
+    more than one; a type the method does not publish is not counted, nor a link's Control and
+    Certificate off its decision schedule (``run.decide_every``)."""
     for name, counter in seen.items():
+        decided = name in ("Control", "Certificate") and not method.centralized
         expect_links = [-1] if (name == "Certificate" and method.centralized) else list(range(N))
         if name == "Estimate" and method.centralized:
             continue
         if name == "Certificate" and not method.certified:
             continue
-        s.missing[name] = sum(1 for k in ticks for i in expect_links if counter[(i, k)] == 0)
+        s.missing[name] = sum(1 for k in ticks for i in expect_links
+                              if counter[(i, k)] == 0 and (not decided or decides_at(k, i, every)))
         s.duplicated[name] = sum(1 for v in counter.values() if v > 1)
 
 
@@ -376,6 +384,11 @@ def delivery(log: RunLog) -> tuple[dict[str, int], dict[str, int], tuple[str, ..
     return dict(published), dict(recorded), tuple(sorted(stopped))
 
 
+def _scheduled(s: Summary) -> str:
+    """The summary's note of the inputs applied by the decision schedule (none: nothing)."""
+    return f"   scheduled inputs (not misses): {s.scheduled_inputs}" if s.scheduled_inputs else ""
+
+
 def format_summary(s: Summary) -> str:
     cfg = s.config
     lines = [f"run {s.run}: {cfg.run.method}, {cfg.system_spec.name} of {cfg.n_agents} agents, "
@@ -390,7 +403,7 @@ def format_summary(s: Summary) -> str:
     if s.nodes_reporting:
         lines.append(f"delivery: published {sum(s.published.values())}, recorded {sum(s.recorded.values())}, "
                      f"lost {s.lost_messages} ({len(s.nodes_reporting)} nodes reported their counts)")
-    lines.append(f"deadline misses: {s.deadline_misses}   input bound violations: {s.bound_violations}")
+    lines.append(f"deadline misses: {s.deadline_misses}   input bound violations: {s.bound_violations}{_scheduled(s)}")
     if s.deadline_misses:
         lines.append("missed inputs replaced by: " + ", ".join(f"{n} {p}" for p, n in s.missed_inputs.items()))
     if s.undecodable_by_key:

@@ -9,7 +9,10 @@ late message planned for this one (the link is alive, some samples behind: count
 its last input (``held``), and once that has lasted ``zero_after`` ticks, zero: the
 documented fallback for a dead agent. Holding an older input or zeroing a link that is only
 late turned one overloaded tick of an unstable chain into a divergence. The input is always
-saturated to the bound before it is applied.
+saturated to the bound before it is applied. With scheduled decisions (``run.decide_every = d``)
+the plant waits, and counts misses, only for the links that decide at the tick
+(:func:`~rdlmpc.plant.policy.decides_at`); the others get the row of their last plan by design
+(``scheduled`` in the stats, not a miss).
 
 The plant watches its controllers (liveliness token and heartbeat,
 :class:`~rdlmpc.protocol.transport.PeerMonitor`) and logs and counts when one goes down, but in
@@ -34,7 +37,8 @@ from ..protocol.keys import alive_all, link_key, link_wildcard
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
 from .plant import SystemPlant
-from .policy import FRESH, HELD, LATE, PLANNED, SOURCES, ZEROED, LinkInputs, Sent, next_input
+from .policy import (FRESH, HELD, LATE, ON_TIME, PLANNED, SCHEDULED, SOURCES, ZEROED, LinkInputs, Sent, decides_at,
+                     last_decision, next_input)
 
 log = logging.getLogger("rdlmpc")
 
@@ -116,27 +120,31 @@ class _Ticks:
             tr.publish(Measurement(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         tr.tick = k
+        every = self.cfg.run.decide_every
+        due = frozenset(i for i in range(N) if decides_at(k, i, every))
         got, late = _collect(tr, k, N, t_next, stop_early=not realtime,
-                             made_at=[link.made_at for link in self.links])
-        if len(got) < N:
-            down = [i for i in range(N) if i not in got and self.peers.is_down(controller_of(i, self.central))]
+                             made_at=[link.made_at for link in self.links], waiting=due)
+        if not due <= got.keys():
+            down = [i for i in due if i not in got and self.peers.is_down(controller_of(i, self.central))]
             if down:
                 tr.count("input_from_down_controller_missing", len(down))
         u = np.zeros(system.n_inputs)
         by: dict[str, list[int]] = {s_: [] for s_ in SOURCES}
         for i in range(N):
             u[us[i]], source, self.links[i] = next_input(self.links[i], k, got.get(i), late.get(i),
-                                                         self.cfg.run.zero_after)
+                                                         self.cfg.run.zero_after, last_decision(k, i, every))
             by[source].append(i)
-        self.misses += N - len(by[FRESH])
+        on_time = sum(len(by[s_]) for s_ in ON_TIME)
+        self.misses += N - on_time
         held = by[HELD] + by[LATE]  # a late input is one sample behind: held, as before plans existed
-        if len(by[FRESH]) < N:
+        if on_time < N:
             log.warning("tick %d: no input from links %s by the deadline (late %s, planned %s, held %s, "
-                        "zeroed %s)", k, sorted(set(range(N)) - set(by[FRESH])), by[LATE], by[PLANNED],
-                        by[HELD], by[ZEROED])
+                        "zeroed %s)", k, sorted(set(range(N)) - set(by[FRESH]) - set(by[SCHEDULED])), by[LATE],
+                        by[PLANNED], by[HELD], by[ZEROED])
         applied = plant.apply(u)
         tr.publish(PlantStats(run=run, k=k, u_applied=applied, held=tuple(sorted(held)), zeroed=tuple(by[ZEROED]),
-                              planned=tuple(by[PLANNED]), deadline_misses_total=self.misses,
+                              planned=tuple(by[PLANNED]), scheduled=tuple(by[SCHEDULED]),
+                              deadline_misses_total=self.misses,
                               tick_wall=time.monotonic() - t_tick, stage_cost=system.stage_cost(x, applied)))
         return t_next
 
@@ -150,15 +158,16 @@ def late_window(cfg: RunConfig) -> int:
 
 
 def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool,
-             made_at: list[int] | None = None) -> tuple[dict[int, Sent], dict[int, Sent]]:
+             made_at: list[int] | None = None,
+             waiting: frozenset[int] | None = None) -> tuple[dict[int, Sent], dict[int, Sent]]:
     """Inputs of tick ``k`` received before ``until`` (monotonic) or already queued then, and per link
     the newest input for an earlier tick received meanwhile, if newer than ``made_at[link]`` (the
     tick of the last message the plant applied from; counted ``late_input``); in lockstep, stop
-    when all of ``k`` are in."""
+    when all of ``k`` are in: of every link, or of the links ``waiting`` (those that decide at ``k``)."""
     got: dict[int, Sent] = {}
     late: dict[int, Sent] = {}
     while True:
-        if stop_early and len(got) == N:
+        if stop_early and (len(got) == N if waiting is None else waiting <= got.keys()):
             return got, late
         left = until - time.monotonic()
         try:

@@ -1,4 +1,4 @@
-"""Which input the plant applies to a link at a tick: fresh, late, planned, held or zero.
+"""Which input the plant applies to a link at a tick: fresh, scheduled, late, planned, held or zero.
 
 Pure (no I/O); the plant node calls :func:`next_input` once per link and tick.
 
@@ -21,6 +21,14 @@ Without plans (``H = 0``) this is exactly the plant of before: late, held, zeroe
 what the controller itself would have applied from its own prediction, so the loop keeps its
 feedback structure through a few missed samples; holding an input on an open-loop unstable
 link, or zeroing it, lets it run away.
+
+Scheduled decisions (``run.decide_every = d``, multi-rate packetized predictive control): link
+``i`` decides only on ticks ``k`` with ``k % d == i % d`` (:func:`decides_at`). On its other ticks
+the plant applies, by design, the row for ``k`` of the plan sent at its last decision tick
+(:func:`last_decision`), counted ``scheduled``, not as a miss: it arrived in time, or during this
+tick; before a link's first decision, its starting input (zero). A decision tick without a fresh
+input is a miss as before, and so is an off-tick whose decision never came (the fallbacks above).
+With ``d = 1`` every tick is a decision tick and nothing changes.
 """
 
 from __future__ import annotations
@@ -29,10 +37,24 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["FRESH", "LATE", "PLANNED", "HELD", "ZEROED", "SOURCES", "LinkInputs", "Sent", "next_input"]
+__all__ = ["FRESH", "SCHEDULED", "LATE", "PLANNED", "HELD", "ZEROED", "SOURCES", "LinkInputs", "Sent",
+           "ON_TIME", "decides_at", "last_decision", "next_input"]
 
-FRESH, LATE, PLANNED, HELD, ZEROED = "fresh", "late", "planned", "held", "zeroed"
-SOURCES = (FRESH, LATE, PLANNED, HELD, ZEROED)
+FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED = "fresh", "scheduled", "late", "planned", "held", "zeroed"
+SOURCES = (FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED)
+#: the sources that are not deadline misses
+ON_TIME = (FRESH, SCHEDULED)
+
+
+def decides_at(k: int, link: int, every: int) -> bool:
+    """Whether link ``link`` decides at tick ``k`` with ``run.decide_every = every``: staggered by link,
+    so each tick has about ``N / every`` decisions."""
+    return k % every == link % every
+
+
+def last_decision(k: int, link: int, every: int) -> int:
+    """The last tick ``<= k`` at which ``link`` decides (negative: none yet)."""
+    return k - (k - link) % every
 
 
 @dataclass(frozen=True)
@@ -60,16 +82,21 @@ class LinkInputs:
 
 
 def next_input(state: LinkInputs, k: int, fresh: Sent | None, late: Sent | None,
-               zero_after: int) -> tuple[np.ndarray, str, LinkInputs]:
+               zero_after: int, due: int | None = None) -> tuple[np.ndarray, str, LinkInputs]:
     """The input to apply at tick ``k``, where it came from (:data:`SOURCES`), and the new state.
 
     ``fresh``: the link's message for ``k``, if it arrived in time; ``late``: its newest message
     for an earlier tick that arrived during tick ``k`` (ignored unless newer than the last one
     applied); ``zero_after``: ticks to hold the last input once the plan has run out, before
-    zeroing it.
+    zeroing it; ``due``: with scheduled decisions, the link's last decision tick
+    (:func:`last_decision`), ``k`` itself or None on a decision tick.
     """
     if fresh is not None:
         return fresh.u, FRESH, LinkInputs(last=fresh.u, plan=fresh.plan, made_at=k, received_at=k)
+    if due is not None and due < k:
+        scheduled = _scheduled(state, k, late, due)
+        if scheduled is not None:
+            return scheduled
     if late is not None and state.made_at < late.k < k:
         row = k - late.k - 1  # this tick's row of the late message's plan
         if row < len(late.plan):
@@ -91,3 +118,19 @@ def next_input(state: LinkInputs, k: int, fresh: Sent | None, late: Sent | None,
         return state.last, HELD, state
     zero = np.zeros_like(state.last)
     return zero, ZEROED, replace(state, last=zero)
+
+
+def _scheduled(state: LinkInputs, k: int, late: Sent | None, due: int) -> tuple[np.ndarray, str, LinkInputs] | None:
+    """An off-tick's input by the schedule: the row for ``k`` of the plan made at ``due``, whether it came in
+    time or during this tick (``late``); before any decision (``due < 0``) the starting input. None: the
+    decision at ``due`` is missing or its plan does not reach ``k``, and the miss policy decides."""
+    if due < 0:
+        return (state.last, SCHEDULED, state) if state.made_at < 0 else None
+    row = k - due - 1
+    if late is not None and late.k == due and state.made_at < due and row < len(late.plan):
+        u = late.plan[row]
+        return u, SCHEDULED, LinkInputs(last=u, plan=late.plan, made_at=due, received_at=k)
+    if state.made_at == due and row < len(state.plan):
+        u = state.plan[row]
+        return u, SCHEDULED, replace(state, last=u)
+    return None

@@ -75,6 +75,14 @@ class RunSection:
         Each input goes out with the controller's planned inputs for the next ticks, which the
         plant applies while that link's inputs miss their deadline (packetized predictive
         control, ``plant/policy.py``); false: the plant only holds, then zeroes [-].
+    decide_every : int
+        Scheduled decisions: agent ``i`` runs its controller (and sends its input, plan and
+        certificate) only on ticks ``k`` with ``k % decide_every == i % decide_every``, staggered
+        so the decisions' CPU spreads evenly over the ticks; on the others it runs its filter only
+        and the plant applies the row of its last plan for the tick (policy ``scheduled``, not a
+        miss; ``docs/reliability.md``). 1: every agent decides every tick. Needs ``input_plans``,
+        one plan per sample (``rd_lmpc.iterations = 1``), a distributed method and plans of at
+        least ``decide_every - 1`` rows (the horizon) [ticks].
     """
 
     method: str = Method.RD_LMPC  # read as a string, held as a Method (__post_init__)
@@ -86,6 +94,7 @@ class RunSection:
     neighbour_deadline: float = 1.0
     zero_after: int = 10
     input_plans: bool = True
+    decide_every: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", check_method(self.method))  # a Method from here on
@@ -103,6 +112,15 @@ class RunSection:
             raise ConfigError(f"run.zero_after: expected an integer >= 0, got {self.zero_after!r}")
         if not isinstance(self.input_plans, bool):
             raise ConfigError(f"run.input_plans: expected true or false, got {self.input_plans!r}")
+        d = self.decide_every
+        if not isinstance(d, int) or isinstance(d, bool) or d < 1:
+            raise ConfigError(f"run.decide_every: expected an integer >= 1, got {d!r}")
+        if d > 1 and not self.input_plans:
+            raise ConfigError(f"run.decide_every = {d} needs run.input_plans = true: the plant applies the "
+                              "plans between an agent's decisions")
+        if d > 1 and self.method.centralized:
+            raise ConfigError(f"run.decide_every = {d}: scheduled decisions are for the distributed methods "
+                              f"(one agent per link), not {self.method.value}")
 
 
 @dataclass(frozen=True)
@@ -162,10 +180,25 @@ class RunConfig:
         check_uncertainty(system, self.uncertainty)
         if self.run.method.centralized:
             check_size(discretise(system, self.run.Ts), self.c_mpc)
+        if self.run.decide_every > 1:
+            self._check_schedule()
         for a in system.agents:  # the noise at every agent's dimensions, named on error
             from ..plant.uncertainty import noise_of
 
             noise_of(a, self.noise)
+
+    def _check_schedule(self) -> None:
+        """Scheduled decisions need one plan per sample and plans that reach the agent's next decision."""
+        d, method = self.run.decide_every, self.run.method
+        if iterations_of(method, self.method_params) > 1:
+            raise ConfigError(f"run.decide_every = {d} needs rd_lmpc.iterations = 1: an agent between its "
+                              "decisions sends no iterates for its neighbours' cooperative iterations")
+        # RD-LMPC's plan is its certified law rolled along its H predicted states; D-MPC's its QP's inputs after
+        # the first; L1 plans nothing
+        rows = {Method.RD_LMPC: self.rd_lmpc.horizon, Method.D_MPC: self.d_mpc.horizon - 1}.get(method, 0)
+        if rows < d - 1:
+            raise ConfigError(f"run.decide_every = {d}: {method.value}'s plans have {rows} rows (from its horizon), "
+                              f"the {d - 1} ticks between two decisions need {d - 1}")
 
     @property
     def source(self) -> str:

@@ -204,7 +204,15 @@ class PlantTruth(Message):
     t: float = _f(_Float(), "simulation time [s]")
 
 
-@message_type("stats", version=3, dims={"U": 1})
+def _plant_stats_v3(payload: dict) -> dict:
+    """A version-3 PlantStats payload as version 4: before scheduled decisions no link was ``scheduled``."""
+    if "scheduled" in payload:
+        raise ProtocolError("PlantStats.scheduled", "unknown field in version 3")
+    return {**payload, "scheduled": []}
+
+
+# version 4: the links whose input came from their plan by the schedule (run.decide_every)
+@message_type("stats", version=4, dims={"U": 1}, upgrades={3: _plant_stats_v3})
 class PlantStats(Message):
     """What the plant applied at tick k and its deadline bookkeeping."""
 
@@ -216,6 +224,10 @@ class PlantStats(Message):
     deadline_misses_total: int = _f(_Int(minimum=0), "deadline misses so far")
     tick_wall: float = _f(_Float(), "wall time of the tick [s]")
     stage_cost: float = _f(_Float(), "stage cost at tick k")
+    # last: the one field with a default (built without it, no link was scheduled)
+    scheduled: tuple[int, ...] = _f(_List(_Int(minimum=0, link=True), unique=True),
+                                    "links off their decision schedule (run.decide_every), their input the row of "
+                                    "their last plan: not a miss", default_factory=tuple)
 
 
 @message_type("heartbeat")

@@ -133,7 +133,8 @@ def assert_matches_reference(path: str | Path, tol: float = 1e-9) -> None:
     """
     cfg, x, u = trajectories(str(path))
     # the problems the run's launcher compiled into this test session's cache (conftest.problem_cache)
-    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()))
+    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()),
+                   decide_every=cfg.run.decide_every)
     assert x.shape == ref.x[:-1].shape
     assert np.abs(x - ref.x[:-1]).max() <= tol
     assert np.abs(u - ref.u).max() <= tol

@@ -131,8 +131,9 @@ def test_every_type_has_samples_and_unique_schema():
     assert len({t.SCHEMA for t in MESSAGE_TYPES}) == len(MESSAGE_TYPES)
     # version 2: the types whose shapes follow the system (n_x, n_y per agent; whole-system sizes),
     # Control with its input plan, the Certificate with the applied input's margin and the estimates
-    # it is about (issue 14); version 3: PlantStats with the planned links; RunEvent 2: its counters field
-    versions = {Measurement: 2, Estimate: 2, PlantTruth: 2, Control: 2, PlantStats: 3, Certificate: 2,
+    # it is about (issue 14); version 3: PlantStats with the planned links, 4 with the scheduled ones;
+    # RunEvent 2: its counters field
+    versions = {Measurement: 2, Estimate: 2, PlantTruth: 2, Control: 2, PlantStats: 4, Certificate: 2,
                 RunEvent: 2}
     for t in MESSAGE_TYPES:
         assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == versions.get(t, 1) and t.TOPIC
@@ -1023,6 +1024,22 @@ def test_an_estimate_converts_to_the_agents_outgoing_and_back_at_one_point() -> 
         value = getattr(out, f.name)
         if isinstance(value, np.ndarray):
             assert value is getattr(est, f.name) and not value.flags.writeable
+
+
+# -- PlantStats version 3 (recordings before scheduled decisions) ------------------------------------------
+def v3_stats(**fields: Any) -> bytes:
+    payload = {"schema": "rdlmpc.PlantStats", "v": 3, "run": RUN, "k": 4, "u_applied": [0.5, 0.0, -0.25],
+               "held": [1], "zeroed": [], "planned": [2], "deadline_misses_total": 2, "tick_wall": 0.01,
+               "stage_cost": 1.5}
+    return msgpack.packb({**payload, **fields}, use_bin_type=True)
+
+
+def test_a_version_3_plant_stats_decodes_as_version_4_with_no_link_scheduled():
+    m = decode_any(v3_stats())
+    assert type(m) is PlantStats and m.scheduled == () and m.planned == (2,) and m.held == (1,)
+    assert msgpack.unpackb(m.encode())["v"] == 4
+    with pytest.raises(ProtocolError, match=re.escape("PlantStats.scheduled: unknown field in version 3")):
+        decode_any(v3_stats(scheduled=[0]))
 
 
 # -- RunEvent version 1 (old recordings) -------------------------------------------------------
