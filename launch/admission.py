@@ -15,14 +15,20 @@ the machine's cores give per tick (:func:`admit`):
   and per ``Plan`` message of the iterations :data:`OVERHEAD_PER_PLAN_S`;
 * the plan exchanges' waits (:data:`PLAN_EXCHANGE_S` each): an agent cannot start iterate ``q``
   before its neighbours' iterate ``q - 1`` has reached it, so they add wall time to the tick
-  that no spare core recovers.
+  that no spare core recovers;
+* with scheduled decisions (``run.decide_every = d``) an agent decides on one tick in ``d`` and only
+  filters on the others: its maths per tick is its filter's (probed too: a tick off the schedule,
+  :meth:`~rdlmpc.agents.agent.LinkAgent.coast`) plus ``1 / d`` of the rest; its messaging is taken
+  as it is (an estimate every tick; the input and certificate it no longer sends on the others make
+  the model a little pessimistic).
 
 The tick's wall time is then at least the CPU need spread over the cores (and never less than one
 agent's whole step, which runs on one core), plus the waits (:func:`estimate`), against
 ``Ts x`` :data:`UTILISATION`; with one plan per sample that is the CPU need against
 ``cores x Ts x`` :data:`UTILISATION`, as before. When the estimate exceeds it the launcher prints
-one warning with the figures and how to spread the agents over machines; with
-``--strict-realtime`` it refuses the run instead. Lockstep runs need no admission: they take
+one warning with the figures and how to spread the agents over machines, and the smallest
+``run.decide_every`` that would fit by this model when the config allows one (the run's config
+is never changed for it); with ``--strict-realtime`` it refuses the run instead. Lockstep runs need no admission: they take
 as long as they take.
 """
 
@@ -30,7 +36,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -76,6 +82,11 @@ class Admission:
     Ts: float
     plans_per_tick: int = 0  #: ``Plan`` messages per agent and tick (``rd_lmpc.iterations - 1``)
     wall_s: float = 0.0  #: estimated wall time of a tick: the need over the cores (or one step), plus the waits
+    decide_every: int = 1  #: ``run.decide_every`` of the estimate
+    #: one agent's maths per tick at that schedule: its filter and ``1 / decide_every`` of the rest
+    maths_per_tick_s: float | None = None
+    #: the smallest ``run.decide_every`` above the run's that would fit by this model (None: none the config allows)
+    fits_every: int | None = None
 
     @property
     def ok(self) -> bool:
@@ -88,12 +99,24 @@ class Admission:
             plans = (f", {self.plans_per_tick} plan exchange(s) per tick: {self.plans_per_tick} x "
                      f"{PLAN_EXCHANGE_S * 1e3:.1f} ms waits and {OVERHEAD_PER_PLAN_S * 1e3:.2f} ms messaging per plan")
         return (f"real time: this run needs about {self.need_s * 1e3:.0f} ms of CPU per {self.Ts * 1e3:.0f} ms tick "
-                f"({self.n_agents} agents x ({self.maths_per_agent_s * 1e3:.2f} ms maths + "
+                f"({self.n_agents} agents x ({self._maths() * 1e3:.2f} ms maths + "
                 f"{OVERHEAD_PER_AGENT_S * 1e3:.1f} ms messaging) + {OVERHEAD_PER_TICK_S * 1e3:.1f} ms{plans}), "
                 f"about {self.wall_s * 1e3:.0f} ms of wall time on {self.cores} core(s), more than the "
                 f"{self.Ts * UTILISATION * 1e3:.0f} ms a tick gives at {UTILISATION:.0%}; expect missed inputs. "
                 "Spread the agents over machines (rdlmpc router --host <address>, then start agents there with "
-                "rdlmpc agent --connect tcp/<address>:<port>; docs/reliability.md), raise run.Ts, or use lockstep")
+                "rdlmpc agent --connect tcp/<address>:<port>; docs/reliability.md), raise run.Ts, "
+                + self._schedule_hint() + "or use lockstep")
+
+    def _maths(self) -> float:
+        """One agent's maths per tick as the message states it (its whole step when it decides every tick)."""
+        return self.maths_per_agent_s if self.maths_per_tick_s is None else self.maths_per_tick_s
+
+    def _schedule_hint(self) -> str:
+        every = f" (now {self.decide_every})" if self.decide_every > 1 else ""
+        if self.fits_every is None:
+            return ""
+        return (f"decide less often: run.decide_every = {self.fits_every}{every} fits by this estimate (set "
+                "decide_every in the config's [run] table; docs/reliability.md, 'Scheduled decisions'), ")
 
 
 def cores_available() -> int:
@@ -105,20 +128,41 @@ def cores_available() -> int:
 
 
 def estimate(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, central: bool = False,
-             plans_per_tick: int = 0) -> Admission:
+             plans_per_tick: int = 0, *, decide_every: int = 1, filter_per_agent_s: float = 0.0,
+             max_every: int = 1) -> Admission:
     """The arithmetic of the module docstring (pure). ``maths_per_agent_s`` is one agent's whole tick, all
-    ``plans_per_tick + 1`` plans; ``plans_per_tick`` also adds the plans' messaging and the exchanges' waits."""
-    maths = maths_per_agent_s if central else n_agents * maths_per_agent_s
+    ``plans_per_tick + 1`` plans; ``plans_per_tick`` also adds the plans' messaging and the exchanges' waits.
+    ``filter_per_agent_s``: one agent's tick off its schedule (its filter), the part of its maths that
+    ``decide_every`` does not divide; ``max_every``: the largest ``decide_every`` the config allows, searched
+    for the smallest that fits when this one does not (:attr:`Admission.fits_every`)."""
+    a = _estimate_at(n_agents, maths_per_agent_s, Ts, cores, central, plans_per_tick, decide_every,
+                     filter_per_agent_s)
+    if a.ok:
+        return a
+    fits = next((d for d in range(decide_every + 1, max_every + 1)
+                 if _estimate_at(n_agents, maths_per_agent_s, Ts, cores, central, plans_per_tick, d,
+                                 filter_per_agent_s).ok), None)
+    return replace(a, fits_every=fits)
+
+
+def _estimate_at(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, central: bool,
+                 plans_per_tick: int, every: int, filter_s: float) -> Admission:
+    """:func:`estimate` at one ``decide_every``."""
+    filter_s = min(filter_s, maths_per_agent_s)  # a decision tick runs the filter too
+    per_agent = filter_s + (maths_per_agent_s - filter_s) / every
+    maths = maths_per_agent_s if central else n_agents * per_agent
     need = maths + n_agents * (OVERHEAD_PER_AGENT_S + plans_per_tick * OVERHEAD_PER_PLAN_S) + OVERHEAD_PER_TICK_S
+    # a decision is one agent's whole step, on one core within its tick, however rare
     wall = max(need / cores, maths_per_agent_s) + plans_per_tick * PLAN_EXCHANGE_S
     return Admission(n_agents=n_agents, maths_per_agent_s=maths_per_agent_s, need_s=need,
                      budget_s=cores * Ts * UTILISATION, cores=cores, Ts=Ts, plans_per_tick=plans_per_tick,
-                     wall_s=wall)
+                     wall_s=wall, decide_every=every, maths_per_tick_s=None if every == 1 else per_agent)
 
 
-def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
+def _probe(cfg: RunConfig, cache: ProblemCache | None) -> tuple[float, float]:
     """Median CPU seconds of one controller's whole tick (module docstring): with cooperative iterations the
-    first plan and every iterate; the neighbours heard as at the start of a run."""
+    first plan and every iterate; the neighbours heard as at the start of a run. And of a tick off its
+    decision schedule (the filter only; 0 for C-MPC, which has no schedule)."""
     system = cfg.system_spec
     dsys = discretise(system, cfg.run.Ts)
     steps: list[float] = []
@@ -130,8 +174,9 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
             t0 = time.process_time()
             central.decide(k, y)
             steps.append(time.process_time() - t0)
-        return float(np.median(steps))
+        return float(np.median(steps)), 0.0
     N = system.n_agents
+    filters: list[float] = []
     p = iterations_of(cfg.run.method, cfg.method_params)
     for i in sorted({0, N // 2, N - 1}):
         agent = link_agent(cfg.run.method, dsys, i, cfg.noise, cfg.method_params, cache)
@@ -151,10 +196,20 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> float:
                 agent.iterate(q, {})  # an iterate's QP, on the neighbours' last plans
             agent.commit()
             steps.append(time.process_time() - t0)
-    return float(np.median(steps))
+        for k in range(PROBE_TICKS, 2 * PROBE_TICKS):  # ticks off the schedule: from the plans just made
+            heard = {j: start_estimate(system, j, k, cfg.estimator.sigma0) for j in agent.neighbours}
+            t0 = time.process_time()
+            agent.measure(k, y)
+            agent.coast(heard)
+            filters.append(time.process_time() - t0)
+    return float(np.median(steps)), float(np.median(filters))
 
 
 def admit(cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None = None) -> Admission:
-    """Measure (:func:`_probe`) and estimate a real-time run of ``cfg``."""
-    return estimate(cfg.n_agents, _probe(cfg, cache), cfg.run.Ts, cores or cores_available(),
-                    central=cfg.run.method not in DISTRIBUTED, plans_per_tick=cfg.plans_per_tick)
+    """Measure (:func:`_probe`) and estimate a real-time run of ``cfg``; when it does not fit, the smallest
+    ``run.decide_every`` the config allows that would (:attr:`Admission.fits_every`)."""
+    maths, filter_s = _probe(cfg, cache)
+    limit = 1 if cfg.schedule_problem(2) else cfg.plan_rows + 1
+    return estimate(cfg.n_agents, maths, cfg.run.Ts, cores or cores_available(),
+                    central=cfg.run.method not in DISTRIBUTED, plans_per_tick=cfg.plans_per_tick,
+                    decide_every=cfg.run.decide_every, filter_per_agent_s=filter_s, max_every=limit)

@@ -115,12 +115,6 @@ class RunSection:
         d = self.decide_every
         if not isinstance(d, int) or isinstance(d, bool) or d < 1:
             raise ConfigError(f"run.decide_every: expected an integer >= 1, got {d!r}")
-        if d > 1 and not self.input_plans:
-            raise ConfigError(f"run.decide_every = {d} needs run.input_plans = true: the plant applies the "
-                              "plans between an agent's decisions")
-        if d > 1 and self.method.centralized:
-            raise ConfigError(f"run.decide_every = {d}: scheduled decisions are for the distributed methods "
-                              f"(one agent per link), not {self.method.value}")
 
 
 @dataclass(frozen=True)
@@ -188,17 +182,36 @@ class RunConfig:
             noise_of(a, self.noise)
 
     def _check_schedule(self) -> None:
-        """Scheduled decisions need one plan per sample and plans that reach the agent's next decision."""
-        d, method = self.run.decide_every, self.run.method
+        why = self.schedule_problem(self.run.decide_every)
+        if why is not None:
+            raise ConfigError(why)
+
+    def schedule_problem(self, d: int) -> str | None:
+        """Why this config cannot run with ``run.decide_every = d`` (None: it can). Scheduled decisions need the
+        plans, a distributed method, one plan per sample and plans that reach the agent's next decision."""
+        if d <= 1:
+            return None
+        method = self.run.method
+        if not self.run.input_plans:
+            return f"run.decide_every = {d} needs run.input_plans = true: the plant applies the plans between an " \
+                   "agent's decisions"
+        if method.centralized:
+            return f"run.decide_every = {d}: scheduled decisions are for the distributed methods (one agent per " \
+                   f"link), not {method.value}"
         if iterations_of(method, self.method_params) > 1:
-            raise ConfigError(f"run.decide_every = {d} needs rd_lmpc.iterations = 1: an agent between its "
-                              "decisions sends no iterates for its neighbours' cooperative iterations")
-        # RD-LMPC's plan is its certified law rolled along its H predicted states; D-MPC's its QP's inputs after
-        # the first; L1 plans nothing
-        rows = {Method.RD_LMPC: self.rd_lmpc.horizon, Method.D_MPC: self.d_mpc.horizon - 1}.get(method, 0)
+            return f"run.decide_every = {d} needs rd_lmpc.iterations = 1: an agent between its decisions sends " \
+                   "no iterates for its neighbours' cooperative iterations"
+        rows = self.plan_rows
         if rows < d - 1:
-            raise ConfigError(f"run.decide_every = {d}: {method.value}'s plans have {rows} rows (from its horizon), "
-                              f"the {d - 1} ticks between two decisions need {d - 1}")
+            return f"run.decide_every = {d}: {method.value}'s plans have {rows} rows (from its horizon), the " \
+                   f"{d - 1} ticks between two decisions need {d - 1}"
+        return None
+
+    @property
+    def plan_rows(self) -> int:
+        """Rows of the input plan a link's controller sends: RD-LMPC's is its certified law rolled along its H
+        predicted states, D-MPC's its QP's inputs after the first; L1 plans nothing."""
+        return {Method.RD_LMPC: self.rd_lmpc.horizon, Method.D_MPC: self.d_mpc.horizon - 1}.get(self.run.method, 0)
 
     @property
     def source(self) -> str:

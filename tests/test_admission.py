@@ -54,6 +54,41 @@ def test_cooperative_iterations_add_their_plans_messaging_and_waits() -> None:
     assert "\n" not in msg and "2 plan exchange(s) per tick" in msg
 
 
+def test_scheduled_decisions_divide_the_decisions_not_the_filter_and_the_warning_names_the_d_that_fits() -> None:
+    """``run.decide_every = d``: an agent's maths per tick is its filter plus ``1 / d`` of the rest; messaging is
+    kept (exact arithmetic up to round-off: rel 1e-12). A run short of CPU is told the smallest d that fits by
+    the same arithmetic, up to the largest its config allows; none when even that does not fit."""
+    N, maths, filt, Ts, cores = 32, 6e-3, 0.5e-3, 0.1, 2
+    for d in (1, 2, 3):
+        a = estimate(N, maths, Ts, cores, decide_every=d, filter_per_agent_s=filt)
+        assert a.need_s == pytest.approx(N * (filt + (maths - filt) / d + OVERHEAD_PER_AGENT_S) + OVERHEAD_PER_TICK_S,
+                                         rel=1e-12)
+        assert a.wall_s == pytest.approx(a.need_s / cores, rel=1e-12)
+    budget = cores * Ts * UTILISATION
+    fits = [d for d in range(1, 21) if N * (filt + (maths - filt) / d + OVERHEAD_PER_AGENT_S) + OVERHEAD_PER_TICK_S
+            <= budget]
+    assert fits and fits[0] > 1  # the case is one that d > 1 rescues
+    short = estimate(N, maths, Ts, cores, filter_per_agent_s=filt, max_every=21)
+    assert not short.ok and short.fits_every == fits[0]
+    msg = short.message()
+    assert "\n" not in msg and f"run.decide_every = {fits[0]}" in msg and "[run]" in msg
+    at = estimate(N, maths, Ts, cores, filter_per_agent_s=filt, decide_every=fits[0], max_every=21)
+    assert at.ok and at.fits_every is None
+    # a config that allows no schedule (max_every 1), or one too short to fit: no d named
+    assert estimate(N, maths, Ts, cores, filter_per_agent_s=filt).fits_every is None
+    assert "decide_every" not in estimate(N, maths, Ts, cores, filter_per_agent_s=filt).message()
+    assert estimate(N, maths, Ts, cores, filter_per_agent_s=filt, max_every=fits[0] - 1).fits_every is None
+    # messaging alone over the budget: no schedule helps
+    assert estimate(48, maths, Ts, 1, filter_per_agent_s=filt, max_every=21).fits_every is None
+
+
+def test_the_schedule_a_config_allows_is_up_to_its_plans_rows_plus_one() -> None:
+    cfg = preset("fast")
+    assert cfg.schedule_problem(cfg.plan_rows + 1) is None and cfg.schedule_problem(cfg.plan_rows + 2)
+    assert cfg.replace(rd_lmpc={"iterations": 2}).schedule_problem(2)
+    assert cfg.replace(run={"input_plans": False}).schedule_problem(2)
+
+
 @pytest.mark.timeout(120)
 def test_the_probe_steps_every_iterate(monkeypatch: pytest.MonkeyPatch) -> None:
     """The probe's step is a whole tick's: with p = 3 each probed step solves the first plan and two iterates
