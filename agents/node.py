@@ -388,7 +388,7 @@ def _sync(st: TickState, agent, tr: NodeTransport) -> None:
     if st.measured_at is not None or not st.measurements:
         return
     newest = max(st.measurements)
-    if st.next_k is not None and newest <= st.next_k + RESYNC_LAG:
+    if st.next_k is not None and newest <= st.next_k + resync_lag(st):
         return
     behind = "" if st.next_k is None else f" ({newest - st.next_k} ticks behind)"
     for k in [k for k in st.measurements if k < newest]:
@@ -402,6 +402,13 @@ def _sync(st: TickState, agent, tr: NodeTransport) -> None:
     tr.count("resync")
     tr.event("synchronised", f"at tick {newest}{behind}", k=newest)
     st.next_k = newest
+
+
+def resync_lag(st: TickState) -> int:
+    """Ticks behind the newest measurement an agent may be before it resynchronises: :data:`RESYNC_LAG`; in
+    lockstep with scheduled decisions ``decide_every - 1`` more, how far the plant may lawfully run ahead of an
+    agent between its decisions (it waits only for the links due), so a lockstep run stays deterministic."""
+    return RESYNC_LAG + (st.decide_every - 1 if st.period is None else 0)
 
 
 def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadline: float,
