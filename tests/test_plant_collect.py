@@ -11,8 +11,10 @@ import time
 from collections import Counter
 
 import numpy as np
+import pytest
 
 from rdlmpc.plant.node import _collect
+from rdlmpc.plant.policy import decides_at
 from rdlmpc.protocol.messages import Control
 
 
@@ -57,3 +59,13 @@ def test_the_newest_late_input_per_link_is_kept_and_older_ones_ignored() -> None
     assert {i: s.k for i, s in late.items()} == {0: 3, 2: 4}
     assert tr.counters["late_input"] == 3  # 0@2, 0@3, 2@4 were each the newest when they came
     assert tr.counters["rejected.stale_tick"] == 2  # 1@1 (older than applied), 2@3 (older than 2@4)
+
+
+@pytest.mark.timeout(30)
+def test_in_lockstep_the_plant_stops_waiting_once_the_links_due_are_in() -> None:
+    """Scheduled decisions (``run.decide_every``): N = 3, d = 2, tick 4: links 0 and 2 are due; with both in it
+    returns at once, long before its deadline (an hour away: a wait for link 1 would run into the timeout)."""
+    tr = _Inbox([_control(4, 0, 1.0), _control(4, 2, 2.0)])
+    due = frozenset(i for i in range(3) if decides_at(4, i, 2))
+    got, late = _collect(tr, 4, 3, time.monotonic() + 3600.0, stop_early=True, made_at=[-1, -1, -1], waiting=due)
+    assert due == {0, 2} and sorted(got) == [0, 2] and late == {}

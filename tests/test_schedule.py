@@ -201,36 +201,3 @@ def test_in_lockstep_an_agent_between_its_decisions_may_lag_d_minus_1_more_ticks
     assert st.next_k == 0
     assert resync_lag(st) == RESYNC_LAG + 7
     assert resync_lag(TickState(next_k=0, decide_every=8, period=0.1)) == RESYNC_LAG
-
-
-@pytest.mark.timeout(30)
-def test_in_lockstep_the_plant_stops_waiting_once_the_links_due_are_in() -> None:
-    import queue
-    import time
-    from collections import Counter
-
-    from rdlmpc.plant.node import _collect
-    from rdlmpc.protocol.messages import Control
-
-    class _Inbox:
-        def __init__(self, msgs) -> None:
-            self.inbox: queue.Queue = queue.Queue()
-            for m in msgs:
-                self.inbox.put(m)
-            self.counters: Counter = Counter()
-
-        def count(self, name: str, n: int = 1) -> None:
-            self.counters[name] += n
-
-        def reject(self, why: str, detail: str = "", key: str = "") -> None:
-            self.counters[f"rejected.{why}"] += 1
-
-    def control(link: int) -> Control:
-        return Control(run="r1", k=4, link=link, u=np.array([0.1]), status="", step_time=0.0, plan=np.zeros((0, 1)))
-
-    # N = 3, d = 2, tick 4: links 0 and 2 are due; with both in it returns at once, long before its deadline
-    # (an hour away: a wait for link 1 would hang the test until pytest's timeout)
-    tr = _Inbox([control(0), control(2)])
-    due = frozenset(i for i in range(3) if decides_at(4, i, 2))
-    got, late = _collect(tr, 4, 3, time.monotonic() + 3600.0, stop_early=True, made_at=[-1, -1, -1], waiting=due)
-    assert due == {0, 2} and sorted(got) == [0, 2] and late == {}
