@@ -87,6 +87,8 @@ class Admission:
     maths_per_tick_s: float | None = None
     #: the smallest ``run.decide_every`` above the run's that would fit by this model (None: none the config allows)
     fits_every: int | None = None
+    #: the largest ``run.decide_every`` the config allows (1: it allows no schedule)
+    max_every: int = 1
 
     @property
     def ok(self) -> bool:
@@ -105,7 +107,13 @@ class Admission:
                 f"{self.Ts * UTILISATION * 1e3:.0f} ms a tick gives at {UTILISATION:.0%}; expect missed inputs. "
                 "Spread the agents over machines (rdlmpc router --host <address>, then start agents there with "
                 "rdlmpc agent --connect tcp/<address>:<port>; docs/reliability.md), raise run.Ts, "
-                + self._schedule_hint() + "or use lockstep")
+                + self._schedule_hint() + "or use lockstep" + self._no_schedule_note())
+
+    def _no_schedule_note(self) -> str:
+        if self.fits_every is not None or self.max_every <= self.decide_every:
+            return ""
+        return (f". Deciding less often would not fit: no run.decide_every up to {self.max_every} (its plans' limit) "
+                "does by this estimate, the messaging and the filter costing the same every tick")
 
     def _maths(self) -> float:
         """One agent's maths per tick as the message states it (its whole step when it decides every tick)."""
@@ -137,6 +145,7 @@ def estimate(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, cen
     for the smallest that fits when this one does not (:attr:`Admission.fits_every`)."""
     a = _estimate_at(n_agents, maths_per_agent_s, Ts, cores, central, plans_per_tick, decide_every,
                      filter_per_agent_s)
+    a = replace(a, max_every=max_every)
     if a.ok:
         return a
     fits = next((d for d in range(decide_every + 1, max_every + 1)

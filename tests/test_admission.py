@@ -78,8 +78,9 @@ def test_scheduled_decisions_divide_the_decisions_not_the_filter_and_the_warning
     assert estimate(N, maths, Ts, cores, filter_per_agent_s=filt).fits_every is None
     assert "decide_every" not in estimate(N, maths, Ts, cores, filter_per_agent_s=filt).message()
     assert estimate(N, maths, Ts, cores, filter_per_agent_s=filt, max_every=fits[0] - 1).fits_every is None
-    # messaging alone over the budget: no schedule helps
-    assert estimate(48, maths, Ts, 1, filter_per_agent_s=filt, max_every=21).fits_every is None
+    # messaging alone over the budget: no schedule helps, and the warning says so
+    alone = estimate(48, maths, Ts, 1, filter_per_agent_s=filt, max_every=21)
+    assert alone.fits_every is None and "no run.decide_every up to 21" in alone.message()
 
 
 def test_the_schedule_a_config_allows_is_up_to_its_plans_rows_plus_one() -> None:
