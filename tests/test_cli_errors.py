@@ -77,7 +77,7 @@ CASES = [
      "rdlmpc: error: config: {tmp}/bad.toml is not valid TOML: Expected ']' at the end of a table declaration "
      "(at line 1, column 5)"),
     (["run", "--config", "{tmp}/unknown.toml"], EXIT_USAGE,
-     "rdlmpc: error: run.speed: unknown key (known: Ts, duration, input_deadline, input_plans, method, mode, "
+     "rdlmpc: error: run.speed: unknown key (known: Ts, decide_every, duration, input_deadline, input_plans, method, mode, "
      "neighbour_deadline, seed, zero_after)"),
     (["run", "--config", "{tmp}/links.toml"], EXIT_USAGE,
      "rdlmpc: error: chain.n_links: a chain needs at least 2 links, got 1"),
