@@ -63,18 +63,16 @@ def filtered_cov(sigma: Array, C: Array, R_v: Array) -> Array:
 
     What the certificate's estimation-error ellipsoids are built from (``docs/modelling.md``).
     """
-    G = sigma @ C.T
-    out = sigma - G @ inv_psd(C @ sigma @ C.T + R_v) @ G.T
-    return 0.5 * (out + out.T)
+    return _covariance_terms(sigma, C, R_v)[2]
 
 
-def filtered_pair(x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array) -> tuple[Array, Array]:
-    """``(filtered(...), filtered_cov(sigma, C, R_v))`` with their common ``Sigma C'`` and inverse innovation
-    covariance computed once: the same operations on the same operands, so the same bits as the two calls."""
+def _covariance_terms(sigma: Array, C: Array, R_v: Array) -> tuple[Array, Array, Array]:
+    """``(Sigma C', (C Sigma C' + R)^-1, filtered_cov(sigma, C, R_v))``: what :func:`filtered` and
+    :func:`filtered_cov` share, computed once; a function of the covariance alone (the filter keeps it)."""
     G = sigma @ C.T
     S_inv = inv_psd(C @ sigma @ C.T + R_v)
     out = sigma - G @ S_inv @ G.T
-    return x_prior + G @ (S_inv @ innovation), 0.5 * (out + out.T)
+    return G, S_inv, 0.5 * (out + out.T)
 
 
 def _frozen(*arrays: Array) -> tuple[Array, ...]:
@@ -214,7 +212,7 @@ class DistributedKalmanFilter:
         self._LRL = tuple(Lij @ Rj @ Lij.T for Lij, Rj in zip(self.L_ij, R_v_neighbours))
         # What depends on the covariances alone, by their bits: the gain and the next covariance
         # (update), and per filter (own: None, neighbour b: b) Sigma C', the inverse innovation covariance
-        # and the filtered covariance (filtered_pair).
+        # and the filtered covariance (_covariance_terms).
         self._riccati: dict[tuple, tuple[Array, Array]] = {}
         self._pairs: dict[int | None, dict[bytes, tuple[Array, Array, Array]]] = {}
 
@@ -239,28 +237,25 @@ class DistributedKalmanFilter:
         return filtered(nb.x_prior, nb.sigma, nb.innovation, self.C_neighbours[b], self.R_v_neighbours[b])
 
     def filtered_pair(self, y: Array) -> tuple[Array, Array]:
-        """``(filtered(y), filtered_cov())`` at once (:func:`filtered_pair`)."""
+        """``(filtered(y), filtered_cov())`` at once (:func:`_covariance_terms`)."""
         own = self.own
         return self._pair(None, own.x_prior, own.sigma, own.innovation(y), own.C, own.R_v)
 
     def neighbour_filtered_pair(self, b: int, nb: NeighbourEstimate) -> tuple[Array, Array]:
-        """``(neighbour_filtered(b, nb), neighbour_filtered_cov(b, nb))`` at once (:func:`filtered_pair`)."""
+        """``(neighbour_filtered(b, nb), neighbour_filtered_cov(b, nb))`` at once (:func:`_covariance_terms`)."""
         return self._pair(b, nb.x_prior, nb.sigma, nb.innovation, self.C_neighbours[b], self.R_v_neighbours[b])
 
     def _pair(self, who: int | None, x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array
               ) -> tuple[Array, Array]:
-        """:func:`filtered_pair` with its covariance-only terms kept by ``sigma``'s bits (the same values)."""
+        """The filtered estimate and covariance, :func:`_covariance_terms` kept by ``sigma``'s bits (the same values)."""
         sigma = np.asarray(sigma, dtype=float)
         kept = self._pairs.setdefault(who, {})
         key = sigma.tobytes() + bytes(str(sigma.shape), "ascii")
         hit = kept.get(key)
         if hit is None:
-            G = sigma @ C.T
-            S_inv = inv_psd(C @ sigma @ C.T + R_v)
-            out = sigma - G @ S_inv @ G.T
             if len(kept) >= COV_PATTERNS_KEPT:
                 kept.clear()
-            hit = kept[key] = _frozen(G, S_inv, 0.5 * (out + out.T))
+            hit = kept[key] = _frozen(*_covariance_terms(sigma, C, R_v))
         G, S_inv, cov = hit
         return x_prior + G @ (S_inv @ innovation), cov
 
