@@ -195,6 +195,11 @@ class PeerMonitor:
                 return  # never seen: not a loss
             if was == up:
                 return
+            if was is None:
+                # The first sighting counts as a heartbeat, however it came: a token reported while
+                # the watcher was still being declared (``_changed`` skips those) would otherwise
+                # leave no beat at all, and a node that never beats would never go stale.
+                self._beat.setdefault(node, time.monotonic())
             self._up[node] = up
             ch = PeerChange(node, up, why)
             self.events.append((time.monotonic(), ch))

@@ -32,6 +32,7 @@ from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matchin
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import heartbeat_key, link_key
+from rdlmpc.protocol.security import LAUNCHER
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Control, Estimate, Heartbeat, Measurement, PlantStats, ProtocolError,
                                       NodeLog, RunEvent, decode_any, system_dims)
@@ -450,6 +451,11 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
 # 5. Isolation, and a clean stop loses nothing
 # ----------------------------------------------------------------------------------------------
 
+#: What the launcher may publish in a run that otherwise went well: a peer it saw go stale on a
+#: loaded machine, and come back (launch/run.py ``_peer_changes``); never a restart or a death.
+LAUNCHER_INCIDENTS = frozenset({"heartbeat_stale", "liveliness_lost", "up"})
+
+
 @pytest.mark.timeout(170)
 def test_two_runs_at_once_never_see_each_other_and_record_everything(tmp_path: Path) -> None:
     outs = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
@@ -481,9 +487,15 @@ def test_two_runs_at_once_never_see_each_other_and_record_everything(tmp_path: P
             for k, v in c.items():
                 if k.startswith("sent."):
                     sent[k[5:]] += v
-        # node logs are best effort, in no node's sent.* (launch.replay.delivery)
-        recorded = Counter(type(m).__name__ for _, _, m in log.messages if not isinstance(m, NodeLog))
-        print(f"{run}: published {sum(sent.values())}, recorded {sum(recorded.values())}: {dict(recorded)}")
+        # Node logs are best effort, in no node's sent.*, and the launcher's own events (a peer it saw
+        # go stale on a machine loaded by two runs) are counted by no node (launch.replay.delivery):
+        # both are left out of the comparison, and the launcher's may only be incidents.
+        launcher = [m for _, _, m in log.of_type(RunEvent) if m.node == LAUNCHER]
+        recorded = Counter(type(m).__name__ for _, _, m in log.messages
+                           if not isinstance(m, NodeLog) and not (isinstance(m, RunEvent) and m.node == LAUNCHER))
+        print(f"{run}: published {sum(sent.values())}, recorded {sum(recorded.values())}: {dict(recorded)}; "
+              f"the launcher's events: {[(m.event, m.detail) for m in launcher]}")
+        assert {m.event for m in launcher} <= LAUNCHER_INCIDENTS, launcher
         assert set(stopped_counters(o)) == {"plant", "recorder", "agent-0", "agent-1", "agent-2"}
         assert recorded == sent
         assert_matches_reference(o)

@@ -20,6 +20,8 @@ from rdlmpc.launch.supervisor import (
     shutdown_signals,
 )
 from rdlmpc.protocol import zenohcfg
+from rdlmpc.protocol.keys import alive_all, alive_key, heartbeat_key
+from rdlmpc.protocol.transport import HEARTBEAT_TIMEOUT, PeerChange, PeerMonitor
 from rdlmpc.protocol.zenohcfg import (
     EmbeddedRouter,
     LivelinessWatcher,
@@ -172,6 +174,37 @@ def test_wait_for_liveliness_names_missing(
             token.undeclare()
             w.wait_lost("agent0", 5.0)
         assert lost == ["agent0"]
+
+
+@pytest.mark.network
+@pytest.mark.timeout(30)
+def test_peer_monitor_counts_a_token_seen_at_declaration_as_a_first_heartbeat(
+    zenoh_router: EmbeddedRouter, zenoh_session: zenoh.Session, run_id: str
+) -> None:
+    """Two tokens are alive before the monitor exists, so they reach it as the liveliness history,
+    possibly while its watcher is still being declared. agent-0 never beats: it must go stale
+    after the timeout (it once stayed "up" for ever when the history came too early). agent-1
+    beats every 50 ms, far inside the timeout, until its token goes: then it is liveliness_lost."""
+    changes: queue.Queue[PeerChange] = queue.Queue()
+    stop = threading.Event()
+    with zenoh.open(client_config([zenoh_router.endpoint])) as other:
+        tokens = [declare_ready(other, alive_key(run_id, f"agent-{i}")) for i in (0, 1)]
+        wait_for_liveliness(zenoh_session, alive_all(run_id), {"agent-0", "agent-1"}, 5.0)
+        pub = other.declare_publisher(heartbeat_key(run_id, "agent-1"))
+        beats = threading.Thread(target=lambda: [pub.put(b"beat") for _ in iter(lambda: stop.wait(0.05), True)])
+        beats.start()
+        try:
+            with PeerMonitor(zenoh_session, run_id, {"agent-0", "agent-1"}, changes.put,
+                             timeout=HEARTBEAT_TIMEOUT) as monitor:
+                first = changes.get(timeout=10 * HEARTBEAT_TIMEOUT)
+                assert (first.node, first.up, first.why) == ("agent-0", False, "heartbeat_stale")
+                assert monitor.is_down("agent-0") and not monitor.is_down("agent-1")
+                tokens[1].undeclare()
+                second = changes.get(timeout=10.0)
+                assert (second.node, second.up, second.why) == ("agent-1", False, "liveliness_lost")
+        finally:
+            stop.set()
+            beats.join()
 
 
 @pytest.mark.network
