@@ -17,6 +17,7 @@ import ast
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import struct
@@ -67,6 +68,16 @@ def open_live(proc: subprocess.Popen, port: int):
         pytest.fail(f"the launcher exited ({proc.returncode}) before the live view listened")
 
 
+#: The SDK's status text for a subscription to a channel id it does not know (yet).
+UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)")
+
+
+def unknown_channel(op: dict) -> int | None:
+    """The channel id a ``status`` error refused, or None for any other status."""
+    m = UNKNOWN_CHANNEL.fullmatch(str(op.get("message", "")))
+    return int(m.group(1)) if m else None
+
+
 def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict]]]]:
     """serverInfo, the advertised channels by topic and ``(timestamp, JSON)`` per wanted topic."""
     from websockets.exceptions import ConnectionClosed
@@ -75,6 +86,7 @@ def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict
     channels: dict[str, dict] = {}
     got: dict[str, list[tuple[int, dict]]] = {t: [] for t in WANTED}
     topic_of: dict[int, str] = {}  # subscription id -> topic
+    channel_of: dict[int, int] = {}  # channel id -> subscription id
     with ws:
         assert ws.subprotocol in SUBPROTOCOLS
         try:
@@ -91,9 +103,16 @@ def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict
                             if ch["topic"] in WANTED:
                                 sid = len(topic_of) + 1
                                 topic_of[sid] = ch["topic"]
+                                channel_of[ch["id"]] = sid
                                 subs.append({"id": sid, "channelId": ch["id"]})
                         if subs:
                             ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    elif op["op"] == "status" and (cid := unknown_channel(op)) in channel_of:
+                        # foxglove-sdk sends an advertisement before it adds the channel to the
+                        # client's map (ConnectedClient::advertise_channels): a subscription that
+                        # comes back in between is refused. A client can only ask again.
+                        ws.send(json.dumps({"op": "subscribe",
+                                            "subscriptions": [{"id": channel_of[cid], "channelId": cid}]}))
                     continue
                 opcode, sid, stamp = HEADER.unpack_from(frame)
                 assert opcode == MESSAGE_DATA, f"unexpected binary opcode {opcode:#x}"
