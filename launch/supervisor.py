@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -535,6 +536,10 @@ class Supervisor:
 # ---------------------------------------------------------------------------
 
 
+#: Bytes the shutdown watcher reads at once from the signal wakeup socket (one per signal).
+_WAKEUP_READ = 64
+
+
 class ShutdownRequested(Exception):
     """Raised by :class:`ShutdownFlag` on a repeated signal (or by :meth:`ShutdownFlag.check`)."""
 
@@ -551,8 +556,16 @@ class ShutdownFlag:
     raises :class:`ShutdownRequested` in the main thread (an impatient second Ctrl-C
     still gets out of a stuck loop; the supervisor's context manager still reaps the
     children). Previous handlers are restored on exit. Must be entered in the main
-    thread. Note: the handler runs only when the main thread executes Python code, so
-    wait with :meth:`wait` (timeout) rather than blocking in a Zenoh ``recv()``.
+    thread.
+
+    The handler takes no lock. It used to call ``threading.Event.set()``, whose lock is
+    not reentrant: a signal landing while the main thread held it (inside ``set()`` for an
+    earlier signal, or inside ``wait()``) blocked the handler on its own thread for ever. A
+    recorder whose launcher was SIGKILLed got two SIGTERMs a second apart (the parent-death
+    signal, then its own on losing the router) and hung so. The handler now only stores the
+    signal; the C-level handler also writes its number to a socket
+    (:func:`signal.set_wakeup_fd`), and a watcher thread, not the interrupted one, sets the
+    event that :meth:`wait` blocks on, so a wait still ends as soon as the signal comes.
     """
 
     def __init__(
@@ -564,18 +577,38 @@ class ShutdownFlag:
         self._signals = tuple(signals)
         self._raise_on_repeat = raise_on_repeat
         self._event = threading.Event()
+        self._requested = False  # written by the handler: a plain store, no lock
         self._previous: dict[int, Any] = {}
+        self._previous_fd = -1
+        self._wakeup: tuple[socket.socket, socket.socket] | None = None
         self.signum: int | None = None
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
-        if self._event.is_set() and self._raise_on_repeat:
+        if self._requested and self._raise_on_repeat:
             raise ShutdownRequested(signum)
         self.signum = signum
-        self._event.set()
+        self._requested = True
+
+    def _watch(self, sock: socket.socket) -> None:
+        """Set the event for each of our signals the C-level handler wrote (a thread of its own)."""
+        while True:
+            try:
+                data = sock.recv(_WAKEUP_READ)
+            except OSError:
+                return  # closed by restore()
+            if not data:
+                return
+            if any(b in self._signals for b in data):
+                self._event.set()
 
     def install(self) -> ShutdownFlag:
         if threading.current_thread() is not threading.main_thread():
             raise RuntimeError("signal handlers can only be installed from the main thread")
+        reader, writer = socket.socketpair()
+        writer.setblocking(False)  # the C-level handler must never block on a full buffer
+        self._wakeup = (reader, writer)
+        self._previous_fd = signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+        threading.Thread(target=self._watch, args=(reader,), name="shutdown-signals", daemon=True).start()
         for sig in self._signals:
             self._previous[sig] = signal.signal(sig, self._handler)
         return self
@@ -584,21 +617,31 @@ class ShutdownFlag:
         for sig, prev in self._previous.items():
             signal.signal(sig, prev if prev is not None else signal.SIG_DFL)
         self._previous.clear()
+        if self._wakeup is not None:
+            signal.set_wakeup_fd(self._previous_fd)
+            for sock in self._wakeup:
+                try:
+                    sock.shutdown(socket.SHUT_RDWR)  # ends the watcher's recv
+                except OSError:
+                    pass
+                sock.close()
+            self._wakeup = None
 
     def is_set(self) -> bool:
-        return self._event.is_set()
+        return self._requested or self._event.is_set()
 
     def wait(self, timeout: float | None = None) -> bool:
-        return self._event.wait(timeout)
+        return self._requested or self._event.wait(timeout)
 
     def set(self, signum: int = signal.SIGTERM) -> None:
-        """Request shutdown programmatically (e.g. a required process died)."""
+        """Request shutdown programmatically (e.g. a required process died); never from a signal handler."""
         self.signum = signum
+        self._requested = True
         self._event.set()
 
     def check(self) -> None:
         """Raise :class:`ShutdownRequested` if the flag is set."""
-        if self._event.is_set():
+        if self.is_set():
             raise ShutdownRequested(self.signum or signal.SIGTERM)
 
     def __enter__(self) -> ShutdownFlag:

@@ -404,6 +404,35 @@ def test_shutdown_flag_turns_signals_into_a_flag() -> None:
     assert signal.getsignal(signal.SIGINT) is before
 
 
+@pytest.mark.timeout(20)
+def test_a_signal_while_the_flag_is_locked_does_not_deadlock_the_main_thread() -> None:
+    """The handler takes no lock: a SIGTERM that lands while the main thread holds the lock of
+    the flag's own event (the window inside ``Event.set()`` or ``wait()``; a recorder hung
+    there for ever on its second SIGTERM) returns at once, and the watcher thread sets the
+    event once the lock is free. With the old handler (``Event.set()``) this test hangs
+    until its timeout."""
+    with shutdown_signals(raise_on_repeat=False) as flag:
+        lock = flag._event._cond  # the Condition whose Lock Event.set() takes
+        with lock:
+            signal.raise_signal(signal.SIGTERM)  # the handler runs here, on this thread
+            signal.raise_signal(signal.SIGTERM)  # and a second one, as the recorder got
+            assert flag.is_set() and flag.signum == signal.SIGTERM
+        assert flag._event.wait(10.0)  # set by the watcher thread, which waited for the lock
+
+
+@pytest.mark.timeout(20)
+def test_a_signal_wakes_a_wait_on_another_thread() -> None:
+    """A thread blocked in ``flag.wait()`` returns when the signal comes, not at its timeout:
+    the watcher thread reads the signal's byte from the wakeup socket and sets the event."""
+    woke: queue.Queue[float] = queue.Queue()
+    with shutdown_signals(raise_on_repeat=False) as flag:
+        waiter = threading.Thread(target=lambda: woke.put(flag.wait(60.0)), daemon=True)
+        waiter.start()
+        signal.raise_signal(signal.SIGINT)
+        assert woke.get(timeout=10.0) is True
+        waiter.join(10.0)
+
+
 LAUNCHER = """
 import sys
 from rdlmpc.launch.supervisor import ProcessSpec, Supervisor, shutdown_signals
