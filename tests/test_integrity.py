@@ -101,6 +101,7 @@ def test_sigkill_of_the_launcher_leaves_no_orphans(tmp_path: Path) -> None:
                    f"every child of the killed launcher to exit: {children}")
     except BaseException:
         dump_logs(out)
+        print("still alive:", {name: q for name, q in pids(out).items() if alive(q)})
         raise
     finally:
         finish(p, 10)
