@@ -153,6 +153,8 @@ class PeerMonitor:
         self._lock = threading.Lock()
         self._beat: dict[str, float] = {}
         self._up: dict[str, bool] = {}
+        self._unseen_beats: set[str] = set()  # heartbeats from nodes whose token was never seen
+        self._refreshed: dict[str, float] = {}  # when their token was last asked for
         self._stop = threading.Event()
         self.events: list[tuple[float, PeerChange]] = []  #: (monotonic time, change), in order
         self._hb_subs = []
@@ -166,8 +168,25 @@ class PeerMonitor:
         def cb(_sample: zenoh.Sample) -> None:
             with self._lock:
                 self._beat[node] = time.monotonic()
+                if node not in self._up:
+                    self._unseen_beats.add(node)  # the checker asks for its token (not from this Zenoh thread)
             self._evaluate(node)
         return cb
+
+    def _refresh_unseen(self) -> None:
+        """A node that beats but whose token this monitor never saw: the subscription missed it
+        (never seen counts as not down, so it would never be caught); ask the router for it,
+        at most once per ``timeout``."""
+        now = time.monotonic()
+        with self._lock:
+            ask = [n for n in self._unseen_beats if n not in self._up and now - self._refreshed.get(n, -1e9) > self.timeout]
+            self._unseen_beats.clear()
+            for n in ask:
+                self._refreshed[n] = now
+        for n in ask:
+            if n not in self._alive.alive:
+                log.info("heartbeats from %s but no token seen: asking the router for it", n)
+                self._alive.refresh(n)
 
     def _changed(self, node: str) -> None:
         if node in self.nodes and hasattr(self, "_alive"):  # history replies may come before __init__ ends
@@ -210,6 +229,7 @@ class PeerMonitor:
 
     def _check(self) -> None:
         while not self._stop.wait(0.1):
+            self._refresh_unseen()
             for n in self.nodes:
                 self._evaluate(n)
 

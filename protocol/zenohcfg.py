@@ -321,6 +321,10 @@ def declare_ready(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     return session.liveliness().declare_token(key)
 
 
+#: Seconds a :meth:`LivelinessWatcher.refresh` query waits for the router's replies.
+REFRESH_TIMEOUT_S = 2.0
+
+
 class LivelinessWatcher:
     """Thread-safe view of the liveliness tokens alive under ``key_expr``.
 
@@ -340,6 +344,7 @@ class LivelinessWatcher:
         history: bool = True,
     ) -> None:
         self.key_expr = key_expr
+        self._session = session
         self._on_alive = on_alive
         self._on_lost = on_lost
         self._cond = threading.Condition()
@@ -365,6 +370,20 @@ class LivelinessWatcher:
         cb = self._on_alive if alive else self._on_lost
         if changed and cb is not None:
             cb(suffix)
+
+    def refresh(self, suffix: str) -> None:
+        """Ask the router again whether ``suffix``'s token is alive; a reply counts as its appearance.
+
+        For a token the subscription missed (its history and its live declaration can cross at the
+        router); non-blocking, the replies come on a Zenoh thread.
+        """
+        prefix = self.key_expr.rsplit("/", 1)[0]
+
+        def on_reply(reply: Any) -> None:
+            if reply.ok is not None:
+                self._callback(reply.ok)
+
+        self._session.liveliness().get(f"{prefix}/{suffix}", direct(on_reply), timeout=REFRESH_TIMEOUT_S)
 
     @property
     def alive(self) -> frozenset[str]:

@@ -6,6 +6,7 @@ import json
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -36,6 +37,9 @@ from rdlmpc.protocol.zenohcfg import (
 )
 
 PING_NODE = Path(__file__).resolve().parent / "_ping_node.py"
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import wait_until  # noqa: E402
 
 
 def alive(pid: int) -> bool:
@@ -205,6 +209,39 @@ def test_peer_monitor_counts_a_token_seen_at_declaration_as_a_first_heartbeat(
         finally:
             stop.set()
             beats.join()
+
+
+@pytest.mark.network
+@pytest.mark.timeout(30)
+def test_peer_monitor_asks_for_a_token_it_missed_when_the_node_beats(
+    zenoh_router: EmbeddedRouter, zenoh_session: zenoh.Session, run_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A token the monitor's subscription missed (injected: its watcher declared without history,
+    the token already alive) would leave the node "never seen", so never down. Its heartbeats
+    make the monitor ask the router for the token; once it has it, the node is up, and when it
+    stops beating it goes stale."""
+    from rdlmpc.protocol import transport
+
+    monkeypatch.setattr(transport, "LivelinessWatcher",
+                        lambda *a, **kw: LivelinessWatcher(*a, **kw, history=False))
+    changes: queue.Queue[PeerChange] = queue.Queue()
+    stop = threading.Event()
+    with zenoh.open(client_config([zenoh_router.endpoint])) as other:
+        token = declare_ready(other, alive_key(run_id, "agent-1"))
+        wait_for_liveliness(zenoh_session, alive_all(run_id), {"agent-1"}, 5.0)
+        pub = other.declare_publisher(heartbeat_key(run_id, "agent-1"))
+        beats = threading.Thread(target=lambda: [pub.put(b"beat") for _ in iter(lambda: stop.wait(0.05), True)])
+        with PeerMonitor(zenoh_session, run_id, {"agent-1"}, changes.put, timeout=HEARTBEAT_TIMEOUT) as monitor:
+            assert not monitor.up("agent-1")  # the injected fault: its token was not seen
+            beats.start()
+            try:
+                wait_until(lambda: monitor.up("agent-1"), 10.0, "the monitor to get the missed token")
+            finally:
+                stop.set()
+                beats.join()
+            ch = changes.get(timeout=10 * HEARTBEAT_TIMEOUT)
+            assert (ch.node, ch.up, ch.why) == ("agent-1", False, "heartbeat_stale")
+        token.undeclare()
 
 
 @pytest.mark.network
