@@ -179,7 +179,8 @@ class PeerMonitor:
         at most once per ``timeout``."""
         now = time.monotonic()
         with self._lock:
-            ask = [n for n in self._unseen_beats if n not in self._up and now - self._refreshed.get(n, -1e9) > self.timeout]
+            ask = [n for n in self._unseen_beats
+                   if n not in self._up and now - self._refreshed.get(n, -1e9) > self.timeout]
             self._unseen_beats.clear()
             for n in ask:
                 self._refreshed[n] = now
