@@ -161,6 +161,7 @@ class PeerMonitor:
         for n in self.nodes:
             self._hb_subs.append(session.declare_subscriber(heartbeat_key(run, n), direct(self._beat_cb(n))))
         self._alive = LivelinessWatcher(session, alive_all(run), on_alive=self._changed, on_lost=self._changed)
+        self._speaker = speaker()  # a hosted node's: the checker's own log lines are that node's
         self._thread = threading.Thread(target=self._check, name="peer-monitor", daemon=True)
         self._thread.start()
 
@@ -229,6 +230,7 @@ class PeerMonitor:
             self._on_change(ch)
 
     def _check(self) -> None:
+        speak_as(self._speaker)
         while not self._stop.wait(0.1):
             self._refresh_unseen()
             for n in self.nodes:
