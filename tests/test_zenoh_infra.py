@@ -180,6 +180,16 @@ def test_wait_for_liveliness_names_missing(
         assert lost == ["agent0"]
 
 
+#: Seconds between the test's heartbeats: far inside HEARTBEAT_TIMEOUT, even on a loaded machine.
+BEAT_PERIOD = 0.05
+
+
+def beat_until(pub, stop: threading.Event) -> None:
+    """Put a heartbeat on ``pub`` every :data:`BEAT_PERIOD` until ``stop`` (the monitor reads no payload)."""
+    while not stop.wait(BEAT_PERIOD):
+        pub.put(b"beat")
+
+
 @pytest.mark.network
 @pytest.mark.timeout(30)
 def test_peer_monitor_counts_a_token_seen_at_declaration_as_a_first_heartbeat(
@@ -195,7 +205,7 @@ def test_peer_monitor_counts_a_token_seen_at_declaration_as_a_first_heartbeat(
         tokens = [declare_ready(other, alive_key(run_id, f"agent-{i}")) for i in (0, 1)]
         wait_for_liveliness(zenoh_session, alive_all(run_id), {"agent-0", "agent-1"}, 5.0)
         pub = other.declare_publisher(heartbeat_key(run_id, "agent-1"))
-        beats = threading.Thread(target=lambda: [pub.put(b"beat") for _ in iter(lambda: stop.wait(0.05), True)])
+        beats = threading.Thread(target=beat_until, args=(pub, stop))
         beats.start()
         try:
             with PeerMonitor(zenoh_session, run_id, {"agent-0", "agent-1"}, changes.put,
@@ -230,7 +240,7 @@ def test_peer_monitor_asks_for_a_token_it_missed_when_the_node_beats(
         token = declare_ready(other, alive_key(run_id, "agent-1"))
         wait_for_liveliness(zenoh_session, alive_all(run_id), {"agent-1"}, 5.0)
         pub = other.declare_publisher(heartbeat_key(run_id, "agent-1"))
-        beats = threading.Thread(target=lambda: [pub.put(b"beat") for _ in iter(lambda: stop.wait(0.05), True)])
+        beats = threading.Thread(target=beat_until, args=(pub, stop))
         with PeerMonitor(zenoh_session, run_id, {"agent-1"}, changes.put, timeout=HEARTBEAT_TIMEOUT) as monitor:
             assert not monitor.up("agent-1")  # the injected fault: its token was not seen
             beats.start()
