@@ -400,21 +400,21 @@ def _check_recording(res: LaunchResult, out: Path, run: str, T: int) -> LaunchRe
 
 
 def _router_watch(session: zenoh.Session):
-    """A check that is False once the (external) router has been gone for ``ROUTER_LOST_AFTER`` seconds."""
+    """The (external) router's state: ``"ok"``, ``"gone"`` (no link now), ``"lost"`` (gone ``ROUTER_LOST_AFTER`` s)."""
     state = {"since": None}
 
-    def ok() -> bool:
+    def watch() -> str:
         try:
             connected = bool(list(session.info.routers_zid()))
         except Exception:
-            return True
+            return "ok"
         if connected:
             state["since"] = None
-            return True
+            return "ok"
         state["since"] = state["since"] or time.monotonic()
-        return time.monotonic() - state["since"] < ROUTER_LOST_AFTER
+        return "gone" if time.monotonic() - state["since"] < ROUTER_LOST_AFTER else "lost"
 
-    return ok
+    return watch
 
 
 #: The live view's process name (not a node of the run: no token, never waited for).
@@ -522,7 +522,7 @@ class _Phases:
             _say(self.progress, f"all {len(self.plan.expected)} nodes ready in {self.res.ready_s:.1f} s")
 
     def run_ticks(self, stats: list[PlantStats], T: int, changes: "queue.Queue[PeerChange]",
-                  router_watch: Callable[[], bool] | None, bar: Progress) -> None:
+                  router_watch: Callable[[], str] | None, bar: Progress) -> None:
         """Follow the run until every tick ran, the plant exits, a node dies, the router is lost,
         the nodes are not ready in time, or a stop."""
         last_rss, was_ready = 0.0, False
@@ -542,21 +542,22 @@ class _Phases:
                 bar.update(len(stats), f"deadline misses {stats[-1].deadline_misses_total}")
             self.stop.wait(POLL)
 
-    def _ended(self, stats: list[PlantStats], T: int, router_watch: Callable[[], bool] | None) -> bool:
+    def _ended(self, stats: list[PlantStats], T: int, router_watch: Callable[[], str] | None) -> bool:
         if len(stats) >= T:
             return True  # every tick ran: what follows is the normal shutdown
+        router = "ok" if router_watch is None else router_watch()
+        if router == "lost":
+            self.res.reason = "lost the router (--connect): the run cannot go on without it"
+            _say(True, f"rdlmpc: {self.res.reason}")
+            return True
+        if router == "gone":
+            return False  # nodes ending now end because of it (they stop themselves): wait for the verdict
         if not self.sup.is_running(PLANT):
             rc = self.sup.returncode(PLANT)
             if rc != 0:
                 self.res.died.append(Death(PLANT, str(rc)))
             return True
-        if _dead(self.sup, self.res, self.publish):
-            return True
-        if router_watch is not None and not router_watch():
-            self.res.reason = "lost the router (--connect): the run cannot go on without it"
-            _say(True, f"rdlmpc: {self.res.reason}")
-            return True
-        return False
+        return _dead(self.sup, self.res, self.publish)
 
     def let_recorder_finish(self) -> None:
         """The plant is done (or something failed): let the recorder finish the file by itself, first the
