@@ -140,8 +140,20 @@ def test_the_ticks_phase_ends_when_every_tick_ran_or_the_plant_exits() -> None:
 
 def test_the_router_lost_ends_the_run_with_its_reason() -> None:
     ph, _ = phases(FakeSup(), FakeAlive(), FakeStop())
-    ph.run_ticks([], 3, queue.Queue(), lambda: False, Progress(3, "tick", enabled=False))
+    ph.run_ticks([], 3, queue.Queue(), lambda: "lost", Progress(3, "tick", enabled=False))
     assert ph.res.reason.startswith("lost the router")
+
+
+def test_a_node_ending_while_the_router_is_gone_is_the_routers_loss_not_a_death() -> None:
+    """The nodes stop themselves (SIGTERM, -15) a second after the router goes; the plant's exit can
+    come before the launcher's own verdict. While its link is down the launcher waits for it."""
+    sup = FakeSup([ExitEvent(name="agent-0", pid=1, returncode=-15, required=True, restarted=False, restarts=0)])
+    sup.running = set()
+    sup.returncode = lambda name: -15
+    states = iter(["gone", "gone", "lost"])
+    ph, _ = phases(sup, FakeAlive(), FakeStop())
+    ph.run_ticks([], 3, queue.Queue(), lambda: next(states), Progress(3, "tick", enabled=False))
+    assert ph.res.reason.startswith("lost the router") and not ph.res.died
 
 
 def test_deaths_at_shutdown_are_the_unsignalled_failures_but_the_optional_and_the_known() -> None:
