@@ -15,9 +15,14 @@ complements, (*) is the 5x5 block LMI below (``V_l = A_l Q + B_l Y``, ``N_l = D_
     [ M^.5 Q    0      0       0          gamma I   ]
 
 plus ``[[1, x'], [x, Q]] >= 0`` (the estimate inside ``{x : x' Q^-1 x <= 1}``) and the input
-LMI ``[[rho, sqrt2 Y, sqrt2 K], [sqrt2 Y', Q, 0], [sqrt2 K', 0, beta^-1 I]] >= 0`` (the paper
-prints ``beta^-1/2``; with ``beta`` bounding ``||z||^2`` it must be ``beta^-1``), imposed after
-the congruence ``diag(rho^-1/2, I, I)``: ``[[I, sqrt2 D Y, sqrt2 D K], ...]`` with ``D = diag(1/u_max)``.
+LMI. The paper's is ``[[rho, sqrt2 Y, sqrt2 K], [sqrt2 Y', Q, 0], [sqrt2 K', 0, beta^-1 I]] >= 0`` (it
+prints ``beta^-1/2``; with ``beta`` bounding ``||z||^2`` it must be ``beta^-1``); the sqrt2 is Young's
+inequality at ``theta = 1``. Here each input row ``h`` has its own ``theta_h`` (``sqrt(1 + theta_h)`` on
+``Y``'s row, ``sqrt(1 + 1/theta_h)`` on ``K``'s), chosen by the controller, and without a ``K z`` term
+(no neighbours, or no feed-forward) the block is KBM's ``[[X, D Y], [Y' D, Q]] >= 0``, ``X_hh <= 1``, with
+``D = diag(1/u_max)`` (the congruence ``diag(rho^-1/2, I, I)``; ``X = I`` when ``m = 1``). It is
+*checked* in its exact, ``theta``-free form ``sqrt(F_h Q F_h') + sqrt(beta) ||K_h|| <= u_max_h``
+(:func:`_input_slack`; ``docs/modelling.md``, "The input bound without sqrt2").
 
 **Scaling.** The problem is solved on ``x / s`` with ``s = max(||x||, ||E||_2)`` (and ``E / s``,
 ``beta / s^2``, ``u_max / s``, ``alpha s^2``; :func:`_scale`). (*) is a quadratic form in ``(x, z)``, so this is exact:
@@ -88,10 +93,17 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
     Long, as the LMI's blocks are written out one after another, as in the paper's eq. 20.
 
     Parameters: ``x_normalised`` (n), ``error_shape`` (n, n), ``alpha``, ``one_minus_alpha_beta``,
-    ``beta_inv``, ``inverse_input_bound`` (m), ``M_half`` (n, n), ``R_half`` (m, m) and, per vertex
-    ``l``, ``A_l`` (n, n), ``B_l`` (n, m), ``D_l`` (n, p). Variables: ``gamma``, ``Q`` (symmetric),
-    ``Y``, ``K`` (absent, i.e. zero, without ``feedforward``), ``containment_multiplier``.
-    Constraint ``j`` is block ``j`` of :attr:`AgentLMI.names`, imposed ``>= margin I``.
+    ``beta_inv``, ``inverse_input_bound_y`` (m), ``inverse_input_bound_k`` (m; with neighbours and
+    ``feedforward`` only), ``M_half`` (n, n), ``R_half`` (m, m) and, per vertex ``l``, ``A_l`` (n, n),
+    ``B_l`` (n, m), ``D_l`` (n, p). Variables: ``gamma``, ``Q`` (symmetric), ``Y``, ``K`` (absent, i.e.
+    zero, without ``feedforward``), ``containment_multiplier``, ``input_slack`` (``m > 1`` only).
+    Constraint ``j`` is block ``j`` of :attr:`AgentLMI.names`, imposed ``>= margin I`` (and, for
+    ``m > 1``, ``diag(input_slack) <= 1 - margin``).
+
+    The input block is KBM's ``[[X, D Y], [Y' D, Q]] >= 0`` (``D = diag(1/u_max)``) without neighbours
+    or without ``feedforward``; with both, Young's ``[[X, D_y Y, D_k K], [., Q, 0], [., 0, I/beta]]`` with
+    ``D_y = diag(sqrt(1 + theta) / u_max)``, ``D_k = diag(sqrt(1 + 1/theta) / u_max)`` (``docs/modelling.md``,
+    "The input bound without sqrt2").
 
     The first block puts the estimation-error ellipsoid ``{x + E w : ||w|| <= 1}`` inside
     ``{x : x' Q^-1 x <= 1}`` (S-procedure, lossless for one ellipsoid in another; ``docs/modelling.md``)::
@@ -110,8 +122,9 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
     lam = cp.Variable(nonneg=True, name="containment_multiplier")
     one_minus_ab = cp.Parameter(nonneg=True, name="one_minus_alpha_beta")
     # 1 / u_max (normalised): the input LMI is written after the congruence diag(1/u_max, I, I),
-    # so its data stay of order one however small ||x|| is (rho = u_max^2 / s^2 would not).
-    u_inv = cp.Parameter(m, nonneg=True, name="inverse_input_bound")
+    # so its data stay of order one however small ||x|| is (rho = u_max^2 / s^2 would not); with a neighbour
+    # term, times Young's sqrt(1 + theta) (and sqrt(1 + 1/theta) in inverse_input_bound_k).
+    u_y = cp.Parameter(m, nonneg=True, name="inverse_input_bound_y")
     Mh = cp.Parameter((n, n), name="M_half")
     Rh = cp.Parameter((m, m), name="R_half")
     g = cp.Variable(name="gamma")
@@ -123,8 +136,10 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
     blocks = [cp.bmat([[one - cp.reshape(lam, (1, 1), order="F"), np.zeros((1, n)), xcol.T],
                        [np.zeros((n, 1)), lam * In, E.T],
                        [xcol, E, Q]])]
-    r2 = np.sqrt(2.0)
-    DY = cp.diag(u_inv) @ Y
+    DY = cp.diag(u_y) @ Y
+    # m = 1: the row's bound is the block's top-left 1 itself; m > 1: KBM's slack X with X_hh <= 1, so each
+    # row is bounded on its own (I - W S^-1 W' >= 0 would also bound the cross terms, which nothing needs).
+    X = np.eye(1) if m == 1 else cp.Variable((m, m), symmetric=True, name="input_slack")
     if p == 0:
         # No neighbours (one agent alone, a platoon's leader): no z, so no alpha, K or beta; the
         # blocks of eq. 20 without their z rows and columns (KBM's, with the 1 - alpha beta factor).
@@ -138,8 +153,6 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
                 [Rh @ Y, np.zeros((m, n)), g * Im, np.zeros((m, n))],
                 [Mh @ Q, np.zeros((n, n)), np.zeros((n, m)), g * In],
             ]))
-        blocks.append(cp.bmat([[np.eye(m), r2 * DY], [r2 * DY.T, Q]]))
-        objective = g
     else:
         alpha = cp.Parameter(nonneg=True, name="alpha")
         beta_inv = cp.Parameter(nonneg=True, name="beta_inv")
@@ -158,14 +171,23 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
                 [Rh @ Y, Rh @ K, np.zeros((m, n)), g * Im, np.zeros((m, n))],
                 [Mh @ Q, np.zeros((n, p)), np.zeros((n, n)), np.zeros((n, m)), g * In],
             ]))
-        DK = cp.diag(u_inv) @ K
+    if p == 0 or not feedforward:
+        # u = F x: |u_h| <= u_max_h on the ellipsoid iff F_h Q F_h' <= u_max_h^2, KBM's input LMI (no Young factor)
+        blocks.append(cp.bmat([[X, DY], [DY.T, Q]]))
+    else:
+        # |u_h|^2 <= (1 + theta_h)|F_h x|^2 + (1 + 1/theta_h)|K_h z|^2 (Young), the rows scaled by the two
+        # Parameters (docs/modelling.md, "The input bound without sqrt2")
+        u_k = cp.Parameter(m, nonneg=True, name="inverse_input_bound_k")
+        DK = cp.diag(u_k) @ K
         blocks.append(cp.bmat([
-            [np.eye(m), r2 * DY, r2 * DK],
-            [r2 * DY.T, Q, np.zeros((n, p))],
-            [r2 * DK.T, np.zeros((p, n)), beta_inv * Ip],
+            [X, DY, DK],
+            [DY.T, Q, np.zeros((n, p))],
+            [DK.T, np.zeros((p, n)), beta_inv * Ip],
         ]))
-        objective = g + tie_break * cp.sum_squares(K) if feedforward else g
+    objective = g + tie_break * cp.sum_squares(K) if p and feedforward else g
     cons = [_sym(b) >> margin * np.eye(b.shape[0]) for b in blocks]
+    if m > 1:
+        cons.append(cp.diag(X) <= 1.0 - margin)
     problem = cp.Problem(cp.Minimize(objective), cons)
     if not problem.is_dpp():
         raise AssertionError("AgentLMI: the problem is not DPP")  # guarded by a test too
@@ -226,19 +248,20 @@ class AgentLMI:
         self.names = ("x_in_ellipsoid",) + tuple(f"decrease_vertex_{l}" for l in range(len(vertices))) + ("input_bound",)
         structure = {"n": n, "m": m, "p": p, "n_vertices": len(vertices), "tie_break": tie_break, "margin": margin,
                      "feedforward": bool(feedforward)}
+        #: the input LMI carries Young's theta (a K z term in the input); else it is KBM's
+        self.young = bool(p) and bool(feedforward)
         self.solver = ParametricSolver(problem_key("lmi", structure, lmi_problem),
                                        lambda: lmi_problem(**structure), backend, cache)
         self.backend = backend
         # The data that do not change between steps.
         self._ABD = _stack(vertices)
         self._tpl_key: tuple | None = None
-        self._tpl: tuple[Array, Array, Array] = (np.zeros(0), np.zeros(0), np.zeros(0))
+        self._tpl: tuple[Array, Array, tuple[Array, Array]] = (np.zeros(0), np.zeros(0), (np.zeros(0), np.zeros(0)))
         # recheck's congruence t = s**e of each block group: the exponents of s per row (module
-        # docstring's scaling), and where the decrease and input blocks hold alpha I and I / beta.
+        # docstring's scaling), and where the decrease block holds alpha I.
         ones = lambda k, e: np.full(k, float(e))  # noqa: E731
         self._scaling = (
             (np.arange(n, n + p), np.concatenate((ones(n, -1), ones(p, 1), ones(2 * n + m, -1)))),
-            (np.arange(m + n, m + n + p), np.concatenate((ones(m, 0), ones(n, -1), ones(p, 1)))),
             np.concatenate((ones(1 + n, 0), ones(n, -1))),
         )
         self._enorm_key: bytes | None = None
@@ -247,24 +270,29 @@ class AgentLMI:
         for l, v in enumerate(vertices):
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
 
-    def solve(self, x_hat: Array, alpha_beta: float, beta: float, E: Array | None = None) -> LMISolution:
+    def solve(self, x_hat: Array, alpha_beta: float, beta: float, E: Array | None = None,
+              theta: Array | None = None) -> LMISolution:
         """Solve eq. 20 at estimate ``x_hat`` with ``alpha beta = alpha_beta`` and bound ``beta``.
 
         ``beta`` is in original coordinates (a bound on ``||z||^2``); ``alpha = alpha_beta / beta``.
         ``E`` (original coordinates, default 0): the certified set must contain ``{x_hat + E w : ||w|| <= 1}``.
         An agent without neighbours has no ``z``: ``alpha beta`` is 0 there (no interaction to trade
         the contraction against), and eq. 20 is KBM's LMI for the agent alone.
+        ``theta`` (m, default 1): Young's weight per input row of the input LMI (:func:`young_theta`); unused
+        without neighbours or without feed-forward, where the input LMI has no ``K`` term.
         """
         if self.p == 0:
             alpha_beta = 0.0
         s = self._scale(x_hat, E)
+        th = np.ones(self.m) if theta is None else np.asarray(theta, dtype=float)
         beta_n = beta / s**2
         x_n = np.asarray(x_hat, dtype=float) / s
         E_n = (np.zeros((self.n, self.n)) if E is None else np.asarray(E, dtype=float)) / s
         alpha_n = alpha_beta / beta_n
         res = self.solver.solve({**self._fixed, "x_normalised": x_n, "error_shape": E_n, "alpha": alpha_n,
                                  "one_minus_alpha_beta": 1.0 - alpha_beta, "beta_inv": 1.0 / beta_n,
-                                 "inverse_input_bound": s / self.u_max})
+                                 "inverse_input_bound_y": (np.sqrt(1.0 + th) if self.young else 1.0) * s / self.u_max,
+                                 "inverse_input_bound_k": np.sqrt(1.0 + 1.0 / th) * s / self.u_max})
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None:
             nan = np.full((self.n, self.n), np.nan)
@@ -281,7 +309,7 @@ class AgentLMI:
                            alpha_beta / beta, beta, eig, self.names, t, lam)
 
     def solve_with_headroom(self, x_hat: Array, alpha_beta: float, beta: float, rho: float,
-                            E: Array | None = None) -> LMISolution:
+                            E: Array | None = None, theta: Array | None = None) -> LMISolution:
         """Eq. 20 solved at ``(rho x_hat, rho^2 beta)``, certified at ``(x_hat, beta)``.
 
         A solution at the inflated data holds at the actual data: ``[1 x'; x Q] >= 0`` at
@@ -294,15 +322,15 @@ class AgentLMI:
         bound over the larger ellipsoid) it is solved at the actual data instead.
         """
         if rho == 1.0:
-            return self.solve(x_hat, alpha_beta, beta, E)
+            return self.solve(x_hat, alpha_beta, beta, E, theta)
         # the error ellipsoid scaled with the estimate: rho (x + E ball) inside implies x + E ball inside
         wide = self.solve(rho * np.asarray(x_hat, dtype=float), alpha_beta, rho**2 * beta,
-                          None if E is None else rho * np.asarray(E, dtype=float))
+                          None if E is None else rho * np.asarray(E, dtype=float), theta)
         if wide.ok:
             here = self.recheck(wide, x_hat, alpha_beta, beta, E)
             if here.ok:
                 return replace(wide, alpha=here.alpha, beta=here.beta, min_eig=here.min_eig)
-        tight = self.solve(x_hat, alpha_beta, beta, E)
+        tight = self.solve(x_hat, alpha_beta, beta, E, theta)
         return replace(tight, solve_time=wide.solve_time + tight.solve_time)
 
     def recheck(self, sol: LMISolution, x_hat: Array, alpha_beta: float, beta: float,
@@ -318,17 +346,18 @@ class AgentLMI:
         **How, cheaply.** The normalised blocks are congruences of the blocks in original
         coordinates by diagonal scalings (``B_s = T B T``; decrease block ``T = diag(I/s, s I,
         I/s, I/s, I/s)`` over its ``(x, z, x+, u, x)`` groups, input block ``diag(I, I/s, s I)``,
-        ellipsoid block ``diag(1, I/s)``), and in original coordinates only the ``alpha I``, the
-        ``I / beta`` and the ``x`` entries change from step to step. So the blocks of a solution
-        are built once (:meth:`_template`) and each re-check fills three groups of entries and
-        multiplies by ``t t'``: a dozen numpy calls instead of some forty. The values equal
+        ellipsoid block ``diag(1, I/s)``), and in original coordinates only the ``alpha I`` and the
+        ``x`` entries change from step to step. So the blocks of a solution are built once
+        (:meth:`_template`) and each re-check fills two groups of entries and multiplies by ``t t'``;
+        the input bound is the exact closed form of :func:`_input_slack`, a ratio in which ``s`` cancels,
+        from the two terms the template keeps: a dozen numpy calls instead of some forty. The values equal
         :func:`lmi_blocks` at the normalised data up to rounding (a test bounds the difference).
         """
         if self.p == 0:
             alpha_beta = 0.0
         s = self._scale(x_hat, E)
-        e00, dec0, inp0 = self._template(sol, alpha_beta)
-        (iz, t_dec), (ib, t_inp), t_e0 = self._scaling
+        e00, dec0, (a, k) = self._template(sol, alpha_beta)
+        (iz, t_dec), t_e0 = self._scaling
         e0 = e00.copy()
         n = self.n
         e0[0, 1 + n:] = e0[1 + n:, 0] = np.asarray(x_hat, dtype=float)
@@ -341,10 +370,7 @@ class AgentLMI:
         dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
         t = s**t_dec
         dec *= t[:, None] * t
-        inp = inp0.copy()
-        inp[ib, ib] = 1.0 / beta
-        t = s**t_inp
-        inp *= t[:, None] * t
+        inp = np.diag(_input_slack(a, k, beta, self.u_max))  # scale-free: a ratio of bounds on |u_h|
         eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0, sol.lam)
@@ -360,16 +386,16 @@ class AgentLMI:
             self._enorm_key, self._enorm = key, lapack.norm2(E)
         return max(float(np.linalg.norm(x_hat)), self._enorm, 1e-12)
 
-    def _template(self, sol: LMISolution, alpha_beta: float) -> tuple[Array, Array, Array]:
+    def _template(self, sol: LMISolution, alpha_beta: float) -> tuple[Array, Array, tuple[Array, Array]]:
         """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at
         zero; kept for the last solution seen (keyed by its bits: a reused solution is re-checked
         every step)."""
         key = (float(sol.gamma), float(alpha_beta), float(sol.lam), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
         if self._tpl_key != key:
             # alpha = 0, beta = inf, x = 0: the entries recheck fills are zero in the template.
-            self._tpl_key, self._tpl = key, _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K,
-                                                          sol.gamma, np.zeros(self.n), 0.0, alpha_beta, np.inf,
-                                                          self.u_max**2, None, sol.lam)
+            e0, dec, _ = _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K, sol.gamma,
+                                       np.zeros(self.n), 0.0, alpha_beta, np.inf, self.u_max**2, None, sol.lam)
+            self._tpl_key, self._tpl = key, (e0, dec, _input_terms(sol.Q, sol.Y, sol.K))
         return self._tpl
 
     def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
@@ -401,7 +427,8 @@ def _scale(x_hat: Array, E: Array | None) -> float:
 def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
                gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array,
                E: Array | None = None, lam: float = 0.0) -> list[Array]:
-    """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised."""
+    """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised; the input bound as
+    the diagonal matrix of its exact per-row slacks (:func:`_input_slack`), ``>= 0`` iff the bound holds."""
     e0, dec, inp = _block_groups(_stack(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho,
                                  E, lam)
     return [e0, *dec, inp]
@@ -451,17 +478,47 @@ def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array,
     idx_g = np.arange(o3, d)
     blk[:, idx_g, idx_g] = gamma
     blk[:, o4:, :o1], blk[:, :o1, o4:] = MQ, MQ.T
-    r2 = np.sqrt(2.0)
-    Dinv = np.diag(1.0 / np.sqrt(rho))  # the congruence diag(1/u_max, I, I) of the input LMI
-    DY, DK = r2 * Dinv @ Y, r2 * Dinv @ K
-    inp = np.zeros((m + n + p, m + n + p))
-    inp[:m, :m] = np.eye(m)
-    inp[:m, m:m + n], inp[m:m + n, :m] = DY, DY.T
-    inp[:m, m + n:], inp[m + n:, :m] = DK, DK.T
-    inp[m:m + n, m:m + n] = Q
-    idx_b = np.arange(m + n, m + n + p)
-    inp[idx_b, idx_b] = 1.0 / beta
-    return 0.5 * (e0 + e0.T), 0.5 * (blk + blk.transpose(0, 2, 1)), 0.5 * (inp + inp.T)
+    a, k = _input_terms(Q, Y, K)
+    inp = np.diag(_input_slack(a, k, beta, np.sqrt(rho)))
+    return 0.5 * (e0 + e0.T), 0.5 * (blk + blk.transpose(0, 2, 1)), inp
+
+
+def _input_terms(Q: Array, Y: Array, K: Array) -> tuple[Array, Array]:
+    """``(sqrt(F_h Q F_h'), ||K_h||)`` per input row ``h`` (``F = Y Q^-1``, so ``F Q F' = Y Q^-1 Y'``); NaN where
+    ``Q`` is singular or the quadratic form negative (``Q`` not positive definite: nothing is certified)."""
+    m = Y.shape[0]
+    try:
+        W = np.linalg.solve(Q, Y.T)
+    except np.linalg.LinAlgError:
+        return np.full(m, np.nan), np.full(m, np.nan)
+    a2 = np.einsum("ij,ji->i", Y, W)
+    with np.errstate(invalid="ignore"):
+        a = np.where(a2 >= 0.0, np.sqrt(np.abs(a2)), np.nan)
+    return a, np.sqrt(np.einsum("ij,ij->i", K, K))
+
+
+def _input_slack(a: Array, k: Array, beta: float, u_max: Array) -> Array:
+    """``1 - (sqrt(F_h Q F_h') + sqrt(beta) ||K_h||) / u_max_h`` per row: ``>= 0`` iff ``|F_h x + K_h z| <= u_max_h``
+    for every ``x`` of the ellipsoid and every ``||z||^2 <= beta``, the exact worst case (the maximum of a sum
+    of two independent linear forms is the sum of their maxima). Every Young block of the input LMI, whatever
+    its ``theta``, implies it, so checking it needs no ``theta`` (``docs/modelling.md``, "The input bound
+    without sqrt2")."""
+    b = np.sqrt(beta) * k if np.any(k) else np.zeros_like(k)  # K = 0: no z term (also at beta = inf)
+    return 1.0 - (a + b) / u_max
+
+
+def young_theta(sol: "LMISolution", beta: float, lo: float, hi: float) -> Array:
+    """Young's weight per input row that makes ``sol``'s input bound exact at ``beta``:
+    ``theta_h = sqrt(beta) ||K_h|| / sqrt(F_h Q F_h')``, clipped to ``[lo, hi]`` (1 where it is undefined).
+
+    At this ``theta`` the Young block ``(1 + theta) a^2 + (1 + 1/theta) b^2 <= u^2`` is ``(a + b)^2 <= u^2``
+    (``a = sqrt(F_h Q F_h')``, ``b = sqrt(beta) ||K_h||``), so a solve at it can keep the last solution's
+    worst-case input with no Young loss (``docs/modelling.md``, "The input bound without sqrt2").
+    """
+    a, k = _input_terms(sol.Q, sol.Y, sol.K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        th = np.sqrt(beta) * k / a
+    return np.clip(np.where(np.isfinite(th), th, 1.0), lo, hi)
 
 
 def _min_eigs(groups: tuple[Array, Array, Array]) -> tuple[tuple[float, ...], tuple[float, ...]]:

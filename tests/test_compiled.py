@@ -124,7 +124,8 @@ def test_zero_dropping_is_a_pure_function_of_the_values() -> None:
     cp_ = lmi.solver.compiled
     vA = cp_._data_map(cp_.theta({**lmi._fixed, "x_normalised": np.array([0.6, -0.8]), "alpha": 2.0, "error_shape": np.zeros((2, 2)),
                                    "one_minus_alpha_beta": 0.85, "beta_inv": 10.0,
-                                   "inverse_input_bound": np.array([0.5])}))[1]
+                                   "inverse_input_bound_y": np.array([0.5]),
+                                   "inverse_input_bound_k": np.array([0.5])}))[1]
     assert np.any(vA == 0.0)
     other = vA.copy()
     other[other == 0.0] = 1.0  # another mask: no zeros at all

@@ -192,11 +192,12 @@ def test_central_mpc_backends_agree() -> None:
 
 
 #: An end link's LMI on which Clarabel 0.11 panicked on AMD EPYC ("Eigval error" in the PSD cone's step
-#: length) when asked for 1e-12 tolerances; it does not on an Intel Xeon. Exact floats.
+#: length) when asked for 1e-12 tolerances; it does not on an Intel Xeon. Exact floats, but for the input rows:
+#: the paper's sqrt2 on both rows (Young at theta = 1), once inside the block and now in the two Parameters.
 PANIC_VALUES = {"x_normalised": [0.8420650268890263, -0.5393760195729723], "one_minus_alpha_beta": 0.85,
                 "error_shape": [[0.0, 0.0], [0.0, 0.0]],
-                "alpha": 0.17182025381822064, "inverse_input_bound": [0.0224563109476436],
-                "beta_inv": 1.1454683587881378}
+                "alpha": 0.17182025381822064, "inverse_input_bound_y": [2**0.5 * 0.0224563109476436],
+                "inverse_input_bound_k": [2**0.5 * 0.0224563109476436], "beta_inv": 1.1454683587881378}
 TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10, "max_iter": 400}
 
 

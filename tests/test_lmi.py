@@ -122,8 +122,14 @@ def test_certificate_blocks_psd(solved) -> None:
         # and the notes' unscaled input block is PSD too (congruence keeps the inertia; 1e-7 relative)
         raw = _notes_input_block(sol.Q / s**2, sol.Y / s**2, sol.K, beta_n, (UMAX / s) ** 2)
         assert np.linalg.eigvalsh(raw).min() >= -1e-7 * np.abs(raw).max()
-        # recorded eigenvalues agree with ours (same quantity, 1e-9: eigvalsh round-off on O(1..1e3) blocks)
-        np.testing.assert_allclose(sorted(sol.min_eig), sorted(eig.values()), rtol=0, atol=1e-9)
+        # recorded eigenvalues agree with ours (same quantity, 1e-9: eigvalsh round-off on O(1..1e3) blocks); the
+        # input bound is recorded as its exact slack 1 - (max_ellipsoid |F x| + sqrt(beta) ||K||) / u_max, which
+        # the block above (Young at theta = 1) implies: recomputed here from F = Y Q^-1 (original coordinates)
+        F = np.linalg.solve(sol.Q.T, sol.Y.T).T
+        slack = 1.0 - (np.sqrt((F @ sol.Q @ F.T).item()) + np.sqrt(sol.beta) * np.linalg.norm(sol.K)) / UMAX[0]
+        assert slack >= 0.0
+        want = [e for k, e in eig.items() if k != "input"] + [slack]
+        np.testing.assert_allclose(sorted(sol.min_eig), sorted(want), rtol=0, atol=1e-9)
         # the certificate's P = gamma Q^-1 bounds V(x) <= gamma: x'Q^-1 x <= 1 (+1e-7, solver tolerance)
         assert x @ np.linalg.solve(sol.Q, x) <= 1 + 1e-7
 
