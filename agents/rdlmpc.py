@@ -64,12 +64,18 @@ from . import lapack
 from .compiled import ProblemCache
 from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
-from .lmi import AgentLMI, LMISolution, sqrtm_psd
+from .lmi import AgentLMI, LMISolution, sqrtm_psd, young_theta
 from .rdlmpc_params import RDLMPCParams
 
 #: How many covariance patterns :meth:`RDLMPCController.error_bounds` keeps (the converged filter cycles
 #: through 2 on the chain; a few more cost nothing).
 ERROR_BOUNDS_KEPT = 4
+#: Young's ``theta`` of the input LMI is clipped to this range (module docstring, "kappa and theta"): outside it the
+#: factor on the smaller term exceeds sqrt(1 + 1e3), so little is left to gain, and the other factor is 1 to 5e-4.
+THETA_RANGE = (1e-3, 1e3)
+#: :func:`choose_kappa`: the largest grid ``kappa`` whose ``gamma`` is at most this factor above the smallest
+#: (``docs/modelling.md``, "Choosing kappa": the closed loop prefers more contraction than the smallest ``gamma``).
+KAPPA_GAMMA_FACTOR = 2.0
 #: ``LMICertificate.applied``: which input went to the plant.
 APPLIED_QP, APPLIED_LAW, APPLIED_NONE = "qp", "law", "none"
 
@@ -93,6 +99,17 @@ def error_bounds(x_cov: Array, z_cov: tuple[Array, ...], chi2_x: float, chi2_z: 
     if chi2_z > 0 and z_cov:
         r = float(np.sqrt(chi2_z * max(float(lapack.eigvalsh(np.asarray(S, dtype=float)).max()) for S in z_cov)))
     return E, max(r, 0.0)
+
+
+def choose_kappa(sols: list[LMISolution]) -> LMISolution | None:
+    """Of solves of eq. 20 at several ``kappa``, the one with the largest ``kappa`` whose certified ``gamma`` is within
+    :data:`KAPPA_GAMMA_FACTOR` of the smallest certified ``gamma`` (None: none certified). Module docstring,
+    "kappa and theta"; ``docs/modelling.md``, "Choosing kappa"."""
+    ok = [s for s in sols if s.ok]
+    if not ok:
+        return None
+    g = min(s.gamma for s in ok)
+    return max((s for s in ok if s.gamma <= KAPPA_GAMMA_FACTOR * g), key=lambda s: s.alpha * s.beta)
 
 
 class RDLMPCController:
@@ -192,13 +209,10 @@ class RDLMPCController:
         self._ball = (zh, r_z * r_z) if self.params.certify_ball == "error" and self.p else None
         reused = self._reuse(x, beta, E)
         if reused is not None:
-            sols, self.age = [reused], self.age + 1
+            sols, best, self.age = [reused], reused, self.age + 1
         else:
-            rho = float(self.params.lmi_headroom)
-            sols = [self.lmi.solve_with_headroom(x, ab, beta, rho, E)
-                    for ab in (self.params.alpha_search or (self.params.alpha_beta,))]
+            sols, best = self._solve_eq20(x, beta, E)
             self.age = 0
-        best = min((s for s in sols if s.ok), key=lambda s: s.gamma, default=None)
         if best is not None:
             self.last = best
         use = self.last  # this step's certified solution, else the last certified gains, else None
@@ -287,6 +301,27 @@ class RDLMPCController:
                             qp_status=qp.status)
         self._tick = _TickContext(ctx.x, use, ctx.tau, U, d)
         return d, True
+
+    def _solve_eq20(self, x: Array, beta: float, E: Array | None) -> tuple[list[LMISolution], LMISolution | None]:
+        """Eq. 20 solved by the rules of the module docstring ("kappa and theta"): ``(every solve made, the one
+        chosen or None)``. Young's ``theta`` comes from the last certified solution; ``kappa = alpha beta`` is the
+        last certified one while it certifies (one solve), else it is chosen on the grid ``alpha_search``
+        (:func:`choose_kappa`)."""
+        rho = float(self.params.lmi_headroom)
+        last = self.last
+        theta = young_theta(last, beta, *THETA_RANGE) if last is not None and self.lmi.young else None
+        grid = self.params.alpha_search or (self.params.alpha_beta,)
+        if self.p == 0:
+            grid = grid[:1]  # no neighbours: kappa is 0 whatever is asked (AgentLMI.solve)
+        if last is not None and len(grid) > 1:
+            kept = grid[int(np.argmin(np.abs(np.log(np.asarray(grid) / max(last.alpha * last.beta, 1e-300)))))]
+            sol = self.lmi.solve_with_headroom(x, kept, beta, rho, E, theta)
+            if sol.ok:
+                return [sol], sol
+            sols = [sol] + [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid if k != kept]
+        else:
+            sols = [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid]
+        return sols, choose_kappa(sols)
 
     def _reuse(self, x: Array, beta: float, E: Array | None = None) -> LMISolution | None:
         """The last certified solution if ``lmi_reuse`` is on and it certifies at this data, else None."""

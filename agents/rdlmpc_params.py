@@ -7,7 +7,7 @@ without importing the controller and its solvers. Only the dataclass and its che
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from ..plant.validate import ConfigError
 from .base import BACKENDS
@@ -17,6 +17,10 @@ BETA_RULES = ("predicted", "ellipsoid")
 CERTIFY_MODES = ("constraint", "sdp", "check", "off")
 #: ``certify_ball`` values (RDLMPCParams): the set of ``z`` the applied input is certified for.
 CERTIFY_BALLS = ("beta", "error")
+#: The default ``alpha_search``: ``kappa = alpha beta`` candidates, about a factor 2 apart, spanning where the
+#: smallest certified ``gamma`` sat on every preset and the issue's systems at ``x0`` (``docs/modelling.md``,
+#: "Choosing kappa"); eq. 20 is infeasible at every kappa >= 1 and above 0.15 on the platoon and the grid.
+KAPPA_GRID = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4)
 
 
 @dataclass(frozen=True)
@@ -33,9 +37,11 @@ class RDLMPCParams:
     horizon : int
         QP horizon ``H``; 0 applies the pure LMI law of eq. 9.
     alpha_beta : float
-        ``alpha beta`` [-] in ``(0, 1)`` when ``alpha_search`` is empty.
+        ``alpha beta`` [-] in ``(0, 1)``, fixed, when ``alpha_search`` is empty.
     alpha_search : tuple of float
-        Candidate ``alpha beta`` values [-]; the one with the smallest certified ``gamma`` wins.
+        Grid of ``alpha beta`` values [-], increasing (default :data:`KAPPA_GRID`); each solve of eq. 20 tries the
+        last certified value and its two grid neighbours (the whole grid at the first solve, or when none of
+        them certifies) and keeps the smallest certified ``gamma`` (module docstring, "kappa and theta").
     beta_rule : str
         ``predicted`` or ``ellipsoid`` (module docstring).
     beta_margin : float
@@ -98,7 +104,7 @@ class RDLMPCParams:
     S: float = 0.01
     horizon: int = 20
     alpha_beta: float = 0.15
-    alpha_search: tuple[float, ...] = field(default_factory=tuple)
+    alpha_search: tuple[float, ...] = KAPPA_GRID
     beta_rule: str = "predicted"
     beta_margin: float = 1.0
     epsilon: float = 0.01
@@ -124,6 +130,9 @@ class RDLMPCParams:
         for v in (self.alpha_beta, *self.alpha_search):
             if not 0.0 < v < 1.0:
                 raise ConfigError(f"{p}.alpha_beta: alpha*beta must lie in (0, 1), got {v}")
+        if list(self.alpha_search) != sorted(set(self.alpha_search)):
+            raise ConfigError(f"{p}.alpha_search: expected increasing values (a grid searched from its last "
+                              f"point), got {list(self.alpha_search)}")
         if self.beta_rule not in BETA_RULES:
             raise ConfigError(f"{p}.beta_rule: expected one of {list(BETA_RULES)}, got {self.beta_rule!r}")
         if not self.beta_margin >= 1.0:

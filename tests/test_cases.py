@@ -438,9 +438,8 @@ def test_preset_spells_out_the_defaults(case: str) -> None:
     assert SPECS[case](**data[case]) == SPECS[case]()
     assert set(data[case]) == set(SPECS[case]().as_config())
     assert data["uncertainty"] == {"kind": "random", "hold": 20}
-    # the fast settings; the platoon and the grid also search alpha*beta (eq. 20 has no solution at 0.15 there)
-    assert {k: data["rd_lmpc"][k] for k in ("lmi_reuse", "lmi_headroom")} == {"lmi_reuse": True, "lmi_headroom": 1.1}
-    assert set(data["rd_lmpc"]) <= {"lmi_reuse", "lmi_headroom", "alpha_search"}
+    # the fast settings, and nothing of their own: the default kappa rule needs no per-preset alpha_search
+    assert data["rd_lmpc"] == {"lmi_reuse": True, "lmi_headroom": 1.1}
 
 
 def test_kbm_preset_parses_as_the_benchmark() -> None:
