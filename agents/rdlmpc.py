@@ -23,9 +23,15 @@ The rules (math notes, section 2; ``docs/modelling.md``):
   ``epsilon = 0.01``: the interaction bound never falls below 1 % of the agent's own size);
   ``"ellipsoid"``: ``beta = sum_j lambda_max(Q_j)`` from the neighbours' last certificates
   (the invariant-ellipsoid contract), falling back to ``"predicted"`` while one is unknown.
-* ``alpha = alpha_beta / beta``: the product ``alpha beta`` is the scale-free knob (the
-  contraction the LMI demands), fixed, or chosen per step as the value in ``alpha_search``
-  that gives the smallest ``gamma``.
+* **kappa and theta.** ``alpha = kappa / beta``: the product ``kappa = alpha beta`` is the scale-free
+  knob (the contraction the LMI demands). A solve of eq. 20 first tries the last certified ``kappa``
+  and keeps it if it certifies (one solve); otherwise (the first solve, or it fails) it solves at
+  every value of the grid ``alpha_search`` and keeps the largest ``kappa`` whose certified ``gamma`` is
+  within :data:`KAPPA_GAMMA_FACTOR` of the smallest (:func:`choose_kappa`). ``alpha_search = []``
+  fixes ``kappa = alpha_beta``. Young's ``theta`` of the input LMI, per input row, is the ratio
+  that makes the last certified solution's input bound exact at this ``beta``
+  (:func:`~rdlmpc.agents.lmi.young_theta`, clipped to :data:`THETA_RANGE`; 1 at the first solve).
+  Both rules: ``docs/modelling.md``, "The input bound without sqrt2".
 
 **Reuse** (``lmi_reuse = True``; off in the paper preset). What the stability argument needs at
 step ``k`` is *a* solution of eq. 20 at this step's data (``x(k|k)``, ``alpha``, ``beta``), not

@@ -153,7 +153,9 @@ def recheck(cert: Certificate, vertices: tuple[AgentModel, ...], M: np.ndarray, 
     The recorded values are in original coordinates; they are rescaled exactly (``Q / c``,
     ``gamma / c``, ``alpha c``, ``beta / c``, ``rho / c`` with ``c = lambda_max(Q)``) so the
     blocks are of order one. The ``x in ellipsoid`` block needs ``x(k|k)``, which is not
-    recorded, so it is not re-checked here.
+    recorded, so it is not re-checked here. The input bound is checked in its exact, theta-free
+    form ``sqrt(F_h Q F_h') + sqrt(beta) ||K_h|| <= u_max_h`` (what :func:`lmi_blocks` returns for it),
+    which the controller's Young block implies whatever theta it used.
     """
     Q = np.array(cert.Q)
     c = float(np.linalg.eigvalsh(Q).max())
