@@ -370,7 +370,7 @@ class AgentLMI:
         dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
         t = s**t_dec
         dec *= t[:, None] * t
-        inp = np.diag(_input_slack(a, k, beta, self.u_max))  # scale-free: a ratio of bounds on |u_h|
+        inp = _input_slack(a, k, beta, self.u_max)  # scale-free: a ratio of bounds on |u_h|
         eig, size = _min_eigs((e0, dec, inp))
         return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
                            alpha_beta / beta, beta, eig, self.names, 0.0, sol.lam)
@@ -431,7 +431,7 @@ def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q
     the diagonal matrix of its exact per-row slacks (:func:`_input_slack`), ``>= 0`` iff the bound holds."""
     e0, dec, inp = _block_groups(_stack(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho,
                                  E, lam)
-    return [e0, *dec, inp]
+    return [e0, *dec, np.diag(inp)]
 
 
 def _stack(vertices: tuple[AgentModel, ...]) -> tuple[Array, Array, Array]:
@@ -443,7 +443,7 @@ def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array,
                   gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array,
                   E: Array | None = None, lam: float = 0.0) -> tuple[Array, Array, Array]:
     """:func:`lmi_blocks` grouped by size: the ellipsoid block, the ``L`` decrease blocks stacked
-    ``(L, d, d)``, the input block.
+    ``(L, d, d)``, the input bound's per-row slacks ``(m,)`` (:func:`_input_slack`).
 
     Every vertex's block is filled at once into one stacked array (the same values as one block
     at a time, with fewer numpy calls), and the stack goes to ``eigvalsh`` in one call: this runs
@@ -479,8 +479,7 @@ def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array,
     blk[:, idx_g, idx_g] = gamma
     blk[:, o4:, :o1], blk[:, :o1, o4:] = MQ, MQ.T
     a, k = _input_terms(Q, Y, K)
-    inp = np.diag(_input_slack(a, k, beta, np.sqrt(rho)))
-    return 0.5 * (e0 + e0.T), 0.5 * (blk + blk.transpose(0, 2, 1)), inp
+    return 0.5 * (e0 + e0.T), 0.5 * (blk + blk.transpose(0, 2, 1)), _input_slack(a, k, beta, np.sqrt(rho))
 
 
 def _input_terms(Q: Array, Y: Array, K: Array) -> tuple[Array, Array]:
@@ -522,10 +521,10 @@ def young_theta(sol: "LMISolution", beta: float, lo: float, hi: float) -> Array:
 
 
 def _min_eigs(groups: tuple[Array, Array, Array]) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Each block's smallest eigenvalue and largest ``|entry|``, in :attr:`AgentLMI.names` order."""
+    """Each block's smallest eigenvalue and largest ``|entry|``, in :attr:`AgentLMI.names` order (the input bound
+    given as its per-row slacks, the eigenvalues of its diagonal block)."""
     e0, dec, inp = groups
-    eig = (float(lapack.eigvalsh(e0).min()), *lapack.eigvalsh(dec).min(axis=1).tolist(),
-           float(lapack.eigvalsh(inp).min()))
+    eig = (float(lapack.eigvalsh(e0).min()), *lapack.eigvalsh(dec).min(axis=1).tolist(), float(inp.min()))
     size = (float(np.abs(e0).max()), *np.abs(dec).max(axis=(1, 2)).tolist(), float(np.abs(inp).max()))
     return eig, size
 

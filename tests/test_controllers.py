@@ -86,7 +86,7 @@ def test_forced_failure_falls_back(monkeypatch) -> None:
     x, z = np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])
     good = c.step(_obs(0, x, z)).certificate
     assert good.status == "optimal"
-    monkeypatch.setattr(c.lmi, "solve", lambda x_hat, ab, beta, E=None: _failed(c.lmi, beta))
+    monkeypatch.setattr(c.lmi, "solve", lambda x_hat, ab, beta, E=None, theta=None: _failed(c.lmi, beta))
     x2, z2 = np.array([0.05, -0.02]), np.array([0.04, 0.01, 0.03, 0.0])
     d = c.step(_obs(1, x2, z2))
     cert = d.certificate
@@ -103,7 +103,7 @@ def test_forced_failure_falls_back(monkeypatch) -> None:
 @pytest.mark.parametrize("horizon", [0, 20])
 def test_no_certificate_gives_zero_input(monkeypatch, horizon) -> None:
     c = _ctrl(horizon=horizon)
-    monkeypatch.setattr(c.lmi, "solve", lambda x_hat, ab, beta, E=None: _failed(c.lmi, beta))
+    monkeypatch.setattr(c.lmi, "solve", lambda x_hat, ab, beta, E=None, theta=None: _failed(c.lmi, beta))
     d = c.step(_obs(0, [0.1, 0.0], [0.1, 0.0, 0.1, 0.0]))
     assert d.certificate.status == "none" and d.certificate.fallback
     np.testing.assert_array_equal(d.u, [0.0])
