@@ -24,6 +24,7 @@ import importlib.util
 import inspect
 import io
 import json
+import contextlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +48,8 @@ STATUS_MAP: dict[str, str] = {
     "Unsolved": "solver_error",
 }
 SOLVER_ERROR = "solver_error"
+#: :attr:`CompiledSolution.error` of a solve refused before Clarabel: its data are not finite.
+NONFINITE_DATA = "non-finite problem data (NaN or inf), not passed to Clarabel"
 #: Clarabel settings of every problem of this package, on both backends (over Clarabel's
 #: defaults, as ``problem.solve(solver=cp.CLARABEL, **settings)`` applies them).
 #: Iterative refinement off: on the paper preset's QPs and LMIs it changes neither the iteration
@@ -65,6 +68,45 @@ _CONES: dict[str, Callable[[Any], Any]] = {
     "exp": lambda _: clarabel.ExponentialConeT(),
     "pow": clarabel.PowerConeT,
 }
+
+
+def _no_panic_report(message: str) -> None:
+    """The default :func:`set_solver_hooks` ``panicked``: nothing (a process that runs solvers installs its own)."""
+
+
+#: What runs around every Clarabel call and after each of its panics (:func:`set_solver_hooks`).
+_HOOKS: dict[str, Callable] = {"guard": contextlib.nullcontext, "panicked": _no_panic_report}
+
+
+def set_solver_hooks(guard: Callable[[], Any] | None = None, panicked: Callable[[str], None] | None = None) -> None:
+    """Install the process's solver hooks: ``guard()``, a context manager around every Clarabel call (the nodes
+    and the command line keep Rust's panic text off stderr with ``protocol.solverguard``); ``panicked(message)``,
+    called in the solving thread after a Clarabel panic (the caller reports it in one line). This module does no
+    I/O itself; by default both do nothing. None leaves a hook as it is."""
+    if guard is not None:
+        _HOOKS["guard"] = guard
+    if panicked is not None:
+        _HOOKS["panicked"] = panicked
+
+
+def solver_guard():
+    """The installed guard, as a context manager (:func:`set_solver_hooks`)."""
+    return _HOOKS["guard"]()
+
+
+def report_panic(exc: BaseException) -> str:
+    """``PanicException: <message>`` of a Clarabel panic, after the ``panicked`` hook has seen it."""
+    _HOOKS["panicked"](str(exc))
+    return f"{type(exc).__name__}: {exc}"
+
+
+def finite_data(*arrays: np.ndarray) -> bool:
+    """Every entry of ``arrays`` finite (a sum is finite only if every term is: the exact check runs only
+    when the sum is not, e.g. for an overflow of finite values)."""
+    for v in arrays:
+        if v.size and not np.isfinite(np.add.reduce(v, axis=None)) and not np.isfinite(v).all():
+            return False
+    return True
 
 
 def is_solver_panic(exc: BaseException) -> bool:
@@ -259,14 +301,19 @@ class CompiledProblem:
 
     def solve_theta(self, theta: np.ndarray) -> CompiledSolution:
         vP, vA, q, b, vd = self._data_map(theta)
+        if not finite_data(vP, vA, q, b):  # Clarabel would iterate on NaN (or panic): refused, a failed solve
+            return CompiledSolution(SOLVER_ERROR, None, float("nan"), 0.0, 0, error=NONFINITE_DATA)
         P, A, d = self._P_drop(vP), self._A_drop(vA), float(vd[0])
-        try:
-            # q and b as lists too (_Csc): Clarabel copies a list's floats faster than a numpy array's
-            sol = clarabel.DefaultSolver(P, q.tolist(), A, b.tolist(), self._cones, self._settings).solve()
-        except BaseException as exc:  # e.g. non-finite data: reported as a solver failure, as cvxpy does
-            if not is_solver_panic(exc) and not isinstance(exc, Exception):
-                raise  # KeyboardInterrupt, SystemExit
-            return CompiledSolution(SOLVER_ERROR, None, float("nan"), 0.0, 0, error=f"{type(exc).__name__}: {exc}")
+        sol, error = self._clarabel(P, q, A, b, self._settings)
+        if error.startswith("PanicException") and dict(self.settings).get("iterative_refinement_enable") is False:
+            # The panic measured (an infeasible LMI: the PSD cone's eigen decomposition of an iterate made of
+            # unrefined linear solves) does not happen with refinement on, which answers 'infeasible'.
+            settings = self.clarabel_settings()
+            settings.iterative_refinement_enable = True
+            sol, again = self._clarabel(P, q, A, b, settings)
+            error = f"{error}; " + (again if sol is None else "re-solved with iterative refinement")
+        if sol is None:
+            return CompiledSolution(SOLVER_ERROR, None, float("nan"), 0.0, 0, error=error)
         status = STATUS_MAP.get(str(sol.status), SOLVER_ERROR)
         values = None
         if status in SOLUTION_PRESENT:
@@ -275,7 +322,21 @@ class CompiledProblem:
                 values[name] = v.reshape(shape, order="F").copy() if shape else float(v[0])
         objective = float(sol.obj_val) + d if status in SOLUTION_PRESENT or status.startswith(("infeasible", "unbounded")) \
             else float("nan")
-        return CompiledSolution(status, values, objective, float(sol.solve_time), int(sol.iterations))
+        return CompiledSolution(status, values, objective, float(sol.solve_time), int(sol.iterations), error=error)
+
+    def _clarabel(self, P, q: np.ndarray, A, b: np.ndarray, settings) -> tuple[Any, str]:
+        """``(Clarabel's solution, "")``, or ``(None, what went wrong)``: a panic (reported, :func:`report_panic`)
+        or another exception are a failed solve, as cvxpy reports them."""
+        try:
+            with solver_guard():
+                # q and b as lists too (_Csc): Clarabel copies a list's floats faster than a numpy array's
+                return clarabel.DefaultSolver(P, q.tolist(), A, b.tolist(), self._cones, settings).solve(), ""
+        except BaseException as exc:
+            if is_solver_panic(exc):
+                return None, report_panic(exc)
+            if not isinstance(exc, Exception):
+                raise  # KeyboardInterrupt, SystemExit
+            return None, f"{type(exc).__name__}: {exc}"
 
     # -- persistence -----------------------------------------------------------------------
     def to_bytes(self) -> bytes:

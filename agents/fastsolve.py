@@ -42,7 +42,8 @@ from cvxpy.lin_ops import lin_op
 from cvxpy.reductions.solution import Solution
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 
-from .compiled import CompiledProblem, ParamSlot, Solved, is_solver_panic
+from .compiled import (NONFINITE_DATA, CompiledProblem, ParamSlot, Solved, finite_data, is_solver_panic, report_panic,
+                       solver_guard)
 
 _CONSTANT_ID = lin_op.CONSTANT_ID
 #: cvxpy releases (major.minor) whose internals this module was checked with: the parametrised
@@ -283,7 +284,10 @@ class FastProblem:
 
 def solve_cvxpy(problem: cp.Problem, params: dict[str, cp.Parameter], variables: dict[str, cp.Variable],
                 values: dict, solver_opts: dict | None = None) -> Solved:
-    """``problem.solve`` (Clarabel, DPP) at named parameter ``values``; the variables by name."""
+    """``problem.solve`` (Clarabel, DPP) at named parameter ``values``; the variables by name. Non-finite
+    values are refused before cvxpy (which raises on them), as the compiled path refuses them."""
+    if not finite_data(*(np.asarray(values[name], dtype=float) for name in params)):
+        return Solved(f"solver_error: {NONFINITE_DATA}", True, 0.0, None)
     for name, p in params.items():
         p.value = values[name]
     status, failed, t = solve_with(problem, None, solver_opts)
@@ -310,14 +314,15 @@ def solve_with(problem: cp.Problem, fast: "FastProblem | None", solver_opts: dic
         if fast is not None:
             status = fast.solve()
         else:
-            problem.solve(solver=cp.CLARABEL, enforce_dpp=True, **(solver_opts or {}))
+            with solver_guard():
+                problem.solve(solver=cp.CLARABEL, enforce_dpp=True, **(solver_opts or {}))
             status = str(problem.status)
     except cp.SolverError as exc:  # a numerical failure is an outcome, not a crash
         status, failed = f"solver_error: {exc}"[:200], True
     except BaseException as exc:
         if not is_solver_panic(exc):
             raise
-        status, failed = f"solver_error: {type(exc).__name__}: {exc}"[:200], True
+        status, failed = f"solver_error: {report_panic(exc)}"[:200], True
     if fast is not None:
         t = float(fast.solve_time)
     else:

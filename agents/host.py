@@ -34,7 +34,7 @@ from typing import Any
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node
 from ..protocol.nodelog import speak_as
-from .node import build_agent, serve_agent, yield_cpu_if_asked
+from .node import build_agent, install_solver_guard, serve_agent, yield_cpu_if_asked
 
 log = logging.getLogger("rdlmpc")
 
@@ -53,6 +53,7 @@ def run_host(cfg: RunConfig, links: list[int], run: str, connect: list[str],
     number when ``stop`` was set by a signal (``stop.signum``)."""
     if not links or len(set(links)) != len(links) or len(zenoh_configs) != len(links):
         raise ValueError(f"links {links} must be distinct, each with its Zenoh config (got {zenoh_configs})")
+    install_solver_guard()
     agents = {i: build_agent(cfg, i) for i in links}
     yield_cpu_if_asked()
     for agent in agents.values():

@@ -32,12 +32,14 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from ..protocol.problemcache import DiskProblemCache, cache_dir
+from ..protocol.solverguard import process_guard
 from ..protocol.profiling import profiled
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..plant.policy import decides_at
@@ -50,6 +52,7 @@ from ..protocol.messages import (Certificate, Control, Estimate, Measurement, Me
 from .agent import Outgoing, PlanIterate
 from .base import ControlDecision, input_plan
 from .build import central_agent, link_agent
+from .compiled import set_solver_hooks
 from .methods import iterations_of
 
 log = logging.getLogger("rdlmpc")
@@ -192,6 +195,29 @@ def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                        z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2)
 
 
+def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_time: float, missing: list[int],
+                        why: str) -> Certificate | None:
+    """The tick's certificate as status ``none`` (NaN gains, nothing certified), for a certificate whose
+    fields cannot go on the wire: a decision tick always has its certificate, and the replay counts its input
+    as not certified instead of missing it."""
+    c = d.certificate
+    if c is None:
+        return None
+    n, m, p = c.Q.shape[0], c.F.shape[0], c.K.shape[1]
+    nan = float("nan")
+    return Certificate(run=run, k=k, link=link, gamma=nan, Q=np.full((n, n), nan), F=np.full((m, n), nan),
+                       K=np.full((m, p), nan), alpha=nan, beta=nan, status="none", fallback=True,
+                       solver_status=str(c.solver_status), lmi_min_eig=np.full(len(c.lmi_names), nan),
+                       lmi_names=tuple(c.lmi_names), solve_time=_time(c.solve_time), step_time=step_time,
+                       detail=why, neighbours_missing=tuple(missing), applied=c.applied, margin=nan,
+                       x_hat=np.full(n, nan), z_hat=np.zeros(p), chi2=_time(c.chi2))
+
+
+def _time(v: float) -> float:
+    """``v`` if it is a finite number >= 0 (a time, a quantile), else 0."""
+    return float(v) if np.isfinite(v) and v >= 0 else 0.0
+
+
 def restart_filter(agent, k: int, y: np.ndarray) -> None:
     """Restart ``agent``'s filter at tick ``k`` from the measurement ``y`` alone
     (:meth:`~rdlmpc.agents.dkf.KalmanPredictor.restart_from`, :data:`REJOIN_RATE_VAR` on the
@@ -225,11 +251,44 @@ def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_con
 
 
 def _run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_config: str | None) -> int:
+    install_solver_guard()
     agent = build_agent(cfg, link)
     yield_cpu_if_asked()
     agent.warm_up()
     serve_agent(cfg, agent, link, run, connect, zenoh_config)
     return 0
+
+
+#: This thread's node transport and solver panics not counted yet (:func:`install_solver_guard`).
+_PANICS = threading.local()
+
+
+def install_solver_guard() -> None:
+    """This process's solvers under :func:`~rdlmpc.protocol.solverguard.process_guard` (Rust's panic text off
+    stderr), each panic reported by :func:`_solver_panicked`. Called once, before any solver runs."""
+    set_solver_hooks(guard=process_guard(), panicked=_solver_panicked)
+
+
+def _solver_panicked(message: str) -> None:
+    """A Clarabel panic in this thread: counted (``solver_panic``; before the transport exists, when it comes);
+    the first one logged in one line, through the node's logger."""
+    tr = getattr(_PANICS, "tr", None)
+    _PANICS.seen = getattr(_PANICS, "seen", 0) + 1
+    if tr is not None:
+        tr.count("solver_panic")
+    else:
+        _PANICS.pending = getattr(_PANICS, "pending", 0) + 1
+    if _PANICS.seen == 1:
+        log.warning("the solver panicked (Clarabel: %s): that solve counts as failed and its step as not certified; "
+                    "any further panics are counted as solver_panic", message)
+
+
+def _count_panics_on(tr: NodeTransport) -> None:
+    """This thread's solver panics from now on counted on ``tr``, and those before it (warm-up)."""
+    _PANICS.tr = tr
+    pending, _PANICS.pending = getattr(_PANICS, "pending", 0), 0
+    if pending:
+        tr.count("solver_panic", pending)
 
 
 def build_agent(cfg: RunConfig, link: int):
@@ -264,6 +323,7 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
     dims = system_dims(system)
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
                        limits=limits_for(cfg), hosted=hosted) as tr:
+        _count_panics_on(tr)
         # read-only checks in the Zenoh thread
         tr.subscribe(link_key(run, link, "measurement"), Measurement, lambda k: st.window(k, "measurement"), dims=dims)
         for j in agent.neighbours:
@@ -512,10 +572,10 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
     tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time, plan=plan))
     try:
         cert = certificate_message(run, k, link, d, step_time, missing, st.iteration_note)
-    except ProtocolError as exc:  # e.g. NaN in a solver answer: the input went out, the certificate cannot
+    except ProtocolError as exc:  # e.g. inf in a solver answer: the input went out; say it is not certified
         tr.count("certificate_invalid")
-        log.error("tick %d: certificate not publishable: %s", k, exc)
-        cert = None
+        log.error("tick %d: certificate not publishable (%s); publishing it as status 'none'", k, exc)
+        cert = uncertified_message(run, k, link, d, step_time, missing, f"certificate not publishable: {exc}")
     if cert is not None:
         tr.publish(cert)
     return _next_tick(st, k)
@@ -536,6 +596,7 @@ def _next_tick(st: TickState, k: int) -> bool:
 def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None = None) -> int:
     """The C-MPC process: all measurements in, all inputs out, one certificate (link -1)."""
     system = cfg.system_spec
+    install_solver_guard()
     central = central_agent(discretise(system, cfg.run.Ts), cfg.noise, cfg.method_params)
     central.warm_up()
     yield_cpu_if_asked()
@@ -543,6 +604,7 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
     us = system.input_slices
     st = TickState()
     with NodeTransport("central", run, connect, N, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
+        _count_panics_on(tr)
         tr.subscribe(link_wildcard(run, "measurement"), Measurement,
                      st.window, dims=system_dims(system))
         tr.subscribe(events_key(run, PLANT), RunEvent)

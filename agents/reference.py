@@ -19,6 +19,7 @@ from .base import LMICertificate
 from .build import central_agent, link_agent
 from .compiled import ProblemCache
 from .methods import MethodParams, check_method, iterations_of
+from .verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, inside_set, judge
 
 
 @dataclass
@@ -41,6 +42,9 @@ class Trajectory:
     #: With a ``clock``: wall seconds of each agent's step (DKF, LMI, QP), ``(T, N)``; C-MPC's whole step
     #: in every column. Without one: None.
     step_time: Array | None = None
+    #: Whether the run kept its promises (:func:`~rdlmpc.agents.verdict.judge`): from :func:`simulate`'s own
+    #: counts (:func:`count_run`), or, for a recording, from its replay; None when not judged.
+    verdict: Verdict | None = None
 
     def stage_costs(self) -> Array:
         """Per tick and agent ``x_i(k)' M_i x_i(k) + u_i(k)' R_i u_i(k)``, ``(T, N)`` (eq. 14 without l1)."""
@@ -112,9 +116,50 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
             u_hist[k], y_hist[k] = u, y
             certs.append([d.certificate if d else None for d in decisions])
             times[k] = [d.certificate.solve_time if d and d.certificate else 0.0 for d in decisions]
-    return Trajectory(system=system, t=np.arange(T + 1) * scenario.Ts, x=plant.history(), u=u_hist,
+    x = plant.history()
+    counts = count_run(system, x, u_hist, certs, method, params.rd_lmpc.confidence, decide_every)
+    return Trajectory(system=system, t=np.arange(T + 1) * scenario.Ts, x=x, u=u_hist,
                       weights=plant.disturbances.weights[:T], y=y_hist, certificates=certs, solve_time=times,
-                      step_time=steps)
+                      step_time=steps, verdict=judge(counts))
+
+
+def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificate | None]], method,
+              confidence: float, decide_every: int = 1) -> RunCounts:
+    """The reference loop's :class:`~rdlmpc.agents.verdict.RunCounts`, by the rules the replay of a recording
+    applies (docs/reliability.md, "Control failures"): every link-tick's applied input counted, certified when
+    the link decided at the tick (not ``scheduled``) and its certificate certifies it
+    (:func:`~rdlmpc.agents.verdict.input_counted`; (*) by the agent's own margin, which the replay recomputes);
+    the true ``x_i(k)`` against each certificate with gains (RD-LMPC); the whole state's norm."""
+    method = check_method(method)
+    T, N = len(u), system.n_agents
+    c = RunCounts(certifies=method.certified, confidence=confidence if method.link_certificates else 0.0)
+    for k in range(T):
+        for i in range(N):
+            c.applied += 1
+            if not method.centralized and not decides_at(k, i, decide_every):
+                c.not_certified("scheduled")
+                continue
+            if not method.certified:
+                continue
+            cert = certs[k][0 if method.centralized else i]
+            why = input_counted(cert.status if cert else None, cert.applied if cert else "",
+                                bool(cert and cert.margin >= 0.0), method.centralized)
+            if why:
+                c.not_certified(why)
+            else:
+                c.certified += 1
+            if method.link_certificates and cert is not None and cert.status != "none":
+                inside = inside_set(cert.Q, x[k, system.state_slices[i]], INSIDE_TOL)
+                if inside is not None:
+                    c.inside_total += 1
+                    c.inside += inside[0]
+    norms = np.linalg.norm(x, axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        c.finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u))
+                        and np.all(np.isfinite(system.stage_costs(x[:-1], u))))
+    c.x0_norm = float(norms[0]) if len(norms) else 0.0
+    c.peak_norm = float(norms.max()) if len(norms) else 0.0
+    return c
 
 
 def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: Callable[[], float],
@@ -158,4 +203,4 @@ def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: 
     return inputs, decisions
 
 
-__all__ = ["Trajectory", "simulate"]
+__all__ = ["Trajectory", "count_run", "simulate"]

@@ -13,6 +13,16 @@
 ``run`` is :func:`rdlmpc.launch.run.launch` (every node its own OS process, the embedded
 router, the MCAP recorder) followed by :func:`rdlmpc.launch.replay.load_trajectory`: the
 arrays come from the recording, so they are what a replay of the file gives.
+
+Control failures (docs/reliability.md, "Control failures"): both ``run`` and ``simulate`` judge the
+run (``Trajectory.verdict``: ``ok``, ``kinds``, ``line()``, ``exit_code``, ``counts``) and raise
+:class:`ControlFailed` (a RuntimeError; ``.verdict``, ``.trajectory``) when it failed, unless
+``run.on_control_failure = "report"``, which returns the trajectory with its verdict all the same::
+
+    try:
+        tr = simulate(cfg)
+    except ControlFailed as exc:
+        print(exc.verdict.kinds, exc.trajectory.cost())
 """
 
 from __future__ import annotations
@@ -20,14 +30,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..agents.reference import Trajectory
-from ..agents.reference import simulate as _simulate
+from ..agents.verdict import ControlFailed, Verdict
 from ..plant.plant import Scenario
 from ..plant.system import Agent, ConfigError, Coupling, System
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.config import load as _load_toml
 from ..protocol.config import preset as _named_preset
-from ..protocol.problemcache import DiskProblemCache, cache_dir
-from .replay import Recording, load, load_trajectory
+from .outcome import REPORT, guarded_simulate
+from .replay import Recording, load, load_trajectory, summarise
 from .run import launch
 
 
@@ -47,8 +57,19 @@ def config_for(system: System, **sections: dict) -> RunConfig:
 def simulate(cfg: RunConfig) -> Trajectory:
     """The in-process reference loop of ``cfg`` (no network); the lockstep run reproduces it.
 
-    Compiled problems come from, and go to, the same disk cache as the runtime's nodes use."""
-    return _simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()))
+    Compiled problems come from, and go to, the same disk cache as the runtime's nodes use; Rust's panic
+    text stays off stderr (a solver panic is a failed solve). Raises :class:`ControlFailed` when the run
+    failed its control (module docstring), unless ``run.on_control_failure = "report"``."""
+    tr, _, _ = guarded_simulate(cfg)
+    return _judged(tr, tr.verdict, cfg)
+
+
+def _judged(tr: Trajectory, verdict: Verdict | None, cfg: RunConfig) -> Trajectory:
+    """``tr`` with its ``verdict``, or :class:`ControlFailed` if the verdict failed and failures are not only reported."""
+    tr.verdict = verdict
+    if verdict is not None and not verdict.ok and cfg.run.on_control_failure != REPORT:
+        raise ControlFailed(verdict, tr)
+    return tr
 
 
 def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress: bool = False,
@@ -56,13 +77,14 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
     """``cfg`` as a real multi-process run recorded to ``out``; the recorded trajectory.
 
     An existing ``out`` is refused (ConfigError) unless ``overwrite``. Raises RuntimeError (with
-    the launcher's reason) when the run did not complete.
+    the launcher's reason) when the run did not complete, and :class:`ControlFailed` when it completed
+    but failed its control (judged from the recording, as ``rdlmpc replay`` does; module docstring).
     """
     res = launch(cfg, Path(out), connect=connect, progress=progress, overwrite=overwrite)
     if not res.completed:
         raise RuntimeError(f"run did not complete: {res.reason} (recording: {res.out})")
-    return load_trajectory(str(res.out))
+    return _judged(load_trajectory(str(res.out)), summarise(str(res.out)).verdict, cfg)
 
 
-__all__ = ["Agent", "ConfigError", "Coupling", "Recording", "RunConfig", "Scenario", "System", "Trajectory",
-           "config_for", "load", "load_config", "load_trajectory", "run", "simulate"]
+__all__ = ["Agent", "ConfigError", "ControlFailed", "Coupling", "Recording", "RunConfig", "Scenario", "System", "Trajectory",
+           "config_for", "load", "load_config", "load_trajectory", "run", "simulate", "Verdict"]

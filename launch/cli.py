@@ -3,7 +3,10 @@
 Bad input never ends in a traceback: every path and option is checked before any node starts,
 and each error is one line on stderr naming what is wrong, with exit code :data:`EXIT_USAGE`
 (2: the command line, a config or an input file is wrong) or :data:`EXIT_FAILED` (1: the run
-itself failed, e.g. a router could not be reached). ``--preset`` and ``--config`` are refused
+itself failed, e.g. a router could not be reached). A run that completed but failed its control
+(``run``, ``simulate``, ``replay``, ``compare``) ends with a line naming the failures and exits 4
+(an applied input not certified), 5 (the true state outside the certified set beyond its
+confidence) or 6 (the loop diverged), the largest when several (launch/outcome.py). ``--preset`` and ``--config`` are refused
 together: a config file is complete on its own (every key it leaves out takes the default, which
 is the ``paper`` preset), so layering it over another preset would make one file mean different
 runs; ``rdlmpc config show --preset P --toml`` prints a preset as a file to start from.
@@ -16,7 +19,6 @@ import errno
 import os
 import re
 import sys
-import time
 from pathlib import Path
 
 from ..plant.system import ConfigError
@@ -434,7 +436,8 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 def _replay(args: argparse.Namespace) -> int:
     """``rdlmpc replay``: every argument checked before the file is read, then the summary and
-    what was asked for (figures, export, republishing)."""
+    what was asked for (figures, export, republishing), and last the recorded run's control verdict."""
+    from .outcome import control_exit
     from .replay import format_summary, summarise
     from .replay_plot import plot
 
@@ -473,7 +476,7 @@ def _replay(args: argparse.Namespace) -> int:
 
         n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
         print(f"republished {n} samples")
-    return 0
+    return control_exit(summary.verdict, summary.config.run.on_control_failure)
 
 
 def _node(args: argparse.Namespace) -> int:
@@ -519,7 +522,8 @@ def _node(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    """``rdlmpc run``: the launcher, then the recording's summary."""
+    """``rdlmpc run``: the launcher, then the recording's summary and its control verdict."""
+    from .outcome import control_exit
     from .replay import format_summary, summarise
     from .run import launch
 
@@ -540,13 +544,14 @@ def _run(args: argparse.Namespace) -> int:
         if "could not open a Zenoh router" not in str(exc):
             raise
         raise RunFailed(f"run: {exc}") from None
-    if Path(args.out).exists():
-        print(format_summary(summarise(args.out)))
+    summary = summarise(args.out) if Path(args.out).exists() else None
+    if summary is not None:
+        print(format_summary(summary))
     print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
     if not res.completed:
         print(f"rdlmpc: run did not complete: {res.reason}", file=sys.stderr)
         return 1
-    return 0
+    return control_exit(summary.verdict if summary else None, cfg.run.on_control_failure)
 
 
 def _compare(args: argparse.Namespace) -> int:
@@ -562,7 +567,7 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 def _compare_runs(args: argparse.Namespace) -> int:
-    from .compare import run_all, table1, write_results
+    from .compare import compare_exit, run_all, table1, write_results
 
     cfg = _config(args)
     if args.seeds < 1:
@@ -595,24 +600,18 @@ def _compare_runs(args: argparse.Namespace) -> int:
         text = robustness_table(fams, float(cfg.system_spec.u_max_vector().max()))
         (out / "robustness.md").write_text(text + "\n")
         print(text)
-        return 0 if all(r.completed for rs in fams.values() for r in rs) else 1
+        return compare_exit([r for rs in fams.values() for r in rs], cfg.run.on_control_failure)
     rows = run_all(cfg, seeds, out, tuple(args.methods), progress=not args.quiet, reuse=args.reuse)
     print(table1(rows))
     print(f"wrote {write_results(rows, cfg, seeds, out, tuple(args.format))}")
-    return 0 if all(r.completed for r in rows) else 1
+    return compare_exit(rows, cfg.run.on_control_failure)
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    """``rdlmpc simulate``: the reference loop in one process."""
-    from ..agents.reference import simulate
-    from ..protocol.problemcache import DiskProblemCache, cache_dir
+    """``rdlmpc simulate``: the reference loop in one process (launch/outcome.py)."""
+    from .outcome import simulate_command
 
-    cfg = _config(args)
-    t0 = time.perf_counter()
-    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()))
-    print(f"{cfg.run.method}: cost {tr.cost():.6f} over {cfg.scenario.n_ticks} ticks, "
-          f"max|u| {abs(tr.u).max():.3f}, {time.perf_counter() - t0:.1f} s")
-    return 0
+    return simulate_command(_config(args))
 
 
 def _deploy(args: argparse.Namespace) -> int:

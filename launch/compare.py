@@ -54,13 +54,18 @@ class RunMetrics:
     certificates: int
     bound_violations: int
     deadline_misses: int
-    #: RD-LMPC (replay's counts): applied inputs satisfying (*) re-checked from the file, of those with a
-    #: certificate; agent-ticks with the true state inside the certified set, and with ||z||^2 <= beta.
+    #: RD-LMPC and C-MPC (replay's counts): applied inputs certified, of every input the plant applied;
+    #: RD-LMPC: agent-ticks with the true state inside the certified set, and with ||z||^2 <= beta.
     inputs_certified: int = 0
-    inputs_checked: int = 0
+    inputs_applied: int = 0
     inside: int = 0
     inside_total: int = 0
     bound_held: int = 0
+    #: The run's control verdict (replay's, from the file): its failures' kinds and last line, its exit code
+    #: (0: none; docs/reliability.md, "Control failures")
+    failures: tuple[str, ...] = ()
+    failure_line: str = ""
+    exit_code: int = 0
 
 
 def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
@@ -94,8 +99,9 @@ def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMet
                       step_times=steps, fallbacks=s.fallbacks, certificates_ok=s.certificates_ok,
                       certificates=s.certificates, bound_violations=s.bound_violations,
                       deadline_misses=s.deadline_misses, inputs_certified=s.inputs_certified,
-                      inputs_checked=s.inputs_checked, inside=s.inside, inside_total=s.inside_total,
-                      bound_held=s.bound_held)
+                      inputs_applied=s.inputs_applied, inside=s.inside, inside_total=s.inside_total,
+                      bound_held=s.bound_held, failures=s.verdict.kinds, failure_line=s.verdict.line(),
+                      exit_code=s.verdict.exit_code)
 
 
 class Interrupted(Exception):
@@ -131,9 +137,36 @@ def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str,
         if not res.completed:
             print(f"\nrdlmpc compare: {method} seed {seed} did not complete: {res.reason}", file=sys.stderr)
         out.append(metrics(str(path), method, seed, res.completed))
+        if out[-1].failures:
+            print(f"\nrdlmpc compare: {method} seed {seed}: {out[-1].failure_line}", file=sys.stderr)
     bar.update(len(runs), "done")
     bar.close()
     return out
+
+
+def control_summary(rows: list[RunMetrics], on_failure: str = "fail") -> tuple[str, int]:
+    """The comparison's last line and exit code: 1 if a run did not complete; else, if a run failed its control
+    (:attr:`RunMetrics.failures`), the largest of their exit codes (0 with ``on_failure = "report"``); else 0."""
+    incomplete = [r for r in rows if not r.completed]
+    failed = [r for r in rows if r.failures]
+    if not failed:
+        line = f"control: every one of {len(rows)} runs kept its promises"
+    else:
+        which = "; ".join(f"{r.method} seed {r.seed}: {', '.join(r.failures)}" for r in failed)
+        line = f"control failed in {len(failed)} of {len(rows)} runs ({which})"
+        if on_failure == "report":
+            line += " (reported only: run.on_control_failure = \"report\")"
+    if incomplete:
+        return line + f"; {len(incomplete)} runs did not complete", 1
+    return line, max((r.exit_code for r in failed), default=0) if on_failure == "fail" else 0
+
+
+def compare_exit(rows: list[RunMetrics], on_failure: str = "fail") -> int:
+    """Print the comparison's last line (:func:`control_summary`) and return its exit code."""
+    line, code = control_summary(rows, on_failure)
+    sys.stdout.flush()
+    print(f"rdlmpc compare: {line}", file=sys.stderr)
+    return code
 
 
 def _recorded(path: Path, cfg: RunConfig) -> bool:
@@ -158,7 +191,7 @@ def table1(rows: list[RunMetrics]) -> str:
         st = np.concatenate([np.array(r.step_times) for r in rs]) * 1e3 if rs else np.array([np.nan])
         cert = sum(r.certificates for r in rs)
         ok = f"{sum(r.certificates_ok for r in rs)}/{cert}" if cert else "n/a"
-        checked, total = sum(r.inputs_checked for r in rs), sum(r.inside_total for r in rs)
+        checked, total = sum(r.inputs_applied for r in rs), sum(r.inside_total for r in rs)
         applied = f"{sum(r.inputs_certified for r in rs)}/{checked}" if checked else "n/a"
         inside = f"{100.0 * sum(r.inside for r in rs) / total:.2f}" if total else "n/a"
         held = f"{100.0 * sum(r.bound_held for r in rs) / total:.2f}" if total else "n/a"

@@ -22,6 +22,7 @@ from ..agents.base import CERTIFIED_STATUSES
 from ..agents.certify import input_margin
 from ..agents.lmi import _stack, lmi_blocks
 from ..agents.lmi import sqrtm_psd
+from ..agents.verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, judge
 from ..plant.policy import decides_at
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig, from_dict
@@ -38,8 +39,6 @@ RECHECK_TOL = 1e-6
 #: values (the recording is bit-exact), so the re-check repeats the agent's; the tolerance only covers a
 #: different BLAS summation order on another machine (a few ulps times ``cond(Q)`` per term).
 MARGIN_TOL = 1e-9
-#: Tolerance of ``x' Q^-1 x <= 1`` for the true state (round-off of the solve; the LMI imposes 1e-7).
-INSIDE_TOL = 1e-9
 
 
 @dataclass
@@ -86,12 +85,19 @@ class Summary:
     #: Messages recorded more than once, counted per extra copy and per type (an exact copy of a
     #: real message is one of them; a forgery with other contents is a second message for its slot).
     extra_copies: dict[str, int] = field(default_factory=dict)
-    #: RD-LMPC: agent-ticks whose applied input (``Control.u``) satisfies (*) at the recorded ``x(k|k)``,
-    #: re-checked from the file (:func:`recheck_input`), of those with a certificate; and by ``applied``.
+    #: RD-LMPC and C-MPC (:func:`count_applied`): every input the plant applied, per link and tick
+    #: (``PlantStats``, held, zeroed, planned and scheduled ones included), and those certified: the link's own
+    #: decision for the tick with its certificate, (*) re-checked at the applied input from the file
+    #: (:func:`recheck_input`; C-MPC: the tick's certificate certified); the certified ones by ``applied``,
+    #: the others by reason (:data:`~rdlmpc.agents.verdict.POLICY_REASONS`, ``missing``, ``no solution``, ...).
     inputs_certified: int = 0
-    inputs_checked: int = 0
+    inputs_applied: int = 0
     applied: dict[str, int] = field(default_factory=dict)
+    uncertified: dict[str, int] = field(default_factory=dict)
     worst_margin: float = float("inf")
+    #: ``||x(0)||`` and ``max_k ||x(k)||`` of the recorded true state (every agent stacked)
+    x0_norm: float = 0.0
+    peak_norm: float = 0.0
     #: RD-LMPC: agent-ticks with the *true* x_i(k) (``plant/truth``) in ``{x : x'Q^-1 x <= 1}``, of those with gains.
     inside: int = 0
     inside_total: int = 0
@@ -110,6 +116,16 @@ class Summary:
     @property
     def cost(self) -> float:
         return float(sum(self.cost_per_link))
+
+    @property
+    def verdict(self) -> Verdict:
+        """Whether the recorded run kept its promises, judged from the file alone (:func:`~rdlmpc.agents.verdict.judge`)."""
+        method = self.config.run.method
+        return judge(RunCounts(applied=self.inputs_applied, certified=self.inputs_certified,
+                               uncertified=dict(self.uncertified), certifies=method.certified,
+                               inside=self.inside, inside_total=self.inside_total,
+                               confidence=self.config.rd_lmpc.confidence if method.link_certificates else 0.0,
+                               x0_norm=self.x0_norm, peak_norm=self.peak_norm))
 
     @property
     def lost_messages(self) -> int:
@@ -216,19 +232,20 @@ def summarise(path: str) -> Summary:
     u_by_k: dict[int, np.ndarray] = {}
     verts = {}
     rd_certs: list[Certificate] = []
-    u_of: dict[tuple[int, int], np.ndarray] = {}
     t_meas: dict[int, int] = {}
     t_ctrl: dict[int, int] = {}
+    stats_by_k: dict[int, PlantStats] = {}
+    first_certs: dict[tuple[int, int], Certificate] = {}
     for key, t_rx, msg in log.messages:
         if isinstance(msg, Measurement):
             t_meas[msg.k] = min(t_meas.get(msg.k, t_rx), t_rx)
         elif isinstance(msg, Control):
             t_ctrl[msg.k] = max(t_ctrl.get(msg.k, t_rx), t_rx)
-            u_of.setdefault((msg.link, msg.k), np.array(msg.u))
         if isinstance(msg, (Measurement, Estimate, Control)):
             seen[type(msg).__name__][(msg.link, msg.k)] += 1
         elif isinstance(msg, Certificate):
             seen["Certificate"][(msg.link, msg.k)] += 1
+            first_certs.setdefault((msg.link, msg.k), msg)  # first wins, as for the nodes
             if msg.link >= 0 and cfg.run.method.link_certificates:
                 rd_certs.append(msg)
             _tally_certificate(s, msg, log, system, verts)
@@ -238,6 +255,7 @@ def summarise(path: str) -> Summary:
             x_by_k[msg.k] = np.array(msg.x)
         elif isinstance(msg, PlantStats):
             u_by_k[msg.k] = np.array(msg.u_applied)
+            stats_by_k.setdefault(msg.k, msg)
             s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
             for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
                 s.missed_inputs[policy] += len(links)
@@ -257,7 +275,11 @@ def summarise(path: str) -> Summary:
     s.undecodable_by_key = dict(Counter(key for key, _, _ in log.rejected))
     s.extra_copies = extra_copies(log)
     s.input_latency = [(t_ctrl[k] - t_meas[k]) / 1e9 for k in sorted(t_meas) if k in t_ctrl]
-    _check_applied(s, log, system, rd_certs, u_of, x_by_k, verts, cfg.rd_lmpc.horizon)
+    _check_applied(s, log, system, rd_certs, x_by_k, verts, cfg.rd_lmpc.horizon)
+    count_applied(s, log, system, cfg.run.method, stats_by_k, first_certs, verts)
+    norms = [float(np.linalg.norm(x_by_k[k])) for k in sorted(x_by_k)]
+    s.x0_norm = norms[0] if norms else float(np.linalg.norm(system.x0_vector()))
+    s.peak_norm = max(norms, default=0.0)
     return s
 
 
@@ -311,27 +333,20 @@ def _tally_certificate(s: Summary, msg: Certificate, log: RunLog, system, verts:
     s.certificates_ok += w >= -RECHECK_TOL
 
 
-def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], u_of: dict, x_by_k: dict,
+def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_by_k: dict,
                    verts: dict, horizon: int) -> None:
-    """The applied-input, inside-set and interaction-bound counts of :class:`Summary` (RD-LMPC)."""
+    """The inside-set and interaction-bound counts of :class:`Summary` (RD-LMPC; the applied inputs:
+    :func:`count_applied`)."""
     slices = system.state_slices
     seen: set[tuple[int, int]] = set()
     for c in certs:
         if (c.link, c.k) in seen:
             continue  # a duplicate is counted once
         seen.add((c.link, c.k))
-        s.inputs_checked += 1
-        s.applied[c.applied] = s.applied.get(c.applied, 0) + 1
         if c.status == "none" or c.link >= system.n_agents:
             continue  # no gains: u = 0 is not certified, nor is any set
         if c.link not in verts:
             verts[c.link] = vertices_of(log, c.link)
-        a = system.agents[c.link]
-        u = u_of.get((c.link, c.k))
-        if u is not None and u.shape == (a.n_u,) and c.applied in ("qp", "law") and np.all(np.isfinite(c.x_hat)):
-            margin, scale = recheck_input(c, u, verts[c.link], a.M, a.R)
-            s.worst_margin = min(s.worst_margin, margin / max(scale, 1e-300))
-            s.inputs_certified += margin >= -MARGIN_TOL * scale
         x = x_by_k.get(c.k)
         if x is None or x.shape != (system.n_states,):
             continue
@@ -353,6 +368,54 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], u_
         s.bound_held += zz(c.k) <= c.beta
         ahead = [zz(c.k + n) for n in range(horizon + 1)]
         s.bound_held_horizon += all(v2 <= c.beta for v2 in ahead if v2 is not None)
+
+
+def count_applied(s: Summary, log: RunLog, system, method, stats: dict[int, PlantStats],
+                  certs: dict[tuple[int, int], Certificate], verts: dict) -> None:
+    """Every input the plant applied (each link at each tick its ``PlantStats`` records), certified or why not
+    (:func:`~rdlmpc.agents.verdict.input_counted`, the reference loop's rule): a certified method only.
+
+    Not certified: an input the plant took from elsewhere than the link's decision for the tick (``scheduled``,
+    ``planned``, ``held``, ``zeroed``), a decision without its certificate in the file (``missing``), a
+    certificate without a solution of eq. 20 (``no solution``), and (*) failing its re-check at the input
+    the plant applied (``check failed``, RD-LMPC), or a C-MPC certificate that is not certified.
+    """
+    if not method.certified:
+        return
+    us = system.input_slices
+    for k in sorted(stats):
+        st = stats[k]
+        policy = {i: name for name in ("scheduled", "planned", "held", "zeroed") for i in getattr(st, name)}
+        for i in range(system.n_agents):
+            s.inputs_applied += 1
+            if i in policy:
+                why = policy[i]
+            else:
+                c = certs.get((-1 if method.centralized else i, k))
+                why = input_counted(c.status if c else None, c.applied if c else "",
+                                    c is not None and _input_ok(s, log, system, c, st, i, verts), method.centralized)
+                if not why:
+                    s.inputs_certified += 1
+                    s.applied[c.applied] = s.applied.get(c.applied, 0) + 1
+            if why:
+                s.uncertified[why] = s.uncertified.get(why, 0) + 1
+
+
+def _input_ok(s: Summary, log: RunLog, system, c: Certificate, st: PlantStats, i: int, verts: dict) -> bool:
+    """(*) re-checked at the input the plant applied to link ``i`` (RD-LMPC; C-MPC: not asked, True)."""
+    if c.link < 0:
+        return True
+    if c.status == "none" or c.applied not in ("qp", "law") or not np.all(np.isfinite(c.x_hat)):
+        return False
+    a = system.agents[i]
+    u = np.asarray(st.u_applied)[system.input_slices[i]] if st.u_applied.shape == (system.n_inputs,) else None
+    if u is None or u.shape != (a.n_u,):
+        return False
+    if i not in verts:
+        verts[i] = vertices_of(log, i)
+    margin, scale = recheck_input(c, u, verts[i], a.M, a.R)
+    s.worst_margin = min(s.worst_margin, margin / max(scale, 1e-300))
+    return bool(margin >= -MARGIN_TOL * scale)
 
 
 def _count_log(s: Summary, msg: NodeLog) -> None:
@@ -419,10 +482,8 @@ def format_summary(s: Summary) -> str:
                      f"worst relative min eigenvalue {s.worst_recheck:.2e}"
                      + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
                         if s.certificates_unchecked else ""))
-    if s.inputs_checked:
-        kinds = ", ".join(f"{k or 'n/a'} {n}" for k, n in sorted(s.applied.items()))
-        lines.append(f"applied inputs certified: {s.inputs_certified}/{s.inputs_checked} ({kinds}; worst relative "
-                     f"margin of (*) {s.worst_margin:.2e})")
+    if s.inputs_applied:
+        lines.append(format_applied(s))
     if s.inside_total:
         lines.append(f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
                      f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})")
@@ -449,6 +510,19 @@ def format_summary(s: Summary) -> str:
         lines.append(f"  link {i} ({names[i]}): {c:.6f}")
     lines.append(f"  total : {s.cost:.6f}   per step: {s.cost / max(s.ticks, 1):.6f}")
     return "\n".join(lines)
+
+
+def format_applied(s: Summary) -> str:
+    """``applied inputs certified: A/B (qp 95; not certified: no solution 5; worst relative margin of (*) ...)``:
+    B every input the plant applied, A those certified (:func:`count_applied`)."""
+    kinds = ", ".join(f"{k or 'n/a'} {n}" for k, n in sorted(s.applied.items()))
+    parts = [kinds or "none certified"]
+    if s.uncertified:
+        parts.append("not certified: " + ", ".join(f"{k} {n}" for k, n in sorted(s.uncertified.items(),
+                                                                                key=lambda kv: -kv[1])))
+    if np.isfinite(s.worst_margin):
+        parts.append(f"worst relative margin of (*) {s.worst_margin:.2e}")
+    return f"applied inputs certified: {s.inputs_certified}/{s.inputs_applied} ({'; '.join(parts)})"
 
 
 def format_node_logs(s: Summary) -> str:

@@ -45,6 +45,8 @@ GENERATORS: dict[str, type] = {"chain": ChainSpec, "platoon": PlatoonSpec, "grid
 SYSTEM_TABLES = ("system", "agent", "coupling")
 
 MODES = ("lockstep", "realtime")
+#: ``run.on_control_failure``: a control failure ends the command with its exit code, or is only reported.
+CONTROL_FAILURE = ("fail", "report")
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,12 @@ class RunSection:
         miss; ``docs/reliability.md``). 1: every agent decides every tick. Needs ``input_plans``,
         one plan per sample (``rd_lmpc.iterations = 1``), a distributed method and plans of at
         least ``decide_every - 1`` rows (the horizon) [ticks].
+    on_control_failure : str
+        What a run that completed but failed its control does (an applied input uncertified, the true
+        state outside the certified set beyond its confidence, the loop diverged; docs/reliability.md,
+        "Control failures"): ``fail`` (its last line says which, and the command exits with that
+        failure's code; the Python API raises ``ControlFailed``) or ``report`` (the same line, exit 0,
+        no exception: for studying a failing controller).
     """
 
     method: str = Method.RD_LMPC  # read as a string, held as a Method (__post_init__)
@@ -95,6 +103,7 @@ class RunSection:
     zero_after: int = 10
     input_plans: bool = True
     decide_every: int = 1
+    on_control_failure: str = "fail"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", check_method(self.method))  # a Method from here on
@@ -115,6 +124,9 @@ class RunSection:
         d = self.decide_every
         if not isinstance(d, int) or isinstance(d, bool) or d < 1:
             raise ConfigError(f"run.decide_every: expected an integer >= 1, got {d!r}")
+        if self.on_control_failure not in CONTROL_FAILURE:
+            raise ConfigError(f"run.on_control_failure: expected one of {list(CONTROL_FAILURE)}, "
+                              f"got {self.on_control_failure!r}")
 
 
 @dataclass(frozen=True)

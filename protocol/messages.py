@@ -141,7 +141,8 @@ class Plan(Message):
                                      "NaN: no certificate")
 
 
-_NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K")
+# NaN where eq. 20 has no solution (status 'none': published all the same, counted as not certified)
+_NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K", "alpha", "beta")
 
 
 def _has_nan(value: float | np.ndarray) -> bool:
@@ -160,8 +161,8 @@ class Certificate(Message):
     Q: np.ndarray = _f(_Array(("n", "n"), nan_ok=True), "Q, shape (n, n)")
     F: np.ndarray = _f(_Array(("m", "n"), nan_ok=True), "feedback gain F, shape (m, n)")
     K: np.ndarray = _f(_Array(("m", "p"), nan_ok=True), "coupling gain K, shape (m, p)")
-    alpha: float = _f(_Float(), "alpha")
-    beta: float = _f(_Float(), "beta")
+    alpha: float = _f(_Float(nan_ok=True), "alpha (NaN: no solution, status 'none')")
+    beta: float = _f(_Float(nan_ok=True), "beta (NaN: no solution, status 'none')")
     status: str = _f(_Str(), "certificate status; 'none' when no certificate")
     fallback: bool = _f(_Bool(), "a fallback controller was used")
     solver_status: str = _f(_Str(), "solver status string")
