@@ -80,8 +80,7 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
     dsys = discretise(system, scenario.Ts)
     plant = SystemPlant(system, scenario.Ts, scenario.uncertainty, scenario.noise, scenario.n_ticks, scenario.seed)
     N, T = system.n_agents, scenario.n_ticks
-    u_hist = np.zeros((T, system.n_inputs))
-    y_hist = np.zeros((T, system.n_outputs))
+    u_hist, y_hist = np.zeros((T, system.n_inputs)), np.zeros((T, system.n_outputs))
     certs: list[list[LMICertificate | None]] = []
     times = np.zeros((T, N))
     steps = np.zeros((T, N)) if clock is not None else None
@@ -117,10 +116,10 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
             certs.append([d.certificate if d else None for d in decisions])
             times[k] = [d.certificate.solve_time if d and d.certificate else 0.0 for d in decisions]
     x = plant.history()
-    counts = count_run(system, x, u_hist, certs, method, params.rd_lmpc.confidence, decide_every)
     return Trajectory(system=system, t=np.arange(T + 1) * scenario.Ts, x=x, u=u_hist,
                       weights=plant.disturbances.weights[:T], y=y_hist, certificates=certs, solve_time=times,
-                      step_time=steps, verdict=judge(counts))
+                      step_time=steps, verdict=judge(count_run(system, x, u_hist, certs, method,
+                                                               params.rd_lmpc.confidence, decide_every)))
 
 
 def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificate | None]], method,

@@ -472,7 +472,7 @@ def _replay(args: argparse.Namespace) -> int:
         for f in export(args.file, args.export[1], args.export[0]):
             print(f"wrote {f}")
     if args.republish:
-        from .replay import republish
+        from .republish import republish
 
         n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
         print(f"republished {n} samples")

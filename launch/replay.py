@@ -5,8 +5,9 @@ the metadata the recorder wrote): channels and counts, ticks, missing or duplica
 messages, deadline misses, per-link cost, bound violations, and every recorded LMI
 certificate re-checked by eigenvalues from the recorded gains and the recorded vertex
 matrices. ``--plot DIR`` draws states and inputs per subsystem; ``--republish`` puts the
-recorded messages back on Zenoh with their original timing. :func:`load` gives a recording as
-arrays with a time vector (:mod:`~rdlmpc.launch.export` writes them as CSV or Parquet).
+recorded messages back on Zenoh with their original timing (:mod:`~rdlmpc.launch.republish`).
+:func:`load` gives a recording as arrays with a time vector (:mod:`~rdlmpc.launch.export` writes
+them as CSV or Parquet).
 """
 
 from __future__ import annotations
@@ -234,8 +235,6 @@ def summarise(path: str) -> Summary:
     rd_certs: list[Certificate] = []
     t_meas: dict[int, int] = {}
     t_ctrl: dict[int, int] = {}
-    stats_by_k: dict[int, PlantStats] = {}
-    first_certs: dict[tuple[int, int], Certificate] = {}
     for key, t_rx, msg in log.messages:
         if isinstance(msg, Measurement):
             t_meas[msg.k] = min(t_meas.get(msg.k, t_rx), t_rx)
@@ -245,7 +244,6 @@ def summarise(path: str) -> Summary:
             seen[type(msg).__name__][(msg.link, msg.k)] += 1
         elif isinstance(msg, Certificate):
             seen["Certificate"][(msg.link, msg.k)] += 1
-            first_certs.setdefault((msg.link, msg.k), msg)  # first wins, as for the nodes
             if msg.link >= 0 and cfg.run.method.link_certificates:
                 rd_certs.append(msg)
             _tally_certificate(s, msg, log, system, verts)
@@ -255,7 +253,6 @@ def summarise(path: str) -> Summary:
             x_by_k[msg.k] = np.array(msg.x)
         elif isinstance(msg, PlantStats):
             u_by_k[msg.k] = np.array(msg.u_applied)
-            stats_by_k.setdefault(msg.k, msg)
             s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
             for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
                 s.missed_inputs[policy] += len(links)
@@ -276,10 +273,8 @@ def summarise(path: str) -> Summary:
     s.extra_copies = extra_copies(log)
     s.input_latency = [(t_ctrl[k] - t_meas[k]) / 1e9 for k in sorted(t_meas) if k in t_ctrl]
     _check_applied(s, log, system, rd_certs, x_by_k, verts, cfg.rd_lmpc.horizon)
-    count_applied(s, log, system, cfg.run.method, stats_by_k, first_certs, verts)
-    norms = [float(np.linalg.norm(x_by_k[k])) for k in sorted(x_by_k)]
-    s.x0_norm = norms[0] if norms else float(np.linalg.norm(system.x0_vector()))
-    s.peak_norm = max(norms, default=0.0)
+    count_applied(s, log, system, cfg.run.method, verts)
+    _state_norms(s, x_by_k, system)
     return s
 
 
@@ -370,10 +365,17 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_
         s.bound_held_horizon += all(v2 <= c.beta for v2 in ahead if v2 is not None)
 
 
-def count_applied(s: Summary, log: RunLog, system, method, stats: dict[int, PlantStats],
-                  certs: dict[tuple[int, int], Certificate], verts: dict) -> None:
+def _state_norms(s: Summary, x_by_k: dict[int, np.ndarray], system) -> None:
+    """``||x(0)||`` and ``max_k ||x(k)||`` of the recorded true state (the config's ``x(0)`` if none is recorded)."""
+    norms = [float(np.linalg.norm(x_by_k[k])) for k in sorted(x_by_k)]
+    s.x0_norm = norms[0] if norms else float(np.linalg.norm(system.x0_vector()))
+    s.peak_norm = max(norms, default=0.0)
+
+
+def count_applied(s: Summary, log: RunLog, system, method, verts: dict) -> None:
     """Every input the plant applied (each link at each tick its ``PlantStats`` records), certified or why not
-    (:func:`~rdlmpc.agents.verdict.input_counted`, the reference loop's rule): a certified method only.
+    (:func:`~rdlmpc.agents.verdict.input_counted`, the reference loop's rule): a certified method only. The
+    first ``PlantStats`` of a tick and the first certificate of a (link, tick) count, as for the nodes.
 
     Not certified: an input the plant took from elsewhere than the link's decision for the tick (``scheduled``,
     ``planned``, ``held``, ``zeroed``), a decision without its certificate in the file (``missing``), a
@@ -382,7 +384,12 @@ def count_applied(s: Summary, log: RunLog, system, method, stats: dict[int, Plan
     """
     if not method.certified:
         return
-    us = system.input_slices
+    stats: dict[int, PlantStats] = {}
+    certs: dict[tuple[int, int], Certificate] = {}
+    for _, _, m in log.of_type(PlantStats):
+        stats.setdefault(m.k, m)
+    for _, _, m in log.of_type(Certificate):
+        certs.setdefault((m.link, m.k), m)
     for k in sorted(stats):
         st = stats[k]
         policy = {i: name for name in ("scheduled", "planned", "held", "zeroed") for i in getattr(st, name)}
@@ -674,57 +681,3 @@ def load(path: str) -> Recording:
     return Recording(config=cfg, run=run, t=tr.t, x=tr.x, u=tr.u, y=tr.y, weights=tr.weights, x_hat=x_hat,
                      certifiers=certifiers, gamma=gamma, V=V, fallback=fallback, u_max=system.u_max_vector(),
                      deadline_misses=misses, tick_wall=walls, step_time=tr.solve_time, trajectory=tr)
-
-
-def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_config: str | None = None,
-              limit_s: float = 3600.0, match_timeout: float = 0.3) -> int:
-    """Put every recorded raw sample back on Zenoh, on its original key, with the original timing.
-
-    ``speed`` scales time (2.0: twice as fast; 0: as fast as possible). Without ``connect`` an
-    embedded router on a free localhost port is opened and its endpoint printed, so a viewer can
-    attach. The replay is bounded by ``limit_s`` wall seconds. Returns the number of samples sent.
-    """
-    import sys
-    import time
-
-    import zenoh
-    from mcap.reader import make_reader
-    from mcap.well_known import MessageEncoding
-
-    from ..protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
-
-    if speed < 0:
-        raise ValueError(f"--speed: must be >= 0, got {speed}")
-    router = None if connect else EmbeddedRouter().open()
-    sent = 0
-    try:
-        endpoint = connect or router.endpoint  # type: ignore[union-attr]
-        print(f"republishing {path} on {endpoint} at speed {speed:g}", file=sys.stderr, flush=True)
-        with zenoh.open(client_config([endpoint], zenoh_config_file=zenoh_config)) as session, open(path, "rb") as f:
-            pubs: dict = {}
-            t_wall0 = time.monotonic()
-            t_log0 = None
-            for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
-                if channel.message_encoding != MessageEncoding.MessagePack or channel.topic.startswith("/"):
-                    continue  # raw samples only: the JSON views are derived
-                t_log0 = message.log_time if t_log0 is None else t_log0
-                if speed > 0:
-                    due = t_wall0 + (message.log_time - t_log0) / 1e9 / speed
-                    wait = due - time.monotonic()
-                    if wait > 0:
-                        time.sleep(wait)  # pacing the replay, not waiting for readiness
-                if time.monotonic() - t_wall0 > limit_s:
-                    break
-                pub = pubs.get(channel.topic)
-                if pub is None:
-                    pub = pubs[channel.topic] = session.declare_publisher(channel.topic)
-                    try:  # a put right after declaring can be lost: give subscribers a moment to match
-                        wait_matching(pub, match_timeout)
-                    except TimeoutError:
-                        pass  # nobody listens to this key: send anyway
-                pub.put(message.data)
-                sent += 1
-    finally:
-        if router is not None:
-            router.close()
-    return sent

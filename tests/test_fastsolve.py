@@ -226,7 +226,9 @@ def test_a_solver_panic_is_a_solver_error_on_both_backends(chain, monkeypatch):
     with monkeypatch.context() as m:
         m.setattr(clarabel, "DefaultSolver", raiser(PanicException("Eigval error: Eigen(1)")))
         got = fast.solver.compiled.solve(values)
-        assert got.status == "solver_error" and got.error == "PanicException: Eigval error: Eigen(1)"
+        # refinement off (SOLVER_SETTINGS): the panicking solve is tried once more with it on, which panics too here
+        assert got.status == "solver_error" and got.error == ("PanicException: Eigval error: Eigen(1); "
+                                                              "PanicException: Eigval error: Eigen(1)")
         lmi = fast.solve(np.array(PANIC_VALUES["x_normalised"]), 0.15, 1.0)  # the whole agent path
         assert not lmi.ok and lmi.solver_status.startswith("solver_error")
         m.setattr(clarabel, "DefaultSolver", raiser(KeyboardInterrupt()))

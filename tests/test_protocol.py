@@ -288,7 +288,10 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
      "Certificate.Q: NaN allowed only when status is 'none'"),
     ("cert-status", CERT_NONE, setf("status", "fallback"),
      "Certificate.gamma: NaN allowed only when status is 'none'"),
-    ("cert-alpha-nan", CERT, setf("alpha", NAN), "Certificate.alpha: expected a finite value, got NaN"),
+    # NaN alpha and beta travel only with status 'none' (eq. 20 had no solution), as gamma, Q, F, K do
+    ("cert-alpha-nan", CERT, setf("alpha", NAN), "Certificate.alpha: NaN allowed only when status is 'none'"),
+    ("cert-beta-nan", CERT, setf("beta", NAN), "Certificate.beta: NaN allowed only when status is 'none'"),
+    ("cert-alpha-inf", CERT_NONE, setf("alpha", float("inf")), "Certificate.alpha: expected a finite value or NaN, got inf"),
     ("cert-F", CERT, setf("F", [[1.0, 2.0, 3.0]]), "Certificate.F: expected shape (m, 2), got (1, 3)"),
     ("cert-K", CERT, setf("K", [[1.0], [2.0]]), "Certificate.K: expected shape (1, p), got (2, 1)"),
     ("cert-names", CERT, setf("lmi_names", ["a"]), "Certificate.lmi_names: expected 3 items, got 1"),
