@@ -5,7 +5,7 @@ LMI with iterative refinement off) reaches Python as pyo3's ``PanicException``, 
 turns into a failed solve (``agents/compiled.py``), but Rust's panic hook has already written its
 message, and with ``RUST_BACKTRACE`` set a whole backtrace, straight to file descriptor 2. No Python
 API replaces that hook, so :class:`StderrGuard` points descriptor 2 at a temporary file while a solve
-runs (two ``dup2`` and an ``fstat``, microseconds) and afterwards copies back to the real stderr
+runs (a ``dup``, two ``dup2``, a ``close`` and an ``fstat``: microseconds) and afterwards copies back to the real stderr
 everything but the panic text; the caller reports each panic in one line through its logger.
 
 One guard per process (:func:`process_guard`); threads share it (a depth count: the first in
@@ -27,7 +27,8 @@ _PANIC_TAIL = re.compile(r"^(note: .*RUST_BACKTRACE.*|stack backtrace:|\s+\d+: .
 
 def strip_panics(text: str) -> tuple[str, list[str]]:
     """``(text without Rust's panic output, each panic's message)``: the message is the line after the
-    ``thread '...' panicked at`` line (the blank line Rust puts before it and the backtrace go too)."""
+    ``thread '...' panicked at <source>`` line (that line, the blank line Rust puts before it and the
+    backtrace go; the source location is Clarabel's, of no use to a user)."""
     lines = text.split("\n")
     kept: list[str] = []
     messages: list[str] = []
@@ -36,7 +37,6 @@ def strip_panics(text: str) -> tuple[str, list[str]]:
         if _PANIC_HEAD.match(lines[i]):
             if kept and kept[-1] == "":
                 kept.pop()
-            where = lines[i].split(" panicked at ", 1)[1].rstrip(":")
             i += 1
             msg = []
             while i < len(lines) and lines[i] and not _PANIC_TAIL.match(lines[i]) and not _PANIC_HEAD.match(lines[i]):
@@ -44,7 +44,7 @@ def strip_panics(text: str) -> tuple[str, list[str]]:
                 i += 1
             while i < len(lines) and _PANIC_TAIL.match(lines[i]):
                 i += 1
-            messages.append(f"{' '.join(msg) or '(no message)'} (at {where})")
+            messages.append(" ".join(msg) or "(no message)")
             continue
         kept.append(lines[i])
         i += 1
@@ -68,7 +68,6 @@ class StderrGuard:
         self.messages: list[str] = []
         try:
             self._file = tempfile.TemporaryFile()
-            self._real = os.dup(2)
         except OSError:
             self._file = None
 
@@ -77,6 +76,10 @@ class StderrGuard:
             return self
         with self._lock:
             if self._depth == 0:
+                try:  # whatever descriptor 2 is now (a test's capture may change it between calls)
+                    self._real = os.dup(2)
+                except OSError:
+                    return self  # no stderr to keep clean
                 os.dup2(self._file.fileno(), 2)
             self._depth += 1
         return self
@@ -85,9 +88,12 @@ class StderrGuard:
         if self._file is None:
             return
         with self._lock:
+            if self._depth == 0:
+                return  # entered without a descriptor 2
             self._depth -= 1
             if self._depth == 0:
                 os.dup2(self._real, 2)
+                os.close(self._real)
                 self._drain()
 
     def _drain(self) -> None:
