@@ -428,7 +428,7 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     sent = sorted((m.link, m.k, m.iteration) for _, _, m in log.of_type(Plan))
     assert sent == sorted([(j, k, 0) for j in (0, 2) for k in range(T)] + [(1, k, q) for k in range(T) for q in (0, 1)])
     s = summarise(str(out))
-    assert s.inputs_checked == s.inputs_certified == 3 * T
+    assert s.inputs_applied == s.inputs_certified == 3 * T
     assert f"applied inputs certified: {3 * T}/{3 * T}" in format_summary(s)
 
     problems = DiskProblemCache(cache_dir())

@@ -132,7 +132,7 @@ def check_applied_inputs(out: Path, s) -> None:
         xi = xt[system.state_slices[c.link]]
         inside += float(xi @ np.linalg.solve(np.array(c.Q), xi)) <= 1.0 + 1e-9
         held += sum(float(xt[system.state_slices[j]] @ xt[system.state_slices[j]]) for j in verts[0].neighbours) <= c.beta
-    assert s.inputs_checked == s.inputs_certified == len(certs)
+    assert s.inputs_applied == s.inputs_certified == len(certs)
     assert s.inside == inside and s.inside_total == len(certs) and inside >= 0.9 * len(certs)
     assert s.bound_held == held and s.bound_total == len(certs)
     text = format_summary(s)
@@ -257,8 +257,11 @@ def test_realtime_n3_ten_seconds_keeps_every_link_under_control(tmp_path: Path) 
     so a 3-link run is far inside) and a link left uncontrolled does not (the chain is open-loop
     unstable: such runs cost 1e10 and more)."""
     out = tmp_path / "rt.mcap"
-    rdlmpc("run", "--mode", "realtime", "--duration", "10", "--out", str(out), "--quiet")
+    p = rdlmpc("run", "--mode", "realtime", "--duration", "10", "--out", str(out), "--quiet", check=False)
+    # a late or planned input is applied uncertified: then the run says so, exit 4 (docs/reliability.md)
+    assert p.returncode in (0, 4), p.returncode
     s = summarise(str(out))
+    assert (p.returncode == 4) == (s.inputs_certified < s.inputs_applied)
     print(f"deadline misses {s.deadline_misses}, replaced by {s.missed_inputs}")
     assert s.ticks == 100
     assert s.bound_violations == 0
