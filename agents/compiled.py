@@ -259,6 +259,8 @@ class CompiledProblem:
         # Built once: Clarabel copies both into the solver, and this runs every control step.
         object.__setattr__(self, "_settings", self.clarabel_settings())
         object.__setattr__(self, "_cones", self.solver_cones())
+        # Clarabel's panics seen (here and upstream) are in the PSD cone: only those solves pay for the guard
+        object.__setattr__(self, "_guarded", any(kind == "psd" for kind, _ in self.cones))
 
     # -- data ----------------------------------------------------------------------------
     def theta(self, values: Mapping[str, Any]) -> np.ndarray:
@@ -328,7 +330,7 @@ class CompiledProblem:
         """``(Clarabel's solution, "")``, or ``(None, what went wrong)``: a panic (reported, :func:`report_panic`)
         or another exception are a failed solve, as cvxpy reports them."""
         try:
-            with solver_guard():
+            with solver_guard() if self._guarded else contextlib.nullcontext():
                 # q and b as lists too (_Csc): Clarabel copies a list's floats faster than a numpy array's
                 return clarabel.DefaultSolver(P, q.tolist(), A, b.tolist(), self._cones, settings).solve(), ""
         except BaseException as exc:
