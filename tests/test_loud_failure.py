@@ -4,8 +4,9 @@ code of its own (docs/reliability.md, "Control failures"), and no solver stack t
 
 The pure rules (the binomial test, the divergence threshold, the counting) are tested on numbers; the
 commands on cases that produce each code, injected: ``run.decide_every = 2`` (half the inputs come from
-plans, uncertified by definition), the paper chain at ``uncertainty = 0.8`` (eq. 20 has no solution:
-NaN certificates, u = 0, divergence), a measurement bias (the estimate, hence the certified set, off the
+plans, uncertified by definition), the paper chain at ``uncertainty = 1.0`` (eq. 20 has no solution: at the vertex
+alpha = -1 the angle's rate gain 1 - 1.0 is zero, no quadratic certificate exists; NaN certificates, u = 0,
+divergence), a measurement bias (the estimate, hence the certified set, off the
 true state), a Clarabel panic whose text is written to descriptor 2 as Rust's hook writes it.
 """
 
@@ -33,7 +34,7 @@ RUST_PANIC = ("\nthread '<unnamed>' panicked at src/solver/core/cones/psdtriangl
               "note: Some details are omitted, run with `RUST_BACKTRACE=full` for a verbose backtrace.\n")
 #: Rust's own words, none of which may reach a user's stderr.
 RUST_TEXT = ("panicked at", "stack backtrace", "RUST_BACKTRACE", "psdtrianglecone.rs")
-CHAIN_08 = '[chain]\nuncertainty = 0.8\n[uncertainty]\nkind = "switching"\nhold = 1\n'
+CHAIN_10 = '[chain]\nuncertainty = 1.0\n[uncertainty]\nkind = "switching"\nhold = 1\n'
 
 
 def rdlmpc(*args: str, timeout: float = 300.0, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -239,10 +240,11 @@ def test_simulate_exits_4_when_inputs_come_from_plans_and_0_when_that_is_only_re
 
 
 def test_simulate_exits_6_when_no_certificate_exists_and_the_chain_diverges_without_a_panic_trace(tmp_path) -> None:
-    """The issue's chain at uncertainty 0.8: eq. 20 infeasible at every tick, u = 0, the chain diverges
+    """The chain at uncertainty 1.0 (the issue's 0.8 certifies since the kappa rule): eq. 20 infeasible
+    at every tick, u = 0, the chain diverges
     (past 100 x ||x(0)|| by t = 6 s); Clarabel panics on one of the LMIs (this build, AMD EPYC): one line."""
-    cfg = tmp_path / "chain08.toml"
-    cfg.write_text("[run]\nduration = 6.0\n" + CHAIN_08)
+    cfg = tmp_path / "chain10.toml"
+    cfg.write_text("[run]\nduration = 6.0\n" + CHAIN_10)
     p = rdlmpc("simulate", "--config", str(cfg))
     assert p.returncode == EXIT_CODES[DIVERGED]
     assert "applied inputs certified: 0/180 (not certified: no solution 180)" in p.stdout
@@ -282,7 +284,7 @@ def test_the_api_raises_control_failed_with_the_trajectory_unless_reported(tmp_p
 
 @pytest.mark.network
 def test_a_run_without_certificates_publishes_them_counts_every_input_and_exits_4(tmp_path) -> None:
-    """The chain at uncertainty 0.8 over real processes, 2 s: every tick's certificate is published with
+    """The chain at uncertainty 1.0 over real processes, 2 s: every tick's certificate is published with
     its NaNs (none missing), none certifies, B counts every input the plant applied; `rdlmpc run` and
     `rdlmpc replay` of the file exit 4 with the same last line; no node's log holds Rust's text; a node
     whose solver panicked says so in one line."""
@@ -290,8 +292,8 @@ def test_a_run_without_certificates_publishes_them_counts_every_input_and_exits_
     from rdlmpc.protocol.mcaplog import read_run
     from rdlmpc.protocol.messages import Certificate
 
-    cfg = tmp_path / "chain08.toml"
-    cfg.write_text("[run]\nduration = 2.0\ninput_deadline = 5.0\n" + CHAIN_08)
+    cfg = tmp_path / "chain10.toml"
+    cfg.write_text("[run]\nduration = 2.0\ninput_deadline = 5.0\n" + CHAIN_10)
     out = tmp_path / "run.mcap"
     p = rdlmpc("run", "--config", str(cfg), "--out", str(out), "--quiet")
     assert p.returncode == EXIT_CODES[UNCERTIFIED]
