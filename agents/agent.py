@@ -151,17 +151,23 @@ class LinkAgent:
         warm = getattr(self.controller, "warm_up", None)
         if warm is None:
             return
+        warm(self.initial_observation())
+
+    def initial_observation(self) -> LocalObservation:
+        """What the controller sees before tick 0 (:meth:`warm_up`'s data, and the check before a run's,
+        :mod:`~rdlmpc.agents.feasibility`): the initial estimate, the neighbours' configured initial states
+        with the covariances tick 0 will have, no plans."""
         z = np.concatenate([initial_prior(self.system, j, 1.0)[0] for j in self.neighbours] or [np.zeros(0)])
         # the error covariances tick 0 will have: each neighbour starts from the same configured sigma0
         nbs = []
         for j in self.neighbours:
             x0, S0 = initial_prior(self.system, j, self.sigma0)
             nbs.append(NeighbourEstimate(x0, np.zeros(self.system.agents[j].n_y), S0))
-        warm(LocalObservation(k=0, x_hat=self.dkf.x_prior.copy(), z_hat=z,
-                              neighbour_plans=tuple(np.zeros((0, self.system.agents[j].n_x)) for j in self.neighbours),
-                              neighbour_q_lmax=tuple(float("nan") for _ in self.neighbours),
-                              x_cov=self.dkf.filtered_cov(),
-                              z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs))))
+        return LocalObservation(k=0, x_hat=self.dkf.x_prior.copy(), z_hat=z,
+                                neighbour_plans=tuple(np.zeros((0, self.system.agents[j].n_x)) for j in self.neighbours),
+                                neighbour_q_lmax=tuple(float("nan") for _ in self.neighbours),
+                                x_cov=self.dkf.filtered_cov(),
+                                z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs)))
 
     def decide(self, neighbours: dict[int, Outgoing | None]) -> ControlDecision:
         """Second half of tick ``k``: controller, then the DKF prediction to ``k+1``.

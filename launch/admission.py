@@ -30,10 +30,18 @@ one warning with the figures and how to spread the agents over machines, and the
 ``run.decide_every`` that would fit by this model when the config allows one (the run's config
 is never changed for it); with ``--strict-realtime`` it refuses the run instead. Lockstep runs need no admission: they take
 as long as they take.
+
+Whatever the mode, a run is first checked for what no machine can fix (:func:`preflight`, docs/modelling.md,
+"Refusals before the run"): every agent stabilisable and detectable at every vertex, and the method's LMI
+certified at the initial estimate. ``rdlmpc run``, ``rdlmpc compare`` and the Python API's ``run`` pass
+through :func:`~rdlmpc.launch.run.launch`, ``rdlmpc simulate`` and the API's ``simulate`` through their own
+call; each calls it before anything starts, and a failure is a :class:`Refused` (a ConfigError: one line,
+the CLI's exit code for a wrong config).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass, replace
@@ -43,12 +51,14 @@ import numpy as np
 from ..agents.compiled import ProblemCache
 from ..agents.agent import start_estimate
 from ..agents.build import central_agent, link_agent
-from ..agents.methods import DISTRIBUTED, iterations_of
-from ..plant.system import discretise
+from ..agents.feasibility import check_cmpc, check_rdlmpc
+from ..agents.methods import DISTRIBUTED, Method, iterations_of
+from ..plant.stabilisability import model_defects
+from ..plant.system import ConfigError, discretise
 from ..protocol.config import RunConfig
 
 __all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHEAD_PER_TICK_S", "PLAN_EXCHANGE_S",
-           "UTILISATION", "Admission", "admit", "cores_available", "estimate"]
+           "UTILISATION", "Admission", "Refused", "admit", "cores_available", "estimate", "preflight"]
 
 PROBE_TICKS = 6
 #: CPU seconds per agent per tick outside its controller: its transport and messages, and its
@@ -222,3 +232,63 @@ def admit(cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None =
     return estimate(cfg.n_agents, maths, cfg.run.Ts, cores or cores_available(),
                     central=cfg.run.method not in DISTRIBUTED, plans_per_tick=cfg.plans_per_tick,
                     decide_every=cfg.run.decide_every, filter_per_agent_s=filter_s, max_every=limit)
+
+
+#: C-MPC's KBM LMI is checked at the initial state when the whole system has at most this many vertices
+#: (KBM's example: 2, the paper's chain: 8): building the central controller (cvxpy, one block per
+#: vertex) takes about a second there and tens of seconds at 64 (the platoon), paid again by the node.
+#: Past it the PBH tests alone run before a C-MPC run, and the node's first solve says the rest.
+CMPC_CHECK_VERTICES = 16
+#: Failures named in full in a refusal's one line (the others are counted).
+REFUSAL_SHOWN = 2
+
+
+class Refused(ConfigError):
+    """A run refused before it starts (:func:`preflight`); ``reasons``: every failure found, one sentence each."""
+
+    def __init__(self, reasons: list[str]) -> None:
+        self.reasons = tuple(reasons)
+        shown, rest = reasons[:REFUSAL_SHOWN], len(reasons) - REFUSAL_SHOWN
+        more = f" (and {rest} more)" if rest > 0 else ""
+        super().__init__(f"refused before the run: {'; '.join(shown)}{more}; run.preflight = false runs it anyway")
+
+
+#: Configs that passed :func:`preflight` in this process, by what the checks read (``compare`` launches one
+#: config for many seeds: the checks do not depend on the seed, the duration or the pacing).
+_PASSED: set[str] = set()
+
+
+def _preflight_key(cfg: RunConfig) -> str:
+    d = cfg.to_dict()
+    d["run"] = {k: v for k, v in d.get("run", {}).items() if k not in ("seed", "duration", "mode")}
+    return json.dumps(d, sort_keys=True, default=str)
+
+
+def preflight(cfg: RunConfig, cache: ProblemCache | None = None) -> None:
+    """Refuse ``cfg`` (:class:`Refused`) when a check of docs/modelling.md, "Refusals before the run", fails;
+    nothing with ``run.preflight = false``.
+
+    The PBH tests (:func:`~rdlmpc.plant.stabilisability.model_defects`) per agent for the distributed methods
+    (each agent's controller and filter act on its own model) and on the coupled system for every method; then,
+    when those pass, eq. 20 at each agent's initial estimate for rd-lmpc and KBM's LMI at the initial state for
+    c-mpc (up to :data:`CMPC_CHECK_VERTICES` vertices; :mod:`~rdlmpc.agents.feasibility`), the controllers built
+    as the nodes build them. ``cache``: where
+    the compiled problems are found or put (the launcher's disk cache: its fill then finds them).
+    """
+    if not cfg.run.preflight:
+        return
+    key = _preflight_key(cfg)
+    if key in _PASSED:
+        return
+    dsys = discretise(cfg.system_spec, cfg.run.Ts)
+    method = cfg.run.method
+    reasons = model_defects(dsys, per_agent=method in DISTRIBUTED)
+    if not reasons and method is Method.RD_LMPC:
+        reasons = [r.message() for r in check_rdlmpc(dsys, cfg.noise, cfg.method_params,
+                                                     cache if cache is not None else ProblemCache())]
+    elif not reasons and method is Method.C_MPC and dsys.system.n_whole_vertices <= CMPC_CHECK_VERTICES:
+        c = check_cmpc(dsys, cfg.noise, cfg.method_params)
+        reasons = [c.message()] if c is not None else []
+    if reasons:
+        raise Refused(reasons)
+    _PASSED.add(key)

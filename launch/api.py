@@ -27,6 +27,7 @@ from ..protocol.config import RunConfig, from_dict
 from ..protocol.config import load as _load_toml
 from ..protocol.config import preset as _named_preset
 from ..protocol.problemcache import DiskProblemCache, cache_dir
+from .admission import Refused, preflight
 from .replay import Recording, load, load_trajectory
 from .run import launch
 
@@ -47,8 +48,11 @@ def config_for(system: System, **sections: dict) -> RunConfig:
 def simulate(cfg: RunConfig) -> Trajectory:
     """The in-process reference loop of ``cfg`` (no network); the lockstep run reproduces it.
 
-    Compiled problems come from, and go to, the same disk cache as the runtime's nodes use."""
-    return _simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()))
+    Compiled problems come from, and go to, the same disk cache as the runtime's nodes use. A config that fails
+    the checks before a run is refused (:func:`~rdlmpc.launch.admission.preflight`: ``Refused``, a ConfigError)."""
+    problems = DiskProblemCache(cache_dir())
+    preflight(cfg, problems)
+    return _simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems)
 
 
 def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress: bool = False,
@@ -64,5 +68,5 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
     return load_trajectory(str(res.out))
 
 
-__all__ = ["Agent", "ConfigError", "Coupling", "Recording", "RunConfig", "Scenario", "System", "Trajectory",
+__all__ = ["Agent", "ConfigError", "Coupling", "Recording", "Refused", "RunConfig", "Scenario", "System", "Trajectory",
            "config_for", "load", "load_config", "load_trajectory", "run", "simulate"]

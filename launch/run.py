@@ -41,7 +41,7 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.mcaplog import recorded_count
 from ..protocol.messages import PlantStats, RunEvent
-from .admission import admit
+from .admission import admit, preflight
 from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
 from .progress import Progress
 from .provenance import PROVENANCE_ENV, provenance
@@ -251,6 +251,7 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         zenoh_config = None
     else:
         node_files = None
+    preflight(cfg, DiskProblemCache(cache_dir()))  # refused before anything starts (admission.py)
     out = Path(out).resolve()
     lock = claim_out(out, overwrite=overwrite)  # held until this function returns: one run per --out at a time
     try:

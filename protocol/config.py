@@ -83,6 +83,12 @@ class RunSection:
         miss; ``docs/reliability.md``). 1: every agent decides every tick. Needs ``input_plans``,
         one plan per sample (``rd_lmpc.iterations = 1``), a distributed method and plans of at
         least ``decide_every - 1`` rows (the horizon) [ticks].
+    preflight : bool
+        Refuse, before anything starts, a run whose system fails the checks of docs/modelling.md, "Refusals
+        before the run": each agent stabilisable and detectable at every vertex (PBH), the coupled system
+        too where it has few vertices, and the method's LMI (rd-lmpc: eq. 20 per agent; c-mpc: KBM's)
+        certified at the initial estimate. The refusal is one line naming the agent, what fails and what
+        to change. false: run it anyway (a study of a failing controller) [-].
     """
 
     method: str = Method.RD_LMPC  # read as a string, held as a Method (__post_init__)
@@ -95,6 +101,7 @@ class RunSection:
     zero_after: int = 10
     input_plans: bool = True
     decide_every: int = 1
+    preflight: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", check_method(self.method))  # a Method from here on
@@ -112,6 +119,8 @@ class RunSection:
             raise ConfigError(f"run.zero_after: expected an integer >= 0, got {self.zero_after!r}")
         if not isinstance(self.input_plans, bool):
             raise ConfigError(f"run.input_plans: expected true or false, got {self.input_plans!r}")
+        if not isinstance(self.preflight, bool):
+            raise ConfigError(f"run.preflight: expected true or false, got {self.preflight!r}")
         d = self.decide_every
         if not isinstance(d, int) or isinstance(d, bool) or d < 1:
             raise ConfigError(f"run.decide_every: expected an integer >= 1, got {d!r}")
