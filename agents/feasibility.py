@@ -79,8 +79,9 @@ def feasible_at_start(cert: LMICertificate | None) -> bool:
 def _detail(cert: LMICertificate | None) -> str:
     if cert is None:
         return "no certificate"
+    status = cert.solver_status.rstrip(": ") or "no status"
     eig = [e for e in cert.lmi_min_eig if np.isfinite(e)]
-    return f"solver {cert.solver_status}, smallest eigenvalue {min(eig):.3g}" if eig else f"solver {cert.solver_status}"
+    return f"solver {status}, smallest eigenvalue {min(eig):.3g}" if eig else f"solver {status}"
 
 
 def _scaled_agent(system: System, i: int, **changes) -> System:

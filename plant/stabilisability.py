@@ -10,10 +10,13 @@ The run's controllers act on the discretised models (:class:`~rdlmpc.plant.syste
 that is where the test runs: a continuous system whose sample time ``Ts`` makes two modes alias
 (``e^{a Ts}`` equal for two eigenvalues ``a``) can lose its reachability there and only there.
 
-**The numerical rank.** ``[A - mu I, B]`` has full row rank when its smallest singular value is
-above :data:`PBH_RTOL` times its largest (the matrix's own scale: multiplying ``A`` and ``B`` by one number
-changes nothing; a change of the state's units, a similarity, does change the ratio, so a model whose
-entries span many decades should be scaled before it is judged). Why ``1e-9``: the computed ``mu`` is an exact eigenvalue of ``A + E`` with
+**The numerical rank.** ``[A - mu I, B]`` has full row rank when its ``n``-th singular value is above
+:data:`PBH_RTOL` times ``||[A, B]||_2``, the model's scale (not the PBH matrix's own: sampled at its period an
+oscillator has ``Phi = I`` and ``Gamma = 0`` up to rounding, and ``[Phi - I, Gamma]`` is all rounding, its
+singular values alike; against ``||[Phi, Gamma]|| = 1`` they are ``1e-16``). Multiplying ``A`` and ``B`` by one
+number moves ``mu`` off or onto the unit circle, so only a change of the input's units leaves the test as it
+is up to the ratio; a change of the state's, a similarity, changes the ratio too, so a model whose entries
+span many decades should be scaled before it is judged. Why ``1e-9``: the computed ``mu`` is an exact eigenvalue of ``A + E`` with
 ``||E|| <= c n eps ||A||`` (backward stability of the QR algorithm), and at it an exactly unreachable
 mode's PBH matrix has ``sigma_min`` of order ``||E||`` times the mode's condition (for a defective mode,
 a Jordan block of size ``k``, the eigenvalue moves by ``(eps kappa)^(1/k)`` but ``sigma_min`` only by
@@ -37,7 +40,8 @@ from .validate import Array
 __all__ = ["PBH_RTOL", "UNIT_CIRCLE_TOL", "WHOLE_VERTEX_LIMIT", "Mode", "unreachable_modes", "unobservable_modes",
            "stabilisable", "detectable", "model_defects"]
 
-#: ``sigma_min / sigma_max`` of the PBH matrix at or below which its rank counts as deficient (module docstring).
+#: The PBH matrix's ``n``-th singular value over ``||[A, B]||_2`` at or below which its rank counts as deficient
+#: (module docstring).
 PBH_RTOL = 1e-9
 #: Modes with ``|mu| >= 1 - UNIT_CIRCLE_TOL`` must be reachable (observable): an integrator's computed
 #: ``mu = 1`` may be a rounding below 1, and a mode that close to the circle decays in no useful time.
@@ -52,7 +56,7 @@ class Mode:
     """A mode that fails the PBH test: its eigenvalue and the relative smallest singular value there."""
 
     mu: complex
-    sigma_ratio: float  #: ``sigma_min / sigma_max`` of the PBH matrix at ``mu`` (``<= PBH_RTOL``)
+    sigma_ratio: float  #: the PBH matrix's ``n``-th singular value at ``mu`` over ``||[A, B]||_2`` (``<= PBH_RTOL``)
     direction: Array  #: the left singular vector of ``sigma_min``: the state direction the input (output) misses
 
     def describe(self) -> str:
@@ -75,15 +79,16 @@ def unreachable_modes(A: Array, B: Array, *, rtol: float = PBH_RTOL, continuous:
     B = np.asarray(B, dtype=float).reshape(n, -1)
     out: list[Mode] = []
     scale = max(1.0, float(np.linalg.norm(A, 2))) if continuous else 1.0
+    scale_AB = float(np.linalg.norm(np.hstack([A, B]), 2))  # the model's scale (module docstring)
     for mu in np.linalg.eigvals(A):
         if (mu.real < -UNIT_CIRCLE_TOL * scale) if continuous else (abs(mu) < 1.0 - UNIT_CIRCLE_TOL):
             continue
         P = np.hstack([A - mu * np.eye(n), B]).astype(complex)
         U, s, _ = np.linalg.svd(P)
         # n rows: the n-th singular value is the smallest of the row space (zero when a row combination vanishes)
-        smin, smax = float(s[n - 1]) if s.size >= n else 0.0, float(s[0]) if s.size else 0.0
-        if smax == 0.0 or smin <= rtol * smax:
-            out.append(Mode(mu=complex(mu), sigma_ratio=smin / smax if smax else 0.0, direction=U[:, n - 1]))
+        smin = float(s[n - 1]) if s.size >= n else 0.0
+        if scale_AB == 0.0 or smin <= rtol * scale_AB:
+            out.append(Mode(mu=complex(mu), sigma_ratio=smin / scale_AB if scale_AB else 0.0, direction=U[:, n - 1]))
     return out
 
 
@@ -135,7 +140,7 @@ def _agent_defect(system: System, discrete: DiscreteSystem, i: int) -> str | Non
                 change = f"give B a column that acts on {x}, or make that mode stable in A"
             else:
                 change = f"measure {x} (a row of C), or make that mode stable in A"
-            return (f"{where} is {what}: {m.describe()} along {x} is not {fix} (PBH: sigma_min/sigma_max "
+            return (f"{where} is {what}: {m.describe()} along {x} is not {fix} (PBH: sigma_min/||[A B]|| "
                     f"{m.sigma_ratio:.2g} <= {PBH_RTOL:g}); {change}")
     return None
 
@@ -162,7 +167,7 @@ def model_defects(discrete: DiscreteSystem, *, per_agent: bool = True, whole: bo
                 if modes:
                     m = modes[0]
                     out.append(f"the coupled system at vertices {list(v)} is {what}: {m.describe()} along "
-                               f"{_along(m.direction, names)} is not {fix} (PBH: sigma_min/sigma_max "
+                               f"{_along(m.direction, names)} is not {fix} (PBH: sigma_min/||[A B]|| "
                                f"{m.sigma_ratio:.2g} <= {PBH_RTOL:g}); change the inputs (B), outputs (C) or couplings")
                     return out
     return out

@@ -20,7 +20,7 @@ import pytest
 from rdlmpc.launch.admission import Refused, preflight
 from rdlmpc.plant.stabilisability import (PBH_RTOL, detectable, model_defects, stabilisable, unobservable_modes,
                                           unreachable_modes)
-from rdlmpc.plant.system import discretise
+from rdlmpc.plant.system import ConfigError, discretise
 from rdlmpc.protocol.config import PRESETS, from_dict, load, preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,12 +49,13 @@ def test_a_reached_unstable_mode_passes_with_the_hand_computed_ratio() -> None:
 
 @pytest.mark.parametrize("gain, reached", [(1e-6, True), (1e-11, False)])
 def test_the_rank_tolerance_is_relative_to_the_pbh_matrix(gain: float, reached: bool) -> None:
-    # [A - 1.2 I, B] = [[0, 0, g], [0, -0.7, 0]]: singular values 0.7 and g, ratio g / 0.7 against 1e-9
+    # [A - 1.2 I, B] = [[0, 0, g], [0, -0.7, 0]]: singular values 0.7 and g; ||[A, B]|| = 1.2 (g < 1.2),
+    # so the ratio is g / 1.2 against 1e-9
     A, B = np.diag([1.2, 0.5]), np.array([[gain], [0.0]])
-    assert (gain / 0.7 > PBH_RTOL) is reached
+    assert (gain / 1.2 > PBH_RTOL) is reached
     assert stabilisable(A, B) is reached
-    modes = unreachable_modes(A, B, rtol=1.0)  # every tested mode, to read its ratio: g / 0.7
-    assert len(modes) == 1 and abs(modes[0].sigma_ratio - gain / 0.7) <= EXACT * gain
+    modes = unreachable_modes(A, B, rtol=1.0)  # every tested mode, to read its ratio
+    assert len(modes) == 1 and abs(modes[0].sigma_ratio - gain / 1.2) <= EXACT * gain
 
 
 def test_the_unit_circle_counts_an_integrator_and_a_complex_pair() -> None:
@@ -161,7 +162,7 @@ def test_eq20_infeasible_at_a_huge_x0_names_x0() -> None:
 def test_the_opt_out_runs_it_anyway() -> None:
     d = {**UNREACHABLE, "run": {**UNREACHABLE["run"], "preflight": False}}
     preflight(from_dict(d))  # no refusal
-    with pytest.raises(Exception, match="run.preflight: expected true or false"):
+    with pytest.raises(ConfigError, match="run.preflight: expected bool"):
         from_dict({**UNREACHABLE, "run": {**UNREACHABLE["run"], "preflight": "no"}})
 
 
