@@ -604,15 +604,11 @@ def _compare_runs(args: argparse.Namespace) -> int:
 
 def _simulate(args: argparse.Namespace) -> int:
     """``rdlmpc simulate``: the reference loop in one process."""
-    from ..agents.reference import simulate
-    from ..protocol.problemcache import DiskProblemCache, cache_dir
-    from .admission import preflight
+    from .api import simulate  # the reference loop on the disk cache, refused first if the checks fail
 
     cfg = _config(args)
     t0 = time.perf_counter()
-    problems = DiskProblemCache(cache_dir())
-    preflight(cfg, problems)
-    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems)
+    tr = simulate(cfg)
     print(f"{cfg.run.method}: cost {tr.cost():.6f} over {cfg.scenario.n_ticks} ticks, "
           f"max|u| {abs(tr.u).max():.3f}, {time.perf_counter() - t0:.1f} s")
     return 0

@@ -283,7 +283,6 @@ def claim_out(out: Path, *, overwrite: bool = False):
     """
     import fcntl
 
-
     if out.is_dir():
         raise ConfigError(f"--out: {out} is a directory; give a file path such as {out / 'run.mcap'}")
     try:

@@ -21,7 +21,7 @@ from rdlmpc.launch.admission import Refused, preflight
 from rdlmpc.plant.stabilisability import (PBH_RTOL, detectable, model_defects, stabilisable, unobservable_modes,
                                           unreachable_modes)
 from rdlmpc.plant.system import ConfigError, discretise
-from rdlmpc.protocol.config import PRESETS, from_dict, load, preset
+from rdlmpc.protocol.config import METHODS, PRESETS, from_dict, load, preset
 
 ROOT = Path(__file__).resolve().parents[1]
 CARTS = Path("/work/scratch/carts.toml")
@@ -128,6 +128,20 @@ def test_every_vertex_is_tested() -> None:
     assert "agent 'lone' at vertex 1 is not stabilisable" in _refusal(d)
 
 
+def test_the_coupled_system_is_tested_where_each_agent_passes() -> None:
+    # each agent's x2 (mu = 0.5) is out of its input's reach but stable; coupled x2 to x2 both ways with
+    # gain 1, the pair of x2's has [[0.5, 1], [1, 0.5]]: mu = 1.5 and -0.5, and no input reaches either
+    agent = lambda name, x0: {"name": name, "A": [[0.5, 0.0], [0.0, 0.5]], "B": [[1.0], [0.0]], "u_max": 1.0,  # noqa: E731
+                              "x0": x0}
+    d = {"run": {"method": "d-mpc", "duration": 1.0}, "system": {"time": "discrete"},
+         "agent": [agent("a", [0.1, 0.0]), agent("b", [0.0, 0.1])],
+         "coupling": [{"from": "a", "to": "b", "A": [[0.0, 0.0], [0.0, 1.0]]},
+                      {"from": "b", "to": "a", "A": [[0.0, 0.0], [0.0, 1.0]]}]}
+    text = _refusal(d)
+    assert "the coupled system at vertices [0, 0] is not stabilisable: mode mu = 1.5" in text
+    assert "along a.x2" in text or "along b.x2" in text
+
+
 def test_a_sample_time_that_aliases_a_mode_is_named() -> None:
     # an undamped oscillator sampled at its period: Phi = I, Gamma = 0; the continuous pair is controllable
     w = 2.0
@@ -169,6 +183,17 @@ def test_the_opt_out_runs_it_anyway() -> None:
 @pytest.mark.parametrize("name", PRESETS)
 def test_every_preset_passes(name: str) -> None:
     preflight(preset(name))
+
+
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "rd-lmpc"])
+@pytest.mark.parametrize("name", PRESETS)
+def test_every_preset_passes_with_the_other_methods(name: str, method: str) -> None:
+    """The PBH tests for every method, and KBM's LMI at x0 for c-mpc where it is checked (admission.py)."""
+    try:
+        cfg = preset(name).replace(run={"method": method})
+    except ConfigError as exc:  # C-MPC refuses too many vertices itself (c_mpc.max_vertices)
+        pytest.skip(str(exc))
+    preflight(cfg)
 
 
 def test_the_carts_are_refused_at_r0_with_what_makes_eq20_feasible() -> None:
