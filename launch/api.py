@@ -36,6 +36,7 @@ from ..plant.system import Agent, ConfigError, Coupling, System
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.config import load as _load_toml
 from ..protocol.config import preset as _named_preset
+from .admission import Refused
 from .outcome import REPORT, guarded_simulate
 from .replay import Recording, load, load_trajectory, summarise
 from .run import launch
@@ -59,7 +60,8 @@ def simulate(cfg: RunConfig) -> Trajectory:
 
     Compiled problems come from, and go to, the same disk cache as the runtime's nodes use; Rust's panic
     text stays off stderr (a solver panic is a failed solve). Raises :class:`ControlFailed` when the run
-    failed its control (module docstring), unless ``run.on_control_failure = "report"``."""
+    failed its control (module docstring), unless ``run.on_control_failure = "report"``; refuses a config that
+    fails the checks before a run (:func:`~rdlmpc.launch.admission.preflight`: :class:`Refused`, a ConfigError)."""
     tr, _, _ = guarded_simulate(cfg)
     return _judged(tr, tr.verdict, cfg)
 
@@ -86,5 +88,5 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
     return _judged(load_trajectory(str(res.out)), summarise(str(res.out)).verdict, cfg)
 
 
-__all__ = ["Agent", "ConfigError", "ControlFailed", "Coupling", "Recording", "RunConfig", "Scenario", "System", "Trajectory",
+__all__ = ["Agent", "ConfigError", "ControlFailed", "Coupling", "Recording", "Refused", "RunConfig", "Scenario", "System", "Trajectory",
            "config_for", "load", "load_config", "load_trajectory", "run", "simulate", "Verdict"]

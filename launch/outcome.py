@@ -18,6 +18,7 @@ from ..agents.verdict import RunCounts, Verdict
 from ..protocol.config import RunConfig
 from ..protocol.problemcache import DiskProblemCache, cache_dir
 from ..protocol.solverguard import process_guard
+from .admission import preflight
 
 #: ``run.on_control_failure`` that reports a failure without a non-zero exit or an exception.
 REPORT = "report"
@@ -54,8 +55,10 @@ def guarded_simulate(cfg: RunConfig):
 
     guard = process_guard()
     set_solver_hooks(guard=guard)
+    problems = DiskProblemCache(cache_dir())
+    preflight(cfg, problems)  # refused before the loop starts (admission.py)
     before = guard.panics
-    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()),
+    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems,
                   decide_every=cfg.run.decide_every)
     return tr, guard.panics - before, (guard.messages[0] if guard.messages else "")
 

@@ -245,6 +245,9 @@ def test_simulate_exits_6_when_no_certificate_exists_and_the_chain_diverges_with
     (past 100 x ||x(0)|| by t = 6 s); Clarabel panics on one of the LMIs (this build, AMD EPYC): one line."""
     cfg = tmp_path / "chain10.toml"
     cfg.write_text("[run]\nduration = 6.0\n" + CHAIN_10)
+    p = rdlmpc("simulate", "--config", str(cfg))  # refused before the run: no certificate can exist
+    assert p.returncode == 2 and "refused before the run: agent 'link0' at vertex 0 is not stabilisable" in p.stderr
+    cfg.write_text("[run]\nduration = 6.0\npreflight = false\n" + CHAIN_10)  # run anyway: the failure is loud
     p = rdlmpc("simulate", "--config", str(cfg))
     assert p.returncode == EXIT_CODES[DIVERGED]
     assert "applied inputs certified: 0/180 (not certified: no solution 180)" in p.stdout
@@ -293,7 +296,7 @@ def test_a_run_without_certificates_publishes_them_counts_every_input_and_exits_
     from rdlmpc.protocol.messages import Certificate
 
     cfg = tmp_path / "chain10.toml"
-    cfg.write_text("[run]\nduration = 2.0\ninput_deadline = 5.0\n" + CHAIN_10)
+    cfg.write_text("[run]\nduration = 2.0\ninput_deadline = 5.0\npreflight = false\n" + CHAIN_10)
     out = tmp_path / "run.mcap"
     p = rdlmpc("run", "--config", str(cfg), "--out", str(out), "--quiet")
     assert p.returncode == EXIT_CODES[UNCERTIFIED]
