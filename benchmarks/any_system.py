@@ -131,7 +131,7 @@ def main() -> None:
         print("| seed | system | V | RD/C | RD/D | certified | inside | diverged | notes |")
         print("|---|---|---|---|---|---|---|---|---|")
     rows, steps = [], {m: [] for m in methods}
-    t_all = time.perf_counter()
+    t_all, cpu_all = time.perf_counter(), time.process_time()
     for seed in range(args.first, args.first + args.seeds):
         d = draw(seed, spec)
         system = d.system
@@ -190,7 +190,8 @@ def main() -> None:
         if len(ms):
             print(f"step time {m}: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms "
                   f"({len(ms)} steps)")
-    print(f"wall time {time.perf_counter() - t_all:.0f} s")
+    print(f"wall time {time.perf_counter() - t_all:.0f} s, CPU time {time.process_time() - cpu_all:.0f} s "
+          "(this process; on a shared machine the wall time is the CPU time over its share)")
 
 
 if __name__ == "__main__":

@@ -498,43 +498,53 @@ def _sensor(rng: np.random.Generator, kind: str, ph: _Physics) -> Array:
             return C
 
 
+def _edges(rng: np.random.Generator, links: list[tuple[int, int]], phys: tuple[_Physics, ...], undirected: bool,
+           spec: RandomSpec) -> list[_Edge]:
+    """Each directed link's spring-damper; both directions of an undirected one are the same physical spring."""
+    edges: list[_Edge] = []
+    spring: dict[tuple[int, int], tuple[int, int, float, float]] = {}
+    for src, dst in links:
+        key = (min(src, dst), max(src, dst))
+        if undirected and key in spring:  # the same k, c and masses, seen from the other end
+            b_, a_, k, c = spring[key]
+            edges.append(_Edge(src, dst, a_, b_, k, c))
+            continue
+        a, b = int(rng.integers(phys[dst].d)), int(rng.integers(phys[src].d))
+        k, c = _uniform(rng, spec.k_coupling), _uniform(rng, spec.c_coupling)
+        spring[key] = (a, b, k, c)
+        edges.append(_Edge(src, dst, a, b, k, c))
+    return edges
+
+
+def _vertex_factors(rng: np.random.Generator, spec: RandomSpec, ph: _Physics, edges_in: list[_Edge]) -> tuple:
+    """``(uncertain parameters, factors per vertex, factors at the worst-up, at the worst-down)`` of one agent."""
+    L = _integer(rng, spec.vertices)
+    pool = [p for p in spec.uncertain if _enters(p, ph, edges_in)]
+    need = max(1, math.ceil(math.log2(L))) if L > 1 else 0
+    count = _integer(rng, (min(need, len(pool)), len(pool))) if L > 1 else 0
+    chosen = tuple(sorted(rng.choice(pool, size=count, replace=False).tolist(), key=UNCERTAIN.index))
+    L = min(L, 2 ** len(chosen)) if chosen else 1  # nothing uncertain that enters this agent: one vertex
+    S = _signs(rng, len(chosen), L) if chosen else np.zeros((0, 1))
+    delta = {p: _uniform(rng, spec.uncertainty) for p in chosen}
+    factors = [{p: 1.0 + (S[chosen.index(p), l] * delta[p] if p in chosen else 0.0) for p in UNCERTAIN}
+               for l in range(L)]
+    return (chosen, factors, {p: 1.0 + delta.get(p, 0.0) for p in UNCERTAIN},
+            {p: 1.0 - delta.get(p, 0.0) for p in UNCERTAIN})
+
+
 def _attempt(seed: int, attempt: int, spec: RandomSpec) -> Draw:
     rs = {k: np.random.default_rng(s) for k, s in zip(STREAMS, np.random.SeedSequence([seed, attempt]).spawn(len(STREAMS)))}
     N = _integer(rs["size"], spec.agents)
     kinds = [g for g in spec.graphs if N >= 3 or g not in ("ring", "directed-ring")] or list(spec.graphs)
     kind, links = _graph(rs["size"], kinds[int(rs["size"].integers(len(kinds)))], N, spec.p_edge)
     phys, unstable = zip(*(_physics(rs["physics"], spec) for _ in range(N)))
-    undirected = kind not in DIRECTED
-    edges: list[_Edge] = []
-    spring: dict[tuple[int, int], tuple[int, int, float, float]] = {}
-    for src, dst in links:
-        key = (min(src, dst), max(src, dst))
-        if undirected and key in spring:  # one physical spring between the two: the same k, c, masses
-            b_, a_, k, c = spring[key]
-            edges.append(_Edge(src, dst, a_, b_, k, c))
-            continue
-        a = int(rs["physics"].integers(phys[dst].d))
-        b = int(rs["physics"].integers(phys[src].d))
-        k, c = _uniform(rs["physics"], spec.k_coupling), _uniform(rs["physics"], spec.c_coupling)
-        spring[key] = (a, b, k, c)
-        edges.append(_Edge(src, dst, a, b, k, c))
+    edges = _edges(rs["physics"], links, phys, kind not in DIRECTED, spec)
     into = [[e for e in edges if e.dst == i] for i in range(N)]
     phys = tuple(_unstable(ph, into[i]) if unstable[i] else ph for i, ph in enumerate(phys))
     agents, couplings, uncertain_of, sensors = [], [], [], []
     ru, rsn, rst, rw = rs["uncertainty"], rs["sensors"], rs["start"], rs["weights"]
     for i, ph in enumerate(phys):
-        L = _integer(ru, spec.vertices)
-        pool = [p for p in spec.uncertain if _enters(p, ph, into[i])]
-        need = max(1, math.ceil(math.log2(L))) if L > 1 else 0
-        count = _integer(ru, (min(need, len(pool)), len(pool))) if L > 1 else 0
-        chosen = tuple(sorted(ru.choice(pool, size=count, replace=False).tolist(), key=UNCERTAIN.index))
-        L = min(L, 2 ** len(chosen)) if chosen else 1  # nothing uncertain that enters this agent: one vertex
-        S = _signs(ru, len(chosen), L) if chosen else np.zeros((0, 1))
-        delta = {p: _uniform(ru, spec.uncertainty) for p in chosen}
-        factors = [{p: 1.0 + (S[chosen.index(p), l] * delta[p] if p in chosen else 0.0) for p in UNCERTAIN}
-                   for l in range(L)]
-        up = {p: 1.0 + delta.get(p, 0.0) for p in UNCERTAIN}
-        down = {p: 1.0 - delta.get(p, 0.0) for p in UNCERTAIN}
+        chosen, factors, up, down = _vertex_factors(ru, spec, ph, into[i])
         x0 = np.zeros(ph.n)
         x0[:ph.d] = [_uniform(rst, spec.x0_position) * (1.0 if rst.random() < 0.5 else -1.0) for _ in range(ph.d)]
         x0[ph.d:2 * ph.d] = [rst.uniform(-spec.x0_velocity, spec.x0_velocity) for _ in range(ph.d)]
