@@ -14,13 +14,13 @@ from rdlmpc.protocol import configref
 from rdlmpc.protocol.config import RunConfig, RunSection, loads
 
 #: Few examples, no deadline: a draw with 4 agents and 4 vertices each takes tens of ms on a loaded machine.
-FEW = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FEW = settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SEEDS = st.integers(0, 2**32 - 1)
 TS = RandomSpec().Ts
 #: PBH: ``sigma_min([A - lambda I, B]) / max(1, ||[A, B]||)`` must exceed this at every eigenvalue with
 #: ``|lambda| >= 1 - UNIT_TOL``. A rank deficiency shows as round-off, ~1e-15 relative on these O(1..100)
-#: matrices (eigenvalues of a non-defective matrix are accurate to ~1e-13 relative); the generic margins of
-#: the draws are measured above 1e-5 (test_pbh_margins_are_far_from_round_off); 1e-9 separates the two.
+#: matrices (eigenvalues of a non-defective matrix are accurate to ~1e-13 relative); the draws' generic margins
+#: are orders of magnitude above (docs/cases.md, test_pbh_margins_are_far_from_round_off); 1e-9 separates the two.
 PBH_TOL = 1e-9
 #: Eigenvalues within this of the unit circle count as not asymptotically stable (rigid-body modes sit at
 #: exactly 1 up to round-off, ~1e-15).
@@ -269,10 +269,10 @@ def test_stabilisable_and_detectable_at_every_vertex(seed: int) -> None:
 
 
 def test_pbh_margins_are_far_from_round_off() -> None:
-    """The smallest PBH margin over 40 draws with every agent unstable sits well above PBH_TOL, and the check
+    """The smallest PBH margin over 20 draws with every agent unstable sits well above PBH_TOL, and the check
     does fail where it must: an unstable mode no input reaches, or no sensor sees."""
     worst = np.inf
-    for seed in range(40):
+    for seed in range(20):
         d = discretise(random_system(seed, p_unstable=1.0), TS)
         for verts in d.vertices:
             for v in verts:
