@@ -99,6 +99,13 @@ def run_one(cfg: RunConfig, method: str, problems) -> Outcome:
     return out
 
 
+def _short(reason: str, words: int = 8) -> str:
+    """A refusal's reason in a table cell: without its ``table: agent 'x':`` prefix, its first words."""
+    text = reason.split(": ", 2)[-1] if reason.count(": ") >= 2 and "agent" in reason.split(": ")[1] else reason
+    w = text.replace("|", "/").split()
+    return " ".join(w[:words]) + (" ..." if len(w) > words else "")
+
+
 def _ratio(a: float, b: float) -> float:
     return a / b if np.isfinite(a) and np.isfinite(b) and b > 0 else float("nan")
 
@@ -164,8 +171,7 @@ def main() -> None:
             notes.append("outside")
         if rdd > 1.0:
             notes.append("RD>D")
-        notes += [f"{m}: {o.refused.split(':')[0] if o.refused.startswith(('l1', 'c_mpc')) else o.refused}"
-                  for m, o in res.items() if o.refused]
+        notes += [f"{m} {_short(o.refused)}" for m, o in res.items() if o.refused]
         div = [m for m, o in res.items() if o.diverged]
         rows.append(dict(seed=seed, rc=rc, rd=rdd, cert=cert, inside=inside, div=div, desc=d.description))
         cert_s = f"{rd.certified}/{rd.applied}" if rd.applied else "n/a"

@@ -370,7 +370,7 @@ def _connected(N: int, pairs: list[tuple[int, int]]) -> bool:
 
 def _physics(rng: np.random.Generator, spec: RandomSpec) -> tuple[_Physics, bool]:
     d = _integer(rng, spec.dof)
-    m = _integer(rng, (spec.inputs[0], min(spec.inputs[1], d + 1)))
+    m = _integer(rng, (min(spec.inputs[0], d + 1), min(spec.inputs[1], d + 1)))  # at most one redundant actuator
     masses = np.array([_log_uniform(rng, spec.mass) for _ in range(d)])
     kg = np.array([0.0 if rng.random() < spec.p_free else _uniform(rng, spec.k_ground) for _ in range(d)])
     unstable = bool(rng.random() < spec.p_unstable)
