@@ -6,6 +6,7 @@ Run::
     python benchmarks/any_system.py --seeds 5 --agents 2 3 --duration 10
     python benchmarks/any_system.py --seeds 20 --write systems/   # also each system as a config file
     python benchmarks/any_system.py --seeds 3 --first 7 --write systems/ --no-run   # only the files
+    python benchmarks/any_system.py --set dof=1,1 vertices=2,2 p_lag=0   # small enough for C-MPC
 
 Each seed ``s`` gives one system (``draw(s)`` with ``agents`` set from ``--agents``); every method runs on it
 through the in-process reference loop (``agents/reference.py``, what ``rdlmpc simulate`` runs and the lockstep
@@ -61,6 +62,7 @@ class Outcome:
     certified: int = 0
     applied: int = 0
     inside: int = 0
+    per_agent: list[int] = field(default_factory=list)  # certified inputs of each agent
 
 
 def config_of(system: System, Ts: float, method: str = Method.RD_LMPC, duration: float = 5.0, seed: int = 0
@@ -87,11 +89,14 @@ def run_one(cfg: RunConfig, method: str, problems) -> Outcome:
     if method == Method.RD_LMPC:
         T, N = tr.u.shape[0], system.n_agents
         out.applied = T * N
+        out.per_agent = [0] * N
         for k, row in enumerate(tr.certificates):
             for i, cert in enumerate(row):
                 if cert is None:
                     continue
-                out.certified += cert.applied in ("qp", "law") and cert.margin >= 0.0
+                ok = cert.applied in ("qp", "law") and cert.margin >= 0.0
+                out.certified += ok
+                out.per_agent[i] += ok
                 Q = np.asarray(cert.Q)
                 if cert.status != "none" and np.all(np.isfinite(Q)):
                     xi = tr.x[k][system.state_slices[i]]
@@ -104,6 +109,24 @@ def _short(reason: str, words: int = 8) -> str:
     text = reason.split(": ", 2)[-1] if reason.count(": ") >= 2 and "agent" in reason.split(": ")[1] else reason
     w = text.replace("|", "/").split()
     return " ".join(w[:words]) + (" ..." if len(w) > words else "")
+
+
+def _setting(text: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` of ``--set``: a pair or list by commas, numbers as numbers."""
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise ConfigError(f"--set {text}: expected FIELD=VALUE")
+
+    def num(v: str) -> object:
+        for kind in (int, float):
+            try:
+                return kind(v)
+            except ValueError:
+                pass
+        return v
+
+    parts = [num(v) for v in value.split(",")]
+    return key, tuple(parts) if "," in value or isinstance(parts[0], str) else parts[0]
 
 
 def _ratio(a: float, b: float) -> float:
@@ -124,12 +147,17 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     ap.add_argument("--central-budget", type=float, default=0.2,
                     help="run C-MPC where its estimated step is at most this many seconds (default 0.2)")
+    ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                    help="override RandomSpec fields, e.g. dof=1,1 vertices=2,2 graphs=chain,ring p_lag=0")
     ap.add_argument("--write", metavar="DIR", help="also write each system as DIR/random-<seed>.toml")
     ap.add_argument("--no-run", action="store_true", help="with --write: only write the files")
     args = ap.parse_args()
     if args.no_run and not args.write:
         ap.error("--no-run needs --write DIR")
-    spec = RandomSpec(agents=tuple(args.agents))
+    try:
+        spec = RandomSpec(agents=tuple(args.agents), **dict(_setting(kv) for kv in args.set))
+    except (ConfigError, TypeError) as exc:
+        ap.error(str(exc))
     problems = DiskProblemCache(cache_dir())
     if args.write:
         Path(args.write).mkdir(parents=True, exist_ok=True)
@@ -169,6 +197,10 @@ def main() -> None:
             notes.append("uncert.")
         if rd.applied and inside < cfg.rd_lmpc.confidence:
             notes.append("outside")
+        never = [f"g{i} ({'unstable, ' if d.unstable[i] else ''}{d.sensors[i]}, n={system.agents[i].n_x}, "
+                 f"L={system.agents[i].n_vertices})" for i, c in enumerate(rd.per_agent) if c == 0]
+        if never:
+            notes.append(f"never certified: {', '.join(never)}")
         if rdd > 1.0:
             notes.append("RD>D")
         notes += [f"{m} {_short(o.refused)}" for m, o in res.items() if o.refused]
