@@ -3,8 +3,8 @@
 A tick ``k`` of agent ``i`` has two halves, split where the network is:
 
 1. :meth:`LinkAgent.measure` with ``y_i(k)``: returns the :class:`Outgoing` estimate its
-   neighbours need (``x_i(k|k-1)``, innovation, ``Sigma_i(k|k-1)``, ``lambda_max(Q_i)`` and its
-   last plan).
+   neighbours need (``x_i(k|k-1)``, innovation, ``Sigma_i(k|k-1)``, ``lambda_max(Q_i)``, its
+   last plan and ``Pi_i(k|k-1)``, the model-error shape).
 2. :meth:`LinkAgent.decide` with every neighbour's :class:`Outgoing` for tick ``k`` (``None``
    for one that is missing: the agent then uses its own prediction of that neighbour):
    filtered estimates, the controller, then the DKF prediction to ``k+1`` (eq. 28).
@@ -24,6 +24,7 @@ from ..plant.system import Array, DiscreteSystem, System
 from ..plant.uncertainty import NoiseSpec, noise_of
 from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
+from .modelerror import DEFAULT_CONFIDENCE
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,8 @@ class Outgoing:
     sigma: Array
     q_lmax: float
     plan: Array
+    #: ``Pi_i(k|k-1)``, the model-error ellipsoid's shape (:mod:`~rdlmpc.agents.modelerror`); zeros: none
+    pi: Array
 
 
 @dataclass(frozen=True)
@@ -71,19 +74,22 @@ def start_estimate(system: System, j: int, k: int, sigma: float) -> Outgoing:
     x0, S0 = initial_prior(system, j, sigma)
     nb = system.agents[j]
     return Outgoing(k=k, x_prior=x0, innovation=np.zeros(nb.n_y), sigma=S0, q_lmax=float("nan"),
-                    plan=np.zeros((0, nb.n_x)))
+                    plan=np.zeros((0, nb.n_x)), pi=np.zeros_like(S0))
 
 
 def _estimates(used: list[Outgoing]) -> tuple[NeighbourEstimate, ...]:
     """What the DKF takes of each neighbour's estimate."""
-    return tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma) for o in used)
+    return tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma, o.pi) for o in used)
 
 
 class LinkAgent:
     """Agent ``i``: a distributed Kalman filter and a link controller."""
 
     def __init__(self, discrete: DiscreteSystem, i: int, noise: NoiseSpec, controller: LinkController,
-                 *, dkf_form: str = "consistent", sigma0: float = 1e-4) -> None:
+                 *, dkf_form: str = "consistent", sigma0: float = 1e-4,
+                 confidence: float = DEFAULT_CONFIDENCE) -> None:
+        """``confidence``: of the model-error bound's radii and gain design (the certificate's own,
+        ``rd_lmpc.confidence``, when it has one; :class:`~rdlmpc.agents.dkf.DistributedKalmanFilter`)."""
         self.i = i
         self.sigma0 = sigma0
         self.discrete = discrete
@@ -96,7 +102,8 @@ class LinkAgent:
         Q_w, R_v = noise_of(system.agents[i], noise)
         others = [system.agents[j] for j in self.neighbours]
         self.dkf = DistributedKalmanFilter(model, Q_w, R_v, tuple(noise_of(a, noise)[1] for a in others),
-                                           x0, S0, form=dkf_form, C_neighbours=tuple(a.C for a in others))
+                                           x0, S0, form=dkf_form, C_neighbours=tuple(a.C for a in others),
+                                           vertices=discrete.vertices[i], confidence=confidence)
         self._y: Array | None = None
         self._k = -1
         self._q_lmax = float("nan")
@@ -120,7 +127,7 @@ class LinkAgent:
         """First half of tick ``k``: take ``y_i(k)``, return the estimate to publish."""
         self._k, self._y = k, np.asarray(y, dtype=float)
         return Outgoing(k=k, x_prior=self.dkf.x_prior.copy(), innovation=self.dkf.innovation(self._y),
-                        sigma=self.dkf.sigma.copy(), q_lmax=self._q_lmax, plan=self._plan)
+                        sigma=self.dkf.sigma.copy(), q_lmax=self._q_lmax, plan=self._plan, pi=self.dkf.pi.copy())
 
     def substitute(self, j: int, k: int) -> Outgoing:
         """Own prediction of neighbour ``j`` at tick ``k`` when its estimate is missing.
@@ -138,7 +145,7 @@ class LinkAgent:
         # plan[n] is x_j(last.k + n | last.k - 1)
         x = last.plan[age] if 0 < age < last.plan.shape[0] else last.x_prior
         return Outgoing(k=k, x_prior=np.array(x), innovation=np.zeros(nb.n_y), sigma=last.sigma * (1.0 + age),
-                        q_lmax=last.q_lmax,
+                        q_lmax=last.q_lmax, pi=last.pi * (1.0 + age),
                         plan=last.plan[age:] if age < last.plan.shape[0] else np.zeros((0, nb.n_x)))
 
     def warm_up(self) -> None:
@@ -161,7 +168,8 @@ class LinkAgent:
                               neighbour_plans=tuple(np.zeros((0, self.system.agents[j].n_x)) for j in self.neighbours),
                               neighbour_q_lmax=tuple(float("nan") for _ in self.neighbours),
                               x_cov=self.dkf.filtered_cov(),
-                              z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs))))
+                              z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs)),
+                              x_set=self.dkf.pi, z_set=tuple(np.zeros_like(nb.sigma) for nb in nbs)))
 
     def decide(self, neighbours: dict[int, Outgoing | None]) -> ControlDecision:
         """Second half of tick ``k``: controller, then the DKF prediction to ``k+1``.
@@ -179,12 +187,12 @@ class LinkAgent:
         k = self._k
         used = self._heard(neighbours)
         nbs = _estimates(used)
-        x_hat, x_cov = self.dkf.filtered_pair(self._y)
-        z = [self.dkf.neighbour_filtered_pair(b, nb) for b, nb in enumerate(nbs)]
-        z_hat = np.concatenate([zb for zb, _ in z] or [np.zeros(0)])
+        x_hat, x_cov, x_set = self.dkf.filtered_sets(self._y)
+        z = [self.dkf.neighbour_filtered_sets(b, nb) for b, nb in enumerate(nbs)]
+        z_hat = np.concatenate([zb for zb, _, _ in z] or [np.zeros(0)])
         obs = LocalObservation(k=k, x_hat=x_hat, z_hat=z_hat, neighbour_plans=tuple(o.plan for o in used),
                                neighbour_q_lmax=tuple(o.q_lmax for o in used), x_cov=x_cov,
-                               z_cov=tuple(cov for _, cov in z))
+                               z_cov=tuple(cov for _, cov, _ in z), x_set=x_set, z_set=tuple(p for _, _, p in z))
         self._obs, self._nbs = obs, nbs
         self._decision = self.controller.step(obs)
         self.iterations_moved = 0

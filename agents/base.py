@@ -74,6 +74,12 @@ class LMICertificate:
     z_radius : float
         Radius ``r_z`` of the neighbours' estimation-error ball ``||z - z_hat|| <= r_z`` (0: not included); with
         ``rd_lmpc.certify_ball = "error"`` :attr:`margin` is computed on that ball instead of the beta-ball.
+    error_shape : ndarray, shape (n_x, n_x)
+        ``E`` of the estimation-error set ``{x_hat + E w : ||w|| <= 1}`` the certified set contains (eq. 20's
+        containment block); zeros: the estimate only. Empty ``(0, 0)``: not recorded.
+    containment_multiplier : float
+        The S-procedure multiplier ``lambda`` of that block at the certified solution (with ``error_shape``,
+        what re-checks the containment exactly).
     """
 
     gamma: float
@@ -95,6 +101,8 @@ class LMICertificate:
     z_hat: Array = field(default_factory=lambda: np.zeros(0))
     chi2: float = 0.0
     z_radius: float = 0.0
+    error_shape: Array = field(default_factory=lambda: np.zeros((0, 0)))
+    containment_multiplier: float = 0.0
 
     @property
     def P(self) -> Array:
@@ -123,6 +131,11 @@ class LocalObservation:
         Covariance of the error of ``x_hat`` (the DKF's ``Sigma_i(k|k)``); ``(0, 0)``: not known (zero).
     z_cov : tuple of ndarray
         Per neighbour, the covariance of the error of its block of ``z_hat``; empty: not known (zero).
+    x_set : ndarray, shape (n_x, n_x) or (0, 0)
+        Shape ``Pi_i(k|k)`` of the ellipsoid ``{Pi^1/2 w : ||w|| <= 1}`` holding the model-error part of
+        ``x_hat``'s error (:mod:`~rdlmpc.agents.modelerror`); ``(0, 0)`` or zeros: none.
+    z_set : tuple of ndarray
+        Per neighbour, the same shape ``Pi_j(k|k)`` for its block of ``z_hat``; empty: none.
     """
 
     k: int
@@ -132,6 +145,8 @@ class LocalObservation:
     neighbour_q_lmax: tuple[float, ...] = ()
     x_cov: Array = field(default_factory=lambda: np.zeros((0, 0)))
     z_cov: tuple[Array, ...] = ()
+    x_set: Array = field(default_factory=lambda: np.zeros((0, 0)))
+    z_set: tuple[Array, ...] = ()
 
 
 @dataclass(frozen=True)

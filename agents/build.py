@@ -17,6 +17,7 @@ from .compiled import ProblemCache
 from .cooperation import Neighbourhood
 from .dmpc import DistributedMPC
 from .l1 import L1AdaptiveController
+from .modelerror import DEFAULT_CONFIDENCE
 from .methods import Method, MethodParams, check_method
 from .rdlmpc import RDLMPCController
 
@@ -52,7 +53,8 @@ def link_agent(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, 
                               f"(is it stabilisable, and (A, M) detectable?): {exc}") from None
     else:
         ctrl = L1AdaptiveController(discrete.system, i, discrete.Ts, params.l1)
-    return LinkAgent(discrete, i, noise, ctrl, dkf_form=params.dkf_form, sigma0=params.sigma0)
+    confidence = params.rd_lmpc.confidence if 0.0 < params.rd_lmpc.confidence < 1.0 else DEFAULT_CONFIDENCE
+    return LinkAgent(discrete, i, noise, ctrl, dkf_form=params.dkf_form, sigma0=params.sigma0, confidence=confidence)
 
 
 def central_agent(discrete: DiscreteSystem, noise: NoiseSpec, params: MethodParams) -> CentralAgent:

@@ -24,6 +24,15 @@ Covariance, eq. 30, in two forms (math notes, section 4):
 Both use the neighbour's prior ``Sigma_j(k|k-1)`` (what it sends) where the paper writes
 ``Sigma_j(k-1|k-1)``. With every ``A_ij = 0`` both reduce to the Riccati recursion of the
 standard Kalman predictor (:class:`KalmanPredictor`).
+
+**Model error** (issue 24; ``docs/modelling.md``, "The estimation error under model uncertainty").
+Given the agent's vertex models, the filter also carries ``Pi_i(k|k-1)``, the shape of an ellipsoid
+``Ell(Pi) = {Pi^1/2 w : ||w|| <= 1}`` that holds the part of the prior error the polytopic model
+error causes (:mod:`~rdlmpc.agents.modelerror`); ``Sigma`` keeps the noise's part, by the same
+recursion (valid for any gain). Both gains, ``L_ii`` and the measurement update's, are then designed
+on ``Sigma_g = Sigma + Pi / chi2_n(c)``: with model error and no process noise the gain no longer
+collapses to zero. When every vertex is the nominal model ``Pi`` stays 0 and every step is the one
+without it, bit for bit.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..plant.system import AgentModel, Array, ConfigError
+from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, chi2_quantile, minkowski_outer, radius
 
 COV_FORMS = ("paper", "consistent")
 #: Covariance patterns each of the filter's caches keeps: its covariances depend on no measurement and
@@ -47,6 +57,8 @@ class NeighbourEstimate:
     x_prior: Array  #: ``x_j(k|k-1)``, shape (n_x[j],)
     innovation: Array  #: ``y_j(k) - C_j x_j(k|k-1)``, shape (n_y[j],)
     sigma: Array  #: ``Sigma_j(k|k-1)``, shape (n_x[j], n_x[j])
+    #: ``Pi_j(k|k-1)``, the model-error ellipsoid's shape (n_x[j], n_x[j]); None: no model error (zero)
+    pi: Array | None = None
 
 
 def filtered(x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array) -> Array:
@@ -73,6 +85,28 @@ def _covariance_terms(sigma: Array, C: Array, R_v: Array) -> tuple[Array, Array,
     S_inv = inv_psd(C @ sigma @ C.T + R_v)
     out = sigma - G @ S_inv @ G.T
     return G, S_inv, 0.5 * (out + out.T)
+
+
+def has_pi(pi: Array | None) -> bool:
+    """Whether a model-error shape is there and not zero (zero: the filter without it, bit for bit)."""
+    return pi is not None and bool(np.any(pi))
+
+
+def filtered_sets(x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array, chi2: float
+                  ) -> tuple[Array, Array, Array, Array]:
+    """``(x(k|k), Sigma(k|k), Pi(k|k), G)`` of the measurement update with the model-error shape ``pi``.
+
+    ``G = Sigma_g C' (C Sigma_g C' + R)^-1`` with ``Sigma_g = sigma + pi / chi2`` (the bound treated as a
+    covariance for the gain's design only). The error after it is ``(I - G C) e - G v``, so for this (any)
+    gain the noise part has covariance ``(I - G C) Sigma (I - G C)' + G R G'`` (Joseph) and the model-error
+    part lies in ``Ell((I - G C) Pi (I - G C)')``.
+    """
+    Sg = sigma + pi / chi2
+    G = Sg @ C.T @ inv_psd(C @ Sg @ C.T + R_v)
+    IGC = np.eye(sigma.shape[0]) - G @ C
+    s_f = IGC @ sigma @ IGC.T + G @ R_v @ G.T
+    p_f = IGC @ pi @ IGC.T
+    return x_prior + G @ innovation, 0.5 * (s_f + s_f.T), 0.5 * (p_f + p_f.T), G
 
 
 def _frozen(*arrays: Array) -> tuple[Array, ...]:
@@ -186,6 +220,8 @@ class DistributedKalmanFilter:
         Sigma0: Array,
         form: str = "consistent",
         C_neighbours: tuple[Array, ...] | None = None,
+        vertices: tuple[AgentModel, ...] = (),
+        confidence: float = DEFAULT_CONFIDENCE,
     ) -> None:
         if form not in COV_FORMS:
             raise ConfigError(f"estimator.form: expected one of {list(COV_FORMS)}, got {form!r}")
@@ -215,6 +251,24 @@ class DistributedKalmanFilter:
         # and the filtered covariance (_covariance_terms).
         self._riccati: dict[tuple, tuple[Array, Array]] = {}
         self._pairs: dict[int | None, dict[bytes, tuple[Array, Array, Array]]] = {}
+        # The model-error bound (module docstring): the vertices' differences, Pi(k|k-1) (zero at the known
+        # x(0)) and the quantiles of the own (n) and stacked neighbours' (p) errors at the confidence c.
+        self.spread = ModelSpread(model, vertices) if vertices else None
+        self.pi = np.zeros_like(self.own.sigma)
+        if not 0.0 < confidence < 1.0:
+            raise ConfigError(f"DistributedKalmanFilter.confidence: expected a value in (0, 1), got {confidence!r}")
+        self.chi2_n = chi2_quantile(confidence, model.A.shape[0])
+        self.chi2_p = chi2_quantile(confidence, model.D.shape[1])
+        #: each neighbour's own chi2_n (its gain's design, which this agent repeats for its z_j(k|k))
+        self.chi2_neighbours = tuple(chi2_quantile(confidence, d) for d in model.neighbour_dims)
+        #: this tick's update of the own filter and of each neighbour's, by the objects they came from:
+        #: :meth:`update` reuses what :meth:`filtered_sets` computed earlier in the tick
+        self._memo: dict[int | None, tuple[tuple, tuple[Array, Array, Array, Array]]] = {}
+
+    @property
+    def uncertain(self) -> bool:
+        """Whether the model error is bounded (vertices given that differ from the nominal model)."""
+        return self.spread is not None and self.spread.any
 
     # -- what this agent publishes / uses -------------------------------------------------
     @property
@@ -259,6 +313,35 @@ class DistributedKalmanFilter:
         G, S_inv, cov = hit
         return x_prior + G @ (S_inv @ innovation), cov
 
+    def filtered_sets(self, y: Array) -> tuple[Array, Array, Array]:
+        """Own ``(x_i(k|k), Sigma_i(k|k), Pi_i(k|k))``: the estimate, its noise error's covariance and its
+        model-error shape (zeros without model error, the estimate and covariance then :meth:`filtered_pair`'s)."""
+        own = self.own
+        if not has_pi(self.pi):
+            x, cov = self.filtered_pair(y)
+            return x, cov, self.pi
+        return self._sets(None, (y, own.x_prior, own.sigma, self.pi), own.x_prior, own.sigma, self.pi,
+                          own.innovation(y), own.C, own.R_v, self.chi2_n)[:3]
+
+    def neighbour_filtered_sets(self, b: int, nb: NeighbourEstimate) -> tuple[Array, Array, Array]:
+        """Neighbour ``b``'s ``(x_j(k|k), Sigma_j(k|k), Pi_j(k|k))`` from what it sent (:meth:`filtered_sets`)."""
+        if not has_pi(nb.pi):
+            x, cov = self.neighbour_filtered_pair(b, nb)
+            return x, cov, np.zeros_like(cov)
+        C, R = self.C_neighbours[b], self.R_v_neighbours[b]
+        return self._sets(b, (nb,), nb.x_prior, np.asarray(nb.sigma, dtype=float), np.asarray(nb.pi, dtype=float),
+                          nb.innovation, C, R, self.chi2_neighbours[b])[:3]
+
+    def _sets(self, who: int | None, key: tuple, x_prior: Array, sigma: Array, pi: Array, innovation: Array,
+              C: Array, R_v: Array, chi2: float) -> tuple[Array, Array, Array, Array]:
+        """:func:`filtered_sets`, kept for the tick by the identity of what it came from."""
+        hit = self._memo.get(who)
+        if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)):
+            return hit[1]
+        out = filtered_sets(x_prior, sigma, pi, innovation, C, R_v, chi2)
+        self._memo[who] = (key, out)
+        return out
+
     def filtered_cov(self) -> Array:
         """Covariance of own ``x_i(k|k)``'s error."""
         return filtered_cov(self.own.sigma, self.own.C, self.own.R_v)
@@ -269,17 +352,61 @@ class DistributedKalmanFilter:
 
     # -- eq. 28 and 30 ---------------------------------------------------------------------
     def update(self, y: Array, u: Array, neighbours: tuple[NeighbourEstimate, ...]) -> None:
-        """Advance the prior to ``k+1`` with ``y_i(k)``, ``u_i(k)`` and the neighbours' tick-``k`` data."""
+        """Advance the prior to ``k+1`` with ``y_i(k)``, ``u_i(k)`` and the neighbours' tick-``k`` data
+        (and ``Pi_i`` with it, when the model error is bounded: :meth:`_model_error_step`)."""
         if len(neighbours) != len(self.A_ij):
             raise ValueError(f"DistributedKalmanFilter.update: expected {len(self.A_ij)} neighbour estimates, got {len(neighbours)}")
         own = self.own
         e = own.innovation(y)
-        L, sigma_next = self._covariance_step(neighbours)
+        if self.uncertain:
+            L, sigma_next, pi_next = self._model_error_step(y, np.asarray(u, dtype=float), neighbours)
+            self.pi = pi_next
+        else:
+            L, sigma_next = self._covariance_step(neighbours)
         x_next = own.A @ own.x_prior + own.B @ u + L @ e
         for Aij, Lij, nb in zip(self.A_ij, self.L_ij, neighbours):
             x_next = x_next + Aij @ nb.x_prior + Lij @ nb.innovation
         own.x_prior = x_next
         own.sigma = sigma_next
+        self._memo.clear()
+
+    def _model_error_step(self, y: Array, u: Array, neighbours: tuple[NeighbourEstimate, ...]
+                          ) -> tuple[Array, Array, Array]:
+        """``(L_ii, Sigma_i(k+1|k), Pi_i(k+1|k))`` with the model error bounded (``docs/modelling.md``).
+
+        The prior error splits as ``e = e_s + e_d``; with any gains::
+
+            e_s+ = (A - L C) e_s + sum_j (A_ij - L_ij C_j) e_s,j + w - L v - sum_j L_ij v_j
+            e_d+ = (A - L C) e_d + sum_j (A_ij - L_ij C_j) e_d,j + d,   d = sum_l lambda_l delta_l
+
+        ``Sigma`` by eq. 30 at ``L`` (designed on ``Sigma_g``), ``Pi`` the outer ellipsoid of the Minkowski
+        sum of the images of ``Ell(Pi)``, each ``Ell(Pi_j)`` and the sets holding ``d``, the vertex
+        differences evaluated at ``x(k|k)``, ``u`` and ``z(k|k)`` with their errors' radii at confidence c.
+        """
+        own = self.own
+        x_f, s_f, p_f, G = self._own_sets(y)
+        L = own.A @ G
+        sets = [self.neighbour_filtered_sets(b, nb) for b, nb in enumerate(neighbours)]
+        z_f = np.concatenate([z for z, _, _ in sets]) if sets else np.zeros(0)
+        r_x = radius(self.chi2_n, [s_f], [p_f])
+        r_z = radius(self.chi2_p, [c for _, c, _ in sets], [p for _, _, p in sets])
+        Phi = own.A - L @ own.C
+        shapes = [Phi @ self.pi @ Phi.T]
+        for res, nb in zip(self._res, neighbours):
+            if has_pi(nb.pi):
+                shapes.append(res @ np.asarray(nb.pi, dtype=float) @ res.T)
+        shapes += self.spread.disturbance_shapes(x_f, u, z_f, r_x, r_z)
+        return L, self._sigma_next(L, neighbours), minkowski_outer(shapes)
+
+    def _own_sets(self, y: Array) -> tuple[Array, Array, Array, Array]:
+        """:meth:`filtered_sets` with the measurement update's gain ``G`` (``L_ii = A G``)."""
+        own = self.own
+        if has_pi(self.pi):
+            return self._sets(None, (y, own.x_prior, own.sigma, self.pi), own.x_prior, own.sigma, self.pi,
+                              own.innovation(y), own.C, own.R_v, self.chi2_n)
+        SC, S_inv, cov = _covariance_terms(own.sigma, own.C, own.R_v)
+        G = SC @ S_inv
+        return own.x_prior + G @ own.innovation(y), cov, self.pi, G
 
     def _covariance_step(self, neighbours: tuple[NeighbourEstimate, ...]) -> tuple[Array, Array]:
         """``(L_ii, Sigma_i(k+1|k))`` (eq. 33, 30): functions of the covariances alone, kept by their bits."""
@@ -290,7 +417,16 @@ class DistributedKalmanFilter:
         if hit is not None:
             return hit
         L = own.gain()
-        A, C = own.A, own.C
+        nxt = self._sigma_next(L, neighbours)
+        if len(self._riccati) >= COV_PATTERNS_KEPT:
+            self._riccati.clear()
+        hit = self._riccati[key] = _frozen(L, nxt)
+        return hit
+
+    def _sigma_next(self, L: Array, neighbours: tuple[NeighbourEstimate, ...]) -> Array:
+        """``Sigma_i(k+1|k)`` of eq. 30 at the gain ``L`` (the expanded Joseph form holds for any gain)."""
+        own = self.own
+        S, A, C = own.sigma, own.A, own.C
         LC = L @ C
         nxt = A @ S @ A.T + own.Q_w + LC @ S @ LC.T + L @ own.R_v @ L.T - (LC @ S @ A.T + A @ S @ LC.T)
         for Aij, res, LRL, nb in zip(self.A_ij, self._res, self._LRL, neighbours):
@@ -298,7 +434,4 @@ class DistributedKalmanFilter:
                 nxt = nxt + Aij @ nb.sigma @ Aij.T
             else:
                 nxt = nxt + res @ nb.sigma @ res.T + LRL
-        if len(self._riccati) >= COV_PATTERNS_KEPT:
-            self._riccati.clear()
-        hit = self._riccati[key] = _frozen(L, 0.5 * (nxt + nxt.T))
-        return hit
+        return 0.5 * (nxt + nxt.T)

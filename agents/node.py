@@ -189,7 +189,10 @@ def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                                + (f" {note}" if note else "")).strip(),
                        neighbours_missing=tuple(missing), applied=c.applied, margin=c.margin,
                        x_hat=c.x_hat if c.x_hat.shape == (c.Q.shape[0],) else np.full(c.Q.shape[0], np.nan),
-                       z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2)
+                       z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2,
+                       error_shape=(c.error_shape if c.error_shape.shape == c.Q.shape
+                                    else np.full(c.Q.shape, np.nan)),
+                       containment_multiplier=c.containment_multiplier)
 
 
 def restart_filter(agent, k: int, y: np.ndarray) -> None:

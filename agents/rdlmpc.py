@@ -65,6 +65,7 @@ from .compiled import ProblemCache
 from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
 from .lmi import AgentLMI, LMISolution, sqrtm_psd
+from .modelerror import chi2_quantile, combined_shape, radius
 from .rdlmpc_params import RDLMPCParams
 
 #: How many covariance patterns :meth:`RDLMPCController.error_bounds` keeps (the converged filter cycles
@@ -74,24 +75,27 @@ ERROR_BOUNDS_KEPT = 4
 APPLIED_QP, APPLIED_LAW, APPLIED_NONE = "qp", "law", "none"
 
 
-def chi2_quantile(confidence: float, dof: int) -> float:
-    """``q`` with ``P(chi2_dof <= q) = confidence``; 0 for ``confidence = 0`` or no degrees of freedom."""
-    if confidence <= 0.0 or dof <= 0:
-        return 0.0
-    from scipy.special import chdtri  # scipy.special, not scipy.stats: a fraction of the import time
+def error_bounds(x_cov: Array, z_cov: tuple[Array, ...], chi2_x: float, chi2_z: float, n: int,
+                 x_set: Array | None = None, z_set: tuple[Array, ...] = ()) -> tuple[Array | None, float]:
+    """:meth:`RDLMPCController.error_bounds` of these covariances, model-error shapes and quantiles (uncached).
 
-    return float(chdtri(dof, 1.0 - confidence))
-
-
-def error_bounds(x_cov: Array, z_cov: tuple[Array, ...], chi2_x: float, chi2_z: float, n: int
-                 ) -> tuple[Array | None, float]:
-    """:meth:`RDLMPCController.error_bounds` of these covariances and quantiles (uncached)."""
+    Without a model-error shape (none, or zeros) the sets of the noise alone: ``E = sqrt(chi2_x) Sigma^1/2``,
+    ``r_z = sqrt(chi2_z max_j lambda_max(Sigma_j))``. With one, ``E E'`` is the outer ellipsoid of
+    ``{e_s' Sigma^-1 e_s <= chi2_x} + Ell(Pi)`` (:func:`~rdlmpc.agents.modelerror.combined_shape`) and
+    ``r_z`` adds ``sqrt(sum_j lambda_max(Pi_j))`` (:func:`~rdlmpc.agents.modelerror.radius`).
+    """
     E = None
     if chi2_x > 0 and x_cov.shape == (n, n):
-        E = np.sqrt(chi2_x) * sqrtm_psd(x_cov)
+        if x_set is not None and x_set.shape == (n, n) and x_set.any():
+            E = sqrtm_psd(combined_shape(chi2_x, x_cov, x_set))
+        else:
+            E = np.sqrt(chi2_x) * sqrtm_psd(x_cov)
     r = 0.0
     if chi2_z > 0 and z_cov:
-        r = float(np.sqrt(chi2_z * max(float(lapack.eigvalsh(np.asarray(S, dtype=float)).max()) for S in z_cov)))
+        if any(P.any() for P in z_set):
+            r = radius(chi2_z, list(z_cov), list(z_set))
+        else:
+            r = float(np.sqrt(chi2_z * max(float(lapack.eigvalsh(np.asarray(S, dtype=float)).max()) for S in z_cov)))
     return E, max(r, 0.0)
 
 
@@ -156,16 +160,18 @@ class RDLMPCController:
         return max(p.beta_margin * zz, floor, 1e-300)
 
     def error_bounds(self, obs: LocalObservation) -> tuple[Array | None, float]:
-        """``(E, r_z)``: ``{x_hat + E w : ||w|| <= 1} = {x_hat + e : e' Sigma_i^-1 e <= chi2_n}`` (None: no
-        error known) and ``r_z = sqrt(chi2_p max_j lambda_max(Sigma_j))``, the radius of the ball holding
-        the stacked neighbours' error ellipsoid ``{e : e' diag(Sigma_j)^-1 e <= chi2_p}``."""
-        key = (obs.x_cov.shape, obs.x_cov.tobytes(), *(S.tobytes() for S in obs.z_cov))
+        """``(E, r_z)``: ``{x_hat + E w : ||w|| <= 1}`` holds ``{x_hat + e : e' Sigma_i^-1 e <= chi2_n}`` plus the
+        model-error set ``Ell(Pi_i)`` (None: no error known), and ``r_z`` is the radius of a ball holding the
+        stacked neighbours' errors likewise (:func:`error_bounds`)."""
+        key = (obs.x_cov.shape, obs.x_cov.tobytes(), *(S.tobytes() for S in obs.z_cov),
+               obs.x_set.tobytes(), *(P.tobytes() for P in obs.z_set))
         hit = self._errs.get(key)
         if hit is not None:  # the filter's covariances converge, to a cycle of a few bit patterns (2 on the chain)
             return hit
         if len(self._errs) >= ERROR_BOUNDS_KEPT:  # bounded: the transient's values are never seen again
             self._errs.clear()
-        hit = self._errs[key] = error_bounds(obs.x_cov, obs.z_cov, self.chi2_x, self.chi2_z, self.n)
+        hit = self._errs[key] = error_bounds(obs.x_cov, obs.z_cov, self.chi2_x, self.chi2_z, self.n,
+                                             obs.x_set, obs.z_set)
         return hit
 
     def warm_up(self, obs: LocalObservation) -> None:
@@ -234,7 +240,8 @@ class RDLMPCController:
             lmi_min_eig=shown.min_eig or tuple(nan for _ in self.lmi.names), lmi_names=self.lmi.names,
             solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
             applied=applied, margin=margin, x_hat=x, z_hat=zh, chi2=self.chi2_x if E is not None else 0.0,
-            z_radius=r_z,
+            z_radius=r_z, error_shape=np.zeros((self.n, self.n)) if E is None else E,
+            containment_multiplier=use.lam if use else 0.0,
         )
         decision = ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
         self._tick = _TickContext(x, use, tau, U, decision) if use is not None and self.qp is not None else None

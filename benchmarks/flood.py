@@ -55,7 +55,7 @@ def flood(endpoint: str, run: str, n: int, rate: float) -> None:
                 return
         pub = s.declare_publisher(link_key(run, 0, "estimate"), congestion_control=zenoh.CongestionControl.BLOCK)
         stale = Estimate(run=run, k=0, link=0, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
-                         q_lmax=1.0, plan=np.zeros((3, 2))).encode()
+                         q_lmax=1.0, plan=np.zeros((3, 2)), pi=np.zeros((2, 2))).encode()
         t0 = time.monotonic()
         for i in range(n):
             pub.put(stale)

@@ -86,7 +86,7 @@ def bench(name, ours, theirs, reps):
 
 
 est = Estimate(run="r1", k=5, link=1, x_prior=[0.1, 0.0], innovation=[0.01], sigma=np.eye(2) * 1e-4, q_lmax=1.0,
-               plan=np.zeros((20, 2)))
+               plan=np.zeros((20, 2)), pi=np.zeros((2, 2)))
 meas = Measurement(run="r1", k=5, link=1, y=[0.01], t=0.5)
 de, dm = msgspec.msgpack.Decoder(EstimateS), msgspec.msgpack.Decoder(MeasurementS)
 enc = msgspec.msgpack.Encoder()
@@ -102,7 +102,7 @@ bench("Estimate encode", est.encode, lambda: enc.encode(se), reps)
 bench("Measurement encode", meas.encode, lambda: enc.encode(sm), reps)
 try:
     de.decode(Estimate(run="r1", k=5, link=1, x_prior=[0.1, 0.0], innovation=[0.01], sigma=np.eye(2), q_lmax=1.0,
-                       plan=np.zeros((0, 2))).encode().replace(b"\xa6q_lmax", b"\xa6q_lmay"))
+                       plan=np.zeros((0, 2)), pi=np.zeros((2, 2))).encode().replace(b"\xa6q_lmax", b"\xa6q_lmay"))
 except msgspec.ValidationError as e:
     print("msgspec error:", e)
 p = msgpack.unpackb(be); p["x_prior"] = [0.1, "a"]

@@ -170,7 +170,8 @@ def estimate_fields(run: str, k: int) -> dict[str, Any]:
     rng = np.random.default_rng(k)
     a = rng.standard_normal((2, 2))
     return dict(run=run, k=k, link=0, x_prior=rng.standard_normal(2), innovation=rng.standard_normal(1),
-                sigma=a @ a.T + np.eye(2), q_lmax=1.5, plan=rng.standard_normal((PLAN_HORIZON, 2)))
+                sigma=a @ a.T + np.eye(2), q_lmax=1.5, plan=rng.standard_normal((PLAN_HORIZON, 2)),
+                pi=np.zeros((2, 2)))
 
 
 def _limits(m: int) -> RateLimits:

@@ -78,7 +78,18 @@ class Measurement(Message):
     t: float = _f(_Float(), "simulation time [s]")
 
 
-@message_type("estimate", version=2, dims={"n": 1, "ny": 1})
+def _estimate_v2(payload: dict) -> dict:
+    """A version-2 Estimate payload as version 3: before the model-error bound (issue 24) no agent sent one,
+    which is the shape 0 (the filter without it)."""
+    if "pi" in payload:
+        raise ProtocolError("Estimate.pi", "unknown field in version 2")
+    x = payload.get("x_prior")
+    n = len(x) if isinstance(x, (list, tuple)) else 0
+    return {**payload, "v": Estimate.VERSION, "pi": [[0.0] * n for _ in range(n)]}
+
+
+# version 3: the model-error ellipsoid's shape Pi_i(k|k-1) (issue 24)
+@message_type("estimate", version=3, dims={"n": 1, "ny": 1}, upgrades={2: _estimate_v2})
 class Estimate(Message):
     """What a neighbour needs from agent i for the distributed Kalman filter (eq. 28-30)."""
 
@@ -89,13 +100,20 @@ class Estimate(Message):
     sigma: np.ndarray = _f(_Array(("n", "n")), "prior covariance (symmetric), shape (n_x, n_x)")
     q_lmax: float = _f(_Float(nan_ok=True), "lambda_max(Q_i); NaN if unknown")
     plan: np.ndarray = _f(_Array((None, "n")), "predicted state trajectory, shape (H, n_x)")
+    pi: np.ndarray = _f(_Array(("n", "n")),
+                        "model-error ellipsoid shape Pi_i(k|k-1) (symmetric PSD): the prior error's part from the "
+                        "polytopic model error lies in {Pi^1/2 w : ||w|| <= 1}, shape (n_x, n_x); zeros: none")
 
     #: relative tolerance of the symmetry check: a filter update in floating
     #: point is symmetric only up to rounding unless the sender symmetrises.
     SYM_RTOL: ClassVar[float] = 1e-9
 
     def _check(self) -> None:
-        s = self.sigma
+        self._symmetric("Estimate.sigma", self.sigma)
+        if self.pi.any():  # zeros (every certain system): nothing to check
+            self._symmetric("Estimate.pi", self.pi)
+
+    def _symmetric(self, where: str, s: np.ndarray) -> None:
         if s.shape == (2, 2):
             # max|s| and max|s - s.T| of a (2, 2) sigma in Python floats: the
             # same IEEE operations as numpy's (s is finite and |b - c| == |c - b|)
@@ -107,7 +125,7 @@ class Estimate(Message):
             scale = max(1.0, float(np.abs(s).max()))
             asym = float(np.abs(s - s.T).max())
         if asym > self.SYM_RTOL * scale:
-            raise ProtocolError("Estimate.sigma", "expected a symmetric matrix")
+            raise ProtocolError(where, "expected a symmetric matrix")
 
 
 @message_type("control", version=2, dims={"m": 1})
@@ -150,7 +168,20 @@ def _has_nan(value: float | np.ndarray) -> bool:
     return not math.isfinite(_finite_hint(value)) and bool(np.isnan(value).any())
 
 
-@message_type("certificate", version=2, dims={"n": 1, "m": 1})
+def _certificate_v2(payload: dict) -> dict:
+    """A version-2 Certificate payload as version 3: the error shape and the containment multiplier were not
+    recorded (NaN: replay re-checks the containment only where they are)."""
+    for name in ("error_shape", "containment_multiplier"):
+        if name in payload:
+            raise ProtocolError(f"Certificate.{name}", "unknown field in version 2")
+    Q = payload.get("Q")
+    n = len(Q) if isinstance(Q, (list, tuple)) else 0
+    return {**payload, "v": Certificate.VERSION, "error_shape": [[math.nan] * n for _ in range(n)],
+            "containment_multiplier": math.nan}
+
+
+# version 3: what re-checks the containment block exactly, the error shape E and the multiplier (issue 24)
+@message_type("certificate", version=3, dims={"n": 1, "m": 1}, upgrades={2: _certificate_v2})
 class Certificate(Message):
     """Per-tick robustness certificate of agent i (link -1: the central controller)."""
 
@@ -180,6 +211,13 @@ class Certificate(Message):
     chi2: float = _f(_Float(minimum=0.0),
                      "chi-square quantile of the own estimation-error ellipsoid inside the certified set "
                      "(0: the estimate only)")
+    error_shape: np.ndarray = _f(_Array(("n", "n"), nan_ok=True),
+                                 "E of the estimation-error set {x_hat + E w : ||w|| <= 1} the certified set contains "
+                                 "(noise and model error, docs/modelling.md), shape (n, n); zeros: the estimate "
+                                 "only; NaN: not recorded")
+    containment_multiplier: float = _f(_Float(nan_ok=True),
+                                       "S-procedure multiplier lambda of the containment block of eq. 20 at the "
+                                       "certified solution (NaN: not recorded)")
 
     def _check(self) -> None:
         if self.status == "none":

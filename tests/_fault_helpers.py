@@ -36,7 +36,7 @@ def sample_measurement(run: str, link: int, k: int) -> Measurement:
 
 def sample_estimate(run: str, link: int, k: int) -> Estimate:
     return Estimate(run=run, k=k, link=link, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
-                    q_lmax=1.0, plan=np.zeros((3, 2)))
+                    q_lmax=1.0, plan=np.zeros((3, 2)), pi=np.zeros((2, 2)))
 
 
 _JUNK: list[Any] = [None, True, "x", b"\x00", 1.5, -1, 2**70 % 2**63, [], {}, [[1.0]], [1.0, 2.0], float("nan"),

@@ -54,22 +54,24 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
         Measurement(run=RUN, k=0, link=0, y=arr(1), t=0.1),
         Measurement(run=RUN, k=2**40, link=7, y=[-0.0], t=5e-324),
         Estimate(run=RUN, k=3, link=1, x_prior=arr(2), innovation=arr(1), sigma=sig,
-                 q_lmax=NAN, plan=np.zeros((0, 2))),
+                 q_lmax=NAN, plan=np.zeros((0, 2)), pi=0.5 * sig),
         Estimate(run=RUN, k=4, link=2, x_prior=arr(2), innovation=arr(1), sigma=np.eye(2),
-                 q_lmax=1 / 3, plan=arr(5, 2)),
+                 q_lmax=1 / 3, plan=arr(5, 2), pi=np.zeros((2, 2))),
         Control(run=RUN, k=3, link=1, u=arr(1), status="", step_time=0.0, plan=np.zeros((0, 1))),
         Control(run=RUN, k=3, link=1, u=arr(3), status="optimal", step_time=0.0, plan=arr(2, 3)),
         Certificate(run=RUN, k=5, link=2, gamma=12.5, Q=arr(2, 2), F=arr(1, 2), K=arr(1, 2),
                     alpha=0.5, beta=1e-3, status="optimal", fallback=False,
                     solver_status="optimal", lmi_min_eig=arr(3), lmi_names=["a", "b", "c"],
                     solve_time=0.01, step_time=0.02, detail="", neighbours_missing=[1, 3], applied="qp",
-                    margin=1e-3, x_hat=arr(2), z_hat=arr(2), chi2=9.21),
+                    margin=1e-3, x_hat=arr(2), z_hat=arr(2), chi2=9.21,
+                    error_shape=arr(2, 2), containment_multiplier=0.25),
         Certificate(run=RUN, k=0, link=-1, gamma=NAN, Q=np.full((4, 4), NAN),
                     F=np.full((2, 4), NAN), K=np.zeros((2, 0)), alpha=0.0, beta=0.0,
                     status="none", fallback=True, solver_status="infeasible",
                     lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
                     detail="first step failed", neighbours_missing=[], applied="",
-                    margin=NAN, x_hat=arr(4), z_hat=np.zeros(0), chi2=0.0),
+                    margin=NAN, x_hat=arr(4), z_hat=np.zeros(0), chi2=0.0,
+                    error_shape=np.full((4, 4), NAN), containment_multiplier=NAN),
         PlantTruth(run=RUN, k=9, x=arr(6), weights=arr(6), w=arr(6), v_noise=arr(3), t=0.9),
         PlantStats(run=RUN, k=9, u_applied=arr(3), held=[2], zeroed=[], planned=(), deadline_misses_total=4,
                    tick_wall=0.003, stage_cost=2.25),
@@ -81,7 +83,7 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
         # a general system's agent: three states, two outputs (the sizes are the message's own)
         Measurement(run=RUN, k=1, link=3, y=arr(2), t=0.1),
         Estimate(run=RUN, k=1, link=3, x_prior=arr(3), innovation=arr(2), sigma=np.diag([1.0, 2.0, 0.5]),
-                 q_lmax=0.25, plan=arr(4, 3)),
+                 q_lmax=0.25, plan=arr(4, 3), pi=np.diag([0.5, 0.0, 0.25])),
         NodeLog(run=RUN, k=7, node="plant", level=30, logger="rdlmpc", text="rejected message on …: ünïcode",
                 file="/x/plant/node.py", line=120, wall=TRICKY[4], dropped=0),
         RunEvent(run=RUN, k=9, node="plant", event="stopped", detail="", counters={"sent.RunEvent": 1}),
@@ -132,8 +134,9 @@ def test_every_type_has_samples_and_unique_schema():
     # version 2: the types whose shapes follow the system (n_x, n_y per agent; whole-system sizes),
     # Control with its input plan, the Certificate with the applied input's margin and the estimates
     # it is about (issue 14); version 3: PlantStats with the planned links, 4 with the scheduled ones;
-    # RunEvent 2: its counters field
-    versions = {Measurement: 2, Estimate: 2, PlantTruth: 2, Control: 2, PlantStats: 4, Certificate: 2,
+    # RunEvent 2: its counters field; Estimate 3 with the model-error shape pi, Certificate 3 with the error
+    # shape and the containment multiplier (issue 24)
+    versions = {Measurement: 2, Estimate: 3, PlantTruth: 2, Control: 2, PlantStats: 4, Certificate: 3,
                 RunEvent: 2}
     for t in MESSAGE_TYPES:
         assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == versions.get(t, 1) and t.TOPIC
@@ -242,8 +245,8 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
     ("unknown", EST, setf("foo", 1), "Estimate.foo: unknown field"),
     ("schema", EST, setf("schema", "rdlmpc.Control"),
      "Estimate.schema: expected 'rdlmpc.Estimate', got 'rdlmpc.Control'"),
-    ("version", EST, setf("v", 3), "Estimate.v: unsupported version 3, expected 2"),
-    ("version-old", EST, setf("v", 1), "Estimate.v: unsupported version 1, expected 2"),
+    ("version", EST, setf("v", 4), "Estimate.v: unsupported version 4, expected 3"),
+    ("version-old", EST, setf("v", 1), "Estimate.v: unsupported version 1, expected 3"),
     ("version-ctrl", CTRL, setf("v", 1), "Control.v: unsupported version 1, expected 2"),
     ("version-bool", EST, setf("v", True), "Estimate.v: expected int, got bool"),
     ("bool-int", EST, setf("link", True), "Estimate.link: expected int, got bool"),
@@ -331,7 +334,8 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
 # decode_any dispatches on "schema", so it reports these differently
 ANY_DIFFERS = {
     "missing-schema": "Message.schema: missing field",
-    "schema": "Control.x_prior: unknown field",  # an Estimate relabelled: same version, its fields unknown
+    # an Estimate relabelled: Control has no version 3 (the Estimate's since issue 24)
+    "schema": "Control.v: unsupported version 3, expected 2",
 }
 
 
@@ -396,7 +400,7 @@ def _mixed_system():
 
 def _est(link: int, n: int, ny: int, H: int = 0) -> Estimate:
     return Estimate(run=RUN, k=0, link=link, x_prior=np.zeros(n), innovation=np.zeros(ny), sigma=np.eye(n),
-                    q_lmax=NAN, plan=np.zeros((H, n)))
+                    q_lmax=NAN, plan=np.zeros((H, n)), pi=np.zeros((n, n)))
 
 
 def _cert(link: int, n: int, m: int, p: int) -> Certificate:
@@ -404,7 +408,7 @@ def _cert(link: int, n: int, m: int, p: int) -> Certificate:
                        alpha=0.1, beta=0.0, status="optimal", fallback=False, solver_status="optimal",
                        lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0, detail="",
                        neighbours_missing=[], applied="law", margin=0.0, x_hat=np.zeros(n), z_hat=np.zeros(p),
-                       chi2=0.0)
+                       chi2=0.0, error_shape=np.zeros((n, n)), containment_multiplier=0.0)
 
 
 def test_system_dims_per_agent_and_whole():
@@ -528,7 +532,7 @@ def test_decode_any_unknown_schema():
 def test_construction_validates_like_decode():
     with pytest.raises(ProtocolError, match=r"^Estimate\.sigma: expected shape \(2, 2\), got \(2,\)$"):
         Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0],
-                 sigma=np.zeros(2), q_lmax=1.0, plan=[])
+                 sigma=np.zeros(2), q_lmax=1.0, plan=[], pi=np.zeros((2, 2)))
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype <U1$"):
         Control(run=RUN, k=0, link=0, u=np.array(["a"]), status="", step_time=0.0, plan=np.zeros((0, 1)))
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype bool$"):
@@ -802,7 +806,7 @@ def test_fast_checks_match_numpy():
             asym = float(np.max(np.abs(s - s.T))) > Estimate.SYM_RTOL * scale
         try:
             Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0], sigma=s,
-                     q_lmax=0.0, plan=[])
+                     q_lmax=0.0, plan=[], pi=np.zeros((2, 2)))
             assert not asym, s
         except ProtocolError as exc:
             assert asym and str(exc) == "Estimate.sigma: expected a symmetric matrix", s
@@ -817,7 +821,8 @@ def test_fast_checks_match_numpy():
                        K=np.zeros((1, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,
                        solver_status="", lmi_min_eig=[], lmi_names=[], solve_time=0.0,
                        step_time=0.0, detail="", neighbours_missing=[],
-                       applied="qp", margin=0.0, x_hat=np.zeros(n), z_hat=np.zeros(0), chi2=0.0)
+                       applied="qp", margin=0.0, x_hat=np.zeros(n), z_hat=np.zeros(0), chi2=0.0,
+                       error_shape=np.zeros((n, n)), containment_multiplier=0.0)
         try:
             Certificate(**payload)
             assert not expected
@@ -1040,6 +1045,27 @@ def test_a_version_3_plant_stats_decodes_as_version_4_with_no_link_scheduled():
     assert msgpack.unpackb(m.encode())["v"] == 4
     with pytest.raises(ProtocolError, match=re.escape("PlantStats.scheduled: unknown field in version 3")):
         decode_any(v3_stats(scheduled=[0]))
+
+
+# -- Estimate and Certificate version 2 (recordings before the model-error bound, issue 24) -----------------
+def v2_of(msg: Message, *drop: str) -> bytes:
+    """``msg`` as its version-2 payload: the fields version 3 added left out."""
+    payload = msgpack.unpackb(msg.encode(), raw=False)
+    return msgpack.packb({**{k: v for k, v in payload.items() if k not in drop}, "v": 2}, use_bin_type=True)
+
+
+def test_a_version_2_estimate_decodes_with_no_model_error_and_a_version_2_certificate_with_none_recorded():
+    est = SAMPLES[EST]
+    m = decode_any(v2_of(est, "pi"))
+    assert type(m) is Estimate and m.pi.shape == (2, 2) and not m.pi.any() and bits(m.sigma) == bits(est.sigma)
+    with pytest.raises(ProtocolError, match=re.escape("Estimate.pi: unknown field in version 2")):
+        decode_any(v2_of(est))
+    cert = SAMPLES[CERT]
+    c = decode_any(v2_of(cert, "error_shape", "containment_multiplier"))
+    assert type(c) is Certificate and c.error_shape.shape == (2, 2) and np.isnan(c.error_shape).all()
+    assert math.isnan(c.containment_multiplier) and bits(c.Q) == bits(cert.Q)
+    with pytest.raises(ProtocolError, match=re.escape("Certificate.error_shape: unknown field in version 2")):
+        decode_any(v2_of(cert, "containment_multiplier"))
 
 
 # -- RunEvent version 1 (old recordings) -------------------------------------------------------

@@ -144,7 +144,7 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
             est = s.declare_publisher(link_key(run, 0, "estimate"), congestion_control=zenoh.CongestionControl.BLOCK)
             meas = s.declare_publisher(link_key(run, 0, "measurement"))
             stale = Estimate(run=run, k=0, link=0, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
-                             q_lmax=1.0, plan=np.zeros((3, 2))).encode()
+                             q_lmax=1.0, plan=np.zeros((3, 2)), pi=np.zeros((2, 2))).encode()
             k = len(ticks)
             meas.put(Measurement(run=run, k=k + 60, link=0, y=[0.5], t=0.1 * (k + 60)).encode())
             start = time.monotonic()

@@ -1,0 +1,127 @@
+"""Ellipsoidal bounds of the estimation error that the polytopic model error adds (issue 24).
+
+The filters of :mod:`~rdlmpc.agents.dkf` predict on the nominal model ``(A0, B0, D0)``; the plant
+steps at ``A(lambda) = sum_l lambda_l A_l`` with ``lambda(k)`` anywhere in the simplex. The
+prediction error then has a part no covariance describes: ``d = sum_l lambda_l delta_l`` with
+``delta_l = (A_l - A0) x + (B_l - B0) u + (D_l - D0) z``. The filters carry it as a deterministic
+set, the ellipsoid ``Ell(Pi) = {Pi^1/2 w : ||w|| <= 1}`` (``docs/modelling.md``, "The estimation
+error under model uncertainty"); this module has the set arithmetic and nothing else.
+
+* :func:`minkowski_outer`: ``Ell(S_1) + ... + Ell(S_k)`` is inside ``Ell(sum_i S_i / p_i)`` for any
+  ``p_i > 0`` summing to 1; ``p_i`` proportional to ``sqrt(tr S_i)`` minimises the trace
+  (Kurzhanski and Valyi 1997, section 2.7; Schweppe 1968 for two).
+* :func:`hull_shape`: an ellipsoid around the origin holding ``conv{delta_l}``.
+* :class:`ModelSpread`: the vertices' differences from the nominal model, and the step of ``Pi``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..plant.system import AgentModel, Array
+from . import lapack
+
+#: The confidence of the error sets a filter builds when it is given none (``rd_lmpc.confidence``'s default).
+DEFAULT_CONFIDENCE = 0.99
+
+
+def chi2_quantile(confidence: float, dof: int) -> float:
+    """``q`` with ``P(chi2_dof <= q) = confidence``; 0 for ``confidence = 0`` or no degrees of freedom."""
+    if confidence <= 0.0 or dof <= 0:
+        return 0.0
+    from scipy.special import chdtri  # scipy.special, not scipy.stats: a fraction of the import time
+
+    return float(chdtri(dof, 1.0 - confidence))
+
+
+#: A vertex difference whose every entry is at most this (relative to the nominal matrices' size) is
+#: taken as no model error: the nominal model is the vertices' mean, and rounding leaves ~1e-16 behind.
+SPREAD_RTOL = 1e-13
+
+
+def minkowski_outer(shapes: list[Array]) -> Array:
+    """A shape ``S`` with ``Ell(S_1) + ... + Ell(S_k)`` inside ``Ell(S)``: ``S = sum_i S_i / p_i``,
+    ``p_i = sqrt(tr S_i) / sum_j sqrt(tr S_j)`` (the trace-minimal choice of the family).
+
+    By the support function: ``sum_i sqrt(a' S_i a) = sum_i sqrt(p_i) sqrt(a' S_i a / p_i) <=
+    sqrt(a' S a)`` (Cauchy-Schwarz, ``sum p_i = 1``), for every direction ``a``. Shapes of zero trace
+    (a point at the origin) are left out; none left gives zeros.
+    """
+    roots = [float(np.sqrt(max(np.trace(S), 0.0))) for S in shapes]
+    total = sum(roots)
+    out = np.zeros_like(shapes[0], dtype=float)
+    if total <= 0.0:
+        return out
+    for S, r in zip(shapes, roots):
+        if r > 0.0:
+            out = out + S * (total / r)
+    return 0.5 * (out + out.T)
+
+
+def hull_shape(deltas: Array) -> Array:
+    """``W`` with ``conv{delta_l}`` inside ``Ell(W)``; ``deltas`` ``(L, n)``, one vertex difference a row.
+
+    An origin-centred ellipsoid is convex, so it holds the hull iff it holds each ``delta_l``.
+    ``W = sum_l delta_l delta_l'`` does: ``delta_k' W^+ delta_k = (Delta^+ Delta)_kk <= 1``. For two
+    vertices the midpoint ``m`` and half-difference ``h`` (``delta = m +- h``) give the tighter
+    ``(1 + 1/t) m m' + (1 + t) h h'``, ``t = |m| / |h|`` (trace ``(|m| + |h|)^2 <= 2(|m|^2 + |h|^2)``);
+    ``h h'`` alone when the vertices are symmetric about the nominal model (``m = 0``).
+    """
+    if deltas.shape[0] == 2:
+        m = 0.5 * (deltas[0] + deltas[1])
+        h = 0.5 * (deltas[0] - deltas[1])
+        return minkowski_outer([np.outer(m, m), np.outer(h, h)])
+    return deltas.T @ deltas
+
+
+def combined_shape(chi2: float, sigma: Array, pi: Array) -> Array:
+    """``E E'`` with ``{e_s : e_s' sigma^-1 e_s <= chi2} + Ell(pi)`` inside ``Ell(E E')`` (:func:`minkowski_outer`)."""
+    return minkowski_outer([chi2 * sigma, pi])
+
+
+def radius(chi2: float, sigmas: list[Array], pis: list[Array]) -> float:
+    """A bound on ``||e||`` for the stacked errors ``e = (e_1, ..., e_J)``, ``e_j = e_s,j + e_d,j``, with the
+    stacked ``e_s`` in ``{e : e' diag(sigma_j)^-1 e <= chi2}`` and each ``e_d,j`` in ``Ell(pi_j)``:
+    ``sqrt(chi2 max_j lambda_max(sigma_j)) + sqrt(sum_j lambda_max(pi_j))`` (the triangle inequality)."""
+    if not sigmas:
+        return 0.0
+    s = max(float(lapack.eigvalsh(np.asarray(S, dtype=float))[-1]) for S in sigmas)
+    p = sum(float(lapack.eigvalsh(np.asarray(P, dtype=float))[-1]) for P in pis)
+    return float(np.sqrt(max(chi2 * s, 0.0)) + np.sqrt(max(p, 0.0)))
+
+
+class ModelSpread:
+    """Agent ``i``'s vertex models' differences from its nominal model, and the step of ``Pi``.
+
+    ``dA``, ``dB``, ``dD`` stack ``A_l - A0`` etc. over the vertices ``(L, n, .)``; ``spread_x`` and
+    ``spread_z`` are ``max_l ||A_l - A0||_2`` and ``max_l ||D_l - D0||_2``: what multiplies the errors
+    of the estimates the differences are evaluated at. ``any`` is False when every vertex is the
+    nominal model (then ``Pi`` stays 0 and the filter is the one without this bound).
+    """
+
+    def __init__(self, nominal: AgentModel, vertices: tuple[AgentModel, ...]) -> None:
+        self.dA = np.array([v.A - nominal.A for v in vertices]).reshape(len(vertices), *nominal.A.shape)
+        self.dB = np.array([v.B - nominal.B for v in vertices]).reshape(len(vertices), *nominal.B.shape)
+        self.dD = np.array([v.D - nominal.D for v in vertices]).reshape(len(vertices), *nominal.D.shape)
+        scale = max(1.0, float(np.abs(nominal.A).max(initial=0.0)), float(np.abs(nominal.B).max(initial=0.0)),
+                    float(np.abs(nominal.D).max(initial=0.0)))
+        size = max(float(np.abs(d).max(initial=0.0)) for d in (self.dA, self.dB, self.dD))
+        self.any = bool(vertices) and size > SPREAD_RTOL * scale
+        self.spread_x = max((lapack.norm2(np.ascontiguousarray(d)) for d in self.dA), default=0.0)
+        self.spread_z = max((lapack.norm2(np.ascontiguousarray(d)) for d in self.dD if d.size), default=0.0)
+
+    def deltas(self, x_hat: Array, u: Array, z_hat: Array) -> Array:
+        """``delta_l`` at the estimates, ``(L, n)``: ``(A_l - A0) x_hat + (B_l - B0) u + (D_l - D0) z_hat``."""
+        out = self.dA @ x_hat + self.dB @ u
+        if z_hat.size:
+            out = out + self.dD @ z_hat
+        return out
+
+    def disturbance_shapes(self, x_hat: Array, u: Array, z_hat: Array, r_x: float, r_z: float) -> list[Array]:
+        """Shapes whose Minkowski sum holds ``d = sum_l lambda_l delta_l`` at the true ``x = x_hat + e``,
+        ``z = z_hat + e_z`` with ``||e|| <= r_x``, ``||e_z|| <= r_z``: the hull of the ``delta_l`` at the
+        estimates and the ball of radius ``spread_x r_x + spread_z r_z`` (``sum_l lambda_l (A_l - A0) e`` is at
+        most ``max_l ||A_l - A0|| ||e||`` long, a convex combination)."""
+        n = self.dA.shape[1]
+        rho = self.spread_x * r_x + self.spread_z * r_z
+        return [hull_shape(self.deltas(x_hat, u, z_hat)), (rho * rho) * np.eye(n)]
