@@ -1,0 +1,307 @@
+"""The estimation-error bound under model uncertainty (issue 24; docs/modelling.md, "The estimation error
+under model uncertainty"): the set arithmetic, the recursion against brute force, the true state inside
+the certified set where the model error dominates the noise, and the filter unchanged without model error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+from scipy.stats import binom
+
+from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate
+from rdlmpc.agents.modelerror import chi2_quantile, combined_shape, hull_shape, minkowski_outer
+from rdlmpc.agents.node import certificate_message
+from rdlmpc.agents.reference import simulate
+from rdlmpc.agents.base import ControlDecision
+from rdlmpc.launch.replay import RECHECK_TOL, in_error_set, recheck_containment
+from rdlmpc.plant.system import AgentModel
+from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec
+from rdlmpc.protocol.config import preset
+
+pytestmark = pytest.mark.timeout(300)
+
+EPS = np.finfo(float).eps
+#: Round-off of ``v' S^+ v <= 1`` for the small matrices here: a few ulps per term of the products, times
+#: the conditioning of the shape the pseudo-inverse is taken of (at most ~1e6 in these draws).
+ROUND = 1e3 * EPS
+CONFIDENCE = 0.99
+
+
+def _psd(rng, n, rank=None):
+    a = rng.standard_normal((n, rank or n))
+    return a @ a.T
+
+
+def _in_ellipsoid(S, v, rtol=ROUND):
+    """``v`` in ``Ell(S)``: in the range of ``S`` and ``v' S^+ v <= 1``, up to ``rtol`` (relative to ``|v|``)."""
+    w = np.linalg.lstsq(S, v, rcond=None)[0]  # a solution of S w = v
+    resid = np.linalg.norm(S @ w - v)
+    scale = max(1.0, float(np.linalg.norm(v)), float(np.abs(S).max()))
+    return resid <= 1e3 * rtol * scale and float(v @ w) <= 1.0 + rtol * scale
+
+
+# -- the set arithmetic -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", range(5))
+def test_the_minkowski_bound_holds_every_sampled_sum_and_the_support_functions(seed):
+    """Points of ``Ell(S_1) + ... + Ell(S_k)`` (on each boundary) are in ``Ell(minkowski_outer)``; for every
+    direction the support functions satisfy ``sum_i sqrt(a'S_i a) <= sqrt(a'Sa)`` (the proof, sampled).
+    Tolerance: :data:`ROUND` (round-off of the small products and of the solve)."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 5))
+    shapes = [_psd(rng, n), _psd(rng, n, rank=1), 1e-3 * _psd(rng, n), np.zeros((n, n))]
+    S = minkowski_outer(shapes)
+    halves = [np.linalg.cholesky(s + 1e-300 * np.eye(n)) if np.linalg.matrix_rank(s) == n else None for s in shapes]
+    for _ in range(400):
+        v = np.zeros(n)
+        for s, h in zip(shapes, halves):
+            w = rng.standard_normal(n)
+            w /= np.linalg.norm(w)
+            if h is not None:
+                v += h @ w
+            elif s.any():  # rank one: s = a a', Ell(s) = [-a, a]
+                a = np.sqrt(np.trace(s)) * np.linalg.eigh(s)[1][:, -1]
+                v += rng.uniform(-1, 1) * a
+        assert _in_ellipsoid(S, v)
+        a = rng.standard_normal(n)
+        lhs = sum(np.sqrt(max(a @ s @ a, 0.0)) for s in shapes)
+        assert lhs <= np.sqrt(a @ S @ a) * (1 + ROUND)
+
+
+def test_the_trace_of_the_two_shape_bound_is_least_at_the_stated_t():
+    """``(1 + 1/t) S_1 + (1 + t) S_2`` has its least trace at ``t = sqrt(tr S_1 / tr S_2)``, which is
+    what :func:`minkowski_outer` uses: every other ``t`` on a fine grid gives a trace no smaller
+    (tolerance: a few ulps of the trace)."""
+    rng = np.random.default_rng(3)
+    S1, S2 = _psd(rng, 3), 0.1 * _psd(rng, 3)
+    best = np.trace(minkowski_outer([S1, S2]))
+    t_star = np.sqrt(np.trace(S1) / np.trace(S2))
+    assert np.trace((1 + 1 / t_star) * S1 + (1 + t_star) * S2) == pytest.approx(best, rel=1e-14)
+    for t in np.geomspace(t_star / 100, t_star * 100, 401):
+        assert np.trace((1 + 1 / t) * S1 + (1 + t) * S2) >= best * (1 - 10 * EPS)
+
+
+@pytest.mark.parametrize("L", [2, 3, 5])
+def test_the_hull_bound_holds_every_convex_combination(L):
+    """``conv{delta_l}`` in ``Ell(hull_shape)`` for sampled simplex weights (vertices, edges, interior);
+    for two vertices symmetric about the origin the shape is the segment's own ``h h'``. Tolerance ROUND."""
+    rng = np.random.default_rng(L)
+    for n in (2, 3, 4):
+        D = rng.standard_normal((L, n))
+        W = hull_shape(D)
+        assert np.trace(W) <= np.trace(D.T @ D) * (1 + ROUND)  # never looser than sum delta delta'
+        weights = [np.eye(L)[l] for l in range(L)] + list(rng.dirichlet(np.ones(L), size=300))
+        weights += list(rng.dirichlet(0.05 * np.ones(L), size=300))  # near the edges
+        for lam in weights:
+            assert _in_ellipsoid(W, lam @ D)
+    h = rng.standard_normal(3)
+    assert np.array_equal(hull_shape(np.array([h, -h])), minkowski_outer([np.zeros((3, 3)), np.outer(h, h)]))
+
+
+# -- filter loops on hand-built uncertain systems ---------------------------------------------------------------
+@dataclasses.dataclass
+class Net:
+    """A network of uncertain discrete agents: ``x_i+ = A_i(l) x_i + B_i(l) u_i + D_i(l) z_i + w_i``."""
+
+    A: list  # per agent, (L, n, n)
+    B: list  # (L, n, m)
+    D: list  # (L, n, p): the stacked couplings, in neighbour order
+    C: list
+    nbrs: list
+    x0: list
+
+    def model(self, i, lam):
+        nb = self.nbrs[i]
+        return AgentModel(A=np.tensordot(lam, self.A[i], 1), B=np.tensordot(lam, self.B[i], 1),
+                          D=np.tensordot(lam, self.D[i], 1), C=self.C[i], neighbours=nb,
+                          neighbour_dims=tuple(self.A[j].shape[1] for j in nb))
+
+    def vertices(self, i):
+        L = self.A[i].shape[0]
+        return tuple(self.model(i, np.eye(L)[l]) for l in range(L))
+
+    def nominal(self, i):
+        L = self.A[i].shape[0]
+        return self.model(i, np.full(L, 1.0 / L))
+
+
+def _one_agent(rng, n, m, ny, L, spread):
+    A0 = rng.standard_normal((n, n))
+    A0 *= 0.95 / max(abs(np.linalg.eigvals(A0)))
+    A = np.array([A0 + spread * rng.standard_normal((n, n)) for _ in range(L)])
+    B0 = rng.standard_normal((n, m))
+    B = np.array([B0 * (1 + spread * rng.standard_normal()) for _ in range(L)])
+    return A, B, rng.standard_normal((ny, n))
+
+
+def carts(mass=(1.0, 2.0), Ts=0.1):
+    """Two carts joined by a spring-damper (the issue's file), Euler-discretised, each mass a vertex pair."""
+    A, B, D = [], [], []
+    for _ in range(2):
+        Av, Bv, Dv = [], [], []
+        for mm in mass:
+            Av.append(np.eye(2) + Ts * np.array([[0.0, 1.0], [-1.0 / mm, -0.4 / mm]]))
+            Bv.append(Ts * np.array([[0.0], [1.0 / mm]]))
+            Dv.append(Ts * np.array([[0.0, 0.0], [1.0 / mm, 0.4 / mm]]))
+        A.append(np.array(Av)), B.append(np.array(Bv)), D.append(np.array(Dv))
+    C = [np.array([[1.0, 0.0]])] * 2
+    return Net(A, B, D, C, [(1,), (0,)], [np.array([0.5, 0.0]), np.array([-0.3, 0.0])])
+
+
+def systems():
+    rng = np.random.default_rng(11)
+    A, B, C = _one_agent(rng, 2, 1, 1, 2, 0.08)
+    yield "2-state, 2 vertices", Net([A], [B], [np.zeros((2, 2, 0))], [C], [()], [np.array([1.0, -0.5])])
+    A, B, C = _one_agent(rng, 3, 1, 2, 3, 0.05)
+    yield "3-state, 3 vertices", Net([A], [B], [np.zeros((3, 3, 0))], [C], [()], [np.array([0.5, 0.2, -0.4])])
+    yield "two carts", carts()
+
+
+#: Amplitude of the sinusoid added to the stabilising input: without it the state decays to the noise's
+#: level, and the model error (proportional to the state) with it.
+DITHER = 0.5
+
+
+def run_filters(net: Net, T: int, q: float, r: float, kind: str, seed: int, x0_sd: float = 1e-2):
+    """The DKFs of ``net`` in closed loop with a decentralised LQR of each nominal model on ``x(k|k)`` plus a
+    sinusoid (:data:`DITHER`),
+    the parameter switching between vertices every tick (``kind = "switching"``) or uniform on the simplex.
+    Yields per tick and agent ``(e, e_prior, Sigma(k|k), Pi(k|k), Pi(k|k-1), x_hat)`` with ``e`` the true
+    filtered error and ``e_prior`` the true prior error. The true ``x(0)`` is the filters' ``x(0|-1)`` plus
+    a draw of standard deviation ``x0_sd`` (their prior's, ``Sigma(0|-1) = 1e-4 I``)."""
+    rng = np.random.default_rng(seed)
+    N = len(net.A)
+    filt, K = [], []
+    for i in range(N):
+        nom = net.nominal(i)
+        n, ny = nom.A.shape[0], nom.C.shape[0]
+        Rn = [r * np.eye(net.C[j].shape[0]) for j in net.nbrs[i]]
+        filt.append(DistributedKalmanFilter(nom, q * np.eye(n), r * np.eye(ny), tuple(Rn), net.x0[i],
+                                            1e-4 * np.eye(n), C_neighbours=tuple(net.C[j] for j in net.nbrs[i]),
+                                            vertices=net.vertices(i), confidence=CONFIDENCE))
+        P = solve_discrete_are(nom.A, nom.B, np.eye(n), np.eye(nom.B.shape[1]))
+        K.append(np.linalg.solve(nom.B.T @ P @ nom.B + np.eye(nom.B.shape[1]), nom.B.T @ P @ nom.A))
+    x = [np.array(x0, dtype=float) + x0_sd * rng.standard_normal(len(x0)) for x0 in net.x0]
+    for k in range(T):
+        ys = [net.C[i] @ x[i] + np.sqrt(r) * rng.standard_normal(net.C[i].shape[0]) for i in range(N)]
+        sent = [NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
+                for i, f in enumerate(filt)]
+        rows, us = [], []
+        for i, f in enumerate(filt):
+            xh, S_f, P_f = f.filtered_sets(ys[i])
+            rows.append((x[i] - xh, x[i] - f.x_prior, S_f, P_f, f.pi.copy(), xh))
+            us.append(-K[i] @ xh + DITHER * np.sin(0.3 * k + i))  # keeps x of order 1: the model error with it
+        yield rows
+        for i, f in enumerate(filt):
+            f.update(ys[i], us[i], tuple(sent[j] for j in net.nbrs[i]))
+        nxt = []
+        for i in range(N):
+            L = net.A[i].shape[0]
+            lam = np.eye(L)[rng.integers(L)] if kind == "switching" else rng.dirichlet(np.ones(L))
+            m = net.model(i, lam)
+            z = np.concatenate([x[j] for j in net.nbrs[i]]) if net.nbrs[i] else np.zeros(0)
+            nxt.append(m.A @ x[i] + m.B @ us[i] + (m.D @ z if z.size else 0.0)
+                       + np.sqrt(q) * rng.standard_normal(len(x[i])))
+        x = nxt
+
+
+@pytest.mark.parametrize("kind", ["switching", "random"])
+@pytest.mark.parametrize("name,net", list(systems()))
+def test_without_noise_the_true_error_is_inside_pi_at_every_step(name, net, kind):
+    """Brute force: noise off (and the initial state known), the true prior and filtered errors are the
+    model-error part alone, so each must lie in ``Ell(Pi(k|k-1))`` and ``Ell(Pi(k|k))`` at every step,
+    exactly (no probability; tolerance :data:`ROUND`). The same run keeps the estimate bounded (no drift),
+    where the filter without the bound loses the gain."""
+    seen = 0
+    for rows in run_filters(net, T=150, q=0.0, r=0.0, kind=kind, seed=5, x0_sd=0.0):
+        for e, e_prior, _, P_f, P_prior, _ in rows:
+            assert _in_ellipsoid(P_prior, e_prior), (name, seen)
+            assert _in_ellipsoid(P_f, e), (name, seen)
+            seen += 1
+    # the bound is not vacuous: Pi's radius stays of the order of the state's (the loop is stable)
+    assert np.sqrt(np.linalg.eigvalsh(P_f).max()) < 1.0
+
+
+@pytest.mark.parametrize("kind", ["switching", "random"])
+@pytest.mark.parametrize("name,net", list(systems()))
+def test_with_noise_the_true_state_is_in_its_error_set_at_the_stated_confidence(name, net, kind):
+    """Noise small against the model error (variance 1e-6 against a spread of several per cent of the
+    state per tick): the true ``x(k)`` is in ``{x_hat + E w}``, ``E E'`` the combined shape, on at least the
+    stated confidence of the agent-ticks, less a binomial tolerance (the 1e-3 quantile of Binomial(n, c):
+    a correct set at exactly confidence c fails this with probability 1e-3). NEES against the combined
+    shape: its median is at most 1 (inside), a sanity check on the scale, not a distribution test."""
+    q = r = 1e-6
+    nees, inside, total = [], 0, 0
+    for rows in run_filters(net, T=200, q=q, r=r, kind=kind, seed=7):
+        for e, _, S_f, P_f, _, _ in rows:
+            EE = combined_shape(chi2_quantile(CONFIDENCE, len(e)), S_f, P_f)
+            v = float(e @ np.linalg.solve(EE, e))
+            nees.append(v)
+            inside += v <= 1.0 + ROUND
+            total += 1
+    assert inside >= binom.ppf(1e-3, total, CONFIDENCE), (name, inside, total)
+    assert np.median(nees) <= 1.0
+
+
+def test_without_model_error_pi_stays_zero_and_the_filter_is_the_old_one_bit_for_bit():
+    """Every vertex the nominal model: ``Pi`` stays exactly 0 and the filter (estimates, covariances, gains)
+    is bit for bit the one built without vertices (the old filter); no tolerance: the same operations."""
+    rng = np.random.default_rng(2)
+    net = carts(mass=(1.5, 1.5))
+    make = lambda i, v: DistributedKalmanFilter(  # noqa: E731
+        net.nominal(i), 1e-6 * np.eye(2), 1e-6 * np.eye(1), (1e-6 * np.eye(1),), net.x0[i], 1e-4 * np.eye(2),
+        C_neighbours=(net.C[1 - i],), vertices=net.vertices(i) if v else ())
+    new, old = [make(i, True) for i in range(2)], [make(i, False) for i in range(2)]
+    assert not new[0].uncertain
+    for _ in range(60):
+        ys = [rng.standard_normal(1) for _ in range(2)]
+        us = [rng.standard_normal(1) for _ in range(2)]
+        outs = []
+        for fs in (new, old):
+            sent = [NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
+                    for i, f in enumerate(fs)]
+            got = [f.filtered_sets(ys[i]) + f.neighbour_filtered_sets(0, sent[1 - i]) for i, f in enumerate(fs)]
+            for i, f in enumerate(fs):
+                f.update(ys[i], us[i], (sent[1 - i],))
+            outs.append([g + (f.x_prior, f.sigma, f.pi) for g, f in zip(got, fs)])
+        for a, b in zip(*outs):
+            for u, v in zip(a, b):
+                assert u.tobytes() == v.tobytes()
+        assert not new[0].pi.any() and not new[1].pi.any()
+
+
+# -- the closed loop with the certificate --------------------------------------------------------------------
+def _kbm(**noise):
+    cfg = preset("kbm")
+    sc = dataclasses.replace(cfg.scenario, uncertainty=UncertaintySpec(kind="switching", hold=1),
+                             noise=NoiseSpec(**noise) if noise else cfg.scenario.noise)
+    return cfg, sc
+
+
+@pytest.mark.parametrize("noise", [{}, {"process": 0.0, "measurement": 0.0}], ids=["preset-noise", "no-noise"])
+def test_kbm_the_true_state_is_inside_the_certified_set_and_replay_rechecks_the_containment(noise):
+    """The kbm preset, the parameter switching between its vertices every tick (the model error dominates
+    the preset's noise of variance 1e-10): the true state is in the certified set ``x'Q^-1x <= 1`` on at
+    least the stated confidence of the ticks (binomial 1e-3 tolerance, as above), and with zero noise too
+    (the gain no longer collapses). The recorded error shape and multiplier re-check the containment block
+    of every certified step (replay's :func:`recheck_containment`, tolerance RECHECK_TOL), and the true
+    state is in the recorded error set (:func:`in_error_set`) on as many ticks."""
+    cfg, sc = _kbm(**noise)
+    tr = simulate(sc, "rd-lmpc", cfg.method_params)
+    inside = in_set = total = 0
+    for k, row in enumerate(tr.certificates):
+        c = row[0]
+        if c.status not in ("optimal", "reused"):
+            continue
+        x = tr.x[k]
+        total += 1
+        inside += float(x @ np.linalg.solve(c.Q, x)) <= 1.0 + 1e-9
+        msg = certificate_message("r1", k, 0, ControlDecision(u=tr.u[k], certificate=c), 0.0, [])
+        assert recheck_containment(msg) >= -RECHECK_TOL
+        in_set += in_error_set(msg, x)
+    assert total >= 0.9 * len(tr.certificates)
+    floor = binom.ppf(1e-3, total, cfg.rd_lmpc.confidence)
+    assert inside >= floor and in_set >= floor, (inside, in_set, total)
