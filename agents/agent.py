@@ -24,7 +24,7 @@ from ..plant.system import Array, DiscreteSystem, System
 from ..plant.uncertainty import NoiseSpec, noise_of
 from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
-from .modelerror import DEFAULT_CONFIDENCE
+from .modelerror import DEFAULT_CONFIDENCE, WholeSpread
 
 
 @dataclass(frozen=True)
@@ -303,8 +303,29 @@ class LinkAgent:
         return decision
 
 
+def whole_spread(discrete: DiscreteSystem) -> WholeSpread:
+    """The whole system's vertex differences per agent and vertex (:class:`~rdlmpc.agents.modelerror.WholeSpread`):
+    ``Phi, Gam`` with agent ``i`` at vertex ``l`` and every other agent at its centre, less the nominal's."""
+    system = discrete.system
+    Phi0, Gam0 = discrete.whole_nominal()
+    centre = np.concatenate([np.full(a.n_vertices, 1.0 / a.n_vertices) for a in system.agents])
+    dPhi, dGam = [], []
+    for i, a in enumerate(system.agents):
+        Ps, Gs = [], []
+        for l in range(a.n_vertices):
+            w = centre.copy()
+            w[system.weight_slices[i]] = np.eye(a.n_vertices)[l]
+            P, G = discrete.whole_at(w)
+            Ps.append(P - Phi0)
+            Gs.append(G - Gam0)
+        dPhi.append(np.array(Ps))
+        dGam.append(np.array(Gs))
+    return WholeSpread(dPhi, dGam)
+
+
 class CentralAgent:
-    """C-MPC's single controller with a centralized Kalman predictor on every measurement."""
+    """C-MPC's single controller with a centralized Kalman predictor on every measurement (with the
+    whole system's model-error bound, :func:`whole_spread`)."""
 
     def __init__(self, discrete: DiscreteSystem, noise: NoiseSpec, controller, *, sigma0: float = 1e-4) -> None:
         system = discrete.system
@@ -312,7 +333,7 @@ class CentralAgent:
         covs = [noise_of(a, noise) for a in system.agents]
         self.kf = KalmanPredictor(Phi, Gam, system.output_matrix(), block_diag(*[c[0] for c in covs]),
                                   block_diag(*[c[1] for c in covs]), system.x0_vector(),
-                                  sigma0 * np.eye(system.n_states))
+                                  sigma0 * np.eye(system.n_states), model_error=whole_spread(discrete))
         self.controller = controller
 
     def warm_up(self) -> None:

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..plant.system import AgentModel, Array, ConfigError
-from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, chi2_quantile, minkowski_outer, radius
+from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, minkowski_outer, radius
 
 COV_FORMS = ("paper", "consistent")
 #: Covariance patterns each of the filter's caches keeps: its covariances depend on no measurement and
@@ -143,7 +143,10 @@ class KalmanPredictor:
     the couplings are zero.
     """
 
-    def __init__(self, A: Array, B: Array, C: Array, Q_w: Array, R_v: Array, x0: Array, Sigma0: Array) -> None:
+    def __init__(self, A: Array, B: Array, C: Array, Q_w: Array, R_v: Array, x0: Array, Sigma0: Array,
+                 model_error: WholeSpread | None = None, confidence: float = DEFAULT_CONFIDENCE) -> None:
+        """``model_error``: the whole system's vertex differences; with it the filter also carries ``Pi``
+        and designs its gains on ``Sigma + Pi / chi2_n(c)``, as :class:`DistributedKalmanFilter` does."""
         n = A.shape[0]
         for name, m, shape in (("B", B, (n, B.shape[1])), ("C", C, (C.shape[0], n)), ("Q_w", Q_w, (n, n)),
                                ("R_v", R_v, (C.shape[0],) * 2), ("x0", x0, (n,)), ("Sigma0", Sigma0, (n, n))):
@@ -152,11 +155,17 @@ class KalmanPredictor:
         self.A, self.B, self.C, self.Q_w, self.R_v = A, B, C, Q_w, R_v
         self.x_prior = np.array(x0, dtype=float)
         self.sigma = np.array(Sigma0, dtype=float)
+        self.model_error = model_error if model_error is not None and model_error.any else None
+        self.pi = np.zeros_like(self.sigma)
+        self.chi2_n = chi2_quantile(confidence, n)
 
     def innovation(self, y: Array) -> Array:
         return y - self.C @ self.x_prior
 
     def filtered(self, y: Array) -> Array:
+        if has_pi(self.pi):
+            return filtered_sets(self.x_prior, self.sigma, self.pi, self.innovation(y), self.C, self.R_v,
+                                 self.chi2_n)[0]
         return filtered(self.x_prior, self.sigma, self.innovation(y), self.C, self.R_v)
 
     def gain(self) -> Array:
@@ -180,8 +189,17 @@ class KalmanPredictor:
     def update(self, y: Array, u: Array) -> None:
         """Advance ``(x(k|k-1), Sigma(k|k-1))`` to ``k+1`` with measurement ``y(k)`` and input ``u(k)``."""
         e = self.innovation(y)
-        L = self.gain()
         A, C, S = self.A, self.C, self.sigma
+        if self.model_error is not None:  # the DKF's Pi step (DistributedKalmanFilter._model_error_step), whole
+            x_f, s_f, p_f, G = filtered_sets(self.x_prior, S, self.pi, e, C, self.R_v, self.chi2_n)
+            L = A @ G
+            Phi = A - L @ C
+            shapes = [Phi @ self.pi @ Phi.T]
+            shapes += self.model_error.disturbance_shapes(x_f, np.asarray(u, dtype=float),
+                                                          radius(self.chi2_n, [s_f], [p_f]))
+            self.pi = minkowski_outer(shapes)
+        else:
+            L = self.gain()
         self.x_prior = A @ self.x_prior + self.B @ u + L @ e
         # Joseph-like expanded form (same terms as eq. 30), kept symmetric.
         LC = L @ C
@@ -284,7 +302,7 @@ class DistributedKalmanFilter:
 
     def filtered(self, y: Array) -> Array:
         """Own ``x_i(k|k)``."""
-        return self.own.filtered(y)
+        return self.own.filtered(y) if not has_pi(self.pi) else self.filtered_sets(y)[0]
 
     def neighbour_filtered(self, b: int, nb: NeighbourEstimate) -> Array:
         """Neighbour ``b``'s (position in neighbour order) ``x_j(k|k)`` from what it sent."""

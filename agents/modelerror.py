@@ -125,3 +125,31 @@ class ModelSpread:
         n = self.dA.shape[1]
         rho = self.spread_x * r_x + self.spread_z * r_z
         return [hull_shape(self.deltas(x_hat, u, z_hat)), (rho * rho) * np.eye(n)]
+
+
+class WholeSpread:
+    """The whole system's model error for a centralized filter (C-MPC): per agent ``i`` and vertex ``l``,
+    ``dPhi_il = Phi(i at l, the others at the centre) - Phi0`` and ``dGam_il`` likewise.
+
+    The whole ``A(lambda)`` is affine in each agent's weights separately (``System.whole``), so in discrete
+    time ``Phi(lambda) - Phi0 = sum_i sum_l lambda_il dPhi_il`` exactly: agent ``i``'s share lies in the hull of
+    ``dPhi_il x + dGam_il u`` (:func:`hull_shape`) and the shares add (:func:`minkowski_outer`). In continuous
+    time the ZOH makes that sum first order in the spreads (``docs/modelling.md``). Built from the whole
+    system's vertex count ``sum_i L_i``, not the ``prod_i L_i`` of its vertices.
+    """
+
+    def __init__(self, dPhi: list[Array], dGam: list[Array]) -> None:
+        self.dPhi, self.dGam = dPhi, dGam
+        scale = max(1.0, *(float(np.abs(d).max(initial=0.0)) for d in (*dPhi, *dGam)))
+        size = max((float(np.abs(d).max(initial=0.0)) for d in (*dPhi, *dGam)), default=0.0)
+        self.any = size > SPREAD_RTOL * scale
+        #: ``sum_i max_l ||dPhi_il||_2``: what multiplies the estimate's error
+        self.spread_x = sum(max(lapack.norm2(np.ascontiguousarray(d)) for d in P) for P in dPhi if len(P))
+
+    def disturbance_shapes(self, x_hat: Array, u: Array, r_x: float) -> list[Array]:
+        """Shapes whose Minkowski sum holds ``(Phi(lambda) - Phi0) x + (Gam(lambda) - Gam0) u`` at the true
+        ``x = x_hat + e``, ``||e|| <= r_x``: each agent's hull at the estimate, and the ball of radius
+        ``spread_x r_x``."""
+        rho = self.spread_x * r_x
+        out = [hull_shape(P @ x_hat + G @ u) for P, G in zip(self.dPhi, self.dGam)]
+        return out + [(rho * rho) * np.eye(x_hat.shape[0])]
