@@ -89,7 +89,7 @@ def _covariance_terms(sigma: Array, C: Array, R_v: Array) -> tuple[Array, Array,
 
 def has_pi(pi: Array | None) -> bool:
     """Whether a model-error shape is there and not zero (zero: the filter without it, bit for bit)."""
-    return pi is not None and bool(np.any(pi))
+    return pi is not None and bool(pi.any())
 
 
 def filtered_sets(x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array, chi2: float
@@ -101,12 +101,60 @@ def filtered_sets(x_prior: Array, sigma: Array, pi: Array, innovation: Array, C:
     gain the noise part has covariance ``(I - G C) Sigma (I - G C)' + G R G'`` (Joseph) and the model-error
     part lies in ``Ell((I - G C) Pi (I - G C)')``.
     """
-    Sg = sigma + pi / chi2
-    G = Sg @ C.T @ inv_psd(C @ Sg @ C.T + R_v)
-    IGC = np.eye(sigma.shape[0]) - G @ C
+    if sigma.shape == (2, 2) and C.shape == (1, 2):
+        return _filtered_sets_2x1(x_prior, sigma, pi, innovation, C, R_v, chi2)
+    Sg = sigma + pi * (1.0 / chi2)
+    SC = Sg @ C.T
+    G = SC @ inv_psd(C @ SC + R_v)
+    IGC = _eye(sigma.shape[0]) - G @ C
     s_f = IGC @ sigma @ IGC.T + G @ R_v @ G.T
     p_f = IGC @ pi @ IGC.T
     return x_prior + G @ innovation, 0.5 * (s_f + s_f.T), 0.5 * (p_f + p_f.T), G
+
+
+def _filtered_sets_2x1(x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array,
+                       chi2: float) -> tuple[Array, Array, Array, Array]:
+    """:func:`filtered_sets` for two states and one output (the chain's, and most links'), in Python floats:
+    the same formulas, without the ~30 numpy calls on 2 x 2 arrays that cost more than their arithmetic.
+    :func:`inv_psd`'s floor is kept: an innovation variance at or below :data:`S_FLOOR` gives no gain."""
+    (s11, s12), (_, s22) = sigma.tolist()
+    (p11, p12), (_, p22) = pi.tolist()
+    c1, c2 = C[0].tolist()
+    r = float(R_v[0, 0])
+    k = 1.0 / chi2
+    g11, g12, g22 = s11 + k * p11, s12 + k * p12, s22 + k * p22
+    a1, a2 = g11 * c1 + g12 * c2, g12 * c1 + g22 * c2  # Sigma_g C'
+    S = c1 * a1 + c2 * a2 + r
+    inv = 1.0 / S if S > S_FLOOR else 0.0
+    G1, G2 = a1 * inv, a2 * inv
+    # I - G C
+    m11, m12, m21, m22 = 1.0 - G1 * c1, -G1 * c2, -G2 * c1, 1.0 - G2 * c2
+
+    def congruence(x11: float, x12: float, x22: float) -> tuple[float, float, float]:
+        """(I - GC) X (I - GC)' of a symmetric X: its upper triangle."""
+        t11, t12 = m11 * x11 + m12 * x12, m11 * x12 + m12 * x22
+        t21, t22 = m21 * x11 + m22 * x12, m21 * x12 + m22 * x22
+        return t11 * m11 + t12 * m12, t11 * m21 + t12 * m22, t21 * m21 + t22 * m22
+
+    q11, q12, q22 = congruence(s11, s12, s22)
+    q11, q12, q22 = q11 + r * G1 * G1, q12 + r * G1 * G2, q22 + r * G2 * G2
+    o11, o12, o22 = congruence(p11, p12, p22)
+    e = float(innovation[0])
+    x1, x2 = x_prior.tolist()
+    return (np.array([x1 + G1 * e, x2 + G2 * e]), np.array([[q11, q12], [q12, q22]]),
+            np.array([[o11, o12], [o12, o22]]), np.array([[G1], [G2]]))
+
+
+_EYES: dict[int, Array] = {}
+
+
+def _eye(n: int) -> Array:
+    """``np.eye(n)``, made once per size (read-only)."""
+    e = _EYES.get(n)
+    if e is None:
+        e = _EYES[n] = np.eye(n)
+        e.flags.writeable = False
+    return e
 
 
 def _frozen(*arrays: Array) -> tuple[Array, ...]:
@@ -264,6 +312,7 @@ class DistributedKalmanFilter:
         # Fixed per neighbour in the consistent form: (A_ij - L_ij C_j) and L_ij R_j L_ij'.
         self._res = tuple(Aij - Lij @ Cj for Aij, Lij, Cj in zip(self.A_ij, self.L_ij, self.C_neighbours))
         self._LRL = tuple(Lij @ Rj @ Lij.T for Lij, Rj in zip(self.L_ij, R_v_neighbours))
+        self._res_zero = tuple(not r.any() for r in self._res)  # the chain's: the neighbour's error cancels
         # What depends on the covariances alone, by their bits: the gain and the next covariance
         # (update), and per filter (own: None, neighbour b: b) Sigma C', the inverse innovation covariance
         # and the filtered covariance (_covariance_terms).
@@ -410,11 +459,18 @@ class DistributedKalmanFilter:
         r_z = radius(self.chi2_p, [c for _, c, _ in sets], [p for _, _, p in sets])
         Phi = own.A - L @ own.C
         shapes = [Phi @ self.pi @ Phi.T]
-        for res, nb in zip(self._res, neighbours):
-            if has_pi(nb.pi):
+        for res, nb, zero in zip(self._res, neighbours, self._res_zero):
+            if not zero and has_pi(nb.pi):
                 shapes.append(res @ np.asarray(nb.pi, dtype=float) @ res.T)
         shapes += self.spread.disturbance_shapes(x_f, u, z_f, r_x, r_z)
-        return L, self._sigma_next(L, neighbours), minkowski_outer(shapes)
+        # Sigma(k+1|k) of eq. 30 at L, in the factored form (A - LC) S (A - LC)' + Q + L R L' (the same value)
+        nxt = Phi @ own.sigma @ Phi.T + own.Q_w + L @ own.R_v @ L.T
+        for Aij, res, LRL, nb, zero in zip(self.A_ij, self._res, self._LRL, neighbours, self._res_zero):
+            if self.form == "paper":
+                nxt = nxt + Aij @ nb.sigma @ Aij.T
+            else:
+                nxt = nxt + LRL if zero else nxt + res @ nb.sigma @ res.T + LRL
+        return L, 0.5 * (nxt + nxt.T), minkowski_outer(shapes)
 
     def _own_sets(self, y: Array) -> tuple[Array, Array, Array, Array]:
         """:meth:`filtered_sets` with the measurement update's gain ``G`` (``L_ii = A G``)."""

@@ -16,6 +16,8 @@ error under model uncertainty"); this module has the set arithmetic and nothing 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..plant.system import AgentModel, Array
@@ -47,15 +49,23 @@ def minkowski_outer(shapes: list[Array]) -> Array:
     sqrt(a' S a)`` (Cauchy-Schwarz, ``sum p_i = 1``), for every direction ``a``. Shapes of zero trace
     (a point at the origin) are left out; none left gives zeros.
     """
-    roots = [float(np.sqrt(max(np.trace(S), 0.0))) for S in shapes]
+    roots = [math.sqrt(max(_trace(S), 0.0)) for S in shapes]
     total = sum(roots)
-    out = np.zeros_like(shapes[0], dtype=float)
-    if total <= 0.0:
-        return out
+    out = None
     for S, r in zip(shapes, roots):
         if r > 0.0:
-            out = out + S * (total / r)
+            out = S * (total / r) if out is None else out + S * (total / r)
+    if out is None:
+        return np.zeros_like(shapes[0], dtype=float)
     return 0.5 * (out + out.T)
+
+
+def _trace(S: Array) -> float:
+    """``tr S`` (by ``item``: for the step's small matrices a fraction of ``ndarray.trace``'s cost)."""
+    n = S.shape[0]
+    if n <= 4:
+        return sum(S.item(i * (n + 1)) for i in range(n))
+    return float(S.trace())
 
 
 def hull_shape(deltas: Array) -> Array:
@@ -70,7 +80,11 @@ def hull_shape(deltas: Array) -> Array:
     if deltas.shape[0] == 2:
         m = 0.5 * (deltas[0] + deltas[1])
         h = 0.5 * (deltas[0] - deltas[1])
-        return minkowski_outer([np.outer(m, m), np.outer(h, h)])
+        nm, nh = math.sqrt(float(m @ m)), math.sqrt(float(h @ h))  # sqrt(tr m m'), sqrt(tr h h')
+        if nm > 0.0 and nh > 0.0:  # minkowski_outer([m m', h h']), without forming the traces
+            out = np.outer(m, m * ((nm + nh) / nm)) + np.outer(h, h * ((nm + nh) / nh))
+            return 0.5 * (out + out.T)
+        return np.outer(m, m) if nm > 0.0 else np.outer(h, h)
     return deltas.T @ deltas
 
 
@@ -79,15 +93,41 @@ def combined_shape(chi2: float, sigma: Array, pi: Array) -> Array:
     return minkowski_outer([chi2 * sigma, pi])
 
 
+def sqrtm_psd(S: Array) -> Array:
+    """The PSD square root of a symmetric PSD ``S``: for 2 x 2 in closed form, ``(S + sqrt(det S) I) /
+    sqrt(tr S + 2 sqrt(det S))`` (Cayley-Hamilton: ``(S^1/2)^2 - tr(S^1/2) S^1/2 + det(S^1/2) I = 0``),
+    else by the eigendecomposition (:func:`rdlmpc.agents.lmi.sqrtm_psd`'s arithmetic)."""
+    if S.shape == (2, 2):
+        (a, b), (_, d) = S.tolist()
+        det = math.sqrt(max(a * d - b * b, 0.0))
+        t = a + d + 2.0 * det
+        if t <= 0.0:
+            return np.zeros((2, 2))
+        k = 1.0 / math.sqrt(t)
+        return np.array([[(a + det) * k, b * k], [b * k, (d + det) * k]])
+    w, v = lapack.eigh(np.asarray(S, dtype=float))
+    return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+
+
 def radius(chi2: float, sigmas: list[Array], pis: list[Array]) -> float:
     """A bound on ``||e||`` for the stacked errors ``e = (e_1, ..., e_J)``, ``e_j = e_s,j + e_d,j``, with the
     stacked ``e_s`` in ``{e : e' diag(sigma_j)^-1 e <= chi2}`` and each ``e_d,j`` in ``Ell(pi_j)``:
     ``sqrt(chi2 max_j lambda_max(sigma_j)) + sqrt(sum_j lambda_max(pi_j))`` (the triangle inequality)."""
     if not sigmas:
         return 0.0
-    s = max(float(lapack.eigvalsh(np.asarray(S, dtype=float))[-1]) for S in sigmas)
-    p = sum(float(lapack.eigvalsh(np.asarray(P, dtype=float))[-1]) for P in pis)
-    return float(np.sqrt(max(chi2 * s, 0.0)) + np.sqrt(max(p, 0.0)))
+    s = max(lambda_max(S) for S in sigmas)
+    p = sum(lambda_max(P) for P in pis)
+    return math.sqrt(max(chi2 * s, 0.0)) + math.sqrt(max(p, 0.0))
+
+
+def lambda_max(S: Array) -> float:
+    """The largest eigenvalue of a symmetric ``S``: in closed form for 2 x 2 (the step's common size, where a
+    LAPACK call costs more than the arithmetic), else ``eigvalsh``."""
+    if S.shape == (2, 2):
+        (a, b), (_, d) = S.tolist()
+        h = 0.5 * (a - d)
+        return 0.5 * (a + d) + math.sqrt(h * h + b * b)
+    return float(lapack.eigvalsh(np.asarray(S, dtype=float))[-1])
 
 
 class ModelSpread:
@@ -109,6 +149,7 @@ class ModelSpread:
         self.any = bool(vertices) and size > SPREAD_RTOL * scale
         self.spread_x = max((lapack.norm2(np.ascontiguousarray(d)) for d in self.dA), default=0.0)
         self.spread_z = max((lapack.norm2(np.ascontiguousarray(d)) for d in self.dD if d.size), default=0.0)
+        self._eye = np.eye(nominal.A.shape[0])
 
     def deltas(self, x_hat: Array, u: Array, z_hat: Array) -> Array:
         """``delta_l`` at the estimates, ``(L, n)``: ``(A_l - A0) x_hat + (B_l - B0) u + (D_l - D0) z_hat``."""
@@ -122,9 +163,8 @@ class ModelSpread:
         ``z = z_hat + e_z`` with ``||e|| <= r_x``, ``||e_z|| <= r_z``: the hull of the ``delta_l`` at the
         estimates and the ball of radius ``spread_x r_x + spread_z r_z`` (``sum_l lambda_l (A_l - A0) e`` is at
         most ``max_l ||A_l - A0|| ||e||`` long, a convex combination)."""
-        n = self.dA.shape[1]
         rho = self.spread_x * r_x + self.spread_z * r_z
-        return [hull_shape(self.deltas(x_hat, u, z_hat)), (rho * rho) * np.eye(n)]
+        return [hull_shape(self.deltas(x_hat, u, z_hat)), (rho * rho) * self._eye]
 
 
 class WholeSpread:

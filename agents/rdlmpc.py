@@ -66,6 +66,7 @@ from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
 from .lmi import AgentLMI, LMISolution, sqrtm_psd
 from .modelerror import chi2_quantile, combined_shape, radius
+from .modelerror import sqrtm_psd as shape_root
 from .rdlmpc_params import RDLMPCParams
 
 #: How many covariance patterns :meth:`RDLMPCController.error_bounds` keeps (the converged filter cycles
@@ -87,7 +88,7 @@ def error_bounds(x_cov: Array, z_cov: tuple[Array, ...], chi2_x: float, chi2_z: 
     E = None
     if chi2_x > 0 and x_cov.shape == (n, n):
         if x_set is not None and x_set.shape == (n, n) and x_set.any():
-            E = sqrtm_psd(combined_shape(chi2_x, x_cov, x_set))
+            E = shape_root(combined_shape(chi2_x, x_cov, x_set))
         else:
             E = np.sqrt(chi2_x) * sqrtm_psd(x_cov)
     r = 0.0
