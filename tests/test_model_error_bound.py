@@ -317,3 +317,66 @@ def test_the_closed_form_square_root_of_a_2x2_shape():
         R = sqrtm_psd(S)
         assert np.array_equal(R, R.T) and np.linalg.eigvalsh(R).min() >= -np.sqrt(EPS) * max(1.0, np.abs(R).max())
         np.testing.assert_allclose(R @ R, S, rtol=0, atol=1e-14 * max(1.0, np.abs(S).max()))
+
+
+CARTS = """
+[run]
+method = "rd-lmpc"
+Ts = 0.1
+duration = 5.0
+[system]
+time = "continuous"
+[uncertainty]
+kind = "%s"
+hold = 1
+[[agent]]
+name = "r0"
+A = [[[0.0, 1.0], [-0.5, -0.2]], [[0.0, 1.0], [-0.25, -0.1]]]
+B = [[[0.0], [1.0]], [[0.0], [0.5]]]
+C = [[1.0, 0.0]]
+u_max = [2.0]
+x0 = [0.5, 0.0]
+[[agent]]
+name = "r1"
+A = [[[0.0, 1.0], [-0.5, -0.2]], [[0.0, 1.0], [-0.25, -0.1]]]
+B = [[[0.0], [1.0]], [[0.0], [0.5]]]
+C = [[1.0, 0.0]]
+u_max = [2.0]
+x0 = [-0.3, 0.0]
+[[coupling]]
+from = "r1"
+to = "r0"
+A = [[[0.0, 0.0], [0.5, 0.2]], [[0.0, 0.0], [0.25, 0.1]]]
+[[coupling]]
+from = "r0"
+to = "r1"
+A = [[[0.0, 0.0], [0.5, 0.2]], [[0.0, 0.0], [0.25, 0.1]]]
+"""
+
+
+@pytest.mark.parametrize("kind", ["switching", "random"])
+def test_two_carts_the_true_state_is_inside_the_certified_set(kind, tmp_path):
+    """The issue's two carts (continuous time, each mass in [1, 2] kg, position sensed), the parameter
+    switching between vertices (or uniform on the simplex) every tick: on every certified agent-tick the
+    true state is in the certified set on at least the stated confidence (binomial 1e-3 tolerance, as
+    above; before issue 24: 68 % at 0.99 with the default lambda(t)), and in the recorded error set. This
+    includes the continuous-time residual the hull does not bound (docs/modelling.md)."""
+    from rdlmpc.protocol.config import load
+    path = tmp_path / "carts.toml"
+    path.write_text(CARTS % kind)
+    cfg = load(str(path))
+    tr = simulate(cfg.scenario, "rd-lmpc", cfg.method_params)
+    sl = tr.system.state_slices
+    inside = in_set = total = 0
+    for k, row in enumerate(tr.certificates):
+        for i, c in enumerate(row):
+            if c is None or c.status not in ("optimal", "reused"):
+                continue
+            x = tr.x[k, sl[i]]
+            total += 1
+            inside += float(x @ np.linalg.solve(c.Q, x)) <= 1.0 + 1e-9
+            in_set += in_error_set(certificate_message("r1", k, i, ControlDecision(u=tr.u[k, i:i + 1], certificate=c),
+                                                       0.0, []), x)
+    assert total >= 50
+    floor = binom.ppf(1e-3, total, cfg.rd_lmpc.confidence)
+    assert inside >= floor and in_set >= floor, (inside, in_set, total)
