@@ -22,6 +22,7 @@ from ..agents.base import CERTIFIED_STATUSES
 from ..agents.certify import input_margin
 from ..agents.lmi import _stack, lmi_blocks
 from ..agents.lmi import sqrtm_psd
+from .containment import containment_lines, tally_containment
 from ..plant.policy import decides_at
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig, from_dict
@@ -96,9 +97,8 @@ class Summary:
     inside: int = 0
     inside_total: int = 0
     worst_inside: float = 0.0
-    #: RD-LMPC: certificates whose containment block (the error set ``{x_hat + E w}`` inside ``Q``'s ellipsoid)
-    #: re-checks at the recorded ``E`` and multiplier (:func:`recheck_containment`), of those that record them;
-    #: and agent-ticks with the true ``x_i(k)`` in that error set (what the filter's bound claims).
+    #: RD-LMPC: the containment block re-checked at the recorded E and multiplier, and the true state in the
+    #: recorded error set (:func:`~rdlmpc.launch.containment.tally_containment`)
     contained: int = 0
     contained_total: int = 0
     worst_containment: float = float("inf")
@@ -171,34 +171,6 @@ def recheck(cert: Certificate, vertices: tuple[AgentModel, ...], M: np.ndarray, 
     blocks = lmi_blocks(vertices, sqrtm_psd(M), sqrtm_psd(R), Qn, Yn, np.array(cert.K), gn,
                         np.zeros(n), an, ab, bn, np.asarray(u_max, dtype=float) ** 2 / c)
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks[1:])
-
-
-def recheck_containment(cert: Certificate) -> float | None:
-    """Relative smallest eigenvalue of eq. 20's containment block ``[[1 - lam, 0, x'], [0, lam I, E'], [x, E, Q]]``
-    at the recorded ``x(k|k)``, error shape ``E`` and multiplier ``lam`` (None: not recorded, e.g. a version-2
-    certificate). Congruent, by ``diag(1, I, I / sqrt(c))`` with ``c = lambda_max(Q)``, to the block with
-    ``Q / c``, ``x / sqrt(c)``, ``E / sqrt(c)``: the same sign, on order-one data."""
-    E, lam, x = np.array(cert.error_shape), float(cert.containment_multiplier), np.array(cert.x_hat)
-    if not (np.all(np.isfinite(E)) and np.isfinite(lam) and np.all(np.isfinite(x))):
-        return None
-    Q = np.array(cert.Q)
-    n = Q.shape[0]
-    c = float(np.linalg.eigvalsh(Q).max())
-    r = np.sqrt(c)
-    b = np.zeros((1 + 2 * n, 1 + 2 * n))
-    b[0, 0] = 1.0 - lam
-    b[1:1 + n, 1:1 + n] = lam * np.eye(n)
-    b[1 + n:, 0], b[0, 1 + n:] = x / r, x / r
-    b[1 + n:, 1:1 + n], b[1:1 + n, 1 + n:] = E / r, E.T / r
-    b[1 + n:, 1 + n:] = Q / c
-    return float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max()))
-
-
-def in_error_set(cert: Certificate, x: np.ndarray) -> bool:
-    """Whether the true ``x`` is in the recorded error set ``{x_hat + E w : ||w|| <= 1}`` (up to :data:`INSIDE_TOL`)."""
-    E, d = np.array(cert.error_shape), np.asarray(x, dtype=float) - np.array(cert.x_hat)
-    w = np.linalg.lstsq(E, d, rcond=None)[0]
-    return bool(w @ w <= 1.0 + INSIDE_TOL and np.linalg.norm(E @ w - d) <= INSIDE_TOL * max(1.0, np.linalg.norm(d)))
 
 
 def recheck_input(cert: Certificate, u: np.ndarray, vertices: tuple[AgentModel, ...], M: np.ndarray,
@@ -376,11 +348,8 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], u_
         s.inside_total += 1
         s.inside += v <= 1.0 + INSIDE_TOL
         s.worst_inside = max(s.worst_inside, v)
-        if c.status in CERTIFIED_STATUSES and (w := recheck_containment(c)) is not None:
-            s.contained_total += 1
-            s.contained += w >= -RECHECK_TOL
-            s.worst_containment = min(s.worst_containment, w)
-            s.in_error_set += in_error_set(c, xi)
+        if c.status in CERTIFIED_STATUSES:
+            tally_containment(s, c, xi, RECHECK_TOL)
         nbs = verts[c.link][0].neighbours
 
         def zz(k: int) -> float | None:
@@ -464,12 +433,8 @@ def format_summary(s: Summary) -> str:
         lines.append(f"applied inputs certified: {s.inputs_certified}/{s.inputs_checked} ({kinds}; worst relative "
                      f"margin of (*) {s.worst_margin:.2e})")
     if s.inside_total:
-        lines.append(f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
-                     f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})")
-    if s.contained_total:
-        lines.append(f"error set inside certified set: {s.contained}/{s.contained_total} re-checked (worst relative "
-                     f"min eigenvalue {s.worst_containment:.2e}); true state inside its error set: "
-                     f"{100.0 * s.in_error_set / s.contained_total:.2f} %")
+        lines += [f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
+                  f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})", *containment_lines(s)]
     if s.bound_total:
         lines.append(f"interaction bound held: {100.0 * s.bound_held / s.bound_total:.2f} % "
                      f"(true ||z(k)||^2 <= beta; {100.0 * s.bound_held_horizon / s.bound_total:.2f} % for every "

@@ -17,7 +17,8 @@ from rdlmpc.agents.modelerror import chi2_quantile, combined_shape, hull_shape, 
 from rdlmpc.agents.node import certificate_message
 from rdlmpc.agents.reference import simulate
 from rdlmpc.agents.base import ControlDecision
-from rdlmpc.launch.replay import RECHECK_TOL, in_error_set, recheck_containment
+from rdlmpc.launch.containment import in_error_set, recheck_containment
+from rdlmpc.launch.replay import RECHECK_TOL
 from rdlmpc.plant.system import AgentModel
 from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec
 from rdlmpc.protocol.config import preset
