@@ -381,3 +381,19 @@ def test_two_carts_the_true_state_is_inside_the_certified_set(kind, tmp_path):
     assert total >= 50
     floor = binom.ppf(1e-3, total, cfg.rd_lmpc.confidence)
     assert inside >= floor and in_set >= floor, (inside, in_set, total)
+
+
+def test_the_two_state_one_output_update_is_the_general_formula():
+    """``filtered_sets``' Python-float path for (n, n_y) = (2, 1) against the formula in numpy (Joseph form,
+    gain on Sigma + Pi / chi2), random data; tolerance 1e-13 relative: the same operations in another order."""
+    from rdlmpc.agents.dkf import filtered_sets
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        S, P, C = _psd(rng, 2), _psd(rng, 2), rng.standard_normal((1, 2))
+        R, x, e, chi2 = np.array([[rng.uniform(0.01, 1)]]), rng.standard_normal(2), rng.standard_normal(1), 9.21
+        Sg = S + P / chi2
+        G = Sg @ C.T @ np.linalg.inv(C @ Sg @ C.T + R)
+        M = np.eye(2) - G @ C
+        want = (x + G @ e, M @ S @ M.T + G @ R @ G.T, M @ P @ M.T, G)
+        for got, ref in zip(filtered_sets(x, S, P, e, C, R, chi2), want):
+            np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * np.abs(ref).max())
