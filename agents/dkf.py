@@ -37,12 +37,14 @@ without it, bit for bit.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..plant.system import AgentModel, Array, ConfigError
-from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, minkowski_outer, radius
+from .modelerror import (DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, hull_shape, minkowski_outer,
+                         radius)
 
 COV_FORMS = ("paper", "consistent")
 #: Covariance patterns each of the filter's caches keeps: its covariances depend on no measurement and
@@ -143,6 +145,50 @@ def _filtered_sets_2x1(x_prior: Array, sigma: Array, pi: Array, innovation: Arra
     x1, x2 = x_prior.tolist()
     return (np.array([x1 + G1 * e, x2 + G2 * e]), np.array([[q11, q12], [q12, q22]]),
             np.array([[o11, o12], [o12, o22]]), np.array([[G1], [G2]]))
+
+
+def _model_error_step_2x1(A: Array, G: Array, C: Array, sigma: Array, pi: Array, Q_w: Array, r: float,
+                          LRL: Array, deltas: Array, rho: float) -> tuple[Array, Array]:
+    """``(Sigma(k+1|k), Pi(k+1|k))`` of :meth:`DistributedKalmanFilter._model_error_step` for two states and one
+    output with every neighbour's residual ``A_ij - L_ij C_j`` zero, in Python floats (the same formulas:
+    ``(A - LC) Sigma (A - LC)' + Q_w + r L L' + sum_j L_ij R_j L_ij'``, and the trace-minimal Minkowski sum of
+    ``(A - LC) Pi (A - LC)'``, the hull of the ``deltas`` and the ball of radius ``rho``)."""
+    (a11, a12), (a21, a22) = A.tolist()
+    G1, G2 = G[:, 0].tolist()
+    c1, c2 = C[0].tolist()
+    L1, L2 = a11 * G1 + a12 * G2, a21 * G1 + a22 * G2
+    f11, f12, f21, f22 = a11 - L1 * c1, a12 - L1 * c2, a21 - L2 * c1, a22 - L2 * c2
+
+    def congruence(x11: float, x12: float, x22: float) -> tuple[float, float, float]:
+        """(A - LC) X (A - LC)' of a symmetric X: its upper triangle."""
+        t11, t12 = f11 * x11 + f12 * x12, f11 * x12 + f12 * x22
+        t21, t22 = f21 * x11 + f22 * x12, f21 * x12 + f22 * x22
+        return t11 * f11 + t12 * f12, t11 * f21 + t12 * f22, t21 * f21 + t22 * f22
+
+    (s11, s12), (_, s22) = sigma.tolist()
+    (q11, q12), (_, q22) = Q_w.tolist()
+    (l11, l12), (_, l22) = LRL.tolist()
+    n11, n12, n22 = congruence(s11, s12, s22)
+    n11, n12, n22 = n11 + q11 + r * L1 * L1 + l11, n12 + q12 + r * L1 * L2 + l12, n22 + q22 + r * L2 * L2 + l22
+    (p11, p12), (_, p22) = pi.tolist()
+    shapes = [congruence(p11, p12, p22)]
+    d = deltas.tolist()
+    if len(d) == 2:  # hull_shape's two-vertex form: midpoint and half-difference
+        m1, m2 = 0.5 * (d[0][0] + d[1][0]), 0.5 * (d[0][1] + d[1][1])
+        h1, h2 = 0.5 * (d[0][0] - d[1][0]), 0.5 * (d[0][1] - d[1][1])
+        shapes += [(m1 * m1, m1 * m2, m2 * m2), (h1 * h1, h1 * h2, h2 * h2)]
+    else:
+        (w11, w12), (_, w22) = hull_shape(deltas).tolist()
+        shapes.append((w11, w12, w22))
+    shapes.append((rho * rho, 0.0, rho * rho))
+    roots = [math.sqrt(max(x11 + x22, 0.0)) for x11, _, x22 in shapes]
+    total = sum(roots)
+    o11 = o12 = o22 = 0.0
+    for (x11, x12, x22), root in zip(shapes, roots):
+        if root > 0.0:
+            k = total / root
+            o11, o12, o22 = o11 + k * x11, o12 + k * x12, o22 + k * x22
+    return np.array([[n11, n12], [n12, n22]]), np.array([[o11, o12], [o12, o22]])
 
 
 _EYES: dict[int, Array] = {}
@@ -313,6 +359,11 @@ class DistributedKalmanFilter:
         self._res = tuple(Aij - Lij @ Cj for Aij, Lij, Cj in zip(self.A_ij, self.L_ij, self.C_neighbours))
         self._LRL = tuple(Lij @ Rj @ Lij.T for Lij, Rj in zip(self.L_ij, R_v_neighbours))
         self._res_zero = tuple(not r.any() for r in self._res)  # the chain's: the neighbour's error cancels
+        # _model_error_step in Python floats (_model_error_step_2x1): two states, one output, the consistent
+        # form, every neighbour's error cancelled (the chain's links)
+        self._fast2 = (model.A.shape == (2, 2) and model.C.shape == (1, 2) and form == "consistent"
+                       and all(self._res_zero))
+        self._LRL_sum = sum(self._LRL, np.zeros((2, 2))) if self._fast2 else None
         # What depends on the covariances alone, by their bits: the gain and the next covariance
         # (update), and per filter (own: None, neighbour b: b) Sigma C', the inverse innovation covariance
         # and the filtered covariance (_covariance_terms).
@@ -457,6 +508,10 @@ class DistributedKalmanFilter:
         z_f = np.concatenate([z for z, _, _ in sets]) if sets else np.zeros(0)
         r_x = radius(self.chi2_n, [s_f], [p_f])
         r_z = radius(self.chi2_p, [c for _, c, _ in sets], [p for _, _, p in sets])
+        if self._fast2:
+            return (L, *_model_error_step_2x1(own.A, G, own.C, own.sigma, self.pi, own.Q_w, float(own.R_v[0, 0]),
+                                              self._LRL_sum, self.spread.deltas(x_f, u, z_f),
+                                              self.spread.spread_x * r_x + self.spread.spread_z * r_z))
         Phi = own.A - L @ own.C
         shapes = [Phi @ self.pi @ Phi.T]
         for res, nb, zero in zip(self._res, neighbours, self._res_zero):

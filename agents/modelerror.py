@@ -68,6 +68,18 @@ def _trace(S: Array) -> float:
     return float(S.trace())
 
 
+def hull_parts(deltas: Array) -> list[Array]:
+    """Shapes whose Minkowski sum holds ``conv{delta_l}``: ``[m m', h h']`` for two vertices (the segments
+    ``[-m, m] + [-h, h]`` hold ``m +- h``), ``[sum_l delta_l delta_l']`` otherwise (:func:`hull_shape`).
+    Summed with the other shapes of a step in one :func:`minkowski_outer`, at least as tight (in trace) as
+    the hull's own ellipsoid summed with them."""
+    if deltas.shape[0] == 2:
+        m = 0.5 * (deltas[0] + deltas[1])
+        h = 0.5 * (deltas[0] - deltas[1])
+        return [np.outer(m, m), np.outer(h, h)]
+    return [deltas.T @ deltas]
+
+
 def hull_shape(deltas: Array) -> Array:
     """``W`` with ``conv{delta_l}`` inside ``Ell(W)``; ``deltas`` ``(L, n)``, one vertex difference a row.
 
@@ -164,7 +176,7 @@ class ModelSpread:
         estimates and the ball of radius ``spread_x r_x + spread_z r_z`` (``sum_l lambda_l (A_l - A0) e`` is at
         most ``max_l ||A_l - A0|| ||e||`` long, a convex combination)."""
         rho = self.spread_x * r_x + self.spread_z * r_z
-        return [hull_shape(self.deltas(x_hat, u, z_hat)), (rho * rho) * self._eye]
+        return [*hull_parts(self.deltas(x_hat, u, z_hat)), (rho * rho) * self._eye]
 
 
 class WholeSpread:

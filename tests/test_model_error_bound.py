@@ -397,3 +397,41 @@ def test_the_two_state_one_output_update_is_the_general_formula():
         want = (x + G @ e, M @ S @ M.T + G @ R @ G.T, M @ P @ M.T, G)
         for got, ref in zip(filtered_sets(x, S, P, e, C, R, chi2), want):
             np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * np.abs(ref).max())
+
+
+def test_the_two_state_model_error_step_is_the_general_one():
+    """``_model_error_step``'s Python-float path (two states, one output, the neighbours' residuals zero: the
+    chain's links) against the numpy path on the same data: a 2-agent net coupled through the measured state
+    only, 60 steps; tolerance 1e-12 relative (the same formulas in another order, through 60 steps of a
+    contracting recursion)."""
+    A = np.array([np.eye(2) + 0.1 * np.array([[0.0, 1.0], [-1.0 / mm, -0.4 / mm]]) for mm in (1.0, 2.0)])
+    B = np.array([0.1 * np.array([[0.0], [1.0 / mm]]) for mm in (1.0, 2.0)])
+    D = np.array([0.1 * np.array([[0.0, 0.0], [0.5 / mm, 0.0]]) for mm in (1.0, 2.0)])  # acts on the position
+    net = Net([A, A], [B, B], [D, D], [np.array([[1.0, 0.0]])] * 2, [(1,), (0,)],
+              [np.array([0.5, 0.0]), np.array([-0.3, 0.1])])
+    runs = []
+    for fast in (True, False):
+        fs = []
+        for i in range(2):
+            f = DistributedKalmanFilter(net.nominal(i), 1e-6 * np.eye(2), 1e-6 * np.eye(1), (1e-6 * np.eye(1),),
+                                        net.x0[i], 1e-4 * np.eye(2), C_neighbours=(net.C[1 - i],),
+                                        vertices=net.vertices(i))
+            assert f._fast2
+            f._fast2 = fast
+            fs.append(f)
+        r = np.random.default_rng(1)
+        out = []
+        for _ in range(60):
+            ys = [r.standard_normal(1) for _ in range(2)]
+            us = [r.standard_normal(1) for _ in range(2)]
+            sent = [NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
+                    for i, f in enumerate(fs)]
+            for i, f in enumerate(fs):
+                f.update(ys[i], us[i], (sent[1 - i],))
+            out.append([(f.x_prior.copy(), f.sigma.copy(), f.pi.copy()) for f in fs])
+        runs.append(out)
+    assert runs[0][-1][0][2].any()  # the model error is bounded, so the paths were exercised
+    for a, b in zip(*runs):
+        for fa, fb in zip(a, b):
+            for u, v in zip(fa, fb):
+                np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12 * np.abs(v).max())
