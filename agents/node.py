@@ -192,7 +192,10 @@ def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                                + (f" {note}" if note else "")).strip(),
                        neighbours_missing=tuple(missing), applied=c.applied, margin=c.margin,
                        x_hat=c.x_hat if c.x_hat.shape == (c.Q.shape[0],) else np.full(c.Q.shape[0], np.nan),
-                       z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2)
+                       z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2,
+                       error_shape=(c.error_shape if c.error_shape.shape == c.Q.shape
+                                    else np.full(c.Q.shape, np.nan)),
+                       containment_multiplier=c.containment_multiplier)
 
 
 def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_time: float, missing: list[int],
@@ -210,7 +213,8 @@ def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                        solver_status=str(c.solver_status), lmi_min_eig=np.full(len(c.lmi_names), nan),
                        lmi_names=tuple(c.lmi_names), solve_time=_time(c.solve_time), step_time=step_time,
                        detail=why, neighbours_missing=tuple(missing), applied=c.applied, margin=nan,
-                       x_hat=np.full(n, nan), z_hat=np.zeros(p), chi2=_time(c.chi2))
+                       x_hat=np.full(n, nan), z_hat=np.zeros(p), chi2=_time(c.chi2),
+                       error_shape=np.full((n, n), nan), containment_multiplier=nan)
 
 
 def _time(v: float) -> float:

@@ -24,6 +24,7 @@ from ..agents.certify import input_margin
 from ..agents.lmi import _stack, lmi_blocks
 from ..agents.lmi import sqrtm_psd
 from ..agents.verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, judge
+from .containment import containment_lines, tally_containment
 from ..plant.policy import decides_at
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig, from_dict
@@ -103,6 +104,12 @@ class Summary:
     inside: int = 0
     inside_total: int = 0
     worst_inside: float = 0.0
+    #: RD-LMPC: the containment block re-checked at the recorded E and multiplier, and the true state in the
+    #: recorded error set (:func:`~rdlmpc.launch.containment.tally_containment`)
+    contained: int = 0
+    contained_total: int = 0
+    worst_containment: float = float("inf")
+    in_error_set: int = 0
     #: RD-LMPC: agent-ticks with the *true* ||z_i(k)||^2 <= beta, and with ||z_i(k+n)||^2 <= beta for
     #: every n <= H that the file holds (beta bounds the interaction for the future, math notes section 2).
     bound_held: int = 0
@@ -353,6 +360,8 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_
         s.inside_total += 1
         s.inside += v <= 1.0 + INSIDE_TOL
         s.worst_inside = max(s.worst_inside, v)
+        if c.status in CERTIFIED_STATUSES:
+            tally_containment(s, c, xi, RECHECK_TOL)
         nbs = verts[c.link][0].neighbours
 
         def zz(k: int) -> float | None:
@@ -494,8 +503,8 @@ def format_summary(s: Summary) -> str:
     if s.inputs_applied:
         lines.append(format_applied(s))
     if s.inside_total:
-        lines.append(f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
-                     f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})")
+        lines += [f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
+                  f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})", *containment_lines(s)]
     if s.bound_total:
         lines.append(f"interaction bound held: {100.0 * s.bound_held / s.bound_total:.2f} % "
                      f"(true ||z(k)||^2 <= beta; {100.0 * s.bound_held_horizon / s.bound_total:.2f} % for every "
