@@ -80,6 +80,9 @@ class LMICertificate:
     containment_multiplier : float
         The S-procedure multiplier ``lambda`` of that block at the certified solution (with ``error_shape``,
         what re-checks the containment exactly).
+    ball : str
+        The set of ``z`` :attr:`margin` is over: ``beta`` (every ``||z||^2 <= beta``) or ``error`` (every
+        ``||z - z_hat|| <= z_radius``, ``rd_lmpc.certify_ball``); what replay re-checks the applied input on.
     """
 
     gamma: float
@@ -103,6 +106,7 @@ class LMICertificate:
     z_radius: float = 0.0
     error_shape: Array = field(default_factory=lambda: np.zeros((0, 0)))
     containment_multiplier: float = 0.0
+    ball: str = "beta"
 
     @property
     def P(self) -> Array:

@@ -45,14 +45,17 @@ POLE_OFFSET = 1e-12
 
 
 def worst_case_excess(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
-                      ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[Array, Array]:
-    """Per vertex, an upper bound of ``max_{||z||^2 <= beta} g_l(z)`` and the scale (:func:`dual_bound`)."""
-    excess, scale, _ = dual_bound(P, gamma, alpha, beta, M, R, ABD, x, u)
+                      ABD: tuple[Array, Array, Array], x: Array, u: Array, ball: tuple[Array, float] | None = None
+                      ) -> tuple[Array, Array]:
+    """Per vertex, an upper bound of ``max_{||z||^2 <= beta} g_l(z)`` (or over ``ball``) and the scale
+    (:func:`dual_bound`)."""
+    excess, scale, _ = dual_bound(P, gamma, alpha, beta, M, R, ABD, x, u, ball)
     return excess, scale
 
 
 def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
-               ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[Array, Array, Array]:
+               ABD: tuple[Array, Array, Array], x: Array, u: Array, ball: tuple[Array, float] | None = None
+               ) -> tuple[Array, Array, Array]:
     """Per vertex, an upper bound (exact at convergence) of ``max_{||z||^2 <= beta} g_l(z)``, and the scale.
 
     ``ABD``: the vertices' ``A, B, D`` stacked ``(L, n, n)``, ``(L, n, m)``, ``(L, n, p)``. Returns
@@ -60,7 +63,7 @@ def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: A
     is the size of the terms summed (for a relative tolerance on round-off) and ``lam`` the multipliers
     the bound was evaluated at (``inf`` without neighbours).
     """
-    return InputCertifier(ABD, M, R).bound(P, gamma, alpha, beta, x, u)
+    return InputCertifier(ABD, M, R).bound(P, gamma, alpha, beta, x, u, ball)
 
 
 class InputCertifier:
@@ -197,7 +200,9 @@ _add, _max = np.add.reduce, np.maximum.reduce
 
 
 def input_margin(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
-                 ABD: tuple[Array, Array, Array], x: Array, u: Array) -> tuple[float, float]:
-    """``(margin, scale)``: ``margin = -max_l max_{||z||^2 <= beta} g_l(z)`` at input ``u`` (>= 0: (*) holds)."""
-    excess, scale = worst_case_excess(P, gamma, alpha, beta, M, R, ABD, x, u)
+                 ABD: tuple[Array, Array, Array], x: Array, u: Array, ball: tuple[Array, float] | None = None
+                 ) -> tuple[float, float]:
+    """``(margin, scale)``: ``margin = -max_l max_{||z||^2 <= beta} g_l(z)`` at input ``u`` (>= 0: (*) holds);
+    with ``ball = (z_c, rho)`` over ``||z - z_c||^2 <= rho`` (``certify_ball = "error"``)."""
+    excess, scale = worst_case_excess(P, gamma, alpha, beta, M, R, ABD, x, u, ball)
     return -float(np.max(excess)), float(scale)

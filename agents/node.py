@@ -195,7 +195,7 @@ def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                        z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2,
                        error_shape=(c.error_shape if c.error_shape.shape == c.Q.shape
                                     else np.full(c.Q.shape, np.nan)),
-                       containment_multiplier=c.containment_multiplier)
+                       containment_multiplier=c.containment_multiplier, z_radius=_time(c.z_radius), ball=c.ball)
 
 
 def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_time: float, missing: list[int],
@@ -214,7 +214,7 @@ def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_ti
                        lmi_names=tuple(c.lmi_names), solve_time=_time(c.solve_time), step_time=step_time,
                        detail=why, neighbours_missing=tuple(missing), applied=c.applied, margin=nan,
                        x_hat=np.full(n, nan), z_hat=np.zeros(p), chi2=_time(c.chi2),
-                       error_shape=np.full((n, n), nan), containment_multiplier=nan)
+                       error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=c.ball)
 
 
 def _time(v: float) -> float:

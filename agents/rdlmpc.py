@@ -219,7 +219,7 @@ class RDLMPCController:
         z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.neighbour_dims)
         E, r_z = self.error_bounds(obs)
         beta = self.beta(obs, z_pred, r_z)
-        self._ball = (zh, r_z * r_z) if self.params.certify_ball == "error" and self.p else None
+        self._ball = (zh, r_z * r_z) if self.params.error_ball and self.p else None
         reused = self._reuse(x, beta, E)
         if reused is not None:
             sols, best, self.age = [reused], reused, self.age + 1
@@ -262,7 +262,7 @@ class RDLMPCController:
             solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
             applied=applied, margin=margin, x_hat=x, z_hat=zh, chi2=self.chi2_x if E is not None else 0.0,
             z_radius=r_z, error_shape=np.zeros((self.n, self.n)) if E is None else E,
-            containment_multiplier=use.lam if use else 0.0,
+            containment_multiplier=use.lam if use else 0.0, ball="error" if self._ball is not None else "beta",
         )
         decision = ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
         self._tick = _TickContext(x, use, tau, U, decision) if use is not None and self.qp is not None else None

@@ -93,12 +93,14 @@ class RDLMPCParams:
         applied when the check fails. ``off``: the QP's input unchecked (the behaviour before; for
         comparison only). Measurements in ``docs/modelling.md``.
     certify_ball : str
-        The set of neighbours' states ``z`` for which (*) must hold at the applied input: ``beta`` (default),
-        every ``||z||^2 <= beta``; ``error`` (opt-in, a weaker guarantee), every ``z`` of the neighbours'
-        estimation-error ball ``||z - z_hat|| <= r_z`` at ``confidence`` (the true ``z(k)`` is in it with that
-        probability), the same S-lemma on a shifted ball (``docs/modelling.md``, "Certifying on the
-        estimation-error ball"). ``error`` needs ``confidence > 0`` and ``certify_input`` ``constraint`` or
-        ``check``; the LMI (eq. 20) and ``beta`` are unchanged.
+        The set of neighbours' states ``z`` for which (*) must hold at the applied input: ``error`` (default),
+        every ``z`` of the neighbours' estimation-error ball ``||z - z_hat|| <= r_z`` at ``confidence`` (the
+        true ``z(k)`` is in it with that probability), the same S-lemma on a shifted ball; ``beta``, every
+        ``||z||^2 <= beta`` (a stronger statement than the one-step decrease needs: ``docs/modelling.md``,
+        "Certifying on the estimation-error ball"). The error ball needs a radius and a form built for it:
+        with ``confidence = 0`` or ``certify_input`` ``sdp`` or ``off`` the beta-ball is used
+        (:attr:`error_ball`), and each certificate records which (``ball``). The LMI (eq. 20) and ``beta``
+        are the same either way.
     """
 
     S: float = 0.01
@@ -119,7 +121,7 @@ class RDLMPCParams:
     feedforward: bool = True
     certify_input: str = "constraint"
     iterations: int = 1
-    certify_ball: str = "beta"
+    certify_ball: str = "error"
 
     def __post_init__(self) -> None:
         p = "rd_lmpc"
@@ -158,12 +160,14 @@ class RDLMPCParams:
             raise ConfigError(f"{p}.certify_input: expected one of {list(CERTIFY_MODES)}, got {self.certify_input!r}")
         if self.certify_ball not in CERTIFY_BALLS:
             raise ConfigError(f"{p}.certify_ball: expected one of {list(CERTIFY_BALLS)}, got {self.certify_ball!r}")
-        if self.certify_ball == "error" and (self.confidence <= 0.0 or self.certify_input not in ("constraint", "check")):
-            raise ConfigError(f"{p}.certify_ball: 'error' needs confidence > 0 (the ball's radius) and certify_input "
-                              f"'constraint' or 'check', got confidence {self.confidence!r}, certify_input "
-                              f"{self.certify_input!r}")
         if not isinstance(self.feedforward, bool):
             raise ConfigError(f"{p}.feedforward: expected true or false, got {self.feedforward!r}")
         if self.lmi_headroom != 1.0 and not self.lmi_reuse:
             raise ConfigError(f"{p}.lmi_headroom: {self.lmi_headroom} needs lmi_reuse = true (without reuse every "
                               "step solves eq. 20 at its own data, as the paper does)")
+
+    @property
+    def error_ball(self) -> bool:
+        """Whether the applied input is certified on the estimation-error ball: ``certify_ball = "error"`` with a
+        radius (``confidence > 0``) and a form built for a shifted ball (``constraint`` or ``check``)."""
+        return self.certify_ball == "error" and self.confidence > 0.0 and self.certify_input in ("constraint", "check")

@@ -197,8 +197,9 @@ def recheck_input(cert: Certificate, u: np.ndarray, vertices: tuple[AgentModel, 
     """``(margin, scale)`` of (*) at the applied input ``u``, recomputed from the recorded certificate:
     ``P = gamma Q^-1``, ``alpha``, ``beta`` and ``x(k|k)`` from ``cert``, the vertices from the metadata."""
     P = cert.gamma * np.linalg.inv(np.array(cert.Q))  # the agent's arithmetic (RDLMPCController.gains)
+    ball = (np.array(cert.z_hat), cert.z_radius**2) if cert.ball == "error" else None  # the agent's own ball
     return input_margin(P, cert.gamma, cert.alpha, cert.beta, M, R, _stack(vertices), np.array(cert.x_hat),
-                        np.asarray(u, dtype=float))
+                        np.asarray(u, dtype=float), ball)
 
 
 def whole_vertices_of(log: RunLog) -> list[tuple[np.ndarray, np.ndarray]] | None:

@@ -205,7 +205,7 @@ class Certificate(Message):
     neighbours_missing: tuple[int, ...] = links_field("neighbours whose estimate was missing at the deadline")
     applied: str = _f(_Str(), "input applied: 'qp', 'law' (u = F x + K z), 'none' (u = 0); '' for C-MPC")
     margin: float = _f(_Float(nan_ok=True),
-                       "margin of inequality (*) at the applied input, worst vertex and ||z||^2 <= beta "
+                       "margin of inequality (*) at the applied input, worst vertex and every z of the ball `ball` "
                        "(units of V = x'Px; >= 0: certified; NaN: not evaluated)")
     x_hat: np.ndarray = _f(_Array(("n",), nan_ok=True), "estimate x(k|k) the certificate is about, shape (n,) (NaN: not known)")
     z_hat: np.ndarray = _f(_Array(("p",)), "neighbours' estimates z(k|k) used, stacked, shape (p,)")
@@ -219,6 +219,10 @@ class Certificate(Message):
     containment_multiplier: float = _f(_Float(nan_ok=True),
                                        "S-procedure multiplier lambda of the containment block of eq. 20 at the "
                                        "certified solution (NaN: not recorded)")
+    z_radius: float = _f(_Float(minimum=0.0), "radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z "
+                         "(0: not included)", default=0.0)
+    ball: str = _f(_Str(), "the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
+                   "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)", default="beta")
 
     def _check(self) -> None:
         if self.status == "none":

@@ -141,10 +141,10 @@ def _controller(params: RDLMPCParams, i: int = 1) -> RDLMPCController:
 @pytest.mark.parametrize("mode", ["constraint", "sdp"])
 def test_applied_input_satisfies_star_on_the_whole_ball(mode: str) -> None:
     """One step of a middle link at a few states: the applied input (the QP's, both constraint forms) has
-    margin >= 0, and (*) at it holds at 20,000 sampled z of the ball for both vertices, to 1e-12 of the
+    margin >= 0 on the beta-ball (certify_ball = "beta"), and (*) at it holds at 20,000 sampled z of the ball for both vertices, to 1e-12 of the
     scale (round-off; the constraint leaves 1e-7 normalised room)."""
     rng = np.random.default_rng(0)
-    c = _controller(RDLMPCParams(certify_input=mode))
+    c = _controller(RDLMPCParams(certify_input=mode, certify_ball="beta"))
     for x, z in ((np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])),
                  (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0]))):
         d = c.step(LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=1e-6 * np.eye(2),
@@ -165,12 +165,12 @@ def test_applied_input_satisfies_star_on_the_whole_ball(mode: str) -> None:
 
 def test_unchecked_qp_input_can_violate_star() -> None:
     """The check is not vacuous: at this state the plain QP's first input violates (*) for some z of the
-    ball (measured: margin -2.6e-2), and with the check the law is applied."""
+    beta-ball (measured: margin -2.6e-2), and with the check the law is applied."""
     x, z = np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0])
     obs = LocalObservation(k=0, x_hat=x, z_hat=z)
-    off = _controller(RDLMPCParams(certify_input="off")).step(obs).certificate
+    off = _controller(RDLMPCParams(certify_input="off", certify_ball="beta")).step(obs).certificate
     assert off.applied == "qp" and off.margin < 0
-    chk = _controller(RDLMPCParams(certify_input="check")).step(obs).certificate
+    chk = _controller(RDLMPCParams(certify_input="check", certify_ball="beta")).step(obs).certificate
     assert chk.applied == "law"
 
 
@@ -259,9 +259,12 @@ def test_applied_input_satisfies_star_on_the_error_ball() -> None:
     for v in CHAIN.vertices[1]:
         assert _g(cert.P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), v.A, v.B, v.D, x, d.u, Z).max() \
             <= 1e-12 * scale
-    beta_ball = _controller(RDLMPCParams()).step(obs)
-    assert not np.array_equal(beta_ball.u, d.u)
-    for bad in ({"certify_ball": "ball"}, {"certify_ball": "error", "confidence": 0.0},
-                {"certify_ball": "error", "certify_input": "sdp"}):
-        with pytest.raises(ConfigError, match=r"rd_lmpc\.certify_ball"):
-            RDLMPCParams(**bad)
+    assert d.certificate.ball == "error"
+    beta_ball = _controller(RDLMPCParams(certify_ball="beta")).step(obs)
+    assert not np.array_equal(beta_ball.u, d.u) and beta_ball.certificate.ball == "beta"
+    with pytest.raises(ConfigError, match=r"rd_lmpc\.certify_ball"):
+        RDLMPCParams(certify_ball="ball")
+    # no radius (confidence 0) or no form built for a shifted ball (sdp): the beta-ball, and the certificate says so
+    for fallback in ({"confidence": 0.0}, {"certify_input": "sdp"}):
+        params = RDLMPCParams(certify_ball="error", **fallback)
+        assert not params.error_ball and _controller(params).step(obs).certificate.ball == "beta"
