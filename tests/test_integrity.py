@@ -172,7 +172,9 @@ def test_an_agent_resumed_after_sigstop_resynchronises_instead_of_replaying_its_
     late = [m.k for _, _, m in log.of_type(Control) if m.link == 1 and missed and missed[0] <= m.k < resumed_at]
     print(f"agent 1 missed ticks {missed[:1]}..{missed[-1:]}, resynchronised at {resumed_at}, late inputs {late}")
     assert len(late) <= 6  # RESYNC_LAG (5) + the tick in progress when it froze, not the whole backlog
-    assert rc in (0, 1)  # real time on a loaded machine may miss deadlines elsewhere; the run itself ends
+    # real time on a loaded machine may miss deadlines elsewhere (1); the frozen agent's held and zeroed inputs are
+    # applied uncertified, which the run reports with its own code (4, docs/reliability.md); the run itself ends
+    assert rc in (0, 1, 4)
 
 
 @pytest.mark.timeout(60)
