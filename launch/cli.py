@@ -23,6 +23,7 @@ from ..plant.system import ConfigError
 from ..agents.methods import Method
 from ..protocol.config import METHODS, MODES, PRESETS, RunConfig, load, preset
 from .views import add_parser as add_views_parser, command as views_command
+from .stress import COMPARE_METHODS, add_options as add_stress_options, command as stress_command
 
 #: Exit codes: a wrong command line, config or input file; a run (or router) that failed.
 EXIT_USAGE = 2
@@ -328,17 +329,16 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--preset", default=None)
     c.add_argument("--seeds", type=int, default=5, help="seeds 0..M-1 (default 5)")
     c.add_argument("--duration", type=float)
-    c.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    c.add_argument("--methods", nargs="+", choices=COMPARE_METHODS, default=list(COMPARE_METHODS))
     c.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
-    c.add_argument("--reuse", action="store_true",
-                   help="read recordings of the same config already in OUT/runs instead of running them again")
-    c.add_argument("--robustness", action="store_true",
-                   help="RD-LMPC and C-MPC over every alpha(t) family: bound, certificates, fallbacks")
+    c.add_argument("--reuse", action="store_true", help="read OUT/runs recordings of the same config, not run again")
+    c.add_argument("--robustness", action="store_true", help="RD-LMPC, C-MPC per alpha(t) family: bound, fallbacks")
     c.add_argument("--scale", action="store_true", help="the scale study: N = 3, 6, 12, 24, 48")
     c.add_argument("--sizes", type=int, nargs="+", default=[3, 6, 12, 24, 48], help="N for --scale")
     c.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
                    help="figure formats besides the PNGs results.md shows (svg, pdf)")
     c.add_argument("--quiet", action="store_true")
+    add_stress_options(c)
 
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
     ro.add_argument("--port", type=int, default=7447, help="TCP port on 127.0.0.1 (0: a free one)")
@@ -554,7 +554,7 @@ def _compare(args: argparse.Namespace) -> int:
     from .compare import Interrupted
 
     try:
-        return _compare_runs(args)
+        return stress_command(args, _config, _output_dir) if args.stress is not None else _compare_runs(args)
     except Interrupted as exc:
         # a second Ctrl-C is not needed, and nothing is reported from a comparison cut short
         raise RunFailed(f"compare: {exc}; the finished runs are in {args.out}/ (--reuse reads them "

@@ -33,6 +33,7 @@ from .figstyle import LABELS
 from .replay import summarise, trajectories
 from .progress import Progress
 from .run import launch
+from .variants import COMPARE_METHODS, RD_LMPC_PAPER, base_method, variant_config
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMet
         settle = float("nan")  # never settled within the run
     log = read_run(path)
     steps = tuple(m.step_time for _, _, m in log.of_type(Control))
-    if Method(method).centralized:  # one step for the whole system is published as N controls
+    if base_method(method).centralized:  # one step for the whole system is published as N controls
         steps = steps[:: cfg.n_agents]
     return RunMetrics(method=method, seed=seed, path=path, completed=completed, cost=s.cost,
                       per_step=s.cost / max(s.ticks, 1), peak_u=float(np.abs(u).max()) if u.size else float("nan"),
@@ -106,7 +107,7 @@ class Interrupted(Exception):
         self.done, self.total = done, total
 
 
-def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str, ...] = METHODS,
+def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str, ...] = COMPARE_METHODS,
             progress: bool = True, tag: str = "", reuse: bool = False) -> list[RunMetrics]:
     """One real run per (method, seed); returns their metrics.
 
@@ -120,7 +121,7 @@ def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str,
     for n, (method, seed) in enumerate(runs):
         bar.update(n, f"{method} seed {seed}")
         path = out_dir / "runs" / f"{tag}{method}-seed{seed}.mcap"
-        run_cfg = cfg.replace(run={"method": method, "seed": seed})
+        run_cfg = variant_config(cfg, method).replace(run={"seed": seed})  # a variant: its own settings
         if reuse and _recorded(path, run_cfg):
             out.append(metrics(str(path), method, seed, True))
             continue
@@ -147,7 +148,7 @@ def _recorded(path: Path, cfg: RunConfig) -> bool:
 
 def table1(rows: list[RunMetrics]) -> str:
     """Table 1 in Markdown: mean +- std over seeds, ratio to C-MPC."""
-    by = {m: [r for r in rows if r.method == m] for m in METHODS if any(r.method == m for r in rows)}
+    by = {m: [r for r in rows if r.method == m] for m in COMPARE_METHODS if any(r.method == m for r in rows)}
     ref = np.mean([r.cost for r in by[Method.C_MPC]]) if Method.C_MPC in by else float("nan")
     lines = ["| method | cost J (mean ± std) | per step | ratio to C-MPC | peak abs(u) | settling [s] | TV(u_1) "
              "| step median [ms] | step p99 [ms] | fallbacks | certificates OK | applied inputs certified "
@@ -263,13 +264,16 @@ def _definitions() -> list[str]:
 def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_dir: Path,
                   formats: tuple[str, ...] = ("png",)) -> Path:
     figs = figures(rows, out_dir, seeds[0], formats if "png" in formats else ("png", *formats))
-    by = {m: np.mean([r.cost for r in rows if r.method == m]) for m in METHODS if any(r.method == m for r in rows)}
+    by = {m: np.mean([r.cost for r in rows if r.method == m]) for m in COMPARE_METHODS
+          if any(r.method == m for r in rows)}
     tv = {m: np.mean([r.tv_u1 for r in rows if r.method == m]) for m in by}
     claims = []
     rd, c, d, l1 = Method.RD_LMPC, Method.C_MPC, Method.D_MPC, Method.L1
     if c in by:
         if rd in by:
             claims.append(f"- RD-LMPC / C-MPC = {by[rd] / by[c]:.4f} (paper: 6.21 / 6.17 = 1.0065).")
+        if RD_LMPC_PAPER in by:
+            claims.append(f"- RD-LMPC as published / C-MPC = {by[RD_LMPC_PAPER] / by[c]:.4f} (paper: 1.0065).")
         if d in by:
             claims.append(f"- D-MPC / C-MPC = {by[d] / by[c]:.4f} (paper: 6.67 / 6.17 = 1.081).")
     if rd in tv and l1 in tv:
@@ -346,9 +350,9 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
     bar = Progress(len(sizes) * len(methods), "run", enabled=progress)
     for n in sizes:
         for method in methods:
-            c = cfg.with_agents(n).replace(run={"method": method}) if not Method(method).centralized else None
+            c = variant_config(cfg.with_agents(n), method) if not base_method(method).centralized else None
             note = ""
-            if Method(method).centralized:
+            if base_method(method).centralized:
                 if not central_ok:
                     continue
                 try:

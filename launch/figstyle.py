@@ -11,17 +11,20 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 from ..agents.methods import Method
+from .variants import RD_LMPC_PAPER
 
 #: Figure formats :func:`save` writes (matplotlib's own backends: no extra dependency).
 FORMATS = ("png", "svg", "pdf")
 #: Raster resolution of PNGs [dots per inch]; vector formats ignore it.
 PNG_DPI = 110
 
-LABELS = {Method.RD_LMPC: "RD-LMPC", Method.C_MPC: "C-MPC", Method.D_MPC: "D-MPC", Method.L1: "L1 adaptive"}
+LABELS = {Method.RD_LMPC: "RD-LMPC", Method.C_MPC: "C-MPC", Method.D_MPC: "D-MPC", Method.L1: "L1 adaptive",
+          RD_LMPC_PAPER: "RD-LMPC (paper)"}
 #: One colour per method in every figure (matplotlib's tab10, colour-blind-safe order).
-COLOURS = {Method.RD_LMPC: "tab:blue", Method.C_MPC: "tab:orange", Method.D_MPC: "tab:green", Method.L1: "tab:red"}
+COLOURS = {Method.RD_LMPC: "tab:blue", Method.C_MPC: "tab:orange", Method.D_MPC: "tab:green", Method.L1: "tab:red",
+           RD_LMPC_PAPER: "tab:purple"}
 #: Line style per method where colour is taken by the agent (the overview).
-STYLES = {Method.RD_LMPC: "-", Method.C_MPC: ":", Method.D_MPC: "--", Method.L1: "-."}
+STYLES = {Method.RD_LMPC: "-", Method.C_MPC: ":", Method.D_MPC: "--", Method.L1: "-.", RD_LMPC_PAPER: ".-"}
 BOUND_STYLE = {"color": "0.35", "ls": "--", "lw": 0.9}  #: the input bounds +-u_max
 ESTIMATE_STYLE = {"ls": "--", "lw": 1.0}  #: an estimate drawn over its true value
 
