@@ -25,7 +25,8 @@ A run **fails** when (the names in the tables):
 * ``error``: the run raised (a refused config, a solver error): its message.
 
 Methods (``--methods``, default all): ``rd-lmpc``, ``rd-lmpc-paper`` (:mod:`~rdlmpc.launch.variants`),
-``c-mpc`` (skipped with a note where its vertex count exceeds ``c_mpc.max_vertices``), ``d-mpc``, ``l1``.
+``c-mpc`` (skipped with a note where the whole system has more vertices than ``--central-vertices``, default
+``CENTRAL_VERTICES``, or ``c_mpc.max_vertices``: one step of the platoon's 16 takes seconds), ``d-mpc``, ``l1``.
 Runs use the in-process reference loop (:func:`~rdlmpc.agents.reference.simulate`, as ``rdlmpc simulate``);
 ``--runtime`` runs each through the real processes instead. The verdicts are computed here from the run's
 states, inputs and certificates (:func:`outcome_of`). Deterministic per seed; a solver's own output on
@@ -70,6 +71,8 @@ CONTAINMENT_RISK = 1e-3
 MARGIN_TOL = 1e-9
 #: Relative tolerance of the input bound and of ``x' Q^-1 x <= 1`` (rounding, replay's ``INSIDE_TOL``) [-].
 BOUND_TOL = 1e-9
+#: C-MPC is run where the whole system has at most this many vertices (``--central-vertices``).
+CENTRAL_VERTICES = 8
 
 
 @dataclass(frozen=True)
@@ -295,10 +298,12 @@ def _stderr_to(path: Path) -> Iterator[Callable[[], int]]:
 
 
 def run_one(cfg: RunConfig, method: str, spread: float, variation: Variation, seed: int, out: Path,
-            runtime: bool = False) -> Outcome:
+            runtime: bool = False, central_vertices: int = CENTRAL_VERTICES) -> Outcome:
     """One run, never raising for a failure of the method: an error is a data point."""
     key = dict(method=method, variation=variation.label, spread=spread, seed=seed)
     base = base_method(method)
+    if base.centralized:
+        cfg = cfg.replace(c_mpc={"max_vertices": min(cfg.c_mpc.max_vertices, central_vertices)})
     try:
         c = stressed_config(cfg, method, spread, variation, seed)
     except ConfigError as exc:
@@ -370,7 +375,7 @@ class Study:
 
 def run_study(cfgs: dict[str, RunConfig], methods: tuple[str, ...], spreads: tuple[float, ...],
               variations: tuple[Variation, ...], seeds: tuple[int, ...], out: Path, runtime: bool = False,
-              keep_going: bool = False, progress: bool = True) -> Study:
+              keep_going: bool = False, progress: bool = True, central_vertices: int = CENTRAL_VERTICES) -> Study:
     """The sweep of every method on every preset (module docstring); a line per run on stdout."""
     by_label = {v.label: v for v in variations}
     study = Study(tuple(spreads), tuple(by_label), next(iter(cfgs.values())).run.duration, tuple(seeds))
@@ -382,7 +387,7 @@ def run_study(cfgs: dict[str, RunConfig], methods: tuple[str, ...], spreads: tup
                 outcomes = []
                 for seed in seeds:
                     t0 = time.perf_counter()
-                    o = run_one(cfg, method, s, by_label[v], seed, out / "stress", runtime)
+                    o = run_one(cfg, method, s, by_label[v], seed, out / "stress", runtime, central_vertices)
                     outcomes.append(o)
                     if progress:
                         what = o.note or "; ".join(o.failures) or "held"
@@ -483,14 +488,33 @@ def write_study(study: Study, out: Path, command: str) -> Path:
             f"{study.duration:g} s per run, seeds {', '.join(map(str, study.seeds))}; spreads "
             f"{', '.join(f'{s:g}' for s in study.spreads)}; λ(t) {', '.join(study.variations)} (slowest first).", "",
             stress_table(study), "", cost_table(study), "", "![cost against spread](stress.png)", ""]
-    (out / "stress.json").write_text(json.dumps(
-        {name: {m: [{"variation": lv.variation, "spread": lv.spread, "held": lv.held,
-                     "outcomes": [{**asdict(o), "failures": list(o.failures)} for o in lv.outcomes]} for lv in lvs]
-                for m, lvs in bm.items()} for name, bm in study.levels.items()}, indent=1, default=str))
+    meta = {"spreads": study.spreads, "variations": study.variations, "duration": study.duration,
+            "seeds": study.seeds, "command": command}
+    levels = {name: {m: [{"variation": lv.variation, "spread": lv.spread, "held": lv.held,
+                          "outcomes": [{**asdict(o), "failures": list(o.failures)} for o in lv.outcomes]} for lv in lvs]
+                     for m, lvs in bm.items()} for name, bm in study.levels.items()}
+    (out / "stress.json").write_text(json.dumps({"study": meta, "levels": levels}, indent=1))
     stress_figure(study, out / "stress.png")
     path = out / "stress.md"
     path.write_text("\n".join(text))
     return path
+
+
+def load_study(paths: list[Path]) -> Study:
+    """The studies written as ``stress.json`` (:func:`write_study`) back in one (e.g. presets run apart)."""
+    study: Study | None = None
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        meta, levels = data["study"], data["levels"]
+        if study is None:
+            study = Study(tuple(meta["spreads"]), tuple(meta["variations"]), meta["duration"], tuple(meta["seeds"]))
+        for name, by_method in levels.items():
+            study.levels[name] = {m: [Level(lv["variation"], lv["spread"], tuple(
+                Outcome(**{k: v for k, v in o.items() if k != "failures"}) for o in lv["outcomes"]))
+                for lv in lvs] for m, lvs in by_method.items()}
+    if study is None:
+        raise ConfigError("load_study: no stress.json given")
+    return study
 
 
 # -- the command line ---------------------------------------------------------------------------------------------
@@ -505,6 +529,8 @@ def add_options(c: argparse.ArgumentParser) -> None:
                    help="--stress: lambda(t) kinds and holds [ticks], slowest first "
                         "(default random:20 random:5 random:1 switching:1)")
     c.add_argument("--keep-going", action="store_true", help="--stress: every spread, not only up to the first failure")
+    c.add_argument("--central-vertices", type=int, default=CENTRAL_VERTICES, metavar="V",
+                   help=f"--stress: C-MPC where the whole system has at most V vertices (default {CENTRAL_VERTICES})")
     c.add_argument("--runtime", action="store_true",
                    help="--stress: each run through the real processes (default: the in-process reference loop)")
 
@@ -524,7 +550,8 @@ def command(args: argparse.Namespace, config: Callable[[argparse.Namespace], Run
     out = output_dir(args.out, "--out")
     methods = tuple(m for m in COMPARE_METHODS if m in args.methods)
     study = run_study(cfgs, methods, tuple(sorted(set(args.spreads))), variations, tuple(range(args.seeds)), out,
-                      runtime=args.runtime, keep_going=args.keep_going, progress=not args.quiet)
+                      runtime=args.runtime, keep_going=args.keep_going, progress=not args.quiet,
+                      central_vertices=args.central_vertices)
     print(stress_table(study))
     print(f"wrote {write_study(study, out, _command_line(args, list(cfgs), methods, study))}")
     return 0
@@ -536,9 +563,10 @@ def _command_line(args: argparse.Namespace, presets: list[str], methods: tuple[s
     return (f"rdlmpc compare {src}{' --stress' if args.config else ''} --seeds {len(study.seeds)} --duration "
             f"{study.duration:g} --methods {' '.join(methods)} --spreads {' '.join(f'{s:g}' for s in study.spreads)} "
             f"--variations {' '.join(args.variations)}{' --keep-going' if args.keep_going else ''}"
-            f"{' --runtime' if args.runtime else ''} --out {args.out}")
+            f"{' --runtime' if args.runtime else ''} --central-vertices {args.central_vertices} --out {args.out}")
 
 
-__all__ = ["COMPARE_METHODS", "DEFAULT_SPREADS", "DEFAULT_VARIATIONS", "Level", "Outcome", "RD_LMPC_PAPER", "Study", "Variation",
-           "Verdict", "add_options", "allowed_outside", "command", "failures_of", "outcome_of", "run_one",
+__all__ = ["CENTRAL_VERTICES", "COMPARE_METHODS", "DEFAULT_SPREADS", "DEFAULT_VARIATIONS", "Level", "Outcome",
+           "RD_LMPC_PAPER", "Study", "Variation",
+           "Verdict", "add_options", "allowed_outside", "command", "failures_of", "load_study", "outcome_of", "run_one",
            "run_study", "stressed_config", "stress_table", "sweep", "verdict", "write_study"]

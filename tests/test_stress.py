@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.base import LMICertificate
-from rdlmpc.launch.stress import (Level, Outcome, Variation, allowed_outside, failures_of, stressed_config, sweep,
-                                  verdict, _certified)
+from rdlmpc.launch.stress import (Level, Outcome, Variation, allowed_outside, failures_of, load_study, stress_table,
+                                  stressed_config, sweep, verdict, _certified)
 from rdlmpc.launch.variants import RD_LMPC_PAPER
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.stress import widen
@@ -236,7 +236,7 @@ def test_compare_stress_on_the_fast_preset_writes_the_table_the_runs_and_the_fig
     for label in ("| fast | RD-LMPC |", "| fast | RD-LMPC (paper) |", "| fast | D-MPC |"):
         assert label in md
     assert "--stress fast" in md and "--spreads 1 2" in md  # the command that re-makes it
-    runs = json.loads((tmp_path / "stress.json").read_text())["fast"]
+    runs = json.loads((tmp_path / "stress.json").read_text())["levels"]["fast"]
     assert sorted(runs) == sorted(["rd-lmpc", RD_LMPC_PAPER, "d-mpc"])
     for levels in runs.values():
         assert [lv["spread"] for lv in levels] == [1.0, 2.0]
@@ -246,6 +246,8 @@ def test_compare_stress_on_the_fast_preset_writes_the_table_the_runs_and_the_fig
             assert lv["held"] == (not o["failures"])
     assert runs["rd-lmpc"][0]["outcomes"][0]["claims"] == 3 * 10  # 3 links x 10 ticks
     assert (tmp_path / "stress.png").stat().st_size > 0
+    again = load_study([tmp_path / "stress.json"])  # read back, the same table
+    assert stress_table(again) in md
 
 
 def test_a_bad_stress_option_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
