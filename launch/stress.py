@@ -459,8 +459,8 @@ def stress_figure(study: Study, path: Path) -> list[Path]:
 
     presets = list(study.levels)
     with fs.style() as plt:
-        fig, axes = plt.subplots(len(presets), len(study.variations), figsize=(3.6 * len(study.variations),
-                                 2.9 * len(presets)), squeeze=False)
+        fig, axes = plt.subplots(len(presets), len(study.variations), squeeze=False,
+                                 figsize=(max(3.6 * len(study.variations), 6.0), 2.9 * len(presets) + 0.6))
         for r, name in enumerate(presets):
             for col, v in enumerate(study.variations):
                 ax = axes[r][col]
@@ -475,10 +475,13 @@ def stress_figure(study: Study, path: Path) -> list[Path]:
                     bad = [(a, b) for a, b, lv in zip(s, c, pts) if not lv.held]
                     if bad:
                         ax.loglog(*zip(*bad), "x", ms=9, mew=2, color=fs.COLOURS[method])
+                ax.set_xscale("log", base=2)
+                ax.set_xticks(study.spreads, [f"{s:g}" for s in study.spreads])
+                ax.minorticks_off()
                 ax.set_title(f"{name}, λ(t) {v}")
                 ax.set_xlabel("spread factor s [-]")
                 ax.set_ylabel("cost J [-]")
-        fig.suptitle("Cost against the uncertainty's spread (x: the first level not held)")
+        fig.suptitle("Cost against the spread (x: not held)")
         fs.finish(fig, [ax for row in axes for ax in row])
         return fs.save(fig, path.with_suffix(""), ("png",))
 
