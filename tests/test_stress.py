@@ -258,3 +258,19 @@ def test_a_bad_stress_option_is_one_line(tmp_path: Path, capsys: pytest.CaptureF
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and err[0].startswith(f"rdlmpc: error: {text}:"), err
     assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_the_paper_variant_is_a_named_compare_method_beside_the_default() -> None:
+    """``rd-lmpc-paper`` runs RD-LMPC with the QP's input uncertified and no estimation error in the certificate;
+    every other setting as the config's, and its row right after RD-LMPC's."""
+    from rdlmpc.launch.figstyle import COLOURS, LABELS, STYLES
+    from rdlmpc.launch.variants import COMPARE_METHODS, base_method, variant_config
+
+    assert COMPARE_METHODS[:2] == ("rd-lmpc", RD_LMPC_PAPER) and set(COMPARE_METHODS) >= {"c-mpc", "d-mpc", "l1"}
+    cfg = preset("platoon")
+    c = variant_config(cfg, RD_LMPC_PAPER)
+    assert c.run.method == "rd-lmpc" and base_method(RD_LMPC_PAPER) == "rd-lmpc"
+    assert (c.rd_lmpc.certify_input, c.rd_lmpc.confidence) == ("off", 0.0)
+    assert c.rd_lmpc.alpha_search == cfg.rd_lmpc.alpha_search and c.system_spec == cfg.system_spec
+    assert variant_config(cfg, "d-mpc").run.method == "d-mpc" and variant_config(cfg, "d-mpc").rd_lmpc == cfg.rd_lmpc
+    assert all(m in LABELS and m in COLOURS and m in STYLES for m in COMPARE_METHODS)
