@@ -156,7 +156,12 @@ def failures_of(o: Outcome) -> tuple[str, ...]:
 
 # -- the verdicts of one reference-loop run (small on purpose: replaced by the run result's own when it has them)
 def outcome_of(tr, method: str, variation: str, spread: float, seed: int, confidence: float) -> Outcome:
-    """The :class:`Outcome` of a :class:`~rdlmpc.agents.reference.Trajectory` (module docstring's definitions)."""
+    """The :class:`Outcome` of a :class:`~rdlmpc.agents.reference.Trajectory` (module docstring's definitions).
+
+    Counted here from the trajectory; a result that carries its own counts (a run verdict) can feed
+    :class:`Outcome` instead. The study's rules differ from a run verdict's where the study asks more: the
+    interaction bound is tested too, the paper's variant is judged on its LMI solutions only (its input is
+    uncertified by design), and the regulation has a final-window rule besides the divergence."""
     system = tr.system
     n = np.linalg.norm(tr.x, axis=1)
     scale = n[0] if n[0] > 0 else 1.0  # a system starting at the origin: absolute norms
