@@ -44,6 +44,14 @@ class Method(StrEnum):
         return self is Method.RD_LMPC
 
 
+def certifies_inputs(method: Method, rd_lmpc: RDLMPCParams) -> bool:
+    """Whether the run promises that every applied input is certified, which the verdict then holds it to:
+    C-MPC (its law is the LMI's), RD-LMPC unless its applied input is left unchecked
+    (``rd_lmpc.certify_input = "off"``: the paper's method as published, ``rd-lmpc-paper``, which makes no such
+    claim; its certificates are still published and counted)."""
+    return method.certified and not (method.link_certificates and rd_lmpc.certify_input == "off")
+
+
 METHODS = tuple(m.value for m in Method)
 DISTRIBUTED = tuple(m.value for m in Method if not m.centralized)
 

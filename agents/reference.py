@@ -18,7 +18,8 @@ from ..plant.system import Array, System, discretise
 from .base import LMICertificate
 from .build import central_agent, link_agent
 from .compiled import ProblemCache
-from .methods import MethodParams, check_method, iterations_of
+from .rdlmpc_params import RDLMPCParams
+from .methods import MethodParams, certifies_inputs, check_method, iterations_of
 from .verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, inside_set, judge
 
 
@@ -119,11 +120,11 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
     return Trajectory(system=system, t=np.arange(T + 1) * scenario.Ts, x=x, u=u_hist,
                       weights=plant.disturbances.weights[:T], y=y_hist, certificates=certs, solve_time=times,
                       step_time=steps, verdict=judge(count_run(system, x, u_hist, certs, method,
-                                                               params.rd_lmpc.confidence, decide_every)))
+                                                               params.rd_lmpc, decide_every)))
 
 
 def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificate | None]], method,
-              confidence: float, decide_every: int = 1) -> RunCounts:
+              rd_lmpc: RDLMPCParams, decide_every: int = 1) -> RunCounts:
     """The reference loop's :class:`~rdlmpc.agents.verdict.RunCounts`, by the rules the replay of a recording
     applies (docs/reliability.md, "Control failures"): every link-tick's applied input counted, certified when
     the link decided at the tick (not ``scheduled``) and its certificate certifies it
@@ -131,7 +132,8 @@ def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificat
     the true ``x_i(k)`` against each certificate with gains (RD-LMPC); the whole state's norm."""
     method = check_method(method)
     T, N = len(u), system.n_agents
-    c = RunCounts(certifies=method.certified, confidence=confidence if method.link_certificates else 0.0)
+    c = RunCounts(certifies=certifies_inputs(method, rd_lmpc),
+                  confidence=rd_lmpc.confidence if method.link_certificates else 0.0)
     for k in range(T):
         for i in range(N):
             c.applied += 1

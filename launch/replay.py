@@ -23,6 +23,7 @@ from ..agents.base import CERTIFIED_STATUSES
 from ..agents.certify import input_margin
 from ..agents.lmi import _stack, lmi_blocks
 from ..agents.lmi import sqrtm_psd
+from ..agents.methods import certifies_inputs
 from ..agents.verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, judge
 from .containment import containment_lines, tally_containment
 from ..plant.policy import decides_at
@@ -130,7 +131,7 @@ class Summary:
         """Whether the recorded run kept its promises, judged from the file alone (:func:`~rdlmpc.agents.verdict.judge`)."""
         method = self.config.run.method
         return judge(RunCounts(applied=self.inputs_applied, certified=self.inputs_certified,
-                               uncertified=dict(self.uncertified), certifies=method.certified,
+                               uncertified=dict(self.uncertified), certifies=certifies_inputs(method, self.config.rd_lmpc),
                                inside=self.inside, inside_total=self.inside_total,
                                confidence=self.config.rd_lmpc.confidence if method.link_certificates else 0.0,
                                x0_norm=self.x0_norm, peak_norm=self.peak_norm))

@@ -344,3 +344,22 @@ def test_replay_counts_every_applied_input_as_the_reference_loop_does(tmp_path) 
     assert (s.inputs_applied, s.scheduled_inputs) == (60, 30)
     assert format_applied(s).startswith("applied inputs certified: 30/60 (")
     assert s.verdict.line() == judge(ref).line()
+
+
+def test_the_paper_method_as_published_claims_no_certified_input_so_its_uncertified_inputs_are_no_failure() -> None:
+    """``certify_input = "off"`` (``rd-lmpc-paper``) makes no claim for its applied input: the verdict counts its
+    inputs but does not fail the run on them; the certified default is held to every input."""
+    from rdlmpc.agents.methods import Method, certifies_inputs
+    from rdlmpc.agents.rdlmpc_params import RDLMPCParams
+    from rdlmpc.launch.api import load_config, simulate
+
+    assert certifies_inputs(Method.RD_LMPC, RDLMPCParams()) and certifies_inputs(Method.C_MPC, RDLMPCParams())
+    assert not certifies_inputs(Method.RD_LMPC, RDLMPCParams(certify_input="off", confidence=0.0))
+    assert not certifies_inputs(Method.D_MPC, RDLMPCParams())
+    cfg = load_config(preset="paper")
+    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, duration=2.0),
+                              rd_lmpc=dataclasses.replace(cfg.rd_lmpc, certify_input="off", confidence=0.0))
+    tr = simulate(cfg)
+    counts = tr.verdict.counts
+    assert counts.applied == 60 and counts.certified < counts.applied  # the unchecked QP input misses (*) here
+    assert not counts.certifies and tr.verdict.ok
