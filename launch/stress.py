@@ -117,6 +117,7 @@ class Outcome:
     solver_panics: int = 0
     error: str = ""
     note: str = ""  # a run not made (C-MPC past its vertex count): neither held nor failed
+    refused: str = ""  # refused before the run (admission.preflight): the level is not held, and says why
 
     @property
     def failures(self) -> tuple[str, ...]:
@@ -136,6 +137,8 @@ def failures_of(o: Outcome) -> tuple[str, ...]:
     """Why ``o`` failed (module docstring), each ``kind: detail``; empty when it held (or was not run)."""
     if o.note:
         return ()
+    if o.refused:
+        return (f"refused: {o.refused}",)
     if o.error:
         return (f"error: {o.error}",)
     out = []
@@ -324,9 +327,16 @@ def run_one(cfg: RunConfig, method: str, spread: float, variation: Variation, se
             else:
                 from ..agents.reference import simulate
                 from ..protocol.problemcache import DiskProblemCache, cache_dir
+                from .admission import Refused, preflight
 
-                # as `rdlmpc simulate`: compiled problems shared with other processes (the result is the same)
-                tr = simulate(c.scenario, base.value, c.method_params, problems=DiskProblemCache(cache_dir()))
+                # as `rdlmpc simulate`: refused first where the config's checks fail (run.preflight), compiled
+                # problems shared with other processes (the result is the same)
+                cache = DiskProblemCache(cache_dir())
+                try:
+                    preflight(c, cache)
+                except Refused as exc:
+                    return dataclasses.replace(Outcome(**key, refused=_refusal(exc)), solver_panics=panics())
+                tr = simulate(c.scenario, base.value, c.method_params, problems=cache)
                 o = outcome_of(tr, method, variation.label, spread, seed, confidence)
         except (KeyboardInterrupt, SystemExit):
             raise
@@ -334,6 +344,11 @@ def run_one(cfg: RunConfig, method: str, spread: float, variation: Variation, se
             o = Outcome(**key, error=f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
         n = panics()
     return dataclasses.replace(o, solver_panics=n)
+
+
+def _refusal(exc) -> str:
+    """A refusal's first reason (:class:`~rdlmpc.launch.admission.Refused`), short enough for a table cell."""
+    return exc.reasons[0].split(" (PBH")[0] if exc.reasons else str(exc)
 
 
 def _runtime_outcome(c: RunConfig, method: str, variation: str, spread: float, seed: int, out: Path,

@@ -274,3 +274,15 @@ def test_the_paper_variant_is_a_named_compare_method_beside_the_default() -> Non
     assert c.rd_lmpc.alpha_search == cfg.rd_lmpc.alpha_search and c.system_spec == cfg.system_spec
     assert variant_config(cfg, "d-mpc").run.method == "d-mpc" and variant_config(cfg, "d-mpc").rd_lmpc == cfg.rd_lmpc
     assert all(m in LABELS and m in COLOURS and m in STYLES for m in COMPARE_METHODS)
+
+
+def test_a_level_where_no_controller_can_exist_is_refused_before_the_run(tmp_path: Path) -> None:
+    """The chain at spread 5 (chain.uncertainty 1.0): at the vertex alpha = -1 the angle's rate gain is zero, a
+    unit mode no input reaches; every method is refused before it runs (the config's run.preflight), and the
+    outcome says so instead of a divergence."""
+    from rdlmpc.launch.stress import run_one
+    from rdlmpc.protocol.config import preset
+
+    o = run_one(preset("paper"), "d-mpc", 5.0, Variation.parse("switching:1"), 0, tmp_path)
+    assert o.refused.startswith("agent 'link0' at vertex 0 is not stabilisable")
+    assert failures_of(o) == (f"refused: {o.refused}",) and np.isnan(o.cost)
