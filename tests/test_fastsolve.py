@@ -166,9 +166,11 @@ def test_closed_loop_same_with_both_backends():
     sc = Scenario(duration=5)
     a = simulate(sc, "rd-lmpc", MethodParams(rd_lmpc=RDLMPCParams(backend="fast")))
     b = simulate(sc, "rd-lmpc", MethodParams(rd_lmpc=RDLMPCParams(backend="cvxpy")))
-    # measured: states 3.1e-6, inputs 3.1e-5, cost 1e-7 relative (module docstring); 30x room
+    # measured: states 3.1e-6, inputs 3.1e-5 (module docstring); 30x room. The cost, 1e-7 relative before the
+    # certified input's interval on the error ball and the kappa rule, is 2.2e-5 since (the solvers' 1e-8
+    # differences move the interval's ends): 1e-4, what the states' bound allows for a cost quadratic in them.
     assert np.max(np.abs(a.x - b.x)) <= 1e-4 and np.max(np.abs(a.u - b.u)) <= 1e-3
-    assert abs(a.cost() / b.cost() - 1.0) <= 1e-5
+    assert abs(a.cost() / b.cost() - 1.0) <= 1e-4
     assert [[c.status for c in r] for r in a.certificates] == [[c.status for c in r] for r in b.certificates]
 
 

@@ -122,7 +122,10 @@ def check_applied_inputs(out: Path, s) -> None:
         a, verts = system.agents[c.link], vertices_of(log, c.link)
         P, x, u = c.gamma * np.linalg.inv(np.array(c.Q)), np.array(c.x_hat), us[(c.link, c.k)]
         Z = rng.normal(size=(4000, c.K.shape[1]))
-        Z *= np.sqrt(c.beta) * rng.uniform(size=(4000, 1)) ** 0.25 / np.linalg.norm(Z, axis=1)[:, None]
+        # the ball the agent certified on (the certificate's `ball`): ||z - z_hat|| <= z_radius, or ||z||^2 <= beta
+        centre, radius = (np.array(c.z_hat), c.z_radius) if c.ball == "error" else (0.0, np.sqrt(c.beta))
+        Z *= radius * rng.uniform(size=(4000, 1)) ** 0.25 / np.linalg.norm(Z, axis=1)[:, None]
+        Z += centre
         for v in verts:
             xp = (v.A @ x + v.B @ u)[None, :] + Z @ v.D.T
             g = (np.einsum("ki,ij,kj->k", xp, P, xp) - x @ P @ x + x @ a.M @ x + u @ a.R @ u
