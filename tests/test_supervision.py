@@ -6,6 +6,7 @@ from __future__ import annotations
 import queue
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -209,7 +210,8 @@ def test_a_signal_stops_the_whole_comparison_not_just_its_run(tmp_path: Path, mo
                             reason="" if len(calls) == 1 else INTERRUPTED)
 
     monkeypatch.setattr(compare, "launch", fake_launch)
-    monkeypatch.setattr(compare, "metrics", lambda *a, **kw: None)
+    # a finished run that kept its promises (compare reads its verdict after each run)
+    monkeypatch.setattr(compare, "metrics", lambda *a, **kw: SimpleNamespace(failures=(), exit_code=0, failure_line=""))
     rc = cli.main(["compare", "--seeds", "3", "--methods", "d-mpc", "--out", str(tmp_path / "cmp"), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 1 and len(calls) == 2  # the interrupted second run is the last one
