@@ -435,3 +435,38 @@ def test_the_two_state_model_error_step_is_the_general_one():
         for fa, fb in zip(a, b):
             for u, v in zip(fa, fb):
                 np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12 * np.abs(v).max())
+
+
+def generated(seed: int, Ts: float = 0.1) -> Net:
+    """A system of :mod:`~rdlmpc.plant.generate` (masses, springs, lags, unstable modes, random graphs, sensors
+    and vertex counts) as a :class:`Net` of its discretised vertices: nobody tuned the filter for it."""
+    from rdlmpc.plant.generate import random_system
+    from rdlmpc.plant.system import discretise
+
+    system = random_system(seed)
+    d = discretise(system, Ts)
+    stack = lambda vs, f: np.array([getattr(v, f) for v in vs])  # noqa: E731
+    return Net([stack(vs, "A") for vs in d.vertices], [stack(vs, "B") for vs in d.vertices],
+               [stack(vs, "D") for vs in d.vertices], [vs[0].C for vs in d.vertices],
+               [tuple(vs[0].neighbours) for vs in d.vertices], [np.asarray(a.x0, dtype=float) for a in system.agents])
+
+
+@pytest.mark.parametrize("kind", ["switching", "random"])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_on_generated_systems_without_noise_the_true_error_is_inside_pi_at_every_step(seed, kind):
+    """The brute-force containment of the hand-built systems above, on generated ones (several agents,
+    directed graphs, 2-4 vertices, partial sensors): with noise off every true prior and filtered error lies in
+    its ``Ell(Pi)`` at every step, exactly (tolerance :data:`ROUND`). 60 ticks: the decentralised LQR of the test
+    loop need not stabilise a coupled unstable system, and the containment must hold either way."""
+    net = generated(seed)
+    seen = 0
+    for rows in run_filters(net, T=60, q=0.0, r=0.0, kind=kind, seed=5, x0_sd=0.0):
+        for e, e_prior, _, P_f, P_prior, xh in rows:
+            # the true error is a difference of two computed states: its round-off, ~eps |x| per operation, is
+            # allowed as a ball of radius ROUND max(1, |x|) added to Ell(Pi) (Ell(S) + ball(d) lies in
+            # Ell(2 S + 2 d^2 I)); it matters where Pi is still ~1e-35 (an agent at rest in its first ticks)
+            d2 = (ROUND * max(1.0, float(np.linalg.norm(xh)))) ** 2 * np.eye(len(e))
+            assert _in_ellipsoid(2 * P_prior + 2 * d2, e_prior), (seed, seen)
+            assert _in_ellipsoid(2 * P_f + 2 * d2, e), (seed, seen)
+            seen += 1
+    assert seen == 60 * len(net.A)
