@@ -52,9 +52,11 @@ import numpy as np
 
 from ..agents.base import CERTIFIED_STATUSES
 from ..agents.methods import Method
+from ..agents.verdict import INSIDE_TOL
 from ..plant.system import ConfigError
 from ..plant.stress import widen
 from ..protocol.config import GENERATORS, RunConfig, from_dict
+from .replay import MARGIN_TOL as REPLAY_MARGIN_TOL
 from .variants import COMPARE_METHODS, RD_LMPC_PAPER, base_method, variant_config
 
 DEFAULT_SPREADS = (1.0, 2.0, 4.0, 8.0, 16.0)
@@ -67,10 +69,10 @@ REGULATION_FRACTION = 0.5
 DIVERGENCE_FACTOR = 1e3
 #: Probability [-] that a controller meeting its stated confidence still fails the containment test.
 CONTAINMENT_RISK = 1e-3
-#: (*)'s margin accepted at the applied input, relative to ``gamma`` (replay's ``MARGIN_TOL``) [-].
-MARGIN_TOL = 1e-9
-#: Relative tolerance of the input bound and of ``x' Q^-1 x <= 1`` (rounding, replay's ``INSIDE_TOL``) [-].
-BOUND_TOL = 1e-9
+#: (*)'s margin accepted at the applied input, relative to ``gamma``: replay's tolerance [-].
+MARGIN_TOL = REPLAY_MARGIN_TOL
+#: Relative tolerance of the input bound and of ``x' Q^-1 x <= 1``: the verdict's (rounding) [-].
+BOUND_TOL = INSIDE_TOL
 #: C-MPC is run where the whole system has at most this many vertices (``--central-vertices``).
 CENTRAL_VERTICES = 8
 
