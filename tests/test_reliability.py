@@ -196,6 +196,17 @@ def test_every_decoder_rejects_10000_bad_payloads_with_protocol_errors_only() ->
 # 2. Crash-safe recording
 # ----------------------------------------------------------------------------------------------
 
+MIN_TICKS_ON_DISK = 40  # several chunks' worth: the recorder flushes at least once a second (10 ticks)
+
+
+def _ticks_on_disk(out: Path, snapshot: Path) -> int:
+    """How many plant ticks the complete chunks of the growing recording hold now."""
+    if not out.exists() or out.stat().st_size == 0:
+        return 0
+    snapshot.write_bytes(out.read_bytes())
+    return sum(1 for _ in read_run(str(snapshot)).of_type(PlantStats))
+
+
 @pytest.mark.timeout(150)
 def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: Path,
                                                                        zenoh_router: EmbeddedRouter,
@@ -203,13 +214,16 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
     cfg = preset("paper").replace(run={"duration": 300.0})
     out = tmp_path / "killed.mcap"
     killed_at: list[int] = []
+    on_disk: list[int] = []
 
     def kill_recorder() -> None:
         with zenoh.open(client_config([zenoh_router.endpoint])) as s:
             ticks, sub = stats_watcher(s, run_id)
-            # Past several flushes (at least once a second): complete chunks are on disk.
-            wait_until(lambda: len(ticks) >= 80 and out.exists() and out.stat().st_size > 50_000, 120,
+            # Killed once complete chunks with enough ticks are on disk, read from a copy of the growing
+            # file: how far the recorder lags the plant depends on the machine's load, not on the test.
+            wait_until(lambda: _ticks_on_disk(out, tmp_path / "snapshot.mcap") >= MIN_TICKS_ON_DISK, 120,
                        "ticks being recorded")
+            on_disk.append(_ticks_on_disk(out, tmp_path / "snapshot.mcap"))
             killed_at.append(ticks[-1].k)
             os.kill(_pid(out, "recorder"), signal.SIGKILL)
             sub.undeclare()
@@ -225,7 +239,8 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
     log = read_run(str(out))
     recovered = sorted(m.k for _, _, m in log.of_type(PlantStats))
     assert recovered == list(range(len(recovered)))  # a prefix of the run, nothing missing inside it
-    assert s.truncated and len(recovered) >= 40
+    # the file only grows, so whatever complete chunks held before the kill is recovered after it
+    assert s.truncated and len(recovered) >= on_disk[0] >= MIN_TICKS_ON_DISK
     print(f"recorder killed at tick {killed_at[0]}; the plant ran {res.ticks} ticks; recovered "
           f"{len(recovered)} ticks, {s.lost_bytes} bytes after the last complete record lost")
     assert len(recovered) <= res.ticks
