@@ -21,7 +21,8 @@ import pstats
 import tempfile
 from pathlib import Path
 
-from rdlmpc.launch.run import launch, new_run_id
+from rdlmpc.launch.plan import new_run_id
+from rdlmpc.launch.run import launch
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.profiling import PROFILE_ENV
 

@@ -51,7 +51,7 @@ from _netns import Procs, free_subnet, network_namespaces, start_router, unavail
 from runtime import CpuSampler  # noqa: E402
 
 from rdlmpc.launch.replay import summarise  # noqa: E402
-from rdlmpc.launch.run import node_env  # noqa: E402
+from rdlmpc.launch.plan import node_env  # noqa: E402
 from rdlmpc.protocol.config import preset  # noqa: E402
 from rdlmpc.protocol.keys import alive_all  # noqa: E402
 from rdlmpc.protocol.zenohcfg import LivelinessWatcher, client_config  # noqa: E402

@@ -60,7 +60,8 @@ from rdlmpc.protocol import zenohcfg
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import PlantStats
 from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
-from rdlmpc.launch.run import launch, new_run_id, node_env
+from rdlmpc.launch.plan import new_run_id, node_env
+from rdlmpc.launch.run import launch
 from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher, client_config
 
 #: runtime.py also runs under an older checkout (benchmarks/ab_runtime.py), which may not have the switch

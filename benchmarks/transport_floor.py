@@ -63,7 +63,7 @@ import numpy as np
 import zenoh
 
 from rdlmpc.agents.node import TickState
-from rdlmpc.launch.run import new_run_id, node_env
+from rdlmpc.launch.plan import new_run_id, node_env
 from rdlmpc.protocol import transport as transport_mod
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import link_key

@@ -79,7 +79,8 @@ def test_cost_weights_are_the_systems() -> None:
 
 def test_cli_agents_option_scales_the_chain() -> None:
     # `rdlmpc run --agents 8` on the default (paper) config, parsed as the CLI does, no process started
-    from rdlmpc.launch.cli import _config, parser
+    from rdlmpc.launch.inputs import config_from_args as _config
+    from rdlmpc.launch.parser import parser
 
     cfg = _config(parser().parse_args(["run", "--agents", "8", "--duration", "1"]))
     assert cfg == preset("paper").replace(chain={"n_links": 8}, run={"duration": 1.0})

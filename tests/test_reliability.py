@@ -467,7 +467,7 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
 # ----------------------------------------------------------------------------------------------
 
 #: What the launcher may publish in a run that otherwise went well: a peer it saw go stale on a
-#: loaded machine, and come back (launch/run.py ``_peer_changes``); never a restart or a death.
+#: loaded machine, and come back (launch/phases.py ``_peer_changes``); never a restart or a death.
 LAUNCHER_INCIDENTS = frozenset({"heartbeat_stale", "liveliness_lost", "up"})
 
 

@@ -1,4 +1,4 @@
-"""The launcher's phases and verdicts (``launch/run.py``), each without Zenoh or processes: stand-ins
+"""The launcher's phases and verdicts (``launch/phases.py``), each without Zenoh or processes: stand-ins
 for the supervisor, the liveliness watcher and the stop flag."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from types import SimpleNamespace
 import pytest
 
 from rdlmpc.launch.progress import Progress
-from rdlmpc.launch.run import (Death, LaunchPlan, LaunchResult, _dead, _Feed, _Phases, deaths_at_shutdown,
-                               verdict)
+from rdlmpc.launch.phases import Death, Feed, LaunchResult, Phases, collect_exits, deaths_at_shutdown, verdict
+from rdlmpc.launch.plan import LaunchPlan
 from rdlmpc.launch.supervisor import ChildReport, ExitEvent, ProcessSpec
 from rdlmpc.protocol.messages import PlantStats, RunEvent
 
@@ -76,10 +76,10 @@ def plan() -> LaunchPlan:
                       expected=frozenset({"recorder", "plant", "agent-0"}))
 
 
-def phases(sup, alive, stop, ready_timeout: float = 60.0) -> tuple[_Phases, list[tuple[str, str]]]:
+def phases(sup, alive, stop, ready_timeout: float = 60.0) -> tuple[Phases, list[tuple[str, str]]]:
     said: list[tuple[str, str]] = []
     res = LaunchResult(completed=False, run=RUN, out=Path("o.mcap"))
-    return _Phases(plan(), res, sup, alive, stop, lambda e, d: said.append((e, d)), False, ready_timeout), said
+    return Phases(plan(), res, sup, alive, stop, lambda e, d: said.append((e, d)), False, ready_timeout), said
 
 
 def test_the_recorder_and_the_live_view_start_first_and_the_others_once_its_token_is_up() -> None:
@@ -115,10 +115,10 @@ def test_a_restart_is_published_and_a_required_death_ends_the_run() -> None:
     viewer = ExitEvent(name="live", pid=9, returncode=1, required=False, restarted=False, restarts=0)
     sup = FakeSup([restarted, viewer])
     ph, said = phases(sup, FakeAlive(), FakeStop())
-    assert not _dead(sup, ph.res, ph.publish)
+    assert not collect_exits(sup, ph.res, ph.publish)
     assert ph.res.restarted == ["agent-0 (pid 7): killed by SIGKILL, restarted (1)"]
     sup.exits = [died]
-    assert _dead(sup, ph.res, ph.publish)
+    assert collect_exits(sup, ph.res, ph.publish)
     assert ph.res.died == [Death("plant", "plant (pid 8): exit 3")]
     assert [e for e, _ in said] == ["restarted", "died"]
 
@@ -186,7 +186,7 @@ def test_the_feed_keeps_the_stats_and_only_the_recorders_failure() -> None:
         def __init__(self, data: bytes) -> None:
             self.payload = type("P", (), {"to_bytes": lambda _self: data})()
 
-    feed = _Feed(RUN)
+    feed = Feed(RUN)
     feed.on_stats(Sample(b"\x00garbage"))
     feed.on_stats(Sample(PlantStats(run=RUN, k=0, u_applied=[0.0], held=[], zeroed=[], planned=[],
                                     deadline_misses_total=0, tick_wall=0.0, stage_cost=0.0).encode()))
@@ -200,7 +200,7 @@ def test_a_signal_stops_the_whole_comparison_not_just_its_run(tmp_path: Path, mo
     ``interrupted`` and the comparison stops there with one line, exit 1, instead of going on with
     the next run (what it did before). ``launch`` is a stand-in: no process is started."""
     from rdlmpc.launch import cli, compare
-    from rdlmpc.launch.run import INTERRUPTED
+    from rdlmpc.launch.phases import INTERRUPTED
 
     calls: list[Path] = []
 
@@ -220,10 +220,10 @@ def test_a_signal_stops_the_whole_comparison_not_just_its_run(tmp_path: Path, mo
 
 
 def test_a_run_the_machine_cannot_keep_lowers_every_controller_alike_and_nothing_else(tmp_path) -> None:
-    """Admission's answer to a short CPU (launch/run.py ``yielding_controllers``): every agent's process gets
+    """Admission's answer to a short CPU (launch/plan.py ``yielding_controllers``): every agent's process gets
     the same niceness in its environment, the plant (the run's clock) and the recorder none."""
     from rdlmpc.agents.node import NICENESS_ENV, REALTIME_NICENESS
-    from rdlmpc.launch.run import describe, yielding_controllers
+    from rdlmpc.launch.plan import describe, yielding_controllers
     from rdlmpc.protocol.config import preset as named
 
     cfg = named("paper")

@@ -1,0 +1,215 @@
+"""The ``rdlmpc`` command line, declared in one place: every subcommand and its options.
+
+Options that several commands share are declared once, by one helper each (as zenoh-python's
+examples share ``common.add_config_arguments``): :func:`add_router_options` (``--connect``,
+``--zenoh-config``) and :func:`add_config_options` (``--config``, ``--preset``, ``--agents``).
+What each command does with its options is in :mod:`~rdlmpc.launch.commands` and
+:mod:`~rdlmpc.launch.node_cmd`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..protocol.config import METHODS, MODES, PRESETS
+from .inputs import EXIT_USAGE
+from .stress import COMPARE_METHODS, add_options as add_stress_options
+from .views import add_parser as add_views_parser
+
+#: What ``replay --plot --format`` and ``replay --export`` write.
+FIGURE_FORMATS = ("png", "svg", "pdf")
+#: ``parquet`` needs pyarrow (170 MB installed): an optional extra, ``rdlmpc[parquet]``, checked before
+#: anything is read (:func:`~rdlmpc.launch.export.parquet_module`).
+EXPORT_FORMATS = ("csv", "parquet")
+#: The live view's defaults (``launch.live``): Foxglove's own default port, and this machine only
+#: (``--live-host`` to show it on a LAN).
+LIVE_PORT = 8765
+LIVE_HOST = "127.0.0.1"
+#: The node commands, each one node (or, ``agents``, several links' agents) alone against a router.
+NODE_COMMANDS = {"agent": "one link's agent", "agents": "several links' agents in one process",
+                 "plant": "the plant", "central": "the C-MPC controller", "record": "the MCAP recorder",
+                 "live": "the live view (Foxglove WebSocket)"}
+#: ``rdlmpc router``'s default port, Zenoh's own.
+ROUTER_PORT = 7447
+#: ``compare --scale``'s default sizes N.
+SCALE_SIZES = (3, 6, 12, 24, 48)
+
+
+class _ExportAction(argparse.Action):
+    """``--export FORMAT DIR`` with FORMAT checked like a ``choices`` option."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        fmt, _ = values
+        if fmt not in EXPORT_FORMATS:
+            parser.error(f"argument --export: invalid choice: {fmt!r} (choose from "
+                         f"{', '.join(repr(f) for f in EXPORT_FORMATS)})")
+        setattr(namespace, self.dest, tuple(values))
+
+
+def port_number(text: str) -> int:
+    """A TCP port 1..65535 (argparse type: a bad one is argparse's one-line error)."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 1..65535, got {text!r}") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 1..65535, got {port}")
+    return port
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a usage error as one line (argparse prints the whole usage block first)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def add_router_options(p: argparse.ArgumentParser, connect: str | None, *, required: bool = False,
+                       several: bool = False, zenoh_config: str = "Zenoh JSON5 config file (TLS, access control)"
+                       ) -> None:
+    """``--connect`` (help ``connect``; none if None) and ``--zenoh-config``: how a command reaches a router.
+    ``several``: one Zenoh config per agent of a host process (``rdlmpc agents``)."""
+    if connect is not None:
+        p.add_argument("--connect", required=required, help=connect)
+    p.add_argument("--zenoh-config", nargs="+" if several else None, help=zenoh_config)
+
+
+def add_config_options(p: argparse.ArgumentParser, *, agents: bool = True) -> None:
+    """``--config`` or ``--preset`` (read by :func:`~rdlmpc.launch.inputs.config_from_args`), and ``--agents``."""
+    p.add_argument("--config", help="TOML config file")
+    p.add_argument("--preset", default=None, help=f"named preset, one of {', '.join(PRESETS)} (default: paper); "
+                                                  "not with --config")
+    if agents:
+        p.add_argument("--agents", type=int, help="number of agents N (scales the preset's generator)")
+
+
+def parser() -> argparse.ArgumentParser:
+    """The whole command line: one statement per option, read top to bottom as the CLI's reference."""
+    ap = _Parser(prog="rdlmpc", description="Robust distributed Lasso-MPC over Zenoh")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    _run(sub)
+    s = sub.add_parser("simulate", help="the in-process reference loop (no network)")
+    add_config_options(s)
+    s.add_argument("--method", choices=METHODS)
+    s.add_argument("--duration", type=float)
+    s.add_argument("--seed", type=int)
+    _nodes(sub)
+    _compare(sub)
+    _setup(sub)
+    _replay(sub)
+    add_views_parser(sub)
+    return ap
+
+
+def _run(sub) -> None:
+    r = sub.add_parser("run", help="a real multi-process run over Zenoh, recorded to MCAP")
+    add_config_options(r)
+    r.add_argument("--method", choices=METHODS)
+    r.add_argument("--duration", type=float, help="simulated seconds")
+    r.add_argument("--mode", choices=MODES)
+    r.add_argument("--seed", type=int)
+    r.add_argument("--out", default="runs/run.mcap", help="MCAP file to write (default runs/run.mcap)")
+    r.add_argument("--overwrite", action="store_true", help="replace --out if it exists (default: refuse)")
+    add_router_options(r, "use this Zenoh router instead of the embedded one")
+    r.add_argument("--deploy", metavar="DIR",
+                   help="with --connect: the folder `rdlmpc deploy` wrote; each node logs in with its own "
+                        "DIR/<node>.json5")
+    r.add_argument("--strict-realtime", action="store_true",
+                   help="refuse a real-time run that this machine cannot keep up with (default: a warning)")
+    r.add_argument("--insecure", action="store_true",
+                   help="no authentication or access control on the embedded router (anybody who reaches it can "
+                        "steer the run); default: per-run credentials and an ACL")
+    r.add_argument("--live", nargs="?", type=port_number, const=LIVE_PORT, metavar="PORT",
+                   help=f"serve the run's channels live over the Foxglove WebSocket protocol on PORT (default "
+                        f"{LIVE_PORT}), read-only; needs the `live` extra (pip install 'rdlmpc[live]')")
+    r.add_argument("--live-host", default=LIVE_HOST, metavar="HOST",
+                   help=f"address the live view listens on (default {LIVE_HOST}: this machine only)")
+    r.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="opt-in: K agents to an OS process, "
+                   "each with its own Zenoh session and loop (default 1: one each; docs/performance.md)")
+    r.add_argument("--quiet", action="store_true")
+
+
+def _nodes(sub) -> None:
+    for role, text in NODE_COMMANDS.items():
+        p = sub.add_parser(role, help=f"run {text} alone against a router")
+        p.add_argument("--config", required=True, help="the run's config (TOML, or the launcher's config.json)")
+        p.add_argument("--run", required=True, help="run id (the Zenoh namespace)")
+        add_router_options(p, "router endpoint, e.g. tcp/127.0.0.1:7447", required=True, several=role == "agents",
+                           zenoh_config="Zenoh JSON5 config file(s) to start from")
+        if role == "agent":
+            p.add_argument("--link", type=int, required=True)
+        if role == "agents":  # one process for several links (launch/hosts.py)
+            p.add_argument("--links", type=int, required=True, nargs="+")
+        if role == "record":
+            p.add_argument("--out", required=True)
+        if role == "live":
+            p.add_argument("--port", type=port_number, default=LIVE_PORT, help=f"WebSocket port (default {LIVE_PORT})")
+            p.add_argument("--host", default=LIVE_HOST, help=f"address to listen on (default {LIVE_HOST})")
+        if role == "plant":
+            p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
+
+
+def _compare(sub) -> None:
+    c = sub.add_parser("compare", help="all four methods through the real runtime: Table 1, Figs 2-5, results.md")
+    add_config_options(c, agents=False)
+    c.add_argument("--seeds", type=int, default=5, help="seeds 0..M-1 (default 5)")
+    c.add_argument("--duration", type=float)
+    c.add_argument("--methods", nargs="+", choices=COMPARE_METHODS, default=list(COMPARE_METHODS))
+    c.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
+    c.add_argument("--reuse", action="store_true", help="read OUT/runs recordings of the same config, not run again")
+    c.add_argument("--robustness", action="store_true", help="RD-LMPC, C-MPC per alpha(t) family: bound, fallbacks")
+    c.add_argument("--scale", action="store_true",
+                   help=f"the scale study: N = {', '.join(map(str, SCALE_SIZES))}")
+    c.add_argument("--sizes", type=int, nargs="+", default=list(SCALE_SIZES), help="N for --scale")
+    c.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
+                   help="figure formats besides the PNGs results.md shows (svg, pdf)")
+    c.add_argument("--quiet", action="store_true")
+    add_stress_options(c)
+
+
+def _setup(sub) -> None:
+    """``router``, ``deploy`` and ``config``: what a run needs before it starts."""
+    ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
+    ro.add_argument("--port", type=int, default=ROUTER_PORT, help="TCP port on 127.0.0.1 (0: a free one)")
+    ro.add_argument("--host", default="127.0.0.1", help="address to listen on (a LAN address for many machines)")
+    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help="explicit listen endpoint(s), e.g. tls/10.0.0.1:7447 (overrides --host/--port)")
+    add_router_options(ro, None)
+
+    dp = sub.add_parser("deploy", help="router and node Zenoh configs (credentials, access control) for a router "
+                                       "of your own, for the config's system")
+    add_config_options(dp)
+    dp.add_argument("--out", required=True, help="directory to write router.json5, users.txt and <node>.json5 into")
+
+    cf = sub.add_parser("config", help="the configuration: every key with its value, unit and help; the JSON Schema")
+    csub = cf.add_subparsers(dest="config_cmd", required=True)
+    sh = csub.add_parser("show", help="the complete effective config of a run: every key, value, unit, help")
+    add_config_options(sh)
+    form = sh.add_mutually_exclusive_group()
+    form.add_argument("--toml", action="store_true", help="as a TOML file that `--config` reads back")
+    form.add_argument("--markdown", action="store_true",
+                      help="the reference of every table with defaults (docs/config.md)")
+    sc = csub.add_parser("schema", help="the JSON Schema of a config file, for editors (docs/config.schema.json)")
+    sc.add_argument("--out", help="write it to this file instead of stdout")
+    ly = csub.add_parser("layout", help="a Foxglove layout for the config's recordings (docs/foxglove/)")
+    add_config_options(ly)
+    ly.add_argument("--out", help="write it to this file instead of stdout")
+
+
+def _replay(sub) -> None:
+    rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
+    rp.add_argument("file")
+    rp.add_argument("--plot", metavar="DIR", help="write figures: per agent true and estimated state, input with "
+                                                 "its bounds, gamma(t) and V(t); an all-agents overview")
+    rp.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
+                    help="figure file format(s) for --plot (default png)")
+    rp.add_argument("--export", nargs=2, metavar=("FORMAT", "DIR"), action=_ExportAction,
+                    help="write the recorded arrays (every state, estimate, input, certificate per tick) into "
+                         "DIR: FORMAT is csv (RUN.csv and RUN.columns.csv, units and meanings) or parquet "
+                         "(RUN.parquet, units and meanings in the field metadata; needs rdlmpc[parquet])")
+    rp.add_argument("--republish", action="store_true", help="put the recorded messages back on Zenoh")
+    rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
+    add_router_options(rp, "router for --republish (default: an embedded one)",
+                       zenoh_config="Zenoh JSON5 config file for --republish")
