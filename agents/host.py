@@ -13,7 +13,7 @@ to its own identity as before; nothing is widened.
 What is per process, and how the host keeps today's behaviour:
 
 * **Signals** reach the main thread only. The caller (the CLI) turns SIGINT/SIGTERM into ``stop``
-  (a :class:`~rdlmpc.launch.supervisor.ShutdownFlag`, or any object with ``is_set``/``set``);
+  (a :class:`~rdlmpc.protocol.signals.ShutdownFlag`, or any object with ``is_set``/``set``);
   every agent's loop checks it and ends within one wait (at most 0.5 s), closing its session.
 * **Failure is shared.** An agent whose loop raises sets ``stop``: the others end too and the host
   exits 1, so the supervisor restarts the whole host (``RDLMPC_RESTARTS`` > 0): all K agents then

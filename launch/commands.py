@@ -203,7 +203,7 @@ def config_command(args: argparse.Namespace) -> int:
 def router_command(args: argparse.Namespace) -> int:
     """``rdlmpc router``: listen until SIGINT/SIGTERM; a busy port is one line, not a Zenoh error."""
     from ..protocol.zenohcfg import EmbeddedRouter
-    from .supervisor import shutdown_signals
+    from ..protocol.signals import shutdown_signals
 
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port: expected 0..65535, got {args.port}")

@@ -8,7 +8,7 @@ from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.nodes import agent_node
 from ..protocol.transport import setup_logging
-from .supervisor import shutdown_signals
+from ..protocol.signals import shutdown_signals
 
 
 def run_hosts(cfg: RunConfig, links: list[int], run: str, connect: list[str], zenoh_configs: list[str] | None) -> int:

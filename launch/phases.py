@@ -23,9 +23,10 @@ from ..protocol.nodes import PLANT, RECORDER
 from ..protocol.security import LAUNCHER
 from ..protocol.transport import PeerChange, PeerMonitor
 from ..protocol.zenohcfg import LivelinessWatcher
+from ..protocol.signals import shutdown_signals
 from .plan import LIVE, LaunchPlan
 from .progress import Progress
-from .supervisor import Supervisor, shutdown_signals
+from .supervisor import Supervisor
 
 @dataclass(frozen=True)
 class Death:

@@ -48,8 +48,8 @@ from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
 from .provenance import from_env as provenance_from_env
 from ..protocol.security import mode_from_env
-from .supervisor import shutdown_signals
 from ..protocol.transport import NodeTransport, limits_for
+from ..protocol.signals import shutdown_signals
 
 log = logging.getLogger("rdlmpc")
 

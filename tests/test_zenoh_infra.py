@@ -14,13 +14,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from rdlmpc.launch.supervisor import (
-    RequiredProcessDied,
-    ShutdownRequested,
-    Supervisor,
-    shutdown_signals,
-)
+from rdlmpc.launch.supervisor import RequiredProcessDied, Supervisor
 from rdlmpc.protocol import zenohcfg
+from rdlmpc.protocol.signals import ShutdownRequested, shutdown_signals
 from rdlmpc.protocol.keys import alive_all, alive_key, heartbeat_key
 from rdlmpc.protocol.transport import HEARTBEAT_TIMEOUT, PeerChange, PeerMonitor
 from rdlmpc.protocol.zenohcfg import (
@@ -482,7 +478,8 @@ def test_a_signal_wakes_a_wait_on_another_thread() -> None:
 
 LAUNCHER = """
 import sys
-from rdlmpc.launch.supervisor import ProcessSpec, Supervisor, shutdown_signals
+from rdlmpc.launch.supervisor import ProcessSpec, Supervisor
+from rdlmpc.protocol.signals import shutdown_signals
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, wait_for_liveliness
 run_dir, node, ns = sys.argv[1:4]
 with shutdown_signals() as flag, EmbeddedRouter() as router:
