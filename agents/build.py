@@ -17,8 +17,8 @@ from .compiled import ProblemCache
 from .cooperation import Neighbourhood
 from .dmpc import DistributedMPC
 from .l1 import L1AdaptiveController
-from .modelerror import DEFAULT_CONFIDENCE
 from .methods import Method, MethodParams, check_method
+from .modelerror import DEFAULT_CONFIDENCE
 from .rdlmpc import RDLMPCController
 
 

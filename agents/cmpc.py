@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.system import Array, DiscreteSystem
-from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, LMICertificate, ControlDecision, saturate
+from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, ControlDecision, LMICertificate, saturate
 from .cmpc_params import CMPCParams, check_size
 from .compiled import SOLVER_SETTINGS
 from .lmi import certified, sqrtm_psd

@@ -18,13 +18,13 @@ to disk is process code (:mod:`rdlmpc.protocol.problemcache`).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.metadata
 import importlib.util
 import inspect
 import io
 import json
-import contextlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any

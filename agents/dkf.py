@@ -43,8 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..plant.system import AgentModel, Array, ConfigError
-from .modelerror import (DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, hull_shape, minkowski_outer,
-                         radius)
+from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, hull_shape, minkowski_outer, radius
 
 COV_FORMS = ("paper", "consistent")
 #: Covariance patterns each of the filter's caches keeps: its covariances depend on no measurement and

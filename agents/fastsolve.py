@@ -42,8 +42,16 @@ from cvxpy.lin_ops import lin_op
 from cvxpy.reductions.solution import Solution
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 
-from .compiled import (NONFINITE_DATA, CompiledProblem, ParamSlot, Solved, finite_data, is_solver_panic, report_panic,
-                       solver_guard)
+from .compiled import (
+    NONFINITE_DATA,
+    CompiledProblem,
+    ParamSlot,
+    Solved,
+    finite_data,
+    is_solver_panic,
+    report_panic,
+    solver_guard,
+)
 
 _CONSTANT_ID = lin_op.CONSTANT_ID
 #: cvxpy releases (major.minor) whose internals this module was checked with: the parametrised

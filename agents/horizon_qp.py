@@ -31,19 +31,18 @@ its compiled form (``backend="fast"``, :mod:`~rdlmpc.agents.compiled`) or throug
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
-from .parametric import ParametricSolver
-from .base import BACKENDS
 from . import lapack
+from .base import BACKENDS
+from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .lmi import sqrtm_psd
+from .parametric import ParametricSolver
 
 if TYPE_CHECKING:
     import cvxpy as cp

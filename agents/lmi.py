@@ -40,14 +40,13 @@ form (:mod:`~rdlmpc.agents.compiled`; no cvxpy at run time), with ``backend="cvx
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .base import BACKENDS
 from . import lapack
+from .base import BACKENDS
 from .compiled import ProblemCache, problem_key
 from .parametric import ParametricSolver
 

@@ -38,17 +38,26 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from ..protocol.problemcache import DiskProblemCache, cache_dir
-from ..protocol.solverguard import process_guard
-from ..protocol.profiling import profiled
-from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..plant.policy import decides_at
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
+from ..protocol.messages import (
+    Certificate,
+    Control,
+    Estimate,
+    Measurement,
+    Message,
+    Plan,
+    ProtocolError,
+    RunEvent,
+    system_dims,
+)
 from ..protocol.nodes import PLANT
-from ..protocol.messages import (Certificate, Control, Estimate, Measurement, Message, Plan, ProtocolError, RunEvent,
-                                 system_dims)
+from ..protocol.problemcache import DiskProblemCache, cache_dir
+from ..protocol.profiling import profiled
+from ..protocol.solverguard import process_guard
+from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from .agent import Outgoing, PlanIterate
 from .base import ControlDecision, input_plan
 from .build import central_agent, link_agent

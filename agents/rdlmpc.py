@@ -63,10 +63,19 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, ControlDecision, LocalObservation,
-                   predict_neighbours, saturate)
-from .certify import InputCertifier
 from . import lapack
+from .base import (
+    STATUS_FALLBACK,
+    STATUS_NONE,
+    STATUS_OPTIMAL,
+    STATUS_REUSED,
+    ControlDecision,
+    LMICertificate,
+    LocalObservation,
+    predict_neighbours,
+    saturate,
+)
+from .certify import InputCertifier
 from .compiled import ProblemCache
 from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP

@@ -18,8 +18,8 @@ from ..plant.system import Array, System, discretise
 from .base import LMICertificate
 from .build import central_agent, link_agent
 from .compiled import ProblemCache
-from .rdlmpc_params import RDLMPCParams
 from .methods import MethodParams, certifies_inputs, check_method, iterations_of
+from .rdlmpc_params import RDLMPCParams
 from .verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, inside_set, judge
 
 

@@ -51,8 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rdlmpc.agents.compiled import ProblemCache
 from rdlmpc.agents.build import central_agent, link_agent
+from rdlmpc.agents.compiled import ProblemCache
 from rdlmpc.agents.methods import Method, MethodParams
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.plant.plant import SystemPlant

@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
+from rdlmpc.agents.build import central_agent, link_agent
 from rdlmpc.agents.methods import METHODS, Method, MethodParams
-from rdlmpc.protocol.config import preset
 from rdlmpc.plant.plant import Scenario, SystemPlant
 from rdlmpc.plant.system import discretise
-from rdlmpc.agents.build import central_agent, link_agent
+from rdlmpc.protocol.config import preset
 
 
 def timed_run(sc: Scenario, method: str, params: MethodParams) -> tuple[float, list[float], int, float]:

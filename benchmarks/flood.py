@@ -33,13 +33,13 @@ import zenoh
 
 from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.run import launch
-from rdlmpc.protocol.security import RunSecurity, client_extra
-from rdlmpc.protocol.transport import RATE_LIMITS_ENV
-from rdlmpc.protocol.zenohcfg import client_config, free_port
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import link_key, plant_key
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import Estimate, RunEvent
+from rdlmpc.protocol.security import RunSecurity, client_extra
+from rdlmpc.protocol.transport import RATE_LIMITS_ENV
+from rdlmpc.protocol.zenohcfg import client_config, free_port
 
 START_TICK = 5  #: the flood starts once the plant has published this many ticks
 

@@ -22,6 +22,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from rdlmpc.plant.model import ChainSpec
 from rdlmpc.protocol.messages import (
     Certificate,
     Control,
@@ -32,7 +33,6 @@ from rdlmpc.protocol.messages import (
     PlantTruth,
     system_dims,
 )
-from rdlmpc.plant.model import ChainSpec
 
 RUN = "r1"
 N_CHAIN = 32  # links of the chain for PlantTruth / PlantStats

@@ -78,8 +78,10 @@ def bench(name, ours, theirs, reps):
         for _ in range(200):
             f()
     for _ in range(reps):
-        t0 = time.perf_counter_ns(); ours(); a.append(time.perf_counter_ns() - t0)
-        t0 = time.perf_counter_ns(); theirs(); b.append(time.perf_counter_ns() - t0)
+        for f, times in ((ours, a), (theirs, b)):
+            t0 = time.perf_counter_ns()
+            f()
+            times.append(time.perf_counter_ns() - t0)
     for lab, v in (("rdlmpc", a), ("msgspec", b)):
         v = np.array(v) / 1e3
         print(f"{name:28s} {lab:8s} median {np.median(v):7.2f} us  p99 {np.percentile(v, 99):7.2f} us")
@@ -105,7 +107,8 @@ try:
                        plan=np.zeros((0, 2)), pi=np.zeros((2, 2))).encode().replace(b"\xa6q_lmax", b"\xa6q_lmay"))
 except msgspec.ValidationError as e:
     print("msgspec error:", e)
-p = msgpack.unpackb(be); p["x_prior"] = [0.1, "a"]
+p = msgpack.unpackb(be)
+p["x_prior"] = [0.1, "a"]
 try:
     de.decode(msgpack.packb(p))
 except msgspec.ValidationError as e:

@@ -50,14 +50,14 @@ sys.path[:0] = [str(HERE), str(HERE.parent / "tests")]
 from _netns import Procs, free_subnet, network_namespaces, start_router, unavailable  # noqa: E402
 from runtime import CpuSampler  # noqa: E402
 
-from rdlmpc.launch.replay import summarise  # noqa: E402
 from rdlmpc.launch.plan import node_env  # noqa: E402
+from rdlmpc.launch.replay import summarise  # noqa: E402
 from rdlmpc.protocol.config import preset  # noqa: E402
 from rdlmpc.protocol.keys import alive_all  # noqa: E402
-from rdlmpc.protocol.zenohcfg import LivelinessWatcher, client_config  # noqa: E402
 from rdlmpc.protocol.mcaplog import read_run  # noqa: E402
 from rdlmpc.protocol.messages import Measurement, PlantStats  # noqa: E402
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir, precompile  # noqa: E402
+from rdlmpc.protocol.zenohcfg import LivelinessWatcher, client_config  # noqa: E402
 
 SAMPLE_S = 0.05  # /proc sampling period: fine against a ticking window of a few seconds (50 ticks at the default duration)
 PLANT_WAIT_S = 600.0  # the whole run, start-up of N agents included, on a loaded 2-core machine

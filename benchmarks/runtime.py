@@ -56,18 +56,22 @@ import numpy as np
 import zenoh
 
 from rdlmpc.launch.replay import summarise
+from rdlmpc.launch.run import launch
 from rdlmpc.protocol import zenohcfg
+from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.keys import alive_all
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import PlantStats
 from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
-from rdlmpc.launch.plan import new_run_id, node_env
-from rdlmpc.launch.run import launch
 from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher, client_config
+
+try:
+    from rdlmpc.launch.plan import new_run_id, node_env
+except ImportError:  # an older checkout (benchmarks/ab_runtime.py), from before launch/plan.py
+    from rdlmpc.launch.run import new_run_id, node_env
 
 #: runtime.py also runs under an older checkout (benchmarks/ab_runtime.py), which may not have the switch
 CALLBACK_KEEP_STATE_ENV = getattr(zenohcfg, "CALLBACK_KEEP_STATE_ENV", "RDLMPC_CALLBACK_KEEP_STATE")
-from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.keys import alive_all
 
 
 def _peak_rss_mb(pid: int) -> float:

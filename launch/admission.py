@@ -48,9 +48,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..agents.compiled import ProblemCache
 from ..agents.agent import start_estimate
 from ..agents.build import central_agent, link_agent
+from ..agents.compiled import ProblemCache
 from ..agents.feasibility import check_cmpc, check_rdlmpc
 from ..agents.methods import DISTRIBUTED, Method, iterations_of
 from ..plant.stabilisability import model_defects

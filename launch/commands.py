@@ -12,8 +12,17 @@ from pathlib import Path
 
 from ..agents.methods import Method
 from ..plant.system import ConfigError
-from .inputs import (RunFailed, config_from_args, endpoints, live_available, live_port_free, one_line, output_dir,
-                     recording, zenoh_config_file)
+from .inputs import (
+    RunFailed,
+    config_from_args,
+    endpoints,
+    live_available,
+    live_port_free,
+    one_line,
+    output_dir,
+    recording,
+    zenoh_config_file,
+)
 from .stress import command as stress_command
 from .views import command as views_command
 
@@ -202,8 +211,8 @@ def config_command(args: argparse.Namespace) -> int:
 
 def router_command(args: argparse.Namespace) -> int:
     """``rdlmpc router``: listen until SIGINT/SIGTERM; a busy port is one line, not a Zenoh error."""
-    from ..protocol.zenohcfg import EmbeddedRouter
     from ..protocol.signals import shutdown_signals
+    from ..protocol.zenohcfg import EmbeddedRouter
 
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port: expected 0..65535, got {args.port}")

@@ -30,8 +30,8 @@ from ..protocol.mcaplog import read_run
 from ..protocol.messages import Control
 from . import figstyle as fs
 from .figstyle import LABELS
-from .replay import summarise, trajectories
 from .progress import Progress
+from .replay import summarise, trajectories
 from .run import launch
 from .variants import COMPARE_METHODS, RD_LMPC_PAPER, base_method, variant_config
 
@@ -277,11 +277,12 @@ def overview_figure(data: dict, out: Path, title: str, formats: tuple[str, ...] 
                        label=LABELS[m])
         a0 = system.agents[0]
         if planar:
-            ax[0].set_xlabel("px - slot [m]"); ax[0].set_ylabel("py - slot [m]"); ax[0].set_aspect("equal", "datalim")
+            ax[0].set(xlabel="px - slot [m]", ylabel="py - slot [m]")
+            ax[0].set_aspect("equal", "datalim")
         else:
-            ax[0].set_xlabel("t [s]"); ax[0].set_ylabel(f"{fs.label(a0.state_names[0])} of every agent")
-        ax[1].set_xlabel("t [s]"); ax[1].set_ylabel("$\\|x(t)\\|$ (every agent's true state) [state units]")
-        ax[2].set_xlabel("t [s]"); ax[2].set_ylabel("max over inputs of $|u|/u_{max}$ [-]"); ax[2].set_ylim(0, 1.05)
+            ax[0].set(xlabel="t [s]", ylabel=f"{fs.label(a0.state_names[0])} of every agent")
+        ax[1].set(xlabel="t [s]", ylabel="$\\|x(t)\\|$ (every agent's true state) [state units]")
+        ax[2].set(xlabel="t [s]", ylabel="max over inputs of $|u|/u_{max}$ [-]", ylim=(0, 1.05))
         fig.suptitle(title)
         fs.finish(fig, ax)
         return fs.save(fig, Path(out).with_suffix(""), formats)

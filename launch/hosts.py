@@ -7,8 +7,8 @@ from ..agents.host import run_host
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.nodes import agent_node
-from ..protocol.transport import setup_logging
 from ..protocol.signals import shutdown_signals
+from ..protocol.transport import setup_logging
 
 
 def run_hosts(cfg: RunConfig, links: list[int], run: str, connect: list[str], zenoh_configs: list[str] | None) -> int:

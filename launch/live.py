@@ -37,8 +37,8 @@ from ..protocol.keys import all_keys
 from ..protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, decode_checked, lockstep_time, log_json, view_json, view_topic
 from ..protocol.messages import Message, NodeLog, RunEvent
 from ..protocol.security import client_extra, credentials_from_env
-from ..protocol.zenohcfg import client_config
 from ..protocol.signals import shutdown_signals
+from ..protocol.zenohcfg import client_config
 
 log = logging.getLogger("rdlmpc")
 

@@ -14,7 +14,8 @@ import sys
 
 from ..protocol.config import METHODS, MODES, PRESETS
 from .inputs import EXIT_USAGE
-from .stress import COMPARE_METHODS, add_options as add_stress_options
+from .stress import COMPARE_METHODS
+from .stress import add_options as add_stress_options
 from .views import add_parser as add_views_parser
 
 #: What ``replay --plot --format`` and ``replay --export`` write.

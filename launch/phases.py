@@ -21,12 +21,13 @@ from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.messages import PlantStats, RunEvent
 from ..protocol.nodes import PLANT, RECORDER
 from ..protocol.security import LAUNCHER
+from ..protocol.signals import shutdown_signals
 from ..protocol.transport import PeerChange, PeerMonitor
 from ..protocol.zenohcfg import LivelinessWatcher
-from ..protocol.signals import shutdown_signals
 from .plan import LIVE, LaunchPlan
 from .progress import Progress
 from .supervisor import Supervisor
+
 
 @dataclass(frozen=True)
 class Death:

@@ -46,10 +46,10 @@ from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
 from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
-from .provenance import from_env as provenance_from_env
 from ..protocol.security import mode_from_env
-from ..protocol.transport import NodeTransport, limits_for
 from ..protocol.signals import shutdown_signals
+from ..protocol.transport import NodeTransport, limits_for
+from .provenance import from_env as provenance_from_env
 
 log = logging.getLogger("rdlmpc")
 

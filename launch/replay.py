@@ -21,16 +21,15 @@ import numpy as np
 
 from ..agents.base import CERTIFIED_STATUSES
 from ..agents.certify import input_margin
-from ..agents.lmi import _stack, lmi_blocks
-from ..agents.lmi import sqrtm_psd
+from ..agents.lmi import _stack, lmi_blocks, sqrtm_psd
 from ..agents.methods import certifies_inputs
 from ..agents.verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, judge
-from .containment import containment_lines, tally_containment
 from ..plant.policy import decides_at
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.mcaplog import RunLog, read_run
 from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth, RunEvent
+from .containment import containment_lines, tally_containment
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the

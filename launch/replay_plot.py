@@ -8,7 +8,6 @@ import numpy as np
 
 from .replay import Recording, load
 
-
 #: Above this many agents the overview's heat map has no per-agent tick labels (they would overlap).
 HEATMAP_TICK_LIMIT = 24
 

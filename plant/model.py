@@ -25,8 +25,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from .hull import held_input_error, hull_error
-from .system import (Agent, AgentModel, Array, ConfigError, Coupling, DiscreteSystem, System, agent_model,
-                     discretise, zoh)
+from .system import (
+    Agent,
+    AgentModel,
+    Array,
+    ConfigError,
+    Coupling,
+    DiscreteSystem,
+    System,
+    agent_model,
+    discretise,
+    zoh,
+)
 
 NX = 2  #: states per link: angle and angular rate
 NU = 1  #: inputs per link: torque

@@ -30,15 +30,28 @@ import time
 
 import numpy as np
 
-from ..protocol.transport import NodeTransport, PeerChange, limits_for
-from ..protocol.zenohcfg import LivelinessWatcher
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key, link_wildcard
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
+from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
-from .policy import (FRESH, HELD, LATE, ON_TIME, PLANNED, SCHEDULED, SOURCES, ZEROED, LinkInputs, Sent, decides_at,
-                     last_decision, next_input)
+from .policy import (
+    FRESH,
+    HELD,
+    LATE,
+    ON_TIME,
+    PLANNED,
+    SCHEDULED,
+    SOURCES,
+    ZEROED,
+    LinkInputs,
+    Sent,
+    decides_at,
+    last_decision,
+    next_input,
+)
 
 log = logging.getLogger("rdlmpc")
 

@@ -41,7 +41,6 @@ from scipy.linalg import expm
 
 from .validate import Array, ConfigError, _frozen, as_covariance, as_matrix, as_vector
 
-
 TIME_DOMAINS = ("discrete", "continuous")
 #: Agent names become labels in reports and node names: the alphabet of run ids.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")

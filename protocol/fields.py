@@ -22,7 +22,6 @@ from typing import Any, Callable, ClassVar, Mapping, NamedTuple
 import msgpack
 import numpy as np
 
-
 #: Allowed run ids and node names: they become key-expression chunks, so no
 #: '/', wildcards ('*', '$*'), '#', '?' or whitespace can ever reach a key.
 RUN_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"

@@ -87,8 +87,19 @@ from mcap.writer import CompressionType, Writer
 
 from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
 from .mcapread import RunLog, raw_records, read_run, recorded_count
-from .mcapview import (LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, decode_checked, foxglove_level, lockstep_time,
-                       log_json, sim_time, tick_time, view_json, view_topic)
+from .mcapview import (
+    LOG_SCHEMA,
+    LOG_TOPIC,
+    REJECTED_TOPIC,
+    decode_checked,
+    foxglove_level,
+    lockstep_time,
+    log_json,
+    sim_time,
+    tick_time,
+    view_json,
+    view_topic,
+)
 from .messages import Message, NodeLog, ProtocolError, RunEvent
 from .wire import wire_tick
 

@@ -15,7 +15,8 @@ from typing import Any, Callable, Iterator
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Footer, Message as McapMessage, Metadata
+from mcap.records import Channel, Chunk, Footer, Metadata
+from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding
 

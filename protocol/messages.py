@@ -46,22 +46,21 @@ __all__ = [
 ]
 
 from .fields import (
-    ProtocolError,
     RUN_PATTERN,
+    ProtocolError,
     _Array,
     _Bool,
     _Counters,
+    _f,
+    _finite_hint,
     _Float,
     _Int,
     _List,
     _Str,
-    _f,
-    _finite_hint,
     validate_node,
     validate_run,
 )
 from .wire import Message, _unpack, link_field, links_field, message_type
-
 
 # --------------------------------------------------------------------------
 # Message types

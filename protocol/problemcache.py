@@ -20,8 +20,8 @@ import os
 import time
 from pathlib import Path
 
-from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.build import link_agent
+from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.methods import DISTRIBUTED
 from ..plant.model import discretise
 from .config import RunConfig

@@ -36,8 +36,17 @@ from typing import Any
 import zenoh
 
 from .faults import FaultInjector
-from .keys import EVENTS_TOPIC, LOG_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node, log_key, \
-    message_type_for_key
+from .keys import (
+    EVENTS_TOPIC,
+    LOG_TOPIC,
+    alive_all,
+    alive_key,
+    heartbeat_key,
+    key_for,
+    key_node,
+    log_key,
+    message_type_for_key,
+)
 from .messages import MESSAGE_TYPES, Heartbeat, Message, NodeLog, ProtocolError, RunEvent
 from .nodelog import NodeLogHandler, speak_as, speaker
 from .ratelimit import RateLimits

@@ -13,21 +13,20 @@ import msgpack
 import numpy as np
 
 from .fields import (
+    _JSON_SCHEMA_DIALECT,
     ProtocolError,
     _Array,
-    _Int,
-    _JSON_SCHEMA_DIALECT,
-    _Layout,
-    _List,
-    _Spec,
-    _Str,
     _f,
+    _Int,
     _is_int,
     _is_seq,
+    _Layout,
+    _List,
     _parse_dim,
+    _Spec,
+    _Str,
     _tname,
 )
-
 
 # --------------------------------------------------------------------------
 # Base class

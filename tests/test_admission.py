@@ -12,8 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rdlmpc.launch.admission import (OVERHEAD_PER_AGENT_S, OVERHEAD_PER_PLAN_S, OVERHEAD_PER_TICK_S, PLAN_EXCHANGE_S,
-                                     UTILISATION, admit, estimate)
+from rdlmpc.launch.admission import (
+    OVERHEAD_PER_AGENT_S,
+    OVERHEAD_PER_PLAN_S,
+    OVERHEAD_PER_TICK_S,
+    PLAN_EXCHANGE_S,
+    UTILISATION,
+    admit,
+    estimate,
+)
 from rdlmpc.protocol.config import preset
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -9,9 +9,9 @@ import copy
 
 import numpy as np
 
-from rdlmpc.agents.dkf import NeighbourEstimate
 from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
+from rdlmpc.agents.dkf import NeighbourEstimate
 from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset
 

@@ -14,13 +14,13 @@ import sys
 import numpy as np
 import pytest
 
+from rdlmpc.agents.build import link_agent
 from rdlmpc.agents.compiled import SOLVER_SETTINGS, STATUS_MAP, CompiledProblem, ProblemCache
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
-from rdlmpc.agents.build import link_agent
-from rdlmpc.protocol.problemcache import DiskProblemCache, precompile
 from rdlmpc.plant.model import ChainSpec, discretise
 from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.problemcache import DiskProblemCache, precompile
 
 CHAIN = discretise(ChainSpec(), 0.1)
 

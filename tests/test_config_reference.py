@@ -12,8 +12,15 @@ import pytest
 
 from rdlmpc.launch.cli import main
 from rdlmpc.protocol.config import PRESETS, loads, preset
-from rdlmpc.protocol.configref import (SYSTEM_CLASSES, field_docs, json_schema, markdown, reference,
-                                       section_classes, to_toml)
+from rdlmpc.protocol.configref import (
+    SYSTEM_CLASSES,
+    field_docs,
+    json_schema,
+    markdown,
+    reference,
+    section_classes,
+    to_toml,
+)
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
@@ -15,8 +14,8 @@ from rdlmpc.agents.lmi import AgentLMI, LMISolution
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.uncertainty import AlphaSignal
 
 TS = 0.1

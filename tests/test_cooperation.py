@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rdlmpc.agents.horizon_qp import prediction_matrices
 from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
+from rdlmpc.agents.horizon_qp import prediction_matrices
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset

@@ -38,8 +38,8 @@ import pytest
 import zenoh
 
 from rdlmpc.launch.replay import summarise
-from rdlmpc.protocol.zenohcfg import client_config, free_port, router_config
 from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.zenohcfg import client_config, free_port, router_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402

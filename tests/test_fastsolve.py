@@ -28,8 +28,8 @@ from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.methods import MethodParams
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
+from rdlmpc.plant.plant import Scenario
 
 RTOL = 1e-6
 #: cvxpy statuses of a solve that gives no certified answer.

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.plan import agent_groups, describe, host_name, yielding_controllers
+from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.system import ConfigError
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.mcaplog import read_run

@@ -213,13 +213,12 @@ def test_losing_the_router_ends_the_run_and_says_so(tmp_path: Path) -> None:
     """An external router (``--connect``) closed mid-run: the launcher stops with "lost the router", every
     node ends itself (no open-loop plant, no agent waiting forever), and the recording keeps its ticks."""
     import zenoh
+    from _fault_helpers import Background, dump_run_logs  # noqa: E402
 
     from rdlmpc.launch.run import launch
-    from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
     from rdlmpc.protocol.config import preset
     from rdlmpc.protocol.keys import plant_key
-
-    from _fault_helpers import Background, dump_run_logs  # noqa: E402
+    from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
 
     cfg = preset("paper").replace(run={"duration": 60.0})
     out = tmp_path / "lost.mcap"

@@ -23,8 +23,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rdlmpc.agents.verdict import (CONTAINMENT_LEVEL, DIVERGED, DIVERGED_FLOOR, DIVERGED_GROWTH, EXIT_CODES, OUTSIDE,
-                                   UNCERTIFIED, RunCounts, binomial_tail, judge)
+from rdlmpc.agents.verdict import (
+    CONTAINMENT_LEVEL,
+    DIVERGED,
+    DIVERGED_FLOOR,
+    DIVERGED_GROWTH,
+    EXIT_CODES,
+    OUTSIDE,
+    UNCERTIFIED,
+    RunCounts,
+    binomial_tail,
+    judge,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 #: What Rust's panic hook writes (Clarabel 0.11, as measured with RUST_BACKTRACE=1; frames shortened).

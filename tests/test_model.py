@@ -7,8 +7,16 @@ import pytest
 from scipy.integrate import quad_vec, solve_ivp
 from scipy.linalg import expm
 
-from rdlmpc.plant.model import (ChainSpec, ConfigError, agent_model, discretise, held_input_error, hull_error,
-                                true_step, zoh)
+from rdlmpc.plant.model import (
+    ChainSpec,
+    ConfigError,
+    agent_model,
+    discretise,
+    held_input_error,
+    hull_error,
+    true_step,
+    zoh,
+)
 from rdlmpc.plant.uncertainty import AlphaSignal, NoiseSpec, noise_of, realise, weights_from_alpha
 
 TS = 0.1

@@ -12,11 +12,11 @@ import pytest
 from scipy.linalg import solve_discrete_are
 from scipy.stats import binom
 
+from rdlmpc.agents.base import ControlDecision
 from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate
 from rdlmpc.agents.modelerror import chi2_quantile, combined_shape, hull_shape, minkowski_outer
 from rdlmpc.agents.node import certificate_message
 from rdlmpc.agents.reference import simulate
-from rdlmpc.agents.base import ControlDecision
 from rdlmpc.launch.containment import in_error_set, recheck_containment
 from rdlmpc.launch.replay import RECHECK_TOL
 from rdlmpc.plant.system import AgentModel

@@ -18,8 +18,14 @@ import numpy as np
 import pytest
 
 from rdlmpc.launch.admission import Refused, preflight
-from rdlmpc.plant.stabilisability import (PBH_RTOL, detectable, model_defects, stabilisable, unobservable_modes,
-                                          unreachable_modes)
+from rdlmpc.plant.stabilisability import (
+    PBH_RTOL,
+    detectable,
+    model_defects,
+    stabilisable,
+    unobservable_modes,
+    unreachable_modes,
+)
 from rdlmpc.plant.system import ConfigError, discretise
 from rdlmpc.protocol.config import METHODS, PRESETS, from_dict, load, preset
 

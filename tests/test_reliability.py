@@ -27,21 +27,44 @@ import zenoh
 
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import summarise, trajectories
-from rdlmpc.protocol.transport import RATE_LIMITS_ENV
-from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import heartbeat_key, link_key
-from rdlmpc.protocol.security import LAUNCHER
 from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Control, Estimate, Heartbeat, Measurement, PlantStats, ProtocolError,
-                                      NodeLog, RunEvent, decode_any, system_dims)
+from rdlmpc.protocol.messages import (
+    MESSAGE_TYPES,
+    Certificate,
+    Control,
+    Estimate,
+    Heartbeat,
+    Measurement,
+    NodeLog,
+    PlantStats,
+    ProtocolError,
+    RunEvent,
+    decode_any,
+    system_dims,
+)
+from rdlmpc.protocol.security import LAUNCHER
+from rdlmpc.protocol.transport import RATE_LIMITS_ENV
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference as _assert_matches_reference  # noqa: E402
-from _fault_helpers import (dump_run_logs, launch_beside, launch_logged, mutate, rejection_field,  # noqa: E402
-                            sample_estimate, sample_measurement, stats_watcher, stopped_counters, wait_until)
-from _fault_helpers import killer, node_pid as _pid  # noqa: E402
+from _fault_helpers import (  # noqa: E402  # noqa: E402
+    dump_run_logs,
+    killer,
+    launch_beside,
+    launch_logged,
+    mutate,
+    rejection_field,
+    sample_estimate,
+    sample_measurement,
+    stats_watcher,
+    stopped_counters,
+    wait_until,
+)
+from _fault_helpers import node_pid as _pid
 
 pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parent.parent

@@ -29,9 +29,9 @@ from mcap.reader import make_reader
 
 from rdlmpc.launch import figstyle
 from rdlmpc.launch.cli import main
+from rdlmpc.launch.export import columns
 from rdlmpc.launch.progress import PLAIN_STEPS, Progress, format_eta
 from rdlmpc.launch.provenance import git_commit
-from rdlmpc.launch.export import columns
 from rdlmpc.launch.replay import format_summary, load, load_trajectory, summarise
 from rdlmpc.launch.replay_plot import plot
 from rdlmpc.protocol.config import preset

@@ -18,16 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
-from rdlmpc.launch.replay import format_summary, summarise
-import zenoh
-
-from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 from rdlmpc.agents.reference import simulate
+from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import PlantTruth, ProtocolError
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference  # noqa: E402
@@ -201,6 +200,7 @@ def test_cooperative_iterations_over_zenoh_equal_the_reference(tmp_path: Path) -
     terminal weight), none missed, and the processes reproduce the reference loop's iterations (bound 1e-9,
     the issue's; in practice 0: the same float64 operations on bit-identical inputs)."""
     from _fault_helpers import stopped_counters
+
     from rdlmpc.protocol.configref import to_toml
     from rdlmpc.protocol.mcaplog import read_run
     from rdlmpc.protocol.messages import Plan

@@ -17,14 +17,23 @@ import pytest
 from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
 from rdlmpc.agents.dkf import NeighbourEstimate
-from rdlmpc.plant.policy import (FRESH, HELD, LATE, PLANNED, SCHEDULED, LinkInputs, Sent, decides_at,
-                                 last_decision, next_input)
+from rdlmpc.plant.policy import (
+    FRESH,
+    HELD,
+    LATE,
+    PLANNED,
+    SCHEDULED,
+    LinkInputs,
+    Sent,
+    decides_at,
+    last_decision,
+    next_input,
+)
 from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import ConfigError, from_dict, preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, launch_logged, stopped_counters  # noqa: E402
-
 
 # -- the schedule ----------------------------------------------------------------------------------------
 

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents import lapack
+from rdlmpc.agents.base import LocalObservation
 from rdlmpc.agents.certify import InputCertifier
 from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate, filtered, filtered_cov
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import _scale
 from rdlmpc.agents.rdlmpc import RDLMPCController, error_bounds
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
-from rdlmpc.agents.base import LocalObservation
 from rdlmpc.plant.model import ChainSpec, discretise
 
 CHAIN = discretise(ChainSpec(), 0.1)

@@ -15,8 +15,19 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.base import LMICertificate
-from rdlmpc.launch.stress import (Level, Outcome, Variation, allowed_outside, failures_of, load_study, stress_table,
-                                  stressed_config, sweep, verdict, _certified)
+from rdlmpc.launch.stress import (
+    Level,
+    Outcome,
+    Variation,
+    _certified,
+    allowed_outside,
+    failures_of,
+    load_study,
+    stress_table,
+    stressed_config,
+    sweep,
+    verdict,
+)
 from rdlmpc.launch.variants import RD_LMPC_PAPER
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.stress import widen

@@ -10,9 +10,9 @@ from types import SimpleNamespace
 
 import pytest
 
-from rdlmpc.launch.progress import Progress
 from rdlmpc.launch.phases import Death, Feed, LaunchResult, Phases, collect_exits, deaths_at_shutdown, verdict
 from rdlmpc.launch.plan import LaunchPlan
+from rdlmpc.launch.progress import Progress
 from rdlmpc.launch.supervisor import ChildReport, ExitEvent, ProcessSpec
 from rdlmpc.protocol.messages import PlantStats, RunEvent
 

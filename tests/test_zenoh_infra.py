@@ -16,8 +16,8 @@ import zenoh
 
 from rdlmpc.launch.supervisor import RequiredProcessDied, Supervisor
 from rdlmpc.protocol import zenohcfg
-from rdlmpc.protocol.signals import ShutdownRequested, shutdown_signals
 from rdlmpc.protocol.keys import alive_all, alive_key, heartbeat_key
+from rdlmpc.protocol.signals import ShutdownRequested, shutdown_signals
 from rdlmpc.protocol.transport import HEARTBEAT_TIMEOUT, PeerChange, PeerMonitor
 from rdlmpc.protocol.zenohcfg import (
     EmbeddedRouter,
