@@ -26,7 +26,8 @@ from ..plant.system import Array, DiscreteSystem
 from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, ControlDecision, LMICertificate, saturate
 from .cmpc_params import CMPCParams, check_size
 from .compiled import SOLVER_SETTINGS
-from .lmi import certified, sqrtm_psd
+from .lapack import sqrtm_psd
+from .lmi import certified
 
 if TYPE_CHECKING:
     import cvxpy as cp

@@ -41,7 +41,7 @@ from ..plant.system import AgentModel, Array
 from . import lapack
 from .base import BACKENDS
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
-from .lmi import sqrtm_psd
+from .lapack import sqrtm_psd
 from .parametric import ParametricSolver
 
 if TYPE_CHECKING:

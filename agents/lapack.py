@@ -67,3 +67,10 @@ def cholesky(a: np.ndarray) -> np.ndarray:
     if not np.isfinite(r).all():  # not positive definite: np.linalg raises LinAlgError
         return np.linalg.cholesky(a)
     return r
+
+
+def sqrtm_psd(M: np.ndarray) -> np.ndarray:
+    """Symmetric square root of a positive semidefinite matrix (weights ``M^1/2``, ``R^1/2``), by :func:`eigh`
+    with the eigenvalues clipped at 0."""
+    lam, vec = eigh(np.atleast_2d(np.asarray(M, dtype=float)))
+    return (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T

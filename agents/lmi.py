@@ -48,6 +48,7 @@ from ..plant.system import AgentModel, Array
 from . import lapack
 from .base import BACKENDS
 from .compiled import ProblemCache, problem_key
+from .lapack import sqrtm_psd
 from .parametric import ParametricSolver
 
 if TYPE_CHECKING:
@@ -253,7 +254,7 @@ class AgentLMI:
                                        lambda: lmi_problem(**structure), backend, cache)
         self.backend = backend
         # The data that do not change between steps.
-        self._ABD = _stack(vertices)
+        self._ABD = stack_vertices(vertices)
         self._tpl_key: tuple | None = None
         self._tpl: tuple[Array, Array, tuple[Array, Array]] = (np.zeros(0), np.zeros(0), (np.zeros(0), np.zeros(0)))
         # recheck's congruence t = s**e of each block group: the exponents of s per row (module
@@ -428,12 +429,12 @@ def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q
                E: Array | None = None, lam: float = 0.0) -> list[Array]:
     """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised; the input bound as
     the diagonal matrix of its exact per-row slacks (:func:`_input_slack`), ``>= 0`` iff the bound holds."""
-    e0, dec, inp = _block_groups(_stack(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho,
+    e0, dec, inp = _block_groups(stack_vertices(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho,
                                  E, lam)
     return [e0, *dec, np.diag(inp)]
 
 
-def _stack(vertices: tuple[AgentModel, ...]) -> tuple[Array, Array, Array]:
+def stack_vertices(vertices: tuple[AgentModel, ...]) -> tuple[Array, Array, Array]:
     """The vertices' ``A, B, D`` as arrays ``(L, n, n)``, ``(L, n, m)``, ``(L, n, p)``."""
     return (np.stack([v.A for v in vertices]), np.stack([v.B for v in vertices]), np.stack([v.D for v in vertices]))
 
@@ -540,9 +541,3 @@ def certified(blocks: list[Array], min_eig: tuple[float, ...], tol: float) -> bo
 def _certified(sizes: list[float] | tuple[float, ...], min_eig: tuple[float, ...], tol: float) -> bool:
     """:func:`certified` from each block's largest ``|entry|``."""
     return all(np.isfinite(e) and e >= -tol * max(1.0, s) for s, e in zip(sizes, min_eig))
-
-
-def sqrtm_psd(M: Array) -> Array:
-    """Symmetric square root of a positive semidefinite matrix (weights ``M^1/2``, ``R^1/2``)."""
-    lam, vec = lapack.eigh(np.atleast_2d(np.asarray(M, dtype=float)))
-    return (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T

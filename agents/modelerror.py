@@ -108,7 +108,7 @@ def combined_shape(chi2: float, sigma: Array, pi: Array) -> Array:
 def sqrtm_psd(S: Array) -> Array:
     """The PSD square root of a symmetric PSD ``S``: for 2 x 2 in closed form, ``(S + sqrt(det S) I) /
     sqrt(tr S + 2 sqrt(det S))`` (Cayley-Hamilton: ``(S^1/2)^2 - tr(S^1/2) S^1/2 + det(S^1/2) I = 0``),
-    else by the eigendecomposition (:func:`rdlmpc.agents.lmi.sqrtm_psd`'s arithmetic)."""
+    else by the eigendecomposition (:func:`rdlmpc.agents.lapack.sqrtm_psd`'s arithmetic)."""
     if S.shape == (2, 2):
         (a, b), (_, d) = S.tolist()
         det = math.sqrt(max(a * d - b * b, 0.0))

@@ -79,7 +79,8 @@ from .certify import InputCertifier
 from .compiled import ProblemCache
 from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
-from .lmi import AgentLMI, LMISolution, sqrtm_psd, young_theta
+from .lapack import sqrtm_psd
+from .lmi import AgentLMI, LMISolution, young_theta
 from .modelerror import chi2_quantile, combined_shape, radius
 from .modelerror import sqrtm_psd as shape_root
 from .rdlmpc_params import RDLMPCParams

@@ -35,7 +35,7 @@ from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.run import launch
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import link_key, plant_key
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Estimate, RunEvent
 from rdlmpc.protocol.security import RunSecurity, client_extra
 from rdlmpc.protocol.transport import RATE_LIMITS_ENV

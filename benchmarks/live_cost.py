@@ -32,7 +32,9 @@ import time
 import foxglove
 
 from rdlmpc.launch.live import LiveView
-from rdlmpc.protocol.mcaplog import LOG_SCHEMA, McapRecorder, decode_checked, log_json, read_run, view_json, view_topic
+from rdlmpc.protocol.mcaplog import McapRecorder
+from rdlmpc.protocol.mcapread import read_run
+from rdlmpc.protocol.mcapview import LOG_SCHEMA, decode_checked, log_json, view_json, view_topic
 from rdlmpc.protocol.messages import RunEvent
 
 CLIENT = """

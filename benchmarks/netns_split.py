@@ -54,7 +54,7 @@ from rdlmpc.launch.plan import node_env  # noqa: E402
 from rdlmpc.launch.replay import summarise  # noqa: E402
 from rdlmpc.protocol.config import preset  # noqa: E402
 from rdlmpc.protocol.keys import alive_all  # noqa: E402
-from rdlmpc.protocol.mcaplog import read_run  # noqa: E402
+from rdlmpc.protocol.mcapread import read_run  # noqa: E402
 from rdlmpc.protocol.messages import Measurement, PlantStats  # noqa: E402
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir, precompile  # noqa: E402
 from rdlmpc.protocol.zenohcfg import LivelinessWatcher, client_config  # noqa: E402

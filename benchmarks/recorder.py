@@ -30,8 +30,9 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from rdlmpc.protocol.mcaplog import McapRecorder, decode_checked, view_json
+from rdlmpc.protocol.mcaplog import McapRecorder
 from rdlmpc.protocol.mcapraw import Appender
+from rdlmpc.protocol.mcapview import decode_checked, view_json
 
 MSGPACK = "msgpack"  # the raw channels' message encoding (protocol/mcaplog.py)
 

@@ -60,7 +60,7 @@ from rdlmpc.launch.run import launch
 from rdlmpc.protocol import zenohcfg
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import alive_all
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import PlantStats
 from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
 from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher, client_config
@@ -268,7 +268,7 @@ def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int,
 
 def _neighbours_missed(out: Path) -> int:
     """The agents' ``neighbour_missing`` counters in their ``stopped`` events, summed."""
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import RunEvent
 
     return sum(m.counters.get("neighbour_missing", 0) for _, _, m in read_run(str(out)).of_type(RunEvent)

@@ -11,7 +11,7 @@
     ref = simulate(cfg)                               # the same run in this process
 
 ``run`` is :func:`rdlmpc.launch.run.launch` (every node its own OS process, the embedded
-router, the MCAP recorder) followed by :func:`rdlmpc.launch.replay.load_trajectory`: the
+router, the MCAP recorder) followed by :func:`rdlmpc.launch.recording.load_trajectory`: the
 arrays come from the recording, so they are what a replay of the file gives.
 
 Control failures (docs/reliability.md, "Control failures"): both ``run`` and ``simulate`` judge the
@@ -36,9 +36,11 @@ from ..plant.system import Agent, ConfigError, Coupling, System
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.config import load as _load_toml
 from ..protocol.config import preset as _named_preset
+from ..protocol.mcapread import read_run
 from .admission import Refused
 from .outcome import REPORT, guarded_simulate
-from .replay import Recording, load, load_trajectory, summarise
+from .recording import Recording, load, load_trajectory, trajectory_of
+from .replay import summary_of
 from .run import launch
 
 
@@ -85,8 +87,9 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
     res = launch(cfg, Path(out), connect=connect, progress=progress, overwrite=overwrite)
     if not res.completed:
         raise RuntimeError(f"run did not complete: {res.reason} (recording: {res.out})")
-    return _judged(load_trajectory(str(res.out)), summarise(str(res.out)).verdict, cfg)
+    log = read_run(res.out)  # read once: the trajectory and the verdict from the same records
+    return _judged(trajectory_of(log), summary_of(log).verdict, cfg)
 
 
-__all__ = ["Agent", "ConfigError", "ControlFailed", "Coupling", "Recording", "Refused", "RunConfig", "Scenario", "System", "Trajectory",
-           "config_for", "load", "load_config", "load_trajectory", "run", "simulate", "Verdict"]
+__all__ = ["Agent", "ConfigError", "ControlFailed", "Coupling", "Recording", "Refused", "RunConfig", "Scenario",
+           "System", "Trajectory", "config_for", "load", "load_config", "load_trajectory", "run", "simulate", "Verdict"]

@@ -26,12 +26,13 @@ import numpy as np
 from ..agents.methods import METHODS, Method
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
-from ..protocol.mcaplog import read_run
+from ..protocol.mcapread import read_run
 from ..protocol.messages import Control
 from . import figstyle as fs
 from .figstyle import LABELS
 from .progress import Progress
-from .replay import summarise, trajectories
+from .recording import states_and_inputs, trajectories
+from .replay import summarise, summary_of
 from .run import launch
 from .variants import COMPARE_METHODS, RD_LMPC_PAPER, base_method, variant_config
 
@@ -79,18 +80,18 @@ def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
 
 def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMetrics:
     try:
-        s = summarise(path)
+        log = read_run(path)  # once: the summary, the trajectory and the step times from the same records
+        s = summary_of(log)
     except (OSError, ValueError):
         return failed_metrics(path, method, seed)
     if s.ticks == 0:
         return failed_metrics(path, method, seed)
-    cfg, x, u = trajectories(path)
+    cfg, x, u = states_and_inputs(log)
     norms = np.linalg.norm(x, axis=1)
     outside = np.nonzero(norms > 0.1 * norms[0])[0]
     settle = (outside[-1] + 1) * cfg.run.Ts if outside.size else 0.0
     if outside.size and outside[-1] == len(norms) - 1:
         settle = float("nan")  # never settled within the run
-    log = read_run(path)
     steps = tuple(m.step_time for _, _, m in log.of_type(Control))
     if base_method(method).centralized:  # one step for the whole system is published as N controls
         steps = steps[:: cfg.n_agents]

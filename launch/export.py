@@ -1,14 +1,14 @@
 """``rdlmpc replay RUN.mcap --export csv|parquet DIR``: a recording's arrays as a table.
 
 One row per tick ``k = 0..T`` and one column per signal (:func:`columns`), each with its unit and
-meaning, from :func:`rdlmpc.launch.replay.load`.
+meaning, from :func:`rdlmpc.launch.recording.load`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .replay import Recording, load
+from .recording import Recording, load
 
 
 def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..plant.system import System
+from ..protocol.mcapview import LOG_DEBUG, LOG_TOPIC
 
 __all__ = ["layout", "MAX_AGENTS_SHOWN", "paths"]
 
@@ -63,8 +64,8 @@ def layout(system: System) -> dict[str, Any]:
         panels[ids[2]] = _plot(f"{agent.name}: gamma", [(f"/link/{i}/certificate.gamma", "gamma")])
         rows.append(_tree(ids, "row"))
     panels["Plot!misses"] = _plot("deadline misses (total)", [("/plant/stats.deadline_misses_total", "misses")])
-    panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": "/log", "searchTerms": [],
-                            "minLogLevel": 1}
+    panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": LOG_TOPIC,
+                            "searchTerms": [], "minLogLevel": LOG_DEBUG}
     tail = {"direction": "row", "first": "Plot!misses", "second": "RosOut!log", "splitPercentage": 50.0}
     return {"configById": panels, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1.0},
             "layout": _tree([*rows, tail], "column")}

@@ -31,10 +31,20 @@ from collections import Counter, deque
 from typing import Any
 
 import zenoh
+from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from ..protocol.config import RunConfig
 from ..protocol.keys import all_keys
-from ..protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, decode_checked, lockstep_time, log_json, view_json, view_topic
+from ..protocol.mcapview import (
+    LOG_SCHEMA,
+    LOG_SCHEMA_NAME,
+    LOG_TOPIC,
+    decode_checked,
+    lockstep_time,
+    log_json,
+    view_json,
+    view_topic,
+)
 from ..protocol.messages import Message, NodeLog, RunEvent
 from ..protocol.security import client_extra, credentials_from_env
 from ..protocol.signals import shutdown_signals
@@ -51,7 +61,7 @@ LISTENING = "live view on ws://"
 
 
 def _schema(foxglove: Any, name: str, schema: dict) -> Any:
-    return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+    return foxglove.Schema(name=name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(schema).encode())
 
 
 class LiveView:
@@ -69,7 +79,7 @@ class LiveView:
         ch = self._channels.get(topic)
         if ch is None:
             ch = self._channels[topic] = self._fg.Channel(topic, schema=_schema(self._fg, schema_name, schema),
-                                                          message_encoding="json", metadata={"view_of": of},
+                                                          message_encoding=MessageEncoding.JSON, metadata={"view_of": of},
                                                           context=self._context)
         return ch
 
@@ -87,7 +97,7 @@ class LiveView:
         cls = type(msg)
         self._channel(view_topic(key), cls.SCHEMA + ".json", cls.json_schema(view=True), key).log(view, log_time=t)
         if isinstance(msg, (RunEvent, NodeLog)):
-            self._channel(LOG_TOPIC, "foxglove.Log", LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
+            self._channel(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
         self.counts["served"] += 1
 
 

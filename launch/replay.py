@@ -21,15 +21,17 @@ import numpy as np
 
 from ..agents.base import CERTIFIED_STATUSES
 from ..agents.certify import input_margin
-from ..agents.lmi import _stack, lmi_blocks, sqrtm_psd
+from ..agents.lapack import sqrtm_psd
+from ..agents.lmi import lmi_blocks, stack_vertices
 from ..agents.methods import certifies_inputs
 from ..agents.verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, judge
 from ..plant.policy import decides_at
 from ..plant.system import AgentModel
-from ..protocol.config import RunConfig, from_dict
-from ..protocol.mcaplog import RunLog, read_run
+from ..protocol.config import RunConfig
+from ..protocol.mcapread import RunLog, read_run
 from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth, RunEvent
 from .containment import containment_lines, tally_containment
+from .recording import config_of
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the
@@ -146,15 +148,6 @@ class Summary:
         return sum(max(0, n - self.recorded.get(t, 0)) for t, n in self.published.items())
 
 
-def config_of(log: RunLog) -> tuple[str, RunConfig]:
-    meta = log.metadata.get("rdlmpc.config")
-    if not meta:
-        raise ValueError("not an rdlmpc recording: no rdlmpc.config metadata"
-                         + (f" (the file is cut short, {log.lost_bytes} bytes unreadable: its recorder was killed "
-                            "before it wrote the metadata)" if log.truncated else ""))
-    return meta.get("run", ""), from_dict(json.loads(meta["json"]))
-
-
 def vertices_of(log: RunLog, i: int) -> tuple[AgentModel, ...]:
     """Agent ``i``'s discrete vertex models, as the recorder wrote them (``agent<i>.vertex<l>``)."""
     meta = log.metadata["rdlmpc.model"]
@@ -198,7 +191,7 @@ def recheck_input(cert: Certificate, u: np.ndarray, vertices: tuple[AgentModel, 
     ``P = gamma Q^-1``, ``alpha``, ``beta`` and ``x(k|k)`` from ``cert``, the vertices from the metadata."""
     P = cert.gamma * np.linalg.inv(np.array(cert.Q))  # the agent's arithmetic (RDLMPCController.gains)
     ball = (np.array(cert.z_hat), cert.z_radius**2) if cert.ball == "error" else None  # the agent's own ball
-    return input_margin(P, cert.gamma, cert.alpha, cert.beta, M, R, _stack(vertices), np.array(cert.x_hat),
+    return input_margin(P, cert.gamma, cert.alpha, cert.beta, M, R, stack_vertices(vertices), np.array(cert.x_hat),
                         np.asarray(u, dtype=float), ball)
 
 
@@ -230,8 +223,12 @@ def recheck_central(cert: Certificate, vertices: list[tuple[np.ndarray, np.ndarr
 
 
 def summarise(path: str) -> Summary:
-    """Read ``path`` and compute the :class:`Summary`."""
-    log = read_run(path)
+    """Read ``path`` (one :func:`~rdlmpc.protocol.mcapread.read_run`) and compute its :class:`Summary`."""
+    return summary_of(read_run(path))
+
+
+def summary_of(log: RunLog) -> Summary:
+    """The :class:`Summary` of a recording already read."""
     run, cfg = config_of(log)
     system = cfg.system_spec
     N = system.n_agents
@@ -558,138 +555,3 @@ def format_node_logs(s: Summary) -> str:
     if s.node_logs_dropped:
         text += f"; {s.node_logs_dropped} more not forwarded over their node's rate cap (they are in its log file)"
     return text
-
-
-def trajectories(path: str) -> tuple[RunConfig, np.ndarray, np.ndarray]:
-    """True states ``(T, n_states)`` and applied inputs ``(T, n_inputs)`` by tick, from a recording."""
-    log = read_run(path)
-    _, cfg = config_of(log)
-    xs = {m.k: np.array(m.x) for _, _, m in log.of_type(PlantTruth)}
-    us = {m.k: np.array(m.u_applied) for _, _, m in log.of_type(PlantStats)}
-    ks = sorted(set(xs) & set(us))
-    return cfg, np.array([xs[k] for k in ks]), np.array([us[k] for k in ks])
-
-
-def load_trajectory(path: str):
-    """The recorded run as the reference loop's :class:`~rdlmpc.agents.reference.Trajectory` (for notebooks).
-
-    ``t`` [s], true ``x`` and the measurements from ``PlantTruth`` / ``Measurement``, applied ``u``
-    from ``PlantStats``, over the ticks the file holds completely; the certificates are not
-    loaded (``solve_time`` holds each agent's step time from its ``Control``). Raises
-    ValueError for a file that is not an rdlmpc recording. :func:`load` gives these and the
-    estimates and certificates as arrays.
-    """
-    log = read_run(path)
-    _, cfg = config_of(log)
-    return _trajectory(log, cfg)
-
-
-def _trajectory(log: RunLog, cfg: RunConfig):
-    from ..agents.reference import Trajectory
-
-    system = cfg.system_spec
-    xs, ws = {}, {}
-    for _, _, m in log.of_type(PlantTruth):
-        xs[m.k], ws[m.k] = np.array(m.x), np.array(m.weights)
-    us = {m.k: np.array(m.u_applied) for _, _, m in log.of_type(PlantStats)}
-    ys: dict[int, dict[int, np.ndarray]] = defaultdict(dict)
-    steps: dict[int, dict[int, float]] = defaultdict(dict)
-    for _, _, m in log.of_type(Measurement):
-        ys[m.k].setdefault(m.link, np.array(m.y))
-    for _, _, m in log.of_type(Control):
-        steps[m.k].setdefault(m.link, m.step_time)
-    N = system.n_agents
-    ks = [k for k in sorted(set(xs) & set(us)) if len(ys[k]) == N]
-    ks = ks[:next((n for n, k in enumerate(ks) if k != n), len(ks))]  # the complete prefix 0..T-1
-    T = len(ks)
-    x = np.array([xs[k] for k in ks] + ([xs[T]] if T in xs else []))
-    if x.shape[0] == T:  # no state after the last input recorded: the trajectory ends at x(T-1)
-        ks, T = ks[:-1], T - 1
-    return Trajectory(system=system, t=np.arange(T + 1) * cfg.run.Ts, x=x[:T + 1].reshape(T + 1, system.n_states),
-                      u=np.array([us[k] for k in ks]).reshape(T, system.n_inputs),
-                      weights=np.array([ws[k] for k in ks]).reshape(T, system.n_weights),
-                      y=np.array([np.concatenate([ys[k][i] for i in range(N)]) for k in ks]).reshape(T, system.n_outputs),
-                      certificates=[], solve_time=np.array([[steps[k].get(i, np.nan) for i in range(N)] for k in ks]
-                                                           ).reshape(T, N))
-
-
-@dataclass
-class Recording:
-    """A recorded run as arrays over its complete ticks ``k = 0..T-1`` (what :func:`load` returns).
-
-    ``t`` ``(T + 1,)`` [s] and the true state ``x`` ``(T + 1, n_states)`` include the state after the
-    last input; everything else is per tick ``(T, ...)``. Stacked columns follow the system
-    (``system.state_slices[i]`` and friends); a value that is not in the file is NaN.
-    """
-
-    config: RunConfig
-    run: str
-    t: np.ndarray  #: (T + 1,) simulated time [s]
-    x: np.ndarray  #: (T + 1, n_states) true state (``plant/truth``)
-    u: np.ndarray  #: (T, n_inputs) applied input (``plant/stats``), saturated to ``|u| <= u_max``
-    y: np.ndarray  #: (T, n_outputs) measurements
-    weights: np.ndarray  #: (T, n_weights) true uncertainty weights lambda_i(k) over each agent's vertices
-    x_hat: np.ndarray  #: (T, n_states) each agent's prior estimate x_i(k|k-1) (``link/<i>/estimate``)
-    #: Certificate owners: the agents' names, or ``("central",)`` for C-MPC; none for D-MPC and L1.
-    certifiers: tuple[str, ...]
-    gamma: np.ndarray  #: (T, len(certifiers)) LMI objective gamma(k) (an upper bound on the cost-to-go)
-    #: (T, len(certifiers)) Lyapunov function ``V(k) = gamma x' Q^-1 x`` at the true state and that tick's certificate
-    V: np.ndarray
-    fallback: np.ndarray  #: (T, len(certifiers)) the certificate's controller fell back to the last certified gains
-    u_max: np.ndarray  #: (n_inputs,) the input bounds
-    deadline_misses: np.ndarray  #: (T,) deadline misses so far, as the plant counts them
-    tick_wall: np.ndarray  #: (T,) wall time of each tick [s]
-    step_time: np.ndarray  #: (T, N) wall time of each agent's step [s] (C-MPC: the whole step in every column)
-    trajectory: object = None  #: the same as a :class:`~rdlmpc.agents.reference.Trajectory` (``cost()``)
-
-    @property
-    def system(self):
-        return self.config.system_spec
-
-    @property
-    def T(self) -> int:
-        return len(self.u)
-
-    def cost(self) -> float:
-        return self.trajectory.cost()  # type: ignore[union-attr]
-
-
-def load(path: str) -> Recording:
-    """A recording as arrays with a time vector (for notebooks): states, estimates, inputs, certificates.
-
-    Raises ValueError (ProtocolError) for a file that is not an rdlmpc recording.
-    """
-    log = read_run(path)
-    run, cfg = config_of(log)
-    tr = _trajectory(log, cfg)
-    system = cfg.system_spec
-    T, N = len(tr.u), system.n_agents
-    central = cfg.run.method.centralized
-    certified = cfg.run.method.certified
-    certifiers = ("central",) if central else tuple(a.name for a in system.agents) if certified else ()
-    x_hat = np.full((T, system.n_states), np.nan)
-    gamma = np.full((T, len(certifiers)), np.nan)
-    V = np.full((T, len(certifiers)), np.nan)
-    fallback = np.zeros((T, len(certifiers)), dtype=bool)
-    for _, _, m in log.of_type(Estimate):
-        if m.k < T and 0 <= m.link < N and m.x_prior.shape == (system.agents[m.link].n_x,):
-            x_hat[m.k, system.state_slices[m.link]] = m.x_prior
-    for _, _, m in log.of_type(Certificate):
-        col = 0 if central else m.link
-        if not (m.k < T and 0 <= col < len(certifiers)) or (m.link == -1) != central:
-            continue
-        gamma[m.k, col] = m.gamma
-        fallback[m.k, col] = m.fallback
-        xi = tr.x[m.k] if central else tr.x[m.k, system.state_slices[m.link]]
-        Q = np.asarray(m.Q, dtype=float)
-        if Q.shape == (xi.size, xi.size) and np.all(np.isfinite(Q)) and np.isfinite(m.gamma):
-            try:
-                V[m.k, col] = m.gamma * float(xi @ np.linalg.solve(Q, xi))
-            except np.linalg.LinAlgError:
-                pass  # a singular Q certifies nothing: V stays NaN
-    stats = {m.k: m for _, _, m in log.of_type(PlantStats)}
-    misses = np.array([stats[k].deadline_misses_total for k in range(T)], dtype=int)
-    walls = np.array([stats[k].tick_wall for k in range(T)], dtype=float)
-    return Recording(config=cfg, run=run, t=tr.t, x=tr.x, u=tr.u, y=tr.y, weights=tr.weights, x_hat=x_hat,
-                     certifiers=certifiers, gamma=gamma, V=V, fallback=fallback, u_max=system.u_max_vector(),
-                     deadline_misses=misses, tick_wall=walls, step_time=tr.solve_time, trajectory=tr)

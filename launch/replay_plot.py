@@ -1,12 +1,12 @@
 """``rdlmpc replay --plot``: the figures of a recording (per agent, and an all-agents overview),
-drawn from :func:`rdlmpc.launch.replay.load`'s arrays.
+drawn from :func:`rdlmpc.launch.recording.load`'s arrays.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .replay import Recording, load
+from .recording import Recording, load
 
 #: Above this many agents the overview's heat map has no per-agent tick labels (they would overlap).
 HEATMAP_TICK_LIMIT = 24

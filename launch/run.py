@@ -33,7 +33,7 @@ import zenoh
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.keys import plant_key
-from ..protocol.mcaplog import recorded_count
+from ..protocol.mcapread import recorded_count
 from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
 from ..protocol.security import LAUNCHER, RunSecurity
 from ..protocol.transport import ROUTER_LOST_AFTER

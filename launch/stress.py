@@ -357,7 +357,7 @@ def _runtime_outcome(c: RunConfig, method: str, variation: str, spread: float, s
                      confidence: float) -> Outcome:
     """The same verdicts from a real multi-process run, read back through the replay code."""
     from .compare import Interrupted, metrics
-    from .replay import trajectories
+    from .recording import trajectories
     from .run import launch
 
     path = out / "runs" / f"{method}-{variation.replace('/', '')}-x{spread:g}-seed{seed}.mcap"

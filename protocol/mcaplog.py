@@ -86,16 +86,15 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
-from .mcapread import RunLog, raw_records, read_run, recorded_count
+from .mcapread import raw_records
 from .mcapview import (
     LOG_SCHEMA,
+    LOG_SCHEMA_NAME,
     LOG_TOPIC,
     REJECTED_TOPIC,
     decode_checked,
-    foxglove_level,
     lockstep_time,
     log_json,
-    sim_time,
     tick_time,
     view_json,
     view_topic,
@@ -103,9 +102,7 @@ from .mcapview import (
 from .messages import Message, NodeLog, ProtocolError, RunEvent
 from .wire import wire_tick
 
-__all__ = ["McapRecorder", "RunLog", "read_run", "recorded_count", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA",
-           "decode_checked", "view_json", "log_json", "foxglove_level", "sim_time", "lockstep_time", "write_views",
-           "raw_records", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
+__all__ = ["McapRecorder", "write_views", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
 
 log = logging.getLogger("rdlmpc")
 
@@ -302,7 +299,8 @@ class McapRecorder:
                 topic, MessageEncoding.JSON, self._schema_ids(cls)[1], {"view_of": of}
             )
         elif kind == "log":
-            schema = self._writer.register_schema("foxglove.Log", SchemaEncoding.JSONSchema, json.dumps(LOG_SCHEMA).encode())
+            schema = self._writer.register_schema(LOG_SCHEMA_NAME, SchemaEncoding.JSONSchema,
+                                                  json.dumps(LOG_SCHEMA).encode())
             cid = self._writer.register_channel(topic, MessageEncoding.JSON, schema, {})
         elif kind == "invalid":
             cid = self._writer.register_channel(topic, MessageEncoding.MessagePack, 0, {"valid": "false"})

@@ -26,7 +26,6 @@ __all__ = ["RunLog", "read_run", "raw_records", "recorded_count", "MAGIC"]
 
 #: The first bytes of every MCAP file.
 MAGIC = b"\x89MCAP0\r\n"
-_MAGIC = MAGIC
 
 
 @dataclass
@@ -66,6 +65,7 @@ class RunLog:
 
 
 def _is_raw(channel: Channel) -> bool:
+    """A raw channel: the payload bytes as received (msgpack), on the Zenoh key itself (views' topics start with /)."""
     return channel.message_encoding == MessageEncoding.MessagePack and not channel.topic.startswith("/")
 
 
@@ -86,7 +86,7 @@ def _collect(log: RunLog, channel: Channel, log_time: int, data: bytes) -> None:
 
 def _last_complete_record(data: bytes) -> tuple[int, bool]:
     """End offset of the last complete top-level record, and whether a footer was seen."""
-    pos = len(_MAGIC)
+    pos = len(MAGIC)
     n = len(data)
     while pos + 9 <= n:
         opcode = data[pos]
@@ -96,7 +96,7 @@ def _last_complete_record(data: bytes) -> tuple[int, bool]:
             break
         pos = end
         if opcode == Opcode.FOOTER:  # the closing magic follows
-            return pos, pos + len(_MAGIC) <= n and data[pos : pos + 8] == _MAGIC
+            return pos, pos + len(MAGIC) <= n and data[pos : pos + 8] == MAGIC
     return pos, False
 
 
@@ -177,13 +177,13 @@ def raw_records(path: str | os.PathLike) -> tuple[RunLog, list[tuple[str, int, i
 
 def _read(path: str | os.PathLike, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
     with open(path, "rb") as f:
-        head = f.read(len(_MAGIC))
-        if len(head) < len(_MAGIC):
-            if _MAGIC.startswith(head):  # killed before the header was written
+        head = f.read(len(MAGIC))
+        if len(head) < len(MAGIC):
+            if MAGIC.startswith(head):  # killed before the header was written
                 log.truncated = True
                 log.lost_bytes = len(head)
                 return
-        if head != _MAGIC:
+        if head != MAGIC:
             raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
         f.seek(0)
         seen: list[tuple[Channel, Any]] = []

@@ -11,14 +11,16 @@ import logging
 from .keys import ROOT, VERSION_CHUNK, key_for
 from .messages import Message, NodeLog, ProtocolError, RunEvent, decode_any
 
-__all__ = ["REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA", "view_topic", "decode_checked", "view_json", "sim_time",
+__all__ = ["REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA", "LOG_SCHEMA_NAME", "view_topic", "decode_checked", "view_json", "sim_time",
            "lockstep_time", "tick_time", "log_json", "foxglove_level"]
 
 REJECTED_TOPIC = "/rejected"
 LOG_TOPIC = "/log"
+#: The schema name of the records on :data:`LOG_TOPIC`: Foxglove's log message, which its log panel shows.
+LOG_SCHEMA_NAME = "foxglove.Log"
 #: Foxglove's log message, as JSON Schema (https://docs.foxglove.dev/docs/sdk/schemas/log)
 LOG_SCHEMA = {
-    "title": "foxglove.Log",
+    "title": LOG_SCHEMA_NAME,
     "description": "A log message",
     "type": "object",
     "properties": {

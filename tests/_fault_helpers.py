@@ -16,9 +16,9 @@ import msgpack
 import numpy as np
 
 from rdlmpc.agents.reference import simulate
-from rdlmpc.launch.replay import trajectories
+from rdlmpc.launch.recording import trajectories
 from rdlmpc.protocol.keys import plant_key
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Estimate, Measurement, Message, PlantStats, ProtocolError, RunEvent
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
 from rdlmpc.protocol.transport import reject_bucket

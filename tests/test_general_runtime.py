@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rdlmpc.launch.replay import load_trajectory, summarise
+from rdlmpc.launch.recording import load_trajectory
+from rdlmpc.launch.replay import summarise
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference  # noqa: E402

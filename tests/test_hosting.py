@@ -15,7 +15,7 @@ from rdlmpc.launch.plan import agent_groups, describe, host_name, yielding_contr
 from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.system import ConfigError
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import NodeLog, RunEvent
 from rdlmpc.protocol.nodelog import NodeLogHandler, speak_as
 from rdlmpc.protocol.security import PASSWORD_ENV, USER_ENV, RunSecurity, credentials_from_env

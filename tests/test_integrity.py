@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.launch.replay import summarise
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Control, PlantStats, RunEvent
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

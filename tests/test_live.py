@@ -180,7 +180,8 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
     assert channels["/log"]["schemaName"] == "foxglove.Log"
     assert all(FIELDS["/log"] <= set(body) for _, body in got["/log"])
     # the same views as the recording's (the run completed, so the recording holds every tick)
-    from rdlmpc.protocol.mcaplog import read_run, view_json, view_topic
+    from rdlmpc.protocol.mcapread import read_run
+    from rdlmpc.protocol.mcapview import view_json, view_topic
 
     recorded = {(view_topic(key), msg.k): json.loads(view_json(msg)) for key, _t, msg in read_run(out).messages}
     for topic in ("/plant/truth", "/link/0/estimate"):

@@ -122,7 +122,7 @@ def _none_decision():
 def test_a_certificate_without_a_solution_round_trips_on_the_wire_and_through_mcap(tmp_path) -> None:
     """The carts' tick 0 (agent 0 finds no solution of eq. 20: alpha NaN) is published, bit for bit."""
     from rdlmpc.agents.node import certificate_message, uncertified_message
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Certificate, ProtocolError
 
     d = _none_decision()
@@ -307,7 +307,7 @@ def test_a_run_without_certificates_publishes_them_counts_every_input_and_exits_
     `rdlmpc replay` of the file exit 4 with the same last line; no node's log holds Rust's text; a node
     whose solver panicked says so in one line."""
     from rdlmpc.launch.replay import summarise
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Certificate
 
     cfg = tmp_path / "chain10.toml"

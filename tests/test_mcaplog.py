@@ -18,7 +18,9 @@ import pytest
 from mcap.reader import make_reader
 
 from rdlmpc.protocol.keys import key_for
-from rdlmpc.protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, McapRecorder, read_run, view_topic
+from rdlmpc.protocol.mcaplog import McapRecorder
+from rdlmpc.protocol.mcapread import read_run
+from rdlmpc.protocol.mcapview import LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, view_topic
 from rdlmpc.protocol.messages import (
     MESSAGE_TYPES,
     Certificate,

@@ -174,7 +174,7 @@ def test_every_nodes_acl_rule_lets_it_publish_its_log_records() -> None:
 
 
 def test_python_levels_map_to_foxglove_levels() -> None:
-    from rdlmpc.protocol.mcaplog import foxglove_level
+    from rdlmpc.protocol.mcapview import foxglove_level
 
     # foxglove.LogLevel: UNKNOWN 0, DEBUG 1, INFO 2, WARNING 3, ERROR 4, FATAL 5
     assert [foxglove_level(v) for v in (logging.DEBUG, logging.INFO, logging.WARNING, logging.ERROR,

@@ -26,11 +26,12 @@ import pytest
 import zenoh
 
 from rdlmpc.agents.reference import simulate
-from rdlmpc.launch.replay import summarise, trajectories
+from rdlmpc.launch.recording import trajectories
+from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import heartbeat_key, link_key
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import (
     MESSAGE_TYPES,
     Certificate,

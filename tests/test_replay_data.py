@@ -32,11 +32,13 @@ from rdlmpc.launch.cli import main
 from rdlmpc.launch.export import columns
 from rdlmpc.launch.progress import PLAIN_STEPS, Progress, format_eta
 from rdlmpc.launch.provenance import git_commit
-from rdlmpc.launch.replay import format_summary, load, load_trajectory, summarise
+from rdlmpc.launch.recording import load, load_trajectory
+from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.launch.replay_plot import plot
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import link_key, plant_key
-from rdlmpc.protocol.mcaplog import LOG_TOPIC, read_run
+from rdlmpc.protocol.mcapread import read_run
+from rdlmpc.protocol.mcapview import LOG_TOPIC
 from rdlmpc.protocol.messages import Certificate, Estimate, NodeLog
 from rdlmpc.protocol.security import RunSecurity, client_extra
 from rdlmpc.protocol.zenohcfg import client_config, free_port, wait_matching

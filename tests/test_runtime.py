@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import PlantTruth, ProtocolError
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 
@@ -64,9 +64,10 @@ def check_model_metadata(out: Path, model: dict[str, str], s) -> None:
     recording loads as a Trajectory equal to the reference loop.
     """
     from rdlmpc.agents.reference import simulate
-    from rdlmpc.launch.replay import load_trajectory, recheck, vertices_of, whole_vertices_of
+    from rdlmpc.launch.recording import load_trajectory
+    from rdlmpc.launch.replay import recheck, vertices_of, whole_vertices_of
     from rdlmpc.plant.system import System, discretise
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Certificate
 
     cfg = s.config
@@ -107,7 +108,7 @@ def check_applied_inputs(out: Path, s) -> None:
     Seed 4 for 3 s: every input certified (measured 600/600 over 20 s); the true state inside on at
     least 90 % (measured 99.8 % over 20 s; more than 9 misses of 90 at a 1 % rate has probability 1e-7)."""
     from rdlmpc.launch.replay import vertices_of
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Certificate, Control, PlantTruth
 
     log = read_run(str(out))
@@ -202,7 +203,7 @@ def test_cooperative_iterations_over_zenoh_equal_the_reference(tmp_path: Path) -
     from _fault_helpers import stopped_counters
 
     from rdlmpc.protocol.configref import to_toml
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Plan
 
     cfg_path = tmp_path / "iterations.toml"

@@ -21,7 +21,7 @@ from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.run import launch
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import events_key, link_key, plant_key
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Control, Estimate, Measurement, PlantStats, RunEvent
 from rdlmpc.protocol.security import RunSecurity, access_control, client_extra, deployment_files
 from rdlmpc.protocol.zenohcfg import client_config, free_port
