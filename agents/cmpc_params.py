@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from ..plant.validate import ConfigError
+from ..plant.validate import ConfigError, integer
 from .base import BACKENDS
 
 if TYPE_CHECKING:
@@ -51,8 +51,7 @@ class CMPCParams:
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ConfigError(f"c_mpc.backend: expected one of {list(BACKENDS)}, got {self.backend!r}")
-        if not isinstance(self.max_vertices, int) or isinstance(self.max_vertices, bool) or self.max_vertices < 1:
-            raise ConfigError(f"c_mpc.max_vertices: expected an integer >= 1, got {self.max_vertices!r}")
+        integer("c_mpc.max_vertices", self.max_vertices, 1)
 
 
 def check_size(discrete: DiscreteSystem, params: CMPCParams) -> None:

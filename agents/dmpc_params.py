@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..plant.validate import ConfigError
+from ..plant.validate import ConfigError, integer
 
 
 @dataclass(frozen=True)
@@ -29,5 +29,4 @@ class DMPCParams:
     def __post_init__(self) -> None:
         if not self.S >= 0:
             raise ConfigError(f"d_mpc.S: must be >= 0, got {self.S}")
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
-            raise ConfigError(f"d_mpc.horizon: expected an integer >= 1, got {self.horizon!r}")
+        integer("d_mpc.horizon", self.horizon, 1)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..plant.validate import ConfigError
+from ..plant.validate import ConfigError, integer
 from .base import BACKENDS
 
 BETA_RULES = ("predicted", "ellipsoid")
@@ -127,8 +127,7 @@ class RDLMPCParams:
         p = "rd_lmpc"
         if not self.S >= 0:
             raise ConfigError(f"{p}.S: Lasso weight must be >= 0, got {self.S}")
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 0:
-            raise ConfigError(f"{p}.horizon: expected an integer >= 0, got {self.horizon!r}")
+        integer(f"{p}.horizon", self.horizon, 0)
         for v in (self.alpha_beta, *self.alpha_search):
             if not 0.0 < v < 1.0:
                 raise ConfigError(f"{p}.alpha_beta: alpha*beta must lie in (0, 1), got {v}")
@@ -145,8 +144,7 @@ class RDLMPCParams:
             raise ConfigError(f"{p}.backend: expected one of {list(BACKENDS)}, got {self.backend!r}")
         if not isinstance(self.lmi_reuse, bool):
             raise ConfigError(f"{p}.lmi_reuse: expected true or false, got {self.lmi_reuse!r}")
-        if not isinstance(self.lmi_max_age, int) or isinstance(self.lmi_max_age, bool) or self.lmi_max_age < 0:
-            raise ConfigError(f"{p}.lmi_max_age: expected an integer >= 0 (0: no limit), got {self.lmi_max_age!r}")
+        integer(f"{p}.lmi_max_age", self.lmi_max_age, 0, "0: no limit")
         if isinstance(self.lmi_headroom, bool) or not isinstance(self.lmi_headroom, (int, float)) \
                 or not 1.0 <= self.lmi_headroom <= 10.0:
             raise ConfigError(f"{p}.lmi_headroom: expected a number in [1, 10], got {self.lmi_headroom!r}")
@@ -154,8 +152,7 @@ class RDLMPCParams:
                 or not 0.0 <= self.confidence < 1.0:
             raise ConfigError(f"{p}.confidence: expected a probability in [0, 1) (0: estimation error left out), "
                               f"got {self.confidence!r}")
-        if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or self.iterations < 1:
-            raise ConfigError(f"{p}.iterations: expected an integer >= 1 (1: one plan per sample), got {self.iterations!r}")
+        integer(f"{p}.iterations", self.iterations, 1, "1: one plan per sample")
         if self.certify_input not in CERTIFY_MODES:
             raise ConfigError(f"{p}.certify_input: expected one of {list(CERTIFY_MODES)}, got {self.certify_input!r}")
         if self.certify_ball not in CERTIFY_BALLS:

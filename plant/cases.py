@@ -30,45 +30,16 @@ from typing import Any
 import numpy as np
 
 from .system import Agent, Array, ConfigError, Coupling, System
+from .validate import count, nonnegative, number, positive
 
 #: Golden angle (rad): successive robots of a formation are displaced in well-spread directions.
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
 # -- validation helpers -------------------------------------------------------------------------
-def _count(where: str, value: Any, minimum: int, what: str) -> int:
-    if not isinstance(value, int) or isinstance(value, bool):
-        raise ConfigError(f"{where}: expected an integer, got {value!r}")
-    if value < minimum:
-        raise ConfigError(f"{where}: {what} needs at least {minimum}, got {value}")
-    return value
-
-
-def _number(where: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{where}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(f"{where}: must be finite, got {value!r}")
-    return float(value)
-
-
-def _positive(where: str, value: Any, what: str) -> float:
-    v = _number(where, value)
-    if not v > 0:
-        raise ConfigError(f"{where}: {what} must be > 0, got {v}")
-    return v
-
-
-def _nonnegative(where: str, value: Any, what: str) -> float:
-    v = _number(where, value)
-    if v < 0:
-        raise ConfigError(f"{where}: {what} must be >= 0, got {v}")
-    return v
-
-
 def _fraction(where: str, value: Any) -> float:
     """A relative uncertainty ``delta`` in ``[0, 1)`` (a mass or drag of ``x (1 +- delta)`` stays > 0)."""
-    v = _number(where, value)
+    v = number(where, value)
     if not 0.0 <= v < 1.0:
         raise ConfigError(f"{where}: relative uncertainty must lie in [0, 1), got {v}")
     return v
@@ -82,7 +53,7 @@ def _pattern(where: str, value: Any, what: str, *, positive: bool = True) -> tup
         values = tuple(value)
     else:
         raise ConfigError(f"{where}: expected a number or a non-empty list of numbers, got {value!r}")
-    out = tuple(_number(f"{where}[{k}]", v) for k, v in enumerate(values))
+    out = tuple(number(f"{where}[{k}]", v) for k, v in enumerate(values))
     if positive and min(out) <= 0:
         raise ConfigError(f"{where}: {what} must be > 0, got {list(out)}")
     return out
@@ -94,7 +65,7 @@ def _weights(where: str, value: Any, size: int) -> tuple[float, ...]:
         value = (value,) * size
     if not isinstance(value, (list, tuple)) or len(value) != size:
         raise ConfigError(f"{where}: expected a number or {size} numbers (the diagonal), got {value!r}")
-    out = tuple(_number(f"{where}[{k}]", v) for k, v in enumerate(value))
+    out = tuple(number(f"{where}[{k}]", v) for k, v in enumerate(value))
     if min(out) < 0 or max(out) <= 0:
         raise ConfigError(f"{where}: diagonal weights must be >= 0 and not all zero, got {list(out)}")
     return out
@@ -104,7 +75,7 @@ def _x0_pattern(where: str, value: Any, nx: int) -> tuple[float, ...]:
     """``nx`` values (every agent) or ``k nx`` values (a pattern of ``k`` agents, cycled)."""
     if not isinstance(value, (list, tuple)) or len(value) == 0 or len(value) % nx:
         raise ConfigError(f"{where}: expected a multiple of {nx} values ({nx} per agent, cycled), got {value!r}")
-    return tuple(_number(f"{where}[{k}]", v) for k, v in enumerate(value))
+    return tuple(number(f"{where}[{k}]", v) for k, v in enumerate(value))
 
 
 def _cycled(pattern: tuple[float, ...], i: int) -> float:
@@ -141,11 +112,11 @@ def _pull(K: Array, D: Array, m: float) -> Array:
 _SHARED_CHECKS = {
     "mass": lambda where, v, spec: _pattern(where, v, "mass"),
     "mass_uncertainty": lambda where, v, spec: _fraction(where, v),
-    "damping": lambda where, v, spec: _nonnegative(where, v, "damping"),
-    "u_max": lambda where, v, spec: _positive(where, v, "the input bound"),
-    "displacement": lambda where, v, spec: _nonnegative(where, v, "the displacement"),
+    "damping": lambda where, v, spec: nonnegative(where, v, "damping"),
+    "u_max": lambda where, v, spec: positive(where, v, "the input bound"),
+    "displacement": lambda where, v, spec: nonnegative(where, v, "the displacement"),
     "M": lambda where, v, spec: _weights(where, v, spec.NX),
-    "R": lambda where, v, spec: _positive(where, v, "the input weight"),
+    "R": lambda where, v, spec: positive(where, v, "the input weight"),
 }
 
 
@@ -251,11 +222,11 @@ class PlatoonSpec(_Generator):
     NU = 1
 
     def __post_init__(self) -> None:
-        _count("platoon.n_vehicles", self.n_vehicles, 2, "a platoon")
+        count("platoon.n_vehicles", self.n_vehicles, 2, "a platoon")
         self._check("mass")
-        self._set("drag", _nonnegative("platoon.drag", self.drag, "drag"))
-        self._set("lag_min", _positive("platoon.lag_min", self.lag_min, "the lag"))
-        self._set("lag_max", _positive("platoon.lag_max", self.lag_max, "the lag"))
+        self._set("drag", nonnegative("platoon.drag", self.drag, "drag"))
+        self._set("lag_min", positive("platoon.lag_min", self.lag_min, "the lag"))
+        self._set("lag_max", positive("platoon.lag_max", self.lag_max, "the lag"))
         if self.lag_max < self.lag_min:
             raise ConfigError(f"platoon.lag_max: must be >= lag_min = {self.lag_min}, got {self.lag_max}")
         self._check("u_max")
@@ -322,7 +293,7 @@ def squarest(n: int) -> tuple[int, int]:
 
     A prime ``n`` gives a single row ``(1, n)``.
     """
-    _count("grid.rows x grid.cols", n, 1, "a grid")
+    count("grid.rows x grid.cols", n, 1, "a grid")
     rows = max(r for r in range(1, math.isqrt(n) + 1) if n % r == 0)
     return rows, n // rows
 
@@ -445,20 +416,20 @@ class GridSpec(_Formation):
     INPUTS = GRID_INPUTS
 
     def __post_init__(self) -> None:
-        _count("grid.rows", self.rows, 1, "a grid")
-        _count("grid.cols", self.cols, 1, "a grid")
+        count("grid.rows", self.rows, 1, "a grid")
+        count("grid.cols", self.cols, 1, "a grid")
         if self.rows * self.cols < 2:
             raise ConfigError(f"grid.cols: a formation needs at least 2 robots, got rows x cols = "
                               f"{self.rows} x {self.cols}")
         self._check("mass", "mass_uncertainty")
-        self._set("stiffness", _positive("grid.stiffness", self.stiffness, "the spring constant"))
+        self._set("stiffness", positive("grid.stiffness", self.stiffness, "the spring constant"))
         self._check("damping")
-        self._set("friction", _nonnegative("grid.friction", self.friction, "friction"))
+        self._set("friction", nonnegative("grid.friction", self.friction, "friction"))
         self._check("u_max", "displacement", "M", "R")
 
     def with_count(self, n: int) -> "GridSpec":
         """A copy with ``n`` robots, in the most square grid ``rows <= cols``, ``rows * cols = n``."""
-        _count("grid.rows x grid.cols", n, 2, "a formation")
+        count("grid.rows x grid.cols", n, 2, "a formation")
         rows, cols = squarest(n)
         return replace(self, rows=rows, cols=cols)
 
@@ -577,15 +548,15 @@ class RingSpec(_Formation):
     INPUTS = RING_INPUTS
 
     def __post_init__(self) -> None:
-        _count("ring.n", self.n, 3, "a ring")
+        count("ring.n", self.n, 3, "a ring")
         self._check("mass", "mass_uncertainty")
         if not isinstance(self.drag, (list, tuple)) or len(self.drag) != 2:
             raise ConfigError(f"ring.drag: expected [c_surge, c_sway], got {self.drag!r}")
-        self._set("drag", tuple(_positive(f"ring.drag[{h}]", v, "drag") for h, v in enumerate(self.drag)))
+        self._set("drag", tuple(positive(f"ring.drag[{h}]", v, "drag") for h, v in enumerate(self.drag)))
         self._set("drag_uncertainty", _fraction("ring.drag_uncertainty", self.drag_uncertainty))
-        self._set("stiffness", _positive("ring.stiffness", self.stiffness, "the boom stiffness"))
+        self._set("stiffness", positive("ring.stiffness", self.stiffness, "the boom stiffness"))
         self._check("damping")
-        theta = _number("ring.thruster_angle", self.thruster_angle)
+        theta = number("ring.thruster_angle", self.thruster_angle)
         if not 0.0 < theta < 90.0:
             raise ConfigError(f"ring.thruster_angle: must lie in (0, 90) degrees (else the thrusters cannot push "
                               f"sideways and forwards), got {theta}")

@@ -70,6 +70,7 @@ from typing import Any
 import numpy as np
 
 from .system import Agent, Array, ConfigError, Coupling, System, discretise
+from .validate import integer
 
 GRAPHS = ("chain", "ring", "star", "erdos-renyi", "predecessor", "directed-ring")
 DIRECTED = ("predecessor", "directed-ring")
@@ -596,8 +597,7 @@ def draw(seed: int | np.random.Generator, spec: RandomSpec | None = None, *,
     a refused draw is redrawn from the next attempt's streams, at most :data:`MAX_ATTEMPTS` times."""
     if isinstance(seed, np.random.Generator):
         seed = int(seed.integers(2**63))
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ConfigError(f"generate.seed: expected an integer >= 0, got {seed!r}")
+    integer("generate.seed", seed, 0, numpy=True)
     spec = spec or RandomSpec()
     if overrides:
         unknown = sorted(set(overrides) - {f.name for f in fields(RandomSpec)})

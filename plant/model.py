@@ -37,6 +37,7 @@ from .system import (
     discretise,
     zoh,
 )
+from .validate import count
 
 NX = 2  #: states per link: angle and angular rate
 NU = 1  #: inputs per link: torque
@@ -102,10 +103,7 @@ class ChainSpec:
 
     def __post_init__(self) -> None:
         n = self.n_links
-        if not isinstance(n, int) or isinstance(n, bool):
-            raise ConfigError(f"chain.n_links: expected an integer, got {n!r}")
-        if n < 2:
-            raise ConfigError(f"chain.n_links: a chain needs at least 2 links, got {n}")
+        count("chain.n_links", n, 2, "a chain", "links")
         for name in ("J_L", "K_s", "B_L", "coupling", "uncertainty", "u_max"):
             object.__setattr__(self, name, _per_link(f"chain.{name}", getattr(self, name), n))
         if min(self.J_L) <= 0:

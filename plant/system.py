@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
-from .validate import Array, ConfigError, _frozen, as_covariance, as_matrix, as_vector
+from .validate import Array, ConfigError, as_covariance, as_matrix, as_vector, check_keys, frozen
 
 TIME_DOMAINS = ("discrete", "continuous")
 #: Agent names become labels in reports and node names: the alphabet of run ids.
@@ -145,7 +145,7 @@ class Agent:
             raise ConfigError(f"{where}.C: needs at least one output row")
         if np.linalg.matrix_rank(C) < C.shape[0]:
             raise ConfigError(f"{where}.C: rows must be linearly independent (eq. 34 inverts C C')")
-        set_("C", _frozen(C))
+        set_("C", frozen(C))
         set_("M", as_covariance(f"{where}.M", 1.0 if self.M is None else self.M, n))
         set_("R", as_covariance(f"{where}.R", 1.0 if self.R is None else self.R, m, definite=True))
         if self.S is not None:
@@ -474,29 +474,17 @@ _COUPLING_KEYS = ("from", "to", "A")
 _SYSTEM_KEYS = ("time", "name")
 
 
-def _check_keys(where: str, table: Any, known: tuple[str, ...], required: tuple[str, ...] = ()) -> dict:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ConfigError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(known)})")
-    for key in required:
-        if key not in table:
-            raise ConfigError(f"{where}.{key}: missing (required)")
-    return table
-
-
 def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
     """Validate ``{"system": {...}, "agent": [...], "coupling": [...]}`` (the file form) into a System."""
     from .uncertainty import UncertaintySpec  # the signal module imports this one
 
-    sysd = _check_keys("system", data.get("system", {}), _SYSTEM_KEYS)
+    sysd = check_keys("system", data.get("system", {}), _SYSTEM_KEYS)
     agents_d = data.get("agent")
     if not isinstance(agents_d, list) or not agents_d:
         raise ConfigError("agent: a system needs at least one [[agent]] table")
     agents = []
     for i, ad in enumerate(agents_d):
-        ad = _check_keys(f"agent[{i}]", ad, _AGENT_KEYS, ("name", "A", "B", "u_max", "x0"))
+        ad = check_keys(f"agent[{i}]", ad, _AGENT_KEYS, ("name", "A", "B", "u_max", "x0"))
         kw = dict(ad)
         if "uncertainty" in kw:
             kw["uncertainty"] = UncertaintySpec.from_table(f"agent[{ad['name']!r}].uncertainty", kw["uncertainty"])
@@ -511,7 +499,7 @@ def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
     if not isinstance(cl, list):
         raise ConfigError("coupling: expected an array of [[coupling]] tables")
     for e, cd in enumerate(cl):
-        cd = _check_keys(f"coupling[{e}]", cd, _COUPLING_KEYS, _COUPLING_KEYS)
+        cd = check_keys(f"coupling[{e}]", cd, _COUPLING_KEYS, _COUPLING_KEYS)
         couplings.append(Coupling(src=cd["from"], dst=cd["to"], A=cd["A"]))
     return System(agents=tuple(agents), couplings=tuple(couplings), time=sysd.get("time", "discrete"),
                   name=sysd.get("name", name))
@@ -614,7 +602,7 @@ def agent_model(system: System, i: int, Ts: float, lam: Array | None = None) -> 
         A, G = zoh(A, np.hstack([B, D]), Ts)
         B, D = G[:, :a.n_u], G[:, a.n_u:]
     nbrs = system.neighbours(i)
-    return AgentModel(A=_frozen(A), B=_frozen(B), D=_frozen(D), C=a.C, neighbours=nbrs,
+    return AgentModel(A=frozen(A), B=frozen(B), D=frozen(D), C=a.C, neighbours=nbrs,
                       neighbour_dims=tuple(system.agents[j].n_x for j in nbrs))
 
 

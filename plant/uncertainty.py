@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .validate import Array, ConfigError, as_covariance
+from .validate import Array, ConfigError, as_covariance, check_keys, integer
 
 if TYPE_CHECKING:  # annotations only: the system module imports this one
     from .system import Agent, System
@@ -89,12 +89,11 @@ class UncertaintySpec:
             if abs(float(w.sum()) - 1.0) > WEIGHT_SUM_TOL:
                 raise ConfigError(f"uncertainty.weights: must sum to 1, got {float(w.sum()):.12g}")
             object.__setattr__(self, "weights", tuple(float(v) for v in w))
-        if self.vertex is not None and (not isinstance(self.vertex, int) or isinstance(self.vertex, bool)):
-            raise ConfigError(f"uncertainty.vertex: expected an integer vertex index, got {self.vertex!r}")
+        if self.vertex is not None:
+            integer("uncertainty.vertex", self.vertex, note="a vertex index")
         if self.vertex is not None and self.weights is not None:
             raise ConfigError("uncertainty.vertex: give weights or a vertex, not both")
-        if not isinstance(self.hold, int) or isinstance(self.hold, bool) or self.hold < 1:
-            raise ConfigError(f"uncertainty.hold: expected an integer >= 1, got {self.hold!r}")
+        integer("uncertainty.hold", self.hold, 1)
         if not self.period > 0:
             raise ConfigError(f"uncertainty.period: must be > 0 s, got {self.period}")
         if not 0.0 <= self.amplitude <= 1.0:
@@ -102,13 +101,7 @@ class UncertaintySpec:
 
     @classmethod
     def from_table(cls, where: str, table: Any) -> "UncertaintySpec":
-        if not isinstance(table, dict):
-            raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
-        known = ("kind", "value", "weights", "vertex", "hold", "period", "amplitude")
-        unknown = sorted(set(table) - set(known))
-        if unknown:
-            raise ConfigError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(known)})")
-        kw = dict(table)
+        kw = dict(check_keys(where, table, ("kind", "value", "weights", "vertex", "hold", "period", "amplitude")))
         if "weights" in kw:
             if not isinstance(kw["weights"], list):
                 raise ConfigError(f"{where}.weights: expected a list of numbers")

@@ -38,6 +38,7 @@ from ..plant.model import ChainSpec
 from ..plant.plant import Scenario
 from ..plant.system import ConfigError, System, discretise
 from ..plant.uncertainty import NoiseSpec, UncertaintySpec, check_uncertainty
+from ..plant.validate import check_keys, integer
 
 #: The generators, by their config table: each has ``system()``, ``as_config()`` and a count.
 GENERATORS: dict[str, type] = {"chain": ChainSpec, "platoon": PlatoonSpec, "grid": GridSpec, "ring": RingSpec}
@@ -122,17 +123,14 @@ class RunSection:
                 raise ConfigError(f"run.{name}: must be a positive number of seconds, got {v!r}")
         if round(self.duration / self.Ts) < 1:
             raise ConfigError(f"run.duration: shorter than one sample ({self.duration} < Ts = {self.Ts})")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise ConfigError(f"run.seed: expected an integer >= 0, got {self.seed!r}")
-        if not isinstance(self.zero_after, int) or self.zero_after < 0:
-            raise ConfigError(f"run.zero_after: expected an integer >= 0, got {self.zero_after!r}")
+        integer("run.seed", self.seed, 0)
+        integer("run.zero_after", self.zero_after, 0)
         if not isinstance(self.input_plans, bool):
             raise ConfigError(f"run.input_plans: expected true or false, got {self.input_plans!r}")
         if not isinstance(self.preflight, bool):
             raise ConfigError(f"run.preflight: expected true or false, got {self.preflight!r}")
         d = self.decide_every
-        if not isinstance(d, int) or isinstance(d, bool) or d < 1:
-            raise ConfigError(f"run.decide_every: expected an integer >= 1, got {d!r}")
+        integer("run.decide_every", d, 1)
         if self.on_control_failure not in CONTROL_FAILURE:
             raise ConfigError(f"run.on_control_failure: expected one of {list(CONTROL_FAILURE)}, "
                               f"got {self.on_control_failure!r}")
@@ -255,8 +253,7 @@ class RunConfig:
         if src == "system":
             raise ConfigError("--agents: this config writes its system out ([[agent]] tables), so it fixes the "
                               "number of agents; --agents scales a generator ([chain], [platoon], [grid], [ring])")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ConfigError(f"--agents: expected an integer >= 1, got {n!r}")
+        integer("--agents", n, 1)
         gen = getattr(self, src)
         return self.replace(**{src: gen.with_count(n).as_config()})
 
@@ -331,16 +328,12 @@ def _to_plain(obj: Any) -> Any:
 
 
 def _build(cls: type, data: Any, path: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path or 'config'}: expected a table, got {type(data).__name__}")
+    names = sorted(f.name for f in dataclasses.fields(cls))
+    moved = sorted(set(data) - set(names)) if isinstance(data, dict) else []
+    if moved and path in ("rd_lmpc", "c_mpc", "d_mpc") and moved[0] in _MOVED:
+        raise ConfigError(f"{path}.{moved[0]}: no longer a method setting; {_MOVED['M']}")
+    check_keys(path, data, tuple(names))
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        where = f"{path}.{unknown[0]}" if path else unknown[0]
-        if path in ("rd_lmpc", "c_mpc", "d_mpc") and unknown[0] in _MOVED:
-            raise ConfigError(f"{where}: no longer a method setting; {_MOVED['M']}")
-        raise ConfigError(f"{where}: unknown key (known: {', '.join(sorted(names))})")
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         hint = hints[key]
