@@ -221,14 +221,6 @@ class LinkController(Protocol):
         ...
 
 
-class CentralController(Protocol):
-    """A controller for the whole system (C-MPC)."""
-
-    def step(self, k: int, x_hat: Array) -> ControlDecision:
-        """Compute every input (stacked) for tick ``k`` from the whole estimate ``x_hat``."""
-        ...
-
-
 def saturate(u: Array, u_max: Array) -> Array:
     """Clip ``u`` to ``[-u_max, u_max]``; NaN becomes 0 so a bad solve never reaches the plant."""
     u = np.where(np.isfinite(u), u, 0.0)

@@ -58,7 +58,7 @@ def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array
 
 
 class CentralizedMPC:
-    """KBM robust MPC for the whole system (implements :class:`~rdlmpc.agents.base.CentralController`)."""
+    """KBM robust MPC for the whole system: ``step(k, x_hat)``, every input from the whole estimate."""
 
     def __init__(self, discrete: DiscreteSystem, params: CMPCParams = CMPCParams()) -> None:
         # Imported here, not at module level: an agent process imports this module (the factory,

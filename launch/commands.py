@@ -136,11 +136,11 @@ def _compare_runs(args: argparse.Namespace) -> int:
         print(text)
         return 0
     if args.robustness:
-        from ..plant.uncertainty import ALPHA_KINDS
+        from ..plant.uncertainty import UNCERTAINTY_KINDS
         from .compare import robustness_table
 
         fams = {}
-        for kind in ALPHA_KINDS:
+        for kind in UNCERTAINTY_KINDS:
             # constant at each agent's last vertex (the chain's alpha = 1), switching at every sample:
             # the hard cases of each family
             fam = {"kind": kind, "hold": 1 if kind == "switching" else cfg.uncertainty.hold,

@@ -211,7 +211,5 @@ def true_step(spec: ChainSpec, x: Array, u: Array, alpha: Array, Ts: float) -> A
     return Phi @ x + Gam @ u
 
 
-DiscreteChain = DiscreteSystem  # the name before the general systems
-
-__all__ = ["AgentModel", "C_LINK", "ChainSpec", "ConfigError", "DiscreteChain", "DiscreteSystem", "NU", "NX", "NY",
+__all__ = ["AgentModel", "C_LINK", "ChainSpec", "ConfigError", "DiscreteSystem", "NU", "NX", "NY",
            "agent_model", "discretise", "held_input_error", "hull_error", "true_step", "zoh"]

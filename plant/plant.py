@@ -102,6 +102,4 @@ class Scenario:
         return int(round(self.duration / self.Ts))
 
 
-ChainPlant = SystemPlant  # the name before the general systems
-
-__all__ = ["ChainPlant", "Scenario", "SystemPlant", "as_system"]
+__all__ = ["Scenario", "SystemPlant", "as_system"]

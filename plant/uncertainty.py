@@ -26,7 +26,6 @@ if TYPE_CHECKING:  # annotations only: the system module imports this one
     from .system import Agent, System
 
 UNCERTAINTY_KINDS = ("constant", "random", "sinusoid", "switching")
-ALPHA_KINDS = UNCERTAINTY_KINDS  # the name before the general systems
 #: Tolerance of "the weights sum to one".
 WEIGHT_SUM_TOL = 1e-9
 #: Salt of the per-agent streams (agents with their own signal, or with more than two vertices),
@@ -167,9 +166,6 @@ class UncertaintySpec:
         return (1.0 - self.amplitude * np.sin(theta[:, None] - shift[None, :])) / L
 
 
-AlphaSignal = UncertaintySpec  # the name before the general systems; same class
-
-
 @dataclass(frozen=True)
 class NoiseSpec:
     """The run's default process and measurement noise (white, Gaussian, seeded).
@@ -292,5 +288,5 @@ def _sqrt_psd(S: Array) -> Array:
     return vec * np.sqrt(np.clip(lam, 0.0, None))
 
 
-__all__ = ["ALPHA_KINDS", "AlphaSignal", "Disturbances", "NoiseSpec", "UNCERTAINTY_KINDS", "UncertaintySpec",
+__all__ = ["Disturbances", "NoiseSpec", "UNCERTAINTY_KINDS", "UncertaintySpec",
            "check_uncertainty", "noise_of", "realise", "weights_from_alpha"]

@@ -59,7 +59,6 @@ __all__ = [
     "central_key",
     "heartbeat_key",
     "events_key",
-    "events_all",
     "log_key",
     "alive_key",
     "alive_all",
@@ -179,11 +178,6 @@ def events_key(run: str, node: str) -> str:
     only its own (:mod:`rdlmpc.protocol.security`), and a receiver knows who spoke from the key.
     """
     return f"{run_prefix(run)}/node/{validate_node(node)}/{EVENTS_TOPIC}"
-
-
-def events_all(run: str) -> str:
-    """``rdlmpc/<run>/v1/node/*/events``: every node's run events."""
-    return f"{run_prefix(run)}/node/*/events"
 
 
 def log_key(run: str, node: str) -> str:

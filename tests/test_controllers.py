@@ -16,7 +16,7 @@ from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.model import ChainSpec, discretise
 from rdlmpc.plant.plant import Scenario
-from rdlmpc.plant.uncertainty import AlphaSignal
+from rdlmpc.plant.uncertainty import UncertaintySpec
 
 TS = 0.1
 UMAX = np.array([4.0])
@@ -127,7 +127,7 @@ def test_vertex_switching_respects_bound(monkeypatch, method) -> None:
         return saturate(u, u_max)
 
     monkeypatch.setattr(rd_mod if method == "rd-lmpc" else cmpc_mod, "saturate", spy)
-    sc = Scenario(uncertainty=AlphaSignal(kind="switching", hold=1), duration=5.0, seed=3)
+    sc = Scenario(uncertainty=UncertaintySpec(kind="switching", hold=1), duration=5.0, seed=3)
     tr = simulate(sc, method)
     alpha = tr.weights[:, 1::2] - tr.weights[:, 0::2]  # two vertices per link: ((1-alpha)/2, (1+alpha)/2)
     assert set(np.unique(alpha)) == {-1.0, 1.0}

@@ -8,8 +8,8 @@ from scipy.linalg import solve_discrete_are
 
 from rdlmpc.agents.dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
 from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
-from rdlmpc.plant.plant import ChainPlant
-from rdlmpc.plant.uncertainty import AlphaSignal, NoiseSpec, noise_of
+from rdlmpc.plant.plant import SystemPlant
+from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec, noise_of
 
 TS = 0.1
 QW = np.array([[1e-4, 2e-5], [2e-5, 3e-4]])
@@ -171,7 +171,7 @@ def test_dkf_tracks_noisy_chain(form: str) -> None:
     dc = discretise(spec, TS)
     noise = NoiseSpec(process=1e-4, measurement=1e-4)
     T = 600
-    plant = ChainPlant(spec, TS, AlphaSignal(kind="constant", value=0.0), noise, T, seed=4)
+    plant = SystemPlant(spec, TS, UncertaintySpec(kind="constant", value=0.0), noise, T, seed=4)
     Phi, Gam = dc.whole_nominal()
     P = solve_discrete_are(Phi, Gam, np.eye(6), np.eye(3))
     F = -np.linalg.solve(np.eye(3) + Gam.T @ P @ Gam, Gam.T @ P @ Phi)

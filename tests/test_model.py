@@ -17,12 +17,12 @@ from rdlmpc.plant.model import (
     true_step,
     zoh,
 )
-from rdlmpc.plant.uncertainty import AlphaSignal, NoiseSpec, noise_of, realise, weights_from_alpha
+from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec, noise_of, realise, weights_from_alpha
 
 TS = 0.1
 
 
-def _alpha(signal: AlphaSignal, n_links: int, n_ticks: int, seed: int) -> np.ndarray:
+def _alpha(signal: UncertaintySpec, n_links: int, n_ticks: int, seed: int) -> np.ndarray:
     """The chain's alpha_i(t), (n_ticks, n_links), from a run's realisation (two vertices per link)."""
     w = realise(ChainSpec(n_links=n_links).system(), signal, NoiseSpec(), n_ticks, TS, seed).weights
     assert w.shape == (n_ticks, 2 * n_links)
@@ -180,7 +180,7 @@ def test_chainspec_per_link_lists_and_broadcast() -> None:
 # -- alpha signals ----------------------------------------------------------------
 @pytest.mark.parametrize("kind", ["constant", "random", "sinusoid", "switching"])
 def test_alpha_signal_in_range_and_seeded(kind: str) -> None:
-    sig = AlphaSignal(kind=kind, value=0.5, hold=7)
+    sig = UncertaintySpec(kind=kind, value=0.5, hold=7)
     a1 = _alpha(sig, 3, 500, seed=1)
     a2 = _alpha(sig, 3, 500, seed=1)
     a3 = _alpha(sig, 3, 500, seed=2)
@@ -196,7 +196,7 @@ def test_alpha_signal_in_range_and_seeded(kind: str) -> None:
 
 @pytest.mark.parametrize("hold", [1, 3, 20])
 def test_switching_takes_vertices_and_holds(hold: int) -> None:
-    a = _alpha(AlphaSignal(kind="switching", hold=hold), 3, 401, seed=5)
+    a = _alpha(UncertaintySpec(kind="switching", hold=hold), 3, 401, seed=5)
     assert set(np.unique(a)) == {-1.0, 1.0}
     for b in range(0, 401, hold):
         blk = a[b:b + hold]
@@ -207,7 +207,7 @@ def test_switching_takes_vertices_and_holds(hold: int) -> None:
 
 
 def test_random_holds() -> None:
-    a = _alpha(AlphaSignal(kind="random", hold=10), 2, 100, seed=0)
+    a = _alpha(UncertaintySpec(kind="random", hold=10), 2, 100, seed=0)
     assert np.all(a.reshape(10, 10, 2) == a[::10][:, None, :])
 
 
@@ -219,7 +219,7 @@ def test_random_holds() -> None:
 )
 def test_alpha_signal_bad_config(kwargs, field) -> None:
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
-        AlphaSignal(**kwargs)
+        UncertaintySpec(**kwargs)
 
 
 # -- noise ------------------------------------------------------------------------
@@ -255,7 +255,7 @@ def test_realise_noise_statistics() -> None:
     Rv = 3e-4
     T, N = 20000, 3
     system = ChainSpec(n_links=N).system()
-    d = realise(system, AlphaSignal(), NoiseSpec(process=Qw.tolist(), measurement=Rv), T, TS, seed=11)
+    d = realise(system, UncertaintySpec(), NoiseSpec(process=Qw.tolist(), measurement=Rv), T, TS, seed=11)
     assert d.w.shape == (T, 2 * N) and d.v.shape == (T + 1, N) and d.weights.shape == (T, 2 * N)
     w = d.w.reshape(T * N, 2)
     n = w.shape[0]
@@ -268,15 +268,15 @@ def test_realise_noise_statistics() -> None:
     c01 = d.w[:, 0] @ d.w[:, 2] / T
     assert abs(c01) <= 5 * np.sqrt(Qw[0, 0] ** 2 / T)
     # seeded: same seed identical, different seed different
-    d2 = realise(system, AlphaSignal(), NoiseSpec(process=Qw.tolist(), measurement=Rv), T, TS, seed=11)
-    d3 = realise(system, AlphaSignal(), NoiseSpec(process=Qw.tolist(), measurement=Rv), T, TS, seed=12)
+    d2 = realise(system, UncertaintySpec(), NoiseSpec(process=Qw.tolist(), measurement=Rv), T, TS, seed=11)
+    d3 = realise(system, UncertaintySpec(), NoiseSpec(process=Qw.tolist(), measurement=Rv), T, TS, seed=12)
     np.testing.assert_array_equal(d.w, d2.w)
     assert not np.array_equal(d.w, d3.w)
 
 
 def test_realise_semidefinite_process_noise() -> None:
     """Noise on the rate only (rank-1 Q_w) is allowed and puts exactly zero on the angle."""
-    d = realise(ChainSpec(n_links=2).system(), AlphaSignal(), NoiseSpec(process=[0.0, 1e-4], measurement=1e-6),
+    d = realise(ChainSpec(n_links=2).system(), UncertaintySpec(), NoiseSpec(process=[0.0, 1e-4], measurement=1e-6),
                 1000, TS, seed=0)
     w = d.w.reshape(-1, 2)
     assert np.abs(w[:, 0]).max() == 0.0  # exact: eigh of a diagonal matrix gives unit eigenvectors
