@@ -17,13 +17,13 @@ if TYPE_CHECKING:
     from ..plant.system import DiscreteSystem
 
 
-#: Measured C-MPC step (Clarabel through cvxpy, this repository's 2-core machine): 0.14 s for
-#: the paper's chain (8 vertices, 6 states); ``docs/performance.md`` has the series it was fitted on.
+#: The C-MPC step's time model: ``_T_REF`` [s] at the paper's chain's size (8 vertices, 6 states), growing as
+#: size to ``_EXPONENT``; fitted to the series in ``docs/performance.md`` (Clarabel through cvxpy).
 _T_REF, _SIZE_REF, _EXPONENT = 0.14, 8 * 6**2, 1.6
 
 
 def estimated_step_time(n_vertices: int, n_states: int) -> float:
-    """Rough seconds per C-MPC step: ``0.14 s * (V n^2 / 288)^1.6`` (fitted on N = 3, 5, 8 chains)."""
+    """Rough seconds per C-MPC step: ``_T_REF * (V n^2 / _SIZE_REF)^_EXPONENT`` (fitted on N = 3, 5, 8 chains)."""
     return _T_REF * (n_vertices * n_states**2 / _SIZE_REF) ** _EXPONENT
 
 

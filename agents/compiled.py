@@ -7,7 +7,7 @@ parameter vector ``theta`` to Clarabel's data ``(P, q, A, b)`` and the linear ma
 Clarabel's ``x`` back to the named variables (module docstring of
 :mod:`~rdlmpc.agents.fastsolve`). After that, solving needs numpy, scipy.sparse and Clarabel
 only: an agent process that loads a compiled problem never imports cvxpy, which saves it
-~0.7 s of start-up and ~70 MB of memory.
+cvxpy's start-up time and memory (docs/performance.md, "Problem cache").
 
 Everything that differs between agents of the same shape (the vertex models, the weights) is
 a Parameter, so one compiled problem serves every agent with the same ``(n, m, p, H, ...)``;
@@ -147,8 +147,8 @@ class CompiledSolution:
 class _Csc:
     """A CSC matrix as the lists Clarabel's Python binding reads (``data``, ``indices``, ``indptr``).
 
-    Clarabel copies them into Rust vectors element by element, ~70 ns per entry faster from
-    Python lists than from numpy arrays (a third of the set-up of a 1,300-entry problem), and
+    Clarabel copies them into Rust vectors element by element, faster from Python lists than from
+    numpy arrays (a large share of a problem's set-up, docs/performance.md), and
     no ``scipy.sparse`` object, with its format checks, is built per solve. The pattern must be
     canonical (sorted row indices, no duplicates), as every pattern here is.
     """
@@ -164,8 +164,7 @@ class _RowMap:
     """``y = G v`` for a fixed sparse ``G``, one ``bincount`` instead of a ``scipy.sparse`` product.
 
     Built from one or more CSR matrices stacked by rows, so every Clarabel datum (or every
-    variable) comes from one call (~5 us, against ~10 us per ``scipy.sparse`` product for its
-    format checks). Each row is summed in the CSR's own entry order, from 0.0, as
+    variable) comes from one call, without a ``scipy.sparse`` product's format checks on every call. Each row is summed in the CSR's own entry order, from 0.0, as
     ``csr_matvec`` sums it: the bits are those of ``G @ v`` (a test checks it).
     """
 

@@ -25,7 +25,7 @@ Both use the neighbour's prior ``Sigma_j(k|k-1)`` (what it sends) where the pape
 ``Sigma_j(k-1|k-1)``. With every ``A_ij = 0`` both reduce to the Riccati recursion of the
 standard Kalman predictor (:class:`KalmanPredictor`).
 
-**Model error** (issue 24; ``docs/modelling.md``, "The estimation error under model uncertainty").
+**Model error** (``docs/modelling.md``, "The estimation error under model uncertainty").
 Given the agent's vertex models, the filter also carries ``Pi_i(k|k-1)``, the shape of an ellipsoid
 ``Ell(Pi) = {Pi^1/2 w : ||w|| <= 1}`` that holds the part of the prior error the polytopic model
 error causes (:mod:`~rdlmpc.agents.modelerror`); ``Sigma`` keeps the noise's part, by the same
@@ -47,7 +47,7 @@ from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quant
 
 COV_FORMS = ("paper", "consistent")
 #: Covariance patterns each of the filter's caches keeps: its covariances depend on no measurement and
-#: converge, to a cycle of 2 bit patterns on the chain (docs/performance.md, issue 15); a few more cost nothing.
+#: converge, to a cycle of a few bit patterns (docs/performance.md, "The control step"); a few more cost nothing.
 COV_PATTERNS_KEPT = 4
 
 

@@ -15,8 +15,8 @@ response ``X_f = Phi x_0 + Psi W`` (``W`` the stacked ``w_n = D z_n``), ``X = [x
 X_f + Gamma U``. The quadratic part is then ``U' H_k U + 2 f_k' U`` (+ a constant) with
 ``H_k = H_0 + Gamma_H' P Gamma_H`` (``H_0`` the stage terms, fixed per agent, ``>= R``) and the
 terminal set is ``||L_T (Gamma_H U + X_f,H)|| <= 1 + sigma``. The solver sees ``U`` (``H m``
-variables) instead of ``U`` and every state, and the Clarabel solve takes 0.6 ms instead of
-1.0 ms. The solution is the same (the problem is strictly convex in ``U``): a test compares it
+variables) instead of ``U`` and every state, and the Clarabel solve is faster (docs/performance.md,
+"The control step"). The solution is the same (the problem is strictly convex in ``U``): a test compares it
 with the uncondensed problem transcribed from eq. 11-12 (``tests/test_qp_condensed.py``).
 
 **Scaling.** Like the LMI, the problem is solved on ``x / s`` (``s = ||x(k|k)||``); the
@@ -103,8 +103,8 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
     ``cert_form = "interval"`` (one input, ``m = 1``): the same cones are intervals of ``u``, intersected over
     the vertices in numpy: two linear constraints ``cert_lo <= u_0 <= cert_hi``, the same set, no cone.
     (Moving ``D'PD`` into the data and ``||G c||^2 + ||R^.5 u||^2`` into a second-order cone gives a
-    ``(p + 1)`` block instead: 17 % faster on the fast preset, but its input failed the exact check on
-    137 of 600 agent-ticks against 2, so this form is kept.)
+    ``(p + 1)`` block instead: faster, but its input fails the exact check far more often, so this form
+    is kept.)
     """
     import cvxpy as cp
 

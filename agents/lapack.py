@@ -2,7 +2,7 @@
 
 The control step makes a handful of these every tick on matrices of size 2 to 11, where the
 wrappers' argument checks and ``errstate`` context cost as much as LAPACK itself
-(``docs/performance.md``, issue 15). These call the same gufuncs with the same signatures as
+(``docs/performance.md``, "The control step"). These call the same gufuncs with the same signatures as
 ``np.linalg`` does for a float64 array, so the results are the same bits. ``np.linalg`` turns a
 LAPACK failure (non-convergence, or a matrix that is not positive definite) into a
 ``LinAlgError`` through its ``errstate``; here a failure shows as a NaN in the result, and the

@@ -1,4 +1,4 @@
-"""Ellipsoidal bounds of the estimation error that the polytopic model error adds (issue 24).
+"""Ellipsoidal bounds of the estimation error that the polytopic model error adds (docs/modelling.md).
 
 The filters of :mod:`~rdlmpc.agents.dkf` predict on the nominal model ``(A0, B0, D0)``; the plant
 steps at ``A(lambda) = sum_l lambda_l A_l`` with ``lambda(k)`` anywhere in the simplex. The

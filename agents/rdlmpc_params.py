@@ -64,7 +64,7 @@ class RDLMPCParams:
         With ``lmi_reuse``: solve eq. 20 afresh at least every ``lmi_max_age`` steps; 0 (default)
         sets no limit. A fresh minimum-``gamma`` solution is tight at ``x(k|k)`` (the estimate on
         the ellipsoid's boundary), so the next check often fails: forcing refreshes makes
-        re-solves cascade (max age 50: 28 % of steps solved, against 1 % with no limit).
+        re-solves cascade (many more steps solved than with no limit).
     lmi_headroom : float
         With ``lmi_reuse``: ``rho >= 1`` [-]; eq. 20 is solved at ``(rho x, rho^2 beta)`` and certified
         at the actual data, so the solution keeps certifying while the data grow (module

@@ -1,4 +1,4 @@
-"""Replay's re-check of eq. 20's containment block and of the filter's error set (issue 24).
+"""Replay's re-check of eq. 20's containment block and of the filter's error set (docs/modelling.md).
 
 Since Certificate version 3 a certificate records the error shape ``E`` of the set
 ``{x_hat + E w : ||w|| <= 1}`` it certifies and the block's multiplier ``lambda``, so the block is

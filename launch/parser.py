@@ -20,7 +20,7 @@ from .views import add_parser as add_views_parser
 
 #: What ``replay --plot --format`` and ``replay --export`` write.
 FIGURE_FORMATS = ("png", "svg", "pdf")
-#: ``parquet`` needs pyarrow (170 MB installed): an optional extra, ``rdlmpc[parquet]``, checked before
+#: ``parquet`` needs pyarrow (large: an optional extra), ``rdlmpc[parquet]``, checked before
 #: anything is read (:func:`~rdlmpc.launch.export.parquet_module`).
 EXPORT_FORMATS = ("csv", "parquet")
 #: The live view's defaults (``launch.live``): Foxglove's own default port, and this machine only

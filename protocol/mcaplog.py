@@ -50,8 +50,8 @@ The kept payloads may take :data:`VIEW_BUDGET` bytes; past it the recorder keeps
 none: views of a prefix would look complete) and the file closes with its raw records only,
 ``made = none`` and a one-line warning. A file cut by SIGKILL has no views either. Both get
 theirs from ``rdlmpc views FILE`` (:func:`write_views`: a complete copy, every raw record with
-its views). ``views="live"`` makes each view as its raw record is written (the recorder before
-issue 15; ``rdlmpc views`` uses it); the live view (``rdlmpc run --live``) is a process of its own
+its views). ``views="live"`` makes each view as its raw record is written (``rdlmpc views`` uses
+it); the live view (``rdlmpc run --live``) is a process of its own
 and needs neither.
 
 Times
@@ -150,7 +150,7 @@ VIEW_BUDGET = 512 * 1024 * 1024
 _KEPT_OVERHEAD = 200
 #: A payload larger than this is rejected at receipt, unread (recorded raw on the invalid channel and
 #: noted) [bytes]: far above the largest message of any run this machine can hold (a central
-#: certificate of N = 64: ~0.3 MiB), far below what would strain the recorder's memory.
+#: certificate of N = 64, a fraction of a megabyte), far below what would strain the recorder's memory.
 MAX_PAYLOAD = 16 * 1024 * 1024
 #: The command that makes a recording's views afterwards (a file cut by SIGKILL, over the budget).
 VIEWS_COMMAND = "rdlmpc views"
@@ -186,7 +186,7 @@ class McapRecorder:
     views : {"close", "live"}
         When the JSON views (and ``/log``, and the strict decode's ``/rejected`` notes) are made:
         ``close``, from the raw records kept in memory, by :meth:`close` (module notes: Views);
-        ``live``, with each raw record (the recorder before issue 15; ``rdlmpc views`` uses it).
+        ``live``, with each raw record (``rdlmpc views`` uses it).
     view_budget : int or None
         With ``views="close"``: the memory the kept records may take [bytes]; None: no limit.
 

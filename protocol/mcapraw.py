@@ -1,4 +1,4 @@
-"""The recorder's raw path (issue 15): the check at receipt and the message records, no decode.
+"""The recorder's raw path: the check at receipt and the message records, no decode.
 
 :class:`Receipt` holds what every valid payload on one key begins with; :class:`Appender` writes a
 message record into mcap's open chunk with one ``struct.pack``. :mod:`~rdlmpc.protocol.mcaplog`
@@ -40,8 +40,8 @@ class _Index(MessageIndex):
 class Appender:
     """Message records into mcap's Writer's open chunk, without its per-message Python.
 
-    ``Writer.add_message`` builds a record object and writes it field by field (about 4 µs a message
-    here, a third of the raw path, docs/performance.md); this writes the same bytes in one
+    ``Writer.add_message`` builds a record object and writes it field by field (a large share of
+    the raw path's time, docs/performance.md); this writes the same bytes in one
     ``struct.pack`` and updates the same statistics and message index, so the file is byte for byte
     what ``add_message`` writes (``tests/test_mcaplog.py`` compares them). It reaches into the
     Writer's private state (name-mangled attributes of mcap 1.x): :attr:`ok` is False when they are

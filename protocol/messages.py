@@ -78,7 +78,7 @@ class Measurement(Message):
 
 
 def _estimate_v2(payload: dict) -> dict:
-    """A version-2 Estimate payload as version 3: before the model-error bound (issue 24) no agent sent one,
+    """A version-2 Estimate payload as version 3: before the model-error bound no agent sent one,
     which is the shape 0 (the filter without it)."""
     if "pi" in payload:
         raise ProtocolError("Estimate.pi", "unknown field in version 2")
@@ -87,7 +87,7 @@ def _estimate_v2(payload: dict) -> dict:
     return {**payload, "v": Estimate.VERSION, "pi": [[0.0] * n for _ in range(n)]}
 
 
-# version 3: the model-error ellipsoid's shape Pi_i(k|k-1) (issue 24)
+# version 3: the model-error ellipsoid's shape Pi_i(k|k-1) (docs/modelling.md)
 @message_type("estimate", version=3, dims={"n": 1, "ny": 1}, upgrades={2: _estimate_v2})
 class Estimate(Message):
     """What a neighbour needs from agent i for the distributed Kalman filter (eq. 28-30)."""
@@ -180,7 +180,7 @@ def _certificate_v2(payload: dict) -> dict:
             "containment_multiplier": math.nan}
 
 
-# version 3: what re-checks the containment block exactly, the error shape E and the multiplier (issue 24)
+# version 3: what re-checks the containment block exactly, the error shape E and the multiplier (docs/modelling.md)
 @message_type("certificate", version=3, dims={"n": 1, "m": 1}, upgrades={2: _certificate_v2})
 class Certificate(Message):
     """Per-tick robustness certificate of agent i (link -1: the central controller)."""

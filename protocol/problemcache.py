@@ -2,7 +2,7 @@
 
 An agent that finds its LMI and QP here (:class:`~rdlmpc.agents.compiled.CompiledProblem`,
 content-addressed by :func:`~rdlmpc.agents.compiled.problem_key`) never imports cvxpy: it
-starts in about half the time and with ~70 MB less memory. The launcher fills the cache before
+starts faster and with less memory (docs/performance.md, "Problem cache"). The launcher fills the cache before
 it spawns the agents (:func:`precompile`: three problems for any chain of three links or
 more), so N agents do not compile the same three problems N times on a 2-core machine.
 

@@ -10,8 +10,8 @@ and the recorder would write them all.
 A :class:`RateLimits` gives every key a token bucket (:func:`budget_of`) sized from what an
 honest sender publishes on it per tick (one message), times the fastest tick rate the run can have
 (``RATE_HEADROOM / Ts`` in real time, :data:`LOCKSTEP_TICK_RATE` in lockstep), plus a
-time-based allowance for heartbeats and events. A sample over its key's budget is not decoded (about 50 us for an estimate); it goes through
-a triage that costs a tenth of that (:meth:`RateLimits.triage`): its tick is read with a bare
+time-based allowance for heartbeats and events. A sample over its key's budget is not decoded; it goes through
+a triage that costs a fraction of a decode (:meth:`RateLimits.triage`): its tick is read with a bare
 msgpack unpack, and the sample goes on only if it is the first one on its key for that tick
 (on a ``plan`` key: for that tick and cooperative iterate, so each of the ``rd_lmpc.iterations - 1``
 plans of a tick has its own place) and the receiver wants that tick. Everything else is refused, counted

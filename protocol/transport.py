@@ -312,7 +312,7 @@ class NodeTransport:
         self._conf = client_config(connect, zenoh_config_file=zenoh_config,
                                    extra=client_extra(*creds) if creds else None)
         #: what the callbacks deliver to the main loop; a SimpleQueue (in C: no Python lock or condition of its
-        #: own) costs a fraction of a Queue per put and get (docs/performance.md, issue 15)
+        #: own) costs a fraction of a Queue per put and get (docs/performance.md)
         self.inbox: queue.SimpleQueue[Message | PeerChange] = queue.SimpleQueue()
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()

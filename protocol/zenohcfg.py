@@ -15,8 +15,8 @@ One *router* runs inside the launcher (:class:`EmbeddedRouter`, listening on
 
 Every config built here sets ``scouting/multicast/enabled = false``,
 ``scouting/gossip/enabled = false`` and ``scouting/delay = 0``. With multicast off, a
-client session opens in about 1 ms; a peer session with the default delay sometimes
-takes ~500 ms.
+client session opens at once; a peer session with the default delay sometimes waits out
+the scouting delay.
 
 Readiness barriers
 ------------------

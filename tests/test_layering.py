@@ -5,15 +5,19 @@
 2. nodes: ``plant/node.py``, ``agents/node.py``, ``agents/host.py`` (several agents in one process);
 3. ``launch/``: launcher, supervisor, recorder, replay, compare, the CLI. Nothing imports it.
 
-A module imports only from its own layer or below, and the modules import no cycle.
+A module imports only from its own layer or below, and the modules import no cycle. No module uses
+another's private names, and no comment holds a measured figure or a piece of history.
 """
 
 from __future__ import annotations
 
 import ast
+import io
 import json
+import re
 import subprocess
 import sys
+import tokenize
 from pathlib import Path
 
 import pytest
@@ -147,3 +151,69 @@ def test_the_configuration_does_not_import_the_controllers() -> None:
     agents = {m.removeprefix("rdlmpc.") for m in loaded if m.startswith("rdlmpc.agents.")}
     assert agents - CONFIG_MAY_LOAD == set(), f"the configuration imports controller modules: {sorted(agents - CONFIG_MAY_LOAD)}"
     assert {"agents.rdlmpc_params", "agents.cmpc_params", "agents.dmpc_params", "agents.l1_params"} <= agents
+
+
+#: Private names one module imports from another, pending their rename: ``protocol/fields.py``'s field
+#: specs, which messages and wire build on (public names are the protocol v3 work's to choose). Nothing
+#: may be added here; a name that is no longer imported fails the test until it is struck off.
+PRIVATE_IMPORTS_PENDING = {
+    "protocol.messages": {"_Array", "_Bool", "_Counters", "_f", "_finite_hint", "_Float", "_Int", "_List", "_Str",
+                          "_unpack"},
+    "protocol.wire": {"_JSON_SCHEMA_DIALECT", "_Array", "_f", "_Int", "_is_int", "_is_seq", "_Layout", "_List",
+                      "_parse_dim", "_Spec", "_Str", "_tname"},
+}
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def private_imports(path: Path) -> set[str]:
+    """The private names ``path`` takes from another rdlmpc module: ``from .x import _y``, and ``x._y`` on an
+    rdlmpc module or name it imported."""
+    tree = ast.parse(path.read_text())
+    found, ours = set(), set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.level > 0 or (node.module or "").startswith("rdlmpc")):
+            found |= {a.name for a in node.names if _private(a.name)}
+            ours |= {a.asname or a.name for a in node.names}
+        elif isinstance(node, ast.Import):
+            ours |= {(a.asname or a.name).split(".")[0] for a in node.names if a.name.startswith("rdlmpc")}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in ours \
+                and _private(node.attr):
+            found.add(node.attr)
+    return found
+
+
+def test_no_module_uses_another_modules_private_names() -> None:
+    """A name with a leading underscore is its module's own: another module that needs it needs it public."""
+    found = {m: private_imports(p) for m, p in MODULES.items()}
+    new = {m: sorted(names - PRIVATE_IMPORTS_PENDING.get(m, set())) for m, names in found.items()}
+    assert not {m: n for m, n in new.items() if n}, f"private names used across modules: {new}"
+    gone = {m: sorted(names - found.get(m, set())) for m, names in PRIVATE_IMPORTS_PENDING.items()}
+    assert not {m: n for m, n in gone.items() if n}, f"no longer imported, strike them off: {gone}"
+
+
+#: What a measured figure or a piece of history looks like in a comment: a time or a size with its unit, a
+#: percentage faster or slower, an issue number, "it used to". Measurements belong in docs/performance.md
+#: (where a new one replaces the old), history in git; a comment says why the code is as it is.
+FIGURE_IN_COMMENT = re.compile(r"\b\d+(\.\d+)?\s?(ms|µs|us|ns|MB|GB|kB|KiB|MiB)\b|\b\d+(\.\d+)? ?% (faster|slower)"
+                               r"|\bissue \d+|\bit used to\b", re.IGNORECASE)
+
+
+def comments(path: Path) -> list[tuple[int, str]]:
+    """Every comment and every docstring line of ``path``, with its line number."""
+    text = path.read_text()
+    out = [(t.start[0], t.string) for t in tokenize.generate_tokens(io.StringIO(text).readline)
+           if t.type == tokenize.COMMENT]
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+            out += [(node.lineno + i, line) for i, line in enumerate(node.value.value.splitlines())]
+    return out
+
+
+def test_comments_hold_no_measured_figures_nor_history() -> None:
+    found = [f"{m}:{n}: {line.strip()}" for m, p in MODULES.items() for n, line in comments(p)
+             if FIGURE_IN_COMMENT.search(line)]
+    assert not found, "figures or history in comments (docs/performance.md holds the figures):\n" + "\n".join(found)
