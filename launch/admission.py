@@ -7,7 +7,8 @@ the machine's cores give per tick (:func:`admit`):
   the last: a generator's agents share their shapes) are built exactly as the nodes build
   them (compiled problems from the disk cache), warmed up, and stepped :data:`PROBE_TICKS`
   times with their neighbours heard as at the start of a run, each step a whole tick's work:
-  with cooperative iterations (``rd_lmpc.iterations = p``) the first plan and the ``p - 1`` iterates; their median CPU time per step
+  with cooperative iterations (``rd_lmpc.iterations = p``) the first plan and the ``p - 1`` iterates; their median
+  CPU time per step
   (``time.process_time``) times the number of agents (C-MPC: its one step);
 * plus what a tick costs besides the maths, per agent (its messages, its share of the
   recorder's and the router's work) and per run (the plant): :data:`OVERHEAD_PER_AGENT_S`
@@ -28,7 +29,8 @@ agent's whole step, which runs on one core), plus the waits (:func:`estimate`), 
 ``cores x Ts x`` :data:`UTILISATION`, as before. When the estimate exceeds it the launcher prints
 one warning with the figures and how to spread the agents over machines, and the smallest
 ``run.decide_every`` that would fit by this model when the config allows one (the run's config
-is never changed for it); with ``--strict-realtime`` it refuses the run instead. Lockstep runs need no admission: they take
+is never changed for it); with ``--strict-realtime`` it refuses the run instead. Lockstep runs need no admission:
+they take
 as long as they take.
 
 Whatever the mode, a run is first checked for what no machine can fix (:func:`preflight`, docs/modelling.md,
@@ -72,7 +74,7 @@ MESSAGES_PER_AGENT = 3
 #: a measurement at p > 1: a Plan is smaller than a certificate and larger than an estimate.
 OVERHEAD_PER_PLAN_S = OVERHEAD_PER_AGENT_S / MESSAGES_PER_AGENT
 #: wall seconds one plan exchange adds to a tick (a message hop through the router, then the neighbours'
-#: decoding, ``docs/performance.md``, "Admission with cooperative iterations").
+#: decoding, ``docs/performance.md``, "Admission's model").
 PLAN_EXCHANGE_S = 2.0e-3
 #: CPU seconds per tick of the plant and of the recorder's fixed work.
 OVERHEAD_PER_TICK_S = 2.0e-3
