@@ -170,12 +170,17 @@ class LinkAgent:
         for j in self.neighbours:
             x0, S0 = initial_prior(self.system, j, self.sigma0)
             nbs.append(NeighbourEstimate(x0, np.zeros(self.system.agents[j].n_y), S0))
-        return LocalObservation(k=0, x_hat=self.dkf.x_prior.copy(), z_hat=z,
-                                neighbour_plans=tuple(np.zeros((0, self.system.agents[j].n_x)) for j in self.neighbours),
-                                neighbour_q_lmax=tuple(float("nan") for _ in self.neighbours),
-                                x_cov=self.dkf.filtered_cov(),
-                                z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs)),
-                                x_set=self.dkf.pi, z_set=tuple(np.zeros_like(nb.sigma) for nb in nbs))
+        return LocalObservation(
+            k=0,
+            x_hat=self.dkf.x_prior.copy(),
+            z_hat=z,
+            neighbour_plans=tuple(np.zeros((0, self.system.agents[j].n_x)) for j in self.neighbours),
+            neighbour_q_lmax=tuple(float("nan") for _ in self.neighbours),
+            x_cov=self.dkf.filtered_cov(),
+            z_cov=tuple(self.dkf.neighbour_filtered_cov(b, nb) for b, nb in enumerate(nbs)),
+            x_set=self.dkf.pi,
+            z_set=tuple(np.zeros_like(nb.sigma) for nb in nbs),
+        )
 
     def decide(self, neighbours: dict[int, Outgoing | None]) -> ControlDecision:
         """Second half of tick ``k``: controller, then the DKF prediction to ``k+1``.

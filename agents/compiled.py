@@ -164,7 +164,8 @@ class _RowMap:
     """``y = G v`` for a fixed sparse ``G``, one ``bincount`` instead of a ``scipy.sparse`` product.
 
     Built from one or more CSR matrices stacked by rows, so every Clarabel datum (or every
-    variable) comes from one call, without a ``scipy.sparse`` product's format checks on every call. Each row is summed in the CSR's own entry order, from 0.0, as
+    variable) comes from one call, without a ``scipy.sparse`` product's format checks on every call. Each row is
+    summed in the CSR's own entry order, from 0.0, as
     ``csr_matvec`` sums it: the bits are those of ``G @ v`` (a test checks it).
     """
 
@@ -321,8 +322,11 @@ class CompiledProblem:
             values = {}
             for (name, shape, _), v in zip(self._X, self._x_map(np.asarray(sol.x, dtype=float))):
                 values[name] = v.reshape(shape, order="F").copy() if shape else float(v[0])
-        objective = float(sol.obj_val) + d if status in SOLUTION_PRESENT or status.startswith(("infeasible", "unbounded")) \
+        objective = (
+            float(sol.obj_val) + d
+            if status in SOLUTION_PRESENT or status.startswith(("infeasible", "unbounded"))
             else float("nan")
+        )
         return CompiledSolution(status, values, objective, float(sol.solve_time), int(sol.iterations), error=error)
 
     def _clarabel(self, P, q: np.ndarray, A, b: np.ndarray, settings) -> tuple[Any, str]:

@@ -337,9 +337,8 @@ class DistributedKalmanFilter:
         if form not in COV_FORMS:
             raise ConfigError(f"estimator.form: expected one of {list(COV_FORMS)}, got {form!r}")
         if len(R_v_neighbours) != len(model.neighbours):
-            raise ConfigError(
-                f"DistributedKalmanFilter.R_v_neighbours: expected {len(model.neighbours)} entries, got {len(R_v_neighbours)}"
-            )
+            raise ConfigError(f"DistributedKalmanFilter.R_v_neighbours: expected {len(model.neighbours)} entries, "
+                              f"got {len(R_v_neighbours)}")
         self.model = model
         self.form = form
         self.own = KalmanPredictor(model.A, model.B, model.C, Q_w, R_v, x0, Sigma0)
@@ -347,9 +346,8 @@ class DistributedKalmanFilter:
         if C_neighbours is None:
             C_neighbours = tuple(model.C for _ in model.neighbours)
         if len(C_neighbours) != len(model.neighbours):
-            raise ConfigError(
-                f"DistributedKalmanFilter.C_neighbours: expected {len(model.neighbours)} entries, got {len(C_neighbours)}"
-            )
+            raise ConfigError(f"DistributedKalmanFilter.C_neighbours: expected {len(model.neighbours)} entries, "
+                              f"got {len(C_neighbours)}")
         self.C_neighbours = tuple(np.asarray(C, dtype=float) for C in C_neighbours)
         # eq. 34: L_ij = A_ij C_j' (C_j C_j')^-1
         self.L_ij = tuple(Aij @ (Cj.T @ np.linalg.inv(Cj @ Cj.T)) for Aij, Cj in zip(self.A_ij, self.C_neighbours))
@@ -418,7 +416,8 @@ class DistributedKalmanFilter:
 
     def _pair(self, who: int | None, x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array
               ) -> tuple[Array, Array]:
-        """The filtered estimate and covariance, :func:`_covariance_terms` kept by ``sigma``'s bits (the same values)."""
+        """The filtered estimate and covariance, :func:`_covariance_terms` kept by ``sigma``'s bits (the same
+        values)."""
         sigma = np.asarray(sigma, dtype=float)
         kept = self._pairs.setdefault(who, {})
         key = sigma.tobytes() + bytes(str(sigma.shape), "ascii")
@@ -472,7 +471,8 @@ class DistributedKalmanFilter:
         """Advance the prior to ``k+1`` with ``y_i(k)``, ``u_i(k)`` and the neighbours' tick-``k`` data
         (and ``Pi_i`` with it, when the model error is bounded: :meth:`_model_error_step`)."""
         if len(neighbours) != len(self.A_ij):
-            raise ValueError(f"DistributedKalmanFilter.update: expected {len(self.A_ij)} neighbour estimates, got {len(neighbours)}")
+            raise ValueError(f"DistributedKalmanFilter.update: expected {len(self.A_ij)} neighbour estimates, got "
+                             f"{len(neighbours)}")
         own = self.own
         e = own.innovation(y)
         if self.uncertain:

@@ -28,7 +28,8 @@ two paths agree to rounding, not bit for bit (``tests/test_fastsolve.py``).
 Status mapping and side effects follow cvxpy: a solution is written for ``optimal``,
 ``optimal_inaccurate`` and ``user_limit``; the variables become ``None`` for the infeasible and
 unbounded statuses; ``solver_error`` raises :class:`cvxpy.SolverError` and leaves the values
-untouched. A solve is a pure function of the parameter values: the same input gives the same bits, whatever was solved before (no warm start; Clarabel's
+untouched. A solve is a pure function of the parameter values: the same input gives the same bits, whatever was
+solved before (no warm start; Clarabel's
 interior-point method has none), so a node reproduces the in-process reference loop.
 """
 
@@ -216,14 +217,24 @@ def _compile(problem: cp.Problem, solver_opts: dict | None, key: str
     for v, name in zip(variables, names):
         arrays[f"X.{name}"] = sp.csr_matrix(np.column_stack(cols[v.id]) if cols[v.id] else np.zeros((v.size, 0)))
     dims = data["dims"]
-    cones = ([("zero", int(dims.zero))] if dims.zero else []) + ([("nonneg", int(dims.nonneg))] if dims.nonneg else []) \
-        + [("soc", int(d)) for d in dims.soc] + [("psd", int(d)) for d in dims.psd] + [("exp", 0)] * int(dims.exp) \
+    cones = (
+        ([("zero", int(dims.zero))] if dims.zero else [])
+        + ([("nonneg", int(dims.nonneg))] if dims.nonneg else [])
+        + [("soc", int(d)) for d in dims.soc]
+        + [("psd", int(d)) for d in dims.psd]
+        + [("exp", 0)] * int(dims.exp)
         + [("pow", float(a)) for a in dims.p3d]
-    compiled = CompiledProblem(params=tuple(sl for _, sl in slots),
-                               variables=tuple((name, tuple(int(d) for d in v.shape)) for v, name in zip(variables, names)),
-                               n_x=n_x, A_shape=tuple(probes[0][3].shape), cones=tuple(cones),
-                               settings=tuple((k, v) for k, v in opts.items() if k != "use_quad_obj"),
-                               arrays=arrays, key=key)
+    )
+    compiled = CompiledProblem(
+        params=tuple(sl for _, sl in slots),
+        variables=tuple((name, tuple(int(d) for d in v.shape)) for v, name in zip(variables, names)),
+        n_x=n_x,
+        A_shape=tuple(probes[0][3].shape),
+        cones=tuple(cones),
+        settings=tuple((k, v) for k, v in opts.items() if k != "use_quad_obj"),
+        arrays=arrays,
+        key=key,
+    )
     return compiled, [p for p, _ in slots], variables
 
 

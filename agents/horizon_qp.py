@@ -423,7 +423,8 @@ class HorizonQP:
         values = {"cost_factor": np.ascontiguousarray(Lc.T), "cost_offset": np.linalg.solve(Lc, linear / s)}
         if self.terminal_set:
             if Q is None or terminal is None:
-                raise ValueError("HorizonQP.solve_quadratic: this QP has a terminal set, so Q and terminal are required")
+                raise ValueError("HorizonQP.solve_quadratic: this QP has a terminal set, so Q and terminal are "
+                                 "required")
             L_T = self._terminal(P, Q)[2]
             values["terminal_set_map"] = s * (L_T @ terminal[1])  # x_H = T_0 + s T_1 (U / s)
             values["terminal_set_offset"] = L_T @ terminal[0]

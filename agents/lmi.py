@@ -245,7 +245,8 @@ class AgentLMI:
         self.vertices = vertices
         self.M_half = sqrtm_psd(M)
         self.R_half = sqrtm_psd(R)
-        self.names = ("x_in_ellipsoid",) + tuple(f"decrease_vertex_{l}" for l in range(len(vertices))) + ("input_bound",)
+        decrease = tuple(f"decrease_vertex_{l}" for l in range(len(vertices)))
+        self.names = ("x_in_ellipsoid", *decrease, "input_bound")
         structure = {"n": n, "m": m, "p": p, "n_vertices": len(vertices), "tie_break": tie_break, "margin": margin,
                      "feedforward": bool(feedforward)}
         #: the input LMI carries Young's theta (a K z term in the input); else it is KBM's
@@ -429,8 +430,9 @@ def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q
                E: Array | None = None, lam: float = 0.0) -> list[Array]:
     """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised; the input bound as
     the diagonal matrix of its exact per-row slacks (:func:`_input_slack`), ``>= 0`` iff the bound holds."""
-    e0, dec, inp = _block_groups(stack_vertices(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho,
-                                 E, lam)
+    e0, dec, inp = _block_groups(
+        stack_vertices(vertices), M_half, R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho, E, lam
+    )
     return [e0, *dec, np.diag(inp)]
 
 

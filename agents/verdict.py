@@ -183,5 +183,17 @@ class ControlFailed(RuntimeError):
         self.verdict, self.trajectory = verdict, trajectory
 
 
-__all__ = ["ControlFailed", "DIVERGED", "EXIT_CODES", "Failure", "INSIDE_TOL", "OUTSIDE", "RunCounts", "UNCERTIFIED", "Verdict",
-           "input_counted", "inside_set", "judge"]
+__all__ = [
+    "ControlFailed",
+    "DIVERGED",
+    "EXIT_CODES",
+    "Failure",
+    "INSIDE_TOL",
+    "OUTSIDE",
+    "RunCounts",
+    "UNCERTIFIED",
+    "Verdict",
+    "input_counted",
+    "inside_set",
+    "judge",
+]

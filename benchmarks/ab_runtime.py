@@ -8,7 +8,8 @@ Run::
 This checkout's ``benchmarks/runtime.py`` (so both are measured alike) runs under each interpreter, each
 with its own rdlmpc installed (the nodes it launches run that interpreter too), in the order old, new,
 new, old, old, new, ... (each pair reversed, so a load that drifts over the invocation weighs on both
-alike); ``--old-env``/``--new-env`` add environment variables to one side (an experiment's switch). From each run's output it takes the agents' CPU per tick
+alike); ``--old-env``/``--new-env`` add environment variables to one side (an experiment's switch). From each run's
+output it takes the agents' CPU per tick
 by thread kind (per agent process), the plant's and the recorder's, and the tick latency median and
 p99; it prints every run with the load average at its start, then per checkout the median over its
 runs of each figure.

@@ -220,9 +220,11 @@ def main() -> None:
 
     if not rows:
         return
-    print(f"\nsummary over {len(rows)} systems: RD/C {stats('rc')}; RD/D {stats('rd')}; certified share "
-          f"{stats('cert')}; inside share {stats('inside')}; diverged: "
-          f"{sum(bool(r['div']) for r in rows)} systems ({', '.join(sorted({m for r in rows for m in r['div']})) or '-'})")
+    print(
+        f"\nsummary over {len(rows)} systems: RD/C {stats('rc')}; RD/D {stats('rd')}; certified share "
+        f"{stats('cert')}; inside share {stats('inside')}; diverged: "
+        f"{sum(bool(r['div']) for r in rows)} systems ({', '.join(sorted({m for r in rows for m in r['div']})) or '-'})"
+    )
     for m in methods:
         ms = np.array(steps[m]) * 1e3
         if len(ms):

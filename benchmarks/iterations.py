@@ -129,11 +129,19 @@ def main() -> None:
             r["cert"] += sum(1 for m in margins if m >= 0.0)
             r["n"] += len(margins)
     what = ", ".join(f"{k} = {v}" for k, v in extra.items()) or "preset values"
-    print(f"{args.preset}, N = {base.system_spec.n_agents}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1}, "
-          f"{args.duration:g} s, [rd_lmpc] {what}")
-    extra_head = (" certify_ball | p | cost J (mean) | RD-LMPC / C-MPC | applied inputs certified (own ball) | on the beta-ball "
-                  "| on the error ball | true state inside | (*) at the true z |") if args.balls else (
-        " p | cost J (mean) | RD-LMPC / C-MPC | applied inputs certified |")
+    print(
+        f"{args.preset}, N = {base.system_spec.n_agents}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1}, "
+        f"{args.duration:g} s, [rd_lmpc] {what}"
+    )
+    extra_head = (
+        (
+            " certify_ball | p | cost J (mean) | RD-LMPC / C-MPC | applied inputs certified (own ball) | on the "
+            "beta-ball "
+            "| on the error ball | true state inside | (*) at the true z |"
+        )
+        if args.balls
+        else (" p | cost J (mean) | RD-LMPC / C-MPC | applied inputs certified |")
+    )
     print(f"|{extra_head} step median [ms] | step p99 [ms] |")
     print("|" + "---|" * (extra_head.count("|") + 2))
     for (b, p), r in rows.items():

@@ -59,7 +59,8 @@ from rdlmpc.protocol.messages import Measurement, PlantStats  # noqa: E402
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir, precompile  # noqa: E402
 from rdlmpc.protocol.zenohcfg import LivelinessWatcher, client_config  # noqa: E402
 
-SAMPLE_S = 0.05  # /proc sampling period: fine against a ticking window of a few seconds (50 ticks at the default duration)
+# /proc sampling period: fine against a ticking window of a few seconds (50 ticks at the default duration)
+SAMPLE_S = 0.05
 PLANT_WAIT_S = 600.0  # the whole run, start-up of N agents included, on a loaded 2-core machine
 RECORDER_READY_S = 120.0  # its start-up (imports, session), on a loaded machine
 NODE_EXIT_S = 60.0  # the others after the plant finished (the recorder drains and closes its file)

@@ -51,7 +51,8 @@ def main() -> None:
         system = base.system_spec
         V = system.n_whole_vertices
         costs: dict[str, float] = {}
-        for method in sorted(args.methods, key=lambda m: not Method(m).centralized):  # C-MPC first: the ratios' reference
+        # C-MPC first: the ratios' reference
+        for method in sorted(args.methods, key=lambda m: not Method(m).centralized):
             row = f"| {name} | {system.n_agents} | {V} | {method} |"
             if Method(method).centralized:
                 est = estimated_step_time(V, system.n_states)

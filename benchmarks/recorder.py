@@ -68,8 +68,11 @@ def writers(raw: list[tuple[str, bytes, int]], reps: int, tmp: Path) -> None:
                     w.finish()
                     per[name].append(time.process_time() - t0)
                 size = (tmp / "w.mcap").stat().st_size
-        print(f"  {comp.name.lower():5s} " + "  ".join(f"{n} {np.median(v) / len(raw) * 1e6:6.2f}" for n, v in per.items())
-              + f"  file {size / 1024:.0f} KiB")
+        print(
+            f"  {comp.name.lower():5s} "
+            + "  ".join(f"{n} {np.median(v) / len(raw) * 1e6:6.2f}" for n, v in per.items())
+            + f"  file {size / 1024:.0f} KiB"
+        )
 
 
 def main() -> None:

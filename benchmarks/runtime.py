@@ -95,16 +95,33 @@ def startup(samples: int) -> None:
         cache = Path(tmp) / "problems"
         precompile(cfg, DiskProblemCache(cache))
         rows = {}
-        for label, cache_env in (("cached problems (rdlmpc run)", str(cache)), ("no cache: import cvxpy, compile", "off")):
+        for label, cache_env in (("cached problems (rdlmpc run)", str(cache)),
+                                 ("no cache: import cvxpy, compile", "off")):
             times, rss = [], []
             for _ in range(samples):
                 run = new_run_id()
                 env = {**os.environ, **node_env(), CACHE_ENV: cache_env}
                 with LivelinessWatcher(session, alive_all(run)) as alive:
                     t0 = time.perf_counter()
-                    proc = subprocess.Popen([sys.executable, "-m", "rdlmpc.launch.cli", "agent", "--config", str(cfg_path),
-                                             "--run", run, "--connect", router.endpoint, "--link", "1"],
-                                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                    proc = subprocess.Popen(
+                        [
+                            sys.executable,
+                            "-m",
+                            "rdlmpc.launch.cli",
+                            "agent",
+                            "--config",
+                            str(cfg_path),
+                            "--run",
+                            run,
+                            "--connect",
+                            router.endpoint,
+                            "--link",
+                            "1",
+                        ],
+                        env=env,
+                        stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL,
+                    )
                     try:
                         alive.wait_for({"agent-1"}, timeout=60.0)
                         times.append(time.perf_counter() - t0)
@@ -187,7 +204,8 @@ class CpuSampler:
                     if int(tid) == self.own_tid:
                         kind = "sampler"  # reading /proc for every thread: reported apart
                     else:
-                        kind = "main" if tid == pid else ("python" if comm.startswith("python") else comm.rstrip("0123456789-"))
+                        named = "python" if comm.startswith("python") else comm.rstrip("0123456789-")
+                        kind = "main" if tid == pid else named
                     key = (role, kind)
                     cpu[key] = cpu.get(key, 0.0) + (int(fields[11]) + int(fields[12])) / _CLK
             except (OSError, ValueError):
@@ -239,9 +257,16 @@ def _print_recorder(sampler: CpuSampler, ticks: int, out: Path, start: float) ->
             views = next((dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "rdlmpc.views"), {})
     except Exception:  # noqa: BLE001 - no file, no summary: nothing to say
         pass
-    print(f"recorder, first tick to exit: {cpu / max(ticks, 1) * 1e3:.3f} ms of CPU per tick ({cpu:.2f} s over {last - first:.1f} s "
-          f"sampled, {ticks} ticks); view pass: " + (f"{views.get('seconds', '?')} s wall, {views.get('cpu_seconds', '?')} s "
-                                                     f"CPU, {views.get('made')}" if views else "none (views made live)"))
+    print(
+        f"recorder, first tick to exit: {cpu / max(ticks, 1) * 1e3:.3f} ms of CPU per tick ({cpu:.2f} s over "
+        f"{last - first:.1f} s "
+        f"sampled, {ticks} ticks); view pass: "
+        + (
+            f"{views.get('seconds', '?')} s wall, {views.get('cpu_seconds', '?')} s CPU, {views.get('made')}"
+            if views
+            else "none (views made live)"
+        )
+    )
 
 
 def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int, n: int | str) -> None:

@@ -53,8 +53,11 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1)
     args = ap.parse_args()
     print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
-    print(f"| N | d | cost J | J / J(d=1) | J of the first {TRANSIENT_TICKS} ticks | tick CPU median [ms] | tick CPU p99 [ms] | per agent and tick [ms] "
-          "| decision step median [ms] | off-tick step median [ms] |")
+    print(
+        f"| N | d | cost J | J / J(d=1) | J of the first {TRANSIENT_TICKS} ticks | tick CPU median [ms] | tick CPU "
+        "p99 [ms] | per agent and tick [ms] "
+        "| decision step median [ms] | off-tick step median [ms] |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for n in args.n:
         costs: dict[int, tuple[float, float]] = {}

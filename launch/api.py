@@ -69,7 +69,8 @@ def simulate(cfg: RunConfig) -> Trajectory:
 
 
 def _judged(tr: Trajectory, verdict: Verdict | None, cfg: RunConfig) -> Trajectory:
-    """``tr`` with its ``verdict``, or :class:`ControlFailed` if the verdict failed and failures are not only reported."""
+    """``tr`` with its ``verdict``, or :class:`ControlFailed` if the verdict failed and failures are not only
+    reported."""
     tr.verdict = verdict
     if verdict is not None and not verdict.ok and cfg.run.on_control_failure != REPORT:
         raise ControlFailed(verdict, tr)

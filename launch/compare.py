@@ -317,7 +317,8 @@ def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_
     text = [
         "# Results: RD-LMPC against C-MPC, D-MPC and L1 adaptive control",
         "",
-        f"Preset: {cfg.system_spec.name} of {cfg.n_agents} agents, Ts = {cfg.run.Ts} s, {cfg.run.duration:g} s per run, "
+        f"Preset: {cfg.system_spec.name} of {cfg.n_agents} agents, Ts = {cfg.run.Ts} s, {cfg.run.duration:g} s per "
+        "run, "
         f"alpha(t) `{cfg.uncertainty.kind}`, seeds {seeds[0]}..{seeds[-1]} ({len(seeds)}), lockstep, "
         "every method through the real multi-process runtime over Zenoh.",
         "",
@@ -400,8 +401,20 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
                     continue
                 if t1 > central_budget:
                     central_ok = False
-                    rows.append(ScaleRow(n, method, False, float("nan"), t1 * 1e3, float("nan"), float("nan"),
-                                         float("nan"), float("nan"), f"one step took {t1:.1f} s > {central_budget:g} s: stopped"))
+                    rows.append(
+                        ScaleRow(
+                            n,
+                            method,
+                            False,
+                            float("nan"),
+                            t1 * 1e3,
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            f"one step took {t1:.1f} s > {central_budget:g} s: stopped",
+                        )
+                    )
                     continue
                 c = c.replace(run={"duration": min(c.run.duration, central_duration)})
                 note = f"{c.run.duration:g} s run"

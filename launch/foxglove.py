@@ -9,7 +9,8 @@ preset's. Plots use the message's log time (simulated time in lockstep).
 Panels: for each agent a plot of its true state (``/plant/truth.x``) with its prior estimate
 (``/link/<i>/estimate.x_prior``), a plot of its input (``/link/<i>/control.u``) and a plot of
 its certificate's ``gamma``; one plot of the plant's deadline misses; the log panel on ``/log``
-(the run events and the nodes' WARNING-and-above log records). Large systems get the first :data:`MAX_AGENTS_SHOWN` agents (a layout of 64
+(the run events and the nodes' WARNING-and-above log records). Large systems get the first :data:`MAX_AGENTS_SHOWN`
+agents (a layout of 64
 agents' plots is unreadable; the overview figure of ``rdlmpc replay --plot`` covers them).
 """
 

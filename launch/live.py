@@ -78,9 +78,13 @@ class LiveView:
     def _channel(self, topic: str, schema_name: str, schema: dict, of: str) -> Any:
         ch = self._channels.get(topic)
         if ch is None:
-            ch = self._channels[topic] = self._fg.Channel(topic, schema=_schema(self._fg, schema_name, schema),
-                                                          message_encoding=MessageEncoding.JSON, metadata={"view_of": of},
-                                                          context=self._context)
+            ch = self._channels[topic] = self._fg.Channel(
+                topic,
+                schema=_schema(self._fg, schema_name, schema),
+                message_encoding=MessageEncoding.JSON,
+                metadata={"view_of": of},
+                context=self._context,
+            )
         return ch
 
     def publish(self, key: str, payload: bytes, received_ns: int) -> None:

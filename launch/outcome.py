@@ -41,7 +41,8 @@ def counts_lines(c: RunCounts) -> list[str]:
     lines = []
     if c.certifies:
         why = ", ".join(f"{k} {n}" for k, n in sorted(c.uncertified.items(), key=lambda kv: -kv[1]))
-        lines.append(f"applied inputs certified: {c.certified}/{c.applied}" + (f" (not certified: {why})" if why else ""))
+        lines.append(f"applied inputs certified: {c.certified}/{c.applied}"
+                     + (f" (not certified: {why})" if why else ""))
     if c.inside_total:
         lines.append(f"true state inside certified set: {100.0 * c.inside / c.inside_total:.2f} % of agent-ticks "
                      f"({c.inside}/{c.inside_total})")

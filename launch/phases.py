@@ -249,7 +249,8 @@ def verdict(res: LaunchResult, stats: list[PlantStats], T: int, failures: dict[s
     if not res.completed and not res.reason and RECORDER in failures:
         res.reason = f"the recorder stopped the run: {failures[RECORDER]}"
     if not res.completed and not res.reason:
-        res.reason = "a node died: " + ", ".join(map(str, res.died)) if res.died else f"only {res.ticks} of {T} ticks ran"
+        res.reason = ("a node died: " + ", ".join(map(str, res.died)) if res.died
+                      else f"only {res.ticks} of {T} ticks ran")
     return res
 
 

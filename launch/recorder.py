@@ -194,7 +194,8 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
                     except Exception:
                         continue  # recorded as received; rejected ones are counted by the writer
                     if ev.node != _sender(key):
-                        continue  # the key names the sender (the ACL makes it true); a content that disagrees is ignored
+                        # the key names the sender (the ACL makes it true); a content that disagrees is ignored
+                        continue
                     if ev.event == "stopped" and ev.node == RECORDER:
                         state["own_stop"] = True
                     if ev.event == "finished" and ev.node == PLANT and state["finished_at"] is None:

@@ -129,13 +129,22 @@ class Summary:
 
     @property
     def verdict(self) -> Verdict:
-        """Whether the recorded run kept its promises, judged from the file alone (:func:`~rdlmpc.agents.verdict.judge`)."""
+        """Whether the recorded run kept its promises, judged from the file alone
+        (:func:`~rdlmpc.agents.verdict.judge`)."""
         method = self.config.run.method
-        return judge(RunCounts(applied=self.inputs_applied, certified=self.inputs_certified,
-                               uncertified=dict(self.uncertified), certifies=certifies_inputs(method, self.config.rd_lmpc),
-                               inside=self.inside, inside_total=self.inside_total,
-                               confidence=self.config.rd_lmpc.confidence if method.link_certificates else 0.0,
-                               x0_norm=self.x0_norm, peak_norm=self.peak_norm))
+        return judge(
+            RunCounts(
+                applied=self.inputs_applied,
+                certified=self.inputs_certified,
+                uncertified=dict(self.uncertified),
+                certifies=certifies_inputs(method, self.config.rd_lmpc),
+                inside=self.inside,
+                inside_total=self.inside_total,
+                confidence=self.config.rd_lmpc.confidence if method.link_certificates else 0.0,
+                x0_norm=self.x0_norm,
+                peak_norm=self.peak_norm,
+            )
+        )
 
     @property
     def lost_messages(self) -> int:

@@ -96,8 +96,14 @@ def _overview(plt, fs, rec: Recording):
     n = 3 + central
     fig, ax = plt.subplots(n, 1, figsize=(8, 2.2 * n + 1.2), sharex=True,
                            gridspec_kw={"height_ratios": [max(2.0, system.n_agents / 8)] + [1] * (n - 1)})
-    im = ax[0].imshow(norms, aspect="auto", origin="lower", interpolation="nearest", cmap="viridis",
-                      extent=(rec.t[0] - Ts / 2, rec.t[-1] + Ts / 2, -0.5, system.n_agents - 0.5))  # cells centred on ticks
+    im = ax[0].imshow(
+        norms,
+        aspect="auto",
+        origin="lower",
+        interpolation="nearest",
+        cmap="viridis",
+        extent=(rec.t[0] - Ts / 2, rec.t[-1] + Ts / 2, -0.5, system.n_agents - 0.5),
+    )  # cells centred on ticks
     cb = fig.colorbar(im, ax=ax[0], pad=0.01)
     cb.set_label("$\\|x_i(t)\\|$ [state units]")
     ax[0].set_ylabel("agent")

@@ -61,7 +61,8 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     existing ``out`` is refused (ConfigError) unless ``overwrite``. A real-time run is admitted
     first (:mod:`~rdlmpc.launch.admission`): a warning if this machine cannot keep the period,
     a refusal (ConfigError) with ``strict_realtime``. ``live``: ``(host, port)`` of the
-    live view (:func:`~rdlmpc.launch.plan.describe`). ``agents_per_process``: K agents to a process (:func:`~rdlmpc.launch.plan.describe`; 1, the
+    live view (:func:`~rdlmpc.launch.plan.describe`). ``agents_per_process``: K agents to a process
+    (:func:`~rdlmpc.launch.plan.describe`; 1, the
     default: one each).
     """
     check_agents_per_process(cfg, agents_per_process)

@@ -520,7 +520,8 @@ class RingSpec(_Formation):
     thruster_angle : float
         ``theta`` [deg], in ``(0, 90)``. Default 30.0.
     u_max : float
-        Bound on each thrust (forward or reverse) [N], > 0. Default 40.0 (with 20 N the per-agent LMI of eq. 20 has no solution from the initial deformation: its input bound holds over the whole invariant ellipsoid).
+        Bound on each thrust (forward or reverse) [N], > 0. Default 40.0 (with 20 N the per-agent LMI of eq. 20 has
+        no solution from the initial deformation: its input bound holds over the whole invariant ellipsoid).
     displacement : float
         Initial elliptic deformation [m], >= 0: vessel ``k`` displaced radially by
         ``displacement * cos(2 phi_k)``, at rest. Default 0.2.

@@ -35,7 +35,8 @@ the springs into this agent), with ``2^|U| >= L``; each one's relative spread ``
 ``{-1, +1}``: every row of ``s`` has both signs and its columns are distinct, so every uncertain
 parameter takes both extremes and no two vertices are equal. Only parameters that enter the agent
 are drawn (``coupling`` needs a coupling into it, ``stiffness`` a spring, ``damping`` a damper); an agent
-with none of ``uncertain`` in it has one vertex, and ``L`` is at most ``2^(what enters)``. The true plant moves in the convex hull
+with none of ``uncertain`` in it has one vertex, and ``L`` is at most ``2^(what enters)``. The true plant moves in
+the convex hull
 of the vertices' matrices (``plant/system.py``); with ``L < 2^|U|`` that hull is the polytope (a
 simplex of corners of the parameter box, not the box). Coupling matrices are per vertex of the
 receiving agent (its mass and its view of the coupling's stiffness).
@@ -256,8 +257,10 @@ class RandomSpec:
         if max(self.x0_position) <= 0 and self.x0_velocity <= 0:
             raise ConfigError("generate.x0_position: the start is the origin (give x0_position or x0_velocity > 0)")
         if 2 ** len(self.uncertain) < self.vertices[0]:
-            raise ConfigError(f"generate.vertices: {self.vertices[0]} vertices need at least "
-                              f"{math.ceil(math.log2(self.vertices[0]))} uncertain parameters, got {list(self.uncertain)}")
+            raise ConfigError(
+                f"generate.vertices: {self.vertices[0]} vertices need at least "
+                f"{math.ceil(math.log2(self.vertices[0]))} uncertain parameters, got {list(self.uncertain)}"
+            )
 
     def as_config(self) -> dict[str, Any]:
         """The fields as plain values (lists for pairs), e.g. for a report of what was drawn from."""
@@ -534,7 +537,8 @@ def _vertex_factors(rng: np.random.Generator, spec: RandomSpec, ph: _Physics, ed
 
 
 def _attempt(seed: int, attempt: int, spec: RandomSpec) -> Draw:
-    rs = {k: np.random.default_rng(s) for k, s in zip(STREAMS, np.random.SeedSequence([seed, attempt]).spawn(len(STREAMS)))}
+    seeds = np.random.SeedSequence([seed, attempt]).spawn(len(STREAMS))
+    rs = {k: np.random.default_rng(s) for k, s in zip(STREAMS, seeds)}
     N = _integer(rs["size"], spec.agents)
     kinds = [g for g in spec.graphs if N >= 3 or g not in ("ring", "directed-ring")] or list(spec.graphs)
     kind, links = _graph(rs["size"], kinds[int(rs["size"].integers(len(kinds)))], N, spec.p_edge)

@@ -77,9 +77,12 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         # Inputs of earlier ticks are let through too, while a plan could still reach this tick: one
         # that missed its deadline is still the freshest input of its link (see _collect).
         window = late_window(cfg)
-        tr.subscribe(link_wildcard(run, "control"), Control,
-                     lambda k: "stale_tick" if k < current["k"] - window else ("future_tick" if k > current["k"] else None),
-                     dims=system_dims(system))
+        tr.subscribe(
+            link_wildcard(run, "control"),
+            Control,
+            lambda k: "stale_tick" if k < current["k"] - window else ("future_tick" if k > current["k"] else None),
+            dims=system_dims(system),
+        )
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
         ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))))

@@ -16,7 +16,8 @@ oscillator has ``Phi = I`` and ``Gamma = 0`` up to rounding, and ``[Phi - I, Gam
 singular values alike; against ``||[Phi, Gamma]|| = 1`` they are ``1e-16``). Multiplying ``A`` and ``B`` by one
 number moves ``mu`` off or onto the unit circle, so only a change of the input's units leaves the test as it
 is up to the ratio; a change of the state's, a similarity, changes the ratio too, so a model whose entries
-span many decades should be scaled before it is judged. Why ``1e-9``: the computed ``mu`` is an exact eigenvalue of ``A + E`` with
+span many decades should be scaled before it is judged. Why ``1e-9``: the computed ``mu`` is an exact eigenvalue of
+``A + E`` with
 ``||E|| <= c n eps ||A||`` (backward stability of the QR algorithm), and at it an exactly unreachable
 mode's PBH matrix has ``sigma_min`` of order ``||E||`` times the mode's condition (for a defective mode,
 a Jordan block of size ``k``, the eigenvalue moves by ``(eps kappa)^(1/k)`` but ``sigma_min`` only by

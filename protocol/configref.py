@@ -255,8 +255,13 @@ def json_schema() -> dict[str, Any]:
             d = defaults.get(table) if table not in SYSTEM_CLASSES else None
         s = _table_schema(table, cls, d)
         props[table] = {"type": "array", "items": s} if table in ("agent", "coupling") else s
-    return {"$schema": SCHEMA_DRAFT, "title": "rdlmpc run configuration", "type": "object", "additionalProperties": False,
-            "properties": props}
+    return {
+        "$schema": SCHEMA_DRAFT,
+        "title": "rdlmpc run configuration",
+        "type": "object",
+        "additionalProperties": False,
+        "properties": props,
+    }
 
 
 def markdown() -> str:
@@ -294,5 +299,14 @@ def markdown() -> str:
     return "\n".join(out)
 
 
-__all__ = ["markdown", "Entry", "FieldDoc", "field_docs", "format_reference", "json_schema", "reference", "section_classes",
-           "to_toml"]
+__all__ = [
+    "markdown",
+    "Entry",
+    "FieldDoc",
+    "field_docs",
+    "format_reference",
+    "json_schema",
+    "reference",
+    "section_classes",
+    "to_toml",
+]

@@ -1,7 +1,8 @@
 """Test-only: the receive-path fault injector of ``RDLMPC_FAULTS`` (drops and delays samples).
 
 :class:`~rdlmpc.protocol.transport.NodeTransport` puts :meth:`FaultInjector.wrap` in front of its
-decoder only when the variable is set: the production receive path does not carry it. ``tests/test_reliability.py`` sets it for the lost- and
+decoder only when the variable is set: the production receive path does not carry it. ``tests/test_reliability.py``
+sets it for the lost- and
 late-message runs.
 """
 

@@ -11,8 +11,20 @@ import logging
 from .keys import ROOT, VERSION_CHUNK, key_for
 from .messages import Message, NodeLog, ProtocolError, RunEvent, decode_any
 
-__all__ = ["REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA", "LOG_SCHEMA_NAME", "view_topic", "decode_checked", "view_json", "sim_time",
-           "lockstep_time", "tick_time", "log_json", "foxglove_level"]
+__all__ = [
+    "REJECTED_TOPIC",
+    "LOG_TOPIC",
+    "LOG_SCHEMA",
+    "LOG_SCHEMA_NAME",
+    "view_topic",
+    "decode_checked",
+    "view_json",
+    "sim_time",
+    "lockstep_time",
+    "tick_time",
+    "log_json",
+    "foxglove_level",
+]
 
 REJECTED_TOPIC = "/rejected"
 LOG_TOPIC = "/log"

@@ -206,7 +206,8 @@ class Certificate(Message):
     margin: float = _f(_Float(nan_ok=True),
                        "margin of inequality (*) at the applied input, worst vertex and every z of the ball `ball` "
                        "(units of V = x'Px; >= 0: certified; NaN: not evaluated)")
-    x_hat: np.ndarray = _f(_Array(("n",), nan_ok=True), "estimate x(k|k) the certificate is about, shape (n,) (NaN: not known)")
+    x_hat: np.ndarray = _f(_Array(("n",), nan_ok=True), "estimate x(k|k) the certificate is about, shape (n,) (NaN: "
+                                                        "not known)")
     z_hat: np.ndarray = _f(_Array(("p",)), "neighbours' estimates z(k|k) used, stacked, shape (p,)")
     chi2: float = _f(_Float(minimum=0.0),
                      "chi-square quantile of the own estimation-error ellipsoid inside the certified set "
@@ -218,8 +219,11 @@ class Certificate(Message):
     containment_multiplier: float = _f(_Float(nan_ok=True),
                                        "S-procedure multiplier lambda of the containment block of eq. 20 at the "
                                        "certified solution (NaN: not recorded)")
-    z_radius: float = _f(_Float(minimum=0.0), "radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z "
-                         "(0: not included)", default=0.0)
+    z_radius: float = _f(
+        _Float(minimum=0.0),
+        "radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z (0: not included)",
+        default=0.0,
+    )
     ball: str = _f(_Str(), "the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
                    "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)", default="beta")
 

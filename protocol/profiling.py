@@ -2,7 +2,8 @@
 
 ``RDLMPC_PROFILE=<dir>`` profiles every agent process that the launcher starts (``run_agent`` calls
 :func:`profiled`); ``<dir>:<node>,<node>`` only the nodes named (``agent-1``).
-Each writes ``<dir>/<node>.prof`` when it returns (read it with :mod:`pstats`). The clock is the thread's CPU time, so time spent waiting for
+Each writes ``<dir>/<node>.prof`` when it returns (read it with :mod:`pstats`). The clock is the thread's CPU time,
+so time spent waiting for
 messages is not counted; the Zenoh threads' callbacks are not profiled (their CPU is in
 ``benchmarks/runtime.py --cpu``). cProfile slows what it measures several times over: read shares.
 """

@@ -242,5 +242,22 @@ def finite(x: float) -> bool:
     return math.isfinite(x)
 
 
-__all__ = ["Background", "OTHER_RUN", "dump_run_logs", "events", "launch_beside", "launch_logged", "mutate", "rejection_field", "repack",
-           "sample_estimate", "sample_measurement", "stats_watcher", "node_pid", "killer", "stopped_counters", "wait_until", "Counter"]
+__all__ = [
+    "Background",
+    "OTHER_RUN",
+    "dump_run_logs",
+    "events",
+    "launch_beside",
+    "launch_logged",
+    "mutate",
+    "rejection_field",
+    "repack",
+    "sample_estimate",
+    "sample_measurement",
+    "stats_watcher",
+    "node_pid",
+    "killer",
+    "stopped_counters",
+    "wait_until",
+    "Counter",
+]

@@ -141,7 +141,8 @@ def _controller(params: RDLMPCParams, i: int = 1) -> RDLMPCController:
 @pytest.mark.parametrize("mode", ["constraint", "sdp"])
 def test_applied_input_satisfies_star_on_the_whole_ball(mode: str) -> None:
     """One step of a middle link at a few states: the applied input (the QP's, both constraint forms) has
-    margin >= 0 on the beta-ball (certify_ball = "beta"), and (*) at it holds at 20,000 sampled z of the ball for both vertices, to 1e-12 of the
+    margin >= 0 on the beta-ball (certify_ball = "beta"), and (*) at it holds at 20,000 sampled z of the ball for
+    both vertices, to 1e-12 of the
     scale (round-off; the constraint leaves 1e-7 normalised room)."""
     rng = np.random.default_rng(0)
     c = _controller(RDLMPCParams(certify_input=mode, certify_ball="beta"))

@@ -77,7 +77,8 @@ CASES = [
      "rdlmpc: error: config: {tmp}/bad.toml is not valid TOML: Expected ']' at the end of a table declaration "
      "(at line 1, column 5)"),
     (["run", "--config", "{tmp}/unknown.toml"], EXIT_USAGE,
-     "rdlmpc: error: run.speed: unknown key (known: Ts, decide_every, duration, input_deadline, input_plans, method, mode, "
+     "rdlmpc: error: run.speed: unknown key (known: Ts, decide_every, duration, input_deadline, input_plans, method, "
+     "mode, "
      "neighbour_deadline, on_control_failure, preflight, seed, zero_after)"),
     (["run", "--config", "{tmp}/links.toml"], EXIT_USAGE,
      "rdlmpc: error: chain.n_links: a chain needs at least 2 links, got 1"),
@@ -109,19 +110,24 @@ CASES = [
      "rdlmpc: error: --out: cannot write in /proc/rdlmpc-test: No such file or directory"),
     (["run", "--zenoh-config", "{tmp}/missing.json5"], EXIT_USAGE,
      "rdlmpc: error: --zenoh-config: no such file: {tmp}/missing.json5"),
-    (["run", "--zenoh-config", "{tmp}/adir"], EXIT_USAGE, "rdlmpc: error: --zenoh-config: {tmp}/adir is a directory, not a file"),
+    (["run", "--zenoh-config", "{tmp}/adir"], EXIT_USAGE, "rdlmpc: error: --zenoh-config: {tmp}/adir is a directory, "
+                                                          "not a file"),
     (["run", "--zenoh-config", "{tmp}/bad.json5"], EXIT_USAGE,
-     "rdlmpc: error: --zenoh-config: {tmp}/bad.json5: not valid JSON5 at line 1, column 1: expected array, boolean, null, number, object, or string"),
+     "rdlmpc: error: --zenoh-config: {tmp}/bad.json5: not valid JSON5 at line 1, column 1: expected array, boolean, "
+     "null, number, object, or string"),
     (["run", "--zenoh-config", "{tmp}/unknown.json5"], EXIT_USAGE,
      "rdlmpc: error: --zenoh-config: {tmp}/unknown.json5: unknown field `no_such_key`, expected one of ..."),
     (["run", "--connect", "localhost"], EXIT_USAGE,
-     "rdlmpc: error: --connect: 'localhost': Endpoints must be of the form <protocol>/<address>[?<metadata>][#<config>]: "
+     "rdlmpc: error: --connect: 'localhost': Endpoints must be of the form "
+     "<protocol>/<address>[?<metadata>][#<config>]: "
      "localhost"),
     # the other commands
     (["simulate", "--config", "{tmp}/unknown.toml"], EXIT_USAGE, "rdlmpc: error: run.speed: unknown key ..."),
     (["compare", "--seeds", "0"], EXIT_USAGE, "rdlmpc: error: --seeds: need at least 1, got 0"),
-    (["compare", "--out", "{tmp}/notes.txt"], EXIT_USAGE, "rdlmpc: error: --out: {tmp}/notes.txt exists and is not a directory"),
-    (["deploy", "--out", "{tmp}/notes.txt"], EXIT_USAGE, "rdlmpc: error: --out: {tmp}/notes.txt exists and is not a directory"),
+    (["compare", "--out", "{tmp}/notes.txt"], EXIT_USAGE, "rdlmpc: error: --out: {tmp}/notes.txt exists and is not a "
+                                                          "directory"),
+    (["deploy", "--out", "{tmp}/notes.txt"], EXIT_USAGE, "rdlmpc: error: --out: {tmp}/notes.txt exists and is not a "
+                                                         "directory"),
     (["router", "--port", "70000"], EXIT_USAGE, "rdlmpc: error: --port: expected 0..65535, got 70000"),
     (["router", "--listen", "7447"], EXIT_USAGE, "rdlmpc: error: --listen: '7447': Endpoints must be of the form ..."),
     (["router", "--zenoh-config", "{tmp}/missing.json5"], EXIT_USAGE,

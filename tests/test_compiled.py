@@ -58,7 +58,8 @@ def test_list_hand_off_is_the_scipy_hand_off(monkeypatch) -> None:
     qp = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 0.01 * np.eye(1), np.array([4.0]), 20, cache=cache)
     seen: list[tuple[CompiledProblem, np.ndarray]] = []
     solve_theta = CompiledProblem.solve_theta
-    monkeypatch.setattr(CompiledProblem, "solve_theta", lambda self, th: seen.append((self, th)) or solve_theta(self, th))
+    monkeypatch.setattr(CompiledProblem, "solve_theta",
+                        lambda self, th: seen.append((self, th)) or solve_theta(self, th))
     sol = lmi.solve(np.array([0.07, -0.02]), 0.15, 0.005)
     assert sol.ok
     qp.solve(np.array([0.07, -0.02]), np.zeros((20, qp.p)), sol.gamma * np.linalg.inv(sol.Q), sol.Q)
@@ -91,7 +92,8 @@ def test_data_map_is_the_sparse_product_bit_for_bit() -> None:
     for cp_ in (lmi.solver.compiled, qp.solver.compiled):
         G, X = cp_.arrays, [cp_.arrays[f"X.{name}"] for name, _ in cp_.variables]
         for _ in range(50):
-            th = np.append(rng.standard_normal(G["GA"].shape[1] - 1) * 10.0 ** rng.uniform(-8, 8, G["GA"].shape[1] - 1), 1.0)
+            n = G["GA"].shape[1] - 1
+            th = np.append(rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8, n), 1.0)
             got = cp_._data_map(th)
             for k, v in zip(("GP", "GA", "Gq", "Gb", "Gd"), got):
                 assert np.array_equal(v, G[k] @ th), k
@@ -122,10 +124,20 @@ def test_zero_dropping_is_a_pure_function_of_the_values() -> None:
     cache = ProblemCache()
     lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]), cache=cache)
     cp_ = lmi.solver.compiled
-    vA = cp_._data_map(cp_.theta({**lmi._fixed, "x_normalised": np.array([0.6, -0.8]), "alpha": 2.0, "error_shape": np.zeros((2, 2)),
-                                   "one_minus_alpha_beta": 0.85, "beta_inv": 10.0,
-                                   "inverse_input_bound_y": np.array([0.5]),
-                                   "inverse_input_bound_k": np.array([0.5])}))[1]
+    vA = cp_._data_map(
+        cp_.theta(
+            {
+                **lmi._fixed,
+                "x_normalised": np.array([0.6, -0.8]),
+                "alpha": 2.0,
+                "error_shape": np.zeros((2, 2)),
+                "one_minus_alpha_beta": 0.85,
+                "beta_inv": 10.0,
+                "inverse_input_bound_y": np.array([0.5]),
+                "inverse_input_bound_k": np.array([0.5]),
+            }
+        )
+    )[1]
     assert np.any(vA == 0.0)
     other = vA.copy()
     other[other == 0.0] = 1.0  # another mask: no zeros at all
@@ -201,7 +213,8 @@ def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path) -> None:
         " cache).measure(0, np.array([0.1])) for j in (0, 2)}\n"
         "out = a.measure(0, np.array([0.1]))\n"
         "d = a.decide(nb)\n"
-        "assert cache.compiled == 0 and cache.loaded == 6, (cache.compiled, cache.loaded)\n"  # LMI, LMI with K = 0, QP per shape
+        # LMI, LMI with K = 0, QP per shape
+        "assert cache.compiled == 0 and cache.loaded == 6, (cache.compiled, cache.loaded)\n"
         "assert d.certificate.status == 'optimal', d.certificate\n"
         "print('cvxpy' in sys.modules)\n"
     )

@@ -98,6 +98,7 @@ def test_the_schema_knows_every_key_the_presets_use_and_refuses_others() -> None
 
 
 def test_committed_schema_and_reference_are_up_to_date() -> None:
-    # regenerate with: rdlmpc config schema --out docs/config.schema.json; rdlmpc config show --markdown > docs/config.md
+    # regenerate with: rdlmpc config schema --out docs/config.schema.json; rdlmpc config show --markdown >
+    # docs/config.md
     assert json.loads((DOCS / "config.schema.json").read_text()) == json_schema()
     assert (DOCS / "config.md").read_text() == markdown() + "\n"

@@ -174,7 +174,8 @@ def test_horizon_qp_scaling_exact(terminal) -> None:
     x, z, P, Q = terminal
     S = 0.01 * np.eye(1)
     a = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), S, UMAX, 20).solve(x, z, P, Q)
-    b = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 1e-4 * S, 1e-4 * UMAX, 20).solve(1e-4 * x, 1e-4 * z, P, 1e-8 * Q)
+    b = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 1e-4 * S, 1e-4 * UMAX, 20).solve(1e-4 * x, 1e-4 * z, P,
+                                                                                          1e-8 * Q)
     assert a.ok and b.ok
     np.testing.assert_allclose(b.u, 1e-4 * a.u, rtol=1e-6, atol=1e-6 * 1e-4 * np.abs(a.u).max())
     np.testing.assert_allclose(b.x, 1e-4 * a.x, rtol=1e-6, atol=1e-6 * 1e-4 * np.abs(a.x).max())

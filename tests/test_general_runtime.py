@@ -84,12 +84,29 @@ def test_a_users_own_system_from_python(tmp_path: Path) -> None:
     returns (read back from the recording, with its time vector) equals ``api.simulate`` (bound 1e-9)."""
     from rdlmpc.launch.api import Agent, Coupling, System, config_for, run, simulate
 
-    system = System(agents=(
-        Agent(name="cart", A=[[[1.0, 0.1], [0.0, 0.98]], [[1.0, 0.1], [0.0, 0.9]], [[1.0, 0.1], [-0.05, 0.95]]],
-              B=[[0.0], [0.1]], C=[[1.0, 0.0]], M=[[1.0, 0.0], [0.0, 0.1]], R=[[0.1]], u_max=[2.0], x0=[0.3, 0.0]),
-        Agent(name="arm", A=[[0.95, 0.1, 0.0], [0.0, 0.9, 0.1], [0.0, 0.0, 0.8]], B=[[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]],
-              u_max=[1.0, 1.0], x0=[0.2, -0.1, 0.0])),
-        couplings=(Coupling(src="cart", dst="arm", A=[[0.0, 0.0], [0.02, 0.0], [0.0, 0.01]]),), time="discrete")
+    system = System(
+        agents=(
+            Agent(
+                name="cart",
+                A=[[[1.0, 0.1], [0.0, 0.98]], [[1.0, 0.1], [0.0, 0.9]], [[1.0, 0.1], [-0.05, 0.95]]],
+                B=[[0.0], [0.1]],
+                C=[[1.0, 0.0]],
+                M=[[1.0, 0.0], [0.0, 0.1]],
+                R=[[0.1]],
+                u_max=[2.0],
+                x0=[0.3, 0.0],
+            ),
+            Agent(
+                name="arm",
+                A=[[0.95, 0.1, 0.0], [0.0, 0.9, 0.1], [0.0, 0.0, 0.8]],
+                B=[[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]],
+                u_max=[1.0, 1.0],
+                x0=[0.2, -0.1, 0.0],
+            ),
+        ),
+        couplings=(Coupling(src="cart", dst="arm", A=[[0.0, 0.0], [0.02, 0.0], [0.0, 0.01]]),),
+        time="discrete",
+    )
     cfg = config_for(system, run={"method": "rd-lmpc", "duration": 1.0})
     tr = run(cfg, tmp_path / "mine.mcap")
     ref = simulate(cfg)

@@ -132,7 +132,8 @@ def test_a_second_run_on_the_same_out_is_refused_and_the_first_completes(tmp_pat
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("where, message", [
-    ("/proc/rdlmpc-test/run.mcap", "rdlmpc: error: --out: cannot write in /proc/rdlmpc-test: No such file or directory"),
+    ("/proc/rdlmpc-test/run.mcap",
+     "rdlmpc: error: --out: cannot write in /proc/rdlmpc-test: No such file or directory"),
     ("{tmp}", "rdlmpc: error: --out: {tmp} is a directory; give a file path such as {tmp}/run.mcap"),
 ])
 def test_an_unwritable_out_is_one_line_and_starts_nothing(tmp_path: Path, where: str, message: str) -> None:

@@ -98,7 +98,8 @@ def test_n1_full_state_gamma0_is_kbm(tmp_path) -> None:
 
 @pytest.mark.timeout(120)
 def test_n1_lmi_at_zero_error_is_kbm_to_solver_accuracy() -> None:
-    """Eq. 20 at the exact estimate (E = 0): KBM's gamma to the solver's accuracy, against the transcription and C-MPC."""
+    """Eq. 20 at the exact estimate (E = 0): KBM's gamma to the solver's accuracy, against the transcription and
+    C-MPC."""
     a, d = _kbm_model()
     x0 = np.asarray(a.x0, dtype=float)
     sol = AgentLMI(d.vertices[0], a.M, a.R, a.u_max).solve(x0, 0.15, 1.0)  # no neighbours: kappa and beta unused

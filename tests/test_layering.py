@@ -149,7 +149,8 @@ def test_the_configuration_does_not_import_the_controllers() -> None:
     loaded = json.loads(out.stdout)
     assert not [m for m in loaded if m.split(".")[0] in ("cvxpy", "clarabel")], loaded
     agents = {m.removeprefix("rdlmpc.") for m in loaded if m.startswith("rdlmpc.agents.")}
-    assert agents - CONFIG_MAY_LOAD == set(), f"the configuration imports controller modules: {sorted(agents - CONFIG_MAY_LOAD)}"
+    extra = sorted(agents - CONFIG_MAY_LOAD)
+    assert not extra, f"the configuration imports controller modules: {extra}"
     assert {"agents.rdlmpc_params", "agents.cmpc_params", "agents.dmpc_params", "agents.l1_params"} <= agents
 
 

@@ -158,7 +158,8 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
         stdout, stderr = proc.communicate()
     live_log = (tmp_path / "run.logs" / "logs" / "live.log").read_text()
     print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}\n--- live.log\n{live_log[-2000:]}")
-    assert proc.returncode in (0, 4), "the run did not complete"  # 4: completed, an input held (a late agent in real time)
+    # 4: completed, an input held (a late agent in real time)
+    assert proc.returncode in (0, 4), "the run did not complete"
 
     # read-only: the server offers nothing but subscribing
     assert info["op"] == "serverInfo" and info.get("capabilities", []) == []
@@ -201,7 +202,8 @@ def test_run_goes_on_when_the_live_view_dies(tmp_path: Path) -> None:
         os.kill(int((tmp_path / "run.logs" / "logs" / "live.pid").read_text()), signal.SIGKILL)
         stdout, stderr = proc.communicate()
     print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
-    assert proc.returncode in (0, 4), "the run did not complete"  # 4: completed, an input held (a late agent in real time)
+    # 4: completed, an input held (a late agent in real time)
+    assert proc.returncode in (0, 4), "the run did not complete"
     assert "killed by SIGKILL; the run goes on without it" in stderr
 
 

@@ -251,8 +251,16 @@ def test_kbm_certificate_blocks(kbm) -> None:
     assert len(verts) == 8
     for Phi, Gam in verts:
         V = Phi @ Qn + Gam @ Yn
-        blocks.append(np.block([[Qn, V.T, Qn, Yn.T], [V, Qn, Z((n, n)), Z((n, m))],
-                                [Qn, Z((n, n)), gn * np.eye(n), Z((n, m))], [Yn, Z((m, n)), Z((m, n)), gn * np.eye(m)]]))
+        blocks.append(
+            np.block(
+                [
+                    [Qn, V.T, Qn, Yn.T],
+                    [V, Qn, Z((n, n)), Z((n, m))],
+                    [Qn, Z((n, n)), gn * np.eye(n), Z((n, m))],
+                    [Yn, Z((m, n)), Z((m, n)), gn * np.eye(m)],
+                ]
+            )
+        )
     # Input LMI as imposed: after the congruence diag(1/u_max, I) (normalised u_max = UMAX / s),
     # X is the scaled X~ = D X D with X~_hh <= 1; the notes' unscaled form follows by congruence.
     D = np.diag(s / np.full(m, UMAX[0]))

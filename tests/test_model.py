@@ -124,7 +124,8 @@ def test_hull_error_small_and_growing(capsys) -> None:
     errs = {Ts: hull_error(spec, Ts) for Ts in (0.05, 0.1, 0.2, 0.5)}
     with capsys.disabled():
         for Ts, e in errs.items():
-            print(f"\nhull_error Ts={Ts}: max_abs={e['max_abs']:.3e} max_rel={e['max_rel']:.3e} at agent {e['worst_agent']}")
+            print(f"\nhull_error Ts={Ts}: max_abs={e['max_abs']:.3e} max_rel={e['max_rel']:.3e} at agent "
+                  f"{e['worst_agent']}")
     assert errs[0.1]["max_abs"] < 1e-6
     assert all(e["worst_agent"] in (0, 1, 2) for e in errs.values())  # an agent index (-1: no error at all)
     assert errs[0.1]["max_rel"] < 1e-6

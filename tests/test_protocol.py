@@ -186,7 +186,8 @@ def test_construction_copies_and_freezes():
     with pytest.raises(AttributeError):
         m.k = 3  # type: ignore[misc]
     # numpy scalars are accepted and normalised to Python types
-    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0, plan=np.zeros((0, 1)))
+    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0,
+                 plan=np.zeros((0, 1)))
     assert type(m2.k) is int and type(m2.link) is int
     assert Control.decode(m2.encode()) == m2
 
@@ -294,7 +295,8 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
     # NaN alpha and beta travel only with status 'none' (eq. 20 had no solution), as gamma, Q, F, K do
     ("cert-alpha-nan", CERT, setf("alpha", NAN), "Certificate.alpha: NaN allowed only when status is 'none'"),
     ("cert-beta-nan", CERT, setf("beta", NAN), "Certificate.beta: NaN allowed only when status is 'none'"),
-    ("cert-alpha-inf", CERT_NONE, setf("alpha", float("inf")), "Certificate.alpha: expected a finite value or NaN, got inf"),
+    ("cert-alpha-inf", CERT_NONE, setf("alpha", float("inf")), "Certificate.alpha: expected a finite value or NaN, "
+                                                               "got inf"),
     ("cert-F", CERT, setf("F", [[1.0, 2.0, 3.0]]), "Certificate.F: expected shape (m, 2), got (1, 3)"),
     ("cert-K", CERT, setf("K", [[1.0], [2.0]]), "Certificate.K: expected shape (1, p), got (2, 1)"),
     ("cert-names", CERT, setf("lmi_names", ["a"]), "Certificate.lmi_names: expected 3 items, got 1"),
@@ -462,8 +464,9 @@ def test_check_dims_accepts_the_right_sizes():
                             v_noise=np.zeros(3), t=0.0), "PlantTruth.weights: expected W = 3 for this system, got 2"),
         (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5),
                             v_noise=np.zeros(2), t=0.0), "PlantTruth.v_noise: expected Y = 3 for this system, got 2"),
-        (lambda: PlantStats(run=RUN, k=0, u_applied=np.zeros(2), held=[], zeroed=[], planned=(), deadline_misses_total=0,
-                            tick_wall=0.0, stage_cost=0.0), "PlantStats.u_applied: expected U = 3 for this system, got 2"),
+        (lambda: PlantStats(run=RUN, k=0, u_applied=np.zeros(2), held=[], zeroed=[], planned=(),
+                            deadline_misses_total=0, tick_wall=0.0, stage_cost=0.0),
+         "PlantStats.u_applied: expected U = 3 for this system, got 2"),
     ],
     ids=["est-n", "est-n-plan", "est-ny", "meas-ny", "ctrl-m", "cert-p", "cert-central", "truth-X", "truth-W",
          "truth-Y", "stats-U"],

@@ -49,7 +49,8 @@ def test_a_burst_of_warnings_never_starves_the_nodes_events() -> None:
     lim = RateLimits.for_run(3, 1000, 0.1, realtime=True)
     refused = sum(lim.over_budget(log_key(RUN, "plant"), 1e-6 * n) is not None for n in range(10_000))
     assert refused > 0  # the storm is cut ...
-    assert all(lim.over_budget(events_key(RUN, "plant"), 0.01) is None for _ in range(int(EVENT_BURST)))  # ... events pass
+    # ... events pass
+    assert all(lim.over_budget(events_key(RUN, "plant"), 0.01) is None for _ in range(int(EVENT_BURST)))
     honest = RateLimits.for_run(3, 1000, 0.1, realtime=True)
     stamps = [0.0] * int(LOG_BURST) + [n / LOG_RATE for n in range(1, int(20 * LOG_RATE))]
     assert all(honest.over_budget(log_key(RUN, "agent-1"), t) is None for t in stamps) and honest.refused == {}

@@ -461,7 +461,8 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     details = {(m.link, m.k): m.detail for _, _, m in log.of_type(Certificate)}
     assert len(details) == 3 * T
     for (link, k), detail in details.items():
-        want = "iterate 2 of 2 not made: no plan from [0, 2]" if link == 1 else "iterate 1 of 2 not made: no plan from [1]"
+        want = ("iterate 2 of 2 not made: no plan from [0, 2]" if link == 1
+                else "iterate 1 of 2 not made: no plan from [1]")
         assert want in detail, (link, k, detail)
     # what was sent: agents 0 and 2 stopped after iterate 0, agent 1 after iterate 1 (the recorder heard all)
     sent = sorted((m.link, m.k, m.iteration) for _, _, m in log.of_type(Plan))

@@ -118,7 +118,8 @@ def test_export_csv_reads_back_bit_for_bit(recording: Path, tmp_path: Path, caps
     with open(tmp_path / "out" / "run.columns.csv") as f:
         meta = {r["column"]: r for r in csv.DictReader(f)}
     assert list(meta) == header
-    assert meta["t"]["unit"] == "s" and meta["x.link0.angle"]["unit"] == "rad" and meta["u.link2.torque"]["unit"] == "N m"
+    assert meta["t"]["unit"] == "s" and meta["x.link0.angle"]["unit"] == "rad"
+    assert meta["u.link2.torque"]["unit"] == "N m"
     assert meta["V.link1"]["description"] == "V = gamma x'Q^-1 x of link1 at the true state"
 
 

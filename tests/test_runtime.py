@@ -134,7 +134,8 @@ def check_applied_inputs(out: Path, s) -> None:
         xt = xs[c.k]
         xi = xt[system.state_slices[c.link]]
         inside += float(xi @ np.linalg.solve(np.array(c.Q), xi)) <= 1.0 + 1e-9
-        held += sum(float(xt[system.state_slices[j]] @ xt[system.state_slices[j]]) for j in verts[0].neighbours) <= c.beta
+        z2 = sum(float(xt[system.state_slices[j]] @ xt[system.state_slices[j]]) for j in verts[0].neighbours)
+        held += z2 <= c.beta
     assert s.inputs_applied == s.inputs_certified == len(certs)
     assert s.inside == inside and s.inside_total == len(certs) and inside >= 0.9 * len(certs)
     assert s.bound_held == held and s.bound_total == len(certs)

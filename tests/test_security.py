@@ -98,10 +98,23 @@ def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_no
             for n in range(ATTEMPTS):
                 k = len(ticks)
                 pubs[link_key(run, 1, "control")].put(
-                    Control(run=run, k=k, link=1, u=[1e9], status="optimal", step_time=0.0, plan=np.zeros((0, 1))).encode())
+                    Control(
+                        run=run, k=k, link=1, u=[1e9], status="optimal", step_time=0.0, plan=np.zeros((0, 1))
+                    ).encode()
+                )
                 pubs[plant_key(run, "stats")].put(
-                    PlantStats(run=run, k=k, u_applied=[1e9, 1e9, 1e9], held=(), zeroed=(), planned=(), deadline_misses_total=0,
-                               tick_wall=0.0, stage_cost=1e18).encode())
+                    PlantStats(
+                        run=run,
+                        k=k,
+                        u_applied=[1e9, 1e9, 1e9],
+                        held=(),
+                        zeroed=(),
+                        planned=(),
+                        deadline_misses_total=0,
+                        tick_wall=0.0,
+                        stage_cost=1e18,
+                    ).encode()
+                )
                 if n == 0:
                     pubs[events_key(run, "plant")].put(
                         RunEvent(run=run, k=k, node="plant", event="finished", detail="forged").encode())

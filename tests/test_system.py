@@ -109,9 +109,11 @@ def _agent(**kw):
     (_tables(coupling=[{"from": "zz", "to": "a0", "A": [[0.0], [0.1]]}]), r"^coupling\[0\]\.from: no agent named 'zz'"),
     (_tables(coupling=[{"from": "a1", "to": "a0", "A": [[0.0, 1.0], [0.1, 1.0]]}]),
      r"^coupling\[0\]\.A: expected shape \(2, 1\), got \(2, 2\)$"),
-    (_tables(coupling=[{"from": "a0", "to": "a0", "A": [[0.0, 0.0], [0.0, 0.0]]}]), r"^coupling\[0\]: a coupling from 'a0' to itself"),
+    (_tables(coupling=[{"from": "a0", "to": "a0", "A": [[0.0, 0.0], [0.0, 0.0]]}]), r"^coupling\[0\]: a coupling from "
+                                                                                    r"'a0' to itself"),
     (_tables(system={"time": "sometimes"}), r"^system\.time: expected one of"),
-    (_agent(uncertainty={"kind": "constant", "weights": [0.5, 0.6]}), r"^agent\['a0'\]\.uncertainty\.weights: must sum to 1"),
+    (_agent(uncertainty={"kind": "constant", "weights": [0.5, 0.6]}), r"^agent\['a0'\]\.uncertainty\.weights: must "
+                                                                      r"sum to 1"),
 ])
 def test_bad_system_files_get_one_line_naming_the_field(tables, message) -> None:
     with pytest.raises(ConfigError, match=message) as exc:
@@ -257,7 +259,8 @@ def test_cmpc_on_one_agent_is_kbm(seed: int) -> None:
 
 def test_cmpc_refuses_past_max_vertices_with_the_count() -> None:
     s = ChainSpec(n_links=9).system()
-    with pytest.raises(ConfigError, match=r"^c_mpc\.max_vertices: the whole system has 512 vertices .* about [0-9.e+]+ s"):
+    with pytest.raises(ConfigError, match=r"^c_mpc\.max_vertices: the whole system has 512 vertices .* about "
+                                          r"[0-9.e+]+ s"):
         CentralizedMPC(discretise(s, TS), CMPCParams())
 
 

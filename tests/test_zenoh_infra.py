@@ -380,7 +380,8 @@ def test_shutdown_escalates_and_reaps(supervisor: Supervisor, spawn_python) -> N
     assert reports["deaf"].signal_needed == "SIGKILL"
     assert reports["deaf"].exit_signal == "SIGKILL"
     assert reports["done"].signal_needed is None and reports["done"].returncode == 0
-    assert took >= 0.5, took  # the stubborn child got its SIGINT grace before SIGTERM (an upper bound would be wall clock)
+    # the stubborn child got its SIGINT grace before SIGTERM (an upper bound would be wall clock)
+    assert took >= 0.5, took
     for name, pid in pids.items():
         assert gone(pid), f"{name} (pid {pid}) not reaped"
     # the grandchild was in deaf's process group: it got SIGINT and died with it
