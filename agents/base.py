@@ -28,90 +28,83 @@ STATUS_REUSED = "reused"  #: an earlier solution, re-checked by its eigenvalues 
 CERTIFIED_STATUSES = (STATUS_OPTIMAL, STATUS_REUSED)
 
 
+def _doc(text: str, **default) -> object:
+    """A certificate field and its one line of documentation (the wire message's JSON Schema uses it too)."""
+    return field(metadata={"doc": text}, **default)
+
+
 @dataclass(frozen=True)
 class LMICertificate:
-    """What one LMI solve proved, checked at the returned values.
+    """What one LMI solve proved, checked at the returned values, and the input it certifies.
 
-    The controller's side of a certificate; on the wire it is the
-    :class:`rdlmpc.protocol.messages.Certificate` message, which adds the run, the tick, the link
-    and the step's timing (built in one place, ``agents.node.certificate_message``).
-
-    Attributes
-    ----------
-    gamma : float
-        Upper bound ``gamma`` on the worst-case infinite-horizon cost (eq. 18), in the
-        original (unnormalised) coordinates.
-    Q, F, K : ndarray
-        Ellipsoid matrix ``Q`` (``{x : x' Q^-1 x <= 1}``), feedback ``F = Y Q^-1`` and
-        interaction feed-forward ``K`` (``u = F x + K z``, eq. 9). ``K`` is ``(m, 0)`` for C-MPC.
-    alpha, beta : float
-        The S-procedure multiplier and the bound on ``||z||^2`` used (eq. 20); 0 for C-MPC.
-    status : str
-        ``optimal``, ``reused``, ``fallback`` or ``none``.
-    fallback : bool
-        True when the applied gains are not this step's solution.
-    solver_status : str
-        What the solver said (e.g. ``optimal``, ``optimal_inaccurate``, ``infeasible``).
-    lmi_min_eig : tuple of float
-        Smallest eigenvalue of each LMI block evaluated with numpy at the returned values
-        (normalised coordinates), in the order of :attr:`lmi_names`.
-    lmi_names : tuple of str
-        Names of those blocks.
-    solve_time : float
-        Solver-reported time in seconds (LMI plus QP when there is one).
-    detail : str
-        Why a fallback happened, or ``""``.
-    applied : str
-        Which input was applied: ``qp`` (the QP's first input, passed the check of (*)), ``law``
-        (``u = F x + K z`` at the estimates) or ``none`` (no certified gains: ``u = 0``); ``""`` for C-MPC.
-    margin : float
-        Margin of (*) at the applied input, ``-max_l max_{||z||^2 <= beta} g_l(z)`` in units of ``V``
-        (:mod:`~rdlmpc.agents.certify`); ``>= 0`` when the applied input is certified. NaN when not evaluated.
-    x_hat, z_hat : ndarray
-        The estimates ``x(k|k)`` and ``z(k|k)`` the certificate is about (for the offline re-check).
-    chi2 : float
-        The chi-square quantile of the estimation-error ellipsoids in the certificate (0: not included).
-    z_radius : float
-        Radius ``r_z`` of the neighbours' estimation-error ball ``||z - z_hat|| <= r_z`` (0: not included); with
-        ``rd_lmpc.certify_ball = "error"`` :attr:`margin` is computed on that ball instead of the beta-ball.
-    error_shape : ndarray, shape (n_x, n_x)
-        ``E`` of the estimation-error set ``{x_hat + E w : ||w|| <= 1}`` the certified set contains (eq. 20's
-        containment block); zeros: the estimate only. Empty ``(0, 0)``: not recorded.
-    containment_multiplier : float
-        The S-procedure multiplier ``lambda`` of that block at the certified solution (with ``error_shape``,
-        what re-checks the containment exactly).
-    ball : str
-        The set of ``z`` :attr:`margin` is over: ``beta`` (every ``||z||^2 <= beta``) or ``error`` (every
-        ``||z - z_hat|| <= z_radius``, ``rd_lmpc.certify_ball``); what replay re-checks the applied input on.
+    The one type of a certificate: the controllers return it, and the wire message
+    :class:`rdlmpc.protocol.messages.Certificate` is these fields (named, documented and ordered
+    as here) under the run, the tick, the link and the step's timing
+    (``Certificate.of(run, k, link, cert, ...)``; ``message.certificate`` gives it back), so the
+    recorder and replay read the same fields. Each field's meaning is its ``doc`` metadata
+    (``dataclasses.fields``), shown in the message's JSON Schema. ``gamma``, ``Q``, ``F``, ``K``,
+    ``alpha`` and ``beta`` are in the original (unnormalised) coordinates; NaN only with status
+    ``none``.
     """
 
-    gamma: float
-    Q: Array
-    F: Array
-    K: Array
-    alpha: float
-    beta: float
-    status: str
-    fallback: bool
-    solver_status: str
-    lmi_min_eig: tuple[float, ...]
-    lmi_names: tuple[str, ...]
-    solve_time: float
-    detail: str = ""
-    applied: str = ""
-    margin: float = float("nan")
-    x_hat: Array = field(default_factory=lambda: np.zeros(0))
-    z_hat: Array = field(default_factory=lambda: np.zeros(0))
-    chi2: float = 0.0
-    z_radius: float = 0.0
-    error_shape: Array = field(default_factory=lambda: np.zeros((0, 0)))
-    containment_multiplier: float = 0.0
-    ball: str = "beta"
+    gamma: float = _doc("LMI objective gamma: an upper bound on the worst-case infinite-horizon cost (eq. 18)")
+    Q: Array = _doc("Q of the certified set {x : x' Q^-1 x <= 1}, shape (n, n)")
+    F: Array = _doc("feedback gain F = Y Q^-1 of u = F x + K z (eq. 9), shape (m, n)")
+    K: Array = _doc("interaction feed-forward gain K, shape (m, p); (m, 0) for C-MPC")
+    alpha: float = _doc("S-procedure multiplier alpha of eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
+    beta: float = _doc("bound beta on ||z||^2 used in eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
+    status: str = _doc("certificate status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
+                       "(last certified gains) or 'none' (no certificate: u = 0)")
+    fallback: bool = _doc("the applied gains are not this step's solution")
+    solver_status: str = _doc("what the solver said, e.g. 'optimal', 'optimal_inaccurate', 'infeasible'")
+    lmi_min_eig: tuple[float, ...] = _doc(
+        "smallest eigenvalue of each LMI block at the returned values (normalised coordinates), in the order of "
+        "lmi_names (NaN: not solved)")
+    lmi_names: tuple[str, ...] = _doc("name of each LMI block")
+    solve_time: float = _doc("solver time [s] (the LMI plus the QP when there is one)")
+    detail: str = _doc("why a fallback happened, or free text; '' if nothing to say", default="")
+    applied: str = _doc("input applied: 'qp' (the QP's first input, passed the check of (*)), 'law' "
+                        "(u = F x + K z), 'none' (u = 0); '' for C-MPC", default="")
+    margin: float = _doc("margin of inequality (*) at the applied input, worst vertex and every z of the ball "
+                         "`ball` (units of V = x'Px, agents/certify.py; >= 0: certified; NaN: not evaluated)",
+                         default=float("nan"))
+    x_hat: Array = _doc("estimate x(k|k) the certificate is about, shape (n,) (NaN: not known)",
+                        default_factory=lambda: np.zeros(0))
+    z_hat: Array = _doc("neighbours' estimates z(k|k) used, stacked, shape (p,)", default_factory=lambda: np.zeros(0))
+    chi2: float = _doc("chi-square quantile of the own estimation-error ellipsoid inside the certified set "
+                       "(0: the estimate only)", default=0.0)
+    error_shape: Array = _doc(
+        "E of the estimation-error set {x_hat + E w : ||w|| <= 1} the certified set contains (eq. 20's containment "
+        "block; noise and model error, docs/modelling.md), shape (n, n); zeros: the estimate only; NaN: not recorded",
+        default_factory=lambda: np.zeros((0, 0)))
+    containment_multiplier: float = _doc("S-procedure multiplier lambda of the containment block of eq. 20 at the "
+                                         "certified solution (NaN: not recorded)", default=0.0)
+    z_radius: float = _doc("radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z "
+                           "(0: not included)", default=0.0)
+    ball: str = _doc("the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
+                     "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)", default="beta")
 
     @property
     def P(self) -> Array:
         """Lyapunov matrix ``P = gamma Q^-1``."""
         return self.gamma * np.linalg.inv(self.Q)
+
+    def uncertified(self, why: str) -> LMICertificate:
+        """This certificate as status ``none``: NaN gains, nothing certified, the same shapes, names and
+        ball, and ``why`` as its detail (for a certificate whose values cannot go on the wire)."""
+        n, m, p = self.Q.shape[0], self.F.shape[0], self.K.shape[1]
+        nan = float("nan")
+        return LMICertificate(
+            gamma=nan, Q=np.full((n, n), nan), F=np.full((m, n), nan), K=np.full((m, p), nan), alpha=nan, beta=nan,
+            status=STATUS_NONE, fallback=True, solver_status=str(self.solver_status),
+            lmi_min_eig=(nan,) * len(self.lmi_names), lmi_names=tuple(self.lmi_names), solve_time=_time(self.solve_time),
+            detail=why, applied=self.applied, margin=nan, x_hat=np.full(n, nan), z_hat=np.zeros(p),
+            chi2=_time(self.chi2), error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=self.ball)
+
+
+def _time(v: float) -> float:
+    """``v`` if it is a finite number >= 0 (a time, a quantile), else 0."""
+    return float(v) if np.isfinite(v) and v >= 0 else 0.0
 
 
 @dataclass(frozen=True)

@@ -181,21 +181,14 @@ def estimate_message(run: str, link: int, out: Outgoing) -> Estimate:
 
 def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_time: float,
                         missing: list[int], note: str = "") -> Certificate | None:
+    """The tick's certificate message (None: the decision has none); the QP's status and the cooperation's
+    note are added to its detail."""
     c = d.certificate
     if c is None:
         return None
-    return Certificate(run=run, k=k, link=link, gamma=c.gamma, Q=c.Q, F=c.F, K=c.K, alpha=c.alpha, beta=c.beta,
-                       status=c.status, fallback=c.fallback, solver_status=c.solver_status,
-                       lmi_min_eig=np.array(c.lmi_min_eig),
-                       lmi_names=c.lmi_names, solve_time=c.solve_time, step_time=step_time,
-                       detail=(c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "")
-                               + (f" {note}" if note else "")).strip(),
-                       neighbours_missing=tuple(missing), applied=c.applied, margin=c.margin,
-                       x_hat=c.x_hat if c.x_hat.shape == (c.Q.shape[0],) else np.full(c.Q.shape[0], np.nan),
-                       z_hat=c.z_hat if c.z_hat.shape == (c.K.shape[1],) else np.zeros(c.K.shape[1]), chi2=c.chi2,
-                       error_shape=(c.error_shape if c.error_shape.shape == c.Q.shape
-                                    else np.full(c.Q.shape, np.nan)),
-                       containment_multiplier=c.containment_multiplier, z_radius=_time(c.z_radius), ball=c.ball)
+    detail = (c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "")
+              + (f" {note}" if note else "")).strip()
+    return Certificate.of(run, k, link, c, step_time=step_time, neighbours_missing=missing, detail=detail)
 
 
 def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_time: float, missing: list[int],
@@ -206,20 +199,7 @@ def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_ti
     c = d.certificate
     if c is None:
         return None
-    n, m, p = c.Q.shape[0], c.F.shape[0], c.K.shape[1]
-    nan = float("nan")
-    return Certificate(run=run, k=k, link=link, gamma=nan, Q=np.full((n, n), nan), F=np.full((m, n), nan),
-                       K=np.full((m, p), nan), alpha=nan, beta=nan, status="none", fallback=True,
-                       solver_status=str(c.solver_status), lmi_min_eig=np.full(len(c.lmi_names), nan),
-                       lmi_names=tuple(c.lmi_names), solve_time=_time(c.solve_time), step_time=step_time,
-                       detail=why, neighbours_missing=tuple(missing), applied=c.applied, margin=nan,
-                       x_hat=np.full(n, nan), z_hat=np.zeros(p), chi2=_time(c.chi2),
-                       error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=c.ball)
-
-
-def _time(v: float) -> float:
-    """``v`` if it is a finite number >= 0 (a time, a quantile), else 0."""
-    return float(v) if np.isfinite(v) and v >= 0 else 0.0
+    return Certificate.of(run, k, link, c.uncertified(why), step_time=step_time, neighbours_missing=missing)
 
 
 def restart_filter(agent, k: int, y: np.ndarray) -> None:

@@ -17,6 +17,7 @@ nodes, the recorder and the offline readers.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from typing import Any, Callable, ClassVar
@@ -60,6 +61,7 @@ from .fields import (
     validate_node,
     validate_run,
 )
+from ..agents.base import LMICertificate
 from .wire import Message, _unpack, link_field, links_field, message_type
 
 
@@ -181,48 +183,47 @@ def _certificate_v2(payload: dict) -> dict:
             "containment_multiplier": math.nan}
 
 
+#: How each field of the certificate (:class:`~rdlmpc.agents.base.LMICertificate`, which names, orders and
+#: documents them) is checked on the wire; the wire message is these fields under its own.
+_CERTIFICATE_SPECS: dict[str, Any] = {
+    "gamma": _Float(nan_ok=True), "Q": _Array(("n", "n"), nan_ok=True), "F": _Array(("m", "n"), nan_ok=True),
+    "K": _Array(("m", "p"), nan_ok=True), "alpha": _Float(nan_ok=True), "beta": _Float(nan_ok=True),
+    "status": _Str(), "fallback": _Bool(), "solver_status": _Str(),
+    "lmi_min_eig": _Array(("L",), nan_ok=True), "lmi_names": _List(_Str(), length="L"),
+    "solve_time": _Float(minimum=0.0), "detail": _Str(), "applied": _Str(), "margin": _Float(nan_ok=True),
+    "x_hat": _Array(("n",), nan_ok=True), "z_hat": _Array(("p",)), "chi2": _Float(minimum=0.0),
+    "error_shape": _Array(("n", "n"), nan_ok=True), "containment_multiplier": _Float(nan_ok=True),
+    "z_radius": _Float(minimum=0.0), "ball": _Str(),
+}
+#: The certificate's fields a message may be built without (they came after version 3's first recordings).
+_CERTIFICATE_DEFAULTS = ("z_radius", "ball")
+
+
+def _certificate_fields(cls: type) -> type:
+    """Give the wire type the certificate's fields, in its order, with its docs and the specs above."""
+    specs = [f for f in dataclasses.fields(LMICertificate)]
+    if {f.name for f in specs} != set(_CERTIFICATE_SPECS):  # pragma: no cover - a field added on one side only
+        raise TypeError("Certificate: the wire specs do not match LMICertificate's fields")
+    for f in specs:
+        cls.__annotations__[f.name] = f.type
+        extra = {"default": f.default} if f.name in _CERTIFICATE_DEFAULTS else {}
+        setattr(cls, f.name, _f(_CERTIFICATE_SPECS[f.name], f.metadata["doc"], **extra))
+    return cls
+
+
 # version 3: what re-checks the containment block exactly, the error shape E and the multiplier (issue 24)
 @message_type("certificate", version=3, dims={"n": 1, "m": 1}, upgrades={2: _certificate_v2})
+@_certificate_fields
 class Certificate(Message):
-    """Per-tick robustness certificate of agent i (link -1: the central controller)."""
+    """Per-tick robustness certificate of agent i (link -1: the central controller).
+
+    The fields of :class:`~rdlmpc.agents.base.LMICertificate` (the one certificate type) after the
+    link, the step time and the missing neighbours."""
 
 
     link: int = link_field("link index, -1 for the central controller", minimum=-1)
-    gamma: float = _f(_Float(nan_ok=True), "LMI objective gamma")
-    Q: np.ndarray = _f(_Array(("n", "n"), nan_ok=True), "Q, shape (n, n)")
-    F: np.ndarray = _f(_Array(("m", "n"), nan_ok=True), "feedback gain F, shape (m, n)")
-    K: np.ndarray = _f(_Array(("m", "p"), nan_ok=True), "coupling gain K, shape (m, p)")
-    alpha: float = _f(_Float(nan_ok=True), "alpha (NaN: no solution, status 'none')")
-    beta: float = _f(_Float(nan_ok=True), "beta (NaN: no solution, status 'none')")
-    status: str = _f(_Str(), "certificate status; 'none' when no certificate")
-    fallback: bool = _f(_Bool(), "a fallback controller was used")
-    solver_status: str = _f(_Str(), "solver status string")
-    lmi_min_eig: np.ndarray = _f(_Array(("L",), nan_ok=True), "minimum eigenvalue of each LMI block (NaN: not solved)")
-    lmi_names: tuple[str, ...] = _f(_List(_Str(), length="L"), "name of each LMI block")
-    solve_time: float = _f(_Float(minimum=0.0), "solver wall time [s]")
     step_time: float = _f(_Float(minimum=0.0), "wall time of the whole agent step [s]")
-    detail: str = _f(_Str(), "free text")
     neighbours_missing: tuple[int, ...] = links_field("neighbours whose estimate was missing at the deadline")
-    applied: str = _f(_Str(), "input applied: 'qp', 'law' (u = F x + K z), 'none' (u = 0); '' for C-MPC")
-    margin: float = _f(_Float(nan_ok=True),
-                       "margin of inequality (*) at the applied input, worst vertex and every z of the ball `ball` "
-                       "(units of V = x'Px; >= 0: certified; NaN: not evaluated)")
-    x_hat: np.ndarray = _f(_Array(("n",), nan_ok=True), "estimate x(k|k) the certificate is about, shape (n,) (NaN: not known)")
-    z_hat: np.ndarray = _f(_Array(("p",)), "neighbours' estimates z(k|k) used, stacked, shape (p,)")
-    chi2: float = _f(_Float(minimum=0.0),
-                     "chi-square quantile of the own estimation-error ellipsoid inside the certified set "
-                     "(0: the estimate only)")
-    error_shape: np.ndarray = _f(_Array(("n", "n"), nan_ok=True),
-                                 "E of the estimation-error set {x_hat + E w : ||w|| <= 1} the certified set contains "
-                                 "(noise and model error, docs/modelling.md), shape (n, n); zeros: the estimate "
-                                 "only; NaN: not recorded")
-    containment_multiplier: float = _f(_Float(nan_ok=True),
-                                       "S-procedure multiplier lambda of the containment block of eq. 20 at the "
-                                       "certified solution (NaN: not recorded)")
-    z_radius: float = _f(_Float(minimum=0.0), "radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z "
-                         "(0: not included)", default=0.0)
-    ball: str = _f(_Str(), "the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
-                   "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)", default="beta")
 
     def _check(self) -> None:
         if self.status == "none":
@@ -232,6 +233,37 @@ class Certificate(Message):
                 raise ProtocolError(
                     f"Certificate.{fname}", "NaN allowed only when status is 'none'"
                 )
+
+    @classmethod
+    def of(cls, run: str, k: int, link: int, cert: LMICertificate, *, step_time: float,
+           neighbours_missing: tuple[int, ...] | list[int] = (), detail: str | None = None) -> Certificate:
+        """The message of a controller's certificate at tick ``k`` (``detail``: in place of the certificate's).
+
+        A field the controller leaves empty is sent with the shape of its system: ``x_hat`` as NaN (not
+        known), ``z_hat`` as zeros, ``error_shape`` as NaN (not recorded); ``z_radius`` as 0 unless finite
+        and >= 0. Raises ProtocolError when a value cannot go on the wire (e.g. inf from a solver)."""
+        values = {f.name: getattr(cert, f.name) for f in dataclasses.fields(LMICertificate)}
+        n, p = cert.Q.shape[0], cert.K.shape[1]
+        if cert.x_hat.shape != (n,):
+            values["x_hat"] = np.full(n, np.nan)
+        if cert.z_hat.shape != (p,):
+            values["z_hat"] = np.zeros(p)
+        if cert.error_shape.shape != cert.Q.shape:
+            values["error_shape"] = np.full(cert.Q.shape, np.nan)
+        z_radius = cert.z_radius
+        values["z_radius"] = float(z_radius) if np.isfinite(z_radius) and z_radius >= 0 else 0.0
+        values["lmi_min_eig"] = np.array(cert.lmi_min_eig, dtype=float)
+        if detail is not None:
+            values["detail"] = detail
+        return cls(run=run, k=k, link=link, step_time=step_time, neighbours_missing=tuple(neighbours_missing),
+                   **values)
+
+    @property
+    def certificate(self) -> LMICertificate:
+        """The certificate this message carries, as the controllers return it."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(LMICertificate)}
+        values["lmi_min_eig"] = tuple(self.lmi_min_eig.tolist())
+        return LMICertificate(**values)
 
 
 @message_type("truth", version=2, dims={"X": 1, "W": 1, "Y": 1})
