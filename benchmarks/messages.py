@@ -46,7 +46,7 @@ def sample_kwargs() -> dict[str, tuple[type[Message], dict[str, Any]]]:
     return {
         "Measurement": (Measurement, dict(run=RUN, k=5, link=1, y=np.array([0.1]), t=0.5)),
         "Estimate": (Estimate, dict(run=RUN, k=5, link=1, x_prior=np.zeros(2), innovation=np.zeros(1),
-                                    sigma=np.eye(2), q_lmax=0.1, plan=np.zeros((20, 2)))),
+                                    sigma=np.eye(2), q_lmax=0.1, plan=np.zeros((20, 2)), pi=np.zeros((2, 2)))),
         "Control": (Control, dict(run=RUN, k=5, link=1, u=np.zeros(1), status="optimal",
                                   step_time=0.001, plan=np.zeros((20, 1)))),
         "Certificate": (Certificate, dict(
@@ -54,7 +54,7 @@ def sample_kwargs() -> dict[str, tuple[type[Message], dict[str, Any]]]:
             alpha=1.0, beta=1.0, status="optimal", fallback=False, solver_status="optimal",
             lmi_min_eig=np.ones(4), lmi_names=("a", "b", "c", "d"), solve_time=0.001,
             step_time=0.001, detail="", neighbours_missing=(), applied="qp", margin=0.1, x_hat=np.zeros(2),
-            z_hat=np.zeros(4), chi2=9.2)),
+            z_hat=np.zeros(4), chi2=9.2, error_shape=np.zeros((2, 2)), containment_multiplier=0.5)),
         "PlantTruth": (PlantTruth, dict(run=RUN, k=5, x=rng.standard_normal(2 * n),
                                         weights=rng.uniform(0, 1, 2 * n), w=rng.standard_normal(2 * n),
                                         v_noise=rng.standard_normal(n), t=0.5)),

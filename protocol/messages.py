@@ -62,6 +62,7 @@ from .fields import (
     validate_run,
 )
 from ..agents.base import LMICertificate
+from .codec import fast_decode_any
 from .wire import Message, _unpack, link_field, links_field, message_type
 
 
@@ -439,6 +440,9 @@ def decode_any(
     -------
     Message
     """
+    msg = fast_decode_any(MESSAGE_TYPES, data)
+    if msg is not None:
+        return msg.check_context(run=run, n_links=n_links)
     payload = _unpack("Message", data)
     if "schema" not in payload:
         raise ProtocolError("Message.schema", "missing field")

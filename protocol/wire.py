@@ -12,6 +12,8 @@ from typing import Any, Callable, ClassVar, Mapping, Self
 import msgpack
 import numpy as np
 
+from . import codec
+from .codec import fast_decode
 from .fields import (
     ProtocolError,
     _Array,
@@ -212,7 +214,7 @@ class Message:
         -------
         bytes
         """
-        return msgpack.packb(self._mapped(self._layout().wire), use_bin_type=True)
+        return codec.encode(self._mapped(self._layout().wire))
 
     @classmethod
     def wire_head(cls, run: str) -> bytes:
@@ -250,6 +252,15 @@ class Message:
         ProtocolError
             Whatever is wrong; its ``field`` names the offending field.
         """
+        msg = fast_decode(cls, data)
+        if msg is not None:
+            return msg.check_context(run=run, n_links=n_links)
+        return cls._reference_decode(data, run=run, n_links=n_links)
+
+    @classmethod
+    def _reference_decode(cls, data: bytes, *, run: str | None = None, n_links: int | None = None) -> Self:
+        """The spec engine's decode: what :mod:`~rdlmpc.protocol.codec` does not accept outright comes here,
+        which upgrades an older version or gives the one-line reason naming the field."""
         payload = _unpack(cls._name(), data)
         return cls._from_payload(payload, run=run, n_links=n_links)
 
