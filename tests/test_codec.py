@@ -39,6 +39,10 @@ def _mutations(payload: dict):
             yield f"{key}={value!r}", msgpack.packb({**payload, key: value}, use_bin_type=True)
         rest = {k: v for k, v in payload.items() if k != key}
         yield f"-{key}", msgpack.packb(rest, use_bin_type=True)
+        # a key twice (msgpack maps allow it): both decoders keep the last
+        pk = msgpack.Packer(use_bin_type=True)
+        items = [*payload.items(), (key, 0)]
+        yield f"{key} twice", pk.pack_map_header(len(items)) + b"".join(pk.pack(a) + pk.pack(b) for a, b in items)
     yield "+extra", msgpack.packb({**payload, "extra": 1}, use_bin_type=True)
     yield "v-1", msgpack.packb({**payload, "v": payload["v"] - 1}, use_bin_type=True)
     good = msgpack.packb(payload, use_bin_type=True)
