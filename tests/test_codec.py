@@ -16,7 +16,11 @@ import pytest
 
 from rdlmpc.protocol import codec
 from rdlmpc.protocol.messages import MESSAGE_TYPES, ProtocolError, decode_any
+from _fault_helpers import mutate
 from test_protocol import SAMPLES
+
+#: seeded random mutations per message type (tests/_fault_helpers.py's, the reliability fuzz's kinds)
+RANDOM_PER_TYPE = 300
 
 #: values a hostile or broken sender may put in any field
 HOSTILE = (None, True, 0, -1, 2**63, 2**64 - 1, -(2**63), 1.5, -0.0, math.nan, math.inf, -math.inf, "", "a\n",
@@ -67,6 +71,23 @@ def test_the_fast_path_accepts_a_subset_of_the_reference_with_the_same_values(sa
     good = msg.encode()
     assert codec.fast_decode(cls, good) == msg and codec.fast_decode(cls, good).encode() == good
     assert decode_any(good) == msg
+
+
+@pytest.mark.timeout(60)
+def test_random_mutations_the_fast_path_takes_are_the_references() -> None:
+    """The reliability fuzz's mutations (random bytes, cut or flipped bytes, schema, version, shapes, NaN/Inf,
+    junk values, missing and unknown fields), seeded: the same subset rule as above."""
+    import random
+
+    rng = random.Random(25)
+    for msg in SAMPLES:
+        cls = type(msg)
+        for _ in range(RANDOM_PER_TYPE):
+            data = mutate(rng, msg)
+            ref = _reference(cls, data)
+            for fast in (codec.fast_decode(cls, data), codec.fast_decode_any(MESSAGE_TYPES, data)):
+                if fast is not None:
+                    assert ref is not None and fast == ref and fast._dims == ref._dims, (cls.__name__, data)
 
 
 def test_the_encoding_is_the_reference_bytes() -> None:
