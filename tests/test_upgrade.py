@@ -1,6 +1,7 @@
-"""Old recordings replay with today's code: ``tests/data/v2-paper.mcap`` was recorded before protocol v3
-(``rdlmpc run --preset paper --duration 2``, lockstep, seed 0: 20 ticks, 3 agents, Certificate version 3,
-every certificate on its own message) and is replayed here from the file alone.
+"""Old recordings replay with today's code: ``tests/data/v2-paper.mcap`` was recorded with protocol v2, the
+code before the one certificate type and the compiled codec (``rdlmpc run --preset paper --duration 2``,
+lockstep, seed 0: 20 ticks, 3 agents; messages Certificate 3, Control 2, Estimate 3, a certificate per
+decision), and is replayed here from the file alone.
 
 The pinned figures are what the code that wrote the file printed for it (``rdlmpc replay``); the cost is
 the same sum over the same recorded states, so it is compared to the printed 6 digits.
