@@ -3,7 +3,8 @@
 Every message type is defined once, here. The field specs attached to the dataclass
 fields (``_f(spec, doc)``, :mod:`rdlmpc.protocol.fields`) drive construction-time
 validation, msgpack encoding, strict decoding, the JSON view and the JSON
-Schema (the base class, :mod:`rdlmpc.protocol.wire`), so the five can never disagree.
+Schema (the base class, :mod:`rdlmpc.protocol.wire`), and compile into the msgspec Structs of the
+codec (:mod:`rdlmpc.protocol.codec`), so they can never disagree.
 
 Wire format: a msgpack map ``{"schema": <SCHEMA>, "v": <VERSION>, <field>: ...}``
 in field order. Floats are msgpack float64 (bit-exact round trip), arrays are

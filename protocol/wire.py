@@ -1,6 +1,8 @@
 """The base of every wire message: construction-time validation, msgpack encoding, strict
 decoding, the JSON view and the JSON Schema, all driven by the field specs
 (:mod:`rdlmpc.protocol.fields`). The message types are in :mod:`rdlmpc.protocol.messages`.
+Decoding and encoding go through the compiled codec (:mod:`rdlmpc.protocol.codec`, msgspec Structs made
+from the same specs); what it does not accept outright is decoded here, by the specs, which give the reason.
 """
 
 from __future__ import annotations
