@@ -1,6 +1,8 @@
 """The base of every wire message: construction-time validation, msgpack encoding, strict
 decoding, the JSON view and the JSON Schema, all driven by the field specs
 (:mod:`rdlmpc.protocol.fields`). The message types are in :mod:`rdlmpc.protocol.messages`.
+Decoding and encoding go through the compiled codec (:mod:`rdlmpc.protocol.codec`, msgspec Structs made
+from the same specs); what it does not accept outright is decoded here, by the specs, which give the reason.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from typing import Any, Callable, ClassVar, Mapping, Self
 import msgpack
 import numpy as np
 
+from . import codec
+from .codec import fast_decode
 from .fields import (
     _JSON_SCHEMA_DIALECT,
     ProtocolError,
@@ -211,7 +215,7 @@ class Message:
         -------
         bytes
         """
-        return msgpack.packb(self._mapped(self._layout().wire), use_bin_type=True)
+        return codec.encode(self._mapped(self._layout().wire))
 
     @classmethod
     def wire_head(cls, run: str) -> bytes:
@@ -249,6 +253,15 @@ class Message:
         ProtocolError
             Whatever is wrong; its ``field`` names the offending field.
         """
+        msg = fast_decode(cls, data)
+        if msg is not None:
+            return msg.check_context(run=run, n_links=n_links)
+        return cls._reference_decode(data, run=run, n_links=n_links)
+
+    @classmethod
+    def _reference_decode(cls, data: bytes, *, run: str | None = None, n_links: int | None = None) -> Self:
+        """The spec engine's decode: what :mod:`~rdlmpc.protocol.codec` does not accept outright comes here,
+        which upgrades an older version or gives the one-line reason naming the field."""
         payload = _unpack(cls._name(), data)
         return cls._from_payload(payload, run=run, n_links=n_links)
 
