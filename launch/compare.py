@@ -229,8 +229,8 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str
                 ax[h].plot(t, x[:, sx][:, h], color=fs.COLOURS[m], label=LABELS[m])
             ax[-1].step(t, u[:, su][:, 0], where="post", color=fs.COLOURS[m], label=LABELS[m])
         for h in range(nplot):
-            ax[h].set_ylabel(fs.label(a.state_names[h], f"$x_{{{i + 1},{h + 1}}}$"))
-        ax[-1].set_ylabel(fs.label(a.input_names[0], f"$u_{{{i + 1},1}}$"))
+            ax[h].set_ylabel(fs.label(a.state_names[h], a.state_units[h], f"$x_{{{i + 1},{h + 1}}}$"))
+        ax[-1].set_ylabel(fs.label(a.input_names[0], a.input_units[0], f"$u_{{{i + 1},1}}$"))
         ax[-1].set_xlabel("t [s]")
         fig.suptitle(title)
         fs.finish(fig, ax)
@@ -277,9 +277,10 @@ def overview_figure(data: dict, out: Path, title: str, formats: tuple[str, ...] 
                        label=LABELS[m])
         a0 = system.agents[0]
         if planar:
-            ax[0].set_xlabel("px - slot [m]"); ax[0].set_ylabel("py - slot [m]"); ax[0].set_aspect("equal", "datalim")
+            ax[0].set_xlabel(f"px - slot [{fs.unit_text(a0.state_units[0])}]")
+            ax[0].set_ylabel(f"py - slot [{fs.unit_text(a0.state_units[1])}]"); ax[0].set_aspect("equal", "datalim")
         else:
-            ax[0].set_xlabel("t [s]"); ax[0].set_ylabel(f"{fs.label(a0.state_names[0])} of every agent")
+            ax[0].set_xlabel("t [s]"); ax[0].set_ylabel(f"{fs.label(a0.state_names[0], a0.state_units[0])} of every agent")
         ax[1].set_xlabel("t [s]"); ax[1].set_ylabel("$\\|x(t)\\|$ (every agent's true state) [state units]")
         ax[2].set_xlabel("t [s]"); ax[2].set_ylabel("max over inputs of $|u|/u_{max}$ [-]"); ax[2].set_ylim(0, 1.05)
         fig.suptitle(title)

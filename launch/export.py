@@ -13,9 +13,8 @@ from .replay import Recording, load
 
 def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
     """The export's columns, one row per tick ``k = 0..T`` (the last row: the final state, inputs NaN):
-    ``(name, unit, description, values)``."""
-    from .figstyle import unit_of
-
+    ``(name, unit, description, values)``; a state's, input's or output's unit is the one the
+    system declares (``Agent.state_units``, ...), ``""`` where it declares none."""
     system = rec.system
     T = rec.T
 
@@ -27,16 +26,17 @@ def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
     for i, a in enumerate(system.agents):
         for h, name in enumerate(a.state_names):
             j = system.state_slices[i].start + h
-            cols.append((f"x.{a.name}.{name}", unit_of(name), f"true state {name} of {a.name}", rec.x[:, j]))
-            cols.append((f"xhat.{a.name}.{name}", unit_of(name), f"prior estimate x(k|k-1) of {name} by {a.name}",
+            unit = a.state_units[h]
+            cols.append((f"x.{a.name}.{name}", unit, f"true state {name} of {a.name}", rec.x[:, j]))
+            cols.append((f"xhat.{a.name}.{name}", unit, f"prior estimate x(k|k-1) of {name} by {a.name}",
                          per_tick(rec.x_hat[:, j])))
         for h, name in enumerate(a.input_names):
             j = system.input_slices[i].start + h
-            cols.append((f"u.{a.name}.{name}", unit_of(name), f"applied input {name} of {a.name} "
+            cols.append((f"u.{a.name}.{name}", a.input_units[h], f"applied input {name} of {a.name} "
                          f"(|u| <= {rec.u_max[j]:g})", per_tick(rec.u[:, j])))
         for h in range(system.output_slices[i].stop - system.output_slices[i].start):
             j = system.output_slices[i].start + h
-            cols.append((f"y.{a.name}.{h}", "", f"measurement {h} of {a.name}", per_tick(rec.y[:, j])))
+            cols.append((f"y.{a.name}.{h}", a.output_units[h], f"measurement {h} of {a.name}", per_tick(rec.y[:, j])))
         for h in range(system.weight_slices[i].stop - system.weight_slices[i].start):
             j = system.weight_slices[i].start + h
             cols.append((f"lambda.{a.name}.{h}", "-", f"true weight of vertex {h} of {a.name}",
@@ -65,10 +65,16 @@ def parquet_module():
     return pyarrow.parquet, pyarrow
 
 
+def header(name: str, unit: str) -> str:
+    """A CSV column's header: its name and, where it has one, its unit (``x.link0.angle [rad]``)."""
+    return f"{name} [{unit}]" if unit else name
+
+
 def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
     """Write the recording's arrays (:func:`columns`) into ``out_dir``; the files written.
 
-    ``csv``: ``<stem>.csv`` and ``<stem>.columns.csv`` (each column's unit and meaning); every
+    ``csv``: ``<stem>.csv``, headed by each column's name and unit (:func:`header`), and
+    ``<stem>.columns.csv`` (each column's name, unit and meaning); every
     number with 17 significant digits (reads back bit for bit), NaN as ``nan``. ``parquet``:
     ``<stem>.parquet``, the same columns (names, order, float64 values, NaN as NaN, not null)
     with each column's unit and meaning in its field metadata (``unit``, ``description``) and
@@ -96,7 +102,7 @@ def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
         return [str(data)]
     data = out / f"{stem}.csv"
     np.savetxt(data, np.column_stack([c[3] for c in cols]), delimiter=",", fmt="%.17g",
-               header=",".join(c[0] for c in cols), comments="")
+               header=",".join(header(c[0], c[1]) for c in cols), comments="")
     meta_file = out / f"{stem}.columns.csv"
     import csv
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 from ..agents.methods import Method
+from ..plant.system import UNDECLARED_UNIT
 from .variants import RD_LMPC_PAPER
 
 #: Figure formats :func:`save` writes (matplotlib's own backends: no extra dependency).
@@ -28,30 +29,25 @@ STYLES = {Method.RD_LMPC: "-", Method.C_MPC: ":", Method.D_MPC: "--", Method.L1:
 BOUND_STYLE = {"color": "0.35", "ls": "--", "lw": 0.9}  #: the input bounds +-u_max
 ESTIMATE_STYLE = {"ls": "--", "lw": 1.0}  #: an estimate drawn over its true value
 
-#: Units of the state and input names the shipped generators and presets give (``plant.model``,
-#: ``plant.cases``, the ``kbm`` preset). A system file's own names have no unit recorded, so their
-#: axes say "(units of the system file)".
-NAME_UNITS = {
-    "angle": "rad", "rate": "rad/s", "torque": "N m",                                   # chain
-    "gap_error": "m", "speed_error": "m/s", "force": "kN", "force_cmd": "kN",           # platoon
-    "px": "m", "py": "m", "vx": "m/s", "vy": "m/s", "Fx": "N", "Fy": "N",              # grid, ring
-    "thrust_port": "N", "thrust_stbd": "N",
-    "theta": "rad", "theta_rate": "rad/s", "voltage": "V",                              # kbm
-}
-UNKNOWN_UNIT = "units of the system file"
-
 _RC = {"axes.grid": True, "grid.alpha": 0.3, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8,
        "xtick.labelsize": 8, "ytick.labelsize": 8, "figure.titlesize": 11, "legend.framealpha": 0.8,
        "svg.fonttype": "none", "pdf.fonttype": 42}
 
 
-def unit_of(name: str) -> str:
-    return NAME_UNITS.get(name, UNKNOWN_UNIT)
+def unit_text(unit: str) -> str:
+    """A unit as a figure shows it: as the system declares it, or that it declares none."""
+    return unit or UNDECLARED_UNIT
 
 
-def label(name: str, symbol: str | None = None) -> str:
-    """An axis label with its unit: ``angle x_1,1 [rad]``."""
-    return f"{name}{' ' + symbol if symbol else ''} [{unit_of(name)}]"
+def label(name: str, unit: str, symbol: str | None = None) -> str:
+    """An axis label with the unit the system declares (``Agent.state_units``): ``angle x_1,1 [rad]``."""
+    return f"{name}{' ' + symbol if symbol else ''} [{unit_text(unit)}]"
+
+
+def common_unit(units: Sequence[str]) -> str:
+    """One axis for several signals: their unit if they share one, else ``see legend``."""
+    distinct = set(units)
+    return unit_text(distinct.pop()) if len(distinct) == 1 else "see legend"
 
 
 @contextmanager
@@ -90,5 +86,5 @@ def save(fig, base: Path, formats: Sequence[str] = ("png",)) -> list[Path]:
     return out
 
 
-__all__ = ["BOUND_STYLE", "COLOURS", "ESTIMATE_STYLE", "FORMATS", "LABELS", "NAME_UNITS", "STYLES", "finish",
-           "label", "save", "style", "unit_of"]
+__all__ = ["BOUND_STYLE", "COLOURS", "ESTIMATE_STYLE", "FORMATS", "LABELS", "STYLES", "common_unit",
+           "finish", "label", "save", "style", "unit_text"]

@@ -48,18 +48,25 @@ def _tree(ids: list[Any], direction: str = "column") -> Any:
             "splitPercentage": 100.0 * half / len(ids)}
 
 
+def _with_unit(name: str, unit: str) -> str:
+    """A series label with the unit the system declares (none: the bare name)."""
+    return f"{name} [{unit}]" if unit else name
+
+
 def layout(system: System) -> dict[str, Any]:
     """The layout (Foxglove's JSON) for ``system``'s recordings."""
     panels: dict[str, dict[str, Any]] = {}
     xs = system.state_slices
     rows: list[Any] = []
     for i, agent in enumerate(system.agents[:MAX_AGENTS_SHOWN]):
-        state = [(f"/plant/truth.x[{xs[i].start + h}]", f"{name} true") for h, name in enumerate(agent.state_names)]
-        state += [(f"/link/{i}/estimate.x_prior[{h}]", f"{name} estimate") for h, name in enumerate(agent.state_names)]
+        names = [_with_unit(name, unit) for name, unit in zip(agent.state_names, agent.state_units)]
+        state = [(f"/plant/truth.x[{xs[i].start + h}]", f"{name} true") for h, name in enumerate(names)]
+        state += [(f"/link/{i}/estimate.x_prior[{h}]", f"{name} estimate") for h, name in enumerate(names)]
         ids = [f"Plot!x{i}", f"Plot!u{i}", f"Plot!g{i}"]
         panels[ids[0]] = _plot(f"{agent.name}: state, true and estimated", state)
-        panels[ids[1]] = _plot(f"{agent.name}: input", [(f"/link/{i}/control.u[{h}]", name)
-                                                        for h, name in enumerate(agent.input_names)])
+        panels[ids[1]] = _plot(f"{agent.name}: input", [(f"/link/{i}/control.u[{h}]", _with_unit(name, unit))
+                                                        for h, (name, unit) in
+                                                        enumerate(zip(agent.input_names, agent.input_units))])
         panels[ids[2]] = _plot(f"{agent.name}: gamma", [(f"/link/{i}/certificate.gamma", "gamma")])
         rows.append(_tree(ids, "row"))
     panels["Plot!misses"] = _plot("deadline misses (total)", [("/plant/stats.deadline_misses_total", "misses")])

@@ -35,6 +35,7 @@ import zenoh
 from ..protocol.config import RunConfig
 from ..protocol.keys import all_keys
 from ..protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, decode_checked, lockstep_time, log_json, view_json, view_topic
+from ..protocol.mcapview import UNITS_KEY, view_units
 from ..protocol.messages import Message, NodeLog, RunEvent
 from ..protocol.security import client_extra, credentials_from_env
 from .supervisor import shutdown_signals
@@ -58,8 +59,9 @@ class LiveView:
     """The Foxglove channels of one run, created on first use, as the recorder's view channels are."""
 
     def __init__(self, foxglove: Any, run: str, n_links: int, sim_clock: tuple[int, float] | None,
-                 context: Any = None) -> None:
+                 context: Any = None, units: dict[str, str] | None = None) -> None:
         self._fg, self._context = foxglove, context  # context: the SDK's (None: its global one)
+        self._units = units or {}  # topic -> its arrays' units (view_units), as the recording's channels have them
         self._run, self._n_links, self._sim_clock = run, n_links, sim_clock
         self._sim_now: int | None = None
         self._channels: dict[str, Any] = {}
@@ -69,9 +71,13 @@ class LiveView:
         ch = self._channels.get(topic)
         if ch is None:
             ch = self._channels[topic] = self._fg.Channel(topic, schema=_schema(self._fg, schema_name, schema),
-                                                          message_encoding="json", metadata={"view_of": of},
+                                                          message_encoding="json",
+                                                          metadata={"view_of": of, **self._unit_entry(topic)},
                                                           context=self._context)
         return ch
+
+    def _unit_entry(self, topic: str) -> dict[str, str]:
+        return {UNITS_KEY: self._units[topic]} if topic in self._units else {}
 
     def publish(self, key: str, payload: bytes, received_ns: int) -> None:
         try:
@@ -105,7 +111,7 @@ def run_live(cfg: RunConfig, run: str, connect: list[str], *, host: str, port: i
     wake = threading.Event()
     dropped = [0]
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
-    view = LiveView(foxglove, run, cfg.n_agents, sim_clock)
+    view = LiveView(foxglove, run, cfg.n_agents, sim_clock, units=view_units(cfg.system_spec))
 
     def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible (as the recorder's)
         if len(inbox) == QUEUE_LIMIT:

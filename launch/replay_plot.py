@@ -46,7 +46,7 @@ def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[s
                 if np.isfinite(rec.x_hat[:, sx][:, h]).any():
                     ax[h].plot(tk, rec.x_hat[:, sx][:, h], color="k", **fs.ESTIMATE_STYLE,
                                label="estimate x(k|k-1)")
-                ax[h].set_ylabel(fs.label(name, f"$x_{{{i + 1},{h + 1}}}$"))
+                ax[h].set_ylabel(fs.label(name, a.state_units[h], f"$x_{{{i + 1},{h + 1}}}$"))
             _input_and_uncertainty(fs, ax[a.n_x], ax[a.n_x + 1], rec, i)
             if has_cert:
                 ac = ax[-1]
@@ -70,13 +70,13 @@ def _input_and_uncertainty(fs, au, aw, rec: Recording, i: int) -> None:
     a, su, sw = system.agents[i], system.input_slices[i], system.weight_slices[i]
     tk = rec.t[:-1]
     for h, name in enumerate(a.input_names):
-        au.step(tk, rec.u[:, su][:, h], where="post", label=f"{name} $u_{{{i + 1},{h + 1}}}$")
+        au.step(tk, rec.u[:, su][:, h], where="post",
+                label=f"{name} $u_{{{i + 1},{h + 1}}}$ [{fs.unit_text(a.input_units[h])}]")
     umax = rec.u_max[su]
     for h, b in enumerate(np.unique(umax)):
         au.axhline(b, **fs.BOUND_STYLE, label="$\\pm u_{max}$" if h == 0 else None)
         au.axhline(-b, **fs.BOUND_STYLE)
-    units = {fs.unit_of(nm) for nm in a.input_names}
-    au.set_ylabel(f"input [{units.pop() if len(units) == 1 else 'see legend'}]")
+    au.set_ylabel(f"input [{fs.common_unit(a.input_units)}]")
     w = rec.weights[:, sw]
     if w.shape[1] == 2:
         aw.step(tk, w[:, 1] - w[:, 0], where="post", color="tab:purple", label="$\\alpha_i(t)$ (true)")

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .system import Agent, Array, ConfigError, Coupling, System
+from .system import UNIT_KEYS, Agent, Array, ConfigError, Coupling, System, as_units
 
 #: Golden angle (rad): successive robots of a formation are displaced in well-spread directions.
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
@@ -174,12 +174,17 @@ class _Generator:
             out[f.name] = _scalar_or_list(v) if f.name in self.PATTERNS else list(v) if isinstance(v, tuple) else v
         return out
 
+    def _check_units(self) -> None:
+        """``state_units``, ``input_units``, ``output_units``: one string for all, or one per entry."""
+        for key, count in zip(UNIT_KEYS, (self.NX, self.NU, self.NY)):
+            self._set(key, as_units(f"{self.TABLE}.{key}", getattr(self, key), count))
+
     def _agent(self, name: str, A: tuple[Array, ...], B: tuple[Array, ...], x0: list[float], *, C: Array,
                state_names: tuple[str, ...], input_names: tuple[str, ...]) -> Agent:
-        """An agent with this generator's weights ``diag(M)``, ``R I`` and bound ``u_max`` on every input."""
+        """An agent with this generator's weights ``diag(M)``, ``R I``, bound ``u_max`` on every input, and units."""
         return Agent(name=name, A=A, B=B, C=C, M=np.diag(self.M), R=self.R * np.eye(self.NU),  # type: ignore[attr-defined]
                      u_max=[self.u_max] * self.NU, x0=x0, state_names=state_names,  # type: ignore[attr-defined]
-                     input_names=input_names)
+                     input_names=input_names, **{key: getattr(self, key) for key in UNIT_KEYS})
 
 
 # -- 1. vehicle platoon ------------------------------------------------------------------------
@@ -234,6 +239,15 @@ class PlatoonSpec(_Generator):
     R : float
         Input weight [1/kN^2], > 0. Default 10: the centralised LQR at ``Ts = 0.1 s`` on the
         default case then peaks at about half of ``u_max`` (a 1.3 to 1.8 m/s^2 brake).
+    state_units : str or list of str
+        Units of ``[gap_error, speed_error, force]``, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["m", "m/s", "kN"]``.
+    input_units : str or list of str
+        Units of the force command, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["kN"]``.
+    output_units : str or list of str
+        Units of the measured ``[gap, speed]``, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["m", "m/s"]``.
     """
 
     n_vehicles: int = 4
@@ -245,10 +259,14 @@ class PlatoonSpec(_Generator):
     x0: tuple[float, ...] = (0.0, 2.0, 0.04)
     M: tuple[float, ...] | float = (1.0, 1.0, 0.0)
     R: float = 10.0
+    state_units: tuple[str, ...] | str = ("m", "m/s", "kN")
+    input_units: tuple[str, ...] | str = ("kN",)
+    output_units: tuple[str, ...] | str = ("m", "m/s")
 
     TABLE = "platoon"
     NX = 3
     NU = 1
+    NY = 2
 
     def __post_init__(self) -> None:
         _count("platoon.n_vehicles", self.n_vehicles, 2, "a platoon")
@@ -261,6 +279,7 @@ class PlatoonSpec(_Generator):
         self._check("u_max")
         self._set("x0", _x0_pattern("platoon.x0", self.x0, self.NX))
         self._check("M", "R")
+        self._check_units()
 
     def with_count(self, n: int) -> "PlatoonSpec":
         """A copy with ``n`` vehicles (the patterns cycled over them)."""
@@ -341,6 +360,7 @@ class _Formation(_Generator):
     INPUTS: tuple[str, str]
     NX = 4  # [px, py, vx, vy]
     NU = 2  # a planar force, in two components
+    NY = 2  # the position
 
     def link(self, k: int, j: int) -> Array:
         raise NotImplementedError
@@ -427,6 +447,15 @@ class GridSpec(_Formation):
     R : float
         Input weight [1/N^2], > 0. Default 0.3: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a quarter of ``u_max``.
+    state_units : str or list of str
+        Units of ``[px, py, vx, vy]``, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["m", "m", "m/s", "m/s"]``.
+    input_units : str or list of str
+        Units of ``[Fx, Fy]``, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["N", "N"]``.
+    output_units : str or list of str
+        Units of the measured position, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["m", "m"]``.
     """
 
     rows: int = 3
@@ -440,6 +469,9 @@ class GridSpec(_Formation):
     displacement: float = 0.3
     M: tuple[float, ...] | float = (1.0, 1.0, 0.1, 0.1)
     R: float = 0.3
+    state_units: tuple[str, ...] | str = ("m", "m", "m/s", "m/s")
+    input_units: tuple[str, ...] | str = ("N", "N")
+    output_units: tuple[str, ...] | str = ("m", "m")
 
     TABLE = "grid"
     INPUTS = GRID_INPUTS
@@ -455,6 +487,7 @@ class GridSpec(_Formation):
         self._check("damping")
         self._set("friction", _nonnegative("grid.friction", self.friction, "friction"))
         self._check("u_max", "displacement", "M", "R")
+        self._check_units()
 
     def with_count(self, n: int) -> "GridSpec":
         """A copy with ``n`` robots, in the most square grid ``rows <= cols``, ``rows * cols = n``."""
@@ -558,6 +591,15 @@ class RingSpec(_Formation):
     R : float
         Input weight [1/N^2], > 0. Default 0.003: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a third of ``u_max``.
+    state_units : str or list of str
+        Units of ``[px, py, vx, vy]``, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["m", "m", "m/s", "m/s"]``.
+    input_units : str or list of str
+        Units of the thrusts ``[port, starboard]``, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["N", "N"]``.
+    output_units : str or list of str
+        Units of the measured position, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["m", "m"]``.
     """
 
     n: int = 4
@@ -572,6 +614,9 @@ class RingSpec(_Formation):
     displacement: float = 0.2
     M: tuple[float, ...] | float = (1.0, 1.0, 0.1, 0.1)
     R: float = 0.003
+    state_units: tuple[str, ...] | str = ("m", "m", "m/s", "m/s")
+    input_units: tuple[str, ...] | str = ("N", "N")
+    output_units: tuple[str, ...] | str = ("m", "m")
 
     TABLE = "ring"
     INPUTS = RING_INPUTS
@@ -591,6 +636,7 @@ class RingSpec(_Formation):
                               f"sideways and forwards), got {theta}")
         self._set("thruster_angle", theta)
         self._check("u_max", "displacement", "M", "R")
+        self._check_units()
 
     def with_count(self, n: int) -> "RingSpec":
         return replace(self, n=n)

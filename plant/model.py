@@ -25,12 +25,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .hull import held_input_error, hull_error
-from .system import (Agent, AgentModel, Array, ConfigError, Coupling, DiscreteSystem, System, agent_model,
-                     discretise, zoh)
+from .system import (UNIT_KEYS, Agent, AgentModel, Array, ConfigError, Coupling, DiscreteSystem, System, agent_model,
+                     as_units, discretise, zoh)
 
 NX = 2  #: states per link: angle and angular rate
 NU = 1  #: inputs per link: torque
 NY = 1  #: outputs per link: angle
+#: The chain's states, inputs and outputs, and their units (those of its parameters' docs).
+STATE_NAMES, INPUT_NAMES = ("angle", "rate"), ("torque",)
+STATE_UNITS, INPUT_UNITS, OUTPUT_UNITS = ("rad", "rad/s"), ("N m",), ("rad",)
 
 C_LINK = np.array([[1.0, 0.0]])
 
@@ -77,6 +80,15 @@ class ChainSpec:
     M, R : float
         Cost weights ``M_i = M I`` [1/state^2] and ``R_i = R I`` [1/(N m)^2] of eq. 14 (paper: 1
         and 1).
+    state_units : str or list of str
+        Units of ``[angle, rate]``, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["rad", "rad/s"]``.
+    input_units : str or list of str
+        Units of the torque, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["N m"]``.
+    output_units : str or list of str
+        Units of the measured angle, shown by figures, exports and views (one string for every entry, or one
+        per entry). Default ``["rad"]``.
     """
 
     n_links: int = 3
@@ -89,6 +101,9 @@ class ChainSpec:
     u_max: tuple[float, ...] | float = 4.0
     M: float = 1.0
     R: float = 1.0
+    state_units: tuple[str, ...] | str = STATE_UNITS
+    input_units: tuple[str, ...] | str = INPUT_UNITS
+    output_units: tuple[str, ...] | str = OUTPUT_UNITS
 
     def __post_init__(self) -> None:
         n = self.n_links
@@ -115,6 +130,8 @@ class ChainSpec:
             raise ConfigError(f"chain.x0: expected {NX} values (every link) or {NX * n} (whole chain), got {self.x0!r}")
         x0f = _per_link("chain.x0", list(x0), len(x0))
         object.__setattr__(self, "x0", x0f * n if len(x0f) == NX else x0f)
+        for key, count in zip(UNIT_KEYS, (NX, NU, NY)):
+            object.__setattr__(self, key, as_units(f"chain.{key}", getattr(self, key), count))
 
     def as_config(self) -> dict:
         """The config table of this chain, per-link values collapsed to one where all agree.
@@ -128,6 +145,7 @@ class ChainSpec:
         x0 = list(self.x0)
         out["x0"] = x0[:NX] if x0 == x0[:NX] * self.n_links else x0
         out["M"], out["R"] = self.M, self.R
+        out.update({key: list(getattr(self, key)) for key in UNIT_KEYS})
         return out
 
     def with_count(self, n: int) -> "ChainSpec":
@@ -145,7 +163,8 @@ class ChainSpec:
             agents.append(Agent(
                 name=f"link{i}", A=(self.A_ii(i, -1.0), self.A_ii(i, 1.0)), B=self.B_i(i), C=C_LINK,
                 M=self.M * np.eye(NX), R=self.R * np.eye(NU), u_max=[self.u_max[i]],
-                x0=list(self.x0[NX * i:NX * i + NX]), state_names=("angle", "rate"), input_names=("torque",)))
+                x0=list(self.x0[NX * i:NX * i + NX]), state_names=STATE_NAMES, input_names=INPUT_NAMES,
+                state_units=self.state_units, input_units=self.input_units, output_units=self.output_units))
         couplings = [Coupling(src=f"link{j}", dst=f"link{i}", A=self.A_ij(i, j))
                      for i in range(self.n_links) for j in self.neighbours(i)]
         return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name="chain")

@@ -45,6 +45,24 @@ from .validate import Array, ConfigError, _frozen, as_covariance, as_matrix, as_
 TIME_DOMAINS = ("discrete", "continuous")
 #: Agent names become labels in reports and node names: the alphabet of run ids.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+#: A unit as the user writes it (``"rad/s"``, ``"N m"``, ``"m/s^2"``): up to 32 printable characters
+#: but ``,`` ``[`` ``]`` ``"`` (it goes into CSV headers and axis labels as ``name [unit]``). The
+#: empty string: not declared (shown as such; nothing is guessed from a name).
+UNIT_PATTERN = re.compile(r'[^\x00-\x1f\x7f,\[\]"]{0,32}')
+#: What a figure or an export says for a unit the system file does not declare.
+UNDECLARED_UNIT = "unit not declared"
+
+
+def as_units(where: str, value: Any, count: int) -> tuple[str, ...]:
+    """``count`` units: one string for every entry of that kind, or a list of ``count`` strings."""
+    units = (value,) * count if isinstance(value, str) else value
+    if not isinstance(units, (list, tuple)) or len(units) != count or not all(isinstance(u, str) for u in units):
+        shown = list(value) if isinstance(value, tuple) else value
+        raise ConfigError(f"{where}: expected one unit string or a list of {count}, got {shown!r}")
+    for u in units:
+        if not UNIT_PATTERN.fullmatch(u):
+            raise ConfigError(f"{where}: {u!r} is not a unit (up to 32 printable characters, none of , [ ] \")")
+    return tuple(units)
 
 
 def stage_cost(x: Array, u: Array, M: Array, R: Array) -> Array:
@@ -104,6 +122,12 @@ class Agent:
         This agent's ``lambda_i(t)``; None: the run's ``[uncertainty]``.
     state_names, input_names : sequence of str, optional
         Labels for plots and exports (default ``x1, x2, ...`` and ``u1, ...``).
+    state_units, input_units, output_units : str or sequence of str, optional
+        The unit of each state, input and output (``y = C x``), as written (``"rad/s"``, ``"N m"``):
+        one string for every entry of that kind, or one per entry. Figures, exports (CSV headers,
+        Parquet field metadata), the Foxglove layout and the live view show them; nothing is
+        inferred from a name. Default: not declared (``""``), except ``output_units`` when ``C``
+        is left out (``y = x``): the state units.
     """
 
     name: str
@@ -120,6 +144,9 @@ class Agent:
     uncertainty: Any = None
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] | str = ""
+    input_units: tuple[str, ...] | str = ""
+    output_units: tuple[str, ...] | str | None = None
 
     def __post_init__(self) -> None:
         where = f"agent[{self.name!r}]" if isinstance(self.name, str) else "agent"
@@ -141,6 +168,7 @@ class Agent:
         if not np.all(self.u_max > 0):
             raise ConfigError(f"{where}.u_max: input bounds must be > 0, got {self.u_max.tolist()}")
         set_("x0", as_vector(f"{where}.x0", self.x0, n))
+        identity_output = self.C is None
         C = np.eye(n) if self.C is None else as_matrix(f"{where}.C", self.C, (None, n))
         if C.shape[0] < 1:
             raise ConfigError(f"{where}.C: needs at least one output row")
@@ -161,6 +189,12 @@ class Agent:
             if len(names) != count or not all(isinstance(s, str) for s in names):
                 raise ConfigError(f"{where}.{key}: expected {count} strings, got {list(names)!r}")
             set_(key, names)
+        set_("state_units", as_units(f"{where}.state_units", self.state_units, n))
+        set_("input_units", as_units(f"{where}.input_units", self.input_units, m))
+        out = self.output_units
+        if out is None:
+            out = self.state_units if identity_output else ""
+        set_("output_units", as_units(f"{where}.output_units", out, C.shape[0]))
 
     def __eq__(self, other: object) -> bool:  # the matrices: numpy's == is elementwise
         if not isinstance(other, Agent):
@@ -439,6 +473,8 @@ class System:
             if a.uncertainty is not None:
                 d["uncertainty"] = a.uncertainty.as_config()
             d["state_names"], d["input_names"] = list(a.state_names), list(a.input_names)
+            for key in UNIT_KEYS:
+                d[key] = list(getattr(a, key))
             agents.append(d)
         couplings = [{"from": c.src, "to": c.dst,
                       "A": c.A[0].tolist() if len(c.A) == 1 else [m.tolist() for m in c.A]} for c in self.couplings]
@@ -470,7 +506,9 @@ def _blockdiag(mats: list[Array]) -> Array:
 
 
 _AGENT_KEYS = ("name", "A", "B", "C", "M", "R", "S", "u_max", "x0", "process_noise", "measurement_noise",
-               "uncertainty", "state_names", "input_names")
+               "uncertainty", "state_names", "input_names", "state_units", "input_units", "output_units")
+#: The keys of an agent's units (:func:`as_units`), in the file as on :class:`Agent`.
+UNIT_KEYS = ("state_units", "input_units", "output_units")
 _COUPLING_KEYS = ("from", "to", "A")
 _SYSTEM_KEYS = ("time", "name")
 
@@ -636,6 +674,6 @@ def discretise(system: System, Ts: float = 0.1) -> DiscreteSystem:
     return DiscreteSystem(system=system, Ts=float(Ts), nominal=tuple(nominal), vertices=tuple(vertices))
 
 
-__all__ = ["Agent", "AgentModel", "ConfigError", "Coupling", "DiscreteSystem", "System", "TIME_DOMAINS", "stage_cost",
-           "agent_model", "as_covariance", "as_matrix", "as_vector", "discretise",
+__all__ = ["Agent", "AgentModel", "ConfigError", "Coupling", "DiscreteSystem", "System", "TIME_DOMAINS", "UNDECLARED_UNIT",
+           "UNIT_KEYS", "UNIT_PATTERN", "as_units", "stage_cost", "agent_model", "as_covariance", "as_matrix", "as_vector", "discretise",
            "system_from_tables", "zoh"]

@@ -87,8 +87,8 @@ from mcap.writer import CompressionType, Writer
 
 from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
 from .mcapread import RunLog, raw_records, read_run, recorded_count
-from .mcapview import (LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, decode_checked, foxglove_level, lockstep_time,
-                       log_json, sim_time, tick_time, view_json, view_topic)
+from .mcapview import (LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, UNITS_KEY, decode_checked, foxglove_level,
+                       lockstep_time, log_json, recorded_view_units, sim_time, tick_time, view_json, view_topic)
 from .messages import Message, NodeLog, ProtocolError, RunEvent
 from .wire import wire_tick
 
@@ -249,6 +249,7 @@ class McapRecorder:
         self._closed = False
         for name, data in checked.items():
             self._writer.add_metadata(name, data)
+        self._units = recorded_view_units(checked)  # each view channel's units, from the recorded config
         self._last_flush = time.monotonic()
         self.flush()
 
@@ -288,7 +289,8 @@ class McapRecorder:
         elif kind == "view":
             assert cls is not None
             cid = self._writer.register_channel(
-                topic, MessageEncoding.JSON, self._schema_ids(cls)[1], {"view_of": of}
+                topic, MessageEncoding.JSON, self._schema_ids(cls)[1],
+                {"view_of": of, **({UNITS_KEY: self._units[topic]} if topic in self._units else {})}
             )
         elif kind == "log":
             schema = self._writer.register_schema("foxglove.Log", SchemaEncoding.JSONSchema, json.dumps(LOG_SCHEMA).encode())

@@ -7,11 +7,15 @@ from __future__ import annotations
 
 import json
 import logging
+from typing import TYPE_CHECKING
 
 from .keys import ROOT, VERSION_CHUNK, key_for
 from .messages import Message, NodeLog, ProtocolError, RunEvent, decode_any
 
-__all__ = ["REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA", "view_topic", "decode_checked", "view_json", "sim_time",
+if TYPE_CHECKING:
+    from ..plant.system import System
+
+__all__ = ["UNITS_KEY", "view_units", "recorded_view_units", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA", "view_topic", "decode_checked", "view_json", "sim_time",
            "lockstep_time", "tick_time", "log_json", "foxglove_level"]
 
 REJECTED_TOPIC = "/rejected"
@@ -38,6 +42,37 @@ LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 #: run events that say something went wrong (the others are INFO)
 _WARNING_EVENTS = frozenset({"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised"})
 _ERROR_EVENTS = frozenset({"failed", "died"})
+
+
+#: The view channel's metadata entry that holds its arrays' units (:func:`view_units`).
+UNITS_KEY = "units"
+
+
+def view_units(system: "System") -> dict[str, str]:
+    """The units of the system-shaped arrays of each view topic, as the system declares them
+    (``Agent.state_units``, ``input_units``, ``output_units``; ``""``: not declared): ``topic ->``
+    a JSON object ``{field: [unit of each entry]}``, the value of the channel's :data:`UNITS_KEY`
+    metadata (in the recording and in the live view)."""
+    xs = [u for a in system.agents for u in a.state_units]
+    us = [u for a in system.agents for u in a.input_units]
+    ys = [u for a in system.agents for u in a.output_units]
+    out = {"/plant/truth": {"x": xs, "w": xs, "v_noise": ys}, "/plant/stats": {"u_applied": us}}
+    for i, a in enumerate(system.agents):
+        out[f"/link/{i}/measurement"] = {"y": list(a.output_units)}
+        out[f"/link/{i}/estimate"] = {"x_prior": list(a.state_units), "innovation": list(a.output_units)}
+        out[f"/link/{i}/control"] = {"u": list(a.input_units)}
+        out[f"/link/{i}/certificate"] = {"x_hat": list(a.state_units)}
+    return {topic: json.dumps(fields) for topic, fields in out.items()}
+
+
+def recorded_view_units(metadata: dict) -> dict[str, str]:
+    """:func:`view_units` of the system a recording's ``rdlmpc.config`` metadata holds; ``{}`` without one."""
+    text = metadata.get("rdlmpc.config", {}).get("json")
+    if not text:
+        return {}
+    from .config import from_dict  # the config imports the maths, which this module's readers need not
+
+    return view_units(from_dict(json.loads(text)).system_spec)
 
 
 def view_topic(key: str) -> str:

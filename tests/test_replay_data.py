@@ -31,7 +31,7 @@ from rdlmpc.launch import figstyle
 from rdlmpc.launch.cli import main
 from rdlmpc.launch.progress import PLAIN_STEPS, Progress, format_eta
 from rdlmpc.launch.provenance import git_commit
-from rdlmpc.launch.export import columns
+from rdlmpc.launch.export import columns, header as csv_header
 from rdlmpc.launch.replay import format_summary, load, load_trajectory, summarise
 from rdlmpc.launch.replay_plot import plot
 from rdlmpc.protocol.config import preset
@@ -110,12 +110,13 @@ def test_export_csv_reads_back_bit_for_bit(recording: Path, tmp_path: Path, caps
     with open(tmp_path / "out" / "run.csv") as f:
         header = f.readline().strip().split(",")
     data = np.loadtxt(tmp_path / "out" / "run.csv", delimiter=",", skiprows=1)
-    assert header == [c[0] for c in expect] and data.shape == (len(expect[0][3]), len(expect))
+    assert header == [csv_header(c[0], c[1]) for c in expect] and data.shape == (len(expect[0][3]), len(expect))
+    assert header[:3] == ["k", "t [s]", "x.link0.angle [rad]"]  # each column's unit in its header
     for j, (name, _, _, values) in enumerate(expect):
         assert np.array_equal(data[:, j], values, equal_nan=True), name
     with open(tmp_path / "out" / "run.columns.csv") as f:
         meta = {r["column"]: r for r in csv.DictReader(f)}
-    assert list(meta) == header
+    assert list(meta) == [c[0] for c in expect]
     assert meta["t"]["unit"] == "s" and meta["x.link0.angle"]["unit"] == "rad" and meta["u.link2.torque"]["unit"] == "N m"
     assert meta["V.link1"]["description"] == "V = gamma x'Q^-1 x of link1 at the true state"
 
@@ -132,10 +133,11 @@ def test_export_parquet_holds_the_csvs_columns_values_and_units(recording: Path,
     assert f"wrote {tmp_path / 'pq' / 'run.parquet'}" in capsys.readouterr().out
     table = pq.read_table(tmp_path / "pq" / "run.parquet")
     with open(tmp_path / "csv" / "run.csv") as f:
-        header = f.readline().strip().split(",")
+        f.readline()  # the CSV's header: names with their units; Parquet's names are bare, units in metadata
     data = np.loadtxt(tmp_path / "csv" / "run.csv", delimiter=",", skiprows=1)
     with open(tmp_path / "csv" / "run.columns.csv") as f:
         meta = {r["column"]: r for r in csv.DictReader(f)}
+    header = list(meta)
     assert table.column_names == header and table.num_rows == data.shape[0]
     for j, name in enumerate(header):
         col = table.column(name)
