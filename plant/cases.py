@@ -239,15 +239,9 @@ class PlatoonSpec(_Generator):
     R : float
         Input weight [1/kN^2], > 0. Default 10: the centralised LQR at ``Ts = 0.1 s`` on the
         default case then peaks at about half of ``u_max`` (a 1.3 to 1.8 m/s^2 brake).
-    state_units : str or list of str
-        Units of ``[gap_error, speed_error, force]``, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["m", "m/s", "kN"]``.
-    input_units : str or list of str
-        Units of the force command, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["kN"]``.
-    output_units : str or list of str
-        Units of the measured ``[gap, speed]``, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["m", "m/s"]``.
+    state_units, input_units, output_units : str or list of str
+        Units of ``[gap_error, speed_error, force]``, of the force command and of the measured
+        ``[gap, speed]`` (one string for all, or one per entry), shown by figures, exports and views. Default ``["m", "m/s", "kN"]``, ``["kN"]``, ``["m", "m/s"]``.
     """
 
     n_vehicles: int = 4
@@ -447,15 +441,9 @@ class GridSpec(_Formation):
     R : float
         Input weight [1/N^2], > 0. Default 0.3: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a quarter of ``u_max``.
-    state_units : str or list of str
-        Units of ``[px, py, vx, vy]``, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["m", "m", "m/s", "m/s"]``.
-    input_units : str or list of str
-        Units of ``[Fx, Fy]``, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["N", "N"]``.
-    output_units : str or list of str
-        Units of the measured position, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["m", "m"]``.
+    state_units, input_units, output_units : str or list of str
+        Units of ``[px, py, vx, vy]``, of ``[Fx, Fy]`` and of the measured position (one string for
+        all, or one per entry), shown by figures, exports and views. Default ``["m", "m", "m/s", "m/s"]``, ``["N", "N"]``, ``["m", "m"]``.
     """
 
     rows: int = 3
@@ -591,15 +579,9 @@ class RingSpec(_Formation):
     R : float
         Input weight [1/N^2], > 0. Default 0.003: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a third of ``u_max``.
-    state_units : str or list of str
-        Units of ``[px, py, vx, vy]``, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["m", "m", "m/s", "m/s"]``.
-    input_units : str or list of str
-        Units of the thrusts ``[port, starboard]``, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["N", "N"]``.
-    output_units : str or list of str
-        Units of the measured position, shown by figures, exports and views (one string for every entry, or one
-        per entry). Default ``["m", "m"]``.
+    state_units, input_units, output_units : str or list of str
+        Units of ``[px, py, vx, vy]``, of the thrusts ``[port, starboard]`` and of the measured
+        position (one string for all, or one per entry), shown by figures, exports and views. Default ``["m", "m", "m/s", "m/s"]``, ``["N", "N"]``, ``["m", "m"]``.
     """
 
     n: int = 4
