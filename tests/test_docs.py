@@ -145,7 +145,7 @@ def test_the_readme_runs_as_written(quickstart: Path) -> None:
 def test_the_readme_is_a_quick_start() -> None:
     text = README.read_text()
     lines = text.splitlines()
-    assert len(lines) <= 160, f"README.md has {len(lines)} lines: the quick start, the rest in docs/"
+    assert len(lines) <= 150, f"README.md has {len(lines)} lines: the quick start, the rest in docs/"
     first = blocks(README)[0]
     assert first[0] == "bash" and [c[-4:] for c in commands(first[2])][-1] == list(TEST_COMMAND)
     assert commands(first[2])[1] == ["rdlmpc", "run", "--out", "runs/paper.mcap"]
