@@ -122,12 +122,15 @@ class Agent:
         This agent's ``lambda_i(t)``; None: the run's ``[uncertainty]``.
     state_names, input_names : sequence of str, optional
         Labels for plots and exports (default ``x1, x2, ...`` and ``u1, ...``).
-    state_units, input_units, output_units : str or sequence of str, optional
-        The unit of each state, input and output (``y = C x``), as written (``"rad/s"``, ``"N m"``):
-        one string for every entry of that kind, or one per entry. Figures, exports (CSV headers,
-        Parquet field metadata), the Foxglove layout and the live view show them; nothing is
-        inferred from a name. Default: not declared (``""``), except ``output_units`` when ``C``
-        is left out (``y = x``): the state units.
+    state_units : str or sequence of str, optional
+        The unit of each state as written (``"rad/s"``, ``"N m"``): one string for every state, or
+        one per state. Figures, exports, views and the Foxglove layout show it; nothing is inferred
+        from a name. Default: not declared (``""``).
+    input_units : str or sequence of str, optional
+        The unit of each input: one string for every input, or one per input. Default: not declared.
+    output_units : str or sequence of str, optional
+        The unit of each output ``y = C x``: one string for every output, or one per output.
+        Default: the state units when ``C`` is left out (``y = x``), else not declared.
     """
 
     name: str
