@@ -89,16 +89,21 @@ def test_a_wrong_unit_is_one_line_naming_the_key(tmp_path: Path, line: str, erro
 
 
 def test_every_preset_writes_its_units_in_its_file() -> None:
-    """The presets declare every unit in their TOML (the generators' tables or the [[agent]]s), and a
-    generator's table takes new ones."""
+    """Each preset declares every unit in its TOML (its generator's table or its [[agent]]s), and
+    the system it makes has those units; a generator's table takes new ones."""
     for name in PRESETS:
-        text = (files("rdlmpc.protocol.presets") / f"{name}.toml").read_text()
-        tables = tomllib.loads(text)
-        if name != "fast":  # fast.toml is paper.toml's tuning only
-            assert "state_units" in text and "input_units" in text and "output_units" in text, name
-        for a in preset(name).system_spec.agents:
-            assert all(a.state_units) and all(a.input_units) and all(a.output_units), (name, a.name)
-        assert tables  # parsed
+        if name == "fast":  # fast.toml is paper.toml's tuning only
+            continue
+        tables = tomllib.loads((files("rdlmpc.protocol.presets") / f"{name}.toml").read_text())
+        declared = tables["agent"] if "agent" in tables else [tables[preset(name).source]]
+        system = preset(name).system_spec
+        for i, a in enumerate(system.agents):
+            table = declared[min(i, len(declared) - 1)]
+            for key in ("state_units", "input_units", "output_units"):
+                written = table[key]
+                assert getattr(a, key) == (tuple(written) if isinstance(written, list) else
+                                           (written,) * len(getattr(a, key))), (name, a.name, key)
+                assert all(getattr(a, key)), (name, a.name, key)
     g = preset("paper").replace(chain={"input_units": "kN m"}).system_spec
     assert g.agents[0].input_units == ("kN m",)
     with pytest.raises(ConfigError, match=r"^grid.state_units: expected one unit string or a list of 4"):
