@@ -97,7 +97,8 @@ class LMICertificate:
         return LMICertificate(
             gamma=nan, Q=np.full((n, n), nan), F=np.full((m, n), nan), K=np.full((m, p), nan), alpha=nan, beta=nan,
             status=STATUS_NONE, fallback=True, solver_status=str(self.solver_status),
-            lmi_min_eig=(nan,) * len(self.lmi_names), lmi_names=tuple(self.lmi_names), solve_time=_time(self.solve_time),
+            lmi_min_eig=(nan,) * len(self.lmi_names), lmi_names=tuple(self.lmi_names),
+            solve_time=_time(self.solve_time),
             detail=why, applied=self.applied, margin=nan, x_hat=np.full(n, nan), z_hat=np.zeros(p),
             chi2=_time(self.chi2), error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=self.ball)
 

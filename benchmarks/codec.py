@@ -16,9 +16,9 @@ as a run has them. Medians and p99 in microseconds, one call per sample (``time.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
-import sys
 
 import msgpack
 import numpy as np

@@ -22,8 +22,21 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 import msgspec
 import numpy as np
 
-from .fields import (_INT64_MAX, _INT64_MIN, _FLOAT_MAX, RUN_PATTERN, _Array, _Bool, _Counters, _Float, _Int,
-                     _List, _Str, _bind_parsed, _finite_hint)
+from .fields import (
+    _FLOAT_MAX,
+    _INT64_MAX,
+    _INT64_MIN,
+    RUN_PATTERN,
+    _Array,
+    _bind_parsed,
+    _Bool,
+    _Counters,
+    _finite_hint,
+    _Float,
+    _Int,
+    _List,
+    _Str,
+)
 
 if TYPE_CHECKING:
     from .wire import Message

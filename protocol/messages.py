@@ -47,6 +47,8 @@ __all__ = [
     "system_dims",
 ]
 
+from ..agents.base import LMICertificate
+from .codec import fast_decode_any
 from .fields import (
     RUN_PATTERN,
     ProtocolError,
@@ -62,8 +64,6 @@ from .fields import (
     validate_node,
     validate_run,
 )
-from ..agents.base import LMICertificate
-from .codec import fast_decode_any
 from .wire import Message, _unpack, link_field, links_field, message_type
 
 # --------------------------------------------------------------------------

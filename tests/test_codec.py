@@ -13,11 +13,11 @@ import math
 import msgpack
 import numpy as np
 import pytest
+from _fault_helpers import mutate
+from test_protocol import SAMPLES
 
 from rdlmpc.protocol import codec
 from rdlmpc.protocol.messages import MESSAGE_TYPES, ProtocolError, decode_any
-from _fault_helpers import mutate
-from test_protocol import SAMPLES
 
 #: seeded random mutations per message type (tests/_fault_helpers.py's, the reliability fuzz's kinds)
 RANDOM_PER_TYPE = 300
