@@ -362,8 +362,8 @@ def stages(m: int, repeats: int) -> list[tuple[str, float, float]]:
         samples = [_Sample(key, d) for d in payloads]
         bare_cb = pieces["bare callback: payload.to_bytes + Queue.put"] = lambda k: q.put(samples[k].payload.to_bytes())
         get_queued = pieces["Queue.get"] = lambda k: q.get_nowait()
-        from rdlmpc.protocol.wire import _unpack
-        pieces["msgpack unpack only"] = lambda k: _unpack("Estimate", payloads[k])
+        from rdlmpc.protocol.wire import unpack_payload
+        pieces["msgpack unpack only"] = lambda k: unpack_payload("Estimate", payloads[k])
         pieces["Estimate.decode (unpack, validate)"] = lambda k: Estimate.decode(payloads[k], run=run,
                                                                                   n_links=cfg.n_agents)
         pieces["check_dims"] = lambda k: msgs[k].check_dims(dims(msgs[k]))

@@ -23,19 +23,19 @@ import msgspec
 import numpy as np
 
 from .fields import (
-    _FLOAT_MAX,
-    _INT64_MAX,
-    _INT64_MIN,
+    FLOAT_MAX,
+    INT64_MAX,
+    INT64_MIN,
     RUN_PATTERN,
-    _Array,
-    _bind_parsed,
-    _Bool,
-    _Counters,
-    _finite_hint,
-    _Float,
-    _Int,
-    _List,
-    _Str,
+    ArraySpec,
+    BoolSpec,
+    CountersSpec,
+    FloatSpec,
+    IntSpec,
+    ListSpec,
+    StrSpec,
+    bind_parsed,
+    finite_hint,
 )
 
 if TYPE_CHECKING:
@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 
 #: msgspec's patterns are searched (``re.search``): ``\Z``, not ``$``, so a trailing newline is no match
 _NAME = Annotated[str, msgspec.Meta(pattern=RUN_PATTERN.replace("$", r"\Z"))]
-_FINITE = Annotated[float, msgspec.Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]  # NaN and +-inf fail a bound
+_FINITE = Annotated[float, msgspec.Meta(ge=-FLOAT_MAX, le=FLOAT_MAX)]  # NaN and +-inf fail a bound
 
 
 class _Unaccepted(Exception):
@@ -52,27 +52,27 @@ class _Unaccepted(Exception):
 
 def _annotation(spec: Any) -> Any:
     """The msgspec type of one field spec."""
-    if isinstance(spec, _Int):
-        lo = _INT64_MIN if spec.minimum is None else max(spec.minimum, _INT64_MIN)
-        return Annotated[int, msgspec.Meta(ge=lo, le=_INT64_MAX)]
-    if isinstance(spec, _Float):
+    if isinstance(spec, IntSpec):
+        lo = INT64_MIN if spec.minimum is None else max(spec.minimum, INT64_MIN)
+        return Annotated[int, msgspec.Meta(ge=lo, le=INT64_MAX)]
+    if isinstance(spec, FloatSpec):
         if spec.nan_ok:
             return float  # +-inf is checked after (NaN allowed, inf not: no bound says that)
-        lo = -_FLOAT_MAX if spec.minimum is None else max(spec.minimum, -_FLOAT_MAX)
-        return Annotated[float, msgspec.Meta(ge=lo, le=_FLOAT_MAX)]
-    if isinstance(spec, _Str):
+        lo = -FLOAT_MAX if spec.minimum is None else max(spec.minimum, -FLOAT_MAX)
+        return Annotated[float, msgspec.Meta(ge=lo, le=FLOAT_MAX)]
+    if isinstance(spec, StrSpec):
         return _NAME if spec.name else str
-    if isinstance(spec, _Bool):
+    if isinstance(spec, BoolSpec):
         return bool
-    if isinstance(spec, _Array):
+    if isinstance(spec, ArraySpec):
         t: Any = float if spec.nan_ok else _FINITE
         for _ in spec.shape:
             t = list[t]
         return t
-    if isinstance(spec, _List):
+    if isinstance(spec, ListSpec):
         return list[_annotation(spec.item)]
-    if isinstance(spec, _Counters):
-        return dict[Annotated[str, msgspec.Meta(min_length=1)], Annotated[int, msgspec.Meta(ge=0, le=_INT64_MAX)]]
+    if isinstance(spec, CountersSpec):
+        return dict[Annotated[str, msgspec.Meta(min_length=1)], Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]]
     raise TypeError(f"no msgspec type for {spec!r}")  # pragma: no cover - a new spec kind
 
 
@@ -88,7 +88,7 @@ def _struct_of(cls: type[Message], tagged: bool) -> type[msgspec.Struct]:
                              forbid_unknown_fields=True)
 
 
-def _array(spec: _Array, value: list, dims: dict[str, int]) -> np.ndarray:
+def _array(spec: ArraySpec, value: list, dims: dict[str, int]) -> np.ndarray:
     """A decoded nested list as the spec's read-only float64 array, its symbols bound in ``dims``."""
     try:
         arr = np.array(value, dtype=np.float64)
@@ -98,9 +98,9 @@ def _array(spec: _Array, value: list, dims: dict[str, int]) -> np.ndarray:
         # an empty axis hides the lengths below it ([] for a (0, 2) plan): the spec's, from the symbols bound
         # by the other fields (called last for these, as the reference does)
         arr = np.zeros(arr.shape + tuple(_filled(p, dims) for p in spec._parsed[arr.ndim:]))
-    if arr.ndim != spec._ndim or (arr.shape != spec._fixed and not _bind_parsed(spec._parsed, dims, arr.shape)):
+    if arr.ndim != spec._ndim or (arr.shape != spec._fixed and not bind_parsed(spec._parsed, dims, arr.shape)):
         raise _Unaccepted
-    if spec.nan_ok and arr.size and not math.isfinite(_finite_hint(arr)) and np.isinf(arr).any():
+    if spec.nan_ok and arr.size and not math.isfinite(finite_hint(arr)) and np.isinf(arr).any():
         raise _Unaccepted
     arr.setflags(write=False)
     return arr
@@ -117,15 +117,15 @@ def _filled(p: Any, dims: dict[str, int]) -> int:
 
 def _converter(spec: Any):
     """How one decoded field becomes the message's value (None: as decoded), given the shared ``dims``."""
-    if isinstance(spec, _Array):
+    if isinstance(spec, ArraySpec):
         return lambda value, dims: _array(spec, value, dims)
-    if isinstance(spec, _Float) and spec.nan_ok:
+    if isinstance(spec, FloatSpec) and spec.nan_ok:
         def nan_or_finite(value: float, dims: dict[str, int]) -> float:
             if math.isinf(value):
                 raise _Unaccepted
             return value
         return nan_or_finite
-    if isinstance(spec, _List):
+    if isinstance(spec, ListSpec):
         def items(value: list, dims: dict[str, int]) -> tuple:
             out = tuple(value)
             if spec.unique and len(set(out)) != len(out):
@@ -147,7 +147,7 @@ class Compiled:
         self.struct, self.tagged = _struct_of(cls, tagged=False), _struct_of(cls, tagged=True)
         self.decoder = msgspec.msgpack.Decoder(self.struct)
         specs = cls._specs()
-        self.fields = tuple((name, _converter(spec), isinstance(spec, _Array)) for name, spec in specs)
+        self.fields = tuple((name, _converter(spec), isinstance(spec, ArraySpec)) for name, spec in specs)
 
     def build(self, s: msgspec.Struct) -> Message:
         """The message of a decoded Struct, checked as its constructor checks it (or :class:`_Unaccepted`)."""

@@ -1,6 +1,6 @@
 """The field specs of the wire messages: how each field is validated, encoded, shown and described.
 
-A message field carries a spec (``_f(spec, doc)``: an int, float, string, bool, array of a
+A message field carries a spec (``spec_field(spec, doc)``: an int, float, string, bool, array of a
 symbolic shape, list or counters map). The spec is what :class:`~rdlmpc.protocol.wire.Message`
 runs at construction (validation and normalisation), on encoding, for the JSON view and for the
 JSON Schema, so the five can never disagree. Each spec has a fast path for the common
@@ -26,9 +26,9 @@ import numpy as np
 #: '/', wildcards ('*', '$*'), '#', '?' or whitespace can ever reach a key.
 RUN_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 _NAME_RE = re.compile(RUN_PATTERN)
-_JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
-_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
-_FLOAT_MAX = sys.float_info.max
+JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+FLOAT_MAX = sys.float_info.max
 _F64 = np.dtype(np.float64)
 # Exact types of the fast paths: subclasses (np.float64 is a float, ExtType a
 # tuple) and everything else take the exact path, which gives the errors.
@@ -63,7 +63,7 @@ def _is_name(value: object) -> bool:
     return isinstance(value, str) and _NAME_RE.fullmatch(value) is not None
 
 
-def _is_seq(value: object) -> bool:
+def is_seq(value: object) -> bool:
     # msgpack's ExtType is a namedtuple: never mistake it for an array
     return isinstance(value, (list, tuple)) and not isinstance(value, msgpack.ExtType)
 
@@ -88,13 +88,13 @@ def validate_node(node: object, where: str = "node") -> str:
 
 def _valid_name(value: object, where: str, what: str) -> str:
     if not isinstance(value, str):
-        raise ProtocolError(where, f"expected str, got {_tname(value)}")
+        raise ProtocolError(where, f"expected str, got {type_name(value)}")
     if not _is_name(value):
         raise ProtocolError(where, f"invalid {what} {value!r}: expected 1-64 characters from [A-Za-z0-9_-]")
     return value
 
 
-def _tname(value: object) -> str:
+def type_name(value: object) -> str:
     if value is None:
         return "nil"
     if isinstance(value, msgpack.ExtType):
@@ -108,14 +108,14 @@ def _tname(value: object) -> str:
     return type(value).__name__
 
 
-def _is_int(value: object) -> bool:
+def is_int(value: object) -> bool:
     # bool is an int subclass in Python and msgpack has a distinct bool type:
     # True must never be read as a link index or a tick.
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
 def _is_real(value: object) -> bool:
-    return _is_int(value) or (isinstance(value, (float, np.floating)))
+    return is_int(value) or (isinstance(value, (float, np.floating)))
 
 
 def _fmt_shape(shape: tuple[int, ...]) -> str:
@@ -128,7 +128,7 @@ def _fmt_shape(shape: tuple[int, ...]) -> str:
 
 
 @dataclass(frozen=True)
-class _Spec:
+class Spec:
     """Base field spec; subclasses implement coerce/encode/json/schema.
 
     ``_coerce_exact`` is the reference validation. ``coerce`` may first try a
@@ -167,7 +167,7 @@ def _json_number(nullable: bool) -> Any:
 
 
 @dataclass(frozen=True)
-class _Number(_Spec):
+class _Number(Spec):
     """A scalar of one exact type with an optional lower bound (``minimum``).
 
     The fast path takes a value of exactly ``_TYPE`` (bool, an int subclass, and numpy scalars
@@ -201,19 +201,19 @@ class _Number(_Spec):
 
 
 @dataclass(frozen=True)
-class _Int(_Number):
+class IntSpec(_Number):
     _TYPE: ClassVar[type] = int
-    _LOW: ClassVar[float] = _INT64_MIN
-    _HIGH: ClassVar[float] = _INT64_MAX
+    _LOW: ClassVar[float] = INT64_MIN
+    _HIGH: ClassVar[float] = INT64_MAX
 
     minimum: int | None = None
     link: bool = False  # a link index: checked against n_links on decode
 
     def _coerce_exact(self, owner, value, dims):
-        if not _is_int(value):
-            raise ProtocolError(owner, f"expected int, got {_tname(value)}")
+        if not is_int(value):
+            raise ProtocolError(owner, f"expected int, got {type_name(value)}")
         value = int(value)
-        if not _INT64_MIN <= value <= _INT64_MAX:  # other readers decode into int64
+        if not INT64_MIN <= value <= INT64_MAX:  # other readers decode into int64
             raise ProtocolError(owner, f"expected a 64-bit int, got {value}")
         if self.minimum is not None and value < self.minimum:
             raise ProtocolError(owner, f"expected >= {self.minimum}, got {value}")
@@ -224,16 +224,16 @@ class _Int(_Number):
 
 
 @dataclass(frozen=True)
-class _Float(_Number):
+class FloatSpec(_Number):
     _TYPE: ClassVar[type] = float
-    _LOW: ClassVar[float] = -_FLOAT_MAX
-    _HIGH: ClassVar[float] = _FLOAT_MAX
+    _LOW: ClassVar[float] = -FLOAT_MAX
+    _HIGH: ClassVar[float] = FLOAT_MAX
 
     nan_ok: bool = False
 
     def _coerce_exact(self, owner, value, dims):
         if not _is_real(value):
-            raise ProtocolError(owner, f"expected float, got {_tname(value)}")
+            raise ProtocolError(owner, f"expected float, got {type_name(value)}")
         value = float(value)
         if math.isnan(value):
             if not self.nan_ok:
@@ -256,7 +256,7 @@ class _Float(_Number):
 
 
 @dataclass(frozen=True)
-class _Str(_Spec):
+class StrSpec(Spec):
     name: bool = False  # restricted to RUN_PATTERN (run ids, node names)
 
     def coerce(self, owner, value, dims):
@@ -268,7 +268,7 @@ class _Str(_Spec):
         if self.name:
             return str(_valid_name(value, owner, "name"))
         if not isinstance(value, str):
-            raise ProtocolError(owner, f"expected str, got {_tname(value)}")
+            raise ProtocolError(owner, f"expected str, got {type_name(value)}")
         return str(value)
 
     def schema(self, view):
@@ -276,7 +276,7 @@ class _Str(_Spec):
 
 
 @dataclass(frozen=True)
-class _Bool(_Spec):
+class BoolSpec(Spec):
     def coerce(self, owner, value, dims):
         if type(value) is bool:
             return value
@@ -284,7 +284,7 @@ class _Bool(_Spec):
 
     def _coerce_exact(self, owner, value, dims):
         if not isinstance(value, (bool, np.bool_)):
-            raise ProtocolError(owner, f"expected bool, got {_tname(value)}")
+            raise ProtocolError(owner, f"expected bool, got {type_name(value)}")
         return bool(value)
 
     def schema(self, view):
@@ -292,7 +292,7 @@ class _Bool(_Spec):
 
 
 @functools.lru_cache(maxsize=None)  # a handful of spec strings, parsed once each
-def _parse_dim(d: int | str | None) -> tuple[int, str | None] | int | None:
+def parse_dim(d: int | str | None) -> tuple[int, str | None] | int | None:
     """``3 -> 3``, ``None -> None``, ``"n" -> (1, "n")``, ``"2N" -> (2, "N")``."""
     if d is None or isinstance(d, int):
         return d
@@ -304,7 +304,7 @@ def _parse_dim(d: int | str | None) -> tuple[int, str | None] | int | None:
 
 def _bind(owner: str, dims: dict[str, int], spec_dim, actual: int) -> bool:
     """Check one axis against its spec, binding symbols on first use."""
-    p = _parse_dim(spec_dim)
+    p = parse_dim(spec_dim)
     if p is None:
         return True
     if isinstance(p, int):
@@ -321,7 +321,7 @@ def _bind(owner: str, dims: dict[str, int], spec_dim, actual: int) -> bool:
 def _expected_shape(shape_spec, dims: dict[str, int]) -> str:
     parts = []
     for d in shape_spec:
-        p = _parse_dim(d)
+        p = parse_dim(d)
         if p is None:
             parts.append("any")
         elif isinstance(p, int):
@@ -337,7 +337,7 @@ def _nested_shape(obj: Any, ndim: int) -> tuple[int, ...]:
     # wrong rank without recursing into hostile, deeply nested input.
     shape = []
     cur = obj
-    while _is_seq(cur) and len(shape) <= ndim:
+    while is_seq(cur) and len(shape) <= ndim:
         shape.append(len(cur))
         if not cur:
             break
@@ -351,19 +351,19 @@ def _flatten(owner: str, obj: Any, shape: tuple[int, ...], out: list[float]) -> 
             raise ProtocolError(owner, "ragged nested list")
         for x in obj:
             if not _is_real(x):
-                raise ProtocolError(owner, f"expected numeric elements, got {_tname(x)}")
+                raise ProtocolError(owner, f"expected numeric elements, got {type_name(x)}")
             out.append(float(x))
         return
     if len(obj) != shape[0]:
         raise ProtocolError(owner, "ragged nested list")
     for row in obj:
-        if not _is_seq(row):
+        if not is_seq(row):
             raise ProtocolError(owner, "ragged nested list")
         _flatten(owner, row, shape[1:], out)
 
 
 @dataclass(frozen=True)
-class _Array(_Spec):
+class ArraySpec(Spec):
     """float64 array; `shape` entries: int, None (any length) or a symbol
     such as ``"n"`` / ``"2N"`` shared between fields of one message."""
 
@@ -372,7 +372,7 @@ class _Array(_Spec):
 
     def __post_init__(self) -> None:
         # parsed once per spec instead of once per message
-        parsed = tuple(_parse_dim(d) for d in self.shape)
+        parsed = tuple(parse_dim(d) for d in self.shape)
         object.__setattr__(self, "_ndim", len(parsed))
         object.__setattr__(self, "_parsed", parsed)
         object.__setattr__(self, "_fixed", parsed if all(type(p) is int for p in parsed) else None)
@@ -383,7 +383,7 @@ class _Array(_Spec):
         kind = type(value)
         if kind is np.ndarray and value.dtype is _F64 and value.ndim == self._ndim:
             arr = value.copy(order="K")  # as np.array(value, copy=True)
-            hint = _finite_hint(arr)
+            hint = finite_hint(arr)
         elif (kind is list or kind is tuple) and value:
             flat = self._flat_floats(value)
             if flat is None:
@@ -394,7 +394,7 @@ class _Array(_Spec):
             hint = sum(flat)  # finite only if every element is
         else:
             return self._coerce_exact(owner, value, dims)
-        if arr.shape != self._fixed and not _bind_parsed(self._parsed, dims, arr.shape):
+        if arr.shape != self._fixed and not bind_parsed(self._parsed, dims, arr.shape):
             return self._coerce_exact(owner, value, dims)  # for its error message
         if not math.isfinite(hint):
             _check_finite(owner, arr, self.nan_ok)
@@ -420,14 +420,14 @@ class _Array(_Spec):
             if value.dtype.kind not in "fiu":
                 raise ProtocolError(owner, f"expected a float array, got dtype {value.dtype}")
             arr = np.array(value, dtype=np.float64, copy=True)
-        elif _is_seq(value):
+        elif is_seq(value):
             shape = _nested_shape(value, ndim)
             if len(shape) < ndim and shape and shape[-1] == 0:
                 # An empty axis hides the lengths below it ([] for a (0, 2)
                 # plan): take them from the spec so (0, 2) round-trips.
                 fill = []
                 for d in self.shape[len(shape):]:
-                    p = _parse_dim(d)
+                    p = parse_dim(d)
                     if isinstance(p, int):
                         fill.append(p)
                     elif isinstance(p, tuple) and p[1] in dims:
@@ -448,7 +448,7 @@ class _Array(_Spec):
                 _check_empty_rows(owner, value, shape)
             arr = np.array(flat, dtype=np.float64).reshape(shape)
         else:
-            raise ProtocolError(owner, f"expected array, got {_tname(value)}")
+            raise ProtocolError(owner, f"expected array, got {type_name(value)}")
         if arr.ndim != ndim:
             raise ProtocolError(
                 owner,
@@ -471,7 +471,7 @@ class _Array(_Spec):
 
     def to_json(self, value):
         # a finite hint means all elements are finite: skip isfinite
-        if value.size and not math.isfinite(_finite_hint(value)) and not np.isfinite(value).all():
+        if value.size and not math.isfinite(finite_hint(value)) and not np.isfinite(value).all():
             obj = value.astype(object)
             obj[~np.isfinite(value)] = None
             return obj.tolist()
@@ -480,7 +480,7 @@ class _Array(_Spec):
     def schema(self, view):
         item = _json_schema(_json_number(view and self.nan_ok))
         for d in reversed(self.shape):
-            p = _parse_dim(d)
+            p = parse_dim(d)
             fixed = p if isinstance(p, int) else None
             item = _json_schema("array", items=item, minItems=fixed, maxItems=fixed)
         item["description"] = "float64 array, shape (" + ", ".join(
@@ -495,7 +495,7 @@ class _Array(_Spec):
         )
 
 
-def _bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) -> bool:
+def bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) -> bool:
     """`_bind` over all axes with pre-parsed dims; binds `dims` only on success."""
     new: dict[str, int] = {}
     for p, actual in zip(parsed, shape):
@@ -519,7 +519,7 @@ def _bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) ->
     return True
 
 
-def _finite_hint(arr: np.ndarray) -> float:
+def finite_hint(arr: np.ndarray) -> float:
     """A number that is finite only if every element of float64 `arr` is.
 
     NaN and inf propagate through a sum (a sum of squares for big arrays,
@@ -547,17 +547,17 @@ def _check_empty_rows(owner: str, obj: Any, shape: tuple[int, ...]) -> None:
     if len(obj) != shape[0]:
         raise ProtocolError(owner, "ragged nested list")
     for row in obj:
-        if not _is_seq(row):
+        if not is_seq(row):
             raise ProtocolError(owner, "ragged nested list")
         if len(shape) > 1:
             _check_empty_rows(owner, row, shape[1:])
 
 
 @dataclass(frozen=True)
-class _List(_Spec):
+class ListSpec(Spec):
     """List of ints or strs, stored as a tuple (messages are immutable)."""
 
-    item: _Spec = _Str()
+    item: Spec = StrSpec()
     length: str | None = None  # symbol shared with array dims
     unique: bool = False
 
@@ -575,19 +575,19 @@ class _List(_Spec):
         """Every item is what `item.coerce` returns unchanged (plain str, or
         plain in-range int); other item specs always take the exact path."""
         item = self.item
-        if type(item) is _Str and not item.name:
+        if type(item) is StrSpec and not item.name:
             return _STRS.issuperset(map(type, value))
-        if type(item) is _Int:
+        if type(item) is IntSpec:
             return _INTS.issuperset(map(type, value)) and (
-                not value or (min(value) >= item._lo and max(value) <= _INT64_MAX)
+                not value or (min(value) >= item._lo and max(value) <= INT64_MAX)
             )
         return False
 
     def _coerce_exact(self, owner, value, dims):
         if isinstance(value, np.ndarray):
             value = value.tolist()
-        if not _is_seq(value):
-            raise ProtocolError(owner, f"expected array, got {_tname(value)}")
+        if not is_seq(value):
+            raise ProtocolError(owner, f"expected array, got {type_name(value)}")
         if self.length is not None and not _bind(owner, dims, self.length, len(value)):
             raise ProtocolError(
                 owner, f"expected {dims[self.length]} items, got {len(value)}"
@@ -605,20 +605,20 @@ class _List(_Spec):
 
 
 @dataclass(frozen=True)
-class _Counters(_Spec):
+class CountersSpec(Spec):
     """``dict[str, int]`` of non-negative counters."""
 
     def _coerce_exact(self, owner, value, dims):
         if not isinstance(value, Mapping):
-            raise ProtocolError(owner, f"expected map, got {_tname(value)}")
+            raise ProtocolError(owner, f"expected map, got {type_name(value)}")
         out: dict[str, int] = {}
         for key, count in value.items():
             if not isinstance(key, str) or not key:
                 raise ProtocolError(owner, f"expected non-empty str keys, got {key!r}")
-            if not _is_int(count):
-                raise ProtocolError(f"{owner}[{key!r}]", f"expected int, got {_tname(count)}")
-            if not 0 <= count <= _INT64_MAX:
-                if count > _INT64_MAX:
+            if not is_int(count):
+                raise ProtocolError(f"{owner}[{key!r}]", f"expected int, got {type_name(count)}")
+            if not 0 <= count <= INT64_MAX:
+                if count > INT64_MAX:
                     raise ProtocolError(f"{owner}[{key!r}]", f"expected a 64-bit int, got {int(count)}")
                 raise ProtocolError(f"{owner}[{key!r}]", f"expected >= 0, got {int(count)}")
             out[key] = int(count)
@@ -635,13 +635,13 @@ class _Counters(_Spec):
         }
 
 
-def _f(spec: _Spec, doc: str = "", **default: Any) -> Any:
+def spec_field(spec: Spec, doc: str = "", **default: Any) -> Any:
     """A message field: its spec and doc; ``default_factory=`` for a field that may be left out
     when a message is built (never on the wire: decoding still wants every field)."""
     return field(metadata={"spec": spec, "doc": doc}, **default)
 
 
-class _Layout(NamedTuple):
+class Layout(NamedTuple):
     """What the per-message loops need of one message type, derived once."""
 
     #: (field, "Type.field", spec.coerce, is an array) in field order

@@ -1,7 +1,7 @@
 """Wire messages of one rdlmpc run: one frozen dataclass per type.
 
 Every message type is defined once, here. The field specs attached to the dataclass
-fields (``_f(spec, doc)``, :mod:`rdlmpc.protocol.fields`) drive construction-time
+fields (``spec_field(spec, doc)``, :mod:`rdlmpc.protocol.fields`) drive construction-time
 validation, msgpack encoding, strict decoding, the JSON view and the JSON
 Schema (the base class, :mod:`rdlmpc.protocol.wire`), and compile into the msgspec Structs of the
 codec (:mod:`rdlmpc.protocol.codec`), so they can never disagree.
@@ -51,20 +51,20 @@ from ..agents.base import LMICertificate
 from .codec import fast_decode_any
 from .fields import (
     RUN_PATTERN,
+    ArraySpec,
+    BoolSpec,
+    CountersSpec,
+    FloatSpec,
+    IntSpec,
+    ListSpec,
     ProtocolError,
-    _Array,
-    _Bool,
-    _Counters,
-    _f,
-    _finite_hint,
-    _Float,
-    _Int,
-    _List,
-    _Str,
+    StrSpec,
+    finite_hint,
+    spec_field,
     validate_node,
     validate_run,
 )
-from .wire import Message, _unpack, link_field, links_field, message_type
+from .wire import Message, link_field, links_field, message_type, unpack_payload
 
 # --------------------------------------------------------------------------
 # Message types
@@ -77,8 +77,8 @@ class Measurement(Message):
 
 
     link: int = link_field()
-    y: np.ndarray = _f(_Array(("ny",)), "measured output y_i(k), shape (n_y,)")
-    t: float = _f(_Float(), "simulation time [s]")
+    y: np.ndarray = spec_field(ArraySpec(("ny",)), "measured output y_i(k), shape (n_y,)")
+    t: float = spec_field(FloatSpec(), "simulation time [s]")
 
 
 def _estimate_v2(payload: dict) -> dict:
@@ -98,12 +98,12 @@ class Estimate(Message):
 
 
     link: int = link_field()
-    x_prior: np.ndarray = _f(_Array(("n",)), "prior state estimate x_i(k|k-1), shape (n_x,)")
-    innovation: np.ndarray = _f(_Array(("ny",)), "innovation y_i - C x_i(k|k-1), shape (n_y,)")
-    sigma: np.ndarray = _f(_Array(("n", "n")), "prior covariance (symmetric), shape (n_x, n_x)")
-    q_lmax: float = _f(_Float(nan_ok=True), "lambda_max(Q_i); NaN if unknown")
-    plan: np.ndarray = _f(_Array((None, "n")), "predicted state trajectory, shape (H, n_x)")
-    pi: np.ndarray = _f(_Array(("n", "n")),
+    x_prior: np.ndarray = spec_field(ArraySpec(("n",)), "prior state estimate x_i(k|k-1), shape (n_x,)")
+    innovation: np.ndarray = spec_field(ArraySpec(("ny",)), "innovation y_i - C x_i(k|k-1), shape (n_y,)")
+    sigma: np.ndarray = spec_field(ArraySpec(("n", "n")), "prior covariance (symmetric), shape (n_x, n_x)")
+    q_lmax: float = spec_field(FloatSpec(nan_ok=True), "lambda_max(Q_i); NaN if unknown")
+    plan: np.ndarray = spec_field(ArraySpec((None, "n")), "predicted state trajectory, shape (H, n_x)")
+    pi: np.ndarray = spec_field(ArraySpec(("n", "n")),
                         "model-error ellipsoid shape Pi_i(k|k-1) (symmetric PSD): the prior error's part from the "
                         "polytopic model error lies in {Pi^1/2 w : ||w|| <= 1}, shape (n_x, n_x); zeros: none")
 
@@ -137,10 +137,10 @@ class Control(Message):
 
 
     link: int = link_field()
-    u: np.ndarray = _f(_Array(("m",)), "control input, shape (m,)")
-    status: str = _f(_Str(), "controller status ('' allowed)")
-    step_time: float = _f(_Float(minimum=0.0), "wall time of the agent's step that produced u [s]")
-    plan: np.ndarray = _f(_Array((None, "m")), "planned inputs u_i(k+1..k+H | k), shape (H, m), saturated; "
+    u: np.ndarray = spec_field(ArraySpec(("m",)), "control input, shape (m,)")
+    status: str = spec_field(StrSpec(), "controller status ('' allowed)")
+    step_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of the agent's step that produced u [s]")
+    plan: np.ndarray = spec_field(ArraySpec((None, "m")), "planned inputs u_i(k+1..k+H | k), shape (H, m), saturated; "
                                                "what the plant applies if the next inputs miss (H = 0: none)")
 
 
@@ -155,9 +155,10 @@ class Plan(Message):
 
 
     link: int = link_field()
-    iteration: int = _f(_Int(minimum=0), "cooperative iterate q of tick k this plan is (0: the first plan)")
-    plan: np.ndarray = _f(_Array((None, "n")), "predicted states x_i(k+1..k+H | k) of the iterate, shape (H, n_x)")
-    terminal_weight: np.ndarray = _f(_Array(("n", "n"), nan_ok=True),
+    iteration: int = spec_field(IntSpec(minimum=0), "cooperative iterate q of tick k this plan is (0: the first plan)")
+    plan: np.ndarray = spec_field(ArraySpec((None, "n")),
+                                  "predicted states x_i(k+1..k+H | k) of the iterate, shape (H, n_x)")
+    terminal_weight: np.ndarray = spec_field(ArraySpec(("n", "n"), nan_ok=True),
                                      "terminal weight P = gamma Q^-1 of the tick's certificate, shape (n_x, n_x); "
                                      "NaN: no certificate")
 
@@ -169,7 +170,7 @@ _NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K", "alpha", "beta")
 def _has_nan(value: float | np.ndarray) -> bool:
     if type(value) is float:
         return math.isnan(value)
-    return not math.isfinite(_finite_hint(value)) and bool(np.isnan(value).any())
+    return not math.isfinite(finite_hint(value)) and bool(np.isnan(value).any())
 
 
 def _certificate_v2(payload: dict) -> dict:
@@ -187,14 +188,14 @@ def _certificate_v2(payload: dict) -> dict:
 #: How each field of the certificate (:class:`~rdlmpc.agents.base.LMICertificate`, which names, orders and
 #: documents them) is checked on the wire; the wire message is these fields under its own.
 _CERTIFICATE_SPECS: dict[str, Any] = {
-    "gamma": _Float(nan_ok=True), "Q": _Array(("n", "n"), nan_ok=True), "F": _Array(("m", "n"), nan_ok=True),
-    "K": _Array(("m", "p"), nan_ok=True), "alpha": _Float(nan_ok=True), "beta": _Float(nan_ok=True),
-    "status": _Str(), "fallback": _Bool(), "solver_status": _Str(),
-    "lmi_min_eig": _Array(("L",), nan_ok=True), "lmi_names": _List(_Str(), length="L"),
-    "solve_time": _Float(minimum=0.0), "detail": _Str(), "applied": _Str(), "margin": _Float(nan_ok=True),
-    "x_hat": _Array(("n",), nan_ok=True), "z_hat": _Array(("p",)), "chi2": _Float(minimum=0.0),
-    "error_shape": _Array(("n", "n"), nan_ok=True), "containment_multiplier": _Float(nan_ok=True),
-    "z_radius": _Float(minimum=0.0), "ball": _Str(),
+    "gamma": FloatSpec(nan_ok=True), "Q": ArraySpec(("n", "n"), nan_ok=True), "F": ArraySpec(("m", "n"), nan_ok=True),
+    "K": ArraySpec(("m", "p"), nan_ok=True), "alpha": FloatSpec(nan_ok=True), "beta": FloatSpec(nan_ok=True),
+    "status": StrSpec(), "fallback": BoolSpec(), "solver_status": StrSpec(),
+    "lmi_min_eig": ArraySpec(("L",), nan_ok=True), "lmi_names": ListSpec(StrSpec(), length="L"),
+    "solve_time": FloatSpec(minimum=0.0), "detail": StrSpec(), "applied": StrSpec(), "margin": FloatSpec(nan_ok=True),
+    "x_hat": ArraySpec(("n",), nan_ok=True), "z_hat": ArraySpec(("p",)), "chi2": FloatSpec(minimum=0.0),
+    "error_shape": ArraySpec(("n", "n"), nan_ok=True), "containment_multiplier": FloatSpec(nan_ok=True),
+    "z_radius": FloatSpec(minimum=0.0), "ball": StrSpec(),
 }
 #: The certificate's fields a message may be built without (they came after version 3's first recordings).
 _CERTIFICATE_DEFAULTS = ("z_radius", "ball")
@@ -208,7 +209,7 @@ def _certificate_fields(cls: type) -> type:
     for f in specs:
         cls.__annotations__[f.name] = f.type
         extra = {"default": f.default} if f.name in _CERTIFICATE_DEFAULTS else {}
-        setattr(cls, f.name, _f(_CERTIFICATE_SPECS[f.name], f.metadata["doc"], **extra))
+        setattr(cls, f.name, spec_field(_CERTIFICATE_SPECS[f.name], f.metadata["doc"], **extra))
     return cls
 
 
@@ -223,7 +224,7 @@ class Certificate(Message):
 
 
     link: int = link_field("link index, -1 for the central controller", minimum=-1)
-    step_time: float = _f(_Float(minimum=0.0), "wall time of the whole agent step [s]")
+    step_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of the whole agent step [s]")
     neighbours_missing: tuple[int, ...] = links_field("neighbours whose estimate was missing at the deadline")
 
     def _check(self) -> None:
@@ -272,12 +273,12 @@ class PlantTruth(Message):
     """True plant state and noises at tick k (analysis only)."""
 
 
-    x: np.ndarray = _f(_Array(("X",)), "true state of every agent, stacked, shape (n_states,)")
-    weights: np.ndarray = _f(_Array(("W",)), "uncertainty weights lambda_i(k) of every agent, stacked")
-    w: np.ndarray = _f(_Array(("X",)), "process noise applied")
+    x: np.ndarray = spec_field(ArraySpec(("X",)), "true state of every agent, stacked, shape (n_states,)")
+    weights: np.ndarray = spec_field(ArraySpec(("W",)), "uncertainty weights lambda_i(k) of every agent, stacked")
+    w: np.ndarray = spec_field(ArraySpec(("X",)), "process noise applied")
     # not `v`: that key carries the message version on the wire
-    v_noise: np.ndarray = _f(_Array(("Y",)), "measurement noise applied, shape (n_outputs,)")
-    t: float = _f(_Float(), "simulation time [s]")
+    v_noise: np.ndarray = spec_field(ArraySpec(("Y",)), "measurement noise applied, shape (n_outputs,)")
+    t: float = spec_field(FloatSpec(), "simulation time [s]")
 
 
 def _plant_stats_v3(payload: dict) -> dict:
@@ -293,15 +294,15 @@ class PlantStats(Message):
     """What the plant applied at tick k and its deadline bookkeeping."""
 
 
-    u_applied: np.ndarray = _f(_Array(("U",)), "inputs applied, every agent's stacked, shape (n_inputs,)")
+    u_applied: np.ndarray = spec_field(ArraySpec(("U",)), "inputs applied, every agent's stacked, shape (n_inputs,)")
     held: tuple[int, ...] = links_field("links whose input was held")
     zeroed: tuple[int, ...] = links_field("links whose input was zeroed")
     planned: tuple[int, ...] = links_field("links whose input missed and came from their last plan (Control.plan)")
-    deadline_misses_total: int = _f(_Int(minimum=0), "deadline misses so far")
-    tick_wall: float = _f(_Float(), "wall time of the tick [s]")
-    stage_cost: float = _f(_Float(), "stage cost at tick k")
+    deadline_misses_total: int = spec_field(IntSpec(minimum=0), "deadline misses so far")
+    tick_wall: float = spec_field(FloatSpec(), "wall time of the tick [s]")
+    stage_cost: float = spec_field(FloatSpec(), "stage cost at tick k")
     # last: the one field with a default (built without it, no link was scheduled)
-    scheduled: tuple[int, ...] = _f(_List(_Int(minimum=0, link=True), unique=True),
+    scheduled: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
                                     "links off their decision schedule (run.decide_every), their input the row of "
                                     "their last plan: not a miss", default_factory=tuple)
 
@@ -311,10 +312,10 @@ class Heartbeat(Message):
     """Periodic liveness and counters of one node."""
 
 
-    node: str = _f(_Str(name=True), "node name, e.g. 'agent-0'")
-    seq: int = _f(_Int(minimum=0), "heartbeat sequence number")
-    wall: float = _f(_Float(), "wall clock [s]")
-    stats: dict[str, int] = _f(_Counters(), "counters, e.g. rejected messages")
+    node: str = spec_field(StrSpec(name=True), "node name, e.g. 'agent-0'")
+    seq: int = spec_field(IntSpec(minimum=0), "heartbeat sequence number")
+    wall: float = spec_field(FloatSpec(), "wall clock [s]")
+    stats: dict[str, int] = spec_field(CountersSpec(), "counters, e.g. rejected messages")
 
 
 def _run_event_v1(payload: dict) -> dict:
@@ -334,7 +335,7 @@ def _run_event_v1(payload: dict) -> dict:
         except (ValueError, RecursionError) as exc:  # a number too long to convert; nesting too deep
             raise ProtocolError(where, f"version 1 counters are not valid JSON ({type(exc).__name__})") from None
         # the entries checked as the field's own (non-empty names, 64-bit ints >= 0), named as the detail
-        out["counters"] = _Counters().coerce(where, counters, {})
+        out["counters"] = CountersSpec().coerce(where, counters, {})
         out["detail"] = ""
     return out
 
@@ -345,11 +346,12 @@ class RunEvent(Message):
     """Life-cycle event of a node (started, ready, died, liveliness_lost, stopped)."""
 
 
-    node: str = _f(_Str(name=True), "node name")
-    event: str = _f(_Str(), "event name")
-    detail: str = _f(_Str(), "free text")
-    counters: dict[str, int] = _f(_Counters(), "the node's counters in its last event, 'stopped'; else empty",
-                                  default_factory=dict)
+    node: str = spec_field(StrSpec(name=True), "node name")
+    event: str = spec_field(StrSpec(), "event name")
+    detail: str = spec_field(StrSpec(), "free text")
+    counters: dict[str, int] = spec_field(CountersSpec(),
+                                          "the node's counters in its last event, 'stopped'; else empty",
+                                          default_factory=dict)
 
     def sent(self) -> dict[str, int]:
         """What the node says it published, by message type (its ``sent.<Type>`` counters)."""
@@ -361,14 +363,14 @@ class NodeLog(Message):
     """A log record of a node (WARNING and above), forwarded by its handler (protocol/nodelog.py)."""
 
 
-    node: str = _f(_Str(name=True), "node name")
-    level: int = _f(_Int(minimum=0), "Python logging level (30 WARNING, 40 ERROR, 50 CRITICAL)")
-    logger: str = _f(_Str(), "name of the logger")
-    text: str = _f(_Str(), "the record's message")
-    file: str = _f(_Str(), "source file of the log call ('' if unknown)")
-    line: int = _f(_Int(minimum=0), "line of the log call (0 if unknown)")
-    wall: float = _f(_Float(), "sender's wall clock when logged [s]")
-    dropped: int = _f(_Int(minimum=0), "records the sender dropped over its rate cap just before this one")
+    node: str = spec_field(StrSpec(name=True), "node name")
+    level: int = spec_field(IntSpec(minimum=0), "Python logging level (30 WARNING, 40 ERROR, 50 CRITICAL)")
+    logger: str = spec_field(StrSpec(), "name of the logger")
+    text: str = spec_field(StrSpec(), "the record's message")
+    file: str = spec_field(StrSpec(), "source file of the log call ('' if unknown)")
+    line: int = spec_field(IntSpec(minimum=0), "line of the log call (0 if unknown)")
+    wall: float = spec_field(FloatSpec(), "sender's wall clock when logged [s]")
+    dropped: int = spec_field(IntSpec(minimum=0), "records the sender dropped over its rate cap just before this one")
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -443,7 +445,7 @@ def decode_any(
     msg = fast_decode_any(MESSAGE_TYPES, data)
     if msg is not None:
         return msg.check_context(run=run, n_links=n_links)
-    payload = _unpack("Message", data)
+    payload = unpack_payload("Message", data)
     if "schema" not in payload:
         raise ProtocolError("Message.schema", "missing field")
     schema = payload["schema"]

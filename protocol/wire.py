@@ -17,19 +17,19 @@ import numpy as np
 from . import codec
 from .codec import fast_decode
 from .fields import (
-    _JSON_SCHEMA_DIALECT,
+    JSON_SCHEMA_DIALECT,
+    ArraySpec,
+    IntSpec,
+    Layout,
+    ListSpec,
     ProtocolError,
-    _Array,
-    _f,
-    _Int,
-    _is_int,
-    _is_seq,
-    _Layout,
-    _List,
-    _parse_dim,
-    _Spec,
-    _Str,
-    _tname,
+    Spec,
+    StrSpec,
+    is_int,
+    is_seq,
+    parse_dim,
+    spec_field,
+    type_name,
 )
 
 # --------------------------------------------------------------------------
@@ -56,8 +56,8 @@ class Message:
     #: The one place a version is upgraded; the result is then checked like any payload.
     UPGRADES: ClassVar[Mapping[int, Callable[[dict], dict]]] = {}
 
-    run: str = _f(_Str(name=True), "run id")
-    k: int = _f(_Int(minimum=0), "tick")
+    run: str = spec_field(StrSpec(name=True), "run id")
+    k: int = spec_field(IntSpec(minimum=0), "tick")
 
     # -- validation -------------------------------------------------------
 
@@ -73,7 +73,7 @@ class Message:
         return cls.__name__
 
     @classmethod
-    def _specs(cls) -> tuple[tuple[str, _Spec], ...]:
+    def _specs(cls) -> tuple[tuple[str, Spec], ...]:
         cached = cls.__dict__.get("_SPECS_CACHE")
         if cached is None:
             cached = tuple((f.name, f.metadata["spec"]) for f in dataclasses.fields(cls))
@@ -81,24 +81,24 @@ class Message:
         return cached
 
     @classmethod
-    def _layout(cls) -> _Layout:
+    def _layout(cls) -> Layout:
         cached = cls.__dict__.get("_LAYOUT_CACHE")
         if cached is None:
             name = cls._name()
             specs = cls._specs()
 
-            def identity(method: str, spec: _Spec) -> bool:
-                return getattr(type(spec), method) is getattr(_Spec, method)
+            def identity(method: str, spec: Spec) -> bool:
+                return getattr(type(spec), method) is getattr(Spec, method)
 
             links = []
             for fname, spec in specs:
-                if isinstance(spec, _Int) and spec.link:
+                if isinstance(spec, IntSpec) and spec.link:
                     links.append((fname, f"{name}.{fname}", False, _spec_min(spec) == -1))
-                elif isinstance(spec, _List) and isinstance(spec.item, _Int) and spec.item.link:
+                elif isinstance(spec, ListSpec) and isinstance(spec.item, IntSpec) and spec.item.link:
                     links.append((fname, f"{name}.{fname}", True, _spec_min(spec) == -1))
-            cached = _Layout(
+            cached = Layout(
                 coerce=tuple(
-                    (fname, f"{name}.{fname}", spec.coerce, isinstance(spec, _Array))
+                    (fname, f"{name}.{fname}", spec.coerce, isinstance(spec, ArraySpec))
                     for fname, spec in specs
                 ),
                 wire=tuple(
@@ -127,7 +127,7 @@ class Message:
             value = values[fname]
             # Arrays given as empty lists cannot show their inner lengths:
             # check them after the others have bound the symbols.
-            if is_array and type(value) is not np.ndarray and _is_seq(value) and not value:
+            if is_array and type(value) is not np.ndarray and is_seq(value) and not value:
                 deferred.append((fname, owner, coerce))
                 continue
             values[fname] = coerce(owner, value, dims)
@@ -139,10 +139,10 @@ class Message:
                 owner = next(
                     f"{name}.{fn}"
                     for fn, sp in self._specs()
-                    if (isinstance(sp, _Array) and any(
-                        isinstance(_parse_dim(d), tuple) and _parse_dim(d)[1] == sym
+                    if (isinstance(sp, ArraySpec) and any(
+                        isinstance(parse_dim(d), tuple) and parse_dim(d)[1] == sym
                         for d in sp.shape
-                    )) or (isinstance(sp, _List) and sp.length == sym)
+                    )) or (isinstance(sp, ListSpec) and sp.length == sym)
                 )
                 raise ProtocolError(owner, f"expected {sym} >= {lo}, got {sym} = {dims[sym]}")
         values["_dims"] = dims
@@ -199,7 +199,7 @@ class Message:
                 continue
             owner = next(
                 (f"{self._name()}.{fn}" for fn, sp in self._specs()
-                 if isinstance(sp, _Array) and any(isinstance(_parse_dim(d), tuple) and _parse_dim(d)[1] == sym
+                 if isinstance(sp, ArraySpec) and any(isinstance(parse_dim(d), tuple) and parse_dim(d)[1] == sym
                                                    for d in sp.shape)),
                 self._name(),
             )
@@ -262,7 +262,7 @@ class Message:
     def _reference_decode(cls, data: bytes, *, run: str | None = None, n_links: int | None = None) -> Self:
         """The spec engine's decode: what :mod:`~rdlmpc.protocol.codec` does not accept outright comes here,
         which upgrades an older version or gives the one-line reason naming the field."""
-        payload = _unpack(cls._name(), data)
+        payload = unpack_payload(cls._name(), data)
         return cls._from_payload(payload, run=run, n_links=n_links)
 
     @classmethod
@@ -290,8 +290,8 @@ class Message:
         if "v" not in payload:
             raise ProtocolError(f"{name}.v", "missing field")
         version = payload["v"]
-        if not _is_int(version):
-            raise ProtocolError(f"{name}.v", f"expected int, got {_tname(version)}")
+        if not is_int(version):
+            raise ProtocolError(f"{name}.v", f"expected int, got {type_name(version)}")
         if version != cls.VERSION:
             if version not in cls.UPGRADES:
                 raise ProtocolError(f"{name}.v", f"unsupported version {version}, expected {cls.VERSION}")
@@ -352,7 +352,7 @@ class Message:
             props[f.name] = s
         doc = (cls.__doc__ or "").strip().splitlines()
         return {
-            "$schema": _JSON_SCHEMA_DIALECT,
+            "$schema": JSON_SCHEMA_DIALECT,
             "$id": f"urn:rdlmpc:{cls.__name__}:v{cls.VERSION}" + (":json" if view else ""),
             "title": cls.SCHEMA,
             "description": doc[0] if doc else cls.SCHEMA,
@@ -397,19 +397,19 @@ def message_type(topic: str, *, version: int = 1, dims: Mapping[str, int] | None
 
 def link_field(doc: str = "link index", *, minimum: int = 0) -> Any:
     """A message's link index (checked against the run's links on decode)."""
-    return _f(_Int(minimum=minimum, link=True), doc)
+    return spec_field(IntSpec(minimum=minimum, link=True), doc)
 
 
 def links_field(doc: str) -> Any:
     """A list of distinct link indices."""
-    return _f(_List(_Int(minimum=0, link=True), unique=True), doc)
+    return spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True), doc)
 
 
-def _spec_min(spec: _Spec) -> int | None:
+def _spec_min(spec: Spec) -> int | None:
     return getattr(spec, "minimum", None)
 
 
-def _unpack(name: str, data: bytes) -> dict:
+def unpack_payload(name: str, data: bytes) -> dict:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(name, f"expected bytes, got {type(data).__name__}")
     try:
@@ -419,7 +419,7 @@ def _unpack(name: str, data: bytes) -> dict:
     except Exception as exc:  # msgpack raises several unrelated types
         raise ProtocolError(name, f"malformed msgpack ({type(exc).__name__})") from None
     if not isinstance(payload, dict):
-        raise ProtocolError(name, f"expected a map, got {_tname(payload)}")
+        raise ProtocolError(name, f"expected a map, got {type_name(payload)}")
     return payload
 
 

@@ -154,15 +154,8 @@ def test_the_configuration_does_not_import_the_controllers() -> None:
     assert {"agents.rdlmpc_params", "agents.cmpc_params", "agents.dmpc_params", "agents.l1_params"} <= agents
 
 
-#: Private names one module imports from another, pending their rename: ``protocol/fields.py``'s field
-#: specs, which messages and wire build on (public names are the protocol v3 work's to choose). Nothing
-#: may be added here; a name that is no longer imported fails the test until it is struck off.
-PRIVATE_IMPORTS_PENDING = {
-    "protocol.messages": {"_Array", "_Bool", "_Counters", "_f", "_finite_hint", "_Float", "_Int", "_List", "_Str",
-                          "_unpack"},
-    "protocol.wire": {"_JSON_SCHEMA_DIALECT", "_Array", "_f", "_Int", "_is_int", "_is_seq", "_Layout", "_List",
-                      "_parse_dim", "_Spec", "_Str", "_tname"},
-}
+#: Private names one module imports from another: none may be added.
+PRIVATE_IMPORTS_PENDING: dict[str, set[str]] = {}
 
 
 def _private(name: str) -> bool:

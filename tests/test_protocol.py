@@ -626,9 +626,9 @@ def test_json_schema_nan_fields_are_nullable_in_view_only():
     assert pv["x_prior"]["items"]["type"] == "number"
     # symbolic sizes (n_x of the sending agent) carry no fixed length; a fixed one does
     assert "minItems" not in p["sigma"] and p["sigma"]["description"].endswith("shape (n, n)")
-    from rdlmpc.protocol.messages import _Array
+    from rdlmpc.protocol.fields import ArraySpec
 
-    fixed = _Array((2, 2)).schema(False)
+    fixed = ArraySpec((2, 2)).schema(False)
     assert fixed["minItems"] == fixed["maxItems"] == 2
     assert fixed["items"]["minItems"] == fixed["items"]["maxItems"] == 2
 
@@ -682,7 +682,7 @@ class _SubArray(np.ndarray):
 
 
 def _json_ref(a: np.ndarray) -> Any:
-    """_Array.to_json before its fast path."""
+    """ArraySpec.to_json before its fast path."""
     if a.size and not np.isfinite(a).all():
         obj = a.astype(object)
         obj[~np.isfinite(a)] = None
@@ -776,15 +776,15 @@ def _all_specs() -> list[Any]:
 
 @pytest.mark.parametrize("spec", _all_specs(), ids=repr)
 def test_fast_coerce_matches_exact(spec):
-    from rdlmpc.protocol.messages import _Array, _List, _Str
+    from rdlmpc.protocol.fields import ArraySpec, ListSpec, StrSpec
 
     rng = np.random.default_rng(len(repr(spec)))
     for _ in range(1500):
-        if isinstance(spec, _Array):
+        if isinstance(spec, ArraySpec):
             value = _random_array_value(rng, spec)
-        elif isinstance(spec, _List) and rng.random() < 0.8:
+        elif isinstance(spec, ListSpec) and rng.random() < 0.8:
             value = [_random_scalar(rng) if rng.random() < 0.2 else
-                     (f"n{rng.integers(3)}" if isinstance(spec.item, _Str)
+                     (f"n{rng.integers(3)}" if isinstance(spec.item, StrSpec)
                       else int(rng.integers(-2, 4)))
                      for _ in range(int(rng.integers(0, 4)))]
             value = tuple(value) if rng.random() < 0.2 else value

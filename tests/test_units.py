@@ -19,11 +19,12 @@ from mcap.reader import make_reader
 from rdlmpc.launch import figstyle
 from rdlmpc.launch.export import columns, header
 from rdlmpc.launch.foxglove import layout
-from rdlmpc.launch.replay import Recording, config_of
+from rdlmpc.launch.recording import Recording, config_of
 from rdlmpc.plant.system import UNDECLARED_UNIT, ConfigError, System
 from rdlmpc.protocol.config import PRESETS, from_dict, preset
 from rdlmpc.protocol.keys import link_key
-from rdlmpc.protocol.mcaplog import McapRecorder, read_run
+from rdlmpc.protocol.mcaplog import McapRecorder
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.mcapview import UNITS_KEY, view_units
 from rdlmpc.protocol.messages import Measurement
 

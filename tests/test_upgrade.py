@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rdlmpc.launch.replay import load, summarise
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.launch.recording import load
+from rdlmpc.launch.replay import summarise
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Certificate, Control
 
 V2 = Path(__file__).parent / "data" / "v2-paper.mcap"
