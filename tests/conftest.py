@@ -50,7 +50,11 @@ def problem_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     from rdlmpc.agents import reference
     from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache
 
-    path = tmp_path_factory.mktemp("problems")
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # one directory for every worker of this run (writes are atomic)
+        path = tmp_path_factory.getbasetemp().parent / "problems"
+        path.mkdir(exist_ok=True)
+    else:
+        path = tmp_path_factory.mktemp("problems")
     old = os.environ.get(CACHE_ENV)
     os.environ[CACHE_ENV] = str(path)
     shared, reference.SHARED_PROBLEMS = reference.SHARED_PROBLEMS, DiskProblemCache(path)
