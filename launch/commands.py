@@ -26,6 +26,9 @@ from .inputs import (
 from .stress import command as stress_command
 from .views import command as views_command
 
+#: How often ``rdlmpc router`` looks at its stop flag [s] (a signal also wakes it at once).
+ROUTER_POLL = 0.5
+
 
 def run_command(args: argparse.Namespace) -> int:
     """``rdlmpc run``: the launcher, then the recording's summary and its control verdict."""
@@ -239,7 +242,7 @@ def router_command(args: argparse.Namespace) -> int:
     with shutdown_signals(raise_on_repeat=False) as stop:
         try:
             print(f"router listening on {endpoint}", flush=True)
-            while not stop.wait(0.5):
+            while not stop.wait(ROUTER_POLL):
                 pass
         finally:
             session.close()
