@@ -92,9 +92,11 @@ from .mcapview import (
     LOG_SCHEMA_NAME,
     LOG_TOPIC,
     REJECTED_TOPIC,
+    UNITS_KEY,
     decode_checked,
     lockstep_time,
     log_json,
+    recorded_view_units,
     tick_time,
     view_json,
     view_topic,
@@ -257,6 +259,7 @@ class McapRecorder:
         self._closed = False
         for name, data in checked.items():
             self._writer.add_metadata(name, data)
+        self._units = recorded_view_units(checked)  # each view channel's units, from the recorded config
         self._last_flush = time.monotonic()
         self.flush()
 
@@ -296,7 +299,8 @@ class McapRecorder:
         elif kind == "view":
             assert cls is not None
             cid = self._writer.register_channel(
-                topic, MessageEncoding.JSON, self._schema_ids(cls)[1], {"view_of": of}
+                topic, MessageEncoding.JSON, self._schema_ids(cls)[1],
+                {"view_of": of, **({UNITS_KEY: self._units[topic]} if topic in self._units else {})}
             )
         elif kind == "log":
             schema = self._writer.register_schema(LOG_SCHEMA_NAME, SchemaEncoding.JSONSchema,
