@@ -41,6 +41,7 @@ import numpy as np
 from ..plant.system import AgentModel, Array
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .parametric import ParametricSolver
+from .denseqp import DenseLassoQP, separable_weights
 from .base import BACKENDS
 from . import lapack
 from .lmi import sqrtm_psd
@@ -273,6 +274,12 @@ class HorizonQP:
         self.solver = ParametricSolver(problem_key("qp", {**structure, "settings": settings}, qp_problem),
                                        lambda: qp_problem(**structure), backend, cache, settings)
         self.backend = backend
+        # The dense path (agents/denseqp.py): the QP without the terminal cone, by DAQP, where its structure allows
+        # (a separable Lasso term; no certified input, or its interval form); Clarabel when the cone does not hold
+        weights = separable_weights(S, m)
+        self._dense = (DenseLassoQP(H, m, weights, interval=bool(certify) and cert_form == "interval")
+                       if backend == "fast" and weights is not None and (not certify or cert_form == "interval")
+                       else None)
         # Fixed per agent: the prediction matrices and the stage part of the Hessian.
         self.Phi, self.Gamma, self.Psi = prediction_matrices(model.A, model.B, H)
         self._GH = self.Gamma[(H - 1) * n:]  # x_H = ... + Gamma_H U
@@ -464,9 +471,30 @@ class HorizonQP:
                     values[f"cert_Gc_{l}"] = G @ (A @ x0n)
                     if self.p:
                         values[f"cert_GD_{l}"] = G @ D
+        if self._dense is not None:
+            dense = self._dense_solve(values, s, states)
+            if dense is not None:
+                return dense
         res = self.solver.solve(values)
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None or status not in ("optimal", "optimal_inaccurate"):
             return QPSolution(False, status, np.full((H, m), np.nan), np.full((H + 1, n), np.nan), t)
         U = np.asarray(val["U"], dtype=float)
         return QPSolution(status == "optimal", status, U.reshape(H, m) * s, states(U) * s, t)
+
+    def _dense_solve(self, values: dict[str, Array], s: float, states) -> QPSolution | None:
+        """The QP by the dense path (:mod:`~rdlmpc.agents.denseqp`): its solution when the relaxation's minimiser
+        lies in the terminal set (then it is the QP's) or the relaxation is infeasible (then so is the QP);
+        None when Clarabel must solve the whole problem (the terminal set cut it off, or DAQP failed)."""
+        H, n, m = self.H, self.n, self.m
+        status, U, t = self._dense.solve(values["cost_factor"], values["cost_offset"], s, values["u_max"],
+                                         values.get("cert_lo", -np.inf), values.get("cert_hi", np.inf))
+        if status == "infeasible":
+            return QPSolution(False, status, np.full((H, m), np.nan), np.full((H + 1, n), np.nan), t)
+        if U is None:
+            return None
+        if self.terminal_set:
+            r = values["terminal_set_map"] @ U + values["terminal_set_offset"]
+            if not float(r @ r) <= 1.0:
+                return None
+        return QPSolution(True, status, U.reshape(H, m) * s, states(U) * s, t)
