@@ -104,7 +104,7 @@ class DenseLassoQP:
                 bu, bl = np.append(bu, hi), np.append(bl, lo)
             eps = EPS_PROX
         else:
-            bu, bl = ub, -ub
+            bu, bl = ub.copy(), -ub
             if self.interval:
                 bu[0], bl[0] = min(bu[0], hi), max(bl[0], lo)
             eps = 0.0
@@ -117,4 +117,12 @@ class DenseLassoQP:
         x = np.asarray(x, dtype=float)
         if flag != DAQP_OPTIMAL or not np.all(np.isfinite(x)):
             return f"solver_error: DAQP exit flag {flag}", None, t
-        return "optimal", (x[:Hm] - x[Hm:] if self.lasso else x), t
+        # DAQP computes the primal from its dual: a bound it holds active is met up to rounding (measured 4e-13
+        # without the split); the projection onto the bounds puts it on them, so the caller's checks see them exact
+        if self.lasso:
+            U = np.clip(x[:Hm] - x[Hm:], -ub, ub)
+            if self.interval:
+                U[0] = min(max(U[0], lo), hi)
+        else:
+            U = np.clip(x, bl, bu)
+        return "optimal", U, t

@@ -147,6 +147,8 @@ def main() -> None:
                     "source tree against the installed one, alternated tick by tick in this process")
     ap.add_argument("--ab-n", type=int, nargs="*", default=[3, 16], help="chain lengths of --ab")
     ap.add_argument("--ab-duration", type=float, default=20.0, help="simulated seconds per N (--ab)")
+    ap.add_argument("--solver-ab", action="store_true", help="only the QP solver, old (Clarabel) against new (the "
+                    "dense path, DAQP), alternated tick by tick in this process, fast and paper presets, N of --ab-n")
     ap.add_argument("--breakdown", type=int, metavar="N", help="only where the fast preset's step goes, on N links "
                     "(--ab-duration simulated seconds), for the installed rdlmpc")
     args = ap.parse_args()
@@ -155,6 +157,9 @@ def main() -> None:
         return
     if args.ab:
         ab(args)
+        return
+    if args.solver_ab:
+        solver_ab(args)
         return
     base = preset("paper").method_params
 
@@ -213,10 +218,12 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
 
 
 class _Loop:
-    """The fast preset's reference loop on N links with one implementation's modules, stepped a tick at a time."""
+    """A preset's reference loop (default ``fast``) on N links with one implementation's modules, stepped a tick
+    at a time. ``dense = False``: every agent's QP by Clarabel (the dense path of ``agents/denseqp.py`` off)."""
 
-    def __init__(self, mods: dict, n_links: int, duration: float) -> None:
-        cfg = mods["preset"]("fast").replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links})
+    def __init__(self, mods: dict, n_links: int, duration: float, preset_name: str = "fast",
+                 dense: bool = True) -> None:
+        cfg = mods["preset"](preset_name).replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links})
         sc = cfg.scenario
         self.system = sc.system
         self.plant = mods["SystemPlant"](sc.system, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
@@ -224,6 +231,9 @@ class _Loop:
         cache = mods["ProblemCache"]()
         self.agents = [mods["link_agent"]("rd-lmpc", dsys, i, sc.noise, cfg.method_params, cache)
                        for i in range(n_links)]
+        if not dense:
+            for a in self.agents:
+                a.controller.qp._dense = None
         self.n_ticks, self.cost = sc.n_ticks, 0.0
         self.wall: list[float] = []
         self.cpu: list[float] = []
@@ -290,6 +300,32 @@ def ab(args: argparse.Namespace) -> None:
             o, nw = stats(loops["old"].cpu), stats(loops["new"].cpu)
             print(f"{n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f} "
                   f"(load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+
+
+def solver_ab(args: argparse.Namespace) -> None:
+    """``--solver-ab``: per preset (``fast``, ``paper``) and N, two closed loops of the installed ``rdlmpc`` that
+    differ only in the QP solver (Clarabel on the cone program; the dense path, :mod:`rdlmpc.agents.denseqp`),
+    stepped alternately tick by tick (which goes first alternates), so both see the same load. Per agent step
+    (``decide``): wall and thread CPU medians and p99, certified inputs, cost (hex) and its relative change."""
+    mods = _modules("rdlmpc")
+    print(f"{mods['file']}\n{'preset':7s} {'N':>4s} {'QP solver':9s} {'wall med ms':>11s} {'wall p99':>9s} "
+          f"{'cpu med ms':>10s} {'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost")
+    for name in ("fast", "paper"):
+        for n in args.ab_n:
+            load0 = os.getloadavg()[0]
+            loops = {"clarabel": _Loop(mods, n, args.ab_duration, name, dense=False),
+                     "daqp": _Loop(mods, n, args.ab_duration, name, dense=True)}
+            for k in range(loops["daqp"].n_ticks):
+                for label in (("clarabel", "daqp") if k % 2 == 0 else ("daqp", "clarabel")):
+                    loops[label].tick(k)
+            for label, lp in loops.items():
+                w, c = stats(lp.wall), stats(lp.cpu)
+                print(f"{name:7s} {n:4d} {label:9s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
+                      f"{lp.certified:9d}  {float(lp.cost).hex()}")
+            o, nw = stats(loops["clarabel"].cpu), stats(loops["daqp"].cpu)
+            rel = float(loops["daqp"].cost) / float(loops["clarabel"].cost) - 1.0
+            print(f"{name:7s} {n:4d} daqp/clarabel CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost "
+                  f"{rel:+.2e} relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
 
 
 #: The functions ``--breakdown`` times (inclusive), where the package has them: the step's layers, top down.

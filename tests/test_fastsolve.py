@@ -94,7 +94,8 @@ def test_lmi_backends_agree_on_random_states(chain, i):
     assert n_agree >= n_bad - 2  # and nearly always with the same status
 
 
-def test_qp_backends_agree_on_random_states(chain):
+def test_qp_backends_agree_on_random_states(chain, monkeypatch):
+    monkeypatch.setattr("rdlmpc.agents.horizon_qp.separable_weights", lambda S, m: None)  # Clarabel on both
     model = chain.nominal[1]
     n, m, p, H = 2, 1, model.D.shape[1], 20
     args = (model, np.eye(n), np.eye(m), 0.01 * np.eye(m), np.array([4.0]), H)
@@ -162,7 +163,11 @@ def test_repeated_solves_are_bitwise_identical(chain):
     assert np.array_equal(q1.u, q2.u) and np.array_equal(q1.x, q2.x)
 
 
-def test_closed_loop_same_with_both_backends():
+def test_closed_loop_same_with_both_backends(monkeypatch):
+    """Clarabel on both backends: the fast backend's dense QP path (DAQP, ``agents/denseqp.py``) switched off, so
+    the tolerances below are those of one solver on data equal up to rounding (``tests/test_denseqp.py`` holds the
+    dense path against Clarabel)."""
+    monkeypatch.setattr("rdlmpc.agents.horizon_qp.separable_weights", lambda S, m: None)
     sc = Scenario(duration=5)
     a = simulate(sc, "rd-lmpc", MethodParams(rd_lmpc=RDLMPCParams(backend="fast")))
     b = simulate(sc, "rd-lmpc", MethodParams(rd_lmpc=RDLMPCParams(backend="cvxpy")))

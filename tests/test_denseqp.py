@@ -1,0 +1,115 @@
+"""The dense QP path (``agents/denseqp.py``, DAQP) against Clarabel on the cone program it replaces.
+
+Tolerance. Clarabel stops within its gap tolerance of the optimal value, ``1e-8 (1 + |J|)``, and DAQP's active-set
+answer is exact up to rounding, so the dense objective must be at most Clarabel's plus that gap (it is the
+minimiser; measured: below Clarabel's by up to 1e-6 on the fast preset's QPs). The minimisers then differ by at
+most ``sqrt(2 gap / lambda_min(H))`` (strong convexity, ``H >= 2 R``), the bound ``tests/test_qp_condensed.py``
+states: 3e-3 of ``||x||`` with the Lasso term. Constraints are compared exactly (an active set lands on them).
+Pure: no processes; the eq. 11 cost is written from the states, not from the condensed algebra.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from rdlmpc.agents.denseqp import DenseLassoQP, separable_weights
+from rdlmpc.agents.horizon_qp import HorizonQP
+from rdlmpc.plant.model import ChainSpec, discretise
+
+CHAIN = discretise(ChainSpec(), 0.1)
+UMAX = np.array([4.0])
+H = 20
+GAP = 1e-8  # Clarabel's relative gap tolerance (its default, SOLVER_SETTINGS)
+U_TOL = 3e-3  # of ||x||: tests/test_qp_condensed.py's bound with the Lasso term
+
+
+def eq11_cost(model, S, P, u, x):
+    """Eq. 11-12's objective from the predicted states (identity weights, as built below)."""
+    return float(sum(x[k] @ x[k] + u[k] @ u[k] + np.abs(S @ u[k]).sum() for k in range(H)) + x[H] @ P @ x[H])
+
+
+def test_separable_weights() -> None:
+    assert np.array_equal(separable_weights(0.01 * np.eye(2), 2), [0.01, 0.01])
+    assert np.array_equal(separable_weights(np.diag([-0.5, 2.0]), 2), [0.5, 2.0])
+    assert np.array_equal(separable_weights(np.zeros((1, 1)), 1), [0.0])
+    assert separable_weights(np.array([[1.0, 0.1], [0.0, 1.0]]), 2) is None  # not separable: Clarabel
+    assert separable_weights(np.ones((1, 2)), 2) is None
+
+
+def _pair():
+    """The chain's middle link's QP twice, one with the dense path off; compiled once per test session."""
+    from rdlmpc.agents import reference
+
+    model = CHAIN.nominal[1]
+    args = (model, np.eye(2), np.eye(1), 0.01 * np.eye(1), UMAX, H)
+    dense, clar = HorizonQP(*args, cache=reference.SHARED_PROBLEMS), HorizonQP(*args, cache=reference.SHARED_PROBLEMS)
+    clar._dense = None
+    assert dense._dense is not None
+    return model, dense, clar
+
+
+@pytest.mark.timeout(120)
+def test_dense_path_is_the_minimiser_clarabel_finds() -> None:
+    """Random states of the chain's middle link (terminal weight the Riccati solution, a terminal set that does
+    not cut): the same status, an objective at most Clarabel's plus its gap, the bounds held, and the inputs
+    within the strong-convexity bound."""
+    from scipy.linalg import solve_discrete_are
+
+    model, dense, clar = _pair()
+    p = model.D.shape[1]
+    P = solve_discrete_are(model.A, model.B, np.eye(2), np.eye(1))
+    Q = 1e4 * np.linalg.inv(P)
+    rng = np.random.default_rng(5)
+    for _ in range(12):
+        x = rng.normal(size=2) * 10.0 ** rng.uniform(-2, 0.5)
+        z = rng.normal(size=(H, p)) * 0.3 * np.linalg.norm(x)
+        a, b = dense.solve(x, z, P, Q), clar.solve(x, z, P, Q)
+        assert a.ok and b.ok, (a.status, b.status)
+        assert np.all(np.abs(a.u) <= UMAX)
+        ja, jb = eq11_cost(model, 0.01 * np.eye(1), P, a.u, a.x), eq11_cost(model, 0.01 * np.eye(1), P, b.u, b.x)
+        s2 = float(x @ x)  # the QP's objective is this cost divided by ||x||^2
+        assert ja / s2 <= jb / s2 + GAP * (1 + abs(jb / s2)) + 1e-12
+        assert np.max(np.abs(a.u - b.u)) <= U_TOL * np.linalg.norm(x)
+
+
+def test_terminal_set_that_cuts_the_minimiser_off_is_solved_by_clarabel() -> None:
+    """A terminal set far smaller than the free minimiser's end state: the relaxation's answer is not the QP's, so
+    the answer is Clarabel's, bit for bit."""
+    model, dense, clar = _pair()
+    p = model.D.shape[1]
+    x, z = np.array([0.3, -0.2]), np.full((H, p), 0.05)
+    P, Q = 10.0 * np.eye(2), 1e-10 * np.eye(2)
+    a, b = dense.solve(x, z, P, Q), clar.solve(x, z, P, Q)
+    assert np.array_equal(a.u, b.u) and np.array_equal(a.x, b.x) and a.status == b.status
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("weight", [0.0, 0.3])
+def test_interval_and_lasso_against_the_same_qp_in_cvxpy(weight) -> None:
+    """:class:`DenseLassoQP` alone (the sign split, the interval row) on random small problems against the same
+    relaxation written in cvxpy (Clarabel): objective within the gap, the interval held exactly; an interval
+    outside the bounds is infeasible."""
+    rng = np.random.default_rng(11)
+    Hh = 6
+    qp = DenseLassoQP(Hh, 1, np.array([weight]), interval=True)
+    for _ in range(10):
+        L = np.triu(rng.normal(size=(Hh, Hh))) + 2.0 * np.eye(Hh)
+        c = rng.normal(size=Hh) * 2.0
+        s, um = 10.0 ** rng.uniform(-1, 0), np.array([rng.uniform(0.2, 1.0)])
+        lo = rng.uniform(-0.5, 0.2)
+        hi = lo + rng.uniform(0.01, 0.5)
+        status, U, _ = qp.solve(L, c, s, um, lo, hi)
+        u = cp.Variable(Hh)
+        obj = cp.sum_squares(L @ u + c) + (weight / s) * cp.norm1(u)
+        prob = cp.Problem(cp.Minimize(obj), [cp.abs(u) <= um[0], u[0] >= lo, u[0] <= hi])
+        prob.solve(solver=cp.CLARABEL)
+        if prob.status == "infeasible":
+            assert status == "infeasible"
+            continue
+        assert status == "optimal"
+        j = float(np.sum((L @ U + c) ** 2) + weight / s * np.abs(U).sum())
+        assert j <= prob.value + GAP * (1 + abs(prob.value)) + 1e-12
+        assert lo <= U[0] <= hi and np.all(np.abs(U) <= um[0])  # exact: projected onto them (agents/denseqp.py)
+    assert qp.solve(np.eye(Hh), np.ones(Hh), 1.0, np.array([0.5]), 0.6, 0.7)[0] == "infeasible"
