@@ -63,7 +63,8 @@ class DenseLassoQP:
         self._daqp = daqp
         self.H, self.m = H, m
         self.Hm = H * m
-        self.w = np.tile(np.asarray(weights, dtype=float), H)
+        self._rep = np.tile(np.arange(m), H)  # U's entries' input index: u_max[_rep] is U's bound
+        self.w = np.asarray(weights, dtype=float)[self._rep]
         self.lasso = bool(self.w.any())
         self.interval = interval
         if interval and m != 1:
@@ -94,17 +95,19 @@ class DenseLassoQP:
         ``L``, ``c``: the cost ``||L U + c||^2``; ``s``: the scale (the Lasso weight is ``w / s``);
         ``u_max``: the bound ``(m,)`` in normalised units; ``lo``, ``hi``: ``u_0``'s certified interval."""
         Hm = self.Hm
-        f = 2.0 * (L.T @ c)
-        ub = np.tile(np.asarray(u_max, dtype=float), self.H)
+        g = 2.0 * (L.T @ c)
+        ub = np.asarray(u_max, dtype=float)[self._rep]
         if self.lasso:
             w = self.w / s
-            f = np.concatenate((f + w, w - f))
-            bu, bl = np.concatenate((ub, ub)), np.zeros(2 * Hm)
+            nb = 2 * Hm + self._A.shape[0]
+            f, bu, bl = np.empty(2 * Hm), np.empty(nb), np.zeros(nb)
+            f[:Hm], f[Hm:] = g + w, w - g
+            bu[:Hm] = bu[Hm:2 * Hm] = ub
             if self.interval:
-                bu, bl = np.append(bu, hi), np.append(bl, lo)
+                bu[-1], bl[-1] = hi, lo
             eps = EPS_PROX
         else:
-            bu, bl = ub.copy(), -ub
+            f, bu, bl = g, ub.copy(), -ub
             if self.interval:
                 bu[0], bl[0] = min(bu[0], hi), max(bl[0], lo)
             eps = 0.0
@@ -120,9 +123,9 @@ class DenseLassoQP:
         # DAQP computes the primal from its dual: a bound it holds active is met up to rounding (measured 4e-13
         # without the split); the projection onto the bounds puts it on them, so the caller's checks see them exact
         if self.lasso:
-            U = np.clip(x[:Hm] - x[Hm:], -ub, ub)
+            U = np.minimum(np.maximum(x[:Hm] - x[Hm:], -ub), ub)
             if self.interval:
                 U[0] = min(max(U[0], lo), hi)
         else:
-            U = np.clip(x, bl, bu)
+            U = np.minimum(np.maximum(x, bl), bu)
         return "optimal", U, t

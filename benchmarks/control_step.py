@@ -333,7 +333,8 @@ BREAKDOWN = (("agents.agent", "LinkAgent", ("propose", "commit")),
              ("agents.rdlmpc", "RDLMPCController", ("step", "error_bounds", "_reuse", "_input", "margin")),
              ("agents.lmi", "AgentLMI", ("recheck",)),
              ("agents.certify", "InputCertifier", ("bound", "multipliers")),
-             ("agents.horizon_qp", "HorizonQP", ("solve",)),
+             ("agents.horizon_qp", "HorizonQP", ("solve", "_soc_cones", "_dense_solve")),
+             ("agents.denseqp", "DenseLassoQP", ("solve",)),
              ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
              ("agents.dkf", "DistributedKalmanFilter", ("update",)))
 
