@@ -27,6 +27,11 @@ map), computed in numpy each step from the fixed ``Phi, Gamma, Psi``, so one DPP
 (:func:`qp_problem`) serves every agent of the same shape. It is re-solved with Clarabel: from
 its compiled form (``backend="fast"``, :mod:`~rdlmpc.agents.compiled`) or through
 ``problem.solve`` (``backend="cvxpy"``).
+
+**Dense path** (``backend="fast"``, a separable Lasso weight, no certified input or its interval form):
+the same data go first to :mod:`~rdlmpc.agents.denseqp` (DAQP on the QP without its terminal cone); its
+answer is the QP's whenever its end state lies in the terminal set, which is checked here, else
+Clarabel solves the whole problem (:meth:`HorizonQP._dense_solve`).
 """
 
 from __future__ import annotations
@@ -50,6 +55,8 @@ if TYPE_CHECKING:
     import cvxpy as cp
 
 
+#: ``np.sum`` and ``np.max`` without their dispatch layer (the same reductions, the same values)
+_add, _max = np.add.reduce, np.maximum.reduce
 #: Room left in the ``soc`` form's right-hand side (normalised units, like the LMI's 1e-7), so that the
 #: exact check of (*) passes with the solver's tolerance (1e-8) to spare.
 CERT_SOC_MARGIN = 1e-7
@@ -231,8 +238,8 @@ class HorizonQP:
     terminal_penalty : float
         ``w_T``, the exact-penalty weight of the terminal-set slack (normalised units).
     backend : str
-        ``fast`` (the compiled problem, Clarabel called directly) or ``cvxpy``
-        (``problem.solve``); same formulation, same solver and settings.
+        ``fast`` (the dense path of :mod:`~rdlmpc.agents.denseqp` where the structure allows, else the
+        compiled problem, Clarabel called directly) or ``cvxpy`` (``problem.solve``, Clarabel); same formulation.
     cache : ProblemCache, optional
         Where the compiled problem is found or put (shared by agents of the same shape).
     """
@@ -265,6 +272,8 @@ class HorizonQP:
         self._factor_key: bytes | None = None
         self._factor: tuple[Array, Array] = (np.zeros(0), np.zeros(0))
         self._soc: list[tuple[Array, ...]] = []
+        self._ivl_key: bytes | None = None
+        self._ivl: tuple = ()
         self._cert = tuple((v.A, v.B, v.D) for v in certify)
         self._M, self._R_half = np.asarray(M, dtype=float), sqrtm_psd(R)
         # The certified-input cones are badly scaled near the origin (the certified set of u_0 can be a
@@ -333,6 +342,56 @@ class HorizonQP:
             out.append((T, c, max(np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN)), 1e-300)))
         with np.errstate(over="ignore"):  # r = 1e-300 (no room): inf entries, an empty set downstream
             return [(T / r, c / r) for T, c, r in out]
+
+    def _interval(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array,
+                  ball: tuple[Array, float] | None = None) -> tuple[float, float]:
+        """:func:`_interval_of` of :meth:`_soc_cones` (one input), each cone ``||T u + c|| <= r`` as its quadratic
+        ``A u^2 + 2 B u + C <= 0`` in closed form, all vertices at once, without forming ``T`` and ``c``: the
+        ``W^.5`` rows enter through ``V' D'P B`` and ``V' D'P (A x + ...)`` in the eigenbasis of ``D'PD - ag I``,
+        where ``W`` is diagonal. The same set (``tests/test_certify.py`` holds the ends to :meth:`_soc_cones`');
+        no room (``r^2 <= 0``) or a non-finite term: empty (``lo > hi``)."""
+        GB, GA, GD, lam0, Vt, yB, YA, R = self._interval_fixed(P, G)
+        gc, yc = GA @ x, YA @ x  # (L, n), (L, p)
+        lam = lam0 - ag
+        if ball is not None and self.p:
+            zc, beta = np.asarray(ball[0], dtype=float), float(ball[1])
+            s0 = s0 + ag * float(zc @ zc)
+            gc = gc + GD @ zc
+            yc = yc + lam * (Vt @ zc)
+        if self.p:
+            t = np.maximum(np.maximum(tau, lam[:, -1] * (1 + 1e-9) + 1e-300), 0.0)  # an admissible multiplier
+            d = t[:, None] - lam
+        else:
+            t, d = np.zeros(len(GB)), np.ones((len(GB), 0))
+        rr = s0 - t * beta - CERT_SOC_MARGIN
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            A = _add(GB * GB, axis=1) + R + _add(yB * yB / d, axis=1)
+            B = _add(GB * gc, axis=1) + _add(yB * yc / d, axis=1)
+            C = _add(gc * gc, axis=1) + _add(yc * yc / d, axis=1) - rr
+            disc = B * B - A * C
+            if not (np.isfinite(disc).all() and (rr > 0).all() and (disc >= 0).all()):
+                return np.inf, -np.inf
+            r = np.sqrt(disc)
+            return float(_max((-B - r) / A)), float(np.minimum.reduce((-B + r) / A))
+
+    def _interval_fixed(self, P: Array, G: Array) -> tuple:
+        """:meth:`_interval`'s terms of ``P`` alone, stacked over the vertices: ``G B`` (L, n), ``G A`` (L, n, n),
+        ``G D`` (L, n, p), the eigenvalues ``Lambda_0`` (L, p) and ``V'`` of ``D'PD``, ``V' D'P B`` (L, p),
+        ``V' D'P A`` (L, p, n) and ``||R^.5||^2``; kept for the last ``P`` (with ``lmi_reuse``, many steps)."""
+        key = P.tobytes()
+        if key != self._ivl_key:
+            rows = self._soc_fixed(P, G, 0.0)
+            L, n, p = len(rows), self.n, self.p
+            GB = np.array([r[0][:, 0] for r in rows])
+            GA = np.array([r[1] for r in rows])
+            GD = np.array([G @ D for _, _, D in self._cert]) if p else np.zeros((L, n, 0))
+            lam0 = np.array([r[2] for r in rows]).reshape(L, p)
+            Vt = np.array([r[3].T for r in rows]).reshape(L, p, p)
+            yB = np.array([r[3].T @ r[4][:, 0] for r in rows]).reshape(L, p) if p else np.zeros((L, 0))
+            YA = np.array([r[3].T @ r[5] for r in rows]).reshape(L, p, n) if p else np.zeros((L, 0, n))
+            R = float(self._R_half[:, 0] @ self._R_half[:, 0])
+            self._ivl_key, self._ivl = key, (GB, GA, GD, lam0, Vt, yB, YA, R)
+        return self._ivl
 
     def _soc_fixed(self, P: Array, G: Array, ag: float) -> list[tuple[Array, ...]]:
         """Per vertex ``(G B, G A, Lambda, V, D'P B, D'P A)`` with ``V Lambda V' = D'P D - ag I``. Everything but
@@ -457,8 +516,7 @@ class HorizonQP:
             Pn, G = self._cert_factor(np.asarray(P, dtype=float))  # G' G = P
             s0 = (1.0 - alpha * beta) * float(x0n @ Pn @ x0n) - float(x0n @ self._M @ x0n)
             if self.cert_form == "interval":
-                lo, hi = _interval_of(self._soc_cones(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau),
-                                                      ball))
+                lo, hi = self._interval(Pn, G, x0n, s0, alpha * gamma, beta / s**2, np.asarray(tau, dtype=float), ball)
                 if not lo <= hi:  # no certified input at these multipliers: the law is applied
                     return QPSolution(False, "infeasible", np.full((H, m), np.nan), np.full((H + 1, n), np.nan), 0.0)
                 values.update(cert_lo=lo, cert_hi=hi)

@@ -56,7 +56,8 @@ class RDLMPCParams:
         Smallest eigenvalue accepted for a block [-] (normalised units, order-one blocks).
     backend : str
         How the LMI and the QP are solved: ``fast`` (Clarabel called directly on the
-        canonicalised cvxpy data) or ``cvxpy`` (``problem.solve``). Same maths, same solver.
+        canonicalised cvxpy data; the QP by DAQP where its structure allows, agents/denseqp.py) or ``cvxpy``
+        (``problem.solve``, Clarabel). Same maths; the QP's answers differ within Clarabel's tolerance.
     lmi_reuse : bool
         Keep the last certified LMI solution while it still certifies at this step's data,
         instead of solving eq. 20 every step (module docstring, "Reuse"). False: the paper.

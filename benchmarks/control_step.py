@@ -147,6 +147,7 @@ def main() -> None:
                     "source tree against the installed one, alternated tick by tick in this process")
     ap.add_argument("--ab-n", type=int, nargs="*", default=[3, 16], help="chain lengths of --ab")
     ap.add_argument("--ab-duration", type=float, default=20.0, help="simulated seconds per N (--ab)")
+    ap.add_argument("--ab-presets", nargs="*", default=["fast"], choices=["fast", "paper"], help="presets of --ab")
     ap.add_argument("--solver-ab", action="store_true", help="only the QP solver, old (Clarabel) against new (the "
                     "dense path, DAQP), alternated tick by tick in this process, fast and paper presets, N of --ab-n")
     ap.add_argument("--breakdown", type=int, metavar="N", help="only where the fast preset's step goes, on N links "
@@ -279,27 +280,30 @@ def _alias_tree(tree: Path, root: Path, name: str) -> None:
 
 
 def ab(args: argparse.Namespace) -> None:
-    """Old (``--ab`` tree) vs new (installed) fast per-agent step in one process, the two loops alternating
-    tick by tick (old first on even ticks), so both see the same load; medians and p99 (wall and CPU)."""
+    """Old (``--ab`` tree) vs new (installed) per-agent step in one process, per preset of ``--ab-presets``, the
+    two loops alternating tick by tick (old first on even ticks), so both see the same load; medians and p99
+    (wall and CPU)."""
     with tempfile.TemporaryDirectory() as tmp:
         _alias_tree(Path(args.ab), Path(tmp), "rdlmpc_old")
         impl = {"old": _modules("rdlmpc_old"), "new": _modules("rdlmpc")}
         print(f"old: {impl['old']['file']}\nnew: {impl['new']['file']}")
-        print(f"{'N':>4s} {'variant':8s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} {'cpu p99':>8s} "
-              f"{'steps':>6s} {'certified':>9s}  cost")
-        for n in args.ab_n:
-            load0 = os.getloadavg()[0]
-            loops = {name: _Loop(mods, n, args.ab_duration) for name, mods in impl.items()}
-            for k in range(loops["old"].n_ticks):
-                for name in (("old", "new") if k % 2 == 0 else ("new", "old")):
-                    loops[name].tick(k)
-            for name, lp in loops.items():
-                w, c = stats(lp.wall), stats(lp.cpu)
-                print(f"{n:4d} {name:8s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
-                      f"{lp.certified:9d}  {float(lp.cost).hex()}")
-            o, nw = stats(loops["old"].cpu), stats(loops["new"].cpu)
-            print(f"{n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f} "
-                  f"(load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+        print(f"{'preset':7s} {'N':>4s} {'variant':8s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} "
+              f"{'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost")
+        for pr in args.ab_presets:
+            for n in args.ab_n:
+                load0 = os.getloadavg()[0]
+                loops = {name: _Loop(mods, n, args.ab_duration, pr) for name, mods in impl.items()}
+                for k in range(loops["old"].n_ticks):
+                    for name in (("old", "new") if k % 2 == 0 else ("new", "old")):
+                        loops[name].tick(k)
+                for name, lp in loops.items():
+                    w, c = stats(lp.wall), stats(lp.cpu)
+                    print(f"{pr:7s} {n:4d} {name:8s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
+                          f"{lp.certified:9d}  {float(lp.cost).hex()}")
+                o, nw = stats(loops["old"].cpu), stats(loops["new"].cpu)
+                rel = float(loops["new"].cost) / float(loops["old"].cost) - 1.0
+                print(f"{pr:7s} {n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost {rel:+.2e} "
+                      f"relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
 
 
 def solver_ab(args: argparse.Namespace) -> None:

@@ -268,3 +268,38 @@ def test_applied_input_satisfies_star_on_the_error_ball() -> None:
     for fallback in ({"confidence": 0.0}, {"certify_input": "sdp"}):
         params = RDLMPCParams(certify_ball="error", **fallback)
         assert not params.error_ball and _controller(params).step(obs).certificate.ball == "beta"
+
+
+def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
+    """``HorizonQP._interval`` (each cone's quadratic in closed form, all vertices at once) against
+    :func:`_interval_of` of the cones ``_soc_cones`` forms, on the chain's end and middle links, on the beta-ball
+    and on shifted balls: the same emptiness and the same ends to 1e-9 relative (the quadratic formula's
+    round-off on O(1) data, as above)."""
+    from rdlmpc.agents.horizon_qp import HorizonQP, _interval_of
+    from rdlmpc.plant.model import ChainSpec, discretise
+
+    chain = discretise(ChainSpec(), 0.1)
+    rng = np.random.default_rng(8)
+    seen = {True: 0, False: 0}
+    for i in (0, 1):
+        model = chain.nominal[i]
+        qp = HorizonQP(model, np.eye(2), np.eye(1), 0.01 * np.eye(1), np.array([4.0]), 1, backend="cvxpy",
+                       certify=chain.vertices[i], cert_form="soc")
+        p = model.D.shape[1]
+        for _ in range(60):
+            G0 = rng.normal(size=(2, 2))
+            P = G0 @ G0.T + 0.5 * np.eye(2)
+            Pn, G = qp._cert_factor(P)
+            x = rng.normal(size=2)
+            x /= np.linalg.norm(x)
+            ag, beta = 10.0 ** rng.uniform(-3, 0), 10.0 ** rng.uniform(-3, 0)
+            s0 = float(x @ Pn @ x) * rng.uniform(0.5, 2.0)
+            tau = rng.uniform(0.0, 5.0, size=len(chain.vertices[i]))
+            ball = None if rng.uniform() < 0.5 else (rng.normal(size=p) * 0.1, 10.0 ** rng.uniform(-4, -1))
+            lo, hi = qp._interval(Pn, G, x, s0, ag, beta, tau, ball)
+            rlo, rhi = _interval_of(qp._soc_cones(Pn, G, x, s0, ag, beta, tau, ball))
+            assert (lo <= hi) == (rlo <= rhi)
+            seen[bool(lo <= hi)] += 1
+            if lo <= hi:
+                assert lo == pytest.approx(rlo, rel=1e-9, abs=1e-12) and hi == pytest.approx(rhi, rel=1e-9, abs=1e-12)
+    assert min(seen.values()) >= 10  # both outcomes met
