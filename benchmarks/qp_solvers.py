@@ -143,9 +143,12 @@ def main() -> None:
     ap.add_argument("--presets", nargs="*", default=["fast", "paper"])
     ap.add_argument("--n", type=int, default=3, help="links")
     ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds per preset")
+    ap.add_argument("--only", nargs="*", choices=list(CANDIDATES), help="these candidates alone (default: all "
+                    "installed; one alone is timed without the others' cache traffic in between)")
     args = ap.parse_args()
-    names = [k for k, (_, mod) in CANDIDATES.items() if mod is None or importlib.util.find_spec(mod)]
-    print(f"candidates: {names} (absent: {[k for k in CANDIDATES if k not in names]})")
+    names = [k for k, (_, mod) in CANDIDATES.items() if (mod is None or importlib.util.find_spec(mod))
+             and (not args.only or k in args.only or k == "clarabel")]
+    print(f"candidates: {names} (not run: {[k for k in CANDIDATES if k not in names]})")
     for preset in args.presets:
         qps = capture(preset, args.n, args.duration)
         times = {k: [] for k in names}
