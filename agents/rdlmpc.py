@@ -63,14 +63,24 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..plant.system import AgentModel, Array
-from .base import (STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, ControlDecision, LocalObservation,
-                   predict_neighbours, saturate)
-from .certify import InputCertifier
 from . import lapack
+from .base import (
+    STATUS_FALLBACK,
+    STATUS_NONE,
+    STATUS_OPTIMAL,
+    STATUS_REUSED,
+    ControlDecision,
+    LMICertificate,
+    LocalObservation,
+    predict_neighbours,
+    saturate,
+)
+from .certify import InputCertifier
 from .compiled import ProblemCache
 from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
-from .lmi import AgentLMI, LMISolution, sqrtm_psd, young_theta
+from .lapack import sqrtm_psd
+from .lmi import AgentLMI, LMISolution, young_theta
 from .modelerror import chi2_quantile, combined_shape, radius
 from .modelerror import sqrtm_psd as shape_root
 from .rdlmpc_params import RDLMPCParams

@@ -51,8 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rdlmpc.agents.compiled import ProblemCache
 from rdlmpc.agents.build import central_agent, link_agent
+from rdlmpc.agents.compiled import ProblemCache
 from rdlmpc.agents.methods import Method, MethodParams
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.plant.plant import SystemPlant
@@ -337,7 +337,7 @@ BREAKDOWN = (("agents.agent", "LinkAgent", ("propose", "commit")),
              ("agents.rdlmpc", "RDLMPCController", ("step", "error_bounds", "_reuse", "_input", "margin")),
              ("agents.lmi", "AgentLMI", ("recheck",)),
              ("agents.certify", "InputCertifier", ("bound", "multipliers")),
-             ("agents.horizon_qp", "HorizonQP", ("solve", "_soc_cones", "_dense_solve")),
+             ("agents.horizon_qp", "HorizonQP", ("solve", "_interval", "_dense_solve")),
              ("agents.denseqp", "DenseLassoQP", ("solve",)),
              ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
              ("agents.dkf", "DistributedKalmanFilter", ("update",)))

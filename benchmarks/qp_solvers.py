@@ -35,7 +35,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from control_step import WARM_TICKS, _Loop, _modules  # noqa: E402
 
-from rdlmpc.agents import horizon_qp as hq  # noqa: E402
 from rdlmpc.agents.denseqp import DenseLassoQP  # noqa: E402
 
 
@@ -80,7 +79,8 @@ def s_clarabel(qp, v):
 def s_daqp(qp, v, dense: dict = {}):  # noqa: B006  (one DenseLassoQP per agent, as HorizonQP keeps it)
     d = dense.get(id(qp))
     if d is None:
-        d = dense[id(qp)] = DenseLassoQP(qp.H, qp.m, np.abs(np.diag(np.atleast_2d(qp._S_value))), interval="cert_lo" in v)
+        weights = np.abs(np.diag(np.atleast_2d(qp._S_value)))
+        d = dense[id(qp)] = DenseLassoQP(qp.H, qp.m, weights, interval="cert_lo" in v)
     lw = float(np.abs(v["lasso_weight"]).max())
     s = float(np.abs(qp._S_value).max()) / lw if lw else 1.0  # the scale: lasso_weight is S / s
     status, U, _ = d.solve(v["cost_factor"], v["cost_offset"], s, v["u_max"], v.get("cert_lo", -np.inf),

@@ -31,13 +31,25 @@ from collections import Counter, deque
 from typing import Any
 
 import zenoh
+from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from ..protocol.config import RunConfig
 from ..protocol.keys import all_keys
-from ..protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, decode_checked, lockstep_time, log_json, view_json, view_topic
+from ..protocol.mcapview import (
+    LOG_SCHEMA,
+    LOG_SCHEMA_NAME,
+    LOG_TOPIC,
+    UNITS_KEY,
+    decode_checked,
+    lockstep_time,
+    log_json,
+    view_json,
+    view_topic,
+    view_units,
+)
 from ..protocol.messages import Message, NodeLog, RunEvent
 from ..protocol.security import client_extra, credentials_from_env
-from .supervisor import shutdown_signals
+from ..protocol.signals import shutdown_signals
 from ..protocol.zenohcfg import client_config
 
 log = logging.getLogger("rdlmpc")
@@ -51,15 +63,16 @@ LISTENING = "live view on ws://"
 
 
 def _schema(foxglove: Any, name: str, schema: dict) -> Any:
-    return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+    return foxglove.Schema(name=name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(schema).encode())
 
 
 class LiveView:
     """The Foxglove channels of one run, created on first use, as the recorder's view channels are."""
 
     def __init__(self, foxglove: Any, run: str, n_links: int, sim_clock: tuple[int, float] | None,
-                 context: Any = None) -> None:
+                 context: Any = None, units: dict[str, str] | None = None) -> None:
         self._fg, self._context = foxglove, context  # context: the SDK's (None: its global one)
+        self._units = units or {}  # topic -> its arrays' units (view_units), as the recording's channels have them
         self._run, self._n_links, self._sim_clock = run, n_links, sim_clock
         self._sim_now: int | None = None
         self._channels: dict[str, Any] = {}
@@ -68,10 +81,17 @@ class LiveView:
     def _channel(self, topic: str, schema_name: str, schema: dict, of: str) -> Any:
         ch = self._channels.get(topic)
         if ch is None:
-            ch = self._channels[topic] = self._fg.Channel(topic, schema=_schema(self._fg, schema_name, schema),
-                                                          message_encoding="json", metadata={"view_of": of},
-                                                          context=self._context)
+            ch = self._channels[topic] = self._fg.Channel(
+                topic,
+                schema=_schema(self._fg, schema_name, schema),
+                message_encoding=MessageEncoding.JSON,
+                metadata={"view_of": of, **self._unit_entry(topic)},
+                context=self._context,
+            )
         return ch
+
+    def _unit_entry(self, topic: str) -> dict[str, str]:
+        return {UNITS_KEY: self._units[topic]} if topic in self._units else {}
 
     def publish(self, key: str, payload: bytes, received_ns: int) -> None:
         try:
@@ -87,7 +107,7 @@ class LiveView:
         cls = type(msg)
         self._channel(view_topic(key), cls.SCHEMA + ".json", cls.json_schema(view=True), key).log(view, log_time=t)
         if isinstance(msg, (RunEvent, NodeLog)):
-            self._channel(LOG_TOPIC, "foxglove.Log", LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
+            self._channel(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
         self.counts["served"] += 1
 
 
@@ -105,7 +125,7 @@ def run_live(cfg: RunConfig, run: str, connect: list[str], *, host: str, port: i
     wake = threading.Event()
     dropped = [0]
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
-    view = LiveView(foxglove, run, cfg.n_agents, sim_clock)
+    view = LiveView(foxglove, run, cfg.n_agents, sim_clock, units=view_units(cfg.system_spec))
 
     def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible (as the recorder's)
         if len(inbox) == QUEUE_LIMIT:

@@ -1,13 +1,12 @@
 """``rdlmpc replay --plot``: the figures of a recording (per agent, and an all-agents overview),
-drawn from :func:`rdlmpc.launch.replay.load`'s arrays.
+drawn from :func:`rdlmpc.launch.recording.load`'s arrays.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .replay import Recording, load
-
+from .recording import Recording, load
 
 #: Above this many agents the overview's heat map has no per-agent tick labels (they would overlap).
 HEATMAP_TICK_LIMIT = 24
@@ -46,7 +45,7 @@ def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[s
                 if np.isfinite(rec.x_hat[:, sx][:, h]).any():
                     ax[h].plot(tk, rec.x_hat[:, sx][:, h], color="k", **fs.ESTIMATE_STYLE,
                                label="estimate x(k|k-1)")
-                ax[h].set_ylabel(fs.label(name, f"$x_{{{i + 1},{h + 1}}}$"))
+                ax[h].set_ylabel(fs.label(name, a.state_units[h], f"$x_{{{i + 1},{h + 1}}}$"))
             _input_and_uncertainty(fs, ax[a.n_x], ax[a.n_x + 1], rec, i)
             if has_cert:
                 ac = ax[-1]
@@ -70,13 +69,13 @@ def _input_and_uncertainty(fs, au, aw, rec: Recording, i: int) -> None:
     a, su, sw = system.agents[i], system.input_slices[i], system.weight_slices[i]
     tk = rec.t[:-1]
     for h, name in enumerate(a.input_names):
-        au.step(tk, rec.u[:, su][:, h], where="post", label=f"{name} $u_{{{i + 1},{h + 1}}}$")
+        au.step(tk, rec.u[:, su][:, h], where="post",
+                label=f"{name} $u_{{{i + 1},{h + 1}}}$ [{fs.unit_text(a.input_units[h])}]")
     umax = rec.u_max[su]
     for h, b in enumerate(np.unique(umax)):
         au.axhline(b, **fs.BOUND_STYLE, label="$\\pm u_{max}$" if h == 0 else None)
         au.axhline(-b, **fs.BOUND_STYLE)
-    units = {fs.unit_of(nm) for nm in a.input_names}
-    au.set_ylabel(f"input [{units.pop() if len(units) == 1 else 'see legend'}]")
+    au.set_ylabel(f"input [{fs.common_unit(a.input_units)}]")
     w = rec.weights[:, sw]
     if w.shape[1] == 2:
         aw.step(tk, w[:, 1] - w[:, 0], where="post", color="tab:purple", label="$\\alpha_i(t)$ (true)")
@@ -97,8 +96,14 @@ def _overview(plt, fs, rec: Recording):
     n = 3 + central
     fig, ax = plt.subplots(n, 1, figsize=(8, 2.2 * n + 1.2), sharex=True,
                            gridspec_kw={"height_ratios": [max(2.0, system.n_agents / 8)] + [1] * (n - 1)})
-    im = ax[0].imshow(norms, aspect="auto", origin="lower", interpolation="nearest", cmap="viridis",
-                      extent=(rec.t[0] - Ts / 2, rec.t[-1] + Ts / 2, -0.5, system.n_agents - 0.5))  # cells centred on ticks
+    im = ax[0].imshow(
+        norms,
+        aspect="auto",
+        origin="lower",
+        interpolation="nearest",
+        cmap="viridis",
+        extent=(rec.t[0] - Ts / 2, rec.t[-1] + Ts / 2, -0.5, system.n_agents - 0.5),
+    )  # cells centred on ticks
     cb = fig.colorbar(im, ax=ax[0], pad=0.01)
     cb.set_label("$\\|x_i(t)\\|$ [state units]")
     ax[0].set_ylabel("agent")

@@ -30,15 +30,28 @@ import time
 
 import numpy as np
 
-from ..protocol.transport import NodeTransport, PeerChange, limits_for
-from ..protocol.zenohcfg import LivelinessWatcher
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key, link_wildcard
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
+from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
-from .policy import (FRESH, HELD, LATE, ON_TIME, PLANNED, SCHEDULED, SOURCES, ZEROED, LinkInputs, Sent, decides_at,
-                     last_decision, next_input)
+from .policy import (
+    FRESH,
+    HELD,
+    LATE,
+    ON_TIME,
+    PLANNED,
+    SCHEDULED,
+    SOURCES,
+    ZEROED,
+    LinkInputs,
+    Sent,
+    decides_at,
+    last_decision,
+    next_input,
+)
 
 log = logging.getLogger("rdlmpc")
 
@@ -64,9 +77,12 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         # Inputs of earlier ticks are let through too, while a plan could still reach this tick: one
         # that missed its deadline is still the freshest input of its link (see _collect).
         window = late_window(cfg)
-        tr.subscribe(link_wildcard(run, "control"), Control,
-                     lambda k: "stale_tick" if k < current["k"] - window else ("future_tick" if k > current["k"] else None),
-                     dims=system_dims(system))
+        tr.subscribe(
+            link_wildcard(run, "control"),
+            Control,
+            lambda k: "stale_tick" if k < current["k"] - window else ("future_tick" if k > current["k"] else None),
+            dims=system_dims(system),
+        )
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
         ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))))

@@ -20,13 +20,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .validate import Array, ConfigError, as_covariance
+from .validate import Array, ConfigError, as_covariance, check_keys, integer
 
 if TYPE_CHECKING:  # annotations only: the system module imports this one
     from .system import Agent, System
 
 UNCERTAINTY_KINDS = ("constant", "random", "sinusoid", "switching")
-ALPHA_KINDS = UNCERTAINTY_KINDS  # the name before the general systems
 #: Tolerance of "the weights sum to one".
 WEIGHT_SUM_TOL = 1e-9
 #: Salt of the per-agent streams (agents with their own signal, or with more than two vertices),
@@ -89,12 +88,11 @@ class UncertaintySpec:
             if abs(float(w.sum()) - 1.0) > WEIGHT_SUM_TOL:
                 raise ConfigError(f"uncertainty.weights: must sum to 1, got {float(w.sum()):.12g}")
             object.__setattr__(self, "weights", tuple(float(v) for v in w))
-        if self.vertex is not None and (not isinstance(self.vertex, int) or isinstance(self.vertex, bool)):
-            raise ConfigError(f"uncertainty.vertex: expected an integer vertex index, got {self.vertex!r}")
+        if self.vertex is not None:
+            integer("uncertainty.vertex", self.vertex, note="a vertex index")
         if self.vertex is not None and self.weights is not None:
             raise ConfigError("uncertainty.vertex: give weights or a vertex, not both")
-        if not isinstance(self.hold, int) or isinstance(self.hold, bool) or self.hold < 1:
-            raise ConfigError(f"uncertainty.hold: expected an integer >= 1, got {self.hold!r}")
+        integer("uncertainty.hold", self.hold, 1)
         if not self.period > 0:
             raise ConfigError(f"uncertainty.period: must be > 0 s, got {self.period}")
         if not 0.0 <= self.amplitude <= 1.0:
@@ -102,13 +100,7 @@ class UncertaintySpec:
 
     @classmethod
     def from_table(cls, where: str, table: Any) -> "UncertaintySpec":
-        if not isinstance(table, dict):
-            raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
-        known = ("kind", "value", "weights", "vertex", "hold", "period", "amplitude")
-        unknown = sorted(set(table) - set(known))
-        if unknown:
-            raise ConfigError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(known)})")
-        kw = dict(table)
+        kw = dict(check_keys(where, table, ("kind", "value", "weights", "vertex", "hold", "period", "amplitude")))
         if "weights" in kw:
             if not isinstance(kw["weights"], list):
                 raise ConfigError(f"{where}.weights: expected a list of numbers")
@@ -172,9 +164,6 @@ class UncertaintySpec:
             return weights_from_alpha(self.amplitude * np.sin(theta))
         shift = 2.0 * np.pi * np.arange(L) / L
         return (1.0 - self.amplitude * np.sin(theta[:, None] - shift[None, :])) / L
-
-
-AlphaSignal = UncertaintySpec  # the name before the general systems; same class
 
 
 @dataclass(frozen=True)
@@ -299,5 +288,5 @@ def _sqrt_psd(S: Array) -> Array:
     return vec * np.sqrt(np.clip(lam, 0.0, None))
 
 
-__all__ = ["ALPHA_KINDS", "AlphaSignal", "Disturbances", "NoiseSpec", "UNCERTAINTY_KINDS", "UncertaintySpec",
+__all__ = ["Disturbances", "NoiseSpec", "UNCERTAINTY_KINDS", "UncertaintySpec",
            "check_uncertainty", "noise_of", "realise", "weights_from_alpha"]

@@ -50,8 +50,8 @@ The kept payloads may take :data:`VIEW_BUDGET` bytes; past it the recorder keeps
 none: views of a prefix would look complete) and the file closes with its raw records only,
 ``made = none`` and a one-line warning. A file cut by SIGKILL has no views either. Both get
 theirs from ``rdlmpc views FILE`` (:func:`write_views`: a complete copy, every raw record with
-its views). ``views="live"`` makes each view as its raw record is written (the recorder before
-issue 15; ``rdlmpc views`` uses it); the live view (``rdlmpc run --live``) is a process of its own
+its views). ``views="live"`` makes each view as its raw record is written (``rdlmpc views`` uses
+it); the live view (``rdlmpc run --live``) is a process of its own
 and needs neither.
 
 Times
@@ -86,15 +86,25 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
-from .mcapread import RunLog, raw_records, read_run, recorded_count
-from .mcapview import (LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, decode_checked, foxglove_level, lockstep_time,
-                       log_json, sim_time, tick_time, view_json, view_topic)
+from .mcapread import raw_records
+from .mcapview import (
+    LOG_SCHEMA,
+    LOG_SCHEMA_NAME,
+    LOG_TOPIC,
+    REJECTED_TOPIC,
+    UNITS_KEY,
+    decode_checked,
+    lockstep_time,
+    log_json,
+    recorded_view_units,
+    tick_time,
+    view_json,
+    view_topic,
+)
 from .messages import Message, NodeLog, ProtocolError, RunEvent
 from .wire import wire_tick
 
-__all__ = ["McapRecorder", "RunLog", "read_run", "recorded_count", "view_topic", "REJECTED_TOPIC", "LOG_TOPIC", "LOG_SCHEMA",
-           "decode_checked", "view_json", "log_json", "foxglove_level", "sim_time", "lockstep_time", "write_views",
-           "raw_records", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
+__all__ = ["McapRecorder", "write_views", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
 
 log = logging.getLogger("rdlmpc")
 
@@ -142,7 +152,7 @@ VIEW_BUDGET = 512 * 1024 * 1024
 _KEPT_OVERHEAD = 200
 #: A payload larger than this is rejected at receipt, unread (recorded raw on the invalid channel and
 #: noted) [bytes]: far above the largest message of any run this machine can hold (a central
-#: certificate of N = 64: ~0.3 MiB), far below what would strain the recorder's memory.
+#: certificate of N = 64, a fraction of a megabyte), far below what would strain the recorder's memory.
 MAX_PAYLOAD = 16 * 1024 * 1024
 #: The command that makes a recording's views afterwards (a file cut by SIGKILL, over the budget).
 VIEWS_COMMAND = "rdlmpc views"
@@ -178,7 +188,7 @@ class McapRecorder:
     views : {"close", "live"}
         When the JSON views (and ``/log``, and the strict decode's ``/rejected`` notes) are made:
         ``close``, from the raw records kept in memory, by :meth:`close` (module notes: Views);
-        ``live``, with each raw record (the recorder before issue 15; ``rdlmpc views`` uses it).
+        ``live``, with each raw record (``rdlmpc views`` uses it).
     view_budget : int or None
         With ``views="close"``: the memory the kept records may take [bytes]; None: no limit.
 
@@ -249,6 +259,7 @@ class McapRecorder:
         self._closed = False
         for name, data in checked.items():
             self._writer.add_metadata(name, data)
+        self._units = recorded_view_units(checked)  # each view channel's units, from the recorded config
         self._last_flush = time.monotonic()
         self.flush()
 
@@ -288,10 +299,12 @@ class McapRecorder:
         elif kind == "view":
             assert cls is not None
             cid = self._writer.register_channel(
-                topic, MessageEncoding.JSON, self._schema_ids(cls)[1], {"view_of": of}
+                topic, MessageEncoding.JSON, self._schema_ids(cls)[1],
+                {"view_of": of, **({UNITS_KEY: self._units[topic]} if topic in self._units else {})}
             )
         elif kind == "log":
-            schema = self._writer.register_schema("foxglove.Log", SchemaEncoding.JSONSchema, json.dumps(LOG_SCHEMA).encode())
+            schema = self._writer.register_schema(LOG_SCHEMA_NAME, SchemaEncoding.JSONSchema,
+                                                  json.dumps(LOG_SCHEMA).encode())
             cid = self._writer.register_channel(topic, MessageEncoding.JSON, schema, {})
         elif kind == "invalid":
             cid = self._writer.register_channel(topic, MessageEncoding.MessagePack, 0, {"valid": "false"})

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
@@ -15,9 +14,9 @@ from rdlmpc.agents.lmi import AgentLMI, LMISolution
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.model import ChainSpec, discretise
-from rdlmpc.plant.uncertainty import AlphaSignal
+from rdlmpc.plant.plant import Scenario
+from rdlmpc.plant.uncertainty import UncertaintySpec
 
 TS = 0.1
 UMAX = np.array([4.0])
@@ -128,7 +127,7 @@ def test_vertex_switching_respects_bound(monkeypatch, method) -> None:
         return saturate(u, u_max)
 
     monkeypatch.setattr(rd_mod if method == "rd-lmpc" else cmpc_mod, "saturate", spy)
-    sc = Scenario(uncertainty=AlphaSignal(kind="switching", hold=1), duration=5.0, seed=3)
+    sc = Scenario(uncertainty=UncertaintySpec(kind="switching", hold=1), duration=5.0, seed=3)
     tr = simulate(sc, method)
     alpha = tr.weights[:, 1::2] - tr.weights[:, 0::2]  # two vertices per link: ((1-alpha)/2, (1+alpha)/2)
     assert set(np.unique(alpha)) == {-1.0, 1.0}
@@ -175,7 +174,8 @@ def test_horizon_qp_scaling_exact(terminal) -> None:
     x, z, P, Q = terminal
     S = 0.01 * np.eye(1)
     a = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), S, UMAX, 20).solve(x, z, P, Q)
-    b = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 1e-4 * S, 1e-4 * UMAX, 20).solve(1e-4 * x, 1e-4 * z, P, 1e-8 * Q)
+    b = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 1e-4 * S, 1e-4 * UMAX, 20).solve(1e-4 * x, 1e-4 * z, P,
+                                                                                          1e-8 * Q)
     assert a.ok and b.ok
     np.testing.assert_allclose(b.u, 1e-4 * a.u, rtol=1e-6, atol=1e-6 * 1e-4 * np.abs(a.u).max())
     np.testing.assert_allclose(b.x, 1e-4 * a.x, rtol=1e-6, atol=1e-6 * 1e-4 * np.abs(a.x).max())

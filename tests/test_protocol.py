@@ -186,7 +186,8 @@ def test_construction_copies_and_freezes():
     with pytest.raises(AttributeError):
         m.k = 3  # type: ignore[misc]
     # numpy scalars are accepted and normalised to Python types
-    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0, plan=np.zeros((0, 1)))
+    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0,
+                 plan=np.zeros((0, 1)))
     assert type(m2.k) is int and type(m2.link) is int
     assert Control.decode(m2.encode()) == m2
 
@@ -294,7 +295,8 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
     # NaN alpha and beta travel only with status 'none' (eq. 20 had no solution), as gamma, Q, F, K do
     ("cert-alpha-nan", CERT, setf("alpha", NAN), "Certificate.alpha: NaN allowed only when status is 'none'"),
     ("cert-beta-nan", CERT, setf("beta", NAN), "Certificate.beta: NaN allowed only when status is 'none'"),
-    ("cert-alpha-inf", CERT_NONE, setf("alpha", float("inf")), "Certificate.alpha: expected a finite value or NaN, got inf"),
+    ("cert-alpha-inf", CERT_NONE, setf("alpha", float("inf")), "Certificate.alpha: expected a finite value or NaN, "
+                                                               "got inf"),
     ("cert-F", CERT, setf("F", [[1.0, 2.0, 3.0]]), "Certificate.F: expected shape (m, 2), got (1, 3)"),
     ("cert-K", CERT, setf("K", [[1.0], [2.0]]), "Certificate.K: expected shape (1, p), got (2, 1)"),
     ("cert-names", CERT, setf("lmi_names", ["a"]), "Certificate.lmi_names: expected 3 items, got 1"),
@@ -462,8 +464,9 @@ def test_check_dims_accepts_the_right_sizes():
                             v_noise=np.zeros(3), t=0.0), "PlantTruth.weights: expected W = 3 for this system, got 2"),
         (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5),
                             v_noise=np.zeros(2), t=0.0), "PlantTruth.v_noise: expected Y = 3 for this system, got 2"),
-        (lambda: PlantStats(run=RUN, k=0, u_applied=np.zeros(2), held=[], zeroed=[], planned=(), deadline_misses_total=0,
-                            tick_wall=0.0, stage_cost=0.0), "PlantStats.u_applied: expected U = 3 for this system, got 2"),
+        (lambda: PlantStats(run=RUN, k=0, u_applied=np.zeros(2), held=[], zeroed=[], planned=(),
+                            deadline_misses_total=0, tick_wall=0.0, stage_cost=0.0),
+         "PlantStats.u_applied: expected U = 3 for this system, got 2"),
     ],
     ids=["est-n", "est-n-plan", "est-ny", "meas-ny", "ctrl-m", "cert-p", "cert-central", "truth-X", "truth-W",
          "truth-Y", "stats-U"],
@@ -623,9 +626,9 @@ def test_json_schema_nan_fields_are_nullable_in_view_only():
     assert pv["x_prior"]["items"]["type"] == "number"
     # symbolic sizes (n_x of the sending agent) carry no fixed length; a fixed one does
     assert "minItems" not in p["sigma"] and p["sigma"]["description"].endswith("shape (n, n)")
-    from rdlmpc.protocol.messages import _Array
+    from rdlmpc.protocol.fields import ArraySpec
 
-    fixed = _Array((2, 2)).schema(False)
+    fixed = ArraySpec((2, 2)).schema(False)
     assert fixed["minItems"] == fixed["maxItems"] == 2
     assert fixed["items"]["minItems"] == fixed["items"]["maxItems"] == 2
 
@@ -679,7 +682,7 @@ class _SubArray(np.ndarray):
 
 
 def _json_ref(a: np.ndarray) -> Any:
-    """_Array.to_json before its fast path."""
+    """ArraySpec.to_json before its fast path."""
     if a.size and not np.isfinite(a).all():
         obj = a.astype(object)
         obj[~np.isfinite(a)] = None
@@ -773,15 +776,15 @@ def _all_specs() -> list[Any]:
 
 @pytest.mark.parametrize("spec", _all_specs(), ids=repr)
 def test_fast_coerce_matches_exact(spec):
-    from rdlmpc.protocol.messages import _Array, _List, _Str
+    from rdlmpc.protocol.fields import ArraySpec, ListSpec, StrSpec
 
     rng = np.random.default_rng(len(repr(spec)))
     for _ in range(1500):
-        if isinstance(spec, _Array):
+        if isinstance(spec, ArraySpec):
             value = _random_array_value(rng, spec)
-        elif isinstance(spec, _List) and rng.random() < 0.8:
+        elif isinstance(spec, ListSpec) and rng.random() < 0.8:
             value = [_random_scalar(rng) if rng.random() < 0.2 else
-                     (f"n{rng.integers(3)}" if isinstance(spec.item, _Str)
+                     (f"n{rng.integers(3)}" if isinstance(spec.item, StrSpec)
                       else int(rng.integers(-2, 4)))
                      for _ in range(int(rng.integers(0, 4)))]
             value = tuple(value) if rng.random() < 0.2 else value

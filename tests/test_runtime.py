@@ -18,16 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
-from rdlmpc.launch.replay import format_summary, summarise
-import zenoh
-
-from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 from rdlmpc.agents.reference import simulate
+from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import PlantTruth, ProtocolError
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference  # noqa: E402
@@ -65,9 +64,10 @@ def check_model_metadata(out: Path, model: dict[str, str], s) -> None:
     recording loads as a Trajectory equal to the reference loop.
     """
     from rdlmpc.agents.reference import simulate
-    from rdlmpc.launch.replay import load_trajectory, recheck, vertices_of, whole_vertices_of
+    from rdlmpc.launch.recording import load_trajectory
+    from rdlmpc.launch.replay import recheck, vertices_of, whole_vertices_of
     from rdlmpc.plant.system import System, discretise
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Certificate
 
     cfg = s.config
@@ -108,7 +108,7 @@ def check_applied_inputs(out: Path, s) -> None:
     Seed 4 for 3 s: every input certified (measured 600/600 over 20 s); the true state inside on at
     least 90 % (measured 99.8 % over 20 s; more than 9 misses of 90 at a 1 % rate has probability 1e-7)."""
     from rdlmpc.launch.replay import vertices_of
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Certificate, Control, PlantTruth
 
     log = read_run(str(out))
@@ -134,7 +134,8 @@ def check_applied_inputs(out: Path, s) -> None:
         xt = xs[c.k]
         xi = xt[system.state_slices[c.link]]
         inside += float(xi @ np.linalg.solve(np.array(c.Q), xi)) <= 1.0 + 1e-9
-        held += sum(float(xt[system.state_slices[j]] @ xt[system.state_slices[j]]) for j in verts[0].neighbours) <= c.beta
+        z2 = sum(float(xt[system.state_slices[j]] @ xt[system.state_slices[j]]) for j in verts[0].neighbours)
+        held += z2 <= c.beta
     assert s.inputs_applied == s.inputs_certified == len(certs)
     assert s.inside == inside and s.inside_total == len(certs) and inside >= 0.9 * len(certs)
     assert s.bound_held == held and s.bound_total == len(certs)
@@ -201,8 +202,9 @@ def test_cooperative_iterations_over_zenoh_equal_the_reference(tmp_path: Path) -
     terminal weight), none missed, and the processes reproduce the reference loop's iterations (bound 1e-9,
     the issue's; in practice 0: the same float64 operations on bit-identical inputs)."""
     from _fault_helpers import stopped_counters
+
     from rdlmpc.protocol.configref import to_toml
-    from rdlmpc.protocol.mcaplog import read_run
+    from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import Plan
 
     cfg_path = tmp_path / "iterations.toml"
