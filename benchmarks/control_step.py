@@ -279,57 +279,51 @@ def _alias_tree(tree: Path, root: Path, name: str) -> None:
     sys.path.insert(0, str(root))
 
 
+AB_HEADER = (f"{'preset':7s} {'N':>4s} {'variant':9s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} "
+             f"{'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost")
+
+
+def _alternate(preset_name: str, n: int, loops: dict[str, _Loop]) -> None:
+    """Step two loops (old first, new second in ``loops``) alternately tick by tick, which goes first alternating,
+    so both see the same load; print each one's wall and CPU medians and p99, certified inputs and cost (hex),
+    and new against old."""
+    load0 = os.getloadavg()[0]
+    (old, lo), (new, ln) = loops.items()
+    for k in range(lo.n_ticks):
+        for lp in ((lo, ln) if k % 2 == 0 else (ln, lo)):
+            lp.tick(k)
+    for label, lp in loops.items():
+        w, c = stats(lp.wall), stats(lp.cpu)
+        print(f"{preset_name:7s} {n:4d} {label:9s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
+              f"{lp.certified:9d}  {float(lp.cost).hex()}")
+    o, nw = stats(lo.cpu), stats(ln.cpu)
+    rel = float(ln.cost) / float(lo.cost) - 1.0
+    print(f"{preset_name:7s} {n:4d} {new}/{old} CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost "
+          f"{rel:+.2e} relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+
+
 def ab(args: argparse.Namespace) -> None:
-    """Old (``--ab`` tree) vs new (installed) per-agent step in one process, per preset of ``--ab-presets``, the
-    two loops alternating tick by tick (old first on even ticks), so both see the same load; medians and p99
-    (wall and CPU)."""
+    """Old (``--ab`` tree) vs new (installed) per-agent step in one process, per preset of ``--ab-presets``
+    (:func:`_alternate`)."""
     with tempfile.TemporaryDirectory() as tmp:
         _alias_tree(Path(args.ab), Path(tmp), "rdlmpc_old")
         impl = {"old": _modules("rdlmpc_old"), "new": _modules("rdlmpc")}
-        print(f"old: {impl['old']['file']}\nnew: {impl['new']['file']}")
-        print(f"{'preset':7s} {'N':>4s} {'variant':8s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} "
-              f"{'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost")
+        print(f"old: {impl['old']['file']}\nnew: {impl['new']['file']}\n{AB_HEADER}")
         for pr in args.ab_presets:
             for n in args.ab_n:
-                load0 = os.getloadavg()[0]
-                loops = {name: _Loop(mods, n, args.ab_duration, pr) for name, mods in impl.items()}
-                for k in range(loops["old"].n_ticks):
-                    for name in (("old", "new") if k % 2 == 0 else ("new", "old")):
-                        loops[name].tick(k)
-                for name, lp in loops.items():
-                    w, c = stats(lp.wall), stats(lp.cpu)
-                    print(f"{pr:7s} {n:4d} {name:8s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
-                          f"{lp.certified:9d}  {float(lp.cost).hex()}")
-                o, nw = stats(loops["old"].cpu), stats(loops["new"].cpu)
-                rel = float(loops["new"].cost) / float(loops["old"].cost) - 1.0
-                print(f"{pr:7s} {n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost {rel:+.2e} "
-                      f"relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+                _alternate(pr, n, {name: _Loop(mods, n, args.ab_duration, pr) for name, mods in impl.items()})
 
 
 def solver_ab(args: argparse.Namespace) -> None:
     """``--solver-ab``: per preset (``fast``, ``paper``) and N, two closed loops of the installed ``rdlmpc`` that
     differ only in the QP solver (Clarabel on the cone program; the dense path, :mod:`rdlmpc.agents.denseqp`),
-    stepped alternately tick by tick (which goes first alternates), so both see the same load. Per agent step
-    (``decide``): wall and thread CPU medians and p99, certified inputs, cost (hex) and its relative change."""
+    alternated (:func:`_alternate`)."""
     mods = _modules("rdlmpc")
-    print(f"{mods['file']}\n{'preset':7s} {'N':>4s} {'QP solver':9s} {'wall med ms':>11s} {'wall p99':>9s} "
-          f"{'cpu med ms':>10s} {'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost")
+    print(f"{mods['file']}\n{AB_HEADER}")
     for name in ("fast", "paper"):
         for n in args.ab_n:
-            load0 = os.getloadavg()[0]
-            loops = {"clarabel": _Loop(mods, n, args.ab_duration, name, dense=False),
-                     "daqp": _Loop(mods, n, args.ab_duration, name, dense=True)}
-            for k in range(loops["daqp"].n_ticks):
-                for label in (("clarabel", "daqp") if k % 2 == 0 else ("daqp", "clarabel")):
-                    loops[label].tick(k)
-            for label, lp in loops.items():
-                w, c = stats(lp.wall), stats(lp.cpu)
-                print(f"{name:7s} {n:4d} {label:9s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
-                      f"{lp.certified:9d}  {float(lp.cost).hex()}")
-            o, nw = stats(loops["clarabel"].cpu), stats(loops["daqp"].cpu)
-            rel = float(loops["daqp"].cost) / float(loops["clarabel"].cost) - 1.0
-            print(f"{name:7s} {n:4d} daqp/clarabel CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost "
-                  f"{rel:+.2e} relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+            _alternate(name, n, {"clarabel": _Loop(mods, n, args.ab_duration, name, dense=False),
+                                 "daqp": _Loop(mods, n, args.ab_duration, name, dense=True)})
 
 
 #: The functions ``--breakdown`` times (inclusive), where the package has them: the step's layers, top down.
