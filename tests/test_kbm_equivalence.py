@@ -72,7 +72,9 @@ def _full_state_config(tmp_path: Path):
     """The preset with the full state measured (C = I) and negligible noise (variances 1e-14: the error
     ellipsoid is then ~3e-7 against ||x0|| = 0.05, a 1e-5 effect on gamma, below the tolerance asked)."""
     txt = PRESET.read_text()
-    for old, new in (('C = [[1.0, 0.0]]', 'C = [[1.0, 0.0], [0.0, 1.0]]'), ('method = "c-mpc"', 'method = "rd-lmpc"'),
+    for old, new in (('C = [[1.0, 0.0]]', 'C = [[1.0, 0.0], [0.0, 1.0]]'),
+                     ('output_units = ["rad"]', 'output_units = ["rad", "rad/s"]'),  # y = x: the state's units
+                     ('method = "c-mpc"', 'method = "rd-lmpc"'),
                      ("process = 1e-10", "process = 1e-14"), ("measurement = 1e-10", "measurement = 1e-14")):
         assert old in txt
         txt = txt.replace(old, new)
