@@ -34,7 +34,7 @@ import numpy as np
 from ..plant.system import Array
 
 #: DAQP's proximal weight for the split (singular) Hessian: DAQP's own suggestion for MPC-sized problems;
-#: the iterations converge to the exact minimiser whatever its value (measured: 2 outer iterations).
+#: the proximal iterations converge to the exact minimiser whatever its value, so it sets their number only.
 EPS_PROX = 1e-6
 #: DAQP's exit flags: 1 optimal; -1 infeasible (the rest: cycling, unbounded, iteration limit, ...).
 DAQP_OPTIMAL, DAQP_INFEASIBLE = 1, -1
@@ -120,8 +120,8 @@ class DenseLassoQP:
         x = np.asarray(x, dtype=float)
         if flag != DAQP_OPTIMAL or not np.all(np.isfinite(x)):
             return f"solver_error: DAQP exit flag {flag}", None, t
-        # DAQP computes the primal from its dual: a bound it holds active is met up to rounding (measured 4e-13
-        # without the split); the projection onto the bounds puts it on them, so the caller's checks see them exact
+        # DAQP computes the primal from its dual: a bound it holds active is met up to rounding; the projection
+        # onto the bounds puts it on them, so the caller's checks see them exact
         if self.lasso:
             U = np.minimum(np.maximum(x[:Hm] - x[Hm:], -ub), ub)
             if self.interval:
