@@ -147,6 +147,9 @@ def main() -> None:
                     "source tree against the installed one, alternated tick by tick in this process")
     ap.add_argument("--ab-n", type=int, nargs="*", default=[3, 16], help="chain lengths of --ab")
     ap.add_argument("--ab-duration", type=float, default=20.0, help="simulated seconds per N (--ab)")
+    ap.add_argument("--ab-presets", nargs="*", default=["fast"], choices=["fast", "paper"], help="presets of --ab")
+    ap.add_argument("--solver-ab", action="store_true", help="only the QP solver, old (Clarabel) against new (the "
+                    "dense path, DAQP), alternated tick by tick in this process, fast and paper presets, N of --ab-n")
     ap.add_argument("--breakdown", type=int, metavar="N", help="only where the fast preset's step goes, on N links "
                     "(--ab-duration simulated seconds), for the installed rdlmpc")
     args = ap.parse_args()
@@ -155,6 +158,9 @@ def main() -> None:
         return
     if args.ab:
         ab(args)
+        return
+    if args.solver_ab:
+        solver_ab(args)
         return
     base = preset("paper").method_params
 
@@ -213,10 +219,12 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
 
 
 class _Loop:
-    """The fast preset's reference loop on N links with one implementation's modules, stepped a tick at a time."""
+    """A preset's reference loop (default ``fast``) on N links with one implementation's modules, stepped a tick
+    at a time. ``dense = False``: every agent's QP by Clarabel (the dense path of ``agents/denseqp.py`` off)."""
 
-    def __init__(self, mods: dict, n_links: int, duration: float) -> None:
-        cfg = mods["preset"]("fast").replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links})
+    def __init__(self, mods: dict, n_links: int, duration: float, preset_name: str = "fast",
+                 dense: bool = True) -> None:
+        cfg = mods["preset"](preset_name).replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links})
         sc = cfg.scenario
         self.system = sc.system
         self.plant = mods["SystemPlant"](sc.system, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
@@ -224,6 +232,9 @@ class _Loop:
         cache = mods["ProblemCache"]()
         self.agents = [mods["link_agent"]("rd-lmpc", dsys, i, sc.noise, cfg.method_params, cache)
                        for i in range(n_links)]
+        if not dense:
+            for a in self.agents:
+                a.controller.qp._dense = None
         self.n_ticks, self.cost = sc.n_ticks, 0.0
         self.wall: list[float] = []
         self.cpu: list[float] = []
@@ -268,28 +279,51 @@ def _alias_tree(tree: Path, root: Path, name: str) -> None:
     sys.path.insert(0, str(root))
 
 
+AB_HEADER = (f"{'preset':7s} {'N':>4s} {'variant':9s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} "
+             f"{'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost")
+
+
+def _alternate(preset_name: str, n: int, loops: dict[str, _Loop]) -> None:
+    """Step two loops (old first, new second in ``loops``) alternately tick by tick, which goes first alternating,
+    so both see the same load; print each one's wall and CPU medians and p99, certified inputs and cost (hex),
+    and new against old."""
+    load0 = os.getloadavg()[0]
+    (old, lo), (new, ln) = loops.items()
+    for k in range(lo.n_ticks):
+        for lp in ((lo, ln) if k % 2 == 0 else (ln, lo)):
+            lp.tick(k)
+    for label, lp in loops.items():
+        w, c = stats(lp.wall), stats(lp.cpu)
+        print(f"{preset_name:7s} {n:4d} {label:9s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
+              f"{lp.certified:9d}  {float(lp.cost).hex()}")
+    o, nw = stats(lo.cpu), stats(ln.cpu)
+    rel = float(ln.cost) / float(lo.cost) - 1.0
+    print(f"{preset_name:7s} {n:4d} {new}/{old} CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost "
+          f"{rel:+.2e} relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+
+
 def ab(args: argparse.Namespace) -> None:
-    """Old (``--ab`` tree) vs new (installed) fast per-agent step in one process, the two loops alternating
-    tick by tick (old first on even ticks), so both see the same load; medians and p99 (wall and CPU)."""
+    """Old (``--ab`` tree) vs new (installed) per-agent step in one process, per preset of ``--ab-presets``
+    (:func:`_alternate`)."""
     with tempfile.TemporaryDirectory() as tmp:
         _alias_tree(Path(args.ab), Path(tmp), "rdlmpc_old")
         impl = {"old": _modules("rdlmpc_old"), "new": _modules("rdlmpc")}
-        print(f"old: {impl['old']['file']}\nnew: {impl['new']['file']}")
-        print(f"{'N':>4s} {'variant':8s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} {'cpu p99':>8s} "
-              f"{'steps':>6s} {'certified':>9s}  cost")
+        print(f"old: {impl['old']['file']}\nnew: {impl['new']['file']}\n{AB_HEADER}")
+        for pr in args.ab_presets:
+            for n in args.ab_n:
+                _alternate(pr, n, {name: _Loop(mods, n, args.ab_duration, pr) for name, mods in impl.items()})
+
+
+def solver_ab(args: argparse.Namespace) -> None:
+    """``--solver-ab``: per preset (``fast``, ``paper``) and N, two closed loops of the installed ``rdlmpc`` that
+    differ only in the QP solver (Clarabel on the cone program; the dense path, :mod:`rdlmpc.agents.denseqp`),
+    alternated (:func:`_alternate`)."""
+    mods = _modules("rdlmpc")
+    print(f"{mods['file']}\n{AB_HEADER}")
+    for name in ("fast", "paper"):
         for n in args.ab_n:
-            load0 = os.getloadavg()[0]
-            loops = {name: _Loop(mods, n, args.ab_duration) for name, mods in impl.items()}
-            for k in range(loops["old"].n_ticks):
-                for name in (("old", "new") if k % 2 == 0 else ("new", "old")):
-                    loops[name].tick(k)
-            for name, lp in loops.items():
-                w, c = stats(lp.wall), stats(lp.cpu)
-                print(f"{n:4d} {name:8s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
-                      f"{lp.certified:9d}  {float(lp.cost).hex()}")
-            o, nw = stats(loops["old"].cpu), stats(loops["new"].cpu)
-            print(f"{n:4d} new/old CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f} "
-                  f"(load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+            _alternate(name, n, {"clarabel": _Loop(mods, n, args.ab_duration, name, dense=False),
+                                 "daqp": _Loop(mods, n, args.ab_duration, name, dense=True)})
 
 
 #: The functions ``--breakdown`` times (inclusive), where the package has them: the step's layers, top down.
@@ -297,7 +331,8 @@ BREAKDOWN = (("agents.agent", "LinkAgent", ("propose", "commit")),
              ("agents.rdlmpc", "RDLMPCController", ("step", "error_bounds", "_reuse", "_input", "margin")),
              ("agents.lmi", "AgentLMI", ("recheck",)),
              ("agents.certify", "InputCertifier", ("bound", "multipliers")),
-             ("agents.horizon_qp", "HorizonQP", ("solve",)),
+             ("agents.horizon_qp", "HorizonQP", ("solve", "_interval", "_dense_solve")),
+             ("agents.denseqp", "DenseLassoQP", ("solve",)),
              ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
              ("agents.dkf", "DistributedKalmanFilter", ("update",)))
 
