@@ -23,6 +23,10 @@ run (``Trajectory.verdict``: ``ok``, ``kinds``, ``line()``, ``exit_code``, ``cou
         tr = simulate(cfg)
     except ControlFailed as exc:
         print(exc.verdict.kinds, exc.trajectory.cost())
+
+An argument of the wrong type is an :class:`ApiError` (a TypeError) naming the function, the argument as a
+keyword and what to pass instead (``run(cfg='paper')`` is ``run(load_config(preset='paper'), ...)``), before
+anything runs; a value that is wrong is a ConfigError, as from a file.
 """
 
 from __future__ import annotations
@@ -42,15 +46,51 @@ from .replay import Recording, load, load_trajectory, summarise
 from .run import launch
 
 
-def load_config(path: str | None = None, *, preset: str | None = None) -> RunConfig:
+class ApiError(TypeError):
+    """An argument of the wrong type: ``fn(name=...)``, what it got and what to pass instead."""
+
+    def __init__(self, fn: str, name: str, value: object, expected: str, hint: str = "") -> None:
+        self.fn, self.name, self.value = fn, name, value
+        got = f"{type(value).__name__} {value!r}" if isinstance(value, (str, int, float)) else type(value).__name__
+        super().__init__(f"{fn}({name}=...): expected {expected}, got {got}" + (f"; {hint}" if hint else ""))
+
+
+def _cfg_arg(fn: str, cfg: object) -> RunConfig:
+    """``cfg`` if it is a RunConfig, else :class:`ApiError` saying how to make one from what was given."""
+    if isinstance(cfg, RunConfig):
+        return cfg
+    if isinstance(cfg, str):
+        how = (f"for a TOML file, {fn}(load_config({cfg!r}), ...)" if cfg.endswith(".toml")
+               else f"for a preset, {fn}(load_config(preset={cfg!r}), ...)")
+    elif isinstance(cfg, Path):
+        how = f"for a TOML file, {fn}(load_config({str(cfg)!r}), ...)"
+    elif isinstance(cfg, System):
+        how = f"around a system, {fn}(config_for(system), ...)"
+    else:
+        how = "make one with load_config(PATH), load_config(preset=NAME) or config_for(system)"
+    raise ApiError(fn, "cfg", cfg, "a RunConfig", how)
+
+
+def load_config(path: str | Path | None = None, *, preset: str | None = None) -> RunConfig:
     """A run configuration from a TOML file, or a named preset (``paper``, ``fast``, ``grid``, ...)."""
+    if path is not None and not isinstance(path, (str, Path)):
+        raise ApiError("load_config", "path", path, "the path of a TOML file (str or Path)")
+    if preset is not None and not isinstance(preset, str):
+        raise ApiError("load_config", "preset", preset, "a preset's name (str)")
     if (path is None) == (preset is None):
         raise ConfigError("load_config: give a TOML path or a preset name, not both or neither")
-    return _load_toml(path) if path is not None else _named_preset(preset)
+    return _load_toml(str(path)) if path is not None else _named_preset(preset)
 
 
 def config_for(system: System, **sections: dict) -> RunConfig:
     """A run configuration around ``system`` (the other tables at their defaults, or as given)."""
+    if not isinstance(system, System):
+        raise ApiError("config_for", "system", system, "a System",
+                       "System(agents=(Agent(...), ...)) or System.from_toml(PATH)")
+    for name, table in sections.items():
+        if not isinstance(table, dict):
+            raise ApiError("config_for", name, table, f"a dict, the [{name}] table's keys and values",
+                           f"e.g. {name}={{...}}")
     d = {**system.to_dict(), **sections}
     return from_dict(d)
 
@@ -62,7 +102,7 @@ def simulate(cfg: RunConfig) -> Trajectory:
     text stays off stderr (a solver panic is a failed solve). Raises :class:`ControlFailed` when the run
     failed its control (module docstring), unless ``run.on_control_failure = "report"``; refuses a config that
     fails the checks before a run (:func:`~rdlmpc.launch.admission.preflight`: :class:`Refused`, a ConfigError)."""
-    tr, _, _ = guarded_simulate(cfg)
+    tr, _, _ = guarded_simulate(_cfg_arg("simulate", cfg))
     return _judged(tr, tr.verdict, cfg)
 
 
@@ -78,15 +118,24 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
         overwrite: bool = False) -> Trajectory:
     """``cfg`` as a real multi-process run recorded to ``out``; the recorded trajectory.
 
+    ``cfg``: a RunConfig (:func:`load_config`, :func:`config_for`); anything else is an :class:`ApiError`.
     An existing ``out`` is refused (ConfigError) unless ``overwrite``. Raises RuntimeError (with
     the launcher's reason) when the run did not complete, and :class:`ControlFailed` when it completed
     but failed its control (judged from the recording, as ``rdlmpc replay`` does; module docstring).
     """
+    cfg = _cfg_arg("run", cfg)
+    if not isinstance(out, (str, Path)):
+        raise ApiError("run", "out", out, "the path of the recording to write (str or Path)", "e.g. 'runs/mine.mcap'")
+    if connect is not None and not isinstance(connect, str):
+        raise ApiError("run", "connect", connect, "a Zenoh endpoint (str) or None", "e.g. 'tcp/HOST:7447'")
+    for name, flag in (("progress", progress), ("overwrite", overwrite)):
+        if not isinstance(flag, bool):
+            raise ApiError("run", name, flag, "True or False")
     res = launch(cfg, Path(out), connect=connect, progress=progress, overwrite=overwrite)
     if not res.completed:
         raise RuntimeError(f"run did not complete: {res.reason} (recording: {res.out})")
     return _judged(load_trajectory(str(res.out)), summarise(str(res.out)).verdict, cfg)
 
 
-__all__ = ["Agent", "ConfigError", "ControlFailed", "Coupling", "Recording", "Refused", "RunConfig", "Scenario", "System", "Trajectory",
+__all__ = ["Agent", "ApiError", "ConfigError", "ControlFailed", "Coupling", "Recording", "Refused", "RunConfig", "Scenario", "System", "Trajectory",
            "config_for", "load", "load_config", "load_trajectory", "run", "simulate", "Verdict"]

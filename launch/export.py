@@ -51,6 +51,19 @@ def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
     return cols
 
 
+def csv_number(v: float) -> str:
+    """``v`` as the shortest text that reads back to the same float64 (Python's ``repr``: ``0.1``, not
+    ``%.17g``'s ``0.10000000000000001``); a whole number without its ``.0`` (a tick, a count), ``nan``,
+    ``inf``, ``-inf``."""
+    if v == v and abs(v) < _EXACT_INT and v == int(v):
+        return "-0" if repr(v) == "-0.0" else str(int(v))  # -0.0 keeps its sign
+    return repr(v)
+
+
+#: Whole numbers below this magnitude [-] are written as integers (``repr`` writes them with ``.0``; from
+#: 1e16 on it writes an exponent, which is shorter); every whole float64 converts to ``int`` exactly.
+_EXACT_INT = 1e16
+
 #: The one line a Parquet export without pyarrow gives (the CLI checks it before reading anything).
 PYARROW_MISSING = "--export parquet needs pyarrow: pip install 'rdlmpc[parquet]'"
 
@@ -69,7 +82,7 @@ def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
     """Write the recording's arrays (:func:`columns`) into ``out_dir``; the files written.
 
     ``csv``: ``<stem>.csv`` and ``<stem>.columns.csv`` (each column's unit and meaning); every
-    number with 17 significant digits (reads back bit for bit), NaN as ``nan``. ``parquet``:
+    number in its shortest form that reads back bit for bit (:func:`csv_number`), NaN as ``nan``. ``parquet``:
     ``<stem>.parquet``, the same columns (names, order, float64 values, NaN as NaN, not null)
     with each column's unit and meaning in its field metadata (``unit``, ``description``) and
     the run id, method and ``Ts`` in the file's metadata.
@@ -95,8 +108,10 @@ def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
         pq.write_table(table, data)
         return [str(data)]
     data = out / f"{stem}.csv"
-    np.savetxt(data, np.column_stack([c[3] for c in cols]), delimiter=",", fmt="%.17g",
-               header=",".join(c[0] for c in cols), comments="")
+    table = np.column_stack([np.asarray(c[3], dtype=np.float64) for c in cols])
+    with open(data, "w") as f:
+        f.write(",".join(c[0] for c in cols) + "\n")
+        f.writelines(",".join(map(csv_number, row)) + "\n" for row in table.tolist())
     meta_file = out / f"{stem}.columns.csv"
     import csv
 
