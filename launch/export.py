@@ -6,6 +6,8 @@ meaning, from :func:`rdlmpc.launch.replay.load`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .replay import Recording, load
@@ -55,14 +57,11 @@ def csv_number(v: float) -> str:
     """``v`` as the shortest text that reads back to the same float64 (Python's ``repr``: ``0.1``, not
     ``%.17g``'s ``0.10000000000000001``); a whole number without its ``.0`` (a tick, a count), ``nan``,
     ``inf``, ``-inf``."""
-    if v == v and abs(v) < _EXACT_INT and v == int(v):
-        return "-0" if repr(v) == "-0.0" else str(int(v))  # -0.0 keeps its sign
-    return repr(v)
-
-
-#: Whole numbers below this magnitude [-] are written as integers (``repr`` writes them with ``.0``; from
-#: 1e16 on it writes an exponent, which is shorter); every whole float64 converts to ``int`` exactly.
-_EXACT_INT = 1e16
+    text = repr(v)
+    if math.isfinite(v) and v == int(v):  # whole: int() is exact; the shorter of 3 and 3.0, of 1e+300 and 1000...0
+        whole = "-0" if text == "-0.0" else str(int(v))  # -0.0 keeps its sign
+        return min(whole, text, key=len)
+    return text
 
 #: The one line a Parquet export without pyarrow gives (the CLI checks it before reading anything).
 PYARROW_MISSING = "--export parquet needs pyarrow: pip install 'rdlmpc[parquet]'"
