@@ -86,12 +86,13 @@ class RDLMPCParams:
         sample on the neighbours' previous plans (Jacobi).
     certify_input : str
         How the applied input is certified by (*) for every vertex and every ``||z||^2 <= beta``:
-        ``constraint`` ((*) at ``u_0`` a second-order-cone constraint of the QP at the multipliers that are
-        exact at the LMI law's input, then checked exactly), ``sdp`` ((*) at ``u_0`` with its multipliers as
-        variables: the exact certified set, as small semidefinite blocks), ``check`` (the
-        plain QP's input checked exactly, :mod:`~rdlmpc.agents.certify`); either way the LMI law is
-        applied when the check fails. ``off``: the QP's input unchecked (the behaviour before; for
-        comparison only). Measurements in ``docs/modelling.md``.
+        ``constraint``, ``sdp``, ``check``, or ``off`` (the QP's input unchecked, for comparison only).
+        ``constraint``: (*) at ``u_0`` a second-order-cone constraint of the QP at the multipliers that are
+        exact at the LMI law's input, then checked exactly; ``sdp``: (*) at ``u_0`` with its multipliers as
+        variables (the exact certified set, as small semidefinite blocks); ``check``: the
+        plain QP's input checked exactly (:mod:`~rdlmpc.agents.certify`); either way the LMI law is
+        applied when the check fails. ``off`` is the behaviour before the certificate (the paper's as
+        published). Measurements in ``docs/modelling.md``.
     certify_ball : str
         The set of neighbours' states ``z`` for which (*) must hold at the applied input: ``error`` (default),
         every ``z`` of the neighbours' estimation-error ball ``||z - z_hat|| <= r_z`` at ``confidence`` (the

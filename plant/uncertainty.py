@@ -47,6 +47,7 @@ class UncertaintySpec:
     Parameters
     ----------
     kind : str
+        The signal: ``constant``, ``random``, ``sinusoid`` or ``switching``.
         ``constant``: fixed weights (``weights``, or ``value`` for two-vertex agents).
         ``random``: seeded piecewise-constant, uniform on the simplex, redrawn every ``hold`` ticks.
         ``sinusoid``: ``alpha = amplitude * sin(2 pi t / period + phase_i)`` for two vertices; with

@@ -45,6 +45,8 @@ GENERATORS: dict[str, type] = {"chain": ChainSpec, "platoon": PlatoonSpec, "grid
 SYSTEM_TABLES = ("system", "agent", "coupling")
 
 MODES = ("lockstep", "realtime")
+#: ``estimator.form``: the DKF's covariance update.
+ESTIMATOR_FORMS = ("consistent", "paper")
 #: ``run.on_control_failure``: a control failure ends the command with its exit code, or is only reported.
 CONTROL_FAILURE = ("fail", "report")
 
@@ -155,7 +157,7 @@ class EstimatorSection:
     sigma0: float = 1e-4
 
     def __post_init__(self) -> None:
-        if self.form not in ("paper", "consistent"):
+        if self.form not in ESTIMATOR_FORMS:
             raise ConfigError(f"estimator.form: expected 'paper' or 'consistent', got {self.form!r}")
         if not self.sigma0 > 0:
             raise ConfigError(f"estimator.sigma0: must be > 0, got {self.sigma0!r}")

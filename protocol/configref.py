@@ -21,8 +21,12 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-from ..plant.system import Agent, Coupling, System
-from .config import GENERATORS, RunConfig
+from ..agents.base import BACKENDS
+from ..agents.methods import METHODS
+from ..agents.rdlmpc_params import BETA_RULES, CERTIFY_BALLS, CERTIFY_MODES
+from ..plant.system import TIME_DOMAINS, Agent, Coupling, System
+from ..plant.uncertainty import UNCERTAINTY_KINDS, UncertaintySpec
+from .config import CONTROL_FAILURE, ESTIMATOR_FORMS, GENERATORS, MODES, RunConfig
 
 #: The tables of a written-out system, each documented by its class; ``[[coupling]]`` spells
 #: ``src``/``dst`` as ``from``/``to`` in a file.
@@ -191,6 +195,57 @@ def _toml_value(v: Any) -> str:
 
 
 # -- JSON Schema ---------------------------------------------------------------------------------
+#: The values a string key takes: the very tuples its check refuses others with (``(table, key)``;
+#: ``agent`` also for an agent's own ``uncertainty`` table). A test checks each against the loader.
+ENUMS: dict[tuple[str, str], tuple[str, ...]] = {
+    ("run", "method"): METHODS, ("run", "mode"): MODES, ("run", "on_control_failure"): CONTROL_FAILURE,
+    ("uncertainty", "kind"): UNCERTAINTY_KINDS, ("estimator", "form"): ESTIMATOR_FORMS,
+    ("rd_lmpc", "beta_rule"): BETA_RULES, ("rd_lmpc", "backend"): BACKENDS, ("rd_lmpc", "certify_input"): CERTIFY_MODES,
+    ("rd_lmpc", "certify_ball"): CERTIFY_BALLS, ("c_mpc", "backend"): BACKENDS, ("system", "time"): TIME_DOMAINS,
+}
+#: The bounds of the numbers that ``[run]`` and ``[estimator]`` check (JSON Schema keywords); a test
+#: checks that the loader refuses a value just past each and takes the bound itself where it is inclusive.
+BOUNDS: dict[tuple[str, str], dict[str, float]] = {
+    **{("run", k): {"exclusiveMinimum": 0} for k in ("Ts", "duration", "input_deadline", "neighbour_deadline")},
+    ("run", "seed"): {"minimum": 0}, ("run", "zero_after"): {"minimum": 0}, ("run", "decide_every"): {"minimum": 1},
+    ("estimator", "sigma0"): {"exclusiveMinimum": 0},
+}
+#: The matrices and vectors of a written-out system, by the forms their loader takes (plant/validate.py):
+#: ``vertices``, one matrix or one per vertex; ``covariance``, a number (times I), the variances or the
+#: matrix; ``vector_or_number``, a scalar is broadcast. A test checks every array field has one.
+SHAPES: dict[tuple[str, str], str] = {
+    ("agent", "A"): "vertices", ("agent", "B"): "vertices", ("coupling", "A"): "vertices",
+    ("agent", "C"): "matrix", ("agent", "S"): "matrix", ("agent", "x0"): "vector", ("agent", "u_max"): "vector_or_number",
+    **{("agent", k): "covariance" for k in ("M", "R", "process_noise", "measurement_noise")},
+}
+#: The shapes' schemas, under ``$defs`` (a matrix: a non-empty list of non-empty rows of numbers).
+SHAPE_DEFS: dict[str, dict[str, Any]] = {
+    "vector": {"type": "array", "items": {"type": "number"}, "minItems": 1},
+    "matrix": {"type": "array", "items": {"$ref": "#/$defs/vector"}, "minItems": 1,
+               "description": "a matrix: a list of rows, each a list of numbers"},
+    "vertices": {"anyOf": [{"$ref": "#/$defs/matrix"},
+                           {"type": "array", "items": {"$ref": "#/$defs/matrix"}, "minItems": 1}],
+                 "description": "one matrix for every vertex, or a list of matrices (one per vertex)"},
+    "covariance": {"anyOf": [{"type": "number"}, {"$ref": "#/$defs/vector"}, {"$ref": "#/$defs/matrix"}],
+                   "description": "a number (times I), the variances (a diagonal) or the matrix"},
+    "vector_or_number": {"anyOf": [{"$ref": "#/$defs/vector"}, {"type": "number"}],
+                         "description": "a list of numbers, or one number for every entry"},
+}
+
+
+def _schema_of_key(table: str, key: str, hint: Any) -> dict[str, Any]:
+    """The schema of one field: its shape (:data:`SHAPES`) or its type, with its enum and bounds."""
+    if (table, key) in SHAPES:
+        s: dict[str, Any] = {"$ref": f"#/$defs/{SHAPES[table, key]}"}
+        optional = type(None) in typing.get_args(hint)
+        return {"anyOf": [s, {"type": "null"}]} if optional else s
+    s = _schema_of_hint(hint)
+    if (table, key) in ENUMS:
+        s["enum"] = list(ENUMS[table, key])
+    s.update(BOUNDS.get((table, key), {}))
+    return s
+
+
 def _schema_of_hint(hint: Any) -> dict[str, Any]:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
@@ -222,7 +277,10 @@ def _table_schema(table: str, cls: type, defaults: dict[str, Any] | None) -> dic
         key = {v: k for k, v in COUPLING_KEYS.items()}.get(f.name, f.name) if table == "coupling" else f.name
         if table == "system" and f.name == "agents" or table == "system" and f.name == "couplings":
             continue
-        s = _schema_of_hint(hints[f.name])
+        if table == "agent" and f.name == "uncertainty":  # its own [uncertainty] table (None: the run's)
+            s = _table_schema("uncertainty", UncertaintySpec, None)
+        else:
+            s = _schema_of_key(table, f.name, hints[f.name])
         d = docs.get(f.name)
         if d:
             s["description"] = d.help + (f" [{d.unit}]" if d.unit else "")
@@ -244,7 +302,9 @@ def json_schema() -> dict[str, Any]:
     """A JSON Schema (draft 2020-12) of a run's TOML file, for editors (e.g. Taplo, VS Code's Even Better TOML).
 
     Every table and key with its type, default and documentation; unknown keys are refused as the
-    loader refuses them. The loader remains the judge: value ranges and shapes are checked there.
+    loader refuses them; the allowed values of string keys (:data:`ENUMS`), the bounds of ``[run]``'s
+    numbers (:data:`BOUNDS`) and the nesting of the system's matrices (:data:`SHAPES`). The loader
+    remains the judge: the dimensions that must agree and the other ranges are checked there.
     """
     defaults = RunConfig().to_dict()
     props: dict[str, Any] = {}
@@ -256,7 +316,7 @@ def json_schema() -> dict[str, Any]:
         s = _table_schema(table, cls, d)
         props[table] = {"type": "array", "items": s} if table in ("agent", "coupling") else s
     return {"$schema": SCHEMA_DRAFT, "title": "rdlmpc run configuration", "type": "object", "additionalProperties": False,
-            "properties": props}
+            "properties": props, "$defs": SHAPE_DEFS}
 
 
 def markdown() -> str:
@@ -294,5 +354,5 @@ def markdown() -> str:
     return "\n".join(out)
 
 
-__all__ = ["markdown", "Entry", "FieldDoc", "field_docs", "format_reference", "json_schema", "reference", "section_classes",
+__all__ = ["BOUNDS", "ENUMS", "SHAPES", "markdown", "Entry", "FieldDoc", "field_docs", "format_reference", "json_schema", "reference", "section_classes",
            "to_toml"]

@@ -86,7 +86,8 @@ def test_the_schema_knows_every_key_the_presets_use_and_refuses_others() -> None
             for row in body if isinstance(body, list) else [body]:
                 assert set(row) <= set(node["properties"]), (name, table, set(row) - set(node["properties"]))
     assert schema["properties"]["run"]["properties"]["Ts"] == {
-        "type": "number", "description": "Sample time (our assumption: the paper gives none) [s]", "default": 0.1}
+        "type": "number", "exclusiveMinimum": 0, "description": "Sample time (our assumption: the paper gives none) [s]",
+        "default": 0.1}
     assert schema["properties"]["agent"]["items"]["required"] == ["name", "A", "B", "u_max", "x0"]
 
 

@@ -62,3 +62,82 @@ def test_csv_number_reads_back_bit_for_bit_and_is_never_longer_than_17_digits(v:
     text = csv_number(v)
     assert float(text) == v and math.copysign(1.0, float(text)) == math.copysign(1.0, v)
     assert len(text) <= len(f"{v:.17g}")
+
+
+# -- the JSON Schema: enums, bounds, matrix shapes; the help names every allowed value --------------------------
+def _with(table: str, key: str, value) -> dict:
+    """The paper preset's config (the KBM system's for ``[system]``) as a dict, ``table.key = value``."""
+    from rdlmpc.protocol.config import preset
+
+    d = preset("kbm" if table == "system" else "paper").to_dict()
+    d[table] = {**d[table], key: value}
+    return d
+
+
+def test_every_enum_of_the_schema_is_what_the_loader_takes_and_the_help_names_each() -> None:
+    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.protocol.config import from_dict
+    from rdlmpc.protocol.configref import ENUMS, field_docs, json_schema, section_classes
+
+    schema = json_schema()
+    assert {"method", "mode"} <= {k for t, k in ENUMS if t == "run"}
+    for (table, key), values in ENUMS.items():
+        assert schema["properties"][table]["properties"][key]["enum"] == list(values)
+        for v in values:
+            from_dict(_with(table, key, v))  # each is taken
+        with pytest.raises(ConfigError, match=rf"{key}: expected"):
+            from_dict(_with(table, key, "no-such-value"))
+        help_ = field_docs(section_classes()[table])[key].help  # what `config show` prints
+        assert [v for v in values if v not in help_] == [], (table, key, help_)
+    assert "off" in field_docs(section_classes()["rd_lmpc"])["certify_input"].help  # was missing (issue 28)
+
+
+def test_every_bound_of_the_schema_is_the_loaders() -> None:
+    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.protocol.config import from_dict
+    from rdlmpc.protocol.configref import BOUNDS, json_schema
+
+    schema = json_schema()
+    assert schema["properties"]["run"]["properties"]["Ts"]["exclusiveMinimum"] == 0
+    for (table, key), bound in BOUNDS.items():
+        assert {k: schema["properties"][table]["properties"][key][k] for k in bound} == bound
+        ((kind, edge),) = bound.items()
+        integer = schema["properties"][table]["properties"][key]["type"] == "integer"
+        if kind == "minimum":  # inclusive: the bound is taken, one below is not
+            from_dict(_with(table, key, edge))
+            with pytest.raises(ConfigError, match=key):
+                from_dict(_with(table, key, edge - 1))
+        else:
+            assert not integer
+            with pytest.raises(ConfigError, match=key):
+                from_dict(_with(table, key, edge))
+
+
+def test_the_schema_gives_every_matrix_its_shape_and_validates_every_preset() -> None:
+    import dataclasses
+    import json
+    import typing
+
+    jsonschema = pytest.importorskip("jsonschema")
+    from rdlmpc.plant.validate import Array
+    from rdlmpc.protocol.config import preset
+    from rdlmpc.protocol.configref import SHAPES, SYSTEM_CLASSES, json_schema
+
+    schema = json_schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    text = json.dumps(schema)
+    assert '"items": {}' not in text and "{}" not in text  # was: matrices as `items: {}`, any JSON
+    for table in ("agent", "coupling"):  # every array field of a written-out system has a shape
+        cls = SYSTEM_CLASSES[table]
+        hints = typing.get_type_hints(cls)
+        arrays = {f.name for f in dataclasses.fields(cls) if "ndarray" in str(hints[f.name]) or hints[f.name] is Array}
+        assert arrays == {k for t, k in SHAPES if t == table}, table
+    for name in ("paper", "kbm"):  # a generator's table; a written-out system (test_config_reference: the others' keys)
+        jsonschema.validate(json.loads(json.dumps(preset(name).to_dict())), schema)
+    bad = preset("kbm").to_dict()
+    for key, value in (("A", [1.0, 0.1]), ("x0", [[0.05, 0.0]]), ("M", "I")):
+        agent = {**bad["agent"][0], key: value}
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate({**bad, "agent": [agent]}, schema)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(_with("run", "Ts", 0.0), schema)
