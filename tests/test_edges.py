@@ -141,3 +141,19 @@ def test_the_schema_gives_every_matrix_its_shape_and_validates_every_preset() ->
             jsonschema.validate({**bad, "agent": [agent]}, schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(_with("run", "Ts", 0.0), schema)
+
+
+def test_the_known_run_keys_in_docs_reliability_are_the_loaders() -> None:
+    """docs/reliability.md quotes the line an unknown ``[run]`` key gets; it had lost keys as ``[run]`` grew."""
+    import re
+    from pathlib import Path
+
+    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.protocol.config import loads
+
+    with pytest.raises(ConfigError) as exc:
+        loads("[run]\nspeed = 1\n")
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "reliability.md").read_text()
+    quoted = re.findall(r"run\.speed: unknown key \(known: [^)]*\)", doc)
+    assert quoted and set(quoted) == {str(exc.value)}
+    assert "decide_every" in str(exc.value)
