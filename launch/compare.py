@@ -10,7 +10,7 @@ replay code. Definitions (also in ``results.md``):
   **per-step** ``J / T``;
 * **peak |u|**: ``max_k,i |u_i(k)|``;
 * **settling time**: the first ``t`` after which ``||x(t')|| <= 0.1 ||x(0)||`` for all ``t' >= t``;
-* **TV(u_1)**: total variation ``sum_k |u_1(k+1) - u_1(k)|`` of link 1's input, the smoothness measure;
+* **TV(u_0)**: total variation ``sum_k |u_0(k+1) - u_0(k)|`` of link 0's input, the smoothness measure;
 * **step time**: wall time of one controller step as measured by the node (per agent for the
   distributed methods, for the whole chain for C-MPC), median and p99 over all steps.
 """
@@ -48,7 +48,7 @@ class RunMetrics:
     per_step: float
     peak_u: float
     settling: float
-    tv_u1: float
+    tv_u0: float
     step_times: tuple[float, ...]
     fallbacks: int
     certificates_ok: int
@@ -73,7 +73,7 @@ def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
     """A run that left no usable recording: every figure NaN, so it shows in the table."""
     nan = float("nan")
     return RunMetrics(method=method, seed=seed, path=path, completed=False, cost=nan, per_step=nan, peak_u=nan,
-                      settling=nan, tv_u1=nan, step_times=(), fallbacks=0, certificates_ok=0, certificates=0,
+                      settling=nan, tv_u0=nan, step_times=(), fallbacks=0, certificates_ok=0, certificates=0,
                       bound_violations=0, deadline_misses=0)
 
 
@@ -96,7 +96,7 @@ def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMet
         steps = steps[:: cfg.n_agents]
     return RunMetrics(method=method, seed=seed, path=path, completed=completed, cost=s.cost,
                       per_step=s.cost / max(s.ticks, 1), peak_u=float(np.abs(u).max()) if u.size else float("nan"),
-                      settling=settle, tv_u1=float(np.abs(np.diff(u[:, 0])).sum()) if len(u) > 1 else 0.0,
+                      settling=settle, tv_u0=float(np.abs(np.diff(u[:, 0])).sum()) if len(u) > 1 else 0.0,
                       step_times=steps, fallbacks=s.fallbacks, certificates_ok=s.certificates_ok,
                       certificates=s.certificates, bound_violations=s.bound_violations,
                       deadline_misses=s.deadline_misses, inputs_certified=s.inputs_certified,
@@ -183,7 +183,7 @@ def table1(rows: list[RunMetrics]) -> str:
     """Table 1 in Markdown: mean +- std over seeds, ratio to C-MPC."""
     by = {m: [r for r in rows if r.method == m] for m in COMPARE_METHODS if any(r.method == m for r in rows)}
     ref = np.mean([r.cost for r in by[Method.C_MPC]]) if Method.C_MPC in by else float("nan")
-    lines = ["| method | cost J (mean ± std) | per step | ratio to C-MPC | peak abs(u) | settling [s] | TV(u_1) "
+    lines = ["| method | cost J (mean ± std) | per step | ratio to C-MPC | peak abs(u) | settling [s] | TV(u_0) "
              "| step median [ms] | step p99 [ms] | fallbacks | certificates OK | applied inputs certified "
              "| true state inside [%] | interaction bound held [%] |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -199,13 +199,13 @@ def table1(rows: list[RunMetrics]) -> str:
         lines.append(
             f"| {LABELS[m]} | {c.mean():.4f} ± {c.std():.4f} | {np.mean([r.per_step for r in rs]):.5f} "
             f"| {c.mean() / ref:.4f} | {max(r.peak_u for r in rs):.3f} | {_nanmean([r.settling for r in rs]):.1f} "
-            f"| {np.mean([r.tv_u1 for r in rs]):.3f} | {np.median(st):.2f} | {np.percentile(st, 99):.2f} "
+            f"| {np.mean([r.tv_u0 for r in rs]):.3f} | {np.median(st):.2f} | {np.percentile(st, 99):.2f} "
             f"| {sum(r.fallbacks for r in rs)} | {ok} | {applied} | {inside} | {held} |")
     return "\n".join(lines)
 
 
 def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str, ...] = ("png",)) -> list[Path]:
-    """Figs 2-4 (RD-LMPC, D-MPC, C-MPC per subsystem) and Fig 5 (RD-LMPC vs L1, subsystem 1), in the
+    """Figs 2-4 (RD-LMPC, D-MPC, C-MPC per subsystem) and Fig 5 (RD-LMPC vs L1, subsystem 0), in the
     style of ``rdlmpc replay --plot`` (:mod:`~rdlmpc.launch.figstyle`); the PNGs first of each."""
     paths = {r.method: r.path for r in rows if r.seed == seed}
     data = {m: trajectories(p) for m, p in paths.items()}
@@ -229,8 +229,8 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str
                 ax[h].plot(t, x[:, sx][:, h], color=fs.COLOURS[m], label=LABELS[m])
             ax[-1].step(t, u[:, su][:, 0], where="post", color=fs.COLOURS[m], label=LABELS[m])
         for h in range(nplot):
-            ax[h].set_ylabel(fs.label(a.state_names[h], f"$x_{{{i + 1},{h + 1}}}$"))
-        ax[-1].set_ylabel(fs.label(a.input_names[0], f"$u_{{{i + 1},1}}$"))
+            ax[h].set_ylabel(fs.label(a.state_names[h], f"$x_{{{i},{h + 1}}}$"))
+        ax[-1].set_ylabel(fs.label(a.input_names[0], f"$u_{{{i},1}}$"))
         ax[-1].set_xlabel("t [s]")
         fig.suptitle(title)
         fs.finish(fig, ax)
@@ -240,10 +240,10 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str
         files.extend(overview_figure(data, out_dir / "overview", f"{cfg.system_spec.name}: every agent (seed {seed})",
                                      formats))
         for i in range(min(cfg.n_agents, 3)):
-            panel(plt, (Method.RD_LMPC, Method.D_MPC, Method.C_MPC), i, f"fig{i + 2}_subsystem{i + 1}",
-                  f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i + 1} (seed {seed})")
+            panel(plt, (Method.RD_LMPC, Method.D_MPC, Method.C_MPC), i, f"fig{i + 2}_subsystem{i}",
+                  f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i} ({cfg.system_spec.agents[i].name}; seed {seed})")
         panel(plt, (Method.RD_LMPC, Method.L1), 0, "fig5_rdlmpc_vs_l1",
-              f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 1 (seed {seed})")
+              f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 0 ({cfg.system_spec.agents[0].name}; seed {seed})")
     return files
 
 
@@ -299,7 +299,7 @@ def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_
     figs = figures(rows, out_dir, seeds[0], formats if "png" in formats else ("png", *formats))
     by = {m: np.mean([r.cost for r in rows if r.method == m]) for m in COMPARE_METHODS
           if any(r.method == m for r in rows)}
-    tv = {m: np.mean([r.tv_u1 for r in rows if r.method == m]) for m in by}
+    tv = {m: np.mean([r.tv_u0 for r in rows if r.method == m]) for m in by}
     claims = []
     rd, c, d, l1 = Method.RD_LMPC, Method.C_MPC, Method.D_MPC, Method.L1
     if c in by:
@@ -310,7 +310,7 @@ def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_
         if d in by:
             claims.append(f"- D-MPC / C-MPC = {by[d] / by[c]:.4f} (paper: 6.67 / 6.17 = 1.081).")
     if rd in tv and l1 in tv:
-        claims.append(f"- TV(u_1): RD-LMPC {tv[rd]:.4f}, L1 {tv[l1]:.4f} "
+        claims.append(f"- TV(u_0): RD-LMPC {tv[rd]:.4f}, L1 {tv[l1]:.4f} "
                       f"({'smoother' if tv[rd] < tv[l1] else 'not smoother'}; the paper says smoother).")
     text = [
         "# Results: RD-LMPC against C-MPC, D-MPC and L1 adaptive control",

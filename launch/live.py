@@ -17,6 +17,15 @@ this process: the queue between the Zenoh callback and the server is bounded
 and the recording may not. The recorder's code does not change with ``--live``, and without
 ``--live`` nothing imports ``foxglove`` (``tests/test_live.py`` checks both).
 
+Every channel of the run is advertised before the server listens (:func:`run_channels`: the run's nodes,
+and so its keys, follow from the config), so a client that connects before the run starts gets every
+message from the first; a channel made on first use was advertised with its first message, which no
+client could then have subscribed to.
+
+The subprotocol is ``foxglove.sdk.v1`` (and ``foxglove.sdk.v1.1``), the only ones foxglove-sdk 0.30
+accepts: a client that offers only the older ``foxglove.websocket.v1`` gets HTTP 400 at the handshake,
+and the SDK has no option to accept it (``tests/test_edges.py`` pins the refusal).
+
 Read-only: the server advertises no capability (no client publishing, services, parameters
 or assets), and its Zenoh session could not publish if it tried (``monitor`` user).
 """
@@ -33,10 +42,12 @@ from typing import Any
 import zenoh
 
 from ..protocol.config import RunConfig
-from ..protocol.keys import all_keys
+from ..protocol.keys import CENTRAL_TOPICS, LINK_TOPICS, PLANT_TOPICS, all_keys, central_key, events_key, link_key, \
+    log_key, message_type_for_key, plant_key
 from ..protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, decode_checked, lockstep_time, log_json, view_json, view_topic
 from ..protocol.messages import Message, NodeLog, RunEvent
-from ..protocol.security import client_extra, credentials_from_env
+from ..protocol.nodes import RECORDER, controllers
+from ..protocol.security import LAUNCHER, client_extra, credentials_from_env
 from .supervisor import shutdown_signals
 from ..protocol.zenohcfg import client_config
 
@@ -50,12 +61,32 @@ CLIENT_BACKLOG = 4096
 LISTENING = "live view on ws://"
 
 
+#: What the controllers of each kind send on a link's keys (the plant sends the measurements).
+_AGENT_LINK_TOPICS = tuple(t for t in LINK_TOPICS if t != "measurement")
+
+
+def run_channels(cfg: RunConfig, run: str) -> list[tuple[str, type[Message]]]:
+    """``(key, message type)`` of every key the run's nodes send on, the plant's, the controllers',
+    the recorder's and the launcher's (their run events and log records), in a stable order."""
+    n = cfg.n_agents
+    central = cfg.run.method.centralized
+    keys = [link_key(run, i, "measurement") for i in range(n)] + [plant_key(run, t) for t in PLANT_TOPICS]
+    if central:
+        keys += [link_key(run, i, "control") for i in range(n)] + [central_key(run, t) for t in CENTRAL_TOPICS]
+    else:
+        keys += [link_key(run, i, t) for i in range(n) for t in _AGENT_LINK_TOPICS]
+    for node in ("plant", *controllers(n, central), RECORDER, LAUNCHER):
+        keys += [events_key(run, node), log_key(run, node)]
+    return [(key, message_type_for_key(key)) for key in keys]
+
+
 def _schema(foxglove: Any, name: str, schema: dict) -> Any:
     return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
 
 
 class LiveView:
-    """The Foxglove channels of one run, created on first use, as the recorder's view channels are."""
+    """The Foxglove channels of one run: :meth:`advertise` makes them all at once (before the server
+    listens); a key that is not among them (none of a run's) gets its channel on first use."""
 
     def __init__(self, foxglove: Any, run: str, n_links: int, sim_clock: tuple[int, float] | None,
                  context: Any = None) -> None:
@@ -72,6 +103,13 @@ class LiveView:
                                                           message_encoding="json", metadata={"view_of": of},
                                                           context=self._context)
         return ch
+
+    def advertise(self, channels: list[tuple[str, type[Message]]]) -> list[str]:
+        """A channel for each ``(key, message type)`` (:func:`run_channels`) and the log's; their topics."""
+        for key, cls in channels:
+            self._channel(view_topic(key), cls.SCHEMA + ".json", cls.json_schema(view=True), key)
+        self._channel(LOG_TOPIC, "foxglove.Log", LOG_SCHEMA, "")
+        return list(self._channels)
 
     def publish(self, key: str, payload: bytes, received_ns: int) -> None:
         try:
@@ -106,6 +144,7 @@ def run_live(cfg: RunConfig, run: str, connect: list[str], *, host: str, port: i
     dropped = [0]
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
     view = LiveView(foxglove, run, cfg.n_agents, sim_clock)
+    view.advertise(run_channels(cfg, run))  # before the server listens: a client sees them all at connect
 
     def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible (as the recorder's)
         if len(inbox) == QUEUE_LIMIT:
@@ -134,4 +173,4 @@ def run_live(cfg: RunConfig, run: str, connect: list[str], *, host: str, port: i
     return 0
 
 
-__all__ = ["LiveView", "run_live"]
+__all__ = ["LiveView", "run_channels", "run_live"]

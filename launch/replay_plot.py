@@ -16,7 +16,7 @@ HEATMAP_TICK_LIMIT = 24
 def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[str]:
     """Figures of a recording: one per agent, and an all-agents overview.
 
-    Per agent ``subsystem<i>``: each state, true and estimated (the agent's prior ``x(k|k-1)``);
+    Per agent ``subsystem<i>`` (``i`` from 0, as in the keys ``link/<i>`` and the nodes ``agent-<i>``): each state, true and estimated (the agent's prior ``x(k|k-1)``);
     the applied input with its bounds ``+-u_max``; the true uncertainty (``alpha_i(t)`` for two
     vertices, else each weight); ``gamma(t)`` and ``V(t)`` of its certificates where recorded.
     ``overview``: a heat map of ``||x_i(t)||`` over agent and time, the whole ``||x(t)||``, the
@@ -46,7 +46,7 @@ def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[s
                 if np.isfinite(rec.x_hat[:, sx][:, h]).any():
                     ax[h].plot(tk, rec.x_hat[:, sx][:, h], color="k", **fs.ESTIMATE_STYLE,
                                label="estimate x(k|k-1)")
-                ax[h].set_ylabel(fs.label(name, f"$x_{{{i + 1},{h + 1}}}$"))
+                ax[h].set_ylabel(fs.label(name, f"$x_{{{i},{h + 1}}}$"))
             _input_and_uncertainty(fs, ax[a.n_x], ax[a.n_x + 1], rec, i)
             if has_cert:
                 ac = ax[-1]
@@ -57,9 +57,9 @@ def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[s
                     ac.plot(tk[fb], rec.gamma[fb, cert], "x", color="k", label="fallback")
                 ac.set_ylabel("certificate [-]")
             ax[-1].set_xlabel("t [s]")
-            fig.suptitle(f"{fs.LABELS[method]}: subsystem {i + 1} ({a.name})")
+            fig.suptitle(f"{fs.LABELS[method]}: subsystem {i} ({a.name})")
             fs.finish(fig, ax)
-            files += fs.save(fig, out / f"subsystem{i + 1}", formats)
+            files += fs.save(fig, out / f"subsystem{i}", formats)
         files += fs.save(_overview(plt, fs, rec), out / "overview", formats)
     return [str(f) for f in files]
 
@@ -70,7 +70,7 @@ def _input_and_uncertainty(fs, au, aw, rec: Recording, i: int) -> None:
     a, su, sw = system.agents[i], system.input_slices[i], system.weight_slices[i]
     tk = rec.t[:-1]
     for h, name in enumerate(a.input_names):
-        au.step(tk, rec.u[:, su][:, h], where="post", label=f"{name} $u_{{{i + 1},{h + 1}}}$")
+        au.step(tk, rec.u[:, su][:, h], where="post", label=f"{name} $u_{{{i},{h + 1}}}$")
     umax = rec.u_max[su]
     for h, b in enumerate(np.unique(umax)):
         au.axhline(b, **fs.BOUND_STYLE, label="$\\pm u_{max}$" if h == 0 else None)

@@ -157,3 +157,83 @@ def test_the_known_run_keys_in_docs_reliability_are_the_loaders() -> None:
     quoted = re.findall(r"run\.speed: unknown key \(known: [^)]*\)", doc)
     assert quoted and set(quoted) == {str(exc.value)}
     assert "decide_every" in str(exc.value)
+
+
+# -- the live view: every channel at connect, the first message to a client that came first ------------------------
+def _live_client(port: int, subprotocols: list[str]):
+    from websockets.sync.client import connect
+
+    return connect(f"ws://127.0.0.1:{port}", subprotocols=subprotocols, max_size=None, open_timeout=30)
+
+
+def _server(foxglove, context, listener=None):
+    return foxglove.start_server(name="edges", host="127.0.0.1", port=0, capabilities=[], context=context,
+                                 server_listener=listener)
+
+
+def test_the_live_view_advertises_every_channel_at_connect_and_serves_the_first_message() -> None:
+    """Was: a channel made with its first message, which therefore reached no client (issue 28)."""
+    import json
+    import struct
+    import threading
+
+    import numpy as np
+
+    foxglove = pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install '.[test]')")
+    pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
+    from rdlmpc.launch.live import LiveView, run_channels
+    from rdlmpc.protocol.config import preset
+    from rdlmpc.protocol.keys import key_for
+    from rdlmpc.protocol.mcaplog import view_topic
+    from rdlmpc.protocol.messages import PlantTruth
+
+    cfg, run = preset("paper"), "edges-live"
+    context = foxglove.Context()
+    view = LiveView(foxglove, run, cfg.n_agents, None, context=context)
+    topics = view.advertise(run_channels(cfg, run))
+    assert {"/plant/truth", "/link/2/estimate", "/link/0/control", "/node/launcher/events", "/log"} <= set(topics)
+    subscribed = threading.Event()
+
+    class Listener:  # the server's word that a subscription holds (the protocol has no acknowledgement)
+        def on_subscribe(self, client, channel) -> None:
+            subscribed.set()
+
+    server = _server(foxglove, context, Listener())
+    try:
+        with _live_client(server.port, ["foxglove.sdk.v1"]) as ws:
+            advertised: dict[str, int] = {}
+            while set(advertised) != set(topics):  # serverInfo, then the advertisement(s) of every channel
+                op = json.loads(ws.recv(timeout=30))
+                if op["op"] == "advertise":
+                    advertised.update({ch["topic"]: ch["id"] for ch in op["channels"]})
+            assert set(advertised) == set(topics)  # every channel, before any message
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": advertised["/plant/truth"]}]}))
+            n = cfg.system_spec.n_states
+            first = PlantTruth(run=run, k=0, x=np.arange(n, dtype=float), weights=np.full(cfg.n_agents * 2, 0.5),
+                               w=np.zeros(n), v_noise=np.zeros(cfg.n_agents), t=0.0)
+            assert view_topic(key_for(first)) == "/plant/truth"
+            assert subscribed.wait(timeout=30)
+            view.publish(key_for(first), first.encode(), received_ns=1)  # the run's first message, sent once
+            frame = ws.recv(timeout=30)
+            while not isinstance(frame, bytes):  # a status or another text op first
+                frame = ws.recv(timeout=30)
+            opcode, sid, _stamp = struct.unpack_from("<BIQ", frame)
+            assert (opcode, sid) == (1, 1) and json.loads(frame[13:])["k"] == 0
+    finally:
+        server.stop()
+
+
+def test_the_older_subprotocol_is_refused_by_the_sdk_as_the_docs_say() -> None:
+    """foxglove-sdk 0.30 takes ``foxglove.sdk.v1`` only and has no option for ``foxglove.websocket.v1``:
+    launch/live.py and docs/foxglove/README.md say so. If an SDK accepts it, this fails: say it then."""
+    foxglove = pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install '.[test]')")
+    websockets = pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
+    server = _server(foxglove, foxglove.Context())
+    try:
+        with pytest.raises(websockets.exceptions.InvalidStatus) as exc:
+            _live_client(server.port, ["foxglove.websocket.v1"]).close()
+        assert exc.value.response.status_code == 400
+        with _live_client(server.port, ["foxglove.websocket.v1", "foxglove.sdk.v1"]) as ws:
+            assert ws.subprotocol == "foxglove.sdk.v1"
+    finally:
+        server.stop()

@@ -175,12 +175,12 @@ def test_every_figure_axis_has_units_a_grid_and_a_legend(recording: Path, tmp_pa
     monkeypatch.setattr(figstyle, "save", capture)
     files = plot(str(recording), str(tmp_path / "figs"), formats=("png", "svg", "pdf"))
     names = [n for n, _ in seen]
-    assert names == ["subsystem1", "subsystem2", "subsystem3", "overview"]
+    assert names == ["subsystem0", "subsystem1", "subsystem2", "overview"]  # agents from 0, as link/<i> and agent-<i>
     assert sorted(Path(f).name for f in files) == sorted(f"{n}.{x}" for n in names for x in ("png", "svg", "pdf"))
     assert all(Path(f).stat().st_size > 1000 for f in files)
-    sub1 = dict(seen)["subsystem1"]
+    sub1 = dict(seen)["subsystem0"]
     labels = [ax.get_ylabel() for ax in sub1.axes]
-    assert labels[:3] == ["angle $x_{1,1}$ [rad]", "rate $x_{1,2}$ [rad/s]", "input [N m]"]
+    assert labels[:3] == ["angle $x_{0,1}$ [rad]", "rate $x_{0,2}$ [rad/s]", "input [N m]"]
     levels = {round(float(line.get_ydata()[0]), 12) for line in sub1.axes[2].lines if len(set(line.get_ydata())) == 1}
     assert levels == {4.0, -4.0}  # the bounds +-u_max
     legends = [t.get_text() for ax in sub1.axes for t in ax.get_legend().get_texts()]

@@ -398,8 +398,8 @@ def test_compare_writes_table_figures_and_results_from_real_runs(tmp_path: Path)
                "--out", str(out), "--quiet")
     assert "| RD-LMPC |" in p.stdout and "| D-MPC |" in p.stdout
     text = (out / "results.md").read_text()
-    assert "TV(u_1): RD-LMPC" in text
-    for f in ("fig2_subsystem1.png", "fig5_rdlmpc_vs_l1.png"):
+    assert "TV(u_0): RD-LMPC" in text
+    for f in ("fig2_subsystem0.png", "fig5_rdlmpc_vs_l1.png"):
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Each run is its own MCAP, equal to the reference loop for that method and seed.
     assert_matches_reference(out / "runs" / "d-mpc-seed0.mcap")
