@@ -42,8 +42,8 @@ from typing import Any
 import zenoh
 
 from ..protocol.config import RunConfig
-from ..protocol.keys import CENTRAL_TOPICS, LINK_TOPICS, PLANT_TOPICS, all_keys, central_key, events_key, link_key, \
-    log_key, message_type_for_key, plant_key
+from ..protocol.keys import CENTRAL_TOPICS, LINK_TOPICS, PLANT_TOPICS, all_keys, central_key, events_key, heartbeat_key, \
+    link_key, log_key, message_type_for_key, plant_key
 from ..protocol.mcaplog import LOG_SCHEMA, LOG_TOPIC, decode_checked, lockstep_time, log_json, view_json, view_topic
 from ..protocol.messages import Message, NodeLog, RunEvent
 from ..protocol.nodes import RECORDER, controllers
@@ -75,6 +75,7 @@ def run_channels(cfg: RunConfig, run: str) -> list[tuple[str, type[Message]]]:
         keys += [link_key(run, i, "control") for i in range(n)] + [central_key(run, t) for t in CENTRAL_TOPICS]
     else:
         keys += [link_key(run, i, t) for i in range(n) for t in _AGENT_LINK_TOPICS]
+    keys.append(heartbeat_key(run, RECORDER))  # the plant's and the controllers' are among their topics above
     for node in ("plant", *controllers(n, central), RECORDER, LAUNCHER):
         keys += [events_key(run, node), log_key(run, node)]
     return [(key, message_type_for_key(key)) for key in keys]

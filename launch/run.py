@@ -27,6 +27,7 @@ import json
 import os
 import queue
 import secrets
+import signal
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -219,10 +220,19 @@ class LaunchResult:
     peak_rss_mb: dict[str, float] = field(default_factory=dict)  #: per process, sampled once a second
     ready_s: float = float("nan")  #: launch to every node's liveliness token
 
+    signum: int | None = None  #: the signal that stopped it (SIGINT, SIGTERM), if one did
+
     @property
     def interrupted(self) -> bool:
         """Stopped by SIGINT or SIGTERM (the user's, or a supervisor's above the launcher)."""
         return self.reason == INTERRUPTED
+
+    @property
+    def exit_code(self) -> int:
+        """0 completed; ``128 + signal`` stopped by one (130 for SIGINT, as a shell reports it); else 1."""
+        if self.completed:
+            return 0
+        return 128 + (self.signum or signal.SIGINT) if self.interrupted else 1
 
 
 def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
@@ -559,17 +569,41 @@ class _Phases:
             return True
         return _dead(self.sup, self.res, self.publish)
 
-    def let_recorder_finish(self) -> None:
+    def let_recorder_finish(self, every_tick: bool = False) -> None:
         """The plant is done (or something failed): let the recorder finish the file by itself, first the
-        recording (:data:`RECORDER_FINISH`), then, once its token is gone, the views (:data:`RECORDER_VIEWS`)."""
+        recording (:data:`RECORDER_FINISH`), then, once its token is gone, the views (:data:`RECORDER_VIEWS`).
+
+        ``every_tick``: every tick ran. A signal then does not cut the file short: the run has completed,
+        the launcher says so and lets the recorder finish, views included; a second signal ends the views
+        (the file closes without the rest, which ``rdlmpc views`` makes afterwards)."""
         end, views = time.monotonic() + RECORDER_FINISH, False
-        while self.sup.is_running(RECORDER) and time.monotonic() < end and not self.stop.is_set() \
-                and not self.res.died:
+        let_pass: int | None = None  # the signals counted when the one that passes came
+        while self.sup.is_running(RECORDER) and time.monotonic() < end and not self.res.died:
+            if self.stop.is_set():
+                if not every_tick:
+                    break
+                if let_pass is None:  # the first signal since the last tick: it passes, said once
+                    let_pass = self.stop.count
+                    _say(True, f"rdlmpc: {self._signal_name()} after the last tick: the run has completed; the "
+                               "recorder is finishing the file and its views (again to stop the views; "
+                               "`rdlmpc views` makes them afterwards)")
+                elif self.stop.count > let_pass:
+                    _say(True, "rdlmpc: the views stopped; `rdlmpc views` makes the rest from the recording")
+                    break
             if not views and RECORDER not in self.alive.alive:  # recording done, session closed: the views
                 end, views = time.monotonic() + RECORDER_VIEWS, True
-            self.stop.wait(POLL)
-        if self.stop.is_set():
-            self.res.reason = INTERRUPTED
+            if self.stop.is_set():
+                self.stop.wait_next(let_pass or 0, POLL)  # a set flag's wait returns at once
+            else:
+                self.stop.wait(POLL)
+        if self.stop.is_set() and not every_tick:
+            self.res.reason, self.res.signum = INTERRUPTED, self.stop.signum
+
+    def _signal_name(self) -> str:
+        try:
+            return signal.Signals(self.stop.signum).name
+        except (TypeError, ValueError):
+            return "a signal"
 
     def collect(self, reports: dict) -> None:
         """The deaths the shutdown found, each with the end of its log."""
@@ -631,7 +665,7 @@ def _supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progres
             ph.wait_ready()
             bar = Progress(T, "tick", enabled=progress)
             ph.run_ticks(feed.stats, T, changes, router_watch, bar)
-            ph.let_recorder_finish()
+            ph.let_recorder_finish(every_tick=len(feed.stats) >= T)
             if len(feed.stats) < T:
                 _peer_changes(changes, res, publish, progress, ph.t_start)
             reports = sup.shutdown()

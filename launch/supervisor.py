@@ -577,13 +577,19 @@ class ShutdownFlag:
         self._signals = tuple(signals)
         self._raise_on_repeat = raise_on_repeat
         self._event = threading.Event()
+        self._seen = 0  # signals the watcher thread has read, under _arrived
+        self._arrived = threading.Condition()
         self._requested = False  # written by the handler: a plain store, no lock
         self._previous: dict[int, Any] = {}
         self._previous_fd = -1
         self._wakeup: tuple[socket.socket, socket.socket] | None = None
         self.signum: int | None = None
+        #: Signals received so far (a plain store in the handler): a caller that lets the first one
+        #: pass (the launcher, once every tick ran) stops at the next.
+        self.count = 0
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
+        self.count += 1
         if self._requested and self._raise_on_repeat:
             raise ShutdownRequested(signum)
         self.signum = signum
@@ -600,6 +606,9 @@ class ShutdownFlag:
                 return
             if any(b in self._signals for b in data):
                 self._event.set()
+                with self._arrived:
+                    self._seen += sum(b in self._signals for b in data)
+                    self._arrived.notify_all()
 
     def install(self) -> ShutdownFlag:
         if threading.current_thread() is not threading.main_thread():
@@ -632,6 +641,12 @@ class ShutdownFlag:
 
     def wait(self, timeout: float | None = None) -> bool:
         return self._requested or self._event.wait(timeout)
+
+    def wait_next(self, seen: int, timeout: float) -> bool:
+        """Wait up to ``timeout`` until more than ``seen`` signals have come (:meth:`wait` returns at once
+        once the flag is set); True if they have. Their handler may run just after: :attr:`count` is the judge."""
+        with self._arrived:
+            return self._arrived.wait_for(lambda: self._seen > seen, timeout)
 
     def set(self, signum: int = signal.SIGTERM) -> None:
         """Request shutdown programmatically (e.g. a required process died); never from a signal handler."""

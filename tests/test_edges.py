@@ -237,3 +237,110 @@ def test_the_older_subprotocol_is_refused_by_the_sdk_as_the_docs_say() -> None:
             assert ws.subprotocol == "foxglove.sdk.v1"
     finally:
         server.stop()
+
+
+# -- the signal path: 130 on SIGINT; after the last tick the run has completed and the recorder finishes ----------
+class _Recorder:
+    """A supervisor whose recorder runs for ``polls`` more polls, then exits by itself."""
+
+    names: list[str] = []
+
+    def __init__(self, polls: int) -> None:
+        self.polls = polls
+
+    def is_running(self, name: str) -> bool:
+        self.polls -= 1
+        return self.polls >= 0
+
+
+class _Signals:
+    """A shutdown flag that gets a signal (SIGINT) at each poll listed in ``at`` (0: before the phase)."""
+
+    def __init__(self, at: tuple[int, ...]) -> None:
+        import signal
+
+        self.at, self.polls, self.count, self.signum = at, 0, 0, None
+        self.SIGINT = signal.SIGINT
+        self._deliver()
+
+    def _deliver(self) -> None:
+        n = self.at.count(self.polls)
+        if n:
+            self.count += n
+            self.signum = self.SIGINT
+
+    def is_set(self) -> bool:
+        return self.count > 0
+
+    def wait(self, timeout: float) -> bool:
+        self.polls += 1
+        self._deliver()
+        return self.is_set()
+
+    def wait_next(self, seen: int, timeout: float) -> bool:
+        self.wait(timeout)
+        return self.count > seen
+
+
+def _finish(monkeypatch, polls: int, at: tuple[int, ...], every_tick: bool):
+    from pathlib import Path
+
+    from rdlmpc.launch import run as runmod
+    from rdlmpc.launch.run import LaunchPlan, LaunchResult, _Phases
+
+    monkeypatch.setattr(runmod, "POLL", 0.0)
+    res = LaunchResult(completed=False, run="r", out=Path("o.mcap"))
+    alive = type("Alive", (), {"alive": set(), "lost": []})()
+    plan = LaunchPlan(run="r", config_path=Path("c.json"), out=Path("o.mcap"), run_dir=Path("."), processes=(),
+                      expected=frozenset())
+    stop = _Signals(at)
+    sup = _Recorder(polls)
+    ph = _Phases(plan, res, sup, alive, stop, lambda e, d: None, False, 60.0)
+    ph.let_recorder_finish(every_tick=every_tick)
+    return res, sup, stop
+
+
+def test_a_sigint_after_the_last_tick_lets_the_recorder_finish_and_the_run_has_completed(monkeypatch, capsys) -> None:
+    """Was: "200/200 ticks", then "did not complete" with 2,079 of 2,847 views missing (issue 28)."""
+    res, sup, _ = _finish(monkeypatch, polls=20, at=(0, 3), every_tick=True)  # two at once count as one pass + one
+    assert res.reason == "" and sup.polls < 20  # the second signal stopped the views
+    res, sup, _ = _finish(monkeypatch, polls=20, at=(2,), every_tick=True)
+    assert res.reason == "" and sup.polls == -1  # the recorder ran to its end, views and all
+    err = capsys.readouterr().err
+    assert err.count("SIGINT after the last tick: the run has completed") == 2
+    assert err.count("the views stopped; `rdlmpc views` makes the rest") == 1
+    from rdlmpc.launch.run import verdict
+
+    res.died = []
+    assert verdict(res, [object()] * 0, 0, {}).completed and res.exit_code == 0
+
+
+def test_a_sigint_before_the_last_tick_is_an_interrupted_run_with_exit_130(monkeypatch) -> None:
+    from rdlmpc.launch.run import INTERRUPTED
+
+    res, sup, _ = _finish(monkeypatch, polls=20, at=(0,), every_tick=False)
+    assert res.reason == INTERRUPTED and res.interrupted and sup.polls == 19  # nothing waited for
+    assert res.exit_code == 130  # 128 + SIGINT, as a shell reports it (was 1)
+    res.signum = 15
+    assert res.exit_code == 143
+    res.reason = "a node died: plant (exit 1)"
+    assert res.exit_code == 1
+
+
+def test_the_shutdown_flag_counts_signals_and_wait_next_ends_at_the_next() -> None:
+    import os
+    import signal
+
+    from rdlmpc.launch.supervisor import shutdown_signals
+
+    with shutdown_signals(raise_on_repeat=False) as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.wait(10) and stop.signum == signal.SIGINT
+        assert stop.count == 1 and stop.wait(0)  # set: wait returns at once from here on
+        assert stop.wait_next(0, 10) and not stop.wait_next(1, 0.01)
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.wait_next(1, 10)
+        for _ in range(1000):  # the Python-level handler runs at the main thread's next bytecodes
+            if stop.count == 2:
+                break
+        assert stop.count == 2

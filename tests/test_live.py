@@ -114,6 +114,7 @@ def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict
                         ws.send(json.dumps({"op": "subscribe",
                                             "subscriptions": [{"id": channel_of[cid], "channelId": cid}]}))
                     continue
+                info.setdefault("advertised_before_data", set(channels))
                 opcode, sid, stamp = HEADER.unpack_from(frame)
                 assert opcode == MESSAGE_DATA, f"unexpected binary opcode {opcode:#x}"
                 got[topic_of[sid]].append((stamp, json.loads(frame[HEADER.size:])))
@@ -182,7 +183,10 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
     # the same views as the recording's (the run completed, so the recording holds every tick)
     from rdlmpc.protocol.mcaplog import read_run, view_json, view_topic
 
-    recorded = {(view_topic(key), msg.k): json.loads(view_json(msg)) for key, _t, msg in read_run(out).messages}
+    messages = read_run(out).messages
+    recorded = {(view_topic(key), msg.k): json.loads(view_json(msg)) for key, _t, msg in messages}
+    # every topic of the recording was advertised before the first message reached the client
+    assert {view_topic(key) for key, _t, _msg in messages} <= info["advertised_before_data"]
     for topic in ("/plant/truth", "/link/0/estimate"):
         for _stamp, body in got[topic]:
             assert body == recorded[(topic, body["k"])], f"{topic} k={body['k']}: live view differs from the recording"
