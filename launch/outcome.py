@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Callable
 
 from ..agents.compiled import set_solver_hooks
 from ..agents.verdict import RunCounts, Verdict
 from ..protocol.config import RunConfig
-from ..protocol.problemcache import DiskProblemCache, cache_dir
+from ..protocol.problemcache import cache_dir
 from ..protocol.solverguard import process_guard
 from .admission import preflight
 
@@ -48,14 +49,17 @@ def counts_lines(c: RunCounts) -> list[str]:
     return lines
 
 
-def guarded_simulate(cfg: RunConfig):
+def guarded_simulate(cfg: RunConfig, say: Callable[[str], None] | None = None):
     """The reference loop of ``cfg`` (its compiled problems from the runtime's disk cache), with Rust's panic
-    text kept off stderr: ``(trajectory, solver panics, their first message)``."""
+    text kept off stderr: ``(trajectory, solver panics, their first message)``. ``say``: where the line
+    before a first compile goes (:class:`~rdlmpc.launch.progress.CompileNotice`; None: nowhere)."""
     from ..agents.reference import simulate
+    from .progress import CompileNotice
 
     guard = process_guard()
     set_solver_hooks(guard=guard)
-    problems = DiskProblemCache(cache_dir())
+    problems = CompileNotice(cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
+                             say or (lambda line: None))
     preflight(cfg, problems)  # refused before the loop starts (admission.py)
     before = guard.panics
     tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems,
@@ -66,7 +70,7 @@ def guarded_simulate(cfg: RunConfig):
 def simulate_command(cfg: RunConfig) -> int:
     """``rdlmpc simulate``: the cost line, the counts, one line for solver panics, the verdict."""
     t0 = time.perf_counter()
-    tr, panics, first = guarded_simulate(cfg)
+    tr, panics, first = guarded_simulate(cfg, lambda line: print(line, file=sys.stderr, flush=True))
     print(f"{cfg.run.method}: cost {tr.cost():.6f} over {cfg.scenario.n_ticks} ticks, "
           f"max|u| {abs(tr.u).max():.3f}, {time.perf_counter() - t0:.1f} s")
     for line in counts_lines(tr.verdict.counts):

@@ -1,5 +1,6 @@
 """A progress line that knows where it writes: a bar redrawn in place (``\\r``) with an ETA on a
 terminal, and on a file or pipe a plain line every tenth of the way (no ``\\r`` frames in logs).
+And :class:`CompileNotice`: the one line before the first run of a new system compiles its problems.
 
 Not tqdm: with output redirected, tqdm either writes its ``\\r`` frames into the log or (with
 ``disable=None``) nothing at all, and a log of a long run should say how far it got.
@@ -7,9 +8,13 @@ Not tqdm: with output redirected, tqdm either writes its ``\\r`` frames into the
 
 from __future__ import annotations
 
+import json
 import sys
 import time
+from pathlib import Path
 from typing import Callable, TextIO
+
+from ..protocol.problemcache import DiskProblemCache
 
 #: Bar width [characters] on a terminal.
 BAR_WIDTH = 30
@@ -102,4 +107,59 @@ class Progress:
         self._closed = True
 
 
-__all__ = ["Progress", "format_eta"]
+#: Beside the compiled problems: how long the last compile on this machine took, for the next notice.
+COMPILE_TIMES = "compile-seconds.json"
+
+
+class CompileNotice(DiskProblemCache):
+    """The launcher's problem cache, which says in one line, before its first compile, what the wait is
+    (the first run of a system on this machine compiles its optimisation problems, silent otherwise for
+    ~18 s with ``grid``) and, from the last compile here, how long a problem takes; and then remembers
+    this compile's seconds per problem (:data:`COMPILE_TIMES` in the cache directory)."""
+
+    def __init__(self, directory: Path | None, what: str, say: Callable[[str], None]) -> None:
+        super().__init__(directory)
+        self.what, self.say = what, say
+        self.seconds = 0.0  #: spent compiling [s]
+        self._miss: float | None = None
+
+    def _times(self) -> Path | None:
+        return None if self.directory is None else self.directory / COMPILE_TIMES
+
+    def last_compile(self) -> tuple[int, float] | None:
+        """``(problems, seconds)`` of the last compile on this machine (wall time, [s]); None if unknown."""
+        try:
+            d = json.loads(self._times().read_text())  # type: ignore[union-attr]
+            return int(d["problems"]), float(d["seconds"])
+        except (AttributeError, OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def line(self) -> str:
+        where = f"; then cached in {self.directory}" if self.directory is not None else " (the disk cache is off)"
+        last = self.last_compile()
+        how_long = (f"; the last compile here took {last[1]:.0f} s for {last[0]} problem(s), about "
+                    f"{last[1] / max(last[0], 1):.0f} s each" if last is not None else "")
+        return f"compiling the optimisation problems of {self.what} (its first run on this machine{where}){how_long} ..."
+
+    def load(self, key: str):
+        found = super().load(key)
+        if found is None:  # ProblemCache.get compiles it now, then stores it
+            if self._miss is None and self.compiled == 0:
+                self.say(self.line())
+            self._miss = time.perf_counter()
+        return found
+
+    def store(self, key: str, problem) -> None:
+        if self._miss is not None:
+            self.seconds += time.perf_counter() - self._miss
+            self._miss = None
+        super().store(key, problem)
+        path = self._times()
+        if path is not None and self.compiled:
+            try:
+                path.write_text(json.dumps({"problems": self.compiled, "seconds": self.seconds}))
+            except OSError:
+                pass  # a read-only cache only loses the estimate (the problem itself is reported by store)
+
+
+__all__ = ["COMPILE_TIMES", "CompileNotice", "Progress", "format_eta"]

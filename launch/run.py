@@ -44,7 +44,7 @@ from ..protocol.mcaplog import recorded_count
 from ..protocol.messages import PlantStats, RunEvent
 from .admission import admit, preflight
 from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
-from .progress import Progress
+from .progress import CompileNotice, Progress
 from .provenance import PROVENANCE_ENV, provenance
 from ..protocol.nodes import CENTRAL, PLANT, RECORDER, agent_node, controllers, run_nodes
 from ..protocol.security import LAUNCHER, MODE_ENV, MONITOR, RunSecurity
@@ -261,11 +261,14 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         zenoh_config = None
     else:
         node_files = None
-    preflight(cfg, DiskProblemCache(cache_dir()))  # refused before anything starts (admission.py)
+    # refused before anything starts (admission.py); a first run of the system compiles its problems: said
+    problems = CompileNotice(cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
+                             lambda line: _say(progress, line))
+    preflight(cfg, problems)
     out = Path(out).resolve()
     lock = claim_out(out, overwrite=overwrite)  # held until this function returns: one run per --out at a time
     try:
-        return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
+        return _launch(cfg, out, problems, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
                        security=security, port=port, node_files=node_files, strict_realtime=strict_realtime,
                        live=live, agents_per_process=agents_per_process)
@@ -329,7 +332,7 @@ def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None, *, live: boo
     return {n: str(f.resolve()) for n, f in files.items()}
 
 
-def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str | None, progress: bool,
+def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: str | None, zenoh_config: str | None, progress: bool,
             ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
             security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None,
             strict_realtime: bool = False, live: tuple[str, int] | None = None,
@@ -357,11 +360,12 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
             _say(progress, f"live view: ws://{live[0]}:{live[1]} (Foxglove: Open connection, Foxglove WebSocket; "
                            "layout: rdlmpc config layout)")
         # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
-        problems = DiskProblemCache(cache_dir())
         if problems.directory is not None:
-            n, dt = precompile(cfg, problems)
-            if n:
-                _say(progress, f"compiled {n} optimisation problem(s) in {dt:.1f} s into {problems.directory}")
+            before = problems.compiled  # those the preflight compiled, with the ones compiled now
+            n, _ = precompile(cfg, problems)
+            if n + before:
+                _say(progress, f"compiled {n + before} optimisation problem(s) in {problems.seconds:.1f} s into "
+                               f"{problems.directory}")
         if cfg.run.mode == "realtime":
             adm = admit(cfg, problems if problems.directory is not None else None)
             if not adm.ok and strict_realtime:

@@ -344,3 +344,31 @@ def test_the_shutdown_flag_counts_signals_and_wait_next_ends_at_the_next() -> No
             if stop.count == 2:
                 break
         assert stop.count == 2
+
+
+# -- progress while compiling: one line before the first compile, with the last compile's time --------------------
+def test_a_first_compile_is_announced_once_with_how_long_the_last_one_took(tmp_path, monkeypatch) -> None:
+    """Was: ``rdlmpc run --preset grid`` silent for ~18 s while it compiled (issue 28)."""
+    from rdlmpc.launch.progress import COMPILE_TIMES, CompileNotice
+    from rdlmpc.protocol.problemcache import DiskProblemCache
+
+    class Problem:  # what the cache stores: bytes
+        def to_bytes(self) -> bytes:
+            return b"compiled"
+
+    said: list[str] = []
+    cache = CompileNotice(tmp_path, "grid (9 agents, rd-lmpc)", said.append)
+    assert cache.get("lmi-a", Problem) is not None and cache.get("lmi-b", Problem) is not None
+    assert cache.get("lmi-a", Problem) is not None  # found: nothing compiled, nothing said
+    assert cache.compiled == 2 and len(said) == 1
+    assert said[0] == (f"compiling the optimisation problems of grid (9 agents, rd-lmpc) (its first run on this "
+                       f"machine; then cached in {tmp_path}) ...")
+    assert (tmp_path / COMPILE_TIMES).exists() and cache.last_compile()[0] == 2
+    again: list[str] = []
+    CompileNotice(tmp_path, "ring (4 agents, rd-lmpc)", again.append).get("lmi-c", Problem)
+    assert len(again) == 1 and "; the last compile here took " in again[0] and "for 2 problem(s), about " in again[0]
+    quiet: list[str] = []
+    monkeypatch.setattr(DiskProblemCache, "load", lambda self, key: Problem())  # every problem on disk already
+    found = CompileNotice(tmp_path, "grid", quiet.append)
+    found.get("lmi-a", Problem)
+    assert quiet == [] and found.compiled == 0  # a run that compiles nothing says nothing
