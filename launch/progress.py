@@ -113,9 +113,9 @@ COMPILE_TIMES = "compile-seconds.json"
 
 class CompileNotice(DiskProblemCache):
     """The launcher's problem cache, which says in one line, before its first compile, what the wait is
-    (the first run of a system on this machine compiles its optimisation problems, silent otherwise for
-    ~18 s with ``grid``) and, from the last compile here, how long a problem takes; and then remembers
-    this compile's seconds per problem (:data:`COMPILE_TIMES` in the cache directory)."""
+    (the first run of a system on this machine compiles its optimisation problems, which takes seconds
+    a problem) and, from the last compile here, how long that took; and then remembers this compile's
+    problems and seconds (:data:`COMPILE_TIMES` in the cache directory)."""
 
     def __init__(self, directory: Path | None, what: str, say: Callable[[str], None]) -> None:
         super().__init__(directory)
