@@ -113,7 +113,7 @@ def test_every_bound_of_the_schema_is_the_loaders() -> None:
                 from_dict(_with(table, key, edge))
 
 
-def test_the_schema_gives_every_matrix_its_shape_and_validates_every_preset() -> None:
+def test_the_schema_gives_every_matrix_its_shape_and_takes_a_generated_and_a_written_system() -> None:
     import dataclasses
     import json
     import typing
@@ -132,15 +132,13 @@ def test_the_schema_gives_every_matrix_its_shape_and_validates_every_preset() ->
         hints = typing.get_type_hints(cls)
         arrays = {f.name for f in dataclasses.fields(cls) if "ndarray" in str(hints[f.name]) or hints[f.name] is Array}
         assert arrays == {k for t, k in SHAPES if t == table}, table
+    validator = jsonschema.Draft202012Validator(schema)
     for name in ("paper", "kbm"):  # a generator's table; a written-out system (test_config_reference: the others' keys)
-        jsonschema.validate(json.loads(json.dumps(preset(name).to_dict())), schema)
+        validator.validate(json.loads(json.dumps(preset(name).to_dict())))
     bad = preset("kbm").to_dict()
     for key, value in (("A", [1.0, 0.1]), ("x0", [[0.05, 0.0]]), ("M", "I")):
-        agent = {**bad["agent"][0], key: value}
-        with pytest.raises(jsonschema.ValidationError):
-            jsonschema.validate({**bad, "agent": [agent]}, schema)
-    with pytest.raises(jsonschema.ValidationError):
-        jsonschema.validate(_with("run", "Ts", 0.0), schema)
+        assert not validator.is_valid({**bad, "agent": [{**bad["agent"][0], key: value}]}), key
+    assert not validator.is_valid(_with("run", "Ts", 0.0))
 
 
 def test_the_known_run_keys_in_docs_reliability_are_the_loaders() -> None:
