@@ -23,10 +23,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.system import Array, DiscreteSystem
-from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, LMICertificate, ControlDecision, saturate
+from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, ControlDecision, LMICertificate, saturate
 from .cmpc_params import CMPCParams, check_size
 from .compiled import SOLVER_SETTINGS
-from .lmi import certified, sqrtm_psd
+from .lapack import sqrtm_psd
+from .lmi import certified
 
 if TYPE_CHECKING:
     import cvxpy as cp
@@ -57,7 +58,7 @@ def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array
 
 
 class CentralizedMPC:
-    """KBM robust MPC for the whole system (implements :class:`~rdlmpc.agents.base.CentralController`)."""
+    """KBM robust MPC for the whole system: ``step(k, x_hat)``, every input from the whole estimate."""
 
     def __init__(self, discrete: DiscreteSystem, params: CMPCParams = CMPCParams()) -> None:
         # Imported here, not at module level: an agent process imports this module (the factory,

@@ -26,12 +26,13 @@ import numpy as np
 from ..agents.methods import METHODS, Method
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
-from ..protocol.mcaplog import read_run
+from ..protocol.mcapread import read_run
 from ..protocol.messages import Control
 from . import figstyle as fs
 from .figstyle import LABELS
-from .replay import summarise, trajectories
 from .progress import Progress
+from .recording import states_and_inputs, trajectories
+from .replay import summarise, summary_of
 from .run import launch
 from .variants import COMPARE_METHODS, RD_LMPC_PAPER, base_method, variant_config
 
@@ -79,18 +80,18 @@ def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
 
 def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMetrics:
     try:
-        s = summarise(path)
+        log = read_run(path)  # once: the summary, the trajectory and the step times from the same records
+        s = summary_of(log)
     except (OSError, ValueError):
         return failed_metrics(path, method, seed)
     if s.ticks == 0:
         return failed_metrics(path, method, seed)
-    cfg, x, u = trajectories(path)
+    cfg, x, u = states_and_inputs(log)
     norms = np.linalg.norm(x, axis=1)
     outside = np.nonzero(norms > 0.1 * norms[0])[0]
     settle = (outside[-1] + 1) * cfg.run.Ts if outside.size else 0.0
     if outside.size and outside[-1] == len(norms) - 1:
         settle = float("nan")  # never settled within the run
-    log = read_run(path)
     steps = tuple(m.step_time for _, _, m in log.of_type(Control))
     if base_method(method).centralized:  # one step for the whole system is published as N controls
         steps = steps[:: cfg.n_agents]
@@ -229,8 +230,8 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str
                 ax[h].plot(t, x[:, sx][:, h], color=fs.COLOURS[m], label=LABELS[m])
             ax[-1].step(t, u[:, su][:, 0], where="post", color=fs.COLOURS[m], label=LABELS[m])
         for h in range(nplot):
-            ax[h].set_ylabel(fs.label(a.state_names[h], f"$x_{{{i},{h + 1}}}$"))
-        ax[-1].set_ylabel(fs.label(a.input_names[0], f"$u_{{{i},1}}$"))
+            ax[h].set_ylabel(fs.label(a.state_names[h], a.state_units[h], f"$x_{{{i},{h + 1}}}$"))
+        ax[-1].set_ylabel(fs.label(a.input_names[0], a.input_units[0], f"$u_{{{i},1}}$"))
         ax[-1].set_xlabel("t [s]")
         fig.suptitle(title)
         fs.finish(fig, ax)
@@ -241,7 +242,8 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str
                                      formats))
         for i in range(min(cfg.n_agents, 3)):
             panel(plt, (Method.RD_LMPC, Method.D_MPC, Method.C_MPC), i, f"fig{i + 2}_subsystem{i}",
-                  f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i} ({cfg.system_spec.agents[i].name}; seed {seed})")
+                  f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i} ({cfg.system_spec.agents[i].name}; "
+                  f"seed {seed})")
         panel(plt, (Method.RD_LMPC, Method.L1), 0, "fig5_rdlmpc_vs_l1",
               f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 0 ({cfg.system_spec.agents[0].name}; seed {seed})")
     return files
@@ -277,11 +279,13 @@ def overview_figure(data: dict, out: Path, title: str, formats: tuple[str, ...] 
                        label=LABELS[m])
         a0 = system.agents[0]
         if planar:
-            ax[0].set_xlabel("px - slot [m]"); ax[0].set_ylabel("py - slot [m]"); ax[0].set_aspect("equal", "datalim")
+            ax[0].set(xlabel=f"px - slot [{fs.unit_text(a0.state_units[0])}]",
+                      ylabel=f"py - slot [{fs.unit_text(a0.state_units[1])}]")
+            ax[0].set_aspect("equal", "datalim")
         else:
-            ax[0].set_xlabel("t [s]"); ax[0].set_ylabel(f"{fs.label(a0.state_names[0])} of every agent")
-        ax[1].set_xlabel("t [s]"); ax[1].set_ylabel("$\\|x(t)\\|$ (every agent's true state) [state units]")
-        ax[2].set_xlabel("t [s]"); ax[2].set_ylabel("max over inputs of $|u|/u_{max}$ [-]"); ax[2].set_ylim(0, 1.05)
+            ax[0].set(xlabel="t [s]", ylabel=f"{fs.label(a0.state_names[0], a0.state_units[0])} of every agent")
+        ax[1].set(xlabel="t [s]", ylabel="$\\|x(t)\\|$ (every agent's true state) [state units]")
+        ax[2].set(xlabel="t [s]", ylabel="max over inputs of $|u|/u_{max}$ [-]", ylim=(0, 1.05))
         fig.suptitle(title)
         fs.finish(fig, ax)
         return fs.save(fig, Path(out).with_suffix(""), formats)
@@ -315,7 +319,8 @@ def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_
     text = [
         "# Results: RD-LMPC against C-MPC, D-MPC and L1 adaptive control",
         "",
-        f"Preset: {cfg.system_spec.name} of {cfg.n_agents} agents, Ts = {cfg.run.Ts} s, {cfg.run.duration:g} s per run, "
+        f"Preset: {cfg.system_spec.name} of {cfg.n_agents} agents, Ts = {cfg.run.Ts} s, {cfg.run.duration:g} s per "
+        "run, "
         f"alpha(t) `{cfg.uncertainty.kind}`, seeds {seeds[0]}..{seeds[-1]} ({len(seeds)}), lockstep, "
         "every method through the real multi-process runtime over Zenoh.",
         "",
@@ -398,8 +403,20 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
                     continue
                 if t1 > central_budget:
                     central_ok = False
-                    rows.append(ScaleRow(n, method, False, float("nan"), t1 * 1e3, float("nan"), float("nan"),
-                                         float("nan"), float("nan"), f"one step took {t1:.1f} s > {central_budget:g} s: stopped"))
+                    rows.append(
+                        ScaleRow(
+                            n,
+                            method,
+                            False,
+                            float("nan"),
+                            t1 * 1e3,
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            f"one step took {t1:.1f} s > {central_budget:g} s: stopped",
+                        )
+                    )
                     continue
                 c = c.replace(run={"duration": min(c.run.duration, central_duration)})
                 note = f"{c.run.duration:g} s run"

@@ -1,7 +1,7 @@
 """``rdlmpc replay RUN.mcap --export csv|parquet DIR``: a recording's arrays as a table.
 
 One row per tick ``k = 0..T`` and one column per signal (:func:`columns`), each with its unit and
-meaning, from :func:`rdlmpc.launch.replay.load`.
+meaning, from :func:`rdlmpc.launch.recording.load`.
 """
 
 from __future__ import annotations
@@ -10,14 +10,13 @@ import math
 
 import numpy as np
 
-from .replay import Recording, load
+from .recording import Recording, load
 
 
 def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
     """The export's columns, one row per tick ``k = 0..T`` (the last row: the final state, inputs NaN):
-    ``(name, unit, description, values)``."""
-    from .figstyle import unit_of
-
+    ``(name, unit, description, values)``; a state's, input's or output's unit is the one the
+    system declares (``Agent.state_units``, ...), ``""`` where it declares none."""
     system = rec.system
     T = rec.T
 
@@ -29,16 +28,17 @@ def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
     for i, a in enumerate(system.agents):
         for h, name in enumerate(a.state_names):
             j = system.state_slices[i].start + h
-            cols.append((f"x.{a.name}.{name}", unit_of(name), f"true state {name} of {a.name}", rec.x[:, j]))
-            cols.append((f"xhat.{a.name}.{name}", unit_of(name), f"prior estimate x(k|k-1) of {name} by {a.name}",
+            unit = a.state_units[h]
+            cols.append((f"x.{a.name}.{name}", unit, f"true state {name} of {a.name}", rec.x[:, j]))
+            cols.append((f"xhat.{a.name}.{name}", unit, f"prior estimate x(k|k-1) of {name} by {a.name}",
                          per_tick(rec.x_hat[:, j])))
         for h, name in enumerate(a.input_names):
             j = system.input_slices[i].start + h
-            cols.append((f"u.{a.name}.{name}", unit_of(name), f"applied input {name} of {a.name} "
+            cols.append((f"u.{a.name}.{name}", a.input_units[h], f"applied input {name} of {a.name} "
                          f"(|u| <= {rec.u_max[j]:g})", per_tick(rec.u[:, j])))
         for h in range(system.output_slices[i].stop - system.output_slices[i].start):
             j = system.output_slices[i].start + h
-            cols.append((f"y.{a.name}.{h}", "", f"measurement {h} of {a.name}", per_tick(rec.y[:, j])))
+            cols.append((f"y.{a.name}.{h}", a.output_units[h], f"measurement {h} of {a.name}", per_tick(rec.y[:, j])))
         for h in range(system.weight_slices[i].stop - system.weight_slices[i].start):
             j = system.weight_slices[i].start + h
             cols.append((f"lambda.{a.name}.{h}", "-", f"true weight of vertex {h} of {a.name}",
@@ -77,10 +77,16 @@ def parquet_module():
     return pyarrow.parquet, pyarrow
 
 
+def header(name: str, unit: str) -> str:
+    """A CSV column's header: its name and, where it has one, its unit (``x.link0.angle [rad]``)."""
+    return f"{name} [{unit}]" if unit else name
+
+
 def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
     """Write the recording's arrays (:func:`columns`) into ``out_dir``; the files written.
 
-    ``csv``: ``<stem>.csv`` and ``<stem>.columns.csv`` (each column's unit and meaning); every
+    ``csv``: ``<stem>.csv``, headed by each column's name and unit (:func:`header`), and
+    ``<stem>.columns.csv`` (each column's name, unit and meaning); every
     number in its shortest form that reads back bit for bit (:func:`csv_number`), NaN as ``nan``. ``parquet``:
     ``<stem>.parquet``, the same columns (names, order, float64 values, NaN as NaN, not null)
     with each column's unit and meaning in its field metadata (``unit``, ``description``) and
@@ -109,7 +115,7 @@ def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
     data = out / f"{stem}.csv"
     table = np.column_stack([np.asarray(c[3], dtype=np.float64) for c in cols])
     with open(data, "w") as f:
-        f.write(",".join(c[0] for c in cols) + "\n")
+        f.write(",".join(header(c[0], c[1]) for c in cols) + "\n")
         f.writelines(",".join(map(csv_number, row)) + "\n" for row in table.tolist())
     meta_file = out / f"{stem}.columns.csv"
     import csv

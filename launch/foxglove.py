@@ -9,7 +9,8 @@ preset's. Plots use the message's log time (simulated time in lockstep).
 Panels: for each agent a plot of its true state (``/plant/truth.x``) with its prior estimate
 (``/link/<i>/estimate.x_prior``), a plot of its input (``/link/<i>/control.u``) and a plot of
 its certificate's ``gamma``; one plot of the plant's deadline misses; the log panel on ``/log``
-(the run events and the nodes' WARNING-and-above log records). Large systems get the first :data:`MAX_AGENTS_SHOWN` agents (a layout of 64
+(the run events and the nodes' WARNING-and-above log records). Large systems get the first :data:`MAX_AGENTS_SHOWN`
+agents (a layout of 64
 agents' plots is unreadable; the overview figure of ``rdlmpc replay --plot`` covers them).
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..plant.system import System
+from ..protocol.mcapview import LOG_DEBUG, LOG_TOPIC
 
 __all__ = ["layout", "MAX_AGENTS_SHOWN", "paths"]
 
@@ -48,23 +50,30 @@ def _tree(ids: list[Any], direction: str = "column") -> Any:
             "splitPercentage": 100.0 * half / len(ids)}
 
 
+def _with_unit(name: str, unit: str) -> str:
+    """A series label with the unit the system declares (none: the bare name)."""
+    return f"{name} [{unit}]" if unit else name
+
+
 def layout(system: System) -> dict[str, Any]:
     """The layout (Foxglove's JSON) for ``system``'s recordings."""
     panels: dict[str, dict[str, Any]] = {}
     xs = system.state_slices
     rows: list[Any] = []
     for i, agent in enumerate(system.agents[:MAX_AGENTS_SHOWN]):
-        state = [(f"/plant/truth.x[{xs[i].start + h}]", f"{name} true") for h, name in enumerate(agent.state_names)]
-        state += [(f"/link/{i}/estimate.x_prior[{h}]", f"{name} estimate") for h, name in enumerate(agent.state_names)]
+        names = [_with_unit(name, unit) for name, unit in zip(agent.state_names, agent.state_units)]
+        state = [(f"/plant/truth.x[{xs[i].start + h}]", f"{name} true") for h, name in enumerate(names)]
+        state += [(f"/link/{i}/estimate.x_prior[{h}]", f"{name} estimate") for h, name in enumerate(names)]
         ids = [f"Plot!x{i}", f"Plot!u{i}", f"Plot!g{i}"]
         panels[ids[0]] = _plot(f"{agent.name}: state, true and estimated", state)
-        panels[ids[1]] = _plot(f"{agent.name}: input", [(f"/link/{i}/control.u[{h}]", name)
-                                                        for h, name in enumerate(agent.input_names)])
+        panels[ids[1]] = _plot(f"{agent.name}: input", [(f"/link/{i}/control.u[{h}]", _with_unit(name, unit))
+                                                        for h, (name, unit) in
+                                                        enumerate(zip(agent.input_names, agent.input_units))])
         panels[ids[2]] = _plot(f"{agent.name}: gamma", [(f"/link/{i}/certificate.gamma", "gamma")])
         rows.append(_tree(ids, "row"))
     panels["Plot!misses"] = _plot("deadline misses (total)", [("/plant/stats.deadline_misses_total", "misses")])
-    panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": "/log", "searchTerms": [],
-                            "minLogLevel": 1}
+    panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": LOG_TOPIC,
+                            "searchTerms": [], "minLogLevel": LOG_DEBUG}
     tail = {"direction": "row", "first": "Plot!misses", "second": "RosOut!log", "splitPercentage": 50.0}
     return {"configById": panels, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1.0},
             "layout": _tree([*rows, tail], "column")}

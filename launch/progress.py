@@ -139,7 +139,8 @@ class CompileNotice(DiskProblemCache):
         last = self.last_compile()
         how_long = (f"; the last compile here took {last[1]:.0f} s for {last[0]} problem(s), about "
                     f"{last[1] / max(last[0], 1):.0f} s each" if last is not None else "")
-        return f"compiling the optimisation problems of {self.what} (its first run on this machine{where}){how_long} ..."
+        return (f"compiling the optimisation problems of {self.what} (its first run on this machine{where})"
+                f"{how_long} ...")
 
     def load(self, key: str):
         found = super().load(key)

@@ -29,46 +29,17 @@ from typing import Any
 
 import numpy as np
 
-from .system import Agent, Array, ConfigError, Coupling, System
+from .system import UNIT_KEYS, Agent, Array, ConfigError, Coupling, System, as_units
+from .validate import count, nonnegative, number, positive
 
 #: Golden angle (rad): successive robots of a formation are displaced in well-spread directions.
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
 # -- validation helpers -------------------------------------------------------------------------
-def _count(where: str, value: Any, minimum: int, what: str) -> int:
-    if not isinstance(value, int) or isinstance(value, bool):
-        raise ConfigError(f"{where}: expected an integer, got {value!r}")
-    if value < minimum:
-        raise ConfigError(f"{where}: {what} needs at least {minimum}, got {value}")
-    return value
-
-
-def _number(where: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{where}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(f"{where}: must be finite, got {value!r}")
-    return float(value)
-
-
-def _positive(where: str, value: Any, what: str) -> float:
-    v = _number(where, value)
-    if not v > 0:
-        raise ConfigError(f"{where}: {what} must be > 0, got {v}")
-    return v
-
-
-def _nonnegative(where: str, value: Any, what: str) -> float:
-    v = _number(where, value)
-    if v < 0:
-        raise ConfigError(f"{where}: {what} must be >= 0, got {v}")
-    return v
-
-
 def _fraction(where: str, value: Any) -> float:
     """A relative uncertainty ``delta`` in ``[0, 1)`` (a mass or drag of ``x (1 +- delta)`` stays > 0)."""
-    v = _number(where, value)
+    v = number(where, value)
     if not 0.0 <= v < 1.0:
         raise ConfigError(f"{where}: relative uncertainty must lie in [0, 1), got {v}")
     return v
@@ -82,7 +53,7 @@ def _pattern(where: str, value: Any, what: str, *, positive: bool = True) -> tup
         values = tuple(value)
     else:
         raise ConfigError(f"{where}: expected a number or a non-empty list of numbers, got {value!r}")
-    out = tuple(_number(f"{where}[{k}]", v) for k, v in enumerate(values))
+    out = tuple(number(f"{where}[{k}]", v) for k, v in enumerate(values))
     if positive and min(out) <= 0:
         raise ConfigError(f"{where}: {what} must be > 0, got {list(out)}")
     return out
@@ -94,7 +65,7 @@ def _weights(where: str, value: Any, size: int) -> tuple[float, ...]:
         value = (value,) * size
     if not isinstance(value, (list, tuple)) or len(value) != size:
         raise ConfigError(f"{where}: expected a number or {size} numbers (the diagonal), got {value!r}")
-    out = tuple(_number(f"{where}[{k}]", v) for k, v in enumerate(value))
+    out = tuple(number(f"{where}[{k}]", v) for k, v in enumerate(value))
     if min(out) < 0 or max(out) <= 0:
         raise ConfigError(f"{where}: diagonal weights must be >= 0 and not all zero, got {list(out)}")
     return out
@@ -104,7 +75,7 @@ def _x0_pattern(where: str, value: Any, nx: int) -> tuple[float, ...]:
     """``nx`` values (every agent) or ``k nx`` values (a pattern of ``k`` agents, cycled)."""
     if not isinstance(value, (list, tuple)) or len(value) == 0 or len(value) % nx:
         raise ConfigError(f"{where}: expected a multiple of {nx} values ({nx} per agent, cycled), got {value!r}")
-    return tuple(_number(f"{where}[{k}]", v) for k, v in enumerate(value))
+    return tuple(number(f"{where}[{k}]", v) for k, v in enumerate(value))
 
 
 def _cycled(pattern: tuple[float, ...], i: int) -> float:
@@ -141,11 +112,11 @@ def _pull(K: Array, D: Array, m: float) -> Array:
 _SHARED_CHECKS = {
     "mass": lambda where, v, spec: _pattern(where, v, "mass"),
     "mass_uncertainty": lambda where, v, spec: _fraction(where, v),
-    "damping": lambda where, v, spec: _nonnegative(where, v, "damping"),
-    "u_max": lambda where, v, spec: _positive(where, v, "the input bound"),
-    "displacement": lambda where, v, spec: _nonnegative(where, v, "the displacement"),
+    "damping": lambda where, v, spec: nonnegative(where, v, "damping"),
+    "u_max": lambda where, v, spec: positive(where, v, "the input bound"),
+    "displacement": lambda where, v, spec: nonnegative(where, v, "the displacement"),
     "M": lambda where, v, spec: _weights(where, v, spec.NX),
-    "R": lambda where, v, spec: _positive(where, v, "the input weight"),
+    "R": lambda where, v, spec: positive(where, v, "the input weight"),
 }
 
 
@@ -174,12 +145,17 @@ class _Generator:
             out[f.name] = _scalar_or_list(v) if f.name in self.PATTERNS else list(v) if isinstance(v, tuple) else v
         return out
 
+    def _check_units(self) -> None:
+        """``state_units``, ``input_units``, ``output_units``: one string for all, or one per entry."""
+        for key, size in zip(UNIT_KEYS, (self.NX, self.NU, self.NY)):
+            self._set(key, as_units(f"{self.TABLE}.{key}", getattr(self, key), size))
+
     def _agent(self, name: str, A: tuple[Array, ...], B: tuple[Array, ...], x0: list[float], *, C: Array,
                state_names: tuple[str, ...], input_names: tuple[str, ...]) -> Agent:
-        """An agent with this generator's weights ``diag(M)``, ``R I`` and bound ``u_max`` on every input."""
+        """An agent with this generator's weights ``diag(M)``, ``R I``, bound ``u_max`` on every input, and units."""
         return Agent(name=name, A=A, B=B, C=C, M=np.diag(self.M), R=self.R * np.eye(self.NU),  # type: ignore[attr-defined]
                      u_max=[self.u_max] * self.NU, x0=x0, state_names=state_names,  # type: ignore[attr-defined]
-                     input_names=input_names)
+                     input_names=input_names, **{key: getattr(self, key) for key in UNIT_KEYS})
 
 
 # -- 1. vehicle platoon ------------------------------------------------------------------------
@@ -234,6 +210,10 @@ class PlatoonSpec(_Generator):
     R : float
         Input weight [1/kN^2], > 0. Default 10: the centralised LQR at ``Ts = 0.1 s`` on the
         default case then peaks at about half of ``u_max`` (a 1.3 to 1.8 m/s^2 brake).
+    state_units, input_units, output_units : str or list of str
+        Units of ``[gap_error, speed_error, force]``, of the force command and of the measured
+        ``[gap, speed]`` (one string for all, or one per entry), shown by figures, exports and views.
+        Default ``["m", "m/s", "kN"]``, ``["kN"]``, ``["m", "m/s"]``.
     """
 
     n_vehicles: int = 4
@@ -245,22 +225,27 @@ class PlatoonSpec(_Generator):
     x0: tuple[float, ...] = (0.0, 2.0, 0.04)
     M: tuple[float, ...] | float = (1.0, 1.0, 0.0)
     R: float = 10.0
+    state_units: tuple[str, ...] | str = ("m", "m/s", "kN")
+    input_units: tuple[str, ...] | str = ("kN",)
+    output_units: tuple[str, ...] | str = ("m", "m/s")
 
     TABLE = "platoon"
     NX = 3
     NU = 1
+    NY = 2
 
     def __post_init__(self) -> None:
-        _count("platoon.n_vehicles", self.n_vehicles, 2, "a platoon")
+        count("platoon.n_vehicles", self.n_vehicles, 2, "a platoon")
         self._check("mass")
-        self._set("drag", _nonnegative("platoon.drag", self.drag, "drag"))
-        self._set("lag_min", _positive("platoon.lag_min", self.lag_min, "the lag"))
-        self._set("lag_max", _positive("platoon.lag_max", self.lag_max, "the lag"))
+        self._set("drag", nonnegative("platoon.drag", self.drag, "drag"))
+        self._set("lag_min", positive("platoon.lag_min", self.lag_min, "the lag"))
+        self._set("lag_max", positive("platoon.lag_max", self.lag_max, "the lag"))
         if self.lag_max < self.lag_min:
             raise ConfigError(f"platoon.lag_max: must be >= lag_min = {self.lag_min}, got {self.lag_max}")
         self._check("u_max")
         self._set("x0", _x0_pattern("platoon.x0", self.x0, self.NX))
         self._check("M", "R")
+        self._check_units()
 
     def with_count(self, n: int) -> "PlatoonSpec":
         """A copy with ``n`` vehicles (the patterns cycled over them)."""
@@ -322,7 +307,7 @@ def squarest(n: int) -> tuple[int, int]:
 
     A prime ``n`` gives a single row ``(1, n)``.
     """
-    _count("grid.rows x grid.cols", n, 1, "a grid")
+    count("grid.rows x grid.cols", n, 1, "a grid")
     rows = max(r for r in range(1, math.isqrt(n) + 1) if n % r == 0)
     return rows, n // rows
 
@@ -341,6 +326,7 @@ class _Formation(_Generator):
     INPUTS: tuple[str, str]
     NX = 4  # [px, py, vx, vy]
     NU = 2  # a planar force, in two components
+    NY = 2  # the position
 
     def link(self, k: int, j: int) -> Array:
         raise NotImplementedError
@@ -427,6 +413,10 @@ class GridSpec(_Formation):
     R : float
         Input weight [1/N^2], > 0. Default 0.3: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a quarter of ``u_max``.
+    state_units, input_units, output_units : str or list of str
+        Units of ``[px, py, vx, vy]``, of ``[Fx, Fy]`` and of the measured position (one string for
+        all, or one per entry), shown by figures, exports and views.
+        Default ``["m", "m", "m/s", "m/s"]``, ``["N", "N"]``, ``["m", "m"]``.
     """
 
     rows: int = 3
@@ -440,25 +430,29 @@ class GridSpec(_Formation):
     displacement: float = 0.3
     M: tuple[float, ...] | float = (1.0, 1.0, 0.1, 0.1)
     R: float = 0.3
+    state_units: tuple[str, ...] | str = ("m", "m", "m/s", "m/s")
+    input_units: tuple[str, ...] | str = ("N", "N")
+    output_units: tuple[str, ...] | str = ("m", "m")
 
     TABLE = "grid"
     INPUTS = GRID_INPUTS
 
     def __post_init__(self) -> None:
-        _count("grid.rows", self.rows, 1, "a grid")
-        _count("grid.cols", self.cols, 1, "a grid")
+        count("grid.rows", self.rows, 1, "a grid")
+        count("grid.cols", self.cols, 1, "a grid")
         if self.rows * self.cols < 2:
             raise ConfigError(f"grid.cols: a formation needs at least 2 robots, got rows x cols = "
                               f"{self.rows} x {self.cols}")
         self._check("mass", "mass_uncertainty")
-        self._set("stiffness", _positive("grid.stiffness", self.stiffness, "the spring constant"))
+        self._set("stiffness", positive("grid.stiffness", self.stiffness, "the spring constant"))
         self._check("damping")
-        self._set("friction", _nonnegative("grid.friction", self.friction, "friction"))
+        self._set("friction", nonnegative("grid.friction", self.friction, "friction"))
         self._check("u_max", "displacement", "M", "R")
+        self._check_units()
 
     def with_count(self, n: int) -> "GridSpec":
         """A copy with ``n`` robots, in the most square grid ``rows <= cols``, ``rows * cols = n``."""
-        _count("grid.rows x grid.cols", n, 2, "a formation")
+        count("grid.rows x grid.cols", n, 2, "a formation")
         rows, cols = squarest(n)
         return replace(self, rows=rows, cols=cols)
 
@@ -549,7 +543,8 @@ class RingSpec(_Formation):
     thruster_angle : float
         ``theta`` [deg], in ``(0, 90)``. Default 30.0.
     u_max : float
-        Bound on each thrust (forward or reverse) [N], > 0. Default 40.0 (with 20 N the per-agent LMI of eq. 20 has no solution from the initial deformation: its input bound holds over the whole invariant ellipsoid).
+        Bound on each thrust (forward or reverse) [N], > 0. Default 40.0 (with 20 N the per-agent LMI of eq. 20 has
+        no solution from the initial deformation: its input bound holds over the whole invariant ellipsoid).
     displacement : float
         Initial elliptic deformation [m], >= 0: vessel ``k`` displaced radially by
         ``displacement * cos(2 phi_k)``, at rest. Default 0.2.
@@ -558,6 +553,10 @@ class RingSpec(_Formation):
     R : float
         Input weight [1/N^2], > 0. Default 0.003: the centralised LQR at ``Ts = 0.1 s`` on the
         default case peaks at about a third of ``u_max``.
+    state_units, input_units, output_units : str or list of str
+        Units of ``[px, py, vx, vy]``, of the thrusts ``[port, starboard]`` and of the measured
+        position (one string for all, or one per entry), shown by figures, exports and views.
+        Default ``["m", "m", "m/s", "m/s"]``, ``["N", "N"]``, ``["m", "m"]``.
     """
 
     n: int = 4
@@ -572,25 +571,29 @@ class RingSpec(_Formation):
     displacement: float = 0.2
     M: tuple[float, ...] | float = (1.0, 1.0, 0.1, 0.1)
     R: float = 0.003
+    state_units: tuple[str, ...] | str = ("m", "m", "m/s", "m/s")
+    input_units: tuple[str, ...] | str = ("N", "N")
+    output_units: tuple[str, ...] | str = ("m", "m")
 
     TABLE = "ring"
     INPUTS = RING_INPUTS
 
     def __post_init__(self) -> None:
-        _count("ring.n", self.n, 3, "a ring")
+        count("ring.n", self.n, 3, "a ring")
         self._check("mass", "mass_uncertainty")
         if not isinstance(self.drag, (list, tuple)) or len(self.drag) != 2:
             raise ConfigError(f"ring.drag: expected [c_surge, c_sway], got {self.drag!r}")
-        self._set("drag", tuple(_positive(f"ring.drag[{h}]", v, "drag") for h, v in enumerate(self.drag)))
+        self._set("drag", tuple(positive(f"ring.drag[{h}]", v, "drag") for h, v in enumerate(self.drag)))
         self._set("drag_uncertainty", _fraction("ring.drag_uncertainty", self.drag_uncertainty))
-        self._set("stiffness", _positive("ring.stiffness", self.stiffness, "the boom stiffness"))
+        self._set("stiffness", positive("ring.stiffness", self.stiffness, "the boom stiffness"))
         self._check("damping")
-        theta = _number("ring.thruster_angle", self.thruster_angle)
+        theta = number("ring.thruster_angle", self.thruster_angle)
         if not 0.0 < theta < 90.0:
             raise ConfigError(f"ring.thruster_angle: must lie in (0, 90) degrees (else the thrusters cannot push "
                               f"sideways and forwards), got {theta}")
         self._set("thruster_angle", theta)
         self._check("u_max", "displacement", "M", "R")
+        self._check_units()
 
     def with_count(self, n: int) -> "RingSpec":
         return replace(self, n=n)

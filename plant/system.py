@@ -39,12 +39,29 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
-from .validate import Array, ConfigError, _frozen, as_covariance, as_matrix, as_vector
-
+from .validate import Array, ConfigError, as_covariance, as_matrix, as_vector, check_keys, frozen
 
 TIME_DOMAINS = ("discrete", "continuous")
 #: Agent names become labels in reports and node names: the alphabet of run ids.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+#: A unit as the user writes it (``"rad/s"``, ``"N m"``, ``"m/s^2"``): up to 32 printable characters
+#: but ``,`` ``[`` ``]`` ``"`` (it goes into CSV headers and axis labels as ``name [unit]``). The
+#: empty string: not declared (shown as such; nothing is guessed from a name).
+UNIT_PATTERN = re.compile(r'[^\x00-\x1f\x7f,\[\]"]{0,32}')
+#: What a figure or an export says for a unit the system file does not declare.
+UNDECLARED_UNIT = "unit not declared"
+
+
+def as_units(where: str, value: Any, count: int) -> tuple[str, ...]:
+    """``count`` units: one string for every entry of that kind, or a list of ``count`` strings."""
+    units = (value,) * count if isinstance(value, str) else value
+    if not isinstance(units, (list, tuple)) or len(units) != count or not all(isinstance(u, str) for u in units):
+        shown = list(value) if isinstance(value, tuple) else value
+        raise ConfigError(f"{where}: expected one unit string or a list of {count}, got {shown!r}")
+    for u in units:
+        if not UNIT_PATTERN.fullmatch(u):
+            raise ConfigError(f"{where}: {u!r} is not a unit (up to 32 printable characters, none of , [ ] \")")
+    return tuple(units)
 
 
 def stage_cost(x: Array, u: Array, M: Array, R: Array) -> Array:
@@ -104,6 +121,15 @@ class Agent:
         This agent's ``lambda_i(t)``; None: the run's ``[uncertainty]``.
     state_names, input_names : sequence of str, optional
         Labels for plots and exports (default ``x1, x2, ...`` and ``u1, ...``).
+    state_units : str or sequence of str, optional
+        The unit of each state as written (``"rad/s"``, ``"N m"``): one string for every state, or
+        one per state. Figures, exports, views and the Foxglove layout show it; nothing is inferred
+        from a name. Default: not declared (``""``).
+    input_units : str or sequence of str, optional
+        The unit of each input: one string for every input, or one per input. Default: not declared.
+    output_units : str or sequence of str, optional
+        The unit of each output ``y = C x``: one string for every output, or one per output.
+        Default: the state units when ``C`` is left out (``y = x``), else not declared.
     """
 
     name: str
@@ -120,6 +146,9 @@ class Agent:
     uncertainty: Any = None
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] | str = ""
+    input_units: tuple[str, ...] | str = ""
+    output_units: tuple[str, ...] | str | None = None
 
     def __post_init__(self) -> None:
         where = f"agent[{self.name!r}]" if isinstance(self.name, str) else "agent"
@@ -141,12 +170,13 @@ class Agent:
         if not np.all(self.u_max > 0):
             raise ConfigError(f"{where}.u_max: input bounds must be > 0, got {self.u_max.tolist()}")
         set_("x0", as_vector(f"{where}.x0", self.x0, n))
+        identity_output = self.C is None
         C = np.eye(n) if self.C is None else as_matrix(f"{where}.C", self.C, (None, n))
         if C.shape[0] < 1:
             raise ConfigError(f"{where}.C: needs at least one output row")
         if np.linalg.matrix_rank(C) < C.shape[0]:
             raise ConfigError(f"{where}.C: rows must be linearly independent (eq. 34 inverts C C')")
-        set_("C", _frozen(C))
+        set_("C", frozen(C))
         set_("M", as_covariance(f"{where}.M", 1.0 if self.M is None else self.M, n))
         set_("R", as_covariance(f"{where}.R", 1.0 if self.R is None else self.R, m, definite=True))
         if self.S is not None:
@@ -161,6 +191,12 @@ class Agent:
             if len(names) != count or not all(isinstance(s, str) for s in names):
                 raise ConfigError(f"{where}.{key}: expected {count} strings, got {list(names)!r}")
             set_(key, names)
+        set_("state_units", as_units(f"{where}.state_units", self.state_units, n))
+        set_("input_units", as_units(f"{where}.input_units", self.input_units, m))
+        out = self.output_units
+        if out is None:
+            out = self.state_units if identity_output else ""
+        set_("output_units", as_units(f"{where}.output_units", out, C.shape[0]))
 
     def __eq__(self, other: object) -> bool:  # the matrices: numpy's == is elementwise
         if not isinstance(other, Agent):
@@ -439,6 +475,8 @@ class System:
             if a.uncertainty is not None:
                 d["uncertainty"] = a.uncertainty.as_config()
             d["state_names"], d["input_names"] = list(a.state_names), list(a.input_names)
+            for key in UNIT_KEYS:
+                d[key] = list(getattr(a, key))
             agents.append(d)
         couplings = [{"from": c.src, "to": c.dst,
                       "A": c.A[0].tolist() if len(c.A) == 1 else [m.tolist() for m in c.A]} for c in self.couplings]
@@ -470,34 +508,24 @@ def _blockdiag(mats: list[Array]) -> Array:
 
 
 _AGENT_KEYS = ("name", "A", "B", "C", "M", "R", "S", "u_max", "x0", "process_noise", "measurement_noise",
-               "uncertainty", "state_names", "input_names")
+               "uncertainty", "state_names", "input_names", "state_units", "input_units", "output_units")
+#: The keys of an agent's units (:func:`as_units`), in the file as on :class:`Agent`.
+UNIT_KEYS = ("state_units", "input_units", "output_units")
 _COUPLING_KEYS = ("from", "to", "A")
 _SYSTEM_KEYS = ("time", "name")
-
-
-def _check_keys(where: str, table: Any, known: tuple[str, ...], required: tuple[str, ...] = ()) -> dict:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ConfigError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(known)})")
-    for key in required:
-        if key not in table:
-            raise ConfigError(f"{where}.{key}: missing (required)")
-    return table
 
 
 def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
     """Validate ``{"system": {...}, "agent": [...], "coupling": [...]}`` (the file form) into a System."""
     from .uncertainty import UncertaintySpec  # the signal module imports this one
 
-    sysd = _check_keys("system", data.get("system", {}), _SYSTEM_KEYS)
+    sysd = check_keys("system", data.get("system", {}), _SYSTEM_KEYS)
     agents_d = data.get("agent")
     if not isinstance(agents_d, list) or not agents_d:
         raise ConfigError("agent: a system needs at least one [[agent]] table")
     agents = []
     for i, ad in enumerate(agents_d):
-        ad = _check_keys(f"agent[{i}]", ad, _AGENT_KEYS, ("name", "A", "B", "u_max", "x0"))
+        ad = check_keys(f"agent[{i}]", ad, _AGENT_KEYS, ("name", "A", "B", "u_max", "x0"))
         kw = dict(ad)
         if "uncertainty" in kw:
             kw["uncertainty"] = UncertaintySpec.from_table(f"agent[{ad['name']!r}].uncertainty", kw["uncertainty"])
@@ -512,7 +540,7 @@ def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
     if not isinstance(cl, list):
         raise ConfigError("coupling: expected an array of [[coupling]] tables")
     for e, cd in enumerate(cl):
-        cd = _check_keys(f"coupling[{e}]", cd, _COUPLING_KEYS, _COUPLING_KEYS)
+        cd = check_keys(f"coupling[{e}]", cd, _COUPLING_KEYS, _COUPLING_KEYS)
         couplings.append(Coupling(src=cd["from"], dst=cd["to"], A=cd["A"]))
     return System(agents=tuple(agents), couplings=tuple(couplings), time=sysd.get("time", "discrete"),
                   name=sysd.get("name", name))
@@ -615,7 +643,7 @@ def agent_model(system: System, i: int, Ts: float, lam: Array | None = None) -> 
         A, G = zoh(A, np.hstack([B, D]), Ts)
         B, D = G[:, :a.n_u], G[:, a.n_u:]
     nbrs = system.neighbours(i)
-    return AgentModel(A=_frozen(A), B=_frozen(B), D=_frozen(D), C=a.C, neighbours=nbrs,
+    return AgentModel(A=frozen(A), B=frozen(B), D=frozen(D), C=a.C, neighbours=nbrs,
                       neighbour_dims=tuple(system.agents[j].n_x for j in nbrs))
 
 
@@ -636,6 +664,7 @@ def discretise(system: System, Ts: float = 0.1) -> DiscreteSystem:
     return DiscreteSystem(system=system, Ts=float(Ts), nominal=tuple(nominal), vertices=tuple(vertices))
 
 
-__all__ = ["Agent", "AgentModel", "ConfigError", "Coupling", "DiscreteSystem", "System", "TIME_DOMAINS", "stage_cost",
-           "agent_model", "as_covariance", "as_matrix", "as_vector", "discretise",
+__all__ = ["Agent", "AgentModel", "ConfigError", "Coupling", "DiscreteSystem", "System", "TIME_DOMAINS",
+           "UNDECLARED_UNIT", "UNIT_KEYS", "UNIT_PATTERN", "as_units", "stage_cost", "agent_model", "as_covariance",
+           "as_matrix", "as_vector", "discretise",
            "system_from_tables", "zoh"]

@@ -215,7 +215,8 @@ BOUNDS: dict[tuple[str, str], dict[str, float]] = {
 #: matrix; ``vector_or_number``, a scalar is broadcast. A test checks every array field has one.
 SHAPES: dict[tuple[str, str], str] = {
     ("agent", "A"): "vertices", ("agent", "B"): "vertices", ("coupling", "A"): "vertices",
-    ("agent", "C"): "matrix", ("agent", "S"): "matrix", ("agent", "x0"): "vector", ("agent", "u_max"): "vector_or_number",
+    ("agent", "C"): "matrix", ("agent", "S"): "matrix", ("agent", "x0"): "vector",
+    ("agent", "u_max"): "vector_or_number",
     **{("agent", k): "covariance" for k in ("M", "R", "process_noise", "measurement_noise")},
 }
 #: The shapes' schemas, under ``$defs`` (a matrix: a non-empty list of non-empty rows of numbers).
@@ -315,8 +316,14 @@ def json_schema() -> dict[str, Any]:
             d = defaults.get(table) if table not in SYSTEM_CLASSES else None
         s = _table_schema(table, cls, d)
         props[table] = {"type": "array", "items": s} if table in ("agent", "coupling") else s
-    return {"$schema": SCHEMA_DRAFT, "title": "rdlmpc run configuration", "type": "object", "additionalProperties": False,
-            "properties": props, "$defs": SHAPE_DEFS}
+    return {
+        "$schema": SCHEMA_DRAFT,
+        "title": "rdlmpc run configuration",
+        "type": "object",
+        "additionalProperties": False,
+        "properties": props,
+        "$defs": SHAPE_DEFS,
+    }
 
 
 def markdown() -> str:
@@ -354,5 +361,17 @@ def markdown() -> str:
     return "\n".join(out)
 
 
-__all__ = ["BOUNDS", "ENUMS", "SHAPES", "markdown", "Entry", "FieldDoc", "field_docs", "format_reference", "json_schema", "reference", "section_classes",
-           "to_toml"]
+__all__ = [
+    "BOUNDS",
+    "ENUMS",
+    "SHAPES",
+    "markdown",
+    "Entry",
+    "FieldDoc",
+    "field_docs",
+    "format_reference",
+    "json_schema",
+    "reference",
+    "section_classes",
+    "to_toml",
+]

@@ -12,8 +12,15 @@ import pytest
 
 from rdlmpc.launch.cli import main
 from rdlmpc.protocol.config import PRESETS, loads, preset
-from rdlmpc.protocol.configref import (SYSTEM_CLASSES, field_docs, json_schema, markdown, reference,
-                                       section_classes, to_toml)
+from rdlmpc.protocol.configref import (
+    SYSTEM_CLASSES,
+    field_docs,
+    json_schema,
+    markdown,
+    reference,
+    section_classes,
+    to_toml,
+)
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -86,12 +93,13 @@ def test_the_schema_knows_every_key_the_presets_use_and_refuses_others() -> None
             for row in body if isinstance(body, list) else [body]:
                 assert set(row) <= set(node["properties"]), (name, table, set(row) - set(node["properties"]))
     assert schema["properties"]["run"]["properties"]["Ts"] == {
-        "type": "number", "exclusiveMinimum": 0, "description": "Sample time (our assumption: the paper gives none) [s]",
-        "default": 0.1}
+        "type": "number", "exclusiveMinimum": 0,
+        "description": "Sample time (our assumption: the paper gives none) [s]", "default": 0.1}
     assert schema["properties"]["agent"]["items"]["required"] == ["name", "A", "B", "u_max", "x0"]
 
 
 def test_committed_schema_and_reference_are_up_to_date() -> None:
-    # regenerate with: rdlmpc config schema --out docs/config.schema.json; rdlmpc config show --markdown > docs/config.md
+    # regenerate with: rdlmpc config schema --out docs/config.schema.json; rdlmpc config show --markdown >
+    # docs/config.md
     assert json.loads((DOCS / "config.schema.json").read_text()) == json_schema()
     assert (DOCS / "config.md").read_text() == markdown() + "\n"

@@ -14,14 +14,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from rdlmpc.launch.supervisor import (
-    RequiredProcessDied,
-    ShutdownRequested,
-    Supervisor,
-    shutdown_signals,
-)
+from rdlmpc.launch.supervisor import RequiredProcessDied, Supervisor
 from rdlmpc.protocol import zenohcfg
 from rdlmpc.protocol.keys import alive_all, alive_key, heartbeat_key
+from rdlmpc.protocol.signals import ShutdownRequested, shutdown_signals
 from rdlmpc.protocol.transport import HEARTBEAT_TIMEOUT, PeerChange, PeerMonitor
 from rdlmpc.protocol.zenohcfg import (
     EmbeddedRouter,
@@ -384,7 +380,8 @@ def test_shutdown_escalates_and_reaps(supervisor: Supervisor, spawn_python) -> N
     assert reports["deaf"].signal_needed == "SIGKILL"
     assert reports["deaf"].exit_signal == "SIGKILL"
     assert reports["done"].signal_needed is None and reports["done"].returncode == 0
-    assert took >= 0.5, took  # the stubborn child got its SIGINT grace before SIGTERM (an upper bound would be wall clock)
+    # the stubborn child got its SIGINT grace before SIGTERM (an upper bound would be wall clock)
+    assert took >= 0.5, took
     for name, pid in pids.items():
         assert gone(pid), f"{name} (pid {pid}) not reaped"
     # the grandchild was in deaf's process group: it got SIGINT and died with it
@@ -482,7 +479,8 @@ def test_a_signal_wakes_a_wait_on_another_thread() -> None:
 
 LAUNCHER = """
 import sys
-from rdlmpc.launch.supervisor import ProcessSpec, Supervisor, shutdown_signals
+from rdlmpc.launch.supervisor import ProcessSpec, Supervisor
+from rdlmpc.protocol.signals import shutdown_signals
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, wait_for_liveliness
 run_dir, node, ns = sys.argv[1:4]
 with shutdown_signals() as flag, EmbeddedRouter() as router:
