@@ -23,6 +23,7 @@ import os
 import sys
 
 from ..plant.system import ConfigError
+from .closedpipe import quiet_exit, stdout_closed
 from .commands import COMMANDS
 from .inputs import EXIT_FAILED, EXIT_USAGE, RunFailed, one_line
 from .node_cmd import node_command
@@ -35,6 +36,16 @@ EXIT_INTERRUPTED = 130
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command's exit code; a closed standard output ends it quietly (:mod:`~rdlmpc.launch.closedpipe`)."""
+    try:
+        code = _main(argv)
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's last flush
+        return code
+    except BrokenPipeError as exc:
+        return quiet_exit() if stdout_closed() else _error(exc, EXIT_FAILED)
+
+
+def _main(argv: list[str] | None) -> int:
     try:
         args = parser().parse_args(argv)
     except SystemExit as exc:  # --help (0) or a usage error, already printed as one line
@@ -47,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
         return _error(exc, EXIT_FAILED)
     except FileNotFoundError as exc:
         return _error(f"no such file: {exc.filename}", EXIT_USAGE)
+    except BrokenPipeError as exc:
+        if stdout_closed():
+            raise  # main's: quiet
+        return _error(exc, EXIT_FAILED)
     except OSError as exc:  # a file that vanished or filled the disk mid-run
         return _error(f"{exc.filename + ': ' if exc.filename else ''}{exc.strerror or exc}", EXIT_FAILED)
     except KeyboardInterrupt:

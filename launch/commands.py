@@ -56,7 +56,7 @@ def run_command(args: argparse.Namespace) -> int:
     print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
     if not res.completed:
         print(f"rdlmpc: run did not complete: {res.reason}", file=sys.stderr)
-        return 1
+        return res.exit_code  # 1, or 128 + the signal that stopped it (130: Ctrl-C)
     return control_exit(summary.verdict if summary else None, cfg.run.on_control_failure)
 
 

@@ -12,6 +12,7 @@ import argparse
 import errno
 import os
 import re
+import tempfile
 from pathlib import Path
 
 from ..plant.system import ConfigError
@@ -75,8 +76,10 @@ def output_dir(path: str, flag: str) -> Path:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"{flag}: cannot make the directory {path}: {exc.strerror or exc}") from None
-    if not os.access(p, os.W_OK):
-        raise ConfigError(f"{flag}: cannot write in {path}: permission denied")
+    try:  # a file made and removed, so the reason is the system's (a read-only file system, permissions)
+        tempfile.TemporaryFile(dir=p).close()
+    except OSError as exc:
+        raise ConfigError(f"{flag}: cannot write in {path}: {exc.strerror or exc}") from None
     return p
 
 

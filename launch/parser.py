@@ -10,7 +10,10 @@ What each command does with its options is in :mod:`~rdlmpc.launch.commands` and
 from __future__ import annotations
 
 import argparse
+import difflib
+import re
 import sys
+from importlib import metadata
 
 from ..protocol.config import METHODS, MODES, PRESETS
 from .inputs import EXIT_USAGE
@@ -59,11 +62,34 @@ def port_number(text: str) -> int:
     return port
 
 
+#: How alike a misspelt choice and a real one must be for a suggestion (difflib's ratio, its default).
+SUGGEST_CUTOFF = 0.6
+
+
+def did_you_mean(message: str) -> str:
+    """argparse's ``invalid choice: 'X' (choose from ...)`` with the closest choice suggested, if one is close
+    (``rdlmpc replya``: did you mean 'replay'?); any other message as it is."""
+    m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+    if not m:
+        return message
+    close = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), n=1, cutoff=SUGGEST_CUTOFF)
+    return f"{message}; did you mean {close[0]!r}?" if close else message
+
+
+def version() -> str:
+    """``rdlmpc <version>`` of the installed distribution."""
+    try:
+        return f"rdlmpc {metadata.version('rdlmpc')}"
+    except metadata.PackageNotFoundError:  # run from a checkout that pip never installed
+        return "rdlmpc (not installed: no version)"
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, with a usage error as one line (argparse prints the whole usage block first)."""
+    """argparse, with a usage error as one line (argparse prints the whole usage block first) and a
+    misspelt command or choice answered with the closest one (:func:`did_you_mean`)."""
 
     def error(self, message: str):  # type: ignore[override]
-        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        print(f"{self.prog}: error: {did_you_mean(message)} (see {self.prog} --help)", file=sys.stderr)
         raise SystemExit(EXIT_USAGE)
 
 
@@ -89,6 +115,7 @@ def add_config_options(p: argparse.ArgumentParser, *, agents: bool = True) -> No
 def parser() -> argparse.ArgumentParser:
     """The whole command line: one statement per option, read top to bottom as the CLI's reference."""
     ap = _Parser(prog="rdlmpc", description="Robust distributed Lasso-MPC over Zenoh")
+    ap.add_argument("--version", action="version", version=version())
     sub = ap.add_subparsers(dest="cmd", required=True)
     _run(sub)
     s = sub.add_parser("simulate", help="the in-process reference loop (no network)")

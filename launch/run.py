@@ -72,13 +72,22 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         zenoh_config = None
     else:
         node_files = None
-    # refused before anything starts (admission.py); a first run of the system compiles its problems: said
-    problems = CompileNotice(cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
-                             lambda line: say(progress, line))
-    preflight(cfg, problems)
     out = Path(out).resolve()
-    lock = claim_out(out, overwrite=overwrite)  # held until this function returns: one run per --out at a time
+    lock_file = out.with_name(out.name + ".lock")
+    had_lock = lock_file.exists()
+    # --out first (held until this function returns: one run per --out at a time), so that a refused --out is
+    # said before a first run's compile, which can take a while
+    lock = claim_out(out, overwrite=overwrite)
     try:
+        # refused before anything starts (admission.py); a first run of the system compiles its problems: said
+        problems = CompileNotice(cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
+                                 lambda line: say(progress, line))
+        try:
+            preflight(cfg, problems)
+        except BaseException:
+            if not had_lock:  # a refused run leaves nothing behind, not even the lock it took
+                lock_file.unlink(missing_ok=True)
+            raise
         return _launch(cfg, out, problems, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
                        security=security, port=port, node_files=node_files, strict_realtime=strict_realtime,

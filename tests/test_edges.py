@@ -372,3 +372,71 @@ def test_a_first_compile_is_announced_once_with_how_long_the_last_one_took(tmp_p
     found = CompileNotice(tmp_path, "grid", quiet.append)
     found.get("lmi-a", Problem)
     assert quiet == [] and found.compiled == 0  # a run that compiles nothing says nothing
+
+
+# -- the command line: exit 130, a closed pipe, --version, misspelt commands, a read-only file system --------------
+def test_rdlmpc_run_stopped_by_sigint_exits_130(tmp_path, monkeypatch, capsys) -> None:
+    """Was exit 1, the code of a failed run (issue 28); the launcher's result says which signal stopped it."""
+    import signal
+
+    from rdlmpc.launch import run as runmod
+    from rdlmpc.launch.cli import main
+    from rdlmpc.launch.phases import INTERRUPTED, LaunchResult
+
+    out = tmp_path / "r.mcap"
+    monkeypatch.setattr(runmod, "launch", lambda cfg, out, **kw: LaunchResult(
+        completed=False, run="r", out=out, reason=INTERRUPTED, signum=signal.SIGINT))
+    assert main(["run", "--duration", "1", "--out", str(out), "--quiet"]) == 130
+    assert capsys.readouterr().err == "rdlmpc: run did not complete: interrupted\n"
+
+
+def test_a_closed_standard_output_ends_the_command_quietly(tmp_path) -> None:
+    """``rdlmpc config show | true`` printed ``rdlmpc: error: Broken pipe``."""
+    import os
+    import subprocess
+    import sys
+
+    read, write = os.pipe()
+    os.close(read)  # the reader has gone before the command writes a byte: its first write is EPIPE
+    try:
+        p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "config", "show"], stdout=write,
+                           stderr=subprocess.PIPE, text=True, timeout=120, cwd=tmp_path)
+    finally:
+        os.close(write)
+    assert (p.returncode, p.stderr) == (1, "")  # Python's documented recipe for SIGPIPE: quiet, exit 1
+
+
+def test_version_and_a_suggestion_for_a_misspelt_command(capsys) -> None:
+    from importlib import metadata
+
+    from rdlmpc.launch.cli import main
+    from rdlmpc.launch.inputs import EXIT_USAGE
+    from rdlmpc.launch.parser import did_you_mean
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out == f"rdlmpc {metadata.version('rdlmpc')}\n"
+    assert main(["replya", "x.mcap"]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.endswith("; did you mean 'replay'? (see rdlmpc --help)\n"), err
+    assert main(["run", "--method", "rd-lmcp"]) == EXIT_USAGE
+    assert "did you mean 'rd-lmpc'?" in capsys.readouterr().err
+    nothing_close = "argument cmd: invalid choice: 'zzzz' (choose from 'run', 'replay')"
+    assert did_you_mean(nothing_close) == nothing_close
+
+
+def test_a_read_only_file_system_is_named_as_such(tmp_path, monkeypatch) -> None:
+    """Was "permission denied" for any directory it could not write (issue 28). A read-only file system
+    is injected (a real one needs a mount: `mount -t tmpfs -o ro` gives the same line)."""
+    import errno
+    import os
+
+    from rdlmpc.launch import inputs
+    from rdlmpc.plant.system import ConfigError
+
+    def read_only(*a, **kw):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    monkeypatch.setattr(inputs.tempfile, "TemporaryFile", read_only)
+    with pytest.raises(ConfigError) as exc:
+        inputs.output_dir(str(tmp_path), "--export")
+    assert str(exc.value) == f"--export: cannot write in {tmp_path}: Read-only file system"
