@@ -6,6 +6,8 @@ meaning, from :func:`rdlmpc.launch.recording.load`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .recording import Recording, load
@@ -51,6 +53,16 @@ def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
     return cols
 
 
+def csv_number(v: float) -> str:
+    """``v`` as the shortest text that reads back to the same float64 (Python's ``repr``: ``0.1``, not
+    ``%.17g``'s ``0.10000000000000001``); a whole number without its ``.0`` (a tick, a count), ``nan``,
+    ``inf``, ``-inf``."""
+    text = repr(v)
+    if math.isfinite(v) and v == int(v):  # whole: int() is exact; the shorter of 3 and 3.0, of 1e+300 and 1000...0
+        whole = "-0" if text == "-0.0" else str(int(v))  # -0.0 keeps its sign
+        return min(whole, text, key=len)
+    return text
+
 #: The one line a Parquet export without pyarrow gives (the CLI checks it before reading anything).
 PYARROW_MISSING = "--export parquet needs pyarrow: pip install 'rdlmpc[parquet]'"
 
@@ -75,7 +87,7 @@ def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
 
     ``csv``: ``<stem>.csv``, headed by each column's name and unit (:func:`header`), and
     ``<stem>.columns.csv`` (each column's name, unit and meaning); every
-    number with 17 significant digits (reads back bit for bit), NaN as ``nan``. ``parquet``:
+    number in its shortest form that reads back bit for bit (:func:`csv_number`), NaN as ``nan``. ``parquet``:
     ``<stem>.parquet``, the same columns (names, order, float64 values, NaN as NaN, not null)
     with each column's unit and meaning in its field metadata (``unit``, ``description``) and
     the run id, method and ``Ts`` in the file's metadata.
@@ -101,8 +113,10 @@ def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
         pq.write_table(table, data)
         return [str(data)]
     data = out / f"{stem}.csv"
-    np.savetxt(data, np.column_stack([c[3] for c in cols]), delimiter=",", fmt="%.17g",
-               header=",".join(header(c[0], c[1]) for c in cols), comments="")
+    table = np.column_stack([np.asarray(c[3], dtype=np.float64) for c in cols])
+    with open(data, "w") as f:
+        f.write(",".join(header(c[0], c[1]) for c in cols) + "\n")
+        f.writelines(",".join(map(csv_number, row)) + "\n" for row in table.tolist())
     meta_file = out / f"{stem}.columns.csv"
     import csv
 

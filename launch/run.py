@@ -41,6 +41,7 @@ from ..protocol.zenohcfg import EmbeddedRouter, client_config
 from .admission import admit, preflight
 from .phases import LaunchResult, say, supervise
 from .plan import check_agents_per_process, deploy_files, describe, new_run_id, run_dir_of, yielding_controllers
+from .progress import CompileNotice
 from .provenance import provenance
 
 
@@ -71,11 +72,23 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         zenoh_config = None
     else:
         node_files = None
-    preflight(cfg, DiskProblemCache(cache_dir()))  # refused before anything starts (admission.py)
     out = Path(out).resolve()
-    lock = claim_out(out, overwrite=overwrite)  # held until this function returns: one run per --out at a time
+    lock_file = out.with_name(out.name + ".lock")
+    had_lock = lock_file.exists()
+    # --out first (held until this function returns: one run per --out at a time), so that a refused --out is
+    # said before a first run's compile, which can take a while
+    lock = claim_out(out, overwrite=overwrite)
     try:
-        return _launch(cfg, out, connect=connect, zenoh_config=zenoh_config, progress=progress,
+        # refused before anything starts (admission.py); a first run of the system compiles its problems: said
+        problems = CompileNotice(cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
+                                 lambda line: say(progress, line))
+        try:
+            preflight(cfg, problems)
+        except BaseException:
+            if not had_lock:  # a refused run leaves nothing behind, not even the lock it took
+                lock_file.unlink(missing_ok=True)
+            raise
+        return _launch(cfg, out, problems, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
                        security=security, port=port, node_files=node_files, strict_realtime=strict_realtime,
                        live=live, agents_per_process=agents_per_process)
@@ -114,7 +127,8 @@ def claim_out(out: Path, *, overwrite: bool = False):
     return lock
 
 
-def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str | None, progress: bool,
+def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: str | None,
+            zenoh_config: str | None, progress: bool,
             ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
             security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None,
             strict_realtime: bool = False, live: tuple[str, int] | None = None,
@@ -142,11 +156,12 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
             say(progress, f"live view: ws://{live[0]}:{live[1]} (Foxglove: Open connection, Foxglove WebSocket; "
                            "layout: rdlmpc config layout)")
         # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
-        problems = DiskProblemCache(cache_dir())
         if problems.directory is not None:
-            n, dt = precompile(cfg, problems)
-            if n:
-                say(progress, f"compiled {n} optimisation problem(s) in {dt:.1f} s into {problems.directory}")
+            before = problems.compiled  # those the preflight compiled, with the ones compiled now
+            n, _ = precompile(cfg, problems)
+            if n + before:
+                say(progress, f"compiled {n + before} optimisation problem(s) in {problems.seconds:.1f} s into "
+                              f"{problems.directory}")
         if cfg.run.mode == "realtime":
             adm = admit(cfg, problems if problems.directory is not None else None)
             if not adm.ok and strict_realtime:
