@@ -33,12 +33,12 @@ import numpy as np
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..protocol.zenohcfg import LivelinessWatcher
 from ..protocol.config import RunConfig
-from ..protocol.keys import alive_all, link_key, link_wildcard
+from ..protocol.keys import alive_all, link_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
 from .plant import SystemPlant
-from .policy import (FRESH, HELD, LATE, ON_TIME, PLANNED, SCHEDULED, SOURCES, ZEROED, LinkInputs, Sent, decides_at,
-                     last_decision, next_input)
+from .policy import (FRESH, HELD, LATE, ON_TIME, PLANNED, SCHEDULED, SOURCES, ZEROED, LinkInputs, Sent, admit_control,
+                     decides_at, last_decision, next_input)
 
 log = logging.getLogger("rdlmpc")
 
@@ -60,16 +60,20 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
     plant = SystemPlant(system, Ts, sc.uncertainty, sc.noise, T, sc.seed)
     realtime = cfg.run.mode == "realtime"
     with NodeTransport(PLANT, run, connect, N, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
+        # the tick in progress, and per link the last tick whose measurement is out: read by the Zenoh thread
         current = {"k": 0}
+        measured = [-1] * N
         # Inputs of earlier ticks are let through too, while a plan could still reach this tick: one
-        # that missed its deadline is still the freshest input of its link (see _collect).
+        # that missed its deadline is still the freshest input of its link (see _collect). One for a
+        # tick whose y_i(k) is not out yet is refused at receipt (policy.admit_control): one subscriber
+        # per link, so that the check knows the link (the key's link is checked against the message's).
         window = late_window(cfg)
-        tr.subscribe(link_wildcard(run, "control"), Control,
-                     lambda k: "stale_tick" if k < current["k"] - window else ("future_tick" if k > current["k"] else None),
-                     dims=system_dims(system))
+        for i in range(N):
+            tr.subscribe(link_key(run, i, "control"), Control,
+                         lambda k, i=i: admit_control(k, current["k"], measured[i], window), dims=system_dims(system))
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
-        ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))))
+        ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))), measured)
         tr.ready()
         assert tr.session is not None
         with LivelinessWatcher(tr.session, alive_all(run)) as alive:
@@ -98,8 +102,10 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
 class _Ticks:
     """One tick of the plant: publish ``y(k)``, collect the inputs, apply what the policy says."""
 
-    def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport, plant: SystemPlant, peers) -> None:
+    def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport, plant: SystemPlant, peers,
+                 measured: list[int]) -> None:
         self.cfg, self.run, self.tr, self.plant, self.peers = cfg, run, tr, plant, peers
+        self.measured = measured  #: per link, the last tick whose measurement is published (run_plant)
         self.system = plant.system
         self.N = self.system.n_agents
         self.central = cfg.run.method.centralized
@@ -117,6 +123,9 @@ class _Ticks:
         d = plant.disturbances
         tr.publish(PlantTruth(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
         for i in range(N):
+            # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
+            # returns: the agent's answer cannot overtake it, however this process is scheduled.
+            self.measured[i] = k
             tr.publish(Measurement(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         tr.tick = k

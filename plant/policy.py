@@ -38,12 +38,32 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 __all__ = ["FRESH", "SCHEDULED", "LATE", "PLANNED", "HELD", "ZEROED", "SOURCES", "LinkInputs", "Sent",
-           "ON_TIME", "decides_at", "last_decision", "next_input"]
+           "ON_TIME", "BEFORE_MEASUREMENT", "STALE", "admit_control", "decides_at", "last_decision", "next_input"]
 
 FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED = "fresh", "scheduled", "late", "planned", "held", "zeroed"
 SOURCES = (FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED)
 #: the sources that are not deadline misses
 ON_TIME = (FRESH, SCHEDULED)
+
+
+#: why the plant refuses a Control (its counter ``rejected.<reason>``): for a tick whose measurement it has not
+#: published yet (no genuine controller can have computed it: issue 29), or too old to be applied
+BEFORE_MEASUREMENT, STALE = "before_measurement", "stale_tick"
+
+
+def admit_control(k: int, current: int, measured: int, window: int) -> str | None:
+    """Whether the plant takes a Control for tick ``k`` now: None, or why not.
+
+    ``current``: the tick in progress; ``measured``: the last tick whose ``y(k)`` the plant has published
+    (-1 before the first); ``window``: how many ticks late an input may still be applied
+    (``late_window``). A Control for a tick after ``measured`` arrived before its measurement existed: a
+    controller cannot have made it from ``y(k)``, so it is refused (not queued for later), whoever sent it.
+    """
+    if k > measured:
+        return BEFORE_MEASUREMENT
+    if k < current - window:
+        return STALE
+    return None
 
 
 def decides_at(k: int, link: int, every: int) -> bool:

@@ -224,7 +224,9 @@ class McapRecorder:
         # the newest tick's simulated time (ns), for samples without one
         self._sim_clock, self._sim_now = sim_clock, None
         self._file: IO[bytes] = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+        # the data-section CRC covers what the chunk CRCs do not (header, schemas, channels, metadata): mcapcheck.py
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression],
+                              enable_data_crcs=True)
         self._appender = Appender(self._writer, chunk_size)
         self._writer.start(profile=_PROFILE, library=_LIBRARY)
         self._schemas: dict[type, tuple[int, int]] = {}

@@ -7,18 +7,18 @@ reads a finished file's summary only.
 
 from __future__ import annotations
 
+import bisect
 import io
 import os
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Footer, Message as McapMessage, Metadata
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.records import Channel, Chunk, Message as McapMessage, Metadata
+from mcap.stream_reader import breakup_chunk
 from mcap.well_known import MessageEncoding
 
+from .mcapcheck import INTACT, TRUNCATED, Integrity, check
 from .messages import Message, ProtocolError, decode_any
 
 __all__ = ["RunLog", "read_run", "raw_records", "recorded_count", "MAGIC"]
@@ -49,6 +49,10 @@ class RunLog:
         Raw samples that do not decode (recorded as rejected, or failing now).
     rejected : list of (key, received_ns, bytes)
         Those raw payloads.
+    integrity : Integrity
+        Whether the file is intact, truncated or damaged, and each damaged part
+        (:mod:`~rdlmpc.protocol.mcapcheck`); nothing of a damaged chunk is in
+        ``messages``.
     """
 
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
@@ -58,6 +62,7 @@ class RunLog:
     lost_bytes: int = 0
     undecodable: int = 0
     rejected: list[tuple[str, int, bytes]] = field(default_factory=list)
+    integrity: Integrity = field(default_factory=Integrity)
 
     def of_type(self, cls: type[Message]) -> list[tuple[str, int, Message]]:
         """The messages of one type."""
@@ -83,47 +88,12 @@ def _collect(log: RunLog, channel: Channel, log_time: int, data: bytes) -> None:
     log.messages.append((channel.topic, log_time, msg))
 
 
-def _last_complete_record(data: bytes) -> tuple[int, bool]:
-    """End offset of the last complete top-level record, and whether a footer was seen."""
-    pos = len(_MAGIC)
-    n = len(data)
-    while pos + 9 <= n:
-        opcode = data[pos]
-        length = int.from_bytes(data[pos + 1 : pos + 9], "little")
-        end = pos + 9 + length
-        if end > n:
-            break
-        pos = end
-        if opcode == Opcode.FOOTER:  # the closing magic follows
-            return pos, pos + len(_MAGIC) <= n and data[pos : pos + 8] == _MAGIC
-    return pos, False
-
-
-def _read_linear(data: bytes, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
-    # Frame the top-level records by hand first: the mcap stream reader raises
-    # on the first short read and cannot tell us where the good part ends.
-    end, complete = _last_complete_record(data)
-    log.truncated = not complete
-    log.lost_bytes = 0 if complete else len(data) - end
+def _read_records(integ: Integrity, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
+    """The intact records :func:`~rdlmpc.protocol.mcapcheck.check` found, in file order: a truncated or
+    damaged file, read without its index; the damaged chunks are not among them."""
     channels: dict[int, Channel] = {}
-    reader = StreamReader(io.BytesIO(data[:end]), skip_magic=False, emit_chunks=True)
-    records: Iterator[Any] = reader.records
-    while True:
-        try:
-            record = next(records)
-        except StopIteration:
-            break
-        except McapError:  # EndOfFile after the last complete record
-            break
-        except Exception:  # noqa: BLE001 - a damaged record: keep what came before
-            log.truncated = True
-            break
-        try:
-            batch = breakup_chunk(record) if isinstance(record, Chunk) else [record]
-        except Exception:  # noqa: BLE001 - a damaged chunk: keep what came before
-            log.truncated = True
-            break
-        for r in batch:
+    for _pos, record in integ.records:
+        for r in breakup_chunk(record) if isinstance(record, Chunk) else [record]:
             if isinstance(r, Channel):
                 channels[r.id] = r
             elif isinstance(r, McapMessage):
@@ -132,8 +102,22 @@ def _read_linear(data: bytes, log: RunLog, sink: Callable[[Channel, Any], None])
                     sink(ch, r)
             elif isinstance(r, Metadata):
                 log.metadata[r.name] = dict(r.metadata)
-        if isinstance(record, Footer):
-            break
+
+
+def _name_ticks(log: RunLog, clock: list[tuple[int, int]]) -> None:
+    """The ticks each damaged chunk's log times fall on, from ``(log_time, k)`` of the messages read."""
+    if not clock:
+        return
+    clock.sort()
+    times = [t for t, _ in clock]
+    for d in log.integrity.damage:
+        if d.log_times is None:
+            continue
+        lo, hi = (bisect.bisect_left(times, t) for t in d.log_times)
+        # the last tick before the chunk's first message and the first one after its last bound what it held
+        k_lo = clock[lo][1] if lo < len(clock) else clock[-1][1]
+        k_hi = clock[min(hi, len(clock) - 1)][1]
+        d.ticks = (min(k_lo, k_hi), max(k_lo, k_hi))
 
 
 def read_run(path: str | os.PathLike) -> RunLog:
@@ -154,7 +138,18 @@ def read_run(path: str | os.PathLike) -> RunLog:
     in every complete chunk is returned.
     """
     log = RunLog()
-    _read(path, log, lambda channel, message: _collect(log, channel, message.publish_time, message.data))
+    clock: list[tuple[int, int]] = []
+
+    def sink(channel: Channel, message: Any) -> None:
+        before = len(log.messages)
+        _collect(log, channel, message.publish_time, message.data)
+        if log.integrity.damage and len(log.messages) > before:  # the log clock, to name a damaged chunk's ticks
+            k = getattr(log.messages[-1][2], "k", None)
+            if isinstance(k, int) and k >= 0:
+                clock.append((message.log_time, k))
+
+    _read(path, log, sink)
+    _name_ticks(log, clock)
     log.undecodable = len(log.rejected)
     return log
 
@@ -176,28 +171,27 @@ def raw_records(path: str | os.PathLike) -> tuple[RunLog, list[tuple[str, int, i
 
 def _read(path: str | os.PathLike, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
     with open(path, "rb") as f:
-        head = f.read(len(_MAGIC))
-        if len(head) < len(_MAGIC):
-            if _MAGIC.startswith(head):  # killed before the header was written
-                log.truncated = True
-                log.lost_bytes = len(head)
-                return
-        if head != _MAGIC:
-            raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
-        f.seek(0)
-        seen: list[tuple[Channel, Any]] = []
-        try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            if summary is None:
-                raise McapError("no summary")
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                seen.append((channel, message))
-            metadata = {md.name: dict(md.metadata) for md in reader.iter_metadata()}
-        except Exception:  # noqa: BLE001 - truncated/corrupt: fall back (nothing given to `sink` yet)
-            f.seek(0)
-            _read_linear(f.read(), log, sink)
-            return
+        data = f.read()
+    if len(data) < len(_MAGIC) and _MAGIC.startswith(data):  # killed before the header was written
+        log.truncated, log.lost_bytes = True, len(data)
+        log.integrity = Integrity(status=TRUNCATED, lost_bytes=len(data))
+        return
+    if data[:len(_MAGIC)] != _MAGIC:
+        raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
+    log.integrity = integ = check(data)
+    log.truncated, log.lost_bytes = integ.status == TRUNCATED, integ.lost_bytes
+    if integ.status != INTACT or not integ.summary_ok:
+        _read_records(integ, log, sink)
+        return
+    seen: list[tuple[Channel, Any]] = []
+    try:
+        reader = make_reader(io.BytesIO(data), validate_crcs=True)
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            seen.append((channel, message))
+        metadata = {md.name: dict(md.metadata) for md in reader.iter_metadata()}
+    except Exception:  # noqa: BLE001 - an index the indexed reader cannot use: the checked records in file order
+        _read_records(integ, log, sink)
+        return
     for channel, message in seen:
         sink(channel, message)
     log.metadata.update(metadata)

@@ -281,3 +281,51 @@ def test_a_full_disk_stops_the_run_with_one_line_and_keeps_every_complete_chunk(
     ticks = sorted(m.k for _, _, m in read_run(str(out)).of_type(PlantStats))
     assert ticks == list(range(len(ticks)))  # a gap-free prefix of the run
     assert not any(alive(q) for q in pids(out).values())
+
+
+EARLY_RATE = 2_000  #: forged Controls a second in the causality drill
+
+
+@pytest.mark.timeout(240)
+def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: Path) -> None:
+    """Issue 29, "a control can win by arriving early": with agent 1's own credentials, Controls for ticks
+    2 to 4 ahead of the plant's last finished tick (u = 1e9) arrive before the plant publishes those ticks'
+    measurements. Each is refused at receipt (``rejected.before_measurement``, one log line a second), none
+    is queued for its tick, and the run completes."""
+    import time
+
+    import zenoh
+
+    from rdlmpc.protocol.config import preset
+    from rdlmpc.protocol.keys import link_key, plant_key
+    from rdlmpc.protocol.security import RunSecurity, client_extra
+    from rdlmpc.protocol.zenohcfg import client_config
+    from test_security import secured_run
+    from _fault_helpers import stopped_counters
+
+    cfg = preset("paper").replace(run={"duration": 3.0, "seed": 1})
+    sent: list[int] = []
+
+    def attack(run: str, endpoint: str, sec: RunSecurity) -> None:
+        with zenoh.open(client_config([endpoint], connect_timeout=60.0,
+                                      extra=client_extra(*sec.credentials("agent-1")))) as s:
+            last: list[int] = []
+            sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: last.append(len(last)))
+            wait_until(lambda: len(last) >= 2, 120, "tick 2")
+            pub = s.declare_publisher(link_key(run, 1, "control"))
+            start = time.monotonic()
+            while len(last) < cfg.scenario.n_ticks - 5:
+                k = len(last) - 1 + 2 + len(sent) % 3  # 2..4 ticks after the last finished one
+                pub.put(Control(run=run, k=k, link=1, u=[1e9], status="optimal", step_time=0.0,
+                                plan=np.zeros((0, 1))).encode())
+                sent.append(k)
+                time.sleep(max(0.0, start + len(sent) / EARLY_RATE - time.monotonic()))
+            sub.undeclare()
+
+    res, out, _ = secured_run(cfg, tmp_path, attack)
+    assert res.completed, res.reason
+    assert len(sent) > 100
+    plant = stopped_counters(out)["plant"]
+    assert plant.get("rejected.before_measurement", 0) > 0, plant
+    log = (out.with_name(out.stem + ".logs") / "logs" / "plant.log").read_text()
+    assert "before_measurement" in log
