@@ -58,7 +58,8 @@ from ..plant.system import ConfigError, discretise
 from ..protocol.config import RunConfig
 
 __all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHEAD_PER_TICK_S", "PLAN_EXCHANGE_S",
-           "UTILISATION", "Admission", "Refused", "admit", "cores_available", "estimate", "preflight"]
+           "UTILISATION", "Admission", "Refused", "admit", "check_memory", "cores_available", "estimate", "preflight",
+           "run_memory_mb"]
 
 PROBE_TICKS = 6
 #: CPU seconds per agent per tick outside its controller: its transport and messages, and its
@@ -258,6 +259,53 @@ class Refused(ConfigError):
 _PASSED: set[str] = set()
 
 
+#: Memory of one node process [MB]: an agent ready to run (README, "Footprint"); the plant and the recorder
+#: are taken at the same size before their buffers.
+NODE_PROCESS_MB = 85.0
+#: Recorded bytes per agent and tick, views included: a 60 s lockstep paper run (3 agents, 600 ticks) wrote
+#: 3.87 MB (issue 29), 2.1 KB per agent-tick. The recorder keeps at most VIEW_BUDGET of them for its views.
+RECORDED_BYTES_PER_AGENT_TICK = 2.2e3
+#: Copies of the plant's per-tick buffers alive at once while they are realised (draws, repeat, slice).
+PLANT_BUFFER_COPIES = 3
+_MB = 1024 * 1024
+
+
+def run_memory_mb(cfg: RunConfig, processes: int | None = None) -> dict[str, float]:
+    """What a run of ``cfg`` needs in memory [MB], by part: the plant's buffers (``T x`` the weights,
+    process noise and measurement noise, float64), the recorder's views (what it keeps for them, up to
+    its budget) and the node processes (``processes``: the plant, the recorder and one per agent unless
+    given)."""
+    from ..protocol.mcaplog import VIEW_BUDGET
+
+    system, T = cfg.system_spec, cfg.scenario.n_ticks
+    per_tick = sum(a.n_vertices + a.n_x + a.n_y for a in system.agents)
+    n_proc = processes if processes is not None else system.n_agents + 2
+    return {"plant buffers": PLANT_BUFFER_COPIES * 8.0 * T * per_tick / _MB,
+            "recorder": min(VIEW_BUDGET, RECORDED_BYTES_PER_AGENT_TICK * T * system.n_agents) / _MB,
+            "node processes": n_proc * NODE_PROCESS_MB}
+
+
+def physical_memory_mb() -> float:
+    """This machine's physical memory [MB] (inf where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / _MB
+    except (ValueError, OSError, AttributeError):
+        return float("inf")
+
+
+def check_memory(cfg: RunConfig, processes: int | None = None) -> None:
+    """Refuse (a ConfigError: exit 2, whatever ``run.preflight`` says) a run whose memory (:func:`run_memory_mb`) is over ``limits.memory`` (0: the
+    machine's physical memory), in one line naming the figure, its parts and the limit."""
+    need = run_memory_mb(cfg, processes)
+    total = sum(need.values())
+    limit = cfg.limits.memory or physical_memory_mb()
+    if total > limit:
+        parts = ", ".join(f"{k} {v:,.0f}" for k, v in need.items())
+        raise ConfigError(f"memory: the run needs about {total:,.0f} MB ({parts}), over the limit of {limit:,.0f} MB"
+                          + (" (this machine's memory)" if not cfg.limits.memory else "")
+                          + " (raise it on purpose with [limits] memory = ...)")
+
+
 def _preflight_key(cfg: RunConfig) -> str:
     d = cfg.to_dict()
     d["run"] = {k: v for k, v in d.get("run", {}).items() if k not in ("seed", "duration", "mode")}
@@ -275,6 +323,7 @@ def preflight(cfg: RunConfig, cache: ProblemCache | None = None) -> None:
     as the nodes build them. ``cache``: where
     the compiled problems are found or put (the launcher's disk cache: its fill then finds them).
     """
+    check_memory(cfg)  # whatever run.preflight says: a size, not a model check
     if not cfg.run.preflight:
         return
     key = _preflight_key(cfg)

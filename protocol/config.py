@@ -38,6 +38,7 @@ from ..plant.model import ChainSpec
 from ..plant.plant import Scenario
 from ..plant.system import ConfigError, System, discretise
 from ..plant.uncertainty import NoiseSpec, UncertaintySpec, check_uncertainty
+from .limits import LimitsSection, check_counts, generator_agents, precount
 
 #: The generators, by their config table: each has ``system()``, ``as_config()`` and a count.
 GENERATORS: dict[str, type] = {"chain": ChainSpec, "platoon": PlatoonSpec, "grid": GridSpec, "ring": RingSpec}
@@ -183,6 +184,7 @@ class RunConfig:
     c_mpc: CMPCParams = field(default_factory=CMPCParams)
     d_mpc: DMPCParams = field(default_factory=DMPCParams)
     l1: L1Params = field(default_factory=L1Params)
+    limits: LimitsSection = field(default_factory=LimitsSection)
 
     def __post_init__(self) -> None:
         given = [name for name in ("system", *GENERATORS) if getattr(self, name) is not None]
@@ -191,7 +193,11 @@ class RunConfig:
                               + (" (the [system] tables)" if "system" in given[:2] else ""))
         if not given:
             object.__setattr__(self, "chain", ChainSpec())
+        src = getattr(self, self.source)  # its size before it is built: a generator builds every agent
+        check_counts(self.limits, agents=src.n_agents if isinstance(src, System) else generator_agents(src),
+                     ticks=self.run.duration / self.run.Ts)
         system = self.system_spec
+        check_counts(self.limits, vertices=max(a.n_vertices for a in system.agents))
         check_uncertainty(system, self.uncertainty)
         if self.run.method.centralized:
             check_size(discretise(system, self.run.Ts), self.c_mpc)
@@ -395,6 +401,9 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
     if tables:
         if "agent" not in tables:
             raise ConfigError("agent: a [system] needs at least one [[agent]] table")
+        # counted before any agent is validated (about 2 ms each): protocol/limits.py
+        check_counts(_build(LimitsSection, data.get("limits", {}), "limits"),
+                     agents=len(tables["agent"]) if isinstance(tables["agent"], list) else None)
         system = System.from_dict(tables)
     cfg = _build(RunConfig, data, "")
     if system is None:
@@ -406,6 +415,7 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
 
 def loads(text: str) -> RunConfig:
     """Parse TOML text."""
+    precount(text.encode(), "config")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -417,9 +427,13 @@ def load(path: str) -> RunConfig:
     """Read a TOML file."""
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            raw = f.read()
+        precount(raw, f"config: {path}")
+        data = tomllib.loads(raw.decode("utf-8"))
     except FileNotFoundError as exc:
         raise ConfigError(f"config: no such file: {path}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config: {path} is not valid TOML: not UTF-8 ({exc.reason})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config: {path} is not valid TOML: {exc}") from exc
     return from_dict(data)
