@@ -46,7 +46,7 @@ from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
 from .progress import Progress
 from .provenance import PROVENANCE_ENV, provenance
 from ..protocol.nodes import CENTRAL, PLANT, RECORDER, agent_node, controllers, run_nodes
-from ..protocol.security import LAUNCHER, MODE_ENV, MONITOR, RunSecurity
+from ..protocol.security import LAUNCHER, MONITOR, RunSecurity, process_env, write_private
 from .supervisor import ProcessSpec, Supervisor, shutdown_signals
 from ..protocol.transport import ROUTER_LOST_AFTER, PeerChange, PeerMonitor
 from ..protocol.zenohcfg import EmbeddedRouter, LivelinessWatcher, client_config
@@ -141,47 +141,46 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     if origin is not None:
         base[PROVENANCE_ENV] = json.dumps(origin)
 
-    def env(name: str) -> dict[str, str]:
-        return {**base, **(security.env(name) if security is not None else {MODE_ENV: mode})}
+    def env(name: str) -> dict[str, Any]:
+        return process_env(security, (name,), base, mode)
 
     hosted: dict[str, tuple[str, ...]] = {}
     procs = [ProcessSpec(RECORDER, node_argv("record", config_path, run, endpoint, "--out", str(out),
-                                             zenoh_config=zc(RECORDER)), env=env(RECORDER)),
+                                             zenoh_config=zc(RECORDER)), **env(RECORDER)),
              ProcessSpec(PLANT, node_argv("plant", config_path, run, endpoint, zenoh_config=zc(PLANT)),
-                         env=env(PLANT))]
+                         **env(PLANT))]
     if live is not None:
         host, port = live
         procs.append(ProcessSpec("live", node_argv("live", config_path, run, endpoint, "--host", host, "--port",
                                                    str(port), zenoh_config=zc(MONITOR)),
-                                 env=env(MONITOR), required=False))
+                                 **env(MONITOR), required=False))
     if cfg.run.method.centralized:
         procs.append(ProcessSpec(CENTRAL, node_argv("central", config_path, run, endpoint,
-                                                    zenoh_config=zc(CENTRAL)), env=env(CENTRAL)))
+                                                    zenoh_config=zc(CENTRAL)), **env(CENTRAL)))
     elif agents_per_process == 1:
         procs += [ProcessSpec(agent_node(i), node_argv("agent", config_path, run, endpoint, "--link", str(i),
                                                        zenoh_config=zc(agent_node(i))),
-                              restart=restart_agents, max_restarts=AGENT_RESTARTS, env=env(agent_node(i)))
+                              restart=restart_agents, max_restarts=AGENT_RESTARTS, **env(agent_node(i)))
                   for i in range(cfg.n_agents)]
     else:
         for links in agent_groups(cfg.n_agents, agents_per_process):
             nodes = hosted[host_name(links)] = tuple(map(agent_node, links))
             procs.append(_host_spec(host_name(links), node_argv("agents", config_path, run, endpoint, "--links",
                                                                 *map(str, links)), [zc(n) for n in nodes],
-                                    {**base, **(security.host_env(nodes) if security else {MODE_ENV: mode})},
-                                    restart_agents))
+                                    restart_agents, **process_env(security, nodes, base, mode)))
     expected = frozenset(run_nodes(cfg))
     return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
                       expected=expected, hosted=hosted)
 
 
-def _host_spec(name: str, argv: list[str], zenoh_configs: list[str | None], env: dict[str, str],
-               restart: bool) -> ProcessSpec:
+def _host_spec(name: str, argv: list[str], zenoh_configs: list[str | None], restart: bool, *, env: dict[str, str],
+               prepare: Callable[[], None] | None) -> ProcessSpec:
     """The process of a host of agents: ``argv`` with their Zenoh configs (each its own, ``--deploy``; or the
     one they share, given once), ``env`` with their credentials; restarted as a whole, like an agent."""
     files = [f for f in zenoh_configs if f]
     if files:
         argv = [*argv, "--zenoh-config", *(files if len(set(files)) > 1 else files[:1])]
-    return ProcessSpec(name, argv, restart=restart, max_restarts=AGENT_RESTARTS, env=env)
+    return ProcessSpec(name, argv, restart=restart, max_restarts=AGENT_RESTARTS, env=env, prepare=prepare)
 
 
 @dataclass(frozen=True)
@@ -326,11 +325,10 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
             agents_per_process: int = 1) -> LaunchResult:
     run = run or new_run_id()
     mode = "external" if connect else ("insecure" if insecure else "acl")
-    if mode == "acl":
-        security = security or RunSecurity.generate(run, cfg.n_agents, cfg.run.method.centralized, run_dir_of(out))
+    security = None if mode != "acl" else security or RunSecurity.generate(run, cfg.n_agents,
+                                                                            cfg.run.method.centralized, run_dir_of(out))
+    if security is not None:
         security.write()
-    else:
-        security = None
     if mode == "insecure":
         _say(True, "WARNING: --insecure: the run's router has no authentication and no access control; anybody "
                    "who reaches it can publish inputs, measurements and events into this run")
@@ -341,8 +339,8 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
                         security=security, mode=mode, node_files=node_files, origin=provenance(), live=live,
                         agents_per_process=agents_per_process)
-        plan.run_dir.mkdir(parents=True, exist_ok=True)
-        plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
+        plan.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        write_private(plan.config_path, json.dumps(cfg.to_dict(), indent=1))  # the run's own files: 0600
         if live is not None:
             _say(progress, f"live view: ws://{live[0]}:{live[1]} (Foxglove: Open connection, Foxglove WebSocket; "
                            "layout: rdlmpc config layout)")
@@ -373,6 +371,8 @@ def _launch(cfg: RunConfig, out: Path, *, connect: str | None, zenoh_config: str
     finally:
         if router is not None:
             router.close()
+        if security is not None:  # the users file, and any credentials file a process did not take
+            security.remove()
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
 
 

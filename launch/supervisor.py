@@ -42,7 +42,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType, MappingProxyType
-from typing import IO, Any
+from typing import IO, Any, Callable
 
 __all__ = [
     "ChildReport",
@@ -99,6 +99,9 @@ class ProcessSpec:
         running (a clean ``exit 0`` is not restarted), at most ``max_restarts`` times.
     max_restarts : int
         Bound on automatic restarts.
+    prepare : callable or None
+        Called before each start, restarts included: e.g. writes the credentials file the process
+        reads and removes as it starts (protocol/security.py).
     """
 
     name: str
@@ -108,6 +111,7 @@ class ProcessSpec:
     required: bool = True
     restart: bool = False
     max_restarts: int = 3
+    prepare: Callable[[], None] | None = None
 
     def __post_init__(self) -> None:
         if not self.name or "/" in self.name or self.name.startswith("."):
@@ -240,6 +244,8 @@ class Supervisor:
         log = open(self.log_path(spec.name), "ab", buffering=0)  # noqa: SIM115
         header = f"{_HEADER}{time.strftime('%H:%M:%S')} start #{restarts}: {list(spec.argv)}\n"
         log.write(header.encode())
+        if spec.prepare is not None:
+            spec.prepare()
         env = dict(os.environ)
         env["PYTHONUNBUFFERED"] = "1"
         env[SUPERVISOR_PID_ENV] = str(os.getpid())

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Footer, MessageIndex, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Footer, MessageIndex
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 __all__ = ["INTACT", "TRUNCATED", "DAMAGED", "Damage", "Integrity", "check", "EXIT_CODES"]
@@ -185,93 +185,106 @@ def check(data: bytes) -> Integrity:
     """The integrity of the recording ``data`` (starting with the MCAP magic; the caller checks that)."""
     integ = Integrity()
     summary_start, indexed, channels = _summary(data, integ)
-    end = summary_start if summary_start is not None else len(data)
-    channel_ids: dict[int, Channel] = dict(channels)
-    pending: tuple[Damage, Counter] | None = None  # the damaged chunk whose message indexes follow it
-    # a file that ends with the closing magic was closed: a record that runs past its end is damage, not a cut
-    closed = len(data) >= 2 * len(_MAGIC) and data.endswith(_MAGIC)
-    pos = len(_MAGIC)
-    pending_items: list[tuple[Damage, Counter]] = []
-    while pos < end:
-        if pos + _HEAD > end and not closed:
-            _cut(integ, data, pos)
-            break
-        op = data[pos]
-        length = int.from_bytes(data[pos + 1:pos + _HEAD], "little")
-        if op in _KNOWN and pos + _HEAD + length > end and not closed:
-            _cut(integ, data, pos)  # a record the writer did not finish: truncation
-            break
-        rec, why = None, ""
-        if op not in _KNOWN:
-            why = f"no record starts here (opcode {op:#04x})"
-        elif pos + _HEAD + length > end:
-            why = f"record length {length} runs past the data section"
-        else:
-            try:
-                rec = _parse(data, pos, length)
-                if rec is None:
-                    why = f"opcode {op:#04x} unreadable"
-            except Exception as exc:  # noqa: BLE001 - a record mcap cannot parse
-                why = f"{Opcode(op).name.lower()} record does not parse ({type(exc).__name__})"
-        if rec is None:
-            nxt = _resume(data, pos + 1, end, indexed)
-            stop = end if nxt is None else nxt
-            integ.damage.append(Damage(pos, "record", why + (", the rest of the data section unreadable" if nxt is None
-                                                            else ""), length=stop - pos))
-            pending = None
-            if nxt is None:
-                break
-            pos = nxt
-            continue
-        if isinstance(rec, Chunk):
-            try:
-                inner = breakup_chunk(rec, validate_crc=True)
-                for r in inner:
-                    if isinstance(r, Channel):
-                        channel_ids[r.id] = r
-                integ.records.append((pos, rec))
-                pending = None
-            except Exception as exc:  # noqa: BLE001 - CRCValidationError, or a chunk that does not decompress
-                d = Damage(pos, "chunk", "chunk CRC does not match" if "crc" in str(exc).lower()
-                           else f"chunk does not decompress ({type(exc).__name__})",
-                           log_times=(rec.message_start_time, rec.message_end_time), length=_HEAD + length)
-                integ.damage.append(d)
-                integ.bad_chunks.add(pos)
-                pending = (d, Counter())
-                pending_items.append(pending)
-        elif isinstance(rec, MessageIndex):
-            if pending is not None:
-                pending[1][rec.channel_id] += len(rec.records)
-        else:
-            pending = None
-            if isinstance(rec, DataEnd):
-                if rec.data_section_crc:
-                    integ.data_crc_checked = True
-                    crc = zlib.crc32(data[:pos])
-                    if crc != rec.data_section_crc and not any(d.what in ("chunk", "record") for d in integ.damage):
-                        integ.damage.append(Damage(
-                            len(_MAGIC), "data section", f"data CRC {crc:#010x} != recorded {rec.data_section_crc:#010x} "
-                            "with every chunk intact: a record outside the chunks (header, schema, channel, metadata, "
-                            "message index) is damaged", length=pos - len(_MAGIC)))
-            elif isinstance(rec, (Channel, Schema)):
-                if isinstance(rec, Channel):
-                    channel_ids[rec.id] = rec
-            elif isinstance(rec, Footer):  # reached by the walk: the summary's CRC failed or the file is not closed
-                after = data[pos + _HEAD + length:]
-                if not _MAGIC.startswith(after):  # a prefix of it is a cut, not damage
-                    integ.damage.append(Damage(pos + _HEAD + length, "footer", "closing magic damaged", length=len(after)))
-                break
-            integ.records.append((pos, rec))
-        pos += _HEAD + length
-    for d, by_channel in pending_items:
-        d.topics = {(channel_ids[c].topic if c in channel_ids else f"channel {c}"): n for c, n in by_channel.items()}
+    walk = _Walk(data, integ, summary_start, indexed, channels)
+    walk.run()
     if integ.damage:
         integ.status = DAMAGED
-    elif summary_start is None and not closed:
+    elif summary_start is None and not walk.closed:
         integ.status = TRUNCATED
     return integ
 
 
-def _cut(integ: Integrity, data: bytes, pos: int) -> None:
-    """The file ends inside the record at ``pos``."""
-    integ.lost_bytes = len(data) - pos
+class _Walk:
+    """:func:`check`'s walk over the top-level records of the data section (the whole file without a summary)."""
+
+    def __init__(self, data: bytes, integ: Integrity, summary_start: int | None, indexed: list[int],
+                 channels: dict[int, Channel]) -> None:
+        self.data, self.integ, self.indexed, self.channels = data, integ, indexed, dict(channels)
+        self.end = summary_start if summary_start is not None else len(data)
+        # a file that ends with the closing magic was closed: a record that runs past its end is damage, not a cut
+        self.closed = len(data) >= 2 * len(_MAGIC) and data.endswith(_MAGIC)
+        self.pending: Counter | None = None  # message counts per channel of the damaged chunk just read
+        self.damaged: list[tuple[Damage, Counter]] = []
+
+    def run(self) -> None:
+        data, end, pos = self.data, self.end, len(_MAGIC)
+        while pos < end:
+            op = data[pos]
+            length = int.from_bytes(data[pos + 1:pos + _HEAD], "little")
+            if not self.closed and (pos + _HEAD > end or (op in _KNOWN and pos + _HEAD + length > end)):
+                self.integ.lost_bytes = len(data) - pos  # a record the writer did not finish: truncation
+                break
+            rec, why = self._frame(pos, op, length)
+            if rec is None:
+                nxt = _resume(data, pos + 1, end, self.indexed)
+                self.integ.damage.append(Damage(pos, "record", why + (", the rest of the data section unreadable"
+                                                                      if nxt is None else ""),
+                                                length=(end if nxt is None else nxt) - pos))
+                self.pending = None
+                if nxt is None:
+                    break
+                pos = nxt
+                continue
+            if isinstance(rec, Chunk):
+                self._chunk(pos, rec, length)
+            elif isinstance(rec, MessageIndex):
+                if self.pending is not None:
+                    self.pending[rec.channel_id] += len(rec.records)
+            elif self._other(pos, rec, length):
+                break
+            pos += _HEAD + length
+        for d, by_channel in self.damaged:
+            d.topics = {(self.channels[c].topic if c in self.channels else f"channel {c}"): n
+                        for c, n in by_channel.items()}
+
+    def _frame(self, pos: int, op: int, length: int) -> tuple[Any, str]:
+        """The record at ``pos``, or None and why it cannot be read."""
+        if op not in _KNOWN:
+            return None, f"no record starts here (opcode {op:#04x})"
+        if pos + _HEAD + length > self.end:
+            return None, f"record length {length} runs past the data section"
+        try:
+            rec = _parse(self.data, pos, length)
+        except Exception as exc:  # noqa: BLE001 - a record mcap cannot parse
+            return None, f"{Opcode(op).name.lower()} record does not parse ({type(exc).__name__})"
+        return rec, "" if rec is not None else f"opcode {op:#04x} unreadable"
+
+    def _chunk(self, pos: int, rec: Chunk, length: int) -> None:
+        """A chunk: kept if its CRC matches, else a :class:`Damage` that its message indexes describe."""
+        self.pending = None
+        try:
+            inner = breakup_chunk(rec, validate_crc=True)
+        except Exception as exc:  # noqa: BLE001 - CRCValidationError, or a chunk that does not decompress
+            d = Damage(pos, "chunk", "chunk CRC does not match" if "crc" in str(exc).lower()
+                       else f"chunk does not decompress ({type(exc).__name__})",
+                       log_times=(rec.message_start_time, rec.message_end_time), length=_HEAD + length)
+            self.integ.damage.append(d)
+            self.integ.bad_chunks.add(pos)
+            self.pending = Counter()
+            self.damaged.append((d, self.pending))
+            return
+        self.channels.update((r.id, r) for r in inner if isinstance(r, Channel))
+        self.integ.records.append((pos, rec))
+
+    def _other(self, pos: int, rec: Any, length: int) -> bool:
+        """Any other record: the data section's CRC at its end, the closing magic after a footer; True: stop."""
+        self.pending = None
+        data, integ = self.data, self.integ
+        if isinstance(rec, DataEnd) and rec.data_section_crc:
+            integ.data_crc_checked = True
+            crc = zlib.crc32(data[:pos])
+            if crc != rec.data_section_crc and not any(d.what in ("chunk", "record") for d in integ.damage):
+                integ.damage.append(Damage(
+                    len(_MAGIC), "data section", f"data CRC {crc:#010x} != recorded {rec.data_section_crc:#010x} "
+                    "with every chunk intact: a record outside the chunks (header, schema, channel, metadata, "
+                    "message index) is damaged", length=pos - len(_MAGIC)))
+        elif isinstance(rec, Channel):
+            self.channels[rec.id] = rec
+        elif isinstance(rec, Footer):  # reached by the walk: the summary's CRC failed or the file is not closed
+            after = data[pos + _HEAD + length:]
+            if not _MAGIC.startswith(after):  # a prefix of it is a cut, not damage
+                integ.damage.append(Damage(pos + _HEAD + length, "footer", "closing magic damaged",
+                                           length=len(after)))
+            return True
+        integ.records.append((pos, rec))
+        return False

@@ -21,10 +21,15 @@ travels on ``node/<name>/events``), a receiver knows who sent a message from the
 list is what makes the key true; the transport also rejects a message whose content names
 another node than its key.
 
-The credentials reach each node process in its environment (:data:`USER_ENV`,
-:data:`PASSWORD_ENV`; readable by the same user only, like a 0600 file) and the router's
-user file is written 0600 in the run's own directory. ``--insecure`` turns all of this off;
-the launcher and the recording then say so.
+The credentials reach each node process in a 0600 file in the run's own directory (0700), written
+by the launcher before each start of the process (restarts included, :meth:`RunSecurity.prepare`)
+and named in its environment (:data:`CREDENTIALS_ENV`: a path, not a secret); the node reads it and
+removes it as it starts (:func:`credentials_from_env`), so its credentials are not in its environment
+(``/proc/<pid>/environ``, readable by every process of the same user) nor on disk for its lifetime.
+The router's user file is written 0600 in the run's directory and removed at the end of the run
+(:meth:`RunSecurity.remove`). ``--insecure`` turns all of this off; the launcher and the recording
+then say so. :data:`USER_ENV` and :data:`PASSWORD_ENV` are still read when no file is named, for a
+node started by hand against a router of your own.
 
 The same list, for any system, is what ``rdlmpc deploy`` writes for a router of your own
 (``--connect``): :func:`deployment_files`.
@@ -37,7 +42,7 @@ import os
 import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from .keys import LIVELINESS_ROOT, ROOT, VERSION_CHUNK, agent_node
 from .nodes import node_names
@@ -45,6 +50,9 @@ from .nodes import node_names
 #: Environment variables that carry a node's credentials from the launcher to the node process.
 USER_ENV = "RDLMPC_ZENOH_USER"
 PASSWORD_ENV = "RDLMPC_ZENOH_PASSWORD"
+#: The path of the 0600 file with a process's credentials (JSON: node -> [user, password]), read and removed
+#: by the process as it starts.
+CREDENTIALS_ENV = "RDLMPC_ZENOH_CREDENTIALS"
 #: What the launcher tells the recorder about the run's security (recorded as metadata).
 MODE_ENV = "RDLMPC_SECURITY"
 #: Security modes: the launcher's own router with per-run credentials and ACL; a router the user
@@ -124,12 +132,32 @@ class RunSecurity:
         return self.directory / "zenoh-users.txt"
 
     def write(self) -> None:
-        """The router's user file, ``user:password`` per line, readable by this user only."""
+        """The router's user file, ``user:password`` per line, readable by this user only, in the run's
+        directory (made 0700)."""
         self.directory.mkdir(parents=True, exist_ok=True)
-        text = "".join(f"{u}:{p}\n" for u, p in self.passwords.items())
-        fd = os.open(self.users_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        os.chmod(self.directory, 0o700)
+        write_private(self.users_file, "".join(f"{u}:{p}\n" for u, p in self.passwords.items()))
+
+    def credentials_file(self, nodes: tuple[str, ...]) -> Path:
+        """The file that hands ``nodes`` (one process's) their credentials."""
+        return self.directory / f".credentials-{nodes[0]}{f'+{len(nodes) - 1}' if len(nodes) > 1 else ''}.json"
+
+    def prepare(self, nodes: tuple[str, ...]) -> Callable[[], None]:
+        """What to call before each start of the process of ``nodes``: writes its credentials file (0600),
+        which the process reads and removes as it starts."""
+        path, text = self.credentials_file(nodes), json.dumps({n: list(self.credentials(n)) for n in nodes})
+
+        def hand_over() -> None:
+            path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            write_private(path, text)
+
+        return hand_over
+
+    def remove(self) -> None:
+        """The run's secrets off the disk once it is over: the router's user file and any credentials file a
+        process did not take (it died before reading it)."""
+        for f in (self.users_file, *self.directory.glob(".credentials-*.json")):
+            f.unlink(missing_ok=True)
 
     def router_extra(self) -> dict[str, Any]:
         """Keys of the embedded router's config: authentication and the run's access-control list."""
@@ -140,19 +168,24 @@ class RunSecurity:
         return node, self.passwords[node]
 
     def env(self, node: str) -> dict[str, str]:
-        """The environment that gives ``node``'s process its credentials (and the recorder the mode)."""
-        user, password = self.credentials(node)
-        return {USER_ENV: user, PASSWORD_ENV: password, MODE_ENV: "acl"}
+        """The environment that names ``node``'s credentials file (:meth:`prepare`; and tells the recorder the
+        mode): no secret in it."""
+        return self.host_env((node,))
 
     def host_env(self, nodes: tuple[str, ...]) -> dict[str, str]:
-        """The environment of a process that hosts ``nodes`` (``--agents-per-process``): each node's own
-        credentials under its own names (:func:`hosted_env_names`), none of its own: each node's session
-        logs in as that node, so the access-control list binds each one's keys to it as before."""
-        env = {MODE_ENV: "acl"}
-        for node in nodes:
-            user_var, password_var = hosted_env_names(node)
-            env[user_var], env[password_var] = self.credentials(node)
-        return env
+        """The environment of a process that hosts ``nodes`` (``--agents-per-process``): one file with each
+        node's own credentials, none of the process's own: each node's session logs in as that node, so the
+        access-control list binds each one's keys to it as before."""
+        return {CREDENTIALS_ENV: str(self.credentials_file(nodes)), MODE_ENV: "acl"}
+
+
+def process_env(security: RunSecurity | None, nodes: tuple[str, ...], base: dict[str, str], mode: str) -> dict[str, Any]:
+    """The launcher's ``ProcessSpec`` keys for the process of ``nodes``: its environment (``base`` and the
+    security mode; with ``security``, the path of its credentials file) and what writes that file before each
+    start (:meth:`RunSecurity.prepare`)."""
+    if security is None:
+        return {"env": {**base, MODE_ENV: mode}, "prepare": None}
+    return {"env": {**base, **security.host_env(nodes)}, "prepare": security.prepare(nodes)}
 
 
 def client_extra(user: str, password: str) -> dict[str, Any]:
@@ -167,13 +200,48 @@ def hosted_env_names(node: str) -> tuple[str, str]:
     return f"{USER_ENV}_{suffix}", f"{PASSWORD_ENV}_{suffix}"
 
 
+#: The credentials files this process has read (and removed), by path: each of its nodes takes its own entry.
+_TAKEN: dict[str, dict[str, tuple[str, str]]] = {}
+
+
+def _take(path: str) -> dict[str, tuple[str, str]]:
+    """The credentials in ``path``, which is removed once read (empty: no such file, or not one of ours)."""
+    if path not in _TAKEN:
+        try:
+            with open(path, encoding="utf-8") as f:
+                data = json.load(f)
+            os.unlink(path)
+        except (OSError, ValueError):
+            data = {}
+        _TAKEN[path] = {n: (str(c[0]), str(c[1])) for n, c in data.items()
+                        if isinstance(c, list) and len(c) == 2} if isinstance(data, dict) else {}
+    return _TAKEN[path]
+
+
 def credentials_from_env(env: dict[str, str] | None = None, node: str | None = None) -> tuple[str, str] | None:
-    """The node's credentials, if the launcher gave it some; ``node``: those of one node hosted with others
-    (:meth:`RunSecurity.host_env`)."""
+    """The node's credentials, if the launcher gave it some: from the file :data:`CREDENTIALS_ENV` names (read
+    and removed the first time), else from :data:`USER_ENV` and :data:`PASSWORD_ENV`; ``node``: those of one
+    node hosted with others (:meth:`RunSecurity.host_env`)."""
     env = os.environ if env is None else env
+    path = env.get(CREDENTIALS_ENV)
+    if path:
+        creds = _take(path)
+        if node is not None:
+            return creds.get(node)
+        return next(iter(creds.values())) if len(creds) == 1 else None
     user_var, password_var = (USER_ENV, PASSWORD_ENV) if node is None else hosted_env_names(node)
     user, password = env.get(user_var), env.get(password_var)
     return (user, password) if user and password else None
+
+
+def write_private(path: Path, text: str) -> None:
+    """``text`` into ``path``, readable and writable by this user only, whatever was there before."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
 
 
 def mode_from_env() -> str:
@@ -195,9 +263,7 @@ def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path
     written = []
 
     def put(path: Path, text: str) -> None:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        write_private(path, text)
         written.append(path)
 
     put(users, "".join(f"{u}:{p}\n" for u, p in sec.passwords.items()))
@@ -212,5 +278,5 @@ def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path
     return written
 
 
-__all__ = ["MODES", "MONITOR", "PASSWORD_ENV", "RunSecurity", "USER_ENV", "access_control", "client_extra",
-           "credentials_from_env", "deployment_files", "hosted_env_names", "mode_from_env", "node_names"]
+__all__ = ["CREDENTIALS_ENV", "MODES", "MONITOR", "PASSWORD_ENV", "RunSecurity", "USER_ENV", "access_control", "client_extra",
+           "credentials_from_env", "deployment_files", "process_env", "write_private", "hosted_env_names", "mode_from_env", "node_names"]

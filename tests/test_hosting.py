@@ -18,7 +18,7 @@ from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.mcaplog import read_run
 from rdlmpc.protocol.messages import NodeLog, RunEvent
 from rdlmpc.protocol.nodelog import NodeLogHandler, speak_as
-from rdlmpc.protocol.security import PASSWORD_ENV, USER_ENV, RunSecurity, credentials_from_env
+from rdlmpc.protocol.security import CREDENTIALS_ENV, PASSWORD_ENV, USER_ENV, RunSecurity, credentials_from_env
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -58,8 +58,13 @@ def test_each_host_gets_each_of_its_agents_own_credentials_and_none_of_its_own(t
         argv = list(p.argv)
         assert argv[argv.index("--links") + 1:] == [n.split("-")[1] for n in plan.hosted[name]]
         assert USER_ENV not in p.env and PASSWORD_ENV not in p.env
+        assert not any(sec.passwords[n] in v for n in plan.hosted[name] for v in p.env.values())  # a path only
+        p.prepare()  # as the supervisor does before each start: the 0600 file the process reads and removes
+        path = Path(p.env[CREDENTIALS_ENV])
+        assert path.stat().st_mode & 0o777 == 0o600
         for node in plan.hosted[name]:
             assert credentials_from_env(dict(p.env), node) == sec.credentials(node)
+        assert not path.exists()
         others = {f"agent-{i}" for i in range(5)} - set(plan.hosted[name])
         assert all(credentials_from_env(dict(p.env), node) is None for node in others)
         assert p.restart  # restarted as a whole, like an agent
