@@ -437,7 +437,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     """``rdlmpc replay``: every argument checked before the file is read, then the summary and
     what was asked for (figures, export, republishing), and last the recorded run's control verdict."""
-    from .outcome import control_exit
+    from .delivery import replay_exit
     from .replay import format_summary, summarise
     from .replay_plot import plot
 
@@ -476,7 +476,7 @@ def _replay(args: argparse.Namespace) -> int:
 
         n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
         print(f"republished {n} samples")
-    return control_exit(summary.verdict, summary.config.run.on_control_failure)
+    return replay_exit(summary, args.file)
 
 
 def _node(args: argparse.Namespace) -> int:

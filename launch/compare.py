@@ -26,6 +26,7 @@ import numpy as np
 from ..agents.methods import METHODS, Method
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
+from ..protocol.mcapcheck import INTACT
 from ..protocol.mcaplog import read_run
 from ..protocol.messages import Control
 from . import figstyle as fs
@@ -171,12 +172,15 @@ def compare_exit(rows: list[RunMetrics], on_failure: str = "fail") -> int:
 
 
 def _recorded(path: Path, cfg: RunConfig) -> bool:
-    """Whether ``path`` is a complete recording of exactly ``cfg``."""
+    """Whether ``path`` is a complete and intact recording of exactly ``cfg`` (one that is damaged is run again,
+    and said so: its CRCs do not match, protocol/mcapcheck.py)."""
     try:
         s = summarise(str(path))
     except (OSError, ValueError):
         return False
-    return s.config == cfg and s.ticks == cfg.scenario.n_ticks and not s.truncated
+    if s.damage_lines:
+        print(f"\nrdlmpc compare: {path} is damaged, running it again: {s.damage_lines[1].strip()}", file=sys.stderr)
+    return s.config == cfg and s.ticks == cfg.scenario.n_ticks and s.integrity == INTACT
 
 
 def table1(rows: list[RunMetrics]) -> str:

@@ -29,8 +29,11 @@ from .containment import containment_lines, tally_containment
 from ..plant.policy import decides_at
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig, from_dict
+from ..protocol.mcapcheck import DAMAGED, EXIT_CODES, INTACT, DamagedRecording
 from ..protocol.mcaplog import RunLog, read_run
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth, RunEvent
+from ..protocol.nodes import run_nodes
+from .delivery import delivery, delivery_line, integrity_lines, lost_in_file
+from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the
@@ -72,6 +75,11 @@ class Summary:
     worst_recheck: float = float("inf")
     truncated: bool = False
     lost_bytes: int = 0
+    #: intact, truncated or damaged (protocol/mcapcheck.py), each damaged part in one line, and per message
+    #: type what the damaged chunks held (lost in the file, not in transit)
+    integrity: str = INTACT
+    damage_lines: list[str] = field(default_factory=list)
+    lost_in_file: dict[str, int] = field(default_factory=dict)
     tick_walls: list[float] = field(default_factory=list)
     step_times: list[float] = field(default_factory=list)
     #: Per message type: what the nodes say they published (``sent.*`` in their ``stopped``
@@ -79,6 +87,7 @@ class Summary:
     published: dict[str, int] = field(default_factory=dict)
     recorded: dict[str, int] = field(default_factory=dict)
     nodes_reporting: tuple[str, ...] = ()
+    nodes_expected: tuple[str, ...] = ()
     #: Per tick, seconds from the first y_i(k) to the last u_i(k) as the recorder received them.
     #: Informative in real time, where the plant's tick wall is always ~Ts; but it is the
     #: recorder's clock: a recorder short of CPU receives late, so it can exceed what the plant saw.
@@ -138,13 +147,14 @@ class Summary:
 
     @property
     def lost_messages(self) -> int:
-        """Published but not in the file, summed over message types (0 when nothing was lost).
+        """Published but neither in the file nor in its damaged chunks (lost in transit), summed over message
+        types (0 when nothing was lost): per type, ``max(0, published - recorded - lost in the file)``."""
+        return sum(max(0, n - self.recorded.get(t, 0) - self.lost_in_file.get(t, 0)) for t, n in self.published.items())
 
-        Per type, ``max(0, published - recorded)``: the launcher's own RunEvents (restarts,
-        peers it saw go down) are recorded but counted by no node, so ``recorded`` may exceed
-        ``published`` for RunEvent without anything being lost.
-        """
-        return sum(max(0, n - self.recorded.get(t, 0)) for t, n in self.published.items())
+    @property
+    def exit_code(self) -> int:
+        """The file's own exit code: 0 intact, 7 truncated, 8 damaged (protocol/mcapcheck.py)."""
+        return EXIT_CODES[self.integrity]
 
 
 def config_of(log: RunLog) -> tuple[str, RunConfig]:
@@ -279,7 +289,9 @@ def summarise(path: str) -> Summary:
         if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
             cost += system.stage_costs(x_by_k[k], u_by_k[k])
     s.cost_per_link = cost.tolist()
-    s.published, s.recorded, s.nodes_reporting = delivery(log)
+    s.published, s.recorded, s.nodes_reporting = delivery(log, cfg.run.method.centralized)
+    s.nodes_expected, s.lost_in_file = run_nodes(cfg), lost_in_file(log)
+    s.integrity, s.damage_lines = log.integrity.status, integrity_lines(log)
     s.undecodable_by_key = dict(Counter(key for key, _, _ in log.rejected))
     s.extra_copies = extra_copies(log)
     s.input_latency = [(t_ctrl[k] - t_meas[k]) / 1e9 for k in sorted(t_meas) if k in t_ctrl]
@@ -447,26 +459,6 @@ def _count_log(s: Summary, msg: NodeLog) -> None:
     s.node_logs_by_node[msg.node] = s.node_logs_by_node.get(msg.node, 0) + 1
 
 
-def delivery(log: RunLog) -> tuple[dict[str, int], dict[str, int], tuple[str, ...]]:
-    """``(published, recorded, nodes)``: the nodes' own ``sent.<Type>`` counts (from their last
-    ``stopped`` event, which counts itself) against the messages of each type in the file.
-
-    Events the launcher publishes (restarts, shutdown) are recorded but in no node's count, so
-    with incidents ``recorded`` can exceed ``published`` by those. Node log records (``NodeLog``)
-    are in neither: they are best effort (capped by their sender, dropped under congestion, and
-    a node may log after its ``stopped`` event), so they are counted apart (:attr:`Summary.node_logs`).
-    """
-    stopped: dict[str, dict[str, int]] = {}
-    for _, _, m in log.of_type(RunEvent):
-        if m.event == "stopped":
-            stopped[m.node] = m.sent()
-    published: Counter = Counter()
-    for sent in stopped.values():
-        published.update(sent)
-    recorded = Counter(type(m).__name__ for _, _, m in log.messages if not isinstance(m, NodeLog))
-    return dict(published), dict(recorded), tuple(sorted(stopped))
-
-
 def _scheduled(s: Summary) -> str:
     """The summary's note of the inputs applied by the decision schedule (none: nothing)."""
     return f"   scheduled inputs (not misses): {s.scheduled_inputs}" if s.scheduled_inputs else ""
@@ -479,13 +471,13 @@ def format_summary(s: Summary) -> str:
              f"mode {cfg.run.mode}, seed {cfg.run.seed}"]
     if s.truncated:
         lines.append(f"TRUNCATED recording: recovered every complete chunk, {s.lost_bytes} bytes lost")
+    lines += s.damage_lines
     raw = {k: v for k, v in sorted(s.counts.items()) if not k.startswith("/")}
     lines.append(f"channels: {len(raw)} raw (+ JSON views), messages: {sum(raw.values())}")
     for name in sorted(s.missing):
         lines.append(f"  {name:12s} missing {s.missing[name]:5d}  duplicated {s.duplicated[name]:5d}")
     if s.nodes_reporting:
-        lines.append(f"delivery: published {sum(s.published.values())}, recorded {sum(s.recorded.values())}, "
-                     f"lost {s.lost_messages} ({len(s.nodes_reporting)} nodes reported their counts)")
+        lines.append(delivery_line(s.published, s.recorded, s.lost_in_file, s.nodes_reporting, s.nodes_expected))
     lines.append(f"deadline misses: {s.deadline_misses}   input bound violations: {s.bound_violations}{_scheduled(s)}")
     if s.deadline_misses:
         lines.append("missed inputs replaced by: " + ", ".join(f"{n} {p}" for p, n in s.missed_inputs.items()))
@@ -655,12 +647,16 @@ class Recording:
         return self.trajectory.cost()  # type: ignore[union-attr]
 
 
-def load(path: str) -> Recording:
+def load(path: str, *, allow_damaged: bool = False) -> Recording:
     """A recording as arrays with a time vector (for notebooks): states, estimates, inputs, certificates.
 
-    Raises ValueError (ProtocolError) for a file that is not an rdlmpc recording.
+    Raises ValueError (ProtocolError) for a file that is not an rdlmpc recording, and DamagedRecording (a
+    ValueError naming the damaged part) for one whose CRCs do not match unless ``allow_damaged`` (then the
+    damaged chunks' ticks are missing, as a truncated file's are).
     """
     log = read_run(path)
+    if log.integrity.status == DAMAGED and not allow_damaged:
+        raise DamagedRecording(path, log.integrity)
     run, cfg = config_of(log)
     tr = _trajectory(log, cfg)
     system = cfg.system_spec

@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Callable
 
 from ..plant.system import ConfigError
+from ..protocol.mcapcheck import DAMAGED
+from .delivery import file_exit
 
 
 def add_parser(sub) -> None:
@@ -43,4 +45,9 @@ def command(args: argparse.Namespace, recording: Callable[[str, str], Path]) -> 
     if rec.failed is not None:
         raise OSError(rec.failed)  # the disk filled: one line, exit 1
     print(f"wrote {out}: {rec.written} messages, {rec.views} views, {rec.rejected} rejected")
-    return 0
+    integ = rec.source_integrity
+    if integ is None or integ.status != DAMAGED:  # a truncated file is what views are made afterwards for
+        return 0
+    for d in integ.damage:
+        print(f"  not copied: {d.line()}")
+    return file_exit(integ.status, args.file)

@@ -33,7 +33,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Footer, MessageIndex
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-__all__ = ["INTACT", "TRUNCATED", "DAMAGED", "Damage", "Integrity", "check", "EXIT_CODES"]
+__all__ = ["INTACT", "TRUNCATED", "DAMAGED", "Damage", "DamagedRecording", "Integrity", "check", "EXIT_CODES"]
 
 INTACT, TRUNCATED, DAMAGED = "intact", "truncated", "damaged"
 #: ``rdlmpc replay``'s exit code for a file that is not intact (above the control-failure codes 4-6, so
@@ -96,6 +96,17 @@ class Integrity:
         for d in self.damage:
             out.update(d.topics)
         return out
+
+
+class DamagedRecording(ValueError):
+    """A recording whose CRCs do not match, read where only an intact one will do (``load``): the first damaged
+    part in the message, every one in ``integrity``."""
+
+    def __init__(self, path: str, integrity: Integrity) -> None:
+        self.integrity = integrity
+        more = len(integrity.damage) - 1
+        super().__init__(f"{path}: the recording is damaged: {integrity.damage[0].line()}"
+                         + (f" (and {more} more)" if more > 0 else "") + "; allow_damaged=True reads the rest")
 
 
 def _parse(data: bytes, pos: int, length: int) -> Any:
@@ -230,6 +241,7 @@ class _Walk:
             elif isinstance(rec, MessageIndex):
                 if self.pending is not None:
                     self.pending[rec.channel_id] += len(rec.records)
+                self.integ.records.append((pos, rec))
             elif self._other(pos, rec, length):
                 break
             pos += _HEAD + length

@@ -247,6 +247,7 @@ class McapRecorder:
         self.io_errors = 0
         self.last_error: str = ""
         self.failed: str | None = None  #: the first I/O failure, one line (see the class notes)
+        self.source_integrity = None  #: write_views: the source file's Integrity (protocol/mcapcheck.py)
         self._pending = False
         self._closed = False
         for name, data in checked.items():
@@ -600,7 +601,8 @@ def write_views(src: str | os.PathLike, dst: str | os.PathLike) -> McapRecorder:
     whose view pass a signal stopped): every raw record of ``src`` (all of them for a complete
     file; every complete chunk's for a truncated one), byte for byte with its times, each strictly
     decoded with its views, the rejected ones noted; the metadata of ``src`` but the recorder's
-    counters, which are the copy's. Returns the closed recorder (its counters); raises
+    counters, which are the copy's; nothing of a damaged chunk (protocol/mcapcheck.py: the source's verdict is the
+    recorder's ``source_integrity``). Returns the closed recorder (its counters); raises
     ProtocolError for a file that is not MCAP and OSError for one it cannot read or write.
     """
     log, records = raw_records(src)
@@ -613,5 +615,6 @@ def write_views(src: str | os.PathLike, dst: str | os.PathLike) -> McapRecorder:
         for key, log_time, publish_time, payload in records:
             rec.write(key, payload, log_time, publish_time)
         rec.add_metadata("rdlmpc.views.source", {"path": os.fspath(src), "truncated": str(log.truncated).lower(),
-                                                 "lost_bytes": str(log.lost_bytes)})
+                                                 "lost_bytes": str(log.lost_bytes), "integrity": log.integrity.status})
+    rec.source_integrity = log.integrity
     return rec

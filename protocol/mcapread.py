@@ -7,12 +7,12 @@ reads a finished file's summary only.
 
 from __future__ import annotations
 
-import bisect
 import io
 import os
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message as McapMessage, Metadata
 from mcap.stream_reader import breakup_chunk
@@ -105,19 +105,17 @@ def _read_records(integ: Integrity, log: RunLog, sink: Callable[[Channel, Any], 
 
 
 def _name_ticks(log: RunLog, clock: list[tuple[int, int]]) -> None:
-    """The ticks each damaged chunk's log times fall on, from ``(log_time, k)`` of the messages read."""
+    """The ticks each damaged chunk's log times fall on, interpolated between ``(log_time, k)`` of the messages
+    read (exact on the lockstep clock, where a tick's log time is its simulated time; the receive clock's
+    neighbourhood in real time): a chunk may have held whole ticks, of which no intact message is left."""
     if not clock:
         return
     clock.sort()
-    times = [t for t, _ in clock]
+    times, ks = np.array([t for t, _ in clock], dtype=float), np.array([k for _, k in clock], dtype=float)
     for d in log.integrity.damage:
-        if d.log_times is None:
-            continue
-        lo, hi = (bisect.bisect_left(times, t) for t in d.log_times)
-        # the last tick before the chunk's first message and the first one after its last bound what it held
-        k_lo = clock[lo][1] if lo < len(clock) else clock[-1][1]
-        k_hi = clock[min(hi, len(clock) - 1)][1]
-        d.ticks = (min(k_lo, k_hi), max(k_lo, k_hi))
+        if d.log_times is not None:
+            lo, hi = (int(round(float(np.interp(t, times, ks)))) for t in d.log_times)
+            d.ticks = (lo, hi)
 
 
 def read_run(path: str | os.PathLike) -> RunLog:
