@@ -374,7 +374,7 @@ def parser() -> argparse.ArgumentParser:
     ly.add_argument("--agents", type=int, help="scale the generator to N agents, as `rdlmpc run --agents N`")
     ly.add_argument("--out", help="write it to this file instead of stdout")
 
-    rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
+    rp = sub.add_parser("replay", help="summarise (and plot) a recorded run; exit 7: the file is truncated, 8: damaged")
     rp.add_argument("file")
     rp.add_argument("--plot", metavar="DIR", help="write figures: per agent true and estimated state, input with "
                                                  "its bounds, gamma(t) and V(t); an all-agents overview")

@@ -291,7 +291,9 @@ def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: 
     """Issue 29, "a control can win by arriving early": with agent 1's own credentials, Controls for ticks
     2 to 4 ahead of the plant's last finished tick (u = 1e9) arrive before the plant publishes those ticks'
     measurements. Each is refused at receipt (``rejected.before_measurement``, one log line a second), none
-    is queued for its tick, and the run completes."""
+    is queued for its tick, and the run completes. And "credentials a same-user process cannot simply read":
+    while the run goes, no node's password is in any node's ``/proc/<pid>/environ`` nor its credentials file
+    on disk; after it, the users file is gone and the run's folder and config are this user's only."""
     import time
 
     import zenoh
@@ -303,8 +305,9 @@ def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: 
     from test_security import secured_run
     from _fault_helpers import stopped_counters
 
-    cfg = preset("paper").replace(run={"duration": 3.0, "seed": 1})
+    cfg = preset("paper").replace(run={"duration": 2.0, "seed": 1})
     sent: list[int] = []
+    leaks: dict[str, list[str]] = {}
 
     def attack(run: str, endpoint: str, sec: RunSecurity) -> None:
         with zenoh.open(client_config([endpoint], connect_timeout=60.0,
@@ -312,6 +315,13 @@ def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: 
             last: list[int] = []
             sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: last.append(len(last)))
             wait_until(lambda: len(last) >= 2, 120, "tick 2")
+            logs = tmp_path / "run.logs"
+            for node in sec.passwords:
+                pid_file = logs / "logs" / f"{node}.pid"
+                if pid_file.exists():
+                    env = Path(f"/proc/{pid_file.read_text().strip()}/environ").read_bytes()
+                    leaks[node] = [n for n, pw in sec.passwords.items() if pw.encode() in env]
+            leaks["files on disk"] = [f.name for f in logs.glob(".credentials-*")]
             pub = s.declare_publisher(link_key(run, 1, "control"))
             start = time.monotonic()
             while len(last) < cfg.scenario.n_ticks - 5:
@@ -325,6 +335,11 @@ def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: 
     res, out, _ = secured_run(cfg, tmp_path, attack)
     assert res.completed, res.reason
     assert len(sent) > 100
+    assert {"plant", "recorder", "agent-0", "agent-1", "agent-2"} <= leaks.keys()
+    assert not any(leaks.values()), leaks
+    run_dir = out.with_name(out.stem + ".logs")
+    assert not (run_dir / "zenoh-users.txt").exists()
+    assert run_dir.stat().st_mode & 0o777 == 0o700 and (run_dir / "config.json").stat().st_mode & 0o777 == 0o600
     plant = stopped_counters(out)["plant"]
     assert plant.get("rejected.before_measurement", 0) > 0, plant
     log = (out.with_name(out.stem + ".logs") / "logs" / "plant.log").read_text()

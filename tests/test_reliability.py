@@ -233,7 +233,7 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
     p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "replay", str(out)], capture_output=True,
                        text=True, timeout=120, cwd=ROOT)
     print(p.stdout, p.stderr[-3000:])
-    assert p.returncode == 0
+    assert p.returncode == 7  # the file's own code: truncated (protocol/mcapcheck.py), whatever the verdict
     assert "TRUNCATED recording: recovered every complete chunk" in p.stdout
     s = summarise(str(out))
     log = read_run(str(out))
