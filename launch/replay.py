@@ -478,6 +478,8 @@ def format_summary(s: Summary) -> str:
         lines.append(f"  {name:12s} missing {s.missing[name]:5d}  duplicated {s.duplicated[name]:5d}")
     if s.nodes_reporting:
         lines.append(delivery_line(s.published, s.recorded, s.lost_in_file, s.nodes_reporting, s.nodes_expected))
+    elif s.damage_lines:
+        lines.append(f"delivery: no node's counts in the file; {sum(s.lost_in_file.values())} messages lost in it")
     lines.append(f"deadline misses: {s.deadline_misses}   input bound violations: {s.bound_violations}{_scheduled(s)}")
     if s.deadline_misses:
         lines.append("missed inputs replaced by: " + ", ".join(f"{n} {p}" for p, n in s.missed_inputs.items()))

@@ -24,14 +24,16 @@ index names, or failing that at the next offset where a chunk parses and its CRC
 from __future__ import annotations
 
 import io
+import re
 import zlib
 from collections import Counter
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Footer, MessageIndex
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 __all__ = ["INTACT", "TRUNCATED", "DAMAGED", "Damage", "DamagedRecording", "Integrity", "check", "EXIT_CODES"]
 
@@ -44,6 +46,9 @@ _MAGIC = b"\x89MCAP0\r\n"
 _HEAD = 9  # opcode (1) and length (8) of every record
 _FOOTER_LEN = 8 + 8 + 4  # summary start, summary offset start, summary CRC
 _KNOWN = frozenset(int(op) for op in Opcode)
+_SKIPPED = object()  # a record framed but not parsed
+#: topics whose messages carry the tick they are for (raw keys and their views): a link's or the plant's
+_TICKED = re.compile(r"(^|/)(link/\d+|plant|central)/")
 
 
 @dataclass
@@ -81,7 +86,8 @@ class Integrity:
     lost_bytes: int = 0  #: after the last complete record of a truncated file
     #: offsets of the damaged chunks, which the reader skips
     bad_chunks: set[int] = field(default_factory=set)
-    #: every intact top-level record in file order, as ``(offset, record)`` (chunks unbroken)
+    #: every intact top-level record in file order, as ``(offset, record)`` (chunks unbroken), message indexes
+    #: aside
     records: list[tuple[int, Any]] = field(default_factory=list)
     summary_ok: bool = False  #: a summary is there and its CRC matches (the indexed reader may use it)
     data_crc_checked: bool = False  #: the file carries a data-section CRC (written since the check exists)
@@ -130,22 +136,29 @@ def _closed_footer(data: bytes) -> tuple[int, Footer] | None:
     return (at, footer) if isinstance(footer, Footer) else None
 
 
-def _summary(data: bytes, integ: Integrity) -> tuple[int | None, list[int], dict[int, Channel]]:
-    """Check the summary's CRC; from an intact one the data section's end and the chunks' offsets."""
+def _summary(data: bytes, integ: Integrity) -> tuple[int | None, int]:
+    """Check the summary's CRC: the summary's start if it is intact (None: no summary, or a damaged one), and
+    the footer's offset."""
     closed = _closed_footer(data)
     if closed is None:
-        return None, [], {}
+        return None, len(data)
     at, footer = closed
     start = footer.summary_start or at
     if not len(_MAGIC) <= start <= at:
         integ.damage.append(Damage(at, "footer", f"summary start {start} outside the file", length=_HEAD + _FOOTER_LEN))
-        return None, [], {}
+        return None, at
     if footer.summary_crc:
         crc = zlib.crc32(data[start:at + _HEAD + 16])  # the summary, its offsets and the footer up to its CRC
         if crc != footer.summary_crc:
             integ.damage.append(Damage(start, "summary", f"summary CRC {crc:#010x} != recorded {footer.summary_crc:#010x}"
                                        " (the summary or the footer)", length=at + _HEAD + _FOOTER_LEN - start))
-            return None, [], {}  # nothing of it trusted, its start included: the walk reads on to the footer
+            return None, at  # nothing of it trusted, its start included: the walk reads on to the footer
+    integ.summary_ok = True
+    return start, at
+
+
+def _index(data: bytes, start: int, at: int) -> tuple[list[int], dict[int, Channel]]:
+    """An intact summary's chunk offsets and channels (read only once something is damaged)."""
     chunks: list[int] = []
     channels: dict[int, Channel] = {}
     pos = start
@@ -157,8 +170,7 @@ def _summary(data: bytes, integ: Integrity) -> tuple[int | None, list[int], dict
         elif isinstance(rec, Channel):
             channels[rec.id] = rec
         pos += _HEAD + length
-    integ.summary_ok = True
-    return start, sorted(chunks), channels
+    return sorted(chunks), channels
 
 
 def _chunk_ok(data: bytes, pos: int) -> bool:
@@ -195,8 +207,8 @@ def _resume(data: bytes, after: int, end: int, chunks: list[int]) -> int | None:
 def check(data: bytes) -> Integrity:
     """The integrity of the recording ``data`` (starting with the MCAP magic; the caller checks that)."""
     integ = Integrity()
-    summary_start, indexed, channels = _summary(data, integ)
-    walk = _Walk(data, integ, summary_start, indexed, channels)
+    summary_start, footer_at = _summary(data, integ)
+    walk = _Walk(data, integ, summary_start, footer_at)
     walk.run()
     if integ.damage:
         integ.status = DAMAGED
@@ -208,14 +220,14 @@ def check(data: bytes) -> Integrity:
 class _Walk:
     """:func:`check`'s walk over the top-level records of the data section (the whole file without a summary)."""
 
-    def __init__(self, data: bytes, integ: Integrity, summary_start: int | None, indexed: list[int],
-                 channels: dict[int, Channel]) -> None:
-        self.data, self.integ, self.indexed, self.channels = data, integ, indexed, dict(channels)
+    def __init__(self, data: bytes, integ: Integrity, summary_start: int | None, footer_at: int) -> None:
+        self.data, self.integ, self.summary, self.footer_at = data, integ, summary_start, footer_at
         self.end = summary_start if summary_start is not None else len(data)
         # a file that ends with the closing magic was closed: a record that runs past its end is damage, not a cut
         self.closed = len(data) >= 2 * len(_MAGIC) and data.endswith(_MAGIC)
         self.pending: Counter | None = None  # message counts per channel of the damaged chunk just read
         self.damaged: list[tuple[Damage, Counter]] = []
+        self.times: dict[int, list[tuple[int, list[int]]]] = {}  # a damaged chunk's log times per channel
 
     def run(self) -> None:
         data, end, pos = self.data, self.end, len(_MAGIC)
@@ -227,7 +239,7 @@ class _Walk:
                 break
             rec, why = self._frame(pos, op, length)
             if rec is None:
-                nxt = _resume(data, pos + 1, end, self.indexed)
+                nxt = _resume(data, pos + 1, end, self.indexed[0])
                 self.integ.damage.append(Damage(pos, "record", why + (", the rest of the data section unreadable"
                                                                       if nxt is None else ""),
                                                 length=(end if nxt is None else nxt) - pos))
@@ -236,21 +248,50 @@ class _Walk:
                     break
                 pos = nxt
                 continue
-            if isinstance(rec, Chunk):
+            if rec is _SKIPPED:
+                pass
+            elif isinstance(rec, Chunk):
                 self._chunk(pos, rec, length)
             elif isinstance(rec, MessageIndex):
                 if self.pending is not None:
                     self.pending[rec.channel_id] += len(rec.records)
-                self.integ.records.append((pos, rec))
+                    self.times.setdefault(id(self.pending), []).append((rec.channel_id, [t for t, _ in rec.records]))
             elif self._other(pos, rec, length):
                 break
             pos += _HEAD + length
         for d, by_channel in self.damaged:
-            d.topics = {(self.channels[c].topic if c in self.channels else f"channel {c}"): n
-                        for c, n in by_channel.items()}
+            d.topics = {self._topic(c): n for c, n in by_channel.items()}
+            # the ticks are the data's (links, plant), not the node events' and heartbeats' (start-up ticks)
+            data_times = [t for c, ts in self.times.get(id(by_channel), []) if _TICKED.search(self._topic(c))
+                          for t in ts]
+            if data_times:
+                d.log_times = (min(data_times), max(data_times))
+
+    def _topic(self, channel: int) -> str:
+        channels = self.channels
+        return channels[channel].topic if channel in channels else f"channel {channel}"
+
+    @cached_property
+    def indexed(self) -> tuple[list[int], dict[int, Channel]]:
+        """The intact summary's chunk offsets and channels (none without one)."""
+        return _index(self.data, self.summary, self.footer_at) if self.summary is not None else ([], {})
+
+    @cached_property
+    def channels(self) -> dict[int, Channel]:
+        """Every channel the file defines where it is intact: the summary's, the intact chunks' and the top
+        level's (read only to name what a damaged chunk held)."""
+        out = dict(self.indexed[1])
+        for _pos, rec in self.integ.records:
+            for r in breakup_chunk(rec) if isinstance(rec, Chunk) else [rec]:
+                if isinstance(r, Channel):
+                    out[r.id] = r
+        return out
 
     def _frame(self, pos: int, op: int, length: int) -> tuple[Any, str]:
-        """The record at ``pos``, or None and why it cannot be read."""
+        """The record at ``pos``, or None and why it cannot be read; a message index only after a damaged
+        chunk (what it held), else framed and skipped (the data section's CRC covers it)."""
+        if op == Opcode.MESSAGE_INDEX and self.pending is None and pos + _HEAD + length <= self.end:
+            return _SKIPPED, ""
         if op not in _KNOWN:
             return None, f"no record starts here (opcode {op:#04x})"
         if pos + _HEAD + length > self.end:
@@ -265,7 +306,7 @@ class _Walk:
         """A chunk: kept if its CRC matches, else a :class:`Damage` that its message indexes describe."""
         self.pending = None
         try:
-            inner = breakup_chunk(rec, validate_crc=True)
+            get_chunk_data_stream(rec, validate_crc=True)  # decompressed and its CRC checked; parsed by the reader
         except Exception as exc:  # noqa: BLE001 - CRCValidationError, or a chunk that does not decompress
             d = Damage(pos, "chunk", "chunk CRC does not match" if "crc" in str(exc).lower()
                        else f"chunk does not decompress ({type(exc).__name__})",
@@ -275,7 +316,6 @@ class _Walk:
             self.pending = Counter()
             self.damaged.append((d, self.pending))
             return
-        self.channels.update((r.id, r) for r in inner if isinstance(r, Channel))
         self.integ.records.append((pos, rec))
 
     def _other(self, pos: int, rec: Any, length: int) -> bool:
@@ -290,8 +330,6 @@ class _Walk:
                     len(_MAGIC), "data section", f"data CRC {crc:#010x} != recorded {rec.data_section_crc:#010x} "
                     "with every chunk intact: a record outside the chunks (header, schema, channel, metadata, "
                     "message index) is damaged", length=pos - len(_MAGIC)))
-        elif isinstance(rec, Channel):
-            self.channels[rec.id] = rec
         elif isinstance(rec, Footer):  # reached by the walk: the summary's CRC failed or the file is not closed
             after = data[pos + _HEAD + length:]
             if not _MAGIC.startswith(after):  # a prefix of it is a cut, not damage

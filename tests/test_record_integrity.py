@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.opcode import Opcode
 
 from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.protocol.config import preset
@@ -87,14 +88,15 @@ def flipped(good: Path, tmp_path: Path, offset: int, name: str = "bad.mcap") -> 
 
 def spans(data: bytes) -> dict[str, list[tuple[int, int]]]:
     """``(offset, end)`` of every top-level record of an intact file by kind, and of its summary and footer."""
-    integ = check(data)
-    assert integ.status == INTACT, integ.damage
+    assert check(data).status == INTACT
     out: dict[str, list[tuple[int, int]]] = {}
-    for pos, rec in integ.records:
-        end = pos + 9 + int.from_bytes(data[pos + 1:pos + 9], "little")
-        out.setdefault(type(rec).__name__, []).append((pos, end))
     footer = len(data) - 8 - 29
     summary_start = int.from_bytes(data[footer + 9:footer + 17], "little")
+    pos = 8
+    while pos < summary_start:  # the data section's records, framed by their opcode and length
+        end = pos + 9 + int.from_bytes(data[pos + 1:pos + 9], "little")
+        out.setdefault(Opcode(data[pos]).name, []).append((pos, end))
+        pos = end
     out["summary"] = [(summary_start, footer)]
     out["footer"] = [(footer, footer + 29)]
     out["closing magic"] = [(len(data) - 8, len(data))]
@@ -104,7 +106,7 @@ def spans(data: bytes) -> dict[str, list[tuple[int, int]]]:
 def test_the_recorders_file_is_intact_with_every_crc_there(good: Path) -> None:
     integ = check(good.read_bytes())
     assert integ.status == INTACT and not integ.damage and integ.summary_ok and integ.data_crc_checked
-    assert len([r for _, r in integ.records if type(r).__name__ == "Chunk"]) >= 10  # many chunks: damage is local
+    assert len(spans(good.read_bytes())["CHUNK"]) >= 10  # many chunks: damage is local
     s = summarise(str(good))
     assert s.integrity == INTACT and s.exit_code == 0 and s.ticks == TICKS and s.lost_messages == 0
 
@@ -121,7 +123,7 @@ def test_a_byte_flipped_in_any_record_kind_is_found(good: Path) -> None:
             for off in (start, start + 1, (start + end) // 2, end - 1):
                 offsets.setdefault(off, kind)
     kinds = set(offsets.values())
-    assert {"Header", "Metadata", "Chunk", "MessageIndex", "DataEnd", "summary", "footer", "closing magic"} <= kinds
+    assert {"HEADER", "METADATA", "CHUNK", "MESSAGE_INDEX", "DATA_END", "summary", "footer", "closing magic"} <= kinds
     missed = {}
     for off, kind in sorted(offsets.items()):
         bad = bytearray(data)
@@ -136,7 +138,7 @@ def _chunk_data_offset(good: Path) -> tuple[int, int]:
     """A byte in the compressed data of a chunk of raw messages (the first half of the file; the views the
     recorder writes at close are the second), and that chunk's offset."""
     data = good.read_bytes()
-    chunks = spans(data)["Chunk"]
+    chunks = spans(data)["CHUNK"]
     start, end = chunks[len(chunks) // 4]
     return (start + end) // 2, start
 
