@@ -1,4 +1,4 @@
-"""Ellipsoidal bounds of the estimation error that the polytopic model error adds (issue 24).
+"""Ellipsoidal bounds of the estimation error that the polytopic model error adds (docs/modelling.md).
 
 The filters of :mod:`~rdlmpc.agents.dkf` predict on the nominal model ``(A0, B0, D0)``; the plant
 steps at ``A(lambda) = sum_l lambda_l A_l`` with ``lambda(k)`` anywhere in the simplex. The
@@ -108,7 +108,7 @@ def combined_shape(chi2: float, sigma: Array, pi: Array) -> Array:
 def sqrtm_psd(S: Array) -> Array:
     """The PSD square root of a symmetric PSD ``S``: for 2 x 2 in closed form, ``(S + sqrt(det S) I) /
     sqrt(tr S + 2 sqrt(det S))`` (Cayley-Hamilton: ``(S^1/2)^2 - tr(S^1/2) S^1/2 + det(S^1/2) I = 0``),
-    else by the eigendecomposition (:func:`rdlmpc.agents.lmi.sqrtm_psd`'s arithmetic)."""
+    else by the eigendecomposition (:func:`rdlmpc.agents.lapack.sqrtm_psd`'s arithmetic)."""
     if S.shape == (2, 2):
         (a, b), (_, d) = S.tolist()
         det = math.sqrt(max(a * d - b * b, 0.0))

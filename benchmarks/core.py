@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
+from rdlmpc.agents.build import central_agent, link_agent
 from rdlmpc.agents.methods import METHODS, Method, MethodParams
-from rdlmpc.protocol.config import preset
 from rdlmpc.plant.plant import Scenario, SystemPlant
 from rdlmpc.plant.system import discretise
-from rdlmpc.agents.build import central_agent, link_agent
+from rdlmpc.protocol.config import preset
 
 
 def timed_run(sc: Scenario, method: str, params: MethodParams) -> tuple[float, list[float], int, float]:
@@ -86,7 +86,8 @@ def main() -> None:
         print(f"  done {method}", flush=True)
     ref = rows.get(Method.C_MPC, (np.nan,))[0]
     print(f"\npaper preset, {args.seeds} seeds x {args.duration:g} s, Ts = {cfg.run.Ts} s")
-    print(f"{'method':8s} {'cost mean':>10s} {'std':>8s} {'/C-MPC':>8s} {'step med ms':>12s} {'p99 ms':>8s} {'fallbacks':>9s} {'max|u|':>7s}")
+    print(f"{'method':8s} {'cost mean':>10s} {'std':>8s} {'/C-MPC':>8s} {'step med ms':>12s} {'p99 ms':>8s} "
+          f"{'fallbacks':>9s} {'max|u|':>7s}")
     for m, (mu, sd, med, p99, fb, um) in rows.items():
         print(f"{m:8s} {mu:10.4f} {sd:8.4f} {mu / ref:8.4f} {med:12.2f} {p99:8.2f} {fb:9d} {um:7.3f}")
 

@@ -46,10 +46,10 @@ from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
 from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
-from .provenance import from_env as provenance_from_env
 from ..protocol.security import mode_from_env
-from .supervisor import shutdown_signals
+from ..protocol.signals import shutdown_signals
 from ..protocol.transport import NodeTransport, limits_for
+from .provenance import from_env as provenance_from_env
 
 log = logging.getLogger("rdlmpc")
 
@@ -194,7 +194,8 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
                     except Exception:
                         continue  # recorded as received; rejected ones are counted by the writer
                     if ev.node != _sender(key):
-                        continue  # the key names the sender (the ACL makes it true); a content that disagrees is ignored
+                        # the key names the sender (the ACL makes it true); a content that disagrees is ignored
+                        continue
                     if ev.event == "stopped" and ev.node == RECORDER:
                         state["own_stop"] = True
                     if ev.event == "finished" and ev.node == PLANT and state["finished_at"] is None:

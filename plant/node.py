@@ -30,15 +30,29 @@ import time
 
 import numpy as np
 
-from ..protocol.transport import NodeTransport, PeerChange, limits_for
-from ..protocol.zenohcfg import LivelinessWatcher
 from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
+from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
-from .policy import (FRESH, HELD, LATE, ON_TIME, PLANNED, SCHEDULED, SOURCES, ZEROED, LinkInputs, Sent, admit_control,
-                     decides_at, last_decision, next_input)
+from .policy import (
+    FRESH,
+    HELD,
+    LATE,
+    ON_TIME,
+    PLANNED,
+    SCHEDULED,
+    SOURCES,
+    ZEROED,
+    LinkInputs,
+    Sent,
+    admit_control,
+    decides_at,
+    last_decision,
+    next_input,
+)
 
 log = logging.getLogger("rdlmpc")
 
@@ -69,8 +83,12 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         # per link, so that the check knows the link (the key's link is checked against the message's).
         window = late_window(cfg)
         for i in range(N):
-            tr.subscribe(link_key(run, i, "control"), Control,
-                         lambda k, i=i: admit_control(k, current["k"], measured[i], window), dims=system_dims(system))
+            tr.subscribe(
+                link_key(run, i, "control"),
+                Control,
+                lambda k, i=i: admit_control(k, current["k"], measured[i], window),
+                dims=system_dims(system),
+            )
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
         ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))), measured)

@@ -14,7 +14,8 @@ from typing import Any, Callable
 
 import numpy as np
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message as McapMessage, Metadata
+from mcap.records import Channel, Chunk, Metadata
+from mcap.records import Message as McapMessage
 from mcap.stream_reader import breakup_chunk
 from mcap.well_known import MessageEncoding
 
@@ -25,7 +26,6 @@ __all__ = ["RunLog", "read_run", "raw_records", "recorded_count", "MAGIC"]
 
 #: The first bytes of every MCAP file.
 MAGIC = b"\x89MCAP0\r\n"
-_MAGIC = MAGIC
 
 
 @dataclass
@@ -70,6 +70,7 @@ class RunLog:
 
 
 def _is_raw(channel: Channel) -> bool:
+    """A raw channel: the payload bytes as received (msgpack), on the Zenoh key itself (views' topics start with /)."""
     return channel.message_encoding == MessageEncoding.MessagePack and not channel.topic.startswith("/")
 
 
@@ -170,11 +171,11 @@ def raw_records(path: str | os.PathLike) -> tuple[RunLog, list[tuple[str, int, i
 def _read(path: str | os.PathLike, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
     with open(path, "rb") as f:
         data = f.read()
-    if len(data) < len(_MAGIC) and _MAGIC.startswith(data):  # killed before the header was written
+    if len(data) < len(MAGIC) and MAGIC.startswith(data):  # killed before the header was written
         log.truncated, log.lost_bytes = True, len(data)
         log.integrity = Integrity(status=TRUNCATED, lost_bytes=len(data))
         return
-    if data[:len(_MAGIC)] != _MAGIC:
+    if data[:len(MAGIC)] != MAGIC:
         raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
     log.integrity = integ = check(data)
     log.truncated, log.lost_bytes = integ.status == TRUNCATED, integ.lost_bytes

@@ -36,8 +36,17 @@ from typing import Any
 import zenoh
 
 from .faults import FaultInjector
-from .keys import EVENTS_TOPIC, LOG_TOPIC, alive_all, alive_key, heartbeat_key, key_for, key_node, log_key, \
-    message_type_for_key
+from .keys import (
+    EVENTS_TOPIC,
+    LOG_TOPIC,
+    alive_all,
+    alive_key,
+    heartbeat_key,
+    key_for,
+    key_node,
+    log_key,
+    message_type_for_key,
+)
 from .messages import MESSAGE_TYPES, Heartbeat, Message, NodeLog, ProtocolError, RunEvent
 from .nodelog import NodeLogHandler, speak_as, speaker
 from .ratelimit import RateLimits
@@ -303,7 +312,7 @@ class NodeTransport:
         self._conf = client_config(connect, zenoh_config_file=zenoh_config,
                                    extra=client_extra(*creds) if creds else None)
         #: what the callbacks deliver to the main loop; a SimpleQueue (in C: no Python lock or condition of its
-        #: own) costs a fraction of a Queue per put and get (docs/performance.md, issue 15)
+        #: own) costs a fraction of a Queue per put and get (docs/performance.md)
         self.inbox: queue.SimpleQueue[Message | PeerChange] = queue.SimpleQueue()
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()

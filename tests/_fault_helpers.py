@@ -16,12 +16,12 @@ import msgpack
 import numpy as np
 
 from rdlmpc.agents.reference import simulate
-from rdlmpc.launch.replay import trajectories
-from rdlmpc.protocol.transport import reject_bucket
-from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
+from rdlmpc.launch.recording import trajectories
 from rdlmpc.protocol.keys import plant_key
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Estimate, Measurement, Message, PlantStats, ProtocolError, RunEvent
+from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
+from rdlmpc.protocol.transport import reject_bucket
 
 OTHER_RUN = "someotherrun"
 
@@ -242,5 +242,22 @@ def finite(x: float) -> bool:
     return math.isfinite(x)
 
 
-__all__ = ["Background", "OTHER_RUN", "dump_run_logs", "events", "launch_beside", "launch_logged", "mutate", "rejection_field", "repack",
-           "sample_estimate", "sample_measurement", "stats_watcher", "node_pid", "killer", "stopped_counters", "wait_until", "Counter"]
+__all__ = [
+    "Background",
+    "OTHER_RUN",
+    "dump_run_logs",
+    "events",
+    "launch_beside",
+    "launch_logged",
+    "mutate",
+    "rejection_field",
+    "repack",
+    "sample_estimate",
+    "sample_measurement",
+    "stats_watcher",
+    "node_pid",
+    "killer",
+    "stopped_counters",
+    "wait_until",
+    "Counter",
+]

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.launch.replay import summarise
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Control, PlantStats, RunEvent
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -132,7 +132,8 @@ def test_a_second_run_on_the_same_out_is_refused_and_the_first_completes(tmp_pat
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("where, message", [
-    ("/proc/rdlmpc-test/run.mcap", "rdlmpc: error: --out: cannot write in /proc/rdlmpc-test: No such file or directory"),
+    ("/proc/rdlmpc-test/run.mcap",
+     "rdlmpc: error: --out: cannot write in /proc/rdlmpc-test: No such file or directory"),
     ("{tmp}", "rdlmpc: error: --out: {tmp} is a directory; give a file path such as {tmp}/run.mcap"),
 ])
 def test_an_unwritable_out_is_one_line_and_starts_nothing(tmp_path: Path, where: str, message: str) -> None:
@@ -213,13 +214,12 @@ def test_losing_the_router_ends_the_run_and_says_so(tmp_path: Path) -> None:
     """An external router (``--connect``) closed mid-run: the launcher stops with "lost the router", every
     node ends itself (no open-loop plant, no agent waiting forever), and the recording keeps its ticks."""
     import zenoh
+    from _fault_helpers import Background, dump_run_logs  # noqa: E402
 
     from rdlmpc.launch.run import launch
-    from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
     from rdlmpc.protocol.config import preset
     from rdlmpc.protocol.keys import plant_key
-
-    from _fault_helpers import Background, dump_run_logs  # noqa: E402
+    from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config
 
     cfg = preset("paper").replace(run={"duration": 60.0})
     out = tmp_path / "lost.mcap"

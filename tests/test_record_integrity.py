@@ -146,7 +146,7 @@ def _chunk_data_offset(good: Path) -> tuple[int, int]:
 @pytest.mark.timeout(120)
 def test_a_damaged_chunk_is_named_lost_in_the_file_and_replay_exits_8(good: Path, tmp_path: Path, capsys) -> None:
     from rdlmpc.launch.cli import main
-    from rdlmpc.launch.replay import load
+    from rdlmpc.launch.recording import load
     from rdlmpc.protocol.mcapcheck import DamagedRecording
 
     off, chunk = _chunk_data_offset(good)

@@ -26,22 +26,46 @@ import pytest
 import zenoh
 
 from rdlmpc.agents.reference import simulate
-from rdlmpc.launch.replay import summarise, trajectories
-from rdlmpc.protocol.transport import RATE_LIMITS_ENV
-from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
+from rdlmpc.launch.recording import trajectories
+from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.model import discretise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import heartbeat_key, link_key
+from rdlmpc.protocol.mcapread import read_run
+from rdlmpc.protocol.messages import (
+    MESSAGE_TYPES,
+    Certificate,
+    Control,
+    Estimate,
+    Heartbeat,
+    Measurement,
+    NodeLog,
+    PlantStats,
+    ProtocolError,
+    RunEvent,
+    decode_any,
+    system_dims,
+)
 from rdlmpc.protocol.security import LAUNCHER
-from rdlmpc.protocol.mcaplog import read_run
-from rdlmpc.protocol.messages import (MESSAGE_TYPES, Certificate, Control, Estimate, Heartbeat, Measurement, PlantStats, ProtocolError,
-                                      NodeLog, RunEvent, decode_any, system_dims)
+from rdlmpc.protocol.transport import RATE_LIMITS_ENV
+from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, wait_matching
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference as _assert_matches_reference  # noqa: E402
-from _fault_helpers import (dump_run_logs, launch_beside, launch_logged, mutate, rejection_field,  # noqa: E402
-                            sample_estimate, sample_measurement, stats_watcher, stopped_counters, wait_until)
-from _fault_helpers import killer, node_pid as _pid  # noqa: E402
+from _fault_helpers import (  # noqa: E402  # noqa: E402
+    dump_run_logs,
+    killer,
+    launch_beside,
+    launch_logged,
+    mutate,
+    rejection_field,
+    sample_estimate,
+    sample_measurement,
+    stats_watcher,
+    stopped_counters,
+    wait_until,
+)
+from _fault_helpers import node_pid as _pid
 
 pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parent.parent
@@ -437,7 +461,8 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     details = {(m.link, m.k): m.detail for _, _, m in log.of_type(Certificate)}
     assert len(details) == 3 * T
     for (link, k), detail in details.items():
-        want = "iterate 2 of 2 not made: no plan from [0, 2]" if link == 1 else "iterate 1 of 2 not made: no plan from [1]"
+        want = ("iterate 2 of 2 not made: no plan from [0, 2]" if link == 1
+                else "iterate 1 of 2 not made: no plan from [1]")
         assert want in detail, (link, k, detail)
     # what was sent: agents 0 and 2 stopped after iterate 0, agent 1 after iterate 1 (the recorder heard all)
     sent = sorted((m.link, m.k, m.iteration) for _, _, m in log.of_type(Plan))
@@ -467,7 +492,7 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
 # ----------------------------------------------------------------------------------------------
 
 #: What the launcher may publish in a run that otherwise went well: a peer it saw go stale on a
-#: loaded machine, and come back (launch/run.py ``_peer_changes``); never a restart or a death.
+#: loaded machine, and come back (launch/phases.py ``_peer_changes``); never a restart or a death.
 LAUNCHER_INCIDENTS = frozenset({"heartbeat_stale", "liveliness_lost", "up"})
 
 

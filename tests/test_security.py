@@ -19,12 +19,12 @@ import zenoh
 
 from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.run import launch
-from rdlmpc.protocol.security import RunSecurity, access_control, client_extra, deployment_files
-from rdlmpc.protocol.zenohcfg import client_config, free_port
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import events_key, link_key, plant_key
-from rdlmpc.protocol.mcaplog import read_run
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Control, Estimate, Measurement, PlantStats, RunEvent
+from rdlmpc.protocol.security import RunSecurity, access_control, client_extra, deployment_files
+from rdlmpc.protocol.zenohcfg import client_config, free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import (  # noqa: E402
@@ -98,10 +98,23 @@ def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_no
             for n in range(ATTEMPTS):
                 k = len(ticks)
                 pubs[link_key(run, 1, "control")].put(
-                    Control(run=run, k=k, link=1, u=[1e9], status="optimal", step_time=0.0, plan=np.zeros((0, 1))).encode())
+                    Control(
+                        run=run, k=k, link=1, u=[1e9], status="optimal", step_time=0.0, plan=np.zeros((0, 1))
+                    ).encode()
+                )
                 pubs[plant_key(run, "stats")].put(
-                    PlantStats(run=run, k=k, u_applied=[1e9, 1e9, 1e9], held=(), zeroed=(), planned=(), deadline_misses_total=0,
-                               tick_wall=0.0, stage_cost=1e18).encode())
+                    PlantStats(
+                        run=run,
+                        k=k,
+                        u_applied=[1e9, 1e9, 1e9],
+                        held=(),
+                        zeroed=(),
+                        planned=(),
+                        deadline_misses_total=0,
+                        tick_wall=0.0,
+                        stage_cost=1e18,
+                    ).encode()
+                )
                 if n == 0:
                     pubs[events_key(run, "plant")].put(
                         RunEvent(run=run, k=k, node="plant", event="finished", detail="forged").encode())
