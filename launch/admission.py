@@ -264,8 +264,8 @@ _PASSED: set[str] = set()
 #: Memory of one node process [MB]: an agent ready to run (README, "Footprint"); the plant and the recorder
 #: are taken at the same size before their buffers.
 NODE_PROCESS_MB = 85.0
-#: Recorded bytes per agent and tick, views included: a 60 s lockstep paper run (3 agents, 600 ticks) wrote
-#: 3.87 MB (issue 29), 2.1 KB per agent-tick. The recorder keeps at most VIEW_BUDGET of them for its views.
+#: Recorded bytes per agent and tick, views included (docs/reliability.md, "Oversized input": a 60 s lockstep
+#: paper run's file); the recorder keeps at most VIEW_BUDGET of them for its views.
 RECORDED_BYTES_PER_AGENT_TICK = 2.2e3
 #: Copies of the plant's per-tick buffers alive at once while they are realised (draws, repeat, slice).
 PLANT_BUFFER_COPIES = 3
@@ -296,8 +296,9 @@ def physical_memory_mb() -> float:
 
 
 def check_memory(cfg: RunConfig, processes: int | None = None) -> None:
-    """Refuse (a ConfigError: exit 2, whatever ``run.preflight`` says) a run whose memory (:func:`run_memory_mb`) is over ``limits.memory`` (0: the
-    machine's physical memory), in one line naming the figure, its parts and the limit."""
+    """Refuse (a ConfigError: exit 2, whatever ``run.preflight`` says) a run whose memory (:func:`run_memory_mb`)
+    is over ``limits.memory`` (0: the machine's physical memory), in one line naming the figure, its parts and
+    the limit."""
     need = run_memory_mb(cfg, processes)
     total = sum(need.values())
     limit = cfg.limits.memory or physical_memory_mb()

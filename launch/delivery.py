@@ -1,4 +1,4 @@
-"""What the nodes published against what a recording holds, and what the file itself lost (issue 29).
+"""What the nodes published against what a recording holds, and what the file itself lost.
 
 Each node says in its last ``stopped`` event how many messages of each type it published
 (``sent.<Type>``). :func:`delivery` compares those with the messages *of the nodes that said so* in
@@ -102,7 +102,8 @@ def file_exit(status: str, path: str) -> int:
     if code:
         sys.stdout.flush()
         why = ("it was cut short (its recorder stopped before closing it): every complete chunk was read"
-               if status == TRUNCATED else "parts of it do not match their CRCs (listed above): nothing in them was used")
+               if status == TRUNCATED else
+               "parts of it do not match their CRCs (listed above): nothing in them was used")
         print(f"rdlmpc: the recording {path} is {status}: {why} (exit {code})", file=sys.stderr)
     return code
 

@@ -101,9 +101,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     among the expected nodes (it has no liveliness token: the monitor may not declare one).
     Without it nothing of the live view is started (nor imported).
 
-    With ``security`` each process gets its own credentials in a file it reads and removes (its environment
-    names the file, :func:`~rdlmpc.protocol.security.process_env`); ``mode`` (what
-    the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
+    With ``security`` each process gets its own credentials in a file it reads and removes (``process_env``);
+    ``mode`` (what the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
     config per node (``--deploy``), instead of ``zenoh_config`` for all. ``origin``: the launcher's
     :func:`~rdlmpc.launch.provenance.provenance`, which the recorder writes into the metadata.
     ``agents_per_process``: K > 1 runs the agents K to a host process (:func:`agent_groups`), each

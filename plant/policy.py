@@ -47,7 +47,7 @@ ON_TIME = (FRESH, SCHEDULED)
 
 
 #: why the plant refuses a Control (its counter ``rejected.<reason>``): for a tick whose measurement it has not
-#: published yet (no genuine controller can have computed it: issue 29), or too old to be applied
+#: published yet (no genuine controller can have computed it), or too old to be applied
 BEFORE_MEASUREMENT, STALE = "before_measurement", "stale_tick"
 
 

@@ -394,7 +394,7 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
     if tables:
         if "agent" not in tables:
             raise ConfigError("agent: a [system] needs at least one [[agent]] table")
-        # counted before any agent is validated (about 2 ms each): protocol/limits.py
+        # counted before any agent is validated (each costs milliseconds): protocol/limits.py
         check_counts(_build(LimitsSection, data.get("limits", {}), "limits"),
                      agents=len(tables["agent"]) if isinstance(tables["agent"], list) else None)
         system = System.from_dict(tables)

@@ -1,10 +1,10 @@
-"""Size limits of a run, checked before anything is built or started (issue 29, "oversized input").
+"""Size limits of a run, checked before anything is built or started.
 
 A config names how big its run is: agents, vertices per agent, ticks (``run.duration / run.Ts``).
 Past a limit it is refused in one line (a :class:`~rdlmpc.plant.system.ConfigError`: exit 2) that
 names the figure, the limit and the key that raises it: ``[limits]`` in the config. The agents of a
 written-out system are counted in the raw tables, before any matrix is checked (validating an agent
-takes about 2 ms, so a 10,000-agent file took minutes to fail), and in a file's text before it is
+takes milliseconds: docs/reliability.md, "Oversized input"), and in a file's text before it is
 parsed at all when the file has no ``[limits]`` table of its own (:func:`precount`). The memory a run
 needs is checked by the launcher (:func:`~rdlmpc.launch.admission.check_memory`).
 """
@@ -15,6 +15,7 @@ import re
 from dataclasses import dataclass
 
 from ..plant.system import ConfigError
+from ..plant.validate import integer
 
 __all__ = ["LimitsSection", "check_counts", "precount", "generator_agents"]
 
@@ -52,10 +53,9 @@ class LimitsSection:
 
     def __post_init__(self) -> None:
         for name in ("agents", "vertices", "ticks"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"limits.{name}: expected an integer >= 1, got {v!r}")
-        if not isinstance(self.memory, (int, float)) or isinstance(self.memory, bool) or not 0 <= self.memory < float("inf"):
+            integer(f"limits.{name}", getattr(self, name), 1)
+        m = self.memory
+        if not isinstance(m, (int, float)) or isinstance(m, bool) or not 0 <= m < float("inf"):
             raise ConfigError(f"limits.memory: expected a number of MB >= 0, got {self.memory!r}")
 
 

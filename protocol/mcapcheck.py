@@ -150,8 +150,9 @@ def _summary(data: bytes, integ: Integrity) -> tuple[int | None, int]:
     if footer.summary_crc:
         crc = zlib.crc32(data[start:at + _HEAD + 16])  # the summary, its offsets and the footer up to its CRC
         if crc != footer.summary_crc:
-            integ.damage.append(Damage(start, "summary", f"summary CRC {crc:#010x} != recorded {footer.summary_crc:#010x}"
-                                       " (the summary or the footer)", length=at + _HEAD + _FOOTER_LEN - start))
+            integ.damage.append(Damage(start, "summary", f"summary CRC {crc:#010x} != recorded "
+                                       f"{footer.summary_crc:#010x} (the summary or the footer)",
+                                       length=at + _HEAD + _FOOTER_LEN - start))
             return None, at  # nothing of it trusted, its start included: the walk reads on to the footer
     integ.summary_ok = True
     return start, at

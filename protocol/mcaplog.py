@@ -204,6 +204,9 @@ class McapRecorder:
     Not thread-safe: call it from one thread (or hold a lock).
     """
 
+    #: :func:`write_views`: the source file's Integrity (protocol/mcapcheck.py); None for a recorder of a run
+    source_integrity = None
+
     def __init__(
         self,
         path: str | os.PathLike,
@@ -257,7 +260,6 @@ class McapRecorder:
         self.io_errors = 0
         self.last_error: str = ""
         self.failed: str | None = None  #: the first I/O failure, one line (see the class notes)
-        self.source_integrity = None  #: write_views: the source file's Integrity (protocol/mcapcheck.py)
         self._pending = False
         self._closed = False
         for name, data in checked.items():

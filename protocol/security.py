@@ -179,7 +179,8 @@ class RunSecurity:
         return {CREDENTIALS_ENV: str(self.credentials_file(nodes)), MODE_ENV: "acl"}
 
 
-def process_env(security: RunSecurity | None, nodes: tuple[str, ...], base: dict[str, str], mode: str) -> dict[str, Any]:
+def process_env(security: RunSecurity | None, nodes: tuple[str, ...], base: dict[str, str],
+                mode: str) -> dict[str, Any]:
     """The launcher's ``ProcessSpec`` keys for the process of ``nodes``: its environment (``base`` and the
     security mode; with ``security``, the path of its credentials file) and what writes that file before each
     start (:meth:`RunSecurity.prepare`)."""
@@ -278,5 +279,6 @@ def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path
     return written
 
 
-__all__ = ["CREDENTIALS_ENV", "MODES", "MONITOR", "PASSWORD_ENV", "RunSecurity", "USER_ENV", "access_control", "client_extra",
-           "credentials_from_env", "deployment_files", "process_env", "write_private", "hosted_env_names", "mode_from_env", "node_names"]
+__all__ = ["CREDENTIALS_ENV", "MODES", "MONITOR", "PASSWORD_ENV", "RunSecurity", "USER_ENV", "access_control",
+           "client_extra", "credentials_from_env", "deployment_files", "process_env", "write_private",
+           "hosted_env_names", "mode_from_env", "node_names"]

@@ -297,13 +297,13 @@ def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: 
     import time
 
     import zenoh
+    from _fault_helpers import stopped_counters
+    from test_security import secured_run
 
     from rdlmpc.protocol.config import preset
     from rdlmpc.protocol.keys import link_key, plant_key
     from rdlmpc.protocol.security import RunSecurity, client_extra
     from rdlmpc.protocol.zenohcfg import client_config
-    from test_security import secured_run
-    from _fault_helpers import stopped_counters
 
     cfg = preset("paper").replace(run={"duration": 2.0, "seed": 1})
     sent: list[int] = []

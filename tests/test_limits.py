@@ -35,7 +35,8 @@ def test_a_control_is_taken_only_after_its_links_measurement_is_out() -> None:
 def test_an_oversized_command_line_is_one_line_and_exit_2(argv, figure, tmp_path, capsys) -> None:
     assert main(["run", *argv, "--out", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"rdlmpc: error: {figure} (raise it on purpose with [limits] {figure.split(':')[0].split()[0]} = ...)"]
+    key = figure.split(":")[0].split()[0]
+    assert err == [f"rdlmpc: error: {figure} (raise it on purpose with [limits] {key} = ...)"]
     assert not (tmp_path / "x.logs").exists()  # nothing started
 
 

@@ -10,7 +10,6 @@ and checks that the reader, replay's summary, its exit code, ``views`` and ``loa
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -22,7 +21,8 @@ from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import events_key, link_key, plant_key
 from rdlmpc.protocol.mcapcheck import DAMAGED, EXIT_CODES, INTACT, TRUNCATED, check
-from rdlmpc.protocol.mcaplog import McapRecorder, read_run
+from rdlmpc.protocol.mcaplog import McapRecorder
+from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import Control, Measurement, PlantStats, PlantTruth, RunEvent
 
 ROOT = Path(__file__).resolve().parent.parent
