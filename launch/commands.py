@@ -65,8 +65,9 @@ def run_command(args: argparse.Namespace) -> int:
 
 def replay_command(args: argparse.Namespace) -> int:
     """``rdlmpc replay``: every argument checked before the file is read, then the summary and
-    what was asked for (figures, export, republishing), and last the recorded run's control verdict."""
-    from .outcome import control_exit
+    what was asked for (figures, export, republishing), and last the recorded run's control verdict and the
+    file's own verdict (intact, truncated: exit 7, damaged: exit 8; the largest code wins)."""
+    from .delivery import replay_exit
     from .replay import format_summary, summarise
     from .replay_plot import plot
 
@@ -105,7 +106,7 @@ def replay_command(args: argparse.Namespace) -> int:
 
         n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
         print(f"republished {n} samples")
-    return control_exit(summary.verdict, summary.config.run.on_control_failure)
+    return replay_exit(summary, args.file)
 
 
 def compare_command(args: argparse.Namespace) -> int:

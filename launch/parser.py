@@ -227,7 +227,7 @@ def _setup(sub) -> None:
 
 
 def _replay(sub) -> None:
-    rp = sub.add_parser("replay", help="summarise (and plot) a recorded run")
+    rp = sub.add_parser("replay", help="summarise (and plot) a recorded run; exit 7: the file is truncated, 8: damaged")
     rp.add_argument("file")
     rp.add_argument("--plot", metavar="DIR", help="write figures: per agent true and estimated state, input with "
                                                  "its bounds, gamma(t) and V(t); an all-agents overview")

@@ -15,12 +15,13 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any, Callable
 
 from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.nodes import CENTRAL, PLANT, RECORDER, agent_node, controllers, run_nodes
-from ..protocol.security import LAUNCHER, MODE_ENV, MONITOR, RunSecurity
+from ..protocol.security import LAUNCHER, MONITOR, RunSecurity, process_env
 from .provenance import PROVENANCE_ENV
 from .supervisor import ProcessSpec
 
@@ -100,8 +101,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     among the expected nodes (it has no liveliness token: the monitor may not declare one).
     Without it nothing of the live view is started (nor imported).
 
-    With ``security`` each process gets its own credentials in its environment; ``mode`` (what
-    the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
+    With ``security`` each process gets its own credentials in a file it reads and removes (``process_env``);
+    ``mode`` (what the recording's metadata says of the run's security) otherwise. ``node_files``: a Zenoh
     config per node (``--deploy``), instead of ``zenoh_config`` for all. ``origin``: the launcher's
     :func:`~rdlmpc.launch.provenance.provenance`, which the recorder writes into the metadata.
     ``agents_per_process``: K > 1 runs the agents K to a host process (:func:`agent_groups`), each
@@ -117,47 +118,47 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     if origin is not None:
         base[PROVENANCE_ENV] = json.dumps(origin)
 
-    def env(name: str) -> dict[str, str]:
-        return {**base, **(security.env(name) if security is not None else {MODE_ENV: mode})}
+    def env(name: str) -> dict[str, Any]:
+        """The process's environment and what writes its credentials file before each start (security.py)."""
+        return process_env(security, (name,), base, mode)
 
     hosted: dict[str, tuple[str, ...]] = {}
     procs = [ProcessSpec(RECORDER, node_argv("record", config_path, run, endpoint, "--out", str(out),
-                                             zenoh_config=zc(RECORDER)), env=env(RECORDER)),
+                                             zenoh_config=zc(RECORDER)), **env(RECORDER)),
              ProcessSpec(PLANT, node_argv("plant", config_path, run, endpoint, zenoh_config=zc(PLANT)),
-                         env=env(PLANT))]
+                         **env(PLANT))]
     if live is not None:
         host, port = live
         procs.append(ProcessSpec(LIVE, node_argv("live", config_path, run, endpoint, "--host", host, "--port",
                                                    str(port), zenoh_config=zc(MONITOR)),
-                                 env=env(MONITOR), required=False))
+                                 **env(MONITOR), required=False))
     if cfg.run.method.centralized:
         procs.append(ProcessSpec(CENTRAL, node_argv("central", config_path, run, endpoint,
-                                                    zenoh_config=zc(CENTRAL)), env=env(CENTRAL)))
+                                                    zenoh_config=zc(CENTRAL)), **env(CENTRAL)))
     elif agents_per_process == 1:
         procs += [ProcessSpec(agent_node(i), node_argv("agent", config_path, run, endpoint, "--link", str(i),
                                                        zenoh_config=zc(agent_node(i))),
-                              restart=restart_agents, max_restarts=AGENT_RESTARTS, env=env(agent_node(i)))
+                              restart=restart_agents, max_restarts=AGENT_RESTARTS, **env(agent_node(i)))
                   for i in range(cfg.n_agents)]
     else:
         for links in agent_groups(cfg.n_agents, agents_per_process):
             nodes = hosted[host_name(links)] = tuple(map(agent_node, links))
             procs.append(_host_spec(host_name(links), node_argv("agents", config_path, run, endpoint, "--links",
                                                                 *map(str, links)), [zc(n) for n in nodes],
-                                    {**base, **(security.host_env(nodes) if security else {MODE_ENV: mode})},
-                                    restart_agents))
+                                    restart_agents, **process_env(security, nodes, base, mode)))
     expected = frozenset(run_nodes(cfg))
     return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
                       expected=expected, hosted=hosted)
 
 
-def _host_spec(name: str, argv: list[str], zenoh_configs: list[str | None], env: dict[str, str],
-               restart: bool) -> ProcessSpec:
+def _host_spec(name: str, argv: list[str], zenoh_configs: list[str | None], restart: bool, *,
+               env: dict[str, str], prepare: Callable[[], None] | None) -> ProcessSpec:
     """The process of a host of agents: ``argv`` with their Zenoh configs (each its own, ``--deploy``; or the
     one they share, given once), ``env`` with their credentials; restarted as a whole, like an agent."""
     files = [f for f in zenoh_configs if f]
     if files:
         argv = [*argv, "--zenoh-config", *(files if len(set(files)) > 1 else files[:1])]
-    return ProcessSpec(name, argv, restart=restart, max_restarts=AGENT_RESTARTS, env=env)
+    return ProcessSpec(name, argv, restart=restart, max_restarts=AGENT_RESTARTS, env=env, prepare=prepare)
 
 
 def check_agents_per_process(cfg: RunConfig, k: int) -> None:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol.config import RunConfig, from_dict
+from ..protocol.mcapcheck import DAMAGED, DamagedRecording
 from ..protocol.mcapread import RunLog, read_run
 from ..protocol.messages import Certificate, Control, Estimate, Measurement, PlantStats, PlantTruth
 from ..protocol.nodes import CENTRAL
@@ -175,7 +176,12 @@ def recording_of(log: RunLog) -> Recording:
                      deadline_misses=misses, tick_wall=walls, step_time=tr.solve_time)
 
 
-def load(path: str | os.PathLike) -> Recording:
+def load(path: str | os.PathLike, *, allow_damaged: bool = False) -> Recording:
     """:func:`recording_of` the recording at ``path`` (for notebooks). Raises ValueError (ProtocolError)
-    for a file that is not an rdlmpc recording."""
-    return recording_of(read_run(path))
+    for a file that is not an rdlmpc recording, and DamagedRecording (a ValueError naming the damaged part,
+    protocol/mcapcheck.py) for one whose CRCs do not match unless ``allow_damaged`` (then the damaged
+    chunks' ticks are missing, as a truncated file's are)."""
+    log = read_run(path)
+    if log.integrity.status == DAMAGED and not allow_damaged:
+        raise DamagedRecording(os.fspath(path), log.integrity)
+    return recording_of(log)

@@ -35,7 +35,7 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import plant_key
 from ..protocol.mcapread import recorded_count
 from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
-from ..protocol.security import LAUNCHER, RunSecurity
+from ..protocol.security import LAUNCHER, RunSecurity, write_private
 from ..protocol.transport import ROUTER_LOST_AFTER
 from ..protocol.zenohcfg import EmbeddedRouter, client_config
 from .admission import admit, preflight
@@ -135,11 +135,10 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
             agents_per_process: int = 1) -> LaunchResult:
     run = run or new_run_id()
     mode = "external" if connect else ("insecure" if insecure else "acl")
-    if mode == "acl":
-        security = security or RunSecurity.generate(run, cfg.n_agents, cfg.run.method.centralized, run_dir_of(out))
+    security = None if mode != "acl" else security or RunSecurity.generate(run, cfg.n_agents,
+                                                                            cfg.run.method.centralized, run_dir_of(out))
+    if security is not None:
         security.write()
-    else:
-        security = None
     if mode == "insecure":
         say(True, "WARNING: --insecure: the run's router has no authentication and no access control; anybody "
                    "who reaches it can publish inputs, measurements and events into this run")
@@ -150,8 +149,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
                         security=security, mode=mode, node_files=node_files, origin=provenance(), live=live,
                         agents_per_process=agents_per_process)
-        plan.run_dir.mkdir(parents=True, exist_ok=True)
-        plan.config_path.write_text(json.dumps(cfg.to_dict(), indent=1))
+        plan.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        write_private(plan.config_path, json.dumps(cfg.to_dict(), indent=1))  # the run's own files: 0600
         if live is not None:
             say(progress, f"live view: ws://{live[0]}:{live[1]} (Foxglove: Open connection, Foxglove WebSocket; "
                            "layout: rdlmpc config layout)")
@@ -183,6 +182,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
     finally:
         if router is not None:
             router.close()
+        if security is not None:  # the users file, and any credentials file a process did not take
+            security.remove()
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
 
 

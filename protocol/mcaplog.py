@@ -204,6 +204,9 @@ class McapRecorder:
     Not thread-safe: call it from one thread (or hold a lock).
     """
 
+    #: :func:`write_views`: the source file's Integrity (protocol/mcapcheck.py); None for a recorder of a run
+    source_integrity = None
+
     def __init__(
         self,
         path: str | os.PathLike,
@@ -234,7 +237,9 @@ class McapRecorder:
         # the newest tick's simulated time (ns), for samples without one
         self._sim_clock, self._sim_now = sim_clock, None
         self._file: IO[bytes] = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+        # the data-section CRC covers what the chunk CRCs do not (header, schemas, channels, metadata): mcapcheck.py
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression],
+                              enable_data_crcs=True)
         self._appender = Appender(self._writer, chunk_size)
         self._writer.start(profile=_PROFILE, library=_LIBRARY)
         self._schemas: dict[type, tuple[int, int]] = {}
@@ -611,7 +616,8 @@ def write_views(src: str | os.PathLike, dst: str | os.PathLike) -> McapRecorder:
     whose view pass a signal stopped): every raw record of ``src`` (all of them for a complete
     file; every complete chunk's for a truncated one), byte for byte with its times, each strictly
     decoded with its views, the rejected ones noted; the metadata of ``src`` but the recorder's
-    counters, which are the copy's. Returns the closed recorder (its counters); raises
+    counters, which are the copy's; nothing of a damaged chunk (protocol/mcapcheck.py: the source's verdict is the
+    recorder's ``source_integrity``). Returns the closed recorder (its counters); raises
     ProtocolError for a file that is not MCAP and OSError for one it cannot read or write.
     """
     log, records = raw_records(src)
@@ -624,5 +630,6 @@ def write_views(src: str | os.PathLike, dst: str | os.PathLike) -> McapRecorder:
         for key, log_time, publish_time, payload in records:
             rec.write(key, payload, log_time, publish_time)
         rec.add_metadata("rdlmpc.views.source", {"path": os.fspath(src), "truncated": str(log.truncated).lower(),
-                                                 "lost_bytes": str(log.lost_bytes)})
+                                                 "lost_bytes": str(log.lost_bytes), "integrity": log.integrity.status})
+    rec.source_integrity = log.integrity
     return rec
