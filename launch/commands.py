@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ..agents.methods import Method
 from ..plant.system import ConfigError
+from .deploy import deploy_command
 from .inputs import (
     RunFailed,
     config_from_args,
@@ -163,20 +164,6 @@ def simulate_command(args: argparse.Namespace) -> int:
     from .outcome import simulate_command as simulate
 
     return simulate(config_from_args(args))
-
-
-def deploy_command(args: argparse.Namespace) -> int:
-    """``rdlmpc deploy``: the router's and each node's config files."""
-    from ..protocol.security import deployment_files
-
-    cfg = config_from_args(args)
-    files = deployment_files(output_dir(args.out, "--out"), cfg.n_agents, cfg.run.method.centralized)
-    for f in files:
-        print(f"wrote {f}")
-    print(f"start the router with: rdlmpc router --host <address> --zenoh-config {Path(args.out) / 'router.json5'}; "
-          f"then: rdlmpc run --connect tcp/<address>:<port> --deploy {args.out} (or give each node its own "
-          "<node>.json5 with --zenoh-config)")
-    return 0
 
 
 def config_command(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ import argparse
 import sys
 
 from ..protocol.config import METHODS, MODES, PRESETS
+from .deploy import DEFAULT_DAYS as DEPLOY_DAYS
 from .inputs import EXIT_USAGE
 from .stress import COMPARE_METHODS
 from .stress import add_options as add_stress_options
@@ -173,7 +174,7 @@ def _compare(sub) -> None:
 def _setup(sub) -> None:
     """``router``, ``deploy`` and ``config``: what a run needs before it starts."""
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
-    ro.add_argument("--port", type=int, default=ROUTER_PORT, help="TCP port on 127.0.0.1 (0: a free one)")
+    ro.add_argument("--port", type=int, default=ROUTER_PORT, help=f"TCP port on --host (default {ROUTER_PORT}; 0: a free one)")
     ro.add_argument("--host", default="127.0.0.1", help="address to listen on (a LAN address for many machines)")
     ro.add_argument("--listen", action="append", metavar="ENDPOINT",
                     help="explicit listen endpoint(s), e.g. tls/10.0.0.1:7447 (overrides --host/--port)")
@@ -182,7 +183,18 @@ def _setup(sub) -> None:
     dp = sub.add_parser("deploy", help="router and node Zenoh configs (credentials, access control) for a router "
                                        "of your own, for the config's system")
     add_config_options(dp)
-    dp.add_argument("--out", required=True, help="directory to write router.json5, users.txt and <node>.json5 into")
+    dp.add_argument("--out", required=True, help="directory to write router.json5, users.txt and <node>.json5 into "
+                                                 "(every file 0600)")
+    dp.add_argument("--tls", action="store_true",
+                    help="also a CA, the router's certificate and one client certificate per node, inlined into "
+                         "the JSON5 files with mutual TLS on (start the router with --listen tls/<address>:7447)")
+    dp.add_argument("--address", action="append", metavar="ADDR",
+                    help="with --tls: an IP address or DNS name the nodes reach the router by (repeatable; "
+                         "127.0.0.1 and localhost are always in its certificate)")
+    dp.add_argument("--days", type=int, default=DEPLOY_DAYS, help="with --tls: validity of the certificates, days")
+    dp.add_argument("--host", action="append", metavar="NAME=NODES",
+                    help="put these nodes' files (names, or link numbers for agents: b=2,3) in OUT/hosts/NAME/ "
+                         "only, one folder per machine (repeatable; the other nodes go to OUT/hosts/main/)")
 
     cf = sub.add_parser("config", help="the configuration: every key with its value, unit and help; the JSON Schema")
     csub = cf.add_subparsers(dest="config_cmd", required=True)

@@ -24,10 +24,10 @@ Every wait is bounded; every process a test starts is stopped and its log printe
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import secrets
-import shutil
 import subprocess
 import sys
 import time
@@ -37,9 +37,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from rdlmpc.launch.deploy import write_deployment
 from rdlmpc.launch.replay import summarise
+from rdlmpc.plant.system import ConfigError
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.zenohcfg import client_config, free_port, router_config
+from rdlmpc.protocol.zenohcfg import client_config, free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402
@@ -209,62 +211,88 @@ def test_access_control_drops_puts_a_user_is_not_allowed(tmp_path: Path, procs: 
 # ---------------------------------------------------------------------------
 
 
-def make_ca(d: Path, name: str) -> None:
-    d.mkdir(parents=True, exist_ok=True)
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-                    "-keyout", str(d / f"{name}.key"), "-out", str(d / f"{name}.pem"), "-days", "2",
-                    "-subj", f"/CN={name}"], check=True, capture_output=True, timeout=30)
+def node_file(path: Path) -> dict:
+    """A JSON5 file ``rdlmpc deploy`` wrote: one ``//`` comment line, then JSON."""
+    first, _, rest = path.read_text().partition("\n")
+    assert first.startswith("//")
+    return json.loads(rest)
 
 
-def make_cert(d: Path, ca: str, name: str, cn: str, san: str) -> None:
-    key, csr, pem, ext = (d / f"{name}.{s}" for s in ("key", "csr", "pem", "ext"))
-    ext.write_text(f"subjectAltName={san}\nbasicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n"
-                   "extendedKeyUsage=serverAuth,clientAuth\n")
-    subprocess.run(["openssl", "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-                    "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={cn}"],
-                   check=True, capture_output=True, timeout=30)
-    subprocess.run(["openssl", "x509", "-req", "-in", str(csr), "-CA", str(d / f"{ca}.pem"), "-CAkey",
-                    str(d / f"{ca}.key"), "-CAcreateserial", "-out", str(pem), "-days", "2", "-extfile", str(ext)],
-                   check=True, capture_output=True, timeout=30)
+def test_deploy_writes_private_files_certificates_of_its_ca_and_one_folder_per_host(tmp_path: Path) -> None:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.x509.oid import NameOID
+
+    files = write_deployment(tmp_path / "d", 4, False, tls=True, addresses=("10.0.0.1", "robots.lan"),
+                             hosts=["b=2,3", "a=plant,agent-0"])
+    d = tmp_path / "d"
+    secret = [f for f in files if f.name != "ca.pem"]
+    assert {oct(f.stat().st_mode & 0o777) for f in secret} == {"0o600"}
+    assert {oct((d / "hosts" / h).stat().st_mode & 0o777) for h in ("a", "b", "main")} == {"0o700"}
+    by_host = {h.name: sorted(f.name for f in h.iterdir()) for h in (d / "hosts").iterdir()}
+    assert by_host == {"a": ["agent-0.json5", "plant.json5"], "b": ["agent-2.json5", "agent-3.json5"],
+                       "main": ["agent-1.json5", "launcher.json5", "monitor.json5", "recorder.json5"]}
+    assert sorted(f.name for f in d.iterdir() if f.is_file()) == ["ca.pem", "router.json5", "users.txt"]
+    users = dict(line.split(":", 1) for line in (d / "users.txt").read_text().split())
+    ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    router = node_file(d / "router.json5")["transport"]["link"]["tls"]
+    assert router["enable_mtls"] is True
+    cert = x509.load_pem_x509_certificate(base64.b64decode(router["listen_certificate_base64"]))
+    cert.verify_directly_issued_by(ca)
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert sorted(map(str, san.get_values_for_type(x509.IPAddress))) == ["10.0.0.1", "127.0.0.1"]
+    assert sorted(san.get_values_for_type(x509.DNSName)) == ["localhost", "robots.lan"]
+    for f in (d / "hosts").glob("*/*.json5"):
+        node = node_file(f)["transport"]
+        assert node["auth"]["usrpwd"] == {"user": f.stem, "password": users[f.stem]}
+        tls = node["link"]["tls"]
+        cert = x509.load_pem_x509_certificate(base64.b64decode(tls["connect_certificate_base64"]))
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == f.stem
+        assert base64.b64decode(tls["root_ca_certificate_base64"]) == (d / "ca.pem").read_bytes()
+    # Each private key written is that file's own certificate's: the CA's key is in no file.
+    assert "PRIVATE" not in (d / "ca.pem").read_text()
+    for f, side in [(d / "router.json5", "listen"), *((f, "connect") for f in (d / "hosts").glob("*/*.json5"))]:
+        tls = node_file(f)["transport"]["link"]["tls"]
+        key = serialization.load_pem_private_key(base64.b64decode(tls[f"{side}_private_key_base64"]), None)
+        cert = x509.load_pem_x509_certificate(base64.b64decode(tls[f"{side}_certificate_base64"]))
+        assert key.public_key() == cert.public_key() != ca.public_key(), f
+    with pytest.raises(ConfigError, match="agent-2 is given to both b and c"):
+        write_deployment(tmp_path / "e", 4, False, hosts=["b=2", "c=agent-2"])
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not available to make test certificates")
-def test_tls_with_client_certificates_admits_only_the_runs_ca(tmp_path: Path) -> None:
-    pw = install_configs(tmp_path)
-    tls = tmp_path / "tls"
-    make_ca(tls, "ca")
-    make_cert(tls, "ca", "router", "router", "IP:127.0.0.1,DNS:localhost")
-    make_cert(tls, "ca", "node", "agent-0", "DNS:agent-0")
-    make_ca(tls, "other-ca")
-    make_cert(tls, "other-ca", "stranger", "agent-0", "DNS:agent-0")
+def test_tls_router_from_deploy_admits_only_its_own_certificates(tmp_path: Path, procs: Procs) -> None:
+    """``rdlmpc deploy --tls`` + ``rdlmpc router --listen tls/...``: a node with its file connects and its puts
+    reach a subscriber through the access-control list; the same credentials without a certificate, or with the
+    certificate of another deployment's CA, are refused, and so is plain TCP on the TLS port."""
+    d, other = tmp_path / "d", tmp_path / "other"
+    write_deployment(d, 3, False, tls=True)
+    write_deployment(other, 3, False, tls=True)
+    agent = node_file(d / "agent-0.json5")["transport"]
+    ours, theirs = agent["link"]["tls"], node_file(other / "agent-0.json5")["transport"]["link"]["tls"]
+    # Both trust the router's CA and log in with agent-0's password: only the client certificate differs.
+    no_cert = tmp_path / "nocert.json5"
+    no_cert.write_text(json.dumps({"transport": {"auth": agent["auth"], "link": {"tls": {
+        "root_ca_certificate_base64": ours["root_ca_certificate_base64"]}}}}))
+    stranger = tmp_path / "stranger.json5"
+    stranger.write_text(json.dumps({"transport": {"auth": agent["auth"], "link": {"tls": {
+        **theirs, "root_ca_certificate_base64": ours["root_ca_certificate_base64"]}}}}))
 
-    node = tmp_path / "tls-node.json5"
-    text = node.read_text()
-    assert '"CHANGE-ME"' in text
-    node.write_text(text.replace('"CHANGE-ME"', json.dumps(pw["agent-0"])))
-    stranger = tmp_path / "tls-stranger.json5"
-    stranger.write_text(node.read_text().replace(f"{tmp_path}/tls/node.", f"{tmp_path}/tls/stranger."))
-    no_cert = tmp_path / "tls-nocert.json5"
-    no_cert.write_text(json.dumps({"transport": {
-        "auth": {"usrpwd": {"user": "agent-0", "password": pw["agent-0"]}},
-        "link": {"tls": {"root_ca_certificate": f"{tls}/ca.pem"}}}}))
-
-    # `rdlmpc router` listens on tcp/ only: the router's session is opened here with a tls/ endpoint.
-    port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    procs.start("router", "router", "--listen", endpoint, "--zenoh-config", str(d / "router.json5"))
+    procs.wait_line("router", "router listening on", timeout=30)
+    key = f"rdlmpc/tls{os.getpid()}/v1/link/0/estimate"
     inbox = Inbox()
-    with zenoh.open(router_config([endpoint], zenoh_config_file=tmp_path / "tls-router.json5")) as router:
-        router.declare_subscriber("rdlmpc/tls/v1/**", inbox)
-        with session(endpoint, node) as s:
-            pub = s.declare_publisher("rdlmpc/tls/v1/link/0/estimate")
-            wait_until(lambda: pub.matching_status.matching, 5, "the router's subscription")
-            pub.put("over tls")
-            inbox.wait_for("over tls")
-        refused(endpoint, no_cert)
-        refused(endpoint, stranger)
-        # A plain-TCP client cannot talk to a tls/ listener either.
-        refused(f"tcp/127.0.0.1:{port}", tmp_path / "agent-0.json5")
+    with session(endpoint, d / "monitor.json5") as monitor, session(endpoint, d / "agent-0.json5") as s:
+        monitor.declare_subscriber(key, inbox)
+        pub = s.declare_publisher(key)
+        wait_until(lambda: pub.matching_status.matching, 5, "the monitor's subscription")
+        pub.put("over tls")
+        inbox.wait_for("over tls")
+    refused(endpoint, no_cert)
+    refused(endpoint, stranger)
+    refused(endpoint.replace("tls/", "tcp/"), d / "agent-0.json5")
 
 
 # ---------------------------------------------------------------------------

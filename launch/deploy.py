@@ -1,0 +1,237 @@
+"""``rdlmpc deploy``: the files a router of your own and its nodes need, optionally with TLS, optionally one folder per host.
+
+What it writes (every file 0600; passwords fresh, from :class:`~rdlmpc.protocol.security.RunSecurity`):
+
+* ``router.json5`` and ``users.txt``: the router's config (user/password authentication, the access-control
+  list of :func:`~rdlmpc.protocol.security.access_control` for any run) and its users' dictionary, named in
+  ``router.json5`` by absolute path;
+* ``<node>.json5`` per node (``plant``, ``recorder``, each controller, ``launcher``, ``monitor``): its own user and
+  password; in ``DIR`` itself, or with ``--host NAME=NODES`` only in ``DIR/hosts/NAME/`` (the nodes no ``--host``
+  names go to ``DIR/hosts/main/``), so that each machine is given only its own nodes' files;
+* with ``--tls``: a CA made for this deployment (its key is never written: a node added later means a new
+  ``deploy``), the router's certificate (its ``subjectAltName`` lists ``--address``, plus ``127.0.0.1`` and
+  ``localhost``) and one client certificate per node (common name = the node's user). Certificates and keys are
+  inlined (base64, Zenoh's ``*_base64`` keys of ``transport/link/tls``) into the 0600 JSON5 files that use them, so
+  each node's file is the one file its machine needs; ``ca.pem`` is written for inspection (public).
+
+Certificates are made with the ``cryptography`` package (ECDSA P-256, SHA-256); no openssl, no crypto of our own.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import ipaddress
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..plant.system import ConfigError
+from ..protocol.nodes import agent_node
+from ..protocol.security import RunSecurity, access_control
+
+#: A host's folder name: letters, digits, ``.``, ``_``, ``-`` (it becomes ``DIR/hosts/NAME``).
+HOST_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+#: The folder of the nodes that no ``--host`` names.
+MAIN_HOST = "main"
+#: Names the router's certificate always carries, so that a node on the router's own machine can use loopback.
+LOOPBACK_NAMES = ("127.0.0.1", "localhost")
+#: Clock skew between machines tolerated at the start of a certificate's validity.
+NOT_BEFORE_SKEW = dt.timedelta(minutes=10)
+#: Default validity of the certificates, days.
+DEFAULT_DAYS = 365
+
+
+def _private(path: Path, text: str) -> Path:
+    """Write ``text`` readable by this user only (mode 0600 from creation, not chmod after)."""
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)  # an existing file keeps its mode through O_TRUNC
+    return path
+
+
+def _b64(pem: bytes) -> str:
+    return base64.b64encode(pem).decode("ascii")
+
+
+@dataclass(frozen=True)
+class Issued:
+    """A certificate and its private key, PEM."""
+
+    cert: bytes
+    key: bytes = b""
+
+
+class Authority:
+    """A CA held in memory only: it signs the router's and the nodes' certificates, then is dropped."""
+
+    def __init__(self, days: int = DEFAULT_DAYS, name: str = "rdlmpc deploy CA") -> None:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import NameOID
+
+        if days < 1:
+            raise ConfigError(f"--days: expected at least 1, got {days}")
+        self._x509, self._hashes, self._ec, self._oid = x509, hashes, ec, NameOID
+        self.days = days
+        self._key = ec.generate_private_key(ec.SECP256R1())
+        subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+        now = dt.datetime.now(dt.timezone.utc)
+        ski = x509.SubjectKeyIdentifier.from_public_key(self._key.public_key())
+        self._cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject)
+                      .public_key(self._key.public_key()).serial_number(x509.random_serial_number())
+                      .not_valid_before(now - NOT_BEFORE_SKEW).not_valid_after(now + dt.timedelta(days=days))
+                      .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+                      .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False,
+                                                   key_encipherment=False, data_encipherment=False,
+                                                   key_agreement=False, key_cert_sign=True, crl_sign=True,
+                                                   encipher_only=False, decipher_only=False), critical=True)
+                      .add_extension(ski, critical=False)
+                      .sign(self._key, hashes.SHA256()))
+
+    @property
+    def pem(self) -> bytes:
+        from cryptography.hazmat.primitives.serialization import Encoding
+
+        return self._cert.public_bytes(Encoding.PEM)
+
+    def issue(self, common_name: str, names: tuple[str, ...]) -> Issued:
+        """A certificate for ``common_name`` with ``names`` (IP addresses or DNS names) as its ``subjectAltName``,
+        for TLS server and client authentication, and its fresh key."""
+        from cryptography.hazmat.primitives.serialization import Encoding, NoEncryption, PrivateFormat
+        from cryptography.x509.oid import ExtendedKeyUsageOID
+
+        x509 = self._x509
+        key = self._ec.generate_private_key(self._ec.SECP256R1())
+        alt: list[Any] = []
+        for n in names:
+            try:
+                alt.append(x509.IPAddress(ipaddress.ip_address(n)))
+            except ValueError:
+                alt.append(x509.DNSName(n))
+        now = dt.datetime.now(dt.timezone.utc)
+        cert = (x509.CertificateBuilder()
+                .subject_name(x509.Name([x509.NameAttribute(self._oid.COMMON_NAME, common_name)]))
+                .issuer_name(self._cert.subject).public_key(key.public_key())
+                .serial_number(x509.random_serial_number())
+                .not_valid_before(now - NOT_BEFORE_SKEW).not_valid_after(now + dt.timedelta(days=self.days))
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(self._key.public_key()),
+                               critical=False)
+                .sign(self._key, self._hashes.SHA256()))
+        return Issued(cert.public_bytes(Encoding.PEM),
+                      key.private_bytes(Encoding.PEM, PrivateFormat.PKCS8, NoEncryption()))
+
+
+def router_tls(ca: bytes, router: Issued) -> dict[str, Any]:
+    """The router's ``transport/link/tls``: its certificate, and mutual TLS (clients need one of this CA)."""
+    return {"root_ca_certificate_base64": _b64(ca), "listen_certificate_base64": _b64(router.cert),
+            "listen_private_key_base64": _b64(router.key), "enable_mtls": True}
+
+
+def node_tls(ca: bytes, node: Issued) -> dict[str, Any]:
+    """A node's ``transport/link/tls``: trust this CA (which checks the router's name), present its certificate."""
+    return {"root_ca_certificate_base64": _b64(ca), "connect_certificate_base64": _b64(node.cert),
+            "connect_private_key_base64": _b64(node.key), "enable_mtls": True}
+
+
+def parse_hosts(specs: list[str] | None, nodes: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    """``--host NAME=NODE,NODE,...`` (a node by name, or a link number for its agent) -> host -> its nodes.
+
+    Each node on at most one host; the nodes no host names are on :data:`MAIN_HOST`. ``{}`` without ``--host``.
+    """
+    if not specs:
+        return {}
+    hosts: dict[str, list[str]] = {}
+    owner: dict[str, str] = {}
+    for spec in specs:
+        name, sep, listed = spec.partition("=")
+        if not sep or not HOST_NAME.fullmatch(name) or not listed:
+            raise ConfigError(f"--host: expected NAME=NODE[,NODE...] (e.g. b=agent-2,agent-3 or b=2,3), got {spec!r}")
+        for token in listed.split(","):
+            node = agent_node(int(token)) if token.isdigit() else token
+            if node not in nodes:
+                raise ConfigError(f"--host {name}: {token!r} is no node of this config (nodes: {', '.join(nodes)})")
+            if node in owner:
+                raise ConfigError(f"--host: {node} is given to both {owner[node]} and {name}")
+            owner[node] = name
+            hosts.setdefault(name, []).append(node)
+    rest = [n for n in nodes if n not in owner]
+    if rest:
+        hosts.setdefault(MAIN_HOST, []).extend(rest)
+    return {h: tuple(ns) for h, ns in hosts.items()}
+
+
+def write_deployment(directory: Path, n_agents: int, central: bool, *, tls: bool = False,
+                     addresses: tuple[str, ...] = (), days: int = DEFAULT_DAYS,
+                     hosts: list[str] | None = None) -> list[Path]:
+    """Write the router's files and each node's (see the module's docstring); the paths written."""
+    directory = Path(directory).resolve()
+    sec = RunSecurity.generate("*", n_agents, central, directory)
+    nodes = tuple(sec.passwords)  # plant, recorder, controllers, launcher, monitor
+    where = parse_hosts(hosts, nodes)
+    folder = {n: directory / "hosts" / h for h, ns in where.items() for n in ns} if where else {}
+    authority = Authority(days) if tls else None
+    users = directory / "users.txt"
+    written = [_private(users, "".join(f"{u}:{p}\n" for u, p in sec.passwords.items()))]
+    router: dict[str, Any] = {"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
+                              "access_control": access_control("*", n_agents, central)}
+    names = tuple(dict.fromkeys((*addresses, *LOOPBACK_NAMES)))
+    if authority is not None:
+        router["transport"]["link"] = {"tls": router_tls(authority.pem, authority.issue("router", names))}
+        ca = directory / "ca.pem"
+        ca.write_bytes(authority.pem)
+        written.append(ca)
+    how = (f"rdlmpc router --listen tls/<address>:7447 --zenoh-config router.json5 (the certificate names "
+           f"{', '.join(names)})" if tls else "rdlmpc router --host <address> --zenoh-config router.json5")
+    written.append(_private(directory / "router.json5", f"// {how} (generated by rdlmpc deploy)\n"
+                            + json.dumps(router, indent=1) + "\n"))
+    for name, password in sec.passwords.items():
+        node: dict[str, Any] = {"transport": {"auth": {"usrpwd": {"user": name, "password": password}}}}
+        if authority is not None:
+            node["transport"]["link"] = {"tls": node_tls(authority.pem, authority.issue(name, (name,)))}
+        scheme = "tls" if tls else "tcp"
+        written.append(_private(folder.get(name, directory) / f"{name}.json5",
+                                f"// the {name} node: --connect {scheme}/<router address>:7447 "
+                                f"--zenoh-config {name}.json5\n" + json.dumps(node, indent=1) + "\n"))
+    return written
+
+
+def deploy_command(args: Any) -> int:
+    """``rdlmpc deploy``: write the files, list them, say how to start the router and the nodes."""
+    from .inputs import config_from_args, output_dir
+
+    cfg = config_from_args(args)
+    out = output_dir(args.out, "--out")
+    if (args.address or args.days != DEFAULT_DAYS) and not args.tls:
+        raise ConfigError("--address/--days: only with --tls (they are the router certificate's names and validity)")
+    files = write_deployment(out, cfg.n_agents, cfg.run.method.centralized, tls=args.tls,
+                             addresses=tuple(args.address or ()), days=args.days, hosts=args.host)
+    for f in files:
+        print(f"wrote {f}")
+    scheme = "tls" if args.tls else "tcp"
+    start = (f"rdlmpc router --listen tls/<address>:7447 --zenoh-config {out / 'router.json5'}" if args.tls
+             else f"rdlmpc router --host <address> --zenoh-config {out / 'router.json5'}")
+    if args.host:
+        print(f"start the router with: {start}; copy each {out / 'hosts'}/<host>/ to its machine only and start "
+              f"each node there with --connect {scheme}/<address>:7447 --zenoh-config <node>.json5 "
+              f"(rdlmpc run --deploy needs every node's file: {out / 'hosts' / MAIN_HOST} if it holds them all)")
+    else:
+        print(f"start the router with: {start}; then: rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} "
+              f"(or give each node its own <node>.json5 with --zenoh-config; --host NAME=NODES writes one folder "
+              "per machine)")
+    return 0
+
+
+__all__ = ["Authority", "DEFAULT_DAYS", "Issued", "MAIN_HOST", "deploy_command", "node_tls", "parse_hosts",
+           "router_tls", "write_deployment"]
