@@ -10,9 +10,12 @@ to that folder, and ``CHANGE-ME`` passwords to fresh random ones.
   connect ... Timeout!") once ``connect/timeout_ms`` is over, and ``rdlmpc agent`` exits non-zero;
 * access control (``access_control``, default deny): a subscribe-only user's puts and an agent's
   puts on another link's keys are dropped by the router (the publisher gets no error);
-* TLS with client certificates (``tls/`` endpoints, ``enable_mtls``): a node with a certificate
-  signed by the run's CA connects, one without a certificate, or with one from another CA, is
-  refused (needs ``openssl``);
+* ``rdlmpc deploy --tls`` (launch/deploy.py): every file 0600, one folder per ``--host``, each
+  certificate signed by the deployment's CA, no key but each file's own;
+* TLS with client certificates (``tls/`` endpoints, ``enable_mtls``): with deploy's files and
+  ``rdlmpc router --listen tls/...``, a node with its own file connects, the same credentials
+  without a certificate, or with one from another CA, are refused; the file-path examples
+  ``docs/deploy/tls-*.json5`` work with the same certificates as PEM files;
 * many machines: the three agents each run in their own network namespace (veth to a bridge the
   test creates) and reach the plant only through the router on the bridge address; the run,
   with credentials and access control on, equals the in-process reference (needs root and
@@ -41,7 +44,7 @@ from rdlmpc.launch.deploy import write_deployment
 from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.system import ConfigError
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.zenohcfg import client_config, free_port
+from rdlmpc.protocol.zenohcfg import client_config, free_port, router_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402
@@ -293,6 +296,28 @@ def test_tls_router_from_deploy_admits_only_its_own_certificates(tmp_path: Path,
     refused(endpoint, no_cert)
     refused(endpoint, stranger)
     refused(endpoint.replace("tls/", "tcp/"), d / "agent-0.json5")
+
+    # docs/deploy/tls-*.json5, the file-path form (a CA of your own), with these certificates as PEM files.
+    pw = install_configs(tmp_path)
+    router_tls = node_file(d / "router.json5")["transport"]["link"]["tls"]
+    pems = {"ca.pem": ours["root_ca_certificate_base64"], "node.pem": ours["connect_certificate_base64"],
+            "node.key": ours["connect_private_key_base64"], "router.pem": router_tls["listen_certificate_base64"],
+            "router.key": router_tls["listen_private_key_base64"]}
+    (tmp_path / "tls").mkdir()
+    for name, b64 in pems.items():
+        (tmp_path / "tls" / name).write_bytes(base64.b64decode(b64))
+    node = tmp_path / "tls-node.json5"
+    assert '"CHANGE-ME"' in node.read_text()
+    node.write_text(node.read_text().replace('"CHANGE-ME"', json.dumps(pw["agent-0"])))
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    inbox = Inbox()
+    with zenoh.open(router_config([endpoint], zenoh_config_file=tmp_path / "tls-router.json5")) as router:
+        router.declare_subscriber(key, inbox)
+        with session(endpoint, node) as s:
+            pub = s.declare_publisher(key)
+            wait_until(lambda: pub.matching_status.matching, 5, "the router's subscription")
+            pub.put("over tls, file paths")
+            inbox.wait_for("over tls, file paths")
 
 
 # ---------------------------------------------------------------------------
