@@ -30,6 +30,7 @@ from .views import command as views_command
 
 def run_command(args: argparse.Namespace) -> int:
     """``rdlmpc run``: the launcher, then the recording's summary and its control verdict."""
+    from .outages import outage_lines
     from .outcome import control_exit
     from .replay import format_summary, summarise
     from .run import launch
@@ -55,6 +56,8 @@ def run_command(args: argparse.Namespace) -> int:
     if summary is not None:
         print(format_summary(summary))
     print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
+    for line in outage_lines(res.outages, cfg.run.Ts):  # last, so a run that went through an outage ends saying so
+        print(line)
     if not res.completed:
         print(f"rdlmpc: run did not complete: {res.reason}", file=sys.stderr)
         return 1

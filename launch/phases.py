@@ -24,6 +24,7 @@ from ..protocol.security import LAUNCHER
 from ..protocol.signals import shutdown_signals
 from ..protocol.transport import PeerChange, PeerMonitor
 from ..protocol.zenohcfg import LivelinessWatcher
+from .outages import Outage, PeerMark, mark_line, outages
 from .plan import LIVE, LaunchPlan
 from .progress import Progress
 from .supervisor import Supervisor
@@ -60,6 +61,8 @@ class LaunchResult:
     restarted: list[str] = field(default_factory=list)  #: "agent-1 (pid 123): killed by SIGKILL, restarted (1)"
     #: (seconds since launch, node, "liveliness_lost" | "heartbeat_stale" | "up")
     peer_events: list[tuple[float, str, str]] = field(default_factory=list)
+    peer_marks: list[PeerMark] = field(default_factory=list)  #: the same changes with wall time and tick
+    outages: list[Outage] = field(default_factory=list)  #: the marks paired, at the end (launch/outages.py)
     sent: int = 0  #: RunEvents the launcher published
     peak_rss_mb: dict[str, float] = field(default_factory=dict)  #: per process, sampled once a second
     ready_s: float = float("nan")  #: launch to every node's liveliness token
@@ -180,7 +183,7 @@ class Phases:
         while not self.over():
             if self._ended(stats, T, router_watch):
                 return
-            _peer_changes(changes, self.res, self.publish, self.progress, self.t_start)
+            _peer_changes(changes, self.res, self.publish, self.progress, self.t_start, stats)
             was_ready = was_ready or self.all_seen()
             if not was_ready and time.monotonic() > self.ready_deadline:
                 self.res.reason = (f"nodes not ready after {self.ready_timeout:.0f} s: "
@@ -285,7 +288,7 @@ def supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress
             ph.run_ticks(feed.stats, T, changes, router_watch, bar)
             ph.let_recorder_finish()
             if len(feed.stats) < T:
-                _peer_changes(changes, res, publish, progress, ph.t_start)
+                _peer_changes(changes, res, publish, progress, ph.t_start, feed.stats)
             reports = sup.shutdown()
             if feed.stats:
                 bar.update(len(feed.stats), f"deadline misses {feed.stats[-1].deadline_misses_total}")
@@ -296,6 +299,7 @@ def supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress
             s.undeclare()
         events_pub.undeclare()
     res.wall = time.monotonic() - ph.t_start
+    res.outages = outages(res.peer_marks, feed.stats, cfg.n_agents)
     return verdict(res, feed.stats, T, feed.failures)
 
 
@@ -318,16 +322,18 @@ def collect_exits(sup: Supervisor, res: LaunchResult, publish=lambda event, deta
 
 
 def _peer_changes(changes: "queue.Queue[PeerChange]", res: LaunchResult, publish, progress: bool,
-                  t_start: float) -> None:
+                  t_start: float, stats: list[PlantStats]) -> None:
     while True:
         try:
             ch = changes.get_nowait()
         except queue.Empty:
             return
         event = "up" if ch.up else ch.why
-        res.peer_events.append((time.monotonic() - t_start, ch.node, event))
+        mark = PeerMark(time.monotonic() - t_start, time.time(), ch.node, event, stats[-1].k + 1 if stats else 0)
+        res.peer_events.append((mark.t, ch.node, event))
+        res.peer_marks.append(mark)
         publish(event, ch.node)
-        say(progress or not ch.up, f"{ch.node}: {event}")
+        say(progress or not ch.up, mark_line(mark))
 
 
 def _sample_rss(sup: Supervisor, peak: dict[str, float]) -> None:
