@@ -12,7 +12,8 @@ What it writes (every file 0600; passwords fresh, from :class:`~rdlmpc.protocol.
   ``deploy``), the router's certificate (its ``subjectAltName`` lists ``--address``, plus ``127.0.0.1`` and
   ``localhost``) and one client certificate per node (common name = the node's user). Certificates and keys are
   inlined (base64, Zenoh's ``*_base64`` keys of ``transport/link/tls``) into the 0600 JSON5 files that use them, so
-  each node's file is the one file its machine needs; ``ca.pem`` is written for inspection (public).
+  each node's file is the one file its machine needs; ``ca.pem`` is written for inspection (public). The router's
+  access-control subjects then also name each node's certificate (:func:`bind_certificates`).
 
 Certificates are made with the ``cryptography`` package (ECDSA P-256, SHA-256); no openssl, no crypto of our own.
 """
@@ -145,6 +146,13 @@ def node_tls(ca: bytes, node: Issued) -> dict[str, Any]:
             "connect_private_key_base64": _b64(node.key), "enable_mtls": True}
 
 
+def bind_certificates(acl: dict[str, Any]) -> dict[str, Any]:
+    """``acl`` with each subject matched by its user *and* the common name of its client certificate (Zenoh
+    matches a subject when every property it lists matches): a node's rights need both its password and its
+    certificate, so one node's certificate with another's password gets nobody's rights."""
+    return {**acl, "subjects": [{**s, "cert_common_names": list(s["usernames"])} for s in acl["subjects"]]}
+
+
 def parse_hosts(specs: list[str] | None, nodes: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
     """``--host NAME=NODE,NODE,...`` (a node by name, or a link number for its agent) -> host -> its nodes.
 
@@ -189,6 +197,7 @@ def write_deployment(directory: Path, n_agents: int, central: bool, *, tls: bool
     names = tuple(dict.fromkeys((*addresses, *LOOPBACK_NAMES)))
     if authority is not None:
         router["transport"]["link"] = {"tls": router_tls(authority.pem, authority.issue("router", names))}
+        router["access_control"] = bind_certificates(router["access_control"])
         ca = directory / "ca.pem"
         ca.write_bytes(authority.pem)
         written.append(ca)

@@ -237,6 +237,9 @@ def test_deploy_writes_private_files_certificates_of_its_ca_and_one_folder_per_h
                        "main": ["agent-1.json5", "launcher.json5", "monitor.json5", "recorder.json5"]}
     assert sorted(f.name for f in d.iterdir() if f.is_file()) == ["ca.pem", "router.json5", "users.txt"]
     users = dict(line.split(":", 1) for line in (d / "users.txt").read_text().split())
+    subjects = node_file(d / "router.json5")["access_control"]["subjects"]
+    assert sorted(s["id"] for s in subjects) == sorted(users)
+    assert all(s["cert_common_names"] == s["usernames"] == [s["id"]] for s in subjects)
     ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
     router = node_file(d / "router.json5")["transport"]["link"]["tls"]
     assert router["enable_mtls"] is True
@@ -267,8 +270,9 @@ def test_deploy_writes_private_files_certificates_of_its_ca_and_one_folder_per_h
 @pytest.mark.timeout(120)
 def test_tls_router_from_deploy_admits_only_its_own_certificates(tmp_path: Path, procs: Procs) -> None:
     """``rdlmpc deploy --tls`` + ``rdlmpc router --listen tls/...``: a node with its file connects and its puts
-    reach a subscriber through the access-control list; the same credentials without a certificate, or with the
-    certificate of another deployment's CA, are refused, and so is plain TCP on the TLS port."""
+    reach a subscriber through the access-control list; with another node's certificate its puts are dropped; the
+    same credentials without a certificate, or with the certificate of another deployment's CA, are refused, and
+    so is plain TCP on the TLS port."""
     d, other = tmp_path / "d", tmp_path / "other"
     write_deployment(d, 3, False, tls=True)
     write_deployment(other, 3, False, tls=True)
@@ -287,12 +291,22 @@ def test_tls_router_from_deploy_admits_only_its_own_certificates(tmp_path: Path,
     procs.wait_line("router", "router listening on", timeout=30)
     key = f"rdlmpc/tls{os.getpid()}/v1/link/0/estimate"
     inbox = Inbox()
-    with session(endpoint, d / "monitor.json5") as monitor, session(endpoint, d / "agent-0.json5") as s:
+    # agent-0's password with agent-1's certificate: both valid, so it connects, but the access-control subjects
+    # need the user and the certificate's common name to agree (bind_certificates): it has nobody's rights.
+    mixed = tmp_path / "mixed.json5"
+    mixed.write_text(json.dumps({"transport": {"auth": agent["auth"],
+                                               "link": node_file(d / "agent-1.json5")["transport"]["link"]}}))
+    with session(endpoint, d / "monitor.json5") as monitor, session(endpoint, d / "agent-0.json5") as s, \
+            session(endpoint, mixed) as forger:
         monitor.declare_subscriber(key, inbox)
+        forger.put(key, "agent-1's certificate, agent-0's password")
         pub = s.declare_publisher(key)
         wait_until(lambda: pub.matching_status.matching, 5, "the monitor's subscription")
         pub.put("over tls")
         inbox.wait_for("over tls")
+        forger.put(key, "agent-1's certificate, agent-0's password")
+        time.sleep(0.5)  # the forged puts were sent around the real one on their own session: every chance
+    assert inbox.payloads() == ["over tls"]
     refused(endpoint, no_cert)
     refused(endpoint, stranger)
     refused(endpoint.replace("tls/", "tcp/"), d / "agent-0.json5")
