@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ..agents.methods import Method
 from ..plant.system import ConfigError
+from .deploy import deploy_command
 from .inputs import (
     RunFailed,
     config_from_args,
@@ -32,6 +33,7 @@ ROUTER_POLL = 0.5
 
 def run_command(args: argparse.Namespace) -> int:
     """``rdlmpc run``: the launcher, then the recording's summary and its control verdict."""
+    from .outages import outage_lines
     from .outcome import control_exit
     from .replay import format_summary, summarise
     from .run import launch
@@ -57,6 +59,8 @@ def run_command(args: argparse.Namespace) -> int:
     if summary is not None:
         print(format_summary(summary))
     print(f"recording: {res.out}  ({res.wall:.1f} s wall)")
+    for line in outage_lines(res.outages, cfg.run.Ts):  # last, so a run that went through an outage ends saying so
+        print(line)
     if not res.completed:
         print(f"rdlmpc: run did not complete: {res.reason}", file=sys.stderr)
         return res.exit_code  # 1, or 128 + the signal that stopped it (130: Ctrl-C)
@@ -167,20 +171,6 @@ def simulate_command(args: argparse.Namespace) -> int:
     from .outcome import simulate_command as simulate
 
     return simulate(config_from_args(args))
-
-
-def deploy_command(args: argparse.Namespace) -> int:
-    """``rdlmpc deploy``: the router's and each node's config files."""
-    from ..protocol.security import deployment_files
-
-    cfg = config_from_args(args)
-    files = deployment_files(output_dir(args.out, "--out"), cfg.n_agents, cfg.run.method.centralized)
-    for f in files:
-        print(f"wrote {f}")
-    print(f"start the router with: rdlmpc router --host <address> --zenoh-config {Path(args.out) / 'router.json5'}; "
-          f"then: rdlmpc run --connect tcp/<address>:<port> --deploy {args.out} (or give each node its own "
-          "<node>.json5 with --zenoh-config)")
-    return 0
 
 
 def config_command(args: argparse.Namespace) -> int:
