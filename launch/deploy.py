@@ -1,4 +1,5 @@
-"""``rdlmpc deploy``: the files a router of your own and its nodes need, optionally with TLS, optionally one folder per host.
+"""``rdlmpc deploy``: the files a router of your own and its nodes need, optionally with TLS, optionally one
+folder per host.
 
 What it writes (every file 0600; passwords fresh, from :class:`~rdlmpc.protocol.security.RunSecurity`):
 

@@ -201,7 +201,8 @@ def _compare(sub) -> None:
 def _setup(sub) -> None:
     """``router``, ``deploy`` and ``config``: what a run needs before it starts."""
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
-    ro.add_argument("--port", type=int, default=ROUTER_PORT, help=f"TCP port on --host (default {ROUTER_PORT}; 0: a free one)")
+    ro.add_argument("--port", type=int, default=ROUTER_PORT,
+                    help=f"TCP port on --host (default {ROUTER_PORT}; 0: a free one)")
     ro.add_argument("--host", default="127.0.0.1", help="address to listen on (a LAN address for many machines)")
     ro.add_argument("--listen", action="append", metavar="ENDPOINT",
                     help="explicit listen endpoint(s), e.g. tls/10.0.0.1:7447 (overrides --host/--port)")
