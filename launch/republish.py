@@ -47,7 +47,10 @@ def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_confi
                     break
                 pub = pubs.get(channel.topic)
                 if pub is None:
-                    pub = pubs[channel.topic] = session.declare_publisher(channel.topic)
+                    # BLOCK: a replay is not real time, and at --speed 0 it outruns a subscriber's queue,
+                    # which DROP (Zenoh's default) would empty by losing samples
+                    pub = pubs[channel.topic] = session.declare_publisher(
+                        channel.topic, congestion_control=zenoh.CongestionControl.BLOCK)
                     try:  # a put right after declaring can be lost: give subscribers a moment to match
                         wait_matching(pub, match_timeout)
                     except TimeoutError:

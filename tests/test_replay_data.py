@@ -15,6 +15,7 @@ import io
 import json
 import os
 import re
+import shlex
 import socket
 import subprocess
 import sys
@@ -202,7 +203,8 @@ def test_the_recording_says_where_it_comes_from(recording: Path) -> None:
     meta = read_run(str(recording)).metadata["rdlmpc.provenance"]
     assert meta["host"] == socket.gethostname() and meta["cpu_count"] == str(os.cpu_count())
     assert meta["cpu"] and meta["python"] and re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", meta["started_utc"])
-    assert "pytest" in meta["command"]  # the launcher ran in this process: its command line is pytest's
+    # the launcher ran in this process: its command line is this process's (pytest's, or an xdist worker's)
+    assert meta["command"] == shlex.join(sys.argv)
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", meta["git_commit"])
 
 
