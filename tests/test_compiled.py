@@ -54,6 +54,8 @@ def test_list_hand_off_is_the_scipy_hand_off(monkeypatch) -> None:
     import clarabel
 
     cache = ProblemCache()
+    # the QP through Clarabel: a separable Lasso weight would send it to DAQP (agents/denseqp.py)
+    monkeypatch.setattr("rdlmpc.agents.horizon_qp.separable_weights", lambda S, m: None)
     lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]), cache=cache)
     qp = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 0.01 * np.eye(1), np.array([4.0]), 20, cache=cache)
     seen: list[tuple[CompiledProblem, np.ndarray]] = []

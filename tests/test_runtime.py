@@ -370,7 +370,7 @@ def test_sigint_stops_everything_and_keeps_the_recording(tmp_path: Path) -> None
         if p.poll() is None:
             p.kill()
     print(stdout, stderr[-5000:])
-    assert p.returncode == 1
+    assert p.returncode == 128 + signal.SIGINT  # the shell's convention for a run stopped by Ctrl-C
     assert "interrupted" in stderr
     s = summarise(str(out))
     assert not s.truncated  # finished cleanly: summary and index written
