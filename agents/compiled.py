@@ -426,11 +426,19 @@ class ProblemCache:
         if cp_ is None:
             cp_ = self.load(key)
             if cp_ is None:
-                cp_ = build()
-                self.compiled += 1
-                self.store(key, cp_)
+                with self.exclusive(key):
+                    # another process may have compiled it while this one waited: compile once per machine
+                    cp_ = self.load(key)
+                    if cp_ is None:
+                        cp_ = build()
+                        self.compiled += 1
+                        self.store(key, cp_)
             self._mem[key] = cp_
         return cp_
+
+    def exclusive(self, key: str) -> contextlib.AbstractContextManager:  # noqa: ARG002  (persistence hook)
+        """Held while ``key`` is compiled; a persisted cache makes other processes wait for it."""
+        return contextlib.nullcontext()
 
     def load(self, key: str) -> CompiledProblem | None:  # noqa: ARG002  (persistence hook)
         return None

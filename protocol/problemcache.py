@@ -15,9 +15,12 @@ the compiler's source and the cvxpy and Clarabel versions, so an entry cannot go
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from ..agents.build import link_agent
@@ -48,6 +51,7 @@ class DiskProblemCache(ProblemCache):
         self.directory = directory
         self.loaded = 0  #: problems read from disk
         self.errors: list[str] = []  #: what went wrong reading or writing (each also logged)
+        self._unreadable: set[tuple[str, int, int]] = set()  # (key, mtime, size) of files found unreadable
 
     def _path(self, key: str) -> Path | None:
         return None if self.directory is None else self.directory / f"{key}.npz"
@@ -57,15 +61,44 @@ class DiskProblemCache(ProblemCache):
         if path is None or not path.exists():
             return None
         try:
+            seen = path.stat()
+            if (key, seen.st_mtime_ns, seen.st_size) in self._unreadable:
+                return None  # the same file this cache found unreadable: reported once
             problem = CompiledProblem.from_bytes(path.read_bytes())
             if problem.key != key:
                 raise ValueError(f"holds {problem.key!r}")
         except Exception as exc:  # corrupt, truncated, foreign: compile again, never trust it
+            try:
+                seen = path.stat()
+                self._unreadable.add((key, seen.st_mtime_ns, seen.st_size))
+            except OSError:
+                pass
             self.errors.append(f"{path}: {exc}")
             log.warning("compiled problem %s unreadable (%s); compiling it again", path, exc)
             return None
         self.loaded += 1
         return problem
+
+    @contextlib.contextmanager
+    def exclusive(self, key: str) -> Iterator[None]:
+        """An advisory lock on ``<directory>/.<key>.lock`` while ``key`` is compiled: processes that
+        start together (agents of one shape, test workers) wait for one compile instead of each
+        compiling. The kernel releases it if the holder dies; a directory that cannot hold the lock
+        file only loses the sharing."""
+        path = self._path(key)
+        try:
+            if path is None:
+                raise OSError("no disk cache")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path.with_name(f".{key}.lock"), os.O_RDWR | os.O_CREAT, 0o600)
+        except OSError:
+            yield
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # closing releases the lock
 
     def store(self, key: str, problem: CompiledProblem) -> None:
         path = self._path(key)

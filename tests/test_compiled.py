@@ -8,6 +8,7 @@ trusted; the status table is cvxpy's.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -223,3 +224,39 @@ def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path) -> None:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=100)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+
+
+@pytest.mark.timeout(60)
+def test_a_problem_being_compiled_elsewhere_is_waited_for_and_loaded_not_compiled_again(tmp_path) -> None:
+    """Two processes that miss the same key compile it once: the second waits on the key's lock, then
+    loads what the first stored. The test holds the lock as "the first process" and stores the problem
+    only after the cache under test has missed it once, so only the lock can make it load instead of build."""
+    import fcntl
+    import threading
+
+    cfg = preset("paper")
+    source = ProblemCache()
+    precompile(cfg, source)
+    key, problem = next(iter(source._mem.items()))
+    cache = DiskProblemCache(tmp_path)
+    missed = threading.Event()
+    load = cache.load
+
+    def load_and_tell(k: str):
+        got = load(k)
+        missed.set()
+        return got
+
+    cache.load = load_and_tell  # type: ignore[method-assign]
+    builds: list[int] = []
+    fd = os.open(tmp_path / f".{key}.lock", os.O_RDWR | os.O_CREAT, 0o600)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # "another process" is compiling key
+    result: list = []
+    t = threading.Thread(target=lambda: result.append(cache.get(key, lambda: builds.append(1) or problem)))
+    t.start()
+    assert missed.wait(30)
+    DiskProblemCache(tmp_path).store(key, problem)  # the other process stores its compile...
+    os.close(fd)  # ...and releases the lock
+    t.join(30)
+    assert not t.is_alive() and builds == [] and cache.compiled == 0 and cache.loaded == 1
+    assert result[0].key == key

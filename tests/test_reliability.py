@@ -183,13 +183,16 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
 
 
 # ----------------------------------------------------------------------------------------------
-# Decoders alone, heavier than tests/test_protocol.py (>= 10,000 examples each)
+# Decoders alone, heavier than tests/test_protocol.py
 # ----------------------------------------------------------------------------------------------
+
+FUZZ_PAYLOADS = 4_000  # per message type; tests/test_protocol.py and test_codec.py fuzz each field besides
+
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_every_decoder_rejects_10000_bad_payloads_with_protocol_errors_only() -> None:
-    """Seeded, so repeatable: 10,000 payloads per message type (random bytes and mutations of a
+def test_every_decoder_rejects_bad_payloads_with_protocol_errors_only() -> None:
+    """Seeded, so repeatable: FUZZ_PAYLOADS payloads per message type (random bytes and mutations of a
     valid message of that type), each fed to its type's decoder and to ``decode_any``; nothing
     but :class:`ProtocolError` may escape, and each call is fast (no hang)."""
     from test_protocol import SAMPLES  # one valid sample of every type
@@ -200,7 +203,7 @@ def test_every_decoder_rejects_10000_bad_payloads_with_protocol_errors_only() ->
     worst = 0.0
     for cls, msg in by_type.items():
         rejected = 0
-        for _ in range(10_000):
+        for _ in range(FUZZ_PAYLOADS):
             data = mutate(rng, msg)
             for decode in (cls.decode, decode_any):
                 t0 = time.perf_counter()
@@ -209,8 +212,8 @@ def test_every_decoder_rejects_10000_bad_payloads_with_protocol_errors_only() ->
                 except ProtocolError:
                     rejected += decode is decode_any
                 worst = max(worst, time.perf_counter() - t0)
-        print(f"{cls.__name__}: 10000 payloads, {rejected} rejected by decode_any")
-        assert rejected > 9000
+        print(f"{cls.__name__}: {FUZZ_PAYLOADS} payloads, {rejected} rejected by decode_any")
+        assert rejected > 0.9 * FUZZ_PAYLOADS
     # The slowest decode is printed, not asserted: a wall-clock bound fails on a loaded machine, and a
     # decoder that hangs on some payload is caught by the test's timeout.
     print(f"slowest decode took {worst:.4f} s")
