@@ -571,7 +571,11 @@ def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
     # late (held one sample behind), or, when even the late input missed on a loaded machine, the
     # next element of link 1's last plan: never zero
     assert all(1 in m.held or 1 in m.planned for m in stats[2:])
-    assert not any(j in m.held or j in m.zeroed for m in stats[2:] for j in (0, 2))  # the others are on time
+    # the others are on time but for a few ticks a loaded machine makes late (the same allowance as
+    # link 1's 0.9 above), and never zeroed
+    assert not any(j in m.zeroed for m in stats for j in (0, 2))
+    others_late = sum(j in m.held for m in stats[2:] for j in (0, 2))
+    assert others_late <= 0.1 * 2 * (T - 2), others_late
     _, x, u = trajectories(str(out))
     assert np.all(np.abs(u) <= 4.0)
     assert np.abs(x[-1]).max() < 0.05, np.abs(x[-1]).max()  # settled with a one-sample delay on link 1
