@@ -131,6 +131,11 @@ def setup_logging(node: str, level: int = logging.INFO, *, hosted: bool = False)
         h.addFilter(name)
 
 
+#: How long a node keeps retrying to reach its router [s]: longer than an interactive client's
+#: (zenohcfg.DEFAULT_CONNECT_TIMEOUT), because nodes start together, and on a loaded machine a
+#: handshake can outlast that; a node that gives up is restarted and must resynchronise.
+NODE_CONNECT_TIMEOUT = 20.0
+
 class PeerChange:
     """Put on a node's inbox when a watched peer goes down or comes back (wakes the main loop)."""
 
@@ -309,7 +314,7 @@ class NodeTransport:
         self.hosted = hosted
         # given by the launcher, per node and per run (launch.security)
         creds = credentials_from_env(node=node if hosted else None)
-        self._conf = client_config(connect, zenoh_config_file=zenoh_config,
+        self._conf = client_config(connect, zenoh_config_file=zenoh_config, connect_timeout=NODE_CONNECT_TIMEOUT,
                                    extra=client_extra(*creds) if creds else None)
         #: what the callbacks deliver to the main loop; a SimpleQueue (in C: no Python lock or condition of its
         #: own) costs a fraction of a Queue per put and get (docs/performance.md)
