@@ -40,6 +40,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -203,10 +204,19 @@ def hosted_env_names(node: str) -> tuple[str, str]:
 
 #: The credentials files this process has read (and removed), by path: each of its nodes takes its own entry.
 _TAKEN: dict[str, dict[str, tuple[str, str]]] = {}
+#: A host's agents open their sessions on threads of their own, together: without it a second thread could
+#: find the file already removed by the first and record it as empty, and its session would then try the
+#: router without credentials until its connect timed out.
+_TAKING = threading.Lock()
 
 
 def _take(path: str) -> dict[str, tuple[str, str]]:
     """The credentials in ``path``, which is removed once read (empty: no such file, or not one of ours)."""
+    with _TAKING:
+        return _take_locked(path)
+
+
+def _take_locked(path: str) -> dict[str, tuple[str, str]]:
     if path not in _TAKEN:
         try:
             with open(path, encoding="utf-8") as f:

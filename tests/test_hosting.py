@@ -92,6 +92,49 @@ def test_a_hosted_agents_handler_forwards_its_own_records_and_the_hosts_not_the_
     assert got == {"agent-0": ["from the host"], "agent-1": ["from agent 1", "from the host"]}
 
 
+@pytest.mark.timeout(30)
+def test_a_hosts_agents_reading_the_credentials_file_together_each_get_their_own(tmp_path: Path,
+                                                                                  monkeypatch) -> None:
+    """The host's agent threads open their sessions together. The first to read the 0600 file removes it;
+    a second one inside the read at that moment must not record the file as empty (its session would then
+    try the router without credentials until the connect timed out, as one CI run showed). The race is
+    injected: the read waits, up to a bound, for the other thread to be inside it too; with the read
+    serialised the other never is, and the wait is only that bound."""
+    import json
+    import threading
+
+    from rdlmpc.protocol import security
+
+    sec = RunSecurity.generate("r1", 2, False, tmp_path / "r.logs")
+    plan = describe(preset("paper").with_agents(2), tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1",
+                    security=sec, agents_per_process=2)
+    (host,) = [p for p in plan.processes if p.name.startswith("agents-")]
+    host.prepare()
+    env = dict(host.env)
+    inside = threading.Barrier(2, timeout=1.0)  # the bound: 1 s, whatever the machine's load
+    real_load = json.load
+
+    def racing_load(f):
+        data = real_load(f)
+        try:
+            inside.wait()
+        except threading.BrokenBarrierError:
+            pass  # the other thread is not in the read at once: the reads are serialised
+        return data
+
+    monkeypatch.setattr(security.json, "load", racing_load)
+    monkeypatch.setattr(security, "_TAKEN", {})
+    got: dict[str, object] = {}
+    threads = [threading.Thread(target=lambda n=n: got.__setitem__(n, credentials_from_env(env, n)))
+               for n in ("agent-0", "agent-1")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert got == {n: sec.credentials(n) for n in ("agent-0", "agent-1")}
+    assert not Path(env[CREDENTIALS_ENV]).exists()
+
+
 @pytest.mark.network
 @pytest.mark.timeout(180)
 def test_hosts_of_two_record_every_tick_and_equal_the_reference_bit_for_bit(tmp_path: Path) -> None:
