@@ -46,8 +46,15 @@ def problem_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """Compiled problems go to a directory of this test session, not the user's cache
     (children inherit ``RDLMPC_CACHE``), and the in-process reference loop uses the same directory:
     each problem structure is compiled once per session, by whichever test meets it first
-    (compiling, not solving, is most of a short run's CPU)."""
-    from rdlmpc.agents import reference
+    (compiling, not solving, is most of a short run's CPU).
+
+    A controller or a preflight built in-process without a cache (``cache=None``: a private
+    :class:`~rdlmpc.agents.compiled.ProblemCache`, compiled again by every test) takes this session's
+    cache too. Problems are content-addressed (builder and compiler source, structure, settings,
+    versions: :func:`~rdlmpc.agents.compiled.problem_key`), so a shared one is the one a private cache
+    would compile; the tests of caching itself (tests/test_compiled.py, test_edges.py) pass their own."""
+    from rdlmpc.agents import parametric, reference
+    from rdlmpc.launch import admission
     from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache
 
     if os.environ.get("PYTEST_XDIST_WORKER"):  # one directory for every worker of this run (writes are atomic)
@@ -57,9 +64,13 @@ def problem_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         path = tmp_path_factory.mktemp("problems")
     old = os.environ.get(CACHE_ENV)
     os.environ[CACHE_ENV] = str(path)
-    shared, reference.SHARED_PROBLEMS = reference.SHARED_PROBLEMS, DiskProblemCache(path)
+    disk = DiskProblemCache(path)
+    shared, reference.SHARED_PROBLEMS = reference.SHARED_PROBLEMS, disk
+    private = parametric.ProblemCache, admission.ProblemCache  # the class each calls for a private cache
+    parametric.ProblemCache = admission.ProblemCache = lambda: disk
     yield path
     reference.SHARED_PROBLEMS = shared
+    parametric.ProblemCache, admission.ProblemCache = private
     if old is None:
         os.environ.pop(CACHE_ENV, None)
     else:
