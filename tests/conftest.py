@@ -41,6 +41,33 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):
             rep.sections.append((f"child {name} log ({rep.when}, last lines)", text))
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """The test files go to the two xdist workers in :func:`pytest_collection_modifyitems`'s order, not
+    reordered by xdist by their number of tests (its default puts the files of few long tests, the
+    network ones, last, where one of them can keep a worker busy after the other has finished)."""
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist >= 3.7
+        config.option.loadscopereorder = False
+
+
+def _weight(item: pytest.Item) -> int:
+    """0 for a test that starts processes, 1 for a slow closed loop, 2 for the rest."""
+    return 0 if item.get_closest_marker("network") else 1 if item.get_closest_marker("slow") else 2
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under xdist (one file per worker at a time), the files with network tests first, then those with
+    slow ones, each group by number of tests, the many small files last: the longest files are
+    started early and the short ones fill the end, so both workers finish at about the same time.
+    The tests of a file keep their order (a stable sort by their file's key)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    by_file: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        by_file.setdefault(item.nodeid.split("::", 1)[0], []).append(item)
+    key = {f: (min(_weight(i) for i in its), -len(its)) for f, its in by_file.items()}
+    items.sort(key=lambda item: key[item.nodeid.split("::", 1)[0]])
+
+
 @pytest.fixture(scope="session", autouse=True)
 def problem_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """Compiled problems go to a directory of this test session, not the user's cache
