@@ -27,7 +27,7 @@ from ..agents.methods import METHODS, Method
 from ..plant.system import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.mcapcheck import INTACT
-from ..protocol.mcapread import read_run
+from ..protocol.mcapread import RunLog, read_run
 from ..protocol.messages import Control
 from . import figstyle as fs
 from .figstyle import LABELS
@@ -80,10 +80,19 @@ def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
 
 
 def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMetrics:
+    """The figures of the recording at ``path`` (:func:`metrics_of` its one read)."""
     try:
         log = read_run(path)  # once: the summary, the trajectory and the step times from the same records
-        s = summary_of(log)
     except (OSError, ValueError):
+        return failed_metrics(path, method, seed)
+    return metrics_of(log, path, method, seed, completed)
+
+
+def metrics_of(log: RunLog, path: str, method: str, seed: int, completed: bool = True) -> RunMetrics:
+    """The figures of a recording already read (``path``: where it came from, for the tables)."""
+    try:
+        s = summary_of(log)
+    except ValueError:
         return failed_metrics(path, method, seed)
     if s.ticks == 0:
         return failed_metrics(path, method, seed)

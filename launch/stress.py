@@ -356,8 +356,8 @@ def _refusal(exc) -> str:
 def _runtime_outcome(c: RunConfig, method: str, variation: str, spread: float, seed: int, out: Path,
                      confidence: float) -> Outcome:
     """The same verdicts from a real multi-process run, read back through the replay code."""
-    from .compare import Interrupted, metrics
-    from .recording import trajectories
+    from ..protocol.mcapread import read_run
+    from .compare import Interrupted
     from .run import launch
 
     path = out / "runs" / f"{method}-{variation.replace('/', '')}-x{spread:g}-seed{seed}.mcap"
@@ -365,20 +365,36 @@ def _runtime_outcome(c: RunConfig, method: str, variation: str, spread: float, s
     res = launch(c, path, progress=False, overwrite=True)
     if res.interrupted:
         raise Interrupted(0, 0)
-    m = metrics(str(path), method, seed, res.completed)
+    try:
+        log = read_run(path)
+    except (OSError, ValueError) as exc:
+        return Outcome(method=method, variation=variation, spread=spread, seed=seed, error=f"run: {exc}")
+    o = recorded_outcome(log, str(path), method, variation, spread, seed, confidence, res.completed)
+    return o if o.error == "" else dataclasses.replace(o, error=f"run: {res.reason}")
+
+
+def recorded_outcome(log, path: str, method: str, variation: str, spread: float, seed: int, confidence: float,
+                     completed: bool = True) -> Outcome:
+    """The :class:`Outcome` of a recorded run (a :class:`~rdlmpc.protocol.mcapread.RunLog` read once), from
+    replay's counts: what the ``--runtime`` study judges, by the rules :func:`outcome_of` applies in process."""
+    from .compare import metrics_of
+    from .recording import states_and_inputs
+
+    m = metrics_of(log, path, method, seed, completed)
     if not m.completed:
-        return Outcome(method=method, variation=variation, spread=spread, seed=seed, error=f"run: {res.reason}")
-    _, x, u = trajectories(str(path))
+        return Outcome(method=method, variation=variation, spread=spread, seed=seed, error="not completed")
+    cfg, x, u = states_and_inputs(log)
     n = np.linalg.norm(x, axis=1)
     scale = n[0] if n[0] > 0 else 1.0
     window = max(1, int(round(REGULATION_WINDOW * (len(n) - 1))))
     finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u)))
     certified = base_method(method).certified
-    claims = m.inputs_checked if base_method(method) is Method.RD_LMPC else (m.certificates if certified else 0)
+    # as in outcome_of: RD-LMPC claims each applied input; its paper variant and C-MPC each LMI solution
+    claims = m.inputs_applied if method == Method.RD_LMPC else (m.certificates if certified else 0)
     ok = m.inputs_certified if method == Method.RD_LMPC else m.certificates_ok - m.fallbacks
     return Outcome(method=method, variation=variation, spread=spread, seed=seed, cost=m.cost,
                    peak=float(n.max() / scale), final=float(n[-window:].mean() / scale), finite=finite,
-                   input_excess=float(np.max(np.abs(u) / c.system_spec.u_max_vector()) - 1.0),
+                   input_excess=float(np.max(np.abs(u) / cfg.system_spec.u_max_vector()) - 1.0),
                    claims=claims, uncertified=max(claims - ok, 0) if certified else 0,
                    confidence=confidence if confidence > 0 else 0.0, inside=m.inside, inside_total=m.inside_total,
                    bound_held=m.bound_held)

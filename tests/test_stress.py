@@ -297,3 +297,23 @@ def test_a_level_where_no_controller_can_exist_is_refused_before_the_run(tmp_pat
     o = run_one(preset("paper"), "d-mpc", 5.0, Variation.parse("switching:1"), 0, tmp_path)
     assert o.refused.startswith("agent 'link0' at vertex 0 is not stabilisable")
     assert failures_of(o) == (f"refused: {o.refused}",) and np.isnan(o.cost)
+
+
+@pytest.mark.timeout(60)
+def test_the_runtime_study_judges_a_recording_by_replays_counts() -> None:
+    """``--runtime``'s verdicts come from the recording read once (:func:`recorded_outcome`), here the
+    committed paper recording (tests/data, RD-LMPC, lockstep, 20 ticks x 3 agents, every input certified):
+    each applied input is a claim, none uncertified, and the cost is replay's own figure (the same sum)."""
+    from rdlmpc.launch.replay import summarise
+    from rdlmpc.launch.stress import recorded_outcome
+    from rdlmpc.protocol.mcapread import read_run
+
+    path = str(Path(__file__).parent / "data" / "v2-paper.mcap")
+    s = summarise(path)
+    o = recorded_outcome(read_run(path), path, "rd-lmpc", "random/20", 1.0, 0, 0.0)
+    assert o.error == "" and o.finite
+    assert (o.claims, o.uncertified) == (s.inputs_applied, 0) == (60, 0)
+    assert o.cost == s.cost
+    assert 0 < o.final < o.peak and o.input_excess <= 0.0
+    # a 2 s run is not yet regulated by the study's final-window rule; nothing else fails
+    assert not [f for f in failures_of(o) if not f.startswith("regulation")], failures_of(o)
