@@ -378,12 +378,13 @@ def recorded_outcome(log, path: str, method: str, variation: str, spread: float,
     """The :class:`Outcome` of a recorded run (a :class:`~rdlmpc.protocol.mcapread.RunLog` read once), from
     replay's counts: what the ``--runtime`` study judges, by the rules :func:`outcome_of` applies in process."""
     from .compare import metrics_of
-    from .recording import states_and_inputs
+    from .recording import recording_of
 
     m = metrics_of(log, path, method, seed, completed)
     if not m.completed:
         return Outcome(method=method, variation=variation, spread=spread, seed=seed, error="not completed")
-    cfg, x, u = states_and_inputs(log)
+    rec = recording_of(log)  # x with the state after the last input, as the in-process trajectory has it
+    cfg, x, u = rec.config, rec.x, rec.u
     n = np.linalg.norm(x, axis=1)
     scale = n[0] if n[0] > 0 else 1.0
     window = max(1, int(round(REGULATION_WINDOW * (len(n) - 1))))
@@ -392,12 +393,14 @@ def recorded_outcome(log, path: str, method: str, variation: str, spread: float,
     # as in outcome_of: RD-LMPC claims each applied input; its paper variant and C-MPC each LMI solution
     claims = m.inputs_applied if method == Method.RD_LMPC else (m.certificates if certified else 0)
     ok = m.inputs_certified if method == Method.RD_LMPC else m.certificates_ok - m.fallbacks
+    # containment is judged where the method states a confidence, as outcome_of counts it
+    judged = base_method(method) is Method.RD_LMPC and confidence > 0
+    contained = dict(inside=m.inside, inside_total=m.inside_total, bound_held=m.bound_held) if judged else {}
     return Outcome(method=method, variation=variation, spread=spread, seed=seed, cost=m.cost,
                    peak=float(n.max() / scale), final=float(n[-window:].mean() / scale), finite=finite,
                    input_excess=float(np.max(np.abs(u) / cfg.system_spec.u_max_vector()) - 1.0),
                    claims=claims, uncertified=max(claims - ok, 0) if certified else 0,
-                   confidence=confidence if confidence > 0 else 0.0, inside=m.inside, inside_total=m.inside_total,
-                   bound_held=m.bound_held)
+                   confidence=confidence if confidence > 0 else 0.0, **contained)
 
 
 @dataclass
