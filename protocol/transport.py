@@ -35,6 +35,7 @@ from typing import Any
 
 import zenoh
 
+from ..plant.validate import ConfigError
 from .faults import FaultInjector
 from .keys import (
     EVENTS_TOPIC,
@@ -50,7 +51,7 @@ from .keys import (
 from .messages import MESSAGE_TYPES, Heartbeat, Message, NodeLog, ProtocolError, RunEvent
 from .nodelog import NodeLogHandler, speak_as, speaker
 from .ratelimit import RateLimits
-from .security import client_extra, credentials_from_env
+from .security import CREDENTIALS_ENV, client_extra, credentials_from_env
 from .zenohcfg import LivelinessWatcher, client_config, declare_ready, direct, wait_matching
 
 #: Seconds after which a node whose heartbeat stopped is treated as down (three periods).
@@ -314,6 +315,11 @@ class NodeTransport:
         self.hosted = hosted
         # given by the launcher, per node and per run (launch.security)
         creds = credentials_from_env(node=node if hosted else None)
+        if creds is None and os.environ.get(CREDENTIALS_ENV):
+            # the launcher gave this process credentials, none of them this node's: without them the router
+            # would refuse the handshake, and the node would retry it until its connect timed out
+            raise ConfigError(f"{CREDENTIALS_ENV}: {os.environ[CREDENTIALS_ENV]} holds no credentials for {node} "
+                              "(already read by this process, or not written for it by the launcher)")
         self._conf = client_config(connect, zenoh_config_file=zenoh_config, connect_timeout=NODE_CONNECT_TIMEOUT,
                                    extra=client_extra(*creds) if creds else None)
         #: what the callbacks deliver to the main loop; a SimpleQueue (in C: no Python lock or condition of its

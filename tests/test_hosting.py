@@ -135,6 +135,25 @@ def test_a_hosts_agents_reading_the_credentials_file_together_each_get_their_own
     assert not Path(env[CREDENTIALS_ENV]).exists()
 
 
+@pytest.mark.timeout(30)
+def test_a_node_whose_credentials_are_not_in_the_file_it_was_given_stops_in_one_line(tmp_path: Path,
+                                                                                     monkeypatch) -> None:
+    """Not a 20 s retry of a handshake the router must refuse: the transport is not even built."""
+    from rdlmpc.protocol import security
+    from rdlmpc.protocol.transport import NodeTransport
+
+    sec = RunSecurity.generate("r1", 3, False, tmp_path / "r.logs")
+    plan = describe(preset("paper"), tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1", security=sec,
+                    agents_per_process=2)
+    host = next(p for p in plan.processes if p.name == "agents-0-1")
+    host.prepare()
+    monkeypatch.setattr(security, "_TAKEN", {})
+    monkeypatch.setenv(CREDENTIALS_ENV, host.env[CREDENTIALS_ENV])
+    with pytest.raises(ConfigError, match=rf"^{CREDENTIALS_ENV}: .* holds no credentials for agent-2 "):
+        NodeTransport("agent-2", "r1", ["tcp/127.0.0.1:1"], 3, hosted=True)
+    assert NodeTransport("agent-1", "r1", ["tcp/127.0.0.1:1"], 3, hosted=True).session is None  # its own: built
+
+
 @pytest.mark.network
 @pytest.mark.timeout(180)
 def test_hosts_of_two_record_every_tick_and_equal_the_reference_bit_for_bit(tmp_path: Path) -> None:
