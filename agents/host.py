@@ -22,6 +22,8 @@ What is per process, and how the host keeps today's behaviour:
   and any Zenoh thread exists (Linux applies ``nice`` per thread; threads inherit it).
 * **Logs**: each agent thread is marked as its node (:func:`~rdlmpc.protocol.nodelog.speak_as`),
   so its records carry its name on stderr and reach its own ``node/<name>/log`` only.
+* **Messages between co-hosted neighbours** are handed over in process (:mod:`~rdlmpc.protocol.localbus`),
+  and still put on Zenoh once, for the recorder and for neighbours in other processes.
 * **No fork**, and each session is closed by its own thread before the host exits.
 """
 
@@ -33,6 +35,7 @@ from typing import Any
 
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node
+from ..protocol.localbus import LocalBus
 from ..protocol.nodelog import speak_as
 from .node import build_agent, install_solver_guard, serve_agent, yield_cpu_if_asked
 
@@ -60,11 +63,13 @@ def run_host(cfg: RunConfig, links: list[int], run: str, connect: list[str],
         agent.warm_up()
     finished: dict[int, bool] = {}
     failed: list[int] = []
+    bus = LocalBus({agent_node(i) for i in links})  # co-hosted neighbours' messages in process
 
     def body(i: int, zenoh_config: str | None) -> None:
         speak_as(agent_node(i))  # this thread is this agent's for its life
         try:
-            finished[i] = serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop)
+            finished[i] = serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop,
+                                      bus=bus)
         except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole
             log.exception("agent %d failed; stopping the %d agents of this process", i, len(links))
             failed.append(i)

@@ -42,6 +42,7 @@ from ..plant.policy import decides_at
 from ..plant.system import discretise
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
+from ..protocol.localbus import LocalBus
 from ..protocol.messages import (
     Certificate,
     Control,
@@ -300,11 +301,11 @@ def build_agent(cfg: RunConfig, link: int):
 
 
 def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], zenoh_config: str | None = None,
-                *, hosted: bool = False, stop=None) -> bool:
+                *, hosted: bool = False, stop=None, bus: LocalBus | None = None) -> bool:
     """``agent``'s session and main loop, until the plant says the run is finished (True: its ``stopped``
     event sent) or ``stop`` (an Event: the process hosting it is stopping; False, no ``stopped``, as an
     agent process ends on a signal). ``hosted``: one of several agents of this process
-    (:class:`~rdlmpc.protocol.transport.NodeTransport`)."""
+    (:class:`~rdlmpc.protocol.transport.NodeTransport`), ``bus`` theirs (:mod:`~rdlmpc.protocol.localbus`)."""
     system = cfg.system_spec
     node = agent_node(link)
     rejoin = restarts_from_env() > 0
@@ -315,7 +316,7 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
     it_deadline = iteration_deadline(cfg)
     dims = system_dims(system)
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
-                       limits=limits_for(cfg), hosted=hosted) as tr:
+                       limits=limits_for(cfg), hosted=hosted, bus=bus) as tr:
         _count_panics_on(tr)
         # read-only checks in the Zenoh thread
         tr.subscribe(link_key(run, link, "measurement"), Measurement, lambda k: st.window(k, "measurement"), dims=dims)

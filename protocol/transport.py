@@ -48,6 +48,7 @@ from .keys import (
     log_key,
     message_type_for_key,
 )
+from .localbus import LocalBus
 from .messages import MESSAGE_TYPES, Heartbeat, Message, NodeLog, ProtocolError, RunEvent
 from .nodelog import NodeLogHandler, speak_as, speaker
 from .ratelimit import RateLimits
@@ -309,7 +310,7 @@ class NodeTransport:
 
     def __init__(self, node: str, run: str, connect: list[str], n_links: int, *,
                  zenoh_config: str | None = None, heartbeat_period: float = 0.5,
-                 limits: RateLimits | None = None, hosted: bool = False) -> None:
+                 limits: RateLimits | None = None, hosted: bool = False, bus: LocalBus | None = None) -> None:
         self.node, self.run, self.n_links = node, run, n_links
         self.limits = limits
         self.hosted = hosted
@@ -337,6 +338,8 @@ class NodeTransport:
         self.session: zenoh.Session | None = None
         self.tick = 0  #: carried by the heartbeat (the node's current tick)
         self.faults = FaultInjector.from_env()  # None unless a test sets RDLMPC_FAULTS
+        #: the co-hosted agents' bus (protocol/localbus.py); off where faults are injected on the wire path
+        self.bus = bus if self.faults is None else None
         self._monitors: list[PeerMonitor] = []
         #: this node has sent its ``stopped`` event, or received the plant's ``finished``: peers leaving
         #: from then on is the run's shutdown, logged at INFO (not a warning for the recording)
@@ -469,8 +472,12 @@ class NodeTransport:
         return pub
 
     def publish(self, msg: Message) -> None:
-        """Encode and put ``msg`` on its key (:func:`~rdlmpc.protocol.keys.key_for`)."""
-        self.publisher(key_for(msg)).put(msg.encode())
+        """Encode and put ``msg`` on its key (:func:`~rdlmpc.protocol.keys.key_for`), and hand it to the
+        co-hosted subscribers of that key (:mod:`~rdlmpc.protocol.localbus`)."""
+        key = key_for(msg)
+        self.publisher(key).put(msg.encode())
+        if self.bus is not None:
+            self.bus.publish(key, msg)
         with self._lock:
             self.counters[f"sent.{type(msg).__name__}"] += 1
 
@@ -498,6 +505,9 @@ class NodeTransport:
         ``stale_tick``); it runs in the Zenoh thread, so it must only read. Under a flood it is
         also the triage's notion of a wanted tick (:meth:`RateLimits.triage`).
         """
+        if self.bus is not None and self.bus.carries(key_expr):
+            self._subscribe_local(key_expr, window)
+            return
         assert self.session is not None
         classes = cls if isinstance(cls, tuple) else (cls,)
 
@@ -547,6 +557,21 @@ class NodeTransport:
         # the test-only fault injector, when RDLMPC_FAULTS sets one, sits in front of the decoder
         deliver = handle if self.faults is None else self.faults.wrap(self._as_own(handle), self.count)
         self._subs.append(self.session.declare_subscriber(key_expr, direct(self._as_own(on_sample))))
+
+    def _subscribe_local(self, key: str, window: Callable[[int], str | None] | None) -> None:
+        """``key``'s messages from the co-hosted agent that publishes it, handed over in process: no decode
+        and no receipt check (built by this process's own code), the receiver's window as over Zenoh."""
+
+        def local(msg: Message) -> None:
+            reason = window(msg.k) if window is not None else None
+            if reason is not None:
+                self.reject(reason, f"{type(msg).__name__} k={msg.k}: {reason}", key)
+                return
+            self.inbox.put(msg)
+            self.count(f"in_process.{type(msg).__name__}")
+
+        assert self.bus is not None
+        self.bus.subscribe(key, self._as_own(local))
 
     def _as_own(self, fn: Callable[..., None]) -> Callable[..., None]:
         """``fn`` with its thread marked as this node's while it runs, when hosted (Zenoh's threads serve

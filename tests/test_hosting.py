@@ -160,7 +160,8 @@ def test_hosts_of_two_record_every_tick_and_equal_the_reference_bit_for_bit(tmp_
     """N = 4 in two hosts, lockstep, 1 s, the embedded router with its credentials and ACL: every tick
     recorded, nothing missing or lost, each agent's ``stopped`` event with its counters, and the trajectory
     equal to the in-process reference loop's with no tolerance, as the default layout is held to
-    (test_runtime): lockstep is deterministic, so hosts of two equal one process per agent bit for bit."""
+    (test_runtime): lockstep is deterministic, so hosts of two equal one process per agent bit for bit, with
+    co-hosted neighbours' messages handed over in process (protocol/localbus.py)."""
     cfg = preset("paper").with_agents(4).replace(run={"duration": 1.0})
     out = tmp_path / "hosted.mcap"
     res = launch_logged(cfg, out, agents_per_process=2)
@@ -173,6 +174,11 @@ def test_hosts_of_two_record_every_tick_and_equal_the_reference_bit_for_bit(tmp_
     assert all(counters[f"agent-{i}"]["sent.Control"] == 10 for i in range(4)), counters
     assert not any(v for c in counters.values() for k, v in c.items() if k.startswith("rejected")), counters
     assert set(res.peak_rss_mb) >= {"agents-0-1", "agents-2-3"}
+    # co-hosted neighbours' estimates were handed over in process (agent 0's one neighbour is agent 1, agent
+    # 2's are 1, remote, and 3), the remote one's over Zenoh; every one sent also reached the recorder
+    local = {i: counters[f"agent-{i}"].get("in_process.Estimate", 0) for i in range(4)}
+    assert local[0] == counters["agent-1"]["sent.Estimate"] and local[3] == counters["agent-2"]["sent.Estimate"]
+    assert local[1] == counters["agent-0"]["sent.Estimate"] and local[2] == counters["agent-3"]["sent.Estimate"]
     assert_matches_reference(out, tol=0.0)
 
 
@@ -240,8 +246,11 @@ def test_a_host_exits_0_when_all_finish_1_when_one_fails_and_128_plus_the_signal
     stop = _Stop()
     ended: list[int] = []
 
-    def serve(cfg, agent, link, run, connect, zenoh_config, *, hosted, stop):
-        assert hosted
+    buses = set()
+
+    def serve(cfg, agent, link, run, connect, zenoh_config, *, hosted, stop, bus):
+        assert hosted and bus.nodes == {"agent-0", "agent-1", "agent-2"}
+        buses.add(id(bus))  # one bus for the host's agents
         if what == "finished":
             return True
         if what == "one_fails" and link == 1:
@@ -258,3 +267,4 @@ def test_a_host_exits_0_when_all_finish_1_when_one_fails_and_128_plus_the_signal
     rc = host.run_host(preset("paper"), [0, 1, 2], "r", ["tcp/127.0.0.1:1"], [None] * 3, stop)
     assert rc == {"finished": 0, "one_fails": host.HOST_FAILED, "signal": 128 + signal.SIGINT}[what]
     assert sorted(ended) == {"finished": [], "one_fails": [0, 2], "signal": [0, 1, 2]}[what]
+    assert len(buses) == 1
