@@ -507,7 +507,13 @@ class NodeTransport:
         """
         if self.bus is not None and self.bus.carries(key_expr):
             self._subscribe_local(key_expr, window)
-            return
+        else:
+            self._subscribe_wire(key_expr, cls, window, dims)
+
+    def _subscribe_wire(self, key_expr: str, cls: type[Message] | tuple[type[Message], ...],
+                        window: Callable[[int], str | None] | None,
+                        dims: Callable[[Message], Mapping[str, int]] | None) -> None:
+        """``key_expr`` over Zenoh: every sample decoded strictly and checked on receipt (:meth:`subscribe`)."""
         assert self.session is not None
         classes = cls if isinstance(cls, tuple) else (cls,)
 
