@@ -72,6 +72,7 @@ def replay_command(args: argparse.Namespace) -> int:
     what was asked for (figures, export, republishing), and last the recorded run's control verdict and the
     file's own verdict (intact, truncated: exit 7, damaged: exit 8; the largest code wins)."""
     from .delivery import replay_exit
+    from .outages import outage_lines
     from .replay import format_summary, summarise
     from .replay_plot import plot
 
@@ -110,6 +111,9 @@ def replay_command(args: argparse.Namespace) -> int:
 
         n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
         print(f"republished {n} samples")
+    # last, as `rdlmpc run` ends: a run that went through an outage ends saying so
+    for line in outage_lines(summary.outages, summary.config.run.Ts, since="the recording began"):
+        print(line)
     return replay_exit(summary, args.file)
 
 

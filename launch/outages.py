@@ -19,6 +19,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..protocol.nodes import agent_node
+from ..protocol.security import LAUNCHER
+
+#: The launcher's run events that mark a peer's change (:func:`recorded_marks`): down, for either reason, and up.
+PEER_EVENTS = ("liveliness_lost", "heartbeat_stale", "up")
 
 
 @dataclass(frozen=True)
@@ -94,8 +98,18 @@ def outages(marks: list[PeerMark], stats: list[Any], n_links: int) -> list[Outag
     return found
 
 
-def outage_lines(found: list[Outage], Ts: float) -> list[str]:
-    """One line per outage, for the end of the launcher's output (none: no line)."""
+def recorded_marks(events: list[tuple[int, Any]], t0_ns: int) -> list[PeerMark]:
+    """The launcher's peer changes as the recording holds them: each is a ``RunEvent`` of the launcher
+    (:data:`PEER_EVENTS`, the peer's node as its detail, the ticks reported so far as its ``k``), received by
+    the recorder at ``t`` ns of its clock (``events``: ``(t, RunEvent)`` in the file's order). ``t0_ns``: the
+    recording's first message, from which the marks' seconds are counted."""
+    return [PeerMark((t - t0_ns) / 1e9, t / 1e9, ev.detail, ev.event, ev.k) for t, ev in events
+            if ev.node == LAUNCHER and ev.event in PEER_EVENTS and ev.detail]
+
+
+def outage_lines(found: list[Outage], Ts: float, since: str = "launch") -> list[str]:
+    """One line per outage, for the end of the launcher's output or of a replay (none: no line). ``since``:
+    what the marks' seconds count from (the launch; a replay's: the recording's start)."""
     lines = []
     for o in found:
         until = (f"to {clock(o.end.wall)} ({o.end.t:.1f} s)" if o.end is not None else "to the end of the run")
@@ -103,9 +117,9 @@ def outage_lines(found: list[Outage], Ts: float) -> list[str]:
         ticks = f"ticks {first}..{stop - 1} (t = {first * Ts:.1f}..{stop * Ts:.1f} s)" if stop > first else "no tick"
         covered = (f"; link {o.link}: {o.planned} ticks on its last plan, {o.held} held, {o.zeroed} zeroed"
                    if o.link is not None else "")
-        lines.append(f"outage: {o.node} {o.why} from {clock(o.start.wall)} ({o.start.t:.1f} s after launch) {until}: "
+        lines.append(f"outage: {o.node} {o.why} from {clock(o.start.wall)} ({o.start.t:.1f} s after {since}) {until}: "
                      f"{ticks}, {o.misses} deadline misses run-wide{covered}")
     return lines
 
 
-__all__ = ["Outage", "PeerMark", "clock", "mark_line", "outage_lines", "outages"]
+__all__ = ["Outage", "PEER_EVENTS", "PeerMark", "clock", "mark_line", "outage_lines", "outages", "recorded_marks"]

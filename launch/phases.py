@@ -296,8 +296,8 @@ def supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress
     events_pub = session.declare_publisher(events_key(plan.run, LAUNCHER))
     changes: queue.Queue[PeerChange] = queue.Queue()
 
-    def publish(event: str, detail: str) -> None:
-        ev = RunEvent(run=plan.run, k=len(feed.stats), node=LAUNCHER, event=event, detail=detail)
+    def publish(event: str, detail: str, k: int | None = None) -> None:
+        ev = RunEvent(run=plan.run, k=len(feed.stats) if k is None else k, node=LAUNCHER, event=event, detail=detail)
         events_pub.put(ev.encode())
         res.sent += 1
 
@@ -360,7 +360,7 @@ def _peer_changes(changes: "queue.Queue[PeerChange]", res: LaunchResult, publish
         mark = PeerMark(time.monotonic() - t_start, time.time(), ch.node, event, stats[-1].k + 1 if stats else 0)
         res.peer_events.append((mark.t, ch.node, event))
         res.peer_marks.append(mark)
-        publish(event, ch.node)
+        publish(event, ch.node, mark.tick)  # the mark as the recording keeps it (outages.recorded_marks)
         say(progress or not ch.up, mark_line(mark))
 
 

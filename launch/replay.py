@@ -30,10 +30,11 @@ from ..plant.system import AgentModel
 from ..protocol.config import RunConfig
 from ..protocol.mcapcheck import EXIT_CODES, INTACT
 from ..protocol.mcapread import RunLog, read_run
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth
+from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth, RunEvent
 from ..protocol.nodes import run_nodes
 from .containment import containment_lines, tally_containment
 from .delivery import delivery, delivery_line, integrity_lines, lost_in_file
+from .outages import Outage, outages, recorded_marks
 from .recording import config_of
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
@@ -131,6 +132,8 @@ class Summary:
     node_logs: dict[str, int] = field(default_factory=dict)
     node_logs_by_node: dict[str, int] = field(default_factory=dict)
     node_logs_dropped: int = 0
+    #: The peers the launcher saw go down and come back, paired (launch/outages.py), from its recorded events
+    outages: list[Outage] = field(default_factory=list)
 
     @property
     def cost(self) -> float:
@@ -261,6 +264,8 @@ def summary_of(log: RunLog) -> Summary:
     rd_certs: list[Certificate] = []
     t_meas: dict[int, int] = {}
     t_ctrl: dict[int, int] = {}
+    stats: list[PlantStats] = []
+    events: list[tuple[int, RunEvent]] = []
     for key, t_rx, msg in log.messages:
         if isinstance(msg, Measurement):
             t_meas[msg.k] = min(t_meas.get(msg.k, t_rx), t_rx)
@@ -277,7 +282,10 @@ def summary_of(log: RunLog) -> Summary:
             _count_log(s, msg)
         elif isinstance(msg, PlantTruth):
             x_by_k[msg.k] = np.array(msg.x)
+        elif isinstance(msg, RunEvent):
+            events.append((t_rx, msg))
         elif isinstance(msg, PlantStats):
+            stats.append(msg)
             u_by_k[msg.k] = np.array(msg.u_applied)
             s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
             for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
@@ -303,6 +311,8 @@ def summary_of(log: RunLog) -> Summary:
     _check_applied(s, log, system, rd_certs, x_by_k, verts, cfg.rd_lmpc.horizon)
     count_applied(s, log, system, cfg.run.method, verts)
     _state_norms(s, x_by_k, system)
+    t0 = min((t for _, t, _ in log.messages), default=0)
+    s.outages = outages(recorded_marks(events, t0), stats, N)
     return s
 
 

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from rdlmpc.launch.outages import PeerMark, clock, outage_lines, outages
+from rdlmpc.launch.outages import PeerMark, clock, outage_lines, outages, recorded_marks
 from rdlmpc.launch.phases import LaunchResult, _peer_changes
 from rdlmpc.protocol.transport import PeerChange
 
@@ -57,11 +57,36 @@ def test_the_launchers_line_for_a_change_has_its_time_and_tick(capsys: pytest.Ca
     changes.put(PeerChange("agent-2", True, "up"))
     res = LaunchResult(completed=False, run="r", out=Path("o.mcap"))
     published = []
-    _peer_changes(changes, res, lambda e, d: published.append((e, d)), False, 0.0, stats(8, set(), {}, {}))
+    _peer_changes(changes, res, lambda e, d, k: published.append((e, d, k)), False, 0.0, stats(8, set(), {}, {}))
     down, up = res.peer_marks
     assert (down.node, down.event, down.tick, up.event, up.tick) == ("agent-2", "heartbeat_stale", 8, "up", 8)
-    assert published == [("heartbeat_stale", "agent-2"), ("up", "agent-2")]
+    assert published == [("heartbeat_stale", "agent-2", 8), ("up", "agent-2", 8)]  # each with its mark's tick
     assert res.peer_events == [(down.t, "agent-2", "heartbeat_stale"), (up.t, "agent-2", "up")]
     # without progress only the down is said (as before), now with its wall time, time since launch and tick
     assert capsys.readouterr().err.splitlines() == [
         f"agent-2: heartbeat_stale at {clock(down.wall)} ({down.t:.1f} s after launch, tick 8)"]
+
+
+@pytest.mark.timeout(10)
+def test_a_replay_pairs_the_launchers_recorded_changes_into_the_same_outages() -> None:
+    """What the launcher published (its RunEvents: the peer as detail, the mark's tick as k), as the recorder
+    received them: the same marks, with the recorder's clock, counted from the recording's first message;
+    other nodes' events and the launcher's other events are not marks."""
+    from rdlmpc.protocol.messages import RunEvent
+
+    t0 = int(T0 * 1e9)
+
+    def ev(node: str, event: str, detail: str, k: int) -> RunEvent:
+        return RunEvent(run="r", k=k, node=node, event=event, detail=detail)
+
+    events = [(t0 + 2_000_000_000, ev("launcher", "heartbeat_stale", "agent-1", 5)),
+              (t0 + 2_100_000_000, ev("agent-1", "rejoining", "restart 1", 6)),
+              (t0 + 2_500_000_000, ev("launcher", "restarted", "agent-1 restarted (1 of 1)", 7)),
+              (t0 + 3_000_000_000, ev("launcher", "up", "agent-1", 10))]
+    marks = recorded_marks(events, t0)
+    assert marks == [mark(2.0, "agent-1", "heartbeat_stale", 5), mark(3.0, "agent-1", "up", 10)]
+    ticks = stats(15, misses_at={5, 6}, planned={k: (1,) for k in (5, 6, 7, 8, 9)}, held={})
+    (o,) = outages(marks, ticks, n_links=3)
+    assert (o.ticks, o.misses, o.planned) == ((5, 10), 2, 5)
+    assert outage_lines([o], 0.1, since="the recording began")[0].startswith(
+        f"outage: agent-1 heartbeat_stale from {clock(T0 + 2)} (2.0 s after the recording began) to ")

@@ -402,6 +402,12 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
         assert any(m.node == f"agent-{j}" and m.event == "peer_down" and m.detail == "agent-1 heartbeat_stale"
                    for m in evs), j
     assert {m.node for m in evs if m.event == "stopped"} >= {"agent-0", "agent-1", "agent-2", "plant"}
+    # replay names the outage from the file alone, with the ticks the launcher saw it span (launch/outages.py)
+    (o,) = summarise(str(out)).outages
+    (launched,) = res.outages
+    assert (o.node, o.why, o.ticks, o.planned, o.held, o.zeroed) == (
+        "agent-1", "heartbeat_stale", launched.ticks, launched.planned, launched.held, launched.zeroed)
+    assert o.end is not None and o.end.tick == launched.end.tick  # it came back, at the tick the launcher saw
 
 
 # ----------------------------------------------------------------------------------------------
