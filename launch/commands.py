@@ -24,7 +24,7 @@ from .inputs import (
     recording,
     zenoh_config_file,
 )
-from .stress import command as stress_command
+from .stress_report import command as stress_command
 from .views import command as views_command
 
 #: How often ``rdlmpc router`` looks at its stop flag [s] (a signal also wakes it at once).

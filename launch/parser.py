@@ -18,8 +18,8 @@ from importlib import metadata
 from ..protocol.config import METHODS, MODES, PRESETS
 from .deploy import DEFAULT_DAYS as DEPLOY_DAYS
 from .inputs import EXIT_USAGE
-from .stress import COMPARE_METHODS
-from .stress import add_options as add_stress_options
+from .stress_report import add_options as add_stress_options
+from .variants import COMPARE_METHODS
 from .views import add_parser as add_views_parser
 
 #: What ``replay --plot --format`` and ``replay --export`` write.

@@ -264,8 +264,6 @@ def summary_of(log: RunLog) -> Summary:
     rd_certs: list[Certificate] = []
     t_meas: dict[int, int] = {}
     t_ctrl: dict[int, int] = {}
-    stats: list[PlantStats] = []
-    events: list[tuple[int, RunEvent]] = []
     for key, t_rx, msg in log.messages:
         if isinstance(msg, Measurement):
             t_meas[msg.k] = min(t_meas.get(msg.k, t_rx), t_rx)
@@ -282,10 +280,7 @@ def summary_of(log: RunLog) -> Summary:
             _count_log(s, msg)
         elif isinstance(msg, PlantTruth):
             x_by_k[msg.k] = np.array(msg.x)
-        elif isinstance(msg, RunEvent):
-            events.append((t_rx, msg))
         elif isinstance(msg, PlantStats):
-            stats.append(msg)
             u_by_k[msg.k] = np.array(msg.u_applied)
             s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
             for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
@@ -297,11 +292,7 @@ def summary_of(log: RunLog) -> Summary:
     s.ticks = len(u_by_k)
     ticks = sorted(u_by_k)
     _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every)
-    cost = np.zeros(N)
-    for k in ticks:
-        if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
-            cost += system.stage_costs(x_by_k[k], u_by_k[k])
-    s.cost_per_link = cost.tolist()
+    s.cost_per_link = _cost_per_link(system, ticks, x_by_k, u_by_k)
     s.published, s.recorded, s.nodes_reporting = delivery(log, cfg.run.method.centralized)
     s.nodes_expected, s.lost_in_file = run_nodes(cfg), lost_in_file(log)
     s.integrity, s.damage_lines = log.integrity.status, integrity_lines(log)
@@ -311,9 +302,25 @@ def summary_of(log: RunLog) -> Summary:
     _check_applied(s, log, system, rd_certs, x_by_k, verts, cfg.rd_lmpc.horizon)
     count_applied(s, log, system, cfg.run.method, verts)
     _state_norms(s, x_by_k, system)
-    t0 = min((t for _, t, _ in log.messages), default=0)
-    s.outages = outages(recorded_marks(events, t0), stats, N)
+    s.outages = _outages(log, N)
     return s
+
+
+def _outages(log: RunLog, n_links: int) -> list[Outage]:
+    """The launcher's recorded peer changes, timed from the recording's first message, paired into outages."""
+    t0 = min((t for _, t, _ in log.messages), default=0)
+    marks = recorded_marks([(t, ev) for _, t, ev in log.of_type(RunEvent)], t0)
+    return outages(marks, [m for _, _, m in log.of_type(PlantStats)], n_links)
+
+
+def _cost_per_link(system, ticks: list[int], x_by_k: dict[int, np.ndarray],
+                   u_by_k: dict[int, np.ndarray]) -> list[float]:
+    """Each link's cost over the ticks with a true state and an applied input of the system's sizes."""
+    cost = np.zeros(system.n_agents)
+    for k in ticks:
+        if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
+            cost += system.stage_costs(x_by_k[k], u_by_k[k])
+    return cost.tolist()
 
 
 def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1) -> None:

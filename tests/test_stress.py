@@ -22,12 +22,11 @@ from rdlmpc.launch.stress import (
     _certified,
     allowed_outside,
     failures_of,
-    load_study,
-    stress_table,
     stressed_config,
     sweep,
     verdict,
 )
+from rdlmpc.launch.stress_report import load_study, stress_table
 from rdlmpc.launch.variants import RD_LMPC_PAPER
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.stress import widen
