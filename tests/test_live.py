@@ -36,6 +36,10 @@ MESSAGE_DATA = 0x01
 HEADER = struct.Struct("<BIQ")
 #: Messages per topic the client waits for before it hangs up (the run sends 30 of each).
 ENOUGH = 5
+#: The exit codes of a run that completed: 0; 4, an input held (a late agent in real time); 5, then the true
+#: state outside the certified set (on a loaded machine, where nearly every input is late and held).
+#: The control of a real-time run is tests/test_runtime.py's; these tests are about the live view.
+COMPLETED = (0, 4, 5)
 #: Seconds one readiness poll waits on the launcher's exit before trying the port again.
 POLL = 0.1
 WANTED = ("/plant/truth", "/link/0/estimate", "/log")
@@ -159,8 +163,7 @@ def test_live_view_serves_the_run(tmp_path: Path) -> None:
         stdout, stderr = proc.communicate()
     live_log = (tmp_path / "run.logs" / "logs" / "live.log").read_text()
     print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}\n--- live.log\n{live_log[-2000:]}")
-    # 4: completed, an input held (a late agent in real time)
-    assert proc.returncode in (0, 4), "the run did not complete"
+    assert proc.returncode in COMPLETED, "the run did not complete"
 
     # read-only: the server offers nothing but subscribing
     assert info["op"] == "serverInfo" and info.get("capabilities", []) == []
@@ -206,8 +209,7 @@ def test_run_goes_on_when_the_live_view_dies(tmp_path: Path) -> None:
         os.kill(int((tmp_path / "run.logs" / "logs" / "live.pid").read_text()), signal.SIGKILL)
         stdout, stderr = proc.communicate()
     print(f"--- stdout\n{stdout}\n--- stderr\n{stderr[-4000:]}")
-    # 4: completed, an input held (a late agent in real time)
-    assert proc.returncode in (0, 4), "the run did not complete"
+    assert proc.returncode in COMPLETED, "the run did not complete"
     assert "killed by SIGKILL; the run goes on without it" in stderr
 
 
