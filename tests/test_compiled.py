@@ -9,8 +9,10 @@ trusted; the status table is cvxpy's.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -179,10 +181,25 @@ def test_agents_of_one_shape_share_a_problem(tmp_path) -> None:
     assert precompile(cfg, other)[0] == 0 and other.loaded == 6 and not other.errors
 
 
+def paper_problems(problem_cache: Path, to: Path) -> None:
+    """``to`` as :func:`precompile` of the paper preset leaves a directory: its problems' files, found in (or
+    compiled into) this session's cache (conftest.problem_cache) and copied, not compiled again per test.
+    That precompile writes them is test_agents_of_one_shape_share_a_problem's."""
+    class Keys(DiskProblemCache):  # the keys the precompile asked for
+        def get(self, key, build):
+            seen.add(key)
+            return super().get(key, build)
+
+    seen: set[str] = set()
+    precompile(preset("paper"), Keys(problem_cache))
+    for key in seen:
+        shutil.copyfile(problem_cache / f"{key}.npz", to / f"{key}.npz")
+
+
 @pytest.mark.timeout(120)
-def test_corrupt_cache_file_is_compiled_again(tmp_path) -> None:
+def test_corrupt_cache_file_is_compiled_again(tmp_path, problem_cache) -> None:
     cfg = preset("paper")
-    precompile(cfg, DiskProblemCache(tmp_path))
+    paper_problems(problem_cache, tmp_path)
     victim = sorted(tmp_path.glob("lmi-*.npz"))[0]
     victim.write_bytes(victim.read_bytes()[:100])  # truncated, as by a crash mid-write elsewhere
     cache = DiskProblemCache(tmp_path)
@@ -195,10 +212,10 @@ def test_corrupt_cache_file_is_compiled_again(tmp_path) -> None:
 
 
 @pytest.mark.timeout(120)
-def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path) -> None:
+def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path, problem_cache) -> None:
     """In a fresh interpreter: build and step an RD-LMPC agent from the disk cache; cvxpy must
     not be in sys.modules afterwards (it costs ~0.7 s and ~70 MB per agent process)."""
-    precompile(preset("paper"), DiskProblemCache(tmp_path))
+    paper_problems(problem_cache, tmp_path)
     code = (
         "import sys, numpy as np\n"
         "from rdlmpc.protocol.problemcache import DiskProblemCache\n"
