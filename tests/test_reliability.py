@@ -315,7 +315,9 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
     log = read_run(str(out))
     stats = sorted((m for _, _, m in log.of_type(PlantStats)), key=lambda m: m.k)
     assert len(stats) == T
-    out_ticks = [m.k for m in stats if 1 in m.planned or 1 in m.held or 1 in m.zeroed]
+    # the outage: ticks after the last one the killer saw done (before it, a loaded machine can make the live
+    # agent 1 miss the 0.2 s input deadline now and then, which is no outage)
+    out_ticks = [m.k for m in stats if m.k > kill["k"] and (1 in m.planned or 1 in m.held or 1 in m.zeroed)]
     first, last = out_ticks[0], out_ticks[-1]
     assert out_ticks == list(range(first, last + 1)), "one outage, no gap"
     # The plant's fallback (plant/policy.py): the dead agent's last plan, element by element, then
