@@ -227,12 +227,14 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> tuple[float, float]:
     return float(np.median(steps)), float(np.median(filters))
 
 
-def admit(cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None = None) -> Admission:
+def admit(cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None = None,
+          agents: int | None = None) -> Admission:
     """Measure (:func:`_probe`) and estimate a real-time run of ``cfg``; when it does not fit, the smallest
-    ``run.decide_every`` the config allows that would (:attr:`Admission.fits_every`)."""
+    ``run.decide_every`` the config allows that would (:attr:`Admission.fits_every`). ``agents``: the controllers
+    this machine runs (default all: one machine; a host of ``rdlmpc run --hosts``, its own)."""
     maths, filter_s = _probe(cfg, cache)
     limit = 1 if cfg.schedule_problem(2) else cfg.plan_rows + 1
-    return estimate(cfg.n_agents, maths, cfg.run.Ts, cores or cores_available(),
+    return estimate(cfg.n_agents if agents is None else agents, maths, cfg.run.Ts, cores or cores_available(),
                     central=cfg.run.method not in DISTRIBUTED, plans_per_tick=cfg.plans_per_tick,
                     decide_every=cfg.run.decide_every, filter_per_agent_s=filter_s, max_every=limit)
 

@@ -25,7 +25,7 @@ import sys
 from ..plant.system import ConfigError
 from .closedpipe import quiet_exit, stdout_closed
 from .commands import COMMANDS
-from .inputs import EXIT_FAILED, EXIT_USAGE, RunFailed, one_line
+from .inputs import EXIT_FAILED, EXIT_HOSTS_MISSING, EXIT_USAGE, HostsMissing, RunFailed, one_line
 from .node_cmd import node_command
 from .parser import parser
 
@@ -54,6 +54,8 @@ def _main(argv: list[str] | None) -> int:
         return dispatch(args)
     except ConfigError as exc:
         return _error(exc, EXIT_USAGE)
+    except HostsMissing as exc:  # before RunFailed, which it is: nothing started, a code of its own
+        return _error(exc, EXIT_HOSTS_MISSING)
     except RunFailed as exc:
         return _error(exc, EXIT_FAILED)
     except FileNotFoundError as exc:

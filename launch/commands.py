@@ -41,6 +41,7 @@ def run_command(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     zenoh_config_file(args.zenoh_config)
     endpoints([args.connect] if args.connect else None, "--connect")
+    hosts = _hosts(args, cfg)
     live = None
     if args.live is not None:
         live_port_free(args.live_host, args.live)
@@ -50,7 +51,8 @@ def run_command(args: argparse.Namespace) -> int:
         res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
                      progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite,
                      deploy=Path(args.deploy) if args.deploy else None, strict_realtime=args.strict_realtime,
-                     live=live, agents_per_process=args.agents_per_process)
+                     live=live, agents_per_process=args.agents_per_process, hosts=hosts,
+                     hosts_timeout=args.hosts_timeout)
     except RuntimeError as exc:  # the embedded router could not listen (EmbeddedRouter, after its attempts)
         if "could not open a Zenoh router" not in str(exc):
             raise
@@ -65,6 +67,23 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"rdlmpc: run did not complete: {res.reason}", file=sys.stderr)
         return res.exit_code  # 1, or 128 + the signal that stopped it (130: Ctrl-C)
     return control_exit(summary.verdict if summary else None, cfg.run.on_control_failure)
+
+
+def _hosts(args: argparse.Namespace, cfg):
+    """``--hosts FILE`` and ``--host NAME=LINKS``: the hosts of the run, checked against ``cfg`` (None: none)."""
+    from .placement import check_placement, parse_host_options, read_hosts_file
+
+    if not args.hosts and not args.host:
+        return None
+    if args.hosts_timeout <= 0:
+        raise ConfigError(f"--hosts-timeout: expected seconds > 0, got {args.hosts_timeout:g}")
+    hosts = read_hosts_file(Path(args.hosts)) if args.hosts else {}
+    for name, spec in parse_host_options(args.host or []).items():
+        if name in hosts:
+            raise ConfigError(f"--host {name}: already in {args.hosts}")
+        hosts[name] = spec
+    check_placement(cfg, hosts)
+    return hosts
 
 
 def replay_command(args: argparse.Namespace) -> int:
@@ -243,4 +262,10 @@ def router_command(args: argparse.Namespace) -> int:
 #: Each user command's handler, by its name; any other command is a node (:mod:`~rdlmpc.launch.node_cmd`).
 COMMANDS = {"run": run_command, "compare": compare_command, "simulate": simulate_command, "replay": replay_command,
             "config": config_command, "deploy": deploy_command, "router": router_command,
-            "views": lambda args: views_command(args, recording)}
+            "views": lambda args: views_command(args, recording), "host": lambda args: _host_daemon(args)}
+
+
+def _host_daemon(args: argparse.Namespace) -> int:
+    from .hostd import host_command
+
+    return host_command(args)

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from ..plant.system import ConfigError
+from ..protocol.hosting import host_user
 from ..protocol.nodes import agent_node
 from ..protocol.security import RunSecurity, access_control
 
@@ -186,15 +187,17 @@ def write_deployment(directory: Path, n_agents: int, central: bool, *, tls: bool
                      hosts: list[str] | None = None) -> list[Path]:
     """Write the router's files and each node's (see the module's docstring); the paths written."""
     directory = Path(directory).resolve()
-    sec = RunSecurity.generate("*", n_agents, central, directory)
-    nodes = tuple(sec.passwords)  # plant, recorder, controllers, launcher, monitor
-    where = parse_hosts(hosts, nodes)
+    nodes = RunSecurity.generate("*", n_agents, central, directory).passwords  # plant, recorder, ..., monitor
+    where = parse_hosts(hosts, tuple(nodes))
+    daemons = tuple(h for h in where if h != MAIN_HOST)  # each named host's `rdlmpc host` has a user of its own
+    sec = RunSecurity.generate("*", n_agents, central, directory, hosts=daemons)
     folder = {n: directory / "hosts" / h for h, ns in where.items() for n in ns} if where else {}
+    folder.update({host_user(h): directory / "hosts" / h for h in daemons})
     authority = Authority(days) if tls else None
     users = directory / "users.txt"
     written = [_private(users, "".join(f"{u}:{p}\n" for u, p in sec.passwords.items()))]
     router: dict[str, Any] = {"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
-                              "access_control": access_control("*", n_agents, central)}
+                              "access_control": access_control("*", n_agents, central, daemons)}
     names = tuple(dict.fromkeys((*addresses, *LOOPBACK_NAMES)))
     if authority is not None:
         router["transport"]["link"] = {"tls": router_tls(authority.pem, authority.issue("router", names))}

@@ -28,6 +28,14 @@ class RunFailed(RuntimeError):
     """The input was right but the run (or the router) failed: exit code :data:`EXIT_FAILED`."""
 
 
+#: The exit code of ``rdlmpc run --hosts`` when a host did not show up within ``--hosts-timeout`` (nothing started).
+EXIT_HOSTS_MISSING = 3
+
+
+class HostsMissing(RunFailed):
+    """Hosts of a run that did not show up in time (:data:`EXIT_HOSTS_MISSING`); the message names them."""
+
+
 def one_line(text: str) -> str:
     """An error message as one line, without the Rust source locations Zenoh appends (`` at /...rs:12.``)."""
     m = re.search(r'msg: "(.*?)(?<!\\)"', text)  # zenoh's Json5Err(Message { msg: "..." }) wrapper

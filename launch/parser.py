@@ -37,6 +37,8 @@ NODE_COMMANDS = {"agent": "one link's agent", "agents": "several links' agents i
                  "live": "the live view (Foxglove WebSocket)"}
 #: ``rdlmpc router``'s default port, Zenoh's own.
 ROUTER_PORT = 7447
+#: How long ``rdlmpc run --hosts`` waits for the hosts by default [s].
+HOSTS_TIMEOUT = 60.0
 #: ``compare --scale``'s default sizes N.
 SCALE_SIZES = (3, 6, 12, 24, 48)
 
@@ -125,6 +127,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float)
     s.add_argument("--seed", type=int)
     _nodes(sub)
+    _host(sub)
     _compare(sub)
     _setup(sub)
     _replay(sub)
@@ -157,7 +160,24 @@ def _run(sub) -> None:
                    help=f"address the live view listens on (default {LIVE_HOST}: this machine only)")
     r.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="opt-in: K agents to an OS process, "
                    "each with its own Zenoh session and loop (default 1: one each; docs/performance.md)")
+    r.add_argument("--hosts", metavar="HOSTS.TOML", help="place agents on other machines: [host.NAME] tables with "
+                   "links = [...], each run by `rdlmpc host --name NAME` there; needs --connect and --deploy "
+                   "(docs/tutorials/many-machines.md)")
+    r.add_argument("--host", action="append", metavar="NAME=LINKS",
+                   help="the same as a hosts file's [host.NAME], on the command line: b=4,5,6,7 or b=4-7 (repeatable)")
+    r.add_argument("--hosts-timeout", type=float, default=HOSTS_TIMEOUT, metavar="S",
+                   help=f"how long to wait for every host to show up (default {HOSTS_TIMEOUT:g} s; then exit 3)")
     r.add_argument("--quiet", action="store_true")
+
+
+def _host(sub) -> None:
+    h = sub.add_parser("host", help="the daemon of one machine of a many-machine run: runs the agents "
+                                    "`rdlmpc run --hosts` gives it")
+    h.add_argument("--name", required=True, help="this host's name, as the hosts file and `rdlmpc deploy --host` "
+                                                 "name it")
+    add_router_options(h, "the run's router, e.g. tcp/10.0.0.1:7447", required=True,
+                       zenoh_config="this host's own file: host-NAME.json5 from `rdlmpc deploy --host NAME=...`")
+    h.add_argument("--dir", help="where the runs' files go while they run (default: the temporary directory)")
 
 
 def _nodes(sub) -> None:

@@ -286,8 +286,10 @@ def verdict(res: LaunchResult, stats: list[PlantStats], T: int, failures: dict[s
 
 
 def supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress: bool,
-               ready_timeout: float, router_watch=None) -> LaunchResult:
-    """Start the run's processes and follow it to its end, in the phases of :class:`Phases`."""
+               ready_timeout: float, router_watch=None,
+               supervisor: Callable[[Path], Any] | None = None) -> LaunchResult:
+    """Start the run's processes and follow it to its end, in the phases of :class:`Phases`. ``supervisor``: what
+    makes the supervisor from the run's folder (default :class:`Supervisor`; ``--hosts``: the launch.fleet's)."""
     T = cfg.scenario.n_ticks
     res = LaunchResult(completed=False, run=plan.run, out=plan.out)
     feed = Feed(plan.run)
@@ -305,7 +307,7 @@ def supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress
         with shutdown_signals(raise_on_repeat=False) as stop, \
                 LivelinessWatcher(session, alive_all(plan.run)) as alive, \
                 PeerMonitor(session, plan.run, plan.expected, changes.put), \
-                Supervisor(run_dir=plan.run_dir) as sup:
+                (supervisor or (lambda d: Supervisor(run_dir=d)))(plan.run_dir) as sup:
             ph = Phases(plan, res, sup, alive, stop, publish, progress, ready_timeout)
             say(progress, f"run {plan.run}: {cfg.run.method}, {cfg.system_spec.name} of {cfg.n_agents} agents, "
                            f"{T} ticks, {cfg.run.mode}; logs in {plan.run_dir}")

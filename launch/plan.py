@@ -54,9 +54,14 @@ class LaunchPlan:
 def agent_groups(n_agents: int, per_process: int) -> list[tuple[int, ...]]:
     """The links of each agent process: consecutive links, ``per_process`` a process, the last one
     holding what is left (``per_process`` >= 1; 1: one process per agent, the default layout)."""
+    return groups_of(list(range(n_agents)), per_process)
+
+
+def groups_of(links: list[int], per_process: int) -> list[tuple[int, ...]]:
+    """``links`` in order, ``per_process`` to a group, the last holding what is left (:func:`agent_groups`)."""
     if per_process < 1:
         raise ConfigError(f"--agents-per-process: expected K >= 1, got {per_process}")
-    return [tuple(range(s, min(s + per_process, n_agents))) for s in range(0, n_agents, per_process)]
+    return [tuple(links[s:s + per_process]) for s in range(0, len(links), per_process)]
 
 
 def host_name(links: tuple[int, ...]) -> str:
@@ -93,7 +98,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
              zenoh_config: str | None = None, restart_agents: bool = True,
              security: RunSecurity | None = None, mode: str = "external",
              node_files: dict[str, str] | None = None, origin: dict[str, str] | None = None,
-             live: tuple[str, int] | None = None, agents_per_process: int = 1) -> LaunchPlan:
+             live: tuple[str, int] | None = None, agents_per_process: int = 1,
+             links: tuple[int, ...] | None = None) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
 
     ``live``: ``(host, port)`` of the live view (:mod:`~rdlmpc.launch.live`), one more process, logged
@@ -106,7 +112,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     config per node (``--deploy``), instead of ``zenoh_config`` for all. ``origin``: the launcher's
     :func:`~rdlmpc.launch.provenance.provenance`, which the recorder writes into the metadata.
     ``agents_per_process``: K > 1 runs the agents K to a host process (:func:`agent_groups`), each
-    host with every one of its agents' credentials and Zenoh configs.
+    host with every one of its agents' credentials and Zenoh configs. ``links``: the agents started here (default
+    all; ``--hosts`` places the others on hosts, :mod:`~rdlmpc.launch.placement`); every node is still expected.
     """
     def zc(name: str) -> str | None:
         return node_files[name] if node_files else zenoh_config
@@ -123,6 +130,7 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
         return process_env(security, (name,), base, mode)
 
     hosted: dict[str, tuple[str, ...]] = {}
+    here = tuple(range(cfg.n_agents)) if links is None else links
     procs = [ProcessSpec(RECORDER, node_argv("record", config_path, run, endpoint, "--out", str(out),
                                              zenoh_config=zc(RECORDER)), **env(RECORDER)),
              ProcessSpec(PLANT, node_argv("plant", config_path, run, endpoint, zenoh_config=zc(PLANT)),
@@ -139,12 +147,12 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
         procs += [ProcessSpec(agent_node(i), node_argv("agent", config_path, run, endpoint, "--link", str(i),
                                                        zenoh_config=zc(agent_node(i))),
                               restart=restart_agents, max_restarts=AGENT_RESTARTS, **env(agent_node(i)))
-                  for i in range(cfg.n_agents)]
+                  for i in here]
     else:
-        for links in agent_groups(cfg.n_agents, agents_per_process):
-            nodes = hosted[host_name(links)] = tuple(map(agent_node, links))
-            procs.append(_host_spec(host_name(links), node_argv("agents", config_path, run, endpoint, "--links",
-                                                                *map(str, links)), [zc(n) for n in nodes],
+        for group in groups_of(list(here), agents_per_process):
+            nodes = hosted[host_name(group)] = tuple(map(agent_node, group))
+            procs.append(_host_spec(host_name(group), node_argv("agents", config_path, run, endpoint, "--links",
+                                                                *map(str, group)), [zc(n) for n in nodes],
                                     restart_agents, **process_env(security, nodes, base, mode)))
     expected = frozenset(run_nodes(cfg))
     return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
@@ -178,7 +186,9 @@ def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None, *, live: boo
     if not deploy.is_dir():
         raise ConfigError(f"--deploy: {deploy} is not a directory (write one with: rdlmpc deploy --out {deploy})")
     names = (*run_nodes(cfg), LAUNCHER, *((MONITOR,) if live else ()))
-    files = {n: deploy / f"{n}.json5" for n in names}
+    # a node's file in DIR, or in the folder of the host `deploy --host` gave it (DIR/hosts/<host>/)
+    files = {n: next((f for f in (deploy / f"{n}.json5", *sorted(deploy.glob(f"hosts/*/{n}.json5"))) if f.is_file()),
+                     deploy / f"{n}.json5") for n in names}
     missing = sorted(n for n, f in files.items() if not f.is_file())
     if missing:
         raise ConfigError(f"--deploy: {deploy} has no {', '.join(f'{n}.json5' for n in missing)} "

@@ -30,7 +30,9 @@ from pathlib import Path
 
 import zenoh
 
+from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
 from ..plant.system import ConfigError
+from ..protocol import hosting
 from ..protocol.config import RunConfig
 from ..protocol.keys import plant_key
 from ..protocol.mcapread import recorded_count
@@ -39,8 +41,19 @@ from ..protocol.security import LAUNCHER, RunSecurity, write_private
 from ..protocol.transport import ROUTER_LOST_AFTER
 from ..protocol.zenohcfg import EmbeddedRouter, client_config
 from .admission import admit, preflight
+from .fleet import Fleet
+from .parser import HOSTS_TIMEOUT
 from .phases import LaunchResult, say, supervise
-from .plan import check_agents_per_process, deploy_files, describe, new_run_id, run_dir_of, yielding_controllers
+from .placement import HostSpec, check_placement, remote_processes
+from .plan import (
+    check_agents_per_process,
+    deploy_files,
+    describe,
+    new_run_id,
+    node_env,
+    run_dir_of,
+    yielding_controllers,
+)
 from .progress import CompileNotice
 from .provenance import provenance
 
@@ -50,7 +63,8 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
            restart_agents: bool = True, insecure: bool = False,
            security: RunSecurity | None = None, port: int | None = None,
            deploy: Path | None = None, overwrite: bool = False, strict_realtime: bool = False,
-           live: tuple[str, int] | None = None, agents_per_process: int = 1) -> LaunchResult:
+           live: tuple[str, int] | None = None, agents_per_process: int = 1,
+           hosts: dict[str, HostSpec] | None = None, hosts_timeout: float = HOSTS_TIMEOUT) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
@@ -64,9 +78,16 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     a refusal (ConfigError) with ``strict_realtime``. ``live``: ``(host, port)`` of the
     live view (:func:`~rdlmpc.launch.plan.describe`). ``agents_per_process``: K agents to a process
     (:func:`~rdlmpc.launch.plan.describe`; 1, the
-    default: one each).
+    default: one each). ``hosts``: the agents placed on other machines (:mod:`~rdlmpc.launch.placement`), whose
+    ``rdlmpc host`` daemons must show up within ``hosts_timeout`` s (:mod:`~rdlmpc.launch.fleet`); needs
+    ``connect`` and ``deploy``.
     """
     check_agents_per_process(cfg, agents_per_process)
+    if hosts:
+        if connect is None or deploy is None:
+            raise ConfigError("--hosts: needs --connect ROUTER and --deploy DIR (a router the hosts reach, made with "
+                              "rdlmpc deploy --host NAME=LINKS; docs/tutorials/many-machines.md)")
+        check_placement(cfg, hosts)
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts
         zenoh_config = None
@@ -91,7 +112,8 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
         return _launch(cfg, out, problems, connect=connect, zenoh_config=zenoh_config, progress=progress,
                        ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
                        security=security, port=port, node_files=node_files, strict_realtime=strict_realtime,
-                       live=live, agents_per_process=agents_per_process)
+                       live=live, agents_per_process=agents_per_process, hosts=hosts or {},
+                       hosts_timeout=hosts_timeout)
     finally:
         lock.close()
 
@@ -132,8 +154,10 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
             ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
             security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None,
             strict_realtime: bool = False, live: tuple[str, int] | None = None,
-            agents_per_process: int = 1) -> LaunchResult:
+            agents_per_process: int = 1, hosts: dict[str, HostSpec] | None = None,
+            hosts_timeout: float = HOSTS_TIMEOUT) -> LaunchResult:
     run = run or new_run_id()
+    hosts = hosts or {}
     mode = "external" if connect else ("insecure" if insecure else "acl")
     security = None if mode != "acl" else security or RunSecurity.generate(run, cfg.n_agents,
                                                                             cfg.run.method.centralized, run_dir_of(out))
@@ -148,7 +172,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
                         security=security, mode=mode, node_files=node_files, origin=provenance(), live=live,
-                        agents_per_process=agents_per_process)
+                        agents_per_process=agents_per_process,
+                        links=check_placement(cfg, hosts) if hosts else None)
         plan.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         write_private(plan.config_path, json.dumps(cfg.to_dict(), indent=1))  # the run's own files: 0600
         if live is not None:
@@ -161,8 +186,9 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
             if n + before:
                 say(progress, f"compiled {n + before} optimisation problem(s) in {problems.seconds:.1f} s into "
                               f"{problems.directory}")
+        here = len(check_placement(cfg, hosts)) if hosts else None  # the agents this machine runs
         if cfg.run.mode == "realtime":
-            adm = admit(cfg, problems if problems.directory is not None else None)
+            adm = admit(cfg, problems if problems.directory is not None else None, agents=here)
             if not adm.ok and strict_realtime:
                 raise ConfigError(f"--strict-realtime: {adm.message()}")
             if not adm.ok:
@@ -173,10 +199,17 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
                                f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
         own = node_files[LAUNCHER] if node_files else zenoh_config
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
+        fleet = None
         try:
+            if hosts:
+                fleet = _gather(cfg, plan, session, hosts, endpoint, node_files or {}, agents_per_process,
+                                restart_agents, progress, hosts_timeout, ready_timeout, strict_realtime)
             res = supervise(cfg, plan, session, progress, ready_timeout,
-                             router_watch=None if router else _router_watch(session))
+                             router_watch=None if router else _router_watch(session),
+                             supervisor=fleet.supervisor if fleet else None)
         finally:
+            if fleet is not None:
+                fleet.close()
             if router is None:
                 session.close()
     finally:
@@ -185,6 +218,36 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
         if security is not None:  # the users file, and any credentials file a process did not take
             security.remove()
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
+
+
+def _gather(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec], endpoint: str,
+            node_files: dict[str, str], per_process: int, restart: bool, progress: bool, hosts_timeout: float,
+            ready_timeout: float, strict_realtime: bool) -> Fleet:
+    """The hosts up (within ``hosts_timeout``) and prepared: each sent the config and its own agents' Zenoh
+    files; in real time each one's admission said (a refusal with ``strict_realtime``, else its agents yield)."""
+    remote = remote_processes(hosts, per_process, node_env(), "external", restart)
+    prepares = {h: hosting.Prepare(run=plan.run, config=cfg.to_dict(), endpoint=endpoint,
+                                   zenoh={n: Path(node_files[n]).read_text() for p in remote if p.host == h
+                                          for n in p.nodes},
+                                   realtime=cfg.run.mode == "realtime") for h in hosts}
+    fleet = Fleet(session, plan.run, plan.run_dir, remote, prepares, lambda line: say(True, line))
+    try:
+        say(progress, f"waiting for host(s) {', '.join(hosts)} (at most {hosts_timeout:g} s)")
+        fleet.gather(hosts_timeout)
+        for name, ans in fleet.prepare(ready_timeout).items():
+            if not ans.admission:
+                say(progress, f"host {name}: ready ({ans.cores} cores)")
+            elif ans.fits:
+                say(progress, f"host {name}: real time: {ans.admission}")
+            elif strict_realtime:
+                raise ConfigError(f"--strict-realtime: host {name}: {ans.admission}")
+            else:
+                say(True, f"WARNING: host {name}: {ans.admission}")
+                fleet.with_env(name, {NICENESS_ENV: str(REALTIME_NICENESS)})
+    except BaseException:
+        fleet.close()
+        raise
+    return fleet
 
 
 def _check_recording(res: LaunchResult, out: Path, run: str, T: int) -> LaunchResult:

@@ -217,9 +217,10 @@ class Supervisor:
 
     # -- description ---------------------------------------------------------
 
-    def add(self, spec: ProcessSpec) -> None:
-        """Add a spec (started by :meth:`start_all` / :meth:`start`)."""
-        if spec.name in self._specs:
+    def add(self, spec: ProcessSpec, *, replace: bool = False) -> None:
+        """Add a spec (started by :meth:`start_all` / :meth:`start`); ``replace``: the next start of that name
+        uses this spec (a host daemon told a restart's count, launch/hostd.py)."""
+        if spec.name in self._specs and not replace:
             raise ValueError(f"duplicate process name {spec.name!r}")
         self._specs[spec.name] = spec
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from .hosting import host_rules, host_user
 from .keys import LIVELINESS_ROOT, ROOT, VERSION_CHUNK, agent_node
 from .nodes import node_names
 
@@ -73,10 +74,11 @@ def _allow(rule_id: str, keys: list[str], messages: tuple[str, ...] = ("put", "l
             "key_exprs": keys}
 
 
-def access_control(run: str, n_agents: int, central: bool) -> dict[str, Any]:
+def access_control(run: str, n_agents: int, central: bool, hosts: tuple[str, ...] = ()) -> dict[str, Any]:
     """The ``access_control`` section for the run ``run`` (an id, or ``*`` for any run).
 
-    Generated for any number of agents; each node's rule lists exactly its own keys.
+    Generated for any number of agents; each node's rule lists exactly its own keys. ``hosts``: the host
+    daemons' users (``host-<name>``) and their keys (:func:`~rdlmpc.protocol.hosting.host_rules`).
     """
     p = f"{ROOT}/{run}/{VERSION_CHUNK}"
     lv = f"{LIVELINESS_ROOT}/{run}"
@@ -106,7 +108,11 @@ def access_control(run: str, n_agents: int, central: bool) -> dict[str, Any]:
                                        f"{p}/link/{i}/heartbeat", f"{p}/node/{name}/**", f"{lv}/{name}"]))
             subjects.append({"id": name, "usernames": [name]})
             policies.append({"rules": [name], "subjects": [name]})
-    everyone = [s["id"] for s in subjects]
+    host_rules_, host_subjects, host_policies = host_rules(hosts, LAUNCHER)
+    rules += host_rules_
+    policies += host_policies
+    everyone = [s["id"] for s in subjects]  # a host daemon hears nothing of a run: only its orders
+    subjects += host_subjects
     policies.insert(0, {"rules": ["subscribe", "deliver"], "subjects": everyone})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
@@ -123,8 +129,9 @@ class RunSecurity:
     directory: Path
 
     @classmethod
-    def generate(cls, run: str, n_agents: int, central: bool, directory: Path) -> "RunSecurity":
-        names = (*node_names(n_agents, central), LAUNCHER, MONITOR)
+    def generate(cls, run: str, n_agents: int, central: bool, directory: Path,
+                 hosts: tuple[str, ...] = ()) -> "RunSecurity":
+        names = (*node_names(n_agents, central), LAUNCHER, MONITOR, *map(host_user, hosts))
         return cls(run=run, n_agents=n_agents, central=central, directory=Path(directory),
                    passwords={n: secrets.token_urlsafe(PASSWORD_BYTES) for n in names})
 
