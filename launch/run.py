@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -204,6 +205,9 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
             if hosts:
                 fleet = _gather(cfg, plan, session, hosts, endpoint, node_files or {}, agents_per_process,
                                 restart_agents, progress, hosts_timeout, ready_timeout, strict_realtime)
+                # the hosts' processes, started in the plan's order (after the recorder) through the fleet
+                plan = replace(plan, processes=(*plan.processes, *(r.proc.spec for r in fleet.remote.values())),
+                               hosted={**plan.hosted, **{n: r.proc.nodes for n, r in fleet.remote.items()}})
             res = supervise(cfg, plan, session, progress, ready_timeout,
                              router_watch=None if router else _router_watch(session),
                              supervisor=fleet.supervisor if fleet else None)

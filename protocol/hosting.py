@@ -165,20 +165,23 @@ def host_rules(hosts: tuple[str, ...], launcher: str) -> tuple[list[dict], list[
     def rule(rule_id: str, keys: list[str], messages: list[str], flows: list[str]) -> dict[str, Any]:
         return {"id": rule_id, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": keys}
 
+    declare = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
     rules, subjects, policies = [], [], []
     for h in hosts:
         user = host_user(h)
-        rules.append(rule(f"{user}-says", [report_key(h), host_token(h)], ["put", "liveliness_token"],
-                          ["ingress"]))
-        rules.append(rule(f"{user}-hears", [order_key(h)], ["declare_subscriber", "put"], ["ingress", "egress"]))
+        mine = [order_key(h), report_key(h), host_token(h)]
+        rules += [rule(f"{user}-declares", mine, declare, ["ingress", "egress"]),
+                  rule(f"{user}-says", [report_key(h), host_token(h)], ["put", "liveliness_token"], ["ingress"]),
+                  rule(f"{user}-hears", [order_key(h)], ["put", "delete"], ["egress"])]
         subjects.append({"id": user, "usernames": [user]})
-        policies.append({"rules": [f"{user}-says", f"{user}-hears"], "subjects": [user]})
+        policies.append({"rules": [f"{user}-declares", f"{user}-says", f"{user}-hears"], "subjects": [user]})
     if hosts:
-        rules.append(rule("launcher-orders", [f"{HOSTS_ROOT}/*/order"], ["put"], ["ingress"]))
-        rules.append(rule("launcher-hears", [f"{HOSTS_ROOT}/*/report", ALL_HOSTS],
-                          ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "put",
-                           "liveliness_token", "reply"], ["ingress", "egress"]))
-        policies.append({"rules": ["launcher-orders", "launcher-hears"], "subjects": [launcher]})
+        every = [f"{HOSTS_ROOT}/*/order", f"{HOSTS_ROOT}/*/report", ALL_HOSTS]
+        rules += [rule("launcher-declares", every, declare, ["ingress", "egress"]),
+                  rule("launcher-orders", [f"{HOSTS_ROOT}/*/order"], ["put"], ["ingress"]),
+                  rule("launcher-hears", [f"{HOSTS_ROOT}/*/report", ALL_HOSTS],
+                       ["put", "delete", "liveliness_token", "reply"], ["egress"])]
+        policies.append({"rules": ["launcher-declares", "launcher-orders", "launcher-hears"], "subjects": [launcher]})
     return rules, subjects, policies
 
 
