@@ -166,3 +166,34 @@ def start_router(procs: Procs, conf: Path, host: str = "127.0.0.1") -> str:
     if endpoint != f"tcp/{host}:{port}":
         raise AssertionError(f"router listens on {endpoint}, not tcp/{host}:{port}")
     return endpoint
+
+
+@contextmanager
+def veth_pair(tag: str, net: str) -> Iterator[tuple[list[str], list[str]]]:
+    """Two namespaces ``rdl<tag>A`` and ``rdl<tag>B`` joined by one veth pair, ``<net>.1`` and ``<net>.2``: two
+    machines on one cable, nothing else reachable from either. Yields ([names], [addresses]); both removed at the
+    end (their veth ends with them), checked gone."""
+    names, addresses = [f"rdl{tag}A", f"rdl{tag}B"], [f"{net}.1", f"{net}.2"]
+    made: list[str] = []
+    try:
+        for ns in names:
+            ip("netns", "add", ns)
+            made.append(ns)
+        ip("link", "add", f"rdv{tag}a", "netns", names[0], "type", "veth", "peer", "name", f"rdv{tag}b",
+           "netns", names[1])
+        for ns, addr, dev in zip(names, addresses, (f"rdv{tag}a", f"rdv{tag}b")):
+            ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+            ip("netns", "exec", ns, "ip", "addr", "add", f"{addr}/24", "dev", dev)
+            ip("netns", "exec", ns, "ip", "link", "set", dev, "up")
+        yield names, addresses
+    finally:
+        for ns in made:
+            for pid in ip("netns", "pids", ns, check=False).stdout.split():
+                try:
+                    os.kill(int(pid), signal.SIGKILL)
+                except (ProcessLookupError, ValueError):
+                    pass
+            ip("netns", "del", ns, check=False)
+        left = [ns for ns in names if ns in ip("netns", "list").stdout.split()]
+        if left:
+            raise RuntimeError(f"left behind: namespaces {left}")
