@@ -233,7 +233,8 @@ def test_deploy_writes_private_files_certificates_of_its_ca_and_one_folder_per_h
     assert {oct(f.stat().st_mode & 0o777) for f in secret} == {"0o600"}
     assert {oct((d / "hosts" / h).stat().st_mode & 0o777) for h in ("a", "b", "main")} == {"0o700"}
     by_host = {h.name: sorted(f.name for f in h.iterdir()) for h in (d / "hosts").iterdir()}
-    assert by_host == {"a": ["agent-0.json5", "plant.json5"], "b": ["agent-2.json5", "agent-3.json5"],
+    assert by_host == {"a": ["agent-0.json5", "host-a.json5", "plant.json5"],
+                       "b": ["agent-2.json5", "agent-3.json5", "host-b.json5"],
                        "main": ["agent-1.json5", "launcher.json5", "monitor.json5", "recorder.json5"]}
     assert sorted(f.name for f in d.iterdir() if f.is_file()) == ["ca.pem", "router.json5", "users.txt"]
     users = dict(line.split(":", 1) for line in (d / "users.txt").read_text().split())
