@@ -30,6 +30,8 @@ class RunFailed(RuntimeError):
 
 #: The exit code of ``rdlmpc run --hosts`` when a host did not show up within ``--hosts-timeout`` (nothing started).
 EXIT_HOSTS_MISSING = 3
+#: How long ``rdlmpc run --hosts`` waits for every host's daemon to show up by default [s] (``--hosts-timeout``).
+HOSTS_TIMEOUT = 60.0
 
 
 class HostsMissing(RunFailed):

@@ -17,7 +17,7 @@ from importlib import metadata
 
 from ..protocol.config import METHODS, MODES, PRESETS
 from .deploy import DEFAULT_DAYS as DEPLOY_DAYS
-from .inputs import EXIT_USAGE
+from .inputs import EXIT_USAGE, HOSTS_TIMEOUT
 from .stress import COMPARE_METHODS
 from .stress import add_options as add_stress_options
 from .views import add_parser as add_views_parser
@@ -37,8 +37,6 @@ NODE_COMMANDS = {"agent": "one link's agent", "agents": "several links' agents i
                  "live": "the live view (Foxglove WebSocket)"}
 #: ``rdlmpc router``'s default port, Zenoh's own.
 ROUTER_PORT = 7447
-#: How long ``rdlmpc run --hosts`` waits for the hosts by default [s].
-HOSTS_TIMEOUT = 60.0
 #: ``compare --scale``'s default sizes N.
 SCALE_SIZES = (3, 6, 12, 24, 48)
 

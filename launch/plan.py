@@ -98,8 +98,8 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
              zenoh_config: str | None = None, restart_agents: bool = True,
              security: RunSecurity | None = None, mode: str = "external",
              node_files: dict[str, str] | None = None, origin: dict[str, str] | None = None,
-             live: tuple[str, int] | None = None, agents_per_process: int = 1,
-             links: tuple[int, ...] | None = None) -> LaunchPlan:
+             live: tuple[str, int] | None = None, agents_per_process: int = 1, links: tuple[int, ...] | None = None
+             ) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
 
     ``live``: ``(host, port)`` of the live view (:mod:`~rdlmpc.launch.live`), one more process, logged
@@ -113,8 +113,7 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     :func:`~rdlmpc.launch.provenance.provenance`, which the recorder writes into the metadata.
     ``agents_per_process``: K > 1 runs the agents K to a host process (:func:`agent_groups`), each
     host with every one of its agents' credentials and Zenoh configs. ``links``: the agents started here (default
-    all; ``--hosts`` places the others on hosts, :mod:`~rdlmpc.launch.placement`); every node is still expected.
-    """
+    all; the others are on hosts, :mod:`~rdlmpc.launch.placement`). Long: one statement per kind of process."""
     def zc(name: str) -> str | None:
         return node_files[name] if node_files else zenoh_config
 

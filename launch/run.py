@@ -43,7 +43,7 @@ from ..protocol.transport import ROUTER_LOST_AFTER
 from ..protocol.zenohcfg import EmbeddedRouter, client_config
 from .admission import admit, preflight
 from .fleet import Fleet
-from .parser import HOSTS_TIMEOUT
+from .inputs import HOSTS_TIMEOUT
 from .phases import LaunchResult, say, supervise
 from .placement import HostSpec, check_placement, remote_processes
 from .plan import (
@@ -157,6 +157,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
             strict_realtime: bool = False, live: tuple[str, int] | None = None,
             agents_per_process: int = 1, hosts: dict[str, HostSpec] | None = None,
             hosts_timeout: float = HOSTS_TIMEOUT) -> LaunchResult:
+    """The launch in its order (security, router, plan, files, cache, admission, session, supervision): long, as
+    each step takes what the one before made."""
     run = run or new_run_id()
     hosts = hosts or {}
     mode = "external" if connect else ("insecure" if insecure else "acl")
@@ -200,20 +202,14 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
                                f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
         own = node_files[LAUNCHER] if node_files else zenoh_config
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
-        fleet = None
         try:
             if hosts:
-                fleet = _gather(cfg, plan, session, hosts, endpoint, node_files or {}, agents_per_process,
-                                restart_agents, progress, hosts_timeout, ready_timeout, strict_realtime)
-                # the hosts' processes, started in the plan's order (after the recorder) through the fleet
-                plan = replace(plan, processes=(*plan.processes, *(r.proc.spec for r in fleet.remote.values())),
-                               hosted={**plan.hosted, **{n: r.proc.nodes for n, r in fleet.remote.items()}})
-            res = supervise(cfg, plan, session, progress, ready_timeout,
-                             router_watch=None if router else _router_watch(session),
-                             supervisor=fleet.supervisor if fleet else None)
+                res = _with_hosts(cfg, plan, session, hosts, endpoint, node_files or {}, agents_per_process,
+                                  restart_agents, progress, hosts_timeout, ready_timeout, strict_realtime)
+            else:
+                res = supervise(cfg, plan, session, progress, ready_timeout,
+                                router_watch=None if router else _router_watch(session))
         finally:
-            if fleet is not None:
-                fleet.close()
             if router is None:
                 session.close()
     finally:
@@ -222,6 +218,22 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
         if security is not None:  # the users file, and any credentials file a process did not take
             security.remove()
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
+
+
+def _with_hosts(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec], endpoint: str,
+                node_files: dict[str, str], per_process: int, restart: bool, progress: bool, hosts_timeout: float,
+                ready_timeout: float, strict_realtime: bool) -> LaunchResult:
+    """A run with hosts (:mod:`~rdlmpc.launch.fleet`): they gather and are prepared, then the run is supervised as
+    on one machine, the hosts' processes started in the plan's order (after the recorder) through the fleet."""
+    fleet = _gather(cfg, plan, session, hosts, endpoint, node_files, per_process, restart, progress, hosts_timeout,
+                    ready_timeout, strict_realtime)
+    try:
+        plan = replace(plan, processes=(*plan.processes, *(r.proc.spec for r in fleet.remote.values())),
+                       hosted={**plan.hosted, **{n: r.proc.nodes for n, r in fleet.remote.items()}})
+        return supervise(cfg, plan, session, progress, ready_timeout, router_watch=_router_watch(session),
+                         supervisor=fleet.supervisor)
+    finally:
+        fleet.close()
 
 
 def _gather(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec], endpoint: str,
