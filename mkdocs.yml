@@ -12,6 +12,7 @@ nav:
       - Your own system: tutorials/own-system.md
       - A recording in a notebook: tutorials/notebook.md
       - Two machines: tutorials/two-machines.md
+      - Many machines: tutorials/many-machines.md
       - Foxglove: tutorials/foxglove.md
   - How-to guides: howto.md
   - Reference:
