@@ -236,9 +236,11 @@ def deploy_command(args: Any) -> int:
     start = (f"rdlmpc router --listen tls/<address>:7447 --zenoh-config {out / 'router.json5'}" if args.tls
              else f"rdlmpc router --host <address> --zenoh-config {out / 'router.json5'}")
     if args.host:
-        print(f"start the router with: {start}; copy each {out / 'hosts'}/<host>/ to its machine only and start "
-              f"each node there with --connect {scheme}/<address>:7447 --zenoh-config <node>.json5 "
-              f"(rdlmpc run --deploy needs every node's file: {out / 'hosts' / MAIN_HOST} if it holds them all)")
+        print(f"start the router with: {start}; then either `rdlmpc host --name <host> --connect "
+              f"{scheme}/<address>:7447 --zenoh-config host-<host>.json5` on each machine (that one file from "
+              f"{out / 'hosts'}/<host>/) and `rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} --hosts "
+              f"hosts.toml` here, or copy each {out / 'hosts'}/<host>/ to its machine and start its nodes by hand "
+              f"with --zenoh-config <node>.json5")
     else:
         print(f"start the router with: {start}; then: rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} "
               f"(or give each node its own <node>.json5 with --zenoh-config; --host NAME=NODES writes one folder "
