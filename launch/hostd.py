@@ -65,8 +65,9 @@ class HostedRun:
 class HostDaemon:
     """The orders of one host's session, carried out (:meth:`step`, from one thread); see the module notes."""
 
-    def __init__(self, name: str, session: zenoh.Session, directory: Path) -> None:
+    def __init__(self, name: str, session: zenoh.Session, directory: Path, connect: str) -> None:
         self.name = hosting.check_host_name(name)
+        self.connect = connect  #: the router, as this host reaches it: its agents connect there too
         self.directory = directory
         self.orders: queue.Queue[bytes] = queue.Queue()
         self.refused = 0  #: orders refused (bad, or for another run)
@@ -124,7 +125,7 @@ class HostDaemon:
             for node, text in p.zenoh.items():
                 files[node] = d / f"{hosting.check_host_name(node)}.json5"
                 write_private(files[node], text)
-            self.current = HostedRun(p.run, d, config_path, p.endpoint, files, Supervisor(run_dir=d))
+            self.current = HostedRun(p.run, d, config_path, self.connect, files, Supervisor(run_dir=d))
             log.info("host %s: run %s, agents %s", self.name, p.run, ", ".join(p.zenoh))
             admission, fits = _get_ready(cfg, len(p.zenoh), p.realtime)
             self._ready = hosting.Prepared(run=p.run, cores=os.cpu_count() or 1, admission=admission, fits=fits)
@@ -237,7 +238,7 @@ def host_command(args) -> int:
             shutil.rmtree(directory, ignore_errors=True)
             return 128 + (stop.signum or 2)
         try:
-            daemon = HostDaemon(args.name, session, directory)
+            daemon = HostDaemon(args.name, session, directory, args.connect)
             print(f"host {args.name} ready on {args.connect}", flush=True)
             try:
                 while not stop.is_set():

@@ -204,7 +204,7 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
         try:
             if hosts:
-                res = _with_hosts(cfg, plan, session, hosts, endpoint, node_files or {}, agents_per_process,
+                res = _with_hosts(cfg, plan, session, hosts, node_files or {}, agents_per_process,
                                   restart_agents, progress, hosts_timeout, ready_timeout, strict_realtime)
             else:
                 res = supervise(cfg, plan, session, progress, ready_timeout,
@@ -220,12 +220,12 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
 
 
-def _with_hosts(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec], endpoint: str,
+def _with_hosts(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec],
                 node_files: dict[str, str], per_process: int, restart: bool, progress: bool, hosts_timeout: float,
                 ready_timeout: float, strict_realtime: bool) -> LaunchResult:
     """A run with hosts (:mod:`~rdlmpc.launch.fleet`): they gather and are prepared, then the run is supervised as
     on one machine, the hosts' processes started in the plan's order (after the recorder) through the fleet."""
-    fleet = _gather(cfg, plan, session, hosts, endpoint, node_files, per_process, restart, progress, hosts_timeout,
+    fleet = _gather(cfg, plan, session, hosts, node_files, per_process, restart, progress, hosts_timeout,
                     ready_timeout, strict_realtime)
     try:
         plan = replace(plan, processes=(*plan.processes, *(r.proc.spec for r in fleet.remote.values())),
@@ -236,13 +236,13 @@ def _with_hosts(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, H
         fleet.close()
 
 
-def _gather(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec], endpoint: str,
+def _gather(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec],
             node_files: dict[str, str], per_process: int, restart: bool, progress: bool, hosts_timeout: float,
             ready_timeout: float, strict_realtime: bool) -> Fleet:
     """The hosts up (within ``hosts_timeout``) and prepared: each sent the config and its own agents' Zenoh
     files; in real time each one's admission said (a refusal with ``strict_realtime``, else its agents yield)."""
     remote = remote_processes(hosts, per_process, node_env(), "external", restart)
-    prepares = {h: hosting.Prepare(run=plan.run, config=cfg.to_dict(), endpoint=endpoint,
+    prepares = {h: hosting.Prepare(run=plan.run, config=cfg.to_dict(),
                                    zenoh={n: Path(node_files[n]).read_text() for p in remote if p.host == h
                                           for n in p.nodes},
                                    realtime=cfg.run.mode == "realtime") for h in hosts}

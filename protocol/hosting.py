@@ -59,13 +59,13 @@ ALL_HOSTS = f"{HOSTS_LIVELINESS}/*"
 
 
 class Prepare(msgspec.Struct, tag="prepare", forbid_unknown_fields=True):
-    """A run for this host: its id, its config (``RunConfig.to_dict()``), the router the agents connect to, and
-    each of its agents' Zenoh config (JSON5 text, with that agent's own credentials and certificate).
+    """A run for this host: its id, its config (``RunConfig.to_dict()``) and each of its agents' Zenoh config
+    (JSON5 text, with that agent's own credentials and certificate); the agents reach the router as the host
+    does (its own ``--connect``: the launcher's address of the router may be loopback).
     ``realtime``: measure whether this host keeps the period with its agents (admission)."""
 
     run: str
     config: dict[str, Any]
-    endpoint: str
     zenoh: dict[str, str]
     realtime: bool = False
 

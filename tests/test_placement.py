@@ -106,7 +106,7 @@ def test_the_router_sends_a_hosts_orders_to_it_alone_and_its_reports_to_the_laun
 
 
 def test_orders_and_reports_are_typed_and_a_bad_one_is_one_line() -> None:
-    p = hosting.Prepare(run="r1", config={"a": 1}, endpoint="tcp/10.0.0.1:7447", zenoh={"agent-2": "{}"})
+    p = hosting.Prepare(run="r1", config={"a": 1}, zenoh={"agent-2": "{}"})
     assert hosting.decode_order(hosting.encode(p)) == p
     for data in (b"{", b'{"kind": "start"}', json.dumps({"type": "stop", "run": "r1", "extra": 1}).encode(),
                  json.dumps({"type": "launch", "run": "r1"}).encode()):
@@ -171,7 +171,7 @@ class _Session:
 def _fleet(tmp_path: Path, said: list[str]) -> tuple[Fleet, _Session]:
     s = _Session()
     remote = remote_processes({"b": HostSpec((2,))}, 1, {}, "external")
-    prep = {"b": hosting.Prepare(run="r1", config={}, endpoint="tcp/x:1", zenoh={"agent-2": "{}"})}
+    prep = {"b": hosting.Prepare(run="r1", config={}, zenoh={"agent-2": "{}"})}
     return Fleet(s, "r1", tmp_path, remote, prep, said.append), s
 
 
