@@ -239,3 +239,12 @@ def test_run_with_a_bad_hosts_file_or_without_a_router_of_its_own_is_one_line(tm
     err = capsys.readouterr().err.strip()
     assert err.startswith("rdlmpc: error: --hosts: needs --connect ROUTER and --deploy DIR") and "\n" not in err
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_a_host_daemon_with_a_bad_name_or_router_is_one_line(capsys) -> None:
+    assert main(["host", "--name", "a/b", "--connect", "tcp/127.0.0.1:7447"]) == 2
+    assert capsys.readouterr().err.strip() == ("rdlmpc: error: --name: host name 'a/b': expected letters, digits, "
+                                               "'.', '_', '-' (at most 63), starting with a letter or digit")
+    assert main(["host", "--name", "b", "--connect", "10.0.0.1:7447"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rdlmpc: error: --connect") and "\n" not in err
