@@ -92,6 +92,8 @@ class Fleet:
                                                  lambda s, h=h: self.news.put((h, s.payload.to_bytes())))
                       for h in prepares]
         self._tokens = session.liveliness().declare_subscriber(hosting.ALL_HOSTS, self._on_token, history=True)
+        # held while the run lasts: a host whose launcher is gone ends the run's processes (launch/hostd.py)
+        self._held = [session.liveliness().declare_token(hosting.launcher_token(h)) for h in prepares]
         self.local: Supervisor | None = None
         self.answers: dict[str, hosting.Prepared] = {}
         self._reports: dict[str, ChildReport] | None = None
@@ -318,6 +320,8 @@ class Fleet:
         for s in self._subs:
             s.undeclare()
         self._tokens.undeclare()
+        for t in self._held:
+            t.undeclare()
         for h in self.hosts.values():
             h.pub.undeclare()
 

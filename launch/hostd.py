@@ -15,7 +15,9 @@ It reports each process's output (:class:`~rdlmpc.protocol.hosting.Log`) and end
 (:class:`~rdlmpc.protocol.hosting.Exited`, :class:`~rdlmpc.protocol.hosting.Stopped`). The processes are
 started by :class:`~rdlmpc.launch.supervisor.Supervisor` (``subprocess``, never a fork with the session open);
 they end with the daemon (they die with their parent, :func:`~rdlmpc.launch.node_cmd.die_with_launcher`). One
-run at a time: an order for another run while processes of one are running is refused, in one line.
+run at a time: an order for another run while processes of one are running is refused, in one line. A run whose
+launcher is gone (its liveliness token for this host went) is ended: its agents would wait for a plant that went
+with it.
 """
 
 from __future__ import annotations
@@ -77,6 +79,9 @@ class HostDaemon:
         self._pub = session.declare_publisher(hosting.report_key(name),
                                               congestion_control=zenoh.CongestionControl.BLOCK)
         self._token = session.liveliness().declare_token(hosting.host_token(name))
+        self.launcher: queue.Queue[bool] = queue.Queue()  # the launcher's token for this host: came, went
+        self._launcher = session.liveliness().declare_subscriber(
+            hosting.launcher_token(name), lambda s: self.launcher.put(s.kind == zenoh.SampleKind.PUT), history=True)
 
     def say(self, message) -> None:
         self._pub.put(hosting.encode(message))
@@ -147,9 +152,17 @@ class HostDaemon:
         log.info("host %s: started %s (start #%d)", self.name, s.name, s.restarts)
 
     def watch(self) -> None:
-        """Send what each process wrote since the last look, and the ends of those that ended."""
+        """Send what each process wrote since the last look, and the ends of those that ended; end the run if its
+        launcher is gone (its token for this host went: killed, or cut off past the session's lease)."""
+        gone = False
+        while not self.launcher.empty():
+            gone = not self.launcher.get_nowait()
         cur = self.current
         if cur is None:
+            return
+        if gone:
+            log.warning("host %s: the launcher of run %s is gone: stopping its processes", self.name, cur.run)
+            self.end(report=False)
             return
         events = cur.sup.poll()
         self._send_logs(cur)
@@ -185,6 +198,7 @@ class HostDaemon:
     def close(self) -> None:
         self.end(report=True)
         self._token.undeclare()
+        self._launcher.undeclare()
         self._sub.undeclare()
         self._pub.undeclare()
 

@@ -7,6 +7,8 @@ A host daemon is started before any run, so its keys name the host, not a run:
 * ``rdlmpc_host/<name>/order``: the launcher's orders to it (:class:`Prepare`, :class:`Start`, :class:`Stop`);
   only the launcher may put there and only that host may receive them: a :class:`Prepare` carries the
   Zenoh configs (credentials, certificates) of that host's agents;
+* ``@rdlmpc_host/<name>/launcher``: the launcher's token for that host while a run lasts (the host ends the run's
+  processes when it goes);
 * ``rdlmpc_host/<name>/report``: what the host says back (:class:`Prepared`, :class:`Exited`, :class:`Log`,
   :class:`Stopped`, :class:`Refused`), which only the launcher may receive.
 
@@ -52,6 +54,12 @@ def report_key(name: str) -> str:
 
 def host_token(name: str) -> str:
     return f"{HOSTS_LIVELINESS}/{check_host_name(name)}"
+
+
+def launcher_token(name: str) -> str:
+    """The launcher's token for the host ``name``, held while a run with it lasts: a host whose launcher is gone
+    ends that run's processes (they would wait for a plant that is gone too)."""
+    return f"{HOSTS_LIVELINESS}/{check_host_name(name)}/launcher"
 
 
 #: Every host's token (the launcher's liveliness subscription).
@@ -169,16 +177,18 @@ def host_rules(hosts: tuple[str, ...], launcher: str) -> tuple[list[dict], list[
     rules, subjects, policies = [], [], []
     for h in hosts:
         user = host_user(h)
-        mine = [order_key(h), report_key(h), host_token(h)]
+        mine = [order_key(h), report_key(h), host_token(h), launcher_token(h)]
         rules += [rule(f"{user}-declares", mine, declare, ["ingress", "egress"]),
                   rule(f"{user}-says", [report_key(h), host_token(h)], ["put", "liveliness_token"], ["ingress"]),
-                  rule(f"{user}-hears", [order_key(h)], ["put", "delete"], ["egress"])]
+                  rule(f"{user}-hears", [order_key(h), launcher_token(h)], ["put", "delete", "liveliness_token",
+                                                                           "reply"], ["egress"])]
         subjects.append({"id": user, "usernames": [user]})
         policies.append({"rules": [f"{user}-declares", f"{user}-says", f"{user}-hears"], "subjects": [user]})
     if hosts:
-        every = [f"{HOSTS_ROOT}/*/order", f"{HOSTS_ROOT}/*/report", ALL_HOSTS]
+        every = [f"{HOSTS_ROOT}/*/order", f"{HOSTS_ROOT}/*/report", ALL_HOSTS, f"{HOSTS_LIVELINESS}/*/launcher"]
         rules += [rule("launcher-declares", every, declare, ["ingress", "egress"]),
-                  rule("launcher-orders", [f"{HOSTS_ROOT}/*/order"], ["put"], ["ingress"]),
+                  rule("launcher-orders", [f"{HOSTS_ROOT}/*/order", f"{HOSTS_LIVELINESS}/*/launcher"],
+                       ["put", "liveliness_token"], ["ingress"]),
                   rule("launcher-hears", [f"{HOSTS_ROOT}/*/report", ALL_HOSTS],
                        ["put", "delete", "liveliness_token", "reply"], ["egress"])]
         policies.append({"rules": ["launcher-declares", "launcher-orders", "launcher-hears"], "subjects": [launcher]})
@@ -187,4 +197,4 @@ def host_rules(hosts: tuple[str, ...], launcher: str) -> tuple[list[dict], list[
 
 __all__ = ["ALL_HOSTS", "Exited", "HOST_NAME", "Log", "Order", "Prepare", "Prepared", "Refused", "Report", "Start",
            "Stop", "Stopped", "check_host_name", "decode_order", "decode_report", "encode", "host_rules",
-           "host_token", "host_user", "order_key", "report_key"]
+           "host_token", "host_user", "launcher_token", "order_key", "report_key"]

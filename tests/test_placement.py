@@ -159,6 +159,10 @@ class _Session:
     def liveliness(self):
         return self
 
+    def declare_token(self, key: str):
+        self.tokens = [*getattr(self, "tokens", []), key]
+        return SimpleNamespace(undeclare=lambda: None)
+
     def token(self, host: str, up: bool) -> None:
         kind = zenoh.SampleKind.PUT if up else zenoh.SampleKind.DELETE
         self.subs[hosting.ALL_HOSTS](SimpleNamespace(key_expr=hosting.host_token(host), kind=kind))
@@ -186,6 +190,7 @@ def test_a_lost_hosts_agents_are_restarted_when_it_is_back(tmp_path: Path) -> No
     said: list[str] = []
     fleet, s = _fleet(tmp_path, said)
     orders = s.pubs[hosting.order_key("b")].sent
+    assert s.tokens == [hosting.launcher_token("b")]  # held for host b while the run lasts
     s.token("b", True)
     s.token("c", True)  # not one of this run's hosts: said once, given nothing
     fleet.gather(1.0)
