@@ -24,7 +24,7 @@ from .inputs import (
     recording,
     zenoh_config_file,
 )
-from .stress import command as stress_command
+from .stress_report import command as stress_command
 from .views import command as views_command
 
 #: How often ``rdlmpc router`` looks at its stop flag [s] (a signal also wakes it at once).
@@ -91,6 +91,7 @@ def replay_command(args: argparse.Namespace) -> int:
     what was asked for (figures, export, republishing), and last the recorded run's control verdict and the
     file's own verdict (intact, truncated: exit 7, damaged: exit 8; the largest code wins)."""
     from .delivery import replay_exit
+    from .outages import outage_lines
     from .replay import format_summary, summarise
     from .replay_plot import plot
 
@@ -129,6 +130,9 @@ def replay_command(args: argparse.Namespace) -> int:
 
         n = republish(args.file, args.connect, speed=args.speed, zenoh_config=args.zenoh_config)
         print(f"republished {n} samples")
+    # last, as `rdlmpc run` ends: a run that went through an outage ends saying so
+    for line in outage_lines(summary.outages, summary.config.run.Ts, since="the recording began"):
+        print(line)
     return replay_exit(summary, args.file)
 
 

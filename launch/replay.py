@@ -30,10 +30,11 @@ from ..plant.system import AgentModel
 from ..protocol.config import RunConfig
 from ..protocol.mcapcheck import EXIT_CODES, INTACT
 from ..protocol.mcapread import RunLog, read_run
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth
+from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth, RunEvent
 from ..protocol.nodes import run_nodes
 from .containment import containment_lines, tally_containment
 from .delivery import delivery, delivery_line, integrity_lines, lost_in_file
+from .outages import Outage, outages, recorded_marks
 from .recording import config_of
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
@@ -131,6 +132,8 @@ class Summary:
     node_logs: dict[str, int] = field(default_factory=dict)
     node_logs_by_node: dict[str, int] = field(default_factory=dict)
     node_logs_dropped: int = 0
+    #: The peers the launcher saw go down and come back, paired (launch/outages.py), from its recorded events
+    outages: list[Outage] = field(default_factory=list)
 
     @property
     def cost(self) -> float:
@@ -289,11 +292,7 @@ def summary_of(log: RunLog) -> Summary:
     s.ticks = len(u_by_k)
     ticks = sorted(u_by_k)
     _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every)
-    cost = np.zeros(N)
-    for k in ticks:
-        if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
-            cost += system.stage_costs(x_by_k[k], u_by_k[k])
-    s.cost_per_link = cost.tolist()
+    s.cost_per_link = _cost_per_link(system, ticks, x_by_k, u_by_k)
     s.published, s.recorded, s.nodes_reporting = delivery(log, cfg.run.method.centralized)
     s.nodes_expected, s.lost_in_file = run_nodes(cfg), lost_in_file(log)
     s.integrity, s.damage_lines = log.integrity.status, integrity_lines(log)
@@ -303,7 +302,25 @@ def summary_of(log: RunLog) -> Summary:
     _check_applied(s, log, system, rd_certs, x_by_k, verts, cfg.rd_lmpc.horizon)
     count_applied(s, log, system, cfg.run.method, verts)
     _state_norms(s, x_by_k, system)
+    s.outages = _outages(log, N)
     return s
+
+
+def _outages(log: RunLog, n_links: int) -> list[Outage]:
+    """The launcher's recorded peer changes, timed from the recording's first message, paired into outages."""
+    t0 = min((t for _, t, _ in log.messages), default=0)
+    marks = recorded_marks([(t, ev) for _, t, ev in log.of_type(RunEvent)], t0)
+    return outages(marks, [m for _, _, m in log.of_type(PlantStats)], n_links)
+
+
+def _cost_per_link(system, ticks: list[int], x_by_k: dict[int, np.ndarray],
+                   u_by_k: dict[int, np.ndarray]) -> list[float]:
+    """Each link's cost over the ticks with a true state and an applied input of the system's sizes."""
+    cost = np.zeros(system.n_agents)
+    for k in ticks:
+        if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
+            cost += system.stage_costs(x_by_k[k], u_by_k[k])
+    return cost.tolist()
 
 
 def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1) -> None:
