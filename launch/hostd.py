@@ -5,8 +5,9 @@ holds its liveliness token ``@rdlmpc_host/NAME`` and waits for orders (:mod:`~rd
 
 * :class:`~rdlmpc.protocol.hosting.Prepare`: a run. It writes the run's config and its agents' Zenoh configs
   (their credentials and certificates, sent over the secured session) into a private folder of its own (0700,
-  files 0600, removed when the run ends or the daemon exits), fills the problem cache, measures whether it keeps
-  the period with its agents (a real-time run), and answers :class:`~rdlmpc.protocol.hosting.Prepared`;
+  files 0600, removed when the run ends or the daemon exits; a killed daemon's, when it starts again), fills the
+  problem cache, measures whether it keeps the period with its agents (a real-time run), and answers
+  :class:`~rdlmpc.protocol.hosting.Prepared`;
 * :class:`~rdlmpc.protocol.hosting.Start`: one agent process (or K agents in one, ``rdlmpc agents``), started
   again if it runs: the launcher decides restarts, as its own supervisor does on one machine;
 * :class:`~rdlmpc.protocol.hosting.Stop`: every process stopped (SIGINT, SIGTERM, SIGKILL), the folder removed.
@@ -237,7 +238,10 @@ def host_command(args) -> int:
     setup_logging(hosting.host_user(args.name))
     base = Path(args.dir) if args.dir else Path(tempfile.gettempdir())
     base.mkdir(parents=True, exist_ok=True)
-    directory = Path(tempfile.mkdtemp(prefix=f"rdlmpc-{hosting.host_user(args.name)}-", dir=base))
+    prefix = f"rdlmpc-{hosting.host_user(args.name)}-"
+    for stale in base.glob(prefix + "*"):  # a killed daemon's folder: its runs' credentials, removed
+        shutil.rmtree(stale, ignore_errors=True)
+    directory = Path(tempfile.mkdtemp(prefix=prefix, dir=base))
     with shutdown_signals(raise_on_repeat=False) as stop:
         session = None
         while session is None and not stop.is_set():
