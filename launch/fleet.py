@@ -279,6 +279,8 @@ class Fleet:
         elif isinstance(rep, hosting.Refused):
             host.refusals.append(rep.reason)
             self.say(f"host {name} refused an order: {rep.reason}")
+            if self._reports is not None and host.stopped is None:
+                host.stopped = {}  # refused the Stop: it holds nothing of the run (back, not prepared again)
         return []
 
     def _ended(self, r: _Remote, returncode: int, lost: bool = False) -> ExitEvent:
