@@ -45,7 +45,7 @@ def pytest_configure(config: pytest.Config) -> None:
     """The test files go to the two xdist workers in :func:`pytest_collection_modifyitems`'s order, not
     reordered by xdist by their number of tests (its default puts the files of few long tests, the
     network ones, last, where one of them can keep a worker busy after the other has finished)."""
-    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist >= 3.7
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist >= 3.8 (older ones: their reorder)
         config.option.loadscopereorder = False
 
 
