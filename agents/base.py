@@ -28,9 +28,15 @@ STATUS_REUSED = "reused"  #: an earlier solution, re-checked by its eigenvalues 
 CERTIFIED_STATUSES = (STATUS_OPTIMAL, STATUS_REUSED)
 
 
-def _doc(text: str, **default) -> object:
-    """A certificate field and its one line of documentation (the wire message's JSON Schema uses it too)."""
-    return field(metadata={"doc": text}, **default)
+#: :class:`LMICertificate`'s two rates: the fields that change only when eq. 20 is solved again (the wire
+#: ``Certificate``, published when they change) and those of each decision (on the tick's ``Control``).
+RATE_SOLVE, RATE_TICK = "solve", "tick"
+
+
+def _doc(text: str, rate: str = RATE_TICK, **default) -> object:
+    """A certificate field, its one line of documentation (the wire messages' JSON Schemas use it too) and its
+    rate (which wire message carries it)."""
+    return field(metadata={"doc": text, "rate": rate}, **default)
 
 
 @dataclass(frozen=True)
@@ -47,10 +53,11 @@ class LMICertificate:
     ``none``.
     """
 
-    gamma: float = _doc("LMI objective gamma: an upper bound on the worst-case infinite-horizon cost (eq. 18)")
-    Q: Array = _doc("Q of the certified set {x : x' Q^-1 x <= 1}, shape (n, n)")
-    F: Array = _doc("feedback gain F = Y Q^-1 of u = F x + K z (eq. 9), shape (m, n)")
-    K: Array = _doc("interaction feed-forward gain K, shape (m, p); (m, 0) for C-MPC")
+    gamma: float = _doc("LMI objective gamma: an upper bound on the worst-case infinite-horizon cost (eq. 18)",
+                        RATE_SOLVE)
+    Q: Array = _doc("Q of the certified set {x : x' Q^-1 x <= 1}, shape (n, n)", RATE_SOLVE)
+    F: Array = _doc("feedback gain F = Y Q^-1 of u = F x + K z (eq. 9), shape (m, n)", RATE_SOLVE)
+    K: Array = _doc("interaction feed-forward gain K, shape (m, p); (m, 0) for C-MPC", RATE_SOLVE)
     alpha: float = _doc("S-procedure multiplier alpha of eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
     beta: float = _doc("bound beta on ||z||^2 used in eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
     status: str = _doc("certificate status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
@@ -60,7 +67,7 @@ class LMICertificate:
     lmi_min_eig: tuple[float, ...] = _doc(
         "smallest eigenvalue of each LMI block at the returned values (normalised coordinates), in the order of "
         "lmi_names (NaN: not solved)")
-    lmi_names: tuple[str, ...] = _doc("name of each LMI block")
+    lmi_names: tuple[str, ...] = _doc("name of each LMI block", RATE_SOLVE)
     solve_time: float = _doc("solver time [s] (the LMI plus the QP when there is one)")
     detail: str = _doc("why a fallback happened, or free text; '' if nothing to say", default="")
     applied: str = _doc("input applied: 'qp' (the QP's first input, passed the check of (*)), 'law' "
@@ -78,7 +85,7 @@ class LMICertificate:
         "block; noise and model error, docs/modelling.md), shape (n, n); zeros: the estimate only; NaN: not recorded",
         default_factory=lambda: np.zeros((0, 0)))
     containment_multiplier: float = _doc("S-procedure multiplier lambda of the containment block of eq. 20 at the "
-                                         "certified solution (NaN: not recorded)", default=0.0)
+                                         "certified solution (NaN: not recorded)", RATE_SOLVE, default=0.0)
     z_radius: float = _doc("radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z "
                            "(0: not included)", default=0.0)
     ball: str = _doc("the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "

@@ -43,6 +43,7 @@ from ..plant.system import discretise
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.messages import (
+    NO_CERTIFICATE,
     Certificate,
     Control,
     Estimate,
@@ -59,7 +60,7 @@ from ..protocol.profiling import profiled
 from ..protocol.solverguard import process_guard
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from .agent import Outgoing, PlanIterate
-from .base import ControlDecision, input_plan
+from .base import STATUS_NONE, ControlDecision, LMICertificate, input_plan
 from .build import central_agent, link_agent
 from .compiled import set_solver_hooks
 from .methods import iterations_of
@@ -127,6 +128,8 @@ class TickState:
     arrived: dict[int, float] = field(default_factory=dict)
     #: ``run.decide_every``: the controller runs on this agent's ticks of the schedule only (:func:`decides_at`)
     decide_every: int = 1
+    #: the certificate in force, published when it changes
+    issuer: CertificateIssuer = field(default_factory=lambda: CertificateIssuer())
 
     def too_late(self, k: int) -> bool:
         """Whether an input for tick ``k`` finished now misses the plant's deadline (real time): the next
@@ -188,27 +191,51 @@ def estimate_message(run: str, link: int, out: Outgoing) -> Estimate:
     return Estimate(run=run, link=link, **{name: getattr(out, name) for name in _OUTGOING_FIELDS})
 
 
-def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_time: float,
-                        missing: list[int], note: str = "") -> Certificate | None:
-    """The tick's certificate message (None: the decision has none); the QP's status and the cooperation's
-    note are added to its detail."""
+@dataclass
+class CertificateIssuer:
+    """The last certificate a node published for its link: a new one goes out only when the gains change."""
+
+    last: Certificate | None = None
+
+    def in_force(self, run: str, k: int, link: int, cert: LMICertificate) -> tuple[int, Certificate | None]:
+        """``(id of the certificate in force at tick k, the Certificate to publish or None)``: -1 without gains
+        (status ``none``); the last one's id while its gains are ``cert``'s; else a new one, issued at ``k``.
+        Raises ProtocolError when the gains cannot go on the wire (the last one stays)."""
+        if cert.status == STATUS_NONE:
+            return NO_CERTIFICATE, None
+        if self.last is not None and self.last.link == link and self.last.same_gains(cert):
+            return self.last.k, None
+        msg = Certificate.of(run, k, link, cert)
+        self.last = msg
+        return k, msg
+
+
+def decision_messages(issuer: CertificateIssuer, run: str, k: int, link: int, d: ControlDecision, u: np.ndarray,
+                      status: str, step_time: float, plan: np.ndarray, missing: list[int], note: str = "",
+                      owner: int | None = None, arrays: bool = True) -> tuple[Control, Certificate | None]:
+    """The tick's Control with its certificate part, and the Certificate to publish first when the gains changed
+    (None: the one in force is unchanged, or the decision has none). The QP's status and the cooperation's note
+    are added to the detail; ``owner``: the certificate's link (C-MPC: -1). Raises ProtocolError when a value
+    cannot go on the wire."""
     c = d.certificate
     if c is None:
-        return None
+        return Control.of(run, k, link, u, status=status, step_time=step_time, plan=plan), None
     detail = (c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "")
               + (f" {note}" if note else "")).strip()
-    return Certificate.of(run, k, link, c, step_time=step_time, neighbours_missing=missing, detail=detail)
+    cid, new = issuer.in_force(run, k, link if owner is None else owner, c)
+    ctl = Control.of(run, k, link, u, status=status, step_time=step_time, plan=plan, cert=c, certificate=cid,
+                     neighbours_missing=missing, detail=detail, arrays=arrays)
+    return ctl, new
 
 
-def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_time: float, missing: list[int],
-                        why: str) -> Certificate | None:
-    """The tick's certificate as status ``none`` (NaN gains, nothing certified), for a certificate whose
-    fields cannot go on the wire: a decision tick always has its certificate, and the replay counts its input
-    as not certified instead of missing it."""
-    c = d.certificate
-    if c is None:
-        return None
-    return Certificate.of(run, k, link, c.uncertified(why), step_time=step_time, neighbours_missing=missing)
+def uncertified_control(run: str, k: int, link: int, d: ControlDecision, u: np.ndarray, step_time: float,
+                        plan: np.ndarray, missing: list[int], why: str, arrays: bool = True) -> Control:
+    """The tick's Control with its certificate as status ``none`` (NaN gains, nothing certified, no certificate in
+    force), for a certificate whose fields cannot go on the wire: the replay counts its input as not certified
+    instead of missing it."""
+    c = d.certificate.uncertified(why) if d.certificate is not None else None
+    return Control.of(run, k, link, u, status=STATUS_NONE, step_time=step_time, plan=plan, cert=c,
+                      neighbours_missing=missing, arrays=arrays)
 
 
 def restart_filter(agent, k: int, y: np.ndarray) -> None:
@@ -562,13 +589,15 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
     plan = input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
-    tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time, plan=plan))
     try:
-        cert = certificate_message(run, k, link, d, step_time, missing, st.iteration_note)
-    except ProtocolError as exc:  # e.g. inf in a solver answer: the input went out; say it is not certified
+        ctl, cert = decision_messages(st.issuer, run, k, link, d, u, status, step_time, plan, missing,
+                                      st.iteration_note)
+    except ProtocolError as exc:  # e.g. inf in a solver answer: the input goes out; say it is not certified
         tr.count("certificate_invalid")
         log.error("tick %d: certificate not publishable (%s); publishing it as status 'none'", k, exc)
-        cert = uncertified_message(run, k, link, d, step_time, missing, f"certificate not publishable: {exc}")
+        ctl, cert = uncertified_control(run, k, link, d, u, step_time, plan, missing,
+                                        f"certificate not publishable: {exc}"), None
+    tr.publish(ctl)  # first: the plant waits for it; the Certificate it names follows at once
     if cert is not None:
         tr.publish(cert)
     return _next_tick(st, k)
@@ -626,14 +655,21 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
                 y = np.concatenate([got[k][i] for i in range(N)])
                 d = central.decide(k, y)
                 step_time = time.perf_counter() - t0
+                new = None
                 for i in range(N):
                     m_i = us[i].stop - us[i].start
                     plan = input_plan(d, m_i, us[i]) if cfg.run.input_plans else np.zeros((0, m_i))
-                    tr.publish(Control(run=run, k=k, link=i, u=d.u[us[i]], status=d.certificate.status,
-                                       step_time=step_time, plan=plan))
-                cert = certificate_message(run, k, -1, d, step_time, [])
-                if cert is not None:
-                    tr.publish(cert)
+                    try:
+                        ctl, cert = decision_messages(st.issuer, run, k, i, d, d.u[us[i]], d.certificate.status,
+                                                      step_time, plan, [], owner=-1, arrays=False)
+                    except ProtocolError as exc:
+                        tr.count("certificate_invalid")
+                        ctl, cert = uncertified_control(run, k, i, d, d.u[us[i]], step_time, plan, [],
+                                                        f"certificate not publishable: {exc}", arrays=False), None
+                    new = new or cert
+                    tr.publish(ctl)
+                if new is not None:
+                    tr.publish(new)
                 got.pop(k)
                 st.next_k = k + 1
                 tr.tick = st.next_k

@@ -1,6 +1,6 @@
 """Replay's re-check of eq. 20's containment block and of the filter's error set (docs/modelling.md).
 
-Since Certificate version 3 a certificate records the error shape ``E`` of the set
+Since Certificate version 3 a certificate records (version 4: the tick's Control) the error shape ``E`` of the set
 ``{x_hat + E w : ||w|| <= 1}`` it certifies and the block's multiplier ``lambda``, so the block is
 re-checked exactly, and the true state (``plant/truth``) is checked against the set itself: what the
 filter's bound (noise and model error, ``docs/modelling.md``) claims, apart from the controller.
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..protocol.messages import Certificate
+from ..agents.base import LMICertificate as Certificate
 
 #: Tolerance of ``w'w <= 1`` for the true state in the error set (round-off of the least-squares solve).
 INSIDE_TOL = 1e-9

@@ -21,8 +21,9 @@ import numpy as np
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.mcapcheck import DAMAGED, DamagedRecording
 from ..protocol.mcapread import RunLog, read_run
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, PlantStats, PlantTruth
+from ..protocol.messages import Control, Estimate, Measurement, PlantStats, PlantTruth
 from ..protocol.nodes import CENTRAL
+from .inforce import decisions
 
 
 def config_of(log: RunLog) -> tuple[str, RunConfig]:
@@ -155,17 +156,18 @@ def recording_of(log: RunLog) -> Recording:
     for _, _, m in log.of_type(Estimate):
         if m.k < T and 0 <= m.link < N and m.x_prior.shape == (system.agents[m.link].n_x,):
             x_hat[m.k, system.state_slices[m.link]] = m.x_prior
-    for _, _, m in log.of_type(Certificate):
-        col = 0 if central else m.link
-        if not (m.k < T and 0 <= col < len(certifiers)) or (m.link == -1) != central:
+    for d in (decisions(log, central).by_tick.values() if certifiers else ()):
+        m = d.certificate
+        col = 0 if central else d.link
+        if m is None or not (d.k < T and 0 <= col < len(certifiers)) or (d.link == -1) != central:
             continue
-        gamma[m.k, col] = m.gamma
-        fallback[m.k, col] = m.fallback
-        xi = tr.x[m.k] if central else tr.x[m.k, system.state_slices[m.link]]
+        gamma[d.k, col] = m.gamma
+        fallback[d.k, col] = m.fallback
+        xi = tr.x[d.k] if central else tr.x[d.k, system.state_slices[d.link]]
         Q = np.asarray(m.Q, dtype=float)
         if Q.shape == (xi.size, xi.size) and np.all(np.isfinite(Q)) and np.isfinite(m.gamma):
             try:
-                V[m.k, col] = m.gamma * float(xi @ np.linalg.solve(Q, xi))
+                V[d.k, col] = m.gamma * float(xi @ np.linalg.solve(Q, xi))
             except np.linalg.LinAlgError:
                 pass  # a singular Q certifies nothing: V stays NaN
     stats = {m.k: m for _, _, m in log.of_type(PlantStats)}

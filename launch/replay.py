@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..agents.base import CERTIFIED_STATUSES
+from ..agents.base import CERTIFIED_STATUSES, LMICertificate
 from ..agents.certify import input_margin
 from ..agents.lapack import sqrtm_psd
 from ..agents.lmi import lmi_blocks, stack_vertices
@@ -30,10 +30,11 @@ from ..plant.system import AgentModel
 from ..protocol.config import RunConfig
 from ..protocol.mcapcheck import EXIT_CODES, INTACT
 from ..protocol.mcapread import RunLog, read_run
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth
+from ..protocol.messages import Control, Estimate, Measurement, NodeLog, PlantStats, PlantTruth
 from ..protocol.nodes import run_nodes
 from .containment import containment_lines, tally_containment
 from .delivery import delivery, delivery_line, integrity_lines, lost_in_file
+from .inforce import Decision, Decisions, decisions
 from .recording import config_of
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
@@ -69,8 +70,14 @@ class Summary:
     scheduled_inputs: int = 0
     cost_per_link: list[float] = field(default_factory=list)
     bound_violations: int = 0
+    #: decisions with a certificate (a Certificate's gains and the tick's Control), and those re-checked OK
     certificates: int = 0
     certificates_ok: int = 0
+    #: Certificate messages (each sent when its link's gains changed), and the Controls and Certificates
+    #: refused (:func:`~rdlmpc.launch.inforce.decisions`) with their first reasons
+    certificates_issued: int = 0
+    certificates_refused: int = 0
+    refusals: list[str] = field(default_factory=list)
     certificates_unchecked: int = 0
     fallbacks: int = 0
     worst_recheck: float = float("inf")
@@ -182,7 +189,7 @@ def vertices_of(log: RunLog, i: int) -> tuple[AgentModel, ...]:
     return tuple(out)
 
 
-def recheck(cert: Certificate, vertices: tuple[AgentModel, ...], M: np.ndarray, R: np.ndarray,
+def recheck(cert: LMICertificate, vertices: tuple[AgentModel, ...], M: np.ndarray, R: np.ndarray,
             u_max: np.ndarray) -> float:
     """Worst relative smallest eigenvalue of the decrease and input LMIs at the recorded values.
 
@@ -204,7 +211,7 @@ def recheck(cert: Certificate, vertices: tuple[AgentModel, ...], M: np.ndarray, 
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks[1:])
 
 
-def recheck_input(cert: Certificate, u: np.ndarray, vertices: tuple[AgentModel, ...], M: np.ndarray,
+def recheck_input(cert: LMICertificate, u: np.ndarray, vertices: tuple[AgentModel, ...], M: np.ndarray,
                   R: np.ndarray) -> tuple[float, float]:
     """``(margin, scale)`` of (*) at the applied input ``u``, recomputed from the recorded certificate:
     ``P = gamma Q^-1``, ``alpha``, ``beta`` and ``x(k|k)`` from ``cert``, the vertices from the metadata."""
@@ -219,7 +226,7 @@ def whole_vertices_of(log: RunLog) -> list[tuple[np.ndarray, np.ndarray]] | None
     return None if text is None else [(np.array(P), np.array(G)) for P, G in json.loads(text)]
 
 
-def recheck_central(cert: Certificate, vertices: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray,
+def recheck_central(cert: LMICertificate, vertices: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray,
                     R: np.ndarray, u_max: np.ndarray) -> float:
     """KBM certificate re-checked from the recorded ``gamma, Q, F`` and the whole system's vertex matrices.
 
@@ -258,7 +265,8 @@ def summary_of(log: RunLog) -> Summary:
     x_by_k: dict[int, np.ndarray] = {}
     u_by_k: dict[int, np.ndarray] = {}
     verts = {}
-    rd_certs: list[Certificate] = []
+    ds = decisions(log, cfg.run.method.centralized)
+    s.certificates_issued, s.certificates_refused, s.refusals = ds.issued, ds.refused, list(ds.reasons)
     t_meas: dict[int, int] = {}
     t_ctrl: dict[int, int] = {}
     for key, t_rx, msg in log.messages:
@@ -268,11 +276,6 @@ def summary_of(log: RunLog) -> Summary:
             t_ctrl[msg.k] = max(t_ctrl.get(msg.k, t_rx), t_rx)
         if isinstance(msg, (Measurement, Estimate, Control)):
             seen[type(msg).__name__][(msg.link, msg.k)] += 1
-        elif isinstance(msg, Certificate):
-            seen["Certificate"][(msg.link, msg.k)] += 1
-            if msg.link >= 0 and cfg.run.method.link_certificates:
-                rd_certs.append(msg)
-            _tally_certificate(s, msg, log, system, verts)
         elif isinstance(msg, NodeLog):
             _count_log(s, msg)
         elif isinstance(msg, PlantTruth):
@@ -289,6 +292,11 @@ def summary_of(log: RunLog) -> Summary:
     s.ticks = len(u_by_k)
     ticks = sorted(u_by_k)
     _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every)
+    if cfg.run.method.certified:
+        s.missing["Certificate"], s.duplicated["Certificate"] = ds.missing, 0
+    for d in ds.by_tick.values():
+        _tally_certificate(s, d, log, system, verts)
+    rd = [d for d in ds.by_tick.values() if d.link >= 0] if cfg.run.method.link_certificates else []
     cost = np.zeros(N)
     for k in ticks:
         if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
@@ -300,22 +308,20 @@ def summary_of(log: RunLog) -> Summary:
     s.undecodable_by_key = dict(Counter(key for key, _, _ in log.rejected))
     s.extra_copies = extra_copies(log)
     s.input_latency = [(t_ctrl[k] - t_meas[k]) / 1e9 for k in sorted(t_meas) if k in t_ctrl]
-    _check_applied(s, log, system, rd_certs, x_by_k, verts, cfg.rd_lmpc.horizon)
-    count_applied(s, log, system, cfg.run.method, verts)
+    _check_applied(s, log, system, rd, x_by_k, verts, cfg.rd_lmpc.horizon)
+    count_applied(s, log, system, cfg.run.method, verts, ds)
     _state_norms(s, x_by_k, system)
     return s
 
 
 def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1) -> None:
     """Per message type, the (link, tick) slots of the ticks that ran with no message, and those with
-    more than one; a type the method does not publish is not counted, nor a link's Control and
-    Certificate off its decision schedule (``run.decide_every``)."""
+    more than one; a type the method does not publish is not counted, nor a link's Control off its decision
+    schedule (``run.decide_every``). Certificates are not per tick (:func:`~rdlmpc.launch.inforce.decisions`)."""
     for name, counter in seen.items():
-        decided = name in ("Control", "Certificate") and not method.centralized
-        expect_links = [-1] if (name == "Certificate" and method.centralized) else list(range(N))
+        decided = name == "Control" and not method.centralized
+        expect_links = list(range(N))
         if name == "Estimate" and method.centralized:
-            continue
-        if name == "Certificate" and not method.certified:
             continue
         s.missing[name] = sum(1 for k in ticks for i in expect_links
                               if counter[(i, k)] == 0 and (not decided or decides_at(k, i, every)))
@@ -332,17 +338,20 @@ def extra_copies(log: RunLog) -> dict[str, int]:
     return out
 
 
-def _tally_certificate(s: Summary, msg: Certificate, log: RunLog, system, verts: dict) -> None:
-    """Count one certificate, and re-check its LMI at the recorded vertices (the system's weights)."""
+def _tally_certificate(s: Summary, d: Decision, log: RunLog, system, verts: dict) -> None:
+    """Count one decision's certificate, and re-check its LMI at the recorded vertices (the system's weights)."""
+    msg = d.certificate
+    if msg is None:
+        return
     s.certificates += 1
-    s.step_times.append(msg.step_time)
+    s.step_times.append(d.step_time)
     if msg.fallback:
         s.fallbacks += 1
-    if msg.status in CERTIFIED_STATUSES and msg.link >= 0:
-        if msg.link not in verts:
-            verts[msg.link] = vertices_of(log, msg.link)
-        a = system.agents[msg.link]
-        w = recheck(msg, verts[msg.link], a.M, a.R, a.u_max)
+    if msg.status in CERTIFIED_STATUSES and d.link >= 0:
+        if d.link not in verts:
+            verts[d.link] = vertices_of(log, d.link)
+        a = system.agents[d.link]
+        w = recheck(msg, verts[d.link], a.M, a.R, a.u_max)
     elif msg.status == "optimal":
         if "whole" not in verts:
             verts["whole"] = whole_vertices_of(log)
@@ -356,32 +365,32 @@ def _tally_certificate(s: Summary, msg: Certificate, log: RunLog, system, verts:
     s.certificates_ok += w >= -RECHECK_TOL
 
 
-def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_by_k: dict,
+def _check_applied(s: Summary, log: RunLog, system, certs: list[Decision], x_by_k: dict,
                    verts: dict, horizon: int) -> None:
     """The inside-set and interaction-bound counts of :class:`Summary` (RD-LMPC; the applied inputs:
     :func:`count_applied`)."""
     slices = system.state_slices
-    seen: set[tuple[int, int]] = set()
-    for c in certs:
-        if (c.link, c.k) in seen:
-            continue  # a duplicate is counted once
-        seen.add((c.link, c.k))
-        if c.status == "none" or c.link >= system.n_agents:
+    for d in certs:
+        c = d.certificate
+        if c is None or c.status == "none" or d.link >= system.n_agents:
             continue  # no gains: u = 0 is not certified, nor is any set
-        if c.link not in verts:
-            verts[c.link] = vertices_of(log, c.link)
-        x = x_by_k.get(c.k)
+        if d.link not in verts:
+            verts[d.link] = vertices_of(log, d.link)
+        x = x_by_k.get(d.k)
+        n_i = system.agents[d.link].n_x
+        if np.shape(c.Q) != (n_i, n_i):
+            continue
         if x is None or x.shape != (system.n_states,):
             continue
         Qi = np.linalg.inv(np.array(c.Q))
-        xi = x[slices[c.link]]
+        xi = x[slices[d.link]]
         v = float(xi @ Qi @ xi)
         s.inside_total += 1
         s.inside += v <= 1.0 + INSIDE_TOL
         s.worst_inside = max(s.worst_inside, v)
-        if c.status in CERTIFIED_STATUSES:
+        if c.status in CERTIFIED_STATUSES and c.x_hat.shape == (n_i,) and c.error_shape.shape == (n_i, n_i):
             tally_containment(s, c, xi, RECHECK_TOL)
-        nbs = verts[c.link][0].neighbours
+        nbs = verts[d.link][0].neighbours
 
         def zz(k: int) -> float | None:
             xk = x_by_k.get(k)
@@ -390,8 +399,8 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_
             return float(sum(xk[slices[j]] @ xk[slices[j]] for j in nbs))
 
         s.bound_total += 1
-        s.bound_held += zz(c.k) <= c.beta
-        ahead = [zz(c.k + n) for n in range(horizon + 1)]
+        s.bound_held += zz(d.k) <= c.beta
+        ahead = [zz(d.k + n) for n in range(horizon + 1)]
         s.bound_held_horizon += all(v2 <= c.beta for v2 in ahead if v2 is not None)
 
 
@@ -402,7 +411,7 @@ def _state_norms(s: Summary, x_by_k: dict[int, np.ndarray], system) -> None:
     s.peak_norm = max(norms, default=0.0)
 
 
-def count_applied(s: Summary, log: RunLog, system, method, verts: dict) -> None:
+def count_applied(s: Summary, log: RunLog, system, method, verts: dict, ds: Decisions | None = None) -> None:
     """Every input the plant applied (each link at each tick its ``PlantStats`` records), certified or why not
     (:func:`~rdlmpc.agents.verdict.input_counted`, the reference loop's rule): a certified method only. The
     first ``PlantStats`` of a tick and the first certificate of a (link, tick) count, as for the nodes.
@@ -410,16 +419,16 @@ def count_applied(s: Summary, log: RunLog, system, method, verts: dict) -> None:
     Not certified: an input the plant took from elsewhere than the link's decision for the tick (``scheduled``,
     ``planned``, ``held``, ``zeroed``), a decision without its certificate in the file (``missing``), a
     certificate without a solution of eq. 20 (``no solution``), and (*) failing its re-check at the input
-    the plant applied (``check failed``, RD-LMPC), or a C-MPC certificate that is not certified.
+    the plant applied (``check failed``, RD-LMPC), or a C-MPC certificate that is not certified. ``ds``: the
+    decisions of ``log`` (:func:`~rdlmpc.launch.inforce.decisions`) when already joined.
     """
     if not method.certified:
         return
     stats: dict[int, PlantStats] = {}
-    certs: dict[tuple[int, int], Certificate] = {}
     for _, _, m in log.of_type(PlantStats):
         stats.setdefault(m.k, m)
-    for _, _, m in log.of_type(Certificate):
-        certs.setdefault((m.link, m.k), m)
+    joined = (ds or decisions(log, method.centralized)).by_tick
+    certs = {key: d.certificate for key, d in joined.items() if d.certificate is not None}
     for k in sorted(stats):
         st = stats[k]
         policy = {i: name for name in ("scheduled", "planned", "held", "zeroed") for i in getattr(st, name)}
@@ -430,7 +439,8 @@ def count_applied(s: Summary, log: RunLog, system, method, verts: dict) -> None:
             else:
                 c = certs.get((-1 if method.centralized else i, k))
                 why = input_counted(c.status if c else None, c.applied if c else "",
-                                    c is not None and _input_ok(s, log, system, c, st, i, verts), method.centralized)
+                                    c is not None and _input_ok(s, log, system, c, st, i, verts, method.centralized),
+                                    method.centralized)
                 if not why:
                     s.inputs_certified += 1
                     s.applied[c.applied] = s.applied.get(c.applied, 0) + 1
@@ -438,13 +448,15 @@ def count_applied(s: Summary, log: RunLog, system, method, verts: dict) -> None:
                 s.uncertified[why] = s.uncertified.get(why, 0) + 1
 
 
-def _input_ok(s: Summary, log: RunLog, system, c: Certificate, st: PlantStats, i: int, verts: dict) -> bool:
+def _input_ok(s: Summary, log: RunLog, system, c: LMICertificate, st: PlantStats, i: int, verts: dict,
+              centralized: bool = False) -> bool:
     """(*) re-checked at the input the plant applied to link ``i`` (RD-LMPC; C-MPC: not asked, True)."""
-    if c.link < 0:
+    if centralized:
         return True
-    if c.status == "none" or c.applied not in ("qp", "law") or not np.all(np.isfinite(c.x_hat)):
-        return False
     a = system.agents[i]
+    if c.status == "none" or c.applied not in ("qp", "law") or c.x_hat.shape != (a.n_x,) \
+            or not np.all(np.isfinite(c.x_hat)) or np.shape(c.Q) != (a.n_x, a.n_x):
+        return False
     u = np.asarray(st.u_applied)[system.input_slices[i]] if st.u_applied.shape == (system.n_inputs,) else None
     if u is None or u.shape != (a.n_u,):
         return False
@@ -497,10 +509,13 @@ def format_summary(s: Summary) -> str:
     if s.extra_copies:
         lines.append("exact copies recorded: " + ", ".join(f"{k} {n}" for k, n in sorted(s.extra_copies.items())))
     if s.certificates:
-        lines.append(f"certificates: {s.certificates}, re-checked OK {s.certificates_ok}, fallbacks {s.fallbacks}, "
+        lines.append(f"certificates: {s.certificates} ({s.certificates_issued} issued), re-checked OK "
+                     f"{s.certificates_ok}, fallbacks {s.fallbacks}, "
                      f"worst relative min eigenvalue {s.worst_recheck:.2e}"
                      + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
                         if s.certificates_unchecked else ""))
+    if s.certificates_refused:
+        lines.append(f"certificate ids refused: {s.certificates_refused} (first: {s.refusals[0]})")
     if s.inputs_applied:
         lines.append(format_applied(s))
     if s.inside_total:

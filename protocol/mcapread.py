@@ -19,8 +19,9 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import breakup_chunk
 from mcap.well_known import MessageEncoding
 
+from .legacy import LegacyJoin, legacy_certificate
 from .mcapcheck import INTACT, TRUNCATED, Integrity, check
-from .messages import Message, ProtocolError, decode_any
+from .messages import Control, Message, ProtocolError, decode_any
 
 __all__ = ["RunLog", "read_run", "raw_records", "recorded_count", "MAGIC"]
 
@@ -63,6 +64,8 @@ class RunLog:
     undecodable: int = 0
     rejected: list[tuple[str, int, bytes]] = field(default_factory=list)
     integrity: Integrity = field(default_factory=Integrity)
+    #: an old recording's certificates (versions 2, 3) as today's messages (:mod:`~rdlmpc.protocol.legacy`)
+    legacy: LegacyJoin = field(default_factory=LegacyJoin, repr=False)
 
     def of_type(self, cls: type[Message]) -> list[tuple[str, int, Message]]:
         """The messages of one type."""
@@ -84,9 +87,23 @@ def _collect(log: RunLog, channel: Channel, log_time: int, data: bytes) -> None:
     try:
         msg = decode_any(bytes(data))
     except ProtocolError:
-        log.rejected.append((channel.topic, log_time, bytes(data)))
-        return
+        try:
+            old = legacy_certificate(bytes(data))
+        except ProtocolError:
+            old = None
+        if old is None:
+            log.rejected.append((channel.topic, log_time, bytes(data)))
+            return
+        msg = log.legacy.add(old)
+        if msg is None:
+            return
     log.messages.append((channel.topic, log_time, msg))
+
+
+def _join_legacy(log: RunLog) -> None:
+    """An old recording's Controls with their ticks' certificate parts (:class:`~rdlmpc.protocol.legacy.LegacyJoin`)."""
+    if log.legacy:
+        log.messages = [(key, t, log.legacy.control(m) if type(m) is Control else m) for key, t, m in log.messages]
 
 
 def _read_records(integ: Integrity, log: RunLog, sink: Callable[[Channel, Any], None]) -> None:
@@ -148,6 +165,7 @@ def read_run(path: str | os.PathLike) -> RunLog:
                 clock.append((message.log_time, k))
 
     _read(path, log, sink)
+    _join_legacy(log)
     _name_ticks(log, clock)
     log.undecodable = len(log.rejected)
     return log

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
 
@@ -45,9 +45,10 @@ __all__ = [
     "validate_node",
     "RUN_PATTERN",
     "system_dims",
+    "NO_CERTIFICATE",
 ]
 
-from ..agents.base import LMICertificate
+from ..agents.base import RATE_SOLVE, RATE_TICK, LMICertificate
 from .codec import fast_decode_any
 from .fields import (
     RUN_PATTERN,
@@ -59,7 +60,6 @@ from .fields import (
     ListSpec,
     ProtocolError,
     StrSpec,
-    finite_hint,
     spec_field,
     validate_node,
     validate_run,
@@ -131,17 +131,156 @@ class Estimate(Message):
             raise ProtocolError(where, "expected a symmetric matrix")
 
 
-@message_type("control", version=2, dims={"m": 1})
+#: How each field of the certificate (:class:`~rdlmpc.agents.base.LMICertificate`, which names, orders, documents
+#: and rates them) is checked on the wire. Rate ``solve``: the :class:`Certificate` message (sent when it changes);
+#: rate ``tick``: the tick's :class:`Control`, with the value a Control without a certificate part carries (the
+#: baselines, C-MPC's links, old recordings) as its default. ``c``, ``q``: the part's ``n`` and ``p``, 0 when it
+#: has no arrays (:meth:`Control.check_dims`).
+_SOLVE_SPECS: dict[str, Any] = {
+    "gamma": FloatSpec(), "Q": ArraySpec(("n", "n")), "F": ArraySpec(("m", "n")), "K": ArraySpec(("m", "p")),
+    "lmi_names": ListSpec(StrSpec(), length="L"), "containment_multiplier": FloatSpec(nan_ok=True),
+}
+_NAN = math.nan
+_TICK_SPECS: dict[str, tuple[Any, Any]] = {
+    "alpha": (FloatSpec(nan_ok=True), _NAN), "beta": (FloatSpec(nan_ok=True), _NAN),
+    "fallback": (BoolSpec(), False), "solver_status": (StrSpec(), ""),
+    "lmi_min_eig": (ArraySpec(("L",), nan_ok=True), lambda: np.zeros(0)), "solve_time": (FloatSpec(minimum=0.0), 0.0),
+    "detail": (StrSpec(), ""), "applied": (StrSpec(), ""), "margin": (FloatSpec(nan_ok=True), _NAN),
+    "x_hat": (ArraySpec(("c",), nan_ok=True), lambda: np.zeros(0)), "z_hat": (ArraySpec(("q",)), lambda: np.zeros(0)),
+    "chi2": (FloatSpec(minimum=0.0), 0.0),
+    "error_shape": (ArraySpec(("c", "c"), nan_ok=True), lambda: np.zeros((0, 0))),
+    "z_radius": (FloatSpec(minimum=0.0), 0.0), "ball": (StrSpec(), ""),
+}
+#: The certificate's status is the Control's own ``status``: one field, not two.
+_OWN_STATUS = "status"
+
+
+def _rated(rate: str) -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(LMICertificate) if f.metadata["rate"] == rate and f.name != _OWN_STATUS]
+
+
+def _certificate_fields(rate: str) -> Callable[[type], type]:
+    """Give a wire type the certificate's fields of one rate, in its order, with its docs and the specs above."""
+    specs = _SOLVE_SPECS if rate == RATE_SOLVE else _TICK_SPECS
+
+    def add(cls: type) -> type:
+        fs = _rated(rate)
+        if {f.name for f in fs} != set(specs):  # pragma: no cover - a field added on one side only
+            raise TypeError(f"{cls.__name__}: the wire specs do not match LMICertificate's {rate} fields")
+        for f in fs:
+            cls.__annotations__[f.name] = f.type
+            if rate == RATE_SOLVE:
+                setattr(cls, f.name, spec_field(specs[f.name], f.metadata["doc"]))
+                continue
+            spec, default = specs[f.name]
+            extra = {"default_factory": default} if callable(default) else {"default": default}
+            setattr(cls, f.name, spec_field(spec, f.metadata["doc"], **extra))
+        return cls
+
+    return add
+
+
+def _tick_wire_defaults() -> dict[str, Any]:
+    """The certificate part of a Control without one, as a payload has it (NaN stays a float)."""
+    out: dict[str, Any] = {}
+    for name, (_, default) in _TICK_SPECS.items():
+        v = default() if callable(default) else default
+        out[name] = v.tolist() if isinstance(v, np.ndarray) else v
+    return out
+
+
+def _control_v2(payload: dict) -> dict:
+    """A version-2 Control payload as version 3: no certificate part (before version 3 it was the tick's
+    Certificate message; reading an old recording joins the two, :mod:`~rdlmpc.protocol.legacy`)."""
+    for name in ("certificate", "neighbours_missing", *_TICK_SPECS):
+        if name in payload:
+            raise ProtocolError(f"Control.{name}", "unknown field in version 2")
+    return {**payload, "v": Control.VERSION, "certificate": NO_CERTIFICATE, "neighbours_missing": [],
+            **_tick_wire_defaults()}
+
+
+#: ``Control.certificate`` of a tick with no certificate in force.
+NO_CERTIFICATE = -1
+
+
+# version 3: the certificate's per-tick part (the applied input's check) and the id of the certificate in force
+@message_type("control", version=3, dims={"m": 1}, upgrades={2: _control_v2})
+@_certificate_fields(RATE_TICK)
 class Control(Message):
-    """Input u_i(k) computed by agent i."""
+    """Input u_i(k) computed by agent i, and the check of it against the certificate in force.
+
+    After the input and its plan: ``certificate``, the tick ``k`` of the :class:`Certificate` in force at
+    this tick (-1: none), then the per-tick fields of :class:`~rdlmpc.agents.base.LMICertificate` (its rate
+    ``tick``); with ``status`` they and the Certificate are the tick's certificate
+    (:meth:`Certificate.joined`). A method without certificates sends them empty (the defaults)."""
 
 
     link: int = link_field()
     u: np.ndarray = spec_field(ArraySpec(("m",)), "control input, shape (m,)")
-    status: str = spec_field(StrSpec(), "controller status ('' allowed)")
+    status: str = spec_field(StrSpec(), "controller status ('' allowed); with a certificate part the certificate's "
+                                        "status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
+                                        "(last certified gains) or 'none' (no certificate: u = 0)")
     step_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of the agent's step that produced u [s]")
     plan: np.ndarray = spec_field(ArraySpec((None, "m")), "planned inputs u_i(k+1..k+H | k), shape (H, m), saturated; "
                                                "what the plant applies if the next inputs miss (H = 0: none)")
+    certificate: int = spec_field(IntSpec(minimum=NO_CERTIFICATE),
+                                  "tick k of the Certificate in force at this tick, its id with the link (C-MPC: "
+                                  "link -1's); -1: none", default=NO_CERTIFICATE)
+    neighbours_missing: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
+                                                     "neighbours whose estimate was missing at the deadline",
+                                                     default_factory=tuple)
+
+    def _check(self) -> None:
+        if self.certificate == NO_CERTIFICATE:
+            return
+        for fname in ("alpha", "beta"):
+            if math.isnan(getattr(self, fname)):
+                raise ProtocolError(f"Control.{fname}", "NaN allowed only without a certificate in force")
+
+    def check_dims(self, expected: Mapping[str, int]) -> Control:
+        """:meth:`Message.check_dims`, and the certificate part's ``c``, ``q`` as the system's ``n``, ``p`` (0: no
+        arrays in the part)."""
+        super().check_dims(expected)
+        dims = self._dims  # type: ignore[attr-defined]
+        for sym, of, fname in (("c", "n", "x_hat"), ("q", "p", "z_hat")):
+            got = dims.get(sym, 0)
+            if got and of in expected and got != expected[of]:
+                raise ProtocolError(f"Control.{fname}", f"expected {of} = {expected[of]} for this system, got {got}")
+        return self
+
+    @classmethod
+    def of(cls, run: str, k: int, link: int, u: np.ndarray, *, step_time: float, plan: np.ndarray,
+           status: str | None = None, cert: LMICertificate | None = None, certificate: int = NO_CERTIFICATE,
+           neighbours_missing: tuple[int, ...] | list[int] = (), detail: str | None = None,
+           arrays: bool = True) -> Control:
+        """The tick's Control: ``u``, its plan and, with ``cert``, the certificate's per-tick part (its ``status``
+        unless ``status`` is given; ``detail`` in place of its own; ``arrays`` False: without its arrays, C-MPC's
+        links). A field the controller leaves empty is sent with the shape of its system: ``x_hat`` as NaN (not
+        known), ``z_hat`` as zeros, ``error_shape`` as NaN (not recorded); ``z_radius`` as 0 unless finite and
+        >= 0. Raises ProtocolError when a value cannot go on the wire."""
+        if cert is None:
+            return cls(run=run, k=k, link=link, u=u, status="" if status is None else status, step_time=step_time,
+                       plan=plan, certificate=certificate, neighbours_missing=tuple(neighbours_missing))
+        values = {f.name: getattr(cert, f.name) for f in _rated(RATE_TICK)}
+        n, p = cert.Q.shape[0], cert.K.shape[1]
+        if not arrays:
+            for name in ("x_hat", "z_hat", "error_shape"):
+                values[name] = _TICK_SPECS[name][1]()
+        else:
+            if cert.x_hat.shape != (n,):
+                values["x_hat"] = np.full(n, np.nan)
+            if cert.z_hat.shape != (p,):
+                values["z_hat"] = np.zeros(p)
+            if cert.error_shape.shape != cert.Q.shape:
+                values["error_shape"] = np.full(cert.Q.shape, np.nan)
+        z_radius = cert.z_radius
+        values["z_radius"] = float(z_radius) if np.isfinite(z_radius) and z_radius >= 0 else 0.0
+        values["lmi_min_eig"] = np.array(cert.lmi_min_eig, dtype=float)
+        if detail is not None:
+            values["detail"] = detail
+        return cls(run=run, k=k, link=link, u=u, status=cert.status if status is None else status,
+                   step_time=step_time, plan=plan, certificate=certificate,
+                   neighbours_missing=tuple(neighbours_missing), **values)
 
 
 @message_type("plan", version=1, dims={"n": 1})
@@ -163,109 +302,49 @@ class Plan(Message):
                                      "NaN: no certificate")
 
 
-# NaN where eq. 20 has no solution (status 'none': published all the same, counted as not certified)
-_NAN_ONLY_IF_NONE = ("gamma", "Q", "F", "K", "alpha", "beta")
-
-
-def _has_nan(value: float | np.ndarray) -> bool:
-    if type(value) is float:
-        return math.isnan(value)
-    return not math.isfinite(finite_hint(value)) and bool(np.isnan(value).any())
-
-
-def _certificate_v2(payload: dict) -> dict:
-    """A version-2 Certificate payload as version 3: the error shape and the containment multiplier were not
-    recorded (NaN: replay re-checks the containment only where they are)."""
-    for name in ("error_shape", "containment_multiplier"):
-        if name in payload:
-            raise ProtocolError(f"Certificate.{name}", "unknown field in version 2")
-    Q = payload.get("Q")
-    n = len(Q) if isinstance(Q, (list, tuple)) else 0
-    return {**payload, "v": Certificate.VERSION, "error_shape": [[math.nan] * n for _ in range(n)],
-            "containment_multiplier": math.nan}
-
-
-#: How each field of the certificate (:class:`~rdlmpc.agents.base.LMICertificate`, which names, orders and
-#: documents them) is checked on the wire; the wire message is these fields under its own.
-_CERTIFICATE_SPECS: dict[str, Any] = {
-    "gamma": FloatSpec(nan_ok=True), "Q": ArraySpec(("n", "n"), nan_ok=True), "F": ArraySpec(("m", "n"), nan_ok=True),
-    "K": ArraySpec(("m", "p"), nan_ok=True), "alpha": FloatSpec(nan_ok=True), "beta": FloatSpec(nan_ok=True),
-    "status": StrSpec(), "fallback": BoolSpec(), "solver_status": StrSpec(),
-    "lmi_min_eig": ArraySpec(("L",), nan_ok=True), "lmi_names": ListSpec(StrSpec(), length="L"),
-    "solve_time": FloatSpec(minimum=0.0), "detail": StrSpec(), "applied": StrSpec(), "margin": FloatSpec(nan_ok=True),
-    "x_hat": ArraySpec(("n",), nan_ok=True), "z_hat": ArraySpec(("p",)), "chi2": FloatSpec(minimum=0.0),
-    "error_shape": ArraySpec(("n", "n"), nan_ok=True), "containment_multiplier": FloatSpec(nan_ok=True),
-    "z_radius": FloatSpec(minimum=0.0), "ball": StrSpec(),
-}
-#: The certificate's fields a message may be built without (they came after version 3's first recordings).
-_CERTIFICATE_DEFAULTS = ("z_radius", "ball")
-
-
-def _certificate_fields(cls: type) -> type:
-    """Give the wire type the certificate's fields, in its order, with its docs and the specs above."""
-    specs = [f for f in dataclasses.fields(LMICertificate)]
-    if {f.name for f in specs} != set(_CERTIFICATE_SPECS):  # pragma: no cover - a field added on one side only
-        raise TypeError("Certificate: the wire specs do not match LMICertificate's fields")
-    for f in specs:
-        cls.__annotations__[f.name] = f.type
-        extra = {"default": f.default} if f.name in _CERTIFICATE_DEFAULTS else {}
-        setattr(cls, f.name, spec_field(_CERTIFICATE_SPECS[f.name], f.metadata["doc"], **extra))
-    return cls
-
-
-# version 3: what re-checks the containment block exactly, the error shape E and the multiplier (docs/modelling.md)
-@message_type("certificate", version=3, dims={"n": 1, "m": 1}, upgrades={2: _certificate_v2})
-@_certificate_fields
+# version 4: the part of the certificate that changes only when eq. 20 is solved again, sent when it changes;
+# the per-tick part rides on the Control (version 3). Versions 2 and 3 (everything, every tick): protocol/legacy.py
+@message_type("certificate", version=4, dims={"n": 1, "m": 1})
+@_certificate_fields(RATE_SOLVE)
 class Certificate(Message):
-    """Per-tick robustness certificate of agent i (link -1: the central controller).
+    """A certificate of agent i (link -1: the central controller): what a solve of eq. 20 proved.
 
-    The fields of :class:`~rdlmpc.agents.base.LMICertificate` (the one certificate type) after the
-    link, the step time and the missing neighbours."""
+    Published when the gains in force change (a new solve; not while a solution is re-checked and kept), at the
+    tick ``k`` it is first in force: ``(link, k)`` is its id, and each Control names the one in force at its tick
+    by that ``k`` (``Control.certificate``; a node decides once per tick, so it issues at most one per tick). The fields of :class:`~rdlmpc.agents.base.LMICertificate` of rate ``solve``
+    (finite: a tick without a solution has no certificate in force)."""
 
 
     link: int = link_field("link index, -1 for the central controller", minimum=-1)
-    step_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of the whole agent step [s]")
-    neighbours_missing: tuple[int, ...] = links_field("neighbours whose estimate was missing at the deadline")
-
-    def _check(self) -> None:
-        if self.status == "none":
-            return
-        for fname in _NAN_ONLY_IF_NONE:
-            if _has_nan(getattr(self, fname)):
-                raise ProtocolError(
-                    f"Certificate.{fname}", "NaN allowed only when status is 'none'"
-                )
 
     @classmethod
-    def of(cls, run: str, k: int, link: int, cert: LMICertificate, *, step_time: float,
-           neighbours_missing: tuple[int, ...] | list[int] = (), detail: str | None = None) -> Certificate:
-        """The message of a controller's certificate at tick ``k`` (``detail``: in place of the certificate's).
+    def of(cls, run: str, k: int, link: int, cert: LMICertificate) -> Certificate:
+        """The message of a controller's certificate, first in force at tick ``k``. Raises ProtocolError when a
+        value cannot go on the wire (NaN, inf from a solver)."""
+        return cls(run=run, k=k, link=link, **{f.name: getattr(cert, f.name) for f in _rated(RATE_SOLVE)})
 
-        A field the controller leaves empty is sent with the shape of its system: ``x_hat`` as NaN (not
-        known), ``z_hat`` as zeros, ``error_shape`` as NaN (not recorded); ``z_radius`` as 0 unless finite
-        and >= 0. Raises ProtocolError when a value cannot go on the wire (e.g. inf from a solver)."""
-        values = {f.name: getattr(cert, f.name) for f in dataclasses.fields(LMICertificate)}
-        n, p = cert.Q.shape[0], cert.K.shape[1]
-        if cert.x_hat.shape != (n,):
-            values["x_hat"] = np.full(n, np.nan)
-        if cert.z_hat.shape != (p,):
-            values["z_hat"] = np.zeros(p)
-        if cert.error_shape.shape != cert.Q.shape:
-            values["error_shape"] = np.full(cert.Q.shape, np.nan)
-        z_radius = cert.z_radius
-        values["z_radius"] = float(z_radius) if np.isfinite(z_radius) and z_radius >= 0 else 0.0
-        values["lmi_min_eig"] = np.array(cert.lmi_min_eig, dtype=float)
-        if detail is not None:
-            values["detail"] = detail
-        return cls(run=run, k=k, link=link, step_time=step_time, neighbours_missing=tuple(neighbours_missing),
-                   **values)
+    def same_gains(self, cert: LMICertificate) -> bool:
+        """Whether ``cert``'s fields of rate ``solve`` are this message's, bit for bit (then no new one is sent)."""
+        return all(_same(getattr(self, f.name), getattr(cert, f.name)) for f in _rated(RATE_SOLVE))
 
-    @property
-    def certificate(self) -> LMICertificate:
-        """The certificate this message carries, as the controllers return it."""
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(LMICertificate)}
-        values["lmi_min_eig"] = tuple(self.lmi_min_eig.tolist())
-        return LMICertificate(**values)
+    def joined(self, control: Control) -> LMICertificate:
+        """The tick's certificate: this message's fields and ``control``'s per-tick part, as the controller
+        returned it (the one certificate type)."""
+        values = {f.name: getattr(self, f.name) for f in _rated(RATE_SOLVE)}
+        values.update({f.name: getattr(control, f.name) for f in _rated(RATE_TICK)})
+        values["lmi_min_eig"] = tuple(control.lmi_min_eig.tolist())
+        return LMICertificate(status=control.status, **values)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Bit for bit: arrays by shape and bytes, NaN equal to NaN."""
+    if isinstance(a, np.ndarray):
+        b = np.asarray(b, dtype=float)
+        return a.shape == b.shape and a.tobytes() == b.tobytes()
+    if isinstance(a, tuple):
+        return a == tuple(b)
+    return a == b or (a != a and b != b)
+
 
 
 @message_type("truth", version=2, dims={"X": 1, "W": 1, "Y": 1})
