@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..agents.base import LMICertificate as Certificate
+from ..agents.base import LMICertificate
 
 #: Tolerance of ``w'w <= 1`` for the true state in the error set (round-off of the least-squares solve).
 INSIDE_TOL = 1e-9
 
 
-def recheck_containment(cert: Certificate) -> float | None:
+def recheck_containment(cert: LMICertificate) -> float | None:
     """Relative smallest eigenvalue of eq. 20's containment block ``[[1 - lam, 0, x'], [0, lam I, E'], [x, E, Q]]``
     at the recorded ``x(k|k)``, error shape ``E`` and multiplier ``lam`` (None: not recorded, e.g. a version-2
     certificate). Congruent, by ``diag(1, I, I / sqrt(c))`` with ``c = lambda_max(Q)``, to the block with
@@ -37,14 +37,14 @@ def recheck_containment(cert: Certificate) -> float | None:
     return float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max()))
 
 
-def in_error_set(cert: Certificate, x: np.ndarray) -> bool:
+def in_error_set(cert: LMICertificate, x: np.ndarray) -> bool:
     """Whether the true ``x`` is in the recorded error set ``{x_hat + E w : ||w|| <= 1}`` (up to :data:`INSIDE_TOL`)."""
     E, d = np.array(cert.error_shape), np.asarray(x, dtype=float) - np.array(cert.x_hat)
     w = np.linalg.lstsq(E, d, rcond=None)[0]
     return bool(w @ w <= 1.0 + INSIDE_TOL and np.linalg.norm(E @ w - d) <= INSIDE_TOL * max(1.0, np.linalg.norm(d)))
 
 
-def tally_containment(s, c: Certificate, x: np.ndarray, tol: float) -> None:
+def tally_containment(s, c: LMICertificate, x: np.ndarray, tol: float) -> None:
     """Count one certified certificate into the replay ``Summary`` ``s``: its containment block re-checked
     (relative smallest eigenvalue ``>= -tol``) and the true ``x`` in its error set; nothing when not recorded."""
     w = recheck_containment(c)

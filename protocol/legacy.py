@@ -5,7 +5,8 @@ Since Certificate version 4 the certificate is split by rate: what a solve of eq
 :class:`~rdlmpc.protocol.messages.Control`). An old recording has a whole certificate per decision and
 Controls without the check. :func:`~rdlmpc.protocol.mcapread.read_run` reads each old certificate here,
 strictly, with the reasons of its own day (:class:`LegacyCertificate`), and :class:`LegacyJoin` turns the
-file into today's messages: a Certificate where its link's gains changed (as the nodes send them) and each tick's part moved onto that tick's Control. Replay then reads one format.
+file into today's messages: a Certificate where its link's gains changed (as the nodes send them), and
+each tick's part on that tick's Control. Replay then reads one format.
 """
 
 from __future__ import annotations

@@ -311,8 +311,9 @@ class Certificate(Message):
 
     Published when the gains in force change (a new solve; not while a solution is re-checked and kept), at the
     tick ``k`` it is first in force: ``(link, k)`` is its id, and each Control names the one in force at its tick
-    by that ``k`` (``Control.certificate``; a node decides once per tick, so it issues at most one per tick). The fields of :class:`~rdlmpc.agents.base.LMICertificate` of rate ``solve``
-    (finite: a tick without a solution has no certificate in force)."""
+    by that ``k`` (``Control.certificate``; a node decides once per tick, so it issues at most one per tick).
+    The fields of :class:`~rdlmpc.agents.base.LMICertificate` of rate ``solve`` (finite: a tick without a
+    solution has no certificate in force)."""
 
 
     link: int = link_field("link index, -1 for the central controller", minimum=-1)

@@ -120,24 +120,28 @@ def _none_decision():
 
 
 def test_a_certificate_without_a_solution_round_trips_on_the_wire_and_through_mcap(tmp_path) -> None:
-    """The carts' tick 0 (agent 0 finds no solution of eq. 20: alpha NaN) is published, bit for bit."""
-    from rdlmpc.agents.node import certificate_message, uncertified_message
+    """The carts' tick 0 (agent 0 finds no solution of eq. 20: alpha NaN): no certificate in force, and the
+    tick's Control says so, bit for bit."""
+    from rdlmpc.agents.node import CertificateIssuer, decision_messages, uncertified_control
     from rdlmpc.protocol.mcapread import read_run
-    from rdlmpc.protocol.messages import Certificate, ProtocolError
+    from rdlmpc.protocol.messages import NO_CERTIFICATE, Control, ProtocolError
 
     d = _none_decision()
-    msg = certificate_message("r1", 0, 0, d, 0.01, [])
-    back = Certificate.decode(msg.encode(), run="r1")
-    assert back.status == "none" and math.isnan(back.alpha) and back.beta == 0.1096 and np.isnan(back.Q).all()
+    plan = np.zeros((0, 1))
+    msg, cert = decision_messages(CertificateIssuer(), "r1", 0, 0, d, d.u, "none", 0.01, plan, [])
+    assert cert is None and msg.certificate == NO_CERTIFICATE
+    back = Control.decode(msg.encode(), run="r1")
+    assert back.status == "none" and math.isnan(back.alpha) and back.beta == 0.1096 and back.applied == "none"
     assert back.encode() == msg.encode()
-    with pytest.raises(ProtocolError, match="Certificate.alpha: NaN allowed only when status is 'none'"):
-        dataclasses.replace(msg, status="fallback", gamma=1.0, Q=np.eye(2), F=np.zeros((1, 2)), K=np.zeros((1, 2)))
+    with pytest.raises(ProtocolError, match="Control.alpha: NaN allowed only without a certificate in force"):
+        dataclasses.replace(msg, certificate=0)
     # a certificate that cannot go on the wire (inf) goes out as status 'none', saying why
-    bad = uncertified_message("r1", 1, 0, d, 0.01, [1], "certificate not publishable: inf")
+    bad = uncertified_control("r1", 1, 0, d, d.u, 0.01, plan, [1], "certificate not publishable: inf")
     assert bad.status == "none" and bad.neighbours_missing == (1,) and "inf" in bad.detail
+    assert bad.certificate == NO_CERTIFICATE
     path = tmp_path / "c.mcap"
     _write_mcap(path, [msg, bad])
-    got = [m for _, _, m in read_run(str(path)).of_type(Certificate)]
+    got = [m for _, _, m in read_run(str(path)).of_type(Control)]
     assert [m.encode() for m in got] == [msg.encode(), bad.encode()]
 
 
@@ -146,9 +150,9 @@ def _write_mcap(path: Path, messages) -> None:
     from rdlmpc.protocol.keys import link_key
     from rdlmpc.protocol.mcaplog import McapRecorder
 
-    with McapRecorder(path, metadata={"test": {"what": "certificates"}}, run="r1", n_links=2) as rec:
+    with McapRecorder(path, metadata={"test": {"what": "controls"}}, run="r1", n_links=2) as rec:
         for t, m in enumerate(messages):
-            rec.write(link_key("r1", m.link, "certificate"), m.encode(), 1_000 + t)
+            rec.write(link_key("r1", m.link, m.TOPIC), m.encode(), 1_000 + t)
 
 
 # -- the solver: no NaN in, no panic text out ---------------------------------------------------------
@@ -302,13 +306,13 @@ def test_the_api_raises_control_failed_with_the_trajectory_unless_reported(tmp_p
 
 @pytest.mark.network
 def test_a_run_without_certificates_publishes_them_counts_every_input_and_exits_4(tmp_path) -> None:
-    """The chain at uncertainty 1.0 over real processes, 2 s: every tick's certificate is published with
-    its NaNs (none missing), none certifies, B counts every input the plant applied; `rdlmpc run` and
-    `rdlmpc replay` of the file exit 4 with the same last line; no node's log holds Rust's text; a node
-    whose solver panicked says so in one line."""
+    """The chain at uncertainty 1.0 over real processes, 2 s: every tick's certificate part is published with
+    its NaNs and no certificate in force (none missing), none certifies, B counts every input the plant
+    applied; `rdlmpc run` and `rdlmpc replay` of the file exit 4 with the same last line; no node's log
+    holds Rust's text; a node whose solver panicked says so in one line."""
+    from rdlmpc.launch.inforce import decisions
     from rdlmpc.launch.replay import summarise
     from rdlmpc.protocol.mcapread import read_run
-    from rdlmpc.protocol.messages import Certificate
 
     cfg = tmp_path / "chain10.toml"
     cfg.write_text("[run]\nduration = 2.0\ninput_deadline = 5.0\npreflight = false\n" + CHAIN_10)
@@ -321,7 +325,7 @@ def test_a_run_without_certificates_publishes_them_counts_every_input_and_exits_
     run_line = last_line(p.stderr)
     assert run_line.startswith("rdlmpc: control failed: uncertified: ") and run_line.endswith("(exit 4)")
     assert_clean(p.stderr)
-    certs = [m for _, _, m in read_run(str(out)).of_type(Certificate)]
+    certs = [d.certificate for d in decisions(read_run(str(out)), False).by_tick.values()]
     none = [c for c in certs if c.status == "none"]
     assert len(certs) == 60 and len(none) == int(got[2]) and all(math.isnan(c.alpha) for c in none)
     s = summarise(str(out))

@@ -62,15 +62,14 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
             Estimate(run=RUN, k=k, link=i, x_prior=a(2), innovation=a(1), sigma=s @ s.T,
                      q_lmax=NAN if k % 3 == 0 else float(rng.random()),
                      plan=a(k % 4, 2), pi=np.zeros((2, 2))),
-            Control(run=RUN, k=k, link=i, u=a(1), status="optimal", step_time=0.0, plan=np.zeros((0, 1))),
-            Certificate(run=RUN, k=k, link=i, gamma=NAN if k == 0 else 2.0,
-                        Q=np.full((2, 2), NAN) if k == 0 else a(2, 2), F=a(1, 2), K=a(1, 2),
-                        alpha=0.1, beta=0.2, status="none" if k == 0 else "optimal",
-                        fallback=k == 0, solver_status="optimal", lmi_min_eig=a(2),
-                        lmi_names=["lyap", "cost"], solve_time=1e-3, step_time=2e-3,
-                        detail="", neighbours_missing=[j for j in (i - 1, i + 1) if 0 <= j < N][: k % 2],
-                        applied="none" if k == 0 else "qp", margin=NAN if k == 0 else 1e-4, x_hat=a(2),
-                        z_hat=a(2), chi2=9.21, error_shape=a(2, 2), containment_multiplier=0.5),
+            Control(run=RUN, k=k, link=i, u=a(1), status="none" if k == 0 else "optimal", step_time=2e-3,
+                    plan=np.zeros((0, 1)), certificate=-1 if k == 0 else 1, alpha=NAN if k == 0 else 0.1, beta=0.2,
+                    fallback=k == 0, solver_status="optimal", lmi_min_eig=a(2), solve_time=1e-3, detail="",
+                    neighbours_missing=[j for j in (i - 1, i + 1) if 0 <= j < N][: k % 2],
+                    applied="none" if k == 0 else "qp", margin=NAN if k == 0 else 1e-4, x_hat=a(2), z_hat=a(2),
+                    chi2=9.21, error_shape=a(2, 2)),
+            Certificate(run=RUN, k=k, link=i, gamma=2.0, Q=a(2, 2), F=a(1, 2), K=a(1, 2),
+                        lmi_names=["lyap", "cost"], containment_multiplier=0.5),
             Heartbeat(run=RUN, k=k, node=f"agent-{i}", seq=k, wall=1.7e9 + k, stats={"rejected": k}),
             Plan(run=RUN, k=k, link=i, iteration=1, plan=a(3, 2), terminal_weight=a(2, 2)),
         ]
@@ -79,11 +78,7 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
         PlantStats(run=RUN, k=k, u_applied=a(N), held=[k % N] if k % 5 == 0 else [], zeroed=[], planned=(),
                    deadline_misses_total=k // 5, tick_wall=1e-3, stage_cost=float(k)),
         Certificate(run=RUN, k=k, link=-1, gamma=1.0, Q=a(2 * N, 2 * N), F=a(N, 2 * N),
-                    K=np.zeros((N, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,
-                    solver_status="optimal", lmi_min_eig=a(1), lmi_names=["lyap"],
-                    solve_time=0.0, step_time=0.0, detail="central", neighbours_missing=[],
-                    applied="", margin=NAN, x_hat=a(2 * N), z_hat=np.zeros(0), chi2=0.0,
-                    error_shape=np.zeros((2 * N, 2 * N)), containment_multiplier=0.0),
+                    K=np.zeros((N, 0)), lmi_names=["lyap"], containment_multiplier=0.0),
         Heartbeat(run=RUN, k=k, node="recorder", seq=k, wall=0.0, stats={}),
         RunEvent(run=RUN, k=k, node="plant", event="ready" if k == 0 else "tick", detail=str(k)),
         NodeLog(run=RUN, k=k, node="agent-1", level=40 if k % 2 else 30, logger="rdlmpc", text=f"tick {k}: late",
@@ -394,21 +389,16 @@ def test_bad_arguments(tmp_path):
 
 def test_nan_view_is_null(tmp_path):
     path = tmp_path / "run.mcap"
-    cert = Certificate(run=RUN, k=0, link=0, gamma=NAN, Q=np.full((2, 2), NAN),
-                       F=np.full((1, 2), NAN), K=np.zeros((1, 0)), alpha=0.0, beta=0.0,
-                       status="none", fallback=True, solver_status="infeasible",
-                       lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
-                       detail="", neighbours_missing=[], applied="none", margin=NAN, x_hat=np.full(2, NAN),
-                       z_hat=np.zeros(0), chi2=0.0,
-                       error_shape=np.zeros((2, 2)), containment_multiplier=0.0)
+    cert = Control(run=RUN, k=0, link=0, u=[0.0], status="none", step_time=0.0, plan=np.zeros((0, 1)),
+                   alpha=NAN, margin=NAN, x_hat=np.full(2, NAN), error_shape=np.full((2, 2), NAN))
     with McapRecorder(path, metadata={}) as rec:
         assert rec.write(key_for(cert), cert.encode(), 5)
     with open(path, "rb") as f:
         views = [_strict_json(m.data) for _, c, m in make_reader(f).iter_messages()
                  if c.message_encoding == "json"]
-    assert views[0]["gamma"] is None and views[0]["Q"] == [[None, None], [None, None]]
+    assert views[0]["alpha"] is None and views[0]["error_shape"] == [[None, None], [None, None]]
     back = read_run(path).messages[0][2]
-    assert math.isnan(back.gamma) and back == cert
+    assert math.isnan(back.alpha) and back == cert
 
 
 def test_a_version_1_recording_replays_its_run_events_counters(tmp_path):

@@ -12,10 +12,8 @@ import pytest
 from scipy.linalg import solve_discrete_are
 from scipy.stats import binom
 
-from rdlmpc.agents.base import ControlDecision
 from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate
 from rdlmpc.agents.modelerror import chi2_quantile, combined_shape, hull_shape, minkowski_outer
-from rdlmpc.agents.node import certificate_message
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.containment import in_error_set, recheck_containment
 from rdlmpc.launch.replay import RECHECK_TOL
@@ -300,9 +298,8 @@ def test_kbm_the_true_state_is_inside_the_certified_set_and_replay_rechecks_the_
         x = tr.x[k]
         total += 1
         inside += float(x @ np.linalg.solve(c.Q, x)) <= 1.0 + 1e-9
-        msg = certificate_message("r1", k, 0, ControlDecision(u=tr.u[k], certificate=c), 0.0, [])
-        assert recheck_containment(msg) >= -RECHECK_TOL
-        in_set += in_error_set(msg, x)
+        assert recheck_containment(c) >= -RECHECK_TOL
+        in_set += in_error_set(c, x)
     assert total >= 0.9 * len(tr.certificates)
     floor = binom.ppf(1e-3, total, cfg.rd_lmpc.confidence)
     assert inside >= floor and in_set >= floor, (inside, in_set, total)
@@ -376,8 +373,7 @@ def test_two_carts_the_true_state_is_inside_the_certified_set(kind, tmp_path):
             x = tr.x[k, sl[i]]
             total += 1
             inside += float(x @ np.linalg.solve(c.Q, x)) <= 1.0 + 1e-9
-            in_set += in_error_set(certificate_message("r1", k, i, ControlDecision(u=tr.u[k, i:i + 1], certificate=c),
-                                                       0.0, []), x)
+            in_set += in_error_set(c, x)
     assert total >= 50
     floor = binom.ppf(1e-3, total, cfg.rd_lmpc.confidence)
     assert inside >= floor and in_set >= floor, (inside, in_set, total)

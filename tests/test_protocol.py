@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -57,21 +58,17 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
                  q_lmax=NAN, plan=np.zeros((0, 2)), pi=0.5 * sig),
         Estimate(run=RUN, k=4, link=2, x_prior=arr(2), innovation=arr(1), sigma=np.eye(2),
                  q_lmax=1 / 3, plan=arr(5, 2), pi=np.zeros((2, 2))),
-        Control(run=RUN, k=3, link=1, u=arr(1), status="", step_time=0.0, plan=np.zeros((0, 1))),
+        # a Control with its certificate part: the check of its input against certificate k = 5 of link 2
+        Control(run=RUN, k=7, link=2, u=arr(1), status="reused", step_time=0.02, plan=np.zeros((0, 1)),
+                certificate=5, neighbours_missing=[1, 3], alpha=0.5, beta=1e-3, fallback=False,
+                solver_status="reused", lmi_min_eig=arr(3), solve_time=0.01, detail="", applied="qp",
+                margin=1e-3, x_hat=arr(2), z_hat=arr(2), chi2=9.21, error_shape=arr(2, 2), z_radius=0.5,
+                ball="error"),
         Control(run=RUN, k=3, link=1, u=arr(3), status="optimal", step_time=0.0, plan=arr(2, 3)),
         Certificate(run=RUN, k=5, link=2, gamma=12.5, Q=arr(2, 2), F=arr(1, 2), K=arr(1, 2),
-                    alpha=0.5, beta=1e-3, status="optimal", fallback=False,
-                    solver_status="optimal", lmi_min_eig=arr(3), lmi_names=["a", "b", "c"],
-                    solve_time=0.01, step_time=0.02, detail="", neighbours_missing=[1, 3], applied="qp",
-                    margin=1e-3, x_hat=arr(2), z_hat=arr(2), chi2=9.21,
-                    error_shape=arr(2, 2), containment_multiplier=0.25),
-        Certificate(run=RUN, k=0, link=-1, gamma=NAN, Q=np.full((4, 4), NAN),
-                    F=np.full((2, 4), NAN), K=np.zeros((2, 0)), alpha=0.0, beta=0.0,
-                    status="none", fallback=True, solver_status="infeasible",
-                    lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0,
-                    detail="first step failed", neighbours_missing=[], applied="",
-                    margin=NAN, x_hat=arr(4), z_hat=np.zeros(0), chi2=0.0,
-                    error_shape=np.full((4, 4), NAN), containment_multiplier=NAN),
+                    lmi_names=["a", "b", "c"], containment_multiplier=0.25),
+        Certificate(run=RUN, k=0, link=-1, gamma=3.0, Q=arr(4, 4), F=arr(2, 4), K=np.zeros((2, 0)),
+                    lmi_names=[], containment_multiplier=NAN),
         PlantTruth(run=RUN, k=9, x=arr(6), weights=arr(6), w=arr(6), v_noise=arr(3), t=0.9),
         PlantStats(run=RUN, k=9, u_applied=arr(3), held=[2], zeroed=[], planned=(), deadline_misses_total=4,
                    tick_wall=0.003, stage_cost=2.25),
@@ -136,7 +133,8 @@ def test_every_type_has_samples_and_unique_schema():
     # it is about (issue 14); version 3: PlantStats with the planned links, 4 with the scheduled ones;
     # RunEvent 2: its counters field; Estimate 3 with the model-error shape pi, Certificate 3 with the error
     # shape and the containment multiplier (issue 24)
-    versions = {Measurement: 2, Estimate: 3, PlantTruth: 2, Control: 2, PlantStats: 4, Certificate: 3,
+    # Control 3 and Certificate 4: the certificate split by rate (protocol/legacy.py reads the older ones)
+    versions = {Measurement: 2, Estimate: 3, PlantTruth: 2, Control: 3, PlantStats: 4, Certificate: 4,
                 RunEvent: 2}
     for t in MESSAGE_TYPES:
         assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == versions.get(t, 1) and t.TOPIC
@@ -237,7 +235,7 @@ def delf(name: str) -> Mut:
     return f
 
 
-EST, MEAS, CTRL, CERT, CERT_NONE, TRUTH, STATS, HB, EV = 2, 0, 5, 6, 7, 8, 9, 10, 14
+EST, MEAS, CTRL_CERT, CTRL, CERT, CERT_CENTRAL, TRUTH, STATS, HB, EV = 2, 0, 4, 5, 6, 7, 8, 9, 10, 14
 
 REJECTIONS: list[tuple[str, int, Mut, str]] = [
     ("missing", EST, delf("sigma"), "Estimate.sigma: missing field"),
@@ -248,7 +246,7 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
      "Estimate.schema: expected 'rdlmpc.Estimate', got 'rdlmpc.Control'"),
     ("version", EST, setf("v", 4), "Estimate.v: unsupported version 4, expected 3"),
     ("version-old", EST, setf("v", 1), "Estimate.v: unsupported version 1, expected 3"),
-    ("version-ctrl", CTRL, setf("v", 1), "Control.v: unsupported version 1, expected 2"),
+    ("version-ctrl", CTRL, setf("v", 1), "Control.v: unsupported version 1, expected 3"),
     ("version-bool", EST, setf("v", True), "Estimate.v: expected int, got bool"),
     ("bool-int", EST, setf("link", True), "Estimate.link: expected int, got bool"),
     ("float-int", EST, setf("k", 1.0), "Estimate.k: expected int, got float"),
@@ -287,28 +285,30 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
      f"Estimate.run: invalid name '{'r' * 65}': expected 1-64 characters from [A-Za-z0-9_-]"),
     ("u-empty", CTRL, setf("u", []), "Control.u: expected shape (3,), got (0,)"),  # m from the plan's width
     ("status-int", CTRL, setf("status", 0), "Control.status: expected str, got int"),
-    ("cert-nan", CERT, setf("gamma", NAN), "Certificate.gamma: NaN allowed only when status is 'none'"),
-    ("cert-nan-Q", CERT, setf("Q", [[NAN, 0.0], [0.0, 1.0]]),
-     "Certificate.Q: NaN allowed only when status is 'none'"),
-    ("cert-status", CERT_NONE, setf("status", "fallback"),
-     "Certificate.gamma: NaN allowed only when status is 'none'"),
-    # NaN alpha and beta travel only with status 'none' (eq. 20 had no solution), as gamma, Q, F, K do
-    ("cert-alpha-nan", CERT, setf("alpha", NAN), "Certificate.alpha: NaN allowed only when status is 'none'"),
-    ("cert-beta-nan", CERT, setf("beta", NAN), "Certificate.beta: NaN allowed only when status is 'none'"),
-    ("cert-alpha-inf", CERT_NONE, setf("alpha", float("inf")), "Certificate.alpha: expected a finite value or NaN, "
+    # a certificate is a solution of eq. 20: finite (a tick without one has no certificate in force)
+    ("cert-nan", CERT, setf("gamma", NAN), "Certificate.gamma: expected a finite value, got NaN"),
+    ("cert-nan-Q", CERT, setf("Q", [[NAN, 0.0], [0.0, 1.0]]), "Certificate.Q: expected finite values, got NaN"),
+    ("cert-status", CERT, setf("status", "optimal"), "Certificate.status: unknown field"),  # the Control's
+    # NaN alpha and beta travel only without a certificate in force (eq. 20 had no solution)
+    ("cert-alpha-nan", CTRL_CERT, setf("alpha", NAN), "Control.alpha: NaN allowed only without a certificate in force"),
+    ("cert-beta-nan", CTRL_CERT, setf("beta", NAN), "Control.beta: NaN allowed only without a certificate in force"),
+    ("cert-alpha-inf", CTRL_CERT, setf("alpha", float("inf")), "Control.alpha: expected a finite value or NaN, "
                                                                "got inf"),
     ("cert-F", CERT, setf("F", [[1.0, 2.0, 3.0]]), "Certificate.F: expected shape (m, 2), got (1, 3)"),
     ("cert-K", CERT, setf("K", [[1.0], [2.0]]), "Certificate.K: expected shape (1, p), got (2, 1)"),
-    ("cert-names", CERT, setf("lmi_names", ["a"]), "Certificate.lmi_names: expected 3 items, got 1"),
+    ("cert-names", CTRL_CERT, setf("lmi_min_eig", [[1.0]]), "Control.lmi_min_eig: expected shape (L,), got (1, 1)"),
     ("cert-name-type", CERT, setf("lmi_names", ["a", 1, "c"]),
      "Certificate.lmi_names[1]: expected str, got int"),
     ("cert-link", CERT, setf("link", -2), "Certificate.link: expected >= -1, got -2"),
-    ("cert-fallback", CERT, setf("fallback", 0), "Certificate.fallback: expected bool, got int"),
-    ("cert-solve", CERT, setf("solve_time", -1.0), "Certificate.solve_time: expected >= 0.0, got -1.0"),
-    ("cert-miss-dup", CERT, setf("neighbours_missing", [1, 1]),
-     "Certificate.neighbours_missing: expected unique items"),
-    ("cert-miss-neg", CERT, setf("neighbours_missing", [-1]),
-     "Certificate.neighbours_missing[0]: expected >= 0, got -1"),
+    ("cert-id", CTRL_CERT, setf("certificate", -2), "Control.certificate: expected >= -1, got -2"),
+    ("cert-shape", CTRL_CERT, setf("error_shape", [[1.0, 2.0, 3.0]]),
+     "Control.error_shape: expected shape (2, 2), got (1, 3)"),
+    ("cert-fallback", CTRL_CERT, setf("fallback", 0), "Control.fallback: expected bool, got int"),
+    ("cert-solve", CTRL_CERT, setf("solve_time", -1.0), "Control.solve_time: expected >= 0.0, got -1.0"),
+    ("cert-miss-dup", CTRL_CERT, setf("neighbours_missing", [1, 1]),
+     "Control.neighbours_missing: expected unique items"),
+    ("cert-miss-neg", CTRL_CERT, setf("neighbours_missing", [-1]),
+     "Control.neighbours_missing[0]: expected >= 0, got -1"),
     ("truth-alpha", TRUTH, setf("alpha", [1.0, 2.0]), "PlantTruth.alpha: unknown field"),  # now `weights`
     ("truth-v1", TRUTH, setf("v", 1), "PlantTruth.v: unsupported version 1, expected 2"),
     ("truth-odd", TRUTH, setf("x", [1.0, 2.0, 3.0]), "PlantTruth.w: expected shape (3,), got (6,)"),
@@ -339,8 +339,8 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
 # decode_any dispatches on "schema", so it reports these differently
 ANY_DIFFERS = {
     "missing-schema": "Message.schema: missing field",
-    # an Estimate relabelled: Control has no version 3 (the Estimate's since issue 24)
-    "schema": "Control.v: unsupported version 3, expected 2",
+    # an Estimate relabelled: Control 3 (the Estimate's version too) has no field x_prior
+    "schema": "Control.x_prior: unknown field",
 }
 
 
@@ -371,10 +371,10 @@ def test_decode_context_checks():
         decode_any(est.encode(), n_links=1)
     Estimate.decode(est.encode(), run=RUN, n_links=2)
     # the central certificate (-1) is in range for any chain
-    Certificate.decode(SAMPLES[CERT_NONE].encode(), n_links=1)
+    Certificate.decode(SAMPLES[CERT_CENTRAL].encode(), n_links=1)
     with pytest.raises(ProtocolError,
-                       match=r"^Certificate\.neighbours_missing\[1\]: expected link index in \[0, 3\), got 3$"):
-        Certificate.decode(SAMPLES[CERT].encode(), n_links=3)
+                       match=r"^Control\.neighbours_missing\[1\]: expected link index in \[0, 3\), got 3$"):
+        Control.decode(SAMPLES[CTRL_CERT].encode(), n_links=3)
     with pytest.raises(ProtocolError, match=r"^PlantStats\.held\[0\]: expected link index in \[0, 2\), got 2$"):
         PlantStats.decode(SAMPLES[STATS].encode(), n_links=2)
     # sizes are not link counts any more (a link may have any n_x): the context check leaves them
@@ -410,10 +410,14 @@ def _est(link: int, n: int, ny: int, H: int = 0) -> Estimate:
 
 def _cert(link: int, n: int, m: int, p: int) -> Certificate:
     return Certificate(run=RUN, k=0, link=link, gamma=1.0, Q=np.eye(n), F=np.zeros((m, n)), K=np.zeros((m, p)),
-                       alpha=0.1, beta=0.0, status="optimal", fallback=False, solver_status="optimal",
-                       lmi_min_eig=[], lmi_names=[], solve_time=0.0, step_time=0.0, detail="",
-                       neighbours_missing=[], applied="law", margin=0.0, x_hat=np.zeros(n), z_hat=np.zeros(p),
-                       chi2=0.0, error_shape=np.zeros((n, n)), containment_multiplier=0.0)
+                       lmi_names=[], containment_multiplier=0.0)
+
+
+def _ctrl_cert(link: int, n: int, m: int, p: int) -> Control:
+    """A Control with a certificate part of the shapes ``n``, ``p``."""
+    return Control(run=RUN, k=0, link=link, u=np.zeros(m), status="optimal", step_time=0.0, plan=np.zeros((0, m)),
+                   certificate=0, alpha=0.1, beta=1.0, x_hat=np.zeros(n), z_hat=np.zeros(p),
+                   error_shape=np.zeros((n, n)))
 
 
 def test_system_dims_per_agent_and_whole():
@@ -435,7 +439,8 @@ def test_check_dims_accepts_the_right_sizes():
         Measurement(run=RUN, k=0, link=0, y=[0.1], t=0.0),
         Measurement(run=RUN, k=0, link=1, y=[0.1, 0.2], t=0.0),
         Control(run=RUN, k=0, link=1, u=[0.0, 1.0], status="", step_time=0.0, plan=np.zeros((0, 2))),
-        _cert(0, 2, 1, 3), _cert(1, 3, 2, 2), _cert(-1, 5, 3, 0),
+        _cert(0, 2, 1, 3), _cert(1, 3, 2, 2), _cert(-1, 5, 3, 0), _ctrl_cert(0, 2, 1, 3), _ctrl_cert(1, 3, 2, 2),
+        _ctrl_cert(1, 0, 2, 0),  # no arrays in the part (C-MPC's links)
         PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5), v_noise=np.zeros(3), t=0.0),
         PlantStats(run=RUN, k=0, u_applied=np.zeros(3), held=[], zeroed=[], planned=(), deadline_misses_total=0,
                    tick_wall=0.0, stage_cost=0.0),
@@ -458,6 +463,8 @@ def test_check_dims_accepts_the_right_sizes():
          "Control.u: expected m = 2 for this system, got 1"),
         (lambda: _cert(0, 2, 1, 2), "Certificate.K: expected p = 3 for this system, got 2"),
         (lambda: _cert(-1, 2, 1, 0), "Certificate.Q: expected n = 5 for this system, got 2"),
+        (lambda: _ctrl_cert(1, 2, 2, 2), "Control.x_hat: expected n = 3 for this system, got 2"),
+        (lambda: _ctrl_cert(0, 2, 1, 2), "Control.z_hat: expected p = 3 for this system, got 2"),
         (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(6), weights=[1.0, 0.5, 0.5], w=np.zeros(6),
                             v_noise=np.zeros(3), t=0.0), "PlantTruth.x: expected X = 5 for this system, got 6"),
         (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 1.0], w=np.zeros(5),
@@ -468,7 +475,8 @@ def test_check_dims_accepts_the_right_sizes():
                             deadline_misses_total=0, tick_wall=0.0, stage_cost=0.0),
          "PlantStats.u_applied: expected U = 3 for this system, got 2"),
     ],
-    ids=["est-n", "est-n-plan", "est-ny", "meas-ny", "ctrl-m", "cert-p", "cert-central", "truth-X", "truth-W",
+    ids=["est-n", "est-n-plan", "est-ny", "meas-ny", "ctrl-m", "cert-p", "cert-central", "ctrl-cert-n", "ctrl-cert-p",
+         "truth-X", "truth-W",
          "truth-Y", "stats-U"],
 )
 def test_check_dims_rejects_the_wrong_sizes(make, expected):
@@ -489,7 +497,7 @@ def test_check_dims_on_the_chain():
     from rdlmpc.plant.model import ChainSpec
 
     three = system_dims(ChainSpec().system())
-    for idx in (MEAS, EST, CTRL, CERT, TRUTH, STATS):
+    for idx in (MEAS, EST, CTRL, CTRL_CERT, CERT, TRUTH, STATS):
         msg = SAMPLES[idx]
         if isinstance(msg, Control):
             continue  # that sample carries 3 inputs for one link: not chain-sized
@@ -658,10 +666,10 @@ def _floats(obj: Any):
 
 
 def test_json_view_nan_is_null():
-    view = SAMPLES[CERT_NONE].to_json_dict()
-    assert view["gamma"] is None
-    assert view["Q"][0] == [None] * 4
+    view = SAMPLES[CERT_CENTRAL].to_json_dict()
+    assert view["containment_multiplier"] is None
     assert view["K"] == [[], []]
+    assert SAMPLES[CTRL].to_json_dict()["margin"] is None  # no certificate part: NaN
     assert SAMPLES[EST].to_json_dict()["q_lmax"] is None
     assert SAMPLES[EST].to_json_dict()["plan"] == []
 
@@ -797,7 +805,8 @@ def test_fast_coerce_matches_exact(spec):
 
 
 def test_fast_checks_match_numpy():
-    """Estimate's symmetry test and Certificate's NaN test equal the numpy formulas."""
+    """Estimate's symmetry test and Certificate's NaN test equal the numpy formulas; a NaN-capable array's
+    JSON view keeps the bits."""
     rng = np.random.default_rng(1)
     for _ in range(3000):
         s = rng.standard_normal((2, 2)) * 10.0 ** rng.integers(-300, 300, size=(2, 2))
@@ -823,18 +832,15 @@ def test_fast_checks_match_numpy():
             q[rng.integers(n), rng.integers(n)] = rng.choice([NAN, 1.7976931348623157e308, -0.0])
         gamma = NAN if rng.random() < 0.1 else 1.0
         expected = bool(np.isnan(q).any()) or math.isnan(gamma)
-        payload = dict(run=RUN, k=0, link=0, gamma=gamma, Q=q, F=np.zeros((1, n)),
-                       K=np.zeros((1, 0)), alpha=0.0, beta=0.0, status="optimal", fallback=False,
-                       solver_status="", lmi_min_eig=[], lmi_names=[], solve_time=0.0,
-                       step_time=0.0, detail="", neighbours_missing=[],
-                       applied="qp", margin=0.0, x_hat=np.zeros(n), z_hat=np.zeros(0), chi2=0.0,
-                       error_shape=np.zeros((n, n)), containment_multiplier=0.0)
+        payload = dict(run=RUN, k=0, link=0, gamma=gamma, Q=q, F=np.zeros((1, n)), K=np.zeros((1, 0)),
+                       lmi_names=[], containment_multiplier=0.0)
         try:
             Certificate(**payload)
             assert not expected
         except ProtocolError as exc:
-            assert expected and exc.reason == "NaN allowed only when status is 'none'"
-        view = Certificate(**{**payload, "status": "none"}).to_json_dict()["Q"]
+            assert expected and exc.reason in ("expected a finite value, got NaN", "expected finite values, got NaN")
+        view = Control(run=RUN, k=0, link=0, u=[0.0], status="", step_time=0.0, plan=np.zeros((0, 1)),
+                       x_hat=np.zeros(n), error_shape=q).to_json_dict()["error_shape"]
         assert bits(view) == bits(_json_ref(q))
 
 
@@ -845,7 +851,7 @@ def test_fast_checks_match_numpy():
 EXPECTED_KEYS = {
     0: ("link", 0, "measurement", "rdlmpc/run-1/v1/link/0/measurement"),
     2: ("link", 1, "estimate", "rdlmpc/run-1/v1/link/1/estimate"),
-    4: ("link", 1, "control", "rdlmpc/run-1/v1/link/1/control"),
+    4: ("link", 2, "control", "rdlmpc/run-1/v1/link/2/control"),
     6: ("link", 2, "certificate", "rdlmpc/run-1/v1/link/2/certificate"),
     7: ("central", -1, "certificate", "rdlmpc/run-1/v1/central/certificate"),
     8: ("plant", None, "truth", "rdlmpc/run-1/v1/plant/truth"),
@@ -1066,12 +1072,20 @@ def test_a_version_2_estimate_decodes_with_no_model_error_and_a_version_2_certif
     assert type(m) is Estimate and m.pi.shape == (2, 2) and not m.pi.any() and bits(m.sigma) == bits(est.sigma)
     with pytest.raises(ProtocolError, match=re.escape("Estimate.pi: unknown field in version 2")):
         decode_any(v2_of(est))
-    cert = SAMPLES[CERT]
-    c = decode_any(v2_of(cert, "error_shape", "containment_multiplier"))
-    assert type(c) is Certificate and c.error_shape.shape == (2, 2) and np.isnan(c.error_shape).all()
+    from rdlmpc.protocol.legacy import LegacyCertificate, legacy_certificate
+
+    cert = SAMPLES[CERT].joined(SAMPLES[CTRL_CERT])  # the whole certificate, as version 3 sent it every tick
+    old = LegacyCertificate(run=RUN, k=7, link=2, step_time=0.02, neighbours_missing=[1],
+                            **{f.name: getattr(cert, f.name) for f in dataclasses.fields(cert)})
+    c = legacy_certificate(v2_of(old, "error_shape", "containment_multiplier"))
+    assert type(c) is LegacyCertificate and c.error_shape.shape == (2, 2) and np.isnan(c.error_shape).all()
     assert math.isnan(c.containment_multiplier) and bits(c.Q) == bits(cert.Q)
     with pytest.raises(ProtocolError, match=re.escape("Certificate.error_shape: unknown field in version 2")):
-        decode_any(v2_of(cert, "containment_multiplier"))
+        legacy_certificate(v2_of(old, "containment_multiplier"))
+    # a node takes no old certificate: only a recording's reader does (protocol/legacy.py)
+    with pytest.raises(ProtocolError, match=re.escape("Certificate.v: unsupported version 3, expected 4")):
+        decode_any(old.encode())
+    assert legacy_certificate(old.encode()) == old
 
 
 # -- RunEvent version 1 (old recordings) -------------------------------------------------------

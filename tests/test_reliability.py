@@ -26,6 +26,7 @@ import pytest
 import zenoh
 
 from rdlmpc.agents.reference import simulate
+from rdlmpc.launch.inforce import decisions
 from rdlmpc.launch.recording import trajectories
 from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.model import discretise
@@ -34,7 +35,6 @@ from rdlmpc.protocol.keys import heartbeat_key, link_key
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import (
     MESSAGE_TYPES,
-    Certificate,
     Control,
     Estimate,
     Heartbeat,
@@ -331,7 +331,7 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
         latency = (t_down - kill["t"]) / 1e9
         print(f"agent-{j} noticed the death of agent-1 after {latency * 1e3:.1f} ms (recorded time)")
         assert latency < 1.0
-        certs = {m.k: m for _, _, m in log.of_type(Certificate) if m.link == j}
+        certs = {d.k: d.control for d in decisions(log, False).by_tick.values() if d.link == j}
         assert all(certs[k].neighbours_missing == (1,) for k in range(first + 1, last))
     launcher = {m.event for _, m in evs if m.node == "launcher"}
     assert {"liveliness_lost", "restarted"} <= launcher
@@ -461,7 +461,7 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     assert [counters[f"agent-{i}"].get("iteration_missed", 0) for i in range(3)] == [T, T, T], counters
     assert [counters[f"agent-{i}"].get("faults.dropped", 0) for i in range(3)] == [2 * T, 0, 2 * T]
     log = read_run(str(out))
-    details = {(m.link, m.k): m.detail for _, _, m in log.of_type(Certificate)}
+    details = {(d.link, d.k): d.certificate.detail for d in decisions(log, False).by_tick.values()}
     assert len(details) == 3 * T
     for (link, k), detail in details.items():
         want = ("iterate 2 of 2 not made: no plan from [0, 2]" if link == 1

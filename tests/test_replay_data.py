@@ -32,6 +32,7 @@ from rdlmpc.launch import figstyle
 from rdlmpc.launch.cli import main
 from rdlmpc.launch.export import columns
 from rdlmpc.launch.export import header as csv_header
+from rdlmpc.launch.inforce import decisions
 from rdlmpc.launch.progress import PLAIN_STEPS, Progress, format_eta
 from rdlmpc.launch.provenance import git_commit
 from rdlmpc.launch.recording import load, load_trajectory
@@ -41,7 +42,7 @@ from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import link_key, plant_key
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.mcapview import LOG_TOPIC
-from rdlmpc.protocol.messages import Certificate, Estimate, NodeLog
+from rdlmpc.protocol.messages import Estimate, NodeLog
 from rdlmpc.protocol.security import RunSecurity, client_extra
 from rdlmpc.protocol.zenohcfg import client_config, free_port, wait_matching
 
@@ -99,10 +100,11 @@ def test_load_gives_every_array_with_a_time_vector(recording: Path) -> None:
     log = read_run(str(recording))
     for _, _, m in log.of_type(Estimate):
         assert np.array_equal(rec.x_hat[m.k, system.state_slices[m.link]], m.x_prior)
-    for _, _, m in log.of_type(Certificate):
-        xi = rec.x[m.k, system.state_slices[m.link]]
-        assert rec.gamma[m.k, m.link] == m.gamma and rec.fallback[m.k, m.link] == m.fallback
-        assert rec.V[m.k, m.link] == pytest.approx(m.gamma * xi @ np.linalg.inv(np.array(m.Q)) @ xi, rel=1e-9)
+    for d in decisions(log, False).by_tick.values():
+        m = d.certificate
+        xi = rec.x[d.k, system.state_slices[d.link]]
+        assert rec.gamma[d.k, d.link] == m.gamma and rec.fallback[d.k, d.link] == m.fallback
+        assert rec.V[d.k, d.link] == pytest.approx(m.gamma * xi @ np.linalg.inv(np.array(m.Q)) @ xi, rel=1e-9)
     assert np.array_equal(rec.u_max, [4.0, 4.0, 4.0]) and rec.deadline_misses[-1] == 0
 
 

@@ -64,11 +64,11 @@ def check_model_metadata(out: Path, model: dict[str, str], s) -> None:
     recording loads as a Trajectory equal to the reference loop.
     """
     from rdlmpc.agents.reference import simulate
+    from rdlmpc.launch.inforce import decisions
     from rdlmpc.launch.recording import load_trajectory
     from rdlmpc.launch.replay import recheck, vertices_of, whole_vertices_of
     from rdlmpc.plant.system import System, discretise
     from rdlmpc.protocol.mcapread import read_run
-    from rdlmpc.protocol.messages import Certificate
 
     cfg = s.config
     system = cfg.system_spec
@@ -89,9 +89,9 @@ def check_model_metadata(out: Path, model: dict[str, str], s) -> None:
     assert len(whole) == 8
     for (P, G), (Pw, Gw) in zip(whole, dc.whole_vertices()):
         assert np.array_equal(P, Pw) and np.array_equal(G, Gw)
-    certs = [m for _, _, m in log.of_type(Certificate)]
-    a = system.agents[certs[0].link]
-    assert recheck(certs[0], vertices_of(log, certs[0].link), a.M, a.R, a.u_max) >= -1e-6
+    first = next(iter(decisions(log, False).by_tick.values()))
+    a = system.agents[first.link]
+    assert recheck(first.certificate, vertices_of(log, first.link), a.M, a.R, a.u_max) >= -1e-6
     tr = load_trajectory(str(out))
     ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
     T = s.ticks
@@ -107,9 +107,10 @@ def check_applied_inputs(out: Path, s) -> None:
     exceed 1e-12 of the terms' size where replay says certified), x'Q^-1 x and ||z||^2 of the true state.
     Seed 4 for 3 s: every input certified (measured 600/600 over 20 s); the true state inside on at
     least 90 % (measured 99.8 % over 20 s; more than 9 misses of 90 at a 1 % rate has probability 1e-7)."""
+    from rdlmpc.launch.inforce import decisions
     from rdlmpc.launch.replay import vertices_of
     from rdlmpc.protocol.mcapread import read_run
-    from rdlmpc.protocol.messages import Certificate, Control, PlantTruth
+    from rdlmpc.protocol.messages import Control, PlantTruth
 
     log = read_run(str(out))
     system = s.config.system_spec
@@ -117,10 +118,11 @@ def check_applied_inputs(out: Path, s) -> None:
     us = {(m.link, m.k): np.array(m.u) for _, _, m in log.of_type(Control)}
     rng = np.random.default_rng(0)
     inside = held = 0
-    certs = [m for _, _, m in log.of_type(Certificate)]
-    for c in certs:
-        a, verts = system.agents[c.link], vertices_of(log, c.link)
-        P, x, u = c.gamma * np.linalg.inv(np.array(c.Q)), np.array(c.x_hat), us[(c.link, c.k)]
+    certs = list(decisions(log, False).by_tick.values())
+    for d in certs:
+        c = d.certificate
+        a, verts = system.agents[d.link], vertices_of(log, d.link)
+        P, x, u = c.gamma * np.linalg.inv(np.array(c.Q)), np.array(c.x_hat), us[(d.link, d.k)]
         Z = rng.normal(size=(4000, c.K.shape[1]))
         # the ball the agent certified on (the certificate's `ball`): ||z - z_hat|| <= z_radius, or ||z||^2 <= beta
         centre, radius = (np.array(c.z_hat), c.z_radius) if c.ball == "error" else (0.0, np.sqrt(c.beta))
@@ -131,8 +133,8 @@ def check_applied_inputs(out: Path, s) -> None:
             g = (np.einsum("ki,ij,kj->k", xp, P, xp) - x @ P @ x + x @ a.M @ x + u @ a.R @ u
                  - c.alpha * (c.gamma * np.sum(Z**2, axis=1) - c.beta * x @ P @ x))
             assert g.max() <= 1e-12 * (x @ P @ x + c.alpha * c.gamma * c.beta + float(np.max(np.sum(xp * (xp @ P), 1))))
-        xt = xs[c.k]
-        xi = xt[system.state_slices[c.link]]
+        xt = xs[d.k]
+        xi = xt[system.state_slices[d.link]]
         inside += float(xi @ np.linalg.solve(np.array(c.Q), xi)) <= 1.0 + 1e-9
         z2 = sum(float(xt[system.state_slices[j]] @ xt[system.state_slices[j]]) for j in verts[0].neighbours)
         held += z2 <= c.beta
