@@ -508,14 +508,7 @@ def format_summary(s: Summary) -> str:
         lines.append(format_node_logs(s))
     if s.extra_copies:
         lines.append("exact copies recorded: " + ", ".join(f"{k} {n}" for k, n in sorted(s.extra_copies.items())))
-    if s.certificates:
-        lines.append(f"certificates: {s.certificates} ({s.certificates_issued} issued), re-checked OK "
-                     f"{s.certificates_ok}, fallbacks {s.fallbacks}, "
-                     f"worst relative min eigenvalue {s.worst_recheck:.2e}"
-                     + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
-                        if s.certificates_unchecked else ""))
-    if s.certificates_refused:
-        lines.append(f"certificate ids refused: {s.certificates_refused} (first: {s.refusals[0]})")
+    lines += certificate_lines(s)
     if s.inputs_applied:
         lines.append(format_applied(s))
     if s.inside_total:
@@ -544,6 +537,20 @@ def format_summary(s: Summary) -> str:
         lines.append(f"  link {i} ({names[i]}): {c:.6f}")
     lines.append(f"  total : {s.cost:.6f}   per step: {s.cost / max(s.ticks, 1):.6f}")
     return "\n".join(lines)
+
+
+def certificate_lines(s: Summary) -> list[str]:
+    """``certificates: 60 (3 issued), re-checked OK 60, ...`` and, when any was refused, the first reason."""
+    lines = []
+    if s.certificates:
+        lines.append(f"certificates: {s.certificates} ({s.certificates_issued} issued), re-checked OK "
+                     f"{s.certificates_ok}, fallbacks {s.fallbacks}, "
+                     f"worst relative min eigenvalue {s.worst_recheck:.2e}"
+                     + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
+                        if s.certificates_unchecked else ""))
+    if s.certificates_refused:
+        lines.append(f"certificate ids refused: {s.certificates_refused} (first: {s.refusals[0]})")
+    return lines
 
 
 def format_applied(s: Summary) -> str:

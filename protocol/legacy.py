@@ -19,7 +19,7 @@ import numpy as np
 
 from ..agents.base import LMICertificate
 from .fields import ArraySpec, FloatSpec, ProtocolError, StrSpec, spec_field
-from .messages import _SOLVE_SPECS, _TICK_SPECS, NO_CERTIFICATE, Certificate, Control
+from .messages import NO_CERTIFICATE, SOLVE_SPECS, TICK_SPECS, Certificate, Control
 from .wire import Message, link_field, links_field, message_type, unpack_payload
 
 __all__ = ["LegacyCertificate", "LegacyJoin", "legacy_certificate"]
@@ -45,8 +45,8 @@ def _certificate_v2(payload: dict) -> dict:
 
 def _v3_specs() -> dict[str, Any]:
     """Version 3's spec of each certificate field: today's, NaN allowed in the gains (status 'none' sent them)."""
-    specs = {name: spec for name, (spec, _) in _TICK_SPECS.items()}
-    specs.update(_SOLVE_SPECS)
+    specs = {name: spec for name, (spec, _) in TICK_SPECS.items()}
+    specs.update(SOLVE_SPECS)
     specs.update({"gamma": FloatSpec(nan_ok=True), "Q": ArraySpec(("n", "n"), nan_ok=True),
                   "F": ArraySpec(("m", "n"), nan_ok=True), "K": ArraySpec(("m", "p"), nan_ok=True),
                   "x_hat": ArraySpec(("n",), nan_ok=True), "z_hat": ArraySpec(("p",)),

@@ -136,12 +136,12 @@ class Estimate(Message):
 #: rate ``tick``: the tick's :class:`Control`, with the value a Control without a certificate part carries (the
 #: baselines, C-MPC's links, old recordings) as its default. ``c``, ``q``: the part's ``n`` and ``p``, 0 when it
 #: has no arrays (:meth:`Control.check_dims`).
-_SOLVE_SPECS: dict[str, Any] = {
+SOLVE_SPECS: dict[str, Any] = {
     "gamma": FloatSpec(), "Q": ArraySpec(("n", "n")), "F": ArraySpec(("m", "n")), "K": ArraySpec(("m", "p")),
     "lmi_names": ListSpec(StrSpec(), length="L"), "containment_multiplier": FloatSpec(nan_ok=True),
 }
 _NAN = math.nan
-_TICK_SPECS: dict[str, tuple[Any, Any]] = {
+TICK_SPECS: dict[str, tuple[Any, Any]] = {
     "alpha": (FloatSpec(nan_ok=True), _NAN), "beta": (FloatSpec(nan_ok=True), _NAN),
     "fallback": (BoolSpec(), False), "solver_status": (StrSpec(), ""),
     "lmi_min_eig": (ArraySpec(("L",), nan_ok=True), lambda: np.zeros(0)), "solve_time": (FloatSpec(minimum=0.0), 0.0),
@@ -161,7 +161,7 @@ def _rated(rate: str) -> list[dataclasses.Field]:
 
 def _certificate_fields(rate: str) -> Callable[[type], type]:
     """Give a wire type the certificate's fields of one rate, in its order, with its docs and the specs above."""
-    specs = _SOLVE_SPECS if rate == RATE_SOLVE else _TICK_SPECS
+    specs = SOLVE_SPECS if rate == RATE_SOLVE else TICK_SPECS
 
     def add(cls: type) -> type:
         fs = _rated(rate)
@@ -183,7 +183,7 @@ def _certificate_fields(rate: str) -> Callable[[type], type]:
 def _tick_wire_defaults() -> dict[str, Any]:
     """The certificate part of a Control without one, as a payload has it (NaN stays a float)."""
     out: dict[str, Any] = {}
-    for name, (_, default) in _TICK_SPECS.items():
+    for name, (_, default) in TICK_SPECS.items():
         v = default() if callable(default) else default
         out[name] = v.tolist() if isinstance(v, np.ndarray) else v
     return out
@@ -192,7 +192,7 @@ def _tick_wire_defaults() -> dict[str, Any]:
 def _control_v2(payload: dict) -> dict:
     """A version-2 Control payload as version 3: no certificate part (before version 3 it was the tick's
     Certificate message; reading an old recording joins the two, :mod:`~rdlmpc.protocol.legacy`)."""
-    for name in ("certificate", "neighbours_missing", *_TICK_SPECS):
+    for name in ("certificate", "neighbours_missing", *TICK_SPECS):
         if name in payload:
             raise ProtocolError(f"Control.{name}", "unknown field in version 2")
     return {**payload, "v": Control.VERSION, "certificate": NO_CERTIFICATE, "neighbours_missing": [],
@@ -265,7 +265,7 @@ class Control(Message):
         n, p = cert.Q.shape[0], cert.K.shape[1]
         if not arrays:
             for name in ("x_hat", "z_hat", "error_shape"):
-                values[name] = _TICK_SPECS[name][1]()
+                values[name] = TICK_SPECS[name][1]()
         else:
             if cert.x_hat.shape != (n,):
                 values["x_hat"] = np.full(n, np.nan)
