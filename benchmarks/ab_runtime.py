@@ -32,9 +32,16 @@ _CPU_ROW = re.compile(r"^\s*(agent|plant|record|launcher\+router)\s+(\S+)\s+(\d+
 _RESULT_ROW = re.compile(r"^\s*(\d+)\s+(?:\d+\s+)?([yn])\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s")
 
 
+#: runtime.py's wire line: messages and bytes an agent sends per tick
+_WIRE_ROW = re.compile(r"^wire per agent-tick: ([\d.]+) messages, ([\d.]+) bytes")
+#: runtime.py's recorder line: its CPU per tick from the first tick to its exit
+_RECORDER_ROW = re.compile(r"^recorder, first tick to exit: ([\d.]+) ms of CPU per tick")
+
+
 def parse(out: str) -> dict[str, float]:
     """The figures of one runtime.py run: ``agent.<thread>``, ``agent`` (all its threads), ``plant``,
-    ``record``, ``router`` in ms of CPU per tick; ``lat_median``, ``lat_p99`` in ms."""
+    ``record`` (while ticking), ``record_whole`` (first tick to exit), ``router`` in ms of CPU per tick;
+    ``lat_median``, ``lat_p99`` in ms; ``wire_msgs``, ``wire_bytes`` per agent-tick."""
     fig: dict[str, float] = {}
     for line in out.splitlines():
         m = _CPU_ROW.match(line)
@@ -44,6 +51,14 @@ def parse(out: str) -> dict[str, float]:
             if role == "agent":
                 fig[f"agent.{kind}"] = ms
             fig[role] = fig.get(role, 0.0) + ms
+            continue
+        m = _WIRE_ROW.match(line)
+        if m:
+            fig["wire_msgs"], fig["wire_bytes"] = float(m.group(1)), float(m.group(2))
+            continue
+        m = _RECORDER_ROW.match(line)
+        if m:
+            fig["record_whole"] = float(m.group(1))
             continue
         m = _RESULT_ROW.match(line)
         if m:
@@ -94,14 +109,14 @@ def main() -> None:
               f"recorder {fig.get('record', float('nan')):6.2f}  router {fig.get('router', float('nan')):6.2f}  "
               f"tick median {fig.get('lat_median', float('nan')):6.1f} p99 {fig.get('lat_p99', float('nan')):6.1f} ms",
               flush=True)
-    keys = ["agent", "agent.main", "agent.rx", "agent.tx", "agent.python", "plant", "record", "router",
-            "lat_median", "lat_p99", "load"]
+    keys = ["agent", "agent.main", "agent.rx", "agent.tx", "agent.python", "plant", "record", "record_whole",
+            "router", "wire_msgs", "wire_bytes", "lat_median", "lat_p99", "load"]
     print(f"\nmedian over {args.repeat} runs each (CPU in ms per tick, agents per process; latency in ms)")
     print(f"{'':14s} {'old':>9s} {'new':>9s} {'new/old':>8s}")
     for key in keys:
         # a run too short to sample has no CPU rows: left out of the CPU medians (a thread kind missing
         # from a sampled run was under the print threshold: 0)
-        cpu = key not in ("lat_median", "lat_p99", "load")
+        cpu = key not in ("lat_median", "lat_p99", "load", "wire_msgs", "wire_bytes")
         old = [r.get(key, 0.0) for r in runs["old"] if not cpu or "agent" in r]
         new = [r.get(key, 0.0) for r in runs["new"] if not cpu or "agent" in r]
         if not old or not new:

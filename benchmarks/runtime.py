@@ -27,7 +27,8 @@ not counted.
 With ``--cpu`` it also prints the recorder's CPU from the first tick to its exit (its samples from the
 first tick to its last: the ticks, the backlog it wrote after them, the close-time view pass and the
 close; not its start-up) per tick, and the
-view pass's own wall and CPU time as the file's ``rdlmpc.views`` metadata gives them.
+view pass's own wall and CPU time as the file's ``rdlmpc.views`` metadata gives them, and the messages and
+payload bytes an agent sent per tick (its estimate, plans, control and certificate), from the file.
 
 ``--agents-per-process K1 K2 ...`` runs every N once per K, alternated (``rdlmpc run
 --agents-per-process K``: K agents to a host process; 1 is one process per agent). The CPU rows of
@@ -291,6 +292,28 @@ def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int,
           f"offer in a {tick_ms:.1f} ms tick")
 
 
+#: the agents' own messages: what an agent sends per tick (its heartbeats and events are not per tick)
+AGENT_TOPICS = ("estimate", "plan", "control", "certificate")
+
+
+def _print_wire(out: Path, n: int, ticks: int) -> None:
+    """Messages and payload bytes per agent-tick an agent sent, from the recording's raw records (every
+    message as it travelled), in all and by topic."""
+    from rdlmpc.protocol.mcapread import raw_records
+
+    count: dict[str, int] = {}
+    size: dict[str, int] = {}
+    for key, _, _, payload in raw_records(out)[1]:
+        topic = key.rsplit("/", 1)[-1]
+        if "/link/" in key and topic in AGENT_TOPICS:
+            count[topic] = count.get(topic, 0) + 1
+            size[topic] = size.get(topic, 0) + len(payload)
+    per = max(n * ticks, 1)
+    parts = ", ".join(f"{t} {count[t] / per:.2f} / {size[t] / per:.0f} B" for t in AGENT_TOPICS if t in count)
+    print(f"wire per agent-tick: {sum(count.values()) / per:.3f} messages, {sum(size.values()) / per:.0f} bytes "
+          f"({parts})")
+
+
 def _neighbours_missed(out: Path) -> int:
     """The agents' ``neighbour_missing`` counters in their ``stopped`` events, summed."""
     from rdlmpc.protocol.mcapread import read_run
@@ -353,6 +376,7 @@ def main() -> None:
                 _print_cpu(*sampler.per_tick(ends), f"{n}, K = {per}")
                 if ends:
                     _print_recorder(sampler, res.ticks, out, min(ends))
+                _print_wire(out, n, res.ticks)
             size = out.stat().st_size if out.exists() else 0
             agents = [v for k, v in res.peak_rss_mb.items() if k.startswith("agent")]  # agent-i, agents-i-j
             summ = summarise(str(out)) if out.exists() else None
