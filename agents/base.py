@@ -29,8 +29,9 @@ CERTIFIED_STATUSES = (STATUS_OPTIMAL, STATUS_REUSED)
 
 
 #: :class:`LMICertificate`'s two rates: the fields that change only when eq. 20 is solved again (the wire
-#: ``Certificate``, published when they change) and those of each decision (on the tick's ``Control``).
-RATE_SOLVE, RATE_TICK = "solve", "tick"
+#: ``Certificate``, published when they change) and those of each decision (on the tick's ``Control``); and
+#: the solver's own field, never sent.
+RATE_SOLVE, RATE_TICK, RATE_SOLVER = "solve", "tick", "solver"
 
 
 def _doc(text: str, rate: str = RATE_TICK, **default) -> object:
@@ -43,12 +44,14 @@ def _doc(text: str, rate: str = RATE_TICK, **default) -> object:
 class LMICertificate:
     """What one LMI solve proved, checked at the returned values, and the input it certifies.
 
-    The one type of a certificate: the controllers return it, and the wire message
-    :class:`rdlmpc.protocol.messages.Certificate` is these fields (named, documented and ordered
-    as here) under the run, the tick, the link and the step's timing
-    (``Certificate.of(run, k, link, cert, ...)``; ``message.certificate`` gives it back), so the
-    recorder and replay read the same fields. Each field's meaning is its ``doc`` metadata
-    (``dataclasses.fields``), shown in the message's JSON Schema. ``gamma``, ``Q``, ``F``, ``K``,
+    The one type of a certificate, from the solver to the wire, the recorder and replay: a solve or
+    re-check of eq. 20 returns it (:class:`~rdlmpc.agents.lmi.AgentLMI`; status ``optimal`` or
+    ``reused`` when its eigenvalues certify, else ``none``), the controller returns it with the tick's
+    input check, and the wire messages are its fields by rate (named, documented and ordered as here):
+    those of rate ``solve`` are the :class:`rdlmpc.protocol.messages.Certificate`, sent when they
+    change, those of rate ``tick`` ride on each tick's :class:`~rdlmpc.protocol.messages.Control`
+    (``Certificate.joined(control)`` gives it back). Each field's meaning is its ``doc`` metadata
+    (``dataclasses.fields``), shown in the messages' JSON Schemas. ``gamma``, ``Q``, ``F``, ``K``,
     ``alpha`` and ``beta`` are in the original (unnormalised) coordinates; NaN only with status
     ``none``.
     """
@@ -90,6 +93,17 @@ class LMICertificate:
                            "(0: not included)", default=0.0)
     ball: str = _doc("the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
                      "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)", default="beta")
+    #: The solver's variable ``Y = F Q`` (original coordinates), kept for the controller's re-checks of its own
+    #: solution (:meth:`~rdlmpc.agents.lmi.AgentLMI.recheck`, whose blocks are written in ``Y``). Not sent: the
+    #: certificate is ``F``; a certificate read from a recording has none.
+    Y: Array = field(default_factory=lambda: np.zeros((0, 0)), metadata={"doc": "Y = F Q (not sent)",
+                                                                          "rate": RATE_SOLVER})
+
+    @property
+    def ok(self) -> bool:
+        """Whether these gains satisfy eq. 20 at the data they were checked at (status ``optimal`` or ``reused``):
+        what a solve or re-check of :class:`~rdlmpc.agents.lmi.AgentLMI` proved by its eigenvalues."""
+        return self.status in CERTIFIED_STATUSES
 
     @property
     def P(self) -> Array:
@@ -107,7 +121,8 @@ class LMICertificate:
             lmi_min_eig=(nan,) * len(self.lmi_names), lmi_names=tuple(self.lmi_names),
             solve_time=_time(self.solve_time),
             detail=why, applied=self.applied, margin=nan, x_hat=np.full(n, nan), z_hat=np.zeros(p),
-            chi2=_time(self.chi2), error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=self.ball)
+            chi2=_time(self.chi2), error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=self.ball,
+            Y=np.full((m, n), nan))
 
 
 def _time(v: float) -> float:

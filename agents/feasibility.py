@@ -4,7 +4,7 @@ Pure: the controllers are built exactly as the nodes build them (:mod:`~rdlmpc.a
 parameters and compiled problems) and stepped once at the data a node's warm-up solves at
 (:meth:`~rdlmpc.agents.agent.LinkAgent.initial_observation`: the initial estimate, ``beta`` from the
 neighbours' initial states, the error ellipsoids of tick 0). A solve counts when its blocks pass the
-eigenvalue check at the returned values (the controller's own acceptance, ``LMISolution.ok``), never by
+eigenvalue check at the returned values (the controller's own acceptance, ``LMICertificate.ok``), never by
 the solver's status.
 
 When an agent has no certified solution, the same solve is tried again on that agent only, with one

@@ -39,47 +39,20 @@ form (:mod:`~rdlmpc.agents.compiled`; no cvxpy at run time), with ``backend="cvx
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..plant.system import AgentModel, Array
 from . import lapack
-from .base import BACKENDS
+from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate
 from .compiled import ProblemCache, problem_key
 from .lapack import sqrtm_psd
 from .parametric import ParametricSolver
 
 if TYPE_CHECKING:
     import cvxpy as cp
-
-@dataclass(frozen=True)
-class LMISolution:
-    """Raw result of one solve, in **original** coordinates.
-
-    ``min_eig`` holds each block's smallest eigenvalue at the returned values, computed with
-    numpy on the normalised problem (where the blocks are of order one).
-    """
-
-    ok: bool
-    solver_status: str
-    gamma: float
-    Q: Array
-    Y: Array
-    K: Array
-    alpha: float
-    beta: float
-    min_eig: tuple[float, ...]
-    names: tuple[str, ...]
-    solve_time: float
-    #: S-procedure multiplier of the containment block (the estimation-error ellipsoid in Q's).
-    lam: float = 0.0
-
-    @property
-    def F(self) -> Array:
-        return np.linalg.solve(self.Q.T, self.Y.T).T
-
 
 def _sym(m: cp.Expression) -> cp.Expression:
     # The blocks are symmetric by construction; symmetrising makes that explicit to cvxpy.
@@ -272,7 +245,7 @@ class AgentLMI:
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
 
     def solve(self, x_hat: Array, alpha_beta: float, beta: float, E: Array | None = None,
-              theta: Array | None = None) -> LMISolution:
+              theta: Array | None = None) -> LMICertificate:
         """Solve eq. 20 at estimate ``x_hat`` with ``alpha beta = alpha_beta`` and bound ``beta``.
 
         ``beta`` is in original coordinates (a bound on ``||z||^2``); ``alpha = alpha_beta / beta``.
@@ -297,8 +270,8 @@ class AgentLMI:
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None:
             nan = np.full((self.n, self.n), np.nan)
-            return LMISolution(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
-                               np.full((self.m, self.p), np.nan), np.nan, beta, (), self.names, t)
+            return self._result(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
+                                np.full((self.m, self.p), np.nan), np.nan, beta, (), t, 0.0)
         Qn, Yn, gn = val["Q"], val["Y"], float(val["gamma"])
         lam = max(float(val["containment_multiplier"]), 0.0)
         Kn = np.asarray(val["K"]) if "K" in val else np.zeros((self.m, self.p))
@@ -306,11 +279,26 @@ class AgentLMI:
                                             alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2, E_n, lam))
         # the eigenvalues at the returned values certify, not the status: an inaccurate solve that passes counts
         ok = status in ("optimal", "optimal_inaccurate") and _certified(size, eig, self.cert_tol)
-        return LMISolution(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
-                           alpha_beta / beta, beta, eig, self.names, t, lam)
+        return self._result(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
+                            alpha_beta / beta, beta, eig, t, lam)
+
+    def _result(self, ok: bool, solver_status: str, gamma: float, Q: Array, Y: Array, K: Array, alpha: float,
+                beta: float, eig: tuple[float, ...], solve_time: float, lam: float, F: Array | None = None,
+                reused: bool = False) -> LMICertificate:
+        """A solve's (or re-check's) certificate, in original coordinates: status ``optimal`` (``reused``) when its
+        eigenvalues certify, else ``none``; ``F = Y Q^-1`` (eq. 9) unless given."""
+        if F is None:
+            try:
+                F = np.linalg.solve(Q.T, Y.T).T
+            except np.linalg.LinAlgError:  # a singular Q (an uncertified answer): no gain
+                F = np.full(Y.shape, np.nan)
+        status = (STATUS_REUSED if reused else STATUS_OPTIMAL) if ok else STATUS_NONE
+        return LMICertificate(gamma=gamma, Q=Q, F=F, K=K, alpha=alpha, beta=beta, status=status, fallback=False,
+                              solver_status=solver_status, lmi_min_eig=eig, lmi_names=self.names,
+                              solve_time=solve_time, containment_multiplier=lam, Y=Y)
 
     def solve_with_headroom(self, x_hat: Array, alpha_beta: float, beta: float, rho: float,
-                            E: Array | None = None, theta: Array | None = None) -> LMISolution:
+                            E: Array | None = None, theta: Array | None = None) -> LMICertificate:
         """Eq. 20 solved at ``(rho x_hat, rho^2 beta)``, certified at ``(x_hat, beta)``.
 
         A solution at the inflated data holds at the actual data: ``[1 x'; x Q] >= 0`` at
@@ -330,12 +318,12 @@ class AgentLMI:
         if wide.ok:
             here = self.recheck(wide, x_hat, alpha_beta, beta, E)
             if here.ok:
-                return replace(wide, alpha=here.alpha, beta=here.beta, min_eig=here.min_eig)
+                return replace(wide, alpha=here.alpha, beta=here.beta, lmi_min_eig=here.lmi_min_eig)
         tight = self.solve(x_hat, alpha_beta, beta, E, theta)
         return replace(tight, solve_time=wide.solve_time + tight.solve_time)
 
-    def recheck(self, sol: LMISolution, x_hat: Array, alpha_beta: float, beta: float,
-                E: Array | None = None) -> LMISolution:
+    def recheck(self, sol: LMICertificate, x_hat: Array, alpha_beta: float, beta: float,
+                E: Array | None = None) -> LMICertificate:
         """``sol`` re-checked at new data ``(x_hat, alpha_beta, beta)``, by eigenvalues, without solving.
 
         The blocks are evaluated in the normalised coordinates of :meth:`solve` at this data
@@ -373,8 +361,8 @@ class AgentLMI:
         dec *= t[:, None] * t
         inp = _input_slack(a, k, beta, self.u_max)  # scale-free: a ratio of bounds on |u_h|
         eig, size = _min_eigs((e0, dec, inp))
-        return LMISolution(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
-                           alpha_beta / beta, beta, eig, self.names, 0.0, sol.lam)
+        return self._result(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
+                            alpha_beta / beta, beta, eig, 0.0, sol.containment_multiplier, F=sol.F, reused=True)
 
     def _scale(self, x_hat: Array, E: Array | None) -> float:
         """:func:`_scale`, with ``||E||_2`` (an SVD, the costliest call of a re-check) kept for the last ``E``:
@@ -387,15 +375,16 @@ class AgentLMI:
             self._enorm_key, self._enorm = key, lapack.norm2(E)
         return max(float(np.linalg.norm(x_hat)), self._enorm, 1e-12)
 
-    def _template(self, sol: LMISolution, alpha_beta: float) -> tuple[Array, Array, tuple[Array, Array]]:
+    def _template(self, sol: LMICertificate, alpha_beta: float) -> tuple[Array, Array, tuple[Array, Array]]:
         """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at
         zero; kept for the last solution seen (keyed by its bits: a reused solution is re-checked
         every step)."""
-        key = (float(sol.gamma), float(alpha_beta), float(sol.lam), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
+        lam = sol.containment_multiplier
+        key = (float(sol.gamma), float(alpha_beta), float(lam), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
         if self._tpl_key != key:
             # alpha = 0, beta = inf, x = 0: the entries recheck fills are zero in the template.
             e0, dec, _ = _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K, sol.gamma,
-                                       np.zeros(self.n), 0.0, alpha_beta, np.inf, self.u_max**2, None, sol.lam)
+                                       np.zeros(self.n), 0.0, alpha_beta, np.inf, self.u_max**2, None, lam)
             self._tpl_key, self._tpl = key, (e0, dec, _input_terms(sol.Q, sol.Y, sol.K))
         return self._tpl
 
@@ -508,7 +497,7 @@ def _input_slack(a: Array, k: Array, beta: float, u_max: Array) -> Array:
     return 1.0 - (a + b) / u_max
 
 
-def young_theta(sol: "LMISolution", beta: float, lo: float, hi: float) -> Array:
+def young_theta(sol: LMICertificate, beta: float, lo: float, hi: float) -> Array:
     """Young's weight per input row that makes ``sol``'s input bound exact at ``beta``:
     ``theta_h = sqrt(beta) ||K_h|| / sqrt(F_h Q F_h')``, clipped to ``[lo, hi]`` (1 where it is undefined).
 

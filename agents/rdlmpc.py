@@ -80,7 +80,7 @@ from .compiled import ProblemCache
 from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
 from .lapack import sqrtm_psd
-from .lmi import AgentLMI, LMISolution, young_theta
+from .lmi import AgentLMI, young_theta
 from .modelerror import chi2_quantile, combined_shape, radius
 from .modelerror import sqrtm_psd as shape_root
 from .rdlmpc_params import RDLMPCParams
@@ -122,7 +122,7 @@ def error_bounds(x_cov: Array, z_cov: tuple[Array, ...], chi2_x: float, chi2_z: 
     return E, max(r, 0.0)
 
 
-def choose_kappa(sols: list[LMISolution]) -> LMISolution | None:
+def choose_kappa(sols: list[LMICertificate]) -> LMICertificate | None:
     """Of solves of eq. 20 at several ``kappa``, the one with the largest ``kappa`` whose certified ``gamma`` is within
     :data:`KAPPA_GAMMA_FACTOR` of the smallest certified ``gamma`` (None: none certified). Module docstring,
     "kappa and theta"; ``docs/modelling.md``, "Choosing kappa"."""
@@ -169,7 +169,7 @@ class RDLMPCController:
                              certify=vertices if params.certify_input in ("constraint", "sdp") else (),
                              cert_form="soc" if params.certify_input == "constraint" else "sdp")
                    if params.horizon > 0 else None)
-        self.last: LMISolution | None = None
+        self.last: LMICertificate | None = None
         self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
         #: error_bounds' last results by the covariances' bits (a converged filter's cycle through a few values)
         self._errs: dict[tuple, tuple[Array | None, float]] = {}
@@ -243,7 +243,7 @@ class RDLMPCController:
         if best is not None:
             status, detail = (STATUS_REUSED if reused is not None else STATUS_OPTIMAL), ""
         else:
-            eig = f"{min(shown.min_eig):.3g}" if shown.min_eig else "n/a"
+            eig = f"{min(shown.lmi_min_eig):.3g}" if shown.lmi_min_eig else "n/a"
             status = STATUS_FALLBACK if use is not None else STATUS_NONE
             detail = f"LMI not certified: solver {shown.solver_status}, min eig {eig}"
         u, plan, qp_status, qp_time, applied, margin, U, tau = self._input(x, zh, z_pred, use)
@@ -268,11 +268,12 @@ class RDLMPCController:
             K=use.K if use else np.full((self.m, self.p), nan),
             alpha=(use or shown).alpha, beta=use.beta if use else beta,
             status=status, fallback=best is None, solver_status=shown.solver_status,
-            lmi_min_eig=shown.min_eig or tuple(nan for _ in self.lmi.names), lmi_names=self.lmi.names,
+            lmi_min_eig=shown.lmi_min_eig or tuple(nan for _ in self.lmi.names), lmi_names=self.lmi.names,
             solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
             applied=applied, margin=margin, x_hat=x, z_hat=zh, chi2=self.chi2_x if E is not None else 0.0,
             z_radius=r_z, error_shape=np.zeros((self.n, self.n)) if E is None else E,
-            containment_multiplier=use.lam if use else 0.0, ball="error" if self._ball is not None else "beta",
+            containment_multiplier=use.containment_multiplier if use else 0.0,
+            ball="error" if self._ball is not None else "beta",
         )
         decision = ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
         self._tick = _TickContext(x, use, tau, U, decision) if use is not None and self.qp is not None else None
@@ -326,7 +327,7 @@ class RDLMPCController:
         self._tick = _TickContext(ctx.x, use, ctx.tau, U, d)
         return d, True
 
-    def _solve_eq20(self, x: Array, beta: float, E: Array | None) -> tuple[list[LMISolution], LMISolution | None]:
+    def _solve_eq20(self, x: Array, beta: float, E: Array | None) -> tuple[list[LMICertificate], LMICertificate | None]:
         """Eq. 20 solved by the rules of the module docstring ("kappa and theta"): ``(every solve made, the one
         chosen or None)``. Young's ``theta`` comes from the last certified solution; ``kappa = alpha beta`` is the
         last certified one while it certifies (one solve), else it is chosen on the grid ``alpha_search``
@@ -347,7 +348,7 @@ class RDLMPCController:
             sols = [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid]
         return sols, choose_kappa(sols)
 
-    def _reuse(self, x: Array, beta: float, E: Array | None = None) -> LMISolution | None:
+    def _reuse(self, x: Array, beta: float, E: Array | None = None) -> LMICertificate | None:
         """The last certified solution if ``lmi_reuse`` is on and it certifies at this data, else None."""
         last = self.last
         max_age = self.params.lmi_max_age
@@ -356,7 +357,7 @@ class RDLMPCController:
         r = self.lmi.recheck(last, x, last.alpha * last.beta, beta, E)
         return r if r.ok else None
 
-    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMISolution | None
+    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMICertificate | None
                ) -> tuple[Array, Array, str, float, str, float, Array, Array]:
         """``(u, plan, qp_status, qp_solve_time, applied, margin, U, tau)``: the QP's first input if it satisfies (*)
         for every vertex and every ``||z||^2 <= beta`` (:func:`~rdlmpc.agents.certify.input_margin`), else the
@@ -386,18 +387,18 @@ class RDLMPCController:
         plan, U = self._rollout(x, z_pred, use)
         return u_law, plan, qp_status, qp_time, APPLIED_LAW, self.margin(use, x, u_law), U, tau
 
-    def margin(self, use: LMISolution, x: Array, u: Array) -> float:
+    def margin(self, use: LMICertificate, x: Array, u: Array) -> float:
         """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds);
         with ``certify_ball = "error"`` for every ``z`` of this tick's estimation-error ball instead."""
         P = self.gains(use)[1]
         return -float(np.max(self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u, self._ball)[0]))
 
-    def _cert_data(self, use: LMISolution, tau: Array) -> tuple:
+    def _cert_data(self, use: LMICertificate, tau: Array) -> tuple:
         """What the QP's certified-input constraint needs (:meth:`HorizonQP.solve`'s ``cert``)."""
         base = (use.gamma, use.alpha, use.beta, tau)
         return base if self._ball is None else (*base, self._ball)
 
-    def gains(self, use: LMISolution) -> tuple[Array, Array]:
+    def gains(self, use: LMICertificate) -> tuple[Array, Array]:
         """``(F, P)`` of a solution: ``F = Y Q^-1`` (eq. 9) and the terminal weight ``P = gamma Q^-1``.
 
         Kept for the last solution (keyed by its bits): with ``lmi_reuse`` it is the same one for
@@ -408,7 +409,7 @@ class RDLMPCController:
             self._gains_key, self._gains = key, (use.F, use.gamma * np.linalg.inv(use.Q))
         return self._gains
 
-    def _rollout(self, x: Array, z_pred: Array, use: LMISolution) -> tuple[Array, Array]:
+    def _rollout(self, x: Array, z_pred: Array, use: LMICertificate) -> tuple[Array, Array]:
         """Nominal prediction under the LMI law, the plan sent when there is no QP solution, and its inputs."""
         H = self.params.horizon
         out = np.zeros((H, self.n))
@@ -428,7 +429,7 @@ class _TickContext:
     """What :meth:`RDLMPCController.iterate` keeps between the iterates of one tick."""
 
     x: Array
-    use: LMISolution
+    use: LMICertificate
     tau: Array
     U: Array
     decision: ControlDecision

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ..agents.base import LMICertificate
+from ..agents.base import RATE_SOLVER, LMICertificate
 from .fields import ArraySpec, FloatSpec, ProtocolError, StrSpec, spec_field
 from .messages import NO_CERTIFICATE, SOLVE_SPECS, TICK_SPECS, Certificate, Control
 from .wire import Message, link_field, links_field, message_type, unpack_payload
@@ -54,9 +54,13 @@ def _v3_specs() -> dict[str, Any]:
     return specs
 
 
+#: the certificate's fields version 3 sent (all but the solver's own)
+_WIRE_FIELDS = tuple(f for f in dataclasses.fields(LMICertificate) if f.metadata["rate"] != RATE_SOLVER)
+
+
 def _legacy_fields(cls: type) -> type:
     specs = _v3_specs()
-    for f in dataclasses.fields(LMICertificate):
+    for f in _WIRE_FIELDS:
         cls.__annotations__[f.name] = f.type
         extra = {"default": f.default} if f.name in _DEFAULTS else {}
         setattr(cls, f.name, spec_field(specs[f.name], f.metadata["doc"], **extra))
@@ -88,7 +92,7 @@ class LegacyCertificate(Message):
 
     @property
     def certificate(self) -> LMICertificate:
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(LMICertificate)}
+        values = {f.name: getattr(self, f.name) for f in _WIRE_FIELDS}
         values["lmi_min_eig"] = tuple(self.lmi_min_eig.tolist())
         return LMICertificate(**values)
 

@@ -7,10 +7,10 @@ import pytest
 
 import rdlmpc.agents.cmpc as cmpc_mod
 import rdlmpc.agents.rdlmpc as rd_mod
-from rdlmpc.agents.base import LocalObservation, saturate
+from rdlmpc.agents.base import LMICertificate, LocalObservation, saturate
 from rdlmpc.agents.dmpc import DistributedMPC
 from rdlmpc.agents.horizon_qp import HorizonQP
-from rdlmpc.agents.lmi import AgentLMI, LMISolution
+from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
@@ -73,10 +73,11 @@ def test_horizon_qp_input_bounded() -> None:
         assert d.plan.shape == (20, 2)
 
 
-def _failed(lmi: AgentLMI, beta: float) -> LMISolution:
+def _failed(lmi: AgentLMI, beta: float) -> LMICertificate:
     nan = np.full((2, 2), np.nan)
-    return LMISolution(False, "infeasible", np.nan, nan, np.full((1, 2), np.nan), np.full((1, 4), np.nan),
-                       np.nan, beta, (), lmi.names, 0.0)
+    return LMICertificate(gamma=np.nan, Q=nan, F=np.full((1, 2), np.nan), K=np.full((1, 4), np.nan), alpha=np.nan,
+                          beta=beta, status="none", fallback=False, solver_status="infeasible", lmi_min_eig=(),
+                          lmi_names=lmi.names, solve_time=0.0, Y=np.full((1, 2), np.nan))
 
 
 @pytest.mark.timeout(60)

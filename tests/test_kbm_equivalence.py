@@ -131,8 +131,8 @@ def test_kbm_preset_difference_is_the_estimation_error() -> None:
         assert sol.ok
         _kbm_blocks_psd(d.vertices[0], a.M, a.R, a.u_max, x0, sol.Q, sol.Y, sol.gamma)
         # the containment at the returned (Q, lam), by eigenvalues
-        blk = np.block([[np.full((1, 1), 1.0 - sol.lam), np.zeros((1, 2)), x0[None, :]],
-                        [np.zeros((2, 1)), sol.lam * np.eye(2), E.T], [x0[:, None], E, sol.Q]])
+        blk = np.block([[np.full((1, 1), 1.0 - sol.containment_multiplier), np.zeros((1, 2)), x0[None, :]],
+                        [np.zeros((2, 1)), sol.containment_multiplier * np.eye(2), E.T], [x0[:, None], E, sol.Q]])
         assert np.linalg.eigvalsh(blk).min() >= -EIG_TOL
         # a larger ellipsoid is a smaller feasible set: gamma non-decreasing (up to the solver's 1e-6, CMPC_REL)
         if last is not None:

@@ -116,7 +116,7 @@ def test_certificate_blocks_psd(solved) -> None:
         s = np.linalg.norm(x)
         beta_n = sol.beta / s**2
         blocks = _my_blocks(CHAIN.vertices[i], sol.Q / s**2, sol.Y / s**2, sol.K, sol.gamma / s**2, x / s,
-                            AB / beta_n, AB, beta_n, (UMAX / s) ** 2, sol.lam)
+                            AB / beta_n, AB, beta_n, (UMAX / s) ** 2, sol.containment_multiplier)
         eig = _min_eigs(blocks)
         assert min(eig.values()) >= -1e-7, eig
         # and the notes' unscaled input block is PSD too (congruence keeps the inertia; 1e-7 relative)
@@ -129,7 +129,7 @@ def test_certificate_blocks_psd(solved) -> None:
         slack = 1.0 - (np.sqrt((F @ sol.Q @ F.T).item()) + np.sqrt(sol.beta) * np.linalg.norm(sol.K)) / UMAX[0]
         assert slack >= 0.0
         want = [e for k, e in eig.items() if k != "input"] + [slack]
-        np.testing.assert_allclose(sorted(sol.min_eig), sorted(want), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(sorted(sol.lmi_min_eig), sorted(want), rtol=0, atol=1e-9)
         # the certificate's P = gamma Q^-1 bounds V(x) <= gamma: x'Q^-1 x <= 1 (+1e-7, solver tolerance)
         assert x @ np.linalg.solve(sol.Q, x) <= 1 + 1e-7
 
@@ -313,10 +313,11 @@ def test_error_ellipsoid_inside_certified_set(lmis) -> None:
     i, x, z = CASES[0]
     E = np.array([[0.02, 0.0], [0.01, 0.015]])
     sol = lmis[i].solve(x, AB, _beta(z), E)
-    assert sol.ok and sol.lam > 0
+    assert sol.ok and sol.containment_multiplier > 0
     s = np.linalg.norm(x)
     blk = _my_blocks(CHAIN.vertices[i], sol.Q / s**2, sol.Y / s**2, sol.K, sol.gamma / s**2, x / s,
-                     AB * s**2 / sol.beta, AB, sol.beta / s**2, (UMAX / s) ** 2, sol.lam, E / s)["x_in_ellipsoid"]
+                     AB * s**2 / sol.beta, AB, sol.beta / s**2, (UMAX / s) ** 2, sol.containment_multiplier,
+                     E / s)["x_in_ellipsoid"]
     assert np.linalg.eigvalsh(blk).min() >= -1e-7
     t = np.linspace(0.0, 2 * np.pi, 20000, endpoint=False)
     pts = x[:, None] + E @ np.vstack([np.cos(t), np.sin(t)])

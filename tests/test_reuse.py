@@ -33,7 +33,7 @@ def _min_eigs_original(ctrl: RDLMPCController, sol, x: np.ndarray) -> tuple[floa
     """Smallest eigenvalue of each block of eq. 20 in original coordinates (no normalisation)."""
     lmi = ctrl.lmi
     blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q, sol.Y, sol.K, sol.gamma, x, sol.alpha,
-                        sol.alpha * sol.beta, sol.beta, lmi.u_max**2, None, sol.lam)
+                        sol.alpha * sol.beta, sol.beta, lmi.u_max**2, None, sol.containment_multiplier)
     return tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks), blocks
 
 
@@ -47,7 +47,7 @@ def test_recheck_at_own_data_equals_solve() -> None:
     assert sol.ok
     r = c.lmi.recheck(sol, x, ab, beta)
     assert r.ok and r.solver_status == "reused" and r.solve_time == 0.0
-    np.testing.assert_allclose(r.min_eig, sol.min_eig, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(r.lmi_min_eig, sol.lmi_min_eig, rtol=1e-9, atol=1e-12)
     assert r.gamma == sol.gamma and np.array_equal(r.Q, sol.Q) and np.array_equal(r.K, sol.K)
 
 
@@ -79,9 +79,9 @@ def test_recheck_equals_the_blocks_built_at_the_normalised_data() -> None:
         bn = b2 / s**2
         blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
                             sol.gamma / s**2, x2 / s, ab / bn, ab, bn, (lmi.u_max / s) ** 2,
-                            None if E is None else E / s, sol.lam)
+                            None if E is None else E / s, sol.containment_multiplier)
         eig = [float(np.linalg.eigvalsh(b).min()) for b in blocks]
-        for b, e, got in zip(blocks, eig, r.min_eig):
+        for b, e, got in zip(blocks, eig, r.lmi_min_eig):
             assert abs(got - e) <= 1e-13 * max(1.0, float(np.abs(b).max())), (t, got, e)
         assert r.ok == certified(blocks, tuple(eig), lmi.cert_tol)
         verdicts.add(r.ok)
@@ -100,10 +100,10 @@ def test_recheck_rejects_what_no_longer_holds() -> None:
     assert xin.ok
     out = c.lmi.recheck(sol, 3.0 * x, ab, beta)  # x' Q^-1 x grows by 9: outside {x' Q^-1 x <= 1}
     assert not out.ok
-    assert out.min_eig[c.lmi.names.index("x_in_ellipsoid")] < -1e-3
+    assert out.lmi_min_eig[c.lmi.names.index("x_in_ellipsoid")] < -1e-3
     big = c.lmi.recheck(sol, x, ab, 1e3 * beta)  # ||z||^2 <= beta far larger: the input LMI must fail
     assert not big.ok
-    assert min(big.min_eig[1:]) < -1e-3
+    assert min(big.lmi_min_eig[1:]) < -1e-3
 
 
 @pytest.mark.timeout(60)
