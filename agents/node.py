@@ -5,7 +5,8 @@ Per tick ``k`` an agent node (architecture, "one lockstep tick"):
 1. on ``link/<i>/measurement`` ``y_i(k)``: :meth:`LinkAgent.measure`, publish ``link/<i>/estimate``;
 2. once every neighbour's estimate for ``k`` is in, or ``neighbour_deadline`` has passed (then
    its own prediction of the missing one, flagged in the certificate):
-   :meth:`LinkAgent.decide`, publish ``link/<i>/control`` and ``link/<i>/certificate``.
+   :meth:`LinkAgent.decide`, publish ``link/<i>/control`` (the input and its check against the certificate
+   in force, :func:`decision_messages`) and, when the gains changed, ``link/<i>/certificate``.
 
 The maths is :class:`~rdlmpc.agents.agent.LinkAgent`, the same object the reference loop
 drives; this module only moves messages. Stale ticks (older than the one in progress) and
@@ -19,7 +20,7 @@ Robustness rules (``docs/reliability.md``):
   apart from it (that is what access control is for, see the docs).
 * **Dead neighbours are not waited for.** Each neighbour is watched (liveliness token and
   heartbeat, :class:`~rdlmpc.protocol.transport.PeerMonitor`); once one is down the agent decides
-  at once with its own prediction of it (``neighbours_missing`` in the certificate) instead of
+  at once with its own prediction of it (``neighbours_missing`` on the Control) instead of
   waiting for ``neighbour_deadline``.
 * **Rejoin.** A restarted agent (``RDLMPC_RESTARTS`` > 0 in its environment, set by the
   supervisor) does not wait for tick 0: it adopts the tick of the newest measurement it sees
@@ -580,7 +581,7 @@ def _iterate(st: TickState, agent, tr: NodeTransport, run: str, link: int, itera
 
 
 def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: ControlDecision, plans: bool) -> bool:
-    """Publish the tick's input and certificate and move to the next tick; True."""
+    """Publish the tick's Control (and the Certificate, when the gains changed) and move to the next tick; True."""
     k, missing = st.next_k, st.missing
     step_time = time.perf_counter() - st.t0
     status = d.certificate.status if d.certificate else d.qp_status

@@ -33,7 +33,7 @@ ROWS = (
     ("maths: LinkAgent.propose", "agents/agent.py", "propose"),
     ("maths: LinkAgent.commit", "agents/agent.py", "commit"),
     ("Estimate built (estimate_message)", "agents/node.py", "estimate_message"),
-    ("Certificate built (certificate_message)", "agents/node.py", "certificate_message"),
+    ("Control and Certificate built (decision_messages)", "agents/node.py", "decision_messages"),
     ("NodeTransport.publish (encode, key, put)", "protocol/transport.py", "publish"),
     ("  of which Message.encode", "protocol/wire.py", "encode"),
     ("  of which Publisher.put", "~", "<method 'put' of 'builtins.Publisher' objects>"),

@@ -47,14 +47,17 @@ def sample_kwargs() -> dict[str, tuple[type[Message], dict[str, Any]]]:
         "Measurement": (Measurement, dict(run=RUN, k=5, link=1, y=np.array([0.1]), t=0.5)),
         "Estimate": (Estimate, dict(run=RUN, k=5, link=1, x_prior=np.zeros(2), innovation=np.zeros(1),
                                     sigma=np.eye(2), q_lmax=0.1, plan=np.zeros((20, 2)), pi=np.zeros((2, 2)))),
-        "Control": (Control, dict(run=RUN, k=5, link=1, u=np.zeros(1), status="optimal",
-                                  step_time=0.001, plan=np.zeros((20, 1)))),
+        # with its certificate part (protocol v3): the check of its input against the certificate in force
+        "Control": (Control, dict(run=RUN, k=5, link=1, u=np.zeros(1), status="reused",
+                                  step_time=0.001, plan=np.zeros((20, 1)), certificate=0, neighbours_missing=(),
+                                  alpha=1.0, beta=1.0, fallback=False, solver_status="reused",
+                                  lmi_min_eig=np.ones(4), solve_time=0.0, detail="", applied="qp", margin=0.1,
+                                  x_hat=np.zeros(2), z_hat=np.zeros(4), chi2=9.2, error_shape=np.zeros((2, 2)),
+                                  z_radius=0.0, ball="beta")),
+        # sent when the gains change
         "Certificate": (Certificate, dict(
             run=RUN, k=5, link=1, gamma=1.0, Q=np.eye(2), F=np.zeros((1, 2)), K=np.zeros((1, 4)),
-            alpha=1.0, beta=1.0, status="optimal", fallback=False, solver_status="optimal",
-            lmi_min_eig=np.ones(4), lmi_names=("a", "b", "c", "d"), solve_time=0.001,
-            step_time=0.001, detail="", neighbours_missing=(), applied="qp", margin=0.1, x_hat=np.zeros(2),
-            z_hat=np.zeros(4), chi2=9.2, error_shape=np.zeros((2, 2)), containment_multiplier=0.5)),
+            lmi_names=("a", "b", "c", "d"), containment_multiplier=0.5)),
         "PlantTruth": (PlantTruth, dict(run=RUN, k=5, x=rng.standard_normal(2 * n),
                                         weights=rng.uniform(0, 1, 2 * n), w=rng.standard_normal(2 * n),
                                         v_noise=rng.standard_normal(n), t=0.5)),

@@ -5,6 +5,7 @@ Run::
     python benchmarks/report.py --list                 # the sections and their commands
     python benchmarks/report.py schedule messages      # rerun these, rewrite their tables
     python benchmarks/report.py --check                # every section's table is marked once in the doc
+    python benchmarks/report.py --old-tree /tmp/old wire-tick wire-runtime   # old against new
 
 Each table that a benchmark makes sits in docs/performance.md between ``<!-- report: NAME -->`` and
 ``<!-- /report -->``. Rerunning NAME replaces what is between the two markers with the command, the
@@ -58,7 +59,14 @@ SECTIONS: dict[str, Section] = {
     "netns": Section("Two network namespaces", ("benchmarks/netns_split.py", "--agents", "16", "--duration", "5",
                                                 "--repeat", "4")),
     "flood": Section("A flood from one agent's credentials", ("benchmarks/flood.py",)),
+    "wire-tick": Section("An agent's messages per tick", ("benchmarks/wire_tick.py", "--ab", "OLD-TREE", "--agents",
+                                                          "32", "--duration", "10", "--preset", "fast")),
+    "wire-runtime": Section("An agent's messages per tick", (
+        "benchmarks/ab_runtime.py", "--old-python", "OLD-PYTHON", "--repeat", "3", "--", "--agents", "32",
+        "--duration", "10", "--preset", "fast")),
 }
+#: What ``--old-tree`` replaces in a command: the old checkout, and the interpreter of its venv.
+OLD_TREE, OLD_PYTHON = "OLD-TREE", "OLD-PYTHON"
 
 
 def machine() -> str:
@@ -119,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="the sections and their commands")
     ap.add_argument("--check", action="store_true", help="check the doc's markers, run nothing")
     ap.add_argument("--recording", help="the recording benchmarks/recorder.py replays (its RUN.mcap)")
+    ap.add_argument("--old-tree", help="the old checkout the A/B sections compare with (OLD-TREE; OLD-PYTHON is its "
+                                       ".venv/bin/python, rdlmpc installed there)")
     args = ap.parse_args(argv)
     if args.list:
         for name, sec in SECTIONS.items():
@@ -132,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.sections:
         if name not in SECTIONS:
             ap.error(f"no section {name!r} (see --list)")
-        command = [args.recording or a if a == "RUN.mcap" else a for a in SECTIONS[name].command]
+        old = {OLD_TREE: args.old_tree, OLD_PYTHON: args.old_tree and str(Path(args.old_tree) / ".venv/bin/python")}
+        command = [args.recording or a if a == "RUN.mcap" else old.get(a) or a for a in SECTIONS[name].command]
         print(f"{name}: python {shlex.join(command)}", file=sys.stderr, flush=True)
         p = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True)
         if p.returncode != 0:
