@@ -215,7 +215,7 @@ class CertificateIssuer:
 def decision_messages(issuer: CertificateIssuer, run: str, k: int, link: int, d: ControlDecision, u: np.ndarray,
                       status: str, step_time: float, plan: np.ndarray, missing: list[int], note: str = "",
                       owner: int | None = None, arrays: bool = True) -> tuple[Control, Certificate | None]:
-    """The tick's Control with its certificate part, and the Certificate to publish first when the gains changed
+    """The tick's Control with its certificate part, and the Certificate to publish with it when the gains changed
     (None: the one in force is unchanged, or the decision has none). The QP's status and the cooperation's note
     are added to the detail; ``owner``: the certificate's link (C-MPC: -1). Raises ProtocolError when a value
     cannot go on the wire."""
@@ -224,9 +224,14 @@ def decision_messages(issuer: CertificateIssuer, run: str, k: int, link: int, d:
         return Control.of(run, k, link, u, status=status, step_time=step_time, plan=plan), None
     detail = (c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "")
               + (f" {note}" if note else "")).strip()
+    before = issuer.last
     cid, new = issuer.in_force(run, k, link if owner is None else owner, c)
-    ctl = Control.of(run, k, link, u, status=status, step_time=step_time, plan=plan, cert=c, certificate=cid,
-                     neighbours_missing=missing, detail=detail, arrays=arrays)
+    try:
+        ctl = Control.of(run, k, link, u, status=status, step_time=step_time, plan=plan, cert=c, certificate=cid,
+                         neighbours_missing=missing, detail=detail, arrays=arrays)
+    except ProtocolError:
+        issuer.last = before  # the new certificate is not sent: a later tick must not name it
+        raise
     return ctl, new
 
 

@@ -81,3 +81,18 @@ def test_an_input_whose_certificate_id_does_not_fit_is_refused_in_one_line_and_c
     # the certificate named is not in the file (lost): no certificate, reported as missing, not refused
     ds = decisions(_log(m0, c1), centralized=False)
     assert ds.by_tick[(0, 1)].certificate is None and ds.missing == 1 and ds.refused == 0
+
+
+@pytest.mark.timeout(30)
+def test_a_tick_whose_check_cannot_go_on_the_wire_leaves_the_certificate_in_force_unchanged() -> None:
+    """inf in a tick's margin: no Control with that part can be built, so the new certificate is not sent either,
+    and the next tick with its gains issues it afresh (no Control names a certificate never published)."""
+    from rdlmpc.protocol.messages import ProtocolError
+
+    issuer = CertificateIssuer()
+    _decide(issuer, 0, _cert(3.0, "optimal"))
+    with pytest.raises(ProtocolError, match="Control.margin"):
+        _decide(issuer, 1, dataclasses.replace(_cert(2.0, "optimal"), margin=float("inf")))
+    assert issuer.last.k == 0
+    ctl, new = _decide(issuer, 2, _cert(2.0))
+    assert new is not None and new.k == 2 and ctl.certificate == 2
