@@ -227,19 +227,22 @@ def test_cooperative_iterations_over_zenoh_equal_the_reference(tmp_path: Path) -
 def test_fast_preset_reuses_the_warm_up_certificate_and_equals_the_reference(tmp_path: Path) -> None:
     """``--preset fast`` (lmi_reuse + lmi_headroom): the processes reproduce the reference loop bit
     for bit, every certificate re-checks offline, and no agent solves eq. 20 during the run (its
-    warm-up solution, made with headroom, certifies every step of this case)."""
+    warm-up solution, made with headroom, certifies every step of this case): each agent sends its
+    Certificate once, at tick 0, and every Control names it."""
     out = tmp_path / "fast.mcap"
     rdlmpc("run", "--preset", "fast", "--duration", "3", "--seed", "4", "--out", str(out), "--quiet")
     s = summarise(str(out))
     assert s.ticks == 30 and s.certificates == 90 and s.certificates_ok == 90
+    assert s.certificates_issued == 3 and s.certificates_refused == 0
     assert_matches_reference(out)
-    statuses: dict[str, int] = {}
+    statuses: dict[tuple[str, int], int] = {}
     with open(out, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages():
-            if channel.message_encoding == "json" and channel.topic.endswith("/certificate"):
-                st = json.loads(message.data)["status"]
-                statuses[st] = statuses.get(st, 0) + 1
-    assert statuses == {"reused": 90}, statuses
+            if channel.message_encoding == "json" and channel.topic.endswith("/control"):
+                view = json.loads(message.data)
+                key = (view["status"], view["certificate"])
+                statuses[key] = statuses.get(key, 0) + 1
+    assert statuses == {("reused", 0): 90}, statuses
 
 
 @pytest.mark.timeout(240)
