@@ -1072,11 +1072,13 @@ def test_a_version_2_estimate_decodes_with_no_model_error_and_a_version_2_certif
     assert type(m) is Estimate and m.pi.shape == (2, 2) and not m.pi.any() and bits(m.sigma) == bits(est.sigma)
     with pytest.raises(ProtocolError, match=re.escape("Estimate.pi: unknown field in version 2")):
         decode_any(v2_of(est))
+    from rdlmpc.agents.base import RATE_SOLVER
     from rdlmpc.protocol.legacy import LegacyCertificate, legacy_certificate
 
     cert = SAMPLES[CERT].joined(SAMPLES[CTRL_CERT])  # the whole certificate, as version 3 sent it every tick
     old = LegacyCertificate(run=RUN, k=7, link=2, step_time=0.02, neighbours_missing=[1],
-                            **{f.name: getattr(cert, f.name) for f in dataclasses.fields(cert)})
+                            **{f.name: getattr(cert, f.name) for f in dataclasses.fields(cert)
+                               if f.metadata["rate"] != RATE_SOLVER})
     c = legacy_certificate(v2_of(old, "error_shape", "containment_multiplier"))
     assert type(c) is LegacyCertificate and c.error_shape.shape == (2, 2) and np.isnan(c.error_shape).all()
     assert math.isnan(c.containment_multiplier) and bits(c.Q) == bits(cert.Q)
