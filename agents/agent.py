@@ -123,6 +123,19 @@ class LinkAgent:
         #: it off with ``run.input_plans = false``: nobody would read it)
         self.plan_inputs = True
 
+    def carry_from(self, old: "LinkAgent") -> None:
+        """Continue ``old``'s run in this agent, built for a new topology (plug and play,
+        :mod:`~rdlmpc.agents.replug`): its own filter's prior, covariance and model-error shape, which are
+        about ``x_i`` alone and stay valid across the change (docs/modelling.md, "Across a change of the
+        topology"), its last plan and ``lambda_max(Q)`` (what its neighbours are told), and what it last
+        heard from the neighbours it keeps. The controller starts afresh: its gains were for the old model."""
+        self.dkf.own.x_prior = old.dkf.own.x_prior.copy()
+        self.dkf.own.sigma = old.dkf.own.sigma.copy()
+        self.dkf.own.pi, self.dkf.pi = old.dkf.own.pi.copy(), old.dkf.pi.copy()
+        self._k, self._plan, self._q_lmax, self._q_key = old._k, old._plan, old._q_lmax, old._q_key
+        self._last = {j: o for j, o in old._last.items() if j in self.neighbours}
+        self.plan_inputs = old.plan_inputs
+
     def measure(self, k: int, y: Array) -> Outgoing:
         """First half of tick ``k``: take ``y_i(k)``, return the estimate to publish."""
         self._k, self._y = k, np.asarray(y, dtype=float)

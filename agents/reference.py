@@ -20,6 +20,7 @@ from .build import central_agent, link_agent
 from .compiled import ProblemCache
 from .methods import MethodParams, certifies_inputs, check_method, iterations_of
 from .rdlmpc_params import RDLMPCParams
+from .replug import Decision, Replugging
 from .verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, inside_set, judge
 
 
@@ -46,6 +47,10 @@ class Trajectory:
     #: Whether the run kept its promises (:func:`~rdlmpc.agents.verdict.judge`): from :func:`simulate`'s own
     #: counts (:func:`count_run`), or, for a recording, from its replay; None when not judged.
     verdict: Verdict | None = None
+    #: the decisions on the run's changes of the topology (plug and play, :mod:`~rdlmpc.agents.replug`)
+    changes: tuple[Decision, ...] = ()
+    #: which agents were present at each tick, ``(T, N)``; None: every agent throughout
+    present: Array | None = None
 
     def stage_costs(self) -> Array:
         """Per tick and agent ``x_i(k)' M_i x_i(k) + u_i(k)' R_i u_i(k)``, ``(T, N)`` (eq. 14 without l1)."""
@@ -83,9 +88,9 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
     N, T = system.n_agents, scenario.n_ticks
     u_hist, y_hist = np.zeros((T, system.n_inputs)), np.zeros((T, system.n_outputs))
     certs: list[list[LMICertificate | None]] = []
-    times = np.zeros((T, N))
-    steps = np.zeros((T, N)) if clock is not None else None
+    times, steps = np.zeros((T, N)), (np.zeros((T, N)) if clock is not None else None)
     tick = clock or (lambda: 0.0)
+    pnp = Replugging(method, system, scenario, params, SHARED_PROBLEMS if problems is None else problems)  # shared
     if method.centralized:
         if decide_every != 1:
             raise ValueError(f"decide_every = {decide_every}: scheduled decisions are for the distributed methods")
@@ -102,31 +107,32 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
             certs.append([d.certificate])
             times[k, :] = d.certificate.solve_time if d.certificate else 0.0
     else:
-        cache = SHARED_PROBLEMS if problems is None else problems  # agents of one shape share a problem
-        agents = [link_agent(method, dsys, i, scenario.noise, params, cache) for i in range(N)]
+        agents = [link_agent(method, pnp.discrete(dsys), i, scenario.noise, params, pnp.cache) for i in range(N)]
         for a in agents:
             a.warm_up()  # exactly as the node does before it is ready
-        ys = system.output_slices
-        p = iterations_of(method, params)
+        ys, p = system.output_slices, iterations_of(method, params)
         for k in range(T):
+            agents = pnp.before_tick(k, plant, agents)
             y = plant.measure()
-            inputs, decisions = _distributed_tick(agents, k, [y[sl] for sl in ys], p, tick,
+            inputs, decisions = _distributed_tick(pnp.live(agents), k, [y[sl] for sl in ys], p, tick,
                                                   steps[k] if steps is not None else None, decide_every)
-            u = plant.apply(np.concatenate(inputs))
+            u = plant.apply(pnp.inputs(inputs))
             u_hist[k], y_hist[k] = u, y
             certs.append([d.certificate if d else None for d in decisions])
             times[k] = [d.certificate.solve_time if d and d.certificate else 0.0 for d in decisions]
-    x = plant.history()
+    x, mask = plant.history(), pnp.presence()
     return Trajectory(system=system, t=np.arange(T + 1) * scenario.Ts, x=x, u=u_hist,
                       weights=plant.disturbances.weights[:T], y=y_hist, certificates=certs, solve_time=times,
                       step_time=steps, verdict=judge(count_run(system, x, u_hist, certs, method,
-                                                               params.rd_lmpc, decide_every)))
+                                                               params.rd_lmpc, decide_every, mask)),
+                      changes=tuple(pnp.decisions), present=mask)
 
 
 def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificate | None]], method,
-              rd_lmpc: RDLMPCParams, decide_every: int = 1) -> RunCounts:
+              rd_lmpc: RDLMPCParams, decide_every: int = 1, present: Array | None = None) -> RunCounts:
     """The reference loop's :class:`~rdlmpc.agents.verdict.RunCounts`, by the rules the replay of a recording
-    applies (docs/reliability.md, "Control failures"): every link-tick's applied input counted, certified when
+    applies (docs/reliability.md, "Control failures"): every link-tick's applied input counted (of an agent
+    present at the tick, ``present`` ``(T, N)``; None: every one), certified when
     the link decided at the tick (not ``scheduled``) and its certificate certifies it
     (:func:`~rdlmpc.agents.verdict.input_counted`; (*) by the agent's own margin, which the replay recomputes);
     the true ``x_i(k)`` against each certificate with gains (RD-LMPC); the whole state's norm."""
@@ -136,6 +142,8 @@ def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificat
                   confidence=rd_lmpc.confidence if method.link_certificates else 0.0)
     for k in range(T):
         for i in range(N):
+            if present is not None and not present[k, i]:
+                continue  # absent (plug and play): no input, nothing to certify
             c.applied += 1
             if not method.centralized and not decides_at(k, i, decide_every):
                 c.not_certified("scheduled")
@@ -173,11 +181,15 @@ def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: 
     out, measure_time = [], []
     for i, a in enumerate(agents):
         t0 = tick()
-        out.append(a.measure(k, ys[i]))
+        out.append(a.measure(k, ys[i]) if a is not None else None)
         measure_time.append(tick() - t0)
     decisions, inputs = [], []
     for i, a in enumerate(agents):
         t0 = tick()
+        if a is None:  # absent (plug and play): no input, no decision
+            inputs.append(None)
+            decisions.append(None)
+            continue
         heard = {j: out[j] for j in a.neighbours}
         if not decides_at(k, i, every):
             inputs.append(a.coast(heard))
@@ -188,14 +200,18 @@ def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: 
         if steps is not None:
             steps[i] = measure_time[i] + tick() - t0
     for q in range(1, p):
-        sent = [a.outgoing_iterate(q - 1) for a in agents]
+        sent = [a.outgoing_iterate(q - 1) if a is not None else None for a in agents]
         for i, a in enumerate(agents):
+            if a is None:
+                continue
             t0 = tick()
             a.iterate(q, {j: sent[j] for j in a.neighbours})
             if steps is not None:
                 steps[i] += tick() - t0
     if p > 1:
         for i, a in enumerate(agents):
+            if a is None:
+                continue
             t0 = tick()
             decisions[i] = a.commit()
             inputs[i] = decisions[i].u

@@ -16,6 +16,7 @@ import numpy as np
 
 from .model import ChainSpec
 from .system import Array, System, discretise
+from .topology import Topology, in_force, initial
 from .uncertainty import Disturbances, NoiseSpec, UncertaintySpec, realise
 
 #: Distinct weight vectors whose exponentials are kept (a piecewise-constant lambda repeats).
@@ -37,8 +38,31 @@ class SystemPlant:
         self.x = system.x0_vector()
         self.C = system.output_matrix()
         self.u_max = system.u_max_vector()
-        self._xs = [self.x.copy()]
         self._cache: dict[bytes, tuple[Array, Array]] = {}
+        self._absent: Array | None = None
+        self._xs: list[Array] = []
+        #: the topology in force (plug and play): an absent agent has no dynamics, its state held at zero
+        self.topology = initial(system)
+        if len(self.topology.present) < system.n_agents or len(self.topology.couplings) < len(system.couplings):
+            self.switch(self.topology)
+        self._xs = [self.x.copy()]
+
+    def switch(self, topo: Topology, joiner: int | None = None, x_join: Array | None = None) -> None:
+        """From this tick on, the dynamics of the system in force under ``topo`` (:mod:`~rdlmpc.plant.topology`);
+        ``joiner``'s state set to ``x_join`` as it joins. The current state ``x(k)`` came from the old dynamics:
+        the change applies to the step from ``k`` to ``k + 1`` on (docs/modelling.md)."""
+        self.topology = topo
+        self.discrete = discretise(in_force(self.system, topo), self.Ts)
+        self._cache.clear()
+        self._absent = np.zeros(self.system.n_states, dtype=bool)
+        self._absent_u = np.zeros(self.system.n_inputs, dtype=bool)
+        for i, (sl, su) in enumerate(zip(self.system.state_slices, self.system.input_slices)):
+            self._absent[sl] = self._absent_u[su] = i not in topo.present
+        if joiner is not None:
+            self.x[self.system.state_slices[joiner]] = self.system.agents[joiner].x0 if x_join is None else x_join
+        self.x[self._absent] = 0.0
+        if self._xs:
+            self._xs[-1] = self.x.copy()
 
     @property
     def done(self) -> bool:
@@ -57,6 +81,8 @@ class SystemPlant:
         if self.done:
             raise RuntimeError(f"SystemPlant.apply: the run has {self.n_ticks} ticks; tick {self.k} is past its end")
         u = np.clip(np.where(np.isfinite(u), u, 0.0), -self.u_max, self.u_max)
+        if self._absent is not None:  # an absent agent has no input (nor any dynamics)
+            u = np.where(self._absent_u, 0.0, u)
         lam = self.disturbances.weights[self.k]
         key = lam.tobytes()
         if key not in self._cache:
@@ -65,6 +91,8 @@ class SystemPlant:
             self._cache[key] = self.discrete.whole_at(lam)
         Phi, Gam = self._cache[key]
         self.x = Phi @ self.x + Gam @ u + self.disturbances.w[self.k]
+        if self._absent is not None:
+            self.x[self._absent] = 0.0
         self.k += 1
         self._xs.append(self.x.copy())
         return u
@@ -93,6 +121,8 @@ class Scenario:
     noise: NoiseSpec = field(default_factory=NoiseSpec)
     duration: float = 20.0
     seed: int = 0
+    #: the changes of the topology scheduled in the run (``[[event]]``, :mod:`~rdlmpc.plant.topology`)
+    events: tuple = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "system", as_system(self.system))

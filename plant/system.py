@@ -74,6 +74,11 @@ def stage_cost(x: Array, u: Array, M: Array, R: Array) -> Array:
     return np.einsum("...i,ij,...j->...", x, M, x) + np.einsum("...i,ij,...j->...", u, R, u)
 
 
+def _check_present(where: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{where}.present: expected true or false, got {value!r}")
+
+
 def _vertex_list(where: str, value: Any, shape: tuple[int | None, int | None], count: int | None = None
                  ) -> tuple[Array, ...]:
     """One matrix (for every vertex) or a list of matrices (one per vertex)."""
@@ -130,6 +135,9 @@ class Agent:
     output_units : str or sequence of str, optional
         The unit of each output ``y = C x``: one string for every output, or one per output.
         Default: the state units when ``C`` is left out (``y = x``), else not declared.
+    present : bool, optional
+        In the system at the start of a run (default); false: it joins later, by a ``[[event]]`` of the
+        run or a request (plug and play, :mod:`~rdlmpc.plant.topology`).
     """
 
     name: str
@@ -149,9 +157,11 @@ class Agent:
     state_units: tuple[str, ...] | str = ""
     input_units: tuple[str, ...] | str = ""
     output_units: tuple[str, ...] | str | None = None
+    present: bool = True
 
     def __post_init__(self) -> None:
         where = f"agent[{self.name!r}]" if isinstance(self.name, str) else "agent"
+        _check_present(where, self.present)
         if not isinstance(self.name, str) or not NAME_PATTERN.fullmatch(self.name):
             raise ConfigError(f"{where}.name: expected 1-64 characters from [A-Za-z0-9_-], got {self.name!r}")
         A = _vertex_list(f"{where}.A", self.A, (None, None))
@@ -237,11 +247,18 @@ class Coupling:
         The agent whose dynamics it enters (``to`` in a file).
     A : matrix or sequence of matrices
         ``A_ij``: one ``(n_x[dst], n_x[src])`` matrix for every vertex of ``dst``, or one per vertex.
+    present : bool, optional
+        In force at the start when both its agents are (default); false: only once one of its agents
+        (re)joins (plug and play, :mod:`~rdlmpc.plant.topology`).
     """
 
     src: str
     dst: str
     A: tuple[Array, ...]
+    present: bool = True
+
+    def __post_init__(self) -> None:
+        _check_present(f"coupling[{self.src!r} -> {self.dst!r}]", self.present)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Coupling):
@@ -320,7 +337,7 @@ class System:
                 raise ConfigError(f"{where}: a second coupling from {c.src!r} to {c.dst!r}")
             seen.add((s, d))
             A = _vertex_list(f"{where}.A", c.A, (agents[d].n_x, agents[s].n_x), count=agents[d].n_vertices)
-            couplings.append(Coupling(src=c.src, dst=c.dst, A=A))
+            couplings.append(Coupling(src=c.src, dst=c.dst, A=A, present=c.present))
         object.__setattr__(self, "agents", agents)
         object.__setattr__(self, "couplings", tuple(couplings))
 
@@ -477,9 +494,11 @@ class System:
             d["state_names"], d["input_names"] = list(a.state_names), list(a.input_names)
             for key in UNIT_KEYS:
                 d[key] = list(getattr(a, key))
+            if not a.present:  # written only when not the default: the files of fixed systems are unchanged
+                d["present"] = False
             agents.append(d)
-        couplings = [{"from": c.src, "to": c.dst,
-                      "A": c.A[0].tolist() if len(c.A) == 1 else [m.tolist() for m in c.A]} for c in self.couplings]
+        couplings = [{"from": c.src, "to": c.dst, "A": c.A[0].tolist() if len(c.A) == 1 else [m.tolist() for m in c.A],
+                      **({} if c.present else {"present": False})} for c in self.couplings]
         out: dict[str, Any] = {"system": {"time": self.time, "name": self.name}, "agent": agents}
         if couplings:
             out["coupling"] = couplings
@@ -508,10 +527,10 @@ def _blockdiag(mats: list[Array]) -> Array:
 
 
 _AGENT_KEYS = ("name", "A", "B", "C", "M", "R", "S", "u_max", "x0", "process_noise", "measurement_noise",
-               "uncertainty", "state_names", "input_names", "state_units", "input_units", "output_units")
+               "uncertainty", "state_names", "input_names", "state_units", "input_units", "output_units", "present")
 #: The keys of an agent's units (:func:`as_units`), in the file as on :class:`Agent`.
 UNIT_KEYS = ("state_units", "input_units", "output_units")
-_COUPLING_KEYS = ("from", "to", "A")
+_COUPLING_KEYS = ("from", "to", "A", "present")
 _SYSTEM_KEYS = ("time", "name")
 
 
@@ -540,8 +559,8 @@ def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
     if not isinstance(cl, list):
         raise ConfigError("coupling: expected an array of [[coupling]] tables")
     for e, cd in enumerate(cl):
-        cd = check_keys(f"coupling[{e}]", cd, _COUPLING_KEYS, _COUPLING_KEYS)
-        couplings.append(Coupling(src=cd["from"], dst=cd["to"], A=cd["A"]))
+        cd = check_keys(f"coupling[{e}]", cd, _COUPLING_KEYS, ("from", "to", "A"))
+        couplings.append(Coupling(src=cd["from"], dst=cd["to"], A=cd["A"], present=cd.get("present", True)))
     return System(agents=tuple(agents), couplings=tuple(couplings), time=sysd.get("time", "discrete"),
                   name=sysd.get("name", name))
 

@@ -37,6 +37,7 @@ from ..plant.cases import GridSpec, PlatoonSpec, RingSpec
 from ..plant.model import ChainSpec
 from ..plant.plant import Scenario
 from ..plant.system import ConfigError, System, discretise
+from ..plant.topology import Event, events_from_tables
 from ..plant.uncertainty import NoiseSpec, UncertaintySpec, check_uncertainty
 from ..plant.validate import check_keys, integer
 from .limits import LimitsSection, check_counts, generator_agents, precount
@@ -185,6 +186,8 @@ class RunConfig:
     d_mpc: DMPCParams = field(default_factory=DMPCParams)
     l1: L1Params = field(default_factory=L1Params)
     limits: LimitsSection = field(default_factory=LimitsSection)
+    #: the ``[[event]]`` tables: changes of the topology (plug and play, :mod:`~rdlmpc.plant.topology`)
+    event: tuple[Event, ...] = ()
 
     def __post_init__(self) -> None:
         given = [name for name in ("system", *GENERATORS) if getattr(self, name) is not None]
@@ -269,7 +272,7 @@ class RunConfig:
     def scenario(self) -> Scenario:
         r = self.run
         return Scenario(system=self.system_spec, Ts=r.Ts, uncertainty=self.uncertainty, noise=self.noise,
-                        duration=r.duration, seed=r.seed)
+                        duration=r.duration, seed=r.seed, events=self.event)
 
     @property
     def plans_per_tick(self) -> int:
@@ -290,6 +293,8 @@ class RunConfig:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name == "event" and not v:
+                continue  # no [[event]] tables: the file form of a run without changes is unchanged
             if f.name in ("system", *GENERATORS):
                 if v is None:
                     continue
@@ -391,6 +396,7 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
     if not isinstance(data, dict):
         raise ConfigError(f"config: expected a table, got {type(data).__name__}")
     data = dict(data)
+    events = data.pop("event", None)
     tables = {k: data.pop(k) for k in SYSTEM_TABLES if k in data}
     system = None
     if tables:
@@ -401,11 +407,14 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
                      agents=len(tables["agent"]) if isinstance(tables["agent"], list) else None)
         system = System.from_dict(tables)
     cfg = _build(RunConfig, data, "")
-    if system is None:
-        return cfg
-    if cfg.source != "chain" or "chain" in data:
-        raise ConfigError(f"{cfg.source}: a config describes one system; it also has the [system] tables")
-    return dataclasses.replace(cfg, chain=None, system=system)
+    if system is not None:
+        if cfg.source != "chain" or "chain" in data:
+            raise ConfigError(f"{cfg.source}: a config describes one system; it also has the [system] tables")
+        cfg = dataclasses.replace(cfg, chain=None, system=system)
+    if events is not None:
+        cfg = dataclasses.replace(cfg, event=events_from_tables(cfg.system_spec, events, cfg.run.Ts,
+                                                                cfg.scenario.n_ticks))
+    return cfg
 
 
 def loads(text: str) -> RunConfig:

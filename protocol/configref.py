@@ -25,12 +25,15 @@ from ..agents.base import BACKENDS
 from ..agents.methods import METHODS
 from ..agents.rdlmpc_params import BETA_RULES, CERTIFY_BALLS, CERTIFY_MODES
 from ..plant.system import TIME_DOMAINS, Agent, Coupling, System
+from ..plant.topology import Event
 from ..plant.uncertainty import UNCERTAINTY_KINDS, UncertaintySpec
 from .config import CONTROL_FAILURE, ESTIMATOR_FORMS, GENERATORS, MODES, RunConfig
 
 #: The tables of a written-out system, each documented by its class; ``[[coupling]]`` spells
 #: ``src``/``dst`` as ``from``/``to`` in a file.
-SYSTEM_CLASSES: dict[str, type] = {"system": System, "agent": Agent, "coupling": Coupling}
+SYSTEM_CLASSES: dict[str, type] = {"system": System, "agent": Agent, "coupling": Coupling, "event": Event}
+#: The tables that are arrays of tables (``[[agent]]``).
+ARRAY_TABLES = ("agent", "coupling", "event")
 COUPLING_KEYS = {"from": "src", "to": "dst"}
 
 #: JSON Schema draft the generated schema declares.
@@ -75,7 +78,7 @@ def section_classes() -> dict[str, type]:
     hints = typing.get_type_hints(RunConfig)
     out: dict[str, type] = {}
     for f in dataclasses.fields(RunConfig):
-        if f.name == "system":
+        if f.name in ("system", "event"):
             continue
         hint = hints[f.name]
         if typing.get_origin(hint) in (typing.Union, types.UnionType):
@@ -315,7 +318,7 @@ def json_schema() -> dict[str, Any]:
         else:
             d = defaults.get(table) if table not in SYSTEM_CLASSES else None
         s = _table_schema(table, cls, d)
-        props[table] = {"type": "array", "items": s} if table in ("agent", "coupling") else s
+        props[table] = {"type": "array", "items": s} if table in ARRAY_TABLES else s
     return {
         "$schema": SCHEMA_DRAFT,
         "title": "rdlmpc run configuration",
@@ -343,7 +346,7 @@ def markdown() -> str:
             d = cls().as_config()
         else:
             d = defaults.get(table, {}) if table not in SYSTEM_CLASSES else {}
-        head = f"[[{table}]]" if table in ("agent", "coupling") else f"[{table}]"
+        head = f"[[{table}]]" if table in ARRAY_TABLES else f"[{table}]"
         first = " ".join(inspect.cleandoc(cls.__doc__ or "").split("\n\n")[0].split()).replace("``", "`")
         out += [f"## `{head}`", "", first, "", "| key | default | unit | meaning |", "|---|---|---|---|"]
         docs = field_docs(cls)
