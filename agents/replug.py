@@ -196,26 +196,35 @@ class Replugging:
         self.decisions.append(d)
         return d
 
-    def apply(self, d: Decision, agents: list) -> list:
-        """The agents after an accepted ``d``: the affected ones rebuilt, a leaver dropped (None kept in place)."""
-        assert d.topology is not None
-        out = list(agents)
-        for i in d.affected:
-            joiner = d.change.kind == JOIN and self.system.agents[i].name == d.change.agent
-            out[i] = rebuild(None if joiner else agents[i], self.method, self.system, d, i, self.Ts, self.noise,
-                             self.params, self.cache)
-        self.topology = d.topology
-        return out
-
-    def before_tick(self, k: int, plant, agents: list) -> list:
-        """Tick ``k``'s change, if any, decided and applied to ``plant`` and ``agents``."""
+    def plant_tick(self, k: int, plant) -> Decision | None:
+        """Tick ``k``'s change, if any, decided at ``plant``'s true state and, when accepted, applied to it (what
+        the plant node does; the agents follow with :meth:`rebuilt`)."""
         d = self.decide_at(k, plant.x)
         if d is not None and d.accepted:
-            agents = self.apply(d, agents)
+            assert d.topology is not None
+            self.topology = d.topology
             joiner = self.system.index[d.change.agent] if d.change.kind == JOIN else None
             plant.switch(self.topology, joiner, d.change.x0)
         self._present.append([i in self.topology.present for i in range(self.system.n_agents)])
-        return agents
+        return d
+
+    def rebuilt(self, d: Decision, agents: list) -> list:
+        """The agents after an accepted ``d``: the affected ones rebuilt (:meth:`rebuild_one`)."""
+        out = list(agents)
+        for i in d.affected:
+            out[i] = self.rebuild_one(d, i, agents[i])
+        return out
+
+    def rebuild_one(self, d: Decision, i: int, agent: LinkAgent | None) -> LinkAgent:
+        """Agent ``i`` after the accepted ``d``: the joiner built afresh, another affected agent continuing ``agent``."""
+        joiner = d.change.kind == JOIN and self.system.agents[i].name == d.change.agent
+        return rebuild(None if joiner else agent, self.method, self.system, d, i, self.Ts, self.noise, self.params,
+                       self.cache)
+
+    def before_tick(self, k: int, plant, agents: list) -> list:
+        """Tick ``k``'s change, if any, decided and applied to ``plant`` and ``agents`` (the reference loop)."""
+        d = self.plant_tick(k, plant)
+        return self.rebuilt(d, agents) if d is not None and d.accepted else agents
 
     def inputs(self, inputs: list) -> Array:
         """The stacked input for the plant: each agent's, zeros for an absent one (None)."""

@@ -40,6 +40,7 @@ from .messages import (
     validate_node,
     validate_run,
 )
+from .plugplay import TOPOLOGY_TYPES
 
 __all__ = [
     "ROOT",
@@ -73,7 +74,7 @@ ROOT = "rdlmpc"
 VERSION_CHUNK = "v1"
 LIVELINESS_ROOT = "@rdlmpc_lv"
 LINK_TOPICS = ("measurement", "estimate", "plan", "control", "certificate", "heartbeat")
-PLANT_TOPICS = ("truth", "stats", "heartbeat")
+PLANT_TOPICS = ("truth", "stats", "heartbeat", *(t.TOPIC for t in TOPOLOGY_TYPES))
 CENTRAL_TOPICS = ("certificate", "heartbeat")
 EVENTS_TOPIC = "events"
 #: a node's log records: a key of their own beside the events, so that a burst of warnings
@@ -95,6 +96,7 @@ _PLANT_TYPES: dict[str, type[Message]] = {
     "truth": PlantTruth,
     "stats": PlantStats,
     "heartbeat": Heartbeat,
+    **{t.TOPIC: t for t in TOPOLOGY_TYPES},
 }
 
 
@@ -214,7 +216,7 @@ def key_for(msg: Message) -> str:
         return link_key(run, msg.link, "certificate")
     if isinstance(msg, (Measurement, Estimate, Plan, Control)):
         return link_key(run, msg.link, msg.TOPIC)
-    if isinstance(msg, (PlantTruth, PlantStats)):
+    if isinstance(msg, (PlantTruth, PlantStats, *TOPOLOGY_TYPES)):
         return plant_key(run, msg.TOPIC)
     if isinstance(msg, Heartbeat):
         return heartbeat_key(run, msg.node)

@@ -64,6 +64,7 @@ from .fields import (
     validate_node,
     validate_run,
 )
+from .plugplay import TOPOLOGY_TYPES
 from .wire import Message, link_field, links_field, message_type, unpack_payload
 
 # --------------------------------------------------------------------------
@@ -384,6 +385,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     RunEvent,
     NodeLog,
     Plan,
+    *TOPOLOGY_TYPES,
 )
 _BY_SCHEMA: dict[str, type[Message]] = {t.SCHEMA: t for t in MESSAGE_TYPES}
 

@@ -1,0 +1,61 @@
+"""The messages of a change of the topology (plug and play): a request, its decision, the change applied.
+
+Each is defined once, here, and published by the plant on ``plant/topology_*`` (the only node the router's
+access-control list lets put there, :mod:`~rdlmpc.protocol.security`: no other node can change a run's
+topology), recorded like every message and read back by the replay. The maths is
+:mod:`~rdlmpc.plant.topology` and :mod:`~rdlmpc.agents.replug`; these are its records on the wire.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .fields import ArraySpec, BoolSpec, FloatSpec, IntSpec, ListSpec, StrSpec, spec_field
+from .wire import Message, message_type
+
+#: What changes: the kinds of :class:`~rdlmpc.plant.topology.Change`.
+KINDS = ("join", "leave")
+
+
+def _kind_field() -> object:
+    return spec_field(StrSpec(), "the change: 'join' or 'leave'")
+
+
+@message_type("topology_request")
+class TopologyRequest(Message):
+    """A change of the topology asked at tick k: from the run's schedule ([[event]]) or from outside."""
+
+    kind: str = _kind_field()
+    agent: str = spec_field(StrSpec(), "the agent's name (as the system file writes it)")
+    x0: np.ndarray = spec_field(ArraySpec((None,)), "the joiner's state as it joins, shape (n_x,); (0,): its x0")
+    source: str = spec_field(StrSpec(), "who asked: 'schedule' (the run's [[event]]) or 'request' (rdlmpc join/leave)")
+
+
+@message_type("topology_decision")
+class TopologyDecision(Message):
+    """The decision on the request of tick k: applied at tick k, or refused with its one-line reason."""
+
+    kind: str = _kind_field()
+    agent: str = spec_field(StrSpec(), "the agent's name")
+    accepted: bool = spec_field(BoolSpec(), "every affected agent certified: the change applies at tick k")
+    reason: str = spec_field(StrSpec(), "one line: which agents redesigned, or the agent and what failed")
+    affected: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
+                                           "links that redesigned (their neighbours change, and the joiner)")
+    certified: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
+                                            "of those, the links that certified")
+    decide_time: float = spec_field(FloatSpec(minimum=0.0), "wall time the redesign and decision took [s]")
+
+
+@message_type("topology_applied")
+class TopologyApplied(Message):
+    """The topology in force from tick k on, after an accepted change."""
+
+    kind: str = _kind_field()
+    agent: str = spec_field(StrSpec(), "the agent's name")
+    present: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
+                                          "links present from tick k on")
+
+
+TOPOLOGY_TYPES = (TopologyRequest, TopologyDecision, TopologyApplied)
+
+__all__ = ["KINDS", "TOPOLOGY_TYPES", "TopologyApplied", "TopologyDecision", "TopologyRequest"]
