@@ -40,6 +40,7 @@ import numpy as np
 
 from ..plant.policy import decides_at
 from ..plant.system import discretise
+from ..plant.topology import in_force, initial
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.messages import (
@@ -58,11 +59,13 @@ from ..protocol.problemcache import DiskProblemCache, cache_dir
 from ..protocol.profiling import profiled
 from ..protocol.solverguard import process_guard
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from . import pnpnode
 from .agent import Outgoing, PlanIterate
 from .base import ControlDecision, input_plan
 from .build import central_agent, link_agent
 from .compiled import set_solver_hooks
 from .methods import iterations_of
+from .pnpnode import AgentTopology
 
 log = logging.getLogger("rdlmpc")
 
@@ -127,6 +130,8 @@ class TickState:
     arrived: dict[int, float] = field(default_factory=dict)
     #: ``run.decide_every``: the controller runs on this agent's ticks of the schedule only (:func:`decides_at`)
     decide_every: int = 1
+    #: plug and play (:class:`~rdlmpc.agents.pnpnode.AgentTopology`): the topology this agent follows; None: fixed
+    topology: AgentTopology | None = None
 
     def too_late(self, k: int) -> bool:
         """Whether an input for tick ``k`` finished now misses the plant's deadline (real time): the next
@@ -291,8 +296,8 @@ def build_agent(cfg: RunConfig, link: int):
     if not 0 <= link < system.n_agents:
         raise ValueError(f"--link: this system has agents 0..{system.n_agents - 1}, got {link}")
     problems = DiskProblemCache(cache_dir())  # filled by the launcher: no cvxpy import here
-    agent = link_agent(cfg.run.method, discretise(system, cfg.run.Ts), link, cfg.noise, cfg.method_params,
-                       problems)
+    agent = link_agent(cfg.run.method, discretise(in_force(system, initial(system)), cfg.run.Ts), link, cfg.noise,
+                       cfg.method_params, problems)
     if problems.compiled:
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     agent.plan_inputs = cfg.run.input_plans
@@ -314,19 +319,24 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
     iterations = iterations_of(cfg.run.method, cfg.method_params)
     it_deadline = iteration_deadline(cfg)
     dims = system_dims(system)
+    if pnpnode.needed(cfg):
+        st.topology = pnpnode.AgentTopology(cfg, link, agent, DiskProblemCache(cache_dir()))
+    hears = pnpnode.potential_neighbours(cfg, link) if st.topology else agent.neighbours
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
                        limits=limits_for(cfg), hosted=hosted) as tr:
         _count_panics_on(tr)
+        if st.topology is not None:
+            st.topology.subscribe(tr, run)
         # read-only checks in the Zenoh thread
         tr.subscribe(link_key(run, link, "measurement"), Measurement, lambda k: st.window(k, "measurement"), dims=dims)
-        for j in agent.neighbours:
+        for j in hears:
             tr.subscribe(link_key(run, j, "estimate"), Estimate, st.window, dims=dims)
             if iterations > 1:
                 tr.subscribe(link_key(run, j, "plan"), Plan, st.window, dims=dims)
         tr.subscribe(events_key(run, PLANT), RunEvent)  # only the plant says when the run is over
         for topic in ("estimate", "control", "certificate") + (("plan",) if iterations > 1 else ()):
             tr.publisher(link_key(run, link, topic))
-        peers = tr.monitor({agent_node(j) for j in agent.neighbours})
+        peers = tr.monitor({agent_node(j) for j in hears})
         tr.ready()
         if rejoin:
             tr.event("rejoining", f"restart {restarts_from_env()}: waiting for the current measurement")
@@ -340,13 +350,20 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
             except Exception:
                 msg = None
             finished = _take(msg, st, agent, tr, iterations) or _file_queued(st, agent, tr, iterations)
-            while _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
-                           iterations=iterations, iteration_deadline=it_deadline):
+            while (agent := _stepping(st, agent)) is not None and \
+                    _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
+                             iterations=iterations, iteration_deadline=it_deadline):
                 pass  # one tick per call: ticks whose messages are all in run back to back
+            agent = st.topology.agent if st.topology else agent
             tr.tick = st.next_k or 0
         if finished:
             tr.stopped(k=st.next_k or 0)
     return finished
+
+
+def _stepping(st: TickState, agent):
+    """The agent to step now: ``agent``, or under plug and play the one the topology says (None: wait)."""
+    return agent if st.topology is None else st.topology.gate(st)
 
 
 def yield_cpu_if_asked() -> None:
@@ -404,12 +421,15 @@ def _take(msg: Message | PeerChange | None, st: TickState, agent, tr: NodeTransp
         return False
     if isinstance(msg, RunEvent):
         return msg.node == PLANT and msg.event == "finished"
+    if st.topology is not None and st.topology.take(msg):
+        return False
     why = st.window(msg.k, msg.TOPIC)  # re-check: the tick may have moved on since the callback
     if why is not None:
         tr.reject(why, f"{type(msg).__name__} k={msg.k} while at {st.next_k}")
         return False
     if (isinstance(msg, Measurement) and msg.link != agent.i) or \
-            (isinstance(msg, (Estimate, Plan)) and msg.link not in agent.neighbours):
+            (isinstance(msg, (Estimate, Plan)) and
+             msg.link not in (st.topology.hears if st.topology else agent.neighbours)):
         tr.reject("link", f"{type(msg).__name__} of link {msg.link} is not for agent {agent.i}")
         return False
     if isinstance(msg, Measurement):

@@ -216,7 +216,7 @@ class Replugging:
         return out
 
     def rebuild_one(self, d: Decision, i: int, agent: LinkAgent | None) -> LinkAgent:
-        """Agent ``i`` after the accepted ``d``: the joiner built afresh, another affected agent continuing ``agent``."""
+        """Agent ``i`` after the accepted ``d``: the joiner built afresh, any other continuing ``agent``."""
         joiner = d.change.kind == JOIN and self.system.agents[i].name == d.change.agent
         return rebuild(None if joiner else agent, self.method, self.system, d, i, self.Ts, self.noise, self.params,
                        self.cache)

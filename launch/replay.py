@@ -35,6 +35,7 @@ from ..protocol.nodes import run_nodes
 from .containment import containment_lines, tally_containment
 from .delivery import delivery, delivery_line, integrity_lines, lost_in_file
 from .recording import config_of
+from .replug_replay import ReplayTopology
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the
@@ -105,6 +106,8 @@ class Summary:
     #: the others by reason (:data:`~rdlmpc.agents.verdict.POLICY_REASONS`, ``missing``, ``no solution``, ...).
     inputs_certified: int = 0
     inputs_applied: int = 0
+    #: plug and play: each request, decision and applied change of the topology, one line each
+    topology_lines: list[str] = field(default_factory=list)
     applied: dict[str, int] = field(default_factory=dict)
     uncertified: dict[str, int] = field(default_factory=dict)
     worst_margin: float = float("inf")
@@ -257,7 +260,7 @@ def summary_of(log: RunLog) -> Summary:
     seen: dict[str, Counter] = defaultdict(Counter)
     x_by_k: dict[int, np.ndarray] = {}
     u_by_k: dict[int, np.ndarray] = {}
-    verts = {}
+    verts: dict = {"topology": ReplayTopology.of(cfg, log)}  # plug and play: what was in force at each tick
     rd_certs: list[Certificate] = []
     t_meas: dict[int, int] = {}
     t_ctrl: dict[int, int] = {}
@@ -288,7 +291,7 @@ def summary_of(log: RunLog) -> Summary:
                 s.bound_violations += int(np.sum(np.abs(msg.u_applied) > u_max_all + 1e-12))
     s.ticks = len(u_by_k)
     ticks = sorted(u_by_k)
-    _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every)
+    _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every, verts["topology"])
     cost = np.zeros(N)
     for k in ticks:
         if k in x_by_k and x_by_k[k].shape == (system.n_states,) and u_by_k[k].shape == (system.n_inputs,):
@@ -303,13 +306,16 @@ def summary_of(log: RunLog) -> Summary:
     _check_applied(s, log, system, rd_certs, x_by_k, verts, cfg.rd_lmpc.horizon)
     count_applied(s, log, system, cfg.run.method, verts)
     _state_norms(s, x_by_k, system)
+    if verts["topology"] is not None:
+        s.topology_lines = [f"topology: {line}" for line in verts["topology"].lines]
     return s
 
 
-def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1) -> None:
+def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1,
+                   topology=None) -> None:
     """Per message type, the (link, tick) slots of the ticks that ran with no message, and those with
     more than one; a type the method does not publish is not counted, nor a link's Control and
-    Certificate off its decision schedule (``run.decide_every``)."""
+    Certificate off its decision schedule (``run.decide_every``), nor an absent agent's (``topology``)."""
     for name, counter in seen.items():
         decided = name in ("Control", "Certificate") and not method.centralized
         expect_links = [-1] if (name == "Certificate" and method.centralized) else list(range(N))
@@ -318,7 +324,8 @@ def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: in
         if name == "Certificate" and not method.certified:
             continue
         s.missing[name] = sum(1 for k in ticks for i in expect_links
-                              if counter[(i, k)] == 0 and (not decided or decides_at(k, i, every)))
+                              if counter[(i, k)] == 0 and (not decided or decides_at(k, i, every))
+                              and (topology is None or i < 0 or topology.present(i, k)))
         s.duplicated[name] = sum(1 for v in counter.values() if v > 1)
 
 
@@ -339,10 +346,8 @@ def _tally_certificate(s: Summary, msg: Certificate, log: RunLog, system, verts:
     if msg.fallback:
         s.fallbacks += 1
     if msg.status in CERTIFIED_STATUSES and msg.link >= 0:
-        if msg.link not in verts:
-            verts[msg.link] = vertices_of(log, msg.link)
         a = system.agents[msg.link]
-        w = recheck(msg, verts[msg.link], a.M, a.R, a.u_max)
+        w = recheck(msg, _vertices(verts, log, msg.link, msg.k), a.M, a.R, a.u_max)
     elif msg.status == "optimal":
         if "whole" not in verts:
             verts["whole"] = whole_vertices_of(log)
@@ -354,6 +359,16 @@ def _tally_certificate(s: Summary, msg: Certificate, log: RunLog, system, verts:
         return
     s.worst_recheck = min(s.worst_recheck, w)
     s.certificates_ok += w >= -RECHECK_TOL
+
+
+def _vertices(verts: dict, log: RunLog, i: int, k: int) -> tuple[AgentModel, ...]:
+    """Agent ``i``'s vertices at tick ``k``: from the recording's metadata, or under plug and play those of the
+    system in force at ``k`` (:class:`~rdlmpc.launch.replug_replay.ReplayTopology`)."""
+    if verts.get("topology") is not None:
+        return verts["topology"].vertices(i, k)
+    if i not in verts:
+        verts[i] = vertices_of(log, i)
+    return verts[i]
 
 
 def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_by_k: dict,
@@ -368,8 +383,6 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_
         seen.add((c.link, c.k))
         if c.status == "none" or c.link >= system.n_agents:
             continue  # no gains: u = 0 is not certified, nor is any set
-        if c.link not in verts:
-            verts[c.link] = vertices_of(log, c.link)
         x = x_by_k.get(c.k)
         if x is None or x.shape != (system.n_states,):
             continue
@@ -381,7 +394,7 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_
         s.worst_inside = max(s.worst_inside, v)
         if c.status in CERTIFIED_STATUSES:
             tally_containment(s, c, xi, RECHECK_TOL)
-        nbs = verts[c.link][0].neighbours
+        nbs = _vertices(verts, log, c.link, c.k)[0].neighbours
 
         def zz(k: int) -> float | None:
             xk = x_by_k.get(k)
@@ -424,6 +437,8 @@ def count_applied(s: Summary, log: RunLog, system, method, verts: dict) -> None:
         st = stats[k]
         policy = {i: name for name in ("scheduled", "planned", "held", "zeroed") for i in getattr(st, name)}
         for i in range(system.n_agents):
+            if verts["topology"] is not None and not verts["topology"].present(i, k):
+                continue  # absent (plug and play): no input
             s.inputs_applied += 1
             if i in policy:
                 why = policy[i]
@@ -448,9 +463,7 @@ def _input_ok(s: Summary, log: RunLog, system, c: Certificate, st: PlantStats, i
     u = np.asarray(st.u_applied)[system.input_slices[i]] if st.u_applied.shape == (system.n_inputs,) else None
     if u is None or u.shape != (a.n_u,):
         return False
-    if i not in verts:
-        verts[i] = vertices_of(log, i)
-    margin, scale = recheck_input(c, u, verts[i], a.M, a.R)
+    margin, scale = recheck_input(c, u, _vertices(verts, log, i, c.k), a.M, a.R)
     s.worst_margin = min(s.worst_margin, margin / max(scale, 1e-300))
     return bool(margin >= -MARGIN_TOL * scale)
 
@@ -496,6 +509,7 @@ def format_summary(s: Summary) -> str:
         lines.append(format_node_logs(s))
     if s.extra_copies:
         lines.append("exact copies recorded: " + ", ".join(f"{k} {n}" for k, n in sorted(s.extra_copies.items())))
+    lines += s.topology_lines
     if s.certificates:
         lines.append(f"certificates: {s.certificates}, re-checked OK {s.certificates_ok}, fallbacks {s.fallbacks}, "
                      f"worst relative min eigenvalue {s.worst_recheck:.2e}"

@@ -31,9 +31,10 @@ import time
 import numpy as np
 
 from ..protocol.config import RunConfig
-from ..protocol.keys import alive_all, link_key
+from ..protocol.keys import alive_all, link_key, plant_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
+from ..protocol.plugplay import TOPOLOGY_TYPES, TopologyApplied, TopologyDecision, TopologyRequest
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
@@ -92,6 +93,7 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
         ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))), measured)
+        topology = PlantTopology(cfg, run, tr) if PlantTopology.needed(cfg) else None
         tr.ready()
         assert tr.session is not None
         with LivelinessWatcher(tr.session, alive_all(run)) as alive:
@@ -103,6 +105,8 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         t_next = time.monotonic()
         for k in range(T):
             current["k"] = k
+            if topology is not None:
+                topology.before_tick(k, plant)
             t_next = ticks.tick(k, t_next, realtime)
         current["k"] = T
         # The final state x(T), so a recording holds the whole trajectory x(0..T): nothing is applied
@@ -140,7 +144,8 @@ class _Ticks:
         x = plant.x.copy()
         d = plant.disturbances
         tr.publish(PlantTruth(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
-        for i in range(N):
+        present = plant.topology.present
+        for i in sorted(present):
             # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
             # returns: the agent's answer cannot overtake it, however this process is scheduled.
             self.measured[i] = k
@@ -148,7 +153,7 @@ class _Ticks:
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         tr.tick = k
         every = self.cfg.run.decide_every
-        due = frozenset(i for i in range(N) if decides_at(k, i, every))
+        due = frozenset(i for i in present if decides_at(k, i, every))
         got, late = _collect(tr, k, N, t_next, stop_early=not realtime,
                              made_at=[link.made_at for link in self.links], waiting=due)
         if not due <= got.keys():
@@ -157,16 +162,16 @@ class _Ticks:
                 tr.count("input_from_down_controller_missing", len(down))
         u = np.zeros(system.n_inputs)
         by: dict[str, list[int]] = {s_: [] for s_ in SOURCES}
-        for i in range(N):
+        for i in sorted(present):  # an absent agent has no input (the plant zeroes it)
             u[us[i]], source, self.links[i] = next_input(self.links[i], k, got.get(i), late.get(i),
                                                          self.cfg.run.zero_after, last_decision(k, i, every))
             by[source].append(i)
         on_time = sum(len(by[s_]) for s_ in ON_TIME)
-        self.misses += N - on_time
+        self.misses += len(present) - on_time
         held = by[HELD] + by[LATE]  # a late input is one sample behind: held, as before plans existed
-        if on_time < N:
+        if on_time < len(present):
             log.warning("tick %d: no input from links %s by the deadline (late %s, planned %s, held %s, "
-                        "zeroed %s)", k, sorted(set(range(N)) - set(by[FRESH]) - set(by[SCHEDULED])), by[LATE],
+                        "zeroed %s)", k, sorted(set(present) - set(by[FRESH]) - set(by[SCHEDULED])), by[LATE],
                         by[PLANNED], by[HELD], by[ZEROED])
         applied = plant.apply(u)
         tr.publish(PlantStats(run=run, k=k, u_applied=applied, held=tuple(sorted(held)), zeroed=tuple(by[ZEROED]),
@@ -174,6 +179,53 @@ class _Ticks:
                               deadline_misses_total=self.misses,
                               tick_wall=time.monotonic() - t_tick, stage_cost=system.stage_cost(x, applied)))
         return t_next
+
+
+class PlantTopology:
+    """The plant's side of plug and play (:mod:`~rdlmpc.agents.replug`): at a tick with a scheduled change,
+    before its measurements, the request, the redesign of the affected agents at the true state and the decision
+    (the same function as the reference loop's), published as :mod:`~rdlmpc.protocol.plugplay`'s messages and as
+    run events (``foxglove.Log`` lines), and the plant switched to the new topology when it is accepted. The plant
+    is the one node whose key the ACL lets publish them: no other node can change the topology."""
+
+    @staticmethod
+    def needed(cfg: RunConfig) -> bool:
+        return bool(cfg.event) or any(not a.present for a in cfg.system_spec.agents)
+
+    def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport) -> None:
+        from ..agents.replug import Replugging
+        from ..protocol.problemcache import DiskProblemCache, cache_dir
+
+        self.run, self.tr = run, tr
+        self.pnp = Replugging(cfg.run.method, cfg.system_spec, cfg.scenario, cfg.method_params,
+                              DiskProblemCache(cache_dir()))
+        for t in TOPOLOGY_TYPES:
+            tr.publisher(plant_key(run, t.TOPIC))
+
+    def before_tick(self, k: int, plant: SystemPlant) -> None:
+        change = self.pnp.changes.get(k)
+        if change is None:
+            self.pnp.plant_tick(k, plant)
+            return
+        run, tr, system = self.run, self.tr, self.pnp.system
+        x0 = np.zeros(0) if change.x0 is None else change.x0
+        tr.publish(TopologyRequest(run=run, k=k, kind=change.kind, agent=change.agent, x0=x0, source="schedule"))
+        tr.event("topology_request", f"{change.label()} at tick {k} (schedule)", k=k)
+        t0 = time.perf_counter()
+        d = self.pnp.plant_tick(k, plant)
+        assert d is not None
+        tr.publish(TopologyDecision(run=run, k=k, kind=change.kind, agent=change.agent, accepted=d.accepted,
+                                    reason=d.reason, affected=d.affected,
+                                    certified=tuple(i for i, v in zip(d.affected, d.verdicts) if v.certified),
+                                    decide_time=time.perf_counter() - t0))
+        tr.event("topology_decision" if d.accepted else "topology_refused", d.line(), k=k)
+        tr.count("topology_applied" if d.accepted else "topology_refused")
+        if d.accepted:
+            tr.publish(TopologyApplied(run=run, k=k, kind=change.kind, agent=change.agent,
+                                       present=tuple(sorted(plant.topology.present))))
+            tr.event("topology_applied", f"{change.label()} at tick {k}: present {plant.topology.names(system)}", k=k)
+        else:
+            log.warning("%s", d.line())
 
 
 def late_window(cfg: RunConfig) -> int:

@@ -57,7 +57,8 @@ LOG_SCHEMA = {
 }
 LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 #: run events that say something went wrong (the others are INFO)
-_WARNING_EVENTS = frozenset({"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised"})
+_WARNING_EVENTS = frozenset({"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised",
+                             "topology_refused"})
 _ERROR_EVENTS = frozenset({"failed", "died"})
 
 

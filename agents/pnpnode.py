@@ -1,0 +1,118 @@
+"""An agent node's side of plug and play: it follows the plant's decisions on the run's changes of the topology.
+
+The launcher starts every agent that may ever be present. An agent absent at a tick waits idle (its liveliness
+up, publishing nothing the plant uses: the plant sends it no measurement). At a tick with a scheduled change
+(``[[event]]``) an agent present waits, before it measures, for the plant's :class:`TopologyDecision` of that
+tick (the plant publishes it before the tick's measurements; the wait only orders the two keys). When the change
+is accepted, the agents it affects rebuild exactly as the reference loop does
+(:meth:`~rdlmpc.agents.replug.Replugging.rebuild_one`: the same build, the own filter carried over), the joiner
+starts at the change's tick and a leaver goes idle; refused, nothing changes. The decision itself is the plant's
+alone (the ACL lets no other node publish it); an agent checks it against its own copy of the schedule and
+topology, and one it cannot match is counted (``topology_mismatch``), logged and ignored.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from ..plant.topology import affected, after, request_problem
+from ..protocol.config import RunConfig
+from ..protocol.keys import plant_key
+from ..protocol.plugplay import TopologyDecision
+from .agent import LinkAgent
+from .compiled import ProblemCache
+from .replug import Decision, Replugging
+
+log = logging.getLogger("rdlmpc")
+
+
+def needed(cfg: RunConfig) -> bool:
+    """Whether a run's topology may change (an ``[[event]]``, or an agent absent at the start)."""
+    return bool(cfg.event) or any(not a.present for a in cfg.system_spec.agents)
+
+
+def potential_neighbours(cfg: RunConfig, link: int) -> tuple[int, ...]:
+    """Every agent that may ever be an (in-)neighbour of ``link``: the sources of its couplings in the whole system."""
+    return cfg.system_spec.neighbours(link)
+
+
+class AgentTopology:
+    """What one agent node knows of the topology, and the agent it steps at its current tick."""
+
+    def __init__(self, cfg: RunConfig, link: int, agent: LinkAgent, cache: ProblemCache | None) -> None:
+        self.pnp = Replugging(cfg.run.method, cfg.system_spec, cfg.scenario, cfg.method_params, cache)
+        self.link, self.agent = link, agent
+        self.pending = sorted(self.pnp.changes)  #: ticks of the scheduled changes not handled yet
+        self.decisions: dict[int, TopologyDecision] = {}
+        self.hears = frozenset(potential_neighbours(cfg, link))
+        self.tr = None
+        self.plan_inputs = cfg.run.input_plans
+
+    def subscribe(self, tr, run: str) -> None:
+        self.tr = tr
+        tr.subscribe(plant_key(run, TopologyDecision.TOPIC), TopologyDecision)
+
+    def take(self, msg) -> bool:
+        """File ``msg`` if it is a decision (True), else leave it to the node (False)."""
+        if not isinstance(msg, TopologyDecision):
+            # absent, an agent files nothing of its neighbours (it has no tick to use them in)
+            return not self.present and getattr(msg, "TOPIC", "") in ("estimate", "plan")
+        if msg.k in self.decisions or msg.k not in self.pending:
+            self._mismatch(f"decision for tick {msg.k}, which has no change pending here")
+        else:
+            self.decisions[msg.k] = msg
+        return True
+
+    @property
+    def present(self) -> bool:
+        return self.link in self.pnp.topology.present
+
+    def gate(self, st) -> LinkAgent | None:
+        """The agent to step at ``st.next_k``, rebuilt when a change applies there; None: wait (absent, or the
+        decision of this tick not in yet)."""
+        while self.pending:
+            t = self.pending[0]
+            if self.present and st.next_k is not None and st.next_k < t:
+                break  # the change is ahead
+            msg = self.decisions.pop(t, None)
+            if msg is None:
+                return None  # present: this tick waits for its decision; absent: idle until it comes
+            self.pending.pop(0)
+            self._apply(st, t, msg)
+        return self.agent if self.present else None
+
+    def _apply(self, st, t: int, msg: TopologyDecision) -> None:
+        system, topo = self.pnp.system, self.pnp.topology
+        change = self.pnp.changes[t]
+        if (msg.kind, msg.agent) != (change.kind, change.agent):
+            self._mismatch(f"tick {t}: the plant decided on {msg.kind} of {msg.agent!r}, the schedule has "
+                           f"{change.label()}")
+            return
+        if not msg.accepted or request_problem(system, topo, change) is not None:
+            return
+        new = after(system, topo, change)
+        hit = affected(system, topo, new)
+        if tuple(msg.affected) != hit:
+            self._mismatch(f"tick {t}: the plant's affected links {list(msg.affected)}, here {list(hit)}")
+        was_present = self.present
+        d = Decision(change, t, True, msg.reason, hit, (), new)
+        self.pnp.topology = new
+        if self.link in hit:
+            self.agent = self.pnp.rebuild_one(d, self.link, self.agent if was_present else None)
+            self.agent.plan_inputs = self.plan_inputs
+        if self.present and not was_present:  # joins at t: its ticks start there
+            st.next_k = t
+            for k in [k for k in st.measurements if k < t]:
+                st.measurements.pop(k)
+                st.arrived.pop(k, None)
+        if self.tr is not None:
+            self.tr.event("topology_followed", f"{change.label()} at tick {t}"
+                          + (": redesigned" if self.link in hit else ""), k=t)
+
+    def _mismatch(self, what: str) -> None:
+        log.warning("topology: %s; ignored", what)
+        if self.tr is not None:
+            self.tr.count("topology_mismatch")
+
+
+__all__ = ["AgentTopology", "needed", "potential_neighbours"]
