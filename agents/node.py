@@ -40,7 +40,7 @@ import numpy as np
 
 from ..plant.policy import decides_at
 from ..plant.system import discretise
-from ..plant.topology import in_force, initial
+from ..plant.topology import start_system
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.messages import (
@@ -296,7 +296,7 @@ def build_agent(cfg: RunConfig, link: int):
     if not 0 <= link < system.n_agents:
         raise ValueError(f"--link: this system has agents 0..{system.n_agents - 1}, got {link}")
     problems = DiskProblemCache(cache_dir())  # filled by the launcher: no cvxpy import here
-    agent = link_agent(cfg.run.method, discretise(in_force(system, initial(system)), cfg.run.Ts), link, cfg.noise,
+    agent = link_agent(cfg.run.method, discretise(start_system(system, link), cfg.run.Ts), link, cfg.noise,
                        cfg.method_params, problems)
     if problems.compiled:
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)

@@ -107,7 +107,7 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
             certs.append([d.certificate])
             times[k, :] = d.certificate.solve_time if d.certificate else 0.0
     else:
-        agents = [link_agent(method, pnp.discrete(dsys), i, scenario.noise, params, pnp.cache) for i in range(N)]
+        agents = [link_agent(method, pnp.discrete(dsys, i), i, scenario.noise, params, pnp.cache) for i in range(N)]
         for a in agents:
             a.warm_up()  # exactly as the node does before it is ready
         ys, p = system.output_slices, iterations_of(method, params)

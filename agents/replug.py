@@ -29,7 +29,7 @@ import numpy as np
 
 from ..plant.stabilisability import model_defects
 from ..plant.system import Array, DiscreteSystem, System, discretise
-from ..plant.topology import JOIN, Change, Topology, affected, after, in_force, request_problem
+from ..plant.topology import JOIN, Change, Topology, affected, after, in_force, request_problem, start_system
 from ..plant.uncertainty import NoiseSpec
 from .agent import LinkAgent
 from .base import LMICertificate
@@ -181,9 +181,10 @@ class Replugging:
         p = np.array(self._present, dtype=bool)
         return None if p.all() else p
 
-    def discrete(self, full: DiscreteSystem) -> DiscreteSystem:
-        """The discrete system the agents start with: ``full`` when every coupling is in force at tick 0."""
-        s = in_force(self.system, self.topology)
+    def discrete(self, full: DiscreteSystem, i: int) -> DiscreteSystem:
+        """The discrete system agent ``i`` starts with (:func:`~rdlmpc.plant.topology.start_system`): ``full``
+        when every coupling is in force at tick 0."""
+        s = start_system(self.system, i)
         return full if s is self.system else discretise(s, self.Ts)
 
     def decide_at(self, k: int, states: Array) -> Decision | None:

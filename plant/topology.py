@@ -149,6 +149,14 @@ def in_force(system: System, topo: Topology) -> System:
                                                         if e in topo.couplings), time=system.time, name=system.name)
 
 
+def start_system(system: System, i: int) -> System:
+    """The system agent ``i`` is built for at the start of a run: the one in force at tick 0, or for an agent
+    absent then (rebuilt when it joins, never stepped before) the whole system, whose agents' shapes a run
+    without changes has too (their compiled problems are shared)."""
+    topo = initial(system)
+    return in_force(system, topo) if i in topo.present else system
+
+
 def neighbours(system: System, topo: Topology, i: int) -> frozenset[int]:
     """Agent ``i``'s (in-)neighbours in force."""
     return frozenset(system.index[c.src] for e, c in enumerate(system.couplings)
@@ -210,4 +218,4 @@ def schedule(events: tuple[Event, ...], Ts: float) -> dict[int, Change]:
 
 
 __all__ = ["EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology", "affected", "after",
-           "events_from_tables", "in_force", "initial", "neighbours", "request_problem", "schedule"]
+           "events_from_tables", "in_force", "initial", "neighbours", "request_problem", "schedule", "start_system"]
