@@ -8,7 +8,9 @@ inputs, neighbours) the chain's own agents have, so the compiled problems are th
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,10 +20,17 @@ from rdlmpc.agents.lapack import sqrtm_psd
 from rdlmpc.agents.lmi import lmi_blocks
 from rdlmpc.agents.reference import simulate
 from rdlmpc.agents.replug import Verdict, decide, request
+from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.system import ConfigError, discretise
 from rdlmpc.plant.topology import JOIN, LEAVE, Change, affected, after, in_force, initial, neighbours
 from rdlmpc.protocol.config import from_dict, preset
+from rdlmpc.protocol.mcapread import read_run
+from rdlmpc.protocol.messages import RunEvent
+from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import assert_matches_reference, launch_logged, stopped_counters  # noqa: E402
 
 #: The eigenvalue check's tolerance relative to a block's largest entry: the controller's own acceptance
 #: (``rd_lmpc.lmi_tol``'s default order, agents/lmi.py ``certified``), for a solution the solver returns
@@ -195,3 +204,35 @@ def test_a_refused_join_leaves_the_run_as_a_run_without_it() -> None:
     b = simulate(without.scenario, without.run.method, without.method_params)
     assert [d.accepted for d in a.changes] == [False]
     assert a.cost() == b.cost() and np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
+
+
+# -- over localhost Zenoh ---------------------------------------------------------------------------------
+@pytest.mark.network
+@pytest.mark.timeout(200)
+def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_path) -> None:
+    """The chain, link2 joining at tick 3 and link0 leaving at tick 6, one process per agent under the run's
+    ACL: the plant's request, decision and applied change recorded (and as run events: foxglove.Log lines),
+    each certificate re-checked against the topology in force at its tick, the absent link-ticks neither
+    inputs nor missing messages, no message rejected, and the trajectory the reference loop's with no
+    tolerance (lockstep is deterministic; the same functions decide and rebuild on both sides)."""
+    cfg = chain_config(JOIN_LEAVE)
+    out = tmp_path / "pnp.mcap"
+    res = launch_logged(cfg, out)
+    assert res.completed, res.reason
+    s = summarise(str(out))
+    assert s.ticks == 10 and s.deadline_misses == 0 and all(v == 0 for v in s.missing.values()), s.missing
+    present = 3 * 2 + 3 * 3 + 4 * 2  # link-ticks: 0-2 two agents, 3-5 three, 6-9 two
+    assert s.certificates == s.certificates_ok == s.inputs_applied == s.inputs_certified == present
+    assert [line.split(": ")[1] for line in s.topology_lines] == ["tick 3", "tick 3", "tick 6", "tick 6"]
+    assert "topology: tick 3: applied: every affected agent certified ('link1', 'link2')" in " ".join(
+        s.topology_lines)
+    log = read_run(str(out))
+    assert [(m.k, m.kind, m.agent) for _, _, m in log.of_type(TopologyApplied)] == [(3, "join", "link2"),
+                                                                                    (6, "leave", "link0")]
+    assert len(log.of_type(TopologyRequest)) == len(log.of_type(TopologyDecision)) == 2
+    said = [e.event for _, _, e in log.of_type(RunEvent) if e.node == "plant"]
+    assert said.count("topology_request") == said.count("topology_decision") == said.count("topology_applied") == 2
+    counters = stopped_counters(out)
+    assert not any(v for c in counters.values() for k, v in c.items() if k.startswith("rejected")
+                   or k == "topology_mismatch"), counters
+    assert_matches_reference(out, tol=0.0)
