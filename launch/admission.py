@@ -57,6 +57,7 @@ from ..agents.feasibility import check_cmpc, check_rdlmpc
 from ..agents.methods import DISTRIBUTED, Method, iterations_of
 from ..plant.stabilisability import model_defects
 from ..plant.system import ConfigError, discretise
+from ..plant.topology import in_force, initial
 from ..protocol.config import RunConfig
 
 __all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHEAD_PER_TICK_S", "PLAN_EXCHANGE_S",
@@ -332,7 +333,9 @@ def preflight(cfg: RunConfig, cache: ProblemCache | None = None) -> None:
     key = _preflight_key(cfg)
     if key in _PASSED:
         return
-    dsys = discretise(cfg.system_spec, cfg.run.Ts)
+    # the system in force at the start: a change of the topology is checked when it is asked (agents/replug.py)
+    system = cfg.system_spec
+    dsys = discretise(in_force(system, initial(system)), cfg.run.Ts)
     method = cfg.run.method
     reasons = model_defects(dsys, per_agent=method in DISTRIBUTED)
     if not reasons and method is Method.RD_LMPC:

@@ -489,7 +489,7 @@ def format_summary(s: Summary) -> str:
              f"mode {cfg.run.mode}, seed {cfg.run.seed}"]
     if s.truncated:
         lines.append(f"TRUNCATED recording: recovered every complete chunk, {s.lost_bytes} bytes lost")
-    lines += s.damage_lines
+    lines += s.damage_lines + s.topology_lines
     raw = {k: v for k, v in sorted(s.counts.items()) if not k.startswith("/")}
     lines.append(f"channels: {len(raw)} raw (+ JSON views), messages: {sum(raw.values())}")
     for name in sorted(s.missing):
@@ -509,7 +509,6 @@ def format_summary(s: Summary) -> str:
         lines.append(format_node_logs(s))
     if s.extra_copies:
         lines.append("exact copies recorded: " + ", ".join(f"{k} {n}" for k, n in sorted(s.extra_copies.items())))
-    lines += s.topology_lines
     if s.certificates:
         lines.append(f"certificates: {s.certificates}, re-checked OK {s.certificates_ok}, fallbacks {s.fallbacks}, "
                      f"worst relative min eigenvalue {s.worst_recheck:.2e}"

@@ -23,7 +23,7 @@ Pure code: no I/O.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -88,6 +88,33 @@ class Event:
         if self.x0 is not None:
             out["x0"] = list(self.x0)
         return out
+
+
+@dataclass(frozen=True)
+class TopologySection:
+    """``[topology]``: which of the system's agents are absent at the start of a run (plug and play).
+
+    Parameters
+    ----------
+    absent : sequence of str
+        Names of agents absent at the start, for a generated system (``[platoon]``, ``[grid]``, ...) whose
+        agents have no ``present`` key; they join by an ``[[event]]`` or a request. A written-out system may
+        say ``present = false`` on the agent instead [-].
+    """
+
+    absent: tuple[str, ...] = ()
+
+    def apply(self, system: System) -> System:
+        """``system`` with the agents of :attr:`absent` marked ``present = false``."""
+        if not self.absent:
+            return system
+        names = [a.name for a in system.agents]
+        for name in self.absent:
+            if name not in names:
+                raise ConfigError(f"topology.absent: no agent named {name!r} in the system (agents: "
+                                  f"{', '.join(names)})")
+        agents = tuple(replace(a, present=False) if a.name in self.absent else a for a in system.agents)
+        return replace(system, agents=agents)
 
 
 @dataclass(frozen=True)
@@ -217,5 +244,6 @@ def schedule(events: tuple[Event, ...], Ts: float) -> dict[int, Change]:
     return {ev.tick(Ts): ev.change for ev in events}
 
 
-__all__ = ["EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology", "affected", "after",
-           "events_from_tables", "in_force", "initial", "neighbours", "request_problem", "schedule", "start_system"]
+__all__ = ["EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology", "TopologySection",
+           "affected", "after", "events_from_tables", "in_force", "initial", "neighbours", "request_problem",
+           "schedule", "start_system"]

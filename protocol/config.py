@@ -37,7 +37,7 @@ from ..plant.cases import GridSpec, PlatoonSpec, RingSpec
 from ..plant.model import ChainSpec
 from ..plant.plant import Scenario
 from ..plant.system import ConfigError, System, discretise
-from ..plant.topology import Event, events_from_tables
+from ..plant.topology import Event, TopologySection, events_from_tables
 from ..plant.uncertainty import NoiseSpec, UncertaintySpec, check_uncertainty
 from ..plant.validate import check_keys, integer
 from .limits import LimitsSection, check_counts, generator_agents, precount
@@ -186,6 +186,7 @@ class RunConfig:
     d_mpc: DMPCParams = field(default_factory=DMPCParams)
     l1: L1Params = field(default_factory=L1Params)
     limits: LimitsSection = field(default_factory=LimitsSection)
+    topology: TopologySection = field(default_factory=TopologySection)
     #: the ``[[event]]`` tables: changes of the topology (plug and play, :mod:`~rdlmpc.plant.topology`)
     event: tuple[Event, ...] = ()
 
@@ -203,6 +204,9 @@ class RunConfig:
         check_counts(self.limits, vertices=max(a.n_vertices for a in system.agents))
         check_uncertainty(system, self.uncertainty)
         if self.run.method.centralized:
+            if self.event or not all(a.present for a in system.agents):
+                raise ConfigError(f"run.method: plug and play ([[event]], agents absent at the start) needs a "
+                                  f"distributed method (one agent per process), not {self.run.method.value}")
             check_size(discretise(system, self.run.Ts), self.c_mpc)
         if self.run.decide_every > 1:
             self._check_schedule()
@@ -252,7 +256,7 @@ class RunConfig:
     def system_spec(self) -> System:
         """The run's :class:`System` (built once per config)."""
         src = getattr(self, self.source)
-        return src if isinstance(src, System) else src.system()
+        return self.topology.apply(src if isinstance(src, System) else src.system())
 
     @property
     def n_agents(self) -> int:
@@ -443,7 +447,7 @@ def load(path: str) -> RunConfig:
     return from_dict(data)
 
 
-PRESETS = ("paper", "fast", "platoon", "grid", "ring", "kbm")
+PRESETS = ("paper", "fast", "platoon", "grid", "ring", "kbm", "platoon_merge", "formation")
 
 
 def preset(name: str) -> RunConfig:

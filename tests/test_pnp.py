@@ -197,13 +197,17 @@ def test_the_reference_loop_across_a_join_and_a_leave_follows_the_derivation() -
     assert tr.verdict.counts.applied == int(tr.present.sum()) == tr.verdict.counts.certified
 
 
-def test_a_refused_join_leaves_the_run_as_a_run_without_it() -> None:
-    refused = chain_config(JOIN_LEAVE[:1], coupling=30.0, duration=0.6)
+def test_the_formation_presets_refused_join_leaves_the_run_as_a_run_without_it() -> None:
+    """The ``formation`` preset: r3's tow bar would leave r2 with no certified solution, the join is refused
+    naming r2, and the run (every state, input and its cost) is bit for bit the run without the request."""
+    refused = preset("formation").replace(run={"duration": 2.5})
     without = replace(refused, event=())
     a = simulate(refused.scenario, refused.run.method, refused.method_params)
     b = simulate(without.scenario, without.run.method, without.method_params)
-    assert [d.accepted for d in a.changes] == [False]
+    assert [d.accepted for d in a.changes] == [False] and a.changes[0].tick == 20
+    assert a.changes[0].reason.startswith("agent 'r2' cannot certify: eq. 20 has no certified solution")
     assert a.cost() == b.cost() and np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
+    assert a.verdict.ok and not a.x[:, 6:].any()  # r3 never entered
 
 
 # -- over localhost Zenoh ---------------------------------------------------------------------------------
