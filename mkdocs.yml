@@ -32,6 +32,7 @@ nav:
       - The chain: results/results.md
       - Robustness: results/robustness.md
       - Scale: results/scale.md
+      - Plug and play: results/pnp.md
 markdown_extensions:
   - tables
   - toc:
