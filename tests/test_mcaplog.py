@@ -38,6 +38,7 @@ from rdlmpc.protocol.messages import (
     by_schema,
     decode_any,
 )
+from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
 
 RUN = "rec-1"
 N = 3
@@ -88,6 +89,11 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
         RunEvent(run=RUN, k=k, node="plant", event="ready" if k == 0 else "tick", detail=str(k)),
         NodeLog(run=RUN, k=k, node="agent-1", level=40 if k % 2 else 30, logger="rdlmpc", text=f"tick {k}: late",
                 file="agents/node.py", line=200 + k, wall=1.7e9 + k, dropped=0),
+        # plug and play (protocol/plugplay.py): asked, decided, applied
+        TopologyRequest(run=RUN, k=k, kind="leave", agent="link0", x0=np.zeros(0), source="request"),
+        TopologyDecision(run=RUN, k=k, kind="leave", agent="link0", accepted=k % 2 == 0, reason=f"tick {k}",
+                         affected=(1,), certified=(1,) if k % 2 == 0 else (), decide_time=1e-3 * k),
+        TopologyApplied(run=RUN, k=k, kind="leave", agent="link0", present=tuple(range(1, N))),
     ]
     return out
 
@@ -116,7 +122,7 @@ def record(path: Path, items, **kw) -> McapRecorder:
 def test_every_type_present():
     seen = {by_schema(_schema_of(p)) for _, p, _ in ALL}
     assert seen == set(MESSAGE_TYPES)
-    assert len(ALL) == 40 * (6 * N + 6)
+    assert len(ALL) == 40 * (6 * N + 9)
 
 
 def _schema_of(payload: bytes) -> str:

@@ -31,6 +31,7 @@ from rdlmpc.protocol.messages import (
     decode_any,
     system_dims,
 )
+from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
 
 RUN = "run-1"
 NAN = float("nan")
@@ -90,6 +91,11 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
         # a cooperative iterate's plan (rd_lmpc.iterations), with its terminal weight; NaN: no certificate
         Plan(run=RUN, k=6, link=1, iteration=2, plan=arr(20, 2), terminal_weight=arr(2, 2)),
         Plan(run=RUN, k=0, link=0, iteration=0, plan=np.zeros((0, 2)), terminal_weight=np.full((2, 2), NAN)),
+        # plug and play: a change of the topology asked, decided and applied (protocol/plugplay.py)
+        TopologyRequest(run=RUN, k=30, kind="join", agent="link2", x0=arr(2), source="schedule"),
+        TopologyDecision(run=RUN, k=30, kind="join", agent="link2", accepted=False, reason="agent 'link1' …: ünï",
+                         affected=(1, 2), certified=(2,), decide_time=TRICKY[4]),
+        TopologyApplied(run=RUN, k=60, kind="leave", agent="link0", present=(1, 2)),
     ]
 
 
