@@ -210,6 +210,11 @@ class RunConfig:
             check_size(discretise(system, self.run.Ts), self.c_mpc)
         if self.run.decide_every > 1:
             self._check_schedule()
+        if (self.event or not all(a.present for a in system.agents)) and (
+                self.run.decide_every > 1 or iterations_of(self.run.method, self.method_params) > 1):
+            raise ConfigError("plug and play ([[event]], agents absent at the start) runs with run.decide_every = 1 "
+                              "and rd_lmpc.iterations = 1 (the scheduled and cooperative steps across a change are "
+                              "not built)")
         for a in system.agents:  # the noise at every agent's dimensions, named on error
             from ..plant.uncertainty import noise_of
 

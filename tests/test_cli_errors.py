@@ -86,7 +86,8 @@ CASES = [
     (["run", "--config", "{tmp}/ok.toml", "--preset", "fast"], EXIT_USAGE,
      "rdlmpc: error: --config and --preset: give one of them ..."),
     (["run", "--preset", "nope"], EXIT_USAGE,
-     "rdlmpc: error: preset: unknown preset 'nope'; known: ['paper', 'fast', 'platoon', 'grid', 'ring', 'kbm']"),
+     "rdlmpc: error: preset: unknown preset 'nope'; known: ['paper', 'fast', 'platoon', 'grid', 'ring', 'kbm', "
+     "'platoon_merge', 'formation']"),
     (["run", "--agents", "0"], EXIT_USAGE, "rdlmpc: error: --agents: expected an integer >= 1, got 0"),
     (["run", "--preset", "kbm", "--agents", "2"], EXIT_USAGE,
      "rdlmpc: error: --agents: this config writes its system out ..."),

@@ -79,6 +79,16 @@ def test_a_bad_event_is_one_line_naming_it(events, absent, message) -> None:
     assert message in str(e.value) and "\n" not in str(e.value)
 
 
+def test_what_plug_and_play_does_not_run_with_is_refused_in_one_line() -> None:
+    for changes, message in (({"run": {"method": "c-mpc"}}, "needs a distributed method"),
+                             ({"run": {"decide_every": 2}}, "runs with run.decide_every = 1"),
+                             ({"topology": {"absent": ["v9"]}}, "topology.absent: no agent named 'v9'")):
+        with pytest.raises(ConfigError, match=message) as e:
+            preset("platoon_merge").replace(**changes)
+        assert "\n" not in str(e.value)
+    assert [a.present for a in preset("platoon_merge").system_spec.agents] == [True] * 4 + [False]
+
+
 def test_present_is_a_boolean_and_round_trips() -> None:
     d = chain_config([], absent=()).to_dict()
     d["agent"][0]["present"] = "no"
