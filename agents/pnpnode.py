@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import logging
 
-from ..plant.topology import affected, after, request_problem
+import numpy as np
+
+from ..plant.topology import Change, affected, after, request_problem
 from ..protocol.config import RunConfig
 from ..protocol.keys import plant_key
-from ..protocol.plugplay import TopologyDecision
+from ..protocol.plugplay import TopologyDecision, TopologyRequest
 from .agent import LinkAgent
 from .compiled import ProblemCache
 from .replug import Decision, Replugging
@@ -51,17 +53,30 @@ class AgentTopology:
     def subscribe(self, tr, run: str) -> None:
         self.tr = tr
         tr.subscribe(plant_key(run, TopologyDecision.TOPIC), TopologyDecision)
+        tr.subscribe(plant_key(run, TopologyRequest.TOPIC), TopologyRequest)
 
     def take(self, msg) -> bool:
         """File ``msg`` if it is a decision (True), else leave it to the node (False)."""
+        if isinstance(msg, TopologyRequest):
+            if msg.source == "request":  # from outside, announced by the plant ahead of its tick
+                self._announced(msg)
+            return True
         if not isinstance(msg, TopologyDecision):
             # absent, an agent files nothing of its neighbours (it has no tick to use them in)
             return not self.present and getattr(msg, "TOPIC", "") in ("estimate", "plan")
-        if msg.k in self.decisions or msg.k not in self.pending:
-            self._mismatch(f"decision for tick {msg.k}, which has no change pending here")
-        else:
+        if msg.k in self.pending and msg.k not in self.decisions:
             self.decisions[msg.k] = msg
+        elif msg.accepted:  # a refusal of a bad request from outside changes nothing: nothing to follow
+            self._mismatch(f"decision for tick {msg.k}, which has no change pending here")
         return True
+
+    def _announced(self, msg: TopologyRequest) -> None:
+        """A change from outside, to be decided at tick ``msg.k``: this agent waits for that decision there."""
+        if msg.k in self.pending or msg.k in self.pnp.changes:
+            self._mismatch(f"a second change announced for tick {msg.k}")
+            return
+        self.pnp.changes[msg.k] = Change(msg.kind, msg.agent, np.array(msg.x0) if msg.x0.size else None)
+        self.pending = sorted((*self.pending, msg.k))
 
     @property
     def present(self) -> bool:

@@ -30,11 +30,13 @@ import time
 
 import numpy as np
 
+from ..plant.topology import Change, request_problem
 from ..protocol.config import RunConfig
-from ..protocol.keys import alive_all, link_key, plant_key
+from ..protocol.keys import alive_all, link_key, plant_key, request_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
-from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
+from ..protocol.nodes import PLANT, RECORDER, controller_of, controllers, waited_for
 from ..protocol.plugplay import TOPOLOGY_TYPES, TopologyApplied, TopologyDecision, TopologyRequest
+from ..protocol.security import LAUNCHER
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
@@ -62,6 +64,9 @@ log = logging.getLogger("rdlmpc")
 READY_TIMEOUT = 120.0
 #: How long it waits for each measurement key to have a subscriber before tick 0 [s] (then warns).
 MATCH_TIMEOUT = 5.0
+#: Ticks ahead at which a change asked from outside is decided and applied: the agents hear of it (its
+#: ``TopologyRequest``) before they reach that tick, so each waits there for the decision.
+REQUEST_LEAD = 2
 #: Pause before the session closes, so the last samples leave this process [s].
 LAST_SAMPLES_PAUSE = 0.2
 
@@ -94,6 +99,7 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
             tr.publisher(link_key(run, i, "measurement"))
         ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))), measured)
         topology = PlantTopology(cfg, run, tr) if PlantTopology.needed(cfg) else None
+        ticks.aside = topology.file if topology is not None else None
         tr.ready()
         assert tr.session is not None
         with LivelinessWatcher(tr.session, alive_all(run)) as alive:
@@ -134,6 +140,7 @@ class _Ticks:
         us = self.system.input_slices
         self.links = [LinkInputs.start(us[i].stop - us[i].start) for i in range(self.N)]
         self.misses = 0
+        self.aside = None  #: what takes a message that is not an input (plug and play's requests), or None
 
     def tick(self, k: int, t_next: float, realtime: bool) -> float:
         """Tick ``k``; returns the next tick's start (real time) or this one's deadline (lockstep)."""
@@ -155,7 +162,7 @@ class _Ticks:
         every = self.cfg.run.decide_every
         due = frozenset(i for i in present if decides_at(k, i, every))
         got, late = _collect(tr, k, N, t_next, stop_early=not realtime,
-                             made_at=[link.made_at for link in self.links], waiting=due)
+                             made_at=[link.made_at for link in self.links], waiting=due, aside=self.aside)
         if not due <= got.keys():
             down = [i for i in due if i not in got and self.peers.is_down(controller_of(i, self.central))]
             if down:
@@ -182,11 +189,19 @@ class _Ticks:
 
 
 class PlantTopology:
-    """The plant's side of plug and play (:mod:`~rdlmpc.agents.replug`): at a tick with a scheduled change,
-    before its measurements, the request, the redesign of the affected agents at the true state and the decision
-    (the same function as the reference loop's), published as :mod:`~rdlmpc.protocol.plugplay`'s messages and as
-    run events (``foxglove.Log`` lines), and the plant switched to the new topology when it is accepted. The plant
-    is the one node whose key the ACL lets publish them: no other node can change the topology."""
+    """The plant's side of plug and play (:mod:`~rdlmpc.agents.replug`): at a tick with a change, before its
+    measurements, the request, the redesign of the affected agents at the true state and the decision (the same
+    function as the reference loop's), published as :mod:`~rdlmpc.protocol.plugplay`'s messages and as run events
+    (``foxglove.Log`` lines), and the plant switched to the new topology when it is accepted. The plant is the one
+    node whose key the ACL lets publish them: no other node can change the topology.
+
+    Changes come from the run's schedule (``[[event]]``) and from outside (``rdlmpc join`` / ``leave``: a
+    :class:`TopologyRequest` on the launcher's :func:`~rdlmpc.protocol.keys.request_key`). One from outside is
+    checked as it arrives; a bad one (an unknown agent, a join of one present, a leave of one absent, a change
+    while another is pending) is refused at once with its one-line reason, counted ``topology_request_refused``,
+    and nothing changes; a good one is announced for tick ``k +`` :data:`REQUEST_LEAD` (every agent then knows to
+    wait for its decision there) and decided at that tick like a scheduled one. A request on another node's key
+    (the ACL lets each node put on its own) is rejected on receipt, counted ``rejected.topology_not_launcher``."""
 
     @staticmethod
     def needed(cfg: RunConfig) -> bool:
@@ -199,25 +214,37 @@ class PlantTopology:
         self.run, self.tr = run, tr
         self.pnp = Replugging(cfg.run.method, cfg.system_spec, cfg.scenario, cfg.method_params,
                               DiskProblemCache(cache_dir()))
+        self.announced: set[int] = set()  # ticks of the changes from outside, announced when they came
+        self.asked: list[TopologyRequest] = []
         for t in TOPOLOGY_TYPES:
             tr.publisher(plant_key(run, t.TOPIC))
+        tr.subscribe(request_key(run, LAUNCHER), TopologyRequest)
+        for node in (*controllers(cfg.n_agents, False), RECORDER):
+            tr.subscribe(request_key(run, node), TopologyRequest, lambda k: "topology_not_launcher")
+
+    def file(self, msg) -> bool:
+        """Keep an outside request for the next tick (True), or leave ``msg`` to the plant (False)."""
+        if isinstance(msg, TopologyRequest):
+            self.asked.append(msg)
+            return True
+        return False
 
     def before_tick(self, k: int, plant: SystemPlant) -> None:
+        for msg in self.asked:
+            self._outside(k, msg, plant)
+        self.asked.clear()
         change = self.pnp.changes.get(k)
         if change is None:
             self.pnp.plant_tick(k, plant)
             return
         run, tr, system = self.run, self.tr, self.pnp.system
-        x0 = np.zeros(0) if change.x0 is None else change.x0
-        tr.publish(TopologyRequest(run=run, k=k, kind=change.kind, agent=change.agent, x0=x0, source="schedule"))
-        tr.event("topology_request", f"{change.label()} at tick {k} (schedule)", k=k)
+        if k not in self.announced:
+            self._announce(k, change, "schedule")
         t0 = time.perf_counter()
         d = self.pnp.plant_tick(k, plant)
         assert d is not None
-        tr.publish(TopologyDecision(run=run, k=k, kind=change.kind, agent=change.agent, accepted=d.accepted,
-                                    reason=d.reason, affected=d.affected,
-                                    certified=tuple(i for i, v in zip(d.affected, d.verdicts) if v.certified),
-                                    decide_time=time.perf_counter() - t0))
+        self._decision(k, change, d.accepted, d.reason, d.affected,
+                       tuple(i for i, v in zip(d.affected, d.verdicts) if v.certified), time.perf_counter() - t0)
         tr.event("topology_decision" if d.accepted else "topology_refused", d.line(), k=k)
         tr.count("topology_applied" if d.accepted else "topology_refused")
         if d.accepted:
@@ -226,6 +253,35 @@ class PlantTopology:
             tr.event("topology_applied", f"{change.label()} at tick {k}: present {plant.topology.names(system)}", k=k)
         else:
             log.warning("%s", d.line())
+
+    def _outside(self, k: int, msg: TopologyRequest, plant: SystemPlant) -> None:
+        change = Change(msg.kind, msg.agent, np.array(msg.x0) if msg.x0.size else None)
+        at = k + REQUEST_LEAD
+        pending = sorted(t for t in self.pnp.changes if t >= k)
+        why = request_problem(self.pnp.system, plant.topology, change)
+        if why is None and pending:
+            why = f"{change.label()}: a change is pending at tick {pending[0]}; ask again after it"
+        if why is None and at >= plant.n_ticks:
+            why = f"{change.label()}: the run ends before tick {at}"
+        if why is not None:
+            self._decision(k, change, False, why, (), (), 0.0)
+            self.tr.count("topology_request_refused")
+            self.tr.event("topology_refused", f"request at tick {k}: refused: {why}", k=k)
+            log.warning("topology request at tick %d refused: %s", k, why)
+            return
+        self.pnp.changes[at] = change
+        self._announce(at, change, "request")
+
+    def _announce(self, k: int, change: Change, source: str) -> None:
+        x0 = np.zeros(0) if change.x0 is None else change.x0
+        self.tr.publish(TopologyRequest(run=self.run, k=k, kind=change.kind, agent=change.agent, x0=x0, source=source))
+        self.tr.event("topology_request", f"{change.label()} at tick {k} ({source})", k=k)
+        self.announced.add(k)
+
+    def _decision(self, k: int, change: Change, accepted: bool, reason: str, affected: tuple[int, ...],
+                  certified: tuple[int, ...], seconds: float) -> None:
+        self.tr.publish(TopologyDecision(run=self.run, k=k, kind=change.kind, agent=change.agent, accepted=accepted,
+                                         reason=reason, affected=affected, certified=certified, decide_time=seconds))
 
 
 def late_window(cfg: RunConfig) -> int:
@@ -237,8 +293,8 @@ def late_window(cfg: RunConfig) -> int:
 
 
 def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool,
-             made_at: list[int] | None = None,
-             waiting: frozenset[int] | None = None) -> tuple[dict[int, Sent], dict[int, Sent]]:
+             made_at: list[int] | None = None, waiting: frozenset[int] | None = None,
+             aside=None) -> tuple[dict[int, Sent], dict[int, Sent]]:
     """Inputs of tick ``k`` received before ``until`` (monotonic) or already queued then, and per link
     the newest input for an earlier tick received meanwhile, if newer than ``made_at[link]`` (the
     tick of the last message the plant applied from; counted ``late_input``); in lockstep, stop
@@ -255,8 +311,8 @@ def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: boo
             msg = tr.inbox.get(timeout=left) if left > 0 else tr.inbox.get_nowait()
         except queue.Empty:
             return got, late
-        if isinstance(msg, PeerChange):
-            continue  # re-check who is down
+        if isinstance(msg, PeerChange) or (aside is not None and aside(msg)):
+            continue  # re-check who is down; a request to change the topology, kept for the next tick
         if isinstance(msg, Control) and msg.k < k and made_at is not None and 0 <= msg.link < len(made_at) and \
                 max(made_at[msg.link], late[msg.link].k if msg.link in late else -1) < msg.k:
             late[msg.link] = Sent(np.array(msg.u), np.array(msg.plan), msg.k)

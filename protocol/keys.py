@@ -61,6 +61,8 @@ __all__ = [
     "heartbeat_key",
     "events_key",
     "log_key",
+    "request_key",
+    "REQUEST_TOPIC",
     "alive_key",
     "alive_all",
     "key_for",
@@ -80,7 +82,9 @@ EVENTS_TOPIC = "events"
 #: a node's log records: a key of their own beside the events, so that a burst of warnings
 #: spends its own rate budget, never the life-cycle events' (protocol/ratelimit.py)
 LOG_TOPIC = NodeLog.TOPIC
-_NODE_TOPICS = ("heartbeat", EVENTS_TOPIC, LOG_TOPIC)
+#: A request to change the topology from outside the plant (plug and play): only the launcher's is obeyed.
+REQUEST_TOPIC = "topology_request"
+_NODE_TOPICS = ("heartbeat", EVENTS_TOPIC, LOG_TOPIC, REQUEST_TOPIC)
 _AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]{0,8})")
 _INDEX_RE = re.compile(r"0|[1-9][0-9]{0,8}")  # canonical decimal, no sign/padding
 
@@ -180,6 +184,13 @@ def events_key(run: str, node: str) -> str:
     only its own (:mod:`rdlmpc.protocol.security`), and a receiver knows who spoke from the key.
     """
     return f"{run_prefix(run)}/node/{validate_node(node)}/{EVENTS_TOPIC}"
+
+
+def request_key(run: str, node: str) -> str:
+    """``rdlmpc/<run>/v1/node/<node>/topology_request``: ``node``'s requests to change the run's topology
+    (:class:`~rdlmpc.protocol.plugplay.TopologyRequest`). The access-control list lets only ``node`` put there;
+    the plant obeys the launcher's alone and refuses, counted, any other's."""
+    return f"{run_prefix(run)}/node/{validate_node(node)}/{REQUEST_TOPIC}"
 
 
 def log_key(run: str, node: str) -> str:
@@ -307,5 +318,5 @@ def message_type_for_key(key: str) -> type[Message] | None:
     if info.kind == "central":
         return Certificate if info.topic == "certificate" else Heartbeat
     if info.kind == "node":
-        return {EVENTS_TOPIC: RunEvent, LOG_TOPIC: NodeLog}.get(info.topic, Heartbeat)
+        return {EVENTS_TOPIC: RunEvent, LOG_TOPIC: NodeLog, REQUEST_TOPIC: TOPOLOGY_TYPES[0]}.get(info.topic, Heartbeat)
     return None

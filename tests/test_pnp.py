@@ -9,11 +9,13 @@ inputs, neighbours) the chain's own agents have, so the compiled problems are th
 from __future__ import annotations
 
 import sys
+import uuid
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from rdlmpc.agents import reference
 from rdlmpc.agents.lapack import sqrtm_psd
@@ -25,12 +27,15 @@ from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.system import ConfigError, discretise
 from rdlmpc.plant.topology import JOIN, LEAVE, Change, affected, after, in_force, initial, neighbours
 from rdlmpc.protocol.config import from_dict, preset
+from rdlmpc.protocol.keys import plant_key, request_key
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import RunEvent
 from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
+from rdlmpc.protocol.security import RunSecurity, client_extra
+from rdlmpc.protocol.zenohcfg import client_config, free_port, wait_matching
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fault_helpers import assert_matches_reference, launch_logged, stopped_counters  # noqa: E402
+from _fault_helpers import assert_matches_reference, launch_beside, stopped_counters, wait_until  # noqa: E402
 
 #: The eigenvalue check's tolerance relative to a block's largest entry: the controller's own acceptance
 #: (``rd_lmpc.lmi_tol``'s default order, agents/lmi.py ``certified``), for a solution the solver returns
@@ -221,32 +226,72 @@ def test_the_formation_presets_refused_join_leaves_the_run_as_a_run_without_it()
 
 
 # -- over localhost Zenoh ---------------------------------------------------------------------------------
+#: Requests from outside that are bad whenever they come: an unknown agent, a join of one present throughout,
+#: an unknown change; and a leave of link2 while it is absent or its join pending (it is asked before tick 3).
+BAD_REQUESTS = (("join", "link9"), ("join", "link1"), ("swap", "link1"), ("leave", "link2"))
+
+
+def _ask_badly(run: str, endpoint: str, sec: RunSecurity) -> int:
+    """While the run is at tick 1 or 2, :data:`BAD_REQUESTS` as the launcher, and one good-looking request as
+    agent-0 (on its own key, which the ACL lets it use); returns the number of ticks seen by then."""
+    def request(kind: str, agent: str) -> bytes:
+        return TopologyRequest(run=run, k=0, kind=kind, agent=agent, x0=np.zeros(0), source="request").encode()
+
+    ticks: list[int] = []
+    with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
+                    ) as s:
+        sub = s.declare_subscriber(plant_key(run, "stats"), lambda _smp: ticks.append(len(ticks)))
+        wait_until(lambda: len(ticks) >= 1, 120, "tick 1")
+        pub = s.declare_publisher(request_key(run, "agent-0"))
+        wait_matching(pub, 10.0)
+        pub.put(request("leave", "link1"))  # not the launcher: rejected on receipt
+        sub.undeclare()
+    with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("launcher")))
+                    ) as s:
+        pub = s.declare_publisher(request_key(run, "launcher"))
+        wait_matching(pub, 10.0)
+        for kind, agent in BAD_REQUESTS:
+            pub.put(request(kind, agent))
+    return len(ticks)
+
+
 @pytest.mark.network
 @pytest.mark.timeout(200)
 def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_path) -> None:
     """The chain, link2 joining at tick 3 and link0 leaving at tick 6, one process per agent under the run's
     ACL: the plant's request, decision and applied change recorded (and as run events: foxglove.Log lines),
     each certificate re-checked against the topology in force at its tick, the absent link-ticks neither
-    inputs nor missing messages, no message rejected, and the trajectory the reference loop's with no
-    tolerance (lockstep is deterministic; the same functions decide and rebuild on both sides)."""
+    inputs nor missing messages; bad requests from outside (the launcher's, and one on an agent's key) refused
+    in one line each and counted; and the trajectory the reference loop's with no tolerance (lockstep is
+    deterministic; the same functions decide and rebuild on both sides, and a refused request changes nothing)."""
     cfg = chain_config(JOIN_LEAVE)
     out = tmp_path / "pnp.mcap"
-    res = launch_logged(cfg, out)
+    run, port = "t" + uuid.uuid4().hex[:12], free_port()
+    sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "pnp.logs")
+    res, seen = launch_beside(lambda: _ask_badly(run, f"tcp/127.0.0.1:{port}", sec), cfg, out, join_timeout=120,
+                              run=run, security=sec, port=port)
     assert res.completed, res.reason
+    assert seen < 3, "the bad requests must come before link2's join"
     s = summarise(str(out))
     assert s.ticks == 10 and s.deadline_misses == 0 and all(v == 0 for v in s.missing.values()), s.missing
     present = 3 * 2 + 3 * 3 + 4 * 2  # link-ticks: 0-2 two agents, 3-5 three, 6-9 two
     assert s.certificates == s.certificates_ok == s.inputs_applied == s.inputs_certified == present
-    assert [line.split(": ")[1] for line in s.topology_lines] == ["tick 3", "tick 3", "tick 6", "tick 6"]
-    assert "topology: tick 3: applied: every affected agent certified ('link1', 'link2')" in " ".join(
-        s.topology_lines)
+    text = "\n".join(s.topology_lines)
+    assert "topology: tick 3: applied: every affected agent certified ('link1', 'link2')" in text
+    assert "topology: tick 6: applied: every affected agent certified ('link1')" in text
     log = read_run(str(out))
     assert [(m.k, m.kind, m.agent) for _, _, m in log.of_type(TopologyApplied)] == [(3, "join", "link2"),
                                                                                     (6, "leave", "link0")]
-    assert len(log.of_type(TopologyRequest)) == len(log.of_type(TopologyDecision)) == 2
+    refusals = [m for _, _, m in log.of_type(TopologyDecision) if not m.accepted]
+    assert [(m.kind, m.agent) for m in refusals] == list(BAD_REQUESTS)
+    assert all(m.reason and "\n" not in m.reason for m in refusals)
+    assert "no agent named 'link9'" in refusals[0].reason and "present already" in refusals[1].reason
     said = [e.event for _, _, e in log.of_type(RunEvent) if e.node == "plant"]
     assert said.count("topology_request") == said.count("topology_decision") == said.count("topology_applied") == 2
+    assert said.count("topology_refused") == len(BAD_REQUESTS)
     counters = stopped_counters(out)
-    assert not any(v for c in counters.values() for k, v in c.items() if k.startswith("rejected")
-                   or k == "topology_mismatch"), counters
+    assert counters["plant"]["topology_request_refused"] == len(BAD_REQUESTS)
+    assert counters["plant"]["rejected.topology_not_launcher"] == 1
+    assert not any(v for n, c in counters.items() for k, v in c.items()
+                   if (k.startswith("rejected") and n != "plant") or k == "topology_mismatch"), counters
     assert_matches_reference(out, tol=0.0)
