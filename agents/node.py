@@ -322,6 +322,7 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
     dims = system_dims(system)
     if pnpnode.needed(cfg):
         st.topology = pnpnode.AgentTopology(cfg, link, agent, DiskProblemCache(cache_dir()))
+        st.topology.start(st)
     hears = pnpnode.potential_neighbours(cfg, link) if st.topology else agent.neighbours
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
                        limits=limits_for(cfg), hosted=hosted, bus=bus) as tr:

@@ -50,6 +50,12 @@ class AgentTopology:
         self.tr = None
         self.plan_inputs = cfg.run.input_plans
 
+    def start(self, st) -> None:
+        """An agent absent at the start has no tick of its own until it joins (``st.next_k`` None): no message is
+        too far ahead for it, however long it waits."""
+        if not self.present:
+            st.next_k = None
+
     def subscribe(self, tr, run: str) -> None:
         self.tr = tr
         tr.subscribe(plant_key(run, TopologyDecision.TOPIC), TopologyDecision)
@@ -62,8 +68,10 @@ class AgentTopology:
                 self._announced(msg)
             return True
         if not isinstance(msg, TopologyDecision):
-            # absent, an agent files nothing of its neighbours (it has no tick to use them in)
-            return not self.present and getattr(msg, "TOPIC", "") in ("estimate", "plan")
+            # absent, an agent files nothing of its neighbours for ticks before the next change (it has no tick to
+            # use them in); from that tick on it keeps them: it may join there
+            return not self.present and getattr(msg, "TOPIC", "") in ("estimate", "plan") and \
+                (not self.pending or msg.k < self.pending[0])
         if msg.k in self.pending and msg.k not in self.decisions:
             self.decisions[msg.k] = msg
         elif msg.accepted:  # a refusal of a bad request from outside changes nothing: nothing to follow
@@ -115,6 +123,8 @@ class AgentTopology:
         if self.link in hit:
             self.agent = self.pnp.rebuild_one(d, self.link, self.agent if was_present else None)
             self.agent.plan_inputs = self.plan_inputs
+        if not self.present:  # left (or refused to join): no tick of its own, so no message is too far ahead
+            st.next_k = None
         if self.present and not was_present:  # joins at t: its ticks start there
             st.next_k = t
             for k in [k for k in st.measurements if k < t]:

@@ -245,6 +245,17 @@ def router_command(args: argparse.Namespace) -> int:
 
 
 #: Each user command's handler, by its name; any other command is a node (:mod:`~rdlmpc.launch.node_cmd`).
-COMMANDS = {"run": run_command, "compare": compare_command, "simulate": simulate_command, "replay": replay_command,
+def change_command(args: argparse.Namespace) -> int:
+    """``rdlmpc join`` / ``rdlmpc leave``: the plant's decision in one line; exit 0 applied, 2 refused."""
+    from .replug_request import request_change
+
+    d = request_change(args.run, args.connect, args.cmd, args.agent, getattr(args, "x0", None),
+                       zenoh_config=args.zenoh_config)
+    print(f"{args.cmd} of {args.agent!r} at tick {d.k}: {'applied' if d.accepted else 'refused'}: {d.reason}")
+    return 0 if d.accepted else 2
+
+
+COMMANDS = {"join": change_command, "leave": change_command,
+            "run": run_command, "compare": compare_command, "simulate": simulate_command, "replay": replay_command,
             "config": config_command, "deploy": deploy_command, "router": router_command,
             "views": lambda args: views_command(args, recording)}

@@ -361,7 +361,9 @@ def _tally_certificate(s: Summary, msg: Certificate, log: RunLog, system, verts:
         s.fallbacks += 1
     if msg.status in CERTIFIED_STATUSES and msg.link >= 0:
         a = system.agents[msg.link]
-        w = recheck(msg, _vertices(verts, log, msg.link, msg.k), a.M, a.R, a.u_max)
+        v = _vertices(verts, log, msg.link, msg.k)
+        # a certificate for other neighbours than the system in force has (plug and play) is not about it: failed
+        w = recheck(msg, v, a.M, a.R, a.u_max) if _fits(msg, v) else float("-inf")
     elif msg.status == "optimal":
         if "whole" not in verts:
             verts["whole"] = whole_vertices_of(log)
@@ -383,6 +385,11 @@ def _vertices(verts: dict, log: RunLog, i: int, k: int) -> tuple[AgentModel, ...
     if i not in verts:
         verts[i] = vertices_of(log, i)
     return verts[i]
+
+
+def _fits(c: Certificate, vertices: tuple[AgentModel, ...]) -> bool:
+    """Whether ``c``'s gains have the shapes of the model ``vertices`` (its neighbours' columns in ``K``)."""
+    return np.shape(c.K)[1:] == vertices[0].D.shape[1:] and np.shape(c.Q) == vertices[0].A.shape
 
 
 def _check_applied(s: Summary, log: RunLog, system, certs: list[Certificate], x_by_k: dict,
@@ -477,7 +484,10 @@ def _input_ok(s: Summary, log: RunLog, system, c: Certificate, st: PlantStats, i
     u = np.asarray(st.u_applied)[system.input_slices[i]] if st.u_applied.shape == (system.n_inputs,) else None
     if u is None or u.shape != (a.n_u,):
         return False
-    margin, scale = recheck_input(c, u, _vertices(verts, log, i, c.k), a.M, a.R)
+    v = _vertices(verts, log, i, c.k)
+    if not _fits(c, v):
+        return False
+    margin, scale = recheck_input(c, u, v, a.M, a.R)
     s.worst_margin = min(s.worst_margin, margin / max(scale, 1e-300))
     return bool(margin >= -MARGIN_TOL * scale)
 

@@ -63,6 +63,7 @@ __all__ = [
     "log_key",
     "request_key",
     "REQUEST_TOPIC",
+    "LAUNCHER_SOURCE",
     "alive_key",
     "alive_all",
     "key_for",
@@ -84,6 +85,9 @@ EVENTS_TOPIC = "events"
 LOG_TOPIC = NodeLog.TOPIC
 #: A request to change the topology from outside the plant (plug and play): only the launcher's is obeyed.
 REQUEST_TOPIC = "topology_request"
+#: ``TopologyRequest.source`` of the launcher's own request (on its key); the plant's announcement of it says
+#: ``request`` (on the plant's key).
+LAUNCHER_SOURCE = "launcher"
 _NODE_TOPICS = ("heartbeat", EVENTS_TOPIC, LOG_TOPIC, REQUEST_TOPIC)
 _AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]{0,8})")
 _INDEX_RE = re.compile(r"0|[1-9][0-9]{0,8}")  # canonical decimal, no sign/padding
@@ -227,6 +231,8 @@ def key_for(msg: Message) -> str:
         return link_key(run, msg.link, "certificate")
     if isinstance(msg, (Measurement, Estimate, Plan, Control)):
         return link_key(run, msg.link, msg.TOPIC)
+    if isinstance(msg, TOPOLOGY_TYPES[0]) and msg.source == LAUNCHER_SOURCE:
+        return request_key(run, "launcher")
     if isinstance(msg, (PlantTruth, PlantStats, *TOPOLOGY_TYPES)):
         return plant_key(run, msg.TOPIC)
     if isinstance(msg, Heartbeat):

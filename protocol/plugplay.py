@@ -28,7 +28,8 @@ class TopologyRequest(Message):
     kind: str = _kind_field()
     agent: str = spec_field(StrSpec(), "the agent's name (as the system file writes it)")
     x0: np.ndarray = spec_field(ArraySpec((None,)), "the joiner's state as it joins, shape (n_x,); (0,): its x0")
-    source: str = spec_field(StrSpec(), "who asked: 'schedule' (the run's [[event]]) or 'request' (rdlmpc join/leave)")
+    source: str = spec_field(StrSpec(), "who asked: 'schedule' (the run's [[event]]), 'launcher' (rdlmpc join/leave, "
+                                        "on the launcher's key) or 'request' (the plant announcing the launcher's)")
 
 
 @message_type("topology_decision")

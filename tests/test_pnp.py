@@ -235,24 +235,24 @@ def _ask_badly(run: str, endpoint: str, sec: RunSecurity) -> int:
     """While the run is at tick 1 or 2, :data:`BAD_REQUESTS` as the launcher, and one good-looking request as
     agent-0 (on its own key, which the ACL lets it use); returns the number of ticks seen by then."""
     def request(kind: str, agent: str) -> bytes:
-        return TopologyRequest(run=run, k=0, kind=kind, agent=agent, x0=np.zeros(0), source="request").encode()
+        return TopologyRequest(run=run, k=0, kind=kind, agent=agent, x0=np.zeros(0), source="launcher").encode()
 
     ticks: list[int] = []
-    with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
-                    ) as s:
-        sub = s.declare_subscriber(plant_key(run, "stats"), lambda _smp: ticks.append(len(ticks)))
+    as_agent = client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
+    as_launcher = client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("launcher")))
+    with zenoh.open(as_agent) as a, zenoh.open(as_launcher) as b:
+        sub = a.declare_subscriber(plant_key(run, "stats"), lambda _smp: ticks.append(len(ticks)))
+        forged = a.declare_publisher(request_key(run, "agent-0"))
+        pub = b.declare_publisher(request_key(run, "launcher"))
+        wait_matching(forged, 60.0)
+        wait_matching(pub, 60.0)
         wait_until(lambda: len(ticks) >= 1, 120, "tick 1")
-        pub = s.declare_publisher(request_key(run, "agent-0"))
-        wait_matching(pub, 10.0)
-        pub.put(request("leave", "link1"))  # not the launcher: rejected on receipt
-        sub.undeclare()
-    with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("launcher")))
-                    ) as s:
-        pub = s.declare_publisher(request_key(run, "launcher"))
-        wait_matching(pub, 10.0)
+        seen = len(ticks)
+        forged.put(request("leave", "link1"))  # not the launcher: rejected on receipt
         for kind, agent in BAD_REQUESTS:
             pub.put(request(kind, agent))
-    return len(ticks)
+        sub.undeclare()
+    return seen
 
 
 @pytest.mark.network
