@@ -23,6 +23,7 @@ from ..protocol.mcapcheck import DAMAGED, DamagedRecording
 from ..protocol.mcapread import RunLog, read_run
 from ..protocol.messages import Certificate, Control, Estimate, Measurement, PlantStats, PlantTruth
 from ..protocol.nodes import CENTRAL
+from .replug_replay import ReplayTopology
 
 
 def config_of(log: RunLog) -> tuple[str, RunConfig]:
@@ -73,13 +74,14 @@ def trajectory_of(log: RunLog, cfg: RunConfig | None = None):
     for _, _, m in log.of_type(Control):
         steps[m.k].setdefault(m.link, m.step_time)
     N = system.n_agents
-    ks = [k for k in sorted(set(xs) & set(us)) if len(ys[k]) == N]
+    topo = ReplayTopology.of(cfg, log)  # plug and play: an absent agent has no measurement (NaN in y)
+    ks = [k for k in sorted(set(xs) & set(us)) if len(ys[k]) == (N if topo is None else len(topo.at(k).present))]
     ks = ks[:next((n for n, k in enumerate(ks) if k != n), len(ks))]  # the complete prefix 0..T-1
     T = len(ks)
     x = np.array([xs[k] for k in ks] + ([xs[T]] if T in xs else []))
     if x.shape[0] == T:  # no state after the last input recorded: the trajectory ends at x(T-1)
         ks, T = ks[:-1], T - 1
-    y = np.array([np.concatenate([ys[k][i] for i in range(N)]) for k in ks])
+    y = np.array([np.concatenate([ys[k].get(i, np.full(system.agents[i].n_y, np.nan)) for i in range(N)]) for k in ks])
     return Trajectory(system=system, t=np.arange(T + 1) * cfg.run.Ts, x=x[:T + 1].reshape(T + 1, system.n_states),
                       u=np.array([us[k] for k in ks]).reshape(T, system.n_inputs),
                       weights=np.array([ws[k] for k in ks]).reshape(T, system.n_weights),

@@ -60,8 +60,19 @@ def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[s
             fig.suptitle(f"{fs.LABELS[method]}: subsystem {i} ({a.name})")
             fs.finish(fig, ax)
             files += fs.save(fig, out / f"subsystem{i}", formats)
-        files += fs.save(_overview(plt, fs, rec), out / "overview", formats)
+        files += fs.save(_overview(plt, fs, rec, _changes(path, cfg)), out / "overview", formats)
     return [str(f) for f in files]
+
+
+def _changes(path: str, cfg) -> list[tuple[float, str, bool]]:
+    """Plug and play: each decided change of the topology as ``(t, label, applied)`` (none for a fixed topology)."""
+    if not cfg.event and all(a.present for a in cfg.system_spec.agents):
+        return []
+    from ..protocol.mcapread import read_run
+    from ..protocol.plugplay import TopologyDecision
+
+    decided = read_run(path).of_type(TopologyDecision)
+    return [(m.k * cfg.run.Ts, f"{m.kind} {m.agent}", m.accepted) for _, _, m in decided]
 
 
 def _input_and_uncertainty(fs, au, aw, rec: Recording, i: int) -> None:
@@ -88,8 +99,9 @@ def _input_and_uncertainty(fs, au, aw, rec: Recording, i: int) -> None:
         aw.set_ylabel("vertex weights [-]")
 
 
-def _overview(plt, fs, rec: Recording):
-    """Every agent at a glance: heat map of ``||x_i(t)||``, ``||x(t)||``, ``max |u|/u_max``, C-MPC's certificate."""
+def _overview(plt, fs, rec: Recording, changes: list[tuple[float, str, bool]] = ()):
+    """Every agent at a glance: heat map of ``||x_i(t)||``, ``||x(t)||``, ``max |u|/u_max``, C-MPC's certificate;
+    each change of the topology a vertical line (solid: applied, dotted: refused) labelled on ``||x(t)||``."""
     system, method = rec.system, rec.config.run.method
     tk, Ts = rec.t[:-1], rec.config.run.Ts
     norms = np.array([np.linalg.norm(rec.x[:, s], axis=1) for s in system.state_slices])  # (N, T + 1)
@@ -122,6 +134,11 @@ def _overview(plt, fs, rec: Recording):
         ax[3].semilogy(tk, rec.gamma[:, 0], color="tab:brown", label="$\\gamma(t)$")
         ax[3].semilogy(tk, rec.V[:, 0], color="tab:cyan", label="$V(t)$")
         ax[3].set_ylabel("certificate [-]")
+    for tc, text, applied in changes:
+        for a in ax:
+            a.axvline(tc, color="k", lw=0.8, ls="-" if applied else ":")
+        ax[1].annotate(text + ("" if applied else " (refused)"), (tc, 1.0), xycoords=("data", "axes fraction"),
+                       rotation=90, va="top", ha="right", fontsize=7)
     ax[-1].set_xlabel("t [s]")
     fig.suptitle(f"{fs.LABELS[method]}: {system.name} of {system.n_agents} agents")
     fs.finish(fig, ax[1:])

@@ -22,6 +22,7 @@ from rdlmpc.agents.lapack import sqrtm_psd
 from rdlmpc.agents.lmi import lmi_blocks
 from rdlmpc.agents.reference import simulate
 from rdlmpc.agents.replug import Verdict, decide, request
+from rdlmpc.launch.recording import load
 from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.system import ConfigError, discretise
@@ -294,4 +295,6 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
     assert counters["plant"]["rejected.topology_not_launcher"] == 1
     assert not any(v for n, c in counters.items() for k, v in c.items()
                    if (k.startswith("rejected") and n != "plant") or k == "topology_mismatch"), counters
+    rec = load(str(out))  # every tick, an absent agent's measurement NaN
+    assert rec.x.shape == (11, 6) and np.isnan(rec.y[:3, 2]).all() and np.isfinite(rec.y[3:6]).all()
     assert_matches_reference(out, tol=0.0)
