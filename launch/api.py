@@ -141,6 +141,16 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
     return _judged(trajectory_of(log), summary_of(log).verdict, cfg)
 
 
+def request_change(run: str, connect: str, kind: str, agent: str, x0=None, **kw):
+    """Plug and play from outside a running run: ask its plant for ``kind`` (``"join"`` / ``"leave"``) of
+    ``agent`` as the launcher, and return the plant's :class:`~rdlmpc.protocol.plugplay.TopologyDecision`
+    (``accepted``, ``reason``, ``k``): :func:`rdlmpc.launch.replug_request.request_change`, what ``rdlmpc join`` and
+    ``rdlmpc leave`` call."""
+    from .replug_request import request_change as ask
+
+    return ask(run, connect, kind, agent, x0, **kw)
+
+
 __all__ = ["Agent", "ApiError", "ConfigError", "ControlFailed", "Coupling", "Recording", "Refused", "RunConfig",
-           "Scenario", "System", "Trajectory", "config_for", "load", "load_config", "load_trajectory", "run",
-           "simulate", "Verdict"]
+           "Scenario", "System", "Trajectory", "config_for", "load", "load_config", "load_trajectory", "request_change",
+           "run", "simulate", "Verdict"]
