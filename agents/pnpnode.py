@@ -19,7 +19,7 @@ import numpy as np
 
 from ..plant.topology import Change, affected, after, request_problem
 from ..protocol.config import RunConfig
-from ..protocol.keys import plant_key
+from ..protocol.keys import LAUNCHER_SOURCE, plant_key
 from ..protocol.plugplay import TopologyDecision, TopologyRequest
 from .agent import LinkAgent
 from .compiled import ProblemCache
@@ -72,9 +72,11 @@ class AgentTopology:
             # use them in); from that tick on it keeps them: it may join there
             return not self.present and getattr(msg, "TOPIC", "") in ("estimate", "plan") and \
                 (not self.pending or msg.k < self.pending[0])
+        if msg.source == LAUNCHER_SOURCE:
+            return True  # a request from outside refused as it came: nothing changes, nothing to follow
         if msg.k in self.pending and msg.k not in self.decisions:
             self.decisions[msg.k] = msg
-        elif msg.accepted:  # a refusal of a bad request from outside changes nothing: nothing to follow
+        else:
             self._mismatch(f"decision for tick {msg.k}, which has no change pending here")
         return True
 

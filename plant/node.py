@@ -32,7 +32,7 @@ import numpy as np
 
 from ..plant.topology import Change, request_problem
 from ..protocol.config import RunConfig
-from ..protocol.keys import alive_all, link_key, plant_key, request_key
+from ..protocol.keys import LAUNCHER_SOURCE, alive_all, link_key, plant_key, request_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, RECORDER, controller_of, controllers, waited_for
 from ..protocol.plugplay import TOPOLOGY_TYPES, TopologyApplied, TopologyDecision, TopologyRequest
@@ -238,13 +238,14 @@ class PlantTopology:
             self.pnp.plant_tick(k, plant)
             return
         run, tr, system = self.run, self.tr, self.pnp.system
+        source = "request" if k in self.announced else "schedule"
         if k not in self.announced:
             self._announce(k, change, "schedule")
         t0 = time.perf_counter()
         d = self.pnp.plant_tick(k, plant)
         assert d is not None
-        self._decision(k, change, d.accepted, d.reason, d.affected,
-                       tuple(i for i, v in zip(d.affected, d.verdicts) if v.certified), time.perf_counter() - t0)
+        certified = tuple(i for i, v in zip(d.affected, d.verdicts) if v.certified)
+        self._decision(k, change, d.accepted, d.reason, d.affected, certified, time.perf_counter() - t0, source)
         tr.event("topology_decision" if d.accepted else "topology_refused", d.line(), k=k)
         tr.count("topology_applied" if d.accepted else "topology_refused")
         if d.accepted:
@@ -264,7 +265,7 @@ class PlantTopology:
         if why is None and at >= plant.n_ticks:
             why = f"{change.label()}: the run ends before tick {at}"
         if why is not None:
-            self._decision(k, change, False, why, (), (), 0.0)
+            self._decision(k, change, False, why, (), (), 0.0, LAUNCHER_SOURCE)
             self.tr.count("topology_request_refused")
             self.tr.event("topology_refused", f"request at tick {k}: refused: {why}", k=k)
             log.warning("topology request at tick %d refused: %s", k, why)
@@ -279,9 +280,10 @@ class PlantTopology:
         self.announced.add(k)
 
     def _decision(self, k: int, change: Change, accepted: bool, reason: str, affected: tuple[int, ...],
-                  certified: tuple[int, ...], seconds: float) -> None:
+                  certified: tuple[int, ...], seconds: float, source: str) -> None:
         self.tr.publish(TopologyDecision(run=self.run, k=k, kind=change.kind, agent=change.agent, accepted=accepted,
-                                         reason=reason, affected=affected, certified=certified, decide_time=seconds))
+                                         reason=reason, affected=affected, certified=certified, decide_time=seconds,
+                                         source=source))
 
 
 def late_window(cfg: RunConfig) -> int:

@@ -45,6 +45,9 @@ class TopologyDecision(Message):
     certified: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
                                             "of those, the links that certified")
     decide_time: float = spec_field(FloatSpec(minimum=0.0), "wall time the redesign and decision took [s]")
+    source: str = spec_field(StrSpec(), "what was decided: 'schedule' or 'request' (a change decided at its tick k, "
+                                        "which the agents follow), 'launcher' (a request from outside refused as it "
+                                        "came, at tick k: nothing to follow)")
 
 
 @message_type("topology_applied")

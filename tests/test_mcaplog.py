@@ -92,7 +92,8 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
         # plug and play (protocol/plugplay.py): asked, decided, applied
         TopologyRequest(run=RUN, k=k, kind="leave", agent="link0", x0=np.zeros(0), source="request"),
         TopologyDecision(run=RUN, k=k, kind="leave", agent="link0", accepted=k % 2 == 0, reason=f"tick {k}",
-                         affected=(1,), certified=(1,) if k % 2 == 0 else (), decide_time=1e-3 * k),
+                         affected=(1,), certified=(1,) if k % 2 == 0 else (), decide_time=1e-3 * k,
+                         source="launcher" if k % 2 else "request"),
         TopologyApplied(run=RUN, k=k, kind="leave", agent="link0", present=tuple(range(1, N))),
     ]
     return out

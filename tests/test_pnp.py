@@ -285,7 +285,7 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
                                                                                     (6, "leave", "link0")]
     refusals = [m for _, _, m in log.of_type(TopologyDecision) if not m.accepted]
     assert [(m.kind, m.agent) for m in refusals] == list(BAD_REQUESTS)
-    assert all(m.reason and "\n" not in m.reason for m in refusals)
+    assert all(m.reason and "\n" not in m.reason and m.source == "launcher" for m in refusals)
     assert "no agent named 'link9'" in refusals[0].reason and "present already" in refusals[1].reason
     said = [e.event for _, _, e in log.of_type(RunEvent) if e.node == "plant"]
     assert said.count("topology_request") == said.count("topology_decision") == said.count("topology_applied") == 2

@@ -94,7 +94,7 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
         # plug and play: a change of the topology asked, decided and applied (protocol/plugplay.py)
         TopologyRequest(run=RUN, k=30, kind="join", agent="link2", x0=arr(2), source="schedule"),
         TopologyDecision(run=RUN, k=30, kind="join", agent="link2", accepted=False, reason="agent 'link1' …: ünï",
-                         affected=(1, 2), certified=(2,), decide_time=TRICKY[4]),
+                         affected=(1, 2), certified=(2,), decide_time=TRICKY[4], source="schedule"),
         TopologyApplied(run=RUN, k=60, kind="leave", agent="link0", present=(1, 2)),
     ]
 
