@@ -37,6 +37,7 @@ from .delivery import delivery, delivery_line, integrity_lines, lost_in_file
 from .inforce import Decision, Decisions, decisions
 from .outages import Outage, outages, recorded_marks
 from .recording import config_of
+from .replug_replay import ReplayTopology
 
 #: Relative tolerance of the offline eigenvalue check: ``lambda_min >= -tol * max(1, ||block||)``.
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the
@@ -113,6 +114,8 @@ class Summary:
     #: the others by reason (:data:`~rdlmpc.agents.verdict.POLICY_REASONS`, ``missing``, ``no solution``, ...).
     inputs_certified: int = 0
     inputs_applied: int = 0
+    #: plug and play: each request, decision and applied change of the topology, one line each
+    topology_lines: list[str] = field(default_factory=list)
     applied: dict[str, int] = field(default_factory=dict)
     uncertified: dict[str, int] = field(default_factory=dict)
     worst_margin: float = float("inf")
@@ -267,7 +270,7 @@ def summary_of(log: RunLog) -> Summary:
     seen: dict[str, Counter] = defaultdict(Counter)
     x_by_k: dict[int, np.ndarray] = {}
     u_by_k: dict[int, np.ndarray] = {}
-    verts = {}
+    verts: dict = {"topology": ReplayTopology.of(cfg, log)}  # plug and play: what was in force at each tick
     ds = decisions(log, cfg.run.method.centralized)
     s.certificates_issued, s.certificates_refused, s.refusals = ds.issued, ds.refused, list(ds.reasons)
     t_meas: dict[int, int] = {}
@@ -285,16 +288,10 @@ def summary_of(log: RunLog) -> Summary:
             x_by_k[msg.k] = np.array(msg.x)
         elif isinstance(msg, PlantStats):
             u_by_k[msg.k] = np.array(msg.u_applied)
-            s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
-            for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
-                s.missed_inputs[policy] += len(links)
-            s.scheduled_inputs += len(msg.scheduled)
-            s.tick_walls.append(msg.tick_wall)
-            if msg.u_applied.shape == u_max_all.shape:
-                s.bound_violations += int(np.sum(np.abs(msg.u_applied) > u_max_all + 1e-12))
+            _tally_stats(s, msg, u_max_all)
     s.ticks = len(u_by_k)
     ticks = sorted(u_by_k)
-    _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every)
+    _tally_missing(s, seen, ticks, N, cfg.run.method, cfg.run.decide_every, verts["topology"])
     if cfg.run.method.certified:
         s.missing["Certificate"], s.duplicated["Certificate"] = ds.missing, 0
     for d in ds.by_tick.values():
@@ -310,8 +307,20 @@ def summary_of(log: RunLog) -> Summary:
     _check_applied(s, log, system, rd, x_by_k, verts, cfg.rd_lmpc.horizon)
     count_applied(s, log, system, cfg.run.method, verts, ds)
     _state_norms(s, x_by_k, system)
+    s.topology_lines = [f"topology: {line}" for line in verts["topology"].lines] if verts["topology"] else []
     s.outages = _outages(log, N)
     return s
+
+
+def _tally_stats(s: Summary, msg: PlantStats, u_max_all: np.ndarray) -> None:
+    """Count one tick's ``PlantStats``: deadline misses, what replaced the missed inputs, bound violations."""
+    s.deadline_misses = max(s.deadline_misses, msg.deadline_misses_total)
+    for policy, links in (("planned", msg.planned), ("held", msg.held), ("zeroed", msg.zeroed)):
+        s.missed_inputs[policy] += len(links)
+    s.scheduled_inputs += len(msg.scheduled)
+    s.tick_walls.append(msg.tick_wall)
+    if msg.u_applied.shape == u_max_all.shape:
+        s.bound_violations += int(np.sum(np.abs(msg.u_applied) > u_max_all + 1e-12))
 
 
 def _outages(log: RunLog, n_links: int) -> list[Outage]:
@@ -331,17 +340,20 @@ def _cost_per_link(system, ticks: list[int], x_by_k: dict[int, np.ndarray],
     return cost.tolist()
 
 
-def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1) -> None:
+def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1,
+                   topology=None) -> None:
     """Per message type, the (link, tick) slots of the ticks that ran with no message, and those with
     more than one; a type the method does not publish is not counted, nor a link's Control off its decision
-    schedule (``run.decide_every``). Certificates are not per tick (:func:`~rdlmpc.launch.inforce.decisions`)."""
+    schedule (``run.decide_every``), nor an absent agent's (``topology``). Certificates are not per tick
+    (:func:`~rdlmpc.launch.inforce.decisions`)."""
     for name, counter in seen.items():
         decided = name == "Control" and not method.centralized
         expect_links = list(range(N))
         if name == "Estimate" and method.centralized:
             continue
         s.missing[name] = sum(1 for k in ticks for i in expect_links
-                              if counter[(i, k)] == 0 and (not decided or decides_at(k, i, every)))
+                              if counter[(i, k)] == 0 and (not decided or decides_at(k, i, every))
+                              and (topology is None or i < 0 or topology.present(i, k)))
         s.duplicated[name] = sum(1 for v in counter.values() if v > 1)
 
 
@@ -365,10 +377,10 @@ def _tally_certificate(s: Summary, d: Decision, log: RunLog, system, verts: dict
     if msg.fallback:
         s.fallbacks += 1
     if msg.status in CERTIFIED_STATUSES and d.link >= 0:
-        if d.link not in verts:
-            verts[d.link] = vertices_of(log, d.link)
         a = system.agents[d.link]
-        w = recheck(msg, verts[d.link], a.M, a.R, a.u_max)
+        v = _vertices(verts, log, d.link, d.k)
+        # a certificate for other neighbours than the system in force has (plug and play) is not about it: failed
+        w = recheck(msg, v, a.M, a.R, a.u_max) if _fits(msg, v) else float("-inf")
     elif msg.status == "optimal":
         if "whole" not in verts:
             verts["whole"] = whole_vertices_of(log)
@@ -382,6 +394,21 @@ def _tally_certificate(s: Summary, d: Decision, log: RunLog, system, verts: dict
     s.certificates_ok += w >= -RECHECK_TOL
 
 
+def _vertices(verts: dict, log: RunLog, i: int, k: int) -> tuple[AgentModel, ...]:
+    """Agent ``i``'s vertices at tick ``k``: from the recording's metadata, or under plug and play those of the
+    system in force at ``k`` (:class:`~rdlmpc.launch.replug_replay.ReplayTopology`)."""
+    if verts.get("topology") is not None:
+        return verts["topology"].vertices(i, k)
+    if i not in verts:
+        verts[i] = vertices_of(log, i)
+    return verts[i]
+
+
+def _fits(c, vertices: tuple[AgentModel, ...]) -> bool:
+    """Whether ``c``'s gains have the shapes of the model ``vertices`` (its neighbours' columns in ``K``)."""
+    return np.shape(c.K)[1:] == vertices[0].D.shape[1:] and np.shape(c.Q) == vertices[0].A.shape
+
+
 def _check_applied(s: Summary, log: RunLog, system, certs: list[Decision], x_by_k: dict,
                    verts: dict, horizon: int) -> None:
     """The inside-set and interaction-bound counts of :class:`Summary` (RD-LMPC; the applied inputs:
@@ -391,8 +418,6 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Decision], x_by_
         c = d.certificate
         if c is None or c.status == "none" or d.link >= system.n_agents:
             continue  # no gains: u = 0 is not certified, nor is any set
-        if d.link not in verts:
-            verts[d.link] = vertices_of(log, d.link)
         x = x_by_k.get(d.k)
         n_i = system.agents[d.link].n_x
         if np.shape(c.Q) != (n_i, n_i):
@@ -407,7 +432,7 @@ def _check_applied(s: Summary, log: RunLog, system, certs: list[Decision], x_by_
         s.worst_inside = max(s.worst_inside, v)
         if c.status in CERTIFIED_STATUSES and c.x_hat.shape == (n_i,) and c.error_shape.shape == (n_i, n_i):
             tally_containment(s, c, xi, RECHECK_TOL)
-        nbs = verts[d.link][0].neighbours
+        nbs = _vertices(verts, log, d.link, d.k)[0].neighbours
 
         def zz(k: int) -> float | None:
             xk = x_by_k.get(k)
@@ -450,6 +475,8 @@ def count_applied(s: Summary, log: RunLog, system, method, verts: dict, ds: Deci
         st = stats[k]
         policy = {i: name for name in ("scheduled", "planned", "held", "zeroed") for i in getattr(st, name)}
         for i in range(system.n_agents):
+            if verts.get("topology") is not None and not verts["topology"].present(i, k):
+                continue  # absent (plug and play): no input
             s.inputs_applied += 1
             if i in policy:
                 why = policy[i]
@@ -477,9 +504,10 @@ def _input_ok(s: Summary, log: RunLog, system, c: LMICertificate, st: PlantStats
     u = np.asarray(st.u_applied)[system.input_slices[i]] if st.u_applied.shape == (system.n_inputs,) else None
     if u is None or u.shape != (a.n_u,):
         return False
-    if i not in verts:
-        verts[i] = vertices_of(log, i)
-    margin, scale = recheck_input(c, u, verts[i], a.M, a.R)
+    v = _vertices(verts, log, i, st.k)
+    if not _fits(c, v):
+        return False
+    margin, scale = recheck_input(c, u, v, a.M, a.R)
     s.worst_margin = min(s.worst_margin, margin / max(scale, 1e-300))
     return bool(margin >= -MARGIN_TOL * scale)
 
@@ -505,7 +533,7 @@ def format_summary(s: Summary) -> str:
              f"mode {cfg.run.mode}, seed {cfg.run.seed}"]
     if s.truncated:
         lines.append(f"TRUNCATED recording: recovered every complete chunk, {s.lost_bytes} bytes lost")
-    lines += s.damage_lines
+    lines += s.damage_lines + s.topology_lines
     raw = {k: v for k, v in sorted(s.counts.items()) if not k.startswith("/")}
     lines.append(f"channels: {len(raw)} raw (+ JSON views), messages: {sum(raw.values())}")
     for name in sorted(s.missing):
