@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from rdlmpc.agents.base import ControlDecision
-from rdlmpc.agents.node import CertificateIssuer, decision_messages
+from rdlmpc.agents.outbox import CertificateIssuer, decision_messages
 from rdlmpc.agents.reference import simulate
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.messages import Certificate, Control

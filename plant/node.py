@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from ..plant.topology import Change, request_problem
+from ..plant.topology import Change, neighbours, request_problem
 from ..protocol.config import RunConfig
 from ..protocol.keys import LAUNCHER_SOURCE, alive_all, link_key, plant_key, request_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
@@ -88,17 +88,19 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         # tick whose y_i(k) is not out yet is refused at receipt (policy.admit_control): one subscriber
         # per link, so that the check knows the link (the key's link is checked against the message's).
         window = late_window(cfg)
+        pnp = PlantTopology.needed(cfg)
         for i in range(N):
             tr.subscribe(
                 link_key(run, i, "control"),
                 Control,
                 lambda k, i=i: admit_control(k, current["k"], measured[i], window),
-                dims=system_dims(system),
+                # plug and play: a Control's z_hat is its neighbours in force (read in the Zenoh thread)
+                dims=system_dims(system, (lambda i: neighbours(system, plant.topology, i)) if pnp else None),
             )
         for i in range(N):
             tr.publisher(link_key(run, i, "measurement"))
         ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))), measured)
-        topology = PlantTopology(cfg, run, tr) if PlantTopology.needed(cfg) else None
+        topology = PlantTopology(cfg, run, tr) if pnp else None
         ticks.aside = topology.file if topology is not None else None
         tr.ready()
         assert tr.session is not None

@@ -470,13 +470,15 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 _BY_SCHEMA: dict[str, type[Message]] = {t.SCHEMA: t for t in MESSAGE_TYPES}
 
 
-def system_dims(system: Any) -> Callable[[Message], dict[str, int]]:
+def system_dims(system: Any, neighbours: Callable[[int], Any] | None = None) -> Callable[[Message], dict[str, int]]:
     """What a receiver expects of a message's dimension symbols, from the run's system.
 
     ``system`` is a :class:`rdlmpc.plant.system.System` (duck-typed: ``agents`` with ``n_x``,
     ``n_u``, ``n_y``; totals ``n_states``, ``n_inputs``, ``n_outputs``, ``n_weights``). Use with
     :meth:`Message.check_dims`: a well-formed message of the wrong size for its agent is
-    rejected like any other bad input.
+    rejected like any other bad input. ``neighbours(i)``: agent ``i``'s neighbours now, where they change while
+    the run goes (plug and play: a link's ``p``, its neighbours' stacked states, is that of the topology in
+    force); default: the system's.
     """
     agents = system.agents
     whole = {"X": system.n_states, "U": system.n_inputs, "Y": system.n_outputs, "W": system.n_weights}
@@ -490,7 +492,11 @@ def system_dims(system: Any) -> Callable[[Message], dict[str, int]]:
             return whole
         if link >= len(per_agent):
             return {}  # an index past the system is the link check's to reject (decode with n_links)
-        return central if link < 0 else per_agent[link]
+        if link < 0:
+            return central
+        if neighbours is None:
+            return per_agent[link]
+        return {**per_agent[link], "p": sum(agents[j].n_x for j in neighbours(link))}
 
     return dims
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.base import ControlDecision, LMICertificate
-from rdlmpc.agents.node import CertificateIssuer, decision_messages
+from rdlmpc.agents.outbox import CertificateIssuer, decision_messages
 from rdlmpc.launch.inforce import decisions
 from rdlmpc.protocol.mcapread import RunLog
 from rdlmpc.protocol.messages import NO_CERTIFICATE, Certificate, Control

@@ -1035,7 +1035,7 @@ def test_an_estimate_converts_to_the_agents_outgoing_and_back_at_one_point() -> 
     from dataclasses import fields
 
     from rdlmpc.agents.agent import Outgoing
-    from rdlmpc.agents.node import estimate_message, outgoing
+    from rdlmpc.agents.outbox import estimate_message, outgoing
 
     est = SAMPLES[EST]
     assert {f.name for f in fields(Outgoing)} == {f.name for f in fields(Estimate)} - {"run", "link"}
