@@ -29,6 +29,8 @@ and ``rho`` in place of ``beta`` as the ball's radius (``beta`` stays where (*) 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..plant.system import Array
@@ -169,7 +171,77 @@ class InputCertifier:
 
 def _dual_minimiser(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array]:
     """``(lam, lam - Lambda)``: per vertex the minimiser of ``psi(lam) = sum bt2 / (lam - Lambda) + lam beta`` over
-    ``lam >= max(0, lambda_max(H))`` strictly right of the pole (module docstring)."""
+    ``lam >= max(0, lambda_max(H))`` strictly right of the pole (module docstring).
+
+    On the chain's sizes (2 vertices, 2 neighbour states) the arrays hold four numbers, and numpy's per-call cost
+    is most of the time: :func:`_dual_minimiser_scalar` does the same operations on Python floats, in the same
+    order, so it returns the same bits (``tests/test_certify.py`` compares the two); anything it cannot do the
+    same way (a division by zero, an overflow, a size it does not cover) goes to :func:`_dual_minimiser_array`."""
+    L, p = lam_H.shape
+    if L * p <= SCALAR_ENTRIES and 0 < p <= SCALAR_ROW:
+        try:
+            lam, d = _dual_minimiser_scalar(lam_H.tolist(), bt2.tolist(), float(beta))
+        except (ZeroDivisionError, OverflowError, ValueError):
+            pass
+        else:
+            return np.array(lam), np.array(d)
+    return _dual_minimiser_array(lam_H, bt2, beta)
+
+
+#: The scalar path of :func:`_dual_minimiser`: at most this many ``(vertex, neighbour state)`` entries ...
+SCALAR_ENTRIES = 32
+#: ... and at most this many neighbour states per vertex: numpy sums a row shorter than 8 (its pairwise sum's
+#: unrolled case) left to right, as :func:`_row_sum` does; longer rows are summed in blocks, which it does not.
+SCALAR_ROW = 7
+
+
+def _row_sum(row: list[float]) -> float:
+    """``np.add.reduce`` of one row of at most :data:`SCALAR_ROW` floats, in numpy's order (the same bits)."""
+    r = row[0]
+    for v in row[1:]:
+        r += v
+    return r
+
+
+def _dual_minimiser_scalar(lam_H: list[list[float]], bt2: list[list[float]], beta: float
+                           ) -> tuple[list[float], list[list[float]]]:
+    """:func:`_dual_minimiser_array` on Python floats: each array operation there is the same IEEE operation per
+    entry here (``d**2`` is numpy's square, ``d * d``; ``d**3`` its ``pow``, as Python's), and a vertex that needs
+    no step keeps its ``lam`` (there ``lam + 0.0``). Raises on a division by zero or an overflow, which numpy
+    would carry as inf or NaN: the caller then runs the array version."""
+    lam = []
+    for row in lam_H:
+        top = row[-1]
+        lo = top if not 0.0 > top else 0.0  # np.maximum(top, 0.0), NaN kept
+        a = abs(lo)
+        v = lo + POLE_OFFSET * (a if not 1.0 > a else 1.0)
+        nxt = math.nextafter(top, math.inf)
+        lam.append(v if not nxt > v else nxt)
+    sb = math.sqrt(beta)
+    tol = beta * (1.0 + NEWTON_RTOL)
+    L = len(lam_H)
+    for _ in range(NEWTON_STEPS):
+        d = [[lam[i] - e for e in lam_H[i]] for i in range(L)]
+        moved = False
+        for i in range(L):
+            di, bi = d[i], bt2[i]
+            n2 = _row_sum([b / (x * x) for b, x in zip(bi, di)])
+            if not n2 > tol:
+                continue
+            moved = True
+            nz = math.sqrt(n2)
+            dn2 = -2.0 * _row_sum([b / x**3 for b, x in zip(bi, di)])
+            phi = 1.0 / nz - 1.0 / sb
+            dphi = -0.5 * dn2 / nz**3
+            step = -phi / (dphi if dphi > 0 else 1.0)
+            lam[i] = lam[i] + (step if not 0.0 > step else 0.0)
+        if not moved:
+            return lam, d
+    return lam, [[lam[i] - e for e in lam_H[i]] for i in range(L)]
+
+
+def _dual_minimiser_array(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array]:
+    """:func:`_dual_minimiser` on arrays, any size."""
     top = lam_H[:, -1]
     lo = np.maximum(top, 0.0)
     lam = lo + POLE_OFFSET * np.maximum(1.0, np.abs(lo))

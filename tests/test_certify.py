@@ -304,3 +304,34 @@ def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
             if lo <= hi:
                 assert lo == pytest.approx(rlo, rel=1e-9, abs=1e-12) and hi == pytest.approx(rhi, rel=1e-9, abs=1e-12)
     assert min(seen.values()) >= 10  # both outcomes met
+
+
+def test_scalar_dual_minimiser_returns_the_array_versions_bits() -> None:
+    """``_dual_minimiser`` on Python floats (the chain's sizes) against the array version, bit for bit: exact
+    equality, as the paper preset's pinned costs rest on these bits. Random shapes within the scalar path's
+    limits, spectra and right-hand sides over many decades, the hard case (``b = 0`` on the top eigenvalue)
+    and inputs the scalar path hands to the array version (a zero right-hand side: converged at once; an
+    overflow); both outcomes of the first test (left end, Newton) met."""
+    from rdlmpc.agents import certify
+
+    rng = np.random.default_rng(11)
+    newton = at_left = 0
+    for trial in range(400):
+        L = int(rng.integers(1, 5))
+        p = int(rng.integers(1, certify.SCALAR_ROW + 1))
+        lam_H = np.sort(rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-3, 3), axis=1)
+        bt2 = (rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-6, 3)) ** 2
+        if trial % 7 == 0:
+            bt2[:, -1] = 0.0
+        if trial % 50 == 1:
+            bt2[0, 0] = 1e300  # b / d**3 overflows on the scalar path: the array version answers
+        beta = float(10.0 ** rng.uniform(-6, 4))
+        lam, d = certify._dual_minimiser(lam_H, bt2, beta)
+        ref_lam, ref_d = certify._dual_minimiser_array(lam_H, bt2, beta)
+        assert lam.tobytes() == ref_lam.tobytes() and d.tobytes() == ref_d.tobytes()
+        assert lam.shape == (L,) and d.shape == (L, p)
+        lo = np.maximum(lam_H[:, -1], 0.0)
+        left = np.maximum(lo + certify.POLE_OFFSET * np.maximum(1.0, np.abs(lo)), np.nextafter(lam_H[:, -1], np.inf))
+        newton += int(np.sum(lam != left))
+        at_left += int(np.sum(lam == left))
+    assert min(newton, at_left) >= 20
