@@ -36,6 +36,7 @@ Clarabel solves the whole problem (:meth:`HorizonQP._dense_solve`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -217,6 +218,77 @@ def _interval_of(cones: list[tuple[Array, Array]]) -> tuple[float, float]:
     return lo, hi
 
 
+def _interval_ends(GB: Array, gc: Array, yB: Array, yc: Array, t: Array, d: Array, R: float, s0: float,
+                   beta: float) -> tuple[float, float]:
+    """The ends of :meth:`HorizonQP._interval` from its stacked terms (``t`` the multipliers, ``d = t - Lambda``):
+    by :func:`_interval_ends_scalar` on the chain's sizes (a few numbers per vertex, where numpy's per-call
+    cost is most of the time; the same operations in the same order, so the same bits,
+    ``tests/test_certify.py``), else, or when that meets a division by zero, by :func:`_interval_ends_array`."""
+    L, n = GB.shape
+    if n <= SCALAR_ROW and d.shape[1] <= SCALAR_ROW and 0 < L <= SCALAR_VERTICES:
+        try:
+            return _interval_ends_scalar(GB.tolist(), gc.tolist(), yB.tolist(), yc.tolist(), t.tolist(),
+                                         d.tolist(), float(R), float(s0), float(beta))
+        except (ZeroDivisionError, OverflowError, ValueError):
+            pass
+    return _interval_ends_array(GB, gc, yB, yc, t, d, R, s0, beta)
+
+
+#: The scalar path of :func:`_interval_ends`: rows (states, neighbour states) of at most this many entries,
+#: which numpy sums left to right (``agents/certify.py``, ``SCALAR_ROW``) ...
+SCALAR_ROW = 7
+#: ... and at most this many vertices.
+SCALAR_VERTICES = 16
+
+
+def _row_sum(row: list[float]) -> float:
+    """``np.add.reduce`` of a row of at most :data:`SCALAR_ROW` floats (0.0 when empty), in numpy's order."""
+    if not row:
+        return 0.0
+    r = row[0]
+    for v in row[1:]:
+        r += v
+    return r
+
+
+def _interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, t: list, d: list, R: float, s0: float,
+                          beta: float) -> tuple[float, float]:
+    """:func:`_interval_ends_array` on Python floats, entry by entry. Raises on a division by zero (numpy's inf
+    or NaN there): the caller then runs the array version."""
+    lo, hi = -np.inf, np.inf
+    fin = math.isfinite
+    for l in range(len(GB)):
+        g, c, y, yl, dl = GB[l], gc[l], yB[l], yc[l], d[l]
+        rr = s0 - t[l] * beta - CERT_SOC_MARGIN
+        A = _row_sum([a * a for a in g]) + R + _row_sum([a * a / e for a, e in zip(y, dl)])
+        B = _row_sum([a * b for a, b in zip(g, c)]) + _row_sum([a * b / e for a, b, e in zip(y, yl, dl)])
+        C = _row_sum([a * a for a in c]) + _row_sum([a * a / e for a, e in zip(yl, dl)]) - rr
+        disc = B * B - A * C
+        if not (fin(disc) and rr > 0 and disc >= 0):
+            return np.inf, -np.inf
+        r = math.sqrt(disc)
+        a, b = (-B - r) / A, (-B + r) / A
+        if not (fin(a) and fin(b)):  # numpy's reductions carry NaN, which these comparisons would not
+            raise ValueError("interval end not finite")
+        lo, hi = (a if a > lo or l == 0 else lo), (b if b < hi or l == 0 else hi)
+    return float(lo), float(hi)
+
+
+def _interval_ends_array(GB: Array, gc: Array, yB: Array, yc: Array, t: Array, d: Array, R: float, s0: float,
+                         beta: float) -> tuple[float, float]:
+    """:func:`_interval_ends` on arrays, any size."""
+    rr = s0 - t * beta - CERT_SOC_MARGIN
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        A = _add(GB * GB, axis=1) + R + _add(yB * yB / d, axis=1)
+        B = _add(GB * gc, axis=1) + _add(yB * yc / d, axis=1)
+        C = _add(gc * gc, axis=1) + _add(yc * yc / d, axis=1) - rr
+        disc = B * B - A * C
+        if not (np.isfinite(disc).all() and (rr > 0).all() and (disc >= 0).all()):
+            return np.inf, -np.inf
+        r = np.sqrt(disc)
+        return float(_max((-B - r) / A)), float(np.minimum.reduce((-B + r) / A))
+
+
 class HorizonQP:
     """Build once; :meth:`solve` per step.
 
@@ -362,16 +434,7 @@ class HorizonQP:
             d = t[:, None] - lam
         else:
             t, d = np.zeros(len(GB)), np.ones((len(GB), 0))
-        rr = s0 - t * beta - CERT_SOC_MARGIN
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            A = _add(GB * GB, axis=1) + R + _add(yB * yB / d, axis=1)
-            B = _add(GB * gc, axis=1) + _add(yB * yc / d, axis=1)
-            C = _add(gc * gc, axis=1) + _add(yc * yc / d, axis=1) - rr
-            disc = B * B - A * C
-            if not (np.isfinite(disc).all() and (rr > 0).all() and (disc >= 0).all()):
-                return np.inf, -np.inf
-            r = np.sqrt(disc)
-            return float(_max((-B - r) / A)), float(np.minimum.reduce((-B + r) / A))
+        return _interval_ends(GB, gc, yB, yc, t, d, R, s0, beta)
 
     def _interval_fixed(self, P: Array, G: Array) -> tuple:
         """:meth:`_interval`'s terms of ``P`` alone, stacked over the vertices: ``G B`` (L, n), ``G A`` (L, n, n),

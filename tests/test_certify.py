@@ -335,3 +335,29 @@ def test_scalar_dual_minimiser_returns_the_array_versions_bits() -> None:
         newton += int(np.sum(lam != left))
         at_left += int(np.sum(lam == left))
     assert min(newton, at_left) >= 20
+
+
+def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
+    """The certified interval's ends on Python floats (``horizon_qp._interval_ends``, the chain's sizes) against
+    the array version, bit for bit (exact equality: the QP's bounds, so the paper preset's pinned costs, rest on
+    them): random terms of every shape the scalar path takes, with no neighbours (``p = 0``), a zero ``d``
+    (handed to the array version), no room (``rr <= 0``) and a negative discriminant; both outcomes met."""
+    from rdlmpc.agents import horizon_qp as hq
+
+    rng = np.random.default_rng(12)
+    seen = {True: 0, False: 0}
+    for trial in range(600):
+        L, n, p = int(rng.integers(1, 5)), int(rng.integers(1, 5)), int(rng.integers(0, 5))
+        sc = 10.0 ** rng.uniform(-3, 1)
+        GB, gc = rng.normal(size=(L, n)), rng.normal(size=(L, n)) * sc
+        yB, yc = rng.normal(size=(L, p)), rng.normal(size=(L, p)) * sc
+        t = rng.uniform(0.0, 3.0, size=L)
+        d = t[:, None] + rng.uniform(0.01, 2.0, size=(L, p))
+        if trial % 40 == 3 and p:
+            d[0, 0] = 0.0
+        s0, beta = float(10.0 ** rng.uniform(-2, 1)), float(10.0 ** rng.uniform(-3, 0))
+        got = hq._interval_ends(GB, gc, yB, yc, t, d, 1.0, s0, beta)
+        ref = hq._interval_ends_array(GB, gc, yB, yc, t, d, 1.0, s0, beta)
+        assert np.array(got).tobytes() == np.array(ref).tobytes()
+        seen[bool(got[0] <= got[1])] += 1
+    assert min(seen.values()) >= 50
