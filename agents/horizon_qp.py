@@ -218,20 +218,21 @@ def _interval_of(cones: list[tuple[Array, Array]]) -> tuple[float, float]:
     return lo, hi
 
 
-def _interval_ends(GB: Array, gc: Array, yB: Array, yc: Array, t: Array, d: Array, R: float, s0: float,
+def _interval_ends(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float,
                    beta: float) -> tuple[float, float]:
-    """The ends of :meth:`HorizonQP._interval` from its stacked terms (``t`` the multipliers, ``d = t - Lambda``):
-    by :func:`_interval_ends_scalar` on the chain's sizes (a few numbers per vertex, where numpy's per-call
-    cost is most of the time; the same operations in the same order, so the same bits,
-    ``tests/test_certify.py``), else, or when that meets a division by zero, by :func:`_interval_ends_array`."""
+    """The ends of :meth:`HorizonQP._interval` from its stacked terms (``lam`` the eigenvalues of ``D'PD - ag I``
+    per vertex, ``tau`` the multipliers asked for): by :func:`_interval_ends_scalar` on the chain's sizes (a few
+    numbers per vertex, where numpy's per-call cost is most of the time; the same operations in the same order,
+    so the same bits, ``tests/test_certify.py``), else, or when that meets a division by zero, by
+    :func:`_interval_ends_array`."""
     L, n = GB.shape
-    if n <= SCALAR_ROW and d.shape[1] <= SCALAR_ROW and 0 < L <= SCALAR_VERTICES:
+    if n <= SCALAR_ROW and lam.shape[1] <= SCALAR_ROW and 0 < L <= SCALAR_VERTICES:
         try:
-            return _interval_ends_scalar(GB.tolist(), gc.tolist(), yB.tolist(), yc.tolist(), t.tolist(),
-                                         d.tolist(), float(R), float(s0), float(beta))
+            return _interval_ends_scalar(GB.tolist(), gc.tolist(), yB.tolist(), yc.tolist(), lam.tolist(),
+                                         tau.tolist(), float(R), float(s0), float(beta))
         except (ZeroDivisionError, OverflowError, ValueError):
             pass
-    return _interval_ends_array(GB, gc, yB, yc, t, d, R, s0, beta)
+    return _interval_ends_array(GB, gc, yB, yc, lam, tau, R, s0, beta)
 
 
 #: The scalar path of :func:`_interval_ends`: rows (states, neighbour states) of at most this many entries,
@@ -251,15 +252,24 @@ def _row_sum(row: list[float]) -> float:
     return r
 
 
-def _interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, t: list, d: list, R: float, s0: float,
+def _interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, lam: list, tau: list, R: float, s0: float,
                           beta: float) -> tuple[float, float]:
-    """:func:`_interval_ends_array` on Python floats, entry by entry. Raises on a division by zero (numpy's inf
-    or NaN there): the caller then runs the array version."""
+    """:func:`_interval_ends_array` on Python floats, entry by entry (``np.maximum`` as ``a if a >= b or a != a
+    else b``, which also carries NaN). Raises on a division by zero or a non-finite end (numpy's inf or NaN
+    there): the caller then runs the array version."""
     lo, hi = -np.inf, np.inf
     fin = math.isfinite
     for l in range(len(GB)):
-        g, c, y, yl, dl = GB[l], gc[l], yB[l], yc[l], d[l]
-        rr = s0 - t[l] * beta - CERT_SOC_MARGIN
+        g, c, y, yl, ll = GB[l], gc[l], yB[l], yc[l], lam[l]
+        if ll:
+            a = ll[-1] * (1 + 1e-9) + 1e-300
+            t = tau[l]
+            t = t if t >= a or t != t else a
+            t = t if t >= 0.0 or t != t else 0.0  # an admissible multiplier
+        else:
+            t = 0.0
+        dl = [t - e for e in ll]
+        rr = s0 - t * beta - CERT_SOC_MARGIN
         A = _row_sum([a * a for a in g]) + R + _row_sum([a * a / e for a, e in zip(y, dl)])
         B = _row_sum([a * b for a, b in zip(g, c)]) + _row_sum([a * b / e for a, b, e in zip(y, yl, dl)])
         C = _row_sum([a * a for a in c]) + _row_sum([a * a / e for a, e in zip(yl, dl)]) - rr
@@ -274,9 +284,14 @@ def _interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, t: list, d: li
     return float(lo), float(hi)
 
 
-def _interval_ends_array(GB: Array, gc: Array, yB: Array, yc: Array, t: Array, d: Array, R: float, s0: float,
+def _interval_ends_array(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float,
                          beta: float) -> tuple[float, float]:
     """:func:`_interval_ends` on arrays, any size."""
+    if lam.shape[1]:
+        t = np.maximum(np.maximum(tau, lam[:, -1] * (1 + 1e-9) + 1e-300), 0.0)  # an admissible multiplier
+        d = t[:, None] - lam
+    else:
+        t, d = np.zeros(len(GB)), np.ones((len(GB), 0))
     rr = s0 - t * beta - CERT_SOC_MARGIN
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         A = _add(GB * GB, axis=1) + R + _add(yB * yB / d, axis=1)
@@ -429,12 +444,7 @@ class HorizonQP:
             s0 = s0 + ag * float(zc @ zc)
             gc = gc + GD @ zc
             yc = yc + lam * (Vt @ zc)
-        if self.p:
-            t = np.maximum(np.maximum(tau, lam[:, -1] * (1 + 1e-9) + 1e-300), 0.0)  # an admissible multiplier
-            d = t[:, None] - lam
-        else:
-            t, d = np.zeros(len(GB)), np.ones((len(GB), 0))
-        return _interval_ends(GB, gc, yB, yc, t, d, R, s0, beta)
+        return _interval_ends(GB, gc, yB, yc, lam, np.asarray(tau, dtype=float), R, s0, beta)
 
     def _interval_fixed(self, P: Array, G: Array) -> tuple:
         """:meth:`_interval`'s terms of ``P`` alone, stacked over the vertices: ``G B`` (L, n), ``G A`` (L, n, n),

@@ -310,8 +310,8 @@ def test_scalar_dual_minimiser_returns_the_array_versions_bits() -> None:
     """``_dual_minimiser`` on Python floats (the chain's sizes) against the array version, bit for bit: exact
     equality, as the paper preset's pinned costs rest on these bits. Random shapes within the scalar path's
     limits, spectra and right-hand sides over many decades, the hard case (``b = 0`` on the top eigenvalue)
-    and inputs the scalar path hands to the array version (a zero right-hand side: converged at once; an
-    overflow); both outcomes of the first test (left end, Newton) met."""
+    and an input the scalar path hands to the array version (an overflow); both outcomes (the minimiser at the
+    left end, found by Newton) met."""
     from rdlmpc.agents import certify
 
     rng = np.random.default_rng(11)
@@ -340,8 +340,9 @@ def test_scalar_dual_minimiser_returns_the_array_versions_bits() -> None:
 def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
     """The certified interval's ends on Python floats (``horizon_qp._interval_ends``, the chain's sizes) against
     the array version, bit for bit (exact equality: the QP's bounds, so the paper preset's pinned costs, rest on
-    them): random terms of every shape the scalar path takes, with no neighbours (``p = 0``), a zero ``d``
-    (handed to the array version), no room (``rr <= 0``) and a negative discriminant; both outcomes met."""
+    them): random terms of every shape the scalar path takes, with no neighbours (``p = 0``), multipliers below
+    the admissible one, negative, and at the top eigenvalue (moved just right of it), no room (``rr <= 0``) and
+    a negative discriminant; both outcomes met."""
     from rdlmpc.agents import horizon_qp as hq
 
     rng = np.random.default_rng(12)
@@ -351,13 +352,13 @@ def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
         sc = 10.0 ** rng.uniform(-3, 1)
         GB, gc = rng.normal(size=(L, n)), rng.normal(size=(L, n)) * sc
         yB, yc = rng.normal(size=(L, p)), rng.normal(size=(L, p)) * sc
-        t = rng.uniform(0.0, 3.0, size=L)
-        d = t[:, None] + rng.uniform(0.01, 2.0, size=(L, p))
+        lam = np.sort(rng.normal(size=(L, p)), axis=1)
+        tau = rng.uniform(-1.0, 3.0, size=L)
         if trial % 40 == 3 and p:
-            d[0, 0] = 0.0
+            lam[0, -1] = tau[0] = 0.5  # tau on the pole: the multiplier is moved right of it
         s0, beta = float(10.0 ** rng.uniform(-2, 1)), float(10.0 ** rng.uniform(-3, 0))
-        got = hq._interval_ends(GB, gc, yB, yc, t, d, 1.0, s0, beta)
-        ref = hq._interval_ends_array(GB, gc, yB, yc, t, d, 1.0, s0, beta)
+        got = hq._interval_ends(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
+        ref = hq._interval_ends_array(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
         assert np.array(got).tobytes() == np.array(ref).tobytes()
         seen[bool(got[0] <= got[1])] += 1
     assert min(seen.values()) >= 50
