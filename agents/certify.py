@@ -34,6 +34,7 @@ import math
 import numpy as np
 
 from ..plant.system import Array
+from .lapack import ROW_SUM_MAX, row_sum
 
 #: Newton steps on the secular equation; it converges quadratically from the left of the root, so a
 #: handful suffices, and a non-converged ``lambda`` still gives a sound (slightly loose) margin.
@@ -190,17 +191,8 @@ def _dual_minimiser(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array
 
 #: The scalar path of :func:`_dual_minimiser`: at most this many ``(vertex, neighbour state)`` entries ...
 SCALAR_ENTRIES = 32
-#: ... and at most this many neighbour states per vertex: numpy sums a row shorter than 8 (its pairwise sum's
-#: unrolled case) left to right, as :func:`_row_sum` does; longer rows are summed in blocks, which it does not.
-SCALAR_ROW = 7
-
-
-def _row_sum(row: list[float]) -> float:
-    """``np.add.reduce`` of one row of at most :data:`SCALAR_ROW` floats, in numpy's order (the same bits)."""
-    r = row[0]
-    for v in row[1:]:
-        r += v
-    return r
+#: ... and at most this many neighbour states per vertex (:func:`~rdlmpc.agents.lapack.row_sum`'s limit).
+SCALAR_ROW = ROW_SUM_MAX
 
 
 def _dual_minimiser_scalar(lam_H: list[list[float]], bt2: list[list[float]], beta: float
@@ -225,12 +217,12 @@ def _dual_minimiser_scalar(lam_H: list[list[float]], bt2: list[list[float]], bet
         moved = False
         for i in range(L):
             di, bi = d[i], bt2[i]
-            n2 = _row_sum([b / (x * x) for b, x in zip(bi, di)])
+            n2 = row_sum([b / (x * x) for b, x in zip(bi, di)])
             if not n2 > tol:
                 continue
             moved = True
             nz = math.sqrt(n2)
-            dn2 = -2.0 * _row_sum([b / x**3 for b, x in zip(bi, di)])
+            dn2 = -2.0 * row_sum([b / x**3 for b, x in zip(bi, di)])
             phi = 1.0 / nz - 1.0 / sb
             dphi = -0.5 * dn2 / nz**3
             step = -phi / (dphi if dphi > 0 else 1.0)

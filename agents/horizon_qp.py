@@ -48,7 +48,7 @@ from . import lapack
 from .base import BACKENDS
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .denseqp import DenseLassoQP, separable_weights
-from .lapack import sqrtm_psd
+from .lapack import ROW_SUM_MAX, row_sum, sqrtm_psd
 from .parametric import ParametricSolver
 
 if TYPE_CHECKING:
@@ -235,21 +235,11 @@ def _interval_ends(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: 
     return _interval_ends_array(GB, gc, yB, yc, lam, tau, R, s0, beta)
 
 
-#: The scalar path of :func:`_interval_ends`: rows (states, neighbour states) of at most this many entries,
-#: which numpy sums left to right (``agents/certify.py``, ``SCALAR_ROW``) ...
-SCALAR_ROW = 7
+#: The scalar path of :func:`_interval_ends`: rows (states, neighbour states) of at most this many entries
+#: (:func:`~rdlmpc.agents.lapack.row_sum`'s limit) ...
+SCALAR_ROW = ROW_SUM_MAX
 #: ... and at most this many vertices.
 SCALAR_VERTICES = 16
-
-
-def _row_sum(row: list[float]) -> float:
-    """``np.add.reduce`` of a row of at most :data:`SCALAR_ROW` floats (0.0 when empty), in numpy's order."""
-    if not row:
-        return 0.0
-    r = row[0]
-    for v in row[1:]:
-        r += v
-    return r
 
 
 def _interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, lam: list, tau: list, R: float, s0: float,
@@ -270,9 +260,9 @@ def _interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, lam: list, tau
             t = 0.0
         dl = [t - e for e in ll]
         rr = s0 - t * beta - CERT_SOC_MARGIN
-        A = _row_sum([a * a for a in g]) + R + _row_sum([a * a / e for a, e in zip(y, dl)])
-        B = _row_sum([a * b for a, b in zip(g, c)]) + _row_sum([a * b / e for a, b, e in zip(y, yl, dl)])
-        C = _row_sum([a * a for a in c]) + _row_sum([a * a / e for a, e in zip(yl, dl)]) - rr
+        A = row_sum([a * a for a in g]) + R + row_sum([a * a / e for a, e in zip(y, dl)])
+        B = row_sum([a * b for a, b in zip(g, c)]) + row_sum([a * b / e for a, b, e in zip(y, yl, dl)])
+        C = row_sum([a * a for a in c]) + row_sum([a * a / e for a, e in zip(yl, dl)]) - rr
         disc = B * B - A * C
         if not (fin(disc) and rr > 0 and disc >= 0):
             return np.inf, -np.inf

@@ -9,6 +9,10 @@ LAPACK failure (non-convergence, or a matrix that is not positive definite) into
 call is then made again through ``np.linalg``, which raises exactly as before (after numpy's
 "invalid value" warning for the first call: no ``errstate`` is entered here, as that alone costs
 half of what is saved).
+
+:func:`row_sum` is ``np.add.reduce`` of a short row on Python floats, for the scalar paths of the step
+(``agents/certify.py``, ``agents/horizon_qp.py``) that do on lists what their array versions do on arrays of
+four numbers.
 """
 
 from __future__ import annotations
@@ -74,3 +78,20 @@ def sqrtm_psd(M: np.ndarray) -> np.ndarray:
     with the eigenvalues clipped at 0."""
     lam, vec = eigh(np.atleast_2d(np.asarray(M, dtype=float)))
     return (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
+
+
+#: :func:`row_sum` repeats numpy's order for rows of at most this many floats: ``np.add.reduce`` sums a row shorter
+#: than 8 (its pairwise sum's unrolled case) left to right; longer rows are summed in blocks, which it does not.
+ROW_SUM_MAX = 7
+
+
+def row_sum(row: list[float]) -> float:
+    """``np.add.reduce`` of one row (a list) of at most :data:`ROW_SUM_MAX` Python floats, 0.0 when empty: the same
+    additions in numpy's order, so the same bits (``tests/test_certify.py`` compares the scalar paths built on
+    it with their array versions)."""
+    if not row:
+        return 0.0
+    r = row[0]
+    for v in row[1:]:
+        r += v
+    return r

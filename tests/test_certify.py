@@ -362,3 +362,18 @@ def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
         assert np.array(got).tobytes() == np.array(ref).tobytes()
         seen[bool(got[0] <= got[1])] += 1
     assert min(seen.values()) >= 50
+
+
+def test_row_sum_is_numpys_row_reduction() -> None:
+    """``lapack.row_sum`` (the scalar paths' sum) against ``np.add.reduce(..., axis=1)`` of freshly computed
+    stacked rows, as the step makes them: the same bits for every row length it takes (0 to ``ROW_SUM_MAX``) and
+    up to 16 rows, on terms over 16 decades of both signs (where the order of the additions shows)."""
+    from rdlmpc.agents.lapack import ROW_SUM_MAX, row_sum
+
+    rng = np.random.default_rng(13)
+    for _ in range(3000):
+        L, p = int(rng.integers(1, 17)), int(rng.integers(0, ROW_SUM_MAX + 1))
+        a = rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-8, 8, size=(L, p))
+        rows = a / rng.normal(size=(L, p)) ** 2  # a new array from a ufunc, as bt2 / d**2 is
+        ref = np.add.reduce(rows, axis=1)
+        assert np.array([row_sum(r) for r in rows.tolist()]).tobytes() == ref.tobytes()
