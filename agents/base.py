@@ -28,29 +28,39 @@ STATUS_REUSED = "reused"  #: an earlier solution, re-checked by its eigenvalues 
 CERTIFIED_STATUSES = (STATUS_OPTIMAL, STATUS_REUSED)
 
 
-def _doc(text: str, **default) -> object:
-    """A certificate field and its one line of documentation (the wire message's JSON Schema uses it too)."""
-    return field(metadata={"doc": text}, **default)
+#: :class:`LMICertificate`'s two rates: the fields that change only when eq. 20 is solved again (the wire
+#: ``Certificate``, published when they change) and those of each decision (on the tick's ``Control``); and
+#: the solver's own field, never sent.
+RATE_SOLVE, RATE_TICK, RATE_SOLVER = "solve", "tick", "solver"
+
+
+def _doc(text: str, rate: str = RATE_TICK, **default) -> object:
+    """A certificate field, its one line of documentation (the wire messages' JSON Schemas use it too) and its
+    rate (which wire message carries it)."""
+    return field(metadata={"doc": text, "rate": rate}, **default)
 
 
 @dataclass(frozen=True)
 class LMICertificate:
     """What one LMI solve proved, checked at the returned values, and the input it certifies.
 
-    The one type of a certificate: the controllers return it, and the wire message
-    :class:`rdlmpc.protocol.messages.Certificate` is these fields (named, documented and ordered
-    as here) under the run, the tick, the link and the step's timing
-    (``Certificate.of(run, k, link, cert, ...)``; ``message.certificate`` gives it back), so the
-    recorder and replay read the same fields. Each field's meaning is its ``doc`` metadata
-    (``dataclasses.fields``), shown in the message's JSON Schema. ``gamma``, ``Q``, ``F``, ``K``,
+    The one type of a certificate, from the solver to the wire, the recorder and replay: a solve or
+    re-check of eq. 20 returns it (:class:`~rdlmpc.agents.lmi.AgentLMI`; status ``optimal`` or
+    ``reused`` when its eigenvalues certify, else ``none``), the controller returns it with the tick's
+    input check, and the wire messages are its fields by rate (named, documented and ordered as here):
+    those of rate ``solve`` are the :class:`rdlmpc.protocol.messages.Certificate`, sent when they
+    change, those of rate ``tick`` ride on each tick's :class:`~rdlmpc.protocol.messages.Control`
+    (``Certificate.joined(control)`` gives it back). Each field's meaning is its ``doc`` metadata
+    (``dataclasses.fields``), shown in the messages' JSON Schemas. ``gamma``, ``Q``, ``F``, ``K``,
     ``alpha`` and ``beta`` are in the original (unnormalised) coordinates; NaN only with status
     ``none``.
     """
 
-    gamma: float = _doc("LMI objective gamma: an upper bound on the worst-case infinite-horizon cost (eq. 18)")
-    Q: Array = _doc("Q of the certified set {x : x' Q^-1 x <= 1}, shape (n, n)")
-    F: Array = _doc("feedback gain F = Y Q^-1 of u = F x + K z (eq. 9), shape (m, n)")
-    K: Array = _doc("interaction feed-forward gain K, shape (m, p); (m, 0) for C-MPC")
+    gamma: float = _doc("LMI objective gamma: an upper bound on the worst-case infinite-horizon cost (eq. 18)",
+                        RATE_SOLVE)
+    Q: Array = _doc("Q of the certified set {x : x' Q^-1 x <= 1}, shape (n, n)", RATE_SOLVE)
+    F: Array = _doc("feedback gain F = Y Q^-1 of u = F x + K z (eq. 9), shape (m, n)", RATE_SOLVE)
+    K: Array = _doc("interaction feed-forward gain K, shape (m, p); (m, 0) for C-MPC", RATE_SOLVE)
     alpha: float = _doc("S-procedure multiplier alpha of eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
     beta: float = _doc("bound beta on ||z||^2 used in eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
     status: str = _doc("certificate status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
@@ -60,7 +70,7 @@ class LMICertificate:
     lmi_min_eig: tuple[float, ...] = _doc(
         "smallest eigenvalue of each LMI block at the returned values (normalised coordinates), in the order of "
         "lmi_names (NaN: not solved)")
-    lmi_names: tuple[str, ...] = _doc("name of each LMI block")
+    lmi_names: tuple[str, ...] = _doc("name of each LMI block", RATE_SOLVE)
     solve_time: float = _doc("solver time [s] (the LMI plus the QP when there is one)")
     detail: str = _doc("why a fallback happened, or free text; '' if nothing to say", default="")
     applied: str = _doc("input applied: 'qp' (the QP's first input, passed the check of (*)), 'law' "
@@ -78,11 +88,22 @@ class LMICertificate:
         "block; noise and model error, docs/modelling.md), shape (n, n); zeros: the estimate only; NaN: not recorded",
         default_factory=lambda: np.zeros((0, 0)))
     containment_multiplier: float = _doc("S-procedure multiplier lambda of the containment block of eq. 20 at the "
-                                         "certified solution (NaN: not recorded)", default=0.0)
+                                         "certified solution (NaN: not recorded)", RATE_SOLVE, default=0.0)
     z_radius: float = _doc("radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z "
                            "(0: not included)", default=0.0)
     ball: str = _doc("the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
                      "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)", default="beta")
+    #: The solver's variable ``Y = F Q`` (original coordinates), kept for the controller's re-checks of its own
+    #: solution (:meth:`~rdlmpc.agents.lmi.AgentLMI.recheck`, whose blocks are written in ``Y``). Not sent: the
+    #: certificate is ``F``; a certificate read from a recording has none.
+    Y: Array = field(default_factory=lambda: np.zeros((0, 0)), metadata={"doc": "Y = F Q (not sent)",
+                                                                          "rate": RATE_SOLVER})
+
+    @property
+    def ok(self) -> bool:
+        """Whether these gains satisfy eq. 20 at the data they were checked at (status ``optimal`` or ``reused``):
+        what a solve or re-check of :class:`~rdlmpc.agents.lmi.AgentLMI` proved by its eigenvalues."""
+        return self.status in CERTIFIED_STATUSES
 
     @property
     def P(self) -> Array:
@@ -100,7 +121,8 @@ class LMICertificate:
             lmi_min_eig=(nan,) * len(self.lmi_names), lmi_names=tuple(self.lmi_names),
             solve_time=_time(self.solve_time),
             detail=why, applied=self.applied, margin=nan, x_hat=np.full(n, nan), z_hat=np.zeros(p),
-            chi2=_time(self.chi2), error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=self.ball)
+            chi2=_time(self.chi2), error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=self.ball,
+            Y=np.full((m, n), nan))
 
 
 def _time(v: float) -> float:

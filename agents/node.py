@@ -5,7 +5,8 @@ Per tick ``k`` an agent node (architecture, "one lockstep tick"):
 1. on ``link/<i>/measurement`` ``y_i(k)``: :meth:`LinkAgent.measure`, publish ``link/<i>/estimate``;
 2. once every neighbour's estimate for ``k`` is in, or ``neighbour_deadline`` has passed (then
    its own prediction of the missing one, flagged in the certificate):
-   :meth:`LinkAgent.decide`, publish ``link/<i>/control`` and ``link/<i>/certificate``.
+   :meth:`LinkAgent.decide`, publish ``link/<i>/control`` (the input and its check against the certificate
+   in force, :func:`decision_messages`) and, when the gains changed, ``link/<i>/certificate``.
 
 The maths is :class:`~rdlmpc.agents.agent.LinkAgent`, the same object the reference loop
 drives; this module only moves messages. Stale ticks (older than the one in progress) and
@@ -19,7 +20,7 @@ Robustness rules (``docs/reliability.md``):
   apart from it (that is what access control is for, see the docs).
 * **Dead neighbours are not waited for.** Each neighbour is watched (liveliness token and
   heartbeat, :class:`~rdlmpc.protocol.transport.PeerMonitor`); once one is down the agent decides
-  at once with its own prediction of it (``neighbours_missing`` in the certificate) instead of
+  at once with its own prediction of it (``neighbours_missing`` on the Control) instead of
   waiting for ``neighbour_deadline``.
 * **Rejoin.** A restarted agent (``RDLMPC_RESTARTS`` > 0 in its environment, set by the
   supervisor) does not wait for tick 0: it adopts the tick of the newest measurement it sees
@@ -34,18 +35,17 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..plant.policy import decides_at
 from ..plant.system import discretise
+from ..plant.topology import start_system
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.localbus import LocalBus
 from ..protocol.messages import (
-    Certificate,
-    Control,
     Estimate,
     Measurement,
     Message,
@@ -59,11 +59,14 @@ from ..protocol.problemcache import DiskProblemCache, cache_dir
 from ..protocol.profiling import profiled
 from ..protocol.solverguard import process_guard
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from . import pnpnode
 from .agent import Outgoing, PlanIterate
 from .base import ControlDecision, input_plan
 from .build import central_agent, link_agent
 from .compiled import set_solver_hooks
 from .methods import iterations_of
+from .outbox import CertificateIssuer, decision_messages, estimate_message, outgoing, plan_iterate, uncertified_control
+from .pnpnode import AgentTopology
 
 log = logging.getLogger("rdlmpc")
 
@@ -128,6 +131,10 @@ class TickState:
     arrived: dict[int, float] = field(default_factory=dict)
     #: ``run.decide_every``: the controller runs on this agent's ticks of the schedule only (:func:`decides_at`)
     decide_every: int = 1
+    #: the certificate in force, published when it changes
+    issuer: CertificateIssuer = field(default_factory=lambda: CertificateIssuer())
+    #: plug and play (:class:`~rdlmpc.agents.pnpnode.AgentTopology`): the topology this agent follows; None: fixed
+    topology: AgentTopology | None = None
 
     def too_late(self, k: int) -> bool:
         """Whether an input for tick ``k`` finished now misses the plant's deadline (real time): the next
@@ -161,55 +168,6 @@ class TickState:
         if kind != "measurement" and k > self.next_k + FAR_FUTURE:
             return "future_tick"
         return None
-
-
-_OUTGOING_FIELDS = tuple(f.name for f in fields(Outgoing))
-
-
-def plan_iterate(msg: Plan) -> PlanIterate:
-    return PlanIterate(k=msg.k, q=msg.iteration, plan=np.array(msg.plan), P=np.array(msg.terminal_weight))
-
-
-def outgoing(msg: Estimate) -> Outgoing:
-    """A neighbour's Estimate as the agent reads it.
-
-    The arrays are the message's own: the decoder made them read-only copies of the payload, nothing
-    else holds them, and the agent only reads a neighbour's estimate (as in the reference loop, where
-    neighbours share one Outgoing), so a further copy per tick would buy nothing.
-
-    With :func:`estimate_message`, the one conversion point between the two: field by name, so
-    a field added to both needs no edit here (``Outgoing``'s fields are the Estimate's but the
-    run and the link).
-    """
-    return Outgoing(**{name: getattr(msg, name) for name in _OUTGOING_FIELDS})
-
-
-def estimate_message(run: str, link: int, out: Outgoing) -> Estimate:
-    """What an agent publishes to its neighbours: ``out`` as its Estimate."""
-    return Estimate(run=run, link=link, **{name: getattr(out, name) for name in _OUTGOING_FIELDS})
-
-
-def certificate_message(run: str, k: int, link: int, d: ControlDecision, step_time: float,
-                        missing: list[int], note: str = "") -> Certificate | None:
-    """The tick's certificate message (None: the decision has none); the QP's status and the cooperation's
-    note are added to its detail."""
-    c = d.certificate
-    if c is None:
-        return None
-    detail = (c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "")
-              + (f" {note}" if note else "")).strip()
-    return Certificate.of(run, k, link, c, step_time=step_time, neighbours_missing=missing, detail=detail)
-
-
-def uncertified_message(run: str, k: int, link: int, d: ControlDecision, step_time: float, missing: list[int],
-                        why: str) -> Certificate | None:
-    """The tick's certificate as status ``none`` (NaN gains, nothing certified), for a certificate whose
-    fields cannot go on the wire: a decision tick always has its certificate, and the replay counts its input
-    as not certified instead of missing it."""
-    c = d.certificate
-    if c is None:
-        return None
-    return Certificate.of(run, k, link, c.uncertified(why), step_time=step_time, neighbours_missing=missing)
 
 
 def restart_filter(agent, k: int, y: np.ndarray) -> None:
@@ -292,8 +250,8 @@ def build_agent(cfg: RunConfig, link: int):
     if not 0 <= link < system.n_agents:
         raise ValueError(f"--link: this system has agents 0..{system.n_agents - 1}, got {link}")
     problems = DiskProblemCache(cache_dir())  # filled by the launcher: no cvxpy import here
-    agent = link_agent(cfg.run.method, discretise(system, cfg.run.Ts), link, cfg.noise, cfg.method_params,
-                       problems)
+    agent = link_agent(cfg.run.method, discretise(start_system(system, link), cfg.run.Ts), link, cfg.noise,
+                       cfg.method_params, problems)
     if problems.compiled:
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     agent.plan_inputs = cfg.run.input_plans
@@ -315,19 +273,25 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
     iterations = iterations_of(cfg.run.method, cfg.method_params)
     it_deadline = iteration_deadline(cfg)
     dims = system_dims(system)
+    if pnpnode.needed(cfg):
+        st.topology = pnpnode.AgentTopology(cfg, link, agent, DiskProblemCache(cache_dir()))
+        st.topology.start(st)
+    hears = pnpnode.potential_neighbours(cfg, link) if st.topology else agent.neighbours
     with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
                        limits=limits_for(cfg), hosted=hosted, bus=bus) as tr:
         _count_panics_on(tr)
+        if st.topology is not None:
+            st.topology.subscribe(tr, run)
         # read-only checks in the Zenoh thread
         tr.subscribe(link_key(run, link, "measurement"), Measurement, lambda k: st.window(k, "measurement"), dims=dims)
-        for j in agent.neighbours:
+        for j in hears:
             tr.subscribe(link_key(run, j, "estimate"), Estimate, st.window, dims=dims)
             if iterations > 1:
                 tr.subscribe(link_key(run, j, "plan"), Plan, st.window, dims=dims)
         tr.subscribe(events_key(run, PLANT), RunEvent)  # only the plant says when the run is over
         for topic in ("estimate", "control", "certificate") + (("plan",) if iterations > 1 else ()):
             tr.publisher(link_key(run, link, topic))
-        peers = tr.monitor({agent_node(j) for j in agent.neighbours})
+        peers = tr.monitor({agent_node(j) for j in hears})
         tr.ready()
         if rejoin:
             tr.event("rejoining", f"restart {restarts_from_env()}: waiting for the current measurement")
@@ -341,13 +305,20 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
             except Exception:
                 msg = None
             finished = _take(msg, st, agent, tr, iterations) or _file_queued(st, agent, tr, iterations)
-            while _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
-                           iterations=iterations, iteration_deadline=it_deadline):
+            while (agent := _stepping(st, agent)) is not None and \
+                    _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
+                             iterations=iterations, iteration_deadline=it_deadline):
                 pass  # one tick per call: ticks whose messages are all in run back to back
+            agent = st.topology.agent if st.topology else agent
             tr.tick = st.next_k or 0
         if finished:
             tr.stopped(k=st.next_k or 0)
     return finished
+
+
+def _stepping(st: TickState, agent):
+    """The agent to step now: ``agent``, or under plug and play the one the topology says (None: wait)."""
+    return agent if st.topology is None else st.topology.gate(st)
 
 
 def yield_cpu_if_asked() -> None:
@@ -405,12 +376,15 @@ def _take(msg: Message | PeerChange | None, st: TickState, agent, tr: NodeTransp
         return False
     if isinstance(msg, RunEvent):
         return msg.node == PLANT and msg.event == "finished"
+    if st.topology is not None and st.topology.take(msg):
+        return False
     why = st.window(msg.k, msg.TOPIC)  # re-check: the tick may have moved on since the callback
     if why is not None:
         tr.reject(why, f"{type(msg).__name__} k={msg.k} while at {st.next_k}")
         return False
     if (isinstance(msg, Measurement) and msg.link != agent.i) or \
-            (isinstance(msg, (Estimate, Plan)) and msg.link not in agent.neighbours):
+            (isinstance(msg, (Estimate, Plan)) and
+             msg.link not in (st.topology.hears if st.topology else agent.neighbours)):
         tr.reject("link", f"{type(msg).__name__} of link {msg.link} is not for agent {agent.i}")
         return False
     if isinstance(msg, Measurement):
@@ -553,7 +527,7 @@ def _iterate(st: TickState, agent, tr: NodeTransport, run: str, link: int, itera
 
 
 def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: ControlDecision, plans: bool) -> bool:
-    """Publish the tick's input and certificate and move to the next tick; True."""
+    """Publish the tick's Control (and the Certificate, when the gains changed) and move to the next tick; True."""
     k, missing = st.next_k, st.missing
     step_time = time.perf_counter() - st.t0
     status = d.certificate.status if d.certificate else d.qp_status
@@ -563,13 +537,15 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
     plan = input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
-    tr.publish(Control(run=run, k=k, link=link, u=u, status=status, step_time=step_time, plan=plan))
     try:
-        cert = certificate_message(run, k, link, d, step_time, missing, st.iteration_note)
-    except ProtocolError as exc:  # e.g. inf in a solver answer: the input went out; say it is not certified
+        ctl, cert = decision_messages(st.issuer, run, k, link, d, u, status, step_time, plan, missing,
+                                      st.iteration_note)
+    except ProtocolError as exc:  # e.g. inf in a solver answer: the input goes out; say it is not certified
         tr.count("certificate_invalid")
         log.error("tick %d: certificate not publishable (%s); publishing it as status 'none'", k, exc)
-        cert = uncertified_message(run, k, link, d, step_time, missing, f"certificate not publishable: {exc}")
+        ctl, cert = uncertified_control(run, k, link, d, u, step_time, plan, missing,
+                                        f"certificate not publishable: {exc}"), None
+    tr.publish(ctl)  # first: the plant waits for it; the Certificate it names follows at once
     if cert is not None:
         tr.publish(cert)
     return _next_tick(st, k)
@@ -627,14 +603,21 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
                 y = np.concatenate([got[k][i] for i in range(N)])
                 d = central.decide(k, y)
                 step_time = time.perf_counter() - t0
+                new = None
                 for i in range(N):
                     m_i = us[i].stop - us[i].start
                     plan = input_plan(d, m_i, us[i]) if cfg.run.input_plans else np.zeros((0, m_i))
-                    tr.publish(Control(run=run, k=k, link=i, u=d.u[us[i]], status=d.certificate.status,
-                                       step_time=step_time, plan=plan))
-                cert = certificate_message(run, k, -1, d, step_time, [])
-                if cert is not None:
-                    tr.publish(cert)
+                    try:
+                        ctl, cert = decision_messages(st.issuer, run, k, i, d, d.u[us[i]], d.certificate.status,
+                                                      step_time, plan, [], owner=-1, arrays=False)
+                    except ProtocolError as exc:
+                        tr.count("certificate_invalid")
+                        ctl, cert = uncertified_control(run, k, i, d, d.u[us[i]], step_time, plan, [],
+                                                        f"certificate not publishable: {exc}", arrays=False), None
+                    new = new or cert
+                    tr.publish(ctl)
+                if new is not None:
+                    tr.publish(new)
                 got.pop(k)
                 st.next_k = k + 1
                 tr.tick = st.next_k

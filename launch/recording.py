@@ -21,8 +21,10 @@ import numpy as np
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.mcapcheck import DAMAGED, DamagedRecording
 from ..protocol.mcapread import RunLog, read_run
-from ..protocol.messages import Certificate, Control, Estimate, Measurement, PlantStats, PlantTruth
+from ..protocol.messages import Control, Estimate, Measurement, PlantStats, PlantTruth
 from ..protocol.nodes import CENTRAL
+from .inforce import decisions
+from .replug_replay import ReplayTopology
 
 
 def config_of(log: RunLog) -> tuple[str, RunConfig]:
@@ -73,13 +75,14 @@ def trajectory_of(log: RunLog, cfg: RunConfig | None = None):
     for _, _, m in log.of_type(Control):
         steps[m.k].setdefault(m.link, m.step_time)
     N = system.n_agents
-    ks = [k for k in sorted(set(xs) & set(us)) if len(ys[k]) == N]
+    topo = ReplayTopology.of(cfg, log)  # plug and play: an absent agent has no measurement (NaN in y)
+    ks = [k for k in sorted(set(xs) & set(us)) if len(ys[k]) == (N if topo is None else len(topo.at(k).present))]
     ks = ks[:next((n for n, k in enumerate(ks) if k != n), len(ks))]  # the complete prefix 0..T-1
     T = len(ks)
     x = np.array([xs[k] for k in ks] + ([xs[T]] if T in xs else []))
     if x.shape[0] == T:  # no state after the last input recorded: the trajectory ends at x(T-1)
         ks, T = ks[:-1], T - 1
-    y = np.array([np.concatenate([ys[k][i] for i in range(N)]) for k in ks])
+    y = np.array([np.concatenate([ys[k].get(i, np.full(system.agents[i].n_y, np.nan)) for i in range(N)]) for k in ks])
     return Trajectory(system=system, t=np.arange(T + 1) * cfg.run.Ts, x=x[:T + 1].reshape(T + 1, system.n_states),
                       u=np.array([us[k] for k in ks]).reshape(T, system.n_inputs),
                       weights=np.array([ws[k] for k in ks]).reshape(T, system.n_weights),
@@ -155,17 +158,18 @@ def recording_of(log: RunLog) -> Recording:
     for _, _, m in log.of_type(Estimate):
         if m.k < T and 0 <= m.link < N and m.x_prior.shape == (system.agents[m.link].n_x,):
             x_hat[m.k, system.state_slices[m.link]] = m.x_prior
-    for _, _, m in log.of_type(Certificate):
-        col = 0 if central else m.link
-        if not (m.k < T and 0 <= col < len(certifiers)) or (m.link == -1) != central:
+    for d in (decisions(log, central).by_tick.values() if certifiers else ()):
+        m = d.certificate
+        col = 0 if central else d.link
+        if m is None or not (d.k < T and 0 <= col < len(certifiers)) or (d.link == -1) != central:
             continue
-        gamma[m.k, col] = m.gamma
-        fallback[m.k, col] = m.fallback
-        xi = tr.x[m.k] if central else tr.x[m.k, system.state_slices[m.link]]
+        gamma[d.k, col] = m.gamma
+        fallback[d.k, col] = m.fallback
+        xi = tr.x[d.k] if central else tr.x[d.k, system.state_slices[d.link]]
         Q = np.asarray(m.Q, dtype=float)
         if Q.shape == (xi.size, xi.size) and np.all(np.isfinite(Q)) and np.isfinite(m.gamma):
             try:
-                V[m.k, col] = m.gamma * float(xi @ np.linalg.solve(Q, xi))
+                V[d.k, col] = m.gamma * float(xi @ np.linalg.solve(Q, xi))
             except np.linalg.LinAlgError:
                 pass  # a singular Q certifies nothing: V stays NaN
     stats = {m.k: m for _, _, m in log.of_type(PlantStats)}

@@ -40,6 +40,7 @@ from .messages import (
     validate_node,
     validate_run,
 )
+from .plugplay import TOPOLOGY_TYPES
 
 __all__ = [
     "ROOT",
@@ -60,6 +61,9 @@ __all__ = [
     "heartbeat_key",
     "events_key",
     "log_key",
+    "request_key",
+    "REQUEST_TOPIC",
+    "LAUNCHER_SOURCE",
     "alive_key",
     "alive_all",
     "key_for",
@@ -73,13 +77,18 @@ ROOT = "rdlmpc"
 VERSION_CHUNK = "v1"
 LIVELINESS_ROOT = "@rdlmpc_lv"
 LINK_TOPICS = ("measurement", "estimate", "plan", "control", "certificate", "heartbeat")
-PLANT_TOPICS = ("truth", "stats", "heartbeat")
+PLANT_TOPICS = ("truth", "stats", "heartbeat", *(t.TOPIC for t in TOPOLOGY_TYPES))
 CENTRAL_TOPICS = ("certificate", "heartbeat")
 EVENTS_TOPIC = "events"
 #: a node's log records: a key of their own beside the events, so that a burst of warnings
 #: spends its own rate budget, never the life-cycle events' (protocol/ratelimit.py)
 LOG_TOPIC = NodeLog.TOPIC
-_NODE_TOPICS = ("heartbeat", EVENTS_TOPIC, LOG_TOPIC)
+#: A request to change the topology from outside the plant (plug and play): only the launcher's is obeyed.
+REQUEST_TOPIC = "topology_request"
+#: ``TopologyRequest.source`` of the launcher's own request (on its key); the plant's announcement of it says
+#: ``request`` (on the plant's key).
+LAUNCHER_SOURCE = "launcher"
+_NODE_TOPICS = ("heartbeat", EVENTS_TOPIC, LOG_TOPIC, REQUEST_TOPIC)
 _AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]{0,8})")
 _INDEX_RE = re.compile(r"0|[1-9][0-9]{0,8}")  # canonical decimal, no sign/padding
 
@@ -95,6 +104,7 @@ _PLANT_TYPES: dict[str, type[Message]] = {
     "truth": PlantTruth,
     "stats": PlantStats,
     "heartbeat": Heartbeat,
+    **{t.TOPIC: t for t in TOPOLOGY_TYPES},
 }
 
 
@@ -180,6 +190,13 @@ def events_key(run: str, node: str) -> str:
     return f"{run_prefix(run)}/node/{validate_node(node)}/{EVENTS_TOPIC}"
 
 
+def request_key(run: str, node: str) -> str:
+    """``rdlmpc/<run>/v1/node/<node>/topology_request``: ``node``'s requests to change the run's topology
+    (:class:`~rdlmpc.protocol.plugplay.TopologyRequest`). The access-control list lets only ``node`` put there;
+    the plant obeys the launcher's alone and refuses, counted, any other's."""
+    return f"{run_prefix(run)}/node/{validate_node(node)}/{REQUEST_TOPIC}"
+
+
 def log_key(run: str, node: str) -> str:
     """``rdlmpc/<run>/v1/node/<node>/log``: ``node``'s log records (:class:`NodeLog`); like its
     events, under ``node/<node>/**``, which the access-control list lets only ``node`` publish on."""
@@ -214,7 +231,9 @@ def key_for(msg: Message) -> str:
         return link_key(run, msg.link, "certificate")
     if isinstance(msg, (Measurement, Estimate, Plan, Control)):
         return link_key(run, msg.link, msg.TOPIC)
-    if isinstance(msg, (PlantTruth, PlantStats)):
+    if isinstance(msg, TOPOLOGY_TYPES[0]) and msg.source == LAUNCHER_SOURCE:
+        return request_key(run, "launcher")
+    if isinstance(msg, (PlantTruth, PlantStats, *TOPOLOGY_TYPES)):
         return plant_key(run, msg.TOPIC)
     if isinstance(msg, Heartbeat):
         return heartbeat_key(run, msg.node)
@@ -305,5 +324,5 @@ def message_type_for_key(key: str) -> type[Message] | None:
     if info.kind == "central":
         return Certificate if info.topic == "certificate" else Heartbeat
     if info.kind == "node":
-        return {EVENTS_TOPIC: RunEvent, LOG_TOPIC: NodeLog}.get(info.topic, Heartbeat)
+        return {EVENTS_TOPIC: RunEvent, LOG_TOPIC: NodeLog, REQUEST_TOPIC: TOPOLOGY_TYPES[0]}.get(info.topic, Heartbeat)
     return None

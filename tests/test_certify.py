@@ -304,3 +304,76 @@ def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
             if lo <= hi:
                 assert lo == pytest.approx(rlo, rel=1e-9, abs=1e-12) and hi == pytest.approx(rhi, rel=1e-9, abs=1e-12)
     assert min(seen.values()) >= 10  # both outcomes met
+
+
+def test_scalar_dual_minimiser_returns_the_array_versions_bits() -> None:
+    """``_dual_minimiser`` on Python floats (the chain's sizes) against the array version, bit for bit: exact
+    equality, as the paper preset's pinned costs rest on these bits. Random shapes within the scalar path's
+    limits, spectra and right-hand sides over many decades, the hard case (``b = 0`` on the top eigenvalue)
+    and an input the scalar path hands to the array version (an overflow); both outcomes (the minimiser at the
+    left end, found by Newton) met."""
+    from rdlmpc.agents import certify
+
+    rng = np.random.default_rng(11)
+    newton = at_left = 0
+    for trial in range(400):
+        L = int(rng.integers(1, 5))
+        p = int(rng.integers(1, certify.SCALAR_ROW + 1))
+        lam_H = np.sort(rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-3, 3), axis=1)
+        bt2 = (rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-6, 3)) ** 2
+        if trial % 7 == 0:
+            bt2[:, -1] = 0.0
+        if trial % 50 == 1:
+            bt2[0, 0] = 1e300  # b / d**3 overflows on the scalar path: the array version answers
+        beta = float(10.0 ** rng.uniform(-6, 4))
+        lam, d = certify._dual_minimiser(lam_H, bt2, beta)
+        ref_lam, ref_d = certify._dual_minimiser_array(lam_H, bt2, beta)
+        assert lam.tobytes() == ref_lam.tobytes() and d.tobytes() == ref_d.tobytes()
+        assert lam.shape == (L,) and d.shape == (L, p)
+        lo = np.maximum(lam_H[:, -1], 0.0)
+        left = np.maximum(lo + certify.POLE_OFFSET * np.maximum(1.0, np.abs(lo)), np.nextafter(lam_H[:, -1], np.inf))
+        newton += int(np.sum(lam != left))
+        at_left += int(np.sum(lam == left))
+    assert min(newton, at_left) >= 20
+
+
+def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
+    """The certified interval's ends on Python floats (``horizon_qp._interval_ends``, the chain's sizes) against
+    the array version, bit for bit (exact equality: the QP's bounds, so the paper preset's pinned costs, rest on
+    them): random terms of every shape the scalar path takes, with no neighbours (``p = 0``), multipliers below
+    the admissible one, negative, and at the top eigenvalue (moved just right of it), no room (``rr <= 0``) and
+    a negative discriminant; both outcomes met."""
+    from rdlmpc.agents import horizon_qp as hq
+
+    rng = np.random.default_rng(12)
+    seen = {True: 0, False: 0}
+    for trial in range(600):
+        L, n, p = int(rng.integers(1, 5)), int(rng.integers(1, 5)), int(rng.integers(0, 5))
+        sc = 10.0 ** rng.uniform(-3, 1)
+        GB, gc = rng.normal(size=(L, n)), rng.normal(size=(L, n)) * sc
+        yB, yc = rng.normal(size=(L, p)), rng.normal(size=(L, p)) * sc
+        lam = np.sort(rng.normal(size=(L, p)), axis=1)
+        tau = rng.uniform(-1.0, 3.0, size=L)
+        if trial % 40 == 3 and p:
+            lam[0, -1] = tau[0] = 0.5  # tau on the pole: the multiplier is moved right of it
+        s0, beta = float(10.0 ** rng.uniform(-2, 1)), float(10.0 ** rng.uniform(-3, 0))
+        got = hq._interval_ends(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
+        ref = hq._interval_ends_array(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
+        assert np.array(got).tobytes() == np.array(ref).tobytes()
+        seen[bool(got[0] <= got[1])] += 1
+    assert min(seen.values()) >= 50
+
+
+def test_row_sum_is_numpys_row_reduction() -> None:
+    """``lapack.row_sum`` (the scalar paths' sum) against ``np.add.reduce(..., axis=1)`` of freshly computed
+    stacked rows, as the step makes them: the same bits for every row length it takes (0 to ``ROW_SUM_MAX``) and
+    up to 16 rows, on terms over 16 decades of both signs (where the order of the additions shows)."""
+    from rdlmpc.agents.lapack import ROW_SUM_MAX, row_sum
+
+    rng = np.random.default_rng(13)
+    for _ in range(3000):
+        L, p = int(rng.integers(1, 17)), int(rng.integers(0, ROW_SUM_MAX + 1))
+        a = rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-8, 8, size=(L, p))
+        rows = a / rng.normal(size=(L, p)) ** 2  # a new array from a ufunc, as bt2 / d**2 is
+        ref = np.add.reduce(rows, axis=1)
+        assert np.array([row_sum(r) for r in rows.tolist()]).tobytes() == ref.tobytes()
