@@ -93,10 +93,8 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
     # them before decoding (tests/test_ratelimit.py, and the flood test in tests/test_security.py).
     # Here every message must reach the decoders, whose rejections are counted field by field.
     monkeypatch.setenv(RATE_LIMITS_ENV, "off")  # the launcher's children inherit it
-    # 20 s: the burst must be handled while the run goes on (~60 ticks/s here, fewer when loaded). It is
-    # drawn before the run starts, so what takes ticks is its delivery and the agents' next heartbeat
-    # (0.5 s period): under a second, well inside the 200 ticks (k_end is asserted below).
-    cfg = preset("paper").replace(run={"duration": 20.0, "seed": 2})
+    # 30 s: the burst must be handled while the run goes on (~60 ticks/s here, fewer when loaded)
+    cfg = preset("paper").replace(run={"duration": 30.0, "seed": 2})
     system = cfg.system_spec
     T, N, Ts = cfg.scenario.n_ticks, cfg.n_agents, cfg.run.Ts
     neighbours = {i: discretise(system, Ts).nominal[i].neighbours for i in range(N)}
@@ -104,21 +102,9 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
     ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
     out = tmp_path / "bad.mcap"
     run = run_id
-    rng = random.Random(1234)
-    # The mutated payloads, per link and key, in the order the burst below takes them (the same rng draws
-    # as drawing them in place): only what can never be mistaken for a good message.
-    junk: dict[tuple[int, str], list[tuple[bytes, str]]] = {}
-    for i in range(N):
-        for name, cls, sample in (("measurement", Measurement, sample_measurement),
-                                  ("estimate", Estimate, sample_estimate)):
-            got = junk[i, name] = []
-            while len(got) < 440:
-                data = mutate(rng, sample(run, i, rng.randrange(T)))
-                f = rejection_field(cls, data, run, N, dims)
-                if f is not None:
-                    got.append((data, f))
 
     def inject() -> tuple[list[tuple[str, bytes, str]], int, int]:
+        rng = random.Random(1234)
         with zenoh.open(client_config([zenoh_router.endpoint])) as s:
             ticks, sub = stats_watcher(s, run)
             wait_until(lambda: len(ticks) >= 6, 120, "tick 5 of the run")
@@ -126,9 +112,14 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
             plan: list[tuple[str, bytes, str]] = []
             for i in range(N):
                 mkey, ekey = link_key(run, i, "measurement"), link_key(run, i, "estimate")
-                for key, name, sample in ((mkey, "measurement", sample_measurement),
-                                          (ekey, "estimate", sample_estimate)):
-                    plan.extend((key, data, f) for data, f in junk[i, name])
+                for key, cls, sample in ((mkey, Measurement, sample_measurement), (ekey, Estimate, sample_estimate)):
+                    n = 0
+                    while n < 440:
+                        data = mutate(rng, sample(run, i, rng.randrange(T)))
+                        f = rejection_field(cls, data, run, N, dims)
+                        if f is not None:  # only what can never be mistaken for a good message
+                            plan.append((key, data, f))
+                            n += 1
                     for k in range(3):  # well-formed, stale
                         plan.append((key, sample(run, i, k).encode(), "stale"))
                     for j in range(10):  # well-formed, far future (beyond the run's end)
