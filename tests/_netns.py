@@ -59,6 +59,21 @@ def free_subnet() -> str | None:
     return None
 
 
+def tag_and_subnet() -> tuple[str, str]:
+    """A tag for this process's namespaces and a free subnet for them, or the test skipped with the one-line
+    reason (not root, no ``ip``, no free subnet)."""
+    import pytest
+
+    tag = f"{os.getpid() % 100000}"
+    reason = unavailable(tag)
+    if reason is not None:
+        pytest.skip(reason)
+    net = free_subnet()
+    if net is None:
+        pytest.skip("no free 10.213.N.0/24 subnet")
+    return tag, net
+
+
 @contextmanager
 def network_namespaces(tag: str, count: int, net: str) -> Iterator[tuple[str, list[str]]]:
     """A bridge ``rdb<tag>`` on ``<net>.1/24`` and ``count`` namespaces ``rdl<tag>a<i>`` with a veth on it.

@@ -48,7 +48,7 @@ from rdlmpc.protocol.zenohcfg import client_config, free_port, router_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402
-from _netns import Procs, free_subnet, ip, network_namespaces, start_router, unavailable  # noqa: E402
+from _netns import Procs, ip, network_namespaces, start_router, tag_and_subnet  # noqa: E402
 
 pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parent.parent
@@ -345,13 +345,7 @@ def namespaces(request: pytest.FixtureRequest) -> Iterator[tuple[str, list[str]]
     """A bridge in the root namespace and one namespace per agent, each with a veth on it
     (tests/_netns.py). Yields (router address on the bridge, [namespace names]); everything is
     removed at the end, whatever happened."""
-    tag = f"{os.getpid() % 100000}"
-    reason = unavailable(tag)
-    if reason is not None:
-        pytest.skip(reason)
-    net = free_subnet()
-    if net is None:
-        pytest.skip("no free 10.213.N.0/24 subnet")
+    tag, net = tag_and_subnet()
     with network_namespaces(tag, 3, net) as (address, names):
         yield address, names
 

@@ -10,7 +10,6 @@ and agents 2-3's files by the launcher and runs them. Nothing but the cable join
 
 from __future__ import annotations
 
-import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +21,7 @@ from rdlmpc.launch.replay import summarise
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference  # noqa: E402
-from _netns import Procs, free_subnet, unavailable, veth_pair  # noqa: E402
+from _netns import Procs, tag_and_subnet, veth_pair  # noqa: E402
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,13 +31,7 @@ RUN_WAIT_S = 240
 
 @pytest.fixture
 def machines() -> Iterator[tuple[list[str], list[str]]]:
-    tag = f"{os.getpid() % 100000}"
-    reason = unavailable(tag)
-    if reason is not None:
-        pytest.skip(reason)
-    net = free_subnet()
-    if net is None:
-        pytest.skip("no free 10.213.N.0/24 subnet")
+    tag, net = tag_and_subnet()
     with veth_pair(tag, net) as pair:
         yield pair
 
