@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.linalg import block_diag
 
 from ..plant.system import Array, DiscreteSystem, System
 from ..plant.uncertainty import NoiseSpec, noise_of
@@ -352,6 +351,8 @@ class CentralAgent:
     whole system's model-error bound, :func:`whole_spread`)."""
 
     def __init__(self, discrete: DiscreteSystem, noise: NoiseSpec, controller, *, sigma0: float = 1e-4) -> None:
+        from scipy.linalg import block_diag  # here: the agents of a distributed method never need scipy.linalg
+
         system = discrete.system
         Phi, Gam = discrete.whole_nominal()
         covs = [noise_of(a, noise) for a in system.agents]

@@ -9,7 +9,6 @@ cost and no terminal set. It knows nothing of the polytope: that is the point of
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 from ..plant.system import AgentModel, Array
 from .base import ControlDecision, LocalObservation, predict_neighbours, saturate
@@ -29,6 +28,8 @@ class DistributedMPC:
         self.u_max = np.asarray(u_max, dtype=float)
         M = np.eye(n) if M is None else np.asarray(M, dtype=float)
         R = np.eye(m) if R is None else np.asarray(R, dtype=float)
+        from scipy.linalg import solve_discrete_are  # here: an RD-LMPC agent, which imports this module, never needs it
+
         self.P = solve_discrete_are(nominal.A, nominal.B, M, R)
         self.qp = HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon, terminal_set=False,
                             cache=cache)

@@ -95,7 +95,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import null_space, solve_continuous_are, solve_discrete_are
 
 from rdlmpc.agents.base import ControlDecision, LocalObservation, saturate
 from rdlmpc.agents.l1_params import L1Params, is_number
@@ -112,6 +111,8 @@ COND_MAX = 1e12
 
 def _lqr_gain(A: Array, B: Array, Q: Array, R: Array, discrete: bool) -> Array:
     """LQR gain ``k`` (``m x n``): ``R^{-1} B' P`` (continuous) or ``(R + B' P B)^{-1} B' P A`` (discrete)."""
+    from scipy.linalg import solve_continuous_are, solve_discrete_are  # here: only L1's design needs scipy.linalg
+
     if discrete:
         P = solve_discrete_are(A, B, Q, R)
         return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
@@ -140,6 +141,8 @@ def unmatched_basis(B: Array) -> Array:
     ``1e-8`` (the columns have unit norm, so this skips only rounding noise) made positive.
     For the chain's ``B = [0, b]'`` it is ``[1, 0]'``.
     """
+    from scipy.linalg import null_space
+
     N = null_space(B.T)
     for c in range(N.shape[1]):
         lead = np.flatnonzero(np.abs(N[:, c]) > 1e-8)[0]

@@ -33,6 +33,12 @@ DIVERGED_GROWTH = 100.0
 DIVERGED_FLOOR = 1e-3
 #: Tolerance of ``x' Q^-1 x <= 1`` for the true state (round-off of the solve; the LMI imposes 1e-7).
 INSIDE_TOL = 1e-9
+#: Relative tolerance of the offline re-check of (*) at the applied input (:mod:`~rdlmpc.launch.replay`):
+#: ``margin >= -tol * scale`` (:func:`~rdlmpc.agents.certify.input_margin`). The agent accepts the QP's input at
+#: ``margin >= 0`` computed by the same function, with ``P = gamma Q^-1`` by the same arithmetic, from the same float64
+#: values (the recording is bit-exact), so the re-check repeats the agent's; the tolerance only covers a
+#: different BLAS summation order on another machine (a few ulps times ``cond(Q)`` per term).
+MARGIN_TOL = 1e-9
 #: Why an applied input is not certified (the keys of :attr:`RunCounts.uncertified`).
 #: ``scheduled``, ``planned``, ``held``, ``zeroed``: the plant applied something other than the link's decision
 #: for the tick (plant/policy.py); ``missing``: no certificate for the tick; ``no solution``: eq. 20 had none
@@ -189,6 +195,7 @@ __all__ = [
     "EXIT_CODES",
     "Failure",
     "INSIDE_TOL",
+    "MARGIN_TOL",
     "OUTSIDE",
     "RunCounts",
     "UNCERTIFIED",

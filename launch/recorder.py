@@ -49,6 +49,7 @@ from ..protocol.nodes import PLANT, RECORDER, waited_for
 from ..protocol.security import mode_from_env
 from ..protocol.signals import shutdown_signals
 from ..protocol.transport import NodeTransport, limits_for
+from .modelcache import cached_model_metadata
 from .provenance import from_env as provenance_from_env
 
 log = logging.getLogger("rdlmpc")
@@ -130,7 +131,7 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
     """Record the run to ``out`` until it is over (or a signal arrives), then make its views."""
     meta = {
         "rdlmpc.config": {"json": json.dumps(cfg.to_dict()), "run": run},
-        "rdlmpc.model": model_metadata(cfg.system_spec, cfg.run.Ts),
+        "rdlmpc.model": cached_model_metadata(cfg.system_spec, cfg.run.Ts, model_metadata),  # launch/modelcache.py
         "rdlmpc.versions": versions(),
         "rdlmpc.schemas": {t.SCHEMA: str(t.VERSION) for t in MESSAGE_TYPES},
         # acl: the launcher's router with per-run credentials and access control; external: a router

@@ -24,7 +24,7 @@ from ..agents.certify import input_margin
 from ..agents.lapack import sqrtm_psd
 from ..agents.lmi import lmi_blocks, stack_vertices
 from ..agents.methods import certifies_inputs
-from ..agents.verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, judge
+from ..agents.verdict import INSIDE_TOL, MARGIN_TOL, RunCounts, Verdict, input_counted, judge
 from ..plant.policy import decides_at
 from ..plant.system import AgentModel
 from ..protocol.config import RunConfig
@@ -43,12 +43,6 @@ from .replug_replay import ReplayTopology
 #: The solver imposes each block ``>= 1e-7 I`` on order-one (normalised) data; rescaling for the
 #: offline check is exact, so only round-off of the recorded float64 values is left.
 RECHECK_TOL = 1e-6
-#: Relative tolerance of the offline re-check of (*) at the applied input: ``margin >= -tol * scale``
-#: (:func:`~rdlmpc.agents.certify.input_margin`). The agent accepts the QP's input at ``margin >= 0``
-#: computed by the same function, with ``P = gamma Q^-1`` by the same arithmetic, from the same float64
-#: values (the recording is bit-exact), so the re-check repeats the agent's; the tolerance only covers a
-#: different BLAS summation order on another machine (a few ulps times ``cond(Q)`` per term).
-MARGIN_TOL = 1e-9
 
 
 @dataclass

@@ -51,10 +51,10 @@ import numpy as np
 from ..agents.base import CERTIFIED_STATUSES
 from ..agents.methods import Method
 from ..agents.verdict import INSIDE_TOL
+from ..agents.verdict import MARGIN_TOL as REPLAY_MARGIN_TOL
 from ..plant.stress import widen
 from ..plant.system import ConfigError
 from ..protocol.config import GENERATORS, RunConfig, from_dict
-from .replay import MARGIN_TOL as REPLAY_MARGIN_TOL
 from .variants import base_method, variant_config
 
 DEFAULT_SPREADS = (1.0, 2.0, 4.0, 8.0, 16.0)

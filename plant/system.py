@@ -37,7 +37,6 @@ from itertools import product
 from typing import Any
 
 import numpy as np
-from scipy.linalg import expm
 
 from .validate import Array, ConfigError, as_covariance, as_matrix, as_vector, check_keys, frozen
 
@@ -566,14 +565,20 @@ def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
 
 
 # -- discretisation ---------------------------------------------------------------------------
+def _check_sample_time(Ts: float) -> None:
+    if not isinstance(Ts, (int, float)) or isinstance(Ts, bool) or not Ts > 0 or not np.isfinite(Ts):
+        raise ConfigError(f"Ts: sample time must be a positive finite number, got {Ts!r}")
+
+
 def zoh(A: Array, B: Array, Ts: float) -> tuple[Array, Array]:
     """Exact zero-order-hold discretisation: ``Phi = e^{A Ts}``, ``Gamma = int_0^Ts e^{A s} ds B``.
 
     Uses the augmented exponential ``expm([[A, B], [0, 0]] Ts)`` (Van Loan), which is exact
     also for singular ``A``.
     """
-    if not isinstance(Ts, (int, float)) or isinstance(Ts, bool) or not Ts > 0 or not np.isfinite(Ts):
-        raise ConfigError(f"Ts: sample time must be a positive finite number, got {Ts!r}")
+    _check_sample_time(Ts)
+    from scipy.linalg import expm  # here: a discrete system's processes (most runs) never import scipy.linalg
+
     n, m = A.shape[0], B.shape[1]
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A
@@ -670,7 +675,7 @@ def discretise(system: System, Ts: float = 0.1) -> DiscreteSystem:
     """Build the per-agent nominal and vertex models of ``system`` at sample time ``Ts``."""
     if hasattr(system, "system") and not isinstance(system, System):  # a generator such as ChainSpec
         system = system.system()
-    zoh(np.zeros((1, 1)), np.zeros((1, 1)), Ts)  # validates Ts with its one message
+    _check_sample_time(Ts)
     nominal, vertices = [], []
     for i, a in enumerate(system.agents):
         nominal.append(agent_model(system, i, Ts))

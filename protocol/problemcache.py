@@ -27,20 +27,10 @@ from ..agents.build import link_agent
 from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.methods import DISTRIBUTED
 from ..plant.model import discretise
+from .cachedir import CACHE_ENV, cache_dir
 from .config import RunConfig
 
 log = logging.getLogger(__name__)
-
-CACHE_ENV = "RDLMPC_CACHE"
-
-
-def cache_dir() -> Path | None:
-    """Where compiled problems live (module docstring); ``None`` when the disk cache is off."""
-    env = os.environ.get(CACHE_ENV)
-    if env is not None:
-        return None if env.strip().lower() in ("", "off", "0", "none") else Path(env).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "rdlmpc" / "problems"
 
 
 class DiskProblemCache(ProblemCache):
@@ -128,3 +118,6 @@ def precompile(cfg: RunConfig, cache: ProblemCache) -> tuple[int, float]:
     for i in range(cfg.n_agents):
         link_agent(cfg.run.method, dsys, i, cfg.noise, cfg.method_params, cache)
     return cache.compiled - before, time.perf_counter() - t0
+
+
+__all__ = ["CACHE_ENV", "DiskProblemCache", "cache_dir", "precompile"]
