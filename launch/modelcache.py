@@ -4,7 +4,7 @@ has seen before reads it instead of computing it.
 
 Computing it is most of a recorder's start-up on a continuous-time system: every vertex discretised, the
 hull error sampled by NNLS, and scipy's ``linalg`` and ``optimize`` imported for it (docs/performance.md,
-"Start-up"). It is a pure function of the system, ``Ts`` and the code that computes it, so an entry is
+"Problem cache"). It is a pure function of the system, ``Ts`` and the code that computes it, so an entry is
 addressed by all three: the system as the metadata writes it, ``repr(Ts)``, the source of every module of
 ``rdlmpc.plant`` and of the recorder, and the numpy and scipy versions. An entry is the strings the
 recording gets, so a found one is the computed one to the bit. Written atomically; an unreadable or
