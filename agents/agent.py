@@ -20,7 +20,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.linalg import block_diag
 
-from ..plant.system import Array, DiscreteSystem, System
+from ..plant.discrete import DiscreteSystem
+from ..plant.system import Array, System
 from ..plant.uncertainty import NoiseSpec, noise_of
 from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..plant.system import ConfigError, DiscreteSystem
+from ..plant.discrete import DiscreteSystem
+from ..plant.system import ConfigError
 from ..plant.uncertainty import NoiseSpec
 from .agent import CentralAgent, LinkAgent
 from .cmpc import CentralizedMPC

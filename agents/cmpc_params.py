@@ -14,7 +14,7 @@ from ..plant.validate import ConfigError, integer
 from .base import BACKENDS
 
 if TYPE_CHECKING:
-    from ..plant.system import DiscreteSystem
+    from ..plant.discrete import DiscreteSystem
 
 
 #: The C-MPC step's time model: ``_T_REF`` [s] at the paper's chain's size (8 vertices, 6 states), growing as

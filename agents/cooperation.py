@@ -34,8 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..plant.system import AgentModel, Array
-from .horizon_qp import prediction_matrices
+from ..plant.discrete import AgentModel
+from ..plant.system import Array
+from .qpproblem import prediction_matrices
 
 
 @dataclass(frozen=True)

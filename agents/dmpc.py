@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from ..plant.system import AgentModel, Array
+from ..plant.discrete import AgentModel
+from ..plant.system import Array
 from .base import ControlDecision, LocalObservation, predict_neighbours, saturate
 from .compiled import ProblemCache
 from .dmpc_params import DMPCParams

@@ -20,7 +20,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..plant.system import Coupling, DiscreteSystem, System, discretise
+from ..plant.discrete import DiscreteSystem, discretise
+from ..plant.system import Coupling, System
 from ..plant.uncertainty import NoiseSpec
 from .base import LMICertificate
 from .build import central_agent, link_agent

@@ -36,30 +36,22 @@ Clarabel solves the whole problem (:meth:`HorizonQP._dense_solve`).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..plant.system import AgentModel, Array
+from ..plant.discrete import AgentModel
+from ..plant.system import Array
 from . import lapack
 from .base import BACKENDS
+from .certinterval import CERT_SOC_MARGIN, interval_ends
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .denseqp import DenseLassoQP, separable_weights
-from .lapack import ROW_SUM_MAX, row_sum, sqrtm_psd
+from .lapack import sqrtm_psd
 from .parametric import ParametricSolver
+from .qpproblem import prediction_matrices, qp_problem
 
-if TYPE_CHECKING:
-    import cvxpy as cp
-
-
-#: ``np.sum`` and ``np.max`` without their dispatch layer (the same reductions, the same values)
-_add, _max = np.add.reduce, np.maximum.reduce
-#: Room left in the ``soc`` form's right-hand side (normalised units, like the LMI's 1e-7), so that the
-#: exact check of (*) passes with the solver's tolerance (1e-8) to spare.
-CERT_SOC_MARGIN = 1e-7
 #: Clarabel settings of a QP with the certified-input constraint: iterative refinement on (its default).
 CERT_SOLVER_SETTINGS: tuple[tuple[str, bool], ...] = (("iterative_refinement_enable", True),)
 
@@ -73,225 +65,6 @@ class QPSolution:
     u: Array
     x: Array
     solve_time: float
-
-
-def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, terminal_penalty: float,
-               cert_vertices: int = 0, p: int = 0, cert_margin: float = 1e-7, cert_form: str = "sdp") -> cp.Problem:
-    """The condensed Lasso QP (module docstring) as one DPP cvxpy problem.
-
-    Long, as a problem's statement is best read whole: one Parameter or constraint per line,
-    in the order of the module docstring's formulation.
-
-    Parameters: ``cost_factor`` ``L`` (Hm, Hm) and ``cost_offset`` ``c`` (Hm) with
-    ``||L U + c||^2 = U' H_k U + 2 f_k' U + const``; ``lasso_weight`` (q, m); ``u_max`` (m);
-    ``terminal_set_map`` (n, Hm) and ``terminal_set_offset`` (n). Variables: ``U`` (Hm), stacked
-    ``[u_0; ...; u_{H-1}]``, and with the terminal set ``terminal_slack``.
-
-    With ``cert_vertices = L > 0`` the first input ``u = u_0`` must satisfy (*) of the math notes for
-    every vertex and every ``||z||^2 <= beta`` (``docs/modelling.md``, "Certified applied input"): per
-    vertex ``l``, with a multiplier ``tau_l >= 0`` (S-procedure, lossless for one ball) and ``G' G = P``
-    (the Schur complement of the identity blocks is the S-lemma condition, ``docs/modelling.md``)::
-
-        [ (ag + tau_l) I   0                 (G D_l)'              0         ]
-        [ 0                s0 - tau_l beta   (G (A_l x + B_l u))'  (R^.5 u)' ]  >= cert_margin I
-        [ G D_l            G (A_l x + B_l u) I                     0         ]
-        [ 0                R^.5 u            0                     I         ]
-
-    ``ag = alpha gamma``, ``s0 = (1 - alpha beta) x'Px - x'Mx``; Parameters ``cert_GD_l`` (n, p),
-    ``cert_GB_l`` (n, m), ``cert_Gc_l`` (n) (``G A_l x``), ``cert_s0``, ``cert_ag``, ``cert_beta``, ``R_half``.
-
-    ``cert_form = "soc"``: the multipliers are fixed beforehand (``tau_l``, from the exact dual at the LMI
-    law's input), and the Schur complement of the block above with respect to its ``z`` rows is a
-    second-order cone in ``u`` alone, an inner approximation of the certified set, exact at the optimal
-    ``tau_l`` (``docs/modelling.md``)::
-
-        || cert_c_l + cert_T_l u || <= cert_rhs_l,   cert_T_l = [G B_l; R^.5; W_l^.5 D_l'P B_l],
-        cert_c_l = [G A_l x; 0; W_l^.5 D_l'P A_l x],  W_l = (tau_l I - D_l'P D_l + alpha gamma I)^-1,
-        cert_rhs_l = sqrt(max(0, s0 - tau_l beta - cert_margin))
-
-    ``cert_form = "interval"`` (one input, ``m = 1``): the same cones are intervals of ``u``, intersected over
-    the vertices in numpy: two linear constraints ``cert_lo <= u_0 <= cert_hi``, the same set, no cone.
-    (Moving ``D'PD`` into the data and ``||G c||^2 + ||R^.5 u||^2`` into a second-order cone gives a
-    ``(p + 1)`` block instead: faster, but its input fails the exact check far more often, so this form
-    is kept.)
-    """
-    import cvxpy as cp
-
-    Hm = H * m
-    L = cp.Parameter((Hm, Hm), name="cost_factor")
-    c = cp.Parameter(Hm, name="cost_offset")
-    S = cp.Parameter((q, m), name="lasso_weight")
-    umax = cp.Parameter(m, nonneg=True, name="u_max")
-    U = cp.Variable(Hm, name="U")
-    cost = cp.sum_squares(L @ U + c)
-    # |u_n| <= u_max as two linear inequalities: cp.abs would add H m epigraph variables and
-    # 3 H m rows for the same set (a fifth of the Clarabel solve time).
-    tile = np.kron(np.ones((H, 1)), np.eye(m))  # U-shaped copy of u_max
-    cons = [U <= tile @ umax, -U <= tile @ umax]
-    if lasso:
-        for k in range(H):
-            cost += cp.norm1(S @ U[k * m:(k + 1) * m])
-    if terminal_set:
-        G = cp.Parameter((n, Hm), name="terminal_set_map")
-        d = cp.Parameter(n, name="terminal_set_offset")
-        slack = cp.Variable(nonneg=True, name="terminal_slack")
-        cons.append(cp.norm(G @ U + d, 2) <= 1 + slack)
-        cost += terminal_penalty * slack
-    if cert_vertices and cert_form == "interval":
-        lo = cp.Parameter(name="cert_lo")
-        hi = cp.Parameter(name="cert_hi")
-        cons += [U[0] >= lo, U[0] <= hi]
-    elif cert_vertices and cert_form == "soc":
-        for l in range(cert_vertices):
-            T = cp.Parameter((n + m + p, m), name=f"cert_T_{l}")
-            c0 = cp.Parameter(n + m + p, name=f"cert_c_{l}")
-            cons.append(cp.norm(c0 + T @ U[:m], 2) <= 1.0)
-    elif cert_vertices:
-        u0 = cp.reshape(U[:m], (m, 1), order="F")
-        Rh = cp.Parameter((m, m), name="R_half")
-        s0 = cp.Parameter(name="cert_s0")
-        ag = cp.Parameter(nonneg=True, name="cert_ag")
-        bt = cp.Parameter(nonneg=True, name="cert_beta")
-        taus = cp.Variable(cert_vertices, nonneg=True, name="cert_multiplier")
-        for l in range(cert_vertices):
-            GB = cp.Parameter((n, m), name=f"cert_GB_{l}")
-            Gc = cp.Parameter(n, name=f"cert_Gc_{l}")
-            top = cp.reshape(s0 - taus[l] * bt, (1, 1), order="F")
-            Gx = cp.reshape(Gc, (n, 1), order="F") + GB @ u0
-            Ru = Rh @ u0
-            if p:
-                GD = cp.Parameter((n, p), name=f"cert_GD_{l}")
-                zz = (ag + taus[l]) * np.eye(p)
-                blk = cp.bmat([[zz, np.zeros((p, 1)), GD.T, np.zeros((p, m))],
-                               [np.zeros((1, p)), top, Gx.T, Ru.T],
-                               [GD, Gx, np.eye(n), np.zeros((n, m))],
-                               [np.zeros((m, p)), Ru, np.zeros((m, n)), np.eye(m)]])
-            else:  # no neighbours: (*) is the decrease condition at u, no z and no multiplier
-                blk = cp.bmat([[top, Gx.T, Ru.T], [Gx, np.eye(n), np.zeros((n, m))], [Ru, np.zeros((m, n)), np.eye(m)]])
-            cons.append(0.5 * (blk + blk.T) >> cert_margin * np.eye(blk.shape[0]))
-    problem = cp.Problem(cp.Minimize(cost), cons)
-    if not problem.is_dpp():
-        raise AssertionError("HorizonQP: the problem is not DPP")
-    return problem
-
-
-def prediction_matrices(A: Array, B: Array, H: int) -> tuple[Array, Array, Array]:
-    """``Phi`` (Hn, n), ``Gamma`` (Hn, Hm), ``Psi`` (Hn, Hn) with ``X = Phi x_0 + Gamma U + Psi W``.
-
-    ``X = [x_1; ...; x_H]`` for ``x_{k+1} = A x_k + B u_k + w_k``: block ``(k, j)`` of ``Gamma``
-    is ``A^(k-j) B`` for ``j <= k`` (rows ``k = 0..H-1`` hold ``x_{k+1}``), of ``Psi`` ``A^(k-j)``.
-    """
-    n, m = B.shape
-    powers = [np.eye(n)]
-    for _ in range(H):
-        powers.append(A @ powers[-1])
-    Phi = np.vstack(powers[1:])
-    Gamma = np.zeros((H * n, H * m))
-    Psi = np.zeros((H * n, H * n))
-    for k in range(H):
-        for j in range(k + 1):
-            Gamma[k * n:(k + 1) * n, j * m:(j + 1) * m] = powers[k - j] @ B
-            Psi[k * n:(k + 1) * n, j * n:(j + 1) * n] = powers[k - j]
-    return Phi, Gamma, Psi
-
-
-def _interval(cones: dict[str, Array]) -> tuple[float, float]:
-    """``[lo, hi]``: the ``u`` (one input) with ``||c_l + T_l u|| <= 1`` for every vertex ``l`` (``lo > hi``: none)."""
-    return _interval_of([(T, cones["cert_c_" + key[len("cert_T_"):]]) for key, T in cones.items()
-                         if key.startswith("cert_T_")])
-
-
-def _interval_of(cones: list[tuple[Array, Array]]) -> tuple[float, float]:
-    """:func:`_interval` of the cones ``(T_l, c_l)`` in vertex order."""
-    lo, hi = -np.inf, np.inf
-    with np.errstate(over="ignore", invalid="ignore"):  # huge entries of a near-empty cone: inf, then empty
-        for T, c in cones:
-            if not (np.isfinite(T).all() and np.isfinite(c).all()):  # a cone with no room (rhs 0): empty
-                return np.inf, -np.inf
-            t = T[:, 0]
-            a, b, cc = float(t @ t), float(t @ c), float(c @ c) - 1.0  # a u^2 + 2 b u + cc <= 0, a >= R > 0
-            disc = b * b - a * cc
-            if not disc >= 0:
-                return np.inf, -np.inf
-            r = np.sqrt(disc)
-            lo, hi = max(lo, (-b - r) / a), min(hi, (-b + r) / a)
-    return lo, hi
-
-
-def _interval_ends(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float,
-                   beta: float) -> tuple[float, float]:
-    """The ends of :meth:`HorizonQP._interval` from its stacked terms (``lam`` the eigenvalues of ``D'PD - ag I``
-    per vertex, ``tau`` the multipliers asked for): by :func:`_interval_ends_scalar` on the chain's sizes (a few
-    numbers per vertex, where numpy's per-call cost is most of the time; the same operations in the same order,
-    so the same bits, ``tests/test_certify.py``), else, or when that meets a division by zero, by
-    :func:`_interval_ends_array`."""
-    L, n = GB.shape
-    if n <= SCALAR_ROW and lam.shape[1] <= SCALAR_ROW and 0 < L <= SCALAR_VERTICES:
-        try:
-            return _interval_ends_scalar(GB.tolist(), gc.tolist(), yB.tolist(), yc.tolist(), lam.tolist(),
-                                         tau.tolist(), float(R), float(s0), float(beta))
-        except (ZeroDivisionError, OverflowError, ValueError):
-            pass
-    return _interval_ends_array(GB, gc, yB, yc, lam, tau, R, s0, beta)
-
-
-#: The scalar path of :func:`_interval_ends`: rows (states, neighbour states) of at most this many entries
-#: (:func:`~rdlmpc.agents.lapack.row_sum`'s limit) ...
-SCALAR_ROW = ROW_SUM_MAX
-#: ... and at most this many vertices.
-SCALAR_VERTICES = 16
-
-
-def _interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, lam: list, tau: list, R: float, s0: float,
-                          beta: float) -> tuple[float, float]:
-    """:func:`_interval_ends_array` on Python floats, entry by entry (``np.maximum`` as ``a if a >= b or a != a
-    else b``, which also carries NaN). Raises on a division by zero or a non-finite end (numpy's inf or NaN
-    there): the caller then runs the array version."""
-    lo, hi = -np.inf, np.inf
-    fin = math.isfinite
-    for l in range(len(GB)):
-        g, c, y, yl, ll = GB[l], gc[l], yB[l], yc[l], lam[l]
-        if ll:
-            a = ll[-1] * (1 + 1e-9) + 1e-300
-            t = tau[l]
-            t = t if t >= a or t != t else a
-            t = t if t >= 0.0 or t != t else 0.0  # an admissible multiplier
-        else:
-            t = 0.0
-        dl = [t - e for e in ll]
-        rr = s0 - t * beta - CERT_SOC_MARGIN
-        A = row_sum([a * a for a in g]) + R + row_sum([a * a / e for a, e in zip(y, dl)])
-        B = row_sum([a * b for a, b in zip(g, c)]) + row_sum([a * b / e for a, b, e in zip(y, yl, dl)])
-        C = row_sum([a * a for a in c]) + row_sum([a * a / e for a, e in zip(yl, dl)]) - rr
-        disc = B * B - A * C
-        if not (fin(disc) and rr > 0 and disc >= 0):
-            return np.inf, -np.inf
-        r = math.sqrt(disc)
-        a, b = (-B - r) / A, (-B + r) / A
-        if not (fin(a) and fin(b)):  # numpy's reductions carry NaN, which these comparisons would not
-            raise ValueError("interval end not finite")
-        lo, hi = (a if a > lo or l == 0 else lo), (b if b < hi or l == 0 else hi)
-    return float(lo), float(hi)
-
-
-def _interval_ends_array(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float,
-                         beta: float) -> tuple[float, float]:
-    """:func:`_interval_ends` on arrays, any size."""
-    if lam.shape[1]:
-        t = np.maximum(np.maximum(tau, lam[:, -1] * (1 + 1e-9) + 1e-300), 0.0)  # an admissible multiplier
-        d = t[:, None] - lam
-    else:
-        t, d = np.zeros(len(GB)), np.ones((len(GB), 0))
-    rr = s0 - t * beta - CERT_SOC_MARGIN
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        A = _add(GB * GB, axis=1) + R + _add(yB * yB / d, axis=1)
-        B = _add(GB * gc, axis=1) + _add(yB * yc / d, axis=1)
-        C = _add(gc * gc, axis=1) + _add(yc * yc / d, axis=1) - rr
-        disc = B * B - A * C
-        if not (np.isfinite(disc).all() and (rr > 0).all() and (disc >= 0).all()):
-            return np.inf, -np.inf
-        r = np.sqrt(disc)
-        return float(_max((-B - r) / A)), float(np.minimum.reduce((-B + r) / A))
 
 
 class HorizonQP:
@@ -421,11 +194,11 @@ class HorizonQP:
 
     def _interval(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array,
                   ball: tuple[Array, float] | None = None) -> tuple[float, float]:
-        """:func:`_interval_of` of :meth:`_soc_cones` (one input), each cone ``||T u + c|| <= r`` as its quadratic
-        ``A u^2 + 2 B u + C <= 0`` in closed form, all vertices at once, without forming ``T`` and ``c``: the
-        ``W^.5`` rows enter through ``V' D'P B`` and ``V' D'P (A x + ...)`` in the eigenbasis of ``D'PD - ag I``,
-        where ``W`` is diagonal. The same set (``tests/test_certify.py`` holds the ends to :meth:`_soc_cones`');
-        no room (``r^2 <= 0``) or a non-finite term: empty (``lo > hi``)."""
+        """:func:`~rdlmpc.agents.certinterval.interval_of` of :meth:`_soc_cones` (one input), each cone
+        ``||T u + c|| <= r`` as its quadratic ``A u^2 + 2 B u + C <= 0`` in closed form, all vertices at once,
+        without forming ``T`` and ``c``: the ``W^.5`` rows enter through ``V' D'P B`` and ``V' D'P (A x + ...)`` in
+        the eigenbasis of ``D'PD - ag I``, where ``W`` is diagonal. The same set (``tests/test_certify.py`` holds
+        the ends to :meth:`_soc_cones`'); no room (``r^2 <= 0``) or a non-finite term: empty (``lo > hi``)."""
         GB, GA, GD, lam0, Vt, yB, YA, R = self._interval_fixed(P, G)
         gc, yc = GA @ x, YA @ x  # (L, n), (L, p)
         lam = lam0 - ag
@@ -434,7 +207,7 @@ class HorizonQP:
             s0 = s0 + ag * float(zc @ zc)
             gc = gc + GD @ zc
             yc = yc + lam * (Vt @ zc)
-        return _interval_ends(GB, gc, yB, yc, lam, np.asarray(tau, dtype=float), R, s0, beta)
+        return interval_ends(GB, gc, yB, yc, lam, np.asarray(tau, dtype=float), R, s0, beta)
 
     def _interval_fixed(self, P: Array, G: Array) -> tuple:
         """:meth:`_interval`'s terms of ``P`` alone, stacked over the vertices: ``G B`` (L, n), ``G A`` (L, n, n),

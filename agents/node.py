@@ -39,8 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..plant.discrete import discretise
 from ..plant.policy import decides_at
-from ..plant.system import discretise
 from ..plant.topology import start_system
 from ..protocol.config import RunConfig
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard

@@ -62,7 +62,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..plant.system import AgentModel, Array
+from ..plant.discrete import AgentModel
+from ..plant.system import Array
 from . import lapack
 from .base import (
     STATUS_FALLBACK,

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..plant.discrete import discretise
 from ..plant.plant import Scenario, SystemPlant
 from ..plant.policy import decides_at
-from ..plant.system import Array, System, discretise
+from ..plant.system import Array, System
 from .base import LMICertificate
 from .build import central_agent, link_agent
 from .compiled import ProblemCache

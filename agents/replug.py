@@ -27,8 +27,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..plant.discrete import DiscreteSystem, discretise
 from ..plant.stabilisability import model_defects
-from ..plant.system import Array, DiscreteSystem, System, discretise
+from ..plant.system import Array, System
 from ..plant.topology import JOIN, Change, Topology, affected, after, in_force, request_problem, start_system
 from ..plant.uncertainty import NoiseSpec
 from .agent import LinkAgent

@@ -55,8 +55,8 @@ from rdlmpc.agents.build import central_agent, link_agent
 from rdlmpc.agents.compiled import ProblemCache
 from rdlmpc.agents.methods import Method, MethodParams
 from rdlmpc.agents.rdlmpc import RDLMPCController
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.plant import SystemPlant
-from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset
 
 WARM_TICKS = 3

@@ -20,8 +20,8 @@ import numpy as np
 
 from rdlmpc.agents.build import central_agent, link_agent
 from rdlmpc.agents.methods import METHODS, Method, MethodParams
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.plant import Scenario, SystemPlant
-from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset
 
 

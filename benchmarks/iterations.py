@@ -34,7 +34,7 @@ import numpy as np
 
 from rdlmpc.agents.certify import InputCertifier
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.system import discretise
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.configref import to_toml
 

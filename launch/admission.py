@@ -55,8 +55,9 @@ from ..agents.build import central_agent, link_agent
 from ..agents.compiled import ProblemCache
 from ..agents.feasibility import check_cmpc, check_rdlmpc
 from ..agents.methods import DISTRIBUTED, Method, iterations_of
+from ..plant.discrete import discretise
 from ..plant.stabilisability import model_defects
-from ..plant.system import ConfigError, discretise
+from ..plant.system import ConfigError
 from ..plant.topology import in_force, initial
 from ..protocol.config import RunConfig
 

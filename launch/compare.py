@@ -380,7 +380,7 @@ def central_step_time(n_links: int, cfg: RunConfig) -> float:
     import time
 
     from ..agents.build import central_agent
-    from ..plant.system import discretise
+    from ..plant.discrete import discretise
 
     c = cfg.with_agents(n_links)
     system = c.system_spec

@@ -39,8 +39,9 @@ from importlib import metadata as importlib_metadata
 
 import zenoh
 
+from ..plant.discrete import discretise
 from ..plant.hull import held_input_error, hull_error
-from ..plant.system import System, discretise
+from ..plant.system import System
 from ..protocol.config import RunConfig
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder

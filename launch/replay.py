@@ -25,8 +25,8 @@ from ..agents.lapack import sqrtm_psd
 from ..agents.lmi import lmi_blocks, stack_vertices
 from ..agents.methods import certifies_inputs
 from ..agents.verdict import INSIDE_TOL, RunCounts, Verdict, input_counted, judge
+from ..plant.discrete import AgentModel
 from ..plant.policy import decides_at
-from ..plant.system import AgentModel
 from ..protocol.config import RunConfig
 from ..protocol.mcapcheck import EXIT_CODES, INTACT
 from ..protocol.mcapread import RunLog, read_run

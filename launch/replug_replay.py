@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from bisect import bisect_right
 
-from ..plant.system import AgentModel, DiscreteSystem, discretise
+from ..plant.discrete import AgentModel, DiscreteSystem, discretise
 from ..plant.topology import Change, Topology, after, in_force, initial, request_problem
 from ..protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
 

@@ -18,144 +18,28 @@ vertices only approximates the discretised set: :func:`~rdlmpc.plant.hull.hull_e
   drag (4 vertices per vessel), two splayed thrusters (a non-diagonal ``B``), anisotropic
   chord-wise couplings.
 
-Pure code: numpy only (besides :mod:`.system`).
+Pure code: numpy only (besides :mod:`.system` and :mod:`.casebase`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
-from typing import Any
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .system import UNIT_KEYS, Agent, Array, ConfigError, Coupling, System, as_units
-from .validate import count, nonnegative, number, positive
+from .casebase import Formation, Generator, cycled, fraction, x0_pattern
+from .system import Coupling, System
+from .validate import Array, ConfigError, count, nonnegative, number, positive
 
 #: Golden angle (rad): successive robots of a formation are displaced in well-spread directions.
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
-
-
-# -- validation helpers -------------------------------------------------------------------------
-def _fraction(where: str, value: Any) -> float:
-    """A relative uncertainty ``delta`` in ``[0, 1)`` (a mass or drag of ``x (1 +- delta)`` stays > 0)."""
-    v = number(where, value)
-    if not 0.0 <= v < 1.0:
-        raise ConfigError(f"{where}: relative uncertainty must lie in [0, 1), got {v}")
-    return v
-
-
-def _pattern(where: str, value: Any, what: str, *, positive: bool = True) -> tuple[float, ...]:
-    """A scalar (every agent) or a list (a pattern cycled over the agents: agent ``i`` gets ``[i mod len]``)."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        values: tuple[Any, ...] = (value,)
-    elif isinstance(value, (list, tuple)) and len(value) > 0:
-        values = tuple(value)
-    else:
-        raise ConfigError(f"{where}: expected a number or a non-empty list of numbers, got {value!r}")
-    out = tuple(number(f"{where}[{k}]", v) for k, v in enumerate(values))
-    if positive and min(out) <= 0:
-        raise ConfigError(f"{where}: {what} must be > 0, got {list(out)}")
-    return out
-
-
-def _weights(where: str, value: Any, size: int) -> tuple[float, ...]:
-    """Diagonal of a PSD state weight: a scalar (broadcast) or ``size`` numbers >= 0, not all zero."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        value = (value,) * size
-    if not isinstance(value, (list, tuple)) or len(value) != size:
-        raise ConfigError(f"{where}: expected a number or {size} numbers (the diagonal), got {value!r}")
-    out = tuple(number(f"{where}[{k}]", v) for k, v in enumerate(value))
-    if min(out) < 0 or max(out) <= 0:
-        raise ConfigError(f"{where}: diagonal weights must be >= 0 and not all zero, got {list(out)}")
-    return out
-
-
-def _x0_pattern(where: str, value: Any, nx: int) -> tuple[float, ...]:
-    """``nx`` values (every agent) or ``k nx`` values (a pattern of ``k`` agents, cycled)."""
-    if not isinstance(value, (list, tuple)) or len(value) == 0 or len(value) % nx:
-        raise ConfigError(f"{where}: expected a multiple of {nx} values ({nx} per agent, cycled), got {value!r}")
-    return tuple(number(f"{where}[{k}]", v) for k, v in enumerate(value))
-
-
-def _cycled(pattern: tuple[float, ...], i: int) -> float:
-    return pattern[i % len(pattern)]
-
-
-def _scalar_or_list(values: tuple[float, ...]) -> float | list[float]:
-    return values[0] if len(values) == 1 else list(values)
 
 
 def _rot(angle: float) -> Array:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s], [s, c]])
 
-
-def _second_order(K: Array, D: Array, m: float) -> Array:
-    """``[[0, I], [-K/m, -D/m]]`` for a planar body of mass ``m`` (state ``[p, v]``, 2 + 2)."""
-    A = np.zeros((4, 4))
-    A[0:2, 2:4] = np.eye(2)
-    A[2:4, 0:2] = -K / m
-    A[2:4, 2:4] = -D / m
-    return A
-
-
-def _pull(K: Array, D: Array, m: float) -> Array:
-    """Coupling block ``[[0, 0], [K/m, D/m]]``: the neighbour's position and velocity pull this body."""
-    A = np.zeros((4, 4))
-    A[2:4, 0:2] = K / m
-    A[2:4, 2:4] = D / m
-    return A
-
-
-#: The checks the generators share, by field: ``(where, value, spec) -> the value held``.
-_SHARED_CHECKS = {
-    "mass": lambda where, v, spec: _pattern(where, v, "mass"),
-    "mass_uncertainty": lambda where, v, spec: _fraction(where, v),
-    "damping": lambda where, v, spec: nonnegative(where, v, "damping"),
-    "u_max": lambda where, v, spec: positive(where, v, "the input bound"),
-    "displacement": lambda where, v, spec: nonnegative(where, v, "the displacement"),
-    "M": lambda where, v, spec: _weights(where, v, spec.NX),
-    "R": lambda where, v, spec: positive(where, v, "the input weight"),
-}
-
-
-class _Generator:
-    """What the three generators share: their table, the shared checks, the table back, an agent."""
-
-    TABLE: str  # the config table, e.g. "grid"
-    NX: int
-    NU: int
-    #: Fields given as a number or a pattern cycled over the agents, written back as given.
-    PATTERNS = ("mass",)
-
-    def _set(self, name: str, value: Any) -> None:
-        object.__setattr__(self, name, value)  # a frozen dataclass, normalised in __post_init__
-
-    def _check(self, *names: str) -> None:
-        """The shared checks of ``names``, in that order (the first wrong field is the one named)."""
-        for name in names:
-            self._set(name, _SHARED_CHECKS[name](f"{self.TABLE}.{name}", getattr(self, name), self))
-
-    def as_config(self) -> dict:
-        """The config table (patterns as given, so another count cycles them), in field order."""
-        out: dict[str, Any] = {}
-        for f in fields(self):  # type: ignore[arg-type]  # every subclass is a dataclass
-            v = getattr(self, f.name)
-            out[f.name] = _scalar_or_list(v) if f.name in self.PATTERNS else list(v) if isinstance(v, tuple) else v
-        return out
-
-    def _check_units(self) -> None:
-        """``state_units``, ``input_units``, ``output_units``: one string for all, or one per entry."""
-        for key, size in zip(UNIT_KEYS, (self.NX, self.NU, self.NY)):
-            self._set(key, as_units(f"{self.TABLE}.{key}", getattr(self, key), size))
-
-    def _agent(self, name: str, A: tuple[Array, ...], B: tuple[Array, ...], x0: list[float], *, C: Array,
-               state_names: tuple[str, ...], input_names: tuple[str, ...]) -> Agent:
-        """An agent with this generator's weights ``diag(M)``, ``R I``, bound ``u_max`` on every input, and units."""
-        return Agent(name=name, A=A, B=B, C=C, M=np.diag(self.M), R=self.R * np.eye(self.NU),  # type: ignore[attr-defined]
-                     u_max=[self.u_max] * self.NU, x0=x0, state_names=state_names,  # type: ignore[attr-defined]
-                     input_names=input_names, **{key: getattr(self, key) for key in UNIT_KEYS})
 
 
 # -- 1. vehicle platoon ------------------------------------------------------------------------
@@ -166,7 +50,7 @@ C_PLATOON = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 @dataclass(frozen=True)
-class PlatoonSpec(_Generator):
+class PlatoonSpec(Generator):
     """A platoon of ``n`` cars on a straight road, predecessor-follower, constant desired gap.
 
     Units: mass in tonnes (1000 kg), force in kN, so ``kN / t = m/s^2``; lengths in m, speeds in
@@ -243,7 +127,7 @@ class PlatoonSpec(_Generator):
         if self.lag_max < self.lag_min:
             raise ConfigError(f"platoon.lag_max: must be >= lag_min = {self.lag_min}, got {self.lag_max}")
         self._check("u_max")
-        self._set("x0", _x0_pattern("platoon.x0", self.x0, self.NX))
+        self._set("x0", x0_pattern("platoon.x0", self.x0, self.NX))
         self._check("M", "R")
         self._check_units()
 
@@ -256,7 +140,7 @@ class PlatoonSpec(_Generator):
         return self.n_vehicles
 
     def masses(self) -> tuple[float, ...]:
-        return tuple(_cycled(self.mass, i) for i in range(self.n_vehicles))
+        return tuple(cycled(self.mass, i) for i in range(self.n_vehicles))
 
     def neighbours(self, i: int) -> tuple[int, ...]:
         """The predecessor only: ``(i - 1,)``, none for the leader."""
@@ -268,7 +152,7 @@ class PlatoonSpec(_Generator):
 
     # -- continuous-time matrices at a given lag --------------------------------------------
     def A_ii(self, i: int, tau: float) -> Array:
-        m = _cycled(self.mass, i)
+        m = cycled(self.mass, i)
         return np.array([[0.0, -1.0, 0.0], [0.0, -self.drag / m, 1.0 / m], [0.0, 0.0, -1.0 / tau]])
 
     def B_i(self, i: int, tau: float) -> Array:
@@ -296,10 +180,7 @@ class PlatoonSpec(_Generator):
 
 
 # -- 2. formation grid -------------------------------------------------------------------------
-PLANAR_STATES = ("px", "py", "vx", "vy")
 GRID_INPUTS = ("Fx", "Fy")
-#: Positions are measured (e.g. by a motion-capture system or UWB), velocities estimated.
-C_POSITION = np.hstack([np.eye(2), np.zeros((2, 2))])
 
 
 def squarest(n: int) -> tuple[int, int]:
@@ -312,66 +193,8 @@ def squarest(n: int) -> tuple[int, int]:
     return rows, n // rows
 
 
-class _Formation(_Generator):
-    """What the grid and the ring share: planar bodies (state ``[px, py, vx, vy]``, positions
-    measured) tied to their neighbours by spring-dampers acting along a 2 x 2 matrix ``E_kj``
-    (:meth:`link`: ``I`` on the grid, the chord's ``e e'`` on the ring)::
-
-        m p'' = G_k u - D_k p' - sum_j E_kj [stiffness (p - p_j) + damping (p' - p_j')]
-
-    with the body's own damping ``D_k`` at the vertex (:meth:`own_damping`) and its input matrix
-    (:meth:`B_i`). A vertex is a tuple whose first entry is the mass (:meth:`vertex_params`).
-    """
-
-    INPUTS: tuple[str, str]
-    NX = 4  # [px, py, vx, vy]
-    NU = 2  # a planar force, in two components
-    NY = 2  # the position
-
-    def link(self, k: int, j: int) -> Array:
-        raise NotImplementedError
-
-    def own_damping(self, k: int, *vertex: float) -> Array:
-        raise NotImplementedError
-
-    def B_i(self, k: int, m: float) -> Array:
-        raise NotImplementedError
-
-    def vertex_params(self, k: int) -> tuple[tuple[float, ...], ...]:
-        raise NotImplementedError
-
-    def agent_name(self, k: int) -> str:
-        raise NotImplementedError
-
-    # -- continuous-time matrices at a vertex ---------------------------------------------------
-    def A_ii(self, k: int, *vertex: float) -> Array:
-        K = np.zeros((2, 2))
-        for j in self.neighbours(k):  # type: ignore[attr-defined]
-            K += self.link(k, j)
-        return _second_order(self.stiffness * K, self.own_damping(k, *vertex) + self.damping * K,  # type: ignore[attr-defined]
-                             vertex[0])
-
-    def A_ij(self, k: int, j: int, m: float) -> Array:
-        if j not in self.neighbours(k):  # type: ignore[attr-defined]
-            return np.zeros((self.NX, self.NX))
-        E = self.link(k, j)
-        return _pull(self.stiffness * E, self.damping * E, m)  # type: ignore[attr-defined]
-
-    def system(self) -> System:
-        agents, couplings = [], []
-        for k in range(self.n_agents):  # type: ignore[attr-defined]
-            vs = self.vertex_params(k)
-            agents.append(self._agent(self.agent_name(k), tuple(self.A_ii(k, *v) for v in vs),
-                                      tuple(self.B_i(k, v[0]) for v in vs), self.x0_of(k), C=C_POSITION,  # type: ignore[attr-defined]
-                                      state_names=PLANAR_STATES, input_names=self.INPUTS))
-            for j in self.neighbours(k):  # type: ignore[attr-defined]
-                couplings.append(Coupling(src=self.agent_name(j), dst=self.agent_name(k),
-                                          A=tuple(self.A_ij(k, j, v[0]) for v in vs)))
-        return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name=self.TABLE)
-
-
 @dataclass(frozen=True)
-class GridSpec(_Formation):
+class GridSpec(Formation):
     """A ``rows x cols`` formation of planar mobile robots tied by spring-dampers to their grid neighbours.
 
     SI units: kg, N, m, s. Robot ``(r, c)`` (agent ``r<r>_<c>``, row-major) has the state
@@ -471,7 +294,7 @@ class GridSpec(_Formation):
         return tuple(sorted(out))
 
     def vertex_masses(self, k: int) -> tuple[float, float]:
-        m = _cycled(self.mass, k)
+        m = cycled(self.mass, k)
         return (m * (1.0 - self.mass_uncertainty), m * (1.0 + self.mass_uncertainty))
 
     def vertex_params(self, k: int) -> tuple[tuple[float, ...], ...]:
@@ -499,7 +322,7 @@ RING_INPUTS = ("thrust_port", "thrust_stbd")
 
 
 @dataclass(frozen=True)
-class RingSpec(_Formation):
+class RingSpec(Formation):
     """``n`` small autonomous surface vessels holding a closed ring of elastic booms (e.g. a containment boom).
 
     SI units: kg, N, m, s, angles in degrees. Vessel ``k`` (agent ``b<k>``) has its slot at the
@@ -584,7 +407,7 @@ class RingSpec(_Formation):
         if not isinstance(self.drag, (list, tuple)) or len(self.drag) != 2:
             raise ConfigError(f"ring.drag: expected [c_surge, c_sway], got {self.drag!r}")
         self._set("drag", tuple(positive(f"ring.drag[{h}]", v, "drag") for h, v in enumerate(self.drag)))
-        self._set("drag_uncertainty", _fraction("ring.drag_uncertainty", self.drag_uncertainty))
+        self._set("drag_uncertainty", fraction("ring.drag_uncertainty", self.drag_uncertainty))
         self._set("stiffness", positive("ring.stiffness", self.stiffness, "the boom stiffness"))
         self._check("damping")
         theta = number("ring.thruster_angle", self.thruster_angle)
@@ -627,7 +450,7 @@ class RingSpec(_Formation):
 
     def vertex_params(self, k: int) -> tuple[tuple[float, float], ...]:
         """``(m, s)`` of the 4 vertices, in vertex order (mass slowest)."""
-        m = _cycled(self.mass, k)
+        m = cycled(self.mass, k)
         dm, ds = self.mass_uncertainty, self.drag_uncertainty
         return tuple((m * fm, fs) for fm in (1.0 - dm, 1.0 + dm) for fs in (1.0 - ds, 1.0 + ds))
 
@@ -656,4 +479,4 @@ class RingSpec(_Formation):
 #: Config table name -> generator.
 CASES = {"platoon": PlatoonSpec, "grid": GridSpec, "ring": RingSpec}
 
-__all__ = ["CASES", "C_PLATOON", "C_POSITION", "GOLDEN_ANGLE", "GridSpec", "PlatoonSpec", "RingSpec", "squarest"]
+__all__ = ["CASES", "C_PLATOON", "GOLDEN_ANGLE", "GridSpec", "PlatoonSpec", "RingSpec", "squarest"]

@@ -70,7 +70,8 @@ from typing import Any
 
 import numpy as np
 
-from .system import Agent, Array, ConfigError, Coupling, System, discretise
+from .discrete import discretise
+from .system import Agent, Array, ConfigError, Coupling, System
 from .validate import integer
 
 GRAPHS = ("chain", "ring", "star", "erdos-renyi", "predecessor", "directed-ring")

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .system import Array, System, agent_model, discretise
+from .discrete import agent_model, discretise
+from .system import Array, System
 
 
 def _hull_distance(p: Array, verts: list[Array]) -> float:

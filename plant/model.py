@@ -24,21 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .discrete import AgentModel, DiscreteSystem, agent_model, discretise, zoh
 from .hull import held_input_error, hull_error
-from .system import (
-    UNIT_KEYS,
-    Agent,
-    AgentModel,
-    Array,
-    ConfigError,
-    Coupling,
-    DiscreteSystem,
-    System,
-    agent_model,
-    as_units,
-    discretise,
-    zoh,
-)
+from .system import UNIT_KEYS, Agent, Array, ConfigError, Coupling, System, as_units
 from .validate import count
 
 NX = 2  #: states per link: angle and angular rate

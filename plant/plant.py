@@ -14,8 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from .discrete import discretise
 from .model import ChainSpec
-from .system import Array, System, discretise
+from .system import Array, System
 from .topology import Topology, in_force, initial
 from .uncertainty import Disturbances, NoiseSpec, UncertaintySpec, realise
 

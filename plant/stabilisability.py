@@ -35,7 +35,8 @@ from itertools import product
 
 import numpy as np
 
-from .system import DiscreteSystem, System
+from .discrete import DiscreteSystem
+from .system import System
 from .validate import Array
 
 __all__ = ["PBH_RTOL", "UNIT_CIRCLE_TOL", "WHOLE_VERTEX_LIMIT", "Mode", "unreachable_modes", "unobservable_modes",

@@ -34,9 +34,10 @@ from ..agents.l1_params import L1Params
 from ..agents.methods import METHODS, Method, MethodParams, check_method, iterations_of
 from ..agents.rdlmpc_params import RDLMPCParams
 from ..plant.cases import GridSpec, PlatoonSpec, RingSpec
+from ..plant.discrete import discretise
 from ..plant.model import ChainSpec
 from ..plant.plant import Scenario
-from ..plant.system import ConfigError, System, discretise
+from ..plant.system import ConfigError, System
 from ..plant.topology import Event, TopologySection, events_from_tables
 from ..plant.uncertainty import NoiseSpec, UncertaintySpec, check_uncertainty
 from ..plant.validate import check_keys, integer

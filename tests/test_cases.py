@@ -19,7 +19,8 @@ import pytest
 from scipy.linalg import solve_discrete_are
 
 from rdlmpc.plant.cases import GridSpec, PlatoonSpec, RingSpec, squarest
-from rdlmpc.plant.system import ConfigError, System, discretise, zoh
+from rdlmpc.plant.discrete import discretise, zoh
+from rdlmpc.plant.system import ConfigError, System
 
 TS = 0.1
 SPECS = {"platoon": PlatoonSpec, "grid": GridSpec, "ring": RingSpec}

@@ -12,7 +12,7 @@ import pytest
 
 from rdlmpc.agents.base import LocalObservation
 from rdlmpc.agents.certify import InputCertifier, dual_bound, input_margin
-from rdlmpc.agents.horizon_qp import _interval
+from rdlmpc.agents.certinterval import cones_interval
 from rdlmpc.agents.rdlmpc import RDLMPCController, chi2_quantile
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.plant.model import ChainSpec, discretise
@@ -109,7 +109,7 @@ def test_certifier_keeps_its_cache_consistent() -> None:
 
 
 def test_interval_is_the_cone_for_one_input() -> None:
-    """``_interval``: its ends lie on the cones' boundaries (||c + T u|| = 1 at the binding vertex, 1e-9:
+    """``cones_interval``: its ends lie on the cones' boundaries (||c + T u|| = 1 at the binding vertex, 1e-9:
     the quadratic formula's round-off on O(1) data), points inside satisfy every cone, points just
     outside violate one; disjoint cones give an empty interval."""
     rng = np.random.default_rng(5)
@@ -118,7 +118,7 @@ def test_interval_is_the_cone_for_one_input() -> None:
         for l in range(2):
             cones[f"cert_T_{l}"] = rng.normal(size=(5, 1))
             cones[f"cert_c_{l}"] = rng.normal(size=5) * 0.4
-        lo, hi = _interval(cones)
+        lo, hi = cones_interval(cones)
         norm = lambda u, l: float(np.linalg.norm(cones[f"cert_c_{l}"] + cones[f"cert_T_{l}"][:, 0] * u))  # noqa: E731
         if lo <= hi:
             assert max(norm(lo, l) for l in range(2)) == pytest.approx(1.0, abs=1e-9)
@@ -273,10 +273,11 @@ def test_applied_input_satisfies_star_on_the_error_ball() -> None:
 
 def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
     """``HorizonQP._interval`` (each cone's quadratic in closed form, all vertices at once) against
-    :func:`_interval_of` of the cones ``_soc_cones`` forms, on the chain's end and middle links, on the beta-ball
+    :func:`interval_of` of the cones ``_soc_cones`` forms, on the chain's end and middle links, on the beta-ball
     and on shifted balls: the same emptiness and the same ends to 1e-9 relative (the quadratic formula's
     round-off on O(1) data, as above)."""
-    from rdlmpc.agents.horizon_qp import HorizonQP, _interval_of
+    from rdlmpc.agents.certinterval import interval_of
+    from rdlmpc.agents.horizon_qp import HorizonQP
     from rdlmpc.plant.model import ChainSpec, discretise
 
     chain = discretise(ChainSpec(), 0.1)
@@ -298,7 +299,7 @@ def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
             tau = rng.uniform(0.0, 5.0, size=len(chain.vertices[i]))
             ball = None if rng.uniform() < 0.5 else (rng.normal(size=p) * 0.1, 10.0 ** rng.uniform(-4, -1))
             lo, hi = qp._interval(Pn, G, x, s0, ag, beta, tau, ball)
-            rlo, rhi = _interval_of(qp._soc_cones(Pn, G, x, s0, ag, beta, tau, ball))
+            rlo, rhi = interval_of(qp._soc_cones(Pn, G, x, s0, ag, beta, tau, ball))
             assert (lo <= hi) == (rlo <= rhi)
             seen[bool(lo <= hi)] += 1
             if lo <= hi:
@@ -338,12 +339,12 @@ def test_scalar_dual_minimiser_returns_the_array_versions_bits() -> None:
 
 
 def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
-    """The certified interval's ends on Python floats (``horizon_qp._interval_ends``, the chain's sizes) against
+    """The certified interval's ends on Python floats (``certinterval.interval_ends``, the chain's sizes) against
     the array version, bit for bit (exact equality: the QP's bounds, so the paper preset's pinned costs, rest on
     them): random terms of every shape the scalar path takes, with no neighbours (``p = 0``), multipliers below
     the admissible one, negative, and at the top eigenvalue (moved just right of it), no room (``rr <= 0``) and
     a negative discriminant; both outcomes met."""
-    from rdlmpc.agents import horizon_qp as hq
+    from rdlmpc.agents import certinterval as hq
 
     rng = np.random.default_rng(12)
     seen = {True: 0, False: 0}
@@ -357,8 +358,8 @@ def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
         if trial % 40 == 3 and p:
             lam[0, -1] = tau[0] = 0.5  # tau on the pole: the multiplier is moved right of it
         s0, beta = float(10.0 ** rng.uniform(-2, 1)), float(10.0 ** rng.uniform(-3, 0))
-        got = hq._interval_ends(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
-        ref = hq._interval_ends_array(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
+        got = hq.interval_ends(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
+        ref = hq.interval_ends_array(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
         assert np.array(got).tobytes() == np.array(ref).tobytes()
         seen[bool(got[0] <= got[1])] += 1
     assert min(seen.values()) >= 50

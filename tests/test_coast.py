@@ -12,7 +12,7 @@ import numpy as np
 from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
 from rdlmpc.agents.dkf import NeighbourEstimate
-from rdlmpc.plant.system import discretise
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.protocol.config import preset
 
 

@@ -13,9 +13,9 @@ import pytest
 
 from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
-from rdlmpc.agents.horizon_qp import prediction_matrices
+from rdlmpc.agents.qpproblem import prediction_matrices
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.system import discretise
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.protocol.config import preset
 
 

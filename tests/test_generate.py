@@ -8,8 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from rdlmpc.plant.discrete import discretise, zoh
 from rdlmpc.plant.generate import GRAPHS, MAX_ATTEMPTS, UNCERTAIN, RandomSpec, draw, random_system
-from rdlmpc.plant.system import ConfigError, System, discretise, system_from_tables, zoh
+from rdlmpc.plant.system import ConfigError, System, system_from_tables
 from rdlmpc.protocol import configref
 from rdlmpc.protocol.config import RunConfig, RunSection, loads
 

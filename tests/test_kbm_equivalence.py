@@ -19,7 +19,8 @@ from rdlmpc.agents.cmpc import CentralizedMPC
 from rdlmpc.agents.cmpc_params import CMPCParams
 from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.launch.api import load_config, simulate
-from rdlmpc.plant.system import System, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.system import System
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_system import _kbm_reference  # noqa: E402  (the independent transcription of KBM's LMIs)

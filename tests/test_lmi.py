@@ -92,8 +92,8 @@ def solved(lmis):
 
 def test_problems_are_dpp() -> None:
     """Every formulation is DPP (so it is canonicalised once); the builders also assert it."""
-    from rdlmpc.agents.horizon_qp import qp_problem
     from rdlmpc.agents.lmi import lmi_problem
+    from rdlmpc.agents.qpproblem import qp_problem
 
     for p in (2, 4):  # an end link and a middle link
         assert lmi_problem(2, 1, p, 2, 1e-4, 1e-7).is_dpp()

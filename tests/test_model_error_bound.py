@@ -17,7 +17,7 @@ from rdlmpc.agents.modelerror import chi2_quantile, combined_shape, hull_shape, 
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.containment import in_error_set, recheck_containment
 from rdlmpc.launch.replay import RECHECK_TOL
-from rdlmpc.plant.system import AgentModel
+from rdlmpc.plant.discrete import AgentModel
 from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec
 from rdlmpc.protocol.config import preset
 
@@ -436,8 +436,8 @@ def test_the_two_state_model_error_step_is_the_general_one():
 def generated(seed: int, Ts: float = 0.1) -> Net:
     """A system of :mod:`~rdlmpc.plant.generate` (masses, springs, lags, unstable modes, random graphs, sensors
     and vertex counts) as a :class:`Net` of its discretised vertices: nobody tuned the filter for it."""
+    from rdlmpc.plant.discrete import discretise
     from rdlmpc.plant.generate import random_system
-    from rdlmpc.plant.system import discretise
 
     system = random_system(seed)
     d = discretise(system, Ts)

@@ -24,8 +24,9 @@ from rdlmpc.agents.reference import simulate
 from rdlmpc.agents.replug import Verdict, decide, request
 from rdlmpc.launch.recording import load
 from rdlmpc.launch.replay import summarise
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.plant import SystemPlant
-from rdlmpc.plant.system import ConfigError, discretise
+from rdlmpc.plant.system import ConfigError
 from rdlmpc.plant.topology import JOIN, LEAVE, Change, affected, after, in_force, initial, neighbours
 from rdlmpc.protocol.config import from_dict, preset
 from rdlmpc.protocol.keys import plant_key, request_key

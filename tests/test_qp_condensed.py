@@ -20,8 +20,9 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from rdlmpc.agents.horizon_qp import HorizonQP, prediction_matrices
+from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
+from rdlmpc.agents.qpproblem import prediction_matrices
 from rdlmpc.plant.model import ChainSpec, discretise
 
 CHAIN = discretise(ChainSpec(), 0.1)

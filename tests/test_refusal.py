@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.launch.admission import Refused, preflight
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.stabilisability import (
     PBH_RTOL,
     detectable,
@@ -26,7 +27,7 @@ from rdlmpc.plant.stabilisability import (
     unobservable_modes,
     unreachable_modes,
 )
-from rdlmpc.plant.system import ConfigError, discretise
+from rdlmpc.plant.system import ConfigError
 from rdlmpc.protocol.config import METHODS, PRESETS, from_dict, load, preset
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -67,7 +67,8 @@ def check_model_metadata(out: Path, model: dict[str, str], s) -> None:
     from rdlmpc.launch.inforce import decisions
     from rdlmpc.launch.recording import load_trajectory
     from rdlmpc.launch.replay import recheck, vertices_of, whole_vertices_of
-    from rdlmpc.plant.system import System, discretise
+    from rdlmpc.plant.discrete import discretise
+    from rdlmpc.plant.system import System
     from rdlmpc.protocol.mcapread import read_run
 
     cfg = s.config

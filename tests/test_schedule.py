@@ -17,6 +17,7 @@ import pytest
 from rdlmpc.agents import reference
 from rdlmpc.agents.build import link_agent
 from rdlmpc.agents.dkf import NeighbourEstimate
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.policy import (
     FRESH,
     HELD,
@@ -29,7 +30,6 @@ from rdlmpc.plant.policy import (
     last_decision,
     next_input,
 )
-from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import ConfigError, from_dict, preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -28,9 +28,10 @@ from rdlmpc.launch.stress import (
 )
 from rdlmpc.launch.stress_report import load_study, stress_table
 from rdlmpc.launch.variants import RD_LMPC_PAPER
+from rdlmpc.plant.discrete import discretise, zoh
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.stress import widen
-from rdlmpc.plant.system import Agent, ConfigError, Coupling, System, discretise, zoh
+from rdlmpc.plant.system import Agent, ConfigError, Coupling, System
 from rdlmpc.protocol.config import preset
 
 ROOT = Path(__file__).resolve().parent.parent

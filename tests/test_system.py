@@ -19,9 +19,10 @@ from rdlmpc.agents.lmi import AgentLMI, lmi_blocks
 from rdlmpc.agents.methods import MethodParams
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.plant import Scenario
-from rdlmpc.plant.system import Agent, ConfigError, Coupling, System, discretise, system_from_tables
+from rdlmpc.plant.system import Agent, ConfigError, Coupling, System, system_from_tables
 from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec, realise
 
 TS = 0.1
