@@ -21,8 +21,9 @@ import numpy as np
 from scipy.linalg import block_diag
 
 from ..plant.discrete import DiscreteSystem
-from ..plant.system import Array, System
+from ..plant.system import System
 from ..plant.uncertainty import NoiseSpec, noise_of
+from ..plant.validate import Array
 from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
 from .modelerror import DEFAULT_CONFIDENCE, WholeSpread

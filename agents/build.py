@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..plant.discrete import DiscreteSystem
-from ..plant.system import ConfigError
 from ..plant.uncertainty import NoiseSpec
+from ..plant.validate import ConfigError
 from .agent import CentralAgent, LinkAgent
 from .cmpc import CentralizedMPC
 from .compiled import ProblemCache

@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from ..plant.system import Array
+from ..plant.validate import Array
 from .lapack import ROW_SUM_MAX, row_sum
 
 #: Newton steps on the secular equation; it converges quadratically from the left of the root, so a

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from ..plant.system import Array
+from ..plant.validate import Array
 from .lapack import ROW_SUM_MAX, row_sum
 
 #: ``np.sum`` and ``np.max`` without their dispatch layer (the same reductions, the same values)

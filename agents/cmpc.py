@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.discrete import DiscreteSystem
-from ..plant.system import Array
+from ..plant.validate import Array
 from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, ControlDecision, LMICertificate, saturate
 from .cmpc_params import CMPCParams, check_size
 from .compiled import SOLVER_SETTINGS

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..plant.discrete import AgentModel
-from ..plant.system import Array
+from ..plant.validate import Array
 from .qpproblem import prediction_matrices
 
 

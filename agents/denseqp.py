@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..plant.system import Array
+from ..plant.validate import Array
 
 #: DAQP's proximal weight for the split (singular) Hessian: DAQP's own suggestion for MPC-sized problems;
 #: the proximal iterations converge to the exact minimiser whatever its value, so it sets their number only.

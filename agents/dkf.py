@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..plant.discrete import AgentModel
-from ..plant.system import Array, ConfigError
+from ..plant.validate import Array, ConfigError
 from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, hull_shape, minkowski_outer, radius
 
 COV_FORMS = ("paper", "consistent")

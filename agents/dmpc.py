@@ -12,7 +12,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from ..plant.discrete import AgentModel
-from ..plant.system import Array
+from ..plant.validate import Array
 from .base import ControlDecision, LocalObservation, predict_neighbours, saturate
 from .compiled import ProblemCache
 from .dmpc_params import DMPCParams

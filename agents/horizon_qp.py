@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..plant.discrete import AgentModel
-from ..plant.system import Array
+from ..plant.validate import Array
 from . import lapack
 from .base import BACKENDS
 from .certinterval import CERT_SOC_MARGIN, interval_ends

@@ -100,7 +100,8 @@ from scipy.linalg import null_space, solve_continuous_are, solve_discrete_are
 from rdlmpc.agents.base import ControlDecision, LocalObservation, saturate
 from rdlmpc.agents.l1_params import L1Params, is_number
 from rdlmpc.plant.discrete import zoh
-from rdlmpc.plant.system import ConfigError, System
+from rdlmpc.plant.system import System
+from rdlmpc.plant.validate import ConfigError
 
 Array = NDArray[np.float64]
 

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..plant.discrete import AgentModel
-from ..plant.system import Array
+from ..plant.validate import Array
 from . import lapack
 from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate
 from .compiled import ProblemCache, problem_key

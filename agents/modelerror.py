@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from ..plant.discrete import AgentModel
-from ..plant.system import Array
+from ..plant.validate import Array
 from . import lapack
 
 #: The confidence of the error sets a filter builds when it is given none (``rd_lmpc.confidence``'s default).

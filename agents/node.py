@@ -43,22 +43,16 @@ from ..plant.discrete import discretise
 from ..plant.policy import decides_at
 from ..plant.topology import start_system
 from ..protocol.config import RunConfig
+from ..protocol.fields import ProtocolError
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.localbus import LocalBus
-from ..protocol.messages import (
-    Estimate,
-    Measurement,
-    Message,
-    Plan,
-    ProtocolError,
-    RunEvent,
-    system_dims,
-)
+from ..protocol.messages import Estimate, Measurement, Plan, RunEvent, system_dims
 from ..protocol.nodes import PLANT
 from ..protocol.problemcache import DiskProblemCache, cache_dir
 from ..protocol.profiling import profiled
 from ..protocol.solverguard import process_guard
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.wire import Message
 from . import pnpnode
 from .agent import Outgoing, PlanIterate
 from .base import ControlDecision, input_plan

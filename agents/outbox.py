@@ -11,7 +11,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ..protocol.messages import NO_CERTIFICATE, Certificate, Control, Estimate, Plan, ProtocolError
+from ..protocol.fields import ProtocolError
+from ..protocol.messages import NO_CERTIFICATE, Certificate, Control, Estimate, Plan
 from .agent import Outgoing, PlanIterate
 from .base import STATUS_NONE, ControlDecision, LMICertificate
 

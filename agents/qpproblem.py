@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..plant.system import Array
+from ..plant.validate import Array
 
 if TYPE_CHECKING:
     import cvxpy as cp

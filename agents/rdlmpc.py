@@ -63,7 +63,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..plant.discrete import AgentModel
-from ..plant.system import Array
+from ..plant.validate import Array
 from . import lapack
 from .base import (
     STATUS_FALLBACK,

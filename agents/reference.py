@@ -15,7 +15,8 @@ import numpy as np
 from ..plant.discrete import discretise
 from ..plant.plant import Scenario, SystemPlant
 from ..plant.policy import decides_at
-from ..plant.system import Array, System
+from ..plant.system import System
+from ..plant.validate import Array
 from .base import LMICertificate
 from .build import central_agent, link_agent
 from .compiled import ProblemCache

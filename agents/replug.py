@@ -29,9 +29,10 @@ import numpy as np
 
 from ..plant.discrete import DiscreteSystem, discretise
 from ..plant.stabilisability import model_defects
-from ..plant.system import Array, System
+from ..plant.system import System
 from ..plant.topology import JOIN, Change, Topology, affected, after, in_force, request_problem, start_system
 from ..plant.uncertainty import NoiseSpec
+from ..plant.validate import Array
 from .agent import LinkAgent
 from .base import LMICertificate
 from .build import link_agent

@@ -41,7 +41,8 @@ from rdlmpc.agents.cmpc_params import estimated_step_time
 from rdlmpc.agents.methods import METHODS, Method
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.generate import RandomSpec, draw
-from rdlmpc.plant.system import ConfigError, System
+from rdlmpc.plant.system import System
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol import configref
 from rdlmpc.protocol.config import RunConfig, RunSection
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir

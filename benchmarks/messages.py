@@ -23,16 +23,8 @@ from typing import Any, Callable
 import numpy as np
 
 from rdlmpc.plant.model import ChainSpec
-from rdlmpc.protocol.messages import (
-    Certificate,
-    Control,
-    Estimate,
-    Measurement,
-    Message,
-    PlantStats,
-    PlantTruth,
-    system_dims,
-)
+from rdlmpc.protocol.messages import Certificate, Control, Estimate, Measurement, PlantStats, PlantTruth, system_dims
+from rdlmpc.protocol.wire import Message
 
 RUN = "r1"
 N_CHAIN = 32  # links of the chain for PlantTruth / PlantStats

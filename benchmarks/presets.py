@@ -28,7 +28,7 @@ import numpy as np
 from rdlmpc.agents.cmpc_params import estimated_step_time
 from rdlmpc.agents.methods import METHODS, Method
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import preset
 
 PRESETS = ("paper", "platoon", "grid", "ring", "kbm")

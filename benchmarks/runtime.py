@@ -69,7 +69,7 @@ from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, Liveli
 try:
     from rdlmpc.launch.plan import new_run_id, node_env
 except ImportError:  # an older checkout (benchmarks/ab_runtime.py), from before launch/plan.py
-    from rdlmpc.launch.run import new_run_id, node_env
+    from rdlmpc.launch.plan import new_run_id, node_env
 
 #: runtime.py also runs under an older checkout (benchmarks/ab_runtime.py), which may not have the switch
 CALLBACK_KEEP_STATE_ENV = getattr(zenohcfg, "CALLBACK_KEEP_STATE_ENV", "RDLMPC_CALLBACK_KEEP_STATE")

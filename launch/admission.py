@@ -57,8 +57,8 @@ from ..agents.feasibility import check_cmpc, check_rdlmpc
 from ..agents.methods import DISTRIBUTED, Method, iterations_of
 from ..plant.discrete import discretise
 from ..plant.stabilisability import model_defects
-from ..plant.system import ConfigError
 from ..plant.topology import in_force, initial
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
 
 __all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHEAD_PER_TICK_S", "PLAN_EXCHANGE_S",

@@ -36,7 +36,8 @@ from pathlib import Path
 from ..agents.reference import Trajectory
 from ..agents.verdict import ControlFailed, Verdict
 from ..plant.plant import Scenario
-from ..plant.system import Agent, ConfigError, Coupling, System
+from ..plant.system import Agent, Coupling, System
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.config import load as _load_toml
 from ..protocol.config import preset as _named_preset

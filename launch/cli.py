@@ -22,7 +22,7 @@ import argparse
 import os
 import sys
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from .closedpipe import quiet_exit, stdout_closed
 from .commands import COMMANDS
 from .inputs import EXIT_FAILED, EXIT_HOSTS_MISSING, EXIT_USAGE, HostsMissing, RunFailed, one_line

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from ..agents.methods import Method
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from .deploy import deploy_command
 from .inputs import (
     RunFailed,

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..agents.methods import METHODS, Method
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.mcapcheck import INTACT
 from ..protocol.mcapread import RunLog, read_run

@@ -12,10 +12,11 @@ from __future__ import annotations
 
 from collections import Counter
 
+from ..protocol.fields import ProtocolError
 from ..protocol.keys import agent_node, message_type_for_key, parse_key
 from ..protocol.mcapcheck import EXIT_CODES, TRUNCATED
 from ..protocol.mcapread import RunLog
-from ..protocol.messages import NodeLog, ProtocolError, RunEvent
+from ..protocol.messages import NodeLog, RunEvent
 from ..protocol.nodes import CENTRAL, PLANT
 
 __all__ = ["delivery", "lost_in_file", "sender_of", "delivery_line", "integrity_lines", "file_exit", "replay_exit"]

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.hosting import host_user
-from ..protocol.nodes import agent_node
+from ..protocol.keys import agent_node
 from ..protocol.security import RunSecurity, access_control
 
 #: A host's folder name: letters, digits, ``.``, ``_``, ``-`` (it becomes ``DIR/hosts/NAME``).

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import zenoh
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol import hosting
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.security import write_private

@@ -4,9 +4,9 @@
 from __future__ import annotations
 
 from ..agents.host import run_host
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
-from ..protocol.nodes import agent_node
+from ..protocol.keys import agent_node
 from ..protocol.signals import shutdown_signals
 from ..protocol.transport import setup_logging
 

@@ -15,7 +15,7 @@ import re
 import tempfile
 from pathlib import Path
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig, load, preset
 from ..protocol.mcapread import MAGIC
 

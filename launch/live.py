@@ -68,10 +68,11 @@ from ..protocol.mcapview import (
     view_topic,
     view_units,
 )
-from ..protocol.messages import Message, NodeLog, RunEvent
+from ..protocol.messages import NodeLog, RunEvent
 from ..protocol.nodes import RECORDER, controllers
 from ..protocol.security import LAUNCHER, client_extra, credentials_from_env
 from ..protocol.signals import shutdown_signals
+from ..protocol.wire import Message
 from ..protocol.zenohcfg import client_config
 
 log = logging.getLogger("rdlmpc")

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from ..protocol.nodes import agent_node
+from ..protocol.keys import agent_node
 from ..protocol.security import LAUNCHER
 
 #: The launcher's run events that mark a peer's change (:func:`recorded_marks`): down, for either reason, and up.

@@ -15,7 +15,8 @@ import re
 import sys
 from importlib import metadata
 
-from ..protocol.config import METHODS, MODES, PRESETS
+from ..agents.methods import METHODS
+from ..protocol.config import MODES, PRESETS
 from .deploy import DEFAULT_DAYS as DEPLOY_DAYS
 from .inputs import EXIT_USAGE, HOSTS_TIMEOUT
 from .stress_report import add_options as add_stress_options

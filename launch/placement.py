@@ -17,10 +17,10 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.hosting import check_host_name
-from ..protocol.nodes import agent_node
+from ..protocol.keys import agent_node
 from ..protocol.security import MODE_ENV
 from .plan import AGENT_RESTARTS, groups_of, host_name
 from .supervisor import ProcessSpec

@@ -18,9 +18,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
-from ..protocol.nodes import CENTRAL, PLANT, RECORDER, agent_node, controllers, run_nodes
+from ..protocol.keys import agent_node
+from ..protocol.nodes import CENTRAL, PLANT, RECORDER, controllers, run_nodes
 from ..protocol.security import LAUNCHER, MONITOR, RunSecurity, process_env
 from .provenance import PROVENANCE_ENV
 from .supervisor import ProcessSpec

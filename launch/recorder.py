@@ -43,9 +43,10 @@ from ..plant.discrete import discretise
 from ..plant.hull import held_input_error, hull_error
 from ..plant.system import System
 from ..protocol.config import RunConfig
+from ..protocol.fields import ProtocolError
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
-from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
+from ..protocol.messages import MESSAGE_TYPES, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
 from ..protocol.security import mode_from_env
 from ..protocol.signals import shutdown_signals

@@ -15,9 +15,9 @@ from collections.abc import Sequence
 import numpy as np
 import zenoh
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
+from ..protocol.fields import ProtocolError
 from ..protocol.keys import LAUNCHER_SOURCE, plant_key, request_key
-from ..protocol.messages import ProtocolError
 from ..protocol.plugplay import KINDS, TopologyDecision, TopologyRequest
 from ..protocol.security import LAUNCHER, client_extra, credentials_from_env
 from ..protocol.zenohcfg import client_config, wait_matching

@@ -32,7 +32,7 @@ from pathlib import Path
 import zenoh
 
 from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol import hosting
 from ..protocol.config import RunConfig
 from ..protocol.keys import plant_key

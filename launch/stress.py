@@ -52,7 +52,7 @@ from ..agents.base import CERTIFIED_STATUSES
 from ..agents.methods import Method
 from ..agents.verdict import INSIDE_TOL
 from ..plant.stress import widen
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import GENERATORS, RunConfig, from_dict
 from .replay import MARGIN_TOL as REPLAY_MARGIN_TOL
 from .variants import base_method, variant_config

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
 from .stress import (
     CENTRAL_VERTICES,

@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 from typing import Callable
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.mcapcheck import DAMAGED
 from .delivery import file_exit
 

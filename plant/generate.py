@@ -71,8 +71,8 @@ from typing import Any
 import numpy as np
 
 from .discrete import discretise
-from .system import Agent, Array, ConfigError, Coupling, System
-from .validate import integer
+from .system import Agent, Coupling, System
+from .validate import Array, ConfigError, integer
 
 GRAPHS = ("chain", "ring", "star", "erdos-renyi", "predecessor", "directed-ring")
 DIRECTED = ("predecessor", "directed-ring")

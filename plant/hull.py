@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 from .discrete import agent_model, discretise
-from .system import Array, System
+from .system import System
+from .validate import Array
 
 
 def _hull_distance(p: Array, verts: list[Array]) -> float:

@@ -24,10 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .discrete import AgentModel, DiscreteSystem, agent_model, discretise, zoh
-from .hull import held_input_error, hull_error
-from .system import UNIT_KEYS, Agent, Array, ConfigError, Coupling, System, as_units
-from .validate import count
+from .discrete import zoh
+from .system import UNIT_KEYS, Agent, Coupling, System, as_units
+from .validate import Array, ConfigError, count
 
 NX = 2  #: states per link: angle and angular rate
 NU = 1  #: inputs per link: torque
@@ -220,5 +219,4 @@ def true_step(spec: ChainSpec, x: Array, u: Array, alpha: Array, Ts: float) -> A
     return Phi @ x + Gam @ u
 
 
-__all__ = ["AgentModel", "C_LINK", "ChainSpec", "ConfigError", "DiscreteSystem", "NU", "NX", "NY",
-           "agent_model", "discretise", "held_input_error", "hull_error", "true_step", "zoh"]
+__all__ = ["C_LINK", "ChainSpec", "NU", "NX", "NY", "true_step"]

@@ -16,9 +16,10 @@ import numpy as np
 
 from .discrete import discretise
 from .model import ChainSpec
-from .system import Array, System
+from .system import System
 from .topology import Topology, in_force, initial
 from .uncertainty import Disturbances, NoiseSpec, UncertaintySpec, realise
+from .validate import Array
 
 #: Distinct weight vectors whose exponentials are kept (a piecewise-constant lambda repeats).
 _CACHE_SIZE = 256

@@ -20,7 +20,8 @@ import math
 
 import numpy as np
 
-from .system import Array, ConfigError, Coupling, System
+from .system import Coupling, System
+from .validate import Array, ConfigError
 
 
 def widen_vertices(mats: tuple[Array, ...], s: float) -> tuple[Array, ...]:

@@ -563,7 +563,15 @@ def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
                   name=sysd.get("name", name))
 
 
-__all__ = ["Agent", "ConfigError", "Coupling", "System", "TIME_DOMAINS",
-           "UNDECLARED_UNIT", "UNIT_KEYS", "UNIT_PATTERN", "as_units", "stage_cost", "as_covariance",
-           "as_matrix", "as_vector",
-           "system_from_tables"]
+__all__ = [
+    "Agent",
+    "Coupling",
+    "System",
+    "TIME_DOMAINS",
+    "UNDECLARED_UNIT",
+    "UNIT_KEYS",
+    "UNIT_PATTERN",
+    "as_units",
+    "stage_cost",
+    "system_from_tables",
+]

@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from .system import Array, ConfigError, System
-from .validate import as_vector, check_keys
+from .system import System
+from .validate import Array, ConfigError, as_vector, check_keys
 
 JOIN, LEAVE = "join", "leave"
 #: A change at ``at`` seconds applies at the first tick ``k`` with ``k Ts >= at``, within this share of a

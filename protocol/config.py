@@ -31,16 +31,16 @@ from typing import Any
 from ..agents.cmpc_params import CMPCParams, check_size
 from ..agents.dmpc_params import DMPCParams
 from ..agents.l1_params import L1Params
-from ..agents.methods import METHODS, Method, MethodParams, check_method, iterations_of
+from ..agents.methods import Method, MethodParams, check_method, iterations_of
 from ..agents.rdlmpc_params import RDLMPCParams
 from ..plant.cases import GridSpec, PlatoonSpec, RingSpec
 from ..plant.discrete import discretise
 from ..plant.model import ChainSpec
 from ..plant.plant import Scenario
-from ..plant.system import ConfigError, System
+from ..plant.system import System
 from ..plant.topology import Event, TopologySection, events_from_tables
 from ..plant.uncertainty import NoiseSpec, UncertaintySpec, check_uncertainty
-from ..plant.validate import check_keys, integer
+from ..plant.validate import ConfigError, check_keys, integer
 from .limits import LimitsSection, check_counts, generator_agents, precount
 
 #: The generators, by their config table: each has ``system()``, ``as_config()`` and a count.
@@ -473,4 +473,4 @@ def preset(name: str) -> RunConfig:
     return loads(files("rdlmpc.protocol").joinpath("presets", f"{name}.toml").read_text())
 
 
-__all__ = ["RunConfig", "RunSection", "EstimatorSection", "load", "loads", "from_dict", "preset", "METHODS", "MODES"]
+__all__ = ["RunConfig", "RunSection", "EstimatorSection", "load", "loads", "from_dict", "preset", "MODES"]

@@ -24,23 +24,21 @@ from __future__ import annotations
 import re
 from typing import NamedTuple
 
+from .fields import ProtocolError, validate_node, validate_run
 from .messages import (
     Certificate,
     Control,
     Estimate,
     Heartbeat,
     Measurement,
-    Message,
     NodeLog,
     Plan,
     PlantStats,
     PlantTruth,
-    ProtocolError,
     RunEvent,
-    validate_node,
-    validate_run,
 )
 from .plugplay import TOPOLOGY_TYPES
+from .wire import Message
 
 __all__ = [
     "ROOT",

@@ -14,8 +14,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from ..plant.system import ConfigError
-from ..plant.validate import integer
+from ..plant.validate import ConfigError, integer
 
 __all__ = ["LimitsSection", "check_counts", "precount", "generator_agents"]
 

@@ -26,7 +26,7 @@ import threading
 from collections.abc import Callable
 
 from .keys import agent_node, parse_key
-from .messages import Message
+from .wire import Message
 
 #: One co-hosted subscription: what the receiving transport does with a message for it.
 Deliver = Callable[[Message], None]

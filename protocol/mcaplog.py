@@ -85,6 +85,7 @@ from typing import IO, Callable, Mapping
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
+from .fields import ProtocolError
 from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
 from .mcapread import raw_records
 from .mcapview import (
@@ -101,8 +102,8 @@ from .mcapview import (
     view_json,
     view_topic,
 )
-from .messages import Message, NodeLog, ProtocolError, RunEvent
-from .wire import wire_tick
+from .messages import NodeLog, RunEvent
+from .wire import Message, wire_tick
 
 __all__ = ["McapRecorder", "write_views", "VIEW_BUDGET", "MAX_PAYLOAD", "VIEWS_COMMAND"]
 

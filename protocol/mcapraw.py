@@ -17,8 +17,9 @@ from mcap.opcode import Opcode
 from mcap.records import MessageIndex, Statistics
 from mcap.writer import Writer
 
+from .fields import ProtocolError
 from .keys import key_node, message_type_for_key, parse_key
-from .messages import Message, ProtocolError
+from .wire import Message
 
 __all__ = ["Appender", "Receipt", "receipt_for", "UNSEEN"]
 

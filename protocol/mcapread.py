@@ -19,9 +19,11 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import breakup_chunk
 from mcap.well_known import MessageEncoding
 
+from .fields import ProtocolError
 from .legacy import LegacyJoin, legacy_certificate
 from .mcapcheck import INTACT, TRUNCATED, Integrity, check
-from .messages import Control, Message, ProtocolError, decode_any
+from .messages import Control, decode_any
+from .wire import Message
 
 __all__ = ["RunLog", "read_run", "raw_records", "recorded_count", "MAGIC"]
 

@@ -9,8 +9,10 @@ import json
 import logging
 from typing import TYPE_CHECKING
 
+from .fields import ProtocolError
 from .keys import ROOT, VERSION_CHUNK, key_for
-from .messages import Message, NodeLog, ProtocolError, RunEvent, decode_any
+from .messages import NodeLog, RunEvent, decode_any
+from .wire import Message
 
 if TYPE_CHECKING:
     from ..plant.system import System

@@ -26,8 +26,6 @@ from typing import Any, Callable, ClassVar, Mapping
 import numpy as np
 
 __all__ = [
-    "ProtocolError",
-    "Message",
     "Measurement",
     "Estimate",
     "Control",
@@ -41,9 +39,6 @@ __all__ = [
     "MESSAGE_TYPES",
     "by_schema",
     "decode_any",
-    "validate_run",
-    "validate_node",
-    "RUN_PATTERN",
     "system_dims",
     "NO_CERTIFICATE",
 ]
@@ -51,7 +46,6 @@ __all__ = [
 from ..agents.base import RATE_SOLVE, RATE_TICK, LMICertificate
 from .codec import fast_decode_any
 from .fields import (
-    RUN_PATTERN,
     ArraySpec,
     BoolSpec,
     CountersSpec,
@@ -61,8 +55,6 @@ from .fields import (
     ProtocolError,
     StrSpec,
     spec_field,
-    validate_node,
-    validate_run,
 )
 from .plugplay import TOPOLOGY_TYPES
 from .wire import Message, link_field, links_field, message_type, unpack_payload

@@ -43,5 +43,4 @@ def waited_for(cfg: Any, node: str, with_recorder: bool = True) -> set[str]:
     return {n for n in run_nodes(cfg) if n != node and (with_recorder or n != RECORDER)}
 
 
-__all__ = ["CENTRAL", "PLANT", "RECORDER", "agent_node", "controller_of", "controllers", "node_names", "run_nodes",
-           "waited_for"]
+__all__ = ["CENTRAL", "PLANT", "RECORDER", "controller_of", "controllers", "node_names", "run_nodes", "waited_for"]

@@ -26,7 +26,7 @@ from pathlib import Path
 from ..agents.build import link_agent
 from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.methods import DISTRIBUTED
-from ..plant.model import discretise
+from ..plant.discrete import discretise
 from .config import RunConfig
 
 log = logging.getLogger(__name__)

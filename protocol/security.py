@@ -296,6 +296,19 @@ def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path
     return written
 
 
-__all__ = ["CREDENTIALS_ENV", "MODES", "MONITOR", "PASSWORD_ENV", "RunSecurity", "USER_ENV", "access_control",
-           "client_extra", "credentials_from_env", "deployment_files", "process_env", "write_private",
-           "hosted_env_names", "mode_from_env", "node_names"]
+__all__ = [
+    "CREDENTIALS_ENV",
+    "MODES",
+    "MONITOR",
+    "PASSWORD_ENV",
+    "RunSecurity",
+    "USER_ENV",
+    "access_control",
+    "client_extra",
+    "credentials_from_env",
+    "deployment_files",
+    "process_env",
+    "write_private",
+    "hosted_env_names",
+    "mode_from_env",
+]

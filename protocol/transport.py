@@ -37,6 +37,7 @@ import zenoh
 
 from ..plant.validate import ConfigError
 from .faults import FaultInjector
+from .fields import ProtocolError
 from .keys import (
     EVENTS_TOPIC,
     LOG_TOPIC,
@@ -49,10 +50,11 @@ from .keys import (
     message_type_for_key,
 )
 from .localbus import LocalBus
-from .messages import MESSAGE_TYPES, Heartbeat, Message, NodeLog, ProtocolError, RunEvent
+from .messages import MESSAGE_TYPES, Heartbeat, NodeLog, RunEvent
 from .nodelog import NodeLogHandler, speak_as, speaker
 from .ratelimit import RateLimits
 from .security import CREDENTIALS_ENV, client_extra, credentials_from_env
+from .wire import Message
 from .zenohcfg import LivelinessWatcher, client_config, declare_ready, direct, wait_matching
 
 #: Seconds after which a node whose heartbeat stopped is treated as down (three periods).

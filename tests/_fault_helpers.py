@@ -17,11 +17,13 @@ import numpy as np
 
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.recording import trajectories
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.keys import plant_key
 from rdlmpc.protocol.mcapread import read_run
-from rdlmpc.protocol.messages import Estimate, Measurement, Message, PlantStats, ProtocolError, RunEvent
+from rdlmpc.protocol.messages import Estimate, Measurement, PlantStats, RunEvent
 from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
 from rdlmpc.protocol.transport import reject_bucket
+from rdlmpc.protocol.wire import Message
 
 OTHER_RUN = "someotherrun"
 

@@ -20,7 +20,8 @@ from scipy.linalg import solve_discrete_are
 
 from rdlmpc.plant.cases import GridSpec, PlatoonSpec, RingSpec, squarest
 from rdlmpc.plant.discrete import discretise, zoh
-from rdlmpc.plant.system import ConfigError, System
+from rdlmpc.plant.system import System
+from rdlmpc.plant.validate import ConfigError
 
 TS = 0.1
 SPECS = {"platoon": PlatoonSpec, "grid": GridSpec, "ring": RingSpec}

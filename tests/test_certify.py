@@ -13,10 +13,12 @@ import pytest
 from rdlmpc.agents.base import LocalObservation
 from rdlmpc.agents.certify import InputCertifier, dual_bound, input_margin
 from rdlmpc.agents.certinterval import cones_interval
-from rdlmpc.agents.rdlmpc import RDLMPCController, chi2_quantile
+from rdlmpc.agents.modelerror import chi2_quantile
+from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
-from rdlmpc.plant.model import ChainSpec, discretise
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
+from rdlmpc.plant.validate import ConfigError
 
 CHAIN = discretise(ChainSpec(), 0.1)
 
@@ -278,7 +280,8 @@ def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
     round-off on O(1) data, as above)."""
     from rdlmpc.agents.certinterval import interval_of
     from rdlmpc.agents.horizon_qp import HorizonQP
-    from rdlmpc.plant.model import ChainSpec, discretise
+    from rdlmpc.plant.discrete import discretise
+    from rdlmpc.plant.model import ChainSpec
 
     chain = discretise(ChainSpec(), 0.1)
     rng = np.random.default_rng(8)

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from rdlmpc.launch.cli import EXIT_FAILED, EXIT_USAGE, main
+from rdlmpc.launch.cli import main
+from rdlmpc.launch.inputs import EXIT_FAILED, EXIT_USAGE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -221,7 +222,7 @@ def test_parquet_export_without_pyarrow_is_one_line_and_does_nothing(tmp_path: P
 def test_the_overwrite_flag_passes_the_existence_check(tmp_path: Path) -> None:
     # `--overwrite` only waives "exists"; the lock and the directory checks still apply.
     from rdlmpc.launch.run import claim_out
-    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.plant.validate import ConfigError
 
     out = tmp_path / "run.mcap"
     out.write_bytes(b"old")

@@ -17,7 +17,8 @@ from _fault_helpers import mutate
 from test_protocol import SAMPLES
 
 from rdlmpc.protocol import codec
-from rdlmpc.protocol.messages import MESSAGE_TYPES, ProtocolError, decode_any
+from rdlmpc.protocol.fields import ProtocolError
+from rdlmpc.protocol.messages import MESSAGE_TYPES, decode_any
 
 #: seeded random mutations per message type (tests/_fault_helpers.py's, the reliability fuzz's kinds)
 RANDOM_PER_TYPE = 300

@@ -21,7 +21,8 @@ from rdlmpc.agents.build import link_agent
 from rdlmpc.agents.compiled import SOLVER_SETTINGS, STATUS_MAP, CompiledProblem, ProblemCache
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
-from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.problemcache import DiskProblemCache, precompile
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents.methods import METHODS, Method
-from rdlmpc.plant.model import ConfigError
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import RunConfig, from_dict, load, loads, preset
 
 

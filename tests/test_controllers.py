@@ -14,7 +14,8 @@ from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.plant import Scenario
 from rdlmpc.plant.uncertainty import UncertaintySpec
 

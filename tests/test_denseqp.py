@@ -16,7 +16,8 @@ import pytest
 
 from rdlmpc.agents.denseqp import DenseLassoQP, separable_weights
 from rdlmpc.agents.horizon_qp import HorizonQP
-from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 
 CHAIN = discretise(ChainSpec(), 0.1)
 UMAX = np.array([4.0])

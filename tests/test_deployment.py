@@ -42,7 +42,7 @@ import zenoh
 
 from rdlmpc.launch.deploy import write_deployment
 from rdlmpc.launch.replay import summarise
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.zenohcfg import client_config, free_port, router_config
 

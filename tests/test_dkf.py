@@ -7,9 +7,11 @@ import pytest
 from scipy.linalg import solve_discrete_are
 
 from rdlmpc.agents.dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
-from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec, noise_of
+from rdlmpc.plant.validate import ConfigError
 
 TS = 0.1
 QW = np.array([[1e-4, 2e-5], [2e-5, 3e-4]])

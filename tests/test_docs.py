@@ -86,7 +86,7 @@ def _shell(code: str, where: str) -> None:
 
 
 def _console(code: str, where: str) -> None:
-    from rdlmpc.launch.cli import parser
+    from rdlmpc.launch.parser import parser
 
     for cmd in commands(code):
         if tuple(cmd) in INSTALLS or not cmd or cmd[0] != "rdlmpc":

@@ -75,7 +75,7 @@ def _with(table: str, key: str, value) -> dict:
 
 
 def test_every_enum_of_the_schema_is_what_the_loader_takes_and_the_help_names_each() -> None:
-    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.plant.validate import ConfigError
     from rdlmpc.protocol.config import from_dict
     from rdlmpc.protocol.configref import ENUMS, field_docs, json_schema, section_classes
 
@@ -93,7 +93,7 @@ def test_every_enum_of_the_schema_is_what_the_loader_takes_and_the_help_names_ea
 
 
 def test_every_bound_of_the_schema_is_the_loaders() -> None:
-    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.plant.validate import ConfigError
     from rdlmpc.protocol.config import from_dict
     from rdlmpc.protocol.configref import BOUNDS, json_schema
 
@@ -146,7 +146,7 @@ def test_the_known_run_keys_in_docs_reliability_are_the_loaders() -> None:
     import re
     from pathlib import Path
 
-    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.plant.validate import ConfigError
     from rdlmpc.protocol.config import loads
 
     with pytest.raises(ConfigError) as exc:
@@ -182,7 +182,7 @@ def test_the_live_view_advertises_every_channel_at_connect_and_serves_the_first_
     from rdlmpc.launch.live import LiveView, run_channels
     from rdlmpc.protocol.config import preset
     from rdlmpc.protocol.keys import key_for
-    from rdlmpc.protocol.mcaplog import view_topic
+    from rdlmpc.protocol.mcapview import view_topic
     from rdlmpc.protocol.messages import PlantTruth
 
     cfg, run = preset("paper"), "edges-live"
@@ -431,7 +431,7 @@ def test_a_read_only_file_system_is_named_as_such(tmp_path, monkeypatch) -> None
     import os
 
     from rdlmpc.launch import inputs
-    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.plant.validate import ConfigError
 
     def read_only(*a, **kw):
         raise OSError(errno.EROFS, os.strerror(errno.EROFS))

@@ -28,8 +28,10 @@ from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.methods import MethodParams
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.plant import Scenario
+from rdlmpc.plant.validate import ConfigError
 
 RTOL = 1e-6
 #: cvxpy statuses of a solve that gives no certified answer.
@@ -184,7 +186,7 @@ def test_central_mpc_backends_agree() -> None:
     """C-MPC through Clarabel directly equals C-MPC through cvxpy on one step (1e-6 relative:
     the same data reach Clarabel up to float64 round-off, with its 1e-8 stopping tolerances)."""
     from rdlmpc.agents.build import central_agent
-    from rdlmpc.plant.model import discretise
+    from rdlmpc.plant.discrete import discretise
     from rdlmpc.protocol.config import preset
 
     out = {}

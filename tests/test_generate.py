@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 
 from rdlmpc.plant.discrete import discretise, zoh
 from rdlmpc.plant.generate import GRAPHS, MAX_ATTEMPTS, UNCERTAIN, RandomSpec, draw, random_system
-from rdlmpc.plant.system import ConfigError, System, system_from_tables
+from rdlmpc.plant.system import System, system_from_tables
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol import configref
 from rdlmpc.protocol.config import RunConfig, RunSection, loads
 

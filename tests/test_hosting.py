@@ -13,7 +13,7 @@ import pytest
 
 from rdlmpc.launch.plan import agent_groups, describe, host_name, yielding_controllers
 from rdlmpc.launch.replay import summarise
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import NodeLog, RunEvent

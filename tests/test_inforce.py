@@ -87,7 +87,7 @@ def test_an_input_whose_certificate_id_does_not_fit_is_refused_in_one_line_and_c
 def test_a_tick_whose_check_cannot_go_on_the_wire_leaves_the_certificate_in_force_unchanged() -> None:
     """inf in a tick's margin: no Control with that part can be built, so the new certificate is not sent either,
     and the next tick with its gains issues it afresh (no Control names a certificate never published)."""
-    from rdlmpc.protocol.messages import ProtocolError
+    from rdlmpc.protocol.fields import ProtocolError
 
     issuer = CertificateIssuer()
     _decide(issuer, 0, _cert(3.0, "optimal"))

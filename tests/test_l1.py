@@ -10,7 +10,9 @@ import pytest
 from rdlmpc.agents.base import LocalObservation
 from rdlmpc.agents.l1 import L1AdaptiveController, design
 from rdlmpc.agents.l1_params import L1Params
-from rdlmpc.plant.model import ChainSpec, ConfigError, true_step, zoh
+from rdlmpc.plant.discrete import zoh
+from rdlmpc.plant.model import ChainSpec, true_step
+from rdlmpc.plant.validate import ConfigError
 
 SIGMA = np.array([0.3, -0.2])  # constant [matched, unmatched] disturbance
 B_UM = np.array([[1.0], [0.0]])  # the chain's unmatched direction (the angle row); design() derives it

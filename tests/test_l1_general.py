@@ -14,7 +14,8 @@ from rdlmpc.agents.l1 import L1AdaptiveController, design, unmatched_basis
 from rdlmpc.agents.l1_params import L1Params
 from rdlmpc.plant.discrete import zoh
 from rdlmpc.plant.model import ChainSpec
-from rdlmpc.plant.system import Agent, ConfigError, System
+from rdlmpc.plant.system import Agent, System
+from rdlmpc.plant.validate import ConfigError
 
 N_X, N_U = 4, 2
 SIGMA4 = np.array([0.3, -0.2, 0.1, 0.4])  # constant [matched (2), unmatched (2)] disturbance

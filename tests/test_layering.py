@@ -212,3 +212,85 @@ def test_comments_hold_no_measured_figures_nor_history() -> None:
     found = [f"{m}:{n}: {line.strip()}" for m, p in MODULES.items() for n, line in comments(p)
              if FIGURE_IN_COMMENT.search(line)]
     assert not found, "figures or history in comments (docs/performance.md holds the figures):\n" + "\n".join(found)
+
+
+#: The one module that re-exports on purpose: the public facade (docs/api.md), one import for a user.
+FACADES = {"launch.api"}
+#: Where imports of rdlmpc names are checked: the packages, and the code that uses them.
+IMPORTERS = (*PACKAGES, "tests", "benchmarks")
+
+
+def _module_of(name: str) -> str | None:
+    """``plant.system`` for ``rdlmpc.plant.system``, if it is one of the package modules."""
+    short = name.removeprefix("rdlmpc.")
+    return short if name.startswith("rdlmpc.") and short in MODULES else None
+
+
+def _top_level(tree: ast.Module) -> list[ast.stmt]:
+    """A module's statements at its top level, through ``if`` / ``try`` / ``with`` blocks."""
+    out, todo = [], list(tree.body)
+    while todo:
+        s = todo.pop(0)
+        out.append(s)
+        if isinstance(s, (ast.If, ast.Try, ast.With)):
+            for block in ("body", "orelse", "finalbody", "handlers"):
+                for b in getattr(s, block, []):
+                    todo += b.body if isinstance(b, ast.ExceptHandler) else [b]
+    return out
+
+
+def _source(node: ast.ImportFrom, package: str | None) -> str | None:
+    """The rdlmpc module an import takes from (``plant.system``), or None for any other."""
+    if node.level == 0:
+        return _module_of(node.module or "")
+    if package is None:
+        return None
+    name = ".".join(package.split(".")[: 2 - node.level] + [node.module or ""])
+    return name if name in MODULES else None
+
+
+def defined_names(module: str) -> set[str]:
+    """The names ``module`` binds itself: its functions, classes, assignments, and what it imports from outside
+    rdlmpc. A name it imports from another rdlmpc module is not among them: that module is its home."""
+    names = set()
+    for s in _top_level(ast.parse(MODULES[module].read_text())):
+        if isinstance(s, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(s.name)
+        elif isinstance(s, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+            for t in s.targets if isinstance(s, ast.Assign) else [s.target]:
+                names |= {n.id for n in ast.walk(t) if isinstance(n, ast.Name)}
+        elif isinstance(s, ast.Import):
+            names |= {a.asname or a.name.split(".")[0] for a in s.names}
+        elif isinstance(s, ast.ImportFrom) and _source(s, module.split(".")[0]) is None:
+            names |= {a.asname or a.name for a in s.names}
+    return names
+
+
+def test_every_rdlmpc_name_is_imported_from_its_home() -> None:
+    """``from rdlmpc.M import name`` only where ``M`` defines ``name``: a module that imports a name to pass it on
+    (a re-export) gives it a second address, and a reader looks for it in the wrong file. In the packages, the
+    tests and the benchmarks; the facade (``FACADES``) is the one address a user imports from."""
+    defined = {m: defined_names(m) for m in MODULES}
+    found = []
+    for folder in IMPORTERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            package = folder if folder in PACKAGES else None
+            for node in ast.walk(ast.parse(path.read_text())):
+                src = _source(node, package) if isinstance(node, ast.ImportFrom) else None
+                if src is None or src in FACADES:
+                    continue
+                found += [f"{path.relative_to(ROOT)}:{node.lineno}: {a.name} from {src}" for a in node.names
+                          if a.name not in defined[src]]
+    assert not found, "names imported from a module that only imported them:\n" + "\n".join(found)
+
+
+def test_all_lists_only_the_modules_own_names() -> None:
+    """A module's ``__all__`` names what it defines, not what it imported (the facade excepted)."""
+    found = {}
+    for module, path in MODULES.items():
+        for s in ast.parse(path.read_text()).body:
+            if isinstance(s, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in s.targets):
+                listed = {e.value for e in s.value.elts if isinstance(e, ast.Constant)}
+                if module not in FACADES and listed - defined_names(module):
+                    found[module] = sorted(listed - defined_names(module))
+    assert not found, f"__all__ lists names defined elsewhere: {found}"

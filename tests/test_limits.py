@@ -11,7 +11,7 @@ import pytest
 from rdlmpc.launch.admission import check_memory, run_memory_mb
 from rdlmpc.launch.cli import main
 from rdlmpc.plant.policy import BEFORE_MEASUREMENT, STALE, admit_control
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol import config as config_module
 from rdlmpc.protocol.config import load, loads, preset
 

@@ -214,7 +214,8 @@ def test_run_goes_on_when_the_live_view_dies(tmp_path: Path) -> None:
 
 
 def test_bad_live_port_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
-    from rdlmpc.launch.cli import EXIT_USAGE, main
+    from rdlmpc.launch.cli import main
+    from rdlmpc.launch.inputs import EXIT_USAGE
 
     for bad in ("70000", "0", "http"):
         assert main(["run", "--live", bad, "--duration", "1"]) == EXIT_USAGE
@@ -223,7 +224,8 @@ def test_bad_live_port_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_busy_live_port_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from rdlmpc.launch.cli import EXIT_USAGE, main
+    from rdlmpc.launch.cli import main
+    from rdlmpc.launch.inputs import EXIT_USAGE
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -239,7 +241,8 @@ def test_live_without_foxglove_sdk_is_one_line(tmp_path: Path, monkeypatch: pyte
                                                capsys: pytest.CaptureFixture[str]) -> None:
     import importlib.util
 
-    from rdlmpc.launch.cli import EXIT_USAGE, main
+    from rdlmpc.launch.cli import main
+    from rdlmpc.launch.inputs import EXIT_USAGE
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "foxglove" else real(name, *a))

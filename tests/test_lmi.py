@@ -14,7 +14,8 @@ import pytest
 
 from rdlmpc.agents.cmpc import CentralizedMPC
 from rdlmpc.agents.lmi import AgentLMI
-from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 
 TS = 0.1
 UMAX = np.array([4.0])

@@ -123,8 +123,9 @@ def test_a_certificate_without_a_solution_round_trips_on_the_wire_and_through_mc
     """The carts' tick 0 (agent 0 finds no solution of eq. 20: alpha NaN): no certificate in force, and the
     tick's Control says so, bit for bit."""
     from rdlmpc.agents.outbox import CertificateIssuer, decision_messages, uncertified_control
+    from rdlmpc.protocol.fields import ProtocolError
     from rdlmpc.protocol.mcapread import read_run
-    from rdlmpc.protocol.messages import NO_CERTIFICATE, Control, ProtocolError
+    from rdlmpc.protocol.messages import NO_CERTIFICATE, Control
 
     d = _none_decision()
     plan = np.zeros((0, 1))

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.keys import key_for
 from rdlmpc.protocol.mcaplog import McapRecorder
 from rdlmpc.protocol.mcapread import read_run
@@ -28,17 +29,16 @@ from rdlmpc.protocol.messages import (
     Estimate,
     Heartbeat,
     Measurement,
-    Message,
     NodeLog,
     Plan,
     PlantStats,
     PlantTruth,
-    ProtocolError,
     RunEvent,
     by_schema,
     decode_any,
 )
 from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
+from rdlmpc.protocol.wire import Message
 
 RUN = "rec-1"
 N = 3
@@ -414,7 +414,7 @@ def test_a_version_1_recording_replays_its_run_events_counters(tmp_path):
     a malformed v1 detail is one undecodable sample, counted, and the rest of the file reads."""
     from mcap.writer import Writer
 
-    from rdlmpc.launch.replay import delivery
+    from rdlmpc.launch.delivery import delivery
 
     def v1(node: str, detail: str) -> bytes:
         return msgpack.packb({"schema": "rdlmpc.RunEvent", "v": 1, "run": RUN, "k": 2, "node": node,

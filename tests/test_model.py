@@ -7,17 +7,11 @@ import pytest
 from scipy.integrate import quad_vec, solve_ivp
 from scipy.linalg import expm
 
-from rdlmpc.plant.model import (
-    ChainSpec,
-    ConfigError,
-    agent_model,
-    discretise,
-    held_input_error,
-    hull_error,
-    true_step,
-    zoh,
-)
+from rdlmpc.plant.discrete import agent_model, discretise, zoh
+from rdlmpc.plant.hull import held_input_error, hull_error
+from rdlmpc.plant.model import ChainSpec, true_step
 from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec, noise_of, realise, weights_from_alpha
+from rdlmpc.plant.validate import ConfigError
 
 TS = 0.1
 

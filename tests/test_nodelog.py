@@ -14,8 +14,9 @@ import zenoh
 from rdlmpc.protocol.keys import log_key
 from rdlmpc.protocol.messages import NodeLog
 from rdlmpc.protocol.nodelog import MAX_TEXT, QUEUE_SIZE, SUMMARY_LOGGER, NodeLogHandler
+from rdlmpc.protocol.nodes import node_names
 from rdlmpc.protocol.ratelimit import LOG_BURST, LOG_RATE
-from rdlmpc.protocol.security import access_control, node_names
+from rdlmpc.protocol.security import access_control
 
 RUN = "r1"
 

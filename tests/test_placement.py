@@ -22,7 +22,7 @@ from rdlmpc.launch.placement import (
     read_hosts_file,
     remote_processes,
 )
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol import hosting
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.security import access_control

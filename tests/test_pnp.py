@@ -26,8 +26,8 @@ from rdlmpc.launch.recording import load
 from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.plant import SystemPlant
-from rdlmpc.plant.system import ConfigError
 from rdlmpc.plant.topology import JOIN, LEAVE, Change, affected, after, in_force, initial, neighbours
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import from_dict, preset
 from rdlmpc.protocol.keys import plant_key, request_key
 from rdlmpc.protocol.mcapread import read_run

@@ -16,7 +16,7 @@ from rdlmpc.agents.cmpc_params import CMPCParams
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import RECHECK_TOL, recheck
 from rdlmpc.plant.discrete import discretise
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import preset
 
 #: Simulated seconds per run, and how much the state norm must have shrunk by then: each preset's

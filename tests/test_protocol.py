@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.protocol import keys
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.messages import (
     MESSAGE_TYPES,
     Certificate,
@@ -21,18 +22,17 @@ from rdlmpc.protocol.messages import (
     Estimate,
     Heartbeat,
     Measurement,
-    Message,
     NodeLog,
     Plan,
     PlantStats,
     PlantTruth,
-    ProtocolError,
     RunEvent,
     by_schema,
     decode_any,
     system_dims,
 )
 from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
+from rdlmpc.protocol.wire import Message
 
 RUN = "run-1"
 NAN = float("nan")

@@ -23,7 +23,8 @@ import pytest
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
 from rdlmpc.agents.qpproblem import prediction_matrices
-from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 
 CHAIN = discretise(ChainSpec(), 0.1)
 UMAX = np.array([4.0])

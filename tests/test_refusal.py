@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rdlmpc.agents.methods import METHODS
 from rdlmpc.launch.admission import Refused, preflight
 from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.stabilisability import (
@@ -27,8 +28,8 @@ from rdlmpc.plant.stabilisability import (
     unobservable_modes,
     unreachable_modes,
 )
-from rdlmpc.plant.system import ConfigError
-from rdlmpc.protocol.config import METHODS, PRESETS, from_dict, load, preset
+from rdlmpc.plant.validate import ConfigError
+from rdlmpc.protocol.config import PRESETS, from_dict, load, preset
 
 ROOT = Path(__file__).resolve().parents[1]
 CARTS = Path("/work/scratch/carts.toml")
@@ -247,7 +248,7 @@ def _cli(tmp_path: Path, d: dict) -> subprocess.CompletedProcess:
 
 
 def test_the_cli_prints_one_line_and_exits_as_for_a_wrong_config(tmp_path: Path) -> None:
-    from rdlmpc.launch.cli import EXIT_USAGE
+    from rdlmpc.launch.inputs import EXIT_USAGE
 
     r = _cli(tmp_path, UNREACHABLE)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]

@@ -29,8 +29,9 @@ from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.inforce import decisions
 from rdlmpc.launch.recording import trajectories
 from rdlmpc.launch.replay import summarise
-from rdlmpc.plant.model import discretise
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.keys import heartbeat_key, link_key
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import (
@@ -41,7 +42,6 @@ from rdlmpc.protocol.messages import (
     Measurement,
     NodeLog,
     PlantStats,
-    ProtocolError,
     RunEvent,
     decode_any,
     system_dims,

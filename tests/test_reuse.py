@@ -17,7 +17,9 @@ from rdlmpc.agents.lmi import certified, lmi_blocks
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.agents.reference import simulate
-from rdlmpc.plant.model import ChainSpec, ConfigError, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import preset
 
 CHAIN = discretise(ChainSpec(), 0.1)

@@ -24,8 +24,9 @@ from mcap.reader import make_reader
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.mcapread import read_run
-from rdlmpc.protocol.messages import PlantTruth, ProtocolError
+from rdlmpc.protocol.messages import PlantTruth
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

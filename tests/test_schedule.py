@@ -30,7 +30,8 @@ from rdlmpc.plant.policy import (
     last_decision,
     next_input,
 )
-from rdlmpc.protocol.config import ConfigError, from_dict, preset
+from rdlmpc.plant.validate import ConfigError
+from rdlmpc.protocol.config import from_dict, preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, launch_logged, stopped_counters  # noqa: E402

@@ -18,7 +18,8 @@ from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import _scale
 from rdlmpc.agents.rdlmpc import RDLMPCController, error_bounds
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
-from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 
 CHAIN = discretise(ChainSpec(), 0.1)
 

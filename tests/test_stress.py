@@ -31,7 +31,8 @@ from rdlmpc.launch.variants import RD_LMPC_PAPER
 from rdlmpc.plant.discrete import discretise, zoh
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.stress import widen
-from rdlmpc.plant.system import Agent, ConfigError, Coupling, System
+from rdlmpc.plant.system import Agent, Coupling, System
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import preset
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -22,8 +22,9 @@ from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.model import ChainSpec
 from rdlmpc.plant.plant import Scenario
-from rdlmpc.plant.system import Agent, ConfigError, Coupling, System, system_from_tables
+from rdlmpc.plant.system import Agent, Coupling, System, system_from_tables
 from rdlmpc.plant.uncertainty import NoiseSpec, UncertaintySpec, realise
+from rdlmpc.plant.validate import ConfigError
 
 TS = 0.1
 

@@ -20,7 +20,8 @@ from rdlmpc.launch import figstyle
 from rdlmpc.launch.export import columns, header
 from rdlmpc.launch.foxglove import layout
 from rdlmpc.launch.recording import Recording, config_of
-from rdlmpc.plant.system import UNDECLARED_UNIT, ConfigError, System
+from rdlmpc.plant.system import UNDECLARED_UNIT, System
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import PRESETS, from_dict, preset
 from rdlmpc.protocol.keys import link_key
 from rdlmpc.protocol.mcaplog import McapRecorder
