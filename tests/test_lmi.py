@@ -93,7 +93,7 @@ def solved(lmis):
 
 def test_problems_are_dpp() -> None:
     """Every formulation is DPP (so it is canonicalised once); the builders also assert it."""
-    from rdlmpc.agents.lmi import lmi_problem
+    from rdlmpc.agents.lmiproblem import lmi_problem
     from rdlmpc.agents.qpproblem import qp_problem
 
     for p in (2, 4):  # an end link and a middle link
