@@ -42,7 +42,7 @@ TRIALS = (("u_max", f"u_max x{HINT_FACTOR:g} (the input bound is the cause: rais
           ("beta", f"the neighbours' x0 /{HINT_FACTOR:g} (the interaction bound beta is the cause: start the "
                    "neighbours nearer the origin)"),
           ("coupling", f"the couplings into it /{HINT_FACTOR:g} (the coupling is the cause: weaken it, or shorten Ts)"),
-          ("alpha", f"rd_lmpc.alpha_search = {list(ALPHA_GRID)} (the contraction alpha beta is the cause)"))
+          ("alpha", f"rd_lmpc.alpha_search = {list(ALPHA_GRID)} (the contraction alpha beta is the cause)"),)
 
 
 @dataclass(frozen=True)

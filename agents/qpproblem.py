@@ -105,7 +105,7 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
                 blk = cp.bmat([[zz, np.zeros((p, 1)), GD.T, np.zeros((p, m))],
                                [np.zeros((1, p)), top, Gx.T, Ru.T],
                                [GD, Gx, np.eye(n), np.zeros((n, m))],
-                               [np.zeros((m, p)), Ru, np.zeros((m, n)), np.eye(m)]])
+                               [np.zeros((m, p)), Ru, np.zeros((m, n)), np.eye(m)],])
             else:  # no neighbours: (*) is the decrease condition at u, no z and no multiplier
                 blk = cp.bmat([[top, Gx.T, Ru.T], [Gx, np.eye(n), np.zeros((n, m))], [Ru, np.zeros((m, n)), np.eye(m)]])
             cons.append(0.5 * (blk + blk.T) >> cert_margin * np.eye(blk.shape[0]))

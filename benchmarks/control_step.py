@@ -334,7 +334,7 @@ BREAKDOWN = (("agents.agent", "LinkAgent", ("propose", "commit")),
              ("agents.horizon_qp", "HorizonQP", ("solve", "_interval", "_dense_solve")),
              ("agents.denseqp", "DenseLassoQP", ("solve",)),
              ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
-             ("agents.dkf", "DistributedKalmanFilter", ("update",)))
+             ("agents.dkf", "DistributedKalmanFilter", ("update",)),)
 
 
 def breakdown(n_links: int, duration: float) -> None:

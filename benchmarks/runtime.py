@@ -97,7 +97,7 @@ def startup(samples: int) -> None:
         precompile(cfg, DiskProblemCache(cache))
         rows = {}
         for label, cache_env in (("cached problems (rdlmpc run)", str(cache)),
-                                 ("no cache: import cvxpy, compile", "off")):
+                                 ("no cache: import cvxpy, compile", "off"),):
             times, rss = [], []
             for _ in range(samples):
                 run = new_run_id()

@@ -124,7 +124,7 @@ def _agent_defect(system: System, discrete: DiscreteSystem, i: int) -> str | Non
     for l, v in enumerate(discrete.vertices[i]):
         where = f"agent {a.name!r} at vertex {l}"
         for modes, what, fix in ((unreachable_modes(v.A, v.B), "not stabilisable", "reached by its input B"),
-                                 (unobservable_modes(v.A, v.C), "not detectable", "seen by its output C")):
+                                 (unobservable_modes(v.A, v.C), "not detectable", "seen by its output C"),):
             if not modes:
                 continue
             m = modes[0]
@@ -165,7 +165,7 @@ def model_defects(discrete: DiscreteSystem, *, per_agent: bool = True, whole: bo
         combos = list(product(*(range(a.n_vertices) for a in system.agents)))
         for v, (Phi, Gam) in zip(combos, discrete.whole_vertices()):
             for modes, what, fix in ((unreachable_modes(Phi, Gam), "not stabilisable", "reached by any input"),
-                                     (unobservable_modes(Phi, C), "not detectable", "seen by any output")):
+                                     (unobservable_modes(Phi, C), "not detectable", "seen by any output"),):
                 if modes:
                     m = modes[0]
                     out.append(f"the coupled system at vertices {list(v)} is {what}: {m.describe()} along "

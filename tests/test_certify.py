@@ -149,7 +149,7 @@ def test_applied_input_satisfies_star_on_the_whole_ball(mode: str) -> None:
     rng = np.random.default_rng(0)
     c = _controller(RDLMPCParams(certify_input=mode, certify_ball="beta"))
     for x, z in ((np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])),
-                 (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0]))):
+                 (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0])),):
         d = c.step(LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=1e-6 * np.eye(2),
                                     z_cov=(1e-6 * np.eye(2), 1e-6 * np.eye(2))))
         cert = d.certificate

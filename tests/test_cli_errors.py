@@ -78,9 +78,8 @@ CASES = [
      "rdlmpc: error: config: {tmp}/bad.toml is not valid TOML: Expected ']' at the end of a table declaration "
      "(at line 1, column 5)"),
     (["run", "--config", "{tmp}/unknown.toml"], EXIT_USAGE,
-     "rdlmpc: error: run.speed: unknown key (known: Ts, decide_every, duration, input_deadline, input_plans, method, "
-     "mode, "
-     "neighbour_deadline, on_control_failure, preflight, seed, zero_after)"),
+     "rdlmpc: error: run.speed: unknown key (known: Ts, decide_every, duration, input_deadline, input_plans, "
+     "method, mode, neighbour_deadline, on_control_failure, preflight, seed, zero_after)"),
     (["run", "--config", "{tmp}/links.toml"], EXIT_USAGE,
      "rdlmpc: error: chain.n_links: a chain needs at least 2 links, got 1"),
     (["run", "--config", "{tmp}/missing.toml"], EXIT_USAGE, "rdlmpc: error: config: no such file: {tmp}/missing.toml"),

@@ -199,7 +199,7 @@ def test_replay_counts_undecodable_samples_per_key_and_exact_copies(tmp_path: Pa
                                          (link_key(run, 1, "control"), ctl.encode()),
                                          (link_key(run, 2, "control"), b"\x00junk"),
                                          (link_key(run, 2, "control"), b"\xc1"),
-                                         (plant_key(run, "stats"), stats.encode())]):
+                                         (plant_key(run, "stats"), stats.encode()),]):
             rec.write(key, data, 1_000 + t)
     s = summarise(str(path))
     assert s.extra_copies == {"Control": 1}

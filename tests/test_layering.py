@@ -113,10 +113,17 @@ def test_the_layers_cover_every_module() -> None:
             "launch.run", "agents.lmi"} <= set(MODULES)
 
 
-#: The size rules: a module under this many lines, a function at most this many unless its docstring says
-#: why it is long (the word "long" in it).
+#: The size rules: a module under this many lines (in ruff format's layout, the tree's), a function at most
+#: this many statements unless its docstring says why it is long (the word "long" in it). Statements, counted
+#: on the syntax tree, not lines: the formatter rewraps a signature or a call over many lines, never a
+#: statement, so the rule measures what the function does, not how it is laid out.
 MODULE_LINES = 700
-FUNCTION_LINES = 60
+FUNCTION_STATEMENTS = 60
+
+
+def statements(node: ast.AST) -> int:
+    """The statements inside a function (its own ``def`` not counted; a nested function's are)."""
+    return sum(isinstance(n, ast.stmt) for n in ast.walk(node)) - 1
 
 
 def test_modules_and_functions_are_small() -> None:
@@ -127,11 +134,11 @@ def test_modules_and_functions_are_small() -> None:
             big.append(f"{name}: {len(text.splitlines())} lines")
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                n = node.end_lineno - node.lineno + 1
-                if n > FUNCTION_LINES and "long" not in (ast.get_docstring(node) or "").lower():
-                    long_.append(f"{name}.{node.name}: {n} lines")
+                n = statements(node)
+                if n > FUNCTION_STATEMENTS and "long" not in (ast.get_docstring(node) or "").lower():
+                    long_.append(f"{name}.{node.name}: {n} statements")
     assert not big, f"modules of {MODULE_LINES} lines or more: {big}"
-    assert not long_, f"functions over {FUNCTION_LINES} lines whose docstring does not say why: {long_}"
+    assert not long_, f"functions over {FUNCTION_STATEMENTS} statements whose docstring does not say why: {long_}"
 
 
 #: The agents modules the configuration may load: the methods' names, the controllers' common types

@@ -82,7 +82,7 @@ def test_a_replay_pairs_the_launchers_recorded_changes_into_the_same_outages() -
     events = [(t0 + 2_000_000_000, ev("launcher", "heartbeat_stale", "agent-1", 5)),
               (t0 + 2_100_000_000, ev("agent-1", "rejoining", "restart 1", 6)),
               (t0 + 2_500_000_000, ev("launcher", "restarted", "agent-1 restarted (1 of 1)", 7)),
-              (t0 + 3_000_000_000, ev("launcher", "up", "agent-1", 10))]
+              (t0 + 3_000_000_000, ev("launcher", "up", "agent-1", 10)),]
     marks = recorded_marks(events, t0)
     assert marks == [mark(2.0, "agent-1", "heartbeat_stale", 5), mark(3.0, "agent-1", "up", 10)]
     ticks = stats(15, misses_at={5, 6}, planned={k: (1,) for k in (5, 6, 7, 8, 9)}, held={})

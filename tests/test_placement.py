@@ -80,7 +80,7 @@ def test_each_host_runs_its_links_one_or_k_to_a_process() -> None:
                    ("b", "agent-6", ["agent", "--link", "6"], ("agent-6",)),
                    ("b", "agent-7", ["agent", "--link", "7"], ("agent-7",)),
                    ("c", "agents-1-2", ["agents", "--links", "1", "2"], ("agent-1", "agent-2")),
-                   ("c", "agent-3", ["agent", "--link", "3"], ("agent-3",))]
+                   ("c", "agent-3", ["agent", "--link", "3"], ("agent-3",)),]
     assert all(p.spec.restart and p.spec.env == {"X": "1", "RDLMPC_SECURITY": "external"} for p in procs)
 
 

@@ -89,7 +89,7 @@ def test_a_bad_event_is_one_line_naming_it(events, absent, message) -> None:
 def test_what_plug_and_play_does_not_run_with_is_refused_in_one_line() -> None:
     for changes, message in (({"run": {"method": "c-mpc"}}, "needs a distributed method"),
                              ({"run": {"decide_every": 2}}, "runs with run.decide_every = 1"),
-                             ({"topology": {"absent": ["v9"]}}, "topology.absent: no agent named 'v9'")):
+                             ({"topology": {"absent": ["v9"]}}, "topology.absent: no agent named 'v9'"),):
         with pytest.raises(ConfigError, match=message) as e:
             preset("platoon_merge").replace(**changes)
         assert "\n" not in str(e.value)
@@ -283,7 +283,7 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
     assert "topology: tick 6: applied: every affected agent certified ('link1')" in text
     log = read_run(str(out))
     assert [(m.k, m.kind, m.agent) for _, _, m in log.of_type(TopologyApplied)] == [(3, "join", "link2"),
-                                                                                    (6, "leave", "link0")]
+                                                                                    (6, "leave", "link0"),]
     refusals = [m for _, _, m in log.of_type(TopologyDecision) if not m.accepted]
     assert [(m.kind, m.agent) for m in refusals] == list(BAD_REQUESTS)
     assert all(m.reason and "\n" not in m.reason and m.source == "launcher" for m in refusals)

@@ -139,8 +139,9 @@ def test_every_vertex_is_tested() -> None:
 def test_the_coupled_system_is_tested_where_each_agent_passes() -> None:
     # each agent's x2 (mu = 0.5) is out of its input's reach but stable; coupled x2 to x2 both ways with
     # gain 1, the pair of x2's has [[0.5, 1], [1, 0.5]]: mu = 1.5 and -0.5, and no input reaches either
-    agent = lambda name, x0: {"name": name, "A": [[0.5, 0.0], [0.0, 0.5]], "B": [[1.0], [0.0]], "u_max": 1.0,  # noqa: E731
-                              "x0": x0}
+    def agent(name: str, x0: list[float]) -> dict:
+        return {"name": name, "A": [[0.5, 0.0], [0.0, 0.5]], "B": [[1.0], [0.0]], "u_max": 1.0, "x0": x0}
+
     d = {"run": {"method": "d-mpc", "duration": 1.0}, "system": {"time": "discrete"},
          "agent": [agent("a", [0.1, 0.0]), agent("b", [0.0, 0.1])],
          "coupling": [{"from": "a", "to": "b", "A": [[0.0, 0.0], [0.0, 1.0]]},
