@@ -1,4 +1,4 @@
-"""A Foxglove layout for a run's system: per agent, x against x-hat, u, gamma; the deadline misses.
+"""A Foxglove layout for a run's system: per agent, x against x-hat, u, its certificate; the deadline misses.
 
 The recording's JSON views have stable topics (``/plant/truth``, ``/link/<i>/estimate``,
 :func:`~rdlmpc.protocol.mcaplog.view_topic`), so one layout serves every run of a system:
@@ -7,11 +7,12 @@ Foxglove and open any recording of that system. ``docs/foxglove/paper.json`` is 
 preset's. Plots use the message's log time (simulated time in lockstep).
 
 Panels: for each agent a plot of its true state (``/plant/truth.x``) with its prior estimate
-(``/link/<i>/estimate.x_prior``), a plot of its input (``/link/<i>/control.u``) and a plot of
-its certificate's ``gamma``; one plot of the plant's deadline misses; the log panel on ``/log``
-(the run events and the nodes' WARNING-and-above log records). Large systems get the first :data:`MAX_AGENTS_SHOWN`
-agents (a layout of 64
-agents' plots is unreadable; the overview figure of ``rdlmpc replay --plot`` covers them).
+(``/link/<i>/estimate.x_prior``), a plot of its input (``/link/<i>/control.u``) and a plot of its
+certificate: the margin of (*) at the applied input, per tick (``/link/<i>/control.margin``), and
+``gamma`` (``/link/<i>/certificate.gamma``, sent when the gains change); one plot of the plant's
+deadline misses; the log panel on ``/log`` (the run events and the nodes' WARNING-and-above log
+records). Large systems get the first :data:`MAX_AGENTS_SHOWN` agents (a layout of 64 agents' plots is
+unreadable; the overview figure of ``rdlmpc replay --plot`` covers them).
 """
 
 from __future__ import annotations
@@ -55,6 +56,15 @@ def _with_unit(name: str, unit: str) -> str:
     return f"{name} [{unit}]" if unit else name
 
 
+def _certificate_series(i: int) -> list[tuple[str, str]]:
+    """Agent ``i``'s certificate plot: the margin of (*) at the applied input, which every Control carries (a
+    point per tick), and ``gamma``, which only the Certificate does, sent when the gains change (a point per
+    new certificate: per tick when eq. 20 is solved every step, once per agent when its first solution keeps
+    certifying, as with the ``fast`` preset)."""
+    return [(f"/link/{i}/control.margin", "margin of (*) at u (>= 0: certified)"),
+            (f"/link/{i}/certificate.gamma", "gamma (when the gains change)")]
+
+
 def layout(system: System) -> dict[str, Any]:
     """The layout (Foxglove's JSON) for ``system``'s recordings."""
     panels: dict[str, dict[str, Any]] = {}
@@ -69,7 +79,7 @@ def layout(system: System) -> dict[str, Any]:
         panels[ids[1]] = _plot(f"{agent.name}: input", [(f"/link/{i}/control.u[{h}]", _with_unit(name, unit))
                                                         for h, (name, unit) in
                                                         enumerate(zip(agent.input_names, agent.input_units))])
-        panels[ids[2]] = _plot(f"{agent.name}: gamma", [(f"/link/{i}/certificate.gamma", "gamma")])
+        panels[ids[2]] = _plot(f"{agent.name}: certificate", _certificate_series(i))
         rows.append(_tree(ids, "row"))
     panels["Plot!misses"] = _plot("deadline misses (total)", [("/plant/stats.deadline_misses_total", "misses")])
     panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": LOG_TOPIC,

@@ -41,9 +41,11 @@ def test_every_plotted_path_is_a_field_of_its_topics_json_view(name: str) -> Non
             size = {"x": n_total} if link is None else {"x_prior": system.agents[int(link[1])].n_x,
                                                        "u": system.agents[int(link[1])].n_u}
             assert int(m["index"]) < size[m["field"]], p
-    # x, x-hat, u and gamma for every agent shown, and the deadline misses
+    # x, x-hat, u and the certificate for every agent shown, and the deadline misses; the certificate's plot has a
+    # series on the Control, which every tick carries (the Certificate is sent only when the gains change)
     for i in range(shown):
         assert f"/link/{i}/certificate.gamma" in ps and f"/link/{i}/control.u[0]" in ps
+        assert f"/link/{i}/control.margin" in paths({"configById": {"c": lay["configById"][f"Plot!g{i}"]}})
         assert f"/link/{i}/estimate.x_prior[0]" in ps
     assert "/plant/stats.deadline_misses_total" in ps
     # every panel id is placed in the mosaic exactly once
