@@ -36,7 +36,7 @@ def link_agent(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, 
     if method.centralized:
         raise ConfigError(f"run.method: {method!r} is centralized; it has no per-agent controllers")
     if hasattr(discrete, "spec") and not isinstance(discrete, DiscreteSystem):
-        raise ConfigError("link_agent: expected a DiscreteSystem (rdlmpc.plant.system.discretise)")
+        raise ConfigError("link_agent: expected a DiscreteSystem (rdlmpc.plant.discrete.discretise)")
     agent = discrete.system.agents[i]
     u_max = np.array(agent.u_max)
     if method is Method.RD_LMPC:

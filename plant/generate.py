@@ -3,7 +3,7 @@
 For hypothesis tests and for ``benchmarks/any_system.py``, which judges the controllers on systems
 nobody tuned them for. Every draw is a system of masses, springs and dampers (SI units: kg, N/m,
 N s/m, N, m, s), built in continuous time and, with probability ``spec.p_discrete``, handed over in
-discrete time (each vertex's exact ZOH at ``spec.Ts``, :func:`~rdlmpc.plant.system.discretise`).
+discrete time (each vertex's exact ZOH at ``spec.Ts``, :func:`~rdlmpc.plant.discrete.discretise`).
 
 **An agent** is a chain of ``d`` masses (``dof``, ``1..3``), state ``[p_1..p_d, v_1..v_d, f...]``::
 

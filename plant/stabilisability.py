@@ -6,7 +6,7 @@ reachable (Popov-Belevitch-Hautus)::
     rank [A - mu I, B] = n     for every eigenvalue mu of A with |mu| >= 1,
 
 and ``(A, C)`` is detectable when its dual ``(A', C')`` is stabilisable (``rank [A - mu I; C] = n``).
-The run's controllers act on the discretised models (:class:`~rdlmpc.plant.system.AgentModel`), so
+The run's controllers act on the discretised models (:class:`~rdlmpc.plant.discrete.AgentModel`), so
 that is where the test runs: a continuous system whose sample time ``Ts`` makes two modes alias
 (``e^{a Ts}`` equal for two eigenvalues ``a``) can lose its reachability there and only there.
 
