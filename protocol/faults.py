@@ -17,6 +17,8 @@ import threading
 import time
 from typing import Any, Callable
 
+from ..plant.validate import check_keys
+
 log = logging.getLogger("rdlmpc")
 
 #: Environment variable of the test-only receive-path fault injector.
@@ -33,9 +35,7 @@ class FaultInjector:
     """
 
     def __init__(self, spec: dict[str, Any]) -> None:
-        unknown = set(spec) - {"drop", "delay_ms", "keys", "seed"}
-        if unknown:
-            raise ValueError(f"{FAULTS_ENV}: unknown keys {sorted(unknown)}")
+        check_keys(FAULTS_ENV, spec, ("drop", "delay_ms", "keys", "seed"))
         self.drop = float(spec.get("drop", 0.0))
         self.delay = float(spec.get("delay_ms", 0.0)) / 1000.0
         self.keys = str(spec.get("keys", ""))

@@ -37,5 +37,5 @@ def test_a_delayed_sample_arrives_later_in_order() -> None:
 def test_no_injector_without_the_variable_and_a_bad_one_is_refused(monkeypatch) -> None:
     monkeypatch.delenv(FAULTS_ENV, raising=False)
     assert FaultInjector.from_env() is None
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match="unknown key"):
         FaultInjector({"dorp": 0.1})
