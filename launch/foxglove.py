@@ -20,7 +20,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..plant.system import System
-from ..protocol.mcapview import LOG_DEBUG, LOG_TOPIC
+from ..protocol.mcapview import LOG_CHANNEL_TOPIC, LOG_DEBUG
 
 __all__ = ["layout", "MAX_AGENTS_SHOWN", "paths"]
 
@@ -82,7 +82,7 @@ def layout(system: System) -> dict[str, Any]:
         panels[ids[2]] = _plot(f"{agent.name}: certificate", _certificate_series(i))
         rows.append(_tree(ids, "row"))
     panels["Plot!misses"] = _plot("deadline misses (total)", [("/plant/stats.deadline_misses_total", "misses")])
-    panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": LOG_TOPIC,
+    panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": LOG_CHANNEL_TOPIC,
                             "searchTerms": [], "minLogLevel": LOG_DEBUG}
     tail = {"direction": "row", "first": "Plot!misses", "second": "RosOut!log", "splitPercentage": 50.0}
     return {"configById": panels, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1.0},

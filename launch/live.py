@@ -57,9 +57,9 @@ from ..protocol.keys import (
     plant_key,
 )
 from ..protocol.mcapview import (
+    LOG_CHANNEL_TOPIC,
     LOG_SCHEMA,
     LOG_SCHEMA_NAME,
-    LOG_TOPIC,
     UNITS_KEY,
     decode_checked,
     lockstep_time,
@@ -138,7 +138,7 @@ class LiveView:
         """A channel for each ``(key, message type)`` (:func:`run_channels`) and the log's; their topics."""
         for key, cls in channels:
             self._channel(view_topic(key), cls.SCHEMA + ".json", cls.json_schema(view=True), key)
-        self._channel(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "")
+        self._channel(LOG_CHANNEL_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "")
         return list(self._channels)
 
     def _unit_entry(self, topic: str) -> dict[str, str]:
@@ -158,7 +158,7 @@ class LiveView:
         cls = type(msg)
         self._channel(view_topic(key), cls.SCHEMA + ".json", cls.json_schema(view=True), key).log(view, log_time=t)
         if isinstance(msg, (RunEvent, NodeLog)):
-            self._channel(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
+            self._channel(LOG_CHANNEL_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
         self.counts["served"] += 1
 
 

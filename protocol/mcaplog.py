@@ -89,9 +89,9 @@ from .fields import ProtocolError
 from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
 from .mcapread import raw_records
 from .mcapview import (
+    LOG_CHANNEL_TOPIC,
     LOG_SCHEMA,
     LOG_SCHEMA_NAME,
-    LOG_TOPIC,
     REJECTED_TOPIC,
     UNITS_KEY,
     decode_checked,
@@ -458,8 +458,8 @@ class McapRecorder:
         vtopic = view_topic(key)
         self._add(self._channel("view", vtopic, type(msg), of=key), vtopic, log_time, view, publish_time)
         if isinstance(msg, (RunEvent, NodeLog)):
-            self._add(self._channel("log", LOG_TOPIC, None), LOG_TOPIC, log_time, log_json(msg, log_time),
-                      publish_time)
+            log_channel = self._channel("log", LOG_CHANNEL_TOPIC, None)
+            self._add(log_channel, LOG_CHANNEL_TOPIC, log_time, log_json(msg, log_time), publish_time)
         self.views += 1
 
     def make_views(self, should_stop: Callable[[], bool] | None = None) -> str:

@@ -22,7 +22,7 @@ __all__ = [
     "view_units",
     "recorded_view_units",
     "REJECTED_TOPIC",
-    "LOG_TOPIC",
+    "LOG_CHANNEL_TOPIC",
     "LOG_SCHEMA",
     "LOG_SCHEMA_NAME",
     "view_topic",
@@ -36,8 +36,8 @@ __all__ = [
 ]
 
 REJECTED_TOPIC = "/rejected"
-LOG_TOPIC = "/log"
-#: The schema name of the records on :data:`LOG_TOPIC`: Foxglove's log message, which its log panel shows.
+LOG_CHANNEL_TOPIC = "/log"
+#: The schema name of the records on :data:`LOG_CHANNEL_TOPIC`: Foxglove's log message, which its log panel shows.
 LOG_SCHEMA_NAME = "foxglove.Log"
 #: Foxglove's log message, as JSON Schema (https://docs.foxglove.dev/docs/sdk/schemas/log)
 LOG_SCHEMA = {
@@ -142,7 +142,7 @@ def tick_time(sim_clock: tuple[int, float], cls: type[Message], k: int, newest: 
 
 def log_json(msg: RunEvent | NodeLog, t_ns: int) -> bytes:
     """A run event or a node's log record as a foxglove.Log (JSON, :data:`LOG_SCHEMA`), as recorded
-    on :data:`LOG_TOPIC`."""
+    on :data:`LOG_CHANNEL_TOPIC`."""
     if isinstance(msg, NodeLog):
         level, text, file, line = foxglove_level(msg.level), msg.text, msg.file, msg.line
     else:

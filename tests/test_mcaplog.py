@@ -21,7 +21,7 @@ from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.keys import key_for
 from rdlmpc.protocol.mcaplog import McapRecorder
 from rdlmpc.protocol.mcapread import read_run
-from rdlmpc.protocol.mcapview import LOG_SCHEMA, LOG_TOPIC, REJECTED_TOPIC, view_topic
+from rdlmpc.protocol.mcapview import LOG_CHANNEL_TOPIC, LOG_SCHEMA, REJECTED_TOPIC, view_topic
 from rdlmpc.protocol.messages import (
     MESSAGE_TYPES,
     Certificate,
@@ -171,7 +171,7 @@ def test_official_reader_schemas_and_encodings(tmp_path):
         logs = []
         for schema, channel, message in reader.iter_messages():
             assert schema is not None and schema.encoding == "jsonschema"
-            if channel.topic == LOG_TOPIC:  # run events and node logs as foxglove.Log
+            if channel.topic == LOG_CHANNEL_TOPIC:  # run events and node logs as foxglove.Log
                 assert schema.name == "foxglove.Log" and _strict_json(schema.data) == LOG_SCHEMA
                 logs.append(_strict_json(message.data))
                 continue
@@ -321,7 +321,7 @@ def test_sigkill_after_flush(tmp_path):
     copy = tmp_path / "killed.views.mcap"
     records = _file_records(copy)
     assert [(k, pt, d) for k, _lt, pt, d in records["msgpack"]] == [(k, t, pl) for k, pl, t in ALL[:400]]
-    assert sum(1 for topic, *_ in records["json"] if topic not in (LOG_TOPIC, REJECTED_TOPIC)) == 400
+    assert sum(1 for topic, *_ in records["json"] if topic not in (LOG_CHANNEL_TOPIC, REJECTED_TOPIC)) == 400
     assert read_run(copy).metadata["rdlmpc.views.source"]["truncated"] == "true"
     assert main(["views", str(path)]) == 2  # the copy exists: refused, one line
 

@@ -41,7 +41,7 @@ from rdlmpc.launch.replay_plot import plot
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import link_key, plant_key
 from rdlmpc.protocol.mcapread import read_run
-from rdlmpc.protocol.mcapview import LOG_TOPIC
+from rdlmpc.protocol.mcapview import LOG_CHANNEL_TOPIC
 from rdlmpc.protocol.messages import Estimate, NodeLog
 from rdlmpc.protocol.security import RunSecurity, client_extra
 from rdlmpc.protocol.zenohcfg import client_config, free_port, wait_matching
@@ -280,7 +280,8 @@ def test_a_nodes_warning_is_in_the_recording_as_a_foxglove_log(recording: Path) 
     on /log (beside the run events) with the plant's name, level WARNING (3), the text, the file
     and line of the log call; the summary counts it."""
     with open(recording, "rb") as f:
-        logs = [(schema.name, json.loads(m.data)) for schema, _, m in make_reader(f).iter_messages(topics=[LOG_TOPIC])]
+        records = make_reader(f).iter_messages(topics=[LOG_CHANNEL_TOPIC])
+        logs = [(schema.name, json.loads(m.data)) for schema, _, m in records]
     assert logs and {name for name, _ in logs} == {"foxglove.Log"}
     warned = [entry for _, entry in logs if entry["name"] == "plant" and BAD_REASON in entry["message"]]
     assert len(warned) == 1, [entry for _, entry in logs if entry["level"] >= 3]
