@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..plant.system import ConfigError, DiscreteSystem
+from ..plant.discrete import DiscreteSystem
 from ..plant.uncertainty import NoiseSpec
+from ..plant.validate import ConfigError
 from .agent import CentralAgent, LinkAgent
 from .cmpc import CentralizedMPC
 from .compiled import ProblemCache
@@ -35,7 +36,7 @@ def link_agent(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, 
     if method.centralized:
         raise ConfigError(f"run.method: {method!r} is centralized; it has no per-agent controllers")
     if hasattr(discrete, "spec") and not isinstance(discrete, DiscreteSystem):
-        raise ConfigError("link_agent: expected a DiscreteSystem (rdlmpc.plant.system.discretise)")
+        raise ConfigError("link_agent: expected a DiscreteSystem (rdlmpc.plant.discrete.discretise)")
     agent = discrete.system.agents[i]
     u_max = np.array(agent.u_max)
     if method is Method.RD_LMPC:

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..plant.system import AgentModel, Array
+from ..plant.discrete import AgentModel
+from ..plant.validate import Array
 from .base import ControlDecision, LocalObservation, predict_neighbours, saturate
 from .compiled import ProblemCache
 from .dmpc_params import DMPCParams

@@ -98,7 +98,9 @@ from numpy.typing import NDArray
 
 from rdlmpc.agents.base import ControlDecision, LocalObservation, saturate
 from rdlmpc.agents.l1_params import L1Params, is_number
-from rdlmpc.plant.system import ConfigError, System, zoh
+from rdlmpc.plant.discrete import zoh
+from rdlmpc.plant.system import System
+from rdlmpc.plant.validate import ConfigError
 
 Array = NDArray[np.float64]
 

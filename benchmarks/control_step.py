@@ -55,8 +55,8 @@ from rdlmpc.agents.build import central_agent, link_agent
 from rdlmpc.agents.compiled import ProblemCache
 from rdlmpc.agents.methods import Method, MethodParams
 from rdlmpc.agents.rdlmpc import RDLMPCController
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.plant import SystemPlant
-from rdlmpc.plant.system import discretise
 from rdlmpc.protocol.config import preset
 
 WARM_TICKS = 3
@@ -334,7 +334,7 @@ BREAKDOWN = (("agents.agent", "LinkAgent", ("propose", "commit")),
              ("agents.horizon_qp", "HorizonQP", ("solve", "_interval", "_dense_solve")),
              ("agents.denseqp", "DenseLassoQP", ("solve",)),
              ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
-             ("agents.dkf", "DistributedKalmanFilter", ("update",)))
+             ("agents.dkf", "DistributedKalmanFilter", ("update",)),)
 
 
 def breakdown(n_links: int, duration: float) -> None:

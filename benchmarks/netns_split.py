@@ -52,11 +52,12 @@ from runtime import CpuSampler  # noqa: E402
 
 from rdlmpc.launch.plan import node_env  # noqa: E402
 from rdlmpc.launch.replay import summarise  # noqa: E402
+from rdlmpc.protocol.cachedir import cache_dir  # noqa: E402
 from rdlmpc.protocol.config import preset  # noqa: E402
 from rdlmpc.protocol.keys import alive_all  # noqa: E402
 from rdlmpc.protocol.mcapread import read_run  # noqa: E402
 from rdlmpc.protocol.messages import Measurement, PlantStats  # noqa: E402
-from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir, precompile  # noqa: E402
+from rdlmpc.protocol.problemcache import DiskProblemCache, precompile  # noqa: E402
 from rdlmpc.protocol.zenohcfg import LivelinessWatcher, client_config  # noqa: E402
 
 # /proc sampling period: fine against a ticking window of a few seconds (50 ticks at the default duration)

@@ -59,17 +59,18 @@ import zenoh
 from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.run import launch
 from rdlmpc.protocol import zenohcfg
+from rdlmpc.protocol.cachedir import CACHE_ENV
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import alive_all
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import PlantStats
-from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache, precompile
+from rdlmpc.protocol.problemcache import DiskProblemCache, precompile
 from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, LivelinessWatcher, client_config
 
 try:
     from rdlmpc.launch.plan import new_run_id, node_env
 except ImportError:  # an older checkout (benchmarks/ab_runtime.py), from before launch/plan.py
-    from rdlmpc.launch.run import new_run_id, node_env
+    from rdlmpc.launch.plan import new_run_id, node_env
 
 #: runtime.py also runs under an older checkout (benchmarks/ab_runtime.py), which may not have the switch
 CALLBACK_KEEP_STATE_ENV = getattr(zenohcfg, "CALLBACK_KEEP_STATE_ENV", "RDLMPC_CALLBACK_KEEP_STATE")
@@ -97,7 +98,7 @@ def startup(samples: int) -> None:
         precompile(cfg, DiskProblemCache(cache))
         rows = {}
         for label, cache_env in (("cached problems (rdlmpc run)", str(cache)),
-                                 ("no cache: import cvxpy, compile", "off")):
+                                 ("no cache: import cvxpy, compile", "off"),):
             times, rss = [], []
             for _ in range(samples):
                 run = new_run_id()

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import zenoh
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol import hosting
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.security import write_private
@@ -207,7 +207,8 @@ class HostDaemon:
 def _get_ready(cfg: RunConfig, agents: int, realtime: bool) -> tuple[str, bool]:
     """Fill this machine's problem cache for the run (its agents then only load it), and with ``realtime`` its
     admission for its ``agents`` (:func:`~rdlmpc.launch.admission.admit`): ``(the verdict's line, fits)``."""
-    from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
+    from ..protocol.cachedir import cache_dir
+    from ..protocol.problemcache import DiskProblemCache, precompile
     from .admission import admit
 
     cache = DiskProblemCache(cache_dir())

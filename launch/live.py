@@ -57,9 +57,9 @@ from ..protocol.keys import (
     plant_key,
 )
 from ..protocol.mcapview import (
+    LOG_CHANNEL_TOPIC,
     LOG_SCHEMA,
     LOG_SCHEMA_NAME,
-    LOG_TOPIC,
     UNITS_KEY,
     decode_checked,
     lockstep_time,
@@ -68,10 +68,11 @@ from ..protocol.mcapview import (
     view_topic,
     view_units,
 )
-from ..protocol.messages import Message, NodeLog, RunEvent
+from ..protocol.messages import NodeLog, RunEvent
 from ..protocol.nodes import RECORDER, controllers
 from ..protocol.security import LAUNCHER, client_extra, credentials_from_env
 from ..protocol.signals import shutdown_signals
+from ..protocol.wire import Message
 from ..protocol.zenohcfg import client_config
 
 log = logging.getLogger("rdlmpc")
@@ -137,7 +138,7 @@ class LiveView:
         """A channel for each ``(key, message type)`` (:func:`run_channels`) and the log's; their topics."""
         for key, cls in channels:
             self._channel(view_topic(key), cls.SCHEMA + ".json", cls.json_schema(view=True), key)
-        self._channel(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "")
+        self._channel(LOG_CHANNEL_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "")
         return list(self._channels)
 
     def _unit_entry(self, topic: str) -> dict[str, str]:
@@ -157,7 +158,7 @@ class LiveView:
         cls = type(msg)
         self._channel(view_topic(key), cls.SCHEMA + ".json", cls.json_schema(view=True), key).log(view, log_time=t)
         if isinstance(msg, (RunEvent, NodeLog)):
-            self._channel(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
+            self._channel(LOG_CHANNEL_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, "").log(log_json(msg, t), log_time=t)
         self.counts["served"] += 1
 
 

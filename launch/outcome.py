@@ -16,8 +16,8 @@ from typing import Callable
 
 from ..agents.compiled import set_solver_hooks
 from ..agents.verdict import RunCounts, Verdict
+from ..protocol.cachedir import cache_dir
 from ..protocol.config import RunConfig
-from ..protocol.problemcache import cache_dir
 from ..protocol.solverguard import process_guard
 from .admission import preflight
 

@@ -32,12 +32,13 @@ from pathlib import Path
 import zenoh
 
 from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol import hosting
+from ..protocol.cachedir import cache_dir
 from ..protocol.config import RunConfig
 from ..protocol.keys import plant_key
 from ..protocol.mcapread import recorded_count
-from ..protocol.problemcache import DiskProblemCache, cache_dir, precompile
+from ..protocol.problemcache import DiskProblemCache, precompile
 from ..protocol.security import LAUNCHER, RunSecurity, write_private
 from ..protocol.transport import ROUTER_LOST_AFTER
 from ..protocol.zenohcfg import EmbeddedRouter, client_config

@@ -53,7 +53,7 @@ from ..agents.methods import Method
 from ..agents.verdict import INSIDE_TOL
 from ..agents.verdict import MARGIN_TOL as REPLAY_MARGIN_TOL
 from ..plant.stress import widen
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import GENERATORS, RunConfig, from_dict
 from .variants import base_method, variant_config
 
@@ -326,7 +326,8 @@ def run_one(cfg: RunConfig, method: str, spread: float, variation: Variation, se
                 o = _runtime_outcome(c, method, variation.label, spread, seed, out, confidence)
             else:
                 from ..agents.reference import simulate
-                from ..protocol.problemcache import DiskProblemCache, cache_dir
+                from ..protocol.cachedir import cache_dir
+                from ..protocol.problemcache import DiskProblemCache
                 from .admission import Refused, preflight
 
                 # as `rdlmpc simulate`: refused first where the config's checks fail (run.preflight), compiled

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .system import Array, System, agent_model, discretise
+from .discrete import agent_model, discretise
+from .system import System
+from .validate import Array
 
 
 def _hull_distance(p: Array, verts: list[Array]) -> float:

@@ -211,7 +211,8 @@ class PlantTopology:
 
     def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport) -> None:
         from ..agents.replug import Replugging
-        from ..protocol.problemcache import DiskProblemCache, cache_dir
+        from ..protocol.cachedir import cache_dir
+        from ..protocol.problemcache import DiskProblemCache
 
         self.run, self.tr = run, tr
         self.pnp = Replugging(cfg.run.method, cfg.system_spec, cfg.scenario, cfg.method_params,

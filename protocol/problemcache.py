@@ -26,8 +26,7 @@ from pathlib import Path
 from ..agents.build import link_agent
 from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.methods import DISTRIBUTED
-from ..plant.model import discretise
-from .cachedir import CACHE_ENV, cache_dir
+from ..plant.discrete import discretise
 from .config import RunConfig
 
 log = logging.getLogger(__name__)
@@ -118,6 +117,3 @@ def precompile(cfg: RunConfig, cache: ProblemCache) -> tuple[int, float]:
     for i in range(cfg.n_agents):
         link_agent(cfg.run.method, dsys, i, cfg.noise, cfg.method_params, cache)
     return cache.compiled - before, time.perf_counter() - t0
-
-
-__all__ = ["CACHE_ENV", "DiskProblemCache", "cache_dir", "precompile"]

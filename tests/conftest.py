@@ -82,7 +82,8 @@ def problem_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     would compile; the tests of caching itself (tests/test_compiled.py, test_edges.py) pass their own."""
     from rdlmpc.agents import parametric, reference
     from rdlmpc.launch import admission
-    from rdlmpc.protocol.problemcache import CACHE_ENV, DiskProblemCache
+    from rdlmpc.protocol.cachedir import CACHE_ENV
+    from rdlmpc.protocol.problemcache import DiskProblemCache
 
     if os.environ.get("PYTEST_XDIST_WORKER"):  # one directory for every worker of this run (writes are atomic)
         path = tmp_path_factory.getbasetemp().parent / "problems"

@@ -113,10 +113,17 @@ def test_the_layers_cover_every_module() -> None:
             "launch.run", "agents.lmi"} <= set(MODULES)
 
 
-#: The size rules: a module under this many lines, a function at most this many unless its docstring says
-#: why it is long (the word "long" in it).
+#: The size rules: a module under this many lines (in ruff format's layout, the tree's), a function at most
+#: this many statements unless its docstring says why it is long (the word "long" in it). Statements, counted
+#: on the syntax tree, not lines: the formatter rewraps a signature or a call over many lines, never a
+#: statement, so the rule measures what the function does, not how it is laid out.
 MODULE_LINES = 700
-FUNCTION_LINES = 60
+FUNCTION_STATEMENTS = 60
+
+
+def statements(node: ast.AST) -> int:
+    """The statements inside a function (its own ``def`` not counted; a nested function's are)."""
+    return sum(isinstance(n, ast.stmt) for n in ast.walk(node)) - 1
 
 
 def test_modules_and_functions_are_small() -> None:
@@ -127,11 +134,11 @@ def test_modules_and_functions_are_small() -> None:
             big.append(f"{name}: {len(text.splitlines())} lines")
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                n = node.end_lineno - node.lineno + 1
-                if n > FUNCTION_LINES and "long" not in (ast.get_docstring(node) or "").lower():
-                    long_.append(f"{name}.{node.name}: {n} lines")
+                n = statements(node)
+                if n > FUNCTION_STATEMENTS and "long" not in (ast.get_docstring(node) or "").lower():
+                    long_.append(f"{name}.{node.name}: {n} statements")
     assert not big, f"modules of {MODULE_LINES} lines or more: {big}"
-    assert not long_, f"functions over {FUNCTION_LINES} lines whose docstring does not say why: {long_}"
+    assert not long_, f"functions over {FUNCTION_STATEMENTS} statements whose docstring does not say why: {long_}"
 
 
 #: The agents modules the configuration may load: the methods' names, the controllers' common types
@@ -212,3 +219,85 @@ def test_comments_hold_no_measured_figures_nor_history() -> None:
     found = [f"{m}:{n}: {line.strip()}" for m, p in MODULES.items() for n, line in comments(p)
              if FIGURE_IN_COMMENT.search(line)]
     assert not found, "figures or history in comments (docs/performance.md holds the figures):\n" + "\n".join(found)
+
+
+#: The one module that re-exports on purpose: the public facade (docs/api.md), one import for a user.
+FACADES = {"launch.api"}
+#: Where imports of rdlmpc names are checked: the packages, and the code that uses them.
+IMPORTERS = (*PACKAGES, "tests", "benchmarks")
+
+
+def _module_of(name: str) -> str | None:
+    """``plant.system`` for ``rdlmpc.plant.system``, if it is one of the package modules."""
+    short = name.removeprefix("rdlmpc.")
+    return short if name.startswith("rdlmpc.") and short in MODULES else None
+
+
+def _top_level(tree: ast.Module) -> list[ast.stmt]:
+    """A module's statements at its top level, through ``if`` / ``try`` / ``with`` blocks."""
+    out, todo = [], list(tree.body)
+    while todo:
+        s = todo.pop(0)
+        out.append(s)
+        if isinstance(s, (ast.If, ast.Try, ast.With)):
+            for block in ("body", "orelse", "finalbody", "handlers"):
+                for b in getattr(s, block, []):
+                    todo += b.body if isinstance(b, ast.ExceptHandler) else [b]
+    return out
+
+
+def _source(node: ast.ImportFrom, package: str | None) -> str | None:
+    """The rdlmpc module an import takes from (``plant.system``), or None for any other."""
+    if node.level == 0:
+        return _module_of(node.module or "")
+    if package is None:
+        return None
+    name = ".".join(package.split(".")[: 2 - node.level] + [node.module or ""])
+    return name if name in MODULES else None
+
+
+def defined_names(module: str) -> set[str]:
+    """The names ``module`` binds itself: its functions, classes, assignments, and what it imports from outside
+    rdlmpc. A name it imports from another rdlmpc module is not among them: that module is its home."""
+    names = set()
+    for s in _top_level(ast.parse(MODULES[module].read_text())):
+        if isinstance(s, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(s.name)
+        elif isinstance(s, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+            for t in s.targets if isinstance(s, ast.Assign) else [s.target]:
+                names |= {n.id for n in ast.walk(t) if isinstance(n, ast.Name)}
+        elif isinstance(s, ast.Import):
+            names |= {a.asname or a.name.split(".")[0] for a in s.names}
+        elif isinstance(s, ast.ImportFrom) and _source(s, module.split(".")[0]) is None:
+            names |= {a.asname or a.name for a in s.names}
+    return names
+
+
+def test_every_rdlmpc_name_is_imported_from_its_home() -> None:
+    """``from rdlmpc.M import name`` only where ``M`` defines ``name``: a module that imports a name to pass it on
+    (a re-export) gives it a second address, and a reader looks for it in the wrong file. In the packages, the
+    tests and the benchmarks; the facade (``FACADES``) is the one address a user imports from."""
+    defined = {m: defined_names(m) for m in MODULES}
+    found = []
+    for folder in IMPORTERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            package = folder if folder in PACKAGES else None
+            for node in ast.walk(ast.parse(path.read_text())):
+                src = _source(node, package) if isinstance(node, ast.ImportFrom) else None
+                if src is None or src in FACADES:
+                    continue
+                found += [f"{path.relative_to(ROOT)}:{node.lineno}: {a.name} from {src}" for a in node.names
+                          if a.name not in defined[src]]
+    assert not found, "names imported from a module that only imported them:\n" + "\n".join(found)
+
+
+def test_all_lists_only_the_modules_own_names() -> None:
+    """A module's ``__all__`` names what it defines, not what it imported (the facade excepted)."""
+    found = {}
+    for module, path in MODULES.items():
+        for s in ast.parse(path.read_text()).body:
+            if isinstance(s, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in s.targets):
+                listed = {e.value for e in s.value.elts if isinstance(e, ast.Constant)}
+                if module not in FACADES and listed - defined_names(module):
+                    found[module] = sorted(listed - defined_names(module))
+    assert not found, f"__all__ lists names defined elsewhere: {found}"

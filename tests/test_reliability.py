@@ -29,8 +29,9 @@ from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.inforce import decisions
 from rdlmpc.launch.recording import trajectories
 from rdlmpc.launch.replay import summarise
-from rdlmpc.plant.model import discretise
+from rdlmpc.plant.discrete import discretise
 from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.keys import heartbeat_key, link_key
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import (
@@ -41,7 +42,6 @@ from rdlmpc.protocol.messages import (
     Measurement,
     NodeLog,
     PlantStats,
-    ProtocolError,
     RunEvent,
     decode_any,
     system_dims,
@@ -456,8 +456,9 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     The input deadline is raised so that the plant never holds an input while the agents wait (1 s each)."""
     from rdlmpc.agents.agent import LinkAgent
     from rdlmpc.launch.replay import format_summary
+    from rdlmpc.protocol.cachedir import cache_dir
     from rdlmpc.protocol.messages import Plan
-    from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
+    from rdlmpc.protocol.problemcache import DiskProblemCache
 
     cfg = preset("paper").replace(rd_lmpc={"iterations": 3}, run={"duration": 0.5, "input_deadline": 5.0})
     T = cfg.scenario.n_ticks
