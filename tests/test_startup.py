@@ -1,8 +1,11 @@
-"""The recorder's model metadata cache (launch/modelcache.py): found to the bit, never trusted when wrong."""
+"""A node's start-up: the modules a node command imports, and the recorder's model metadata cache
+(launch/modelcache.py): found to the bit, never trusted when wrong."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +14,23 @@ from rdlmpc.launch.modelcache import cached_model_metadata, model_key
 from rdlmpc.launch.recorder import model_metadata
 from rdlmpc.protocol.cachedir import CACHE_ENV, cache_dir
 from rdlmpc.protocol.config import preset
+
+
+def test_the_plant_and_recorder_commands_import_no_solver() -> None:
+    """What ``rdlmpc plant`` and ``rdlmpc record`` import before they run (the CLI, the node's module) holds no
+    solver and no scipy (docs/performance.md, "Problem cache"): scipy's array layer alone is about 0.2 s of CPU
+    per process; the plant imports scipy.linalg only to discretise a continuous-time system, and a recorder
+    that finds its model metadata cached none at all. An agent's command imports scipy.sparse and Clarabel
+    (DAQP with its first QP)."""
+    code = (
+        "import sys\n"
+        "import rdlmpc.launch.cli, rdlmpc.plant.node, rdlmpc.launch.recorder\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'clarabel', 'cvxpy', 'daqp', 'matplotlib'}))\n"
+        "import rdlmpc.agents.node\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'clarabel', 'cvxpy', 'daqp', 'matplotlib'}))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert r.stdout.splitlines() == ["[]", "['clarabel', 'scipy']"]
 
 
 class Counting:
