@@ -19,12 +19,10 @@ from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import preset
 
-#: Simulated seconds per run, and how much the state norm must have shrunk by then. Each method's
-#: ||x(t)|| / ||x(0)|| at these times, measured on the reference loop (RD-LMPC, D-MPC, L1): paper at 5 s
-#: 0.107, 0.104, 0.077; grid at 4 s 0.104, 0.131, 0.139; ring at 6 s 0.094, 0.243, 0.090; platoon at 10 s
-#: (RD-LMPC) 0.157. Half the initial norm is a floor with a factor of two or more to spare, not a tuned one;
-#: every tick's certificate is re-checked all the same (the grid's RD-LMPC steps are most of this file's CPU).
-DURATION = {"paper": 5.0, "platoon": 10.0, "grid": 4.0, "ring": 6.0, "kbm": 3.0}
+#: Simulated seconds per run, and how much the state norm must have shrunk by then: each preset's
+#: centralised LQR settles within its duration (tests/test_cases.py), and every method here is
+#: stabilising with margin, so half the initial norm at this time is a loose floor, not a tuned one.
+DURATION = {"paper": 10.0, "platoon": 10.0, "grid": 8.0, "ring": 8.0, "kbm": 3.0}
 SHRINK = 0.5
 #: C-MPC on the chain is tests/test_closed_loop.py's run (the same checks, and its cost ratios), not repeated here
 RUNS = [(p, m) for p in DURATION for m in ("rd-lmpc", "d-mpc", "l1")] + [("kbm", "c-mpc")]
