@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..plant.policy import decides_at
+from ..plant.policy import decides_at, waits_for_every_input
 from ..plant.system import discretise
 from ..plant.topology import start_system
 from ..protocol.config import RunConfig
@@ -142,6 +142,8 @@ class TickState:
         ``y(k)`` arrived."""
         if self.period is None:
             return False
+        if waits_for_every_input(k, realtime=True):  # the plant waits for tick 0's inputs: late once it moved on
+            return k + 1 in self.measurements
         t = self.arrived.get(k)
         return (k + 1 in self.measurements or
                 (t is not None and time.monotonic() > t + (1.0 - LATE_MARGIN) * self.period))

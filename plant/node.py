@@ -1,18 +1,18 @@
 """The plant node: owns the true state and ``alpha(t)``; publishes ``y_i(k)``, applies ``u_i(k)``.
 
 Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
-Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for
-the tick. Either way a link whose input is missing is counted as a deadline miss and gets the
-input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its newest
-late message planned for this one (the link is alive, some samples behind: counted
-``late_input``), else the next element of the last plan it sent (``planned``), else
-its last input (``held``), and once that has lasted ``zero_after`` ticks, zero: the
-documented fallback for a dead agent. Holding an older input or zeroing a link that is only
-late turned one overloaded tick of an unstable chain into a divergence. The input is always
-saturated to the bound before it is applied. With scheduled decisions (``run.decide_every = d``)
-the plant waits, and counts misses, only for the links that decide at the tick
-(:func:`~rdlmpc.plant.policy.decides_at`); the others get the row of their last plan by design
-(``scheduled`` in the stats, not a miss).
+Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for the tick; tick 0
+lasts until every input of it is in (up to ``input_deadline``), the start-up
+(:func:`~rdlmpc.plant.policy.waits_for_every_input`). Either way a link whose input is missing is counted as a
+deadline miss and gets the input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its
+newest late message planned for this one (the link is alive, some samples behind: counted ``late_input``),
+else the next element of the last plan it sent (``planned``), else its last input (``held``), and once that
+has lasted ``zero_after`` ticks, zero: the documented fallback for a dead agent. Holding an older input or
+zeroing a link that is only late turned one overloaded tick of an unstable chain into a divergence. The input
+is always saturated to the bound before it is applied. With scheduled decisions (``run.decide_every = d``) the
+plant waits, and counts misses, only for the links that decide at the tick
+(:func:`~rdlmpc.plant.policy.decides_at`); the others get the row of their last plan by design (``scheduled``
+in the stats, not a miss).
 
 The plant watches its controllers (liveliness token and heartbeat,
 :class:`~rdlmpc.protocol.transport.PeerMonitor`) and logs and counts when one goes down, but in
@@ -55,6 +55,7 @@ from .policy import (
     decides_at,
     last_decision,
     next_input,
+    waits_for_every_input,
 )
 
 log = logging.getLogger("rdlmpc")
@@ -160,11 +161,15 @@ class _Ticks:
             self.measured[i] = k
             tr.publish(Measurement(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
+        waits = waits_for_every_input(k, realtime)  # real time: tick 0 only (policy: the first tick)
         tr.tick = k
         every = self.cfg.run.decide_every
         due = frozenset(i for i in present if decides_at(k, i, every))
-        got, late = _collect(tr, k, N, t_next, stop_early=not realtime,
+        got, late = _collect(tr, k, N, t_tick + self.cfg.run.input_deadline if waits else t_next, stop_early=waits,
                              made_at=[link.made_at for link in self.links], waiting=due, aside=self.aside)
+        if waits and realtime:  # the period starts once the first inputs are in, and lasts one period at least
+            t_next = max(t_next, time.monotonic())
+            time.sleep(max(0.0, t_next - time.monotonic()))
         if not due <= got.keys():
             down = [i for i in due if i not in got and self.peers.is_down(controller_of(i, self.central))]
             if down:

@@ -29,6 +29,13 @@ the plant applies, by design, the row for ``k`` of the plan sent at its last dec
 tick; before a link's first decision, its starting input (zero). A decision tick without a fresh
 input is a miss as before, and so is an off-tick whose decision never came (the fallbacks above).
 With ``d = 1`` every tick is a decision tick and nothing changes.
+
+The first tick (:func:`waits_for_every_input`): in real time too, the plant waits at tick 0 for every input due,
+as lockstep does at every tick (up to ``run.input_deadline``), and the wall clock of the period starts when they
+are in. Tick 0 is the one decision each controller makes without a last certified solution (rd-lmpc chooses
+``kappa`` on the whole ``alpha_search`` grid there: several solves of eq. 20 instead of one, in every agent at
+once), so a plant that started its period with ``y(0)`` had every link late at ticks 0 and 1 wherever the agents'
+first decisions together outgrew one period.
 """
 
 from __future__ import annotations
@@ -38,7 +45,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 __all__ = ["FRESH", "SCHEDULED", "LATE", "PLANNED", "HELD", "ZEROED", "SOURCES", "LinkInputs", "Sent",
-           "ON_TIME", "BEFORE_MEASUREMENT", "STALE", "admit_control", "decides_at", "last_decision", "next_input"]
+           "ON_TIME", "BEFORE_MEASUREMENT", "STALE", "admit_control", "decides_at", "last_decision", "next_input",
+           "waits_for_every_input"]
 
 FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED = "fresh", "scheduled", "late", "planned", "held", "zeroed"
 SOURCES = (FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED)
@@ -70,6 +78,13 @@ def decides_at(k: int, link: int, every: int) -> bool:
     """Whether link ``link`` decides at tick ``k`` with ``run.decide_every = every``: staggered by link,
     so each tick has about ``N / every`` decisions."""
     return k % every == link % every
+
+
+def waits_for_every_input(k: int, realtime: bool) -> bool:
+    """Whether the plant waits at tick ``k`` for every input due (up to ``run.input_deadline``) before it applies
+    them: at every tick in lockstep; in real time at tick 0 only, whose period lasts until they are in (module
+    notes), so an agent's input for tick 0 is late only once the plant has moved on."""
+    return not realtime or k == 0
 
 
 def last_decision(k: int, link: int, every: int) -> int:

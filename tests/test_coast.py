@@ -113,6 +113,11 @@ def test_an_input_is_too_late_once_the_next_measurement_is_in_or_a_period_has_pa
     st.arrived[3] = _time.monotonic() + 3600.0
     st.measurements[4] = object()  # the plant has moved on: late whatever the clock says
     assert st.too_late(3)
+    # tick 0: the plant waits for every input of it (plant/policy.py, the first tick), however long it took
+    st.measurements[0], st.arrived[0] = object(), _time.monotonic() - 3600.0
+    assert not st.too_late(0)
+    st.measurements[1] = object()
+    assert st.too_late(0)
 
 
 def test_a_controller_lowers_its_priority_only_when_the_launcher_asks(monkeypatch) -> None:
