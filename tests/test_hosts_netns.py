@@ -5,13 +5,18 @@ one ``rdlmpc run --hosts hosts.toml`` command, which starts the recorder, the pl
 B (``<net>.2``) runs ``rdlmpc host --name b`` with its one file (``host-b.json5``), which is sent the run's config
 and agents 2-3's files by the launcher and runs them. Nothing but the cable joins the two. Needs root and
 ``ip netns`` (skipped with the reason otherwise). N = 4 (2 + 2), not the issue's 8 + 4: the suite's budget
-(docs/tutorials/many-machines.md has the N = 8 command and its figures).
+(docs/tutorials/many-machines.md has the N = 8 command and its figures). The two machines, their router and B's
+daemon are made once for the module: the first test runs clean, the second cuts B's cable, then kills B's daemon.
 """
 
 from __future__ import annotations
 
+import re
+import signal
 import sys
+import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -21,60 +26,129 @@ from rdlmpc.launch.replay import summarise
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference  # noqa: E402
-from _netns import Procs, tag_and_subnet, veth_pair  # noqa: E402
+from _netns import Procs, ip, tag_and_subnet, veth_pair  # noqa: E402
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 7447  # the namespaces are new: nothing else listens in them
 RUN_WAIT_S = 240
+#: How long B's cable is down: the issue's cut, longer than the heartbeat timeout (1.5 s, a stall is seen) and
+#: shorter than Zenoh's lease (10 s, no session is lost).
+CUT_S = 2.0
+EVENT_WAIT_S = 60
 
 
-@pytest.fixture
-def machines() -> Iterator[tuple[list[str], list[str]]]:
+@dataclass
+class Machines:
+    """The two machines of the module: A's router up, B's daemon up (``start_host`` starts it again)."""
+
+    tmp: Path
+    deploy: Path
+    endpoint: str
+    in_a: tuple[str, ...]
+    in_b: tuple[str, ...]
+    b_dev: str  #: B's end of the cable
+    procs: Procs
+
+    def start_host(self, name: str) -> None:
+        self.procs.start(name, "host", "--name", "b", "--connect", self.endpoint, "--zenoh-config",
+                         str(self.tmp / "machine-b" / "host-b.json5"), "--dir", str(self.tmp / "b-runs"),
+                         prefix=self.in_b)
+
+    def run(self, name: str, *args: str):
+        return self.procs.start(name, "run", "--agents", "4", "--connect", self.endpoint, "--deploy",
+                                str(self.deploy), "--hosts", str(self.tmp / "hosts.toml"), *args, prefix=self.in_a)
+
+
+@pytest.fixture(scope="module")
+def machines(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Machines]:
     tag, net = tag_and_subnet()
-    with veth_pair(tag, net) as pair:
-        yield pair
+    tmp = tmp_path_factory.mktemp("hosts")
+    with veth_pair(tag, net) as ((a, b), (addr_a, _)):
+        d = tmp / "deploy"
+        write_deployment(d, 4, False, tls=True, addresses=(addr_a,), hosts=["b=2,3"])
+        # machine B gets its own file only: the agents' credentials come over the session
+        only_b = tmp / "machine-b"
+        only_b.mkdir(mode=0o700)
+        (only_b / "host-b.json5").write_bytes((d / "hosts" / "b" / "host-b.json5").read_bytes())
+        (tmp / "hosts.toml").write_text("[host.b]\nlinks = [2, 3]\n")
+        m = Machines(tmp, d, f"tls/{addr_a}:{PORT}", ("ip", "netns", "exec", a), ("ip", "netns", "exec", b),
+                     f"rdv{tag}b", Procs(tmp))
+        try:
+            m.procs.start("router", "router", "--listen", m.endpoint, "--zenoh-config", str(d / "router.json5"),
+                          prefix=m.in_a)
+            m.procs.wait_line("router", "router listening on", timeout=30)
+            m.start_host("host-b")
+            yield m
+        finally:
+            m.procs.close()
 
 
 @pytest.mark.timeout(300)
-def test_one_run_command_over_two_machines_equals_the_one_machine_run(
-        tmp_path: Path, machines: tuple[list[str], list[str]]) -> None:
-    (a, b), (addr_a, _) = machines
-    d = tmp_path / "deploy"
-    write_deployment(d, 4, False, tls=True, addresses=(addr_a,), hosts=["b=2,3"])
-    # machine B gets its own file only: the agents' credentials come over the session
-    only_b = tmp_path / "machine-b"
-    only_b.mkdir(mode=0o700)
-    (only_b / "host-b.json5").write_bytes((d / "hosts" / "b" / "host-b.json5").read_bytes())
-    (tmp_path / "hosts.toml").write_text("[host.b]\nlinks = [2, 3]\n")
-    endpoint = f"tls/{addr_a}:{PORT}"
-    in_a, in_b = ("ip", "netns", "exec", a), ("ip", "netns", "exec", b)
-    procs = Procs(tmp_path)
-    try:
-        procs.start("router", "router", "--listen", endpoint, "--zenoh-config", str(d / "router.json5"), prefix=in_a)
-        procs.wait_line("router", "router listening on", timeout=30)
-        procs.start("host-b", "host", "--name", "b", "--connect", endpoint, "--zenoh-config",
-                    str(only_b / "host-b.json5"), "--dir", str(tmp_path / "b-runs"), prefix=in_b)
-        out = tmp_path / "two.mcap"
-        run = procs.start("run", "run", "--preset", "paper", "--agents", "4", "--duration", "1", "--seed", "3",
-                          "--connect", endpoint, "--deploy", str(d), "--hosts", str(tmp_path / "hosts.toml"),
-                          "--out", str(out), "--quiet", prefix=in_a)
-        assert run.wait(timeout=RUN_WAIT_S) == 0, procs.log("run")
-        text = procs.log("run")
-        s = summarise(str(out))
-        assert s.ticks == 10
-        assert s.published == s.recorded and sum(s.published.values()) > 0, text
-        assert sorted(s.nodes_reporting) == sorted(s.nodes_expected), text
-        for name in ("Measurement", "Estimate", "Control", "Certificate"):
-            assert s.missing[name] == 0 and s.duplicated[name] == 0, name
-        assert_matches_reference(out, tol=0.0)  # bit for bit: the same loop, wherever its agents run
-        # agents 2 and 3 ran on machine B, from the files the host was sent (its folder), and their output came back
-        logs = out.with_name("two.logs") / "logs"
-        for i in (2, 3):
-            log = (logs / f"agent-{i}.log").read_text()
-            assert str(tmp_path / "b-runs") in log and "start #0" in log, log
-            assert not (logs / f"agent-{i}.pid").exists()  # no local process of that name
-        assert sorted(p.name for p in (tmp_path / "b-runs").glob("*/*")) == []  # the run's files removed
-    finally:
-        procs.close()
+def test_one_run_command_over_two_machines_equals_the_one_machine_run(machines: Machines) -> None:
+    m = machines
+    out = m.tmp / "two.mcap"
+    run = m.run("run", "--preset", "paper", "--duration", "1", "--seed", "3", "--out", str(out), "--quiet")
+    assert run.wait(timeout=RUN_WAIT_S) == 0, m.procs.log("run")
+    text = m.procs.log("run")
+    s = summarise(str(out))
+    assert s.ticks == 10
+    assert s.published == s.recorded and sum(s.published.values()) > 0, text
+    assert sorted(s.nodes_reporting) == sorted(s.nodes_expected), text
+    for name in ("Measurement", "Estimate", "Control", "Certificate"):
+        assert s.missing[name] == 0 and s.duplicated[name] == 0, name
+    assert_matches_reference(out, tol=0.0)  # bit for bit: the same loop, wherever its agents run
+    # agents 2 and 3 ran on machine B, from the files the host was sent (its folder), and their output came back
+    logs = out.with_name("two.logs") / "logs"
+    for i in (2, 3):
+        log = (logs / f"agent-{i}.log").read_text()
+        assert str(m.tmp / "b-runs") in log and "start #0" in log, log
+        assert not (logs / f"agent-{i}.pid").exists()  # no local process of that name
+    assert sorted(p.name for p in (m.tmp / "b-runs").glob("*/*")) == []  # the run's files removed
 
+
+@pytest.mark.timeout(300)
+def test_a_cut_cable_then_a_killed_host_are_reported_bridged_and_the_run_completes(machines: Machines) -> None:
+    """One lockstep run through both faults of the issue: B's cable down for 2 s (agents 2 and 3 stall: each
+    outage reported with its times and ticks, no session lost), then B's daemon SIGKILLed (its agents die with
+    it; the plant bridges links 2 and 3 on their plans; the daemon started again is prepared again and both
+    agents restarted, as on one machine). ``on_control_failure = "report"``: the bridged ticks' planned inputs
+    are not certified, which is the documented verdict (exit 4 by default), not what this test is about."""
+    m = machines
+    (m.tmp / "report.toml").write_text('[run]\non_control_failure = "report"\n')
+    out = m.tmp / "faults.mcap"
+    # lockstep: while a link is silent the plant waits input_deadline (2 s) per tick, so 3 s of simulated time
+    # outlast both faults whatever this machine's speed
+    run = m.run("faults", "--config", str(m.tmp / "report.toml"), "--duration", "3", "--out", str(out))
+    m.procs.wait_line("faults", "nodes ready", EVENT_WAIT_S)
+    ip("netns", "exec", m.in_b[-1], "ip", "link", "set", m.b_dev, "down")
+    time.sleep(CUT_S)  # the fault itself: the cable is down this long
+    ip("netns", "exec", m.in_b[-1], "ip", "link", "set", m.b_dev, "up")
+    for i in (2, 3):
+        m.procs.wait_line("faults", f"agent-{i}: up at", EVENT_WAIT_S)
+    m.procs.p["host-b"].send_signal(signal.SIGKILL)
+    m.procs.p["host-b"].wait(timeout=30)
+    m.procs.wait_line("faults", "host b lost", EVENT_WAIT_S)
+    m.start_host("host-b-again")
+    assert run.wait(timeout=RUN_WAIT_S) == 0, m.procs.log("faults")
+    text = m.procs.log("faults")
+    assert "host b is back" in text, text
+    s = summarise(str(out))
+    assert s.ticks == 30, text
+    # each agent of B: one outage for the cut (a stall: the lease outlived it) and one for the kill, with times
+    # and ticks, in the launcher's last lines and in the replay alike
+    for i in (2, 3):
+        stalls = [o for o in s.outages if o.node == f"agent-{i}" and o.why == "heartbeat_stale"]
+        lost = [o for o in s.outages if o.node == f"agent-{i}" and o.why == "liveliness_lost"]
+        assert len(stalls) == 1 and len(lost) == 1, (s.outages, text)
+        assert stalls[0].end is not None and stalls[0].ticks[1] <= lost[0].ticks[0], s.outages
+        assert lost[0].end is not None, "restarted: back before the end"  # restarted once its host was back
+        assert lost[0].planned + lost[0].held > 0 and lost[0].zeroed == 0, lost[0]  # bridged on its plan
+        line = re.search(rf"^outage: agent-{i} liveliness_lost from \S+ \(.* s after launch\) to \S+ .*ticks \d+",
+                         text, re.M)
+        assert line is not None, text
+        log = (out.with_name("faults.logs") / "logs" / f"agent-{i}.log").read_text()
+        assert log.count(" start #") == 2, log  # started again by the launcher, on B
+    # the rest of the run was recorded as published: B's agents' counts come from their second lives
+    assert s.missing["Measurement"] == 0 and s.duplicated["Control"] == 0, text
+    assert sorted(p.name for p in (m.tmp / "b-runs").glob("*/*")) == []  # the killed daemon's files removed
