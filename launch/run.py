@@ -86,8 +86,10 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     check_agents_per_process(cfg, agents_per_process)
     if hosts:
         if connect is None or deploy is None:
-            raise ConfigError("--hosts: needs --connect ROUTER and --deploy DIR (a router the hosts reach, made with "
-                              "rdlmpc deploy --host NAME=LINKS; docs/tutorials/many-machines.md)")
+            raise ConfigError("--hosts: needs --connect ROUTER and --deploy DIR: the hosts log in before the run to "
+                              "a router they reach (rdlmpc router, with the files of rdlmpc deploy --host NAME=LINKS), "
+                              "which the embedded one (127.0.0.1, per-run credentials) is not; "
+                              "docs/tutorials/many-machines.md")
         check_placement(cfg, hosts)
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts

@@ -243,6 +243,7 @@ def test_run_with_a_bad_hosts_file_or_without_a_router_of_its_own_is_one_line(tm
     assert main(["run", "--host", "b=2", "--out", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("rdlmpc: error: --hosts: needs --connect ROUTER and --deploy DIR") and "\n" not in err
+    assert "the embedded one" in err  # why the run's own router cannot serve hosts
     assert not (tmp_path / "x.mcap").exists()
 
 
