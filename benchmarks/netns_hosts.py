@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 
@@ -35,6 +37,19 @@ from rdlmpc.launch.deploy import write_deployment  # noqa: E402
 CUT_S = 2.0
 PORT = 7447
 RUN_WAIT_S = 1800
+#: The ticks reported apart as the start-up (the misses of a start-up transient fall there).
+START_TICKS = 3
+
+
+def misses_by_tick(path: Path) -> str:
+    """Where the deadline misses fell: the start-up ticks 0..START_TICKS-1 against the rest (one line)."""
+    from rdlmpc.launch.recording import load
+
+    rec = load(path)
+    per_tick = np.diff(np.concatenate([[0], rec.deadline_misses]))
+    early = per_tick[:START_TICKS]
+    return (f"deadline misses: {int(per_tick.sum())}, at ticks 0..{START_TICKS - 1}: {early.tolist()}, "
+            f"after: {int(per_tick[START_TICKS:].sum())}")
 
 
 def main() -> int:
@@ -91,6 +106,7 @@ def main() -> int:
                             if not line.startswith("tick ")))
         finally:
             procs.close()
+    print(misses_by_tick(out / "run.mcap"))
     if args.mode == "lockstep" and args.cut is None and args.kill_host is None:
         from _fault_helpers import assert_matches_reference
 
