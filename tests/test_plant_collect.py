@@ -7,6 +7,7 @@ the tick starts) still takes the inputs already queued, and keeps per link only 
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from collections import Counter
 
@@ -69,3 +70,55 @@ def test_in_lockstep_the_plant_stops_waiting_once_the_links_due_are_in() -> None
     due = frozenset(i for i in range(3) if decides_at(4, i, 2))
     got, late = _collect(tr, 4, 3, time.monotonic() + 3600.0, stop_early=True, made_at=[-1, -1, -1], waiting=due)
     assert due == {0, 2} and sorted(got) == [0, 2] and late == {}
+
+
+#: When the stand-in agents answer y(0) [s]: after the plant started collecting (a plant that did not wait would
+#: have found nothing queued); the test passes however late they are (the plant waits up to an hour).
+ANSWER_AFTER_S = 0.05
+
+
+class _Transport(_Inbox):
+    """What the plant's tick uses of a NodeTransport: the inbox, counters, ``publish`` and ``tick``; an input
+    of every link for tick 0 put by a stand-in agent once the measurements are out (``measured``)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__([])
+        self.tick, self.n, self.measured = 0, n, 0
+
+    def publish(self, msg) -> None:
+        from rdlmpc.protocol.messages import Measurement
+
+        if isinstance(msg, Measurement):
+            self.measured += 1
+            if self.measured == self.n:  # every y(0) out: the agents answer later, from another thread
+                answer = threading.Timer(ANSWER_AFTER_S, lambda k=msg.k: [self.inbox.put(_control(k, i, 0.0))
+                                                                         for i in range(self.n)])
+                answer.daemon = True
+                answer.start()
+
+
+class _Peers:
+    def is_down(self, node: str) -> bool:
+        return False
+
+
+@pytest.mark.timeout(30)
+def test_in_real_time_tick_0_waits_for_every_input_and_the_period_starts_after_it() -> None:
+    """Tick 0 (plant/policy.py, the first tick): the period already over when y(0) goes out, every input of
+    tick 0 is still fresh (the deadline is ``input_deadline``, an hour here: no timing), not a miss; tick 1
+    starts once they are in. At tick 1, the same past deadline is a miss for every link (the inputs never came)."""
+    from rdlmpc.plant.node import _Ticks
+    from rdlmpc.plant.plant import SystemPlant
+    from rdlmpc.protocol.config import preset
+
+    cfg = preset("paper").replace(run={"mode": "realtime", "duration": 0.3, "input_deadline": 3600.0})
+    sc, N = cfg.scenario, cfg.n_agents
+    plant = SystemPlant(sc.system, cfg.run.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+    tr = _Transport(N)
+    ticks = _Ticks(cfg, "r1", tr, plant, _Peers(), [-1] * N)
+    before = time.monotonic()
+    t_next = ticks.tick(0, before - 10.0, realtime=True)  # the clock ten seconds behind: its period long over
+    assert ticks.misses == 0 and t_next >= before
+    tr.measured = -N  # no answer to tick 1's measurements
+    ticks.tick(1, before - 10.0, realtime=True)
+    assert ticks.misses == N
