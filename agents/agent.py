@@ -136,6 +136,12 @@ class LinkAgent:
         self._last = {j: o for j, o in old._last.items() if j in self.neighbours}
         self.plan_inputs = old.plan_inputs
 
+    @property
+    def last_observation(self) -> LocalObservation | None:
+        """What the controller saw at this agent's last tick (None before its first): the data a plug-and-play
+        redesign starts from (:mod:`~rdlmpc.agents.replug`)."""
+        return self._obs
+
     def measure(self, k: int, y: Array) -> Outgoing:
         """First half of tick ``k``: take ``y_i(k)``, return the estimate to publish."""
         self._k, self._y = k, np.asarray(y, dtype=float)

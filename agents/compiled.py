@@ -19,6 +19,7 @@ to disk is process code (:mod:`rdlmpc.protocol.problemcache`).
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import importlib.metadata
 import importlib.util
@@ -381,6 +382,9 @@ class CompiledProblem:
 
 
 # ----------------------------------------------------------------------------------------------
+# The recipe's parts are fixed for the life of a process: memoised, a key costs a hash of a few kB, not a read and
+# a tokenise of the sources (that was most of a plug-and-play redesign's time, docs/results/pnp.md).
+@functools.lru_cache(maxsize=None)
 def _source_digest(module: str) -> str:
     """SHA-256 of a module's source file, found without importing it (so without cvxpy)."""
     spec = importlib.util.find_spec(module)
@@ -390,11 +394,17 @@ def _source_digest(module: str) -> str:
         return hashlib.sha256(f.read()).hexdigest()
 
 
+@functools.lru_cache(maxsize=None)
 def _version(dist: str) -> str:
     try:
         return importlib.metadata.version(dist)
     except importlib.metadata.PackageNotFoundError:
         return "none"
+
+
+@functools.lru_cache(maxsize=None)
+def _builder_source(builder: Callable[..., Any]) -> str:
+    return inspect.getsource(builder)
 
 
 def problem_key(kind: str, structure: Mapping[str, Any], builder: Callable[..., Any]) -> str:
@@ -404,7 +414,7 @@ def problem_key(kind: str, structure: Mapping[str, Any], builder: Callable[..., 
     structure, compiled by the same compiler source with the same cvxpy and Clarabel, so a
     cached problem can never be stale.
     """
-    recipe = {"kind": kind, "structure": dict(structure), "builder": inspect.getsource(builder),
+    recipe = {"kind": kind, "structure": dict(structure), "builder": _builder_source(builder),
               "compiler": _source_digest("rdlmpc.agents.fastsolve"), "this": _source_digest(__name__),
               "cvxpy": _version("cvxpy"), "clarabel": _version("clarabel")}
     blob = json.dumps(recipe, sort_keys=True, default=repr).encode()

@@ -1,52 +1,105 @@
-"""Plug and play, the controllers' side: the redesign of the agents a change touches, and the decision.
+"""Plug and play, the controllers' side: the agents' reports on a change of the topology, and the decision.
 
 A change of the topology (:mod:`~rdlmpc.plant.topology`) goes in two phases (Riverso, Farina and
 Ferrari-Trecate; Aboudonia et al. 2022):
 
-* **Redesign** (:func:`redesign`): exactly the agents whose (in-)neighbours change, and the joiner, are
-  built again for the system in force after the change (:func:`~rdlmpc.agents.build.link_agent`, as every
-  node builds its agent) and their LMI is solved once at the design point, the states at the tick of the
-  change (the joiner at its initial state): RD-LMPC's eq. 20 with the new couplings and the new neighbours'
-  bounds (:func:`~rdlmpc.agents.feasibility.certificate_at_start`), accepted by the eigenvalue check at the
-  returned values, never by the solver's status. Methods without an LMI (D-MPC, L1) redesign their
-  controller only; what they must pass is each affected agent's PBH test.
-* **Decision** (:func:`decide`): the change applies at its tick only if every affected agent certified;
-  otherwise it is refused with one line naming the first agent that failed and what failed, and the run goes
-  on with the topology it had.
+* **Redesign** (:func:`report`): asked at tick ``k_r`` to apply at ``k_s = k_r +``
+  :data:`~rdlmpc.plant.topology.CHANGE_LEAD`. Each reporter (:func:`~rdlmpc.plant.topology.reporters`) builds
+  its agent for the system in force after the change (:func:`~rdlmpc.agents.build.link_agent`, as every node
+  builds its agent) and solves its eq. 20 once, from *its own* data of tick ``k_r``: its estimate and error
+  set, its neighbours' estimates (a new neighbour at its state as it joins, with the start's covariance; the
+  joiner, which has heard nobody, designs at the start's data). The reporters are the agents whose
+  (in-)neighbours change and the joiner (they redesign), and the agents that hear one of those (their model is
+  the same, their neighbour's certified set is not). Each reports whether it certified (the eigenvalue check
+  at the returned values, never the solver's status), the ``beta`` it certified with, ``lambda_max(Q)`` of its
+  new certified set, and its *capacity*: the largest interaction bound it certified at (``beta``, or
+  :data:`CAPACITY_FACTOR` times it when eq. 20 holds there too). Methods without an LMI (D-MPC, L1) redesign
+  their controller only; what they must pass is each affected agent's PBH test.
+* **Decision** (:func:`decide`, a pure function of the reports): the change applies at ``k_s`` only if every
+  reporter reported, certified, and covers the certified sets of the redesigned agents it hears: ``beta_l +
+  sum_j lambda_max(Q_j) <= capacity_l`` (docs/modelling.md, "The decision"); otherwise it is refused with one
+  line naming the first agent that failed and what failed, and the run goes on with the topology it had.
 
-Once applied, :func:`rebuild` gives each affected agent its controller and filter for the new system,
+Once applied, :func:`rebuild` gives each redesigned agent its controller and filter for the new system,
 carrying over its own filter's state (:meth:`~rdlmpc.agents.agent.LinkAgent.carry_from`); the reference
-loop and the agent node call the same function, so a lockstep run stays equal to the reference bit for bit.
+loop and the agent node call the same functions, so a lockstep run stays equal to the reference bit for bit.
 
 Pure: no I/O.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..plant.stabilisability import model_defects
 from ..plant.system import Array, DiscreteSystem, System, discretise
-from ..plant.topology import JOIN, Change, Topology, affected, after, in_force, request_problem, start_system
+from ..plant.topology import (
+    CHANGE_LEAD,
+    JOIN,
+    Change,
+    Topology,
+    after,
+    in_force,
+    neighbours,
+    reporters,
+    request_problem,
+    start_system,
+)
 from ..plant.uncertainty import NoiseSpec
 from .agent import LinkAgent
-from .base import LMICertificate
+from .base import LMICertificate, LocalObservation
 from .build import link_agent
 from .compiled import ProblemCache
-from .feasibility import certificate_at_start, feasible_at_start
+from .feasibility import feasible_at_start
 from .methods import MethodParams, check_method
+
+#: The capacity probe: a reporter that certified at ``beta`` tries eq. 20 once more at this many times ``beta``
+#: (one decade: room for a neighbour's new certified set of the size of the interaction it has now).
+CAPACITY_FACTOR = 10.0
 
 
 @dataclass(frozen=True)
 class Verdict:
-    """One affected agent's redesign: whether it certified, and what failed when not."""
+    """One reporter's answer: whether it certified, and what failed when not."""
 
     agent: str
     certified: bool
     what: str  #: one clause: what failed (empty when certified)
-    certificate: LMICertificate | None = None  #: the solve at the design point (RD-LMPC), as returned
+    certificate: LMICertificate | None = None  #: the solve at its data (RD-LMPC), as returned
+    link: int = -1
+    redesigned: bool = True  #: its neighbours change (or it joins); else it only checks its cover
+    q_lmax: float = 0.0  #: lambda_max(Q) of its certified set: ||x_i||^2 <= q_lmax inside it
+    beta: float = 0.0  #: the interaction bound it certified with
+    capacity: float = math.inf  #: the largest interaction bound it certified at
+
+
+@dataclass(frozen=True)
+class ChangePlan:
+    """Who reports on ``change`` asked of ``old``: the agents that redesign, those that check, and per
+    reporter the redesigned agents it hears after the change (whose new certified sets it must cover)."""
+
+    change: Change
+    old: Topology
+    new: Topology
+    redesign: tuple[int, ...]
+    check: tuple[int, ...]
+    hears: dict[int, tuple[int, ...]] = field(default_factory=dict)
+
+    @property
+    def reporters(self) -> tuple[int, ...]:
+        return tuple(sorted((*self.redesign, *self.check)))
+
+
+def plan_change(system: System, old: Topology, change: Change) -> ChangePlan:
+    """The :class:`ChangePlan` of a change that passed :func:`~rdlmpc.plant.topology.request_problem`."""
+    new = after(system, old, change)
+    redesign, check = reporters(system, old, new)
+    hit = set(redesign)
+    hears = {i: tuple(sorted(neighbours(system, new, i) & hit)) for i in (*redesign, *check)}
+    return ChangePlan(change, old, new, redesign, check, hears)
 
 
 @dataclass(frozen=True)
@@ -57,88 +110,122 @@ class Decision:
     tick: int
     accepted: bool
     reason: str  #: one line; for an accepted change which agents redesigned
-    affected: tuple[int, ...] = ()
+    affected: tuple[int, ...] = ()  #: the agents that redesigned
     verdicts: tuple[Verdict, ...] = ()
     #: the topology in force from ``tick`` on (the old one when refused)
     topology: Topology | None = None
+    checked: tuple[int, ...] = ()  #: the agents that checked their cover of the redesigned ones
 
     def line(self) -> str:
         head = "applied" if self.accepted else "refused"
         return f"{self.change.label()} at tick {self.tick}: {head}: {self.reason}"
 
 
-def design_system(system: System, topo: Topology, states: Array, change: Change) -> System:
-    """The system in force under ``topo`` with every agent's ``x0`` at the design point: ``states`` (the stacked
-    true state at the tick) for the agents present, the joiner at its state as it joins."""
-    sys_f = in_force(system, topo)
-    agents = []
-    for i, (a, sl) in enumerate(zip(sys_f.agents, sys_f.state_slices)):
-        x0 = np.asarray(states, dtype=float)[sl]
-        if change.kind == JOIN and a.name == change.agent:
-            x0 = a.x0 if change.x0 is None else np.asarray(change.x0, dtype=float)
-        agents.append(replace(a, x0=x0) if i in topo.present else a)
-    return replace(sys_f, agents=tuple(agents))
+def _built(method: str, system: System, new: Topology, change: Change, i: int, Ts: float, noise: NoiseSpec,
+           params: MethodParams, cache: ProblemCache | None) -> LinkAgent:
+    """Agent ``i`` built for the system in force under ``new``, the joiner at its state as it joins."""
+    sys_f = in_force(system, new)
+    if change.kind == JOIN and change.x0 is not None:
+        agents = list(sys_f.agents)
+        j = system.index[change.agent]
+        agents[j] = replace(agents[j], x0=np.asarray(change.x0, dtype=float))
+        sys_f = replace(sys_f, agents=tuple(agents))
+    return link_agent(method, discretise(sys_f, Ts), i, noise, params, cache)
 
 
-def redesign(method: str, system: System, old: Topology, change: Change, states: Array, Ts: float,
-             noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None = None
-             ) -> tuple[tuple[int, ...], tuple[Verdict, ...], Topology]:
-    """``(affected agents, their verdicts, the topology after the change)``: each affected agent's controller
-    built for the system in force after ``change`` and checked at the design point (module docstring)."""
+def adapted(obs: LocalObservation, old_neighbours: tuple[int, ...], fresh: LinkAgent) -> LocalObservation:
+    """``obs`` (an agent's data of a tick) for ``fresh``'s neighbours: a neighbour it had keeps its blocks, a new
+    one has the blocks of ``fresh``'s start (its state as it joins, the start's covariance, no plan)."""
+    start = fresh.initial_observation()
+    dims = {j: fresh.system.agents[j].n_x for j in (*old_neighbours, *fresh.neighbours)}
+    at, old_at = 0, {}
+    for b, j in enumerate(old_neighbours):
+        old_at[j] = (b, at)
+        at += dims[j]
+    z, plans, qs, covs, sets = [], [], [], [], []
+    new_at = 0
+    for b, j in enumerate(fresh.neighbours):
+        if j in old_at:
+            ob, oa = old_at[j]
+            z.append(obs.z_hat[oa:oa + dims[j]])
+            src, sb = obs, ob
+        else:
+            z.append(start.z_hat[new_at:new_at + dims[j]])
+            src, sb = start, b
+        plans.append(src.neighbour_plans[sb])
+        qs.append(src.neighbour_q_lmax[sb])
+        covs.append(src.z_cov[sb] if src.z_cov else np.zeros((dims[j], dims[j])))
+        sets.append(src.z_set[sb] if src.z_set else np.zeros((dims[j], dims[j])))
+        new_at += dims[j]
+    return replace(obs, z_hat=np.concatenate(z or [np.zeros(0)]), neighbour_plans=tuple(plans),
+                   neighbour_q_lmax=tuple(qs), z_cov=tuple(covs), z_set=tuple(sets))
+
+
+def report(method: str, system: System, plan: ChangePlan, i: int, obs: LocalObservation | None,
+           old_neighbours: tuple[int, ...], Ts: float, noise: NoiseSpec, params: MethodParams,
+           cache: ProblemCache | None = None) -> Verdict:
+    """Reporter ``i``'s :class:`Verdict` on ``plan`` from its data ``obs`` of the asking tick (its
+    :attr:`~rdlmpc.agents.agent.LinkAgent.last_observation`, with the neighbours ``old_neighbours`` it had
+    then; None for the joiner: the start's data)."""
     method = check_method(method)
-    new = after(system, old, change)
-    hit = affected(system, old, new)
-    d = discretise(design_system(system, new, states, change), Ts)
-    verdicts = []
-    for i in hit:
-        verdicts.append(_verdict(method, d, i, noise, params, cache))
-    return hit, tuple(verdicts), new
-
-
-def _verdict(method, d: DiscreteSystem, i: int, noise: NoiseSpec, params: MethodParams,
-             cache: ProblemCache | None) -> Verdict:
-    name = d.system.agents[i].name
-    one = discretise(System(agents=(d.system.agents[i],)), d.Ts)  # its own model: the PBH tests of this agent
-    defects = model_defects(one, per_agent=True, whole=False)
+    fresh = _built(method, system, plan.new, plan.change, i, Ts, noise, params, cache)
+    name = system.agents[i].name
+    redesigned = i in plan.redesign
+    one = discretise(System(agents=(fresh.system.agents[i],)), Ts)  # its own model: the PBH tests of this agent
+    defects = model_defects(one, per_agent=True, whole=False) if redesigned else []
     if defects:
-        return Verdict(name, False, defects[0])
+        return Verdict(name, False, defects[0], link=i, redesigned=redesigned)
     if not method.certified or not method.link_certificates:
-        return Verdict(name, True, "")
-    cert = certificate_at_start(method, d, i, noise, params, cache)
-    if feasible_at_start(cert):
-        return Verdict(name, True, "", cert)
-    eig = [e for e in (cert.lmi_min_eig if cert else ()) if np.isfinite(e)]
-    worst = f", smallest eigenvalue {min(eig):.3g}" if eig else ""
-    status = (cert.solver_status.rstrip(": ") if cert else "") or "no status"
-    return Verdict(name, False, f"eq. 20 has no certified solution with the new neighbours (solver {status}{worst})",
-                   cert)
+        return Verdict(name, True, "", link=i, redesigned=redesigned)
+    data = fresh.initial_observation() if obs is None else adapted(obs, old_neighbours, fresh)
+    cert = fresh.controller.step(data).certificate
+    if not feasible_at_start(cert):
+        eig = [e for e in (cert.lmi_min_eig if cert else ()) if np.isfinite(e)]
+        worst = f", smallest eigenvalue {min(eig):.3g}" if eig else ""
+        status = (cert.solver_status.rstrip(": ") if cert else "") or "no status"
+        what = "with the new neighbours" if redesigned else "at its data"
+        return Verdict(name, False, f"eq. 20 has no certified solution {what} (solver {status}{worst})", cert,
+                       link=i, redesigned=redesigned)
+    assert cert is not None
+    q = float(np.linalg.eigvalsh(np.asarray(cert.Q)).max())
+    capacity = cert.beta
+    if plan.hears.get(i):  # it must cover a redesigned neighbour's new set: how much bound can it certify at?
+        E, _ = fresh.controller.error_bounds(data)
+        probe = fresh.controller.lmi.solve_with_headroom(np.asarray(data.x_hat), cert.alpha * cert.beta,
+                                                         CAPACITY_FACTOR * cert.beta, 1.0, E)
+        if probe.ok:
+            capacity = CAPACITY_FACTOR * cert.beta
+    return Verdict(name, True, "", cert, link=i, redesigned=redesigned, q_lmax=q, beta=cert.beta, capacity=capacity)
 
 
-def decide(change: Change, tick: int, problem: str | None, hit: tuple[int, ...] = (),
-           verdicts: tuple[Verdict, ...] = (), old: Topology | None = None, new: Topology | None = None) -> Decision:
-    """The decision rule: a bad request (``problem``) is refused as it stands; otherwise the change applies at
-    ``tick`` only if every affected agent certified, else it is refused naming the first that did not."""
-    if problem is not None:
-        return Decision(change, tick, False, problem, topology=old)
-    failed = [v for v in verdicts if not v.certified]
-    if len(verdicts) != len(hit):
-        return Decision(change, tick, False, f"{len(hit)} agents affected, {len(verdicts)} redesigned",
-                        hit, verdicts, old)
-    if failed:
-        v = failed[0]
-        return Decision(change, tick, False, f"agent {v.agent!r} cannot certify: {v.what}", hit, verdicts, old)
-    names = ", ".join(repr(v.agent) for v in verdicts)
-    return Decision(change, tick, True, f"every affected agent certified ({names})", hit, verdicts, new)
-
-
-def request(method: str, system: System, topo: Topology, change: Change, tick: int, states: Array, Ts: float,
-            noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None = None) -> Decision:
-    """A request from its check to its decision: what the launcher's side of a run does with one."""
-    problem = request_problem(system, topo, change)
-    if problem is not None:
-        return decide(change, tick, problem, old=topo)
-    hit, verdicts, new = redesign(method, system, topo, change, states, Ts, noise, params, cache)
-    return decide(change, tick, None, hit, verdicts, topo, new)
+def decide(change: Change, tick: int, problem: str | None, plan: ChangePlan | None = None,
+           verdicts: tuple[Verdict, ...] = ()) -> Decision:
+    """The decision rule (module docstring): a bad request (``problem``) is refused as it stands; otherwise the
+    change applies at ``tick`` only if every reporter of ``plan`` reported, certified and covers the redesigned
+    agents it hears, else it is refused naming the first that did not."""
+    if problem is not None or plan is None:
+        return Decision(change, tick, False, problem or "no plan", topology=plan.old if plan else None)
+    refuse = lambda why: Decision(change, tick, False, why, plan.redesign, verdicts, plan.old, plan.check)  # noqa: E731
+    by = {v.link: v for v in verdicts}
+    names = [v.agent for v in verdicts]
+    for i in plan.reporters:
+        if i not in by:
+            return refuse(f"agent #{i} did not report by tick {tick}")
+    if len(set(names)) != len(names) or set(by) != set(plan.reporters):
+        return refuse(f"reports from links {sorted(by)}, expected {list(plan.reporters)}")
+    for i in plan.reporters:
+        if not by[i].certified:
+            return refuse(f"agent {by[i].agent!r} cannot certify: {by[i].what}")
+    for i in plan.reporters:
+        v = by[i]
+        need = v.beta + sum(by[j].q_lmax for j in plan.hears.get(i, ()))
+        if plan.hears.get(i) and not need <= v.capacity:
+            whose = ", ".join(repr(by[j].agent) for j in plan.hears[i])
+            return refuse(f"agent {v.agent!r} cannot cover the new certified set of {whose}: it needs an "
+                          f"interaction bound of {need:.3g}, it certifies up to {v.capacity:.3g}")
+    who = ", ".join(repr(by[i].agent) for i in plan.redesign)
+    return Decision(change, tick, True, f"every affected agent certified ({who})", plan.redesign, verdicts,
+                    plan.new, plan.check)
 
 
 def rebuild(old: LinkAgent | None, method: str, system: System, decision: Decision, i: int, Ts: float,
@@ -146,22 +233,35 @@ def rebuild(old: LinkAgent | None, method: str, system: System, decision: Decisi
     """Agent ``i`` for the system in force after an accepted ``decision``: built as a node builds it, then
     continuing ``old`` (None: the joiner, which starts from its state as it joins with the run's ``sigma0``)."""
     assert decision.accepted and decision.topology is not None
-    sys_f = in_force(system, decision.topology)
-    ch = decision.change
-    if old is None and ch.x0 is not None:
-        agents = list(sys_f.agents)
-        agents[i] = replace(agents[i], x0=np.asarray(ch.x0, dtype=float))
-        sys_f = replace(sys_f, agents=tuple(agents))
-    agent = link_agent(method, discretise(sys_f, Ts), i, noise, params, cache)
+    agent = _built(method, system, decision.topology, decision.change, i, Ts, noise, params, cache)
     if old is not None:
         agent.carry_from(old)
     return agent
 
 
+def decide_in_process(method: str, system: System, topo: Topology, change: Change, tick: int, agents: list,
+                      Ts: float, noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None = None
+                      ) -> Decision:
+    """A change decided with every report made in this process from ``agents`` (None: absent) at their last
+    tick: what the reference loop does, and what the nodes do between them."""
+    problem = request_problem(system, topo, change)
+    if problem is not None:
+        return decide(change, tick, problem)
+    plan = plan_change(system, topo, change)
+    verdicts = []
+    for i in plan.reporters:
+        a = agents[i]
+        obs = a.last_observation if a is not None else None
+        verdicts.append(report(method, system, plan, i, obs, a.neighbours if a is not None else (), Ts, noise,
+                               params, cache))
+    return decide(change, tick, None, plan, tuple(verdicts))
+
+
 class Replugging:
-    """The run's topology as the reference loop (and the agent node, for its own agent) follows it: the
-    schedule's changes decided at their ticks (:func:`request`, at the plant's true state) and, when
-    accepted, the plant switched and the affected agents rebuilt (:func:`rebuild`)."""
+    """The run's topology as the reference loop (and each node, for its part) follows it: each scheduled change
+    asked :data:`~rdlmpc.plant.topology.CHANGE_LEAD` ticks before its tick, decided on the reports of the
+    agents' data of the asking tick and, when accepted, the plant switched and the redesigned agents rebuilt
+    (:func:`rebuild`) at its tick."""
 
     def __init__(self, method: str, system: System, scenario, params: MethodParams,
                  cache: ProblemCache | None = None) -> None:
@@ -172,6 +272,7 @@ class Replugging:
         self.topology = initial(system)
         self.changes = schedule(tuple(scenario.events), scenario.Ts)
         self.decisions: list[Decision] = []
+        self.decided: dict[int, Decision] = {}  #: by the tick each applies at
         self._present: list[list[bool]] = []  # per tick, per agent
         if self.method.centralized and (self.changes or len(self.topology.present) < system.n_agents):
             raise ValueError("plug and play ([[event]], present = false) is for the distributed methods")
@@ -187,30 +288,19 @@ class Replugging:
         s = start_system(self.system, i)
         return full if s is self.system else discretise(s, self.Ts)
 
-    def decide_at(self, k: int, states: Array) -> Decision | None:
-        """The decision on the change scheduled at tick ``k`` (None: none), at the true state ``x(k)``."""
-        change = self.changes.get(k)
-        if change is None:
-            return None
-        d = request(self.method, self.system, self.topology, change, k, states, self.Ts, self.noise, self.params,
-                    self.cache)
-        self.decisions.append(d)
-        return d
+    def apply(self, d: Decision, plant) -> None:
+        """Switch ``plant`` to an accepted ``d`` at its tick."""
+        assert d.accepted and d.topology is not None
+        self.topology = d.topology
+        joiner = self.system.index[d.change.agent] if d.change.kind == JOIN else None
+        plant.switch(self.topology, joiner, d.change.x0)
 
-    def plant_tick(self, k: int, plant) -> Decision | None:
-        """Tick ``k``'s change, if any, decided at ``plant``'s true state and, when accepted, applied to it (what
-        the plant node does; the agents follow with :meth:`rebuilt`)."""
-        d = self.decide_at(k, plant.x)
-        if d is not None and d.accepted:
-            assert d.topology is not None
-            self.topology = d.topology
-            joiner = self.system.index[d.change.agent] if d.change.kind == JOIN else None
-            plant.switch(self.topology, joiner, d.change.x0)
+    def mark(self) -> None:
+        """Record which agents are present at the tick about to run."""
         self._present.append([i in self.topology.present for i in range(self.system.n_agents)])
-        return d
 
     def rebuilt(self, d: Decision, agents: list) -> list:
-        """The agents after an accepted ``d``: the affected ones rebuilt (:meth:`rebuild_one`)."""
+        """The agents after an accepted ``d``: the redesigned ones rebuilt (:meth:`rebuild_one`)."""
         out = list(agents)
         for i in d.affected:
             out[i] = self.rebuild_one(d, i, agents[i])
@@ -223,9 +313,20 @@ class Replugging:
                        self.cache)
 
     def before_tick(self, k: int, plant, agents: list) -> list:
-        """Tick ``k``'s change, if any, decided and applied to ``plant`` and ``agents`` (the reference loop)."""
-        d = self.plant_tick(k, plant)
-        return self.rebuilt(d, agents) if d is not None and d.accepted else agents
+        """The reference loop at the start of tick ``k``: the change asked at ``k - 1`` decided on the agents' data
+        of that tick, and the change of tick ``k``, if accepted, applied to ``plant`` and ``agents``."""
+        change = self.changes.get(k - 1 + CHANGE_LEAD)
+        if change is not None:
+            d = decide_in_process(self.method, self.system, self.topology, change, k - 1 + CHANGE_LEAD,
+                                  self.live(agents), self.Ts, self.noise, self.params, self.cache)
+            self.decisions.append(d)
+            self.decided[d.tick] = d
+        d = self.decided.get(k)
+        if d is not None and d.accepted:
+            self.apply(d, plant)
+            agents = self.rebuilt(d, agents)
+        self.mark()
+        return agents
 
     def inputs(self, inputs: list) -> Array:
         """The stacked input for the plant: each agent's, zeros for an absent one (None)."""
@@ -236,4 +337,5 @@ class Replugging:
         return [a if i in self.topology.present else None for i, a in enumerate(agents)]
 
 
-__all__ = ["Replugging", "Decision", "Verdict", "decide", "design_system", "rebuild", "redesign", "request"]
+__all__ = ["CAPACITY_FACTOR", "ChangePlan", "Decision", "Replugging", "Verdict", "adapted", "decide",
+           "decide_in_process", "plan_change", "rebuild", "report"]

@@ -15,7 +15,11 @@ subsystem with no dynamics (its state held at zero by the plant, no input, no co
 Which agents a change touches (:func:`affected`): the agents present after it whose set of
 (in-)neighbours it changes, plus the joiner. Only they redesign (:mod:`~rdlmpc.agents.replug`); an agent
 whose only change is a new out-neighbour keeps its model: a coupling ``i -> j`` enters ``j``'s dynamics,
-not ``i``'s.
+not ``i``'s. The agents that hear a redesigned one keep their model too, but its certified set is new to
+them: they report whether their interaction bound covers it (:func:`reporters`).
+
+A change is asked at tick ``k_s -`` :data:`CHANGE_LEAD` and applied at ``k_s``: the reporters design from their
+estimates of the asking tick while the run goes on, and the decision comes before ``k_s``.
 
 Pure code: no I/O.
 """
@@ -36,6 +40,10 @@ JOIN, LEAVE = "join", "leave"
 #: sample (a time written as ``10.0`` with ``Ts = 0.1`` is tick 100, not 101, whatever its binary rounding).
 TICK_TOLERANCE = 1e-9
 EVENT_KEYS = ("at", "join", "leave", "x0")
+#: Ticks from a change's request (the tick whose estimates the reporters design from) to the tick it applies at:
+#: the reports are computed after the agents' step of the request's tick and the decision must reach every agent
+#: before it measures at the applying tick, so one tick in between to compute and report.
+CHANGE_LEAD = 2
 
 
 @dataclass(frozen=True)
@@ -58,7 +66,8 @@ class Event:
     Parameters
     ----------
     at : float
-        Simulated time of the change [s]; it applies at the first tick ``k`` with ``k Ts >= at``, at least tick 1.
+        Simulated time of the change [s]; it applies at the first tick ``k`` with ``k Ts >= at``, at least tick
+        :data:`CHANGE_LEAD` (it is asked that many ticks before, and decided on the agents' estimates of then).
     join : str, optional
         The agent that joins (``present = false`` in the system, or one that left before); not with ``leave``.
     leave : str, optional
@@ -80,7 +89,7 @@ class Event:
         return Change(LEAVE, self.leave)
 
     def tick(self, Ts: float) -> int:
-        return max(1, math.ceil(self.at / Ts - TICK_TOLERANCE))
+        return max(CHANGE_LEAD, math.ceil(self.at / Ts - TICK_TOLERANCE))
 
     def as_config(self) -> dict[str, Any]:
         out: dict[str, Any] = {"at": self.at}
@@ -196,12 +205,21 @@ def affected(system: System, old: Topology, new: Topology) -> tuple[int, ...]:
                  if i not in old.present or neighbours(system, old, i) != neighbours(system, new, i))
 
 
+def reporters(system: System, old: Topology, new: Topology) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """``(redesign, check)``: the agents that redesign (:func:`affected`) and the other agents present after the
+    change that hear one of them (its certified set is new to them: docs/modelling.md, "The decision")."""
+    redesign = affected(system, old, new)
+    hit = set(redesign)
+    check = tuple(i for i in sorted(new.present) if i not in hit and neighbours(system, new, i) & hit)
+    return redesign, check
+
+
 def events_from_tables(system: System, tables: Any, Ts: float, n_ticks: int) -> tuple[Event, ...]:
     """Validate the ``[[event]]`` tables against ``system``: one line naming the event and what is wrong.
 
     Each names a join or a leave of an agent of the system; the schedule, applied in order as if every change
     were accepted, joins only agents absent and removes only agents present; one change per tick, inside the
-    run (ticks 1 .. ``n_ticks - 1``).
+    run (ticks :data:`CHANGE_LEAD` .. ``n_ticks - 1``), at least :data:`CHANGE_LEAD` ticks apart.
     """
     if not isinstance(tables, list):
         raise ConfigError("event: expected an array of [[event]] tables")
@@ -231,6 +249,11 @@ def events_from_tables(system: System, tables: Any, Ts: float, n_ticks: int) -> 
             raise ConfigError(f"event[{e}].at: {ev.at} s is tick {k}, after the run's last tick {n_ticks - 1}")
         if k in ticks:
             raise ConfigError(f"event[{e}].at: tick {k} already has event[{ticks[k]}] (one change per tick)")
+        close = [t for t in ticks if abs(t - k) < CHANGE_LEAD]
+        if close:
+            raise ConfigError(f"event[{e}].at: tick {k} is within {CHANGE_LEAD} ticks of event[{ticks[close[0]]}]'s "
+                              f"tick {close[0]} (a change is asked {CHANGE_LEAD} ticks before it applies, after the "
+                              "one before it applied)")
         ticks[k] = e
         why = request_problem(system, topo, ev.change)
         if why is not None:
@@ -244,6 +267,6 @@ def schedule(events: tuple[Event, ...], Ts: float) -> dict[int, Change]:
     return {ev.tick(Ts): ev.change for ev in events}
 
 
-__all__ = ["EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology", "TopologySection",
-           "affected", "after", "events_from_tables", "in_force", "initial", "neighbours", "request_problem",
-           "schedule", "start_system"]
+__all__ = ["CHANGE_LEAD", "EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology", "TopologySection",
+           "affected", "after", "events_from_tables", "in_force", "initial", "neighbours", "reporters",
+           "request_problem", "schedule", "start_system"]

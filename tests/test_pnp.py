@@ -21,7 +21,7 @@ from rdlmpc.agents import reference
 from rdlmpc.agents.lapack import sqrtm_psd
 from rdlmpc.agents.lmi import lmi_blocks
 from rdlmpc.agents.reference import simulate
-from rdlmpc.agents.replug import Verdict, decide, request
+from rdlmpc.agents.replug import Verdict, decide
 from rdlmpc.launch.recording import load
 from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.plant import SystemPlant
