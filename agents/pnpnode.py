@@ -1,29 +1,37 @@
-"""An agent node's side of plug and play: it follows the plant's decisions on the run's changes of the topology.
+"""An agent node's side of plug and play: it reports on the run's changes of the topology and follows the plant's
+decisions.
 
 The launcher starts every agent that may ever be present. An agent absent at a tick waits idle (its liveliness
-up, publishing nothing the plant uses: the plant sends it no measurement). At a tick with a scheduled change
-(``[[event]]``) an agent present waits, before it measures, for the plant's :class:`TopologyDecision` of that
-tick (the plant publishes it before the tick's measurements; the wait only orders the two keys). When the change
-is accepted, the agents it affects rebuild exactly as the reference loop does
-(:meth:`~rdlmpc.agents.replug.Replugging.rebuild_one`: the same build, the own filter carried over), the joiner
-starts at the change's tick and a leaver goes idle; refused, nothing changes. The decision itself is the plant's
-alone (the ACL lets no other node publish it); an agent checks it against its own copy of the schedule and
-topology, and one it cannot match is counted (``topology_mismatch``), logged and ignored.
+up, publishing nothing the plant uses: the plant sends it no measurement). A change that applies at tick ``k_s`` is
+asked at ``k_s -`` :data:`~rdlmpc.plant.topology.CHANGE_LEAD` (the agent knows the run's schedule; a change from
+outside the plant announces). Once this agent has stepped the asking tick, if it is a reporter of the change
+(:func:`~rdlmpc.plant.topology.reporters`) it designs from its own data of that tick
+(:func:`~rdlmpc.agents.replug.report`, the joiner from the start's data) in a worker thread, so its ticks go on,
+and publishes the :class:`TopologyReport` on its own key. Before it measures at ``k_s`` it waits for the plant's
+:class:`TopologyDecision` of that tick (normally in already). When the change is accepted, the agents that
+redesigned rebuild exactly as the reference loop does (:meth:`~rdlmpc.agents.replug.Replugging.rebuild_one`: the
+same build, the own filter carried over), the joiner starts at ``k_s`` and a leaver goes idle; refused, nothing
+changes. The decision itself is the plant's alone (the ACL lets no other node publish it); an agent checks it
+against its own copy of the schedule and topology, and one it cannot match is counted (``topology_mismatch``),
+logged and ignored.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-from ..plant.topology import Change, affected, after, request_problem
+from ..plant.topology import CHANGE_LEAD, Change, request_problem
 from ..protocol.config import RunConfig
-from ..protocol.keys import LAUNCHER_SOURCE, plant_key
-from ..protocol.plugplay import TopologyDecision, TopologyRequest
+from ..protocol.keys import LAUNCHER_SOURCE, agent_node, plant_key, report_key
+from ..protocol.plugplay import TopologyDecision, TopologyReport, TopologyRequest
 from .agent import LinkAgent
 from .compiled import ProblemCache
-from .replug import Decision, Replugging
+from .replug import Decision, Replugging, Verdict, plan_change, report
 
 log = logging.getLogger("rdlmpc")
 
@@ -44,11 +52,15 @@ class AgentTopology:
     def __init__(self, cfg: RunConfig, link: int, agent: LinkAgent, cache: ProblemCache | None) -> None:
         self.pnp = Replugging(cfg.run.method, cfg.system_spec, cfg.scenario, cfg.method_params, cache)
         self.link, self.agent = link, agent
-        self.pending = sorted(self.pnp.changes)  #: ticks of the scheduled changes not handled yet
+        self.pending = sorted(self.pnp.changes)  #: ticks of the changes not applied (or refused) yet
         self.decisions: dict[int, TopologyDecision] = {}
+        self.reported: set[int] = set()  #: ticks of the changes this agent reported on (or has nothing to say)
         self.hears = frozenset(potential_neighbours(cfg, link))
         self.tr = None
+        self.run = ""
         self.plan_inputs = cfg.run.input_plans
+        self._pool: ThreadPoolExecutor | None = None
+        self._work: tuple[int, Future] | None = None
 
     def start(self, st) -> None:
         """An agent absent at the start has no tick of its own until it joins (``st.next_k`` None): no message is
@@ -57,14 +69,15 @@ class AgentTopology:
             st.next_k = None
 
     def subscribe(self, tr, run: str) -> None:
-        self.tr = tr
+        self.tr, self.run = tr, run
         tr.subscribe(plant_key(run, TopologyDecision.TOPIC), TopologyDecision)
         tr.subscribe(plant_key(run, TopologyRequest.TOPIC), TopologyRequest)
+        tr.publisher(report_key(run, agent_node(self.link)))
 
     def take(self, msg) -> bool:
         """File ``msg`` if it is a decision (True), else leave it to the node (False)."""
         if isinstance(msg, TopologyRequest):
-            if msg.source == "request":  # from outside, announced by the plant ahead of its tick
+            if msg.source == "request":  # from outside, announced by the plant as it asks it
                 self._announced(msg)
             return True
         if not isinstance(msg, TopologyDecision):
@@ -81,7 +94,7 @@ class AgentTopology:
         return True
 
     def _announced(self, msg: TopologyRequest) -> None:
-        """A change from outside, to be decided at tick ``msg.k``: this agent waits for that decision there."""
+        """A change from outside, to apply at tick ``msg.k``: this agent reports on it and waits there."""
         if msg.k in self.pending or msg.k in self.pnp.changes:
             self._mismatch(f"a second change announced for tick {msg.k}")
             return
@@ -92,9 +105,52 @@ class AgentTopology:
     def present(self) -> bool:
         return self.link in self.pnp.topology.present
 
+    def _report(self, st) -> None:
+        """Start this agent's report on the next change once it has stepped the asking tick (an absent one: at once),
+        and publish a finished one."""
+        if self._work is not None and self._work[1].done():
+            t, fut = self._work
+            self._work = None
+            v, seconds = fut.result()
+            ch = self.pnp.changes[t]
+            self.tr.publish(TopologyReport(
+                run=self.run, k=t, kind=ch.kind, agent=ch.agent, link=self.link, redesigned=v.redesigned,
+                certified=v.certified, what=v.what, q_lmax=v.q_lmax, beta=v.beta,
+                capacity=v.capacity if math.isfinite(v.capacity) else 0.0, report_time=seconds))
+            self.tr.event("topology_reported", f"{ch.label()} at tick {t}: "
+                          + ("certified" if v.certified else f"cannot certify: {v.what}"), k=t - CHANGE_LEAD)
+        if not self.pending or self._work is not None or self.tr is None:
+            return
+        t = self.pending[0]
+        if t in self.reported or (self.present and (st.next_k is None or st.next_k <= t - CHANGE_LEAD)):
+            return
+        self.reported.add(t)
+        system, topo, change = self.pnp.system, self.pnp.topology, self.pnp.changes[t]
+        if request_problem(system, topo, change) is not None:
+            return
+        plan = plan_change(system, topo, change)
+        if self.link not in plan.reporters:
+            return
+        obs = self.agent.last_observation if self.present else None
+        nbs = self.agent.neighbours if self.present else ()
+        p = self.pnp
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="redesign")
+
+        def work() -> tuple[Verdict, float]:
+            t0 = time.perf_counter()
+            v = report(p.method, system, plan, self.link, obs, nbs, p.Ts, p.noise, p.params, p.cache)
+            return v, time.perf_counter() - t0
+
+        fut = self._pool.submit(work)
+        inbox = self.tr.inbox
+        fut.add_done_callback(lambda _f: inbox.put(None))  # wakes the node's loop, which publishes the report
+        self._work = (t, fut)
+
     def gate(self, st) -> LinkAgent | None:
         """The agent to step at ``st.next_k``, rebuilt when a change applies there; None: wait (absent, or the
         decision of this tick not in yet)."""
+        self._report(st)
         while self.pending:
             t = self.pending[0]
             if self.present and st.next_k is not None and st.next_k < t:
@@ -104,6 +160,7 @@ class AgentTopology:
                 return None  # present: this tick waits for its decision; absent: idle until it comes
             self.pending.pop(0)
             self._apply(st, t, msg)
+            self._report(st)
         return self.agent if self.present else None
 
     def _apply(self, st, t: int, msg: TopologyDecision) -> None:
@@ -115,14 +172,13 @@ class AgentTopology:
             return
         if not msg.accepted or request_problem(system, topo, change) is not None:
             return
-        new = after(system, topo, change)
-        hit = affected(system, topo, new)
-        if tuple(msg.affected) != hit:
-            self._mismatch(f"tick {t}: the plant's affected links {list(msg.affected)}, here {list(hit)}")
+        plan = plan_change(system, topo, change)
+        if tuple(msg.affected) != plan.redesign:
+            self._mismatch(f"tick {t}: the plant's affected links {list(msg.affected)}, here {list(plan.redesign)}")
         was_present = self.present
-        d = Decision(change, t, True, msg.reason, hit, (), new)
-        self.pnp.topology = new
-        if self.link in hit:
+        d = Decision(change, t, True, msg.reason, plan.redesign, (), plan.new, plan.check)
+        self.pnp.topology = plan.new
+        if self.link in plan.redesign:
             self.agent = self.pnp.rebuild_one(d, self.link, self.agent if was_present else None)
             self.agent.plan_inputs = self.plan_inputs
         if not self.present:  # left (or refused to join): no tick of its own, so no message is too far ahead
@@ -134,7 +190,7 @@ class AgentTopology:
                 st.arrived.pop(k, None)
         if self.tr is not None:
             self.tr.event("topology_followed", f"{change.label()} at tick {t}"
-                          + (": redesigned" if self.link in hit else ""), k=t)
+                          + (": redesigned" if self.link in plan.redesign else ""), k=t)
 
     def _mismatch(self, what: str) -> None:
         log.warning("topology: %s; ignored", what)

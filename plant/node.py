@@ -30,16 +30,15 @@ import time
 
 import numpy as np
 
-from ..plant.topology import Change, neighbours, request_problem
+from ..plant.topology import neighbours
 from ..protocol.config import RunConfig
-from ..protocol.keys import LAUNCHER_SOURCE, alive_all, link_key, plant_key, request_key
+from ..protocol.keys import alive_all, link_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
-from ..protocol.nodes import PLANT, RECORDER, controller_of, controllers, waited_for
-from ..protocol.plugplay import TOPOLOGY_TYPES, TopologyApplied, TopologyDecision, TopologyRequest
-from ..protocol.security import LAUNCHER
+from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
+from .pnpnode import PlantTopology
 from .policy import (
     FRESH,
     HELD,
@@ -64,9 +63,6 @@ log = logging.getLogger("rdlmpc")
 READY_TIMEOUT = 120.0
 #: How long it waits for each measurement key to have a subscriber before tick 0 [s] (then warns).
 MATCH_TIMEOUT = 5.0
-#: Ticks ahead at which a change asked from outside is decided and applied: the agents hear of it (its
-#: ``TopologyRequest``) before they reach that tick, so each waits there for the decision.
-REQUEST_LEAD = 2
 #: Pause before the session closes, so the last samples leave this process [s].
 LAST_SAMPLES_PAUSE = 0.2
 
@@ -188,104 +184,6 @@ class _Ticks:
                               deadline_misses_total=self.misses,
                               tick_wall=time.monotonic() - t_tick, stage_cost=system.stage_cost(x, applied)))
         return t_next
-
-
-class PlantTopology:
-    """The plant's side of plug and play (:mod:`~rdlmpc.agents.replug`): at a tick with a change, before its
-    measurements, the request, the redesign of the affected agents at the true state and the decision (the same
-    function as the reference loop's), published as :mod:`~rdlmpc.protocol.plugplay`'s messages and as run events
-    (``foxglove.Log`` lines), and the plant switched to the new topology when it is accepted. The plant is the one
-    node whose key the ACL lets publish them: no other node can change the topology.
-
-    Changes come from the run's schedule (``[[event]]``) and from outside (``rdlmpc join`` / ``leave``: a
-    :class:`TopologyRequest` on the launcher's :func:`~rdlmpc.protocol.keys.request_key`). One from outside is
-    checked as it arrives; a bad one (an unknown agent, a join of one present, a leave of one absent, a change
-    while another is pending) is refused at once with its one-line reason, counted ``topology_request_refused``,
-    and nothing changes; a good one is announced for tick ``k +`` :data:`REQUEST_LEAD` (every agent then knows to
-    wait for its decision there) and decided at that tick like a scheduled one. A request on another node's key
-    (the ACL lets each node put on its own) is rejected on receipt, counted ``rejected.topology_not_launcher``."""
-
-    @staticmethod
-    def needed(cfg: RunConfig) -> bool:
-        return bool(cfg.event) or any(not a.present for a in cfg.system_spec.agents)
-
-    def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport) -> None:
-        from ..agents.replug import Replugging
-        from ..protocol.problemcache import DiskProblemCache, cache_dir
-
-        self.run, self.tr = run, tr
-        self.pnp = Replugging(cfg.run.method, cfg.system_spec, cfg.scenario, cfg.method_params,
-                              DiskProblemCache(cache_dir()))
-        self.announced: set[int] = set()  # ticks of the changes from outside, announced when they came
-        self.asked: list[TopologyRequest] = []
-        for t in TOPOLOGY_TYPES:
-            tr.publisher(plant_key(run, t.TOPIC))
-        tr.subscribe(request_key(run, LAUNCHER), TopologyRequest)
-        for node in (*controllers(cfg.n_agents, False), RECORDER):
-            tr.subscribe(request_key(run, node), TopologyRequest, lambda k: "topology_not_launcher")
-
-    def file(self, msg) -> bool:
-        """Keep an outside request for the next tick (True), or leave ``msg`` to the plant (False)."""
-        if isinstance(msg, TopologyRequest):
-            self.asked.append(msg)
-            return True
-        return False
-
-    def before_tick(self, k: int, plant: SystemPlant) -> None:
-        for msg in self.asked:
-            self._outside(k, msg, plant)
-        self.asked.clear()
-        change = self.pnp.changes.get(k)
-        if change is None:
-            self.pnp.plant_tick(k, plant)
-            return
-        run, tr, system = self.run, self.tr, self.pnp.system
-        source = "request" if k in self.announced else "schedule"
-        if k not in self.announced:
-            self._announce(k, change, "schedule")
-        t0 = time.perf_counter()
-        d = self.pnp.plant_tick(k, plant)
-        assert d is not None
-        certified = tuple(i for i, v in zip(d.affected, d.verdicts) if v.certified)
-        self._decision(k, change, d.accepted, d.reason, d.affected, certified, time.perf_counter() - t0, source)
-        tr.event("topology_decision" if d.accepted else "topology_refused", d.line(), k=k)
-        tr.count("topology_applied" if d.accepted else "topology_refused")
-        if d.accepted:
-            tr.publish(TopologyApplied(run=run, k=k, kind=change.kind, agent=change.agent,
-                                       present=tuple(sorted(plant.topology.present))))
-            tr.event("topology_applied", f"{change.label()} at tick {k}: present {plant.topology.names(system)}", k=k)
-        else:
-            log.warning("%s", d.line())
-
-    def _outside(self, k: int, msg: TopologyRequest, plant: SystemPlant) -> None:
-        change = Change(msg.kind, msg.agent, np.array(msg.x0) if msg.x0.size else None)
-        at = k + REQUEST_LEAD
-        pending = sorted(t for t in self.pnp.changes if t >= k)
-        why = request_problem(self.pnp.system, plant.topology, change)
-        if why is None and pending:
-            why = f"{change.label()}: a change is pending at tick {pending[0]}; ask again after it"
-        if why is None and at >= plant.n_ticks:
-            why = f"{change.label()}: the run ends before tick {at}"
-        if why is not None:
-            self._decision(k, change, False, why, (), (), 0.0, LAUNCHER_SOURCE)
-            self.tr.count("topology_request_refused")
-            self.tr.event("topology_refused", f"request at tick {k}: refused: {why}", k=k)
-            log.warning("topology request at tick %d refused: %s", k, why)
-            return
-        self.pnp.changes[at] = change
-        self._announce(at, change, "request")
-
-    def _announce(self, k: int, change: Change, source: str) -> None:
-        x0 = np.zeros(0) if change.x0 is None else change.x0
-        self.tr.publish(TopologyRequest(run=self.run, k=k, kind=change.kind, agent=change.agent, x0=x0, source=source))
-        self.tr.event("topology_request", f"{change.label()} at tick {k} ({source})", k=k)
-        self.announced.add(k)
-
-    def _decision(self, k: int, change: Change, accepted: bool, reason: str, affected: tuple[int, ...],
-                  certified: tuple[int, ...], seconds: float, source: str) -> None:
-        self.tr.publish(TopologyDecision(run=self.run, k=k, kind=change.kind, agent=change.agent, accepted=accepted,
-                                         reason=reason, affected=affected, certified=certified, decide_time=seconds,
-                                         source=source))
 
 
 def late_window(cfg: RunConfig) -> int:

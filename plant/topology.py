@@ -43,7 +43,7 @@ EVENT_KEYS = ("at", "join", "leave", "x0")
 #: Ticks from a change's request (the tick whose estimates the reporters design from) to the tick it applies at:
 #: the reports are computed after the agents' step of the request's tick and the decision must reach every agent
 #: before it measures at the applying tick, so one tick in between to compute and report.
-CHANGE_LEAD = 2
+CHANGE_LEAD = 3
 
 
 @dataclass(frozen=True)
@@ -267,6 +267,6 @@ def schedule(events: tuple[Event, ...], Ts: float) -> dict[int, Change]:
     return {ev.tick(Ts): ev.change for ev in events}
 
 
-__all__ = ["CHANGE_LEAD", "EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology", "TopologySection",
-           "affected", "after", "events_from_tables", "in_force", "initial", "neighbours", "reporters",
-           "request_problem", "schedule", "start_system"]
+__all__ = ["CHANGE_LEAD", "EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology",
+           "TopologySection", "affected", "after", "events_from_tables", "in_force", "initial", "neighbours",
+           "reporters", "request_problem", "schedule", "start_system"]

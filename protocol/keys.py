@@ -40,7 +40,7 @@ from .messages import (
     validate_node,
     validate_run,
 )
-from .plugplay import TOPOLOGY_TYPES
+from .plugplay import TOPOLOGY_TYPES, TopologyReport
 
 __all__ = [
     "ROOT",
@@ -61,6 +61,7 @@ __all__ = [
     "heartbeat_key",
     "events_key",
     "log_key",
+    "report_key",
     "request_key",
     "REQUEST_TOPIC",
     "LAUNCHER_SOURCE",
@@ -88,7 +89,9 @@ REQUEST_TOPIC = "topology_request"
 #: ``TopologyRequest.source`` of the launcher's own request (on its key); the plant's announcement of it says
 #: ``request`` (on the plant's key).
 LAUNCHER_SOURCE = "launcher"
-_NODE_TOPICS = ("heartbeat", EVENTS_TOPIC, LOG_TOPIC, REQUEST_TOPIC)
+#: An agent's report on a change of the topology (plug and play), on its own key.
+REPORT_TOPIC = "topology_report"
+_NODE_TOPICS = ("heartbeat", EVENTS_TOPIC, LOG_TOPIC, REQUEST_TOPIC, REPORT_TOPIC)
 _AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]{0,8})")
 _INDEX_RE = re.compile(r"0|[1-9][0-9]{0,8}")  # canonical decimal, no sign/padding
 
@@ -197,6 +200,12 @@ def request_key(run: str, node: str) -> str:
     return f"{run_prefix(run)}/node/{validate_node(node)}/{REQUEST_TOPIC}"
 
 
+def report_key(run: str, node: str) -> str:
+    """``rdlmpc/<run>/v1/node/<node>/topology_report``: agent ``node``'s reports on a change of the topology
+    (:class:`~rdlmpc.protocol.plugplay.TopologyReport`), under ``node/<node>/**`` like its events."""
+    return f"{run_prefix(run)}/node/{validate_node(node)}/{REPORT_TOPIC}"
+
+
 def log_key(run: str, node: str) -> str:
     """``rdlmpc/<run>/v1/node/<node>/log``: ``node``'s log records (:class:`NodeLog`); like its
     events, under ``node/<node>/**``, which the access-control list lets only ``node`` publish on."""
@@ -233,6 +242,8 @@ def key_for(msg: Message) -> str:
         return link_key(run, msg.link, msg.TOPIC)
     if isinstance(msg, TOPOLOGY_TYPES[0]) and msg.source == LAUNCHER_SOURCE:
         return request_key(run, "launcher")
+    if isinstance(msg, TopologyReport):
+        return report_key(run, agent_node(msg.link))
     if isinstance(msg, (PlantTruth, PlantStats, *TOPOLOGY_TYPES)):
         return plant_key(run, msg.TOPIC)
     if isinstance(msg, Heartbeat):
@@ -324,5 +335,6 @@ def message_type_for_key(key: str) -> type[Message] | None:
     if info.kind == "central":
         return Certificate if info.topic == "certificate" else Heartbeat
     if info.kind == "node":
-        return {EVENTS_TOPIC: RunEvent, LOG_TOPIC: NodeLog, REQUEST_TOPIC: TOPOLOGY_TYPES[0]}.get(info.topic, Heartbeat)
+        return {EVENTS_TOPIC: RunEvent, LOG_TOPIC: NodeLog, REQUEST_TOPIC: TOPOLOGY_TYPES[0],
+                REPORT_TOPIC: TopologyReport}.get(info.topic, Heartbeat)
     return None

@@ -64,7 +64,7 @@ from .fields import (
     validate_node,
     validate_run,
 )
-from .plugplay import TOPOLOGY_TYPES
+from .plugplay import TOPOLOGY_TYPES, TopologyReport
 from .wire import Message, link_field, links_field, message_type, unpack_payload
 
 # --------------------------------------------------------------------------
@@ -466,6 +466,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     NodeLog,
     Plan,
     *TOPOLOGY_TYPES,
+    TopologyReport,
 )
 _BY_SCHEMA: dict[str, type[Message]] = {t.SCHEMA: t for t in MESSAGE_TYPES}
 

@@ -1,8 +1,10 @@
-"""The messages of a change of the topology (plug and play): a request, its decision, the change applied.
+"""The messages of a change of the topology (plug and play): a request, the agents' reports, its decision, the
+change applied.
 
-Each is defined once, here, and published by the plant on ``plant/topology_*`` (the only node the router's
-access-control list lets put there, :mod:`~rdlmpc.protocol.security`: no other node can change a run's
-topology), recorded like every message and read back by the replay. The maths is
+Each is defined once, here. The plant publishes the request, decision and change on ``plant/topology_*`` (the only
+node the router's access-control list lets put there, :mod:`~rdlmpc.protocol.security`: no other node can change a
+run's topology); each agent publishes its report on its own ``node/agent-i/topology_report``. All are recorded like
+every message and read back by the replay. The maths is
 :mod:`~rdlmpc.plant.topology` and :mod:`~rdlmpc.agents.replug`; these are its records on the wire.
 """
 
@@ -60,6 +62,24 @@ class TopologyApplied(Message):
                                           "links present from tick k on")
 
 
+@message_type("topology_report")
+class TopologyReport(Message):
+    """An agent's report on the change that applies at tick k (:func:`~rdlmpc.agents.replug.report`), on its own
+    key (:func:`~rdlmpc.protocol.keys.report_key`): the plant decides when every report is in."""
+
+    kind: str = _kind_field()
+    agent: str = spec_field(StrSpec(), "the changing agent's name")
+    link: int = spec_field(IntSpec(minimum=0, link=True), "the reporting link")
+    redesigned: bool = spec_field(BoolSpec(), "its neighbours change (or it joins); else it checks its cover only")
+    certified: bool = spec_field(BoolSpec(), "eq. 20 certified at its data for the system after the change")
+    what: str = spec_field(StrSpec(), "one clause: what failed (empty when certified)")
+    q_lmax: float = spec_field(FloatSpec(minimum=0.0), "lambda_max(Q) of its new certified set [state units^2]")
+    beta: float = spec_field(FloatSpec(minimum=0.0), "the interaction bound it certified with [state units^2]")
+    capacity: float = spec_field(FloatSpec(minimum=0.0), "the largest interaction bound it certified at; "
+                                                          "0: no bound to cover (a method without an LMI)")
+    report_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of its redesign [s]")
+
+
 TOPOLOGY_TYPES = (TopologyRequest, TopologyDecision, TopologyApplied)
 
-__all__ = ["KINDS", "TOPOLOGY_TYPES", "TopologyApplied", "TopologyDecision", "TopologyRequest"]
+__all__ = ["KINDS", "TOPOLOGY_TYPES", "TopologyApplied", "TopologyDecision", "TopologyReport", "TopologyRequest"]

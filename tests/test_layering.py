@@ -25,7 +25,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("plant", "agents", "protocol", "launch")
 #: node modules (host: several agents in one process; outbox: the messages an agent builds)
-NODES = {"plant.node", "agents.node", "agents.host", "agents.pnpnode", "agents.outbox"}
+NODES = {"plant.node", "plant.pnpnode", "agents.node", "agents.host", "agents.pnpnode", "agents.outbox"}
 #: what the maths may not import: middleware, serialisation, clocks, the OS, files, introspection
 FORBIDDEN_IN_MATHS = {"zenoh", "msgpack", "mcap", "time", "os", "io", "json", "inspect", "pathlib", "socket",
                       "subprocess", "threading", "signal", "tomllib", "logging"}

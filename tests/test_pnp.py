@@ -21,12 +21,12 @@ from rdlmpc.agents import reference
 from rdlmpc.agents.lapack import sqrtm_psd
 from rdlmpc.agents.lmi import lmi_blocks
 from rdlmpc.agents.reference import simulate
-from rdlmpc.agents.replug import Verdict, decide
+from rdlmpc.agents.replug import ChangePlan, Verdict, decide
 from rdlmpc.launch.recording import load
 from rdlmpc.launch.replay import summarise
 from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.system import ConfigError, discretise
-from rdlmpc.plant.topology import JOIN, LEAVE, Change, affected, after, in_force, initial, neighbours
+from rdlmpc.plant.topology import JOIN, LEAVE, Change, Topology, affected, after, in_force, initial, neighbours
 from rdlmpc.protocol.config import from_dict, preset
 from rdlmpc.protocol.keys import plant_key, request_key
 from rdlmpc.protocol.mcapread import read_run
@@ -77,7 +77,8 @@ JOIN_LEAVE = [{"at": 0.3, "join": "link2", "x0": [0.05, 0.0]}, {"at": 0.6, "leav
     ([{"at": -1.0, "join": "link2"}], (2,), "event[0].at: expected a time > 0 [s]"),
     ([{"at": 5.0, "join": "link2"}], (2,), "event[0].at: 5.0 s is tick 50, after the run's last tick 9"),
     ([{"at": 0.3, "join": "link2"}, {"at": 0.3, "leave": "link0"}], (2,), "(one change per tick)"),
-    ([{"at": 0.3, "leave": "link0"}, {"at": 0.4, "leave": "link1"}], (2,), "it is the last agent present"),
+    ([{"at": 0.3, "leave": "link0"}, {"at": 0.6, "leave": "link1"}], (2,), "it is the last agent present"),
+    ([{"at": 0.3, "join": "link2"}, {"at": 0.5, "leave": "link0"}], (2,), "tick 5 is within 3 ticks of event[0]'s"),
 ])
 def test_a_bad_event_is_one_line_naming_it(events, absent, message) -> None:
     with pytest.raises(ConfigError) as e:
@@ -133,58 +134,87 @@ def _eq20_min_eig(cert, vertices, agent) -> float:
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks)
 
 
-def test_an_accepted_join_is_certified_by_eigenvalues_with_the_new_neighbours() -> None:
+@pytest.fixture(scope="module")
+def chain_run():
     cfg = chain_config(JOIN_LEAVE)
+    return cfg, simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+
+
+def test_an_accepted_join_is_certified_by_eigenvalues_with_the_new_neighbours(chain_run) -> None:
+    """The reports of the join (asked at tick 0, applied at tick 3): link1 and the joiner redesign, link0 (which
+    hears link1) checks its cover; each certificate passes eq. 20 by eigenvalues against the new vertices, and
+    each cover holds (docs/modelling.md, "The decision")."""
+    cfg, tr = chain_run
     system, Ts = cfg.system_spec, cfg.run.Ts
-    t0 = initial(system)
-    x = system.x0_vector()
-    d = request(cfg.run.method, system, t0, cfg.event[0].change, 3, x, Ts, cfg.noise, cfg.method_params,
-                reference.SHARED_PROBLEMS)
-    assert d.accepted and d.affected == (1, 2) and "'link1', 'link2'" in d.reason
+    d = tr.changes[0]
+    assert d.accepted and d.tick == 3 and d.affected == (1, 2) and d.checked == (0,)
+    assert "'link1', 'link2'" in d.reason
     new = discretise(in_force(system, d.topology), Ts)
-    old = discretise(in_force(system, t0), Ts)
-    for i, v in zip(d.affected, d.verdicts):
-        assert v.certified and v.certificate is not None
+    old = discretise(in_force(system, initial(system)), Ts)
+    by = {v.link: v for v in d.verdicts}
+    for i, v in by.items():
+        assert v.certified and v.certificate is not None and v.redesigned == (i in d.affected)
         assert np.array(v.certificate.K).shape[1] == new.vertices[i][0].D.shape[1]  # K for the new neighbours
         assert _eq20_min_eig(v.certificate, new.vertices[i], system.agents[i]) >= -EIG_TOL
-    # link1's solution is about the new coupling: its K has link2's columns, which the old model lacks
+        assert np.isclose(v.q_lmax, np.linalg.eigvalsh(np.array(v.certificate.Q)).max(), rtol=1e-12)
     assert new.vertices[1][0].D.shape[1] == 4 and old.vertices[1][0].D.shape[1] == 2
+    # link0 covers link1's new set, link1 the joiner's and the joiner link1's: beta + lambda_max(Q) <= capacity
+    for i, hears in ((0, (1,)), (1, (2,)), (2, (1,))):
+        assert by[i].beta + sum(by[j].q_lmax for j in hears) <= by[i].capacity
+    # the reports are from link1's own estimate of the asking tick, not the true state
+    assert np.array_equal(by[1].certificate.x_hat, tr.certificates[0][1].x_hat)
 
 
-def test_a_join_whose_coupling_a_neighbour_cannot_certify_is_refused_naming_it() -> None:
-    cfg = chain_config(JOIN_LEAVE[:1], coupling=30.0)  # link2's coupling into link1 thirty times the chain's
-    system = cfg.system_spec
-    d = request(cfg.run.method, system, initial(system), cfg.event[0].change, 3, system.x0_vector(), cfg.run.Ts,
-                cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS)
-    assert not d.accepted and d.topology == initial(system)
-    assert d.reason.startswith("agent 'link1' cannot certify: eq. 20 has no certified solution with the new "
-                               "neighbours") and "\n" not in d.reason
-    v = d.verdicts[0]
-    assert v.agent == "link1" and not v.certified
-    new = discretise(in_force(system, after(system, initial(system), cfg.event[0].change)), cfg.run.Ts)
-    # what the solve returned fails the eigenvalue check (or there is nothing finite to check)
-    c = v.certificate
-    if c is not None and np.all(np.isfinite(np.array(c.Q))) and np.isfinite(c.gamma):
-        assert _eq20_min_eig(c, new.vertices[1], system.agents[1]) < -EIG_TOL
+def _formation(tow: float):
+    """The ``formation`` preset to the tick after r3's join (tick 20), its tow bar at ``tow`` N/m."""
+    c = preset("formation")
+    d = c.to_dict()
+    for cd in d["coupling"]:
+        if (cd["from"], cd["to"]) == ("r3", "r2"):
+            cd["A"] = (np.array(cd["A"]) * tow / 600.0).tolist()
+    d["run"] = {**d["run"], "duration": 2.1}
+    return from_dict(d)
+
+
+def test_a_join_a_neighbour_cannot_cover_is_refused_naming_it() -> None:
+    """The tow bar at 20 N/m: r2 certifies with r3 (one tick of eq. 20 at its data holds), but its new certified
+    set is 8.8e3 m^2 wide, far beyond any interaction bound r1 certifies at: refused naming r1. Accepted, that
+    join diverged (docs/results/pnp.md)."""
+    cfg = _formation(20.0)
+    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    d = tr.changes[0]
+    assert not d.accepted and d.tick == 20
+    assert d.reason.startswith("agent 'r1' cannot cover the new certified set of 'r2': it needs an interaction "
+                               "bound of ") and "\n" not in d.reason
+    by = {v.agent: v for v in d.verdicts}
+    assert by["r2"].certified and by["r1"].beta + by["r2"].q_lmax > by["r1"].capacity
+    assert tr.verdict.ok and not tr.x[:, 6:].any()
 
 
 def test_the_decision_rule() -> None:
+    """decide() on hand-made reports: every reporter in and certified, and each covers the redesigned agents it
+    hears; else refused naming the first that did not."""
     ch = Change(JOIN, "b")
-    ok, bad = Verdict("a", True, ""), Verdict("c", False, "eq. 20 infeasible")
-    assert decide(ch, 4, None, (0, 2), (ok, ok)).accepted
-    d = decide(ch, 4, None, (0, 2), (ok, bad))
-    assert not d.accepted and d.reason == "agent 'c' cannot certify: eq. 20 infeasible"
-    assert d.line() == "join of 'b' at tick 4: refused: agent 'c' cannot certify: eq. 20 infeasible"
+    plan = ChangePlan(ch, Topology(frozenset({0}), frozenset()), Topology(frozenset({0, 1}), frozenset({0})),
+                      (1,), (0,), {0: (1,), 1: ()})
+    ok = (Verdict("a", True, "", link=0, redesigned=False, beta=1.0, capacity=10.0, q_lmax=2.0),
+          Verdict("b", True, "", link=1, beta=1.0, capacity=1.0, q_lmax=3.0))
+    assert decide(ch, 4, None, plan, ok).accepted
+    wide = (ok[0], replace(ok[1], q_lmax=9.5))
+    d = decide(ch, 4, None, plan, wide)
+    assert not d.accepted and d.reason.startswith("agent 'a' cannot cover the new certified set of 'b'")
+    d = decide(ch, 4, None, plan, (ok[0], replace(ok[1], certified=False, what="eq. 20 infeasible")))
+    assert not d.accepted and d.reason == "agent 'b' cannot certify: eq. 20 infeasible"
+    assert d.line() == "join of 'b' at tick 4: refused: agent 'b' cannot certify: eq. 20 infeasible"
+    assert decide(ch, 4, None, plan, ok[:1]).reason == "agent #1 did not report by tick 4"
     assert not decide(ch, 4, "join of 'b': the agent is present already").accepted
-    assert not decide(ch, 4, None, (0, 2), (ok,)).accepted  # an affected agent that did not redesign
 
 
 # -- the reference loop across the changes -----------------------------------------------------------
-def test_the_reference_loop_across_a_join_and_a_leave_follows_the_derivation() -> None:
+def test_the_reference_loop_across_a_join_and_a_leave_follows_the_derivation(chain_run) -> None:
     """docs/modelling.md: x(k_s) comes from the old dynamics, the step from k_s from the new ones; the joiner
     is at its x0 at k_s; an absent agent has zero state, no input, no certificate and no cost."""
-    cfg = chain_config(JOIN_LEAVE)
-    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    cfg, tr = chain_run
     system, Ts = cfg.system_spec, cfg.run.Ts
     assert [d.accepted for d in tr.changes] == [True, True]
     s0, s2 = system.state_slices[0], system.state_slices[2]
@@ -216,7 +246,7 @@ def test_the_reference_loop_across_a_join_and_a_leave_follows_the_derivation() -
 def test_the_formation_presets_refused_join_leaves_the_run_as_a_run_without_it() -> None:
     """The ``formation`` preset: r3's tow bar would leave r2 with no certified solution, the join is refused
     naming r2, and the run (every state, input and its cost) is bit for bit the run without the request."""
-    refused = preset("formation").replace(run={"duration": 2.5})
+    refused = _formation(600.0)
     without = replace(refused, event=())
     a = simulate(refused.scenario, refused.run.method, refused.method_params)
     b = simulate(without.scenario, without.run.method, without.method_params)
