@@ -114,7 +114,7 @@ class AgentTopology:
             v, seconds = fut.result()
             ch = self.pnp.changes[t]
             self.tr.publish(TopologyReport(
-                run=self.run, k=t, kind=ch.kind, agent=ch.agent, link=self.link, redesigned=v.redesigned,
+                run=self.run, k=t, kind=ch.kind, agent=ch.agent, node=agent_node(self.link), redesigned=v.redesigned,
                 certified=v.certified, what=v.what, q_lmax=v.q_lmax, beta=v.beta,
                 capacity=v.capacity if math.isfinite(v.capacity) else 0.0, report_time=seconds))
             self.tr.event("topology_reported", f"{ch.label()} at tick {t}: "

@@ -45,9 +45,17 @@ log = logging.getLogger("rdlmpc")
 REPORT_TIMEOUT = 60.0
 
 
-def verdict_of(msg: TopologyReport, system) -> Verdict:
+def reporter(msg: TopologyReport, n_agents: int) -> int | None:
+    """The link of a report's sender (its ``node``, which the transport checked against the key), or None."""
+    head, _, index = msg.node.partition("-")
+    if head != "agent" or not index.isdigit() or int(index) >= n_agents:
+        return None
+    return int(index)
+
+
+def verdict_of(msg: TopologyReport, link: int, system) -> Verdict:
     """The :class:`~rdlmpc.agents.replug.Verdict` a report carries (capacity 0 on the wire: nothing to cover)."""
-    return Verdict(system.agents[msg.link].name, msg.certified, msg.what, link=msg.link, redesigned=msg.redesigned,
+    return Verdict(system.agents[link].name, msg.certified, msg.what, link=link, redesigned=msg.redesigned,
                    q_lmax=msg.q_lmax, beta=msg.beta, capacity=msg.capacity if msg.capacity > 0 else float("inf"))
 
 
@@ -78,6 +86,8 @@ class PlantTopology:
         self.open: dict[int, OpenChange] = {}
         self.decided: dict[int, Decision] = {}
         self.asked: list[TopologyRequest] = []
+        self.early: dict[int, list[TopologyReport]] = {}  #: reports that came before their change was asked
+        self.k = -1  #: the tick in progress
         for t in TOPOLOGY_TYPES:
             tr.publisher(plant_key(run, t.TOPIC))
         tr.subscribe(request_key(run, LAUNCHER), TopologyRequest)
@@ -92,25 +102,24 @@ class PlantTopology:
             self.asked.append(msg)
             return True
         if isinstance(msg, TopologyReport):
+            if msg.k not in self.open and msg.k not in self.decided and msg.k > self.k:
+                self.early.setdefault(msg.k, []).append(msg)  # the joiner may report before the plant asks
+                return True
             o = self.open.get(msg.k)
-            if o is None or o.plan is None or msg.link not in o.plan.reporters or msg.link in o.reports or \
+            i = reporter(msg, self.system.n_agents)
+            if o is None or o.plan is None or i not in o.plan.reporters or i in o.reports or \
                     (msg.kind, msg.agent) != (o.plan.change.kind, o.plan.change.agent):
-                self.tr.reject("topology_report", f"report of link {msg.link} on {msg.kind} of {msg.agent!r} for "
+                self.tr.reject("topology_report", f"report of {msg.node} on {msg.kind} of {msg.agent!r} for "
                                                   f"tick {msg.k}: no such report expected")
             else:
-                o.reports[msg.link] = msg
+                o.reports[i] = msg
             return True
         return False
 
     def before_tick(self, k: int, plant: SystemPlant) -> None:
         """Tick ``k``, before its measurements: requests filed, the change of ``k + CHANGE_LEAD`` asked, open changes
         whose reports are in decided, and the change of ``k`` decided (at the latest) and applied."""
-        for msg in self.asked:
-            self._outside(k, msg)
-        self.asked.clear()
-        ahead = k + CHANGE_LEAD
-        if ahead in self.changes and ahead not in self.open and ahead not in self.decided:
-            self._ask(k, ahead, self.changes[ahead], "schedule")
+        self.k = k
         for t in sorted(self.open):
             o = self.open[t]
             if o.plan is not None and len(o.reports) == len(o.plan.reporters):
@@ -130,11 +139,20 @@ class PlantTopology:
                                             present=tuple(sorted(d.topology.present))))
             self.tr.event("topology_applied", f"{ch.label()} at tick {k}: present {d.topology.names(self.system)}",
                           k=k)
+        # asked of the topology in force from k on
+        for msg in self.asked:
+            self._outside(k, msg)
+        self.asked.clear()
+        ahead = k + CHANGE_LEAD
+        if ahead in self.changes and ahead not in self.open and ahead not in self.decided:
+            self._ask(k, ahead, self.changes[ahead], "schedule")
 
     def _ask(self, k: int, at: int, change: Change, source: str) -> None:
         why = request_problem(self.system, self.topology, change)
         plan = plan_change(self.system, self.topology, change) if why is None else None
         self.open[at] = OpenChange(plan, source, k, time.perf_counter())
+        for msg in self.early.pop(at, []):
+            self.file(msg)
         x0 = np.zeros(0) if change.x0 is None else change.x0
         self.tr.publish(TopologyRequest(run=self.run, k=at, kind=change.kind, agent=change.agent, x0=x0,
                                         source=source))
@@ -164,7 +182,7 @@ class PlantTopology:
         o = self.open.pop(at)
         ch = (o.plan.change if o.plan is not None else self.changes[at])
         problem = None if o.plan is not None else request_problem(self.system, self.topology, ch)
-        verdicts = tuple(verdict_of(m, self.system) for _, m in sorted(o.reports.items()))
+        verdicts = tuple(verdict_of(m, i, self.system) for i, m in sorted(o.reports.items()))
         d = decide(ch, at, problem, o.plan, verdicts)
         self.decided[at] = d
         certified = tuple(v.link for v in verdicts if v.certified)
@@ -201,4 +219,4 @@ class PlantTopology:
                                          source=source))
 
 
-__all__ = ["REPORT_TIMEOUT", "OpenChange", "PlantTopology", "verdict_of"]
+__all__ = ["REPORT_TIMEOUT", "OpenChange", "PlantTopology", "reporter", "verdict_of"]

@@ -243,7 +243,7 @@ def key_for(msg: Message) -> str:
     if isinstance(msg, TOPOLOGY_TYPES[0]) and msg.source == LAUNCHER_SOURCE:
         return request_key(run, "launcher")
     if isinstance(msg, TopologyReport):
-        return report_key(run, agent_node(msg.link))
+        return report_key(run, msg.node)
     if isinstance(msg, (PlantTruth, PlantStats, *TOPOLOGY_TYPES)):
         return plant_key(run, msg.TOPIC)
     if isinstance(msg, Heartbeat):

@@ -69,7 +69,7 @@ class TopologyReport(Message):
 
     kind: str = _kind_field()
     agent: str = spec_field(StrSpec(), "the changing agent's name")
-    link: int = spec_field(IntSpec(minimum=0, link=True), "the reporting link")
+    node: str = spec_field(StrSpec(), "the reporting agent's node, agent-<i> (its key's: the ACL makes it true)")
     redesigned: bool = spec_field(BoolSpec(), "its neighbours change (or it joins); else it checks its cover only")
     certified: bool = spec_field(BoolSpec(), "eq. 20 certified at its data for the system after the change")
     what: str = spec_field(StrSpec(), "one clause: what failed (empty when certified)")

@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from rdlmpc.agents import reference
 from rdlmpc.agents.lapack import sqrtm_psd
 from rdlmpc.agents.lmi import lmi_blocks
 from rdlmpc.agents.reference import simulate

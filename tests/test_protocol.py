@@ -93,7 +93,7 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
         TopologyDecision(run=RUN, k=30, kind="join", agent="link2", accepted=False, reason="agent 'link1' …: ünï",
                          affected=(1, 2), certified=(2,), decide_time=TRICKY[4], source="schedule"),
         TopologyApplied(run=RUN, k=60, kind="leave", agent="link0", present=(1, 2)),
-        TopologyReport(run=RUN, k=30, kind="join", agent="link2", link=1, redesigned=True, certified=False,
+        TopologyReport(run=RUN, k=30, kind="join", agent="link2", node="agent-1", redesigned=True, certified=False,
                        what="eq. 20 …: ünï", q_lmax=0.0, beta=TRICKY[4], capacity=0.0, report_time=TRICKY[4]),
     ]
 
