@@ -34,8 +34,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..plant.discrete import DiscreteSystem, discretise
 from ..plant.stabilisability import model_defects
-from ..plant.system import Array, DiscreteSystem, System, discretise
+from ..plant.system import Array, System
 from ..plant.topology import (
     CHANGE_LEAD,
     JOIN,
