@@ -111,7 +111,9 @@ class AgentTopology:
         if self._work is not None and self._work[1].done():
             t, fut = self._work
             self._work = None
-            v, seconds = fut.result()
+            v, seconds, fresh = fut.result()
+            if v.redesigned and v.certified:
+                self.pnp.designed[(t, self.link)] = fresh
             ch = self.pnp.changes[t]
             self.tr.publish(TopologyReport(
                 run=self.run, k=t, kind=ch.kind, agent=ch.agent, node=agent_node(self.link), redesigned=v.redesigned,
@@ -137,10 +139,10 @@ class AgentTopology:
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="redesign")
 
-        def work() -> tuple[Verdict, float]:
+        def work() -> tuple[Verdict, float, LinkAgent]:
             t0 = time.perf_counter()
-            v = report(p.method, system, plan, self.link, obs, nbs, p.Ts, p.noise, p.params, p.cache)
-            return v, time.perf_counter() - t0
+            v, fresh = report(p.method, system, plan, self.link, obs, nbs, p.Ts, p.noise, p.params, p.cache)
+            return v, time.perf_counter() - t0, fresh
 
         fut = self._pool.submit(work)
         inbox = self.tr.inbox

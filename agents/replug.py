@@ -164,12 +164,20 @@ def adapted(obs: LocalObservation, old_neighbours: tuple[int, ...], fresh: LinkA
 
 def report(method: str, system: System, plan: ChangePlan, i: int, obs: LocalObservation | None,
            old_neighbours: tuple[int, ...], Ts: float, noise: NoiseSpec, params: MethodParams,
-           cache: ProblemCache | None = None) -> Verdict:
+           cache: ProblemCache | None = None) -> tuple[Verdict, LinkAgent]:
     """Reporter ``i``'s :class:`Verdict` on ``plan`` from its data ``obs`` of the asking tick (its
     :attr:`~rdlmpc.agents.agent.LinkAgent.last_observation`, with the neighbours ``old_neighbours`` it had
-    then; None for the joiner: the start's data)."""
+    then; None for the joiner: the start's data), and the agent it designed: a redesigned agent continues in it
+    when the change applies (:meth:`Replugging.rebuild_one`), its controller starting from this solution (the
+    first step after the change then tries its ``alpha beta`` first, or re-checks it with ``lmi_reuse``, rather
+    than solving the whole grid at the tick)."""
     method = check_method(method)
     fresh = _built(method, system, plan.new, plan.change, i, Ts, noise, params, cache)
+    return _verdict(method, system, plan, i, obs, old_neighbours, fresh, Ts), fresh
+
+
+def _verdict(method, system: System, plan: ChangePlan, i: int, obs: LocalObservation | None,
+             old_neighbours: tuple[int, ...], fresh: LinkAgent, Ts: float) -> Verdict:
     name = system.agents[i].name
     redesigned = i in plan.redesign
     one = discretise(System(agents=(fresh.system.agents[i],)), Ts)  # its own model: the PBH tests of this agent
@@ -242,20 +250,56 @@ def rebuild(old: LinkAgent | None, method: str, system: System, decision: Decisi
 
 def decide_in_process(method: str, system: System, topo: Topology, change: Change, tick: int, agents: list,
                       Ts: float, noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None = None
-                      ) -> Decision:
+                      ) -> tuple[Decision, dict[int, LinkAgent]]:
     """A change decided with every report made in this process from ``agents`` (None: absent) at their last
-    tick: what the reference loop does, and what the nodes do between them."""
+    tick: what the reference loop does, and what the nodes do between them. Also the agents the redesigned
+    reporters designed (:func:`report`)."""
     problem = request_problem(system, topo, change)
     if problem is not None:
-        return decide(change, tick, problem)
+        return decide(change, tick, problem), {}
     plan = plan_change(system, topo, change)
-    verdicts = []
+    verdicts, designed = [], {}
     for i in plan.reporters:
         a = agents[i]
         obs = a.last_observation if a is not None else None
-        verdicts.append(report(method, system, plan, i, obs, a.neighbours if a is not None else (), Ts, noise,
-                               params, cache))
-    return decide(change, tick, None, plan, tuple(verdicts))
+        v, fresh = report(method, system, plan, i, obs, a.neighbours if a is not None else (), Ts, noise, params,
+                          cache)
+        verdicts.append(v)
+        if i in plan.redesign:
+            designed[i] = fresh
+    return decide(change, tick, None, plan, tuple(verdicts)), designed
+
+
+def change_designs(system: System, events, Ts: float) -> list[tuple[System, int]]:
+    """``(system in force, agent)`` for each shape a run's changes may make its reporters design: along the
+    schedule (``events``, each as if accepted) and, from every topology on the way, each single join or leave a
+    request from outside could ask. What the launcher compiles before the run, so that a report finds its problems
+    compiled (one of each agent shape: its states, inputs, outputs, vertices and neighbours' states)."""
+    from ..plant.topology import initial, schedule
+
+    topo, topologies = initial(system), []
+    for _, change in sorted(schedule(tuple(events), Ts).items()):
+        topologies.append(topo)
+        if request_problem(system, topo, change) is None:
+            topo = after(system, topo, change)
+    topologies.append(topo)
+    seen, out = set(), []
+    for topo in topologies:
+        for a in system.agents:
+            kind = "leave" if system.index[a.name] in topo.present else "join"
+            change = Change(kind, a.name)
+            if request_problem(system, topo, change) is not None:
+                continue
+            plan = plan_change(system, topo, change)
+            for i in plan.reporters:
+                b = system.agents[i]
+                shape = (b.n_x, b.n_u, b.n_y, b.n_vertices,
+                         tuple((system.agents[j].n_x, system.agents[j].n_vertices)
+                               for j in sorted(neighbours(system, plan.new, i))))
+                if shape not in seen:
+                    seen.add(shape)
+                    out.append((in_force(system, plan.new), i))
+    return out
 
 
 class Replugging:
@@ -274,6 +318,8 @@ class Replugging:
         self.changes = schedule(tuple(scenario.events), scenario.Ts)
         self.decisions: list[Decision] = []
         self.decided: dict[int, Decision] = {}  #: by the tick each applies at
+        #: ``(tick, link)``: the agent a redesigned reporter designed for the change of that tick (:func:`report`)
+        self.designed: dict[tuple[int, int], LinkAgent] = {}
         self._present: list[list[bool]] = []  # per tick, per agent
         if self.method.centralized and (self.changes or len(self.topology.present) < system.n_agents):
             raise ValueError("plug and play ([[event]], present = false) is for the distributed methods")
@@ -308,18 +354,25 @@ class Replugging:
         return out
 
     def rebuild_one(self, d: Decision, i: int, agent: LinkAgent | None) -> LinkAgent:
-        """Agent ``i`` after the accepted ``d``: the joiner built afresh, any other continuing ``agent``."""
+        """Agent ``i`` after the accepted ``d``: the one it designed for its report (:attr:`designed`; else built
+        afresh), the joiner as it is, any other continuing ``agent``."""
         joiner = d.change.kind == JOIN and self.system.agents[i].name == d.change.agent
-        return rebuild(None if joiner else agent, self.method, self.system, d, i, self.Ts, self.noise, self.params,
-                       self.cache)
+        fresh = self.designed.pop((d.tick, i), None)
+        if fresh is None:
+            return rebuild(None if joiner else agent, self.method, self.system, d, i, self.Ts, self.noise,
+                           self.params, self.cache)
+        if not joiner and agent is not None:
+            fresh.carry_from(agent)
+        return fresh
 
     def before_tick(self, k: int, plant, agents: list) -> list:
         """The reference loop at the start of tick ``k``: the change asked at ``k - 1`` decided on the agents' data
         of that tick, and the change of tick ``k``, if accepted, applied to ``plant`` and ``agents``."""
         change = self.changes.get(k - 1 + CHANGE_LEAD)
         if change is not None:
-            d = decide_in_process(self.method, self.system, self.topology, change, k - 1 + CHANGE_LEAD,
-                                  self.live(agents), self.Ts, self.noise, self.params, self.cache)
+            d, designed = decide_in_process(self.method, self.system, self.topology, change, k - 1 + CHANGE_LEAD,
+                                            self.live(agents), self.Ts, self.noise, self.params, self.cache)
+            self.designed.update({(d.tick, i): a for i, a in designed.items()})
             self.decisions.append(d)
             self.decided[d.tick] = d
         d = self.decided.get(k)
@@ -338,5 +391,5 @@ class Replugging:
         return [a if i in self.topology.present else None for i, a in enumerate(agents)]
 
 
-__all__ = ["CAPACITY_FACTOR", "ChangePlan", "Decision", "Replugging", "Verdict", "adapted", "decide",
+__all__ = ["CAPACITY_FACTOR", "ChangePlan", "change_designs", "Decision", "Replugging", "Verdict", "adapted", "decide",
            "decide_in_process", "plan_change", "rebuild", "report"]

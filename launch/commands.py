@@ -267,11 +267,17 @@ def router_command(args: argparse.Namespace) -> int:
 def change_command(args: argparse.Namespace) -> int:
     """``rdlmpc join`` / ``rdlmpc leave``: the plant's decision in one line; exit 0 applied, 2 refused."""
     from .replug_request import request_change
+    from .replug_socket import ask_launcher
 
-    d = request_change(args.run, args.connect, args.cmd, args.agent, getattr(args, "x0", None),
-                       zenoh_config=args.zenoh_config)
-    print(f"{args.cmd} of {args.agent!r} at tick {d.k}: {'applied' if d.accepted else 'refused'}: {d.reason}")
-    return 0 if d.accepted else 2
+    x0 = getattr(args, "x0", None)
+    if args.connect is None:  # the run's own launcher, on its socket
+        a = ask_launcher(args.run, args.cmd, args.agent, x0)
+        accepted, k, reason = a["accepted"], a["k"], a["reason"]
+    else:
+        d = request_change(args.run, args.connect, args.cmd, args.agent, x0, zenoh_config=args.zenoh_config)
+        accepted, k, reason = d.accepted, d.k, d.reason
+    print(f"{args.cmd} of {args.agent!r} at tick {k}: {'applied' if accepted else 'refused'}: {reason}")
+    return 0 if accepted else 2
 
 
 COMMANDS = {"join": change_command, "leave": change_command,

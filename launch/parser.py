@@ -220,11 +220,13 @@ def _setup(sub) -> None:
     """``router``, ``deploy`` and ``config``: what a run needs before it starts."""
     for change in ("join", "leave"):
         pj = sub.add_parser(change, help=f"ask a running run's plant for the {change} of an agent (plug and play)")
-        pj.add_argument("run", help="run id (the Zenoh namespace)")
+        pj.add_argument("run", help="the run's recording (RUN.mcap: its launcher takes the request on a socket "
+                                    "only its user can open), or with --connect its run id (the Zenoh namespace)")
         pj.add_argument("--agent", required=True, help="the agent's name")
         if change == "join":
             pj.add_argument("--x0", type=float, nargs="+", help="its state as it joins (default: its x0)")
-        add_router_options(pj, "the run's router endpoint, e.g. tcp/127.0.0.1:7447", required=True)
+        add_router_options(pj, "the run's router endpoint, e.g. tcp/127.0.0.1:7447 (a router of your own; the "
+                               "request goes as the launcher, with its credentials from the environment)")
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
     ro.add_argument("--port", type=int, default=ROUTER_PORT,
                     help=f"TCP port on --host (default {ROUTER_PORT}; 0: a free one)")

@@ -32,6 +32,7 @@ from pathlib import Path
 import zenoh
 
 from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
+from ..agents.pnpnode import needed as pnp_needed
 from ..plant.system import ConfigError
 from ..protocol import hosting
 from ..protocol.config import RunConfig
@@ -57,6 +58,7 @@ from .plan import (
 )
 from .progress import CompileNotice
 from .provenance import provenance
+from .replug_socket import ChangeSocket, socket_path
 
 
 def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
@@ -202,6 +204,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
                                f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
         own = node_files[LAUNCHER] if node_files else zenoh_config
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
+        # plug and play: rdlmpc join RUN.mcap asks this launcher on a socket only the run's user can open
+        changes = ChangeSocket(socket_path(out), session, plan.run) if pnp_needed(cfg) else None
         try:
             if hosts:
                 res = _with_hosts(cfg, plan, session, hosts, node_files or {}, agents_per_process,
@@ -210,6 +214,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
                 res = supervise(cfg, plan, session, progress, ready_timeout,
                                 router_watch=None if router else _router_watch(session))
         finally:
+            if changes is not None:
+                changes.close()
             if router is None:
                 session.close()
     finally:

@@ -26,6 +26,7 @@ from pathlib import Path
 from ..agents.build import link_agent
 from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.methods import DISTRIBUTED
+from ..agents.replug import change_designs
 from ..plant.model import discretise
 from .config import RunConfig
 
@@ -127,4 +128,8 @@ def precompile(cfg: RunConfig, cache: ProblemCache) -> tuple[int, float]:
     dsys = discretise(cfg.system_spec, cfg.run.Ts)
     for i in range(cfg.n_agents):
         link_agent(cfg.run.method, dsys, i, cfg.noise, cfg.method_params, cache)
+    if cfg.event or not all(a.present for a in cfg.system_spec.agents):
+        # plug and play: the shapes the run's changes may make its agents design (agents/replug.py)
+        for system, i in change_designs(cfg.system_spec, cfg.event, cfg.run.Ts):
+            link_agent(cfg.run.method, discretise(system, cfg.run.Ts), i, cfg.noise, cfg.method_params, cache)
     return cache.compiled - before, time.perf_counter() - t0
