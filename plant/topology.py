@@ -66,8 +66,8 @@ class Event:
     Parameters
     ----------
     at : float
-        Simulated time of the change [s]; it applies at the first tick ``k`` with ``k Ts >= at``, at least tick
-        :data:`CHANGE_LEAD` (it is asked that many ticks before, and decided on the agents' estimates of then).
+        Simulated time of the change [s]; it applies at the first tick ``k`` with ``k Ts >= at``, at least tick 3:
+        it is asked 3 ticks before (``CHANGE_LEAD``) and decided on the agents' estimates of then.
     join : str, optional
         The agent that joins (``present = false`` in the system, or one that left before); not with ``leave``.
     leave : str, optional

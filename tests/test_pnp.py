@@ -23,6 +23,7 @@ from rdlmpc.agents.reference import simulate
 from rdlmpc.agents.replug import ChangePlan, Verdict, decide
 from rdlmpc.launch.recording import load
 from rdlmpc.launch.replay import summarise
+from rdlmpc.launch.replug_socket import ask_launcher, socket_path
 from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.system import ConfigError
@@ -176,7 +177,14 @@ def _formation(tow: float):
     return from_dict(d)
 
 
-def test_a_join_a_neighbour_cannot_cover_is_refused_naming_it() -> None:
+@pytest.fixture(scope="module")
+def formation_without():
+    """The formation to tick 21 without r3's request (the tow bar then plays no part)."""
+    cfg = replace(_formation(600.0), event=())
+    return simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+
+
+def test_a_join_a_neighbour_cannot_cover_is_refused_naming_it(formation_without) -> None:
     """The tow bar at 20 N/m: r2 certifies with r3 (one tick of eq. 20 at its data holds), but its new certified
     set is 8.8e3 m^2 wide, far beyond any interaction bound r1 certifies at: refused naming r1. Accepted, that
     join diverged (docs/results/pnp.md)."""
@@ -188,7 +196,7 @@ def test_a_join_a_neighbour_cannot_cover_is_refused_naming_it() -> None:
                                "bound of ") and "\n" not in d.reason
     by = {v.agent: v for v in d.verdicts}
     assert by["r2"].certified and by["r1"].beta + by["r2"].q_lmax > by["r1"].capacity
-    assert tr.verdict.ok and not tr.x[:, 6:].any()
+    assert np.array_equal(tr.x, formation_without.x) and np.array_equal(tr.u, formation_without.u)
 
 
 def test_the_decision_rule() -> None:
@@ -243,13 +251,12 @@ def test_the_reference_loop_across_a_join_and_a_leave_follows_the_derivation(cha
     assert tr.verdict.counts.applied == int(tr.present.sum()) == tr.verdict.counts.certified
 
 
-def test_the_formation_presets_refused_join_leaves_the_run_as_a_run_without_it() -> None:
+def test_the_formation_presets_refused_join_leaves_the_run_as_a_run_without_it(formation_without) -> None:
     """The ``formation`` preset: r3's tow bar would leave r2 with no certified solution, the join is refused
     naming r2, and the run (every state, input and its cost) is bit for bit the run without the request."""
     refused = _formation(600.0)
-    without = replace(refused, event=())
     a = simulate(refused.scenario, refused.run.method, refused.method_params)
-    b = simulate(without.scenario, without.run.method, without.method_params)
+    b = formation_without
     assert [d.accepted for d in a.changes] == [False] and a.changes[0].tick == 20
     assert a.changes[0].reason.startswith("agent 'r2' cannot certify: eq. 20 has no certified solution")
     assert a.cost() == b.cost() and np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
@@ -328,3 +335,47 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
     rec = load(str(out))  # every tick, an absent agent's measurement NaN
     assert rec.x.shape == (11, 6) and np.isnan(rec.y[:3, 2]).all() and np.isfinite(rec.y[3:6]).all()
     assert_matches_reference(out, tol=0.0)
+
+
+def _join_from_outside(run: str, endpoint: str, sec: RunSecurity, out: Path, after_tick: int) -> tuple[dict, int]:
+    """Once the plant has done ``after_tick`` ticks, ``rdlmpc join RUN.mcap --agent link0`` (its function: the
+    launcher's socket, no credentials); the launcher's answer and the socket's mode."""
+    ticks: list[int] = []
+    watch = client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
+    with zenoh.open(watch) as a:
+        sub = a.declare_subscriber(plant_key(run, "stats"), lambda _smp: ticks.append(len(ticks)))
+        wait_until(lambda: len(ticks) >= after_tick, 120, f"tick {after_tick}")
+        sub.undeclare()
+    mode = socket_path(out).stat().st_mode & 0o777
+    return ask_launcher(out, "join", "link0", [0.05, 0.0]), mode
+
+
+@pytest.mark.network
+@pytest.mark.timeout(200)
+def test_a_refused_change_and_a_join_from_outside_over_zenoh(tmp_path) -> None:
+    """The chain, link0 leaving at tick 3, then link2 asked to join at tick 6 on a coupling into link1 thirty
+    times the chain's: refused in one line naming link1, and the run up to the next change is bit for bit the
+    run without that join; then ``rdlmpc join RUN.mcap --agent link0`` through the launcher's socket (0600, no
+    secret on disk): applied CHANGE_LEAD ticks after it was asked, every applied input certified."""
+    cfg = chain_config([{"at": 0.3, "leave": "link0"}, {"at": 0.6, "join": "link2"}], duration=2.0, coupling=30.0)
+    out = tmp_path / "pnp2.mcap"
+    run, port = "t" + uuid.uuid4().hex[:12], free_port()
+    sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "pnp2.logs")
+    res, (answer, mode) = launch_beside(lambda: _join_from_outside(run, f"tcp/127.0.0.1:{port}", sec, out, 7),
+                                        cfg, out, join_timeout=120, run=run, security=sec, port=port)
+    assert res.completed, res.reason
+    assert mode == 0o600 and not socket_path(out).exists()
+    log = read_run(str(out))
+    refused = [m for _, _, m in log.of_type(TopologyDecision) if not m.accepted]
+    assert [(m.k, m.agent) for m in refused] == [(6, "link2")]
+    assert refused[0].reason.startswith("agent 'link1' cannot certify: eq. 20 has no certified solution with the "
+                                        "new neighbours") and "\n" not in refused[0].reason
+    applied = [(m.k, m.kind, m.agent) for _, _, m in log.of_type(TopologyApplied)]
+    assert answer["accepted"] and applied == [(3, "leave", "link0"), (answer["k"], "join", "link0")]
+    s = summarise(str(out))
+    assert s.inputs_applied == s.inputs_certified and s.certificates == s.certificates_ok
+    # the refused join changed nothing: up to the outside join, the reference loop without it, bit for bit
+    without = replace(cfg, event=cfg.event[:1])
+    ref = simulate(without.scenario, without.run.method, without.method_params)
+    rec, ka = load(str(out)), answer["k"]
+    assert np.array_equal(rec.x[:ka], ref.x[:ka]) and np.array_equal(rec.u[:ka], ref.u[:ka])
