@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..plant.discrete import DiscreteSystem, discretise
+from ..plant.discrete import DiscreteSystem, agent_model, discretise
 from ..plant.stabilisability import model_defects
 from ..plant.system import Array, System
 from ..plant.topology import (
@@ -131,7 +131,21 @@ def _built(method: str, system: System, new: Topology, change: Change, i: int, T
         j = system.index[change.agent]
         agents[j] = replace(agents[j], x0=np.asarray(change.x0, dtype=float))
         sys_f = replace(sys_f, agents=tuple(agents))
-    return link_agent(method, discretise(sys_f, Ts), i, noise, params, cache)
+    return link_agent(method, _discrete_for(sys_f, i, Ts, params), i, noise, params, cache)
+
+
+def _discrete_for(system: System, i: int, Ts: float, params: MethodParams) -> DiscreteSystem:
+    """``system`` discretised for agent ``i``'s controller and filter, which read only its own models: the
+    others' are left out (a report of N agents would otherwise hold N - 1 useless ZOHs per vertex), except with
+    cooperative iterations, whose neighbourhood reads every nominal model."""
+    if params.rd_lmpc.iterations > 1:
+        return discretise(system, Ts)
+    a = system.agents[i]
+    nominal = agent_model(system, i, Ts)
+    verts = tuple(agent_model(system, i, Ts, np.eye(a.n_vertices)[v]) for v in range(a.n_vertices))
+    n = system.n_agents
+    return DiscreteSystem(system=system, Ts=float(Ts), nominal=tuple(nominal if j == i else None for j in range(n)),
+                          vertices=tuple(verts if j == i else () for j in range(n)))
 
 
 def adapted(obs: LocalObservation, old_neighbours: tuple[int, ...], fresh: LinkAgent) -> LocalObservation:

@@ -5,13 +5,14 @@ Run::
     python benchmarks/pnp_study.py --out docs/results/pnp.md
 
 For each case (the paper's chain with link2 joining at 3 s and link0 leaving at 6 s, the ``platoon_merge``
-preset, the ``formation`` preset) the in-process reference loop (which a lockstep run reproduces bit for bit)
-runs with its schedule. Per change: the wall time of its decision (the redesign of the affected agents and
-the rule, :func:`~rdlmpc.agents.replug.request`, at the state of its tick, compiled problems already cached:
-what a run pays at the tick), the cost ``J`` of the ``--window`` seconds from the change on, and the
-certified share of the inputs applied in that window; against a *restart*: the system after the change
-started afresh at the true state of that tick (new agents and filters from that state, the same seed, so
-other noise draws), over the same window. A refused change's restart is the run the refusal avoids.
+preset, the ``formation`` preset and the formation with its tow bar at 20 N/m) the in-process reference loop
+(which a lockstep run reproduces bit for bit) runs with its schedule. Per change: the reporters, the wall time
+of the slowest one's report (:func:`~rdlmpc.agents.replug.report`, its compiled problems cached; in a run each
+reporter makes its own in its process, in parallel, while the plant keeps ticking), the cost ``J`` of the
+``--window`` seconds from the change on, and the certified share of the inputs applied in that window; against
+a *restart*: the system after the change started afresh at the true state of that tick (new agents and filters
+from that state, the same seed, so other noise draws), over the same window. A refused change's restart is the
+run the refusal avoids.
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from rdlmpc.agents.reference import SHARED_PROBLEMS, simulate
-from rdlmpc.agents.replug import request
-from rdlmpc.plant.topology import after, in_force, initial
+from rdlmpc.agents import replug
+from rdlmpc.agents.reference import simulate
+from rdlmpc.plant.topology import after, in_force
 from rdlmpc.protocol.config import from_dict, preset
+from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
 
 
 def chain_case():
@@ -38,8 +40,33 @@ def chain_case():
     return from_dict(d)
 
 
+def tow_bar(stiffness: float):
+    """The ``formation`` preset with r3's tow bar at ``stiffness`` N/m (600 in the preset)."""
+    d = preset("formation").to_dict()
+    for cd in d["coupling"]:
+        if (cd["from"], cd["to"]) == ("r3", "r2"):
+            cd["A"] = (np.array(cd["A"]) * stiffness / 600.0).tolist()
+    return from_dict(d)
+
+
 CASES = {"chain (join, leave)": chain_case, "platoon_merge": lambda: preset("platoon_merge"),
-         "formation (refused join)": lambda: preset("formation")}
+         "formation (refused join)": lambda: preset("formation"),
+         "formation, tow bar 20 N/m": lambda: tow_bar(20.0)}
+
+
+def timed_reports() -> list[float]:
+    """Time every :func:`~rdlmpc.agents.replug.report` the reference loop makes from now on (seconds, in order)."""
+    times: list[float] = []
+    plain = replug.report
+
+    def timed(*a, **kw):
+        t0 = time.perf_counter()
+        out = plain(*a, **kw)
+        times.append(time.perf_counter() - t0)
+        return out
+
+    replug.report = timed
+    return times
 
 
 def window_counts(tr, k0: int, k1: int) -> tuple[float, int, int]:
@@ -77,28 +104,29 @@ def main() -> None:
     ap.add_argument("--window", type=float, default=2.0, help="seconds after each change [s]")
     ap.add_argument("--out", default=None, help="write the markdown table here")
     args = ap.parse_args()
-    rows = ["| case | change | tick | decision | decide [ms] | J window | certified | restart J | "
-            "restart certified |", "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| case | change | tick | decision | reporters | slowest report [ms] | J window | certified | restart J | "
+            "restart certified |", "|---|---|---|---|---|---|---|---|---|---|"]
+    times = timed_reports()
     for name, make in CASES.items():
         cfg = make()
-        tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
-        topo = initial(cfg.system_spec)
+        times.clear()
+        # the disk cache a run's launcher fills (precompile covers the shapes the changes design): no compile timed
+        tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()))
         W = int(round(args.window / cfg.run.Ts))
+        at = 0
         for dec in tr.changes:
-            t0 = time.perf_counter()
-            again = request(cfg.run.method, cfg.system_spec, topo, dec.change, dec.tick, tr.x[dec.tick], cfg.run.Ts,
-                            cfg.noise, cfg.method_params, SHARED_PROBLEMS)
-            ms = (time.perf_counter() - t0) * 1e3
-            assert again.accepted == dec.accepted
+            n = len(dec.verdicts)
+            ms = max(times[at:at + n], default=0.0) * 1e3
+            at += n
             k1 = min(dec.tick + W, len(tr.u))
             J, cert, applied = window_counts(tr, dec.tick, k1)
             rs = restart(cfg, tr, dec, k1 - dec.tick)
             rJ, rcert, rapplied = window_counts(rs, 0, k1 - dec.tick)
-            rows.append(f"| {name} | {dec.change.label()} | {dec.tick} | {'applied' if dec.accepted else 'refused'} "
-                        f"| {ms:.0f} | {J:.4g} | {cert}/{applied} | {rJ:.4g} | {rcert}/{rapplied} |")
+            who = ", ".join(v.agent for v in dec.verdicts)
+            verdict = "applied" if dec.accepted else f"refused: {dec.reason.split(':')[0]}"
+            rows.append(f"| {name} | {dec.change.label()} | {dec.tick} | {verdict} | {who} | {ms:.0f} | {J:.4g} | "
+                        f"{cert}/{applied} | {rJ:.4g} | {rcert}/{rapplied} |")
             print(rows[-1], flush=True)
-            if dec.accepted:
-                topo = dec.topology
         c = tr.verdict.counts
         print(f"{name}: whole run J {tr.cost():.6g}, certified {c.certified}/{c.applied}", flush=True)
     text = "\n".join(rows)
