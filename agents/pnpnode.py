@@ -6,7 +6,8 @@ up, publishing nothing the plant uses: the plant sends it no measurement). A cha
 asked at ``k_s -`` :data:`~rdlmpc.plant.topology.CHANGE_LEAD` (the agent knows the run's schedule; a change from
 outside the plant announces). Once this agent has stepped the asking tick, if it is a reporter of the change
 (:func:`~rdlmpc.plant.topology.reporters`) it designs from its own data of that tick
-(:func:`~rdlmpc.agents.replug.report`, the joiner from the start's data) in a worker thread, so its ticks go on,
+(:func:`~rdlmpc.agents.replug.report`; the joiner from the start's data, once the plant's request is in) in a
+worker thread, so its ticks go on,
 and publishes the :class:`TopologyReport` on its own key. Before it measures at ``k_s`` it waits for the plant's
 :class:`TopologyDecision` of that tick (normally in already). When the change is accepted, the agents that
 redesigned rebuild exactly as the reference loop does (:meth:`~rdlmpc.agents.replug.Replugging.rebuild_one`: the
@@ -55,6 +56,7 @@ class AgentTopology:
         self.pending = sorted(self.pnp.changes)  #: ticks of the changes not applied (or refused) yet
         self.decisions: dict[int, TopologyDecision] = {}
         self.reported: set[int] = set()  #: ticks of the changes this agent reported on (or has nothing to say)
+        self.asked: set[int] = set()  #: ticks of the changes the plant has asked (its TopologyRequest is in)
         self.hears = frozenset(potential_neighbours(cfg, link))
         self.tr = None
         self.run = ""
@@ -79,6 +81,7 @@ class AgentTopology:
         if isinstance(msg, TopologyRequest):
             if msg.source == "request":  # from outside, announced by the plant as it asks it
                 self._announced(msg)
+            self.asked.add(msg.k)
             return True
         if not isinstance(msg, TopologyDecision):
             # absent, an agent files nothing of its neighbours for ticks before the next change (it has no tick to
@@ -124,7 +127,10 @@ class AgentTopology:
         if not self.pending or self._work is not None or self.tr is None:
             return
         t = self.pending[0]
-        if t in self.reported or (self.present and (st.next_k is None or st.next_k <= t - CHANGE_LEAD)):
+        # present: once it has stepped the asking tick; absent (the joiner): once the plant has asked, so that its
+        # report cannot come before the plant listens
+        if t in self.reported or (st.next_k is None or st.next_k <= t - CHANGE_LEAD if self.present
+                                  else t not in self.asked):
             return
         self.reported.add(t)
         system, topo, change = self.pnp.system, self.pnp.topology, self.pnp.changes[t]

@@ -141,13 +141,18 @@ def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress
     return _judged(trajectory_of(log), summary_of(log).verdict, cfg)
 
 
-def request_change(run: str, connect: str, kind: str, agent: str, x0=None, **kw):
+def request_change(run: str, connect: str | None, kind: str, agent: str, x0=None, **kw):
     """Plug and play from outside a running run: ask its plant for ``kind`` (``"join"`` / ``"leave"``) of
     ``agent`` as the launcher, and return the plant's :class:`~rdlmpc.protocol.plugplay.TopologyDecision`
     (``accepted``, ``reason``, ``k``): :func:`rdlmpc.launch.replug_request.request_change`, what ``rdlmpc join`` and
-    ``rdlmpc leave`` call."""
+    ``rdlmpc leave`` call. ``connect`` None: ``run`` is the run's recording (``RUN.mcap``) and the request goes to its
+    launcher's socket (:func:`rdlmpc.launch.replug_socket.ask_launcher`), which returns ``{"accepted", "k",
+    "reason"}``."""
     from .replug_request import request_change as ask
+    from .replug_socket import ask_launcher
 
+    if connect is None:  # ``run``: the recording of a run on its launcher's embedded router (its socket)
+        return ask_launcher(run, kind, agent, x0)
     return ask(run, connect, kind, agent, x0, **kw)
 
 

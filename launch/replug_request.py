@@ -1,10 +1,12 @@
-"""``rdlmpc join RUN --agent NAME`` / ``rdlmpc leave RUN --agent NAME``: a change of a running run's topology.
+"""``rdlmpc join RUN --agent NAME --connect EP`` / ``rdlmpc leave ...``: a change of a running run's topology over a
+router of your own.
 
 The request goes, as the launcher (the one identity whose requests the plant obeys: the router's access-control
 list lets only the launcher put on its key, :func:`~rdlmpc.protocol.keys.request_key`), to the run's plant, which
-checks it, announces it and decides it a few ticks later (:class:`~rdlmpc.plant.node.PlantTopology`); the command
-waits for the plant's decision and prints it in one line. The run must allow changes (an ``[[event]]`` or an
-agent absent at the start: its agents then follow the plant's decisions).
+checks it, asks the reporters and decides it (:class:`~rdlmpc.plant.pnpnode.PlantTopology`); the command waits for
+the plant's decision and prints it in one line. The run must allow changes (an ``[[event]]`` or an agent absent at
+the start: its agents then follow the plant's decisions). A run on the launcher's embedded router takes requests on
+its socket instead (:mod:`~rdlmpc.launch.replug_socket`: the launcher's password never leaves the launcher).
 """
 
 from __future__ import annotations

@@ -146,7 +146,7 @@ def ask_launcher(out: Path | str, kind: str, agent: str, x0: Sequence[float] | N
     try:
         answer = json.loads(line)
     except ValueError:
-        raise ConfigError(f"{out}: the launcher gave no answer") from None
+        raise ConfigError(f"{out}: the launcher closed the connection without an answer (did the run end?)") from None
     if "error" in answer:
         raise ConfigError(f"{out}: {answer['error']}")
     return answer
