@@ -36,7 +36,7 @@ import numpy as np
 
 from ..plant.discrete import DiscreteSystem, agent_model, discretise
 from ..plant.stabilisability import model_defects
-from ..plant.system import Array, System
+from ..plant.system import System
 from ..plant.topology import (
     CHANGE_LEAD,
     JOIN,
@@ -50,6 +50,7 @@ from ..plant.topology import (
     start_system,
 )
 from ..plant.uncertainty import NoiseSpec
+from ..plant.validate import Array
 from .agent import LinkAgent
 from .base import LMICertificate, LocalObservation
 from .build import link_agent

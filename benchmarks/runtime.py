@@ -69,7 +69,7 @@ from rdlmpc.protocol.zenohcfg import CALLBACK_THREAD_ENV, EmbeddedRouter, Liveli
 try:
     from rdlmpc.launch.plan import new_run_id, node_env
 except ImportError:  # an older checkout (benchmarks/ab_runtime.py), from before launch/plan.py
-    from rdlmpc.launch.run import new_run_id, node_env
+    from rdlmpc.launch.plan import new_run_id, node_env
 
 #: runtime.py also runs under an older checkout (benchmarks/ab_runtime.py), which may not have the switch
 CALLBACK_KEEP_STATE_ENV = getattr(zenohcfg, "CALLBACK_KEEP_STATE_ENV", "RDLMPC_CALLBACK_KEEP_STATE")
@@ -97,7 +97,7 @@ def startup(samples: int) -> None:
         precompile(cfg, DiskProblemCache(cache))
         rows = {}
         for label, cache_env in (("cached problems (rdlmpc run)", str(cache)),
-                                 ("no cache: import cvxpy, compile", "off")):
+                                 ("no cache: import cvxpy, compile", "off"),):
             times, rss = [], []
             for _ in range(samples):
                 run = new_run_id()

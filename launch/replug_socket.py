@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
+from ..protocol.fields import ProtocolError
 from ..protocol.keys import LAUNCHER_SOURCE, plant_key, request_key
-from ..protocol.messages import ProtocolError
 from ..protocol.plugplay import KINDS, TopologyDecision, TopologyRequest
 from ..protocol.security import LAUNCHER
 from .plan import run_dir_of

@@ -33,7 +33,7 @@ import zenoh
 
 from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
 from ..agents.pnpnode import needed as pnp_needed
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol import hosting
 from ..protocol.config import RunConfig
 from ..protocol.keys import plant_key

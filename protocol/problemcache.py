@@ -27,7 +27,7 @@ from ..agents.build import link_agent
 from ..agents.compiled import CompiledProblem, ProblemCache
 from ..agents.methods import DISTRIBUTED
 from ..agents.replug import change_designs
-from ..plant.model import discretise
+from ..plant.discrete import discretise
 from .config import RunConfig
 
 log = logging.getLogger(__name__)

@@ -13,10 +13,12 @@ import pytest
 from rdlmpc.agents.base import LocalObservation
 from rdlmpc.agents.certify import InputCertifier, dual_bound, input_margin
 from rdlmpc.agents.certinterval import cones_interval
-from rdlmpc.agents.rdlmpc import RDLMPCController, chi2_quantile
+from rdlmpc.agents.modelerror import chi2_quantile
+from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
-from rdlmpc.plant.model import ChainSpec, discretise
-from rdlmpc.plant.system import ConfigError
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
+from rdlmpc.plant.validate import ConfigError
 
 CHAIN = discretise(ChainSpec(), 0.1)
 
@@ -147,7 +149,7 @@ def test_applied_input_satisfies_star_on_the_whole_ball(mode: str) -> None:
     rng = np.random.default_rng(0)
     c = _controller(RDLMPCParams(certify_input=mode, certify_ball="beta"))
     for x, z in ((np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])),
-                 (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0]))):
+                 (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0])),):
         d = c.step(LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=1e-6 * np.eye(2),
                                     z_cov=(1e-6 * np.eye(2), 1e-6 * np.eye(2))))
         cert = d.certificate
@@ -278,7 +280,8 @@ def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
     round-off on O(1) data, as above)."""
     from rdlmpc.agents.certinterval import interval_of
     from rdlmpc.agents.horizon_qp import HorizonQP
-    from rdlmpc.plant.model import ChainSpec, discretise
+    from rdlmpc.plant.discrete import discretise
+    from rdlmpc.plant.model import ChainSpec
 
     chain = discretise(ChainSpec(), 0.1)
     rng = np.random.default_rng(8)

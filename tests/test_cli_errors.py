@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from rdlmpc.launch.cli import EXIT_FAILED, EXIT_USAGE, main
+from rdlmpc.launch.cli import main
+from rdlmpc.launch.inputs import EXIT_FAILED, EXIT_USAGE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -77,9 +78,8 @@ CASES = [
      "rdlmpc: error: config: {tmp}/bad.toml is not valid TOML: Expected ']' at the end of a table declaration "
      "(at line 1, column 5)"),
     (["run", "--config", "{tmp}/unknown.toml"], EXIT_USAGE,
-     "rdlmpc: error: run.speed: unknown key (known: Ts, decide_every, duration, input_deadline, input_plans, method, "
-     "mode, "
-     "neighbour_deadline, on_control_failure, preflight, seed, zero_after)"),
+     "rdlmpc: error: run.speed: unknown key (known: Ts, decide_every, duration, input_deadline, input_plans, "
+     "method, mode, neighbour_deadline, on_control_failure, preflight, seed, zero_after)"),
     (["run", "--config", "{tmp}/links.toml"], EXIT_USAGE,
      "rdlmpc: error: chain.n_links: a chain needs at least 2 links, got 1"),
     (["run", "--config", "{tmp}/missing.toml"], EXIT_USAGE, "rdlmpc: error: config: no such file: {tmp}/missing.toml"),
@@ -221,7 +221,7 @@ def test_parquet_export_without_pyarrow_is_one_line_and_does_nothing(tmp_path: P
 def test_the_overwrite_flag_passes_the_existence_check(tmp_path: Path) -> None:
     # `--overwrite` only waives "exists"; the lock and the directory checks still apply.
     from rdlmpc.launch.run import claim_out
-    from rdlmpc.plant.system import ConfigError
+    from rdlmpc.plant.validate import ConfigError
 
     out = tmp_path / "run.mcap"
     out.write_bytes(b"old")

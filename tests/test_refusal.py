@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rdlmpc.agents.methods import METHODS
 from rdlmpc.launch.admission import Refused, preflight
 from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.stabilisability import (
@@ -27,8 +28,8 @@ from rdlmpc.plant.stabilisability import (
     unobservable_modes,
     unreachable_modes,
 )
-from rdlmpc.plant.system import ConfigError
-from rdlmpc.protocol.config import METHODS, PRESETS, from_dict, load, preset
+from rdlmpc.plant.validate import ConfigError
+from rdlmpc.protocol.config import PRESETS, from_dict, load, preset
 
 ROOT = Path(__file__).resolve().parents[1]
 CARTS = Path("/work/scratch/carts.toml")
@@ -138,8 +139,9 @@ def test_every_vertex_is_tested() -> None:
 def test_the_coupled_system_is_tested_where_each_agent_passes() -> None:
     # each agent's x2 (mu = 0.5) is out of its input's reach but stable; coupled x2 to x2 both ways with
     # gain 1, the pair of x2's has [[0.5, 1], [1, 0.5]]: mu = 1.5 and -0.5, and no input reaches either
-    agent = lambda name, x0: {"name": name, "A": [[0.5, 0.0], [0.0, 0.5]], "B": [[1.0], [0.0]], "u_max": 1.0,  # noqa: E731
-                              "x0": x0}
+    def agent(name: str, x0: list[float]) -> dict:
+        return {"name": name, "A": [[0.5, 0.0], [0.0, 0.5]], "B": [[1.0], [0.0]], "u_max": 1.0, "x0": x0}
+
     d = {"run": {"method": "d-mpc", "duration": 1.0}, "system": {"time": "discrete"},
          "agent": [agent("a", [0.1, 0.0]), agent("b", [0.0, 0.1])],
          "coupling": [{"from": "a", "to": "b", "A": [[0.0, 0.0], [0.0, 1.0]]},
@@ -247,7 +249,7 @@ def _cli(tmp_path: Path, d: dict) -> subprocess.CompletedProcess:
 
 
 def test_the_cli_prints_one_line_and_exits_as_for_a_wrong_config(tmp_path: Path) -> None:
-    from rdlmpc.launch.cli import EXIT_USAGE
+    from rdlmpc.launch.inputs import EXIT_USAGE
 
     r = _cli(tmp_path, UNREACHABLE)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
