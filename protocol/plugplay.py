@@ -67,9 +67,10 @@ class TopologyReport(Message):
     """An agent's report on the change that applies at tick k (:func:`~rdlmpc.agents.replug.report`), on its own
     key (:func:`~rdlmpc.protocol.keys.report_key`): the plant decides when every report is in."""
 
+    #: first after the tick, as every message on a node's key has it (the recorder's raw path reads it there)
+    node: str = spec_field(StrSpec(), "the reporting agent's node, agent-<i> (its key's: the ACL makes it true)")
     kind: str = _kind_field()
     agent: str = spec_field(StrSpec(), "the changing agent's name")
-    node: str = spec_field(StrSpec(), "the reporting agent's node, agent-<i> (its key's: the ACL makes it true)")
     redesigned: bool = spec_field(BoolSpec(), "its neighbours change (or it joins); else it checks its cover only")
     certified: bool = spec_field(BoolSpec(), "eq. 20 certified at its data for the system after the change")
     what: str = spec_field(StrSpec(), "one clause: what failed (empty when certified)")

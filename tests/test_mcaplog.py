@@ -37,7 +37,7 @@ from rdlmpc.protocol.messages import (
     by_schema,
     decode_any,
 )
-from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
+from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyReport, TopologyRequest
 from rdlmpc.protocol.wire import Message
 
 RUN = "rec-1"
@@ -90,6 +90,9 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
                          affected=(1,), certified=(1,) if k % 2 == 0 else (), decide_time=1e-3 * k,
                          source="launcher" if k % 2 else "request"),
         TopologyApplied(run=RUN, k=k, kind="leave", agent="link0", present=tuple(range(1, N))),
+        TopologyReport(run=RUN, k=k, kind="leave", agent="link0", node="agent-1", redesigned=True,
+                       certified=k % 2 == 0, what="" if k % 2 == 0 else f"tick {k}", q_lmax=0.5, beta=0.1,
+                       capacity=1.0, report_time=1e-3 * k),
     ]
     return out
 
@@ -118,7 +121,7 @@ def record(path: Path, items, **kw) -> McapRecorder:
 def test_every_type_present():
     seen = {by_schema(_schema_of(p)) for _, p, _ in ALL}
     assert seen == set(MESSAGE_TYPES)
-    assert len(ALL) == 40 * (6 * N + 9)
+    assert len(ALL) == 40 * (6 * N + 10)
 
 
 def _schema_of(payload: bytes) -> str:
