@@ -89,6 +89,7 @@ class ChangePlan:
     redesign: tuple[int, ...]
     check: tuple[int, ...]
     hears: dict[int, tuple[int, ...]] = field(default_factory=dict)
+    names: dict[int, str] = field(default_factory=dict)  #: the reporters' names
 
     @property
     def reporters(self) -> tuple[int, ...]:
@@ -101,7 +102,7 @@ def plan_change(system: System, old: Topology, change: Change) -> ChangePlan:
     redesign, check = reporters(system, old, new)
     hit = set(redesign)
     hears = {i: tuple(sorted(neighbours(system, new, i) & hit)) for i in (*redesign, *check)}
-    return ChangePlan(change, old, new, redesign, check, hears)
+    return ChangePlan(change, old, new, redesign, check, hears, {i: system.agents[i].name for i in hears})
 
 
 @dataclass(frozen=True)
@@ -234,7 +235,8 @@ def decide(change: Change, tick: int, problem: str | None, plan: ChangePlan | No
     names = [v.agent for v in verdicts]
     for i in plan.reporters:
         if i not in by:
-            return refuse(f"agent #{i} did not report by tick {tick}")
+            who = repr(plan.names[i]) if i in plan.names else f"#{i}"
+            return refuse(f"agent {who} did not report by tick {tick}")
     if len(set(names)) != len(names) or set(by) != set(plan.reporters):
         return refuse(f"reports from links {sorted(by)}, expected {list(plan.reporters)}")
     for i in plan.reporters:

@@ -204,7 +204,7 @@ def test_the_decision_rule() -> None:
     hears; else refused naming the first that did not."""
     ch = Change(JOIN, "b")
     plan = ChangePlan(ch, Topology(frozenset({0}), frozenset()), Topology(frozenset({0, 1}), frozenset({0})),
-                      (1,), (0,), {0: (1,), 1: ()})
+                      (1,), (0,), {0: (1,), 1: ()}, {0: "a", 1: "b"})
     ok = (Verdict("a", True, "", link=0, redesigned=False, beta=1.0, capacity=10.0, q_lmax=2.0),
           Verdict("b", True, "", link=1, beta=1.0, capacity=1.0, q_lmax=3.0))
     assert decide(ch, 4, None, plan, ok).accepted
@@ -214,7 +214,7 @@ def test_the_decision_rule() -> None:
     d = decide(ch, 4, None, plan, (ok[0], replace(ok[1], certified=False, what="eq. 20 infeasible")))
     assert not d.accepted and d.reason == "agent 'b' cannot certify: eq. 20 infeasible"
     assert d.line() == "join of 'b' at tick 4: refused: agent 'b' cannot certify: eq. 20 infeasible"
-    assert decide(ch, 4, None, plan, ok[:1]).reason == "agent #1 did not report by tick 4"
+    assert decide(ch, 4, None, plan, ok[:1]).reason == "agent 'b' did not report by tick 4"
     assert not decide(ch, 4, "join of 'b': the agent is present already").accepted
 
 
