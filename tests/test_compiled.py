@@ -221,7 +221,7 @@ def test_agent_with_cached_problems_never_imports_cvxpy(tmp_path, problem_cache)
         "import sys, numpy as np\n"
         "from rdlmpc.protocol.problemcache import DiskProblemCache\n"
         "from rdlmpc.agents.build import link_agent\n"
-        "from rdlmpc.plant.model import discretise\n"
+        "from rdlmpc.plant.discrete import discretise\n"
         "from rdlmpc.protocol.config import preset\n"
         "import rdlmpc.agents.node\n"
         f"cache = DiskProblemCache(__import__('pathlib').Path({str(tmp_path)!r}))\n"
