@@ -382,9 +382,9 @@ class CompiledProblem:
 
 
 # ----------------------------------------------------------------------------------------------
-# The key's ingredients that a process cannot see change (a module's file, an installed version, a
-# builder's source) are looked up once per process: a run's every start computes a dozen keys.
-@functools.cache
+# The recipe's parts are fixed for the life of a process: memoised, a key costs a hash of a few kB, not a read and
+# a tokenise of the sources (that was most of a plug-and-play redesign's time, docs/results/pnp.md).
+@functools.lru_cache(maxsize=None)
 def _source_digest(module: str) -> str:
     """SHA-256 of a module's source file, found without importing it (so without cvxpy)."""
     spec = importlib.util.find_spec(module)
@@ -394,7 +394,7 @@ def _source_digest(module: str) -> str:
         return hashlib.sha256(f.read()).hexdigest()
 
 
-@functools.cache
+@functools.lru_cache(maxsize=None)
 def _version(dist: str) -> str:
     try:
         return importlib.metadata.version(dist)
@@ -402,7 +402,7 @@ def _version(dist: str) -> str:
         return "none"
 
 
-@functools.cache
+@functools.lru_cache(maxsize=None)
 def _builder_source(builder: Callable[..., Any]) -> str:
     return inspect.getsource(builder)
 

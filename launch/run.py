@@ -32,6 +32,7 @@ from pathlib import Path
 import zenoh
 
 from ..agents.node import NICENESS_ENV, REALTIME_NICENESS
+from ..agents.pnpnode import needed as pnp_needed
 from ..plant.validate import ConfigError
 from ..protocol import hosting
 from ..protocol.cachedir import cache_dir
@@ -58,6 +59,7 @@ from .plan import (
 )
 from .progress import CompileNotice
 from .provenance import provenance
+from .replug_socket import ChangeSocket, socket_path
 
 
 def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
@@ -87,8 +89,10 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     check_agents_per_process(cfg, agents_per_process)
     if hosts:
         if connect is None or deploy is None:
-            raise ConfigError("--hosts: needs --connect ROUTER and --deploy DIR (a router the hosts reach, made with "
-                              "rdlmpc deploy --host NAME=LINKS; docs/tutorials/many-machines.md)")
+            raise ConfigError("--hosts: needs --connect ROUTER and --deploy DIR: the hosts log in before the run to "
+                              "a router they reach (rdlmpc router, with the files of rdlmpc deploy --host NAME=LINKS), "
+                              "which the embedded one (127.0.0.1, per-run credentials) is not; "
+                              "docs/tutorials/many-machines.md")
         check_placement(cfg, hosts)
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts
@@ -203,6 +207,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
                                f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
         own = node_files[LAUNCHER] if node_files else zenoh_config
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
+        # plug and play: rdlmpc join RUN.mcap asks this launcher on a socket only the run's user can open
+        changes = ChangeSocket(socket_path(out), session, plan.run) if pnp_needed(cfg) else None
         try:
             if hosts:
                 res = _with_hosts(cfg, plan, session, hosts, node_files or {}, agents_per_process,
@@ -211,6 +217,8 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
                 res = supervise(cfg, plan, session, progress, ready_timeout,
                                 router_watch=None if router else _router_watch(session))
         finally:
+            if changes is not None:
+                changes.close()
             if router is None:
                 session.close()
     finally:
