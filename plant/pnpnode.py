@@ -25,10 +25,10 @@ import logging
 import queue
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..agents.replug import ChangePlan, Decision, Verdict, decide, plan_change
 from ..plant.topology import CHANGE_LEAD, JOIN, Change, initial, request_problem, schedule
 from ..protocol.config import RunConfig
 from ..protocol.keys import LAUNCHER_SOURCE, agent_node, plant_key, report_key, request_key
@@ -37,6 +37,10 @@ from ..protocol.plugplay import TOPOLOGY_TYPES, TopologyApplied, TopologyDecisio
 from ..protocol.security import LAUNCHER
 from ..protocol.transport import NodeTransport
 from .plant import SystemPlant
+
+if TYPE_CHECKING:  # imported where used: agents.replug imports every controller (scipy.sparse, Clarabel), which a
+    # plant without plug and play, the usual run, would import for nothing at its start
+    from ..agents.replug import ChangePlan, Decision, Verdict
 
 log = logging.getLogger("rdlmpc")
 
@@ -55,6 +59,8 @@ def reporter(msg: TopologyReport, n_agents: int) -> int | None:
 
 def verdict_of(msg: TopologyReport, link: int, system) -> Verdict:
     """The :class:`~rdlmpc.agents.replug.Verdict` a report carries (capacity 0 on the wire: nothing to cover)."""
+    from ..agents.replug import Verdict
+
     return Verdict(system.agents[link].name, msg.certified, msg.what, link=link, redesigned=msg.redesigned,
                    q_lmax=msg.q_lmax, beta=msg.beta, capacity=msg.capacity if msg.capacity > 0 else float("inf"))
 
@@ -148,6 +154,8 @@ class PlantTopology:
             self._ask(k, ahead, self.changes[ahead], "schedule")
 
     def _ask(self, k: int, at: int, change: Change, source: str) -> None:
+        from ..agents.replug import plan_change
+
         why = request_problem(self.system, self.topology, change)
         plan = plan_change(self.system, self.topology, change) if why is None else None
         self.open[at] = OpenChange(plan, source, k, time.perf_counter())
@@ -179,6 +187,8 @@ class PlantTopology:
             self.tr.inbox.put(msg)
 
     def _decide(self, k: int, at: int) -> None:
+        from ..agents.replug import decide
+
         o = self.open.pop(at)
         ch = (o.plan.change if o.plan is not None else self.changes[at])
         problem = None if o.plan is not None else request_problem(self.system, self.topology, ch)
