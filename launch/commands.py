@@ -35,8 +35,9 @@ def run_command(args: argparse.Namespace) -> int:
     """``rdlmpc run``: the launcher, then the recording's summary and its control verdict."""
     from .outages import outage_lines
     from .outcome import control_exit
-    from .replay import format_summary, summarise
+    from .replay import summarise
     from .run import launch
+    from .summary_text import format_summary
 
     cfg = config_from_args(args)
     zenoh_config_file(args.zenoh_config)
@@ -92,8 +93,9 @@ def replay_command(args: argparse.Namespace) -> int:
     file's own verdict (intact, truncated: exit 7, damaged: exit 8; the largest code wins)."""
     from .delivery import replay_exit
     from .outages import outage_lines
-    from .replay import format_summary, summarise
+    from .replay import summarise
     from .replay_plot import plot
+    from .summary_text import format_summary
 
     recording(args.file)
     if args.plot:

@@ -204,7 +204,7 @@ def test_replay_counts_undecodable_samples_per_key_and_exact_copies(tmp_path: Pa
     s = summarise(str(path))
     assert s.extra_copies == {"Control": 1}
     assert s.undecodable_by_key == {link_key(run, 2, "control"): 2}
-    text = __import__("rdlmpc.launch.replay", fromlist=["format_summary"]).format_summary(s)
+    text = __import__("rdlmpc.launch.summary_text", fromlist=["format_summary"]).format_summary(s)
     assert f"undecodable samples: 2 on 1 keys (most: {link_key(run, 2, 'control')} 2)" in text
     assert "exact copies recorded: Control 1" in text
 

@@ -344,7 +344,8 @@ def test_replay_counts_every_applied_input_as_the_reference_loop_does(tmp_path) 
     """``decide_every = 2`` over real processes (lockstep): B = 60 with the 30 scheduled inputs in it, the
     same counts, reasons and verdict as the reference loop of the same config."""
     from rdlmpc.agents.reference import simulate
-    from rdlmpc.launch.replay import format_applied, summarise
+    from rdlmpc.launch.replay import summarise
+    from rdlmpc.launch.summary_text import format_applied
     from rdlmpc.protocol.config import load
 
     cfg_path = tmp_path / "every2.toml"

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from mcap.opcode import Opcode
 
-from rdlmpc.launch.replay import format_summary, summarise
+from rdlmpc.launch.replay import summarise
+from rdlmpc.launch.summary_text import format_summary
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import events_key, link_key, plant_key
 from rdlmpc.protocol.mcapcheck import DAMAGED, EXIT_CODES, INTACT, TRUNCATED, check

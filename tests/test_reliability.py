@@ -455,7 +455,7 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     run equals the reference loop with the same iterates left out (exactly: the same float64 operations).
     The input deadline is raised so that the plant never holds an input while the agents wait (1 s each)."""
     from rdlmpc.agents.agent import LinkAgent
-    from rdlmpc.launch.replay import format_summary
+    from rdlmpc.launch.summary_text import format_summary
     from rdlmpc.protocol.messages import Plan
     from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
 

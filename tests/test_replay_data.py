@@ -36,8 +36,9 @@ from rdlmpc.launch.inforce import decisions
 from rdlmpc.launch.progress import PLAIN_STEPS, Progress, format_eta
 from rdlmpc.launch.provenance import git_commit
 from rdlmpc.launch.recording import load, load_trajectory
-from rdlmpc.launch.replay import format_summary, summarise
+from rdlmpc.launch.replay import summarise
 from rdlmpc.launch.replay_plot import plot
+from rdlmpc.launch.summary_text import format_summary
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.keys import link_key, plant_key
 from rdlmpc.protocol.mcapread import read_run
@@ -328,3 +329,19 @@ def test_the_recorder_wrote_raw_records_during_the_run_and_every_view_at_close(r
         notes = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=["/rejected"])]
     assert notes == [{"key": link_key(log.metadata["rdlmpc.config"]["run"], 0, "control"),
                       "reason": "Message: expected a map, got array", "size": len(BAD_CONTROL)}]
+
+
+def test_the_real_time_period_line_gives_tick_0_apart_from_the_periods_median_and_p99() -> None:
+    """Tick 0 waits for every first input (plant/policy.waits_for_every_input): in a short run it would be
+    the p99 of the period, so it is printed apart. The figures are printed to 0.01 ms, far above the
+    round-off of these walls (1e-13 ms), so the strings are exact."""
+    from rdlmpc.launch.replay import Summary
+    from rdlmpc.launch.summary_text import period_line
+    from rdlmpc.protocol.config import preset
+
+    s = Summary(run="r", config=preset("paper"), counts={}, ticks=4)
+    s.tick_walls, s.first_tick_wall = [0.1, 0.32, 0.1, 0.1], 0.32
+    assert period_line(s, 0.1) == ("tick period ms (real time, Ts = 100): median 100.00  p99 100.00  "
+                                   "(tick 0, which waits for every first input: 320.00)")
+    s.first_tick_wall = None  # no tick 0 in the record: every wall counts (p99 by interpolation: 100 + 0.97 * 220)
+    assert "p99 313.40" in period_line(s, 0.1) and "tick 0" not in period_line(s, 0.1)

@@ -22,7 +22,8 @@ import zenoh
 from mcap.reader import make_reader
 
 from rdlmpc.agents.reference import simulate
-from rdlmpc.launch.replay import format_summary, summarise
+from rdlmpc.launch.replay import summarise
+from rdlmpc.launch.summary_text import format_summary
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.mcapread import read_run
