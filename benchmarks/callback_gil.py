@@ -9,8 +9,8 @@ recorder, decoding and writing MCAP), the callback waits for the GIL up to one s
 per sample (Python's default: 5 ms). This publishes ``--samples`` samples from another process, in
 bursts of 100, to a subscriber whose main thread is busy, and prints when the last one reached the
 callback, for both callback kinds (zenoh-python's default Python thread, and ``direct`` on the
-receiving thread) and two switch intervals. Why the recorder ran with 0.5 ms before it took its samples
-from a Zenoh FIFO instead of a callback (``launch/recorder.py``, ``RECEIVE_QUEUE``).
+receiving thread) and two switch intervals. Why the recorder runs with 0.5 ms
+(``launch/recorder.py``, ``SWITCH_INTERVAL``).
 """
 
 from __future__ import annotations

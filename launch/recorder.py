@@ -1,13 +1,10 @@
 """The recorder node: every sample of the run into one MCAP file, as received.
 
-Subscribes ``rdlmpc/<run>/v1/**`` into Zenoh's own FIFO (:data:`RECEIVE_QUEUE` samples, in Rust): no
-Python runs on the receive path, and the main thread pulls what arrived every :data:`POLL` and writes it,
-a tick's burst in one pass. A callback that wrote itself (decode, JSON view, compression) let the
-router's queue towards the recorder fill whenever the recorder was short of CPU, and the router drops
-what does not fit: at N = 64 on 2 cores a 5 s burst of every message type was lost. A Python callback
-that only queued the sample still cost a Python thread's wake-up and the GIL per sample. The FIFO
-absorbs bursts; the recorder catches up after the run if it must. A sample's receive time is when the
-loop pulls it: up to :data:`POLL` late.
+Subscribes ``rdlmpc/<run>/v1/**``. The Zenoh callback only appends ``(key, bytes, receive time)``
+to an in-process queue; the main thread writes. A callback that wrote itself (decode, JSON view,
+compression) let the router's queue towards the recorder fill whenever the recorder was short of
+CPU, and the router drops what does not fit: at N = 64 on 2 cores a 5 s burst of every message
+type was lost. The queue absorbs such bursts; the recorder catches up after the run if it must.
 
 During the run each sample is one raw record (msgpack, as received), after the receipt check
 of :class:`~rdlmpc.protocol.mcaplog.McapRecorder` (its key, its envelope, its size): no decode,
@@ -34,18 +31,22 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
+import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from importlib import metadata as importlib_metadata
 
 import zenoh
 
+from ..plant.discrete import discretise
 from ..plant.hull import held_input_error, hull_error
-from ..plant.system import System, discretise
+from ..plant.system import System
 from ..protocol.config import RunConfig
+from ..protocol.fields import ProtocolError
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
-from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
+from ..protocol.messages import MESSAGE_TYPES, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
 from ..protocol.security import mode_from_env
 from ..protocol.signals import shutdown_signals
@@ -54,6 +55,11 @@ from .provenance import from_env as provenance_from_env
 
 log = logging.getLogger("rdlmpc")
 
+#: GIL switch interval of the recorder process [s] (Python's default is ten times longer). While
+#: the main thread writes, the Zenoh callback waits for the GIL up to one interval per sample, and
+#: the callback must keep pace with the router, or the router's queue towards the recorder fills
+#: and drops what does not fit (``benchmarks/callback_gil.py``; the figures in docs/performance.md).
+SWITCH_INTERVAL = 5e-4
 
 
 #: Whole-system vertex matrices are recorded while they hold at most this many numbers in all
@@ -110,14 +116,11 @@ def versions() -> dict[str, str]:
 RECORDER_IO_FAILED = 3
 #: How long the recorder waits, once the plant has finished, for the nodes' ``stopped`` events [s].
 LINGER = 3.0
-#: How long the recording loop sleeps between two pulls of the subscription's FIFO [s]: a tick's burst is
-#: then written in one pass, one wake-up for the lot; the receive times' resolution.
-POLL = 0.002
-#: Samples the subscription's FIFO holds between two pulls: at N = 64 a 100 ms tick is about 250 samples,
-#: so this is minutes of a recorder starved of CPU before Zenoh pushes back on the router (which then drops).
-RECEIVE_QUEUE = 1 << 17
-#: How often the loop flushes (when due) and refreshes its ``recorded.*`` counters [s].
-COUNT_EVERY = 0.25
+#: Longest sleep of the recording loop between two drains when nothing arrives [s].
+IDLE = 0.25
+#: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
+#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes).
+DRAIN_BATCH = 0.01
 #: How long the recorder waits for its own ``stopped`` event to come back and be written [s],
 #: and its poll meanwhile.
 OWN_STOP_WAIT = 2.0
@@ -137,6 +140,7 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         "rdlmpc.security": {"mode": mode_from_env()},
         "rdlmpc.provenance": provenance_from_env(),  # command line, git commit, host, CPU (launch.provenance)
     }
+    sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
 
     # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
@@ -163,24 +167,29 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
             rec: McapRecorder, stop) -> None:
     """The run, recorded into ``rec`` until it is over or ``stop`` is set, and the session closed.
 
-    One function, longer than most: the drain and the loop share the subscription and the run's
-    state (finished, who has stopped), which reads best in one place.
+    One function, longer than most: the Zenoh callback, the drain and the loop share the queue
+    and the run's state (finished, who has stopped), which reads best in one place.
     """
     waiting = waited_for(cfg, RECORDER)
     expected: Counter[str] = Counter()  # data messages the stopped nodes say they sent, by type
-    state = {"finished_at": None, "own_stop": False, "counted_at": 0.0}
+    inbox: deque[tuple[str, bytes, int]] = deque()  # append/popleft are atomic: no lock needed
+    wake = threading.Event()
+    state = {"finished_at": None, "own_stop": False}
     with NodeTransport(RECORDER, run, connect, cfg.n_agents, zenoh_config=zenoh_config,
                        limits=limits_for(cfg)) as tr:
-        assert tr.session is not None
-        sub = tr.session.declare_subscriber(all_keys(run), zenoh.handlers.FifoChannel(RECEIVE_QUEUE))
+
+        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
+            key, data = str(sample.key_expr), sample.payload.to_bytes()
+            if tr.limits is not None and tr.rate_limited(key, data):
+                return  # over its key's budget and not a new tick: not recorded, counted
+            inbox.append((key, data, time.time_ns()))
+            wake.set()
 
         def drain() -> None:
-            """Write everything the FIFO holds, in arrival order; follow the run's events."""
-            while (sample := sub.try_recv()) is not None:
-                key, data = str(sample.key_expr), sample.payload.to_bytes()
-                if tr.limits is not None and tr.rate_limited(key, data):
-                    continue  # over its key's budget and not a new tick: not recorded, counted
-                rec.write(key, data, time.time_ns())
+            """Write everything queued, in arrival order; follow the run's events."""
+            while inbox:
+                key, data, t = inbox.popleft()
+                rec.write(key, data, t)
                 if key.endswith("/events"):
                     try:
                         ev = RunEvent.decode(data, run=run)
@@ -198,13 +207,15 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
                         expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
 
         def idle(timeout: float) -> None:
-            time.sleep(timeout)
-            now = time.monotonic()
-            if now - state["counted_at"] >= COUNT_EVERY:  # not every poll: the heartbeat reads them at 2 Hz
-                state["counted_at"] = now
-                rec.maybe_flush()
-                tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
+            if wake.wait(timeout):
+                time.sleep(DRAIN_BATCH)
+            wake.clear()
+            rec.maybe_flush()
+            tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
+            tr.counters["recorded.queued"] = len(inbox)
 
+        assert tr.session is not None
+        sub = tr.session.declare_subscriber(all_keys(run), on_sample)
         tr.ready()
         while not stop.is_set():
             drain()
@@ -223,15 +234,15 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
                     short = {t: n - rec.by_type[t] for t, n in expected.items() if rec.by_type[t] < n}
                     log.warning("run finished but messages the nodes sent never arrived %s; closing the file", short)
                 break
-            idle(POLL)
+            idle(IDLE)
         # Our own last message (with its counters) goes into the file too: local delivery, bounded wait.
         tr.stopped()
         deadline = time.monotonic() + OWN_STOP_WAIT
         while not state["own_stop"] and time.monotonic() < deadline:
             idle(OWN_STOP_POLL)
             drain()
-        drain()
         sub.undeclare()
+        drain()
         rec.add_metadata("rdlmpc.stop", {"reason": "signal" if stop.is_set() else "run finished",
                                          "missing_stops": ",".join(sorted(waiting))})
 
