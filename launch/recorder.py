@@ -39,14 +39,12 @@ from importlib import metadata as importlib_metadata
 
 import zenoh
 
-from ..plant.discrete import discretise
 from ..plant.hull import held_input_error, hull_error
-from ..plant.system import System
+from ..plant.system import System, discretise
 from ..protocol.config import RunConfig
-from ..protocol.fields import ProtocolError
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
-from ..protocol.messages import MESSAGE_TYPES, RunEvent
+from ..protocol.messages import MESSAGE_TYPES, ProtocolError, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
 from ..protocol.security import mode_from_env
 from ..protocol.signals import shutdown_signals
