@@ -20,8 +20,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.linalg import block_diag
 
-from ..plant.system import Array, DiscreteSystem, System
+from ..plant.discrete import DiscreteSystem
+from ..plant.system import System
 from ..plant.uncertainty import NoiseSpec, noise_of
+from ..plant.validate import Array
 from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
 from .modelerror import DEFAULT_CONFIDENCE, WholeSpread

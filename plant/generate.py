@@ -70,8 +70,9 @@ from typing import Any
 
 import numpy as np
 
-from .system import Agent, Array, ConfigError, Coupling, System, discretise
-from .validate import integer
+from .discrete import discretise
+from .system import Agent, Coupling, System
+from .validate import Array, ConfigError, integer
 
 GRAPHS = ("chain", "ring", "star", "erdos-renyi", "predecessor", "directed-ring")
 DIRECTED = ("predecessor", "directed-ring")

@@ -24,8 +24,9 @@ from mcap.reader import make_reader
 from rdlmpc.agents.reference import simulate
 from rdlmpc.launch.replay import format_summary, summarise
 from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.mcapread import read_run
-from rdlmpc.protocol.messages import PlantTruth, ProtocolError
+from rdlmpc.protocol.messages import PlantTruth
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -67,7 +68,8 @@ def check_model_metadata(out: Path, model: dict[str, str], s) -> None:
     from rdlmpc.launch.inforce import decisions
     from rdlmpc.launch.recording import load_trajectory
     from rdlmpc.launch.replay import recheck, vertices_of, whole_vertices_of
-    from rdlmpc.plant.system import System, discretise
+    from rdlmpc.plant.discrete import discretise
+    from rdlmpc.plant.system import System
     from rdlmpc.protocol.mcapread import read_run
 
     cfg = s.config
