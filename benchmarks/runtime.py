@@ -156,6 +156,12 @@ def _agents_in(argv: list[str]) -> int:
     return next((i for i, a in enumerate(rest) if not a.isdigit()), len(rest))
 
 
+#: :meth:`CpuSampler.split` fits only when the ticks per interval vary by at least this much (their standard
+#: deviation over their mean) and their rate is not tied to the intervals' lengths
+SPLIT_MIN_SPREAD = 0.5
+SPLIT_MAX_CORRELATION = 0.9
+
+
 class CpuSampler:
     """Per-thread CPU of this process and of every process whose command line holds ``run``.
 
@@ -253,6 +259,9 @@ class CpuSampler:
         arr = np.asarray(ends)
         dt = np.array([b[0] - a[0] for a, b in zip(inside, inside[1:])])
         dk = np.array([np.count_nonzero((arr > a[0]) & (arr <= b[0])) for a, b in zip(inside, inside[1:])], float)
+        if dk.std() == 0 or abs(np.corrcoef(dk / dt, dt)[0, 1]) > SPLIT_MAX_CORRELATION or \
+                dk.std() / max(dk.mean(), 1e-9) < SPLIT_MIN_SPREAD:
+            return []  # ticks too even over the intervals: the two parts cannot be told apart
         rows = []
         for key in sorted(inside[-1][1]):
             if key[1] == "sampler":
@@ -329,6 +338,7 @@ def _print_split(rows: list[tuple[str, str, float, float]], procs: dict[str, int
     """Each role's CPU as ms per tick plus ms per wall second (:meth:`CpuSampler.split`), per thread kind, and
     what a real-time tick of ``Ts`` costs each role and all: the floor of the run at that period."""
     if not rows:
+        print("\nCPU per tick and per second: not separable in this run (its ticks came too evenly)")
         return
     print(f"\nCPU fitted as per tick + per second (agents: per agent), and a real-time tick of Ts = {Ts:g} s")
     print(f"{'role':>16s} {'thread':>8s} {'ms/tick':>9s} {'ms/s':>8s} {'at Ts':>8s}")
