@@ -56,6 +56,7 @@ SECTIONS: dict[str, Section] = {
         "bare-direct-pinned", "ours")),
     "messages": Section("The message codec", ("benchmarks/messages.py", "--reps", "3000")),
     "recorder": Section("The recorder", ("benchmarks/recorder.py", "RUN.mcap", "--reps", "3")),
+    "recorder-rx": Section("The recorder", ("benchmarks/recorder_rx.py", "--rounds", "3")),
     "netns": Section("Two network namespaces", ("benchmarks/netns_split.py", "--agents", "16", "--duration", "5",
                                                 "--repeat", "4")),
     "flood": Section("A flood from one agent's credentials", ("benchmarks/flood.py",)),

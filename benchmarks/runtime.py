@@ -273,6 +273,21 @@ class CpuSampler:
             rows.append((key[0], key[1], a_ * 1e3, b_ * 1e3))
         return rows
 
+    def idle(self, window: tuple[float, float] | None, settle: float = 2.0
+             ) -> tuple[list[tuple[str, str, int, float]], float]:
+        """``[(role, thread kind, processes, ms of CPU per wall second)]`` between the first snapshot ``settle``
+        seconds into ``window`` (the plant stopped: :class:`PlantPause`) and the last inside it, and its length."""
+        if window is None:
+            return [], 0.0
+        inside = [sn for sn in self.snaps if window[0] + settle <= sn[0] <= window[1]]
+        if len(inside) < 2:
+            return [], 0.0
+        a, b = inside[0], inside[-1]
+        dt = b[0] - a[0]
+        rows = [(role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / dt * 1e3)
+                for (role, kind), v in b[1].items() if kind != "sampler" and role != "plant"]
+        return sorted(rows, key=lambda r: (r[0], -r[3])), dt
+
     def whole(self, role: str, start: float) -> tuple[float, float, float]:
         """``role``'s CPU [s] (every thread) from its first snapshot at or after ``start`` to
         its last, and their times: for the recorder from the first tick, the run and its close, but the
@@ -306,6 +321,131 @@ def _print_recorder(sampler: CpuSampler, ticks: int, out: Path, start: float) ->
             else "none (views made live)"
         )
     )
+
+
+class PlantPause:
+    """SIGSTOP the run's plant ``at`` seconds after its first tick for ``length`` seconds, then SIGCONT: no tick
+    runs meanwhile, so every other process's CPU in the pause is what it spends per wall second (heartbeats,
+    peer checks, keep-alives), apart from its work per tick (:meth:`CpuSampler.idle`)."""
+
+    def __init__(self, run: str, at: float, length: float) -> None:
+        self.run, self.at, self.length = run, at, length
+        self.window: tuple[float, float] | None = None  #: (stopped, continued), wall clock
+        self._thread = threading.Thread(target=self._loop, name="plant-pause", daemon=True)
+
+    def __enter__(self) -> "PlantPause":
+        if self.length > 0:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.length > 0:
+            self._thread.join(timeout=self.at + self.length + READY_WAIT_S)
+
+    def _plant(self) -> int | None:
+        for pid in os.listdir("/proc"):
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    argv = [a.decode(errors="replace") for a in f.read().split(b"\0")]
+            except OSError:
+                continue
+            if self.run in argv and _role(argv) == "plant":
+                return int(pid)
+        return None
+
+    def _loop(self) -> None:
+        import signal
+
+        end = time.monotonic() + READY_WAIT_S
+        pid = None
+        while pid is None and time.monotonic() < end:
+            pid, _ = self._plant(), time.sleep(0.5)
+        if pid is None:
+            return
+        ticking = self._ticking(pid, end)
+        if not ticking:
+            return
+        time.sleep(self.at)
+        try:
+            os.kill(pid, signal.SIGSTOP)
+            t0 = time.time()
+            time.sleep(self.length)
+            os.kill(pid, signal.SIGCONT)
+            self.window = (t0, time.time())
+        except ProcessLookupError:
+            return
+
+    def _ticking(self, pid: int, end: float) -> bool:
+        """Wait until the plant burns CPU steadily (its ticks have started), up to ``end``."""
+        last, busy = None, 0
+        while time.monotonic() < end:
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                return False
+            cpu = int(fields[11]) + int(fields[12])
+            busy = busy + 1 if last is not None and cpu - last >= TICKING_TICKS else 0
+            if busy >= 3:
+                return True
+            last = cpu
+            time.sleep(1.0)
+        return False
+
+
+#: how long :class:`PlantPause` waits for the plant to appear and tick [s]
+READY_WAIT_S = 300.0
+#: clock ticks of CPU per second from which the plant counts as ticking (its start-up is one burst)
+TICKING_TICKS = 5
+
+
+def _print_idle(rows: list[tuple[str, str, int, float]], seconds: float, procs: dict[str, int], Ts: float) -> None:
+    """Each role's CPU per wall second while no tick ran, and what that adds to a real-time tick of ``Ts``."""
+    if not rows:
+        print("\nno pause sampled (the run ended first, or its plant never ticked)")
+        return
+    print(f"\nCPU per wall second with the plant stopped ({seconds:.1f} s sampled; agents: per agent), and its "
+          f"share of a real-time tick of Ts = {Ts:g} s")
+    print(f"{'role':>16s} {'thread':>8s} {'ms/s':>8s} {'ms/tick':>8s}")
+    total: dict[str, float] = {}
+    for role, kind, _, ms in rows:
+        n = procs.get(role, 1) if role == "agent" else 1
+        total[role] = total.get(role, 0.0) + ms
+        if ms / n >= 0.05:
+            print(f"{role:>16s} {kind:>8s} {ms / n:8.2f} {ms / n * Ts:8.3f}")
+    for role, v in total.items():
+        n = procs.get(role, 1) if role == "agent" else 1
+        print(f"{role:>16s} {'all':>8s} {v / n:8.2f} {v / n * Ts:8.3f}" + (f"  ({v:.1f} for all {n})" if n > 1 else ""))
+    print(f"{'all processes':>16s} {'':>8s} {sum(total.values()):8.1f} {sum(total.values()) * Ts:8.2f}")
+
+
+def _print_floor(rows: list[tuple[str, str, int, float]], wall: float, ticks: int,
+                 idle: list[tuple[str, str, int, float]], procs: dict[str, int], Ts: float) -> None:
+    """A real-time tick's CPU by role: the lockstep run's CPU per tick less its clock's part over the ticks'
+    mean wall time (``idle`` per second times ``wall / ticks``), plus the clock's part over ``Ts``."""
+    if not rows or not idle or not ticks:
+        return
+    rate = {(r, k): ms for r, k, _, ms in idle}
+    work: dict[str, float] = {}
+    clock: dict[str, float] = {}
+    for role, kind, _, ms in rows:
+        if kind == "sampler" or role == "plant" and (role, kind) not in rate:
+            work[role] = work.get(role, 0.0) + (ms if kind != "sampler" else 0.0)
+            continue
+        b = rate.get((role, kind), 0.0)
+        work[role] = work.get(role, 0.0) + max(ms - b * wall / ticks, 0.0)
+        clock[role] = clock.get(role, 0.0) + b * Ts
+    print(f"\nA real-time tick of Ts = {Ts:g} s by this run (ms of CPU: the work of a tick, the clock's part "
+          f"over Ts; the plant's clock part is in its work; agents per agent)")
+    print(f"{'role':>16s} {'work':>8s} {'clock':>8s} {'tick':>8s}")
+    for role in sorted(work):
+        n = procs.get(role, 1) if role == "agent" else 1
+        w, c = work[role] / n, clock.get(role, 0.0) / n
+        print(f"{role:>16s} {w:8.3f} {c:8.3f} {w + c:8.3f}" + (f"  ({(w + c) * n:.1f} for all {n})" if n > 1 else ""))
+    total = sum(work.values()) + sum(clock.values())
+    cores = os.cpu_count() or 1
+    print(f"{'all processes':>16s} {sum(work.values()):8.1f} {sum(clock.values()):8.1f} {total:8.1f}  of "
+          f"{cores * Ts * 1e3:.0f} ms that {cores} cores offer")
 
 
 def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int, n: int | str) -> None:
@@ -405,6 +545,11 @@ def main() -> None:
                     help="where the nodes' Zenoh callbacks run, alternated per N: on the receiving Zenoh thread "
                          "(direct, the default), the same making a Python thread state per callback (unpinned), "
                          "or on zenoh-python's own Python thread")
+    ap.add_argument("--pause", type=float, default=0.0, metavar="S",
+                    help="stop the plant (SIGSTOP) for S seconds mid-run and print every other process's CPU per "
+                         "wall second meanwhile: what a tick of the clock costs apart from the ticks' work")
+    ap.add_argument("--pause-at", type=float, default=5.0, metavar="T",
+                    help="seconds after the plant starts ticking at which --pause stops it")
     args = ap.parse_args()
     if args.startup:
         startup(args.startup)
@@ -427,7 +572,7 @@ def main() -> None:
                                                    "input_plans": plans == "on"}, chain={"n_links": n})
             out = Path(tmp) / f"n{n}.mcap"
             run = new_run_id()
-            with CpuSampler(run) as sampler:
+            with CpuSampler(run) as sampler, PlantPause(run, args.pause_at, args.pause) as pause:
                 res = launch(cfg, out, progress=False, run=run, overwrite=True,  # --repeat reuses n<N>.mcap
                              agents_per_process=per)
             tw = np.array(res.tick_walls)
@@ -436,6 +581,10 @@ def main() -> None:
                 _print_cpu(*sampler.per_tick(ends), f"{n}, K = {per}")
                 procs = sampler.snaps[len(sampler.snaps) // 2][2] if sampler.snaps else {}
                 _print_split(sampler.split(ends), procs, cfg.run.Ts)
+                if args.pause > 0:
+                    idle, idle_s = sampler.idle(pause.window)
+                    _print_idle(idle, idle_s, procs, cfg.run.Ts)
+                    _print_floor(*sampler.per_tick(ends), idle, procs, cfg.run.Ts)
                 if ends:
                     _print_recorder(sampler, res.ticks, out, min(ends))
                 _print_wire(out, n, res.ticks)

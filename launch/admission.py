@@ -66,12 +66,14 @@ __all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHE
            "run_memory_mb"]
 
 PROBE_TICKS = 6
-#: CPU seconds per agent per tick outside its controller: its transport and messages, and its
-#: share of the recorder and of the router (``benchmarks/runtime.py --cpu``, docs/performance.md).
-OVERHEAD_PER_AGENT_S = 2.5e-3
-#: messages an agent sends per tick with one plan per sample (estimate, control, certificate): what
-#: :data:`OVERHEAD_PER_AGENT_S` was measured with.
-MESSAGES_PER_AGENT = 3
+#: CPU seconds per agent per tick outside its controller: its transport, messages and threads, and its
+#: share of the plant's, the recorder's and the router's, measured at N = 64 in hosts of 16 with protocol v3
+#: (``benchmarks/runtime.py --cpu --pause``: every process's CPU per tick less the agents' maths, over N;
+#: docs/performance.md, "The runtime").
+OVERHEAD_PER_AGENT_S = 6.3e-3
+#: messages an agent sends per tick with one plan per sample (estimate and control; the certificate only when
+#: its gains change): what :data:`OVERHEAD_PER_AGENT_S` was measured with.
+MESSAGES_PER_AGENT = 2
 #: CPU seconds of one more message per agent and tick (a cooperative iterate's ``Plan``: sent, received by
 #: its neighbours, recorded, routed): :data:`OVERHEAD_PER_AGENT_S`'s share of one of its messages. A model, not
 #: a measurement at p > 1: a Plan is smaller than a certificate and larger than an estimate.

@@ -50,8 +50,8 @@ def test_cooperative_iterations_add_their_plans_messaging_and_waits() -> None:
                                          + OVERHEAD_PER_TICK_S, rel=1e-12)
     assert three.wall_s == pytest.approx(three.need_s / 2 + 2 * PLAN_EXCHANGE_S, rel=1e-12)
     # the waits alone can refuse: a run whose CPU fits, with the exchanges on top of it not
-    fits = estimate(2, 1e-3, 0.01, 2)
-    waits = estimate(2, 1e-3, 0.01, 2, plans_per_tick=4)
+    fits = estimate(2, 1e-3, 0.03, 2)
+    waits = estimate(2, 1e-3, 0.03, 2, plans_per_tick=4)
     assert fits.ok and fits.need_s + 2 * 4 * OVERHEAD_PER_PLAN_S <= fits.budget_s and not waits.ok
     # one agent's whole step runs on one core, however many cores there are
     lone = estimate(2, 0.075, 0.1, 16, plans_per_tick=4)
@@ -65,7 +65,7 @@ def test_scheduled_decisions_divide_the_decisions_not_the_filter_and_the_warning
     """``run.decide_every = d``: an agent's maths per tick is its filter plus ``1 / d`` of the rest; messaging is
     kept (exact arithmetic up to round-off: rel 1e-12). A run short of CPU is told the smallest d that fits by
     the same arithmetic, up to the largest its config allows; none when even that does not fit."""
-    N, maths, filt, Ts, cores = 32, 6e-3, 0.5e-3, 0.1, 2
+    N, maths, filt, Ts, cores = 16, 6e-3, 0.5e-3, 0.1, 2
     for d in (1, 2, 3):
         a = estimate(N, maths, Ts, cores, decide_every=d, filter_per_agent_s=filt)
         assert a.need_s == pytest.approx(N * (filt + (maths - filt) / d + OVERHEAD_PER_AGENT_S) + OVERHEAD_PER_TICK_S,
@@ -139,7 +139,7 @@ def test_the_probe_hears_every_neighbour_as_at_the_start_of_a_run(monkeypatch: p
 
 @pytest.mark.timeout(180)
 def test_strict_realtime_refuses_a_run_one_core_cannot_keep_in_one_line(tmp_path: Path) -> None:
-    """48 agents at Ts = 0.1 s on one core: the overhead alone (48 x 2.5 ms = 120 ms) exceeds the
+    """48 agents at Ts = 0.1 s on one core: the overhead alone (48 x 6.3 ms = 302 ms) exceeds the
     80 ms budget. Refused before any node starts; without --strict-realtime it would only warn."""
     if not hasattr(os, "sched_setaffinity"):
         pytest.skip("needs os.sched_setaffinity (Linux)")
