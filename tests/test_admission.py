@@ -50,8 +50,8 @@ def test_cooperative_iterations_add_their_plans_messaging_and_waits() -> None:
                                          + OVERHEAD_PER_TICK_S, rel=1e-12)
     assert three.wall_s == pytest.approx(three.need_s / 2 + 2 * PLAN_EXCHANGE_S, rel=1e-12)
     # the waits alone can refuse: a run whose CPU fits, with the exchanges on top of it not
-    fits = estimate(2, 1e-3, 0.03, 2)
-    waits = estimate(2, 1e-3, 0.03, 2, plans_per_tick=4)
+    fits = estimate(2, 1e-3, 0.02, 2)
+    waits = estimate(2, 1e-3, 0.02, 2, plans_per_tick=4)
     assert fits.ok and fits.need_s + 2 * 4 * OVERHEAD_PER_PLAN_S <= fits.budget_s and not waits.ok
     # one agent's whole step runs on one core, however many cores there are
     lone = estimate(2, 0.075, 0.1, 16, plans_per_tick=4)
@@ -139,7 +139,7 @@ def test_the_probe_hears_every_neighbour_as_at_the_start_of_a_run(monkeypatch: p
 
 @pytest.mark.timeout(180)
 def test_strict_realtime_refuses_a_run_one_core_cannot_keep_in_one_line(tmp_path: Path) -> None:
-    """48 agents at Ts = 0.1 s on one core: the overhead alone (48 x 6.3 ms = 302 ms) exceeds the
+    """48 agents at Ts = 0.1 s on one core: the overhead alone (48 x 4.0 ms = 192 ms) exceeds the
     80 ms budget. Refused before any node starts; without --strict-realtime it would only warn."""
     if not hasattr(os, "sched_setaffinity"):
         pytest.skip("needs os.sched_setaffinity (Linux)")
