@@ -80,7 +80,7 @@ def test_each_host_runs_its_links_one_or_k_to_a_process() -> None:
                    ("b", "agent-6", ["agent", "--link", "6"], ("agent-6",)),
                    ("b", "agent-7", ["agent", "--link", "7"], ("agent-7",)),
                    ("c", "agents-1-2", ["agents", "--links", "1", "2"], ("agent-1", "agent-2")),
-                   ("c", "agent-3", ["agent", "--link", "3"], ("agent-3",))]
+                   ("c", "agent-3", ["agent", "--link", "3"], ("agent-3",)),]
     assert all(p.spec.restart and p.spec.env == {"X": "1", "RDLMPC_SECURITY": "external"} for p in procs)
 
 
@@ -243,6 +243,7 @@ def test_run_with_a_bad_hosts_file_or_without_a_router_of_its_own_is_one_line(tm
     assert main(["run", "--host", "b=2", "--out", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("rdlmpc: error: --hosts: needs --connect ROUTER and --deploy DIR") and "\n" not in err
+    assert "the embedded one" in err  # why the run's own router cannot serve hosts
     assert not (tmp_path / "x.mcap").exists()
 
 
