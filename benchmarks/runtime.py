@@ -30,6 +30,12 @@ close; not its start-up) per tick, and the
 view pass's own wall and CPU time as the file's ``rdlmpc.views`` metadata gives them, and the messages and
 payload bytes an agent sent per tick (its estimate, plans, control and certificate), from the file.
 
+``--pause S --pause-at T`` stops the run's plant (SIGSTOP) for S seconds T seconds after its ticks start, and
+prints every other process's CPU per wall second while no tick runs (heartbeats, peer checks, keep-alives),
+then a real-time tick's CPU by role at the config's ``Ts``: the run's CPU per tick less that part over the
+ticks' mean wall time, plus that part over ``Ts``. The pause disturbs the run (the plant's deadlines pass while
+it is stopped): read its per-second figures, not its per-tick ones.
+
 ``--agents-per-process K1 K2 ...`` runs every N once per K, alternated (``rdlmpc run
 --agents-per-process K``: K agents to a host process; 1 is one process per agent). The CPU rows of
 the agents are then per agent (a host's CPU over its agents), and the RSS columns give the largest
@@ -156,12 +162,6 @@ def _agents_in(argv: list[str]) -> int:
     return next((i for i, a in enumerate(rest) if not a.isdigit()), len(rest))
 
 
-#: :meth:`CpuSampler.split` fits only when the ticks per interval vary by at least this much (their standard
-#: deviation over their mean) and their rate is not tied to the intervals' lengths
-SPLIT_MIN_SPREAD = 0.5
-SPLIT_MAX_CORRELATION = 0.9
-
-
 class CpuSampler:
     """Per-thread CPU of this process and of every process whose command line holds ``run``.
 
@@ -240,38 +240,6 @@ class CpuSampler:
         rows = [(role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / ticks * 1e3)
                 for (role, kind), v in b[1].items()]
         return sorted(rows, key=lambda r: (r[0], -r[3])), b[0] - a[0], ticks
-
-    def split(self, tick_ends: list[float]) -> list[tuple[str, str, float, float]]:
-        """``[(role, thread kind, ms per tick, ms per second)]``: each role's CPU over the middle half of the
-        ticks fitted as ``a * ticks + b * seconds`` over the one-second intervals between snapshots.
-
-        A node's work per message scales with the ticks; its heartbeats, peer checks and keep-alives with the
-        wall clock. On a loaded machine a lockstep tick lasts seconds and the clock's part swamps the tick's;
-        the fit separates them, so ``a + b * Ts`` is what a real-time tick of period ``Ts`` costs. A fit
-        with a negative part is refitted without it (all per tick, or all per second)."""
-        ends = sorted(tick_ends)
-        if len(ends) < 4:
-            return []
-        lo, hi = ends[len(ends) // 4], ends[3 * len(ends) // 4]
-        inside = [sn for sn in self.snaps if lo <= sn[0] <= hi]
-        if len(inside) < 4:
-            return []
-        arr = np.asarray(ends)
-        dt = np.array([b[0] - a[0] for a, b in zip(inside, inside[1:])])
-        dk = np.array([np.count_nonzero((arr > a[0]) & (arr <= b[0])) for a, b in zip(inside, inside[1:])], float)
-        if dk.std() == 0 or abs(np.corrcoef(dk / dt, dt)[0, 1]) > SPLIT_MAX_CORRELATION or \
-                dk.std() / max(dk.mean(), 1e-9) < SPLIT_MIN_SPREAD:
-            return []  # ticks too even over the intervals: the two parts cannot be told apart
-        rows = []
-        for key in sorted(inside[-1][1]):
-            if key[1] == "sampler":
-                continue
-            dc = np.array([b[1].get(key, 0.0) - a[1].get(key, 0.0) for a, b in zip(inside, inside[1:])])
-            (a_, b_), *_ = np.linalg.lstsq(np.column_stack([dk, dt]), dc, rcond=None)
-            if a_ < 0 or b_ < 0:
-                a_, b_ = (0.0, dc.sum() / dt.sum()) if a_ < 0 else (dc.sum() / max(dk.sum(), 1.0), 0.0)
-            rows.append((key[0], key[1], a_ * 1e3, b_ * 1e3))
-        return rows
 
     def idle(self, window: tuple[float, float] | None, settle: float = 2.0
              ) -> tuple[list[tuple[str, str, int, float]], float]:
@@ -474,28 +442,6 @@ def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int,
 AGENT_TOPICS = ("estimate", "plan", "control", "certificate")
 
 
-def _print_split(rows: list[tuple[str, str, float, float]], procs: dict[str, int], Ts: float) -> None:
-    """Each role's CPU as ms per tick plus ms per wall second (:meth:`CpuSampler.split`), per thread kind, and
-    what a real-time tick of ``Ts`` costs each role and all: the floor of the run at that period."""
-    if not rows:
-        print("\nCPU per tick and per second: not separable in this run (its ticks came too evenly)")
-        return
-    print(f"\nCPU fitted as per tick + per second (agents: per agent), and a real-time tick of Ts = {Ts:g} s")
-    print(f"{'role':>16s} {'thread':>8s} {'ms/tick':>9s} {'ms/s':>8s} {'at Ts':>8s}")
-    total: dict[str, float] = {}
-    for role, kind, a, b in rows:
-        n = procs.get(role, 1) if role == "agent" else 1
-        total[role] = total.get(role, 0.0) + a + b * Ts
-        if (a + b * Ts) / n >= 0.005:
-            print(f"{role:>16s} {kind:>8s} {a / n:9.3f} {b / n:8.2f} {(a + b * Ts) / n:8.3f}")
-    for role, v in total.items():
-        n = procs.get(role, 1) if role == "agent" else 1
-        print(f"{role:>16s} {'all':>8s} {'':>9s} {'':>8s} {v / n:8.3f}" + (f"  ({v:.1f} for all {n})" if n > 1 else ""))
-    cores = os.cpu_count() or 1
-    print(f"{'all processes':>16s} {'':>8s} {'':>9s} {'':>8s} {sum(total.values()):8.1f}  of {cores * Ts * 1e3:.0f} ms "
-          f"that {cores} cores offer in a {Ts * 1e3:.0f} ms tick")
-
-
 def _print_wire(out: Path, n: int, ticks: int) -> None:
     """Messages and payload bytes per agent-tick an agent sent, from the recording's raw records (every
     message as it travelled), in all and by topic."""
@@ -579,9 +525,8 @@ def main() -> None:
             if args.cpu and out.exists():
                 ends = [t / 1e9 for _, t, m in read_run(out).messages if isinstance(m, PlantStats)]
                 _print_cpu(*sampler.per_tick(ends), f"{n}, K = {per}")
-                procs = sampler.snaps[len(sampler.snaps) // 2][2] if sampler.snaps else {}
-                _print_split(sampler.split(ends), procs, cfg.run.Ts)
                 if args.pause > 0:
+                    procs = sampler.snaps[len(sampler.snaps) // 2][2] if sampler.snaps else {}
                     idle, idle_s = sampler.idle(pause.window)
                     _print_idle(idle, idle_s, procs, cfg.run.Ts)
                     _print_floor(*sampler.per_tick(ends), idle, procs, cfg.run.Ts)
