@@ -67,10 +67,8 @@ __all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHE
 
 PROBE_TICKS = 6
 #: CPU seconds per agent per tick outside its controller: its transport, messages and threads, and its
-#: share of the plant's, the recorder's and the router's. Set between what the real-time runs at N = 32 bound
-#: it to (deciding every tick missed 11 % of the inputs: above 3.8 ms; every second tick missed none: at most
-#: 4.3 ms, by this model's arithmetic); a lockstep run at N = 64 in hosts of 16 measured 6.3 ms at a load of
-#: 22-32 (``benchmarks/runtime.py --cpu``; docs/performance.md, "Admission's model").
+#: share of the plant's, the recorder's and the router's: set where the real-time runs of
+#: ``benchmarks/runtime.py`` put it by this model's arithmetic (docs/performance.md, "Admission's model").
 OVERHEAD_PER_AGENT_S = 4.0e-3
 #: messages an agent sends per tick with one plan per sample (estimate and control; the certificate only when
 #: its gains change): what :data:`OVERHEAD_PER_AGENT_S` was measured with.
