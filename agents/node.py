@@ -19,7 +19,7 @@ Robustness rules (``docs/reliability.md``):
   tick is over). A well-formed forgery that arrives *before* the real message cannot be told
   apart from it (that is what access control is for, see the docs).
 * **Dead neighbours are not waited for.** Each neighbour is watched (liveliness token and
-  heartbeat, :class:`~rdlmpc.protocol.transport.PeerMonitor`); once one is down the agent decides
+  heartbeat, :class:`~rdlmpc.protocol.peers.PeerMonitor`); once one is down the agent decides
   at once with its own prediction of it (``neighbours_missing`` on the Control) instead of
   waiting for ``neighbour_deadline``.
 * **Rejoin.** A restarted agent (``RDLMPC_RESTARTS`` > 0 in its environment, set by the
@@ -48,10 +48,11 @@ from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.localbus import LocalBus
 from ..protocol.messages import Estimate, Measurement, Plan, RunEvent, system_dims
 from ..protocol.nodes import PLANT
+from ..protocol.peers import PeerChange
 from ..protocol.problemcache import DiskProblemCache, cache_dir
 from ..protocol.profiling import profiled
 from ..protocol.solverguard import process_guard
-from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.transport import NodeTransport, limits_for
 from ..protocol.wire import Message
 from . import pnpnode
 from .agent import Outgoing, PlanIterate

@@ -1,8 +1,8 @@
 """The outages of a run as the launcher saw them: each peer's down and up, with times and the ticks affected.
 
-The launcher's :class:`~rdlmpc.protocol.transport.PeerMonitor` reports a node down when its liveliness token
+The launcher's :class:`~rdlmpc.protocol.peers.PeerMonitor` reports a node down when its liveliness token
 goes (``liveliness_lost``: the process died, or Zenoh's lease on its link expired) or when its heartbeat is older
-than :data:`~rdlmpc.protocol.transport.HEARTBEAT_TIMEOUT` (``heartbeat_stale``: a stall, a frozen process, or a
+than :data:`~rdlmpc.protocol.peers.HEARTBEAT_TIMEOUT` (``heartbeat_stale``: a stall, a frozen process, or a
 network cut shorter than the lease), and up when both are back. Each change is a :class:`PeerMark` (printed as it
 happens, :func:`mark_line`); at the end they pair into :class:`Outage` s, each with the ticks the plant ran
 meanwhile and what covered that node's link there (its last plan, a held or a zeroed input), from the plant's

@@ -21,9 +21,9 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, events_key, plant_key
 from ..protocol.messages import PlantStats, RunEvent
 from ..protocol.nodes import PLANT, RECORDER
+from ..protocol.peers import PeerChange, PeerMonitor
 from ..protocol.security import LAUNCHER
 from ..protocol.signals import shutdown_signals, signal_name
-from ..protocol.transport import PeerChange, PeerMonitor
 from ..protocol.zenohcfg import LivelinessWatcher
 from .outages import Outage, PeerMark, mark_line, outages
 from .plan import LIVE, LaunchPlan

@@ -10,7 +10,7 @@ MCAP file. The exit code says whether the run completed.
 
 Faults (``docs/reliability.md``): the recorder is started first and the others only once its
 liveliness token is up, so nothing published by a node is missed by the recording. Every node
-is watched (:class:`~rdlmpc.protocol.transport.PeerMonitor`: liveliness token and heartbeat); a
+is watched (:class:`~rdlmpc.protocol.peers.PeerMonitor`: liveliness token and heartbeat); a
 node going down or coming back is reported and published as a ``RunEvent`` of node
 ``launcher`` (``liveliness_lost``, ``heartbeat_stale``, ``up``), which the recorder logs. Agents
 are restarted when they die (``ProcessSpec(restart=True)``, at most :data:`~rdlmpc.launch.plan.AGENT_RESTARTS`

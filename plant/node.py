@@ -15,7 +15,7 @@ plant waits, and counts misses, only for the links that decide at the tick
 in the stats, not a miss).
 
 The plant watches its controllers (liveliness token and heartbeat,
-:class:`~rdlmpc.protocol.transport.PeerMonitor`) and logs and counts when one goes down, but in
+:class:`~rdlmpc.protocol.peers.PeerMonitor`) and logs and counts when one goes down, but in
 lockstep it still waits ``input_deadline`` for a missing input: simulated time must not race
 ahead of a restarting agent (hundreds of open-loop ticks in the few seconds a restart takes
 would let an unstable chain diverge), so an outage lasts about ``wall time / input_deadline``
@@ -35,7 +35,8 @@ from ..protocol.config import RunConfig
 from ..protocol.keys import alive_all, link_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
-from ..protocol.transport import NodeTransport, PeerChange, limits_for
+from ..protocol.peers import PeerChange
+from ..protocol.transport import NodeTransport, limits_for
 from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
 from .pnpnode import PlantTopology

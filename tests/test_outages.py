@@ -12,7 +12,7 @@ import pytest
 
 from rdlmpc.launch.outages import PeerMark, clock, outage_lines, outages, recorded_marks
 from rdlmpc.launch.phases import LaunchResult, _peer_changes
-from rdlmpc.protocol.transport import PeerChange
+from rdlmpc.protocol.peers import PeerChange
 
 T0 = 1_800_000_000.0  #: the launcher's wall clock at launch in these runs [s since the epoch]
 

@@ -17,8 +17,8 @@ import zenoh
 from rdlmpc.launch.supervisor import RequiredProcessDied, Supervisor
 from rdlmpc.protocol import zenohcfg
 from rdlmpc.protocol.keys import alive_all, alive_key, heartbeat_key
+from rdlmpc.protocol.peers import HEARTBEAT_TIMEOUT, PeerChange, PeerMonitor
 from rdlmpc.protocol.signals import ShutdownRequested, shutdown_signals
-from rdlmpc.protocol.transport import HEARTBEAT_TIMEOUT, PeerChange, PeerMonitor
 from rdlmpc.protocol.zenohcfg import (
     EmbeddedRouter,
     LivelinessWatcher,
@@ -226,9 +226,9 @@ def test_peer_monitor_asks_for_a_token_it_missed_when_the_node_beats(
     the token already alive) would leave the node "never seen", so never down. Its heartbeats
     make the monitor ask the router for the token; once it has it, the node is up, and when it
     stops beating it goes stale."""
-    from rdlmpc.protocol import transport
+    from rdlmpc.protocol import peers
 
-    monkeypatch.setattr(transport, "LivelinessWatcher",
+    monkeypatch.setattr(peers, "LivelinessWatcher",
                         lambda *a, **kw: LivelinessWatcher(*a, **kw, history=False))
     changes: queue.Queue[PeerChange] = queue.Queue()
     stop = threading.Event()
