@@ -27,7 +27,7 @@ from rdlmpc.launch.summary_text import format_summary
 from rdlmpc.protocol.config import preset
 from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.mcapread import read_run
-from rdlmpc.protocol.messages import PlantTruth
+from rdlmpc.protocol.messages import PlantStats
 from rdlmpc.protocol.zenohcfg import EmbeddedRouter, client_config, free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -352,9 +352,10 @@ def test_nodes_started_by_hand_against_a_router(tmp_path: Path) -> None:
 
 
 def _recorded_ticks(out: Path) -> int:
-    """Plant truths in the complete chunks of a recording being written (0 before its first chunk)."""
+    """Ticks with an applied input (``PlantStats``, what the summary's ``ticks`` counts) in the complete chunks of
+    a recording being written (0 before its first chunk). Not the truths: tick 0's is out before any input."""
     try:
-        return sum(isinstance(m, PlantTruth) for _, _, m in read_run(str(out)).messages)
+        return sum(isinstance(m, PlantStats) for _, _, m in read_run(str(out)).messages)
     except (OSError, ProtocolError):  # not there yet, or not even its magic yet
         return 0
 
