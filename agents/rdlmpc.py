@@ -346,7 +346,14 @@ class RDLMPCController:
             sols = [sol] + [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid if k != kept]
         else:
             sols = [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid]
-        return sols, choose_kappa(sols)
+        best = choose_kappa(sols)
+        if best is None and self.lmi_no_ff is not None:
+            # Young's block at this theta and K = 0 (KBM's exact input block) are two inner approximations of the
+            # exact input bound a_h + b_h <= u_max,h; either solution certifies (docs/modelling.md, "When no
+            # certificate exists at Young's theta: K = 0").
+            alt = [self.lmi_no_ff.solve_with_headroom(x, k, beta, rho, E) for k in grid]
+            sols, best = sols + alt, choose_kappa(alt)
+        return sols, best
 
     def _reuse(self, x: Array, beta: float, E: Array | None = None) -> LMICertificate | None:
         """The last certified solution if ``lmi_reuse`` is on and it certifies at this data, else None."""
