@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..agents.methods import METHODS, Method
-from ..plant.system import ConfigError
+from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
 from ..protocol.mcapcheck import INTACT
 from ..protocol.mcapread import RunLog, read_run
@@ -380,7 +380,7 @@ def central_step_time(n_links: int, cfg: RunConfig) -> float:
     import time
 
     from ..agents.build import central_agent
-    from ..plant.system import discretise
+    from ..plant.discrete import discretise
 
     c = cfg.with_agents(n_links)
     system = c.system_spec

@@ -20,9 +20,11 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from rdlmpc.agents.horizon_qp import HorizonQP, prediction_matrices
+from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI
-from rdlmpc.plant.model import ChainSpec, discretise
+from rdlmpc.agents.qpproblem import prediction_matrices
+from rdlmpc.plant.discrete import discretise
+from rdlmpc.plant.model import ChainSpec
 
 CHAIN = discretise(ChainSpec(), 0.1)
 UMAX = np.array([4.0])
