@@ -14,7 +14,7 @@ import pytest
 
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
-from rdlmpc.plant.system import AgentModel
+from rdlmpc.plant.discrete import AgentModel
 
 A0 = np.array([[1.0, 0.1], [0.03182650929449099, 0.8419643996111608]])
 DA = np.array([[0.0, 0.0], [0.039684265151939624, 0.0]])
