@@ -36,6 +36,8 @@ HINT_FACTOR = 10.0
 #: ``alpha beta`` values of the trial on the contraction eq. 20 demands (``rd_lmpc.alpha_search``), from
 #: little to much: eq. 20's feasibility depends on it, and one fixed value may miss every feasible one.
 ALPHA_GRID = (0.01, 0.05, 0.15, 0.3, 0.5, 0.7, 0.9)
+#: The solver status of a numerical failure (a Clarabel panic or error), not a proof of infeasibility.
+SOLVER_FAILED = "solver_error"
 #: The trials of the hint, in order: (name, what the message says made it feasible).
 TRIALS = (("u_max", f"u_max x{HINT_FACTOR:g} (the input bound is the cause: raise u_max)"),
           ("x0", f"x0 /{HINT_FACTOR:g} (the initial state is outside every certified set: start nearer the origin)"),
@@ -60,8 +62,10 @@ class Infeasible:
         head = f"{self.who}: {self.lmi} has no certified solution at x0 ({self.detail})"
         if self.feasible_with:
             return f"{head}; feasible with {' and with '.join(self.feasible_with)}"
+        why = ("the solver failed numerically, so no certificate was found but none is proven not to exist; "
+               if self.detail.startswith(f"solver {SOLVER_FAILED}") else "")
         return (f"{head}; still infeasible with each of {', '.join(self.tried)} changed by x{HINT_FACTOR:g}: "
-                "its vertices may share no quadratic Lyapunov function under this input; narrow the vertices' "
+                f"{why}its vertices may share no quadratic Lyapunov function under this input; narrow the vertices' "
                 "spread or change run.Ts")
 
 

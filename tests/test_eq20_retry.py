@@ -91,3 +91,12 @@ def test_the_k_zero_certificate_keeps_its_guarantees_on_sampled_points(solved) -
             lhs = xp @ P @ xp - x @ P @ x + x @ x + u @ u
             rhs = c.alpha * (c.gamma * z @ z - c.beta * x @ P @ x)
             assert lhs <= rhs + SAMPLE_RTOL * c.gamma
+
+
+def test_a_refusal_after_solver_failures_says_that_nothing_was_proven() -> None:
+    from rdlmpc.agents.feasibility import Infeasible
+
+    failed = Infeasible("agent 'g2'", "solver solver_error", (), ("u_max", "x0")).message()
+    proven = Infeasible("agent 'g2'", "solver infeasible", (), ("u_max", "x0")).message()
+    assert "the solver failed numerically" in failed and "none is proven not to exist" in failed
+    assert "failed numerically" not in proven and "no quadratic Lyapunov function" in proven
