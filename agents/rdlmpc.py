@@ -181,6 +181,9 @@ class RDLMPCController:
         self._tick: _TickContext | None = None
         #: ``certify_ball = "error"``: this tick's ``(z_hat, r_z^2)``, the ball (*) is certified on; None: the beta-ball
         self._ball: tuple[Array, float] | None = None
+        #: the last certificate of :meth:`_solve_eq20` came from its K = 0 re-solve: that form is tried at the kept
+        #: kappa before the grids (one solve instead of two grids while the feed-forward form has none)
+        self._no_ff_kept = False
 
     # -- rules ---------------------------------------------------------------------------
     def beta(self, obs: LocalObservation, z_pred: Array, r_z: float | None = None) -> float:
@@ -218,10 +221,10 @@ class RDLMPCController:
         (when every agent would otherwise solve the SDP at once) cost what later ones do. In real
         time with 24 links that start-up burst was the only source of deadline misses.
         """
-        last, age = self.last, self.age
+        last, age, no_ff = self.last, self.age, self._no_ff_kept
         self.step(obs)
         if not self.params.lmi_reuse:
-            self.last, self.age = last, age
+            self.last, self.age, self._no_ff_kept = last, age, no_ff
 
     # -- step ----------------------------------------------------------------------------
     def step(self, obs: LocalObservation) -> ControlDecision:
@@ -343,17 +346,27 @@ class RDLMPCController:
             kept = grid[int(np.argmin(np.abs(np.log(np.asarray(grid) / max(last.alpha * last.beta, 1e-300)))))]
             sol = self.lmi.solve_with_headroom(x, kept, beta, rho, E, theta)
             if sol.ok:
+                self._no_ff_kept = False
                 return [sol], sol
-            sols = [sol] + [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid if k != kept]
+            sols = [sol]
+            if self._no_ff_kept and self.lmi_no_ff is not None:
+                # the last certificate came from the K = 0 form below: that form at the kept kappa before the grids
+                alt = self.lmi_no_ff.solve_with_headroom(x, kept, beta, rho, E)
+                if alt.ok:
+                    return [sol, alt], alt
+                sols.append(alt)
+            sols += [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid if k != kept]
         else:
             sols = [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid]
         best = choose_kappa(sols)
+        self._no_ff_kept = False
         if best is None and self.lmi_no_ff is not None:
             # Young's block at this theta and K = 0 (KBM's exact input block) are two inner approximations of the
             # exact input bound a_h + b_h <= u_max,h; either solution certifies (docs/modelling.md, "When no
             # certificate exists at Young's theta: K = 0").
             alt = [self.lmi_no_ff.solve_with_headroom(x, k, beta, rho, E) for k in grid]
             sols, best = sols + alt, choose_kappa(alt)
+            self._no_ff_kept = best is not None
         return sols, best
 
     def _reuse(self, x: Array, beta: float, E: Array | None = None) -> LMICertificate | None:

@@ -50,6 +50,13 @@ def test_without_feedforward_the_grid_has_no_certificate_and_with_k_zero_it_has(
     assert np.array_equal(best.K, np.zeros((1, 2)))
 
 
+def test_after_a_k_zero_certificate_the_next_solve_takes_at_most_two_solves(solved) -> None:
+    ctrl, _, best = solved
+    ctrl.last = best  # what the step keeps
+    sols, again = ctrl._solve_eq20(X, BETA, None)
+    assert len(sols) <= 2 and again is not None and again.ok  # the kept kappa: feed-forward, then K = 0
+
+
 def _min_eig(b: np.ndarray) -> float:
     return float(np.linalg.eigvalsh(0.5 * (b + b.T)).min())
 
