@@ -1,18 +1,18 @@
 """The plant node: owns the true state and ``alpha(t)``; publishes ``y_i(k)``, applies ``u_i(k)``.
 
 Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
-Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for
-the tick. Either way a link whose input is missing is counted as a deadline miss and gets the
-input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its newest
-late message planned for this one (the link is alive, some samples behind: counted
-``late_input``), else the next element of the last plan it sent (``planned``), else
-its last input (``held``), and once that has lasted ``zero_after`` ticks, zero: the
-documented fallback for a dead agent. Holding an older input or zeroing a link that is only
-late turned one overloaded tick of an unstable chain into a divergence. The input is always
-saturated to the bound before it is applied. With scheduled decisions (``run.decide_every = d``)
-the plant waits, and counts misses, only for the links that decide at the tick
-(:func:`~rdlmpc.plant.policy.decides_at`); the others get the row of their last plan by design
-(``scheduled`` in the stats, not a miss).
+Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for the tick; tick 0
+lasts until every input of it is in (up to ``input_deadline``), the start-up
+(:func:`~rdlmpc.plant.policy.waits_for_every_input`). Either way a link whose input is missing is counted as a
+deadline miss and gets the input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its
+newest late message planned for this one (the link is alive, some samples behind: counted ``late_input``),
+else the next element of the last plan it sent (``planned``), else its last input (``held``), and once that
+has lasted ``zero_after`` ticks, zero: the documented fallback for a dead agent. Holding an older input or
+zeroing a link that is only late turned one overloaded tick of an unstable chain into a divergence. The input
+is always saturated to the bound before it is applied. With scheduled decisions (``run.decide_every = d``) the
+plant waits, and counts misses, only for the links that decide at the tick
+(:func:`~rdlmpc.plant.policy.decides_at`); the others get the row of their last plan by design (``scheduled``
+in the stats, not a miss).
 
 The plant watches its controllers (liveliness token and heartbeat,
 :class:`~rdlmpc.protocol.transport.PeerMonitor`) and logs and counts when one goes down, but in
@@ -30,16 +30,15 @@ import time
 
 import numpy as np
 
-from ..plant.topology import Change, neighbours, request_problem
+from ..plant.topology import neighbours
 from ..protocol.config import RunConfig
-from ..protocol.keys import LAUNCHER_SOURCE, alive_all, link_key, plant_key, request_key
+from ..protocol.keys import alive_all, link_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
-from ..protocol.nodes import PLANT, RECORDER, controller_of, controllers, waited_for
-from ..protocol.plugplay import TOPOLOGY_TYPES, TopologyApplied, TopologyDecision, TopologyRequest
-from ..protocol.security import LAUNCHER
+from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
 from ..protocol.transport import NodeTransport, PeerChange, limits_for
 from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
+from .pnpnode import PlantTopology
 from .policy import (
     FRESH,
     HELD,
@@ -55,6 +54,7 @@ from .policy import (
     decides_at,
     last_decision,
     next_input,
+    waits_for_every_input,
 )
 
 log = logging.getLogger("rdlmpc")
@@ -64,9 +64,6 @@ log = logging.getLogger("rdlmpc")
 READY_TIMEOUT = 120.0
 #: How long it waits for each measurement key to have a subscriber before tick 0 [s] (then warns).
 MATCH_TIMEOUT = 5.0
-#: Ticks ahead at which a change asked from outside is decided and applied: the agents hear of it (its
-#: ``TopologyRequest``) before they reach that tick, so each waits there for the decision.
-REQUEST_LEAD = 2
 #: Pause before the session closes, so the last samples leave this process [s].
 LAST_SAMPLES_PAUSE = 0.2
 
@@ -160,11 +157,15 @@ class _Ticks:
             self.measured[i] = k
             tr.publish(Measurement(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
+        waits = waits_for_every_input(k, realtime)  # real time: tick 0 only (policy: the first tick)
         tr.tick = k
         every = self.cfg.run.decide_every
         due = frozenset(i for i in present if decides_at(k, i, every))
-        got, late = _collect(tr, k, N, t_next, stop_early=not realtime,
+        got, late = _collect(tr, k, N, t_tick + self.cfg.run.input_deadline if waits else t_next, stop_early=waits,
                              made_at=[link.made_at for link in self.links], waiting=due, aside=self.aside)
+        if waits and realtime:  # the period starts once the first inputs are in, and lasts one period at least
+            t_next = max(t_next, time.monotonic())
+            time.sleep(max(0.0, t_next - time.monotonic()))
         if not due <= got.keys():
             down = [i for i in due if i not in got and self.peers.is_down(controller_of(i, self.central))]
             if down:
@@ -188,104 +189,6 @@ class _Ticks:
                               deadline_misses_total=self.misses,
                               tick_wall=time.monotonic() - t_tick, stage_cost=system.stage_cost(x, applied)))
         return t_next
-
-
-class PlantTopology:
-    """The plant's side of plug and play (:mod:`~rdlmpc.agents.replug`): at a tick with a change, before its
-    measurements, the request, the redesign of the affected agents at the true state and the decision (the same
-    function as the reference loop's), published as :mod:`~rdlmpc.protocol.plugplay`'s messages and as run events
-    (``foxglove.Log`` lines), and the plant switched to the new topology when it is accepted. The plant is the one
-    node whose key the ACL lets publish them: no other node can change the topology.
-
-    Changes come from the run's schedule (``[[event]]``) and from outside (``rdlmpc join`` / ``leave``: a
-    :class:`TopologyRequest` on the launcher's :func:`~rdlmpc.protocol.keys.request_key`). One from outside is
-    checked as it arrives; a bad one (an unknown agent, a join of one present, a leave of one absent, a change
-    while another is pending) is refused at once with its one-line reason, counted ``topology_request_refused``,
-    and nothing changes; a good one is announced for tick ``k +`` :data:`REQUEST_LEAD` (every agent then knows to
-    wait for its decision there) and decided at that tick like a scheduled one. A request on another node's key
-    (the ACL lets each node put on its own) is rejected on receipt, counted ``rejected.topology_not_launcher``."""
-
-    @staticmethod
-    def needed(cfg: RunConfig) -> bool:
-        return bool(cfg.event) or any(not a.present for a in cfg.system_spec.agents)
-
-    def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport) -> None:
-        from ..agents.replug import Replugging
-        from ..protocol.problemcache import DiskProblemCache, cache_dir
-
-        self.run, self.tr = run, tr
-        self.pnp = Replugging(cfg.run.method, cfg.system_spec, cfg.scenario, cfg.method_params,
-                              DiskProblemCache(cache_dir()))
-        self.announced: set[int] = set()  # ticks of the changes from outside, announced when they came
-        self.asked: list[TopologyRequest] = []
-        for t in TOPOLOGY_TYPES:
-            tr.publisher(plant_key(run, t.TOPIC))
-        tr.subscribe(request_key(run, LAUNCHER), TopologyRequest)
-        for node in (*controllers(cfg.n_agents, False), RECORDER):
-            tr.subscribe(request_key(run, node), TopologyRequest, lambda k: "topology_not_launcher")
-
-    def file(self, msg) -> bool:
-        """Keep an outside request for the next tick (True), or leave ``msg`` to the plant (False)."""
-        if isinstance(msg, TopologyRequest):
-            self.asked.append(msg)
-            return True
-        return False
-
-    def before_tick(self, k: int, plant: SystemPlant) -> None:
-        for msg in self.asked:
-            self._outside(k, msg, plant)
-        self.asked.clear()
-        change = self.pnp.changes.get(k)
-        if change is None:
-            self.pnp.plant_tick(k, plant)
-            return
-        run, tr, system = self.run, self.tr, self.pnp.system
-        source = "request" if k in self.announced else "schedule"
-        if k not in self.announced:
-            self._announce(k, change, "schedule")
-        t0 = time.perf_counter()
-        d = self.pnp.plant_tick(k, plant)
-        assert d is not None
-        certified = tuple(i for i, v in zip(d.affected, d.verdicts) if v.certified)
-        self._decision(k, change, d.accepted, d.reason, d.affected, certified, time.perf_counter() - t0, source)
-        tr.event("topology_decision" if d.accepted else "topology_refused", d.line(), k=k)
-        tr.count("topology_applied" if d.accepted else "topology_refused")
-        if d.accepted:
-            tr.publish(TopologyApplied(run=run, k=k, kind=change.kind, agent=change.agent,
-                                       present=tuple(sorted(plant.topology.present))))
-            tr.event("topology_applied", f"{change.label()} at tick {k}: present {plant.topology.names(system)}", k=k)
-        else:
-            log.warning("%s", d.line())
-
-    def _outside(self, k: int, msg: TopologyRequest, plant: SystemPlant) -> None:
-        change = Change(msg.kind, msg.agent, np.array(msg.x0) if msg.x0.size else None)
-        at = k + REQUEST_LEAD
-        pending = sorted(t for t in self.pnp.changes if t >= k)
-        why = request_problem(self.pnp.system, plant.topology, change)
-        if why is None and pending:
-            why = f"{change.label()}: a change is pending at tick {pending[0]}; ask again after it"
-        if why is None and at >= plant.n_ticks:
-            why = f"{change.label()}: the run ends before tick {at}"
-        if why is not None:
-            self._decision(k, change, False, why, (), (), 0.0, LAUNCHER_SOURCE)
-            self.tr.count("topology_request_refused")
-            self.tr.event("topology_refused", f"request at tick {k}: refused: {why}", k=k)
-            log.warning("topology request at tick %d refused: %s", k, why)
-            return
-        self.pnp.changes[at] = change
-        self._announce(at, change, "request")
-
-    def _announce(self, k: int, change: Change, source: str) -> None:
-        x0 = np.zeros(0) if change.x0 is None else change.x0
-        self.tr.publish(TopologyRequest(run=self.run, k=k, kind=change.kind, agent=change.agent, x0=x0, source=source))
-        self.tr.event("topology_request", f"{change.label()} at tick {k} ({source})", k=k)
-        self.announced.add(k)
-
-    def _decision(self, k: int, change: Change, accepted: bool, reason: str, affected: tuple[int, ...],
-                  certified: tuple[int, ...], seconds: float, source: str) -> None:
-        self.tr.publish(TopologyDecision(run=self.run, k=k, kind=change.kind, agent=change.agent, accepted=accepted,
-                                         reason=reason, affected=affected, certified=certified, decide_time=seconds,
-                                         source=source))
 
 
 def late_window(cfg: RunConfig) -> int:
