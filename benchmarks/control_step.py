@@ -265,8 +265,16 @@ def _modules(prefix: str) -> dict:
 
     mod = lambda name: importlib.import_module(f"{prefix}.{name}")  # noqa: E731
     return {"preset": mod("protocol.config").preset, "SystemPlant": mod("plant.plant").SystemPlant,
-            "discretise": mod("plant.system").discretise, "ProblemCache": mod("agents.compiled").ProblemCache,
+            "discretise": _discretise(mod), "ProblemCache": mod("agents.compiled").ProblemCache,
             "link_agent": mod("agents.build").link_agent, "file": mod("agents.rdlmpc").__file__}
+
+
+def _discretise(mod):
+    """``discretise`` of either tree: ``plant.discrete`` since the split of ``plant.system``, before it there."""
+    try:
+        return mod("plant.discrete").discretise
+    except ModuleNotFoundError:
+        return mod("plant.system").discretise
 
 
 def _alias_tree(tree: Path, root: Path, name: str) -> None:
