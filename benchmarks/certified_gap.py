@@ -25,8 +25,9 @@ import numpy as np
 from rdlmpc.agents import rdlmpc as rd
 from rdlmpc.agents.dmpc import DistributedMPC
 from rdlmpc.agents.reference import simulate
+from rdlmpc.protocol.cachedir import cache_dir
 from rdlmpc.protocol.config import RunConfig, load, preset
-from rdlmpc.protocol.problemcache import DiskProblemCache, cache_dir
+from rdlmpc.protocol.problemcache import DiskProblemCache
 
 
 def main() -> None:
