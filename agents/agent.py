@@ -74,8 +74,15 @@ def start_estimate(system: System, j: int, k: int, sigma: float) -> Outgoing:
     innovation, no plan), stamped tick ``k``: what a neighbour never heard from is taken to be."""
     x0, S0 = initial_prior(system, j, sigma)
     nb = system.agents[j]
-    return Outgoing(k=k, x_prior=x0, innovation=np.zeros(nb.n_y), sigma=S0, q_lmax=float("nan"),
-                    plan=np.zeros((0, nb.n_x)), pi=np.zeros_like(S0))
+    return Outgoing(
+        k=k,
+        x_prior=x0,
+        innovation=np.zeros(nb.n_y),
+        sigma=S0,
+        q_lmax=float("nan"),
+        plan=np.zeros((0, nb.n_x)),
+        pi=np.zeros_like(S0),
+    )
 
 
 def _estimates(used: list[Outgoing]) -> tuple[NeighbourEstimate, ...]:
@@ -86,9 +93,17 @@ def _estimates(used: list[Outgoing]) -> tuple[NeighbourEstimate, ...]:
 class LinkAgent:
     """Agent ``i``: a distributed Kalman filter and a link controller."""
 
-    def __init__(self, discrete: DiscreteSystem, i: int, noise: NoiseSpec, controller: LinkController,
-                 *, dkf_form: str = "consistent", sigma0: float = 1e-4,
-                 confidence: float = DEFAULT_CONFIDENCE) -> None:
+    def __init__(
+        self,
+        discrete: DiscreteSystem,
+        i: int,
+        noise: NoiseSpec,
+        controller: LinkController,
+        *,
+        dkf_form: str = "consistent",
+        sigma0: float = 1e-4,
+        confidence: float = DEFAULT_CONFIDENCE,
+    ) -> None:
         """``confidence``: of the model-error bound's radii and gain design (the certificate's own,
         ``rd_lmpc.confidence``, when it has one; :class:`~rdlmpc.agents.dkf.DistributedKalmanFilter`)."""
         self.i = i
@@ -102,9 +117,18 @@ class LinkAgent:
         x0, S0 = initial_prior(system, i, sigma0)
         Q_w, R_v = noise_of(system.agents[i], noise)
         others = [system.agents[j] for j in self.neighbours]
-        self.dkf = DistributedKalmanFilter(model, Q_w, R_v, tuple(noise_of(a, noise)[1] for a in others),
-                                           x0, S0, form=dkf_form, C_neighbours=tuple(a.C for a in others),
-                                           vertices=discrete.vertices[i], confidence=confidence)
+        self.dkf = DistributedKalmanFilter(
+            model,
+            Q_w,
+            R_v,
+            tuple(noise_of(a, noise)[1] for a in others),
+            x0,
+            S0,
+            form=dkf_form,
+            C_neighbours=tuple(a.C for a in others),
+            vertices=discrete.vertices[i],
+            confidence=confidence,
+        )
         self._y: Array | None = None
         self._k = -1
         self._q_lmax = float("nan")
@@ -146,8 +170,15 @@ class LinkAgent:
     def measure(self, k: int, y: Array) -> Outgoing:
         """First half of tick ``k``: take ``y_i(k)``, return the estimate to publish."""
         self._k, self._y = k, np.asarray(y, dtype=float)
-        return Outgoing(k=k, x_prior=self.dkf.x_prior.copy(), innovation=self.dkf.innovation(self._y),
-                        sigma=self.dkf.sigma.copy(), q_lmax=self._q_lmax, plan=self._plan, pi=self.dkf.pi.copy())
+        return Outgoing(
+            k=k,
+            x_prior=self.dkf.x_prior.copy(),
+            innovation=self.dkf.innovation(self._y),
+            sigma=self.dkf.sigma.copy(),
+            q_lmax=self._q_lmax,
+            plan=self._plan,
+            pi=self.dkf.pi.copy(),
+        )
 
     def substitute(self, j: int, k: int) -> Outgoing:
         """Own prediction of neighbour ``j`` at tick ``k`` when its estimate is missing.
@@ -164,9 +195,15 @@ class LinkAgent:
         age = k - last.k
         # plan[n] is x_j(last.k + n | last.k - 1)
         x = last.plan[age] if 0 < age < last.plan.shape[0] else last.x_prior
-        return Outgoing(k=k, x_prior=np.array(x), innovation=np.zeros(nb.n_y), sigma=last.sigma * (1.0 + age),
-                        q_lmax=last.q_lmax, pi=last.pi * (1.0 + age),
-                        plan=last.plan[age:] if age < last.plan.shape[0] else np.zeros((0, nb.n_x)))
+        return Outgoing(
+            k=k,
+            x_prior=np.array(x),
+            innovation=np.zeros(nb.n_y),
+            sigma=last.sigma * (1.0 + age),
+            q_lmax=last.q_lmax,
+            pi=last.pi * (1.0 + age),
+            plan=last.plan[age:] if age < last.plan.shape[0] else np.zeros((0, nb.n_x)),
+        )
 
     def warm_up(self) -> None:
         """Solve once at the initial state and forget it, so the first real tick is not the slow one.
@@ -221,9 +258,17 @@ class LinkAgent:
         x_hat, x_cov, x_set = self.dkf.filtered_sets(self._y)
         z = [self.dkf.neighbour_filtered_sets(b, nb) for b, nb in enumerate(nbs)]
         z_hat = np.concatenate([zb for zb, _, _ in z] or [np.zeros(0)])
-        obs = LocalObservation(k=k, x_hat=x_hat, z_hat=z_hat, neighbour_plans=tuple(o.plan for o in used),
-                               neighbour_q_lmax=tuple(o.q_lmax for o in used), x_cov=x_cov,
-                               z_cov=tuple(cov for _, cov, _ in z), x_set=x_set, z_set=tuple(p for _, _, p in z))
+        obs = LocalObservation(
+            k=k,
+            x_hat=x_hat,
+            z_hat=z_hat,
+            neighbour_plans=tuple(o.plan for o in used),
+            neighbour_q_lmax=tuple(o.q_lmax for o in used),
+            x_cov=x_cov,
+            z_cov=tuple(cov for _, cov, _ in z),
+            x_set=x_set,
+            z_set=tuple(p for _, _, p in z),
+        )
         self._obs, self._nbs = obs, nbs
         self._decision = self.controller.step(obs)
         self.iterations_moved = 0
@@ -293,7 +338,7 @@ class LinkAgent:
             ok = got is not None and got.plan.ndim == 2 and got.plan.shape[1] == d and got.plan.shape[0] >= 1
             if ok:
                 # x_j(k + n | k) at index n, as predict_neighbours reads a plan; index 0 is never read
-                shifted.append(np.vstack([obs.z_hat[at:at + d], got.plan[:-1]]))
+                shifted.append(np.vstack([obs.z_hat[at : at + d], got.plan[:-1]]))
                 plans.append(got.plan)
                 Ps.append(got.P if np.all(np.isfinite(got.P)) else None)
             else:
@@ -319,8 +364,9 @@ class LinkAgent:
         if self.plan_inputs and decision.u_plan.size == 0 and decision.certificate is not None and len(decision.plan):
             # no inputs planned by the controller itself: its certified law on its own prediction
             z_plan = predict_neighbours(obs, len(decision.plan) + 1, self._neighbour_dims)[1:]
-            decision = replace(decision, u_plan=law_plan(decision.certificate, decision.plan, z_plan,
-                                                         self.system.agents[self.i].u_max))
+            decision = replace(
+                decision, u_plan=law_plan(decision.certificate, decision.plan, z_plan, self.system.agents[self.i].u_max)
+            )
         self.dkf.update(self._y, applied, nbs)
         cert = decision.certificate
         if cert is not None and np.all(np.isfinite(cert.Q)):
@@ -364,9 +410,16 @@ class CentralAgent:
         system = discrete.system
         Phi, Gam = discrete.whole_nominal()
         covs = [noise_of(a, noise) for a in system.agents]
-        self.kf = KalmanPredictor(Phi, Gam, system.output_matrix(), block_diag(*[c[0] for c in covs]),
-                                  block_diag(*[c[1] for c in covs]), system.x0_vector(),
-                                  sigma0 * np.eye(system.n_states), model_error=whole_spread(discrete))
+        self.kf = KalmanPredictor(
+            Phi,
+            Gam,
+            system.output_matrix(),
+            block_diag(*[c[0] for c in covs]),
+            block_diag(*[c[1] for c in covs]),
+            system.x0_vector(),
+            sigma0 * np.eye(system.n_states),
+            model_error=whole_spread(discrete),
+        )
         self.controller = controller
 
     def warm_up(self) -> None:

@@ -56,48 +56,70 @@ class LMICertificate:
     ``none``.
     """
 
-    gamma: float = _doc("LMI objective gamma: an upper bound on the worst-case infinite-horizon cost (eq. 18)",
-                        RATE_SOLVE)
+    gamma: float = _doc(
+        "LMI objective gamma: an upper bound on the worst-case infinite-horizon cost (eq. 18)", RATE_SOLVE
+    )
     Q: Array = _doc("Q of the certified set {x : x' Q^-1 x <= 1}, shape (n, n)", RATE_SOLVE)
     F: Array = _doc("feedback gain F = Y Q^-1 of u = F x + K z (eq. 9), shape (m, n)", RATE_SOLVE)
     K: Array = _doc("interaction feed-forward gain K, shape (m, p); (m, 0) for C-MPC", RATE_SOLVE)
     alpha: float = _doc("S-procedure multiplier alpha of eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
     beta: float = _doc("bound beta on ||z||^2 used in eq. 20 (0 for C-MPC; NaN: no solution, status 'none')")
-    status: str = _doc("certificate status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
-                       "(last certified gains) or 'none' (no certificate: u = 0)")
+    status: str = _doc(
+        "certificate status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
+        "(last certified gains) or 'none' (no certificate: u = 0)"
+    )
     fallback: bool = _doc("the applied gains are not this step's solution")
     solver_status: str = _doc("what the solver said, e.g. 'optimal', 'optimal_inaccurate', 'infeasible'")
     lmi_min_eig: tuple[float, ...] = _doc(
         "smallest eigenvalue of each LMI block at the returned values (normalised coordinates), in the order of "
-        "lmi_names (NaN: not solved)")
+        "lmi_names (NaN: not solved)"
+    )
     lmi_names: tuple[str, ...] = _doc("name of each LMI block", RATE_SOLVE)
     solve_time: float = _doc("solver time [s] (the LMI plus the QP when there is one)")
     detail: str = _doc("why a fallback happened, or free text; '' if nothing to say", default="")
-    applied: str = _doc("input applied: 'qp' (the QP's first input, passed the check of (*)), 'law' "
-                        "(u = F x + K z), 'none' (u = 0); '' for C-MPC", default="")
-    margin: float = _doc("margin of inequality (*) at the applied input, worst vertex and every z of the ball "
-                         "`ball` (units of V = x'Px, agents/certify.py; >= 0: certified; NaN: not evaluated)",
-                         default=float("nan"))
-    x_hat: Array = _doc("estimate x(k|k) the certificate is about, shape (n,) (NaN: not known)",
-                        default_factory=lambda: np.zeros(0))
+    applied: str = _doc(
+        "input applied: 'qp' (the QP's first input, passed the check of (*)), 'law' "
+        "(u = F x + K z), 'none' (u = 0); '' for C-MPC",
+        default="",
+    )
+    margin: float = _doc(
+        "margin of inequality (*) at the applied input, worst vertex and every z of the ball "
+        "`ball` (units of V = x'Px, agents/certify.py; >= 0: certified; NaN: not evaluated)",
+        default=float("nan"),
+    )
+    x_hat: Array = _doc(
+        "estimate x(k|k) the certificate is about, shape (n,) (NaN: not known)", default_factory=lambda: np.zeros(0)
+    )
     z_hat: Array = _doc("neighbours' estimates z(k|k) used, stacked, shape (p,)", default_factory=lambda: np.zeros(0))
-    chi2: float = _doc("chi-square quantile of the own estimation-error ellipsoid inside the certified set "
-                       "(0: the estimate only)", default=0.0)
+    chi2: float = _doc(
+        "chi-square quantile of the own estimation-error ellipsoid inside the certified set (0: the estimate only)",
+        default=0.0,
+    )
     error_shape: Array = _doc(
         "E of the estimation-error set {x_hat + E w : ||w|| <= 1} the certified set contains (eq. 20's containment "
         "block; noise and model error, docs/modelling.md), shape (n, n); zeros: the estimate only; NaN: not recorded",
-        default_factory=lambda: np.zeros((0, 0)))
-    containment_multiplier: float = _doc("S-procedure multiplier lambda of the containment block of eq. 20 at the "
-                                         "certified solution (NaN: not recorded)", RATE_SOLVE, default=0.0)
-    z_radius: float = _doc("radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z "
-                           "(0: not included)", default=0.0)
-    ball: str = _doc("the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
-                     "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)", default="beta")
+        default_factory=lambda: np.zeros((0, 0)),
+    )
+    containment_multiplier: float = _doc(
+        "S-procedure multiplier lambda of the containment block of eq. 20 at the "
+        "certified solution (NaN: not recorded)",
+        RATE_SOLVE,
+        default=0.0,
+    )
+    z_radius: float = _doc(
+        "radius r_z of the neighbours' estimation-error ball ||z - z_hat|| <= r_z (0: not included)", default=0.0
+    )
+    ball: str = _doc(
+        "the set of z the margin of (*) is over: 'beta' (||z||^2 <= beta) or 'error' "
+        "(||z - z_hat|| <= z_radius, rd_lmpc.certify_ball)",
+        default="beta",
+    )
     #: The solver's variable ``Y = F Q`` (original coordinates), kept for the controller's re-checks of its own
     #: solution (:meth:`~rdlmpc.agents.lmi.AgentLMI.recheck`, whose blocks are written in ``Y``). Not sent: the
     #: certificate is ``F``; a certificate read from a recording has none.
-    Y: Array = field(default_factory=lambda: np.zeros((0, 0)), metadata={"doc": "Y = F Q (not sent)",
-                                                                          "rate": RATE_SOLVER})
+    Y: Array = field(
+        default_factory=lambda: np.zeros((0, 0)), metadata={"doc": "Y = F Q (not sent)", "rate": RATE_SOLVER}
+    )
 
     @property
     def ok(self) -> bool:
@@ -116,13 +138,29 @@ class LMICertificate:
         n, m, p = self.Q.shape[0], self.F.shape[0], self.K.shape[1]
         nan = float("nan")
         return LMICertificate(
-            gamma=nan, Q=np.full((n, n), nan), F=np.full((m, n), nan), K=np.full((m, p), nan), alpha=nan, beta=nan,
-            status=STATUS_NONE, fallback=True, solver_status=str(self.solver_status),
-            lmi_min_eig=(nan,) * len(self.lmi_names), lmi_names=tuple(self.lmi_names),
+            gamma=nan,
+            Q=np.full((n, n), nan),
+            F=np.full((m, n), nan),
+            K=np.full((m, p), nan),
+            alpha=nan,
+            beta=nan,
+            status=STATUS_NONE,
+            fallback=True,
+            solver_status=str(self.solver_status),
+            lmi_min_eig=(nan,) * len(self.lmi_names),
+            lmi_names=tuple(self.lmi_names),
             solve_time=_time(self.solve_time),
-            detail=why, applied=self.applied, margin=nan, x_hat=np.full(n, nan), z_hat=np.zeros(p),
-            chi2=_time(self.chi2), error_shape=np.full((n, n), nan), containment_multiplier=nan, ball=self.ball,
-            Y=np.full((m, n), nan))
+            detail=why,
+            applied=self.applied,
+            margin=nan,
+            x_hat=np.full(n, nan),
+            z_hat=np.zeros(p),
+            chi2=_time(self.chi2),
+            error_shape=np.full((n, n), nan),
+            containment_multiplier=nan,
+            ball=self.ball,
+            Y=np.full((m, n), nan),
+        )
 
 
 def _time(v: float) -> float:
@@ -265,5 +303,5 @@ def predict_neighbours(obs: LocalObservation, H: int, dims: tuple[int, ...]) -> 
         if end > 1:
             z[1:end, cols] = plan[1:end]
         if 0 < plan.shape[0] < H:
-            z[plan.shape[0]:, cols] = plan[-1]
+            z[plan.shape[0] :, cols] = plan[-1]
     return z

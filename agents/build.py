@@ -23,8 +23,14 @@ from .modelerror import DEFAULT_CONFIDENCE
 from .rdlmpc import RDLMPCController
 
 
-def link_agent(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, params: MethodParams,
-               cache: ProblemCache | None = None) -> LinkAgent:
+def link_agent(
+    method: str,
+    discrete: DiscreteSystem,
+    i: int,
+    noise: NoiseSpec,
+    params: MethodParams,
+    cache: ProblemCache | None = None,
+) -> LinkAgent:
     """Agent ``i`` of a distributed method: its DKF and its controller.
 
     The weights ``M_i``, ``R_i``, the bound ``u_max_i`` and (when given) the Lasso weight
@@ -42,16 +48,28 @@ def link_agent(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, 
     if method is Method.RD_LMPC:
         nb = None
         if params.rd_lmpc.iterations > 1 and params.rd_lmpc.horizon > 0:
-            nb = Neighbourhood.build(i, discrete.nominal, tuple(a.M for a in discrete.system.agents),
-                                     params.rd_lmpc.horizon)
-        ctrl = RDLMPCController(discrete.nominal[i], discrete.vertices[i], u_max, params.rd_lmpc, cache,
-                                M=agent.M, R=agent.R, S=agent.S, neighbourhood=nb)
+            nb = Neighbourhood.build(
+                i, discrete.nominal, tuple(a.M for a in discrete.system.agents), params.rd_lmpc.horizon
+            )
+        ctrl = RDLMPCController(
+            discrete.nominal[i],
+            discrete.vertices[i],
+            u_max,
+            params.rd_lmpc,
+            cache,
+            M=agent.M,
+            R=agent.R,
+            S=agent.S,
+            neighbourhood=nb,
+        )
     elif method is Method.D_MPC:
         try:
             ctrl = DistributedMPC(discrete.nominal[i], u_max, params.d_mpc, cache, M=agent.M, R=agent.R)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            raise ConfigError(f"d_mpc: agent {agent.name!r}: no LQR terminal cost for its nominal model "
-                              f"(is it stabilisable, and (A, M) detectable?): {exc}") from None
+            raise ConfigError(
+                f"d_mpc: agent {agent.name!r}: no LQR terminal cost for its nominal model "
+                f"(is it stabilisable, and (A, M) detectable?): {exc}"
+            ) from None
     else:
         ctrl = L1AdaptiveController(discrete.system, i, discrete.Ts, params.l1)
     confidence = params.rd_lmpc.confidence if 0.0 < params.rd_lmpc.confidence < 1.0 else DEFAULT_CONFIDENCE

@@ -47,18 +47,36 @@ NEWTON_RTOL = 1e-10
 POLE_OFFSET = 1e-12
 
 
-def worst_case_excess(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
-                      ABD: tuple[Array, Array, Array], x: Array, u: Array, ball: tuple[Array, float] | None = None
-                      ) -> tuple[Array, Array]:
+def worst_case_excess(
+    P: Array,
+    gamma: float,
+    alpha: float,
+    beta: float,
+    M: Array,
+    R: Array,
+    ABD: tuple[Array, Array, Array],
+    x: Array,
+    u: Array,
+    ball: tuple[Array, float] | None = None,
+) -> tuple[Array, Array]:
     """Per vertex, an upper bound of ``max_{||z||^2 <= beta} g_l(z)`` (or over ``ball``) and the scale
     (:func:`dual_bound`)."""
     excess, scale, _ = dual_bound(P, gamma, alpha, beta, M, R, ABD, x, u, ball)
     return excess, scale
 
 
-def dual_bound(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
-               ABD: tuple[Array, Array, Array], x: Array, u: Array, ball: tuple[Array, float] | None = None
-               ) -> tuple[Array, Array, Array]:
+def dual_bound(
+    P: Array,
+    gamma: float,
+    alpha: float,
+    beta: float,
+    M: Array,
+    R: Array,
+    ABD: tuple[Array, Array, Array],
+    x: Array,
+    u: Array,
+    ball: tuple[Array, float] | None = None,
+) -> tuple[Array, Array, Array]:
     """Per vertex, an upper bound (exact at convergence) of ``max_{||z||^2 <= beta} g_l(z)``, and the scale.
 
     ``ABD``: the vertices' ``A, B, D`` stacked ``(L, n, n)``, ``(L, n, m)``, ``(L, n, p)``. Returns
@@ -117,8 +135,16 @@ class InputCertifier:
             self._x_key, self._x_terms = key, (self.As @ x, float(x @ Ps @ x), x @ self.M @ x)
         return self._x_terms
 
-    def bound(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array,
-              ball: tuple[Array, float] | None = None) -> tuple[Array, Array, Array]:
+    def bound(
+        self,
+        P: Array,
+        gamma: float,
+        alpha: float,
+        beta: float,
+        x: Array,
+        u: Array,
+        ball: tuple[Array, float] | None = None,
+    ) -> tuple[Array, Array, Array]:
         """``(excess, scale, lam)`` of :func:`dual_bound`; with ``ball = (z_c, rho)`` over ``||z - z_c||^2 <= rho``
         instead of ``||z||^2 <= beta`` (module docstring)."""
         Ps, lam_H, c, bt2, radius, xPx, xMx = self._terms(P, gamma, alpha, x, u, ball)
@@ -138,8 +164,16 @@ class InputCertifier:
         psi = _add(bt2 / d, axis=1) + lam * radius
         return g0 + psi, np.asarray(scale), lam
 
-    def multipliers(self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array,
-                    ball: tuple[Array, float] | None = None) -> Array:
+    def multipliers(
+        self,
+        P: Array,
+        gamma: float,
+        alpha: float,
+        beta: float,
+        x: Array,
+        u: Array,
+        ball: tuple[Array, float] | None = None,
+    ) -> Array:
         """``lam`` of :meth:`bound` (the same bits) without the bound itself: what the QP's certified-input
         constraint takes from the law's input."""
         if self.Ds.shape[2] == 0:
@@ -147,8 +181,9 @@ class InputCertifier:
         _, lam_H, _, bt2, radius, _, _ = self._terms(P, gamma, alpha, x, u, ball)
         return _dual_minimiser(lam_H, bt2, radius if ball is not None else beta)[0]
 
-    def _terms(self, P: Array, gamma: float, alpha: float, x: Array, u: Array, ball: tuple[Array, float] | None
-               ) -> tuple:
+    def _terms(
+        self, P: Array, gamma: float, alpha: float, x: Array, u: Array, ball: tuple[Array, float] | None
+    ) -> tuple:
         """``(Ps, Lambda (L, p), c (L, n), (V' b)^2 (L, p), the ball's radius^2 or None, x'Px, x'Mx)`` of
         (*) at ``(x, u)``: ``Lambda`` the eigenvalues of ``H_l = D_l'P D_l - alpha gamma I``, ``b = D'P c`` (minus
         ``alpha gamma z_c`` on a shifted ball)."""
@@ -195,8 +230,9 @@ SCALAR_ENTRIES = 32
 SCALAR_ROW = ROW_SUM_MAX
 
 
-def _dual_minimiser_scalar(lam_H: list[list[float]], bt2: list[list[float]], beta: float
-                           ) -> tuple[list[float], list[list[float]]]:
+def _dual_minimiser_scalar(
+    lam_H: list[list[float]], bt2: list[list[float]], beta: float
+) -> tuple[list[float], list[list[float]]]:
     """:func:`_dual_minimiser_array` on Python floats: each array operation there is the same IEEE operation per
     entry here (``d**2`` is numpy's square, ``d * d``; ``d**3`` its ``pow``, as Python's), and a vertex that needs
     no step keeps its ``lam`` (there ``lam + 0.0``). Raises on a division by zero or an overflow, which numpy
@@ -263,9 +299,18 @@ def _dual_minimiser_array(lam_H: Array, bt2: Array, beta: float) -> tuple[Array,
 _add, _max = np.add.reduce, np.maximum.reduce
 
 
-def input_margin(P: Array, gamma: float, alpha: float, beta: float, M: Array, R: Array,
-                 ABD: tuple[Array, Array, Array], x: Array, u: Array, ball: tuple[Array, float] | None = None
-                 ) -> tuple[float, float]:
+def input_margin(
+    P: Array,
+    gamma: float,
+    alpha: float,
+    beta: float,
+    M: Array,
+    R: Array,
+    ABD: tuple[Array, Array, Array],
+    x: Array,
+    u: Array,
+    ball: tuple[Array, float] | None = None,
+) -> tuple[float, float]:
     """``(margin, scale)``: ``margin = -max_l max_{||z||^2 <= beta} g_l(z)`` at input ``u`` (>= 0: (*) holds);
     with ``ball = (z_c, rho)`` over ``||z - z_c||^2 <= rho`` (``certify_ball = "error"``)."""
     excess, scale = worst_case_excess(P, gamma, alpha, beta, M, R, ABD, x, u, ball)

@@ -23,11 +23,11 @@ _add, _max = np.add.reduce, np.maximum.reduce
 CERT_SOC_MARGIN = 1e-7
 
 
-
 def cones_interval(cones: dict[str, Array]) -> tuple[float, float]:
     """``[lo, hi]``: the ``u`` (one input) with ``||c_l + T_l u|| <= 1`` for every vertex ``l`` (``lo > hi``: none)."""
-    return interval_of([(T, cones["cert_c_" + key[len("cert_T_"):]]) for key, T in cones.items()
-                         if key.startswith("cert_T_")])
+    return interval_of(
+        [(T, cones["cert_c_" + key[len("cert_T_") :]]) for key, T in cones.items() if key.startswith("cert_T_")]
+    )
 
 
 def interval_of(cones: list[tuple[Array, Array]]) -> tuple[float, float]:
@@ -47,8 +47,9 @@ def interval_of(cones: list[tuple[Array, Array]]) -> tuple[float, float]:
     return lo, hi
 
 
-def interval_ends(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float,
-                   beta: float) -> tuple[float, float]:
+def interval_ends(
+    GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float, beta: float
+) -> tuple[float, float]:
     """The ends of :meth:`~rdlmpc.agents.horizon_qp.HorizonQP._interval` from its stacked terms (``lam`` the
     eigenvalues of ``D'PD - ag I`` per vertex, ``tau`` the multipliers asked for): by :func:`interval_ends_scalar`
     on the chain's sizes (a few numbers per vertex, where numpy's per-call cost is most of the time; the same
@@ -57,8 +58,17 @@ def interval_ends(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: A
     L, n = GB.shape
     if n <= SCALAR_ROW and lam.shape[1] <= SCALAR_ROW and 0 < L <= SCALAR_VERTICES:
         try:
-            return interval_ends_scalar(GB.tolist(), gc.tolist(), yB.tolist(), yc.tolist(), lam.tolist(),
-                                         tau.tolist(), float(R), float(s0), float(beta))
+            return interval_ends_scalar(
+                GB.tolist(),
+                gc.tolist(),
+                yB.tolist(),
+                yc.tolist(),
+                lam.tolist(),
+                tau.tolist(),
+                float(R),
+                float(s0),
+                float(beta),
+            )
         except (ZeroDivisionError, OverflowError, ValueError):
             pass
     return interval_ends_array(GB, gc, yB, yc, lam, tau, R, s0, beta)
@@ -71,8 +81,9 @@ SCALAR_ROW = ROW_SUM_MAX
 SCALAR_VERTICES = 16
 
 
-def interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, lam: list, tau: list, R: float, s0: float,
-                          beta: float) -> tuple[float, float]:
+def interval_ends_scalar(
+    GB: list, gc: list, yB: list, yc: list, lam: list, tau: list, R: float, s0: float, beta: float
+) -> tuple[float, float]:
     """:func:`interval_ends_array` on Python floats, entry by entry (``np.maximum`` as ``a if a >= b or a != a
     else b``, which also carries NaN). Raises on a division by zero or a non-finite end (numpy's inf or NaN
     there): the caller then runs the array version."""
@@ -103,8 +114,9 @@ def interval_ends_scalar(GB: list, gc: list, yB: list, yc: list, lam: list, tau:
     return float(lo), float(hi)
 
 
-def interval_ends_array(GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float,
-                         beta: float) -> tuple[float, float]:
+def interval_ends_array(
+    GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float, beta: float
+) -> tuple[float, float]:
     """:func:`interval_ends` on arrays, any size."""
     if lam.shape[1]:
         t = np.maximum(np.maximum(tau, lam[:, -1] * (1 + 1e-9) + 1e-300), 0.0)  # an admissible multiplier

@@ -34,8 +34,17 @@ if TYPE_CHECKING:
     import cvxpy as cp
 
 
-def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array, Q: Array, Y: Array, X: Array,
-               gamma: float, x: Array, u_inv: Array) -> list[Array]:
+def kbm_blocks(
+    vertices: list[tuple[Array, Array]],
+    M_half: Array,
+    R_half: Array,
+    Q: Array,
+    Y: Array,
+    X: Array,
+    gamma: float,
+    x: Array,
+    u_inv: Array,
+) -> list[Array]:
     """The numeric KBM blocks, in the order of :attr:`CentralizedMPC.names`, symmetrised.
 
     The input LMI is written after the congruence ``diag(1/u_max, I)``: ``[[X, D Y], [Y' D, Q]] >= 0``
@@ -46,12 +55,16 @@ def kbm_blocks(vertices: list[tuple[Array, Array]], M_half: Array, R_half: Array
     out = [np.block([[np.ones((1, 1)), x[None, :]], [x[:, None], Q]])]
     for Phi, Gam in vertices:
         V = Phi @ Q + Gam @ Y
-        out.append(np.block([
-            [Q, V.T, (M_half @ Q).T, (R_half @ Y).T],
-            [V, Q, Z((n, n)), Z((n, m))],
-            [M_half @ Q, Z((n, n)), gamma * np.eye(n), Z((n, m))],
-            [R_half @ Y, Z((m, n)), Z((m, n)), gamma * np.eye(m)],
-        ]))
+        out.append(
+            np.block(
+                [
+                    [Q, V.T, (M_half @ Q).T, (R_half @ Y).T],
+                    [V, Q, Z((n, n)), Z((n, m))],
+                    [M_half @ Q, Z((n, n)), gamma * np.eye(n), Z((n, m))],
+                    [R_half @ Y, Z((m, n)), Z((m, n)), gamma * np.eye(m)],
+                ]
+            )
+        )
     DY = np.diag(u_inv) @ Y
     out.append(np.block([[X, DY], [DY.T, Q]]))
     out.append(np.diag(1.0 - np.diag(X)))
@@ -92,17 +105,27 @@ class CentralizedMPC:
         cons = [_psd(cp.bmat([[np.ones((1, 1)), xcol.T], [xcol, Q]]), eps)]
         for Phi, Gam in self.vertices:
             V = Phi @ Q + Gam @ Y
-            cons.append(_psd(cp.bmat([
-                [Q, V.T, (Mh @ Q).T, (Rh @ Y).T],
-                [V, Q, np.zeros((n, n)), np.zeros((n, m))],
-                [Mh @ Q, np.zeros((n, n)), g * np.eye(n), np.zeros((n, m))],
-                [Rh @ Y, np.zeros((m, n)), np.zeros((m, n)), g * np.eye(m)],
-            ]), eps))
+            cons.append(
+                _psd(
+                    cp.bmat(
+                        [
+                            [Q, V.T, (Mh @ Q).T, (Rh @ Y).T],
+                            [V, Q, np.zeros((n, n)), np.zeros((n, m))],
+                            [Mh @ Q, np.zeros((n, n)), g * np.eye(n), np.zeros((n, m))],
+                            [Rh @ Y, np.zeros((m, n)), np.zeros((m, n)), g * np.eye(m)],
+                        ]
+                    ),
+                    eps,
+                )
+            )
         DY = cp.diag(self.u_inv) @ Y
         cons.append(_psd(cp.bmat([[X, DY], [DY.T, Q]]), eps))
         cons.append(cp.diag(X) <= 1 - eps)
-        self.names = ("x_in_ellipsoid",) + tuple(f"decrease_vertex_{l}" for l in range(len(self.vertices))) + (
-            "input_bound", "input_diag")
+        self.names = (
+            ("x_in_ellipsoid",)
+            + tuple(f"decrease_vertex_{l}" for l in range(len(self.vertices)))
+            + ("input_bound", "input_diag")
+        )
         self.problem = cp.Problem(cp.Minimize(g), cons)
         if not self.problem.is_dpp():
             raise AssertionError("CentralizedMPC: the problem is not DPP")
@@ -144,9 +167,22 @@ class CentralizedMPC:
         else:
             gamma, Q, F = self.last
             u = saturate(F @ x_hat, self.u_max)
-        cert = LMICertificate(gamma=gamma, Q=Q, F=F, K=np.zeros((self.m, 0)), alpha=0.0, beta=0.0, status=cstatus,
-                           fallback=fallback, solver_status=status, lmi_min_eig=eig, lmi_names=self.names,
-                           solve_time=t, detail=detail, x_hat=np.asarray(x_hat, dtype=float))
+        cert = LMICertificate(
+            gamma=gamma,
+            Q=Q,
+            F=F,
+            K=np.zeros((self.m, 0)),
+            alpha=0.0,
+            beta=0.0,
+            status=cstatus,
+            fallback=fallback,
+            solver_status=status,
+            lmi_min_eig=eig,
+            lmi_names=self.names,
+            solve_time=t,
+            detail=detail,
+            x_hat=np.asarray(x_hat, dtype=float),
+        )
         return ControlDecision(u=u, certificate=cert)
 
 

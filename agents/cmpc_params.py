@@ -59,9 +59,13 @@ def check_size(discrete: DiscreteSystem, params: CMPCParams) -> None:
     system = discrete.system
     V = system.n_whole_vertices
     if V > params.max_vertices:
-        per = " x ".join(str(a.n_vertices) for a in system.agents) if system.n_agents <= 8 else \
-            f"{system.n_agents} agents"
+        per = (
+            " x ".join(str(a.n_vertices) for a in system.agents)
+            if system.n_agents <= 8
+            else f"{system.n_agents} agents"
+        )
         raise ConfigError(
             f"c_mpc.max_vertices: the whole system has {V} vertices ({per}), more than {params.max_vertices}; one "
             f"KBM step would take about {estimated_step_time(V, system.n_states):.3g} s. Raise c_mpc.max_vertices "
-            "to run it anyway, or use a distributed method")
+            "to run it anyway, or use a distributed method"
+        )

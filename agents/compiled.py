@@ -348,10 +348,16 @@ class CompiledProblem:
     def to_bytes(self) -> bytes:
         """An ``.npz`` image: the arrays plus a JSON header (no pickle)."""
         sparse = sorted(k for k, v in self.arrays.items() if sp.issparse(v))
-        header = {"params": [[p.name, p.col, list(p.shape)] for p in self.params],
-                  "variables": [[n, list(s)] for n, s in self.variables], "n_x": self.n_x,
-                  "A_shape": list(self.A_shape), "cones": [list(c) for c in self.cones],
-                  "settings": [list(s) for s in self.settings], "key": self.key, "sparse": sparse}
+        header = {
+            "params": [[p.name, p.col, list(p.shape)] for p in self.params],
+            "variables": [[n, list(s)] for n, s in self.variables],
+            "n_x": self.n_x,
+            "A_shape": list(self.A_shape),
+            "cones": [list(c) for c in self.cones],
+            "settings": [list(s) for s in self.settings],
+            "key": self.key,
+            "sparse": sparse,
+        }
         out: dict[str, np.ndarray] = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)}
         for name, arr in self.arrays.items():
             if name in sparse:
@@ -372,13 +378,20 @@ class CompiledProblem:
         h = json.loads(files.pop("header").tobytes().decode())
         arrays: dict[str, Any] = {k: v for k, v in files.items() if ":" not in k}
         for name in h["sparse"]:
-            arrays[name] = sp.csr_matrix((files[f"{name}:data"], files[f"{name}:indices"], files[f"{name}:indptr"]),
-                                         shape=tuple(int(s) for s in files[f"{name}:shape"]))
-        return cls(params=tuple(ParamSlot(n, int(c), tuple(s)) for n, c, s in h["params"]),
-                   variables=tuple((n, tuple(s)) for n, s in h["variables"]), n_x=int(h["n_x"]),
-                   A_shape=(int(h["A_shape"][0]), int(h["A_shape"][1])),
-                   cones=tuple((c[0], c[1]) for c in h["cones"]),
-                   settings=tuple((s[0], s[1]) for s in h["settings"]), arrays=arrays, key=h["key"])
+            arrays[name] = sp.csr_matrix(
+                (files[f"{name}:data"], files[f"{name}:indices"], files[f"{name}:indptr"]),
+                shape=tuple(int(s) for s in files[f"{name}:shape"]),
+            )
+        return cls(
+            params=tuple(ParamSlot(n, int(c), tuple(s)) for n, c, s in h["params"]),
+            variables=tuple((n, tuple(s)) for n, s in h["variables"]),
+            n_x=int(h["n_x"]),
+            A_shape=(int(h["A_shape"][0]), int(h["A_shape"][1])),
+            cones=tuple((c[0], c[1]) for c in h["cones"]),
+            settings=tuple((s[0], s[1]) for s in h["settings"]),
+            arrays=arrays,
+            key=h["key"],
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -414,9 +427,15 @@ def problem_key(kind: str, structure: Mapping[str, Any], builder: Callable[..., 
     structure, compiled by the same compiler source with the same cvxpy and Clarabel, so a
     cached problem can never be stale.
     """
-    recipe = {"kind": kind, "structure": dict(structure), "builder": _builder_source(builder),
-              "compiler": _source_digest("rdlmpc.agents.fastsolve"), "this": _source_digest(__name__),
-              "cvxpy": _version("cvxpy"), "clarabel": _version("clarabel")}
+    recipe = {
+        "kind": kind,
+        "structure": dict(structure),
+        "builder": _builder_source(builder),
+        "compiler": _source_digest("rdlmpc.agents.fastsolve"),
+        "this": _source_digest(__name__),
+        "cvxpy": _version("cvxpy"),
+        "clarabel": _version("clarabel"),
+    }
     blob = json.dumps(recipe, sort_keys=True, default=repr).encode()
     return f"{kind}-{hashlib.sha256(blob).hexdigest()[:24]}"
 
@@ -467,5 +486,14 @@ class Solved:
     values: dict[str, Any] | None
 
 
-__all__ = ["CompiledProblem", "CompiledSolution", "ParamSlot", "ProblemCache", "SOLVER_SETTINGS",
-           "STATUS_MAP", "Solved", "is_solver_panic", "problem_key"]
+__all__ = [
+    "CompiledProblem",
+    "CompiledSolution",
+    "ParamSlot",
+    "ProblemCache",
+    "SOLVER_SETTINGS",
+    "STATUS_MAP",
+    "Solved",
+    "is_solver_panic",
+    "problem_key",
+]

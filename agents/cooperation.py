@@ -60,8 +60,7 @@ class Neighbourhood:
         return sum(self.dims)
 
     @classmethod
-    def build(cls, i: int, nominal: tuple[AgentModel, ...], M: tuple[Array, ...], horizon: int
-              ) -> Neighbourhood:
+    def build(cls, i: int, nominal: tuple[AgentModel, ...], M: tuple[Array, ...], horizon: int) -> Neighbourhood:
         """From every agent's nominal model (``nominal[j]`` for every ``j``) and weights ``M[j]``."""
         own = nominal[i]
         members = (i, *own.neighbours)
@@ -70,19 +69,25 @@ class Neighbourhood:
         n_nb, m = int(at[-1]), own.B.shape[1]
         A = np.zeros((n_nb, n_nb))
         for r, a in enumerate(members):
-            A[at[r]:at[r + 1], at[r]:at[r + 1]] = nominal[a].A
+            A[at[r] : at[r + 1], at[r] : at[r + 1]] = nominal[a].A
             for b_idx, b in enumerate(nominal[a].neighbours):
                 if b in members:  # couplings inside the neighbourhood; the rest is held at its plan
                     c = members.index(b)
-                    A[at[r]:at[r + 1], at[c]:at[c + 1]] += nominal[a].D_block(b_idx)
+                    A[at[r] : at[r + 1], at[c] : at[c + 1]] += nominal[a].D_block(b_idx)
         B = np.zeros((n_nb, m))
-        B[:dims[0]] = own.B
+        B[: dims[0]] = own.B
         Gamma = prediction_matrices(A, B, horizon)[1]
-        return cls(members=members, dims=dims, M=tuple(np.asarray(M[a], dtype=float) for a in members),
-                   Gamma=Gamma, weight=1.0 / len(members))
+        return cls(
+            members=members,
+            dims=dims,
+            M=tuple(np.asarray(M[a], dtype=float) for a in members),
+            Gamma=Gamma,
+            weight=1.0 / len(members),
+        )
 
-    def cost(self, U_bar: Array, X_bar: tuple[Array, ...], P: tuple[Array | None, ...], R: Array
-             ) -> tuple[Array, Array, tuple[Array, Array]]:
+    def cost(
+        self, U_bar: Array, X_bar: tuple[Array, ...], P: tuple[Array | None, ...], R: Array
+    ) -> tuple[Array, Array, tuple[Array, Array]]:
         """``(hessian, linear, (T_0, T_1))`` of ``J_nb`` (module docstring) as ``U' hessian U + 2 linear' U``.
 
         ``U_bar`` ``(H, m)``: the agent's current input plan; ``X_bar[r]`` ``(H, n_r)``: member ``r``'s
@@ -96,12 +101,12 @@ class Neighbourhood:
         w = np.zeros((H, n_nb, n_nb))
         at = 0
         for r, d in enumerate(self.dims):
-            w[:, at:at + d, at:at + d] = self.M[r]
-            w[H - 1, at:at + d, at:at + d] = self.M[r] if P[r] is None else 0.5 * (P[r] + P[r].T)
+            w[:, at : at + d, at : at + d] = self.M[r]
+            w[H - 1, at : at + d, at : at + d] = self.M[r] if P[r] is None else 0.5 * (P[r] + P[r].T)
             at += d
         Wd = np.zeros((H * n_nb, H * n_nb))
         for n in range(H):
-            Wd[n * n_nb:(n + 1) * n_nb, n * n_nb:(n + 1) * n_nb] = w[n]
+            Wd[n * n_nb : (n + 1) * n_nb, n * n_nb : (n + 1) * n_nb] = w[n]
         G = self.Gamma
         Ub = np.asarray(U_bar, dtype=float).reshape(-1)
         c0 = Xb - G @ Ub  # X = c0 + G U

@@ -87,8 +87,9 @@ class DenseLassoQP:
             self._key, self._hess = key, (np.block([[Hq, -Hq], [-Hq, Hq]]) if self.lasso else Hq)
         return self._hess
 
-    def solve(self, L: Array, c: Array, s: float, u_max: Array, lo: float = -np.inf, hi: float = np.inf
-              ) -> tuple[str, Array | None, float]:
+    def solve(
+        self, L: Array, c: Array, s: float, u_max: Array, lo: float = -np.inf, hi: float = np.inf
+    ) -> tuple[str, Array | None, float]:
         """``(status, U, solve time)`` of the relaxation: status ``optimal`` (``U`` its minimiser, ``(H m,)``),
         ``infeasible`` (the interval and the bounds do not meet) or ``solver_error: ...`` (``U`` None).
 
@@ -102,7 +103,7 @@ class DenseLassoQP:
             nb = 2 * Hm + self._A.shape[0]
             f, bu, bl = np.empty(2 * Hm), np.empty(nb), np.zeros(nb)
             f[:Hm], f[Hm:] = g + w, w - g
-            bu[:Hm] = bu[Hm:2 * Hm] = ub
+            bu[:Hm] = bu[Hm : 2 * Hm] = ub
             if self.interval:
                 bu[-1], bl[-1] = hi, lo
             eps = EPS_PROX

@@ -94,8 +94,9 @@ def has_pi(pi: Array | None) -> bool:
     return pi is not None and bool(pi.any())
 
 
-def filtered_sets(x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array, chi2: float
-                  ) -> tuple[Array, Array, Array, Array]:
+def filtered_sets(
+    x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array, chi2: float
+) -> tuple[Array, Array, Array, Array]:
     """``(x(k|k), Sigma(k|k), Pi(k|k), G)`` of the measurement update with the model-error shape ``pi``.
 
     ``G = Sigma_g C' (C Sigma_g C' + R)^-1`` with ``Sigma_g = sigma + pi / chi2`` (the bound treated as a
@@ -114,8 +115,9 @@ def filtered_sets(x_prior: Array, sigma: Array, pi: Array, innovation: Array, C:
     return x_prior + G @ innovation, 0.5 * (s_f + s_f.T), 0.5 * (p_f + p_f.T), G
 
 
-def _filtered_sets_2x1(x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array,
-                       chi2: float) -> tuple[Array, Array, Array, Array]:
+def _filtered_sets_2x1(
+    x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array, chi2: float
+) -> tuple[Array, Array, Array, Array]:
     """:func:`filtered_sets` for two states and one output (the chain's, and most links'), in Python floats:
     the same formulas, without the ~30 numpy calls on 2 x 2 arrays that cost more than their arithmetic.
     :func:`inv_psd`'s floor is kept: an innovation variance at or below :data:`S_FLOOR` gives no gain."""
@@ -143,12 +145,17 @@ def _filtered_sets_2x1(x_prior: Array, sigma: Array, pi: Array, innovation: Arra
     o11, o12, o22 = congruence(p11, p12, p22)
     e = float(innovation[0])
     x1, x2 = x_prior.tolist()
-    return (np.array([x1 + G1 * e, x2 + G2 * e]), np.array([[q11, q12], [q12, q22]]),
-            np.array([[o11, o12], [o12, o22]]), np.array([[G1], [G2]]))
+    return (
+        np.array([x1 + G1 * e, x2 + G2 * e]),
+        np.array([[q11, q12], [q12, q22]]),
+        np.array([[o11, o12], [o12, o22]]),
+        np.array([[G1], [G2]]),
+    )
 
 
-def _model_error_step_2x1(A: Array, G: Array, C: Array, sigma: Array, pi: Array, Q_w: Array, r: float,
-                          LRL: Array, deltas: Array, rho: float) -> tuple[Array, Array]:
+def _model_error_step_2x1(
+    A: Array, G: Array, C: Array, sigma: Array, pi: Array, Q_w: Array, r: float, LRL: Array, deltas: Array, rho: float
+) -> tuple[Array, Array]:
     """``(Sigma(k+1|k), Pi(k+1|k))`` of :meth:`DistributedKalmanFilter._model_error_step` for two states and one
     output with every neighbour's residual ``A_ij - L_ij C_j`` zero, in Python floats (the same formulas:
     ``(A - LC) Sigma (A - LC)' + Q_w + r L L' + sum_j L_ij R_j L_ij'``, and the trace-minimal Minkowski sum of
@@ -237,13 +244,29 @@ class KalmanPredictor:
     the couplings are zero.
     """
 
-    def __init__(self, A: Array, B: Array, C: Array, Q_w: Array, R_v: Array, x0: Array, Sigma0: Array,
-                 model_error: WholeSpread | None = None, confidence: float = DEFAULT_CONFIDENCE) -> None:
+    def __init__(
+        self,
+        A: Array,
+        B: Array,
+        C: Array,
+        Q_w: Array,
+        R_v: Array,
+        x0: Array,
+        Sigma0: Array,
+        model_error: WholeSpread | None = None,
+        confidence: float = DEFAULT_CONFIDENCE,
+    ) -> None:
         """``model_error``: the whole system's vertex differences; with it the filter also carries ``Pi``
         and designs its gains on ``Sigma + Pi / chi2_n(c)``, as :class:`DistributedKalmanFilter` does."""
         n = A.shape[0]
-        for name, m, shape in (("B", B, (n, B.shape[1])), ("C", C, (C.shape[0], n)), ("Q_w", Q_w, (n, n)),
-                               ("R_v", R_v, (C.shape[0],) * 2), ("x0", x0, (n,)), ("Sigma0", Sigma0, (n, n))):
+        for name, m, shape in (
+            ("B", B, (n, B.shape[1])),
+            ("C", C, (C.shape[0], n)),
+            ("Q_w", Q_w, (n, n)),
+            ("R_v", R_v, (C.shape[0],) * 2),
+            ("x0", x0, (n,)),
+            ("Sigma0", Sigma0, (n, n)),
+        ):
             if np.shape(m) != shape:
                 raise ConfigError(f"KalmanPredictor.{name}: expected shape {shape}, got {np.shape(m)}")
         self.A, self.B, self.C, self.Q_w, self.R_v = A, B, C, Q_w, R_v
@@ -258,8 +281,9 @@ class KalmanPredictor:
 
     def filtered(self, y: Array) -> Array:
         if has_pi(self.pi):
-            return filtered_sets(self.x_prior, self.sigma, self.pi, self.innovation(y), self.C, self.R_v,
-                                 self.chi2_n)[0]
+            return filtered_sets(self.x_prior, self.sigma, self.pi, self.innovation(y), self.C, self.R_v, self.chi2_n)[
+                0
+            ]
         return filtered(self.x_prior, self.sigma, self.innovation(y), self.C, self.R_v)
 
     def gain(self) -> Array:
@@ -289,8 +313,9 @@ class KalmanPredictor:
             L = A @ G
             Phi = A - L @ C
             shapes = [Phi @ self.pi @ Phi.T]
-            shapes += self.model_error.disturbance_shapes(x_f, np.asarray(u, dtype=float),
-                                                          radius(self.chi2_n, [s_f], [p_f]))
+            shapes += self.model_error.disturbance_shapes(
+                x_f, np.asarray(u, dtype=float), radius(self.chi2_n, [s_f], [p_f])
+            )
             self.pi = minkowski_outer(shapes)
         else:
             L = self.gain()
@@ -338,8 +363,10 @@ class DistributedKalmanFilter:
         if form not in COV_FORMS:
             raise ConfigError(f"estimator.form: expected one of {list(COV_FORMS)}, got {form!r}")
         if len(R_v_neighbours) != len(model.neighbours):
-            raise ConfigError(f"DistributedKalmanFilter.R_v_neighbours: expected {len(model.neighbours)} entries, "
-                              f"got {len(R_v_neighbours)}")
+            raise ConfigError(
+                f"DistributedKalmanFilter.R_v_neighbours: expected {len(model.neighbours)} entries, "
+                f"got {len(R_v_neighbours)}"
+            )
         self.model = model
         self.form = form
         self.own = KalmanPredictor(model.A, model.B, model.C, Q_w, R_v, x0, Sigma0)
@@ -347,8 +374,10 @@ class DistributedKalmanFilter:
         if C_neighbours is None:
             C_neighbours = tuple(model.C for _ in model.neighbours)
         if len(C_neighbours) != len(model.neighbours):
-            raise ConfigError(f"DistributedKalmanFilter.C_neighbours: expected {len(model.neighbours)} entries, "
-                              f"got {len(C_neighbours)}")
+            raise ConfigError(
+                f"DistributedKalmanFilter.C_neighbours: expected {len(model.neighbours)} entries, "
+                f"got {len(C_neighbours)}"
+            )
         self.C_neighbours = tuple(np.asarray(C, dtype=float) for C in C_neighbours)
         # eq. 34: L_ij = A_ij C_j' (C_j C_j')^-1
         self.L_ij = tuple(Aij @ (Cj.T @ np.linalg.inv(Cj @ Cj.T)) for Aij, Cj in zip(self.A_ij, self.C_neighbours))
@@ -359,8 +388,9 @@ class DistributedKalmanFilter:
         self._res_zero = tuple(not r.any() for r in self._res)  # the chain's: the neighbour's error cancels
         # _model_error_step in Python floats (_model_error_step_2x1): two states, one output, the consistent
         # form, every neighbour's error cancelled (the chain's links)
-        self._fast2 = (model.A.shape == (2, 2) and model.C.shape == (1, 2) and form == "consistent"
-                       and all(self._res_zero))
+        self._fast2 = (
+            model.A.shape == (2, 2) and model.C.shape == (1, 2) and form == "consistent" and all(self._res_zero)
+        )
         self._LRL_sum = sum(self._LRL, np.zeros((2, 2))) if self._fast2 else None
         # What depends on the covariances alone, by their bits: the gain and the next covariance
         # (update), and per filter (own: None, neighbour b: b) Sigma C', the inverse innovation covariance
@@ -415,8 +445,9 @@ class DistributedKalmanFilter:
         """``(neighbour_filtered(b, nb), neighbour_filtered_cov(b, nb))`` at once (:func:`_covariance_terms`)."""
         return self._pair(b, nb.x_prior, nb.sigma, nb.innovation, self.C_neighbours[b], self.R_v_neighbours[b])
 
-    def _pair(self, who: int | None, x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array
-              ) -> tuple[Array, Array]:
+    def _pair(
+        self, who: int | None, x_prior: Array, sigma: Array, innovation: Array, C: Array, R_v: Array
+    ) -> tuple[Array, Array]:
         """The filtered estimate and covariance, :func:`_covariance_terms` kept by ``sigma``'s bits (the same
         values)."""
         sigma = np.asarray(sigma, dtype=float)
@@ -437,8 +468,17 @@ class DistributedKalmanFilter:
         if not has_pi(self.pi):
             x, cov = self.filtered_pair(y)
             return x, cov, self.pi
-        return self._sets(None, (y, own.x_prior, own.sigma, self.pi), own.x_prior, own.sigma, self.pi,
-                          own.innovation(y), own.C, own.R_v, self.chi2_n)[:3]
+        return self._sets(
+            None,
+            (y, own.x_prior, own.sigma, self.pi),
+            own.x_prior,
+            own.sigma,
+            self.pi,
+            own.innovation(y),
+            own.C,
+            own.R_v,
+            self.chi2_n,
+        )[:3]
 
     def neighbour_filtered_sets(self, b: int, nb: NeighbourEstimate) -> tuple[Array, Array, Array]:
         """Neighbour ``b``'s ``(x_j(k|k), Sigma_j(k|k), Pi_j(k|k))`` from what it sent (:meth:`filtered_sets`)."""
@@ -446,11 +486,30 @@ class DistributedKalmanFilter:
             x, cov = self.neighbour_filtered_pair(b, nb)
             return x, cov, np.zeros_like(cov)
         C, R = self.C_neighbours[b], self.R_v_neighbours[b]
-        return self._sets(b, (nb,), nb.x_prior, np.asarray(nb.sigma, dtype=float), np.asarray(nb.pi, dtype=float),
-                          nb.innovation, C, R, self.chi2_neighbours[b])[:3]
+        return self._sets(
+            b,
+            (nb,),
+            nb.x_prior,
+            np.asarray(nb.sigma, dtype=float),
+            np.asarray(nb.pi, dtype=float),
+            nb.innovation,
+            C,
+            R,
+            self.chi2_neighbours[b],
+        )[:3]
 
-    def _sets(self, who: int | None, key: tuple, x_prior: Array, sigma: Array, pi: Array, innovation: Array,
-              C: Array, R_v: Array, chi2: float) -> tuple[Array, Array, Array, Array]:
+    def _sets(
+        self,
+        who: int | None,
+        key: tuple,
+        x_prior: Array,
+        sigma: Array,
+        pi: Array,
+        innovation: Array,
+        C: Array,
+        R_v: Array,
+        chi2: float,
+    ) -> tuple[Array, Array, Array, Array]:
         """:func:`filtered_sets`, kept for the tick by the identity of what it came from."""
         hit = self._memo.get(who)
         if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)):
@@ -472,8 +531,9 @@ class DistributedKalmanFilter:
         """Advance the prior to ``k+1`` with ``y_i(k)``, ``u_i(k)`` and the neighbours' tick-``k`` data
         (and ``Pi_i`` with it, when the model error is bounded: :meth:`_model_error_step`)."""
         if len(neighbours) != len(self.A_ij):
-            raise ValueError(f"DistributedKalmanFilter.update: expected {len(self.A_ij)} neighbour estimates, got "
-                             f"{len(neighbours)}")
+            raise ValueError(
+                f"DistributedKalmanFilter.update: expected {len(self.A_ij)} neighbour estimates, got {len(neighbours)}"
+            )
         own = self.own
         e = own.innovation(y)
         if self.uncertain:
@@ -488,8 +548,9 @@ class DistributedKalmanFilter:
         own.sigma = sigma_next
         self._memo.clear()
 
-    def _model_error_step(self, y: Array, u: Array, neighbours: tuple[NeighbourEstimate, ...]
-                          ) -> tuple[Array, Array, Array]:
+    def _model_error_step(
+        self, y: Array, u: Array, neighbours: tuple[NeighbourEstimate, ...]
+    ) -> tuple[Array, Array, Array]:
         """``(L_ii, Sigma_i(k+1|k), Pi_i(k+1|k))`` with the model error bounded (``docs/modelling.md``).
 
         The prior error splits as ``e = e_s + e_d``; with any gains::
@@ -509,9 +570,21 @@ class DistributedKalmanFilter:
         r_x = radius(self.chi2_n, [s_f], [p_f])
         r_z = radius(self.chi2_p, [c for _, c, _ in sets], [p for _, _, p in sets])
         if self._fast2:
-            return (L, *_model_error_step_2x1(own.A, G, own.C, own.sigma, self.pi, own.Q_w, float(own.R_v[0, 0]),
-                                              self._LRL_sum, self.spread.deltas(x_f, u, z_f),
-                                              self.spread.spread_x * r_x + self.spread.spread_z * r_z))
+            return (
+                L,
+                *_model_error_step_2x1(
+                    own.A,
+                    G,
+                    own.C,
+                    own.sigma,
+                    self.pi,
+                    own.Q_w,
+                    float(own.R_v[0, 0]),
+                    self._LRL_sum,
+                    self.spread.deltas(x_f, u, z_f),
+                    self.spread.spread_x * r_x + self.spread.spread_z * r_z,
+                ),
+            )
         Phi = own.A - L @ own.C
         shapes = [Phi @ self.pi @ Phi.T]
         for res, nb, zero in zip(self._res, neighbours, self._res_zero):
@@ -531,8 +604,17 @@ class DistributedKalmanFilter:
         """:meth:`filtered_sets` with the measurement update's gain ``G`` (``L_ii = A G``)."""
         own = self.own
         if has_pi(self.pi):
-            return self._sets(None, (y, own.x_prior, own.sigma, self.pi), own.x_prior, own.sigma, self.pi,
-                              own.innovation(y), own.C, own.R_v, self.chi2_n)
+            return self._sets(
+                None,
+                (y, own.x_prior, own.sigma, self.pi),
+                own.x_prior,
+                own.sigma,
+                self.pi,
+                own.innovation(y),
+                own.C,
+                own.R_v,
+                self.chi2_n,
+            )
         SC, S_inv, cov = _covariance_terms(own.sigma, own.C, own.R_v)
         G = SC @ S_inv
         return own.x_prior + G @ own.innovation(y), cov, self.pi, G

@@ -21,8 +21,16 @@ from .horizon_qp import HorizonQP
 class DistributedMPC:
     """Nominal D-MPC for one agent (implements :class:`~rdlmpc.agents.base.LinkController`)."""
 
-    def __init__(self, nominal: AgentModel, u_max: Array, params: DMPCParams = DMPCParams(),
-                 cache: ProblemCache | None = None, *, M: Array | None = None, R: Array | None = None) -> None:
+    def __init__(
+        self,
+        nominal: AgentModel,
+        u_max: Array,
+        params: DMPCParams = DMPCParams(),
+        cache: ProblemCache | None = None,
+        *,
+        M: Array | None = None,
+        R: Array | None = None,
+    ) -> None:
         """``M``, ``R``: the agent's weights of eq. 14 (default ``I``)."""
         n, m = nominal.B.shape
         self.params = params
@@ -32,8 +40,9 @@ class DistributedMPC:
         from scipy.linalg import solve_discrete_are  # here: an RD-LMPC agent, which imports this module, never needs it
 
         self.P = solve_discrete_are(nominal.A, nominal.B, M, R)
-        self.qp = HorizonQP(nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon, terminal_set=False,
-                            cache=cache)
+        self.qp = HorizonQP(
+            nominal, M, R, params.S * np.eye(m), self.u_max, params.horizon, terminal_set=False, cache=cache
+        )
         # LQR gain, used when the QP fails (the applied input is still saturated).
         self.F = -np.linalg.solve(R + nominal.B.T @ self.P @ nominal.B, nominal.B.T @ self.P @ nominal.A)
         self.n = n
@@ -49,6 +58,5 @@ class DistributedMPC:
         qp = self.qp.solve(x, z, self.P)
         if qp.ok:
             u_plan = np.array([saturate(u, self.u_max) for u in qp.u[1:]]).reshape(-1, qp.u.shape[1])
-            return ControlDecision(u=saturate(qp.u[0], self.u_max), plan=qp.x[1:], qp_status=qp.status,
-                                   u_plan=u_plan)
+            return ControlDecision(u=saturate(qp.u[0], self.u_max), plan=qp.x[1:], qp_status=qp.status, u_plan=u_plan)
         return ControlDecision(u=saturate(self.F @ x, self.u_max), plan=np.zeros((0, self.n)), qp_status=qp.status)

@@ -61,22 +61,24 @@ _CONSTANT_ID = lin_op.CONSTANT_ID
 #: ``Solution``. None of them is public API: ``tests/test_fastsolve.py`` fails on any other release
 #: until it is checked (the test files of fastsolve and compiled pass) and added here.
 CVXPY_CHECKED = ("1.9",)
-_FAILED_MSG = ("Solver 'CLARABEL' failed. Try another solver, or solve with verbose=True for more "
-               "information.")
+_FAILED_MSG = "Solver 'CLARABEL' failed. Try another solver, or solve with verbose=True for more information."
 
 
 def cvxpy_internals_missing() -> list[str]:
     """The cvxpy internals this module uses that the installed cvxpy lacks (empty: all there)."""
     from cvxpy.reductions.dcp2cone.cone_matrix_stuffing import ParamConeProg
 
-    missing = [f"{owner.__name__}.{name}" for owner, name in
-               ((ParamConeProg, "apply_parameters"), (CLARABEL, "VAR_ID"), (cps, "PARAM_PROB"))
-               if not hasattr(owner, name)]
+    missing = [
+        f"{owner.__name__}.{name}"
+        for owner, name in ((ParamConeProg, "apply_parameters"), (CLARABEL, "VAR_ID"), (cps, "PARAM_PROB"))
+        if not hasattr(owner, name)
+    ]
     return missing + ([] if hasattr(lin_op, "CONSTANT_ID") else ["cvxpy.lin_ops.lin_op.CONSTANT_ID"])
 
 
-def _pattern_map(mats: list[sp.csc_matrix], shape: tuple[int, int], upper: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix]:
+def _pattern_map(
+    mats: list[sp.csc_matrix], shape: tuple[int, int], upper: bool = False
+) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix]:
     """Fixed CSC pattern (indices, indptr) covering every probe, and ``G`` with values = ``G @ [theta; 1]``.
 
     ``mats[0]`` is the data at ``theta = 0``, ``mats[1 + j]`` at ``theta = e_j``. The pattern is
@@ -140,8 +142,9 @@ def compile_problem(problem: cp.Problem, solver_opts: dict | None = None, *, key
     return _compile(problem, solver_opts, key)[0]
 
 
-def _compile(problem: cp.Problem, solver_opts: dict | None, key: str
-             ) -> tuple[CompiledProblem, list[cp.Parameter], list[cp.Variable]]:
+def _compile(
+    problem: cp.Problem, solver_opts: dict | None, key: str
+) -> tuple[CompiledProblem, list[cp.Parameter], list[cp.Variable]]:
     """:func:`compile_problem`, with the Parameters and Variables in the compiled order.
 
     Long, as the two probes (module docstring) share cvxpy's canonicalisation (``data``, ``chain``,
@@ -160,7 +163,8 @@ def _compile(problem: cp.Problem, solver_opts: dict | None, key: str
         if pid not in orig:
             raise NotImplementedError(
                 "FastProblem: a parameter was replaced during canonicalisation "
-                "(dimension-reducing attributes are not supported)")
+                "(dimension-reducing attributes are not supported)"
+            )
         p = orig[pid]
         slots.append((p, ParamSlot(p.name(), int(col), tuple(int(d) for d in p.shape))))
     n_theta = int(pprob.total_param_size)
@@ -169,7 +173,7 @@ def _compile(problem: cp.Problem, solver_opts: dict | None, key: str
     def probe(theta: np.ndarray):
         vals = {}
         for p, slot in slots:
-            v = theta[slot.col:slot.col + slot.size]
+            v = theta[slot.col : slot.col + slot.size]
             vals[p.id] = v.reshape(slot.shape, order="F") if slot.shape else np.array(v[0])
         if pprob.P is None:  # a conic program without quadratic objective (as cvxpy: P = 0)
             q, d, A, b = pprob.apply_parameters(vals, keep_zeros=True)
@@ -276,7 +280,7 @@ class FastProblem:
         for p, slot in zip(self._params, self.compiled.params):
             if p.value is None:
                 raise ValueError(f"FastProblem: parameter {p.name()} has no value")
-            th[slot.col:slot.col + slot.size] = np.asarray(p.value, dtype=float).ravel(order="F")
+            th[slot.col : slot.col + slot.size] = np.asarray(p.value, dtype=float).ravel(order="F")
         th[-1] = 1.0
         return th
 
@@ -301,8 +305,13 @@ class FastProblem:
         return sol.status
 
 
-def solve_cvxpy(problem: cp.Problem, params: dict[str, cp.Parameter], variables: dict[str, cp.Variable],
-                values: dict, solver_opts: dict | None = None) -> Solved:
+def solve_cvxpy(
+    problem: cp.Problem,
+    params: dict[str, cp.Parameter],
+    variables: dict[str, cp.Variable],
+    values: dict,
+    solver_opts: dict | None = None,
+) -> Solved:
     """``problem.solve`` (Clarabel, DPP) at named parameter ``values``; the variables by name. Non-finite
     values are refused before cvxpy (which raises on them), as the compiled path refuses them."""
     if not finite_data(*(np.asarray(values[name], dtype=float) for name in params)):
@@ -318,8 +327,9 @@ def solve_cvxpy(problem: cp.Problem, params: dict[str, cp.Parameter], variables:
     return Solved(status, failed, t, out)
 
 
-def solve_with(problem: cp.Problem, fast: "FastProblem | None", solver_opts: dict | None = None
-               ) -> tuple[str, bool, float]:
+def solve_with(
+    problem: cp.Problem, fast: "FastProblem | None", solver_opts: dict | None = None
+) -> tuple[str, bool, float]:
     """Solve ``problem`` with Clarabel, directly (``fast``) or through cvxpy; never raises.
 
     ``solver_opts`` are the Clarabel settings of the cvxpy path; ``fast`` carries its own (the

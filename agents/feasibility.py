@@ -28,8 +28,16 @@ from .build import central_agent, link_agent
 from .compiled import ProblemCache
 from .methods import Method, MethodParams
 
-__all__ = ["ALPHA_GRID", "HINT_FACTOR", "TRIALS", "Infeasible", "certificate_at_start", "check_cmpc", "check_rdlmpc",
-           "feasible_at_start"]
+__all__ = [
+    "ALPHA_GRID",
+    "HINT_FACTOR",
+    "TRIALS",
+    "Infeasible",
+    "certificate_at_start",
+    "check_cmpc",
+    "check_rdlmpc",
+    "feasible_at_start",
+]
 
 #: How much each trial changes its datum: one decade, enough to show a cause, small enough to stay a hint.
 HINT_FACTOR = 10.0
@@ -39,12 +47,17 @@ ALPHA_GRID = (0.01, 0.05, 0.15, 0.3, 0.5, 0.7, 0.9)
 #: The solver status of a numerical failure (a Clarabel panic or error), not a proof of infeasibility.
 SOLVER_FAILED = "solver_error"
 #: The trials of the hint, in order: (name, what the message says made it feasible).
-TRIALS = (("u_max", f"u_max x{HINT_FACTOR:g} (the input bound is the cause: raise u_max)"),
-          ("x0", f"x0 /{HINT_FACTOR:g} (the initial state is outside every certified set: start nearer the origin)"),
-          ("beta", f"the neighbours' x0 /{HINT_FACTOR:g} (the interaction bound beta is the cause: start the "
-                   "neighbours nearer the origin)"),
-          ("coupling", f"the couplings into it /{HINT_FACTOR:g} (the coupling is the cause: weaken it, or shorten Ts)"),
-          ("alpha", f"rd_lmpc.alpha_search = {list(ALPHA_GRID)} (the contraction alpha beta is the cause)"),)
+TRIALS = (
+    ("u_max", f"u_max x{HINT_FACTOR:g} (the input bound is the cause: raise u_max)"),
+    ("x0", f"x0 /{HINT_FACTOR:g} (the initial state is outside every certified set: start nearer the origin)"),
+    (
+        "beta",
+        f"the neighbours' x0 /{HINT_FACTOR:g} (the interaction bound beta is the cause: start the "
+        "neighbours nearer the origin)",
+    ),
+    ("coupling", f"the couplings into it /{HINT_FACTOR:g} (the coupling is the cause: weaken it, or shorten Ts)"),
+    ("alpha", f"rd_lmpc.alpha_search = {list(ALPHA_GRID)} (the contraction alpha beta is the cause)"),
+)
 
 
 @dataclass(frozen=True)
@@ -62,15 +75,26 @@ class Infeasible:
         head = f"{self.who}: {self.lmi} has no certified solution at x0 ({self.detail})"
         if self.feasible_with:
             return f"{head}; feasible with {' and with '.join(self.feasible_with)}"
-        why = ("the solver failed numerically, so no certificate was found but none is proven not to exist; "
-               if self.detail.startswith(f"solver {SOLVER_FAILED}") else "")
-        return (f"{head}; still infeasible with each of {', '.join(self.tried)} changed by x{HINT_FACTOR:g}: "
-                f"{why}its vertices may share no quadratic Lyapunov function under this input; narrow the vertices' "
-                "spread or change run.Ts")
+        why = (
+            "the solver failed numerically, so no certificate was found but none is proven not to exist; "
+            if self.detail.startswith(f"solver {SOLVER_FAILED}")
+            else ""
+        )
+        return (
+            f"{head}; still infeasible with each of {', '.join(self.tried)} changed by x{HINT_FACTOR:g}: "
+            f"{why}its vertices may share no quadratic Lyapunov function under this input; narrow the vertices' "
+            "spread or change run.Ts"
+        )
 
 
-def certificate_at_start(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, params: MethodParams,
-                         cache: ProblemCache | None = None) -> LMICertificate | None:
+def certificate_at_start(
+    method: str,
+    discrete: DiscreteSystem,
+    i: int,
+    noise: NoiseSpec,
+    params: MethodParams,
+    cache: ProblemCache | None = None,
+) -> LMICertificate | None:
     """Agent ``i``'s certificate of one step at the warm-up's data (module docstring)."""
     agent = link_agent(method, discrete, i, noise, params, cache)
     return agent.controller.step(agent.initial_observation()).certificate
@@ -108,16 +132,19 @@ def _trial(name: str, system: System, i: int, params: MethodParams) -> tuple[Sys
             system = _scaled_agent(system, j, x0=system.agents[j].x0 / f)
         return system, params
     if name == "coupling":
-        into = tuple(Coupling(src=c.src, dst=c.dst, A=tuple(m / f for m in c.A)) if c.dst == a.name else c
-                     for c in system.couplings)
+        into = tuple(
+            Coupling(src=c.src, dst=c.dst, A=tuple(m / f for m in c.A)) if c.dst == a.name else c
+            for c in system.couplings
+        )
         return replace(system, couplings=into), params
     if name == "alpha":
         return system, replace(params, rd_lmpc=replace(params.rd_lmpc, alpha_search=ALPHA_GRID))
     raise ValueError(name)
 
 
-def _hint(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, params: MethodParams,
-          cache: ProblemCache | None) -> tuple[tuple[str, ...], tuple[str, ...]]:
+def _hint(
+    method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """``(sentences of the trials that made agent i feasible, names of the trials run)``."""
     system = discrete.system
     ok, tried = [], []
@@ -134,8 +161,9 @@ def _hint(method: str, discrete: DiscreteSystem, i: int, noise: NoiseSpec, param
     return tuple(ok), tuple(tried)
 
 
-def check_rdlmpc(discrete: DiscreteSystem, noise: NoiseSpec, params: MethodParams,
-                 cache: ProblemCache | None = None) -> list[Infeasible]:
+def check_rdlmpc(
+    discrete: DiscreteSystem, noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None = None
+) -> list[Infeasible]:
     """Every RD-LMPC agent whose eq. 20 has no certified solution at its initial estimate, with its hint."""
     out = []
     for i, a in enumerate(discrete.system.agents):

@@ -93,10 +93,22 @@ class HorizonQP:
         Where the compiled problem is found or put (shared by agents of the same shape).
     """
 
-    def __init__(self, model: AgentModel, M: Array, R: Array, S: Array, u_max: Array, horizon: int,
-                 *, terminal_set: bool = True, terminal_penalty: float = 1e4, backend: str = "fast",
-                 cache: ProblemCache | None = None, certify: tuple[AgentModel, ...] = (),
-                 cert_form: str = "sdp") -> None:
+    def __init__(
+        self,
+        model: AgentModel,
+        M: Array,
+        R: Array,
+        S: Array,
+        u_max: Array,
+        horizon: int,
+        *,
+        terminal_set: bool = True,
+        terminal_penalty: float = 1e4,
+        backend: str = "fast",
+        cache: ProblemCache | None = None,
+        certify: tuple[AgentModel, ...] = (),
+        cert_form: str = "sdp",
+    ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"HorizonQP.backend: expected one of {list(BACKENDS)}, got {backend!r}")
         if horizon < 1:
@@ -110,8 +122,15 @@ class HorizonQP:
         self.terminal_set = terminal_set
         S = np.atleast_2d(np.asarray(S, dtype=float))
         self._S_value = S
-        structure = {"n": n, "m": m, "q": S.shape[0], "H": H, "lasso": bool(S.any()), "terminal_set": terminal_set,
-                     "terminal_penalty": terminal_penalty}
+        structure = {
+            "n": n,
+            "m": m,
+            "q": S.shape[0],
+            "H": H,
+            "lasso": bool(S.any()),
+            "terminal_set": terminal_set,
+            "terminal_penalty": terminal_penalty,
+        }
         if certify:  # (*) at u_0 as a constraint, for these vertices (qp_problem)
             if cert_form == "soc" and m == 1:
                 cert_form = "interval"  # the same set, as two linear constraints
@@ -129,22 +148,29 @@ class HorizonQP:
         # sliver): without iterative refinement Clarabel reports solver errors there (docs/performance.md
         # has the count), so these problems keep Clarabel's default.
         settings = CERT_SOLVER_SETTINGS if certify and cert_form != "interval" else SOLVER_SETTINGS
-        self.solver = ParametricSolver(problem_key("qp", {**structure, "settings": settings}, qp_problem),
-                                       lambda: qp_problem(**structure), backend, cache, settings)
+        self.solver = ParametricSolver(
+            problem_key("qp", {**structure, "settings": settings}, qp_problem),
+            lambda: qp_problem(**structure),
+            backend,
+            cache,
+            settings,
+        )
         self.backend = backend
         # The dense path (agents/denseqp.py): the QP without the terminal cone, by DAQP, where its structure allows
         # (a separable Lasso term; no certified input, or its interval form); Clarabel when the cone does not hold
         weights = separable_weights(S, m)
-        self._dense = (DenseLassoQP(H, m, weights, interval=bool(certify) and cert_form == "interval")
-                       if backend == "fast" and weights is not None and (not certify or cert_form == "interval")
-                       else None)
+        self._dense = (
+            DenseLassoQP(H, m, weights, interval=bool(certify) and cert_form == "interval")
+            if backend == "fast" and weights is not None and (not certify or cert_form == "interval")
+            else None
+        )
         # Fixed per agent: the prediction matrices and the stage part of the Hessian.
         self.Phi, self.Gamma, self.Psi = prediction_matrices(model.A, model.B, H)
-        self._GH = self.Gamma[(H - 1) * n:]  # x_H = ... + Gamma_H U
+        self._GH = self.Gamma[(H - 1) * n :]  # x_H = ... + Gamma_H U
         Mh, Rh = sqrtm_psd(M), sqrtm_psd(R)
         Ms = Mh.T @ Mh
         Wm = np.kron(np.eye(H), Ms)
-        Wm[(H - 1) * n:, (H - 1) * n:] = 0.0  # x_H is weighted by P, per step
+        Wm[(H - 1) * n :, (H - 1) * n :] = 0.0  # x_H is weighted by P, per step
         # Wm: the stage weights on X = [x_1..x_H] (x_0's term is a constant)
         self._H0 = self.Gamma.T @ Wm @ self.Gamma + np.kron(np.eye(H), Rh.T @ Rh)
         self._GtW = self.Gamma.T @ Wm  # f = Gamma' Wm Xf + Gamma_H' P Xf_H
@@ -152,8 +178,17 @@ class HorizonQP:
         self._pq_key: tuple[bytes, bytes | None] | None = None
         self._pq: tuple = ()
 
-    def _soc_values(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array,
-                    ball: tuple[Array, float] | None = None) -> dict[str, Array]:
+    def _soc_values(
+        self,
+        P: Array,
+        G: Array,
+        x: Array,
+        s0: float,
+        ag: float,
+        beta: float,
+        tau: Array,
+        ball: tuple[Array, float] | None = None,
+    ) -> dict[str, Array]:
         """The ``soc`` form's data (:func:`qp_problem`) at fixed multipliers ``tau`` (normalised coordinates).
 
         ``ball = (z_c, rho)``: (*) on ``||z - z_c||^2 <= rho`` instead of ``||z||^2 <= beta``
@@ -164,8 +199,17 @@ class HorizonQP:
             out[f"cert_T_{l}"], out[f"cert_c_{l}"] = T, c
         return out
 
-    def _soc_cones(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array,
-                   ball: tuple[Array, float] | None = None) -> list[tuple[Array, Array]]:
+    def _soc_cones(
+        self,
+        P: Array,
+        G: Array,
+        x: Array,
+        s0: float,
+        ag: float,
+        beta: float,
+        tau: Array,
+        ball: tuple[Array, float] | None = None,
+    ) -> list[tuple[Array, Array]]:
         """:meth:`_soc_values` as ``(cert_T_l, cert_c_l)`` in vertex order."""
         n, m, p = self.n, self.m, self.p
         out: list[tuple[Array, Array, float]] = []
@@ -176,24 +220,33 @@ class HorizonQP:
             T = np.zeros((n + m + p, m))
             c = np.zeros(n + m + p)
             T[:n], c[:n] = GB, GA @ x
-            T[n:n + m] = self._R_half
+            T[n : n + m] = self._R_half
             t = 0.0
             if p:
                 t = max(float(tau[l]), float(lam[-1]) * (1 + 1e-9) + 1e-300, 0.0)  # an admissible multiplier
                 Wh = (V / np.sqrt(t - lam)) @ V.T  # (tau I - H)^-1/2
                 if ball is None:
-                    T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x)
+                    T[n + m :], c[n + m :] = Wh @ DPB, Wh @ (DPA @ x)
                 else:  # D'P D z_c - ag z_c = V diag(lam) V' z_c (lam: D'PD's eigenvalues shifted by -ag)
                     c[:n] += G @ (self._cert[l][2] @ zc)
-                    T[n + m:], c[n + m:] = Wh @ DPB, Wh @ (DPA @ x + (V * lam) @ (V.T @ zc))
+                    T[n + m :], c[n + m :] = Wh @ DPB, Wh @ (DPA @ x + (V * lam) @ (V.T @ zc))
             # divided by the right-hand side, so the cone is ||.|| <= 1 whatever the scale; no room left
             # (an empty set) becomes an infeasible cone, and the law is applied
             out.append((T, c, max(np.sqrt(max(0.0, s0 - t * beta - CERT_SOC_MARGIN)), 1e-300)))
         with np.errstate(over="ignore"):  # r = 1e-300 (no room): inf entries, an empty set downstream
             return [(T / r, c / r) for T, c, r in out]
 
-    def _interval(self, P: Array, G: Array, x: Array, s0: float, ag: float, beta: float, tau: Array,
-                  ball: tuple[Array, float] | None = None) -> tuple[float, float]:
+    def _interval(
+        self,
+        P: Array,
+        G: Array,
+        x: Array,
+        s0: float,
+        ag: float,
+        beta: float,
+        tau: Array,
+        ball: tuple[Array, float] | None = None,
+    ) -> tuple[float, float]:
         """:func:`~rdlmpc.agents.certinterval.interval_of` of :meth:`_soc_cones` (one input), each cone
         ``||T u + c|| <= r`` as its quadratic ``A u^2 + 2 B u + C <= 0`` in closed form, all vertices at once,
         without forming ``T`` and ``c``: the ``W^.5`` rows enter through ``V' D'P B`` and ``V' D'P (A x + ...)`` in
@@ -269,7 +322,7 @@ class HorizonQP:
             Hk = self._H0 + GH.T @ Pn @ GH
             Lc = np.linalg.cholesky(0.5 * (Hk + Hk.T))  # Hk = Lc Lc', Hk >= R > 0
             Mf = self._GtW.copy()
-            Mf[:, -self.n:] += GH.T @ Pn
+            Mf[:, -self.n :] += GH.T @ Pn
             Cf = np.linalg.solve(Lc, Mf)
             L_T = L_T_GH = None
             if self.terminal_set and Q is not None:
@@ -279,8 +332,14 @@ class HorizonQP:
             self._pq_key, self._pq = key, (np.ascontiguousarray(Lc.T), Cf, L_T, L_T_GH)
         return self._pq
 
-    def solve(self, x0: Array, z: Array, P: Array, Q: Array | None = None,
-              cert: tuple[float, float, float, Array] | None = None) -> QPSolution:
+    def solve(
+        self,
+        x0: Array,
+        z: Array,
+        P: Array,
+        Q: Array | None = None,
+        cert: tuple[float, float, float, Array] | None = None,
+    ) -> QPSolution:
         """Solve from ``x0`` with neighbour predictions ``z`` ``(H, p)``, terminal ``P`` and set ``Q``.
 
         ``cert = (gamma, alpha, beta, tau)`` of the certificate whose (*) ``u_0`` must satisfy (required
@@ -294,7 +353,7 @@ class HorizonQP:
         Xf = self.Phi @ x0n  # free response, normalised: Phi x0 + Psi W, W the stacked D z_n
         if self._PsiD is not None:
             Xf += self._PsiD @ (np.asarray(z, dtype=float).reshape(H * self.p) / s)
-        Xf_H = Xf[(H - 1) * n:]
+        Xf_H = Xf[(H - 1) * n :]
         if self.terminal_set and Q is None:
             raise ValueError("HorizonQP.solve: this QP has a terminal set, so Q is required")
         LcT, Cf, L_T, L_T_GH = self._terminal(P, Q)
@@ -302,12 +361,21 @@ class HorizonQP:
         if self.terminal_set:
             values["terminal_set_map"] = s * L_T_GH
             values["terminal_set_offset"] = s * (L_T @ Xf_H)
-        return self._solve(values, s, x0n, P, cert,
-                           lambda U: np.concatenate((x0n[None, :], (Xf + self.Gamma @ U).reshape(H, n))))
+        return self._solve(
+            values, s, x0n, P, cert, lambda U: np.concatenate((x0n[None, :], (Xf + self.Gamma @ U).reshape(H, n)))
+        )
 
-    def solve_quadratic(self, x0: Array, hessian: Array, linear: Array, terminal: tuple[Array, Array] | None,
-                        P: Array, Q: Array | None, cert: tuple[float, float, float, Array] | None,
-                        states: Callable[[Array], Array]) -> QPSolution:
+    def solve_quadratic(
+        self,
+        x0: Array,
+        hessian: Array,
+        linear: Array,
+        terminal: tuple[Array, Array] | None,
+        P: Array,
+        Q: Array | None,
+        cert: tuple[float, float, float, Array] | None,
+        states: Callable[[Array], Array],
+    ) -> QPSolution:
         """The same constraints (bounds, terminal set, certified ``u_0``) under another quadratic cost.
 
         The cost is ``U' hessian U + 2 linear' U`` (+ the Lasso term) and the terminal state is
@@ -325,16 +393,24 @@ class HorizonQP:
         values = {"cost_factor": np.ascontiguousarray(Lc.T), "cost_offset": np.linalg.solve(Lc, linear / s)}
         if self.terminal_set:
             if Q is None or terminal is None:
-                raise ValueError("HorizonQP.solve_quadratic: this QP has a terminal set, so Q and terminal are "
-                                 "required")
+                raise ValueError(
+                    "HorizonQP.solve_quadratic: this QP has a terminal set, so Q and terminal are required"
+                )
             L_T = self._terminal(P, Q)[2]
             values["terminal_set_map"] = s * (L_T @ terminal[1])  # x_H = T_0 + s T_1 (U / s)
             values["terminal_set_offset"] = L_T @ terminal[0]
         H, m = self.H, self.m
         return self._solve(values, s, x0n, P, cert, lambda U: states((U * s).reshape(H, m)) / s)
 
-    def _solve(self, values: dict[str, Array], s: float, x0n: Array, P: Array,
-               cert: tuple[float, float, float, Array] | None, states) -> QPSolution:
+    def _solve(
+        self,
+        values: dict[str, Array],
+        s: float,
+        x0n: Array,
+        P: Array,
+        cert: tuple[float, float, float, Array] | None,
+        states,
+    ) -> QPSolution:
         """Add the data common to every cost (Lasso weight, bounds, certified ``u_0``) and solve."""
         H, n, m = self.H, self.n, self.m
         values["lasso_weight"] = self._S_value / s
@@ -381,8 +457,14 @@ class HorizonQP:
         lies in the terminal set (then it is the QP's) or the relaxation is infeasible (then so is the QP);
         None when Clarabel must solve the whole problem (the terminal set cut it off, or DAQP failed)."""
         H, n, m = self.H, self.n, self.m
-        status, U, t = self._dense.solve(values["cost_factor"], values["cost_offset"], s, values["u_max"],
-                                         values.get("cert_lo", -np.inf), values.get("cert_hi", np.inf))
+        status, U, t = self._dense.solve(
+            values["cost_factor"],
+            values["cost_offset"],
+            s,
+            values["u_max"],
+            values.get("cert_lo", -np.inf),
+            values.get("cert_hi", np.inf),
+        )
         if status == "infeasible":
             return QPSolution(False, status, np.full((H, m), np.nan), np.full((H + 1, n), np.nan), t)
         if U is None:

@@ -49,8 +49,9 @@ JOIN_POLL = 0.2
 SIGNAL_EXIT_BASE = 128
 
 
-def run_host(cfg: RunConfig, links: list[int], run: str, connect: list[str],
-             zenoh_configs: list[str | None], stop: Any) -> int:
+def run_host(
+    cfg: RunConfig, links: list[int], run: str, connect: list[str], zenoh_configs: list[str | None], stop: Any
+) -> int:
     """The agents of ``links`` in this process, one thread each (module notes); returns the exit code:
     0 when every one ran to the end of the run, :data:`HOST_FAILED` when one failed, 128 + the signal's
     number when ``stop`` was set by a signal (``stop.signum``)."""
@@ -68,8 +69,7 @@ def run_host(cfg: RunConfig, links: list[int], run: str, connect: list[str],
     def body(i: int, zenoh_config: str | None) -> None:
         speak_as(agent_node(i))  # this thread is this agent's for its life
         try:
-            finished[i] = serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop,
-                                      bus=bus)
+            finished[i] = serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus)
         except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole
             log.exception("agent %d failed; stopping the %d agents of this process", i, len(links))
             failed.append(i)

@@ -242,8 +242,7 @@ def design(system: System, i: int, Ts: float, params: L1Params) -> L1Design:
     A, B, _ = system.agent_matrices(i)  # the polytope's centre; the couplings are disturbance
     rank = int(np.linalg.matrix_rank(B))
     if rank < m:
-        raise ConfigError(f"l1: {who}: B has rank {rank} < n_u = {m} "
-                          f"(L1 needs linearly independent input directions)")
+        raise ConfigError(f"l1: {who}: B has rank {rank} < n_u = {m} (L1 needs linearly independent input directions)")
     # An uncertain input *gain* is matched uncertainty: (B_l - B) u lies in range(B) and the adaptive
     # law absorbs it into sigma_m. An uncertain input *direction* is not: every vertex's B must span
     # the same space as the centre's.
@@ -251,8 +250,10 @@ def design(system: System, i: int, Ts: float, params: L1Params) -> L1Design:
     for b in agent.B:
         resid = b - B @ np.linalg.lstsq(B, b, rcond=None)[0]
         if float(np.abs(resid).max()) > B_VERTEX_RTOL * scale:
-            raise ConfigError(f"l1: {who}: the input directions of B differ between vertices (L1 needs a known "
-                              "input direction; an uncertain gain along it is fine)")
+            raise ConfigError(
+                f"l1: {who}: the input directions of B differ between vertices (L1 needs a known "
+                "input direction; an uncertain gain along it is fine)"
+            )
     B_um = unmatched_basis(B)
     Bbar = np.hstack([B, B_um])
 
@@ -265,20 +266,24 @@ def design(system: System, i: int, Ts: float, params: L1Params) -> L1Design:
         try:
             k = _lqr_gain(A, B, Q, R, discrete)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            raise ConfigError(f"l1: {who}: no LQR reference model (is (A, B) stabilisable and (A, Q) "
-                              f"detectable?): {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
-                              ) from None
+            raise ConfigError(
+                f"l1: {who}: no LQR reference model (is (A, B) stabilisable and (A, Q) "
+                f"detectable?): {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+            ) from None
         which = "l1.q_weights" if params.q_weights is not None else "l1"
     else:
         if m != 1:
-            raise ConfigError(f"l1.poles: {who} has n_u = {m} inputs; pole placement (Ackermann) needs "
-                              f"a single input (leave l1.poles unset to use the LQR)")
+            raise ConfigError(
+                f"l1.poles: {who} has n_u = {m} inputs; pole placement (Ackermann) needs "
+                f"a single input (leave l1.poles unset to use the LQR)"
+            )
         if len(params.poles) != n:
             raise ConfigError(f"l1.poles: expected n_x = {n} poles for {who}, got {len(params.poles)}")
         pc = np.array(params.poles, dtype=complex)
         if discrete and np.max(np.abs(pc)) >= 1:
-            raise ConfigError(f"l1.poles: {who} is discrete-time; poles must lie inside the unit circle, "
-                              f"got {list(params.poles)}")
+            raise ConfigError(
+                f"l1.poles: {who} is discrete-time; poles must lie inside the unit circle, got {list(params.poles)}"
+            )
         if not discrete and np.max(pc.real) >= 0:
             raise ConfigError(f"l1.poles: poles must be finite with negative real parts, got {list(params.poles)}")
         ctrb = np.hstack([np.linalg.matrix_power(A, j) @ B for j in range(n)])
@@ -313,11 +318,15 @@ def design(system: System, i: int, Ts: float, params: L1Params) -> L1Design:
         H_m0 = c @ np.linalg.solve(Adc, B)
         H_um0 = c @ np.linalg.solve(Adc, B_um)
         if H_m0.shape[0] != m:
-            raise ConfigError(f"l1: {who}: unmatched compensation needs a square DC gain H_m(0), but n_y = "
-                              f"{H_m0.shape[0]} outputs != n_u = {m} inputs; set l1.compensate_unmatched = false")
+            raise ConfigError(
+                f"l1: {who}: unmatched compensation needs a square DC gain H_m(0), but n_y = "
+                f"{H_m0.shape[0]} outputs != n_u = {m} inputs; set l1.compensate_unmatched = false"
+            )
         if np.linalg.cond(H_m0) > COND_MAX:
-            raise ConfigError(f"l1: {who}: unmatched compensation needs an invertible DC gain H_m(0), but it is "
-                              f"singular (cond {np.linalg.cond(H_m0):.3g}); set l1.compensate_unmatched = false")
+            raise ConfigError(
+                f"l1: {who}: unmatched compensation needs an invertible DC gain H_m(0), but it is "
+                f"singular (cond {np.linalg.cond(H_m0):.3g}); set l1.compensate_unmatched = false"
+            )
         um_gain = np.linalg.solve(H_m0, H_um0)
 
     return L1Design(

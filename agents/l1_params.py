@@ -74,8 +74,11 @@ class L1Params:
     def __post_init__(self) -> None:
         q = self.q_weights
         if q is not None:
-            if not isinstance(q, (list, tuple)) or not q or \
-                    not all(is_number(v) and not isinstance(v, complex) for v in q):
+            if (
+                not isinstance(q, (list, tuple))
+                or not q
+                or not all(is_number(v) and not isinstance(v, complex) for v in q)
+            ):
                 raise ConfigError(f"l1.q_weights: expected a list of real numbers (one per state), got {q!r}")
             if not all(np.isfinite(q)) or min(q) < 0 or max(q) == 0:
                 raise ConfigError(f"l1.q_weights: entries must be finite, >= 0 and not all 0, got {list(q)}")

@@ -106,12 +106,20 @@ class AgentLMI:
         self.R_half = sqrtm_psd(R)
         decrease = tuple(f"decrease_vertex_{l}" for l in range(len(vertices)))
         self.names = ("x_in_ellipsoid", *decrease, "input_bound")
-        structure = {"n": n, "m": m, "p": p, "n_vertices": len(vertices), "tie_break": tie_break, "margin": margin,
-                     "feedforward": bool(feedforward)}
+        structure = {
+            "n": n,
+            "m": m,
+            "p": p,
+            "n_vertices": len(vertices),
+            "tie_break": tie_break,
+            "margin": margin,
+            "feedforward": bool(feedforward),
+        }
         #: the input LMI carries Young's theta (a K z term in the input); else it is KBM's
         self.young = bool(p) and bool(feedforward)
-        self.solver = ParametricSolver(problem_key("lmi", structure, lmi_problem),
-                                       lambda: lmi_problem(**structure), backend, cache)
+        self.solver = ParametricSolver(
+            problem_key("lmi", structure, lmi_problem), lambda: lmi_problem(**structure), backend, cache
+        )
         self.backend = backend
         # The data that do not change between steps.
         self._ABD = stack_vertices(vertices)
@@ -130,8 +138,9 @@ class AgentLMI:
         for l, v in enumerate(vertices):
             self._fixed.update({f"A_{l}": v.A, f"B_{l}": v.B, f"D_{l}": v.D})
 
-    def solve(self, x_hat: Array, alpha_beta: float, beta: float, E: Array | None = None,
-              theta: Array | None = None) -> LMICertificate:
+    def solve(
+        self, x_hat: Array, alpha_beta: float, beta: float, E: Array | None = None, theta: Array | None = None
+    ) -> LMICertificate:
         """Solve eq. 20 at estimate ``x_hat`` with ``alpha beta = alpha_beta`` and bound ``beta``.
 
         ``beta`` is in original coordinates (a bound on ``||z||^2``); ``alpha = alpha_beta / beta``.
@@ -149,28 +158,77 @@ class AgentLMI:
         x_n = np.asarray(x_hat, dtype=float) / s
         E_n = (np.zeros((self.n, self.n)) if E is None else np.asarray(E, dtype=float)) / s
         alpha_n = alpha_beta / beta_n
-        res = self.solver.solve({**self._fixed, "x_normalised": x_n, "error_shape": E_n, "alpha": alpha_n,
-                                 "one_minus_alpha_beta": 1.0 - alpha_beta, "beta_inv": 1.0 / beta_n,
-                                 "inverse_input_bound_y": (np.sqrt(1.0 + th) if self.young else 1.0) * s / self.u_max,
-                                 "inverse_input_bound_k": np.sqrt(1.0 + 1.0 / th) * s / self.u_max})
+        res = self.solver.solve(
+            {
+                **self._fixed,
+                "x_normalised": x_n,
+                "error_shape": E_n,
+                "alpha": alpha_n,
+                "one_minus_alpha_beta": 1.0 - alpha_beta,
+                "beta_inv": 1.0 / beta_n,
+                "inverse_input_bound_y": (np.sqrt(1.0 + th) if self.young else 1.0) * s / self.u_max,
+                "inverse_input_bound_k": np.sqrt(1.0 + 1.0 / th) * s / self.u_max,
+            }
+        )
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None:
             nan = np.full((self.n, self.n), np.nan)
-            return self._result(False, status, np.nan, nan, np.full((self.m, self.n), np.nan),
-                                np.full((self.m, self.p), np.nan), np.nan, beta, (), t, 0.0)
+            return self._result(
+                False,
+                status,
+                np.nan,
+                nan,
+                np.full((self.m, self.n), np.nan),
+                np.full((self.m, self.p), np.nan),
+                np.nan,
+                beta,
+                (),
+                t,
+                0.0,
+            )
         Qn, Yn, gn = val["Q"], val["Y"], float(val["gamma"])
         lam = max(float(val["containment_multiplier"]), 0.0)
         Kn = np.asarray(val["K"]) if "K" in val else np.zeros((self.m, self.p))
-        eig, size = _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Qn, Yn, Kn, gn, x_n,
-                                            alpha_n, alpha_beta, beta_n, (self.u_max / s) ** 2, E_n, lam))
+        eig, size = _min_eigs(
+            _block_groups(
+                self._ABD,
+                self.M_half,
+                self.R_half,
+                Qn,
+                Yn,
+                Kn,
+                gn,
+                x_n,
+                alpha_n,
+                alpha_beta,
+                beta_n,
+                (self.u_max / s) ** 2,
+                E_n,
+                lam,
+            )
+        )
         # the eigenvalues at the returned values certify, not the status: an inaccurate solve that passes counts
         ok = status in ("optimal", "optimal_inaccurate") and _certified(size, eig, self.cert_tol)
-        return self._result(ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(),
-                            alpha_beta / beta, beta, eig, t, lam)
+        return self._result(
+            ok, status, gn * s**2, 0.5 * (Qn + Qn.T) * s**2, Yn * s**2, Kn.copy(), alpha_beta / beta, beta, eig, t, lam
+        )
 
-    def _result(self, ok: bool, solver_status: str, gamma: float, Q: Array, Y: Array, K: Array, alpha: float,
-                beta: float, eig: tuple[float, ...], solve_time: float, lam: float, F: Array | None = None,
-                reused: bool = False) -> LMICertificate:
+    def _result(
+        self,
+        ok: bool,
+        solver_status: str,
+        gamma: float,
+        Q: Array,
+        Y: Array,
+        K: Array,
+        alpha: float,
+        beta: float,
+        eig: tuple[float, ...],
+        solve_time: float,
+        lam: float,
+        F: Array | None = None,
+        reused: bool = False,
+    ) -> LMICertificate:
         """A solve's (or re-check's) certificate, in original coordinates: status ``optimal`` (``reused``) when its
         eigenvalues certify, else ``none``; ``F = Y Q^-1`` (eq. 9) unless given."""
         if F is None:
@@ -179,12 +237,32 @@ class AgentLMI:
             except np.linalg.LinAlgError:  # a singular Q (an uncertified answer): no gain
                 F = np.full(Y.shape, np.nan)
         status = (STATUS_REUSED if reused else STATUS_OPTIMAL) if ok else STATUS_NONE
-        return LMICertificate(gamma=gamma, Q=Q, F=F, K=K, alpha=alpha, beta=beta, status=status, fallback=False,
-                              solver_status=solver_status, lmi_min_eig=eig, lmi_names=self.names,
-                              solve_time=solve_time, containment_multiplier=lam, Y=Y)
+        return LMICertificate(
+            gamma=gamma,
+            Q=Q,
+            F=F,
+            K=K,
+            alpha=alpha,
+            beta=beta,
+            status=status,
+            fallback=False,
+            solver_status=solver_status,
+            lmi_min_eig=eig,
+            lmi_names=self.names,
+            solve_time=solve_time,
+            containment_multiplier=lam,
+            Y=Y,
+        )
 
-    def solve_with_headroom(self, x_hat: Array, alpha_beta: float, beta: float, rho: float,
-                            E: Array | None = None, theta: Array | None = None) -> LMICertificate:
+    def solve_with_headroom(
+        self,
+        x_hat: Array,
+        alpha_beta: float,
+        beta: float,
+        rho: float,
+        E: Array | None = None,
+        theta: Array | None = None,
+    ) -> LMICertificate:
         """Eq. 20 solved at ``(rho x_hat, rho^2 beta)``, certified at ``(x_hat, beta)``.
 
         A solution at the inflated data holds at the actual data: ``[1 x'; x Q] >= 0`` at
@@ -199,8 +277,13 @@ class AgentLMI:
         if rho == 1.0:
             return self.solve(x_hat, alpha_beta, beta, E, theta)
         # the error ellipsoid scaled with the estimate: rho (x + E ball) inside implies x + E ball inside
-        wide = self.solve(rho * np.asarray(x_hat, dtype=float), alpha_beta, rho**2 * beta,
-                          None if E is None else rho * np.asarray(E, dtype=float), theta)
+        wide = self.solve(
+            rho * np.asarray(x_hat, dtype=float),
+            alpha_beta,
+            rho**2 * beta,
+            None if E is None else rho * np.asarray(E, dtype=float),
+            theta,
+        )
         if wide.ok:
             here = self.recheck(wide, x_hat, alpha_beta, beta, E)
             if here.ok:
@@ -208,8 +291,9 @@ class AgentLMI:
         tight = self.solve(x_hat, alpha_beta, beta, E, theta)
         return replace(tight, solve_time=wide.solve_time + tight.solve_time)
 
-    def recheck(self, sol: LMICertificate, x_hat: Array, alpha_beta: float, beta: float,
-                E: Array | None = None) -> LMICertificate:
+    def recheck(
+        self, sol: LMICertificate, x_hat: Array, alpha_beta: float, beta: float, E: Array | None = None
+    ) -> LMICertificate:
         """``sol`` re-checked at new data ``(x_hat, alpha_beta, beta)``, by eigenvalues, without solving.
 
         The blocks are evaluated in the normalised coordinates of :meth:`solve` at this data
@@ -235,10 +319,10 @@ class AgentLMI:
         (iz, t_dec), t_e0 = self._scaling
         e0 = e00.copy()
         n = self.n
-        e0[0, 1 + n:] = e0[1 + n:, 0] = np.asarray(x_hat, dtype=float)
+        e0[0, 1 + n :] = e0[1 + n :, 0] = np.asarray(x_hat, dtype=float)
         if E is not None:
-            e0[1 + n:, 1:1 + n] = E
-            e0[1:1 + n, 1 + n:] = np.asarray(E, dtype=float).T
+            e0[1 + n :, 1 : 1 + n] = E
+            e0[1 : 1 + n, 1 + n :] = np.asarray(E, dtype=float).T
         t = s**t_e0
         e0 *= t[:, None] * t  # np.outer(t, t), without its wrapper
         dec = dec0.copy()
@@ -247,8 +331,21 @@ class AgentLMI:
         dec *= t[:, None] * t
         inp = _input_slack(a, k, beta, self.u_max)  # scale-free: a ratio of bounds on |u_h|
         eig, size = _min_eigs((e0, dec, inp))
-        return self._result(_certified(size, eig, self.cert_tol), "reused", sol.gamma, sol.Q, sol.Y, sol.K,
-                            alpha_beta / beta, beta, eig, 0.0, sol.containment_multiplier, F=sol.F, reused=True)
+        return self._result(
+            _certified(size, eig, self.cert_tol),
+            "reused",
+            sol.gamma,
+            sol.Q,
+            sol.Y,
+            sol.K,
+            alpha_beta / beta,
+            beta,
+            eig,
+            0.0,
+            sol.containment_multiplier,
+            F=sol.F,
+            reused=True,
+        )
 
     def _scale(self, x_hat: Array, E: Array | None) -> float:
         """:func:`_scale`, with ``||E||_2`` (an SVD, the costliest call of a re-check) kept for the last ``E``:
@@ -269,21 +366,47 @@ class AgentLMI:
         key = (float(sol.gamma), float(alpha_beta), float(lam), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
         if self._tpl_key != key:
             # alpha = 0, beta = inf, x = 0: the entries recheck fills are zero in the template.
-            e0, dec, _ = _block_groups(self._ABD, self.M_half, self.R_half, sol.Q, sol.Y, sol.K, sol.gamma,
-                                       np.zeros(self.n), 0.0, alpha_beta, np.inf, self.u_max**2, None, lam)
+            e0, dec, _ = _block_groups(
+                self._ABD,
+                self.M_half,
+                self.R_half,
+                sol.Q,
+                sol.Y,
+                sol.K,
+                sol.gamma,
+                np.zeros(self.n),
+                0.0,
+                alpha_beta,
+                np.inf,
+                self.u_max**2,
+                None,
+                lam,
+            )
             self._tpl_key, self._tpl = key, (e0, dec, _input_terms(sol.Q, sol.Y, sol.K))
         return self._tpl
 
-    def check(self, Q: Array, Y: Array, K: Array, gamma: float, x: Array, alpha: float,
-              alpha_beta: float, beta: float, rho: Array, E: Array | None = None, lam: float = 0.0
-              ) -> tuple[float, ...]:
+    def check(
+        self,
+        Q: Array,
+        Y: Array,
+        K: Array,
+        gamma: float,
+        x: Array,
+        alpha: float,
+        alpha_beta: float,
+        beta: float,
+        rho: Array,
+        E: Array | None = None,
+        lam: float = 0.0,
+    ) -> tuple[float, ...]:
         """Smallest eigenvalue of each LMI block, evaluated with numpy at the given values.
 
         All arguments are in the coordinates the blocks are written in (normalised when called
         from :meth:`solve`; any consistent scaling when re-checking a recorded certificate).
         """
-        return _min_eigs(_block_groups(self._ABD, self.M_half, self.R_half, Q, Y, K, gamma, x, alpha, alpha_beta,
-                                       beta, rho, E, lam))[0]
+        return _min_eigs(
+            _block_groups(self._ABD, self.M_half, self.R_half, Q, Y, K, gamma, x, alpha, alpha_beta, beta, rho, E, lam)
+        )[0]
 
 
 def _scale(x_hat: Array, E: Array | None) -> float:
@@ -300,9 +423,22 @@ def _scale(x_hat: Array, E: Array | None) -> float:
     return max(s, 1e-12)
 
 
-def lmi_blocks(vertices: tuple[AgentModel, ...], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
-               gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array,
-               E: Array | None = None, lam: float = 0.0) -> list[Array]:
+def lmi_blocks(
+    vertices: tuple[AgentModel, ...],
+    M_half: Array,
+    R_half: Array,
+    Q: Array,
+    Y: Array,
+    K: Array,
+    gamma: float,
+    x: Array,
+    alpha: float,
+    alpha_beta: float,
+    beta: float,
+    rho: Array,
+    E: Array | None = None,
+    lam: float = 0.0,
+) -> list[Array]:
     """The numeric LMI blocks of eq. 20 (same order as :attr:`AgentLMI.names`), symmetrised; the input bound as
     the diagonal matrix of its exact per-row slacks (:func:`_input_slack`), ``>= 0`` iff the bound holds."""
     e0, dec, inp = _block_groups(
@@ -316,9 +452,22 @@ def stack_vertices(vertices: tuple[AgentModel, ...]) -> tuple[Array, Array, Arra
     return (np.stack([v.A for v in vertices]), np.stack([v.B for v in vertices]), np.stack([v.D for v in vertices]))
 
 
-def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array, Q: Array, Y: Array, K: Array,
-                  gamma: float, x: Array, alpha: float, alpha_beta: float, beta: float, rho: Array,
-                  E: Array | None = None, lam: float = 0.0) -> tuple[Array, Array, Array]:
+def _block_groups(
+    ABD: tuple[Array, Array, Array],
+    M_half: Array,
+    R_half: Array,
+    Q: Array,
+    Y: Array,
+    K: Array,
+    gamma: float,
+    x: Array,
+    alpha: float,
+    alpha_beta: float,
+    beta: float,
+    rho: Array,
+    E: Array | None = None,
+    lam: float = 0.0,
+) -> tuple[Array, Array, Array]:
     """:func:`lmi_blocks` grouped by size: the ellipsoid block, the ``L`` decrease blocks stacked
     ``(L, d, d)``, the input bound's per-row slacks ``(m,)`` (:func:`_input_slack`).
 
@@ -334,9 +483,9 @@ def _block_groups(ABD: tuple[Array, Array, Array], M_half: Array, R_half: Array,
     e0[0, 0] = 1.0 - lam
     idx_l = np.arange(1, 1 + n)
     e0[idx_l, idx_l] = lam
-    e0[0, 1 + n:], e0[1 + n:, 0], e0[1 + n:, 1 + n:] = x, x, Q
+    e0[0, 1 + n :], e0[1 + n :, 0], e0[1 + n :, 1 + n :] = x, x, Q
     if E is not None:
-        e0[1 + n:, 1:1 + n], e0[1:1 + n, 1 + n:] = E, np.asarray(E).T
+        e0[1 + n :, 1 : 1 + n], e0[1 : 1 + n, 1 + n :] = E, np.asarray(E).T
     RY, RK, MQ = R_half @ Y, R_half @ K, M_half @ Q
     # offsets of the row/column groups (x, z, x+, u, x) of the decrease block
     o1, o2, o3, o4 = n, n + p, 2 * n + p, 2 * n + p + m

@@ -19,8 +19,9 @@ def _sym(m: cp.Expression) -> cp.Expression:
     return 0.5 * (m + m.T)
 
 
-def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margin: float,
-                feedforward: bool = True) -> cp.Problem:
+def lmi_problem(
+    n: int, m: int, p: int, n_vertices: int, tie_break: float, margin: float, feedforward: bool = True
+) -> cp.Problem:
     """Eq. 20 as one DPP cvxpy problem, every datum a named Parameter (:mod:`~rdlmpc.agents.lmi`'s docstring).
 
     Long, as the LMI's blocks are written out one after another, as in the paper's eq. 20.
@@ -66,9 +67,15 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
     Im, In = np.eye(m), np.eye(n)
     xcol = cp.reshape(x, (n, 1), order="F")
     one = np.ones((1, 1))
-    blocks = [cp.bmat([[one - cp.reshape(lam, (1, 1), order="F"), np.zeros((1, n)), xcol.T],
-                       [np.zeros((n, 1)), lam * In, E.T],
-                       [xcol, E, Q],])]
+    blocks = [
+        cp.bmat(
+            [
+                [one - cp.reshape(lam, (1, 1), order="F"), np.zeros((1, n)), xcol.T],
+                [np.zeros((n, 1)), lam * In, E.T],
+                [xcol, E, Q],
+            ]
+        )
+    ]
     DY = cp.diag(u_y) @ Y
     # m = 1: the row's bound is the block's top-left 1 itself; m > 1: KBM's slack X with X_hh <= 1, so each
     # row is bounded on its own (I - W S^-1 W' >= 0 would also bound the cross terms, which nothing needs).
@@ -80,12 +87,16 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
             A = cp.Parameter((n, n), name=f"A_{l}")
             B = cp.Parameter((n, m), name=f"B_{l}")
             V = A @ Q + B @ Y
-            blocks.append(cp.bmat([
-                [one_minus_ab * Q, V.T, (Rh @ Y).T, (Mh @ Q).T],
-                [V, Q, np.zeros((n, m)), np.zeros((n, n))],
-                [Rh @ Y, np.zeros((m, n)), g * Im, np.zeros((m, n))],
-                [Mh @ Q, np.zeros((n, n)), np.zeros((n, m)), g * In],
-            ]))
+            blocks.append(
+                cp.bmat(
+                    [
+                        [one_minus_ab * Q, V.T, (Rh @ Y).T, (Mh @ Q).T],
+                        [V, Q, np.zeros((n, m)), np.zeros((n, n))],
+                        [Rh @ Y, np.zeros((m, n)), g * Im, np.zeros((m, n))],
+                        [Mh @ Q, np.zeros((n, n)), np.zeros((n, m)), g * In],
+                    ]
+                )
+            )
     else:
         alpha = cp.Parameter(nonneg=True, name="alpha")
         beta_inv = cp.Parameter(nonneg=True, name="beta_inv")
@@ -97,13 +108,17 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
             D = cp.Parameter((n, p), name=f"D_{l}")
             V = A @ Q + B @ Y
             N = D + B @ K
-            blocks.append(cp.bmat([
-                [one_minus_ab * Q, np.zeros((n, p)), V.T, (Rh @ Y).T, (Mh @ Q).T],
-                [np.zeros((p, n)), alpha * Ip, N.T, (Rh @ K).T, np.zeros((p, n))],
-                [V, N, Q, np.zeros((n, m)), np.zeros((n, n))],
-                [Rh @ Y, Rh @ K, np.zeros((m, n)), g * Im, np.zeros((m, n))],
-                [Mh @ Q, np.zeros((n, p)), np.zeros((n, n)), np.zeros((n, m)), g * In],
-            ]))
+            blocks.append(
+                cp.bmat(
+                    [
+                        [one_minus_ab * Q, np.zeros((n, p)), V.T, (Rh @ Y).T, (Mh @ Q).T],
+                        [np.zeros((p, n)), alpha * Ip, N.T, (Rh @ K).T, np.zeros((p, n))],
+                        [V, N, Q, np.zeros((n, m)), np.zeros((n, n))],
+                        [Rh @ Y, Rh @ K, np.zeros((m, n)), g * Im, np.zeros((m, n))],
+                        [Mh @ Q, np.zeros((n, p)), np.zeros((n, n)), np.zeros((n, m)), g * In],
+                    ]
+                )
+            )
     if p == 0 or not feedforward:
         # u = F x: |u_h| <= u_max_h on the ellipsoid iff F_h Q F_h' <= u_max_h^2, KBM's input LMI (no Young factor)
         blocks.append(cp.bmat([[X, DY], [DY.T, Q]]))
@@ -112,11 +127,15 @@ def lmi_problem(n: int, m: int, p: int, n_vertices: int, tie_break: float, margi
         # Parameters (docs/modelling.md, "The input bound without sqrt2")
         u_k = cp.Parameter(m, nonneg=True, name="inverse_input_bound_k")
         DK = cp.diag(u_k) @ K
-        blocks.append(cp.bmat([
-            [X, DY, DK],
-            [DY.T, Q, np.zeros((n, p))],
-            [DK.T, np.zeros((p, n)), beta_inv * Ip],
-        ]))
+        blocks.append(
+            cp.bmat(
+                [
+                    [X, DY, DK],
+                    [DY.T, Q, np.zeros((n, p))],
+                    [DK.T, np.zeros((p, n)), beta_inv * Ip],
+                ]
+            )
+        )
     objective = g + tie_break * cp.sum_squares(K) if p and feedforward else g
     cons = [_sym(b) >> margin * np.eye(b.shape[0]) for b in blocks]
     if m > 1:

@@ -156,8 +156,12 @@ class ModelSpread:
         self.dA = np.array([v.A - nominal.A for v in vertices]).reshape(len(vertices), *nominal.A.shape)
         self.dB = np.array([v.B - nominal.B for v in vertices]).reshape(len(vertices), *nominal.B.shape)
         self.dD = np.array([v.D - nominal.D for v in vertices]).reshape(len(vertices), *nominal.D.shape)
-        scale = max(1.0, float(np.abs(nominal.A).max(initial=0.0)), float(np.abs(nominal.B).max(initial=0.0)),
-                    float(np.abs(nominal.D).max(initial=0.0)))
+        scale = max(
+            1.0,
+            float(np.abs(nominal.A).max(initial=0.0)),
+            float(np.abs(nominal.B).max(initial=0.0)),
+            float(np.abs(nominal.D).max(initial=0.0)),
+        )
         size = max(float(np.abs(d).max(initial=0.0)) for d in (self.dA, self.dB, self.dD))
         self.any = bool(vertices) and size > SPREAD_RTOL * scale
         self.spread_x = max((lapack.norm2(np.ascontiguousarray(d)) for d in self.dA), default=0.0)

@@ -141,8 +141,9 @@ class TickState:
         if waits_for_every_input(k, realtime=True):  # the plant waits for tick 0's inputs: late once it moved on
             return k + 1 in self.measurements
         t = self.arrived.get(k)
-        return (k + 1 in self.measurements or
-                (t is not None and time.monotonic() > t + (1.0 - LATE_MARGIN) * self.period))
+        return k + 1 in self.measurements or (
+            t is not None and time.monotonic() > t + (1.0 - LATE_MARGIN) * self.period
+        )
 
     def wake_at(self, deadline: float, iteration_deadline: float) -> float | None:
         """Monotonic time the current wait ends (estimates, or an iterate's plans); None: no wait running."""
@@ -229,8 +230,11 @@ def _solver_panicked(message: str) -> None:
     else:
         _PANICS.pending = getattr(_PANICS, "pending", 0) + 1
     if _PANICS.seen == 1:
-        log.warning("the solver panicked (Clarabel: %s): that solve counts as failed and its step as not certified; "
-                    "any further panics are counted as solver_panic", message)
+        log.warning(
+            "the solver panicked (Clarabel: %s): that solve counts as failed and its step as not certified; "
+            "any further panics are counted as solver_panic",
+            message,
+        )
 
 
 def _count_panics_on(tr: NodeTransport) -> None:
@@ -248,16 +252,27 @@ def build_agent(cfg: RunConfig, link: int):
     if not 0 <= link < system.n_agents:
         raise ValueError(f"--link: this system has agents 0..{system.n_agents - 1}, got {link}")
     problems = DiskProblemCache(cache_dir())  # filled by the launcher: no cvxpy import here
-    agent = link_agent(cfg.run.method, discretise(start_system(system, link), cfg.run.Ts), link, cfg.noise,
-                       cfg.method_params, problems)
+    agent = link_agent(
+        cfg.run.method, discretise(start_system(system, link), cfg.run.Ts), link, cfg.noise, cfg.method_params, problems
+    )
     if problems.compiled:
         log.info("compiled %d optimisation problem(s) (none cached in %s)", problems.compiled, problems.directory)
     agent.plan_inputs = cfg.run.input_plans
     return agent
 
 
-def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], zenoh_config: str | None = None,
-                *, hosted: bool = False, stop=None, bus: LocalBus | None = None) -> bool:
+def serve_agent(
+    cfg: RunConfig,
+    agent,
+    link: int,
+    run: str,
+    connect: list[str],
+    zenoh_config: str | None = None,
+    *,
+    hosted: bool = False,
+    stop=None,
+    bus: LocalBus | None = None,
+) -> bool:
     """``agent``'s session and main loop, until the plant says the run is finished (True: its ``stopped``
     event sent) or ``stop`` (an Event: the process hosting it is stopping; False, no ``stopped``, as an
     agent process ends on a signal). ``hosted``: one of several agents of this process
@@ -265,8 +280,12 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
     system = cfg.system_spec
     node = agent_node(link)
     rejoin = restarts_from_env() > 0
-    st = TickState(next_k=None if rejoin else 0, n_ticks=cfg.scenario.n_ticks,
-                   period=cfg.run.Ts if cfg.run.mode == "realtime" else None, decide_every=cfg.run.decide_every)
+    st = TickState(
+        next_k=None if rejoin else 0,
+        n_ticks=cfg.scenario.n_ticks,
+        period=cfg.run.Ts if cfg.run.mode == "realtime" else None,
+        decide_every=cfg.run.decide_every,
+    )
     deadline = effective_neighbour_deadline(cfg)
     iterations = iterations_of(cfg.run.method, cfg.method_params)
     it_deadline = iteration_deadline(cfg)
@@ -275,8 +294,9 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
         st.topology = pnpnode.AgentTopology(cfg, link, agent, DiskProblemCache(cache_dir()))
         st.topology.start(st)
     hears = pnpnode.potential_neighbours(cfg, link) if st.topology else agent.neighbours
-    with NodeTransport(node, run, connect, system.n_agents, zenoh_config=zenoh_config,
-                       limits=limits_for(cfg), hosted=hosted, bus=bus) as tr:
+    with NodeTransport(
+        node, run, connect, system.n_agents, zenoh_config=zenoh_config, limits=limits_for(cfg), hosted=hosted, bus=bus
+    ) as tr:
         _count_panics_on(tr)
         if st.topology is not None:
             st.topology.subscribe(tr, run)
@@ -303,9 +323,18 @@ def serve_agent(cfg: RunConfig, agent, link: int, run: str, connect: list[str], 
             except Exception:
                 msg = None
             finished = _take(msg, st, agent, tr, iterations) or _file_queued(st, agent, tr, iterations)
-            while (agent := _stepping(st, agent)) is not None and \
-                    _advance(st, agent, tr, run, link, deadline, peers.is_down, plans=cfg.run.input_plans,
-                             iterations=iterations, iteration_deadline=it_deadline):
+            while (agent := _stepping(st, agent)) is not None and _advance(
+                st,
+                agent,
+                tr,
+                run,
+                link,
+                deadline,
+                peers.is_down,
+                plans=cfg.run.input_plans,
+                iterations=iterations,
+                iteration_deadline=it_deadline,
+            ):
                 pass  # one tick per call: ticks whose messages are all in run back to back
             agent = st.topology.agent if st.topology else agent
             tr.tick = st.next_k or 0
@@ -380,9 +409,9 @@ def _take(msg: Message | PeerChange | None, st: TickState, agent, tr: NodeTransp
     if why is not None:
         tr.reject(why, f"{type(msg).__name__} k={msg.k} while at {st.next_k}")
         return False
-    if (isinstance(msg, Measurement) and msg.link != agent.i) or \
-            (isinstance(msg, (Estimate, Plan)) and
-             msg.link not in (st.topology.hears if st.topology else agent.neighbours)):
+    if (isinstance(msg, Measurement) and msg.link != agent.i) or (
+        isinstance(msg, (Estimate, Plan)) and msg.link not in (st.topology.hears if st.topology else agent.neighbours)
+    ):
         tr.reject("link", f"{type(msg).__name__} of link {msg.link} is not for agent {agent.i}")
         return False
     if isinstance(msg, Measurement):
@@ -437,9 +466,19 @@ def resync_lag(st: TickState) -> int:
     return RESYNC_LAG + (st.decide_every - 1 if st.period is None else 0)
 
 
-def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadline: float,
-             is_down=lambda node: False, *, plans: bool = True, iterations: int = 1,
-             iteration_deadline: float = 1.0) -> bool:
+def _advance(
+    st: TickState,
+    agent,
+    tr: NodeTransport,
+    run: str,
+    link: int,
+    deadline: float,
+    is_down=lambda node: False,
+    *,
+    plans: bool = True,
+    iterations: int = 1,
+    iteration_deadline: float = 1.0,
+) -> bool:
     """Do every step of the current tick whose inputs are in; True when the tick was completed.
 
     In real time (``st.period`` set; in lockstep the plant waits, so no tick is ever too late) a tick
@@ -475,8 +514,12 @@ def _advance(st: TickState, agent, tr: NodeTransport, run: str, link: int, deadl
             tr.count("neighbour_missing", len(missing))
             if dead:
                 tr.count("neighbour_down", len(dead))
-            log.warning("tick %d: no estimate from %s (%s); using own prediction", k, missing,
-                        f"down: {dead}" if dead else "deadline")
+            log.warning(
+                "tick %d: no estimate from %s (%s); using own prediction",
+                k,
+                missing,
+                f"down: {dead}" if dead else "deadline",
+            )
         st.missing = missing
         if not decides_at(k, agent.i, st.decide_every):  # by the schedule: filter only, the plant applies the plan
             agent.coast({j: got.get(j) for j in agent.neighbours})
@@ -501,8 +544,9 @@ def _publish_iterate(st: TickState, agent, tr: NodeTransport, run: str, link: in
     st.waiting_q, st.iterate_at = q, time.monotonic()
 
 
-def _iterate(st: TickState, agent, tr: NodeTransport, run: str, link: int, iterations: int,
-             deadline: float, is_down) -> bool:
+def _iterate(
+    st: TickState, agent, tr: NodeTransport, run: str, link: int, iterations: int, deadline: float, is_down
+) -> bool:
     """Next iterate once the neighbours' plans of iterate ``st.waiting_q`` are in; True when the tick's
     iterations are over (the last one done, or a neighbour's plan missed its deadline: the agent keeps
     its last iterate, counted as ``iteration_missed``)."""
@@ -536,13 +580,16 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
         u, status = np.zeros_like(u), "nonfinite_input"
     plan = input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
     try:
-        ctl, cert = decision_messages(st.issuer, run, k, link, d, u, status, step_time, plan, missing,
-                                      st.iteration_note)
+        ctl, cert = decision_messages(
+            st.issuer, run, k, link, d, u, status, step_time, plan, missing, st.iteration_note
+        )
     except ProtocolError as exc:  # e.g. inf in a solver answer: the input goes out; say it is not certified
         tr.count("certificate_invalid")
         log.error("tick %d: certificate not publishable (%s); publishing it as status 'none'", k, exc)
-        ctl, cert = uncertified_control(run, k, link, d, u, step_time, plan, missing,
-                                        f"certificate not publishable: {exc}"), None
+        ctl, cert = (
+            uncertified_control(run, k, link, d, u, step_time, plan, missing, f"certificate not publishable: {exc}"),
+            None,
+        )
     tr.publish(ctl)  # first: the plant waits for it; the Certificate it names follows at once
     if cert is not None:
         tr.publish(cert)
@@ -573,8 +620,7 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
     st = TickState()
     with NodeTransport("central", run, connect, N, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
         _count_panics_on(tr)
-        tr.subscribe(link_wildcard(run, "measurement"), Measurement,
-                     st.window, dims=system_dims(system))
+        tr.subscribe(link_wildcard(run, "measurement"), Measurement, st.window, dims=system_dims(system))
         tr.subscribe(events_key(run, PLANT), RunEvent)
         tr.ready()
         got: dict[int, dict[int, np.ndarray]] = {}
@@ -606,12 +652,37 @@ def run_central(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str 
                     m_i = us[i].stop - us[i].start
                     plan = input_plan(d, m_i, us[i]) if cfg.run.input_plans else np.zeros((0, m_i))
                     try:
-                        ctl, cert = decision_messages(st.issuer, run, k, i, d, d.u[us[i]], d.certificate.status,
-                                                      step_time, plan, [], owner=-1, arrays=False)
+                        ctl, cert = decision_messages(
+                            st.issuer,
+                            run,
+                            k,
+                            i,
+                            d,
+                            d.u[us[i]],
+                            d.certificate.status,
+                            step_time,
+                            plan,
+                            [],
+                            owner=-1,
+                            arrays=False,
+                        )
                     except ProtocolError as exc:
                         tr.count("certificate_invalid")
-                        ctl, cert = uncertified_control(run, k, i, d, d.u[us[i]], step_time, plan, [],
-                                                        f"certificate not publishable: {exc}", arrays=False), None
+                        ctl, cert = (
+                            uncertified_control(
+                                run,
+                                k,
+                                i,
+                                d,
+                                d.u[us[i]],
+                                step_time,
+                                plan,
+                                [],
+                                f"certificate not publishable: {exc}",
+                                arrays=False,
+                            ),
+                            None,
+                        )
                     new = new or cert
                     tr.publish(ctl)
                 if new is not None:

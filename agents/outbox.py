@@ -61,9 +61,21 @@ class CertificateIssuer:
         return k, msg
 
 
-def decision_messages(issuer: CertificateIssuer, run: str, k: int, link: int, d: ControlDecision, u: np.ndarray,
-                      status: str, step_time: float, plan: np.ndarray, missing: list[int], note: str = "",
-                      owner: int | None = None, arrays: bool = True) -> tuple[Control, Certificate | None]:
+def decision_messages(
+    issuer: CertificateIssuer,
+    run: str,
+    k: int,
+    link: int,
+    d: ControlDecision,
+    u: np.ndarray,
+    status: str,
+    step_time: float,
+    plan: np.ndarray,
+    missing: list[int],
+    note: str = "",
+    owner: int | None = None,
+    arrays: bool = True,
+) -> tuple[Control, Certificate | None]:
     """The tick's Control with its certificate part, and the Certificate to publish with it when the gains changed
     (None: the one in force is unchanged, or the decision has none). The QP's status and the cooperation's note
     are added to the detail; ``owner``: the certificate's link (C-MPC: -1). Raises ProtocolError when a value
@@ -71,28 +83,67 @@ def decision_messages(issuer: CertificateIssuer, run: str, k: int, link: int, d:
     c = d.certificate
     if c is None:
         return Control.of(run, k, link, u, status=status, step_time=step_time, plan=plan), None
-    detail = (c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "")
-              + (f" {note}" if note else "")).strip()
+    detail = (
+        c.detail + (f" qp={d.qp_status}" if d.qp_status not in ("", "optimal") else "") + (f" {note}" if note else "")
+    ).strip()
     before = issuer.last
     cid, new = issuer.in_force(run, k, link if owner is None else owner, c)
     try:
-        ctl = Control.of(run, k, link, u, status=status, step_time=step_time, plan=plan, cert=c, certificate=cid,
-                         neighbours_missing=missing, detail=detail, arrays=arrays)
+        ctl = Control.of(
+            run,
+            k,
+            link,
+            u,
+            status=status,
+            step_time=step_time,
+            plan=plan,
+            cert=c,
+            certificate=cid,
+            neighbours_missing=missing,
+            detail=detail,
+            arrays=arrays,
+        )
     except ProtocolError:
         issuer.last = before  # the new certificate is not sent: a later tick must not name it
         raise
     return ctl, new
 
 
-def uncertified_control(run: str, k: int, link: int, d: ControlDecision, u: np.ndarray, step_time: float,
-                        plan: np.ndarray, missing: list[int], why: str, arrays: bool = True) -> Control:
+def uncertified_control(
+    run: str,
+    k: int,
+    link: int,
+    d: ControlDecision,
+    u: np.ndarray,
+    step_time: float,
+    plan: np.ndarray,
+    missing: list[int],
+    why: str,
+    arrays: bool = True,
+) -> Control:
     """The tick's Control with its certificate as status ``none`` (NaN gains, nothing certified, no certificate in
     force), for a certificate whose fields cannot go on the wire: the replay counts its input as not certified
     instead of missing it."""
     c = d.certificate.uncertified(why) if d.certificate is not None else None
-    return Control.of(run, k, link, u, status=STATUS_NONE, step_time=step_time, plan=plan, cert=c,
-                      neighbours_missing=missing, arrays=arrays)
+    return Control.of(
+        run,
+        k,
+        link,
+        u,
+        status=STATUS_NONE,
+        step_time=step_time,
+        plan=plan,
+        cert=c,
+        neighbours_missing=missing,
+        arrays=arrays,
+    )
 
 
-__all__ = ["CertificateIssuer", "decision_messages", "estimate_message", "outgoing", "plan_iterate",
-           "uncertified_control"]
+__all__ = [
+    "CertificateIssuer",
+    "decision_messages",
+    "estimate_message",
+    "outgoing",
+    "plan_iterate",
+    "uncertified_control",
+]

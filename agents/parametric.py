@@ -35,13 +35,20 @@ class ParametricSolver:
         must cover them (a compiled problem carries its settings).
     """
 
-    def __init__(self, key: str, build: Callable[[], Any], backend: str, cache: ProblemCache | None = None,
-                 settings: tuple[tuple[str, Any], ...] = SOLVER_SETTINGS) -> None:
+    def __init__(
+        self,
+        key: str,
+        build: Callable[[], Any],
+        backend: str,
+        cache: ProblemCache | None = None,
+        settings: tuple[tuple[str, Any], ...] = SOLVER_SETTINGS,
+    ) -> None:
         self.key, self.backend = key, backend
         self.settings = dict(settings)
         self.compiled: CompiledProblem | None = None
         self.problem: Any = None
         if backend == "fast":
+
             def compile_() -> CompiledProblem:
                 from .fastsolve import compile_problem  # cvxpy: only when nothing is cached
 

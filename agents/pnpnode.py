@@ -86,8 +86,11 @@ class AgentTopology:
         if not isinstance(msg, TopologyDecision):
             # absent, an agent files nothing of its neighbours for ticks before the next change (it has no tick to
             # use them in); from that tick on it keeps them: it may join there
-            return not self.present and getattr(msg, "TOPIC", "") in ("estimate", "plan") and \
-                (not self.pending or msg.k < self.pending[0])
+            return (
+                not self.present
+                and getattr(msg, "TOPIC", "") in ("estimate", "plan")
+                and (not self.pending or msg.k < self.pending[0])
+            )
         if msg.source == LAUNCHER_SOURCE:
             return True  # a request from outside refused as it came: nothing changes, nothing to follow
         if msg.k in self.pending and msg.k not in self.decisions:
@@ -118,19 +121,35 @@ class AgentTopology:
             if v.redesigned and v.certified:
                 self.pnp.designed[(t, self.link)] = fresh
             ch = self.pnp.changes[t]
-            self.tr.publish(TopologyReport(
-                run=self.run, k=t, kind=ch.kind, agent=ch.agent, node=agent_node(self.link), redesigned=v.redesigned,
-                certified=v.certified, what=v.what, q_lmax=v.q_lmax, beta=v.beta,
-                capacity=v.capacity if math.isfinite(v.capacity) else 0.0, report_time=seconds))
-            self.tr.event("topology_reported", f"{ch.label()} at tick {t}: "
-                          + ("certified" if v.certified else f"cannot certify: {v.what}"), k=t - CHANGE_LEAD)
+            self.tr.publish(
+                TopologyReport(
+                    run=self.run,
+                    k=t,
+                    kind=ch.kind,
+                    agent=ch.agent,
+                    node=agent_node(self.link),
+                    redesigned=v.redesigned,
+                    certified=v.certified,
+                    what=v.what,
+                    q_lmax=v.q_lmax,
+                    beta=v.beta,
+                    capacity=v.capacity if math.isfinite(v.capacity) else 0.0,
+                    report_time=seconds,
+                )
+            )
+            self.tr.event(
+                "topology_reported",
+                f"{ch.label()} at tick {t}: " + ("certified" if v.certified else f"cannot certify: {v.what}"),
+                k=t - CHANGE_LEAD,
+            )
         if not self.pending or self._work is not None or self.tr is None:
             return
         t = self.pending[0]
         # present: once it has stepped the asking tick; absent (the joiner): once the plant has asked, so that its
         # report cannot come before the plant listens
-        if t in self.reported or (st.next_k is None or st.next_k <= t - CHANGE_LEAD if self.present
-                                  else t not in self.asked):
+        if t in self.reported or (
+            st.next_k is None or st.next_k <= t - CHANGE_LEAD if self.present else t not in self.asked
+        ):
             return
         self.reported.add(t)
         system, topo, change = self.pnp.system, self.pnp.topology, self.pnp.changes[t]
@@ -175,8 +194,9 @@ class AgentTopology:
         system, topo = self.pnp.system, self.pnp.topology
         change = self.pnp.changes[t]
         if (msg.kind, msg.agent) != (change.kind, change.agent):
-            self._mismatch(f"tick {t}: the plant decided on {msg.kind} of {msg.agent!r}, the schedule has "
-                           f"{change.label()}")
+            self._mismatch(
+                f"tick {t}: the plant decided on {msg.kind} of {msg.agent!r}, the schedule has {change.label()}"
+            )
             return
         if not msg.accepted or request_problem(system, topo, change) is not None:
             return
@@ -197,8 +217,11 @@ class AgentTopology:
                 st.measurements.pop(k)
                 st.arrived.pop(k, None)
         if self.tr is not None:
-            self.tr.event("topology_followed", f"{change.label()} at tick {t}"
-                          + (": redesigned" if self.link in plan.redesign else ""), k=t)
+            self.tr.event(
+                "topology_followed",
+                f"{change.label()} at tick {t}" + (": redesigned" if self.link in plan.redesign else ""),
+                k=t,
+            )
 
     def _mismatch(self, what: str) -> None:
         log.warning("topology: %s; ignored", what)

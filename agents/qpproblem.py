@@ -15,8 +15,19 @@ if TYPE_CHECKING:
     import cvxpy as cp
 
 
-def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, terminal_penalty: float,
-               cert_vertices: int = 0, p: int = 0, cert_margin: float = 1e-7, cert_form: str = "sdp") -> cp.Problem:
+def qp_problem(
+    n: int,
+    m: int,
+    q: int,
+    H: int,
+    lasso: bool,
+    terminal_set: bool,
+    terminal_penalty: float,
+    cert_vertices: int = 0,
+    p: int = 0,
+    cert_margin: float = 1e-7,
+    cert_form: str = "sdp",
+) -> cp.Problem:
     """The condensed Lasso QP (:mod:`~rdlmpc.agents.horizon_qp`'s docstring) as one DPP cvxpy problem.
 
     Long, as a problem's statement is best read whole: one Parameter or constraint per line,
@@ -70,7 +81,7 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
     cons = [U <= tile @ umax, -U <= tile @ umax]
     if lasso:
         for k in range(H):
-            cost += cp.norm1(S @ U[k * m:(k + 1) * m])
+            cost += cp.norm1(S @ U[k * m : (k + 1) * m])
     if terminal_set:
         G = cp.Parameter((n, Hm), name="terminal_set_map")
         d = cp.Parameter(n, name="terminal_set_offset")
@@ -102,10 +113,14 @@ def qp_problem(n: int, m: int, q: int, H: int, lasso: bool, terminal_set: bool, 
             if p:
                 GD = cp.Parameter((n, p), name=f"cert_GD_{l}")
                 zz = (ag + taus[l]) * np.eye(p)
-                blk = cp.bmat([[zz, np.zeros((p, 1)), GD.T, np.zeros((p, m))],
-                               [np.zeros((1, p)), top, Gx.T, Ru.T],
-                               [GD, Gx, np.eye(n), np.zeros((n, m))],
-                               [np.zeros((m, p)), Ru, np.zeros((m, n)), np.eye(m)],])
+                blk = cp.bmat(
+                    [
+                        [zz, np.zeros((p, 1)), GD.T, np.zeros((p, m))],
+                        [np.zeros((1, p)), top, Gx.T, Ru.T],
+                        [GD, Gx, np.eye(n), np.zeros((n, m))],
+                        [np.zeros((m, p)), Ru, np.zeros((m, n)), np.eye(m)],
+                    ]
+                )
             else:  # no neighbours: (*) is the decrease condition at u, no z and no multiplier
                 blk = cp.bmat([[top, Gx.T, Ru.T], [Gx, np.eye(n), np.zeros((n, m))], [Ru, np.zeros((m, n)), np.eye(m)]])
             cons.append(0.5 * (blk + blk.T) >> cert_margin * np.eye(blk.shape[0]))
@@ -130,6 +145,6 @@ def prediction_matrices(A: Array, B: Array, H: int) -> tuple[Array, Array, Array
     Psi = np.zeros((H * n, H * n))
     for k in range(H):
         for j in range(k + 1):
-            Gamma[k * n:(k + 1) * n, j * m:(j + 1) * m] = powers[k - j] @ B
-            Psi[k * n:(k + 1) * n, j * n:(j + 1) * n] = powers[k - j]
+            Gamma[k * n : (k + 1) * n, j * m : (j + 1) * m] = powers[k - j] @ B
+            Psi[k * n : (k + 1) * n, j * n : (j + 1) * n] = powers[k - j]
     return Phi, Gamma, Psi

@@ -99,8 +99,15 @@ KAPPA_GAMMA_FACTOR = 2.0
 APPLIED_QP, APPLIED_LAW, APPLIED_NONE = "qp", "law", "none"
 
 
-def error_bounds(x_cov: Array, z_cov: tuple[Array, ...], chi2_x: float, chi2_z: float, n: int,
-                 x_set: Array | None = None, z_set: tuple[Array, ...] = ()) -> tuple[Array | None, float]:
+def error_bounds(
+    x_cov: Array,
+    z_cov: tuple[Array, ...],
+    chi2_x: float,
+    chi2_z: float,
+    n: int,
+    x_set: Array | None = None,
+    z_set: tuple[Array, ...] = (),
+) -> tuple[Array | None, float]:
     """:meth:`RDLMPCController.error_bounds` of these covariances, model-error shapes and quantiles (uncached).
 
     Without a model-error shape (none, or zeros) the sets of the noise alone: ``E = sqrt(chi2_x) Sigma^1/2``,
@@ -137,10 +144,19 @@ def choose_kappa(sols: list[LMICertificate]) -> LMICertificate | None:
 class RDLMPCController:
     """RD-LMPC for agent ``i`` (implements :class:`~rdlmpc.agents.base.LinkController`)."""
 
-    def __init__(self, nominal: AgentModel, vertices: tuple[AgentModel, ...], u_max: Array,
-                 params: RDLMPCParams = RDLMPCParams(), cache: ProblemCache | None = None, *,
-                 M: Array | None = None, R: Array | None = None, S: Array | None = None,
-                 neighbourhood: Neighbourhood | None = None) -> None:
+    def __init__(
+        self,
+        nominal: AgentModel,
+        vertices: tuple[AgentModel, ...],
+        u_max: Array,
+        params: RDLMPCParams = RDLMPCParams(),
+        cache: ProblemCache | None = None,
+        *,
+        M: Array | None = None,
+        R: Array | None = None,
+        S: Array | None = None,
+        neighbourhood: Neighbourhood | None = None,
+    ) -> None:
         """``M``, ``R``: the agent's weights (default ``I``); ``S``: its Lasso weight (default ``params.S I``);
         ``neighbourhood``: the coupled models of the agent and its neighbours, for :meth:`iterate`."""
         self.params = params
@@ -153,23 +169,56 @@ class RDLMPCController:
         R = np.eye(m) if R is None else np.asarray(R, dtype=float)
         S = params.S * np.eye(m) if S is None else np.asarray(S, dtype=float)
         self.M, self.R = M, R
-        self.lmi = AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol,
-                            backend=params.backend, cache=cache, feedforward=params.feedforward)
+        self.lmi = AgentLMI(
+            vertices,
+            M,
+            R,
+            self.u_max,
+            tie_break=params.tie_break,
+            cert_tol=params.cert_tol,
+            backend=params.backend,
+            cache=cache,
+            feedforward=params.feedforward,
+        )
         self.certifier = InputCertifier(self.lmi._ABD, M, R)
         # eq. 20 without feed-forward (K = 0), solved only at a step where no input satisfies (*) for the whole
         # ball under this step's (F, K): its law u = F x does not depend on z, so it certifies (docs/modelling.md,
         # "Certified applied input"). Built here, so the launcher compiles it with the rest.
-        self.lmi_no_ff = (AgentLMI(vertices, M, R, self.u_max, tie_break=params.tie_break, cert_tol=params.cert_tol,
-                                   backend=params.backend, cache=cache, feedforward=False)
-                          if params.feedforward and params.certify_input != "off" and self.p else None)
+        self.lmi_no_ff = (
+            AgentLMI(
+                vertices,
+                M,
+                R,
+                self.u_max,
+                tie_break=params.tie_break,
+                cert_tol=params.cert_tol,
+                backend=params.backend,
+                cache=cache,
+                feedforward=False,
+            )
+            if params.feedforward and params.certify_input != "off" and self.p
+            else None
+        )
         # chi-square quantiles of the own (n) and the stacked neighbours' (p) estimation errors
         self.chi2_x = chi2_quantile(params.confidence, n)
         self.chi2_z = chi2_quantile(params.confidence, self.p)
-        self.qp = (HorizonQP(nominal, M, R, S, self.u_max, params.horizon,
-                             terminal_set=params.terminal_set, backend=params.backend, cache=cache,
-                             certify=vertices if params.certify_input in ("constraint", "sdp") else (),
-                             cert_form="soc" if params.certify_input == "constraint" else "sdp")
-                   if params.horizon > 0 else None)
+        self.qp = (
+            HorizonQP(
+                nominal,
+                M,
+                R,
+                S,
+                self.u_max,
+                params.horizon,
+                terminal_set=params.terminal_set,
+                backend=params.backend,
+                cache=cache,
+                certify=vertices if params.certify_input in ("constraint", "sdp") else (),
+                cert_form="soc" if params.certify_input == "constraint" else "sdp",
+            )
+            if params.horizon > 0
+            else None
+        )
         self.last: LMICertificate | None = None
         self.age = 0  # steps since eq. 20 was last solved (lmi_reuse)
         #: error_bounds' last results by the covariances' bits (a converged filter's cycle through a few values)
@@ -201,15 +250,21 @@ class RDLMPCController:
         """``(E, r_z)``: ``{x_hat + E w : ||w|| <= 1}`` holds ``{x_hat + e : e' Sigma_i^-1 e <= chi2_n}`` plus the
         model-error set ``Ell(Pi_i)`` (None: no error known), and ``r_z`` is the radius of a ball holding the
         stacked neighbours' errors likewise (:func:`error_bounds`)."""
-        key = (obs.x_cov.shape, obs.x_cov.tobytes(), *(S.tobytes() for S in obs.z_cov),
-               obs.x_set.tobytes(), *(P.tobytes() for P in obs.z_set))
+        key = (
+            obs.x_cov.shape,
+            obs.x_cov.tobytes(),
+            *(S.tobytes() for S in obs.z_cov),
+            obs.x_set.tobytes(),
+            *(P.tobytes() for P in obs.z_set),
+        )
         hit = self._errs.get(key)
         if hit is not None:  # the filter's covariances converge, to a cycle of a few bit patterns (2 on the chain)
             return hit
         if len(self._errs) >= ERROR_BOUNDS_KEPT:  # bounded: the transient's values are never seen again
             self._errs.clear()
-        hit = self._errs[key] = error_bounds(obs.x_cov, obs.z_cov, self.chi2_x, self.chi2_z, self.n,
-                                             obs.x_set, obs.z_set)
+        hit = self._errs[key] = error_bounds(
+            obs.x_cov, obs.z_cov, self.chi2_x, self.chi2_z, self.n, obs.x_set, obs.z_set
+        )
         return hit
 
     def warm_up(self, obs: LocalObservation) -> None:
@@ -270,12 +325,22 @@ class RDLMPCController:
             Q=use.Q if use else np.full((self.n, self.n), nan),
             F=self.gains(use)[0] if use else np.full((self.m, self.n), nan),
             K=use.K if use else np.full((self.m, self.p), nan),
-            alpha=(use or shown).alpha, beta=use.beta if use else beta,
-            status=status, fallback=best is None, solver_status=shown.solver_status,
-            lmi_min_eig=shown.lmi_min_eig or tuple(nan for _ in self.lmi.names), lmi_names=self.lmi.names,
-            solve_time=sum(s.solve_time for s in sols) + qp_time, detail=detail,
-            applied=applied, margin=margin, x_hat=x, z_hat=zh, chi2=self.chi2_x if E is not None else 0.0,
-            z_radius=r_z, error_shape=np.zeros((self.n, self.n)) if E is None else E,
+            alpha=(use or shown).alpha,
+            beta=use.beta if use else beta,
+            status=status,
+            fallback=best is None,
+            solver_status=shown.solver_status,
+            lmi_min_eig=shown.lmi_min_eig or tuple(nan for _ in self.lmi.names),
+            lmi_names=self.lmi.names,
+            solve_time=sum(s.solve_time for s in sols) + qp_time,
+            detail=detail,
+            applied=applied,
+            margin=margin,
+            x_hat=x,
+            z_hat=zh,
+            chi2=self.chi2_x if E is not None else 0.0,
+            z_radius=r_z,
+            error_shape=np.zeros((self.n, self.n)) if E is None else E,
             containment_multiplier=use.containment_multiplier if use else 0.0,
             ball="error" if self._ball is not None else "beta",
         )
@@ -283,8 +348,9 @@ class RDLMPCController:
         self._tick = _TickContext(x, use, tau, U, decision) if use is not None and self.qp is not None else None
         return decision
 
-    def iterate(self, obs: LocalObservation, plans: tuple[Array | None, ...], P: tuple[Array | None, ...]
-                ) -> tuple[ControlDecision, bool]:
+    def iterate(
+        self, obs: LocalObservation, plans: tuple[Array | None, ...], P: tuple[Array | None, ...]
+    ) -> tuple[ControlDecision, bool]:
         """One cooperative iteration of this tick (:mod:`~rdlmpc.agents.cooperation`): ``(decision, moved)``.
 
         ``obs`` is this tick's observation with the neighbours' plans of the previous iterate in
@@ -308,13 +374,20 @@ class RDLMPCController:
         X_bar, at = [X_own], 0
         for b, d in enumerate(self.neighbour_dims):
             X = plans[b] if b < len(plans) else None
-            X_bar.append(X if X is not None and np.shape(X) == (H, d) else z_next[:, at:at + d])
+            X_bar.append(X if X is not None and np.shape(X) == (H, d) else z_next[:, at : at + d])
             at += d
         hessian, linear, terminal = nb.cost(U_bar, tuple(X_bar), (P_own, *P), self.R)
         use = ctx.use
-        qp = self.qp.solve_quadratic(ctx.x, hessian, linear, terminal, P_own, use.Q,
-                                     self._cert_data(use, ctx.tau),
-                                     lambda U: rollout(self.nominal, ctx.x, U, z_pred))
+        qp = self.qp.solve_quadratic(
+            ctx.x,
+            hessian,
+            linear,
+            terminal,
+            P_own,
+            use.Q,
+            self._cert_data(use, ctx.tau),
+            lambda U: rollout(self.nominal, ctx.x, U, z_pred),
+        )
         d = ctx.decision
         usable = qp.ok or (qp.status == "optimal_inaccurate" and bool(np.all(np.isfinite(qp.u))))
         if not usable:
@@ -324,10 +397,12 @@ class RDLMPCController:
         margin = self.margin(use, ctx.x, u)
         if margin < 0.0 and self.params.certify_input != "off":
             return d, False
-        cert = replace(d.certificate, applied=APPLIED_QP, margin=margin,
-                       solve_time=d.certificate.solve_time + qp.solve_time)
-        d = ControlDecision(u=u, certificate=cert, plan=rollout(self.nominal, ctx.x, U, z_pred)[1:],
-                            qp_status=qp.status)
+        cert = replace(
+            d.certificate, applied=APPLIED_QP, margin=margin, solve_time=d.certificate.solve_time + qp.solve_time
+        )
+        d = ControlDecision(
+            u=u, certificate=cert, plan=rollout(self.nominal, ctx.x, U, z_pred)[1:], qp_status=qp.status
+        )
         self._tick = _TickContext(ctx.x, use, ctx.tau, U, d)
         return d, True
 
@@ -378,16 +453,25 @@ class RDLMPCController:
         r = self.lmi.recheck(last, x, last.alpha * last.beta, beta, E)
         return r if r.ok else None
 
-    def _input(self, x: Array, zh: Array, z_pred: Array, use: LMICertificate | None
-               ) -> tuple[Array, Array, str, float, str, float, Array, Array]:
+    def _input(
+        self, x: Array, zh: Array, z_pred: Array, use: LMICertificate | None
+    ) -> tuple[Array, Array, str, float, str, float, Array, Array]:
         """``(u, plan, qp_status, qp_solve_time, applied, margin, U, tau)``: the QP's first input if it satisfies (*)
         for every vertex and every ``||z||^2 <= beta`` (:func:`~rdlmpc.agents.certify.input_margin`), else the
         LMI law at the estimates, else zero when no certified gains exist; ``U`` ``(H, m)`` is the input plan
         and ``tau`` the multipliers of the certified-input constraint (what :meth:`iterate` starts from)."""
         tau = np.zeros(len(self.lmi.vertices))
         if use is None:  # no certified gains have ever existed: do nothing rather than guess
-            return (saturate(np.zeros(self.m), self.u_max), np.zeros((0, self.n)), "", 0.0, APPLIED_NONE, np.nan,
-                    np.zeros((0, self.m)), tau)
+            return (
+                saturate(np.zeros(self.m), self.u_max),
+                np.zeros((0, self.n)),
+                "",
+                0.0,
+                APPLIED_NONE,
+                np.nan,
+                np.zeros((0, self.m)),
+                tau,
+            )
         qp_status, qp_time = "", 0.0
         F, P = self.gains(use)
         u_law = saturate(F @ x + use.K @ zh, self.u_max)
@@ -398,8 +482,11 @@ class RDLMPCController:
             qp_status, qp_time = qp.status, qp.solve_time
             # An inaccurate solve (the constrained QP is a small SDP) is applied only if the exact check
             # passes: the check, not the solver's status, is what certifies the input.
-            usable = qp.ok or (self.params.certify_input != "off" and qp.status == "optimal_inaccurate"
-                               and bool(np.all(np.isfinite(qp.u))))
+            usable = qp.ok or (
+                self.params.certify_input != "off"
+                and qp.status == "optimal_inaccurate"
+                and bool(np.all(np.isfinite(qp.u)))
+            )
             if usable:
                 u = saturate(qp.u[0], self.u_max)
                 margin = self.margin(use, x, u)

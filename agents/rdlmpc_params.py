@@ -134,8 +134,10 @@ class RDLMPCParams:
             if not 0.0 < v < 1.0:
                 raise ConfigError(f"{p}.alpha_beta: alpha*beta must lie in (0, 1), got {v}")
         if list(self.alpha_search) != sorted(set(self.alpha_search)):
-            raise ConfigError(f"{p}.alpha_search: expected increasing values (a grid searched from its last "
-                              f"point), got {list(self.alpha_search)}")
+            raise ConfigError(
+                f"{p}.alpha_search: expected increasing values (a grid searched from its last "
+                f"point), got {list(self.alpha_search)}"
+            )
         if self.beta_rule not in BETA_RULES:
             raise ConfigError(f"{p}.beta_rule: expected one of {list(BETA_RULES)}, got {self.beta_rule!r}")
         if not self.beta_margin >= 1.0:
@@ -147,13 +149,21 @@ class RDLMPCParams:
         if not isinstance(self.lmi_reuse, bool):
             raise ConfigError(f"{p}.lmi_reuse: expected true or false, got {self.lmi_reuse!r}")
         integer(f"{p}.lmi_max_age", self.lmi_max_age, 0, "0: no limit")
-        if isinstance(self.lmi_headroom, bool) or not isinstance(self.lmi_headroom, (int, float)) \
-                or not 1.0 <= self.lmi_headroom <= 10.0:
+        if (
+            isinstance(self.lmi_headroom, bool)
+            or not isinstance(self.lmi_headroom, (int, float))
+            or not 1.0 <= self.lmi_headroom <= 10.0
+        ):
             raise ConfigError(f"{p}.lmi_headroom: expected a number in [1, 10], got {self.lmi_headroom!r}")
-        if isinstance(self.confidence, bool) or not isinstance(self.confidence, (int, float)) \
-                or not 0.0 <= self.confidence < 1.0:
-            raise ConfigError(f"{p}.confidence: expected a probability in [0, 1) (0: estimation error left out), "
-                              f"got {self.confidence!r}")
+        if (
+            isinstance(self.confidence, bool)
+            or not isinstance(self.confidence, (int, float))
+            or not 0.0 <= self.confidence < 1.0
+        ):
+            raise ConfigError(
+                f"{p}.confidence: expected a probability in [0, 1) (0: estimation error left out), "
+                f"got {self.confidence!r}"
+            )
         integer(f"{p}.iterations", self.iterations, 1, "1: one plan per sample")
         if self.certify_input not in CERTIFY_MODES:
             raise ConfigError(f"{p}.certify_input: expected one of {list(CERTIFY_MODES)}, got {self.certify_input!r}")
@@ -162,8 +172,10 @@ class RDLMPCParams:
         if not isinstance(self.feedforward, bool):
             raise ConfigError(f"{p}.feedforward: expected true or false, got {self.feedforward!r}")
         if self.lmi_headroom != 1.0 and not self.lmi_reuse:
-            raise ConfigError(f"{p}.lmi_headroom: {self.lmi_headroom} needs lmi_reuse = true (without reuse every "
-                              "step solves eq. 20 at its own data, as the paper does)")
+            raise ConfigError(
+                f"{p}.lmi_headroom: {self.lmi_headroom} needs lmi_reuse = true (without reuse every "
+                "step solves eq. 20 at its own data, as the paper does)"
+            )
 
     @property
     def error_ball(self) -> bool:

@@ -68,9 +68,15 @@ class Trajectory:
 SHARED_PROBLEMS = ProblemCache()
 
 
-def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParams(), *,
-             clock: Callable[[], float] | None = None, problems: ProblemCache | None = None,
-             decide_every: int = 1) -> Trajectory:
+def simulate(
+    scenario: Scenario,
+    method: str,
+    params: MethodParams = MethodParams(),
+    *,
+    clock: Callable[[], float] | None = None,
+    problems: ProblemCache | None = None,
+    decide_every: int = 1,
+) -> Trajectory:
     """Run ``method`` on ``scenario`` in one process; deterministic for a given seed.
 
     ``decide_every`` (``run.decide_every``, a distributed method): agent ``i`` decides only on the ticks
@@ -116,22 +122,46 @@ def simulate(scenario: Scenario, method: str, params: MethodParams = MethodParam
         for k in range(T):
             agents = pnp.before_tick(k, plant, agents)
             y = plant.measure()
-            inputs, decisions = _distributed_tick(pnp.live(agents), k, [y[sl] for sl in ys], p, tick,
-                                                  steps[k] if steps is not None else None, decide_every)
+            inputs, decisions = _distributed_tick(
+                pnp.live(agents),
+                k,
+                [y[sl] for sl in ys],
+                p,
+                tick,
+                steps[k] if steps is not None else None,
+                decide_every,
+            )
             u = plant.apply(pnp.inputs(inputs))
             u_hist[k], y_hist[k] = u, y
             certs.append([d.certificate if d else None for d in decisions])
             times[k] = [d.certificate.solve_time if d and d.certificate else 0.0 for d in decisions]
     x, mask = plant.history(), pnp.presence()
-    return Trajectory(system=system, t=np.arange(T + 1) * scenario.Ts, x=x, u=u_hist,
-                      weights=plant.disturbances.weights[:T], y=y_hist, certificates=certs, solve_time=times,
-                      step_time=steps, verdict=judge(count_run(system, x, u_hist, certs, method,
-                                                               params.rd_lmpc, decide_every, mask)),
-                      changes=tuple(pnp.decisions), present=mask)
+    return Trajectory(
+        system=system,
+        t=np.arange(T + 1) * scenario.Ts,
+        x=x,
+        u=u_hist,
+        weights=plant.disturbances.weights[:T],
+        y=y_hist,
+        certificates=certs,
+        solve_time=times,
+        step_time=steps,
+        verdict=judge(count_run(system, x, u_hist, certs, method, params.rd_lmpc, decide_every, mask)),
+        changes=tuple(pnp.decisions),
+        present=mask,
+    )
 
 
-def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificate | None]], method,
-              rd_lmpc: RDLMPCParams, decide_every: int = 1, present: Array | None = None) -> RunCounts:
+def count_run(
+    system: System,
+    x: Array,
+    u: Array,
+    certs: list[list[LMICertificate | None]],
+    method,
+    rd_lmpc: RDLMPCParams,
+    decide_every: int = 1,
+    present: Array | None = None,
+) -> RunCounts:
     """The reference loop's :class:`~rdlmpc.agents.verdict.RunCounts`, by the rules the replay of a recording
     applies (docs/reliability.md, "Control failures"): every link-tick's applied input counted (of an agent
     present at the tick, ``present`` ``(T, N)``; None: every one), certified when
@@ -140,8 +170,9 @@ def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificat
     the true ``x_i(k)`` against each certificate with gains (RD-LMPC); the whole state's norm."""
     method = check_method(method)
     T, N = len(u), system.n_agents
-    c = RunCounts(certifies=certifies_inputs(method, rd_lmpc),
-                  confidence=rd_lmpc.confidence if method.link_certificates else 0.0)
+    c = RunCounts(
+        certifies=certifies_inputs(method, rd_lmpc), confidence=rd_lmpc.confidence if method.link_certificates else 0.0
+    )
     for k in range(T):
         for i in range(N):
             if present is not None and not present[k, i]:
@@ -153,8 +184,12 @@ def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificat
             if not method.certified:
                 continue
             cert = certs[k][0 if method.centralized else i]
-            why = input_counted(cert.status if cert else None, cert.applied if cert else "",
-                                bool(cert and cert.margin >= 0.0), method.centralized)
+            why = input_counted(
+                cert.status if cert else None,
+                cert.applied if cert else "",
+                bool(cert and cert.margin >= 0.0),
+                method.centralized,
+            )
             if why:
                 c.not_certified(why)
             else:
@@ -166,15 +201,23 @@ def count_run(system: System, x: Array, u: Array, certs: list[list[LMICertificat
                     c.inside += inside[0]
     norms = np.linalg.norm(x, axis=1)
     with np.errstate(over="ignore", invalid="ignore"):
-        c.finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u))
-                        and np.all(np.isfinite(system.stage_costs(x[:-1], u))))
+        c.finite = bool(
+            np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(system.stage_costs(x[:-1], u)))
+        )
     c.x0_norm = float(norms[0]) if len(norms) else 0.0
     c.peak_norm = float(norms.max()) if len(norms) else 0.0
     return c
 
 
-def _distributed_tick(agents: list, k: int, ys: list[np.ndarray], p: int, tick: Callable[[], float],
-                      steps: np.ndarray | None, every: int = 1) -> tuple[list, list]:
+def _distributed_tick(
+    agents: list,
+    k: int,
+    ys: list[np.ndarray],
+    p: int,
+    tick: Callable[[], float],
+    steps: np.ndarray | None,
+    every: int = 1,
+) -> tuple[list, list]:
     """One tick of the agents, in the nodes' order: every measure, every decide (or propose, then
     ``p - 1`` cooperative iterations from the neighbours' previous iterate, then commit); with
     ``every > 1`` an agent off its schedule coasts instead (config validation keeps ``p = 1`` then).

@@ -124,8 +124,17 @@ class Decision:
         return f"{self.change.label()} at tick {self.tick}: {head}: {self.reason}"
 
 
-def _built(method: str, system: System, new: Topology, change: Change, i: int, Ts: float, noise: NoiseSpec,
-           params: MethodParams, cache: ProblemCache | None) -> LinkAgent:
+def _built(
+    method: str,
+    system: System,
+    new: Topology,
+    change: Change,
+    i: int,
+    Ts: float,
+    noise: NoiseSpec,
+    params: MethodParams,
+    cache: ProblemCache | None,
+) -> LinkAgent:
     """Agent ``i`` built for the system in force under ``new``, the joiner at its state as it joins."""
     sys_f = in_force(system, new)
     if change.kind == JOIN and change.x0 is not None:
@@ -146,8 +155,12 @@ def _discrete_for(system: System, i: int, Ts: float, params: MethodParams) -> Di
     nominal = agent_model(system, i, Ts)
     verts = tuple(agent_model(system, i, Ts, np.eye(a.n_vertices)[v]) for v in range(a.n_vertices))
     n = system.n_agents
-    return DiscreteSystem(system=system, Ts=float(Ts), nominal=tuple(nominal if j == i else None for j in range(n)),
-                          vertices=tuple(verts if j == i else () for j in range(n)))
+    return DiscreteSystem(
+        system=system,
+        Ts=float(Ts),
+        nominal=tuple(nominal if j == i else None for j in range(n)),
+        vertices=tuple(verts if j == i else () for j in range(n)),
+    )
 
 
 def adapted(obs: LocalObservation, old_neighbours: tuple[int, ...], fresh: LinkAgent) -> LocalObservation:
@@ -164,23 +177,38 @@ def adapted(obs: LocalObservation, old_neighbours: tuple[int, ...], fresh: LinkA
     for b, j in enumerate(fresh.neighbours):
         if j in old_at:
             ob, oa = old_at[j]
-            z.append(obs.z_hat[oa:oa + dims[j]])
+            z.append(obs.z_hat[oa : oa + dims[j]])
             src, sb = obs, ob
         else:
-            z.append(start.z_hat[new_at:new_at + dims[j]])
+            z.append(start.z_hat[new_at : new_at + dims[j]])
             src, sb = start, b
         plans.append(src.neighbour_plans[sb])
         qs.append(src.neighbour_q_lmax[sb])
         covs.append(src.z_cov[sb] if src.z_cov else np.zeros((dims[j], dims[j])))
         sets.append(src.z_set[sb] if src.z_set else np.zeros((dims[j], dims[j])))
         new_at += dims[j]
-    return replace(obs, z_hat=np.concatenate(z or [np.zeros(0)]), neighbour_plans=tuple(plans),
-                   neighbour_q_lmax=tuple(qs), z_cov=tuple(covs), z_set=tuple(sets))
+    return replace(
+        obs,
+        z_hat=np.concatenate(z or [np.zeros(0)]),
+        neighbour_plans=tuple(plans),
+        neighbour_q_lmax=tuple(qs),
+        z_cov=tuple(covs),
+        z_set=tuple(sets),
+    )
 
 
-def report(method: str, system: System, plan: ChangePlan, i: int, obs: LocalObservation | None,
-           old_neighbours: tuple[int, ...], Ts: float, noise: NoiseSpec, params: MethodParams,
-           cache: ProblemCache | None = None) -> tuple[Verdict, LinkAgent]:
+def report(
+    method: str,
+    system: System,
+    plan: ChangePlan,
+    i: int,
+    obs: LocalObservation | None,
+    old_neighbours: tuple[int, ...],
+    Ts: float,
+    noise: NoiseSpec,
+    params: MethodParams,
+    cache: ProblemCache | None = None,
+) -> tuple[Verdict, LinkAgent]:
     """Reporter ``i``'s :class:`Verdict` on ``plan`` from its data ``obs`` of the asking tick (its
     :attr:`~rdlmpc.agents.agent.LinkAgent.last_observation`, with the neighbours ``old_neighbours`` it had
     then; None for the joiner: the start's data), and the agent it designed: a redesigned agent continues in it
@@ -192,8 +220,16 @@ def report(method: str, system: System, plan: ChangePlan, i: int, obs: LocalObse
     return _verdict(method, system, plan, i, obs, old_neighbours, fresh, Ts), fresh
 
 
-def _verdict(method, system: System, plan: ChangePlan, i: int, obs: LocalObservation | None,
-             old_neighbours: tuple[int, ...], fresh: LinkAgent, Ts: float) -> Verdict:
+def _verdict(
+    method,
+    system: System,
+    plan: ChangePlan,
+    i: int,
+    obs: LocalObservation | None,
+    old_neighbours: tuple[int, ...],
+    fresh: LinkAgent,
+    Ts: float,
+) -> Verdict:
     name = system.agents[i].name
     redesigned = i in plan.redesign
     one = discretise(System(agents=(fresh.system.agents[i],)), Ts)  # its own model: the PBH tests of this agent
@@ -209,22 +245,30 @@ def _verdict(method, system: System, plan: ChangePlan, i: int, obs: LocalObserva
         worst = f", smallest eigenvalue {min(eig):.3g}" if eig else ""
         status = (cert.solver_status.rstrip(": ") if cert else "") or "no status"
         what = "with the new neighbours" if redesigned else "at its data"
-        return Verdict(name, False, f"eq. 20 has no certified solution {what} (solver {status}{worst})", cert,
-                       link=i, redesigned=redesigned)
+        return Verdict(
+            name,
+            False,
+            f"eq. 20 has no certified solution {what} (solver {status}{worst})",
+            cert,
+            link=i,
+            redesigned=redesigned,
+        )
     assert cert is not None
     q = float(np.linalg.eigvalsh(np.asarray(cert.Q)).max())
     capacity = cert.beta
     if plan.hears.get(i):  # it must cover a redesigned neighbour's new set: how much bound can it certify at?
         E, _ = fresh.controller.error_bounds(data)
-        probe = fresh.controller.lmi.solve_with_headroom(np.asarray(data.x_hat), cert.alpha * cert.beta,
-                                                         CAPACITY_FACTOR * cert.beta, 1.0, E)
+        probe = fresh.controller.lmi.solve_with_headroom(
+            np.asarray(data.x_hat), cert.alpha * cert.beta, CAPACITY_FACTOR * cert.beta, 1.0, E
+        )
         if probe.ok:
             capacity = CAPACITY_FACTOR * cert.beta
     return Verdict(name, True, "", cert, link=i, redesigned=redesigned, q_lmax=q, beta=cert.beta, capacity=capacity)
 
 
-def decide(change: Change, tick: int, problem: str | None, plan: ChangePlan | None = None,
-           verdicts: tuple[Verdict, ...] = ()) -> Decision:
+def decide(
+    change: Change, tick: int, problem: str | None, plan: ChangePlan | None = None, verdicts: tuple[Verdict, ...] = ()
+) -> Decision:
     """The decision rule (module docstring): a bad request (``problem``) is refused as it stands; otherwise the
     change applies at ``tick`` only if every reporter of ``plan`` reported, certified and covers the redesigned
     agents it hears, else it is refused naming the first that did not."""
@@ -247,15 +291,27 @@ def decide(change: Change, tick: int, problem: str | None, plan: ChangePlan | No
         need = v.beta + sum(by[j].q_lmax for j in plan.hears.get(i, ()))
         if plan.hears.get(i) and not need <= v.capacity:
             whose = ", ".join(repr(by[j].agent) for j in plan.hears[i])
-            return refuse(f"agent {v.agent!r} cannot cover the new certified set of {whose}: it needs an "
-                          f"interaction bound of {need:.3g}, it certifies up to {v.capacity:.3g}")
+            return refuse(
+                f"agent {v.agent!r} cannot cover the new certified set of {whose}: it needs an "
+                f"interaction bound of {need:.3g}, it certifies up to {v.capacity:.3g}"
+            )
     who = ", ".join(repr(by[i].agent) for i in plan.redesign)
-    return Decision(change, tick, True, f"every affected agent certified ({who})", plan.redesign, verdicts,
-                    plan.new, plan.check)
+    return Decision(
+        change, tick, True, f"every affected agent certified ({who})", plan.redesign, verdicts, plan.new, plan.check
+    )
 
 
-def rebuild(old: LinkAgent | None, method: str, system: System, decision: Decision, i: int, Ts: float,
-            noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None = None) -> LinkAgent:
+def rebuild(
+    old: LinkAgent | None,
+    method: str,
+    system: System,
+    decision: Decision,
+    i: int,
+    Ts: float,
+    noise: NoiseSpec,
+    params: MethodParams,
+    cache: ProblemCache | None = None,
+) -> LinkAgent:
     """Agent ``i`` for the system in force after an accepted ``decision``: built as a node builds it, then
     continuing ``old`` (None: the joiner, which starts from its state as it joins with the run's ``sigma0``)."""
     assert decision.accepted and decision.topology is not None
@@ -265,9 +321,18 @@ def rebuild(old: LinkAgent | None, method: str, system: System, decision: Decisi
     return agent
 
 
-def decide_in_process(method: str, system: System, topo: Topology, change: Change, tick: int, agents: list,
-                      Ts: float, noise: NoiseSpec, params: MethodParams, cache: ProblemCache | None = None
-                      ) -> tuple[Decision, dict[int, LinkAgent]]:
+def decide_in_process(
+    method: str,
+    system: System,
+    topo: Topology,
+    change: Change,
+    tick: int,
+    agents: list,
+    Ts: float,
+    noise: NoiseSpec,
+    params: MethodParams,
+    cache: ProblemCache | None = None,
+) -> tuple[Decision, dict[int, LinkAgent]]:
     """A change decided with every report made in this process from ``agents`` (None: absent) at their last
     tick: what the reference loop does, and what the nodes do between them. Also the agents the redesigned
     reporters designed (:func:`report`)."""
@@ -279,8 +344,7 @@ def decide_in_process(method: str, system: System, topo: Topology, change: Chang
     for i in plan.reporters:
         a = agents[i]
         obs = a.last_observation if a is not None else None
-        v, fresh = report(method, system, plan, i, obs, a.neighbours if a is not None else (), Ts, noise, params,
-                          cache)
+        v, fresh = report(method, system, plan, i, obs, a.neighbours if a is not None else (), Ts, noise, params, cache)
         verdicts.append(v)
         if i in plan.redesign:
             designed[i] = fresh
@@ -310,9 +374,16 @@ def change_designs(system: System, events, Ts: float) -> list[tuple[System, int]
             plan = plan_change(system, topo, change)
             for i in plan.reporters:
                 b = system.agents[i]
-                shape = (b.n_x, b.n_u, b.n_y, b.n_vertices,
-                         tuple((system.agents[j].n_x, system.agents[j].n_vertices)
-                               for j in sorted(neighbours(system, plan.new, i))))
+                shape = (
+                    b.n_x,
+                    b.n_u,
+                    b.n_y,
+                    b.n_vertices,
+                    tuple(
+                        (system.agents[j].n_x, system.agents[j].n_vertices)
+                        for j in sorted(neighbours(system, plan.new, i))
+                    ),
+                )
                 if shape not in seen:
                     seen.add(shape)
                     out.append((in_force(system, plan.new), i))
@@ -325,8 +396,9 @@ class Replugging:
     agents' data of the asking tick and, when accepted, the plant switched and the redesigned agents rebuilt
     (:func:`rebuild`) at its tick."""
 
-    def __init__(self, method: str, system: System, scenario, params: MethodParams,
-                 cache: ProblemCache | None = None) -> None:
+    def __init__(
+        self, method: str, system: System, scenario, params: MethodParams, cache: ProblemCache | None = None
+    ) -> None:
         from ..plant.topology import initial, schedule
 
         self.method, self.system, self.params, self.cache = check_method(method), system, params, cache
@@ -376,8 +448,9 @@ class Replugging:
         joiner = d.change.kind == JOIN and self.system.agents[i].name == d.change.agent
         fresh = self.designed.pop((d.tick, i), None)
         if fresh is None:
-            return rebuild(None if joiner else agent, self.method, self.system, d, i, self.Ts, self.noise,
-                           self.params, self.cache)
+            return rebuild(
+                None if joiner else agent, self.method, self.system, d, i, self.Ts, self.noise, self.params, self.cache
+            )
         if not joiner and agent is not None:
             fresh.carry_from(agent)
         return fresh
@@ -387,8 +460,18 @@ class Replugging:
         of that tick, and the change of tick ``k``, if accepted, applied to ``plant`` and ``agents``."""
         change = self.changes.get(k - 1 + CHANGE_LEAD)
         if change is not None:
-            d, designed = decide_in_process(self.method, self.system, self.topology, change, k - 1 + CHANGE_LEAD,
-                                            self.live(agents), self.Ts, self.noise, self.params, self.cache)
+            d, designed = decide_in_process(
+                self.method,
+                self.system,
+                self.topology,
+                change,
+                k - 1 + CHANGE_LEAD,
+                self.live(agents),
+                self.Ts,
+                self.noise,
+                self.params,
+                self.cache,
+            )
             self.designed.update({(d.tick, i): a for i, a in designed.items()})
             self.decisions.append(d)
             self.decided[d.tick] = d
@@ -408,5 +491,17 @@ class Replugging:
         return [a if i in self.topology.present else None for i, a in enumerate(agents)]
 
 
-__all__ = ["CAPACITY_FACTOR", "ChangePlan", "change_designs", "Decision", "Replugging", "Verdict", "adapted", "decide",
-           "decide_in_process", "plan_change", "rebuild", "report"]
+__all__ = [
+    "CAPACITY_FACTOR",
+    "ChangePlan",
+    "change_designs",
+    "Decision",
+    "Replugging",
+    "Verdict",
+    "adapted",
+    "decide",
+    "decide_in_process",
+    "plan_change",
+    "rebuild",
+    "report",
+]

@@ -154,8 +154,7 @@ def diverged(x0_norm: float, peak_norm: float, finite: bool) -> str:
         return "a non-finite true state, input or stage cost"
     limit = DIVERGED_GROWTH * max(x0_norm, DIVERGED_FLOOR)
     if peak_norm > limit:
-        return (f"max ||x(k)|| = {peak_norm:.3g} > {DIVERGED_GROWTH:g} x max(||x(0)||, {DIVERGED_FLOOR:g}) "
-                f"= {limit:.3g}")
+        return f"max ||x(k)|| = {peak_norm:.3g} > {DIVERGED_GROWTH:g} x max(||x(0)||, {DIVERGED_FLOOR:g}) = {limit:.3g}"
     return ""
 
 
@@ -164,15 +163,24 @@ def judge(c: RunCounts) -> Verdict:
     out = []
     if c.certifies and c.certified < c.applied:
         why = ", ".join(f"{reason} {n}" for reason, n in sorted(c.uncertified.items(), key=lambda kv: -kv[1]))
-        out.append(Failure(UNCERTIFIED, f"{c.applied - c.certified} of {c.applied} applied inputs not certified"
-                                        + (f" ({why})" if why else "")))
+        out.append(
+            Failure(
+                UNCERTIFIED,
+                f"{c.applied - c.certified} of {c.applied} applied inputs not certified" + (f" ({why})" if why else ""),
+            )
+        )
     if c.inside_total and c.confidence > 0.0:
         misses = c.inside_total - c.inside
         p = binomial_tail(misses, c.inside_total, 1.0 - c.confidence)
         if p < CONTAINMENT_LEVEL:
-            out.append(Failure(OUTSIDE, f"true state inside the certified set on {c.inside} of {c.inside_total} "
-                                        f"agent-ticks, below the stated confidence {c.confidence:g} (one-sided "
-                                        f"binomial test: p = {p:.2g} < {CONTAINMENT_LEVEL:g})"))
+            out.append(
+                Failure(
+                    OUTSIDE,
+                    f"true state inside the certified set on {c.inside} of {c.inside_total} "
+                    f"agent-ticks, below the stated confidence {c.confidence:g} (one-sided "
+                    f"binomial test: p = {p:.2g} < {CONTAINMENT_LEVEL:g})",
+                )
+            )
     why = diverged(c.x0_norm, c.peak_norm, c.finite)
     if why:
         out.append(Failure(DIVERGED, why))

@@ -71,8 +71,7 @@ RUNTIME = Path(__file__).resolve().with_name("runtime.py")
 
 def run_one(python: str, env: list[str], args: list[str]) -> tuple[dict[str, float], str]:
     cmd = [python, str(RUNTIME), "--cpu", *args]
-    res = subprocess.run(cmd, capture_output=True, text=True,
-                         env={**os.environ, **dict(e.split("=", 1) for e in env)})
+    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **dict(e.split("=", 1) for e in env)})
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)}: rc {res.returncode}\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
     return parse(res.stdout), res.stdout
@@ -103,14 +102,30 @@ def main() -> None:
         runs[v].append(fig)
         if args.show:
             print(out)
-        print(f"  {v}: load {load:4.1f}  agent {fig.get('agent', float('nan')):6.3f} ms/tick "
-              f"(main {fig.get('agent.main', 0.0):.3f}, rx {fig.get('agent.rx', 0.0):.3f}, "
-              f"tx {fig.get('agent.tx', 0.0):.3f})  plant {fig.get('plant', float('nan')):6.2f}  "
-              f"recorder {fig.get('record', float('nan')):6.2f}  router {fig.get('router', float('nan')):6.2f}  "
-              f"tick median {fig.get('lat_median', float('nan')):6.1f} p99 {fig.get('lat_p99', float('nan')):6.1f} ms",
-              flush=True)
-    keys = ["agent", "agent.main", "agent.rx", "agent.tx", "agent.python", "plant", "record", "record_whole",
-            "router", "wire_msgs", "wire_bytes", "lat_median", "lat_p99", "load"]
+        print(
+            f"  {v}: load {load:4.1f}  agent {fig.get('agent', float('nan')):6.3f} ms/tick "
+            f"(main {fig.get('agent.main', 0.0):.3f}, rx {fig.get('agent.rx', 0.0):.3f}, "
+            f"tx {fig.get('agent.tx', 0.0):.3f})  plant {fig.get('plant', float('nan')):6.2f}  "
+            f"recorder {fig.get('record', float('nan')):6.2f}  router {fig.get('router', float('nan')):6.2f}  "
+            f"tick median {fig.get('lat_median', float('nan')):6.1f} p99 {fig.get('lat_p99', float('nan')):6.1f} ms",
+            flush=True,
+        )
+    keys = [
+        "agent",
+        "agent.main",
+        "agent.rx",
+        "agent.tx",
+        "agent.python",
+        "plant",
+        "record",
+        "record_whole",
+        "router",
+        "wire_msgs",
+        "wire_bytes",
+        "lat_median",
+        "lat_p99",
+        "load",
+    ]
     print(f"\nmedian over {args.repeat} runs each (CPU in ms per tick, agents per process; latency in ms)")
     print(f"{'':14s} {'old':>9s} {'new':>9s} {'new/old':>8s}")
     for key in keys:

@@ -73,8 +73,10 @@ def main() -> None:
         os.environ.pop(PROFILE_ENV)
         stats = pstats.Stats(str(Path(tmp) / f"{node}.prof"))
     ticks = max(res.ticks, 1)
-    print(f"{node} of N = {args.agents}, preset {args.preset}, lockstep, {res.ticks} ticks; load average {load:.1f} "
-          f"at the start, {os.getloadavg()[0]:.1f} at the end")
+    print(
+        f"{node} of N = {args.agents}, preset {args.preset}, lockstep, {res.ticks} ticks; load average {load:.1f} "
+        f"at the start, {os.getloadavg()[0]:.1f} at the end"
+    )
     print(f"{'cumulative CPU of the main thread, profiled':52s} {'us/tick':>9s} {'calls/tick':>11s}")
     startup = sum(_cum(stats, f, n)[0] for f, n in STARTUP)
     for label, suffix, name in ROWS:

@@ -67,8 +67,9 @@ class Outcome:
     per_agent: list[int] = field(default_factory=list)  # certified inputs of each agent
 
 
-def config_of(system: System, Ts: float, method: str = Method.RD_LMPC, duration: float = 5.0, seed: int = 0
-              ) -> RunConfig:
+def config_of(
+    system: System, Ts: float, method: str = Method.RD_LMPC, duration: float = 5.0, seed: int = 0
+) -> RunConfig:
     """The run config of a generated system: its tables written out, every other section at its default."""
     return RunConfig(run=RunSection(method=method, Ts=Ts, duration=duration, seed=seed), system=system, chain=None)
 
@@ -143,14 +144,29 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=20, help="systems of seeds 0..K-1 (default 20)")
     ap.add_argument("--first", type=int, default=0, help="first seed (default 0)")
-    ap.add_argument("--agents", type=int, nargs=2, default=[2, 4], metavar=("MIN", "MAX"),
-                    help="agents per system, drawn in [MIN, MAX] (default 2 4)")
+    ap.add_argument(
+        "--agents",
+        type=int,
+        nargs=2,
+        default=[2, 4],
+        metavar=("MIN", "MAX"),
+        help="agents per system, drawn in [MIN, MAX] (default 2 4)",
+    )
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds per run (default 5)")
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    ap.add_argument("--central-budget", type=float, default=0.2,
-                    help="run C-MPC where its estimated step is at most this many seconds (default 0.2)")
-    ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
-                    help="override RandomSpec fields, e.g. dof=1,1 vertices=2,2 graphs=chain,ring p_lag=0")
+    ap.add_argument(
+        "--central-budget",
+        type=float,
+        default=0.2,
+        help="run C-MPC where its estimated step is at most this many seconds (default 0.2)",
+    )
+    ap.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override RandomSpec fields, e.g. dof=1,1 vertices=2,2 graphs=chain,ring p_lag=0",
+    )
     ap.add_argument("--write", metavar="DIR", help="also write each system as DIR/random-<seed>.toml")
     ap.add_argument("--no-run", action="store_true", help="with --write: only write the files")
     args = ap.parse_args()
@@ -175,8 +191,10 @@ def main() -> None:
         cfg = config_of(system, spec.Ts, duration=args.duration, seed=seed)
         if args.write:
             path = Path(args.write) / f"random-{seed}.toml"
-            path.write_text(f"# plant/generate.py draw({seed}, agents={tuple(args.agents)}): {d.description}\n"
-                            + configref.to_toml(cfg))
+            path.write_text(
+                f"# plant/generate.py draw({seed}, agents={tuple(args.agents)}): {d.description}\n"
+                + configref.to_toml(cfg)
+            )
             if args.no_run:
                 print(f"wrote {path}: {d.description}")
                 continue
@@ -199,8 +217,12 @@ def main() -> None:
             notes.append("uncert.")
         if rd.applied and inside < cfg.rd_lmpc.confidence:
             notes.append("outside")
-        never = [f"g{i} ({'unstable, ' if d.unstable[i] else ''}{d.sensors[i]}, n={system.agents[i].n_x}, "
-                 f"L={system.agents[i].n_vertices})" for i, c in enumerate(rd.per_agent) if c == 0]
+        never = [
+            f"g{i} ({'unstable, ' if d.unstable[i] else ''}{d.sensors[i]}, n={system.agents[i].n_x}, "
+            f"L={system.agents[i].n_vertices})"
+            for i, c in enumerate(rd.per_agent)
+            if c == 0
+        ]
         if never:
             notes.append(f"never certified: {', '.join(never)}")
         if rdd > 1.0:
@@ -209,8 +231,11 @@ def main() -> None:
         div = [m for m, o in res.items() if o.diverged]
         rows.append(dict(seed=seed, rc=rc, rd=rdd, cert=cert, inside=inside, div=div, desc=d.description))
         cert_s = f"{rd.certified}/{rd.applied}" if rd.applied else "n/a"
-        print(f"| {seed} | {d.description} | {V} | {_fmt(rc)} | {_fmt(rdd)} | {cert_s} | "
-              f"{_fmt(100 * inside, '.1f')} % | {', '.join(div) or '-'} | {'; '.join(notes) or '-'} |", flush=True)
+        print(
+            f"| {seed} | {d.description} | {V} | {_fmt(rc)} | {_fmt(rdd)} | {cert_s} | "
+            f"{_fmt(100 * inside, '.1f')} % | {', '.join(div) or '-'} | {'; '.join(notes) or '-'} |",
+            flush=True,
+        )
 
     def stats(key: str) -> str:
         v = np.array([r[key] for r in rows], dtype=float)
@@ -230,10 +255,11 @@ def main() -> None:
     for m in methods:
         ms = np.array(steps[m]) * 1e3
         if len(ms):
-            print(f"step time {m}: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms "
-                  f"({len(ms)} steps)")
-    print(f"wall time {time.perf_counter() - t_all:.0f} s, CPU time {time.process_time() - cpu_all:.0f} s "
-          "(this process; on a shared machine the wall time is the CPU time over its share)")
+            print(f"step time {m}: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms ({len(ms)} steps)")
+    print(
+        f"wall time {time.perf_counter() - t_all:.0f} s, CPU time {time.process_time() - cpu_all:.0f} s "
+        "(this process; on a shared machine the wall time is the CPU time over its share)"
+    )
 
 
 if __name__ == "__main__":

@@ -65,8 +65,13 @@ def one(router: EmbeddedRouter, kind: str, interval: float, n: int) -> tuple[flo
             worker = threading.Thread(target=busy)
             worker.start()
             t0 = time.monotonic()
-            out = subprocess.run([sys.executable, "-c", PUBLISHER, router.endpoint, str(n)], capture_output=True,
-                                 text=True, timeout=120, check=True)
+            out = subprocess.run(
+                [sys.executable, "-c", PUBLISHER, router.endpoint, str(n)],
+                capture_output=True,
+                text=True,
+                timeout=120,
+                check=True,
+            )
             deadline = time.monotonic() + 30.0
             while len(stamps) < n and time.monotonic() < deadline:
                 time.sleep(0.05)

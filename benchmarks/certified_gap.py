@@ -49,8 +49,9 @@ def main() -> None:
             return d
         dm = getattr(self, "_gap_dmpc", None)
         if dm is None:
-            dm = self._gap_dmpc = DistributedMPC(self.nominal, self.u_max, cfg.method_params.d_mpc, cache,
-                                                 M=self.M, R=self.R)
+            dm = self._gap_dmpc = DistributedMPC(
+                self.nominal, self.u_max, cfg.method_params.d_mpc, cache, M=self.M, R=self.R
+            )
         u = dm.step(obs).u
         x = np.asarray(obs.x_hat, dtype=float)
         counts["ticks"] += 1
@@ -77,8 +78,10 @@ def main() -> None:
         t = time.perf_counter()
         tr = simulate(cfg.scenario, "rd-lmpc", cfg.method_params, problems=cache)
         n = int(counts["ticks"])
-        line = (f"{name}: RD-LMPC cost {tr.cost():.6g}; D-MPC's input certified by the tick's certificate "
-                f"{int(counts['tick'])}/{n} ({100 * counts['tick'] / max(n, 1):.1f} %)")
+        line = (
+            f"{name}: RD-LMPC cost {tr.cost():.6g}; D-MPC's input certified by the tick's certificate "
+            f"{int(counts['tick'])}/{n} ({100 * counts['tick'] / max(n, 1):.1f} %)"
+        )
         if args.any:
             share = 100 * counts["any"] / max(n, 1)
             line += f", by some certificate on the kappa grid {int(counts['any'])}/{n} ({share:.1f} %)"

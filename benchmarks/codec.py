@@ -36,7 +36,7 @@ def alternated(fns: dict, reps: int, warmup: int = 200) -> dict[str, np.ndarray]
     out = {name: np.empty(reps, dtype=np.int64) for name in names}
     clock = time.perf_counter_ns
     for i in range(reps):
-        for name in (names if i % 2 == 0 else names[::-1]):
+        for name in names if i % 2 == 0 else names[::-1]:
             fn = fns[name]
             t0 = clock()
             fn()
@@ -57,10 +57,14 @@ def main() -> None:
         assert cls.decode(data) == cls._reference_decode(data) == msg
         wire = msg._layout().wire
         ops = {
-            "encode": {"old": lambda msg=msg, wire=wire: msgpack.packb(msg._mapped(wire), use_bin_type=True),
-                       "new": msg.encode},
-            "decode": {"old": lambda cls=cls, data=data: cls._reference_decode(data),
-                       "new": lambda cls=cls, data=data: cls.decode(data)},
+            "encode": {
+                "old": lambda msg=msg, wire=wire: msgpack.packb(msg._mapped(wire), use_bin_type=True),
+                "new": msg.encode,
+            },
+            "decode": {
+                "old": lambda cls=cls, data=data: cls._reference_decode(data),
+                "new": lambda cls=cls, data=data: cls.decode(data),
+            },
         }
         for op, fns in ops.items():
             res = alternated(fns, args.reps)

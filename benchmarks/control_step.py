@@ -100,8 +100,9 @@ def distributed_steps(sc, params: MethodParams, *, rebuild: bool = False) -> tup
             if rebuild:
                 old = a.controller
                 ag = system.agents[a.i]  # the agent's own weights, as link_agent passes them
-                a.controller = RDLMPCController(old.nominal, old.lmi.vertices, old.u_max, old.params,
-                                                M=ag.M, R=ag.R, S=ag.S)
+                a.controller = RDLMPCController(
+                    old.nominal, old.lmi.vertices, old.u_max, old.params, M=ag.M, R=ag.R, S=ag.S
+                )
                 a.controller.last = old.last
             decisions.append(a.decide({j: out[j] for j in a.neighbours}))
             dt = time.perf_counter() - t0
@@ -143,15 +144,28 @@ def main() -> None:
     ap.add_argument("--cmpc-steps", type=int, default=4)
     ap.add_argument("--cmpc-budget", type=float, default=300.0, help="wall seconds for the C-MPC sweep")
     ap.add_argument("--cmpc-only", action="store_true", help="only the C-MPC sweep (it can take an hour to N = 8)")
-    ap.add_argument("--ab", metavar="OLD_TREE", help="only old vs new: the fast preset's step with the rdlmpc of this "
-                    "source tree against the installed one, alternated tick by tick in this process")
+    ap.add_argument(
+        "--ab",
+        metavar="OLD_TREE",
+        help="only old vs new: the fast preset's step with the rdlmpc of this "
+        "source tree against the installed one, alternated tick by tick in this process",
+    )
     ap.add_argument("--ab-n", type=int, nargs="*", default=[3, 16], help="chain lengths of --ab")
     ap.add_argument("--ab-duration", type=float, default=20.0, help="simulated seconds per N (--ab)")
     ap.add_argument("--ab-presets", nargs="*", default=["fast"], choices=["fast", "paper"], help="presets of --ab")
-    ap.add_argument("--solver-ab", action="store_true", help="only the QP solver, old (Clarabel) against new (the "
-                    "dense path, DAQP), alternated tick by tick in this process, fast and paper presets, N of --ab-n")
-    ap.add_argument("--breakdown", type=int, metavar="N", help="only where the fast preset's step goes, on N links "
-                    "(--ab-duration simulated seconds), for the installed rdlmpc")
+    ap.add_argument(
+        "--solver-ab",
+        action="store_true",
+        help="only the QP solver, old (Clarabel) against new (the "
+        "dense path, DAQP), alternated tick by tick in this process, fast and paper presets, N of --ab-n",
+    )
+    ap.add_argument(
+        "--breakdown",
+        type=int,
+        metavar="N",
+        help="only where the fast preset's step goes, on N links "
+        "(--ab-duration simulated seconds), for the installed rdlmpc",
+    )
     args = ap.parse_args()
     if args.breakdown:
         breakdown(args.breakdown, args.ab_duration)
@@ -165,8 +179,9 @@ def main() -> None:
     base = preset("paper").method_params
 
     def with_backend(b: str, reuse: bool = False, headroom: float = 1.0) -> MethodParams:
-        return dataclasses.replace(base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b, lmi_reuse=reuse,
-                                                                     lmi_headroom=headroom))
+        return dataclasses.replace(
+            base, rd_lmpc=dataclasses.replace(base.rd_lmpc, backend=b, lmi_reuse=reuse, lmi_headroom=headroom)
+        )
 
     if not args.cmpc_only:
         distributed(args, with_backend)
@@ -187,8 +202,9 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
     rows["(b) cvxpy, built once (DPP)"] = stats(tb)
     tc, _ = distributed_steps(scenario(3, args.rebuild_duration), with_backend("cvxpy"), rebuild=True)
     rows["(c) cvxpy, rebuilt every step"] = stats(tc)
-    print(f"\nRD-LMPC per-agent step (LinkAgent.decide: DKF + LMI + QP), paper preset N = 3, "
-          f"warm-up {WARM_TICKS} ticks")
+    print(
+        f"\nRD-LMPC per-agent step (LinkAgent.decide: DKF + LMI + QP), paper preset N = 3, warm-up {WARM_TICKS} ticks"
+    )
     print(f"{'variant':34s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
     for name, (med, p99, n) in rows.items():
         print(f"{name:34s} {med:10.3f} {p99:8.3f} {n:6d}")
@@ -210,28 +226,33 @@ def distributed(args: argparse.Namespace, with_backend) -> None:
     print(f"{'N':>4s} {'median ms':>10s} {'p99 ms':>8s} {'steps':>6s}")
     print(f"{3:4d} {m3[0]:10.3f} {m3[1]:8.3f} {m3[2]:6d}")
     print(f"{args.big_n:4d} {mN[0]:10.3f} {mN[1]:8.3f} {mN[2]:6d}")
-    print(f"ratio N={args.big_n} / N=3: median {mN[0] / m3[0]:.2f}, p99 {mN[1] / m3[1]:.2f}; "
-          f"building {args.big_n} agents took {bN:.1f} s")
+    print(
+        f"ratio N={args.big_n} / N=3: median {mN[0] / m3[0]:.2f}, p99 {mN[1] / m3[1]:.2f}; "
+        f"building {args.big_n} agents took {bN:.1f} s"
+    )
     m3r, mNr = stats(t3r), stats(tNr)
-    print(f"fast preset: N=3 {m3r[0]:.3f} / {m3r[1]:.3f} ms, N={args.big_n} {mNr[0]:.3f} / {mNr[1]:.3f} ms "
-          f"(median / p99), ratio {mNr[0] / m3r[0]:.2f}")
-
+    print(
+        f"fast preset: N=3 {m3r[0]:.3f} / {m3r[1]:.3f} ms, N={args.big_n} {mNr[0]:.3f} / {mNr[1]:.3f} ms "
+        f"(median / p99), ratio {mNr[0] / m3r[0]:.2f}"
+    )
 
 
 class _Loop:
     """A preset's reference loop (default ``fast``) on N links with one implementation's modules, stepped a tick
     at a time. ``dense = False``: every agent's QP by Clarabel (the dense path of ``agents/denseqp.py`` off)."""
 
-    def __init__(self, mods: dict, n_links: int, duration: float, preset_name: str = "fast",
-                 dense: bool = True) -> None:
+    def __init__(
+        self, mods: dict, n_links: int, duration: float, preset_name: str = "fast", dense: bool = True
+    ) -> None:
         cfg = mods["preset"](preset_name).replace(run={"seed": 0, "duration": duration}, chain={"n_links": n_links})
         sc = cfg.scenario
         self.system = sc.system
         self.plant = mods["SystemPlant"](sc.system, sc.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
         dsys = mods["discretise"](sc.system, sc.Ts)
         cache = mods["ProblemCache"]()
-        self.agents = [mods["link_agent"]("rd-lmpc", dsys, i, sc.noise, cfg.method_params, cache)
-                       for i in range(n_links)]
+        self.agents = [
+            mods["link_agent"]("rd-lmpc", dsys, i, sc.noise, cfg.method_params, cache) for i in range(n_links)
+        ]
         if not dense:
             for a in self.agents:
                 a.controller.qp._dense = None
@@ -264,9 +285,14 @@ def _modules(prefix: str) -> dict:
     import importlib
 
     mod = lambda name: importlib.import_module(f"{prefix}.{name}")  # noqa: E731
-    return {"preset": mod("protocol.config").preset, "SystemPlant": mod("plant.plant").SystemPlant,
-            "discretise": _discretise(mod), "ProblemCache": mod("agents.compiled").ProblemCache,
-            "link_agent": mod("agents.build").link_agent, "file": mod("agents.rdlmpc").__file__}
+    return {
+        "preset": mod("protocol.config").preset,
+        "SystemPlant": mod("plant.plant").SystemPlant,
+        "discretise": _discretise(mod),
+        "ProblemCache": mod("agents.compiled").ProblemCache,
+        "link_agent": mod("agents.build").link_agent,
+        "file": mod("agents.rdlmpc").__file__,
+    }
 
 
 def _discretise(mod):
@@ -287,8 +313,10 @@ def _alias_tree(tree: Path, root: Path, name: str) -> None:
     sys.path.insert(0, str(root))
 
 
-AB_HEADER = (f"{'preset':7s} {'N':>4s} {'variant':9s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} "
-             f"{'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost")
+AB_HEADER = (
+    f"{'preset':7s} {'N':>4s} {'variant':9s} {'wall med ms':>11s} {'wall p99':>9s} {'cpu med ms':>10s} "
+    f"{'cpu p99':>8s} {'steps':>6s} {'certified':>9s}  cost"
+)
 
 
 def _alternate(preset_name: str, n: int, loops: dict[str, _Loop]) -> None:
@@ -298,16 +326,21 @@ def _alternate(preset_name: str, n: int, loops: dict[str, _Loop]) -> None:
     load0 = os.getloadavg()[0]
     (old, lo), (new, ln) = loops.items()
     for k in range(lo.n_ticks):
-        for lp in ((lo, ln) if k % 2 == 0 else (ln, lo)):
+        for lp in (lo, ln) if k % 2 == 0 else (ln, lo):
             lp.tick(k)
     for label, lp in loops.items():
         w, c = stats(lp.wall), stats(lp.cpu)
-        print(f"{preset_name:7s} {n:4d} {label:9s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
-              f"{lp.certified:9d}  {float(lp.cost).hex()}")
+        print(
+            f"{preset_name:7s} {n:4d} {label:9s} {w[0]:11.3f} {w[1]:9.3f} {c[0]:10.3f} {c[1]:8.3f} {w[2]:6d} "
+            f"{lp.certified:9d}  {float(lp.cost).hex()}"
+        )
     o, nw = stats(lo.cpu), stats(ln.cpu)
     rel = float(ln.cost) / float(lo.cost) - 1.0
-    print(f"{preset_name:7s} {n:4d} {new}/{old} CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost "
-          f"{rel:+.2e} relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)", flush=True)
+    print(
+        f"{preset_name:7s} {n:4d} {new}/{old} CPU: median {nw[0] / o[0]:.2f}, p99 {nw[1] / o[1]:.2f}; cost "
+        f"{rel:+.2e} relative (load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after)",
+        flush=True,
+    )
 
 
 def ab(args: argparse.Namespace) -> None:
@@ -330,19 +363,27 @@ def solver_ab(args: argparse.Namespace) -> None:
     print(f"{mods['file']}\n{AB_HEADER}")
     for name in ("fast", "paper"):
         for n in args.ab_n:
-            _alternate(name, n, {"clarabel": _Loop(mods, n, args.ab_duration, name, dense=False),
-                                 "daqp": _Loop(mods, n, args.ab_duration, name, dense=True)})
+            _alternate(
+                name,
+                n,
+                {
+                    "clarabel": _Loop(mods, n, args.ab_duration, name, dense=False),
+                    "daqp": _Loop(mods, n, args.ab_duration, name, dense=True),
+                },
+            )
 
 
 #: The functions ``--breakdown`` times (inclusive), where the package has them: the step's layers, top down.
-BREAKDOWN = (("agents.agent", "LinkAgent", ("propose", "commit")),
-             ("agents.rdlmpc", "RDLMPCController", ("step", "error_bounds", "_reuse", "_input", "margin")),
-             ("agents.lmi", "AgentLMI", ("recheck",)),
-             ("agents.certify", "InputCertifier", ("bound", "multipliers")),
-             ("agents.horizon_qp", "HorizonQP", ("solve", "_interval", "_dense_solve")),
-             ("agents.denseqp", "DenseLassoQP", ("solve",)),
-             ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
-             ("agents.dkf", "DistributedKalmanFilter", ("update",)),)
+BREAKDOWN = (
+    ("agents.agent", "LinkAgent", ("propose", "commit")),
+    ("agents.rdlmpc", "RDLMPCController", ("step", "error_bounds", "_reuse", "_input", "margin")),
+    ("agents.lmi", "AgentLMI", ("recheck",)),
+    ("agents.certify", "InputCertifier", ("bound", "multipliers")),
+    ("agents.horizon_qp", "HorizonQP", ("solve", "_interval", "_dense_solve")),
+    ("agents.denseqp", "DenseLassoQP", ("solve",)),
+    ("agents.compiled", "CompiledProblem", ("theta", "solve_theta")),
+    ("agents.dkf", "DistributedKalmanFilter", ("update",)),
+)
 
 
 def breakdown(n_links: int, duration: float) -> None:
@@ -363,6 +404,7 @@ def breakdown(n_links: int, duration: float) -> None:
                 return f(*a, **k)
             finally:
                 spent[label] = spent.get(label, 0.0) + time.thread_time() - c0
+
         return g
 
     for module, cls, names in BREAKDOWN:
@@ -392,8 +434,10 @@ def breakdown(n_links: int, duration: float) -> None:
             spent.clear()
         loop.tick(k)
     steps = len(loop.cpu)
-    print(f"{_modules('rdlmpc')['file']}: N = {n_links}, {steps} steps, CPU median {stats(loop.cpu)[0]:.3f} ms, "
-          f"mean {1e3 * sum(loop.cpu) / steps:.3f} ms, load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"{_modules('rdlmpc')['file']}: N = {n_links}, {steps} steps, CPU median {stats(loop.cpu)[0]:.3f} ms, "
+        f"mean {1e3 * sum(loop.cpu) / steps:.3f} ms, load average {os.getloadavg()[0]:.1f}"
+    )
     for label, t in sorted(spent.items(), key=lambda kv: -kv[1]):
         print(f"  {label:34s} {1e3 * t / steps:7.3f} ms per decide")
 
@@ -402,8 +446,10 @@ def cmpc_sweep(args: argparse.Namespace) -> None:
     """C-MPC's whole-chain step for each N of ``--cmpc-n`` while the predicted time fits the budget."""
     if args.cmpc_budget <= 0:
         return
-    print(f"\nC-MPC whole-chain step vs N (cvxpy DPP re-solve, {args.cmpc_steps} steps after 1 warm-up step, "
-          f"budget {args.cmpc_budget:g} s)")
+    print(
+        f"\nC-MPC whole-chain step vs N (cvxpy DPP re-solve, {args.cmpc_steps} steps after 1 warm-up step, "
+        f"budget {args.cmpc_budget:g} s)"
+    )
     print(f"{'N':>4s} {'build s':>8s} {'first s':>8s} {'median s':>9s} {'p99 s':>8s} {'max RSS GB':>10s}")
     t_start = time.perf_counter()
     prev_total: list[tuple[int, float]] = []
@@ -426,8 +472,11 @@ def cmpc_sweep(args: argparse.Namespace) -> None:
         times, build, first = cmpc_steps(n, args.cmpc_steps)
         total = time.perf_counter() - t0
         prev_total.append((n, total))
-        print(f"{n:4d} {build:8.2f} {first:8.2f} {np.median(times):9.3f} {np.percentile(times, 99):8.3f} "
-              f"{_rss_gb():10.2f}", flush=True)
+        print(
+            f"{n:4d} {build:8.2f} {first:8.2f} {np.median(times):9.3f} {np.percentile(times, 99):8.3f} "
+            f"{_rss_gb():10.2f}",
+            flush=True,
+        )
     else:
         print(f"all N in {args.cmpc_n} done within the budget")
 

@@ -86,8 +86,10 @@ def main() -> None:
         print(f"  done {method}", flush=True)
     ref = rows.get(Method.C_MPC, (np.nan,))[0]
     print(f"\npaper preset, {args.seeds} seeds x {args.duration:g} s, Ts = {cfg.run.Ts} s")
-    print(f"{'method':8s} {'cost mean':>10s} {'std':>8s} {'/C-MPC':>8s} {'step med ms':>12s} {'p99 ms':>8s} "
-          f"{'fallbacks':>9s} {'max|u|':>7s}")
+    print(
+        f"{'method':8s} {'cost mean':>10s} {'std':>8s} {'/C-MPC':>8s} {'step med ms':>12s} {'p99 ms':>8s} "
+        f"{'fallbacks':>9s} {'max|u|':>7s}"
+    )
     for m, (mu, sd, med, p99, fb, um) in rows.items():
         print(f"{m:8s} {mu:10.4f} {sd:8.4f} {mu / ref:8.4f} {med:12.2f} {p99:8.2f} {fb:9d} {um:7.3f}")
 

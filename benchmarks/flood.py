@@ -54,8 +54,17 @@ def flood(endpoint: str, run: str, n: int, rate: float) -> None:
             if not ticks.acquire(timeout=120):
                 return
         pub = s.declare_publisher(link_key(run, 0, "estimate"), congestion_control=zenoh.CongestionControl.BLOCK)
-        stale = Estimate(run=run, k=0, link=0, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
-                         q_lmax=1.0, plan=np.zeros((3, 2)), pi=np.zeros((2, 2))).encode()
+        stale = Estimate(
+            run=run,
+            k=0,
+            link=0,
+            x_prior=[0.1, 0.0],
+            innovation=[0.0],
+            sigma=np.eye(2) * 1e-4,
+            q_lmax=1.0,
+            plan=np.zeros((3, 2)),
+            pi=np.zeros((2, 2)),
+        ).encode()
         t0 = time.monotonic()
         for i in range(n):
             pub.put(stale)
@@ -83,9 +92,12 @@ def one(limits: bool, args: argparse.Namespace, tmp: Path, i: int) -> dict[str, 
     else:
         os.environ[RATE_LIMITS_ENV] = "off"
     user, password = sec.credentials("agent-0")
-    attacker = subprocess.Popen([sys.executable, __file__, "--flooder", f"tcp/127.0.0.1:{port}", run,
-                                 str(args.flood), str(args.rate)], stdout=subprocess.PIPE, text=True,
-                                env={**os.environ, "RDLMPC_ZENOH_USER": user, "RDLMPC_ZENOH_PASSWORD": password})
+    attacker = subprocess.Popen(
+        [sys.executable, __file__, "--flooder", f"tcp/127.0.0.1:{port}", run, str(args.flood), str(args.rate)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "RDLMPC_ZENOH_USER": user, "RDLMPC_ZENOH_PASSWORD": password},
+    )
     res = launch(cfg, out, run=run, progress=False, security=sec, port=port)
     try:
         flood_s = float(attacker.communicate(timeout=60)[0].strip() or "nan")
@@ -96,10 +108,15 @@ def one(limits: bool, args: argparse.Namespace, tmp: Path, i: int) -> dict[str, 
     s = summarise(str(out))
     lost = sum(max(0, n - s.recorded.get(k, 0)) for k, n in s.published.items() if k != "Estimate")
     c = counters(out)
-    return {"completed": float(res.completed), "misses": float(s.deadline_misses), "lost": float(lost),
-            "cost": s.cost, "flood_s": flood_s,
-            "refused_agent1": float(c.get("agent-1", {}).get("rate_limited.agent-0", 0)),
-            "refused_recorder": float(c.get("recorder", {}).get("rate_limited.agent-0", 0))}
+    return {
+        "completed": float(res.completed),
+        "misses": float(s.deadline_misses),
+        "lost": float(lost),
+        "cost": s.cost,
+        "flood_s": flood_s,
+        "refused_agent1": float(c.get("agent-1", {}).get("rate_limited.agent-0", 0)),
+        "refused_recorder": float(c.get("recorder", {}).get("rate_limited.agent-0", 0)),
+    }
 
 
 def main() -> None:
@@ -121,15 +138,22 @@ def main() -> None:
             for limits in (True, False):
                 r = one(limits, args, Path(d), i)
                 rows[limits].append(r)
-                print(f"round {i} limits {'on ' if limits else 'off'}: " +
-                      "  ".join(f"{k} {v:.4g}" for k, v in r.items()), flush=True)
-    print(f"\n{args.mode}, {args.flood} stale estimates at {args.rate:.0f}/s from agent 0's credentials, "
-          f"{args.rounds} rounds; medians:")
+                print(
+                    f"round {i} limits {'on ' if limits else 'off'}: "
+                    + "  ".join(f"{k} {v:.4g}" for k, v in r.items()),
+                    flush=True,
+                )
+    print(
+        f"\n{args.mode}, {args.flood} stale estimates at {args.rate:.0f}/s from agent 0's credentials, "
+        f"{args.rounds} rounds; medians:"
+    )
     for limits in (True, False):
         med = {k: statistics.median(r[k] for r in rows[limits]) for k in rows[limits][0]}
-        print(f"  limits {'on ' if limits else 'off'}: deadline misses {med['misses']:.0f}  real messages lost "
-              f"{med['lost']:.0f}  cost {med['cost']:.4f}  refused by agent 1 {med['refused_agent1']:.0f}, "
-              f"by the recorder {med['refused_recorder']:.0f}")
+        print(
+            f"  limits {'on ' if limits else 'off'}: deadline misses {med['misses']:.0f}  real messages lost "
+            f"{med['lost']:.0f}  cost {med['cost']:.4f}  refused by agent 1 {med['refused_agent1']:.0f}, "
+            f"by the recorder {med['refused_recorder']:.0f}"
+        )
 
 
 if __name__ == "__main__":

@@ -67,8 +67,11 @@ def certified_checks(tr, Ts: float) -> tuple[int, int, int, int, int]:
     certifiers = []
     for i, a in enumerate(system.agents):
         v = d.vertices[i]
-        certifiers.append(InputCertifier((np.stack([m.A for m in v]), np.stack([m.B for m in v]),
-                                          np.stack([m.D for m in v])), a.M, a.R))
+        certifiers.append(
+            InputCertifier(
+                (np.stack([m.A for m in v]), np.stack([m.B for m in v]), np.stack([m.D for m in v])), a.M, a.R
+            )
+        )
     on_beta = on_error = inside = at_true = n = 0
     for k, row in enumerate(tr.certificates):
         xt = tr.x[k]
@@ -85,8 +88,13 @@ def certified_checks(tr, Ts: float) -> tuple[int, int, int, int, int]:
             z = np.concatenate([xt[system.state_slices[j]] for j in d.nominal[i].neighbours] or [np.zeros(0)])
             x = c.x_hat
             nxt = cert.As @ x + cert.Bs @ u + (cert.Ds @ z if z.size else 0.0)
-            g = (np.einsum("li,ij,lj->l", nxt, P, nxt) - x @ P @ x + x @ cert.M @ x + u @ cert.R @ u
-                 - c.alpha * (c.gamma * float(z @ z) - c.beta * x @ P @ x))
+            g = (
+                np.einsum("li,ij,lj->l", nxt, P, nxt)
+                - x @ P @ x
+                + x @ cert.M @ x
+                + u @ cert.R @ u
+                - c.alpha * (c.gamma * float(z @ z) - c.beta * x @ P @ x)
+            )
             at_true += float(np.max(g)) <= 0.0
     return on_beta, on_error, inside, at_true, n
 
@@ -100,10 +108,19 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--iterations", type=int, nargs="+", default=[1, 2, 3, 5])
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an [rd_lmpc] value, every row")
-    ap.add_argument("--balls", nargs="+", default=[], choices=["beta", "error"],
-                    help="rd_lmpc.certify_ball values, each a row (and the certified counts under both definitions)")
-    ap.add_argument("--cmpc-mean", type=float, default=0.0,
-                    help="C-MPC's mean J on these seeds, measured before: the ratio is then mean J / it, C-MPC not run")
+    ap.add_argument(
+        "--balls",
+        nargs="+",
+        default=[],
+        choices=["beta", "error"],
+        help="rd_lmpc.certify_ball values, each a row (and the certified counts under both definitions)",
+    )
+    ap.add_argument(
+        "--cmpc-mean",
+        type=float,
+        default=0.0,
+        help="C-MPC's mean J on these seeds, measured before: the ratio is then mean J / it, C-MPC not run",
+    )
     ap.add_argument("--cache", type=Path, default=Path("/tmp/rdlmpc-cmpc-costs.json"))
     args = ap.parse_args()
     extra = {k: _value(v) for k, v in (s.split("=", 1) for s in args.set)}
@@ -111,8 +128,11 @@ def main() -> None:
     if args.agents:
         base = base.replace(chain={"n_links": args.agents})
     balls = args.balls or [None]
-    rows = {(b, p): {"J": [], "ratio": [], "steps": [], "cert": 0, "n": 0, "checks": np.zeros(5, dtype=int)}
-            for b in balls for p in args.iterations}
+    rows = {
+        (b, p): {"J": [], "ratio": [], "steps": [], "cert": 0, "n": 0, "checks": np.zeros(5, dtype=int)}
+        for b in balls
+        for p in args.iterations
+    }
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg_seed = base.replace(run={"seed": seed})
         J_c = args.cmpc_mean or cmpc_cost(cfg_seed, args.cache)
@@ -149,8 +169,11 @@ def main() -> None:
         c = r["checks"]
         checks = (f"{b} | " if b else "", "".join(f"{v}/{c[4]} | " for v in c[:4]) if b else "")
         ratio = np.mean(r["J"]) / args.cmpc_mean if args.cmpc_mean else np.mean(r["ratio"])
-        print(f"| {checks[0]}{p} | {np.mean(r['J']):.5f} | {ratio:.4f} | {r['cert']}/{r['n']} | "
-              f"{checks[1]}{np.median(st):.2f} | {np.percentile(st, 99):.2f} |", flush=True)
+        print(
+            f"| {checks[0]}{p} | {np.mean(r['J']):.5f} | {ratio:.4f} | {r['cert']}/{r['n']} | "
+            f"{checks[1]}{np.median(st):.2f} | {np.percentile(st, 99):.2f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

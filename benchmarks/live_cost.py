@@ -85,8 +85,11 @@ def main() -> None:
 
     def channel(topic: str, name: str, schema: dict) -> foxglove.Channel:
         if topic not in chans:
-            chans[topic] = foxglove.Channel(topic, schema=foxglove.Schema(
-                name=name, encoding="jsonschema", data=json.dumps(schema).encode()), message_encoding="json")
+            chans[topic] = foxglove.Channel(
+                topic,
+                schema=foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode()),
+                message_encoding="json",
+            )
         return chans[topic]
 
     # the channels first, so the client subscribes to all of them before the timing starts
@@ -125,8 +128,9 @@ def main() -> None:
     # the live node's own server and client (a context of its own: its channels have the same topics)
     ctx = foxglove.Context()
     server2 = foxglove.start_server(host="127.0.0.1", port=args.port + 1, capabilities=[], context=ctx)
-    live = LiveView(foxglove, run, int(read_run(args.recording).metadata["rdlmpc.model"]["n_agents"]), None,
-                    context=ctx)
+    live = LiveView(
+        foxglove, run, int(read_run(args.recording).metadata["rdlmpc.model"]["n_agents"]), None, context=ctx
+    )
     for i, (key, payload) in enumerate(items):
         live.publish(key, payload, i)  # creates its channels; the client below subscribes to them all
     client2 = subprocess.Popen([sys.executable, "-c", CLIENT, str(args.port + 1)], stdout=subprocess.PIPE, text=True)
@@ -143,11 +147,14 @@ def main() -> None:
     ln, ln_other = timed(live_node, items, args.repeat)
     print(f"{len(items)} samples of {args.recording}; microseconds per sample (best of {args.repeat}):")
     print(f"  record (the recorder today)         {r:7.1f}")
-    print(f"  + log in the recorder               {r + 1e6 * logging_s[0] / len(items):7.1f}  "
-          f"(+{1e6 * logging_s[0] / len(items):.1f} on its main thread, "
-          f"+{rl_other:.1f} CPU on the SDK's threads in its process)")
-    print(f"  live node (a process of its own)    {ln:7.1f}  (+{ln_other:.1f} CPU on the SDK's threads); "
-          f"the recorder: +0")
+    print(
+        f"  + log in the recorder               {r + 1e6 * logging_s[0] / len(items):7.1f}  "
+        f"(+{1e6 * logging_s[0] / len(items):.1f} on its main thread, "
+        f"+{rl_other:.1f} CPU on the SDK's threads in its process)"
+    )
+    print(
+        f"  live node (a process of its own)    {ln:7.1f}  (+{ln_other:.1f} CPU on the SDK's threads); the recorder: +0"
+    )
     for c in (client, client2):
         c.kill()
     server.stop()

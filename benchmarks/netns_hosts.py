@@ -48,8 +48,10 @@ def misses_by_tick(path: Path) -> str:
     rec = load(path)
     per_tick = np.diff(np.concatenate([[0], rec.deadline_misses]))
     early = per_tick[:START_TICKS]
-    return (f"deadline misses: {int(per_tick.sum())}, at ticks 0..{START_TICKS - 1}: {early.tolist()}, "
-            f"after: {int(per_tick[START_TICKS:].sum())}")
+    return (
+        f"deadline misses: {int(per_tick.sum())}, at ticks 0..{START_TICKS - 1}: {early.tolist()}, "
+        f"after: {int(per_tick[START_TICKS:].sum())}"
+    )
 
 
 def main() -> int:
@@ -81,9 +83,26 @@ def main() -> int:
             procs.start("router", "router", "--listen", ep, "--zenoh-config", str(d / "router.json5"), prefix=in_a)
             procs.wait_line("router", "router listening on", 30)
             procs.start("host-b", *host, prefix=in_b)
-            cmd = ["run", "--preset", "paper", "--agents", str(args.agents), "--duration", str(args.duration),
-                   "--mode", args.mode, "--connect", ep, "--deploy", str(d), "--host", f"b={upper[0]}-{upper[-1]}",
-                   "--out", str(out / "run.mcap"), "--overwrite"]
+            cmd = [
+                "run",
+                "--preset",
+                "paper",
+                "--agents",
+                str(args.agents),
+                "--duration",
+                str(args.duration),
+                "--mode",
+                args.mode,
+                "--connect",
+                ep,
+                "--deploy",
+                str(d),
+                "--host",
+                f"b={upper[0]}-{upper[-1]}",
+                "--out",
+                str(out / "run.mcap"),
+                "--overwrite",
+            ]
             print("rdlmpc " + " ".join(cmd), flush=True)
             t0 = time.monotonic()
             run = procs.start("run", *cmd, prefix=in_a)
@@ -102,8 +121,11 @@ def main() -> int:
                     procs.start("host-b-again", *host, prefix=in_b)
             rc = run.wait(timeout=RUN_WAIT_S)
             print(f"exit {rc} in {time.monotonic() - t0:.1f} s", flush=True)
-            print("\n".join(line for line in procs.log("run").replace("\r", "\n").splitlines()
-                            if not line.startswith("tick ")))
+            print(
+                "\n".join(
+                    line for line in procs.log("run").replace("\r", "\n").splitlines() if not line.startswith("tick ")
+                )
+            )
         finally:
             procs.close()
     print(misses_by_tick(out / "run.mcap"))

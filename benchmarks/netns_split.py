@@ -125,8 +125,17 @@ def ticking_window(mcap: Path) -> tuple[int, int]:
     return first, last
 
 
-def one_run(layout: str, n: int, work: Path, deploy: Path, conf: Path, address: str, names: list[str],
-            env: dict[str, str], index: int) -> dict[str, float]:
+def one_run(
+    layout: str,
+    n: int,
+    work: Path,
+    deploy: Path,
+    conf: Path,
+    address: str,
+    names: list[str],
+    env: dict[str, str],
+    index: int,
+) -> dict[str, float]:
     """One lockstep run in ``layout``; its latency and CPU per tick by host (ms)."""
     run_dir = work / f"run{index}-{layout}"
     run_dir.mkdir()
@@ -139,20 +148,32 @@ def one_run(layout: str, n: int, work: Path, deploy: Path, conf: Path, address: 
     try:
         endpoint = start_router(procs, deploy / "router.json5", host=address if layout == "netns" else "127.0.0.1")
         common = ["--config", str(conf), "--run", run, "--connect", endpoint]
-        procs.start("recorder", "record", *common, "--out", str(out), "--zenoh-config", str(deploy / "recorder.json5"),
-                    env=env)
+        procs.start(
+            "recorder", "record", *common, "--out", str(out), "--zenoh-config", str(deploy / "recorder.json5"), env=env
+        )
         # As `rdlmpc run` does: the others only once the recorder's token is up, so it records all
         # they publish. The session is closed before the next fork (a fork with one open hangs).
-        with zenoh.open(client_config([endpoint], zenoh_config_file=deploy / "monitor.json5")) as session, \
-                LivelinessWatcher(session, alive_all(run)) as alive:
+        with (
+            zenoh.open(client_config([endpoint], zenoh_config_file=deploy / "monitor.json5")) as session,
+            LivelinessWatcher(session, alive_all(run)) as alive,
+        ):
             alive.wait_for({"recorder"}, timeout=RECORDER_READY_S)
         group: dict[str, str] = {"router": "host 0", "recorder": "host 0", "plant": "host 0"}
         for i in range(n):
             h = "host A" if i < n // 2 else "host B"
             group[f"agent-{i}"] = h
             prefix = ("ip", "netns", "exec", names[HOSTS.index(h) - 1]) if layout == "netns" else ()
-            procs.start(f"agent-{i}", "agent", *common, "--link", str(i),
-                        "--zenoh-config", str(deploy / f"agent-{i}.json5"), prefix=prefix, env=env)
+            procs.start(
+                f"agent-{i}",
+                "agent",
+                *common,
+                "--link",
+                str(i),
+                "--zenoh-config",
+                str(deploy / f"agent-{i}.json5"),
+                prefix=prefix,
+                env=env,
+            )
         procs.start("plant", "plant", *common, "--zenoh-config", str(deploy / "plant.json5"), env=env)
         with Sampler(run, {name: p.pid for name, p in procs.p.items()}) as sampler:
             rc = procs.p["plant"].wait(timeout=PLANT_WAIT_S)
@@ -161,8 +182,9 @@ def one_run(layout: str, n: int, work: Path, deploy: Path, conf: Path, address: 
                     p.wait(timeout=NODE_EXIT_S)
         failed = [name for name, p in procs.p.items() if name != "router" and p.returncode != 0]
         if rc != 0 or failed:
-            raise RuntimeError(f"{layout} run {index}: exit codes {[(f, procs.p[f].returncode) for f in failed]}; "
-                               f"logs in {run_dir}")
+            raise RuntimeError(
+                f"{layout} run {index}: exit codes {[(f, procs.p[f].returncode) for f in failed]}; logs in {run_dir}"
+            )
         # Where each process really ran: its namespace, against the layout's plan.
         for name, h in group.items():
             want = host_ns[h] if layout == "netns" else host_ns["host 0"]
@@ -180,13 +202,21 @@ def one_run(layout: str, n: int, work: Path, deploy: Path, conf: Path, address: 
     tick_s = (end - start) / 1e9 / max(s.ticks, 1)  # mean tick over the window
     per_tick = {name: c / wall * tick_s * 1e3 for name, c in cpu.items()} if wall > 0 else {}
     tw = np.array(s.tick_walls) * 1e3
-    row = {"lat_med": float(np.median(tw)), "lat_p99": float(np.percentile(tw, 99)), "ticks": s.ticks,
-           "window_s": wall, "missing": sum(s.missing.values()), "misses": s.deadline_misses,
-           "lost": s.lost_messages, "router": per_tick.get("router", float("nan"))}
+    row = {
+        "lat_med": float(np.median(tw)),
+        "lat_p99": float(np.percentile(tw, 99)),
+        "ticks": s.ticks,
+        "window_s": wall,
+        "missing": sum(s.missing.values()),
+        "misses": s.deadline_misses,
+        "lost": s.lost_messages,
+        "router": per_tick.get("router", float("nan")),
+    }
     for h in HOSTS:
         row[h] = sum(v for name, v in per_tick.items() if group[name] == h) if per_tick else float("nan")
-    row["agent"] = float(np.mean([v for name, v in per_tick.items() if name.startswith("agent-")])) \
-        if per_tick else float("nan")
+    row["agent"] = (
+        float(np.mean([v for name, v in per_tick.items() if name.startswith("agent-")])) if per_tick else float("nan")
+    )
     row["all"] = sum(per_tick.values()) if per_tick else float("nan")
     return row
 
@@ -196,8 +226,11 @@ def main() -> int:
     ap.add_argument("--agents", type=int, default=16, help="N, split N/2 and N/2 over hosts A and B")
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds per run [s]")
     ap.add_argument("--repeat", type=int, default=2, metavar="K", help="runs of each layout, alternated")
-    ap.add_argument("--keep", metavar="DIR", help="write the recordings and node logs under DIR (kept) instead of "
-                                                  "a temporary folder")
+    ap.add_argument(
+        "--keep",
+        metavar="DIR",
+        help="write the recordings and node logs under DIR (kept) instead of a temporary folder",
+    )
     args = ap.parse_args()
     if args.agents < 2 or args.agents % 2:
         ap.error(f"--agents: expected an even N >= 2, got {args.agents}")
@@ -221,8 +254,22 @@ def main() -> int:
         conf = work / "config.json"
         conf.write_text(json.dumps(cfg.to_dict()))
         deploy = work / "deploy"
-        subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "deploy", "--preset", "fast", "--agents",
-                        str(args.agents), "--out", str(deploy)], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "rdlmpc.launch.cli",
+                "deploy",
+                "--preset",
+                "fast",
+                "--agents",
+                str(args.agents),
+                "--out",
+                str(deploy),
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
         precompile(cfg, DiskProblemCache(cache_dir()))  # as `rdlmpc run` does: the agents only load the problems
         env = {**os.environ, **node_env()}
         with network_namespaces(tag, 2, net) as (address, names):
@@ -231,16 +278,21 @@ def main() -> int:
             for i, layout in enumerate(layouts):
                 row = one_run(layout, args.agents, work, deploy, conf, address, names, env, i)
                 rows.append((layout, row))
-                print(f"  run {i} {layout:8s}: {row['ticks']} ticks, latency median {row['lat_med']:.1f} ms, "
-                      f"CPU/tick host 0 {row['host 0']:.1f} A {row['host A']:.1f} B {row['host B']:.1f} ms "
-                      f"(window {row['window_s']:.2f} s), load {os.getloadavg()[0]:.1f}", flush=True)
+                print(
+                    f"  run {i} {layout:8s}: {row['ticks']} ticks, latency median {row['lat_med']:.1f} ms, "
+                    f"CPU/tick host 0 {row['host 0']:.1f} A {row['host A']:.1f} B {row['host B']:.1f} ms "
+                    f"(window {row['window_s']:.2f} s), load {os.getloadavg()[0]:.1f}",
+                    flush=True,
+                )
     # network_namespaces raised if anything it made were left; say so when nothing was.
     print("cleanup: the bridge, veths and namespaces are removed (checked)")
     load1 = os.getloadavg()
 
-    print(f"\nfast preset, lockstep, N = {args.agents} ({args.agents // 2} per host A/B), {args.duration:g} s "
-          f"simulated, {args.repeat} runs per layout alternated; {os.cpu_count()} cores; "
-          f"load average (1 min) {load0[0]:.1f} at start, {load1[0]:.1f} at end")
+    print(
+        f"\nfast preset, lockstep, N = {args.agents} ({args.agents // 2} per host A/B), {args.duration:g} s "
+        f"simulated, {args.repeat} runs per layout alternated; {os.cpu_count()} cores; "
+        f"load average (1 min) {load0[0]:.1f} at start, {load1[0]:.1f} at end"
+    )
     print("ms of CPU per tick; host 0 = router + plant + recorder (router also apart); median over runs")
     cols = ("lat_med", "lat_p99", "host 0", "router", "host A", "host B", "agent", "all")
     heads = ("lat med", "lat p99", "host 0", "router", "host A", "host B", "/agent", "all")
@@ -249,8 +301,11 @@ def main() -> int:
         mine = [r for lay, r in rows if lay == layout]
         med = {c: float(np.median([r[c] for r in mine])) for c in cols}
         bad = {c: sum(int(r[c]) for r in mine) for c in ("missing", "misses", "lost")}
-        print(f"{layout:>9s} " + " ".join(f"{med[c]:8.2f}" for c in cols)
-              + f" {bad['missing']:8d} {bad['misses']:7d} {bad['lost']:5d}")
+        print(
+            f"{layout:>9s} "
+            + " ".join(f"{med[c]:8.2f}" for c in cols)
+            + f" {bad['missing']:8d} {bad['misses']:7d} {bad['lost']:5d}"
+        )
     return 0
 
 

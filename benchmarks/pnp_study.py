@@ -50,9 +50,12 @@ def tow_bar(stiffness: float):
     return from_dict(d)
 
 
-CASES = {"chain (join, leave)": chain_case, "platoon_merge": lambda: preset("platoon_merge"),
-         "formation (refused join)": lambda: preset("formation"),
-         "formation, tow bar 20 N/m": lambda: tow_bar(20.0)}
+CASES = {
+    "chain (join, leave)": chain_case,
+    "platoon_merge": lambda: preset("platoon_merge"),
+    "formation (refused join)": lambda: preset("formation"),
+    "formation, tow bar 20 N/m": lambda: tow_bar(20.0),
+}
 
 
 def timed_reports() -> list[float]:
@@ -74,9 +77,12 @@ def window_counts(tr, k0: int, k1: int) -> tuple[float, int, int]:
     """``(cost, certified, applied)`` of ticks ``k0 .. k1 - 1`` (applied: link-ticks present)."""
     costs = tr.stage_costs()[k0:k1]
     present = tr.present[k0:k1] if tr.present is not None else np.ones(costs.shape, dtype=bool)
-    cert = sum(1 for k in range(k0, k1) for i in range(costs.shape[1])
-               if present[k - k0, i] and (c := tr.certificates[k][i]) is not None and c.status != "none"
-               and c.margin >= 0.0)
+    cert = sum(
+        1
+        for k in range(k0, k1)
+        for i in range(costs.shape[1])
+        if present[k - k0, i] and (c := tr.certificates[k][i]) is not None and c.status != "none" and c.margin >= 0.0
+    )
     return float(costs.sum()), cert, int(present.sum())
 
 
@@ -92,8 +98,11 @@ def restart(cfg, tr, decision, ticks: int):
         if not decision.accepted and a.name == decision.change.agent:  # never entered the refusing run
             x0 = a.x0 if decision.change.x0 is None else decision.change.x0
         agents.append(replace(a, x0=np.array(x0), present=i in topo.present))
-    d = {k: v for k, v in cfg.to_dict().items() if k not in ("system", "agent", "coupling", "event", "platoon",
-                                                                "grid", "ring", "chain", "topology")}
+    d = {
+        k: v
+        for k, v in cfg.to_dict().items()
+        if k not in ("system", "agent", "coupling", "event", "platoon", "grid", "ring", "chain", "topology")
+    }
     d.update(replace(new, agents=tuple(agents)).to_dict())
     d["run"] = {**d["run"], "duration": ticks * cfg.run.Ts}
     c2 = from_dict(d)
@@ -105,8 +114,11 @@ def main() -> None:
     ap.add_argument("--window", type=float, default=2.0, help="seconds after each change [s]")
     ap.add_argument("--out", default=None, help="write the markdown table here")
     args = ap.parse_args()
-    rows = ["| case | change | tick | decision | reporters | slowest report [ms] | J window | certified | restart J | "
-            "restart certified |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| case | change | tick | decision | reporters | slowest report [ms] | J window | certified | restart J | "
+        "restart certified |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     times = timed_reports()
     for name, make in CASES.items():
         cfg = make()
@@ -117,7 +129,7 @@ def main() -> None:
         at = 0
         for dec in tr.changes:
             n = len(dec.verdicts)
-            ms = max(times[at:at + n], default=0.0) * 1e3
+            ms = max(times[at : at + n], default=0.0) * 1e3
             at += n
             k1 = min(dec.tick + W, len(tr.u))
             J, cert, applied = window_counts(tr, dec.tick, k1)
@@ -125,8 +137,10 @@ def main() -> None:
             rJ, rcert, rapplied = window_counts(rs, 0, k1 - dec.tick)
             who = ", ".join(v.agent for v in dec.verdicts)
             verdict = "applied" if dec.accepted else f"refused: {dec.reason.split(':')[0]}"
-            rows.append(f"| {name} | {dec.change.label()} | {dec.tick} | {verdict} | {who} | {ms:.0f} | {J:.4g} | "
-                        f"{cert}/{applied} | {rJ:.4g} | {rcert}/{rapplied} |")
+            rows.append(
+                f"| {name} | {dec.change.label()} | {dec.tick} | {verdict} | {who} | {ms:.0f} | {J:.4g} | "
+                f"{cert}/{applied} | {rJ:.4g} | {rcert}/{rapplied} |"
+            )
             print(rows[-1], flush=True)
         c = tr.verdict.counts
         print(f"{name}: whole run J {tr.cost():.6g}, certified {c.certified}/{c.applied}", flush=True)

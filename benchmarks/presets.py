@@ -43,8 +43,10 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--central-budget", type=float, default=2.0, help="s per C-MPC step (estimated) to run it")
     args = ap.parse_args()
-    print("| preset | agents | C-MPC vertices | method | cost J | ratio to C-MPC | peak abs(u)/u_max | certificates "
-          "| step median [ms] | step p99 [ms] |")
+    print(
+        "| preset | agents | C-MPC vertices | method | cost J | ratio to C-MPC | peak abs(u)/u_max | certificates "
+        "| step median [ms] | step p99 [ms] |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.presets:
         base = preset(name).replace(run={"duration": args.duration})
@@ -81,8 +83,11 @@ def main() -> None:
             ratio = f"{costs[method] / costs[Method.C_MPC]:.4f}" if Method.C_MPC in costs else "n/a"
             ms = np.array(steps) * 1e3
             certs = ", ".join(f"{k} {v}" for k, v in sorted(status.items())) or "n/a"
-            print(f"{row} {costs[method]:.6g} | {ratio} | {max(peaks):.3f} | {certs} | {np.median(ms):.2f} "
-                  f"| {np.percentile(ms, 99):.2f} |", flush=True)
+            print(
+                f"{row} {costs[method]:.6g} | {ratio} | {max(peaks):.3f} | {certs} | {np.median(ms):.2f} "
+                f"| {np.percentile(ms, 99):.2f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

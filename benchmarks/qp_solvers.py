@@ -50,6 +50,7 @@ def capture(preset: str, n_links: int, duration: float) -> list[tuple[object, di
             if loop_k[0] >= WARM_TICKS:
                 got.append((qp, {k: (v.copy() if hasattr(v, "copy") else v) for k, v in values.items()}))
             return solve(values)
+
         qp.solver.solve = spy
     loop_k = [0]
     for k in range(loop.n_ticks):
@@ -83,8 +84,9 @@ def s_daqp(qp, v, dense: dict = {}):  # noqa: B006  (one DenseLassoQP per agent,
         d = dense[id(qp)] = DenseLassoQP(qp.H, qp.m, weights, interval="cert_lo" in v)
     lw = float(np.abs(v["lasso_weight"]).max())
     s = float(np.abs(qp._S_value).max()) / lw if lw else 1.0  # the scale: lasso_weight is S / s
-    status, U, _ = d.solve(v["cost_factor"], v["cost_offset"], s, v["u_max"], v.get("cert_lo", -np.inf),
-                           v.get("cert_hi", np.inf))
+    status, U, _ = d.solve(
+        v["cost_factor"], v["cost_offset"], s, v["u_max"], v.get("cert_lo", -np.inf), v.get("cert_hi", np.inf)
+    )
     if U is None:
         return None
     r = v["terminal_set_map"] @ U + v["terminal_set_offset"]
@@ -119,15 +121,29 @@ def s_osqp(qp, v):
 
     n, H2, f2, A, ub, lo, hi = _split(v)
     m = osqp.OSQP()
-    m.setup(sp.csc_matrix(np.triu(H2)), f2, sp.csc_matrix(np.vstack([np.eye(2 * n), A])),
-            np.concatenate([np.zeros(2 * n), [lo]]), np.concatenate([ub, [hi]]), verbose=False, eps_abs=1e-9,
-            eps_rel=1e-9, polishing=True, max_iter=20000)
+    m.setup(
+        sp.csc_matrix(np.triu(H2)),
+        f2,
+        sp.csc_matrix(np.vstack([np.eye(2 * n), A])),
+        np.concatenate([np.zeros(2 * n), [lo]]),
+        np.concatenate([ub, [hi]]),
+        verbose=False,
+        eps_abs=1e-9,
+        eps_rel=1e-9,
+        polishing=True,
+        max_iter=20000,
+    )
     r = m.solve()
     return r.x[:n] - r.x[n:]
 
 
-CANDIDATES = {"clarabel": (s_clarabel, None), "daqp": (s_daqp, "daqp"), "piqp": (s_piqp, "piqp"),
-              "proxsuite": (s_proxsuite, "proxsuite"), "osqp": (s_osqp, "osqp")}
+CANDIDATES = {
+    "clarabel": (s_clarabel, None),
+    "daqp": (s_daqp, "daqp"),
+    "piqp": (s_piqp, "piqp"),
+    "proxsuite": (s_proxsuite, "proxsuite"),
+    "osqp": (s_osqp, "osqp"),
+}
 
 
 def objective(v: dict, U: np.ndarray) -> float:
@@ -143,11 +159,19 @@ def main() -> None:
     ap.add_argument("--presets", nargs="*", default=["fast", "paper"])
     ap.add_argument("--n", type=int, default=3, help="links")
     ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds per preset")
-    ap.add_argument("--only", nargs="*", choices=list(CANDIDATES), help="these candidates alone (default: all "
-                    "installed; one alone is timed without the others' cache traffic in between)")
+    ap.add_argument(
+        "--only",
+        nargs="*",
+        choices=list(CANDIDATES),
+        help="these candidates alone (default: all "
+        "installed; one alone is timed without the others' cache traffic in between)",
+    )
     args = ap.parse_args()
-    names = [k for k, (_, mod) in CANDIDATES.items() if (mod is None or importlib.util.find_spec(mod))
-             and (not args.only or k in args.only or k == "clarabel")]
+    names = [
+        k
+        for k, (_, mod) in CANDIDATES.items()
+        if (mod is None or importlib.util.find_spec(mod)) and (not args.only or k in args.only or k == "clarabel")
+    ]
     print(f"candidates: {names} (not run: {[k for k in CANDIDATES if k not in names]})")
     for preset in args.presets:
         qps = capture(preset, args.n, args.duration)
@@ -156,7 +180,7 @@ def main() -> None:
         cut = 0
         for i, (qp, v) in enumerate(qps):
             res = {}
-            for k in (names if i % 2 == 0 else names[::-1]):
+            for k in names if i % 2 == 0 else names[::-1]:
                 c0 = time.thread_time()
                 res[k] = CANDIDATES[k][0](qp, v)
                 times[k].append(time.thread_time() - c0)

@@ -39,8 +39,11 @@ MSGPACK = "msgpack"  # the raw channels' message encoding (protocol/mcaplog.py)
 
 def raw_messages(path: Path) -> list[tuple[str, bytes, int]]:
     with path.open("rb") as f:
-        return [(ch.topic, msg.data, msg.log_time) for _, ch, msg in make_reader(f).iter_messages()
-                if ch.message_encoding == MSGPACK]
+        return [
+            (ch.topic, msg.data, msg.log_time)
+            for _, ch, msg in make_reader(f).iter_messages()
+            if ch.message_encoding == MSGPACK
+        ]
 
 
 def writers(raw: list[tuple[str, bytes, int]], reps: int, tmp: Path) -> None:
@@ -88,10 +91,16 @@ def main() -> None:
         ap.error(f"{args.recording}: no raw (msgpack) messages in it")
     run = msgpack.unpackb(raw[0][1]).get("run")
     n_links = 1 + max((msgpack.unpackb(d).get("link", 0) for _, d, _ in raw), default=0)
-    per: dict[str, list[float]] = {"live: write (all of it)": [], "close: write (raw path)": [],
-                                   "close: view pass": [], "close: summary, index": [],
-                                   "decode + validation": [], "JSON view": [], "msgpack unpack alone": [],
-                                   "envelope compare alone": []}
+    per: dict[str, list[float]] = {
+        "live: write (all of it)": [],
+        "close: write (raw path)": [],
+        "close: view pass": [],
+        "close: summary, index": [],
+        "decode + validation": [],
+        "JSON view": [],
+        "msgpack unpack alone": [],
+        "envelope compare alone": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.reps):
             rec = McapRecorder(Path(tmp) / "live.mcap", metadata={}, run=run, n_links=n_links, views="live")

@@ -105,8 +105,10 @@ def main() -> None:
                 name = variant if variant == "callback" else f"fifo, poll {poll * 1e3:g} ms"
                 res[name].append(one(router, variant, poll, args.samples, args.burst))
                 print(f"{name}: {res[name][-1]:.1f} us of CPU per sample", flush=True)
-    print(f"load average {os.getloadavg()[0]:.1f}; medians over {args.rounds} rounds, us of CPU per sample "
-          "(router + subscriber):")
+    print(
+        f"load average {os.getloadavg()[0]:.1f}; medians over {args.rounds} rounds, us of CPU per sample "
+        "(router + subscriber):"
+    )
     for name, v in res.items():
         print(f"  {name:>18s} {statistics.median(v):6.1f}")
 

@@ -42,29 +42,106 @@ class Section:
 SECTIONS: dict[str, Section] = {
     "control-step": Section("The control step", ("benchmarks/control_step.py",)),
     "startup": Section("Problem cache", ("benchmarks/runtime.py", "--startup", "5")),
-    "cmpc": Section("C-MPC step vs N", ("benchmarks/control_step.py", "--cmpc-only", "--cmpc-n", "3", "4", "5", "6",
-                                        "7", "8", "--cmpc-steps", "1", "--cmpc-budget", "3000")),
+    "cmpc": Section(
+        "C-MPC step vs N",
+        (
+            "benchmarks/control_step.py",
+            "--cmpc-only",
+            "--cmpc-n",
+            "3",
+            "4",
+            "5",
+            "6",
+            "7",
+            "8",
+            "--cmpc-steps",
+            "1",
+            "--cmpc-budget",
+            "3000",
+        ),
+    ),
     "presets": Section("Every method on every preset", ("benchmarks/presets.py", "--duration", "10")),
-    "runtime": Section("The runtime", ("benchmarks/runtime.py", "--agents", "32", "64", "--duration", "10", "--preset",
-                                       "fast", "--cpu", "--agents-per-process", "1", "8")),
-    "hosts": Section("Several agents per process", ("benchmarks/runtime.py", "--agents", "32", "--duration", "20",
-                                                    "--preset", "fast", "--cpu", "--agents-per-process", "1", "4", "8",
-                                                    "8", "4", "1")),
+    "runtime": Section(
+        "The runtime",
+        (
+            "benchmarks/runtime.py",
+            "--agents",
+            "32",
+            "64",
+            "--duration",
+            "10",
+            "--preset",
+            "fast",
+            "--cpu",
+            "--agents-per-process",
+            "1",
+            "8",
+        ),
+    ),
+    "hosts": Section(
+        "Several agents per process",
+        (
+            "benchmarks/runtime.py",
+            "--agents",
+            "32",
+            "--duration",
+            "20",
+            "--preset",
+            "fast",
+            "--cpu",
+            "--agents-per-process",
+            "1",
+            "4",
+            "8",
+            "8",
+            "4",
+            "1",
+        ),
+    ),
     "schedule": Section("Scheduled decisions", ("benchmarks/schedule.py", "--rounds", "2")),
-    "transport-floor": Section("The floor of Python and Zenoh", (
-        "benchmarks/transport_floor.py", "--messages", "4000", "--rounds", "5", "--variants", "bare", "bare-direct",
-        "bare-direct-pinned", "ours")),
+    "transport-floor": Section(
+        "The floor of Python and Zenoh",
+        (
+            "benchmarks/transport_floor.py",
+            "--messages",
+            "4000",
+            "--rounds",
+            "5",
+            "--variants",
+            "bare",
+            "bare-direct",
+            "bare-direct-pinned",
+            "ours",
+        ),
+    ),
     "messages": Section("The message codec", ("benchmarks/messages.py", "--reps", "3000")),
     "recorder": Section("The recorder", ("benchmarks/recorder.py", "RUN.mcap", "--reps", "3")),
     "recorder-rx": Section("The recorder", ("benchmarks/recorder_rx.py", "--rounds", "3")),
-    "netns": Section("Two network namespaces", ("benchmarks/netns_split.py", "--agents", "16", "--duration", "5",
-                                                "--repeat", "4")),
+    "netns": Section(
+        "Two network namespaces", ("benchmarks/netns_split.py", "--agents", "16", "--duration", "5", "--repeat", "4")
+    ),
     "flood": Section("A flood from one agent's credentials", ("benchmarks/flood.py",)),
-    "wire-tick": Section("An agent's messages per tick", ("benchmarks/wire_tick.py", "--ab", "OLD-TREE", "--agents",
-                                                          "32", "--duration", "10", "--preset", "fast")),
-    "wire-runtime": Section("An agent's messages per tick", (
-        "benchmarks/ab_runtime.py", "--old-python", "OLD-PYTHON", "--repeat", "3", "--", "--agents", "32",
-        "--duration", "10", "--preset", "fast")),
+    "wire-tick": Section(
+        "An agent's messages per tick",
+        ("benchmarks/wire_tick.py", "--ab", "OLD-TREE", "--agents", "32", "--duration", "10", "--preset", "fast"),
+    ),
+    "wire-runtime": Section(
+        "An agent's messages per tick",
+        (
+            "benchmarks/ab_runtime.py",
+            "--old-python",
+            "OLD-PYTHON",
+            "--repeat",
+            "3",
+            "--",
+            "--agents",
+            "32",
+            "--duration",
+            "10",
+            "--preset",
+            "fast",
+        ),
+    ),
 }
 #: What ``--old-tree`` replaces in a command: the old checkout, and the interpreter of its venv.
 OLD_TREE, OLD_PYTHON = "OLD-TREE", "OLD-PYTHON"
@@ -74,13 +151,22 @@ def machine() -> str:
     """One line about where a table was measured: cores, CPU model, memory, the load at the start."""
     model = ""
     try:
-        model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                      if line.startswith("model name")), "")
+        model = next(
+            (
+                line.split(":", 1)[1].strip()
+                for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")
+            ),
+            "",
+        )
     except OSError:
         pass
     try:
-        mem_kb = next(int(line.split()[1]) for line in Path("/proc/meminfo").read_text().splitlines()
-                      if line.startswith("MemTotal:"))
+        mem_kb = next(
+            int(line.split()[1])
+            for line in Path("/proc/meminfo").read_text().splitlines()
+            if line.startswith("MemTotal:")
+        )
         mem = f", {mem_kb / 2**20:.0f} GiB"
     except (OSError, StopIteration, ValueError):
         mem = ""
@@ -90,8 +176,17 @@ def machine() -> str:
 
 def block(name: str, command: list[str], output: str) -> str:
     """What goes between the markers of section ``name``."""
-    return "\n".join([BEGIN.format(name=name), f"`python {shlex.join(command)}` on {machine()}:", "",
-                      "```text", output.rstrip(), "```", END])
+    return "\n".join(
+        [
+            BEGIN.format(name=name),
+            f"`python {shlex.join(command)}` on {machine()}:",
+            "",
+            "```text",
+            output.rstrip(),
+            "```",
+            END,
+        ]
+    )
 
 
 def replace(doc: str, name: str, text: str) -> str:
@@ -111,7 +206,7 @@ def check(doc: str) -> list[str]:
         if n != 1:
             problems.append(f"{name}: marked {n} times")
             continue
-        before = doc[:doc.index(BEGIN.format(name=name))]
+        before = doc[: doc.index(BEGIN.format(name=name))]
         heading = re.findall(r"^## (.+)$", before, re.M)
         if not heading or heading[-1] != sec.heading:
             problems.append(f"{name}: under {heading[-1] if heading else 'no heading'!r}, not {sec.heading!r}")
@@ -128,8 +223,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="the sections and their commands")
     ap.add_argument("--check", action="store_true", help="check the doc's markers, run nothing")
     ap.add_argument("--recording", help="the recording benchmarks/recorder.py replays (its RUN.mcap)")
-    ap.add_argument("--old-tree", help="the old checkout the A/B sections compare with (OLD-TREE; OLD-PYTHON is its "
-                                       ".venv/bin/python, rdlmpc installed there)")
+    ap.add_argument(
+        "--old-tree",
+        help="the old checkout the A/B sections compare with (OLD-TREE; OLD-PYTHON is its "
+        ".venv/bin/python, rdlmpc installed there)",
+    )
     args = ap.parse_args(argv)
     if args.list:
         for name, sec in SECTIONS.items():

@@ -96,15 +96,20 @@ def _peak_rss_mb(pid: int) -> float:
 def startup(samples: int) -> None:
     """Popen -> liveliness token of one agent (link 1 of the paper preset), cache on and off."""
     cfg = preset("paper")
-    with tempfile.TemporaryDirectory() as tmp, EmbeddedRouter() as router, \
-            zenoh.open(client_config([router.endpoint])) as session:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        EmbeddedRouter() as router,
+        zenoh.open(client_config([router.endpoint])) as session,
+    ):
         cfg_path = Path(tmp) / "config.json"
         cfg_path.write_text(json.dumps(cfg.to_dict()))
         cache = Path(tmp) / "problems"
         precompile(cfg, DiskProblemCache(cache))
         rows = {}
-        for label, cache_env in (("cached problems (rdlmpc run)", str(cache)),
-                                 ("no cache: import cvxpy, compile", "off"),):
+        for label, cache_env in (
+            ("cached problems (rdlmpc run)", str(cache)),
+            ("no cache: import cvxpy, compile", "off"),
+        ):
             times, rss = [], []
             for _ in range(samples):
                 run = new_run_id()
@@ -159,7 +164,7 @@ def _agents_in(argv: list[str]) -> int:
     """How many agents a node's command line runs: those after ``--links`` of a host, else 1."""
     if "--links" not in argv:
         return 1
-    rest = argv[argv.index("--links") + 1:]
+    rest = argv[argv.index("--links") + 1 :]
     return next((i for i, a in enumerate(rest) if not a.isdigit()), len(rest))
 
 
@@ -207,7 +212,7 @@ class CpuSampler:
                 for tid in os.listdir(f"/proc/{pid}/task"):
                     with open(f"/proc/{pid}/task/{tid}/stat") as f:
                         st = f.read()
-                    comm = st[st.index("(") + 1:st.rindex(")")]
+                    comm = st[st.index("(") + 1 : st.rindex(")")]
                     fields = st.rsplit(")", 1)[1].split()
                     if int(tid) == self.own_tid:
                         kind = "sampler"  # reading /proc for every thread: reported apart
@@ -238,12 +243,15 @@ class CpuSampler:
         ticks = sum(1 for t in ends if a[0] < t <= b[0])
         if ticks == 0:
             return [], 0.0, 0
-        rows = [(role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / ticks * 1e3)
-                for (role, kind), v in b[1].items()]
+        rows = [
+            (role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / ticks * 1e3)
+            for (role, kind), v in b[1].items()
+        ]
         return sorted(rows, key=lambda r: (r[0], -r[3])), b[0] - a[0], ticks
 
-    def idle(self, window: tuple[float, float] | None, settle: float = 2.0
-             ) -> tuple[list[tuple[str, str, int, float]], float]:
+    def idle(
+        self, window: tuple[float, float] | None, settle: float = 2.0
+    ) -> tuple[list[tuple[str, str, int, float]], float]:
         """``[(role, thread kind, processes, ms of CPU per wall second)]`` between the first snapshot ``settle``
         seconds into ``window`` (the plant stopped: :class:`PlantPause`) and the last inside it, and its length."""
         if window is None:
@@ -253,16 +261,22 @@ class CpuSampler:
             return [], 0.0
         a, b = inside[0], inside[-1]
         dt = b[0] - a[0]
-        rows = [(role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / dt * 1e3)
-                for (role, kind), v in b[1].items() if kind != "sampler" and role != "plant"]
+        rows = [
+            (role, kind, b[2].get(role, 0), (v - a[1].get((role, kind), 0.0)) / dt * 1e3)
+            for (role, kind), v in b[1].items()
+            if kind != "sampler" and role != "plant"
+        ]
         return sorted(rows, key=lambda r: (r[0], -r[3])), dt
 
     def whole(self, role: str, start: float) -> tuple[float, float, float]:
         """``role``'s CPU [s] (every thread) from its first snapshot at or after ``start`` to
         its last, and their times: for the recorder from the first tick, the run and its close, but the
         last second before it exits. ``start`` is wall-clock seconds, like the snapshots."""
-        seen = [(t, sum(v for (r, _k), v in cpu.items() if r == role)) for t, cpu, procs in self.snaps
-                if procs.get(role) and t >= start]
+        seen = [
+            (t, sum(v for (r, _k), v in cpu.items() if r == role))
+            for t, cpu, procs in self.snaps
+            if procs.get(role) and t >= start
+        ]
         if len(seen) < 2:
             return float("nan"), float("nan"), float("nan")
         return seen[-1][1] - seen[0][1], seen[0][0], seen[-1][0]
@@ -373,8 +387,10 @@ def _print_idle(rows: list[tuple[str, str, int, float]], seconds: float, procs: 
     if not rows:
         print("\nno pause sampled (the run ended first, or its plant never ticked)")
         return
-    print(f"\nCPU per wall second with the plant stopped ({seconds:.1f} s sampled; agents: per agent), and its "
-          f"share of a real-time tick of Ts = {Ts:g} s")
+    print(
+        f"\nCPU per wall second with the plant stopped ({seconds:.1f} s sampled; agents: per agent), and its "
+        f"share of a real-time tick of Ts = {Ts:g} s"
+    )
     print(f"{'role':>16s} {'thread':>8s} {'ms/s':>8s} {'ms/tick':>8s}")
     total: dict[str, float] = {}
     for role, kind, _, ms in rows:
@@ -388,8 +404,14 @@ def _print_idle(rows: list[tuple[str, str, int, float]], seconds: float, procs: 
     print(f"{'all processes':>16s} {'':>8s} {sum(total.values()):8.1f} {sum(total.values()) * Ts:8.2f}")
 
 
-def _print_floor(rows: list[tuple[str, str, int, float]], wall: float, ticks: int,
-                 idle: list[tuple[str, str, int, float]], procs: dict[str, int], Ts: float) -> None:
+def _print_floor(
+    rows: list[tuple[str, str, int, float]],
+    wall: float,
+    ticks: int,
+    idle: list[tuple[str, str, int, float]],
+    procs: dict[str, int],
+    Ts: float,
+) -> None:
     """A real-time tick's CPU by role: the lockstep run's CPU per tick less its clock's part over the ticks'
     mean wall time (``idle`` per second times ``wall / ticks``), plus the clock's part over ``Ts``."""
     if not rows or not idle or not ticks:
@@ -404,8 +426,10 @@ def _print_floor(rows: list[tuple[str, str, int, float]], wall: float, ticks: in
         b = rate.get((role, kind), 0.0)
         work[role] = work.get(role, 0.0) + max(ms - b * wall / ticks, 0.0)
         clock[role] = clock.get(role, 0.0) + b * Ts
-    print(f"\nA real-time tick of Ts = {Ts:g} s by this run (ms of CPU: the work of a tick, the clock's part "
-          f"over Ts; the plant's clock part is in its work; agents per agent)")
+    print(
+        f"\nA real-time tick of Ts = {Ts:g} s by this run (ms of CPU: the work of a tick, the clock's part "
+        f"over Ts; the plant's clock part is in its work; agents per agent)"
+    )
     print(f"{'role':>16s} {'work':>8s} {'clock':>8s} {'tick':>8s}")
     for role in sorted(work):
         n = procs.get(role, 1) if role == "agent" else 1
@@ -413,8 +437,10 @@ def _print_floor(rows: list[tuple[str, str, int, float]], wall: float, ticks: in
         print(f"{role:>16s} {w:8.3f} {c:8.3f} {w + c:8.3f}" + (f"  ({(w + c) * n:.1f} for all {n})" if n > 1 else ""))
     total = sum(work.values()) + sum(clock.values())
     cores = os.cpu_count() or 1
-    print(f"{'all processes':>16s} {sum(work.values()):8.1f} {sum(clock.values()):8.1f} {total:8.1f}  of "
-          f"{cores * Ts * 1e3:.0f} ms that {cores} cores offer")
+    print(
+        f"{'all processes':>16s} {sum(work.values()):8.1f} {sum(clock.values()):8.1f} {total:8.1f}  of "
+        f"{cores * Ts * 1e3:.0f} ms that {cores} cores offer"
+    )
 
 
 def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int, n: int | str) -> None:
@@ -422,8 +448,10 @@ def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int,
         print(f"\nCPU per tick, N = {n}: the run is too short to sample (make --duration longer)")
         return
     tick_ms = wall / ticks * 1e3
-    print(f"\nCPU per tick, N = {n}, over {wall:.1f} s and {ticks} ticks in the middle of the ticks "
-          "(ms per tick; for the agents, per agent; procs: agents for them)")
+    print(
+        f"\nCPU per tick, N = {n}, over {wall:.1f} s and {ticks} ticks in the middle of the ticks "
+        "(ms per tick; for the agents, per agent; procs: agents for them)"
+    )
     print(f"{'role':>16s} {'thread':>8s} {'procs':>6s} {'ms/tick':>9s}")
     total = 0.0
     for role, kind, procs, ms in rows:
@@ -435,8 +463,10 @@ def _print_cpu(rows: list[tuple[str, str, int, float]], wall: float, ticks: int,
         if per >= 0.005:
             print(f"{role:>16s} {kind:>8s} {procs:6d} {per:9.3f}")
     cores = os.cpu_count() or 1
-    print(f"{'all processes':>16s} {'':>8s} {'':>6s} {total:9.1f}  of {cores * tick_ms:.1f} ms that {cores} cores "
-          f"offer in a {tick_ms:.1f} ms tick")
+    print(
+        f"{'all processes':>16s} {'':>8s} {'':>6s} {total:9.1f}  of {cores * tick_ms:.1f} ms that {cores} cores "
+        f"offer in a {tick_ms:.1f} ms tick"
+    )
 
 
 #: the agents' own messages: what an agent sends per tick (its heartbeats and events are not per tick)
@@ -457,8 +487,9 @@ def _print_wire(out: Path, n: int, ticks: int) -> None:
             size[topic] = size.get(topic, 0) + len(payload)
     per = max(n * ticks, 1)
     parts = ", ".join(f"{t} {count[t] / per:.2f} / {size[t] / per:.0f} B" for t in AGENT_TOPICS if t in count)
-    print(f"wire per agent-tick: {sum(count.values()) / per:.3f} messages, {sum(size.values()) / per:.0f} bytes "
-          f"({parts})")
+    print(
+        f"wire per agent-tick: {sum(count.values()) / per:.3f} messages, {sum(size.values()) / per:.0f} bytes ({parts})"
+    )
 
 
 def _neighbours_missed(out: Path) -> int:
@@ -466,8 +497,11 @@ def _neighbours_missed(out: Path) -> int:
     from rdlmpc.protocol.mcapread import read_run
     from rdlmpc.protocol.messages import RunEvent
 
-    return sum(m.counters.get("neighbour_missing", 0) for _, _, m in read_run(str(out)).of_type(RunEvent)
-               if m.event == "stopped")
+    return sum(
+        m.counters.get("neighbour_missing", 0)
+        for _, _, m in read_run(str(out)).of_type(RunEvent)
+        if m.event == "stopped"
+    )
 
 
 def main() -> None:
@@ -475,28 +509,62 @@ def main() -> None:
     ap.add_argument("--agents", type=int, nargs="+", default=[3, 8])
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--method", default="rd-lmpc")
-    ap.add_argument("--preset", choices=["paper", "fast"], default="paper",
-                    help="paper: eq. 20 every step; fast: lmi_reuse + lmi_headroom (docs/performance.md)")
+    ap.add_argument(
+        "--preset",
+        choices=["paper", "fast"],
+        default="paper",
+        help="paper: eq. 20 every step; fast: lmi_reuse + lmi_headroom (docs/performance.md)",
+    )
     ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
-    ap.add_argument("--startup", type=int, default=0, metavar="K",
-                    help="measure one agent's start-up K times (cache on/off) instead of runs")
+    ap.add_argument(
+        "--startup",
+        type=int,
+        default=0,
+        metavar="K",
+        help="measure one agent's start-up K times (cache on/off) instead of runs",
+    )
     ap.add_argument("--repeat", type=int, default=1, metavar="K", help="run every N K times, interleaved")
     ap.add_argument("--cpu", action="store_true", help="print each run's CPU per tick by process role and thread")
-    ap.add_argument("--input-plans", nargs="+", choices=["on", "off"], default=["on"],
-                    help="run.input_plans, alternated per N: `--input-plans on off` compares packetized "
-                         "predictive control with hold-then-zero under the same load")
-    ap.add_argument("--agents-per-process", type=int, nargs="+", default=[1], metavar="K",
-                    help="rdlmpc run --agents-per-process, alternated per N: `1 4` compares one process per agent "
-                         "with hosts of 4")
-    ap.add_argument("--callbacks", nargs="+", choices=["direct", "unpinned", "thread"], default=["direct"],
-                    help="where the nodes' Zenoh callbacks run, alternated per N: on the receiving Zenoh thread "
-                         "(direct, the default), the same making a Python thread state per callback (unpinned), "
-                         "or on zenoh-python's own Python thread")
-    ap.add_argument("--pause", type=float, default=0.0, metavar="S",
-                    help="stop the plant (SIGSTOP) for S seconds mid-run and print every other process's CPU per "
-                         "wall second meanwhile: what a tick of the clock costs apart from the ticks' work")
-    ap.add_argument("--pause-at", type=float, default=5.0, metavar="T",
-                    help="seconds after the plant starts ticking at which --pause stops it")
+    ap.add_argument(
+        "--input-plans",
+        nargs="+",
+        choices=["on", "off"],
+        default=["on"],
+        help="run.input_plans, alternated per N: `--input-plans on off` compares packetized "
+        "predictive control with hold-then-zero under the same load",
+    )
+    ap.add_argument(
+        "--agents-per-process",
+        type=int,
+        nargs="+",
+        default=[1],
+        metavar="K",
+        help="rdlmpc run --agents-per-process, alternated per N: `1 4` compares one process per agent with hosts of 4",
+    )
+    ap.add_argument(
+        "--callbacks",
+        nargs="+",
+        choices=["direct", "unpinned", "thread"],
+        default=["direct"],
+        help="where the nodes' Zenoh callbacks run, alternated per N: on the receiving Zenoh thread "
+        "(direct, the default), the same making a Python thread state per callback (unpinned), "
+        "or on zenoh-python's own Python thread",
+    )
+    ap.add_argument(
+        "--pause",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="stop the plant (SIGSTOP) for S seconds mid-run and print every other process's CPU per "
+        "wall second meanwhile: what a tick of the clock costs apart from the ticks' work",
+    )
+    ap.add_argument(
+        "--pause-at",
+        type=float,
+        default=5.0,
+        metavar="T",
+        help="seconds after the plant starts ticking at which --pause stops it",
+    )
     args = ap.parse_args()
     if args.startup:
         startup(args.startup)
@@ -506,8 +574,14 @@ def main() -> None:
     rows = []
     costs: list[tuple[int, str, float, int, dict[str, int]]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n, plans, cb, per in [(n, p, c, k) for _ in range(args.repeat) for n in args.agents
-                                  for p in args.input_plans for c in args.callbacks for k in args.agents_per_process]:
+        for n, plans, cb, per in [
+            (n, p, c, k)
+            for _ in range(args.repeat)
+            for n in args.agents
+            for p in args.input_plans
+            for c in args.callbacks
+            for k in args.agents_per_process
+        ]:
             # inherited by every node the launcher starts
             os.environ.pop(CALLBACK_THREAD_ENV, None)
             os.environ.pop(CALLBACK_KEEP_STATE_ENV, None)
@@ -515,13 +589,21 @@ def main() -> None:
                 os.environ[CALLBACK_THREAD_ENV] = "1"
             elif cb == "unpinned":
                 os.environ[CALLBACK_KEEP_STATE_ENV] = "0"
-            cfg = preset(args.preset).replace(run={"duration": args.duration, "method": args.method, "mode": args.mode,
-                                                   "input_plans": plans == "on"}, chain={"n_links": n})
+            cfg = preset(args.preset).replace(
+                run={"duration": args.duration, "method": args.method, "mode": args.mode, "input_plans": plans == "on"},
+                chain={"n_links": n},
+            )
             out = Path(tmp) / f"n{n}.mcap"
             run = new_run_id()
             with CpuSampler(run) as sampler, PlantPause(run, args.pause_at, args.pause) as pause:
-                res = launch(cfg, out, progress=False, run=run, overwrite=True,  # --repeat reuses n<N>.mcap
-                             agents_per_process=per)
+                res = launch(
+                    cfg,
+                    out,
+                    progress=False,
+                    run=run,
+                    overwrite=True,  # --repeat reuses n<N>.mcap
+                    agents_per_process=per,
+                )
             tw = np.array(res.tick_walls)
             if args.cpu and out.exists():
                 ends = [t / 1e9 for _, t, m in read_run(out).messages if isinstance(m, PlantStats)]
@@ -541,29 +623,57 @@ def main() -> None:
             lost = summ.lost_messages if summ else -1
             # in real time a tick's wall is the period: the latency is first y(k) to last u(k) (recorder clock)
             lat = np.array(summ.input_latency) if args.mode == "realtime" and summ and summ.input_latency else tw
-            rows.append((n, per, sum(agents) / n if agents else float("nan"), res.completed, res.ticks,
-                         res.ticks / max(tw.sum(), 1e-9), np.median(lat) * 1e3,
-                         np.percentile(lat, 99) * 1e3, res.ready_s, size / args.duration / 1024, res.deadline_misses,
-                         max(agents) if agents else float("nan"), sum(res.peak_rss_mb.values()), pub, lost))
+            rows.append(
+                (
+                    n,
+                    per,
+                    sum(agents) / n if agents else float("nan"),
+                    res.completed,
+                    res.ticks,
+                    res.ticks / max(tw.sum(), 1e-9),
+                    np.median(lat) * 1e3,
+                    np.percentile(lat, 99) * 1e3,
+                    res.ready_s,
+                    size / args.duration / 1024,
+                    res.deadline_misses,
+                    max(agents) if agents else float("nan"),
+                    sum(res.peak_rss_mb.values()),
+                    pub,
+                    lost,
+                )
+            )
             if summ is not None:
-                costs.append((n, per, plans, summ.cost, res.deadline_misses, dict(summ.missed_inputs),
-                              _neighbours_missed(out)))
-            print(f"  done N={n} K={per} input plans {plans}, callbacks {cb}: {res.reason or 'completed'} "
-                  f"(load {os.getloadavg()[0]:.1f})", flush=True)
+                costs.append(
+                    (n, per, plans, summ.cost, res.deadline_misses, dict(summ.missed_inputs), _neighbours_missed(out))
+                )
+            print(
+                f"  done N={n} K={per} input plans {plans}, callbacks {cb}: {res.reason or 'completed'} "
+                f"(load {os.getloadavg()[0]:.1f})",
+                flush=True,
+            )
     print(f"\n{args.method}, preset {args.preset}, {args.mode}, {args.duration:g} s simulated per run")
-    print(f"{'N':>4s} {'K':>3s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
-          f"{'ready s':>8s} {'MCAP KiB/sim s':>15s} {'misses':>7s} {'agent RSS MB':>13s} {'total RSS MB':>13s} "
-          f"{'RSS/agent MB':>13s} {'published':>10s} {'lost':>5s}")
+    print(
+        f"{'N':>4s} {'K':>3s} {'ok':>3s} {'ticks':>6s} {'ticks/s':>8s} {'lat med ms':>11s} {'p99 ms':>8s} "
+        f"{'ready s':>8s} {'MCAP KiB/sim s':>15s} {'misses':>7s} {'agent RSS MB':>13s} {'total RSS MB':>13s} "
+        f"{'RSS/agent MB':>13s} {'published':>10s} {'lost':>5s}"
+    )
     for n, per, rss_agent, ok, ticks, rate, med, p99, ready, kib, misses, rss, total, pub, lost in rows:
-        print(f"{n:4d} {per:3d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {ready:8.1f} "
-              f"{kib:15.1f} {misses:7d} {rss:13.0f} {total:13.0f} {rss_agent:13.1f} {pub:10d} {lost:5d}")
-    print(f"\n{'N':>4s} {'K':>3s} {'plans':>6s} {'cost':>17s} {'misses':>7s} {'nbr late':>8s}  "
-          "missed inputs replaced by")
+        print(
+            f"{n:4d} {per:3d} {'y' if ok else 'n':>3s} {ticks:6d} {rate:8.1f} {med:11.2f} {p99:8.2f} {ready:8.1f} "
+            f"{kib:15.1f} {misses:7d} {rss:13.0f} {total:13.0f} {rss_agent:13.1f} {pub:10d} {lost:5d}"
+        )
+    print(
+        f"\n{'N':>4s} {'K':>3s} {'plans':>6s} {'cost':>17s} {'misses':>7s} {'nbr late':>8s}  missed inputs replaced by"
+    )
     for n, per, plans, cost, misses, by, late in costs:
-        print(f"{n:4d} {per:3d} {plans:>6s} {cost!r:>17s} {misses:7d} {late:8d}  "
-              + ", ".join(f"{v} {k}" for k, v in by.items()))
-    print("(nbr late: neighbour estimates that missed neighbour_deadline, the agents' counters; a lockstep run with "
-          "none is deterministic, one with some decided those ticks on its own predictions)")
+        print(
+            f"{n:4d} {per:3d} {plans:>6s} {cost!r:>17s} {misses:7d} {late:8d}  "
+            + ", ".join(f"{v} {k}" for k, v in by.items())
+        )
+    print(
+        "(nbr late: neighbour estimates that missed neighbour_deadline, the agents' counters; a lockstep run with "
+        "none is deterministic, one with some decided those ticks on its own predictions)"
+    )
     if args.repeat > 1:
         print(f"\ntick latency median ms over {args.repeat} runs per N")
         print(f"{'N':>4s} {'K':5s} {'median':>8s} {'min':>8s} {'max':>8s}")

@@ -37,10 +37,10 @@ TRANSIENT_TICKS = 10
 def one_run(n: int, every: int, duration: float, seed: int) -> tuple[tuple[float, float], np.ndarray]:
     """The cost, its part in the first :data:`TRANSIENT_TICKS` ticks and the ``(T, N)`` step CPU of one
     reference run."""
-    cfg = preset("fast").replace(chain={"n_links": n}, run={"duration": duration, "seed": seed,
-                                                            "decide_every": every})
-    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, clock=time.thread_time,
-                  decide_every=cfg.run.decide_every)
+    cfg = preset("fast").replace(chain={"n_links": n}, run={"duration": duration, "seed": seed, "decide_every": every})
+    tr = simulate(
+        cfg.scenario, cfg.run.method, cfg.method_params, clock=time.thread_time, decide_every=cfg.run.decide_every
+    )
     return (tr.cost(), float(tr.stage_costs()[:TRANSIENT_TICKS].sum())), tr.step_time
 
 
@@ -63,7 +63,7 @@ def main() -> None:
         costs: dict[int, tuple[float, float]] = {}
         steps: dict[int, list[np.ndarray]] = {d: [] for d in args.every}
         for r in range(args.rounds):
-            for d in (args.every if r % 2 == 0 else args.every[::-1]):
+            for d in args.every if r % 2 == 0 else args.every[::-1]:
                 costs[d], st = one_run(n, d, args.duration, args.seed)
                 steps[d].append(st[WARM_TICKS:])
         base = costs[1][0] if 1 in costs else None
@@ -74,9 +74,12 @@ def main() -> None:
             due = np.array([[decides_at(k, i, d) for i in range(n)] for k in ks])
             off = f"{np.median(st[~due]) * 1e3:.3f}" if (~due).any() else "-"
             ratio = f"{costs[d][0] / base:.4f}" if base else "-"
-            print(f"| {n} | {d} | {costs[d][0]:.6g} | {ratio} | {costs[d][1]:.6g} | {np.median(per_tick):.2f} | "
-                  f"{np.percentile(per_tick, 99):.2f} | {st.mean() * 1e3:.3f} | {np.median(st[due]) * 1e3:.3f} | "
-                  f"{off} |", flush=True)
+            print(
+                f"| {n} | {d} | {costs[d][0]:.6g} | {ratio} | {costs[d][1]:.6g} | {np.median(per_tick):.2f} | "
+                f"{np.percentile(per_tick, 99):.2f} | {st.mean() * 1e3:.3f} | {np.median(st[due]) * 1e3:.3f} | "
+                f"{off} |",
+                flush=True,
+            )
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
 

@@ -141,6 +141,7 @@ class Stamps:
                 return fn(*a)
             finally:
                 ns.append(clock() - t0)
+
         return timed
 
 
@@ -159,6 +160,7 @@ class Profiled:
                     return fn(*a)
                 finally:
                     self.prof.disable()
+
         return profiled
 
 
@@ -169,9 +171,17 @@ def estimate_fields(run: str, k: int) -> dict[str, Any]:
     """The fields of an Estimate of link 0 at tick ``k``, with the paper preset's shapes (n_x = 2, n_y = 1, H)."""
     rng = np.random.default_rng(k)
     a = rng.standard_normal((2, 2))
-    return dict(run=run, k=k, link=0, x_prior=rng.standard_normal(2), innovation=rng.standard_normal(1),
-                sigma=a @ a.T + np.eye(2), q_lmax=1.5, plan=rng.standard_normal((PLAN_HORIZON, 2)),
-                pi=np.zeros((2, 2)))
+    return dict(
+        run=run,
+        k=k,
+        link=0,
+        x_prior=rng.standard_normal(2),
+        innovation=rng.standard_normal(1),
+        sigma=a @ a.T + np.eye(2),
+        q_lmax=1.5,
+        plan=rng.standard_normal((PLAN_HORIZON, 2)),
+        pi=np.zeros((2, 2)),
+    )
 
 
 def _limits(m: int) -> RateLimits:
@@ -246,12 +256,15 @@ def subscriber(variant: str, endpoint: str, run: str, m: int, wrap: Callable | N
                     pinned.add(threading.get_ident())
                     ctypes.pythonapi.PyGILState_Ensure()  # never released: this thread keeps its state
                 inbox.put(sample.payload.to_bytes())
+
             cb = hook(on_sample)
             session.declare_subscriber(key, direct(cb) if variant.startswith("bare-direct") else cb)
         get = get_stamps.wrap(lambda: inbox.get(timeout=QUIET_TIMEOUT if received else START_TIMEOUT))
         if variant == "ours":
+
             def get_and_step() -> None:  # as the agent's loop: done with tick k, the window moves on
                 st.next_k = get().k + 1
+
             step = get_and_step
         else:
             step = get
@@ -266,10 +279,19 @@ def subscriber(variant: str, endpoint: str, run: str, m: int, wrap: Callable | N
         p1, c1 = time.process_time(), thread_cpu()
         wait_matching(done, 10.0)
         done.put(b"")
-        rejected = {k: v for k, v in tr.counters.items() if k.startswith(("rejected", "rate_limited"))} \
-            if variant == "ours" else {}
-    return {"process": p1 - p0, "threads": _delta(c0, c1), "received": received, "call_ns": cb_stamps.ns,
-            "get_ns": get_stamps.ns, "rejected": rejected}
+        rejected = (
+            {k: v for k, v in tr.counters.items() if k.startswith(("rejected", "rate_limited"))}
+            if variant == "ours"
+            else {}
+        )
+    return {
+        "process": p1 - p0,
+        "threads": _delta(c0, c1),
+        "received": received,
+        "call_ns": cb_stamps.ns,
+        "get_ns": get_stamps.ns,
+        "rejected": rejected,
+    }
 
 
 def child(args: argparse.Namespace) -> None:
@@ -338,8 +360,14 @@ UNLIMITED_TICK_RATE = 1e9
 def stand_in_transport(node: str, run: str, m: int) -> NodeTransport:
     """A NodeTransport on a :class:`_Session` (never entered: no Zenoh session is opened)."""
     n = preset("paper").n_agents
-    tr = NodeTransport(node, run, ["tcp/127.0.0.1:1"], n, heartbeat_period=0,
-                       limits=RateLimits(n_links=n, tick_rate=UNLIMITED_TICK_RATE, n_ticks=m + 1))
+    tr = NodeTransport(
+        node,
+        run,
+        ["tcp/127.0.0.1:1"],
+        n,
+        heartbeat_period=0,
+        limits=RateLimits(n_links=n, tick_rate=UNLIMITED_TICK_RATE, n_ticks=m + 1),
+    )
     tr.session = _Session()  # type: ignore[assignment]
     return tr
 
@@ -363,9 +391,11 @@ def stages(m: int, repeats: int) -> list[tuple[str, float, float]]:
         bare_cb = pieces["bare callback: payload.to_bytes + Queue.put"] = lambda k: q.put(samples[k].payload.to_bytes())
         get_queued = pieces["Queue.get"] = lambda k: q.get_nowait()
         from rdlmpc.protocol.wire import unpack_payload
+
         pieces["msgpack unpack only"] = lambda k: unpack_payload("Estimate", payloads[k])
-        pieces["Estimate.decode (unpack, validate)"] = lambda k: Estimate.decode(payloads[k], run=run,
-                                                                                  n_links=cfg.n_agents)
+        pieces["Estimate.decode (unpack, validate)"] = lambda k: Estimate.decode(
+            payloads[k], run=run, n_links=cfg.n_agents
+        )
         pieces["check_dims"] = lambda k: msgs[k].check_dims(dims(msgs[k]))
         pieces["window"] = lambda k: st.window(k)
         lim = RateLimits(n_links=cfg.n_agents, tick_rate=UNLIMITED_TICK_RATE, n_ticks=m + 1)
@@ -386,8 +416,13 @@ def stages(m: int, repeats: int) -> list[tuple[str, float, float]]:
                     ns_get.extend(_timed_calls(get_queued, m))
             out.append((name, float(np.median(ns)) / 1e3, float(np.percentile(ns, 99)) / 1e3))
             if ns_get:
-                out.append(("Queue.get (an item waiting)", float(np.median(ns_get)) / 1e3,
-                            float(np.percentile(ns_get, 99)) / 1e3))
+                out.append(
+                    (
+                        "Queue.get (an item waiting)",
+                        float(np.median(ns_get)) / 1e3,
+                        float(np.percentile(ns_get, 99)) / 1e3,
+                    )
+                )
         # the whole callback last: each repeat needs a fresh transport (rate limits, window) and a drained inbox
         ns = []
         for _ in range(repeats):
@@ -397,8 +432,9 @@ def stages(m: int, repeats: int) -> list[tuple[str, float, float]]:
             cb = sub.session.callbacks[0]  # type: ignore[union-attr]
             ns.extend(_timed_calls(lambda k: (cb(samples[k]), setattr(tick, "next_k", k)), m))  # as the loop moves
             assert sub.inbox.qsize() == m, sub.counters
-        out.append(("ours callback (NodeTransport.subscribe)", float(np.median(ns)) / 1e3,
-                    float(np.percentile(ns, 99)) / 1e3))
+        out.append(
+            ("ours callback (NodeTransport.subscribe)", float(np.median(ns)) / 1e3, float(np.percentile(ns, 99)) / 1e3)
+        )
     finally:
         transport_mod.direct = orig  # type: ignore[assignment]
     return out
@@ -424,14 +460,24 @@ def one(router: EmbeddedRouter, variant: str, m: int, rate: float, profile: bool
     variant = variant.removesuffix("-unpinned")
     argv = [sys.executable, __file__, *(["--profile"] if profile else []), "--child"]
     r0 = thread_cpu()
-    sub = subprocess.Popen([*argv, "sub", variant, router.endpoint, run, str(m), str(rate)], env=env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sub = subprocess.Popen(
+        [*argv, "sub", variant, router.endpoint, run, str(m), str(rate)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = sub.stdout.readline()  # type: ignore[union-attr]
         if line.strip() != "ready":
             raise RuntimeError(f"subscriber did not start: {line!r} {sub.stderr.read()}")  # type: ignore[union-attr]
-        pub = subprocess.run([*argv, "pub", variant, router.endpoint, run, str(m), str(rate)], env=env,
-                             capture_output=True, text=True, timeout=m / rate + 120)
+        pub = subprocess.run(
+            [*argv, "pub", variant, router.endpoint, run, str(m), str(rate)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=m / rate + 120,
+        )
         out, err = sub.communicate(timeout=120)
     finally:
         if sub.poll() is None:
@@ -440,10 +486,16 @@ def one(router: EmbeddedRouter, variant: str, m: int, rate: float, profile: bool
     router_cpu = _delta(r0, thread_cpu())
     router_cpu.pop("main", None)  # this process's main thread only waits for the children
     if pub.returncode or sub.returncode:
-        raise RuntimeError(f"{variant}: publisher rc {pub.returncode}: {pub.stderr[-2000:]}\n"
-                           f"subscriber rc {sub.returncode}: {err[-2000:]}")
-    return {"pub": json.loads(pub.stdout.strip().splitlines()[-1]), "sub": json.loads(out.strip().splitlines()[-1]),
-            "router": sum(router_cpu.values()), "m": m}
+        raise RuntimeError(
+            f"{variant}: publisher rc {pub.returncode}: {pub.stderr[-2000:]}\n"
+            f"subscriber rc {sub.returncode}: {err[-2000:]}"
+        )
+    return {
+        "pub": json.loads(pub.stdout.strip().splitlines()[-1]),
+        "sub": json.loads(out.strip().splitlines()[-1]),
+        "router": sum(router_cpu.values()),
+        "m": m,
+    }
 
 
 def _us(x: float, m: int) -> float:
@@ -451,14 +503,25 @@ def _us(x: float, m: int) -> float:
 
 
 def summarise(results: dict[str, list[dict]]) -> None:
-    kinds = sorted({(side, k) for rs in results.values() for r in rs for side in ("pub", "sub")
-                    for k, v in r[side]["threads"].items() if abs(v) > 0})
+    kinds = sorted(
+        {
+            (side, k)
+            for rs in results.values()
+            for r in rs
+            for side in ("pub", "sub")
+            for k, v in r[side]["threads"].items()
+            if abs(v) > 0
+        }
+    )
     print("\nCPU per message, us, median over rounds (min-max):")
     head = ["pub process", "sub process", "router"] + [f"{s} {k}" for s, k in kinds]
     rows = {}
     for v, rs in results.items():
-        cols = [[_us(r["pub"]["process"], r["m"]) for r in rs], [_us(r["sub"]["process"], r["m"]) for r in rs],
-                [_us(r["router"], r["m"]) for r in rs]]
+        cols = [
+            [_us(r["pub"]["process"], r["m"]) for r in rs],
+            [_us(r["sub"]["process"], r["m"]) for r in rs],
+            [_us(r["router"], r["m"]) for r in rs],
+        ]
         cols += [[_us(r[s]["threads"].get(k, 0.0), r["m"]) for r in rs] for s, k in kinds]
         rows[v] = [float(np.median(c)) for c in cols]
         print(f"  {v}")
@@ -504,16 +567,19 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="rounds of all the variants, alternated")
     ap.add_argument("--variants", nargs="+", choices=VARIANTS + EXPERIMENTS, default=list(VARIANTS))
     ap.add_argument("--profile", action="store_true", help="then profile `ours` once (cProfile)")
-    ap.add_argument("--stages", action="store_true",
-                    help="only time each piece of our path in this process (no Zenoh), per call")
+    ap.add_argument(
+        "--stages", action="store_true", help="only time each piece of our path in this process (no Zenoh), per call"
+    )
     ap.add_argument("--child", nargs=6, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(args)
         return
     if args.stages:
-        print(f"our per-message path by stage, in one process without Zenoh, {args.rounds} x {args.messages} calls;"
-              f" load average {os.getloadavg()[0]:.1f}")
+        print(
+            f"our per-message path by stage, in one process without Zenoh, {args.rounds} x {args.messages} calls;"
+            f" load average {os.getloadavg()[0]:.1f}"
+        )
         print(f"  {'stage':44s} {'median us':>10s} {'p99 us':>8s}")
         for name, med, p99 in stages(args.messages, args.rounds):
             print(f"  {name:44s} {med:10.2f} {p99:8.2f}")
@@ -521,8 +587,11 @@ def main() -> None:
     if args.messages < 1 or args.rounds < 1 or args.rate <= 0:
         ap.error("--messages and --rounds must be >= 1, --rate > 0")
     size = len(Estimate(**estimate_fields(new_run_id(), 1)).encode())
-    print(f"{args.rounds} rounds x {len(args.variants)} variants, {args.messages} Estimates of {size} B at "
-          f"{args.rate:g}/s; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
+    print(
+        f"{args.rounds} rounds x {len(args.variants)} variants, {args.messages} Estimates of {size} B at "
+        f"{args.rate:g}/s; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores",
+        flush=True,
+    )
     results: dict[str, list[dict]] = {v: [] for v in args.variants}
     with EmbeddedRouter() as router:
         for i in range(args.rounds):

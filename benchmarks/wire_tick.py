@@ -67,8 +67,7 @@ def main() -> None:
         old_msgs = importlib.import_module("rdlmpc_old.protocol.messages")
         load0 = os.getloadavg()[0]
         issuers = [CertificateIssuer() for _ in range(N)]
-        t: dict[str, list[float]] = {"old build+encode": [], "new build+encode": [], "old decode": [],
-                                     "new decode": []}
+        t: dict[str, list[float]] = {"old build+encode": [], "new build+encode": [], "old decode": [], "new decode": []}
         sent = {"old": [0, 0], "new": [0, 0]}
         for k in range(T):
             for i in range(N):
@@ -76,12 +75,13 @@ def main() -> None:
                 u = np.asarray(tr.u[k, us[i]], dtype=float)
                 plan = np.repeat(u[None, :], H, axis=0)
                 d = ControlDecision(u=u, certificate=c)
-                for side in (("old", "new") if (k + i) % 2 == 0 else ("new", "old")):
+                for side in ("old", "new") if (k + i) % 2 == 0 else ("new", "old"):
                     t0 = time.perf_counter()
                     if side == "old":
-                        msgs = [old_msgs.Control(run=RUN, k=k, link=i, u=u, status=c.status, step_time=1e-3,
-                                                 plan=plan),
-                                old_node.certificate_message(RUN, k, i, d, 1e-3, [])]
+                        msgs = [
+                            old_msgs.Control(run=RUN, k=k, link=i, u=u, status=c.status, step_time=1e-3, plan=plan),
+                            old_node.certificate_message(RUN, k, i, d, 1e-3, []),
+                        ]
                     else:
                         ctl, cert = decision_messages(issuers[i], RUN, k, i, d, u, c.status, 1e-3, plan, [])
                         msgs = [ctl] if cert is None else [ctl, cert]
@@ -97,8 +97,10 @@ def main() -> None:
                     sent[side][1] += sum(len(b) for b in data)
     load1 = os.getloadavg()[0]
     per = N * T
-    print(f"{args.preset} preset, N = {N}, {T} ticks ({per} agent-ticks), old and new alternated; "
-          f"load average {load0:.1f} before, {load1:.1f} after")
+    print(
+        f"{args.preset} preset, N = {N}, {T} ticks ({per} agent-ticks), old and new alternated; "
+        f"load average {load0:.1f} before, {load1:.1f} after"
+    )
     print("| per agent-tick | old | new | new/old |")
     print("|---|---|---|---|")
     for j, what in enumerate(("messages", "payload bytes")):

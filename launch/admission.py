@@ -61,9 +61,22 @@ from ..plant.topology import in_force, initial
 from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig
 
-__all__ = ["PROBE_TICKS", "OVERHEAD_PER_AGENT_S", "OVERHEAD_PER_PLAN_S", "OVERHEAD_PER_TICK_S", "PLAN_EXCHANGE_S",
-           "UTILISATION", "Admission", "Refused", "admit", "check_memory", "cores_available", "estimate", "preflight",
-           "run_memory_mb"]
+__all__ = [
+    "PROBE_TICKS",
+    "OVERHEAD_PER_AGENT_S",
+    "OVERHEAD_PER_PLAN_S",
+    "OVERHEAD_PER_TICK_S",
+    "PLAN_EXCHANGE_S",
+    "UTILISATION",
+    "Admission",
+    "Refused",
+    "admit",
+    "check_memory",
+    "cores_available",
+    "estimate",
+    "preflight",
+    "run_memory_mb",
+]
 
 PROBE_TICKS = 6
 #: CPU seconds per agent per tick outside its controller: its transport, messages and threads, and its
@@ -114,22 +127,30 @@ class Admission:
         """One line: the figures, and what to do."""
         plans = ""
         if self.plans_per_tick:
-            plans = (f", {self.plans_per_tick} plan exchange(s) per tick: {self.plans_per_tick} x "
-                     f"{PLAN_EXCHANGE_S * 1e3:.1f} ms waits and {OVERHEAD_PER_PLAN_S * 1e3:.2f} ms messaging per plan")
-        return (f"real time: this run needs about {self.need_s * 1e3:.0f} ms of CPU per {self.Ts * 1e3:.0f} ms tick "
-                f"({self.n_agents} agents x ({self._maths() * 1e3:.2f} ms maths + "
-                f"{OVERHEAD_PER_AGENT_S * 1e3:.1f} ms messaging) + {OVERHEAD_PER_TICK_S * 1e3:.1f} ms{plans}), "
-                f"about {self.wall_s * 1e3:.0f} ms of wall time on {self.cores} core(s), more than the "
-                f"{self.Ts * UTILISATION * 1e3:.0f} ms a tick gives at {UTILISATION:.0%}; expect missed inputs. "
-                "Spread the agents over machines (rdlmpc router --host <address>, then start agents there with "
-                "rdlmpc agent --connect tcp/<address>:<port>; docs/reliability.md), raise run.Ts, "
-                + self._schedule_hint() + "or use lockstep" + self._no_schedule_note())
+            plans = (
+                f", {self.plans_per_tick} plan exchange(s) per tick: {self.plans_per_tick} x "
+                f"{PLAN_EXCHANGE_S * 1e3:.1f} ms waits and {OVERHEAD_PER_PLAN_S * 1e3:.2f} ms messaging per plan"
+            )
+        return (
+            f"real time: this run needs about {self.need_s * 1e3:.0f} ms of CPU per {self.Ts * 1e3:.0f} ms tick "
+            f"({self.n_agents} agents x ({self._maths() * 1e3:.2f} ms maths + "
+            f"{OVERHEAD_PER_AGENT_S * 1e3:.1f} ms messaging) + {OVERHEAD_PER_TICK_S * 1e3:.1f} ms{plans}), "
+            f"about {self.wall_s * 1e3:.0f} ms of wall time on {self.cores} core(s), more than the "
+            f"{self.Ts * UTILISATION * 1e3:.0f} ms a tick gives at {UTILISATION:.0%}; expect missed inputs. "
+            "Spread the agents over machines (rdlmpc router --host <address>, then start agents there with "
+            "rdlmpc agent --connect tcp/<address>:<port>; docs/reliability.md), raise run.Ts, "
+            + self._schedule_hint()
+            + "or use lockstep"
+            + self._no_schedule_note()
+        )
 
     def _no_schedule_note(self) -> str:
         if self.fits_every is not None or self.max_every <= self.decide_every:
             return ""
-        return (f". Deciding less often would not fit: no run.decide_every up to {self.max_every} (its plans' limit) "
-                "does by this estimate, the messaging and the filter costing the same every tick")
+        return (
+            f". Deciding less often would not fit: no run.decide_every up to {self.max_every} (its plans' limit) "
+            "does by this estimate, the messaging and the filter costing the same every tick"
+        )
 
     def _maths(self) -> float:
         """One agent's maths per tick as the message states it (its whole step when it decides every tick)."""
@@ -139,8 +160,10 @@ class Admission:
         every = f" (now {self.decide_every})" if self.decide_every > 1 else ""
         if self.fits_every is None:
             return ""
-        return (f"decide less often: run.decide_every = {self.fits_every}{every} fits by this estimate (set "
-                "decide_every in the config's [run] table; docs/reliability.md, 'Scheduled decisions'), ")
+        return (
+            f"decide less often: run.decide_every = {self.fits_every}{every} fits by this estimate (set "
+            "decide_every in the config's [run] table; docs/reliability.md, 'Scheduled decisions'), "
+        )
 
 
 def cores_available() -> int:
@@ -151,27 +174,48 @@ def cores_available() -> int:
         return os.cpu_count() or 1
 
 
-def estimate(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, central: bool = False,
-             plans_per_tick: int = 0, *, decide_every: int = 1, filter_per_agent_s: float = 0.0,
-             max_every: int = 1) -> Admission:
+def estimate(
+    n_agents: int,
+    maths_per_agent_s: float,
+    Ts: float,
+    cores: int,
+    central: bool = False,
+    plans_per_tick: int = 0,
+    *,
+    decide_every: int = 1,
+    filter_per_agent_s: float = 0.0,
+    max_every: int = 1,
+) -> Admission:
     """The arithmetic of the module docstring (pure). ``maths_per_agent_s`` is one agent's whole tick, all
     ``plans_per_tick + 1`` plans; ``plans_per_tick`` also adds the plans' messaging and the exchanges' waits.
     ``filter_per_agent_s``: one agent's tick off its schedule (its filter), the part of its maths that
     ``decide_every`` does not divide; ``max_every``: the largest ``decide_every`` the config allows, searched
     for the smallest that fits when this one does not (:attr:`Admission.fits_every`)."""
-    a = _estimate_at(n_agents, maths_per_agent_s, Ts, cores, central, plans_per_tick, decide_every,
-                     filter_per_agent_s)
+    a = _estimate_at(n_agents, maths_per_agent_s, Ts, cores, central, plans_per_tick, decide_every, filter_per_agent_s)
     a = replace(a, max_every=max_every)
     if a.ok:
         return a
-    fits = next((d for d in range(decide_every + 1, max_every + 1)
-                 if _estimate_at(n_agents, maths_per_agent_s, Ts, cores, central, plans_per_tick, d,
-                                 filter_per_agent_s).ok), None)
+    fits = next(
+        (
+            d
+            for d in range(decide_every + 1, max_every + 1)
+            if _estimate_at(n_agents, maths_per_agent_s, Ts, cores, central, plans_per_tick, d, filter_per_agent_s).ok
+        ),
+        None,
+    )
     return replace(a, fits_every=fits)
 
 
-def _estimate_at(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int, central: bool,
-                 plans_per_tick: int, every: int, filter_s: float) -> Admission:
+def _estimate_at(
+    n_agents: int,
+    maths_per_agent_s: float,
+    Ts: float,
+    cores: int,
+    central: bool,
+    plans_per_tick: int,
+    every: int,
+    filter_s: float,
+) -> Admission:
     """:func:`estimate` at one ``decide_every``."""
     filter_s = min(filter_s, maths_per_agent_s)  # a decision tick runs the filter too
     per_agent = filter_s + (maths_per_agent_s - filter_s) / every
@@ -179,9 +223,18 @@ def _estimate_at(n_agents: int, maths_per_agent_s: float, Ts: float, cores: int,
     need = maths + n_agents * (OVERHEAD_PER_AGENT_S + plans_per_tick * OVERHEAD_PER_PLAN_S) + OVERHEAD_PER_TICK_S
     # a decision is one agent's whole step, on one core within its tick, however rare
     wall = max(need / cores, maths_per_agent_s) + plans_per_tick * PLAN_EXCHANGE_S
-    return Admission(n_agents=n_agents, maths_per_agent_s=maths_per_agent_s, need_s=need,
-                     budget_s=cores * Ts * UTILISATION, cores=cores, Ts=Ts, plans_per_tick=plans_per_tick,
-                     wall_s=wall, decide_every=every, maths_per_tick_s=None if every == 1 else per_agent)
+    return Admission(
+        n_agents=n_agents,
+        maths_per_agent_s=maths_per_agent_s,
+        need_s=need,
+        budget_s=cores * Ts * UTILISATION,
+        cores=cores,
+        Ts=Ts,
+        plans_per_tick=plans_per_tick,
+        wall_s=wall,
+        decide_every=every,
+        maths_per_tick_s=None if every == 1 else per_agent,
+    )
 
 
 def _probe(cfg: RunConfig, cache: ProblemCache | None) -> tuple[float, float]:
@@ -230,16 +283,25 @@ def _probe(cfg: RunConfig, cache: ProblemCache | None) -> tuple[float, float]:
     return float(np.median(steps)), float(np.median(filters))
 
 
-def admit(cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None = None,
-          agents: int | None = None) -> Admission:
+def admit(
+    cfg: RunConfig, cache: ProblemCache | None = None, cores: int | None = None, agents: int | None = None
+) -> Admission:
     """Measure (:func:`_probe`) and estimate a real-time run of ``cfg``; when it does not fit, the smallest
     ``run.decide_every`` the config allows that would (:attr:`Admission.fits_every`). ``agents``: the controllers
     this machine runs (default all: one machine; a host of ``rdlmpc run --hosts``, its own)."""
     maths, filter_s = _probe(cfg, cache)
     limit = 1 if cfg.schedule_problem(2) else cfg.plan_rows + 1
-    return estimate(cfg.n_agents if agents is None else agents, maths, cfg.run.Ts, cores or cores_available(),
-                    central=cfg.run.method not in DISTRIBUTED, plans_per_tick=cfg.plans_per_tick,
-                    decide_every=cfg.run.decide_every, filter_per_agent_s=filter_s, max_every=limit)
+    return estimate(
+        cfg.n_agents if agents is None else agents,
+        maths,
+        cfg.run.Ts,
+        cores or cores_available(),
+        central=cfg.run.method not in DISTRIBUTED,
+        plans_per_tick=cfg.plans_per_tick,
+        decide_every=cfg.run.decide_every,
+        filter_per_agent_s=filter_s,
+        max_every=limit,
+    )
 
 
 #: C-MPC's KBM LMI is checked at the initial state when the whole system has at most this many vertices
@@ -287,9 +349,11 @@ def run_memory_mb(cfg: RunConfig, processes: int | None = None) -> dict[str, flo
     system, T = cfg.system_spec, cfg.scenario.n_ticks
     per_tick = sum(a.n_vertices + a.n_x + a.n_y for a in system.agents)
     n_proc = processes if processes is not None else system.n_agents + 2
-    return {"plant buffers": PLANT_BUFFER_COPIES * 8.0 * T * per_tick / _MB,
-            "recorder": min(VIEW_BUDGET, RECORDED_BYTES_PER_AGENT_TICK * T * system.n_agents) / _MB,
-            "node processes": n_proc * NODE_PROCESS_MB}
+    return {
+        "plant buffers": PLANT_BUFFER_COPIES * 8.0 * T * per_tick / _MB,
+        "recorder": min(VIEW_BUDGET, RECORDED_BYTES_PER_AGENT_TICK * T * system.n_agents) / _MB,
+        "node processes": n_proc * NODE_PROCESS_MB,
+    }
 
 
 def physical_memory_mb() -> float:
@@ -309,9 +373,11 @@ def check_memory(cfg: RunConfig, processes: int | None = None) -> None:
     limit = cfg.limits.memory or physical_memory_mb()
     if total > limit:
         parts = ", ".join(f"{k} {v:,.0f}" for k, v in need.items())
-        raise ConfigError(f"memory: the run needs about {total:,.0f} MB ({parts}), over the limit of {limit:,.0f} MB"
-                          + (" (this machine's memory)" if not cfg.limits.memory else "")
-                          + " (raise it on purpose with [limits] memory = ...)")
+        raise ConfigError(
+            f"memory: the run needs about {total:,.0f} MB ({parts}), over the limit of {limit:,.0f} MB"
+            + (" (this machine's memory)" if not cfg.limits.memory else "")
+            + " (raise it on purpose with [limits] memory = ...)"
+        )
 
 
 def _preflight_key(cfg: RunConfig) -> str:
@@ -343,8 +409,10 @@ def preflight(cfg: RunConfig, cache: ProblemCache | None = None) -> None:
     method = cfg.run.method
     reasons = model_defects(dsys, per_agent=method in DISTRIBUTED)
     if not reasons and method is Method.RD_LMPC:
-        reasons = [r.message() for r in check_rdlmpc(dsys, cfg.noise, cfg.method_params,
-                                                     cache if cache is not None else ProblemCache())]
+        reasons = [
+            r.message()
+            for r in check_rdlmpc(dsys, cfg.noise, cfg.method_params, cache if cache is not None else ProblemCache())
+        ]
     elif not reasons and method is Method.C_MPC and dsys.system.n_whole_vertices <= CMPC_CHECK_VERTICES:
         c = check_cmpc(dsys, cfg.noise, cfg.method_params)
         reasons = [c.message()] if c is not None else []

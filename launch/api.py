@@ -63,8 +63,11 @@ def _cfg_arg(fn: str, cfg: object) -> RunConfig:
     if isinstance(cfg, RunConfig):
         return cfg
     if isinstance(cfg, str):
-        how = (f"for a TOML file, {fn}(load_config({cfg!r}), ...)" if cfg.endswith(".toml")
-               else f"for a preset, {fn}(load_config(preset={cfg!r}), ...)")
+        how = (
+            f"for a TOML file, {fn}(load_config({cfg!r}), ...)"
+            if cfg.endswith(".toml")
+            else f"for a preset, {fn}(load_config(preset={cfg!r}), ...)"
+        )
     elif isinstance(cfg, Path):
         how = f"for a TOML file, {fn}(load_config({str(cfg)!r}), ...)"
     elif isinstance(cfg, System):
@@ -88,12 +91,14 @@ def load_config(path: str | Path | None = None, *, preset: str | None = None) ->
 def config_for(system: System, **sections: dict) -> RunConfig:
     """A run configuration around ``system`` (the other tables at their defaults, or as given)."""
     if not isinstance(system, System):
-        raise ApiError("config_for", "system", system, "a System",
-                       "System(agents=(Agent(...), ...)) or System.from_toml(PATH)")
+        raise ApiError(
+            "config_for", "system", system, "a System", "System(agents=(Agent(...), ...)) or System.from_toml(PATH)"
+        )
     for name, table in sections.items():
         if not isinstance(table, dict):
-            raise ApiError("config_for", name, table, f"a dict, the [{name}] table's keys and values",
-                           f"e.g. {name}={{...}}")
+            raise ApiError(
+                "config_for", name, table, f"a dict, the [{name}] table's keys and values", f"e.g. {name}={{...}}"
+            )
     d = {**system.to_dict(), **sections}
     return from_dict(d)
 
@@ -118,8 +123,9 @@ def _judged(tr: Trajectory, verdict: Verdict | None, cfg: RunConfig) -> Trajecto
     return tr
 
 
-def run(cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress: bool = False,
-        overwrite: bool = False) -> Trajectory:
+def run(
+    cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress: bool = False, overwrite: bool = False
+) -> Trajectory:
     """``cfg`` as a real multi-process run recorded to ``out``; the recorded trajectory.
 
     ``cfg``: a RunConfig (:func:`load_config`, :func:`config_for`); anything else is an :class:`ApiError`.
@@ -157,6 +163,24 @@ def request_change(run: str, connect: str | None, kind: str, agent: str, x0=None
     return ask(run, connect, kind, agent, x0, **kw)
 
 
-__all__ = ["Agent", "ApiError", "ConfigError", "ControlFailed", "Coupling", "Recording", "Refused", "RunConfig",
-           "Scenario", "System", "Trajectory", "config_for", "load", "load_config", "load_trajectory", "request_change",
-           "run", "simulate", "Verdict"]
+__all__ = [
+    "Agent",
+    "ApiError",
+    "ConfigError",
+    "ControlFailed",
+    "Coupling",
+    "Recording",
+    "Refused",
+    "RunConfig",
+    "Scenario",
+    "System",
+    "Trajectory",
+    "config_for",
+    "load",
+    "load_config",
+    "load_trajectory",
+    "request_change",
+    "run",
+    "simulate",
+    "Verdict",
+]

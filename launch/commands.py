@@ -49,11 +49,21 @@ def run_command(args: argparse.Namespace) -> int:
         live_available()
         live = (args.live_host, args.live)
     try:
-        res = launch(cfg, Path(args.out), connect=args.connect, zenoh_config=args.zenoh_config,
-                     progress=not args.quiet, insecure=args.insecure, overwrite=args.overwrite,
-                     deploy=Path(args.deploy) if args.deploy else None, strict_realtime=args.strict_realtime,
-                     live=live, agents_per_process=args.agents_per_process, hosts=hosts,
-                     hosts_timeout=args.hosts_timeout)
+        res = launch(
+            cfg,
+            Path(args.out),
+            connect=args.connect,
+            zenoh_config=args.zenoh_config,
+            progress=not args.quiet,
+            insecure=args.insecure,
+            overwrite=args.overwrite,
+            deploy=Path(args.deploy) if args.deploy else None,
+            strict_realtime=args.strict_realtime,
+            live=live,
+            agents_per_process=args.agents_per_process,
+            hosts=hosts,
+            hosts_timeout=args.hosts_timeout,
+        )
     except RuntimeError as exc:  # the embedded router could not listen (EmbeddedRouter, after its attempts)
         if "could not open a Zenoh router" not in str(exc):
             raise
@@ -146,8 +156,9 @@ def compare_command(args: argparse.Namespace) -> int:
         return stress_command(args, config_from_args, output_dir) if args.stress is not None else _compare_runs(args)
     except Interrupted as exc:
         # a second Ctrl-C is not needed, and nothing is reported from a comparison cut short
-        raise RunFailed(f"compare: {exc}; the finished runs are in {args.out}/ (--reuse reads them "
-                        "instead of running them again)") from None
+        raise RunFailed(
+            f"compare: {exc}; the finished runs are in {args.out}/ (--reuse reads them instead of running them again)"
+        ) from None
 
 
 def _compare_runs(args: argparse.Namespace) -> int:
@@ -176,11 +187,16 @@ def _compare_runs(args: argparse.Namespace) -> int:
         for kind in UNCERTAINTY_KINDS:
             # constant at each agent's last vertex (the chain's alpha = 1), switching at every sample:
             # the hard cases of each family
-            fam = {"kind": kind, "hold": 1 if kind == "switching" else cfg.uncertainty.hold,
-                   "vertex": -1 if kind == "constant" else None, "weights": None}
+            fam = {
+                "kind": kind,
+                "hold": 1 if kind == "switching" else cfg.uncertainty.hold,
+                "vertex": -1 if kind == "constant" else None,
+                "weights": None,
+            }
             fcfg = cfg.replace(uncertainty=fam)
-            fams[kind] = run_all(fcfg, seeds, out / kind, (Method.RD_LMPC, Method.C_MPC), progress=not args.quiet,
-                                 reuse=args.reuse)
+            fams[kind] = run_all(
+                fcfg, seeds, out / kind, (Method.RD_LMPC, Method.C_MPC), progress=not args.quiet, reuse=args.reuse
+            )
         text = robustness_table(fams, float(cfg.system_spec.u_max_vector().max()))
         (out / "robustness.md").write_text(text + "\n")
         print(text)
@@ -252,8 +268,10 @@ def router_command(args: argparse.Namespace) -> int:
     except Exception as exc:  # zenoh.ZError, or EmbeddedRouter's RuntimeError after its attempts
         text = str(exc)
         if "Address already in use" in text:
-            raise RunFailed(f"router: {where} is already in use (another rdlmpc router, zenohd or rmw_zenoh's "
-                            "router listens there); choose another --port, or --port 0 for a free one") from None
+            raise RunFailed(
+                f"router: {where} is already in use (another rdlmpc router, zenohd or rmw_zenoh's "
+                "router listens there); choose another --port, or --port 0 for a free one"
+            ) from None
         raise RunFailed(f"router: could not listen on {where}: {one_line(text)}") from None
     with shutdown_signals(raise_on_repeat=False) as stop:
         try:
@@ -282,10 +300,19 @@ def change_command(args: argparse.Namespace) -> int:
     return 0 if accepted else 2
 
 
-COMMANDS = {"join": change_command, "leave": change_command,
-            "run": run_command, "compare": compare_command, "simulate": simulate_command, "replay": replay_command,
-            "config": config_command, "deploy": deploy_command, "router": router_command,
-            "views": lambda args: views_command(args, recording), "host": lambda args: _host_daemon(args)}
+COMMANDS = {
+    "join": change_command,
+    "leave": change_command,
+    "run": run_command,
+    "compare": compare_command,
+    "simulate": simulate_command,
+    "replay": replay_command,
+    "config": config_command,
+    "deploy": deploy_command,
+    "router": router_command,
+    "views": lambda args: views_command(args, recording),
+    "host": lambda args: _host_daemon(args),
+}
 
 
 def _host_daemon(args: argparse.Namespace) -> int:

@@ -74,9 +74,23 @@ class RunMetrics:
 def failed_metrics(path: str, method: str, seed: int) -> RunMetrics:
     """A run that left no usable recording: every figure NaN, so it shows in the table."""
     nan = float("nan")
-    return RunMetrics(method=method, seed=seed, path=path, completed=False, cost=nan, per_step=nan, peak_u=nan,
-                      settling=nan, tv_u0=nan, step_times=(), fallbacks=0, certificates_ok=0, certificates=0,
-                      bound_violations=0, deadline_misses=0)
+    return RunMetrics(
+        method=method,
+        seed=seed,
+        path=path,
+        completed=False,
+        cost=nan,
+        per_step=nan,
+        peak_u=nan,
+        settling=nan,
+        tv_u0=nan,
+        step_times=(),
+        fallbacks=0,
+        certificates_ok=0,
+        certificates=0,
+        bound_violations=0,
+        deadline_misses=0,
+    )
 
 
 def metrics(path: str, method: str, seed: int, completed: bool = True) -> RunMetrics:
@@ -105,15 +119,31 @@ def metrics_of(log: RunLog, path: str, method: str, seed: int, completed: bool =
     steps = tuple(m.step_time for _, _, m in log.of_type(Control))
     if base_method(method).centralized:  # one step for the whole system is published as N controls
         steps = steps[:: cfg.n_agents]
-    return RunMetrics(method=method, seed=seed, path=path, completed=completed, cost=s.cost,
-                      per_step=s.cost / max(s.ticks, 1), peak_u=float(np.abs(u).max()) if u.size else float("nan"),
-                      settling=settle, tv_u0=float(np.abs(np.diff(u[:, 0])).sum()) if len(u) > 1 else 0.0,
-                      step_times=steps, fallbacks=s.fallbacks, certificates_ok=s.certificates_ok,
-                      certificates=s.certificates, bound_violations=s.bound_violations,
-                      deadline_misses=s.deadline_misses, inputs_certified=s.inputs_certified,
-                      inputs_applied=s.inputs_applied, inside=s.inside, inside_total=s.inside_total,
-                      bound_held=s.bound_held, failures=s.verdict.kinds, failure_line=s.verdict.line(),
-                      exit_code=s.verdict.exit_code)
+    return RunMetrics(
+        method=method,
+        seed=seed,
+        path=path,
+        completed=completed,
+        cost=s.cost,
+        per_step=s.cost / max(s.ticks, 1),
+        peak_u=float(np.abs(u).max()) if u.size else float("nan"),
+        settling=settle,
+        tv_u0=float(np.abs(np.diff(u[:, 0])).sum()) if len(u) > 1 else 0.0,
+        step_times=steps,
+        fallbacks=s.fallbacks,
+        certificates_ok=s.certificates_ok,
+        certificates=s.certificates,
+        bound_violations=s.bound_violations,
+        deadline_misses=s.deadline_misses,
+        inputs_certified=s.inputs_certified,
+        inputs_applied=s.inputs_applied,
+        inside=s.inside,
+        inside_total=s.inside_total,
+        bound_held=s.bound_held,
+        failures=s.verdict.kinds,
+        failure_line=s.verdict.line(),
+        exit_code=s.verdict.exit_code,
+    )
 
 
 class Interrupted(Exception):
@@ -124,8 +154,15 @@ class Interrupted(Exception):
         self.done, self.total = done, total
 
 
-def run_all(cfg: RunConfig, seeds: list[int], out_dir: Path, methods: tuple[str, ...] = COMPARE_METHODS,
-            progress: bool = True, tag: str = "", reuse: bool = False) -> list[RunMetrics]:
+def run_all(
+    cfg: RunConfig,
+    seeds: list[int],
+    out_dir: Path,
+    methods: tuple[str, ...] = COMPARE_METHODS,
+    progress: bool = True,
+    tag: str = "",
+    reuse: bool = False,
+) -> list[RunMetrics]:
     """One real run per (method, seed); returns their metrics.
 
     ``reuse``: a recording already in ``out_dir/runs`` whose config equals this run's is read
@@ -167,7 +204,7 @@ def control_summary(rows: list[RunMetrics], on_failure: str = "fail") -> tuple[s
         which = "; ".join(f"{r.method} seed {r.seed}: {', '.join(r.failures)}" for r in failed)
         line = f"control failed in {len(failed)} of {len(rows)} runs ({which})"
         if on_failure == "report":
-            line += " (reported only: run.on_control_failure = \"report\")"
+            line += ' (reported only: run.on_control_failure = "report")'
     if incomplete:
         return line + f"; {len(incomplete)} runs did not complete", 1
     return line, max((r.exit_code for r in failed), default=0) if on_failure == "fail" else 0
@@ -197,10 +234,12 @@ def table1(rows: list[RunMetrics]) -> str:
     """Table 1 in Markdown: mean +- std over seeds, ratio to C-MPC."""
     by = {m: [r for r in rows if r.method == m] for m in COMPARE_METHODS if any(r.method == m for r in rows)}
     ref = np.mean([r.cost for r in by[Method.C_MPC]]) if Method.C_MPC in by else float("nan")
-    lines = ["| method | cost J (mean ± std) | per step | ratio to C-MPC | peak abs(u) | settling [s] | TV(u_0) "
-             "| step median [ms] | step p99 [ms] | fallbacks | certificates OK | applied inputs certified "
-             "| true state inside [%] | interaction bound held [%] |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| method | cost J (mean ± std) | per step | ratio to C-MPC | peak abs(u) | settling [s] | TV(u_0) "
+        "| step median [ms] | step p99 [ms] | fallbacks | certificates OK | applied inputs certified "
+        "| true state inside [%] | interaction bound held [%] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for m, rs in by.items():
         c = np.array([r.cost for r in rs])
         st = np.concatenate([np.array(r.step_times) for r in rs]) * 1e3 if rs else np.array([np.nan])
@@ -214,7 +253,8 @@ def table1(rows: list[RunMetrics]) -> str:
             f"| {LABELS[m]} | {c.mean():.4f} ± {c.std():.4f} | {np.mean([r.per_step for r in rs]):.5f} "
             f"| {c.mean() / ref:.4f} | {max(r.peak_u for r in rs):.3f} | {_nanmean([r.settling for r in rs]):.1f} "
             f"| {np.mean([r.tv_u0 for r in rs]):.3f} | {np.median(st):.2f} | {np.percentile(st, 99):.2f} "
-            f"| {sum(r.fallbacks for r in rs)} | {ok} | {applied} | {inside} | {held} |")
+            f"| {sum(r.fallbacks for r in rs)} | {ok} | {applied} | {inside} | {held} |"
+        )
     return "\n".join(lines)
 
 
@@ -251,14 +291,25 @@ def figures(rows: list[RunMetrics], out_dir: Path, seed: int, formats: tuple[str
         files.extend(fs.save(fig, out_dir / name, formats))
 
     with fs.style() as plt:
-        files.extend(overview_figure(data, out_dir / "overview", f"{cfg.system_spec.name}: every agent (seed {seed})",
-                                     formats))
+        files.extend(
+            overview_figure(data, out_dir / "overview", f"{cfg.system_spec.name}: every agent (seed {seed})", formats)
+        )
         for i in range(min(cfg.n_agents, 3)):
-            panel(plt, (Method.RD_LMPC, Method.D_MPC, Method.C_MPC), i, f"fig{i + 2}_subsystem{i}",
-                  f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i} ({cfg.system_spec.agents[i].name}; "
-                  f"seed {seed})")
-        panel(plt, (Method.RD_LMPC, Method.L1), 0, "fig5_rdlmpc_vs_l1",
-              f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 0 ({cfg.system_spec.agents[0].name}; seed {seed})")
+            panel(
+                plt,
+                (Method.RD_LMPC, Method.D_MPC, Method.C_MPC),
+                i,
+                f"fig{i + 2}_subsystem{i}",
+                f"Fig. {i + 2}: RD-LMPC, D-MPC and C-MPC, subsystem {i} ({cfg.system_spec.agents[i].name}; "
+                f"seed {seed})",
+            )
+        panel(
+            plt,
+            (Method.RD_LMPC, Method.L1),
+            0,
+            "fig5_rdlmpc_vs_l1",
+            f"Fig. 5: RD-LMPC and L1 adaptive control, subsystem 0 ({cfg.system_spec.agents[0].name}; seed {seed})",
+        )
     return files
 
 
@@ -288,12 +339,21 @@ def overview_figure(data: dict, out: Path, title: str, formats: tuple[str, ...] 
                 else:
                     ax[0].plot(t, xi[:, 0], fs.STYLES[m], color=colours[i], lw=1, label=label)
             ax[1].semilogy(t, np.linalg.norm(x, axis=1), fs.STYLES[m], color=fs.COLOURS[m], label=LABELS[m])
-            ax[2].step(t, np.abs(u / umax).max(axis=1), fs.STYLES[m], where="post", lw=0.8, color=fs.COLOURS[m],
-                       label=LABELS[m])
+            ax[2].step(
+                t,
+                np.abs(u / umax).max(axis=1),
+                fs.STYLES[m],
+                where="post",
+                lw=0.8,
+                color=fs.COLOURS[m],
+                label=LABELS[m],
+            )
         a0 = system.agents[0]
         if planar:
-            ax[0].set(xlabel=f"px - slot [{fs.unit_text(a0.state_units[0])}]",
-                      ylabel=f"py - slot [{fs.unit_text(a0.state_units[1])}]")
+            ax[0].set(
+                xlabel=f"px - slot [{fs.unit_text(a0.state_units[0])}]",
+                ylabel=f"py - slot [{fs.unit_text(a0.state_units[1])}]",
+            )
             ax[0].set_aspect("equal", "datalim")
         else:
             ax[0].set(xlabel="t [s]", ylabel=f"{fs.label(a0.state_names[0], a0.state_units[0])} of every agent")
@@ -308,14 +368,16 @@ def _definitions() -> list[str]:
     """The module docstring's definition bullets, one Markdown bullet each."""
     text = __doc__.split("Definitions (also in ``results.md``):")[1]
     items = [" ".join(b.split()) for b in text.split("\n* ") if b.strip()]
-    return [f"- {b[2:] if b.startswith('* ') else b}".replace('``', '`') for b in items]
+    return [f"- {b[2:] if b.startswith('* ') else b}".replace("``", "`") for b in items]
 
 
-def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_dir: Path,
-                  formats: tuple[str, ...] = ("png",)) -> Path:
+def write_results(
+    rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_dir: Path, formats: tuple[str, ...] = ("png",)
+) -> Path:
     figs = figures(rows, out_dir, seeds[0], formats if "png" in formats else ("png", *formats))
-    by = {m: np.mean([r.cost for r in rows if r.method == m]) for m in COMPARE_METHODS
-          if any(r.method == m for r in rows)}
+    by = {
+        m: np.mean([r.cost for r in rows if r.method == m]) for m in COMPARE_METHODS if any(r.method == m for r in rows)
+    }
     tv = {m: np.mean([r.tv_u0 for r in rows if r.method == m]) for m in by}
     claims = []
     rd, c, d, l1 = Method.RD_LMPC, Method.C_MPC, Method.D_MPC, Method.L1
@@ -327,8 +389,10 @@ def write_results(rows: list[RunMetrics], cfg: RunConfig, seeds: list[int], out_
         if d in by:
             claims.append(f"- D-MPC / C-MPC = {by[d] / by[c]:.4f} (paper: 6.67 / 6.17 = 1.081).")
     if rd in tv and l1 in tv:
-        claims.append(f"- TV(u_0): RD-LMPC {tv[rd]:.4f}, L1 {tv[l1]:.4f} "
-                      f"({'smoother' if tv[rd] < tv[l1] else 'not smoother'}; the paper says smoother).")
+        claims.append(
+            f"- TV(u_0): RD-LMPC {tv[rd]:.4f}, L1 {tv[l1]:.4f} "
+            f"({'smoother' if tv[rd] < tv[l1] else 'not smoother'}; the paper says smoother)."
+        )
     text = [
         "# Results: RD-LMPC against C-MPC, D-MPC and L1 adaptive control",
         "",
@@ -391,8 +455,15 @@ def central_step_time(n_links: int, cfg: RunConfig) -> float:
     return time.perf_counter() - t0
 
 
-def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[str, ...] = METHODS,
-              central_budget: float = 10.0, central_duration: float = 2.0, progress: bool = True) -> list[ScaleRow]:
+def run_scale(
+    cfg: RunConfig,
+    sizes: list[int],
+    out_dir: Path,
+    methods: tuple[str, ...] = METHODS,
+    central_budget: float = 10.0,
+    central_duration: float = 2.0,
+    progress: bool = True,
+) -> list[ScaleRow]:
     """The scale study: each N through the real runtime (one process per link); C-MPC while its
     2^N-vertex LMI takes at most ``central_budget`` seconds per step (run for ``central_duration``)."""
     rows: list[ScaleRow] = []
@@ -411,8 +482,20 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
                     t1 = central_step_time(n, cfg)
                 except ConfigError as exc:  # past c_mpc.max_vertices: refused with the count
                     central_ok = False
-                    rows.append(ScaleRow(n, method, False, float("nan"), float("nan"), float("nan"), float("nan"),
-                                         float("nan"), float("nan"), str(exc).split(";")[0]))
+                    rows.append(
+                        ScaleRow(
+                            n,
+                            method,
+                            False,
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            float("nan"),
+                            str(exc).split(";")[0],
+                        )
+                    )
                     continue
                 if t1 > central_budget:
                     central_ok = False
@@ -443,34 +526,55 @@ def run_scale(cfg: RunConfig, sizes: list[int], out_dir: Path, methods: tuple[st
             st = np.array(m.step_times) * 1e3
             tw = np.array(res.tick_walls) * 1e3
             rss = [v for k, v in getattr(res, "peak_rss_mb", {}).items() if k.startswith("agent-") or k == "central"]
-            rows.append(ScaleRow(n, method, res.completed, m.cost, float(np.median(st)), float(np.percentile(st, 99)),
-                                 float(np.median(tw)), float(np.percentile(tw, 99)),
-                                 float(np.mean(rss)) if rss else float("nan"), note or res.reason))
+            rows.append(
+                ScaleRow(
+                    n,
+                    method,
+                    res.completed,
+                    m.cost,
+                    float(np.median(st)),
+                    float(np.percentile(st, 99)),
+                    float(np.median(tw)),
+                    float(np.percentile(tw, 99)),
+                    float(np.mean(rss)) if rss else float("nan"),
+                    note or res.reason,
+                )
+            )
     bar.update(len(rows), "done")
     bar.close()
     return rows
 
 
 def scale_table(rows: list[ScaleRow]) -> str:
-    lines = ["| N | method | completed | cost J | step median [ms] | step p99 [ms] | tick median [ms] | tick p99 [ms] "
-             "| RSS per controller process [MB] | note |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| N | method | completed | cost J | step median [ms] | step p99 [ms] | tick median [ms] | tick p99 [ms] "
+        "| RSS per controller process [MB] | note |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r.n_links} | {LABELS[r.method]} | {'yes' if r.completed else 'no'} | {r.cost:.4f} "
-                     f"| {r.step_median_ms:.2f} | {r.step_p99_ms:.2f} | {r.tick_median_ms:.2f} | {r.tick_p99_ms:.2f} "
-                     f"| {r.rss_mb:.0f} | {r.note} |")
+        lines.append(
+            f"| {r.n_links} | {LABELS[r.method]} | {'yes' if r.completed else 'no'} | {r.cost:.4f} "
+            f"| {r.step_median_ms:.2f} | {r.step_p99_ms:.2f} | {r.tick_median_ms:.2f} | {r.tick_p99_ms:.2f} "
+            f"| {r.rss_mb:.0f} | {r.note} |"
+        )
     return "\n".join(lines)
 
 
 def robustness_table(rows_by_family: dict[str, list[RunMetrics]], u_max: float) -> str:
     """Per alpha(t) family and method: peak |u| against the bound, certificates re-checked, fallbacks."""
-    lines = ["| alpha(t) family | method | runs | peak abs(u) | within bound | certificates OK | fallbacks | "
-             "bound violations | deadline misses |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| alpha(t) family | method | runs | peak abs(u) | within bound | certificates OK | fallbacks | "
+        "bound violations | deadline misses |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for fam, rows in rows_by_family.items():
         for m in sorted({r.method for r in rows}):
             rs = [r for r in rows if r.method == m]
             peak = max(r.peak_u for r in rs)
-            lines.append(f"| {fam} | {LABELS[m]} | {len(rs)} | {peak:.3f} | {'yes' if peak <= u_max else 'NO'} "
-                         f"| {sum(r.certificates_ok for r in rs)}/{sum(r.certificates for r in rs)} "
-                         f"| {sum(r.fallbacks for r in rs)} | {sum(r.bound_violations for r in rs)} "
-                         f"| {sum(r.deadline_misses for r in rs)} |")
+            lines.append(
+                f"| {fam} | {LABELS[m]} | {len(rs)} | {peak:.3f} | {'yes' if peak <= u_max else 'NO'} "
+                f"| {sum(r.certificates_ok for r in rs)}/{sum(r.certificates for r in rs)} "
+                f"| {sum(r.fallbacks for r in rs)} | {sum(r.bound_violations for r in rs)} "
+                f"| {sum(r.deadline_misses for r in rs)} |"
+            )
     return "\n".join(lines)

@@ -30,10 +30,10 @@ def recheck_containment(cert: LMICertificate) -> float | None:
     r = np.sqrt(c)
     b = np.zeros((1 + 2 * n, 1 + 2 * n))
     b[0, 0] = 1.0 - lam
-    b[1:1 + n, 1:1 + n] = lam * np.eye(n)
-    b[1 + n:, 0], b[0, 1 + n:] = x / r, x / r
-    b[1 + n:, 1:1 + n], b[1:1 + n, 1 + n:] = E / r, E.T / r
-    b[1 + n:, 1 + n:] = Q / c
+    b[1 : 1 + n, 1 : 1 + n] = lam * np.eye(n)
+    b[1 + n :, 0], b[0, 1 + n :] = x / r, x / r
+    b[1 + n :, 1 : 1 + n], b[1 : 1 + n, 1 + n :] = E / r, E.T / r
+    b[1 + n :, 1 + n :] = Q / c
     return float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max()))
 
 
@@ -60,6 +60,8 @@ def containment_lines(s) -> list[str]:
     """Replay's line for the counts of :func:`tally_containment` (none when nothing was recorded)."""
     if not s.contained_total:
         return []
-    return [f"error set inside certified set: {s.contained}/{s.contained_total} re-checked (worst relative min "
-            f"eigenvalue {s.worst_containment:.2e}); true state inside its error set: "
-            f"{100.0 * s.in_error_set / s.contained_total:.2f} %"]
+    return [
+        f"error set inside certified set: {s.contained}/{s.contained_total} re-checked (worst relative min "
+        f"eigenvalue {s.worst_containment:.2e}); true state inside its error set: "
+        f"{100.0 * s.in_error_set / s.contained_total:.2f} %"
+    ]

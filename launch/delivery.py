@@ -54,8 +54,11 @@ def delivery(log: RunLog, central: bool = False) -> tuple[dict[str, int], dict[s
     published: Counter = Counter()
     for sent in stopped.values():
         published.update(sent)
-    recorded = Counter(type(m).__name__ for key, _, m in log.messages
-                       if not isinstance(m, NodeLog) and sender_of(key, central) in stopped)
+    recorded = Counter(
+        type(m).__name__
+        for key, _, m in log.messages
+        if not isinstance(m, NodeLog) and sender_of(key, central) in stopped
+    )
     return dict(published), dict(recorded), tuple(sorted(stopped))
 
 
@@ -72,16 +75,26 @@ def lost_in_file(log: RunLog) -> dict[str, int]:
     return dict(out)
 
 
-def delivery_line(published: dict[str, int], recorded: dict[str, int], in_file: dict[str, int],
-                  reporting: tuple[str, ...], expected: tuple[str, ...]) -> str:
+def delivery_line(
+    published: dict[str, int],
+    recorded: dict[str, int],
+    in_file: dict[str, int],
+    reporting: tuple[str, ...],
+    expected: tuple[str, ...],
+) -> str:
     """The summary's delivery line: lost in transit and lost in the file apart, and whose counts they are."""
     transit = sum(max(0, n - recorded.get(t, 0) - in_file.get(t, 0)) for t, n in published.items())
     missing = [n for n in expected if n not in reporting]
-    whose = (f"{len(reporting)} nodes reported their counts" if not missing else
-             f"only {len(reporting)} of {len(expected)} nodes reported their counts, these are theirs "
-             f"(not reported: {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''})")
-    return (f"delivery: published {sum(published.values())}, recorded {sum(recorded.values())}, lost in transit "
-            f"{transit}, lost in the file {sum(in_file.values())} ({whose})")
+    whose = (
+        f"{len(reporting)} nodes reported their counts"
+        if not missing
+        else f"only {len(reporting)} of {len(expected)} nodes reported their counts, these are theirs "
+        f"(not reported: {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''})"
+    )
+    return (
+        f"delivery: published {sum(published.values())}, recorded {sum(recorded.values())}, lost in transit "
+        f"{transit}, lost in the file {sum(in_file.values())} ({whose})"
+    )
 
 
 def integrity_lines(log: RunLog) -> list[str]:
@@ -89,8 +102,10 @@ def integrity_lines(log: RunLog) -> list[str]:
     integ = log.integrity
     if not integ.damage:
         return []
-    lines = [f"DAMAGED recording: {len(integ.damage)} damaged part(s), nothing in them used (their messages are "
-             "lost in the file, not in transit):"]
+    lines = [
+        f"DAMAGED recording: {len(integ.damage)} damaged part(s), nothing in them used (their messages are "
+        "lost in the file, not in transit):"
+    ]
     return lines + [f"  {d.line()}" for d in integ.damage]
 
 
@@ -102,9 +117,11 @@ def file_exit(status: str, path: str) -> int:
     code = EXIT_CODES[status]
     if code:
         sys.stdout.flush()
-        why = ("it was cut short (its recorder stopped before closing it): every complete chunk was read"
-               if status == TRUNCATED else
-               "parts of it do not match their CRCs (listed above): nothing in them was used")
+        why = (
+            "it was cut short (its recorder stopped before closing it): every complete chunk was read"
+            if status == TRUNCATED
+            else "parts of it do not match their CRCs (listed above): nothing in them was used"
+        )
         print(f"rdlmpc: the recording {path} is {status}: {why} (exit {code})", file=sys.stderr)
     return code
 

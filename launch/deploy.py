@@ -87,16 +87,32 @@ class Authority:
         subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
         now = dt.datetime.now(dt.timezone.utc)
         ski = x509.SubjectKeyIdentifier.from_public_key(self._key.public_key())
-        self._cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject)
-                      .public_key(self._key.public_key()).serial_number(x509.random_serial_number())
-                      .not_valid_before(now - NOT_BEFORE_SKEW).not_valid_after(now + dt.timedelta(days=days))
-                      .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-                      .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False,
-                                                   key_encipherment=False, data_encipherment=False,
-                                                   key_agreement=False, key_cert_sign=True, crl_sign=True,
-                                                   encipher_only=False, decipher_only=False), critical=True)
-                      .add_extension(ski, critical=False)
-                      .sign(self._key, hashes.SHA256()))
+        self._cert = (
+            x509.CertificateBuilder()
+            .subject_name(subject)
+            .issuer_name(subject)
+            .public_key(self._key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - NOT_BEFORE_SKEW)
+            .not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(
+                x509.KeyUsage(
+                    digital_signature=False,
+                    content_commitment=False,
+                    key_encipherment=False,
+                    data_encipherment=False,
+                    key_agreement=False,
+                    key_cert_sign=True,
+                    crl_sign=True,
+                    encipher_only=False,
+                    decipher_only=False,
+                ),
+                critical=True,
+            )
+            .add_extension(ski, critical=False)
+            .sign(self._key, hashes.SHA256())
+        )
 
     @property
     def pem(self) -> bytes:
@@ -119,33 +135,47 @@ class Authority:
             except ValueError:
                 alt.append(x509.DNSName(n))
         now = dt.datetime.now(dt.timezone.utc)
-        cert = (x509.CertificateBuilder()
-                .subject_name(x509.Name([x509.NameAttribute(self._oid.COMMON_NAME, common_name)]))
-                .issuer_name(self._cert.subject).public_key(key.public_key())
-                .serial_number(x509.random_serial_number())
-                .not_valid_before(now - NOT_BEFORE_SKEW).not_valid_after(now + dt.timedelta(days=self.days))
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-                .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(self._key.public_key()),
-                               critical=False)
-                .sign(self._key, self._hashes.SHA256()))
-        return Issued(cert.public_bytes(Encoding.PEM),
-                      key.private_bytes(Encoding.PEM, PrivateFormat.PKCS8, NoEncryption()))
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(self._oid.COMMON_NAME, common_name)]))
+            .issuer_name(self._cert.subject)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - NOT_BEFORE_SKEW)
+            .not_valid_after(now + dt.timedelta(days=self.days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+            .add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                critical=False,
+            )
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(self._key.public_key()), critical=False)
+            .sign(self._key, self._hashes.SHA256())
+        )
+        return Issued(
+            cert.public_bytes(Encoding.PEM), key.private_bytes(Encoding.PEM, PrivateFormat.PKCS8, NoEncryption())
+        )
 
 
 def router_tls(ca: bytes, router: Issued) -> dict[str, Any]:
     """The router's ``transport/link/tls``: its certificate, and mutual TLS (clients need one of this CA)."""
-    return {"root_ca_certificate_base64": _b64(ca), "listen_certificate_base64": _b64(router.cert),
-            "listen_private_key_base64": _b64(router.key), "enable_mtls": True}
+    return {
+        "root_ca_certificate_base64": _b64(ca),
+        "listen_certificate_base64": _b64(router.cert),
+        "listen_private_key_base64": _b64(router.key),
+        "enable_mtls": True,
+    }
 
 
 def node_tls(ca: bytes, node: Issued) -> dict[str, Any]:
     """A node's ``transport/link/tls``: trust this CA (which checks the router's name), present its certificate."""
-    return {"root_ca_certificate_base64": _b64(ca), "connect_certificate_base64": _b64(node.cert),
-            "connect_private_key_base64": _b64(node.key), "enable_mtls": True}
+    return {
+        "root_ca_certificate_base64": _b64(ca),
+        "connect_certificate_base64": _b64(node.cert),
+        "connect_private_key_base64": _b64(node.key),
+        "enable_mtls": True,
+    }
 
 
 def bind_certificates(acl: dict[str, Any]) -> dict[str, Any]:
@@ -182,9 +212,16 @@ def parse_hosts(specs: list[str] | None, nodes: tuple[str, ...]) -> dict[str, tu
     return {h: tuple(ns) for h, ns in hosts.items()}
 
 
-def write_deployment(directory: Path, n_agents: int, central: bool, *, tls: bool = False,
-                     addresses: tuple[str, ...] = (), days: int = DEFAULT_DAYS,
-                     hosts: list[str] | None = None) -> list[Path]:
+def write_deployment(
+    directory: Path,
+    n_agents: int,
+    central: bool,
+    *,
+    tls: bool = False,
+    addresses: tuple[str, ...] = (),
+    days: int = DEFAULT_DAYS,
+    hosts: list[str] | None = None,
+) -> list[Path]:
     """Write the router's files and each node's (see the module's docstring); the paths written."""
     directory = Path(directory).resolve()
     nodes = RunSecurity.generate("*", n_agents, central, directory).passwords  # plant, recorder, ..., monitor
@@ -196,8 +233,10 @@ def write_deployment(directory: Path, n_agents: int, central: bool, *, tls: bool
     authority = Authority(days) if tls else None
     users = directory / "users.txt"
     written = [_private(users, "".join(f"{u}:{p}\n" for u, p in sec.passwords.items()))]
-    router: dict[str, Any] = {"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
-                              "access_control": access_control("*", n_agents, central, daemons)}
+    router: dict[str, Any] = {
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
+        "access_control": access_control("*", n_agents, central, daemons),
+    }
     names = tuple(dict.fromkeys((*addresses, *LOOPBACK_NAMES)))
     if authority is not None:
         router["transport"]["link"] = {"tls": router_tls(authority.pem, authority.issue("router", names))}
@@ -205,18 +244,29 @@ def write_deployment(directory: Path, n_agents: int, central: bool, *, tls: bool
         ca = directory / "ca.pem"
         ca.write_bytes(authority.pem)
         written.append(ca)
-    how = (f"rdlmpc router --listen tls/<address>:7447 --zenoh-config router.json5 (the certificate names "
-           f"{', '.join(names)})" if tls else "rdlmpc router --host <address> --zenoh-config router.json5")
-    written.append(_private(directory / "router.json5", f"// {how} (generated by rdlmpc deploy)\n"
-                            + json.dumps(router, indent=1) + "\n"))
+    how = (
+        f"rdlmpc router --listen tls/<address>:7447 --zenoh-config router.json5 (the certificate names "
+        f"{', '.join(names)})"
+        if tls
+        else "rdlmpc router --host <address> --zenoh-config router.json5"
+    )
+    written.append(
+        _private(
+            directory / "router.json5", f"// {how} (generated by rdlmpc deploy)\n" + json.dumps(router, indent=1) + "\n"
+        )
+    )
     for name, password in sec.passwords.items():
         node: dict[str, Any] = {"transport": {"auth": {"usrpwd": {"user": name, "password": password}}}}
         if authority is not None:
             node["transport"]["link"] = {"tls": node_tls(authority.pem, authority.issue(name, (name,)))}
         scheme = "tls" if tls else "tcp"
-        written.append(_private(folder.get(name, directory) / f"{name}.json5",
-                                f"// the {name} node: --connect {scheme}/<router address>:7447 "
-                                f"--zenoh-config {name}.json5\n" + json.dumps(node, indent=1) + "\n"))
+        written.append(
+            _private(
+                folder.get(name, directory) / f"{name}.json5",
+                f"// the {name} node: --connect {scheme}/<router address>:7447 "
+                f"--zenoh-config {name}.json5\n" + json.dumps(node, indent=1) + "\n",
+            )
+        )
     return written
 
 
@@ -228,25 +278,48 @@ def deploy_command(args: Any) -> int:
     out = output_dir(args.out, "--out")
     if (args.address or args.days != DEFAULT_DAYS) and not args.tls:
         raise ConfigError("--address/--days: only with --tls (they are the router certificate's names and validity)")
-    files = write_deployment(out, cfg.n_agents, cfg.run.method.centralized, tls=args.tls,
-                             addresses=tuple(args.address or ()), days=args.days, hosts=args.host)
+    files = write_deployment(
+        out,
+        cfg.n_agents,
+        cfg.run.method.centralized,
+        tls=args.tls,
+        addresses=tuple(args.address or ()),
+        days=args.days,
+        hosts=args.host,
+    )
     for f in files:
         print(f"wrote {f}")
     scheme = "tls" if args.tls else "tcp"
-    start = (f"rdlmpc router --listen tls/<address>:7447 --zenoh-config {out / 'router.json5'}" if args.tls
-             else f"rdlmpc router --host <address> --zenoh-config {out / 'router.json5'}")
+    start = (
+        f"rdlmpc router --listen tls/<address>:7447 --zenoh-config {out / 'router.json5'}"
+        if args.tls
+        else f"rdlmpc router --host <address> --zenoh-config {out / 'router.json5'}"
+    )
     if args.host:
-        print(f"start the router with: {start}; then either `rdlmpc host --name <host> --connect "
-              f"{scheme}/<address>:7447 --zenoh-config host-<host>.json5` on each machine (that one file from "
-              f"{out / 'hosts'}/<host>/) and `rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} --hosts "
-              f"hosts.toml` here, or copy each {out / 'hosts'}/<host>/ to its machine and start its nodes by hand "
-              f"with --zenoh-config <node>.json5")
+        print(
+            f"start the router with: {start}; then either `rdlmpc host --name <host> --connect "
+            f"{scheme}/<address>:7447 --zenoh-config host-<host>.json5` on each machine (that one file from "
+            f"{out / 'hosts'}/<host>/) and `rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} --hosts "
+            f"hosts.toml` here, or copy each {out / 'hosts'}/<host>/ to its machine and start its nodes by hand "
+            f"with --zenoh-config <node>.json5"
+        )
     else:
-        print(f"start the router with: {start}; then: rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} "
-              f"(or give each node its own <node>.json5 with --zenoh-config; --host NAME=NODES writes one folder "
-              "per machine)")
+        print(
+            f"start the router with: {start}; then: rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} "
+            f"(or give each node its own <node>.json5 with --zenoh-config; --host NAME=NODES writes one folder "
+            "per machine)"
+        )
     return 0
 
 
-__all__ = ["Authority", "DEFAULT_DAYS", "Issued", "MAIN_HOST", "deploy_command", "node_tls", "parse_hosts",
-           "router_tls", "write_deployment"]
+__all__ = [
+    "Authority",
+    "DEFAULT_DAYS",
+    "Issued",
+    "MAIN_HOST",
+    "deploy_command",
+    "node_tls",
+    "parse_hosts",
+    "router_tls",
+    "write_deployment",
+]

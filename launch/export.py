@@ -30,24 +30,38 @@ def columns(rec: Recording) -> list[tuple[str, str, str, np.ndarray]]:
             j = system.state_slices[i].start + h
             unit = a.state_units[h]
             cols.append((f"x.{a.name}.{name}", unit, f"true state {name} of {a.name}", rec.x[:, j]))
-            cols.append((f"xhat.{a.name}.{name}", unit, f"prior estimate x(k|k-1) of {name} by {a.name}",
-                         per_tick(rec.x_hat[:, j])))
+            cols.append(
+                (
+                    f"xhat.{a.name}.{name}",
+                    unit,
+                    f"prior estimate x(k|k-1) of {name} by {a.name}",
+                    per_tick(rec.x_hat[:, j]),
+                )
+            )
         for h, name in enumerate(a.input_names):
             j = system.input_slices[i].start + h
-            cols.append((f"u.{a.name}.{name}", a.input_units[h], f"applied input {name} of {a.name} "
-                         f"(|u| <= {rec.u_max[j]:g})", per_tick(rec.u[:, j])))
+            cols.append(
+                (
+                    f"u.{a.name}.{name}",
+                    a.input_units[h],
+                    f"applied input {name} of {a.name} (|u| <= {rec.u_max[j]:g})",
+                    per_tick(rec.u[:, j]),
+                )
+            )
         for h in range(system.output_slices[i].stop - system.output_slices[i].start):
             j = system.output_slices[i].start + h
             cols.append((f"y.{a.name}.{h}", a.output_units[h], f"measurement {h} of {a.name}", per_tick(rec.y[:, j])))
         for h in range(system.weight_slices[i].stop - system.weight_slices[i].start):
             j = system.weight_slices[i].start + h
-            cols.append((f"lambda.{a.name}.{h}", "-", f"true weight of vertex {h} of {a.name}",
-                         per_tick(rec.weights[:, j])))
+            cols.append(
+                (f"lambda.{a.name}.{h}", "-", f"true weight of vertex {h} of {a.name}", per_tick(rec.weights[:, j]))
+            )
     for c, name in enumerate(rec.certifiers):
         cols.append((f"gamma.{name}", "-", f"LMI objective gamma of {name}'s certificate", per_tick(rec.gamma[:, c])))
         cols.append((f"V.{name}", "-", f"V = gamma x'Q^-1 x of {name} at the true state", per_tick(rec.V[:, c])))
-        cols.append((f"fallback.{name}", "", f"1: {name} fell back to its last certified gains",
-                     per_tick(rec.fallback[:, c])))
+        cols.append(
+            (f"fallback.{name}", "", f"1: {name} fell back to its last certified gains", per_tick(rec.fallback[:, c]))
+        )
     cols.append(("deadline_misses", "", "deadline misses so far (plant)", per_tick(rec.deadline_misses)))
     cols.append(("tick_wall", "s", "wall time of the tick", per_tick(rec.tick_wall)))
     return cols
@@ -62,6 +76,7 @@ def csv_number(v: float) -> str:
         whole = "-0" if text == "-0.0" else str(int(v))  # -0.0 keeps its sign
         return min(whole, text, key=len)
     return text
+
 
 #: The one line a Parquet export without pyarrow gives (the CLI checks it before reading anything).
 PYARROW_MISSING = "--export parquet needs pyarrow: pip install 'rdlmpc[parquet]'"
@@ -104,11 +119,13 @@ def export(path: str, out_dir: str, fmt: str = "csv") -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     stem = Path(path).stem
     if fmt == "parquet":
-        fields = [pa.field(name, pa.float64(), metadata={"unit": unit, "description": text})
-                  for name, unit, text, _ in cols]
+        fields = [
+            pa.field(name, pa.float64(), metadata={"unit": unit, "description": text}) for name, unit, text, _ in cols
+        ]
         meta = {"rdlmpc.run": rec.run, "rdlmpc.method": rec.config.run.method, "rdlmpc.Ts": repr(rec.config.run.Ts)}
-        table = pa.Table.from_arrays([pa.array(np.asarray(c[3], dtype=np.float64)) for c in cols],
-                                     schema=pa.schema(fields, metadata=meta))
+        table = pa.Table.from_arrays(
+            [pa.array(np.asarray(c[3], dtype=np.float64)) for c in cols], schema=pa.schema(fields, metadata=meta)
+        )
         data = out / f"{stem}.parquet"
         pq.write_table(table, data)
         return [str(data)]

@@ -19,19 +19,39 @@ FORMATS = ("png", "svg", "pdf")
 #: Raster resolution of PNGs [dots per inch]; vector formats ignore it.
 PNG_DPI = 110
 
-LABELS = {Method.RD_LMPC: "RD-LMPC", Method.C_MPC: "C-MPC", Method.D_MPC: "D-MPC", Method.L1: "L1 adaptive",
-          RD_LMPC_PAPER: "RD-LMPC (paper)"}
+LABELS = {
+    Method.RD_LMPC: "RD-LMPC",
+    Method.C_MPC: "C-MPC",
+    Method.D_MPC: "D-MPC",
+    Method.L1: "L1 adaptive",
+    RD_LMPC_PAPER: "RD-LMPC (paper)",
+}
 #: One colour per method in every figure (matplotlib's tab10, colour-blind-safe order).
-COLOURS = {Method.RD_LMPC: "tab:blue", Method.C_MPC: "tab:orange", Method.D_MPC: "tab:green", Method.L1: "tab:red",
-           RD_LMPC_PAPER: "tab:purple"}
+COLOURS = {
+    Method.RD_LMPC: "tab:blue",
+    Method.C_MPC: "tab:orange",
+    Method.D_MPC: "tab:green",
+    Method.L1: "tab:red",
+    RD_LMPC_PAPER: "tab:purple",
+}
 #: Line style per method where colour is taken by the agent (the overview).
 STYLES = {Method.RD_LMPC: "-", Method.C_MPC: ":", Method.D_MPC: "--", Method.L1: "-.", RD_LMPC_PAPER: ".-"}
 BOUND_STYLE = {"color": "0.35", "ls": "--", "lw": 0.9}  #: the input bounds +-u_max
 ESTIMATE_STYLE = {"ls": "--", "lw": 1.0}  #: an estimate drawn over its true value
 
-_RC = {"axes.grid": True, "grid.alpha": 0.3, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8,
-       "xtick.labelsize": 8, "ytick.labelsize": 8, "figure.titlesize": 11, "legend.framealpha": 0.8,
-       "svg.fonttype": "none", "pdf.fonttype": 42}
+_RC = {
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "axes.titlesize": 10,
+    "axes.labelsize": 9,
+    "legend.fontsize": 8,
+    "xtick.labelsize": 8,
+    "ytick.labelsize": 8,
+    "figure.titlesize": 11,
+    "legend.framealpha": 0.8,
+    "svg.fonttype": "none",
+    "pdf.fonttype": 42,
+}
 
 
 def unit_text(unit: str) -> str:
@@ -86,5 +106,17 @@ def save(fig, base: Path, formats: Sequence[str] = ("png",)) -> list[Path]:
     return out
 
 
-__all__ = ["BOUND_STYLE", "COLOURS", "ESTIMATE_STYLE", "FORMATS", "LABELS", "STYLES", "common_unit",
-           "finish", "label", "save", "style", "unit_text"]
+__all__ = [
+    "BOUND_STYLE",
+    "COLOURS",
+    "ESTIMATE_STYLE",
+    "FORMATS",
+    "LABELS",
+    "STYLES",
+    "common_unit",
+    "finish",
+    "label",
+    "save",
+    "style",
+    "unit_text",
+]

@@ -78,8 +78,15 @@ class _Host:
 class Fleet:
     """The hosts of one run and their processes (module notes). Drive it from one thread."""
 
-    def __init__(self, session: zenoh.Session, run: str, run_dir: Path, remote: list[RemoteProcess],
-                 prepares: dict[str, hosting.Prepare], say: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        run_dir: Path,
+        remote: list[RemoteProcess],
+        prepares: dict[str, hosting.Prepare],
+        say: Callable[[str], None],
+    ) -> None:
         self.run, self.say = run, say
         self.log_dir = Path(run_dir) / "logs"
         self.remote = {p.spec.name: _Remote(p) for p in remote}
@@ -88,9 +95,10 @@ class Fleet:
         self.bad_reports = 0
         self.strangers: set[str] = set()
         self.hosts = {h: _Host(h, session.declare_publisher(hosting.order_key(h))) for h in prepares}
-        self._subs = [session.declare_subscriber(hosting.report_key(h),
-                                                 lambda s, h=h: self.news.put((h, s.payload.to_bytes())))
-                      for h in prepares]
+        self._subs = [
+            session.declare_subscriber(hosting.report_key(h), lambda s, h=h: self.news.put((h, s.payload.to_bytes())))
+            for h in prepares
+        ]
         self._tokens = session.liveliness().declare_subscriber(hosting.ALL_HOSTS, self._on_token, history=True)
         # held while the run lasts: a host whose launcher is gone ends the run's processes (launch/hostd.py)
         self._held = [session.liveliness().declare_token(hosting.launcher_token(h)) for h in prepares]
@@ -113,9 +121,11 @@ class Fleet:
             self._drain(POLL)
         missing = sorted(h.name for h in self.hosts.values() if not h.up)
         if missing:
-            raise HostsMissing(f"host(s) {', '.join(missing)} did not show up within {timeout:g} s (start "
-                               f"`rdlmpc host --name NAME --connect ROUTER --zenoh-config host-NAME.json5` on each; "
-                               "--hosts-timeout to wait longer)")
+            raise HostsMissing(
+                f"host(s) {', '.join(missing)} did not show up within {timeout:g} s (start "
+                f"`rdlmpc host --name NAME --connect ROUTER --zenoh-config host-NAME.json5` on each; "
+                "--hosts-timeout to wait longer)"
+            )
 
     def prepare(self, timeout: float) -> dict[str, hosting.Prepared]:
         """Send every host its Prepare (again each :data:`PREPARE_RESEND` s until answered); their answers. A host
@@ -143,9 +153,17 @@ class Fleet:
         for r in self.remote.values():
             if r.proc.host == host:
                 spec = r.proc.spec
-                r.proc = RemoteProcess(host, type(spec)(spec.name, spec.argv, env={**spec.env, **extra},
-                                                        restart=spec.restart, max_restarts=spec.max_restarts),
-                                       r.proc.nodes)
+                r.proc = RemoteProcess(
+                    host,
+                    type(spec)(
+                        spec.name,
+                        spec.argv,
+                        env={**spec.env, **extra},
+                        restart=spec.restart,
+                        max_restarts=spec.max_restarts,
+                    ),
+                    r.proc.nodes,
+                )
 
     # -- what the phases see: a supervisor ----------------------------------------------------------------------
 
@@ -178,8 +196,18 @@ class Fleet:
             return
         spec = r.proc.spec
         r.pending, r.returncode = False, None
-        host.pub.put(hosting.encode(hosting.Start(run=self.run, name=spec.name, argv=list(spec.argv),
-                                                  nodes=list(r.proc.nodes), env=dict(spec.env), restarts=r.restarts)))
+        host.pub.put(
+            hosting.encode(
+                hosting.Start(
+                    run=self.run,
+                    name=spec.name,
+                    argv=list(spec.argv),
+                    nodes=list(r.proc.nodes),
+                    env=dict(spec.env),
+                    restarts=r.restarts,
+                )
+            )
+        )
 
     def pid(self, name: str) -> int:
         if name in self.remote:
@@ -229,8 +257,9 @@ class Fleet:
         if host is None:
             if up and name not in self.strangers:
                 self.strangers.add(name)
-                self.say(f"host {name} is up but not one of this run's hosts ({', '.join(self.hosts)}): "
-                         "it is given nothing")
+                self.say(
+                    f"host {name} is up but not one of this run's hosts ({', '.join(self.hosts)}): it is given nothing"
+                )
             return []
         if up == host.up:
             return []
@@ -292,8 +321,15 @@ class Fleet:
             self._send_start(r)
         kind = HostExit if lost else ExitEvent
         extra = {"host": r.proc.host} if lost else {}
-        return kind(name=spec.name, pid=0, returncode=returncode, required=spec.required, restarted=again,
-                    restarts=r.restarts, **extra)
+        return kind(
+            name=spec.name,
+            pid=0,
+            returncode=returncode,
+            required=spec.required,
+            restarted=again,
+            restarts=r.restarts,
+            **extra,
+        )
 
     # -- the end ----------------------------------------------------------------------------------------------
 
@@ -314,8 +350,9 @@ class Fleet:
             code, needed = (self.hosts[r.proc.host].stopped or {}).get(name, (None, ""))
             if code is None or r.pending:
                 code, needed = (r.returncode if r.returncode is not None else LOST), ""
-            reports[name] = ChildReport(name=name, pid=0, returncode=code, signal_needed=needed or None,
-                                        restarts=r.restarts, elapsed=0.0)
+            reports[name] = ChildReport(
+                name=name, pid=0, returncode=code, signal_needed=needed or None, restarts=r.restarts, elapsed=0.0
+            )
         return reports
 
     def close(self) -> None:

@@ -30,8 +30,9 @@ MAX_AGENTS_SHOWN = 8
 def _plot(title: str, series: list[tuple[str, str]]) -> dict[str, Any]:
     return {
         "foxglovePanelTitle": title,
-        "paths": [{"value": v, "label": label, "enabled": True, "timestampMethod": "receiveTime"}
-                  for v, label in series],
+        "paths": [
+            {"value": v, "label": label, "enabled": True, "timestampMethod": "receiveTime"} for v, label in series
+        ],
         "showXAxisLabels": True,
         "showYAxisLabels": True,
         "showLegend": True,
@@ -47,8 +48,12 @@ def _tree(ids: list[Any], direction: str = "column") -> Any:
         return ids[0]
     half = len(ids) // 2
     other = "row" if direction == "column" else "column"
-    return {"direction": direction, "first": _tree(ids[:half], other), "second": _tree(ids[half:], other),
-            "splitPercentage": 100.0 * half / len(ids)}
+    return {
+        "direction": direction,
+        "first": _tree(ids[:half], other),
+        "second": _tree(ids[half:], other),
+        "splitPercentage": 100.0 * half / len(ids),
+    }
 
 
 def _with_unit(name: str, unit: str) -> str:
@@ -61,8 +66,10 @@ def _certificate_series(i: int) -> list[tuple[str, str]]:
     point per tick), and ``gamma``, which only the Certificate does, sent when the gains change (a point per
     new certificate: per tick when eq. 20 is solved every step, once per agent when its first solution keeps
     certifying, as with the ``fast`` preset)."""
-    return [(f"/link/{i}/control.margin", "margin of (*) at u (>= 0: certified)"),
-            (f"/link/{i}/certificate.gamma", "gamma (when the gains change)")]
+    return [
+        (f"/link/{i}/control.margin", "margin of (*) at u (>= 0: certified)"),
+        (f"/link/{i}/certificate.gamma", "gamma (when the gains change)"),
+    ]
 
 
 def layout(system: System) -> dict[str, Any]:
@@ -76,17 +83,30 @@ def layout(system: System) -> dict[str, Any]:
         state += [(f"/link/{i}/estimate.x_prior[{h}]", f"{name} estimate") for h, name in enumerate(names)]
         ids = [f"Plot!x{i}", f"Plot!u{i}", f"Plot!g{i}"]
         panels[ids[0]] = _plot(f"{agent.name}: state, true and estimated", state)
-        panels[ids[1]] = _plot(f"{agent.name}: input", [(f"/link/{i}/control.u[{h}]", _with_unit(name, unit))
-                                                        for h, (name, unit) in
-                                                        enumerate(zip(agent.input_names, agent.input_units))])
+        panels[ids[1]] = _plot(
+            f"{agent.name}: input",
+            [
+                (f"/link/{i}/control.u[{h}]", _with_unit(name, unit))
+                for h, (name, unit) in enumerate(zip(agent.input_names, agent.input_units))
+            ],
+        )
         panels[ids[2]] = _plot(f"{agent.name}: certificate", _certificate_series(i))
         rows.append(_tree(ids, "row"))
     panels["Plot!misses"] = _plot("deadline misses (total)", [("/plant/stats.deadline_misses_total", "misses")])
-    panels["RosOut!log"] = {"foxglovePanelTitle": "run events and node logs", "topicToRender": LOG_CHANNEL_TOPIC,
-                            "searchTerms": [], "minLogLevel": LOG_DEBUG}
+    panels["RosOut!log"] = {
+        "foxglovePanelTitle": "run events and node logs",
+        "topicToRender": LOG_CHANNEL_TOPIC,
+        "searchTerms": [],
+        "minLogLevel": LOG_DEBUG,
+    }
     tail = {"direction": "row", "first": "Plot!misses", "second": "RosOut!log", "splitPercentage": 50.0}
-    return {"configById": panels, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1.0},
-            "layout": _tree([*rows, tail], "column")}
+    return {
+        "configById": panels,
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1.0},
+        "layout": _tree([*rows, tail], "column"),
+    }
 
 
 def paths(lay: dict[str, Any]) -> list[str]:

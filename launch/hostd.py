@@ -77,12 +77,14 @@ class HostDaemon:
         self.current: HostedRun | None = None
         self._ready: hosting.Prepared | None = None  #: the answer to the current run's Prepare
         self._sub = session.declare_subscriber(hosting.order_key(name), lambda s: self.orders.put(s.payload.to_bytes()))
-        self._pub = session.declare_publisher(hosting.report_key(name),
-                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        self._pub = session.declare_publisher(
+            hosting.report_key(name), congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._token = session.liveliness().declare_token(hosting.host_token(name))
         self.launcher: queue.Queue[bool] = queue.Queue()  # the launcher's token for this host: came, went
         self._launcher = session.liveliness().declare_subscriber(
-            hosting.launcher_token(name), lambda s: self.launcher.put(s.kind == zenoh.SampleKind.PUT), history=True)
+            hosting.launcher_token(name), lambda s: self.launcher.put(s.kind == zenoh.SampleKind.PUT), history=True
+        )
 
     def say(self, message) -> None:
         self._pub.put(hosting.encode(message))
@@ -143,8 +145,20 @@ class HostDaemon:
         missing = [n for n in s.nodes if n not in cur.zenoh]
         if missing:
             raise ValueError(f"start {s.name}: no Zenoh config was sent for {', '.join(missing)}")
-        argv = [sys.executable, "-m", "rdlmpc.launch.cli", *s.argv, "--config", str(cur.config_path),
-                "--run", cur.run, "--connect", cur.endpoint, "--zenoh-config", *(str(cur.zenoh[n]) for n in s.nodes)]
+        argv = [
+            sys.executable,
+            "-m",
+            "rdlmpc.launch.cli",
+            *s.argv,
+            "--config",
+            str(cur.config_path),
+            "--run",
+            cur.run,
+            "--connect",
+            cur.endpoint,
+            "--zenoh-config",
+            *(str(cur.zenoh[n]) for n in s.nodes),
+        ]
         cur.sup.add(ProcessSpec(s.name, argv, env={**s.env, RESTARTS_ENV: str(s.restarts)}), replace=True)
         if cur.sup.is_running(s.name):
             cur.sup.restart(s.name)
@@ -191,8 +205,11 @@ class HostDaemon:
         reports = cur.sup.shutdown()
         if report:
             self._send_logs(cur)
-            self.say(hosting.Stopped(run=cur.run, codes={n: (r.returncode, r.signal_needed or "")
-                                                         for n, r in reports.items()}))
+            self.say(
+                hosting.Stopped(
+                    run=cur.run, codes={n: (r.returncode, r.signal_needed or "") for n, r in reports.items()}
+                )
+            )
         shutil.rmtree(cur.directory, ignore_errors=True)
         log.info("host %s: run %s over", self.name, cur.run)
 
@@ -218,8 +235,10 @@ def _get_ready(cfg: RunConfig, agents: int, realtime: bool) -> tuple[str, bool]:
         return "", True
     adm = admit(cfg, cache if cache.directory is not None else None, agents=agents)
     if adm.ok:
-        return (f"about {adm.need_s * 1e3:.0f} ms of CPU per tick, of {adm.budget_s * 1e3:.0f} ms available on "
-                f"{adm.cores} core(s)"), True
+        return (
+            f"about {adm.need_s * 1e3:.0f} ms of CPU per tick, of {adm.budget_s * 1e3:.0f} ms available on "
+            f"{adm.cores} core(s)"
+        ), True
     return adm.message(), False
 
 
@@ -247,11 +266,15 @@ def host_command(args) -> int:
         session = None
         while session is None and not stop.is_set():
             try:
-                session = zenoh.open(client_config([args.connect], zenoh_config_file=args.zenoh_config,
-                                                   connect_timeout=CONNECT_ATTEMPT))
+                session = zenoh.open(
+                    client_config([args.connect], zenoh_config_file=args.zenoh_config, connect_timeout=CONNECT_ATTEMPT)
+                )
             except zenoh.ZError as exc:
-                print(f"rdlmpc: host {args.name}: no router at {args.connect} yet ({exc}); trying again",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"rdlmpc: host {args.name}: no router at {args.connect} yet ({exc}); trying again",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 time.sleep(1.0)
         if session is None:
             shutil.rmtree(directory, ignore_errors=True)

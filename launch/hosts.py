@@ -18,8 +18,9 @@ def run_hosts(cfg: RunConfig, links: list[int], run: str, connect: list[str], ze
     if len(set(links)) != len(links) or not all(0 <= i < cfg.n_agents for i in links):
         raise ConfigError(f"--links: expected distinct links of 0..{cfg.n_agents - 1}, got {links}")
     if len(files) not in (1, len(links)):
-        raise ConfigError(f"--zenoh-config: give one file for all the links or one per link, got {len(files)} "
-                          f"for {len(links)}")
+        raise ConfigError(
+            f"--zenoh-config: give one file for all the links or one per link, got {len(files)} for {len(links)}"
+        )
     setup_logging(f"agents-{links[0]}-{links[-1]}" if len(links) > 1 else agent_node(links[0]), hosted=True)
     with shutdown_signals(raise_on_repeat=False) as stop:
         return run_host(cfg, links, run, connect, files * len(links) if len(files) == 1 else files, stop)

@@ -65,13 +65,30 @@ def _no_gains(control: Control) -> LMICertificate:
     """The certificate of a tick without one in force (status ``none``): NaN gains of the part's shapes."""
     n, p, m = control.x_hat.size, control.z_hat.size, control.u.size
     nan = float("nan")
-    return LMICertificate(gamma=nan, Q=np.full((n, n), nan), F=np.full((m, n), nan), K=np.full((m, p), nan),
-                          alpha=control.alpha, beta=control.beta, status=STATUS_NONE, fallback=True,
-                          solver_status=control.solver_status, lmi_min_eig=tuple(control.lmi_min_eig.tolist()),
-                          lmi_names=(), solve_time=control.solve_time, detail=control.detail, applied=control.applied,
-                          margin=control.margin, x_hat=control.x_hat, z_hat=control.z_hat, chi2=control.chi2,
-                          error_shape=control.error_shape, containment_multiplier=nan, z_radius=control.z_radius,
-                          ball=control.ball)
+    return LMICertificate(
+        gamma=nan,
+        Q=np.full((n, n), nan),
+        F=np.full((m, n), nan),
+        K=np.full((m, p), nan),
+        alpha=control.alpha,
+        beta=control.beta,
+        status=STATUS_NONE,
+        fallback=True,
+        solver_status=control.solver_status,
+        lmi_min_eig=tuple(control.lmi_min_eig.tolist()),
+        lmi_names=(),
+        solve_time=control.solve_time,
+        detail=control.detail,
+        applied=control.applied,
+        margin=control.margin,
+        x_hat=control.x_hat,
+        z_hat=control.z_hat,
+        chi2=control.chi2,
+        error_shape=control.error_shape,
+        containment_multiplier=nan,
+        z_radius=control.z_radius,
+        ball=control.ball,
+    )
 
 
 def decisions(log: RunLog, centralized: bool) -> Decisions:
@@ -97,8 +114,9 @@ def decisions(log: RunLog, centralized: bool) -> Decisions:
     return out
 
 
-def _certificate_of(out: Decisions, m: Control, owner: int, certs: dict[tuple[int, int], Certificate],
-                    ids: dict[int, list[int]]) -> LMICertificate | None:
+def _certificate_of(
+    out: Decisions, m: Control, owner: int, certs: dict[tuple[int, int], Certificate], ids: dict[int, list[int]]
+) -> LMICertificate | None:
     cid = m.certificate
     where = f"Control link {m.link} k={m.k}"
     if cid == NO_CERTIFICATE:

@@ -51,12 +51,13 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     """The run's config: ``--config`` or ``--preset`` (not both), then ``--method``, ``--duration``, ``--mode``,
     ``--seed``, ``--Ts`` and ``--agents`` over it."""
     if getattr(args, "config", None) and getattr(args, "preset", None):
-        raise ConfigError("--config and --preset: give one of them (a config file is complete on its own; "
-                          "start one from a preset with `rdlmpc config show --preset P --toml`)")
+        raise ConfigError(
+            "--config and --preset: give one of them (a config file is complete on its own; "
+            "start one from a preset with `rdlmpc config show --preset P --toml`)"
+        )
     cfg = load(args.config) if getattr(args, "config", None) else preset(getattr(args, "preset", None) or "paper")
     run: dict = {}
-    for name, key in (("method", "method"), ("duration", "duration"), ("mode", "mode"), ("seed", "seed"),
-                      ("Ts", "Ts")):
+    for name, key in (("method", "method"), ("duration", "duration"), ("mode", "mode"), ("seed", "seed"), ("Ts", "Ts")):
         v = getattr(args, name, None)
         if v is not None:
             run[key] = v
@@ -175,8 +176,9 @@ def live_port_free(host: str, port: int) -> None:
             s.bind(addr)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                raise ConfigError(f"--live: {host}:{port} is already in use; choose another port "
-                                  f"(--live PORT)") from None
+                raise ConfigError(
+                    f"--live: {host}:{port} is already in use; choose another port (--live PORT)"
+                ) from None
             raise ConfigError(f"--live: cannot listen on {host}:{port}: {exc.strerror or exc}") from None
 
 

@@ -113,8 +113,15 @@ class LiveView:
     """The Foxglove channels of one run: :meth:`advertise` makes them all at once (before the server
     listens); a key that is not among them (none of a run's) gets its channel on first use."""
 
-    def __init__(self, foxglove: Any, run: str, n_links: int, sim_clock: tuple[int, float] | None,
-                 context: Any = None, units: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        foxglove: Any,
+        run: str,
+        n_links: int,
+        sim_clock: tuple[int, float] | None,
+        context: Any = None,
+        units: dict[str, str] | None = None,
+    ) -> None:
         self._fg, self._context = foxglove, context  # context: the SDK's (None: its global one)
         self._units = units or {}  # topic -> its arrays' units (view_units), as the recording's channels have them
         self._run, self._n_links, self._sim_clock = run, n_links, sim_clock
@@ -162,8 +169,9 @@ class LiveView:
         self.counts["served"] += 1
 
 
-def run_live(cfg: RunConfig, run: str, connect: list[str], *, host: str, port: int,
-             zenoh_config: str | None = None) -> int:
+def run_live(
+    cfg: RunConfig, run: str, connect: list[str], *, host: str, port: int, zenoh_config: str | None = None
+) -> int:
     """Serve the run's views on ``ws://host:port`` until SIGINT/SIGTERM."""
     try:
         import foxglove  # the optional extra: imported here only, never by a run without --live
@@ -186,13 +194,15 @@ def run_live(cfg: RunConfig, run: str, connect: list[str], *, host: str, port: i
         wake.set()
 
     # No capabilities: clients may subscribe, nothing else (no publishing, services, parameters).
-    server = foxglove.start_server(name=f"rdlmpc {run}", host=host, port=port, capabilities=[],
-                                   message_backlog_size=CLIENT_BACKLOG)
+    server = foxglove.start_server(
+        name=f"rdlmpc {run}", host=host, port=port, capabilities=[], message_backlog_size=CLIENT_BACKLOG
+    )
     try:
         with shutdown_signals(raise_on_repeat=False) as stop, zenoh.open(conf) as session:
             sub = session.declare_subscriber(all_keys(run), on_sample)
-            log.info("%s%s:%d (run %s; Foxglove: Open connection, Foxglove WebSocket)", LISTENING, host,
-                     server.port, run)
+            log.info(
+                "%s%s:%d (run %s; Foxglove: Open connection, Foxglove WebSocket)", LISTENING, host, server.port, run
+            )
             while not stop.is_set():
                 wake.wait(0.25)
                 wake.clear()
@@ -201,8 +211,12 @@ def run_live(cfg: RunConfig, run: str, connect: list[str], *, host: str, port: i
             sub.undeclare()
     finally:
         server.stop()
-    log.info("live view stopped: %d served, %d not decoding, %d dropped (viewer behind)", view.counts["served"],
-             view.counts["invalid"], dropped[0])
+    log.info(
+        "live view stopped: %d served, %d not decoding, %d dropped (viewer behind)",
+        view.counts["served"],
+        view.counts["invalid"],
+        dropped[0],
+    )
     return 0
 
 

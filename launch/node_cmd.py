@@ -54,6 +54,7 @@ def node_command(args: argparse.Namespace) -> int:
     connect = [args.connect]
     if args.cmd == "agents":
         from .hosts import run_hosts
+
         return run_hosts(cfg, args.links, args.run, connect, args.zenoh_config)
     if args.cmd == "agent":
         from ..agents.node import run_agent

@@ -93,8 +93,11 @@ def outages(marks: list[PeerMark], stats: list[Any], n_links: int) -> list[Outag
         misses = (ticks[-1].deadline_misses_total - (before.deadline_misses_total if before else 0)) if ticks else 0
         link = _link(start.node, n_links)
         count = (lambda attr: sum(link in getattr(s, attr) for s in ticks)) if link is not None else (lambda attr: 0)
-        found.append(Outage(start.node, link, start, end, (first, stop), misses, count("planned"),
-                            count("held"), count("zeroed")))
+        found.append(
+            Outage(
+                start.node, link, start, end, (first, stop), misses, count("planned"), count("held"), count("zeroed")
+            )
+        )
     return found
 
 
@@ -103,8 +106,11 @@ def recorded_marks(events: list[tuple[int, Any]], t0_ns: int) -> list[PeerMark]:
     (:data:`PEER_EVENTS`, the peer's node as its detail, the ticks reported so far as its ``k``), received by
     the recorder at ``t`` ns of its clock (``events``: ``(t, RunEvent)`` in the file's order). ``t0_ns``: the
     recording's first message, from which the marks' seconds are counted."""
-    return [PeerMark((t - t0_ns) / 1e9, t / 1e9, ev.detail, ev.event, ev.k) for t, ev in events
-            if ev.node == LAUNCHER and ev.event in PEER_EVENTS and ev.detail]
+    return [
+        PeerMark((t - t0_ns) / 1e9, t / 1e9, ev.detail, ev.event, ev.k)
+        for t, ev in events
+        if ev.node == LAUNCHER and ev.event in PEER_EVENTS and ev.detail
+    ]
 
 
 def outage_lines(found: list[Outage], Ts: float, since: str = "launch") -> list[str]:
@@ -112,13 +118,18 @@ def outage_lines(found: list[Outage], Ts: float, since: str = "launch") -> list[
     what the marks' seconds count from (the launch; a replay's: the recording's start)."""
     lines = []
     for o in found:
-        until = (f"to {clock(o.end.wall)} ({o.end.t:.1f} s)" if o.end is not None else "to the end of the run")
+        until = f"to {clock(o.end.wall)} ({o.end.t:.1f} s)" if o.end is not None else "to the end of the run"
         first, stop = o.ticks
         ticks = f"ticks {first}..{stop - 1} (t = {first * Ts:.1f}..{stop * Ts:.1f} s)" if stop > first else "no tick"
-        covered = (f"; link {o.link}: {o.planned} ticks on its last plan, {o.held} held, {o.zeroed} zeroed"
-                   if o.link is not None else "")
-        lines.append(f"outage: {o.node} {o.why} from {clock(o.start.wall)} ({o.start.t:.1f} s after {since}) {until}: "
-                     f"{ticks}, {o.misses} deadline misses run-wide{covered}")
+        covered = (
+            f"; link {o.link}: {o.planned} ticks on its last plan, {o.held} held, {o.zeroed} zeroed"
+            if o.link is not None
+            else ""
+        )
+        lines.append(
+            f"outage: {o.node} {o.why} from {clock(o.start.wall)} ({o.start.t:.1f} s after {since}) {until}: "
+            f"{ticks}, {o.misses} deadline misses run-wide{covered}"
+        )
     return lines
 
 

@@ -31,7 +31,7 @@ def control_exit(verdict: Verdict | None, on_failure: str) -> int:
         return 0
     sys.stdout.flush()  # the line is the last one, after whatever went to stdout before it
     if on_failure == REPORT:
-        print(f"rdlmpc: {verdict.line()} (reported only: run.on_control_failure = \"report\")", file=sys.stderr)
+        print(f'rdlmpc: {verdict.line()} (reported only: run.on_control_failure = "report")', file=sys.stderr)
         return 0
     print(f"rdlmpc: {verdict.line()} (exit {verdict.exit_code})", file=sys.stderr)
     return verdict.exit_code
@@ -42,11 +42,14 @@ def counts_lines(c: RunCounts) -> list[str]:
     lines = []
     if c.certifies:
         why = ", ".join(f"{k} {n}" for k, n in sorted(c.uncertified.items(), key=lambda kv: -kv[1]))
-        lines.append(f"applied inputs certified: {c.certified}/{c.applied}"
-                     + (f" (not certified: {why})" if why else ""))
+        lines.append(
+            f"applied inputs certified: {c.certified}/{c.applied}" + (f" (not certified: {why})" if why else "")
+        )
     if c.inside_total:
-        lines.append(f"true state inside certified set: {100.0 * c.inside / c.inside_total:.2f} % of agent-ticks "
-                     f"({c.inside}/{c.inside_total})")
+        lines.append(
+            f"true state inside certified set: {100.0 * c.inside / c.inside_total:.2f} % of agent-ticks "
+            f"({c.inside}/{c.inside_total})"
+        )
     return lines
 
 
@@ -59,12 +62,12 @@ def guarded_simulate(cfg: RunConfig, say: Callable[[str], None] | None = None):
 
     guard = process_guard()
     set_solver_hooks(guard=guard)
-    problems = CompileNotice(cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
-                             say or (lambda line: None))
+    problems = CompileNotice(
+        cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})", say or (lambda line: None)
+    )
     preflight(cfg, problems)  # refused before the loop starts (admission.py)
     before = guard.panics
-    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems,
-                  decide_every=cfg.run.decide_every)
+    tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=problems, decide_every=cfg.run.decide_every)
     return tr, guard.panics - before, (guard.messages[0] if guard.messages else "")
 
 
@@ -72,13 +75,18 @@ def simulate_command(cfg: RunConfig) -> int:
     """``rdlmpc simulate``: the cost line, the counts, one line for solver panics, the verdict."""
     t0 = time.perf_counter()
     tr, panics, first = guarded_simulate(cfg, lambda line: print(line, file=sys.stderr, flush=True))
-    print(f"{cfg.run.method}: cost {tr.cost():.6f} over {cfg.scenario.n_ticks} ticks, "
-          f"max|u| {abs(tr.u).max():.3f}, {time.perf_counter() - t0:.1f} s")
+    print(
+        f"{cfg.run.method}: cost {tr.cost():.6f} over {cfg.scenario.n_ticks} ticks, "
+        f"max|u| {abs(tr.u).max():.3f}, {time.perf_counter() - t0:.1f} s"
+    )
     for line in counts_lines(tr.verdict.counts):
         print(line)
     if panics:
-        print(f"solver panics: {panics} (Clarabel; first: {first}); each such solve counted as failed, its step "
-              "as not certified", file=sys.stderr)
+        print(
+            f"solver panics: {panics} (Clarabel; first: {first}); each such solve counted as failed, its step "
+            "as not certified",
+            file=sys.stderr,
+        )
     return control_exit(tr.verdict, cfg.run.on_control_failure)
 
 

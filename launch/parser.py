@@ -33,9 +33,14 @@ EXPORT_FORMATS = ("csv", "parquet")
 LIVE_PORT = 8765
 LIVE_HOST = "127.0.0.1"
 #: The node commands, each one node (or, ``agents``, several links' agents) alone against a router.
-NODE_COMMANDS = {"agent": "one link's agent", "agents": "several links' agents in one process",
-                 "plant": "the plant", "central": "the C-MPC controller", "record": "the MCAP recorder",
-                 "live": "the live view (Foxglove WebSocket)"}
+NODE_COMMANDS = {
+    "agent": "one link's agent",
+    "agents": "several links' agents in one process",
+    "plant": "the plant",
+    "central": "the C-MPC controller",
+    "record": "the MCAP recorder",
+    "live": "the live view (Foxglove WebSocket)",
+}
 #: ``rdlmpc router``'s default port, Zenoh's own.
 ROUTER_PORT = 7447
 #: ``compare --scale``'s default sizes N.
@@ -48,8 +53,9 @@ class _ExportAction(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None) -> None:
         fmt, _ = values
         if fmt not in EXPORT_FORMATS:
-            parser.error(f"argument --export: invalid choice: {fmt!r} (choose from "
-                         f"{', '.join(repr(f) for f in EXPORT_FORMATS)})")
+            parser.error(
+                f"argument --export: invalid choice: {fmt!r} (choose from {', '.join(repr(f) for f in EXPORT_FORMATS)})"
+            )
         setattr(namespace, self.dest, tuple(values))
 
 
@@ -95,9 +101,14 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
-def add_router_options(p: argparse.ArgumentParser, connect: str | None, *, required: bool = False,
-                       several: bool = False, zenoh_config: str = "Zenoh JSON5 config file (TLS, access control)"
-                       ) -> None:
+def add_router_options(
+    p: argparse.ArgumentParser,
+    connect: str | None,
+    *,
+    required: bool = False,
+    several: bool = False,
+    zenoh_config: str = "Zenoh JSON5 config file (TLS, access control)",
+) -> None:
     """``--connect`` (help ``connect``; none if None) and ``--zenoh-config``: how a command reaches a router.
     ``several``: one Zenoh config per agent of a host process (``rdlmpc agents``)."""
     if connect is not None:
@@ -108,8 +119,9 @@ def add_router_options(p: argparse.ArgumentParser, connect: str | None, *, requi
 def add_config_options(p: argparse.ArgumentParser, *, agents: bool = True) -> None:
     """``--config`` or ``--preset`` (read by :func:`~rdlmpc.launch.inputs.config_from_args`), and ``--agents``."""
     p.add_argument("--config", help="TOML config file")
-    p.add_argument("--preset", default=None, help=f"named preset, one of {', '.join(PRESETS)} (default: paper); "
-                                                  "not with --config")
+    p.add_argument(
+        "--preset", default=None, help=f"named preset, one of {', '.join(PRESETS)} (default: paper); not with --config"
+    )
     if agents:
         p.add_argument("--agents", type=int, help="number of agents N (scales the preset's generator)")
 
@@ -144,38 +156,81 @@ def _run(sub) -> None:
     r.add_argument("--out", default="runs/run.mcap", help="MCAP file to write (default runs/run.mcap)")
     r.add_argument("--overwrite", action="store_true", help="replace --out if it exists (default: refuse)")
     add_router_options(r, "use this Zenoh router instead of the embedded one")
-    r.add_argument("--deploy", metavar="DIR",
-                   help="with --connect: the folder `rdlmpc deploy` wrote; each node logs in with its own "
-                        "DIR/<node>.json5")
-    r.add_argument("--strict-realtime", action="store_true",
-                   help="refuse a real-time run that this machine cannot keep up with (default: a warning)")
-    r.add_argument("--insecure", action="store_true",
-                   help="no authentication or access control on the embedded router (anybody who reaches it can "
-                        "steer the run); default: per-run credentials and an ACL")
-    r.add_argument("--live", nargs="?", type=port_number, const=LIVE_PORT, metavar="PORT",
-                   help=f"serve the run's channels live over the Foxglove WebSocket protocol on PORT (default "
-                        f"{LIVE_PORT}), read-only; needs the `live` extra (pip install 'rdlmpc[live]')")
-    r.add_argument("--live-host", default=LIVE_HOST, metavar="HOST",
-                   help=f"address the live view listens on (default {LIVE_HOST}: this machine only)")
-    r.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="opt-in: K agents to an OS process, "
-                   "each with its own Zenoh session and loop (default 1: one each; docs/performance.md)")
-    r.add_argument("--hosts", metavar="HOSTS.TOML", help="place agents on other machines: [host.NAME] tables with "
-                   "links = [...], each run by `rdlmpc host --name NAME` there; needs --connect and --deploy "
-                   "(docs/tutorials/many-machines.md)")
-    r.add_argument("--host", action="append", metavar="NAME=LINKS",
-                   help="the same as a hosts file's [host.NAME], on the command line: b=4,5,6,7 or b=4-7 (repeatable)")
-    r.add_argument("--hosts-timeout", type=float, default=HOSTS_TIMEOUT, metavar="S",
-                   help=f"how long to wait for every host to show up (default {HOSTS_TIMEOUT:g} s; then exit 3)")
+    r.add_argument(
+        "--deploy",
+        metavar="DIR",
+        help="with --connect: the folder `rdlmpc deploy` wrote; each node logs in with its own DIR/<node>.json5",
+    )
+    r.add_argument(
+        "--strict-realtime",
+        action="store_true",
+        help="refuse a real-time run that this machine cannot keep up with (default: a warning)",
+    )
+    r.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no authentication or access control on the embedded router (anybody who reaches it can "
+        "steer the run); default: per-run credentials and an ACL",
+    )
+    r.add_argument(
+        "--live",
+        nargs="?",
+        type=port_number,
+        const=LIVE_PORT,
+        metavar="PORT",
+        help=f"serve the run's channels live over the Foxglove WebSocket protocol on PORT (default "
+        f"{LIVE_PORT}), read-only; needs the `live` extra (pip install 'rdlmpc[live]')",
+    )
+    r.add_argument(
+        "--live-host",
+        default=LIVE_HOST,
+        metavar="HOST",
+        help=f"address the live view listens on (default {LIVE_HOST}: this machine only)",
+    )
+    r.add_argument(
+        "--agents-per-process",
+        type=int,
+        default=1,
+        metavar="K",
+        help="opt-in: K agents to an OS process, "
+        "each with its own Zenoh session and loop (default 1: one each; docs/performance.md)",
+    )
+    r.add_argument(
+        "--hosts",
+        metavar="HOSTS.TOML",
+        help="place agents on other machines: [host.NAME] tables with "
+        "links = [...], each run by `rdlmpc host --name NAME` there; needs --connect and --deploy "
+        "(docs/tutorials/many-machines.md)",
+    )
+    r.add_argument(
+        "--host",
+        action="append",
+        metavar="NAME=LINKS",
+        help="the same as a hosts file's [host.NAME], on the command line: b=4,5,6,7 or b=4-7 (repeatable)",
+    )
+    r.add_argument(
+        "--hosts-timeout",
+        type=float,
+        default=HOSTS_TIMEOUT,
+        metavar="S",
+        help=f"how long to wait for every host to show up (default {HOSTS_TIMEOUT:g} s; then exit 3)",
+    )
     r.add_argument("--quiet", action="store_true")
 
 
 def _host(sub) -> None:
-    h = sub.add_parser("host", help="the daemon of one machine of a many-machine run: runs the agents "
-                                    "`rdlmpc run --hosts` gives it")
-    h.add_argument("--name", required=True, help="this host's name, as the hosts file and `rdlmpc deploy --host` "
-                                                 "name it")
-    add_router_options(h, "the run's router, e.g. tcp/10.0.0.1:7447", required=True,
-                       zenoh_config="this host's own file: host-NAME.json5 from `rdlmpc deploy --host NAME=...`")
+    h = sub.add_parser(
+        "host", help="the daemon of one machine of a many-machine run: runs the agents `rdlmpc run --hosts` gives it"
+    )
+    h.add_argument(
+        "--name", required=True, help="this host's name, as the hosts file and `rdlmpc deploy --host` name it"
+    )
+    add_router_options(
+        h,
+        "the run's router, e.g. tcp/10.0.0.1:7447",
+        required=True,
+        zenoh_config="this host's own file: host-NAME.json5 from `rdlmpc deploy --host NAME=...`",
+    )
     h.add_argument("--dir", help="where the runs' files go while they run (default: the temporary directory)")
 
 
@@ -184,8 +239,13 @@ def _nodes(sub) -> None:
         p = sub.add_parser(role, help=f"run {text} alone against a router")
         p.add_argument("--config", required=True, help="the run's config (TOML, or the launcher's config.json)")
         p.add_argument("--run", required=True, help="run id (the Zenoh namespace)")
-        add_router_options(p, "router endpoint, e.g. tcp/127.0.0.1:7447", required=True, several=role == "agents",
-                           zenoh_config="Zenoh JSON5 config file(s) to start from")
+        add_router_options(
+            p,
+            "router endpoint, e.g. tcp/127.0.0.1:7447",
+            required=True,
+            several=role == "agents",
+            zenoh_config="Zenoh JSON5 config file(s) to start from",
+        )
         if role == "agent":
             p.add_argument("--link", type=int, required=True)
         if role == "agents":  # one process for several links (launch/hosts.py)
@@ -208,11 +268,15 @@ def _compare(sub) -> None:
     c.add_argument("--out", default="runs/compare", help="output directory (default runs/compare)")
     c.add_argument("--reuse", action="store_true", help="read OUT/runs recordings of the same config, not run again")
     c.add_argument("--robustness", action="store_true", help="RD-LMPC, C-MPC per alpha(t) family: bound, fallbacks")
-    c.add_argument("--scale", action="store_true",
-                   help=f"the scale study: N = {', '.join(map(str, SCALE_SIZES))}")
+    c.add_argument("--scale", action="store_true", help=f"the scale study: N = {', '.join(map(str, SCALE_SIZES))}")
     c.add_argument("--sizes", type=int, nargs="+", default=list(SCALE_SIZES), help="N for --scale")
-    c.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
-                   help="figure formats besides the PNGs results.md shows (svg, pdf)")
+    c.add_argument(
+        "--format",
+        nargs="+",
+        choices=FIGURE_FORMATS,
+        default=["png"],
+        help="figure formats besides the PNGs results.md shows (svg, pdf)",
+    )
     c.add_argument("--quiet", action="store_true")
     add_stress_options(c)
 
@@ -221,36 +285,64 @@ def _setup(sub) -> None:
     """``router``, ``deploy`` and ``config``: what a run needs before it starts."""
     for change in ("join", "leave"):
         pj = sub.add_parser(change, help=f"ask a running run's plant for the {change} of an agent (plug and play)")
-        pj.add_argument("run", help="the run's recording (RUN.mcap: its launcher takes the request on a socket "
-                                    "only its user can open), or with --connect its run id (the Zenoh namespace)")
+        pj.add_argument(
+            "run",
+            help="the run's recording (RUN.mcap: its launcher takes the request on a socket "
+            "only its user can open), or with --connect its run id (the Zenoh namespace)",
+        )
         pj.add_argument("--agent", required=True, help="the agent's name")
         if change == "join":
             pj.add_argument("--x0", type=float, nargs="+", help="its state as it joins (default: its x0)")
-        add_router_options(pj, "the run's router endpoint, e.g. tcp/127.0.0.1:7447 (a router of your own; the "
-                               "request goes as the launcher, with its credentials from the environment)")
+        add_router_options(
+            pj,
+            "the run's router endpoint, e.g. tcp/127.0.0.1:7447 (a router of your own; the "
+            "request goes as the launcher, with its credentials from the environment)",
+        )
     ro = sub.add_parser("router", help="the launcher's Zenoh router alone, for nodes started by hand")
-    ro.add_argument("--port", type=int, default=ROUTER_PORT,
-                    help=f"TCP port on --host (default {ROUTER_PORT}; 0: a free one)")
+    ro.add_argument(
+        "--port", type=int, default=ROUTER_PORT, help=f"TCP port on --host (default {ROUTER_PORT}; 0: a free one)"
+    )
     ro.add_argument("--host", default="127.0.0.1", help="address to listen on (a LAN address for many machines)")
-    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
-                    help="explicit listen endpoint(s), e.g. tls/10.0.0.1:7447 (overrides --host/--port)")
+    ro.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="explicit listen endpoint(s), e.g. tls/10.0.0.1:7447 (overrides --host/--port)",
+    )
     add_router_options(ro, None)
 
-    dp = sub.add_parser("deploy", help="router and node Zenoh configs (credentials, access control) for a router "
-                                       "of your own, for the config's system")
+    dp = sub.add_parser(
+        "deploy",
+        help="router and node Zenoh configs (credentials, access control) for a router "
+        "of your own, for the config's system",
+    )
     add_config_options(dp)
-    dp.add_argument("--out", required=True, help="directory to write router.json5, users.txt and <node>.json5 into "
-                                                 "(every file 0600)")
-    dp.add_argument("--tls", action="store_true",
-                    help="also a CA, the router's certificate and one client certificate per node, inlined into "
-                         "the JSON5 files with mutual TLS on (start the router with --listen tls/<address>:7447)")
-    dp.add_argument("--address", action="append", metavar="ADDR",
-                    help="with --tls: an IP address or DNS name the nodes reach the router by (repeatable; "
-                         "127.0.0.1 and localhost are always in its certificate)")
+    dp.add_argument(
+        "--out",
+        required=True,
+        help="directory to write router.json5, users.txt and <node>.json5 into (every file 0600)",
+    )
+    dp.add_argument(
+        "--tls",
+        action="store_true",
+        help="also a CA, the router's certificate and one client certificate per node, inlined into "
+        "the JSON5 files with mutual TLS on (start the router with --listen tls/<address>:7447)",
+    )
+    dp.add_argument(
+        "--address",
+        action="append",
+        metavar="ADDR",
+        help="with --tls: an IP address or DNS name the nodes reach the router by (repeatable; "
+        "127.0.0.1 and localhost are always in its certificate)",
+    )
     dp.add_argument("--days", type=int, default=DEPLOY_DAYS, help="with --tls: validity of the certificates, days")
-    dp.add_argument("--host", action="append", metavar="NAME=NODES",
-                    help="put these nodes' files (names, or link numbers for agents: b=2,3) in OUT/hosts/NAME/ "
-                         "only, one folder per machine (repeatable; the other nodes go to OUT/hosts/main/)")
+    dp.add_argument(
+        "--host",
+        action="append",
+        metavar="NAME=NODES",
+        help="put these nodes' files (names, or link numbers for agents: b=2,3) in OUT/hosts/NAME/ "
+        "only, one folder per machine (repeatable; the other nodes go to OUT/hosts/main/)",
+    )
 
     cf = sub.add_parser("config", help="the configuration: every key with its value, unit and help; the JSON Schema")
     csub = cf.add_subparsers(dest="config_cmd", required=True)
@@ -258,8 +350,9 @@ def _setup(sub) -> None:
     add_config_options(sh)
     form = sh.add_mutually_exclusive_group()
     form.add_argument("--toml", action="store_true", help="as a TOML file that `--config` reads back")
-    form.add_argument("--markdown", action="store_true",
-                      help="the reference of every table with defaults (docs/config.md)")
+    form.add_argument(
+        "--markdown", action="store_true", help="the reference of every table with defaults (docs/config.md)"
+    )
     sc = csub.add_parser("schema", help="the JSON Schema of a config file, for editors (docs/config.schema.json)")
     sc.add_argument("--out", help="write it to this file instead of stdout")
     ly = csub.add_parser("layout", help="a Foxglove layout for the config's recordings (docs/foxglove/)")
@@ -270,15 +363,30 @@ def _setup(sub) -> None:
 def _replay(sub) -> None:
     rp = sub.add_parser("replay", help="summarise (and plot) a recorded run; exit 7: the file is truncated, 8: damaged")
     rp.add_argument("file")
-    rp.add_argument("--plot", metavar="DIR", help="write figures: per agent true and estimated state, input with "
-                                                 "its bounds, gamma(t) and V(t); an all-agents overview")
-    rp.add_argument("--format", nargs="+", choices=FIGURE_FORMATS, default=["png"],
-                    help="figure file format(s) for --plot (default png)")
-    rp.add_argument("--export", nargs=2, metavar=("FORMAT", "DIR"), action=_ExportAction,
-                    help="write the recorded arrays (every state, estimate, input, certificate per tick) into "
-                         "DIR: FORMAT is csv (RUN.csv and RUN.columns.csv, units and meanings) or parquet "
-                         "(RUN.parquet, units and meanings in the field metadata; needs rdlmpc[parquet])")
+    rp.add_argument(
+        "--plot",
+        metavar="DIR",
+        help="write figures: per agent true and estimated state, input with "
+        "its bounds, gamma(t) and V(t); an all-agents overview",
+    )
+    rp.add_argument(
+        "--format",
+        nargs="+",
+        choices=FIGURE_FORMATS,
+        default=["png"],
+        help="figure file format(s) for --plot (default png)",
+    )
+    rp.add_argument(
+        "--export",
+        nargs=2,
+        metavar=("FORMAT", "DIR"),
+        action=_ExportAction,
+        help="write the recorded arrays (every state, estimate, input, certificate per tick) into "
+        "DIR: FORMAT is csv (RUN.csv and RUN.columns.csv, units and meanings) or parquet "
+        "(RUN.parquet, units and meanings in the field metadata; needs rdlmpc[parquet])",
+    )
     rp.add_argument("--republish", action="store_true", help="put the recorded messages back on Zenoh")
     rp.add_argument("--speed", type=float, default=1.0, help="time scale of --republish (0: as fast as possible)")
-    add_router_options(rp, "router for --republish (default: an embedded one)",
-                       zenoh_config="Zenoh JSON5 config file for --republish")
+    add_router_options(
+        rp, "router for --republish (default: an embedded one)", zenoh_config="Zenoh JSON5 config file for --republish"
+    )

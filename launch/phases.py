@@ -185,8 +185,14 @@ class Phases:
             self.res.ready_s = time.monotonic() - self.t_start
             say(self.progress, f"all {len(self.plan.expected)} nodes ready in {self.res.ready_s:.1f} s")
 
-    def run_ticks(self, stats: list[PlantStats], T: int, changes: "queue.Queue[PeerChange]",
-                  router_watch: Callable[[], str] | None, bar: Progress) -> None:
+    def run_ticks(
+        self,
+        stats: list[PlantStats],
+        T: int,
+        changes: "queue.Queue[PeerChange]",
+        router_watch: Callable[[], str] | None,
+        bar: Progress,
+    ) -> None:
         """Follow the run until every tick ran, the plant exits, a node dies, the router is lost,
         the nodes are not ready in time, or a stop."""
         last_rss, was_ready = 0.0, False
@@ -196,8 +202,9 @@ class Phases:
             _peer_changes(changes, self.res, self.publish, self.progress, self.t_start, stats)
             was_ready = was_ready or self.all_seen()
             if not was_ready and time.monotonic() > self.ready_deadline:
-                self.res.reason = (f"nodes not ready after {self.ready_timeout:.0f} s: "
-                                   f"{sorted(self.plan.expected - self.alive.alive)}")
+                self.res.reason = (
+                    f"nodes not ready after {self.ready_timeout:.0f} s: {sorted(self.plan.expected - self.alive.alive)}"
+                )
                 return
             if time.monotonic() - last_rss > RSS_PERIOD:
                 last_rss = time.monotonic()
@@ -238,9 +245,12 @@ class Phases:
                     break
                 if let_pass is None:  # the first signal since the last tick: it passes, said once
                     let_pass = self.stop.count
-                    say(True, f"rdlmpc: {signal_name(self.stop.signum or signal.SIGINT)} after the last tick: the "
-                              "run has completed; the recorder is finishing the file and its views (again to stop "
-                              "the views; `rdlmpc views` makes them afterwards)")
+                    say(
+                        True,
+                        f"rdlmpc: {signal_name(self.stop.signum or signal.SIGINT)} after the last tick: the "
+                        "run has completed; the recorder is finishing the file and its views (again to stop "
+                        "the views; `rdlmpc views` makes them afterwards)",
+                    )
                 elif self.stop.count > let_pass:
                     say(True, "rdlmpc: the views stopped; `rdlmpc views` makes the rest from the recording")
                     break
@@ -266,9 +276,11 @@ def deaths_at_shutdown(reports: dict, optional: set[str], died: list[Death]) -> 
     but the optional ones (the live view: how it ended is in its log, not the run's verdict) and
     those already reported."""
     known = {d.node for d in died}
-    return [Death(name, rep.describe()) for name, rep in reports.items()
-            if name not in optional and name not in known
-            and rep.returncode not in (0, None) and rep.signal_needed is None]
+    return [
+        Death(name, rep.describe())
+        for name, rep in reports.items()
+        if name not in optional and name not in known and rep.returncode not in (0, None) and rep.signal_needed is None
+    ]
 
 
 def verdict(res: LaunchResult, stats: list[PlantStats], T: int, failures: dict[str, str]) -> LaunchResult:
@@ -280,21 +292,30 @@ def verdict(res: LaunchResult, stats: list[PlantStats], T: int, failures: dict[s
     if not res.completed and not res.reason and RECORDER in failures:
         res.reason = f"the recorder stopped the run: {failures[RECORDER]}"
     if not res.completed and not res.reason:
-        res.reason = ("a node died: " + ", ".join(map(str, res.died)) if res.died
-                      else f"only {res.ticks} of {T} ticks ran")
+        res.reason = (
+            "a node died: " + ", ".join(map(str, res.died)) if res.died else f"only {res.ticks} of {T} ticks ran"
+        )
     return res
 
 
-def supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress: bool,
-               ready_timeout: float, router_watch=None,
-               supervisor: Callable[[Path], Any] | None = None) -> LaunchResult:
+def supervise(
+    cfg: RunConfig,
+    plan: LaunchPlan,
+    session: zenoh.Session,
+    progress: bool,
+    ready_timeout: float,
+    router_watch=None,
+    supervisor: Callable[[Path], Any] | None = None,
+) -> LaunchResult:
     """Start the run's processes and follow it to its end, in the phases of :class:`Phases`. ``supervisor``: what
     makes the supervisor from the run's folder (default :class:`Supervisor`; ``--hosts``: the launch.fleet's)."""
     T = cfg.scenario.n_ticks
     res = LaunchResult(completed=False, run=plan.run, out=plan.out)
     feed = Feed(plan.run)
-    subs = [session.declare_subscriber(plant_key(plan.run, "stats"), feed.on_stats),
-            session.declare_subscriber(events_key(plan.run, RECORDER), feed.on_failure)]
+    subs = [
+        session.declare_subscriber(plant_key(plan.run, "stats"), feed.on_stats),
+        session.declare_subscriber(events_key(plan.run, RECORDER), feed.on_failure),
+    ]
     events_pub = session.declare_publisher(events_key(plan.run, LAUNCHER))
     changes: queue.Queue[PeerChange] = queue.Queue()
 
@@ -304,13 +325,18 @@ def supervise(cfg: RunConfig, plan: LaunchPlan, session: zenoh.Session, progress
         res.sent += 1
 
     try:
-        with shutdown_signals(raise_on_repeat=False) as stop, \
-                LivelinessWatcher(session, alive_all(plan.run)) as alive, \
-                PeerMonitor(session, plan.run, plan.expected, changes.put), \
-                (supervisor or (lambda d: Supervisor(run_dir=d)))(plan.run_dir) as sup:
+        with (
+            shutdown_signals(raise_on_repeat=False) as stop,
+            LivelinessWatcher(session, alive_all(plan.run)) as alive,
+            PeerMonitor(session, plan.run, plan.expected, changes.put),
+            (supervisor or (lambda d: Supervisor(run_dir=d)))(plan.run_dir) as sup,
+        ):
             ph = Phases(plan, res, sup, alive, stop, publish, progress, ready_timeout)
-            say(progress, f"run {plan.run}: {cfg.run.method}, {cfg.system_spec.name} of {cfg.n_agents} agents, "
-                           f"{T} ticks, {cfg.run.mode}; logs in {plan.run_dir}")
+            say(
+                progress,
+                f"run {plan.run}: {cfg.run.method}, {cfg.system_spec.name} of {cfg.n_agents} agents, "
+                f"{T} ticks, {cfg.run.mode}; logs in {plan.run_dir}",
+            )
             ph.start_recorder()
             ph.start_the_others()
             ph.wait_ready()
@@ -351,8 +377,14 @@ def collect_exits(sup: Supervisor, res: LaunchResult, publish=lambda event, deta
     return bool(res.died)
 
 
-def _peer_changes(changes: "queue.Queue[PeerChange]", res: LaunchResult, publish, progress: bool,
-                  t_start: float, stats: list[PlantStats]) -> None:
+def _peer_changes(
+    changes: "queue.Queue[PeerChange]",
+    res: LaunchResult,
+    publish,
+    progress: bool,
+    t_start: float,
+    stats: list[PlantStats],
+) -> None:
     while True:
         try:
             ch = changes.get_nowait()

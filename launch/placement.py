@@ -48,8 +48,11 @@ class RemoteProcess:
 
 
 def _links(value: object, where: str) -> tuple[int, ...]:
-    if (not isinstance(value, list) or not value
-            or not all(isinstance(i, int) and not isinstance(i, bool) for i in value)):
+    if (
+        not isinstance(value, list)
+        or not value
+        or not all(isinstance(i, int) and not isinstance(i, bool) for i in value)
+    ):
         raise ConfigError(f"{where}: links: expected a non-empty list of link numbers, got {value!r}")
     return tuple(value)
 
@@ -114,8 +117,9 @@ def check_placement(cfg: RunConfig, hosts: dict[str, HostSpec]) -> tuple[int, ..
     """Each host's links are links of ``cfg``, none on two hosts, and the method is a distributed one; the links
     left to the launcher's machine (a one-line ConfigError otherwise)."""
     if cfg.run.method.centralized:
-        raise ConfigError(f"--hosts: {cfg.run.method} has one controller, on the launcher's machine: "
-                          "nothing to place on hosts")
+        raise ConfigError(
+            f"--hosts: {cfg.run.method} has one controller, on the launcher's machine: nothing to place on hosts"
+        )
     owner: dict[int, str] = {}
     for name, spec in hosts.items():
         for i in spec.links:
@@ -127,8 +131,9 @@ def check_placement(cfg: RunConfig, hosts: dict[str, HostSpec]) -> tuple[int, ..
     return tuple(i for i in range(cfg.n_agents) if i not in owner)
 
 
-def remote_processes(hosts: dict[str, HostSpec], per_process: int, env: dict[str, str], mode: str,
-                     restart: bool = True) -> list[RemoteProcess]:
+def remote_processes(
+    hosts: dict[str, HostSpec], per_process: int, env: dict[str, str], mode: str, restart: bool = True
+) -> list[RemoteProcess]:
     """Each host's agent processes (one agent each, or K to a process as ``--agents-per-process``), with the
     launcher's environment ``env`` (no secret in it) and the security ``mode``; restarted as agents are."""
     procs = []
@@ -139,10 +144,14 @@ def remote_processes(hosts: dict[str, HostSpec], per_process: int, env: dict[str
                 name, argv = nodes[0], ["agent", "--link", str(links[0])]
             else:
                 name, argv = host_name(links), ["agents", "--links", *map(str, links)]
-            procs.append(RemoteProcess(host, ProcessSpec(name, argv, env={**env, MODE_ENV: mode}, restart=restart,
-                                                         max_restarts=AGENT_RESTARTS), nodes))
+            procs.append(
+                RemoteProcess(
+                    host,
+                    ProcessSpec(name, argv, env={**env, MODE_ENV: mode}, restart=restart, max_restarts=AGENT_RESTARTS),
+                    nodes,
+                )
+            )
     return procs
 
 
-__all__ = ["HostSpec", "RemoteProcess", "check_placement", "parse_host_options", "read_hosts_file",
-           "remote_processes"]
+__all__ = ["HostSpec", "RemoteProcess", "check_placement", "parse_host_options", "read_hosts_file", "remote_processes"]

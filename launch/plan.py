@@ -62,7 +62,7 @@ def groups_of(links: list[int], per_process: int) -> list[tuple[int, ...]]:
     """``links`` in order, ``per_process`` to a group, the last holding what is left (:func:`agent_groups`)."""
     if per_process < 1:
         raise ConfigError(f"--agents-per-process: expected K >= 1, got {per_process}")
-    return [tuple(links[s:s + per_process]) for s in range(0, len(links), per_process)]
+    return [tuple(links[s : s + per_process]) for s in range(0, len(links), per_process)]
 
 
 def host_name(links: tuple[int, ...]) -> str:
@@ -81,10 +81,22 @@ def node_env() -> dict[str, str]:
     return {k: v for k, v in SINGLE_THREADED.items() if k not in os.environ}
 
 
-def node_argv(role: str, config_path: Path, run: str, connect: str, *extra: str,
-              zenoh_config: str | None = None) -> list[str]:
-    argv = [sys.executable, "-m", "rdlmpc.launch.cli", role, "--config", str(config_path), "--run", run,
-            "--connect", connect, *extra]
+def node_argv(
+    role: str, config_path: Path, run: str, connect: str, *extra: str, zenoh_config: str | None = None
+) -> list[str]:
+    argv = [
+        sys.executable,
+        "-m",
+        "rdlmpc.launch.cli",
+        role,
+        "--config",
+        str(config_path),
+        "--run",
+        run,
+        "--connect",
+        connect,
+        *extra,
+    ]
     if zenoh_config:
         argv += ["--zenoh-config", zenoh_config]
     return argv
@@ -95,12 +107,22 @@ def run_dir_of(out: Path) -> Path:
     return out.with_suffix("").with_name(out.stem + ".logs")
 
 
-def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None,
-             zenoh_config: str | None = None, restart_agents: bool = True,
-             security: RunSecurity | None = None, mode: str = "external",
-             node_files: dict[str, str] | None = None, origin: dict[str, str] | None = None,
-             live: tuple[str, int] | None = None, agents_per_process: int = 1, links: tuple[int, ...] | None = None
-             ) -> LaunchPlan:
+def describe(
+    cfg: RunConfig,
+    out: Path,
+    endpoint: str,
+    *,
+    run: str | None = None,
+    zenoh_config: str | None = None,
+    restart_agents: bool = True,
+    security: RunSecurity | None = None,
+    mode: str = "external",
+    node_files: dict[str, str] | None = None,
+    origin: dict[str, str] | None = None,
+    live: tuple[str, int] | None = None,
+    agents_per_process: int = 1,
+    links: tuple[int, ...] | None = None,
+) -> LaunchPlan:
     """The processes of one run: plant, recorder, and the agents or the central controller.
 
     ``live``: ``(host, port)`` of the live view (:mod:`~rdlmpc.launch.live`), one more process, logged
@@ -115,6 +137,7 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
     ``agents_per_process``: K > 1 runs the agents K to a host process (:func:`agent_groups`), each
     host with every one of its agents' credentials and Zenoh configs. ``links``: the agents started here (default
     all; the others are on hosts, :mod:`~rdlmpc.launch.placement`). Long: one statement per kind of process."""
+
     def zc(name: str) -> str | None:
         return node_files[name] if node_files else zenoh_config
 
@@ -131,36 +154,76 @@ def describe(cfg: RunConfig, out: Path, endpoint: str, *, run: str | None = None
 
     hosted: dict[str, tuple[str, ...]] = {}
     here = tuple(range(cfg.n_agents)) if links is None else links
-    procs = [ProcessSpec(RECORDER, node_argv("record", config_path, run, endpoint, "--out", str(out),
-                                             zenoh_config=zc(RECORDER)), **env(RECORDER)),
-             ProcessSpec(PLANT, node_argv("plant", config_path, run, endpoint, zenoh_config=zc(PLANT)),
-                         **env(PLANT))]
+    procs = [
+        ProcessSpec(
+            RECORDER,
+            node_argv("record", config_path, run, endpoint, "--out", str(out), zenoh_config=zc(RECORDER)),
+            **env(RECORDER),
+        ),
+        ProcessSpec(PLANT, node_argv("plant", config_path, run, endpoint, zenoh_config=zc(PLANT)), **env(PLANT)),
+    ]
     if live is not None:
         host, port = live
-        procs.append(ProcessSpec(LIVE, node_argv("live", config_path, run, endpoint, "--host", host, "--port",
-                                                   str(port), zenoh_config=zc(MONITOR)),
-                                 **env(MONITOR), required=False))
+        procs.append(
+            ProcessSpec(
+                LIVE,
+                node_argv(
+                    "live", config_path, run, endpoint, "--host", host, "--port", str(port), zenoh_config=zc(MONITOR)
+                ),
+                **env(MONITOR),
+                required=False,
+            )
+        )
     if cfg.run.method.centralized:
-        procs.append(ProcessSpec(CENTRAL, node_argv("central", config_path, run, endpoint,
-                                                    zenoh_config=zc(CENTRAL)), **env(CENTRAL)))
+        procs.append(
+            ProcessSpec(
+                CENTRAL, node_argv("central", config_path, run, endpoint, zenoh_config=zc(CENTRAL)), **env(CENTRAL)
+            )
+        )
     elif agents_per_process == 1:
-        procs += [ProcessSpec(agent_node(i), node_argv("agent", config_path, run, endpoint, "--link", str(i),
-                                                       zenoh_config=zc(agent_node(i))),
-                              restart=restart_agents, max_restarts=AGENT_RESTARTS, **env(agent_node(i)))
-                  for i in here]
+        procs += [
+            ProcessSpec(
+                agent_node(i),
+                node_argv("agent", config_path, run, endpoint, "--link", str(i), zenoh_config=zc(agent_node(i))),
+                restart=restart_agents,
+                max_restarts=AGENT_RESTARTS,
+                **env(agent_node(i)),
+            )
+            for i in here
+        ]
     else:
         for group in groups_of(list(here), agents_per_process):
             nodes = hosted[host_name(group)] = tuple(map(agent_node, group))
-            procs.append(_host_spec(host_name(group), node_argv("agents", config_path, run, endpoint, "--links",
-                                                                *map(str, group)), [zc(n) for n in nodes],
-                                    restart_agents, **process_env(security, nodes, base, mode)))
+            procs.append(
+                _host_spec(
+                    host_name(group),
+                    node_argv("agents", config_path, run, endpoint, "--links", *map(str, group)),
+                    [zc(n) for n in nodes],
+                    restart_agents,
+                    **process_env(security, nodes, base, mode),
+                )
+            )
     expected = frozenset(run_nodes(cfg))
-    return LaunchPlan(run=run, config_path=config_path, out=out, run_dir=run_dir, processes=tuple(procs),
-                      expected=expected, hosted=hosted)
+    return LaunchPlan(
+        run=run,
+        config_path=config_path,
+        out=out,
+        run_dir=run_dir,
+        processes=tuple(procs),
+        expected=expected,
+        hosted=hosted,
+    )
 
 
-def _host_spec(name: str, argv: list[str], zenoh_configs: list[str | None], restart: bool, *,
-               env: dict[str, str], prepare: Callable[[], None] | None) -> ProcessSpec:
+def _host_spec(
+    name: str,
+    argv: list[str],
+    zenoh_configs: list[str | None],
+    restart: bool,
+    *,
+    env: dict[str, str],
+    prepare: Callable[[], None] | None,
+) -> ProcessSpec:
     """The process of a host of agents: ``argv`` with their Zenoh configs (each its own, ``--deploy``; or the
     one they share, given once), ``env`` with their credentials; restarted as a whole, like an agent."""
     files = [f for f in zenoh_configs if f]
@@ -187,12 +250,19 @@ def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None, *, live: boo
         raise ConfigError(f"--deploy: {deploy} is not a directory (write one with: rdlmpc deploy --out {deploy})")
     names = (*run_nodes(cfg), LAUNCHER, *((MONITOR,) if live else ()))
     # a node's file in DIR, or in the folder of the host `deploy --host` gave it (DIR/hosts/<host>/)
-    files = {n: next((f for f in (deploy / f"{n}.json5", *sorted(deploy.glob(f"hosts/*/{n}.json5"))) if f.is_file()),
-                     deploy / f"{n}.json5") for n in names}
+    files = {
+        n: next(
+            (f for f in (deploy / f"{n}.json5", *sorted(deploy.glob(f"hosts/*/{n}.json5"))) if f.is_file()),
+            deploy / f"{n}.json5",
+        )
+        for n in names
+    }
     missing = sorted(n for n, f in files.items() if not f.is_file())
     if missing:
-        raise ConfigError(f"--deploy: {deploy} has no {', '.join(f'{n}.json5' for n in missing)} "
-                          f"(rdlmpc deploy writes one per node of the config it is given)")
+        raise ConfigError(
+            f"--deploy: {deploy} has no {', '.join(f'{n}.json5' for n in missing)} "
+            f"(rdlmpc deploy writes one per node of the config it is given)"
+        )
     return {n: str(f.resolve()) for n, f in files.items()}
 
 
@@ -201,8 +271,12 @@ def yielding_controllers(plan: LaunchPlan, cfg: RunConfig) -> LaunchPlan:
     run the machine cannot keep up with must slow its controllers, all alike, not the plant, which is
     the run's clock, nor the recorder (agents/node.py, ``REALTIME_NICENESS``)."""
     ours = set(controllers(cfg.n_agents, cfg.run.method.centralized))
-    return replace(plan, processes=tuple(
-        replace(p, env={**p.env, NICENESS_ENV: str(REALTIME_NICENESS)})
-        if set(plan.hosted.get(p.name, (p.name,))) <= ours else p
-        for p in plan.processes))
-
+    return replace(
+        plan,
+        processes=tuple(
+            replace(p, env={**p.env, NICENESS_ENV: str(REALTIME_NICENESS)})
+            if set(plan.hosted.get(p.name, (p.name,))) <= ours
+            else p
+            for p in plan.processes
+        ),
+    )

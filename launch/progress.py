@@ -40,8 +40,16 @@ class Progress:
     one (default: ``stream.isatty()``). ``clock``: seconds, monotonic (a test passes its own).
     """
 
-    def __init__(self, total: int, unit: str = "tick", *, stream: TextIO | None = None, tty: bool | None = None,
-                 enabled: bool = True, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        total: int,
+        unit: str = "tick",
+        *,
+        stream: TextIO | None = None,
+        tty: bool | None = None,
+        enabled: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.total = max(int(total), 1)
         self.unit = unit
         self.stream = stream if stream is not None else sys.stderr
@@ -137,10 +145,15 @@ class CompileNotice(DiskProblemCache):
     def line(self) -> str:
         where = f"; then cached in {self.directory}" if self.directory is not None else " (the disk cache is off)"
         last = self.last_compile()
-        how_long = (f"; the last compile here took {last[1]:.0f} s for {last[0]} problem(s), about "
-                    f"{last[1] / max(last[0], 1):.0f} s each" if last is not None else "")
-        return (f"compiling the optimisation problems of {self.what} (its first run on this machine{where})"
-                f"{how_long} ...")
+        how_long = (
+            f"; the last compile here took {last[1]:.0f} s for {last[0]} problem(s), about "
+            f"{last[1] / max(last[0], 1):.0f} s each"
+            if last is not None
+            else ""
+        )
+        return (
+            f"compiling the optimisation problems of {self.what} (its first run on this machine{where}){how_long} ..."
+        )
 
     def load(self, key: str):
         found = super().load(key)

@@ -31,8 +31,14 @@ def git_commit(source: Path | None = None) -> str:
     here = source or Path(__file__).resolve().parent
 
     def git(*args: str) -> str:
-        return subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=GIT_TIMEOUT,
-                              check=True, stdin=subprocess.DEVNULL).stdout.strip()
+        return subprocess.run(
+            ["git", "-C", str(here), *args],
+            capture_output=True,
+            text=True,
+            timeout=GIT_TIMEOUT,
+            check=True,
+            stdin=subprocess.DEVNULL,
+        ).stdout.strip()
 
     try:
         top = Path(git("rev-parse", "--show-toplevel"))

@@ -76,13 +76,24 @@ def model_metadata(system: System, Ts: float) -> dict[str, str]:
     ``whole_vertices`` the whole system's vertices when they fit :data:`WHOLE_VERTEX_BUDGET`.
     """
     dc = discretise(system, Ts)
-    out: dict[str, str] = {"Ts": repr(Ts), "n_agents": str(system.n_agents), "time": system.time,
-                           "system": json.dumps(system.to_dict())}
+    out: dict[str, str] = {
+        "Ts": repr(Ts),
+        "n_agents": str(system.n_agents),
+        "time": system.time,
+        "system": json.dumps(system.to_dict()),
+    }
     for i, verts in enumerate(dc.vertices):
         for tag, m in (("nominal", dc.nominal[i]), *((f"vertex{l}", v) for l, v in enumerate(verts))):
-            out[f"agent{i}.{tag}"] = json.dumps({"A": m.A.tolist(), "B": m.B.tolist(), "D": m.D.tolist(),
-                                                "C": m.C.tolist(), "neighbours": list(m.neighbours),
-                                                "neighbour_dims": list(m.neighbour_dims)})
+            out[f"agent{i}.{tag}"] = json.dumps(
+                {
+                    "A": m.A.tolist(),
+                    "B": m.B.tolist(),
+                    "D": m.D.tolist(),
+                    "C": m.C.tolist(),
+                    "neighbours": list(m.neighbours),
+                    "neighbour_dims": list(m.neighbour_dims),
+                }
+            )
     n, m = system.n_states, system.n_inputs
     if system.n_whole_vertices * n * (n + m) <= WHOLE_VERTEX_BUDGET:
         out["whole_vertices"] = json.dumps([[P.tolist(), G.tolist()] for P, G in dc.whole_vertices()])
@@ -128,8 +139,9 @@ OWN_STOP_WAIT = 2.0
 OWN_STOP_POLL = 0.05
 
 
-def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zenoh_config: str | None = None,
-                 linger: float = LINGER) -> int:
+def run_recorder(
+    cfg: RunConfig, run: str, connect: list[str], out: str, *, zenoh_config: str | None = None, linger: float = LINGER
+) -> int:
     """Record the run to ``out`` until it is over (or a signal arrives), then make its views."""
     meta = {
         "rdlmpc.config": {"json": json.dumps(cfg.to_dict()), "run": run},
@@ -145,8 +157,10 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
 
     # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
-    with shutdown_signals(raise_on_repeat=False) as stop, \
-            McapRecorder(out, metadata=meta, run=run, n_links=cfg.n_agents, sim_clock=sim_clock) as rec:
+    with (
+        shutdown_signals(raise_on_repeat=False) as stop,
+        McapRecorder(out, metadata=meta, run=run, n_links=cfg.n_agents, sim_clock=sim_clock) as rec,
+    ):
         _record(cfg, run, connect, zenoh_config, linger, rec, stop)
         # The session is closed: the views, until done or a signal that comes during the pass (a
         # signal that ended the run does not count: its views are still made). The file closes
@@ -157,15 +171,15 @@ def run_recorder(cfg: RunConfig, run: str, connect: list[str], out: str, *, zeno
         log.info("views %s: %d in %.1f s", made, rec.views, time.monotonic() - t0)
     if rec.failed is not None:
         # one line, the launcher shows it and ends the run; what was flushed before stays readable
-        log.error("%s; stopping the run (%d messages recorded before, %d lost)", rec.failed, rec.written,
-                  rec.io_errors)
+        log.error("%s; stopping the run (%d messages recorded before, %d lost)", rec.failed, rec.written, rec.io_errors)
         return RECORDER_IO_FAILED
     log.info("recorded %d messages (%d rejected) to %s", rec.written, rec.rejected, out)
     return 0
 
 
-def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None, linger: float,
-            rec: McapRecorder, stop) -> None:
+def _record(
+    cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None, linger: float, rec: McapRecorder, stop
+) -> None:
     """The run, recorded into ``rec`` until it is over or ``stop`` is set, and the session closed.
 
     One function, longer than most: the Zenoh callback, the drain and the loop share the queue
@@ -176,8 +190,7 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
     inbox: deque[tuple[str, bytes, int]] = deque()  # append/popleft are atomic: no lock needed
     wake = threading.Event()
     state = {"finished_at": None, "own_stop": False}
-    with NodeTransport(RECORDER, run, connect, cfg.n_agents, zenoh_config=zenoh_config,
-                       limits=limits_for(cfg)) as tr:
+    with NodeTransport(RECORDER, run, connect, cfg.n_agents, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
 
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
             key, data = str(sample.key_expr), sample.payload.to_bytes()
@@ -244,8 +257,10 @@ def _record(cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | No
             drain()
         sub.undeclare()
         drain()
-        rec.add_metadata("rdlmpc.stop", {"reason": "signal" if stop.is_set() else "run finished",
-                                         "missing_stops": ",".join(sorted(waiting))})
+        rec.add_metadata(
+            "rdlmpc.stop",
+            {"reason": "signal" if stop.is_set() else "run finished", "missing_stops": ",".join(sorted(waiting))},
+        )
 
 
 __all__ = ["run_recorder", "model_metadata", "versions"]

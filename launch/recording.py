@@ -31,9 +31,15 @@ def config_of(log: RunLog) -> tuple[str, RunConfig]:
     """The recorded run's id and config (its ``rdlmpc.config`` metadata); ValueError if it has none."""
     meta = log.metadata.get("rdlmpc.config")
     if not meta:
-        raise ValueError("not an rdlmpc recording: no rdlmpc.config metadata"
-                         + (f" (the file is cut short, {log.lost_bytes} bytes unreadable: its recorder was killed "
-                            "before it wrote the metadata)" if log.truncated else ""))
+        raise ValueError(
+            "not an rdlmpc recording: no rdlmpc.config metadata"
+            + (
+                f" (the file is cut short, {log.lost_bytes} bytes unreadable: its recorder was killed "
+                "before it wrote the metadata)"
+                if log.truncated
+                else ""
+            )
+        )
     return meta.get("run", ""), from_dict(json.loads(meta["json"]))
 
 
@@ -77,18 +83,22 @@ def trajectory_of(log: RunLog, cfg: RunConfig | None = None):
     N = system.n_agents
     topo = ReplayTopology.of(cfg, log)  # plug and play: an absent agent has no measurement (NaN in y)
     ks = [k for k in sorted(set(xs) & set(us)) if len(ys[k]) == (N if topo is None else len(topo.at(k).present))]
-    ks = ks[:next((n for n, k in enumerate(ks) if k != n), len(ks))]  # the complete prefix 0..T-1
+    ks = ks[: next((n for n, k in enumerate(ks) if k != n), len(ks))]  # the complete prefix 0..T-1
     T = len(ks)
     x = np.array([xs[k] for k in ks] + ([xs[T]] if T in xs else []))
     if x.shape[0] == T:  # no state after the last input recorded: the trajectory ends at x(T-1)
         ks, T = ks[:-1], T - 1
     y = np.array([np.concatenate([ys[k].get(i, np.full(system.agents[i].n_y, np.nan)) for i in range(N)]) for k in ks])
-    return Trajectory(system=system, t=np.arange(T + 1) * cfg.run.Ts, x=x[:T + 1].reshape(T + 1, system.n_states),
-                      u=np.array([us[k] for k in ks]).reshape(T, system.n_inputs),
-                      weights=np.array([ws[k] for k in ks]).reshape(T, system.n_weights),
-                      y=y.reshape(T, system.n_outputs),
-                      certificates=[], solve_time=np.array([[steps[k].get(i, np.nan) for i in range(N)] for k in ks]
-                                                           ).reshape(T, N))
+    return Trajectory(
+        system=system,
+        t=np.arange(T + 1) * cfg.run.Ts,
+        x=x[: T + 1].reshape(T + 1, system.n_states),
+        u=np.array([us[k] for k in ks]).reshape(T, system.n_inputs),
+        weights=np.array([ws[k] for k in ks]).reshape(T, system.n_weights),
+        y=y.reshape(T, system.n_outputs),
+        certificates=[],
+        solve_time=np.array([[steps[k].get(i, np.nan) for i in range(N)] for k in ks]).reshape(T, N),
+    )
 
 
 def load_trajectory(path: str | os.PathLike):
@@ -158,7 +168,7 @@ def recording_of(log: RunLog) -> Recording:
     for _, _, m in log.of_type(Estimate):
         if m.k < T and 0 <= m.link < N and m.x_prior.shape == (system.agents[m.link].n_x,):
             x_hat[m.k, system.state_slices[m.link]] = m.x_prior
-    for d in (decisions(log, central).by_tick.values() if certifiers else ()):
+    for d in decisions(log, central).by_tick.values() if certifiers else ():
         m = d.certificate
         col = 0 if central else d.link
         if m is None or not (d.k < T and 0 <= col < len(certifiers)) or (d.link == -1) != central:
@@ -175,9 +185,24 @@ def recording_of(log: RunLog) -> Recording:
     stats = {m.k: m for _, _, m in log.of_type(PlantStats)}
     misses = np.array([stats[k].deadline_misses_total for k in range(T)], dtype=int)
     walls = np.array([stats[k].tick_wall for k in range(T)], dtype=float)
-    return Recording(config=cfg, run=run, t=tr.t, x=tr.x, u=tr.u, y=tr.y, weights=tr.weights, x_hat=x_hat,
-                     certifiers=certifiers, gamma=gamma, V=V, fallback=fallback, u_max=system.u_max_vector(),
-                     deadline_misses=misses, tick_wall=walls, step_time=tr.solve_time)
+    return Recording(
+        config=cfg,
+        run=run,
+        t=tr.t,
+        x=tr.x,
+        u=tr.u,
+        y=tr.y,
+        weights=tr.weights,
+        x_hat=x_hat,
+        certifiers=certifiers,
+        gamma=gamma,
+        V=V,
+        fallback=fallback,
+        u_max=system.u_max_vector(),
+        deadline_misses=misses,
+        tick_wall=walls,
+        step_time=tr.solve_time,
+    )
 
 
 def load(path: str | os.PathLike, *, allow_damaged: bool = False) -> Recording:

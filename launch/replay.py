@@ -181,8 +181,14 @@ def vertices_of(log: RunLog, i: int) -> tuple[AgentModel, ...]:
 
     def model(tag: str) -> AgentModel:
         d = json.loads(meta[f"agent{i}.{tag}"])
-        return AgentModel(A=np.array(d["A"]), B=np.array(d["B"]), D=np.array(d["D"]), C=np.array(d["C"]),
-                          neighbours=tuple(d["neighbours"]), neighbour_dims=tuple(d.get("neighbour_dims", ())))
+        return AgentModel(
+            A=np.array(d["A"]),
+            B=np.array(d["B"]),
+            D=np.array(d["D"]),
+            C=np.array(d["C"]),
+            neighbours=tuple(d["neighbours"]),
+            neighbour_dims=tuple(d.get("neighbour_dims", ())),
+        )
 
     out = []
     while f"agent{i}.vertex{len(out)}" in meta:
@@ -190,8 +196,9 @@ def vertices_of(log: RunLog, i: int) -> tuple[AgentModel, ...]:
     return tuple(out)
 
 
-def recheck(cert: LMICertificate, vertices: tuple[AgentModel, ...], M: np.ndarray, R: np.ndarray,
-            u_max: np.ndarray) -> float:
+def recheck(
+    cert: LMICertificate, vertices: tuple[AgentModel, ...], M: np.ndarray, R: np.ndarray, u_max: np.ndarray
+) -> float:
     """Worst relative smallest eigenvalue of the decrease and input LMIs at the recorded values.
 
     The recorded values are in original coordinates; they are rescaled exactly (``Q / c``,
@@ -207,19 +214,42 @@ def recheck(cert: LMICertificate, vertices: tuple[AgentModel, ...], M: np.ndarra
     Yn = np.array(cert.F) @ Qn
     ab = cert.alpha * cert.beta
     n = Q.shape[0]
-    blocks = lmi_blocks(vertices, sqrtm_psd(M), sqrtm_psd(R), Qn, Yn, np.array(cert.K), gn,
-                        np.zeros(n), an, ab, bn, np.asarray(u_max, dtype=float) ** 2 / c)
+    blocks = lmi_blocks(
+        vertices,
+        sqrtm_psd(M),
+        sqrtm_psd(R),
+        Qn,
+        Yn,
+        np.array(cert.K),
+        gn,
+        np.zeros(n),
+        an,
+        ab,
+        bn,
+        np.asarray(u_max, dtype=float) ** 2 / c,
+    )
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks[1:])
 
 
-def recheck_input(cert: LMICertificate, u: np.ndarray, vertices: tuple[AgentModel, ...], M: np.ndarray,
-                  R: np.ndarray) -> tuple[float, float]:
+def recheck_input(
+    cert: LMICertificate, u: np.ndarray, vertices: tuple[AgentModel, ...], M: np.ndarray, R: np.ndarray
+) -> tuple[float, float]:
     """``(margin, scale)`` of (*) at the applied input ``u``, recomputed from the recorded certificate:
     ``P = gamma Q^-1``, ``alpha``, ``beta`` and ``x(k|k)`` from ``cert``, the vertices from the metadata."""
     P = cert.gamma * np.linalg.inv(np.array(cert.Q))  # the agent's arithmetic (RDLMPCController.gains)
     ball = (np.array(cert.z_hat), cert.z_radius**2) if cert.ball == "error" else None  # the agent's own ball
-    return input_margin(P, cert.gamma, cert.alpha, cert.beta, M, R, stack_vertices(vertices), np.array(cert.x_hat),
-                        np.asarray(u, dtype=float), ball)
+    return input_margin(
+        P,
+        cert.gamma,
+        cert.alpha,
+        cert.beta,
+        M,
+        R,
+        stack_vertices(vertices),
+        np.array(cert.x_hat),
+        np.asarray(u, dtype=float),
+        ball,
+    )
 
 
 def whole_vertices_of(log: RunLog) -> list[tuple[np.ndarray, np.ndarray]] | None:
@@ -227,8 +257,9 @@ def whole_vertices_of(log: RunLog) -> list[tuple[np.ndarray, np.ndarray]] | None
     return None if text is None else [(np.array(P), np.array(G)) for P, G in json.loads(text)]
 
 
-def recheck_central(cert: LMICertificate, vertices: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray,
-                    R: np.ndarray, u_max: np.ndarray) -> float:
+def recheck_central(
+    cert: LMICertificate, vertices: list[tuple[np.ndarray, np.ndarray]], M: np.ndarray, R: np.ndarray, u_max: np.ndarray
+) -> float:
     """KBM certificate re-checked from the recorded ``gamma, Q, F`` and the whole system's vertex matrices.
 
     Decrease LMIs as in :func:`~rdlmpc.agents.cmpc.kbm_blocks` (rescaled by ``c = lambda_max(Q)``),
@@ -243,8 +274,7 @@ def recheck_central(cert: LMICertificate, vertices: list[tuple[np.ndarray, np.nd
     F = np.array(cert.F)
     Yn = F @ Qn
     n, m = Q.shape[0], F.shape[0]
-    blocks = kbm_blocks(vertices, sqrtm_psd(M), sqrtm_psd(R), Qn, Yn, np.eye(m), gn,
-                        np.zeros(n), np.ones(m))[1:-2]
+    blocks = kbm_blocks(vertices, sqrtm_psd(M), sqrtm_psd(R), Qn, Yn, np.eye(m), gn, np.zeros(n), np.ones(m))[1:-2]
     blocks.append(np.diag(1.0 - np.diag(F @ Q @ F.T) / u_max**2))
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks)
 
@@ -260,8 +290,9 @@ def summary_of(log: RunLog) -> Summary:
     system = cfg.system_spec
     N = system.n_agents
     u_max_all = system.u_max_vector()
-    s = Summary(run=run, config=cfg, counts=dict(log.counts), ticks=0, truncated=log.truncated,
-                lost_bytes=log.lost_bytes)
+    s = Summary(
+        run=run, config=cfg, counts=dict(log.counts), ticks=0, truncated=log.truncated, lost_bytes=log.lost_bytes
+    )
     seen: dict[str, Counter] = defaultdict(Counter)
     x_by_k: dict[int, np.ndarray] = {}
     u_by_k: dict[int, np.ndarray] = {}
@@ -327,8 +358,9 @@ def _outages(log: RunLog, n_links: int) -> list[Outage]:
     return outages(marks, [m for _, _, m in log.of_type(PlantStats)], n_links)
 
 
-def _cost_per_link(system, ticks: list[int], x_by_k: dict[int, np.ndarray],
-                   u_by_k: dict[int, np.ndarray]) -> list[float]:
+def _cost_per_link(
+    system, ticks: list[int], x_by_k: dict[int, np.ndarray], u_by_k: dict[int, np.ndarray]
+) -> list[float]:
     """Each link's cost over the ticks with a true state and an applied input of the system's sizes."""
     cost = np.zeros(system.n_agents)
     for k in ticks:
@@ -337,8 +369,9 @@ def _cost_per_link(system, ticks: list[int], x_by_k: dict[int, np.ndarray],
     return cost.tolist()
 
 
-def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1,
-                   topology=None) -> None:
+def _tally_missing(
+    s: Summary, seen: dict[str, Counter], ticks: list[int], N: int, method, every: int = 1, topology=None
+) -> None:
     """Per message type, the (link, tick) slots of the ticks that ran with no message, and those with
     more than one; a type the method does not publish is not counted, nor a link's Control off its decision
     schedule (``run.decide_every``), nor an absent agent's (``topology``). Certificates are not per tick
@@ -348,9 +381,14 @@ def _tally_missing(s: Summary, seen: dict[str, Counter], ticks: list[int], N: in
         expect_links = list(range(N))
         if name == "Estimate" and method.centralized:
             continue
-        s.missing[name] = sum(1 for k in ticks for i in expect_links
-                              if counter[(i, k)] == 0 and (not decided or decides_at(k, i, every))
-                              and (topology is None or i < 0 or topology.present(i, k)))
+        s.missing[name] = sum(
+            1
+            for k in ticks
+            for i in expect_links
+            if counter[(i, k)] == 0
+            and (not decided or decides_at(k, i, every))
+            and (topology is None or i < 0 or topology.present(i, k))
+        )
         s.duplicated[name] = sum(1 for v in counter.values() if v > 1)
 
 
@@ -406,8 +444,9 @@ def _fits(c, vertices: tuple[AgentModel, ...]) -> bool:
     return np.shape(c.K)[1:] == vertices[0].D.shape[1:] and np.shape(c.Q) == vertices[0].A.shape
 
 
-def _check_applied(s: Summary, log: RunLog, system, certs: list[Decision], x_by_k: dict,
-                   verts: dict, horizon: int) -> None:
+def _check_applied(
+    s: Summary, log: RunLog, system, certs: list[Decision], x_by_k: dict, verts: dict, horizon: int
+) -> None:
     """The inside-set and interaction-bound counts of :class:`Summary` (RD-LMPC; the applied inputs:
     :func:`count_applied`)."""
     slices = system.state_slices
@@ -479,9 +518,12 @@ def count_applied(s: Summary, log: RunLog, system, method, verts: dict, ds: Deci
                 why = policy[i]
             else:
                 c = certs.get((-1 if method.centralized else i, k))
-                why = input_counted(c.status if c else None, c.applied if c else "",
-                                    c is not None and _input_ok(s, log, system, c, st, i, verts, method.centralized),
-                                    method.centralized)
+                why = input_counted(
+                    c.status if c else None,
+                    c.applied if c else "",
+                    c is not None and _input_ok(s, log, system, c, st, i, verts, method.centralized),
+                    method.centralized,
+                )
                 if not why:
                     s.inputs_certified += 1
                     s.applied[c.applied] = s.applied.get(c.applied, 0) + 1
@@ -489,14 +531,20 @@ def count_applied(s: Summary, log: RunLog, system, method, verts: dict, ds: Deci
                 s.uncertified[why] = s.uncertified.get(why, 0) + 1
 
 
-def _input_ok(s: Summary, log: RunLog, system, c: LMICertificate, st: PlantStats, i: int, verts: dict,
-              centralized: bool = False) -> bool:
+def _input_ok(
+    s: Summary, log: RunLog, system, c: LMICertificate, st: PlantStats, i: int, verts: dict, centralized: bool = False
+) -> bool:
     """(*) re-checked at the input the plant applied to link ``i`` (RD-LMPC; C-MPC: not asked, True)."""
     if centralized:
         return True
     a = system.agents[i]
-    if c.status == "none" or c.applied not in ("qp", "law") or c.x_hat.shape != (a.n_x,) \
-            or not np.all(np.isfinite(c.x_hat)) or np.shape(c.Q) != (a.n_x, a.n_x):
+    if (
+        c.status == "none"
+        or c.applied not in ("qp", "law")
+        or c.x_hat.shape != (a.n_x,)
+        or not np.all(np.isfinite(c.x_hat))
+        or np.shape(c.Q) != (a.n_x, a.n_x)
+    ):
         return False
     u = np.asarray(st.u_applied)[system.input_slices[i]] if st.u_applied.shape == (system.n_inputs,) else None
     if u is None or u.shape != (a.n_u,):

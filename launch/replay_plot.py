@@ -44,8 +44,7 @@ def plot(path: str, out_dir: str, formats: tuple[str, ...] = ("png",)) -> list[s
             for h, name in enumerate(a.state_names):
                 ax[h].plot(t, rec.x[:, sx][:, h], color=fs.COLOURS[method], label="true")
                 if np.isfinite(rec.x_hat[:, sx][:, h]).any():
-                    ax[h].plot(tk, rec.x_hat[:, sx][:, h], color="k", **fs.ESTIMATE_STYLE,
-                               label="estimate x(k|k-1)")
+                    ax[h].plot(tk, rec.x_hat[:, sx][:, h], color="k", **fs.ESTIMATE_STYLE, label="estimate x(k|k-1)")
                 ax[h].set_ylabel(fs.label(name, a.state_units[h], f"$x_{{{i},{h + 1}}}$"))
             _input_and_uncertainty(fs, ax[a.n_x], ax[a.n_x + 1], rec, i)
             if has_cert:
@@ -81,8 +80,9 @@ def _input_and_uncertainty(fs, au, aw, rec: Recording, i: int) -> None:
     a, su, sw = system.agents[i], system.input_slices[i], system.weight_slices[i]
     tk = rec.t[:-1]
     for h, name in enumerate(a.input_names):
-        au.step(tk, rec.u[:, su][:, h], where="post",
-                label=f"{name} $u_{{{i},{h + 1}}}$ [{fs.unit_text(a.input_units[h])}]")
+        au.step(
+            tk, rec.u[:, su][:, h], where="post", label=f"{name} $u_{{{i},{h + 1}}}$ [{fs.unit_text(a.input_units[h])}]"
+        )
     umax = rec.u_max[su]
     for h, b in enumerate(np.unique(umax)):
         au.axhline(b, **fs.BOUND_STYLE, label="$\\pm u_{max}$" if h == 0 else None)
@@ -107,8 +107,13 @@ def _overview(plt, fs, rec: Recording, changes: list[tuple[float, str, bool]] = 
     norms = np.array([np.linalg.norm(rec.x[:, s], axis=1) for s in system.state_slices])  # (N, T + 1)
     central = bool(rec.certifiers) and rec.certifiers[0] == "central"
     n = 3 + central
-    fig, ax = plt.subplots(n, 1, figsize=(8, 2.2 * n + 1.2), sharex=True,
-                           gridspec_kw={"height_ratios": [max(2.0, system.n_agents / 8)] + [1] * (n - 1)})
+    fig, ax = plt.subplots(
+        n,
+        1,
+        figsize=(8, 2.2 * n + 1.2),
+        sharex=True,
+        gridspec_kw={"height_ratios": [max(2.0, system.n_agents / 8)] + [1] * (n - 1)},
+    )
     im = ax[0].imshow(
         norms,
         aspect="auto",
@@ -125,8 +130,13 @@ def _overview(plt, fs, rec: Recording, changes: list[tuple[float, str, bool]] = 
     ax[0].grid(False)
     ax[1].semilogy(rec.t, np.linalg.norm(rec.x, axis=1), color=fs.COLOURS[method], label="$\\|x(t)\\|$, every agent")
     ax[1].set_ylabel("$\\|x\\|$ [state units]")
-    ax[2].step(tk, np.abs(rec.u / rec.u_max).max(axis=1), where="post", color=fs.COLOURS[method],
-               label="max over inputs of $|u|/u_{max}$")
+    ax[2].step(
+        tk,
+        np.abs(rec.u / rec.u_max).max(axis=1),
+        where="post",
+        color=fs.COLOURS[method],
+        label="max over inputs of $|u|/u_{max}$",
+    )
     ax[2].axhline(1.0, **fs.BOUND_STYLE, label="bound")
     ax[2].set_ylabel("$|u|/u_{max}$ [-]")
     ax[2].set_ylim(0, 1.1)
@@ -137,8 +147,15 @@ def _overview(plt, fs, rec: Recording, changes: list[tuple[float, str, bool]] = 
     for tc, text, applied in changes:
         for a in ax:
             a.axvline(tc, color="k", lw=0.8, ls="-" if applied else ":")
-        ax[1].annotate(text + ("" if applied else " (refused)"), (tc, 1.0), xycoords=("data", "axes fraction"),
-                       rotation=90, va="top", ha="right", fontsize=7)
+        ax[1].annotate(
+            text + ("" if applied else " (refused)"),
+            (tc, 1.0),
+            xycoords=("data", "axes fraction"),
+            rotation=90,
+            va="top",
+            ha="right",
+            fontsize=7,
+        )
     ax[-1].set_xlabel("t [s]")
     fig.suptitle(f"{fs.LABELS[method]}: {system.name} of {system.n_agents} agents")
     fs.finish(fig, ax[1:])

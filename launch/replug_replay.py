@@ -30,14 +30,18 @@ class ReplayTopology:
                 self.lines.append(f"tick {m.k}: request {m.kind} of {m.agent!r} ({m.source})")
             elif isinstance(m, TopologyDecision):
                 self.refused += not m.accepted
-                self.lines.append(f"tick {m.k}: {'applied' if m.accepted else 'refused'}: {m.reason} "
-                                  f"(decided in {m.decide_time * 1e3:.0f} ms)")
+                self.lines.append(
+                    f"tick {m.k}: {'applied' if m.accepted else 'refused'}: {m.reason} "
+                    f"(decided in {m.decide_time * 1e3:.0f} ms)"
+                )
             elif isinstance(m, TopologyApplied):
                 change = Change(m.kind, m.agent)
                 why = request_problem(self.system, topo, change)
                 if why is not None or m.k <= self.ticks[-1]:
-                    self.lines.append(f"tick {m.k}: applied change not consistent with the recording: "
-                                      f"{why or 'out of order'}; ignored")
+                    self.lines.append(
+                        f"tick {m.k}: applied change not consistent with the recording: "
+                        f"{why or 'out of order'}; ignored"
+                    )
                     continue
                 topo = after(self.system, topo, change)
                 self.ticks.append(m.k)

@@ -29,9 +29,17 @@ MATCH_TIMEOUT = 10.0
 DECISION_TIMEOUT = 60.0
 
 
-def request_change(run: str, connect: str, kind: str, agent: str, x0: Sequence[float] | None = None, *,
-                   zenoh_config: str | None = None, credentials: tuple[str, str] | None = None,
-                   timeout: float = DECISION_TIMEOUT) -> TopologyDecision:
+def request_change(
+    run: str,
+    connect: str,
+    kind: str,
+    agent: str,
+    x0: Sequence[float] | None = None,
+    *,
+    zenoh_config: str | None = None,
+    credentials: tuple[str, str] | None = None,
+    timeout: float = DECISION_TIMEOUT,
+) -> TopologyDecision:
     """Ask run ``run``'s plant at ``connect`` for ``kind`` (``join`` / ``leave``) of ``agent``; the plant's decision.
 
     ``credentials``: the launcher's (user, password); default from the environment
@@ -42,8 +50,14 @@ def request_change(run: str, connect: str, kind: str, agent: str, x0: Sequence[f
         raise ConfigError(f"change: expected one of {list(KINDS)}, got {kind!r}")
     creds = credentials or credentials_from_env()
     extra = client_extra(*creds) if creds else None
-    msg = TopologyRequest(run=run, k=0, kind=kind, agent=agent, x0=np.zeros(0) if x0 is None else np.asarray(x0, float),
-                          source=LAUNCHER_SOURCE)
+    msg = TopologyRequest(
+        run=run,
+        k=0,
+        kind=kind,
+        agent=agent,
+        x0=np.zeros(0) if x0 is None else np.asarray(x0, float),
+        source=LAUNCHER_SOURCE,
+    )
     got: list[TopologyDecision] = []
     done = threading.Event()
 
@@ -62,8 +76,10 @@ def request_change(run: str, connect: str, kind: str, agent: str, x0: Sequence[f
         try:
             wait_matching(pub, MATCH_TIMEOUT)
         except TimeoutError:
-            raise ConfigError(f"run {run!r}: no plant is listening for topology requests at {connect} (is the run "
-                              "going, does its config allow changes, are these the launcher's credentials?)") from None
+            raise ConfigError(
+                f"run {run!r}: no plant is listening for topology requests at {connect} (is the run "
+                "going, does its config allow changes, are these the launcher's credentials?)"
+            ) from None
         pub.put(msg.encode())
         if not done.wait(timeout):
             raise ConfigError(f"run {run!r}: no decision on {kind} of {agent!r} within {timeout:g} s")

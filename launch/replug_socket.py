@@ -80,7 +80,7 @@ class ChangeSocket:
         try:
             req = json.loads(line)
         except ValueError:
-            return {"error": "expected one JSON line {\"kind\", \"agent\", \"x0\"}"}
+            return {"error": 'expected one JSON line {"kind", "agent", "x0"}'}
         if not isinstance(req, dict) or req.get("kind") not in KINDS or not isinstance(req.get("agent"), str):
             return {"error": f"expected kind one of {list(KINDS)} and an agent's name"}
         x0 = req.get("x0") or []
@@ -102,8 +102,9 @@ class ChangeSocket:
         self.pub.undeclare()
 
 
-def _ask(session: zenoh.Session, pub, run: str, kind: str, agent: str, x0: Sequence[float],
-         timeout: float) -> TopologyDecision | None:
+def _ask(
+    session: zenoh.Session, pub, run: str, kind: str, agent: str, x0: Sequence[float], timeout: float
+) -> TopologyDecision | None:
     """Put the launcher's request through ``pub`` and wait for the plant's decision on it (None: none in time)."""
     got: list[TopologyDecision] = []
     done = threading.Event()
@@ -119,16 +120,20 @@ def _ask(session: zenoh.Session, pub, run: str, kind: str, agent: str, x0: Seque
 
     sub = session.declare_subscriber(plant_key(run, TopologyDecision.TOPIC), on_decision)
     try:
-        pub.put(TopologyRequest(run=run, k=0, kind=kind, agent=agent, x0=np.asarray(x0, dtype=float),
-                                source=LAUNCHER_SOURCE).encode())
+        pub.put(
+            TopologyRequest(
+                run=run, k=0, kind=kind, agent=agent, x0=np.asarray(x0, dtype=float), source=LAUNCHER_SOURCE
+            ).encode()
+        )
         done.wait(timeout)
     finally:
         sub.undeclare()
     return got[0] if got else None
 
 
-def ask_launcher(out: Path | str, kind: str, agent: str, x0: Sequence[float] | None = None,
-                 timeout: float = DECISION_TIMEOUT + 5.0) -> dict:
+def ask_launcher(
+    out: Path | str, kind: str, agent: str, x0: Sequence[float] | None = None, timeout: float = DECISION_TIMEOUT + 5.0
+) -> dict:
     """The client (``rdlmpc join RUN.mcap``): the launcher's answer, ``{"accepted", "k", "reason"}``. Raises
     ConfigError (one line) when no launcher of that run listens, or it answers an error."""
     path = socket_path(Path(out))
@@ -138,8 +143,10 @@ def ask_launcher(out: Path | str, kind: str, agent: str, x0: Sequence[float] | N
         s.connect(str(path))
     except OSError as exc:
         s.close()
-        raise ConfigError(f"{out}: no launcher of a running run listens at {path} ({exc.strerror or exc}; is the "
-                          "run going, does its config allow changes?)") from None
+        raise ConfigError(
+            f"{out}: no launcher of a running run listens at {path} ({exc.strerror or exc}; is the "
+            "run going, does its config allow changes?)"
+        ) from None
     with s:
         s.sendall((json.dumps({"kind": kind, "agent": agent, "x0": list(x0 or [])}) + "\n").encode())
         line = s.makefile("rb").readline(MAX_LINE)

@@ -6,8 +6,15 @@ Split from :mod:`~rdlmpc.launch.replay` (which reads a recording; this puts one 
 from __future__ import annotations
 
 
-def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_config: str | None = None,
-              limit_s: float = 3600.0, match_timeout: float = 0.3) -> int:
+def republish(
+    path: str,
+    connect: str | None,
+    *,
+    speed: float = 1.0,
+    zenoh_config: str | None = None,
+    limit_s: float = 3600.0,
+    match_timeout: float = 0.3,
+) -> int:
     """Put every recorded raw sample back on Zenoh, on its original key, with the original timing.
 
     ``speed`` scales time (2.0: twice as fast; 0: as fast as possible). Without ``connect`` an
@@ -50,7 +57,8 @@ def republish(path: str, connect: str | None, *, speed: float = 1.0, zenoh_confi
                     # BLOCK: a replay is not real time, and at --speed 0 it outruns a subscriber's queue,
                     # which DROP (Zenoh's default) would empty by losing samples
                     pub = pubs[channel.topic] = session.declare_publisher(
-                        channel.topic, congestion_control=zenoh.CongestionControl.BLOCK)
+                        channel.topic, congestion_control=zenoh.CongestionControl.BLOCK
+                    )
                     try:  # a put right after declaring can be lost: give subscribers a moment to match
                         wait_matching(pub, match_timeout)
                     except TimeoutError:

@@ -62,13 +62,27 @@ from .provenance import provenance
 from .replug_socket import ChangeSocket, socket_path
 
 
-def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_config: str | None = None,
-           progress: bool = True, ready_timeout: float = 120.0, run: str | None = None,
-           restart_agents: bool = True, insecure: bool = False,
-           security: RunSecurity | None = None, port: int | None = None,
-           deploy: Path | None = None, overwrite: bool = False, strict_realtime: bool = False,
-           live: tuple[str, int] | None = None, agents_per_process: int = 1,
-           hosts: dict[str, HostSpec] | None = None, hosts_timeout: float = HOSTS_TIMEOUT) -> LaunchResult:
+def launch(
+    cfg: RunConfig,
+    out: Path,
+    *,
+    connect: str | None = None,
+    zenoh_config: str | None = None,
+    progress: bool = True,
+    ready_timeout: float = 120.0,
+    run: str | None = None,
+    restart_agents: bool = True,
+    insecure: bool = False,
+    security: RunSecurity | None = None,
+    port: int | None = None,
+    deploy: Path | None = None,
+    overwrite: bool = False,
+    strict_realtime: bool = False,
+    live: tuple[str, int] | None = None,
+    agents_per_process: int = 1,
+    hosts: dict[str, HostSpec] | None = None,
+    hosts_timeout: float = HOSTS_TIMEOUT,
+) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
     The embedded router (no ``connect``) authenticates every node with its own per-run
@@ -89,10 +103,12 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     check_agents_per_process(cfg, agents_per_process)
     if hosts:
         if connect is None or deploy is None:
-            raise ConfigError("--hosts: needs --connect ROUTER and --deploy DIR: the hosts log in before the run to "
-                              "a router they reach (rdlmpc router, with the files of rdlmpc deploy --host NAME=LINKS), "
-                              "which the embedded one (127.0.0.1, per-run credentials) is not; "
-                              "docs/tutorials/many-machines.md")
+            raise ConfigError(
+                "--hosts: needs --connect ROUTER and --deploy DIR: the hosts log in before the run to "
+                "a router they reach (rdlmpc router, with the files of rdlmpc deploy --host NAME=LINKS), "
+                "which the embedded one (127.0.0.1, per-run credentials) is not; "
+                "docs/tutorials/many-machines.md"
+            )
         check_placement(cfg, hosts)
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts
@@ -107,19 +123,37 @@ def launch(cfg: RunConfig, out: Path, *, connect: str | None = None, zenoh_confi
     lock = claim_out(out, overwrite=overwrite)
     try:
         # refused before anything starts (admission.py); a first run of the system compiles its problems: said
-        problems = CompileNotice(cache_dir(), f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
-                                 lambda line: say(progress, line))
+        problems = CompileNotice(
+            cache_dir(),
+            f"{cfg.system_spec.name} ({cfg.n_agents} agents, {cfg.run.method})",
+            lambda line: say(progress, line),
+        )
         try:
             preflight(cfg, problems)
         except BaseException:
             if not had_lock:  # a refused run leaves nothing behind, not even the lock it took
                 lock_file.unlink(missing_ok=True)
             raise
-        return _launch(cfg, out, problems, connect=connect, zenoh_config=zenoh_config, progress=progress,
-                       ready_timeout=ready_timeout, run=run, restart_agents=restart_agents, insecure=insecure,
-                       security=security, port=port, node_files=node_files, strict_realtime=strict_realtime,
-                       live=live, agents_per_process=agents_per_process, hosts=hosts or {},
-                       hosts_timeout=hosts_timeout)
+        return _launch(
+            cfg,
+            out,
+            problems,
+            connect=connect,
+            zenoh_config=zenoh_config,
+            progress=progress,
+            ready_timeout=ready_timeout,
+            run=run,
+            restart_agents=restart_agents,
+            insecure=insecure,
+            security=security,
+            port=port,
+            node_files=node_files,
+            strict_realtime=strict_realtime,
+            live=live,
+            agents_per_process=agents_per_process,
+            hosts=hosts or {},
+            hosts_timeout=hosts_timeout,
+        )
     finally:
         lock.close()
 
@@ -147,53 +181,96 @@ def claim_out(out: Path, *, overwrite: bool = False):
         fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         lock.close()
-        raise ConfigError(f"--out: another run is writing {out} now (it holds {out.name}.lock); "
-                          "choose another path or wait for it") from None
+        raise ConfigError(
+            f"--out: another run is writing {out} now (it holds {out.name}.lock); choose another path or wait for it"
+        ) from None
     if out.exists() and not overwrite:
         lock.close()
         raise ConfigError(f"--out: {out} exists; give --overwrite to replace it, or another path")
     return lock
 
 
-def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: str | None,
-            zenoh_config: str | None, progress: bool,
-            ready_timeout: float, run: str | None, restart_agents: bool, insecure: bool,
-            security: RunSecurity | None, port: int | None, node_files: dict[str, str] | None,
-            strict_realtime: bool = False, live: tuple[str, int] | None = None,
-            agents_per_process: int = 1, hosts: dict[str, HostSpec] | None = None,
-            hosts_timeout: float = HOSTS_TIMEOUT) -> LaunchResult:
+def _launch(
+    cfg: RunConfig,
+    out: Path,
+    problems: DiskProblemCache,
+    *,
+    connect: str | None,
+    zenoh_config: str | None,
+    progress: bool,
+    ready_timeout: float,
+    run: str | None,
+    restart_agents: bool,
+    insecure: bool,
+    security: RunSecurity | None,
+    port: int | None,
+    node_files: dict[str, str] | None,
+    strict_realtime: bool = False,
+    live: tuple[str, int] | None = None,
+    agents_per_process: int = 1,
+    hosts: dict[str, HostSpec] | None = None,
+    hosts_timeout: float = HOSTS_TIMEOUT,
+) -> LaunchResult:
     """The launch in its order (security, router, plan, files, cache, admission, session, supervision): long, as
     each step takes what the one before made."""
     run = run or new_run_id()
     hosts = hosts or {}
     mode = "external" if connect else ("insecure" if insecure else "acl")
-    security = None if mode != "acl" else security or RunSecurity.generate(run, cfg.n_agents,
-                                                                            cfg.run.method.centralized, run_dir_of(out))
+    security = (
+        None
+        if mode != "acl"
+        else security or RunSecurity.generate(run, cfg.n_agents, cfg.run.method.centralized, run_dir_of(out))
+    )
     if security is not None:
         security.write()
     if mode == "insecure":
-        say(True, "WARNING: --insecure: the run's router has no authentication and no access control; anybody "
-                   "who reaches it can publish inputs, measurements and events into this run")
-    router = None if connect else EmbeddedRouter(port, zenoh_config_file=zenoh_config,
-                                                 extra=security.router_extra() if security else None).open()
+        say(
+            True,
+            "WARNING: --insecure: the run's router has no authentication and no access control; anybody "
+            "who reaches it can publish inputs, measurements and events into this run",
+        )
+    router = (
+        None
+        if connect
+        else EmbeddedRouter(
+            port, zenoh_config_file=zenoh_config, extra=security.router_extra() if security else None
+        ).open()
+    )
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
-        plan = describe(cfg, out, endpoint, run=run, zenoh_config=zenoh_config, restart_agents=restart_agents,
-                        security=security, mode=mode, node_files=node_files, origin=provenance(), live=live,
-                        agents_per_process=agents_per_process,
-                        links=check_placement(cfg, hosts) if hosts else None)
+        plan = describe(
+            cfg,
+            out,
+            endpoint,
+            run=run,
+            zenoh_config=zenoh_config,
+            restart_agents=restart_agents,
+            security=security,
+            mode=mode,
+            node_files=node_files,
+            origin=provenance(),
+            live=live,
+            agents_per_process=agents_per_process,
+            links=check_placement(cfg, hosts) if hosts else None,
+        )
         plan.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         write_private(plan.config_path, json.dumps(cfg.to_dict(), indent=1))  # the run's own files: 0600
         if live is not None:
-            say(progress, f"live view: ws://{live[0]}:{live[1]} (Foxglove: Open connection, Foxglove WebSocket; "
-                           "layout: rdlmpc config layout)")
+            say(
+                progress,
+                f"live view: ws://{live[0]}:{live[1]} (Foxglove: Open connection, Foxglove WebSocket; "
+                "layout: rdlmpc config layout)",
+            )
         # Fill the problem cache once here, so the N agents only load it (no cvxpy in them).
         if problems.directory is not None:
             before = problems.compiled  # those the preflight compiled, with the ones compiled now
             n, _ = precompile(cfg, problems)
             if n + before:
-                say(progress, f"compiled {n + before} optimisation problem(s) in {problems.seconds:.1f} s into "
-                              f"{problems.directory}")
+                say(
+                    progress,
+                    f"compiled {n + before} optimisation problem(s) in {problems.seconds:.1f} s into "
+                    f"{problems.directory}",
+                )
         here = len(check_placement(cfg, hosts)) if hosts else None  # the agents this machine runs
         if cfg.run.mode == "realtime":
             adm = admit(cfg, problems if problems.directory is not None else None, agents=here)
@@ -203,19 +280,34 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
                 say(True, f"WARNING: {adm.message()}")
                 plan = yielding_controllers(plan, cfg)
             else:
-                say(progress, f"real time: about {adm.need_s * 1e3:.0f} ms of CPU per tick, of "
-                               f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)")
+                say(
+                    progress,
+                    f"real time: about {adm.need_s * 1e3:.0f} ms of CPU per tick, of "
+                    f"{adm.budget_s * 1e3:.0f} ms available on {adm.cores} core(s)",
+                )
         own = node_files[LAUNCHER] if node_files else zenoh_config
         session = router.session if router else zenoh.open(client_config([endpoint], zenoh_config_file=own))
         # plug and play: rdlmpc join RUN.mcap asks this launcher on a socket only the run's user can open
         changes = ChangeSocket(socket_path(out), session, plan.run) if pnp_needed(cfg) else None
         try:
             if hosts:
-                res = _with_hosts(cfg, plan, session, hosts, node_files or {}, agents_per_process,
-                                  restart_agents, progress, hosts_timeout, ready_timeout, strict_realtime)
+                res = _with_hosts(
+                    cfg,
+                    plan,
+                    session,
+                    hosts,
+                    node_files or {},
+                    agents_per_process,
+                    restart_agents,
+                    progress,
+                    hosts_timeout,
+                    ready_timeout,
+                    strict_realtime,
+                )
             else:
-                res = supervise(cfg, plan, session, progress, ready_timeout,
-                                router_watch=None if router else _router_watch(session))
+                res = supervise(
+                    cfg, plan, session, progress, ready_timeout, router_watch=None if router else _router_watch(session)
+                )
         finally:
             if changes is not None:
                 changes.close()
@@ -229,32 +321,78 @@ def _launch(cfg: RunConfig, out: Path, problems: DiskProblemCache, *, connect: s
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
 
 
-def _with_hosts(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec],
-                node_files: dict[str, str], per_process: int, restart: bool, progress: bool, hosts_timeout: float,
-                ready_timeout: float, strict_realtime: bool) -> LaunchResult:
+def _with_hosts(
+    cfg: RunConfig,
+    plan,
+    session: zenoh.Session,
+    hosts: dict[str, HostSpec],
+    node_files: dict[str, str],
+    per_process: int,
+    restart: bool,
+    progress: bool,
+    hosts_timeout: float,
+    ready_timeout: float,
+    strict_realtime: bool,
+) -> LaunchResult:
     """A run with hosts (:mod:`~rdlmpc.launch.fleet`): they gather and are prepared, then the run is supervised as
     on one machine, the hosts' processes started in the plan's order (after the recorder) through the fleet."""
-    fleet = _gather(cfg, plan, session, hosts, node_files, per_process, restart, progress, hosts_timeout,
-                    ready_timeout, strict_realtime)
+    fleet = _gather(
+        cfg,
+        plan,
+        session,
+        hosts,
+        node_files,
+        per_process,
+        restart,
+        progress,
+        hosts_timeout,
+        ready_timeout,
+        strict_realtime,
+    )
     try:
-        plan = replace(plan, processes=(*plan.processes, *(r.proc.spec for r in fleet.remote.values())),
-                       hosted={**plan.hosted, **{n: r.proc.nodes for n, r in fleet.remote.items()}})
-        return supervise(cfg, plan, session, progress, ready_timeout, router_watch=_router_watch(session),
-                         supervisor=fleet.supervisor)
+        plan = replace(
+            plan,
+            processes=(*plan.processes, *(r.proc.spec for r in fleet.remote.values())),
+            hosted={**plan.hosted, **{n: r.proc.nodes for n, r in fleet.remote.items()}},
+        )
+        return supervise(
+            cfg,
+            plan,
+            session,
+            progress,
+            ready_timeout,
+            router_watch=_router_watch(session),
+            supervisor=fleet.supervisor,
+        )
     finally:
         fleet.close()
 
 
-def _gather(cfg: RunConfig, plan, session: zenoh.Session, hosts: dict[str, HostSpec],
-            node_files: dict[str, str], per_process: int, restart: bool, progress: bool, hosts_timeout: float,
-            ready_timeout: float, strict_realtime: bool) -> Fleet:
+def _gather(
+    cfg: RunConfig,
+    plan,
+    session: zenoh.Session,
+    hosts: dict[str, HostSpec],
+    node_files: dict[str, str],
+    per_process: int,
+    restart: bool,
+    progress: bool,
+    hosts_timeout: float,
+    ready_timeout: float,
+    strict_realtime: bool,
+) -> Fleet:
     """The hosts up (within ``hosts_timeout``) and prepared: each sent the config and its own agents' Zenoh
     files; in real time each one's admission said (a refusal with ``strict_realtime``, else its agents yield)."""
     remote = remote_processes(hosts, per_process, node_env(), "external", restart)
-    prepares = {h: hosting.Prepare(run=plan.run, config=cfg.to_dict(),
-                                   zenoh={n: Path(node_files[n]).read_text() for p in remote if p.host == h
-                                          for n in p.nodes},
-                                   realtime=cfg.run.mode == "realtime") for h in hosts}
+    prepares = {
+        h: hosting.Prepare(
+            run=plan.run,
+            config=cfg.to_dict(),
+            zenoh={n: Path(node_files[n]).read_text() for p in remote if p.host == h for n in p.nodes},
+            realtime=cfg.run.mode == "realtime",
+        )
+        for h in hosts
+    }
     fleet = Fleet(session, plan.run, plan.run_dir, remote, prepares, lambda line: say(True, line))
     try:
         say(progress, f"waiting for host(s) {', '.join(hosts)} (at most {hosts_timeout:g} s)")
@@ -303,4 +441,3 @@ def _router_watch(session: zenoh.Session):
         return "gone" if time.monotonic() - state["since"] < ROUTER_LOST_AFTER else "lost"
 
     return watch
-

@@ -90,8 +90,10 @@ class Variation:
     def parse(cls, text: str) -> "Variation":
         kind, _, hold = text.partition(":")
         if kind not in ("random", "switching") or not hold.isdigit() or int(hold) < 1:
-            raise ConfigError(f"--variations: expected KIND:HOLD with KIND random or switching and HOLD an integer "
-                              f">= 1 (ticks), got {text!r}")
+            raise ConfigError(
+                f"--variations: expected KIND:HOLD with KIND random or switching and HOLD an integer "
+                f">= 1 (ticks), got {text!r}"
+            )
         return cls(kind, int(hold))
 
 
@@ -184,14 +186,27 @@ def outcome_of(tr, method: str, variation: str, spread: float, seed: int, confid
             xi = tr.x[k][system.state_slices[i]]
             total += 1
             inside += float(xi @ np.linalg.solve(c.Q, xi)) <= 1.0 + BOUND_TOL
-            zz = sum(float(tr.x[k][system.state_slices[j]] @ tr.x[k][system.state_slices[j]])
-                     for j in system.neighbours(i))
+            zz = sum(
+                float(tr.x[k][system.state_slices[j]] @ tr.x[k][system.state_slices[j]]) for j in system.neighbours(i)
+            )
             held += zz <= c.beta * (1.0 + BOUND_TOL)
-    return Outcome(method=method, variation=variation, spread=spread, seed=seed, cost=tr.cost() if finite else math.inf,
-                   peak=float(np.max(n) / scale) if finite else math.inf,
-                   final=float(np.mean(n[-window:]) / scale) if finite else math.inf, finite=finite,
-                   input_excess=excess, claims=claims, uncertified=uncertified, confidence=confidence, inside=inside,
-                   inside_total=total, bound_held=held)
+    return Outcome(
+        method=method,
+        variation=variation,
+        spread=spread,
+        seed=seed,
+        cost=tr.cost() if finite else math.inf,
+        peak=float(np.max(n) / scale) if finite else math.inf,
+        final=float(np.mean(n[-window:]) / scale) if finite else math.inf,
+        finite=finite,
+        input_excess=excess,
+        claims=claims,
+        uncertified=uncertified,
+        confidence=confidence,
+        inside=inside,
+        inside_total=total,
+        bound_held=held,
+    )
 
 
 def _certified(c, method: str) -> bool:
@@ -226,8 +241,12 @@ class Level:
         return not self.failures and not self.skipped
 
 
-def sweep(spreads: tuple[float, ...], variations: tuple[str, ...], run_level: Callable[[str, float], Level],
-          keep_going: bool = False) -> list[Level]:
+def sweep(
+    spreads: tuple[float, ...],
+    variations: tuple[str, ...],
+    run_level: Callable[[str, float], Level],
+    keep_going: bool = False,
+) -> list[Level]:
     """Per variation (slowest first), the spreads in increasing order until the first level not held
     (every one with ``keep_going``); a level skipped (a note) ends the method's sweep."""
     levels: list[Level] = []
@@ -262,8 +281,9 @@ def verdict(levels: list[Level], variations: tuple[str, ...]) -> Verdict:
                 break
             best = lv.spread
         held[v] = best
-    smallest = {v: min((lv for lv in levels if lv.variation == v), key=lambda lv: lv.spread, default=None)
-                for v in variations}
+    smallest = {
+        v: min((lv for lv in levels if lv.variation == v), key=lambda lv: lv.spread, default=None) for v in variations
+    }
     fastest = None
     for v in variations:
         if smallest[v] is None or not smallest[v].held:
@@ -282,8 +302,13 @@ def stressed_config(cfg: RunConfig, method: str, spread: float, variation: Varia
     system = dataclasses.replace(system, agents=tuple(dataclasses.replace(a, uncertainty=None) for a in system.agents))
     d = {k: v for k, v in c.to_dict().items() if k not in ("system", "agent", "coupling", *GENERATORS)}
     d.update(system.to_dict())
-    d["uncertainty"] = {**d["uncertainty"], "kind": variation.kind, "hold": variation.hold, "vertex": None,
-                        "weights": None}
+    d["uncertainty"] = {
+        **d["uncertainty"],
+        "kind": variation.kind,
+        "hold": variation.hold,
+        "vertex": None,
+        "weights": None,
+    }
     d["run"] = {**d["run"], "seed": seed}
     return from_dict(d)
 
@@ -305,8 +330,16 @@ def _stderr_to(path: Path) -> Iterator[Callable[[], int]]:
             os.close(saved)
 
 
-def run_one(cfg: RunConfig, method: str, spread: float, variation: Variation, seed: int, out: Path,
-            runtime: bool = False, central_vertices: int = CENTRAL_VERTICES) -> Outcome:
+def run_one(
+    cfg: RunConfig,
+    method: str,
+    spread: float,
+    variation: Variation,
+    seed: int,
+    out: Path,
+    runtime: bool = False,
+    central_vertices: int = CENTRAL_VERTICES,
+) -> Outcome:
     """One run, never raising for a failure of the method: an error is a data point."""
     key = dict(method=method, variation=variation.label, spread=spread, seed=seed)
     base = base_method(method)
@@ -352,8 +385,9 @@ def _refusal(exc) -> str:
     return exc.reasons[0].split(" (PBH")[0] if exc.reasons else str(exc)
 
 
-def _runtime_outcome(c: RunConfig, method: str, variation: str, spread: float, seed: int, out: Path,
-                     confidence: float) -> Outcome:
+def _runtime_outcome(
+    c: RunConfig, method: str, variation: str, spread: float, seed: int, out: Path, confidence: float
+) -> Outcome:
     """The same verdicts from a real multi-process run, read back through the replay code."""
     from ..protocol.mcapread import read_run
     from .compare import Interrupted
@@ -372,8 +406,9 @@ def _runtime_outcome(c: RunConfig, method: str, variation: str, spread: float, s
     return o if o.error == "" else dataclasses.replace(o, error=f"run: {res.reason}")
 
 
-def recorded_outcome(log, path: str, method: str, variation: str, spread: float, seed: int, confidence: float,
-                     completed: bool = True) -> Outcome:
+def recorded_outcome(
+    log, path: str, method: str, variation: str, spread: float, seed: int, confidence: float, completed: bool = True
+) -> Outcome:
     """The :class:`Outcome` of a recorded run (a :class:`~rdlmpc.protocol.mcapread.RunLog` read once), from
     replay's counts: what the ``--runtime`` study judges, by the rules :func:`outcome_of` applies in process."""
     from .compare import metrics_of
@@ -395,11 +430,21 @@ def recorded_outcome(log, path: str, method: str, variation: str, spread: float,
     # containment is judged where the method states a confidence, as outcome_of counts it
     judged = base_method(method) is Method.RD_LMPC and confidence > 0
     contained = dict(inside=m.inside, inside_total=m.inside_total, bound_held=m.bound_held) if judged else {}
-    return Outcome(method=method, variation=variation, spread=spread, seed=seed, cost=m.cost,
-                   peak=float(n.max() / scale), final=float(n[-window:].mean() / scale), finite=finite,
-                   input_excess=float(np.max(np.abs(u) / cfg.system_spec.u_max_vector()) - 1.0),
-                   claims=claims, uncertified=max(claims - ok, 0) if certified else 0,
-                   confidence=confidence if confidence > 0 else 0.0, **contained)
+    return Outcome(
+        method=method,
+        variation=variation,
+        spread=spread,
+        seed=seed,
+        cost=m.cost,
+        peak=float(n.max() / scale),
+        final=float(n[-window:].mean() / scale),
+        finite=finite,
+        input_excess=float(np.max(np.abs(u) / cfg.system_spec.u_max_vector()) - 1.0),
+        claims=claims,
+        uncertified=max(claims - ok, 0) if certified else 0,
+        confidence=confidence if confidence > 0 else 0.0,
+        **contained,
+    )
 
 
 @dataclass
@@ -413,9 +458,18 @@ class Study:
     levels: dict[str, dict[str, list[Level]]] = field(default_factory=dict)
 
 
-def run_study(cfgs: dict[str, RunConfig], methods: tuple[str, ...], spreads: tuple[float, ...],
-              variations: tuple[Variation, ...], seeds: tuple[int, ...], out: Path, runtime: bool = False,
-              keep_going: bool = False, progress: bool = True, central_vertices: int = CENTRAL_VERTICES) -> Study:
+def run_study(
+    cfgs: dict[str, RunConfig],
+    methods: tuple[str, ...],
+    spreads: tuple[float, ...],
+    variations: tuple[Variation, ...],
+    seeds: tuple[int, ...],
+    out: Path,
+    runtime: bool = False,
+    keep_going: bool = False,
+    progress: bool = True,
+    central_vertices: int = CENTRAL_VERTICES,
+) -> Study:
     """The sweep of every method on every preset (module docstring); a line per run on stdout."""
     by_label = {v.label: v for v in variations}
     study = Study(tuple(spreads), tuple(by_label), next(iter(cfgs.values())).run.duration, tuple(seeds))
@@ -423,6 +477,7 @@ def run_study(cfgs: dict[str, RunConfig], methods: tuple[str, ...], spreads: tup
     for name, cfg in cfgs.items():
         study.levels[name] = {}
         for method in methods:
+
             def run_level(v: str, s: float) -> Level:
                 outcomes = []
                 for seed in seeds:
@@ -431,14 +486,33 @@ def run_study(cfgs: dict[str, RunConfig], methods: tuple[str, ...], spreads: tup
                     outcomes.append(o)
                     if progress:
                         what = o.note or "; ".join(o.failures) or "held"
-                        print(f"stress: {name} {method} {v} x{s:g} seed {seed}: cost {o.cost:.4g}, {what} "
-                              f"({time.perf_counter() - t0:.1f} s)", flush=True)
+                        print(
+                            f"stress: {name} {method} {v} x{s:g} seed {seed}: cost {o.cost:.4g}, {what} "
+                            f"({time.perf_counter() - t0:.1f} s)",
+                            flush=True,
+                        )
                 return Level(v, s, tuple(outcomes))
 
             study.levels[name][method] = sweep(tuple(spreads), study.variations, run_level, keep_going)
     return study
 
 
-__all__ = ["CENTRAL_VERTICES", "DEFAULT_SPREADS", "DEFAULT_VARIATIONS", "Level", "Outcome", "Study", "Variation",
-           "Verdict", "allowed_outside", "failures_of", "outcome_of", "recorded_outcome",
-           "run_one", "run_study", "stressed_config", "sweep", "verdict"]
+__all__ = [
+    "CENTRAL_VERTICES",
+    "DEFAULT_SPREADS",
+    "DEFAULT_VARIATIONS",
+    "Level",
+    "Outcome",
+    "Study",
+    "Variation",
+    "Verdict",
+    "allowed_outside",
+    "failures_of",
+    "outcome_of",
+    "recorded_outcome",
+    "run_one",
+    "run_study",
+    "stressed_config",
+    "sweep",
+    "verdict",
+]

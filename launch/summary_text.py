@@ -20,8 +20,10 @@ def period_line(s: Summary, Ts: float) -> str:
         walls.remove(s.first_tick_wall)
         first = f"  (tick 0, which waits for every first input: {s.first_tick_wall * 1e3:.2f})"
     tw = np.array(walls) * 1e3
-    return (f"tick period ms (real time, Ts = {Ts * 1e3:g}): median {np.median(tw):.2f}  "
-            f"p99 {np.percentile(tw, 99):.2f}{first}")
+    return (
+        f"tick period ms (real time, Ts = {Ts * 1e3:g}): median {np.median(tw):.2f}  "
+        f"p99 {np.percentile(tw, 99):.2f}{first}"
+    )
 
 
 def _scheduled(s: Summary) -> str:
@@ -31,9 +33,11 @@ def _scheduled(s: Summary) -> str:
 
 def format_summary(s: Summary) -> str:
     cfg = s.config
-    lines = [f"run {s.run}: {cfg.run.method}, {cfg.system_spec.name} of {cfg.n_agents} agents, "
-             f"{s.ticks}/{cfg.scenario.n_ticks} ticks, "
-             f"mode {cfg.run.mode}, seed {cfg.run.seed}"]
+    lines = [
+        f"run {s.run}: {cfg.run.method}, {cfg.system_spec.name} of {cfg.n_agents} agents, "
+        f"{s.ticks}/{cfg.scenario.n_ticks} ticks, "
+        f"mode {cfg.run.mode}, seed {cfg.run.seed}"
+    ]
     if s.truncated:
         lines.append(f"TRUNCATED recording: recovered every complete chunk, {s.lost_bytes} bytes lost")
     lines += s.damage_lines + s.topology_lines
@@ -50,8 +54,10 @@ def format_summary(s: Summary) -> str:
         lines.append("missed inputs replaced by: " + ", ".join(f"{n} {p}" for p, n in s.missed_inputs.items()))
     if s.undecodable_by_key:
         worst = sorted(s.undecodable_by_key.items(), key=lambda kv: -kv[1])[:3]
-        lines.append(f"undecodable samples: {sum(s.undecodable_by_key.values())} on {len(s.undecodable_by_key)} keys "
-                     f"(most: {', '.join(f'{k} {n}' for k, n in worst)})")
+        lines.append(
+            f"undecodable samples: {sum(s.undecodable_by_key.values())} on {len(s.undecodable_by_key)} keys "
+            f"(most: {', '.join(f'{k} {n}' for k, n in worst)})"
+        )
     if s.node_logs or s.node_logs_dropped:
         lines.append(format_node_logs(s))
     if s.extra_copies:
@@ -60,22 +66,31 @@ def format_summary(s: Summary) -> str:
     if s.inputs_applied:
         lines.append(format_applied(s))
     if s.inside_total:
-        lines += [f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
-                  f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})", *containment_lines(s)]
+        lines += [
+            f"true state inside certified set: {100.0 * s.inside / s.inside_total:.2f} % of agent-ticks "
+            f"({s.inside}/{s.inside_total}, worst x'Q^-1x {s.worst_inside:.3g})",
+            *containment_lines(s),
+        ]
     if s.bound_total:
-        lines.append(f"interaction bound held: {100.0 * s.bound_held / s.bound_total:.2f} % "
-                     f"(true ||z(k)||^2 <= beta; {100.0 * s.bound_held_horizon / s.bound_total:.2f} % for every "
-                     f"tick of the horizon)")
+        lines.append(
+            f"interaction bound held: {100.0 * s.bound_held / s.bound_total:.2f} % "
+            f"(true ||z(k)||^2 <= beta; {100.0 * s.bound_held_horizon / s.bound_total:.2f} % for every "
+            f"tick of the horizon)"
+        )
     if s.tick_walls and cfg.run.mode == "realtime":
         lines.append(period_line(s, cfg.run.Ts))
     elif s.tick_walls:
         tw = np.array(s.tick_walls) * 1e3
-        lines.append(f"tick latency ms (y(k) out to every u(k) in, plant clock): median {np.median(tw):.2f}  "
-                     f"p99 {np.percentile(tw, 99):.2f}")
+        lines.append(
+            f"tick latency ms (y(k) out to every u(k) in, plant clock): median {np.median(tw):.2f}  "
+            f"p99 {np.percentile(tw, 99):.2f}"
+        )
     if s.input_latency:
         il = np.array(s.input_latency) * 1e3
-        lines.append(f"input latency ms (first y(k) to last u(k), recorder clock): median {np.median(il):.2f}  "
-                     f"p99 {np.percentile(il, 99):.2f}  max {il.max():.2f}")
+        lines.append(
+            f"input latency ms (first y(k) to last u(k), recorder clock): median {np.median(il):.2f}  "
+            f"p99 {np.percentile(il, 99):.2f}  max {il.max():.2f}"
+        )
     lines.append("cost J = sum_k sum_i x_i'M_i x_i + u_i'R_i u_i (true state):")
     names = [a.name for a in cfg.system_spec.agents]
     for i, c in enumerate(s.cost_per_link):
@@ -88,11 +103,16 @@ def certificate_lines(s: Summary) -> list[str]:
     """``certificates: 60 (3 issued), re-checked OK 60, ...`` and, when any was refused, the first reason."""
     lines = []
     if s.certificates:
-        lines.append(f"certificates: {s.certificates} ({s.certificates_issued} issued), re-checked OK "
-                     f"{s.certificates_ok}, fallbacks {s.fallbacks}, "
-                     f"worst relative min eigenvalue {s.worst_recheck:.2e}"
-                     + (f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
-                        if s.certificates_unchecked else ""))
+        lines.append(
+            f"certificates: {s.certificates} ({s.certificates_issued} issued), re-checked OK "
+            f"{s.certificates_ok}, fallbacks {s.fallbacks}, "
+            f"worst relative min eigenvalue {s.worst_recheck:.2e}"
+            + (
+                f", not re-checkable (no vertices in metadata) {s.certificates_unchecked}"
+                if s.certificates_unchecked
+                else ""
+            )
+        )
     if s.certificates_refused:
         lines.append(f"certificate ids refused: {s.certificates_refused} (first: {s.refusals[0]})")
     return lines
@@ -104,8 +124,9 @@ def format_applied(s: Summary) -> str:
     kinds = ", ".join(f"{k or 'n/a'} {n}" for k, n in sorted(s.applied.items()))
     parts = [kinds or "none certified"]
     if s.uncertified:
-        parts.append("not certified: " + ", ".join(f"{k} {n}" for k, n in sorted(s.uncertified.items(),
-                                                                                key=lambda kv: -kv[1])))
+        parts.append(
+            "not certified: " + ", ".join(f"{k} {n}" for k, n in sorted(s.uncertified.items(), key=lambda kv: -kv[1]))
+        )
     if np.isfinite(s.worst_margin):
         parts.append(f"worst relative margin of (*) {s.worst_margin:.2e}")
     return f"applied inputs certified: {s.inputs_certified}/{s.inputs_applied} ({'; '.join(parts)})"
@@ -113,6 +134,7 @@ def format_applied(s: Summary) -> str:
 
 def format_node_logs(s: Summary) -> str:
     """``node logs: 3 warnings, 0 errors (most: plant 2, agent-1 1)``, and the records their senders dropped."""
+
     def n(count: int, what: str) -> str:
         return f"{count} {what}{'' if count == 1 else 's'}"
 

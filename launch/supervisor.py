@@ -350,14 +350,9 @@ class Supervisor:
                     return
             rc = self.returncode(name)
             if rc is not None:
-                raise RuntimeError(
-                    f"{name} {describe_returncode(rc)} before logging {needle!r}:\n"
-                    + self.tail(name)
-                )
+                raise RuntimeError(f"{name} {describe_returncode(rc)} before logging {needle!r}:\n" + self.tail(name))
             if time.monotonic() > deadline:
-                raise TimeoutError(
-                    f"{name} did not log {needle!r} within {timeout:g}s:\n" + self.tail(name)
-                )
+                raise TimeoutError(f"{name} did not log {needle!r} within {timeout:g}s:\n" + self.tail(name))
             time.sleep(0.01)
 
     # -- supervision ---------------------------------------------------------
@@ -429,9 +424,7 @@ class Supervisor:
             pass
         child.signal_sent = sig.name
 
-    def _stop(
-        self, children: list[_Child], grace_int: float, grace_term: float, t0: float
-    ) -> dict[str, float]:
+    def _stop(self, children: list[_Child], grace_int: float, grace_term: float, t0: float) -> dict[str, float]:
         """Escalate SIGINT -> SIGTERM -> SIGKILL on ``children``; return reap times."""
         reaped: dict[str, float] = {}
 

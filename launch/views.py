@@ -19,8 +19,11 @@ from .delivery import file_exit
 
 def add_parser(sub) -> None:
     """The ``views`` subcommand's arguments (``sub``: the CLI's subparsers)."""
-    vw = sub.add_parser("views", help="a recording's JSON views (Foxglove) made afterwards, as a complete copy: "
-                                      "for a file cut by SIGKILL, or one the recorder closed without them")
+    vw = sub.add_parser(
+        "views",
+        help="a recording's JSON views (Foxglove) made afterwards, as a complete copy: "
+        "for a file cut by SIGKILL, or one the recorder closed without them",
+    )
     vw.add_argument("file")
     vw.add_argument("--out", help="the copy to write (default: FILE's name with .views.mcap)")
     vw.add_argument("--overwrite", action="store_true", help="replace --out if it exists (default: refuse)")

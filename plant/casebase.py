@@ -124,12 +124,31 @@ class Generator:
         for key, size in zip(UNIT_KEYS, (self.NX, self.NU, self.NY)):
             self._set(key, as_units(f"{self.TABLE}.{key}", getattr(self, key), size))
 
-    def _agent(self, name: str, A: tuple[Array, ...], B: tuple[Array, ...], x0: list[float], *, C: Array,
-               state_names: tuple[str, ...], input_names: tuple[str, ...]) -> Agent:
+    def _agent(
+        self,
+        name: str,
+        A: tuple[Array, ...],
+        B: tuple[Array, ...],
+        x0: list[float],
+        *,
+        C: Array,
+        state_names: tuple[str, ...],
+        input_names: tuple[str, ...],
+    ) -> Agent:
         """An agent with this generator's weights ``diag(M)``, ``R I``, bound ``u_max`` on every input, and units."""
-        return Agent(name=name, A=A, B=B, C=C, M=np.diag(self.M), R=self.R * np.eye(self.NU),  # type: ignore[attr-defined]
-                     u_max=[self.u_max] * self.NU, x0=x0, state_names=state_names,  # type: ignore[attr-defined]
-                     input_names=input_names, **{key: getattr(self, key) for key in UNIT_KEYS})
+        return Agent(
+            name=name,
+            A=A,
+            B=B,
+            C=C,
+            M=np.diag(self.M),
+            R=self.R * np.eye(self.NU),  # type: ignore[attr-defined]
+            u_max=[self.u_max] * self.NU,
+            x0=x0,
+            state_names=state_names,  # type: ignore[attr-defined]
+            input_names=input_names,
+            **{key: getattr(self, key) for key in UNIT_KEYS},
+        )
 
 
 PLANAR_STATES = ("px", "py", "vx", "vy")
@@ -173,8 +192,11 @@ class Formation(Generator):
         K = np.zeros((2, 2))
         for j in self.neighbours(k):  # type: ignore[attr-defined]
             K += self.link(k, j)
-        return _second_order(self.stiffness * K, self.own_damping(k, *vertex) + self.damping * K,  # type: ignore[attr-defined]
-                             vertex[0])
+        return _second_order(
+            self.stiffness * K,
+            self.own_damping(k, *vertex) + self.damping * K,  # type: ignore[attr-defined]
+            vertex[0],
+        )
 
     def A_ij(self, k: int, j: int, m: float) -> Array:
         if j not in self.neighbours(k):  # type: ignore[attr-defined]
@@ -186,10 +208,19 @@ class Formation(Generator):
         agents, couplings = [], []
         for k in range(self.n_agents):  # type: ignore[attr-defined]
             vs = self.vertex_params(k)
-            agents.append(self._agent(self.agent_name(k), tuple(self.A_ii(k, *v) for v in vs),
-                                      tuple(self.B_i(k, v[0]) for v in vs), self.x0_of(k), C=C_POSITION,  # type: ignore[attr-defined]
-                                      state_names=PLANAR_STATES, input_names=self.INPUTS))
+            agents.append(
+                self._agent(
+                    self.agent_name(k),
+                    tuple(self.A_ii(k, *v) for v in vs),
+                    tuple(self.B_i(k, v[0]) for v in vs),
+                    self.x0_of(k),
+                    C=C_POSITION,  # type: ignore[attr-defined]
+                    state_names=PLANAR_STATES,
+                    input_names=self.INPUTS,
+                )
+            )
             for j in self.neighbours(k):  # type: ignore[attr-defined]
-                couplings.append(Coupling(src=self.agent_name(j), dst=self.agent_name(k),
-                                          A=tuple(self.A_ij(k, j, v[0]) for v in vs)))
+                couplings.append(
+                    Coupling(src=self.agent_name(j), dst=self.agent_name(k), A=tuple(self.A_ij(k, j, v[0]) for v in vs))
+                )
         return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name=self.TABLE)

@@ -41,7 +41,6 @@ def _rot(angle: float) -> Array:
     return np.array([[c, -s], [s, c]])
 
 
-
 # -- 1. vehicle platoon ------------------------------------------------------------------------
 PLATOON_STATES = ("gap_error", "speed_error", "force")
 PLATOON_INPUTS = ("force_cmd",)
@@ -167,14 +166,22 @@ class PlatoonSpec(Generator):
 
     def x0_of(self, i: int) -> list[float]:
         k = i % (len(self.x0) // self.NX)
-        return list(self.x0[self.NX * k:self.NX * (k + 1)])
+        return list(self.x0[self.NX * k : self.NX * (k + 1)])
 
     def system(self) -> System:
         agents = []
         for i in range(self.n_vehicles):
-            agents.append(self._agent(f"v{i}", tuple(self.A_ii(i, t) for t in self.lags()),
-                                      tuple(self.B_i(i, t) for t in self.lags()), self.x0_of(i), C=C_PLATOON,
-                                      state_names=PLATOON_STATES, input_names=PLATOON_INPUTS))
+            agents.append(
+                self._agent(
+                    f"v{i}",
+                    tuple(self.A_ii(i, t) for t in self.lags()),
+                    tuple(self.B_i(i, t) for t in self.lags()),
+                    self.x0_of(i),
+                    C=C_PLATOON,
+                    state_names=PLATOON_STATES,
+                    input_names=PLATOON_INPUTS,
+                )
+            )
         couplings = [Coupling(src=f"v{i - 1}", dst=f"v{i}", A=self.A_ij(i, i - 1)) for i in range(1, self.n_vehicles)]
         return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name="platoon")
 
@@ -264,8 +271,9 @@ class GridSpec(Formation):
         count("grid.rows", self.rows, 1, "a grid")
         count("grid.cols", self.cols, 1, "a grid")
         if self.rows * self.cols < 2:
-            raise ConfigError(f"grid.cols: a formation needs at least 2 robots, got rows x cols = "
-                              f"{self.rows} x {self.cols}")
+            raise ConfigError(
+                f"grid.cols: a formation needs at least 2 robots, got rows x cols = {self.rows} x {self.cols}"
+            )
         self._check("mass", "mass_uncertainty")
         self._set("stiffness", positive("grid.stiffness", self.stiffness, "the spring constant"))
         self._check("damping")
@@ -289,8 +297,11 @@ class GridSpec(Formation):
     def neighbours(self, k: int) -> tuple[int, ...]:
         """Grid neighbours of robot ``k`` (row-major index), ascending."""
         r, c = divmod(k, self.cols)
-        out = [rr * self.cols + cc for rr, cc in ((r - 1, c), (r, c - 1), (r, c + 1), (r + 1, c))
-               if 0 <= rr < self.rows and 0 <= cc < self.cols]
+        out = [
+            rr * self.cols + cc
+            for rr, cc in ((r - 1, c), (r, c - 1), (r, c + 1), (r + 1, c))
+            if 0 <= rr < self.rows and 0 <= cc < self.cols
+        ]
         return tuple(sorted(out))
 
     def vertex_masses(self, k: int) -> tuple[float, float]:
@@ -412,8 +423,10 @@ class RingSpec(Formation):
         self._check("damping")
         theta = number("ring.thruster_angle", self.thruster_angle)
         if not 0.0 < theta < 90.0:
-            raise ConfigError(f"ring.thruster_angle: must lie in (0, 90) degrees (else the thrusters cannot push "
-                              f"sideways and forwards), got {theta}")
+            raise ConfigError(
+                f"ring.thruster_angle: must lie in (0, 90) degrees (else the thrusters cannot push "
+                f"sideways and forwards), got {theta}"
+            )
         self._set("thruster_angle", theta)
         self._check("u_max", "displacement", "M", "R")
         self._check_units()
@@ -444,8 +457,12 @@ class RingSpec(Formation):
 
     def chord(self, k: int, j: int) -> Array:
         """Unit vector from slot ``k`` to slot ``j``."""
-        d = np.array([math.cos(self.slot_angle(j)) - math.cos(self.slot_angle(k)),
-                      math.sin(self.slot_angle(j)) - math.sin(self.slot_angle(k))])
+        d = np.array(
+            [
+                math.cos(self.slot_angle(j)) - math.cos(self.slot_angle(k)),
+                math.sin(self.slot_angle(j)) - math.sin(self.slot_angle(k)),
+            ]
+        )
         return d / np.linalg.norm(d)
 
     def vertex_params(self, k: int) -> tuple[tuple[float, float], ...]:

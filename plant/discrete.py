@@ -65,7 +65,7 @@ class AgentModel:
     def D_block(self, b: int) -> Array:
         """The columns of ``D`` for neighbour number ``b`` (``A_ij``)."""
         at = sum(self.neighbour_dims[:b])
-        return self.D[:, at:at + self.neighbour_dims[b]]
+        return self.D[:, at : at + self.neighbour_dims[b]]
 
 
 @dataclass(frozen=True)
@@ -119,10 +119,16 @@ def agent_model(system: System, i: int, Ts: float, lam: Array | None = None) -> 
     A, B, D = system.agent_matrices(i, lam)
     if system.time == "continuous":
         A, G = zoh(A, np.hstack([B, D]), Ts)
-        B, D = G[:, :a.n_u], G[:, a.n_u:]
+        B, D = G[:, : a.n_u], G[:, a.n_u :]
     nbrs = system.neighbours(i)
-    return AgentModel(A=frozen(A), B=frozen(B), D=frozen(D), C=a.C, neighbours=nbrs,
-                      neighbour_dims=tuple(system.agents[j].n_x for j in nbrs))
+    return AgentModel(
+        A=frozen(A),
+        B=frozen(B),
+        D=frozen(D),
+        C=a.C,
+        neighbours=nbrs,
+        neighbour_dims=tuple(system.agents[j].n_x for j in nbrs),
+    )
 
 
 def discretise(system: System, Ts: float = 0.1) -> DiscreteSystem:

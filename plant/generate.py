@@ -238,8 +238,7 @@ class RandomSpec:
             if v[0] <= 0:
                 raise ConfigError(f"{w(k)}: must be > 0, got {list(v)!r}")
             s(k, v)
-        for k in ("k_ground", "c_ground", "c_internal", "c_coupling", "x0_position",
-                  "M_position", "M_velocity"):
+        for k in ("k_ground", "c_ground", "c_internal", "c_coupling", "x0_position", "M_position", "M_velocity"):
             s(k, _range(w(k), getattr(self, k), 0.0))
         s("uncertainty", _range(w("uncertainty"), self.uncertainty, 0.0, 0.95))
         s("u_margin", _range(w("u_margin"), self.u_margin, 1.0))
@@ -356,8 +355,9 @@ def _graph(rng: np.random.Generator, kind: str, N: int, p_edge: float) -> tuple[
             if _connected(N, pairs):
                 break
         else:
-            raise ConfigError(f"generate.p_edge: {p_edge} gave no connected graph of {N} agents in "
-                              f"{ER_ATTEMPTS} draws; raise p_edge")
+            raise ConfigError(
+                f"generate.p_edge: {p_edge} gave no connected graph of {N} agents in {ER_ATTEMPTS} draws; raise p_edge"
+            )
     return kind, [e for i, j in pairs for e in ((i, j), (j, i))]
 
 
@@ -396,7 +396,7 @@ def _stiffness(ph: _Physics, edges_in: list[_Edge], f: dict[str, float], ground:
     K = np.diag(ground * f["stiffness"])
     for k in range(ph.d - 1):
         v = ph.k_internal[k] * f["stiffness"]
-        K[k:k + 2, k:k + 2] += v * np.array([[1.0, -1.0], [-1.0, 1.0]])
+        K[k : k + 2, k : k + 2] += v * np.array([[1.0, -1.0], [-1.0, 1.0]])
     for e in edges_in:
         K[e.a, e.a] += e.k * f["coupling"]
     return K
@@ -429,9 +429,9 @@ def _enters(param: str, ph: _Physics, edges_in: list[_Edge]) -> bool:
 
 def _signs(rng: np.random.Generator, n_params: int, L: int) -> Array:
     """``(n_params, L)`` signs in {-1, +1}: each row has both, the columns (vertices) are distinct."""
-    corners = np.array([[1.0 if (c >> p) & 1 else -1.0 for p in range(n_params)] for c in range(2 ** n_params)]).T
+    corners = np.array([[1.0 if (c >> p) & 1 else -1.0 for p in range(n_params)] for c in range(2**n_params)]).T
     while True:
-        S = corners[:, rng.choice(2 ** n_params, size=L, replace=False)]
+        S = corners[:, rng.choice(2**n_params, size=L, replace=False)]
         if L < 2 or all(len(set(row)) == 2 for row in S):
             return S
 
@@ -443,14 +443,14 @@ def _matrices(ph: _Physics, edges_in: list[_Edge], f: dict[str, float]) -> tuple
     K = _stiffness(ph, edges_in, f, ph.k_ground)  # a neighbour's spring pulls this mass back: its share is in A_ii
     C = np.diag(ph.c_ground * f["damping"])
     for k in range(d - 1):
-        C[k:k + 2, k:k + 2] += ph.c_internal[k] * f["damping"] * np.array([[1.0, -1.0], [-1.0, 1.0]])
+        C[k : k + 2, k : k + 2] += ph.c_internal[k] * f["damping"] * np.array([[1.0, -1.0], [-1.0, 1.0]])
     for e in edges_in:
         C[e.a, e.a] += e.c * f["coupling"]
     A = np.zeros((n, n))
     B = np.zeros((n, m))
-    A[:d, d:2 * d] = np.eye(d)
-    A[d:2 * d, :d] = -K / mass[:, None]
-    A[d:2 * d, d:2 * d] = -C / mass[:, None]
+    A[:d, d : 2 * d] = np.eye(d)
+    A[d : 2 * d, :d] = -K / mass[:, None]
+    A[d : 2 * d, d : 2 * d] = -C / mass[:, None]
     at = 2 * d
     for h in range(m):
         g = ph.gains[h] * f["gain"]
@@ -475,8 +475,15 @@ def _coupling_block(e: _Edge, ph_dst: _Physics, ph_src: _Physics, f: dict[str, f
     return out
 
 
-def _u_max(ph: _Physics, edges_in: list[_Edge], x0: Array, up: dict[str, float], down: dict[str, float],
-           margin: float, move_time: float) -> Array:
+def _u_max(
+    ph: _Physics,
+    edges_in: list[_Edge],
+    x0: Array,
+    up: dict[str, float],
+    down: dict[str, float],
+    margin: float,
+    move_time: float,
+) -> Array:
     """The rule of the module docstring: ``margin * (|u_hold| + u_move)`` per input."""
     d = ph.d
     K = _stiffness(ph, edges_in, up, ph.k_ground)
@@ -486,7 +493,7 @@ def _u_max(ph: _Physics, edges_in: list[_Edge], x0: Array, up: dict[str, float],
     hold = np.linalg.lstsq(G, K @ x0[:d], rcond=None)[0]
     # the distance to travel: the largest position, or what the largest velocity covers in move_time / 2;
     # a start at the origin (possible only with zero ranges) still gets the bound of one unit of reach
-    reach = max(float(np.max(np.abs(x0[:d]))), float(np.max(np.abs(x0[d:2 * d]))) * move_time / 2) or 1.0
+    reach = max(float(np.max(np.abs(x0[:d]))), float(np.max(np.abs(x0[d : 2 * d]))) * move_time / 2) or 1.0
     move = 2.0 * float(np.max(ph.masses)) * up["mass"] * reach / move_time**2 / (ph.gains * down["gain"])
     return margin * (np.abs(hold) + move)
 
@@ -503,8 +510,13 @@ def _sensor(rng: np.random.Generator, kind: str, ph: _Physics) -> Array:
             return C
 
 
-def _edges(rng: np.random.Generator, links: list[tuple[int, int]], phys: tuple[_Physics, ...], undirected: bool,
-           spec: RandomSpec) -> list[_Edge]:
+def _edges(
+    rng: np.random.Generator,
+    links: list[tuple[int, int]],
+    phys: tuple[_Physics, ...],
+    undirected: bool,
+    spec: RandomSpec,
+) -> list[_Edge]:
     """Each directed link's spring-damper; both directions of an undirected one are the same physical spring."""
     edges: list[_Edge] = []
     spring: dict[tuple[int, int], tuple[int, int, float, float]] = {}
@@ -531,10 +543,15 @@ def _vertex_factors(rng: np.random.Generator, spec: RandomSpec, ph: _Physics, ed
     L = min(L, 2 ** len(chosen)) if chosen else 1  # nothing uncertain that enters this agent: one vertex
     S = _signs(rng, len(chosen), L) if chosen else np.zeros((0, 1))
     delta = {p: _uniform(rng, spec.uncertainty) for p in chosen}
-    factors = [{p: 1.0 + (S[chosen.index(p), l] * delta[p] if p in chosen else 0.0) for p in UNCERTAIN}
-               for l in range(L)]
-    return (chosen, factors, {p: 1.0 + delta.get(p, 0.0) for p in UNCERTAIN},
-            {p: 1.0 - delta.get(p, 0.0) for p in UNCERTAIN})
+    factors = [
+        {p: 1.0 + (S[chosen.index(p), l] * delta[p] if p in chosen else 0.0) for p in UNCERTAIN} for l in range(L)
+    ]
+    return (
+        chosen,
+        factors,
+        {p: 1.0 + delta.get(p, 0.0) for p in UNCERTAIN},
+        {p: 1.0 - delta.get(p, 0.0) for p in UNCERTAIN},
+    )
 
 
 def _attempt(seed: int, attempt: int, spec: RandomSpec) -> Draw:
@@ -552,18 +569,35 @@ def _attempt(seed: int, attempt: int, spec: RandomSpec) -> Draw:
     for i, ph in enumerate(phys):
         chosen, factors, up, down = _vertex_factors(ru, spec, ph, into[i])
         x0 = np.zeros(ph.n)
-        x0[:ph.d] = [_uniform(rst, spec.x0_position) * (1.0 if rst.random() < 0.5 else -1.0) for _ in range(ph.d)]
-        x0[ph.d:2 * ph.d] = [rst.uniform(-spec.x0_velocity, spec.x0_velocity) for _ in range(ph.d)]
+        x0[: ph.d] = [_uniform(rst, spec.x0_position) * (1.0 if rst.random() < 0.5 else -1.0) for _ in range(ph.d)]
+        x0[ph.d : 2 * ph.d] = [rst.uniform(-spec.x0_velocity, spec.x0_velocity) for _ in range(ph.d)]
         u_max = _u_max(ph, into[i], x0, up, down, _uniform(rw, spec.u_margin), spec.move_time)
-        M = np.diag([_uniform(rw, spec.M_position) for _ in range(ph.d)]
-                    + [_uniform(rw, spec.M_velocity) for _ in range(ph.d)] + [spec.M_lag] * (ph.n - 2 * ph.d))
+        M = np.diag(
+            [_uniform(rw, spec.M_position) for _ in range(ph.d)]
+            + [_uniform(rw, spec.M_velocity) for _ in range(ph.d)]
+            + [spec.M_lag] * (ph.n - 2 * ph.d)
+        )
         R = np.diag([_log_uniform(rw, spec.rho) / u**2 for u in u_max])
         skind = spec.sensors[int(rsn.integers(len(spec.sensors)))]
         mats = [_matrices(ph, into[i], f) for f in factors]
-        names = [f"p{k + 1}" for k in range(ph.d)] + [f"v{k + 1}" for k in range(ph.d)] + \
-            [f"f{h + 1}" for h, t in enumerate(ph.lags) if t is not None]
-        agents.append(Agent(name=f"g{i}", A=tuple(A for A, _ in mats), B=tuple(B for _, B in mats),
-                            C=_sensor(rsn, skind, ph), M=M, R=R, u_max=u_max, x0=x0, state_names=tuple(names)))
+        names = (
+            [f"p{k + 1}" for k in range(ph.d)]
+            + [f"v{k + 1}" for k in range(ph.d)]
+            + [f"f{h + 1}" for h, t in enumerate(ph.lags) if t is not None]
+        )
+        agents.append(
+            Agent(
+                name=f"g{i}",
+                A=tuple(A for A, _ in mats),
+                B=tuple(B for _, B in mats),
+                C=_sensor(rsn, skind, ph),
+                M=M,
+                R=R,
+                u_max=u_max,
+                x0=x0,
+                state_names=tuple(names),
+            )
+        )
         for e in into[i]:
             blocks = tuple(_coupling_block(e, ph, phys[e.src], f) for f in factors)
             same = all(np.array_equal(b, blocks[0]) for b in blocks)
@@ -574,11 +608,20 @@ def _attempt(seed: int, attempt: int, spec: RandomSpec) -> Draw:
     discrete = rs["size"].random() < spec.p_discrete
     if discrete:
         system = _discrete(system, spec.Ts)
-    desc = (f"N={N} {kind} n={'/'.join(str(a.n_x) for a in system.agents)} "
-            f"m={'/'.join(str(a.n_u) for a in system.agents)} L={'/'.join(str(a.n_vertices) for a in system.agents)} "
-            f"{'dt' if discrete else 'ct'} unstable={sum(unstable)} C={'/'.join(s[:3] for s in sensors)}")
-    return Draw(system=system, description=desc, redraws=attempt, graph=kind, unstable=tuple(unstable),
-                sensors=tuple(sensors), uncertain=tuple(uncertain_of))
+    desc = (
+        f"N={N} {kind} n={'/'.join(str(a.n_x) for a in system.agents)} "
+        f"m={'/'.join(str(a.n_u) for a in system.agents)} L={'/'.join(str(a.n_vertices) for a in system.agents)} "
+        f"{'dt' if discrete else 'ct'} unstable={sum(unstable)} C={'/'.join(s[:3] for s in sensors)}"
+    )
+    return Draw(
+        system=system,
+        description=desc,
+        redraws=attempt,
+        graph=kind,
+        unstable=tuple(unstable),
+        sensors=tuple(sensors),
+        uncertain=tuple(uncertain_of),
+    )
 
 
 def _discrete(system: System, Ts: float) -> System:
@@ -595,8 +638,13 @@ def _discrete(system: System, Ts: float) -> System:
     return System(agents=tuple(agents), couplings=tuple(couplings), time="discrete", name=system.name)
 
 
-def draw(seed: int | np.random.Generator, spec: RandomSpec | None = None, *,
-         accept: Callable[[System], str | None] | None = None, **overrides: Any) -> Draw:
+def draw(
+    seed: int | np.random.Generator,
+    spec: RandomSpec | None = None,
+    *,
+    accept: Callable[[System], str | None] | None = None,
+    **overrides: Any,
+) -> Draw:
     """One system from ``seed`` (an integer >= 0, or a Generator that gives one) and ``spec`` (defaults; keyword
     ``overrides`` replace its fields), with its description. ``accept(system)`` returns None to keep it or why not;
     a refused draw is redrawn from the next attempt's streams, at most :data:`MAX_ATTEMPTS` times."""
@@ -607,8 +655,9 @@ def draw(seed: int | np.random.Generator, spec: RandomSpec | None = None, *,
     if overrides:
         unknown = sorted(set(overrides) - {f.name for f in fields(RandomSpec)})
         if unknown:
-            raise ConfigError(f"generate.{unknown[0]}: unknown setting (known: "
-                              f"{', '.join(f.name for f in fields(RandomSpec))})")
+            raise ConfigError(
+                f"generate.{unknown[0]}: unknown setting (known: {', '.join(f.name for f in fields(RandomSpec))})"
+            )
         spec = replace(spec, **overrides)
     why = ""
     for attempt in range(MAX_ATTEMPTS):

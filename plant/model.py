@@ -157,13 +157,28 @@ class ChainSpec:
         """
         agents = []
         for i in range(self.n_links):
-            agents.append(Agent(
-                name=f"link{i}", A=(self.A_ii(i, -1.0), self.A_ii(i, 1.0)), B=self.B_i(i), C=C_LINK,
-                M=self.M * np.eye(NX), R=self.R * np.eye(NU), u_max=[self.u_max[i]],
-                x0=list(self.x0[NX * i:NX * i + NX]), state_names=STATE_NAMES, input_names=INPUT_NAMES,
-                state_units=self.state_units, input_units=self.input_units, output_units=self.output_units))
-        couplings = [Coupling(src=f"link{j}", dst=f"link{i}", A=self.A_ij(i, j))
-                     for i in range(self.n_links) for j in self.neighbours(i)]
+            agents.append(
+                Agent(
+                    name=f"link{i}",
+                    A=(self.A_ii(i, -1.0), self.A_ii(i, 1.0)),
+                    B=self.B_i(i),
+                    C=C_LINK,
+                    M=self.M * np.eye(NX),
+                    R=self.R * np.eye(NU),
+                    u_max=[self.u_max[i]],
+                    x0=list(self.x0[NX * i : NX * i + NX]),
+                    state_names=STATE_NAMES,
+                    input_names=INPUT_NAMES,
+                    state_units=self.state_units,
+                    input_units=self.input_units,
+                    output_units=self.output_units,
+                )
+            )
+        couplings = [
+            Coupling(src=f"link{j}", dst=f"link{i}", A=self.A_ij(i, j))
+            for i in range(self.n_links)
+            for j in self.neighbours(i)
+        ]
         return System(agents=tuple(agents), couplings=tuple(couplings), time="continuous", name="chain")
 
     # -- structure -------------------------------------------------------------

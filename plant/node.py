@@ -69,8 +69,15 @@ MATCH_TIMEOUT = 5.0
 LAST_SAMPLES_PAUSE = 0.2
 
 
-def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str | None = None,
-              with_recorder: bool = True, ready_timeout: float = READY_TIMEOUT) -> int:
+def run_plant(
+    cfg: RunConfig,
+    run: str,
+    connect: list[str],
+    *,
+    zenoh_config: str | None = None,
+    with_recorder: bool = True,
+    ready_timeout: float = READY_TIMEOUT,
+) -> int:
     """The plant process. Returns 0 when every tick ran."""
     sc = cfg.scenario
     system = sc.system
@@ -118,8 +125,17 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
         # The final state x(T), so a recording holds the whole trajectory x(0..T): nothing is applied
         # after it (w = 0) and lambda stays at its last value.
         d = plant.disturbances
-        tr.publish(PlantTruth(run=run, k=T, x=plant.x.copy(), weights=d.weights[T - 1], w=np.zeros_like(plant.x),
-                              v_noise=d.v[T], t=T * Ts))
+        tr.publish(
+            PlantTruth(
+                run=run,
+                k=T,
+                x=plant.x.copy(),
+                weights=d.weights[T - 1],
+                w=np.zeros_like(plant.x),
+                v_noise=d.v[T],
+                t=T * Ts,
+            )
+        )
         tr.event("finished", f"{T} ticks, {ticks.misses} deadline misses", k=T)
         tr.count("deadline_misses", ticks.misses)
         tr.stopped(k=T)
@@ -130,8 +146,9 @@ def run_plant(cfg: RunConfig, run: str, connect: list[str], *, zenoh_config: str
 class _Ticks:
     """One tick of the plant: publish ``y(k)``, collect the inputs, apply what the policy says."""
 
-    def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport, plant: SystemPlant, peers,
-                 measured: list[int]) -> None:
+    def __init__(
+        self, cfg: RunConfig, run: str, tr: NodeTransport, plant: SystemPlant, peers, measured: list[int]
+    ) -> None:
         self.cfg, self.run, self.tr, self.plant, self.peers = cfg, run, tr, plant, peers
         self.measured = measured  #: per link, the last tick whose measurement is published (run_plant)
         self.system = plant.system
@@ -162,8 +179,16 @@ class _Ticks:
         tr.tick = k
         every = self.cfg.run.decide_every
         due = frozenset(i for i in present if decides_at(k, i, every))
-        got, late = _collect(tr, k, N, t_tick + self.cfg.run.input_deadline if waits else t_next, stop_early=waits,
-                             made_at=[link.made_at for link in self.links], waiting=due, aside=self.aside)
+        got, late = _collect(
+            tr,
+            k,
+            N,
+            t_tick + self.cfg.run.input_deadline if waits else t_next,
+            stop_early=waits,
+            made_at=[link.made_at for link in self.links],
+            waiting=due,
+            aside=self.aside,
+        )
         if waits and realtime:  # the period starts once the first inputs are in, and lasts one period at least
             t_next = max(t_next, time.monotonic())
             time.sleep(max(0.0, t_next - time.monotonic()))
@@ -174,21 +199,38 @@ class _Ticks:
         u = np.zeros(system.n_inputs)
         by: dict[str, list[int]] = {s_: [] for s_ in SOURCES}
         for i in sorted(present):  # an absent agent has no input (the plant zeroes it)
-            u[us[i]], source, self.links[i] = next_input(self.links[i], k, got.get(i), late.get(i),
-                                                         self.cfg.run.zero_after, last_decision(k, i, every))
+            u[us[i]], source, self.links[i] = next_input(
+                self.links[i], k, got.get(i), late.get(i), self.cfg.run.zero_after, last_decision(k, i, every)
+            )
             by[source].append(i)
         on_time = sum(len(by[s_]) for s_ in ON_TIME)
         self.misses += len(present) - on_time
         held = by[HELD] + by[LATE]  # a late input is one sample behind: held, as before plans existed
         if on_time < len(present):
-            log.warning("tick %d: no input from links %s by the deadline (late %s, planned %s, held %s, "
-                        "zeroed %s)", k, sorted(set(present) - set(by[FRESH]) - set(by[SCHEDULED])), by[LATE],
-                        by[PLANNED], by[HELD], by[ZEROED])
+            log.warning(
+                "tick %d: no input from links %s by the deadline (late %s, planned %s, held %s, zeroed %s)",
+                k,
+                sorted(set(present) - set(by[FRESH]) - set(by[SCHEDULED])),
+                by[LATE],
+                by[PLANNED],
+                by[HELD],
+                by[ZEROED],
+            )
         applied = plant.apply(u)
-        tr.publish(PlantStats(run=run, k=k, u_applied=applied, held=tuple(sorted(held)), zeroed=tuple(by[ZEROED]),
-                              planned=tuple(by[PLANNED]), scheduled=tuple(by[SCHEDULED]),
-                              deadline_misses_total=self.misses,
-                              tick_wall=time.monotonic() - t_tick, stage_cost=system.stage_cost(x, applied)))
+        tr.publish(
+            PlantStats(
+                run=run,
+                k=k,
+                u_applied=applied,
+                held=tuple(sorted(held)),
+                zeroed=tuple(by[ZEROED]),
+                planned=tuple(by[PLANNED]),
+                scheduled=tuple(by[SCHEDULED]),
+                deadline_misses_total=self.misses,
+                tick_wall=time.monotonic() - t_tick,
+                stage_cost=system.stage_cost(x, applied),
+            )
+        )
         return t_next
 
 
@@ -200,9 +242,17 @@ def late_window(cfg: RunConfig) -> int:
     return max(1, cfg.rd_lmpc.horizon, cfg.d_mpc.horizon)
 
 
-def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: bool,
-             made_at: list[int] | None = None, waiting: frozenset[int] | None = None,
-             aside=None) -> tuple[dict[int, Sent], dict[int, Sent]]:
+def _collect(
+    tr: NodeTransport,
+    k: int,
+    N: int,
+    until: float,
+    *,
+    stop_early: bool,
+    made_at: list[int] | None = None,
+    waiting: frozenset[int] | None = None,
+    aside=None,
+) -> tuple[dict[int, Sent], dict[int, Sent]]:
     """Inputs of tick ``k`` received before ``until`` (monotonic) or already queued then, and per link
     the newest input for an earlier tick received meanwhile, if newer than ``made_at[link]`` (the
     tick of the last message the plant applied from; counted ``late_input``); in lockstep, stop
@@ -221,8 +271,13 @@ def _collect(tr: NodeTransport, k: int, N: int, until: float, *, stop_early: boo
             return got, late
         if isinstance(msg, PeerChange) or (aside is not None and aside(msg)):
             continue  # re-check who is down; a request to change the topology, kept for the next tick
-        if isinstance(msg, Control) and msg.k < k and made_at is not None and 0 <= msg.link < len(made_at) and \
-                max(made_at[msg.link], late[msg.link].k if msg.link in late else -1) < msg.k:
+        if (
+            isinstance(msg, Control)
+            and msg.k < k
+            and made_at is not None
+            and 0 <= msg.link < len(made_at)
+            and max(made_at[msg.link], late[msg.link].k if msg.link in late else -1) < msg.k
+        ):
             late[msg.link] = Sent(np.array(msg.u), np.array(msg.plan), msg.k)
             tr.count("late_input")
             continue

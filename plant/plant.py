@@ -28,8 +28,9 @@ _CACHE_SIZE = 256
 class SystemPlant:
     """The true system over ``n_ticks`` samples, realised from ``seed``."""
 
-    def __init__(self, system: System, Ts: float, signal: UncertaintySpec, noise: NoiseSpec, n_ticks: int,
-                 seed: int) -> None:
+    def __init__(
+        self, system: System, Ts: float, signal: UncertaintySpec, noise: NoiseSpec, n_ticks: int, seed: int
+    ) -> None:
         if hasattr(system, "system") and not isinstance(system, System):  # a generator such as ChainSpec
             system = system.system()
         self.system, self.Ts = system, Ts

@@ -61,8 +61,16 @@ def verdict_of(msg: TopologyReport, link: int, system) -> Verdict:
     """The :class:`~rdlmpc.agents.replug.Verdict` a report carries (capacity 0 on the wire: nothing to cover)."""
     from ..agents.replug import Verdict
 
-    return Verdict(system.agents[link].name, msg.certified, msg.what, link=link, redesigned=msg.redesigned,
-                   q_lmax=msg.q_lmax, beta=msg.beta, capacity=msg.capacity if msg.capacity > 0 else float("inf"))
+    return Verdict(
+        system.agents[link].name,
+        msg.certified,
+        msg.what,
+        link=link,
+        redesigned=msg.redesigned,
+        q_lmax=msg.q_lmax,
+        beta=msg.beta,
+        capacity=msg.capacity if msg.capacity > 0 else float("inf"),
+    )
 
 
 @dataclass
@@ -113,10 +121,17 @@ class PlantTopology:
                 return True
             o = self.open.get(msg.k)
             i = reporter(msg, self.system.n_agents)
-            if o is None or o.plan is None or i not in o.plan.reporters or i in o.reports or \
-                    (msg.kind, msg.agent) != (o.plan.change.kind, o.plan.change.agent):
-                self.tr.reject("topology_report", f"report of {msg.node} on {msg.kind} of {msg.agent!r} for "
-                                                  f"tick {msg.k}: no such report expected")
+            if (
+                o is None
+                or o.plan is None
+                or i not in o.plan.reporters
+                or i in o.reports
+                or (msg.kind, msg.agent) != (o.plan.change.kind, o.plan.change.agent)
+            ):
+                self.tr.reject(
+                    "topology_report",
+                    f"report of {msg.node} on {msg.kind} of {msg.agent!r} for tick {msg.k}: no such report expected",
+                )
             else:
                 o.reports[i] = msg
             return True
@@ -141,10 +156,12 @@ class PlantTopology:
             joiner = self.system.index[d.change.agent] if d.change.kind == JOIN else None
             plant.switch(d.topology, joiner, d.change.x0)
             ch = d.change
-            self.tr.publish(TopologyApplied(run=self.run, k=k, kind=ch.kind, agent=ch.agent,
-                                            present=tuple(sorted(d.topology.present))))
-            self.tr.event("topology_applied", f"{ch.label()} at tick {k}: present {d.topology.names(self.system)}",
-                          k=k)
+            self.tr.publish(
+                TopologyApplied(
+                    run=self.run, k=k, kind=ch.kind, agent=ch.agent, present=tuple(sorted(d.topology.present))
+                )
+            )
+            self.tr.event("topology_applied", f"{ch.label()} at tick {k}: present {d.topology.names(self.system)}", k=k)
         # asked of the topology in force from k on
         for msg in self.asked:
             self._outside(k, msg)
@@ -162,8 +179,7 @@ class PlantTopology:
         for msg in self.early.pop(at, []):
             self.file(msg)
         x0 = np.zeros(0) if change.x0 is None else change.x0
-        self.tr.publish(TopologyRequest(run=self.run, k=at, kind=change.kind, agent=change.agent, x0=x0,
-                                        source=source))
+        self.tr.publish(TopologyRequest(run=self.run, k=at, kind=change.kind, agent=change.agent, x0=x0, source=source))
         self.tr.event("topology_request", f"{change.label()} at tick {at}, asked at tick {k} ({source})", k=k)
         if plan is None:  # a scheduled change the run's earlier refusals made impossible: refused as it stands
             self._decide(k, at)
@@ -190,15 +206,18 @@ class PlantTopology:
         from ..agents.replug import decide
 
         o = self.open.pop(at)
-        ch = (o.plan.change if o.plan is not None else self.changes[at])
+        ch = o.plan.change if o.plan is not None else self.changes[at]
         problem = None if o.plan is not None else request_problem(self.system, self.topology, ch)
         verdicts = tuple(verdict_of(m, i, self.system) for i, m in sorted(o.reports.items()))
         d = decide(ch, at, problem, o.plan, verdicts)
         self.decided[at] = d
         certified = tuple(v.link for v in verdicts if v.certified)
         self._decision(at, ch, d.accepted, d.reason, d.affected, certified, time.perf_counter() - o.t0, o.source)
-        self.tr.event("topology_decision" if d.accepted else "topology_refused",
-                      f"{d.line()} (asked at tick {o.asked}, decided at tick {k})", k=k)
+        self.tr.event(
+            "topology_decision" if d.accepted else "topology_refused",
+            f"{d.line()} (asked at tick {o.asked}, decided at tick {k})",
+            k=k,
+        )
         self.tr.count("topology_accepted" if d.accepted else "topology_refused")
         if not d.accepted:
             log.warning("%s", d.line())
@@ -222,11 +241,31 @@ class PlantTopology:
         self.changes[at] = change
         self._ask(k, at, change, "request")
 
-    def _decision(self, k: int, change: Change, accepted: bool, reason: str, affected: tuple[int, ...],
-                  certified: tuple[int, ...], seconds: float, source: str) -> None:
-        self.tr.publish(TopologyDecision(run=self.run, k=k, kind=change.kind, agent=change.agent, accepted=accepted,
-                                         reason=reason, affected=affected, certified=certified, decide_time=seconds,
-                                         source=source))
+    def _decision(
+        self,
+        k: int,
+        change: Change,
+        accepted: bool,
+        reason: str,
+        affected: tuple[int, ...],
+        certified: tuple[int, ...],
+        seconds: float,
+        source: str,
+    ) -> None:
+        self.tr.publish(
+            TopologyDecision(
+                run=self.run,
+                k=k,
+                kind=change.kind,
+                agent=change.agent,
+                accepted=accepted,
+                reason=reason,
+                affected=affected,
+                certified=certified,
+                decide_time=seconds,
+                source=source,
+            )
+        )
 
 
 __all__ = ["REPORT_TIMEOUT", "OpenChange", "PlantTopology", "reporter", "verdict_of"]

@@ -44,9 +44,25 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["FRESH", "SCHEDULED", "LATE", "PLANNED", "HELD", "ZEROED", "SOURCES", "LinkInputs", "Sent",
-           "ON_TIME", "BEFORE_MEASUREMENT", "STALE", "admit_control", "decides_at", "last_decision", "next_input",
-           "waits_for_every_input"]
+__all__ = [
+    "FRESH",
+    "SCHEDULED",
+    "LATE",
+    "PLANNED",
+    "HELD",
+    "ZEROED",
+    "SOURCES",
+    "LinkInputs",
+    "Sent",
+    "ON_TIME",
+    "BEFORE_MEASUREMENT",
+    "STALE",
+    "admit_control",
+    "decides_at",
+    "last_decision",
+    "next_input",
+    "waits_for_every_input",
+]
 
 FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED = "fresh", "scheduled", "late", "planned", "held", "zeroed"
 SOURCES = (FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED)
@@ -116,8 +132,9 @@ class LinkInputs:
         return cls(last=np.zeros(m), plan=np.zeros((0, m)))
 
 
-def next_input(state: LinkInputs, k: int, fresh: Sent | None, late: Sent | None,
-               zero_after: int, due: int | None = None) -> tuple[np.ndarray, str, LinkInputs]:
+def next_input(
+    state: LinkInputs, k: int, fresh: Sent | None, late: Sent | None, zero_after: int, due: int | None = None
+) -> tuple[np.ndarray, str, LinkInputs]:
     """The input to apply at tick ``k``, where it came from (:data:`SOURCES`), and the new state.
 
     ``fresh``: the link's message for ``k``, if it arrived in time; ``late``: its newest message

@@ -39,8 +39,17 @@ from .discrete import DiscreteSystem
 from .system import System
 from .validate import Array
 
-__all__ = ["PBH_RTOL", "UNIT_CIRCLE_TOL", "WHOLE_VERTEX_LIMIT", "Mode", "unreachable_modes", "unobservable_modes",
-           "stabilisable", "detectable", "model_defects"]
+__all__ = [
+    "PBH_RTOL",
+    "UNIT_CIRCLE_TOL",
+    "WHOLE_VERTEX_LIMIT",
+    "Mode",
+    "unreachable_modes",
+    "unobservable_modes",
+    "stabilisable",
+    "detectable",
+    "model_defects",
+]
 
 #: The PBH matrix's ``n``-th singular value over ``||[A, B]||_2`` at or below which its rank counts as deficient
 #: (module docstring).
@@ -99,8 +108,10 @@ def unobservable_modes(A: Array, C: Array, *, rtol: float = PBH_RTOL, continuous
     below ``n``: empty when ``(A, C)`` is detectable (the dual of :func:`unreachable_modes`)."""
     A = np.asarray(A, dtype=float)
     C = np.asarray(C, dtype=float).reshape(-1, A.shape[0])
-    return [Mode(mu=np.conj(m.mu), sigma_ratio=m.sigma_ratio, direction=np.conj(m.direction))
-            for m in unreachable_modes(A.T, C.T, rtol=rtol, continuous=continuous)]
+    return [
+        Mode(mu=np.conj(m.mu), sigma_ratio=m.sigma_ratio, direction=np.conj(m.direction))
+        for m in unreachable_modes(A.T, C.T, rtol=rtol, continuous=continuous)
+    ]
 
 
 def stabilisable(A: Array, B: Array, *, rtol: float = PBH_RTOL) -> bool:
@@ -123,8 +134,10 @@ def _agent_defect(system: System, discrete: DiscreteSystem, i: int) -> str | Non
     a = system.agents[i]
     for l, v in enumerate(discrete.vertices[i]):
         where = f"agent {a.name!r} at vertex {l}"
-        for modes, what, fix in ((unreachable_modes(v.A, v.B), "not stabilisable", "reached by its input B"),
-                                 (unobservable_modes(v.A, v.C), "not detectable", "seen by its output C"),):
+        for modes, what, fix in (
+            (unreachable_modes(v.A, v.B), "not stabilisable", "reached by its input B"),
+            (unobservable_modes(v.A, v.C), "not detectable", "seen by its output C"),
+        ):
             if not modes:
                 continue
             m = modes[0]
@@ -133,17 +146,23 @@ def _agent_defect(system: System, discrete: DiscreteSystem, i: int) -> str | Non
             lam[l] = 1.0
             A_c, B_c, _ = system.agent_matrices(i, lam)
             sampled = system.time == "continuous" and not (
-                unreachable_modes(A_c, B_c, continuous=True) if fix.endswith("B") else
-                unobservable_modes(A_c, a.C, continuous=True))
+                unreachable_modes(A_c, B_c, continuous=True)
+                if fix.endswith("B")
+                else unobservable_modes(A_c, a.C, continuous=True)
+            )
             if sampled:
-                change = (f"the continuous model passes, so sampling at Ts = {discrete.Ts:g} s hides the mode "
-                          "(two modes alias): change run.Ts")
+                change = (
+                    f"the continuous model passes, so sampling at Ts = {discrete.Ts:g} s hides the mode "
+                    "(two modes alias): change run.Ts"
+                )
             elif fix.endswith("B"):
                 change = f"give B a column that acts on {x}, or make that mode stable in A"
             else:
                 change = f"measure {x} (a row of C), or make that mode stable in A"
-            return (f"{where} is {what}: {m.describe()} along {x} is not {fix} (PBH: sigma_min/||[A B]|| "
-                    f"{m.sigma_ratio:.2g} <= {PBH_RTOL:g}); {change}")
+            return (
+                f"{where} is {what}: {m.describe()} along {x} is not {fix} (PBH: sigma_min/||[A B]|| "
+                f"{m.sigma_ratio:.2g} <= {PBH_RTOL:g}); {change}"
+            )
     return None
 
 
@@ -164,12 +183,16 @@ def model_defects(discrete: DiscreteSystem, *, per_agent: bool = True, whole: bo
         C = system.output_matrix()
         combos = list(product(*(range(a.n_vertices) for a in system.agents)))
         for v, (Phi, Gam) in zip(combos, discrete.whole_vertices()):
-            for modes, what, fix in ((unreachable_modes(Phi, Gam), "not stabilisable", "reached by any input"),
-                                     (unobservable_modes(Phi, C), "not detectable", "seen by any output"),):
+            for modes, what, fix in (
+                (unreachable_modes(Phi, Gam), "not stabilisable", "reached by any input"),
+                (unobservable_modes(Phi, C), "not detectable", "seen by any output"),
+            ):
                 if modes:
                     m = modes[0]
-                    out.append(f"the coupled system at vertices {list(v)} is {what}: {m.describe()} along "
-                               f"{_along(m.direction, names)} is not {fix} (PBH: sigma_min/||[A B]|| "
-                               f"{m.sigma_ratio:.2g} <= {PBH_RTOL:g}); change the inputs (B), outputs (C) or couplings")
+                    out.append(
+                        f"the coupled system at vertices {list(v)} is {what}: {m.describe()} along "
+                        f"{_along(m.direction, names)} is not {fix} (PBH: sigma_min/||[A B]|| "
+                        f"{m.sigma_ratio:.2g} <= {PBH_RTOL:g}); change the inputs (B), outputs (C) or couplings"
+                    )
                     return out
     return out

@@ -39,8 +39,9 @@ def widen(system: System, s: float) -> System:
         raise ConfigError(f"spread factor: expected a finite number >= 0, got {s!r}")
     s = float(s)
     agents = tuple(dataclasses.replace(a, A=widen_vertices(a.A, s), B=widen_vertices(a.B, s)) for a in system.agents)
-    couplings = tuple(Coupling(src=c.src, dst=c.dst, A=widen_vertices(c.A, s) if len(c.A) > 1 else c.A)
-                      for c in system.couplings)
+    couplings = tuple(
+        Coupling(src=c.src, dst=c.dst, A=widen_vertices(c.A, s) if len(c.A) > 1 else c.A) for c in system.couplings
+    )
     return System(agents=agents, couplings=couplings, time=system.time, name=system.name)
 
 

@@ -58,7 +58,7 @@ def as_units(where: str, value: Any, count: int) -> tuple[str, ...]:
         raise ConfigError(f"{where}: expected one unit string or a list of {count}, got {shown!r}")
     for u in units:
         if not UNIT_PATTERN.fullmatch(u):
-            raise ConfigError(f"{where}: {u!r} is not a unit (up to 32 printable characters, none of , [ ] \")")
+            raise ConfigError(f'{where}: {u!r} is not a unit (up to 32 printable characters, none of , [ ] ")')
     return tuple(units)
 
 
@@ -77,13 +77,19 @@ def _check_present(where: str, value: Any) -> None:
         raise ConfigError(f"{where}.present: expected true or false, got {value!r}")
 
 
-def _vertex_list(where: str, value: Any, shape: tuple[int | None, int | None], count: int | None = None
-                 ) -> tuple[Array, ...]:
+def _vertex_list(
+    where: str, value: Any, shape: tuple[int | None, int | None], count: int | None = None
+) -> tuple[Array, ...]:
     """One matrix (for every vertex) or a list of matrices (one per vertex)."""
     if isinstance(value, np.ndarray):
         value = value.tolist() if value.ndim == 2 else list(value)
-    if isinstance(value, (list, tuple)) and value and isinstance(value[0], (list, tuple, np.ndarray)) \
-            and len(value[0]) and isinstance(value[0][0], (list, tuple, np.ndarray)):
+    if (
+        isinstance(value, (list, tuple))
+        and value
+        and isinstance(value[0], (list, tuple, np.ndarray))
+        and len(value[0])
+        and isinstance(value[0][0], (list, tuple, np.ndarray))
+    ):
         mats = tuple(as_matrix(f"{where}[{l}]", v, shape) for l, v in enumerate(value))
         if count is not None and len(mats) not in (1, count):
             raise ConfigError(f"{where}: expected one matrix or {count} (one per vertex), got {len(mats)}")
@@ -261,8 +267,9 @@ class Coupling:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Coupling):
             return NotImplemented
-        return (self.src, self.dst, len(self.A)) == (other.src, other.dst, len(other.A)) and \
-            all(np.array_equal(a, b) for a, b in zip(self.A, other.A))
+        return (self.src, self.dst, len(self.A)) == (other.src, other.dst, len(other.A)) and all(
+            np.array_equal(a, b) for a, b in zip(self.A, other.A)
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -406,8 +413,13 @@ class System:
         Leading axes are kept: ``(T, n_states)`` and ``(T, n_inputs)`` give ``(T, N)``.
         """
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        return np.stack([stage_cost(x[..., sx], u[..., su], a.M, a.R)
-                         for a, sx, su in zip(self.agents, self.state_slices, self.input_slices)], axis=-1)
+        return np.stack(
+            [
+                stage_cost(x[..., sx], u[..., su], a.M, a.R)
+                for a, sx, su in zip(self.agents, self.state_slices, self.input_slices)
+            ],
+            axis=-1,
+        )
 
     def stage_cost(self, x: Array, u: Array) -> float:
         """``sum_i x_i' M_i x_i + u_i' R_i u_i`` at one tick."""
@@ -495,8 +507,15 @@ class System:
             if not a.present:  # written only when not the default: the files of fixed systems are unchanged
                 d["present"] = False
             agents.append(d)
-        couplings = [{"from": c.src, "to": c.dst, "A": c.A[0].tolist() if len(c.A) == 1 else [m.tolist() for m in c.A],
-                      **({} if c.present else {"present": False})} for c in self.couplings]
+        couplings = [
+            {
+                "from": c.src,
+                "to": c.dst,
+                "A": c.A[0].tolist() if len(c.A) == 1 else [m.tolist() for m in c.A],
+                **({} if c.present else {"present": False}),
+            }
+            for c in self.couplings
+        ]
         out: dict[str, Any] = {"system": {"time": self.time, "name": self.name}, "agent": agents}
         if couplings:
             out["coupling"] = couplings
@@ -519,13 +538,31 @@ def _blockdiag(mats: list[Array]) -> Array:
     out = np.zeros((r, c))
     i = j = 0
     for m in mats:
-        out[i:i + m.shape[0], j:j + m.shape[1]] = m
+        out[i : i + m.shape[0], j : j + m.shape[1]] = m
         i, j = i + m.shape[0], j + m.shape[1]
     return out
 
 
-_AGENT_KEYS = ("name", "A", "B", "C", "M", "R", "S", "u_max", "x0", "process_noise", "measurement_noise",
-               "uncertainty", "state_names", "input_names", "state_units", "input_units", "output_units", "present")
+_AGENT_KEYS = (
+    "name",
+    "A",
+    "B",
+    "C",
+    "M",
+    "R",
+    "S",
+    "u_max",
+    "x0",
+    "process_noise",
+    "measurement_noise",
+    "uncertainty",
+    "state_names",
+    "input_names",
+    "state_units",
+    "input_units",
+    "output_units",
+    "present",
+)
 #: The keys of an agent's units (:func:`as_units`), in the file as on :class:`Agent`.
 UNIT_KEYS = ("state_units", "input_units", "output_units")
 _COUPLING_KEYS = ("from", "to", "A", "present")
@@ -559,8 +596,9 @@ def system_from_tables(data: dict[str, Any], *, name: str = "system") -> System:
     for e, cd in enumerate(cl):
         cd = check_keys(f"coupling[{e}]", cd, _COUPLING_KEYS, ("from", "to", "A"))
         couplings.append(Coupling(src=cd["from"], dst=cd["to"], A=cd["A"], present=cd.get("present", True)))
-    return System(agents=tuple(agents), couplings=tuple(couplings), time=sysd.get("time", "discrete"),
-                  name=sysd.get("name", name))
+    return System(
+        agents=tuple(agents), couplings=tuple(couplings), time=sysd.get("time", "discrete"), name=sysd.get("name", name)
+    )
 
 
 __all__ = [

@@ -120,8 +120,9 @@ class TopologySection:
         names = [a.name for a in system.agents]
         for name in self.absent:
             if name not in names:
-                raise ConfigError(f"topology.absent: no agent named {name!r} in the system (agents: "
-                                  f"{', '.join(names)})")
+                raise ConfigError(
+                    f"topology.absent: no agent named {name!r} in the system (agents: {', '.join(names)})"
+                )
         agents = tuple(replace(a, present=False) if a.name in self.absent else a for a in system.agents)
         return replace(system, agents=agents)
 
@@ -140,8 +141,14 @@ class Topology:
 def initial(system: System) -> Topology:
     """The topology at tick 0: the agents with ``present = true``, the couplings marked present between them."""
     present = frozenset(i for i, a in enumerate(system.agents) if a.present)
-    return Topology(present, frozenset(e for e, c in enumerate(system.couplings) if c.present and
-                                       system.index[c.src] in present and system.index[c.dst] in present))
+    return Topology(
+        present,
+        frozenset(
+            e
+            for e, c in enumerate(system.couplings)
+            if c.present and system.index[c.src] in present and system.index[c.dst] in present
+        ),
+    )
 
 
 def request_problem(system: System, topo: Topology, change: Change) -> str | None:
@@ -181,8 +188,12 @@ def in_force(system: System, topo: Topology) -> System:
     """``system`` with only the couplings in force (every agent kept, at its index)."""
     if len(topo.couplings) == len(system.couplings):
         return system
-    return System(agents=system.agents, couplings=tuple(c for e, c in enumerate(system.couplings)
-                                                        if e in topo.couplings), time=system.time, name=system.name)
+    return System(
+        agents=system.agents,
+        couplings=tuple(c for e, c in enumerate(system.couplings) if e in topo.couplings),
+        time=system.time,
+        name=system.name,
+    )
 
 
 def start_system(system: System, i: int) -> System:
@@ -195,14 +206,18 @@ def start_system(system: System, i: int) -> System:
 
 def neighbours(system: System, topo: Topology, i: int) -> frozenset[int]:
     """Agent ``i``'s (in-)neighbours in force."""
-    return frozenset(system.index[c.src] for e, c in enumerate(system.couplings)
-                     if e in topo.couplings and system.index[c.dst] == i)
+    return frozenset(
+        system.index[c.src] for e, c in enumerate(system.couplings) if e in topo.couplings and system.index[c.dst] == i
+    )
 
 
 def affected(system: System, old: Topology, new: Topology) -> tuple[int, ...]:
     """The agents present in ``new`` whose (in-)neighbours differ from ``old``'s, and any agent that joins."""
-    return tuple(i for i in sorted(new.present)
-                 if i not in old.present or neighbours(system, old, i) != neighbours(system, new, i))
+    return tuple(
+        i
+        for i in sorted(new.present)
+        if i not in old.present or neighbours(system, old, i) != neighbours(system, new, i)
+    )
 
 
 def reporters(system: System, old: Topology, new: Topology) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -231,7 +246,7 @@ def events_from_tables(system: System, tables: Any, Ts: float, n_ticks: int) -> 
         if isinstance(at, bool) or not isinstance(at, (int, float)) or not math.isfinite(at) or at <= 0:
             raise ConfigError(f"{where}.at: expected a time > 0 [s], got {at!r}")
         if ("join" in t) == ("leave" in t):
-            raise ConfigError(f"{where}: expected exactly one of join = \"NAME\" or leave = \"NAME\"")
+            raise ConfigError(f'{where}: expected exactly one of join = "NAME" or leave = "NAME"')
         name = t.get("join", t.get("leave"))
         if not isinstance(name, str):
             raise ConfigError(f"{where}.{'join' if 'join' in t else 'leave'}: expected an agent's name, got {name!r}")
@@ -251,9 +266,11 @@ def events_from_tables(system: System, tables: Any, Ts: float, n_ticks: int) -> 
             raise ConfigError(f"event[{e}].at: tick {k} already has event[{ticks[k]}] (one change per tick)")
         close = [t for t in ticks if abs(t - k) < CHANGE_LEAD]
         if close:
-            raise ConfigError(f"event[{e}].at: tick {k} is within {CHANGE_LEAD} ticks of event[{ticks[close[0]]}]'s "
-                              f"tick {close[0]} (a change is asked {CHANGE_LEAD} ticks before it applies, after the "
-                              "one before it applied)")
+            raise ConfigError(
+                f"event[{e}].at: tick {k} is within {CHANGE_LEAD} ticks of event[{ticks[close[0]]}]'s "
+                f"tick {close[0]} (a change is asked {CHANGE_LEAD} ticks before it applies, after the "
+                "one before it applied)"
+            )
         ticks[k] = e
         why = request_problem(system, topo, ev.change)
         if why is not None:
@@ -267,6 +284,24 @@ def schedule(events: tuple[Event, ...], Ts: float) -> dict[int, Change]:
     return {ev.tick(Ts): ev.change for ev in events}
 
 
-__all__ = ["CHANGE_LEAD", "EVENT_KEYS", "JOIN", "LEAVE", "TICK_TOLERANCE", "Change", "Event", "Topology",
-           "TopologySection", "affected", "after", "events_from_tables", "in_force", "initial", "neighbours",
-           "reporters", "request_problem", "schedule", "start_system"]
+__all__ = [
+    "CHANGE_LEAD",
+    "EVENT_KEYS",
+    "JOIN",
+    "LEAVE",
+    "TICK_TOLERANCE",
+    "Change",
+    "Event",
+    "Topology",
+    "TopologySection",
+    "affected",
+    "after",
+    "events_from_tables",
+    "in_force",
+    "initial",
+    "neighbours",
+    "reporters",
+    "request_problem",
+    "schedule",
+    "start_system",
+]

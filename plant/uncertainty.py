@@ -114,8 +114,13 @@ class UncertaintySpec:
             raise ConfigError(f"{where}: {exc}") from None
 
     def as_config(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"kind": self.kind, "value": self.value, "hold": self.hold, "period": self.period,
-                               "amplitude": self.amplitude}
+        out: dict[str, Any] = {
+            "kind": self.kind,
+            "value": self.value,
+            "hold": self.hold,
+            "period": self.period,
+            "amplitude": self.amplitude,
+        }
         if self.weights is not None:
             out["weights"] = list(self.weights)
         if self.vertex is not None:
@@ -133,17 +138,21 @@ class UncertaintySpec:
                 return np.array(self.weights)
             if L == 1:
                 return np.ones(1)
-            raise ConfigError(f"{where}.weights: {len(self.weights)} weights given, but an agent has {L} vertices; "
-                              "give that agent its own [agent.uncertainty]")
+            raise ConfigError(
+                f"{where}.weights: {len(self.weights)} weights given, but an agent has {L} vertices; "
+                "give that agent its own [agent.uncertainty]"
+            )
         if L == 2:
             return weights_from_alpha(self.value)
         if self.value != 0.0 and L > 1:
-            raise ConfigError(f"{where}.value: alpha applies to two-vertex agents; an agent has {L} vertices: "
-                              "give weights instead")
+            raise ConfigError(
+                f"{where}.value: alpha applies to two-vertex agents; an agent has {L} vertices: give weights instead"
+            )
         return np.full(L, 1.0 / L)
 
-    def realise_agent(self, L: int, n_ticks: int, Ts: float, rng: np.random.Generator,
-                      where: str = "uncertainty") -> Array:
+    def realise_agent(
+        self, L: int, n_ticks: int, Ts: float, rng: np.random.Generator, where: str = "uncertainty"
+    ) -> Array:
         """One agent's weights alone, ``(n_ticks, L)``, from its own stream."""
         if self.kind == "constant":
             return np.tile(self.constant_weights(L, where), (n_ticks, 1))
@@ -202,10 +211,16 @@ class NoiseSpec:
 
 def noise_of(agent: Agent, noise: NoiseSpec) -> tuple[Array, Array]:
     """``(Q_w, R_v)`` of ``agent``: its own covariances, else the run's ``[noise]`` at its dimensions."""
-    Qw = agent.process_noise if agent.process_noise is not None else \
-        as_covariance(f"noise.process (agent {agent.name!r}, n_x = {agent.n_x})", noise.process, agent.n_x)
-    Rv = agent.measurement_noise if agent.measurement_noise is not None else \
-        as_covariance(f"noise.measurement (agent {agent.name!r}, n_y = {agent.n_y})", noise.measurement, agent.n_y)
+    Qw = (
+        agent.process_noise
+        if agent.process_noise is not None
+        else as_covariance(f"noise.process (agent {agent.name!r}, n_x = {agent.n_x})", noise.process, agent.n_x)
+    )
+    Rv = (
+        agent.measurement_noise
+        if agent.measurement_noise is not None
+        else as_covariance(f"noise.measurement (agent {agent.name!r}, n_y = {agent.n_y})", noise.measurement, agent.n_y)
+    )
     return np.asarray(Qw), np.asarray(Rv)
 
 
@@ -230,8 +245,9 @@ def check_uncertainty(system: System, signal: UncertaintySpec) -> None:
             spec.constant_weights(a.n_vertices, where)
 
 
-def realise(system: System, signal: UncertaintySpec, noise: NoiseSpec, n_ticks: int, Ts: float, seed: int
-            ) -> Disturbances:
+def realise(
+    system: System, signal: UncertaintySpec, noise: NoiseSpec, n_ticks: int, Ts: float, seed: int
+) -> Disturbances:
     """Draw a whole run from ``seed``: independent streams for the weights, ``w`` and ``v``.
 
     Two-vertex agents on the run's signal share one draw per tick of ``alpha`` (one column
@@ -264,8 +280,7 @@ def realise(system: System, signal: UncertaintySpec, noise: NoiseSpec, n_ticks: 
     return Disturbances(weights=weights, w=w, v=v)
 
 
-def _shared_draws(signal: UncertaintySpec, N: int, n_ticks: int, Ts: float, rng: np.random.Generator
-                  ) -> Array | None:
+def _shared_draws(signal: UncertaintySpec, N: int, n_ticks: int, Ts: float, rng: np.random.Generator) -> Array | None:
     """``alpha`` ``(T, N)`` of the run's signal, one column per agent (used by its two-vertex agents)."""
     if signal.kind == "constant":
         return None
@@ -289,5 +304,13 @@ def _sqrt_psd(S: Array) -> Array:
     return vec * np.sqrt(np.clip(lam, 0.0, None))
 
 
-__all__ = ["Disturbances", "NoiseSpec", "UNCERTAINTY_KINDS", "UncertaintySpec",
-           "check_uncertainty", "noise_of", "realise", "weights_from_alpha"]
+__all__ = [
+    "Disturbances",
+    "NoiseSpec",
+    "UNCERTAINTY_KINDS",
+    "UncertaintySpec",
+    "check_uncertainty",
+    "noise_of",
+    "realise",
+    "weights_from_alpha",
+]

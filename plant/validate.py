@@ -15,8 +15,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Array", "ConfigError", "SYM_RTOL", "as_covariance", "as_matrix", "as_vector", "check_keys", "count",
-           "frozen", "integer", "nonnegative", "number", "positive"]
+__all__ = [
+    "Array",
+    "ConfigError",
+    "SYM_RTOL",
+    "as_covariance",
+    "as_matrix",
+    "as_vector",
+    "check_keys",
+    "count",
+    "frozen",
+    "integer",
+    "nonnegative",
+    "number",
+    "positive",
+]
 
 Array = NDArray[np.float64]
 
@@ -147,8 +160,9 @@ def as_covariance(where: str, value: Any, size: int, *, definite: bool = False) 
         try:
             a = np.array(value, dtype=float)
         except (TypeError, ValueError):
-            raise ConfigError(f"{where}: expected a number, {size} variances or a {size}x{size} matrix, "
-                              f"got {_show(value)}") from None
+            raise ConfigError(
+                f"{where}: expected a number, {size} variances or a {size}x{size} matrix, got {_show(value)}"
+            ) from None
         if a.ndim == 1 and a.shape[0] == size:
             m = np.diag(a)
         elif a.ndim == 2 and a.shape == (size, size):
@@ -156,8 +170,9 @@ def as_covariance(where: str, value: Any, size: int, *, definite: bool = False) 
         elif a.shape == (1, 1) or a.shape == (1,):
             m = float(a.ravel()[0]) * np.eye(size)
         else:
-            raise ConfigError(f"{where}: expected a number, {size} variances or a {size}x{size} matrix, "
-                              f"got shape {a.shape}")
+            raise ConfigError(
+                f"{where}: expected a number, {size} variances or a {size}x{size} matrix, got shape {a.shape}"
+            )
     _finite(where, m)
     scale = max(1.0, float(np.abs(m).max()) if m.size else 1.0)
     if not np.allclose(m, m.T, rtol=0, atol=SYM_RTOL * scale):

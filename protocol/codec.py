@@ -82,10 +82,12 @@ def _struct_of(cls: type[Message], tagged: bool) -> type[msgspec.Struct]:
     decoded alone takes a missing tag)."""
     fields = [("v", int)] + [(name, _annotation(spec)) for name, spec in cls._specs()]
     if tagged:
-        return msgspec.defstruct(f"{cls.__name__}Tagged", fields, tag_field="schema", tag=cls.SCHEMA,
-                                 forbid_unknown_fields=True)
-    return msgspec.defstruct(f"{cls.__name__}Wire", [("schema", Literal[cls.SCHEMA]), *fields],
-                             forbid_unknown_fields=True)
+        return msgspec.defstruct(
+            f"{cls.__name__}Tagged", fields, tag_field="schema", tag=cls.SCHEMA, forbid_unknown_fields=True
+        )
+    return msgspec.defstruct(
+        f"{cls.__name__}Wire", [("schema", Literal[cls.SCHEMA]), *fields], forbid_unknown_fields=True
+    )
 
 
 def _array(spec: ArraySpec, value: list, dims: dict[str, int]) -> np.ndarray:
@@ -97,7 +99,7 @@ def _array(spec: ArraySpec, value: list, dims: dict[str, int]) -> np.ndarray:
     if arr.ndim < spec._ndim and arr.size == 0:
         # an empty axis hides the lengths below it ([] for a (0, 2) plan): the spec's, from the symbols bound
         # by the other fields (called last for these, as the reference does)
-        arr = np.zeros(arr.shape + tuple(_filled(p, dims) for p in spec._parsed[arr.ndim:]))
+        arr = np.zeros(arr.shape + tuple(_filled(p, dims) for p in spec._parsed[arr.ndim :]))
     if arr.ndim != spec._ndim or (arr.shape != spec._fixed and not bind_parsed(spec._parsed, dims, arr.shape)):
         raise _Unaccepted
     if spec.nan_ok and arr.size and not math.isfinite(finite_hint(arr)) and np.isinf(arr).any():
@@ -120,12 +122,15 @@ def _converter(spec: Any):
     if isinstance(spec, ArraySpec):
         return lambda value, dims: _array(spec, value, dims)
     if isinstance(spec, FloatSpec) and spec.nan_ok:
+
         def nan_or_finite(value: float, dims: dict[str, int]) -> float:
             if math.isinf(value):
                 raise _Unaccepted
             return value
+
         return nan_or_finite
     if isinstance(spec, ListSpec):
+
         def items(value: list, dims: dict[str, int]) -> tuple:
             out = tuple(value)
             if spec.unique and len(set(out)) != len(out):
@@ -135,6 +140,7 @@ def _converter(spec: Any):
                 if bound != len(out):
                     raise _Unaccepted
             return out
+
         return items
     return None
 

@@ -137,8 +137,9 @@ class RunSection:
         d = self.decide_every
         integer("run.decide_every", d, 1)
         if self.on_control_failure not in CONTROL_FAILURE:
-            raise ConfigError(f"run.on_control_failure: expected one of {list(CONTROL_FAILURE)}, "
-                              f"got {self.on_control_failure!r}")
+            raise ConfigError(
+                f"run.on_control_failure: expected one of {list(CONTROL_FAILURE)}, got {self.on_control_failure!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -194,28 +195,38 @@ class RunConfig:
     def __post_init__(self) -> None:
         given = [name for name in ("system", *GENERATORS) if getattr(self, name) is not None]
         if len(given) > 1:
-            raise ConfigError(f"{given[1]}: a config describes one system; it also has [{given[0]}]"
-                              + (" (the [system] tables)" if "system" in given[:2] else ""))
+            raise ConfigError(
+                f"{given[1]}: a config describes one system; it also has [{given[0]}]"
+                + (" (the [system] tables)" if "system" in given[:2] else "")
+            )
         if not given:
             object.__setattr__(self, "chain", ChainSpec())
         src = getattr(self, self.source)  # its size before it is built: a generator builds every agent
-        check_counts(self.limits, agents=src.n_agents if isinstance(src, System) else generator_agents(src),
-                     ticks=self.run.duration / self.run.Ts)
+        check_counts(
+            self.limits,
+            agents=src.n_agents if isinstance(src, System) else generator_agents(src),
+            ticks=self.run.duration / self.run.Ts,
+        )
         system = self.system_spec
         check_counts(self.limits, vertices=max(a.n_vertices for a in system.agents))
         check_uncertainty(system, self.uncertainty)
         if self.run.method.centralized:
             if self.event or not all(a.present for a in system.agents):
-                raise ConfigError(f"run.method: plug and play ([[event]], agents absent at the start) needs a "
-                                  f"distributed method (one agent per process), not {self.run.method.value}")
+                raise ConfigError(
+                    f"run.method: plug and play ([[event]], agents absent at the start) needs a "
+                    f"distributed method (one agent per process), not {self.run.method.value}"
+                )
             check_size(discretise(system, self.run.Ts), self.c_mpc)
         if self.run.decide_every > 1:
             self._check_schedule()
         if (self.event or not all(a.present for a in system.agents)) and (
-                self.run.decide_every > 1 or iterations_of(self.run.method, self.method_params) > 1):
-            raise ConfigError("plug and play ([[event]], agents absent at the start) runs with run.decide_every = 1 "
-                              "and rd_lmpc.iterations = 1 (the scheduled and cooperative steps across a change are "
-                              "not built)")
+            self.run.decide_every > 1 or iterations_of(self.run.method, self.method_params) > 1
+        ):
+            raise ConfigError(
+                "plug and play ([[event]], agents absent at the start) runs with run.decide_every = 1 "
+                "and rd_lmpc.iterations = 1 (the scheduled and cooperative steps across a change are "
+                "not built)"
+            )
         for a in system.agents:  # the noise at every agent's dimensions, named on error
             from ..plant.uncertainty import noise_of
 
@@ -233,18 +244,26 @@ class RunConfig:
             return None
         method = self.run.method
         if not self.run.input_plans:
-            return f"run.decide_every = {d} needs run.input_plans = true: the plant applies the plans between an " \
-                   "agent's decisions"
+            return (
+                f"run.decide_every = {d} needs run.input_plans = true: the plant applies the plans between an "
+                "agent's decisions"
+            )
         if method.centralized:
-            return f"run.decide_every = {d}: scheduled decisions are for the distributed methods (one agent per " \
-                   f"link), not {method.value}"
+            return (
+                f"run.decide_every = {d}: scheduled decisions are for the distributed methods (one agent per "
+                f"link), not {method.value}"
+            )
         if iterations_of(method, self.method_params) > 1:
-            return f"run.decide_every = {d} needs rd_lmpc.iterations = 1: an agent between its decisions sends " \
-                   "no iterates for its neighbours' cooperative iterations"
+            return (
+                f"run.decide_every = {d} needs rd_lmpc.iterations = 1: an agent between its decisions sends "
+                "no iterates for its neighbours' cooperative iterations"
+            )
         rows = self.plan_rows
         if rows < d - 1:
-            return f"run.decide_every = {d}: {method.value}'s plans have {rows} rows (from its horizon), the " \
-                   f"{d - 1} ticks between two decisions need {d - 1}"
+            return (
+                f"run.decide_every = {d}: {method.value}'s plans have {rows} rows (from its horizon), the "
+                f"{d - 1} ticks between two decisions need {d - 1}"
+            )
         return None
 
     @property
@@ -272,8 +291,10 @@ class RunConfig:
         """The same config with the generator scaled to ``n`` agents (``rdlmpc run --agents N``)."""
         src = self.source
         if src == "system":
-            raise ConfigError("--agents: this config writes its system out ([[agent]] tables), so it fixes the "
-                              "number of agents; --agents scales a generator ([chain], [platoon], [grid], [ring])")
+            raise ConfigError(
+                "--agents: this config writes its system out ([[agent]] tables), so it fixes the "
+                "number of agents; --agents scales a generator ([chain], [platoon], [grid], [ring])"
+            )
         integer("--agents", n, 1)
         gen = getattr(self, src)
         return self.replace(**{src: gen.with_count(n).as_config()})
@@ -281,8 +302,15 @@ class RunConfig:
     @property
     def scenario(self) -> Scenario:
         r = self.run
-        return Scenario(system=self.system_spec, Ts=r.Ts, uncertainty=self.uncertainty, noise=self.noise,
-                        duration=r.duration, seed=r.seed, events=self.event)
+        return Scenario(
+            system=self.system_spec,
+            Ts=r.Ts,
+            uncertainty=self.uncertainty,
+            noise=self.noise,
+            duration=r.duration,
+            seed=r.seed,
+            events=self.event,
+        )
 
     @property
     def plans_per_tick(self) -> int:
@@ -291,8 +319,14 @@ class RunConfig:
 
     @property
     def method_params(self) -> MethodParams:
-        return MethodParams(rd_lmpc=self.rd_lmpc, c_mpc=self.c_mpc, d_mpc=self.d_mpc, l1=self.l1,
-                            dkf_form=self.estimator.form, sigma0=self.estimator.sigma0)
+        return MethodParams(
+            rd_lmpc=self.rd_lmpc,
+            c_mpc=self.c_mpc,
+            d_mpc=self.d_mpc,
+            l1=self.l1,
+            dkf_form=self.estimator.form,
+            sigma0=self.estimator.sigma0,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """A plain dict that :func:`from_dict` turns back into an equal config (TOML/JSON-safe).
@@ -334,8 +368,10 @@ class RunConfig:
 
 
 #: Keys that moved from the method tables to the system, with where they went.
-_MOVED = {"M": "the cost weights are the system's: set M and R in [chain] (or the generator's table), or in "
-               "each [[agent]]", "R": None}
+_MOVED = {
+    "M": "the cost weights are the system's: set M and R in [chain] (or the generator's table), or in each [[agent]]",
+    "R": None,
+}
 
 
 def _to_plain(obj: Any) -> Any:
@@ -413,8 +449,10 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
         if "agent" not in tables:
             raise ConfigError("agent: a [system] needs at least one [[agent]] table")
         # counted before any agent is validated (each costs milliseconds): protocol/limits.py
-        check_counts(_build(LimitsSection, data.get("limits", {}), "limits"),
-                     agents=len(tables["agent"]) if isinstance(tables["agent"], list) else None)
+        check_counts(
+            _build(LimitsSection, data.get("limits", {}), "limits"),
+            agents=len(tables["agent"]) if isinstance(tables["agent"], list) else None,
+        )
         system = System.from_dict(tables)
     cfg = _build(RunConfig, data, "")
     if system is not None:
@@ -422,8 +460,9 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
             raise ConfigError(f"{cfg.source}: a config describes one system; it also has the [system] tables")
         cfg = dataclasses.replace(cfg, chain=None, system=system)
     if events is not None:
-        cfg = dataclasses.replace(cfg, event=events_from_tables(cfg.system_spec, events, cfg.run.Ts,
-                                                                cfg.scenario.n_ticks))
+        cfg = dataclasses.replace(
+            cfg, event=events_from_tables(cfg.system_spec, events, cfg.run.Ts, cfg.scenario.n_ticks)
+        )
     return cfg
 
 

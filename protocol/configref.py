@@ -134,8 +134,15 @@ def reference(cfg: RunConfig) -> list[Entry]:
             prefix = f"{table}[{n}]" if isinstance(body, list) else table
             for key, value in row.items():
                 d = _doc(table, key)
-                out.append(Entry(f"{prefix}.{key}", value, d.type if d else "?", (d.unit if d else None) or "",
-                                 d.help if d else "(undocumented)"))
+                out.append(
+                    Entry(
+                        f"{prefix}.{key}",
+                        value,
+                        d.type if d else "?",
+                        (d.unit if d else None) or "",
+                        d.help if d else "(undocumented)",
+                    )
+                )
     return out
 
 
@@ -201,39 +208,61 @@ def _toml_value(v: Any) -> str:
 #: The values a string key takes: the very tuples its check refuses others with (``(table, key)``;
 #: ``agent`` also for an agent's own ``uncertainty`` table). A test checks each against the loader.
 ENUMS: dict[tuple[str, str], tuple[str, ...]] = {
-    ("run", "method"): METHODS, ("run", "mode"): MODES, ("run", "on_control_failure"): CONTROL_FAILURE,
-    ("uncertainty", "kind"): UNCERTAINTY_KINDS, ("estimator", "form"): ESTIMATOR_FORMS,
-    ("rd_lmpc", "beta_rule"): BETA_RULES, ("rd_lmpc", "backend"): BACKENDS, ("rd_lmpc", "certify_input"): CERTIFY_MODES,
-    ("rd_lmpc", "certify_ball"): CERTIFY_BALLS, ("c_mpc", "backend"): BACKENDS, ("system", "time"): TIME_DOMAINS,
+    ("run", "method"): METHODS,
+    ("run", "mode"): MODES,
+    ("run", "on_control_failure"): CONTROL_FAILURE,
+    ("uncertainty", "kind"): UNCERTAINTY_KINDS,
+    ("estimator", "form"): ESTIMATOR_FORMS,
+    ("rd_lmpc", "beta_rule"): BETA_RULES,
+    ("rd_lmpc", "backend"): BACKENDS,
+    ("rd_lmpc", "certify_input"): CERTIFY_MODES,
+    ("rd_lmpc", "certify_ball"): CERTIFY_BALLS,
+    ("c_mpc", "backend"): BACKENDS,
+    ("system", "time"): TIME_DOMAINS,
 }
 #: The bounds of the numbers that ``[run]`` and ``[estimator]`` check (JSON Schema keywords); a test
 #: checks that the loader refuses a value just past each and takes the bound itself where it is inclusive.
 BOUNDS: dict[tuple[str, str], dict[str, float]] = {
     **{("run", k): {"exclusiveMinimum": 0} for k in ("Ts", "duration", "input_deadline", "neighbour_deadline")},
-    ("run", "seed"): {"minimum": 0}, ("run", "zero_after"): {"minimum": 0}, ("run", "decide_every"): {"minimum": 1},
+    ("run", "seed"): {"minimum": 0},
+    ("run", "zero_after"): {"minimum": 0},
+    ("run", "decide_every"): {"minimum": 1},
     ("estimator", "sigma0"): {"exclusiveMinimum": 0},
 }
 #: The matrices and vectors of a written-out system, by the forms their loader takes (plant/validate.py):
 #: ``vertices``, one matrix or one per vertex; ``covariance``, a number (times I), the variances or the
 #: matrix; ``vector_or_number``, a scalar is broadcast. A test checks every array field has one.
 SHAPES: dict[tuple[str, str], str] = {
-    ("agent", "A"): "vertices", ("agent", "B"): "vertices", ("coupling", "A"): "vertices",
-    ("agent", "C"): "matrix", ("agent", "S"): "matrix", ("agent", "x0"): "vector",
+    ("agent", "A"): "vertices",
+    ("agent", "B"): "vertices",
+    ("coupling", "A"): "vertices",
+    ("agent", "C"): "matrix",
+    ("agent", "S"): "matrix",
+    ("agent", "x0"): "vector",
     ("agent", "u_max"): "vector_or_number",
     **{("agent", k): "covariance" for k in ("M", "R", "process_noise", "measurement_noise")},
 }
 #: The shapes' schemas, under ``$defs`` (a matrix: a non-empty list of non-empty rows of numbers).
 SHAPE_DEFS: dict[str, dict[str, Any]] = {
     "vector": {"type": "array", "items": {"type": "number"}, "minItems": 1},
-    "matrix": {"type": "array", "items": {"$ref": "#/$defs/vector"}, "minItems": 1,
-               "description": "a matrix: a list of rows, each a list of numbers"},
-    "vertices": {"anyOf": [{"$ref": "#/$defs/matrix"},
-                           {"type": "array", "items": {"$ref": "#/$defs/matrix"}, "minItems": 1}],
-                 "description": "one matrix for every vertex, or a list of matrices (one per vertex)"},
-    "covariance": {"anyOf": [{"type": "number"}, {"$ref": "#/$defs/vector"}, {"$ref": "#/$defs/matrix"}],
-                   "description": "a number (times I), the variances (a diagonal) or the matrix"},
-    "vector_or_number": {"anyOf": [{"$ref": "#/$defs/vector"}, {"type": "number"}],
-                         "description": "a list of numbers, or one number for every entry"},
+    "matrix": {
+        "type": "array",
+        "items": {"$ref": "#/$defs/vector"},
+        "minItems": 1,
+        "description": "a matrix: a list of rows, each a list of numbers",
+    },
+    "vertices": {
+        "anyOf": [{"$ref": "#/$defs/matrix"}, {"type": "array", "items": {"$ref": "#/$defs/matrix"}, "minItems": 1}],
+        "description": "one matrix for every vertex, or a list of matrices (one per vertex)",
+    },
+    "covariance": {
+        "anyOf": [{"type": "number"}, {"$ref": "#/$defs/vector"}, {"$ref": "#/$defs/matrix"}],
+        "description": "a number (times I), the variances (a diagonal) or the matrix",
+    },
+    "vector_or_number": {
+        "anyOf": [{"$ref": "#/$defs/vector"}, {"type": "number"}],
+        "description": "a list of numbers, or one number for every entry",
+    },
 }
 
 
@@ -332,15 +361,20 @@ def json_schema() -> dict[str, Any]:
 def markdown() -> str:
     """``docs/config.md``: every table and key with its default, unit and help (generated; a test keeps it current)."""
     defaults = RunConfig().to_dict()
-    out = ["# Configuration reference", "",
-           "Generated by `rdlmpc config show --markdown` from the docstrings of the configuration's dataclasses "
-           "(`protocol/configref.py`); `tests/test_config_reference.py` fails when it is out of date. "
-           "`rdlmpc config show [--preset P | --config F]` prints the effective value of every key of a run, "
-           "`rdlmpc config schema` the JSON Schema ([config.schema.json](config.schema.json)).", "",
-           "Units: SI unless the table says otherwise; `[-]` is dimensionless; `state`, `input`, `output` "
-           "stand for the units of the system's states, inputs and outputs (the chain: rad and rad/s, N m, rad). "
-           "The matrices of a written-out system (`[system]`, `[[agent]]`, `[[coupling]]`) are in the units "
-           "the file chooses.", ""]
+    out = [
+        "# Configuration reference",
+        "",
+        "Generated by `rdlmpc config show --markdown` from the docstrings of the configuration's dataclasses "
+        "(`protocol/configref.py`); `tests/test_config_reference.py` fails when it is out of date. "
+        "`rdlmpc config show [--preset P | --config F]` prints the effective value of every key of a run, "
+        "`rdlmpc config schema` the JSON Schema ([config.schema.json](config.schema.json)).",
+        "",
+        "Units: SI unless the table says otherwise; `[-]` is dimensionless; `state`, `input`, `output` "
+        "stand for the units of the system's states, inputs and outputs (the chain: rad and rad/s, N m, rad). "
+        "The matrices of a written-out system (`[system]`, `[[agent]]`, `[[coupling]]`) are in the units "
+        "the file chooses.",
+        "",
+    ]
     for table, cls in section_classes().items():
         if table in GENERATORS:
             d = cls().as_config()
@@ -355,8 +389,15 @@ def markdown() -> str:
                 continue
             key = {v: k for k, v in COUPLING_KEYS.items()}.get(f.name, f.name) if table == "coupling" else f.name
             doc = docs.get(f.name)
-            dv = _value_text(d[f.name]) if f.name in d else ("(required)" if f.default is dataclasses.MISSING
-                                                              and f.default_factory is dataclasses.MISSING else "")
+            dv = (
+                _value_text(d[f.name])
+                if f.name in d
+                else (
+                    "(required)"
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+                    else ""
+                )
+            )
             unit = doc.unit if doc and doc.unit else ""
             helptext = (doc.help if doc else "").replace("|", "\\|")
             out.append(f"| `{key}` | `{dv}` | {unit} | {helptext} |" if dv else f"| `{key}` | | {unit} | {helptext} |")

@@ -57,10 +57,10 @@ class FaultInjector:
         log.warning("TEST-ONLY fault injector active: %s", raw)
         return inj
 
-    def wrap(self, handle: Callable[[bytes, str], None], count: Callable[[str], None]
-             ) -> Callable[[bytes, str], None]:
+    def wrap(self, handle: Callable[[bytes, str], None], count: Callable[[str], None]) -> Callable[[bytes, str], None]:
         """``handle(data, key)`` behind the faults: a sample on a matching key is dropped (counted
         ``faults.dropped`` by ``count``) or delivered ``delay_ms`` later, in order."""
+
         def faulty(data: bytes, key: str) -> None:
             if not self.applies(key):
                 return handle(data, key)

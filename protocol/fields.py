@@ -426,7 +426,7 @@ class ArraySpec(Spec):
                 # An empty axis hides the lengths below it ([] for a (0, 2)
                 # plan): take them from the spec so (0, 2) round-trips.
                 fill = []
-                for d in self.shape[len(shape):]:
+                for d in self.shape[len(shape) :]:
                     p = parse_dim(d)
                     if isinstance(p, int):
                         fill.append(p)
@@ -483,16 +483,16 @@ class ArraySpec(Spec):
             p = parse_dim(d)
             fixed = p if isinstance(p, int) else None
             item = _json_schema("array", items=item, minItems=fixed, maxItems=fixed)
-        item["description"] = "float64 array, shape (" + ", ".join(
-            "any" if d is None else str(d) for d in self.shape
-        ) + ("," if len(self.shape) == 1 else "") + ")"
+        item["description"] = (
+            "float64 array, shape ("
+            + ", ".join("any" if d is None else str(d) for d in self.shape)
+            + ("," if len(self.shape) == 1 else "")
+            + ")"
+        )
         return item
 
     def same(self, a, b):
-        return (
-            a.shape == b.shape
-            and np.array_equal(a.view(np.uint64), b.view(np.uint64))
-        )
+        return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
 
 
 def bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) -> bool:
@@ -589,9 +589,7 @@ class ListSpec(Spec):
         if not is_seq(value):
             raise ProtocolError(owner, f"expected array, got {type_name(value)}")
         if self.length is not None and not _bind(owner, dims, self.length, len(value)):
-            raise ProtocolError(
-                owner, f"expected {dims[self.length]} items, got {len(value)}"
-            )
+            raise ProtocolError(owner, f"expected {dims[self.length]} items, got {len(value)}")
         out = tuple(self.item.coerce(f"{owner}[{i}]", x, dims) for i, x in enumerate(value))
         if self.unique and len(set(out)) != len(out):
             raise ProtocolError(owner, "expected unique items")

@@ -34,8 +34,9 @@ HOST_USER_PREFIX = "host-"
 
 def check_host_name(name: str) -> str:
     if not HOST_NAME.fullmatch(name):
-        raise ValueError(f"host name {name!r}: expected letters, digits, '.', '_', '-' (at most 63), "
-                         "starting with a letter or digit")
+        raise ValueError(
+            f"host name {name!r}: expected letters, digits, '.', '_', '-' (at most 63), starting with a letter or digit"
+        )
     return name
 
 
@@ -170,6 +171,7 @@ def host_rules(hosts: tuple[str, ...], launcher: str) -> tuple[list[dict], list[
     (merged into :func:`~rdlmpc.protocol.security.access_control`): each host may put its reports, hold its
     token and subscribe to its own orders, which the router sends to it alone; the launcher may put orders and
     subscribe to the reports and tokens, which the router sends to it alone."""
+
     def rule(rule_id: str, keys: list[str], messages: list[str], flows: list[str]) -> dict[str, Any]:
         return {"id": rule_id, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": keys}
 
@@ -178,23 +180,60 @@ def host_rules(hosts: tuple[str, ...], launcher: str) -> tuple[list[dict], list[
     for h in hosts:
         user = host_user(h)
         mine = [order_key(h), report_key(h), host_token(h), launcher_token(h)]
-        rules += [rule(f"{user}-declares", mine, declare, ["ingress", "egress"]),
-                  rule(f"{user}-says", [report_key(h), host_token(h)], ["put", "liveliness_token"], ["ingress"]),
-                  rule(f"{user}-hears", [order_key(h), launcher_token(h)], ["put", "delete", "liveliness_token",
-                                                                           "reply"], ["egress"])]
+        rules += [
+            rule(f"{user}-declares", mine, declare, ["ingress", "egress"]),
+            rule(f"{user}-says", [report_key(h), host_token(h)], ["put", "liveliness_token"], ["ingress"]),
+            rule(
+                f"{user}-hears",
+                [order_key(h), launcher_token(h)],
+                ["put", "delete", "liveliness_token", "reply"],
+                ["egress"],
+            ),
+        ]
         subjects.append({"id": user, "usernames": [user]})
         policies.append({"rules": [f"{user}-declares", f"{user}-says", f"{user}-hears"], "subjects": [user]})
     if hosts:
         every = [f"{HOSTS_ROOT}/*/order", f"{HOSTS_ROOT}/*/report", ALL_HOSTS, f"{HOSTS_LIVELINESS}/*/launcher"]
-        rules += [rule("launcher-declares", every, declare, ["ingress", "egress"]),
-                  rule("launcher-orders", [f"{HOSTS_ROOT}/*/order", f"{HOSTS_LIVELINESS}/*/launcher"],
-                       ["put", "liveliness_token"], ["ingress"]),
-                  rule("launcher-hears", [f"{HOSTS_ROOT}/*/report", ALL_HOSTS],
-                       ["put", "delete", "liveliness_token", "reply"], ["egress"])]
+        rules += [
+            rule("launcher-declares", every, declare, ["ingress", "egress"]),
+            rule(
+                "launcher-orders",
+                [f"{HOSTS_ROOT}/*/order", f"{HOSTS_LIVELINESS}/*/launcher"],
+                ["put", "liveliness_token"],
+                ["ingress"],
+            ),
+            rule(
+                "launcher-hears",
+                [f"{HOSTS_ROOT}/*/report", ALL_HOSTS],
+                ["put", "delete", "liveliness_token", "reply"],
+                ["egress"],
+            ),
+        ]
         policies.append({"rules": ["launcher-declares", "launcher-orders", "launcher-hears"], "subjects": [launcher]})
     return rules, subjects, policies
 
 
-__all__ = ["ALL_HOSTS", "Exited", "HOST_NAME", "Log", "Order", "Prepare", "Prepared", "Refused", "Report", "Start",
-           "Stop", "Stopped", "check_host_name", "decode_order", "decode_report", "encode", "host_rules",
-           "host_token", "host_user", "launcher_token", "order_key", "report_key"]
+__all__ = [
+    "ALL_HOSTS",
+    "Exited",
+    "HOST_NAME",
+    "Log",
+    "Order",
+    "Prepare",
+    "Prepared",
+    "Refused",
+    "Report",
+    "Start",
+    "Stop",
+    "Stopped",
+    "check_host_name",
+    "decode_order",
+    "decode_report",
+    "encode",
+    "host_rules",
+    "host_token",
+    "host_user",
+    "launcher_token",
+    "order_key",
+    "report_key",
+]

@@ -333,6 +333,10 @@ def message_type_for_key(key: str) -> type[Message] | None:
     if info.kind == "central":
         return Certificate if info.topic == "certificate" else Heartbeat
     if info.kind == "node":
-        return {EVENTS_TOPIC: RunEvent, LOG_TOPIC: NodeLog, REQUEST_TOPIC: TOPOLOGY_TYPES[0],
-                REPORT_TOPIC: TopologyReport}.get(info.topic, Heartbeat)
+        return {
+            EVENTS_TOPIC: RunEvent,
+            LOG_TOPIC: NodeLog,
+            REQUEST_TOPIC: TOPOLOGY_TYPES[0],
+            REPORT_TOPIC: TopologyReport,
+        }.get(info.topic, Heartbeat)
     return None

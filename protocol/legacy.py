@@ -47,10 +47,18 @@ def _v3_specs() -> dict[str, Any]:
     """Version 3's spec of each certificate field: today's, NaN allowed in the gains (status 'none' sent them)."""
     specs = {name: spec for name, (spec, _) in TICK_SPECS.items()}
     specs.update(SOLVE_SPECS)
-    specs.update({"gamma": FloatSpec(nan_ok=True), "Q": ArraySpec(("n", "n"), nan_ok=True),
-                  "F": ArraySpec(("m", "n"), nan_ok=True), "K": ArraySpec(("m", "p"), nan_ok=True),
-                  "x_hat": ArraySpec(("n",), nan_ok=True), "z_hat": ArraySpec(("p",)),
-                  "error_shape": ArraySpec(("n", "n"), nan_ok=True), "status": StrSpec()})
+    specs.update(
+        {
+            "gamma": FloatSpec(nan_ok=True),
+            "Q": ArraySpec(("n", "n"), nan_ok=True),
+            "F": ArraySpec(("m", "n"), nan_ok=True),
+            "K": ArraySpec(("m", "p"), nan_ok=True),
+            "x_hat": ArraySpec(("n",), nan_ok=True),
+            "z_hat": ArraySpec(("p",)),
+            "error_shape": ArraySpec(("n", "n"), nan_ok=True),
+            "status": StrSpec(),
+        }
+    )
     return specs
 
 
@@ -72,7 +80,6 @@ def _legacy_fields(cls: type) -> type:
 class LegacyCertificate(Message):
     """A Certificate of version 3 (or 2, upgraded): the link, the step time, the missing neighbours, then every
     field of :class:`~rdlmpc.agents.base.LMICertificate`. For reading old recordings only: never sent."""
-
 
     link: int = link_field("link index, -1 for the central controller", minimum=-1)
     step_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of the whole agent step [s]")
@@ -151,6 +158,15 @@ class LegacyJoin:
             return msg
         seq, old = hit
         # the certificate's status (the Control's was the same but for a zeroed non-finite input)
-        return Control.of(msg.run, msg.k, msg.link, msg.u, step_time=msg.step_time, plan=msg.plan,
-                          cert=old.certificate, certificate=seq, neighbours_missing=old.neighbours_missing,
-                          arrays=arrays)
+        return Control.of(
+            msg.run,
+            msg.k,
+            msg.link,
+            msg.u,
+            step_time=msg.step_time,
+            plan=msg.plan,
+            cert=old.certificate,
+            certificate=seq,
+            neighbours_missing=old.neighbours_missing,
+            arrays=arrays,
+        )

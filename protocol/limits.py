@@ -59,12 +59,14 @@ class LimitsSection:
 
 
 def _refuse(what: str, figure: float, limit: float, key: str) -> ConfigError:
-    return ConfigError(f"{what}: {figure:,.0f} is over the limit of {limit:,.0f} (raise it on purpose with "
-                       f"[limits] {key} = ...)")
+    return ConfigError(
+        f"{what}: {figure:,.0f} is over the limit of {limit:,.0f} (raise it on purpose with [limits] {key} = ...)"
+    )
 
 
-def check_counts(limits: LimitsSection, *, agents: int | None = None, vertices: int | None = None,
-                 ticks: float | None = None) -> None:
+def check_counts(
+    limits: LimitsSection, *, agents: int | None = None, vertices: int | None = None, ticks: float | None = None
+) -> None:
     """Refuse the first count over its limit (None: not known yet)."""
     if agents is not None and agents > limits.agents:
         raise _refuse("agents", agents, limits.agents, "agents")

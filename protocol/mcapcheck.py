@@ -68,12 +68,15 @@ class Damage:
         """One line: where, what, which ticks and topics."""
         parts = [f"{self.what} at offset {self.offset} ({self.length} bytes): {self.detail}"]
         if self.ticks is not None:
-            parts.append(f"ticks {self.ticks[0]}..{self.ticks[1]}" if self.ticks[0] != self.ticks[1]
-                         else f"tick {self.ticks[0]}")
+            parts.append(
+                f"ticks {self.ticks[0]}..{self.ticks[1]}" if self.ticks[0] != self.ticks[1] else f"tick {self.ticks[0]}"
+            )
         if self.topics:
-            parts.append(f"{sum(self.topics.values())} messages on " + ", ".join(
-                f"{t} {n}" for t, n in sorted(self.topics.items(), key=lambda kv: -kv[1])[:4])
-                + (" ..." if len(self.topics) > 4 else ""))
+            parts.append(
+                f"{sum(self.topics.values())} messages on "
+                + ", ".join(f"{t} {n}" for t, n in sorted(self.topics.items(), key=lambda kv: -kv[1])[:4])
+                + (" ..." if len(self.topics) > 4 else "")
+            )
         return "; ".join(parts)
 
 
@@ -111,23 +114,26 @@ class DamagedRecording(ValueError):
     def __init__(self, path: str, integrity: Integrity) -> None:
         self.integrity = integrity
         more = len(integrity.damage) - 1
-        super().__init__(f"{path}: the recording is damaged: {integrity.damage[0].line()}"
-                         + (f" (and {more} more)" if more > 0 else "") + "; allow_damaged=True reads the rest")
+        super().__init__(
+            f"{path}: the recording is damaged: {integrity.damage[0].line()}"
+            + (f" (and {more} more)" if more > 0 else "")
+            + "; allow_damaged=True reads the rest"
+        )
 
 
 def _parse(data: bytes, pos: int, length: int) -> Any:
     """The record at ``pos`` (``length`` its body's), parsed by mcap's own reader; None for an opcode
     the reader skips."""
-    stream = StreamReader(io.BytesIO(data[pos:pos + _HEAD + length]), skip_magic=True, emit_chunks=True)
+    stream = StreamReader(io.BytesIO(data[pos : pos + _HEAD + length]), skip_magic=True, emit_chunks=True)
     return next(iter(stream.records), None)
 
 
 def _closed_footer(data: bytes) -> tuple[int, Footer] | None:
     """The footer of a file that ends with one and the closing magic, and its offset."""
     at = len(data) - len(_MAGIC) - _HEAD - _FOOTER_LEN
-    if at < len(_MAGIC) or data[-len(_MAGIC):] != _MAGIC or data[at] != Opcode.FOOTER:
+    if at < len(_MAGIC) or data[-len(_MAGIC) :] != _MAGIC or data[at] != Opcode.FOOTER:
         return None
-    if int.from_bytes(data[at + 1:at + _HEAD], "little") != _FOOTER_LEN:
+    if int.from_bytes(data[at + 1 : at + _HEAD], "little") != _FOOTER_LEN:
         return None
     try:
         footer = _parse(data, at, _FOOTER_LEN)
@@ -148,11 +154,16 @@ def _summary(data: bytes, integ: Integrity) -> tuple[int | None, int]:
         integ.damage.append(Damage(at, "footer", f"summary start {start} outside the file", length=_HEAD + _FOOTER_LEN))
         return None, at
     if footer.summary_crc:
-        crc = zlib.crc32(data[start:at + _HEAD + 16])  # the summary, its offsets and the footer up to its CRC
+        crc = zlib.crc32(data[start : at + _HEAD + 16])  # the summary, its offsets and the footer up to its CRC
         if crc != footer.summary_crc:
-            integ.damage.append(Damage(start, "summary", f"summary CRC {crc:#010x} != recorded "
-                                       f"{footer.summary_crc:#010x} (the summary or the footer)",
-                                       length=at + _HEAD + _FOOTER_LEN - start))
+            integ.damage.append(
+                Damage(
+                    start,
+                    "summary",
+                    f"summary CRC {crc:#010x} != recorded {footer.summary_crc:#010x} (the summary or the footer)",
+                    length=at + _HEAD + _FOOTER_LEN - start,
+                )
+            )
             return None, at  # nothing of it trusted, its start included: the walk reads on to the footer
     integ.summary_ok = True
     return start, at
@@ -164,7 +175,7 @@ def _index(data: bytes, start: int, at: int) -> tuple[list[int], dict[int, Chann
     channels: dict[int, Channel] = {}
     pos = start
     while pos < at:
-        length = int.from_bytes(data[pos + 1:pos + _HEAD], "little")
+        length = int.from_bytes(data[pos + 1 : pos + _HEAD], "little")
         rec = _parse(data, pos, length)
         if isinstance(rec, ChunkIndex):
             chunks.append(rec.chunk_start_offset)
@@ -178,7 +189,7 @@ def _chunk_ok(data: bytes, pos: int) -> bool:
     """Whether a chunk record starts at ``pos`` and its CRC matches (for finding the way after damage)."""
     if data[pos] != Opcode.CHUNK or pos + _HEAD > len(data):
         return False
-    length = int.from_bytes(data[pos + 1:pos + _HEAD], "little")
+    length = int.from_bytes(data[pos + 1 : pos + _HEAD], "little")
     if pos + _HEAD + length > len(data):
         return False
     try:
@@ -234,16 +245,21 @@ class _Walk:
         data, end, pos = self.data, self.end, len(_MAGIC)
         while pos < end:
             op = data[pos]
-            length = int.from_bytes(data[pos + 1:pos + _HEAD], "little")
+            length = int.from_bytes(data[pos + 1 : pos + _HEAD], "little")
             if not self.closed and (pos + _HEAD > end or (op in _KNOWN and pos + _HEAD + length > end)):
                 self.integ.lost_bytes = len(data) - pos  # a record the writer did not finish: truncation
                 break
             rec, why = self._frame(pos, op, length)
             if rec is None:
                 nxt = _resume(data, pos + 1, end, self.indexed[0])
-                self.integ.damage.append(Damage(pos, "record", why + (", the rest of the data section unreadable"
-                                                                      if nxt is None else ""),
-                                                length=(end if nxt is None else nxt) - pos))
+                self.integ.damage.append(
+                    Damage(
+                        pos,
+                        "record",
+                        why + (", the rest of the data section unreadable" if nxt is None else ""),
+                        length=(end if nxt is None else nxt) - pos,
+                    )
+                )
                 self.pending = None
                 if nxt is None:
                     break
@@ -263,8 +279,9 @@ class _Walk:
         for d, by_channel in self.damaged:
             d.topics = {self._topic(c): n for c, n in by_channel.items()}
             # the ticks are the data's (links, plant), not the node events' and heartbeats' (start-up ticks)
-            data_times = [t for c, ts in self.times.get(id(by_channel), []) if _TICKED.search(self._topic(c))
-                          for t in ts]
+            data_times = [
+                t for c, ts in self.times.get(id(by_channel), []) if _TICKED.search(self._topic(c)) for t in ts
+            ]
             if data_times:
                 d.log_times = (min(data_times), max(data_times))
 
@@ -309,9 +326,15 @@ class _Walk:
         try:
             get_chunk_data_stream(rec, validate_crc=True)  # decompressed and its CRC checked; parsed by the reader
         except Exception as exc:  # noqa: BLE001 - CRCValidationError, or a chunk that does not decompress
-            d = Damage(pos, "chunk", "chunk CRC does not match" if "crc" in str(exc).lower()
-                       else f"chunk does not decompress ({type(exc).__name__})",
-                       log_times=(rec.message_start_time, rec.message_end_time), length=_HEAD + length)
+            d = Damage(
+                pos,
+                "chunk",
+                "chunk CRC does not match"
+                if "crc" in str(exc).lower()
+                else f"chunk does not decompress ({type(exc).__name__})",
+                log_times=(rec.message_start_time, rec.message_end_time),
+                length=_HEAD + length,
+            )
             self.integ.damage.append(d)
             self.integ.bad_chunks.add(pos)
             self.pending = Counter()
@@ -327,15 +350,20 @@ class _Walk:
             integ.data_crc_checked = True
             crc = zlib.crc32(data[:pos])
             if crc != rec.data_section_crc and not any(d.what in ("chunk", "record") for d in integ.damage):
-                integ.damage.append(Damage(
-                    len(_MAGIC), "data section", f"data CRC {crc:#010x} != recorded {rec.data_section_crc:#010x} "
-                    "with every chunk intact: a record outside the chunks (header, schema, channel, metadata, "
-                    "message index) is damaged", length=pos - len(_MAGIC)))
+                integ.damage.append(
+                    Damage(
+                        len(_MAGIC),
+                        "data section",
+                        f"data CRC {crc:#010x} != recorded {rec.data_section_crc:#010x} "
+                        "with every chunk intact: a record outside the chunks (header, schema, channel, metadata, "
+                        "message index) is damaged",
+                        length=pos - len(_MAGIC),
+                    )
+                )
         elif isinstance(rec, Footer):  # reached by the walk: the summary's CRC failed or the file is not closed
-            after = data[pos + _HEAD + length:]
+            after = data[pos + _HEAD + length :]
             if not _MAGIC.startswith(after):  # a prefix of it is a cut, not damage
-                integ.damage.append(Damage(pos + _HEAD + length, "footer", "closing magic damaged",
-                                           length=len(after)))
+                integ.damage.append(Damage(pos + _HEAD + length, "footer", "closing magic damaged", length=len(after)))
             return True
         integ.records.append((pos, rec))
         return False

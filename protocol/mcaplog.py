@@ -138,9 +138,7 @@ _COMPRESSION = {
 def _check_metadata(name: object, data: object) -> dict[str, str]:
     if not isinstance(name, str) or not name:
         raise ValueError(f"metadata name must be a non-empty str, got {name!r}")
-    if not isinstance(data, Mapping) or not all(
-        isinstance(k, str) and isinstance(v, str) for k, v in data.items()
-    ):
+    if not isinstance(data, Mapping) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
         raise ValueError(f"metadata {name!r} must be a dict[str, str]")
     return dict(data)
 
@@ -161,6 +159,7 @@ VIEWS_COMMAND = "rdlmpc views"
 _STOP_POLL = 256
 #: Views of a recording, ``rdlmpc.views`` metadata's ``made``: every raw record has its view, some, none.
 VIEWS_ALL, VIEWS_PARTIAL, VIEWS_NONE = "all", "partial", "none"
+
 
 class McapRecorder:
     """Record the samples of a run to an MCAP file, as received.
@@ -225,9 +224,7 @@ class McapRecorder:
     ) -> None:
         compression = _default_compression() if compression is None else compression
         if compression not in _COMPRESSION:
-            raise ValueError(
-                f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}"
-            )
+            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
         if views not in ("close", "live"):
             raise ValueError(f"views must be 'close' or 'live', got {views!r}")
         checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
@@ -239,8 +236,9 @@ class McapRecorder:
         self._sim_clock, self._sim_now = sim_clock, None
         self._file: IO[bytes] = open(self.path, "wb")
         # the data-section CRC covers what the chunk CRCs do not (header, schemas, channels, metadata): mcapcheck.py
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression],
-                              enable_data_crcs=True)
+        self._writer = Writer(
+            self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression], enable_data_crcs=True
+        )
         self._appender = Appender(self._writer, chunk_size)
         self._writer.start(profile=_PROFILE, library=_LIBRARY)
         self._schemas: dict[type, tuple[int, int]] = {}
@@ -305,12 +303,15 @@ class McapRecorder:
         elif kind == "view":
             assert cls is not None
             cid = self._writer.register_channel(
-                topic, MessageEncoding.JSON, self._schema_ids(cls)[1],
-                {"view_of": of, **({UNITS_KEY: self._units[topic]} if topic in self._units else {})}
+                topic,
+                MessageEncoding.JSON,
+                self._schema_ids(cls)[1],
+                {"view_of": of, **({UNITS_KEY: self._units[topic]} if topic in self._units else {})},
             )
         elif kind == "log":
-            schema = self._writer.register_schema(LOG_SCHEMA_NAME, SchemaEncoding.JSONSchema,
-                                                  json.dumps(LOG_SCHEMA).encode())
+            schema = self._writer.register_schema(
+                LOG_SCHEMA_NAME, SchemaEncoding.JSONSchema, json.dumps(LOG_SCHEMA).encode()
+            )
             cid = self._writer.register_channel(topic, MessageEncoding.JSON, schema, {})
         elif kind == "invalid":
             cid = self._writer.register_channel(topic, MessageEncoding.MessagePack, 0, {"valid": "false"})
@@ -325,8 +326,9 @@ class McapRecorder:
         if self._appender.ok:
             self._appender.add(cid, seq, log_time, publish_time, data)
         else:  # an mcap whose Writer is not the one _Appender knows
-            self._writer.add_message(channel_id=cid, log_time=log_time, data=data, publish_time=publish_time,
-                                     sequence=seq)
+            self._writer.add_message(
+                channel_id=cid, log_time=log_time, data=data, publish_time=publish_time, sequence=seq
+            )
         self.counts[topic] += 1
         self._pending = True
 
@@ -377,8 +379,9 @@ class McapRecorder:
             return False
         try:
             if len(payload) > MAX_PAYLOAD:
-                ok = self._reject(key, payload, log_time, publish_time,
-                                  f"size: {len(payload)} bytes, more than {MAX_PAYLOAD}")
+                ok = self._reject(
+                    key, payload, log_time, publish_time, f"size: {len(payload)} bytes, more than {MAX_PAYLOAD}"
+                )
             elif not self.live_views and self._received(key, payload, log_time, publish_time):
                 ok = True
             else:
@@ -490,8 +493,13 @@ class McapRecorder:
                         msg = decode_checked(key, payload, run=self._run, n_links=self._n_links)
                         view = view_json(msg)
                     except Exception as exc:  # noqa: BLE001 - anything undecodable is data
-                        self._note(key, payload, log_time, publish_time,
-                                   str(exc) if isinstance(exc, ProtocolError) else repr(exc))
+                        self._note(
+                            key,
+                            payload,
+                            log_time,
+                            publish_time,
+                            str(exc) if isinstance(exc, ProtocolError) else repr(exc),
+                        )
                         self.rejected_late += 1
                         continue
                     self._add_views(key, msg, view, log_time, publish_time)
@@ -504,13 +512,33 @@ class McapRecorder:
         made = VIEWS_ALL if without == 0 else VIEWS_NONE if self.views == 0 and self.written else VIEWS_PARTIAL
         self._views_made = made
         if made != VIEWS_ALL:
-            why = (f"the raw records took more than the recorder's {self._view_budget // 2**20} MiB for them"
-                   if kept is None else "stopped by a signal" if done < len(kept) else "")
-            log.warning("%s: %d of %d messages have no JSON view (%s); make them: %s %s", self.path, without,
-                        self.written, why, VIEWS_COMMAND, self.path)
-        self.add_metadata("rdlmpc.views", {"made": made, "views": str(self.views), "without_view": str(without),
-                                           "command": VIEWS_COMMAND, "seconds": f"{time.monotonic() - t0:.3f}",
-                                           "cpu_seconds": f"{time.process_time() - c0:.3f}"})
+            why = (
+                f"the raw records took more than the recorder's {self._view_budget // 2**20} MiB for them"
+                if kept is None
+                else "stopped by a signal"
+                if done < len(kept)
+                else ""
+            )
+            log.warning(
+                "%s: %d of %d messages have no JSON view (%s); make them: %s %s",
+                self.path,
+                without,
+                self.written,
+                why,
+                VIEWS_COMMAND,
+                self.path,
+            )
+        self.add_metadata(
+            "rdlmpc.views",
+            {
+                "made": made,
+                "views": str(self.views),
+                "without_view": str(without),
+                "command": VIEWS_COMMAND,
+                "seconds": f"{time.monotonic() - t0:.3f}",
+                "cpu_seconds": f"{time.process_time() - c0:.3f}",
+            },
+        )
         return made
 
     def _fail(self, exc: OSError) -> None:
@@ -625,12 +653,26 @@ def write_views(src: str | os.PathLike, dst: str | os.PathLike) -> McapRecorder:
     meta = {name: md for name, md in log.metadata.items() if name not in ("rdlmpc.recorder", "rdlmpc.views")}
     run = log.metadata.get("rdlmpc.config", {}).get("run")
     n_agents = log.metadata.get("rdlmpc.model", {}).get("n_agents", "")
-    rec = McapRecorder(dst, metadata=meta, run=run, n_links=int(n_agents) if n_agents.isdigit() else None,
-                       flush_interval=None, fsync=False, views="live")
+    rec = McapRecorder(
+        dst,
+        metadata=meta,
+        run=run,
+        n_links=int(n_agents) if n_agents.isdigit() else None,
+        flush_interval=None,
+        fsync=False,
+        views="live",
+    )
     with rec:
         for key, log_time, publish_time, payload in records:
             rec.write(key, payload, log_time, publish_time)
-        rec.add_metadata("rdlmpc.views.source", {"path": os.fspath(src), "truncated": str(log.truncated).lower(),
-                                                 "lost_bytes": str(log.lost_bytes), "integrity": log.integrity.status})
+        rec.add_metadata(
+            "rdlmpc.views.source",
+            {
+                "path": os.fspath(src),
+                "truncated": str(log.truncated).lower(),
+                "lost_bytes": str(log.lost_bytes),
+                "integrity": log.integrity.status,
+            },
+        )
     rec.source_integrity = log.integrity
     return rec

@@ -34,8 +34,11 @@ class _Index(MessageIndex):
 
     def write(self, stream: RecordBuilder) -> None:
         flat = [v for entry in self.records for v in entry]
-        stream.write(struct.pack(f"<BQHI{len(flat)}Q", Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), self.channel_id,
-                                 8 * len(flat), *flat))
+        stream.write(
+            struct.pack(
+                f"<BQHI{len(flat)}Q", Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), self.channel_id, 8 * len(flat), *flat
+            )
+        )
 
 
 class Appender:
@@ -54,8 +57,12 @@ class Appender:
         self._stats = getattr(writer, "_Writer__statistics", None)
         self._chunks = getattr(writer, "_Writer__chunk_builder", None)
         rb = getattr(self._chunks, "record_writer", None)
-        self.ok = (isinstance(self._stats, Statistics) and type(self._chunks) is ChunkBuilder
-                   and type(rb) is RecordBuilder and isinstance(getattr(rb, "_buffer", None), io.BytesIO))
+        self.ok = (
+            isinstance(self._stats, Statistics)
+            and type(self._chunks) is ChunkBuilder
+            and type(rb) is RecordBuilder
+            and isinstance(getattr(rb, "_buffer", None), io.BytesIO)
+        )
 
     def add(self, cid: int, seq: int, log_time: int, publish_time: int, data: bytes) -> None:
         st, cb = self._stats, self._chunks

@@ -195,7 +195,7 @@ def _read(path: str | os.PathLike, log: RunLog, sink: Callable[[Channel, Any], N
         log.truncated, log.lost_bytes = True, len(data)
         log.integrity = Integrity(status=TRUNCATED, lost_bytes=len(data))
         return
-    if data[:len(MAGIC)] != MAGIC:
+    if data[: len(MAGIC)] != MAGIC:
         raise ProtocolError("mcap", f"not an MCAP file: {os.fspath(path)!r}")
     log.integrity = integ = check(data)
     log.truncated, log.lost_bytes = integ.status == TRUNCATED, integ.lost_bytes

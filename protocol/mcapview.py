@@ -45,12 +45,24 @@ LOG_SCHEMA = {
     "description": "A log message",
     "type": "object",
     "properties": {
-        "timestamp": {"type": "object", "title": "time", "description": "Timestamp of log message",
-                      "properties": {"sec": {"type": "integer", "minimum": 0},
-                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
-        "level": {"type": "integer", "title": "foxglove.LogLevel", "description": "Log level",
-                  "oneOf": [{"title": t, "const": i} for i, t in
-                            enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "description": "Timestamp of log message",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+            },
+        },
+        "level": {
+            "type": "integer",
+            "title": "foxglove.LogLevel",
+            "description": "Log level",
+            "oneOf": [
+                {"title": t, "const": i}
+                for i, t in enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))
+            ],
+        },
         "message": {"type": "string", "description": "Log message"},
         "name": {"type": "string", "description": "Process or node name"},
         "file": {"type": "string", "description": "Filename"},
@@ -59,8 +71,9 @@ LOG_SCHEMA = {
 }
 LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 #: run events that say something went wrong (the others are INFO)
-_WARNING_EVENTS = frozenset({"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised",
-                             "topology_refused"})
+_WARNING_EVENTS = frozenset(
+    {"peer_down", "liveliness_lost", "heartbeat_stale", "restarted", "synchronised", "topology_refused"}
+)
 _ERROR_EVENTS = frozenset({"failed", "died"})
 
 
@@ -149,14 +162,27 @@ def log_json(msg: RunEvent | NodeLog, t_ns: int) -> bytes:
         # the counters shown as they read before they had their own field: ``stopped: {...}``
         said = " ".join(p for p in (msg.detail, json.dumps(msg.counters) if msg.counters else "") if p)
         level, text, file, line = _log_level(msg.event), f"{msg.event}: {said}" if said else msg.event, "", 0
-    return json.dumps({"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-                       "level": level, "message": text, "name": msg.node, "file": file, "line": line}).encode()
+    return json.dumps(
+        {
+            "timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
+            "level": level,
+            "message": text,
+            "name": msg.node,
+            "file": file,
+            "line": line,
+        }
+    ).encode()
 
 
 def foxglove_level(levelno: int) -> int:
     """foxglove.LogLevel of a Python logging level: a level between two named ones takes the lower."""
-    for floor, level in ((logging.CRITICAL, LOG_FATAL), (logging.ERROR, LOG_ERROR), (logging.WARNING, LOG_WARNING),
-                         (logging.INFO, LOG_INFO), (logging.DEBUG, LOG_DEBUG)):
+    for floor, level in (
+        (logging.CRITICAL, LOG_FATAL),
+        (logging.ERROR, LOG_ERROR),
+        (logging.WARNING, LOG_WARNING),
+        (logging.INFO, LOG_INFO),
+        (logging.DEBUG, LOG_DEBUG),
+    ):
         if levelno >= floor:
             return level
     return 0  # UNKNOWN

@@ -68,7 +68,6 @@ from .wire import Message, link_field, links_field, message_type, unpack_payload
 class Measurement(Message):
     """Output y_i(k) of link i, published by the plant."""
 
-
     link: int = link_field()
     y: np.ndarray = spec_field(ArraySpec(("ny",)), "measured output y_i(k), shape (n_y,)")
     t: float = spec_field(FloatSpec(), "simulation time [s]")
@@ -89,16 +88,17 @@ def _estimate_v2(payload: dict) -> dict:
 class Estimate(Message):
     """What a neighbour needs from agent i for the distributed Kalman filter (eq. 28-30)."""
 
-
     link: int = link_field()
     x_prior: np.ndarray = spec_field(ArraySpec(("n",)), "prior state estimate x_i(k|k-1), shape (n_x,)")
     innovation: np.ndarray = spec_field(ArraySpec(("ny",)), "innovation y_i - C x_i(k|k-1), shape (n_y,)")
     sigma: np.ndarray = spec_field(ArraySpec(("n", "n")), "prior covariance (symmetric), shape (n_x, n_x)")
     q_lmax: float = spec_field(FloatSpec(nan_ok=True), "lambda_max(Q_i); NaN if unknown")
     plan: np.ndarray = spec_field(ArraySpec((None, "n")), "predicted state trajectory, shape (H, n_x)")
-    pi: np.ndarray = spec_field(ArraySpec(("n", "n")),
-                        "model-error ellipsoid shape Pi_i(k|k-1) (symmetric PSD): the prior error's part from the "
-                        "polytopic model error lies in {Pi^1/2 w : ||w|| <= 1}, shape (n_x, n_x); zeros: none")
+    pi: np.ndarray = spec_field(
+        ArraySpec(("n", "n")),
+        "model-error ellipsoid shape Pi_i(k|k-1) (symmetric PSD): the prior error's part from the "
+        "polytopic model error lies in {Pi^1/2 w : ||w|| <= 1}, shape (n_x, n_x); zeros: none",
+    )
 
     #: relative tolerance of the symmetry check: a filter update in floating
     #: point is symmetric only up to rounding unless the sender symmetrises.
@@ -130,19 +130,30 @@ class Estimate(Message):
 #: baselines, C-MPC's links, old recordings) as its default. ``c``, ``q``: the part's ``n`` and ``p``, 0 when it
 #: has no arrays (:meth:`Control.check_dims`).
 SOLVE_SPECS: dict[str, Any] = {
-    "gamma": FloatSpec(), "Q": ArraySpec(("n", "n")), "F": ArraySpec(("m", "n")), "K": ArraySpec(("m", "p")),
-    "lmi_names": ListSpec(StrSpec(), length="L"), "containment_multiplier": FloatSpec(nan_ok=True),
+    "gamma": FloatSpec(),
+    "Q": ArraySpec(("n", "n")),
+    "F": ArraySpec(("m", "n")),
+    "K": ArraySpec(("m", "p")),
+    "lmi_names": ListSpec(StrSpec(), length="L"),
+    "containment_multiplier": FloatSpec(nan_ok=True),
 }
 _NAN = math.nan
 TICK_SPECS: dict[str, tuple[Any, Any]] = {
-    "alpha": (FloatSpec(nan_ok=True), _NAN), "beta": (FloatSpec(nan_ok=True), _NAN),
-    "fallback": (BoolSpec(), False), "solver_status": (StrSpec(), ""),
-    "lmi_min_eig": (ArraySpec(("L",), nan_ok=True), lambda: np.zeros(0)), "solve_time": (FloatSpec(minimum=0.0), 0.0),
-    "detail": (StrSpec(), ""), "applied": (StrSpec(), ""), "margin": (FloatSpec(nan_ok=True), _NAN),
-    "x_hat": (ArraySpec(("c",), nan_ok=True), lambda: np.zeros(0)), "z_hat": (ArraySpec(("q",)), lambda: np.zeros(0)),
+    "alpha": (FloatSpec(nan_ok=True), _NAN),
+    "beta": (FloatSpec(nan_ok=True), _NAN),
+    "fallback": (BoolSpec(), False),
+    "solver_status": (StrSpec(), ""),
+    "lmi_min_eig": (ArraySpec(("L",), nan_ok=True), lambda: np.zeros(0)),
+    "solve_time": (FloatSpec(minimum=0.0), 0.0),
+    "detail": (StrSpec(), ""),
+    "applied": (StrSpec(), ""),
+    "margin": (FloatSpec(nan_ok=True), _NAN),
+    "x_hat": (ArraySpec(("c",), nan_ok=True), lambda: np.zeros(0)),
+    "z_hat": (ArraySpec(("q",)), lambda: np.zeros(0)),
     "chi2": (FloatSpec(minimum=0.0), 0.0),
     "error_shape": (ArraySpec(("c", "c"), nan_ok=True), lambda: np.zeros((0, 0))),
-    "z_radius": (FloatSpec(minimum=0.0), 0.0), "ball": (StrSpec(), ""),
+    "z_radius": (FloatSpec(minimum=0.0), 0.0),
+    "ball": (StrSpec(), ""),
 }
 #: The certificate's status is the Control's own ``status``: one field, not two.
 _OWN_STATUS = "status"
@@ -188,8 +199,13 @@ def _control_v2(payload: dict) -> dict:
     for name in ("certificate", "neighbours_missing", *TICK_SPECS):
         if name in payload:
             raise ProtocolError(f"Control.{name}", "unknown field in version 2")
-    return {**payload, "v": Control.VERSION, "certificate": NO_CERTIFICATE, "neighbours_missing": [],
-            **_tick_wire_defaults()}
+    return {
+        **payload,
+        "v": Control.VERSION,
+        "certificate": NO_CERTIFICATE,
+        "neighbours_missing": [],
+        **_tick_wire_defaults(),
+    }
 
 
 #: ``Control.certificate`` of a tick with no certificate in force.
@@ -207,21 +223,30 @@ class Control(Message):
     ``tick``); with ``status`` they and the Certificate are the tick's certificate
     (:meth:`Certificate.joined`). A method without certificates sends them empty (the defaults)."""
 
-
     link: int = link_field()
     u: np.ndarray = spec_field(ArraySpec(("m",)), "control input, shape (m,)")
-    status: str = spec_field(StrSpec(), "controller status ('' allowed); with a certificate part the certificate's "
-                                        "status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
-                                        "(last certified gains) or 'none' (no certificate: u = 0)")
+    status: str = spec_field(
+        StrSpec(),
+        "controller status ('' allowed); with a certificate part the certificate's "
+        "status: 'optimal', 'reused' (re-checked at this step's data), 'fallback' "
+        "(last certified gains) or 'none' (no certificate: u = 0)",
+    )
     step_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of the agent's step that produced u [s]")
-    plan: np.ndarray = spec_field(ArraySpec((None, "m")), "planned inputs u_i(k+1..k+H | k), shape (H, m), saturated; "
-                                               "what the plant applies if the next inputs miss (H = 0: none)")
-    certificate: int = spec_field(IntSpec(minimum=NO_CERTIFICATE),
-                                  "tick k of the Certificate in force at this tick, its id with the link (C-MPC: "
-                                  "link -1's); -1: none", default=NO_CERTIFICATE)
-    neighbours_missing: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
-                                                     "neighbours whose estimate was missing at the deadline",
-                                                     default_factory=tuple)
+    plan: np.ndarray = spec_field(
+        ArraySpec((None, "m")),
+        "planned inputs u_i(k+1..k+H | k), shape (H, m), saturated; "
+        "what the plant applies if the next inputs miss (H = 0: none)",
+    )
+    certificate: int = spec_field(
+        IntSpec(minimum=NO_CERTIFICATE),
+        "tick k of the Certificate in force at this tick, its id with the link (C-MPC: link -1's); -1: none",
+        default=NO_CERTIFICATE,
+    )
+    neighbours_missing: tuple[int, ...] = spec_field(
+        ListSpec(IntSpec(minimum=0, link=True), unique=True),
+        "neighbours whose estimate was missing at the deadline",
+        default_factory=tuple,
+    )
 
     def _check(self) -> None:
         if self.certificate == NO_CERTIFICATE:
@@ -242,18 +267,39 @@ class Control(Message):
         return self
 
     @classmethod
-    def of(cls, run: str, k: int, link: int, u: np.ndarray, *, step_time: float, plan: np.ndarray,
-           status: str | None = None, cert: LMICertificate | None = None, certificate: int = NO_CERTIFICATE,
-           neighbours_missing: tuple[int, ...] | list[int] = (), detail: str | None = None,
-           arrays: bool = True) -> Control:
+    def of(
+        cls,
+        run: str,
+        k: int,
+        link: int,
+        u: np.ndarray,
+        *,
+        step_time: float,
+        plan: np.ndarray,
+        status: str | None = None,
+        cert: LMICertificate | None = None,
+        certificate: int = NO_CERTIFICATE,
+        neighbours_missing: tuple[int, ...] | list[int] = (),
+        detail: str | None = None,
+        arrays: bool = True,
+    ) -> Control:
         """The tick's Control: ``u``, its plan and, with ``cert``, the certificate's per-tick part (its ``status``
         unless ``status`` is given; ``detail`` in place of its own; ``arrays`` False: without its arrays, C-MPC's
         links). A field the controller leaves empty is sent with the shape of its system: ``x_hat`` as NaN (not
         known), ``z_hat`` as zeros, ``error_shape`` as NaN (not recorded); ``z_radius`` as 0 unless finite and
         >= 0. Raises ProtocolError when a value cannot go on the wire."""
         if cert is None:
-            return cls(run=run, k=k, link=link, u=u, status="" if status is None else status, step_time=step_time,
-                       plan=plan, certificate=certificate, neighbours_missing=tuple(neighbours_missing))
+            return cls(
+                run=run,
+                k=k,
+                link=link,
+                u=u,
+                status="" if status is None else status,
+                step_time=step_time,
+                plan=plan,
+                certificate=certificate,
+                neighbours_missing=tuple(neighbours_missing),
+            )
         values = {f.name: getattr(cert, f.name) for f in _rated(RATE_TICK)}
         n, p = cert.Q.shape[0], cert.K.shape[1]
         if not arrays:
@@ -271,9 +317,18 @@ class Control(Message):
         values["lmi_min_eig"] = np.array(cert.lmi_min_eig, dtype=float)
         if detail is not None:
             values["detail"] = detail
-        return cls(run=run, k=k, link=link, u=u, status=cert.status if status is None else status,
-                   step_time=step_time, plan=plan, certificate=certificate,
-                   neighbours_missing=tuple(neighbours_missing), **values)
+        return cls(
+            run=run,
+            k=k,
+            link=link,
+            u=u,
+            status=cert.status if status is None else status,
+            step_time=step_time,
+            plan=plan,
+            certificate=certificate,
+            neighbours_missing=tuple(neighbours_missing),
+            **values,
+        )
 
 
 @message_type("plan", version=1, dims={"n": 1})
@@ -285,14 +340,15 @@ class Plan(Message):
     iterates within tick k, told apart by ``iteration``.
     """
 
-
     link: int = link_field()
     iteration: int = spec_field(IntSpec(minimum=0), "cooperative iterate q of tick k this plan is (0: the first plan)")
-    plan: np.ndarray = spec_field(ArraySpec((None, "n")),
-                                  "predicted states x_i(k+1..k+H | k) of the iterate, shape (H, n_x)")
-    terminal_weight: np.ndarray = spec_field(ArraySpec(("n", "n"), nan_ok=True),
-                                     "terminal weight P = gamma Q^-1 of the tick's certificate, shape (n_x, n_x); "
-                                     "NaN: no certificate")
+    plan: np.ndarray = spec_field(
+        ArraySpec((None, "n")), "predicted states x_i(k+1..k+H | k) of the iterate, shape (H, n_x)"
+    )
+    terminal_weight: np.ndarray = spec_field(
+        ArraySpec(("n", "n"), nan_ok=True),
+        "terminal weight P = gamma Q^-1 of the tick's certificate, shape (n_x, n_x); NaN: no certificate",
+    )
 
 
 # version 4: the part of the certificate that changes only when eq. 20 is solved again, sent when it changes;
@@ -307,7 +363,6 @@ class Certificate(Message):
     by that ``k`` (``Control.certificate``; a node decides once per tick, so it issues at most one per tick).
     The fields of :class:`~rdlmpc.agents.base.LMICertificate` of rate ``solve`` (finite: a tick without a
     solution has no certificate in force)."""
-
 
     link: int = link_field("link index, -1 for the central controller", minimum=-1)
 
@@ -340,11 +395,9 @@ def _same(a: Any, b: Any) -> bool:
     return a == b or (a != a and b != b)
 
 
-
 @message_type("truth", version=2, dims={"X": 1, "W": 1, "Y": 1})
 class PlantTruth(Message):
     """True plant state and noises at tick k (analysis only)."""
-
 
     x: np.ndarray = spec_field(ArraySpec(("X",)), "true state of every agent, stacked, shape (n_states,)")
     weights: np.ndarray = spec_field(ArraySpec(("W",)), "uncertainty weights lambda_i(k) of every agent, stacked")
@@ -366,7 +419,6 @@ def _plant_stats_v3(payload: dict) -> dict:
 class PlantStats(Message):
     """What the plant applied at tick k and its deadline bookkeeping."""
 
-
     u_applied: np.ndarray = spec_field(ArraySpec(("U",)), "inputs applied, every agent's stacked, shape (n_inputs,)")
     held: tuple[int, ...] = links_field("links whose input was held")
     zeroed: tuple[int, ...] = links_field("links whose input was zeroed")
@@ -375,15 +427,16 @@ class PlantStats(Message):
     tick_wall: float = spec_field(FloatSpec(), "wall time of the tick [s]")
     stage_cost: float = spec_field(FloatSpec(), "stage cost at tick k")
     # last: the one field with a default (built without it, no link was scheduled)
-    scheduled: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
-                                    "links off their decision schedule (run.decide_every), their input the row of "
-                                    "their last plan: not a miss", default_factory=tuple)
+    scheduled: tuple[int, ...] = spec_field(
+        ListSpec(IntSpec(minimum=0, link=True), unique=True),
+        "links off their decision schedule (run.decide_every), their input the row of their last plan: not a miss",
+        default_factory=tuple,
+    )
 
 
 @message_type("heartbeat")
 class Heartbeat(Message):
     """Periodic liveness and counters of one node."""
-
 
     node: str = spec_field(StrSpec(name=True), "node name, e.g. 'agent-0'")
     seq: int = spec_field(IntSpec(minimum=0), "heartbeat sequence number")
@@ -418,23 +471,21 @@ def _run_event_v1(payload: dict) -> dict:
 class RunEvent(Message):
     """Life-cycle event of a node (started, ready, died, liveliness_lost, stopped)."""
 
-
     node: str = spec_field(StrSpec(name=True), "node name")
     event: str = spec_field(StrSpec(), "event name")
     detail: str = spec_field(StrSpec(), "free text")
-    counters: dict[str, int] = spec_field(CountersSpec(),
-                                          "the node's counters in its last event, 'stopped'; else empty",
-                                          default_factory=dict)
+    counters: dict[str, int] = spec_field(
+        CountersSpec(), "the node's counters in its last event, 'stopped'; else empty", default_factory=dict
+    )
 
     def sent(self) -> dict[str, int]:
         """What the node says it published, by message type (its ``sent.<Type>`` counters)."""
-        return {name[len("sent."):]: int(n) for name, n in self.counters.items() if name.startswith("sent.")}
+        return {name[len("sent.") :]: int(n) for name, n in self.counters.items() if name.startswith("sent.")}
 
 
 @message_type("log")
 class NodeLog(Message):
     """A log record of a node (WARNING and above), forwarded by its handler (protocol/nodelog.py)."""
-
 
     node: str = spec_field(StrSpec(name=True), "node name")
     level: int = spec_field(IntSpec(minimum=0), "Python logging level (30 WARNING, 40 ERROR, 50 CRITICAL)")
@@ -476,8 +527,10 @@ def system_dims(system: Any, neighbours: Callable[[int], Any] | None = None) -> 
     agents = system.agents
     whole = {"X": system.n_states, "U": system.n_inputs, "Y": system.n_outputs, "W": system.n_weights}
     central = {"n": system.n_states, "m": system.n_inputs, "p": 0}
-    per_agent = [{"n": a.n_x, "ny": a.n_y, "m": a.n_u,
-                  "p": sum(agents[j].n_x for j in system.neighbours(i))} for i, a in enumerate(agents)]
+    per_agent = [
+        {"n": a.n_x, "ny": a.n_y, "m": a.n_u, "p": sum(agents[j].n_x for j in system.neighbours(i))}
+        for i, a in enumerate(agents)
+    ]
 
     def dims(msg: Message) -> dict[str, int]:
         link = getattr(msg, "link", None)
@@ -508,9 +561,7 @@ def by_schema(name: str) -> type[Message]:
         raise ProtocolError("schema", f"unknown schema {name!r}") from None
 
 
-def decode_any(
-    data: bytes, *, run: str | None = None, n_links: int | None = None
-) -> Message:
+def decode_any(data: bytes, *, run: str | None = None, n_links: int | None = None) -> Message:
     """Decode a payload of any type, dispatching on its ``"schema"`` key.
 
     Parameters

@@ -99,10 +99,19 @@ class NodeLogHandler(logging.Handler):
         because logged from inside the forwarding path; lost to a failure (bad message, publish).
     """
 
-    def __init__(self, node: str, run: str, publish: Callable[[NodeLog], object], *,
-                 tick: Callable[[], int] = lambda: 0, rate: float = LOG_RATE, burst: float = LOG_BURST,
-                 clock: Callable[[], float] = time.monotonic, level: int = logging.WARNING,
-                 own_only: bool = False) -> None:
+    def __init__(
+        self,
+        node: str,
+        run: str,
+        publish: Callable[[NodeLog], object],
+        *,
+        tick: Callable[[], int] = lambda: 0,
+        rate: float = LOG_RATE,
+        burst: float = LOG_BURST,
+        clock: Callable[[], float] = time.monotonic,
+        level: int = logging.WARNING,
+        own_only: bool = False,
+    ) -> None:
         super().__init__(level)
         self.node, self.run = node, run
         self.own_only = own_only
@@ -169,10 +178,19 @@ class NodeLogHandler(logging.Handler):
 
     def _summary(self) -> NodeLog:
         n = self._pending_drops
-        return NodeLog(run=self.run, k=self._k(), node=self.node, level=logging.WARNING, logger=SUMMARY_LOGGER,
-                       text=f"{n} log record{'s' if n != 1 else ''} not forwarded: over this node's cap of "
-                            f"{self._bucket.rate:g} a second (its stderr log has them)",
-                       file="", line=0, wall=time.time(), dropped=n)
+        return NodeLog(
+            run=self.run,
+            k=self._k(),
+            node=self.node,
+            level=logging.WARNING,
+            logger=SUMMARY_LOGGER,
+            text=f"{n} log record{'s' if n != 1 else ''} not forwarded: over this node's cap of "
+            f"{self._bucket.rate:g} a second (its stderr log has them)",
+            file="",
+            line=0,
+            wall=time.time(),
+            dropped=n,
+        )
 
     def _message(self, record: logging.LogRecord) -> NodeLog:
         try:
@@ -183,10 +201,19 @@ class NodeLogHandler(logging.Handler):
             exc = record.exc_info[1]
             text = f"{text} ({type(exc).__name__}: {exc})"
         if len(text) > MAX_TEXT:
-            text = text[:MAX_TEXT - 1] + "…"
-        return NodeLog(run=self.run, k=self._k(), node=self.node, level=max(0, int(record.levelno)),
-                       logger=str(record.name), text=text, file=str(record.pathname or ""),
-                       line=max(0, int(record.lineno or 0)), wall=float(record.created), dropped=0)
+            text = text[: MAX_TEXT - 1] + "…"
+        return NodeLog(
+            run=self.run,
+            k=self._k(),
+            node=self.node,
+            level=max(0, int(record.levelno)),
+            logger=str(record.name),
+            text=text,
+            file=str(record.pathname or ""),
+            line=max(0, int(record.lineno or 0)),
+            wall=float(record.created),
+            dropped=0,
+        )
 
     def _k(self) -> int:
         try:

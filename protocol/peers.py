@@ -44,9 +44,16 @@ class PeerMonitor:
     on a Zenoh or checker thread. Usable from any session (a node's, or the launcher's router).
     """
 
-    def __init__(self, session: zenoh.Session, run: str, nodes: set[str] | frozenset[str],
-                 on_change: Callable[[PeerChange], Any] | None = None, *,
-                 timeout: float = HEARTBEAT_TIMEOUT, period: float = 0.1) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        nodes: set[str] | frozenset[str],
+        on_change: Callable[[PeerChange], Any] | None = None,
+        *,
+        timeout: float = HEARTBEAT_TIMEOUT,
+        period: float = 0.1,
+    ) -> None:
         self.nodes = set(nodes)
         self.timeout = timeout
         self._on_change = on_change
@@ -72,6 +79,7 @@ class PeerMonitor:
                 if node not in self._up:
                     self._unseen_beats.add(node)  # the checker asks for its token (not from this Zenoh thread)
             self._evaluate(node)
+
         return cb
 
     def _refresh_unseen(self) -> None:
@@ -80,8 +88,9 @@ class PeerMonitor:
         at most once per ``timeout``."""
         now = time.monotonic()
         with self._lock:
-            ask = [n for n in self._unseen_beats
-                   if n not in self._up and now - self._refreshed.get(n, -1e9) > self.timeout]
+            ask = [
+                n for n in self._unseen_beats if n not in self._up and now - self._refreshed.get(n, -1e9) > self.timeout
+            ]
             self._unseen_beats.clear()
             for n in ask:
                 self._refreshed[n] = now

@@ -30,8 +30,11 @@ class TopologyRequest(Message):
     kind: str = _kind_field()
     agent: str = spec_field(StrSpec(), "the agent's name (as the system file writes it)")
     x0: np.ndarray = spec_field(ArraySpec((None,)), "the joiner's state as it joins, shape (n_x,); (0,): its x0")
-    source: str = spec_field(StrSpec(), "who asked: 'schedule' (the run's [[event]]), 'launcher' (rdlmpc join/leave, "
-                                        "on the launcher's key) or 'request' (the plant announcing the launcher's)")
+    source: str = spec_field(
+        StrSpec(),
+        "who asked: 'schedule' (the run's [[event]]), 'launcher' (rdlmpc join/leave, "
+        "on the launcher's key) or 'request' (the plant announcing the launcher's)",
+    )
 
 
 @message_type("topology_decision")
@@ -42,14 +45,20 @@ class TopologyDecision(Message):
     agent: str = spec_field(StrSpec(), "the agent's name")
     accepted: bool = spec_field(BoolSpec(), "every affected agent certified: the change applies at tick k")
     reason: str = spec_field(StrSpec(), "one line: which agents redesigned, or the agent and what failed")
-    affected: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
-                                           "links that redesigned (their neighbours change, and the joiner)")
-    certified: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
-                                            "of those, the links that certified")
+    affected: tuple[int, ...] = spec_field(
+        ListSpec(IntSpec(minimum=0, link=True), unique=True),
+        "links that redesigned (their neighbours change, and the joiner)",
+    )
+    certified: tuple[int, ...] = spec_field(
+        ListSpec(IntSpec(minimum=0, link=True), unique=True), "of those, the links that certified"
+    )
     decide_time: float = spec_field(FloatSpec(minimum=0.0), "wall time the redesign and decision took [s]")
-    source: str = spec_field(StrSpec(), "what was decided: 'schedule' or 'request' (a change decided at its tick k, "
-                                        "which the agents follow), 'launcher' (a request from outside refused as it "
-                                        "came, at tick k: nothing to follow)")
+    source: str = spec_field(
+        StrSpec(),
+        "what was decided: 'schedule' or 'request' (a change decided at its tick k, "
+        "which the agents follow), 'launcher' (a request from outside refused as it "
+        "came, at tick k: nothing to follow)",
+    )
 
 
 @message_type("topology_applied")
@@ -58,8 +67,9 @@ class TopologyApplied(Message):
 
     kind: str = _kind_field()
     agent: str = spec_field(StrSpec(), "the agent's name")
-    present: tuple[int, ...] = spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True),
-                                          "links present from tick k on")
+    present: tuple[int, ...] = spec_field(
+        ListSpec(IntSpec(minimum=0, link=True), unique=True), "links present from tick k on"
+    )
 
 
 @message_type("topology_report")
@@ -76,8 +86,10 @@ class TopologyReport(Message):
     what: str = spec_field(StrSpec(), "one clause: what failed (empty when certified)")
     q_lmax: float = spec_field(FloatSpec(minimum=0.0), "lambda_max(Q) of its new certified set [state units^2]")
     beta: float = spec_field(FloatSpec(minimum=0.0), "the interaction bound it certified with [state units^2]")
-    capacity: float = spec_field(FloatSpec(minimum=0.0), "the largest interaction bound it certified at; "
-                                                          "0: no bound to cover (a method without an LMI)")
+    capacity: float = spec_field(
+        FloatSpec(minimum=0.0),
+        "the largest interaction bound it certified at; 0: no bound to cover (a method without an LMI)",
+    )
     report_time: float = spec_field(FloatSpec(minimum=0.0), "wall time of its redesign [s]")
 
 

@@ -202,8 +202,9 @@ class RateLimits:
     _seen: dict[str, bytearray] = field(default_factory=dict, repr=False)  #: key -> ticks let through by triage
 
     @classmethod
-    def for_run(cls, n_links: int, n_ticks: int, Ts: float, realtime: bool, central: bool = False,
-                plans_per_tick: int = 0) -> "RateLimits":
+    def for_run(
+        cls, n_links: int, n_ticks: int, Ts: float, realtime: bool, central: bool = False, plans_per_tick: int = 0
+    ) -> "RateLimits":
         """The limits of a run of ``n_ticks`` ticks of ``Ts`` seconds over ``n_links`` links."""
         if Ts <= 0:
             raise ValueError(f"Ts: must be positive, got {Ts}")
@@ -234,8 +235,9 @@ class RateLimits:
                 name, sender = "other", "other"
                 b = self._buckets.get(name)
             if b is None:
-                b = self._buckets[name] = TokenBucket.full(per_tick * self.tick_rate + EVENT_RATE,
-                                                           per_tick * BURST_TICKS + EVENT_BURST, now)
+                b = self._buckets[name] = TokenBucket.full(
+                    per_tick * self.tick_rate + EVENT_RATE, per_tick * BURST_TICKS + EVENT_BURST, now
+                )
         if b.take(now):
             return None
         self.refused[sender] = self.refused.get(sender, 0) + 1

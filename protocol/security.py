@@ -68,10 +68,13 @@ LAUNCHER = "launcher"
 PASSWORD_BYTES = 24
 
 
-def _allow(rule_id: str, keys: list[str], messages: tuple[str, ...] = ("put", "liveliness_token"),
-           flows: tuple[str, ...] = ("ingress",)) -> dict[str, Any]:
-    return {"id": rule_id, "permission": "allow", "flows": list(flows), "messages": list(messages),
-            "key_exprs": keys}
+def _allow(
+    rule_id: str,
+    keys: list[str],
+    messages: tuple[str, ...] = ("put", "liveliness_token"),
+    flows: tuple[str, ...] = ("ingress",),
+) -> dict[str, Any]:
+    return {"id": rule_id, "permission": "allow", "flows": list(flows), "messages": list(messages), "key_exprs": keys}
 
 
 def access_control(run: str, n_agents: int, central: bool, hosts: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -83,29 +86,52 @@ def access_control(run: str, n_agents: int, central: bool, hosts: tuple[str, ...
     p = f"{ROOT}/{run}/{VERSION_CHUNK}"
     lv = f"{LIVELINESS_ROOT}/{run}"
     rules = [
-        _allow("subscribe", [f"{p}/**", f"{lv}/*"],
-               ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"), ("ingress", "egress")),
+        _allow(
+            "subscribe",
+            [f"{p}/**", f"{lv}/*"],
+            ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"),
+            ("ingress", "egress"),
+        ),
         _allow("deliver", [f"{p}/**", f"{lv}/*"], ("put", "delete", "liveliness_token", "reply"), ("egress",)),
         _allow("plant", [f"{p}/link/*/measurement", f"{p}/plant/**", f"{p}/node/plant/**", f"{lv}/plant"]),
         _allow("recorder", [f"{p}/node/recorder/**", f"{lv}/recorder"]),
         # the launcher's events (restarts, peers down); with the embedded router it is the router itself
         _allow("launcher", [f"{p}/node/launcher/**"], ("put",)),
     ]
-    subjects = [{"id": "plant", "usernames": ["plant"]}, {"id": "recorder", "usernames": ["recorder"]},
-                {"id": LAUNCHER, "usernames": [LAUNCHER]}, {"id": MONITOR, "usernames": [MONITOR]}]
-    policies = [{"rules": ["plant"], "subjects": ["plant"]}, {"rules": ["recorder"], "subjects": ["recorder"]},
-                {"rules": ["launcher"], "subjects": [LAUNCHER]}]
+    subjects = [
+        {"id": "plant", "usernames": ["plant"]},
+        {"id": "recorder", "usernames": ["recorder"]},
+        {"id": LAUNCHER, "usernames": [LAUNCHER]},
+        {"id": MONITOR, "usernames": [MONITOR]},
+    ]
+    policies = [
+        {"rules": ["plant"], "subjects": ["plant"]},
+        {"rules": ["recorder"], "subjects": ["recorder"]},
+        {"rules": ["launcher"], "subjects": [LAUNCHER]},
+    ]
     if central:
-        rules.append(_allow("central", [f"{p}/link/*/control", f"{p}/central/**", f"{p}/node/central/**",
-                                        f"{lv}/central"]))
+        rules.append(
+            _allow("central", [f"{p}/link/*/control", f"{p}/central/**", f"{p}/node/central/**", f"{lv}/central"])
+        )
         subjects.append({"id": "central", "usernames": ["central"]})
         policies.append({"rules": ["central"], "subjects": ["central"]})
     else:
         for i in range(n_agents):
             name = agent_node(i)
-            rules.append(_allow(name, [f"{p}/link/{i}/estimate", f"{p}/link/{i}/plan", f"{p}/link/{i}/control",
-                                       f"{p}/link/{i}/certificate",
-                                       f"{p}/link/{i}/heartbeat", f"{p}/node/{name}/**", f"{lv}/{name}"]))
+            rules.append(
+                _allow(
+                    name,
+                    [
+                        f"{p}/link/{i}/estimate",
+                        f"{p}/link/{i}/plan",
+                        f"{p}/link/{i}/control",
+                        f"{p}/link/{i}/certificate",
+                        f"{p}/link/{i}/heartbeat",
+                        f"{p}/node/{name}/**",
+                        f"{lv}/{name}",
+                    ],
+                )
+            )
             subjects.append({"id": name, "usernames": [name]})
             policies.append({"rules": [name], "subjects": [name]})
     host_rules_, host_subjects, host_policies = host_rules(hosts, LAUNCHER)
@@ -114,8 +140,7 @@ def access_control(run: str, n_agents: int, central: bool, hosts: tuple[str, ...
     everyone = [s["id"] for s in subjects]  # a host daemon hears nothing of a run: only its orders
     subjects += host_subjects
     policies.insert(0, {"rules": ["subscribe", "deliver"], "subjects": everyone})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 @dataclass(frozen=True)
@@ -129,11 +154,17 @@ class RunSecurity:
     directory: Path
 
     @classmethod
-    def generate(cls, run: str, n_agents: int, central: bool, directory: Path,
-                 hosts: tuple[str, ...] = ()) -> "RunSecurity":
+    def generate(
+        cls, run: str, n_agents: int, central: bool, directory: Path, hosts: tuple[str, ...] = ()
+    ) -> "RunSecurity":
         names = (*node_names(n_agents, central), LAUNCHER, MONITOR, *map(host_user, hosts))
-        return cls(run=run, n_agents=n_agents, central=central, directory=Path(directory),
-                   passwords={n: secrets.token_urlsafe(PASSWORD_BYTES) for n in names})
+        return cls(
+            run=run,
+            n_agents=n_agents,
+            central=central,
+            directory=Path(directory),
+            passwords={n: secrets.token_urlsafe(PASSWORD_BYTES) for n in names},
+        )
 
     @property
     def users_file(self) -> Path:
@@ -169,8 +200,10 @@ class RunSecurity:
 
     def router_extra(self) -> dict[str, Any]:
         """Keys of the embedded router's config: authentication and the run's access-control list."""
-        return {"transport/auth/usrpwd/dictionary_file": str(self.users_file),
-                "access_control": access_control(self.run, self.n_agents, self.central)}
+        return {
+            "transport/auth/usrpwd/dictionary_file": str(self.users_file),
+            "access_control": access_control(self.run, self.n_agents, self.central),
+        }
 
     def credentials(self, node: str) -> tuple[str, str]:
         return node, self.passwords[node]
@@ -187,8 +220,9 @@ class RunSecurity:
         return {CREDENTIALS_ENV: str(self.credentials_file(nodes)), MODE_ENV: "acl"}
 
 
-def process_env(security: RunSecurity | None, nodes: tuple[str, ...], base: dict[str, str],
-                mode: str) -> dict[str, Any]:
+def process_env(
+    security: RunSecurity | None, nodes: tuple[str, ...], base: dict[str, str], mode: str
+) -> dict[str, Any]:
     """The launcher's ``ProcessSpec`` keys for the process of ``nodes``: its environment (``base`` and the
     security mode; with ``security``, the path of its credentials file) and what writes that file before each
     start (:meth:`RunSecurity.prepare`)."""
@@ -231,8 +265,11 @@ def _take_locked(path: str) -> dict[str, tuple[str, str]]:
             os.unlink(path)
         except (OSError, ValueError):
             data = {}
-        _TAKEN[path] = {n: (str(c[0]), str(c[1])) for n, c in data.items()
-                        if isinstance(c, list) and len(c) == 2} if isinstance(data, dict) else {}
+        _TAKEN[path] = (
+            {n: (str(c[0]), str(c[1])) for n, c in data.items() if isinstance(c, list) and len(c) == 2}
+            if isinstance(data, dict)
+            else {}
+        )
     return _TAKEN[path]
 
 
@@ -285,14 +322,22 @@ def deployment_files(directory: Path, n_agents: int, central: bool) -> list[Path
         written.append(path)
 
     put(users, "".join(f"{u}:{p}\n" for u, p in sec.passwords.items()))
-    router = {"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
-              "access_control": access_control("*", n_agents, central)}
-    put(directory / "router.json5", "// rdlmpc router --zenoh-config router.json5 (generated by rdlmpc deploy)\n"
-        + json.dumps(router, indent=1) + "\n")
+    router = {
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
+        "access_control": access_control("*", n_agents, central),
+    }
+    put(
+        directory / "router.json5",
+        "// rdlmpc router --zenoh-config router.json5 (generated by rdlmpc deploy)\n"
+        + json.dumps(router, indent=1)
+        + "\n",
+    )
     for name, password in sec.passwords.items():
         node = {"transport": {"auth": {"usrpwd": {"user": name, "password": password}}}}
-        put(directory / f"{name}.json5", f"// the {name} node: --zenoh-config {name}.json5\n"
-            + json.dumps(node, indent=1) + "\n")
+        put(
+            directory / f"{name}.json5",
+            f"// the {name} node: --zenoh-config {name}.json5\n" + json.dumps(node, indent=1) + "\n",
+        )
     return written
 
 

@@ -106,8 +106,14 @@ def limits_for(cfg: Any) -> RateLimits | None:
     ``None`` if :data:`RATE_LIMITS_ENV` turns them off."""
     if os.environ.get(RATE_LIMITS_ENV, "").strip().lower() in ("off", "0", "false", "no"):
         return None
-    return RateLimits.for_run(cfg.n_agents, cfg.scenario.n_ticks, cfg.run.Ts, cfg.run.mode == "realtime",
-                              central=cfg.run.method.centralized, plans_per_tick=cfg.plans_per_tick)
+    return RateLimits.for_run(
+        cfg.n_agents,
+        cfg.scenario.n_ticks,
+        cfg.run.Ts,
+        cfg.run.mode == "realtime",
+        central=cfg.run.method.centralized,
+        plans_per_tick=cfg.plans_per_tick,
+    )
 
 
 def setup_logging(node: str, level: int = logging.INFO, *, hosted: bool = False) -> None:
@@ -135,6 +141,7 @@ def setup_logging(node: str, level: int = logging.INFO, *, hosted: bool = False)
 #: (zenohcfg.DEFAULT_CONNECT_TIMEOUT), because nodes start together, and on a loaded machine a
 #: handshake can outlast that; a node that gives up is restarted and must resynchronise.
 NODE_CONNECT_TIMEOUT = 20.0
+
 
 class NodeTransport:
     """A node's Zenoh session and its typed endpoints.
@@ -164,9 +171,19 @@ class NodeTransport:
         (:func:`~rdlmpc.protocol.nodelog.speak_as`), so only its own reach its ``node/<name>/log``.
     """
 
-    def __init__(self, node: str, run: str, connect: list[str], n_links: int, *,
-                 zenoh_config: str | None = None, heartbeat_period: float = 0.5,
-                 limits: RateLimits | None = None, hosted: bool = False, bus: LocalBus | None = None) -> None:
+    def __init__(
+        self,
+        node: str,
+        run: str,
+        connect: list[str],
+        n_links: int,
+        *,
+        zenoh_config: str | None = None,
+        heartbeat_period: float = 0.5,
+        limits: RateLimits | None = None,
+        hosted: bool = False,
+        bus: LocalBus | None = None,
+    ) -> None:
         self.node, self.run, self.n_links = node, run, n_links
         self.limits = limits
         self.hosted = hosted
@@ -175,10 +192,16 @@ class NodeTransport:
         if creds is None and os.environ.get(CREDENTIALS_ENV):
             # the launcher gave this process credentials, none of them this node's: without them the router
             # would refuse the handshake, and the node would retry it until its connect timed out
-            raise ConfigError(f"{CREDENTIALS_ENV}: {os.environ[CREDENTIALS_ENV]} holds no credentials for {node} "
-                              "(already read by this process, or not written for it by the launcher)")
-        self._conf = client_config(connect, zenoh_config_file=zenoh_config, connect_timeout=NODE_CONNECT_TIMEOUT,
-                                   extra=client_extra(*creds) if creds else None)
+            raise ConfigError(
+                f"{CREDENTIALS_ENV}: {os.environ[CREDENTIALS_ENV]} holds no credentials for {node} "
+                "(already read by this process, or not written for it by the launcher)"
+            )
+        self._conf = client_config(
+            connect,
+            zenoh_config_file=zenoh_config,
+            connect_timeout=NODE_CONNECT_TIMEOUT,
+            extra=client_extra(*creds) if creds else None,
+        )
         #: what the callbacks deliver to the main loop; a SimpleQueue (in C: no Python lock or condition of its
         #: own) costs a fraction of a Queue per put and get (docs/performance.md)
         self.inbox: queue.SimpleQueue[Message | PeerChange] = queue.SimpleQueue()
@@ -263,8 +286,13 @@ class NodeTransport:
         def report(ch: PeerChange) -> None:
             self.count(f"peer.{ch.why}")
             # once the run is over (see _run_over), peers ending is its shutdown, not news for the recording
-            log.log(logging.INFO if self._run_over else logging.WARNING, "peer %s is %s (%s)", ch.node,
-                    "up" if ch.up else "down", ch.why)
+            log.log(
+                logging.INFO if self._run_over else logging.WARNING,
+                "peer %s is %s (%s)",
+                ch.node,
+                "up" if ch.up else "down",
+                ch.why,
+            )
             self.inbox.put(ch)  # type: ignore[arg-type]
             if on_change is not None:
                 on_change(ch)
@@ -317,9 +345,13 @@ class NodeTransport:
         if pub is None:
             encoding = wire_encoding(message_type_for_key(key))
             if key.endswith(f"/{EVENTS_TOPIC}"):
-                pub = self.session.declare_publisher(key, encoding=encoding,
-                                                     congestion_control=zenoh.CongestionControl.BLOCK,
-                                                     priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+                pub = self.session.declare_publisher(
+                    key,
+                    encoding=encoding,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    priority=zenoh.Priority.INTERACTIVE_HIGH,
+                    express=True,
+                )
             elif key.endswith(f"/{LOG_TOPIC}"):
                 pub = self.session.declare_publisher(key, encoding=encoding, priority=zenoh.Priority.DATA_LOW)
             else:
@@ -350,9 +382,13 @@ class NodeTransport:
         self.publish(RunEvent(run=self.run, k=k, node=self.node, event=event, detail=detail))
 
     # -- subscribe --------------------------------------------------------------------
-    def subscribe(self, key_expr: str, cls: type[Message] | tuple[type[Message], ...],
-                  window: Callable[[int], str | None] | None = None,
-                  dims: Callable[[Message], Mapping[str, int]] | None = None) -> None:
+    def subscribe(
+        self,
+        key_expr: str,
+        cls: type[Message] | tuple[type[Message], ...],
+        window: Callable[[int], str | None] | None = None,
+        dims: Callable[[Message], Mapping[str, int]] | None = None,
+    ) -> None:
         """Decode samples on ``key_expr`` as ``cls`` into :attr:`inbox`.
 
         ``dims(msg)`` gives the sizes the run's system expects of the message's arrays
@@ -366,9 +402,13 @@ class NodeTransport:
         else:
             self._subscribe_wire(key_expr, cls, window, dims)
 
-    def _subscribe_wire(self, key_expr: str, cls: type[Message] | tuple[type[Message], ...],
-                        window: Callable[[int], str | None] | None,
-                        dims: Callable[[Message], Mapping[str, int]] | None) -> None:
+    def _subscribe_wire(
+        self,
+        key_expr: str,
+        cls: type[Message] | tuple[type[Message], ...],
+        window: Callable[[int], str | None] | None,
+        dims: Callable[[Message], Mapping[str, int]] | None,
+    ) -> None:
         """``key_expr`` over Zenoh: every sample decoded strictly and checked on receipt (:meth:`subscribe`)."""
         assert self.session is not None
         classes = cls if isinstance(cls, tuple) else (cls,)
@@ -448,6 +488,7 @@ class NodeTransport:
                 fn(*args)
             finally:
                 speak_as(previous)
+
         return marked
 
     def reject(self, field: str, why: str, key: str = "") -> None:
@@ -475,8 +516,12 @@ class NodeTransport:
             if now - self._last_log.get(f"rate:{who}", -1e9) < 1.0:
                 return True
             self._last_log[f"rate:{who}"] = now
-        log.warning("refusing messages from %s: over its rate limit (%s so far; on %s)", who,
-                    self.counters[f"rate_limited.{who}"], key)
+        log.warning(
+            "refusing messages from %s: over its rate limit (%s so far; on %s)",
+            who,
+            self.counters[f"rate_limited.{who}"],
+            key,
+        )
         return True
 
     def count(self, name: str, n: int = 1) -> None:
@@ -498,8 +543,11 @@ class NodeTransport:
                 self.counters["sent.Heartbeat"] += 1
                 stats = {k: int(v) for k, v in self.counters.items()}
             try:
-                self.publisher(key).put(Heartbeat(run=self.run, k=max(0, int(self.tick)), node=self.node, seq=seq,
-                                                  wall=time.time(), stats=stats).encode())
+                self.publisher(key).put(
+                    Heartbeat(
+                        run=self.run, k=max(0, int(self.tick)), node=self.node, seq=seq, wall=time.time(), stats=stats
+                    ).encode()
+                )
             except Exception as exc:  # a closing session must not kill the node from this thread
                 log.debug("heartbeat stopped: %s", exc)
                 return

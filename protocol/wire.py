@@ -98,16 +98,11 @@ class Message:
                     links.append((fname, f"{name}.{fname}", True, _spec_min(spec) == -1))
             cached = Layout(
                 coerce=tuple(
-                    (fname, f"{name}.{fname}", spec.coerce, isinstance(spec, ArraySpec))
-                    for fname, spec in specs
+                    (fname, f"{name}.{fname}", spec.coerce, isinstance(spec, ArraySpec)) for fname, spec in specs
                 ),
-                wire=tuple(
-                    (fname, None if identity("to_wire", spec) else spec.to_wire)
-                    for fname, spec in specs
-                ),
+                wire=tuple((fname, None if identity("to_wire", spec) else spec.to_wire) for fname, spec in specs),
                 json=tuple(
-                    (fname, None if identity("to_json", spec) and identity("to_wire", spec)
-                     else spec.to_json)
+                    (fname, None if identity("to_json", spec) and identity("to_wire", spec) else spec.to_json)
                     for fname, spec in specs
                 ),
                 keys=frozenset(("schema", "v", *(fname for fname, _ in specs))),
@@ -139,10 +134,11 @@ class Message:
                 owner = next(
                     f"{name}.{fn}"
                     for fn, sp in self._specs()
-                    if (isinstance(sp, ArraySpec) and any(
-                        isinstance(parse_dim(d), tuple) and parse_dim(d)[1] == sym
-                        for d in sp.shape
-                    )) or (isinstance(sp, ListSpec) and sp.length == sym)
+                    if (
+                        isinstance(sp, ArraySpec)
+                        and any(isinstance(parse_dim(d), tuple) and parse_dim(d)[1] == sym for d in sp.shape)
+                    )
+                    or (isinstance(sp, ListSpec) and sp.length == sym)
                 )
                 raise ProtocolError(owner, f"expected {sym} >= {lo}, got {sym} = {dims[sym]}")
         values["_dims"] = dims
@@ -198,9 +194,12 @@ class Message:
             if got is None or got == want:
                 continue
             owner = next(
-                (f"{self._name()}.{fn}" for fn, sp in self._specs()
-                 if isinstance(sp, ArraySpec) and any(isinstance(parse_dim(d), tuple) and parse_dim(d)[1] == sym
-                                                   for d in sp.shape)),
+                (
+                    f"{self._name()}.{fn}"
+                    for fn, sp in self._specs()
+                    if isinstance(sp, ArraySpec)
+                    and any(isinstance(parse_dim(d), tuple) and parse_dim(d)[1] == sym for d in sp.shape)
+                ),
                 self._name(),
             )
             raise ProtocolError(owner, f"expected {sym} = {want} for this system, got {got}")
@@ -225,13 +224,21 @@ class Message:
         as far as its envelope (the recorder during the run, :mod:`~rdlmpc.protocol.mcaplog`)
         compares these bytes instead of decoding; :func:`wire_tick` reads the tick after them."""
         p = msgpack.Packer(use_bin_type=True)
-        return b"".join((p.pack_map_header(len(cls._layout().keys)), p.pack("schema"), p.pack(cls.SCHEMA),
-                         p.pack("v"), p.pack(cls.VERSION), p.pack("run"), p.pack(run), p.pack("k")))
+        return b"".join(
+            (
+                p.pack_map_header(len(cls._layout().keys)),
+                p.pack("schema"),
+                p.pack(cls.SCHEMA),
+                p.pack("v"),
+                p.pack(cls.VERSION),
+                p.pack("run"),
+                p.pack(run),
+                p.pack("k"),
+            )
+        )
 
     @classmethod
-    def decode(
-        cls, data: bytes, *, run: str | None = None, n_links: int | None = None
-    ) -> Self:
+    def decode(cls, data: bytes, *, run: str | None = None, n_links: int | None = None) -> Self:
         """Strictly decode a msgpack payload of this type.
 
         Parameters
@@ -266,9 +273,7 @@ class Message:
         return cls._from_payload(payload, run=run, n_links=n_links)
 
     @classmethod
-    def _from_payload(
-        cls, payload: dict, *, run: str | None, n_links: int | None
-    ) -> Self:
+    def _from_payload(cls, payload: dict, *, run: str | None, n_links: int | None) -> Self:
         version = payload.get("v")
         # The envelope and key set of a well-formed payload of this type (bool
         # is no int here); anything else is checked below, in order.
@@ -345,9 +350,7 @@ class Message:
             s = dict(f.metadata["spec"].schema(view))
             if f.metadata.get("doc"):
                 s["description"] = (
-                    f.metadata["doc"]
-                    if "description" not in s
-                    else f"{f.metadata['doc']}; {s['description']}"
+                    f.metadata["doc"] if "description" not in s else f"{f.metadata['doc']}; {s['description']}"
                 )
             props[f.name] = s
         doc = (cls.__doc__ or "").strip().splitlines()
@@ -367,16 +370,18 @@ class Message:
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented
-        return all(
-            spec.same(getattr(self, fname), getattr(other, fname))
-            for fname, spec in self._specs()
-        )
+        return all(spec.same(getattr(self, fname), getattr(other, fname)) for fname, spec in self._specs())
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
 
 
-def message_type(topic: str, *, version: int = 1, dims: Mapping[str, int] | None = None,
-                 upgrades: Mapping[int, Callable[[dict], dict]] | None = None) -> Callable[[type], type]:
+def message_type(
+    topic: str,
+    *,
+    version: int = 1,
+    dims: Mapping[str, int] | None = None,
+    upgrades: Mapping[int, Callable[[dict], dict]] | None = None,
+) -> Callable[[type], type]:
     """Declare a :class:`Message` subclass: what every type says, said once.
 
     It becomes a frozen dataclass with the base's bit-exact equality (``eq=False``), whose schema is
@@ -413,9 +418,7 @@ def unpack_payload(name: str, data: bytes) -> dict:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(name, f"expected bytes, got {type(data).__name__}")
     try:
-        payload = msgpack.unpackb(
-            data, raw=False, strict_map_key=True, use_list=True, timestamp=0
-        )
+        payload = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, timestamp=0)
     except Exception as exc:  # msgpack raises several unrelated types
         raise ProtocolError(name, f"malformed msgpack ({type(exc).__name__})") from None
     if not isinstance(payload, dict):
@@ -435,7 +438,7 @@ def wire_tick(data: bytes, pos: int) -> tuple[int, int] | None:
     size = _UINT_SIZES.get(tag)
     if size is None or pos + 1 + size > len(data):
         return None
-    return int.from_bytes(data[pos + 1:pos + 1 + size], "big"), pos + 1 + size
+    return int.from_bytes(data[pos + 1 : pos + 1 + size], "big"), pos + 1 + size
 
 
 #: msgpack's unsigned int tags and their sizes [bytes] (uint8, 16, 32, 64)

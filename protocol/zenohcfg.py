@@ -91,12 +91,16 @@ def _base(zenoh_config_file: str | Path | None) -> zenoh.Config:
 
 
 #: Scouting off in every config: no multicast, no gossip, no delay (the endpoints are explicit).
-NO_SCOUTING: dict[str, Any] = {"scouting/multicast/enabled": False, "scouting/gossip/enabled": False,
-                               "scouting/delay": 0}
+NO_SCOUTING: dict[str, Any] = {
+    "scouting/multicast/enabled": False,
+    "scouting/gossip/enabled": False,
+    "scouting/delay": 0,
+}
 
 
-def _config(zenoh_config_file: str | Path | None, extra: Mapping[str, Any] | None,
-            ours: Mapping[str, Any]) -> zenoh.Config:
+def _config(
+    zenoh_config_file: str | Path | None, extra: Mapping[str, Any] | None, ours: Mapping[str, Any]
+) -> zenoh.Config:
     """The base config (file or default), then ``extra``, then ``ours`` and :data:`NO_SCOUTING`,
     which win over both."""
     conf = _base(zenoh_config_file)
@@ -159,8 +163,11 @@ def router_config(
     """
     if not listen:
         raise ValueError("router_config needs at least one listen endpoint")
-    return _config(zenoh_config_file, extra,
-                   {"mode": "router", "listen/endpoints": list(listen), "connect/endpoints": list(connect or [])})
+    return _config(
+        zenoh_config_file,
+        extra,
+        {"mode": "router", "listen/endpoints": list(listen), "connect/endpoints": list(connect or [])},
+    )
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -213,9 +220,7 @@ class EmbeddedRouter:
             port = self._port if self._port is not None else free_port(self._host)
             endpoint = f"tcp/{self._host}:{port}"
             try:
-                self._session = zenoh.open(
-                    router_config([endpoint], zenoh_config_file=self._file, extra=self._extra)
-                )
+                self._session = zenoh.open(router_config([endpoint], zenoh_config_file=self._file, extra=self._extra))
             except zenoh.ZError as exc:  # port taken between free_port() and bind
                 last = exc
                 continue
@@ -260,7 +265,7 @@ def key_suffix(key_expr: str, key: str) -> str:
             break
         prefix.append(chunk)
     parts = key.split("/")
-    return "/".join(parts[len(prefix):]) if prefix == parts[: len(prefix)] else key
+    return "/".join(parts[len(prefix) :]) if prefix == parts[: len(prefix)] else key
 
 
 #: Set to ``1`` (benchmarks only: ``benchmarks/runtime.py --callbacks thread``) to run the nodes' callbacks on
@@ -350,9 +355,7 @@ class LivelinessWatcher:
         self._cond = threading.Condition()
         self._alive: set[str] = set()
         self._lost: list[str] = []
-        self._sub = session.liveliness().declare_subscriber(
-            key_expr, direct(self._callback), history=history
-        )
+        self._sub = session.liveliness().declare_subscriber(key_expr, direct(self._callback), history=history)
 
     def _callback(self, sample: zenoh.Sample) -> None:
         suffix = key_suffix(self.key_expr, str(sample.key_expr))
@@ -437,9 +440,7 @@ class LivelinessWatcher:
         self.close()
 
 
-def wait_for_liveliness(
-    session: zenoh.Session, key_expr: str, expected: Iterable[str], timeout: float
-) -> set[str]:
+def wait_for_liveliness(session: zenoh.Session, key_expr: str, expected: Iterable[str], timeout: float) -> set[str]:
     """Readiness barrier: return once every ``expected`` token suffix under
     ``key_expr`` (e.g. ``@rdlmpc_lv/<run>/*``) is alive.
 
@@ -477,8 +478,6 @@ def wait_matching(publisher: zenoh.Publisher, timeout: float) -> None:
         if _matching(publisher.matching_status):
             return
         if not matched.wait(timeout):
-            raise TimeoutError(
-                f"no subscriber matched {str(publisher.key_expr)!r} within {timeout:g}s"
-            )
+            raise TimeoutError(f"no subscriber matched {str(publisher.key_expr)!r} within {timeout:g}s")
     finally:
         listener.undeclare()

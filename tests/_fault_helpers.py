@@ -38,20 +38,46 @@ def sample_measurement(run: str, link: int, k: int) -> Measurement:
 
 
 def sample_estimate(run: str, link: int, k: int) -> Estimate:
-    return Estimate(run=run, k=k, link=link, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
-                    q_lmax=1.0, plan=np.zeros((3, 2)), pi=np.zeros((2, 2)))
+    return Estimate(
+        run=run,
+        k=k,
+        link=link,
+        x_prior=[0.1, 0.0],
+        innovation=[0.0],
+        sigma=np.eye(2) * 1e-4,
+        q_lmax=1.0,
+        plan=np.zeros((3, 2)),
+        pi=np.zeros((2, 2)),
+    )
 
 
-_JUNK: list[Any] = [None, True, "x", b"\x00", 1.5, -1, 2**70 % 2**63, [], {}, [[1.0]], [1.0, 2.0], float("nan"),
-                    float("inf"), {"a": 1}, [None], "1"]
+_JUNK: list[Any] = [
+    None,
+    True,
+    "x",
+    b"\x00",
+    1.5,
+    -1,
+    2**70 % 2**63,
+    [],
+    {},
+    [[1.0]],
+    [1.0, 2.0],
+    float("nan"),
+    float("inf"),
+    {"a": 1},
+    [None],
+    "1",
+]
 
 
 def mutate(rng: random.Random, msg: Message) -> bytes:
     """One bad payload derived from ``msg`` (or random bytes): schema, version, shapes, NaN/Inf,
     types, missing/unknown fields, another run, cut or flipped bytes."""
     payload = msgpack.unpackb(msg.encode(), raw=False)
-    how = rng.choice(["bytes", "cut", "flip", "schema", "version", "shape", "nonfinite", "set", "del", "add",
-                      "run", "link"])
+    how = rng.choice(
+        ["bytes", "cut", "flip", "schema", "version", "shape", "nonfinite", "set", "del", "add", "run", "link"]
+    )
     arrays = [n for n, v in payload.items() if isinstance(v, list)]
     if how in ("shape", "nonfinite") and not arrays:
         how = "set"
@@ -67,8 +93,9 @@ def mutate(rng: random.Random, msg: Message) -> bytes:
         name = rng.choice(arrays)
         bad = rng.choice([float("nan"), float("inf"), -float("inf")])
         val = payload[name]
-        payload[name] = [[bad] * len(val[0]) for _ in val] if val and isinstance(val[0], list) else (
-            [bad] * max(1, len(val)))
+        payload[name] = (
+            [[bad] * len(val[0]) for _ in val] if val and isinstance(val[0], list) else ([bad] * max(1, len(val)))
+        )
         if name == "plan" and not val:
             payload[name] = [[bad, bad]]
     elif how == "set":
@@ -86,12 +113,13 @@ def mutate(rng: random.Random, msg: Message) -> bytes:
         return raw[: rng.randrange(0, len(raw))]
     if how == "flip":
         pos = rng.randrange(len(raw))
-        return raw[:pos] + bytes([raw[pos] ^ rng.randrange(1, 256)]) + raw[pos + 1:]
+        return raw[:pos] + bytes([raw[pos] ^ rng.randrange(1, 256)]) + raw[pos + 1 :]
     return raw
 
 
-def rejection_field(cls: type[Message], data: bytes, run: str, n_links: int,
-                    dims: Callable[[Message], Mapping[str, int]] | None = None) -> str | None:
+def rejection_field(
+    cls: type[Message], data: bytes, run: str, n_links: int, dims: Callable[[Message], Mapping[str, int]] | None = None
+) -> str | None:
     """The counter a node's transport increments for ``data`` (``rejected.<field>``), None if it is accepted.
 
     As the transport does: decode with the run and the link count, then (``dims``, e.g.
@@ -136,8 +164,13 @@ def assert_matches_reference(path: str | Path, tol: float = 1e-9) -> None:
     """
     cfg, x, u = trajectories(str(path))
     # the problems the run's launcher compiled into this test session's cache (conftest.problem_cache)
-    ref = simulate(cfg.scenario, cfg.run.method, cfg.method_params, problems=DiskProblemCache(cache_dir()),
-                   decide_every=cfg.run.decide_every)
+    ref = simulate(
+        cfg.scenario,
+        cfg.run.method,
+        cfg.method_params,
+        problems=DiskProblemCache(cache_dir()),
+        decide_every=cfg.run.decide_every,
+    )
     assert x.shape == ref.x[:-1].shape
     assert np.abs(x - ref.x[:-1]).max() <= tol
     assert np.abs(u - ref.u).max() <= tol
@@ -188,8 +221,9 @@ def launch_logged(cfg: Any, out: Path, **launch_kw: Any) -> Any:
         dump_run_logs(out)
 
 
-def launch_beside(fn: Callable[[], Any], cfg: Any, out: Path, *, join_timeout: float = 30.0,
-                  **launch_kw: Any) -> tuple[Any, Any]:
+def launch_beside(
+    fn: Callable[[], Any], cfg: Any, out: Path, *, join_timeout: float = 30.0, **launch_kw: Any
+) -> tuple[Any, Any]:
     """:func:`launch_logged` with ``fn`` in a :class:`Background` thread beside it; returns the
     launch result and what ``fn`` returned (its error re-raised)."""
     helper = Background(fn)

@@ -133,11 +133,18 @@ class Procs:
         self.print_logs = print_logs
         self.p: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, *args: str, prefix: tuple[str, ...] = (),
-              env: dict[str, str] | None = None) -> subprocess.Popen:
+    def start(
+        self, name: str, *args: str, prefix: tuple[str, ...] = (), env: dict[str, str] | None = None
+    ) -> subprocess.Popen:
         log = open(self.dir / f"{name}.log", "w")
-        self.p[name] = subprocess.Popen([*prefix, sys.executable, "-m", "rdlmpc.launch.cli", *args], stdout=log,
-                                        stderr=subprocess.STDOUT, cwd=ROOT, stdin=subprocess.DEVNULL, env=env)
+        self.p[name] = subprocess.Popen(
+            [*prefix, sys.executable, "-m", "rdlmpc.launch.cli", *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+        )
         log.close()
         return self.p[name]
 
@@ -194,8 +201,20 @@ def veth_pair(tag: str, net: str) -> Iterator[tuple[list[str], list[str]]]:
         for ns in names:
             ip("netns", "add", ns)
             made.append(ns)
-        ip("link", "add", f"rdv{tag}a", "netns", names[0], "type", "veth", "peer", "name", f"rdv{tag}b",
-           "netns", names[1])
+        ip(
+            "link",
+            "add",
+            f"rdv{tag}a",
+            "netns",
+            names[0],
+            "type",
+            "veth",
+            "peer",
+            "name",
+            f"rdv{tag}b",
+            "netns",
+            names[1],
+        )
         for ns, addr, dev in zip(names, addresses, (f"rdv{tag}a", f"rdv{tag}b")):
             ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
             ip("netns", "exec", ns, "ip", "addr", "add", f"{addr}/24", "dev", dev)

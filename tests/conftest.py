@@ -137,9 +137,7 @@ def supervisor(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Super
 
 
 @pytest.fixture
-def make_supervisor(
-    request: pytest.FixtureRequest, tmp_path: Path
-) -> Iterator[Callable[[str], Supervisor]]:
+def make_supervisor(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callable[[str], Supervisor]]:
     """Extra supervisors (``make_supervisor("b")``), each with its own run dir."""
     gens: list[Iterator[Supervisor]] = []
 
@@ -154,9 +152,7 @@ def make_supervisor(
 
 
 @pytest.fixture
-def spawn_python(
-    request: pytest.FixtureRequest, supervisor: Supervisor, run_id: str
-) -> Callable[..., int]:
+def spawn_python(request: pytest.FixtureRequest, supervisor: Supervisor, run_id: str) -> Callable[..., int]:
     def spawn(
         name: str,
         script_or_code: str | Path,
@@ -167,9 +163,7 @@ def spawn_python(
         max_restarts: int = 3,
     ) -> int:
         path = Path(script_or_code)
-        if isinstance(script_or_code, Path) or (
-            str(script_or_code).endswith(".py") and path.exists()
-        ):
+        if isinstance(script_or_code, Path) or (str(script_or_code).endswith(".py") and path.exists()):
             argv = [sys.executable, str(path), *args]
         else:
             argv = [sys.executable, "-c", str(script_or_code), *args]

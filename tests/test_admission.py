@@ -46,8 +46,9 @@ def test_cooperative_iterations_add_their_plans_messaging_and_waits() -> None:
     one = estimate(8, 4e-3, 0.1, 2)
     assert one.wall_s == pytest.approx(one.need_s / 2, rel=1e-12) and one.ok == (one.need_s <= one.budget_s)
     three = estimate(8, 12e-3, 0.1, 2, plans_per_tick=2)
-    assert three.need_s == pytest.approx(8 * (12e-3 + OVERHEAD_PER_AGENT_S + 2 * OVERHEAD_PER_PLAN_S)
-                                         + OVERHEAD_PER_TICK_S, rel=1e-12)
+    assert three.need_s == pytest.approx(
+        8 * (12e-3 + OVERHEAD_PER_AGENT_S + 2 * OVERHEAD_PER_PLAN_S) + OVERHEAD_PER_TICK_S, rel=1e-12
+    )
     assert three.wall_s == pytest.approx(three.need_s / 2 + 2 * PLAN_EXCHANGE_S, rel=1e-12)
     # the waits alone can refuse: a run whose CPU fits, with the exchanges on top of it not
     fits = estimate(2, 1e-3, 0.02, 2)
@@ -68,12 +69,16 @@ def test_scheduled_decisions_divide_the_decisions_not_the_filter_and_the_warning
     N, maths, filt, Ts, cores = 16, 6e-3, 0.5e-3, 0.1, 2
     for d in (1, 2, 3):
         a = estimate(N, maths, Ts, cores, decide_every=d, filter_per_agent_s=filt)
-        assert a.need_s == pytest.approx(N * (filt + (maths - filt) / d + OVERHEAD_PER_AGENT_S) + OVERHEAD_PER_TICK_S,
-                                         rel=1e-12)
+        assert a.need_s == pytest.approx(
+            N * (filt + (maths - filt) / d + OVERHEAD_PER_AGENT_S) + OVERHEAD_PER_TICK_S, rel=1e-12
+        )
         assert a.wall_s == pytest.approx(a.need_s / cores, rel=1e-12)
     budget = cores * Ts * UTILISATION
-    fits = [d for d in range(1, 21) if N * (filt + (maths - filt) / d + OVERHEAD_PER_AGENT_S) + OVERHEAD_PER_TICK_S
-            <= budget]
+    fits = [
+        d
+        for d in range(1, 21)
+        if N * (filt + (maths - filt) / d + OVERHEAD_PER_AGENT_S) + OVERHEAD_PER_TICK_S <= budget
+    ]
     assert fits and fits[0] > 1  # the case is one that d > 1 rescues
     short = estimate(N, maths, Ts, cores, filter_per_agent_s=filt, max_every=21)
     assert not short.ok and short.fits_every == fits[0]
@@ -144,10 +149,31 @@ def test_strict_realtime_refuses_a_run_one_core_cannot_keep_in_one_line(tmp_path
     if not hasattr(os, "sched_setaffinity"):
         pytest.skip("needs os.sched_setaffinity (Linux)")
     out = tmp_path / "rt.mcap"
-    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "run", "--preset", "fast", "--agents", "48",
-                        "--mode", "realtime", "--duration", "1", "--strict-realtime", "--out", str(out)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=170, stdin=subprocess.DEVNULL,
-                       preexec_fn=lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}))
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rdlmpc.launch.cli",
+            "run",
+            "--preset",
+            "fast",
+            "--agents",
+            "48",
+            "--mode",
+            "realtime",
+            "--duration",
+            "1",
+            "--strict-realtime",
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=170,
+        stdin=subprocess.DEVNULL,
+        preexec_fn=lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}),
+    )
     print(p.stdout, p.stderr)
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and lines[-1].startswith("rdlmpc: error: --strict-realtime: real time: this run needs")

@@ -47,8 +47,9 @@ def pbh_margin(A: np.ndarray, B: np.ndarray) -> float:
     """Smallest ``sigma_min([A - lam I, B]) / ||[A B]||`` over *all* eigenvalues (controllability)."""
     n = A.shape[0]
     scale = np.linalg.norm(np.hstack([A, B]), 2)
-    return min(np.linalg.svd(np.hstack([A - lam * np.eye(n), B]), compute_uv=False)[-1] / scale
-               for lam in np.linalg.eigvals(A))
+    return min(
+        np.linalg.svd(np.hstack([A - lam * np.eye(n), B]), compute_uv=False)[-1] / scale for lam in np.linalg.eigvals(A)
+    )
 
 
 def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -74,7 +75,7 @@ def test_default_dimensions_and_vertices(case: str) -> None:
         assert (a.n_x, a.n_u, a.n_y, a.n_vertices) == (nx, nu, ny, L)
         assert len(a.state_names) == nx and len(a.input_names) == nu
         assert np.all(np.linalg.eigvalsh(a.M) >= 0) and np.all(np.linalg.eigvalsh(a.R) > 0)
-    assert sys_.n_whole_vertices == L ** N
+    assert sys_.n_whole_vertices == L**N
     # per-vertex couplings where A_ij depends on the receiving agent's mass
     for c in sys_.couplings:
         if case == "platoon":
@@ -91,7 +92,7 @@ def test_platoon_graph_is_directed_predecessor_follower() -> None:
     for i in range(1, sys_.n_agents):
         assert sys_.neighbours(i) == (i - 1,)
         assert np.all(sys_.coupling(i - 1, i) == 0.0)  # the leader does not hear its follower
-        assert sys_.coupling(i, i - 1)[0, 1] == 1.0    # gap error grows with the predecessor's speed
+        assert sys_.coupling(i, i - 1)[0, 1] == 1.0  # gap error grows with the predecessor's speed
 
 
 def test_grid_graph_is_the_4_neighbour_lattice() -> None:
@@ -399,8 +400,9 @@ def test_platoon_with_count_cycles_the_mass_pattern() -> None:
         PlatoonSpec().with_count(1)
 
 
-@pytest.mark.parametrize("n, rows, cols", [(2, 1, 2), (7, 1, 7), (9, 3, 3), (12, 3, 4), (16, 4, 4), (18, 3, 6),
-                                           (32, 4, 8), (36, 6, 6)])
+@pytest.mark.parametrize(
+    "n, rows, cols", [(2, 1, 2), (7, 1, 7), (9, 3, 3), (12, 3, 4), (16, 4, 4), (18, 3, 6), (32, 4, 8), (36, 6, 6)]
+)
 def test_grid_with_count_is_the_most_square_factorisation(n: int, rows: int, cols: int) -> None:
     assert squarest(n) == (rows, cols)
     spec = GridSpec().with_count(n)

@@ -26,8 +26,13 @@ CHAIN = discretise(ChainSpec(), 0.1)
 def _g(P, gamma, alpha, beta, M, R, A, B, D, x, u, Z):
     """(*)'s left minus right side at each row of ``Z`` (the definition, for the tests)."""
     xp = (A @ x + B @ u)[None, :] + Z @ D.T
-    return (np.einsum("ki,ij,kj->k", xp, P, xp) - x @ P @ x + x @ M @ x + u @ R @ u
-            - alpha * (gamma * np.sum(Z**2, axis=1) - beta * x @ P @ x))
+    return (
+        np.einsum("ki,ij,kj->k", xp, P, xp)
+        - x @ P @ x
+        + x @ M @ x
+        + u @ R @ u
+        - alpha * (gamma * np.sum(Z**2, axis=1) - beta * x @ P @ x)
+    )
 
 
 def _instance(rng, n, m, p, L):
@@ -63,8 +68,12 @@ def test_bound_is_exact_for_one_and_two_neighbour_states() -> None:
         else:
             r, t = np.meshgrid(np.sqrt(beta) * np.sqrt(np.linspace(0, 1, 1000)), np.linspace(0, 2 * np.pi, 1000))
             t1 = np.linspace(0, 2 * np.pi, 1_000_000)  # the boundary, where a nonconcave maximum lies, finer
-            Z = np.vstack([np.column_stack([(r * np.cos(t)).ravel(), (r * np.sin(t)).ravel()]),
-                           np.sqrt(beta) * np.column_stack([np.cos(t1), np.sin(t1)])])
+            Z = np.vstack(
+                [
+                    np.column_stack([(r * np.cos(t)).ravel(), (r * np.sin(t)).ravel()]),
+                    np.sqrt(beta) * np.column_stack([np.cos(t1), np.sin(t1)]),
+                ]
+            )
         for l in range(2):
             # an interior maximum is the stationary point of the quadratic: added exactly to the grid
             H = Ds[l].T @ P @ Ds[l] - alpha * gamma * np.eye(p)
@@ -93,8 +102,11 @@ def test_bound_is_sound_in_any_dimensions_and_without_neighbours() -> None:
             assert ex[l] >= _g(P, gamma, alpha, beta, M, R, As[l], Bs[l], Ds[l], x, u, Z).max() - 1e-12 * scale
         ex0 = dual_bound(P, gamma, alpha, beta, M, R, (As, Bs, np.zeros((L, n, 0))), x, u)[0]
         for l in range(L):
-            assert ex0[l] == pytest.approx(_g(P, gamma, alpha, beta, M, R, As[l], Bs[l], np.zeros((n, 0)), x, u,
-                                              np.zeros((1, 0)))[0], rel=1e-12, abs=1e-12 * float(scale))
+            assert ex0[l] == pytest.approx(
+                _g(P, gamma, alpha, beta, M, R, As[l], Bs[l], np.zeros((n, 0)), x, u, np.zeros((1, 0)))[0],
+                rel=1e-12,
+                abs=1e-12 * float(scale),
+            )
 
 
 def test_certifier_keeps_its_cache_consistent() -> None:
@@ -131,8 +143,10 @@ def test_interval_is_the_cone_for_one_input() -> None:
             assert max(norm(lo - w, l) for l in range(2)) > 1.0 and max(norm(hi + w, l) for l in range(2)) > 1.0
         else:  # empty: no point of a fine grid is in both cones
             grid = np.linspace(-50, 50, 20001)
-            inside = [np.linalg.norm(cones[f"cert_c_{l}"] + grid[:, None] * cones[f"cert_T_{l}"][:, 0], axis=1) <= 1.0
-                      for l in range(2)]
+            inside = [
+                np.linalg.norm(cones[f"cert_c_{l}"] + grid[:, None] * cones[f"cert_T_{l}"][:, 0], axis=1) <= 1.0
+                for l in range(2)
+            ]
             assert not np.any(inside[0] & inside[1])
 
 
@@ -148,22 +162,26 @@ def test_applied_input_satisfies_star_on_the_whole_ball(mode: str) -> None:
     scale (round-off; the constraint leaves 1e-7 normalised room)."""
     rng = np.random.default_rng(0)
     c = _controller(RDLMPCParams(certify_input=mode, certify_ball="beta"))
-    for x, z in ((np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])),
-                 (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0])),):
-        d = c.step(LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=1e-6 * np.eye(2),
-                                    z_cov=(1e-6 * np.eye(2), 1e-6 * np.eye(2))))
+    for x, z in (
+        (np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])),
+        (np.array([0.02, -0.05]), np.array([0.03, 0.01, -0.02, 0.0])),
+    ):
+        d = c.step(
+            LocalObservation(k=0, x_hat=x, z_hat=z, x_cov=1e-6 * np.eye(2), z_cov=(1e-6 * np.eye(2), 1e-6 * np.eye(2)))
+        )
         cert = d.certificate
         assert cert.applied == "qp" and cert.margin >= 0.0
         Z = rng.normal(size=(10000, 4))
         Z /= np.linalg.norm(Z, axis=1)[:, None]
         Z = np.vstack([Z, Z * rng.uniform(size=(10000, 1)) ** 0.25]) * np.sqrt(cert.beta)
         P = cert.P
-        margin, scale = input_margin(P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1),
-                                     c.lmi._ABD, x, d.u)
+        margin, scale = input_margin(P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), c.lmi._ABD, x, d.u)
         assert margin == pytest.approx(cert.margin, rel=1e-9, abs=1e-15)
         for v in CHAIN.vertices[1]:
-            assert _g(P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), v.A, v.B, v.D, x, d.u, Z).max() \
+            assert (
+                _g(P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), v.A, v.B, v.D, x, d.u, Z).max()
                 <= 1e-12 * scale
+            )
 
 
 def test_unchecked_qp_input_can_violate_star() -> None:
@@ -224,8 +242,9 @@ def test_bound_on_a_shifted_ball_is_exact_and_the_centred_ball_is_the_beta_ball(
         cert = InputCertifier((As, Bs, Ds), M, R)
         ex, scale, _ = cert.bound(P, gamma, alpha, beta, x, u, (zc, rho))
         centred = cert.bound(P, gamma, alpha, beta, x, u, (np.zeros(p), beta))[0]
-        np.testing.assert_allclose(centred, cert.bound(P, gamma, alpha, beta, x, u)[0], rtol=1e-12,
-                                   atol=1e-12 * float(scale))
+        np.testing.assert_allclose(
+            centred, cert.bound(P, gamma, alpha, beta, x, u)[0], rtol=1e-12, atol=1e-12 * float(scale)
+        )
         if p == 1:
             Z = zc + np.linspace(-np.sqrt(rho), np.sqrt(rho), 400001)[:, None]
         else:
@@ -260,8 +279,10 @@ def test_applied_input_satisfies_star_on_the_error_ball() -> None:
     Z = z + np.vstack([W, W * rng.uniform(size=(10000, 1)) ** 0.25]) * cert.z_radius
     scale = InputCertifier(c.lmi._ABD, np.eye(2), np.eye(1)).bound(cert.P, cert.gamma, cert.alpha, cert.beta, x, d.u)[1]
     for v in CHAIN.vertices[1]:
-        assert _g(cert.P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), v.A, v.B, v.D, x, d.u, Z).max() \
+        assert (
+            _g(cert.P, cert.gamma, cert.alpha, cert.beta, np.eye(2), np.eye(1), v.A, v.B, v.D, x, d.u, Z).max()
             <= 1e-12 * scale
+        )
     assert d.certificate.ball == "error"
     beta_ball = _controller(RDLMPCParams(certify_ball="beta")).step(obs)
     assert not np.array_equal(beta_ball.u, d.u) and beta_ball.certificate.ball == "beta"
@@ -288,8 +309,17 @@ def test_closed_form_interval_is_the_interval_of_the_cones() -> None:
     seen = {True: 0, False: 0}
     for i in (0, 1):
         model = chain.nominal[i]
-        qp = HorizonQP(model, np.eye(2), np.eye(1), 0.01 * np.eye(1), np.array([4.0]), 1, backend="cvxpy",
-                       certify=chain.vertices[i], cert_form="soc")
+        qp = HorizonQP(
+            model,
+            np.eye(2),
+            np.eye(1),
+            0.01 * np.eye(1),
+            np.array([4.0]),
+            1,
+            backend="cvxpy",
+            certify=chain.vertices[i],
+            cert_form="soc",
+        )
         p = model.D.shape[1]
         for _ in range(60):
             G0 = rng.normal(size=(2, 2))

@@ -48,8 +48,10 @@ def test_method_stabilises_chain(method: str, capsys) -> None:
     cost = tr.cost()
     cost10 = float(tr.stage_costs()[:100].sum())  # first 10 s, comparable across methods
     with capsys.disabled():
-        print(f"\n[{method}] T={DURATION[method]:.0f}s cost={cost:.6f} cost(0-10s)={cost10:.6f} "
-              f"||x(T)||/||x(0)||={xT / x0:.3e} max|u|={np.abs(tr.u).max():.4f} wall={wall:.1f}s")
+        print(
+            f"\n[{method}] T={DURATION[method]:.0f}s cost={cost:.6f} cost(0-10s)={cost10:.6f} "
+            f"||x(T)||/||x(0)||={xT / x0:.3e} max|u|={np.abs(tr.u).max():.4f} wall={wall:.1f}s"
+        )
     assert np.all(np.isfinite(tr.x))
     assert xT <= 1e-2 * x0
     assert np.abs(tr.u).max() <= 4.0

@@ -20,12 +20,13 @@ def _chain(n_links: int = 3):
     cfg = preset("fast").replace(chain={"n_links": n_links})
     d = discretise(cfg.system_spec, cfg.run.Ts)
     # the session's problem cache (tests/conftest.py): each structure compiled once per test session
-    return cfg, [link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS)
-                 for i in range(n_links)]
+    return cfg, [
+        link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS) for i in range(n_links)
+    ]
 
 
 def _tick(agents, k, y):
-    out = [a.measure(k, y[i:i + 1]) for i, a in enumerate(agents)]
+    out = [a.measure(k, y[i : i + 1]) for i, a in enumerate(agents)]
     return out, [a.decide({j: out[j] for j in a.neighbours}) for a in agents]
 
 
@@ -46,7 +47,7 @@ def test_coasting_is_the_filter_update_with_the_planned_input_and_no_controller_
     y0, y1 = np.array([0.3, -0.2, 0.1]), np.array([0.29, -0.19, 0.1])
     _tick(agents, 0, y0)
     a = agents[1]
-    out1 = [b.measure(1, y1[i:i + 1]) for i, b in enumerate(agents)]
+    out1 = [b.measure(1, y1[i : i + 1]) for i, b in enumerate(agents)]
     heard = {j: out1[j] for j in a.neighbours}
     ref_dkf = copy.deepcopy(a.dkf)  # the filter before the tick's update (measure() does not change it)
     guess = a.applied_guess(1)
@@ -62,7 +63,7 @@ def test_coasting_is_the_filter_update_with_the_planned_input_and_no_controller_
     assert np.array_equal(a.dkf.sigma, ref_dkf.sigma)
     assert np.array_equal(a._plan, plan_before[1:])
     # the next tick runs normally from the coasted filter
-    out2 = [b.measure(2, y1[i:i + 1]) for i, b in enumerate(agents)]
+    out2 = [b.measure(2, y1[i : i + 1]) for i, b in enumerate(agents)]
     a.controller.step = type(a.controller).step.__get__(a.controller)
     d = a.decide({j: out2[j] for j in a.neighbours})
     assert np.all(np.isfinite(d.u))
@@ -84,7 +85,7 @@ def test_a_late_input_leaves_the_filter_on_what_the_plant_applied_from_the_previ
     _tick(agents, 0, np.array([0.3, -0.2, 0.1]))
     a = agents[1]
     y1 = np.array([0.29, -0.19, 0.1])
-    out1 = [b.measure(1, y1[i:i + 1]) for i, b in enumerate(agents)]
+    out1 = [b.measure(1, y1[i : i + 1]) for i, b in enumerate(agents)]
     heard = {j: out1[j] for j in a.neighbours}
     ref_dkf = copy.deepcopy(a.dkf)
     guess = a.applied_guess(1)

@@ -24,10 +24,41 @@ from rdlmpc.protocol.messages import MESSAGE_TYPES, decode_any
 RANDOM_PER_TYPE = 300
 
 #: values a hostile or broken sender may put in any field
-HOSTILE = (None, True, 0, -1, 2**63, 2**64 - 1, -(2**63), 1.5, -0.0, math.nan, math.inf, -math.inf, "", "a\n",
-           "r" * 65, b"\x00", [], [[]], [1.0], [1], [[1.0, 2.0], [3.0]], [[math.inf]], [[math.nan, 1.0]],
-           [[[1.0]]], [True], ["a", "a"], [0, 0], [-1], {"": 1}, {"a": -1}, {"a": 1}, {1: 1},
-           msgpack.ExtType(1, b"x"))
+HOSTILE = (
+    None,
+    True,
+    0,
+    -1,
+    2**63,
+    2**64 - 1,
+    -(2**63),
+    1.5,
+    -0.0,
+    math.nan,
+    math.inf,
+    -math.inf,
+    "",
+    "a\n",
+    "r" * 65,
+    b"\x00",
+    [],
+    [[]],
+    [1.0],
+    [1],
+    [[1.0, 2.0], [3.0]],
+    [[math.inf]],
+    [[math.nan, 1.0]],
+    [[[1.0]]],
+    [True],
+    ["a", "a"],
+    [0, 0],
+    [-1],
+    {"": 1},
+    {"a": -1},
+    {"a": 1},
+    {1: 1},
+    msgpack.ExtType(1, b"x"),
+)
 
 
 def _reference(cls, data):

@@ -64,8 +64,9 @@ def test_list_hand_off_is_the_scipy_hand_off(monkeypatch) -> None:
     qp = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 0.01 * np.eye(1), np.array([4.0]), 20, cache=cache)
     seen: list[tuple[CompiledProblem, np.ndarray]] = []
     solve_theta = CompiledProblem.solve_theta
-    monkeypatch.setattr(CompiledProblem, "solve_theta",
-                        lambda self, th: seen.append((self, th)) or solve_theta(self, th))
+    monkeypatch.setattr(
+        CompiledProblem, "solve_theta", lambda self, th: seen.append((self, th)) or solve_theta(self, th)
+    )
     sol = lmi.solve(np.array([0.07, -0.02]), 0.15, 0.005)
     assert sol.ok
     qp.solve(np.array([0.07, -0.02]), np.zeros((20, qp.p)), sol.gamma * np.linalg.inv(sol.Q), sol.Q)
@@ -80,8 +81,9 @@ def test_list_hand_off_is_the_scipy_hand_off(monkeypatch) -> None:
         via_scipy = clarabel.DefaultSolver(P, q, A, b, cp_.solver_cones(), cp_.clarabel_settings()).solve()
         name = cp_.variables[0][0]
         direct = cp_.solve_theta(th)
-        assert np.array_equal(np.asarray(direct.values[name]).ravel(order="F"),
-                              cp_.arrays[f"X.{name}"] @ np.asarray(via_scipy.x)), cp_.key
+        assert np.array_equal(
+            np.asarray(direct.values[name]).ravel(order="F"), cp_.arrays[f"X.{name}"] @ np.asarray(via_scipy.x)
+        ), cp_.key
         if cp_ is lmi.solver.compiled:
             assert zeros > 0  # the zero-dropping branch is exercised
 
@@ -186,6 +188,7 @@ def paper_problems(problem_cache: Path, to: Path) -> None:
     """``to`` as :func:`precompile` of the paper preset leaves a directory: its problems' files, found in (or
     compiled into) this session's cache (conftest.problem_cache) and copied, not compiled again per test.
     That precompile writes them is test_agents_of_one_shape_share_a_problem's."""
+
     class Keys(DiskProblemCache):  # the keys the precompile asked for
         def get(self, key, build):
             seen.add(key)

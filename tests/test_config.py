@@ -30,8 +30,10 @@ def test_the_method_is_read_as_a_string_and_held_as_a_method() -> None:
 
 
 def test_round_trip_through_a_plain_dict() -> None:
-    cfg = loads('[run]\nmethod = "d-mpc"\nseed = 3\n[chain]\nn_links = 5\nJ_L = [1, 1, 1, 1, 2]\n'
-                "[rd_lmpc]\nalpha_search = [0.1, 0.2]\n")
+    cfg = loads(
+        '[run]\nmethod = "d-mpc"\nseed = 3\n[chain]\nn_links = 5\nJ_L = [1, 1, 1, 1, 2]\n'
+        "[rd_lmpc]\nalpha_search = [0.1, 0.2]\n"
+    )
     assert cfg.run.method == "d-mpc" and cfg.chain.J_L == (1.0, 1.0, 1.0, 1.0, 2.0)
     assert cfg.rd_lmpc.alpha_search == (0.1, 0.2)
     assert from_dict(cfg.to_dict()) == cfg
@@ -103,23 +105,25 @@ def test_load_reads_a_file(tmp_path) -> None:
         ("[noise]\nprocess = -1", r"^noise\.process: a variance must be >= 0, got -1\.0$"),
         ("[noise]\nprocess = [[1, 2], [0, 1]]", r"^noise\.process: must be symmetric$"),
         ("[noise]\nprocess = [[1, 0], [0, -1]]", r"^noise\.process: must be positive semidefinite"),
-        ("[noise]\nprocess = [1, 2, 3]",
-         r"^noise\.process \(agent 'link0', n_x = 2\): expected a number, 2 variances or a 2x2 matrix, "
-         r"got shape \(3,\)$"),
+        (
+            "[noise]\nprocess = [1, 2, 3]",
+            r"^noise\.process \(agent 'link0', n_x = 2\): expected a number, 2 variances or a 2x2 matrix, "
+            r"got shape \(3,\)$",
+        ),
         ("[rd_lmpc]\nM = 2", r"^rd_lmpc\.M: no longer a method setting; the cost weights are the system's"),
         ("[c_mpc]\nR = 2", r"^c_mpc\.R: no longer a method setting; the cost weights are the system's"),
         ("[chain]\nM = 0", r"^chain\.M: weight must be a number > 0"),
         ("[chain]\nJ_L = [1, 2]", r"^chain\.J_L: expected 3 values \(one per link\), got 2$"),
         ("[chain]\nJ_L = -1", r"^chain\.J_L: inertia must be > 0"),
         ("[chain]\nx0 = [1, 2, 3]", r"^chain\.x0: expected 2 values"),
-        ("[run]\nseed = \"a\"", r"^run\.seed: expected int, got str"),
-        ("[run]\nmethod = \"x\"", r"^run\.method: expected one of"),
-        ("[run]\nmode = \"fast\"", r"^run\.mode: expected one of"),
+        ('[run]\nseed = "a"', r"^run\.seed: expected int, got str"),
+        ('[run]\nmethod = "x"', r"^run\.method: expected one of"),
+        ('[run]\nmode = "fast"', r"^run\.mode: expected one of"),
         ("[run]\nTs = 0", r"^run\.Ts: must be a positive number of seconds"),
         ("[rd_lmpc]\nhorizon = -1", r"^rd_lmpc\.horizon: expected an integer >= 0"),
         ("[rd_lmpc]\nalpha_beta = 1.5", r"^rd_lmpc\.alpha_beta: alpha\*beta must lie in \(0, 1\)"),
-        ("[rd_lmpc]\nbackend = \"gpu\"", r"^rd_lmpc\.backend: expected one of"),
-        ("[uncertainty]\nkind = \"wild\"", r"^uncertainty\.kind: expected one of"),
+        ('[rd_lmpc]\nbackend = "gpu"', r"^rd_lmpc\.backend: expected one of"),
+        ('[uncertainty]\nkind = "wild"', r"^uncertainty\.kind: expected one of"),
         ("[l1]\nomega_c = -1", r"^l1\.omega_c:"),
         ("run = 3", r"^run: expected a table"),
         ("[run\n", r"^config: not valid TOML"),
@@ -148,7 +152,7 @@ def test_the_api_loads_a_config_file_and_a_preset_and_refuses_both_or_neither(tm
     from rdlmpc.launch.api import load_config
 
     path = tmp_path / "run.toml"
-    path.write_text('[run]\nduration = 3.0\n')
+    path.write_text("[run]\nduration = 3.0\n")
     assert load_config(str(path)).run.duration == 3.0
     assert load_config(preset="fast").rd_lmpc.lmi_reuse is True
     for args, kw in (((str(path),), {"preset": "fast"}), ((), {})):

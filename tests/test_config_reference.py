@@ -59,8 +59,11 @@ def test_config_show_prints_every_key_of_the_effective_config(capsys, name: str)
     lines = capsys.readouterr().out.splitlines()
     cfg = preset(name)
     entries = reference(cfg)
-    assert len(lines) == len(entries) == sum(len(r) for body in cfg.to_dict().values()
-                                             for r in (body if isinstance(body, list) else [body]))
+    assert (
+        len(lines)
+        == len(entries)
+        == sum(len(r) for body in cfg.to_dict().values() for r in (body if isinstance(body, list) else [body]))
+    )
     for line, e in zip(lines, entries):
         assert line.startswith(e.key + " ") and "(undocumented)" not in line
         assert e.help in line and (not e.unit or f"[{e.unit}]" in line)
@@ -93,8 +96,11 @@ def test_the_schema_knows_every_key_the_presets_use_and_refuses_others() -> None
             for row in body if isinstance(body, list) else [body]:
                 assert set(row) <= set(node["properties"]), (name, table, set(row) - set(node["properties"]))
     assert schema["properties"]["run"]["properties"]["Ts"] == {
-        "type": "number", "exclusiveMinimum": 0,
-        "description": "Sample time (our assumption: the paper gives none) [s]", "default": 0.1}
+        "type": "number",
+        "exclusiveMinimum": 0,
+        "description": "Sample time (our assumption: the paper gives none) [s]",
+        "default": 0.1,
+    }
     assert schema["properties"]["agent"]["items"]["required"] == ["name", "A", "B", "u_max", "x0"]
 
 

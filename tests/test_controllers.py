@@ -37,8 +37,13 @@ def test_pure_lmi_law() -> None:
     """horizon = 0, S = 0: u = sat(F x + K z) of the returned certificate (float64 round-off, 1e-12)."""
     c = _ctrl(horizon=0, S=0.0)
     assert c.qp is None
-    for k, (x, z) in enumerate([([0.1, 0.0], [0.1, 0.0, 0.1, 0.0]), ([1.05, -0.56], [0.84, 0.21, -0.7, 0.35]),
-                                ([-0.02, 0.03], [0.01, 0.0, -0.03, 0.02])]):
+    for k, (x, z) in enumerate(
+        [
+            ([0.1, 0.0], [0.1, 0.0, 0.1, 0.0]),
+            ([1.05, -0.56], [0.84, 0.21, -0.7, 0.35]),
+            ([-0.02, 0.03], [0.01, 0.0, -0.03, 0.02]),
+        ]
+    ):
         d = c.step(_obs(k, x, z))
         cert = d.certificate
         assert cert.status == "optimal" and not cert.fallback
@@ -76,9 +81,21 @@ def test_horizon_qp_input_bounded() -> None:
 
 def _failed(lmi: AgentLMI, beta: float) -> LMICertificate:
     nan = np.full((2, 2), np.nan)
-    return LMICertificate(gamma=np.nan, Q=nan, F=np.full((1, 2), np.nan), K=np.full((1, 4), np.nan), alpha=np.nan,
-                          beta=beta, status="none", fallback=False, solver_status="infeasible", lmi_min_eig=(),
-                          lmi_names=lmi.names, solve_time=0.0, Y=np.full((1, 2), np.nan))
+    return LMICertificate(
+        gamma=np.nan,
+        Q=nan,
+        F=np.full((1, 2), np.nan),
+        K=np.full((1, 4), np.nan),
+        alpha=np.nan,
+        beta=beta,
+        status="none",
+        fallback=False,
+        solver_status="infeasible",
+        lmi_min_eig=(),
+        lmi_names=lmi.names,
+        solve_time=0.0,
+        Y=np.full((1, 2), np.nan),
+    )
 
 
 @pytest.mark.timeout(60)
@@ -138,8 +155,10 @@ def test_vertex_switching_respects_bound(monkeypatch, method) -> None:
     assert max(np.abs(u).max() for u in seen) <= 4.0 + 1e-6
     assert np.all(np.isfinite(tr.x)) and np.linalg.norm(tr.x[-1]) < np.linalg.norm(tr.x[0])
     statuses = [c.status for row in tr.certificates for c in row]
-    print(f"\n{method} under vertex switching: {statuses.count('optimal')}/{len(statuses)} certificates optimal, "
-          f"max |u| before saturation {max(np.abs(u).max() for u in seen):.3f}")
+    print(
+        f"\n{method} under vertex switching: {statuses.count('optimal')}/{len(statuses)} certificates optimal, "
+        f"max |u| before saturation {max(np.abs(u).max() for u in seen):.3f}"
+    )
     # C-MPC's Clarabel solve comes back optimal_inaccurate at a few ticks (measured 3 of 50), which the
     # controller treats as a fallback (previous gains): allowed, but it must stay rare.
     assert "none" not in statuses
@@ -176,8 +195,9 @@ def test_horizon_qp_scaling_exact(terminal) -> None:
     x, z, P, Q = terminal
     S = 0.01 * np.eye(1)
     a = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), S, UMAX, 20).solve(x, z, P, Q)
-    b = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 1e-4 * S, 1e-4 * UMAX, 20).solve(1e-4 * x, 1e-4 * z, P,
-                                                                                          1e-8 * Q)
+    b = HorizonQP(CHAIN.nominal[1], np.eye(2), np.eye(1), 1e-4 * S, 1e-4 * UMAX, 20).solve(
+        1e-4 * x, 1e-4 * z, P, 1e-8 * Q
+    )
     assert a.ok and b.ok
     np.testing.assert_allclose(b.u, 1e-4 * a.u, rtol=1e-6, atol=1e-6 * 1e-4 * np.abs(a.u).max())
     np.testing.assert_allclose(b.x, 1e-4 * a.x, rtol=1e-6, atol=1e-6 * 1e-4 * np.abs(a.x).max())

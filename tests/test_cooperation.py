@@ -23,13 +23,14 @@ def _agents(n_links: int, **rd):
     cfg = preset("paper").replace(chain={"n_links": n_links}, rd_lmpc=rd)
     d = discretise(cfg.system_spec, cfg.run.Ts)
     # the session's problem cache (tests/conftest.py): each structure compiled once per test session
-    agents = [link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS)
-              for i in range(n_links)]
+    agents = [
+        link_agent("rd-lmpc", d, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS) for i in range(n_links)
+    ]
     return cfg, d, agents
 
 
 def _first_plans(agents, y):
-    out = [a.measure(0, y[i:i + 1]) for i, a in enumerate(agents)]
+    out = [a.measure(0, y[i : i + 1]) for i, a in enumerate(agents)]
     return [a.propose({j: out[j] for j in a.neighbours}) for a in agents]
 
 
@@ -49,16 +50,16 @@ def _central(d, decisions, H, u_max):
     B = np.zeros((n * N, N))
     for a in range(N):
         m = d.nominal[a]
-        A[n * a:n * a + n, n * a:n * a + n] = m.A
-        B[n * a:n * a + n, a] = m.B[:, 0]
+        A[n * a : n * a + n, n * a : n * a + n] = m.A
+        B[n * a : n * a + n, a] = m.B[:, 0]
         for b_idx, b in enumerate(m.neighbours):
-            A[n * a:n * a + n, n * b:n * b + n] += m.D_block(b_idx)
+            A[n * a : n * a + n, n * b : n * b + n] += m.D_block(b_idx)
     Phi, Gam, _ = prediction_matrices(A, B, H)
     x0 = np.concatenate([c.certificate.x_hat for c in decisions])
     W = np.eye(n * N * H)
     last = (H - 1) * n * N
     for a, c in enumerate(decisions):
-        W[last + n * a:last + n * a + n, last + n * a:last + n * a + n] = c.certificate.P
+        W[last + n * a : last + n * a + n, last + n * a : last + n * a + n] = c.certificate.P
     Hs = Gam.T @ W @ Gam + np.eye(H * N)
     f = Gam.T @ W @ Phi @ x0
 
@@ -68,7 +69,8 @@ def _central(d, decisions, H, u_max):
 
     U = cp.Variable(H * N)
     cp.Problem(cp.Minimize(cp.quad_form(U, cp.psd_wrap(0.5 * (Hs + Hs.T))) + 2 * f @ U), [cp.abs(U) <= u_max]).solve(
-        solver="CLARABEL")
+        solver="CLARABEL"
+    )
     return cost, U.value
 
 
@@ -111,7 +113,7 @@ def test_every_iterate_is_feasible_and_its_first_input_certified() -> None:
     moved = 0
     for k in range(10):
         y = plant.measure()
-        out = [a.measure(k, y[i:i + 1]) for i, a in enumerate(agents)]
+        out = [a.measure(k, y[i : i + 1]) for i, a in enumerate(agents)]
         ds = [a.propose({j: out[j] for j in a.neighbours}) for a in agents]
         for q in range(1, 5):
             ds = _iterate(agents, q)
@@ -178,7 +180,7 @@ def test_a_node_goes_on_at_once_when_its_neighbours_plans_are_already_in() -> No
     agent = _agents(3, iterations=3)[2][1]  # stepped by the node's functions
     ref = _agents(3, iterations=3)[2]  # the reference loop's order of the same calls
     y = np.array([0.1, 0.1, 0.1])
-    out = [r.measure(0, y[i:i + 1]) for i, r in enumerate(ref)]
+    out = [r.measure(0, y[i : i + 1]) for i, r in enumerate(ref)]
     for r in ref:
         r.propose({j: out[j] for j in r.neighbours})
     sent0 = [r.outgoing_iterate(0) for r in ref]

@@ -76,8 +76,9 @@ def install_configs(dst: Path, passwords: dict[str, str] | None = None) -> dict[
     node = (DEPLOY / "node.json5").read_text()
     assert '"agent-0"' in node and '"CHANGE-ME"' in node
     for u in USERS:
-        (dst / f"{u}.json5").write_text(node.replace('"agent-0"', json.dumps(u)).replace('"CHANGE-ME"',
-                                                                                       json.dumps(pw[u])))
+        (dst / f"{u}.json5").write_text(
+            node.replace('"agent-0"', json.dumps(u)).replace('"CHANGE-ME"', json.dumps(pw[u]))
+        )
     return pw
 
 
@@ -149,8 +150,10 @@ def test_router_admits_the_right_credentials_and_refuses_others(tmp_path: Path, 
     run = f"dep{os.getpid()}"
     key = f"rdlmpc/{run}/v1/link/0/estimate"
     inbox = Inbox()
-    with session(endpoint, tmp_path / "agent-0.json5") as agent, \
-            session(endpoint, tmp_path / "monitor.json5") as monitor:
+    with (
+        session(endpoint, tmp_path / "agent-0.json5") as agent,
+        session(endpoint, tmp_path / "monitor.json5") as monitor,
+    ):
         sub = monitor.declare_subscriber(f"rdlmpc/{run}/v1/**", inbox)
         pub = agent.declare_publisher(key)
         wait_until(lambda: pub.matching_status.matching, 5, "the monitor's subscription at the agent")
@@ -167,8 +170,20 @@ def test_router_admits_the_right_credentials_and_refuses_others(tmp_path: Path, 
     # A real agent process with a wrong password: exits non-zero, naming the failure.
     cfg = preset("paper").replace(run={"duration": 1.0})
     (tmp_path / "config.json").write_text(json.dumps(cfg.to_dict()))
-    p = procs.start("bad-agent", "agent", "--config", str(tmp_path / "config.json"), "--run", run,
-                    "--connect", endpoint, "--link", "0", "--zenoh-config", str(tmp_path / "wrong.json5"))
+    p = procs.start(
+        "bad-agent",
+        "agent",
+        "--config",
+        str(tmp_path / "config.json"),
+        "--run",
+        run,
+        "--connect",
+        endpoint,
+        "--link",
+        "0",
+        "--zenoh-config",
+        str(tmp_path / "wrong.json5"),
+    )
     assert p.wait(timeout=60) != 0
     assert REFUSED in procs.log("bad-agent")
     assert procs.p["router"].poll() is None  # the router is unaffected
@@ -181,10 +196,12 @@ def test_access_control_drops_puts_a_user_is_not_allowed(tmp_path: Path, procs: 
     run = f"acl{os.getpid()}"
     p = f"rdlmpc/{run}/v1"
     at_plant, at_monitor = Inbox(), Inbox()
-    with session(endpoint, tmp_path / "plant.json5") as plant, \
-            session(endpoint, tmp_path / "monitor.json5") as monitor, \
-            session(endpoint, tmp_path / "agent-0.json5") as agent0, \
-            session(endpoint, tmp_path / "agent-1.json5") as agent1:
+    with (
+        session(endpoint, tmp_path / "plant.json5") as plant,
+        session(endpoint, tmp_path / "monitor.json5") as monitor,
+        session(endpoint, tmp_path / "agent-0.json5") as agent0,
+        session(endpoint, tmp_path / "agent-1.json5") as agent1,
+    ):
         plant.declare_subscriber(f"{p}/**", at_plant)
         monitor.declare_subscriber(f"{p}/**", at_monitor)  # a subscribe-only user may subscribe
         forged_est = agent1.declare_publisher(f"{p}/link/0/estimate")
@@ -205,8 +222,7 @@ def test_access_control_drops_puts_a_user_is_not_allowed(tmp_path: Path, procs: 
     assert sorted(at_plant.payloads()) == ["agent-0 on its own link", "agent-1 on its own link"]
     # The monitor's own put reaches its own subscriber in-process (never through the router).
     assert "forged by agent-1" not in at_monitor.payloads()
-    assert sorted(at_monitor.payloads()) == ["agent-0 on its own link", "agent-1 on its own link",
-                                             "forged by monitor"]
+    assert sorted(at_monitor.payloads()) == ["agent-0 on its own link", "agent-1 on its own link", "forged by monitor"]
 
 
 # ---------------------------------------------------------------------------
@@ -226,16 +242,19 @@ def test_deploy_writes_private_files_certificates_of_its_ca_and_one_folder_per_h
     from cryptography.hazmat.primitives import serialization
     from cryptography.x509.oid import NameOID
 
-    files = write_deployment(tmp_path / "d", 4, False, tls=True, addresses=("10.0.0.1", "robots.lan"),
-                             hosts=["b=2,3", "a=plant,agent-0"])
+    files = write_deployment(
+        tmp_path / "d", 4, False, tls=True, addresses=("10.0.0.1", "robots.lan"), hosts=["b=2,3", "a=plant,agent-0"]
+    )
     d = tmp_path / "d"
     secret = [f for f in files if f.name != "ca.pem"]
     assert {oct(f.stat().st_mode & 0o777) for f in secret} == {"0o600"}
     assert {oct((d / "hosts" / h).stat().st_mode & 0o777) for h in ("a", "b", "main")} == {"0o700"}
     by_host = {h.name: sorted(f.name for f in h.iterdir()) for h in (d / "hosts").iterdir()}
-    assert by_host == {"a": ["agent-0.json5", "host-a.json5", "plant.json5"],
-                       "b": ["agent-2.json5", "agent-3.json5", "host-b.json5"],
-                       "main": ["agent-1.json5", "launcher.json5", "monitor.json5", "recorder.json5"]}
+    assert by_host == {
+        "a": ["agent-0.json5", "host-a.json5", "plant.json5"],
+        "b": ["agent-2.json5", "agent-3.json5", "host-b.json5"],
+        "main": ["agent-1.json5", "launcher.json5", "monitor.json5", "recorder.json5"],
+    }
     assert sorted(f.name for f in d.iterdir() if f.is_file()) == ["ca.pem", "router.json5", "users.txt"]
     users = dict(line.split(":", 1) for line in (d / "users.txt").read_text().split())
     subjects = node_file(d / "router.json5")["access_control"]["subjects"]
@@ -281,11 +300,27 @@ def test_tls_router_from_deploy_admits_only_its_own_certificates(tmp_path: Path,
     ours, theirs = agent["link"]["tls"], node_file(other / "agent-0.json5")["transport"]["link"]["tls"]
     # Both trust the router's CA and log in with agent-0's password: only the client certificate differs.
     no_cert = tmp_path / "nocert.json5"
-    no_cert.write_text(json.dumps({"transport": {"auth": agent["auth"], "link": {"tls": {
-        "root_ca_certificate_base64": ours["root_ca_certificate_base64"]}}}}))
+    no_cert.write_text(
+        json.dumps(
+            {
+                "transport": {
+                    "auth": agent["auth"],
+                    "link": {"tls": {"root_ca_certificate_base64": ours["root_ca_certificate_base64"]}},
+                }
+            }
+        )
+    )
     stranger = tmp_path / "stranger.json5"
-    stranger.write_text(json.dumps({"transport": {"auth": agent["auth"], "link": {"tls": {
-        **theirs, "root_ca_certificate_base64": ours["root_ca_certificate_base64"]}}}}))
+    stranger.write_text(
+        json.dumps(
+            {
+                "transport": {
+                    "auth": agent["auth"],
+                    "link": {"tls": {**theirs, "root_ca_certificate_base64": ours["root_ca_certificate_base64"]}},
+                }
+            }
+        )
+    )
 
     endpoint = f"tls/127.0.0.1:{free_port()}"
     procs.start("router", "router", "--listen", endpoint, "--zenoh-config", str(d / "router.json5"))
@@ -295,10 +330,14 @@ def test_tls_router_from_deploy_admits_only_its_own_certificates(tmp_path: Path,
     # agent-0's password with agent-1's certificate: both valid, so it connects, but the access-control subjects
     # need the user and the certificate's common name to agree (bind_certificates): it has nobody's rights.
     mixed = tmp_path / "mixed.json5"
-    mixed.write_text(json.dumps({"transport": {"auth": agent["auth"],
-                                               "link": node_file(d / "agent-1.json5")["transport"]["link"]}}))
-    with session(endpoint, d / "monitor.json5") as monitor, session(endpoint, d / "agent-0.json5") as s, \
-            session(endpoint, mixed) as forger:
+    mixed.write_text(
+        json.dumps({"transport": {"auth": agent["auth"], "link": node_file(d / "agent-1.json5")["transport"]["link"]}})
+    )
+    with (
+        session(endpoint, d / "monitor.json5") as monitor,
+        session(endpoint, d / "agent-0.json5") as s,
+        session(endpoint, mixed) as forger,
+    ):
         monitor.declare_subscriber(key, inbox)
         forger.put(key, "agent-1's certificate, agent-0's password")
         pub = s.declare_publisher(key)
@@ -315,9 +354,13 @@ def test_tls_router_from_deploy_admits_only_its_own_certificates(tmp_path: Path,
     # docs/deploy/tls-*.json5, the file-path form (a CA of your own), with these certificates as PEM files.
     pw = install_configs(tmp_path)
     router_tls = node_file(d / "router.json5")["transport"]["link"]["tls"]
-    pems = {"ca.pem": ours["root_ca_certificate_base64"], "node.pem": ours["connect_certificate_base64"],
-            "node.key": ours["connect_private_key_base64"], "router.pem": router_tls["listen_certificate_base64"],
-            "router.key": router_tls["listen_private_key_base64"]}
+    pems = {
+        "ca.pem": ours["root_ca_certificate_base64"],
+        "node.pem": ours["connect_certificate_base64"],
+        "node.key": ours["connect_private_key_base64"],
+        "router.pem": router_tls["listen_certificate_base64"],
+        "router.key": router_tls["listen_private_key_base64"],
+    }
     (tmp_path / "tls").mkdir()
     for name, b64 in pems.items():
         (tmp_path / "tls" / name).write_bytes(base64.b64decode(b64))
@@ -365,7 +408,8 @@ for addr in (("127.0.0.1", int(sys.argv[1])), ("198.51.100.1", 9)):
 
 @pytest.mark.timeout(300)
 def test_agents_in_network_namespaces_reach_the_plant_only_through_the_router(
-        tmp_path: Path, procs: Procs, namespaces: tuple[str, list[str]]) -> None:
+    tmp_path: Path, procs: Procs, namespaces: tuple[str, list[str]]
+) -> None:
     address, names = namespaces
     install_configs(tmp_path)
     cfg = preset("paper").replace(run={"duration": 2.0, "seed": 7})
@@ -378,16 +422,28 @@ def test_agents_in_network_namespaces_reach_the_plant_only_through_the_router(
     t0 = time.monotonic()
     procs.start("recorder", "record", *common, "--out", str(out), "--zenoh-config", str(tmp_path / "recorder.json5"))
     for i, ns in enumerate(names):
-        procs.start(f"agent-{i}", "agent", *common, "--link", str(i),
-                    "--zenoh-config", str(tmp_path / f"agent-{i}.json5"), prefix=("ip", "netns", "exec", ns))
+        procs.start(
+            f"agent-{i}",
+            "agent",
+            *common,
+            "--link",
+            str(i),
+            "--zenoh-config",
+            str(tmp_path / f"agent-{i}.json5"),
+            prefix=("ip", "netns", "exec", ns),
+        )
     procs.start("plant", "plant", *common, "--zenoh-config", str(tmp_path / "plant.json5"))
     port = endpoint.rsplit(":", 1)[1]
     for i, ns in enumerate(names):
         # The agent runs inside its namespace, where the router is not on loopback and nothing
         # but the bridge's subnet is routed (connect() fails at once, no packet leaves).
         assert str(procs.p[f"agent-{i}"].pid) in ip("netns", "pids", ns).stdout.split()
-        p = subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-c", UNREACHABLE, port],
-                           capture_output=True, text=True, timeout=30)
+        p = subprocess.run(
+            ["ip", "netns", "exec", ns, sys.executable, "-c", UNREACHABLE, port],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert p.stdout.split() == ["ECONNREFUSED", "ENETUNREACH"], p.stdout + p.stderr
     assert procs.p["plant"].wait(timeout=240) == 0
     for name in ("recorder", "agent-0", "agent-1", "agent-2"):

@@ -26,8 +26,9 @@ def _dkf(dc, i, form="consistent", Qw=QW, Rv=RV, x0=None, S0=None):
 
 
 def _random_nb(rng, k):
-    return tuple(NeighbourEstimate(rng.normal(size=2), rng.normal(size=1), np.diag(rng.uniform(0.1, 1, 2)))
-                 for _ in range(k))
+    return tuple(
+        NeighbourEstimate(rng.normal(size=2), rng.normal(size=1), np.diag(rng.uniform(0.1, 1, 2))) for _ in range(k)
+    )
 
 
 @pytest.mark.parametrize("form", ["consistent", "paper"])
@@ -130,7 +131,7 @@ def test_paper_and_consistent_forms_differ_by_neighbour_terms() -> None:
     C = dc.nominal[1].C
     expected = np.zeros((2, 2))
     for b, nb in enumerate(nbs):
-        Aij = dc.nominal[1].D[:, 2 * b:2 * b + 2]
+        Aij = dc.nominal[1].D[:, 2 * b : 2 * b + 2]
         Lij = Aij[:, :1]  # A_ij C'(CC')^-1 with C = [1 0]
         res = Aij - Lij @ C
         expected += Aij @ nb.sigma @ Aij.T - res @ nb.sigma @ res.T - Lij @ RV @ Lij.T
@@ -151,7 +152,7 @@ def test_prior_recursion_is_eq_28() -> None:
     L = m.A @ S @ m.C.T @ np.linalg.inv(RV + m.C @ S @ m.C.T)
     want = m.A @ x + m.B @ u + L @ e
     for b, nb in enumerate(nbs):
-        Aij = m.D[:, 2 * b:2 * b + 2]
+        Aij = m.D[:, 2 * b : 2 * b + 2]
         want = want + Aij @ nb.x_prior + Aij[:, :1] @ nb.innovation
     f.update(y, u, nbs)
     np.testing.assert_allclose(f.x_prior, want, rtol=0, atol=1e-14)
@@ -178,21 +179,33 @@ def test_dkf_tracks_noisy_chain(form: str) -> None:
     P = solve_discrete_are(Phi, Gam, np.eye(6), np.eye(3))
     F = -np.linalg.solve(np.eye(3) + Gam.T @ P @ Gam, Gam.T @ P @ Phi)
     Q_w, R_v = noise_of(dc.system.agents[0], noise)  # the same for every link
-    fs = [DistributedKalmanFilter(dc.nominal[i], Q_w, R_v, tuple(R_v for _ in dc.nominal[i].neighbours),
-                                  spec.x0_vector()[2 * i:2 * i + 2], 1e-4 * np.eye(2), form=form) for i in range(3)]
+    fs = [
+        DistributedKalmanFilter(
+            dc.nominal[i],
+            Q_w,
+            R_v,
+            tuple(R_v for _ in dc.nominal[i].neighbours),
+            spec.x0_vector()[2 * i : 2 * i + 2],
+            1e-4 * np.eye(2),
+            form=form,
+        )
+        for i in range(3)
+    ]
     nees, err = [], []
     for k in range(T):
         y = plant.measure()
         x = plant.x.copy()
         if k >= 30:
             for i, f in enumerate(fs):
-                e = x[2 * i:2 * i + 2] - f.x_prior
+                e = x[2 * i : 2 * i + 2] - f.x_prior
                 nees.append(e @ np.linalg.solve(f.sigma, e))
                 err.append(e)
         u = F @ x
-        nbs = [NeighbourEstimate(f.x_prior.copy(), f.innovation(y[i:i + 1]), f.sigma.copy()) for i, f in enumerate(fs)]
+        nbs = [
+            NeighbourEstimate(f.x_prior.copy(), f.innovation(y[i : i + 1]), f.sigma.copy()) for i, f in enumerate(fs)
+        ]
         for i, f in enumerate(fs):
-            f.update(y[i:i + 1], u[i:i + 1], tuple(nbs[j] for j in dc.nominal[i].neighbours))
+            f.update(y[i : i + 1], u[i : i + 1], tuple(nbs[j] for j in dc.nominal[i].neighbours))
         plant.apply(u)
     err = np.array(err)
     mean_nees = float(np.mean(nees))

@@ -35,13 +35,21 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 #: The pages whose code runs after the README's, in the README's directory (the how-tos: checked commands).
-TUTORIALS = [*sorted((ROOT / "docs" / "tutorials").glob("*.md")), ROOT / "docs" / "howto.md",
-             ROOT / "docs" / "index.md"]
+TUTORIALS = [
+    *sorted((ROOT / "docs" / "tutorials").glob("*.md")),
+    ROOT / "docs" / "howto.md",
+    ROOT / "docs" / "index.md",
+]
 #: Simulated seconds of a documented ``rdlmpc run`` / ``simulate`` that gives no ``--duration``.
 DOC_DURATION = "0.5"
 #: The install commands a page may show (they made this environment: not run here).
-INSTALLS = {("python3", "-m", "pip", "install", "."), ("python3", "-m", "pip", "install", ".[test]"),
-            ("pip", "install", ".[live]"), ("pip", "install", ".[parquet]"), ("pip", "install", ".[docs]")}
+INSTALLS = {
+    ("python3", "-m", "pip", "install", "."),
+    ("python3", "-m", "pip", "install", ".[test]"),
+    ("pip", "install", ".[live]"),
+    ("pip", "install", ".[parquet]"),
+    ("pip", "install", ".[docs]"),
+}
 #: The README's line is .ci/run's: CI runs the README's test command.
 TEST_COMMAND = ("python3", "-m", "pytest", "-q")
 FENCE = re.compile(r"^```([a-z]*)([^\n]*)\n(.*?)^```\s*$", re.S | re.M)
@@ -60,7 +68,7 @@ def commands(code: str) -> list[list[str]]:
         while words:
             cut = words.index("&&") if "&&" in words else len(words)
             out.append(words[:cut])
-            words = words[cut + 1:]
+            words = words[cut + 1 :]
     return out
 
 
@@ -91,7 +99,7 @@ def _console(code: str, where: str) -> None:
     for cmd in commands(code):
         if tuple(cmd) in INSTALLS or not cmd or cmd[0] != "rdlmpc":
             continue
-        argv = cmd[1:cmd.index(">")] if ">" in cmd else cmd[1:]  # a redirect is the shell's, not the CLI's
+        argv = cmd[1 : cmd.index(">")] if ">" in cmd else cmd[1:]  # a redirect is the shell's, not the CLI's
         try:
             parser().parse_args(argv)
         except SystemExit:
@@ -179,7 +187,12 @@ def test_the_system_file_reference_has_every_key() -> None:
 def test_the_site_builds_without_a_warning(tmp_path: Path) -> None:
     pytest.importorskip("mkdocs")
     pytest.importorskip("mkdocstrings_handlers.python")
-    proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=280)
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=280,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (tmp_path / "site" / "api" / "index.html").read_text().count("rdlmpc.launch.api") > 0

@@ -24,8 +24,9 @@ def test_api_run_of_a_preset_name_is_a_typed_error_saying_what_to_pass(tmp_path)
     with pytest.raises(api.ApiError) as exc:
         api.run("paper", out)
     assert isinstance(exc.value, TypeError) and exc.value.name == "cfg"
-    assert str(exc.value) == ("run(cfg=...): expected a RunConfig, got str 'paper'; "
-                              "for a preset, run(load_config(preset='paper'), ...)")
+    assert str(exc.value) == (
+        "run(cfg=...): expected a RunConfig, got str 'paper'; for a preset, run(load_config(preset='paper'), ...)"
+    )
     assert not out.exists()  # refused before anything started
     with pytest.raises(api.ApiError, match=r"^simulate\(cfg=\.\.\.\): .*simulate\(load_config\('my.toml'\), \.\.\.\)$"):
         api.simulate("my.toml")
@@ -50,8 +51,15 @@ def test_csv_numbers_are_the_shortest_that_read_back() -> None:
     from rdlmpc.launch.export import csv_number
 
     assert csv_number(0.1) == "0.1"  # %.17g: 0.10000000000000001
-    assert [csv_number(v) for v in (0.0, 3.0, -0.0, 1e-5, float("nan"), float("inf"), -float("inf"))] == \
-        ["0", "3", "-0", "1e-05", "nan", "inf", "-inf"]
+    assert [csv_number(v) for v in (0.0, 3.0, -0.0, 1e-5, float("nan"), float("inf"), -float("inf"))] == [
+        "0",
+        "3",
+        "-0",
+        "1e-05",
+        "nan",
+        "inf",
+        "-inf",
+    ]
     assert math.copysign(1.0, float(csv_number(-0.0))) == -1.0
 
 
@@ -165,8 +173,9 @@ def _live_client(port: int, subprotocols: list[str]):
 
 
 def _server(foxglove, context, listener=None):
-    return foxglove.start_server(name="edges", host="127.0.0.1", port=0, capabilities=[], context=context,
-                                 server_listener=listener)
+    return foxglove.start_server(
+        name="edges", host="127.0.0.1", port=0, capabilities=[], context=context, server_listener=listener
+    )
 
 
 def test_the_live_view_advertises_every_channel_at_connect_and_serves_the_first_message() -> None:
@@ -208,8 +217,15 @@ def test_the_live_view_advertises_every_channel_at_connect_and_serves_the_first_
             sub = {"id": 1, "channelId": advertised["/plant/truth"]}
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
             n = cfg.system_spec.n_states
-            first = PlantTruth(run=run, k=0, x=np.arange(n, dtype=float), weights=np.full(cfg.n_agents * 2, 0.5),
-                               w=np.zeros(n), v_noise=np.zeros(cfg.n_agents), t=0.0)
+            first = PlantTruth(
+                run=run,
+                k=0,
+                x=np.arange(n, dtype=float),
+                weights=np.full(cfg.n_agents * 2, 0.5),
+                w=np.zeros(n),
+                v_noise=np.zeros(cfg.n_agents),
+                t=0.0,
+            )
             assert view_topic(key_for(first)) == "/plant/truth"
             assert subscribed.wait(timeout=30)
             view.publish(key_for(first), first.encode(), received_ns=1)  # the run's first message, sent once
@@ -291,8 +307,9 @@ def _finish(monkeypatch, polls: int, at: tuple[int, ...], every_tick: bool):
     monkeypatch.setattr(phases, "POLL", 0.0)
     res = LaunchResult(completed=False, run="r", out=Path("o.mcap"))
     alive = type("Alive", (), {"alive": set(), "lost": []})()
-    plan = LaunchPlan(run="r", config_path=Path("c.json"), out=Path("o.mcap"), run_dir=Path("."), processes=(),
-                      expected=frozenset())
+    plan = LaunchPlan(
+        run="r", config_path=Path("c.json"), out=Path("o.mcap"), run_dir=Path("."), processes=(), expected=frozenset()
+    )
     stop = _Signals(at)
     sup = _Recorder(polls)
     ph = Phases(plan, res, sup, alive, stop, lambda e, d: None, False, 60.0)
@@ -361,8 +378,10 @@ def test_a_first_compile_is_announced_once_with_how_long_the_last_one_took(tmp_p
     assert cache.get("lmi-a", Problem) is not None and cache.get("lmi-b", Problem) is not None
     assert cache.get("lmi-a", Problem) is not None  # found: nothing compiled, nothing said
     assert cache.compiled == 2 and len(said) == 1
-    assert said[0] == (f"compiling the optimisation problems of grid (9 agents, rd-lmpc) (its first run on this "
-                       f"machine; then cached in {tmp_path}) ...")
+    assert said[0] == (
+        f"compiling the optimisation problems of grid (9 agents, rd-lmpc) (its first run on this "
+        f"machine; then cached in {tmp_path}) ..."
+    )
     assert (tmp_path / COMPILE_TIMES).exists() and cache.last_compile()[0] == 2
     again: list[str] = []
     CompileNotice(tmp_path, "ring (4 agents, rd-lmpc)", again.append).get("lmi-c", Problem)
@@ -384,8 +403,13 @@ def test_rdlmpc_run_stopped_by_sigint_exits_130(tmp_path, monkeypatch, capsys) -
     from rdlmpc.launch.phases import INTERRUPTED, LaunchResult
 
     out = tmp_path / "r.mcap"
-    monkeypatch.setattr(runmod, "launch", lambda cfg, out, **kw: LaunchResult(
-        completed=False, run="r", out=out, reason=INTERRUPTED, signum=signal.SIGINT))
+    monkeypatch.setattr(
+        runmod,
+        "launch",
+        lambda cfg, out, **kw: LaunchResult(
+            completed=False, run="r", out=out, reason=INTERRUPTED, signum=signal.SIGINT
+        ),
+    )
     assert main(["run", "--duration", "1", "--out", str(out), "--quiet"]) == 130
     assert capsys.readouterr().err == "rdlmpc: run did not complete: interrupted\n"
 
@@ -399,8 +423,14 @@ def test_a_closed_standard_output_ends_the_command_quietly(tmp_path) -> None:
     read, write = os.pipe()
     os.close(read)  # the reader has gone before the command writes a byte: its first write is EPIPE
     try:
-        p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "config", "show"], stdout=write,
-                           stderr=subprocess.PIPE, text=True, timeout=120, cwd=tmp_path)
+        p = subprocess.run(
+            [sys.executable, "-m", "rdlmpc.launch.cli", "config", "show"],
+            stdout=write,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=120,
+            cwd=tmp_path,
+        )
     finally:
         os.close(write)
     assert (p.returncode, p.stderr) == (1, "")  # Python's documented recipe for SIGPIPE: quiet, exit 1

@@ -35,8 +35,9 @@ SAMPLE_RTOL = 1e-6
 
 @pytest.fixture(scope="module")
 def solved():
-    ctrl = RDLMPCController(AgentModel(A0, B, D, C, (1,), (2,)), VERTICES, U_MAX,
-                            RDLMPCParams(confidence=0.0, horizon=0))
+    ctrl = RDLMPCController(
+        AgentModel(A0, B, D, C, (1,), (2,)), VERTICES, U_MAX, RDLMPCParams(confidence=0.0, horizon=0)
+    )
     sols, best = ctrl._solve_eq20(X, BETA, None)
     return ctrl, sols, best
 
@@ -45,7 +46,7 @@ def test_without_feedforward_the_grid_has_no_certificate_and_with_k_zero_it_has(
     ctrl, sols, best = solved
     grid = ctrl.params.alpha_search
     assert len(sols) == 2 * len(grid)
-    assert not any(s.ok for s in sols[:len(grid)])  # the premise: Young's form at theta = 1 certifies nothing
+    assert not any(s.ok for s in sols[: len(grid)])  # the premise: Young's form at theta = 1 certifies nothing
     assert best is not None and best.ok
     assert np.array_equal(best.K, np.zeros((1, 2)))
 
@@ -69,13 +70,17 @@ def test_the_k_zero_certificate_passes_the_blocks_of_eq20_by_eigenvalues(solved)
     blocks = [np.block([[np.ones((1, 1)), X[None, :]], [X[:, None], Q]])]
     for v in VERTICES:
         V = v.A @ Q + v.B @ Y
-        blocks.append(np.block([
-            [(1 - a * beta) * Q, Z((n, p)), V.T, Y.T, Q],
-            [Z((p, n)), a * np.eye(p), v.D.T, Z((p, m)), Z((p, n))],
-            [V, v.D, Q, Z((n, m)), Z((n, n))],
-            [Y, Z((m, p)), Z((m, n)), g * np.eye(m), Z((m, n))],
-            [Q, Z((n, p)), Z((n, n)), Z((n, m)), g * np.eye(n)],
-        ]))
+        blocks.append(
+            np.block(
+                [
+                    [(1 - a * beta) * Q, Z((n, p)), V.T, Y.T, Q],
+                    [Z((p, n)), a * np.eye(p), v.D.T, Z((p, m)), Z((p, n))],
+                    [V, v.D, Q, Z((n, m)), Z((n, n))],
+                    [Y, Z((m, p)), Z((m, n)), g * np.eye(m), Z((m, n))],
+                    [Q, Z((n, p)), Z((n, n)), Z((n, m)), g * np.eye(n)],
+                ]
+            )
+        )
     blocks.append(np.block([[U_MAX[:, None] ** 2, Y], [Y.T, Q]]))  # KBM's input block, K = 0
     for b in blocks:
         assert _min_eig(b) >= -TOL * max(1.0, float(np.abs(b).max()))

@@ -124,7 +124,8 @@ def test_infeasible_lmi_is_not_ok_in_both(chain):
         sol = lmi.solve(x, 1.0 - 1e-9, 1e3)
         assert not sol.ok
         assert sol.solver_status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE) or sol.solver_status.startswith(
-            "solver_error")
+            "solver_error"
+        )
     assert fast.solve(x, 1.0 - 1e-9, 1e3).solver_status == ref.solve(x, 1.0 - 1e-9, 1e3).solver_status
 
 
@@ -203,10 +204,15 @@ def test_central_mpc_backends_agree() -> None:
 #: An end link's LMI on which Clarabel 0.11 panicked on AMD EPYC ("Eigval error" in the PSD cone's step
 #: length) when asked for 1e-12 tolerances; it does not on an Intel Xeon. Exact floats, but for the input rows:
 #: the paper's sqrt2 on both rows (Young at theta = 1), once inside the block and now in the two Parameters.
-PANIC_VALUES = {"x_normalised": [0.8420650268890263, -0.5393760195729723], "one_minus_alpha_beta": 0.85,
-                "error_shape": [[0.0, 0.0], [0.0, 0.0]],
-                "alpha": 0.17182025381822064, "inverse_input_bound_y": [2**0.5 * 0.0224563109476436],
-                "inverse_input_bound_k": [2**0.5 * 0.0224563109476436], "beta_inv": 1.1454683587881378}
+PANIC_VALUES = {
+    "x_normalised": [0.8420650268890263, -0.5393760195729723],
+    "one_minus_alpha_beta": 0.85,
+    "error_shape": [[0.0, 0.0], [0.0, 0.0]],
+    "alpha": 0.17182025381822064,
+    "inverse_input_bound_y": [2**0.5 * 0.0224563109476436],
+    "inverse_input_bound_k": [2**0.5 * 0.0224563109476436],
+    "beta_inv": 1.1454683587881378,
+}
 TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10, "max_iter": 400}
 
 
@@ -231,14 +237,16 @@ def test_a_solver_panic_is_a_solver_error_on_both_backends(chain, monkeypatch):
     def raiser(exc: BaseException):
         def boom(*_a, **_k):
             raise exc
+
         return boom
 
     with monkeypatch.context() as m:
         m.setattr(clarabel, "DefaultSolver", raiser(PanicException("Eigval error: Eigen(1)")))
         got = fast.solver.compiled.solve(values)
         # refinement off (SOLVER_SETTINGS): the panicking solve is tried once more with it on, which panics too here
-        assert got.status == "solver_error" and got.error == ("PanicException: Eigval error: Eigen(1); "
-                                                              "PanicException: Eigval error: Eigen(1)")
+        assert got.status == "solver_error" and got.error == (
+            "PanicException: Eigval error: Eigen(1); PanicException: Eigval error: Eigen(1)"
+        )
         lmi = fast.solve(np.array(PANIC_VALUES["x_normalised"]), 0.15, 1.0)  # the whole agent path
         assert not lmi.ok and lmi.solver_status.startswith("solver_error")
         m.setattr(clarabel, "DefaultSolver", raiser(KeyboardInterrupt()))
@@ -268,8 +276,10 @@ def test_real_panic_canary(chain):
     values = {**fast._fixed, **{k: np.asarray(v) if isinstance(v, list) else v for k, v in PANIC_VALUES.items()}}
     cp_ = dataclasses.replace(fast.solver.compiled, settings=fast.solver.compiled.settings + tuple(TIGHT.items()))
     got = cp_.solve(values)
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
-               platform.processor())
+    cpu = next(
+        (line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+        platform.processor(),
+    )
     print(f"canary: {cpu}, clarabel {clarabel.__version__}, numpy {np.__version__}: status {got.status} {got.error}")
     assert got.status != "solver_error" or got.error.startswith("PanicException")
 
@@ -287,4 +297,5 @@ def test_the_cvxpy_internals_are_those_checked() -> None:
         f"cvxpy {cvxpy.__version__}: agents/fastsolve.py uses cvxpy internals (apply_parameters, "
         f"inverse_data[-1][CLARABEL.VAR_ID], lin_op.CONSTANT_ID) checked only with {CVXPY_CHECKED}; run "
         f"tests/test_fastsolve.py and tests/test_compiled.py with this release, then add {release!r} to "
-        f"CVXPY_CHECKED (or pin cvxpy in pyproject.toml)")
+        f"CVXPY_CHECKED (or pin cvxpy in pyproject.toml)"
+    )

@@ -18,8 +18,9 @@ PATH_RE = re.compile(r"^(?P<topic>/[a-z0-9/]+)\.(?P<field>[a-z_]+)(?:\[(?P<index
 
 def test_the_shipped_layout_is_the_generated_one() -> None:
     shipped = json.loads((ROOT / "docs" / "foxglove" / "paper.json").read_text())
-    assert shipped == json.loads(json.dumps(layout(preset("paper").system_spec))), \
+    assert shipped == json.loads(json.dumps(layout(preset("paper").system_spec))), (
         "regenerate: rdlmpc config layout --preset paper --out docs/foxglove/paper.json"
+    )
 
 
 @pytest.mark.parametrize("name", ["paper", "platoon", "grid", "ring", "kbm"])
@@ -38,8 +39,11 @@ def test_every_plotted_path_is_a_field_of_its_topics_json_view(name: str) -> Non
         assert m["field"] in cls.json_schema(view=True)["properties"], p
         if m["index"] is not None:
             link = re.match(r"^/link/(\d+)/", m["topic"])
-            size = {"x": n_total} if link is None else {"x_prior": system.agents[int(link[1])].n_x,
-                                                       "u": system.agents[int(link[1])].n_u}
+            size = (
+                {"x": n_total}
+                if link is None
+                else {"x_prior": system.agents[int(link[1])].n_x, "u": system.agents[int(link[1])].n_u}
+            )
             assert int(m["index"]) < size[m["field"]], p
     # x, x-hat, u and the certificate for every agent shown, and the deadline misses; the certificate's plot has a
     # series on the Control, which every tick carries (the Certificate is sent only when the gains change)

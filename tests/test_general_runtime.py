@@ -25,8 +25,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def rdlmpc(*args: str, timeout: float = 240.0, ok: tuple[int, ...] = (0,)) -> subprocess.CompletedProcess:
-    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", *args], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT, stdin=subprocess.DEVNULL)
+    p = subprocess.run(
+        [sys.executable, "-m", "rdlmpc.launch.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+    )
     print(f"$ rdlmpc {' '.join(args)}\n--- stdout\n{p.stdout}\n--- stderr\n{p.stderr[-6000:]}")
     if p.returncode not in ok:
         out = next((Path(a) for a in args if a.endswith(".mcap")), None)
@@ -66,8 +72,19 @@ def test_one_agent_system_runs_centralized_and_alone(tmp_path: Path, method: str
     out = tmp_path / f"kbm-{method}.mcap"
     # RD-LMPC on kbm: the true state leaves the certified set (issue 24, part 1: the model error is not in the
     # bound yet), which the run reports with exit 5; this test is about the runtime, not that bound
-    rdlmpc("run", "--preset", "kbm", "--method", method, "--duration", "2", "--out", str(out), "--quiet",
-           ok=(0, 5) if method == "rd-lmpc" else (0,))
+    rdlmpc(
+        "run",
+        "--preset",
+        "kbm",
+        "--method",
+        method,
+        "--duration",
+        "2",
+        "--out",
+        str(out),
+        "--quiet",
+        ok=(0, 5) if method == "rd-lmpc" else (0,),
+    )
     s = summarise(str(out))
     assert s.config.n_agents == 1 and s.ticks == s.config.scenario.n_ticks
     assert s.certificates == s.ticks and s.certificates_ok == s.ticks

@@ -139,8 +139,9 @@ def test_an_undirected_edge_is_one_spring_damper_felt_by_both() -> None:
     with the same stiffness-to-damping ratio k / c on both sides (each divided by its own mass), to 1e-12
     relative (two divisions by the masses, then one of the ratio)."""
     for seed in range(5):
-        s = random_system(seed, graphs=("chain",), uncertain=("gain",), p_discrete=0.0, agents=(2, 2),
-                          c_coupling=(0.1, 0.5))
+        s = random_system(
+            seed, graphs=("chain",), uncertain=("gain",), p_discrete=0.0, agents=(2, 2), c_coupling=(0.1, 0.5)
+        )
         d0, d1 = (_dof(a) for a in s.agents)
         A01, A10 = s.coupling(0, 1), s.coupling(1, 0)
         ((ra, cb),), ((rb, ca),) = np.argwhere(A01[:, :d1] != 0), np.argwhere(A10[:, :d0] != 0)
@@ -198,13 +199,17 @@ def test_the_vertices_differ_where_the_uncertainty_is_drawn(param: str) -> None:
                 continue
             seen += 1
             assert a.n_vertices == 2
-            direct = bool(np.any(a.B[0][:2 * _dof(a)]))  # a lagged input's B is g / tau: no mass in it
+            direct = bool(np.any(a.B[0][: 2 * _dof(a)]))  # a lagged input's B is g / tau: no mass in it
             dA = not np.array_equal(a.A[0], a.A[1])
             dB = not np.array_equal(a.B[0], a.B[1])
             dC = any(not np.array_equal(s.coupling(i, j, 0), s.coupling(i, j, 1)) for j in s.neighbours(i))
-            assert (dA, dB, dC) == {"gain": (False, True, False), "stiffness": (True, False, False),
-                                    "damping": (True, False, False), "coupling": (True, False, True),
-                                    "mass": (True, direct, bool(s.neighbours(i)))}[param]
+            assert (dA, dB, dC) == {
+                "gain": (False, True, False),
+                "stiffness": (True, False, False),
+                "damping": (True, False, False),
+                "coupling": (True, False, True),
+                "mass": (True, direct, bool(s.neighbours(i))),
+            }[param]
     assert seen >= 3
 
 
@@ -213,8 +218,10 @@ def test_the_vertices_differ_where_the_uncertainty_is_drawn(param: str) -> None:
 def test_every_vertex_is_distinct(seed: int) -> None:
     s = random_system(seed)
     for i, a in enumerate(s.agents):
-        stacked = [np.concatenate([a.A[l].ravel(), a.B[l].ravel()] +
-                                  [s.coupling(i, j, l).ravel() for j in s.neighbours(i)]) for l in range(a.n_vertices)]
+        stacked = [
+            np.concatenate([a.A[l].ravel(), a.B[l].ravel()] + [s.coupling(i, j, l).ravel() for j in s.neighbours(i)])
+            for l in range(a.n_vertices)
+        ]
         for l in range(a.n_vertices):
             for k in range(l):
                 assert not np.array_equal(stacked[l], stacked[k])
@@ -248,7 +255,7 @@ def test_a_continuous_agent_is_its_zoh() -> None:
     D = np.hstack([s.coupling(0, j, 0) for j in s.neighbours(0)] or [np.zeros((a.n_x, 0))])
     Phi, G = zoh(a.A[0], np.hstack([a.B[0], D]), TS)
     np.testing.assert_allclose(d.vertices[0][0].A, Phi, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(d.vertices[0][0].B, G[:, :a.n_u], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(d.vertices[0][0].B, G[:, : a.n_u], rtol=1e-12, atol=1e-14)
 
 
 # -- the file -------------------------------------------------------------------------------------------
@@ -311,8 +318,9 @@ def test_u_max_follows_the_rule() -> None:
     """One mass, one direct input, only the gain uncertain: the rule of plant/generate.py in acceleration units is
     ``u_max * min_l b_l = margin * (|a21 p0| + 2 reach / T^2)`` with ``b = g / m`` the input's entry, ``a21 = -k / m``
     and reach ``max(|p0|, |v0| T / 2)``, so the ratio lies in ``u_margin`` (to 1e-12 relative: a few roundings)."""
-    spec = RandomSpec(agents=(1, 1), dof=(1, 1), inputs=(1, 1), uncertain=("gain",), vertices=(2, 2),
-                      p_discrete=0.0, p_lag=0.0)
+    spec = RandomSpec(
+        agents=(1, 1), dof=(1, 1), inputs=(1, 1), uncertain=("gain",), vertices=(2, 2), p_discrete=0.0, p_lag=0.0
+    )
     for seed in range(10):
         (a,) = random_system(seed, spec).agents
         p0, v0 = a.x0
@@ -322,12 +330,20 @@ def test_u_max_follows_the_rule() -> None:
         assert spec.u_margin[0] * (1 - 1e-12) <= ratio <= spec.u_margin[1] * (1 + 1e-12)
 
 
-@pytest.mark.parametrize("bad, field", [
-    (dict(agents=(0, 3)), "generate.agents"), (dict(dof=(1, 4)), "generate.dof"),
-    (dict(vertices=(3, 4), uncertain=("mass",)), "generate.vertices"), (dict(graphs=("tree",)), "generate.graphs"),
-    (dict(p_lag=1.5), "generate.p_lag"), (dict(mass=(0.0, 1.0)), "generate.mass"), (dict(Ts=-1), "generate.Ts"),
-    (dict(uncertainty=(0.1, 1.0)), "generate.uncertainty"), (dict(colour="red"), "generate.colour"),
-])
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        (dict(agents=(0, 3)), "generate.agents"),
+        (dict(dof=(1, 4)), "generate.dof"),
+        (dict(vertices=(3, 4), uncertain=("mass",)), "generate.vertices"),
+        (dict(graphs=("tree",)), "generate.graphs"),
+        (dict(p_lag=1.5), "generate.p_lag"),
+        (dict(mass=(0.0, 1.0)), "generate.mass"),
+        (dict(Ts=-1), "generate.Ts"),
+        (dict(uncertainty=(0.1, 1.0)), "generate.uncertainty"),
+        (dict(colour="red"), "generate.colour"),
+    ],
+)
 def test_a_bad_spec_is_one_line_naming_the_field(bad: dict, field: str) -> None:
     with pytest.raises(ConfigError) as e:
         draw(0, **bad)

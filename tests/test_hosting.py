@@ -51,12 +51,15 @@ def test_each_host_gets_each_of_its_agents_own_credentials_and_none_of_its_own(t
     plan = describe(cfg, tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1", security=sec, agents_per_process=2)
     hosts = {p.name: p for p in plan.processes if p.name.startswith("agents-")}
     assert list(hosts) == ["agents-0-1", "agents-2-3", "agents-4-4"]
-    assert plan.hosted == {"agents-0-1": ("agent-0", "agent-1"), "agents-2-3": ("agent-2", "agent-3"),
-                           "agents-4-4": ("agent-4",)}
+    assert plan.hosted == {
+        "agents-0-1": ("agent-0", "agent-1"),
+        "agents-2-3": ("agent-2", "agent-3"),
+        "agents-4-4": ("agent-4",),
+    }
     assert plan.expected == one.expected  # every agent still declares its own token
     for name, p in hosts.items():
         argv = list(p.argv)
-        assert argv[argv.index("--links") + 1:] == [n.split("-")[1] for n in plan.hosted[name]]
+        assert argv[argv.index("--links") + 1 :] == [n.split("-")[1] for n in plan.hosted[name]]
         assert USER_ENV not in p.env and PASSWORD_ENV not in p.env
         assert not any(sec.passwords[n] in v for n in plan.hosted[name] for v in p.env.values())  # a path only
         p.prepare()  # as the supervisor does before each start: the 0600 file the process reads and removes
@@ -93,8 +96,7 @@ def test_a_hosted_agents_handler_forwards_its_own_records_and_the_hosts_not_the_
 
 
 @pytest.mark.timeout(30)
-def test_a_hosts_agents_reading_the_credentials_file_together_each_get_their_own(tmp_path: Path,
-                                                                                  monkeypatch) -> None:
+def test_a_hosts_agents_reading_the_credentials_file_together_each_get_their_own(tmp_path: Path, monkeypatch) -> None:
     """The host's agent threads open their sessions together. The first to read the 0600 file removes it;
     a second one inside the read at that moment must not record the file as empty (its session would then
     try the router without credentials until the connect timed out, as one CI run showed). The race is
@@ -106,8 +108,14 @@ def test_a_hosts_agents_reading_the_credentials_file_together_each_get_their_own
     from rdlmpc.protocol import security
 
     sec = RunSecurity.generate("r1", 2, False, tmp_path / "r.logs")
-    plan = describe(preset("paper").with_agents(2), tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1",
-                    security=sec, agents_per_process=2)
+    plan = describe(
+        preset("paper").with_agents(2),
+        tmp_path / "r.mcap",
+        "tcp/127.0.0.1:1",
+        run="r1",
+        security=sec,
+        agents_per_process=2,
+    )
     (host,) = [p for p in plan.processes if p.name.startswith("agents-")]
     host.prepare()
     env = dict(host.env)
@@ -125,8 +133,10 @@ def test_a_hosts_agents_reading_the_credentials_file_together_each_get_their_own
     monkeypatch.setattr(security.json, "load", racing_load)
     monkeypatch.setattr(security, "_TAKEN", {})
     got: dict[str, object] = {}
-    threads = [threading.Thread(target=lambda n=n: got.__setitem__(n, credentials_from_env(env, n)))
-               for n in ("agent-0", "agent-1")]
+    threads = [
+        threading.Thread(target=lambda n=n: got.__setitem__(n, credentials_from_env(env, n)))
+        for n in ("agent-0", "agent-1")
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -136,15 +146,17 @@ def test_a_hosts_agents_reading_the_credentials_file_together_each_get_their_own
 
 
 @pytest.mark.timeout(30)
-def test_a_node_whose_credentials_are_not_in_the_file_it_was_given_stops_in_one_line(tmp_path: Path,
-                                                                                     monkeypatch) -> None:
+def test_a_node_whose_credentials_are_not_in_the_file_it_was_given_stops_in_one_line(
+    tmp_path: Path, monkeypatch
+) -> None:
     """Not a 20 s retry of a handshake the router must refuse: the transport is not even built."""
     from rdlmpc.protocol import security
     from rdlmpc.protocol.transport import NodeTransport
 
     sec = RunSecurity.generate("r1", 3, False, tmp_path / "r.logs")
-    plan = describe(preset("paper"), tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1", security=sec,
-                    agents_per_process=2)
+    plan = describe(
+        preset("paper"), tmp_path / "r.mcap", "tcp/127.0.0.1:1", run="r1", security=sec, agents_per_process=2
+    )
     host = next(p for p in plan.processes if p.name == "agents-0-1")
     host.prepare()
     monkeypatch.setattr(security, "_TAKEN", {})
@@ -184,12 +196,14 @@ def test_hosts_of_two_record_every_tick_and_equal_the_reference_bit_for_bit(tmp_
 
 @pytest.mark.network
 @pytest.mark.timeout(200)
-def test_a_killed_host_is_restarted_and_all_its_agents_rejoin(tmp_path: Path, zenoh_router: EmbeddedRouter,
-                                                              run_id: str) -> None:
+def test_a_killed_host_is_restarted_and_all_its_agents_rejoin(
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str
+) -> None:
     """SIGKILL to the host of agents 0 and 1 mid-run: the supervisor restarts it (``RDLMPC_RESTARTS`` = 1), both
     agents rejoin from the current measurement, and the run completes with every agent's ``stopped`` event."""
-    cfg = preset("paper").with_agents(4).replace(run={"duration": 6.0, "input_deadline": 0.2,
-                                                      "neighbour_deadline": 0.1})
+    cfg = (
+        preset("paper").with_agents(4).replace(run={"duration": 6.0, "input_deadline": 0.2, "neighbour_deadline": 0.1})
+    )
     T = cfg.scenario.n_ticks
     out = tmp_path / "killed.mcap"
     kill_host, kill = killer(zenoh_router.endpoint, run_id, out, "agents-0-1", at_tick=10)
@@ -238,7 +252,8 @@ class _Agent:
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize("what", ["finished", "one_fails", "signal"])
 def test_a_host_exits_0_when_all_finish_1_when_one_fails_and_128_plus_the_signal_when_stopped(
-        monkeypatch, what: str) -> None:
+    monkeypatch, what: str
+) -> None:
     """``run_host``'s exit code, the supervisor's cue (agents stand-ins, no Zenoh): a failing agent stops the
     others (each returns at the stop, without its ``stopped`` event), so the whole host is restarted."""
     from rdlmpc.agents import host

@@ -51,13 +51,35 @@ class Machines:
     procs: Procs
 
     def start_host(self, name: str) -> None:
-        self.procs.start(name, "host", "--name", "b", "--connect", self.endpoint, "--zenoh-config",
-                         str(self.tmp / "machine-b" / "host-b.json5"), "--dir", str(self.tmp / "b-runs"),
-                         prefix=self.in_b)
+        self.procs.start(
+            name,
+            "host",
+            "--name",
+            "b",
+            "--connect",
+            self.endpoint,
+            "--zenoh-config",
+            str(self.tmp / "machine-b" / "host-b.json5"),
+            "--dir",
+            str(self.tmp / "b-runs"),
+            prefix=self.in_b,
+        )
 
     def run(self, name: str, *args: str):
-        return self.procs.start(name, "run", "--agents", "4", "--connect", self.endpoint, "--deploy",
-                                str(self.deploy), "--hosts", str(self.tmp / "hosts.toml"), *args, prefix=self.in_a)
+        return self.procs.start(
+            name,
+            "run",
+            "--agents",
+            "4",
+            "--connect",
+            self.endpoint,
+            "--deploy",
+            str(self.deploy),
+            "--hosts",
+            str(self.tmp / "hosts.toml"),
+            *args,
+            prefix=self.in_a,
+        )
 
 
 @pytest.fixture(scope="module")
@@ -72,11 +94,19 @@ def machines(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Machines]:
         only_b.mkdir(mode=0o700)
         (only_b / "host-b.json5").write_bytes((d / "hosts" / "b" / "host-b.json5").read_bytes())
         (tmp / "hosts.toml").write_text("[host.b]\nlinks = [2, 3]\n")
-        m = Machines(tmp, d, f"tls/{addr_a}:{PORT}", ("ip", "netns", "exec", a), ("ip", "netns", "exec", b),
-                     f"rdv{tag}b", Procs(tmp))
+        m = Machines(
+            tmp,
+            d,
+            f"tls/{addr_a}:{PORT}",
+            ("ip", "netns", "exec", a),
+            ("ip", "netns", "exec", b),
+            f"rdv{tag}b",
+            Procs(tmp),
+        )
         try:
-            m.procs.start("router", "router", "--listen", m.endpoint, "--zenoh-config", str(d / "router.json5"),
-                          prefix=m.in_a)
+            m.procs.start(
+                "router", "router", "--listen", m.endpoint, "--zenoh-config", str(d / "router.json5"), prefix=m.in_a
+            )
             m.procs.wait_line("router", "router listening on", timeout=30)
             m.start_host("host-b")
             yield m
@@ -145,8 +175,9 @@ def test_a_cut_cable_then_a_killed_host_are_reported_bridged_and_the_run_complet
         assert stalls[0].end is not None and stalls[0].ticks[1] <= lost[0].ticks[0], s.outages
         assert lost[0].end is not None, "restarted: back before the end"  # restarted once its host was back
         assert lost[0].planned + lost[0].held > 0 and lost[0].zeroed == 0, lost[0]  # bridged on its plan
-        line = re.search(rf"^outage: agent-{i} liveliness_lost from \S+ \(.* s after launch\) to \S+ .*ticks \d+",
-                         text, re.M)
+        line = re.search(
+            rf"^outage: agent-{i} liveliness_lost from \S+ \(.* s after launch\) to \S+ .*ticks \d+", text, re.M
+        )
         assert line is not None, text
         log = (out.with_name("faults.logs") / "logs" / f"agent-{i}.log").read_text()
         assert log.count(" start #") == 2, log  # started again by the launcher, on B

@@ -20,13 +20,29 @@ PLAN = np.zeros((0, 1))
 
 
 def _cert(gamma: float, status: str = "reused", x: float = 0.5) -> LMICertificate:
-    return LMICertificate(gamma=gamma, Q=np.array([[2.0, 0.1], [0.1, 1.0]]), F=np.array([[-0.3, -0.2]]),
-                          K=np.array([[0.01, 0.02]]), alpha=0.7, beta=0.04, status=status,
-                          fallback=status == "fallback",
-                          solver_status=status, lmi_min_eig=(1e-3, 2e-3), lmi_names=("x", "decrease"),
-                          solve_time=0.0, applied="qp", margin=1e-3, x_hat=np.array([x, 0.0]),
-                          z_hat=np.array([0.1, 0.2]), chi2=9.21, error_shape=0.01 * np.eye(2),
-                          containment_multiplier=0.25, z_radius=0.1, ball="error")
+    return LMICertificate(
+        gamma=gamma,
+        Q=np.array([[2.0, 0.1], [0.1, 1.0]]),
+        F=np.array([[-0.3, -0.2]]),
+        K=np.array([[0.01, 0.02]]),
+        alpha=0.7,
+        beta=0.04,
+        status=status,
+        fallback=status == "fallback",
+        solver_status=status,
+        lmi_min_eig=(1e-3, 2e-3),
+        lmi_names=("x", "decrease"),
+        solve_time=0.0,
+        applied="qp",
+        margin=1e-3,
+        x_hat=np.array([x, 0.0]),
+        z_hat=np.array([0.1, 0.2]),
+        chi2=9.21,
+        error_shape=0.01 * np.eye(2),
+        containment_multiplier=0.25,
+        z_radius=0.1,
+        ball="error",
+    )
 
 
 def _decide(issuer: CertificateIssuer, k: int, cert: LMICertificate) -> tuple[Control, Certificate | None]:
@@ -65,8 +81,10 @@ def test_an_input_whose_certificate_id_does_not_fit_is_refused_in_one_line_and_c
     cases = {
         "after": (dataclasses.replace(c0, k=0, certificate=1), "names certificate k=1, issued after its tick"),
         "stale": (dataclasses.replace(c1, k=2, certificate=0), "names certificate k=0, not its link's last (1)"),
-        "none": (dataclasses.replace(c1, k=2, certificate=NO_CERTIFICATE),
-                 "status 'optimal' without a certificate in force"),
+        "none": (
+            dataclasses.replace(c1, k=2, certificate=NO_CERTIFICATE),
+            "status 'optimal' without a certificate in force",
+        ),
     }
     for name, (forged, why) in cases.items():
         ds = decisions(_log(m0, m1, forged), centralized=False)

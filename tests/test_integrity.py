@@ -33,8 +33,15 @@ CLI = [sys.executable, "-m", "rdlmpc.launch.cli"]
 
 
 def start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([*CLI, *args], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return subprocess.Popen(
+        [*CLI, *args],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def pids(out: Path) -> dict[str, int]:
@@ -93,12 +100,18 @@ def test_sigkill_of_the_launcher_leaves_no_orphans(tmp_path: Path) -> None:
     out = tmp_path / "orphans.mcap"
     p = start("run", "--duration", "600", "--out", str(out), "--quiet")
     try:
-        wait_until(lambda: ticking(out) and all(alive(q) for q in pids(out).values()), 120,
-                   "the recorder, the plant and 3 agents to run")
+        wait_until(
+            lambda: ticking(out) and all(alive(q) for q in pids(out).values()),
+            120,
+            "the recorder, the plant and 3 agents to run",
+        )
         children = pids(out)
         os.kill(p.pid, signal.SIGKILL)
-        wait_until(lambda: not any(alive(q) for q in children.values()), ORPHAN_EXIT_BOUND_S,
-                   f"every child of the killed launcher to exit: {children}")
+        wait_until(
+            lambda: not any(alive(q) for q in children.values()),
+            ORPHAN_EXIT_BOUND_S,
+            f"every child of the killed launcher to exit: {children}",
+        )
     except BaseException:
         dump_logs(out)
         print("still alive:", {name: q for name, q in pids(out).items() if alive(q)})
@@ -116,13 +129,20 @@ def test_a_second_run_on_the_same_out_is_refused_and_the_first_completes(tmp_pat
     first = start("run", "--duration", "6", "--out", str(out), "--quiet")
     try:
         wait_until(lambda: len(pids(out)) >= 2, 120, "the first run's nodes")
-        second = subprocess.run([*CLI, "run", "--duration", "1", "--out", str(out), "--quiet"], cwd=ROOT,
-                                capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+        second = subprocess.run(
+            [*CLI, "run", "--duration", "1", "--out", str(out), "--quiet"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            stdin=subprocess.DEVNULL,
+        )
         print(second.stderr)
         assert second.returncode == 2
         assert second.stderr.strip().splitlines() == [
             f"rdlmpc: error: --out: another run is writing {out} now (it holds shared.mcap.lock); "
-            "choose another path or wait for it"]
+            "choose another path or wait for it"
+        ]
     finally:
         rc, _, _ = finish(first, 180)
     assert rc == 0
@@ -131,15 +151,26 @@ def test_a_second_run_on_the_same_out_is_refused_and_the_first_completes(tmp_pat
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("where, message", [
-    ("/proc/rdlmpc-test/run.mcap",
-     "rdlmpc: error: --out: cannot write in /proc/rdlmpc-test: No such file or directory"),
-    ("{tmp}", "rdlmpc: error: --out: {tmp} is a directory; give a file path such as {tmp}/run.mcap"),
-])
+@pytest.mark.parametrize(
+    "where, message",
+    [
+        (
+            "/proc/rdlmpc-test/run.mcap",
+            "rdlmpc: error: --out: cannot write in /proc/rdlmpc-test: No such file or directory",
+        ),
+        ("{tmp}", "rdlmpc: error: --out: {tmp} is a directory; give a file path such as {tmp}/run.mcap"),
+    ],
+)
 def test_an_unwritable_out_is_one_line_and_starts_nothing(tmp_path: Path, where: str, message: str) -> None:
     target = where.format(tmp=tmp_path)
-    p = subprocess.run([*CLI, "run", "--duration", "1", "--out", target], cwd=ROOT, capture_output=True, text=True,
-                       timeout=60, stdin=subprocess.DEVNULL)
+    p = subprocess.run(
+        [*CLI, "run", "--duration", "1", "--out", target],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        stdin=subprocess.DEVNULL,
+    )
     print(p.stdout, p.stderr)
     assert p.returncode == 2 and p.stderr.strip().splitlines() == [message.format(tmp=tmp_path)]
     assert not list(tmp_path.glob("*.logs"))  # nothing started
@@ -192,14 +223,27 @@ def test_replay_counts_undecodable_samples_per_key_and_exact_copies(tmp_path: Pa
     path = tmp_path / "copies.mcap"
     meta = {"rdlmpc.config": {"json": json.dumps(cfg.to_dict()), "run": run}}
     ctl = Control(run=run, k=0, link=1, u=[0.5], status="optimal", step_time=0.0, plan=np.zeros((0, 1)))
-    stats = PlantStats(run=run, k=0, u_applied=[0.0, 0.5, 0.0], held=(), zeroed=(), planned=(), deadline_misses_total=0,
-                       tick_wall=0.0, stage_cost=0.0)
+    stats = PlantStats(
+        run=run,
+        k=0,
+        u_applied=[0.0, 0.5, 0.0],
+        held=(),
+        zeroed=(),
+        planned=(),
+        deadline_misses_total=0,
+        tick_wall=0.0,
+        stage_cost=0.0,
+    )
     with McapRecorder(path, metadata=meta, run=run, n_links=3) as rec:
-        for t, (key, data) in enumerate([(link_key(run, 1, "control"), ctl.encode()),
-                                         (link_key(run, 1, "control"), ctl.encode()),
-                                         (link_key(run, 2, "control"), b"\x00junk"),
-                                         (link_key(run, 2, "control"), b"\xc1"),
-                                         (plant_key(run, "stats"), stats.encode()),]):
+        for t, (key, data) in enumerate(
+            [
+                (link_key(run, 1, "control"), ctl.encode()),
+                (link_key(run, 1, "control"), ctl.encode()),
+                (link_key(run, 2, "control"), b"\x00junk"),
+                (link_key(run, 2, "control"), b"\xc1"),
+                (plant_key(run, "stats"), stats.encode()),
+            ]
+        ):
             rec.write(key, data, 1_000 + t)
     s = summarise(str(path))
     assert s.extra_copies == {"Control": 1}
@@ -264,13 +308,21 @@ def _limit_file_size() -> None:
 @pytest.mark.timeout(180)
 def test_a_full_disk_stops_the_run_with_one_line_and_keeps_every_complete_chunk(tmp_path: Path) -> None:
     out = tmp_path / "full.mcap"
-    p = subprocess.Popen([*CLI, "run", "--duration", "20", "--out", str(out), "--quiet"], cwd=ROOT,
-                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True, preexec_fn=_limit_file_size)
+    p = subprocess.Popen(
+        [*CLI, "run", "--duration", "20", "--out", str(out), "--quiet"],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        preexec_fn=_limit_file_size,
+    )
     rc, _, err = finish(p, 150)
     assert rc == 1
     assert err.strip().splitlines()[-1] == (
-        f"rdlmpc: run did not complete: the recorder stopped the run: cannot write {out}: File too large")
+        f"rdlmpc: run did not complete: the recorder stopped the run: cannot write {out}: File too large"
+    )
     logs = out.with_name(out.stem + ".logs") / "logs"
     for f in [*logs.glob("*.log")]:
         assert "Traceback" not in f.read_text(), f.name
@@ -310,8 +362,9 @@ def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: 
     leaks: dict[str, list[str]] = {}
 
     def attack(run: str, endpoint: str, sec: RunSecurity) -> None:
-        with zenoh.open(client_config([endpoint], connect_timeout=60.0,
-                                      extra=client_extra(*sec.credentials("agent-1")))) as s:
+        with zenoh.open(
+            client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-1")))
+        ) as s:
             last: list[int] = []
             sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: last.append(len(last)))
             wait_until(lambda: len(last) >= 2, 120, "tick 2")
@@ -326,8 +379,11 @@ def test_a_control_for_a_tick_whose_measurement_is_not_out_is_refused(tmp_path: 
             start = time.monotonic()
             while len(last) < cfg.scenario.n_ticks - 5:
                 k = len(last) - 1 + 2 + len(sent) % 3  # 2..4 ticks after the last finished one
-                pub.put(Control(run=run, k=k, link=1, u=[1e9], status="optimal", step_time=0.0,
-                                plan=np.zeros((0, 1))).encode())
+                pub.put(
+                    Control(
+                        run=run, k=k, link=1, u=[1e9], status="optimal", step_time=0.0, plan=np.zeros((0, 1))
+                    ).encode()
+                )
                 sent.append(k)
                 time.sleep(max(0.0, start + len(sent) / EARLY_RATE - time.monotonic()))
             sub.undeclare()

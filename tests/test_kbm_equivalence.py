@@ -59,9 +59,16 @@ def _kbm_blocks_psd(vertices, M, R, u_max, x, Q, Y, gamma) -> None:
     blocks = [np.block([[np.ones((1, 1)), x[None, :]], [x[:, None], Q]])]
     for v in vertices:
         V = v.A @ Q + v.B @ Y
-        blocks.append(np.block([[Q, V.T, Q @ Mh, Y.T @ Rh.T], [V, Q, Z((n, n)), Z((n, m))],
-                                [Mh @ Q, Z((n, n)), gamma * np.eye(n), Z((n, m))],
-                                [Rh @ Y, Z((m, n)), Z((m, n)), gamma * np.eye(m)]]))
+        blocks.append(
+            np.block(
+                [
+                    [Q, V.T, Q @ Mh, Y.T @ Rh.T],
+                    [V, Q, Z((n, n)), Z((n, m))],
+                    [Mh @ Q, Z((n, n)), gamma * np.eye(n), Z((n, m))],
+                    [Rh @ Y, Z((m, n)), Z((m, n)), gamma * np.eye(m)],
+                ]
+            )
+        )
     for b in blocks:
         b = 0.5 * (b + b.T) / max(1.0, float(np.abs(b).max()))  # relative, as the controller accepts
         assert np.linalg.eigvalsh(b).min() >= -EIG_TOL
@@ -73,10 +80,13 @@ def _full_state_config(tmp_path: Path):
     """The preset with the full state measured (C = I) and negligible noise (variances 1e-14: the error
     ellipsoid is then ~3e-7 against ||x0|| = 0.05, a 1e-5 effect on gamma, below the tolerance asked)."""
     txt = PRESET.read_text()
-    for old, new in (('C = [[1.0, 0.0]]', 'C = [[1.0, 0.0], [0.0, 1.0]]'),
-                     ('output_units = ["rad"]', 'output_units = ["rad", "rad/s"]'),  # y = x: the state's units
-                     ('method = "c-mpc"', 'method = "rd-lmpc"'),
-                     ("process = 1e-10", "process = 1e-14"), ("measurement = 1e-10", "measurement = 1e-14")):
+    for old, new in (
+        ("C = [[1.0, 0.0]]", "C = [[1.0, 0.0], [0.0, 1.0]]"),
+        ('output_units = ["rad"]', 'output_units = ["rad", "rad/s"]'),  # y = x: the state's units
+        ('method = "c-mpc"', 'method = "rd-lmpc"'),
+        ("process = 1e-10", "process = 1e-14"),
+        ("measurement = 1e-10", "measurement = 1e-14"),
+    ):
         assert old in txt
         txt = txt.replace(old, new)
     path = tmp_path / "kbm_full_state.toml"
@@ -95,8 +105,16 @@ def test_n1_full_state_gamma0_is_kbm(tmp_path) -> None:
     assert cert.gamma == pytest.approx(KBM_GAMMA0, rel=TARGET_REL)
     # the estimation error left is ~3e-7: its share of gamma ~ 2 ||E|| / ||x|| ~ 1.2e-5 (see _full_state_config)
     assert cert.gamma == pytest.approx(ref, rel=REF_REL + 3e-5)
-    _kbm_blocks_psd(d.vertices[0], a.M, a.R, a.u_max, np.asarray(cert.x_hat), np.array(cert.Q),
-                    np.array(cert.F) @ np.array(cert.Q), cert.gamma)
+    _kbm_blocks_psd(
+        d.vertices[0],
+        a.M,
+        a.R,
+        a.u_max,
+        np.asarray(cert.x_hat),
+        np.array(cert.Q),
+        np.array(cert.F) @ np.array(cert.Q),
+        cert.gamma,
+    )
 
 
 @pytest.mark.timeout(120)
@@ -132,8 +150,13 @@ def test_kbm_preset_difference_is_the_estimation_error() -> None:
         assert sol.ok
         _kbm_blocks_psd(d.vertices[0], a.M, a.R, a.u_max, x0, sol.Q, sol.Y, sol.gamma)
         # the containment at the returned (Q, lam), by eigenvalues
-        blk = np.block([[np.full((1, 1), 1.0 - sol.containment_multiplier), np.zeros((1, 2)), x0[None, :]],
-                        [np.zeros((2, 1)), sol.containment_multiplier * np.eye(2), E.T], [x0[:, None], E, sol.Q]])
+        blk = np.block(
+            [
+                [np.full((1, 1), 1.0 - sol.containment_multiplier), np.zeros((1, 2)), x0[None, :]],
+                [np.zeros((2, 1)), sol.containment_multiplier * np.eye(2), E.T],
+                [x0[:, None], E, sol.Q],
+            ]
+        )
         assert np.linalg.eigvalsh(blk).min() >= -EIG_TOL
         # a larger ellipsoid is a smaller feasible set: gamma non-decreasing (up to the solver's 1e-6, CMPC_REL)
         if last is not None:

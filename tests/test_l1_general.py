@@ -122,8 +122,9 @@ def test_chain_link_design_is_the_old_design(i: int, Ts: float, compensate: bool
     # the paper's numbers (4 significant digits, as the docstring quotes them)
     np.testing.assert_allclose(d.k_m, [[0.677033, 1.534297]], atol=1e-6)
     # the ChainSpec itself is still accepted and gives the identical design
-    np.testing.assert_array_equal(design(spec, i, Ts, L1Params(compensate_unmatched=compensate)).adapt_gain,
-                                  d.adapt_gain)
+    np.testing.assert_array_equal(
+        design(spec, i, Ts, L1Params(compensate_unmatched=compensate)).adapt_gain, d.adapt_gain
+    )
 
 
 def test_default_weights_are_the_agents() -> None:
@@ -177,8 +178,12 @@ def test_continuous_adaptation_settles_as_stated(Ts: float) -> None:
     d = ctrl.design
     Bbar = d.Bbar
     np.testing.assert_allclose(ctrl.x_tilde, -d.Phi_Ts @ Bbar @ SIGMA4, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(ctrl.sigma_hat, np.linalg.solve(Bbar, d.Phi_m @ Bbar @ SIGMA4), rtol=0,
-                               atol=1e-10 * np.linalg.norm(d.adapt_gain, 2))
+    np.testing.assert_allclose(
+        ctrl.sigma_hat,
+        np.linalg.solve(Bbar, d.Phi_m @ Bbar @ SIGMA4),
+        rtol=0,
+        atol=1e-10 * np.linalg.norm(d.adapt_gain, 2),
+    )
     bound = np.linalg.cond(Bbar) * (np.exp(np.linalg.norm(d.A_m, 2) * Ts) - 1.0)
     assert np.linalg.norm(ctrl.sigma_hat - SIGMA4) <= bound * np.linalg.norm(SIGMA4)
     C = sysm.agents[0].C
@@ -256,8 +261,19 @@ def test_discrete_error_is_minus_last_disturbance() -> None:
     The predictor is driven by the applied input, so clipping does not enter x_tilde.
     """
     sysm = _discrete_system()
-    sysm = System(agents=(Agent(name="a0", A=sysm.agents[0].A, B=sysm.agents[0].B, C=sysm.agents[0].C,
-                                u_max=[0.05, 0.05], x0=np.zeros(4)),), time="discrete")
+    sysm = System(
+        agents=(
+            Agent(
+                name="a0",
+                A=sysm.agents[0].A,
+                B=sysm.agents[0].B,
+                C=sysm.agents[0].C,
+                u_max=[0.05, 0.05],
+                x0=np.zeros(4),
+            ),
+        ),
+        time="discrete",
+    )
     rng = np.random.default_rng(7)
     sig = rng.normal(size=(60, 4))
     ctrl, _, xts = _run(sysm, 0.1, lambda k: sig[k], 60, np.array([1.0, -1.0, 0.5, 0.0]))
@@ -298,8 +314,10 @@ def test_b_direction_differs_between_vertices() -> None:
     turned = B + 0.3 * np.random.default_rng(5).normal(size=B.shape)
     with pytest.raises(ConfigError) as exc:
         design(_system(B=[B, turned]), 0, 0.01, L1Params())
-    assert _message(exc) == ("l1: agent 'a0': the input directions of B differ between vertices (L1 needs a known "
-                             "input direction; an uncertain gain along it is fine)")
+    assert _message(exc) == (
+        "l1: agent 'a0': the input directions of B differ between vertices (L1 needs a known "
+        "input direction; an uncertain gain along it is fine)"
+    )
 
 
 def test_b_rank_deficient() -> None:
@@ -341,8 +359,9 @@ def test_compensation_needs_square_dc_gain() -> None:
     with pytest.raises(ConfigError) as exc:
         design(sysm, 0, 0.01, L1Params())
     msg = _message(exc)
-    assert msg.startswith("l1: agent 'a0': unmatched compensation needs a square DC gain H_m(0), but n_y = 4 "
-                          "outputs != n_u = 2 inputs")
+    assert msg.startswith(
+        "l1: agent 'a0': unmatched compensation needs a square DC gain H_m(0), but n_y = 4 outputs != n_u = 2 inputs"
+    )
     assert msg.endswith("set l1.compensate_unmatched = false")
     d = design(sysm, 0, 0.01, L1Params(compensate_unmatched=False))
     assert np.all(d.um_gain == 0.0) and d.um_gain.shape == (2, 2)
@@ -355,8 +374,11 @@ def test_compensation_needs_invertible_dc_gain() -> None:
     G = np.linalg.solve(A_m, base.agents[0].B[0])  # 4x2; rows of C orthogonal to both columns kill H_m(0)
     perp = unmatched_basis(G)  # 4x2, orthogonal to G's columns
     C = np.vstack([base.agents[0].C[0], perp[:, 0]])
-    with pytest.raises(ConfigError, match=r"^l1: agent 'a0': unmatched compensation needs an invertible DC "
-                                          r"gain H_m\(0\), but it is singular .*set l1\.compensate_unmatched = false$"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^l1: agent 'a0': unmatched compensation needs an invertible DC "
+        r"gain H_m\(0\), but it is singular .*set l1\.compensate_unmatched = false$",
+    ):
         design(_system(C=C), 0, 0.01, L1Params())
 
 

@@ -27,8 +27,23 @@ PACKAGES = ("plant", "agents", "protocol", "launch")
 #: node modules (host: several agents in one process; outbox: the messages an agent builds)
 NODES = {"plant.node", "plant.pnpnode", "agents.node", "agents.host", "agents.pnpnode", "agents.outbox"}
 #: what the maths may not import: middleware, serialisation, clocks, the OS, files, introspection
-FORBIDDEN_IN_MATHS = {"zenoh", "msgpack", "mcap", "time", "os", "io", "json", "inspect", "pathlib", "socket",
-                      "subprocess", "threading", "signal", "tomllib", "logging"}
+FORBIDDEN_IN_MATHS = {
+    "zenoh",
+    "msgpack",
+    "mcap",
+    "time",
+    "os",
+    "io",
+    "json",
+    "inspect",
+    "pathlib",
+    "socket",
+    "subprocess",
+    "threading",
+    "signal",
+    "tomllib",
+    "logging",
+}
 #: What a maths module may import all the same, and why: the system file is data the system
 #: reads (``System.from_toml``); a compiled problem serialises itself to bytes in memory
 #: (``io.BytesIO``, a JSON header) and keys the cache by its builders' source (``inspect``).
@@ -36,8 +51,12 @@ ALLOWED_IN_MATHS = {"plant.system": {"tomllib", "pathlib"}, "agents.compiled": {
 
 
 def modules() -> dict[str, Path]:
-    return {f"{p.parent.name}.{p.stem}": p for pkg in PACKAGES for p in sorted((ROOT / pkg).glob("*.py"))
-            if p.stem != "__init__"}
+    return {
+        f"{p.parent.name}.{p.stem}": p
+        for pkg in PACKAGES
+        for p in sorted((ROOT / pkg).glob("*.py"))
+        if p.stem != "__init__"
+    }
 
 
 def layer(module: str) -> int:
@@ -98,7 +117,7 @@ def test_nothing_imports_launch_and_there_is_no_cycle() -> None:
         state[m] = 1
         for d in sorted(graph[m]):
             if state.get(d) == 1:
-                raise AssertionError("import cycle: " + " -> ".join([*path[path.index(d):], d]))
+                raise AssertionError("import cycle: " + " -> ".join([*path[path.index(d) :], d]))
             if d not in state:
                 visit(d, [*path, d])
         state[m] = 2
@@ -109,8 +128,15 @@ def test_nothing_imports_launch_and_there_is_no_cycle() -> None:
 
 
 def test_the_layers_cover_every_module() -> None:
-    assert {"protocol.transport", "protocol.zenohcfg", "protocol.security", "plant.node", "agents.node",
-            "launch.run", "agents.lmi"} <= set(MODULES)
+    assert {
+        "protocol.transport",
+        "protocol.zenohcfg",
+        "protocol.security",
+        "plant.node",
+        "agents.node",
+        "launch.run",
+        "agents.lmi",
+    } <= set(MODULES)
 
 
 #: The size rules: a module under this many lines (in ruff format's layout, the tree's), a function at most
@@ -143,15 +169,18 @@ def test_modules_and_functions_are_small() -> None:
 
 #: The agents modules the configuration may load: the methods' names, the controllers' common types
 #: (``BACKENDS``) and each controller's params-only module. Any other (a controller, its solvers) it must not.
-CONFIG_MAY_LOAD = {"agents.methods", "agents.base"} | {m for m in MODULES if m.startswith("agents.")
-                                                         and m.endswith("_params")}
+CONFIG_MAY_LOAD = {"agents.methods", "agents.base"} | {
+    m for m in MODULES if m.startswith("agents.") and m.endswith("_params")
+}
 
 
 @pytest.mark.timeout(60)
 def test_the_configuration_does_not_import_the_controllers() -> None:
     """Checked in a fresh interpreter: what ``import rdlmpc.protocol.config`` leaves in ``sys.modules``."""
-    code = ("import json, sys; import rdlmpc.protocol.config; "
-            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('rdlmpc', 'cvxpy', 'clarabel'))))")
+    code = (
+        "import json, sys; import rdlmpc.protocol.config; "
+        "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('rdlmpc', 'cvxpy', 'clarabel'))))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
     assert out.returncode == 0, out.stderr
     loaded = json.loads(out.stdout)
@@ -182,8 +211,12 @@ def private_imports(path: Path) -> set[str]:
         elif isinstance(node, ast.Import):
             ours |= {(a.asname or a.name).split(".")[0] for a in node.names if a.name.startswith("rdlmpc")}
     for node in ast.walk(tree):
-        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in ours \
-                and _private(node.attr):
+        if (
+            isinstance(node, ast.Attribute)
+            and isinstance(node.value, ast.Name)
+            and node.value.id in ours
+            and _private(node.attr)
+        ):
             found.add(node.attr)
     return found
 
@@ -200,15 +233,21 @@ def test_no_module_uses_another_modules_private_names() -> None:
 #: What a measured figure or a piece of history looks like in a comment: a time or a size with its unit, a
 #: percentage faster or slower, an issue number, "it used to". Measurements belong in docs/performance.md
 #: (where a new one replaces the old), history in git; a comment says why the code is as it is.
-FIGURE_IN_COMMENT = re.compile(r"\b\d+(\.\d+)?\s?(ms|µs|us|ns|MB|GB|kB|KiB|MiB)\b|\b\d+(\.\d+)? ?% (faster|slower)"
-                               r"|\bissue \d+|\bit used to\b", re.IGNORECASE)
+FIGURE_IN_COMMENT = re.compile(
+    r"\b\d+(\.\d+)?\s?(ms|µs|us|ns|MB|GB|kB|KiB|MiB)\b|\b\d+(\.\d+)? ?% (faster|slower)"
+    r"|\bissue \d+|\bit used to\b",
+    re.IGNORECASE,
+)
 
 
 def comments(path: Path) -> list[tuple[int, str]]:
     """Every comment and every docstring line of ``path``, with its line number."""
     text = path.read_text()
-    out = [(t.start[0], t.string) for t in tokenize.generate_tokens(io.StringIO(text).readline)
-           if t.type == tokenize.COMMENT]
+    out = [
+        (t.start[0], t.string)
+        for t in tokenize.generate_tokens(io.StringIO(text).readline)
+        if t.type == tokenize.COMMENT
+    ]
     for node in ast.walk(ast.parse(text)):
         if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
             out += [(node.lineno + i, line) for i, line in enumerate(node.value.value.splitlines())]
@@ -216,8 +255,12 @@ def comments(path: Path) -> list[tuple[int, str]]:
 
 
 def test_comments_hold_no_measured_figures_nor_history() -> None:
-    found = [f"{m}:{n}: {line.strip()}" for m, p in MODULES.items() for n, line in comments(p)
-             if FIGURE_IN_COMMENT.search(line)]
+    found = [
+        f"{m}:{n}: {line.strip()}"
+        for m, p in MODULES.items()
+        for n, line in comments(p)
+        if FIGURE_IN_COMMENT.search(line)
+    ]
     assert not found, "figures or history in comments (docs/performance.md holds the figures):\n" + "\n".join(found)
 
 
@@ -286,8 +329,11 @@ def test_every_rdlmpc_name_is_imported_from_its_home() -> None:
                 src = _source(node, package) if isinstance(node, ast.ImportFrom) else None
                 if src is None or src in FACADES:
                     continue
-                found += [f"{path.relative_to(ROOT)}:{node.lineno}: {a.name} from {src}" for a in node.names
-                          if a.name not in defined[src]]
+                found += [
+                    f"{path.relative_to(ROOT)}:{node.lineno}: {a.name} from {src}"
+                    for a in node.names
+                    if a.name not in defined[src]
+                ]
     assert not found, "names imported from a module that only imported them:\n" + "\n".join(found)
 
 

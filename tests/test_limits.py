@@ -28,10 +28,13 @@ def test_a_control_is_taken_only_after_its_links_measurement_is_out() -> None:
     assert admit_control(1, current=5, measured=5, window=window) == STALE
 
 
-@pytest.mark.parametrize("argv, figure", [
-    (["--duration", "1e12"], "ticks (run.duration / run.Ts): 10,000,000,000,000 is over the limit of 1,000,000"),
-    (["--agents", "5000"], "agents: 5,000 is over the limit of 1,024"),
-])
+@pytest.mark.parametrize(
+    "argv, figure",
+    [
+        (["--duration", "1e12"], "ticks (run.duration / run.Ts): 10,000,000,000,000 is over the limit of 1,000,000"),
+        (["--agents", "5000"], "agents: 5,000 is over the limit of 1,024"),
+    ],
+)
 def test_an_oversized_command_line_is_one_line_and_exit_2(argv, figure, tmp_path, capsys) -> None:
     assert main(["run", *argv, "--out", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

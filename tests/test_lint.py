@@ -1,4 +1,5 @@
-"""``ruff check`` on the tree, with the rules of pyproject.toml's ``[tool.ruff]`` (ruff is in the ``test`` extra)."""
+"""``ruff check`` and ``ruff format --check`` on the tree, with pyproject.toml's ``[tool.ruff]`` (ruff is in the
+``test`` extra)."""
 
 from __future__ import annotations
 
@@ -15,8 +16,26 @@ pytestmark = pytest.mark.timeout(60)
 
 def test_ruff_check_is_clean() -> None:
     pytest.importorskip("ruff", reason="ruff is in the test extra: pip install -e '.[test]'")
-    p = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "--output-format", "concise", "."],
-                       cwd=ROOT, capture_output=True, text=True, timeout=50)
+    p = subprocess.run(
+        [sys.executable, "-m", "ruff", "check", "--no-cache", "--output-format", "concise", "."],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=50,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+
+
+def test_ruff_format_leaves_the_tree_as_it_is() -> None:
+    """Every file in the formatter's layout (``[tool.ruff.format]``): run ``ruff format .`` before committing."""
+    pytest.importorskip("ruff", reason="ruff is in the test extra: pip install -e '.[test]'")
+    p = subprocess.run(
+        [sys.executable, "-m", "ruff", "format", "--check", "--no-cache", "."],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=50,
+    )
     assert p.returncode == 0, p.stdout + p.stderr
 
 

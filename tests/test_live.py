@@ -43,8 +43,11 @@ COMPLETED = (0, 4, 5)
 #: Seconds one readiness poll waits on the launcher's exit before trying the port again.
 POLL = 0.1
 WANTED = ("/plant/truth", "/link/0/estimate", "/log")
-FIELDS = {"/plant/truth": {"k", "x", "t", "run"}, "/link/0/estimate": {"k", "link", "x_prior", "sigma", "run"},
-          "/log": {"timestamp", "level", "message", "name"}}
+FIELDS = {
+    "/plant/truth": {"k", "x", "t", "run"},
+    "/link/0/estimate": {"k", "link", "x_prior", "sigma", "run"},
+    "/log": {"timestamp", "level", "message", "name"},
+}
 
 
 def free_port() -> int:
@@ -115,13 +118,16 @@ def read_live(ws) -> tuple[dict, dict[str, dict], dict[str, list[tuple[int, dict
                         # foxglove-sdk sends an advertisement before it adds the channel to the
                         # client's map (ConnectedClient::advertise_channels): a subscription that
                         # comes back in between is refused. A client can only ask again.
-                        ws.send(json.dumps({"op": "subscribe",
-                                            "subscriptions": [{"id": channel_of[cid], "channelId": cid}]}))
+                        ws.send(
+                            json.dumps(
+                                {"op": "subscribe", "subscriptions": [{"id": channel_of[cid], "channelId": cid}]}
+                            )
+                        )
                     continue
                 info.setdefault("advertised_before_data", set(channels))
                 opcode, sid, stamp = HEADER.unpack_from(frame)
                 assert opcode == MESSAGE_DATA, f"unexpected binary opcode {opcode:#x}"
-                got[topic_of[sid]].append((stamp, json.loads(frame[HEADER.size:])))
+                got[topic_of[sid]].append((stamp, json.loads(frame[HEADER.size :])))
         except ConnectionClosed:
             pass
     return info, channels, got
@@ -148,9 +154,15 @@ def start_live_run(tmp_path: Path) -> tuple[int, Path, subprocess.Popen]:
     pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
     port = free_port()
     out = tmp_path / "run.mcap"
-    proc = subprocess.Popen([*CLI, "run", "--live", str(port), "--duration", "3", "--mode", "realtime",
-                             "--out", str(out), "--quiet"], cwd=ROOT, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [*CLI, "run", "--live", str(port), "--duration", "3", "--mode", "realtime", "--out", str(out), "--quiet"],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     return port, out, proc
 
 
@@ -237,8 +249,9 @@ def test_busy_live_port_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert not (tmp_path / "r.mcap").exists()  # refused before anything started
 
 
-def test_live_without_foxglove_sdk_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_live_without_foxglove_sdk_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     import importlib.util
 
     from rdlmpc.launch.cli import main
@@ -247,8 +260,9 @@ def test_live_without_foxglove_sdk_is_one_line(tmp_path: Path, monkeypatch: pyte
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "foxglove" else real(name, *a))
     assert main(["run", "--live", str(free_port()), "--duration", "1", "--out", str(tmp_path / "r.mcap")]) == EXIT_USAGE
-    assert capsys.readouterr().err == ("rdlmpc: error: --live: needs foxglove-sdk, which is not installed "
-                                       "(pip install 'rdlmpc[live]')\n")
+    assert capsys.readouterr().err == (
+        "rdlmpc: error: --live: needs foxglove-sdk, which is not installed (pip install 'rdlmpc[live]')\n"
+    )
     assert not (tmp_path / "r.mcap").exists()
 
 
@@ -282,7 +296,11 @@ def _imports(path: Path) -> set[str]:
 
 def test_only_the_live_node_imports_foxglove() -> None:
     """The recorder (and every other module) never imports foxglove nor the live node, with or without --live."""
-    importers = sorted(str(p.relative_to(ROOT)) for d in ("agents", "plant", "protocol", "launch")
-                       for p in (ROOT / d).glob("*.py") if any(n.split(".")[0] == "foxglove" for n in _imports(p)))
+    importers = sorted(
+        str(p.relative_to(ROOT))
+        for d in ("agents", "plant", "protocol", "launch")
+        for p in (ROOT / d).glob("*.py")
+        if any(n.split(".")[0] == "foxglove" for n in _imports(p))
+    )
     assert importers == ["launch/live.py"]
     assert not {n for n in _imports(ROOT / "launch" / "recorder.py") if "live" in n}

@@ -44,24 +44,34 @@ def _my_blocks(verts, Q, Y, K, g, x, alpha, ab, beta, rho, lam=0.0, E=None):
     n, p, m = 2, K.shape[1], 1
     Z = np.zeros
     E = Z((n, n)) if E is None else E
-    out = {"x_in_ellipsoid": np.block([[np.full((1, 1), 1.0 - lam), Z((1, n)), x[None, :]],
-                                       [Z((n, 1)), lam * np.eye(n), E.T], [x[:, None], E, Q]])}
+    out = {
+        "x_in_ellipsoid": np.block(
+            [[np.full((1, 1), 1.0 - lam), Z((1, n)), x[None, :]], [Z((n, 1)), lam * np.eye(n), E.T], [x[:, None], E, Q]]
+        )
+    }
     for l, v in enumerate(verts):
         V = v.A @ Q + v.B @ Y
         N = v.D + v.B @ K
-        out[f"vertex_{l}"] = np.block([
-            [(1 - ab) * Q, Z((n, p)), V.T, Y.T, Q],
-            [Z((p, n)), alpha * np.eye(p), N.T, K.T, Z((p, n))],
-            [V, N, Q, Z((n, m)), Z((n, n))],
-            [Y, K, Z((m, n)), g * np.eye(m), Z((m, n))],
-            [Q, Z((n, p)), Z((n, n)), Z((n, m)), g * np.eye(n)],
-        ])
+        out[f"vertex_{l}"] = np.block(
+            [
+                [(1 - ab) * Q, Z((n, p)), V.T, Y.T, Q],
+                [Z((p, n)), alpha * np.eye(p), N.T, K.T, Z((p, n))],
+                [V, N, Q, Z((n, m)), Z((n, n))],
+                [Y, K, Z((m, n)), g * np.eye(m), Z((m, n))],
+                [Q, Z((n, p)), Z((n, n)), Z((n, m)), g * np.eye(n)],
+            ]
+        )
     r2 = np.sqrt(2)
     # The notes' input LMI [[rho, r2 Y, r2 K], ...] after the congruence diag(rho^-1/2, I, I), which is
     # how the controller imposes it (its data stay O(1) at any ||x||); same PSD-ness, other eigenvalues.
     D = np.diag(1 / np.sqrt(rho))
-    out["input"] = np.block([[np.eye(m), r2 * D @ Y, r2 * D @ K], [r2 * (D @ Y).T, Q, Z((n, p))],
-                             [r2 * (D @ K).T, Z((p, n)), np.eye(p) / beta]])
+    out["input"] = np.block(
+        [
+            [np.eye(m), r2 * D @ Y, r2 * D @ K],
+            [r2 * (D @ Y).T, Q, Z((n, p))],
+            [r2 * (D @ K).T, Z((p, n)), np.eye(p) / beta],
+        ]
+    )
     return out
 
 
@@ -69,8 +79,13 @@ def _notes_input_block(Q, Y, K, beta, rho):
     """The input LMI exactly as printed in the math notes (rho = diag(u_max^2))."""
     n, p = 2, K.shape[1]
     r2 = np.sqrt(2)
-    return np.block([[np.diag(rho), r2 * Y, r2 * K], [r2 * Y.T, Q, np.zeros((n, p))],
-                     [r2 * K.T, np.zeros((p, n)), np.eye(p) / beta]])
+    return np.block(
+        [
+            [np.diag(rho), r2 * Y, r2 * K],
+            [r2 * Y.T, Q, np.zeros((n, p))],
+            [r2 * K.T, np.zeros((p, n)), np.eye(p) / beta],
+        ]
+    )
 
 
 def _min_eigs(blocks):
@@ -116,8 +131,19 @@ def test_certificate_blocks_psd(solved) -> None:
         assert sol.ok and sol.solver_status == "optimal"
         s = np.linalg.norm(x)
         beta_n = sol.beta / s**2
-        blocks = _my_blocks(CHAIN.vertices[i], sol.Q / s**2, sol.Y / s**2, sol.K, sol.gamma / s**2, x / s,
-                            AB / beta_n, AB, beta_n, (UMAX / s) ** 2, sol.containment_multiplier)
+        blocks = _my_blocks(
+            CHAIN.vertices[i],
+            sol.Q / s**2,
+            sol.Y / s**2,
+            sol.K,
+            sol.gamma / s**2,
+            x / s,
+            AB / beta_n,
+            AB,
+            beta_n,
+            (UMAX / s) ** 2,
+            sol.containment_multiplier,
+        )
         eig = _min_eigs(blocks)
         assert min(eig.values()) >= -1e-7, eig
         # and the notes' unscaled input block is PSD too (congruence keeps the inertia; 1e-7 relative)
@@ -316,9 +342,20 @@ def test_error_ellipsoid_inside_certified_set(lmis) -> None:
     sol = lmis[i].solve(x, AB, _beta(z), E)
     assert sol.ok and sol.containment_multiplier > 0
     s = np.linalg.norm(x)
-    blk = _my_blocks(CHAIN.vertices[i], sol.Q / s**2, sol.Y / s**2, sol.K, sol.gamma / s**2, x / s,
-                     AB * s**2 / sol.beta, AB, sol.beta / s**2, (UMAX / s) ** 2, sol.containment_multiplier,
-                     E / s)["x_in_ellipsoid"]
+    blk = _my_blocks(
+        CHAIN.vertices[i],
+        sol.Q / s**2,
+        sol.Y / s**2,
+        sol.K,
+        sol.gamma / s**2,
+        x / s,
+        AB * s**2 / sol.beta,
+        AB,
+        sol.beta / s**2,
+        (UMAX / s) ** 2,
+        sol.containment_multiplier,
+        E / s,
+    )["x_in_ellipsoid"]
     assert np.linalg.eigvalsh(blk).min() >= -1e-7
     t = np.linspace(0.0, 2 * np.pi, 20000, endpoint=False)
     pts = x[:, None] + E @ np.vstack([np.cos(t), np.sin(t)])

@@ -20,8 +20,17 @@ RUN = "r1"
 def _estimate(k: int, link: int = 1, x_prior: np.ndarray | None = None) -> Estimate:
     s = np.array([[2.0, 0.1 + 1e-17], [0.1 + 1e-17, 1.0 / 3.0]])
     x_prior = np.array([np.pi, -0.0]) if x_prior is None else x_prior
-    return Estimate(run=RUN, k=k, link=link, x_prior=x_prior, innovation=np.array([5e-324]),
-                    sigma=s, q_lmax=float("nan"), plan=np.arange(6.0).reshape(3, 2) / 7.0, pi=0.5 * s)
+    return Estimate(
+        run=RUN,
+        k=k,
+        link=link,
+        x_prior=x_prior,
+        innovation=np.array([5e-324]),
+        sigma=s,
+        q_lmax=float("nan"),
+        plan=np.arange(6.0).reshape(3, 2) / 7.0,
+        pi=0.5 * s,
+    )
 
 
 @pytest.mark.timeout(30)

@@ -38,11 +38,13 @@ from rdlmpc.agents.verdict import (
 
 ROOT = Path(__file__).resolve().parent.parent
 #: What Rust's panic hook writes (Clarabel 0.11, as measured with RUST_BACKTRACE=1; frames shortened).
-RUST_PANIC = ("\nthread '<unnamed>' panicked at src/solver/core/cones/psdtrianglecone.rs:453:35:\n"
-              "Eigval error: Eigen(1)\nstack backtrace:\n   0: __rustc::rust_begin_unwind\n"
-              "   1: core::panicking::panic_fmt\n  12: _PyEval_EvalFrameDefault\n"
-              "             at /tmp/python-build/Python-3.11.7/Python/ceval.c:4769:23\n"
-              "note: Some details are omitted, run with `RUST_BACKTRACE=full` for a verbose backtrace.\n")
+RUST_PANIC = (
+    "\nthread '<unnamed>' panicked at src/solver/core/cones/psdtrianglecone.rs:453:35:\n"
+    "Eigval error: Eigen(1)\nstack backtrace:\n   0: __rustc::rust_begin_unwind\n"
+    "   1: core::panicking::panic_fmt\n  12: _PyEval_EvalFrameDefault\n"
+    "             at /tmp/python-build/Python-3.11.7/Python/ceval.c:4769:23\n"
+    "note: Some details are omitted, run with `RUST_BACKTRACE=full` for a verbose backtrace.\n"
+)
 #: Rust's own words, none of which may reach a user's stderr.
 RUST_TEXT = ("panicked at", "stack backtrace", "RUST_BACKTRACE", "psdtrianglecone.rs")
 CHAIN_10 = '[chain]\nuncertainty = 1.0\n[uncertainty]\nkind = "switching"\nhold = 1\n'
@@ -50,9 +52,15 @@ CHAIN_10 = '[chain]\nuncertainty = 1.0\n[uncertainty]\nkind = "switching"\nhold 
 
 def rdlmpc(*args: str, timeout: float = 300.0, env: dict | None = None) -> subprocess.CompletedProcess:
     """The CLI as a real process, with Rust's backtraces asked for (so any that escapes shows)."""
-    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", *args], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT, stdin=subprocess.DEVNULL,
-                       env={**os.environ, "RUST_BACKTRACE": "1", **(env or {})})
+    p = subprocess.run(
+        [sys.executable, "-m", "rdlmpc.launch.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        env={**os.environ, "RUST_BACKTRACE": "1", **(env or {})},
+    )
     print(f"$ rdlmpc {' '.join(args)} -> {p.returncode}\n--- stdout\n{p.stdout}\n--- stderr\n{p.stderr[-4000:]}")
     return p
 
@@ -69,15 +77,16 @@ def last_line(text: str) -> str:
 
 # -- the rules --------------------------------------------------------------------------------------
 
+
 def test_one_miss_in_50_at_99_percent_passes_and_23_of_50_inside_fails() -> None:
     ok = judge(RunCounts(inside=49, inside_total=50, confidence=0.99, x0_norm=1.0, peak_norm=1.0))
     assert ok.ok and ok.exit_code == 0
     bad = judge(RunCounts(inside=23, inside_total=50, confidence=0.99, x0_norm=1.0, peak_norm=1.0))
     assert bad.kinds == (OUTSIDE,) and bad.exit_code == EXIT_CODES[OUTSIDE]
     # the tail against the sum of the binomial terms (tolerance: float64 round-off of 28 terms, 1e-12 relative)
-    direct = sum(math.comb(50, j) * 0.01 ** j * 0.99 ** (50 - j) for j in range(27, 51))
+    direct = sum(math.comb(50, j) * 0.01**j * 0.99 ** (50 - j) for j in range(27, 51))
     assert abs(binomial_tail(27, 50, 0.01) - direct) <= 1e-12 * direct
-    assert binomial_tail(1, 50, 0.01) == pytest.approx(1 - 0.99 ** 50, rel=1e-12)
+    assert binomial_tail(1, 50, 0.01) == pytest.approx(1 - 0.99**50, rel=1e-12)
     assert binomial_tail(1, 50, 0.01) > CONTAINMENT_LEVEL
     # no stated confidence (0: the estimate only): no containment claim to test
     assert judge(RunCounts(inside=0, inside_total=50, confidence=0.0, x0_norm=1.0, peak_norm=1.0)).ok
@@ -95,8 +104,17 @@ def test_divergence_is_growth_over_the_initial_norm_or_anything_non_finite() -> 
 
 
 def test_uncertified_inputs_count_only_for_a_certifying_method_and_the_largest_code_wins() -> None:
-    c = RunCounts(applied=100, certified=95, uncertified={"no solution": 5}, certifies=True,
-                  inside=20, inside_total=95, confidence=0.99, x0_norm=1.0, peak_norm=1e6)
+    c = RunCounts(
+        applied=100,
+        certified=95,
+        uncertified={"no solution": 5},
+        certifies=True,
+        inside=20,
+        inside_total=95,
+        confidence=0.99,
+        x0_norm=1.0,
+        peak_norm=1e6,
+    )
     v = judge(c)
     assert v.kinds == (UNCERTIFIED, OUTSIDE, DIVERGED)
     assert v.exit_code == max(EXIT_CODES.values()) == EXIT_CODES[DIVERGED]
@@ -107,15 +125,30 @@ def test_uncertified_inputs_count_only_for_a_certifying_method_and_the_largest_c
 
 # -- a certificate without a solution on the wire -----------------------------------------------------
 
+
 def _none_decision():
     from rdlmpc.agents.base import ControlDecision, LMICertificate
 
     nan = float("nan")
-    cert = LMICertificate(gamma=nan, Q=np.full((2, 2), nan), F=np.full((1, 2), nan), K=np.full((1, 2), nan),
-                          alpha=nan, beta=0.1096, status="none", fallback=True, solver_status="infeasible",
-                          lmi_min_eig=(nan, nan), lmi_names=("decrease", "input"), solve_time=0.006,
-                          applied="none", margin=nan, x_hat=np.array([0.5, 0.0]), z_hat=np.array([-0.3, 0.0]),
-                          chi2=9.21)
+    cert = LMICertificate(
+        gamma=nan,
+        Q=np.full((2, 2), nan),
+        F=np.full((1, 2), nan),
+        K=np.full((1, 2), nan),
+        alpha=nan,
+        beta=0.1096,
+        status="none",
+        fallback=True,
+        solver_status="infeasible",
+        lmi_min_eig=(nan, nan),
+        lmi_names=("decrease", "input"),
+        solve_time=0.006,
+        applied="none",
+        margin=nan,
+        x_hat=np.array([0.5, 0.0]),
+        z_hat=np.array([-0.3, 0.0]),
+        chi2=9.21,
+    )
     return ControlDecision(u=np.zeros(1), certificate=cert)
 
 
@@ -158,6 +191,7 @@ def _write_mcap(path: Path, messages) -> None:
 
 # -- the solver: no NaN in, no panic text out ---------------------------------------------------------
 
+
 def _tiny_problem():
     import cvxpy as cp
 
@@ -197,8 +231,10 @@ def test_strip_panics_keeps_everything_but_rusts_panic_output() -> None:
     text, msgs = strip_panics("a warning\n" + RUST_PANIC + "after\n")
     assert text == "a warning\nafter\n"
     assert msgs == ["Eigval error: Eigen(1)"]
-    short = ("\nthread '<unnamed>' panicked at src/x.rs:1:2:\nboom\n"
-             "note: run with `RUST_BACKTRACE=1` environment variable to display a backtrace\n")
+    short = (
+        "\nthread '<unnamed>' panicked at src/x.rs:1:2:\nboom\n"
+        "note: run with `RUST_BACKTRACE=1` environment variable to display a backtrace\n"
+    )
     assert strip_panics(short * 2) == ("", ["boom"] * 2)
 
 
@@ -239,6 +275,7 @@ def test_a_clarabel_panic_is_one_counted_line_and_no_rust_text(capfd, monkeypatc
 
 # -- the commands -----------------------------------------------------------------------------------
 
+
 def test_simulate_exits_4_when_inputs_come_from_plans_and_0_when_that_is_only_reported(tmp_path) -> None:
     """``run.decide_every = 2``: each agent decides every other tick; the plant applies its plan between,
     which nothing certifies: B = every applied input (3 agents x 20 ticks), A = the 30 decisions."""
@@ -247,8 +284,9 @@ def test_simulate_exits_4_when_inputs_come_from_plans_and_0_when_that_is_only_re
     p = rdlmpc("simulate", "--config", str(cfg))
     assert p.returncode == EXIT_CODES[UNCERTIFIED]
     assert "applied inputs certified: 30/60 (not certified: scheduled 30)" in p.stdout
-    assert last_line(p.stderr) == ("rdlmpc: control failed: uncertified: 30 of 60 applied inputs not certified "
-                                   "(scheduled 30) (exit 4)")
+    assert last_line(p.stderr) == (
+        "rdlmpc: control failed: uncertified: 30 of 60 applied inputs not certified (scheduled 30) (exit 4)"
+    )
     assert_clean(p.stderr)
     cfg.write_text('[run]\nduration = 2.0\ndecide_every = 2\non_control_failure = "report"\n')
     p = rdlmpc("simulate", "--config", str(cfg))
@@ -304,6 +342,7 @@ def test_the_api_raises_control_failed_with_the_trajectory_unless_reported(tmp_p
 
 
 # -- over the network: real processes, the file alone ------------------------------------------------
+
 
 @pytest.mark.network
 def test_a_run_without_certificates_publishes_them_counts_every_input_and_exits_4(tmp_path) -> None:
@@ -373,8 +412,11 @@ def test_the_paper_method_as_published_claims_no_certified_input_so_its_uncertif
     assert not certifies_inputs(Method.RD_LMPC, RDLMPCParams(certify_input="off", confidence=0.0))
     assert not certifies_inputs(Method.D_MPC, RDLMPCParams())
     cfg = load_config(preset="paper")
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, duration=2.0),
-                              rd_lmpc=dataclasses.replace(cfg.rd_lmpc, certify_input="off", confidence=0.0))
+    cfg = dataclasses.replace(
+        cfg,
+        run=dataclasses.replace(cfg.run, duration=2.0),
+        rd_lmpc=dataclasses.replace(cfg.rd_lmpc, certify_input="off", confidence=0.0),
+    )
     tr = simulate(cfg)
     counts = tr.verdict.counts
     assert counts.applied == 60 and counts.certified < counts.applied  # the unchecked QP input misses (*) here

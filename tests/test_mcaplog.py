@@ -60,39 +60,122 @@ def tick_messages(k: int, rng: np.random.Generator) -> list[Message]:
         s = a(2, 2)
         out += [
             Measurement(run=RUN, k=k, link=i, y=a(1), t=0.01 * k),
-            Estimate(run=RUN, k=k, link=i, x_prior=a(2), innovation=a(1), sigma=s @ s.T,
-                     q_lmax=NAN if k % 3 == 0 else float(rng.random()),
-                     plan=a(k % 4, 2), pi=np.zeros((2, 2))),
-            Control(run=RUN, k=k, link=i, u=a(1), status="none" if k == 0 else "optimal", step_time=2e-3,
-                    plan=np.zeros((0, 1)), certificate=-1 if k == 0 else 1, alpha=NAN if k == 0 else 0.1, beta=0.2,
-                    fallback=k == 0, solver_status="optimal", lmi_min_eig=a(2), solve_time=1e-3, detail="",
-                    neighbours_missing=[j for j in (i - 1, i + 1) if 0 <= j < N][: k % 2],
-                    applied="none" if k == 0 else "qp", margin=NAN if k == 0 else 1e-4, x_hat=a(2), z_hat=a(2),
-                    chi2=9.21, error_shape=a(2, 2)),
-            Certificate(run=RUN, k=k, link=i, gamma=2.0, Q=a(2, 2), F=a(1, 2), K=a(1, 2),
-                        lmi_names=["lyap", "cost"], containment_multiplier=0.5),
+            Estimate(
+                run=RUN,
+                k=k,
+                link=i,
+                x_prior=a(2),
+                innovation=a(1),
+                sigma=s @ s.T,
+                q_lmax=NAN if k % 3 == 0 else float(rng.random()),
+                plan=a(k % 4, 2),
+                pi=np.zeros((2, 2)),
+            ),
+            Control(
+                run=RUN,
+                k=k,
+                link=i,
+                u=a(1),
+                status="none" if k == 0 else "optimal",
+                step_time=2e-3,
+                plan=np.zeros((0, 1)),
+                certificate=-1 if k == 0 else 1,
+                alpha=NAN if k == 0 else 0.1,
+                beta=0.2,
+                fallback=k == 0,
+                solver_status="optimal",
+                lmi_min_eig=a(2),
+                solve_time=1e-3,
+                detail="",
+                neighbours_missing=[j for j in (i - 1, i + 1) if 0 <= j < N][: k % 2],
+                applied="none" if k == 0 else "qp",
+                margin=NAN if k == 0 else 1e-4,
+                x_hat=a(2),
+                z_hat=a(2),
+                chi2=9.21,
+                error_shape=a(2, 2),
+            ),
+            Certificate(
+                run=RUN,
+                k=k,
+                link=i,
+                gamma=2.0,
+                Q=a(2, 2),
+                F=a(1, 2),
+                K=a(1, 2),
+                lmi_names=["lyap", "cost"],
+                containment_multiplier=0.5,
+            ),
             Heartbeat(run=RUN, k=k, node=f"agent-{i}", seq=k, wall=1.7e9 + k, stats={"rejected": k}),
             Plan(run=RUN, k=k, link=i, iteration=1, plan=a(3, 2), terminal_weight=a(2, 2)),
         ]
     out += [
         PlantTruth(run=RUN, k=k, x=a(2 * N), weights=a(2 * N), w=a(2 * N), v_noise=a(N), t=0.01 * k),
-        PlantStats(run=RUN, k=k, u_applied=a(N), held=[k % N] if k % 5 == 0 else [], zeroed=[], planned=(),
-                   deadline_misses_total=k // 5, tick_wall=1e-3, stage_cost=float(k)),
-        Certificate(run=RUN, k=k, link=-1, gamma=1.0, Q=a(2 * N, 2 * N), F=a(N, 2 * N),
-                    K=np.zeros((N, 0)), lmi_names=["lyap"], containment_multiplier=0.0),
+        PlantStats(
+            run=RUN,
+            k=k,
+            u_applied=a(N),
+            held=[k % N] if k % 5 == 0 else [],
+            zeroed=[],
+            planned=(),
+            deadline_misses_total=k // 5,
+            tick_wall=1e-3,
+            stage_cost=float(k),
+        ),
+        Certificate(
+            run=RUN,
+            k=k,
+            link=-1,
+            gamma=1.0,
+            Q=a(2 * N, 2 * N),
+            F=a(N, 2 * N),
+            K=np.zeros((N, 0)),
+            lmi_names=["lyap"],
+            containment_multiplier=0.0,
+        ),
         Heartbeat(run=RUN, k=k, node="recorder", seq=k, wall=0.0, stats={}),
         RunEvent(run=RUN, k=k, node="plant", event="ready" if k == 0 else "tick", detail=str(k)),
-        NodeLog(run=RUN, k=k, node="agent-1", level=40 if k % 2 else 30, logger="rdlmpc", text=f"tick {k}: late",
-                file="agents/node.py", line=200 + k, wall=1.7e9 + k, dropped=0),
+        NodeLog(
+            run=RUN,
+            k=k,
+            node="agent-1",
+            level=40 if k % 2 else 30,
+            logger="rdlmpc",
+            text=f"tick {k}: late",
+            file="agents/node.py",
+            line=200 + k,
+            wall=1.7e9 + k,
+            dropped=0,
+        ),
         # plug and play (protocol/plugplay.py): asked, decided, applied
         TopologyRequest(run=RUN, k=k, kind="leave", agent="link0", x0=np.zeros(0), source="request"),
-        TopologyDecision(run=RUN, k=k, kind="leave", agent="link0", accepted=k % 2 == 0, reason=f"tick {k}",
-                         affected=(1,), certified=(1,) if k % 2 == 0 else (), decide_time=1e-3 * k,
-                         source="launcher" if k % 2 else "request"),
+        TopologyDecision(
+            run=RUN,
+            k=k,
+            kind="leave",
+            agent="link0",
+            accepted=k % 2 == 0,
+            reason=f"tick {k}",
+            affected=(1,),
+            certified=(1,) if k % 2 == 0 else (),
+            decide_time=1e-3 * k,
+            source="launcher" if k % 2 else "request",
+        ),
         TopologyApplied(run=RUN, k=k, kind="leave", agent="link0", present=tuple(range(1, N))),
-        TopologyReport(run=RUN, k=k, kind="leave", agent="link0", node="agent-1", redesigned=True,
-                       certified=k % 2 == 0, what="" if k % 2 == 0 else f"tick {k}", q_lmax=0.5, beta=0.1,
-                       capacity=1.0, report_time=1e-3 * k),
+        TopologyReport(
+            run=RUN,
+            k=k,
+            kind="leave",
+            agent="link0",
+            node="agent-1",
+            redesigned=True,
+            certified=k % 2 == 0,
+            what="" if k % 2 == 0 else f"tick {k}",
+            q_lmax=0.5,
+            beta=0.1,
+            capacity=1.0,
+            report_time=1e-3 * k,
+        ),
     ]
     return out
 
@@ -207,8 +290,14 @@ def test_official_reader_schemas_and_encodings(tmp_path):
     t_first = next(t for k, _, t in ALL if k.endswith("/events"))
     assert logs[0]["level"] == 2 and logs[0]["timestamp"] == {"sec": t_first // 10**9, "nsec": t_first % 10**9}
     # a node's log record: its node, the level mapped to foxglove's (WARNING 3, ERROR 4), its text, file and line
-    assert logs[1] == {"timestamp": {"sec": (t_first + 1000) // 10**9, "nsec": (t_first + 1000) % 10**9}, "level": 3,
-                       "message": "tick 0: late", "name": "agent-1", "file": "agents/node.py", "line": 200}
+    assert logs[1] == {
+        "timestamp": {"sec": (t_first + 1000) // 10**9, "nsec": (t_first + 1000) % 10**9},
+        "level": 3,
+        "message": "tick 0: late",
+        "name": "agent-1",
+        "file": "agents/node.py",
+        "line": 200,
+    }
     assert logs[3]["level"] == 4 and logs[3]["message"] == "tick 1: late"
 
 
@@ -249,8 +338,7 @@ def test_truncated_file_recovers_everything_flushed(tmp_path):
     data = path.read_bytes()
     cut_dir = tmp_path / "cuts"
     cut_dir.mkdir()
-    for cut in [flushed, flushed + 1, flushed + 9, (flushed + len(data)) // 2, len(data) - 8,
-                len(data) - 1]:
+    for cut in [flushed, flushed + 1, flushed + 9, (flushed + len(data)) // 2, len(data) - 8, len(data) - 1]:
         p = cut_dir / f"cut{cut}.mcap"
         p.write_bytes(data[:cut])
         log = read_run(p)
@@ -305,7 +393,8 @@ def test_sigkill_after_flush(tmp_path):
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
         [sys.executable, "-c", CHILD, str(path), str(Path(__file__).parent)],
-        stdout=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         assert proc.stdout.readline().strip() == "flushed"
@@ -399,13 +488,23 @@ def test_bad_arguments(tmp_path):
 
 def test_nan_view_is_null(tmp_path):
     path = tmp_path / "run.mcap"
-    cert = Control(run=RUN, k=0, link=0, u=[0.0], status="none", step_time=0.0, plan=np.zeros((0, 1)),
-                   alpha=NAN, margin=NAN, x_hat=np.full(2, NAN), error_shape=np.full((2, 2), NAN))
+    cert = Control(
+        run=RUN,
+        k=0,
+        link=0,
+        u=[0.0],
+        status="none",
+        step_time=0.0,
+        plan=np.zeros((0, 1)),
+        alpha=NAN,
+        margin=NAN,
+        x_hat=np.full(2, NAN),
+        error_shape=np.full((2, 2), NAN),
+    )
     with McapRecorder(path, metadata={}) as rec:
         assert rec.write(key_for(cert), cert.encode(), 5)
     with open(path, "rb") as f:
-        views = [_strict_json(m.data) for _, c, m in make_reader(f).iter_messages()
-                 if c.message_encoding == "json"]
+        views = [_strict_json(m.data) for _, c, m in make_reader(f).iter_messages() if c.message_encoding == "json"]
     assert views[0]["alpha"] is None and views[0]["error_shape"] == [[None, None], [None, None]]
     back = read_run(path).messages[0][2]
     assert math.isnan(back.alpha) and back == cert
@@ -420,23 +519,34 @@ def test_a_version_1_recording_replays_its_run_events_counters(tmp_path):
     from rdlmpc.launch.delivery import delivery
 
     def v1(node: str, detail: str) -> bytes:
-        return msgpack.packb({"schema": "rdlmpc.RunEvent", "v": 1, "run": RUN, "k": 2, "node": node,
-                              "event": "stopped", "detail": detail}, use_bin_type=True)
+        return msgpack.packb(
+            {
+                "schema": "rdlmpc.RunEvent",
+                "v": 1,
+                "run": RUN,
+                "k": 2,
+                "node": node,
+                "event": "stopped",
+                "detail": detail,
+            },
+            use_bin_type=True,
+        )
 
     ctrl = Control(run=RUN, k=0, link=0, u=[0.5], status="optimal", step_time=0.01, plan=np.zeros((0, 1)))
     path = tmp_path / "v1.mcap"
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
-        events = w.register_channel(key_for(RunEvent(run=RUN, k=2, node="agent-0", event="stopped", detail="")),
-                                   "msgpack", 0)
+        events = w.register_channel(
+            key_for(RunEvent(run=RUN, k=2, node="agent-0", event="stopped", detail="")), "msgpack", 0
+        )
         control = w.register_channel(key_for(ctrl), "msgpack", 0)
         w.add_message(control, 1, ctrl.encode(), 1)
         w.add_message(events, 2, v1("agent-0", json.dumps({"sent.Control": 1, "sent.RunEvent": 1})), 2)
         w.add_message(events, 3, v1("agent-1", '{"sent.Control": "one"}'), 3)  # a malformed detail
         w.finish()
     log = read_run(path)
-    (_, _, ev), = log.of_type(RunEvent)
+    ((_, _, ev),) = log.of_type(RunEvent)
     assert ev.node == "agent-0" and ev.counters == {"sent.Control": 1, "sent.RunEvent": 1} and ev.detail == ""
     assert log.undecodable == 1 and len(log.messages) == 2
     with pytest.raises(ProtocolError, match=r"^RunEvent\.detail\['sent\.Control'\]: expected int, got str$"):

@@ -105,7 +105,7 @@ def test_chain_vertices_count(n: int) -> None:
     assert all(P.shape == (2 * n, 2 * n) and G.shape == (2 * n, n) for P, G in verts)
     # all distinct (one per sign pattern); Frobenius distance well above round-off
     flat = [P.ravel() for P, _ in verts]
-    assert min(np.linalg.norm(a - b) for k, a in enumerate(flat) for b in flat[k + 1:]) > 1e-3
+    assert min(np.linalg.norm(a - b) for k, a in enumerate(flat) for b in flat[k + 1 :]) > 1e-3
 
 
 def test_hull_error_small_and_growing(capsys) -> None:
@@ -118,8 +118,10 @@ def test_hull_error_small_and_growing(capsys) -> None:
     errs = {Ts: hull_error(spec, Ts) for Ts in (0.05, 0.1, 0.2, 0.5)}
     with capsys.disabled():
         for Ts, e in errs.items():
-            print(f"\nhull_error Ts={Ts}: max_abs={e['max_abs']:.3e} max_rel={e['max_rel']:.3e} at agent "
-                  f"{e['worst_agent']}")
+            print(
+                f"\nhull_error Ts={Ts}: max_abs={e['max_abs']:.3e} max_rel={e['max_rel']:.3e} at agent "
+                f"{e['worst_agent']}"
+            )
     assert errs[0.1]["max_abs"] < 1e-6
     assert all(e["worst_agent"] in (0, 1, 2) for e in errs.values())  # an agent index (-1: no error at all)
     assert errs[0.1]["max_rel"] < 1e-6
@@ -194,7 +196,7 @@ def test_switching_takes_vertices_and_holds(hold: int) -> None:
     a = _alpha(UncertaintySpec(kind="switching", hold=hold), 3, 401, seed=5)
     assert set(np.unique(a)) == {-1.0, 1.0}
     for b in range(0, 401, hold):
-        blk = a[b:b + hold]
+        blk = a[b : b + hold]
         assert np.all(blk == blk[0])  # constant within a hold block
     # redraws do switch sometimes (fair coin over ~400/hold draws per link)
     starts = a[::hold]
@@ -208,9 +210,13 @@ def test_random_holds() -> None:
 
 @pytest.mark.parametrize(
     "kwargs, field",
-    [(dict(kind="bogus"), "uncertainty.kind"), (dict(value=1.5), "uncertainty.value"),
-     (dict(hold=0), "uncertainty.hold"), (dict(period=0.0), "uncertainty.period"),
-     (dict(amplitude=2.0), "uncertainty.amplitude")],
+    [
+        (dict(kind="bogus"), "uncertainty.kind"),
+        (dict(value=1.5), "uncertainty.value"),
+        (dict(hold=0), "uncertainty.hold"),
+        (dict(period=0.0), "uncertainty.period"),
+        (dict(amplitude=2.0), "uncertainty.amplitude"),
+    ],
 )
 def test_alpha_signal_bad_config(kwargs, field) -> None:
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
@@ -271,8 +277,14 @@ def test_realise_noise_statistics() -> None:
 
 def test_realise_semidefinite_process_noise() -> None:
     """Noise on the rate only (rank-1 Q_w) is allowed and puts exactly zero on the angle."""
-    d = realise(ChainSpec(n_links=2).system(), UncertaintySpec(), NoiseSpec(process=[0.0, 1e-4], measurement=1e-6),
-                1000, TS, seed=0)
+    d = realise(
+        ChainSpec(n_links=2).system(),
+        UncertaintySpec(),
+        NoiseSpec(process=[0.0, 1e-4], measurement=1e-6),
+        1000,
+        TS,
+        seed=0,
+    )
     w = d.w.reshape(-1, 2)
     assert np.abs(w[:, 0]).max() == 0.0  # exact: eigh of a diagonal matrix gives unit eigenvectors
     assert w[:, 1].std() > 5e-3

@@ -114,9 +114,14 @@ class Net:
 
     def model(self, i, lam):
         nb = self.nbrs[i]
-        return AgentModel(A=np.tensordot(lam, self.A[i], 1), B=np.tensordot(lam, self.B[i], 1),
-                          D=np.tensordot(lam, self.D[i], 1), C=self.C[i], neighbours=nb,
-                          neighbour_dims=tuple(self.A[j].shape[1] for j in nb))
+        return AgentModel(
+            A=np.tensordot(lam, self.A[i], 1),
+            B=np.tensordot(lam, self.B[i], 1),
+            D=np.tensordot(lam, self.D[i], 1),
+            C=self.C[i],
+            neighbours=nb,
+            neighbour_dims=tuple(self.A[j].shape[1] for j in nb),
+        )
 
     def vertices(self, i):
         L = self.A[i].shape[0]
@@ -178,16 +183,28 @@ def run_filters(net: Net, T: int, q: float, r: float, kind: str, seed: int, x0_s
         nom = net.nominal(i)
         n, ny = nom.A.shape[0], nom.C.shape[0]
         Rn = [r * np.eye(net.C[j].shape[0]) for j in net.nbrs[i]]
-        filt.append(DistributedKalmanFilter(nom, q * np.eye(n), r * np.eye(ny), tuple(Rn), net.x0[i],
-                                            1e-4 * np.eye(n), C_neighbours=tuple(net.C[j] for j in net.nbrs[i]),
-                                            vertices=net.vertices(i), confidence=CONFIDENCE))
+        filt.append(
+            DistributedKalmanFilter(
+                nom,
+                q * np.eye(n),
+                r * np.eye(ny),
+                tuple(Rn),
+                net.x0[i],
+                1e-4 * np.eye(n),
+                C_neighbours=tuple(net.C[j] for j in net.nbrs[i]),
+                vertices=net.vertices(i),
+                confidence=CONFIDENCE,
+            )
+        )
         P = solve_discrete_are(nom.A, nom.B, np.eye(n), np.eye(nom.B.shape[1]))
         K.append(np.linalg.solve(nom.B.T @ P @ nom.B + np.eye(nom.B.shape[1]), nom.B.T @ P @ nom.A))
     x = [np.array(x0, dtype=float) + x0_sd * rng.standard_normal(len(x0)) for x0 in net.x0]
     for k in range(T):
         ys = [net.C[i] @ x[i] + np.sqrt(r) * rng.standard_normal(net.C[i].shape[0]) for i in range(N)]
-        sent = [NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
-                for i, f in enumerate(filt)]
+        sent = [
+            NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
+            for i, f in enumerate(filt)
+        ]
         rows, us = [], []
         for i, f in enumerate(filt):
             xh, S_f, P_f = f.filtered_sets(ys[i])
@@ -202,8 +219,9 @@ def run_filters(net: Net, T: int, q: float, r: float, kind: str, seed: int, x0_s
             lam = np.eye(L)[rng.integers(L)] if kind == "switching" else rng.dirichlet(np.ones(L))
             m = net.model(i, lam)
             z = np.concatenate([x[j] for j in net.nbrs[i]]) if net.nbrs[i] else np.zeros(0)
-            nxt.append(m.A @ x[i] + m.B @ us[i] + (m.D @ z if z.size else 0.0)
-                       + np.sqrt(q) * rng.standard_normal(len(x[i])))
+            nxt.append(
+                m.A @ x[i] + m.B @ us[i] + (m.D @ z if z.size else 0.0) + np.sqrt(q) * rng.standard_normal(len(x[i]))
+            )
         x = nxt
 
 
@@ -251,8 +269,15 @@ def test_without_model_error_pi_stays_zero_and_the_filter_is_the_old_one_bit_for
     rng = np.random.default_rng(2)
     net = carts(mass=(1.5, 1.5))
     make = lambda i, v: DistributedKalmanFilter(  # noqa: E731
-        net.nominal(i), 1e-6 * np.eye(2), 1e-6 * np.eye(1), (1e-6 * np.eye(1),), net.x0[i], 1e-4 * np.eye(2),
-        C_neighbours=(net.C[1 - i],), vertices=net.vertices(i) if v else ())
+        net.nominal(i),
+        1e-6 * np.eye(2),
+        1e-6 * np.eye(1),
+        (1e-6 * np.eye(1),),
+        net.x0[i],
+        1e-4 * np.eye(2),
+        C_neighbours=(net.C[1 - i],),
+        vertices=net.vertices(i) if v else (),
+    )
     new, old = [make(i, True) for i in range(2)], [make(i, False) for i in range(2)]
     assert not new[0].uncertain
     for _ in range(60):
@@ -260,8 +285,10 @@ def test_without_model_error_pi_stays_zero_and_the_filter_is_the_old_one_bit_for
         us = [rng.standard_normal(1) for _ in range(2)]
         outs = []
         for fs in (new, old):
-            sent = [NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
-                    for i, f in enumerate(fs)]
+            sent = [
+                NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
+                for i, f in enumerate(fs)
+            ]
             got = [f.filtered_sets(ys[i]) + f.neighbour_filtered_sets(0, sent[1 - i]) for i, f in enumerate(fs)]
             for i, f in enumerate(fs):
                 f.update(ys[i], us[i], (sent[1 - i],))
@@ -275,8 +302,11 @@ def test_without_model_error_pi_stays_zero_and_the_filter_is_the_old_one_bit_for
 # -- the closed loop with the certificate --------------------------------------------------------------------
 def _kbm(**noise):
     cfg = preset("kbm")
-    sc = dataclasses.replace(cfg.scenario, uncertainty=UncertaintySpec(kind="switching", hold=1),
-                             noise=NoiseSpec(**noise) if noise else cfg.scenario.noise)
+    sc = dataclasses.replace(
+        cfg.scenario,
+        uncertainty=UncertaintySpec(kind="switching", hold=1),
+        noise=NoiseSpec(**noise) if noise else cfg.scenario.noise,
+    )
     return cfg, sc
 
 
@@ -310,6 +340,7 @@ def test_the_closed_form_square_root_of_a_2x2_shape():
     for well-conditioned, near-singular and singular shapes; tolerance: ~10 ulps of the shape's size
     (one square root and a handful of products), sqrt(eps) relative for the singular ones' null direction."""
     from rdlmpc.agents.modelerror import sqrtm_psd
+
     rng = np.random.default_rng(4)
     for S in [_psd(rng, 2) for _ in range(50)] + [_psd(rng, 2, rank=1) for _ in range(20)] + [np.zeros((2, 2))]:
         R = sqrtm_psd(S)
@@ -360,6 +391,7 @@ def test_two_carts_the_true_state_is_inside_the_certified_set(kind, tmp_path):
     above; before issue 24: 68 % at 0.99 with the default lambda(t)), and in the recorded error set. This
     includes the continuous-time residual the hull does not bound (docs/modelling.md)."""
     from rdlmpc.protocol.config import load
+
     path = tmp_path / "carts.toml"
     path.write_text(CARTS % kind)
     cfg = load(str(path))
@@ -383,6 +415,7 @@ def test_the_two_state_one_output_update_is_the_general_formula():
     """``filtered_sets``' Python-float path for (n, n_y) = (2, 1) against the formula in numpy (Joseph form,
     gain on Sigma + Pi / chi2), random data; tolerance 1e-13 relative: the same operations in another order."""
     from rdlmpc.agents.dkf import filtered_sets
+
     rng = np.random.default_rng(8)
     for _ in range(100):
         S, P, C = _psd(rng, 2), _psd(rng, 2), rng.standard_normal((1, 2))
@@ -403,15 +436,28 @@ def test_the_two_state_model_error_step_is_the_general_one():
     A = np.array([np.eye(2) + 0.1 * np.array([[0.0, 1.0], [-1.0 / mm, -0.4 / mm]]) for mm in (1.0, 2.0)])
     B = np.array([0.1 * np.array([[0.0], [1.0 / mm]]) for mm in (1.0, 2.0)])
     D = np.array([0.1 * np.array([[0.0, 0.0], [0.5 / mm, 0.0]]) for mm in (1.0, 2.0)])  # acts on the position
-    net = Net([A, A], [B, B], [D, D], [np.array([[1.0, 0.0]])] * 2, [(1,), (0,)],
-              [np.array([0.5, 0.0]), np.array([-0.3, 0.1])])
+    net = Net(
+        [A, A],
+        [B, B],
+        [D, D],
+        [np.array([[1.0, 0.0]])] * 2,
+        [(1,), (0,)],
+        [np.array([0.5, 0.0]), np.array([-0.3, 0.1])],
+    )
     runs = []
     for fast in (True, False):
         fs = []
         for i in range(2):
-            f = DistributedKalmanFilter(net.nominal(i), 1e-6 * np.eye(2), 1e-6 * np.eye(1), (1e-6 * np.eye(1),),
-                                        net.x0[i], 1e-4 * np.eye(2), C_neighbours=(net.C[1 - i],),
-                                        vertices=net.vertices(i))
+            f = DistributedKalmanFilter(
+                net.nominal(i),
+                1e-6 * np.eye(2),
+                1e-6 * np.eye(1),
+                (1e-6 * np.eye(1),),
+                net.x0[i],
+                1e-4 * np.eye(2),
+                C_neighbours=(net.C[1 - i],),
+                vertices=net.vertices(i),
+            )
             assert f._fast2
             f._fast2 = fast
             fs.append(f)
@@ -420,8 +466,10 @@ def test_the_two_state_model_error_step_is_the_general_one():
         for _ in range(60):
             ys = [r.standard_normal(1) for _ in range(2)]
             us = [r.standard_normal(1) for _ in range(2)]
-            sent = [NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
-                    for i, f in enumerate(fs)]
+            sent = [
+                NeighbourEstimate(f.x_prior.copy(), f.innovation(ys[i]), f.sigma.copy(), f.pi.copy())
+                for i, f in enumerate(fs)
+            ]
             for i, f in enumerate(fs):
                 f.update(ys[i], us[i], (sent[1 - i],))
             out.append([(f.x_prior.copy(), f.sigma.copy(), f.pi.copy()) for f in fs])
@@ -442,9 +490,14 @@ def generated(seed: int, Ts: float = 0.1) -> Net:
     system = random_system(seed)
     d = discretise(system, Ts)
     stack = lambda vs, f: np.array([getattr(v, f) for v in vs])  # noqa: E731
-    return Net([stack(vs, "A") for vs in d.vertices], [stack(vs, "B") for vs in d.vertices],
-               [stack(vs, "D") for vs in d.vertices], [vs[0].C for vs in d.vertices],
-               [tuple(vs[0].neighbours) for vs in d.vertices], [np.asarray(a.x0, dtype=float) for a in system.agents])
+    return Net(
+        [stack(vs, "A") for vs in d.vertices],
+        [stack(vs, "B") for vs in d.vertices],
+        [stack(vs, "D") for vs in d.vertices],
+        [vs[0].C for vs in d.vertices],
+        [tuple(vs[0].neighbours) for vs in d.vertices],
+        [np.asarray(a.x0, dtype=float) for a in system.agents],
+    )
 
 
 @pytest.mark.parametrize("kind", ["switching", "random"])

@@ -85,6 +85,7 @@ def test_close_sends_the_last_drop_summary(logger) -> None:
 def test_a_log_call_inside_the_publish_path_is_not_forwarded(logger) -> None:
     """The publish callable logs (as a Zenoh put could, or a local subscriber called back on
     the sender thread): that record is skipped, not forwarded again and again."""
+
     def publish(msg: NodeLog) -> None:
         logger.warning("inside publish of %r", msg.text)
         got.append(msg)
@@ -178,6 +179,7 @@ def test_python_levels_map_to_foxglove_levels() -> None:
     from rdlmpc.protocol.mcapview import foxglove_level
 
     # foxglove.LogLevel: UNKNOWN 0, DEBUG 1, INFO 2, WARNING 3, ERROR 4, FATAL 5
-    assert [foxglove_level(v) for v in (logging.DEBUG, logging.INFO, logging.WARNING, logging.ERROR,
-                                        logging.CRITICAL)] == [1, 2, 3, 4, 5]
+    assert [
+        foxglove_level(v) for v in (logging.DEBUG, logging.INFO, logging.WARNING, logging.ERROR, logging.CRITICAL)
+    ] == [1, 2, 3, 4, 5]
     assert (foxglove_level(35), foxglove_level(60), foxglove_level(5)) == (3, 5, 0)  # between levels: the lower

@@ -22,8 +22,11 @@ def stats(n: int, misses_at: set[int], planned: dict[int, tuple[int, ...]], held
     total, out = 0, []
     for k in range(n):
         total += k in misses_at
-        out.append(SimpleNamespace(k=k, deadline_misses_total=total, planned=planned.get(k, ()),
-                                   held=held.get(k, ()), zeroed=()))
+        out.append(
+            SimpleNamespace(
+                k=k, deadline_misses_total=total, planned=planned.get(k, ()), held=held.get(k, ()), zeroed=()
+            )
+        )
     return out
 
 
@@ -34,8 +37,12 @@ def mark(t: float, node: str, event: str, tick: int) -> PeerMark:
 @pytest.mark.timeout(10)
 def test_each_outage_spans_its_ticks_and_counts_what_covered_its_link() -> None:
     ticks = stats(15, misses_at={3, 5, 6, 7, 12}, planned={k: (1,) for k in (5, 6, 7, 8)}, held={9: (1, 2)})
-    marks = [mark(2.0, "agent-1", "heartbeat_stale", 5), mark(2.5, "agent-1", "liveliness_lost", 7),
-             mark(3.0, "agent-1", "up", 10), mark(4.0, "plant", "heartbeat_stale", 12)]
+    marks = [
+        mark(2.0, "agent-1", "heartbeat_stale", 5),
+        mark(2.5, "agent-1", "liveliness_lost", 7),
+        mark(3.0, "agent-1", "up", 10),
+        mark(4.0, "plant", "heartbeat_stale", 12),
+    ]
     a, p = outages(marks, ticks, n_links=3)
     # agent-1: one outage from its stall to its up (the lost token inside it is the same outage)
     assert (a.node, a.link, a.why, a.ticks, a.end) == ("agent-1", 1, "heartbeat_stale", (5, 10), marks[2])
@@ -46,7 +53,8 @@ def test_each_outage_spans_its_ticks_and_counts_what_covered_its_link() -> None:
         f"outage: agent-1 heartbeat_stale from {clock(T0 + 2)} (2.0 s after launch) to {clock(T0 + 3)} (3.0 s): "
         "ticks 5..9 (t = 0.5..1.0 s), 3 deadline misses run-wide; link 1: 4 ticks on its last plan, 1 held, 0 zeroed",
         f"outage: plant heartbeat_stale from {clock(T0 + 4)} (4.0 s after launch) to the end of the run: "
-        "ticks 12..14 (t = 1.2..1.5 s), 1 deadline misses run-wide"]
+        "ticks 12..14 (t = 1.2..1.5 s), 1 deadline misses run-wide",
+    ]
     assert outages([], ticks, 3) == [] and outage_lines([], 0.1) == []
 
 
@@ -64,7 +72,8 @@ def test_the_launchers_line_for_a_change_has_its_time_and_tick(capsys: pytest.Ca
     assert res.peer_events == [(down.t, "agent-2", "heartbeat_stale"), (up.t, "agent-2", "up")]
     # without progress only the down is said (as before), now with its wall time, time since launch and tick
     assert capsys.readouterr().err.splitlines() == [
-        f"agent-2: heartbeat_stale at {clock(down.wall)} ({down.t:.1f} s after launch, tick 8)"]
+        f"agent-2: heartbeat_stale at {clock(down.wall)} ({down.t:.1f} s after launch, tick 8)"
+    ]
 
 
 @pytest.mark.timeout(10)
@@ -79,14 +88,17 @@ def test_a_replay_pairs_the_launchers_recorded_changes_into_the_same_outages() -
     def ev(node: str, event: str, detail: str, k: int) -> RunEvent:
         return RunEvent(run="r", k=k, node=node, event=event, detail=detail)
 
-    events = [(t0 + 2_000_000_000, ev("launcher", "heartbeat_stale", "agent-1", 5)),
-              (t0 + 2_100_000_000, ev("agent-1", "rejoining", "restart 1", 6)),
-              (t0 + 2_500_000_000, ev("launcher", "restarted", "agent-1 restarted (1 of 1)", 7)),
-              (t0 + 3_000_000_000, ev("launcher", "up", "agent-1", 10)),]
+    events = [
+        (t0 + 2_000_000_000, ev("launcher", "heartbeat_stale", "agent-1", 5)),
+        (t0 + 2_100_000_000, ev("agent-1", "rejoining", "restart 1", 6)),
+        (t0 + 2_500_000_000, ev("launcher", "restarted", "agent-1 restarted (1 of 1)", 7)),
+        (t0 + 3_000_000_000, ev("launcher", "up", "agent-1", 10)),
+    ]
     marks = recorded_marks(events, t0)
     assert marks == [mark(2.0, "agent-1", "heartbeat_stale", 5), mark(3.0, "agent-1", "up", 10)]
     ticks = stats(15, misses_at={5, 6}, planned={k: (1,) for k in (5, 6, 7, 8, 9)}, held={})
     (o,) = outages(marks, ticks, n_links=3)
     assert (o.ticks, o.misses, o.planned) == ((5, 10), 2, 5)
     assert outage_lines([o], 0.1, since="the recording began")[0].startswith(
-        f"outage: agent-1 heartbeat_stale from {clock(T0 + 2)} (2.0 s after the recording began) to ")
+        f"outage: agent-1 heartbeat_stale from {clock(T0 + 2)} (2.0 s after the recording began) to "
+    )

@@ -37,15 +37,17 @@ def write(tmp_path: Path, text: str) -> Path:
 def test_a_hosts_file_is_read_and_every_mistake_is_one_line_naming_it(tmp_path: Path) -> None:
     f = write(tmp_path, "[host.b]\nlinks = [4, 5, 6, 7]\n[host.c]\nlinks = [1]\nagents_per_process = 2\n")
     assert read_hosts_file(f) == {"b": HostSpec((4, 5, 6, 7)), "c": HostSpec((1,), 2)}
-    bad = {"[host.b]\nlinks = [4\n": "is not valid TOML",
-           "[hosts.b]\nlinks = [4]\n": "unknown key(s) hosts",
-           "[host.b]\nlink = [4]\n": "[host.b]: unknown key(s) link",
-           "[host.b]\nagents_per_process = 1\n": "[host.b]: links is missing",
-           "[host.b]\nlinks = []\n": "links: expected a non-empty list",
-           "[host.b]\nlinks = [true]\n": "links: expected a non-empty list",
-           "[host.b]\nlinks = [1]\nagents_per_process = 0\n": "agents_per_process: expected an integer >= 1",
-           '[host."b/c"]\nlinks = [1]\n': "host name 'b/c'",
-           "": "names no host"}
+    bad = {
+        "[host.b]\nlinks = [4\n": "is not valid TOML",
+        "[hosts.b]\nlinks = [4]\n": "unknown key(s) hosts",
+        "[host.b]\nlink = [4]\n": "[host.b]: unknown key(s) link",
+        "[host.b]\nagents_per_process = 1\n": "[host.b]: links is missing",
+        "[host.b]\nlinks = []\n": "links: expected a non-empty list",
+        "[host.b]\nlinks = [true]\n": "links: expected a non-empty list",
+        "[host.b]\nlinks = [1]\nagents_per_process = 0\n": "agents_per_process: expected an integer >= 1",
+        '[host."b/c"]\nlinks = [1]\n': "host name 'b/c'",
+        "": "names no host",
+    }
     for text, what in bad.items():
         with pytest.raises(ConfigError) as err:
             read_hosts_file(write(tmp_path, text))
@@ -75,24 +77,30 @@ def test_host_options_and_the_placement_are_checked_against_the_run() -> None:
 def test_each_host_runs_its_links_one_or_k_to_a_process() -> None:
     procs = remote_processes({"b": HostSpec((7, 4, 5, 6)), "c": HostSpec((1, 2, 3), 2)}, 1, {"X": "1"}, "external")
     got = [(p.host, p.spec.name, list(p.spec.argv), p.nodes) for p in procs]
-    assert got == [("b", "agent-4", ["agent", "--link", "4"], ("agent-4",)),
-                   ("b", "agent-5", ["agent", "--link", "5"], ("agent-5",)),
-                   ("b", "agent-6", ["agent", "--link", "6"], ("agent-6",)),
-                   ("b", "agent-7", ["agent", "--link", "7"], ("agent-7",)),
-                   ("c", "agents-1-2", ["agents", "--links", "1", "2"], ("agent-1", "agent-2")),
-                   ("c", "agent-3", ["agent", "--link", "3"], ("agent-3",)),]
+    assert got == [
+        ("b", "agent-4", ["agent", "--link", "4"], ("agent-4",)),
+        ("b", "agent-5", ["agent", "--link", "5"], ("agent-5",)),
+        ("b", "agent-6", ["agent", "--link", "6"], ("agent-6",)),
+        ("b", "agent-7", ["agent", "--link", "7"], ("agent-7",)),
+        ("c", "agents-1-2", ["agents", "--links", "1", "2"], ("agent-1", "agent-2")),
+        ("c", "agent-3", ["agent", "--link", "3"], ("agent-3",)),
+    ]
     assert all(p.spec.restart and p.spec.env == {"X": "1", "RDLMPC_SECURITY": "external"} for p in procs)
 
 
 def test_the_router_sends_a_hosts_orders_to_it_alone_and_its_reports_to_the_launcher() -> None:
     acl = access_control("*", 4, False, hosts=("b", "c"))
     rules = {r["id"]: r for r in acl["rules"]}
-    policy_of = {s: [r for p in acl["policies"] if s in p["subjects"] for r in p["rules"]]
-                 for s in (x["id"] for x in acl["subjects"])}
+    policy_of = {
+        s: [r for p in acl["policies"] if s in p["subjects"] for r in p["rules"]]
+        for s in (x["id"] for x in acl["subjects"])
+    }
 
     def allowed(subject: str, message: str, flow: str, key: str) -> bool:
-        return any(message in rules[r]["messages"] and flow in rules[r]["flows"] and key in rules[r]["key_exprs"]
-                   for r in policy_of[subject])
+        return any(
+            message in rules[r]["messages"] and flow in rules[r]["flows"] and key in rules[r]["key_exprs"]
+            for r in policy_of[subject]
+        )
 
     order_b, report_b = hosting.order_key("b"), hosting.report_key("b")
     receive_order = [s for s in policy_of if allowed(s, "put", "egress", order_b)]
@@ -108,8 +116,12 @@ def test_the_router_sends_a_hosts_orders_to_it_alone_and_its_reports_to_the_laun
 def test_orders_and_reports_are_typed_and_a_bad_one_is_one_line() -> None:
     p = hosting.Prepare(run="r1", config={"a": 1}, zenoh={"agent-2": "{}"})
     assert hosting.decode_order(hosting.encode(p)) == p
-    for data in (b"{", b'{"kind": "start"}', json.dumps({"type": "stop", "run": "r1", "extra": 1}).encode(),
-                 json.dumps({"type": "launch", "run": "r1"}).encode()):
+    for data in (
+        b"{",
+        b'{"kind": "start"}',
+        json.dumps({"type": "stop", "run": "r1", "extra": 1}).encode(),
+        json.dumps({"type": "launch", "run": "r1"}).encode(),
+    ):
         with pytest.raises(ValueError, match="bad order") as err:
             hosting.decode_order(data)
         assert "\n" not in str(err.value)
@@ -123,7 +135,13 @@ def test_deploy_gives_each_host_daemon_a_user_and_its_file_in_its_folder(tmp_pat
     own = json.loads((tmp_path / "hosts" / "b" / "host-b.json5").read_text().partition("\n")[2])
     assert own["transport"]["auth"]["usrpwd"] == {"user": "host-b", "password": users["host-b"]}
     assert sorted(f.name for f in (tmp_path / "hosts" / "main").iterdir()) == [
-        "agent-0.json5", "agent-1.json5", "launcher.json5", "monitor.json5", "plant.json5", "recorder.json5"]
+        "agent-0.json5",
+        "agent-1.json5",
+        "launcher.json5",
+        "monitor.json5",
+        "plant.json5",
+        "recorder.json5",
+    ]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -168,8 +186,9 @@ class _Session:
         self.subs[hosting.ALL_HOSTS](SimpleNamespace(key_expr=hosting.host_token(host), kind=kind))
 
     def report(self, host: str, message) -> None:
-        self.subs[hosting.report_key(host)](SimpleNamespace(payload=SimpleNamespace(
-            to_bytes=lambda: hosting.encode(message))))
+        self.subs[hosting.report_key(host)](
+            SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: hosting.encode(message)))
+        )
 
 
 def _fleet(tmp_path: Path, said: list[str]) -> tuple[Fleet, _Session]:
@@ -238,8 +257,9 @@ def test_a_lost_hosts_agents_are_restarted_when_it_is_back(tmp_path: Path) -> No
 def test_run_with_a_bad_hosts_file_or_without_a_router_of_its_own_is_one_line(tmp_path: Path, capsys) -> None:
     f = write(tmp_path, "[host.b]\nlinks = [9]\n")
     assert main(["run", "--hosts", str(f), "--out", str(tmp_path / "x.mcap")]) == 2
-    assert capsys.readouterr().err.strip() == ("rdlmpc: error: --hosts: host b: link 9 is not a link of this run "
-                                               "(0..2)")
+    assert capsys.readouterr().err.strip() == (
+        "rdlmpc: error: --hosts: host b: link 9 is not a link of this run (0..2)"
+    )
     assert main(["run", "--host", "b=2", "--out", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("rdlmpc: error: --hosts: needs --connect ROUTER and --deploy DIR") and "\n" not in err
@@ -249,8 +269,10 @@ def test_run_with_a_bad_hosts_file_or_without_a_router_of_its_own_is_one_line(tm
 
 def test_a_host_daemon_with_a_bad_name_or_router_is_one_line(capsys) -> None:
     assert main(["host", "--name", "a/b", "--connect", "tcp/127.0.0.1:7447"]) == 2
-    assert capsys.readouterr().err.strip() == ("rdlmpc: error: --name: host name 'a/b': expected letters, digits, "
-                                               "'.', '_', '-' (at most 63), starting with a letter or digit")
+    assert capsys.readouterr().err.strip() == (
+        "rdlmpc: error: --name: host name 'a/b': expected letters, digits, "
+        "'.', '_', '-' (at most 63), starting with a letter or digit"
+    )
     assert main(["host", "--name", "b", "--connect", "10.0.0.1:7447"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("rdlmpc: error: --connect") and "\n" not in err

@@ -36,8 +36,9 @@ class _Inbox:
 
 
 def _control(k: int, link: int, u: float) -> Control:
-    return Control(run="r1", k=k, link=link, u=np.array([u]), status="", step_time=0.0,
-                   plan=np.array([[u + 0.1], [u + 0.2]]))
+    return Control(
+        run="r1", k=k, link=link, u=np.array([u]), status="", step_time=0.0, plan=np.array([[u + 0.1], [u + 0.2]])
+    )
 
 
 def test_past_its_deadline_the_plant_still_takes_what_is_queued() -> None:
@@ -52,8 +53,7 @@ def test_past_its_deadline_the_plant_still_takes_what_is_queued() -> None:
 def test_the_newest_late_input_per_link_is_kept_and_older_ones_ignored() -> None:
     # link 0 sent for ticks 2 and 3 (both late at tick 5); link 1 for tick 1, older than the tick-2
     # message the plant already applied from; link 2's tick-4 message then its tick-3 one
-    msgs = [_control(2, 0, 0.2), _control(3, 0, 0.3), _control(1, 1, 9.0), _control(4, 2, 2.4),
-            _control(3, 2, 2.3)]
+    msgs = [_control(2, 0, 0.2), _control(3, 0, 0.3), _control(1, 1, 9.0), _control(4, 2, 2.4), _control(3, 2, 2.3)]
     tr = _Inbox(msgs)
     got, late = _collect(tr, 5, 3, time.monotonic() - 1.0, stop_early=False, made_at=[-1, 2, -1])
     assert got == {}
@@ -91,8 +91,9 @@ class _Transport(_Inbox):
         if isinstance(msg, Measurement):
             self.measured += 1
             if self.measured == self.n:  # every y(0) out: the agents answer later, from another thread
-                answer = threading.Timer(ANSWER_AFTER_S, lambda k=msg.k: [self.inbox.put(_control(k, i, 0.0))
-                                                                         for i in range(self.n)])
+                answer = threading.Timer(
+                    ANSWER_AFTER_S, lambda k=msg.k: [self.inbox.put(_control(k, i, 0.0)) for i in range(self.n)]
+                )
                 answer.daemon = True
                 answer.start()
 

@@ -66,21 +66,24 @@ JOIN_LEAVE = [{"at": 0.3, "join": "link2", "x0": [0.05, 0.0]}, {"at": 0.6, "leav
 
 
 # -- the description --------------------------------------------------------------------------------
-@pytest.mark.parametrize("events, absent, message", [
-    ([{"at": 0.3, "join": "link9"}], (2,), "event[0]: join of 'link9': no agent named 'link9'"),
-    ([{"at": 0.3, "join": "link1"}], (2,), "event[0]: join of 'link1': the agent is present already"),
-    ([{"at": 0.3, "leave": "link2"}], (2,), "event[0]: leave of 'link2': the agent is not present"),
-    ([{"at": 0.3, "join": "link2", "leave": "link0"}], (2,), "event[0]: expected exactly one of join"),
-    ([{"at": 0.3}], (2,), "event[0]: expected exactly one of join"),
-    ([{"at": 0.3, "join": "link2", "speed": 1}], (2,), "event[0].speed: unknown key"),
-    ([{"at": 0.3, "join": "link2", "x0": [1.0]}], (2,), "event[0].x0"),
-    ([{"at": 0.3, "leave": "link0", "x0": [1.0, 0.0]}], (2,), "event[0].x0: only a join has an initial state"),
-    ([{"at": -1.0, "join": "link2"}], (2,), "event[0].at: expected a time > 0 [s]"),
-    ([{"at": 5.0, "join": "link2"}], (2,), "event[0].at: 5.0 s is tick 50, after the run's last tick 9"),
-    ([{"at": 0.3, "join": "link2"}, {"at": 0.3, "leave": "link0"}], (2,), "(one change per tick)"),
-    ([{"at": 0.3, "leave": "link0"}, {"at": 0.6, "leave": "link1"}], (2,), "it is the last agent present"),
-    ([{"at": 0.3, "join": "link2"}, {"at": 0.5, "leave": "link0"}], (2,), "tick 5 is within 3 ticks of event[0]'s"),
-])
+@pytest.mark.parametrize(
+    "events, absent, message",
+    [
+        ([{"at": 0.3, "join": "link9"}], (2,), "event[0]: join of 'link9': no agent named 'link9'"),
+        ([{"at": 0.3, "join": "link1"}], (2,), "event[0]: join of 'link1': the agent is present already"),
+        ([{"at": 0.3, "leave": "link2"}], (2,), "event[0]: leave of 'link2': the agent is not present"),
+        ([{"at": 0.3, "join": "link2", "leave": "link0"}], (2,), "event[0]: expected exactly one of join"),
+        ([{"at": 0.3}], (2,), "event[0]: expected exactly one of join"),
+        ([{"at": 0.3, "join": "link2", "speed": 1}], (2,), "event[0].speed: unknown key"),
+        ([{"at": 0.3, "join": "link2", "x0": [1.0]}], (2,), "event[0].x0"),
+        ([{"at": 0.3, "leave": "link0", "x0": [1.0, 0.0]}], (2,), "event[0].x0: only a join has an initial state"),
+        ([{"at": -1.0, "join": "link2"}], (2,), "event[0].at: expected a time > 0 [s]"),
+        ([{"at": 5.0, "join": "link2"}], (2,), "event[0].at: 5.0 s is tick 50, after the run's last tick 9"),
+        ([{"at": 0.3, "join": "link2"}, {"at": 0.3, "leave": "link0"}], (2,), "(one change per tick)"),
+        ([{"at": 0.3, "leave": "link0"}, {"at": 0.6, "leave": "link1"}], (2,), "it is the last agent present"),
+        ([{"at": 0.3, "join": "link2"}, {"at": 0.5, "leave": "link0"}], (2,), "tick 5 is within 3 ticks of event[0]'s"),
+    ],
+)
 def test_a_bad_event_is_one_line_naming_it(events, absent, message) -> None:
     with pytest.raises(ConfigError) as e:
         chain_config(events, absent)
@@ -88,9 +91,11 @@ def test_a_bad_event_is_one_line_naming_it(events, absent, message) -> None:
 
 
 def test_what_plug_and_play_does_not_run_with_is_refused_in_one_line() -> None:
-    for changes, message in (({"run": {"method": "c-mpc"}}, "needs a distributed method"),
-                             ({"run": {"decide_every": 2}}, "runs with run.decide_every = 1"),
-                             ({"topology": {"absent": ["v9"]}}, "topology.absent: no agent named 'v9'"),):
+    for changes, message in (
+        ({"run": {"method": "c-mpc"}}, "needs a distributed method"),
+        ({"run": {"decide_every": 2}}, "runs with run.decide_every = 1"),
+        ({"topology": {"absent": ["v9"]}}, "topology.absent: no agent named 'v9'"),
+    ):
         with pytest.raises(ConfigError, match=message) as e:
             preset("platoon_merge").replace(**changes)
         assert "\n" not in str(e.value)
@@ -129,9 +134,22 @@ def _eq20_min_eig(cert, vertices, agent) -> float:
     block at its recorded x(k|k), E and multiplier, against ``vertices`` (those of the system in force)."""
     Q = np.array(cert.Q)
     Y = np.array(cert.F) @ Q
-    blocks = lmi_blocks(vertices, sqrtm_psd(agent.M), sqrtm_psd(agent.R), Q, Y, np.array(cert.K), cert.gamma,
-                        np.array(cert.x_hat), cert.alpha, cert.alpha * cert.beta, cert.beta, agent.u_max ** 2,
-                        np.array(cert.error_shape), cert.containment_multiplier)
+    blocks = lmi_blocks(
+        vertices,
+        sqrtm_psd(agent.M),
+        sqrtm_psd(agent.R),
+        Q,
+        Y,
+        np.array(cert.K),
+        cert.gamma,
+        np.array(cert.x_hat),
+        cert.alpha,
+        cert.alpha * cert.beta,
+        cert.beta,
+        agent.u_max**2,
+        np.array(cert.error_shape),
+        cert.containment_multiplier,
+    )
     return min(float(np.linalg.eigvalsh(b).min()) / max(1.0, float(np.abs(b).max())) for b in blocks)
 
 
@@ -192,8 +210,10 @@ def test_a_join_a_neighbour_cannot_cover_is_refused_naming_it(formation_without)
     tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
     d = tr.changes[0]
     assert not d.accepted and d.tick == 20
-    assert d.reason.startswith("agent 'r1' cannot cover the new certified set of 'r2': it needs an interaction "
-                               "bound of ") and "\n" not in d.reason
+    assert (
+        d.reason.startswith("agent 'r1' cannot cover the new certified set of 'r2': it needs an interaction bound of ")
+        and "\n" not in d.reason
+    )
     by = {v.agent: v for v in d.verdicts}
     assert by["r2"].certified and by["r1"].beta + by["r2"].q_lmax > by["r1"].capacity
     assert np.array_equal(tr.x, formation_without.x) and np.array_equal(tr.u, formation_without.u)
@@ -203,10 +223,19 @@ def test_the_decision_rule() -> None:
     """decide() on hand-made reports: every reporter in and certified, and each covers the redesigned agents it
     hears; else refused naming the first that did not."""
     ch = Change(JOIN, "b")
-    plan = ChangePlan(ch, Topology(frozenset({0}), frozenset()), Topology(frozenset({0, 1}), frozenset({0})),
-                      (1,), (0,), {0: (1,), 1: ()}, {0: "a", 1: "b"})
-    ok = (Verdict("a", True, "", link=0, redesigned=False, beta=1.0, capacity=10.0, q_lmax=2.0),
-          Verdict("b", True, "", link=1, beta=1.0, capacity=1.0, q_lmax=3.0))
+    plan = ChangePlan(
+        ch,
+        Topology(frozenset({0}), frozenset()),
+        Topology(frozenset({0, 1}), frozenset({0})),
+        (1,),
+        (0,),
+        {0: (1,), 1: ()},
+        {0: "a", 1: "b"},
+    )
+    ok = (
+        Verdict("a", True, "", link=0, redesigned=False, beta=1.0, capacity=10.0, q_lmax=2.0),
+        Verdict("b", True, "", link=1, beta=1.0, capacity=1.0, q_lmax=3.0),
+    )
     assert decide(ch, 4, None, plan, ok).accepted
     wide = (ok[0], replace(ok[1], q_lmax=9.5))
     d = decide(ch, 4, None, plan, wide)
@@ -272,6 +301,7 @@ BAD_REQUESTS = (("join", "link9"), ("join", "link1"), ("swap", "link1"), ("leave
 def _ask_badly(run: str, endpoint: str, sec: RunSecurity) -> int:
     """While the run is at tick 1 or 2, :data:`BAD_REQUESTS` as the launcher, and one good-looking request as
     agent-0 (on its own key, which the ACL lets it use); returns the number of ticks seen by then."""
+
     def request(kind: str, agent: str) -> bytes:
         return TopologyRequest(run=run, k=0, kind=kind, agent=agent, x0=np.zeros(0), source="launcher").encode()
 
@@ -306,8 +336,15 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
     out = tmp_path / "pnp.mcap"
     run, port = "t" + uuid.uuid4().hex[:12], free_port()
     sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "pnp.logs")
-    res, seen = launch_beside(lambda: _ask_badly(run, f"tcp/127.0.0.1:{port}", sec), cfg, out, join_timeout=120,
-                              run=run, security=sec, port=port)
+    res, seen = launch_beside(
+        lambda: _ask_badly(run, f"tcp/127.0.0.1:{port}", sec),
+        cfg,
+        out,
+        join_timeout=120,
+        run=run,
+        security=sec,
+        port=port,
+    )
     assert res.completed, res.reason
     assert seen < 3, "the bad requests must come before link2's join"
     s = summarise(str(out))
@@ -318,8 +355,10 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
     assert "topology: tick 3: applied: every affected agent certified ('link1', 'link2')" in text
     assert "topology: tick 6: applied: every affected agent certified ('link1')" in text
     log = read_run(str(out))
-    assert [(m.k, m.kind, m.agent) for _, _, m in log.of_type(TopologyApplied)] == [(3, "join", "link2"),
-                                                                                    (6, "leave", "link0"),]
+    assert [(m.k, m.kind, m.agent) for _, _, m in log.of_type(TopologyApplied)] == [
+        (3, "join", "link2"),
+        (6, "leave", "link0"),
+    ]
     refusals = [m for _, _, m in log.of_type(TopologyDecision) if not m.accepted]
     assert [(m.kind, m.agent) for m in refusals] == list(BAD_REQUESTS)
     assert all(m.reason and "\n" not in m.reason and m.source == "launcher" for m in refusals)
@@ -330,8 +369,12 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
     counters = stopped_counters(out)
     assert counters["plant"]["topology_request_refused"] == len(BAD_REQUESTS)
     assert counters["plant"]["rejected.topology_not_launcher"] == 1
-    assert not any(v for n, c in counters.items() for k, v in c.items()
-                   if (k.startswith("rejected") and n != "plant") or k == "topology_mismatch"), counters
+    assert not any(
+        v
+        for n, c in counters.items()
+        for k, v in c.items()
+        if (k.startswith("rejected") and n != "plant") or k == "topology_mismatch"
+    ), counters
     rec = load(str(out))  # every tick, an absent agent's measurement NaN
     assert rec.x.shape == (11, 6) and np.isnan(rec.y[:3, 2]).all() and np.isfinite(rec.y[3:6]).all()
     assert_matches_reference(out, tol=0.0)
@@ -361,15 +404,26 @@ def test_a_refused_change_and_a_join_from_outside_over_zenoh(tmp_path) -> None:
     out = tmp_path / "pnp2.mcap"
     run, port = "t" + uuid.uuid4().hex[:12], free_port()
     sec = RunSecurity.generate(run, cfg.n_agents, False, tmp_path / "pnp2.logs")
-    res, (answer, mode) = launch_beside(lambda: _join_from_outside(run, f"tcp/127.0.0.1:{port}", sec, out, 7),
-                                        cfg, out, join_timeout=120, run=run, security=sec, port=port)
+    res, (answer, mode) = launch_beside(
+        lambda: _join_from_outside(run, f"tcp/127.0.0.1:{port}", sec, out, 7),
+        cfg,
+        out,
+        join_timeout=120,
+        run=run,
+        security=sec,
+        port=port,
+    )
     assert res.completed, res.reason
     assert mode == 0o600 and not socket_path(out).exists()
     log = read_run(str(out))
     refused = [m for _, _, m in log.of_type(TopologyDecision) if not m.accepted]
     assert [(m.k, m.agent) for m in refused] == [(6, "link2")]
-    assert refused[0].reason.startswith("agent 'link1' cannot certify: eq. 20 has no certified solution with the "
-                                        "new neighbours") and "\n" not in refused[0].reason
+    assert (
+        refused[0].reason.startswith(
+            "agent 'link1' cannot certify: eq. 20 has no certified solution with the new neighbours"
+        )
+        and "\n" not in refused[0].reason
+    )
     applied = [(m.k, m.kind, m.agent) for _, _, m in log.of_type(TopologyApplied)]
     assert answer["accepted"] and applied == [(3, "leave", "link0"), (answer["k"], "join", "link0")]
     s = summarise(str(out))

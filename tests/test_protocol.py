@@ -55,24 +55,90 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
     return [
         Measurement(run=RUN, k=0, link=0, y=arr(1), t=0.1),
         Measurement(run=RUN, k=2**40, link=7, y=[-0.0], t=5e-324),
-        Estimate(run=RUN, k=3, link=1, x_prior=arr(2), innovation=arr(1), sigma=sig,
-                 q_lmax=NAN, plan=np.zeros((0, 2)), pi=0.5 * sig),
-        Estimate(run=RUN, k=4, link=2, x_prior=arr(2), innovation=arr(1), sigma=np.eye(2),
-                 q_lmax=1 / 3, plan=arr(5, 2), pi=np.zeros((2, 2))),
+        Estimate(
+            run=RUN,
+            k=3,
+            link=1,
+            x_prior=arr(2),
+            innovation=arr(1),
+            sigma=sig,
+            q_lmax=NAN,
+            plan=np.zeros((0, 2)),
+            pi=0.5 * sig,
+        ),
+        Estimate(
+            run=RUN,
+            k=4,
+            link=2,
+            x_prior=arr(2),
+            innovation=arr(1),
+            sigma=np.eye(2),
+            q_lmax=1 / 3,
+            plan=arr(5, 2),
+            pi=np.zeros((2, 2)),
+        ),
         # a Control with its certificate part: the check of its input against certificate k = 5 of link 2
-        Control(run=RUN, k=7, link=2, u=arr(1), status="reused", step_time=0.02, plan=np.zeros((0, 1)),
-                certificate=5, neighbours_missing=[1, 3], alpha=0.5, beta=1e-3, fallback=False,
-                solver_status="reused", lmi_min_eig=arr(3), solve_time=0.01, detail="", applied="qp",
-                margin=1e-3, x_hat=arr(2), z_hat=arr(2), chi2=9.21, error_shape=arr(2, 2), z_radius=0.5,
-                ball="error"),
+        Control(
+            run=RUN,
+            k=7,
+            link=2,
+            u=arr(1),
+            status="reused",
+            step_time=0.02,
+            plan=np.zeros((0, 1)),
+            certificate=5,
+            neighbours_missing=[1, 3],
+            alpha=0.5,
+            beta=1e-3,
+            fallback=False,
+            solver_status="reused",
+            lmi_min_eig=arr(3),
+            solve_time=0.01,
+            detail="",
+            applied="qp",
+            margin=1e-3,
+            x_hat=arr(2),
+            z_hat=arr(2),
+            chi2=9.21,
+            error_shape=arr(2, 2),
+            z_radius=0.5,
+            ball="error",
+        ),
         Control(run=RUN, k=3, link=1, u=arr(3), status="optimal", step_time=0.0, plan=arr(2, 3)),
-        Certificate(run=RUN, k=5, link=2, gamma=12.5, Q=arr(2, 2), F=arr(1, 2), K=arr(1, 2),
-                    lmi_names=["a", "b", "c"], containment_multiplier=0.25),
-        Certificate(run=RUN, k=0, link=-1, gamma=3.0, Q=arr(4, 4), F=arr(2, 4), K=np.zeros((2, 0)),
-                    lmi_names=[], containment_multiplier=NAN),
+        Certificate(
+            run=RUN,
+            k=5,
+            link=2,
+            gamma=12.5,
+            Q=arr(2, 2),
+            F=arr(1, 2),
+            K=arr(1, 2),
+            lmi_names=["a", "b", "c"],
+            containment_multiplier=0.25,
+        ),
+        Certificate(
+            run=RUN,
+            k=0,
+            link=-1,
+            gamma=3.0,
+            Q=arr(4, 4),
+            F=arr(2, 4),
+            K=np.zeros((2, 0)),
+            lmi_names=[],
+            containment_multiplier=NAN,
+        ),
         PlantTruth(run=RUN, k=9, x=arr(6), weights=arr(6), w=arr(6), v_noise=arr(3), t=0.9),
-        PlantStats(run=RUN, k=9, u_applied=arr(3), held=[2], zeroed=[], planned=(), deadline_misses_total=4,
-                   tick_wall=0.003, stage_cost=2.25),
+        PlantStats(
+            run=RUN,
+            k=9,
+            u_applied=arr(3),
+            held=[2],
+            zeroed=[],
+            planned=(),
+            deadline_misses_total=4,
+            tick_wall=0.003,
+            stage_cost=2.25,
+        ),
         Heartbeat(run=RUN, k=9, node="agent-0", seq=17, wall=1.7e9, stats={"rejected": 2}),
         Heartbeat(run=RUN, k=0, node="plant", seq=0, wall=0.0, stats={}),
         Heartbeat(run=RUN, k=0, node="recorder", seq=0, wall=0.0, stats={}),
@@ -80,21 +146,62 @@ def make_samples(rng: np.random.Generator | None = None) -> list[Message]:
         RunEvent(run=RUN, k=0, node="agent-3", event="started", detail="pid 42"),
         # a general system's agent: three states, two outputs (the sizes are the message's own)
         Measurement(run=RUN, k=1, link=3, y=arr(2), t=0.1),
-        Estimate(run=RUN, k=1, link=3, x_prior=arr(3), innovation=arr(2), sigma=np.diag([1.0, 2.0, 0.5]),
-                 q_lmax=0.25, plan=arr(4, 3), pi=np.diag([0.5, 0.0, 0.25])),
-        NodeLog(run=RUN, k=7, node="plant", level=30, logger="rdlmpc", text="rejected message on …: ünïcode",
-                file="/x/plant/node.py", line=120, wall=TRICKY[4], dropped=0),
+        Estimate(
+            run=RUN,
+            k=1,
+            link=3,
+            x_prior=arr(3),
+            innovation=arr(2),
+            sigma=np.diag([1.0, 2.0, 0.5]),
+            q_lmax=0.25,
+            plan=arr(4, 3),
+            pi=np.diag([0.5, 0.0, 0.25]),
+        ),
+        NodeLog(
+            run=RUN,
+            k=7,
+            node="plant",
+            level=30,
+            logger="rdlmpc",
+            text="rejected message on …: ünïcode",
+            file="/x/plant/node.py",
+            line=120,
+            wall=TRICKY[4],
+            dropped=0,
+        ),
         RunEvent(run=RUN, k=9, node="plant", event="stopped", detail="", counters={"sent.RunEvent": 1}),
         # a cooperative iterate's plan (rd_lmpc.iterations), with its terminal weight; NaN: no certificate
         Plan(run=RUN, k=6, link=1, iteration=2, plan=arr(20, 2), terminal_weight=arr(2, 2)),
         Plan(run=RUN, k=0, link=0, iteration=0, plan=np.zeros((0, 2)), terminal_weight=np.full((2, 2), NAN)),
         # plug and play: a change of the topology asked, decided and applied (protocol/plugplay.py)
         TopologyRequest(run=RUN, k=30, kind="join", agent="link2", x0=arr(2), source="schedule"),
-        TopologyDecision(run=RUN, k=30, kind="join", agent="link2", accepted=False, reason="agent 'link1' …: ünï",
-                         affected=(1, 2), certified=(2,), decide_time=TRICKY[4], source="schedule"),
+        TopologyDecision(
+            run=RUN,
+            k=30,
+            kind="join",
+            agent="link2",
+            accepted=False,
+            reason="agent 'link1' …: ünï",
+            affected=(1, 2),
+            certified=(2,),
+            decide_time=TRICKY[4],
+            source="schedule",
+        ),
         TopologyApplied(run=RUN, k=60, kind="leave", agent="link0", present=(1, 2)),
-        TopologyReport(run=RUN, k=30, kind="join", agent="link2", node="agent-1", redesigned=True, certified=False,
-                       what="eq. 20 …: ünï", q_lmax=0.0, beta=TRICKY[4], capacity=0.0, report_time=TRICKY[4]),
+        TopologyReport(
+            run=RUN,
+            k=30,
+            kind="join",
+            agent="link2",
+            node="agent-1",
+            redesigned=True,
+            certified=False,
+            what="eq. 20 …: ünï",
+            q_lmax=0.0,
+            beta=TRICKY[4],
+            capacity=0.0,
+            report_time=TRICKY[4],
+        ),
     ]
 
 
@@ -142,8 +249,7 @@ def test_every_type_has_samples_and_unique_schema():
     # RunEvent 2: its counters field; Estimate 3 with the model-error shape pi, Certificate 3 with the error
     # shape and the containment multiplier (issue 24)
     # Control 3 and Certificate 4: the certificate split by rate (protocol/legacy.py reads the older ones)
-    versions = {Measurement: 2, Estimate: 3, PlantTruth: 2, Control: 3, PlantStats: 4, Certificate: 4,
-                RunEvent: 2}
+    versions = {Measurement: 2, Estimate: 3, PlantTruth: 2, Control: 3, PlantStats: 4, Certificate: 4, RunEvent: 2}
     for t in MESSAGE_TYPES:
         assert t.SCHEMA.startswith("rdlmpc.") and t.VERSION == versions.get(t, 1) and t.TOPIC
         assert by_schema(t.SCHEMA) is t
@@ -153,8 +259,12 @@ def test_every_type_has_samples_and_unique_schema():
 def test_round_trip_bit_exact(msg: Message):
     data = msg.encode()
     n_links = 3 if isinstance(msg, (PlantTruth, PlantStats)) else 8
-    for back in (type(msg).decode(data), decode_any(data), decode_any(bytearray(data)),
-                 type(msg).decode(memoryview(data), run=RUN, n_links=n_links)):
+    for back in (
+        type(msg).decode(data),
+        decode_any(data),
+        decode_any(bytearray(data)),
+        type(msg).decode(memoryview(data), run=RUN, n_links=n_links),
+    ):
         assert type(back) is type(msg)
         assert back == msg
         for name in field_names(type(msg)):
@@ -192,8 +302,9 @@ def test_construction_copies_and_freezes():
     with pytest.raises(AttributeError):
         m.k = 3  # type: ignore[misc]
     # numpy scalars are accepted and normalised to Python types
-    m2 = Control(run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0,
-                 plan=np.zeros((0, 1)))
+    m2 = Control(
+        run=RUN, k=np.int64(3), link=np.int32(1), u=[np.float32(0.5)], status="", step_time=0.0, plan=np.zeros((0, 1))
+    )
     assert type(m2.k) is int and type(m2.link) is int
     assert Control.decode(m2.encode()) == m2
 
@@ -250,8 +361,12 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
     ("missing-schema", EST, delf("schema"), "Estimate.schema: missing field"),
     ("missing-v", EST, delf("v"), "Estimate.v: missing field"),
     ("unknown", EST, setf("foo", 1), "Estimate.foo: unknown field"),
-    ("schema", EST, setf("schema", "rdlmpc.Control"),
-     "Estimate.schema: expected 'rdlmpc.Estimate', got 'rdlmpc.Control'"),
+    (
+        "schema",
+        EST,
+        setf("schema", "rdlmpc.Control"),
+        "Estimate.schema: expected 'rdlmpc.Estimate', got 'rdlmpc.Control'",
+    ),
     ("version", EST, setf("v", 4), "Estimate.v: unsupported version 4, expected 3"),
     ("version-old", EST, setf("v", 1), "Estimate.v: unsupported version 1, expected 3"),
     ("version-ctrl", CTRL, setf("v", 1), "Control.v: unsupported version 1, expected 3"),
@@ -285,12 +400,19 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
     ("big-tick", EST, setf("k", 2**64 - 1), "Estimate.k: expected a 64-bit int, got 18446744073709551615"),
     ("hb-big", HB, setf("stats", {"n": 2**63}), "Heartbeat.stats['n']: expected a 64-bit int, got 9223372036854775808"),
     ("neg-link", EST, setf("link", -1), "Estimate.link: expected >= 0, got -1"),
-    ("run-slash", EST, setf("run", "a/b"),
-     "Estimate.run: invalid name 'a/b': expected 1-64 characters from [A-Za-z0-9_-]"),
-    ("run-empty", EST, setf("run", ""),
-     "Estimate.run: invalid name '': expected 1-64 characters from [A-Za-z0-9_-]"),
-    ("run-long", EST, setf("run", "r" * 65),
-     f"Estimate.run: invalid name '{'r' * 65}': expected 1-64 characters from [A-Za-z0-9_-]"),
+    (
+        "run-slash",
+        EST,
+        setf("run", "a/b"),
+        "Estimate.run: invalid name 'a/b': expected 1-64 characters from [A-Za-z0-9_-]",
+    ),
+    ("run-empty", EST, setf("run", ""), "Estimate.run: invalid name '': expected 1-64 characters from [A-Za-z0-9_-]"),
+    (
+        "run-long",
+        EST,
+        setf("run", "r" * 65),
+        f"Estimate.run: invalid name '{'r' * 65}': expected 1-64 characters from [A-Za-z0-9_-]",
+    ),
     ("u-empty", CTRL, setf("u", []), "Control.u: expected shape (3,), got (0,)"),  # m from the plan's width
     ("status-int", CTRL, setf("status", 0), "Control.status: expected str, got int"),
     # a certificate is a solution of eq. 20: finite (a tick without one has no certificate in force)
@@ -300,23 +422,38 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
     # NaN alpha and beta travel only without a certificate in force (eq. 20 had no solution)
     ("cert-alpha-nan", CTRL_CERT, setf("alpha", NAN), "Control.alpha: NaN allowed only without a certificate in force"),
     ("cert-beta-nan", CTRL_CERT, setf("beta", NAN), "Control.beta: NaN allowed only without a certificate in force"),
-    ("cert-alpha-inf", CTRL_CERT, setf("alpha", float("inf")), "Control.alpha: expected a finite value or NaN, "
-                                                               "got inf"),
+    (
+        "cert-alpha-inf",
+        CTRL_CERT,
+        setf("alpha", float("inf")),
+        "Control.alpha: expected a finite value or NaN, got inf",
+    ),
     ("cert-F", CERT, setf("F", [[1.0, 2.0, 3.0]]), "Certificate.F: expected shape (m, 2), got (1, 3)"),
     ("cert-K", CERT, setf("K", [[1.0], [2.0]]), "Certificate.K: expected shape (1, p), got (2, 1)"),
     ("cert-names", CTRL_CERT, setf("lmi_min_eig", [[1.0]]), "Control.lmi_min_eig: expected shape (L,), got (1, 1)"),
-    ("cert-name-type", CERT, setf("lmi_names", ["a", 1, "c"]),
-     "Certificate.lmi_names[1]: expected str, got int"),
+    ("cert-name-type", CERT, setf("lmi_names", ["a", 1, "c"]), "Certificate.lmi_names[1]: expected str, got int"),
     ("cert-link", CERT, setf("link", -2), "Certificate.link: expected >= -1, got -2"),
     ("cert-id", CTRL_CERT, setf("certificate", -2), "Control.certificate: expected >= -1, got -2"),
-    ("cert-shape", CTRL_CERT, setf("error_shape", [[1.0, 2.0, 3.0]]),
-     "Control.error_shape: expected shape (2, 2), got (1, 3)"),
+    (
+        "cert-shape",
+        CTRL_CERT,
+        setf("error_shape", [[1.0, 2.0, 3.0]]),
+        "Control.error_shape: expected shape (2, 2), got (1, 3)",
+    ),
     ("cert-fallback", CTRL_CERT, setf("fallback", 0), "Control.fallback: expected bool, got int"),
     ("cert-solve", CTRL_CERT, setf("solve_time", -1.0), "Control.solve_time: expected >= 0.0, got -1.0"),
-    ("cert-miss-dup", CTRL_CERT, setf("neighbours_missing", [1, 1]),
-     "Control.neighbours_missing: expected unique items"),
-    ("cert-miss-neg", CTRL_CERT, setf("neighbours_missing", [-1]),
-     "Control.neighbours_missing[0]: expected >= 0, got -1"),
+    (
+        "cert-miss-dup",
+        CTRL_CERT,
+        setf("neighbours_missing", [1, 1]),
+        "Control.neighbours_missing: expected unique items",
+    ),
+    (
+        "cert-miss-neg",
+        CTRL_CERT,
+        setf("neighbours_missing", [-1]),
+        "Control.neighbours_missing[0]: expected >= 0, got -1",
+    ),
     ("truth-alpha", TRUTH, setf("alpha", [1.0, 2.0]), "PlantTruth.alpha: unknown field"),  # now `weights`
     ("truth-v1", TRUTH, setf("v", 1), "PlantTruth.v: unsupported version 1, expected 2"),
     ("truth-odd", TRUTH, setf("x", [1.0, 2.0, 3.0]), "PlantTruth.w: expected shape (3,), got (6,)"),
@@ -326,20 +463,36 @@ REJECTIONS: list[tuple[str, int, Mut, str]] = [
     ("truth-w", TRUTH, setf("w", [1.0, 2.0]), "PlantTruth.w: expected shape (6,), got (2,)"),
     ("stats-held", STATS, setf("held", [2, 2]), "PlantStats.held: expected unique items"),
     ("stats-held-type", STATS, setf("held", 2), "PlantStats.held: expected array, got int"),
-    ("stats-misses", STATS, setf("deadline_misses_total", -3),
-     "PlantStats.deadline_misses_total: expected >= 0, got -3"),
+    (
+        "stats-misses",
+        STATS,
+        setf("deadline_misses_total", -3),
+        "PlantStats.deadline_misses_total: expected >= 0, got -3",
+    ),
     ("hb-neg", HB, setf("stats", {"rejected": -1}), "Heartbeat.stats['rejected']: expected >= 0, got -1"),
     ("hb-bool", HB, setf("stats", {"rejected": True}), "Heartbeat.stats['rejected']: expected int, got bool"),
     ("hb-map", HB, setf("stats", [1]), "Heartbeat.stats: expected map, got array"),
     ("hb-key", HB, setf("stats", {"": 1}), "Heartbeat.stats: expected non-empty str keys, got ''"),
     ("hb-seq", HB, setf("seq", -1), "Heartbeat.seq: expected >= 0, got -1"),
-    ("hb-node", HB, setf("node", "agent 0"),
-     "Heartbeat.node: invalid name 'agent 0': expected 1-64 characters from [A-Za-z0-9_-]"),
-    ("ev-node", EV, setf("node", "a*"),
-     "RunEvent.node: invalid name 'a*': expected 1-64 characters from [A-Za-z0-9_-]"),
+    (
+        "hb-node",
+        HB,
+        setf("node", "agent 0"),
+        "Heartbeat.node: invalid name 'agent 0': expected 1-64 characters from [A-Za-z0-9_-]",
+    ),
+    (
+        "ev-node",
+        EV,
+        setf("node", "a*"),
+        "RunEvent.node: invalid name 'a*': expected 1-64 characters from [A-Za-z0-9_-]",
+    ),
     ("ev-ext", EV, setf("detail", msgpack.ExtType(5, b"x")), "RunEvent.detail: expected str, got ExtType"),
-    ("ev-counters", EV, setf("counters", {"sent.Control": "3"}),
-     "RunEvent.counters['sent.Control']: expected int, got str"),
+    (
+        "ev-counters",
+        EV,
+        setf("counters", {"sent.Control": "3"}),
+        "RunEvent.counters['sent.Control']: expected int, got str",
+    ),
     ("ev-no-counters", EV, delf("counters"), "RunEvent.counters: missing field"),
 ]
 
@@ -368,7 +521,7 @@ def test_rejections(case):
         assert str(info.value) == expected
         assert isinstance(info.value, ValueError)
         assert expected.startswith(info.value.field + ": ")
-        assert info.value.reason == expected[len(info.value.field) + 2:]
+        assert info.value.reason == expected[len(info.value.field) + 2 :]
 
 
 def test_decode_context_checks():
@@ -380,8 +533,9 @@ def test_decode_context_checks():
     Estimate.decode(est.encode(), run=RUN, n_links=2)
     # the central certificate (-1) is in range for any chain
     Certificate.decode(SAMPLES[CERT_CENTRAL].encode(), n_links=1)
-    with pytest.raises(ProtocolError,
-                       match=r"^Control\.neighbours_missing\[1\]: expected link index in \[0, 3\), got 3$"):
+    with pytest.raises(
+        ProtocolError, match=r"^Control\.neighbours_missing\[1\]: expected link index in \[0, 3\), got 3$"
+    ):
         Control.decode(SAMPLES[CTRL_CERT].encode(), n_links=3)
     with pytest.raises(ProtocolError, match=r"^PlantStats\.held\[0\]: expected link index in \[0, 2\), got 2$"):
         PlantStats.decode(SAMPLES[STATS].encode(), n_links=2)
@@ -405,27 +559,64 @@ def _mixed_system():
     from rdlmpc.plant.system import Agent, Coupling, System
 
     a = Agent(name="small", A=np.eye(2), B=[[0.0], [1.0]], C=[[1.0, 0.0]], u_max=1.0, x0=[0.0, 0.0])
-    b = Agent(name="big", A=[np.eye(3), 0.5 * np.eye(3)], B=np.ones((3, 2)), C=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
-              u_max=[1.0, 2.0], x0=[0.0, 0.0, 0.0])
-    return System(agents=(a, b), couplings=(Coupling("small", "big", np.ones((3, 2))),
-                                            Coupling("big", "small", np.ones((2, 3)))))
+    b = Agent(
+        name="big",
+        A=[np.eye(3), 0.5 * np.eye(3)],
+        B=np.ones((3, 2)),
+        C=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+        u_max=[1.0, 2.0],
+        x0=[0.0, 0.0, 0.0],
+    )
+    return System(
+        agents=(a, b), couplings=(Coupling("small", "big", np.ones((3, 2))), Coupling("big", "small", np.ones((2, 3))))
+    )
 
 
 def _est(link: int, n: int, ny: int, H: int = 0) -> Estimate:
-    return Estimate(run=RUN, k=0, link=link, x_prior=np.zeros(n), innovation=np.zeros(ny), sigma=np.eye(n),
-                    q_lmax=NAN, plan=np.zeros((H, n)), pi=np.zeros((n, n)))
+    return Estimate(
+        run=RUN,
+        k=0,
+        link=link,
+        x_prior=np.zeros(n),
+        innovation=np.zeros(ny),
+        sigma=np.eye(n),
+        q_lmax=NAN,
+        plan=np.zeros((H, n)),
+        pi=np.zeros((n, n)),
+    )
 
 
 def _cert(link: int, n: int, m: int, p: int) -> Certificate:
-    return Certificate(run=RUN, k=0, link=link, gamma=1.0, Q=np.eye(n), F=np.zeros((m, n)), K=np.zeros((m, p)),
-                       lmi_names=[], containment_multiplier=0.0)
+    return Certificate(
+        run=RUN,
+        k=0,
+        link=link,
+        gamma=1.0,
+        Q=np.eye(n),
+        F=np.zeros((m, n)),
+        K=np.zeros((m, p)),
+        lmi_names=[],
+        containment_multiplier=0.0,
+    )
 
 
 def _ctrl_cert(link: int, n: int, m: int, p: int) -> Control:
     """A Control with a certificate part of the shapes ``n``, ``p``."""
-    return Control(run=RUN, k=0, link=link, u=np.zeros(m), status="optimal", step_time=0.0, plan=np.zeros((0, m)),
-                   certificate=0, alpha=0.1, beta=1.0, x_hat=np.zeros(n), z_hat=np.zeros(p),
-                   error_shape=np.zeros((n, n)))
+    return Control(
+        run=RUN,
+        k=0,
+        link=link,
+        u=np.zeros(m),
+        status="optimal",
+        step_time=0.0,
+        plan=np.zeros((0, m)),
+        certificate=0,
+        alpha=0.1,
+        beta=1.0,
+        x_hat=np.zeros(n),
+        z_hat=np.zeros(p),
+        error_shape=np.zeros((n, n)),
+    )
 
 
 def test_system_dims_per_agent_and_whole():
@@ -434,8 +625,7 @@ def test_system_dims_per_agent_and_whole():
     assert dims(_est(0, 2, 1)) == {"n": 2, "ny": 1, "m": 1, "p": 3}
     assert dims(_est(1, 3, 2)) == {"n": 3, "ny": 2, "m": 2, "p": 2}
     assert dims(_cert(-1, 5, 3, 0)) == {"n": 5, "m": 3, "p": 0}  # the central controller's certificate
-    truth = PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=np.full(3, 0.5), w=np.zeros(5), v_noise=np.zeros(3),
-                       t=0.0)
+    truth = PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=np.full(3, 0.5), w=np.zeros(5), v_noise=np.zeros(3), t=0.0)
     assert dims(truth) == {"X": 5, "U": 3, "Y": 3, "W": 3}
     assert (system.n_states, system.n_inputs, system.n_outputs, system.n_weights) == (5, 3, 3, 3)
 
@@ -443,16 +633,32 @@ def test_system_dims_per_agent_and_whole():
 def test_check_dims_accepts_the_right_sizes():
     dims = system_dims(_mixed_system())
     good = [
-        _est(0, 2, 1, H=4), _est(1, 3, 2), _est(1, 3, 2, H=5),
+        _est(0, 2, 1, H=4),
+        _est(1, 3, 2),
+        _est(1, 3, 2, H=5),
         Measurement(run=RUN, k=0, link=0, y=[0.1], t=0.0),
         Measurement(run=RUN, k=0, link=1, y=[0.1, 0.2], t=0.0),
         Control(run=RUN, k=0, link=1, u=[0.0, 1.0], status="", step_time=0.0, plan=np.zeros((0, 2))),
-        _cert(0, 2, 1, 3), _cert(1, 3, 2, 2), _cert(-1, 5, 3, 0), _ctrl_cert(0, 2, 1, 3), _ctrl_cert(1, 3, 2, 2),
+        _cert(0, 2, 1, 3),
+        _cert(1, 3, 2, 2),
+        _cert(-1, 5, 3, 0),
+        _ctrl_cert(0, 2, 1, 3),
+        _ctrl_cert(1, 3, 2, 2),
         _ctrl_cert(1, 0, 2, 0),  # no arrays in the part (C-MPC's links)
         PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5), v_noise=np.zeros(3), t=0.0),
-        PlantStats(run=RUN, k=0, u_applied=np.zeros(3), held=[], zeroed=[], planned=(), deadline_misses_total=0,
-                   tick_wall=0.0, stage_cost=0.0),
-        SAMPLES[HB], SAMPLES[EV],  # no sizes at all
+        PlantStats(
+            run=RUN,
+            k=0,
+            u_applied=np.zeros(3),
+            held=[],
+            zeroed=[],
+            planned=(),
+            deadline_misses_total=0,
+            tick_wall=0.0,
+            stage_cost=0.0,
+        ),
+        SAMPLES[HB],
+        SAMPLES[EV],  # no sizes at all
     ]
     for msg in good:
         assert msg.check_dims(dims(msg)) is msg
@@ -465,27 +671,66 @@ def test_check_dims_accepts_the_right_sizes():
         (lambda: _est(1, 2, 1), "Estimate.x_prior: expected n = 3 for this system, got 2"),
         (lambda: _est(0, 3, 2, H=2), "Estimate.x_prior: expected n = 2 for this system, got 3"),
         (lambda: _est(1, 3, 1), "Estimate.innovation: expected ny = 2 for this system, got 1"),
-        (lambda: Measurement(run=RUN, k=0, link=0, y=[0.1, 0.2], t=0.0),
-         "Measurement.y: expected ny = 1 for this system, got 2"),
-        (lambda: Control(run=RUN, k=0, link=1, u=[0.0], status="", step_time=0.0, plan=np.zeros((0, 1))),
-         "Control.u: expected m = 2 for this system, got 1"),
+        (
+            lambda: Measurement(run=RUN, k=0, link=0, y=[0.1, 0.2], t=0.0),
+            "Measurement.y: expected ny = 1 for this system, got 2",
+        ),
+        (
+            lambda: Control(run=RUN, k=0, link=1, u=[0.0], status="", step_time=0.0, plan=np.zeros((0, 1))),
+            "Control.u: expected m = 2 for this system, got 1",
+        ),
         (lambda: _cert(0, 2, 1, 2), "Certificate.K: expected p = 3 for this system, got 2"),
         (lambda: _cert(-1, 2, 1, 0), "Certificate.Q: expected n = 5 for this system, got 2"),
         (lambda: _ctrl_cert(1, 2, 2, 2), "Control.x_hat: expected n = 3 for this system, got 2"),
         (lambda: _ctrl_cert(0, 2, 1, 2), "Control.z_hat: expected p = 3 for this system, got 2"),
-        (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(6), weights=[1.0, 0.5, 0.5], w=np.zeros(6),
-                            v_noise=np.zeros(3), t=0.0), "PlantTruth.x: expected X = 5 for this system, got 6"),
-        (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 1.0], w=np.zeros(5),
-                            v_noise=np.zeros(3), t=0.0), "PlantTruth.weights: expected W = 3 for this system, got 2"),
-        (lambda: PlantTruth(run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5),
-                            v_noise=np.zeros(2), t=0.0), "PlantTruth.v_noise: expected Y = 3 for this system, got 2"),
-        (lambda: PlantStats(run=RUN, k=0, u_applied=np.zeros(2), held=[], zeroed=[], planned=(),
-                            deadline_misses_total=0, tick_wall=0.0, stage_cost=0.0),
-         "PlantStats.u_applied: expected U = 3 for this system, got 2"),
+        (
+            lambda: PlantTruth(
+                run=RUN, k=0, x=np.zeros(6), weights=[1.0, 0.5, 0.5], w=np.zeros(6), v_noise=np.zeros(3), t=0.0
+            ),
+            "PlantTruth.x: expected X = 5 for this system, got 6",
+        ),
+        (
+            lambda: PlantTruth(
+                run=RUN, k=0, x=np.zeros(5), weights=[1.0, 1.0], w=np.zeros(5), v_noise=np.zeros(3), t=0.0
+            ),
+            "PlantTruth.weights: expected W = 3 for this system, got 2",
+        ),
+        (
+            lambda: PlantTruth(
+                run=RUN, k=0, x=np.zeros(5), weights=[1.0, 0.5, 0.5], w=np.zeros(5), v_noise=np.zeros(2), t=0.0
+            ),
+            "PlantTruth.v_noise: expected Y = 3 for this system, got 2",
+        ),
+        (
+            lambda: PlantStats(
+                run=RUN,
+                k=0,
+                u_applied=np.zeros(2),
+                held=[],
+                zeroed=[],
+                planned=(),
+                deadline_misses_total=0,
+                tick_wall=0.0,
+                stage_cost=0.0,
+            ),
+            "PlantStats.u_applied: expected U = 3 for this system, got 2",
+        ),
     ],
-    ids=["est-n", "est-n-plan", "est-ny", "meas-ny", "ctrl-m", "cert-p", "cert-central", "ctrl-cert-n", "ctrl-cert-p",
-         "truth-X", "truth-W",
-         "truth-Y", "stats-U"],
+    ids=[
+        "est-n",
+        "est-n-plan",
+        "est-ny",
+        "meas-ny",
+        "ctrl-m",
+        "cert-p",
+        "cert-central",
+        "ctrl-cert-n",
+        "ctrl-cert-p",
+        "truth-X",
+        "truth-W",
+        "truth-Y",
+        "stats-U",
+    ],
 )
 def test_check_dims_rejects_the_wrong_sizes(make, expected):
     msg = make()
@@ -553,8 +798,17 @@ def test_decode_any_unknown_schema():
 
 def test_construction_validates_like_decode():
     with pytest.raises(ProtocolError, match=r"^Estimate\.sigma: expected shape \(2, 2\), got \(2,\)$"):
-        Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0],
-                 sigma=np.zeros(2), q_lmax=1.0, plan=[], pi=np.zeros((2, 2)))
+        Estimate(
+            run=RUN,
+            k=0,
+            link=0,
+            x_prior=[0.0, 0.0],
+            innovation=[0.0],
+            sigma=np.zeros(2),
+            q_lmax=1.0,
+            plan=[],
+            pi=np.zeros((2, 2)),
+        )
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype <U1$"):
         Control(run=RUN, k=0, link=0, u=np.array(["a"]), status="", step_time=0.0, plan=np.zeros((0, 1)))
     with pytest.raises(ProtocolError, match=r"^Control\.u: expected a float array, got dtype bool$"):
@@ -565,6 +819,7 @@ def test_reserved_field_names():
     import dataclasses
 
     with pytest.raises(TypeError, match="reserved"):
+
         @dataclasses.dataclass(frozen=True, eq=False)
         class Bad(Message):  # noqa: F841
             v: int = 0
@@ -686,11 +941,44 @@ def test_json_view_nan_is_null():
 # Fast paths: coerce() gives what the exact validation gives
 # --------------------------------------------------------------------------
 
-FLOAT_EDGES = [0.0, -0.0, 1.0, -2.5, 5e-324, 1.7976931348623157e308, -1.7976931348623157e308,
-               1e200, NAN, math.inf, -math.inf]
-ODD = [True, False, np.bool_(True), 3, -1, 2**63, -(2**63) - 1, np.int64(7), np.float32(0.5),
-       np.float64(0.25), "a", "run-1", "a/b", "", b"x", None, {}, {"a": 1}, [], (),
-       msgpack.ExtType(1, b"x"), 1.5, NAN]
+FLOAT_EDGES = [
+    0.0,
+    -0.0,
+    1.0,
+    -2.5,
+    5e-324,
+    1.7976931348623157e308,
+    -1.7976931348623157e308,
+    1e200,
+    NAN,
+    math.inf,
+    -math.inf,
+]
+ODD = [
+    True,
+    False,
+    np.bool_(True),
+    3,
+    -1,
+    2**63,
+    -(2**63) - 1,
+    np.int64(7),
+    np.float32(0.5),
+    np.float64(0.25),
+    "a",
+    "run-1",
+    "a/b",
+    "",
+    b"x",
+    None,
+    {},
+    {"a": 1},
+    [],
+    (),
+    msgpack.ExtType(1, b"x"),
+    1.5,
+    NAN,
+]
 
 
 class _SubArray(np.ndarray):
@@ -709,8 +997,14 @@ def _json_ref(a: np.ndarray) -> Any:
 def _typed(value: Any) -> Any:
     """Value, type and float64 bits, recursively (True and 1 differ)."""
     if isinstance(value, np.ndarray):
-        return ("ndarray", value.shape, value.strides, value.dtype.str, value.flags.writeable,
-                value.view(np.uint64).tolist())
+        return (
+            "ndarray",
+            value.shape,
+            value.strides,
+            value.dtype.str,
+            value.flags.writeable,
+            value.view(np.uint64).tolist(),
+        )
     if isinstance(value, (list, tuple)):
         return (type(value).__name__, [_typed(v) for v in value])
     return (type(value).__name__, bits(value))
@@ -729,8 +1023,10 @@ def _outcome(fn: Callable, value: Any, dims: dict) -> Any:
 def _random_array_value(rng: np.random.Generator, spec: Any) -> Any:
     """A well-formed value for `spec` most of the time, often damaged."""
     ndim = len(spec.shape)
-    shape = [int(rng.integers(0, 4)) if rng.random() < 0.3 else
-             (d if isinstance(d, int) else int(rng.integers(1, 4))) for d in spec.shape]
+    shape = [
+        int(rng.integers(0, 4)) if rng.random() < 0.3 else (d if isinstance(d, int) else int(rng.integers(1, 4)))
+        for d in spec.shape
+    ]
     if rng.random() < 0.1:
         shape = [int(rng.integers(0, 4)) for _ in range(int(rng.integers(0, 4)))]
     if rng.random() < 0.05:
@@ -799,10 +1095,12 @@ def test_fast_coerce_matches_exact(spec):
         if isinstance(spec, ArraySpec):
             value = _random_array_value(rng, spec)
         elif isinstance(spec, ListSpec) and rng.random() < 0.8:
-            value = [_random_scalar(rng) if rng.random() < 0.2 else
-                     (f"n{rng.integers(3)}" if isinstance(spec.item, StrSpec)
-                      else int(rng.integers(-2, 4)))
-                     for _ in range(int(rng.integers(0, 4)))]
+            value = [
+                _random_scalar(rng)
+                if rng.random() < 0.2
+                else (f"n{rng.integers(3)}" if isinstance(spec.item, StrSpec) else int(rng.integers(-2, 4)))
+                for _ in range(int(rng.integers(0, 4)))
+            ]
             value = tuple(value) if rng.random() < 0.2 else value
         else:
             value = _random_scalar(rng)
@@ -820,16 +1118,26 @@ def test_fast_checks_match_numpy():
         s = rng.standard_normal((2, 2)) * 10.0 ** rng.integers(-300, 300, size=(2, 2))
         if rng.random() < 0.5:  # symmetric up to a few ulps, or exactly
             s[1, 0] = s[0, 1] * (1 + rng.integers(-3, 4) * 2.0**-52)
-        s[rng.integers(2), rng.integers(2)] = rng.choice([0.0, -0.0, 5e-324, 1.7976931348623157e308,
-                                                          -1.7976931348623157e308])
+        s[rng.integers(2), rng.integers(2)] = rng.choice(
+            [0.0, -0.0, 5e-324, 1.7976931348623157e308, -1.7976931348623157e308]
+        )
         if not np.isfinite(s).all():
             continue
         scale = max(1.0, float(np.max(np.abs(s))))
         with np.errstate(over="ignore", invalid="ignore"):
             asym = float(np.max(np.abs(s - s.T))) > Estimate.SYM_RTOL * scale
         try:
-            Estimate(run=RUN, k=0, link=0, x_prior=[0.0, 0.0], innovation=[0.0], sigma=s,
-                     q_lmax=0.0, plan=[], pi=np.zeros((2, 2)))
+            Estimate(
+                run=RUN,
+                k=0,
+                link=0,
+                x_prior=[0.0, 0.0],
+                innovation=[0.0],
+                sigma=s,
+                q_lmax=0.0,
+                plan=[],
+                pi=np.zeros((2, 2)),
+            )
             assert not asym, s
         except ProtocolError as exc:
             assert asym and str(exc) == "Estimate.sigma: expected a symmetric matrix", s
@@ -840,15 +1148,33 @@ def test_fast_checks_match_numpy():
             q[rng.integers(n), rng.integers(n)] = rng.choice([NAN, 1.7976931348623157e308, -0.0])
         gamma = NAN if rng.random() < 0.1 else 1.0
         expected = bool(np.isnan(q).any()) or math.isnan(gamma)
-        payload = dict(run=RUN, k=0, link=0, gamma=gamma, Q=q, F=np.zeros((1, n)), K=np.zeros((1, 0)),
-                       lmi_names=[], containment_multiplier=0.0)
+        payload = dict(
+            run=RUN,
+            k=0,
+            link=0,
+            gamma=gamma,
+            Q=q,
+            F=np.zeros((1, n)),
+            K=np.zeros((1, 0)),
+            lmi_names=[],
+            containment_multiplier=0.0,
+        )
         try:
             Certificate(**payload)
             assert not expected
         except ProtocolError as exc:
             assert expected and exc.reason in ("expected a finite value, got NaN", "expected finite values, got NaN")
-        view = Control(run=RUN, k=0, link=0, u=[0.0], status="", step_time=0.0, plan=np.zeros((0, 1)),
-                       x_hat=np.zeros(n), error_shape=q).to_json_dict()["error_shape"]
+        view = Control(
+            run=RUN,
+            k=0,
+            link=0,
+            u=[0.0],
+            status="",
+            step_time=0.0,
+            plan=np.zeros((0, 1)),
+            x_hat=np.zeros(n),
+            error_shape=q,
+        ).to_json_dict()["error_shape"]
         assert bits(view) == bits(_json_ref(q))
 
 
@@ -942,9 +1268,7 @@ def test_bad_keys_rejected(key):
         keys.parse_key(key)
 
 
-@pytest.mark.parametrize(
-    "run", ["a/b", "a*", "$*", "a#b", "a?", "a b", "a\tb", "", "x" * 65, "ü", "a\n"]
-)
+@pytest.mark.parametrize("run", ["a/b", "a*", "$*", "a#b", "a?", "a b", "a\tb", "", "x" * 65, "ü", "a\n"])
 def test_bad_run_ids_rejected(run):
     with pytest.raises(ProtocolError, match=r"^run: "):
         keys.run_prefix(run)
@@ -970,12 +1294,17 @@ DECODERS = [t.decode for t in MESSAGE_TYPES] + [decode_any]
 #: seeded payloads per type); ``RDLMPC_FUZZ_EXAMPLES=10000`` (or more) for a thorough run before a
 #: release. Derandomized, so a given count always tries the same inputs.
 FUZZ_EXAMPLES = int(os.environ.get("RDLMPC_FUZZ_EXAMPLES", "1000"))
-FUZZ = settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
-                derandomize=True, database=None)
+FUZZ = settings(
+    max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True, database=None
+)
 
 leaf = (
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats()
-    | st.text(max_size=8) | st.binary(max_size=8)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=8)
+    | st.binary(max_size=8)
 )
 values = st.recursive(
     leaf,
@@ -1020,7 +1349,7 @@ def test_fuzz_mutated_payloads(idx, data):
     raw = repack(payload)
     if how == "flip" and raw:
         pos = data.draw(st.integers(0, len(raw) - 1))
-        raw = raw[:pos] + bytes([raw[pos] ^ data.draw(st.integers(1, 255))]) + raw[pos + 1:]
+        raw = raw[:pos] + bytes([raw[pos] ^ data.draw(st.integers(1, 255))]) + raw[pos + 1 :]
     elif how == "cut":
         raw = raw[: data.draw(st.integers(0, len(raw)))]
     _only_protocol_errors(raw, [type(msg).decode, decode_any])
@@ -1053,9 +1382,19 @@ def test_an_estimate_converts_to_the_agents_outgoing_and_back_at_one_point() -> 
 
 # -- PlantStats version 3 (recordings before scheduled decisions) ------------------------------------------
 def v3_stats(**fields: Any) -> bytes:
-    payload = {"schema": "rdlmpc.PlantStats", "v": 3, "run": RUN, "k": 4, "u_applied": [0.5, 0.0, -0.25],
-               "held": [1], "zeroed": [], "planned": [2], "deadline_misses_total": 2, "tick_wall": 0.01,
-               "stage_cost": 1.5}
+    payload = {
+        "schema": "rdlmpc.PlantStats",
+        "v": 3,
+        "run": RUN,
+        "k": 4,
+        "u_applied": [0.5, 0.0, -0.25],
+        "held": [1],
+        "zeroed": [],
+        "planned": [2],
+        "deadline_misses_total": 2,
+        "tick_wall": 0.01,
+        "stage_cost": 1.5,
+    }
     return msgpack.packb({**payload, **fields}, use_bin_type=True)
 
 
@@ -1084,9 +1423,14 @@ def test_a_version_2_estimate_decodes_with_no_model_error_and_a_version_2_certif
     from rdlmpc.protocol.legacy import LegacyCertificate, legacy_certificate
 
     cert = SAMPLES[CERT].joined(SAMPLES[CTRL_CERT])  # the whole certificate, as version 3 sent it every tick
-    old = LegacyCertificate(run=RUN, k=7, link=2, step_time=0.02, neighbours_missing=[1],
-                            **{f.name: getattr(cert, f.name) for f in dataclasses.fields(cert)
-                               if f.metadata["rate"] != RATE_SOLVER})
+    old = LegacyCertificate(
+        run=RUN,
+        k=7,
+        link=2,
+        step_time=0.02,
+        neighbours_missing=[1],
+        **{f.name: getattr(cert, f.name) for f in dataclasses.fields(cert) if f.metadata["rate"] != RATE_SOLVER},
+    )
     c = legacy_certificate(v2_of(old, "error_shape", "containment_multiplier"))
     assert type(c) is LegacyCertificate and c.error_shape.shape == (2, 2) and np.isnan(c.error_shape).all()
     assert math.isnan(c.containment_multiplier) and bits(c.Q) == bits(cert.Q)
@@ -1106,8 +1450,15 @@ V1_COUNTERS = {"rejected": 0, "sent.Control": 30, "sent.RunEvent": 1}
 
 
 def v1_event(**fields: Any) -> bytes:
-    payload = {"schema": "rdlmpc.RunEvent", "v": 1, "run": RUN, "k": 30, "node": "agent-0", "event": "stopped",
-               "detail": json.dumps(V1_COUNTERS, sort_keys=True)}
+    payload = {
+        "schema": "rdlmpc.RunEvent",
+        "v": 1,
+        "run": RUN,
+        "k": 30,
+        "node": "agent-0",
+        "event": "stopped",
+        "detail": json.dumps(V1_COUNTERS, sort_keys=True),
+    }
     return msgpack.packb({**payload, **fields}, use_bin_type=True)
 
 
@@ -1122,17 +1473,20 @@ def test_a_version_1_run_event_decodes_as_version_2_with_its_counters_parsed_onc
     assert decode_any(v1_event(detail="")).counters == {}  # a stopped event without counters
 
 
-@pytest.mark.parametrize("fields, expected", [
-    ({"detail": '{"sent.Control": 3'}, "RunEvent.detail: version 1 counters are not valid JSON ("),
-    ({"detail": '{"sent.Control": 3.5}'}, "RunEvent.detail['sent.Control']: expected int, got float"),
-    ({"detail": '{"sent.Control": -1}'}, "RunEvent.detail['sent.Control']: expected >= 0, got -1"),
-    ({"detail": '{"sent.Control": true}'}, "RunEvent.detail['sent.Control']: expected int, got bool"),
-    ({"detail": "{" * 100_000}, "RunEvent.detail: version 1 counters are not valid JSON ("),
-    ({"counters": {}}, "RunEvent.counters: unknown field in version 1"),
-    ({"detail": 7}, "RunEvent.detail: expected str, got int"),
-    ({"extra": 1}, "RunEvent.extra: unknown field"),
-    ({"v": 0}, "RunEvent.v: unsupported version 0, expected 2"),
-])
+@pytest.mark.parametrize(
+    "fields, expected",
+    [
+        ({"detail": '{"sent.Control": 3'}, "RunEvent.detail: version 1 counters are not valid JSON ("),
+        ({"detail": '{"sent.Control": 3.5}'}, "RunEvent.detail['sent.Control']: expected int, got float"),
+        ({"detail": '{"sent.Control": -1}'}, "RunEvent.detail['sent.Control']: expected >= 0, got -1"),
+        ({"detail": '{"sent.Control": true}'}, "RunEvent.detail['sent.Control']: expected int, got bool"),
+        ({"detail": "{" * 100_000}, "RunEvent.detail: version 1 counters are not valid JSON ("),
+        ({"counters": {}}, "RunEvent.counters: unknown field in version 1"),
+        ({"detail": 7}, "RunEvent.detail: expected str, got int"),
+        ({"extra": 1}, "RunEvent.extra: unknown field"),
+        ({"v": 0}, "RunEvent.v: unsupported version 0, expected 2"),
+    ],
+)
 def test_a_malformed_version_1_run_event_is_one_line_naming_the_field(fields, expected):
     with pytest.raises(ProtocolError) as info:
         decode_any(v1_event(**fields))

@@ -62,7 +62,7 @@ def test_prediction_matrices_reproduce_the_recursion() -> None:
     x0, U, W = rng.normal(size=2), rng.normal(size=H), rng.normal(size=2 * H)
     x, rows = x0, []
     for k in range(H):
-        x = model.A @ x + model.B @ U[k:k + 1] + W[2 * k:2 * k + 2]
+        x = model.A @ x + model.B @ U[k : k + 1] + W[2 * k : 2 * k + 2]
         rows.append(x)
     np.testing.assert_allclose(Phi @ x0 + Gamma @ U + Psi @ W, np.concatenate(rows), rtol=1e-12, atol=1e-12)
 

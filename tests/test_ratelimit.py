@@ -114,8 +114,17 @@ def test_invented_keys_cannot_grow_the_limiter_without_bound() -> None:
 
 
 def estimate(k: int) -> bytes:
-    return Estimate(run=RUN, k=k, link=0, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
-                    q_lmax=1.0, plan=np.zeros((3, 2)), pi=np.zeros((2, 2))).encode()
+    return Estimate(
+        run=RUN,
+        k=k,
+        link=0,
+        x_prior=[0.1, 0.0],
+        innovation=[0.0],
+        sigma=np.eye(2) * 1e-4,
+        q_lmax=1.0,
+        plan=np.zeros((3, 2)),
+        pi=np.zeros((2, 2)),
+    ).encode()
 
 
 def test_triage_lets_the_first_wanted_message_of_each_tick_through_once() -> None:

@@ -41,28 +41,56 @@ def _messages(run: str, silent: tuple[str, ...] = ()):
         sent[f"agent-{i}"] = {"sent.Control": 0}
     for k in range(TICKS):
         x = rng.normal(size=2 * N) * 0.1
-        yield plant_key(run, "truth"), PlantTruth(run=run, k=k, x=x, weights=np.full(2 * N, 0.5), w=np.zeros(2 * N),
-                                                   v_noise=np.zeros(N), t=k * TS).encode(), k
+        yield (
+            plant_key(run, "truth"),
+            PlantTruth(
+                run=run, k=k, x=x, weights=np.full(2 * N, 0.5), w=np.zeros(2 * N), v_noise=np.zeros(N), t=k * TS
+            ).encode(),
+            k,
+        )
         sent["plant"]["sent.PlantTruth"] += 1
         for i in range(N):
-            yield link_key(run, i, "measurement"), Measurement(run=run, k=k, link=i, y=x[2 * i:2 * i + 1],
-                                                               t=k * TS).encode(), k
+            yield (
+                link_key(run, i, "measurement"),
+                Measurement(run=run, k=k, link=i, y=x[2 * i : 2 * i + 1], t=k * TS).encode(),
+                k,
+            )
             sent["plant"]["sent.Measurement"] += 1
         for i in range(N):
-            yield link_key(run, i, "control"), Control(run=run, k=k, link=i, u=[0.1 * i], status="optimal",
-                                                       step_time=0.0, plan=np.zeros((0, 1))).encode(), k
+            yield (
+                link_key(run, i, "control"),
+                Control(
+                    run=run, k=k, link=i, u=[0.1 * i], status="optimal", step_time=0.0, plan=np.zeros((0, 1))
+                ).encode(),
+                k,
+            )
             sent[f"agent-{i}"]["sent.Control"] += 1
-        yield plant_key(run, "stats"), PlantStats(run=run, k=k, u_applied=[0.0, 0.1, 0.2], held=(), zeroed=(),
-                                                   planned=(), deadline_misses_total=0, tick_wall=0.0,
-                                                   stage_cost=0.0).encode(), k
+        yield (
+            plant_key(run, "stats"),
+            PlantStats(
+                run=run,
+                k=k,
+                u_applied=[0.0, 0.1, 0.2],
+                held=(),
+                zeroed=(),
+                planned=(),
+                deadline_misses_total=0,
+                tick_wall=0.0,
+                stage_cost=0.0,
+            ).encode(),
+            k,
+        )
         sent["plant"]["sent.PlantStats"] += 1
     sent["recorder"] = {}
     for node, counters in sent.items():
         if node in silent:
             continue
         counters = {**counters, "sent.RunEvent": 1}
-        yield events_key(run, node), RunEvent(run=run, k=TICKS, node=node, event="stopped", detail="",
-                                              counters=counters).encode(), TICKS
+        yield (
+            events_key(run, node),
+            RunEvent(run=run, k=TICKS, node=node, event="stopped", detail="", counters=counters).encode(),
+            TICKS,
+        )
 
 
 def record(path: Path, silent: tuple[str, ...] = ()) -> Path:
@@ -92,10 +120,10 @@ def spans(data: bytes) -> dict[str, list[tuple[int, int]]]:
     assert check(data).status == INTACT
     out: dict[str, list[tuple[int, int]]] = {}
     footer = len(data) - 8 - 29
-    summary_start = int.from_bytes(data[footer + 9:footer + 17], "little")
+    summary_start = int.from_bytes(data[footer + 9 : footer + 17], "little")
     pos = 8
     while pos < summary_start:  # the data section's records, framed by their opcode and length
-        end = pos + 9 + int.from_bytes(data[pos + 1:pos + 9], "little")
+        end = pos + 9 + int.from_bytes(data[pos + 1 : pos + 9], "little")
         out.setdefault(Opcode(data[pos]).name, []).append((pos, end))
         pos = end
     out["summary"] = [(summary_start, footer)]
@@ -183,7 +211,7 @@ def test_a_truncated_file_replays_with_exit_7_and_an_intact_one_with_0(good: Pat
 
     cut = tmp_path / "cut.mcap"
     data = good.read_bytes()
-    cut.write_bytes(data[:len(data) // 2])
+    cut.write_bytes(data[: len(data) // 2])
     assert check(cut.read_bytes()).status == TRUNCATED
     assert main(["replay", str(cut)]) == 7
     out, err = capsys.readouterr()
@@ -198,5 +226,7 @@ def test_counts_of_only_some_nodes_are_compared_with_their_own_messages(tmp_path
     assert s.nodes_reporting == ("agent-0", "agent-1", "agent-2", "recorder")
     assert s.published == {"Control": N * TICKS, "RunEvent": N + 1}
     assert s.recorded == s.published and s.lost_messages == 0
-    assert ("delivery: published 184, recorded 184, lost in transit 0, lost in the file 0 (only 4 of 5 nodes "
-            "reported their counts, these are theirs (not reported: plant))") in format_summary(s)
+    assert (
+        "delivery: published 184, recorded 184, lost in transit 0, lost in the file 0 (only 4 of 5 nodes "
+        "reported their counts, these are theirs (not reported: plant))"
+    ) in format_summary(s)

@@ -101,8 +101,7 @@ def _one_agent(A, B, *, C=None, u_max=1.0, x0=(1.0, 0.0), time="discrete", Ts=0.
     agent = {"name": "lone", "A": A, "B": B, "u_max": u_max, "x0": list(x0)}
     if C is not None:
         agent["C"] = C
-    return {"run": {"method": "rd-lmpc", "Ts": Ts, "duration": 1.0, **run}, "system": {"time": time},
-            "agent": [agent]}
+    return {"run": {"method": "rd-lmpc", "Ts": Ts, "duration": 1.0, **run}, "system": {"time": time}, "agent": [agent]}
 
 
 #: the issue's case: an unstable mode (x1, mu = 1.2) that B does not reach
@@ -142,10 +141,15 @@ def test_the_coupled_system_is_tested_where_each_agent_passes() -> None:
     def agent(name: str, x0: list[float]) -> dict:
         return {"name": name, "A": [[0.5, 0.0], [0.0, 0.5]], "B": [[1.0], [0.0]], "u_max": 1.0, "x0": x0}
 
-    d = {"run": {"method": "d-mpc", "duration": 1.0}, "system": {"time": "discrete"},
-         "agent": [agent("a", [0.1, 0.0]), agent("b", [0.0, 0.1])],
-         "coupling": [{"from": "a", "to": "b", "A": [[0.0, 0.0], [0.0, 1.0]]},
-                      {"from": "b", "to": "a", "A": [[0.0, 0.0], [0.0, 1.0]]}]}
+    d = {
+        "run": {"method": "d-mpc", "duration": 1.0},
+        "system": {"time": "discrete"},
+        "agent": [agent("a", [0.1, 0.0]), agent("b", [0.0, 0.1])],
+        "coupling": [
+            {"from": "a", "to": "b", "A": [[0.0, 0.0], [0.0, 1.0]]},
+            {"from": "b", "to": "a", "A": [[0.0, 0.0], [0.0, 1.0]]},
+        ],
+    }
     text = _refusal(d)
     assert "the coupled system at vertices [0, 0] is not stabilisable: mode mu = 1.5" in text
     assert "along a.x2" in text or "along b.x2" in text
@@ -164,8 +168,11 @@ def test_a_sample_time_that_aliases_a_mode_is_named() -> None:
 def test_eq20_infeasible_at_x0_with_a_tiny_input_bound_names_u_max() -> None:
     # x+ = 1.5 x + u: holding x0 = 10 needs |F| > 0.5 on an ellipsoid through x0, so |u| up to 5; u_max = 2
     # cannot, u_max x 10 can
-    d = {"run": {"method": "rd-lmpc", "duration": 1.0}, "system": {"time": "discrete"},
-         "agent": [{"name": "tiny", "A": [[1.5]], "B": [[1.0]], "u_max": 2.0, "x0": [10.0]}]}
+    d = {
+        "run": {"method": "rd-lmpc", "duration": 1.0},
+        "system": {"time": "discrete"},
+        "agent": [{"name": "tiny", "A": [[1.5]], "B": [[1.0]], "u_max": 2.0, "x0": [10.0]}],
+    }
     text = _refusal(d)
     assert text.startswith("refused before the run: agent 'tiny': eq. 20 has no certified solution at x0")
     assert "feasible with u_max x10 (the input bound is the cause: raise u_max)" in text
@@ -174,8 +181,11 @@ def test_eq20_infeasible_at_x0_with_a_tiny_input_bound_names_u_max() -> None:
 
 
 def test_eq20_infeasible_at_a_huge_x0_names_x0() -> None:
-    d = {"run": {"method": "rd-lmpc", "duration": 1.0}, "system": {"time": "discrete"},
-         "agent": [{"name": "far", "A": [[1.5]], "B": [[1.0]], "u_max": 1.0, "x0": [8.0]}]}
+    d = {
+        "run": {"method": "rd-lmpc", "duration": 1.0},
+        "system": {"time": "discrete"},
+        "agent": [{"name": "far", "A": [[1.5]], "B": [[1.0]], "u_max": 1.0, "x0": [8.0]}],
+    }
     text = _refusal(d)
     assert "x0 /10 (the initial state is outside every certified set: start nearer the origin)" in text
     d["agent"][0]["x0"] = [0.8]
@@ -217,8 +227,11 @@ def test_the_carts_are_refused_exactly_where_the_controller_finds_no_certificate
     cfg = load(str(CARTS))
     dsys = discretise(cfg.system_spec, cfg.run.Ts)
     assert not model_defects(dsys)
-    failing = [a.name for i, a in enumerate(cfg.system_spec.agents)
-               if not feasible_at_start(certificate_at_start("rd-lmpc", dsys, i, cfg.noise, cfg.method_params))]
+    failing = [
+        a.name
+        for i, a in enumerate(cfg.system_spec.agents)
+        if not feasible_at_start(certificate_at_start("rd-lmpc", dsys, i, cfg.noise, cfg.method_params))
+    ]
     assert "r1" not in failing
     if not failing:
         preflight(cfg)
@@ -244,8 +257,14 @@ def _cli(tmp_path: Path, d: dict) -> subprocess.CompletedProcess:
     f = tmp_path / "system.toml"
     f.write_text(to_toml(from_dict(d)))
     env = {**os.environ, "RUST_BACKTRACE": "1"}
-    return subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "simulate", "--config", str(f)],
-                          capture_output=True, text=True, env=env, timeout=240, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "rdlmpc.launch.cli", "simulate", "--config", str(f)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=240,
+        cwd=ROOT,
+    )
 
 
 def test_the_cli_prints_one_line_and_exits_as_for_a_wrong_config(tmp_path: Path) -> None:

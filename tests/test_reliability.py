@@ -80,9 +80,11 @@ def assert_matches_reference(path: Path) -> None:
 # 1. Bad input to live agents
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.timeout(150)
-def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path, zenoh_router: EmbeddedRouter,
-                                                                  run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_bad_input_to_live_agents_is_counted_and_changes_nothing(
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """~3000 bad messages on the agents' measurement and neighbour-estimate keys during a lockstep
     run: random bytes, mutated valid payloads (schema, version, shapes, NaN/Inf, types, missing or
     unknown fields, another run, cut or flipped bytes), well-formed ones for stale, far-future or
@@ -149,11 +151,19 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
             hb_subs = [s.declare_subscriber(heartbeat_key(run, f"agent-{i}"), on_beat) for i in range(N)]
             for key, data, _ in plan:
                 pubs[key].put(data)
-            want = {f"agent-{i}": sum(1 for key, _, _ in plan
-                                      if key in {link_key(run, i, "measurement")}
-                                      | {link_key(run, j, "estimate") for j in neighbours[i]}) for i in range(N)}
-            wait_until(lambda: all(beats.get(n, 0) >= w for n, w in want.items()), 30,
-                       "every agent to count its share of the burst")
+            want = {
+                f"agent-{i}": sum(
+                    1
+                    for key, _, _ in plan
+                    if key in {link_key(run, i, "measurement")} | {link_key(run, j, "estimate") for j in neighbours[i]}
+                )
+                for i in range(N)
+            }
+            wait_until(
+                lambda: all(beats.get(n, 0) >= w for n, w in want.items()),
+                30,
+                "every agent to count its share of the burst",
+            )
             k_end = ticks[-1].k
             for h in hb_subs:
                 h.undeclare()
@@ -170,8 +180,10 @@ def test_bad_input_to_live_agents_is_counted_and_changes_nothing(tmp_path: Path,
         keys = {link_key(run, i, "measurement")} | {link_key(run, j, "estimate") for j in neighbours[i]}
         want = Counter(label for key, _, label in plan if key in keys)
         got = counters[f"agent-{i}"]
-        print(f"agent-{i}: expected {sum(want.values())} rejections, counted {got['rejected']}: "
-              f"{ {k: v for k, v in sorted(got.items()) if k.startswith('rejected.')} }")
+        print(
+            f"agent-{i}: expected {sum(want.values())} rejections, counted {got['rejected']}: "
+            f"{ {k: v for k, v in sorted(got.items()) if k.startswith('rejected.')} }"
+        )
         assert got["rejected"] == sum(want.values())
         assert got.get("rejected.stale_tick", 0) + got.get("rejected.duplicate_tick", 0) == want.pop("stale")
         for field, n in want.items():
@@ -235,9 +247,9 @@ def _ticks_on_disk(out: Path, snapshot: Path) -> int:
 
 
 @pytest.mark.timeout(150)
-def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: Path,
-                                                                       zenoh_router: EmbeddedRouter,
-                                                                       run_id: str) -> None:
+def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str
+) -> None:
     cfg = preset("paper").replace(run={"duration": 300.0})
     out = tmp_path / "killed.mcap"
     killed_at: list[int] = []
@@ -248,8 +260,11 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
             ticks, sub = stats_watcher(s, run_id)
             # Killed once complete chunks with enough ticks are on disk, read from a copy of the growing
             # file: how far the recorder lags the plant depends on the machine's load, not on the test.
-            wait_until(lambda: _ticks_on_disk(out, tmp_path / "snapshot.mcap") >= MIN_TICKS_ON_DISK, 120,
-                       "ticks being recorded")
+            wait_until(
+                lambda: _ticks_on_disk(out, tmp_path / "snapshot.mcap") >= MIN_TICKS_ON_DISK,
+                120,
+                "ticks being recorded",
+            )
             on_disk.append(_ticks_on_disk(out, tmp_path / "snapshot.mcap"))
             killed_at.append(ticks[-1].k)
             os.kill(_pid(out, "recorder"), signal.SIGKILL)
@@ -257,8 +272,13 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
 
     res, _ = launch_beside(kill_recorder, cfg, out, connect=zenoh_router.endpoint, run=run_id)
     assert not res.completed and any(d.node == "recorder" and "SIGKILL" in d.how for d in res.died), res.died
-    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "replay", str(out)], capture_output=True,
-                       text=True, timeout=120, cwd=ROOT)
+    p = subprocess.run(
+        [sys.executable, "-m", "rdlmpc.launch.cli", "replay", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     print(p.stdout, p.stderr[-3000:])
     assert p.returncode == 7  # the file's own code: truncated (protocol/mcapcheck.py), whatever the verdict
     assert "TRUNCATED recording: recovered every complete chunk" in p.stdout
@@ -268,13 +288,20 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
     assert recovered == list(range(len(recovered)))  # a prefix of the run, nothing missing inside it
     # the file only grows, so whatever complete chunks held before the kill is recovered after it
     assert s.truncated and len(recovered) >= on_disk[0] >= MIN_TICKS_ON_DISK
-    print(f"recorder killed at tick {killed_at[0]}; the plant ran {res.ticks} ticks; recovered "
-          f"{len(recovered)} ticks, {s.lost_bytes} bytes after the last complete record lost")
+    print(
+        f"recorder killed at tick {killed_at[0]}; the plant ran {res.ticks} ticks; recovered "
+        f"{len(recovered)} ticks, {s.lost_bytes} bytes after the last complete record lost"
+    )
     assert len(recovered) <= res.ticks
     # the views are made at close: the killed file has none, `rdlmpc views` writes a copy with every one
     assert log.counts.get("/plant/stats", 0) == 0
-    v = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", "views", str(out)], capture_output=True,
-                       text=True, timeout=120, cwd=ROOT)
+    v = subprocess.run(
+        [sys.executable, "-m", "rdlmpc.launch.cli", "views", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert v.returncode == 0, v.stderr[-3000:]
     copy = read_run(str(out.with_name("killed.views.mcap")))
     assert [(k, t, m.encode()) for k, t, m in copy.messages] == [(k, t, m.encode()) for k, t, m in log.messages]
@@ -285,15 +312,18 @@ def test_sigkill_of_the_recorder_leaves_every_complete_chunk_readable(tmp_path: 
 # 3. Dead agent (SIGKILL, restarted) and frozen agent (SIGSTOP)
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.timeout(170)
-def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zenoh_router: EmbeddedRouter,
-                                                            run_id: str) -> None:
+def test_killed_agent_is_bridged_then_restarted_and_rejoins(
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str
+) -> None:
     zero_after = 1
     # The plant waits input_deadline per tick for a missing input, so the outage lasts about
     # (restart time) / input_deadline ticks: a restarted agent is ready in ~0.5-1 s (its
     # problems come from the disk cache), so 0.2 s gives several ticks, enough to reach zero.
-    cfg = preset("paper").replace(run={"duration": 12.0, "zero_after": zero_after, "input_deadline": 0.2,
-                                       "neighbour_deadline": 0.1})
+    cfg = preset("paper").replace(
+        run={"duration": 12.0, "zero_after": zero_after, "input_deadline": 0.2, "neighbour_deadline": 0.1}
+    )
     T = cfg.scenario.n_ticks
     out = tmp_path / "dead.mcap"
     kill_agent, kill = killer(zenoh_router.endpoint, run_id, out, "agent-1", at_tick=20)
@@ -317,7 +347,7 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
     plan = {m.k: np.array(m.plan) for _, _, m in log.of_type(Control) if m.link == 1}[first - 1]
     H = len(plan)
     assert H > 0, "agent 1 sends an input plan"
-    for m in stats[first:last + 1]:
+    for m in stats[first : last + 1]:
         n = m.k - first + 1
         assert (1 in m.planned) == (n <= H), (m.k, n, H)
         assert (1 in m.held) == (H < n <= H + zero_after) and (1 in m.zeroed) == (n > H + zero_after)
@@ -328,8 +358,11 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
     # Neighbours noticed through liveliness within a second, and decided with their own prediction.
     evs = [(t, m) for _, t, m in log.of_type(RunEvent)]
     for j in (0, 2):
-        t_down = min(t for t, m in evs if m.node == f"agent-{j}" and m.event == "peer_down"
-                     and m.detail.startswith("agent-1") and t >= kill["t"])
+        t_down = min(
+            t
+            for t, m in evs
+            if m.node == f"agent-{j}" and m.event == "peer_down" and m.detail.startswith("agent-1") and t >= kill["t"]
+        )
         latency = (t_down - kill["t"]) / 1e9
         print(f"agent-{j} noticed the death of agent-1 after {latency * 1e3:.1f} ms (recorded time)")
         assert latency < 1.0
@@ -342,17 +375,22 @@ def test_killed_agent_is_bridged_then_restarted_and_rejoins(tmp_path: Path, zeno
     assert len(sync) == 1 and first < sync[0].k <= last + 1
     assert last - first + 1 > 1, "the outage should last more than one tick"
     assert T - last > 40, "the rejoined agent should run for a while (raise the duration)"
-    x = {m.k: np.array(m.x) for _, _, m in log.of_type(__import__("rdlmpc.protocol.messages",
-                                                                      fromlist=["PlantTruth"]).PlantTruth)}
-    print(f"outage ticks {first}..{last} ({last - first + 1}), rejoined at {sync[0].k}; "
-          f"|x| at rejoin {np.abs(x[last]).max():.2e}, at the end {np.abs(x[T - 1]).max():.2e}")
+    x = {
+        m.k: np.array(m.x)
+        for _, _, m in log.of_type(__import__("rdlmpc.protocol.messages", fromlist=["PlantTruth"]).PlantTruth)
+    }
+    print(
+        f"outage ticks {first}..{last} ({last - first + 1}), rejoined at {sync[0].k}; "
+        f"|x| at rejoin {np.abs(x[last]).max():.2e}, at the end {np.abs(x[T - 1]).max():.2e}"
+    )
     assert np.abs(x[T - 1]).max() < 0.02
-    assert all(1 not in m.held and 1 not in m.zeroed and 1 not in m.planned for m in stats[last + 1:])
+    assert all(1 not in m.held and 1 not in m.zeroed and 1 not in m.planned for m in stats[last + 1 :])
 
 
 @pytest.mark.timeout(150)
-def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, zenoh_router: EmbeddedRouter,
-                                                               run_id: str) -> None:
+def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str
+) -> None:
     cfg = preset("paper").replace(run={"duration": 12.0, "input_deadline": 0.5, "neighbour_deadline": 0.2})
     out = tmp_path / "frozen.mcap"
     marks: dict[str, float] = {}
@@ -376,12 +414,18 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
             marks["t_stop"] = time.monotonic()
             os.kill(pid, signal.SIGSTOP)
             try:
-                wait_until(lambda: any(e.event == "heartbeat_stale" for _, e in launcher_events), 5.0,
-                           "the launcher to see a stale heartbeat")
+                wait_until(
+                    lambda: any(e.event == "heartbeat_stale" for _, e in launcher_events),
+                    5.0,
+                    "the launcher to see a stale heartbeat",
+                )
                 marks["t_stale"] = next(t for t, e in launcher_events if e.event == "heartbeat_stale")
                 marks["k_stop"] = ticks[-1].k
-                wait_until(lambda: {e.node for _, e in launcher_events if e.event == "peer_down"}
-                           >= {"agent-0", "agent-2"}, 3.0, "the neighbours to see it down")
+                wait_until(
+                    lambda: {e.node for _, e in launcher_events if e.event == "peer_down"} >= {"agent-0", "agent-2"},
+                    3.0,
+                    "the neighbours to see it down",
+                )
             finally:
                 os.kill(pid, signal.SIGCONT)
             marks["t_cont"] = time.monotonic()
@@ -391,8 +435,10 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
 
     res, _ = launch_beside(freeze_agent, cfg, out, connect=zenoh_router.endpoint, run=run_id)
     detect = marks["t_stale"] - marks["t_stop"]
-    print(f"frozen agent seen as down after {detect:.2f} s (heartbeat timeout 1.5 s, period 0.5 s); "
-          f"events {res.peer_events}")
+    print(
+        f"frozen agent seen as down after {detect:.2f} s (heartbeat timeout 1.5 s, period 0.5 s); "
+        f"events {res.peer_events}"
+    )
     assert 1.0 <= detect <= 2.5
     assert res.completed and not res.died and not res.restarted, res
     log = read_run(str(out))
@@ -401,14 +447,21 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
     assert all(1 not in m.held and 1 not in m.zeroed for m in stats[-50:])  # back in the loop
     evs = [m for _, _, m in log.of_type(RunEvent)]
     for j in (0, 2):  # the neighbours saw it too, and stopped waiting for it
-        assert any(m.node == f"agent-{j}" and m.event == "peer_down" and m.detail == "agent-1 heartbeat_stale"
-                   for m in evs), j
+        assert any(
+            m.node == f"agent-{j}" and m.event == "peer_down" and m.detail == "agent-1 heartbeat_stale" for m in evs
+        ), j
     assert {m.node for m in evs if m.event == "stopped"} >= {"agent-0", "agent-1", "agent-2", "plant"}
     # replay names the outage from the file alone, with the ticks the launcher saw it span (launch/outages.py)
     (o,) = summarise(str(out)).outages
     (launched,) = res.outages
     assert (o.node, o.why, o.ticks, o.planned, o.held, o.zeroed) == (
-        "agent-1", "heartbeat_stale", launched.ticks, launched.planned, launched.held, launched.zeroed)
+        "agent-1",
+        "heartbeat_stale",
+        launched.ticks,
+        launched.planned,
+        launched.held,
+        launched.zeroed,
+    )
     assert o.end is not None and o.end.tick == launched.end.tick  # it came back, at the tick the launcher saw
 
 
@@ -416,9 +469,11 @@ def test_frozen_agent_is_caught_by_the_heartbeat_then_recovers(tmp_path: Path, z
 # 4. Lost and late messages (test-only fault injector, RDLMPC_FAULTS)
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.timeout(150)
 def test_rd_lmpc_stays_stable_with_10_percent_of_neighbour_estimates_dropped(
-        tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     cfg = preset("paper").replace(run={"duration": 10.0, "seed": 1, "neighbour_deadline": 0.05})
     T = cfg.scenario.n_ticks
     monkeypatch.setenv("RDLMPC_FAULTS", json.dumps({"drop": 0.1, "delay_ms": 2, "keys": "estimate", "seed": 1}))
@@ -433,9 +488,11 @@ def test_rd_lmpc_stays_stable_with_10_percent_of_neighbour_estimates_dropped(
     received = 4 * T  # agent 0 and 2 hear one neighbour, agent 1 two
     _, x, u = trajectories(str(out))
     penalty = s.cost / ref.cost() - 1
-    print(f"dropped {dropped} of {received} neighbour estimates ({dropped / received:.1%}), "
-          f"{missing} neighbour slots bridged by own prediction; cost {s.cost:.6f} vs {ref.cost():.6f} "
-          f"without faults: penalty {penalty:+.2%}; final max|x| {np.abs(x[-1]).max():.2e}")
+    print(
+        f"dropped {dropped} of {received} neighbour estimates ({dropped / received:.1%}), "
+        f"{missing} neighbour slots bridged by own prediction; cost {s.cost:.6f} vs {ref.cost():.6f} "
+        f"without faults: penalty {penalty:+.2%}; final max|x| {np.abs(x[-1]).max():.2e}"
+    )
     assert 0.05 * received <= dropped <= 0.15 * received
     assert missing >= dropped
     assert s.bound_violations == 0
@@ -446,7 +503,8 @@ def test_rd_lmpc_stays_stable_with_10_percent_of_neighbour_estimates_dropped(
 
 @pytest.mark.timeout(150)
 def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
-        tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``rd_lmpc.iterations = 3``, lockstep, 5 ticks; agent 1's Plans never reach anyone (test-only injector,
     every node's receive path). Each tick agents 0 and 2 wait for agent 1's iterate 0 up to the deadline,
     miss it and keep their iterate 0; agent 1 makes iterate 1 from theirs, then misses their iterate 1 (they
@@ -473,8 +531,9 @@ def test_a_missed_iteration_deadline_keeps_the_last_iterate_certified(
     details = {(d.link, d.k): d.certificate.detail for d in decisions(log, False).by_tick.values()}
     assert len(details) == 3 * T
     for (link, k), detail in details.items():
-        want = ("iterate 2 of 2 not made: no plan from [0, 2]" if link == 1
-                else "iterate 1 of 2 not made: no plan from [1]")
+        want = (
+            "iterate 2 of 2 not made: no plan from [0, 2]" if link == 1 else "iterate 1 of 2 not made: no plan from [1]"
+        )
         assert want in detail, (link, k, detail)
     # what was sent: agents 0 and 2 stopped after iterate 0, agent 1 after iterate 1 (the recorder heard all)
     sent = sorted((m.link, m.k, m.iteration) for _, _, m in log.of_type(Plan))
@@ -511,9 +570,29 @@ LAUNCHER_INCIDENTS = frozenset({"heartbeat_stale", "liveliness_lost", "up"})
 @pytest.mark.timeout(170)
 def test_two_runs_at_once_never_see_each_other_and_record_everything(tmp_path: Path) -> None:
     outs = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
-    procs = [subprocess.Popen([sys.executable, "-m", "rdlmpc.launch.cli", "run", "--duration", "2", "--seed", str(i),
-                               "--out", str(o), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              cwd=ROOT, stdin=subprocess.DEVNULL) for i, o in enumerate(outs)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "rdlmpc.launch.cli",
+                "run",
+                "--duration",
+                "2",
+                "--seed",
+                str(i),
+                "--out",
+                str(o),
+                "--quiet",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+        )
+        for i, o in enumerate(outs)
+    ]
     try:
         results = [p.communicate(timeout=150) for p in procs]
     finally:
@@ -543,10 +622,15 @@ def test_two_runs_at_once_never_see_each_other_and_record_everything(tmp_path: P
         # go stale on a machine loaded by two runs) are counted by no node (launch.replay.delivery):
         # both are left out of the comparison, and the launcher's may only be incidents.
         launcher = [m for _, _, m in log.of_type(RunEvent) if m.node == LAUNCHER]
-        recorded = Counter(type(m).__name__ for _, _, m in log.messages
-                           if not isinstance(m, NodeLog) and not (isinstance(m, RunEvent) and m.node == LAUNCHER))
-        print(f"{run}: published {sum(sent.values())}, recorded {sum(recorded.values())}: {dict(recorded)}; "
-              f"the launcher's events: {[(m.event, m.detail) for m in launcher]}")
+        recorded = Counter(
+            type(m).__name__
+            for _, _, m in log.messages
+            if not isinstance(m, NodeLog) and not (isinstance(m, RunEvent) and m.node == LAUNCHER)
+        )
+        print(
+            f"{run}: published {sum(sent.values())}, recorded {sum(recorded.values())}: {dict(recorded)}; "
+            f"the launcher's events: {[(m.event, m.detail) for m in launcher]}"
+        )
         assert {m.event for m in launcher} <= LAUNCHER_INCIDENTS, launcher
         assert set(stopped_counters(o)) == {"plant", "recorder", "agent-0", "agent-1", "agent-2"}
         assert recorded == sent
@@ -556,7 +640,8 @@ def test_two_runs_at_once_never_see_each_other_and_record_everything(tmp_path: P
 
 @pytest.mark.timeout(150)
 def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
-        tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, zenoh_router: EmbeddedRouter, run_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Real time, Ts = 0.1 s: the plant receives link 1's input 120 ms late, every tick (test-only
     injector on the plant's receive path). Each one misses its deadline (counted) but is the
     freshest input of a live link: it is applied one sample late (``late_input``), link 1 is
@@ -573,8 +658,7 @@ def test_realtime_late_input_is_applied_one_sample_late_not_zeroed(
     stats = sorted((m for _, _, m in read_run(str(out)).of_type(PlantStats)), key=lambda m: m.k)
     assert len(stats) == T
     late = stopped_counters(out)["plant"].get("late_input", 0)
-    print(f"link 1 late every tick: {late} late inputs applied of {T} ticks; "
-          f"misses {stats[-1].deadline_misses_total}")
+    print(f"link 1 late every tick: {late} late inputs applied of {T} ticks; misses {stats[-1].deadline_misses_total}")
     assert late >= 0.9 * T  # nearly every tick (a step slower than 80 ms on a loaded machine is 2 late)
     assert all(1 not in m.zeroed for m in stats)
     # late (held one sample behind), or, when even the late input missed on a loaded machine, the

@@ -59,8 +59,9 @@ BAD_REASON = "Control: expected a map, got array"
 def _put_bad_control(run: str, endpoint: str, sec: RunSecurity) -> int:
     """Once the plant has run two ticks, one malformed input on link 0's control key (agent 0's
     credentials: the access-control list lets it through, the plant's decoder does not)."""
-    with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
-                    ) as s:
+    with zenoh.open(
+        client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
+    ) as s:
         ticks: list[int] = []
         sub = s.declare_subscriber(plant_key(run, "stats"), lambda _smp: ticks.append(len(ticks)))
         wait_until(lambda: len(ticks) >= 2, 120, "tick 2")
@@ -80,8 +81,15 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = preset("paper").replace(run={"duration": DURATION, "seed": 2})
     run, port = "t" + uuid.uuid4().hex[:12], free_port()
     sec = RunSecurity.generate(run, cfg.n_agents, False, tmp / "run.logs")
-    res, k = launch_beside(lambda: _put_bad_control(run, f"tcp/127.0.0.1:{port}", sec), cfg, out, join_timeout=120,
-                           run=run, security=sec, port=port)
+    res, k = launch_beside(
+        lambda: _put_bad_control(run, f"tcp/127.0.0.1:{port}", sec),
+        cfg,
+        out,
+        join_timeout=120,
+        run=run,
+        security=sec,
+        port=port,
+    )
     assert res.completed, res.reason
     assert k < cfg.scenario.n_ticks, "the bad input must arrive while the plant runs"
     return out
@@ -152,8 +160,10 @@ def test_export_parquet_holds_the_csvs_columns_values_and_units(recording: Path,
         assert col.type == "double" and col.null_count == 0, name
         assert np.array_equal(col.to_numpy(), data[:, j], equal_nan=True), name
         field = table.schema.field(name)
-        assert {k.decode(): v.decode() for k, v in field.metadata.items()} == \
-            {"unit": meta[name]["unit"], "description": meta[name]["description"]}, name
+        assert {k.decode(): v.decode() for k, v in field.metadata.items()} == {
+            "unit": meta[name]["unit"],
+            "description": meta[name]["description"],
+        }, name
     assert table.schema.field("x.link0.angle").metadata[b"unit"] == b"rad"
     assert np.isnan(table.column("u.link0.torque").to_numpy()[-1])  # the final state's row has no input
     file_meta = table.schema.metadata
@@ -178,8 +188,11 @@ def test_every_figure_axis_has_units_a_grid_and_a_legend(recording: Path, tmp_pa
                 continue
             assert any(g.get_visible() for g in ax.get_xgridlines()), (base.name, ax.get_ylabel())
             assert ax.get_legend() is not None, (base.name, ax.get_ylabel())
-        assert re.search(r"\[s\]", fig.axes[-1 if base.name != "overview" else -2].get_xlabel() or
-                         [a for a in fig.axes if a.get_xlabel()][0].get_xlabel())
+        assert re.search(
+            r"\[s\]",
+            fig.axes[-1 if base.name != "overview" else -2].get_xlabel()
+            or [a for a in fig.axes if a.get_xlabel()][0].get_xlabel(),
+        )
         return save(fig, base, formats)
 
     monkeypatch.setattr(figstyle, "save", capture)
@@ -327,8 +340,13 @@ def test_the_recorder_wrote_raw_records_during_the_run_and_every_view_at_close(r
     assert times == sorted(times)
     with open(recording, "rb") as f:
         notes = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=["/rejected"])]
-    assert notes == [{"key": link_key(log.metadata["rdlmpc.config"]["run"], 0, "control"),
-                      "reason": "Message: expected a map, got array", "size": len(BAD_CONTROL)}]
+    assert notes == [
+        {
+            "key": link_key(log.metadata["rdlmpc.config"]["run"], 0, "control"),
+            "reason": "Message: expected a map, got array",
+            "size": len(BAD_CONTROL),
+        }
+    ]
 
 
 def test_the_real_time_period_line_gives_tick_0_apart_from_the_periods_median_and_p99() -> None:
@@ -341,7 +359,9 @@ def test_the_real_time_period_line_gives_tick_0_apart_from_the_periods_median_an
 
     s = Summary(run="r", config=preset("paper"), counts={}, ticks=4)
     s.tick_walls, s.first_tick_wall = [0.1, 0.32, 0.1, 0.1], 0.32
-    assert period_line(s, 0.1) == ("tick period ms (real time, Ts = 100): median 100.00  p99 100.00  "
-                                   "(tick 0, which waits for every first input: 320.00)")
+    assert period_line(s, 0.1) == (
+        "tick period ms (real time, Ts = 100): median 100.00  p99 100.00  "
+        "(tick 0, which waits for every first input: 320.00)"
+    )
     s.first_tick_wall = None  # no tick 0 in the record: every wall counts (p99 by interpolation: 100 + 0.97 * 220)
     assert "p99 313.40" in period_line(s, 0.1) and "tick 0" not in period_line(s, 0.1)

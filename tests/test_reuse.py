@@ -34,8 +34,22 @@ def _ctrl(**kw) -> RDLMPCController:
 def _min_eigs_original(ctrl: RDLMPCController, sol, x: np.ndarray) -> tuple[float, ...]:
     """Smallest eigenvalue of each block of eq. 20 in original coordinates (no normalisation)."""
     lmi = ctrl.lmi
-    blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q, sol.Y, sol.K, sol.gamma, x, sol.alpha,
-                        sol.alpha * sol.beta, sol.beta, lmi.u_max**2, None, sol.containment_multiplier)
+    blocks = lmi_blocks(
+        lmi.vertices,
+        lmi.M_half,
+        lmi.R_half,
+        sol.Q,
+        sol.Y,
+        sol.K,
+        sol.gamma,
+        x,
+        sol.alpha,
+        sol.alpha * sol.beta,
+        sol.beta,
+        lmi.u_max**2,
+        None,
+        sol.containment_multiplier,
+    )
     return tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks), blocks
 
 
@@ -79,9 +93,22 @@ def test_recheck_equals_the_blocks_built_at_the_normalised_data() -> None:
         r = lmi.recheck(sol, x2, ab, b2, E)
         s = np.linalg.norm(x2)
         bn = b2 / s**2
-        blocks = lmi_blocks(lmi.vertices, lmi.M_half, lmi.R_half, sol.Q / s**2, sol.Y / s**2, sol.K,
-                            sol.gamma / s**2, x2 / s, ab / bn, ab, bn, (lmi.u_max / s) ** 2,
-                            None if E is None else E / s, sol.containment_multiplier)
+        blocks = lmi_blocks(
+            lmi.vertices,
+            lmi.M_half,
+            lmi.R_half,
+            sol.Q / s**2,
+            sol.Y / s**2,
+            sol.K,
+            sol.gamma / s**2,
+            x2 / s,
+            ab / bn,
+            ab,
+            bn,
+            (lmi.u_max / s) ** 2,
+            None if E is None else E / s,
+            sol.containment_multiplier,
+        )
         eig = [float(np.linalg.eigvalsh(b).min()) for b in blocks]
         for b, e, got in zip(blocks, eig, r.lmi_min_eig):
             assert abs(got - e) <= 1e-13 * max(1.0, float(np.abs(b).max())), (t, got, e)

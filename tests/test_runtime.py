@@ -39,8 +39,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def rdlmpc(*args: str, timeout: float = 240.0, check: bool = True) -> subprocess.CompletedProcess:
     """Run the CLI as a real process; print its output (shown by pytest on failure)."""
-    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", *args], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT, stdin=subprocess.DEVNULL)
+    p = subprocess.run(
+        [sys.executable, "-m", "rdlmpc.launch.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+    )
     print(f"$ rdlmpc {' '.join(args)}\n--- stdout\n{p.stdout}\n--- stderr\n{p.stderr[-6000:]}")
     if check and p.returncode != 0:
         dump_logs(next((Path(a) for a in args if a.endswith(".mcap")), None))
@@ -133,8 +139,13 @@ def check_applied_inputs(out: Path, s) -> None:
         Z += centre
         for v in verts:
             xp = (v.A @ x + v.B @ u)[None, :] + Z @ v.D.T
-            g = (np.einsum("ki,ij,kj->k", xp, P, xp) - x @ P @ x + x @ a.M @ x + u @ a.R @ u
-                 - c.alpha * (c.gamma * np.sum(Z**2, axis=1) - c.beta * x @ P @ x))
+            g = (
+                np.einsum("ki,ij,kj->k", xp, P, xp)
+                - x @ P @ x
+                + x @ a.M @ x
+                + u @ a.R @ u
+                - c.alpha * (c.gamma * np.sum(Z**2, axis=1) - c.beta * x @ P @ x)
+            )
             assert g.max() <= 1e-12 * (x @ P @ x + c.alpha * c.gamma * c.beta + float(np.max(np.sum(xp * (xp @ P), 1))))
         xt = xs[d.k]
         xi = xt[system.state_slices[d.link]]
@@ -302,8 +313,9 @@ def test_n16_run_completes_and_records_everything(tmp_path: Path) -> None:
     assert s.lost_messages == 0
     # every type as published; RunEvent may have more: the launcher's own (e.g. a peer it saw
     # stall on the loaded machine) are recorded but in no node's count
-    assert {t: n for t, n in s.published.items() if t != "RunEvent"} == \
-        {t: n for t, n in s.recorded.items() if t != "RunEvent"}
+    assert {t: n for t, n in s.published.items() if t != "RunEvent"} == {
+        t: n for t, n in s.recorded.items() if t != "RunEvent"
+    }
     assert s.recorded.get("RunEvent", 0) >= s.published.get("RunEvent", 0)
     assert_matches_reference(out)
 
@@ -322,8 +334,13 @@ def test_nodes_started_by_hand_against_a_router(tmp_path: Path) -> None:
 
     def start(name: str, *args: str) -> None:
         log = open(tmp_path / f"{name}.log", "w")
-        procs[name] = subprocess.Popen([sys.executable, "-m", "rdlmpc.launch.cli", *args], stdout=log,
-                                       stderr=subprocess.STDOUT, cwd=ROOT, stdin=subprocess.DEVNULL)
+        procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "rdlmpc.launch.cli", *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+        )
 
     try:
         start("router", "router", "--port", str(port))
@@ -363,9 +380,14 @@ def _recorded_ticks(out: Path) -> int:
 @pytest.mark.timeout(120)
 def test_sigint_stops_everything_and_keeps_the_recording(tmp_path: Path) -> None:
     out = tmp_path / "int.mcap"
-    p = subprocess.Popen([sys.executable, "-m", "rdlmpc.launch.cli", "run", "--duration", "600", "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                         stdin=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "rdlmpc.launch.cli", "run", "--duration", "600", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+    )
     try:
         # Wait until ticks are in the file (the recorder flushes a chunk at least once a second); the
         # file's size says nothing: its header, schemas and metadata come before any tick.
@@ -405,8 +427,20 @@ def test_bad_cli_input_is_one_clear_line_and_starts_nothing(tmp_path: Path) -> N
 @pytest.mark.timeout(240)
 def test_compare_writes_table_figures_and_results_from_real_runs(tmp_path: Path) -> None:
     out = tmp_path / "cmp"
-    p = rdlmpc("compare", "--seeds", "1", "--duration", "0.5", "--methods", "rd-lmpc", "d-mpc", "l1",
-               "--out", str(out), "--quiet")
+    p = rdlmpc(
+        "compare",
+        "--seeds",
+        "1",
+        "--duration",
+        "0.5",
+        "--methods",
+        "rd-lmpc",
+        "d-mpc",
+        "l1",
+        "--out",
+        str(out),
+        "--quiet",
+    )
     assert "| RD-LMPC |" in p.stdout and "| D-MPC |" in p.stdout
     text = (out / "results.md").read_text()
     assert "TV(u_0): RD-LMPC" in text
@@ -416,7 +450,20 @@ def test_compare_writes_table_figures_and_results_from_real_runs(tmp_path: Path)
     assert_matches_reference(out / "runs" / "d-mpc-seed0.mcap")
     # --reuse reads the recordings instead of running again: same table, no new run directory.
     before = sorted(x.name for x in (out / "runs").iterdir())
-    again = rdlmpc("compare", "--seeds", "1", "--duration", "0.5", "--methods", "rd-lmpc", "d-mpc", "l1",
-                   "--out", str(out), "--quiet", "--reuse")
+    again = rdlmpc(
+        "compare",
+        "--seeds",
+        "1",
+        "--duration",
+        "0.5",
+        "--methods",
+        "rd-lmpc",
+        "d-mpc",
+        "l1",
+        "--out",
+        str(out),
+        "--quiet",
+        "--reuse",
+    )
     assert sorted(x.name for x in (out / "runs").iterdir()) == before
     assert again.stdout.split("wrote")[0] == p.stdout.split("wrote")[0]

@@ -38,6 +38,7 @@ from _fault_helpers import assert_matches_reference, launch_logged, stopped_coun
 
 # -- the schedule ----------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("N, d", [(3, 2), (16, 3), (64, 4), (5, 1)])
 def test_each_link_decides_once_every_d_ticks_and_each_tick_has_its_share(N: int, d: int) -> None:
     for i in range(N):
@@ -60,12 +61,14 @@ def test_the_last_decision_is_the_latest_scheduled_tick_not_after_k() -> None:
 
 # -- the plant's policy ----------------------------------------------------------------------------------
 
+
 def _sent(u: float, plan: list[float], k: int) -> Sent:
     return Sent(u=np.array([u]), plan=np.array(plan, dtype=float).reshape(-1, 1), k=k)
 
 
-def _drive(link: int, d: int, fresh: dict[int, Sent], late: dict[int, Sent], ticks: int,
-           zero_after: int = 1) -> list[tuple[float, str]]:
+def _drive(
+    link: int, d: int, fresh: dict[int, Sent], late: dict[int, Sent], ticks: int, zero_after: int = 1
+) -> list[tuple[float, str]]:
     state, out = LinkInputs.start(1), []
     for k in range(ticks):
         u, source, state = next_input(state, k, fresh.get(k), late.get(k), zero_after, last_decision(k, link, d))
@@ -76,8 +79,15 @@ def _drive(link: int, d: int, fresh: dict[int, Sent], late: dict[int, Sent], tic
 def test_off_ticks_apply_the_rows_of_the_plan_of_the_last_decision_as_scheduled() -> None:
     # link 1, d = 3: decides at 1 and 4; before 1 its starting input (zero) by design
     fresh = {1: _sent(1.0, [1.1, 1.2, 1.3], 1), 4: _sent(4.0, [4.1, 4.2, 4.3], 4)}
-    assert _drive(1, 3, fresh, {}, 7) == [(0.0, SCHEDULED), (1.0, FRESH), (1.1, SCHEDULED), (1.2, SCHEDULED),
-                                          (4.0, FRESH), (4.1, SCHEDULED), (4.2, SCHEDULED)]
+    assert _drive(1, 3, fresh, {}, 7) == [
+        (0.0, SCHEDULED),
+        (1.0, FRESH),
+        (1.1, SCHEDULED),
+        (1.2, SCHEDULED),
+        (4.0, FRESH),
+        (4.1, SCHEDULED),
+        (4.2, SCHEDULED),
+    ]
 
 
 def test_a_decision_arriving_during_the_next_off_tick_is_its_miss_only() -> None:
@@ -85,8 +95,13 @@ def test_a_decision_arriving_during_the_next_off_tick_is_its_miss_only() -> None
     # applies the late decision's own row for 3, by the schedule
     fresh = {0: _sent(0.5, [0.6, 0.7, 0.8], 0)}
     late = {3: _sent(2.0, [2.1, 2.2], 2)}
-    assert _drive(0, 2, fresh, late, 5) == [(0.5, FRESH), (0.6, SCHEDULED), (0.7, PLANNED), (2.1, SCHEDULED),
-                                            (2.2, PLANNED)]
+    assert _drive(0, 2, fresh, late, 5) == [
+        (0.5, FRESH),
+        (0.6, SCHEDULED),
+        (0.7, PLANNED),
+        (2.1, SCHEDULED),
+        (2.2, PLANNED),
+    ]
 
 
 def test_an_off_tick_whose_decision_never_came_falls_back_to_the_miss_policy() -> None:
@@ -109,15 +124,19 @@ def test_with_d_1_nothing_is_scheduled_and_the_policy_is_as_before() -> None:
 
 # -- the config ------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("table, says", [
-    ({"run": {"decide_every": 0}}, "run.decide_every: expected an integer >= 1, got 0"),
-    ({"run": {"decide_every": 2.0}}, "run.decide_every"),
-    ({"run": {"decide_every": 2, "input_plans": False}}, "needs run.input_plans = true"),
-    ({"run": {"decide_every": 2, "method": "c-mpc"}}, "distributed methods"),
-    ({"run": {"decide_every": 2, "method": "l1"}}, "l1's plans have 0 rows"),
-    ({"run": {"decide_every": 2}, "rd_lmpc": {"iterations": 2}}, "needs rd_lmpc.iterations = 1"),
-    ({"run": {"decide_every": 22}}, "rd-lmpc's plans have 20 rows"),
-])
+
+@pytest.mark.parametrize(
+    "table, says",
+    [
+        ({"run": {"decide_every": 0}}, "run.decide_every: expected an integer >= 1, got 0"),
+        ({"run": {"decide_every": 2.0}}, "run.decide_every"),
+        ({"run": {"decide_every": 2, "input_plans": False}}, "needs run.input_plans = true"),
+        ({"run": {"decide_every": 2, "method": "c-mpc"}}, "distributed methods"),
+        ({"run": {"decide_every": 2, "method": "l1"}}, "l1's plans have 0 rows"),
+        ({"run": {"decide_every": 2}, "rd_lmpc": {"iterations": 2}}, "needs rd_lmpc.iterations = 1"),
+        ({"run": {"decide_every": 22}}, "rd-lmpc's plans have 20 rows"),
+    ],
+)
 def test_the_config_refuses_a_schedule_its_plans_cannot_carry(table: dict, says: str) -> None:
     with pytest.raises(ConfigError, match=re.escape(says)):
         from_dict(table)
@@ -129,15 +148,16 @@ def test_the_default_decides_every_tick() -> None:
 
 # -- the agent's off-tick in the reference loop ----------------------------------------------------------
 
+
 def test_an_off_tick_is_the_filter_update_with_the_planned_row_and_no_controller_step() -> None:
     cfg = preset("fast").replace(chain={"n_links": 3})
     dsys = discretise(cfg.system_spec, cfg.run.Ts)
-    agents = [link_agent("rd-lmpc", dsys, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS)
-              for i in range(3)]
+    agents = [link_agent("rd-lmpc", dsys, i, cfg.noise, cfg.method_params, reference.SHARED_PROBLEMS) for i in range(3)]
     y0, y1 = np.array([0.3, -0.2, 0.1]), np.array([0.29, -0.19, 0.1])
     # d = 2, tick 0: links 0 and 2 decide, link 1 (first decision at tick 1) filters with zero
-    inputs0, decisions0 = reference._distributed_tick(agents, 0, [y0[i:i + 1] for i in range(3)], 1,
-                                                      lambda: 0.0, None, 2)
+    inputs0, decisions0 = reference._distributed_tick(
+        agents, 0, [y0[i : i + 1] for i in range(3)], 1, lambda: 0.0, None, 2
+    )
     assert decisions0[1] is None and decisions0[0] is not None and decisions0[2] is not None
     assert np.array_equal(inputs0[1], np.zeros(1))
     a = agents[0]
@@ -148,9 +168,10 @@ def test_an_off_tick_is_the_filter_update_with_the_planned_row_and_no_controller
     a.controller.step = lambda obs: calls.append(obs)  # the controller must not run on an off-tick
     # what each agent publishes at tick 1 (measure() does not change the filter: the loop's own call
     # below returns the same)
-    out = [b.measure(1, y1[i:i + 1]) for i, b in enumerate(agents)]
-    inputs1, decisions1 = reference._distributed_tick(agents, 1, [y1[i:i + 1] for i in range(3)], 1,
-                                                      lambda: 0.0, None, 2)
+    out = [b.measure(1, y1[i : i + 1]) for i, b in enumerate(agents)]
+    inputs1, decisions1 = reference._distributed_tick(
+        agents, 1, [y1[i : i + 1] for i in range(3)], 1, lambda: 0.0, None, 2
+    )
     a.controller.step = step
     assert calls == [] and decisions1[0] is None and decisions1[2] is None and decisions1[1] is not None
     # link 0's input at tick 1 is the first row of its tick-0 plan, what the plant applies as scheduled
@@ -168,6 +189,7 @@ def test_the_reference_loop_with_d_1_is_the_default_loop() -> None:
 
 
 # -- one lockstep run ------------------------------------------------------------------------------------
+
 
 @pytest.mark.network
 @pytest.mark.timeout(180)
@@ -195,6 +217,7 @@ def test_a_lockstep_run_with_d_2_equals_the_reference_loop_bit_for_bit(tmp_path:
 
 
 # -- the nodes' bookkeeping, without Zenoh ---------------------------------------------------------------
+
 
 def test_in_lockstep_an_agent_between_its_decisions_may_lag_d_minus_1_more_ticks_before_it_resynchronises() -> None:
     """The plant waits only for the links due, so it may lawfully be ``d - 1`` ticks ahead of an agent off its

@@ -88,13 +88,16 @@ def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_no
             zenoh.open(client_config([endpoint], connect_timeout=1.0)).close()
         seen["outsider_refused"] = True
         # An insider with agent-0's credentials (sessions retry until the router is up).
-        with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0"))
-                                      )) as s:
+        with zenoh.open(
+            client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
+        ) as s:
             ticks: list[int] = []
             sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: ticks.append(len(ticks)))
             wait_until(lambda: len(ticks) >= 2, 120, "tick 2")
-            pubs = {k: s.declare_publisher(k) for k in (link_key(run, 1, "control"), events_key(run, "plant"),
-                                                       plant_key(run, "stats"))}
+            pubs = {
+                k: s.declare_publisher(k)
+                for k in (link_key(run, 1, "control"), events_key(run, "plant"), plant_key(run, "stats"))
+            }
             for n in range(ATTEMPTS):
                 k = len(ticks)
                 pubs[link_key(run, 1, "control")].put(
@@ -117,7 +120,8 @@ def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_no
                 )
                 if n == 0:
                     pubs[events_key(run, "plant")].put(
-                        RunEvent(run=run, k=k, node="plant", event="finished", detail="forged").encode())
+                        RunEvent(run=run, k=k, node="plant", event="finished", detail="forged").encode()
+                    )
                 wait_until(lambda: len(ticks) > k or len(ticks) >= 30, 60, f"tick {k + 1}")
             seen["forged"] = ATTEMPTS
             sub.undeclare()
@@ -148,16 +152,28 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
     seen: dict[str, object] = {}
 
     def attack(run: str, endpoint: str, sec: RunSecurity) -> None:
-        with zenoh.open(client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0"))
-                                      )) as s:
+        with zenoh.open(
+            client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
+        ) as s:
             ticks: list[int] = []
-            sub = s.declare_subscriber(plant_key(run, "stats"), lambda smp: ticks.append(len(ticks)) or seen.setdefault(
-                "encoding", str(smp.encoding)))
+            sub = s.declare_subscriber(
+                plant_key(run, "stats"),
+                lambda smp: ticks.append(len(ticks)) or seen.setdefault("encoding", str(smp.encoding)),
+            )
             wait_until(lambda: len(ticks) >= 3, 120, "tick 3")
             est = s.declare_publisher(link_key(run, 0, "estimate"), congestion_control=zenoh.CongestionControl.BLOCK)
             meas = s.declare_publisher(link_key(run, 0, "measurement"))
-            stale = Estimate(run=run, k=0, link=0, x_prior=[0.1, 0.0], innovation=[0.0], sigma=np.eye(2) * 1e-4,
-                             q_lmax=1.0, plan=np.zeros((3, 2)), pi=np.zeros((2, 2))).encode()
+            stale = Estimate(
+                run=run,
+                k=0,
+                link=0,
+                x_prior=[0.1, 0.0],
+                innovation=[0.0],
+                sigma=np.eye(2) * 1e-4,
+                q_lmax=1.0,
+                plan=np.zeros((3, 2)),
+                pi=np.zeros((2, 2)),
+            ).encode()
             k = len(ticks)
             meas.put(Measurement(run=run, k=k + 60, link=0, y=[0.5], t=0.1 * (k + 60)).encode())
             start = time.monotonic()
@@ -199,28 +215,70 @@ def test_run_against_a_router_of_your_own_with_the_deploy_folder(tmp_path: Path)
     root = Path(__file__).resolve().parent.parent
     cli = [sys.executable, "-m", "rdlmpc.launch.cli"]
     deploy = tmp_path / "deploy"
-    subprocess.run([*cli, "deploy", "--preset", "paper", "--out", str(deploy)], check=True, cwd=root,
-                   capture_output=True, timeout=60)
+    subprocess.run(
+        [*cli, "deploy", "--preset", "paper", "--out", str(deploy)],
+        check=True,
+        cwd=root,
+        capture_output=True,
+        timeout=60,
+    )
     port = free_port()
-    router = subprocess.Popen([*cli, "router", "--port", str(port), "--zenoh-config", str(deploy / "router.json5")],
-                              cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              start_new_session=True)
+    router = subprocess.Popen(
+        [*cli, "router", "--port", str(port), "--zenoh-config", str(deploy / "router.json5")],
+        cwd=root,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         assert router.stdout is not None
         line = router.stdout.readline()  # blocks until the router has opened its session and listens
         assert "router listening" in line, line
         (deploy / "agent-2.json5").rename(tmp_path / "agent-2.json5")
-        bad = subprocess.run([*cli, "run", "--connect", f"tcp/127.0.0.1:{port}", "--deploy", str(deploy),
-                              "--duration", "1", "--out", str(tmp_path / "bad.mcap")], cwd=root, capture_output=True,
-                             text=True, timeout=60)
+        bad = subprocess.run(
+            [
+                *cli,
+                "run",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--deploy",
+                str(deploy),
+                "--duration",
+                "1",
+                "--out",
+                str(tmp_path / "bad.mcap"),
+            ],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [
             f"rdlmpc: error: --deploy: {deploy} has no agent-2.json5 (rdlmpc deploy writes one per node of the "
-            "config it is given)"]
+            "config it is given)"
+        ]
         (tmp_path / "agent-2.json5").rename(deploy / "agent-2.json5")
         out = tmp_path / "own.mcap"
-        ok = subprocess.run([*cli, "run", "--connect", f"tcp/127.0.0.1:{port}", "--deploy", str(deploy),
-                             "--duration", "2", "--out", str(out), "--quiet"], cwd=root, capture_output=True,
-                            text=True, timeout=180)
+        ok = subprocess.run(
+            [
+                *cli,
+                "run",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+                "--deploy",
+                str(deploy),
+                "--duration",
+                "2",
+                "--out",
+                str(out),
+                "--quiet",
+            ],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         print(ok.stdout, ok.stderr)
         assert ok.returncode == 0
     finally:

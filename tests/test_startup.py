@@ -71,8 +71,9 @@ def test_another_sample_time_or_system_is_another_entry(tmp_path: Path, paper) -
 
 
 @pytest.mark.parametrize("content", ["{ cut", '["a list"]', '{"Ts": 0.1}', "FOREIGN"])
-def test_a_corrupt_or_foreign_entry_is_computed_again_and_replaced(tmp_path: Path, paper, content: str,
-                                                                   caplog: pytest.LogCaptureFixture) -> None:
+def test_a_corrupt_or_foreign_entry_is_computed_again_and_replaced(
+    tmp_path: Path, paper, content: str, caplog: pytest.LogCaptureFixture
+) -> None:
     system, Ts, computed = paper
     path = tmp_path / f"{model_key(json.dumps(system.to_dict()), Ts)}.json"
     if content == "FOREIGN":  # well formed, but another system's: never returned for this one

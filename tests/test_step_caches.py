@@ -84,8 +84,12 @@ def test_error_bounds_and_the_scale_keep_their_values_per_covariance() -> None:
     """``error_bounds`` (E, r_z) and the LMI's ``||E||_2`` kept per covariance pattern: each call equals the
     uncached functions, a covariance moved by one ulp gives their value at it, and a cycle of patterns (the
     converged filter's) is served from the cache with the same bits."""
-    ctrl = RDLMPCController(CHAIN.nominal[1], CHAIN.vertices[1], np.array([1.0]),
-                            RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"))
+    ctrl = RDLMPCController(
+        CHAIN.nominal[1],
+        CHAIN.vertices[1],
+        np.array([1.0]),
+        RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"),
+    )
     rng = np.random.default_rng(2)
     covs = [(1e-6 * _spd(rng, 2), (1e-5 * _spd(rng, 2), 1e-5 * _spd(rng, 2))) for _ in range(2)]
     covs.append((_ulp(covs[0][0], (1, 1)), covs[0][1]))

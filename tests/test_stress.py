@@ -45,8 +45,10 @@ def carts() -> System:
     A = ([[0.0, 1.0], [-0.5, -0.2]], [[0.0, 1.0], [-0.25, -0.1]])
     B = ([[0.0], [1.0]], [[0.0], [0.5]])
     cpl = ([[0.0, 0.0], [0.5, 0.2]], [[0.0, 0.0], [0.25, 0.1]])
-    agents = (Agent("r0", A, B, u_max=[2.0], x0=[0.5, 0.0], C=[[1.0, 0.0]]),
-              Agent("r1", A, B, u_max=[2.0], x0=[-0.3, 0.0], C=[[1.0, 0.0]]))
+    agents = (
+        Agent("r0", A, B, u_max=[2.0], x0=[0.5, 0.0], C=[[1.0, 0.0]]),
+        Agent("r1", A, B, u_max=[2.0], x0=[-0.3, 0.0], C=[[1.0, 0.0]]),
+    )
     return System(agents, (Coupling("r1", "r0", cpl), Coupling("r0", "r1", cpl)), time="continuous")
 
 
@@ -174,10 +176,24 @@ def test_the_containment_test_allows_what_the_confidence_allows() -> None:
 def test_what_certifies_a_tick_depends_on_what_the_method_claims() -> None:
     """RD-LMPC certifies its applied input (the margin of (*)); the paper's RD-LMPC and C-MPC only claim an LMI
     solution at the tick (a fallback or none is a tick without one)."""
+
     def cert(**kw) -> LMICertificate:
-        base = dict(gamma=2.0, Q=np.eye(2), F=np.zeros((1, 2)), K=np.zeros((1, 2)), alpha=1.0, beta=1.0,
-                    status="optimal", fallback=False, solver_status="optimal", lmi_min_eig=(), lmi_names=(),
-                    solve_time=0.0, applied="qp", margin=0.1)
+        base = dict(
+            gamma=2.0,
+            Q=np.eye(2),
+            F=np.zeros((1, 2)),
+            K=np.zeros((1, 2)),
+            alpha=1.0,
+            beta=1.0,
+            status="optimal",
+            fallback=False,
+            solver_status="optimal",
+            lmi_min_eig=(),
+            lmi_names=(),
+            solve_time=0.0,
+            applied="qp",
+            margin=0.1,
+        )
         return LMICertificate(**{**base, **kw})
 
     assert _certified(cert(), "rd-lmpc") and _certified(cert(), RD_LMPC_PAPER)
@@ -199,13 +215,20 @@ def test_the_sweep_stops_at_each_variations_first_failure_and_the_verdict_reads_
     def run_level(v: str, s: float) -> Level:
         ran.append((v, s))
         bad = s >= limit[v]
-        return Level(v, s, (good(variation=v, spread=s, final=0.9 if bad else 0.05),
-                            good(variation=v, spread=s, seed=1)))
+        return Level(
+            v, s, (good(variation=v, spread=s, final=0.9 if bad else 0.05), good(variation=v, spread=s, seed=1))
+        )
 
     spreads, variations = (8.0, 1.0, 2.0, 4.0), ("random/20", "random/1", "switching/1")
     levels = sweep(spreads, variations, run_level)
-    assert ran == [("random/20", 1.0), ("random/20", 2.0), ("random/20", 4.0), ("random/1", 1.0),
-                   ("random/1", 2.0), ("switching/1", 1.0)]
+    assert ran == [
+        ("random/20", 1.0),
+        ("random/20", 2.0),
+        ("random/20", 4.0),
+        ("random/1", 1.0),
+        ("random/1", 2.0),
+        ("switching/1", 1.0),
+    ]
     v = verdict(levels, variations)
     assert v.held == {"random/20": 2.0, "random/1": 1.0, "switching/1": None}
     assert v.fastest == "random/1"
@@ -228,8 +251,14 @@ def test_a_method_that_cannot_run_ends_its_sweep_with_a_note() -> None:
 
 # -- end to end ---------------------------------------------------------------------------------------------------
 def rdlmpc(*args: str, timeout: float = 280.0) -> subprocess.CompletedProcess:
-    p = subprocess.run([sys.executable, "-m", "rdlmpc.launch.cli", *args], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT, stdin=subprocess.DEVNULL)
+    p = subprocess.run(
+        [sys.executable, "-m", "rdlmpc.launch.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+    )
     print(f"$ rdlmpc {' '.join(args)}\n--- stdout\n{p.stdout}\n--- stderr\n{p.stderr[-4000:]}")
     return p
 
@@ -238,9 +267,27 @@ def rdlmpc(*args: str, timeout: float = 280.0) -> subprocess.CompletedProcess:
 def test_compare_stress_on_the_fast_preset_writes_the_table_the_runs_and_the_figure(tmp_path: Path) -> None:
     """Two spread levels, 1 s: every method fails the regulation rule in so short a run (a failure is a data
     point, the study goes on), ``--keep-going`` runs the second level anyway."""
-    p = rdlmpc("compare", "--stress", "fast", "--seeds", "1", "--duration", "1", "--spreads", "1", "2",
-               "--variations", "switching:1", "--methods", "rd-lmpc", RD_LMPC_PAPER, "d-mpc", "--keep-going",
-               "--out", str(tmp_path))
+    p = rdlmpc(
+        "compare",
+        "--stress",
+        "fast",
+        "--seeds",
+        "1",
+        "--duration",
+        "1",
+        "--spreads",
+        "1",
+        "2",
+        "--variations",
+        "switching:1",
+        "--methods",
+        "rd-lmpc",
+        RD_LMPC_PAPER,
+        "d-mpc",
+        "--keep-going",
+        "--out",
+        str(tmp_path),
+    )
     assert p.returncode == 0
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("stress: fast")]
     assert len(lines) == 6  # 3 methods x 2 spreads x 1 seed, one progress line each

@@ -72,8 +72,14 @@ class FakeStop:
 
 def plan() -> LaunchPlan:
     procs = tuple(ProcessSpec(n, ["true"], required=n != "live") for n in ("recorder", "plant", "live", "agent-0"))
-    return LaunchPlan(run=RUN, config_path=Path("c.json"), out=Path("o.mcap"), run_dir=Path("."), processes=procs,
-                      expected=frozenset({"recorder", "plant", "agent-0"}))
+    return LaunchPlan(
+        run=RUN,
+        config_path=Path("c.json"),
+        out=Path("o.mcap"),
+        run_dir=Path("."),
+        processes=procs,
+        expected=frozenset({"recorder", "plant", "agent-0"}),
+    )
 
 
 def phases(sup, alive, stop, ready_timeout: float = 60.0) -> tuple[Phases, list[tuple[str, str]]]:
@@ -124,8 +130,20 @@ def test_a_restart_is_published_and_a_required_death_ends_the_run() -> None:
 
 
 def test_the_ticks_phase_ends_when_every_tick_ran_or_the_plant_exits() -> None:
-    stats = [PlantStats(run=RUN, k=k, u_applied=[0.0], held=[], zeroed=[], planned=[], deadline_misses_total=0,
-                        tick_wall=0.0, stage_cost=0.0) for k in range(3)]
+    stats = [
+        PlantStats(
+            run=RUN,
+            k=k,
+            u_applied=[0.0],
+            held=[],
+            zeroed=[],
+            planned=[],
+            deadline_misses_total=0,
+            tick_wall=0.0,
+            stage_cost=0.0,
+        )
+        for k in range(3)
+    ]
     sup = FakeSup()
     ph, _ = phases(sup, FakeAlive(), FakeStop())
     bar = Progress(3, "tick", enabled=False)
@@ -161,8 +179,14 @@ def test_deaths_at_shutdown_are_the_unsignalled_failures_but_the_optional_and_th
     def rep(name: str, rc: int, sig=None) -> ChildReport:
         return ChildReport(name=name, pid=1, returncode=rc, signal_needed=sig, restarts=0, elapsed=0.0)
 
-    reports = {"recorder": rep("recorder", -9), "plant": rep("plant", 0), "agent-0": rep("agent-0", -2, "SIGINT"),
-               "live": rep("live", 1), "agent-1": rep("agent-1", 3), "agent-10": rep("agent-10", 3)}
+    reports = {
+        "recorder": rep("recorder", -9),
+        "plant": rep("plant", 0),
+        "agent-0": rep("agent-0", -2, "SIGINT"),
+        "live": rep("live", 1),
+        "agent-1": rep("agent-1", 3),
+        "agent-10": rep("agent-10", 3),
+    }
     got = deaths_at_shutdown(reports, {"live"}, [Death("agent-1", "exit 3")])
     assert [d.node for d in got] == ["recorder", "agent-10"]  # agent-1 is known; agent-10 is not agent-1
     assert "SIGKILL" in got[0].how and str(got[1]) == "agent-10 (agent-10 (pid 1): exit 3, already exited)"
@@ -172,8 +196,19 @@ def test_the_verdict_names_why_a_run_did_not_complete() -> None:
     def res(**kw) -> LaunchResult:
         return LaunchResult(completed=False, run=RUN, out=Path("o"), **kw)
 
-    st = [PlantStats(run=RUN, k=0, u_applied=[0.0], held=[], zeroed=[], planned=[], deadline_misses_total=2,
-                     tick_wall=0.01, stage_cost=0.0)]
+    st = [
+        PlantStats(
+            run=RUN,
+            k=0,
+            u_applied=[0.0],
+            held=[],
+            zeroed=[],
+            planned=[],
+            deadline_misses_total=2,
+            tick_wall=0.01,
+            stage_cost=0.0,
+        )
+    ]
     ok = verdict(res(), st, 1, {})
     assert ok.completed and ok.ticks == 1 and ok.deadline_misses == 2 and ok.tick_walls == [0.01]
     assert verdict(res(), st, 2, {}).reason == "only 1 of 2 ticks ran"
@@ -188,8 +223,21 @@ def test_the_feed_keeps_the_stats_and_only_the_recorders_failure() -> None:
 
     feed = Feed(RUN)
     feed.on_stats(Sample(b"\x00garbage"))
-    feed.on_stats(Sample(PlantStats(run=RUN, k=0, u_applied=[0.0], held=[], zeroed=[], planned=[],
-                                    deadline_misses_total=0, tick_wall=0.0, stage_cost=0.0).encode()))
+    feed.on_stats(
+        Sample(
+            PlantStats(
+                run=RUN,
+                k=0,
+                u_applied=[0.0],
+                held=[],
+                zeroed=[],
+                planned=[],
+                deadline_misses_total=0,
+                tick_wall=0.0,
+                stage_cost=0.0,
+            ).encode()
+        )
+    )
     feed.on_failure(Sample(RunEvent(run=RUN, k=0, node="plant", event="failed", detail="x").encode()))
     feed.on_failure(Sample(RunEvent(run=RUN, k=0, node="recorder", event="failed", detail="disk full").encode()))
     assert len(feed.stats) == 1 and feed.failures == {"recorder": "disk full"}
@@ -206,8 +254,7 @@ def test_a_signal_stops_the_whole_comparison_not_just_its_run(tmp_path: Path, mo
 
     def fake_launch(cfg, path, **kw) -> LaunchResult:
         calls.append(path)
-        return LaunchResult(completed=len(calls) == 1, run=RUN, out=path,
-                            reason="" if len(calls) == 1 else INTERRUPTED)
+        return LaunchResult(completed=len(calls) == 1, run=RUN, out=path, reason="" if len(calls) == 1 else INTERRUPTED)
 
     monkeypatch.setattr(compare, "launch", fake_launch)
     # a finished run that kept its promises (compare reads its verdict after each run)
@@ -215,8 +262,10 @@ def test_a_signal_stops_the_whole_comparison_not_just_its_run(tmp_path: Path, mo
     rc = cli.main(["compare", "--seeds", "3", "--methods", "d-mpc", "--out", str(tmp_path / "cmp"), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 1 and len(calls) == 2  # the interrupted second run is the last one
-    assert err == [f"rdlmpc: error: compare: interrupted after 1 of 3 runs; the finished runs are in "
-                   f"{tmp_path / 'cmp'}/ (--reuse reads them instead of running them again)"]
+    assert err == [
+        f"rdlmpc: error: compare: interrupted after 1 of 3 runs; the finished runs are in "
+        f"{tmp_path / 'cmp'}/ (--reuse reads them instead of running them again)"
+    ]
 
 
 def test_a_run_the_machine_cannot_keep_lowers_every_controller_alike_and_nothing_else(tmp_path) -> None:
@@ -231,7 +280,10 @@ def test_a_run_the_machine_cannot_keep_lowers_every_controller_alike_and_nothing
     assert all(NICENESS_ENV not in p.env for p in plan.processes)
     lowered = yielding_controllers(plan, cfg)
     by_name = {p.name: p for p in lowered.processes}
-    assert {n for n, p in by_name.items() if p.env.get(NICENESS_ENV) == str(REALTIME_NICENESS)} == \
-        {"agent-0", "agent-1", "agent-2"}
+    assert {n for n, p in by_name.items() if p.env.get(NICENESS_ENV) == str(REALTIME_NICENESS)} == {
+        "agent-0",
+        "agent-1",
+        "agent-2",
+    }
     assert NICENESS_ENV not in by_name["plant"].env and NICENESS_ENV not in by_name["recorder"].env
     assert [p.argv for p in lowered.processes] == [p.argv for p in plan.processes]

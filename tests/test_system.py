@@ -30,8 +30,17 @@ TS = 0.1
 
 
 # -- helpers -------------------------------------------------------------------------------------
-def random_system(seed: int, n_agents: int, *, time: str = "discrete", max_nx: int = 3, max_nu: int = 2,
-                  max_L: int = 3, p_edge: float = 0.5, coupling: float = 0.05) -> System:
+def random_system(
+    seed: int,
+    n_agents: int,
+    *,
+    time: str = "discrete",
+    max_nx: int = 3,
+    max_nu: int = 2,
+    max_L: int = 3,
+    p_edge: float = 0.5,
+    coupling: float = 0.05,
+) -> System:
     """A stabilisable random system: per agent a contraction-ish ``A`` (spectral norm ~0.9-1.05), a
     full-column-rank ``B`` with ``n_u <= n_x``, a vertex spread of 5 %, and random small couplings."""
     rng = np.random.default_rng(seed)
@@ -51,8 +60,18 @@ def random_system(seed: int, n_agents: int, *, time: str = "discrete", max_nx: i
             B = rng.normal(size=(n, m))
         ny = int(rng.integers(1, n + 1))
         C = rng.normal(size=(ny, n))
-        agents.append(Agent(name=f"a{i}", A=A, B=B, C=C, M=np.eye(n), R=0.1 * np.eye(m),
-                            u_max=list(rng.uniform(1.0, 3.0, m)), x0=list(rng.uniform(-0.5, 0.5, n))))
+        agents.append(
+            Agent(
+                name=f"a{i}",
+                A=A,
+                B=B,
+                C=C,
+                M=np.eye(n),
+                R=0.1 * np.eye(m),
+                u_max=list(rng.uniform(1.0, 3.0, m)),
+                x0=list(rng.uniform(-0.5, 0.5, n)),
+            )
+        )
         dims.append((n, L))
     couplings = []
     for i in range(n_agents):
@@ -68,11 +87,23 @@ def random_system(seed: int, n_agents: int, *, time: str = "discrete", max_nx: i
 
 # -- validation: one line that names the field ---------------------------------------------------
 def _tables(**over):
-    t = {"system": {"time": "discrete"},
-         "agent": [{"name": "a0", "A": [[[1.0, 0.1], [0.0, 0.95]], [[1.0, 0.1], [0.0, 0.5]]], "B": [[0.0], [0.1]],
-                    "C": [[1.0, 0.0]], "M": [[1.0, 0.0], [0.0, 0.1]], "R": [[0.01]], "u_max": [1.0], "x0": [0.2, 0.0]},
-                   {"name": "a1", "A": [[0.9]], "B": [[1.0]], "u_max": 1.0, "x0": [0.1]}],
-         "coupling": [{"from": "a1", "to": "a0", "A": [[0.0], [0.1]]}]}
+    t = {
+        "system": {"time": "discrete"},
+        "agent": [
+            {
+                "name": "a0",
+                "A": [[[1.0, 0.1], [0.0, 0.95]], [[1.0, 0.1], [0.0, 0.5]]],
+                "B": [[0.0], [0.1]],
+                "C": [[1.0, 0.0]],
+                "M": [[1.0, 0.0], [0.0, 0.1]],
+                "R": [[0.01]],
+                "u_max": [1.0],
+                "x0": [0.2, 0.0],
+            },
+            {"name": "a1", "A": [[0.9]], "B": [[1.0]], "u_max": 1.0, "x0": [0.1]},
+        ],
+        "coupling": [{"from": "a1", "to": "a0", "A": [[0.0], [0.1]]}],
+    }
     for k, v in over.items():
         t[k] = v
     return t
@@ -98,25 +129,39 @@ def _agent(**kw):
     return _tables(agent=[d, _tables()["agent"][1]])
 
 
-@pytest.mark.parametrize("tables, message", [
-    (_agent(B=[[0.0, 1.0, 2.0]]), r"^agent\['a0'\]\.B: expected shape \(2, any\), got \(1, 3\)$"),
-    (_agent(M=[[1.0, 0.0], [0.0, -0.1]]), r"^agent\['a0'\]\.M: must be positive semidefinite"),
-    (_agent(M=[[1.0, 0.5], [0.0, 1.0]]), r"^agent\['a0'\]\.M: must be symmetric$"),
-    (_agent(R=[[0.0]]), r"^agent\['a0'\]\.R: must be positive definite"),
-    (_agent(u_max=[-1.0]), r"^agent\['a0'\]\.u_max: input bounds must be > 0"),
-    (_agent(x0=[0.2]), r"^agent\['a0'\]\.x0: expected 2 values, got 1$"),
-    (_agent(C=[[1.0, 0.0], [2.0, 0.0]]), r"^agent\['a0'\]\.C: rows must be linearly independent"),
-    (_agent(A=[[1.0, 0.1]]), r"^agent\['a0'\]\.A: expected a square matrix"),
-    (_agent(colour="red"), r"^agent\[0\]\.colour: unknown key"),
-    (_tables(coupling=[{"from": "zz", "to": "a0", "A": [[0.0], [0.1]]}]), r"^coupling\[0\]\.from: no agent named 'zz'"),
-    (_tables(coupling=[{"from": "a1", "to": "a0", "A": [[0.0, 1.0], [0.1, 1.0]]}]),
-     r"^coupling\[0\]\.A: expected shape \(2, 1\), got \(2, 2\)$"),
-    (_tables(coupling=[{"from": "a0", "to": "a0", "A": [[0.0, 0.0], [0.0, 0.0]]}]), r"^coupling\[0\]: a coupling from "
-                                                                                    r"'a0' to itself"),
-    (_tables(system={"time": "sometimes"}), r"^system\.time: expected one of"),
-    (_agent(uncertainty={"kind": "constant", "weights": [0.5, 0.6]}), r"^agent\['a0'\]\.uncertainty\.weights: must "
-                                                                      r"sum to 1"),
-])
+@pytest.mark.parametrize(
+    "tables, message",
+    [
+        (_agent(B=[[0.0, 1.0, 2.0]]), r"^agent\['a0'\]\.B: expected shape \(2, any\), got \(1, 3\)$"),
+        (_agent(M=[[1.0, 0.0], [0.0, -0.1]]), r"^agent\['a0'\]\.M: must be positive semidefinite"),
+        (_agent(M=[[1.0, 0.5], [0.0, 1.0]]), r"^agent\['a0'\]\.M: must be symmetric$"),
+        (_agent(R=[[0.0]]), r"^agent\['a0'\]\.R: must be positive definite"),
+        (_agent(u_max=[-1.0]), r"^agent\['a0'\]\.u_max: input bounds must be > 0"),
+        (_agent(x0=[0.2]), r"^agent\['a0'\]\.x0: expected 2 values, got 1$"),
+        (_agent(C=[[1.0, 0.0], [2.0, 0.0]]), r"^agent\['a0'\]\.C: rows must be linearly independent"),
+        (_agent(A=[[1.0, 0.1]]), r"^agent\['a0'\]\.A: expected a square matrix"),
+        (_agent(colour="red"), r"^agent\[0\]\.colour: unknown key"),
+        (
+            _tables(coupling=[{"from": "zz", "to": "a0", "A": [[0.0], [0.1]]}]),
+            r"^coupling\[0\]\.from: no agent named 'zz'",
+        ),
+        (
+            _tables(coupling=[{"from": "a1", "to": "a0", "A": [[0.0, 1.0], [0.1, 1.0]]}]),
+            r"^coupling\[0\]\.A: expected shape \(2, 1\), got \(2, 2\)$",
+        ),
+        (
+            _tables(coupling=[{"from": "a0", "to": "a0", "A": [[0.0, 0.0], [0.0, 0.0]]}]),
+            r"^coupling\[0\]: a coupling from "
+            r"'a0' to itself",
+        ),
+        (_tables(system={"time": "sometimes"}), r"^system\.time: expected one of"),
+        (
+            _agent(uncertainty={"kind": "constant", "weights": [0.5, 0.6]}),
+            r"^agent\['a0'\]\.uncertainty\.weights: must "
+            r"sum to 1",
+        ),
+    ],
+)
 def test_bad_system_files_get_one_line_naming_the_field(tables, message) -> None:
     with pytest.raises(ConfigError, match=message) as exc:
         system_from_tables(tables)
@@ -173,8 +218,15 @@ def test_dkf_without_couplings_is_the_kalman_predictor(seed: int, n_agents: int)
         m = d.nominal[i]
         Qw, Rv = 1e-3 * np.eye(a.n_x), 1e-3 * np.eye(a.n_y)
         nbrs = [s.agents[j] for j in m.neighbours]
-        f = DistributedKalmanFilter(m, Qw, Rv, tuple(1e-3 * np.eye(b.n_y) for b in nbrs), a.x0, np.eye(a.n_x),
-                                    C_neighbours=tuple(b.C for b in nbrs))
+        f = DistributedKalmanFilter(
+            m,
+            Qw,
+            Rv,
+            tuple(1e-3 * np.eye(b.n_y) for b in nbrs),
+            a.x0,
+            np.eye(a.n_x),
+            C_neighbours=tuple(b.C for b in nbrs),
+        )
         kp = KalmanPredictor(m.A, m.B, m.C, Qw, Rv, a.x0, np.eye(a.n_x))
         for _ in range(10):
             y, u = rng.normal(size=a.n_y), rng.normal(size=a.n_u)
@@ -204,9 +256,20 @@ def test_agent_lmi_certificates_check_by_eigenvalues(seed: int, n_agents: int) -
             continue
         solved += 1
         sc = float(np.linalg.norm(x))
-        blocks = lmi_blocks(d.vertices[i], lmi.M_half, lmi.R_half, sol.Q / sc**2, sol.Y / sc**2, sol.K,
-                            sol.gamma / sc**2, x / sc, sol.alpha * sc**2, sol.alpha * sol.beta, sol.beta / sc**2,
-                            (a.u_max / sc) ** 2)
+        blocks = lmi_blocks(
+            d.vertices[i],
+            lmi.M_half,
+            lmi.R_half,
+            sol.Q / sc**2,
+            sol.Y / sc**2,
+            sol.K,
+            sol.gamma / sc**2,
+            x / sc,
+            sol.alpha * sc**2,
+            sol.alpha * sol.beta,
+            sol.beta / sc**2,
+            (a.u_max / sc) ** 2,
+        )
         for b in blocks:
             assert np.linalg.eigvalsh(0.5 * (b + b.T)).min() >= -1e-7 * max(1.0, np.abs(b).max())
     assert solved >= 1 or n_agents == 0  # the random systems are built to be stabilisable
@@ -230,9 +293,17 @@ def _kbm_reference(vertices, M, R, u_max, x):
     cons = [cp.bmat([[np.ones((1, 1)), xc.T], [xc, Q]]) >> 0]
     for A, B in vertices:
         AQ = A @ Q + B @ Y
-        cons.append(cp.bmat([[Q, AQ.T, Q @ Mh, Y.T @ Rh], [AQ, Q, np.zeros((n, n)), np.zeros((n, m))],
-                             [Mh @ Q, np.zeros((n, n)), g * np.eye(n), np.zeros((n, m))],
-                             [Rh @ Y, np.zeros((m, n)), np.zeros((m, n)), g * np.eye(m)]]) >> 0)
+        cons.append(
+            cp.bmat(
+                [
+                    [Q, AQ.T, Q @ Mh, Y.T @ Rh],
+                    [AQ, Q, np.zeros((n, n)), np.zeros((n, m))],
+                    [Mh @ Q, np.zeros((n, n)), g * np.eye(n), np.zeros((n, m))],
+                    [Rh @ Y, np.zeros((m, n)), np.zeros((m, n)), g * np.eye(m)],
+                ]
+            )
+            >> 0
+        )
     cons += [cp.bmat([[X, Y], [Y.T, Q]]) >> 0, cp.diag(X) <= u_max**2]
     cp.Problem(cp.Minimize(g), cons).solve(solver=cp.CLARABEL)
     return float(g.value)
@@ -261,8 +332,11 @@ def test_cmpc_on_one_agent_is_kbm(seed: int) -> None:
 
 def test_cmpc_refuses_past_max_vertices_with_the_count() -> None:
     s = ChainSpec(n_links=9).system()
-    with pytest.raises(ConfigError, match=r"^c_mpc\.max_vertices: the whole system has 512 vertices .* about "
-                                          r"[0-9.e+]+ s"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^c_mpc\.max_vertices: the whole system has 512 vertices .* about "
+        r"[0-9.e+]+ s",
+    ):
         CentralizedMPC(discretise(s, TS), CMPCParams())
 
 
@@ -274,8 +348,11 @@ def test_methods_on_a_random_heterogeneous_system(method: str) -> None:
     """A 3-agent system with different n_x, n_u and L: each method keeps every input within its bound and
     ends nearer the origin than it started (the random systems are open-loop marginal at best)."""
     s = random_system(7, 3, max_nx=3, max_nu=2, max_L=2, coupling=0.03)
-    tr = simulate(Scenario(system=s, Ts=TS, duration=3.0, uncertainty=UncertaintySpec(kind="random", hold=5)),
-                  method, MethodParams(rd_lmpc=RDLMPCParams(horizon=10)))
+    tr = simulate(
+        Scenario(system=s, Ts=TS, duration=3.0, uncertainty=UncertaintySpec(kind="random", hold=5)),
+        method,
+        MethodParams(rd_lmpc=RDLMPCParams(horizon=10)),
+    )
     assert np.all(np.abs(tr.u) <= s.u_max_vector() + 1e-12)
     assert np.linalg.norm(tr.x[-1]) < np.linalg.norm(tr.x[0])
     assert tr.t.shape == (tr.x.shape[0],) and tr.t[-1] == pytest.approx(3.0)

@@ -74,13 +74,16 @@ def test_units_are_read_per_entry_or_one_for_all(cart: System) -> None:
     assert System.from_dict(cart.to_dict()) == cart and cart.to_dict()["agent"][0]["input_units"] == ["N"]
 
 
-@pytest.mark.parametrize("line, error", [
-    ('state_units = ["m"]', "agent['cart'].state_units: expected one unit string or a list of 2, got ['m']"),
-    ('input_units = ["N", "N"]', "agent['cart'].input_units: expected one unit string or a list of 1"),
-    ('input_units = 3', "agent['cart'].input_units: expected one unit string or a list of 1, got 3"),
-    ('state_units = ["m", "m, s"]', "agent['cart'].state_units: 'm, s' is not a unit"),
-    ('units = "m"', "agent[0].units: unknown key"),
-])
+@pytest.mark.parametrize(
+    "line, error",
+    [
+        ('state_units = ["m"]', "agent['cart'].state_units: expected one unit string or a list of 2, got ['m']"),
+        ('input_units = ["N", "N"]', "agent['cart'].input_units: expected one unit string or a list of 1"),
+        ("input_units = 3", "agent['cart'].input_units: expected one unit string or a list of 1, got 3"),
+        ('state_units = ["m", "m, s"]', "agent['cart'].state_units: 'm, s' is not a unit"),
+        ('units = "m"', "agent[0].units: unknown key"),
+    ],
+)
 def test_a_wrong_unit_is_one_line_naming_the_key(tmp_path: Path, line: str, error: str) -> None:
     text = CART.replace('state_units = ["m", "m/s"]\n', "").replace('input_units = "N"\n', "")
     path = tmp_path / "bad.toml"
@@ -103,8 +106,9 @@ def test_every_preset_writes_its_units_in_its_file() -> None:
             table = declared[min(i, len(declared) - 1)]
             for key in ("state_units", "input_units", "output_units"):
                 written = table[key]
-                assert getattr(a, key) == (tuple(written) if isinstance(written, list) else
-                                           (written,) * len(getattr(a, key))), (name, a.name, key)
+                assert getattr(a, key) == (
+                    tuple(written) if isinstance(written, list) else (written,) * len(getattr(a, key))
+                ), (name, a.name, key)
                 assert all(getattr(a, key)), (name, a.name, key)
     g = preset("paper").replace(chain={"input_units": "kN m"}).system_spec
     assert g.agents[0].input_units == ("kN m",)
@@ -125,10 +129,24 @@ def _recording(system: System) -> Recording:
     cfg = from_dict({**system.to_dict(), "run": {"duration": 0.2}})
     T, nx, nu, ny = 2, system.n_states, system.n_inputs, system.n_outputs
     nan = lambda *s: np.full(s, np.nan)  # noqa: E731
-    return Recording(config=cfg, run="r", t=np.arange(T + 1) * 0.1, x=np.zeros((T + 1, nx)), u=np.zeros((T, nu)),
-                     y=np.zeros((T, ny)), weights=np.ones((T, system.n_weights)), x_hat=nan(T, nx), certifiers=(),
-                     gamma=nan(T, 0), V=nan(T, 0), fallback=np.zeros((T, 0), bool), u_max=np.ones(nu),
-                     deadline_misses=np.zeros(T), tick_wall=np.zeros(T), step_time=np.zeros((T, 2)))
+    return Recording(
+        config=cfg,
+        run="r",
+        t=np.arange(T + 1) * 0.1,
+        x=np.zeros((T + 1, nx)),
+        u=np.zeros((T, nu)),
+        y=np.zeros((T, ny)),
+        weights=np.ones((T, system.n_weights)),
+        x_hat=nan(T, nx),
+        certifiers=(),
+        gamma=nan(T, 0),
+        V=nan(T, 0),
+        fallback=np.zeros((T, 0), bool),
+        u_max=np.ones(nu),
+        deadline_misses=np.zeros(T),
+        tick_wall=np.zeros(T),
+        step_time=np.zeros((T, 2)),
+    )
 
 
 def test_the_export_gives_each_column_its_declared_unit(cart: System) -> None:
@@ -178,8 +196,9 @@ def test_the_live_view_gives_its_channels_the_units(cart: System) -> None:
             return kw
 
     view = LiveView(FakeFoxglove, "u1", 2, None, units=view_units(cart))
-    view.publish(link_key("u1", 0, "measurement"), Measurement(run="u1", k=0, link=0, y=np.array([0.5]), t=0.0)
-                 .encode(), 1)
+    view.publish(
+        link_key("u1", 0, "measurement"), Measurement(run="u1", k=0, link=0, y=np.array([0.5]), t=0.0).encode(), 1
+    )
     assert made and made[0][0] == "/link/0/measurement" and json.loads(made[0][1][UNITS_KEY]) == {"y": ["m"]}
 
 

@@ -54,18 +54,37 @@ def test_an_old_certificate_reads_as_the_one_certificate_type(name: str) -> None
     path = str(DATA / name)
     log = read_run(path)
     assert len(log.of_type(Certificate)) == TICKS * AGENTS and len(log.of_type(Control)) == TICKS * AGENTS
-    olds = {(m.link, m.k): m for m in (legacy_certificate(p) for key, _, _, p in raw_records(path)[1]
-                                       if key.endswith("/certificate"))}
+    olds = {
+        (m.link, m.k): m
+        for m in (legacy_certificate(p) for key, _, _, p in raw_records(path)[1] if key.endswith("/certificate"))
+    }
     assert len(olds) == TICKS * AGENTS and all(type(m) is LegacyCertificate for m in olds.values())
     ds = decisions(log, centralized=False)
     assert len(ds.by_tick) == TICKS * AGENTS and ds.refused == 0
     for key, d in ds.by_tick.items():
         old = olds[key].certificate
         assert d.control.certificate == d.k  # a new solution every tick: issued at its own tick
-        for f in ("gamma", "Q", "F", "K", "alpha", "beta", "margin", "x_hat", "z_hat", "error_shape",
-                  "containment_multiplier", "status", "applied", "lmi_names"):
+        for f in (
+            "gamma",
+            "Q",
+            "F",
+            "K",
+            "alpha",
+            "beta",
+            "margin",
+            "x_hat",
+            "z_hat",
+            "error_shape",
+            "containment_multiplier",
+            "status",
+            "applied",
+            "lmi_names",
+        ):
             a, b = getattr(d.certificate, f), getattr(old, f)
-            assert np.asarray(a).tobytes() == np.asarray(b).tobytes() if isinstance(a, np.ndarray) else a == b or \
-                (a != a and b != b), (key, f)
+            assert (
+                np.asarray(a).tobytes() == np.asarray(b).tobytes()
+                if isinstance(a, np.ndarray)
+                else a == b or (a != a and b != b)
+            ), (key, f)
     rec = load(path)
     assert rec.gamma.shape == (TICKS, AGENTS) and np.all(np.isfinite(rec.gamma))

@@ -111,20 +111,20 @@ def test_session_open_is_fast_and_router_closes(run_id: str) -> None:
 @pytest.mark.network
 @pytest.mark.timeout(30)
 def test_echo_node_roundtrip_and_clean_stop(
-    zenoh_router: EmbeddedRouter, zenoh_session: zenoh.Session, supervisor: Supervisor,
-    spawn_python, run_id: str,
+    zenoh_router: EmbeddedRouter,
+    zenoh_session: zenoh.Session,
+    supervisor: Supervisor,
+    spawn_python,
+    run_id: str,
 ) -> None:
     ns = f"rdlmpc/{run_id}"
     echoes: queue.Queue[bytes] = queue.Queue()
     zenoh_session.declare_subscriber(f"{ns}/echo", lambda s: echoes.put(s.payload.to_bytes()))
     ping = zenoh_session.declare_publisher(f"{ns}/ping")
 
-    spawn_python("echo", PING_NODE, "--connect", zenoh_router.endpoint, "--ns", ns,
-                 "--name", "echo")
+    spawn_python("echo", PING_NODE, "--connect", zenoh_router.endpoint, "--ns", ns, "--name", "echo")
     t0 = time.perf_counter()
-    assert "echo" in wait_for_liveliness(
-        zenoh_session, f"{ns}/v1/alive/*", {"echo"}, timeout=15.0
-    )
+    assert "echo" in wait_for_liveliness(zenoh_session, f"{ns}/v1/alive/*", {"echo"}, timeout=15.0)
     ready_s = time.perf_counter() - t0
     wait_matching(ping, timeout=5.0)  # liveliness implies it; cheap to check anyway
 
@@ -147,8 +147,10 @@ def test_echo_node_roundtrip_and_clean_stop(
     assert supervisor.returncode("echo") == 0, supervisor.tail("echo")
     log = supervisor.tail("echo")
     assert "closed=True" in log
-    print(f"child ready (spawn+import+open+declare) in {ready_s * 1e3:.0f} ms; "
-          f"child {[ln for ln in log.splitlines() if ln.startswith('open_ms')]}")
+    print(
+        f"child ready (spawn+import+open+declare) in {ready_s * 1e3:.0f} ms; "
+        f"child {[ln for ln in log.splitlines() if ln.startswith('open_ms')]}"
+    )
     [event] = supervisor.poll()
     assert event.returncode == 0 and event.signal is None
 
@@ -204,8 +206,9 @@ def test_peer_monitor_counts_a_token_seen_at_declaration_as_a_first_heartbeat(
         beats = threading.Thread(target=beat_until, args=(pub, stop))
         beats.start()
         try:
-            with PeerMonitor(zenoh_session, run_id, {"agent-0", "agent-1"}, changes.put,
-                             timeout=HEARTBEAT_TIMEOUT) as monitor:
+            with PeerMonitor(
+                zenoh_session, run_id, {"agent-0", "agent-1"}, changes.put, timeout=HEARTBEAT_TIMEOUT
+            ) as monitor:
                 first = changes.get(timeout=10 * HEARTBEAT_TIMEOUT)
                 assert (first.node, first.up, first.why) == ("agent-0", False, "heartbeat_stale")
                 assert monitor.is_down("agent-0") and not monitor.is_down("agent-1")
@@ -228,8 +231,7 @@ def test_peer_monitor_asks_for_a_token_it_missed_when_the_node_beats(
     stops beating it goes stale."""
     from rdlmpc.protocol import peers
 
-    monkeypatch.setattr(peers, "LivelinessWatcher",
-                        lambda *a, **kw: LivelinessWatcher(*a, **kw, history=False))
+    monkeypatch.setattr(peers, "LivelinessWatcher", lambda *a, **kw: LivelinessWatcher(*a, **kw, history=False))
     changes: queue.Queue[PeerChange] = queue.Queue()
     stop = threading.Event()
     with zenoh.open(client_config([zenoh_router.endpoint])) as other:
@@ -276,8 +278,9 @@ def test_direct_callbacks_keep_their_python_thread_state(
     got: queue.Queue[tuple[bytes, int]] = queue.Queue()
     pub = zenoh_session.declare_publisher(f"rdlmpc/{run_id}/x")
     with zenoh.open(client_config([zenoh_router.endpoint])) as other:
-        other.declare_subscriber(f"rdlmpc/{run_id}/x",
-                                 direct(lambda s: got.put((s.payload.to_bytes(), threading.get_native_id()))))
+        other.declare_subscriber(
+            f"rdlmpc/{run_id}/x", direct(lambda s: got.put((s.payload.to_bytes(), threading.get_native_id())))
+        )
         wait_matching(pub, 5.0)
         for i in range(5):
             pub.put(bytes([i]))
@@ -293,8 +296,7 @@ def test_two_routers_are_isolated() -> None:
     ra, rb = "t" + os.urandom(6).hex(), "t" + os.urandom(6).hex()
     with EmbeddedRouter() as a, EmbeddedRouter() as b:
         assert a.port != b.port
-        with zenoh.open(client_config([a.endpoint])) as sa, \
-             zenoh.open(client_config([b.endpoint])) as sb:
+        with zenoh.open(client_config([a.endpoint])) as sa, zenoh.open(client_config([b.endpoint])) as sb:
             got_a: queue.Queue[str] = queue.Queue()
             got_b: queue.Queue[str] = queue.Queue()
             sa.declare_subscriber("rdlmpc/**", lambda s: got_a.put(str(s.key_expr)))
@@ -500,15 +502,12 @@ with shutdown_signals() as flag, EmbeddedRouter() as router:
 
 @pytest.mark.network
 @pytest.mark.timeout(30)
-def test_launcher_sigint_propagates(
-    supervisor: Supervisor, spawn_python, tmp_path: Path, run_id: str
-) -> None:
+def test_launcher_sigint_propagates(supervisor: Supervisor, spawn_python, tmp_path: Path, run_id: str) -> None:
     """A launcher holding an open router session starts Zenoh nodes with Popen (they
     connect and become alive), and a SIGINT to the launcher alone (as a terminal
     Ctrl-C would: the children are in their own process groups) stops everything:
     each node gets SIGINT from the launcher, closes its session and exits 0."""
-    launcher = spawn_python("launcher", LAUNCHER, str(tmp_path / "inner"), str(PING_NODE),
-                            f"rdlmpc/{run_id}")
+    launcher = spawn_python("launcher", LAUNCHER, str(tmp_path / "inner"), str(PING_NODE), f"rdlmpc/{run_id}")
     supervisor.wait_for_log("launcher", "pids", 15.0)
     [line] = [ln for ln in output_lines(supervisor, "launcher") if ln.startswith("pids")]
     kids = [int(p) for p in line.split()[1:]]
