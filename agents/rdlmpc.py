@@ -82,8 +82,7 @@ from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
 from .lapack import sqrtm_psd
 from .lmi import AgentLMI, young_theta
-from .modelerror import chi2_quantile, combined_shape, radius
-from .modelerror import sqrtm_psd as shape_root
+from .modelerror import chi2_quantile, combined_shape, radius, shape_root
 from .rdlmpc_params import RDLMPCParams
 
 #: How many covariance patterns :meth:`RDLMPCController.error_bounds` keeps (the converged filter cycles

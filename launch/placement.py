@@ -17,7 +17,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..plant.validate import ConfigError
+from ..plant.validate import ConfigError, check_keys, integer
 from ..protocol.config import RunConfig
 from ..protocol.hosting import check_host_name
 from ..protocol.keys import agent_node
@@ -73,21 +73,15 @@ def read_hosts_file(path: Path) -> dict[str, HostSpec]:
         raise ConfigError(f"--hosts: {path} names no host (expected [host.NAME] tables with links = [...])")
     hosts: dict[str, HostSpec] = {}
     for name, table in tables.items():
-        where = f"--hosts: {path}: [host.{name}]"
+        where = f"--hosts: {path}: host.{name}"
         try:
             check_host_name(name)
         except ValueError as exc:
             raise ConfigError(f"--hosts: {path}: {exc}") from None
-        if not isinstance(table, dict):
-            raise ConfigError(f"{where}: expected a table, got {table!r}")
-        unknown = sorted(set(table) - set(HOST_KEYS))
-        if unknown:
-            raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(HOST_KEYS)})")
-        if "links" not in table:
-            raise ConfigError(f"{where}: links is missing")
+        check_keys(where, table, HOST_KEYS, required=("links",))
         k = table.get("agents_per_process")
-        if k is not None and (not isinstance(k, int) or isinstance(k, bool) or k < 1):
-            raise ConfigError(f"{where}: agents_per_process: expected an integer >= 1, got {k!r}")
+        if k is not None:
+            integer(f"{where}.agents_per_process", k, minimum=1)
         hosts[name] = HostSpec(_links(table["links"], where), k)
     return hosts
 

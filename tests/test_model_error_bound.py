@@ -336,14 +336,14 @@ def test_kbm_the_true_state_is_inside_the_certified_set_and_replay_rechecks_the_
 
 
 def test_the_closed_form_square_root_of_a_2x2_shape():
-    """``modelerror.sqrtm_psd`` (closed form for 2 x 2) squares back to the shape and is symmetric PSD,
+    """``modelerror.shape_root`` (closed form for 2 x 2) squares back to the shape and is symmetric PSD,
     for well-conditioned, near-singular and singular shapes; tolerance: ~10 ulps of the shape's size
     (one square root and a handful of products), sqrt(eps) relative for the singular ones' null direction."""
-    from rdlmpc.agents.modelerror import sqrtm_psd
+    from rdlmpc.agents.modelerror import shape_root
 
     rng = np.random.default_rng(4)
     for S in [_psd(rng, 2) for _ in range(50)] + [_psd(rng, 2, rank=1) for _ in range(20)] + [np.zeros((2, 2))]:
-        R = sqrtm_psd(S)
+        R = shape_root(S)
         assert np.array_equal(R, R.T) and np.linalg.eigvalsh(R).min() >= -np.sqrt(EPS) * max(1.0, np.abs(R).max())
         np.testing.assert_allclose(R @ R, S, rtol=0, atol=1e-14 * max(1.0, np.abs(S).max()))
 

@@ -40,11 +40,11 @@ def test_a_hosts_file_is_read_and_every_mistake_is_one_line_naming_it(tmp_path: 
     bad = {
         "[host.b]\nlinks = [4\n": "is not valid TOML",
         "[hosts.b]\nlinks = [4]\n": "unknown key(s) hosts",
-        "[host.b]\nlink = [4]\n": "[host.b]: unknown key(s) link",
-        "[host.b]\nagents_per_process = 1\n": "[host.b]: links is missing",
+        "[host.b]\nlink = [4]\n": "host.b.link: unknown key (known: links, agents_per_process)",
+        "[host.b]\nagents_per_process = 1\n": "host.b.links: missing (required)",
         "[host.b]\nlinks = []\n": "links: expected a non-empty list",
         "[host.b]\nlinks = [true]\n": "links: expected a non-empty list",
-        "[host.b]\nlinks = [1]\nagents_per_process = 0\n": "agents_per_process: expected an integer >= 1",
+        "[host.b]\nlinks = [1]\nagents_per_process = 0\n": "host.b.agents_per_process: expected an integer >= 1, got 0",
         '[host."b/c"]\nlinks = [1]\n': "host name 'b/c'",
         "": "names no host",
     }
