@@ -107,10 +107,12 @@ def combined_shape(chi2: float, sigma: Array, pi: Array) -> Array:
 
 
 def shape_root(S: Array) -> Array:
-    """The PSD square root of an error shape ``S`` (symmetric PSD), the certified set's ``E``: for 2 x 2 in
-    closed form (cheaper, and different bits from :func:`rdlmpc.agents.lapack.sqrtm_psd`, which the cost
-    weights use), ``(S + sqrt(det S) I) / sqrt(tr S + 2 sqrt(det S))``, by Cayley-Hamilton
-    (``(S^1/2)^2 - tr(S^1/2) S^1/2 + det(S^1/2) I = 0``); else by the eigendecomposition (:func:`rdlmpc.agents.lapack.sqrtm_psd`'s arithmetic)."""
+    """The PSD square root of an error shape ``S`` (symmetric PSD), the certified set's ``E``.
+
+    For 2 x 2 in closed form, ``(S + sqrt(det S) I) / sqrt(tr S + 2 sqrt(det S))``, by Cayley-Hamilton
+    (``(S^1/2)^2 - tr(S^1/2) S^1/2 + det(S^1/2) I = 0``): cheaper, and not the same bits as
+    :func:`rdlmpc.agents.lapack.sqrtm_psd`, which the cost weights use. Else by the eigendecomposition, with
+    that function's arithmetic."""
     if S.shape == (2, 2):
         (a, b), (_, d) = S.tolist()
         det = math.sqrt(max(a * d - b * b, 0.0))
