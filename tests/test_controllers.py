@@ -79,6 +79,14 @@ def test_horizon_qp_input_bounded() -> None:
         assert d.plan.shape == (20, 2)
 
 
+def _fail_every_form(monkeypatch, c) -> None:
+    """Eq. 20 infeasible in every form the controller tries: with the feed-forward, and the K = 0 re-solve it
+    falls back on when no kappa certifies (``lmi_no_ff``)."""
+    for lmi in (c.lmi, c.lmi_no_ff):
+        if lmi is not None:
+            monkeypatch.setattr(lmi, "solve", lambda x_hat, ab, beta, E=None, theta=None, lmi=lmi: _failed(lmi, beta))
+
+
 def _failed(lmi: AgentLMI, beta: float) -> LMICertificate:
     nan = np.full((2, 2), np.nan)
     return LMICertificate(
@@ -104,7 +112,7 @@ def test_forced_failure_falls_back(monkeypatch) -> None:
     x, z = np.array([0.1, 0.0]), np.array([0.1, 0.0, 0.1, 0.0])
     good = c.step(_obs(0, x, z)).certificate
     assert good.status == "optimal"
-    monkeypatch.setattr(c.lmi, "solve", lambda x_hat, ab, beta, E=None, theta=None: _failed(c.lmi, beta))
+    _fail_every_form(monkeypatch, c)
     x2, z2 = np.array([0.05, -0.02]), np.array([0.04, 0.01, 0.03, 0.0])
     d = c.step(_obs(1, x2, z2))
     cert = d.certificate
@@ -121,7 +129,7 @@ def test_forced_failure_falls_back(monkeypatch) -> None:
 @pytest.mark.parametrize("horizon", [0, 20])
 def test_no_certificate_gives_zero_input(monkeypatch, horizon) -> None:
     c = _ctrl(horizon=horizon)
-    monkeypatch.setattr(c.lmi, "solve", lambda x_hat, ab, beta, E=None, theta=None: _failed(c.lmi, beta))
+    _fail_every_form(monkeypatch, c)
     d = c.step(_obs(0, [0.1, 0.0], [0.1, 0.0, 0.1, 0.0]))
     assert d.certificate.status == "none" and d.certificate.fallback
     np.testing.assert_array_equal(d.u, [0.0])
