@@ -26,7 +26,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-from ..plant.topology import CHANGE_LEAD, Change, request_problem
+from ..plant.topology import CHANGE_LEAD, JOIN, Change, request_problem
 from ..protocol.config import RunConfig
 from ..protocol.keys import LAUNCHER_SOURCE, agent_node, plant_key, report_key
 from ..protocol.plugplay import TopologyDecision, TopologyReport, TopologyRequest
@@ -69,6 +69,27 @@ class AgentTopology:
         too far ahead for it, however long it waits."""
         if not self.present:
             st.next_k = None
+            self._warm()
+
+    def _warm(self) -> None:
+        """An absent agent has its wait to spend: it makes its report on its own first scheduled join once, ahead
+        and thrown away, so that the first use of its imports, compiled problems and solvers is paid before the
+        plant asks (the report it publishes is made afresh when asked, from the same data: the same bits)."""
+        name = self.pnp.system.agents[self.link].name
+        t = next(
+            (t for t in self.pending if (self.pnp.changes[t].kind, self.pnp.changes[t].agent) == (JOIN, name)), None
+        )
+        if t is None:
+            return
+        system, topo, change = self.pnp.system, self.pnp.topology, self.pnp.changes[t]
+        if request_problem(system, topo, change) is not None:
+            return
+        plan = plan_change(system, topo, change)
+        if self.link not in plan.reporters:
+            return
+        p = self.pnp
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="redesign")
+        self._pool.submit(report, p.method, system, plan, self.link, None, (), p.Ts, p.noise, p.params, p.cache)
 
     def subscribe(self, tr, run: str) -> None:
         self.tr, self.run = tr, run
