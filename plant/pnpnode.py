@@ -21,6 +21,7 @@ reporter of an open change, counted ``rejected.topology_report``.
 
 from __future__ import annotations
 
+import importlib
 import logging
 import queue
 import time
@@ -92,6 +93,9 @@ class PlantTopology:
         return bool(cfg.event) or any(not a.present for a in cfg.system_spec.agents)
 
     def __init__(self, cfg: RunConfig, run: str, tr: NodeTransport) -> None:
+        # A plant with plug and play imports the redesign now, at its start: imported on the tick that first asks a
+        # change (every controller, scipy.sparse, Clarabel), it held that tick's measurements past every deadline
+        importlib.import_module("..agents.replug", __package__)
         self.run, self.tr, self.system = run, tr, cfg.system_spec
         self.realtime = cfg.run.mode == "realtime"
         self.n_ticks = cfg.scenario.n_ticks
