@@ -25,7 +25,7 @@ from rdlmpc.launch.deploy import write_deployment
 from rdlmpc.launch.replay import summarise
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _fault_helpers import assert_matches_reference  # noqa: E402
+from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402
 from _netns import Procs, ip, tag_and_subnet, veth_pair  # noqa: E402
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
@@ -36,6 +36,8 @@ RUN_WAIT_S = 240
 #: shorter than Zenoh's lease (10 s, no session is lost).
 CUT_S = 2.0
 EVENT_WAIT_S = 60
+#: The plant's warning for a tick on which neither of B's agents answered (plant/node.py).
+BOTH_OF_B_MISSED = "no input from links [2, 3] by the deadline"
 
 
 @dataclass
@@ -156,9 +158,14 @@ def test_a_cut_cable_then_a_killed_host_are_reported_bridged_and_the_run_complet
     ip("netns", "exec", m.in_b[-1], "ip", "link", "set", m.b_dev, "up")
     for i in (2, 3):
         m.procs.wait_line("faults", f"agent-{i}: up at", EVENT_WAIT_S)
+    plant_log = out.with_name("faults.logs") / "logs" / "plant.log"
+    before = plant_log.read_text().count(BOTH_OF_B_MISSED)
     m.procs.p["host-b"].send_signal(signal.SIGKILL)
     m.procs.p["host-b"].wait(timeout=30)
     m.procs.wait_line("faults", "host b lost", EVENT_WAIT_S)
+    # B comes back only once the plant has bridged a tick of its links: a restart quicker than the input
+    # deadline would answer the waiting tick itself, and there would be nothing bridged to check
+    wait_until(lambda: plant_log.read_text().count(BOTH_OF_B_MISSED) > before, EVENT_WAIT_S, "a tick bridged")
     m.start_host("host-b-again")
     assert run.wait(timeout=RUN_WAIT_S) == 0, m.procs.log("faults")
     text = m.procs.log("faults")
