@@ -540,7 +540,7 @@ def _advance(
 def _publish_iterate(st: TickState, agent, tr: NodeTransport, run: str, link: int, q: int) -> None:
     """Send the plan of iterate ``q`` and wait for the neighbours' (cooperative iterations)."""
     it = agent.outgoing_iterate(q)
-    tr.publish(Plan(run=run, k=it.k, link=link, iteration=q, plan=it.plan, terminal_weight=it.P))
+    tr.publish(Plan.trusted(run=run, k=it.k, link=link, iteration=q, plan=it.plan, terminal_weight=it.P))
     st.waiting_q, st.iterate_at = q, time.monotonic()
 
 

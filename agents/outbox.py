@@ -39,7 +39,7 @@ def outgoing(msg: Estimate) -> Outgoing:
 
 def estimate_message(run: str, link: int, out: Outgoing) -> Estimate:
     """What an agent publishes to its neighbours: ``out`` as its Estimate."""
-    return Estimate(run=run, link=link, **{name: getattr(out, name) for name in _OUTGOING_FIELDS})
+    return Estimate.trusted(run=run, link=link, **{name: getattr(out, name) for name in _OUTGOING_FIELDS})
 
 
 @dataclass

@@ -1,18 +1,19 @@
-"""What an agent publishes per tick for its input and certificate, old protocol against new, in one process.
+"""What an agent and the plant do with a tick's messages besides the maths, old tree against this one, in one process.
 
 Run::
 
-    git worktree add /tmp/old-tree main      # any checkout of the code to compare with
+    git worktree add --detach /tmp/old-tree main      # any checkout of the code to compare with
     python benchmarks/wire_tick.py --ab /tmp/old-tree --agents 32 --duration 10 --preset fast
 
-The reference loop (this checkout's, ``agents/reference.py``) gives every agent's decisions of the run;
-then, agent-tick by agent-tick, old and new alternated (which goes first alternating), it times what a
-node does with a decision besides the maths: the old tree builds its Control and its whole Certificate
-(``agents/node.py``: ``Control(...)`` and ``certificate_message``) and encodes both; the new one builds the
-Control with its certificate part and, when the gains changed, the Certificate (``decision_messages``)
-and encodes them. It also times the strict decode of what was sent (what the plant does with the
-Control, and the recorder's view pass with every message). Prints per agent-tick: messages and payload
-bytes (exact), and the median and p99 of each timing in µs, with the load average before and after.
+The reference loop (this checkout's, ``agents/reference.py``) gives every agent's decisions of the run; then,
+agent-tick by agent-tick, old and new alternated (which goes first alternating), it times with each tree's own
+code what the nodes do with a tick's messages: the agent builds its Estimate (``estimate_message``), its Control
+and, when the gains changed, its Certificate (``decision_messages``), and encodes them; the plant builds and
+encodes the link's Measurement (the trusted constructor where the tree has one, ``Message.trusted``). It also
+times the strict decode of what was sent (what the plant does with the Control, a neighbour with the Estimate,
+the recorder's view pass with every message). Prints per agent-tick: messages and payload bytes (exact; equal
+bytes on both sides is the wire format unchanged), and the median and p99 of each timing in µs, with the load
+average before and after.
 """
 
 from __future__ import annotations
@@ -24,16 +25,17 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from rdlmpc.agents.base import ControlDecision
-from rdlmpc.agents.outbox import CertificateIssuer, decision_messages
 from rdlmpc.agents.reference import simulate
 from rdlmpc.protocol.config import preset
-from rdlmpc.protocol.messages import Certificate, Control
 
 RUN = "r-wire"
+#: what is timed per agent-tick, in the order printed
+PARTS = ("agent build+encode", "plant build+encode", "decode")
 
 
 def _alias_tree(tree: Path, root: Path, name: str) -> None:
@@ -43,6 +45,14 @@ def _alias_tree(tree: Path, root: Path, name: str) -> None:
     for part in ("agents", "plant", "protocol", "launch"):
         (pkg / part).symlink_to(tree.resolve() / part, target_is_directory=True)
     sys.path.insert(0, str(root))
+
+
+def _side(package: str) -> SimpleNamespace:
+    """One tree's message code: its outbox (the agent's messages) and its message types."""
+    outbox = importlib.import_module(f"{package}.agents.outbox")
+    msgs = importlib.import_module(f"{package}.protocol.messages")
+    measurement = getattr(msgs.Measurement, "trusted", msgs.Measurement)
+    return SimpleNamespace(outbox=outbox, msgs=msgs, measurement=measurement)
 
 
 def _stats(v: list[float]) -> tuple[float, float]:
@@ -60,41 +70,52 @@ def main() -> None:
     cfg = preset(args.preset).replace(run={"duration": args.duration}, chain={"n_links": args.agents})
     tr = simulate(cfg.scenario, cfg.run.method, cfg.method_params)
     H, N, T = cfg.rd_lmpc.horizon, args.agents, len(tr.certificates)
-    us = cfg.system_spec.input_slices
+    system = cfg.system_spec
+    us, xs, ys = system.input_slices, system.state_slices, system.output_slices
     with tempfile.TemporaryDirectory() as tmp:
         _alias_tree(args.ab, Path(tmp), "rdlmpc_old")
-        old_node = importlib.import_module("rdlmpc_old.agents.node")
-        old_msgs = importlib.import_module("rdlmpc_old.protocol.messages")
+        sides = {"old": _side("rdlmpc_old"), "new": _side("rdlmpc")}
+        issuers = {s: [sides[s].outbox.CertificateIssuer() for _ in range(N)] for s in sides}
         load0 = os.getloadavg()[0]
-        issuers = [CertificateIssuer() for _ in range(N)]
-        t: dict[str, list[float]] = {"old build+encode": [], "new build+encode": [], "old decode": [], "new decode": []}
-        sent = {"old": [0, 0], "new": [0, 0]}
+        t: dict[str, list[float]] = {f"{s} {p}": [] for s in sides for p in PARTS}
+        sent = {s: [0, 0] for s in sides}
         for k in range(T):
             for i in range(N):
                 c = tr.certificates[k][i]
                 u = np.asarray(tr.u[k, us[i]], dtype=float)
+                x = np.asarray(tr.x[k, xs[i]], dtype=float)
+                y = np.asarray(tr.y[k, ys[i]], dtype=float)
                 plan = np.repeat(u[None, :], H, axis=0)
+                n = x.shape[0]
+                sigma = np.eye(n) * 0.1
                 d = ControlDecision(u=u, certificate=c)
                 for side in ("old", "new") if (k + i) % 2 == 0 else ("new", "old"):
+                    s = sides[side]
+                    out = s.outbox.Outgoing(
+                        k=k,
+                        x_prior=x,
+                        innovation=y - y * 0.5,
+                        sigma=sigma,
+                        q_lmax=1.0,
+                        plan=np.repeat(x[None, :], H, axis=0),
+                        pi=np.zeros((n, n)),
+                    )
                     t0 = time.perf_counter()
-                    if side == "old":
-                        msgs = [
-                            old_msgs.Control(run=RUN, k=k, link=i, u=u, status=c.status, step_time=1e-3, plan=plan),
-                            old_node.certificate_message(RUN, k, i, d, 1e-3, []),
-                        ]
-                    else:
-                        ctl, cert = decision_messages(issuers[i], RUN, k, i, d, u, c.status, 1e-3, plan, [])
-                        msgs = [ctl] if cert is None else [ctl, cert]
+                    est = s.outbox.estimate_message(RUN, i, out)
+                    ctl, cert = s.outbox.decision_messages(issuers[side][i], RUN, k, i, d, u, c.status, 1e-3, plan, [])
+                    msgs = [est, ctl] + ([] if cert is None else [cert])
                     data = [m.encode() for m in msgs]
                     t1 = time.perf_counter()
-                    types = (old_msgs.Control, old_msgs.Certificate) if side == "old" else (Control, Certificate)
-                    for m, b in zip(msgs, data):
-                        types[0].decode(b) if isinstance(m, types[0]) else types[1].decode(b)
+                    meas = s.measurement(run=RUN, k=k, link=i, y=y, t=0.1 * k).encode()
                     t2 = time.perf_counter()
-                    t[f"{side} build+encode"].append(t1 - t0)
-                    t[f"{side} decode"].append(t2 - t1)
-                    sent[side][0] += len(msgs)
-                    sent[side][1] += sum(len(b) for b in data)
+                    for m, b in zip(msgs, data):
+                        type(m).decode(b)
+                    t3 = time.perf_counter()
+                    t[f"{side} agent build+encode"].append(t1 - t0)
+                    t[f"{side} plant build+encode"].append(t2 - t1)
+                    t[f"{side} decode"].append(t3 - t2)
+                    sent[side][0] += len(msgs) + 1
+                    sent[side][1] += sum(len(b) for b in data) + len(meas)
     load1 = os.getloadavg()[0]
     per = N * T
     print(
@@ -104,9 +125,9 @@ def main() -> None:
     print("| per agent-tick | old | new | new/old |")
     print("|---|---|---|---|")
     for j, what in enumerate(("messages", "payload bytes")):
-        o, n = sent["old"][j] / per, sent["new"][j] / per
-        print(f"| {what} | {o:.3f} | {n:.3f} | {n / o:.2f} |")
-    for what in ("build+encode", "decode"):
+        o, n_ = sent["old"][j] / per, sent["new"][j] / per
+        print(f"| {what} | {o:.3f} | {n_:.3f} | {n_ / o:.2f} |")
+    for what in PARTS:
         (om, op), (nm, np99) = _stats(t[f"old {what}"]), _stats(t[f"new {what}"])
         print(f"| {what} µs, median / p99 | {om:.1f} / {op:.1f} | {nm:.1f} / {np99:.1f} | {nm / om:.2f} |")
 

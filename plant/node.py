@@ -126,7 +126,7 @@ def run_plant(
         # after it (w = 0) and lambda stays at its last value.
         d = plant.disturbances
         tr.publish(
-            PlantTruth(
+            PlantTruth.trusted(
                 run=run,
                 k=T,
                 x=plant.x.copy(),
@@ -167,13 +167,13 @@ class _Ticks:
         y = plant.measure()
         x = plant.x.copy()
         d = plant.disturbances
-        tr.publish(PlantTruth(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
+        tr.publish(PlantTruth.trusted(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
         present = plant.topology.present
         for i in sorted(present):
             # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
             # returns: the agent's answer cannot overtake it, however this process is scheduled.
             self.measured[i] = k
-            tr.publish(Measurement(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
+            tr.publish(Measurement.trusted(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         waits = waits_for_every_input(k, realtime)  # real time: tick 0 only (policy: the first tick)
         tr.tick = k
@@ -218,7 +218,7 @@ class _Ticks:
             )
         applied = plant.apply(u)
         tr.publish(
-            PlantStats(
+            PlantStats.trusted(
                 run=run,
                 k=k,
                 u_applied=applied,

@@ -58,6 +58,10 @@ class ProtocolError(ValueError):
         return (type(self), (self.field, self.reason))
 
 
+class Untrusted(Exception):
+    """A value :meth:`~rdlmpc.protocol.wire.Message.trusted` leaves to the message's constructor."""
+
+
 def _is_name(value: object) -> bool:
     # fullmatch: `$` in a pattern would also accept a trailing newline
     return isinstance(value, str) and _NAME_RE.fullmatch(value) is not None
@@ -143,6 +147,12 @@ class Spec:
     def _coerce_exact(self, owner: str, value: Any, dims: dict[str, int]) -> Any:
         raise NotImplementedError
 
+    def own(self, owner: str, value: Any) -> Any:
+        """A node's own value for this field (:meth:`~rdlmpc.protocol.wire.Message.trusted`): what
+        :meth:`coerce` gives, the shared dimension symbols left to the caller (they are bound from the shapes
+        and lengths of the whole message); :class:`Untrusted` for a value the constructor must take."""
+        return self.coerce(owner, value, {})
+
     def to_wire(self, value: Any) -> Any:
         return value
 
@@ -192,6 +202,11 @@ class _Number(Spec):
         if type(value) is self._exact and self._lo <= value <= self._hi:
             return value
         return self._coerce_exact(owner, value, dims)
+
+    def own(self, owner, value):
+        if type(value) is self._exact and self._lo <= value <= self._hi:
+            return value
+        return self._coerce_exact(owner, value, {})
 
     def _json_type(self, view: bool) -> Any:
         raise NotImplementedError
@@ -264,6 +279,11 @@ class StrSpec(Spec):
             return value
         return self._coerce_exact(owner, value, dims)
 
+    def own(self, owner, value):
+        if type(value) is str and (not self.name or _NAME_RE.fullmatch(value) is not None):
+            return value
+        return self._coerce_exact(owner, value, {})
+
     def _coerce_exact(self, owner, value, dims):
         if self.name:
             return str(_valid_name(value, owner, "name"))
@@ -281,6 +301,9 @@ class BoolSpec(Spec):
         if type(value) is bool:
             return value
         return self._coerce_exact(owner, value, dims)
+
+    def own(self, owner, value):
+        return value if type(value) is bool else self._coerce_exact(owner, value, {})
 
     def _coerce_exact(self, owner, value, dims):
         if not isinstance(value, (bool, np.bool_)):
@@ -397,6 +420,17 @@ class ArraySpec(Spec):
         if arr.shape != self._fixed and not bind_parsed(self._parsed, dims, arr.shape):
             return self._coerce_exact(owner, value, dims)  # for its error message
         if not math.isfinite(hint):
+            _check_finite(owner, arr, self.nan_ok)
+        arr.setflags(write=False)
+        return arr
+
+    def own(self, owner, value):
+        # a float64 array of the right rank, as the maths hands it over: copied read-only, checked finite; its
+        # shape's symbols are bound by Message.trusted. Anything else is the constructor's to take.
+        if type(value) is not np.ndarray or value.dtype is not _F64 or value.ndim != self._ndim:
+            raise Untrusted
+        arr = value.copy(order="K")  # as np.array(value, copy=True)
+        if arr.size and not math.isfinite(finite_hint(arr)):
             _check_finite(owner, arr, self.nan_ok)
         arr.setflags(write=False)
         return arr
@@ -652,3 +686,11 @@ class Layout(NamedTuple):
     keys: frozenset[str]
     #: link-index fields: (field, "Type.field", is a list, -1 allowed)
     links: tuple[tuple[str, str, bool, bool], ...]
+    #: (field, "Type.field", spec.own, the default's factory or None: required) in field order
+    own: tuple[tuple[str, str, Callable[[str, Any], Any], Callable[[], Any] | None], ...]
+    #: what binds the dimension symbols: the array fields and the lists with a length symbol
+    arrays: tuple[str, ...]
+    lists: tuple[str, ...]
+    #: (field, parsed shape of its spec) of each array field, and (field, symbol) of each list with a length
+    bind_arrays: tuple[tuple[str, tuple], ...]
+    bind_lists: tuple[tuple[str, str], ...]

@@ -19,6 +19,7 @@ nodes, the recorder and the offline readers.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from typing import Any, Callable, ClassVar, Mapping
@@ -159,8 +160,14 @@ TICK_SPECS: dict[str, tuple[Any, Any]] = {
 _OWN_STATUS = "status"
 
 
-def _rated(rate: str) -> list[dataclasses.Field]:
-    return [f for f in dataclasses.fields(LMICertificate) if f.metadata["rate"] == rate and f.name != _OWN_STATUS]
+@functools.cache  # two rates, asked for on every tick's messages
+def _rated(rate: str) -> tuple[dataclasses.Field, ...]:
+    return tuple(f for f in dataclasses.fields(LMICertificate) if f.metadata["rate"] == rate and f.name != _OWN_STATUS)
+
+
+@functools.cache
+def _rated_names(rate: str) -> tuple[str, ...]:
+    return tuple(f.name for f in _rated(rate))
 
 
 def _certificate_fields(rate: str) -> Callable[[type], type]:
@@ -289,7 +296,7 @@ class Control(Message):
         known), ``z_hat`` as zeros, ``error_shape`` as NaN (not recorded); ``z_radius`` as 0 unless finite and
         >= 0. Raises ProtocolError when a value cannot go on the wire."""
         if cert is None:
-            return cls(
+            return cls.trusted(
                 run=run,
                 k=k,
                 link=link,
@@ -300,7 +307,7 @@ class Control(Message):
                 certificate=certificate,
                 neighbours_missing=tuple(neighbours_missing),
             )
-        values = {f.name: getattr(cert, f.name) for f in _rated(RATE_TICK)}
+        values = {name: getattr(cert, name) for name in _rated_names(RATE_TICK)}
         n, p = cert.Q.shape[0], cert.K.shape[1]
         if not arrays:
             for name in ("x_hat", "z_hat", "error_shape"):
@@ -317,7 +324,7 @@ class Control(Message):
         values["lmi_min_eig"] = np.array(cert.lmi_min_eig, dtype=float)
         if detail is not None:
             values["detail"] = detail
-        return cls(
+        return cls.trusted(
             run=run,
             k=k,
             link=link,
@@ -370,17 +377,17 @@ class Certificate(Message):
     def of(cls, run: str, k: int, link: int, cert: LMICertificate) -> Certificate:
         """The message of a controller's certificate, first in force at tick ``k``. Raises ProtocolError when a
         value cannot go on the wire (NaN, inf from a solver)."""
-        return cls(run=run, k=k, link=link, **{f.name: getattr(cert, f.name) for f in _rated(RATE_SOLVE)})
+        return cls.trusted(run=run, k=k, link=link, **{name: getattr(cert, name) for name in _rated_names(RATE_SOLVE)})
 
     def same_gains(self, cert: LMICertificate) -> bool:
         """Whether ``cert``'s fields of rate ``solve`` are this message's, bit for bit (then no new one is sent)."""
-        return all(_same(getattr(self, f.name), getattr(cert, f.name)) for f in _rated(RATE_SOLVE))
+        return all(_same(getattr(self, name), getattr(cert, name)) for name in _rated_names(RATE_SOLVE))
 
     def joined(self, control: Control) -> LMICertificate:
         """The tick's certificate: this message's fields and ``control``'s per-tick part, as the controller
         returned it (the one certificate type)."""
-        values = {f.name: getattr(self, f.name) for f in _rated(RATE_SOLVE)}
-        values.update({f.name: getattr(control, f.name) for f in _rated(RATE_TICK)})
+        values = {name: getattr(self, name) for name in _rated_names(RATE_SOLVE)}
+        values.update({name: getattr(control, name) for name in _rated_names(RATE_TICK)})
         values["lmi_min_eig"] = tuple(control.lmi_min_eig.tolist())
         return LMICertificate(status=control.status, **values)
 

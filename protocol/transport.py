@@ -379,7 +379,7 @@ class NodeTransport:
 
     def event(self, event: str, detail: str = "", k: int = 0) -> None:
         """Publish a :class:`RunEvent` (also what the recorder logs as the run's history)."""
-        self.publish(RunEvent(run=self.run, k=k, node=self.node, event=event, detail=detail))
+        self.publish(RunEvent.trusted(run=self.run, k=k, node=self.node, event=event, detail=detail))
 
     # -- subscribe --------------------------------------------------------------------
     def subscribe(
@@ -544,7 +544,7 @@ class NodeTransport:
                 stats = {k: int(v) for k, v in self.counters.items()}
             try:
                 self.publisher(key).put(
-                    Heartbeat(
+                    Heartbeat.trusted(
                         run=self.run, k=max(0, int(self.tick)), node=self.node, seq=seq, wall=time.time(), stats=stats
                     ).encode()
                 )

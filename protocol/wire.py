@@ -25,12 +25,18 @@ from .fields import (
     ProtocolError,
     Spec,
     StrSpec,
+    Untrusted,
+    bind_parsed,
     is_int,
     is_seq,
     parse_dim,
     spec_field,
     type_name,
 )
+
+#: Combinations of shapes whose dimension symbols :meth:`Message.trusted` keeps bound, per message type
+#: (a node sends a handful; plug and play changes a few; more are bound again).
+SHAPES_KEPT = 64
 
 # --------------------------------------------------------------------------
 # Base class
@@ -107,6 +113,20 @@ class Message:
                 ),
                 keys=frozenset(("schema", "v", *(fname for fname, _ in specs))),
                 links=tuple(links),
+                own=tuple(
+                    (f.name, f"{name}.{f.name}", f.metadata["spec"].own, _default_factory(f))
+                    for f in dataclasses.fields(cls)
+                ),
+                arrays=tuple(fname for fname, spec in specs if isinstance(spec, ArraySpec)),
+                lists=tuple(fname for fname, spec in specs if isinstance(spec, ListSpec) and spec.length),
+                bind_arrays=tuple(
+                    (fname, tuple(parse_dim(d) for d in spec.shape))
+                    for fname, spec in specs
+                    if isinstance(spec, ArraySpec)
+                ),
+                bind_lists=tuple(
+                    (fname, spec.length) for fname, spec in specs if isinstance(spec, ListSpec) and spec.length
+                ),
             )
             setattr(cls, "_LAYOUT_CACHE", cached)
         return cached
@@ -146,6 +166,66 @@ class Message:
 
     def _check(self) -> None:
         """Cross-field checks of one message type (override)."""
+
+    @classmethod
+    def trusted(cls, **values: Any) -> Self:
+        """A message of this process's own values, as the constructor makes it, for the nodes' messages of
+        every tick (what the network sends is decoded strictly, :meth:`decode`: nothing received comes here).
+
+        The same message as ``cls(**values)`` (the same values, dtypes and read-only copies, the same bytes
+        encoded, the same dimension symbols; or the same ProtocolError: tests/test_trusted.py), built without
+        its generic coercion: arrays that are float64 ndarrays of the right rank are copied and checked
+        finite, and the dimension symbols are bound once per combination of shapes (:data:`SHAPES_KEPT` of
+        them per type; a node's arrays keep their shapes tick after tick). Whatever this path does not take
+        at once (a list for an array, a missing or unknown field, a bad value) is built by the constructor."""
+        layout = cls.__dict__.get("_LAYOUT_CACHE") or cls._layout()
+        msg = object.__new__(cls)
+        own = msg.__dict__
+        given = 0
+        try:
+            for fname, owner, take, default in layout.own:
+                if fname in values:
+                    own[fname] = take(owner, values[fname])
+                    given += 1
+                elif default is not None:
+                    own[fname] = take(owner, default())
+                else:
+                    raise Untrusted
+            if given != len(values):  # an unknown field
+                raise Untrusted
+            shapes = (*(own[f].shape for f in layout.arrays), *(len(own[f]) for f in layout.lists))
+            kept = cls.__dict__.get("_SHAPES_KEPT")
+            if kept is None:
+                kept = {}
+                setattr(cls, "_SHAPES_KEPT", kept)
+            dims = kept.get(shapes)
+            if dims is None:
+                dims = cls._bound_dims(own)
+                if len(kept) >= SHAPES_KEPT:
+                    kept.clear()
+                kept[shapes] = dims
+            own["_dims"] = dims  # shared by the messages of these shapes: never written after it is built
+            msg._check()
+        except (Untrusted, ProtocolError):
+            return cls(**values)  # raises (or, values the fast paths do not take, validates)
+        return msg
+
+    @classmethod
+    def _bound_dims(cls, own: Mapping[str, Any]) -> dict[str, int]:
+        """The dimension symbols of ``own``'s shapes and lengths, bound as the constructor binds them; raises
+        :class:`Untrusted` where it would refuse them."""
+        layout = cls._layout()
+        dims: dict[str, int] = {}
+        for fname, parsed in layout.bind_arrays:
+            if not bind_parsed(parsed, dims, own[fname].shape):
+                raise Untrusted
+        for fname, sym in layout.bind_lists:
+            if dims.setdefault(sym, len(own[fname])) != len(own[fname]):
+                raise Untrusted
+        for sym, lo in cls.DIM_MIN.items():
+            if sym in dims and dims[sym] < lo:
+                raise Untrusted
+        return dims
 
     def check_context(self, *, run: str | None = None, n_links: int | None = None) -> Self:
         """Check the message against what the receiver knows.
@@ -408,6 +488,16 @@ def link_field(doc: str = "link index", *, minimum: int = 0) -> Any:
 def links_field(doc: str) -> Any:
     """A list of distinct link indices."""
     return spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True), doc)
+
+
+def _default_factory(f: dataclasses.Field) -> Callable[[], Any] | None:
+    """A field's default as a factory, None for a required field."""
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory
+    if f.default is not dataclasses.MISSING:
+        value = f.default
+        return lambda: value
+    return None
 
 
 def _spec_min(spec: Spec) -> int | None:
