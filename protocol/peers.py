@@ -13,7 +13,8 @@ from typing import Any
 import zenoh
 
 from .keys import alive_all, heartbeat_key
-from .nodelog import speak_as, speaker
+from .nodelog import speaker
+from .periodic import PERIODIC
 from .zenohcfg import LivelinessWatcher, direct
 
 #: Seconds after which a node whose heartbeat stopped is treated as down (three periods).
@@ -62,15 +63,14 @@ class PeerMonitor:
         self._up: dict[str, bool] = {}
         self._unseen_beats: set[str] = set()  # heartbeats from nodes whose token was never seen
         self._refreshed: dict[str, float] = {}  # when their token was last asked for
-        self._stop = threading.Event()
         self.events: list[tuple[float, PeerChange]] = []  #: (monotonic time, change), in order
         self._hb_subs = []
         for n in self.nodes:
             self._hb_subs.append(session.declare_subscriber(heartbeat_key(run, n), direct(self._beat_cb(n))))
         self._alive = LivelinessWatcher(session, alive_all(run), on_alive=self._changed, on_lost=self._changed)
-        self._speaker = speaker()  # a hosted node's: the checker's own log lines are that node's
-        self._thread = threading.Thread(target=self._check, name="peer-monitor", daemon=True)
-        self._thread.start()
+        # every `period` on the process's one periodic thread (protocol/periodic.py), as the node that made it
+        # (a hosted node's: the checker's own log lines are that node's)
+        self._job = PERIODIC.every(period, self._check, node=speaker())
 
     def _beat_cb(self, node: str) -> Callable[[zenoh.Sample], None]:
         def cb(_sample: zenoh.Sample) -> None:
@@ -139,11 +139,9 @@ class PeerMonitor:
             self._on_change(ch)
 
     def _check(self) -> None:
-        speak_as(self._speaker)
-        while not self._stop.wait(0.1):
-            self._refresh_unseen()
-            for n in self.nodes:
-                self._evaluate(n)
+        self._refresh_unseen()
+        for n in self.nodes:
+            self._evaluate(n)
 
     def up(self, node: str) -> bool:
         """True while ``node`` is up (see the class docstring); False before its first token."""
@@ -156,8 +154,7 @@ class PeerMonitor:
         return seen and not self._state(node)[0]
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
+        self._job.cancel()
         self._alive.close()
         for sub in self._hb_subs:
             try:

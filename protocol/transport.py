@@ -50,6 +50,7 @@ from .localbus import LocalBus
 from .messages import MESSAGE_TYPES, Heartbeat, NodeLog, RunEvent
 from .nodelog import NodeLogHandler, speak_as, speaker
 from .peers import PeerChange, PeerMonitor
+from .periodic import PERIODIC, Job
 from .ratelimit import RateLimits
 from .security import CREDENTIALS_ENV, client_extra, credentials_from_env
 from .wire import Message
@@ -212,7 +213,9 @@ class NodeTransport:
         self._token: Any = None
         self._hb_period = heartbeat_period
         self._hb_stop = threading.Event()
-        self._hb_thread: threading.Thread | None = None
+        self._hb_job: Job | None = None
+        self._hb_seq = 0
+        self._lost_since: float | None = None
         self._last_log: dict[str, float] = {}
         self.session: zenoh.Session | None = None
         self.tick = 0  #: carried by the heartbeat (the node's current tick)
@@ -266,9 +269,10 @@ class NodeTransport:
         h.close()
 
     def stop_heartbeat(self) -> None:
+        """No heartbeat after this returns (one being sent is waited for)."""
         self._hb_stop.set()
-        if self._hb_thread is not None:
-            self._hb_thread.join(timeout=2.0)
+        if self._hb_job is not None:
+            self._hb_job.cancel()
 
     def monitor(self, nodes: set[str], on_change: Callable[[PeerChange], Any] | None = None) -> PeerMonitor:
         """A :class:`PeerMonitor` on ``nodes`` whose changes are also put on :attr:`inbox`."""
@@ -324,9 +328,8 @@ class NodeTransport:
         assert self.session is not None
         self._token = declare_ready(self.session, alive_key(self.run, self.node))
         self.event("ready")
-        if self._hb_period > 0:
-            self._hb_thread = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
-            self._hb_thread.start()
+        if self._hb_period > 0:  # on the process's one periodic thread, as this node (protocol/periodic.py)
+            self._hb_job = PERIODIC.every(self._hb_period, self._heartbeat, node=self.node if self.hosted else None)
 
     # -- publish ---------------------------------------------------------------------
     def publisher(self, key: str) -> Any:
@@ -529,29 +532,30 @@ class NodeTransport:
             self.counters[name] += n
 
     # -- heartbeat --------------------------------------------------------------------
-    def _heartbeat(self) -> None:
-        if self.hosted:
-            speak_as(self.node)  # this thread is this node's alone
-        seq = 0
-        key = heartbeat_key(self.run, self.node)
-        lost_since: float | None = None
-        while not self._hb_stop.wait(self._hb_period):
-            lost_since = self._check_router(lost_since)
-            with self._lock:
-                if self._hb_stop.is_set():
-                    return
-                self.counters["sent.Heartbeat"] += 1
-                stats = {k: int(v) for k, v in self.counters.items()}
-            try:
-                self.publisher(key).put(
-                    Heartbeat.trusted(
-                        run=self.run, k=max(0, int(self.tick)), node=self.node, seq=seq, wall=time.time(), stats=stats
-                    ).encode()
-                )
-            except Exception as exc:  # a closing session must not kill the node from this thread
-                log.debug("heartbeat stopped: %s", exc)
-                return
-            seq += 1
+    def _heartbeat(self) -> bool:
+        """One heartbeat, with this node's counters, on its session and key; False: no more (stopping)."""
+        self._lost_since = self._check_router(self._lost_since)
+        with self._lock:
+            if self._hb_stop.is_set():
+                return False
+            self.counters["sent.Heartbeat"] += 1
+            stats = {k: int(v) for k, v in self.counters.items()}
+        try:
+            self.publisher(heartbeat_key(self.run, self.node)).put(
+                Heartbeat.trusted(
+                    run=self.run,
+                    k=max(0, int(self.tick)),
+                    node=self.node,
+                    seq=self._hb_seq,
+                    wall=time.time(),
+                    stats=stats,
+                ).encode()
+            )
+        except Exception as exc:  # a closing session must not kill the node from this thread
+            log.debug("heartbeat stopped: %s", exc)
+            return False
+        self._hb_seq += 1
+        return True
 
     def _check_router(self, lost_since: float | None) -> float | None:
         """End this node when its session has had no router for :data:`ROUTER_LOST_AFTER` seconds.
