@@ -34,6 +34,9 @@ _RESULT_ROW = re.compile(r"^\s*(\d+)\s+(?:\d+\s+)?([yn])\s+(\d+)\s+([\d.]+)\s+([
 
 #: runtime.py's wire line: messages and bytes an agent sends per tick
 _WIRE_ROW = re.compile(r"^wire per agent-tick: ([\d.]+) messages, ([\d.]+) bytes")
+#: runtime.py's pause table (``--pause``): a role's CPU per wall second with the plant stopped, all its threads
+_IDLE_HEAD = "CPU per wall second with the plant stopped"
+_IDLE_ROW = re.compile(r"^\s*(agent|plant|record|launcher\+router)\s+all\s+([\d.]+)\s+[\d.]+")
 #: runtime.py's recorder line: its CPU per tick from the first tick to its exit
 _RECORDER_ROW = re.compile(r"^recorder, first tick to exit: ([\d.]+) ms of CPU per tick")
 
@@ -41,9 +44,20 @@ _RECORDER_ROW = re.compile(r"^recorder, first tick to exit: ([\d.]+) ms of CPU p
 def parse(out: str) -> dict[str, float]:
     """The figures of one runtime.py run: ``agent.<thread>``, ``agent`` (all its threads), ``plant``,
     ``record`` (while ticking), ``record_whole`` (first tick to exit), ``router`` in ms of CPU per tick;
-    ``lat_median``, ``lat_p99`` in ms; ``wire_msgs``, ``wire_bytes`` per agent-tick."""
+    ``lat_median``, ``lat_p99`` in ms; ``wire_msgs``, ``wire_bytes`` per agent-tick; with ``--pause``,
+    ``idle.<role>`` in ms of CPU per wall second with the plant stopped (agents: per agent)."""
     fig: dict[str, float] = {}
+    idle = False
     for line in out.splitlines():
+        if line.startswith(_IDLE_HEAD):
+            idle = True
+            continue
+        if idle:
+            m = _IDLE_ROW.match(line)
+            if m:
+                role = "router" if m.group(1) == "launcher+router" else m.group(1)
+                fig[f"idle.{role}"] = float(m.group(2))
+                continue
         m = _CPU_ROW.match(line)
         if m:
             role, kind, ms = m.group(1), m.group(2), float(m.group(4))
@@ -107,7 +121,8 @@ def main() -> None:
             f"(main {fig.get('agent.main', 0.0):.3f}, rx {fig.get('agent.rx', 0.0):.3f}, "
             f"tx {fig.get('agent.tx', 0.0):.3f})  plant {fig.get('plant', float('nan')):6.2f}  "
             f"recorder {fig.get('record', float('nan')):6.2f}  router {fig.get('router', float('nan')):6.2f}  "
-            f"tick median {fig.get('lat_median', float('nan')):6.1f} p99 {fig.get('lat_p99', float('nan')):6.1f} ms",
+            f"tick median {fig.get('lat_median', float('nan')):6.1f} p99 {fig.get('lat_p99', float('nan')):6.1f} ms"
+            + (f"  paused: agent {fig['idle.agent']:.2f} ms/s" if "idle.agent" in fig else ""),
             flush=True,
         )
     keys = [
@@ -124,6 +139,9 @@ def main() -> None:
         "wire_bytes",
         "lat_median",
         "lat_p99",
+        "idle.agent",
+        "idle.router",
+        "idle.record",
         "load",
     ]
     print(f"\nmedian over {args.repeat} runs each (CPU in ms per tick, agents per process; latency in ms)")
@@ -131,9 +149,9 @@ def main() -> None:
     for key in keys:
         # a run too short to sample has no CPU rows: left out of the CPU medians (a thread kind missing
         # from a sampled run was under the print threshold: 0)
-        cpu = key not in ("lat_median", "lat_p99", "load", "wire_msgs", "wire_bytes")
-        old = [r.get(key, 0.0) for r in runs["old"] if not cpu or "agent" in r]
-        new = [r.get(key, 0.0) for r in runs["new"] if not cpu or "agent" in r]
+        cpu = key not in ("lat_median", "lat_p99", "load", "wire_msgs", "wire_bytes") and not key.startswith("idle.")
+        old = [r.get(key, 0.0) for r in runs["old"] if ("agent" in r if cpu else key in r)]
+        new = [r.get(key, 0.0) for r in runs["new"] if ("agent" in r if cpu else key in r)]
         if not old or not new:
             print(f"{key:14s} {'-':>9s} {'-':>9s}  no sampled run on one side (make --duration longer)")
             continue
