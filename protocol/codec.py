@@ -154,12 +154,46 @@ class Compiled:
         self.decoder = msgspec.msgpack.Decoder(self.struct)
         specs = cls._specs()
         self.fields = tuple((name, _converter(spec), isinstance(spec, ArraySpec)) for name, spec in specs)
+        self.quick = tuple(
+            (name, spec if isinstance(spec, ArraySpec) else None, _converter(spec)) for name, spec in specs
+        )
 
     def build(self, s: msgspec.Struct) -> Message:
-        """The message of a decoded Struct, checked as its constructor checks it (or :class:`_Unaccepted`)."""
+        """The message of a decoded Struct, checked as its constructor checks it (or :class:`_Unaccepted`).
+
+        Its arrays are made first, then the dimension symbols of their shapes are bound, once per combination
+        of shapes (:meth:`~rdlmpc.protocol.wire.Message._dims_of`: a sender's shapes stay the same tick after
+        tick); a payload with an empty axis that hides the lengths below it takes :meth:`_build_bound`."""
         cls = self.cls
         if s.v != cls.VERSION:
             raise _Unaccepted
+        values: dict[str, Any] = {}
+        lengths: dict[str, int] = {}  # the list lengths' symbols: bound again by _dims_of, with the shapes
+        for name, spec, convert in self.quick:
+            value = getattr(s, name)
+            if spec is None:
+                values[name] = value if convert is None else convert(value, lengths)
+                continue
+            try:
+                arr = np.array(value, dtype=np.float64)
+            except ValueError:  # ragged
+                raise _Unaccepted from None
+            if arr.ndim != spec._ndim:
+                return self._build_bound(s)
+            if spec.nan_ok and arr.size and not math.isfinite(finite_hint(arr)) and np.isinf(arr).any():
+                raise _Unaccepted
+            arr.setflags(write=False)
+            values[name] = arr
+        msg = object.__new__(cls)
+        values["_dims"] = cls._dims_of(values)
+        msg.__dict__.update(values)
+        msg._check()
+        return msg
+
+    def _build_bound(self, s: msgspec.Struct) -> Message:
+        """:meth:`build` binding the symbols field by field, the empty arrays last (their hidden lengths are the
+        other fields' symbols)."""
+        cls = self.cls
         dims: dict[str, int] = {}
         values: dict[str, Any] = {}
         deferred = []

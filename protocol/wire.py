@@ -193,22 +193,31 @@ class Message:
                     raise Untrusted
             if given != len(values):  # an unknown field
                 raise Untrusted
-            shapes = (*(own[f].shape for f in layout.arrays), *(len(own[f]) for f in layout.lists))
-            kept = cls.__dict__.get("_SHAPES_KEPT")
-            if kept is None:
-                kept = {}
-                setattr(cls, "_SHAPES_KEPT", kept)
-            dims = kept.get(shapes)
-            if dims is None:
-                dims = cls._bound_dims(own)
-                if len(kept) >= SHAPES_KEPT:
-                    kept.clear()
-                kept[shapes] = dims
+            dims = cls._dims_of(own)
             own["_dims"] = dims  # shared by the messages of these shapes: never written after it is built
             msg._check()
         except (Untrusted, ProtocolError):
             return cls(**values)  # raises (or, values the fast paths do not take, validates)
         return msg
+
+    @classmethod
+    def _dims_of(cls, values: Mapping[str, Any]) -> dict[str, int]:
+        """The dimension symbols of a message's ``values`` whose arrays are all ndarrays of their spec's rank, as
+        the constructor binds them, kept per combination of shapes and lengths (:data:`SHAPES_KEPT` per type; the
+        dict returned is shared: never written); raises :class:`Untrusted` where the constructor refuses them."""
+        layout = cls.__dict__.get("_LAYOUT_CACHE") or cls._layout()
+        shapes = (*(values[f].shape for f in layout.arrays), *(len(values[f]) for f in layout.lists))
+        kept = cls.__dict__.get("_SHAPES_KEPT")
+        if kept is None:
+            kept = {}
+            setattr(cls, "_SHAPES_KEPT", kept)
+        dims = kept.get(shapes)
+        if dims is None:
+            dims = cls._bound_dims(values)
+            if len(kept) >= SHAPES_KEPT:
+                kept.clear()
+            kept[shapes] = dims
+        return dims
 
     @classmethod
     def _bound_dims(cls, own: Mapping[str, Any]) -> dict[str, int]:
