@@ -278,7 +278,7 @@ def _collect(
             and 0 <= msg.link < len(made_at)
             and max(made_at[msg.link], late[msg.link].k if msg.link in late else -1) < msg.k
         ):
-            late[msg.link] = Sent(np.array(msg.u), np.array(msg.plan), msg.k)
+            late[msg.link] = Sent(msg.u, msg.plan, msg.k)
             tr.count("late_input")
             continue
         if not isinstance(msg, Control) or msg.k != k:
@@ -287,4 +287,4 @@ def _collect(
         if msg.link in got:
             tr.reject("duplicate_tick", f"Control link={msg.link} k={k} twice")
             continue
-        got[msg.link] = Sent(np.array(msg.u), np.array(msg.plan), k)
+        got[msg.link] = Sent(msg.u, msg.plan, k)  # read-only arrays, only read: shared, not copied

@@ -47,7 +47,7 @@ from .keys import (
     message_type_for_key,
 )
 from .localbus import LocalBus
-from .messages import MESSAGE_TYPES, Heartbeat, NodeLog, RunEvent
+from .messages import MESSAGE_TYPES, Control, Estimate, Heartbeat, Measurement, NodeLog, Plan, RunEvent
 from .nodelog import NodeLogHandler, speak_as, speaker
 from .peers import PeerChange, PeerMonitor
 from .periodic import PERIODIC, Job
@@ -61,6 +61,11 @@ ROUTER_LOST_AFTER = 1.0
 
 log = logging.getLogger("rdlmpc")
 
+
+#: the counter of each type's messages sent
+_SENT = {t: f"sent.{t.__name__}" for t in MESSAGE_TYPES}
+#: the types whose key is their run, their link and their type alone (:func:`~rdlmpc.protocol.keys.key_for`)
+_KEYED_BY_LINK = frozenset((Measurement, Estimate, Plan, Control))
 
 _FIELDS = {t.__name__: {"schema", "v", *(f.name for f in dataclasses.fields(t))} for t in MESSAGE_TYPES}
 
@@ -209,6 +214,7 @@ class NodeTransport:
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._pubs: dict[str, Any] = {}
+        self._by_link: dict[tuple, tuple[str, Any]] = {}  # (type, run, link): (key, publisher), see publish
         self._subs: list[Any] = []
         self._token: Any = None
         self._hb_period = heartbeat_period
@@ -365,12 +371,22 @@ class NodeTransport:
     def publish(self, msg: Message) -> None:
         """Encode and put ``msg`` on its key (:func:`~rdlmpc.protocol.keys.key_for`), and hand it to the
         co-hosted subscribers of that key (:mod:`~rdlmpc.protocol.localbus`)."""
-        key = key_for(msg)
-        self.publisher(key).put(msg.encode())
+        cls = type(msg)
+        if cls in _KEYED_BY_LINK:  # the messages of every tick: their key and publisher found once per link
+            slot = (cls, msg.run, msg.link)  # type: ignore[attr-defined]
+            found = self._by_link.get(slot)
+            if found is None:
+                key = key_for(msg)
+                found = self._by_link[slot] = (key, self.publisher(key))
+            key, pub = found
+        else:
+            key = key_for(msg)
+            pub = self.publisher(key)
+        pub.put(msg.encode())
         if self.bus is not None:
             self.bus.publish(key, msg)
         with self._lock:
-            self.counters[f"sent.{type(msg).__name__}"] += 1
+            self.counters[_SENT.get(cls) or f"sent.{cls.__name__}"] += 1
 
     def wait_matching(self, msg_key: str, timeout: float) -> bool:
         """Block until the publisher on ``msg_key`` has a subscriber (first-put-lost trap)."""
