@@ -24,7 +24,15 @@ import numpy as np
 
 from ..plant.discrete import DiscreteSystem
 from ..plant.validate import Array
-from .base import STATUS_FALLBACK, STATUS_NONE, STATUS_OPTIMAL, ControlDecision, LMICertificate, saturate
+from .base import (
+    STATUS_FALLBACK,
+    STATUS_NONE,
+    STATUS_OPTIMAL,
+    STATUS_REUSED,
+    ControlDecision,
+    LMICertificate,
+    saturate,
+)
 from .cmpc_params import CMPCParams, check_size
 from .compiled import SOLVER_SETTINGS
 from .lapack import sqrtm_psd
@@ -130,6 +138,8 @@ class CentralizedMPC:
         if not self.problem.is_dpp():
             raise AssertionError("CentralizedMPC: the problem is not DPP")
         self.last: tuple[float, Array, Array] | None = None  # (gamma, Q, F) last certified
+        # the last certified solution in original coordinates (Q, Y, X, gamma), for its re-check at a later state
+        self._last_solution: tuple[Array, Array, Array, float] | None = None
         self._fast = FastProblem(self.problem, dict(SOLVER_SETTINGS)) if params.backend == "fast" else None
 
     def warm_up(self, x_hat: Array) -> None:
@@ -150,14 +160,22 @@ class CentralizedMPC:
         ok = False
         if not failed and self.Q.value is not None and self.gamma.value is not None:
             Qn, Yn, Xn, gn = self.Q.value, self.Y.value, self.X.value, float(self.gamma.value)
-            blocks = kbm_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Xn, gn, self.x.value, self.u_inv.value)
-            eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
-            ok = status == "optimal" and certified(blocks, eig, self.params.cert_tol)
+            eig, ok = self._check(Qn, Yn, Xn, gn)
+            # certified by the eigenvalues at the returned values, as the agents' LMI: an inaccurate solve
+            # whose blocks check out is a certificate (its gamma only maybe not the smallest)
+            ok = ok and status in ("optimal", "optimal_inaccurate")
         detail = ""
         if ok:
             Q = 0.5 * (Qn + Qn.T) * s**2
             self.last = (gn * s**2, Q, np.linalg.solve(Qn.T, Yn.T).T)
+            self._last_solution = (Qn * s**2, Yn * s**2, Xn, gn * s**2)
             cstatus, fallback = STATUS_OPTIMAL, False
+        elif self._last_solution is not None and (again := self._recheck_last(s))[1]:
+            # KBM's invariance: the last solution's decrease and input blocks do not depend on the state, so
+            # it stays a certificate while the state lies in its ellipsoid (re-checked here by eigenvalues)
+            eig = again[0]
+            detail = f"KBM LMI not solved (solver {status}); the last certificate re-checked at this state"
+            cstatus, fallback = STATUS_REUSED, False
         else:
             detail = f"KBM LMI not certified: solver {status}"
             cstatus, fallback = (STATUS_FALLBACK if self.last else STATUS_NONE), True
@@ -184,6 +202,19 @@ class CentralizedMPC:
             x_hat=np.asarray(x_hat, dtype=float),
         )
         return ControlDecision(u=u, certificate=cert)
+
+    def _check(self, Qn: Array, Yn: Array, Xn: Array, gn: float) -> tuple[tuple[float, ...], bool]:
+        """Each block's smallest eigenvalue at normalised values, and whether every block is certified."""
+        blocks = kbm_blocks(self.vertices, self.M_half, self.R_half, Qn, Yn, Xn, gn, self.x.value, self.u_inv.value)
+        eig = tuple(float(np.linalg.eigvalsh(b).min()) for b in blocks)
+        return eig, certified(blocks, eig, self.params.cert_tol)
+
+    def _recheck_last(self, s: float) -> tuple[tuple[float, ...], bool]:
+        """The last certified solution's blocks at this step's data, normalised by this step's ``s`` (every block
+        is homogeneous of degree one in ``(Q, Y, gamma)``, and ``X`` is scale-free: the exact rescaling of the
+        solve)."""
+        Q, Y, X, gamma = self._last_solution
+        return self._check(Q / s**2, Y / s**2, X, gamma / s**2)
 
 
 def _psd(expr: cp.Expression, eps: float) -> cp.Constraint:

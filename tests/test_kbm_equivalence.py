@@ -172,3 +172,32 @@ def test_kbm_preset_difference_is_the_estimation_error() -> None:
             lb = _kbm_reference(d.whole_vertices(), a.M, a.R, a.u_max, x0 + E @ w)
             assert sol.gamma >= lb * (1 - REF_REL)
     assert last > g0 * 1.05  # at the preset's size the error ellipsoid costs something: the test can fail
+
+
+@pytest.mark.timeout(120)
+def test_cmpc_reuses_its_last_certificate_while_the_state_is_inside_its_ellipsoid(monkeypatch) -> None:
+    """A failed KBM solve: the last certificate re-checked at the new state (its decrease and input blocks do not
+    depend on the state), certified while the state lies in its ellipsoid, the fallback outside it. The reused
+    certificate is checked here by KBM's blocks rebuilt at the new state, not by its status."""
+    import rdlmpc.agents.fastsolve as fastsolve
+
+    a, d = _kbm_model()
+    c = CentralizedMPC(d, CMPCParams())
+    x0 = np.asarray(a.x0, dtype=float)
+    good = c.step(0, x0).certificate
+    assert good.status == "optimal"
+    monkeypatch.setattr(fastsolve, "solve_with", lambda *args, **kw: ("infeasible", True, 0.0))
+    Q, F = np.array(good.Q), np.array(good.F)
+    depth = float(x0 @ np.linalg.solve(Q, x0))  # <= 1: x0 is in its certificate's ellipsoid
+    inside = 0.5 * x0
+    d1 = c.step(1, inside)
+    cert = d1.certificate
+    assert cert.status == "reused" and not cert.fallback and "re-checked" in cert.detail, cert.detail
+    assert cert.gamma == good.gamma
+    np.testing.assert_array_equal(cert.F, good.F)
+    np.testing.assert_array_equal(d1.u, np.clip(F @ inside, -a.u_max, a.u_max))
+    assert min(cert.lmi_min_eig) >= -EIG_TOL
+    _kbm_blocks_psd(d.vertices[0], a.M, a.R, a.u_max, inside, Q, F @ Q, good.gamma)
+    outside = 1.5 * x0 / np.sqrt(depth)  # x'Q^-1x = 2.25: not in the ellipsoid
+    cert = c.step(2, outside).certificate
+    assert cert.status == "fallback" and cert.fallback
