@@ -207,11 +207,14 @@ def test_every_preset_passes(name: str) -> None:
 @pytest.mark.parametrize("method", [m for m in METHODS if m != "rd-lmpc"])
 @pytest.mark.parametrize("name", PRESETS)
 def test_every_preset_passes_with_the_other_methods(name: str, method: str) -> None:
-    """The PBH tests for every method, and KBM's LMI at x0 for c-mpc where it is checked (admission.py)."""
+    """The PBH tests for every method, and KBM's LMI at x0 for c-mpc where it is checked (admission.py). Where the
+    config itself refuses c-mpc (too many vertices, or agents that join later), the refusal is that line."""
     try:
         cfg = preset(name).replace(run={"method": method})
-    except ConfigError as exc:  # C-MPC refuses too many vertices itself (c_mpc.max_vertices)
-        pytest.skip(str(exc))
+    except ConfigError as exc:
+        assert method == "c-mpc", exc
+        assert "c_mpc.max_vertices" in str(exc) or "plug and play" in str(exc), exc
+        return
     preflight(cfg)
 
 
