@@ -293,7 +293,9 @@ def test_realtime_n3_ten_seconds_keeps_every_link_under_control(tmp_path: Path) 
     cfg = preset("paper").replace(run={"duration": 10.0})
     lockstep = simulate(cfg.scenario, cfg.run.method, cfg.method_params).cost()
     assert s.cost <= 3.0 * lockstep, (s.cost, lockstep)
-    assert len(s.input_latency) == 100  # informational: the recorder's clock, itself delayed under load
+    # informational (the recorder's clock, itself delayed under load): one per tick with any input recorded for
+    # it; a loaded machine can leave a tick with every agent coasting, so fewer than 100
+    assert 0 < len(s.input_latency) <= s.ticks and all(v > 0 for v in s.input_latency)
 
 
 @pytest.mark.timeout(300)

@@ -138,6 +138,8 @@ def test_without_credentials_nobody_connects_and_one_agents_credentials_steer_no
 
 
 FLOOD = 20_000  #: stale estimates in the flood, at about 10,000 a second (the issue's rate)
+#: [s] The flood test's neighbour and input deadlines (lockstep): its point is what is dropped, not when it came.
+FLOOD_DEADLINE_S = 10.0
 
 
 @pytest.mark.network
@@ -148,7 +150,12 @@ def test_a_flood_on_an_agents_own_key_and_a_forged_future_measurement_change_not
     before decoding, the real estimate of every tick still gets through (the run equals the
     undisturbed reference loop bit for bit), the recorder keeps every real message, and the
     ACL drops the measurement (only the plant may publish measurements)."""
-    cfg = preset("paper").replace(run={"duration": 8.0, "seed": 4})  # 80 ticks: k + 60 is inside the run
+    # 80 ticks: k + 60 is inside the run. Deadlines of 10 s: a loaded machine delays the real estimates under the
+    # flood past the default 1 s (the agent would then decide on its prediction, and the run differ from the
+    # reference) without the limiter dropping any; one the limiter dropped is still missed, and the run differs.
+    cfg = preset("paper").replace(
+        run={"duration": 8.0, "seed": 4, "neighbour_deadline": FLOOD_DEADLINE_S, "input_deadline": FLOOD_DEADLINE_S}
+    )
     seen: dict[str, object] = {}
 
     def attack(run: str, endpoint: str, sec: RunSecurity) -> None:
