@@ -123,7 +123,7 @@ SECTIONS: dict[str, Section] = {
     "flood": Section("A flood from one agent's credentials", ("benchmarks/flood.py",)),
     "wire-tick": Section(
         "An agent's messages per tick",
-        ("benchmarks/wire_tick.py", "--ab", "OLD-TREE", "--agents", "32", "--duration", "10", "--preset", "fast"),
+        ("benchmarks/wire_tick.py", "--ab", "OLD-TREE", "--agents", "64", "--duration", "10", "--preset", "fast"),
     ),
     "wire-runtime": Section(
         "An agent's messages per tick",
@@ -135,11 +135,17 @@ SECTIONS: dict[str, Section] = {
             "3",
             "--",
             "--agents",
-            "32",
+            "64",
             "--duration",
-            "10",
+            "8",
             "--preset",
             "fast",
+            "--agents-per-process",
+            "16",
+            "--pause",
+            "8",
+            "--pause-at",
+            "4",
         ),
     ),
 }

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -124,5 +125,15 @@ class Periodic:
 
 #: This process's periodic jobs.
 PERIODIC = Periodic()
+
+
+def _forked() -> None:
+    """A forked child has none of its parent's threads (nor a usable copy of its sessions): its periodic
+    work starts afresh, its thread with its first job."""
+    PERIODIC.__init__()  # type: ignore[misc]
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forked)
 
 __all__ = ["COALESCE", "Job", "PERIODIC", "Periodic"]

@@ -74,3 +74,23 @@ def test_a_job_that_says_false_stops_and_a_cancelled_one_never_runs_again() -> N
     assert tick_done.wait(WAIT)
     assert len(ran) == count >= 1 and once == [1]  # none after cancel() returned
     assert len(p) == 1  # only the last job is left
+
+
+@pytest.mark.timeout(60)
+def test_a_forked_child_runs_its_own_jobs() -> None:
+    """The process's periodic thread does not survive a fork: the child's first job starts its own."""
+    import os
+
+    from rdlmpc.protocol.periodic import PERIODIC
+
+    job = PERIODIC.every(60.0, lambda: True)  # the parent's thread exists
+    try:
+        pid = os.fork()
+        if pid == 0:  # the child: a job must run here within its wait
+            done = threading.Event()
+            PERIODIC.every(0.02, lambda: done.set() or False)
+            os._exit(0 if done.wait(WAIT) else 1)
+        _, status = os.waitpid(pid, 0)
+        assert os.waitstatus_to_exitcode(status) == 0
+    finally:
+        job.cancel()
