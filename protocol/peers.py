@@ -13,6 +13,7 @@ from typing import Any
 import zenoh
 
 from .keys import alive_all, heartbeat_key
+from .localbus import LocalBus
 from .nodelog import speaker
 from .periodic import PERIODIC
 from .zenohcfg import LivelinessWatcher, direct
@@ -42,7 +43,10 @@ class PeerMonitor:
     (``liveliness_lost``: crash, SIGKILL, network cut, detected by the router at once for a
     closed TCP link) or when its last heartbeat is older than ``timeout`` (``heartbeat_stale``:
     a frozen or wedged process whose Zenoh lease is still alive). ``on_change(PeerChange)`` runs
-    on a Zenoh or checker thread. Usable from any session (a node's, or the launcher's router).
+    on a Zenoh or checker thread. Usable from any session (a node's, or the launcher's router). With ``bus``
+    (:mod:`~rdlmpc.protocol.localbus`), the heartbeats of co-hosted peers are handed over in process (their
+    sender still puts them on Zenoh, for the others): they stop when the sender does, as over Zenoh, and
+    the router does not fan each one out to every session of the host.
     """
 
     def __init__(
@@ -54,6 +58,7 @@ class PeerMonitor:
         *,
         timeout: float = HEARTBEAT_TIMEOUT,
         period: float = 0.1,
+        bus: LocalBus | None = None,
     ) -> None:
         self.nodes = set(nodes)
         self.timeout = timeout
@@ -66,14 +71,18 @@ class PeerMonitor:
         self.events: list[tuple[float, PeerChange]] = []  #: (monotonic time, change), in order
         self._hb_subs = []
         for n in self.nodes:
-            self._hb_subs.append(session.declare_subscriber(heartbeat_key(run, n), direct(self._beat_cb(n))))
+            key = heartbeat_key(run, n)
+            if bus is not None and bus.carries(key):  # a co-hosted peer's heartbeat, handed over in process
+                bus.subscribe(key, self._beat_cb(n))
+            else:
+                self._hb_subs.append(session.declare_subscriber(key, direct(self._beat_cb(n))))
         self._alive = LivelinessWatcher(session, alive_all(run), on_alive=self._changed, on_lost=self._changed)
         # every `period` on the process's one periodic thread (protocol/periodic.py), as the node that made it
         # (a hosted node's: the checker's own log lines are that node's)
         self._job = PERIODIC.every(period, self._check, node=speaker())
 
-    def _beat_cb(self, node: str) -> Callable[[zenoh.Sample], None]:
-        def cb(_sample: zenoh.Sample) -> None:
+    def _beat_cb(self, node: str) -> Callable[[Any], None]:
+        def cb(_beat: Any) -> None:  # a Zenoh sample, or the Heartbeat itself from a co-hosted peer
             with self._lock:
                 self._beat[node] = time.monotonic()
                 if node not in self._up:

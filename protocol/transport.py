@@ -307,7 +307,7 @@ class NodeTransport:
             if on_change is not None:
                 on_change(ch)
 
-        m = PeerMonitor(self.session, self.run, nodes, changed)
+        m = PeerMonitor(self.session, self.run, nodes, changed, bus=self.bus)
         self._monitors.append(m)
         return m
 
@@ -556,20 +556,17 @@ class NodeTransport:
                 return False
             self.counters["sent.Heartbeat"] += 1
             stats = {k: int(v) for k, v in self.counters.items()}
+        key = heartbeat_key(self.run, self.node)
+        beat = Heartbeat.trusted(
+            run=self.run, k=max(0, int(self.tick)), node=self.node, seq=self._hb_seq, wall=time.time(), stats=stats
+        )
         try:
-            self.publisher(heartbeat_key(self.run, self.node)).put(
-                Heartbeat.trusted(
-                    run=self.run,
-                    k=max(0, int(self.tick)),
-                    node=self.node,
-                    seq=self._hb_seq,
-                    wall=time.time(),
-                    stats=stats,
-                ).encode()
-            )
+            self.publisher(key).put(beat.encode())
         except Exception as exc:  # a closing session must not kill the node from this thread
             log.debug("heartbeat stopped: %s", exc)
             return False
+        if self.bus is not None:
+            self.bus.publish(key, beat)  # to co-hosted peers' monitors (PeerMonitor)
         self._hb_seq += 1
         return True
 

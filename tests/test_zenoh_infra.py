@@ -222,6 +222,46 @@ def test_peer_monitor_counts_a_token_seen_at_declaration_as_a_first_heartbeat(
 
 @pytest.mark.network
 @pytest.mark.timeout(30)
+def test_peer_monitor_takes_a_co_hosted_peers_heartbeats_in_process(
+    zenoh_router: EmbeddedRouter, zenoh_session: zenoh.Session, run_id: str
+) -> None:
+    """A host's agents (--agents-per-process): a co-hosted neighbour's heartbeats reach the monitor over the
+    process's bus, with no Zenoh subscription of their key; the neighbour is up while they come, and goes
+    stale when they stop, as over Zenoh."""
+    from rdlmpc.protocol.localbus import LocalBus
+    from rdlmpc.protocol.messages import Heartbeat
+
+    bus = LocalBus({"agent-1"})
+    changes: queue.Queue[PeerChange] = queue.Queue()
+    stop = threading.Event()
+    key = heartbeat_key(run_id, "agent-1")
+
+    def beat() -> None:
+        while not stop.wait(BEAT_PERIOD):
+            bus.publish(key, Heartbeat(run=run_id, k=0, node="agent-1", seq=0, wall=0.0, stats={}))
+
+    with zenoh.open(client_config([zenoh_router.endpoint])) as other:
+        token = declare_ready(other, alive_key(run_id, "agent-1"))
+        wait_for_liveliness(zenoh_session, alive_all(run_id), {"agent-1"}, 5.0)
+        beats = threading.Thread(target=beat)
+        with PeerMonitor(
+            zenoh_session, run_id, {"agent-1"}, changes.put, timeout=HEARTBEAT_TIMEOUT, bus=bus
+        ) as monitor:
+            assert monitor._hb_subs == []  # not over Zenoh
+            beats.start()
+            try:
+                wait_until(lambda: monitor.up("agent-1"), 10.0, "the co-hosted peer to be up")
+                assert changes.empty()
+            finally:
+                stop.set()
+                beats.join()
+            ch = changes.get(timeout=10 * HEARTBEAT_TIMEOUT)
+            assert (ch.node, ch.up, ch.why) == ("agent-1", False, "heartbeat_stale")
+        token.undeclare()
+
+
+@pytest.mark.network
+@pytest.mark.timeout(30)
 def test_peer_monitor_asks_for_a_token_it_missed_when_the_node_beats(
     zenoh_router: EmbeddedRouter, zenoh_session: zenoh.Session, run_id: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
