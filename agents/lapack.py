@@ -17,6 +17,8 @@ four numbers.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 try:  # numpy's own gufuncs; private, so the public functions are the fallback
@@ -27,6 +29,23 @@ except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
     _EIGVALSH = _EIGH = _CHOLESKY = _SVDVALS = None
 
 _FLOAT = np.dtype(np.float64)
+_isfinite, _count = np.isfinite, np.count_nonzero
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """``np.all(np.isfinite(a))`` of an array, without ``np.all``'s and ``ndarray.all``'s Python layers (the step
+    asks it of arrays of 2 to 40 numbers, where those layers cost more than the test)."""
+    return _count(_isfinite(a)) == a.size
+
+
+def any_nonzero(a: np.ndarray) -> bool:
+    """``bool(np.any(a))`` of an array (NaN counts, as there), without its Python layers."""
+    return _count(a) > 0
+
+
+def norm(x: np.ndarray) -> float:
+    """``float(np.linalg.norm(x))`` of a float64 vector: what it computes, ``sqrt(x.dot(x))``, without its layers."""
+    return math.sqrt(float(x.dot(x)))
 
 
 def _direct(a: np.ndarray) -> bool:
@@ -38,7 +57,7 @@ def eigvalsh(a: np.ndarray) -> np.ndarray:
     if _EIGVALSH is None or not _direct(a):
         return np.linalg.eigvalsh(a)
     w = _EIGVALSH(a, signature="d->d")
-    if not np.isfinite(w).all():  # a failure (or a non-finite input): np.linalg raises or returns as before
+    if not all_finite(w):  # a failure (or a non-finite input): np.linalg raises or returns as before
         return np.linalg.eigvalsh(a)
     return w
 
@@ -48,7 +67,7 @@ def eigh(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if _EIGH is None or not _direct(a):
         return tuple(np.linalg.eigh(a))
     w, v = _EIGH(a, signature="d->dd")
-    if not np.isfinite(w).all():
+    if not all_finite(w):
         return tuple(np.linalg.eigh(a))
     return w, v
 
@@ -58,7 +77,7 @@ def norm2(a: np.ndarray) -> float:
     if _SVDVALS is None or type(a) is not np.ndarray or a.dtype != _FLOAT or a.ndim != 2:
         return float(np.linalg.norm(a, 2))
     sv = _SVDVALS(a, signature="d->d")
-    if not np.isfinite(sv).all():
+    if not all_finite(sv):
         return float(np.linalg.norm(a, 2))
     return float(np.maximum.reduce(sv, axis=-1, initial=0))
 
@@ -68,7 +87,7 @@ def cholesky(a: np.ndarray) -> np.ndarray:
     if _CHOLESKY is None or not _direct(a):
         return np.linalg.cholesky(a)
     r = _CHOLESKY(a, signature="d->d")
-    if not np.isfinite(r).all():  # not positive definite: np.linalg raises LinAlgError
+    if not all_finite(r):  # not positive definite: np.linalg raises LinAlgError
         return np.linalg.cholesky(a)
     return r
 

@@ -39,6 +39,7 @@ form (:mod:`~rdlmpc.agents.compiled`; no cvxpy at run time), with ``backend="cvx
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -315,21 +316,24 @@ class AgentLMI:
         if self.p == 0:
             alpha_beta = 0.0
         s = self._scale(x_hat, E)
-        e00, dec0, (a, k) = self._template(sol, alpha_beta)
+        e00, dec0, (a, k, k_any) = self._template(sol)
         (iz, t_dec), t_e0 = self._scaling
         e0 = e00.copy()
         n = self.n
-        e0[0, 1 + n :] = e0[1 + n :, 0] = np.asarray(x_hat, dtype=float)
+        e0[0, 1 + n :] = e0[1 + n :, 0] = x_hat
         if E is not None:
             e0[1 + n :, 1 : 1 + n] = E
             e0[1 : 1 + n, 1 + n :] = np.asarray(E, dtype=float).T
         t = s**t_e0
         e0 *= t[:, None] * t  # np.outer(t, t), without its wrapper
         dec = dec0.copy()
+        # _block_groups' (x, x) block, (1 - alpha beta) Q symmetrised as it symmetrises the whole block
+        W = (1 - alpha_beta) * sol.Q
+        dec[:, :n, :n] = 0.5 * (W + W.T)
         dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
         t = s**t_dec
         dec *= t[:, None] * t
-        inp = _input_slack(a, k, beta, self.u_max)  # scale-free: a ratio of bounds on |u_h|
+        inp = _input_slack(a, k, beta, self.u_max, k_any)  # scale-free: a ratio of bounds on |u_h|
         eig, size = _min_eigs((e0, dec, inp))
         return self._result(
             _certified(size, eig, self.cert_tol),
@@ -356,16 +360,18 @@ class AgentLMI:
         key = E.tobytes()
         if key != self._enorm_key:
             self._enorm_key, self._enorm = key, lapack.norm2(E)
-        return max(float(np.linalg.norm(x_hat)), self._enorm, 1e-12)
+        return max(lapack.norm(x_hat), self._enorm, 1e-12)
 
-    def _template(self, sol: LMICertificate, alpha_beta: float) -> tuple[Array, Array, tuple[Array, Array]]:
+    def _template(self, sol: LMICertificate) -> tuple[Array, Array, tuple[Array, Array, bool]]:
         """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at
-        zero; kept for the last solution seen (keyed by its bits: a reused solution is re-checked
-        every step)."""
+        zero (the decrease blocks' ``(1 - alpha beta) Q`` too: a reused solution's ``alpha beta`` is the last
+        re-check's ``alpha`` times its ``beta``, which moves in its last bits from step to step), and the input
+        bound's two terms with whether ``K`` has a non-zero entry; kept for the last solution seen (keyed by its
+        bits: a reused solution is re-checked every step)."""
         lam = sol.containment_multiplier
-        key = (float(sol.gamma), float(alpha_beta), float(lam), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
+        key = (float(sol.gamma), float(lam), sol.Q.tobytes(), sol.Y.tobytes(), sol.K.tobytes())
         if self._tpl_key != key:
-            # alpha = 0, beta = inf, x = 0: the entries recheck fills are zero in the template.
+            # alpha = 0, beta = inf, x = 0, alpha beta = 1: the entries recheck fills are zero in the template.
             e0, dec, _ = _block_groups(
                 self._ABD,
                 self.M_half,
@@ -376,13 +382,14 @@ class AgentLMI:
                 sol.gamma,
                 np.zeros(self.n),
                 0.0,
-                alpha_beta,
+                1.0,
                 np.inf,
                 self.u_max**2,
                 None,
                 lam,
             )
-            self._tpl_key, self._tpl = key, (e0, dec, _input_terms(sol.Q, sol.Y, sol.K))
+            a, k = _input_terms(sol.Q, sol.Y, sol.K)
+            self._tpl_key, self._tpl = key, (e0, dec, (a, k, lapack.any_nonzero(k)))
         return self._tpl
 
     def check(
@@ -522,13 +529,17 @@ def _input_terms(Q: Array, Y: Array, K: Array) -> tuple[Array, Array]:
     return a, np.sqrt(np.einsum("ij,ij->i", K, K))
 
 
-def _input_slack(a: Array, k: Array, beta: float, u_max: Array) -> Array:
+def _input_slack(a: Array, k: Array, beta: float, u_max: Array, k_any: bool | None = None) -> Array:
     """``1 - (sqrt(F_h Q F_h') + sqrt(beta) ||K_h||) / u_max_h`` per row: ``>= 0`` iff ``|F_h x + K_h z| <= u_max_h``
     for every ``x`` of the ellipsoid and every ``||z||^2 <= beta``, the exact worst case (the maximum of a sum
     of two independent linear forms is the sum of their maxima). Every Young block of the input LMI, whatever
     its ``theta``, implies it, so checking it needs no ``theta`` (``docs/modelling.md``, "The input bound
-    without sqrt2")."""
-    b = np.sqrt(beta) * k if np.any(k) else np.zeros_like(k)  # K = 0: no z term (also at beta = inf)
+    without sqrt2"). ``k_any``: whether ``k`` has a non-zero entry, when the caller knows it."""
+    if k_any is None:
+        k_any = lapack.any_nonzero(k)
+    b = (
+        (math.sqrt(beta) if beta >= 0.0 else np.sqrt(beta)) * k if k_any else np.zeros_like(k)
+    )  # K = 0: no z term (also at beta = inf)
     return 1.0 - (a + b) / u_max
 
 
@@ -550,8 +561,9 @@ def _min_eigs(groups: tuple[Array, Array, Array]) -> tuple[tuple[float, ...], tu
     """Each block's smallest eigenvalue and largest ``|entry|``, in :attr:`AgentLMI.names` order (the input bound
     given as its per-row slacks, the eigenvalues of its diagonal block)."""
     e0, dec, inp = groups
-    eig = (float(lapack.eigvalsh(e0).min()), *lapack.eigvalsh(dec).min(axis=1).tolist(), float(inp.min()))
-    size = (float(np.abs(e0).max()), *np.abs(dec).max(axis=(1, 2)).tolist(), float(np.abs(inp).max()))
+    # the reductions called directly: ndarray.min and .max are them behind a Python layer
+    eig = (float(_min(lapack.eigvalsh(e0))), *_min(lapack.eigvalsh(dec), axis=1).tolist(), float(_min(inp)))
+    size = (float(_max(np.abs(e0), axis=None)), *_max(np.abs(dec), axis=(1, 2)).tolist(), float(_max(np.abs(inp))))
     return eig, size
 
 
@@ -564,6 +576,9 @@ def certified(blocks: list[Array], min_eig: tuple[float, ...], tol: float) -> bo
     return _certified([float(np.abs(b).max()) for b in blocks], min_eig, tol)
 
 
+_min, _max = np.minimum.reduce, np.maximum.reduce
+
+
 def _certified(sizes: list[float] | tuple[float, ...], min_eig: tuple[float, ...], tol: float) -> bool:
     """:func:`certified` from each block's largest ``|entry|``."""
-    return all(np.isfinite(e) and e >= -tol * max(1.0, s) for s, e in zip(sizes, min_eig))
+    return all(math.isfinite(e) and e >= -tol * max(1.0, s) for s, e in zip(sizes, min_eig))
