@@ -25,6 +25,7 @@ from ..plant.uncertainty import NoiseSpec, noise_of
 from ..plant.validate import Array
 from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
+from .lapack import all_finite
 from .modelerror import DEFAULT_CONFIDENCE, WholeSpread
 
 
@@ -320,7 +321,7 @@ class LinkAgent:
         """The plan of the current iterate ``q`` for the neighbours, with the terminal weight."""
         d = self._decision
         c = d.certificate
-        P = c.P if c is not None and np.all(np.isfinite(c.Q)) else np.full((self.dkf.x_prior.shape[0],) * 2, np.nan)
+        P = c.P if c is not None and all_finite(c.Q) else np.full((self.dkf.x_prior.shape[0],) * 2, np.nan)
         return PlanIterate(k=self._k, q=q, plan=np.asarray(d.plan, dtype=float), P=P)
 
     def iterate(self, q: int, neighbours: dict[int, PlanIterate | None]) -> ControlDecision:
@@ -340,7 +341,7 @@ class LinkAgent:
                 # x_j(k + n | k) at index n, as predict_neighbours reads a plan; index 0 is never read
                 shifted.append(np.vstack([obs.z_hat[at : at + d], got.plan[:-1]]))
                 plans.append(got.plan)
-                Ps.append(got.P if np.all(np.isfinite(got.P)) else None)
+                Ps.append(got.P if all_finite(np.asarray(got.P)) else None)
             else:
                 shifted.append(obs.neighbour_plans[b])
                 plans.append(None)
@@ -369,7 +370,7 @@ class LinkAgent:
             )
         self.dkf.update(self._y, applied, nbs)
         cert = decision.certificate
-        if cert is not None and np.all(np.isfinite(cert.Q)):
+        if cert is not None and all_finite(cert.Q):
             key = cert.Q.tobytes()  # the same Q for many steps with lmi_reuse: one eigvalsh per Q
             if key != self._q_key:
                 self._q_key, self._q_lmax = key, float(np.linalg.eigvalsh(cert.Q).max())

@@ -14,6 +14,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from .lapack import all_finite
+
 Array = NDArray[np.float64]
 
 #: Solve paths for the cvxpy problems: ``fast`` (Clarabel called directly) or ``cvxpy``.
@@ -277,7 +279,9 @@ class LinkController(Protocol):
 
 def saturate(u: Array, u_max: Array) -> Array:
     """Clip ``u`` to ``[-u_max, u_max]``; NaN becomes 0 so a bad solve never reaches the plant."""
-    u = np.where(np.isfinite(u), u, 0.0)
+    u = np.asarray(u, dtype=float)
+    if not all_finite(u):  # np.where's copy only when there is something to replace
+        u = np.where(np.isfinite(u), u, 0.0)
     return np.minimum(np.maximum(u, -u_max), u_max)  # np.clip's values, without its dispatch cost
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..plant.validate import Array
+from .lapack import all_finite
 
 #: DAQP's proximal weight for the split (singular) Hessian: DAQP's own suggestion for MPC-sized problems;
 #: the proximal iterations converge to the exact minimiser whatever its value, so it sets their number only.
@@ -119,7 +120,7 @@ class DenseLassoQP:
         if flag == DAQP_INFEASIBLE:
             return "infeasible", None, t
         x = np.asarray(x, dtype=float)
-        if flag != DAQP_OPTIMAL or not np.all(np.isfinite(x)):
+        if flag != DAQP_OPTIMAL or not all_finite(x):
             return f"solver_error: DAQP exit flag {flag}", None, t
         # DAQP computes the primal from its dual: a bound it holds active is met up to rounding; the projection
         # onto the bounds puts it on them, so the caller's checks see them exact

@@ -44,6 +44,7 @@ import numpy as np
 
 from ..plant.discrete import AgentModel
 from ..plant.validate import Array, ConfigError
+from .lapack import any_nonzero
 from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, hull_shape, minkowski_outer, radius
 
 COV_FORMS = ("paper", "consistent")
@@ -91,7 +92,7 @@ def _covariance_terms(sigma: Array, C: Array, R_v: Array) -> tuple[Array, Array,
 
 def has_pi(pi: Array | None) -> bool:
     """Whether a model-error shape is there and not zero (zero: the filter without it, bit for bit)."""
-    return pi is not None and bool(pi.any())
+    return pi is not None and any_nonzero(pi)
 
 
 def filtered_sets(

@@ -347,9 +347,10 @@ class HorizonQP:
         ``gamma Q^-1``. A fifth entry ``(z_c, rho)`` (``soc``/interval form only) certifies on the ball
         ``||z - z_c||^2 <= rho`` instead of ``||z||^2 <= beta``.
         """
-        s = max(float(np.linalg.norm(x0)), 1e-12)
+        x0 = np.asarray(x0, dtype=float)
+        s = max(lapack.norm(x0), 1e-12)
         H, n = self.H, self.n
-        x0n = np.asarray(x0, dtype=float) / s
+        x0n = x0 / s
         Xf = self.Phi @ x0n  # free response, normalised: Phi x0 + Psi W, W the stacked D z_n
         if self._PsiD is not None:
             Xf += self._PsiD @ (np.asarray(z, dtype=float).reshape(H * self.p) / s)
@@ -385,8 +386,9 @@ class HorizonQP:
         cost is the neighbourhood's. ``P`` is the certificate's ``gamma Q^-1`` (for the certified-input
         constraint only).
         """
-        s = max(float(np.linalg.norm(x0)), 1e-12)
-        x0n = np.asarray(x0, dtype=float) / s
+        x0 = np.asarray(x0, dtype=float)
+        s = max(lapack.norm(x0), 1e-12)
+        x0n = x0 / s
         Hs = 0.5 * (hessian + hessian.T)
         Lc = np.linalg.cholesky(Hs)  # >= I (x) R > 0
         # on U / s the cost is divided by s^2: the Hessian is unchanged, the linear term divided by s

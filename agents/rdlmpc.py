@@ -58,6 +58,7 @@ N = 32 (``docs/performance.md``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -116,13 +117,13 @@ def error_bounds(
     """
     E = None
     if chi2_x > 0 and x_cov.shape == (n, n):
-        if x_set is not None and x_set.shape == (n, n) and x_set.any():
+        if x_set is not None and x_set.shape == (n, n) and lapack.any_nonzero(x_set):
             E = shape_root(combined_shape(chi2_x, x_cov, x_set))
         else:
             E = np.sqrt(chi2_x) * sqrtm_psd(x_cov)
     r = 0.0
     if chi2_z > 0 and z_cov:
-        if any(P.any() for P in z_set):
+        if any(map(lapack.any_nonzero, z_set)):
             r = radius(chi2_z, list(z_cov), list(z_set))
         else:
             r = float(np.sqrt(chi2_z * max(float(lapack.eigvalsh(np.asarray(S, dtype=float)).max()) for S in z_cov)))
@@ -241,7 +242,7 @@ class RDLMPCController:
         floor = p.epsilon * float(obs.x_hat @ obs.x_hat)
         if p.beta_rule == "ellipsoid" and obs.neighbour_q_lmax and all(np.isfinite(obs.neighbour_q_lmax)):
             return max(float(sum(obs.neighbour_q_lmax)), floor, 1e-300)
-        zn = float(np.sqrt(np.maximum.reduce(np.add.reduce(z_pred**2, axis=1)))) if z_pred.size else 0.0
+        zn = math.sqrt(float(np.maximum.reduce(np.add.reduce(z_pred**2, axis=1)))) if z_pred.size else 0.0
         zz = (zn + (self.error_bounds(obs)[1] if r_z is None else r_z)) ** 2
         return max(p.beta_margin * zz, floor, 1e-300)
 
@@ -388,7 +389,7 @@ class RDLMPCController:
             lambda U: rollout(self.nominal, ctx.x, U, z_pred),
         )
         d = ctx.decision
-        usable = qp.ok or (qp.status == "optimal_inaccurate" and bool(np.all(np.isfinite(qp.u))))
+        usable = qp.ok or (qp.status == "optimal_inaccurate" and lapack.all_finite(qp.u))
         if not usable:
             return d, False
         U = nb.weight * saturate(qp.u, self.u_max) + (1.0 - nb.weight) * U_bar
@@ -482,9 +483,7 @@ class RDLMPCController:
             # An inaccurate solve (the constrained QP is a small SDP) is applied only if the exact check
             # passes: the check, not the solver's status, is what certifies the input.
             usable = qp.ok or (
-                self.params.certify_input != "off"
-                and qp.status == "optimal_inaccurate"
-                and bool(np.all(np.isfinite(qp.u)))
+                self.params.certify_input != "off" and qp.status == "optimal_inaccurate" and lapack.all_finite(qp.u)
             )
             if usable:
                 u = saturate(qp.u[0], self.u_max)
