@@ -146,12 +146,9 @@ def _filtered_sets_2x1(
     o11, o12, o22 = congruence(p11, p12, p22)
     e = float(innovation[0])
     x1, x2 = x_prior.tolist()
-    return (
-        np.array([x1 + G1 * e, x2 + G2 * e]),
-        np.array([[q11, q12], [q12, q22]]),
-        np.array([[o11, o12], [o12, o22]]),
-        np.array([[G1], [G2]]),
-    )
+    # one array made, four views of it handed out: np.array from Python floats costs more than the arithmetic
+    out = np.array((x1 + G1 * e, x2 + G2 * e, q11, q12, q12, q22, o11, o12, o12, o22, G1, G2))
+    return out[:2], out[2:6].reshape(2, 2), out[6:10].reshape(2, 2), out[10:].reshape(2, 1)
 
 
 def _model_error_step_2x1(
@@ -196,7 +193,8 @@ def _model_error_step_2x1(
         if root > 0.0:
             k = total / root
             o11, o12, o22 = o11 + k * x11, o12 + k * x12, o22 + k * x22
-    return np.array([[n11, n12], [n12, n22]]), np.array([[o11, o12], [o12, o22]])
+    out = np.array((n11, n12, n12, n22, o11, o12, o12, o22))  # one array, two views (_filtered_sets_2x1)
+    return out[:4].reshape(2, 2), out[4:].reshape(2, 2)
 
 
 _EYES: dict[int, Array] = {}

@@ -29,7 +29,11 @@ except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
     _EIGVALSH = _EIGH = _CHOLESKY = _SVDVALS = None
 
 _FLOAT = np.dtype(np.float64)
-_isfinite, _count = np.isfinite, np.count_nonzero
+_isfinite = np.isfinite
+try:  # np.count_nonzero without its Python layer (numeric.py calls this one when axis is None)
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - another numpy layout
+    _count = np.count_nonzero
 
 
 def all_finite(a: np.ndarray) -> bool:
