@@ -7,6 +7,8 @@ cache keeps the result of the very operations the uncached path performs.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,7 @@ from rdlmpc.agents.base import LocalObservation
 from rdlmpc.agents.certify import InputCertifier
 from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate, filtered, filtered_cov
 from rdlmpc.agents.horizon_qp import HorizonQP
-from rdlmpc.agents.lmi import _scale
+from rdlmpc.agents.lmi import AgentLMI, _block_groups, _input_slack, _input_terms, _min_eigs, _scale
 from rdlmpc.agents.rdlmpc import RDLMPCController, error_bounds
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.plant.discrete import discretise
@@ -169,3 +171,56 @@ def test_multipliers_are_the_bounds_lam() -> None:
             ball = None if trial % 2 else (rng.normal(size=p), rng.uniform(0, 0.1))
             args = (P, rng.uniform(0.1, 5), rng.uniform(0, 3), rng.uniform(0.01, 3), x, u, ball)
             assert np.array_equal(cert.multipliers(*args), InputCertifier(ABD, np.eye(2), np.eye(1)).bound(*args)[2])
+
+
+def _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab: float, beta: float) -> tuple[float, ...]:
+    """What :meth:`AgentLMI.recheck` computed before its template stopped depending on ``alpha beta``: the template
+    built at this ``alpha beta`` (``(1 - alpha beta) Q`` inside it), filled and scaled as the re-check does."""
+    n = lmi.n
+    e0, dec, _ = _block_groups(
+        lmi._ABD, lmi.M_half, lmi.R_half, sol.Q, sol.Y, sol.K, sol.gamma, np.zeros(n), 0.0, ab, np.inf,
+        lmi.u_max**2, None, sol.containment_multiplier,
+    )  # fmt: skip
+    s = _scale(x, None)
+    (iz, t_dec), t_e0 = lmi._scaling
+    e0 = e0.copy()
+    e0[0, 1 + n :] = e0[1 + n :, 0] = x
+    t = s**t_e0
+    e0 *= np.outer(t, t)
+    dec = dec.copy()
+    dec[:, iz, iz] = ab / beta
+    t = s**t_dec
+    dec *= np.outer(t, t)
+    a, k = _input_terms(sol.Q, sol.Y, sol.K)
+    return _min_eigs((e0, dec, _input_slack(a, k, beta, lmi.u_max)))[0]
+
+
+def test_recheck_template_hit_gives_the_bits_of_one_built_at_this_alpha_beta() -> None:
+    """The re-check's template is kept per solution whatever ``alpha beta`` (a reused solution's moves by an ulp
+    from step to step): each re-check, hit or fresh, gives the eigenvalues of the template built at its own
+    ``alpha beta``, bit for bit; a solution with ``Q`` one ulp away builds its own."""
+    lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]))  # solves nothing here
+    rng = np.random.default_rng(5)
+    Q = 0.05 * _spd(rng, 2)
+    sol = lmi._result(True, "optimal", 1.5, Q, rng.normal(size=(1, 2)) * 0.01, rng.normal(size=(1, 4)) * 0.01,
+                      7.0, 0.014, (), 0.0, 0.13)  # fmt: skip
+    ab = 7.0 * 0.014
+    for ab_k, x, beta in ((ab, np.array([0.08, -0.03]), 0.014), (np.nextafter(ab, 1.0), np.array([0.07, -0.02]),
+                          0.015), (np.nextafter(ab, 0.0), np.array([0.05, 0.01]), 0.012)):  # fmt: skip
+        got = lmi.recheck(sol, x, ab_k, beta)
+        assert got.lmi_min_eig == _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab_k, beta)
+    moved = replace(sol, Q=_ulp(Q, (0, 0)))
+    got = lmi.recheck(moved, x, ab, beta)
+    assert got.lmi_min_eig == _recheck_eigs_keyed_by_alpha_beta(lmi, moved, x, ab, beta)
+
+
+def test_lapack_reductions_are_numpys() -> None:
+    """``all_finite``, ``any_nonzero`` and ``norm`` give what ``np.all(np.isfinite)``, ``np.any`` and
+    ``np.linalg.norm`` give (a NaN and an inf included; ``norm`` bit for bit)."""
+    rng = np.random.default_rng(6)
+    for a in (rng.normal(size=(2, 2)), np.zeros(3), np.array([0.0, np.nan]), np.array([[np.inf, 1.0]]), np.zeros(0)):
+        assert lapack.all_finite(a) == bool(np.all(np.isfinite(a)))
+        assert lapack.any_nonzero(a) == bool(np.any(a))
+    for n in (1, 2, 5, 40):
+        v = rng.normal(size=n) * 10.0 ** rng.integers(-8, 8)
+        assert lapack.norm(v) == float(np.linalg.norm(v))
