@@ -115,14 +115,42 @@ def shape_root(S: Array) -> Array:
     that function's arithmetic."""
     if S.shape == (2, 2):
         (a, b), (_, d) = S.tolist()
-        det = math.sqrt(max(a * d - b * b, 0.0))
-        t = a + d + 2.0 * det
-        if t <= 0.0:
-            return np.zeros((2, 2))
-        k = 1.0 / math.sqrt(t)
-        return np.array([[(a + det) * k, b * k], [b * k, (d + det) * k]])
+        return _root_2x2(a, b, d)
     w, v = lapack.eigh(np.asarray(S, dtype=float))
     return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+
+
+def _root_2x2(a: float, b: float, d: float) -> Array:
+    """:func:`shape_root` of ``[[a, b], [b, d]]``."""
+    det = math.sqrt(max(a * d - b * b, 0.0))
+    t = a + d + 2.0 * det
+    if t <= 0.0:
+        return np.zeros((2, 2))
+    k = 1.0 / math.sqrt(t)
+    return np.array([[(a + det) * k, b * k], [b * k, (d + det) * k]])
+
+
+def combined_root(chi2: float, sigma: Array, pi: Array) -> Array:
+    """``shape_root(combined_shape(chi2, sigma, pi))``, the certified set's ``E`` of every step.
+
+    For 2 x 2 on Python floats: :func:`minkowski_outer`'s operations entry by entry, in its order (the traces by
+    ``sum`` of the diagonal, as :func:`_trace`), so the same bits without its dozen numpy calls on four numbers
+    (``tests/test_step_caches.py`` compares the two)."""
+    if sigma.shape != (2, 2) or pi.shape != (2, 2):
+        return shape_root(combined_shape(chi2, sigma, pi))
+    (s11, s12), (s21, s22) = sigma.tolist()
+    shapes = ((chi2 * s11, chi2 * s12, chi2 * s21, chi2 * s22), tuple(pi.ravel().tolist()))
+    roots = [math.sqrt(max(sum((S[0], S[3])), 0.0)) for S in shapes]
+    total = sum(roots)
+    o = None
+    for S, r in zip(shapes, roots):
+        if r > 0.0:
+            k = total / r
+            t = (S[0] * k, S[1] * k, S[2] * k, S[3] * k)
+            o = t if o is None else (o[0] + t[0], o[1] + t[1], o[2] + t[2], o[3] + t[3])
+    if o is None:  # minkowski_outer's zeros, whose root is zero
+        return np.zeros((2, 2))
+    return _root_2x2(0.5 * (o[0] + o[0]), 0.5 * (o[1] + o[2]), 0.5 * (o[3] + o[3]))
 
 
 def radius(chi2: float, sigmas: list[Array], pis: list[Array]) -> float:

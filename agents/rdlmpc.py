@@ -83,7 +83,7 @@ from .cooperation import Neighbourhood, rollout
 from .horizon_qp import HorizonQP
 from .lapack import sqrtm_psd
 from .lmi import AgentLMI, young_theta
-from .modelerror import chi2_quantile, combined_shape, radius, shape_root
+from .modelerror import chi2_quantile, combined_root, radius
 from .rdlmpc_params import RDLMPCParams
 
 #: How many covariance patterns :meth:`RDLMPCController.error_bounds` keeps (the converged filter cycles
@@ -118,7 +118,7 @@ def error_bounds(
     E = None
     if chi2_x > 0 and x_cov.shape == (n, n):
         if x_set is not None and x_set.shape == (n, n) and lapack.any_nonzero(x_set):
-            E = shape_root(combined_shape(chi2_x, x_cov, x_set))
+            E = combined_root(chi2_x, x_cov, x_set)
         else:
             E = np.sqrt(chi2_x) * sqrtm_psd(x_cov)
     r = 0.0

@@ -18,6 +18,7 @@ from rdlmpc.agents.certify import InputCertifier
 from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate, filtered, filtered_cov
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.agents.lmi import AgentLMI, _block_groups, _input_slack, _input_terms, _min_eigs, _scale
+from rdlmpc.agents.modelerror import combined_root, combined_shape, shape_root
 from rdlmpc.agents.rdlmpc import RDLMPCController, error_bounds
 from rdlmpc.agents.rdlmpc_params import RDLMPCParams
 from rdlmpc.plant.discrete import discretise
@@ -224,3 +225,16 @@ def test_lapack_reductions_are_numpys() -> None:
     for n in (1, 2, 5, 40):
         v = rng.normal(size=n) * 10.0 ** rng.integers(-8, 8)
         assert lapack.norm(v) == float(np.linalg.norm(v))
+
+
+def test_combined_root_is_shape_root_of_combined_shape() -> None:
+    """The 2 x 2 path of the certified set's ``E`` on floats gives the bits of the numpy expression it replaces,
+    on random covariances and shapes, a zero shape, a zero covariance and both zero."""
+    rng = np.random.default_rng(7)
+    cases = [
+        (_spd(rng, 2) * 10.0 ** rng.integers(-8, 0), _spd(rng, 2) * 10.0 ** rng.integers(-8, 0)) for _ in range(50)
+    ]
+    cases += [(_spd(rng, 2), np.zeros((2, 2))), (np.zeros((2, 2)), _spd(rng, 2)), (np.zeros((2, 2)),) * 2]
+    for sigma, pi in cases:
+        for chi2 in (5.991, 0.5):
+            assert np.array_equal(combined_root(chi2, sigma, pi), shape_root(combined_shape(chi2, sigma, pi)))
