@@ -105,6 +105,8 @@ class InputCertifier:
         self._Vt = np.zeros(0)  # V' of the same decomposition (the shifted ball's centre in its basis)
         self._x_key: tuple[bytes, bytes] | None = None
         self._x_terms: tuple = ()
+        self._zc_key: bytes | None = None
+        self._zc_terms: tuple = ()
 
     def _of_P(self, P: Array) -> tuple[Array, Array, Array]:
         """``(Ps, Lambda_0 (L, p), V' D' P (L, p, n))``: ``Ps = (P + P')/2`` and the decomposition
@@ -125,7 +127,7 @@ class InputCertifier:
             else:
                 self._h = (Ps, np.zeros((len(Ds), 0)), np.zeros((len(Ds), 0, Ds.shape[1])))
             self._key = key
-            self._x_key = None
+            self._x_key = self._zc_key = None
         return self._h
 
     def _of_x(self, Ps: Array, x: Array) -> tuple:
@@ -134,6 +136,14 @@ class InputCertifier:
         if key != self._x_key:
             self._x_key, self._x_terms = key, (self.As @ x, float(x @ Ps @ x), x @ self.M @ x)
         return self._x_terms
+
+    def _of_zc(self, zc: Array) -> tuple[Array, Array, float]:
+        """``(D_l z_c (L, n), V' z_c (L, p), z_c'z_c)`` of a shifted ball's centre, for the last ``z_c`` at this ``P``
+        (the law's and the QP's input are checked on the same ball)."""
+        key = zc.tobytes()
+        if key != self._zc_key:
+            self._zc_key, self._zc_terms = key, (self.Ds @ zc, self._Vt @ zc, float(zc @ zc))
+        return self._zc_terms
 
     def bound(
         self,
@@ -157,8 +167,7 @@ class InputCertifier:
         if self.Ds.shape[2] == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
             return g0, np.asarray(scale), np.full(len(g0), np.inf)
         if ball is not None:  # b = D'P c - alpha gamma z_c in the eigenbasis; the ball's radius rho in place of beta
-            zc = np.asarray(ball[0], dtype=float)
-            g0 = g0 - alpha * gamma * float(zc @ zc)
+            g0 = g0 - alpha * gamma * self._of_zc(np.asarray(ball[0], dtype=float))[2]
         radius = beta if ball is None else radius
         lam, d = _dual_minimiser(lam_H, bt2, radius)
         psi = _add(bt2 / d, axis=1) + lam * radius
@@ -193,15 +202,15 @@ class InputCertifier:
         Ax, xPx, xMx = self._of_x(Ps, x)
         c = Ax + self.Bs @ u  # (L, n)
         if ball is not None and self.Ds.shape[2]:
-            zc = np.asarray(ball[0], dtype=float)
-            c = c + self.Ds @ zc
+            Dz, Vz, _ = self._of_zc(np.asarray(ball[0], dtype=float))
+            c = c + Dz
         if self.Ds.shape[2] == 0:
             return Ps, lam0, c, None, None, xPx, xMx
         ag = alpha * gamma
         lam_H = lam0 - ag
         if ball is None:
             return Ps, lam_H, c, (VDP @ c[:, :, None])[:, :, 0] ** 2, None, xPx, xMx  # (V' D' P c)^2
-        bt2 = ((VDP @ c[:, :, None])[:, :, 0] - ag * (self._Vt @ zc)) ** 2
+        bt2 = ((VDP @ c[:, :, None])[:, :, 0] - ag * Vz) ** 2
         return Ps, lam_H, c, bt2, max(float(ball[1]), 1e-300), xPx, xMx  # a point (rho = 0): a tiny ball
 
 

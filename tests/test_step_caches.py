@@ -61,8 +61,8 @@ def test_lapack_wrappers_are_np_linalg_bit_for_bit_and_raise_as_it_does() -> Non
 
 
 def test_certifier_hit_equals_a_fresh_certifier_and_a_changed_x_or_P_is_recomputed() -> None:
-    """The (P, x) terms kept between the law's and the QP's input: every call equals a fresh certifier's; x
-    and P moved by one ulp, and x written in place, are seen."""
+    """The (P, x) and ball-centre terms kept between the law's and the QP's input: every call equals a fresh
+    certifier's; x, P and the centre moved by one ulp, and x and the centre written in place, are seen."""
     rng = np.random.default_rng(1)
     ABD = (rng.normal(size=(2, 2, 2)), rng.normal(size=(2, 2, 1)), rng.normal(size=(2, 2, 4)))
     M, R = np.eye(2), np.eye(1)
@@ -81,6 +81,13 @@ def test_certifier_hit_equals_a_fresh_certifier_and_a_changed_x_or_P_is_recomput
     x[1] += 0.25  # in place: the same object, other bits
     check(P, x, np.ones(1))
     check(P, x, np.ones(1), (rng.normal(size=4), 0.01))
+    zc = rng.normal(size=4)
+    for u in (np.ones(1), -np.ones(1)):  # the second call hits the ball's centre
+        check(P, x, u, (zc, 0.01))
+    check(_spd(rng, 2), x, np.ones(1), (zc, 0.01))  # the same centre at another P: V' z_c recomputed
+    check(P, x, np.ones(1), (_ulp(zc, (2,)), 0.01))
+    zc[0] += 0.5  # in place
+    check(P, x, np.ones(1), (zc, 0.01))
 
 
 def test_error_bounds_and_the_scale_keep_their_values_per_covariance() -> None:
