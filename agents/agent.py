@@ -23,9 +23,8 @@ from ..plant.discrete import DiscreteSystem
 from ..plant.system import System
 from ..plant.uncertainty import NoiseSpec, noise_of
 from ..plant.validate import Array
-from .base import ControlDecision, LinkController, LocalObservation, law_plan, predict_neighbours
+from .base import ControlDecision, LinkController, LocalObservation, all_finite, law_plan, predict_neighbours
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
-from .lapack import all_finite
 from .modelerror import DEFAULT_CONFIDENCE, WholeSpread
 
 

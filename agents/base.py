@@ -14,8 +14,6 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from .lapack import all_finite
-
 Array = NDArray[np.float64]
 
 #: Solve paths for the cvxpy problems: ``fast`` (Clarabel called directly) or ``cvxpy``.
@@ -275,6 +273,24 @@ class LinkController(Protocol):
     def step(self, obs: LocalObservation) -> ControlDecision:
         """Compute the input for tick ``obs.k``."""
         ...
+
+
+_isfinite = np.isfinite
+try:  # np.count_nonzero without its Python layer (numeric.py calls this one when axis is None)
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - another numpy layout
+    _count = np.count_nonzero
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """``np.all(np.isfinite(a))`` of an array, without ``np.all``'s and ``ndarray.all``'s Python layers (the step
+    asks it of arrays of 2 to 40 numbers, where those layers cost more than the test)."""
+    return _count(_isfinite(a)) == a.size
+
+
+def any_nonzero(a: np.ndarray) -> bool:
+    """``bool(np.any(a))`` of an array (NaN counts, as there), without its Python layers."""
+    return _count(a) > 0
 
 
 def saturate(u: Array, u_max: Array) -> Array:

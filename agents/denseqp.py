@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..plant.validate import Array
-from .lapack import all_finite
+from .base import all_finite
 
 #: DAQP's proximal weight for the split (singular) Hessian: DAQP's own suggestion for MPC-sized problems;
 #: the proximal iterations converge to the exact minimiser whatever its value, so it sets their number only.

@@ -44,7 +44,7 @@ import numpy as np
 
 from ..plant.discrete import AgentModel
 from ..plant.validate import Array, ConfigError
-from .lapack import any_nonzero
+from .base import any_nonzero
 from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, hull_shape, minkowski_outer, radius
 
 COV_FORMS = ("paper", "consistent")

@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from .base import all_finite
+
 try:  # numpy's own gufuncs; private, so the public functions are the fallback
     from numpy.linalg import _umath_linalg as _gu
 
@@ -29,22 +31,6 @@ except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
     _EIGVALSH = _EIGH = _CHOLESKY = _SVDVALS = None
 
 _FLOAT = np.dtype(np.float64)
-_isfinite = np.isfinite
-try:  # np.count_nonzero without its Python layer (numeric.py calls this one when axis is None)
-    from numpy._core.multiarray import count_nonzero as _count
-except ImportError:  # pragma: no cover - another numpy layout
-    _count = np.count_nonzero
-
-
-def all_finite(a: np.ndarray) -> bool:
-    """``np.all(np.isfinite(a))`` of an array, without ``np.all``'s and ``ndarray.all``'s Python layers (the step
-    asks it of arrays of 2 to 40 numbers, where those layers cost more than the test)."""
-    return _count(_isfinite(a)) == a.size
-
-
-def any_nonzero(a: np.ndarray) -> bool:
-    """``bool(np.any(a))`` of an array (NaN counts, as there), without its Python layers."""
-    return _count(a) > 0
 
 
 def norm(x: np.ndarray) -> float:

@@ -47,7 +47,7 @@ import numpy as np
 from ..plant.discrete import AgentModel
 from ..plant.validate import Array
 from . import lapack
-from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate
+from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, any_nonzero
 from .compiled import ProblemCache, problem_key
 from .lapack import sqrtm_psd
 from .lmiproblem import lmi_problem
@@ -389,7 +389,7 @@ class AgentLMI:
                 lam,
             )
             a, k = _input_terms(sol.Q, sol.Y, sol.K)
-            self._tpl_key, self._tpl = key, (e0, dec, (a, k, lapack.any_nonzero(k)))
+            self._tpl_key, self._tpl = key, (e0, dec, (a, k, any_nonzero(k)))
         return self._tpl
 
     def check(
@@ -536,7 +536,7 @@ def _input_slack(a: Array, k: Array, beta: float, u_max: Array, k_any: bool | No
     its ``theta``, implies it, so checking it needs no ``theta`` (``docs/modelling.md``, "The input bound
     without sqrt2"). ``k_any``: whether ``k`` has a non-zero entry, when the caller knows it."""
     if k_any is None:
-        k_any = lapack.any_nonzero(k)
+        k_any = any_nonzero(k)
     b = (
         (math.sqrt(beta) if beta >= 0.0 else np.sqrt(beta)) * k if k_any else np.zeros_like(k)
     )  # K = 0: no z term (also at beta = inf)

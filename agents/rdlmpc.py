@@ -74,6 +74,8 @@ from .base import (
     ControlDecision,
     LMICertificate,
     LocalObservation,
+    all_finite,
+    any_nonzero,
     predict_neighbours,
     saturate,
 )
@@ -117,13 +119,13 @@ def error_bounds(
     """
     E = None
     if chi2_x > 0 and x_cov.shape == (n, n):
-        if x_set is not None and x_set.shape == (n, n) and lapack.any_nonzero(x_set):
+        if x_set is not None and x_set.shape == (n, n) and any_nonzero(x_set):
             E = combined_root(chi2_x, x_cov, x_set)
         else:
             E = np.sqrt(chi2_x) * sqrtm_psd(x_cov)
     r = 0.0
     if chi2_z > 0 and z_cov:
-        if any(map(lapack.any_nonzero, z_set)):
+        if any(map(any_nonzero, z_set)):
             r = radius(chi2_z, list(z_cov), list(z_set))
         else:
             r = float(np.sqrt(chi2_z * max(float(lapack.eigvalsh(np.asarray(S, dtype=float)).max()) for S in z_cov)))
@@ -389,7 +391,7 @@ class RDLMPCController:
             lambda U: rollout(self.nominal, ctx.x, U, z_pred),
         )
         d = ctx.decision
-        usable = qp.ok or (qp.status == "optimal_inaccurate" and lapack.all_finite(qp.u))
+        usable = qp.ok or (qp.status == "optimal_inaccurate" and all_finite(qp.u))
         if not usable:
             return d, False
         U = nb.weight * saturate(qp.u, self.u_max) + (1.0 - nb.weight) * U_bar
@@ -483,7 +485,7 @@ class RDLMPCController:
             # An inaccurate solve (the constrained QP is a small SDP) is applied only if the exact check
             # passes: the check, not the solver's status, is what certifies the input.
             usable = qp.ok or (
-                self.params.certify_input != "off" and qp.status == "optimal_inaccurate" and lapack.all_finite(qp.u)
+                self.params.certify_input != "off" and qp.status == "optimal_inaccurate" and all_finite(qp.u)
             )
             if usable:
                 u = saturate(qp.u[0], self.u_max)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from rdlmpc.agents import lapack
-from rdlmpc.agents.base import LocalObservation
+from rdlmpc.agents.base import LocalObservation, all_finite, any_nonzero
 from rdlmpc.agents.certify import InputCertifier
 from rdlmpc.agents.dkf import DistributedKalmanFilter, NeighbourEstimate, filtered, filtered_cov
 from rdlmpc.agents.horizon_qp import HorizonQP
@@ -227,8 +227,8 @@ def test_lapack_reductions_are_numpys() -> None:
     ``np.linalg.norm`` give (a NaN and an inf included; ``norm`` bit for bit)."""
     rng = np.random.default_rng(6)
     for a in (rng.normal(size=(2, 2)), np.zeros(3), np.array([0.0, np.nan]), np.array([[np.inf, 1.0]]), np.zeros(0)):
-        assert lapack.all_finite(a) == bool(np.all(np.isfinite(a)))
-        assert lapack.any_nonzero(a) == bool(np.any(a))
+        assert all_finite(a) == bool(np.all(np.isfinite(a)))
+        assert any_nonzero(a) == bool(np.any(a))
     for n in (1, 2, 5, 40):
         v = rng.normal(size=n) * 10.0 ** rng.integers(-8, 8)
         assert lapack.norm(v) == float(np.linalg.norm(v))
