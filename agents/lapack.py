@@ -8,7 +8,7 @@ LAPACK failure (non-convergence, or a matrix that is not positive definite) into
 ``LinAlgError`` through its ``errstate``; here a failure shows as a NaN in the result, and the
 call is then made again through ``np.linalg``, which raises exactly as before (after numpy's
 "invalid value" warning for the first call: no ``errstate`` is entered here, as that alone costs
-half of what is saved).
+half of what is saved). :func:`norm` is ``np.linalg.norm`` of a vector, the same ``sqrt(x . x)``.
 
 :func:`row_sum` is ``np.add.reduce`` of a short row on Python floats, for the scalar paths of the step
 (``agents/certify.py``, ``agents/horizon_qp.py``) that do on lists what their array versions do on arrays of
@@ -34,7 +34,10 @@ _FLOAT = np.dtype(np.float64)
 
 
 def norm(x: np.ndarray) -> float:
-    """``float(np.linalg.norm(x))`` of a float64 vector: what it computes, ``sqrt(x.dot(x))``, without its layers."""
+    """``float(np.linalg.norm(x))``: for a vector what it computes, ``sqrt(x.dot(x))``, without its layers."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 1:
+        return float(np.linalg.norm(x))
     return math.sqrt(float(x.dot(x)))
 
 

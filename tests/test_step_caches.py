@@ -232,6 +232,8 @@ def test_lapack_reductions_are_numpys() -> None:
     for n in (1, 2, 5, 40):
         v = rng.normal(size=n) * 10.0 ** rng.integers(-8, 8)
         assert lapack.norm(v) == float(np.linalg.norm(v))
+    M = rng.normal(size=(3, 2))
+    assert lapack.norm(M) == float(np.linalg.norm(M)) and lapack.norm([3.0, 4.0]) == 5.0  # a matrix, a list
 
 
 def test_combined_root_is_shape_root_of_combined_shape() -> None:
