@@ -6,9 +6,11 @@ Run (as root, with iproute2)::
     python benchmarks/netns_hosts.py --agents 8 --duration 20 --mode realtime
     python benchmarks/netns_hosts.py --agents 4 --duration 6 --cut 1             # B's cable down 2 s, 1 s in
     python benchmarks/netns_hosts.py --agents 4 --duration 4 --kill-host 1       # B's daemon SIGKILLed, restarted
+    python benchmarks/netns_hosts.py --agents 8 --duration 2 --router            # the router a process of its own
 
-Machine A (``<net>.1``) runs ``rdlmpc router`` with the files of ``rdlmpc deploy --tls --host b=...`` and the
-launcher; machine B (``<net>.2``) runs ``rdlmpc host --name b`` with its own file only and the upper half of the
+Machine A (``<net>.1``) runs the one command ``rdlmpc run --hosts ... --listen tls/<A>:7447 --deploy DIR`` with the
+files of ``rdlmpc deploy --tls --host b=...``, which opens the deployment's router in the launcher (``--router``:
+``rdlmpc router`` in a process of its own, and ``run --connect``); machine B (``<net>.2``) runs ``rdlmpc host --name b`` with its own file only and the upper half of the
 links. ``--cut S``: S seconds after every node is ready, B's end of the cable is down for ``CUT_S``. ``--kill-host
 S``: S seconds after, B's daemon is SIGKILLed and started again. Prints the launcher's output (its outage lines
 and the summary) and, in lockstep without a fault, whether the recording equals the reference loop bit for bit.
@@ -61,6 +63,7 @@ def main() -> int:
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--cut", type=float, metavar="S")
     ap.add_argument("--kill-host", type=float, metavar="S")
+    ap.add_argument("--router", action="store_true", help="rdlmpc router apart, and run --connect")
     ap.add_argument("--out", default="runs/netns-hosts")
     args = ap.parse_args()
     tag = f"{os.getpid() % 100000}"
@@ -80,9 +83,10 @@ def main() -> int:
         procs = Procs(out, print_logs=False)
         host = ["host", "--name", "b", "--connect", ep, "--zenoh-config", str(d / "hosts" / "b" / "host-b.json5")]
         try:
-            procs.start("router", "router", "--listen", ep, "--zenoh-config", str(d / "router.json5"), prefix=in_a)
-            procs.wait_line("router", "router listening on", 30)
-            procs.start("host-b", *host, prefix=in_b)
+            if args.router:
+                procs.start("router", "router", "--listen", ep, "--zenoh-config", str(d / "router.json5"), prefix=in_a)
+                procs.wait_line("router", "router listening on", 30)
+            procs.start("host-b", *host, prefix=in_b)  # it tries again until the router is up
             cmd = [
                 "run",
                 "--preset",
@@ -93,7 +97,7 @@ def main() -> int:
                 str(args.duration),
                 "--mode",
                 args.mode,
-                "--connect",
+                "--connect" if args.router else "--listen",
                 ep,
                 "--deploy",
                 str(d),

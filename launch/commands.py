@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..agents.methods import Method
 from ..plant.validate import ConfigError
-from .deploy import deploy_command
+from .deploy import deploy_command, open_router
 from .inputs import (
     RunFailed,
     config_from_args,
@@ -42,6 +42,7 @@ def run_command(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     zenoh_config_file(args.zenoh_config)
     endpoints([args.connect] if args.connect else None, "--connect")
+    endpoints([args.listen] if args.listen else None, "--listen")
     hosts = _hosts(args, cfg)
     live = None
     if args.live is not None:
@@ -53,6 +54,7 @@ def run_command(args: argparse.Namespace) -> int:
             cfg,
             Path(args.out),
             connect=args.connect,
+            listen=args.listen,
             zenoh_config=args.zenoh_config,
             progress=not args.quiet,
             insecure=args.insecure,
@@ -253,26 +255,21 @@ def router_command(args: argparse.Namespace) -> int:
         raise ConfigError(f"--port: expected 0..65535, got {args.port}")
     zenoh_config_file(args.zenoh_config)
     endpoints(args.listen, "--listen")
-    where = ", ".join(args.listen) if args.listen else f"{args.host}:{args.port}"
-    try:
-        if args.listen:
-            import zenoh
-
-            from ..protocol.zenohcfg import router_config
-
-            session = zenoh.open(router_config(args.listen, zenoh_config_file=args.zenoh_config))
-            endpoint = ", ".join(args.listen)
-        else:
+    where = f"{args.host}:{args.port}"
+    if args.listen:
+        session, endpoint = open_router(args.listen, args.zenoh_config), ", ".join(args.listen)
+    else:
+        try:
             router = EmbeddedRouter(args.port or None, host=args.host, zenoh_config_file=args.zenoh_config).open()
-            session, endpoint = router.session, router.endpoint
-    except Exception as exc:  # zenoh.ZError, or EmbeddedRouter's RuntimeError after its attempts
-        text = str(exc)
-        if "Address already in use" in text:
-            raise RunFailed(
-                f"router: {where} is already in use (another rdlmpc router, zenohd or rmw_zenoh's "
-                "router listens there); choose another --port, or --port 0 for a free one"
-            ) from None
-        raise RunFailed(f"router: could not listen on {where}: {one_line(text)}") from None
+        except Exception as exc:  # zenoh.ZError, or EmbeddedRouter's RuntimeError after its attempts
+            text = str(exc)
+            if "Address already in use" in text:
+                raise RunFailed(
+                    f"router: {where} is already in use (another rdlmpc router, zenohd or rmw_zenoh's "
+                    "router listens there); choose another --port, or --port 0 for a free one"
+                ) from None
+            raise RunFailed(f"router: could not listen on {where}: {one_line(text)}") from None
+        session, endpoint = router.session, router.endpoint
     with shutdown_signals(raise_on_repeat=False) as stop:
         try:
             print(f"router listening on {endpoint}", flush=True)

@@ -270,6 +270,120 @@ def write_deployment(
     return written
 
 
+#: The schemes a deployment's router listens on: plain TCP (passwords only) or TLS (``deploy --tls``).
+ROUTER_SCHEMES = ("tcp", "tls")
+#: Addresses that listen on every interface: nobody connects to them, this machine's nodes use loopback.
+UNSPECIFIED = ("0.0.0.0", "::")
+
+
+def _host_port(endpoint: str, flag: str) -> tuple[str, str, str]:
+    """``tls/10.0.0.1:7447`` -> ``("tls", "10.0.0.1", "7447")`` (``[::1]:7447`` -> ``"::1"``), or one line."""
+    scheme, _, rest = endpoint.partition("/")
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    host, sep, port = address.rpartition(":")
+    if scheme not in ROUTER_SCHEMES or not sep or not host or not port.isdigit():
+        raise ConfigError(f"{flag}: expected tcp/ADDRESS:PORT or tls/ADDRESS:PORT, got {endpoint!r}")
+    return scheme, host.removeprefix("[").removesuffix("]"), port
+
+
+def _certificate_names(router: Path) -> tuple[str, ...] | None:
+    """The names (``subjectAltName``: IP addresses and DNS names) of the certificate ``router``'s config listens
+    with, or None when it has none (a deployment without TLS)."""
+    import zenoh
+    from cryptography import x509
+
+    try:
+        conf = zenoh.Config.from_file(str(router))
+    except zenoh.ZError as exc:
+        from .inputs import one_line
+
+        raise ConfigError(f"--deploy: {router}: {one_line(str(exc))}") from None
+    # each key read alone: Zenoh leaves the inlined (secret) ones out of the whole section's JSON
+    inline, path = (
+        json.loads(conf.get_json(f"transport/link/tls/{k}"))
+        for k in ("listen_certificate_base64", "listen_certificate")
+    )
+    if inline:
+        pem = base64.b64decode(inline)
+    elif path:
+        try:
+            pem = Path(path).read_bytes()
+        except OSError as exc:
+            raise ConfigError(
+                f"--deploy: {router}: cannot read its certificate {path}: {exc.strerror or exc}"
+            ) from None
+    else:
+        return None
+    try:
+        alt = x509.load_pem_x509_certificate(pem).extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    except (ValueError, x509.ExtensionNotFound) as exc:
+        raise ConfigError(f"--deploy: {router}: the router's certificate names no address ({exc})") from None
+    ips = [str(a) for a in alt.value.get_values_for_type(x509.IPAddress)]
+    return (*ips, *alt.value.get_values_for_type(x509.DNSName))
+
+
+def _named(host: str, names: tuple[str, ...]) -> bool:
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return host.lower() in (n.lower() for n in names)
+    return any(n == str(ip) for n in names)
+
+
+def router_endpoint(directory: Path, listen: str) -> str:
+    """``rdlmpc run --listen ENDPOINT --deploy DIR``, checked before anything starts: ``DIR/router.json5`` exists,
+    ``ENDPOINT``'s scheme is the deployment's (``tls/`` for one with certificates, whose access-control subjects
+    need a client certificate; ``tcp/`` without) and a TLS address is one the router's certificate names (the
+    nodes check it). The endpoint this machine's nodes connect to: ``ENDPOINT``, or loopback for an address that
+    listens on every interface (``0.0.0.0``, ``::``)."""
+    scheme, host, port = _host_port(listen, "--listen")
+    router = Path(directory) / "router.json5"
+    if not router.is_file():
+        raise ConfigError(
+            f"--deploy: {directory} has no router.json5 (write one with: rdlmpc deploy --out {directory})"
+        )
+    names = _certificate_names(router)
+    local = f"{scheme}/{LOOPBACK_NAMES[0]}:{port}" if host in UNSPECIFIED else listen
+    if names is None and scheme == "tls":
+        raise ConfigError(
+            f"--listen {listen}: the deployment {directory} has no certificates (rdlmpc deploy --tls makes them); "
+            f"listen on tcp/{host}:{port}"
+        )
+    if names is not None and scheme == "tcp":
+        raise ConfigError(
+            f"--listen {listen}: the deployment {directory} is TLS (its nodes log in with their certificates); "
+            f"listen on tls/{host}:{port}"
+        )
+    if names is not None and not _named(_host_port(local, "--listen")[1], names):
+        raise ConfigError(
+            f"--listen {listen}: the router's certificate in {router} does not name {host} (it names "
+            f"{', '.join(names)}); listen on one of those, or deploy again with --address {host}"
+        )
+    return local
+
+
+def open_router(listen: list[str], zenoh_config_file: str | Path | None):
+    """A Zenoh router listening on ``listen`` with ``zenoh_config_file`` (a deployment's ``router.json5``): its
+    session (``rdlmpc router --listen``, ``rdlmpc run --listen``); an address in use or not this machine's is one
+    line (RunFailed), not Zenoh's error."""
+    import zenoh
+
+    from ..protocol.zenohcfg import router_config
+    from .inputs import RunFailed, one_line
+
+    where = ", ".join(listen)
+    try:
+        return zenoh.open(router_config(listen, zenoh_config_file=zenoh_config_file))
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "Address already in use" in text:
+            raise RunFailed(
+                f"router: {where} is already in use (another rdlmpc router, zenohd or rmw_zenoh's "
+                "router listens there); choose another port"
+            ) from None
+        raise RunFailed(f"router: could not listen on {where}: {one_line(text)}") from None
+
+
 def deploy_command(args: Any) -> int:
     """``rdlmpc deploy``: write the files, list them, say how to start the router and the nodes."""
     from .inputs import config_from_args, output_dir
@@ -319,6 +433,8 @@ __all__ = [
     "MAIN_HOST",
     "deploy_command",
     "node_tls",
+    "open_router",
+    "router_endpoint",
     "parse_hosts",
     "router_tls",
     "write_deployment",

@@ -157,9 +157,17 @@ def _run(sub) -> None:
     r.add_argument("--overwrite", action="store_true", help="replace --out if it exists (default: refuse)")
     add_router_options(r, "use this Zenoh router instead of the embedded one")
     r.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="with --deploy: start the deployment's router here, listening on ENDPOINT (e.g. tls/10.0.0.1:7447), "
+        "from DIR/router.json5 (its users, access control and certificate), instead of the embedded one; this "
+        "machine's nodes and the hosts' connect to it",
+    )
+    r.add_argument(
         "--deploy",
         metavar="DIR",
-        help="with --connect: the folder `rdlmpc deploy` wrote; each node logs in with its own DIR/<node>.json5",
+        help="with --connect or --listen: the folder `rdlmpc deploy` wrote; each node logs in with its own "
+        "DIR/<node>.json5",
     )
     r.add_argument(
         "--strict-realtime",
@@ -199,7 +207,8 @@ def _run(sub) -> None:
         "--hosts",
         metavar="HOSTS.TOML",
         help="place agents on other machines: [host.NAME] tables with "
-        "links = [...], each run by `rdlmpc host --name NAME` there; needs --connect and --deploy "
+        "links = [...], each run by `rdlmpc host --name NAME` there; needs --deploy, and --listen "
+        "(the deployment's router, started here) or --connect "
         "(docs/tutorials/many-machines.md)",
     )
     r.add_argument(

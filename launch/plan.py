@@ -244,7 +244,7 @@ def deploy_files(cfg: RunConfig, deploy: Path, connect: str | None, *, live: boo
     """Each node's (and the launcher's; with ``live`` the monitor's) Zenoh config in ``deploy``, checked:
     one line if any is missing."""
     if not connect:
-        raise ConfigError("--deploy: only with --connect (the embedded router makes its own credentials)")
+        raise ConfigError("--deploy: only with --connect or --listen (the embedded router makes its own credentials)")
     deploy = Path(deploy)
     if not deploy.is_dir():
         raise ConfigError(f"--deploy: {deploy} is not a directory (write one with: rdlmpc deploy --out {deploy})")

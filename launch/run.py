@@ -2,7 +2,8 @@
 (:func:`~rdlmpc.launch.phases.supervise`), by :func:`launch`.
 
 The launcher opens the run's Zenoh router in-process (``tcp/127.0.0.1:<free port>``,
-scouting off) unless ``--connect`` names an existing one, spawns the plant, one agent per
+scouting off) unless ``--connect`` names an existing one or ``--listen`` asks for the deployment's own
+(``--deploy DIR``: ``DIR/router.json5``, on the address other machines reach), spawns the plant, one agent per
 link (or the central controller) and the recorder as separate OS processes, waits for every
 liveliness token, shows progress from the plant's stats, and stops everything on SIGINT
 (SIGINT, then SIGTERM, then SIGKILL). At the end it prints the cost table read back from the
@@ -26,7 +27,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zenoh
@@ -44,6 +45,7 @@ from ..protocol.security import LAUNCHER, RunSecurity, write_private
 from ..protocol.transport import ROUTER_LOST_AFTER
 from ..protocol.zenohcfg import EmbeddedRouter, client_config
 from .admission import admit, preflight
+from .deploy import open_router, router_endpoint
 from .fleet import Fleet
 from .inputs import HOSTS_TIMEOUT
 from .phases import LaunchResult, say, supervise
@@ -67,6 +69,7 @@ def launch(
     out: Path,
     *,
     connect: str | None = None,
+    listen: str | None = None,
     zenoh_config: str | None = None,
     progress: bool = True,
     ready_timeout: float = 120.0,
@@ -90,7 +93,10 @@ def launch(
     ``security`` to choose them, e.g. in a test); ``insecure`` turns that off, loudly. ``port``:
     the embedded router's TCP port on 127.0.0.1 (default: a free one). ``deploy``: with
     ``connect``, the folder ``rdlmpc deploy`` wrote; each node (and the launcher) then logs in
-    with its own ``<node>.json5`` from it, as the router's access-control list expects. An
+    with its own ``<node>.json5`` from it, as the router's access-control list expects. ``listen``
+    (instead of ``connect``, with ``deploy``): the deployment's router is opened here, listening there
+    from ``deploy/router.json5``, and every node, the launcher's session too, connects to it as to
+    ``connect`` (:func:`_routers`). An
     existing ``out`` is refused (ConfigError) unless ``overwrite``. A real-time run is admitted
     first (:mod:`~rdlmpc.launch.admission`): a warning if this machine cannot keep the period,
     a refusal (ConfigError) with ``strict_realtime``. ``live``: ``(host, port)`` of the
@@ -98,17 +104,11 @@ def launch(
     (:func:`~rdlmpc.launch.plan.describe`; 1, the
     default: one each). ``hosts``: the agents placed on other machines (:mod:`~rdlmpc.launch.placement`), whose
     ``rdlmpc host`` daemons must show up within ``hosts_timeout`` s (:mod:`~rdlmpc.launch.fleet`); needs
-    ``connect`` and ``deploy``.
+    ``deploy``, and ``listen`` or ``connect``.
     """
     check_agents_per_process(cfg, agents_per_process)
+    connect = _routers(connect, listen, deploy, insecure, zenoh_config, hosts)
     if hosts:
-        if connect is None or deploy is None:
-            raise ConfigError(
-                "--hosts: needs --connect ROUTER and --deploy DIR: the hosts log in before the run to "
-                "a router they reach (rdlmpc router, with the files of rdlmpc deploy --host NAME=LINKS), "
-                "which the embedded one (127.0.0.1, per-run credentials) is not; "
-                "docs/tutorials/many-machines.md"
-            )
         check_placement(cfg, hosts)
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts
@@ -139,6 +139,7 @@ def launch(
             out,
             problems,
             connect=connect,
+            listen=(listen, Path(deploy) / "router.json5") if listen and deploy else None,
             zenoh_config=zenoh_config,
             progress=progress,
             ready_timeout=ready_timeout,
@@ -156,6 +157,44 @@ def launch(
         )
     finally:
         lock.close()
+
+
+def _routers(
+    connect: str | None,
+    listen: str | None,
+    deploy: Path | None,
+    insecure: bool,
+    zenoh_config: str | None,
+    hosts: dict[str, HostSpec] | None,
+) -> str | None:
+    """The router every node connects to (None: the embedded one), with the bad combinations of ``--connect``,
+    ``--listen``, ``--deploy`` and ``--hosts`` refused in one line each, before anything starts."""
+    if listen is not None:
+        if connect is not None:
+            raise ConfigError(
+                "--listen: not with --connect (--listen starts the deployment's router here, --connect uses "
+                "one that runs elsewhere: give one of them)"
+            )
+        if deploy is None:
+            raise ConfigError(
+                "--listen: needs --deploy DIR (the router starts from DIR/router.json5: the deployment's users, "
+                "access control and certificate)"
+            )
+        if insecure:
+            raise ConfigError("--listen: not with --insecure (the deployment's router logs in every node)")
+        if zenoh_config is not None:
+            raise ConfigError(
+                "--zenoh-config: not with --listen (the router's config is DIR/router.json5, each node's "
+                "DIR/<node>.json5)"
+            )
+        connect = router_endpoint(deploy, listen)
+    if hosts and (connect is None or deploy is None):
+        raise ConfigError(
+            "--hosts: needs --deploy DIR and a router the hosts reach: --listen ENDPOINT (the deployment's "
+            "router, started here) or --connect ROUTER (rdlmpc router); the embedded one (127.0.0.1, "
+            "per-run credentials) is not; docs/tutorials/many-machines.md"
+        )
+    return connect
 
 
 def claim_out(out: Path, *, overwrite: bool = False):
@@ -196,6 +235,7 @@ def _launch(
     problems: DiskProblemCache,
     *,
     connect: str | None,
+    listen: tuple[str, Path] | None = None,
     zenoh_config: str | None,
     progress: bool,
     ready_timeout: float,
@@ -236,6 +276,10 @@ def _launch(
             port, zenoh_config_file=zenoh_config, extra=security.router_extra() if security else None
         ).open()
     )
+    # --listen: the deployment's router, in this process; everybody (this launcher too) logs in to it as a client
+    deployed = open_router([listen[0]], listen[1]) if listen else None
+    if deployed is not None:
+        say(progress, f"router listening on {listen[0]} ({listen[1]})")  # type: ignore[index]
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(
@@ -291,10 +335,8 @@ def _launch(
         changes = ChangeSocket(socket_path(out), session, plan.run) if pnp_needed(cfg) else None
         try:
             if hosts:
-                res = _with_hosts(
+                hosted = Hosted(
                     cfg,
-                    plan,
-                    session,
                     hosts,
                     node_files or {},
                     agents_per_process,
@@ -304,6 +346,7 @@ def _launch(
                     ready_timeout,
                     strict_realtime,
                 )
+                res = _with_hosts(hosted, plan, session)
             else:
                 res = supervise(
                     cfg, plan, session, progress, ready_timeout, router_watch=None if router else _router_watch(session)
@@ -316,39 +359,32 @@ def _launch(
     finally:
         if router is not None:
             router.close()
+        if deployed is not None:
+            deployed.close()
         if security is not None:  # the users file, and any credentials file a process did not take
             security.remove()
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
 
 
-def _with_hosts(
-    cfg: RunConfig,
-    plan,
-    session: zenoh.Session,
-    hosts: dict[str, HostSpec],
-    node_files: dict[str, str],
-    per_process: int,
-    restart: bool,
-    progress: bool,
-    hosts_timeout: float,
-    ready_timeout: float,
-    strict_realtime: bool,
-) -> LaunchResult:
+@dataclass(frozen=True)
+class Hosted:
+    """The settings of a run with hosts, as :func:`_with_hosts` and :func:`_gather` take them."""
+
+    cfg: RunConfig
+    hosts: dict[str, HostSpec]
+    node_files: dict[str, str]  #: each node's Zenoh file (the deployment's), the hosts' agents' sent to them
+    per_process: int
+    restart: bool
+    progress: bool
+    hosts_timeout: float
+    ready_timeout: float
+    strict_realtime: bool
+
+
+def _with_hosts(h: Hosted, plan, session: zenoh.Session) -> LaunchResult:
     """A run with hosts (:mod:`~rdlmpc.launch.fleet`): they gather and are prepared, then the run is supervised as
     on one machine, the hosts' processes started in the plan's order (after the recorder) through the fleet."""
-    fleet = _gather(
-        cfg,
-        plan,
-        session,
-        hosts,
-        node_files,
-        per_process,
-        restart,
-        progress,
-        hosts_timeout,
-        ready_timeout,
-        strict_realtime,
-    )
+    fleet = _gather(h, plan, session)
     try:
         plan = replace(
             plan,
@@ -356,11 +392,11 @@ def _with_hosts(
             hosted={**plan.hosted, **{n: r.proc.nodes for n, r in fleet.remote.items()}},
         )
         return supervise(
-            cfg,
+            h.cfg,
             plan,
             session,
-            progress,
-            ready_timeout,
+            h.progress,
+            h.ready_timeout,
             router_watch=_router_watch(session),
             supervisor=fleet.supervisor,
         )
@@ -368,41 +404,29 @@ def _with_hosts(
         fleet.close()
 
 
-def _gather(
-    cfg: RunConfig,
-    plan,
-    session: zenoh.Session,
-    hosts: dict[str, HostSpec],
-    node_files: dict[str, str],
-    per_process: int,
-    restart: bool,
-    progress: bool,
-    hosts_timeout: float,
-    ready_timeout: float,
-    strict_realtime: bool,
-) -> Fleet:
+def _gather(h: Hosted, plan, session: zenoh.Session) -> Fleet:
     """The hosts up (within ``hosts_timeout``) and prepared: each sent the config and its own agents' Zenoh
     files; in real time each one's admission said (a refusal with ``strict_realtime``, else its agents yield)."""
-    remote = remote_processes(hosts, per_process, node_env(), "external", restart)
+    remote = remote_processes(h.hosts, h.per_process, node_env(), "external", h.restart)
     prepares = {
-        h: hosting.Prepare(
+        name: hosting.Prepare(
             run=plan.run,
-            config=cfg.to_dict(),
-            zenoh={n: Path(node_files[n]).read_text() for p in remote if p.host == h for n in p.nodes},
-            realtime=cfg.run.mode == "realtime",
+            config=h.cfg.to_dict(),
+            zenoh={n: Path(h.node_files[n]).read_text() for p in remote if p.host == name for n in p.nodes},
+            realtime=h.cfg.run.mode == "realtime",
         )
-        for h in hosts
+        for name in h.hosts
     }
     fleet = Fleet(session, plan.run, plan.run_dir, remote, prepares, lambda line: say(True, line))
     try:
-        say(progress, f"waiting for host(s) {', '.join(hosts)} (at most {hosts_timeout:g} s)")
-        fleet.gather(hosts_timeout)
-        for name, ans in fleet.prepare(ready_timeout).items():
+        say(h.progress, f"waiting for host(s) {', '.join(h.hosts)} (at most {h.hosts_timeout:g} s)")
+        fleet.gather(h.hosts_timeout)
+        for name, ans in fleet.prepare(h.ready_timeout).items():
             if not ans.admission:
-                say(progress, f"host {name}: ready ({ans.cores} cores)")
+                say(h.progress, f"host {name}: ready ({ans.cores} cores)")
             elif ans.fits:
-                say(progress, f"host {name}: real time: {ans.admission}")
-            elif strict_realtime:
+                say(h.progress, f"host {name}: real time: {ans.admission}")
+            elif h.strict_realtime:
                 raise ConfigError(f"--strict-realtime: host {name}: {ans.admission}")
             else:
                 say(True, f"WARNING: host {name}: {ans.admission}")

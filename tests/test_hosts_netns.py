@@ -1,12 +1,14 @@
 """Many machines from one command: ``rdlmpc run --hosts`` over two network namespaces joined by a veth pair.
 
-Machine A (``<net>.1``) runs ``rdlmpc router`` (TLS, the files of ``rdlmpc deploy --tls --host b=...``) and the
-one ``rdlmpc run --hosts hosts.toml`` command, which starts the recorder, the plant and agents 0-1 there; machine
-B (``<net>.2``) runs ``rdlmpc host --name b`` with its one file (``host-b.json5``), which is sent the run's config
-and agents 2-3's files by the launcher and runs them. Nothing but the cable joins the two. Needs root and
-``ip netns`` (skipped with the reason otherwise). N = 4 (2 + 2), not the issue's 8 + 4: the suite's budget
-(docs/tutorials/many-machines.md has the N = 8 command and its figures). The two machines, their router and B's
-daemon are made once for the module: the first test runs clean, the second cuts B's cable, then kills B's daemon.
+Machine A (``<net>.1``) runs the one ``rdlmpc run --hosts hosts.toml --listen tls/<A>:7447 --deploy DIR`` command
+(the files of ``rdlmpc deploy --tls --host b=4,5,6,7``), which opens the deployment's router and starts the
+recorder, the plant and the agents no host is given there; machine B (``<net>.2``) runs ``rdlmpc host --name b``
+with its one file (``host-b.json5``), which is sent the run's config and its agents' files by the launcher and
+runs them. Nothing but the cable joins the two. Needs root and ``ip netns`` (skipped with the reason otherwise).
+The two machines and B's daemon are made once for the module: the first test is the issue's N = 8 split 4 + 4 in
+lockstep, clean; the second, with a router of its own on A (``rdlmpc router``, ``run --connect``) and N = 4 split
+2 + 2 (the suite's budget), cuts B's cable, then kills B's daemon. B's daemon serves both runs, through the first
+run's router going and the second's coming.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 7447  # the namespaces are new: nothing else listens in them
 RUN_WAIT_S = 240
+ROUTER_WAIT_S = 30
 #: How long B's cable is down: the issue's cut, longer than the heartbeat timeout (1.5 s, a stall is seen) and
 #: shorter than Zenoh's lease (10 s, no session is lost).
 CUT_S = 2.0
@@ -68,20 +71,8 @@ class Machines:
         )
 
     def run(self, name: str, *args: str):
-        return self.procs.start(
-            name,
-            "run",
-            "--agents",
-            "4",
-            "--connect",
-            self.endpoint,
-            "--deploy",
-            str(self.deploy),
-            "--hosts",
-            str(self.tmp / "hosts.toml"),
-            *args,
-            prefix=self.in_a,
-        )
+        """``rdlmpc run ... --deploy DIR`` on machine A."""
+        return self.procs.start(name, "run", "--deploy", str(self.deploy), *args, prefix=self.in_a)
 
 
 @pytest.fixture(scope="module")
@@ -90,12 +81,14 @@ def machines(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Machines]:
     tmp = tmp_path_factory.mktemp("hosts")
     with veth_pair(tag, net) as ((a, b), (addr_a, _)):
         d = tmp / "deploy"
-        write_deployment(d, 4, False, tls=True, addresses=(addr_a,), hosts=["b=2,3"])
+        # for N = 8 with B's 4..7; the N = 4 run of the faults gives B links 2 and 3 (their files sent to it)
+        write_deployment(d, 8, False, tls=True, addresses=(addr_a,), hosts=["b=4,5,6,7"])
         # machine B gets its own file only: the agents' credentials come over the session
         only_b = tmp / "machine-b"
         only_b.mkdir(mode=0o700)
         (only_b / "host-b.json5").write_bytes((d / "hosts" / "b" / "host-b.json5").read_bytes())
-        (tmp / "hosts.toml").write_text("[host.b]\nlinks = [2, 3]\n")
+        (tmp / "hosts.toml").write_text("[host.b]\nlinks = [4, 5, 6, 7]\n")
+        (tmp / "hosts-4.toml").write_text("[host.b]\nlinks = [2, 3]\n")
         m = Machines(
             tmp,
             d,
@@ -106,23 +99,24 @@ def machines(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Machines]:
             Procs(tmp),
         )
         try:
-            m.procs.start(
-                "router", "router", "--listen", m.endpoint, "--zenoh-config", str(d / "router.json5"), prefix=m.in_a
-            )
-            m.procs.wait_line("router", "router listening on", timeout=30)
-            m.start_host("host-b")
+            m.start_host("host-b")  # before any router: it tries again until the run's router is up
             yield m
         finally:
             m.procs.close()
 
 
 @pytest.mark.timeout(300)
-def test_one_run_command_over_two_machines_equals_the_one_machine_run(machines: Machines) -> None:
+def test_one_command_on_machine_a_runs_eight_agents_over_two_machines_as_on_one(machines: Machines) -> None:
+    """The issue's target: N = 8 split 4 + 4, one command on A (its router included), lockstep cost equal to the
+    one-machine run bit for bit, published = recorded."""
     m = machines
     out = m.tmp / "two.mcap"
-    run = m.run("run", "--preset", "paper", "--duration", "1", "--seed", "3", "--out", str(out), "--quiet")
+    hosts = ("--hosts", str(m.tmp / "hosts.toml"), "--listen", m.endpoint)
+    args = ("--agents", "8", "--preset", "paper", "--duration", "1", "--seed", "3", "--out", str(out))
+    run = m.run("run", *hosts, *args)
     assert run.wait(timeout=RUN_WAIT_S) == 0, m.procs.log("run")
     text = m.procs.log("run")
+    assert f"router listening on {m.endpoint}" in text, text
     s = summarise(str(out))
     assert s.ticks == 10
     assert s.published == s.recorded and sum(s.published.values()) > 0, text
@@ -130,9 +124,9 @@ def test_one_run_command_over_two_machines_equals_the_one_machine_run(machines: 
     for name in ("Measurement", "Estimate", "Control", "Certificate"):
         assert s.missing[name] == 0 and s.duplicated[name] == 0, name
     assert_matches_reference(out, tol=0.0)  # bit for bit: the same loop, wherever its agents run
-    # agents 2 and 3 ran on machine B, from the files the host was sent (its folder), and their output came back
+    # agents 4 to 7 ran on machine B, from the files the host was sent (its folder), and their output came back
     logs = out.with_name("two.logs") / "logs"
-    for i in (2, 3):
+    for i in (4, 5, 6, 7):
         log = (logs / f"agent-{i}.log").read_text()
         assert str(m.tmp / "b-runs") in log and "start #0" in log, log
         assert not (logs / f"agent-{i}.pid").exists()  # no local process of that name
@@ -149,9 +143,15 @@ def test_a_cut_cable_then_a_killed_host_are_reported_bridged_and_the_run_complet
     m = machines
     (m.tmp / "report.toml").write_text('[run]\non_control_failure = "report"\n')
     out = m.tmp / "faults.mcap"
+    # a router of its own (the --connect form): B's daemon, which lost the first run's router, finds this one
+    m.procs.start(
+        "router", "router", "--listen", m.endpoint, "--zenoh-config", str(m.deploy / "router.json5"), prefix=m.in_a
+    )
+    m.procs.wait_line("router", "router listening on", ROUTER_WAIT_S)
     # lockstep: while a link is silent the plant waits input_deadline (2 s) per tick, so 3 s of simulated time
     # outlast both faults whatever this machine's speed
-    run = m.run("faults", "--config", str(m.tmp / "report.toml"), "--duration", "3", "--out", str(out))
+    hosts = ("--hosts", str(m.tmp / "hosts-4.toml"), "--connect", m.endpoint, "--agents", "4")
+    run = m.run("faults", *hosts, "--config", str(m.tmp / "report.toml"), "--duration", "3", "--out", str(out))
     m.procs.wait_line("faults", "nodes ready", EVENT_WAIT_S)
     ip("netns", "exec", m.in_b[-1], "ip", "link", "set", m.b_dev, "down")
     time.sleep(CUT_S)  # the fault itself: the cable is down this long

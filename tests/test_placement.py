@@ -262,9 +262,46 @@ def test_run_with_a_bad_hosts_file_or_without_a_router_of_its_own_is_one_line(tm
     )
     assert main(["run", "--host", "b=2", "--out", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("rdlmpc: error: --hosts: needs --connect ROUTER and --deploy DIR") and "\n" not in err
-    assert "the embedded one" in err  # why the run's own router cannot serve hosts
+    assert err.startswith("rdlmpc: error: --hosts: needs --deploy DIR and a router the hosts reach") and "\n" not in err
+    assert "--listen ENDPOINT" in err and "the embedded one" in err  # how, and why the run's own router cannot
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_run_listen_refuses_what_the_deployment_cannot_serve_in_one_line(tmp_path: Path, capsys) -> None:
+    """``rdlmpc run --listen``: every bad combination, and an address the router's certificate does not name, is
+    one line before anything starts (no recording, no lock, no router)."""
+    tls, plain = tmp_path / "tls", tmp_path / "plain"
+    write_deployment(tls, 3, False, tls=True, addresses=("10.0.0.1", "robot-a.lan"), hosts=["b=2"])
+    write_deployment(plain, 3, False)
+    out = ["--out", str(tmp_path / "x.mcap")]
+    cases = [
+        (["--listen", "tls/10.0.0.1:7447"], "--listen: needs --deploy DIR (the router starts from DIR/router.json5"),
+        (
+            ["--listen", "tls/10.0.0.1:7447", "--connect", "tls/10.0.0.1:7447", "--deploy", str(tls)],
+            "--listen: not with --connect",
+        ),
+        (["--listen", "tls/10.0.0.1:7447", "--deploy", str(tls), "--insecure"], "--listen: not with --insecure"),
+        (
+            ["--listen", "tls/10.0.0.1:7447", "--deploy", str(tls), "--zenoh-config", str(tls / "router.json5")],
+            "--zenoh-config: not with --listen",
+        ),
+        (["--listen", "udp/10.0.0.1:7447", "--deploy", str(tls)], "--listen: expected tcp/ADDRESS:PORT or tls/"),
+        (
+            ["--listen", "tls/10.0.0.2:7447", "--deploy", str(tls)],
+            f"--listen tls/10.0.0.2:7447: the router's certificate in {tls / 'router.json5'} does not name "
+            "10.0.0.2 (it names 10.0.0.1, 127.0.0.1, robot-a.lan, localhost); listen on one of those, or deploy "
+            "again with --address 10.0.0.2",
+        ),
+        (["--listen", "tcp/10.0.0.1:7447", "--deploy", str(tls)], "the deployment " + str(tls) + " is TLS"),
+        (["--listen", "tls/10.0.0.1:7447", "--deploy", str(plain)], f"the deployment {plain} has no certificates"),
+        (["--listen", "tls/10.0.0.1:7447", "--deploy", str(tmp_path)], f"--deploy: {tmp_path} has no router.json5"),
+        (["--deploy", str(tls)], "--deploy: only with --connect or --listen"),
+    ]
+    for args, said in cases:
+        assert main(["run", "--agents", "3", *args, *out]) == 2, args
+        err = capsys.readouterr().err
+        assert err.startswith("rdlmpc: error: ") and said in err and err.count("\n") == 1, (args, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plain", "tls"]
 
 
 def test_a_host_daemon_with_a_bad_name_or_router_is_one_line(capsys) -> None:
