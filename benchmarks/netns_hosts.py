@@ -10,10 +10,11 @@ Run (as root, with iproute2)::
 
 Machine A (``<net>.1``) runs the one command ``rdlmpc run --hosts ... --listen tls/<A>:7447 --deploy DIR`` with the
 files of ``rdlmpc deploy --tls --host b=...``, which opens the deployment's router in the launcher (``--router``:
-``rdlmpc router`` in a process of its own, and ``run --connect``); machine B (``<net>.2``) runs ``rdlmpc host --name b`` with its own file only and the upper half of the
-links. ``--cut S``: S seconds after every node is ready, B's end of the cable is down for ``CUT_S``. ``--kill-host
-S``: S seconds after, B's daemon is SIGKILLed and started again. Prints the launcher's output (its outage lines
-and the summary) and, in lockstep without a fault, whether the recording equals the reference loop bit for bit.
+``rdlmpc router`` in a process of its own, and ``run --connect``); machine B (``<net>.2``) runs ``rdlmpc host --name
+b`` with its own file only and the upper half of the links. ``--cut S``: S seconds after every node is ready, B's
+end of the cable is down for ``CUT_S``. ``--kill-host S``: S seconds after, B's daemon is SIGKILLed and started
+again. Prints the launcher's output (its outage lines and the summary) and, in lockstep without a fault, whether the
+recording equals the reference loop bit for bit.
 The namespaces are those of ``tests/test_hosts_netns.py`` (``tests/_netns.py``), removed at the end.
 """
 
