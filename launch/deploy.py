@@ -411,11 +411,11 @@ def deploy_command(args: Any) -> int:
     )
     if args.host:
         print(
-            f"start the router with: {start}; then either `rdlmpc host --name <host> --connect "
-            f"{scheme}/<address>:7447 --zenoh-config host-<host>.json5` on each machine (that one file from "
-            f"{out / 'hosts'}/<host>/) and `rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} --hosts "
-            f"hosts.toml` here, or copy each {out / 'hosts'}/<host>/ to its machine and start its nodes by hand "
-            f"with --zenoh-config <node>.json5"
+            f"then either `rdlmpc host --name <host> --connect {scheme}/<address>:7447 --zenoh-config "
+            f"host-<host>.json5` on each machine (that one file from {out / 'hosts'}/<host>/) and `rdlmpc run "
+            f"--listen {scheme}/<address>:7447 --deploy {out} --hosts hosts.toml` here (its router included), or "
+            f"start the router with: {start}, copy each {out / 'hosts'}/<host>/ to its machine and start its nodes "
+            f"by hand with --zenoh-config <node>.json5"
         )
     else:
         print(
