@@ -115,6 +115,41 @@ def launch(
         zenoh_config = None
     else:
         node_files = None
+    # --listen: the deployment's router, in this process, opened first (an address in use or not this machine's
+    # is said before the compile and leaves nothing behind); everybody, this launcher too, logs in to it as a client
+    router_file = Path(deploy) / "router.json5" if listen and deploy else None
+    deployed = open_router([listen], router_file) if listen and router_file else None
+    try:
+        if deployed is not None:
+            say(progress, f"router listening on {listen} ({router_file})")
+        return _claim_and_launch(
+            cfg,
+            out,
+            connect=connect,
+            zenoh_config=zenoh_config,
+            progress=progress,
+            ready_timeout=ready_timeout,
+            run=run,
+            restart_agents=restart_agents,
+            insecure=insecure,
+            security=security,
+            port=port,
+            node_files=node_files,
+            overwrite=overwrite,
+            strict_realtime=strict_realtime,
+            live=live,
+            agents_per_process=agents_per_process,
+            hosts=hosts or {},
+            hosts_timeout=hosts_timeout,
+        )
+    finally:
+        if deployed is not None:
+            deployed.close()
+
+
+def _claim_and_launch(cfg: RunConfig, out: Path, *, overwrite: bool, progress: bool, **launch_options) -> LaunchResult:
+    """``out`` claimed, the run admitted before anything starts (:func:`~rdlmpc.launch.admission.preflight`), then
+    :func:`_launch` with ``launch_options``."""
     out = Path(out).resolve()
     lock_file = out.with_name(out.name + ".lock")
     had_lock = lock_file.exists()
@@ -134,27 +169,7 @@ def launch(
             if not had_lock:  # a refused run leaves nothing behind, not even the lock it took
                 lock_file.unlink(missing_ok=True)
             raise
-        return _launch(
-            cfg,
-            out,
-            problems,
-            connect=connect,
-            listen=(listen, Path(deploy) / "router.json5") if listen and deploy else None,
-            zenoh_config=zenoh_config,
-            progress=progress,
-            ready_timeout=ready_timeout,
-            run=run,
-            restart_agents=restart_agents,
-            insecure=insecure,
-            security=security,
-            port=port,
-            node_files=node_files,
-            strict_realtime=strict_realtime,
-            live=live,
-            agents_per_process=agents_per_process,
-            hosts=hosts or {},
-            hosts_timeout=hosts_timeout,
-        )
+        return _launch(cfg, out, problems, progress=progress, **launch_options)
     finally:
         lock.close()
 
@@ -235,7 +250,6 @@ def _launch(
     problems: DiskProblemCache,
     *,
     connect: str | None,
-    listen: tuple[str, Path] | None = None,
     zenoh_config: str | None,
     progress: bool,
     ready_timeout: float,
@@ -276,10 +290,6 @@ def _launch(
             port, zenoh_config_file=zenoh_config, extra=security.router_extra() if security else None
         ).open()
     )
-    # --listen: the deployment's router, in this process; everybody (this launcher too) logs in to it as a client
-    deployed = open_router([listen[0]], listen[1]) if listen else None
-    if deployed is not None:
-        say(progress, f"router listening on {listen[0]} ({listen[1]})")  # type: ignore[index]
     try:
         endpoint = connect or router.endpoint  # type: ignore[union-attr]
         plan = describe(
@@ -359,8 +369,6 @@ def _launch(
     finally:
         if router is not None:
             router.close()
-        if deployed is not None:
-            deployed.close()
         if security is not None:  # the users file, and any credentials file a process did not take
             security.remove()
     return _check_recording(res, out, plan.run, cfg.scenario.n_ticks)
