@@ -420,8 +420,8 @@ def deploy_command(args: Any) -> int:
     else:
         print(
             f"start the router with: {start}; then: rdlmpc run --connect {scheme}/<address>:7447 --deploy {out} "
-            f"(or give each node its own <node>.json5 with --zenoh-config; --host NAME=NODES writes one folder "
-            "per machine)"
+            f"(or, its router included, rdlmpc run --listen {scheme}/<address>:7447 --deploy {out}; or give each "
+            "node its own <node>.json5 with --zenoh-config; --host NAME=NODES writes one folder per machine)"
         )
     return 0
 
