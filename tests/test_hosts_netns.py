@@ -28,13 +28,12 @@ from rdlmpc.launch.replay import summarise
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, wait_until  # noqa: E402
-from _netns import Procs, ip, tag_and_subnet, veth_pair  # noqa: E402
+from _netns import ROUTER_WAIT_S, Procs, ip, tag_and_subnet, veth_pair  # noqa: E402
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 7447  # the namespaces are new: nothing else listens in them
 RUN_WAIT_S = 240
-ROUTER_WAIT_S = 30
 #: How long B's cable is down: the issue's cut, longer than the heartbeat timeout (1.5 s, a stall is seen) and
 #: shorter than Zenoh's lease (10 s, no session is lost).
 CUT_S = 2.0
