@@ -44,7 +44,7 @@ BOTH_OF_B_MISSED = "no input from links [2, 3] by the deadline"
 
 @dataclass
 class Machines:
-    """The two machines of the module: A's router up, B's daemon up (``start_host`` starts it again)."""
+    """The two machines of the module, B's daemon up (``start_host`` starts it again); A's router is each test's."""
 
     tmp: Path
     deploy: Path
