@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from rdlmpc.launch.cli import main
-from rdlmpc.launch.deploy import write_deployment
+from rdlmpc.launch.deploy import router_endpoint, write_deployment
 from rdlmpc.launch.fleet import LOST, Fleet, HostExit
 from rdlmpc.launch.inputs import EXIT_HOSTS_MISSING, HostsMissing
 from rdlmpc.launch.placement import (
@@ -302,6 +302,10 @@ def test_run_listen_refuses_what_the_deployment_cannot_serve_in_one_line(tmp_pat
         err = capsys.readouterr().err
         assert err.startswith("rdlmpc: error: ") and said in err and err.count("\n") == 1, (args, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plain", "tls"]
+    # what the certificate names is taken; every interface is reached here by loopback, which it always names
+    assert router_endpoint(tls, "tls/robot-a.lan:7447") == "tls/robot-a.lan:7447"
+    assert router_endpoint(tls, "tls/0.0.0.0:7447") == "tls/127.0.0.1:7447"
+    assert router_endpoint(plain, "tcp/10.0.0.9:7447") == "tcp/10.0.0.9:7447"  # no certificate: any address
 
 
 def test_a_host_daemon_with_a_bad_name_or_router_is_one_line(capsys) -> None:
