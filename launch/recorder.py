@@ -44,6 +44,7 @@ from ..plant.hull import held_input_error, hull_error
 from ..plant.system import System
 from ..protocol.config import RunConfig
 from ..protocol.fields import ProtocolError
+from ..protocol.heap import settle
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
 from ..protocol.messages import MESSAGE_TYPES, RunEvent
@@ -230,6 +231,7 @@ def _record(
 
         assert tr.session is not None
         sub = tr.session.declare_subscriber(all_keys(run), on_sample)
+        settle()  # before the run's messages come: what the recorder built so far stays out of full collections
         tr.ready()
         while not stop.is_set():
             drain()
