@@ -275,9 +275,29 @@ class LinkController(Protocol):
         ...
 
 
+_isfinite = np.isfinite
+try:  # np.count_nonzero without its Python layer (numeric.py calls this one when axis is None)
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:  # pragma: no cover - another numpy layout
+    _count = np.count_nonzero
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """``np.all(np.isfinite(a))`` of an array, without ``np.all``'s and ``ndarray.all``'s Python layers (the step
+    asks it of arrays of 2 to 40 numbers, where those layers cost more than the test)."""
+    return _count(_isfinite(a)) == a.size
+
+
+def any_nonzero(a: np.ndarray) -> bool:
+    """``bool(np.any(a))`` of an array (NaN counts, as there), without its Python layers."""
+    return _count(a) > 0
+
+
 def saturate(u: Array, u_max: Array) -> Array:
     """Clip ``u`` to ``[-u_max, u_max]``; NaN becomes 0 so a bad solve never reaches the plant."""
-    u = np.where(np.isfinite(u), u, 0.0)
+    u = np.asarray(u, dtype=float)
+    if not all_finite(u):  # np.where's copy only when there is something to replace
+        u = np.where(np.isfinite(u), u, 0.0)
     return np.minimum(np.maximum(u, -u_max), u_max)  # np.clip's values, without its dispatch cost
 
 

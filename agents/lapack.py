@@ -8,7 +8,7 @@ LAPACK failure (non-convergence, or a matrix that is not positive definite) into
 ``LinAlgError`` through its ``errstate``; here a failure shows as a NaN in the result, and the
 call is then made again through ``np.linalg``, which raises exactly as before (after numpy's
 "invalid value" warning for the first call: no ``errstate`` is entered here, as that alone costs
-half of what is saved).
+half of what is saved). :func:`norm` is ``np.linalg.norm`` of a vector, the same ``sqrt(x . x)``.
 
 :func:`row_sum` is ``np.add.reduce`` of a short row on Python floats, for the scalar paths of the step
 (``agents/certify.py``, ``agents/horizon_qp.py``) that do on lists what their array versions do on arrays of
@@ -17,7 +17,11 @@ four numbers.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from .base import all_finite
 
 try:  # numpy's own gufuncs; private, so the public functions are the fallback
     from numpy.linalg import _umath_linalg as _gu
@@ -29,6 +33,14 @@ except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
 _FLOAT = np.dtype(np.float64)
 
 
+def norm(x: np.ndarray) -> float:
+    """``float(np.linalg.norm(x))``: for a vector what it computes, ``sqrt(x.dot(x))``, without its layers."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 1:
+        return float(np.linalg.norm(x))
+    return math.sqrt(float(x.dot(x)))
+
+
 def _direct(a: np.ndarray) -> bool:
     return type(a) is np.ndarray and a.dtype == _FLOAT and a.ndim >= 2 and a.shape[-1] == a.shape[-2]
 
@@ -38,7 +50,7 @@ def eigvalsh(a: np.ndarray) -> np.ndarray:
     if _EIGVALSH is None or not _direct(a):
         return np.linalg.eigvalsh(a)
     w = _EIGVALSH(a, signature="d->d")
-    if not np.isfinite(w).all():  # a failure (or a non-finite input): np.linalg raises or returns as before
+    if not all_finite(w):  # a failure (or a non-finite input): np.linalg raises or returns as before
         return np.linalg.eigvalsh(a)
     return w
 
@@ -48,7 +60,7 @@ def eigh(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if _EIGH is None or not _direct(a):
         return tuple(np.linalg.eigh(a))
     w, v = _EIGH(a, signature="d->dd")
-    if not np.isfinite(w).all():
+    if not all_finite(w):
         return tuple(np.linalg.eigh(a))
     return w, v
 
@@ -58,7 +70,7 @@ def norm2(a: np.ndarray) -> float:
     if _SVDVALS is None or type(a) is not np.ndarray or a.dtype != _FLOAT or a.ndim != 2:
         return float(np.linalg.norm(a, 2))
     sv = _SVDVALS(a, signature="d->d")
-    if not np.isfinite(sv).all():
+    if not all_finite(sv):
         return float(np.linalg.norm(a, 2))
     return float(np.maximum.reduce(sv, axis=-1, initial=0))
 
@@ -68,7 +80,7 @@ def cholesky(a: np.ndarray) -> np.ndarray:
     if _CHOLESKY is None or not _direct(a):
         return np.linalg.cholesky(a)
     r = _CHOLESKY(a, signature="d->d")
-    if not np.isfinite(r).all():  # not positive definite: np.linalg raises LinAlgError
+    if not all_finite(r):  # not positive definite: np.linalg raises LinAlgError
         return np.linalg.cholesky(a)
     return r
 
