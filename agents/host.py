@@ -34,6 +34,7 @@ import threading
 from typing import Any
 
 from ..protocol.config import RunConfig
+from ..protocol.heap import settle
 from ..protocol.keys import agent_node
 from ..protocol.localbus import LocalBus
 from ..protocol.nodelog import speak_as
@@ -62,6 +63,7 @@ def run_host(
     yield_cpu_if_asked()
     for agent in agents.values():
         agent.warm_up()
+    settle()  # a full collection would stop all K agents at once in a real-time tick (protocol/heap.py)
     finished: dict[int, bool] = {}
     failed: list[int] = []
     bus = LocalBus({agent_node(i) for i in links})  # co-hosted neighbours' messages in process

@@ -45,6 +45,7 @@ from ..plant.topology import start_system
 from ..protocol.cachedir import cache_dir
 from ..protocol.config import RunConfig
 from ..protocol.fields import ProtocolError
+from ..protocol.heap import settle
 from ..protocol.keys import agent_node, events_key, link_key, link_wildcard
 from ..protocol.localbus import LocalBus
 from ..protocol.messages import Estimate, Measurement, Plan, RunEvent, system_dims
@@ -206,6 +207,7 @@ def _run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_co
     agent = build_agent(cfg, link)
     yield_cpu_if_asked()
     agent.warm_up()
+    settle()  # what start-up built stays out of full collections during the run (protocol/heap.py)
     serve_agent(cfg, agent, link, run, connect, zenoh_config)
     return 0
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..plant.topology import neighbours
 from ..protocol.config import RunConfig
+from ..protocol.heap import settle
 from ..protocol.keys import alive_all, link_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
@@ -107,6 +108,7 @@ def run_plant(
         ticks = _Ticks(cfg, run, tr, plant, tr.monitor(set(controllers(N, cfg.run.method.centralized))), measured)
         topology = PlantTopology(cfg, run, tr) if pnp else None
         ticks.aside = topology.file if topology is not None else None
+        settle()  # the run's clock: its start-up heap out of full collections (protocol/heap.py)
         tr.ready()
         assert tr.session is not None
         with LivelinessWatcher(tr.session, alive_all(run)) as alive:
