@@ -50,9 +50,12 @@ def test_cooperative_iterations_add_their_plans_messaging_and_waits() -> None:
         8 * (12e-3 + OVERHEAD_PER_AGENT_S + 2 * OVERHEAD_PER_PLAN_S) + OVERHEAD_PER_TICK_S, rel=1e-12
     )
     assert three.wall_s == pytest.approx(three.need_s / 2 + 2 * PLAN_EXCHANGE_S, rel=1e-12)
-    # the waits alone can refuse: a run whose CPU fits, with the exchanges on top of it not
-    fits = estimate(2, 1e-3, 0.02, 2)
-    waits = estimate(2, 1e-3, 0.02, 2, plans_per_tick=4)
+    # the waits alone can refuse: a run whose CPU fits, with the exchanges on top of it not (a period between
+    # the two, from the model's constants)
+    waits_need = 2 * (1e-3 + OVERHEAD_PER_AGENT_S + 4 * OVERHEAD_PER_PLAN_S) + OVERHEAD_PER_TICK_S
+    Ts = (waits_need / 2 + 2 * PLAN_EXCHANGE_S) / UTILISATION
+    fits = estimate(2, 1e-3, Ts, 2)
+    waits = estimate(2, 1e-3, Ts, 2, plans_per_tick=4)
     assert fits.ok and fits.need_s + 2 * 4 * OVERHEAD_PER_PLAN_S <= fits.budget_s and not waits.ok
     # one agent's whole step runs on one core, however many cores there are
     lone = estimate(2, 0.075, 0.1, 16, plans_per_tick=4)
@@ -66,7 +69,9 @@ def test_scheduled_decisions_divide_the_decisions_not_the_filter_and_the_warning
     """``run.decide_every = d``: an agent's maths per tick is its filter plus ``1 / d`` of the rest; messaging is
     kept (exact arithmetic up to round-off: rel 1e-12). A run short of CPU is told the smallest d that fits by
     the same arithmetic, up to the largest its config allows; none when even that does not fit."""
-    N, maths, filt, Ts, cores = 16, 6e-3, 0.5e-3, 0.1, 2
+    N, filt, Ts, cores = 16, 0.5e-3, 0.1, 2
+    # a step whose every-tick decisions do not fit and every second tick's do (at 95 % of the budget)
+    maths = filt + 2 * ((0.95 * cores * Ts * UTILISATION - OVERHEAD_PER_TICK_S) / N - filt - OVERHEAD_PER_AGENT_S)
     for d in (1, 2, 3):
         a = estimate(N, maths, Ts, cores, decide_every=d, filter_per_agent_s=filt)
         assert a.need_s == pytest.approx(
