@@ -29,12 +29,13 @@ from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.plant.topology import JOIN, LEAVE, Change, Topology, affected, after, in_force, initial, neighbours
 from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.config import from_dict, preset
-from rdlmpc.protocol.keys import plant_key, request_key
+from rdlmpc.protocol.keys import alive_all, plant_key, request_key
 from rdlmpc.protocol.mcapread import read_run
 from rdlmpc.protocol.messages import RunEvent
+from rdlmpc.protocol.nodes import PLANT
 from rdlmpc.protocol.plugplay import TopologyApplied, TopologyDecision, TopologyRequest
 from rdlmpc.protocol.security import RunSecurity, client_extra
-from rdlmpc.protocol.zenohcfg import client_config, free_port, wait_matching
+from rdlmpc.protocol.zenohcfg import LivelinessWatcher, client_config, free_port, wait_matching
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import assert_matches_reference, launch_beside, stopped_counters, wait_until  # noqa: E402
@@ -293,14 +294,17 @@ def test_the_formation_presets_refused_join_leaves_the_run_as_a_run_without_it(f
 
 
 # -- over localhost Zenoh ---------------------------------------------------------------------------------
-#: Requests from outside that are bad whenever they come: an unknown agent, a join of one present throughout,
-#: an unknown change; and a leave of link2 while it is absent or its join pending (it is asked before tick 3).
-BAD_REQUESTS = (("join", "link9"), ("join", "link1"), ("swap", "link1"), ("leave", "link2"))
+#: Requests from outside that are bad at whatever tick the plant takes them: an unknown agent (to join, to leave),
+#: a join of one present throughout, an unknown change. Not a leave of link2: absent before tick 3, it is a good
+#: request taken at tick 6 or later (CI took these at tick 6 once, and link2 left at tick 9); the refusal of a leave
+#: of an absent agent is the pure :func:`~rdlmpc.plant.topology.request_problem`'s, tested above.
+BAD_REQUESTS = (("join", "link9"), ("join", "link1"), ("swap", "link1"), ("leave", "link9"))
 
 
 def _ask_badly(run: str, endpoint: str, sec: RunSecurity) -> int:
-    """While the run is at tick 1 or 2, :data:`BAD_REQUESTS` as the launcher, and one good-looking request as
-    agent-0 (on its own key, which the ACL lets it use); returns the number of ticks seen by then."""
+    """As soon as the plant is alive (its request subscriber is declared before its token), :data:`BAD_REQUESTS`
+    as the launcher, and one good-looking request as agent-0 (on its own key, which the ACL lets it use); returns
+    the number of ticks seen by then (0 usually: the plant still waits for the agents; any number is right)."""
 
     def request(kind: str, agent: str) -> bytes:
         return TopologyRequest(run=run, k=0, kind=kind, agent=agent, x0=np.zeros(0), source="launcher").encode()
@@ -310,11 +314,12 @@ def _ask_badly(run: str, endpoint: str, sec: RunSecurity) -> int:
     as_launcher = client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("launcher")))
     with zenoh.open(as_agent) as a, zenoh.open(as_launcher) as b:
         sub = a.declare_subscriber(plant_key(run, "stats"), lambda _smp: ticks.append(len(ticks)))
+        with LivelinessWatcher(b, alive_all(run)) as alive:
+            alive.wait_for({PLANT}, 120.0)
         forged = a.declare_publisher(request_key(run, "agent-0"))
         pub = b.declare_publisher(request_key(run, "launcher"))
         wait_matching(forged, 60.0)
         wait_matching(pub, 60.0)
-        wait_until(lambda: len(ticks) >= 1, 120, "tick 1")
         seen = len(ticks)
         forged.put(request("leave", "link1"))  # not the launcher: rejected on receipt
         for kind, agent in BAD_REQUESTS:
@@ -346,11 +351,16 @@ def test_a_lockstep_run_with_a_join_and_a_leave_equals_the_reference_loop(tmp_pa
         port=port,
     )
     assert res.completed, res.reason
-    assert seen < 3, "the bad requests must come before link2's join"
+    print(f"the bad requests sent after {seen} ticks")
     s = summarise(str(out))
     assert s.ticks == 10 and s.deadline_misses == 0 and all(v == 0 for v in s.missing.values()), s.missing
     present = 3 * 2 + 3 * 3 + 4 * 2  # link-ticks: 0-2 two agents, 3-5 three, 6-9 two
-    assert s.certificates == s.certificates_ok == s.inputs_applied == s.inputs_certified == present
+    assert s.certificates == s.certificates_ok == s.inputs_applied == s.inputs_certified == present, (
+        s.uncertified,
+        s.certificates,
+        s.certificates_ok,
+        s.inputs_applied,
+    )
     text = "\n".join(s.topology_lines)
     assert "topology: tick 3: applied: every affected agent certified ('link1', 'link2')" in text
     assert "topology: tick 6: applied: every affected agent certified ('link1')" in text
