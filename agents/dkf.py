@@ -38,6 +38,7 @@ without it, bit for bit.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -473,7 +474,7 @@ class DistributedKalmanFilter:
             own.x_prior,
             own.sigma,
             self.pi,
-            own.innovation(y),
+            lambda: own.innovation(y),
             own.C,
             own.R_v,
             self.chi2_n,
@@ -504,15 +505,19 @@ class DistributedKalmanFilter:
         x_prior: Array,
         sigma: Array,
         pi: Array,
-        innovation: Array,
+        innovation: Array | Callable[[], Array],
         C: Array,
         R_v: Array,
         chi2: float,
     ) -> tuple[Array, Array, Array, Array]:
-        """:func:`filtered_sets`, kept for the tick by the identity of what it came from."""
+        """:func:`filtered_sets`, kept for the tick by the identity of what it came from; ``innovation`` may be a
+        function that computes it, called only when nothing is kept (the filter's and the controller's calls of a
+        tick share one)."""
         hit = self._memo.get(who)
         if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)):
             return hit[1]
+        if callable(innovation):
+            innovation = innovation()
         out = filtered_sets(x_prior, sigma, pi, innovation, C, R_v, chi2)
         self._memo[who] = (key, out)
         return out
@@ -609,7 +614,7 @@ class DistributedKalmanFilter:
                 own.x_prior,
                 own.sigma,
                 self.pi,
-                own.innovation(y),
+                lambda: own.innovation(y),
                 own.C,
                 own.R_v,
                 self.chi2_n,

@@ -125,7 +125,7 @@ class AgentLMI:
         # The data that do not change between steps.
         self._ABD = stack_vertices(vertices)
         self._tpl_key: tuple | None = None
-        self._tpl: tuple[Array, Array, tuple[Array, Array]] = (np.zeros(0), np.zeros(0), (np.zeros(0), np.zeros(0)))
+        self._tpl: tuple[Array, tuple[Array, Array, bool]] = (np.zeros(0), (np.zeros(0), np.zeros(0), False))
         # recheck's congruence t = s**e of each block group: the exponents of s per row (module
         # docstring's scaling), and where the decrease block holds alpha I.
         ones = lambda k, e: np.full(k, float(e))  # noqa: E731
@@ -133,6 +133,7 @@ class AgentLMI:
             (np.arange(n, n + p), np.concatenate((ones(n, -1), ones(p, 1), ones(2 * n + m, -1)))),
             np.concatenate((ones(1 + n, 0), ones(n, -1))),
         )
+        self._layout = _RecheckLayout(n, p, len(vertices), self._scaling[1], self._scaling[0][1])
         self._enorm_key: bytes | None = None
         self._enorm = 0.0
         self._fixed: dict[str, Array] = {"M_half": self.M_half, "R_half": self.R_half}
@@ -316,25 +317,31 @@ class AgentLMI:
         if self.p == 0:
             alpha_beta = 0.0
         s = self._scale(x_hat, E)
-        e00, dec0, (a, k, k_any) = self._template(sol)
-        (iz, t_dec), t_e0 = self._scaling
-        e0 = e00.copy()
+        buf0, (a, k, k_any) = self._template(sol)
+        lay = self._layout
+        # the entries that change, in the layout's order: x (row and column), E and E' (if any), then per vertex
+        # the (x, x) block's (1 - alpha beta) Q symmetrised as _block_groups symmetrises it, and alpha I
+        xs = x_hat.tolist()
+        c = 1 - alpha_beta
+        q = sol.Q.tolist()
         n = self.n
-        e0[0, 1 + n :] = e0[1 + n :, 0] = x_hat
+        vertex = [0.5 * (c * q[i][j] + c * q[j][i]) for i in range(n) for j in range(n)]
+        vertex += [alpha_beta / beta] * self.p  # alpha in original coordinates
         if E is not None:
-            e0[1 + n :, 1 : 1 + n] = E
-            e0[1 : 1 + n, 1 + n :] = np.asarray(E, dtype=float).T
-        t = s**t_e0
-        e0 *= t[:, None] * t  # np.outer(t, t), without its wrapper
-        dec = dec0.copy()
-        # _block_groups' (x, x) block, (1 - alpha beta) Q symmetrised as it symmetrises the whole block
-        W = (1 - alpha_beta) * sol.Q
-        dec[:, :n, :n] = 0.5 * (W + W.T)
-        dec[:, iz, iz] = alpha_beta / beta  # alpha in original coordinates
-        t = s**t_dec
-        dec *= t[:, None] * t
-        inp = _input_slack(a, k, beta, self.u_max, k_any)  # scale-free: a ratio of bounds on |u_h|
-        eig, size = _min_eigs((e0, dec, inp))
+            e = np.asarray(E, dtype=float).ravel().tolist()
+            idx, vals = lay.fill_xe, xs + xs + e + e + vertex * lay.L
+        else:
+            idx, vals = lay.fill_x, xs + xs + vertex * lay.L
+        buf = buf0.copy()
+        buf[idx] = vals
+        t = s**lay.exponents  # every group's s**e at once; entry (i, j) of a block times t_i t_j (the congruence)
+        buf *= t[lay.rows] * t[lay.cols]
+        if self.m == 1 and beta >= 0.0:  # _input_slack on Python floats, its operations in its order
+            b = math.sqrt(beta) * float(k[0]) if k_any else 0.0
+            inp = np.array([1.0 - (float(a[0]) + b) / float(self.u_max[0])])
+        else:
+            inp = _input_slack(a, k, beta, self.u_max, k_any)  # scale-free: a ratio of bounds on |u_h|
+        eig, size = lay.min_eigs(buf, inp)
         return self._result(
             _certified(size, eig, self.cert_tol),
             "reused",
@@ -362,7 +369,7 @@ class AgentLMI:
             self._enorm_key, self._enorm = key, lapack.norm2(E)
         return max(lapack.norm(x_hat), self._enorm, 1e-12)
 
-    def _template(self, sol: LMICertificate) -> tuple[Array, Array, tuple[Array, Array, bool]]:
+    def _template(self, sol: LMICertificate) -> tuple[Array, tuple[Array, Array, bool]]:
         """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at
         zero (the decrease blocks' ``(1 - alpha beta) Q`` too: a reused solution's ``alpha beta`` is the last
         re-check's ``alpha`` times its ``beta``, which moves in its last bits from step to step), and the input
@@ -389,7 +396,8 @@ class AgentLMI:
                 lam,
             )
             a, k = _input_terms(sol.Q, sol.Y, sol.K)
-            self._tpl_key, self._tpl = key, (e0, dec, (a, k, any_nonzero(k)))
+            buf = np.concatenate((e0.ravel(), dec.ravel()))  # _RecheckLayout's flat layout
+            self._tpl_key, self._tpl = key, (buf, (a, k, any_nonzero(k)))
         return self._tpl
 
     def check(
@@ -416,6 +424,45 @@ class AgentLMI:
         )[0]
 
 
+class _RecheckLayout:
+    """Where :meth:`AgentLMI.recheck`'s blocks sit in one flat array: the containment block ``(1 + 2n)^2`` row by
+    row, then the ``L`` decrease blocks ``(L, d, d)``, ``d = 3n + p + m``. One copy, one assignment of the entries
+    that change (:attr:`fill_x`, :attr:`fill_xe`), one product for the congruence (entry ``f`` times
+    ``t[rows[f]] t[cols[f]]``, ``t = s**exponents``) and one ``abs`` instead of a dozen numpy calls per block on
+    arrays of 25 to 81 numbers: the same operations on the same operands, so the same bits."""
+
+    def __init__(self, n: int, p: int, L: int, t_e0: Array, t_dec: Array) -> None:
+        self.L = L
+        k, d = 1 + 2 * n, len(t_dec)
+        self.k, self.d, self.split = k, d, k * k
+        self.exponents = np.concatenate((t_e0, t_dec))
+        r0, c0 = np.divmod(np.arange(k * k), k)
+        rl, cl = np.divmod(np.arange(d * d), d)
+        self.rows = np.concatenate((r0, np.tile(k + rl, L)))
+        self.cols = np.concatenate((c0, np.tile(k + cl, L)))
+        xs = [1 + n + i for i in range(n)]
+        fill_x = [xs_i for xs_i in xs] + [i * k for i in xs]  # row 0 (x'), then column 0 (x)
+        fill_e = [i * k + 1 + j for i in xs for j in range(n)]  # rows x of the E columns: E
+        fill_e += [(1 + j) * k + i for i in xs for j in range(n)]  # the same entries transposed: E'
+        vertex = [i * d + j for i in range(n) for j in range(n)] + [(n + q) * (d + 1) for q in range(p)]
+        per = [k * k + l * d * d + v for l in range(L) for v in vertex]
+        self.fill_x = np.array(fill_x + per, dtype=np.intp)
+        self.fill_xe = np.array(fill_x + fill_e + per, dtype=np.intp)
+
+    def min_eigs(self, buf: Array, inp: Array) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """:func:`_min_eigs` of the blocks in ``buf`` and the input slacks ``inp``."""
+        k, d, at = self.k, self.d, self.split
+        e0, dec = buf[:at].reshape(k, k), buf[at:].reshape(self.L, d, d)
+        eig = (float(_min(lapack.eigvalsh(e0))), *_min(lapack.eigvalsh(dec), axis=1).tolist(), float(_min(inp)))
+        ab = np.abs(buf)
+        size = (
+            float(_max(ab[:at])),
+            *_max(ab[at:].reshape(self.L, d * d), axis=1).tolist(),
+            float(_max(np.abs(inp))),
+        )
+        return eig, size
+
+
 def _scale(x_hat: Array, E: Array | None) -> float:
     """The normalisation ``s`` of the module docstring: ``max(||x_hat||, ||E||_2)``.
 
@@ -424,9 +471,9 @@ def _scale(x_hat: Array, E: Array | None) -> float:
     normalised blocks with entries ~1e5, where the relative acceptance admitted eigenvalues of -1e-5 that
     the offline re-check rejected (7 of 600 certificates, paper preset seed 0).
     """
-    s = float(np.linalg.norm(x_hat))
+    s = lapack.norm(x_hat)  # np.linalg.norm's values (the same gufuncs), without its Python layers
     if E is not None:
-        s = max(s, float(np.linalg.norm(E, 2)))
+        s = max(s, lapack.norm2(np.asarray(E, dtype=float)))
     return max(s, 1e-12)
 
 

@@ -52,12 +52,13 @@ from pathlib import Path
 import numpy as np
 
 from rdlmpc.agents.build import central_agent, link_agent
-from rdlmpc.agents.compiled import ProblemCache
+from rdlmpc.agents.compiled import ProblemCache, set_solver_hooks
 from rdlmpc.agents.methods import Method, MethodParams
 from rdlmpc.agents.rdlmpc import RDLMPCController
 from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.plant import SystemPlant
 from rdlmpc.protocol.config import preset
+from rdlmpc.protocol.solverguard import process_guard
 
 WARM_TICKS = 3
 FAST_HEADROOM = preset("fast").rd_lmpc.lmi_headroom
@@ -167,6 +168,18 @@ def main() -> None:
         "(--ab-duration simulated seconds), for the installed rdlmpc",
     )
     args = ap.parse_args()
+    # Rust's panic text off stderr, as the nodes and the command line keep it (a panic is a failed solve, counted)
+    guard = process_guard()
+    set_solver_hooks(guard=guard)
+    try:
+        run(args)
+    finally:
+        if guard.panics:
+            print(f"solver panics: {guard.panics} (each a failed solve; first: {guard.messages[0]})")
+
+
+def run(args: argparse.Namespace) -> None:
+    """The mode ``args`` asks for."""
     if args.breakdown:
         breakdown(args.breakdown, args.ab_duration)
         return
@@ -295,6 +308,16 @@ def _modules(prefix: str) -> dict:
     }
 
 
+def _guard_solvers(prefix: str) -> None:
+    """The process's guard (:func:`process_guard`, one per process) around the solves of the package ``prefix``
+    too, where that tree has the hook."""
+    import importlib
+
+    hook = getattr(importlib.import_module(f"{prefix}.agents.compiled"), "set_solver_hooks", None)
+    if hook is not None:
+        hook(guard=process_guard())
+
+
 def _discretise(mod):
     """``discretise`` of either tree: ``plant.discrete`` since the split of ``plant.system``, before it there."""
     try:
@@ -349,6 +372,7 @@ def ab(args: argparse.Namespace) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         _alias_tree(Path(args.ab), Path(tmp), "rdlmpc_old")
         impl = {"old": _modules("rdlmpc_old"), "new": _modules("rdlmpc")}
+        _guard_solvers("rdlmpc_old")
         print(f"old: {impl['old']['file']}\nnew: {impl['new']['file']}\n{AB_HEADER}")
         for pr in args.ab_presets:
             for n in args.ab_n:
