@@ -181,18 +181,21 @@ def test_multipliers_are_the_bounds_lam() -> None:
             assert np.array_equal(cert.multipliers(*args), InputCertifier(ABD, np.eye(2), np.eye(1)).bound(*args)[2])
 
 
-def _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab: float, beta: float) -> tuple[float, ...]:
-    """What :meth:`AgentLMI.recheck` computed before its template stopped depending on ``alpha beta``: the template
-    built at this ``alpha beta`` (``(1 - alpha beta) Q`` inside it), filled and scaled as the re-check does."""
+def _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab: float, beta: float, E=None) -> tuple[float, ...]:
+    """What :meth:`AgentLMI.recheck` computed before its template stopped depending on ``alpha beta`` and before its
+    blocks shared one flat array: the template built at this ``alpha beta`` (``(1 - alpha beta) Q`` inside it),
+    each block filled and scaled on its own."""
     n = lmi.n
     e0, dec, _ = _block_groups(
         lmi._ABD, lmi.M_half, lmi.R_half, sol.Q, sol.Y, sol.K, sol.gamma, np.zeros(n), 0.0, ab, np.inf,
         lmi.u_max**2, None, sol.containment_multiplier,
     )  # fmt: skip
-    s = _scale(x, None)
+    s = max(float(np.linalg.norm(x)), 0.0 if E is None else float(np.linalg.norm(E, 2)), 1e-12)
     (iz, t_dec), t_e0 = lmi._scaling
     e0 = e0.copy()
     e0[0, 1 + n :] = e0[1 + n :, 0] = x
+    if E is not None:
+        e0[1 + n :, 1 : 1 + n], e0[1 : 1 + n, 1 + n :] = E, E.T
     t = s**t_e0
     e0 *= np.outer(t, t)
     dec = dec.copy()
@@ -220,6 +223,29 @@ def test_recheck_template_hit_gives_the_bits_of_one_built_at_this_alpha_beta() -
     moved = replace(sol, Q=_ulp(Q, (0, 0)))
     got = lmi.recheck(moved, x, ab, beta)
     assert got.lmi_min_eig == _recheck_eigs_keyed_by_alpha_beta(lmi, moved, x, ab, beta)
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_recheck_in_one_flat_array_gives_the_bits_of_the_blocks_one_by_one(m: int) -> None:
+    """The re-check's blocks filled, scaled and measured in one flat array (:class:`~rdlmpc.agents.lmi._RecheckLayout`)
+    give the eigenvalues of each block filled and scaled on its own, bit for bit, with and without an error
+    ellipsoid ``E``, on one input (its slack on Python floats) and on two (on arrays)."""
+    rng = np.random.default_rng(11)
+    A, D = CHAIN.vertices[1][0].A, CHAIN.vertices[1][0].D
+    verts = tuple(replace(v, B=rng.normal(size=(2, m)) * 0.1) for v in CHAIN.vertices[1]) if m > 1 else None
+    lmi = AgentLMI(verts or CHAIN.vertices[1], np.eye(2), np.eye(m), np.full(m, 4.0))
+    assert A.shape == (2, 2) and D.shape == (2, 4)
+    for trial in range(20):
+        Q = 0.05 * _spd(rng, 2)
+        sol = lmi._result(True, "optimal", rng.uniform(0.5, 3), Q, rng.normal(size=(m, 2)) * 0.01,
+                          rng.normal(size=(m, 4)) * 0.01 * (trial % 3 > 0), 7.0, 0.014, (), 0.0,
+                          rng.uniform(0, 0.5))  # fmt: skip
+        x = rng.normal(size=2) * 10.0 ** rng.uniform(-3, 0)
+        E = None if trial % 2 else rng.normal(size=(2, 2)) * 10.0 ** rng.uniform(-3, 0)
+        ab, beta = rng.uniform(0.01, 0.5), rng.uniform(1e-4, 1.0)
+        got = lmi.recheck(sol, x, ab, beta, E)
+        want = _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab, beta, E)
+        assert got.lmi_min_eig == want, (trial, got.lmi_min_eig, want)
 
 
 def test_lapack_reductions_are_numpys() -> None:
