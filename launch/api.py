@@ -31,6 +31,7 @@ anything runs; a value that is wrong is a ConfigError, as from a file.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from ..agents.reference import Trajectory
@@ -41,9 +42,11 @@ from ..plant.validate import ConfigError
 from ..protocol.config import RunConfig, from_dict
 from ..protocol.config import load as _load_toml
 from ..protocol.config import preset as _named_preset
+from ..protocol.hosting import check_host_name
 from ..protocol.mcapread import read_run
 from .admission import Refused
 from .outcome import REPORT, guarded_simulate
+from .placement import HostSpec, check_placement, read_hosts_file
 from .recording import Recording, load, load_trajectory, trajectory_of
 from .replay import summary_of
 from .run import launch
@@ -124,28 +127,83 @@ def _judged(tr: Trajectory, verdict: Verdict | None, cfg: RunConfig) -> Trajecto
 
 
 def run(
-    cfg: RunConfig, out: str | Path, *, connect: str | None = None, progress: bool = False, overwrite: bool = False
+    cfg: RunConfig,
+    out: str | Path,
+    *,
+    connect: str | None = None,
+    listen: str | None = None,
+    deploy: str | Path | None = None,
+    hosts: str | Path | Mapping[str, Sequence[int]] | None = None,
+    agents_per_process: int = 1,
+    strict_realtime: bool = False,
+    progress: bool = False,
+    overwrite: bool = False,
 ) -> Trajectory:
     """``cfg`` as a real multi-process run recorded to ``out``; the recorded trajectory.
 
     ``cfg``: a RunConfig (:func:`load_config`, :func:`config_for`); anything else is an :class:`ApiError`.
-    An existing ``out`` is refused (ConfigError) unless ``overwrite``. Raises RuntimeError (with
-    the launcher's reason) when the run did not complete, and :class:`ControlFailed` when it completed
-    but failed its control (judged from the recording, as ``rdlmpc replay`` does; module docstring).
+    An existing ``out`` is refused (ConfigError) unless ``overwrite``. The rest are ``rdlmpc run``'s options
+    (docs/many-machines.md): ``connect`` a router's endpoint, or ``listen`` where to open the deployment's router
+    (both with ``deploy``, the folder ``rdlmpc deploy`` wrote); ``hosts`` the agents on other machines, a hosts
+    file (``hosts.toml``) or ``{"b": [4, 5, 6, 7], ...}``, checked against ``cfg`` before anything starts;
+    ``agents_per_process`` K agents to a process; ``strict_realtime`` refuses a real-time run this machine
+    cannot keep instead of warning. Raises RuntimeError (with the launcher's reason) when the run did not
+    complete, and :class:`ControlFailed` when it completed but failed its control (judged from the recording,
+    as ``rdlmpc replay`` does; module docstring).
     """
     cfg = _cfg_arg("run", cfg)
     if not isinstance(out, (str, Path)):
         raise ApiError("run", "out", out, "the path of the recording to write (str or Path)", "e.g. 'runs/mine.mcap'")
-    if connect is not None and not isinstance(connect, str):
-        raise ApiError("run", "connect", connect, "a Zenoh endpoint (str) or None", "e.g. 'tcp/HOST:7447'")
-    for name, flag in (("progress", progress), ("overwrite", overwrite)):
+    for name, endpoint in (("connect", connect), ("listen", listen)):
+        if endpoint is not None and not isinstance(endpoint, str):
+            raise ApiError("run", name, endpoint, "a Zenoh endpoint (str) or None", "e.g. 'tcp/HOST:7447'")
+    if deploy is not None and not isinstance(deploy, (str, Path)):
+        raise ApiError("run", "deploy", deploy, "the folder `rdlmpc deploy` wrote (str or Path) or None")
+    if not isinstance(agents_per_process, int) or isinstance(agents_per_process, bool) or agents_per_process < 1:
+        raise ApiError("run", "agents_per_process", agents_per_process, "an int >= 1")
+    for name, flag in (("progress", progress), ("overwrite", overwrite), ("strict_realtime", strict_realtime)):
         if not isinstance(flag, bool):
             raise ApiError("run", name, flag, "True or False")
-    res = launch(cfg, Path(out), connect=connect, progress=progress, overwrite=overwrite)
+    res = launch(
+        cfg,
+        Path(out),
+        connect=connect,
+        listen=listen,
+        deploy=Path(deploy) if deploy is not None else None,
+        hosts=_hosts_arg(cfg, hosts),
+        agents_per_process=agents_per_process,
+        strict_realtime=strict_realtime,
+        progress=progress,
+        overwrite=overwrite,
+    )
     if not res.completed:
         raise RuntimeError(f"run did not complete: {res.reason} (recording: {res.out})")
     log = read_run(res.out)  # read once: the trajectory and the verdict from the same records
     return _judged(trajectory_of(log), summary_of(log).verdict, cfg)
+
+
+def _hosts_arg(cfg: RunConfig, hosts: object) -> dict[str, HostSpec] | None:
+    """``run(hosts=...)``: a hosts file or ``{name: links}`` as the launcher takes it, checked against ``cfg``
+    (:func:`~rdlmpc.launch.placement.check_placement`: a one-line ConfigError), or None."""
+    if hosts is None:
+        return None
+    if isinstance(hosts, (str, Path)):
+        specs = read_hosts_file(Path(hosts))
+    elif isinstance(hosts, Mapping) and all(
+        isinstance(name, str)
+        and isinstance(links, Sequence)
+        and not isinstance(links, str)
+        and all(isinstance(i, int) and not isinstance(i, bool) for i in links)
+        for name, links in hosts.items()
+    ):
+        try:
+            specs = {check_host_name(name): HostSpec(tuple(links)) for name, links in hosts.items()}
+        except ValueError as exc:
+            raise ConfigError(f"run(hosts=...): {exc}") from None
+    else:
+        raise ApiError("run", "hosts", hosts, "a hosts file's path or {name: [link, ...]}", "e.g. {'b': [4, 5, 6, 7]}")
+    check_placement(cfg, specs)
+    return specs
 
 
 def request_change(run: str, connect: str | None, kind: str, agent: str, x0=None, **kw):

@@ -46,6 +46,32 @@ def test_api_run_of_a_preset_name_is_a_typed_error_saying_what_to_pass(tmp_path)
     assert not out.exists()
 
 
+def test_api_run_takes_the_many_machine_options_and_checks_them_before_anything_starts(tmp_path) -> None:
+    """``run(listen=, deploy=, hosts=, agents_per_process=, strict_realtime=)``: ``rdlmpc run``'s options, the
+    wrong type an ApiError, a wrong placement or a missing deployment a one-line ConfigError, no file written."""
+    from rdlmpc.launch import api
+
+    cfg, out = api.load_config(preset="fast"), tmp_path / "x.mcap"
+    for kw, match in (
+        ({"listen": 7447}, r"^run\(listen=\.\.\.\): expected a Zenoh endpoint"),
+        ({"deploy": 3}, r"^run\(deploy=\.\.\.\): expected the folder `rdlmpc deploy` wrote"),
+        ({"agents_per_process": 0}, r"^run\(agents_per_process=\.\.\.\): expected an int >= 1, got int 0$"),
+        ({"strict_realtime": 1}, r"^run\(strict_realtime=\.\.\.\): expected True or False"),
+        ({"hosts": {"b": "1,2"}}, r"^run\(hosts=\.\.\.\): expected a hosts file's path or \{name: \[link, \.\.\.\]\}"),
+    ):
+        with pytest.raises(api.ApiError, match=match):
+            api.run(cfg, out, **kw)
+    for kw, match in (
+        ({"hosts": {"b": [1, 99]}}, r"^--hosts: host b: link 99 is not a link of this run \(0\.\.2\)$"),
+        ({"hosts": {"b c": [1]}}, r"^run\(hosts=\.\.\.\): host name 'b c': expected letters"),
+        ({"hosts": tmp_path / "none.toml"}, r"^--hosts: cannot read .*none\.toml"),
+        ({"hosts": {"b": [1]}}, r"^--hosts: needs --deploy DIR and a router the hosts reach"),
+    ):
+        with pytest.raises(api.ConfigError, match=match):
+            api.run(cfg, out, **kw)
+    assert not out.exists()
+
+
 # -- the CSV's numbers: the shortest text that reads back -----------------------------------------------------
 def test_csv_numbers_are_the_shortest_that_read_back() -> None:
     from rdlmpc.launch.export import csv_number
