@@ -415,7 +415,6 @@ class HorizonQP:
     ) -> QPSolution:
         """Add the data common to every cost (Lasso weight, bounds, certified ``u_0``) and solve."""
         H, n, m = self.H, self.n, self.m
-        values["lasso_weight"] = self._S_value / s
         values["u_max"] = self.u_max / s
         if self._cert:
             if cert is None:
@@ -447,6 +446,7 @@ class HorizonQP:
             dense = self._dense_solve(values, s, states)
             if dense is not None:
                 return dense
+        values["lasso_weight"] = self._S_value / s  # Clarabel's alone: the dense path takes the weights per input
         res = self.solver.solve(values)
         status, t, val = res.status, res.solve_time, res.values
         if res.failed or val is None or status not in ("optimal", "optimal_inaccurate"):
