@@ -160,8 +160,36 @@ class InputCertifier:
         Ps, lam_H, c, bt2, radius, xPx, xMx = self._terms(P, gamma, alpha, x, u, ball)
         u = np.asarray(u, dtype=float)
         Pc = c @ Ps  # (L, n)
-        cPc = _add(Pc * c, axis=1)
         stage = float(xMx + u @ self.R @ u)
+        L, n = c.shape
+        p = self.Ds.shape[2]
+        if L * p <= SCALAR_ENTRIES and 0 < p <= SCALAR_ROW and n <= SCALAR_ROW:
+            zz = self._of_zc(np.asarray(ball[0], dtype=float))[2] if ball is not None else 0.0
+            try:
+                return _bound_scalar(
+                    Pc.tolist(), c.tolist(), lam_H.tolist(), bt2.tolist(), xPx, stage, gamma, alpha, beta,
+                    beta if ball is None else radius, None if ball is None else zz,
+                )  # fmt: skip
+            except (ZeroDivisionError, OverflowError, ValueError):
+                pass
+        return self._bound_array(Pc, c, lam_H, bt2, radius, xPx, stage, gamma, alpha, beta, ball)
+
+    def _bound_array(
+        self,
+        Pc: Array,
+        c: Array,
+        lam_H: Array,
+        bt2: Array | None,
+        radius: float | None,
+        xPx: float,
+        stage: float,
+        gamma: float,
+        alpha: float,
+        beta: float,
+        ball: tuple[Array, float] | None,
+    ) -> tuple[Array, Array, Array]:
+        """The rest of :meth:`bound` on arrays, any size (:func:`_bound_scalar` on the chain's)."""
+        cPc = _add(Pc * c, axis=1)
         g0 = cPc - (1.0 - alpha * beta) * xPx + stage
         scale = xPx + stage + abs(alpha * gamma * beta) + float(_max(cPc, initial=0.0))
         if self.Ds.shape[2] == 0:  # no neighbours: no z, (*) is KBM's decrease condition at u
@@ -212,6 +240,40 @@ class InputCertifier:
             return Ps, lam_H, c, (VDP @ c[:, :, None])[:, :, 0] ** 2, None, xPx, xMx  # (V' D' P c)^2
         bt2 = ((VDP @ c[:, :, None])[:, :, 0] - ag * Vz) ** 2
         return Ps, lam_H, c, bt2, max(float(ball[1]), 1e-300), xPx, xMx  # a point (rho = 0): a tiny ball
+
+
+def _bound_scalar(
+    Pc: list,
+    c: list,
+    lam_H: list,
+    bt2: list,
+    xPx: float,
+    stage: float,
+    gamma: float,
+    alpha: float,
+    beta: float,
+    radius: float,
+    zz: float | None,
+) -> tuple[Array, Array, Array]:
+    """What :meth:`InputCertifier.bound` computes from ``P c`` and the dual's data, on Python floats for the chain's
+    sizes (two vertices, two neighbour states): each array operation there is the same IEEE operation per entry
+    here, the row sums in numpy's order (:func:`~rdlmpc.agents.lapack.row_sum`) and ``np.maximum``'s NaN rule, so
+    the same bits (``tests/test_certify.py``). ``zz``: the shifted ball's ``z_c' z_c`` (None: the beta-ball).
+    Raises on a division by zero or an overflow, which numpy would carry as inf or NaN: the caller then runs the
+    array version."""  # fmt: skip
+    cPc = [row_sum([a * b for a, b in zip(pr, cr)]) for pr, cr in zip(Pc, c)]
+    k = (1.0 - alpha * beta) * xPx
+    g0 = [v - k + stage for v in cPc]
+    top = 0.0  # np.maximum.reduce(cPc, initial=0.0): a NaN carried
+    for v in cPc:
+        top = top if top >= v or top != top else v
+    scale = xPx + stage + abs(alpha * gamma * beta) + float(top)
+    if zz is not None:
+        agz = alpha * gamma * zz
+        g0 = [v - agz for v in g0]
+    lam, d = _dual_minimiser_scalar(lam_H, bt2, float(radius))
+    out = [g + (row_sum([b / x for b, x in zip(bl, dl)]) + ll * radius) for g, bl, dl, ll in zip(g0, bt2, d, lam)]
+    return np.array(out), np.asarray(scale), np.array(lam)
 
 
 def _dual_minimiser(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array]:

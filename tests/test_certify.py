@@ -411,3 +411,26 @@ def test_row_sum_is_numpys_row_reduction() -> None:
         rows = a / rng.normal(size=(L, p)) ** 2  # a new array from a ufunc, as bt2 / d**2 is
         ref = np.add.reduce(rows, axis=1)
         assert np.array([row_sum(r) for r in rows.tolist()]).tobytes() == ref.tobytes()
+
+
+def test_scalar_bound_returns_the_array_versions_bits() -> None:
+    """:meth:`InputCertifier.bound` on Python floats (the chain's sizes) against its array version, bit for bit
+    (excess, scale, multipliers): on the beta-ball and on shifted balls, states and inputs over many decades, for a
+    link with one neighbour and one with two."""
+    from rdlmpc.agents.lmi import stack_vertices
+
+    rng = np.random.default_rng(12)
+    for i in (0, 1):
+        cert = InputCertifier(stack_vertices(CHAIN.vertices[i]), np.eye(2), np.eye(1))
+        p = cert.Ds.shape[2]
+        for trial in range(60):
+            G = rng.normal(size=(2, 2))
+            P = (G @ G.T + 0.1 * np.eye(2)) * 10.0 ** rng.uniform(-1, 3)
+            gamma, alpha, beta = rng.uniform(0.1, 50), rng.uniform(0, 3), float(10.0 ** rng.uniform(-5, 1))
+            x, u = rng.normal(size=2) * 10.0 ** rng.uniform(-4, 1), rng.normal(size=1) * 10.0 ** rng.uniform(-4, 1)
+            ball = None if trial % 3 == 0 else (rng.normal(size=p) * 0.1, float(10.0 ** rng.uniform(-6, -1)))
+            got = cert.bound(P, gamma, alpha, beta, x, u, ball)
+            Ps, lam_H, c, bt2, radius, xPx, xMx = cert._terms(P, gamma, alpha, x, u, ball)
+            stage = float(xMx + u @ cert.R @ u)
+            want = cert._bound_array(c @ Ps, c, lam_H, bt2, radius, xPx, stage, gamma, alpha, beta, ball)
+            assert all(g.tobytes() == w.tobytes() for g, w in zip(got, want)), (i, trial, got, want)
