@@ -225,27 +225,57 @@ def test_recheck_template_hit_gives_the_bits_of_one_built_at_this_alpha_beta() -
     assert got.lmi_min_eig == _recheck_eigs_keyed_by_alpha_beta(lmi, moved, x, ab, beta)
 
 
-@pytest.mark.parametrize("m", [1, 2])
-def test_recheck_in_one_flat_array_gives_the_bits_of_the_blocks_one_by_one(m: int) -> None:
+def test_recheck_in_one_flat_array_gives_the_bits_of_the_blocks_one_by_one() -> None:
     """The re-check's blocks filled, scaled and measured in one flat array (:class:`~rdlmpc.agents.lmi._RecheckLayout`)
     give the eigenvalues of each block filled and scaled on its own, bit for bit, with and without an error
-    ellipsoid ``E``, on one input (its slack on Python floats) and on two (on arrays)."""
+    ellipsoid ``E``, with and without a feed-forward ``K``."""
     rng = np.random.default_rng(11)
-    A, D = CHAIN.vertices[1][0].A, CHAIN.vertices[1][0].D
-    verts = tuple(replace(v, B=rng.normal(size=(2, m)) * 0.1) for v in CHAIN.vertices[1]) if m > 1 else None
-    lmi = AgentLMI(verts or CHAIN.vertices[1], np.eye(2), np.eye(m), np.full(m, 4.0))
-    assert A.shape == (2, 2) and D.shape == (2, 4)
+    lmi = AgentLMI(CHAIN.vertices[1], np.eye(2), np.eye(1), np.array([4.0]))  # solves nothing here
     for trial in range(20):
-        Q = 0.05 * _spd(rng, 2)
-        sol = lmi._result(True, "optimal", rng.uniform(0.5, 3), Q, rng.normal(size=(m, 2)) * 0.01,
-                          rng.normal(size=(m, 4)) * 0.01 * (trial % 3 > 0), 7.0, 0.014, (), 0.0,
+        sol = lmi._result(True, "optimal", rng.uniform(0.5, 3), 0.05 * _spd(rng, 2), rng.normal(size=(1, 2)) * 0.01,
+                          rng.normal(size=(1, 4)) * 0.01 * (trial % 3 > 0), 7.0, 0.014, (), 0.0,
                           rng.uniform(0, 0.5))  # fmt: skip
         x = rng.normal(size=2) * 10.0 ** rng.uniform(-3, 0)
         E = None if trial % 2 else rng.normal(size=(2, 2)) * 10.0 ** rng.uniform(-3, 0)
         ab, beta = rng.uniform(0.01, 0.5), rng.uniform(1e-4, 1.0)
         got = lmi.recheck(sol, x, ab, beta, E)
-        want = _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab, beta, E)
-        assert got.lmi_min_eig == want, (trial, got.lmi_min_eig, want)
+        assert got.lmi_min_eig == _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab, beta, E), trial
+
+
+@pytest.mark.parametrize("n, p, m, L", [(2, 4, 1, 2), (3, 2, 2, 3), (1, 0, 1, 1)])
+def test_recheck_layout_puts_each_entry_where_the_blocks_have_it(n: int, p: int, m: int, L: int) -> None:
+    """:class:`~rdlmpc.agents.lmi._RecheckLayout` on other sizes: its fill of ``x``, ``E``, the ``(x, x)`` block and
+    ``alpha I`` and its congruence products land on the entries the per-block assignments and ``np.outer(t, t)``
+    give, bit for bit."""
+    from rdlmpc.agents.lmi import _RecheckLayout
+
+    rng = np.random.default_rng(13)
+    k, d = 1 + 2 * n, 3 * n + p + m
+    ones = lambda c, e: np.full(c, float(e))  # noqa: E731
+    t_e0 = np.concatenate((ones(1 + n, 0), ones(n, -1)))
+    t_dec = np.concatenate((ones(n, -1), ones(p, 1), ones(2 * n + m, -1)))
+    lay = _RecheckLayout(n, p, L, t_e0, t_dec)
+    e0, dec = rng.normal(size=(k, k)), rng.normal(size=(L, d, d))
+    x, E, W, alpha, s = rng.normal(size=n), rng.normal(size=(n, n)), rng.normal(size=(n, n)), 0.3, 0.07
+    for with_E in (True, False):
+        want_e0, want_dec = e0.copy(), dec.copy()
+        want_e0[0, 1 + n :] = want_e0[1 + n :, 0] = x
+        if with_E:
+            want_e0[1 + n :, 1 : 1 + n], want_e0[1 : 1 + n, 1 + n :] = E, E.T
+        want_dec[:, :n, :n] = W
+        want_dec[:, np.arange(n, n + p), np.arange(n, n + p)] = alpha
+        t = s**t_e0
+        want_e0 *= np.outer(t, t)
+        t = s**t_dec
+        want_dec *= np.outer(t, t)
+        buf = np.concatenate((e0.ravel(), dec.ravel()))
+        vertex = W.ravel().tolist() + [alpha] * p
+        xs = x.tolist()
+        head = xs + xs + (E.ravel().tolist() * 2 if with_E else [])
+        buf[lay.fill_xe if with_E else lay.fill_x] = head + vertex * L
+        t = s**lay.exponents
+        buf *= t[lay.rows] * t[lay.cols]
+        assert buf.tobytes() == np.concatenate((want_e0.ravel(), want_dec.ravel())).tobytes()
 
 
 def test_lapack_reductions_are_numpys() -> None:
