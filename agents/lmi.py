@@ -321,7 +321,7 @@ class AgentLMI:
         lay = self._layout
         # the entries that change, in the layout's order: x (row and column), E and E' (if any), then per vertex
         # the (x, x) block's (1 - alpha beta) Q symmetrised as _block_groups symmetrises it, and alpha I
-        xs = x_hat.tolist()
+        xs = np.asarray(x_hat, dtype=float).tolist()
         c = 1 - alpha_beta
         q = sol.Q.tolist()
         n = self.n
