@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from rdlmpc.agents.cmpc_params import estimated_step_time
+from rdlmpc.agents.compiled import set_solver_hooks
 from rdlmpc.agents.methods import METHODS, Method
 from rdlmpc.agents.reference import simulate
 from rdlmpc.plant.generate import RandomSpec, draw
@@ -47,6 +48,7 @@ from rdlmpc.protocol import configref
 from rdlmpc.protocol.cachedir import cache_dir
 from rdlmpc.protocol.config import RunConfig, RunSection
 from rdlmpc.protocol.problemcache import DiskProblemCache
+from rdlmpc.protocol.solverguard import process_guard
 
 WARM_TICKS = 3
 #: A run whose final state norm exceeds this many times the initial one has diverged.
@@ -177,6 +179,8 @@ def main() -> None:
     except (ConfigError, TypeError) as exc:
         ap.error(str(exc))
     problems = DiskProblemCache(cache_dir())
+    guard = process_guard()  # Rust's panic text off stderr: a panic is a failed solve, counted per system
+    set_solver_hooks(guard=guard)
     if args.write:
         Path(args.write).mkdir(parents=True, exist_ok=True)
     methods = sorted(args.methods, key=lambda m: not Method(m).centralized)
@@ -200,6 +204,7 @@ def main() -> None:
                 continue
         V = system.n_whole_vertices
         res: dict[str, Outcome] = {}
+        panics = guard.panics
         for method in methods:
             if Method(method).centralized:
                 est = estimated_step_time(V, system.n_states)
@@ -227,6 +232,8 @@ def main() -> None:
             notes.append(f"never certified: {', '.join(never)}")
         if rdd > 1.0:
             notes.append("RD>D")
+        if guard.panics > panics:
+            notes.append(f"{guard.panics - panics} solver panics (failed solves)")
         notes += [f"{m} {_short(o.refused)}" for m, o in res.items() if o.refused]
         div = [m for m, o in res.items() if o.diverged]
         rows.append(dict(seed=seed, rc=rc, rd=rdd, cert=cert, inside=inside, div=div, desc=d.description))
