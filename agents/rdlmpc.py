@@ -254,6 +254,8 @@ class RDLMPCController:
         """``(E, r_z)``: ``{x_hat + E w : ||w|| <= 1}`` holds ``{x_hat + e : e' Sigma_i^-1 e <= chi2_n}`` plus the
         model-error set ``Ell(Pi_i)`` (None: no error known), and ``r_z`` is the radius of a ball holding the
         stacked neighbours' errors likewise (:func:`error_bounds`)."""
+        if any_nonzero(obs.x_set):  # a model-error shape follows the estimates: never the same bits twice, no key
+            return error_bounds(obs.x_cov, obs.z_cov, self.chi2_x, self.chi2_z, self.n, obs.x_set, obs.z_set)
         key = (
             obs.x_cov.shape,
             obs.x_cov.tobytes(),
