@@ -72,7 +72,6 @@ class DenseLassoQP:
             raise ValueError("DenseLassoQP: the certified interval is for one input (m = 1)")
         self._key: bytes | None = None
         self._hess: Array = np.zeros((0, 0))
-        self._of: Array | None = None  # the array the kept Hessian was last found for
         nv = 2 * self.Hm if self.lasso else self.Hm
         # u_0 = U+_0 - U-_0 as DAQP's one general row (the split); without the split it is a simple bound
         self._A = np.zeros((1, nv)) if self.lasso and interval else np.zeros((0, nv))
@@ -82,14 +81,11 @@ class DenseLassoQP:
     def _hessian(self, L: Array) -> Array:
         """``2 L' L`` (``||L U + c||^2``'s), split when there is a Lasso term; kept for the last ``L`` (one per
         certificate: ``L`` is the Cholesky factor of the condensed Hessian ``H_k``)."""
-        if L is self._of:  # the caller's kept factor itself (HorizonQP keeps it per certificate): its bytes unread
-            return self._hess
         key = L.tobytes()
         if key != self._key:
             Hq = 2.0 * (L.T @ L)
             Hq = 0.5 * (Hq + Hq.T)
             self._key, self._hess = key, (np.block([[Hq, -Hq], [-Hq, Hq]]) if self.lasso else Hq)
-        self._of = L
         return self._hess
 
     def solve(

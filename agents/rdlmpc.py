@@ -227,8 +227,6 @@ class RDLMPCController:
         self._errs: dict[tuple, tuple[Array | None, float]] = {}
         self._gains_key: tuple | None = None
         self._gains: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros((0, 0)))
-        #: the Q, Y and gamma the kept gains were last found for (:meth:`gains`)
-        self._gains_of: tuple = (None, None, math.nan)
         self.neighbourhood = neighbourhood
         #: this tick's data for :meth:`iterate`: (x, certified solution, multipliers, input plan, decision)
         self._tick: _TickContext | None = None
@@ -516,13 +514,9 @@ class RDLMPCController:
         Kept for the last solution (keyed by its bits): with ``lmi_reuse`` it is the same one for
         many steps, and both cost a LAPACK call each. The same arithmetic either way.
         """
-        g = float(use.gamma)
-        if use.Q is self._gains_of[0] and use.Y is self._gains_of[1] and g == self._gains_of[2] != 0.0:
-            return self._gains  # the arrays themselves (a re-check hands the solution's on): no bytes to compare
-        key = (g, use.Q.tobytes(), use.Y.tobytes())
+        key = (float(use.gamma), use.Q.tobytes(), use.Y.tobytes())
         if self._gains_key != key:
             self._gains_key, self._gains = key, (use.F, use.gamma * np.linalg.inv(use.Q))
-        self._gains_of = (use.Q, use.Y, g)
         return self._gains
 
     def _rollout(self, x: Array, z_pred: Array, use: LMICertificate) -> tuple[Array, Array]:
