@@ -38,6 +38,7 @@ from ..protocol.heap import settle
 from ..protocol.keys import agent_node
 from ..protocol.localbus import LocalBus
 from ..protocol.nodelog import speak_as
+from ..protocol.profiling import profiled
 from .node import build_agent, install_solver_guard, serve_agent, yield_cpu_if_asked
 
 log = logging.getLogger("rdlmpc")
@@ -71,7 +72,11 @@ def run_host(
     def body(i: int, zenoh_config: str | None) -> None:
         speak_as(agent_node(i))  # this thread is this agent's for its life
         try:
-            finished[i] = serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus)
+            # under cProfile when RDLMPC_PROFILE names this agent (benchmarks): its own thread, as an agent process
+            finished[i] = profiled(
+                agent_node(i),
+                lambda: serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus),
+            )
         except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole
             log.exception("agent %d failed; stopping the %d agents of this process", i, len(links))
             failed.append(i)

@@ -4,13 +4,13 @@ Run::
 
     python benchmarks/agent_profile.py --agents 16 --duration 10 --preset fast --link 1
 
-It runs ``rdlmpc run`` (lockstep) with ``RDLMPC_PROFILE`` set for one agent (protocol/profiling.py: cProfile
-of its main thread, CPU clock) and prints, per tick, the cumulative CPU of what the main loop calls: the
-maths (``LinkAgent.measure``/``propose``/``commit``), building the messages it sends, ``publish`` (encode
-and put), filing what arrives, waiting on the inbox; and the rest of the loop. cProfile slows Python
-calls several times over (numpy and the solvers, which make few calls, much less), so the messaging's
-share here is larger than without the profiler: read it next to ``benchmarks/runtime.py --cpu``, which
-splits the unprofiled CPU by thread. The Zenoh threads (the receive callbacks) are not in this profile.
+It runs ``rdlmpc run`` (lockstep) with ``RDLMPC_PROFILE`` set for one agent (protocol/profiling.py: cProfile of its
+main thread, CPU clock; ``--agents-per-process K``: of its thread in a host of K) and prints, per tick, the
+cumulative CPU of what the main loop calls: the maths (``LinkAgent.measure``/``propose``/``commit``), building the
+messages it sends, ``publish`` (encode and put), filing what arrives, waiting on the inbox; and the rest of the
+loop. cProfile slows Python calls several times over (numpy and the solvers, which make few calls, much less), so
+the messaging's share here is larger than without the profiler: read it next to ``benchmarks/runtime.py --cpu``,
+which splits the unprofiled CPU by thread. The Zenoh threads (the receive callbacks) are not in this profile.
 """
 
 from __future__ import annotations
@@ -41,10 +41,8 @@ ROWS = (
     ("filing what arrives (_take)", "agents/node.py", "_take"),
     ("inbox gets (SimpleQueue.get, not its waits)", "~", "<method 'get' of '_queue.SimpleQueue' objects>"),
     ("one tick's steps (_advance, all of it)", "agents/node.py", "_advance"),
-    ("the main loop (the agent process less its start-up)", "agents/node.py", "_run_agent"),
+    ("the main loop (serve_agent: its session and loop)", "agents/node.py", "serve_agent"),
 )
-#: start-up inside _run_agent, subtracted from its cumulative time
-STARTUP = (("agents/node.py", "build_agent"), ("agents/agent.py", "warm_up"))
 
 
 def _cum(stats: pstats.Stats, suffix: str, name: str) -> tuple[float, int]:
@@ -63,26 +61,36 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--preset", choices=["paper", "fast"], default="fast")
     ap.add_argument("--link", type=int, default=1, help="the agent profiled")
+    ap.add_argument(
+        "--agents-per-process", type=int, default=1, metavar="K", help="rdlmpc run --agents-per-process (its thread)"
+    )
+    ap.add_argument("--top", type=int, default=0, metavar="T", help="also print the T functions of most own CPU")
     args = ap.parse_args()
     cfg = preset(args.preset).replace(run={"duration": args.duration}, chain={"n_links": args.agents})
     node = f"agent-{args.link}"
     with tempfile.TemporaryDirectory() as tmp:
         os.environ[PROFILE_ENV] = f"{tmp}:{node}"  # inherited by the nodes the launcher starts
         load = os.getloadavg()[0]
-        res = launch(cfg, Path(tmp) / "run.mcap", progress=False, run=new_run_id(), overwrite=True)
+        res = launch(
+            cfg,
+            Path(tmp) / "run.mcap",
+            progress=False,
+            run=new_run_id(),
+            overwrite=True,
+            agents_per_process=args.agents_per_process,
+        )
         os.environ.pop(PROFILE_ENV)
         stats = pstats.Stats(str(Path(tmp) / f"{node}.prof"))
+        if args.top:
+            stats.sort_stats("tottime").print_stats(args.top)
     ticks = max(res.ticks, 1)
     print(
         f"{node} of N = {args.agents}, preset {args.preset}, lockstep, {res.ticks} ticks; load average {load:.1f} "
         f"at the start, {os.getloadavg()[0]:.1f} at the end"
     )
     print(f"{'cumulative CPU of the main thread, profiled':52s} {'us/tick':>9s} {'calls/tick':>11s}")
-    startup = sum(_cum(stats, f, n)[0] for f, n in STARTUP)
     for label, suffix, name in ROWS:
         t, calls = _cum(stats, suffix, name)
-        if name == "_run_agent":
-            t -= startup
         print(f"{label:52s} {t / ticks * 1e6:9.1f} {calls / ticks:11.2f}")
 
 

@@ -157,9 +157,61 @@ class Compiled:
         self.quick = tuple(
             (name, spec if isinstance(spec, ArraySpec) else None, _converter(spec)) for name, spec in specs
         )
+        self.build = self._generated()
 
-    def build(self, s: msgspec.Struct) -> Message:
-        """The message of a decoded Struct, checked as its constructor checks it (or :class:`_Unaccepted`).
+    def _generated(self):
+        """:meth:`build_generic` as straight-line code of this type's fields, made once from the specs (the
+        same steps, without the loop over the fields; tests/test_codec.py)."""
+        cls = self.cls
+        env: dict[str, Any] = {
+            "cls": cls,
+            "new": object.__new__,
+            "array": np.array,
+            "F64": np.float64,
+            "Unaccepted": _Unaccepted,
+            "isfinite": math.isfinite,
+            "finite_hint": finite_hint,
+            "isinf": np.isinf,
+            "bound": self._build_bound,
+            "dims_of": cls._dims_of,
+            "kept": cls._shapes_kept(),
+        }
+        body = [f"if s.v != {cls.VERSION!r}:", "    raise Unaccepted", "msg = new(cls)", "d = msg.__dict__"]
+        body += ["lengths = {}"]  # the list lengths' symbols: bound again by _dims_of, with the shapes
+        for j, (name, spec, convert) in enumerate(self.quick):
+            if spec is None:
+                if convert is None:
+                    body += [f"d[{name!r}] = s.{name}"]
+                else:
+                    env[f"convert{j}"] = convert
+                    body += [f"d[{name!r}] = convert{j}(s.{name}, lengths)"]
+                continue
+            body += [
+                "try:",
+                f"    a = array(s.{name}, dtype=F64)",
+                "except ValueError:",  # ragged
+                "    raise Unaccepted from None",
+                f"if a.ndim != {spec._ndim}:",
+                "    return bound(s)",
+            ]
+            if spec.nan_ok:
+                body += ["if a.size and not isfinite(finite_hint(a)) and isinf(a).any():", "    raise Unaccepted"]
+            body += ["a.setflags(write=False)", f"d[{name!r}] = a"]
+        layout = cls._layout()
+        shapes = [f"d[{a!r}].shape" for a in layout.arrays] + [f"len(d[{li!r}])" for li in layout.lists]
+        body += [
+            f"dims = kept.get(({', '.join(shapes)}{',' if len(shapes) == 1 else ''}))",
+            "d['_dims'] = dims_of(d) if dims is None else dims",
+            "msg._check()",
+            "return msg",
+        ]
+        src = "def build(s):\n" + "\n".join("    " + line for line in body) + "\n"
+        exec(compile(src, f"<rdlmpc decode of {cls.__name__}>", "exec"), env)  # noqa: S102 - made from the specs
+        return env["build"]
+
+    def build_generic(self, s: msgspec.Struct) -> Message:
+        """The message of a decoded Struct, checked as its constructor checks it (or :class:`_Unaccepted`); what
+        :attr:`build`, generated from it, does.
 
         Its arrays are made first, then the dimension symbols of their shapes are bound, once per combination
         of shapes (:meth:`~rdlmpc.protocol.wire.Message._dims_of`: a sender's shapes stay the same tick after

@@ -553,6 +553,10 @@ def bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) -> 
     return True
 
 
+#: the size up to which :func:`finite_hint` sums the elements in Python (above it numpy's vdot is quicker)
+FINITE_HINT_SMALL = 16
+
+
 def finite_hint(arr: np.ndarray) -> float:
     """A number that is finite only if every element of float64 `arr` is.
 
@@ -560,7 +564,7 @@ def finite_hint(arr: np.ndarray) -> float:
     where numpy beats a Python sum); a finite overflow only costs the exact
     check that follows a non-finite hint.
     """
-    if arr.size > 16:
+    if arr.size > FINITE_HINT_SMALL:
         return np.vdot(arr, arr)
     return sum(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist())
 

@@ -319,12 +319,12 @@ class Control(Message):
                 values["z_hat"] = np.zeros(p)
             if cert.error_shape.shape != cert.Q.shape:
                 values["error_shape"] = np.full(cert.Q.shape, np.nan)
-        z_radius = cert.z_radius
-        values["z_radius"] = float(z_radius) if np.isfinite(z_radius) and z_radius >= 0 else 0.0
+        z_radius = float(cert.z_radius)
+        values["z_radius"] = z_radius if math.isfinite(z_radius) and z_radius >= 0 else 0.0
         values["lmi_min_eig"] = np.array(cert.lmi_min_eig, dtype=float)
         if detail is not None:
             values["detail"] = detail
-        return cls.trusted(
+        values.update(
             run=run,
             k=k,
             link=link,
@@ -334,8 +334,8 @@ class Control(Message):
             plan=plan,
             certificate=certificate,
             neighbours_missing=tuple(neighbours_missing),
-            **values,
         )
+        return cls._trusted(values)
 
 
 @message_type("plan", version=1, dims={"n": 1})

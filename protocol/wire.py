@@ -15,6 +15,7 @@ import msgpack
 import numpy as np
 
 from . import codec
+from .builders import builder, wire_map
 from .codec import fast_decode
 from .fields import (
     JSON_SCHEMA_DIALECT,
@@ -177,28 +178,21 @@ class Message:
         its generic coercion: arrays that are float64 ndarrays of the right rank are copied and checked
         finite, and the dimension symbols are bound once per combination of shapes (:data:`SHAPES_KEPT` of
         them per type; a node's arrays keep their shapes tick after tick). Whatever this path does not take
-        at once (a list for an array, a missing or unknown field, a bad value) is built by the constructor."""
-        layout = cls.__dict__.get("_LAYOUT_CACHE") or cls._layout()
-        msg = object.__new__(cls)
-        own = msg.__dict__
-        given = 0
+        at once (a list for an array, a missing or unknown field, a bad value) is built by the constructor.
+        The checks are the type's generated builder (:func:`~rdlmpc.protocol.builders.builder`), made once."""
+        return cls._trusted(values)
+
+    @classmethod
+    def _trusted(cls, values: dict[str, Any]) -> Self:
+        """:meth:`trusted` of the keyword arguments ``values`` (a dict the caller gives up)."""
+        build = cls.__dict__.get("_BUILDER")
+        if build is None:
+            build = builder(cls)
+            setattr(cls, "_BUILDER", build)
         try:
-            for fname, owner, take, default in layout.own:
-                if fname in values:
-                    own[fname] = take(owner, values[fname])
-                    given += 1
-                elif default is not None:
-                    own[fname] = take(owner, default())
-                else:
-                    raise Untrusted
-            if given != len(values):  # an unknown field
-                raise Untrusted
-            dims = cls._dims_of(own)
-            own["_dims"] = dims  # shared by the messages of these shapes: never written after it is built
-            msg._check()
-        except (Untrusted, ProtocolError):
+            return build(values)
+        except (Untrusted, ProtocolError, KeyError):  # KeyError: a required field left out
             return cls(**values)  # raises (or, values the fast paths do not take, validates)
-        return msg
 
     @classmethod
     def _dims_of(cls, values: Mapping[str, Any]) -> dict[str, int]:
@@ -207,10 +201,7 @@ class Message:
         dict returned is shared: never written); raises :class:`Untrusted` where the constructor refuses them."""
         layout = cls.__dict__.get("_LAYOUT_CACHE") or cls._layout()
         shapes = (*(values[f].shape for f in layout.arrays), *(len(values[f]) for f in layout.lists))
-        kept = cls.__dict__.get("_SHAPES_KEPT")
-        if kept is None:
-            kept = {}
-            setattr(cls, "_SHAPES_KEPT", kept)
+        kept = cls._shapes_kept()
         dims = kept.get(shapes)
         if dims is None:
             dims = cls._bound_dims(values)
@@ -218,6 +209,16 @@ class Message:
                 kept.clear()
             kept[shapes] = dims
         return dims
+
+    @classmethod
+    def _shapes_kept(cls) -> dict[tuple, dict[str, int]]:
+        """This type's dimension symbols by combination of shapes and lengths (:meth:`_dims_of`), made once: the
+        same dict for good (emptied when full, never replaced), so the generated builder holds it."""
+        kept = cls.__dict__.get("_SHAPES_KEPT")
+        if kept is None:
+            kept = {}
+            setattr(cls, "_SHAPES_KEPT", kept)
+        return kept
 
     @classmethod
     def _bound_dims(cls, own: Mapping[str, Any]) -> dict[str, int]:
@@ -303,7 +304,11 @@ class Message:
         -------
         bytes
         """
-        return codec.encode(self._mapped(self._layout().wire))
+        wire = type(self).__dict__.get("_WIRE_MAP")
+        if wire is None:
+            wire = wire_map(type(self))
+            setattr(type(self), "_WIRE_MAP", wire)
+        return codec.encode(wire(self))
 
     @classmethod
     def wire_head(cls, run: str) -> bytes:
