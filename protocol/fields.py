@@ -682,7 +682,8 @@ class Layout(NamedTuple):
 
     #: (field, "Type.field", spec.coerce, is an array) in field order
     coerce: tuple[tuple[str, str, Callable[[str, Any, dict[str, int]], Any], bool], ...]
-    #: (field, spec.to_wire or None for the identity)
+    #: (field, spec.to_wire or None for the identity): the spec engine's wire map (the generated one is
+    #: :func:`~rdlmpc.protocol.builders.wire_map`'s, checked against it by tests/test_codec.py)
     wire: tuple[tuple[str, Callable[[Any], Any] | None], ...]
     #: (field, spec.to_json or None for the identity)
     json: tuple[tuple[str, Callable[[Any], Any] | None], ...]
@@ -690,8 +691,6 @@ class Layout(NamedTuple):
     keys: frozenset[str]
     #: link-index fields: (field, "Type.field", is a list, -1 allowed)
     links: tuple[tuple[str, str, bool, bool], ...]
-    #: (field, "Type.field", spec.own, the default's factory or None: required) in field order
-    own: tuple[tuple[str, str, Callable[[str, Any], Any], Callable[[], Any] | None], ...]
     #: what binds the dimension symbols: the array fields and the lists with a length symbol
     arrays: tuple[str, ...]
     lists: tuple[str, ...]

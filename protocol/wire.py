@@ -114,10 +114,6 @@ class Message:
                 ),
                 keys=frozenset(("schema", "v", *(fname for fname, _ in specs))),
                 links=tuple(links),
-                own=tuple(
-                    (f.name, f"{name}.{f.name}", f.metadata["spec"].own, _default_factory(f))
-                    for f in dataclasses.fields(cls)
-                ),
                 arrays=tuple(fname for fname, spec in specs if isinstance(spec, ArraySpec)),
                 lists=tuple(fname for fname, spec in specs if isinstance(spec, ListSpec) and spec.length),
                 bind_arrays=tuple(
@@ -502,16 +498,6 @@ def link_field(doc: str = "link index", *, minimum: int = 0) -> Any:
 def links_field(doc: str) -> Any:
     """A list of distinct link indices."""
     return spec_field(ListSpec(IntSpec(minimum=0, link=True), unique=True), doc)
-
-
-def _default_factory(f: dataclasses.Field) -> Callable[[], Any] | None:
-    """A field's default as a factory, None for a required field."""
-    if f.default_factory is not dataclasses.MISSING:
-        return f.default_factory
-    if f.default is not dataclasses.MISSING:
-        value = f.default
-        return lambda: value
-    return None
 
 
 def _spec_min(spec: Spec) -> int | None:
