@@ -22,7 +22,7 @@ import numpy as np
 from .fields import (
     _F64,
     _NAME_RE,
-    FINITE_HINT_SMALL,
+    SMALL_ARRAY,
     ArraySpec,
     BoolSpec,
     FloatSpec,
@@ -66,9 +66,9 @@ def _field_code(j: int, fname: str, spec: Spec, env: dict[str, Any]) -> list[str
         return [
             f"if type(v) is not ndarray or v.dtype is not F64 or v.ndim != {spec._ndim}:",  # type: ignore[attr-defined]
             "    raise Untrusted",
-            "v = v.copy(order='K')",  # as np.array(value, copy=True)
+            "v = v.copy()",  # the constructor's values (a C-ordered copy where it keeps the given order: no matter)
             # finite_hint inline: a number finite only if every element is
-            f"if not isfinite(sum(v.{flat}()) if v.size <= {FINITE_HINT_SMALL} else vdot(v, v)):",
+            f"if not isfinite(sum(v.{flat}()) if v.size <= {SMALL_ARRAY} else vdot(v, v)):",
             f"    check_finite({owner}, v, nan_ok{j})",
             "v.setflags(write=False)",
             f"d[{fname!r}] = v",

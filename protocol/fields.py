@@ -553,8 +553,9 @@ def bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) -> 
     return True
 
 
-#: the size up to which :func:`finite_hint` sums the elements in Python (above it numpy's vdot is quicker)
-FINITE_HINT_SMALL = 16
+#: the size up to which a pass over an array's elements as Python floats beats a numpy call (:func:`finite_hint`
+#: sums them in Python up to it, numpy's vdot above it)
+SMALL_ARRAY = 16
 
 
 def finite_hint(arr: np.ndarray) -> float:
@@ -564,7 +565,7 @@ def finite_hint(arr: np.ndarray) -> float:
     where numpy beats a Python sum); a finite overflow only costs the exact
     check that follows a non-finite hint.
     """
-    if arr.size > FINITE_HINT_SMALL:
+    if arr.size > SMALL_ARRAY:
         return np.vdot(arr, arr)
     return sum(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist())
 
