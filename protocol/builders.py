@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from .fields import (
-    _F64,
-    _NAME_RE,
+    RUN_PATTERN,
     SMALL_ARRAY,
     ArraySpec,
     BoolSpec,
@@ -30,7 +30,7 @@ from .fields import (
     Spec,
     StrSpec,
     Untrusted,
-    _check_finite,
+    check_finite,
 )
 
 if TYPE_CHECKING:
@@ -85,12 +85,12 @@ def builder(cls: type[Message]) -> Callable[[dict[str, Any]], Message]:
         "cls": cls,
         "new": object.__new__,
         "ndarray": np.ndarray,
-        "F64": _F64,
+        "F64": np.dtype(np.float64),  # the canonical instance: an array's dtype is it (the fields' `is` test)
         "Untrusted": Untrusted,
         "isfinite": math.isfinite,
         "vdot": np.vdot,
-        "check_finite": _check_finite,
-        "name_re": _NAME_RE.fullmatch,
+        "check_finite": check_finite,
+        "name_re": re.compile(RUN_PATTERN).fullmatch,
         "MISSING": _MISSING,
         "dims_of": cls._dims_of,
     }

@@ -420,7 +420,7 @@ class ArraySpec(Spec):
         if arr.shape != self._fixed and not bind_parsed(self._parsed, dims, arr.shape):
             return self._coerce_exact(owner, value, dims)  # for its error message
         if not math.isfinite(hint):
-            _check_finite(owner, arr, self.nan_ok)
+            check_finite(owner, arr, self.nan_ok)
         arr.setflags(write=False)
         return arr
 
@@ -431,7 +431,7 @@ class ArraySpec(Spec):
             raise Untrusted
         arr = value.copy(order="K")  # as np.array(value, copy=True)
         if arr.size and not math.isfinite(finite_hint(arr)):
-            _check_finite(owner, arr, self.nan_ok)
+            check_finite(owner, arr, self.nan_ok)
         arr.setflags(write=False)
         return arr
 
@@ -496,7 +496,7 @@ class ArraySpec(Spec):
                     f"expected shape {_expected_shape(self.shape, dims)}, got {_fmt_shape(arr.shape)}",
                 )
         dims.update(trial)
-        _check_finite(owner, arr, self.nan_ok)
+        check_finite(owner, arr, self.nan_ok)
         arr.setflags(write=False)
         return arr
 
@@ -553,8 +553,7 @@ def bind_parsed(parsed: tuple, dims: dict[str, int], shape: tuple[int, ...]) -> 
     return True
 
 
-#: the size up to which a pass over an array's elements as Python floats beats a numpy call (:func:`finite_hint`
-#: sums them in Python up to it, numpy's vdot above it)
+#: the size up to which a pass over an array's elements as Python floats beats a numpy call (:func:`finite_hint`)
 SMALL_ARRAY = 16
 
 
@@ -570,7 +569,7 @@ def finite_hint(arr: np.ndarray) -> float:
     return sum(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist())
 
 
-def _check_finite(owner: str, arr: np.ndarray, nan_ok: bool) -> None:
+def check_finite(owner: str, arr: np.ndarray, nan_ok: bool) -> None:
     if arr.size:
         finite = np.isfinite(arr)
         if not finite.all():
@@ -683,8 +682,7 @@ class Layout(NamedTuple):
 
     #: (field, "Type.field", spec.coerce, is an array) in field order
     coerce: tuple[tuple[str, str, Callable[[str, Any, dict[str, int]], Any], bool], ...]
-    #: (field, spec.to_wire or None for the identity): the spec engine's wire map (the generated one is
-    #: :func:`~rdlmpc.protocol.builders.wire_map`'s, checked against it by tests/test_codec.py)
+    #: (field, spec.to_wire or None for the identity): the reference of the generated builders.wire_map
     wire: tuple[tuple[str, Callable[[Any], Any] | None], ...]
     #: (field, spec.to_json or None for the identity)
     json: tuple[tuple[str, Callable[[Any], Any] | None], ...]
