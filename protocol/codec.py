@@ -16,6 +16,7 @@ the field. So this path accepts a subset of what the reference accepts, with the
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
@@ -167,6 +168,7 @@ class Compiled:
             "cls": cls,
             "new": object.__new__,
             "array": np.array,
+            "chain": itertools.chain.from_iterable,
             "F64": np.float64,
             "Unaccepted": _Unaccepted,
             "isfinite": math.isfinite,
@@ -186,14 +188,28 @@ class Compiled:
                     env[f"convert{j}"] = convert
                     body += [f"d[{name!r}] = convert{j}(s.{name}, lengths)"]
                 continue
-            body += [
-                "try:",
-                f"    a = array(s.{name}, dtype=F64)",
-                "except ValueError:",  # ragged
-                "    raise Unaccepted from None",
-                f"if a.ndim != {spec._ndim}:",
-                "    return bound(s)",
-            ]
+            if spec._ndim == 2:
+                # rows of floats (msgspec checked them): one flat list and a reshape, a fraction of numpy's walk of
+                # the nested lists; an empty one keeps numpy's reading (its hidden axis: bound(s))
+                body += [
+                    f"v = s.{name}",
+                    "if v:",
+                    "    c = len(v[0])",
+                    "    if len(set(map(len, v))) != 1:",  # ragged
+                    "        raise Unaccepted",
+                    "    a = array(list(chain(v)), dtype=F64).reshape(len(v), c)",
+                    "else:",
+                    "    return bound(s)",
+                ]
+            else:
+                body += [
+                    "try:",
+                    f"    a = array(s.{name}, dtype=F64)",
+                    "except ValueError:",  # ragged
+                    "    raise Unaccepted from None",
+                    f"if a.ndim != {spec._ndim}:",
+                    "    return bound(s)",
+                ]
             if spec.nan_ok:
                 body += ["if a.size and not isfinite(finite_hint(a)) and isinf(a).any():", "    raise Unaccepted"]
             body += ["a.setflags(write=False)", f"d[{name!r}] = a"]
