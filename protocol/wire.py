@@ -3,6 +3,8 @@ decoding, the JSON view and the JSON Schema, all driven by the field specs
 (:mod:`rdlmpc.protocol.fields`). The message types are in :mod:`rdlmpc.protocol.messages`.
 Decoding and encoding go through the compiled codec (:mod:`rdlmpc.protocol.codec`, msgspec Structs made
 from the same specs); what it does not accept outright is decoded here, by the specs, which give the reason.
+A node's own messages are built and mapped for the wire by code generated from the specs once per type
+(:mod:`rdlmpc.protocol.builders`).
 """
 
 from __future__ import annotations
