@@ -40,11 +40,6 @@ if TYPE_CHECKING:
 _MISSING = object()
 
 
-def _own_is_generic(spec: Spec) -> bool:
-    """Whether the spec's ``own`` is one this module knows how to inline (else the generated code calls it)."""
-    return type(spec) in (IntSpec, FloatSpec, StrSpec, BoolSpec, ArraySpec)
-
-
 def _field_code(j: int, fname: str, spec: Spec, env: dict[str, Any]) -> list[str]:
     """The lines that check ``v`` (the given value of field ``fname``) and store it in ``d``, as ``spec.own`` does."""
     own, owner = f"own{j}", f"owner{j}"
@@ -66,7 +61,7 @@ def _field_code(j: int, fname: str, spec: Spec, env: dict[str, Any]) -> list[str
         return [
             f"if type(v) is not ndarray or v.dtype is not F64 or v.ndim != {spec._ndim}:",  # type: ignore[attr-defined]
             "    raise Untrusted",
-            "v = v.copy()",  # the constructor's values (a C-ordered copy where it keeps the given order: no matter)
+            "v = v.copy()",  # C order (the constructor keeps a Fortran order: the same values and bytes)
             # finite_hint inline: a number finite only if every element is
             f"if not isfinite(sum(v.{flat}()) if v.size <= {SMALL_ARRAY} else vdot(v, v)):",
             f"    check_finite({owner}, v, nan_ok{j})",
