@@ -349,20 +349,25 @@ def _dual_minimiser_array(lam_H: Array, bt2: Array, beta: float) -> tuple[Array,
     # Otherwise Newton on phi(lam) = 1/||z(lam)|| - 1/sqrt(beta) (Moré-Sorensen), which is concave and
     # increasing, so from the left of the root every iterate stays left of it and increases.
     sb = np.sqrt(beta)
-    for _ in range(NEWTON_STEPS):
-        d = lam[:, None] - lam_H
-        n2 = _add(bt2 / d**2, axis=1)
-        need = n2 > beta * (1.0 + NEWTON_RTOL)
-        if not need.any():
-            break
-        nz = np.sqrt(n2)
-        dn2 = -2.0 * _add(bt2 / d**3, axis=1)  # d ||z||^2 / d lam
-        phi = 1.0 / nz - 1.0 / sb
-        dphi = -0.5 * dn2 / nz**3
-        step = np.where(need, -phi / np.where(dphi > 0, dphi, 1.0), 0.0)
-        lam = lam + np.maximum(step, 0.0)
-    else:  # not converged: d at the last iterate (after a break, the d of the test is that one)
-        d = lam[:, None] - lam_H
+    # This version takes what overflows on Python floats (the scalar path hands it over), and a point ball
+    # (beta 1e-300) makes the steps huge: bt2 / d^2 = inf is ||z|| = inf (need, and phi = -1/sqrt(beta): a step
+    # of 1/sqrt(beta) right), d^3 = inf a zero term, and dphi nan or 0 takes the step with slope 1, as a
+    # non-positive slope does. Those values are the answer, not an accident: numpy is not to warn of them.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for _ in range(NEWTON_STEPS):
+            d = lam[:, None] - lam_H
+            n2 = _add(bt2 / d**2, axis=1)
+            need = n2 > beta * (1.0 + NEWTON_RTOL)
+            if not need.any():
+                break
+            nz = np.sqrt(n2)
+            dn2 = -2.0 * _add(bt2 / d**3, axis=1)  # d ||z||^2 / d lam
+            phi = 1.0 / nz - 1.0 / sb
+            dphi = -0.5 * dn2 / nz**3
+            step = np.where(need, -phi / np.where(dphi > 0, dphi, 1.0), 0.0)
+            lam = lam + np.maximum(step, 0.0)
+        else:  # not converged: d at the last iterate (after a break, the d of the test is that one)
+            d = lam[:, None] - lam_H
     return lam, d
 
 
