@@ -32,9 +32,8 @@ from __future__ import annotations
 import json
 import logging
 import sys
-import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from importlib import metadata as importlib_metadata
 
 import zenoh
@@ -129,11 +128,15 @@ def versions() -> dict[str, str]:
 RECORDER_IO_FAILED = 3
 #: How long the recorder waits, once the plant has finished, for the nodes' ``stopped`` events [s].
 LINGER = 3.0
-#: Longest sleep of the recording loop between two drains when nothing arrives [s].
-IDLE = 0.25
-#: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
-#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes).
-DRAIN_BATCH = 0.01
+#: How long the recording loop sleeps when the FIFO is empty [s]: a tick's burst is then taken in one
+#: pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes, and each
+#: sample's time is the router's, not the recorder's: :func:`receipt_ns`).
+POLL = 0.01
+#: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
+#: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards
+#: the recorder cannot take: at N = 64 in real time (about 2,000 samples a second) it is minutes of
+#: backlog.
+RX_CAPACITY = 1 << 20
 #: How long the recorder waits for its own ``stopped`` event to come back and be written [s],
 #: and its poll meanwhile.
 OWN_STOP_WAIT = 2.0
@@ -178,63 +181,80 @@ def run_recorder(
     return 0
 
 
+def receipt_ns(sample: zenoh.Sample) -> int:
+    """When ``sample`` reached the run's router [ns since the epoch]: the timestamp the router gives
+    every sample without one (Zenoh's hybrid logical clock, on the router's wall clock), else (a router
+    with timestamping off) now, when the recorder takes it."""
+    ts = sample.timestamp
+    if ts is None:
+        return time.time_ns()
+    if _NTP64:
+        return ts.get_time_as_ntp64().as_nanos()
+    return int(ts.get_time().timestamp() * 1e9)  # zenoh-python before 1.5: a datetime (microseconds)
+
+
+#: zenoh-python has ``Timestamp.get_time_as_ntp64`` (the integer nanoseconds, no datetime on the way)
+_NTP64 = hasattr(zenoh.Timestamp, "get_time_as_ntp64")
+
+
 def _record(
     cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None, linger: float, rec: McapRecorder, stop
 ) -> None:
     """The run, recorded into ``rec`` until it is over or ``stop`` is set, and the session closed.
 
-    One function, longer than most: the Zenoh callback, the drain and the loop share the queue
-    and the run's state (finished, who has stopped), which reads best in one place.
+    One function, longer than most: the drain and the loop share the run's state (finished, who has
+    stopped), which reads best in one place.
     """
     waiting = waited_for(cfg, RECORDER)
     expected: Counter[str] = Counter()  # data messages the stopped nodes say they sent, by type
-    inbox: deque[tuple[str, bytes, int]] = deque()  # append/popleft are atomic: no lock needed
-    wake = threading.Event()
     state = {"finished_at": None, "own_stop": False}
     with NodeTransport(RECORDER, run, connect, cfg.n_agents, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
+        assert tr.session is not None
+        # Zenoh's own FIFO: the receiving thread queues each sample in Rust, no Python and no GIL on the
+        # receive path; this thread takes them in batches (module notes)
+        sub = tr.session.declare_subscriber(all_keys(run), zenoh.handlers.FifoChannel(RX_CAPACITY))
+        fifo = sub.handler  # outlives the subscriber: what was queued before its undeclaration is still taken
+        limited = tr.rate_limited if tr.limits is not None else None
 
-        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
-            key, data = str(sample.key_expr), sample.payload.to_bytes()
-            if tr.limits is not None and tr.rate_limited(key, data):
-                return  # over its key's budget and not a new tick: not recorded, counted
-            inbox.append((key, data, time.time_ns()))
-            wake.set()
-
-        def drain() -> None:
-            """Write everything queued, in arrival order; follow the run's events."""
-            while inbox:
-                key, data, t = inbox.popleft()
-                rec.write(key, data, t)
+        def drain() -> int:
+            """Write everything queued, in arrival order; follow the run's events. How many were taken."""
+            n = 0
+            write, take = rec.write, fifo.try_recv
+            while (sample := take()) is not None:
+                n += 1
+                key, data = str(sample.key_expr), sample.payload.to_bytes()
+                if limited is not None and limited(key, data):
+                    continue  # over its key's budget and not a new tick: not recorded, counted
+                write(key, data, receipt_ns(sample))
                 if key.endswith("/events"):
-                    try:
-                        ev = RunEvent.decode(data, run=run)
-                    except Exception:
-                        continue  # recorded as received; rejected ones are counted by the writer
-                    if ev.node != _sender(key):
-                        # the key names the sender (the ACL makes it true); a content that disagrees is ignored
-                        continue
-                    if ev.event == "stopped" and ev.node == RECORDER:
-                        state["own_stop"] = True
-                    if ev.event == "finished" and ev.node == PLANT and state["finished_at"] is None:
-                        state["finished_at"] = time.monotonic()
-                    if ev.event == "stopped":
-                        waiting.discard(ev.node)
-                        expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
+                    _follow(key, data)
+            return n
+
+        def _follow(key: str, data: bytes) -> None:
+            try:
+                ev = RunEvent.decode(data, run=run)
+            except Exception:
+                return  # recorded as received; rejected ones are counted by the writer
+            if ev.node != _sender(key):
+                # the key names the sender (the ACL makes it true); a content that disagrees is ignored
+                return
+            if ev.event == "stopped" and ev.node == RECORDER:
+                state["own_stop"] = True
+            if ev.event == "finished" and ev.node == PLANT and state["finished_at"] is None:
+                state["finished_at"] = time.monotonic()
+            if ev.event == "stopped":
+                waiting.discard(ev.node)
+                expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
 
         def idle(timeout: float) -> None:
-            if wake.wait(timeout):
-                time.sleep(DRAIN_BATCH)
-            wake.clear()
+            time.sleep(timeout)
             rec.maybe_flush()
             tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
-            tr.counters["recorded.queued"] = len(inbox)
 
-        assert tr.session is not None
-        sub = tr.session.declare_subscriber(all_keys(run), on_sample)
         settle()  # before the run's messages come: what the recorder built so far stays out of full collections
         tr.ready()
         while not stop.is_set():
-            drain()
+            taken = drain()
             if rec.failed is not None:
                 tr.event("failed", rec.failed)  # the launcher ends the run with this line
                 break  # disk full or the like: the run cannot be recorded, so it must not go on
@@ -250,15 +270,19 @@ def _record(
                     short = {t: n - rec.by_type[t] for t, n in expected.items() if rec.by_type[t] < n}
                     log.warning("run finished but messages the nodes sent never arrived %s; closing the file", short)
                 break
-            idle(IDLE)
+            if not taken:
+                idle(POLL)
         # Our own last message (with its counters) goes into the file too: local delivery, bounded wait.
         tr.stopped()
         deadline = time.monotonic() + OWN_STOP_WAIT
         while not state["own_stop"] and time.monotonic() < deadline:
-            idle(OWN_STOP_POLL)
-            drain()
+            if not drain():
+                idle(OWN_STOP_POLL)
         sub.undeclare()
-        drain()
+        try:
+            drain()
+        except zenoh.ZError:  # "empty and closed": everything queued before the undeclaration is written
+            pass
         rec.add_metadata(
             "rdlmpc.stop",
             {"reason": "signal" if stop.is_set() else "run finished", "missing_stops": ",".join(sorted(waiting))},
