@@ -398,22 +398,35 @@ class McapRecorder:
 
     def _received(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
         """The raw path: write and keep ``payload`` if its envelope is what its key's type, run and
-        link or node say, and its tick reads; False (nothing written) for the strict path to judge."""
+        link or node say, and its tick reads; False (nothing written) for the strict path to judge.
+        What :meth:`_add` does, inline, with the key's channel and sequence in its :class:`Receipt`."""
         rc = self._receipts.get(key, UNSEEN)
         if rc is UNSEEN:
             rc = self._receipts[key] = receipt_for(key, self._run, self._n_links)
         if rc is None or not payload.startswith(rc.head):  # type: ignore[union-attr]
             return False
-        tick = wire_tick(payload, len(rc.head))  # type: ignore[union-attr]
+        tick = wire_tick(payload, rc.size)  # type: ignore[union-attr]
         if tick is None or not payload.startswith(rc.after, tick[1]):  # type: ignore[union-attr]
             return False
-        cls = rc.cls  # type: ignore[union-attr]
         if self._sim_clock is not None:
-            log_time = tick_time(self._sim_clock, cls, tick[0], self._sim_now)
-            self._sim_now = max(self._sim_now or log_time, log_time)
-        self._add(self._channel("raw", key, cls), key, log_time, payload, publish_time)
+            log_time = tick_time(self._sim_clock, rc.cls, tick[0], self._sim_now)  # type: ignore[union-attr]
+            if self._sim_now is None or log_time > self._sim_now:
+                self._sim_now = log_time
+        cid = rc.cid  # type: ignore[union-attr]
+        if cid is None:
+            cid = rc.cid = self._channel("raw", key, rc.cls)  # type: ignore[union-attr]
+        seq = self._seq[cid] + 1  # shared with the strict path (_add), which may write the same channel
+        self._seq[cid] = seq
+        if self._appender.ok:
+            self._appender.add(cid, seq & 0xFFFFFFFF, log_time, publish_time, payload)
+        else:
+            self._writer.add_message(
+                channel_id=cid, log_time=log_time, data=payload, publish_time=publish_time, sequence=seq & 0xFFFFFFFF
+            )
+        self.counts[key] += 1
+        self._pending = True
         self.written += 1
-        self.by_type[cls.__name__] += 1
+        self.by_type[rc.name] += 1  # type: ignore[union-attr]
         self._keep(key, payload, log_time, publish_time)
         return True
 

@@ -93,12 +93,16 @@ class Appender:
 
 class Receipt:
     """What every valid payload on one key begins with (:meth:`Message.wire_head`), and the bytes
-    after its tick (the link or node its key names), for the check at receipt."""
+    after its tick (the link or node its key names), for the check at receipt; with what the raw path
+    writes for the key once one passes (its type's name, its raw channel), so that a payload costs one
+    lookup."""
 
-    __slots__ = ("cls", "head", "after")
+    __slots__ = ("cls", "head", "after", "size", "name", "cid")
 
     def __init__(self, cls: type[Message], head: bytes, after: bytes) -> None:
         self.cls, self.head, self.after = cls, head, after
+        self.size, self.name = len(head), cls.__name__
+        self.cid: int | None = None  #: the key's raw channel, registered with its first valid payload
 
 
 def receipt_for(key: str, run: str | None, n_links: int | None) -> Receipt | None:
