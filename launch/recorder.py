@@ -32,8 +32,10 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from importlib import metadata as importlib_metadata
 
 import zenoh
@@ -128,10 +130,12 @@ def versions() -> dict[str, str]:
 RECORDER_IO_FAILED = 3
 #: How long the recorder waits, once the plant has finished, for the nodes' ``stopped`` events [s].
 LINGER = 3.0
-#: How long the recording loop sleeps when the FIFO is empty [s]: a tick's burst is then taken in one
-#: pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes, and each
-#: sample's time is the router's, not the recorder's: :func:`receipt_ns`).
-POLL = 0.01
+#: Longest sleep of the recording loop between two drains when nothing arrives [s].
+IDLE = 0.25
+#: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
+#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes, and
+#: each sample's time is the router's, not the recorder's: :func:`receipt_ns`).
+DRAIN_BATCH = 0.01
 #: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
 #: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards
 #: the recorder cannot take: at N = 64 in real time (about 2,000 samples a second) it is minutes of
@@ -197,6 +201,54 @@ def receipt_ns(sample: zenoh.Sample) -> int:
 _NTP64 = hasattr(zenoh.Timestamp, "get_time_as_ntp64")
 
 
+class Batches:
+    """The samples of Zenoh's FIFO ``fifo``, in arrival order, a burst at a time.
+
+    A thread of its own blocks in the FIFO's ``recv`` (in Rust, without the GIL) for the first sample of a
+    burst, hands it over, sets :attr:`wake` and waits until :meth:`take` has emptied the FIFO behind it;
+    so each burst wakes each thread once, whatever its size, and no Python runs on Zenoh's receiving
+    thread. The FIFO is only read by :meth:`take` while the watcher waits, which keeps the order. Once the
+    subscriber is undeclared, the watcher's ``recv`` ends when the FIFO is empty: :attr:`closed`.
+    """
+
+    def __init__(self, fifo: zenoh.handlers.Handler) -> None:
+        self._fifo = fifo
+        self._first: list[zenoh.Sample] = []  # the sample the watcher took, until take() has it
+        self.wake = threading.Event()
+        self._taken = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="recorder-fifo", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while True:
+            try:
+                sample = self._fifo.recv()
+            except zenoh.ZError:  # "empty and closed": the subscriber is undeclared and all of it taken
+                self.wake.set()
+                return
+            self._first.append(sample)
+            self.wake.set()
+            self._taken.wait()
+            self._taken.clear()
+
+    @property
+    def closed(self) -> bool:
+        return not self._thread.is_alive() and not self._first
+
+    def take(self) -> Iterator[zenoh.Sample]:
+        """Every sample queued now, oldest first; none unless the watcher has handed one over."""
+        if not self._first:
+            return
+        self.wake.clear()  # before the watcher is let go: it sets it again with the next burst
+        try:
+            yield self._first.pop()
+            take = self._fifo.try_recv
+            while (sample := take()) is not None:
+                yield sample
+        finally:
+            self._taken.set()
+
+
 def _record(
     cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None, linger: float, rec: McapRecorder, stop
 ) -> None:
@@ -213,22 +265,19 @@ def _record(
         # Zenoh's own FIFO: the receiving thread queues each sample in Rust, no Python and no GIL on the
         # receive path; this thread takes them in batches (module notes)
         sub = tr.session.declare_subscriber(all_keys(run), zenoh.handlers.FifoChannel(RX_CAPACITY))
-        fifo = sub.handler  # outlives the subscriber: what was queued before its undeclaration is still taken
+        batches = Batches(sub.handler)  # the handler outlives the subscriber: what it queued is still taken
         limited = tr.rate_limited if tr.limits is not None else None
 
-        def drain() -> int:
-            """Write everything queued, in arrival order; follow the run's events. How many were taken."""
-            n = 0
-            write, take = rec.write, fifo.try_recv
-            while (sample := take()) is not None:
-                n += 1
+        def drain() -> None:
+            """Write everything queued, in arrival order; follow the run's events."""
+            write = rec.write
+            for sample in batches.take():
                 key, data = str(sample.key_expr), sample.payload.to_bytes()
                 if limited is not None and limited(key, data):
                     continue  # over its key's budget and not a new tick: not recorded, counted
                 write(key, data, receipt_ns(sample))
                 if key.endswith("/events"):
                     _follow(key, data)
-            return n
 
         def _follow(key: str, data: bytes) -> None:
             try:
@@ -247,14 +296,15 @@ def _record(
                 expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
 
         def idle(timeout: float) -> None:
-            time.sleep(timeout)
+            if batches.wake.wait(timeout):
+                time.sleep(DRAIN_BATCH)
             rec.maybe_flush()
             tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
 
         settle()  # before the run's messages come: what the recorder built so far stays out of full collections
         tr.ready()
         while not stop.is_set():
-            taken = drain()
+            drain()
             if rec.failed is not None:
                 tr.event("failed", rec.failed)  # the launcher ends the run with this line
                 break  # disk full or the like: the run cannot be recorded, so it must not go on
@@ -270,19 +320,17 @@ def _record(
                     short = {t: n - rec.by_type[t] for t, n in expected.items() if rec.by_type[t] < n}
                     log.warning("run finished but messages the nodes sent never arrived %s; closing the file", short)
                 break
-            if not taken:
-                idle(POLL)
+            idle(IDLE)
         # Our own last message (with its counters) goes into the file too: local delivery, bounded wait.
         tr.stopped()
         deadline = time.monotonic() + OWN_STOP_WAIT
         while not state["own_stop"] and time.monotonic() < deadline:
-            if not drain():
-                idle(OWN_STOP_POLL)
-        sub.undeclare()
-        try:
+            idle(OWN_STOP_POLL)
             drain()
-        except zenoh.ZError:  # "empty and closed": everything queued before the undeclaration is written
-            pass
+        sub.undeclare()
+        while not batches.closed:  # what was queued before the undeclaration, to the last sample
+            idle(OWN_STOP_POLL)
+            drain()
         rec.add_metadata(
             "rdlmpc.stop",
             {"reason": "signal" if stop.is_set() else "run finished", "missing_stops": ",".join(sorted(waiting))},
