@@ -245,6 +245,8 @@ class Batches:
             take = self._fifo.try_recv
             while (sample := take()) is not None:
                 yield sample
+        except zenoh.ZError:  # "empty and closed" (undeclared): the watcher's recv says so too, and ends
+            pass
         finally:
             self._taken.set()
 

@@ -720,3 +720,26 @@ def test_a_signal_ends_the_view_pass_and_the_file_still_closes(tmp_path):
     log = read_run(path)
     assert not log.truncated and len(log.messages) == len(ALL)
     assert log.metadata["rdlmpc.views"]["without_view"] == str(len(ALL) - 256)
+
+
+def test_a_key_written_by_both_paths_numbers_its_records_once(tmp_path):
+    """A payload whose envelope is not the one the receipt check knows (its map in another order) goes
+    the strict way; on the same key as payloads of the raw path, both write one channel whose sequence
+    numbers run 1, 2, 3, ... in the order written."""
+    msgs = [Measurement(run=RUN, k=k, link=1, y=[float(k)], t=0.1 * k) for k in range(6)]
+    key = key_for(msgs[0])
+
+    def reordered(m: Measurement) -> bytes:
+        return msgpack.packb(dict(reversed(list(msgpack.unpackb(m.encode()).items()))), use_bin_type=True)
+
+    payloads = [m.encode() if k % 2 == 0 else reordered(m) for k, m in enumerate(msgs)]
+    assert not payloads[1].startswith(Measurement.wire_head(RUN))  # the strict path's, indeed
+    path = tmp_path / "both.mcap"
+    with McapRecorder(path, metadata=META, run=RUN, n_links=N) as rec:
+        for t, p in enumerate(payloads):
+            assert rec.write(key, p, t + 1)
+    with path.open("rb") as f:
+        records = [(ch.topic, msg.sequence, msg.data) for _, ch, msg in make_reader(f).iter_messages()]
+    raw = [(seq, data) for topic, seq, data in records if topic == key]
+    assert raw == list(enumerate(payloads, start=1))
+    assert [m for _, _, m in read_run(path).messages] == msgs
