@@ -7,7 +7,8 @@ Run::
 A router in this process; a recorder process (``rdlmpc record``, the node ``rdlmpc run`` starts, under the
 interpreter of each side, so each with its own rdlmpc); the valid raw messages of ``RUN.mcap`` (a lockstep
 run: each tick's messages share a log time) published from the router's own session, one tick's burst every
-``--period`` seconds, in the file's order, the original recorder's own messages left out. Its CPU
+``--period`` seconds (spread over ``--spread`` seconds, as a run's come in over its tick), in the file's
+order, the original recorder's own messages left out, ``--loops`` times over. Its CPU
 (``/proc/<pid>/task/*/stat``: every thread, and the main thread apart) is read before the first tick and
 ``SETTLE_S`` after the last, and divided by the ticks; then the run's last events (the plant's ``finished``,
 the nodes' ``stopped``) go out, and the recorder makes its views, closes its file and exits, which must
@@ -67,24 +68,28 @@ def ticks_of(path: Path) -> tuple[str, dict, list[list[tuple[str, bytes]]], list
     return run, cfg, [ticks[t] for t in sorted(ticks)], last
 
 
-def _cpu(pid: int) -> tuple[float, float]:
-    """(every thread, the main thread) CPU of ``pid`` [s]."""
-    total = main = 0.0
+def _cpu(pid: int) -> dict[str, float]:
+    """CPU of ``pid`` [s] by thread kind (``main``, ``python`` for its other Python threads, Zenoh's by
+    name: ``rx``, ``tx``, ``app``, ...)."""
+    out: dict[str, float] = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
             with open(f"/proc/{pid}/task/{tid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
+                st = f.read()
         except OSError:
             continue
-        s = (int(fields[11]) + int(fields[12])) / _CLK
-        total += s
-        main += s if int(tid) == pid else 0.0
-    return total, main
+        comm, fields = st[st.index("(") + 1 : st.rindex(")")], st.rsplit(")", 1)[1].split()
+        kind = "main" if int(tid) == pid else "python" if comm.startswith("python") else comm.rstrip("0123456789-")
+        out[kind] = out.get(kind, 0.0) + (int(fields[11]) + int(fields[12])) / _CLK
+    return out
 
 
-def one(python: str, path: Path, period: float, tmp: Path) -> tuple[float, float, int, int]:
-    """One recorder under ``python``: (ms of CPU per tick, of it the main thread's, messages published, in its file)."""
+def one(
+    python: str, path: Path, period: float, spread: float, loops: int, tmp: Path
+) -> tuple[dict[str, float], int, int]:
+    """One recorder under ``python``: (ms of CPU per tick by thread kind, messages published, in its file)."""
     run, cfg, ticks, last = ticks_of(path)
+    ticks = ticks * loops
     conf = tmp / "config.json"
     conf.write_text(json.dumps(cfg))
     out = tmp / "rec.mcap"
@@ -108,8 +113,11 @@ def one(python: str, path: Path, period: float, tmp: Path) -> tuple[float, float
             c0 = _cpu(proc.pid)
             t_next = time.monotonic()
             for burst in ticks:
+                gap = spread / len(burst)
                 for key, data in burst:
                     put(key, data)
+                    if gap > 0:
+                        time.sleep(gap)
                 t_next += period
                 time.sleep(max(0.0, t_next - time.monotonic()))
             time.sleep(SETTLE_S)
@@ -131,7 +139,8 @@ def one(python: str, path: Path, period: float, tmp: Path) -> tuple[float, float
             if ch.message_encoding == "msgpack" and "/recorder/" not in ch.topic
         )
     n = len(ticks)
-    return (c1[0] - c0[0]) / n * 1e3, (c1[1] - c0[1]) / n * 1e3, published, recorded
+    per = {k: (v - c0.get(k, 0.0)) / n * 1e3 for k, v in c1.items()}
+    return per, published, recorded
 
 
 def main() -> None:
@@ -140,27 +149,35 @@ def main() -> None:
     ap.add_argument("--ab", metavar="OLD_PYTHON", help="the interpreter of the old tree (its rdlmpc installed)")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each side")
     ap.add_argument("--period", type=float, default=0.1, help="seconds between two ticks' bursts")
+    ap.add_argument(
+        "--spread",
+        type=float,
+        default=0.0,
+        help="seconds over which a tick's messages go out, evenly (as a run's come in over its tick); 0: at once",
+    )
+    ap.add_argument("--loops", type=int, default=1, help="the recording's ticks sent this many times over")
     args = ap.parse_args()
     sides = {"new": sys.executable} if args.ab is None else {"old": args.ab, "new": sys.executable}
     order = [name for r in range(args.repeat) for name in (list(sides) if r % 2 == 0 else list(sides)[::-1])]
-    res: dict[str, list[tuple[float, float]]] = {name: [] for name in sides}
-    n_ticks = len(ticks_of(args.recording)[2])
-    print(f"{args.recording}: {n_ticks} ticks, one every {args.period:g} s")
+    res: dict[str, list[dict[str, float]]] = {name: [] for name in sides}
+    n_ticks = len(ticks_of(args.recording)[2]) * args.loops
+    print(f"{args.recording}: {n_ticks} ticks, one every {args.period:g} s, each spread over {args.spread:g} s")
     for name in order:
         with tempfile.TemporaryDirectory() as tmp:
             load = os.getloadavg()[0]
-            total, main_, published, recorded = one(sides[name], args.recording, args.period, Path(tmp))
-        res[name].append((total, main_))
+            per, published, recorded = one(sides[name], args.recording, args.period, args.spread, args.loops, Path(tmp))
+        per["all"] = sum(per.values())
+        res[name].append(per)
         lost = "" if recorded == published else f"  RECORDED {recorded} OF {published}"
-        print(
-            f"  {name}: load {load:5.1f}  {total:6.2f} ms of CPU per tick (main thread {main_:5.2f}){lost}", flush=True
-        )
-    print("medians, ms of the recorder's CPU per tick (all threads / main thread):")
+        kinds = "  ".join(f"{k} {v:.2f}" for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if k != "all")
+        print(f"  {name}: load {load:5.1f}  {per['all']:6.2f} ms of CPU per tick ({kinds}){lost}", flush=True)
+    print("medians, ms of the recorder's CPU per tick:")
+    kinds = sorted({k for v in res.values() for r in v for k in r}, key=lambda k: (k != "all", k != "main", k))
     for name, v in res.items():
-        print(f"  {name}: {statistics.median(t for t, _ in v):6.2f} / {statistics.median(m for _, m in v):5.2f}")
+        print(f"  {name}: " + "  ".join(f"{k} {statistics.median(r.get(k, 0.0) for r in v):.2f}" for k in kinds))
     if len(sides) == 2:
-        ratio = statistics.median(t for t, _ in res["new"]) / statistics.median(t for t, _ in res["old"])
-        print(f"  new/old: {ratio:.2f}")
+        ratio = statistics.median(r["all"] for r in res["new"]) / statistics.median(r["all"] for r in res["old"])
+        print(f"  new/old (all threads): {ratio:.2f}")
 
 
 if __name__ == "__main__":
