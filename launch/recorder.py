@@ -1,10 +1,13 @@
 """The recorder node: every sample of the run into one MCAP file, as received.
 
-Subscribes ``rdlmpc/<run>/v1/**``. The Zenoh callback only appends ``(key, bytes, receive time)``
-to an in-process queue; the main thread writes. A callback that wrote itself (decode, JSON view,
-compression) let the router's queue towards the recorder fill whenever the recorder was short of
-CPU, and the router drops what does not fit: at N = 64 on 2 cores a 5 s burst of every message
-type was lost. The queue absorbs such bursts; the recorder catches up after the run if it must.
+Subscribes ``rdlmpc/<run>/v1/**`` into Zenoh's own FIFO: no Python runs on the receiving thread,
+which queues each sample in Rust without the GIL, so the recorder's writing never holds up its
+receipt. A callback that wrote itself (decode, JSON view, compression) let the router's queue
+towards the recorder fill whenever the recorder was short of CPU, and the router drops what does
+not fit: at N = 64 on 2 cores a 5 s burst of every message type was lost. The main thread takes
+the FIFO a burst at a time (:class:`Batches`) and writes; the FIFO absorbs bursts, and the
+recorder catches up after the run if it must. Each sample's time is the router's timestamp
+(:func:`receipt_ns`), not the moment the recorder gets to it.
 
 During the run each sample is one raw record (msgpack, as received), after the receipt check
 of :class:`~rdlmpc.protocol.mcaplog.McapRecorder` (its key, its envelope, its size): no decode,
@@ -58,10 +61,10 @@ from .provenance import from_env as provenance_from_env
 
 log = logging.getLogger("rdlmpc")
 
-#: GIL switch interval of the recorder process [s] (Python's default is ten times longer). While
-#: the main thread writes, the Zenoh callback waits for the GIL up to one interval per sample, and
-#: the callback must keep pace with the router, or the router's queue towards the recorder fills
-#: and drops what does not fit (``benchmarks/callback_gil.py``; the figures in docs/performance.md).
+#: GIL switch interval of the recorder process [s] (Python's default is ten times longer): how long the
+#: FIFO's watcher (:class:`Batches`, once a burst) and the heartbeat wait for the GIL while the main thread
+#: writes. It was set for a Python callback that took every sample (``benchmarks/callback_gil.py``); now
+#: no Python is on the receive path, and it only bounds those two threads' waits.
 SWITCH_INTERVAL = 5e-4
 
 

@@ -56,14 +56,15 @@ and needs neither.
 
 Times
 -----
-``publish_time`` is when the recorder received the sample (its wall clock, ns), always.
+``publish_time`` is when the sample reached the run's router (the timestamp the router gives it, its
+wall clock, ns; the recorder's clock when it takes the sample, if the router stamps none), always.
 ``log_time`` is the same in real time; in lockstep (``sim_clock``) it is simulated time,
 ``t0 + k Ts`` for a message of tick ``k``, so Foxglove's timeline shows the simulated
 seconds evenly (a lockstep run computes 20 s of simulation in a few wall seconds, unevenly).
 A sample without a tick (one that does not decode) gets the newest tick's time, and so does a
 node log record stamped with an older tick than the newest (the recorder's own records carry
 tick 0: it has no tick of its own), so that a log line never sits before what it comments on.
-:func:`read_run` returns the receive times.
+:func:`read_run` returns these receive times.
 
 Durability
 ----------

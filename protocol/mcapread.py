@@ -40,7 +40,7 @@ class RunLog:
     metadata : dict[str, dict[str, str]]
     messages : list of (key, received_ns, Message)
         Valid samples in file order, decoded with the current definitions, with the
-        recorder's receive time (the record's ``publish_time``).
+        receive time (the record's ``publish_time``: when the run's router had it).
     counts : dict[str, int]
         Messages per channel topic (raw keys, views such as ``/link/0/estimate``,
         ``/log``, ``/rejected``).
