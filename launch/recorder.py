@@ -63,8 +63,7 @@ log = logging.getLogger("rdlmpc")
 
 #: GIL switch interval of the recorder process [s] (Python's default is ten times longer): how long the
 #: FIFO's watcher (:class:`Batches`, once a burst) and the heartbeat wait for the GIL while the main thread
-#: writes. It was set for a Python callback that took every sample (``benchmarks/callback_gil.py``); now
-#: no Python is on the receive path, and it only bounds those two threads' waits.
+#: writes (``benchmarks/callback_gil.py`` measures such waits). No Python is on the receive path itself.
 SWITCH_INTERVAL = 5e-4
 
 
@@ -140,9 +139,8 @@ IDLE = 0.25
 #: each sample's time is the router's, not the recorder's: :func:`receipt_ns`).
 DRAIN_BATCH = 0.01
 #: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
-#: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards
-#: the recorder cannot take: at N = 64 in real time (about 2,000 samples a second) it is minutes of
-#: backlog.
+#: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards the
+#: recorder cannot take; this many is minutes of the largest runs' traffic.
 RX_CAPACITY = 1 << 20
 #: How long the recorder waits for its own ``stopped`` event to come back and be written [s],
 #: and its poll meanwhile.
