@@ -224,7 +224,9 @@ class Batches:
         while True:
             try:
                 sample = self._fifo.recv()
-            except zenoh.ZError:  # "empty and closed": the subscriber is undeclared and all of it taken
+            except Exception as exc:  # noqa: BLE001 - the thread's end, whatever ends it
+                if not isinstance(exc, zenoh.ZError):  # ZError: "empty and closed", the subscriber undeclared
+                    log.error("the recorder's FIFO watcher stopped (%r); reading the FIFO on each wake-up", exc)
                 self.wake.set()
                 return
             self._first.append(sample)
@@ -234,15 +236,19 @@ class Batches:
 
     @property
     def closed(self) -> bool:
+        """The watcher has ended (the subscriber undeclared and the FIFO empty) and handed over all it took."""
         return not self._thread.is_alive() and not self._first
 
     def take(self) -> Iterator[zenoh.Sample]:
-        """Every sample queued now, oldest first; none unless the watcher has handed one over."""
-        if not self._first:
+        """Every sample queued now, oldest first: none while the watcher waits for the next burst; once it
+        has ended, what the FIFO holds, read directly."""
+        watching = self._thread.is_alive()
+        if watching and not self._first:
             return
         self.wake.clear()  # before the watcher is let go: it sets it again with the next burst
         try:
-            yield self._first.pop()
+            if self._first:
+                yield self._first.pop()
             take = self._fifo.try_recv
             while (sample := take()) is not None:
                 yield sample
@@ -331,9 +337,11 @@ def _record(
             idle(OWN_STOP_POLL)
             drain()
         sub.undeclare()
-        while not batches.closed:  # what was queued before the undeclaration, to the last sample
+        deadline = time.monotonic() + OWN_STOP_WAIT
+        while not batches.closed and time.monotonic() < deadline:  # what was queued before, to the last sample
             idle(OWN_STOP_POLL)
             drain()
+        drain()
         rec.add_metadata(
             "rdlmpc.stop",
             {"reason": "signal" if stop.is_set() else "run finished", "missing_stops": ",".join(sorted(waiting))},

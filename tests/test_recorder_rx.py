@@ -66,3 +66,24 @@ def test_a_sample_gets_the_routers_timestamp_or_else_the_recorders_clock():
     before = time.time_ns()
     t = receipt_ns(SimpleNamespace(timestamp=None))
     assert before <= t <= time.time_ns()
+
+
+class _BrokenFifo:
+    """A FIFO whose blocking ``recv`` fails (as an unexpected error in Zenoh would), holding ``items``."""
+
+    def __init__(self, items: list[int]) -> None:
+        self.items = list(items)
+
+    def recv(self) -> int:
+        raise RuntimeError("broken")
+
+    def try_recv(self) -> int | None:
+        return self.items.pop(0) if self.items else None
+
+
+def test_if_the_watcher_fails_the_fifo_is_read_on_each_wake_up_and_the_failure_said(caplog):
+    batches = Batches(_BrokenFifo([1, 2, 3]))  # type: ignore[arg-type]
+    assert batches.wake.wait(WAKE_TIMEOUT)  # the watcher's end wakes the loop
+    batches._thread.join(WAKE_TIMEOUT)
+    assert list(batches.take()) == [1, 2, 3] and batches.closed
+    assert any("FIFO watcher stopped (RuntimeError('broken'))" in r.getMessage() for r in caplog.records)
