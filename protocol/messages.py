@@ -47,6 +47,7 @@ __all__ = [
 from ..agents.base import RATE_SOLVE, RATE_TICK, LMICertificate
 from .codec import fast_decode_any
 from .fields import (
+    SMALL_ARRAY,
     ArraySpec,
     BoolSpec,
     CountersSpec,
@@ -107,8 +108,9 @@ class Estimate(Message):
 
     def _check(self) -> None:
         self._symmetric("Estimate.sigma", self.sigma)
-        if self.pi.any():  # zeros (every certain system): nothing to check
-            self._symmetric("Estimate.pi", self.pi)
+        pi = self.pi  # zeros (every certain system): nothing to check; finite, so any() in Python is numpy's
+        if pi.any() if pi.size > SMALL_ARRAY else any(pi.ravel().tolist()):
+            self._symmetric("Estimate.pi", pi)
 
     def _symmetric(self, where: str, s: np.ndarray) -> None:
         if s.shape == (2, 2):
@@ -319,12 +321,12 @@ class Control(Message):
                 values["z_hat"] = np.zeros(p)
             if cert.error_shape.shape != cert.Q.shape:
                 values["error_shape"] = np.full(cert.Q.shape, np.nan)
-        z_radius = cert.z_radius
-        values["z_radius"] = float(z_radius) if np.isfinite(z_radius) and z_radius >= 0 else 0.0
+        z_radius = float(cert.z_radius)
+        values["z_radius"] = z_radius if math.isfinite(z_radius) and z_radius >= 0 else 0.0
         values["lmi_min_eig"] = np.array(cert.lmi_min_eig, dtype=float)
         if detail is not None:
             values["detail"] = detail
-        return cls.trusted(
+        values.update(
             run=run,
             k=k,
             link=link,
@@ -334,8 +336,8 @@ class Control(Message):
             plan=plan,
             certificate=certificate,
             neighbours_missing=tuple(neighbours_missing),
-            **values,
         )
+        return cls._trusted(values)
 
 
 @message_type("plan", version=1, dims={"n": 1})
