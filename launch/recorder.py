@@ -1,10 +1,13 @@
 """The recorder node: every sample of the run into one MCAP file, as received.
 
-Subscribes ``rdlmpc/<run>/v1/**``. The Zenoh callback only appends ``(key, bytes, receive time)``
-to an in-process queue; the main thread writes. A callback that wrote itself (decode, JSON view,
-compression) let the router's queue towards the recorder fill whenever the recorder was short of
-CPU, and the router drops what does not fit: at N = 64 on 2 cores a 5 s burst of every message
-type was lost. The queue absorbs such bursts; the recorder catches up after the run if it must.
+Subscribes ``rdlmpc/<run>/v1/**`` into Zenoh's own FIFO: no Python runs on the receiving thread,
+which queues each sample in Rust without the GIL, so the recorder's writing never holds up its
+receipt. A callback that wrote itself (decode, JSON view, compression) let the router's queue
+towards the recorder fill whenever the recorder was short of CPU, and the router drops what does
+not fit: at N = 64 on 2 cores a 5 s burst of every message type was lost. The main thread takes
+the FIFO a burst at a time (:class:`Batches`) and writes; the FIFO absorbs bursts, and the
+recorder catches up after the run if it must. Each sample's time is the router's timestamp
+(:func:`receipt_ns`), not the moment the recorder gets to it.
 
 During the run each sample is one raw record (msgpack, as received), after the receipt check
 of :class:`~rdlmpc.protocol.mcaplog.McapRecorder` (its key, its envelope, its size): no decode,
@@ -34,7 +37,8 @@ import logging
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
+from collections.abc import Iterator
 from importlib import metadata as importlib_metadata
 
 import zenoh
@@ -57,10 +61,9 @@ from .provenance import from_env as provenance_from_env
 
 log = logging.getLogger("rdlmpc")
 
-#: GIL switch interval of the recorder process [s] (Python's default is ten times longer). While
-#: the main thread writes, the Zenoh callback waits for the GIL up to one interval per sample, and
-#: the callback must keep pace with the router, or the router's queue towards the recorder fills
-#: and drops what does not fit (``benchmarks/callback_gil.py``; the figures in docs/performance.md).
+#: GIL switch interval of the recorder process [s] (Python's default is ten times longer): how long the
+#: FIFO's watcher (:class:`Batches`, once a burst) and the heartbeat wait for the GIL while the main thread
+#: writes (``benchmarks/callback_gil.py`` measures such waits). No Python is on the receive path itself.
 SWITCH_INTERVAL = 5e-4
 
 
@@ -132,8 +135,13 @@ LINGER = 3.0
 #: Longest sleep of the recording loop between two drains when nothing arrives [s].
 IDLE = 0.25
 #: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
-#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes).
+#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes, and
+#: each sample's time is the router's, not the recorder's: :func:`receipt_ns`).
 DRAIN_BATCH = 0.01
+#: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
+#: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards the
+#: recorder cannot take; this many is minutes of the largest runs' traffic.
+RX_CAPACITY = 1 << 20
 #: How long the recorder waits for its own ``stopped`` event to come back and be written [s],
 #: and its poll meanwhile.
 OWN_STOP_WAIT = 2.0
@@ -178,59 +186,130 @@ def run_recorder(
     return 0
 
 
+def receipt_ns(sample: zenoh.Sample) -> int:
+    """When ``sample`` reached the run's router [ns since the epoch]: the timestamp the router gives
+    every sample without one (Zenoh's hybrid logical clock, on the router's wall clock), else (a router
+    with timestamping off) now, when the recorder takes it."""
+    ts = sample.timestamp
+    if ts is None:
+        return time.time_ns()
+    if _NTP64:
+        return ts.get_time_as_ntp64().as_nanos()
+    return int(ts.get_time().timestamp() * 1e9)  # zenoh-python before 1.5: a datetime (microseconds)
+
+
+#: zenoh-python has ``Timestamp.get_time_as_ntp64`` (the integer nanoseconds, no datetime on the way)
+_NTP64 = hasattr(zenoh.Timestamp, "get_time_as_ntp64")
+
+
+class Batches:
+    """The samples of Zenoh's FIFO ``fifo``, in arrival order, a burst at a time.
+
+    A thread of its own blocks in the FIFO's ``recv`` (in Rust, without the GIL) for the first sample of a
+    burst, hands it over, sets :attr:`wake` and waits until :meth:`take` has emptied the FIFO behind it;
+    so each burst wakes each thread once, whatever its size, and no Python runs on Zenoh's receiving
+    thread. The FIFO is only read by :meth:`take` while the watcher waits, which keeps the order. Once the
+    subscriber is undeclared, the watcher's ``recv`` ends when the FIFO is empty: :attr:`closed`.
+    """
+
+    def __init__(self, fifo: zenoh.handlers.Handler) -> None:
+        self._fifo = fifo
+        self._first: list[zenoh.Sample] = []  # the sample the watcher took, until take() has it
+        self.wake = threading.Event()
+        self._taken = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="recorder-fifo", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while True:
+            try:
+                sample = self._fifo.recv()
+            except Exception as exc:  # noqa: BLE001 - the thread's end, whatever ends it
+                if not isinstance(exc, zenoh.ZError):  # ZError: "empty and closed", the subscriber undeclared
+                    log.error("the recorder's FIFO watcher stopped (%r); reading the FIFO on each wake-up", exc)
+                self.wake.set()
+                return
+            self._first.append(sample)
+            self.wake.set()
+            self._taken.wait()
+            self._taken.clear()
+
+    @property
+    def closed(self) -> bool:
+        """The watcher has ended (the subscriber undeclared and the FIFO empty) and handed over all it took."""
+        return not self._thread.is_alive() and not self._first
+
+    def take(self) -> Iterator[zenoh.Sample]:
+        """Every sample queued now, oldest first: none while the watcher waits for the next burst; once it
+        has ended, what the FIFO holds, read directly."""
+        watching = self._thread.is_alive()
+        if watching and not self._first:
+            return
+        self.wake.clear()  # before the watcher is let go: it sets it again with the next burst
+        try:
+            if self._first:
+                yield self._first.pop()
+            take = self._fifo.try_recv
+            while (sample := take()) is not None:
+                yield sample
+        except zenoh.ZError:  # "empty and closed" (undeclared): the watcher's recv says so too, and ends
+            pass
+        finally:
+            self._taken.set()
+
+
 def _record(
     cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None, linger: float, rec: McapRecorder, stop
 ) -> None:
     """The run, recorded into ``rec`` until it is over or ``stop`` is set, and the session closed.
 
-    One function, longer than most: the Zenoh callback, the drain and the loop share the queue
-    and the run's state (finished, who has stopped), which reads best in one place.
+    One function, longer than most: the drain and the loop share the run's state (finished, who has
+    stopped), which reads best in one place.
     """
     waiting = waited_for(cfg, RECORDER)
     expected: Counter[str] = Counter()  # data messages the stopped nodes say they sent, by type
-    inbox: deque[tuple[str, bytes, int]] = deque()  # append/popleft are atomic: no lock needed
-    wake = threading.Event()
     state = {"finished_at": None, "own_stop": False}
     with NodeTransport(RECORDER, run, connect, cfg.n_agents, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
-
-        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: as little as possible
-            key, data = str(sample.key_expr), sample.payload.to_bytes()
-            if tr.limits is not None and tr.rate_limited(key, data):
-                return  # over its key's budget and not a new tick: not recorded, counted
-            inbox.append((key, data, time.time_ns()))
-            wake.set()
+        assert tr.session is not None
+        # Zenoh's own FIFO: the receiving thread queues each sample in Rust, no Python and no GIL on the
+        # receive path; this thread takes them in batches (module notes)
+        sub = tr.session.declare_subscriber(all_keys(run), zenoh.handlers.FifoChannel(RX_CAPACITY))
+        batches = Batches(sub.handler)  # the handler outlives the subscriber: what it queued is still taken
+        limited = tr.rate_limited if tr.limits is not None else None
 
         def drain() -> None:
             """Write everything queued, in arrival order; follow the run's events."""
-            while inbox:
-                key, data, t = inbox.popleft()
-                rec.write(key, data, t)
+            write = rec.write
+            for sample in batches.take():
+                key, data = str(sample.key_expr), sample.payload.to_bytes()
+                if limited is not None and limited(key, data):
+                    continue  # over its key's budget and not a new tick: not recorded, counted
+                write(key, data, receipt_ns(sample))
                 if key.endswith("/events"):
-                    try:
-                        ev = RunEvent.decode(data, run=run)
-                    except Exception:
-                        continue  # recorded as received; rejected ones are counted by the writer
-                    if ev.node != _sender(key):
-                        # the key names the sender (the ACL makes it true); a content that disagrees is ignored
-                        continue
-                    if ev.event == "stopped" and ev.node == RECORDER:
-                        state["own_stop"] = True
-                    if ev.event == "finished" and ev.node == PLANT and state["finished_at"] is None:
-                        state["finished_at"] = time.monotonic()
-                    if ev.event == "stopped":
-                        waiting.discard(ev.node)
-                        expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
+                    _follow(key, data)
+
+        def _follow(key: str, data: bytes) -> None:
+            try:
+                ev = RunEvent.decode(data, run=run)
+            except Exception:
+                return  # recorded as received; rejected ones are counted by the writer
+            if ev.node != _sender(key):
+                # the key names the sender (the ACL makes it true); a content that disagrees is ignored
+                return
+            if ev.event == "stopped" and ev.node == RECORDER:
+                state["own_stop"] = True
+            if ev.event == "finished" and ev.node == PLANT and state["finished_at"] is None:
+                state["finished_at"] = time.monotonic()
+            if ev.event == "stopped":
+                waiting.discard(ev.node)
+                expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
 
         def idle(timeout: float) -> None:
-            if wake.wait(timeout):
+            if batches.wake.wait(timeout):
                 time.sleep(DRAIN_BATCH)
-            wake.clear()
             rec.maybe_flush()
             tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
-            tr.counters["recorded.queued"] = len(inbox)
 
-        assert tr.session is not None
-        sub = tr.session.declare_subscriber(all_keys(run), on_sample)
         settle()  # before the run's messages come: what the recorder built so far stays out of full collections
         tr.ready()
         while not stop.is_set():
@@ -258,6 +337,10 @@ def _record(
             idle(OWN_STOP_POLL)
             drain()
         sub.undeclare()
+        deadline = time.monotonic() + OWN_STOP_WAIT
+        while not batches.closed and time.monotonic() < deadline:  # what was queued before, to the last sample
+            idle(OWN_STOP_POLL)
+            drain()
         drain()
         rec.add_metadata(
             "rdlmpc.stop",
