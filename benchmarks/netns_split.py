@@ -22,7 +22,7 @@ Printed per layout, median over the repeats: the tick latency (median and p99 of
 ``tick_wall`` in the recording, ``rdlmpc replay``'s summary) and the CPU per tick by host, the sum
 over that host's processes of ``utime + stime`` from ``/proc/<pid>/stat``, sampled every
 ``SAMPLE_S`` and taken between the first and the last sample inside the ticking window (first
-measurement to last plant stats, recorder clock); the router's share of host 0 is shown apart.
+measurement to last plant stats, the recording's receipt times); the router's share of host 0 is shown apart.
 Each process's host is read from its ``/proc/<pid>/ns/net`` while it runs. In the loopback layout
 the columns "host A"/"host B" are the same two groups of agents, all in the root namespace.
 
@@ -118,7 +118,7 @@ class Sampler(CpuSampler):
 
 
 def ticking_window(mcap: Path) -> tuple[int, int]:
-    """First measurement to last plant stats, recorder clock [ns]."""
+    """First measurement to last plant stats, the recording's receipt times [ns]."""
     times = [(t, msg) for _, t, msg in read_run(str(mcap)).messages if isinstance(msg, (Measurement, PlantStats))]
     first = min(t for t, m in times if isinstance(m, Measurement))
     last = max(t for t, m in times if isinstance(m, PlantStats))

@@ -621,7 +621,7 @@ def main() -> None:
             summ = summarise(str(out)) if out.exists() else None
             pub = sum(summ.published.values()) if summ else 0
             lost = summ.lost_messages if summ else -1
-            # in real time a tick's wall is the period: the latency is first y(k) to last u(k) (recorder clock)
+            # in real time a tick's wall is the period: the latency is first y(k) to last u(k) (receipt times)
             lat = np.array(summ.input_latency) if args.mode == "realtime" and summ and summ.input_latency else tw
             rows.append(
                 (

@@ -93,9 +93,10 @@ class Summary:
     recorded: dict[str, int] = field(default_factory=dict)
     nodes_reporting: tuple[str, ...] = ()
     nodes_expected: tuple[str, ...] = ()
-    #: Per tick, seconds from the first y_i(k) to the last u_i(k) as the recorder received them.
-    #: Informative in real time, where the plant's tick wall is always ~Ts; but it is the
-    #: recorder's clock: a recorder short of CPU receives late, so it can exceed what the plant saw.
+    #: Per tick, seconds from the first y_i(k) to the last u_i(k) by the records' receipt times (the router's
+    #: timestamps; the recorder's clock for a sample without one). Informative in real time, where the plant's
+    #: tick wall is always ~Ts; by the recorder's clock, a recorder short of CPU receives late, so it can exceed
+    #: what the plant saw.
     input_latency: list[float] = field(default_factory=list)
     #: Raw samples that did not decode (malformed, another version), per key.
     undecodable_by_key: dict[str, int] = field(default_factory=dict)

@@ -88,7 +88,7 @@ def format_summary(s: Summary) -> str:
     if s.input_latency:
         il = np.array(s.input_latency) * 1e3
         lines.append(
-            f"input latency ms (first y(k) to last u(k), recorder clock): median {np.median(il):.2f}  "
+            f"input latency ms (first y(k) to last u(k), receipt times): median {np.median(il):.2f}  "
             f"p99 {np.percentile(il, 99):.2f}  max {il.max():.2f}"
         )
     lines.append("cost J = sum_k sum_i x_i'M_i x_i + u_i'R_i u_i (true state):")

@@ -240,7 +240,7 @@ def test_the_realtime_summary_reports_the_period_and_the_input_latency(recording
     s.config = s.config.replace(run={"mode": "realtime"})
     text = format_summary(s)
     assert "tick latency" not in text and "tick period ms (real time, Ts = 100): median" in text
-    assert "input latency ms (first y(k) to last u(k), recorder clock): median" in text
+    assert "input latency ms (first y(k) to last u(k), receipt times): median" in text
 
 
 class _Clock:
