@@ -39,6 +39,12 @@ class Section:
     command: tuple[str, ...]
 
 
+def _ab_runtime(runtime_args: str) -> tuple[str, ...]:
+    """``benchmarks/ab_runtime.py``, the old tree's interpreter against this one's, 3 runs each, with these
+    arguments of ``runtime.py``."""
+    return ("benchmarks/ab_runtime.py", "--old-python", "OLD-PYTHON", "--repeat", "3", "--", *runtime_args.split())
+
+
 SECTIONS: dict[str, Section] = {
     "control-step": Section("The control step", ("benchmarks/control_step.py",)),
     "startup": Section("Problem cache", ("benchmarks/runtime.py", "--startup", "5")),
@@ -120,23 +126,7 @@ SECTIONS: dict[str, Section] = {
     ),
     "agent-runtime": Section(
         "An agent's CPU besides the maths",
-        (
-            "benchmarks/ab_runtime.py",
-            "--old-python",
-            "OLD-PYTHON",
-            "--repeat",
-            "3",
-            "--",
-            "--agents",
-            "32",
-            "--duration",
-            "8",
-            "--preset",
-            "fast",
-            "--cpu",
-            "--agents-per-process",
-            "8",
-        ),
+        _ab_runtime("--agents 32 --duration 8 --preset fast --cpu --agents-per-process 8"),
     ),
     "agent-profile": Section(
         "An agent's CPU besides the maths",
@@ -165,26 +155,7 @@ SECTIONS: dict[str, Section] = {
     ),
     "wire-runtime": Section(
         "An agent's messages per tick",
-        (
-            "benchmarks/ab_runtime.py",
-            "--old-python",
-            "OLD-PYTHON",
-            "--repeat",
-            "3",
-            "--",
-            "--agents",
-            "64",
-            "--duration",
-            "8",
-            "--preset",
-            "fast",
-            "--agents-per-process",
-            "16",
-            "--pause",
-            "8",
-            "--pause-at",
-            "4",
-        ),
+        _ab_runtime("--agents 64 --duration 8 --preset fast --agents-per-process 16 --pause 8 --pause-at 4"),
     ),
 }
 #: What ``--old-tree`` replaces in a command: the old checkout, and the interpreter of its venv.
