@@ -44,10 +44,9 @@ __all__ = [
     "NO_CERTIFICATE",
 ]
 
-from ..agents.base import RATE_SOLVE, RATE_TICK, LMICertificate
+from ..agents.base import RATE_SOLVE, RATE_TICK, LMICertificate, any_nonzero
 from .codec import fast_decode_any
 from .fields import (
-    SMALL_ARRAY,
     ArraySpec,
     BoolSpec,
     CountersSpec,
@@ -108,9 +107,8 @@ class Estimate(Message):
 
     def _check(self) -> None:
         self._symmetric("Estimate.sigma", self.sigma)
-        pi = self.pi  # zeros (every certain system): nothing to check; finite, so any() in Python is numpy's
-        if pi.any() if pi.size > SMALL_ARRAY else any(pi.ravel().tolist()):
-            self._symmetric("Estimate.pi", pi)
+        if any_nonzero(self.pi):  # zeros (every certain system): nothing to check
+            self._symmetric("Estimate.pi", self.pi)
 
     def _symmetric(self, where: str, s: np.ndarray) -> None:
         if s.shape == (2, 2):
