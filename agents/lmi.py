@@ -441,7 +441,7 @@ class _RecheckLayout:
         self.rows = np.concatenate((r0, np.tile(k + rl, L)))
         self.cols = np.concatenate((c0, np.tile(k + cl, L)))
         xs = [1 + n + i for i in range(n)]
-        fill_x = [xs_i for xs_i in xs] + [i * k for i in xs]  # row 0 (x'), then column 0 (x)
+        fill_x = xs + [i * k for i in xs]  # row 0 (x'), then column 0 (x)
         fill_e = [i * k + 1 + j for i in xs for j in range(n)]  # rows x of the E columns: E
         fill_e += [(1 + j) * k + i for i in xs for j in range(n)]  # the same entries transposed: E'
         vertex = [i * d + j for i in range(n) for j in range(n)] + [(n + q) * (d + 1) for q in range(p)]
