@@ -65,6 +65,7 @@ def run_command(args: argparse.Namespace) -> int:
             agents_per_process=args.agents_per_process,
             hosts=hosts,
             hosts_timeout=args.hosts_timeout,
+            router_per_host=args.router_per_host,
         )
     except RuntimeError as exc:  # the embedded router could not listen (EmbeddedRouter, after its attempts)
         if "could not open a Zenoh router" not in str(exc):
@@ -255,9 +256,13 @@ def router_command(args: argparse.Namespace) -> int:
         raise ConfigError(f"--port: expected 0..65535, got {args.port}")
     zenoh_config_file(args.zenoh_config)
     endpoints(args.listen, "--listen")
+    endpoints([args.connect] if args.connect else None, "--connect")
     where = f"{args.host}:{args.port}"
+    if args.connect and not args.listen:
+        raise ConfigError("--connect: give --listen too (a host's router: --listen unixsock-stream/PATH)")
     if args.listen:
-        session, endpoint = open_router(args.listen, args.zenoh_config), ", ".join(args.listen)
+        connect = [args.connect] if args.connect else None
+        session, endpoint = open_router(args.listen, args.zenoh_config, connect), ", ".join(args.listen)
     else:
         try:
             router = EmbeddedRouter(args.port or None, host=args.host, zenoh_config_file=args.zenoh_config).open()

@@ -7,7 +7,9 @@ holds its liveliness token ``@rdlmpc_host/NAME`` and waits for orders (:mod:`~rd
   (their credentials and certificates, sent over the secured session) into a private folder of its own (0700,
   files 0600, removed when the run ends or the daemon exits; a killed daemon's, when it starts again), fills the
   problem cache, measures whether it keeps the period with its agents (a real-time run), and answers
-  :class:`~rdlmpc.protocol.hosting.Prepared`;
+  :class:`~rdlmpc.protocol.hosting.Prepared`; with a router in it (``rdlmpc run --router-per-host``), it opens
+  this machine's own router for the run, on a Unix socket in that folder, linked to the main router, and its
+  agents connect to it (closed when the run ends, after them);
 * :class:`~rdlmpc.protocol.hosting.Start`: one agent process (or K agents in one, ``rdlmpc agents``), started
   again if it runs: the launcher decides restarts, as its own supervisor does on one machine;
 * :class:`~rdlmpc.protocol.hosting.Stop`: every process stopped (SIGINT, SIGTERM, SIGKILL), the folder removed.
@@ -50,6 +52,10 @@ HOST_POLL = 0.1
 LOG_CHUNK = 32768
 #: How long one attempt to reach the router lasts before the next [s] (the daemon waits for its router).
 CONNECT_ATTEMPT = 5.0
+#: How long a host's own router may take to link to the main router (seen by the daemon's token) [s].
+ROUTER_READY = 10.0
+#: The Unix socket of a host's own router, in the run's private folder.
+ROUTER_SOCKET = "router.sock"
 
 
 @dataclass
@@ -63,6 +69,7 @@ class HostedRun:
     zenoh: dict[str, Path]
     sup: Supervisor
     sent: dict[str, int] = field(default_factory=dict)
+    router: zenoh.Session | None = None  #: this host's own router for the run (``run --router-per-host``)
 
 
 class HostDaemon:
@@ -133,11 +140,43 @@ class HostDaemon:
             for node, text in p.zenoh.items():
                 files[node] = d / f"{hosting.check_host_name(node)}.json5"
                 write_private(files[node], text)
-            self.current = HostedRun(p.run, d, config_path, self.connect, files, Supervisor(run_dir=d))
+            try:
+                router, endpoint = self._open_router(d, p) if p.router else (None, self.connect)
+            except BaseException:
+                shutil.rmtree(d, ignore_errors=True)
+                raise
+            self.current = HostedRun(p.run, d, config_path, endpoint, files, Supervisor(run_dir=d), router=router)
             log.info("host %s: run %s, agents %s", self.name, p.run, ", ".join(p.zenoh))
             admission, fits = _get_ready(cfg, len(p.zenoh), p.realtime)
             self._ready = hosting.Prepared(run=p.run, cores=os.cpu_count() or 1, admission=admission, fits=fits)
         self.say(self._ready)
+
+    def _open_router(self, d: Path, p: hosting.Prepare) -> tuple[zenoh.Session, str]:
+        """This host's own router for the run ``p`` (its files written into ``d``): listening on a Unix socket in
+        ``d`` (0700), linked to the main router at this daemon's ``--connect``; ready once it sees this daemon's
+        own token, which only the main router holds. Its session, and the endpoint its agents connect to."""
+        from ..protocol.zenohcfg import HOST_ROUTER_SCHEME, host_router_config, wait_for_liveliness
+        from .deploy import router_files
+        from .inputs import one_line
+
+        conf_name, users_name = router_files(self.name)
+        write_private(d / conf_name, p.router)
+        write_private(d / users_name, p.router_users)
+        sock = d / ROUTER_SOCKET
+        try:
+            session = zenoh.open(host_router_config(sock, self.connect, d / conf_name))
+        except (zenoh.ZError, ValueError) as exc:
+            raise ConfigError(f"run {p.run}: this host's router did not open: {one_line(str(exc))}") from None
+        try:
+            wait_for_liveliness(session, hosting.host_token(self.name), [""], ROUTER_READY)
+        except TimeoutError:
+            session.close()
+            raise ConfigError(
+                f"run {p.run}: this host's router was not linked to the main router at {self.connect} within "
+                f"{ROUTER_READY:g} s (is {router_files(self.name)[0]} of this deployment?)"
+            ) from None
+        log.info("host %s: run %s: its own router on %s, linked to %s", self.name, p.run, sock, self.connect)
+        return session, f"{HOST_ROUTER_SCHEME}/{sock}"
 
     def start(self, s: hosting.Start) -> None:
         cur = self.current
@@ -203,6 +242,8 @@ class HostDaemon:
         if cur is None:
             return
         reports = cur.sup.shutdown()
+        if cur.router is not None:  # after its clients: they end with their last messages sent through it
+            cur.router.close()
         if report:
             self._send_logs(cur)
             self.say(

@@ -224,6 +224,13 @@ def _run(sub) -> None:
         metavar="S",
         help=f"how long to wait for every host to show up (default {HOSTS_TIMEOUT:g} s; then exit 3)",
     )
+    r.add_argument(
+        "--router-per-host",
+        action="store_true",
+        help="with --hosts: each host opens a router of its own for the run (deploy's hosts/NAME/router-NAME.json5), "
+        "linked to this run's router, and its agents connect to it: their messages to each other stay on their "
+        "machine and each message crosses the network once per machine (docs/tutorials/many-machines.md)",
+    )
     r.add_argument("--quiet", action="store_true")
 
 
@@ -318,7 +325,11 @@ def _setup(sub) -> None:
         metavar="ENDPOINT",
         help="explicit listen endpoint(s), e.g. tls/10.0.0.1:7447 (overrides --host/--port)",
     )
-    add_router_options(ro, None)
+    add_router_options(
+        ro,
+        "another router to link to, e.g. tcp/10.0.0.1:7447: a host's own router (with --listen "
+        "unixsock-stream/PATH and deploy's hosts/NAME/router-NAME.json5) linked to the run's",
+    )
 
     dp = sub.add_parser(
         "deploy",

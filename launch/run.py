@@ -45,7 +45,7 @@ from ..protocol.security import LAUNCHER, RunSecurity, write_private
 from ..protocol.transport import ROUTER_LOST_AFTER
 from ..protocol.zenohcfg import EmbeddedRouter, client_config
 from .admission import admit, preflight
-from .deploy import open_router, router_endpoint
+from .deploy import open_router, router_endpoint, router_files
 from .fleet import Fleet
 from .inputs import HOSTS_TIMEOUT
 from .phases import LaunchResult, say, supervise
@@ -85,6 +85,7 @@ def launch(
     agents_per_process: int = 1,
     hosts: dict[str, HostSpec] | None = None,
     hosts_timeout: float = HOSTS_TIMEOUT,
+    router_per_host: bool = False,
 ) -> LaunchResult:
     """Run ``cfg`` as separate processes over Zenoh, recording to ``out``.
 
@@ -104,12 +105,15 @@ def launch(
     (:func:`~rdlmpc.launch.plan.describe`; 1, the
     default: one each). ``hosts``: the agents placed on other machines (:mod:`~rdlmpc.launch.placement`), whose
     ``rdlmpc host`` daemons must show up within ``hosts_timeout`` s (:mod:`~rdlmpc.launch.fleet`); needs
-    ``deploy``, and ``listen`` or ``connect``.
+    ``deploy``, and ``listen`` or ``connect``. ``router_per_host``: each host opens a router of its own for the run
+    (``rdlmpc deploy``'s ``hosts/<host>/router-<host>.json5``, sent to it), linked to the main router, and its
+    agents connect to it (:meth:`~rdlmpc.launch.hostd.HostDaemon.prepare`).
     """
     check_agents_per_process(cfg, agents_per_process)
     connect = _routers(connect, listen, deploy, insecure, zenoh_config, hosts)
     if hosts:
         check_placement(cfg, hosts)
+    routers = host_routers(deploy, hosts or {}) if router_per_host else {}
     if deploy is not None:
         node_files = deploy_files(cfg, deploy, connect, live=live is not None)  # checked before anything starts
         zenoh_config = None
@@ -141,6 +145,7 @@ def launch(
             agents_per_process=agents_per_process,
             hosts=hosts or {},
             hosts_timeout=hosts_timeout,
+            routers=routers,
         )
     finally:
         if deployed is not None:
@@ -212,6 +217,24 @@ def _routers(
     return connect
 
 
+def host_routers(deploy: Path | None, hosts: dict[str, HostSpec]) -> dict[str, tuple[str, str]]:
+    """``--router-per-host``: each host's own router's files from the deployment (its config, its users), read
+    before anything starts; a missing one is one line."""
+    if not hosts or deploy is None:
+        raise ConfigError("--router-per-host: needs --hosts (or --host) and --deploy DIR (the hosts' routers' files)")
+    texts = {}
+    for name in hosts:
+        folder = Path(deploy) / "hosts" / name
+        try:
+            texts[name] = tuple((folder / f).read_text() for f in router_files(name))
+        except OSError:
+            raise ConfigError(
+                f"--router-per-host: {folder} has no {' and '.join(router_files(name))} (deploy again with "
+                f"--host {name}=...: it writes them)"
+            ) from None
+    return texts
+
+
 def claim_out(out: Path, *, overwrite: bool = False):
     """Check ``out`` can be written and take its lock (``<out>.lock``, an exclusive ``flock``).
 
@@ -264,6 +287,7 @@ def _launch(
     agents_per_process: int = 1,
     hosts: dict[str, HostSpec] | None = None,
     hosts_timeout: float = HOSTS_TIMEOUT,
+    routers: dict[str, tuple[str, str]] | None = None,
 ) -> LaunchResult:
     """The launch in its order (security, router, plan, files, cache, admission, session, supervision): long, as
     each step takes what the one before made."""
@@ -355,6 +379,7 @@ def _launch(
                     hosts_timeout,
                     ready_timeout,
                     strict_realtime,
+                    routers or {},
                 )
                 res = _with_hosts(hosted, plan, session)
             else:
@@ -387,6 +412,7 @@ class Hosted:
     hosts_timeout: float
     ready_timeout: float
     strict_realtime: bool
+    routers: dict[str, tuple[str, str]]  #: each host's own router's config and users (``--router-per-host``)
 
 
 def _with_hosts(h: Hosted, plan, session: zenoh.Session) -> LaunchResult:
@@ -422,6 +448,7 @@ def _gather(h: Hosted, plan, session: zenoh.Session) -> Fleet:
             config=h.cfg.to_dict(),
             zenoh={n: Path(h.node_files[n]).read_text() for p in remote if p.host == name for n in p.nodes},
             realtime=h.cfg.run.mode == "realtime",
+            **dict(zip(("router", "router_users"), h.routers.get(name, ("", "")))),
         )
         for name in h.hosts
     }

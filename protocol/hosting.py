@@ -71,12 +71,17 @@ class Prepare(msgspec.Struct, tag="prepare", forbid_unknown_fields=True):
     """A run for this host: its id, its config (``RunConfig.to_dict()``) and each of its agents' Zenoh config
     (JSON5 text, with that agent's own credentials and certificate); the agents reach the router as the host
     does (its own ``--connect``: the launcher's address of the router may be loopback).
-    ``realtime``: measure whether this host keeps the period with its agents (admission)."""
+    ``realtime``: measure whether this host keeps the period with its agents (admission). ``router`` and
+    ``router_users`` (``rdlmpc run --router-per-host``): this host's own router's config and its clients' users
+    (``rdlmpc deploy``'s ``router-<host>.json5`` and ``router-<host>.users.txt``); the host then opens that router
+    for the run and its agents connect to it instead."""
 
     run: str
     config: dict[str, Any]
     zenoh: dict[str, str]
     realtime: bool = False
+    router: str = ""
+    router_users: str = ""
 
 
 class Start(msgspec.Struct, tag="start", forbid_unknown_fields=True):

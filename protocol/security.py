@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .hosting import host_rules, host_user
+from .hosting import check_host_name, host_rules, host_token, host_user
 from .keys import LIVELINESS_ROOT, ROOT, VERSION_CHUNK, agent_node
 from .nodes import node_names
 
@@ -77,15 +77,31 @@ def _allow(
     return {"id": rule_id, "permission": "allow", "flows": list(flows), "messages": list(messages), "key_exprs": keys}
 
 
-def access_control(run: str, n_agents: int, central: bool, hosts: tuple[str, ...] = ()) -> dict[str, Any]:
-    """The ``access_control`` section for the run ``run`` (an id, or ``*`` for any run).
-
-    Generated for any number of agents; each node's rule lists exactly its own keys. ``hosts``: the host
-    daemons' users (``host-<name>``) and their keys (:func:`~rdlmpc.protocol.hosting.host_rules`).
-    """
+def node_keys(run: str, n_agents: int, central: bool) -> dict[str, list[str]]:
+    """The keys each node of the run ``run`` (an id, or ``*``) may put on and hold its token on: its own only."""
     p = f"{ROOT}/{run}/{VERSION_CHUNK}"
     lv = f"{LIVELINESS_ROOT}/{run}"
-    rules = [
+    keys = {
+        "plant": [f"{p}/link/*/measurement", f"{p}/plant/**", f"{p}/node/plant/**", f"{lv}/plant"],
+        "recorder": [f"{p}/node/recorder/**", f"{lv}/recorder"],
+    }
+    if central:
+        keys["central"] = [f"{p}/link/*/control", f"{p}/central/**", f"{p}/node/central/**", f"{lv}/central"]
+    else:
+        for i in range(n_agents):
+            name = agent_node(i)
+            keys[name] = [
+                *(f"{p}/link/{i}/{what}" for what in ("estimate", "plan", "control", "certificate", "heartbeat")),
+                f"{p}/node/{name}/**",
+                f"{lv}/{name}",
+            ]
+    return keys
+
+
+def _reading(run: str) -> list[dict[str, Any]]:
+    """The rules every authenticated user has: subscribe, query liveliness, be sent what others publish."""
+    p, lv = f"{ROOT}/{run}/{VERSION_CHUNK}", f"{LIVELINESS_ROOT}/{run}"
+    return [
         _allow(
             "subscribe",
             [f"{p}/**", f"{lv}/*"],
@@ -93,53 +109,108 @@ def access_control(run: str, n_agents: int, central: bool, hosts: tuple[str, ...
             ("ingress", "egress"),
         ),
         _allow("deliver", [f"{p}/**", f"{lv}/*"], ("put", "delete", "liveliness_token", "reply"), ("egress",)),
-        _allow("plant", [f"{p}/link/*/measurement", f"{p}/plant/**", f"{p}/node/plant/**", f"{lv}/plant"]),
-        _allow("recorder", [f"{p}/node/recorder/**", f"{lv}/recorder"]),
+    ]
+
+
+def access_control(
+    run: str,
+    n_agents: int,
+    central: bool,
+    hosts: tuple[str, ...] = (),
+    routers: dict[str, tuple[str, ...]] | None = None,
+) -> dict[str, Any]:
+    """The ``access_control`` section for the run ``run`` (an id, or ``*`` for any run).
+
+    Generated for any number of agents; each node's rule lists exactly its own keys. ``hosts``: the host
+    daemons' users (``host-<name>``) and their keys (:func:`~rdlmpc.protocol.hosting.host_rules`). ``routers``:
+    host name -> the nodes on that host, for the router of each host (user ``router-<name>``, :func:`router_user`),
+    which may put on those nodes' keys only (the union of their rules) and is sent what the others publish.
+    """
+    p = f"{ROOT}/{run}/{VERSION_CHUNK}"
+    own = node_keys(run, n_agents, central)
+    rules = [
+        *_reading(run),
+        *(_allow(node, keys) for node, keys in own.items()),
         # the launcher's events (restarts, peers down); with the embedded router it is the router itself
         _allow("launcher", [f"{p}/node/launcher/**"], ("put",)),
     ]
-    subjects = [
-        {"id": "plant", "usernames": ["plant"]},
-        {"id": "recorder", "usernames": ["recorder"]},
-        {"id": LAUNCHER, "usernames": [LAUNCHER]},
-        {"id": MONITOR, "usernames": [MONITOR]},
-    ]
-    policies = [
-        {"rules": ["plant"], "subjects": ["plant"]},
-        {"rules": ["recorder"], "subjects": ["recorder"]},
-        {"rules": ["launcher"], "subjects": [LAUNCHER]},
-    ]
-    if central:
-        rules.append(
-            _allow("central", [f"{p}/link/*/control", f"{p}/central/**", f"{p}/node/central/**", f"{lv}/central"])
-        )
-        subjects.append({"id": "central", "usernames": ["central"]})
-        policies.append({"rules": ["central"], "subjects": ["central"]})
-    else:
-        for i in range(n_agents):
-            name = agent_node(i)
-            rules.append(
-                _allow(
-                    name,
-                    [
-                        f"{p}/link/{i}/estimate",
-                        f"{p}/link/{i}/plan",
-                        f"{p}/link/{i}/control",
-                        f"{p}/link/{i}/certificate",
-                        f"{p}/link/{i}/heartbeat",
-                        f"{p}/node/{name}/**",
-                        f"{lv}/{name}",
-                    ],
-                )
-            )
-            subjects.append({"id": name, "usernames": [name]})
-            policies.append({"rules": [name], "subjects": [name]})
+    subjects = [{"id": node, "usernames": [node]} for node in (*own, LAUNCHER, MONITOR)]
+    policies = [{"rules": [node], "subjects": [node]} for node in (*own, LAUNCHER)]
+    for host, nodes in (routers or {}).items():
+        user = router_user(host)
+        unknown = [n for n in nodes if n not in own]
+        if unknown:
+            raise ValueError(f"router of host {host}: {', '.join(unknown)} is no node of this run")
+        rules += [
+            _allow(user, [k for n in nodes for k in own[n]]),
+            # its readiness: it sees its host daemon's token, which only this router holds (the daemon's session)
+            _allow(f"{user}-ready", [host_token(host)], ("declare_liveliness_subscriber",), ("ingress", "egress")),
+            _allow(f"{user}-sees", [host_token(host)], ("liveliness_token",), ("egress",)),
+        ]
+        subjects.append({"id": user, "usernames": [user]})
+        policies.append({"rules": [user, f"{user}-ready", f"{user}-sees"], "subjects": [user]})
     host_rules_, host_subjects, host_policies = host_rules(hosts, LAUNCHER)
     rules += host_rules_
     policies += host_policies
     everyone = [s["id"] for s in subjects]  # a host daemon hears nothing of a run: only its orders
     subjects += host_subjects
     policies.insert(0, {"rules": ["subscribe", "deliver"], "subjects": everyone})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+#: The user of a host's own router, as it logs in to the run's (main) router: ``router-<host>``.
+ROUTER_USER_PREFIX = "router-"
+#: The subject of a host router's link to the main router: the one link it connects out on. The host's router
+#: listens on a Unix socket only (in its daemon's private folder), so its only TCP or TLS link is that one.
+UPSTREAM = "upstream"
+#: Every message kind Zenoh's access control knows: the upstream link carries the whole run both ways.
+ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+
+
+def router_user(host: str) -> str:
+    """The main router's user for the router of the host ``host``: ``router-<host>``."""
+    return ROUTER_USER_PREFIX + check_host_name(host)
+
+
+def host_router_access_control(
+    run: str, n_agents: int, central: bool, host: str, nodes: tuple[str, ...], scheme: str
+) -> dict[str, Any]:
+    """The ``access_control`` of a host's own router (``rdlmpc host`` with ``run --router-per-host``).
+
+    Its clients are that host's ``nodes`` (on its Unix socket, by user name): each may put on its own keys only
+    and subscribe to the run, as on the main router. Its one link out, to the main router over ``scheme``
+    (``tcp`` or ``tls``, matched by Zenoh's ``link_protocols``), carries the run's keys both ways: the main router
+    authenticated itself to nobody here, so that link is the subject by its protocol, which no client of this
+    router has (they come over the socket); it also brings the host daemon's token (``host``'s, held on the main
+    router), by which this router knows it is linked. Default deny: anything else (the hosts' orders, another
+    run's keys) is dropped.
+    """
+    p, lv = f"{ROOT}/{run}/{VERSION_CHUNK}", f"{LIVELINESS_ROOT}/{run}"
+    own = node_keys(run, n_agents, central)
+    unknown = [n for n in nodes if n not in own]
+    if unknown:
+        raise ValueError(f"host router: {', '.join(unknown)} is no node of this run")
+    rules = [
+        *_reading(run),
+        *(_allow(n, own[n]) for n in nodes),
+        _allow(UPSTREAM, [f"{p}/**", f"{lv}/*", host_token(host)], ALL_MESSAGES, ("ingress", "egress")),
+    ]
+    subjects = [{"id": n, "usernames": [n]} for n in nodes] + [{"id": UPSTREAM, "link_protocols": [scheme]}]
+    policies = [
+        {"rules": ["subscribe", "deliver"], "subjects": list(nodes)},
+        *({"rules": [n], "subjects": [n]} for n in nodes),
+        {"rules": [UPSTREAM], "subjects": [UPSTREAM]},
+    ]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -349,6 +420,9 @@ __all__ = [
     "RunSecurity",
     "USER_ENV",
     "access_control",
+    "host_router_access_control",
+    "node_keys",
+    "router_user",
     "client_extra",
     "credentials_from_env",
     "deployment_files",

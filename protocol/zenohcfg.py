@@ -62,6 +62,8 @@ __all__ = [
     "LivelinessWatcher",
     "client_config",
     "declare_ready",
+    "host_router_config",
+    "users_beside",
     "free_port",
     "key_suffix",
     "router_config",
@@ -167,6 +169,40 @@ def router_config(
         zenoh_config_file,
         extra,
         {"mode": "router", "listen/endpoints": list(listen), "connect/endpoints": list(connect or [])},
+    )
+
+
+#: The scheme of a host router's one listening endpoint: a Unix socket, reachable from its own machine only
+#: (and, in its daemon's private folder, by its own user only).
+HOST_ROUTER_SCHEME = "unixsock-stream"
+#: The longest path of a Unix socket (``sun_path`` is 108 bytes with its terminating NUL).
+UNIX_PATH_MAX = 107
+
+
+def users_beside(zenoh_config_file: str | Path | None) -> dict[str, Any]:
+    """The key that takes a relative ``dictionary_file`` of ``zenoh_config_file`` beside that file, not in the
+    current directory (Zenoh's reading), so that the file and its users' file can be moved together; ``{}`` for
+    an absolute one or none."""
+    if zenoh_config_file is None:
+        return {}
+    users = json.loads(zenoh.Config.from_file(str(zenoh_config_file)).get_json("transport/auth/usrpwd/dictionary_file"))
+    if not users or Path(users).is_absolute():
+        return {}
+    return {"transport/auth/usrpwd/dictionary_file": str(Path(zenoh_config_file).resolve().parent / users)}
+
+
+def host_router_config(socket_path: str | Path, connect: str, zenoh_config_file: str | Path) -> zenoh.Config:
+    """Config for a host's own router (``rdlmpc run --router-per-host``): it listens on the Unix socket
+    ``socket_path`` only (its machine's nodes) and connects out to the run's main router at ``connect``, with
+    ``zenoh_config_file`` (``rdlmpc deploy``'s ``router-<host>.json5``: its login there, its clients' users
+    (:func:`users_beside`) and its access-control list)."""
+    if len(str(socket_path)) > UNIX_PATH_MAX:
+        raise ValueError(f"the Unix socket path {socket_path} is longer than {UNIX_PATH_MAX} bytes")
+    return router_config(
+        [f"{HOST_ROUTER_SCHEME}/{socket_path}"],
+        zenoh_config_file=zenoh_config_file,
+        connect=[connect],
+        extra=users_beside(zenoh_config_file),
     )
 
 
