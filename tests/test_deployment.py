@@ -251,8 +251,8 @@ def test_deploy_writes_private_files_certificates_of_its_ca_and_one_folder_per_h
     assert {oct((d / "hosts" / h).stat().st_mode & 0o777) for h in ("a", "b", "main")} == {"0o700"}
     by_host = {h.name: sorted(f.name for f in h.iterdir()) for h in (d / "hosts").iterdir()}
     assert by_host == {
-        "a": ["agent-0.json5", "host-a.json5", "plant.json5"],
-        "b": ["agent-2.json5", "agent-3.json5", "host-b.json5"],
+        "a": ["agent-0.json5", "host-a.json5", "plant.json5", "router-a.json5", "router-a.users.txt"],
+        "b": ["agent-2.json5", "agent-3.json5", "host-b.json5", "router-b.json5", "router-b.users.txt"],
         "main": ["agent-1.json5", "launcher.json5", "monitor.json5", "recorder.json5"],
     }
     assert sorted(f.name for f in d.iterdir() if f.is_file()) == ["ca.pem", "router.json5", "users.txt"]
@@ -270,7 +270,8 @@ def test_deploy_writes_private_files_certificates_of_its_ca_and_one_folder_per_h
     assert sorted(san.get_values_for_type(x509.DNSName)) == ["localhost", "robots.lan"]
     for f in (d / "hosts").glob("*/*.json5"):
         node = node_file(f)["transport"]
-        assert node["auth"]["usrpwd"] == {"user": f.stem, "password": users[f.stem]}
+        extra = {"dictionary_file": f"{f.stem}.users.txt"} if f.stem.startswith("router-") else {}
+        assert node["auth"]["usrpwd"] == {"user": f.stem, "password": users[f.stem], **extra}
         tls = node["link"]["tls"]
         cert = x509.load_pem_x509_certificate(base64.b64decode(tls["connect_certificate_base64"]))
         cert.verify_directly_issued_by(ca)
