@@ -8,7 +8,7 @@ holds its liveliness token ``@rdlmpc_host/NAME`` and waits for orders (:mod:`~rd
   files 0600, removed when the run ends or the daemon exits; a killed daemon's, when it starts again), fills the
   problem cache, measures whether it keeps the period with its agents (a real-time run), and answers
   :class:`~rdlmpc.protocol.hosting.Prepared`; with a router in it (``rdlmpc run --router-per-host``), it opens
-  this machine's own router for the run, on a Unix socket in that folder, linked to the main router, and its
+  this machine's own router for the run, on a Unix socket in a private folder, linked to the main router, and its
   agents connect to it (closed when the run ends, after them);
 * :class:`~rdlmpc.protocol.hosting.Start`: one agent process (or K agents in one, ``rdlmpc agents``), started
   again if it runs: the launcher decides restarts, as its own supervisor does on one machine;
@@ -152,9 +152,9 @@ class HostDaemon:
         self.say(self._ready)
 
     def _open_router(self, d: Path, p: hosting.Prepare) -> tuple[zenoh.Session, str]:
-        """This host's own router for the run ``p`` (its files written into ``d``): listening on a Unix socket in
-        ``d`` (0700), linked to the main router at this daemon's ``--connect``; ready once it sees this daemon's
-        own token, which only the main router holds. Its session, and the endpoint its agents connect to."""
+        """This host's own router for the run ``p`` (its files written into ``d``): listening on a Unix socket in a
+        folder of its own (0700), linked to the main router at this daemon's ``--connect``; ready once it sees this
+        daemon's own token, which only the main router holds. Its session, and the endpoint its agents connect to."""
         from ..protocol.zenohcfg import HOST_ROUTER_SCHEME, host_router_config, wait_for_liveliness
         from .deploy import router_files
         from .inputs import one_line
@@ -162,15 +162,19 @@ class HostDaemon:
         conf_name, users_name = router_files(self.name)
         write_private(d / conf_name, p.router)
         write_private(d / users_name, p.router_users)
-        sock = d / ROUTER_SOCKET
+        # a folder of its own in the temporary directory: a socket's path is at most 107 bytes, and the run's folder
+        # (under --dir) may be deeper; 0700 as the run's, removed with it
+        sock = Path(tempfile.mkdtemp(prefix=f"rdlmpc-{hosting.host_user(self.name)}-sock-")) / ROUTER_SOCKET
         try:
             session = zenoh.open(host_router_config(sock, self.connect, d / conf_name))
         except (zenoh.ZError, ValueError) as exc:
+            shutil.rmtree(sock.parent, ignore_errors=True)
             raise ConfigError(f"run {p.run}: this host's router did not open: {one_line(str(exc))}") from None
         try:
             wait_for_liveliness(session, hosting.host_token(self.name), [""], ROUTER_READY)
         except TimeoutError:
             session.close()
+            shutil.rmtree(sock.parent, ignore_errors=True)
             raise ConfigError(
                 f"run {p.run}: this host's router was not linked to the main router at {self.connect} within "
                 f"{ROUTER_READY:g} s (is {router_files(self.name)[0]} of this deployment?)"
@@ -244,6 +248,7 @@ class HostDaemon:
         reports = cur.sup.shutdown()
         if cur.router is not None:  # after its clients: they end with their last messages sent through it
             cur.router.close()
+            shutil.rmtree(Path(cur.endpoint.partition("/")[2]).parent, ignore_errors=True)  # its socket's folder
         if report:
             self._send_logs(cur)
             self.say(

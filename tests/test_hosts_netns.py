@@ -106,11 +106,11 @@ def machines(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Machines]:
 
 @pytest.mark.timeout(300)
 def test_one_command_on_machine_a_runs_eight_agents_over_two_machines_as_on_one(machines: Machines) -> None:
-    """The issue's target: N = 8 split 4 + 4, one command on A (its router included), lockstep cost equal to the
-    one-machine run bit for bit, published = recorded."""
+    """The issue's target: N = 8 split 4 + 4, one command on A (its router included) and B's agents on B's own
+    router (``--router-per-host``), lockstep cost equal to the one-machine run bit for bit, published = recorded."""
     m = machines
     out = m.tmp / "two.mcap"
-    hosts = ("--hosts", str(m.tmp / "hosts.toml"), "--listen", m.endpoint)
+    hosts = ("--hosts", str(m.tmp / "hosts.toml"), "--listen", m.endpoint, "--router-per-host")
     args = ("--agents", "8", "--preset", "paper", "--duration", "1", "--seed", "3", "--out", str(out))
     run = m.run("run", *hosts, *args)
     assert run.wait(timeout=RUN_WAIT_S) == 0, m.procs.log("run")
@@ -130,6 +130,10 @@ def test_one_command_on_machine_a_runs_eight_agents_over_two_machines_as_on_one(
         assert str(m.tmp / "b-runs") in log and "start #0" in log, log
         assert not (logs / f"agent-{i}.pid").exists()  # no local process of that name
     assert sorted(p.name for p in (m.tmp / "b-runs").glob("*/*")) == []  # the run's files removed
+    # B's own router opened for the run, linked to A's, and closed with it (its socket went with the run's folder)
+    assert re.search(
+        rf"run \S+: its own router on \S+/router.sock, linked to {re.escape(m.endpoint)}", m.procs.log("host-b")
+    )
 
 
 @pytest.mark.timeout(300)
