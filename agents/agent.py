@@ -205,6 +205,14 @@ class LinkAgent:
             plan=last.plan[age:] if age < last.plan.shape[0] else np.zeros((0, nb.n_x)),
         )
 
+    def hear_late(self, j: int, out: Outgoing) -> None:
+        """Neighbour ``j``'s estimate ``out`` came after its tick was decided: it is kept for :meth:`substitute`
+        (the newest heard wins), so a neighbour whose estimates keep missing their tick is predicted from its
+        newest one, with a covariance inflated by its age, not from the start as one never heard from."""
+        last = self._last.get(j)
+        if j in self.neighbours and out.k < self._k + 1 and (last is None or out.k > last.k):
+            self._last[j] = out
+
     def warm_up(self) -> None:
         """Solve once at the initial state and forget it, so the first real tick is not the slow one.
 
@@ -248,8 +256,9 @@ class LinkAgent:
         self.propose(neighbours)
         return self.commit()
 
-    def propose(self, neighbours: dict[int, Outgoing | None]) -> ControlDecision:
-        """The controller's first plan of tick ``k`` (iterate 0), not applied yet (:meth:`commit`)."""
+    def propose(self, neighbours: dict[int, Outgoing | None], solve_budget: float | None = None) -> ControlDecision:
+        """The controller's first plan of tick ``k`` (iterate 0), not applied yet (:meth:`commit`); ``solve_budget``:
+        :attr:`~rdlmpc.agents.base.LocalObservation.solve_budget` (real time; None: no limit)."""
         if self._y is None:
             raise RuntimeError("LinkAgent.propose: measure() must come first in a tick")
         k = self._k
@@ -268,6 +277,7 @@ class LinkAgent:
             z_cov=tuple(cov for _, cov, _ in z),
             x_set=x_set,
             z_set=tuple(p for _, _, p in z),
+            solve_budget=solve_budget,
         )
         self._obs, self._nbs = obs, nbs
         self._decision = self.controller.step(obs)
@@ -421,6 +431,14 @@ class CentralAgent:
             model_error=whole_spread(discrete),
         )
         self.controller = controller
+
+    def hear_late(self, j: int, out: Outgoing) -> None:
+        """Neighbour ``j``'s estimate ``out`` came after its tick was decided: it is kept for :meth:`substitute`
+        (the newest heard wins), so a neighbour whose estimates keep missing their tick is predicted from its
+        newest one, with a covariance inflated by its age, not from the start as one never heard from."""
+        last = self._last.get(j)
+        if j in self.neighbours and out.k < self._k + 1 and (last is None or out.k > last.k):
+            self._last[j] = out
 
     def warm_up(self) -> None:
         """See :meth:`LinkAgent.warm_up`."""

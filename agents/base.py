@@ -194,6 +194,12 @@ class LocalObservation:
         ``x_hat``'s error (:mod:`~rdlmpc.agents.modelerror`); ``(0, 0)`` or zeros: none.
     z_set : tuple of ndarray
         Per neighbour, the same shape ``Pi_j(k|k)`` for its block of ``z_hat``; empty: none.
+    solve_budget : float or None
+        Seconds of solver time (as the solver reports it) the controller may spend beyond its first solve of the
+        tick, on solves that only may help (RD-LMPC: eq. 20's alpha grid and its K = 0 re-solve); None: no limit
+        (lockstep, the reference loop). In real time the node sets it from the tick's deadline, so that a tick
+        whose data leave eq. 20 infeasible falls back to the certified gains in force in time, instead of
+        trying every grid point for seconds.
     """
 
     k: int
@@ -205,6 +211,7 @@ class LocalObservation:
     z_cov: tuple[Array, ...] = ()
     x_set: Array = field(default_factory=lambda: np.zeros((0, 0)))
     z_set: tuple[Array, ...] = ()
+    solve_budget: float | None = None
 
 
 @dataclass(frozen=True)

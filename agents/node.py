@@ -35,12 +35,11 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..plant.discrete import discretise
-from ..plant.policy import decides_at, waits_for_every_input
+from ..plant.policy import decides_at
 from ..plant.topology import start_system
 from ..protocol.cachedir import cache_dir
 from ..protocol.config import RunConfig
@@ -57,30 +56,19 @@ from ..protocol.solverguard import process_guard
 from ..protocol.transport import NodeTransport, limits_for
 from ..protocol.wire import Message
 from . import pnpnode
-from .agent import Outgoing, PlanIterate
 from .base import ControlDecision, input_plan
 from .build import central_agent, link_agent
 from .compiled import set_solver_hooks
 from .methods import iterations_of
-from .outbox import CertificateIssuer, decision_messages, estimate_message, outgoing, plan_iterate, uncertified_control
-from .pnpnode import AgentTopology
+from .outbox import decision_messages, estimate_message, outgoing, plan_iterate, uncertified_control
+from .tickstate import TickState, effective_neighbour_deadline, iteration_deadline, resync_lag
 
 log = logging.getLogger("rdlmpc")
 
-#: Ticks ahead of the one in progress that a message may be for; anything further is rejected.
-#: Generous, because in real time a slow agent may be several samples behind and must catch up
-#: tick by tick (its filter needs every sample), while a tick id far ahead is surely corrupt.
-FAR_FUTURE = 100
-#: Ticks an agent may lag behind the newest measurement it holds before it gives up on the
-#: missed ones and resynchronises (filter restarted from the newest measurement).
-RESYNC_LAG = 5
 #: Seconds, at most, to wait for more of a backlog while more than one tick's measurement is queued: a
 #: process resumed after SIGSTOP gets its backlog from the router over a few milliseconds, not at once,
 #: and it must see the newest measurement before it steps, or it publishes inputs that are all too late.
 BACKLOG_SETTLE = 0.05
-#: Share of a period an agent assumes the measurement took to reach it and its input takes to reach the
-#: plant, when it judges whether its input is still in time (TickState.too_late).
-LATE_MARGIN = 0.1
 #: Prior variance of the unmeasured rate when a filter restarts from a measurement.
 REJOIN_RATE_VAR = 1e-2
 #: Niceness the controllers of a real-time run add to themselves when the launcher's admission finds the
@@ -104,96 +92,12 @@ def restarts_from_env() -> int:
         return 0
 
 
-@dataclass
-class TickState:
-    """Messages gathered for the ticks an agent has not finished yet."""
-
-    next_k: int | None = 0  #: None: not synchronised yet (a rejoining agent)
-    measurements: dict[int, Measurement] = field(default_factory=dict)
-    estimates: dict[int, dict[int, Outgoing]] = field(default_factory=dict)
-    measured_at: float | None = None  # monotonic time the current tick's measurement was processed
-    t0: float = 0.0  # perf_counter at that moment, for the step time
-
-    n_ticks: int | None = None  #: ticks of the run: no message can be for a later one
-    #: cooperative iterations (``rd_lmpc.iterations``): the neighbours' plans by (tick, iterate), the
-    #: iterate whose plans the agent waits for (None: not iterating) and when it published its own
-    plans: dict[tuple[int, int], dict[int, PlanIterate]] = field(default_factory=dict)
-    waiting_q: int | None = None
-    iterate_at: float = 0.0
-    missing: list[int] = field(default_factory=list)  # neighbours whose estimate of this tick missed
-    iteration_note: str = ""  # what the certificate's detail says about a missed iterate
-    #: real time: the sample period, and when each tick's measurement arrived (monotonic), to tell
-    #: whether an input is still in time for its tick (:meth:`too_late`); None in lockstep
-    period: float | None = None
-    arrived: dict[int, float] = field(default_factory=dict)
-    #: ``run.decide_every``: the controller runs on this agent's ticks of the schedule only (:func:`decides_at`)
-    decide_every: int = 1
-    #: the certificate in force, published when it changes
-    issuer: CertificateIssuer = field(default_factory=lambda: CertificateIssuer())
-    #: plug and play (:class:`~rdlmpc.agents.pnpnode.AgentTopology`): the topology this agent follows; None: fixed
-    topology: AgentTopology | None = None
-
-    def too_late(self, k: int) -> bool:
-        """Whether an input for tick ``k`` finished now misses the plant's deadline (real time): the next
-        measurement is in, or a period (less :data:`LATE_MARGIN` of it for the way here) has passed since
-        ``y(k)`` arrived."""
-        if self.period is None:
-            return False
-        if waits_for_every_input(k, realtime=True):  # the plant waits for tick 0's inputs: late once it moved on
-            return k + 1 in self.measurements
-        t = self.arrived.get(k)
-        return k + 1 in self.measurements or (
-            t is not None and time.monotonic() > t + (1.0 - LATE_MARGIN) * self.period
-        )
-
-    def wake_at(self, deadline: float, iteration_deadline: float) -> float | None:
-        """Monotonic time the current wait ends (estimates, or an iterate's plans); None: no wait running."""
-        if self.waiting_q is not None:
-            return self.iterate_at + iteration_deadline
-        return None if self.measured_at is None else self.measured_at + deadline
-
-    def window(self, k: int, kind: str = "estimate") -> str | None:
-        """Why a message for tick ``k`` is unusable now, or None.
-
-        Any message for a tick at or beyond the end of the run is ``future_tick``. An estimate
-        more than :data:`FAR_FUTURE` ticks ahead is too; a measurement is not, so an agent that
-        fell far behind (resumed after SIGSTOP) still sees where the plant is and resynchronises.
-        """
-        if self.n_ticks is not None and k >= self.n_ticks:
-            return "future_tick"
-        if self.next_k is None:
-            return None  # not synchronised: anything may be the current tick (pruned on sync)
-        if k < self.next_k:
-            return "stale_tick"
-        if kind != "measurement" and k > self.next_k + FAR_FUTURE:
-            return "future_tick"
-        return None
-
-
 def restart_filter(agent, k: int, y: np.ndarray) -> None:
     """Restart ``agent``'s filter at tick ``k`` from the measurement ``y`` alone
     (:meth:`~rdlmpc.agents.dkf.KalmanPredictor.restart_from`, :data:`REJOIN_RATE_VAR` on the
     unmeasured directions). The controller keeps its state."""
     agent.dkf.own.restart_from(y, REJOIN_RATE_VAR)
     log.warning("synchronised at tick %d: filter restarted from the measurement y=%s", k, np.asarray(y).tolist())
-
-
-def effective_neighbour_deadline(cfg: RunConfig) -> float:
-    """``neighbour_deadline``; in real time at most half a sample, so the input still makes its tick.
-
-    With cooperative iterations (``rd_lmpc.iterations = p``) the wait for the estimates and each
-    of the ``p - 1`` waits for the neighbours' plans share that half sample in real time: each
-    gets ``1 / p`` of it (:func:`iteration_deadline`). In lockstep each wait gets the whole deadline.
-    """
-    d = cfg.run.neighbour_deadline
-    if cfg.run.mode != "realtime":
-        return d
-    return min(d, 0.5 * cfg.run.Ts) / (cfg.plans_per_tick + 1)
-
-
-def iteration_deadline(cfg: RunConfig) -> float:
-    """How long an agent waits for its neighbours' plans of one iterate before it keeps its last one [s]."""
-    return effective_neighbour_deadline(cfg)
 
 
 def run_agent(cfg: RunConfig, link: int, run: str, connect: list[str], zenoh_config: str | None = None) -> int:
@@ -287,6 +191,7 @@ def serve_agent(
         n_ticks=cfg.scenario.n_ticks,
         period=cfg.run.Ts if cfg.run.mode == "realtime" else None,
         decide_every=cfg.run.decide_every,
+        full_wait=cfg.run.neighbour_deadline,
     )
     deadline = effective_neighbour_deadline(cfg)
     iterations = iterations_of(cfg.run.method, cfg.method_params)
@@ -410,6 +315,8 @@ def _take(msg: Message | PeerChange | None, st: TickState, agent, tr: NodeTransp
     why = st.window(msg.k, msg.TOPIC)  # re-check: the tick may have moved on since the callback
     if why is not None:
         tr.reject(why, f"{type(msg).__name__} k={msg.k} while at {st.next_k}")
+        if why == "stale_tick" and isinstance(msg, Estimate) and msg.link in agent.neighbours:
+            agent.hear_late(msg.link, outgoing(msg))  # too late for its tick, not for predicting the next ones
         return False
     if (isinstance(msg, Measurement) and msg.link != agent.i) or (
         isinstance(msg, (Estimate, Plan)) and msg.link not in (st.topology.hears if st.topology else agent.neighbours)
@@ -461,13 +368,6 @@ def _sync(st: TickState, agent, tr: NodeTransport) -> None:
     st.next_k = newest
 
 
-def resync_lag(st: TickState) -> int:
-    """Ticks behind the newest measurement an agent may be before it resynchronises: :data:`RESYNC_LAG`; in
-    lockstep with scheduled decisions ``decide_every - 1`` more, how far the plant may lawfully run ahead of an
-    agent between its decisions (it waits only for the links due), so a lockstep run stays deterministic."""
-    return RESYNC_LAG + (st.decide_every - 1 if st.period is None else 0)
-
-
 def _advance(
     st: TickState,
     agent,
@@ -510,7 +410,7 @@ def _advance(
             return _next_tick(st, k)
         missing = [j for j in agent.neighbours if j not in got]
         dead = [j for j in missing if is_down(agent_node(j))]
-        if len(dead) < len(missing) and time.monotonic() < st.measured_at + deadline:
+        if len(dead) < len(missing) and time.monotonic() < st.measured_at + st.estimate_wait(k, deadline):
             return False
         if missing:
             tr.count("neighbour_missing", len(missing))
@@ -527,10 +427,9 @@ def _advance(
             agent.coast({j: got.get(j) for j in agent.neighbours})
             tr.count("scheduled_off")
             return _next_tick(st, k)
+        agent.propose({j: got.get(j) for j in agent.neighbours}, solve_budget=st.solve_budget(k, time.monotonic()))
         if iterations == 1:
-            agent.propose({j: got.get(j) for j in agent.neighbours})
             return _finish(st, agent, tr, run, link, agent.commit(late=st.too_late(k)), plans)
-        agent.propose({j: got.get(j) for j in agent.neighbours})
         _publish_iterate(st, agent, tr, run, link, 0)
         # no return: the neighbours' plans of iterate 0 may be filed already (they were faster), and no
         # further message would come to wake the loop before the deadline

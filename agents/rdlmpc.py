@@ -235,6 +235,8 @@ class RDLMPCController:
         #: the last certificate of :meth:`_solve_eq20` came from its K = 0 re-solve: that form is tried at the kept
         #: kappa before the grids (one solve instead of two grids while the feed-forward form has none)
         self._no_ff_kept = False
+        #: solves of eq. 20 this step left out at its ``solve_budget`` (:meth:`_solve_eq20`; 0: none)
+        self._cut = 0
 
     # -- rules ---------------------------------------------------------------------------
     def beta(self, obs: LocalObservation, z_pred: Array, r_z: float | None = None) -> float:
@@ -297,7 +299,7 @@ class RDLMPCController:
         if reused is not None:
             sols, best, self.age = [reused], reused, self.age + 1
         else:
-            sols, best = self._solve_eq20(x, beta, E)
+            sols, best = self._solve_eq20(x, beta, E, obs.solve_budget)
             self.age = 0
         if best is not None:
             self.last = best
@@ -309,8 +311,16 @@ class RDLMPCController:
             eig = f"{min(shown.lmi_min_eig):.3g}" if shown.lmi_min_eig else "n/a"
             status = STATUS_FALLBACK if use is not None else STATUS_NONE
             detail = f"LMI not certified: solver {shown.solver_status}, min eig {eig}"
+            if reused is None and self._cut:
+                detail += f"; {self._cut} more solves left out at the tick's deadline"
         u, plan, qp_status, qp_time, applied, margin, U, tau = self._input(x, zh, z_pred, use)
-        if not margin >= 0.0 and use is not None and self.lmi_no_ff is not None:
+        budget = obs.solve_budget
+        if (
+            not margin >= 0.0
+            and use is not None
+            and self.lmi_no_ff is not None
+            and (budget is None or sum(s.solve_time for s in sols) < budget)
+        ):
             # The LMI guarantees u = F x + K z for each z, not one input for every z of the ball: none may exist
             # (measured: most of the uncertified steps). Eq. 20 with K = 0 gives a law that holds for every z.
             alt = self.lmi_no_ff.solve_with_headroom(x, use.alpha * use.beta, beta, float(self.params.lmi_headroom), E)
@@ -410,41 +420,58 @@ class RDLMPCController:
         self._tick = _TickContext(ctx.x, use, ctx.tau, U, d)
         return d, True
 
-    def _solve_eq20(self, x: Array, beta: float, E: Array | None) -> tuple[list[LMICertificate], LMICertificate | None]:
+    def _solve_eq20(
+        self, x: Array, beta: float, E: Array | None, budget: float | None = None
+    ) -> tuple[list[LMICertificate], LMICertificate | None]:
         """Eq. 20 solved by the rules of the module docstring ("kappa and theta"): ``(every solve made, the one
         chosen or None)``. Young's ``theta`` comes from the last certified solution; ``kappa = alpha beta`` is the
         last certified one while it certifies (one solve), else it is chosen on the grid ``alpha_search``
-        (:func:`choose_kappa`)."""
+        (:func:`choose_kappa`). ``budget`` (:attr:`~rdlmpc.agents.base.LocalObservation.solve_budget`): the solves
+        after the first stop once those made took that many seconds (:attr:`_cut` says how many were left)."""
         rho = float(self.params.lmi_headroom)
         last = self.last
         theta = young_theta(last, beta, *THETA_RANGE) if last is not None and self.lmi.young else None
         grid = self.params.alpha_search or (self.params.alpha_beta,)
         if self.p == 0:
             grid = grid[:1]  # no neighbours: kappa is 0 whatever is asked (AgentLMI.solve)
+        sols: list[LMICertificate] = []
+        self._cut = 0
+
+        def solve(form, k: float, young: bool = True) -> None:
+            """One solve of ``form`` at ``kappa = k``, appended to ``sols``; none (counted in ``_cut``) once the
+            solves made took ``budget``: the first is always made."""
+            if sols and budget is not None and sum(s.solve_time for s in sols) >= budget:
+                self._cut += 1
+                return
+            sols.append(form.solve_with_headroom(x, k, beta, rho, E, *((theta,) if young else ())))
+
         if last is not None and len(grid) > 1:
             kept = grid[int(np.argmin(np.abs(np.log(np.asarray(grid) / max(last.alpha * last.beta, 1e-300)))))]
-            sol = self.lmi.solve_with_headroom(x, kept, beta, rho, E, theta)
-            if sol.ok:
+            solve(self.lmi, kept)
+            if sols[0].ok:
                 self._no_ff_kept = False
-                return [sol], sol
-            sols = [sol]
+                return sols, sols[0]
             if self._no_ff_kept and self.lmi_no_ff is not None:
                 # the last certificate came from the K = 0 form below: that form at the kept kappa before the grids
-                alt = self.lmi_no_ff.solve_with_headroom(x, kept, beta, rho, E)
-                if alt.ok:
-                    return [sol, alt], alt
-                sols.append(alt)
-            sols += [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid if k != kept]
+                solve(self.lmi_no_ff, kept, young=False)
+                if len(sols) > 1 and sols[1].ok:
+                    return sols, sols[1]
+            for k in grid:
+                if k != kept:
+                    solve(self.lmi, k)
         else:
-            sols = [self.lmi.solve_with_headroom(x, k, beta, rho, E, theta) for k in grid]
-        best = choose_kappa(sols)
+            for k in grid:
+                solve(self.lmi, k)
+        best = choose_kappa(sols)  # failed solves are never chosen: those of the K = 0 form above among them
         self._no_ff_kept = False
         if best is None and self.lmi_no_ff is not None:
             # Young's block at this theta and K = 0 (KBM's exact input block) are two inner approximations of the
             # exact input bound a_h + b_h <= u_max,h; either solution certifies (docs/modelling.md, "When no
             # certificate exists at Young's theta: K = 0").
-            alt = [self.lmi_no_ff.solve_with_headroom(x, k, beta, rho, E) for k in grid]
-            sols, best = sols + alt, choose_kappa(alt)
+            made = len(sols)
+            for k in grid:
+                solve(self.lmi_no_ff, k, young=False)
+            best = choose_kappa(sols[made:])
             self._no_ff_kept = best is not None
         return sols, best
 

@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from rdlmpc.agents.node import TickState
+from rdlmpc.agents.tickstate import TickState
 from rdlmpc.launch.plan import new_run_id, node_env
 from rdlmpc.protocol import transport as transport_mod
 from rdlmpc.protocol.config import preset

@@ -6,6 +6,7 @@ update with the same arguments as a hand-made reference, so the bits must agree.
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 
@@ -102,7 +103,7 @@ def test_a_late_input_leaves_the_filter_on_what_the_plant_applied_from_the_previ
 def test_an_input_is_too_late_once_the_next_measurement_is_in_or_a_period_has_passed() -> None:
     import time as _time
 
-    from rdlmpc.agents.node import LATE_MARGIN, TickState
+    from rdlmpc.agents.tickstate import LATE_MARGIN, TickState
 
     assert not TickState(period=None).too_late(3)  # lockstep: the plant waits
     st = TickState(period=0.1)
@@ -135,3 +136,50 @@ def test_a_controller_lowers_its_priority_only_when_the_launcher_asks(monkeypatc
     monkeypatch.setenv(node.NICENESS_ENV, "10")
     node.yield_cpu_if_asked()
     assert calls == [10]
+
+
+def test_a_neighbours_estimate_that_came_after_its_tick_is_what_it_is_predicted_from_next() -> None:
+    """``hear_late``: a neighbour heard only late is substituted from its newest estimate (age 1: its covariance
+    doubled), not as one never heard from (the configured start with ``UNHEARD_SIGMA``), whose error radius
+    left eq. 20 without a certificate in real time."""
+    from rdlmpc.agents.agent import UNHEARD_SIGMA
+
+    _, agents = _chain()
+    out0 = [b.measure(0, np.array([0.3, -0.2, 0.1])[i : i + 1]) for i, b in enumerate(agents)]
+    a = agents[1]
+    a.decide({0: out0[0]})  # neighbour 2's estimate of tick 0 missed its tick
+    a.measure(1, np.array([-0.19]))
+    unheard = a.substitute(2, 1)
+    assert np.array_equal(unheard.sigma, UNHEARD_SIGMA * np.eye(unheard.sigma.shape[0]))  # the premise
+    a.hear_late(2, out0[2])
+    sub = a.substitute(2, 1)
+    assert np.array_equal(sub.sigma, 2.0 * out0[2].sigma)  # the rule of substitute() at age 1, exactly
+    assert float(np.trace(sub.sigma)) < 1e-2 * float(np.trace(unheard.sigma))
+    a.hear_late(2, dataclasses.replace(out0[2], k=-1, sigma=5.0 * out0[2].sigma))  # older: the newest stays
+    assert np.array_equal(a.substitute(2, 1).sigma, sub.sigma)
+    a.hear_late(7, out0[2])  # not a neighbour: ignored
+    assert 7 not in a._last
+
+
+def test_tick_0_waits_for_the_estimates_as_lockstep_does_and_later_ticks_half_a_period() -> None:
+    from rdlmpc.agents.tickstate import TickState
+
+    rt = TickState(period=0.1, full_wait=1.0)
+    assert rt.estimate_wait(0, 0.05) == 1.0  # the plant waits for tick 0's inputs: no input is late there
+    assert rt.estimate_wait(1, 0.05) == 0.05
+    assert TickState(period=None, full_wait=1.0).estimate_wait(0, 0.7) == 0.7  # lockstep: the node's deadline
+    assert TickState(period=0.1).estimate_wait(0, 0.05) == 0.05  # none given
+
+
+def test_the_solve_budget_ends_at_the_ticks_share_of_the_period_and_is_none_where_the_plant_waits() -> None:
+    from rdlmpc.agents.tickstate import LATE_MARGIN, SOLVE_RESERVE, TickState
+
+    st = TickState(period=0.1)
+    st.arrived[3] = 10.0  # monotonic seconds: the budget is a pure function of ``now``
+    share = (1.0 - LATE_MARGIN - SOLVE_RESERVE) * 0.1
+    assert abs(st.solve_budget(3, 10.0) - share) <= 1e-15  # one rounding of the sum
+    assert st.solve_budget(3, 10.0 + share + 1.0) == 0.0  # past it: none left, never negative
+    assert st.solve_budget(4, 10.0) is None  # no measurement time: no limit
+    st.arrived[0] = 10.0
+    assert st.solve_budget(0, 10.0) is None  # tick 0: the plant waits for every input
+    assert TickState(period=None).solve_budget(3, 10.0) is None  # lockstep

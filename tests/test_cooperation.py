@@ -174,7 +174,8 @@ def test_a_node_goes_on_at_once_when_its_neighbours_plans_are_already_in() -> No
     waiting for agent 1's plans), so a node that stopped after publishing an iterate stalled until the
     deadline (measured before the fix: 1 s ticks in lockstep, no miss counted). The input equals the
     reference loop's order of the same calls (exactly: the same float64 operations)."""
-    from rdlmpc.agents.node import TickState, _advance
+    from rdlmpc.agents.node import _advance
+    from rdlmpc.agents.tickstate import TickState
     from rdlmpc.protocol.messages import Measurement
 
     agent = _agents(3, iterations=3)[2][1]  # stepped by the node's functions

@@ -112,3 +112,17 @@ def test_a_refusal_after_solver_failures_says_that_nothing_was_proven() -> None:
     proven = Infeasible("agent 'g2'", "solver infeasible", (), ("u_max", "x0")).message()
     assert "the solver failed numerically" in failed and "none is proven not to exist" in failed
     assert "failed numerically" not in proven and "no quadratic Lyapunov function" in proven
+
+
+def test_with_no_solve_budget_left_the_grid_stops_after_its_first_solve(solved) -> None:
+    """``solve_budget`` (real time): the solves after the first stop once those made took the budget; 0 leaves
+    only the first, whatever the solver's times (no clock in the test). The rest are counted, and the grid in
+    full (``inf``) is the run without a budget."""
+    ctrl, sols_all, _ = solved
+    ctrl.last = None
+    sols, best = ctrl._solve_eq20(X, BETA, None, 0.0)
+    assert len(sols) == 1 and best is None  # the premise of the module: the first point certifies nothing
+    assert ctrl._cut == len(sols_all) - 1
+    sols, best = ctrl._solve_eq20(X, BETA, None, float("inf"))
+    assert len(sols) == len(sols_all) and ctrl._cut == 0 and best is not None and best.ok
+    assert np.array_equal(best.Q, solved[2].Q)  # the same solve as without a budget: Clarabel is deterministic

@@ -24,8 +24,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("plant", "agents", "protocol", "launch")
-#: node modules (host: several agents in one process; outbox: the messages an agent builds)
-NODES = {"plant.node", "plant.pnpnode", "agents.node", "agents.host", "agents.pnpnode", "agents.outbox"}
+#: node modules (host: several agents in one process; outbox: the messages an agent builds; tickstate: an agent
+#: node's state between messages and its timing rules)
+NODES = {
+    "plant.node",
+    "plant.pnpnode",
+    "agents.node",
+    "agents.host",
+    "agents.pnpnode",
+    "agents.outbox",
+    "agents.tickstate",
+}
 #: what the maths may not import: middleware, serialisation, clocks, the OS, files, introspection
 FORBIDDEN_IN_MATHS = {
     "zenoh",

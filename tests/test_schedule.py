@@ -222,7 +222,8 @@ def test_a_lockstep_run_with_d_2_equals_the_reference_loop_bit_for_bit(tmp_path:
 def test_in_lockstep_an_agent_between_its_decisions_may_lag_d_minus_1_more_ticks_before_it_resynchronises() -> None:
     """The plant waits only for the links due, so it may lawfully be ``d - 1`` ticks ahead of an agent off its
     schedule: a resync there would break lockstep's determinism. In real time the lag allowed is unchanged."""
-    from rdlmpc.agents.node import RESYNC_LAG, TickState, _sync, resync_lag
+    from rdlmpc.agents.node import _sync
+    from rdlmpc.agents.tickstate import RESYNC_LAG, TickState, resync_lag
 
     class _NoCalls:  # _sync must not touch the agent or the transport when it does not resynchronise
         def __getattr__(self, name):
