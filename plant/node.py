@@ -37,6 +37,7 @@ from ..protocol.keys import alive_all, link_key
 from ..protocol.messages import Control, Measurement, PlantStats, PlantTruth, system_dims
 from ..protocol.nodes import PLANT, controller_of, controllers, waited_for
 from ..protocol.peers import PeerChange
+from ..protocol.profiling import profiled
 from ..protocol.transport import NodeTransport, limits_for
 from ..protocol.zenohcfg import LivelinessWatcher
 from .plant import SystemPlant
@@ -79,7 +80,14 @@ def run_plant(
     with_recorder: bool = True,
     ready_timeout: float = READY_TIMEOUT,
 ) -> int:
-    """The plant process. Returns 0 when every tick ran."""
+    """The plant process. Returns 0 when every tick ran. Under cProfile when ``RDLMPC_PROFILE`` asks for it
+    (:mod:`~rdlmpc.protocol.profiling`)."""
+    return profiled(PLANT, lambda: _run_plant(cfg, run, connect, zenoh_config, with_recorder, ready_timeout))
+
+
+def _run_plant(
+    cfg: RunConfig, run: str, connect: list[str], zenoh_config: str | None, with_recorder: bool, ready_timeout: float
+) -> int:
     sc = cfg.scenario
     system = sc.system
     N, T, Ts = system.n_agents, sc.n_ticks, cfg.run.Ts

@@ -1,7 +1,7 @@
 """Benchmarks only: a cProfile of a node's main thread, asked for by the environment.
 
-``RDLMPC_PROFILE=<dir>`` profiles every agent process that the launcher starts (``run_agent`` calls
-:func:`profiled`); ``<dir>:<node>,<node>`` only the nodes named (``agent-1``).
+``RDLMPC_PROFILE=<dir>`` profiles every agent and the plant that the launcher starts (``run_agent``, a host's
+agents and ``run_plant`` call :func:`profiled`); ``<dir>:<node>,<node>`` only the nodes named (``agent-1``, ``plant``).
 Each writes ``<dir>/<node>.prof`` when it returns (read it with :mod:`pstats`). The clock is the thread's CPU time,
 so time spent waiting for
 messages is not counted; the Zenoh threads' callbacks are not profiled (their CPU is in
