@@ -204,3 +204,33 @@ def test_a_node_goes_on_at_once_when_its_neighbours_plans_are_already_in() -> No
     assert [m.iteration for m in wire.sent if type(m).__name__ == "Plan"] == [0, 1]
     assert st.next_k == 1 and wire.counts == {}
     assert np.array_equal(wire.sent[3].u, expected.u)
+
+
+@pytest.mark.timeout(120)
+def test_a_real_time_node_gives_its_controller_the_ticks_solve_budget_and_a_lockstep_one_none() -> None:
+    """The node's wiring of ``solve_budget`` (``TickState.solve_budget`` into ``LocalObservation``): a real-time tick
+    whose measurement arrived an hour ago has none left (0.0: eq. 20's grid stops after its first solve); tick 0,
+    which the plant waits for, and a lockstep tick have no limit (None). No clock is read but the node's own."""
+    import time as _time
+
+    from rdlmpc.agents.node import _advance
+    from rdlmpc.agents.tickstate import TickState
+    from rdlmpc.protocol.messages import Measurement
+
+    def budget_seen(k: int, period: float | None) -> float | None:
+        agents = _agents(3)[2]
+        out = [a.measure(k, np.array([0.1])) for a in agents]
+        seen = []
+        ctrl = agents[1].controller
+        step = ctrl.step
+        ctrl.step = lambda obs: seen.append(obs.solve_budget) or step(obs)
+        st = TickState(next_k=k, n_ticks=10, period=period)
+        st.measurements[k] = Measurement(run="r", k=k, link=1, y=np.array([0.1]), t=0.0)
+        st.arrived[k] = _time.monotonic() - 3600.0
+        st.estimates[k] = {0: out[0], 2: out[2]}
+        assert _advance(st, agents[1], _Wire(), "r", 1, float("inf"))
+        return seen[0]
+
+    assert budget_seen(1, 0.1) == 0.0
+    assert budget_seen(0, 0.1) is None
+    assert budget_seen(1, None) is None
