@@ -21,6 +21,7 @@ import pytest
 import zenoh
 
 from rdlmpc.launch.deploy import write_deployment
+from rdlmpc.plant.validate import ConfigError
 from rdlmpc.protocol.hosting import host_token
 from rdlmpc.protocol.keys import alive_key, link_key
 from rdlmpc.protocol.security import node_keys
@@ -180,3 +181,24 @@ def test_two_routers_linked_carry_each_nodes_own_keys_only_and_refuse_a_client_w
     assert "agent-2's control" in plant_got
     assert not [p for p in plant_got if "forged" in p]
     assert [p for _, p in at_agent.got if p.startswith("the plant")] == ["the plant's measurement"]
+
+
+def test_router_per_host_without_hosts_or_without_the_hosts_router_files_is_one_line(tmp_path: Path) -> None:
+    """Checked before anything starts (``launch`` calls it first; the CLI prints a ConfigError as one line)."""
+    from rdlmpc.launch.placement import HostSpec
+    from rdlmpc.launch.run import host_routers
+
+    with pytest.raises(ConfigError, match=r"^--router-per-host: needs --hosts \(or --host\) and --deploy DIR"):
+        host_routers(None, {"b": HostSpec((2,))})
+    old = tmp_path / "old"
+    write_deployment(old, 3, False)  # made without --host: no host router's files
+    with pytest.raises(ConfigError) as err:
+        host_routers(old, {"b": HostSpec((2,))})
+    assert str(err.value) == (
+        f"--router-per-host: {old / 'hosts' / 'b'} has no router-b.json5 and router-b.users.txt (deploy again with "
+        "--host b=...: it writes them)"
+    )
+    new = tmp_path / "new"
+    write_deployment(new, 3, False, hosts=["b=2"])
+    conf, users_text = host_routers(new, {"b": HostSpec((2,))})["b"]
+    assert conf == (new / "hosts" / "b" / "router-b.json5").read_text() and users_text.startswith("agent-2:")
