@@ -41,12 +41,19 @@ import zenoh
 
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE), str(HERE.parent / "tests")]
-from _netns import Procs, free_subnet, unavailable, veth_pair  # noqa: E402
-from netns_split import NODE_EXIT_S, PLANT_WAIT_S, RECORDER_READY_S, Sampler, ticking_window  # noqa: E402
+from _netns import Procs, veth_pair  # noqa: E402
+from netns_split import (  # noqa: E402
+    NODE_EXIT_S,
+    PLANT_WAIT_S,
+    RECORDER_READY_S,
+    Sampler,
+    cpu_per_tick,
+    print_medians,
+    tag_and_net,
+)
 
 from rdlmpc.launch.deploy import write_deployment  # noqa: E402
 from rdlmpc.launch.plan import node_env  # noqa: E402
-from rdlmpc.launch.replay import summarise  # noqa: E402
 from rdlmpc.protocol.cachedir import cache_dir  # noqa: E402
 from rdlmpc.protocol.config import preset  # noqa: E402
 from rdlmpc.protocol.keys import alive_all  # noqa: E402
@@ -111,37 +118,36 @@ def one_run(layout: str, n: int, k: int, work: Path, deploy: Path, conf: Path, n
     group: dict[str, str] = {}
     ok = False
     try:
-        procs.start(
-            "router A",
-            "router",
-            *("--listen", endpoint, "--listen", f"unixsock-stream/{sock_a}"),
-            *("--zenoh-config", str(deploy / "router.json5")),
-            prefix=ns["A"],
-        )
-        procs.wait_line("router A", "router listening on", timeout=ROUTER_WAIT_S)
-        group["router A"] = "A"
+
+        def router(side: str, *args: str, conf: Path) -> None:
+            procs.start(f"router {side}", "router", *args, "--zenoh-config", str(conf), prefix=ns[side])
+            procs.wait_line(f"router {side}", "router listening on", timeout=ROUTER_WAIT_S)
+            group[f"router {side}"] = side
+
+        router("A", "--listen", endpoint, "--listen", f"unixsock-stream/{sock_a}", conf=deploy / "router.json5")
         b_connect = endpoint
         if layout == "per-host":
-            procs.start(
-                "router B",
-                "router",
-                *("--listen", f"unixsock-stream/{sock_b}", "--connect", endpoint),
-                *("--zenoh-config", str(b_dir / "router-b.json5")),
-                prefix=ns["B"],
-            )
-            procs.wait_line("router B", "router listening on", timeout=ROUTER_WAIT_S)
-            group["router B"] = "B"
+            router("B", "--listen", f"unixsock-stream/{sock_b}", "--connect", endpoint, conf=b_dir / "router-b.json5")
             b_connect = f"unixsock-stream/{sock_b}"
         common = ["--config", str(conf), "--run", run]
-        procs.start(
-            "recorder",
-            "record",
-            *common,
-            *("--connect", endpoint, "--out", str(out), "--zenoh-config", str(main / "recorder.json5")),
-            prefix=ns["A"],
-            env=env,
-        )
-        group["recorder"] = "A"
+
+        def on_a(name: str, *args: str) -> None:
+            node = "recorder" if name == "record" else name
+            procs.start(
+                node,
+                name,
+                *common,
+                *args,
+                "--connect",
+                endpoint,
+                "--zenoh-config",
+                str(main / f"{node}.json5"),
+                prefix=ns["A"],
+                env=env,
+            )
+            group[node] = "A"
+
+        on_a("record", "--out", str(out))
         # as `rdlmpc run` does: the others only once the recorder's token is up (the session closed before the next
         # fork: a fork with one open hangs); this process is in neither namespace: A's router's socket
         with (
@@ -161,15 +167,7 @@ def one_run(layout: str, n: int, k: int, work: Path, deploy: Path, conf: Path, n
                 files = [str(folder / f"agent-{i}.json5") for i in chunk]
                 procs.start(name, *argv, "--connect", connect, "--zenoh-config", *files, prefix=ns[side], env=env)
                 group[name] = side
-        procs.start(
-            "plant",
-            "plant",
-            *common,
-            *("--connect", endpoint, "--zenoh-config", str(main / "plant.json5")),
-            prefix=ns["A"],
-            env=env,
-        )
-        group["plant"] = "A"
+        on_a("plant")
         pids = {name: p.pid for name, p in procs.p.items()}
         with NetSampler(run, pids, pids["router A"], ns["dev"]) as sampler:
             rc = procs.p["plant"].wait(timeout=PLANT_WAIT_S)
@@ -188,11 +186,7 @@ def one_run(layout: str, n: int, k: int, work: Path, deploy: Path, conf: Path, n
         if not ok:
             for name in ("router A", "router B", "plant", "recorder"):
                 print(f"--- {name}.log\n{procs.log(name)[-2000:]}", file=sys.stderr)
-    s = summarise(str(out))
-    start, end = ticking_window(out)
-    wall, cpu = sampler.window(start, end)
-    ticks_in = (end - start) / 1e9 / max(s.ticks, 1)  # the mean tick over the window [s]
-    per_tick = {name: c / wall * ticks_in * 1e3 for name, c in cpu.items()}
+    s, per_tick, (start, end, wall), ticks_in = cpu_per_tick(out, sampler)
     net = sampler.net_window(start, end)
     n_ticks = wall / ticks_in if ticks_in > 0 else float("nan")
     tw = np.array(s.tick_walls) * 1e3
@@ -232,14 +226,10 @@ def main() -> int:
         ap.error("--repeat and --per-process: expected at least 1")
     if args.pin and (os.cpu_count() or 1) < 2:
         ap.error("--pin: needs 2 CPUs")
-    tag = f"{os.getpid() % 100000}"
-    reason = unavailable(tag)
-    net = free_subnet() if reason is None else None
-    if reason is None and net is None:
-        reason = "no free 10.213.N.0/24 subnet"
-    if reason is not None:
-        print(f"netns_routers: cannot create a network namespace: {reason}", file=sys.stderr)
+    made = tag_and_net("netns_routers")
+    if made is None:
         return 2
+    tag, net = made
     n = args.agents
     cfg = preset("fast").replace(run={"duration": args.duration, "mode": "lockstep"}, chain={"n_links": n})
     load0 = os.getloadavg()
@@ -282,15 +272,7 @@ def main() -> int:
         f"(1 min) {load0[0]:.1f} at start, {load1[0]:.1f} at end"
     )
     print("ms per tick (latency, CPU); packets and kB per tick across the veth; median over runs")
-    print(f"{'layout':>9s} " + " ".join(f"{c:>8s}" for c in COLUMNS) + f" {'missing':>8s} {'lost':>5s}")
-    for layout in LAYOUTS:
-        mine = [r for lay, r in rows if lay == layout]
-        med = {c: float(np.median([r[c] for r in mine])) for c in COLUMNS}
-        print(
-            f"{layout:>9s} "
-            + " ".join(f"{med[c]:8.2f}" for c in COLUMNS)
-            + f" {sum(r['missing'] for r in mine):8d} {sum(r['lost'] for r in mine):5d}"
-        )
+    print_medians(rows, LAYOUTS, COLUMNS, COLUMNS, ("missing", "lost"))
     return 0
 
 

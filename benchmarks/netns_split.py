@@ -125,6 +125,30 @@ def ticking_window(mcap: Path) -> tuple[int, int]:
     return first, last
 
 
+def tag_and_net(prog: str) -> tuple[str, str] | None:
+    """A tag for this invocation's namespaces and a free subnet for them, or None after one line saying why not."""
+    tag = f"{os.getpid() % 100000}"
+    reason = unavailable(tag)
+    net = free_subnet() if reason is None else None
+    if reason is None and net is None:
+        reason = "no free 10.213.N.0/24 subnet"
+    if reason is not None:
+        print(f"{prog}: cannot create a network namespace: {reason}", file=sys.stderr)
+        return None
+    return tag, net
+
+
+def cpu_per_tick(out: Path, sampler: Sampler):
+    """The recording's summary; each process's CPU per tick [ms] over the ticking window; that window (start and
+    end [ns], and the seconds between its first and last sample); the mean tick over it [s]."""
+    s = summarise(str(out))
+    start, end = ticking_window(out)
+    wall, cpu = sampler.window(start, end)
+    tick_s = (end - start) / 1e9 / max(s.ticks, 1)
+    per_tick = {name: c / wall * tick_s * 1e3 for name, c in cpu.items()} if wall > 0 else {}
+    return s, per_tick, (start, end, wall), tick_s
+
+
 def one_run(
     layout: str,
     n: int,
@@ -196,11 +220,7 @@ def one_run(
         if not ok:
             for name in ("router", "plant", "recorder", "agent-0"):
                 print(f"--- {name}.log\n{procs.log(name)[-2000:]}", file=sys.stderr)
-    s = summarise(str(out))
-    start, end = ticking_window(out)
-    wall, cpu = sampler.window(start, end)
-    tick_s = (end - start) / 1e9 / max(s.ticks, 1)  # mean tick over the window
-    per_tick = {name: c / wall * tick_s * 1e3 for name, c in cpu.items()} if wall > 0 else {}
+    s, per_tick, (_, _, wall), _ = cpu_per_tick(out, sampler)
     tw = np.array(s.tick_walls) * 1e3
     row = {
         "lat_med": float(np.median(tw)),
@@ -236,14 +256,10 @@ def main() -> int:
         ap.error(f"--agents: expected an even N >= 2, got {args.agents}")
     if args.repeat < 1:
         ap.error(f"--repeat: expected K >= 1, got {args.repeat}")
-    tag = f"{os.getpid() % 100000}"
-    reason = unavailable(tag)
-    net = free_subnet() if reason is None else None
-    if reason is None and net is None:
-        reason = "no free 10.213.N.0/24 subnet"
-    if reason is not None:
-        print(f"netns_split: cannot create a network namespace: {reason}", file=sys.stderr)
+    made = tag_and_net("netns_split")
+    if made is None:
         return 2
+    tag, net = made
 
     cfg = preset("fast").replace(run={"duration": args.duration, "mode": "lockstep"}, chain={"n_links": args.agents})
     load0 = os.getloadavg()
@@ -296,17 +312,17 @@ def main() -> int:
     print("ms of CPU per tick; host 0 = router + plant + recorder (router also apart); median over runs")
     cols = ("lat_med", "lat_p99", "host 0", "router", "host A", "host B", "agent", "all")
     heads = ("lat med", "lat p99", "host 0", "router", "host A", "host B", "/agent", "all")
-    print(f"{'layout':>9s} " + " ".join(f"{h:>8s}" for h in heads) + f" {'missing':>8s} {'misses':>7s} {'lost':>5s}")
-    for layout in ("netns", "loopback"):
-        mine = [r for lay, r in rows if lay == layout]
-        med = {c: float(np.median([r[c] for r in mine])) for c in cols}
-        bad = {c: sum(int(r[c]) for r in mine) for c in ("missing", "misses", "lost")}
-        print(
-            f"{layout:>9s} "
-            + " ".join(f"{med[c]:8.2f}" for c in cols)
-            + f" {bad['missing']:8d} {bad['misses']:7d} {bad['lost']:5d}"
-        )
+    print_medians(rows, ("netns", "loopback"), cols, heads, ("missing", "misses", "lost"))
     return 0
+
+
+def print_medians(rows: list[tuple[str, dict]], layouts: tuple[str, ...], cols, heads, counts: tuple[str, ...]) -> None:
+    """One line per layout: the median over its runs of each of ``cols`` (headed ``heads``), the sum of ``counts``."""
+    print(f"{'layout':>9s} " + " ".join(f"{h:>8s}" for h in (*heads, *counts)))
+    for layout in layouts:
+        mine = [r for lay, r in rows if lay == layout]
+        med = " ".join(f"{float(np.median([r[c] for r in mine])):8.2f}" for c in cols)
+        print(f"{layout:>9s} {med} " + " ".join(f"{sum(int(r[c]) for r in mine):8d}" for c in counts))
 
 
 if __name__ == "__main__":
