@@ -146,7 +146,19 @@ SECTIONS: dict[str, Section] = {
     "recorder": Section("The recorder", ("benchmarks/recorder.py", "RUN.mcap", "--reps", "3")),
     "recorder-rx": Section("The recorder", ("benchmarks/recorder_rx.py", "--rounds", "3")),
     "netns": Section(
-        "Two network namespaces", ("benchmarks/netns_split.py", "--agents", "16", "--duration", "5", "--repeat", "4")
+        "Two network namespaces",
+        (
+            "benchmarks/netns_routers.py",
+            "--agents",
+            "128",
+            "--per-process",
+            "8",
+            "--duration",
+            "5",
+            "--repeat",
+            "2",
+            "--pin",
+        ),
     ),
     "flood": Section("A flood from one agent's credentials", ("benchmarks/flood.py",)),
     "wire-tick": Section(
