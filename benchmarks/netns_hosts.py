@@ -7,6 +7,7 @@ Run (as root, with iproute2)::
     python benchmarks/netns_hosts.py --agents 4 --duration 6 --cut 1             # B's cable down 2 s, 1 s in
     python benchmarks/netns_hosts.py --agents 4 --duration 4 --kill-host 1       # B's daemon SIGKILLed, restarted
     python benchmarks/netns_hosts.py --agents 8 --duration 2 --router            # the router a process of its own
+    python benchmarks/netns_hosts.py --agents 8 --duration 20 --mode realtime --router-per-host   # B's own router
 
 Machine A (``<net>.1``) runs the one command ``rdlmpc run --hosts ... --listen tls/<A>:7447 --deploy DIR`` with the
 files of ``rdlmpc deploy --tls --host b=...``, which opens the deployment's router in the launcher (``--router``:
@@ -65,6 +66,7 @@ def main() -> int:
     ap.add_argument("--cut", type=float, metavar="S")
     ap.add_argument("--kill-host", type=float, metavar="S")
     ap.add_argument("--router", action="store_true", help="rdlmpc router apart, and run --connect")
+    ap.add_argument("--router-per-host", action="store_true", help="run --router-per-host: B's agents on B's router")
     ap.add_argument("--out", default="runs/netns-hosts")
     args = ap.parse_args()
     tag = f"{os.getpid() % 100000}"
@@ -107,6 +109,7 @@ def main() -> int:
                 "--out",
                 str(out / "run.mcap"),
                 "--overwrite",
+                *(["--router-per-host"] if args.router_per_host else []),
             ]
             print("rdlmpc " + " ".join(cmd), flush=True)
             t0 = time.monotonic()

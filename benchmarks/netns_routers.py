@@ -202,6 +202,7 @@ def one_run(layout: str, n: int, k: int, work: Path, deploy: Path, conf: Path, n
         "kB A>B": net.get("tx_bytes", float("nan")) / n_ticks / 1e3,
         "kB B>A": net.get("rx_bytes", float("nan")) / n_ticks / 1e3,
         "missing": sum(s.missing.values()),
+        "missing by type": ", ".join(f"{t} {c}" for t, c in s.missing.items() if c) or "none",
         "lost": s.lost_messages,
         "ticks": s.ticks,
     }
@@ -260,7 +261,7 @@ def main() -> int:
                 print(
                     f"  run {i} {layout:8s}: {row['ticks']} ticks, latency median {row['lat_med']:.1f} ms, CPU/tick A "
                     f"{row['A']:.1f} B {row['B']:.1f} ms, veth {row['pk A>B']:.0f}+{row['pk B>A']:.0f} packets/tick, "
-                    f"{time.monotonic() - t0:.0f} s, load {os.getloadavg()[0]:.1f}",
+                    f"missing {row['missing by type']}, {time.monotonic() - t0:.0f} s, load {os.getloadavg()[0]:.1f}",
                     flush=True,
                 )
     print("cleanup: both namespaces (and their veth pair) are removed (checked)")
