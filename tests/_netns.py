@@ -1,8 +1,10 @@
 """Several machines on one: network namespaces, and node processes started by hand.
 
 Shared by ``tests/test_deployment.py`` (agents in namespaces reach the plant only through the
-router) and ``benchmarks/netns_split.py`` (the CPU each host of such a split needs). No pytest
-here: the test turns :func:`unavailable` into a skip, the benchmark into a one-line exit.
+router), ``tests/test_hosts_netns.py`` and ``benchmarks/netns_hosts.py`` (``rdlmpc run --hosts`` over a veth
+pair), ``benchmarks/netns_split.py`` (the CPU each host of such a split needs) and
+``benchmarks/netns_routers.py`` (one router against a router per machine). No pytest here: the tests turn
+:func:`unavailable` into a skip, the benchmarks into a one-line exit.
 
 * :func:`network_namespaces`: a bridge in the root namespace on a free ``10.213.N.0/24`` (its
   ``.1`` is the router's address), and namespaces each with a veth on the bridge (``.10``,
