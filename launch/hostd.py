@@ -164,7 +164,7 @@ class HostDaemon:
         write_private(d / users_name, p.router_users)
         # a folder of its own in the temporary directory: a socket's path is at most 107 bytes, and the run's folder
         # (under --dir) may be deeper; 0700 as the run's, removed with it
-        sock = Path(tempfile.mkdtemp(prefix=f"rdlmpc-{hosting.host_user(self.name)}-sock-")) / ROUTER_SOCKET
+        sock = Path(tempfile.mkdtemp(prefix=socket_prefix(self.name))) / ROUTER_SOCKET
         try:
             session = zenoh.open(host_router_config(sock, self.connect, d / conf_name))
         except (zenoh.ZError, ValueError) as exc:
@@ -267,6 +267,11 @@ class HostDaemon:
         self._pub.undeclare()
 
 
+def socket_prefix(name: str) -> str:
+    """The prefix of the folders of host ``name``'s routers' sockets, in the temporary directory."""
+    return f"rdlmpc-{hosting.host_user(name)}-sock-"
+
+
 def _get_ready(cfg: RunConfig, agents: int, realtime: bool) -> tuple[str, bool]:
     """Fill this machine's problem cache for the run (its agents then only load it), and with ``realtime`` its
     admission for its ``agents`` (:func:`~rdlmpc.launch.admission.admit`): ``(the verdict's line, fits)``."""
@@ -306,6 +311,8 @@ def host_command(args) -> int:
     base.mkdir(parents=True, exist_ok=True)
     prefix = f"rdlmpc-{hosting.host_user(args.name)}-"
     for stale in base.glob(prefix + "*"):  # a killed daemon's folder: its runs' credentials, removed
+        shutil.rmtree(stale, ignore_errors=True)
+    for stale in Path(tempfile.gettempdir()).glob(socket_prefix(args.name) + "*"):  # and its router's socket
         shutil.rmtree(stale, ignore_errors=True)
     directory = Path(tempfile.mkdtemp(prefix=prefix, dir=base))
     with shutdown_signals(raise_on_repeat=False) as stop:

@@ -38,7 +38,7 @@ from ..plant.validate import ConfigError
 from ..protocol import hosting
 from ..protocol.cachedir import cache_dir
 from ..protocol.config import RunConfig
-from ..protocol.keys import plant_key
+from ..protocol.keys import agent_node, plant_key
 from ..protocol.mcapread import recorded_count
 from ..protocol.problemcache import DiskProblemCache, precompile
 from ..protocol.security import LAUNCHER, RunSecurity, write_private
@@ -223,15 +223,22 @@ def host_routers(deploy: Path | None, hosts: dict[str, HostSpec]) -> dict[str, t
     if not hosts or deploy is None:
         raise ConfigError("--router-per-host: needs --hosts (or --host) and --deploy DIR (the hosts' routers' files)")
     texts = {}
-    for name in hosts:
+    for name, spec in hosts.items():
         folder = Path(deploy) / "hosts" / name
         try:
-            texts[name] = tuple((folder / f).read_text() for f in router_files(name))
+            conf, users = texts[name] = tuple((folder / f).read_text() for f in router_files(name))
         except OSError:
             raise ConfigError(
                 f"--router-per-host: {folder} has no {' and '.join(router_files(name))} (deploy again with "
                 f"--host {name}=...: it writes them)"
             ) from None
+        admitted = [line.split(":", 1)[0] for line in users.split()]
+        strangers = [agent_node(i) for i in spec.links if agent_node(i) not in admitted]
+        if strangers:
+            raise ConfigError(
+                f"--router-per-host: host {name}'s router admits {', '.join(admitted)} (deploy --host {name}=...), "
+                f"not {', '.join(strangers)}: deploy again with this placement"
+            )
     return texts
 
 

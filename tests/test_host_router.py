@@ -202,3 +202,10 @@ def test_router_per_host_without_hosts_or_without_the_hosts_router_files_is_one_
     write_deployment(new, 3, False, hosts=["b=2"])
     conf, users_text = host_routers(new, {"b": HostSpec((2,))})["b"]
     assert conf == (new / "hosts" / "b" / "router-b.json5").read_text() and users_text.startswith("agent-2:")
+    # a placement the deployment's routers were not made for: B's router would refuse agent 1
+    with pytest.raises(ConfigError) as err:
+        host_routers(new, {"b": HostSpec((1, 2))})
+    assert str(err.value) == (
+        "--router-per-host: host b's router admits agent-2 (deploy --host b=...), not agent-1: deploy again with "
+        "this placement"
+    )
