@@ -136,6 +136,7 @@ def run(
     hosts: str | Path | Mapping[str, Sequence[int]] | None = None,
     agents_per_process: int = 1,
     strict_realtime: bool = False,
+    router_per_host: bool = False,
     progress: bool = False,
     overwrite: bool = False,
 ) -> Trajectory:
@@ -147,9 +148,10 @@ def run(
     (both with ``deploy``, the folder ``rdlmpc deploy`` wrote); ``hosts`` the agents on other machines, a hosts
     file (``hosts.toml``) or ``{"b": [4, 5, 6, 7], ...}``, checked against ``cfg`` before anything starts;
     ``agents_per_process`` K agents to a process; ``strict_realtime`` refuses a real-time run this machine
-    cannot keep instead of warning. Raises RuntimeError (with the launcher's reason) when the run did not
-    complete, and :class:`ControlFailed` when it completed but failed its control (judged from the recording,
-    as ``rdlmpc replay`` does; module docstring).
+    cannot keep instead of warning; ``router_per_host`` each host opens a router of its own (the deployment's
+    host routers, docs/tutorials/many-machines.md). Raises RuntimeError (with the launcher's reason) when the run
+    did not complete, and :class:`ControlFailed` when it completed but failed its control (judged from the
+    recording, as ``rdlmpc replay`` does; module docstring).
     """
     cfg = _cfg_arg("run", cfg)
     if not isinstance(out, (str, Path)):
@@ -161,7 +163,8 @@ def run(
         raise ApiError("run", "deploy", deploy, "the folder `rdlmpc deploy` wrote (str or Path) or None")
     if not isinstance(agents_per_process, int) or isinstance(agents_per_process, bool) or agents_per_process < 1:
         raise ApiError("run", "agents_per_process", agents_per_process, "an int >= 1")
-    for name, flag in (("progress", progress), ("overwrite", overwrite), ("strict_realtime", strict_realtime)):
+    flags = (("progress", progress), ("overwrite", overwrite), ("strict_realtime", strict_realtime))
+    for name, flag in (*flags, ("router_per_host", router_per_host)):
         if not isinstance(flag, bool):
             raise ApiError("run", name, flag, "True or False")
     res = launch(
@@ -173,6 +176,7 @@ def run(
         hosts=_hosts_arg(cfg, hosts),
         agents_per_process=agents_per_process,
         strict_realtime=strict_realtime,
+        router_per_host=router_per_host,
         progress=progress,
         overwrite=overwrite,
     )

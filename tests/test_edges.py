@@ -47,8 +47,9 @@ def test_api_run_of_a_preset_name_is_a_typed_error_saying_what_to_pass(tmp_path)
 
 
 def test_api_run_takes_the_many_machine_options_and_checks_them_before_anything_starts(tmp_path) -> None:
-    """``run(listen=, deploy=, hosts=, agents_per_process=, strict_realtime=)``: ``rdlmpc run``'s options, the
-    wrong type an ApiError, a wrong placement or a missing deployment a one-line ConfigError, no file written."""
+    """``run(listen=, deploy=, hosts=, agents_per_process=, strict_realtime=, router_per_host=)``: ``rdlmpc run``'s
+    options, the wrong type an ApiError, a wrong placement or a missing deployment a one-line ConfigError, no file
+    written."""
     from rdlmpc.launch import api
 
     cfg, out = api.load_config(preset="fast"), tmp_path / "x.mcap"
@@ -57,6 +58,7 @@ def test_api_run_takes_the_many_machine_options_and_checks_them_before_anything_
         ({"deploy": 3}, r"^run\(deploy=\.\.\.\): expected the folder `rdlmpc deploy` wrote"),
         ({"agents_per_process": 0}, r"^run\(agents_per_process=\.\.\.\): expected an int >= 1, got int 0$"),
         ({"strict_realtime": 1}, r"^run\(strict_realtime=\.\.\.\): expected True or False"),
+        ({"router_per_host": "yes"}, r"^run\(router_per_host=\.\.\.\): expected True or False"),
         ({"hosts": {"b": "1,2"}}, r"^run\(hosts=\.\.\.\): expected a hosts file's path or \{name: \[link, \.\.\.\]\}"),
     ):
         with pytest.raises(api.ApiError, match=match):
@@ -66,6 +68,7 @@ def test_api_run_takes_the_many_machine_options_and_checks_them_before_anything_
         ({"hosts": {"b c": [1]}}, r"^run\(hosts=\.\.\.\): host name 'b c': expected letters"),
         ({"hosts": tmp_path / "none.toml"}, r"^--hosts: cannot read .*none\.toml"),
         ({"hosts": {"b": [1]}}, r"^--hosts: needs --deploy DIR and a router the hosts reach"),
+        ({"router_per_host": True}, r"^--router-per-host: needs --hosts \(or --host\) and --deploy DIR"),
     ):
         with pytest.raises(api.ConfigError, match=match):
             api.run(cfg, out, **kw)
