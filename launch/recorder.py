@@ -278,15 +278,21 @@ def _record(
         limited = tr.rate_limited if tr.limits is not None else None
 
         def drain() -> None:
-            """Write everything queued, in arrival order; follow the run's events."""
-            write = rec.write
+            """Write everything queued, in arrival order, in one :meth:`McapRecorder.write_many`; then
+            follow the run's events of the lot."""
+            burst, events = [], []
             for sample in batches.take():
                 key, data = str(sample.key_expr), sample.payload.to_bytes()
                 if limited is not None and limited(key, data):
                     continue  # over its key's budget and not a new tick: not recorded, counted
-                write(key, data, receipt_ns(sample))
+                t = receipt_ns(sample)
+                burst.append((key, data, t, t))
                 if key.endswith("/events"):
-                    _follow(key, data)
+                    events.append((key, data))
+            if burst:
+                rec.write_many(burst)
+            for key, data in events:
+                _follow(key, data)
 
         def _follow(key: str, data: bytes) -> None:
             try:

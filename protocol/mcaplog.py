@@ -81,6 +81,7 @@ import logging
 import os
 import time
 from collections import Counter
+from collections.abc import Iterable, Iterator
 from typing import IO, Callable, Mapping
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -99,7 +100,7 @@ from .mcapview import (
     lockstep_time,
     log_json,
     recorded_view_units,
-    tick_time,
+    sim_time,
     view_json,
     view_topic,
 )
@@ -378,15 +379,10 @@ class McapRecorder:
             self.io_errors += 1
             self.last_error = f"bad arguments: {exc!r}"
             return False
+        if not self.live_views:
+            return self.write_many(((key, payload, log_time, publish_time),)) == 1
         try:
-            if len(payload) > MAX_PAYLOAD:
-                ok = self._reject(
-                    key, payload, log_time, publish_time, f"size: {len(payload)} bytes, more than {MAX_PAYLOAD}"
-                )
-            elif not self.live_views and self._received(key, payload, log_time, publish_time):
-                ok = True
-            else:
-                ok = self._write_decoded(key, payload, log_time, publish_time)
+            ok = self._strict(key, payload, log_time, publish_time)
             self.maybe_flush()
         except OSError as exc:  # disk full, file too large: the recording cannot go on
             self._fail(exc)
@@ -397,49 +393,106 @@ class McapRecorder:
             return False
         return ok
 
-    def _received(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
-        """The raw path: write and keep ``payload`` if its envelope is what its key's type, run and
-        link or node say, and its tick reads; False (nothing written) for the strict path to judge.
-        What :meth:`_add` does, inline, with the key's channel and sequence in its :class:`Receipt`."""
-        rc = self._receipts.get(key, UNSEEN)
-        if rc is UNSEEN:
-            rc = self._receipts[key] = receipt_for(key, self._run, self._n_links)
-        if rc is None or not payload.startswith(rc.head):  # type: ignore[union-attr]
-            return False
-        tick = wire_tick(payload, rc.size)  # type: ignore[union-attr]
-        if tick is None or not payload.startswith(rc.after, tick[1]):  # type: ignore[union-attr]
-            return False
-        if self._sim_clock is not None:
-            log_time = tick_time(self._sim_clock, rc.cls, tick[0], self._sim_now)  # type: ignore[union-attr]
-            if self._sim_now is None or log_time > self._sim_now:
-                self._sim_now = log_time
-        cid = rc.cid  # type: ignore[union-attr]
-        if cid is None:
-            cid = rc.cid = self._channel("raw", key, rc.cls)  # type: ignore[union-attr]
-        seq = self._seq[cid] + 1  # shared with the strict path (_add), which may write the same channel
-        self._seq[cid] = seq
-        if self._appender.ok:
-            self._appender.add(cid, seq & 0xFFFFFFFF, log_time, publish_time, payload)
-        else:
-            self._writer.add_message(
-                channel_id=cid, log_time=log_time, data=payload, publish_time=publish_time, sequence=seq & 0xFFFFFFFF
-            )
-        self.counts[key] += 1
-        self._pending = True
-        self.written += 1
-        self.by_type[rc.name] += 1  # type: ignore[union-attr]
-        self._keep(key, payload, log_time, publish_time)
-        return True
+    def _strict(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
+        if len(payload) > MAX_PAYLOAD:
+            reason = f"size: {len(payload)} bytes, more than {MAX_PAYLOAD}"
+            return self._reject(key, payload, log_time, publish_time, reason)
+        return self._write_decoded(key, payload, log_time, publish_time)
 
-    def _keep(self, key: str, payload: bytes, log_time: int, publish_time: int) -> None:
-        kept = self._kept
-        if kept is None:
+    def write_many(self, samples: Iterable[tuple[str, bytes, int, int]]) -> int:
+        """Record samples ``(key, payload, log_time_ns, publish_time_ns)``, in order, as :meth:`write`
+        records each (the same records, checks and counts), with the raw path's per-sample work in one
+        loop and the message records written together (the recorder's drain: a burst at a time).
+
+        Returns
+        -------
+        int
+            How many passed the check (receipt or strict) and were written.
+        """
+        if self._closed or self.failed is not None or self.live_views:
+            return sum(self.write(*sample) for sample in samples)
+        w0, it = self.written, iter(samples)
+        while True:
+            try:
+                self._received(it)
+                self.maybe_flush()
+                return self.written - w0
+            except OSError as exc:  # disk full, file too large: nothing more is written, each counted
+                self._fail(exc)
+                for sample in it:
+                    self.write(*sample)
+                return self.written - w0
+            except Exception as exc:  # noqa: BLE001 - never raise into the node loop: that sample is lost, counted
+                self.io_errors += 1
+                self.last_error = repr(exc)
+
+    def _received(self, it: Iterator[tuple[str, bytes, int, int]]) -> None:
+        """The raw path of :meth:`write_many`, over what is left of ``it``: each payload whose envelope is
+        what its key's type, run and link or node say, whose tick reads and whose size is at most
+        :data:`MAX_PAYLOAD` is written raw and kept, the others go through :meth:`write` (the strict path)
+        in their place."""
+        receipts, seqs, by_type, counts = self._receipts, self._seq, self.by_type, self.counts
+        sim, kept, budget = self._sim_clock, self._kept, self._view_budget
+        records: list[tuple[int, int, int, int, bytes]] = []
+        n = 0
+        k_last, t_last = -1, 0  # the last tick's simulated time: a burst is mostly one tick's
+        try:
+            for sample in it:
+                key, payload, log_time, publish_time = sample
+                rc = receipts.get(key, UNSEEN)
+                if rc is UNSEEN:
+                    rc = receipts[key] = receipt_for(key, self._run, self._n_links)
+                tick = (
+                    wire_tick(payload, rc.size)  # type: ignore[union-attr]
+                    if rc is not None and len(payload) <= MAX_PAYLOAD and payload.startswith(rc.head)  # type: ignore[union-attr]
+                    else None
+                )
+                if tick is None or not payload.startswith(rc.after, tick[1]):  # type: ignore[union-attr]
+                    self._add_records(records)  # what came before, first: the file keeps the arrival order
+                    self._strict(key, payload, log_time, publish_time)
+                    continue
+                if sim is not None:
+                    if tick[0] != k_last:
+                        k_last, t_last = tick[0], sim_time(sim, tick[0])
+                    log_time = t_last
+                    if rc.cls is NodeLog and self._sim_now is not None and log_time < self._sim_now:  # type: ignore[union-attr]
+                        log_time = self._sim_now  # module notes: Times
+                    if self._sim_now is None or log_time > self._sim_now:
+                        self._sim_now = log_time
+                    sample = (key, payload, log_time, publish_time)
+                cid = rc.cid  # type: ignore[union-attr]
+                if cid is None:
+                    cid = rc.cid = self._channel("raw", key, rc.cls)  # type: ignore[union-attr]
+                seq = seqs[cid] + 1  # shared with the strict path (_add), which may write the same channel
+                seqs[cid] = seq
+                records.append((cid, seq & 0xFFFFFFFF, log_time, publish_time, payload))
+                counts[key] += 1
+                by_type[rc.name] += 1  # type: ignore[union-attr]
+                n += 1
+                if kept is not None:
+                    self._kept_bytes += len(payload) + _KEPT_OVERHEAD
+                    if budget is not None and self._kept_bytes > budget:
+                        kept = self._kept = None  # all or none: a file with the views of a prefix would look complete
+                    else:
+                        kept.append(sample)
+        finally:
+            self.written += n
+            if n:
+                self._pending = True
+            self._add_records(records)
+
+    def _add_records(self, records: list[tuple[int, int, int, int, bytes]]) -> None:
+        """The raw path's message records, written and cleared."""
+        if not records:
             return
-        self._kept_bytes += len(payload) + _KEPT_OVERHEAD
-        if self._view_budget is not None and self._kept_bytes > self._view_budget:
-            self._kept = None  # all or none: a file with the views of a prefix would look complete
-            return
-        kept.append((key, payload, log_time, publish_time))
+        if self._appender.ok:
+            self._appender.add_many(records)
+        else:  # an mcap whose Writer is not the one Appender knows
+            for cid, seq, log_time, publish_time, data in records:
+                self._writer.add_message(
+                    channel_id=cid, log_time=log_time, data=data, publish_time=publish_time, sequence=seq
+                )
+        records.clear()
 
     def _write_decoded(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
         """The strict path: decode, then the raw record and its views, or the rejection."""

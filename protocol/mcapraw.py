@@ -7,8 +7,11 @@ message record into mcap's open chunk with one ``struct.pack``. :mod:`~rdlmpc.pr
 
 from __future__ import annotations
 
+import array
 import io
 import struct
+import sys
+from collections.abc import Iterable
 
 import msgpack
 from mcap._chunk_builder import ChunkBuilder
@@ -26,19 +29,30 @@ __all__ = ["Appender", "Receipt", "receipt_for", "UNSEEN"]
 UNSEEN = object()  # a key not looked at yet (None: a key without a receipt check)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_FIXED = _MESSAGE_HEAD.size - 9  # a message record's length without its data
+_MESSAGE = int(Opcode.MESSAGE)  # the opcode as a plain int: an enum member costs a lookup per record
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, entries' length
+_SWAP = sys.byteorder != "little"  # an array's bytes are the machine's; MCAP's are little-endian
 
 
 class _Index(MessageIndex):
-    """A chunk's message index of one channel, written in one ``struct.pack`` (``MessageIndex.write``
-    writes each entry's two numbers by two calls: a fifth of the raw path's cost); the same bytes."""
+    """A chunk's message index of one channel, its entries' numbers in one flat array (:class:`Appender`
+    adds them) and written in one piece (``MessageIndex.write`` writes each entry's two numbers by two
+    calls); the same bytes. ``records`` stays empty: in a Writer the Appender knows, every message
+    record is the Appender's."""
+
+    def __init__(self, channel_id: int) -> None:
+        super().__init__(channel_id=channel_id, records=[])
+        self.flat = array.array("Q")  #: log time, offset, log time, offset, ...
 
     def write(self, stream: RecordBuilder) -> None:
-        flat = [v for entry in self.records for v in entry]
-        stream.write(
-            struct.pack(
-                f"<BQHI{len(flat)}Q", Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), self.channel_id, 8 * len(flat), *flat
-            )
-        )
+        flat = self.flat
+        if self.records:  # pragma: no cover - not from an Appender (see the class notes)
+            flat = flat + array.array("Q", [v for entry in self.records for v in entry])
+        if _SWAP:
+            flat = array.array("Q", flat)
+            flat.byteswap()
+        size = 8 * len(flat)
+        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + size, self.channel_id, size) + flat.tobytes())
 
 
 class Appender:
@@ -65,30 +79,64 @@ class Appender:
         )
 
     def add(self, cid: int, seq: int, log_time: int, publish_time: int, data: bytes) -> None:
+        """One message record (the strict path's, one at a time)."""
+        self.add_many(((cid, seq, log_time, publish_time, data),))
+
+    def add_many(self, records: Iterable[tuple[int, int, int, int, bytes]]) -> None:
+        """Message records ``(channel id, sequence, log time, publish time, data)`` in order: the bytes,
+        statistics and message index ``Writer.add_message`` gives each, with the per-record counters kept
+        in locals and stored once per chunk (a chunk that fills up is closed as mcap closes it)."""
         st, cb = self._stats, self._chunks
         assert st is not None and cb is not None
-        # Writer.add_message's statistics
-        if st.message_count == 0 or log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[cid] += 1
-        st.message_count += 1
-        # ChunkBuilder.add_message's chunk times and message index, then Message.write's bytes
-        if cb.num_messages == 0 or log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        buf = cb.record_writer._buffer
-        index = cb.message_indices.get(cid)
-        if index is None:
-            index = cb.message_indices[cid] = _Index(channel_id=cid, records=[])
-        index.records.append((log_time, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), cid, seq, log_time, publish_time))
-        buf.write(data)
-        if buf.tell() > self._chunk_size:  # Writer.__maybe_finalize_chunk
-            self._writer.flush()
+        pack, indices, per_channel = _MESSAGE_HEAD.pack, cb.message_indices, st.channel_message_counts
+        parts: list[bytes] = []  # this chunk's new records' bytes, written in one piece
+        pos = cb.record_writer._buffer.tell()  # where the next record starts in the chunk
+        n, lo, hi = 0, 0, 0  # this chunk's new records and their log times' range
+        try:
+            for cid, seq, log_time, publish_time, data in records:
+                head = pack(_MESSAGE, _MESSAGE_FIXED + len(data), cid, seq, log_time, publish_time)
+                index = indices.get(cid)
+                if index is None:
+                    index = indices[cid] = _Index(cid)
+                index.flat.extend((log_time, pos))
+                parts += (head, data)
+                pos += _MESSAGE_HEAD.size + len(data)
+                per_channel[cid] += 1
+                if n == 0 or log_time < lo:
+                    lo = log_time
+                if n == 0 or log_time > hi:
+                    hi = log_time
+                n += 1
+                if pos > self._chunk_size:  # Writer.__maybe_finalize_chunk
+                    self._put(parts, n, lo, hi)
+                    n = 0
+                    self._writer.flush()
+                    pos = cb.record_writer._buffer.tell()
+        finally:
+            self._put(parts, n, lo, hi)
+
+    def _put(self, parts: list[bytes], n: int, lo: int, hi: int) -> None:
+        """The records ``parts`` into the chunk, and their ``n`` log times ``lo..hi`` into its statistics."""
+        if n:
+            assert self._chunks is not None
+            self._chunks.record_writer._buffer.write(b"".join(parts))
+            parts.clear()
+            self._count(n, lo, hi)
+
+    def _count(self, n: int, lo: int, hi: int) -> None:
+        """``n`` records of log times ``lo..hi`` into Writer.add_message's statistics and the chunk's."""
+        st, cb = self._stats, self._chunks
+        assert st is not None and cb is not None
+        if st.message_count == 0 or lo < st.message_start_time:
+            st.message_start_time = lo
+        if hi > st.message_end_time:
+            st.message_end_time = hi
+        st.message_count += n
+        if cb.num_messages == 0 or lo < cb.message_start_time:
+            cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
+        cb.num_messages += n
 
 
 class Receipt:
