@@ -84,18 +84,15 @@ from collections import Counter
 from collections.abc import Iterable, Iterator
 from typing import IO, Callable, Mapping
 
-from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .fields import ProtocolError
+from .mcapchannels import Channels
 from .mcapraw import UNSEEN, Appender, Receipt, receipt_for
 from .mcapread import raw_records
 from .mcapview import (
     LOG_CHANNEL_TOPIC,
-    LOG_SCHEMA,
-    LOG_SCHEMA_NAME,
     REJECTED_TOPIC,
-    UNITS_KEY,
     decode_checked,
     lockstep_time,
     log_json,
@@ -243,8 +240,6 @@ class McapRecorder:
         )
         self._appender = Appender(self._writer, chunk_size)
         self._writer.start(profile=_PROFILE, library=_LIBRARY)
-        self._schemas: dict[type, tuple[int, int]] = {}
-        self._channels: dict[tuple[str, str], int] = {}  # (kind, topic) -> id
         self._seq: Counter[int] = Counter()
         self._receipts: dict[str, Receipt | None] = {}
         self.live_views, self._view_budget = views == "live", view_budget
@@ -265,7 +260,9 @@ class McapRecorder:
         self._closed = False
         for name, data in checked.items():
             self._writer.add_metadata(name, data)
-        self._units = recorded_view_units(checked)  # each view channel's units, from the recorded config
+        # each view channel's units from the recorded config
+        self._channels = Channels(self._writer, recorded_view_units(checked))
+        self._channel = self._channels.channel
         self._last_flush = time.monotonic()
         self.flush()
 
@@ -276,51 +273,6 @@ class McapRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    # -- registration -----------------------------------------------------------
-
-    def _schema_ids(self, cls: type[Message]) -> tuple[int, int]:
-        ids = self._schemas.get(cls)
-        if ids is None:
-            raw = self._writer.register_schema(
-                cls.SCHEMA, SchemaEncoding.JSONSchema, json.dumps(cls.json_schema()).encode()
-            )
-            view = self._writer.register_schema(
-                cls.SCHEMA + ".json",
-                SchemaEncoding.JSONSchema,
-                json.dumps(cls.json_schema(view=True)).encode(),
-            )
-            ids = self._schemas[cls] = (raw, view)
-        return ids
-
-    def _channel(self, kind: str, topic: str, cls: type[Message] | None, of: str = "") -> int:
-        cid = self._channels.get((kind, topic))
-        if cid is not None:
-            return cid
-        if kind == "raw":
-            assert cls is not None
-            cid = self._writer.register_channel(
-                topic, MessageEncoding.MessagePack, self._schema_ids(cls)[0], {"valid": "true"}
-            )
-        elif kind == "view":
-            assert cls is not None
-            cid = self._writer.register_channel(
-                topic,
-                MessageEncoding.JSON,
-                self._schema_ids(cls)[1],
-                {"view_of": of, **({UNITS_KEY: self._units[topic]} if topic in self._units else {})},
-            )
-        elif kind == "log":
-            schema = self._writer.register_schema(
-                LOG_SCHEMA_NAME, SchemaEncoding.JSONSchema, json.dumps(LOG_SCHEMA).encode()
-            )
-            cid = self._writer.register_channel(topic, MessageEncoding.JSON, schema, {})
-        elif kind == "invalid":
-            cid = self._writer.register_channel(topic, MessageEncoding.MessagePack, 0, {"valid": "false"})
-        else:  # "note"
-            cid = self._writer.register_channel(topic, MessageEncoding.JSON, 0, {})
-        self._channels[(kind, topic)] = cid
-        return cid
 
     def _add(self, cid: int, topic: str, log_time: int, data: bytes, publish_time: int) -> None:
         self._seq[cid] += 1
@@ -679,7 +631,7 @@ class McapRecorder:
             "rejected": self.rejected,
             "views": self.views,
             "io_errors": self.io_errors,
-            "channels": len(self._channels),
+            "channels": self._channels.count,
         }
 
     def close(self) -> None:
