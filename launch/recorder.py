@@ -137,7 +137,7 @@ IDLE = 0.25
 #: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
 #: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes, and
 #: each sample's time is the router's, not the recorder's: :func:`receipt_ns`).
-DRAIN_BATCH = 0.01
+DRAIN_BATCH = 0.05
 #: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
 #: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards the
 #: recorder cannot take; this many is minutes of the largest runs' traffic.

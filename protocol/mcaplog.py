@@ -276,13 +276,7 @@ class McapRecorder:
 
     def _add(self, cid: int, topic: str, log_time: int, data: bytes, publish_time: int) -> None:
         self._seq[cid] += 1
-        seq = self._seq[cid] & 0xFFFFFFFF
-        if self._appender.ok:
-            self._appender.add(cid, seq, log_time, publish_time, data)
-        else:  # an mcap whose Writer is not the one _Appender knows
-            self._writer.add_message(
-                channel_id=cid, log_time=log_time, data=data, publish_time=publish_time, sequence=seq
-            )
+        self._appender.add(cid, self._seq[cid] & 0xFFFFFFFF, log_time, publish_time, data)
         self.counts[topic] += 1
         self._pending = True
 
@@ -400,7 +394,7 @@ class McapRecorder:
                     else None
                 )
                 if tick is None or not payload.startswith(rc.after, tick[1]):  # type: ignore[union-attr]
-                    self._add_records(records)  # what came before, first: the file keeps the arrival order
+                    n += self._add_records(records)  # what came before, first: the file keeps the arrival order
                     self._strict(key, payload, log_time, publish_time)
                     continue
                 if sim is not None:
@@ -413,14 +407,14 @@ class McapRecorder:
                         self._sim_now = log_time
                     sample = (key, payload, log_time, publish_time)
                 cid = rc.cid  # type: ignore[union-attr]
-                if cid is None:
+                if cid is None:  # its records after those before it: the channel record goes in between
+                    n += self._add_records(records)
                     cid = rc.cid = self._channel("raw", key, rc.cls)  # type: ignore[union-attr]
                 seq = seqs[cid] + 1  # shared with the strict path (_add), which may write the same channel
                 seqs[cid] = seq
                 records.append((cid, seq & 0xFFFFFFFF, log_time, publish_time, payload))
                 counts[key] += 1
                 by_type[rc.name] += 1  # type: ignore[union-attr]
-                n += 1
                 if kept is not None:
                     self._kept_bytes += len(payload) + _KEPT_OVERHEAD
                     if budget is not None and self._kept_bytes > budget:
@@ -428,23 +422,21 @@ class McapRecorder:
                     else:
                         kept.append(sample)
         finally:
+            try:
+                n += self._add_records(records)
+            except OSError as exc:  # disk full: these records are lost with the one that failed, each counted
+                self._fail(exc)
+                self.io_errors += len(records) - 1
             self.written += n
-            if n:
-                self._pending = True
-            self._add_records(records)
+            self._pending = self._pending or n > 0
 
-    def _add_records(self, records: list[tuple[int, int, int, int, bytes]]) -> None:
-        """The raw path's message records, written and cleared."""
-        if not records:
-            return
-        if self._appender.ok:
+    def _add_records(self, records: list[tuple[int, int, int, int, bytes]]) -> int:
+        """The raw path's message records, written and cleared; how many."""
+        n = len(records)
+        if n:
             self._appender.add_many(records)
-        else:  # an mcap whose Writer is not the one Appender knows
-            for cid, seq, log_time, publish_time, data in records:
-                self._writer.add_message(
-                    channel_id=cid, log_time=log_time, data=data, publish_time=publish_time, sequence=seq
-                )
-        records.clear()
+            records.clear()
+        return n
 
     def _write_decoded(self, key: str, payload: bytes, log_time: int, publish_time: int) -> bool:
         """The strict path: decode, then the raw record and its views, or the rejection."""

@@ -59,11 +59,12 @@ class Appender:
     """Message records into mcap's Writer's open chunk, without its per-message Python.
 
     ``Writer.add_message`` builds a record object and writes it field by field (a large share of
-    the raw path's time, docs/performance.md); this writes the same bytes in one
-    ``struct.pack`` and updates the same statistics and message index, so the file is byte for byte
-    what ``add_message`` writes (``tests/test_mcaplog.py`` compares them). It reaches into the
-    Writer's private state (name-mangled attributes of mcap 1.x): :attr:`ok` is False when they are
-    not what it expects (another mcap), and the recorder then calls ``add_message``.
+    the raw path's time, docs/performance.md); this packs each record's head with one
+    ``struct.pack``, writes a burst's records into the chunk in one piece and updates the same
+    statistics and message index, so the file is byte for byte what ``add_message`` writes
+    (``tests/test_mcaplog.py`` compares them). It reaches into the Writer's private state
+    (name-mangled attributes of mcap 1.x): :attr:`ok` is False when they are not what it expects
+    (another mcap), and it then calls ``add_message`` for each record.
     """
 
     def __init__(self, writer: Writer, chunk_size: int) -> None:
@@ -86,6 +87,12 @@ class Appender:
         """Message records ``(channel id, sequence, log time, publish time, data)`` in order: the bytes,
         statistics and message index ``Writer.add_message`` gives each, with the per-record counters kept
         in locals and stored once per chunk (a chunk that fills up is closed as mcap closes it)."""
+        if not self.ok:  # an mcap whose Writer is not the one the Appender knows: its own add_message
+            for cid, seq, log_time, publish_time, data in records:
+                self._writer.add_message(
+                    channel_id=cid, log_time=log_time, data=data, publish_time=publish_time, sequence=seq
+                )
+            return
         st, cb = self._stats, self._chunks
         assert st is not None and cb is not None
         pack, indices, per_channel = _MESSAGE_HEAD.pack, cb.message_indices, st.channel_message_counts
