@@ -51,6 +51,7 @@ from ..protocol.fields import ProtocolError
 from ..protocol.heap import settle
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
+from ..protocol.mcapraw import ZSTD_LEVEL, compress_zstd_at
 from ..protocol.messages import MESSAGE_TYPES, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
 from ..protocol.security import mode_from_env
@@ -134,9 +135,10 @@ RECORDER_IO_FAILED = 3
 LINGER = 3.0
 #: Longest sleep of the recording loop between two drains when nothing arrives [s].
 IDLE = 0.25
-#: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
-#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes, and
-#: each sample's time is the router's, not the recorder's: :func:`receipt_ns`).
+#: Once woken by a sample, how long the loop waits before it drains [s]: what comes meanwhile is written in
+#: one pass with one wake-up of each thread, a tick's burst at once and, when a tick's messages come one by
+#: one over the tick, most of it (a few wake-ups a tick, not one every few samples; docs/performance.md).
+#: Nothing waits on the recorder's writes, and each sample's time is the router's (:func:`receipt_ns`).
 DRAIN_BATCH = 0.05
 #: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
 #: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards the
@@ -163,6 +165,7 @@ def run_recorder(
         "rdlmpc.provenance": provenance_from_env(),  # command line, git commit, host, CPU (launch.provenance)
     }
     sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
+    compress_zstd_at(ZSTD_LEVEL)  # and writes its one file: its chunks at zstd's level 1, not mcap's 3
 
     # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
@@ -285,7 +288,8 @@ def _record(
                 key, data = str(sample.key_expr), sample.payload.to_bytes()
                 if limited is not None and limited(key, data):
                     continue  # over its key's budget and not a new tick: not recorded, counted
-                t = receipt_ns(sample)
+                ts = sample.timestamp  # receipt_ns, inline: the router's stamp as integer ns
+                t = ts.get_time_as_ntp64().as_nanos() if ts is not None and _NTP64 else receipt_ns(sample)
                 burst.append((key, data, t, t))
                 if key.endswith("/events"):
                     events.append((key, data))
