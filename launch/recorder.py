@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -66,6 +67,17 @@ log = logging.getLogger("rdlmpc")
 #: FIFO's watcher (:class:`Batches`, once a burst) and the heartbeat wait for the GIL while the main thread
 #: writes (``benchmarks/callback_gil.py`` measures such waits). No Python is on the receive path itself.
 SWITCH_INTERVAL = 5e-4
+
+
+#: Zenoh's runtime in the recorder's process, unless the environment sets its own: every Zenoh task on one
+#: thread. The recorder receives on one link (read by one task whatever the pool) and sends only heartbeats
+#: and events; Zenoh's default pools (two rx workers, app, tx, net) wake one another for each sample that
+#: comes alone, which costs more than the receiving itself (docs/performance.md, The recorder).
+RECORDER_ZENOH_RUNTIME = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app))"
+)
+#: the environment variable Zenoh reads its runtime's configuration from, when it first needs it
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 
 
 #: Whole-system vertex matrices are recorded while they hold at most this many numbers in all
@@ -165,6 +177,7 @@ def run_recorder(
         "rdlmpc.provenance": provenance_from_env(),  # command line, git commit, host, CPU (launch.provenance)
     }
     sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
+    os.environ.setdefault(ZENOH_RUNTIME_ENV, RECORDER_ZENOH_RUNTIME)  # before its session: Zenoh reads it then
     compress_zstd_at(ZSTD_LEVEL)  # and writes its one file: its chunks at zstd's level 1, not mcap's 3
 
     # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
