@@ -30,9 +30,10 @@ Layout of a recording
 
 Views
 -----
-During the run (``views="close"``, the recorder's) :meth:`McapRecorder.write` writes each
-payload as one raw record after a check that reads no further than its envelope: its key is
-one messages are sent on (parsed once per key), its first bytes are those every payload of
+During the run (``views="close"``, the recorder's) :meth:`McapRecorder.write_many` (a burst at a
+time; :meth:`McapRecorder.write`, one sample) writes each payload as one raw record after a check
+that reads no further than its envelope: its key is one messages are sent on (parsed once per
+key), its first bytes are those every payload of
 the key's type, run and link or node begins with (:meth:`Message.wire_head`, one comparison),
 its tick reads (:func:`~rdlmpc.protocol.wire.wire_tick`: the lockstep ``log_time``), its size is
 at most :data:`MAX_PAYLOAD`. It is counted by type (``by_type``, what the recorder compares with
@@ -375,8 +376,8 @@ class McapRecorder:
     def _received(self, it: Iterator[tuple[str, bytes, int, int]]) -> None:
         """The raw path of :meth:`write_many`, over what is left of ``it``: each payload whose envelope is
         what its key's type, run and link or node say, whose tick reads and whose size is at most
-        :data:`MAX_PAYLOAD` is written raw and kept, the others go through :meth:`write` (the strict path)
-        in their place."""
+        :data:`MAX_PAYLOAD` is written raw and kept, the others go the strict path (:meth:`_strict`) in
+        their place."""
         receipts, seqs, by_type, counts = self._receipts, self._seq, self.by_type, self.counts
         sim, kept, budget = self._sim_clock, self._kept, self._view_budget
         records: list[tuple[int, int, int, int, bytes]] = []
