@@ -202,7 +202,9 @@ def compress_zstd_at(level: int = ZSTD_LEVEL) -> bool:
     if zstd is None or not callable(getattr(zstd, "compress", None)):
         return False
     compress = getattr(zstd, "_rdlmpc_compress", zstd.compress)  # the library's own, once replaced
-    mcap_writer.zstandard = types.SimpleNamespace(  # type: ignore[attr-defined]
-        compress=functools.partial(compress, level=level), _rdlmpc_compress=compress
-    )
+    leveled = types.ModuleType(zstd.__name__)  # the library's every name, its compress with the level
+    leveled.__dict__.update(vars(zstd))
+    leveled.compress = functools.partial(compress, level=level)  # type: ignore[attr-defined]
+    leveled._rdlmpc_compress = compress  # type: ignore[attr-defined]
+    mcap_writer.zstandard = leveled  # type: ignore[attr-defined]
     return True
