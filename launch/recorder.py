@@ -149,9 +149,10 @@ LINGER = 3.0
 IDLE = 0.25
 #: Once woken by a sample, how long the loop waits before it drains [s]: what comes meanwhile is written in
 #: one pass with one wake-up of each thread, a tick's burst at once and, when a tick's messages come one by
-#: one over the tick, most of it (a few wake-ups a tick, not one every few samples; docs/performance.md).
+#: one over the tick, the tick of a run at 10 Hz (one wake-up a tick, not one every few samples: Zenoh then
+#: queues the samples without waking the watcher either; docs/performance.md).
 #: Nothing waits on the recorder's writes, and each sample's time is the router's (:func:`receipt_ns`).
-DRAIN_BATCH = 0.05
+DRAIN_BATCH = 0.1
 #: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
 #: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards the
 #: recorder cannot take; this many is minutes of the largest runs' traffic.
