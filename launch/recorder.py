@@ -151,7 +151,8 @@ IDLE = 0.25
 #: one pass with one wake-up of each thread, a tick's burst at once and, when a tick's messages come one by
 #: one over the tick, the tick of a run at 10 Hz (one wake-up a tick, not one every few samples: Zenoh then
 #: queues the samples without waking the watcher either; docs/performance.md).
-#: Nothing waits on the recorder's writes, and each sample's time is the router's (:func:`receipt_ns`).
+#: Nothing waits on the recorder's writes, and each sample's time is the router's (:func:`receipt_ns`). Once
+#: the plant has finished, the loop drains as samples come: the run's last events end the recording sooner.
 DRAIN_BATCH = 0.1
 #: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
 #: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards the
@@ -328,9 +329,9 @@ def _record(
                 waiting.discard(ev.node)
                 expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
 
-        def idle(timeout: float) -> None:
-            if batches.wake.wait(timeout):
-                time.sleep(DRAIN_BATCH)
+        def idle(timeout: float, batch: float = 0.0) -> None:
+            if batches.wake.wait(timeout) and batch > 0:
+                time.sleep(batch)
             rec.maybe_flush()
             tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
 
@@ -353,7 +354,8 @@ def _record(
                     short = {t: n - rec.by_type[t] for t, n in expected.items() if rec.by_type[t] < n}
                     log.warning("run finished but messages the nodes sent never arrived %s; closing the file", short)
                 break
-            idle(IDLE)
+            # while the run ticks, a batch at a time; once the plant has finished, what comes is the run's last
+            idle(IDLE, DRAIN_BATCH if state["finished_at"] is None else 0.0)
         # Our own last message (with its counters) goes into the file too: local delivery, bounded wait.
         tr.stopped()
         deadline = time.monotonic() + OWN_STOP_WAIT
