@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -51,6 +52,7 @@ from ..protocol.fields import ProtocolError
 from ..protocol.heap import settle
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
+from ..protocol.mcapraw import ZSTD_LEVEL, compress_zstd_at
 from ..protocol.messages import MESSAGE_TYPES, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
 from ..protocol.security import mode_from_env
@@ -65,6 +67,17 @@ log = logging.getLogger("rdlmpc")
 #: FIFO's watcher (:class:`Batches`, once a burst) and the heartbeat wait for the GIL while the main thread
 #: writes (``benchmarks/callback_gil.py`` measures such waits). No Python is on the receive path itself.
 SWITCH_INTERVAL = 5e-4
+
+
+#: Zenoh's runtime in the recorder's process, unless the environment sets its own: every Zenoh task on one
+#: thread. The recorder receives on one link (read by one task whatever the pool) and sends only heartbeats
+#: and events; Zenoh's default pools (two rx workers, app, tx, net) wake one another for each sample that
+#: comes alone, which costs more than the receiving itself (docs/performance.md, The recorder).
+RECORDER_ZENOH_RUNTIME = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app))"
+)
+#: the environment variable Zenoh reads its runtime's configuration from, when it first needs it
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 
 
 #: Whole-system vertex matrices are recorded while they hold at most this many numbers in all
@@ -134,10 +147,13 @@ RECORDER_IO_FAILED = 3
 LINGER = 3.0
 #: Longest sleep of the recording loop between two drains when nothing arrives [s].
 IDLE = 0.25
-#: Once woken by a sample, how long the loop waits before it drains [s]: a tick's burst is then written
-#: in one pass, one wake-up for the lot, not one per sample (nothing waits on the recorder's writes, and
-#: each sample's time is the router's, not the recorder's: :func:`receipt_ns`).
-DRAIN_BATCH = 0.01
+#: Once woken by a sample, how long the loop waits before it drains [s]: what comes meanwhile is written in
+#: one pass with one wake-up of each thread, a tick's burst at once and, when a tick's messages come one by
+#: one over the tick, the tick of a run at 10 Hz (one wake-up a tick, not one every few samples: Zenoh then
+#: queues the samples without waking the watcher either; docs/performance.md).
+#: Nothing waits on the recorder's writes, and each sample's time is the router's (:func:`receipt_ns`). Once
+#: the plant has finished, the loop drains as samples come: the run's last events end the recording sooner.
+DRAIN_BATCH = 0.1
 #: Samples Zenoh's FIFO holds for the recorder (it grows as they come: nothing is allocated up front).
 #: Full, it would hold up Zenoh's receiving thread, and the router would drop what its queue towards the
 #: recorder cannot take; this many is minutes of the largest runs' traffic.
@@ -163,6 +179,8 @@ def run_recorder(
         "rdlmpc.provenance": provenance_from_env(),  # command line, git commit, host, CPU (launch.provenance)
     }
     sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
+    os.environ.setdefault(ZENOH_RUNTIME_ENV, RECORDER_ZENOH_RUNTIME)  # before its session: Zenoh reads it then
+    compress_zstd_at(ZSTD_LEVEL)  # and writes its one file: its chunks at zstd's level 1, not mcap's 3
 
     # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None
@@ -278,15 +296,22 @@ def _record(
         limited = tr.rate_limited if tr.limits is not None else None
 
         def drain() -> None:
-            """Write everything queued, in arrival order; follow the run's events."""
-            write = rec.write
+            """Write everything queued, in arrival order, in one :meth:`McapRecorder.write_many`; then
+            follow the run's events of the lot."""
+            burst, events = [], []
             for sample in batches.take():
                 key, data = str(sample.key_expr), sample.payload.to_bytes()
                 if limited is not None and limited(key, data):
                     continue  # over its key's budget and not a new tick: not recorded, counted
-                write(key, data, receipt_ns(sample))
+                ts = sample.timestamp  # receipt_ns, inline: the router's stamp as integer ns
+                t = ts.get_time_as_ntp64().as_nanos() if ts is not None and _NTP64 else receipt_ns(sample)
+                burst.append((key, data, t, t))
                 if key.endswith("/events"):
-                    _follow(key, data)
+                    events.append((key, data))
+            if burst:
+                rec.write_many(burst)
+            for key, data in events:
+                _follow(key, data)
 
         def _follow(key: str, data: bytes) -> None:
             try:
@@ -304,9 +329,9 @@ def _record(
                 waiting.discard(ev.node)
                 expected.update({t: n for t, n in ev.sent().items() if t not in UNCOUNTED})
 
-        def idle(timeout: float) -> None:
-            if batches.wake.wait(timeout):
-                time.sleep(DRAIN_BATCH)
+        def idle(timeout: float, batch: float = 0.0) -> None:
+            if batches.wake.wait(timeout) and batch > 0:
+                time.sleep(batch)
             rec.maybe_flush()
             tr.counters.update({f"recorded.{k}": v for k, v in rec.stats().items()})
 
@@ -329,7 +354,8 @@ def _record(
                     short = {t: n - rec.by_type[t] for t, n in expected.items() if rec.by_type[t] < n}
                     log.warning("run finished but messages the nodes sent never arrived %s; closing the file", short)
                 break
-            idle(IDLE)
+            # while the run ticks, a batch at a time; once the plant has finished, what comes is the run's last
+            idle(IDLE, DRAIN_BATCH if state["finished_at"] is None else 0.0)
         # Our own last message (with its counters) goes into the file too: local delivery, bounded wait.
         tr.stopped()
         deadline = time.monotonic() + OWN_STOP_WAIT

@@ -7,8 +7,11 @@ message record into mcap's open chunk with one ``struct.pack``. :mod:`~rdlmpc.pr
 
 from __future__ import annotations
 
+import array
 import io
 import struct
+import sys
+from collections.abc import Iterable
 
 import msgpack
 from mcap._chunk_builder import ChunkBuilder
@@ -21,35 +24,47 @@ from .fields import ProtocolError
 from .keys import key_node, message_type_for_key, parse_key
 from .wire import Message
 
-__all__ = ["Appender", "Receipt", "receipt_for", "UNSEEN"]
+__all__ = ["Appender", "Receipt", "receipt_for", "UNSEEN", "ZSTD_LEVEL", "compress_zstd_at"]
 
 UNSEEN = object()  # a key not looked at yet (None: a key without a receipt check)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_FIXED = _MESSAGE_HEAD.size - 9  # a message record's length without its data
+_MESSAGE = int(Opcode.MESSAGE)  # the opcode as a plain int: an enum member costs a lookup per record
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, entries' length
+_SWAP = sys.byteorder != "little"  # an array's bytes are the machine's; MCAP's are little-endian
 
 
 class _Index(MessageIndex):
-    """A chunk's message index of one channel, written in one ``struct.pack`` (``MessageIndex.write``
-    writes each entry's two numbers by two calls: a fifth of the raw path's cost); the same bytes."""
+    """A chunk's message index of one channel, its entries' numbers in one flat array (:class:`Appender`
+    adds them) and written in one piece (``MessageIndex.write`` writes each entry's two numbers by two
+    calls); the same bytes. ``records`` stays empty: in a Writer the Appender knows, every message
+    record is the Appender's."""
+
+    def __init__(self, channel_id: int) -> None:
+        super().__init__(channel_id=channel_id, records=[])
+        self.flat = array.array("Q")  #: log time, offset, log time, offset, ...
 
     def write(self, stream: RecordBuilder) -> None:
-        flat = [v for entry in self.records for v in entry]
-        stream.write(
-            struct.pack(
-                f"<BQHI{len(flat)}Q", Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), self.channel_id, 8 * len(flat), *flat
-            )
-        )
+        flat = self.flat
+        if self.records:  # pragma: no cover - not from an Appender (see the class notes)
+            flat = flat + array.array("Q", [v for entry in self.records for v in entry])
+        if _SWAP:
+            flat = array.array("Q", flat)
+            flat.byteswap()
+        size = 8 * len(flat)
+        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + size, self.channel_id, size) + flat.tobytes())
 
 
 class Appender:
     """Message records into mcap's Writer's open chunk, without its per-message Python.
 
     ``Writer.add_message`` builds a record object and writes it field by field (a large share of
-    the raw path's time, docs/performance.md); this writes the same bytes in one
-    ``struct.pack`` and updates the same statistics and message index, so the file is byte for byte
-    what ``add_message`` writes (``tests/test_mcaplog.py`` compares them). It reaches into the
-    Writer's private state (name-mangled attributes of mcap 1.x): :attr:`ok` is False when they are
-    not what it expects (another mcap), and the recorder then calls ``add_message``.
+    the raw path's time, docs/performance.md); this packs each record's head with one
+    ``struct.pack``, writes a burst's records into the chunk in one piece and updates the same
+    statistics and message index, so the file is byte for byte what ``add_message`` writes
+    (``tests/test_mcaplog.py`` compares them). It reaches into the Writer's private state
+    (name-mangled attributes of mcap 1.x): :attr:`ok` is False when they are not what it expects
+    (another mcap), and it then calls ``add_message`` for each record.
     """
 
     def __init__(self, writer: Writer, chunk_size: int) -> None:
@@ -65,30 +80,70 @@ class Appender:
         )
 
     def add(self, cid: int, seq: int, log_time: int, publish_time: int, data: bytes) -> None:
+        """One message record (the strict path's, one at a time)."""
+        self.add_many(((cid, seq, log_time, publish_time, data),))
+
+    def add_many(self, records: Iterable[tuple[int, int, int, int, bytes]]) -> None:
+        """Message records ``(channel id, sequence, log time, publish time, data)`` in order: the bytes,
+        statistics and message index ``Writer.add_message`` gives each, with the per-record counters kept
+        in locals and stored once per chunk (a chunk that fills up is closed as mcap closes it)."""
+        if not self.ok:  # an mcap whose Writer is not the one the Appender knows: its own add_message
+            for cid, seq, log_time, publish_time, data in records:
+                self._writer.add_message(
+                    channel_id=cid, log_time=log_time, data=data, publish_time=publish_time, sequence=seq
+                )
+            return
         st, cb = self._stats, self._chunks
         assert st is not None and cb is not None
-        # Writer.add_message's statistics
-        if st.message_count == 0 or log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[cid] += 1
-        st.message_count += 1
-        # ChunkBuilder.add_message's chunk times and message index, then Message.write's bytes
-        if cb.num_messages == 0 or log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        buf = cb.record_writer._buffer
-        index = cb.message_indices.get(cid)
-        if index is None:
-            index = cb.message_indices[cid] = _Index(channel_id=cid, records=[])
-        index.records.append((log_time, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), cid, seq, log_time, publish_time))
-        buf.write(data)
-        if buf.tell() > self._chunk_size:  # Writer.__maybe_finalize_chunk
-            self._writer.flush()
+        pack, indices, per_channel = _MESSAGE_HEAD.pack, cb.message_indices, st.channel_message_counts
+        parts: list[bytes] = []  # this chunk's new records' bytes, written in one piece
+        pos = cb.record_writer._buffer.tell()  # where the next record starts in the chunk
+        n, lo, hi = 0, 0, 0  # this chunk's new records and their log times' range
+        try:
+            for cid, seq, log_time, publish_time, data in records:
+                head = pack(_MESSAGE, _MESSAGE_FIXED + len(data), cid, seq, log_time, publish_time)
+                index = indices.get(cid)
+                if index is None:
+                    index = indices[cid] = _Index(cid)
+                index.flat.extend((log_time, pos))
+                parts += (head, data)
+                pos += _MESSAGE_HEAD.size + len(data)
+                per_channel[cid] += 1
+                if n == 0 or log_time < lo:
+                    lo = log_time
+                if n == 0 or log_time > hi:
+                    hi = log_time
+                n += 1
+                if pos > self._chunk_size:  # Writer.__maybe_finalize_chunk
+                    self._put(parts, n, lo, hi)
+                    n = 0
+                    self._writer.flush()
+                    pos = cb.record_writer._buffer.tell()
+        finally:
+            self._put(parts, n, lo, hi)
+
+    def _put(self, parts: list[bytes], n: int, lo: int, hi: int) -> None:
+        """The records ``parts`` into the chunk, and their ``n`` log times ``lo..hi`` into its statistics."""
+        if n:
+            assert self._chunks is not None
+            self._chunks.record_writer._buffer.write(b"".join(parts))
+            parts.clear()
+            self._count(n, lo, hi)
+
+    def _count(self, n: int, lo: int, hi: int) -> None:
+        """``n`` records of log times ``lo..hi`` into Writer.add_message's statistics and the chunk's."""
+        st, cb = self._stats, self._chunks
+        assert st is not None and cb is not None
+        if st.message_count == 0 or lo < st.message_start_time:
+            st.message_start_time = lo
+        if hi > st.message_end_time:
+            st.message_end_time = hi
+        st.message_count += n
+        if cb.num_messages == 0 or lo < cb.message_start_time:
+            cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
+        cb.num_messages += n
 
 
 class Receipt:
@@ -126,3 +181,30 @@ def receipt_for(key: str, run: str | None, n_links: int | None) -> Receipt | Non
     else:  # the plant's truth and stats
         after = b""
     return Receipt(cls, cls.wire_head(info.run), after)
+
+
+#: zstd's level for a recorder's chunks (mcap's Writer compresses at zstandard's default, 3): level 1 compresses
+#: a run's chunks in well under half the CPU for a file of about the same size (docs/performance.md, The recorder)
+ZSTD_LEVEL = 1
+
+
+def compress_zstd_at(level: int = ZSTD_LEVEL) -> bool:
+    """Every mcap Writer of this process compresses its zstd chunks at ``level`` from now on; for the
+    recorder's process, which writes its one file (mcap's Writer has no setting for it: this replaces the
+    module it compresses with by one whose ``compress`` has the level). False, nothing changed, for an mcap
+    that does not compress with ``zstandard.compress``."""
+    import functools
+    import types
+
+    from mcap import writer as mcap_writer
+
+    zstd = getattr(mcap_writer, "zstandard", None)
+    if zstd is None or not callable(getattr(zstd, "compress", None)):
+        return False
+    compress = getattr(zstd, "_rdlmpc_compress", zstd.compress)  # the library's own, once replaced
+    leveled = types.ModuleType(zstd.__name__)  # the library's every name, its compress with the level
+    leveled.__dict__.update(vars(zstd))
+    leveled.compress = functools.partial(compress, level=level)  # type: ignore[attr-defined]
+    leveled._rdlmpc_compress = compress  # type: ignore[attr-defined]
+    mcap_writer.zstandard = leveled  # type: ignore[attr-defined]
+    return True
