@@ -52,7 +52,6 @@ from ..protocol.fields import ProtocolError
 from ..protocol.heap import settle
 from ..protocol.keys import all_keys, key_node
 from ..protocol.mcaplog import McapRecorder
-from ..protocol.mcapraw import ZSTD_LEVEL, compress_zstd_at
 from ..protocol.messages import MESSAGE_TYPES, RunEvent
 from ..protocol.nodes import PLANT, RECORDER, waited_for
 from ..protocol.security import mode_from_env
@@ -180,7 +179,6 @@ def run_recorder(
     }
     sys.setswitchinterval(SWITCH_INTERVAL)  # this process is the recorder only (see SWITCH_INTERVAL)
     os.environ.setdefault(ZENOH_RUNTIME_ENV, RECORDER_ZENOH_RUNTIME)  # before its session: Zenoh reads it then
-    compress_zstd_at(ZSTD_LEVEL)  # and writes its one file: its chunks at zstd's level 1, not mcap's 3
 
     # Lockstep: the timeline is simulated time (Foxglove shows the run's seconds evenly).
     sim_clock = (time.time_ns(), cfg.run.Ts) if cfg.run.mode == "lockstep" else None

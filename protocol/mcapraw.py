@@ -24,7 +24,7 @@ from .fields import ProtocolError
 from .keys import key_node, message_type_for_key, parse_key
 from .wire import Message
 
-__all__ = ["Appender", "Receipt", "receipt_for", "UNSEEN", "ZSTD_LEVEL", "compress_zstd_at"]
+__all__ = ["Appender", "Receipt", "receipt_for", "UNSEEN"]
 
 UNSEEN = object()  # a key not looked at yet (None: a key without a receipt check)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
@@ -181,30 +181,3 @@ def receipt_for(key: str, run: str | None, n_links: int | None) -> Receipt | Non
     else:  # the plant's truth and stats
         after = b""
     return Receipt(cls, cls.wire_head(info.run), after)
-
-
-#: zstd's level for a recorder's chunks (mcap's Writer compresses at zstandard's default, 3): level 1 compresses
-#: a run's chunks in well under half the CPU for a file of about the same size (docs/performance.md, The recorder)
-ZSTD_LEVEL = 1
-
-
-def compress_zstd_at(level: int = ZSTD_LEVEL) -> bool:
-    """Every mcap Writer of this process compresses its zstd chunks at ``level`` from now on; for the
-    recorder's process, which writes its one file (mcap's Writer has no setting for it: this replaces the
-    module it compresses with by one whose ``compress`` has the level). False, nothing changed, for an mcap
-    that does not compress with ``zstandard.compress``."""
-    import functools
-    import types
-
-    from mcap import writer as mcap_writer
-
-    zstd = getattr(mcap_writer, "zstandard", None)
-    if zstd is None or not callable(getattr(zstd, "compress", None)):
-        return False
-    compress = getattr(zstd, "_rdlmpc_compress", zstd.compress)  # the library's own, once replaced
-    leveled = types.ModuleType(zstd.__name__)  # the library's every name, its compress with the level
-    leveled.__dict__.update(vars(zstd))
-    leveled.compress = functools.partial(compress, level=level)  # type: ignore[attr-defined]
-    leveled._rdlmpc_compress = compress  # type: ignore[attr-defined]
-    mcap_writer.zstandard = leveled  # type: ignore[attr-defined]
-    return True

@@ -109,22 +109,3 @@ def test_a_disk_failure_inside_a_burst_stops_the_recording_and_counts_the_rest(t
     assert rec.io_errors == len(burst) and rec.written == 0
     assert rec.write_many(burst) == 0 and rec.io_errors == 2 * len(burst)
     rec.close()
-
-
-def test_the_recorders_zstd_level_compresses_its_chunks_at_that_level(tmp_path, monkeypatch):
-    """compress_zstd_at (the recorder's process): mcap's Writer then compresses each chunk with zstd at the
-    level asked for (the bytes zstandard gives at that level, not at its default), a second call wraps the
-    library's own compress again (not the first call's), and the file reads back bit for bit."""
-    import zstandard
-    from mcap import writer as mcap_writer
-
-    monkeypatch.setattr(mcap_writer, "zstandard", mcap_writer.zstandard)  # restored after the test
-    data = b"".join(p for _k, p, _t in ALL)
-    assert zstandard.compress(data, level=1) != zstandard.compress(data)  # the level shows in the bytes
-    assert mcapraw.compress_zstd_at(3) and mcapraw.compress_zstd_at(1)
-    assert mcap_writer.zstandard._rdlmpc_compress is zstandard.compress
-    assert mcap_writer.zstandard.compress(data) == zstandard.compress(data, level=1)
-    path = tmp_path / "l1.mcap"
-    with McapRecorder(path, metadata=META, run=RUN, n_links=N, compression="zstd") as rec:
-        rec.write_many([(k, p, t, t) for k, p, t in ALL])
-    assert [(k, t) for k, t, _m in read_run(path).messages] == [(k, t) for k, _p, t in ALL]
