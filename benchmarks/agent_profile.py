@@ -11,6 +11,12 @@ messages it sends, ``publish`` (encode and put), filing what arrives, waiting on
 loop. cProfile slows Python calls several times over (numpy and the solvers, which make few calls, much less), so
 the messaging's share here is larger than without the profiler: read it next to ``benchmarks/runtime.py --cpu``,
 which splits the unprofiled CPU by thread. The Zenoh threads (the receive callbacks) are not in this profile.
+
+``--unprofiled``: the same agent's parts without the profiler, in one process (the reference loop of all N agents,
+timed by ``perf_counter`` around each part, per agent-tick): the filter's parts of the tick and the controller's
+step; and the cost of one read of the profiler's clock (``time.thread_time``, read at every call and return), which
+is what inflates the rows above of code that makes many small calls (``benchmarks/wire_tick.py`` times the
+messages' parts unprofiled).
 """
 
 from __future__ import annotations
@@ -19,6 +25,9 @@ import argparse
 import os
 import pstats
 import tempfile
+import time
+import timeit
+from collections import defaultdict
 from pathlib import Path
 
 from rdlmpc.launch.plan import new_run_id
@@ -55,6 +64,69 @@ def _cum(stats: pstats.Stats, suffix: str, name: str) -> tuple[float, int]:
     return total, calls
 
 
+#: (row, module, class, method) timed by --unprofiled; a row's time includes what it calls
+UNPROFILED = (
+    ("LinkAgent.measure", "agent", "LinkAgent", "measure"),
+    ("LinkAgent.propose (its step included)", "agent", "LinkAgent", "propose"),
+    ("  the controller's step", "rdlmpc", "RDLMPCController", "step"),
+    ("  own filtered sets", "dkf", "DistributedKalmanFilter", "filtered_sets"),
+    ("  neighbours' filtered sets", "dkf", "DistributedKalmanFilter", "neighbour_filtered_sets"),
+    ("LinkAgent.commit", "agent", "LinkAgent", "commit"),
+    ("  DKF prediction (DistributedKalmanFilter.update)", "dkf", "DistributedKalmanFilter", "update"),
+    ("    of which the model-error step", "dkf", "DistributedKalmanFilter", "_model_error_step"),
+    ("  the certified law's input plan (law_plan)", "agent", None, "law_plan"),
+    ("  the neighbours' predicted states (predict_neighbours)", "agent", None, "predict_neighbours"),
+)
+
+
+def unprofiled(cfg) -> None:
+    """``--unprofiled``: the reference loop with each part of :data:`UNPROFILED` timed, per agent-tick."""
+    import importlib
+
+    from rdlmpc.agents.reference import simulate
+
+    spent: dict[str, float] = defaultdict(float)
+    calls: dict[str, int] = defaultdict(int)
+    ticking = [False]  # within a tick's propose or commit (not the warm-up's solves)
+
+    def timed(label: str, fn):
+        def run(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                if ticking[0] or label.startswith("LinkAgent"):
+                    spent[label] += time.perf_counter() - t0
+                    calls[label] += 1
+
+        return run
+
+    for label, mod, cls, name in UNPROFILED:
+        owner = importlib.import_module(f"rdlmpc.agents.{mod}")
+        owner = owner if cls is None else getattr(owner, cls)
+        fn = getattr(owner, name)
+        if name in ("propose", "commit"):
+            inner = fn
+
+            def fn(*a, _inner=inner, **kw):
+                ticking[0] = True
+                try:
+                    return _inner(*a, **kw)
+                finally:
+                    ticking[0] = False
+
+        setattr(owner, name, timed(label, fn))
+    load = os.getloadavg()[0]
+    simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    n = max(calls["LinkAgent.commit"], 1)
+    print(f"unprofiled, in one process (the reference loop), {n} agent-ticks; load average {load:.1f} at the start")
+    print(f"{'per agent-tick':56s} {'us':>8s} {'calls':>6s}")
+    for label, *_ in UNPROFILED:
+        print(f"{label:56s} {spent[label] / n * 1e6:8.1f} {calls[label] / n:6.2f}")
+    clock = min(timeit.repeat(time.thread_time, number=20000, repeat=5)) / 20000
+    print(f"{'one read of the profiler clock (time.thread_time)':56s} {clock * 1e6:8.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=16)
@@ -65,8 +137,12 @@ def main() -> None:
         "--agents-per-process", type=int, default=1, metavar="K", help="rdlmpc run --agents-per-process (its thread)"
     )
     ap.add_argument("--top", type=int, default=0, metavar="T", help="also print the T functions of most own CPU")
+    ap.add_argument("--unprofiled", action="store_true", help="the parts without the profiler, in one process")
     args = ap.parse_args()
     cfg = preset(args.preset).replace(run={"duration": args.duration}, chain={"n_links": args.agents})
+    if args.unprofiled:
+        unprofiled(cfg)
+        return
     node = f"agent-{args.link}"
     with tempfile.TemporaryDirectory() as tmp:
         os.environ[PROFILE_ENV] = f"{tmp}:{node}"  # inherited by the nodes the launcher starts
