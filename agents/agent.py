@@ -432,14 +432,6 @@ class CentralAgent:
         )
         self.controller = controller
 
-    def hear_late(self, j: int, out: Outgoing) -> None:
-        """Neighbour ``j``'s estimate ``out`` came after its tick was decided: it is kept for :meth:`substitute`
-        (the newest heard wins), so a neighbour whose estimates keep missing their tick is predicted from its
-        newest one, with a covariance inflated by its age, not from the start as one never heard from."""
-        last = self._last.get(j)
-        if j in self.neighbours and out.k < self._k + 1 and (last is None or out.k > last.k):
-            self._last[j] = out
-
     def warm_up(self) -> None:
         """See :meth:`LinkAgent.warm_up`."""
         self.controller.warm_up(self.kf.x_prior.copy())
