@@ -16,15 +16,23 @@ set is never active (``docs/performance.md``, "The control step").
 The relaxation is a QP after the sign split ``U = U+ - U-``, ``U+, U- >= 0``: the l1 term becomes
 linear, ``w'(U+ + U-)``, and ``0 <= U+, U- <= u_max`` are simple bounds whose set of ``U`` is the box
 ``|U| <= u_max`` (``U <= U+ <= u_max``, ``U >= -U- >= -u_max``, and ``U+ = max(U, 0)`` reaches every
-point). The split Hessian ``[H -H; -H H]`` is singular, which DAQP solves by proximal-point iterations
-(:data:`EPS_PROX`). Without a Lasso term the QP is ``U`` alone, positive definite, no proximal term.
+point). The split Hessian ``[H -H; -H H]`` is singular; the term ``mu U+'U-`` makes it positive definite
+(:func:`split_hessian`) and leaves the minimiser where it was: it is ``>= 0`` on the bounds and ``0`` at the
+complementary split of the relaxation's minimiser, which is then the split problem's unique minimiser. So
+DAQP solves it in one dual active-set pass, without proximal iterations (whose answer is only as close to the
+minimiser as their stopping test: 2e-7 on this project's QPs). Without a Lasso term the QP is ``U`` alone,
+positive definite.
 
 **Why DAQP.** Measured on this project's QPs against Clarabel (which solves the cone program) and the
 other dense QP solvers on PyPI (PIQP, ProxSuite, OSQP): ``docs/performance.md``, "The control step".
 
-**Pure.** Every solve starts cold (no working set kept from the last solve), so a solve is a function of
-its data alone: a node reproduces the reference loop bit for bit and a repeated solve gives the same bits.
-What depends on the certificate alone (the split Hessian, from ``L``) is built once per ``L``.
+**Factorised once per certificate, each solve pure.** The Hessian depends on ``L`` alone, which changes with
+the certificate only; DAQP's workspace (``daqp.Model``) holds its factorisation, set up when ``L``'s bits
+change. Each solve then updates the linear term and the bounds with every constraint marked inactive (a cold
+start) and solves: without proximal iterations DAQP keeps nothing else of the last solve, so a solve is a
+function of its data alone (``tests/test_denseqp.py`` solves the same QPs in two orders, bit for bit) and a
+node reproduces the reference loop bit for bit. The first solve after a set-up goes through the same update,
+so it takes the path every later one takes.
 """
 
 from __future__ import annotations
@@ -34,9 +42,13 @@ import numpy as np
 from ..plant.validate import Array
 from .base import all_finite
 
-#: DAQP's proximal weight for the split (singular) Hessian: DAQP's own suggestion for MPC-sized problems;
-#: the proximal iterations converge to the exact minimiser whatever its value, so it sets their number only.
-EPS_PROX = 1e-6
+#: ``mu`` of the positive-definite split (:func:`split_hessian`) as a fraction of ``lambda_min(H)``: the split is
+#: positive definite for ``mu < 2 lambda_min(H)``; at half that bound its smallest eigenvalue is
+#: ``lambda_min(H) / 2``, so the split is conditioned like ``H`` within a factor of about 4.
+SPLIT_MU = 1.0
+#: DAQP's settings: no proximal iterations (the Hessian is positive definite, so none are needed, and without
+#: them a solve keeps nothing of the one before).
+DAQP_SETTINGS = {"eps_prox": 0.0}
 #: DAQP's exit flags: 1 optimal; -1 infeasible (the rest: cycling, unbounded, iteration limit, ...).
 DAQP_OPTIMAL, DAQP_INFEASIBLE = 1, -1
 
@@ -49,6 +61,20 @@ def separable_weights(S: Array, m: int) -> Array | None:
     if S.shape != (m, m) or np.any(S - np.diag(np.diag(S))):
         return None
     return np.abs(np.diag(S))
+
+
+def split_hessian(Hq: Array) -> Array | None:
+    """The Hessian of ``0.5 U'Hq U + mu U+'U-`` in ``(U+, U-)``: ``[Hq, mu I - Hq; mu I - Hq, Hq]``, with
+    ``mu = SPLIT_MU lambda_min(Hq)``; None when ``Hq`` is not positive definite.
+
+    In ``p = U+ - U-``, ``q = U+ + U-`` the form is ``p'(Hq - mu/2 I) p + mu/2 |q|^2``: positive definite for
+    ``0 < mu < 2 lambda_min(Hq)``."""
+    lam = float(np.linalg.eigvalsh(Hq)[0])
+    if not lam > 0.0:  # also NaN
+        return None
+    n = Hq.shape[0]
+    off = SPLIT_MU * lam * np.eye(n) - Hq
+    return np.block([[Hq, off], [off, Hq]])
 
 
 class DenseLassoQP:
@@ -71,22 +97,30 @@ class DenseLassoQP:
         if interval and m != 1:
             raise ValueError("DenseLassoQP: the certified interval is for one input (m = 1)")
         self._key: bytes | None = None
-        self._hess: Array = np.zeros((0, 0))
+        self._model = None  # daqp.Model: the Hessian of the last L, factorised (None: not set up, or not PD)
         nv = 2 * self.Hm if self.lasso else self.Hm
         # u_0 = U+_0 - U-_0 as DAQP's one general row (the split); without the split it is a simple bound
         self._A = np.zeros((1, nv)) if self.lasso and interval else np.zeros((0, nv))
         if self._A.shape[0]:
             self._A[0, 0], self._A[0, self.Hm] = 1.0, -1.0
 
-    def _hessian(self, L: Array) -> Array:
-        """``2 L' L`` (``||L U + c||^2``'s), split when there is a Lasso term; kept for the last ``L`` (one per
-        certificate: ``L`` is the Cholesky factor of the condensed Hessian ``H_k``)."""
+    def _setup(self, L: Array, f: Array, bu: Array, bl: Array):
+        """DAQP's workspace for ``L``'s Hessian ``2 L' L`` (split when there is a Lasso term), set up when ``L``'s
+        bits change (once per certificate: ``L`` is the Cholesky factor of the condensed Hessian ``H_k``); None
+        when it is not positive definite or DAQP refuses it."""
         key = L.tobytes()
         if key != self._key:
             Hq = 2.0 * (L.T @ L)
             Hq = 0.5 * (Hq + Hq.T)
-            self._key, self._hess = key, (np.block([[Hq, -Hq], [-Hq, Hq]]) if self.lasso else Hq)
-        return self._hess
+            hess = split_hessian(Hq) if self.lasso else Hq
+            model = None
+            if hess is not None and all_finite(hess):
+                model = self._daqp.Model()
+                model.settings = DAQP_SETTINGS
+                if model.setup(hess, f, self._A, bu, bl)[0] < 0:
+                    model = None
+            self._key, self._model = key, model
+        return self._model
 
     def solve(
         self, L: Array, c: Array, s: float, u_max: Array, lo: float = -np.inf, hi: float = np.inf
@@ -107,16 +141,19 @@ class DenseLassoQP:
             bu[:Hm] = bu[Hm : 2 * Hm] = ub
             if self.interval:
                 bu[-1], bl[-1] = hi, lo
-            eps = EPS_PROX
         else:
             f, bu, bl = g, ub.copy(), -ub
             if self.interval:
                 bu[0], bl[0] = min(bu[0], hi), max(bl[0], lo)
-            eps = 0.0
         if not bl[0] <= bu[0] or (self.interval and not lo <= hi):
             return "infeasible", None, 0.0
-        x, _, flag, info = self._daqp.solve(self._hessian(L), f, self._A, bu, bl, eps_prox=eps)
-        t = float(info["solve_time"]) + float(info["setup_time"])
+        model = self._setup(L, f, bu, bl)
+        if model is None:
+            return "solver_error: DAQP refused the Hessian (not positive definite)", None, 0.0
+        # every constraint inactive: a cold start, so the solve is a function of this data alone
+        model.update(f=f, bupper=bu, blower=bl, sense=np.zeros(bu.shape[0], dtype=np.intc))
+        x, _, flag, info = model.solve()
+        t = float(info["solve_time"])
         if flag == DAQP_INFEASIBLE:
             return "infeasible", None, t
         x = np.asarray(x, dtype=float)
