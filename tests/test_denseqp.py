@@ -14,7 +14,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from rdlmpc.agents.denseqp import DenseLassoQP, separable_weights
+from rdlmpc.agents.denseqp import DenseLassoQP, separable_weights, split_hessian
 from rdlmpc.agents.horizon_qp import HorizonQP
 from rdlmpc.plant.discrete import discretise
 from rdlmpc.plant.model import ChainSpec
@@ -114,3 +114,51 @@ def test_interval_and_lasso_against_the_same_qp_in_cvxpy(weight) -> None:
         assert j <= prob.value + GAP * (1 + abs(prob.value)) + 1e-12
         assert lo <= U[0] <= hi and np.all(np.abs(U) <= um[0])  # exact: projected onto them (agents/denseqp.py)
     assert qp.solve(np.eye(Hh), np.ones(Hh), 1.0, np.array([0.5]), 0.6, 0.7)[0] == "infeasible"
+
+
+def _random_qps(rng, Hh: int, n_l: int, per_l: int):
+    """``per_l`` linear terms and intervals for each of ``n_l`` factors ``L``: QPs that share a Hessian, as the
+    steps of one certificate do."""
+    out = []
+    for _ in range(n_l):
+        L = np.triu(rng.normal(size=(Hh, Hh))) + 2.0 * np.eye(Hh)
+        for _ in range(per_l):
+            lo = rng.uniform(-0.5, 0.2)
+            out.append((L, rng.normal(size=Hh) * 2.0, 10.0 ** rng.uniform(-1, 0), np.array([0.8]), lo, lo + 0.4))
+    return out
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("weight", [0.0, 0.3])
+def test_a_solve_is_a_function_of_its_data_alone(weight) -> None:
+    """The workspace kept per ``L`` carries nothing from one solve to the next: the same QPs solved in order, in a
+    shuffled order by one instance, and each by a fresh instance give the same bits (exact equality: the
+    reference loop and a node solve the same QPs after different histories)."""
+    rng = np.random.default_rng(3)
+    qps = _random_qps(rng, 6, 3, 6)
+    one = DenseLassoQP(6, 1, np.array([weight]), interval=True)
+    ordered = [one.solve(*q) for q in qps]
+    shuffled = [None] * len(qps)
+    for i in rng.permutation(len(qps)):
+        shuffled[i] = one.solve(*qps[i])
+    fresh = [DenseLassoQP(6, 1, np.array([weight]), interval=True).solve(*q) for q in qps]
+    assert all(a[0] == "optimal" for a in ordered)
+    for a, b, c in zip(ordered, shuffled, fresh, strict=True):
+        assert a[0] == b[0] == c[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[1], c[1])
+
+
+def test_split_hessian_is_positive_definite_and_a_singular_cost_is_refused() -> None:
+    """The split's smallest eigenvalue is ``mu / 2`` or more (``p'(Hq - mu/2) p + mu/2 |q|^2``, ``mu = lambda_min``;
+    checked by eigenvalues, relative rounding 1e-12 of ``lambda_max``); a singular ``L`` is refused (Clarabel then
+    solves the QP), with and without the Lasso term."""
+    rng = np.random.default_rng(8)
+    L = np.triu(rng.normal(size=(5, 5))) + 2.0 * np.eye(5)
+    Hq = 2.0 * L.T @ L
+    lam = np.linalg.eigvalsh(Hq)
+    ev = np.linalg.eigvalsh(split_hessian(Hq))
+    assert ev[0] >= lam[0] / 2 - 1e-12 * lam[-1]
+    assert split_hessian(np.zeros((3, 3))) is None
+    for weight in (0.0, 0.3):
+        qp = DenseLassoQP(3, 1, np.array([weight]), interval=True)
+        status, U, _ = qp.solve(np.zeros((3, 3)), np.ones(3), 1.0, np.array([0.5]), -0.1, 0.1)
+        assert status.startswith("solver_error") and U is None
