@@ -40,11 +40,12 @@ from __future__ import annotations
 import numpy as np
 
 from ..plant.validate import Array
+from . import lapack
 from .base import all_finite
 
-#: ``mu`` of the positive-definite split (:func:`split_hessian`) as a fraction of ``lambda_min(H)``: the split is
-#: positive definite for ``mu < 2 lambda_min(H)``; at half that bound its smallest eigenvalue is
-#: ``lambda_min(H) / 2``, so the split is conditioned like ``H`` within a factor of about 4.
+#: ``mu`` of the positive-definite split (:func:`split_hessian`) as a fraction of a lower bound on ``lambda_min(H)``:
+#: the split is positive definite for ``mu < 2 lambda_min(H)``; at ``lambda_min(H)`` (half that bound) its smallest
+#: eigenvalue is ``lambda_min(H) / 2``, so the split is conditioned like ``H`` within a factor of about 4.
 SPLIT_MU = 1.0
 #: DAQP's settings: no proximal iterations (the Hessian is positive definite, so none are needed, and without
 #: them a solve keeps nothing of the one before).
@@ -63,28 +64,36 @@ def separable_weights(S: Array, m: int) -> Array | None:
     return np.abs(np.diag(S))
 
 
-def split_hessian(Hq: Array) -> Array | None:
-    """The Hessian of ``0.5 U'Hq U + mu U+'U-`` in ``(U+, U-)``: ``[Hq, mu I - Hq; mu I - Hq, Hq]``, with
-    ``mu = SPLIT_MU lambda_min(Hq)``; None when ``Hq`` is not positive definite.
+def split_hessian(Hq: Array, mu: float | None = None, out: Array | None = None) -> Array | None:
+    """The Hessian of ``0.5 U'Hq U + mu U+'U-`` in ``(U+, U-)``: ``[Hq, mu I - Hq; mu I - Hq, Hq]`` (into ``out``
+    when given); ``mu`` None: ``SPLIT_MU lambda_min(Hq)``, and None when ``Hq`` is not positive definite.
 
     In ``p = U+ - U-``, ``q = U+ + U-`` the form is ``p'(Hq - mu/2 I) p + mu/2 |q|^2``: positive definite for
     ``0 < mu < 2 lambda_min(Hq)``."""
-    lam = float(np.linalg.eigvalsh(Hq)[0])
-    if not lam > 0.0:  # also NaN
-        return None
+    if mu is None:
+        lam = float(lapack.eigvalsh(Hq)[0])
+        if not lam > 0.0:  # also NaN
+            return None
+        mu = SPLIT_MU * lam
     n = Hq.shape[0]
-    off = SPLIT_MU * lam * np.eye(n) - Hq
-    return np.block([[Hq, off], [off, Hq]])
+    out = np.empty((2 * n, 2 * n)) if out is None else out
+    out[:n, :n] = out[n:, n:] = Hq
+    off = -Hq
+    off.flat[:: n + 1] += mu
+    out[:n, n:] = out[n:, :n] = off
+    return out
 
 
 class DenseLassoQP:
     """The relaxation of the module docstring for one horizon ``H`` and input size ``m``.
 
     ``weights``: :func:`separable_weights` of the Lasso matrix (original units; divided by the scale
-    ``s`` at each solve); ``interval``: whether ``u_0`` has the certified interval (``m = 1``).
+    ``s`` at each solve); ``interval``: whether ``u_0`` has the certified interval (``m = 1``); ``floor``: a
+    lower bound on ``lambda_min(L'L)`` the caller knows (``HorizonQP``: ``H_k >= I (x) R``), which sets the
+    split's ``mu`` without an eigenvalue per certificate; 0: ``lambda_min`` computed per ``L``.
     """
 
-    def __init__(self, H: int, m: int, weights: Array, interval: bool) -> None:
+    def __init__(self, H: int, m: int, weights: Array, interval: bool, floor: float = 0.0) -> None:
         import daqp  # the maths' only use of it: imported where it is needed
 
         self._daqp = daqp
@@ -98,6 +107,8 @@ class DenseLassoQP:
             raise ValueError("DenseLassoQP: the certified interval is for one input (m = 1)")
         self._key: bytes | None = None
         self._model = None  # daqp.Model: the Hessian of the last L, factorised (None: not set up, or not PD)
+        self._mu = SPLIT_MU * 2.0 * floor if floor > 0.0 else None  # Hq = 2 L'L >= 2 floor I
+        self._split = np.empty((2 * self.Hm, 2 * self.Hm)) if self.lasso else None
         nv = 2 * self.Hm if self.lasso else self.Hm
         # u_0 = U+_0 - U-_0 as DAQP's one general row (the split); without the split it is a simple bound
         self._A = np.zeros((1, nv)) if self.lasso and interval else np.zeros((0, nv))
@@ -112,13 +123,20 @@ class DenseLassoQP:
         if key != self._key:
             Hq = 2.0 * (L.T @ L)
             Hq = 0.5 * (Hq + Hq.T)
-            hess = split_hessian(Hq) if self.lasso else Hq
             model = None
-            if hess is not None and all_finite(hess):
+            # the caller's floor first; if DAQP finds that split not positive definite (a floor that does not
+            # hold), mu from lambda_min(Hq)
+            for mu in (self._mu, None) if self._mu is not None else (None,):
+                hess = split_hessian(Hq, mu, self._split) if self.lasso else Hq
+                if hess is None or not all_finite(hess):
+                    break
                 model = self._daqp.Model()
                 model.settings = DAQP_SETTINGS
-                if model.setup(hess, f, self._A, bu, bl)[0] < 0:
-                    model = None
+                if model.setup(hess, f, self._A, bu, bl)[0] >= 0:
+                    break
+                model = None
+                if not self.lasso:
+                    break
             self._key, self._model = key, model
         return self._model
 

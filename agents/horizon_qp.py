@@ -159,8 +159,10 @@ class HorizonQP:
         # The dense path (agents/denseqp.py): the QP without the terminal cone, by DAQP, where its structure allows
         # (a separable Lasso term; no certified input, or its interval form); Clarabel when the cone does not hold
         weights = separable_weights(S, m)
+        # H_k >= I (x) R (its other terms are PSD): a floor on its eigenvalues for the dense path's split
+        r_floor = float(lapack.eigvalsh(self._R_half.T @ self._R_half)[0])
         self._dense = (
-            DenseLassoQP(H, m, weights, interval=bool(certify) and cert_form == "interval")
+            DenseLassoQP(H, m, weights, interval=bool(certify) and cert_form == "interval", floor=r_floor)
             if backend == "fast" and weights is not None and (not certify or cert_form == "interval")
             else None
         )

@@ -162,3 +162,23 @@ def test_split_hessian_is_positive_definite_and_a_singular_cost_is_refused() -> 
         qp = DenseLassoQP(3, 1, np.array([weight]), interval=True)
         status, U, _ = qp.solve(np.zeros((3, 3)), np.ones(3), 1.0, np.array([0.5]), -0.1, 0.1)
         assert status.startswith("solver_error") and U is None
+
+
+@pytest.mark.timeout(60)
+def test_the_callers_floor_sets_mu_and_a_false_floor_falls_back() -> None:
+    """A floor that holds (``L'L >= I``: ``L = 1.7 I`` plus a triangle of small entries, checked by eigenvalues) and one
+    that does not (``1e3``: DAQP finds that split indefinite, so ``mu`` comes from ``lambda_min``, the default's, the
+    same bits) both give the minimiser of the default ``mu``. Tolerance: every ``mu`` in ``(0, 2 lambda_min)``
+    has the same exact minimiser, so the answers differ by the active-set solves' rounding: ``1e-13`` relative
+    times the split's condition number (below 1e3 on these problems), 1e-10."""
+    rng = np.random.default_rng(4)
+    qps = _random_qps(rng, 6, 2, 4)
+    qps = [(np.triu(0.1 * q[0]) + 1.5 * np.eye(6), *q[1:]) for q in qps]
+    assert all(np.linalg.eigvalsh(q[0].T @ q[0])[0] >= 1.0 for q in qps)
+    base = DenseLassoQP(6, 1, np.array([0.3]), interval=True)
+    held = DenseLassoQP(6, 1, np.array([0.3]), interval=True, floor=1.0)
+    false = DenseLassoQP(6, 1, np.array([0.3]), interval=True, floor=1e3)
+    for q in qps:
+        a, b, c = base.solve(*q), held.solve(*q), false.solve(*q)
+        assert a[0] == b[0] == c[0] == "optimal"
+        assert np.max(np.abs(a[1] - b[1])) <= 1e-10 and np.array_equal(a[1], c[1])
