@@ -13,7 +13,8 @@ interval, the terminal set).
 
 - ``clarabel``: the compiled cone program, as ``HorizonQP`` solved it before the dense path;
 - ``daqp``: the dense path as ``HorizonQP`` takes it (``agents/denseqp.py``: the QP without its terminal cone,
-  sign split, cold start, then the cone checked);
+  positive-definite sign split, DAQP's workspace set up once per certificate, each solve from a cold working set,
+  then the cone checked);
 - ``piqp``, ``proxsuite``, ``osqp``: the same split QP, set up and solved per call (dense interfaces where the
   solver has one), tolerances 1e-9.
 
@@ -81,7 +82,8 @@ def s_daqp(qp, v, dense: dict = {}):  # noqa: B006  (one DenseLassoQP per agent,
     d = dense.get(id(qp))
     if d is None:
         weights = np.abs(np.diag(np.atleast_2d(qp._S_value)))
-        d = dense[id(qp)] = DenseLassoQP(qp.H, qp.m, weights, interval="cert_lo" in v)
+        floor = float(np.linalg.eigvalsh(qp._R_half.T @ qp._R_half)[0])  # HorizonQP's floor on H_k
+        d = dense[id(qp)] = DenseLassoQP(qp.H, qp.m, weights, interval="cert_lo" in v, floor=floor)
     lw = float(np.abs(v["lasso_weight"]).max())
     s = float(np.abs(qp._S_value).max()) / lw if lw else 1.0  # the scale: lasso_weight is S / s
     status, U, _ = d.solve(
