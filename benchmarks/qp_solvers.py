@@ -3,6 +3,7 @@
 Run::
 
     python benchmarks/qp_solvers.py                       # fast and paper presets, N = 3, 10 s each
+    python benchmarks/qp_solvers.py --ab OLD_TREE         # the dense path of another source tree against this one's
     pip install piqp proxsuite                            # the optional candidates (skipped when absent)
 
 The QPs are captured from the reference loop (``benchmarks/control_step.py``'s ``_Loop``, the dense path off,
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import sys
 import time
 from pathlib import Path
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from control_step import WARM_TICKS, _Loop, _modules  # noqa: E402
+from control_step import WARM_TICKS, _alias_tree, _Loop, _modules  # noqa: E402
 
 from rdlmpc.agents.denseqp import DenseLassoQP  # noqa: E402
 
@@ -156,6 +158,55 @@ def objective(v: dict, U: np.ndarray) -> float:
     return float(np.sum((L @ U + c) ** 2)) + lasso + 1e4 * max(0.0, float(np.sqrt(r @ r)) - 1.0)
 
 
+def dense_ab(old_tree: Path, presets: list[str], n_links: int, duration: float) -> None:
+    """``DenseLassoQP`` of ``old_tree`` against this tree's on the same captured QPs, one instance of each per agent
+    (as ``HorizonQP`` keeps it), alternated QP by QP (which goes first alternates): thread CPU of a solve with its
+    Python set-up, and the largest difference of the answers (normalised units)."""
+    import importlib
+    import tempfile
+
+    _alias_tree(old_tree, Path(tempfile.mkdtemp()), "rdlmpc_old")
+    old_cls = importlib.import_module("rdlmpc_old.agents.denseqp").DenseLassoQP
+    for preset in presets:
+        qps = capture(preset, n_links, duration)
+        inst: dict[int, dict] = {}
+        t: dict[str, list[float]] = {"old": [], "new": []}
+        diff = 0.0
+        for i, (qp, v) in enumerate(qps):
+            if id(qp) not in inst:
+                w = np.abs(np.diag(np.atleast_2d(qp._S_value)))
+                floor = float(np.linalg.eigvalsh(qp._R_half.T @ qp._R_half)[0])
+                iv = "cert_lo" in v
+                inst[id(qp)] = {
+                    "old": old_cls(qp.H, qp.m, w, interval=iv),
+                    "new": DenseLassoQP(qp.H, qp.m, w, iv, floor),
+                }
+            lw = float(np.abs(v["lasso_weight"]).max())
+            s = float(np.abs(qp._S_value).max()) / lw if lw else 1.0
+            args = (
+                v["cost_factor"],
+                v["cost_offset"],
+                s,
+                v["u_max"],
+                v.get("cert_lo", -np.inf),
+                v.get("cert_hi", np.inf),
+            )
+            out = {}
+            for k in ("old", "new") if i % 2 == 0 else ("new", "old"):
+                c0 = time.thread_time()
+                out[k] = inst[id(qp)][k].solve(*args)[1]
+                t[k].append(time.thread_time() - c0)
+            if out["old"] is not None and out["new"] is not None:
+                diff = max(diff, float(np.abs(out["old"] - out["new"]).max()))
+        med = {k: 1e6 * float(np.median(x)) for k, x in t.items()}
+        p99 = {k: 1e6 * float(np.percentile(x, 99)) for k, x in t.items()}
+        print(
+            f"{preset}: {len(qps)} QPs; old median {med['old']:.1f} p99 {p99['old']:.1f} us, new median "
+            f"{med['new']:.1f} p99 {p99['new']:.1f} us (new/old {med['new'] / med['old']:.2f} and "
+            f"{p99['new'] / p99['old']:.2f}); largest |U_new - U_old| {diff:.2e}; load average {os.getloadavg()[0]:.1f}"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="*", default=["fast", "paper"])
@@ -168,7 +219,11 @@ def main() -> None:
         help="these candidates alone (default: all "
         "installed; one alone is timed without the others' cache traffic in between)",
     )
+    ap.add_argument("--ab", type=Path, metavar="OLD_TREE", help="only the dense path: OLD_TREE's against this one's")
     args = ap.parse_args()
+    if args.ab:
+        dense_ab(args.ab, args.presets, args.n, args.duration)
+        return
     names = [
         k
         for k, (_, mod) in CANDIDATES.items()
