@@ -44,8 +44,8 @@ from . import lapack
 from .base import all_finite
 
 #: ``mu`` of the positive-definite split (:func:`split_hessian`) as a fraction of a lower bound on ``lambda_min(H)``:
-#: the split is positive definite for ``mu < 2 lambda_min(H)``; at ``lambda_min(H)`` (half that bound) its smallest
-#: eigenvalue is ``lambda_min(H) / 2``, so the split is conditioned like ``H`` within a factor of about 4.
+#: the split's smallest eigenvalue is ``min(mu, 2 lambda_min(H) - mu)``, so at ``mu = lambda_min(H)`` (half the
+#: bound of positive definiteness) it is ``lambda_min(H)`` and the split is conditioned like ``H`` within a factor 2.
 SPLIT_MU = 1.0
 #: DAQP's settings: no proximal iterations (the Hessian is positive definite, so none are needed, and without
 #: them a solve keeps nothing of the one before).
@@ -68,7 +68,8 @@ def split_hessian(Hq: Array, mu: float | None = None, out: Array | None = None) 
     """The Hessian of ``0.5 U'Hq U + mu U+'U-`` in ``(U+, U-)``: ``[Hq, mu I - Hq; mu I - Hq, Hq]`` (into ``out``
     when given); ``mu`` None: ``SPLIT_MU lambda_min(Hq)``, and None when ``Hq`` is not positive definite.
 
-    In ``p = U+ - U-``, ``q = U+ + U-`` the form is ``p'(Hq - mu/2 I) p + mu/2 |q|^2``: positive definite for
+    In ``p = U+ - U-``, ``q = U+ + U-`` (``|z|^2 = (|p|^2 + |q|^2) / 2``) the form ``z'Hz`` is
+    ``p'(Hq - mu/2 I) p + mu/2 |q|^2``: its smallest eigenvalue is ``min(mu, 2 lambda_min(Hq) - mu)``, positive for
     ``0 < mu < 2 lambda_min(Hq)``."""
     if mu is None:
         lam = float(lapack.eigvalsh(Hq)[0])

@@ -148,15 +148,17 @@ def test_a_solve_is_a_function_of_its_data_alone(weight) -> None:
 
 
 def test_split_hessian_is_positive_definite_and_a_singular_cost_is_refused() -> None:
-    """The split's smallest eigenvalue is ``mu / 2`` or more (``p'(Hq - mu/2) p + mu/2 |q|^2``, ``mu = lambda_min``;
-    checked by eigenvalues, relative rounding 1e-12 of ``lambda_max``); a singular ``L`` is refused (Clarabel then
-    solves the QP), with and without the Lasso term."""
+    """The split's smallest eigenvalue is ``min(mu, 2 lambda_min - mu) = lambda_min`` at the default ``mu``
+    (``p'(Hq - mu/2) p + mu/2 |q|^2``; by eigenvalues, to LAPACK's rounding, 1e-12 of ``lambda_max``); a singular
+    ``L`` is refused (Clarabel then solves the QP), with and without the Lasso term."""
     rng = np.random.default_rng(8)
     L = np.triu(rng.normal(size=(5, 5))) + 2.0 * np.eye(5)
     Hq = 2.0 * L.T @ L
     lam = np.linalg.eigvalsh(Hq)
     ev = np.linalg.eigvalsh(split_hessian(Hq))
-    assert ev[0] >= lam[0] / 2 - 1e-12 * lam[-1]
+    assert abs(ev[0] - lam[0]) <= 1e-12 * lam[-1]
+    ev = np.linalg.eigvalsh(split_hessian(Hq, 0.5 * lam[0]))  # mu below lambda_min: mu itself
+    assert abs(ev[0] - 0.5 * lam[0]) <= 1e-12 * lam[-1]
     assert split_hessian(np.zeros((3, 3))) is None
     for weight in (0.0, 0.3):
         qp = DenseLassoQP(3, 1, np.array([weight]), interval=True)
