@@ -24,6 +24,11 @@ What is per process, and how the host keeps today's behaviour:
   so its records carry its name on stderr and reach its own ``node/<name>/log`` only.
 * **Messages between co-hosted neighbours** are handed over in process (:mod:`~rdlmpc.protocol.localbus`),
   and still put on Zenoh once, for the recorder and for neighbours in other processes.
+* **The agents step in turns** (``turn``, one lock): one agent's steps of a tick run while the others wait on
+  the lock, not on the GIL. Only one thread runs Python at a time anyway, but K threads that all want the GIL
+  at once (in lockstep every agent's measurement comes at once) hand it to each other at every release (each
+  Zenoh put, each LAPACK call of the maths) and every switch interval: two context switches each, and the
+  caches of the step refilled after every one. The waits for messages are outside the turn.
 * **No fork**, and each session is closed by its own thread before the host exits.
 """
 
@@ -68,6 +73,7 @@ def run_host(
     finished: dict[int, bool] = {}
     failed: list[int] = []
     bus = LocalBus({agent_node(i) for i in links})  # co-hosted neighbours' messages in process
+    turn = threading.Lock()  # the agents step in turns (module notes)
 
     def body(i: int, zenoh_config: str | None) -> None:
         speak_as(agent_node(i))  # this thread is this agent's for its life
@@ -75,7 +81,9 @@ def run_host(
             # under cProfile when RDLMPC_PROFILE names this agent (benchmarks): its own thread, as an agent process
             finished[i] = profiled(
                 agent_node(i),
-                lambda: serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus),
+                lambda: serve_agent(
+                    cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus, turn=turn
+                ),
             )
         except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole
             log.exception("agent %d failed; stopping the %d agents of this process", i, len(links))

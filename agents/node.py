@@ -32,9 +32,11 @@ Robustness rules (``docs/reliability.md``):
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
+from contextlib import AbstractContextManager, nullcontext
 
 import numpy as np
 
@@ -178,14 +180,17 @@ def serve_agent(
     hosted: bool = False,
     stop=None,
     bus: LocalBus | None = None,
+    turn: AbstractContextManager | None = None,
 ) -> bool:
     """``agent``'s session and main loop, until the plant says the run is finished (True: its ``stopped``
     event sent) or ``stop`` (an Event: the process hosting it is stopping; False, no ``stopped``, as an
     agent process ends on a signal). ``hosted``: one of several agents of this process
-    (:class:`~rdlmpc.protocol.transport.NodeTransport`), ``bus`` theirs (:mod:`~rdlmpc.protocol.localbus`)."""
+    (:class:`~rdlmpc.protocol.transport.NodeTransport`), ``bus`` theirs (:mod:`~rdlmpc.protocol.localbus`),
+    ``turn`` the lock they take turns at stepping with (:mod:`~rdlmpc.agents.host`)."""
     system = cfg.system_spec
     node = agent_node(link)
     rejoin = restarts_from_env() > 0
+    turn = nullcontext() if turn is None else turn
     st = TickState(
         next_k=None if rejoin else 0,
         n_ticks=cfg.scenario.n_ticks,
@@ -230,19 +235,20 @@ def serve_agent(
             except Exception:
                 msg = None
             finished = _take(msg, st, agent, tr, iterations) or _file_queued(st, agent, tr, iterations)
-            while (agent := _stepping(st, agent)) is not None and _advance(
-                st,
-                agent,
-                tr,
-                run,
-                link,
-                deadline,
-                peers.is_down,
-                plans=cfg.run.input_plans,
-                iterations=iterations,
-                iteration_deadline=it_deadline,
-            ):
-                pass  # one tick per call: ticks whose messages are all in run back to back
+            with turn:
+                while (agent := _stepping(st, agent)) is not None and _advance(
+                    st,
+                    agent,
+                    tr,
+                    run,
+                    link,
+                    deadline,
+                    peers.is_down,
+                    plans=cfg.run.input_plans,
+                    iterations=iterations,
+                    iteration_deadline=it_deadline,
+                ):
+                    pass  # one tick per call: ticks whose messages are all in run back to back
             agent = st.topology.agent if st.topology else agent
             tr.tick = st.next_k or 0
         if finished:
@@ -295,6 +301,8 @@ def _file_queued(st: TickState, agent, tr: NodeTransport, iterations: int) -> bo
 
 def _poll(tr: NodeTransport, settle: float = 0.0) -> Message | PeerChange | None:
     """The next queued message, waiting up to ``settle`` seconds for one (0: only what is there)."""
+    if settle <= 0 and tr.inbox.empty():  # the usual case after a wake: no exception raised and caught
+        return None
     try:
         return tr.inbox.get(timeout=settle) if settle > 0 else tr.inbox.get_nowait()
     except Exception:  # queue.Empty
@@ -475,7 +483,7 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
     step_time = time.perf_counter() - st.t0
     status = d.certificate.status if d.certificate else d.qp_status
     u = np.asarray(d.u, dtype=float)
-    if not np.all(np.isfinite(u)):  # never put a non-finite input on the wire: zero, flagged
+    if not _finite(u):  # never put a non-finite input on the wire: zero, flagged
         tr.count("nonfinite_input")
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
@@ -495,6 +503,12 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
     if cert is not None:
         tr.publish(cert)
     return _next_tick(st, k)
+
+
+def _finite(u: np.ndarray) -> bool:
+    """Every element of the input finite: the sum of a few floats is finite only if each one is (numpy's
+    ``all(isfinite)`` costs a few µs on an array of one or two), else numpy's check (the sum overflowed)."""
+    return math.isfinite(sum(u.ravel().tolist())) or bool(np.all(np.isfinite(u)))
 
 
 def _next_tick(st: TickState, k: int) -> bool:

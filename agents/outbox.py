@@ -8,6 +8,7 @@ A node module (it builds protocol messages); the agent's main loop is :mod:`~rdl
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from operator import attrgetter
 
 import numpy as np
 
@@ -17,6 +18,8 @@ from .agent import Outgoing, PlanIterate
 from .base import STATUS_NONE, ControlDecision, LMICertificate
 
 _OUTGOING_FIELDS = tuple(f.name for f in fields(Outgoing))
+#: an Estimate's fields that are its Outgoing's, in Outgoing's order (one C call, not a getattr per field)
+_OUTGOING_OF = attrgetter(*_OUTGOING_FIELDS)
 
 
 def plan_iterate(msg: Plan) -> PlanIterate:
@@ -34,12 +37,14 @@ def outgoing(msg: Estimate) -> Outgoing:
     a field added to both needs no edit here (``Outgoing``'s fields are the Estimate's but the
     run and the link).
     """
-    return Outgoing(**{name: getattr(msg, name) for name in _OUTGOING_FIELDS})
+    return Outgoing(*_OUTGOING_OF(msg))
 
 
 def estimate_message(run: str, link: int, out: Outgoing) -> Estimate:
     """What an agent publishes to its neighbours: ``out`` as its Estimate."""
-    return Estimate.trusted(run=run, link=link, **{name: getattr(out, name) for name in _OUTGOING_FIELDS})
+    values = dict(zip(_OUTGOING_FIELDS, _OUTGOING_OF(out)))
+    values["run"], values["link"] = run, link
+    return Estimate._trusted(values)
 
 
 @dataclass

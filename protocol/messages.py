@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import json
 import math
+import operator
 from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
@@ -170,6 +171,12 @@ def _rated_names(rate: str) -> tuple[str, ...]:
     return tuple(f.name for f in _rated(rate))
 
 
+@functools.cache
+def _rated_getter(rate: str) -> Callable[[Any], tuple[Any, ...]]:
+    """A certificate's fields of one rate as a tuple, in :func:`_rated_names`'s order (one C call per message)."""
+    return operator.attrgetter(*_rated_names(rate))
+
+
 def _certificate_fields(rate: str) -> Callable[[type], type]:
     """Give a wire type the certificate's fields of one rate, in its order, with its docs and the specs above."""
     specs = SOLVE_SPECS if rate == RATE_SOLVE else TICK_SPECS
@@ -307,7 +314,8 @@ class Control(Message):
                 certificate=certificate,
                 neighbours_missing=tuple(neighbours_missing),
             )
-        values = {name: getattr(cert, name) for name in _rated_names(RATE_TICK)}
+        names = _rated_names(RATE_TICK)
+        values = dict(zip(names, _rated_getter(RATE_TICK)(cert)))
         n, p = cert.Q.shape[0], cert.K.shape[1]
         if not arrays:
             for name in ("x_hat", "z_hat", "error_shape"):

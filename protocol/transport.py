@@ -62,8 +62,9 @@ ROUTER_LOST_AFTER = 1.0
 log = logging.getLogger("rdlmpc")
 
 
-#: the counter of each type's messages sent
+#: the counter of each type's messages sent, and of those handed over in process (protocol/localbus.py)
 _SENT = {t: f"sent.{t.__name__}" for t in MESSAGE_TYPES}
+_IN_PROCESS = {t: f"in_process.{t.__name__}" for t in MESSAGE_TYPES}
 #: the types whose key is their run, their link and their type alone (:func:`~rdlmpc.protocol.keys.key_for`)
 _KEYED_BY_LINK = frozenset((Measurement, Estimate, Plan, Control))
 
@@ -489,7 +490,8 @@ class NodeTransport:
                 self.reject(reason, f"{type(msg).__name__} k={msg.k}: {reason}", key)
                 return
             self.inbox.put(msg)
-            self.count(f"in_process.{type(msg).__name__}")
+            cls = type(msg)
+            self.count(_IN_PROCESS.get(cls) or f"in_process.{cls.__name__}")
 
         assert self.bus is not None
         self.bus.subscribe(key, self._as_own(local))
