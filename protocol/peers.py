@@ -20,6 +20,11 @@ from .zenohcfg import LivelinessWatcher, direct
 
 #: Seconds after which a node whose heartbeat stopped is treated as down (three periods).
 HEARTBEAT_TIMEOUT = 1.5
+#: Seconds between a monitor's checks of its peers' heartbeats: a stale one is seen at most this long after
+#: :data:`HEARTBEAT_TIMEOUT` (a lost token is seen at once, by its own callback). A sixth of the timeout, on the
+#: grid of the heartbeats' period (protocol/periodic.py): a process's periodic thread wakes 4 times a second for
+#: its nodes' heartbeats and checks, not 10.
+PEER_CHECK_PERIOD = HEARTBEAT_TIMEOUT / 6
 
 log = logging.getLogger("rdlmpc")
 
@@ -57,7 +62,7 @@ class PeerMonitor:
         on_change: Callable[[PeerChange], Any] | None = None,
         *,
         timeout: float = HEARTBEAT_TIMEOUT,
-        period: float = 0.1,
+        period: float = PEER_CHECK_PERIOD,
         bus: LocalBus | None = None,
     ) -> None:
         self.nodes = set(nodes)
