@@ -39,6 +39,7 @@ from ..protocol.keys import agent_node
 from ..protocol.localbus import LocalBus
 from ..protocol.nodelog import speak_as
 from ..protocol.profiling import profiled
+from .hostturns import HostTurns
 from .node import build_agent, install_solver_guard, serve_agent, yield_cpu_if_asked
 
 log = logging.getLogger("rdlmpc")
@@ -68,6 +69,7 @@ def run_host(
     finished: dict[int, bool] = {}
     failed: list[int] = []
     bus = LocalBus({agent_node(i) for i in links})  # co-hosted neighbours' messages in process
+    turns = HostTurns(len(links))  # estimates before steps, one step at a time (agents/hostturns.py)
 
     def body(i: int, zenoh_config: str | None) -> None:
         speak_as(agent_node(i))  # this thread is this agent's for its life
@@ -75,7 +77,9 @@ def run_host(
             # under cProfile when RDLMPC_PROFILE names this agent (benchmarks): its own thread, as an agent process
             finished[i] = profiled(
                 agent_node(i),
-                lambda: serve_agent(cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus),
+                lambda: serve_agent(
+                    cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus, turns=turns
+                ),
             )
         except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole
             log.exception("agent %d failed; stopping the %d agents of this process", i, len(links))

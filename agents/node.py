@@ -59,6 +59,7 @@ from . import pnpnode
 from .base import ControlDecision, input_plan
 from .build import central_agent, link_agent
 from .compiled import set_solver_hooks
+from .hostturns import HostTurns, NoTurns
 from .methods import iterations_of
 from .outbox import decision_messages, estimate_message, outgoing, plan_iterate, uncertified_control
 from .tickstate import TickState, effective_neighbour_deadline, iteration_deadline, resync_lag
@@ -178,11 +179,13 @@ def serve_agent(
     hosted: bool = False,
     stop=None,
     bus: LocalBus | None = None,
+    turns: HostTurns | NoTurns = NoTurns(),
 ) -> bool:
     """``agent``'s session and main loop, until the plant says the run is finished (True: its ``stopped``
     event sent) or ``stop`` (an Event: the process hosting it is stopping; False, no ``stopped``, as an
     agent process ends on a signal). ``hosted``: one of several agents of this process
-    (:class:`~rdlmpc.protocol.transport.NodeTransport`), ``bus`` theirs (:mod:`~rdlmpc.protocol.localbus`)."""
+    (:class:`~rdlmpc.protocol.transport.NodeTransport`), ``bus`` theirs (:mod:`~rdlmpc.protocol.localbus`),
+    ``turns`` how they share the CPU (:mod:`~rdlmpc.agents.hostturns`)."""
     system = cfg.system_spec
     node = agent_node(link)
     rejoin = restarts_from_env() > 0
@@ -241,6 +244,7 @@ def serve_agent(
                 plans=cfg.run.input_plans,
                 iterations=iterations,
                 iteration_deadline=it_deadline,
+                turns=turns,
             ):
                 pass  # one tick per call: ticks whose messages are all in run back to back
             agent = st.topology.agent if st.topology else agent
@@ -380,6 +384,7 @@ def _advance(
     plans: bool = True,
     iterations: int = 1,
     iteration_deadline: float = 1.0,
+    turns: HostTurns | NoTurns = NoTurns(),
 ) -> bool:
     """Do every step of the current tick whose inputs are in; True when the tick was completed.
 
@@ -396,8 +401,9 @@ def _advance(
         return False
     if st.measured_at is None and k in st.measurements:
         m = st.measurements[k]
-        out = agent.measure(k, np.array(m.y))
+        out = agent.measure(k, np.array(m.y))  # not in turn: the other hosts wait for this agent's estimate
         tr.publish(estimate_message(run, link, out))
+        turns.estimated(k)
         st.measured_at = time.monotonic()
         st.t0 = time.perf_counter()
     if st.measured_at is None:
@@ -427,15 +433,20 @@ def _advance(
             agent.coast({j: got.get(j) for j in agent.neighbours})
             tr.count("scheduled_off")
             return _next_tick(st, k)
-        agent.propose({j: got.get(j) for j in agent.neighbours}, solve_budget=st.solve_budget(k, time.monotonic()))
-        if iterations == 1:
-            return _finish(st, agent, tr, run, link, agent.commit(late=st.too_late(k)), plans)
+        turns.wait_estimates(k)  # the other hosts wait for this host's estimates, not for its steps
+        with turns.step:
+            agent.propose({j: got.get(j) for j in agent.neighbours}, solve_budget=st.solve_budget(k, time.monotonic()))
+            d = agent.commit(late=st.too_late(k)) if iterations == 1 else None
+        if d is not None:
+            return _finish(st, agent, tr, run, link, d, plans)
         _publish_iterate(st, agent, tr, run, link, 0)
         # no return: the neighbours' plans of iterate 0 may be filed already (they were faster), and no
         # further message would come to wake the loop before the deadline
     if not _iterate(st, agent, tr, run, link, iterations, iteration_deadline, is_down):
         return False
-    return _finish(st, agent, tr, run, link, agent.commit(late=st.too_late(k)), plans)
+    with turns.step:
+        d = agent.commit(late=st.too_late(k))
+    return _finish(st, agent, tr, run, link, d, plans)
 
 
 def _publish_iterate(st: TickState, agent, tr: NodeTransport, run: str, link: int, q: int) -> None:
