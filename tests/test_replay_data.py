@@ -56,9 +56,22 @@ BAD_CONTROL = msgpack.packb(["not", "a", "control"])
 BAD_REASON = "Control: expected a map, got array"
 
 
+def _listening(port: int) -> bool:
+    """Whether the run's router accepts TCP connections on ``port`` (127.0.0.1) yet."""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
 def _put_bad_control(run: str, endpoint: str, sec: RunSecurity) -> int:
     """Once the plant has run two ticks, one malformed input on link 0's control key (agent 0's
-    credentials: the access-control list lets it through, the plant's decoder does not)."""
+    credentials: the access-control list lets it through, the plant's decoder does not).
+
+    The client opens only once the launcher's router listens: opened before, under heavy load its
+    connection attempts ran out while the launcher was still starting."""
+    wait_until(lambda: _listening(int(endpoint.rsplit(":", 1)[1])), 180, "the run's router to listen")
     with zenoh.open(
         client_config([endpoint], connect_timeout=60.0, extra=client_extra(*sec.credentials("agent-0")))
     ) as s:
