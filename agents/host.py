@@ -24,11 +24,6 @@ What is per process, and how the host keeps today's behaviour:
   so its records carry its name on stderr and reach its own ``node/<name>/log`` only.
 * **Messages between co-hosted neighbours** are handed over in process (:mod:`~rdlmpc.protocol.localbus`),
   and still put on Zenoh once, for the recorder and for neighbours in other processes.
-* **The agents step in turns** (``turn``, one lock): one agent's steps of a tick run while the others wait on
-  the lock, not on the GIL. Only one thread runs Python at a time anyway, but K threads that all want the GIL
-  at once (in lockstep every agent's measurement comes at once) hand it to each other at every release (each
-  Zenoh put, each LAPACK call of the maths) and every switch interval: two context switches each, and the
-  caches of the step refilled after every one. The waits for messages are outside the turn.
 * **No fork**, and each session is closed by its own thread before the host exits.
 """
 
@@ -44,6 +39,7 @@ from ..protocol.keys import agent_node
 from ..protocol.localbus import LocalBus
 from ..protocol.nodelog import speak_as
 from ..protocol.profiling import profiled
+from .hostturns import HostTurns
 from .node import build_agent, install_solver_guard, serve_agent, yield_cpu_if_asked
 
 log = logging.getLogger("rdlmpc")
@@ -73,7 +69,7 @@ def run_host(
     finished: dict[int, bool] = {}
     failed: list[int] = []
     bus = LocalBus({agent_node(i) for i in links})  # co-hosted neighbours' messages in process
-    turn = threading.Lock()  # the agents step in turns (module notes)
+    turns = HostTurns(len(links))  # estimates before steps, one step at a time (agents/hostturns.py)
 
     def body(i: int, zenoh_config: str | None) -> None:
         speak_as(agent_node(i))  # this thread is this agent's for its life
@@ -82,7 +78,7 @@ def run_host(
             finished[i] = profiled(
                 agent_node(i),
                 lambda: serve_agent(
-                    cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus, turn=turn
+                    cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus, turns=turns
                 ),
             )
         except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole
