@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -94,6 +96,7 @@ def _run_plant(
     plant = SystemPlant(system, Ts, sc.uncertainty, sc.noise, T, sc.seed)
     realtime = cfg.run.mode == "realtime"
     with NodeTransport(PLANT, run, connect, N, zenoh_config=zenoh_config, limits=limits_for(cfg)) as tr:
+        tr.inbox = TickInbox()  # before any subscriber or monitor puts on it: see TickInbox
         # the tick in progress, and per link the last tick whose measurement is out: read by the Zenoh thread
         current = {"k": 0}
         measured = [-1] * N
@@ -163,6 +166,7 @@ class _Ticks:
         self.measured = measured  #: per link, the last tick whose measurement is published (run_plant)
         self.system = plant.system
         self.N = self.system.n_agents
+        self.n_inputs = self.system.n_inputs  # a property that sums over the agents
         self.central = cfg.run.method.centralized
         us = self.system.input_slices
         self.links = [LinkInputs.start(us[i].stop - us[i].start) for i in range(self.N)]
@@ -206,7 +210,7 @@ class _Ticks:
             down = [i for i in due if i not in got and self.peers.is_down(controller_of(i, self.central))]
             if down:
                 tr.count("input_from_down_controller_missing", len(down))
-        u = np.zeros(system.n_inputs)
+        u = np.zeros(self.n_inputs)
         by: dict[str, list[int]] = {s_: [] for s_ in SOURCES}
         for i in sorted(present):  # an absent agent has no input (the plant zeroes it)
             u[us[i]], source, self.links[i] = next_input(
@@ -238,7 +242,7 @@ class _Ticks:
                 scheduled=tuple(by[SCHEDULED]),
                 deadline_misses_total=self.misses,
                 tick_wall=time.monotonic() - t_tick,
-                stage_cost=system.stage_cost(x, applied),
+                stage_cost=plant.stage_cost(x, applied),
             )
         )
         return t_next
@@ -269,32 +273,108 @@ def _collect(
     when all of ``k`` are in: of every link, or of the links ``waiting`` (those that decide at ``k``)."""
     got: dict[int, Sent] = {}
     late: dict[int, Sent] = {}
+    inbox: TickInbox = tr.inbox
     while True:
         if stop_early and (len(got) == N if waiting is None else waiting <= got.keys()):
             return got, late
-        left = until - time.monotonic()
-        try:
-            # past the deadline, what is already queued is still taken: a plant behind its schedule
-            # (ticks back to back to catch up) would otherwise never read an input again
-            msg = tr.inbox.get(timeout=left) if left > 0 else tr.inbox.get_nowait()
-        except queue.Empty:
+        # one wake per tick, not one per input: once the inputs waited for are in (lockstep), else at the
+        # deadline; past the deadline, what is already queued is still taken: a plant behind its schedule
+        # (ticks back to back to catch up) would otherwise never read an input again
+        missing = (set(range(N)) if waiting is None else set(waiting)) - got.keys() if stop_early else None
+        batch = inbox.take(k, missing, until)
+        if not batch:
             return got, late
-        if isinstance(msg, PeerChange) or (aside is not None and aside(msg)):
-            continue  # re-check who is down; a request to change the topology, kept for the next tick
-        if (
-            isinstance(msg, Control)
-            and msg.k < k
-            and made_at is not None
-            and 0 <= msg.link < len(made_at)
-            and max(made_at[msg.link], late[msg.link].k if msg.link in late else -1) < msg.k
-        ):
-            late[msg.link] = Sent(msg.u, msg.plan, msg.k)
-            tr.count("late_input")
-            continue
-        if not isinstance(msg, Control) or msg.k != k:
-            tr.reject("stale_tick", f"Control k={msg.k} during tick {k}")
-            continue
-        if msg.link in got:
-            tr.reject("duplicate_tick", f"Control link={msg.link} k={k} twice")
-            continue
-        got[msg.link] = Sent(msg.u, msg.plan, k)  # read-only arrays, only read: shared, not copied
+        for msg in batch:
+            _file(tr, k, msg, got, late, made_at, aside)
+
+
+def _file(tr, k: int, msg, got: dict[int, Sent], late: dict[int, Sent], made_at: list[int] | None, aside) -> None:
+    """One message taken from the inbox during tick ``k``: an input of ``k`` (``got``), the newest late one of its
+    link (``late``), a request for ``aside``, or rejected (:func:`_collect`)."""
+    if isinstance(msg, PeerChange) or (aside is not None and aside(msg)):
+        return  # re-check who is down; a request to change the topology, kept for the next tick
+    if (
+        isinstance(msg, Control)
+        and msg.k < k
+        and made_at is not None
+        and 0 <= msg.link < len(made_at)
+        and max(made_at[msg.link], late[msg.link].k if msg.link in late else -1) < msg.k
+    ):
+        late[msg.link] = Sent(msg.u, msg.plan, msg.k)
+        tr.count("late_input")
+        return
+    if not isinstance(msg, Control) or msg.k != k:
+        tr.reject("stale_tick", f"Control k={msg.k} during tick {k}")
+        return
+    if msg.link in got:
+        tr.reject("duplicate_tick", f"Control link={msg.link} k={k} twice")
+        return
+    got[msg.link] = Sent(msg.u, msg.plan, k)  # read-only arrays, only read: shared, not copied
+
+
+class TickInbox:
+    """The plant's inbox (in place of the transport's queue): its main thread woken once per tick, not once per
+    input.
+
+    A wake per input costs the process a thread switch and a hand-over of the GIL for each of the N inputs of
+    a tick (docs/performance.md); :meth:`take` sleeps until the inputs it waits for are in, or its deadline, and
+    returns everything queued at once, in order. :meth:`get` is a queue's (any message wakes it)."""
+
+    def __init__(self) -> None:
+        self._items: deque = deque()
+        self._cv = threading.Condition(threading.Lock())
+        self._k = -1
+        #: the links whose input for tick ``_k`` :meth:`take` waits for (empty: it waits for its deadline only);
+        #: None: no take waiting, a put wakes any reader
+        self._missing: set[int] | None = None
+        self._until_deadline = False
+
+    def put(self, msg) -> None:
+        with self._cv:
+            self._items.append(msg)
+            missing = self._missing
+            if missing is None:
+                self._cv.notify()
+            elif not self._until_deadline and isinstance(msg, Control) and msg.k == self._k:
+                missing.discard(msg.link)
+                if not missing:
+                    self._cv.notify()
+
+    def take(self, k: int, missing: set[int] | None, until: float) -> list:
+        """Every message queued, once a Control of tick ``k`` of each link in ``missing`` is among them, or at
+        ``until`` (monotonic), whichever is first; ``missing`` None: at ``until``. Past ``until``, at once."""
+        with self._cv:
+            self._k, self._until_deadline = k, missing is None
+            self._missing = set() if missing is None else missing
+            if missing:
+                for msg in self._items:
+                    if isinstance(msg, Control) and msg.k == k:
+                        missing.discard(msg.link)
+            try:
+                while self._until_deadline or self._missing:
+                    left = until - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cv.wait(left)
+            finally:
+                self._missing = None
+            out = list(self._items)
+            self._items.clear()
+            return out
+
+    def get(self, timeout: float | None = None):
+        """The oldest message, waiting up to ``timeout`` [s] for one (:class:`queue.Empty`: none came)."""
+        with self._cv:
+            if not self._items and not self._cv.wait_for(lambda: self._items, timeout):
+                raise queue.Empty
+            return self._items.popleft()
+
+    def get_nowait(self):
+        with self._cv:
+            if not self._items:
+                raise queue.Empty
+            return self._items.popleft()
+
+    def empty(self) -> bool:
+        with self._cv:
+            return not self._items

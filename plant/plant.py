@@ -44,6 +44,7 @@ class SystemPlant:
         self._cache: dict[bytes, tuple[Array, Array]] = {}
         self._absent: Array | None = None
         self._xs: list[Array] = []
+        self._weights = _stacked_weights(system)
         #: the topology in force (plug and play): an absent agent has no dynamics, its state held at zero
         self.topology = initial(system)
         if len(self.topology.present) < system.n_agents or len(self.topology.couplings) < len(system.couplings):
@@ -100,9 +101,28 @@ class SystemPlant:
         self._xs.append(self.x.copy())
         return u
 
+    def stage_cost(self, x: Array, u: Array) -> float:
+        """:meth:`System.stage_cost` at one tick, bit for bit: with agents all of one size, every agent's in one
+        call (the same sums of products per agent, then the same sum over agents; tests/test_plant.py)."""
+        if self._weights is None:
+            return self.system.stage_cost(x, u)
+        M, R = self._weights
+        N = M.shape[0]
+        xs, us = x.reshape(N, -1), u.reshape(N, -1)
+        return float((np.einsum("ai,aij,aj->a", xs, M, xs) + np.einsum("ai,aij,aj->a", us, R, us)).sum())
+
     def history(self) -> Array:
         """True states ``x(0 .. k)``, shape ``(k + 1, n_states)``."""
         return np.array(self._xs)
+
+
+def _stacked_weights(system: System) -> tuple[Array, Array] | None:
+    """Every agent's ``M_i`` and ``R_i`` stacked, ``(N, n, n)`` and ``(N, m, m)``, if all agents have one ``n`` and
+    one ``m``; else None."""
+    agents = system.agents
+    if len({a.M.shape for a in agents}) != 1 or len({a.R.shape for a in agents}) != 1:
+        return None
+    return np.stack([a.M for a in agents]).astype(float), np.stack([a.R for a in agents]).astype(float)
 
 
 def as_system(system: Any) -> System:

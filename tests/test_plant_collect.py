@@ -14,7 +14,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from rdlmpc.plant.node import _collect
+from rdlmpc.plant.node import TickInbox, _collect
 from rdlmpc.plant.policy import decides_at
 from rdlmpc.protocol.messages import Control
 
@@ -23,7 +23,7 @@ class _Inbox:
     """The two things ``_collect`` uses of a NodeTransport: its inbox and its counters."""
 
     def __init__(self, messages) -> None:
-        self.inbox: queue.Queue = queue.Queue()
+        self.inbox = TickInbox()
         for m in messages:
             self.inbox.put(m)
         self.counters: Counter = Counter()
@@ -123,3 +123,49 @@ def test_in_real_time_tick_0_waits_for_every_input_and_the_period_starts_after_i
     tr.measured = -N  # no answer to tick 1's measurements
     ticks.tick(1, before - 10.0, realtime=True)
     assert ticks.misses == N
+
+
+@pytest.mark.timeout(30)
+def test_the_plant_is_woken_once_the_inputs_it_waits_for_are_in() -> None:
+    """The TickInbox's take, lockstep: inputs put by another thread after the wait began (a late input of link 1
+    and a PeerChange first, which do not end it); it returns with every due input however late they come (its
+    deadline an hour away: a wake never sent would run into the test's timeout), and files the late one too."""
+    from rdlmpc.protocol.peers import PeerChange
+
+    tr = _Inbox([])
+    answers = [_control(6, 1, 0.5), PeerChange("agent-1", False, "test"), _control(7, 0, 1.0), _control(7, 1, 2.0)]
+    answer = threading.Timer(ANSWER_AFTER_S, lambda: [tr.inbox.put(m) for m in answers])
+    answer.daemon = True
+    answer.start()
+    got, late = _collect(tr, 7, 2, time.monotonic() + 3600.0, stop_early=True, made_at=[-1, -1])
+    assert sorted(got) == [0, 1] and {i: s.k for i, s in late.items()} == {1: 6}
+    assert tr.inbox.empty()
+
+
+def test_a_tick_inbox_is_a_queue_for_other_readers() -> None:
+    """What the plug-and-play wait for reports uses of it (plant/pnpnode.py): get, get_nowait, put back."""
+    inbox = TickInbox()
+    with pytest.raises(queue.Empty):
+        inbox.get(timeout=0.0)
+    inbox.put("a")
+    inbox.put("b")
+    assert inbox.get(timeout=0.0) == "a" and inbox.get_nowait() == "b" and inbox.empty()
+
+
+@pytest.mark.parametrize("n_links", [3, 64])
+def test_the_plants_stage_cost_is_the_systems_bit_for_bit(n_links: int) -> None:
+    """PlantStats.stage_cost (SystemPlant.stage_cost, every agent's in one einsum) against System.stage_cost,
+    agent by agent: equal to the bit (tolerance 0: the recording's content must not change), at states and
+    inputs over ten decades."""
+    from rdlmpc.plant.plant import SystemPlant
+    from rdlmpc.protocol.config import preset
+
+    cfg = preset("fast").replace(chain={"n_links": n_links}, run={"duration": 0.2})
+    sc = cfg.scenario
+    plant = SystemPlant(sc.system, cfg.run.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+    assert plant._weights is not None  # the chain's agents are all of one size: the one-call path
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        x = rng.standard_normal(sc.system.n_states) * 10.0 ** rng.uniform(-5, 5)
+        u = rng.standard_normal(sc.system.n_inputs) * 10.0 ** rng.uniform(-5, 5)
+        assert plant.stage_cost(x, u) == sc.system.stage_cost(x, u)
