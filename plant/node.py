@@ -180,14 +180,15 @@ class _Ticks:
         t_tick = time.monotonic()
         y = plant.measure()
         x = plant.x.copy()
-        d = plant.disturbances
-        tr.publish(PlantTruth.trusted(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
         present = plant.topology.present
         for i in sorted(present):
             # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
             # returns: the agent's answer cannot overtake it, however this process is scheduled.
             self.measured[i] = k
             tr.publish(Measurement.trusted(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
+        # the truth after the measurements: the agents' deadlines run from y(k), the recorder's from nothing
+        d = plant.disturbances
+        tr.publish(PlantTruth.trusted(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         waits = waits_for_every_input(k, realtime)  # real time: tick 0 only (policy: the first tick)
         tr.tick = k
