@@ -71,6 +71,9 @@ READY_TIMEOUT = 120.0
 MATCH_TIMEOUT = 5.0
 #: Pause before the session closes, so the last samples leave this process [s].
 LAST_SAMPLES_PAUSE = 0.2
+#: Messages queued that wake the plant's main thread to file them while it waits (TickInbox): a few wakes per
+#: tick of N = 64 instead of 64, and at most this many left to file once the last input is in.
+WAKE_BATCH = 16
 
 
 def run_plant(
@@ -314,19 +317,21 @@ def _file(tr, k: int, msg, got: dict[int, Sent], late: dict[int, Sent], made_at:
 
 
 class TickInbox:
-    """The plant's inbox (in place of the transport's queue): its main thread woken once per tick, not once per
-    input.
+    """The plant's inbox (in place of the transport's queue): its main thread woken a few times per tick, not once
+    per input.
 
-    A wake per input costs the process a thread switch and a hand-over of the GIL for each of the N inputs of
-    a tick (docs/performance.md); :meth:`take` sleeps until the inputs it waits for are in, or its deadline, and
-    returns everything queued at once, in order. :meth:`get` is a queue's (any message wakes it)."""
+    A wake per input costs the process a thread switch and a hand-over of the GIL for each of the N inputs of a
+    tick (docs/performance.md). :meth:`take` sleeps until the inputs it waits for are in, :data:`WAKE_BATCH`
+    messages are queued, or its deadline, and returns everything queued at once, in order: the batches are filed
+    while the last inputs are still on their way, so at most a batch is left to file once the last is in.
+    :meth:`get` is a queue's (any message wakes it)."""
 
     def __init__(self) -> None:
         self._items: deque = deque()
         self._cv = threading.Condition(threading.Lock())
         self._k = -1
-        #: the links whose input for tick ``_k`` :meth:`take` waits for (empty: it waits for its deadline only);
-        #: None: no take waiting, a put wakes any reader
+        #: the links whose input for tick ``_k`` :meth:`take` waits for; None: no take waiting (a put wakes any
+        #: reader); with ``_until_deadline`` the take waits for its deadline or a batch only
         self._missing: set[int] | None = None
         self._until_deadline = False
 
@@ -336,14 +341,16 @@ class TickInbox:
             missing = self._missing
             if missing is None:
                 self._cv.notify()
-            elif not self._until_deadline and isinstance(msg, Control) and msg.k == self._k:
+                return
+            if not self._until_deadline and isinstance(msg, Control) and msg.k == self._k:
                 missing.discard(msg.link)
-                if not missing:
-                    self._cv.notify()
+            if len(self._items) >= WAKE_BATCH or not (self._until_deadline or missing):
+                self._cv.notify()
 
     def take(self, k: int, missing: set[int] | None, until: float) -> list:
-        """Every message queued, once a Control of tick ``k`` of each link in ``missing`` is among them, or at
-        ``until`` (monotonic), whichever is first; ``missing`` None: at ``until``. Past ``until``, at once."""
+        """Every message queued, once a Control of tick ``k`` of each link in ``missing`` is among them,
+        :data:`WAKE_BATCH` messages are, or at ``until`` (monotonic), whichever is first; ``missing`` None: no
+        input ends the wait. Past ``until``, at once."""
         with self._cv:
             self._k, self._until_deadline = k, missing is None
             self._missing = set() if missing is None else missing
@@ -352,7 +359,7 @@ class TickInbox:
                     if isinstance(msg, Control) and msg.k == k:
                         missing.discard(msg.link)
             try:
-                while self._until_deadline or self._missing:
+                while (self._until_deadline or self._missing) and len(self._items) < WAKE_BATCH:
                     left = until - time.monotonic()
                     if left <= 0:
                         break

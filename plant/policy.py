@@ -40,7 +40,7 @@ first decisions together outgrew one period.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -108,17 +108,18 @@ def last_decision(k: int, link: int, every: int) -> int:
     return k - (k - link) % every
 
 
-@dataclass(frozen=True)
-class Sent:
-    """What a link's controller sent for tick ``k``: its input and its plan ``(H, m)`` for ``k + 1 ..``."""
+class Sent(NamedTuple):
+    """What a link's controller sent for tick ``k``: its input and its plan ``(H, m)`` for ``k + 1 ..``.
+
+    Named tuples, this and :class:`LinkInputs`: the plant makes one of each per link and tick, a third of the
+    cost of a frozen dataclass (and as immutable)."""
 
     u: np.ndarray
     plan: np.ndarray
     k: int
 
 
-@dataclass(frozen=True)
-class LinkInputs:
+class LinkInputs(NamedTuple):
     """What the plant remembers of one link between ticks."""
 
     last: np.ndarray  #: the input applied at the previous tick
@@ -156,12 +157,12 @@ def next_input(
             return u, LATE, LinkInputs(last=u, plan=late.plan, made_at=late.k, received_at=k)
         if row == 0:  # no plan: the link's own input, one sample late
             return late.u, LATE, LinkInputs(last=late.u, plan=late.plan, made_at=late.k, received_at=k)
-        state = replace(state, plan=late.plan, made_at=late.k, received_at=k)  # alive, but its plan is spent
+        state = state._replace(plan=late.plan, made_at=late.k, received_at=k)  # alive, but its plan is spent
     if state.made_at >= 0:
         i = k - state.made_at - 1  # this tick's row of the last plan
         if 0 <= i < len(state.plan):
             u = state.plan[i]
-            return u, PLANNED, replace(state, last=u)
+            return u, PLANNED, state._replace(last=u)
         # ticks since the last input applied from a message ran out: its own tick, or its plan's last
         held_for = k - max(state.received_at, state.made_at + len(state.plan))
     else:
@@ -169,7 +170,7 @@ def next_input(
     if held_for <= zero_after:
         return state.last, HELD, state
     zero = np.zeros_like(state.last)
-    return zero, ZEROED, replace(state, last=zero)
+    return zero, ZEROED, state._replace(last=zero)
 
 
 def _scheduled(state: LinkInputs, k: int, late: Sent | None, due: int) -> tuple[np.ndarray, str, LinkInputs] | None:
@@ -184,5 +185,5 @@ def _scheduled(state: LinkInputs, k: int, late: Sent | None, due: int) -> tuple[
         return u, SCHEDULED, LinkInputs(last=u, plan=late.plan, made_at=due, received_at=k)
     if state.made_at == due and row < len(state.plan):
         u = state.plan[row]
-        return u, SCHEDULED, replace(state, last=u)
+        return u, SCHEDULED, state._replace(last=u)
     return None

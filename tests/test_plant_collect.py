@@ -169,3 +169,18 @@ def test_the_plants_stage_cost_is_the_systems_bit_for_bit(n_links: int) -> None:
         x = rng.standard_normal(sc.system.n_states) * 10.0 ** rng.uniform(-5, 5)
         u = rng.standard_normal(sc.system.n_inputs) * 10.0 ** rng.uniform(-5, 5)
         assert plant.stage_cost(x, u) == sc.system.stage_cost(x, u)
+
+
+@pytest.mark.timeout(30)
+def test_a_batch_of_messages_wakes_the_plant_before_its_deadline() -> None:
+    """Real time (no input ends the wait): WAKE_BATCH messages queued by another thread wake the take, which
+    returns them all, in order, long before its deadline (an hour away), so they are filed while the tick runs."""
+    from rdlmpc.plant.node import WAKE_BATCH
+
+    inbox = TickInbox()
+    batch = [_control(3, i, float(i)) for i in range(WAKE_BATCH)]
+    answer = threading.Timer(ANSWER_AFTER_S, lambda: [inbox.put(m) for m in batch])
+    answer.daemon = True
+    answer.start()
+    taken = inbox.take(3, None, time.monotonic() + 3600.0)
+    assert [m.link for m in taken] == list(range(WAKE_BATCH))

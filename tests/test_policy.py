@@ -3,8 +3,6 @@ the policy only selects and copies inputs, it computes nothing."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -22,7 +20,7 @@ def drive(messages: dict[int, tuple[str, Sent]], ticks: int, zero_after: int = 1
     for k in range(ticks):
         kind, msg = messages.get(k, ("", None))
         if msg is not None and msg.k < 0:
-            msg = replace(msg, k=k if kind == "fresh" else k - 1)
+            msg = msg._replace(k=k if kind == "fresh" else k - 1)
         u, source, state = next_input(
             state, k, msg if kind == "fresh" else None, msg if kind == "late" else None, zero_after
         )
