@@ -40,8 +40,9 @@ class RDLMPCParams:
         ``alpha beta`` [-] in ``(0, 1)``, fixed, when ``alpha_search`` is empty.
     alpha_search : tuple of float
         Grid of ``alpha beta`` values [-], increasing (default :data:`KAPPA_GRID`); each solve of eq. 20 tries the
-        last certified value and its two grid neighbours (the whole grid at the first solve, or when none of
-        them certifies) and keeps the smallest certified ``gamma`` (module docstring, "kappa and theta").
+        grid value nearest the last certified one, and the whole grid at the first solve or when that one does
+        not certify, keeping the largest ``alpha beta`` whose certified ``gamma`` is within a factor 2 of the
+        smallest (module docstring, "kappa and theta").
     beta_rule : str
         ``predicted`` or ``ellipsoid`` (module docstring).
     beta_margin : float
