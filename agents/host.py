@@ -24,6 +24,12 @@ What is per process, and how the host keeps today's behaviour:
   so its records carry its name on stderr and reach its own ``node/<name>/log`` only.
 * **Messages between co-hosted neighbours** are handed over in process (:mod:`~rdlmpc.protocol.localbus`),
   and still put on Zenoh once, for the recorder and for neighbours in other processes.
+* **The agents take turns at their maths** (``turn``, one lock around each agent's step and filter
+  prediction, never around a wait or its estimate). Only one thread runs Python at a time anyway, but K threads
+  that all want the GIL at once (every agent's measurement comes at once) hand it to each other at every release
+  (each LAPACK call, each Zenoh put) and every switch interval: two context switches each, the step's caches
+  refilled after every one, and each step's wall time the host's whole work. An agent's measurement update and
+  its Estimate are outside the turn: other hosts' agents wait for that Estimate, not for this host's steps.
 * **No fork**, and each session is closed by its own thread before the host exits.
 """
 
@@ -39,7 +45,6 @@ from ..protocol.keys import agent_node
 from ..protocol.localbus import LocalBus
 from ..protocol.nodelog import speak_as
 from ..protocol.profiling import profiled
-from .hostturns import HostTurns
 from .node import build_agent, install_solver_guard, serve_agent, yield_cpu_if_asked
 
 log = logging.getLogger("rdlmpc")
@@ -69,7 +74,7 @@ def run_host(
     finished: dict[int, bool] = {}
     failed: list[int] = []
     bus = LocalBus({agent_node(i) for i in links})  # co-hosted neighbours' messages in process
-    turns = HostTurns(len(links))  # estimates before steps, one step at a time (agents/hostturns.py)
+    turn = threading.Lock()  # the agents take turns at their maths (module notes)
 
     def body(i: int, zenoh_config: str | None) -> None:
         speak_as(agent_node(i))  # this thread is this agent's for its life
@@ -78,7 +83,7 @@ def run_host(
             finished[i] = profiled(
                 agent_node(i),
                 lambda: serve_agent(
-                    cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus, turns=turns
+                    cfg, agents[i], i, run, connect, zenoh_config, hosted=True, stop=stop, bus=bus, turn=turn
                 ),
             )
         except BaseException:  # noqa: BLE001 - one agent's failure ends the host, restarted as a whole

@@ -36,6 +36,7 @@ import math
 import os
 import threading
 import time
+from contextlib import AbstractContextManager, nullcontext
 
 import numpy as np
 
@@ -60,7 +61,6 @@ from . import pnpnode
 from .base import ControlDecision, input_plan
 from .build import central_agent, link_agent
 from .compiled import set_solver_hooks
-from .hostturns import HostTurns, NoTurns
 from .methods import iterations_of
 from .outbox import decision_messages, estimate_message, outgoing, plan_iterate, uncertified_control
 from .tickstate import TickState, effective_neighbour_deadline, iteration_deadline, resync_lag
@@ -85,6 +85,8 @@ REALTIME_NICENESS = 10
 NICENESS_ENV = "RDLMPC_NICENESS"
 #: Set by the supervisor in a restarted child's environment (number of restarts so far).
 RESTARTS_ENV = "RDLMPC_RESTARTS"
+#: The turn of an agent alone in its process: no one to take turns with (agents/host.py).
+_ALONE = nullcontext()
 
 
 def restarts_from_env() -> int:
@@ -180,13 +182,13 @@ def serve_agent(
     hosted: bool = False,
     stop=None,
     bus: LocalBus | None = None,
-    turns: HostTurns | NoTurns = NoTurns(),
+    turn: AbstractContextManager = _ALONE,
 ) -> bool:
     """``agent``'s session and main loop, until the plant says the run is finished (True: its ``stopped``
     event sent) or ``stop`` (an Event: the process hosting it is stopping; False, no ``stopped``, as an
     agent process ends on a signal). ``hosted``: one of several agents of this process
     (:class:`~rdlmpc.protocol.transport.NodeTransport`), ``bus`` theirs (:mod:`~rdlmpc.protocol.localbus`),
-    ``turns`` how they share the CPU (:mod:`~rdlmpc.agents.hostturns`)."""
+    ``turn`` the lock they take turns at their maths with (:mod:`~rdlmpc.agents.host`)."""
     system = cfg.system_spec
     node = agent_node(link)
     rejoin = restarts_from_env() > 0
@@ -245,7 +247,7 @@ def serve_agent(
                 plans=cfg.run.input_plans,
                 iterations=iterations,
                 iteration_deadline=it_deadline,
-                turns=turns,
+                turn=turn,
             ):
                 pass  # one tick per call: ticks whose messages are all in run back to back
             agent = st.topology.agent if st.topology else agent
@@ -387,7 +389,7 @@ def _advance(
     plans: bool = True,
     iterations: int = 1,
     iteration_deadline: float = 1.0,
-    turns: HostTurns | NoTurns = NoTurns(),
+    turn: AbstractContextManager = _ALONE,
 ) -> bool:
     """Do every step of the current tick whose inputs are in; True when the tick was completed.
 
@@ -404,9 +406,8 @@ def _advance(
         return False
     if st.measured_at is None and k in st.measurements:
         m = st.measurements[k]
-        out = agent.measure(k, np.array(m.y))  # not in turn: the other hosts wait for this agent's estimate
+        out = agent.measure(k, np.array(m.y))  # not in turn: other hosts wait for this estimate, not for steps
         tr.publish(estimate_message(run, link, out))
-        turns.estimated(k)
         st.measured_at = time.monotonic()
         st.t0 = time.perf_counter()
     if st.measured_at is None:
@@ -436,8 +437,7 @@ def _advance(
             agent.coast({j: got.get(j) for j in agent.neighbours})
             tr.count("scheduled_off")
             return _next_tick(st, k)
-        turns.wait_estimates(k)  # the other hosts wait for this host's estimates, not for its steps
-        with turns.step:
+        with turn:
             agent.propose({j: got.get(j) for j in agent.neighbours}, solve_budget=st.solve_budget(k, time.monotonic()))
             d = agent.commit(late=st.too_late(k)) if iterations == 1 else None
         if d is not None:
@@ -447,7 +447,7 @@ def _advance(
         # further message would come to wake the loop before the deadline
     if not _iterate(st, agent, tr, run, link, iterations, iteration_deadline, is_down):
         return False
-    with turns.step:
+    with turn:
         d = agent.commit(late=st.too_late(k))
     return _finish(st, agent, tr, run, link, d, plans)
 

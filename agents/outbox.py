@@ -42,9 +42,7 @@ def outgoing(msg: Estimate) -> Outgoing:
 
 def estimate_message(run: str, link: int, out: Outgoing) -> Estimate:
     """What an agent publishes to its neighbours: ``out`` as its Estimate."""
-    values = dict(zip(_OUTGOING_FIELDS, _OUTGOING_OF(out)))
-    values["run"], values["link"] = run, link
-    return Estimate._trusted(values)
+    return Estimate.trusted(run=run, link=link, **dict(zip(_OUTGOING_FIELDS, _OUTGOING_OF(out))))
 
 
 @dataclass

@@ -263,10 +263,10 @@ def test_a_host_exits_0_when_all_finish_1_when_one_fails_and_128_plus_the_signal
 
     buses, turns_of = set(), set()
 
-    def serve(cfg, agent, link, run, connect, zenoh_config, *, hosted, stop, bus, turns):
+    def serve(cfg, agent, link, run, connect, zenoh_config, *, hosted, stop, bus, turn):
         assert hosted and bus.nodes == {"agent-0", "agent-1", "agent-2"}
         buses.add(id(bus))  # one bus for the host's agents
-        turns_of.add((id(turns), turns.size))  # and one set of turns among the three
+        turns_of.add(id(turn))  # and one turn among the three
         if what == "finished":
             return True
         if what == "one_fails" and link == 1:
@@ -284,4 +284,4 @@ def test_a_host_exits_0_when_all_finish_1_when_one_fails_and_128_plus_the_signal
     assert rc == {"finished": 0, "one_fails": host.HOST_FAILED, "signal": 128 + signal.SIGINT}[what]
     assert sorted(ended) == {"finished": [], "one_fails": [0, 2], "signal": [0, 1, 2]}[what]
     assert len(buses) == 1
-    assert len(turns_of) == 1 and next(iter(turns_of))[1] == 3
+    assert len(turns_of) == 1

@@ -24,14 +24,13 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("plant", "agents", "protocol", "launch")
-#: node modules (host: several agents in one process; hostturns: how they share its CPU; outbox: the messages an
-#: agent builds; tickstate: an agent node's state between messages and its timing rules)
+#: node modules (host: several agents in one process; outbox: the messages an agent builds; tickstate: an agent
+#: node's state between messages and its timing rules)
 NODES = {
     "plant.node",
     "plant.pnpnode",
     "agents.node",
     "agents.host",
-    "agents.hostturns",
     "agents.pnpnode",
     "agents.outbox",
     "agents.tickstate",
