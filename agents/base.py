@@ -8,7 +8,7 @@ already saturated to the bound, and, for the LMI controllers, a :class:`LMICerti
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Protocol
 
 import numpy as np
@@ -161,6 +161,32 @@ class LMICertificate:
             ball=self.ball,
             Y=np.full((m, n), nan),
         )
+
+
+#: :func:`certificate`'s defaults: each optional field's default, the default factories' zero-size arrays made once
+#: (they hold no entry, so sharing them shares nothing)
+_CERT_DEFAULTS = {
+    f.name: f.default if f.default is not MISSING else f.default_factory()
+    for f in fields(LMICertificate)
+    if f.default is not MISSING or f.default_factory is not MISSING
+}
+_CERT_FIELDS = frozenset(f.name for f in fields(LMICertificate))
+_CERT_REQUIRED = _CERT_FIELDS - _CERT_DEFAULTS.keys()
+_new = object.__new__
+
+
+def certificate(**values) -> LMICertificate:
+    """``LMICertificate(**values)``: the same object, made without the frozen dataclass's ``__init__``, which sets
+    each of its 23 fields through ``object.__setattr__`` (a third of a re-check's Python time, and the controller
+    makes two certificates a step). The same fields are required and the same are rejected."""
+    keys = values.keys()
+    if not (_CERT_REQUIRED <= keys <= _CERT_FIELDS):
+        return LMICertificate(**values)  # raises what the constructor raises
+    cert = _new(LMICertificate)
+    d = cert.__dict__
+    d.update(_CERT_DEFAULTS)
+    d.update(values)
+    return cert
 
 
 def _time(v: float) -> float:

@@ -47,7 +47,7 @@ import numpy as np
 from ..plant.discrete import AgentModel
 from ..plant.validate import Array
 from . import lapack
-from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, any_nonzero
+from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, any_nonzero, certificate
 from .compiled import ProblemCache, problem_key
 from .lapack import sqrtm_psd
 from .lmiproblem import lmi_problem
@@ -126,6 +126,7 @@ class AgentLMI:
         self._ABD = stack_vertices(vertices)
         self._tpl_key: tuple | None = None
         self._tpl: tuple[Array, tuple[Array, Array, bool]] = (np.zeros(0), (np.zeros(0), np.zeros(0), False))
+        self._tpl_q: list[tuple[float, float]] = []  # the template's Q entries paired for the (x, x) block's fill
         # recheck's congruence t = s**e of each block group: the exponents of s per row (module
         # docstring's scaling), and where the decrease block holds alpha I.
         ones = lambda k, e: np.full(k, float(e))  # noqa: E731
@@ -239,7 +240,7 @@ class AgentLMI:
             except np.linalg.LinAlgError:  # a singular Q (an uncertified answer): no gain
                 F = np.full(Y.shape, np.nan)
         status = (STATUS_REUSED if reused else STATUS_OPTIMAL) if ok else STATUS_NONE
-        return LMICertificate(
+        return certificate(
             gamma=gamma,
             Q=Q,
             F=F,
@@ -323,9 +324,7 @@ class AgentLMI:
         # the (x, x) block's (1 - alpha beta) Q symmetrised as _block_groups symmetrises it, and alpha I
         xs = np.asarray(x_hat, dtype=float).tolist()
         c = 1 - alpha_beta
-        q = sol.Q.tolist()
-        n = self.n
-        vertex = [0.5 * (c * q[i][j] + c * q[j][i]) for i in range(n) for j in range(n)]
+        vertex = [0.5 * (c * qij + c * qji) for qij, qji in self._tpl_q]
         vertex += [alpha_beta / beta] * self.p  # alpha in original coordinates
         if E is not None:
             e = np.asarray(E, dtype=float).ravel().tolist()
@@ -334,16 +333,15 @@ class AgentLMI:
             idx, vals = lay.fill_x, xs + xs + vertex * lay.L
         buf = buf0.copy()
         buf[idx] = vals
-        t = s**lay.exponents  # every group's s**e at once; entry (i, j) of a block times t_i t_j (the congruence)
-        buf *= t[lay.rows] * t[lay.cols]
+        buf *= lay.congruence(s)
         if self.m == 1 and beta >= 0.0:  # _input_slack on Python floats, its operations in its order
             b = math.sqrt(beta) * float(k[0]) if k_any else 0.0
             inp = np.array([1.0 - (float(a[0]) + b) / float(self.u_max[0])])
         else:
             inp = _input_slack(a, k, beta, self.u_max, k_any)  # scale-free: a ratio of bounds on |u_h|
-        eig, size = lay.min_eigs(buf, inp)
+        eig, ok = lay.certify(buf, inp, self.cert_tol)
         return self._result(
-            _certified(size, eig, self.cert_tol),
+            ok,
             "reused",
             sol.gamma,
             sol.Q,
@@ -398,6 +396,8 @@ class AgentLMI:
             a, k = _input_terms(sol.Q, sol.Y, sol.K)
             buf = np.concatenate((e0.ravel(), dec.ravel()))  # _RecheckLayout's flat layout
             self._tpl_key, self._tpl = key, (buf, (a, k, any_nonzero(k)))
+            q, n = sol.Q.tolist(), self.n
+            self._tpl_q = [(q[i][j], q[j][i]) for i in range(n) for j in range(n)]  # (Q_ij, Q_ji), row by row
         return self._tpl
 
     def check(
@@ -424,6 +424,10 @@ class AgentLMI:
         )[0]
 
 
+#: The exponents of ``s`` in :class:`_RecheckLayout`'s congruence (module docstring, "Scaling"), ascending.
+_EXPONENTS = np.array([-1.0, 0.0, 1.0])
+
+
 class _RecheckLayout:
     """Where :meth:`AgentLMI.recheck`'s blocks sit in one flat array: the containment block ``(1 + 2n)^2`` row by
     row, then the ``L`` decrease blocks ``(L, d, d)``, ``d = 3n + p + m``. One copy, one assignment of the entries
@@ -440,6 +444,11 @@ class _RecheckLayout:
         rl, cl = np.divmod(np.arange(d * d), d)
         self.rows = np.concatenate((r0, np.tile(k + rl, L)))
         self.cols = np.concatenate((c0, np.tile(k + cl, L)))
+        # each entry's pair of exponents (e_row, e_col), as an index into the 3 x 3 table of s**e_row s**e_col
+        e = np.searchsorted(_EXPONENTS, self.exponents)
+        if not np.array_equal(_EXPONENTS[e], self.exponents):
+            raise ValueError(f"_RecheckLayout: congruence exponents {self.exponents} outside {_EXPONENTS}")
+        self.pair = (e[self.rows] * len(_EXPONENTS) + e[self.cols]).astype(np.intp)
         xs = [1 + n + i for i in range(n)]
         fill_x = xs + [i * k for i in xs]  # row 0 (x'), then column 0 (x)
         fill_e = [i * k + 1 + j for i in xs for j in range(n)]  # rows x of the E columns: E
@@ -449,18 +458,33 @@ class _RecheckLayout:
         self.fill_x = np.array(fill_x + per, dtype=np.intp)
         self.fill_xe = np.array(fill_x + fill_e + per, dtype=np.intp)
 
-    def min_eigs(self, buf: Array, inp: Array) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """:func:`_min_eigs` of the blocks in ``buf`` and the input slacks ``inp``."""
+    def congruence(self, s: float) -> Array:
+        """Entry ``f``'s factor ``t[rows[f]] t[cols[f]]``, ``t = s**exponents``: the exponents are -1, 0 or 1, so the
+        factors are the 9 products of ``s**-1, 1, s`` (the same powers, the same products), gathered."""
+        t = s**_EXPONENTS
+        return np.multiply.outer(t, t).ravel()[self.pair]
+
+    def certify(self, buf: Array, inp: Array, tol: float) -> tuple[tuple[float, ...], bool]:
+        """``(eig, ok)``: :func:`_min_eigs`' eigenvalues of the blocks in ``buf`` and the input slacks ``inp``, and
+        :func:`_certified`'s verdict on them. Every block's tolerance ``-tol max(1, max |entry|)`` is ``<= 0``, so
+        when every eigenvalue is finite and ``>= 0`` the verdict is yes whatever the sizes, which are then not
+        computed (the re-check of a certifying solution, nearly every step); otherwise it is :func:`_certified`'s."""
         k, d, at = self.k, self.d, self.split
         e0, dec = buf[:at].reshape(k, k), buf[at:].reshape(self.L, d, d)
         eig = (float(_min(lapack.eigvalsh(e0))), *_min(lapack.eigvalsh(dec), axis=1).tolist(), float(_min(inp)))
+        if tol >= 0.0 and all(0.0 <= e < math.inf for e in eig):
+            return eig, True
+        return eig, _certified(self.sizes(buf, inp), eig, tol)
+
+    def sizes(self, buf: Array, inp: Array) -> tuple[float, ...]:
+        """Each block's largest ``|entry|`` (the input bound's: its slacks'), in :func:`_min_eigs`' order."""
+        d, at = self.d, self.split
         ab = np.abs(buf)
-        size = (
+        return (
             float(_max(ab[:at])),
             *_max(ab[at:].reshape(self.L, d * d), axis=1).tolist(),
             float(_max(np.abs(inp))),
         )
-        return eig, size
 
 
 def _scale(x_hat: Array, E: Array | None) -> float:

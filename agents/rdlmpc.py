@@ -76,6 +76,7 @@ from .base import (
     LocalObservation,
     all_finite,
     any_nonzero,
+    certificate,
     predict_neighbours,
     saturate,
 )
@@ -334,7 +335,7 @@ class RDLMPCController:
                     status, detail = STATUS_OPTIMAL, "no input certified with feed-forward: eq. 20 re-solved with K = 0"
                     shown = alt
         nan = np.nan
-        cert = LMICertificate(
+        cert = certificate(
             gamma=use.gamma if use else nan,
             Q=use.Q if use else np.full((self.n, self.n), nan),
             F=self.gains(use)[0] if use else np.full((self.m, self.n), nan),

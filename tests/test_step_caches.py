@@ -273,8 +273,7 @@ def test_recheck_layout_puts_each_entry_where_the_blocks_have_it(n: int, p: int,
         xs = x.tolist()
         head = xs + xs + (E.ravel().tolist() * 2 if with_E else [])
         buf[lay.fill_xe if with_E else lay.fill_x] = head + vertex * L
-        t = s**lay.exponents
-        buf *= t[lay.rows] * t[lay.cols]
+        buf *= lay.congruence(s)
         assert buf.tobytes() == np.concatenate((want_e0.ravel(), want_dec.ravel())).tobytes()
 
 
