@@ -107,6 +107,8 @@ class InputCertifier:
         self._x_terms: tuple = ()
         self._zc_key: bytes | None = None
         self._zc_terms: tuple = ()
+        self._shift_key: tuple | None = None
+        self._shift: tuple = ()
 
     def _of_P(self, P: Array) -> tuple[Array, Array, Array]:
         """``(Ps, Lambda_0 (L, p), V' D' P (L, p, n))``: ``Ps = (P + P')/2`` and the decomposition
@@ -127,7 +129,7 @@ class InputCertifier:
             else:
                 self._h = (Ps, np.zeros((len(Ds), 0)), np.zeros((len(Ds), 0, Ds.shape[1])))
             self._key = key
-            self._x_key = self._zc_key = None
+            self._x_key = self._zc_key = self._shift_key = None
         return self._h
 
     def _of_x(self, Ps: Array, x: Array) -> tuple:
@@ -145,6 +147,20 @@ class InputCertifier:
             self._zc_key, self._zc_terms = key, (self.Ds @ zc, self._Vt @ zc, float(zc @ zc))
         return self._zc_terms
 
+    def _of_shift(self, lam0: Array, ag: float, ball: tuple[Array, float] | None) -> tuple:
+        """``(Lambda = Lambda_0 - ag (L, p), its rows as lists, ag V' z_c (L, p) or None, the ball's radius^2 or None)``
+        for the last ``(ag, ball)`` at this ``P`` (the law's and the QP's input are checked at the same ``alpha gamma``
+        on the same ball); :meth:`_of_zc` has seen this ball's centre."""
+        key = (ag, None) if ball is None else (ag, self._zc_key, float(ball[1]))
+        if key != self._shift_key:
+            lam_H = lam0 - ag
+            if ball is None:
+                self._shift = (lam_H, lam_H.tolist(), None, None)
+            else:  # a point (rho = 0): a tiny ball
+                self._shift = (lam_H, lam_H.tolist(), ag * self._zc_terms[1], max(float(ball[1]), 1e-300))
+            self._shift_key = key
+        return self._shift
+
     def bound(
         self,
         P: Array,
@@ -157,17 +173,21 @@ class InputCertifier:
     ) -> tuple[Array, Array, Array]:
         """``(excess, scale, lam)`` of :func:`dual_bound`; with ``ball = (z_c, rho)`` over ``||z - z_c||^2 <= rho``
         instead of ``||z||^2 <= beta`` (module docstring)."""
-        Ps, lam_H, c, bt2, radius, xPx, xMx = self._terms(P, gamma, alpha, x, u, ball)
+        Ps, lam_H, c, bt2, radius, xPx, xMx, rows = self._terms_lists(P, gamma, alpha, x, u, ball)
         u = np.asarray(u, dtype=float)
         Pc = c @ Ps  # (L, n)
-        stage = float(xMx + u @ self.R @ u)
+        if u.shape == (1,) and self.R.shape == (1, 1):  # u @ R @ u: two products of one term each, on floats
+            u0 = float(u[0])
+            stage = float(xMx + u0 * float(self.R[0, 0]) * u0)
+        else:
+            stage = float(xMx + u @ self.R @ u)
         L, n = c.shape
         p = self.Ds.shape[2]
         if L * p <= SCALAR_ENTRIES and 0 < p <= SCALAR_ROW and n <= SCALAR_ROW:
-            zz = self._of_zc(np.asarray(ball[0], dtype=float))[2] if ball is not None else 0.0
+            zz = self._zc_terms[2] if ball is not None else 0.0  # _terms_lists saw this ball's centre
             try:
                 return _bound_scalar(
-                    Pc.tolist(), c.tolist(), lam_H.tolist(), bt2.tolist(), xPx, stage, gamma, alpha, beta,
+                    Pc.tolist(), c.tolist(), rows, bt2.tolist(), xPx, stage, gamma, alpha, beta,
                     beta if ball is None else radius, None if ball is None else zz,
                 )  # fmt: skip
             except (ZeroDivisionError, OverflowError, ValueError):
@@ -215,8 +235,8 @@ class InputCertifier:
         constraint takes from the law's input."""
         if self.Ds.shape[2] == 0:
             return np.full(len(self.As), np.inf)
-        _, lam_H, _, bt2, radius, _, _ = self._terms(P, gamma, alpha, x, u, ball)
-        return _dual_minimiser(lam_H, bt2, radius if ball is not None else beta)[0]
+        _, lam_H, _, bt2, radius, _, _, rows = self._terms_lists(P, gamma, alpha, x, u, ball)
+        return _dual_minimiser(lam_H, bt2, radius if ball is not None else beta, rows, lam_only=True)[0]
 
     def _terms(
         self, P: Array, gamma: float, alpha: float, x: Array, u: Array, ball: tuple[Array, float] | None
@@ -224,22 +244,27 @@ class InputCertifier:
         """``(Ps, Lambda (L, p), c (L, n), (V' b)^2 (L, p), the ball's radius^2 or None, x'Px, x'Mx)`` of
         (*) at ``(x, u)``: ``Lambda`` the eigenvalues of ``H_l = D_l'P D_l - alpha gamma I``, ``b = D'P c`` (minus
         ``alpha gamma z_c`` on a shifted ball)."""
+        return self._terms_lists(P, gamma, alpha, x, u, ball)[:7]
+
+    def _terms_lists(
+        self, P: Array, gamma: float, alpha: float, x: Array, u: Array, ball: tuple[Array, float] | None
+    ) -> tuple:
+        """:meth:`_terms` and ``Lambda``'s rows as lists (None without neighbours): the terms of ``x``, the ball and
+        ``alpha gamma`` come from the last call's when they are the same (:meth:`_of_x`, :meth:`_of_zc`,
+        :meth:`_of_shift`), so the second input of a step computes only ``c`` and ``(V' b)^2``."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         Ps, lam0, VDP = self._of_P(np.asarray(P, dtype=float))
         Ax, xPx, xMx = self._of_x(Ps, x)
         c = Ax + self.Bs @ u  # (L, n)
         if ball is not None and self.Ds.shape[2]:
-            Dz, Vz, _ = self._of_zc(np.asarray(ball[0], dtype=float))
-            c = c + Dz
+            c = c + self._of_zc(np.asarray(ball[0], dtype=float))[0]
         if self.Ds.shape[2] == 0:
-            return Ps, lam0, c, None, None, xPx, xMx
-        ag = alpha * gamma
-        lam_H = lam0 - ag
+            return Ps, lam0, c, None, None, xPx, xMx, None
+        lam_H, rows, agVz, radius = self._of_shift(lam0, alpha * gamma, ball)
         if ball is None:
-            return Ps, lam_H, c, (VDP @ c[:, :, None])[:, :, 0] ** 2, None, xPx, xMx  # (V' D' P c)^2
-        bt2 = ((VDP @ c[:, :, None])[:, :, 0] - ag * Vz) ** 2
-        return Ps, lam_H, c, bt2, max(float(ball[1]), 1e-300), xPx, xMx  # a point (rho = 0): a tiny ball
+            return Ps, lam_H, c, (VDP @ c[:, :, None])[:, :, 0] ** 2, None, xPx, xMx, rows  # (V' D' P c)^2
+        return Ps, lam_H, c, ((VDP @ c[:, :, None])[:, :, 0] - agVz) ** 2, radius, xPx, xMx, rows
 
 
 def _bound_scalar(
@@ -276,22 +301,25 @@ def _bound_scalar(
     return np.array(out), np.asarray(scale), np.array(lam)
 
 
-def _dual_minimiser(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array]:
+def _dual_minimiser(
+    lam_H: Array, bt2: Array, beta: float, rows: list | None = None, lam_only: bool = False
+) -> tuple[Array, Array | None]:
     """``(lam, lam - Lambda)``: per vertex the minimiser of ``psi(lam) = sum bt2 / (lam - Lambda) + lam beta`` over
     ``lam >= max(0, lambda_max(H))`` strictly right of the pole (module docstring).
 
     On the chain's sizes (2 vertices, 2 neighbour states) the arrays hold four numbers, and numpy's per-call cost
     is most of the time: :func:`_dual_minimiser_scalar` does the same operations on Python floats, in the same
     order, so it returns the same bits (``tests/test_certify.py`` compares the two); anything it cannot do the
-    same way (a division by zero, an overflow, a size it does not cover) goes to :func:`_dual_minimiser_array`."""
+    same way (a division by zero, an overflow, a size it does not cover) goes to :func:`_dual_minimiser_array`.
+    ``rows``: ``lam_H.tolist()`` when the caller has it; ``lam_only``: ``d`` is not wanted (None on the scalar path)."""
     L, p = lam_H.shape
     if L * p <= SCALAR_ENTRIES and 0 < p <= SCALAR_ROW:
         try:
-            lam, d = _dual_minimiser_scalar(lam_H.tolist(), bt2.tolist(), float(beta))
+            lam, d = _dual_minimiser_scalar(lam_H.tolist() if rows is None else rows, bt2.tolist(), float(beta))
         except (ZeroDivisionError, OverflowError, ValueError):
             pass
         else:
-            return np.array(lam), np.array(d)
+            return np.array(lam), None if lam_only else np.array(d)
     return _dual_minimiser_array(lam_H, bt2, beta)
 
 
@@ -318,25 +346,27 @@ def _dual_minimiser_scalar(
         lam.append(v if not nxt > v else nxt)
     sb = math.sqrt(beta)
     tol = beta * (1.0 + NEWTON_RTOL)
-    L = len(lam_H)
-    for _ in range(NEWTON_STEPS):
-        d = [[lam[i] - e for e in lam_H[i]] for i in range(L)]
-        moved = False
-        for i in range(L):
-            di, bi = d[i], bt2[i]
+    # The array version steps every vertex until none needs a step; a vertex's steps depend on its own row alone and
+    # one that needs none keeps its lam (and so needs none after), so each vertex is iterated to the same end alone.
+    d = []
+    for i, (row, bi) in enumerate(zip(lam_H, bt2)):
+        li = lam[i]
+        for _ in range(NEWTON_STEPS):
+            di = [li - e for e in row]
             n2 = row_sum([b / (x * x) for b, x in zip(bi, di)])
             if not n2 > tol:
-                continue
-            moved = True
+                break
             nz = math.sqrt(n2)
             dn2 = -2.0 * row_sum([b / x**3 for b, x in zip(bi, di)])
             phi = 1.0 / nz - 1.0 / sb
             dphi = -0.5 * dn2 / nz**3
             step = -phi / (dphi if dphi > 0 else 1.0)
-            lam[i] = lam[i] + (step if not 0.0 > step else 0.0)
-        if not moved:
-            return lam, d
-    return lam, [[lam[i] - e for e in lam_H[i]] for i in range(L)]
+            li = li + (step if not 0.0 > step else 0.0)
+        else:  # not converged: d at the last iterate
+            di = [li - e for e in row]
+        lam[i] = li
+        d.append(di)
+    return lam, d
 
 
 def _dual_minimiser_array(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array]:

@@ -167,6 +167,26 @@ def test_dkf_caches_give_the_uncached_bits_over_a_cycle_and_see_a_changed_neighb
         cached.sigma[0, 0] = 1.0
 
 
+def test_certifier_sees_a_changed_alpha_gamma_or_radius_at_the_same_x_and_centre() -> None:
+    """The shift ``Lambda_0 - alpha gamma`` and ``alpha gamma V' z_c`` kept between the law's and the QP's input: a
+    call at another ``alpha``, ``gamma`` or ball radius (the same ``P``, ``x`` and centre) equals a fresh
+    certifier's, as do the calls after it at the first values."""
+    rng = np.random.default_rng(8)
+    ABD = (rng.normal(size=(2, 2, 2)), rng.normal(size=(2, 2, 1)), rng.normal(size=(2, 2, 4)))
+    M, R = np.eye(2), np.eye(1)
+    P, x, zc = _spd(rng, 2), rng.normal(size=2), rng.normal(size=4)
+    cached = InputCertifier(ABD, M, R)
+    for gamma, alpha, ball in ((2.0, 0.3, None), (2.0, 0.3, (zc, 0.01)), (2.0, np.nextafter(0.3, 1.0), (zc, 0.01)),
+                               (3.0, 0.3, (zc, 0.01)), (2.0, 0.3, (zc, 0.02)), (2.0, 0.3, (zc, 0.01)),
+                               (2.0, 0.3, None)):  # fmt: skip
+        for u in (np.ones(1), -0.5 * np.ones(1)):  # the second input hits (P, x, centre, shift)
+            got = cached.bound(P, gamma, alpha, 0.5, x, u, ball)
+            ref = InputCertifier(ABD, M, R).bound(P, gamma, alpha, 0.5, x, u, ball)
+            assert all(a.tobytes() == b.tobytes() for a, b in zip(got, ref)), (gamma, alpha, ball)
+            ref_lam = InputCertifier(ABD, M, R).multipliers(P, gamma, alpha, 0.5, x, u, ball)
+            assert cached.multipliers(P, gamma, alpha, 0.5, x, u, ball).tobytes() == ref_lam.tobytes()
+
+
 def test_multipliers_are_the_bounds_lam() -> None:
     """``multipliers`` skips the bound but not its multipliers: the same bits as ``bound(...)[2]``, on the beta-ball
     and on a shifted ball, with and without neighbours."""
@@ -302,3 +322,30 @@ def test_combined_root_is_shape_root_of_combined_shape() -> None:
     for sigma, pi in cases:
         for chi2 in (5.991, 0.5):
             assert np.array_equal(combined_root(chi2, sigma, pi), shape_root(combined_shape(chi2, sigma, pi)))
+
+
+def test_certificate_is_the_dataclass_built_by_its_constructor() -> None:
+    """``base.certificate`` (the step's certificates without the frozen dataclass's ``__init__``) gives the object
+    the constructor gives: every field equal, the defaults where none is given, still frozen; a missing or an
+    unknown field raises the constructor's TypeError."""
+    import dataclasses
+
+    from rdlmpc.agents.base import LMICertificate, certificate
+
+    rng = np.random.default_rng(9)
+    given = dict(gamma=1.5, Q=_spd(rng, 2), F=rng.normal(size=(1, 2)), K=rng.normal(size=(1, 4)), alpha=0.2,
+                 beta=0.7, status="reused", fallback=False, solver_status="reused", lmi_min_eig=(0.1, 0.2, 0.3, 0.4),
+                 lmi_names=("a", "b", "c", "d"), solve_time=0.0, margin=0.01, Y=rng.normal(size=(1, 2)))  # fmt: skip
+    got, want = certificate(**given), LMICertificate(**given)
+    assert type(got) is LMICertificate
+    for f in dataclasses.fields(LMICertificate):
+        a, b = getattr(got, f.name), getattr(want, f.name)
+        assert type(a) is type(b) and np.array_equal(a, b, equal_nan=True) if isinstance(a, np.ndarray) else a == b, (
+            f.name
+        )
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        got.gamma = 2.0
+    with pytest.raises(TypeError):
+        certificate(**{k: v for k, v in given.items() if k != "Q"})
+    with pytest.raises(TypeError):
+        certificate(**given, colour="red")
