@@ -47,27 +47,37 @@ def interval_of(cones: list[tuple[Array, Array]]) -> tuple[float, float]:
     return lo, hi
 
 
+def fixed_rows(GB: Array, yB: Array) -> tuple[list, list, list[float]]:
+    """What :func:`interval_ends_scalar` takes of ``G B`` and ``V' D'P B``, terms of ``P`` alone that the caller keeps
+    with them: both as lists and each vertex's ``(G B)'(G B)`` (the row sum :func:`interval_ends_array` makes)."""
+    gb = GB.tolist()
+    return gb, yB.tolist(), [row_sum([a * a for a in g]) for g in gb]
+
+
 def interval_ends(
-    GB: Array, gc: Array, yB: Array, yc: Array, lam: Array, tau: Array, R: float, s0: float, beta: float
+    GB: Array,
+    gc: Array,
+    yB: Array,
+    yc: Array,
+    lam: Array,
+    tau: Array,
+    R: float,
+    s0: float,
+    beta: float,
+    fixed: tuple[list, list, list[float]] | None = None,
 ) -> tuple[float, float]:
     """The ends of :meth:`~rdlmpc.agents.horizon_qp.HorizonQP._interval` from its stacked terms (``lam`` the
     eigenvalues of ``D'PD - ag I`` per vertex, ``tau`` the multipliers asked for): by :func:`interval_ends_scalar`
     on the chain's sizes (a few numbers per vertex, where numpy's per-call cost is most of the time; the same
     operations in the same order, so the same bits, ``tests/test_certify.py``), else, or when that meets a
-    division by zero, by :func:`interval_ends_array`."""
+    division by zero, by :func:`interval_ends_array`. ``fixed``: :func:`fixed_rows` of ``GB`` and ``yB``, when the
+    caller keeps it."""
     L, n = GB.shape
     if n <= SCALAR_ROW and lam.shape[1] <= SCALAR_ROW and 0 < L <= SCALAR_VERTICES:
+        gb, yb, gg = fixed_rows(GB, yB) if fixed is None else fixed
         try:
             return interval_ends_scalar(
-                GB.tolist(),
-                gc.tolist(),
-                yB.tolist(),
-                yc.tolist(),
-                lam.tolist(),
-                tau.tolist(),
-                float(R),
-                float(s0),
-                float(beta),
+                gb, gc.tolist(), yb, yc.tolist(), lam.tolist(), tau.tolist(), float(R), float(s0), float(beta), gg
             )
         except (ZeroDivisionError, OverflowError, ValueError):
             pass
@@ -82,11 +92,23 @@ SCALAR_VERTICES = 16
 
 
 def interval_ends_scalar(
-    GB: list, gc: list, yB: list, yc: list, lam: list, tau: list, R: float, s0: float, beta: float
+    GB: list,
+    gc: list,
+    yB: list,
+    yc: list,
+    lam: list,
+    tau: list,
+    R: float,
+    s0: float,
+    beta: float,
+    gg: list[float] | None = None,
 ) -> tuple[float, float]:
     """:func:`interval_ends_array` on Python floats, entry by entry (``np.maximum`` as ``a if a >= b or a != a
-    else b``, which also carries NaN). Raises on a division by zero or a non-finite end (numpy's inf or NaN
-    there): the caller then runs the array version."""
+    else b``, which also carries NaN). ``gg``: each row's ``GB . GB`` (:func:`fixed_rows`; computed if not given).
+    Raises on a division by zero or a non-finite end (numpy's inf or NaN there): the caller then runs the array
+    version."""
+    if gg is None:
+        gg = [row_sum([a * a for a in g]) for g in GB]
     lo, hi = -np.inf, np.inf
     fin = math.isfinite
     for l in range(len(GB)):
@@ -100,7 +122,7 @@ def interval_ends_scalar(
             t = 0.0
         dl = [t - e for e in ll]
         rr = s0 - t * beta - CERT_SOC_MARGIN
-        A = row_sum([a * a for a in g]) + R + row_sum([a * a / e for a, e in zip(y, dl)])
+        A = gg[l] + R + row_sum([a * a / e for a, e in zip(y, dl)])
         B = row_sum([a * b for a, b in zip(g, c)]) + row_sum([a * b / e for a, b, e in zip(y, yl, dl)])
         C = row_sum([a * a for a in c]) + row_sum([a * a / e for a, e in zip(yl, dl)]) - rr
         disc = B * B - A * C

@@ -45,7 +45,7 @@ from ..plant.discrete import AgentModel
 from ..plant.validate import Array
 from . import lapack
 from .base import BACKENDS
-from .certinterval import CERT_SOC_MARGIN, interval_ends
+from .certinterval import CERT_SOC_MARGIN, fixed_rows, interval_ends
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .denseqp import DenseLassoQP, separable_weights
 from .lapack import sqrtm_psd
@@ -254,7 +254,7 @@ class HorizonQP:
         without forming ``T`` and ``c``: the ``W^.5`` rows enter through ``V' D'P B`` and ``V' D'P (A x + ...)`` in
         the eigenbasis of ``D'PD - ag I``, where ``W`` is diagonal. The same set (``tests/test_certify.py`` holds
         the ends to :meth:`_soc_cones`'); no room (``r^2 <= 0``) or a non-finite term: empty (``lo > hi``)."""
-        GB, GA, GD, lam0, Vt, yB, YA, R = self._interval_fixed(P, G)
+        GB, GA, GD, lam0, Vt, yB, YA, R, rows = self._interval_fixed(P, G)
         gc, yc = GA @ x, YA @ x  # (L, n), (L, p)
         lam = lam0 - ag
         if ball is not None and self.p:
@@ -262,12 +262,13 @@ class HorizonQP:
             s0 = s0 + ag * float(zc @ zc)
             gc = gc + GD @ zc
             yc = yc + lam * (Vt @ zc)
-        return interval_ends(GB, gc, yB, yc, lam, np.asarray(tau, dtype=float), R, s0, beta)
+        return interval_ends(GB, gc, yB, yc, lam, np.asarray(tau, dtype=float), R, s0, beta, rows)
 
     def _interval_fixed(self, P: Array, G: Array) -> tuple:
         """:meth:`_interval`'s terms of ``P`` alone, stacked over the vertices: ``G B`` (L, n), ``G A`` (L, n, n),
         ``G D`` (L, n, p), the eigenvalues ``Lambda_0`` (L, p) and ``V'`` of ``D'PD``, ``V' D'P B`` (L, p),
-        ``V' D'P A`` (L, p, n) and ``||R^.5||^2``; kept for the last ``P`` (with ``lmi_reuse``, many steps)."""
+        ``V' D'P A`` (L, p, n), ``||R^.5||^2`` and :func:`~rdlmpc.agents.certinterval.fixed_rows` of ``G B`` and
+        ``V' D'P B``; kept for the last ``P`` (with ``lmi_reuse``, many steps)."""
         key = P.tobytes()
         if key != self._ivl_key:
             rows = self._soc_fixed(P, G, 0.0)
@@ -280,7 +281,7 @@ class HorizonQP:
             yB = np.array([r[3].T @ r[4][:, 0] for r in rows]).reshape(L, p) if p else np.zeros((L, 0))
             YA = np.array([r[3].T @ r[5] for r in rows]).reshape(L, p, n) if p else np.zeros((L, 0, n))
             R = float(self._R_half[:, 0] @ self._R_half[:, 0])
-            self._ivl_key, self._ivl = key, (GB, GA, GD, lam0, Vt, yB, YA, R)
+            self._ivl_key, self._ivl = key, (GB, GA, GD, lam0, Vt, yB, YA, R, fixed_rows(GB, yB))
         return self._ivl
 
     def _soc_fixed(self, P: Array, G: Array, ag: float) -> list[tuple[Array, ...]]:

@@ -394,6 +394,8 @@ def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
         got = hq.interval_ends(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
         ref = hq.interval_ends_array(GB, gc, yB, yc, lam, tau, 1.0, s0, beta)
         assert np.array(got).tobytes() == np.array(ref).tobytes()
+        kept = hq.interval_ends(GB, gc, yB, yc, lam, tau, 1.0, s0, beta, hq.fixed_rows(GB, yB))  # the QP's call
+        assert np.array(kept).tobytes() == np.array(ref).tobytes()
         seen[bool(got[0] <= got[1])] += 1
     assert min(seen.values()) >= 50
 
