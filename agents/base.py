@@ -172,7 +172,7 @@ _CERT_DEFAULTS = {
 }
 _CERT_FIELDS = frozenset(f.name for f in fields(LMICertificate))
 _CERT_REQUIRED = _CERT_FIELDS - _CERT_DEFAULTS.keys()
-_new = object.__new__
+_new, _CERT_TYPE = object.__new__, LMICertificate
 
 
 def certificate(**values) -> LMICertificate:
@@ -182,7 +182,7 @@ def certificate(**values) -> LMICertificate:
     keys = values.keys()
     if not (_CERT_REQUIRED <= keys <= _CERT_FIELDS):
         return LMICertificate(**values)  # raises what the constructor raises
-    cert = _new(LMICertificate)
+    cert = _new(_CERT_TYPE)
     d = cert.__dict__
     d.update(_CERT_DEFAULTS)
     d.update(values)
