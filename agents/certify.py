@@ -173,6 +173,35 @@ class InputCertifier:
     ) -> tuple[Array, Array, Array]:
         """``(excess, scale, lam)`` of :func:`dual_bound`; with ``ball = (z_c, rho)`` over ``||z - z_c||^2 <= rho``
         instead of ``||z||^2 <= beta`` (module docstring)."""
+        r = self._bound(P, gamma, alpha, beta, x, u, ball)
+        if type(r[0]) is list:  # the scalar path's
+            return np.array(r[0]), np.asarray(r[1]), np.array(r[2])
+        return r
+
+    def margin(
+        self,
+        P: Array,
+        gamma: float,
+        alpha: float,
+        beta: float,
+        x: Array,
+        u: Array,
+        ball: tuple[Array, float] | None = None,
+    ) -> float:
+        """The margin of (*) at ``u``, ``-max_l excess_l`` of :meth:`bound` (``>= 0``: certified), the same bits,
+        without its arrays on the scalar path (the maximum as ``np.maximum.reduce`` takes it, a NaN carried)."""
+        out = self._bound(P, gamma, alpha, beta, x, u, ball)[0]
+        if type(out) is not list:
+            return -float(_max(out))
+        top = out[0]
+        for v in out[1:]:
+            top = top if top >= v or top != top else v
+        return -float(top)
+
+    def _bound(
+        self, P: Array, gamma: float, alpha: float, beta: float, x: Array, u: Array, ball: tuple[Array, float] | None
+    ) -> tuple:
+        """:meth:`bound`, the scalar path's as lists ``(excess, scale, lam)`` (:func:`_bound_scalar`)."""
         Ps, lam_H, c, bt2, radius, xPx, xMx, rows = self._terms_lists(P, gamma, alpha, x, u, ball)
         u = np.asarray(u, dtype=float)
         Pc = c @ Ps  # (L, n)
@@ -279,7 +308,7 @@ def _bound_scalar(
     beta: float,
     radius: float,
     zz: float | None,
-) -> tuple[Array, Array, Array]:
+) -> tuple[list[float], float, list[float]]:
     """What :meth:`InputCertifier.bound` computes from ``P c`` and the dual's data, on Python floats for the chain's
     sizes (two vertices, two neighbour states): each array operation there is the same IEEE operation per entry
     here, the row sums in numpy's order (:func:`~rdlmpc.agents.lapack.row_sum`) and ``np.maximum``'s NaN rule, so
@@ -298,7 +327,7 @@ def _bound_scalar(
         g0 = [v - agz for v in g0]
     lam, d = _dual_minimiser_scalar(lam_H, bt2, float(radius))
     out = [g + (row_sum([b / x for b, x in zip(bl, dl)]) + ll * radius) for g, bl, dl, ll in zip(g0, bt2, d, lam)]
-    return np.array(out), np.asarray(scale), np.array(lam)
+    return out, scale, lam
 
 
 def _dual_minimiser(

@@ -528,8 +528,7 @@ class RDLMPCController:
     def margin(self, use: LMICertificate, x: Array, u: Array) -> float:
         """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds);
         with ``certify_ball = "error"`` for every ``z`` of this tick's estimation-error ball instead."""
-        P = self.gains(use)[1]
-        return -float(np.maximum.reduce(self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u, self._ball)[0]))
+        return self.certifier.margin(self.gains(use)[1], use.gamma, use.alpha, use.beta, x, u, self._ball)
 
     def _cert_data(self, use: LMICertificate, tau: Array) -> tuple:
         """What the QP's certified-input constraint needs (:meth:`HorizonQP.solve`'s ``cert``)."""

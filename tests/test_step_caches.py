@@ -188,8 +188,8 @@ def test_certifier_sees_a_changed_alpha_gamma_or_radius_at_the_same_x_and_centre
 
 
 def test_multipliers_are_the_bounds_lam() -> None:
-    """``multipliers`` skips the bound but not its multipliers: the same bits as ``bound(...)[2]``, on the beta-ball
-    and on a shifted ball, with and without neighbours."""
+    """``multipliers`` skips the bound but not its multipliers: the same bits as ``bound(...)[2]``, and ``margin``
+    those of ``-max bound(...)[0]``, on the beta-ball and on a shifted ball, with and without neighbours."""
     rng = np.random.default_rng(6)
     for p in (0, 1, 4):
         ABD = (rng.normal(size=(2, 2, 2)), rng.normal(size=(2, 2, 1)), rng.normal(size=(2, 2, p)))
@@ -199,6 +199,8 @@ def test_multipliers_are_the_bounds_lam() -> None:
             ball = None if trial % 2 else (rng.normal(size=p), rng.uniform(0, 0.1))
             args = (P, rng.uniform(0.1, 5), rng.uniform(0, 3), rng.uniform(0.01, 3), x, u, ball)
             assert np.array_equal(cert.multipliers(*args), InputCertifier(ABD, np.eye(2), np.eye(1)).bound(*args)[2])
+            want = -float(np.max(InputCertifier(ABD, np.eye(2), np.eye(1)).bound(*args)[0]))
+            assert np.float64(cert.margin(*args)).tobytes() == np.float64(want).tobytes()  # margin: no arrays
 
 
 def _recheck_eigs_keyed_by_alpha_beta(lmi, sol, x, ab: float, beta: float, E=None) -> tuple[float, ...]:
