@@ -333,7 +333,8 @@ class AgentLMI:
             idx, vals = lay.fill_x, xs + xs + vertex * lay.L
         buf = buf0.copy()
         buf[idx] = vals
-        buf *= lay.congruence(s)
+        t = s**lay.exponents  # every group's s**e at once; entry (i, j) of a block times t_i t_j (the congruence)
+        buf *= t[lay.rows] * t[lay.cols]
         if self.m == 1 and beta >= 0.0:  # _input_slack on Python floats, its operations in its order
             b = math.sqrt(beta) * float(k[0]) if k_any else 0.0
             inp = np.array([1.0 - (float(a[0]) + b) / float(self.u_max[0])])
@@ -424,10 +425,6 @@ class AgentLMI:
         )[0]
 
 
-#: The exponents of ``s`` in :class:`_RecheckLayout`'s congruence (module docstring, "Scaling"), ascending.
-_EXPONENTS = np.array([-1.0, 0.0, 1.0])
-
-
 class _RecheckLayout:
     """Where :meth:`AgentLMI.recheck`'s blocks sit in one flat array: the containment block ``(1 + 2n)^2`` row by
     row, then the ``L`` decrease blocks ``(L, d, d)``, ``d = 3n + p + m``. One copy, one assignment of the entries
@@ -444,11 +441,6 @@ class _RecheckLayout:
         rl, cl = np.divmod(np.arange(d * d), d)
         self.rows = np.concatenate((r0, np.tile(k + rl, L)))
         self.cols = np.concatenate((c0, np.tile(k + cl, L)))
-        # each entry's pair of exponents (e_row, e_col), as an index into the 3 x 3 table of s**e_row s**e_col
-        e = np.searchsorted(_EXPONENTS, self.exponents)
-        if not np.array_equal(_EXPONENTS[e], self.exponents):
-            raise ValueError(f"_RecheckLayout: congruence exponents {self.exponents} outside {_EXPONENTS}")
-        self.pair = (e[self.rows] * len(_EXPONENTS) + e[self.cols]).astype(np.intp)
         xs = [1 + n + i for i in range(n)]
         fill_x = xs + [i * k for i in xs]  # row 0 (x'), then column 0 (x)
         fill_e = [i * k + 1 + j for i in xs for j in range(n)]  # rows x of the E columns: E
@@ -457,12 +449,6 @@ class _RecheckLayout:
         per = [k * k + l * d * d + v for l in range(L) for v in vertex]
         self.fill_x = np.array(fill_x + per, dtype=np.intp)
         self.fill_xe = np.array(fill_x + fill_e + per, dtype=np.intp)
-
-    def congruence(self, s: float) -> Array:
-        """Entry ``f``'s factor ``t[rows[f]] t[cols[f]]``, ``t = s**exponents``: the exponents are -1, 0 or 1, so the
-        factors are the 9 products of ``s**-1, 1, s`` (the same powers, the same products), gathered."""
-        t = s**_EXPONENTS
-        return np.multiply.outer(t, t).ravel()[self.pair]
 
     def certify(self, buf: Array, inp: Array, tol: float) -> tuple[tuple[float, ...], bool]:
         """``(eig, ok)``: :func:`_min_eigs`' eigenvalues of the blocks in ``buf`` and the input slacks ``inp``, and

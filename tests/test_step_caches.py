@@ -295,7 +295,8 @@ def test_recheck_layout_puts_each_entry_where_the_blocks_have_it(n: int, p: int,
         xs = x.tolist()
         head = xs + xs + (E.ravel().tolist() * 2 if with_E else [])
         buf[lay.fill_xe if with_E else lay.fill_x] = head + vertex * L
-        buf *= lay.congruence(s)
+        t = s**lay.exponents
+        buf *= t[lay.rows] * t[lay.cols]
         assert buf.tobytes() == np.concatenate((want_e0.ravel(), want_dec.ravel())).tobytes()
 
 
