@@ -177,8 +177,8 @@ _new, _CERT_TYPE = object.__new__, LMICertificate
 
 def certificate(**values) -> LMICertificate:
     """``LMICertificate(**values)``: the same object, made without the frozen dataclass's ``__init__``, which sets
-    each of its 23 fields through ``object.__setattr__`` (a third of a re-check's Python time, and the controller
-    makes two certificates a step). The same fields are required and the same are rejected."""
+    each field through ``object.__setattr__`` (the re-check and the step each make one per step;
+    ``docs/performance.md``). The same fields are required and the same are rejected."""
     keys = values.keys()
     if not (_CERT_REQUIRED <= keys <= _CERT_FIELDS):
         return LMICertificate(**values)  # raises what the constructor raises
