@@ -47,7 +47,7 @@ import numpy as np
 from ..plant.discrete import AgentModel
 from ..plant.validate import Array
 from . import lapack
-from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, any_nonzero
+from .base import BACKENDS, STATUS_NONE, STATUS_OPTIMAL, STATUS_REUSED, LMICertificate, any_nonzero, certificate
 from .compiled import ProblemCache, problem_key
 from .lapack import sqrtm_psd
 from .lmiproblem import lmi_problem
@@ -126,6 +126,7 @@ class AgentLMI:
         self._ABD = stack_vertices(vertices)
         self._tpl_key: tuple | None = None
         self._tpl: tuple[Array, tuple[Array, Array, bool]] = (np.zeros(0), (np.zeros(0), np.zeros(0), False))
+        self._tpl_q: list[tuple[float, float]] = []  # the template's Q entries paired for the (x, x) block's fill
         # recheck's congruence t = s**e of each block group: the exponents of s per row (module
         # docstring's scaling), and where the decrease block holds alpha I.
         ones = lambda k, e: np.full(k, float(e))  # noqa: E731
@@ -239,7 +240,7 @@ class AgentLMI:
             except np.linalg.LinAlgError:  # a singular Q (an uncertified answer): no gain
                 F = np.full(Y.shape, np.nan)
         status = (STATUS_REUSED if reused else STATUS_OPTIMAL) if ok else STATUS_NONE
-        return LMICertificate(
+        return certificate(
             gamma=gamma,
             Q=Q,
             F=F,
@@ -323,9 +324,7 @@ class AgentLMI:
         # the (x, x) block's (1 - alpha beta) Q symmetrised as _block_groups symmetrises it, and alpha I
         xs = np.asarray(x_hat, dtype=float).tolist()
         c = 1 - alpha_beta
-        q = sol.Q.tolist()
-        n = self.n
-        vertex = [0.5 * (c * q[i][j] + c * q[j][i]) for i in range(n) for j in range(n)]
+        vertex = [0.5 * (c * qij + c * qji) for qij, qji in self._tpl_q]
         vertex += [alpha_beta / beta] * self.p  # alpha in original coordinates
         if E is not None:
             e = np.asarray(E, dtype=float).ravel().tolist()
@@ -341,9 +340,9 @@ class AgentLMI:
             inp = np.array([1.0 - (float(a[0]) + b) / float(self.u_max[0])])
         else:
             inp = _input_slack(a, k, beta, self.u_max, k_any)  # scale-free: a ratio of bounds on |u_h|
-        eig, size = lay.min_eigs(buf, inp)
+        eig, ok = lay.certify(buf, inp, self.cert_tol)
         return self._result(
-            _certified(size, eig, self.cert_tol),
+            ok,
             "reused",
             sol.gamma,
             sol.Q,
@@ -398,6 +397,8 @@ class AgentLMI:
             a, k = _input_terms(sol.Q, sol.Y, sol.K)
             buf = np.concatenate((e0.ravel(), dec.ravel()))  # _RecheckLayout's flat layout
             self._tpl_key, self._tpl = key, (buf, (a, k, any_nonzero(k)))
+            q, n = sol.Q.tolist(), self.n
+            self._tpl_q = [(q[i][j], q[j][i]) for i in range(n) for j in range(n)]  # (Q_ij, Q_ji), row by row
         return self._tpl
 
     def check(
@@ -449,18 +450,27 @@ class _RecheckLayout:
         self.fill_x = np.array(fill_x + per, dtype=np.intp)
         self.fill_xe = np.array(fill_x + fill_e + per, dtype=np.intp)
 
-    def min_eigs(self, buf: Array, inp: Array) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """:func:`_min_eigs` of the blocks in ``buf`` and the input slacks ``inp``."""
+    def certify(self, buf: Array, inp: Array, tol: float) -> tuple[tuple[float, ...], bool]:
+        """``(eig, ok)``: :func:`_min_eigs`' eigenvalues of the blocks in ``buf`` and the input slacks ``inp``, and
+        :func:`_certified`'s verdict on them. Every block's tolerance ``-tol max(1, max |entry|)`` is ``<= 0``, so
+        when every eigenvalue is finite and ``>= 0`` the verdict is yes whatever the sizes, which are then not
+        computed (the re-check of a certifying solution, nearly every step); otherwise it is :func:`_certified`'s."""
         k, d, at = self.k, self.d, self.split
         e0, dec = buf[:at].reshape(k, k), buf[at:].reshape(self.L, d, d)
         eig = (float(_min(lapack.eigvalsh(e0))), *_min(lapack.eigvalsh(dec), axis=1).tolist(), float(_min(inp)))
+        if tol >= 0.0 and all(0.0 <= e < math.inf for e in eig):
+            return eig, True
+        return eig, _certified(self.sizes(buf, inp), eig, tol)
+
+    def sizes(self, buf: Array, inp: Array) -> tuple[float, ...]:
+        """Each block's largest ``|entry|`` (the input bound's: its slacks'), in :func:`_min_eigs`' order."""
+        d, at = self.d, self.split
         ab = np.abs(buf)
-        size = (
+        return (
             float(_max(ab[:at])),
             *_max(ab[at:].reshape(self.L, d * d), axis=1).tolist(),
             float(_max(np.abs(inp))),
         )
-        return eig, size
 
 
 def _scale(x_hat: Array, E: Array | None) -> float:

@@ -76,6 +76,7 @@ from .base import (
     LocalObservation,
     all_finite,
     any_nonzero,
+    certificate,
     predict_neighbours,
     saturate,
 )
@@ -334,7 +335,7 @@ class RDLMPCController:
                     status, detail = STATUS_OPTIMAL, "no input certified with feed-forward: eq. 20 re-solved with K = 0"
                     shown = alt
         nan = np.nan
-        cert = LMICertificate(
+        cert = certificate(
             gamma=use.gamma if use else nan,
             Q=use.Q if use else np.full((self.n, self.n), nan),
             F=self.gains(use)[0] if use else np.full((self.m, self.n), nan),
@@ -527,8 +528,7 @@ class RDLMPCController:
     def margin(self, use: LMICertificate, x: Array, u: Array) -> float:
         """Margin of (*) at input ``u`` and estimate ``x`` for every vertex and ``||z||^2 <= beta`` (``>= 0``: holds);
         with ``certify_ball = "error"`` for every ``z`` of this tick's estimation-error ball instead."""
-        P = self.gains(use)[1]
-        return -float(np.maximum.reduce(self.certifier.bound(P, use.gamma, use.alpha, use.beta, x, u, self._ball)[0]))
+        return self.certifier.margin(self.gains(use)[1], use.gamma, use.alpha, use.beta, x, u, self._ball)
 
     def _cert_data(self, use: LMICertificate, tau: Array) -> tuple:
         """What the QP's certified-input constraint needs (:meth:`HorizonQP.solve`'s ``cert``)."""
