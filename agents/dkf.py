@@ -37,21 +37,33 @@ without it, bit for bit.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..plant.discrete import AgentModel
 from ..plant.validate import Array, ConfigError
+from . import dkf2x1 as f2
 from .base import any_nonzero
-from .modelerror import DEFAULT_CONFIDENCE, ModelSpread, WholeSpread, chi2_quantile, hull_shape, minkowski_outer, radius
+from .dkf2x1 import S_FLOOR
+from .modelerror import (
+    DEFAULT_CONFIDENCE,
+    ModelSpread,
+    WholeSpread,
+    chi2_quantile,
+    lambda_max,
+    lambda_max_2x2,
+    minkowski_outer,
+    radius,
+    radius_of,
+)
 
 COV_FORMS = ("paper", "consistent")
 #: Covariance patterns each of the filter's caches keeps: its covariances depend on no measurement and
 #: converge, to a cycle of a few bit patterns (docs/performance.md, "The control step"); a few more cost nothing.
 COV_PATTERNS_KEPT = 4
+#: ``(x(k|k), Sigma(k|k), Pi(k|k), G)`` of a measurement update (:func:`filtered_sets`)
+_Sets = tuple[Array, Array, Array, Array]
 
 
 @dataclass(frozen=True)
@@ -91,6 +103,15 @@ def _covariance_terms(sigma: Array, C: Array, R_v: Array) -> tuple[Array, Array,
     return G, S_inv, 0.5 * (out + out.T)
 
 
+def _update_consts(n: int, C: Array, R_v: Array, chi2: float) -> tuple[float, float, float, float] | None:
+    """``(c1, c2, r, 1 / chi2)`` of a filter of two states and one output (:func:`filtered_sets`' float path,
+    :mod:`~rdlmpc.agents.dkf2x1`); None for any other."""
+    if n != 2 or np.shape(C) != (1, 2) or np.shape(R_v) != (1, 1) or not chi2 > 0.0:
+        return None
+    c1, c2 = np.asarray(C, dtype=float)[0].tolist()
+    return c1, c2, float(R_v[0, 0]), 1.0 / chi2
+
+
 def has_pi(pi: Array | None) -> bool:
     """Whether a model-error shape is there and not zero (zero: the filter without it, bit for bit)."""
     return pi is not None and any_nonzero(pi)
@@ -106,8 +127,12 @@ def filtered_sets(
     gain the noise part has covariance ``(I - G C) Sigma (I - G C)' + G R G'`` (Joseph) and the model-error
     part lies in ``Ell((I - G C) Pi (I - G C)')``.
     """
-    if sigma.shape == (2, 2) and C.shape == (1, 2):
-        return _filtered_sets_2x1(x_prior, sigma, pi, innovation, C, R_v, chi2)
+    if sigma.shape == (2, 2) and C.shape == (1, 2):  # in Python floats (:mod:`~rdlmpc.agents.dkf2x1`)
+        c1, c2 = C[0].tolist()
+        x1, x2 = x_prior.tolist()
+        return f2.filtered_sets(
+            (x1, x2), f2.sym(sigma), f2.sym(pi), float(innovation[0]), c1, c2, float(R_v[0, 0]), 1.0 / chi2
+        )[0]
     Sg = sigma + pi * (1.0 / chi2)
     SC = Sg @ C.T
     G = SC @ inv_psd(C @ SC + R_v)
@@ -115,87 +140,6 @@ def filtered_sets(
     s_f = IGC @ sigma @ IGC.T + G @ R_v @ G.T
     p_f = IGC @ pi @ IGC.T
     return x_prior + G @ innovation, 0.5 * (s_f + s_f.T), 0.5 * (p_f + p_f.T), G
-
-
-def _filtered_sets_2x1(
-    x_prior: Array, sigma: Array, pi: Array, innovation: Array, C: Array, R_v: Array, chi2: float
-) -> tuple[Array, Array, Array, Array]:
-    """:func:`filtered_sets` for two states and one output (the chain's, and most links'), in Python floats:
-    the same formulas, without the ~30 numpy calls on 2 x 2 arrays that cost more than their arithmetic.
-    :func:`inv_psd`'s floor is kept: an innovation variance at or below :data:`S_FLOOR` gives no gain."""
-    (s11, s12), (_, s22) = sigma.tolist()
-    (p11, p12), (_, p22) = pi.tolist()
-    c1, c2 = C[0].tolist()
-    r = float(R_v[0, 0])
-    k = 1.0 / chi2
-    g11, g12, g22 = s11 + k * p11, s12 + k * p12, s22 + k * p22
-    a1, a2 = g11 * c1 + g12 * c2, g12 * c1 + g22 * c2  # Sigma_g C'
-    S = c1 * a1 + c2 * a2 + r
-    inv = 1.0 / S if S > S_FLOOR else 0.0
-    G1, G2 = a1 * inv, a2 * inv
-    # I - G C
-    m11, m12, m21, m22 = 1.0 - G1 * c1, -G1 * c2, -G2 * c1, 1.0 - G2 * c2
-
-    def congruence(x11: float, x12: float, x22: float) -> tuple[float, float, float]:
-        """(I - GC) X (I - GC)' of a symmetric X: its upper triangle."""
-        t11, t12 = m11 * x11 + m12 * x12, m11 * x12 + m12 * x22
-        t21, t22 = m21 * x11 + m22 * x12, m21 * x12 + m22 * x22
-        return t11 * m11 + t12 * m12, t11 * m21 + t12 * m22, t21 * m21 + t22 * m22
-
-    q11, q12, q22 = congruence(s11, s12, s22)
-    q11, q12, q22 = q11 + r * G1 * G1, q12 + r * G1 * G2, q22 + r * G2 * G2
-    o11, o12, o22 = congruence(p11, p12, p22)
-    e = float(innovation[0])
-    x1, x2 = x_prior.tolist()
-    # one array made, four views of it handed out: np.array from Python floats costs more than the arithmetic
-    out = np.array((x1 + G1 * e, x2 + G2 * e, q11, q12, q12, q22, o11, o12, o12, o22, G1, G2))
-    return out[:2], out[2:6].reshape(2, 2), out[6:10].reshape(2, 2), out[10:].reshape(2, 1)
-
-
-def _model_error_step_2x1(
-    A: Array, G: Array, C: Array, sigma: Array, pi: Array, Q_w: Array, r: float, LRL: Array, deltas: Array, rho: float
-) -> tuple[Array, Array]:
-    """``(Sigma(k+1|k), Pi(k+1|k))`` of :meth:`DistributedKalmanFilter._model_error_step` for two states and one
-    output with every neighbour's residual ``A_ij - L_ij C_j`` zero, in Python floats (the same formulas:
-    ``(A - LC) Sigma (A - LC)' + Q_w + r L L' + sum_j L_ij R_j L_ij'``, and the trace-minimal Minkowski sum of
-    ``(A - LC) Pi (A - LC)'``, the hull of the ``deltas`` and the ball of radius ``rho``)."""
-    (a11, a12), (a21, a22) = A.tolist()
-    G1, G2 = G[:, 0].tolist()
-    c1, c2 = C[0].tolist()
-    L1, L2 = a11 * G1 + a12 * G2, a21 * G1 + a22 * G2
-    f11, f12, f21, f22 = a11 - L1 * c1, a12 - L1 * c2, a21 - L2 * c1, a22 - L2 * c2
-
-    def congruence(x11: float, x12: float, x22: float) -> tuple[float, float, float]:
-        """(A - LC) X (A - LC)' of a symmetric X: its upper triangle."""
-        t11, t12 = f11 * x11 + f12 * x12, f11 * x12 + f12 * x22
-        t21, t22 = f21 * x11 + f22 * x12, f21 * x12 + f22 * x22
-        return t11 * f11 + t12 * f12, t11 * f21 + t12 * f22, t21 * f21 + t22 * f22
-
-    (s11, s12), (_, s22) = sigma.tolist()
-    (q11, q12), (_, q22) = Q_w.tolist()
-    (l11, l12), (_, l22) = LRL.tolist()
-    n11, n12, n22 = congruence(s11, s12, s22)
-    n11, n12, n22 = n11 + q11 + r * L1 * L1 + l11, n12 + q12 + r * L1 * L2 + l12, n22 + q22 + r * L2 * L2 + l22
-    (p11, p12), (_, p22) = pi.tolist()
-    shapes = [congruence(p11, p12, p22)]
-    d = deltas.tolist()
-    if len(d) == 2:  # hull_shape's two-vertex form: midpoint and half-difference
-        m1, m2 = 0.5 * (d[0][0] + d[1][0]), 0.5 * (d[0][1] + d[1][1])
-        h1, h2 = 0.5 * (d[0][0] - d[1][0]), 0.5 * (d[0][1] - d[1][1])
-        shapes += [(m1 * m1, m1 * m2, m2 * m2), (h1 * h1, h1 * h2, h2 * h2)]
-    else:
-        (w11, w12), (_, w22) = hull_shape(deltas).tolist()
-        shapes.append((w11, w12, w22))
-    shapes.append((rho * rho, 0.0, rho * rho))
-    roots = [math.sqrt(max(x11 + x22, 0.0)) for x11, _, x22 in shapes]
-    total = sum(roots)
-    o11 = o12 = o22 = 0.0
-    for (x11, x12, x22), root in zip(shapes, roots):
-        if root > 0.0:
-            k = total / root
-            o11, o12, o22 = o11 + k * x11, o12 + k * x12, o22 + k * x22
-    out = np.array((n11, n12, n12, n22, o11, o12, o12, o22))  # one array, two views (_filtered_sets_2x1)
-    return out[:4].reshape(2, 2), out[4:].reshape(2, 2)
 
 
 _EYES: dict[int, Array] = {}
@@ -216,10 +160,6 @@ def _frozen(*arrays: Array) -> tuple[Array, ...]:
     for a in arrays:
         a.flags.writeable = False
     return arrays
-
-
-#: Eigenvalues of an innovation covariance below this are treated as exactly zero.
-S_FLOOR = 1e-200
 
 
 def inv_psd(S: Array) -> Array:
@@ -275,9 +215,17 @@ class KalmanPredictor:
         self.model_error = model_error if model_error is not None and model_error.any else None
         self.pi = np.zeros_like(self.sigma)
         self.chi2_n = chi2_quantile(confidence, n)
+        #: the last innovation, by the objects it came from: a tick asks it of the same ``y`` and prior up to
+        #: three times (the estimate sent, the filtered sets, the prediction)
+        self._innovation: tuple[Array | None, Array | None, Array | None] = (None, None, None)
 
     def innovation(self, y: Array) -> Array:
-        return y - self.C @ self.x_prior
+        y_, x_, e = self._innovation
+        if y is y_ and self.x_prior is x_:
+            return e
+        e = y - self.C @ self.x_prior
+        self._innovation = (y, self.x_prior, e)
+        return e
 
     def filtered(self, y: Array) -> Array:
         if has_pi(self.pi):
@@ -407,9 +355,24 @@ class DistributedKalmanFilter:
         self.chi2_p = chi2_quantile(confidence, model.D.shape[1])
         #: each neighbour's own chi2_n (its gain's design, which this agent repeats for its z_j(k|k))
         self.chi2_neighbours = tuple(chi2_quantile(confidence, d) for d in model.neighbour_dims)
+        # The Python-float path's constants (agents/dkf2x1.py): the measurement update's, own and per neighbour
+        # (None: not two states and one output), and the model-error step's (_fast2)
+        self._own2 = _update_consts(model.A.shape[0], model.C, R_v, self.chi2_n)
+        self._nb2 = tuple(
+            _update_consts(d, C, R, chi2)
+            for d, C, R, chi2 in zip(model.neighbour_dims, self.C_neighbours, R_v_neighbours, self.chi2_neighbours)
+        )
+        if self._fast2:
+            self._A2 = tuple(model.A.ravel().tolist())
+            self._C2 = tuple(model.C[0].tolist())
+            self._Q2, self._LRL2, self._r2 = f2.sym(Q_w), f2.sym(self._LRL_sum), float(R_v[0, 0])
+        #: the floats of the own covariance and model-error shape the float path made, with the arrays they are
+        #: of (used while those are the filter's: anything that replaces the arrays makes them unpack again)
+        self._sig2: tuple[Array, f2.Sym] | None = None
+        self._pi2: tuple[Array, f2.Sym] | None = None
         #: this tick's update of the own filter and of each neighbour's, by the objects they came from:
         #: :meth:`update` reuses what :meth:`filtered_sets` computed earlier in the tick
-        self._memo: dict[int | None, tuple[tuple, tuple[Array, Array, Array, Array]]] = {}
+        self._memo: dict[int | None, tuple[tuple, _Sets, tuple | None]] = {}
 
     @property
     def uncertain(self) -> bool:
@@ -464,63 +427,80 @@ class DistributedKalmanFilter:
     def filtered_sets(self, y: Array) -> tuple[Array, Array, Array]:
         """Own ``(x_i(k|k), Sigma_i(k|k), Pi_i(k|k))``: the estimate, its noise error's covariance and its
         model-error shape (zeros without model error, the estimate and covariance then :meth:`filtered_pair`'s)."""
-        own = self.own
-        if not has_pi(self.pi):
+        if not self._has_pi():
             x, cov = self.filtered_pair(y)
             return x, cov, self.pi
-        return self._sets(
-            None,
-            (y, own.x_prior, own.sigma, self.pi),
-            own.x_prior,
-            own.sigma,
-            self.pi,
-            lambda: own.innovation(y),
-            own.C,
-            own.R_v,
-            self.chi2_n,
-        )[:3]
+        return self._own_sets_f(y)[0][:3]
 
     def neighbour_filtered_sets(self, b: int, nb: NeighbourEstimate) -> tuple[Array, Array, Array]:
         """Neighbour ``b``'s ``(x_j(k|k), Sigma_j(k|k), Pi_j(k|k))`` from what it sent (:meth:`filtered_sets`)."""
-        if not has_pi(nb.pi):
-            x, cov = self.neighbour_filtered_pair(b, nb)
-            return x, cov, np.zeros_like(cov)
-        C, R = self.C_neighbours[b], self.R_v_neighbours[b]
-        return self._sets(
-            b,
-            (nb,),
-            nb.x_prior,
-            np.asarray(nb.sigma, dtype=float),
-            np.asarray(nb.pi, dtype=float),
-            nb.innovation,
-            C,
-            R,
-            self.chi2_neighbours[b],
-        )[:3]
+        return self._neighbour_sets_f(b, nb)[0][:3]
 
-    def _sets(
-        self,
-        who: int | None,
-        key: tuple,
-        x_prior: Array,
-        sigma: Array,
-        pi: Array,
-        innovation: Array | Callable[[], Array],
-        C: Array,
-        R_v: Array,
-        chi2: float,
-    ) -> tuple[Array, Array, Array, Array]:
-        """:func:`filtered_sets`, kept for the tick by the identity of what it came from; ``innovation`` may be a
-        function that computes it, called only when nothing is kept (the filter's and the controller's calls of a
-        tick share one)."""
-        hit = self._memo.get(who)
-        if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)):
-            return hit[1]
-        if callable(innovation):
-            innovation = innovation()
-        out = filtered_sets(x_prior, sigma, pi, innovation, C, R_v, chi2)
-        self._memo[who] = (key, out)
-        return out
+    def _has_pi(self) -> bool:
+        """:func:`has_pi` of the own model-error shape (by its floats when the float path made it)."""
+        kept = self._pi2
+        if kept is not None and kept[0] is self.pi:
+            p11, p12, p22 = kept[1]
+            return bool(p11 or p12 or p22)  # symmetric, as made; NaN counts, as in any_nonzero
+        return has_pi(self.pi)
+
+    def _sym(self, S: Array, kept: tuple[Array, f2.Sym] | None) -> f2.Sym:
+        """The upper triangle of the filter's own 2 x 2 ``S``, from ``kept`` when it is of ``S``."""
+        return kept[1] if kept is not None and kept[0] is S else f2.sym(S)
+
+    def _own_sets_f(self, y: Array) -> tuple[_Sets, tuple | None]:
+        """:func:`filtered_sets` of the own filter with its model-error shape, kept for the tick by the identity of
+        what it came from (the filter's and the controller's calls of a tick share one), and the floats of the
+        float path (:func:`rdlmpc.agents.dkf2x1.filtered_sets`; None: the numpy path)."""
+        own = self.own
+        key = (y, own.x_prior, own.sigma, self.pi)
+        hit = self._memo.get(None)
+        if hit is not None and all(a is b for a, b in zip(hit[0], key)):
+            return hit[1], hit[2]
+        e = own.innovation(y)
+        if self._own2 is not None:
+            c1, c2, r, k = self._own2
+            x1, x2 = own.x_prior.tolist()
+            s, p = self._sym(own.sigma, self._sig2), self._sym(self.pi, self._pi2)
+            out, floats = f2.filtered_sets((x1, x2), s, p, float(e[0]), c1, c2, r, k)
+        else:
+            out, floats = filtered_sets(own.x_prior, own.sigma, self.pi, e, own.C, own.R_v, self.chi2_n), None
+        self._memo[None] = (key, out, floats)
+        return out, floats
+
+    def _neighbour_sets_f(
+        self, b: int, nb: NeighbourEstimate
+    ) -> tuple[tuple[Array, Array, Array, Array], tuple | None]:
+        """Neighbour ``b``'s filtered sets (the gain last: None without a model-error shape) as
+        :meth:`_own_sets_f` gives the own, kept for the tick by the estimate's identity."""
+        hit = self._memo.get(b)
+        if hit is not None and hit[0][0] is nb:
+            return hit[1], hit[2]
+        sigma = np.asarray(nb.sigma, dtype=float)
+        consts = self._nb2[b]
+        if nb.pi is None:
+            pi = None
+        elif consts is not None and sigma.shape == (2, 2) and np.shape(nb.pi) == (2, 2):
+            pi = np.asarray(nb.pi, dtype=float)
+            (p11, p12), (p21, p22) = pi.tolist()
+            if p11 or p12 or p21 or p22:  # has_pi, by the floats (NaN counts)
+                c1, c2, r, k = consts
+                x1, x2 = nb.x_prior.tolist()
+                s = f2.sym(sigma)
+                out, floats = f2.filtered_sets((x1, x2), s, (p11, p12, p22), float(nb.innovation[0]), c1, c2, r, k)
+                self._memo[b] = ((nb,), out, floats)
+                return out, floats
+            pi = None
+        elif has_pi(nb.pi):
+            pi = np.asarray(nb.pi, dtype=float)
+            C, R = self.C_neighbours[b], self.R_v_neighbours[b]
+            out = filtered_sets(nb.x_prior, sigma, pi, nb.innovation, C, R, self.chi2_neighbours[b])
+            self._memo[b] = ((nb,), out, None)
+            return out, None
+        else:
+            pi = None
+        x, cov = self.neighbour_filtered_pair(b, nb)
+        return (x, cov, np.zeros_like(cov), None), None
 
     def filtered_cov(self) -> Array:
         """Covariance of own ``x_i(k|k)``'s error."""
@@ -567,28 +547,41 @@ class DistributedKalmanFilter:
         differences evaluated at ``x(k|k)``, ``u`` and ``z(k|k)`` with their errors' radii at confidence c.
         """
         own = self.own
-        x_f, s_f, p_f, G = self._own_sets(y)
+        (x_f, s_f, p_f, G), own_f = self._own_sets_f(y) if self._has_pi() else (self._own_sets_zero(y), None)
         L = own.A @ G
-        sets = [self.neighbour_filtered_sets(b, nb) for b, nb in enumerate(neighbours)]
-        z_f = np.concatenate([z for z, _, _ in sets]) if sets else np.zeros(0)
-        r_x = radius(self.chi2_n, [s_f], [p_f])
-        r_z = radius(self.chi2_p, [c for _, c, _ in sets], [p for _, _, p in sets])
-        if self._fast2:
-            return (
-                L,
-                *_model_error_step_2x1(
-                    own.A,
-                    G,
-                    own.C,
-                    own.sigma,
-                    self.pi,
-                    own.Q_w,
-                    float(own.R_v[0, 0]),
-                    self._LRL_sum,
-                    self.spread.deltas(x_f, u, z_f),
-                    self.spread.spread_x * r_x + self.spread.spread_z * r_z,
-                ),
+        sets = [self._neighbour_sets_f(b, nb) for b, nb in enumerate(neighbours)]
+        z_f = np.concatenate([o[0] for o, _ in sets]) if sets else np.zeros(0)
+        # radius() from the largest eigenvalues, by the floats where the float path made them (the same values)
+        if own_f is not None:
+            r_x = radius_of(self.chi2_n, [lambda_max_2x2(*own_f[2])], [lambda_max_2x2(*own_f[3])])
+        else:
+            r_x = radius(self.chi2_n, [s_f], [p_f])
+        r_z = (
+            radius_of(
+                self.chi2_p,
+                [lambda_max(o[1]) if f is None else lambda_max_2x2(*f[2]) for o, f in sets],
+                [lambda_max(o[2]) if f is None else lambda_max_2x2(*f[3]) for o, f in sets],
             )
+            if sets
+            else 0.0
+        )
+        if self._fast2:
+            G1, G2 = own_f[:2] if own_f is not None else G[:, 0].tolist()
+            (sigma_next, pi_next), (s2, p2) = f2.model_error_step(
+                self._A2,
+                G1,
+                G2,
+                self._C2,
+                self._sym(own.sigma, self._sig2),
+                self._sym(self.pi, self._pi2),
+                self._Q2,
+                self._r2,
+                self._LRL2,
+                self.spread.deltas(x_f, u, z_f),
+                self.spread.spread_x * r_x + self.spread.spread_z * r_z,
+            )
+            self._sig2, self._pi2 = (sigma_next, s2), (pi_next, p2)
+            return L, sigma_next, pi_next
         Phi = own.A - L @ own.C
         shapes = [Phi @ self.pi @ Phi.T]
         for res, nb, zero in zip(self._res, neighbours, self._res_zero):
@@ -604,21 +597,10 @@ class DistributedKalmanFilter:
                 nxt = nxt + LRL if zero else nxt + res @ nb.sigma @ res.T + LRL
         return L, 0.5 * (nxt + nxt.T), minkowski_outer(shapes)
 
-    def _own_sets(self, y: Array) -> tuple[Array, Array, Array, Array]:
-        """:meth:`filtered_sets` with the measurement update's gain ``G`` (``L_ii = A G``)."""
+    def _own_sets_zero(self, y: Array) -> tuple[Array, Array, Array, Array]:
+        """:meth:`filtered_sets` with the measurement update's gain ``G`` (``L_ii = A G``), without a model-error
+        shape."""
         own = self.own
-        if has_pi(self.pi):
-            return self._sets(
-                None,
-                (y, own.x_prior, own.sigma, self.pi),
-                own.x_prior,
-                own.sigma,
-                self.pi,
-                lambda: own.innovation(y),
-                own.C,
-                own.R_v,
-                self.chi2_n,
-            )
         SC, S_inv, cov = _covariance_terms(own.sigma, own.C, own.R_v)
         G = SC @ S_inv
         return own.x_prior + G @ own.innovation(y), cov, self.pi, G

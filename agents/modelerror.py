@@ -159,8 +159,13 @@ def radius(chi2: float, sigmas: list[Array], pis: list[Array]) -> float:
     ``sqrt(chi2 max_j lambda_max(sigma_j)) + sqrt(sum_j lambda_max(pi_j))`` (the triangle inequality)."""
     if not sigmas:
         return 0.0
-    s = max(lambda_max(S) for S in sigmas)
-    p = sum(lambda_max(P) for P in pis)
+    return radius_of(chi2, [lambda_max(S) for S in sigmas], [lambda_max(P) for P in pis])
+
+
+def radius_of(chi2: float, sigma_lmax: list[float], pi_lmax: list[float]) -> float:
+    """:func:`radius` from the matrices' largest eigenvalues (``sigma_lmax`` not empty)."""
+    s = max(sigma_lmax)
+    p = sum(pi_lmax)
     return math.sqrt(max(chi2 * s, 0.0)) + math.sqrt(max(p, 0.0))
 
 
@@ -169,9 +174,14 @@ def lambda_max(S: Array) -> float:
     LAPACK call costs more than the arithmetic), else ``eigvalsh``."""
     if S.shape == (2, 2):
         (a, b), (_, d) = S.tolist()
-        h = 0.5 * (a - d)
-        return 0.5 * (a + d) + math.sqrt(h * h + b * b)
+        return lambda_max_2x2(a, b, d)
     return float(lapack.eigvalsh(np.asarray(S, dtype=float))[-1])
+
+
+def lambda_max_2x2(a: float, b: float, d: float) -> float:
+    """:func:`lambda_max` of ``[[a, b], [b, d]]``."""
+    h = 0.5 * (a - d)
+    return 0.5 * (a + d) + math.sqrt(h * h + b * b)
 
 
 class ModelSpread:
