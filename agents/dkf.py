@@ -112,6 +112,11 @@ def _update_consts(n: int, C: Array, R_v: Array, chi2: float) -> tuple[float, fl
     return c1, c2, float(R_v[0, 0]), 1.0 / chi2
 
 
+def _one_each(u: Array, e: Array, neighbours: tuple[NeighbourEstimate, ...]) -> bool:
+    """Whether the input, the innovation and each neighbour's innovation have one entry each (as numpy arrays)."""
+    return np.shape(u) == (1,) and e.shape == (1,) and all(np.shape(nb.innovation) == (1,) for nb in neighbours)
+
+
 def has_pi(pi: Array | None) -> bool:
     """Whether a model-error shape is there and not zero (zero: the filter without it, bit for bit)."""
     return pi is not None and any_nonzero(pi)
@@ -334,7 +339,7 @@ class DistributedKalmanFilter:
         self._res = tuple(Aij - Lij @ Cj for Aij, Lij, Cj in zip(self.A_ij, self.L_ij, self.C_neighbours))
         self._LRL = tuple(Lij @ Rj @ Lij.T for Lij, Rj in zip(self.L_ij, R_v_neighbours))
         self._res_zero = tuple(not r.any() for r in self._res)  # the chain's: the neighbour's error cancels
-        # _model_error_step in Python floats (_model_error_step_2x1): two states, one output, the consistent
+        # _model_error_step in Python floats (dkf2x1.model_error_step): two states, one output, the consistent
         # form, every neighbour's error cancelled (the chain's links)
         self._fast2 = (
             model.A.shape == (2, 2) and model.C.shape == (1, 2) and form == "consistent" and all(self._res_zero)
@@ -348,6 +353,8 @@ class DistributedKalmanFilter:
         # The model-error bound (module docstring): the vertices' differences, Pi(k|k-1) (zero at the known
         # x(0)) and the quantiles of the own (n) and stacked neighbours' (p) errors at the confidence c.
         self.spread = ModelSpread(model, vertices) if vertices else None
+        #: the vertices' input columns as floats, for one input (dkf2x1.deltas)
+        self._dB2 = self.spread.dB[:, :, 0].tolist() if self.spread is not None and model.B.shape[1] == 1 else None
         self.pi = np.zeros_like(self.own.sigma)
         if not 0.0 < confidence < 1.0:
             raise ConfigError(f"DistributedKalmanFilter.confidence: expected a value in (0, 1), got {confidence!r}")
@@ -366,6 +373,15 @@ class DistributedKalmanFilter:
             self._A2 = tuple(model.A.ravel().tolist())
             self._C2 = tuple(model.C[0].tolist())
             self._Q2, self._LRL2, self._r2 = f2.sym(Q_w), f2.sym(self._LRL_sum), float(R_v[0, 0])
+        # eq. 28's prediction in floats (dkf2x1.predict): one input, every neighbour with one output
+        self._predict2 = (
+            (tuple(model.B[:, 0].tolist()), tuple(tuple(L[:, 0].tolist()) for L in self.L_ij))
+            if model.A.shape == (2, 2)
+            and model.B.shape == (2, 1)
+            and model.C.shape == (1, 2)
+            and all(L.shape == (2, 1) for L in self.L_ij)
+            else None
+        )
         #: the floats of the own covariance and model-error shape the float path made, with the arrays they are
         #: of (used while those are the filter's: anything that replaces the arrays makes them unpack again)
         self._sig2: tuple[Array, f2.Sym] | None = None
@@ -525,9 +541,13 @@ class DistributedKalmanFilter:
             self.pi = pi_next
         else:
             L, sigma_next = self._covariance_step(neighbours)
-        x_next = own.A @ own.x_prior + own.B @ u + L @ e
-        for Aij, Lij, nb in zip(self.A_ij, self.L_ij, neighbours):
-            x_next = x_next + Aij @ nb.x_prior + Lij @ nb.innovation
+        if self._predict2 is not None and _one_each(u, e, neighbours):
+            B, L_ij = self._predict2
+            x_next = f2.predict(own.A, own.x_prior, B, float(u[0]), L, float(e[0]), self.A_ij, L_ij, neighbours)
+        else:
+            x_next = own.A @ own.x_prior + own.B @ u + L @ e
+            for Aij, Lij, nb in zip(self.A_ij, self.L_ij, neighbours):
+                x_next = x_next + Aij @ nb.x_prior + Lij @ nb.innovation
         own.x_prior = x_next
         own.sigma = sigma_next
         self._memo.clear()
@@ -577,7 +597,9 @@ class DistributedKalmanFilter:
                 self._Q2,
                 self._r2,
                 self._LRL2,
-                self.spread.deltas(x_f, u, z_f),
+                f2.deltas(self.spread.dA, self._dB2, self.spread.dD, x_f, float(u[0]), z_f)
+                if self._dB2 is not None and u.shape == (1,)
+                else self.spread.deltas(x_f, u, z_f).tolist(),
                 self.spread.spread_x * r_x + self.spread.spread_z * r_z,
             )
             self._sig2, self._pi2 = (sigma_next, s2), (pi_next, p2)

@@ -76,14 +76,15 @@ def model_error_step(
     Q_w: Sym,
     r: float,
     LRL: Sym,
-    deltas: Array,
+    deltas: list[list[float]],
     rho: float,
 ) -> tuple[tuple[Array, Array], tuple[Sym, Sym]]:
     """``(Sigma(k+1|k), Pi(k+1|k))`` of :meth:`~rdlmpc.agents.dkf.DistributedKalmanFilter._model_error_step` for
     two states and one output with every neighbour's residual ``A_ij - L_ij C_j`` zero, and their floats: the
     same formulas, ``(A - LC) Sigma (A - LC)' + Q_w + r L L' + sum_j L_ij R_j L_ij'`` and the trace-minimal
     Minkowski sum of ``(A - LC) Pi (A - LC)'``, the hull of the ``deltas`` and the ball of radius ``rho``.
-    ``A`` row by row, ``(G1, G2)`` the measurement update's gain (:func:`filtered_sets`), ``C`` the output row."""
+    ``A`` row by row, ``(G1, G2)`` the measurement update's gain (:func:`filtered_sets`), ``C`` the output row,
+    ``deltas`` the vertex differences one a row (:func:`deltas`)."""
     a11, a12, a21, a22 = A
     L1, L2 = a11 * G1 + a12 * G2, a21 * G1 + a22 * G2
     c1, c2 = C
@@ -95,13 +96,13 @@ def model_error_step(
     n11, n12, n22 = n11 + q11 + r * L1 * L1 + l11, n12 + q12 + r * L1 * L2 + l12, n22 + q22 + r * L2 * L2 + l22
     p11, p12, p22 = pi
     shapes = [_congruence(f11, f12, f21, f22, p11, p12, p22)]
-    d = deltas.tolist()
+    d = deltas
     if len(d) == 2:  # hull_shape's two-vertex form: midpoint and half-difference
         m1, m2 = 0.5 * (d[0][0] + d[1][0]), 0.5 * (d[0][1] + d[1][1])
         h1, h2 = 0.5 * (d[0][0] - d[1][0]), 0.5 * (d[0][1] - d[1][1])
         shapes += [(m1 * m1, m1 * m2, m2 * m2), (h1 * h1, h1 * h2, h2 * h2)]
     else:
-        (w11, w12), (_, w22) = hull_shape(deltas).tolist()
+        (w11, w12), (_, w22) = hull_shape(np.array(d)).tolist()
         shapes.append((w11, w12, w22))
     shapes.append((rho * rho, 0.0, rho * rho))
     roots = [math.sqrt(max(x11 + x22, 0.0)) for x11, _, x22 in shapes]
@@ -114,3 +115,41 @@ def model_error_step(
     out = np.array((n11, n12, n12, n22, o11, o12, o12, o22))  # one array, two views (filtered_sets)
     out.flags.writeable = False  # the filter keeps these floats beside the arrays: the arrays must not change
     return (out[:4].reshape(2, 2), out[4:].reshape(2, 2)), ((n11, n12, n22), (o11, o12, o22))
+
+
+def deltas(dA: Array, dB: list[list[float]], dD: Array, x_hat: Array, u0: float, z_hat: Array) -> list[list[float]]:
+    """:meth:`~rdlmpc.agents.modelerror.ModelSpread.deltas` of one input ``u0`` as floats, a row per vertex:
+    ``(dA x_hat + dB u0) + dD z_hat`` with ``dB`` the ``(L, n)`` input columns as floats (numpy's product by a
+    one-element vector is the elementwise one; the others stay numpy's)."""
+    ax = (dA @ x_hat).tolist()
+    out = [[a + b * u0 for a, b in zip(ra, rb)] for ra, rb in zip(ax, dB)]
+    if z_hat.size:
+        dz = (dD @ z_hat).tolist()
+        out = [[a + c for a, c in zip(ra, rc)] for ra, rc in zip(out, dz)]
+    return out
+
+
+def predict(
+    A: Array,
+    x: Array,
+    B: tuple[float, float],
+    u0: float,
+    L: Array,
+    e0: float,
+    A_ij: tuple[Array, ...],
+    L_ij: tuple[tuple[float, float], ...],
+    neighbours: tuple,
+) -> Array:
+    """``x(k+1|k)`` of eq. 28 for two states and one input and output per link, in numpy's order:
+    ``((A x + B u) + L e)``, then per neighbour ``+ A_ij x_j + L_ij e_j``; ``A x`` and each ``A_ij x_j`` by numpy,
+    the products by a one-element vector (``B u``, ``L e``, ``L_ij e_j``) elementwise, as numpy's are. ``B``, ``L_ij``
+    as their two entries, ``neighbours`` the :class:`~rdlmpc.agents.dkf.NeighbourEstimate` of each ``A_ij``."""
+    x1, x2 = (A @ x).tolist()
+    b1, b2 = B
+    L1, L2 = L.ravel().tolist()
+    x1, x2 = (x1 + b1 * u0) + L1 * e0, (x2 + b2 * u0) + L2 * e0
+    for Aij, (l1, l2), nb in zip(A_ij, L_ij, neighbours):
+        a1, a2 = (Aij @ nb.x_prior).tolist()
+        ej = float(nb.innovation[0])
+        x1, x2 = (x1 + a1) + l1 * ej, (x2 + a2) + l2 * ej
+    return np.array((x1, x2))

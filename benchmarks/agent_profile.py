@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import os
 import pstats
+import sys
 import tempfile
 import time
 import timeit
@@ -79,15 +80,13 @@ UNPROFILED = (
 )
 
 
-def unprofiled(cfg) -> None:
-    """``--unprofiled``: the reference loop with each part of :data:`UNPROFILED` timed, per agent-tick."""
+def _instrument(prefix: str, spent: dict[str, float], calls: dict[str, int]) -> None:
+    """Wrap each part of :data:`UNPROFILED` in the package ``prefix`` (``rdlmpc``, or an old tree's alias) with a
+    ``perf_counter`` timer adding into ``spent`` and ``calls``; the inner parts count only within a tick's propose
+    or commit (not the warm-up's solves)."""
     import importlib
 
-    from rdlmpc.agents.reference import simulate
-
-    spent: dict[str, float] = defaultdict(float)
-    calls: dict[str, int] = defaultdict(int)
-    ticking = [False]  # within a tick's propose or commit (not the warm-up's solves)
+    ticking = [False]
 
     def timed(label: str, fn):
         def run(*a, **kw):
@@ -102,7 +101,7 @@ def unprofiled(cfg) -> None:
         return run
 
     for label, mod, cls, name in UNPROFILED:
-        owner = importlib.import_module(f"rdlmpc.agents.{mod}")
+        owner = importlib.import_module(f"{prefix}.agents.{mod}")
         owner = owner if cls is None else getattr(owner, cls)
         fn = getattr(owner, name)
         if name in ("propose", "commit"):
@@ -116,15 +115,66 @@ def unprofiled(cfg) -> None:
                     ticking[0] = False
 
         setattr(owner, name, timed(label, fn))
-    load = os.getloadavg()[0]
-    simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+
+
+def _print_parts(title: str, spent: dict[str, float], calls: dict[str, int]) -> None:
     n = max(calls["LinkAgent.commit"], 1)
-    print(f"unprofiled, in one process (the reference loop), {n} agent-ticks; load average {load:.1f} at the start")
+    print(f"{title}, {n} agent-ticks")
     print(f"{'per agent-tick':56s} {'us':>8s} {'calls':>6s}")
     for label, *_ in UNPROFILED:
         print(f"{label:56s} {spent[label] / n * 1e6:8.1f} {calls[label] / n:6.2f}")
+
+
+def unprofiled(cfg) -> None:
+    """``--unprofiled``: the reference loop with each part of :data:`UNPROFILED` timed, per agent-tick."""
+    from rdlmpc.agents.reference import simulate
+
+    spent: dict[str, float] = defaultdict(float)
+    calls: dict[str, int] = defaultdict(int)
+    _instrument("rdlmpc", spent, calls)
+    load = os.getloadavg()[0]
+    simulate(cfg.scenario, cfg.run.method, cfg.method_params)
+    _print_parts(f"unprofiled, in one process (the reference loop); load average {load:.1f} at the start", spent, calls)
     clock = min(timeit.repeat(time.thread_time, number=20000, repeat=5)) / 20000
     print(f"{'one read of the profiler clock (time.thread_time)':56s} {clock * 1e6:8.2f}")
+
+
+def unprofiled_ab(args: argparse.Namespace) -> None:
+    """``--unprofiled --ab OLD_TREE``: the parts of :data:`UNPROFILED` in the old tree's reference loop and the
+    installed one's, in one process, stepped alternately tick by tick (which goes first alternating, so both see
+    the same load; benchmarks/control_step.py's loops), and each part's new against old."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from control_step import WARM_TICKS, _alias_tree, _Loop, _modules
+
+    with tempfile.TemporaryDirectory() as tmp:
+        _alias_tree(Path(args.ab), Path(tmp), "rdlmpc_old")
+        parts = {}
+        loops = {}
+        for name, prefix in (("old", "rdlmpc_old"), ("new", "rdlmpc")):
+            parts[name] = (defaultdict(float), defaultdict(int))
+            _instrument(prefix, *parts[name])
+            loops[name] = _Loop(_modules(prefix), args.agents, args.duration, args.preset)
+        load0 = os.getloadavg()[0]
+        lo, ln = loops["old"], loops["new"]
+        for k in range(lo.n_ticks):
+            if k == WARM_TICKS:  # the first ticks compile the problems: not counted
+                for spent, calls in parts.values():
+                    spent.clear()
+                    calls.clear()
+            for lp in (lo, ln) if k % 2 == 0 else (ln, lo):
+                lp.tick(k)
+        load1 = os.getloadavg()[0]
+    print(
+        f"preset {args.preset}, N = {args.agents}, {lo.n_ticks} ticks ({WARM_TICKS} not counted), old ({args.ab}) "
+        f"and new alternated tick by tick; load average {load0:.1f} before, {load1:.1f} after; costs old "
+        f"{float(lo.cost).hex()} new {float(ln.cost).hex()}"
+    )
+    (so, co), (sn, cn) = parts["old"], parts["new"]
+    no, nn = max(co["LinkAgent.commit"], 1), max(cn["LinkAgent.commit"], 1)
+    print(f"{'per agent-tick, us':56s} {'old':>8s} {'new':>8s} {'new/old':>8s} {'calls':>6s}")
+    for label, *_ in UNPROFILED:
+        o, n = so[label] / no * 1e6, sn[label] / nn * 1e6
+        print(f"{label:56s} {o:8.1f} {n:8.1f} {n / o if o else float('nan'):8.2f} {cn[label] / nn:6.2f}")
 
 
 def main() -> None:
@@ -138,8 +188,16 @@ def main() -> None:
     )
     ap.add_argument("--top", type=int, default=0, metavar="T", help="also print the T functions of most own CPU")
     ap.add_argument("--unprofiled", action="store_true", help="the parts without the profiler, in one process")
+    ap.add_argument(
+        "--ab",
+        metavar="OLD_TREE",
+        help="with --unprofiled: that source tree's parts and these, alternated tick by tick",
+    )
     args = ap.parse_args()
     cfg = preset(args.preset).replace(run={"duration": args.duration}, chain={"n_links": args.agents})
+    if args.unprofiled and args.ab:
+        unprofiled_ab(args)
+        return
     if args.unprofiled:
         unprofiled(cfg)
         return
