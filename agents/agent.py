@@ -85,6 +85,12 @@ def start_estimate(system: System, j: int, k: int, sigma: float) -> Outgoing:
     )
 
 
+def _kept(a: Array) -> Array:
+    """The filter's array ``a`` for an estimate that leaves: itself when read-only (the filter replaces its arrays,
+    never writes into them, and nobody else can), else a copy."""
+    return a.copy() if a.flags.writeable else a
+
+
 def _estimates(used: list[Outgoing]) -> tuple[NeighbourEstimate, ...]:
     """What the DKF takes of each neighbour's estimate."""
     return tuple(NeighbourEstimate(o.x_prior, o.innovation, o.sigma, o.pi) for o in used)
@@ -170,14 +176,15 @@ class LinkAgent:
     def measure(self, k: int, y: Array) -> Outgoing:
         """First half of tick ``k``: take ``y_i(k)``, return the estimate to publish."""
         self._k, self._y = k, np.asarray(y, dtype=float)
+        dkf = self.dkf
         return Outgoing(
             k=k,
-            x_prior=self.dkf.x_prior.copy(),
-            innovation=self.dkf.innovation(self._y),
-            sigma=self.dkf.sigma.copy(),
+            x_prior=_kept(dkf.x_prior),
+            innovation=dkf.innovation(self._y),
+            sigma=_kept(dkf.sigma),
             q_lmax=self._q_lmax,
             plan=self._plan,
-            pi=self.dkf.pi.copy(),
+            pi=_kept(dkf.pi),
         )
 
     def substitute(self, j: int, k: int) -> Outgoing:

@@ -114,7 +114,9 @@ def _update_consts(n: int, C: Array, R_v: Array, chi2: float) -> tuple[float, fl
 
 def _one_each(u: Array, e: Array, neighbours: tuple[NeighbourEstimate, ...]) -> bool:
     """Whether the input, the innovation and each neighbour's innovation have one entry each (as numpy arrays)."""
-    return np.shape(u) == (1,) and e.shape == (1,) and all(np.shape(nb.innovation) == (1,) for nb in neighbours)
+    return (
+        u.shape == (1,) and e.shape == (1,) and all(getattr(nb.innovation, "shape", None) == (1,) for nb in neighbours)
+    )
 
 
 def has_pi(pi: Array | None) -> bool:
@@ -536,14 +538,15 @@ class DistributedKalmanFilter:
             )
         own = self.own
         e = own.innovation(y)
+        u_ = np.asarray(u, dtype=float)
         if self.uncertain:
-            L, sigma_next, pi_next = self._model_error_step(y, np.asarray(u, dtype=float), neighbours)
+            L, sigma_next, pi_next = self._model_error_step(y, u_, neighbours)
             self.pi = pi_next
         else:
             L, sigma_next = self._covariance_step(neighbours)
-        if self._predict2 is not None and _one_each(u, e, neighbours):
+        if self._predict2 is not None and _one_each(u_, e, neighbours):
             B, L_ij = self._predict2
-            x_next = f2.predict(own.A, own.x_prior, B, float(u[0]), L, float(e[0]), self.A_ij, L_ij, neighbours)
+            x_next = f2.predict(own.A, own.x_prior, B, float(u_[0]), L, float(e[0]), self.A_ij, L_ij, neighbours)
         else:
             x_next = own.A @ own.x_prior + own.B @ u + L @ e
             for Aij, Lij, nb in zip(self.A_ij, self.L_ij, neighbours):

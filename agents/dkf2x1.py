@@ -152,4 +152,6 @@ def predict(
         a1, a2 = (Aij @ nb.x_prior).tolist()
         ej = float(nb.innovation[0])
         x1, x2 = (x1 + a1) + l1 * ej, (x2 + a2) + l2 * ej
-    return np.array((x1, x2))
+    out = np.array((x1, x2))
+    out.flags.writeable = False  # the filter's prior, sent as it is (LinkAgent.measure)
+    return out
