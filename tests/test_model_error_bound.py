@@ -519,3 +519,69 @@ def test_on_generated_systems_without_noise_the_true_error_is_inside_pi_at_every
             assert _in_ellipsoid(2 * P_f + 2 * d2, e), (seed, seen)
             seen += 1
     assert seen == 60 * len(net.A)
+
+
+def test_the_float_kernels_give_numpys_bits():
+    """``dkf2x1.predict`` and ``dkf2x1.deltas`` against the numpy expressions they replace, exactly (no tolerance:
+    they keep numpy's matrix-vector products and replace only its products by one-element vectors, which are
+    single IEEE products, and its sums, in numpy's order), random data of the chain's shapes."""
+    from rdlmpc.agents import dkf2x1
+
+    rng = np.random.default_rng(12)
+    for p in (0, 2, 4):
+        for _ in range(50):
+            A, B, L, e, x, u = (rng.standard_normal(s) for s in ((2, 2), (2, 1), (2, 1), 1, 2, 1))
+            nbs = [NeighbourEstimate(rng.standard_normal(2), rng.standard_normal(1), np.eye(2)) for _ in range(p // 2)]
+            A_ij, L_ij = [rng.standard_normal((2, 2)) for _ in nbs], [rng.standard_normal((2, 1)) for _ in nbs]
+            want = A @ x + B @ u + L @ e
+            for Aij, Lij, nb in zip(A_ij, L_ij, nbs):
+                want = want + Aij @ nb.x_prior + Lij @ nb.innovation
+            B2, L2 = tuple(B[:, 0].tolist()), tuple(tuple(Lij[:, 0].tolist()) for Lij in L_ij)
+            got = dkf2x1.predict(A, x, B2, float(u[0]), L, float(e[0]), tuple(A_ij), L2, tuple(nbs))
+            assert got.tobytes() == want.tobytes()
+            dA, dB, dD, z = (rng.standard_normal(s) for s in ((2, 2, 2), (2, 2, 1), (2, 2, p), p))
+            want = dA @ x + dB @ u
+            if p:
+                want = want + dD @ z
+            assert dkf2x1.deltas(dA, dB[:, :, 0].tolist(), dD, x, float(u[0]), z) == want.tolist()
+
+
+def test_the_floats_the_filter_keeps_are_its_arrays():
+    """The float path keeps the floats of its own covariance and model-error shape beside the arrays, by their
+    identity: a filter whose arrays are replaced by copies after every step (so it unpacks them again) gives the
+    same bits as one that keeps them, 40 steps of a 2-agent net; and what it keeps is read-only."""
+    A = np.array([np.eye(2) + 0.1 * np.array([[0.0, 1.0], [-1.0 / mm, -0.4 / mm]]) for mm in (1.0, 2.0)])
+    B = np.array([0.1 * np.array([[0.0], [1.0 / mm]]) for mm in (1.0, 2.0)])
+    D = np.array([0.1 * np.array([[0.0, 0.0], [0.5 / mm, 0.0]]) for mm in (1.0, 2.0)])
+    net = Net([A, A], [B, B], [D, D], [np.array([[1.0, 0.0]])] * 2, [(1,), (0,)], [np.array([0.5, 0.0])] * 2)
+    runs = []
+    for copied in (False, True):
+        fs = [
+            DistributedKalmanFilter(
+                net.nominal(i),
+                1e-6 * np.eye(2),
+                1e-6 * np.eye(1),
+                (1e-6 * np.eye(1),),
+                net.x0[i],
+                1e-4 * np.eye(2),
+                C_neighbours=(net.C[1 - i],),
+                vertices=net.vertices(i),
+            )
+            for i in range(2)
+        ]
+        r, out = np.random.default_rng(3), []
+        for _ in range(40):
+            ys, us = [r.standard_normal(1) for _ in range(2)], [r.standard_normal(1) for _ in range(2)]
+            sent = [NeighbourEstimate(f.x_prior, f.innovation(ys[i]), f.sigma, f.pi) for i, f in enumerate(fs)]
+            for i, f in enumerate(fs):
+                f.filtered_sets(ys[i])
+                f.update(ys[i], us[i], (sent[1 - i],))
+                if copied:
+                    f.own.x_prior, f.own.sigma, f.pi = f.own.x_prior.copy(), f.own.sigma.copy(), f.pi.copy()
+            out.append(b"".join(a.tobytes() for f in fs for a in (f.x_prior, f.sigma, f.pi)))
+        runs.append((out, fs))
+    (kept, fs), (copied, _) = runs
+    assert fs[0].pi.any() and kept == copied
+    for a in (fs[0].x_prior, fs[0].sigma, fs[0].pi):
+        with pytest.raises(ValueError, match="read-only"):
+            a[0] = 1.0
