@@ -120,9 +120,10 @@ def model_error_step(
 def deltas(dA: Array, dB: list[list[float]], dD: Array, x_hat: Array, u0: float, z_hat: Array) -> list[list[float]]:
     """:meth:`~rdlmpc.agents.modelerror.ModelSpread.deltas` of one input ``u0`` as floats, a row per vertex:
     ``(dA x_hat + dB u0) + dD z_hat`` with ``dB`` the ``(L, n)`` input columns as floats (numpy's product by a
-    one-element vector is the elementwise one; the others stay numpy's)."""
+    one-element vector is the elementwise one added to a zero, as numpy's sum starts: ``0 * -1`` is ``+0`` there;
+    the others stay numpy's)."""
     ax = (dA @ x_hat).tolist()
-    out = [[a + b * u0 for a, b in zip(ra, rb)] for ra, rb in zip(ax, dB)]
+    out = [[a + (0.0 + b * u0) for a, b in zip(ra, rb)] for ra, rb in zip(ax, dB)]
     if z_hat.size:
         dz = (dD @ z_hat).tolist()
         out = [[a + c for a, c in zip(ra, rc)] for ra, rc in zip(out, dz)]
@@ -142,16 +143,17 @@ def predict(
 ) -> Array:
     """``x(k+1|k)`` of eq. 28 for two states and one input and output per link, in numpy's order:
     ``((A x + B u) + L e)``, then per neighbour ``+ A_ij x_j + L_ij e_j``; ``A x`` and each ``A_ij x_j`` by numpy,
-    the products by a one-element vector (``B u``, ``L e``, ``L_ij e_j``) elementwise, as numpy's are. ``B``, ``L_ij``
+    the products by a one-element vector (``B u``, ``L e``, ``L_ij e_j``) elementwise added to a zero, as numpy's
+    are (:func:`deltas`). ``B``, ``L_ij``
     as their two entries, ``neighbours`` the :class:`~rdlmpc.agents.dkf.NeighbourEstimate` of each ``A_ij``."""
     x1, x2 = (A @ x).tolist()
     b1, b2 = B
     L1, L2 = L.ravel().tolist()
-    x1, x2 = (x1 + b1 * u0) + L1 * e0, (x2 + b2 * u0) + L2 * e0
+    x1, x2 = (x1 + (0.0 + b1 * u0)) + (0.0 + L1 * e0), (x2 + (0.0 + b2 * u0)) + (0.0 + L2 * e0)
     for Aij, (l1, l2), nb in zip(A_ij, L_ij, neighbours):
         a1, a2 = (Aij @ nb.x_prior).tolist()
         ej = float(nb.innovation[0])
-        x1, x2 = (x1 + a1) + l1 * ej, (x2 + a2) + l2 * ej
+        x1, x2 = (x1 + a1) + (0.0 + l1 * ej), (x2 + a2) + (0.0 + l2 * ej)
     out = np.array((x1, x2))
     out.flags.writeable = False  # the filter's prior, sent as it is (LinkAgent.measure)
     return out

@@ -524,15 +524,21 @@ def test_on_generated_systems_without_noise_the_true_error_is_inside_pi_at_every
 def test_the_float_kernels_give_numpys_bits():
     """``dkf2x1.predict`` and ``dkf2x1.deltas`` against the numpy expressions they replace, exactly (no tolerance:
     they keep numpy's matrix-vector products and replace only its products by one-element vectors, which are
-    single IEEE products, and its sums, in numpy's order), random data of the chain's shapes."""
+    single IEEE products added to a zero, and its sums, in numpy's order), random data of the chain's shapes, and
+    with zero entries and negative factors (numpy's ``0 * -1`` is ``+0``)."""
     from rdlmpc.agents import dkf2x1
 
     rng = np.random.default_rng(12)
     for p in (0, 2, 4):
-        for _ in range(50):
+        for n in range(60):
             A, B, L, e, x, u = (rng.standard_normal(s) for s in ((2, 2), (2, 1), (2, 1), 1, 2, 1))
+            if n % 3 == 0:  # signed zeros: zero rows and entries, negative input and innovations
+                A[0], B[0], L[0], u, e = 0.0, 0.0, 0.0, -abs(u), -abs(e)
             nbs = [NeighbourEstimate(rng.standard_normal(2), rng.standard_normal(1), np.eye(2)) for _ in range(p // 2)]
             A_ij, L_ij = [rng.standard_normal((2, 2)) for _ in nbs], [rng.standard_normal((2, 1)) for _ in nbs]
+            if n % 3 == 0:
+                for Aij, Lij, nb in zip(A_ij, L_ij, nbs):
+                    Aij[0], Lij[0], nb.innovation[:] = 0.0, 0.0, -abs(nb.innovation)
             want = A @ x + B @ u + L @ e
             for Aij, Lij, nb in zip(A_ij, L_ij, nbs):
                 want = want + Aij @ nb.x_prior + Lij @ nb.innovation
@@ -540,10 +546,13 @@ def test_the_float_kernels_give_numpys_bits():
             got = dkf2x1.predict(A, x, B2, float(u[0]), L, float(e[0]), tuple(A_ij), L2, tuple(nbs))
             assert got.tobytes() == want.tobytes()
             dA, dB, dD, z = (rng.standard_normal(s) for s in ((2, 2, 2), (2, 2, 1), (2, 2, p), p))
+            if n % 3 == 0:
+                dA[:, 0], dB[:, 0], dD[:, 0] = 0.0, 0.0, 0.0
             want = dA @ x + dB @ u
             if p:
                 want = want + dD @ z
-            assert dkf2x1.deltas(dA, dB[:, :, 0].tolist(), dD, x, float(u[0]), z) == want.tolist()
+            got = np.array(dkf2x1.deltas(dA, dB[:, :, 0].tolist(), dD, x, float(u[0]), z))
+            assert got.tobytes() == want.tobytes()
 
 
 def test_the_floats_the_filter_keeps_are_its_arrays():
