@@ -80,9 +80,14 @@ UNPROFILED = (
 )
 
 
-def _instrument(prefix: str, spent: dict[str, float], calls: dict[str, int]) -> None:
+#: the clocks ``--clock`` may time the parts by: wall (``perf_counter``) or the thread's CPU (``thread_time``, which
+#: leaves out the time the thread waits for a core on a loaded machine, at the cost of a slower read)
+CLOCKS = {"wall": time.perf_counter, "thread": time.thread_time}
+
+
+def _instrument(prefix: str, spent: dict[str, float], calls: dict[str, int], clock=time.perf_counter) -> None:
     """Wrap each part of :data:`UNPROFILED` in the package ``prefix`` (``rdlmpc``, or an old tree's alias) with a
-    ``perf_counter`` timer adding into ``spent`` and ``calls``; the inner parts count only within a tick's propose
+    timer (``clock``) adding into ``spent`` and ``calls``; the inner parts count only within a tick's propose
     or commit (not the warm-up's solves)."""
     import importlib
 
@@ -90,12 +95,12 @@ def _instrument(prefix: str, spent: dict[str, float], calls: dict[str, int]) -> 
 
     def timed(label: str, fn):
         def run(*a, **kw):
-            t0 = time.perf_counter()
+            t0 = clock()
             try:
                 return fn(*a, **kw)
             finally:
                 if ticking[0] or label.startswith("LinkAgent"):
-                    spent[label] += time.perf_counter() - t0
+                    spent[label] += clock() - t0
                     calls[label] += 1
 
         return run
@@ -125,13 +130,13 @@ def _print_parts(title: str, spent: dict[str, float], calls: dict[str, int]) -> 
         print(f"{label:56s} {spent[label] / n * 1e6:8.1f} {calls[label] / n:6.2f}")
 
 
-def unprofiled(cfg) -> None:
+def unprofiled(cfg, clock: str = "wall") -> None:
     """``--unprofiled``: the reference loop with each part of :data:`UNPROFILED` timed, per agent-tick."""
     from rdlmpc.agents.reference import simulate
 
     spent: dict[str, float] = defaultdict(float)
     calls: dict[str, int] = defaultdict(int)
-    _instrument("rdlmpc", spent, calls)
+    _instrument("rdlmpc", spent, calls, CLOCKS[clock])
     load = os.getloadavg()[0]
     simulate(cfg.scenario, cfg.run.method, cfg.method_params)
     _print_parts(f"unprofiled, in one process (the reference loop); load average {load:.1f} at the start", spent, calls)
@@ -152,7 +157,7 @@ def unprofiled_ab(args: argparse.Namespace) -> None:
         loops = {}
         for name, prefix in (("old", "rdlmpc_old"), ("new", "rdlmpc")):
             parts[name] = (defaultdict(float), defaultdict(int))
-            _instrument(prefix, *parts[name])
+            _instrument(prefix, *parts[name], CLOCKS[args.clock])
             loops[name] = _Loop(_modules(prefix), args.agents, args.duration, args.preset)
         load0 = os.getloadavg()[0]
         lo, ln = loops["old"], loops["new"]
@@ -171,7 +176,9 @@ def unprofiled_ab(args: argparse.Namespace) -> None:
     )
     (so, co), (sn, cn) = parts["old"], parts["new"]
     no, nn = max(co["LinkAgent.commit"], 1), max(cn["LinkAgent.commit"], 1)
-    print(f"{'per agent-tick, us':56s} {'old':>8s} {'new':>8s} {'new/old':>8s} {'calls':>6s}")
+    print(
+        f"{'per agent-tick, us (' + args.clock + ' clock)':56s} {'old':>8s} {'new':>8s} {'new/old':>8s} {'calls':>6s}"
+    )
     for label, *_ in UNPROFILED:
         o, n = so[label] / no * 1e6, sn[label] / nn * 1e6
         print(f"{label:56s} {o:8.1f} {n:8.1f} {n / o if o else float('nan'):8.2f} {cn[label] / nn:6.2f}")
@@ -188,6 +195,7 @@ def main() -> None:
     )
     ap.add_argument("--top", type=int, default=0, metavar="T", help="also print the T functions of most own CPU")
     ap.add_argument("--unprofiled", action="store_true", help="the parts without the profiler, in one process")
+    ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="--unprofiled: the clock of the parts")
     ap.add_argument(
         "--ab",
         metavar="OLD_TREE",
@@ -199,7 +207,7 @@ def main() -> None:
         unprofiled_ab(args)
         return
     if args.unprofiled:
-        unprofiled(cfg)
+        unprofiled(cfg, args.clock)
         return
     node = f"agent-{args.link}"
     with tempfile.TemporaryDirectory() as tmp:
