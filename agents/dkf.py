@@ -231,6 +231,7 @@ class KalmanPredictor:
         if y is y_ and self.x_prior is x_:
             return e
         e = y - self.C @ self.x_prior
+        e.flags.writeable = False  # handed out again (the Estimate's, the filter's): it must not change
         self._innovation = (y, self.x_prior, e)
         return e
 
