@@ -32,6 +32,7 @@ Robustness rules (``docs/reliability.md``):
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
@@ -299,6 +300,8 @@ def _file_queued(st: TickState, agent, tr: NodeTransport, iterations: int) -> bo
 
 def _poll(tr: NodeTransport, settle: float = 0.0) -> Message | PeerChange | None:
     """The next queued message, waiting up to ``settle`` seconds for one (0: only what is there)."""
+    if settle <= 0 and tr.inbox.empty():  # the usual case after a wake: no exception raised and caught
+        return None
     try:
         return tr.inbox.get(timeout=settle) if settle > 0 else tr.inbox.get_nowait()
     except Exception:  # queue.Empty
@@ -486,7 +489,7 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
     step_time = time.perf_counter() - st.t0
     status = d.certificate.status if d.certificate else d.qp_status
     u = np.asarray(d.u, dtype=float)
-    if not np.all(np.isfinite(u)):  # never put a non-finite input on the wire: zero, flagged
+    if not _finite(u):  # never put a non-finite input on the wire: zero, flagged
         tr.count("nonfinite_input")
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
@@ -506,6 +509,12 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
     if cert is not None:
         tr.publish(cert)
     return _next_tick(st, k)
+
+
+def _finite(u: np.ndarray) -> bool:
+    """Every element of the input finite: the sum of a few floats is finite only if each one is (numpy's
+    ``all(isfinite)`` costs a few µs on an array of one or two), else numpy's check (the sum overflowed)."""
+    return math.isfinite(sum(u.ravel().tolist())) or bool(np.all(np.isfinite(u)))
 
 
 def _next_tick(st: TickState, k: int) -> bool:
