@@ -242,7 +242,8 @@ def test_noise_free_filter_stays_finite() -> None:
 def test_inv_psd_scalar_fast_path_is_the_eigh_formula() -> None:
     """The 1x1 shortcut gives the bits of the general formula (one output per link is the common
     case), across 255 decades and at the floor."""
-    from rdlmpc.agents.dkf import S_FLOOR, inv_psd
+    from rdlmpc.agents.dkf import inv_psd
+    from rdlmpc.agents.dkf2x1 import S_FLOOR
 
     rng = np.random.default_rng(1)
     for s in [*10.0 ** rng.uniform(-250, 5, 500), 0.0, S_FLOOR, 2 * S_FLOOR]:
