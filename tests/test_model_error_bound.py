@@ -428,39 +428,43 @@ def test_the_two_state_one_output_update_is_the_general_formula():
             np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * np.abs(ref).max())
 
 
+def _coupled_pair(x0: list[np.ndarray]) -> Net:
+    """Two links (masses 1 and 2) coupled through each other's position, each measuring its own position."""
+    A = np.array([np.eye(2) + 0.1 * np.array([[0.0, 1.0], [-1.0 / mm, -0.4 / mm]]) for mm in (1.0, 2.0)])
+    B = np.array([0.1 * np.array([[0.0], [1.0 / mm]]) for mm in (1.0, 2.0)])
+    D = np.array([0.1 * np.array([[0.0, 0.0], [0.5 / mm, 0.0]]) for mm in (1.0, 2.0)])  # acts on the position
+    return Net([A, A], [B, B], [D, D], [np.array([[1.0, 0.0]])] * 2, [(1,), (0,)], x0)
+
+
+def _pair_filters(net: Net) -> list[DistributedKalmanFilter]:
+    """Each link's filter of a :func:`_coupled_pair`, with its model-error bound (its vertices)."""
+    return [
+        DistributedKalmanFilter(
+            net.nominal(i),
+            1e-6 * np.eye(2),
+            1e-6 * np.eye(1),
+            (1e-6 * np.eye(1),),
+            net.x0[i],
+            1e-4 * np.eye(2),
+            C_neighbours=(net.C[1 - i],),
+            vertices=net.vertices(i),
+        )
+        for i in range(2)
+    ]
+
+
 def test_the_two_state_model_error_step_is_the_general_one():
     """``_model_error_step``'s Python-float path (two states, one output, the neighbours' residuals zero: the
     chain's links) against the numpy path on the same data: a 2-agent net coupled through the measured state
     only, 60 steps; tolerance 1e-12 relative (the same formulas in another order, through 60 steps of a
     contracting recursion)."""
-    A = np.array([np.eye(2) + 0.1 * np.array([[0.0, 1.0], [-1.0 / mm, -0.4 / mm]]) for mm in (1.0, 2.0)])
-    B = np.array([0.1 * np.array([[0.0], [1.0 / mm]]) for mm in (1.0, 2.0)])
-    D = np.array([0.1 * np.array([[0.0, 0.0], [0.5 / mm, 0.0]]) for mm in (1.0, 2.0)])  # acts on the position
-    net = Net(
-        [A, A],
-        [B, B],
-        [D, D],
-        [np.array([[1.0, 0.0]])] * 2,
-        [(1,), (0,)],
-        [np.array([0.5, 0.0]), np.array([-0.3, 0.1])],
-    )
+    net = _coupled_pair([np.array([0.5, 0.0]), np.array([-0.3, 0.1])])
     runs = []
     for fast in (True, False):
-        fs = []
-        for i in range(2):
-            f = DistributedKalmanFilter(
-                net.nominal(i),
-                1e-6 * np.eye(2),
-                1e-6 * np.eye(1),
-                (1e-6 * np.eye(1),),
-                net.x0[i],
-                1e-4 * np.eye(2),
-                C_neighbours=(net.C[1 - i],),
-                vertices=net.vertices(i),
-            )
+        fs = _pair_filters(net)
+        for f in fs:
             assert f._fast2
             f._fast2 = fast
-            fs.append(f)
         r = np.random.default_rng(1)
         out = []
         for _ in range(60):
@@ -559,25 +563,10 @@ def test_the_floats_the_filter_keeps_are_its_arrays():
     """The float path keeps the floats of its own covariance and model-error shape beside the arrays, by their
     identity: a filter whose arrays are replaced by copies after every step (so it unpacks them again) gives the
     same bits as one that keeps them, 40 steps of a 2-agent net; and what it keeps is read-only."""
-    A = np.array([np.eye(2) + 0.1 * np.array([[0.0, 1.0], [-1.0 / mm, -0.4 / mm]]) for mm in (1.0, 2.0)])
-    B = np.array([0.1 * np.array([[0.0], [1.0 / mm]]) for mm in (1.0, 2.0)])
-    D = np.array([0.1 * np.array([[0.0, 0.0], [0.5 / mm, 0.0]]) for mm in (1.0, 2.0)])
-    net = Net([A, A], [B, B], [D, D], [np.array([[1.0, 0.0]])] * 2, [(1,), (0,)], [np.array([0.5, 0.0])] * 2)
+    net = _coupled_pair([np.array([0.5, 0.0])] * 2)
     runs = []
     for copied in (False, True):
-        fs = [
-            DistributedKalmanFilter(
-                net.nominal(i),
-                1e-6 * np.eye(2),
-                1e-6 * np.eye(1),
-                (1e-6 * np.eye(1),),
-                net.x0[i],
-                1e-4 * np.eye(2),
-                C_neighbours=(net.C[1 - i],),
-                vertices=net.vertices(i),
-            )
-            for i in range(2)
-        ]
+        fs = _pair_filters(net)
         r, out = np.random.default_rng(3), []
         for _ in range(40):
             ys, us = [r.standard_normal(1) for _ in range(2)], [r.standard_normal(1) for _ in range(2)]
