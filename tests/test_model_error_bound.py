@@ -268,17 +268,7 @@ def test_without_model_error_pi_stays_zero_and_the_filter_is_the_old_one_bit_for
     is bit for bit the one built without vertices (the old filter); no tolerance: the same operations."""
     rng = np.random.default_rng(2)
     net = carts(mass=(1.5, 1.5))
-    make = lambda i, v: DistributedKalmanFilter(  # noqa: E731
-        net.nominal(i),
-        1e-6 * np.eye(2),
-        1e-6 * np.eye(1),
-        (1e-6 * np.eye(1),),
-        net.x0[i],
-        1e-4 * np.eye(2),
-        C_neighbours=(net.C[1 - i],),
-        vertices=net.vertices(i) if v else (),
-    )
-    new, old = [make(i, True) for i in range(2)], [make(i, False) for i in range(2)]
+    new, old = _pair_filters(net), _pair_filters(net, bounded=False)
     assert not new[0].uncertain
     for _ in range(60):
         ys = [rng.standard_normal(1) for _ in range(2)]
@@ -436,8 +426,9 @@ def _coupled_pair(x0: list[np.ndarray]) -> Net:
     return Net([A, A], [B, B], [D, D], [np.array([[1.0, 0.0]])] * 2, [(1,), (0,)], x0)
 
 
-def _pair_filters(net: Net) -> list[DistributedKalmanFilter]:
-    """Each link's filter of a :func:`_coupled_pair`, with its model-error bound (its vertices)."""
+def _pair_filters(net: Net, bounded: bool = True) -> list[DistributedKalmanFilter]:
+    """Each link's filter of a two-link net (:func:`_coupled_pair`, :func:`carts`), with its model-error bound (its
+    vertices) or, ``bounded`` False, without (the filter before the bound)."""
     return [
         DistributedKalmanFilter(
             net.nominal(i),
@@ -447,7 +438,7 @@ def _pair_filters(net: Net) -> list[DistributedKalmanFilter]:
             net.x0[i],
             1e-4 * np.eye(2),
             C_neighbours=(net.C[1 - i],),
-            vertices=net.vertices(i),
+            vertices=net.vertices(i) if bounded else (),
         )
         for i in range(2)
     ]
