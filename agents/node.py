@@ -396,7 +396,10 @@ def _advance(
     In real time (``st.period`` set; in lockstep the plant waits, so no tick is ever too late) a tick
     whose successor's measurement is already in is done without the
     controller (:meth:`~rdlmpc.agents.agent.LinkAgent.coast`, counted ``coasted``): the plant is
-    applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead. A tick off this
+    applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead. So is a tick whose
+    input would already be too late (:meth:`~rdlmpc.agents.tickstate.TickState.too_late`) when the agent's
+    neighbours' estimates are in and its turn comes (a host's agents take turns at their steps): in a burst of
+    late ticks the CPU goes to the next tick, not to inputs the plant no longer applies. A tick off this
     agent's schedule (``run.decide_every``) waits for the neighbours' estimates as any other, then coasts
     (counted ``scheduled_off``): its filter must see what the reference loop's does.
     """
@@ -438,6 +441,10 @@ def _advance(
             tr.count("scheduled_off")
             return _next_tick(st, k)
         with turn:
+            if st.too_late(k):  # the turn came past the deadline: the step would only delay the next tick
+                agent.coast({j: got.get(j) for j in agent.neighbours})
+                tr.count("coasted")
+                return _next_tick(st, k)
             agent.propose({j: got.get(j) for j in agent.neighbours}, solve_budget=st.solve_budget(k, time.monotonic()))
             d = agent.commit(late=st.too_late(k)) if iterations == 1 else None
         if d is not None:

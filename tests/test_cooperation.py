@@ -209,8 +209,9 @@ def test_a_node_goes_on_at_once_when_its_neighbours_plans_are_already_in() -> No
 @pytest.mark.timeout(120)
 def test_a_real_time_node_gives_its_controller_the_ticks_solve_budget_and_a_lockstep_one_none() -> None:
     """The node's wiring of ``solve_budget`` (``TickState.solve_budget`` into ``LocalObservation``): a real-time tick
-    whose measurement arrived an hour ago has none left (0.0: eq. 20's grid stops after its first solve); tick 0,
-    which the plant waits for, and a lockstep tick have no limit (None). No clock is read but the node's own."""
+    whose measurement arrived 0.8 of a period ago has none left (0.0: eq. 20's grid stops after its first solve; the
+    period is 1000 s so that the tick is not yet too late whatever the machine's load); tick 0, which the plant
+    waits for, and a lockstep tick have no limit (None). No clock is read but the node's own."""
     import time as _time
 
     from rdlmpc.agents.node import _advance
@@ -226,11 +227,58 @@ def test_a_real_time_node_gives_its_controller_the_ticks_solve_budget_and_a_lock
         ctrl.step = lambda obs: seen.append(obs.solve_budget) or step(obs)
         st = TickState(next_k=k, n_ticks=10, period=period)
         st.measurements[k] = Measurement(run="r", k=k, link=1, y=np.array([0.1]), t=0.0)
-        st.arrived[k] = _time.monotonic() - 3600.0
+        st.arrived[k] = _time.monotonic() - 0.8 * (period or 0.0)
         st.estimates[k] = {0: out[0], 2: out[2]}
         assert _advance(st, agents[1], _Wire(), "r", 1, float("inf"))
         return seen[0]
 
-    assert budget_seen(1, 0.1) == 0.0
-    assert budget_seen(0, 0.1) is None
+    assert budget_seen(1, 1000.0) == 0.0
+    assert budget_seen(0, 1000.0) is None
     assert budget_seen(1, None) is None
+
+
+@pytest.mark.timeout(120)
+def test_a_real_time_tick_too_late_when_its_turn_comes_is_coasted_without_the_controller() -> None:
+    """``_advance``: the neighbours' estimates are in, but a period has passed since ``y(k)`` arrived
+    (``TickState.too_late``), so an input finished now would miss the plant's deadline. The agent coasts (the
+    filter's update with the input the plant applies from its last plan, counted ``coasted``), its controller
+    is not run and no Control goes out; the tick is over. The filter ends where ``LinkAgent.coast`` of the same
+    arguments leaves a copy of the agent (exactly: the same calls). In lockstep the same tick steps."""
+    import time as _time
+
+    from rdlmpc.agents.node import _advance
+    from rdlmpc.agents.tickstate import TickState
+    from rdlmpc.protocol.messages import Measurement
+
+    def first_tick(agents):
+        y0 = np.array([0.1, 0.1, 0.1])
+        out0 = [a.measure(0, y0[i : i + 1]) for i, a in enumerate(agents)]
+        for a in agents:
+            a.decide({j: out0[j] for j in a.neighbours})
+        return {j: agents[j].measure(1, np.array([0.09])) for j in (0, 2)}
+
+    def advanced(period: float | None):
+        agents = _agents(3)[2]
+        heard = first_tick(agents)
+        steps = []
+        step = agents[1].controller.step
+        agents[1].controller.step = lambda obs: steps.append(obs) or step(obs)
+        st = TickState(next_k=1, n_ticks=10, period=period)
+        st.measurements[1] = Measurement(run="r", k=1, link=1, y=np.array([0.09]), t=0.1)
+        st.arrived[1] = _time.monotonic() - 3600.0  # an hour ago: late whatever the machine's load
+        st.estimates[1] = heard
+        wire = _Wire()
+        assert _advance(st, agents[1], wire, "r", 1, float("inf"))
+        return agents[1], steps, wire, st
+
+    agent, steps, wire, st = advanced(0.1)
+    assert steps == [] and wire.counts == {"coasted": 1} and st.next_k == 2
+    assert [type(m).__name__ for m in wire.sent] == ["Estimate"]
+    twins = _agents(3)[2]  # the same calls by hand: the filter must end on the same bits
+    heard = first_tick(twins)
+    twins[1].measure(1, np.array([0.09]))
+    twins[1].coast(heard)
+    assert np.array_equal(agent.dkf.x_prior, twins[1].dkf.x_prior)
+    assert np.array_equal(agent.dkf.sigma, twins[1].dkf.sigma)
+    _, steps, wire, _ = advanced(None)
+    assert len(steps) == 1 and "Control" in [type(m).__name__ for m in wire.sent] and wire.counts == {}
