@@ -31,11 +31,11 @@ input is a miss as before, and so is an off-tick whose decision never came (the 
 With ``d = 1`` every tick is a decision tick and nothing changes.
 
 The first tick (:func:`waits_for_every_input`): in real time too, the plant waits at tick 0 for every input due,
-as lockstep does at every tick (up to ``run.input_deadline``), and the wall clock of the period starts when they
-are in. Tick 0 is the one decision each controller makes without a last certified solution (rd-lmpc chooses
-``kappa`` on the whole ``alpha_search`` grid there: several solves of eq. 20 instead of one, in every agent at
-once), so a plant that started its period with ``y(0)`` had every link late at ticks 0 and 1 wherever the agents'
-first decisions together outgrew one period.
+as lockstep does at every tick (up to ``run.input_deadline``; at tick 0, in either mode, :data:`FIRST_TICK_WAIT`
+times it), and the wall clock of the period starts when they are in. Tick 0 is the one decision each controller
+makes without a last certified solution (rd-lmpc chooses ``kappa`` on the whole ``alpha_search`` grid there:
+several solves of eq. 20 instead of one, in every agent at once), so a plant that started its period with
+``y(0)`` had every link late at ticks 0 and 1 wherever the agents' first decisions together outgrew one period.
 """
 
 from __future__ import annotations
@@ -62,6 +62,8 @@ __all__ = [
     "last_decision",
     "next_input",
     "waits_for_every_input",
+    "input_wait",
+    "FIRST_TICK_WAIT",
 ]
 
 FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED = "fresh", "scheduled", "late", "planned", "held", "zeroed"
@@ -94,6 +96,20 @@ def decides_at(k: int, link: int, every: int) -> bool:
     """Whether link ``link`` decides at tick ``k`` with ``run.decide_every = every``: staggered by link,
     so each tick has about ``N / every`` decisions."""
     return k % every == link % every
+
+
+#: How many times ``run.input_deadline`` the plant waits at tick 0 for every input due (:func:`input_wait`).
+#: The first decision is each controller's most expensive (module notes: rd-lmpc picks ``kappa`` on the
+#: whole ``alpha_search`` grid, in every agent at once), so on a loaded machine the inputs of tick 0 were
+#: the ones to miss a deadline that every later tick kept; and a lockstep run with a miss is no longer the
+#: reference loop's.
+FIRST_TICK_WAIT = 5.0
+
+
+def input_wait(k: int, input_deadline: float) -> float:
+    """How long after ``y(k)`` goes out the plant waits for tick ``k``'s inputs when it waits for every one
+    (:func:`waits_for_every_input`) [s]: ``input_deadline``, and :data:`FIRST_TICK_WAIT` times it at tick 0."""
+    return input_deadline * FIRST_TICK_WAIT if k == 0 else input_deadline
 
 
 def waits_for_every_input(k: int, realtime: bool) -> bool:

@@ -73,7 +73,8 @@ class RunSection:
         ``lockstep`` (the plant waits for every input up to ``input_deadline``) or ``realtime``
         (the plant ticks on the wall clock every ``Ts``).
     input_deadline : float
-        Lockstep: how long the plant waits for the inputs of a tick before holding the last ones [s].
+        Lockstep: how long the plant waits for the inputs of a tick before holding the last ones [s]; at tick 0
+        (in real time too) five times as long: every controller's first decision is its most expensive.
     neighbour_deadline : float
         How long an agent waits for its neighbours' estimates before using its own prediction [s].
     zero_after : int

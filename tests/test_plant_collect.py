@@ -9,6 +9,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+import types
 from collections import Counter
 
 import numpy as np
@@ -184,3 +185,38 @@ def test_a_batch_of_messages_wakes_the_plant_before_its_deadline() -> None:
     answer.start()
     taken = inbox.take(3, None, time.monotonic() + 3600.0)
     assert [m.link for m in taken] == list(range(WAKE_BATCH))
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_the_plant_waits_longer_for_the_first_inputs_than_for_any_later_ones(mode: str, monkeypatch) -> None:
+    """plant/policy.py ``input_wait``: at tick 0 (every controller's most expensive decision) the plant waits
+    ``FIRST_TICK_WAIT`` times ``input_deadline`` for the inputs, at later lockstep ticks ``input_deadline``. The
+    deadline ``_collect`` gets is read, not waited for: ``_collect`` is replaced by one that returns every input,
+    and the plant's clock by one that stands still (so the waits are exact, whatever the machine's load)."""
+    from rdlmpc.plant import node as plant_node
+    from rdlmpc.plant.node import _Ticks
+    from rdlmpc.plant.plant import SystemPlant
+    from rdlmpc.plant.policy import FIRST_TICK_WAIT, input_wait
+    from rdlmpc.protocol.config import preset
+
+    assert input_wait(0, 2.0) == 2.0 * FIRST_TICK_WAIT and input_wait(1, 2.0) == 2.0 and FIRST_TICK_WAIT > 1
+    cfg = preset("paper").replace(run={"mode": mode, "duration": 0.3, "input_deadline": 7.0})
+    sc, N = cfg.scenario, cfg.n_agents
+    plant = SystemPlant(sc.system, cfg.run.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+    waits: list[float] = []
+
+    now = 100.0
+
+    def every_input(tr, k, n, deadline, **kw):
+        waits.append(deadline - now)
+        return {i: _control(k, i, 0.0) for i in range(n)}, {}
+
+    monkeypatch.setattr(plant_node, "_collect", every_input)
+    monkeypatch.setattr(plant_node, "time", types.SimpleNamespace(monotonic=lambda: now, sleep=lambda s: None))
+    ticks = _Ticks(cfg, "r1", _Transport(N), plant, _Peers(), [-1] * N)
+    t_next = ticks.tick(0, now, realtime=mode == "realtime")
+    ticks.tick(1, t_next, realtime=mode == "realtime")
+    assert waits[0] == 7.0 * FIRST_TICK_WAIT
+    assert waits[1] == (7.0 if mode == "lockstep" else t_next + cfg.run.Ts - now)  # real time: its period's end
+    assert ticks.misses == 0
