@@ -271,10 +271,11 @@ def test_the_older_subprotocol_is_refused_by_the_sdk_as_the_docs_say() -> None:
     """foxglove-sdk 0.30 takes ``foxglove.sdk.v1`` only and has no option for ``foxglove.websocket.v1``:
     launch/live.py and docs/foxglove/README.md say so. If an SDK accepts it, this fails: say it then."""
     foxglove = pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install '.[test]')")
-    websockets = pytest.importorskip("websockets", reason="websockets is not installed (pip install '.[test]')")
+    # the submodule itself: ``websockets.exceptions`` is an attribute only once something imported it
+    errors = pytest.importorskip("websockets.exceptions", reason="websockets is not installed (pip install '.[test]')")
     server = _server(foxglove, foxglove.Context())
     try:
-        with pytest.raises(websockets.exceptions.InvalidStatus) as exc:
+        with pytest.raises(errors.InvalidStatus) as exc:
             _live_client(server.port, ["foxglove.websocket.v1"]).close()
         assert exc.value.response.status_code == 400
         with _live_client(server.port, ["foxglove.websocket.v1", "foxglove.sdk.v1"]) as ws:
