@@ -201,8 +201,10 @@ def test_a_killed_host_is_restarted_and_all_its_agents_rejoin(
 ) -> None:
     """SIGKILL to the host of agents 0 and 1 mid-run: the supervisor restarts it (``RDLMPC_RESTARTS`` = 1), both
     agents rejoin from the current measurement, and the run completes with every agent's ``stopped`` event."""
+    # While the host is down each tick waits input_deadline for its inputs: 1 s for the 50 ticks after the kill
+    # gives the restart 50 s, which a loaded machine needed (37 s at load 22); an idle one restarts in about 2.
     cfg = (
-        preset("paper").with_agents(4).replace(run={"duration": 6.0, "input_deadline": 0.2, "neighbour_deadline": 0.1})
+        preset("paper").with_agents(4).replace(run={"duration": 6.0, "input_deadline": 1.0, "neighbour_deadline": 0.1})
     )
     T = cfg.scenario.n_ticks
     out = tmp_path / "killed.mcap"
