@@ -2,8 +2,8 @@
 
 Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
 Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for the tick; tick 0
-lasts until every input of it is in (up to ``input_deadline``), the start-up
-(:func:`~rdlmpc.plant.policy.waits_for_every_input`). Either way a link whose input is missing is counted as a
+lasts until every input of it is in, the start-up (:func:`~rdlmpc.plant.policy.waits_for_every_input`; in
+either mode tick 0 waits up to :data:`~rdlmpc.plant.policy.FIRST_TICK_WAIT` times ``input_deadline``). Either way a link whose input is missing is counted as a
 deadline miss and gets the input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its
 newest late message planned for this one (the link is alive, some samples behind: counted ``late_input``),
 else the next element of the last plan it sent (``planned``), else its last input (``held``), and once that
