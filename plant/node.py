@@ -1,18 +1,17 @@
 """The plant node: owns the true state and ``alpha(t)``; publishes ``y_i(k)``, applies ``u_i(k)``.
 
 Lockstep: after publishing ``y(k)`` it waits for every ``u_i(k)`` up to ``input_deadline``.
-Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for the tick; tick 0
-lasts until every input of it is in, the start-up (:func:`~rdlmpc.plant.policy.waits_for_every_input`; in
-either mode tick 0 waits up to :data:`~rdlmpc.plant.policy.FIRST_TICK_WAIT` times ``input_deadline``). Either way a link whose input is missing is counted as a
-deadline miss and gets the input of :func:`~rdlmpc.plant.policy.next_input` (published in the stats): what its
-newest late message planned for this one (the link is alive, some samples behind: counted ``late_input``),
-else the next element of the last plan it sent (``planned``), else its last input (``held``), and once that
-has lasted ``zero_after`` ticks, zero: the documented fallback for a dead agent. Holding an older input or
-zeroing a link that is only late turned one overloaded tick of an unstable chain into a divergence. The input
-is always saturated to the bound before it is applied. With scheduled decisions (``run.decide_every = d``) the
-plant waits, and counts misses, only for the links that decide at the tick
-(:func:`~rdlmpc.plant.policy.decides_at`); the others get the row of their last plan by design (``scheduled``
-in the stats, not a miss).
+Real time: it ticks on the wall clock every ``Ts`` and applies whatever inputs arrived for the tick; tick 0 lasts
+until every input of it is in, the start-up (:func:`~rdlmpc.plant.policy.waits_for_every_input`; in either mode tick
+0 waits up to :data:`~rdlmpc.plant.policy.FIRST_TICK_WAIT` times ``input_deadline``). Either way a link whose input
+is missing is counted as a deadline miss and gets the input of :func:`~rdlmpc.plant.policy.next_input` (published in
+the stats): what its newest late message planned for this one (the link is alive, some samples behind: counted
+``late_input``), else the next element of the last plan it sent (``planned``), else its last input (``held``), and
+once that has lasted ``zero_after`` ticks, zero: the documented fallback for a dead agent. Holding an older input or
+zeroing a link that is only late turned one overloaded tick of an unstable chain into a divergence. The input is
+always saturated to the bound before it is applied. With scheduled decisions (``run.decide_every = d``) the plant
+waits, and counts misses, only for the links that decide at the tick (:func:`~rdlmpc.plant.policy.decides_at`); the
+others get the row of their last plan by design (``scheduled`` in the stats, not a miss).
 
 The plant watches its controllers (liveliness token and heartbeat,
 :class:`~rdlmpc.protocol.peers.PeerMonitor`) and logs and counts when one goes down, but in
