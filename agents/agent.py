@@ -23,7 +23,16 @@ from ..plant.discrete import DiscreteSystem
 from ..plant.system import System
 from ..plant.uncertainty import NoiseSpec, noise_of
 from ..plant.validate import Array
-from .base import ControlDecision, LinkController, LocalObservation, all_finite, law_plan, predict_neighbours
+from .base import (
+    ControlDecision,
+    LinkController,
+    LocalObservation,
+    all_finite,
+    control_decision,
+    law_plan,
+    local_observation,
+    predict_neighbours,
+)
 from .dkf import DistributedKalmanFilter, KalmanPredictor, NeighbourEstimate
 from .modelerror import DEFAULT_CONFIDENCE, WholeSpread
 
@@ -274,7 +283,7 @@ class LinkAgent:
         x_hat, x_cov, x_set = self.dkf.filtered_sets(self._y)
         z = [self.dkf.neighbour_filtered_sets(b, nb) for b, nb in enumerate(nbs)]
         z_hat = np.concatenate([zb for zb, _, _ in z] or [np.zeros(0)])
-        obs = LocalObservation(
+        obs = local_observation(
             k=k,
             x_hat=x_hat,
             z_hat=z_hat,
@@ -380,9 +389,16 @@ class LinkAgent:
         applied = self.applied_guess(self._k) if late else decision.u
         if self.plan_inputs and decision.u_plan.size == 0 and decision.certificate is not None and len(decision.plan):
             # no inputs planned by the controller itself: its certified law on its own prediction
-            z_plan = predict_neighbours(obs, len(decision.plan) + 1, self._neighbour_dims)[1:]
-            decision = replace(
-                decision, u_plan=law_plan(decision.certificate, decision.plan, z_plan, self.system.agents[self.i].u_max)
+            ahead = getattr(self.controller, "z_ahead", None)  # the step's rows, when the controller kept them
+            H, dims = len(decision.plan), self._neighbour_dims
+            z_plan = predict_neighbours(obs, H + 1, dims)[1:] if ahead is None else ahead(obs, H, dims)
+            u_plan = law_plan(decision.certificate, decision.plan, z_plan, self.system.agents[self.i].u_max)
+            decision = control_decision(
+                u=decision.u,
+                certificate=decision.certificate,
+                plan=decision.plan,
+                qp_status=decision.qp_status,
+                u_plan=u_plan,
             )
         self.dkf.update(self._y, applied, nbs)
         cert = decision.certificate

@@ -163,30 +163,40 @@ class LMICertificate:
         )
 
 
-#: :func:`certificate`'s defaults: each optional field's default, the default factories' zero-size arrays made once
-#: (they hold no entry, so sharing them shares nothing)
-_CERT_DEFAULTS = {
-    f.name: f.default if f.default is not MISSING else f.default_factory()
-    for f in fields(LMICertificate)
-    if f.default is not MISSING or f.default_factory is not MISSING
-}
-_CERT_FIELDS = frozenset(f.name for f in fields(LMICertificate))
-_CERT_REQUIRED = _CERT_FIELDS - _CERT_DEFAULTS.keys()
-_new, _CERT_TYPE = object.__new__, LMICertificate
+def _maker(cls: type) -> object:
+    """``cls(**values)`` for a frozen dataclass without ``__post_init__``: the same object, made without the
+    dataclass's ``__init__``, which sets each field through ``object.__setattr__`` (the step makes a certificate,
+    an observation and decisions per step; ``docs/performance.md``). The same fields are required and the same
+    are rejected (anything else goes to the constructor, which raises what it raises). The defaults are each
+    optional field's default, the default factories' zero-size arrays made once (they hold no entry, so sharing
+    them shares nothing)."""
+    fs = fields(cls)
+    if any(f.default_factory is not MISSING and np.size(f.default_factory()) for f in fs):
+        raise TypeError(f"_maker: {cls.__name__} has a default factory whose value holds entries")
+    defaults = {
+        f.name: f.default if f.default is not MISSING else f.default_factory()
+        for f in fs
+        if f.default is not MISSING or f.default_factory is not MISSING
+    }
+    names = frozenset(f.name for f in fs)
+    required = names - defaults.keys()
+    new = object.__new__
+
+    def make(**values):
+        keys = values.keys()
+        if not (required <= keys <= names):
+            return cls(**values)  # raises what the constructor raises
+        obj = new(cls)
+        d = obj.__dict__
+        d.update(defaults)
+        d.update(values)
+        return obj
+
+    make.__doc__ = f"``{cls.__name__}(**values)`` without its ``__init__`` (:func:`_maker`)."
+    return make
 
 
-def certificate(**values) -> LMICertificate:
-    """``LMICertificate(**values)``: the same object, made without the frozen dataclass's ``__init__``, which sets
-    each field through ``object.__setattr__`` (the re-check and the step each make one per step;
-    ``docs/performance.md``). The same fields are required and the same are rejected."""
-    keys = values.keys()
-    if not (_CERT_REQUIRED <= keys <= _CERT_FIELDS):
-        return LMICertificate(**values)  # raises what the constructor raises
-    cert = _new(_CERT_TYPE)
-    d = cert.__dict__
-    d.update(_CERT_DEFAULTS)
-    d.update(values)
-    return cert
+certificate = _maker(LMICertificate)
 
 
 def _time(v: float) -> float:
@@ -240,6 +250,9 @@ class LocalObservation:
     solve_budget: float | None = None
 
 
+local_observation = _maker(LocalObservation)
+
+
 @dataclass(frozen=True)
 class ControlDecision:
     """A controller's output for one tick.
@@ -266,6 +279,9 @@ class ControlDecision:
     plan: Array = field(default_factory=lambda: np.zeros((0, 0)))
     qp_status: str = ""
     u_plan: Array = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+control_decision = _maker(ControlDecision)
 
 
 def law_plan(cert: LMICertificate, x_plan: Array, z_plan: Array, u_max: Array) -> Array:

@@ -77,6 +77,7 @@ from .base import (
     all_finite,
     any_nonzero,
     certificate,
+    control_decision,
     predict_neighbours,
     saturate,
 )
@@ -238,6 +239,9 @@ class RDLMPCController:
         self._no_ff_kept = False
         #: solves of eq. 20 this step left out at its ``solve_budget`` (:meth:`_solve_eq20`; 0: none)
         self._cut = 0
+        #: the last step's ``(obs, neighbour_dims, predict_neighbours(obs, H + 1, neighbour_dims))``: its first ``H``
+        #: rows are the step's ``z_pred``, its last ``H`` what the agent's law plan rolls out on (:meth:`z_ahead`)
+        self._ahead: tuple[LocalObservation, tuple[int, ...], Array] | None = None
 
     # -- rules ---------------------------------------------------------------------------
     def beta(self, obs: LocalObservation, z_pred: Array, r_z: float | None = None) -> float:
@@ -292,7 +296,11 @@ class RDLMPCController:
     def step(self, obs: LocalObservation) -> ControlDecision:
         x = np.asarray(obs.x_hat, dtype=float)
         zh = np.asarray(obs.z_hat, dtype=float)
-        z_pred = predict_neighbours(obs, max(self.params.horizon, 1), self.neighbour_dims)
+        H = max(self.params.horizon, 1)
+        # H + 1 rows, for the agent's law plan too (z_ahead): the first H are predict_neighbours(obs, H) (copies)
+        ahead = predict_neighbours(obs, H + 1, self.neighbour_dims)
+        self._ahead = (obs, self.neighbour_dims, ahead)
+        z_pred = ahead[:H]
         E, r_z = self.error_bounds(obs)
         beta = self.beta(obs, z_pred, r_z)
         self._ball = (zh, r_z * r_z) if self.params.error_ball and self.p else None
@@ -359,9 +367,17 @@ class RDLMPCController:
             containment_multiplier=use.containment_multiplier if use else 0.0,
             ball="error" if self._ball is not None else "beta",
         )
-        decision = ControlDecision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
+        decision = control_decision(u=u, certificate=cert, plan=plan, qp_status=qp_status)
         self._tick = _TickContext(x, use, tau, U, decision) if use is not None and self.qp is not None else None
         return decision
+
+    def z_ahead(self, obs: LocalObservation, H: int, dims: tuple[int, ...]) -> Array:
+        """``predict_neighbours(obs, H + 1, dims)[1:]``, from the last step's when it was of this ``obs`` (the same
+        object), ``H`` and ``dims`` (the same copies of the same entries, ``tests/test_step_caches.py``)."""
+        kept = self._ahead
+        if kept is not None and kept[0] is obs and kept[1] == dims and len(kept[2]) == H + 1:
+            return kept[2][1:]
+        return predict_neighbours(obs, H + 1, dims)[1:]
 
     def iterate(
         self, obs: LocalObservation, plans: tuple[Array | None, ...], P: tuple[Array | None, ...]

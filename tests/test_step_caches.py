@@ -327,28 +327,77 @@ def test_combined_root_is_shape_root_of_combined_shape() -> None:
             assert np.array_equal(combined_root(chi2, sigma, pi), shape_root(combined_shape(chi2, sigma, pi)))
 
 
-def test_certificate_is_the_dataclass_built_by_its_constructor() -> None:
-    """``base.certificate`` (the step's certificates without the frozen dataclass's ``__init__``) gives the object
-    the constructor gives: every field equal, the defaults where none is given, still frozen; a missing or an
-    unknown field raises the constructor's TypeError."""
+def _given(cls: type, rng: np.random.Generator) -> dict:
+    """Every field of a step's dataclass given (the certificate's and the observation's optional ones partly)."""
+    if cls.__name__ == "LMICertificate":
+        return dict(gamma=1.5, Q=_spd(rng, 2), F=rng.normal(size=(1, 2)), K=rng.normal(size=(1, 4)), alpha=0.2,
+                    beta=0.7, status="reused", fallback=False, solver_status="reused", lmi_min_eig=(0.1, 0.2, 0.3),
+                    lmi_names=("a", "b", "c"), solve_time=0.0, margin=0.01, Y=rng.normal(size=(1, 2)))  # fmt: skip
+    if cls.__name__ == "LocalObservation":
+        return dict(k=3, x_hat=rng.normal(size=2), z_hat=rng.normal(size=4), neighbour_plans=(np.zeros((0, 2)),) * 2,
+                    neighbour_q_lmax=(1.0, 2.0), x_cov=_spd(rng, 2), z_cov=(_spd(rng, 2),) * 2)  # fmt: skip
+    return dict(u=rng.normal(size=1), plan=rng.normal(size=(20, 2)), qp_status="optimal")
+
+
+@pytest.mark.parametrize(
+    "make, cls",
+    [
+        ("certificate", "LMICertificate"),
+        ("local_observation", "LocalObservation"),
+        ("control_decision", "ControlDecision"),
+    ],
+)
+def test_makers_give_the_dataclass_built_by_its_constructor(make: str, cls: str) -> None:
+    """``base.certificate``, ``local_observation`` and ``control_decision`` (the step's dataclasses without the frozen
+    dataclass's ``__init__``) give the object the constructor gives: every field equal, the defaults where none is
+    given, equal as dataclasses, still frozen; a missing or an unknown field raises the constructor's TypeError."""
     import dataclasses
 
-    from rdlmpc.agents.base import LMICertificate, certificate
+    from rdlmpc.agents import base
 
-    rng = np.random.default_rng(9)
-    given = dict(gamma=1.5, Q=_spd(rng, 2), F=rng.normal(size=(1, 2)), K=rng.normal(size=(1, 4)), alpha=0.2,
-                 beta=0.7, status="reused", fallback=False, solver_status="reused", lmi_min_eig=(0.1, 0.2, 0.3, 0.4),
-                 lmi_names=("a", "b", "c", "d"), solve_time=0.0, margin=0.01, Y=rng.normal(size=(1, 2)))  # fmt: skip
-    got, want = certificate(**given), LMICertificate(**given)
-    assert type(got) is LMICertificate
-    for f in dataclasses.fields(LMICertificate):
+    make, cls = getattr(base, make), getattr(base, cls)
+    given = _given(cls, np.random.default_rng(9))
+    got, want = make(**given), cls(**given)
+    assert type(got) is cls
+    for f in dataclasses.fields(cls):
         a, b = getattr(got, f.name), getattr(want, f.name)
         assert type(a) is type(b) and np.array_equal(a, b, equal_nan=True) if isinstance(a, np.ndarray) else a == b, (
             f.name
         )
+    assert got.__dict__.keys() == want.__dict__.keys()
     with pytest.raises(dataclasses.FrozenInstanceError):
-        got.gamma = 2.0
+        setattr(got, dataclasses.fields(cls)[0].name, 2.0)
+    first = dataclasses.fields(cls)[0].name
     with pytest.raises(TypeError):
-        certificate(**{k: v for k, v in given.items() if k != "Q"})
+        make(**{k: v for k, v in given.items() if k != first})
     with pytest.raises(TypeError):
-        certificate(**given, colour="red")
+        make(**given, colour="red")
+
+
+def test_z_ahead_is_predict_neighbours() -> None:
+    """The controller's ``z_ahead`` (the step's ``predict_neighbours(obs, H + 1)``, whose first ``H`` rows are the
+    step's ``z_pred``) gives the bits of ``predict_neighbours`` at ``H`` and ``H + 1`` for plans shorter than, as long
+    as and longer than the horizon, none and one of the wrong width; another observation or size is computed."""
+    from rdlmpc.agents.base import predict_neighbours
+
+    H, dims = 5, (2, 2)
+    rng = np.random.default_rng(10)
+    ctl = RDLMPCController(  # z_ahead does not depend on the controller's QP: none built
+        CHAIN.nominal[1],
+        CHAIN.vertices[1],
+        np.array([1.0]),
+        RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"),
+    )
+    for rows in (0, 1, 2, H - 1, H, H + 1, H + 3):
+        for other in (np.zeros((0, 2)), rng.normal(size=(rows, 3)), rng.normal(size=(H + 2, 2))):
+            obs = LocalObservation(k=0, x_hat=np.zeros(2), z_hat=rng.normal(size=4),
+                                   neighbour_plans=(rng.normal(size=(rows, 2)), other))  # fmt: skip
+            ahead = predict_neighbours(obs, H + 1, dims)
+            assert np.array_equal(ahead[:H], predict_neighbours(obs, H, dims))
+            ctl._ahead = (obs, dims, ahead)
+            assert np.array_equal(ctl.z_ahead(obs, H, dims), predict_neighbours(obs, H + 1, dims)[1:])
+            assert ctl.z_ahead(obs, H, dims).base is ahead  # the kept rows
+            other_obs = replace(obs)
+            assert np.array_equal(ctl.z_ahead(other_obs, H, dims), ahead[1:])
+            assert ctl.z_ahead(other_obs, H, dims).base is not ahead
+            assert ctl.z_ahead(obs, H - 1, dims).shape == (H - 1, 4)
