@@ -163,7 +163,7 @@ class LMICertificate:
         )
 
 
-def _maker(cls: type) -> object:
+def frozen_maker(cls: type) -> object:
     """``cls(**values)`` for a frozen dataclass without ``__post_init__``: the same object, made without the
     dataclass's ``__init__``, which sets each field through ``object.__setattr__`` (the step makes a certificate,
     an observation and decisions per step; ``docs/performance.md``). The same fields are required and the same
@@ -172,7 +172,7 @@ def _maker(cls: type) -> object:
     them shares nothing)."""
     fs = fields(cls)
     if any(f.default_factory is not MISSING and np.size(f.default_factory()) for f in fs):
-        raise TypeError(f"_maker: {cls.__name__} has a default factory whose value holds entries")
+        raise TypeError(f"frozen_maker: {cls.__name__} has a default factory whose value holds entries")
     defaults = {
         f.name: f.default if f.default is not MISSING else f.default_factory()
         for f in fs
@@ -192,11 +192,11 @@ def _maker(cls: type) -> object:
         d.update(values)
         return obj
 
-    make.__doc__ = f"``{cls.__name__}(**values)`` without its ``__init__`` (:func:`_maker`)."
+    make.__doc__ = f"``{cls.__name__}(**values)`` without its ``__init__`` (:func:`frozen_maker`)."
     return make
 
 
-certificate = _maker(LMICertificate)
+certificate = frozen_maker(LMICertificate)
 
 
 def _time(v: float) -> float:
@@ -250,7 +250,7 @@ class LocalObservation:
     solve_budget: float | None = None
 
 
-local_observation = _maker(LocalObservation)
+local_observation = frozen_maker(LocalObservation)
 
 
 @dataclass(frozen=True)
@@ -281,7 +281,7 @@ class ControlDecision:
     u_plan: Array = field(default_factory=lambda: np.zeros((0, 0)))
 
 
-control_decision = _maker(ControlDecision)
+control_decision = frozen_maker(ControlDecision)
 
 
 def law_plan(cert: LMICertificate, x_plan: Array, z_plan: Array, u_max: Array) -> Array:

@@ -44,7 +44,7 @@ import numpy as np
 from ..plant.discrete import AgentModel
 from ..plant.validate import Array
 from . import lapack
-from .base import BACKENDS
+from .base import BACKENDS, frozen_maker
 from .certinterval import CERT_SOC_MARGIN, fixed_rows, interval_ends
 from .compiled import SOLVER_SETTINGS, ProblemCache, problem_key
 from .denseqp import DenseLassoQP, separable_weights
@@ -65,6 +65,9 @@ class QPSolution:
     u: Array
     x: Array
     solve_time: float
+
+
+_qp_solution = frozen_maker(QPSolution)  # the dense path's solution, every step: without the dataclass's __init__
 
 
 class HorizonQP:
@@ -478,4 +481,4 @@ class HorizonQP:
             r = values["terminal_set_map"] @ U + values["terminal_set_offset"]
             if not float(r @ r) <= 1.0:
                 return None
-        return QPSolution(True, status, U.reshape(H, m) * s, states(U) * s, t)
+        return _qp_solution(ok=True, status=status, u=U.reshape(H, m) * s, x=states(U) * s, solve_time=t)

@@ -53,6 +53,11 @@ from .lapack import sqrtm_psd
 from .lmiproblem import lmi_problem
 from .parametric import ParametricSolver
 
+#: :meth:`AgentLMI._scale` skips the SVD of ``E`` when ``||x_hat|| > FROBENIUS_SLACK ||E||_F``: ``||E||_2 <= ||E||_F``,
+#: and the slack covers the rounding of both computed norms (a few ulps; LAPACK's singular values are within
+#: ``O(n eps) ||E||_2`` of the exact ones), so the SVD's value would be below ``||x_hat||`` too.
+FROBENIUS_SLACK = 1.0 + 1e-9
+
 
 class AgentLMI:
     """Eq. 20 for one agent, built once and re-solved.
@@ -358,15 +363,19 @@ class AgentLMI:
         )
 
     def _scale(self, x_hat: Array, E: Array | None) -> float:
-        """:func:`_scale`, with ``||E||_2`` (an SVD, the costliest call of a re-check) kept for the last ``E``:
-        the error ellipsoid changes only with the filter's covariance."""
+        """:func:`_scale`, with ``||E||_2`` (an SVD, the costliest call of a re-check) kept for the last ``E``, and
+        not computed when ``||x_hat||`` exceeds a bound on it (then the maximum is ``||x_hat||``'s whatever the SVD
+        would give: the same value). With model error ``E`` follows the estimates, so it changes every step."""
         if E is None:
             return _scale(x_hat, None)
         E = np.asarray(E, dtype=float)
+        nx = lapack.norm(x_hat)
         key = E.tobytes()
         if key != self._enorm_key:
+            if nx > FROBENIUS_SLACK * lapack.norm(E.ravel()):  # ||E||_2 <= ||E||_F < ||x_hat||: (NaN: no)
+                return max(nx, 1e-12)
             self._enorm_key, self._enorm = key, lapack.norm2(E)
-        return max(lapack.norm(x_hat), self._enorm, 1e-12)
+        return max(nx, self._enorm, 1e-12)
 
     def _template(self, sol: LMICertificate) -> tuple[Array, tuple[Array, Array, bool]]:
         """The blocks of ``sol`` in original coordinates with the entries :meth:`recheck` fills left at

@@ -336,26 +336,33 @@ def _given(cls: type, rng: np.random.Generator) -> dict:
     if cls.__name__ == "LocalObservation":
         return dict(k=3, x_hat=rng.normal(size=2), z_hat=rng.normal(size=4), neighbour_plans=(np.zeros((0, 2)),) * 2,
                     neighbour_q_lmax=(1.0, 2.0), x_cov=_spd(rng, 2), z_cov=(_spd(rng, 2),) * 2)  # fmt: skip
+    if cls.__name__ == "QPSolution":
+        return dict(ok=True, status="optimal", u=rng.normal(size=(20, 1)), x=rng.normal(size=(21, 2)), solve_time=1e-5)
     return dict(u=rng.normal(size=1), plan=rng.normal(size=(20, 2)), qp_status="optimal")
 
 
 @pytest.mark.parametrize(
     "make, cls",
     [
-        ("certificate", "LMICertificate"),
-        ("local_observation", "LocalObservation"),
-        ("control_decision", "ControlDecision"),
+        ("base.certificate", "base.LMICertificate"),
+        ("base.local_observation", "base.LocalObservation"),
+        ("base.control_decision", "base.ControlDecision"),
+        ("horizon_qp._qp_solution", "horizon_qp.QPSolution"),
     ],
 )
 def test_makers_give_the_dataclass_built_by_its_constructor(make: str, cls: str) -> None:
-    """``base.certificate``, ``local_observation`` and ``control_decision`` (the step's dataclasses without the frozen
-    dataclass's ``__init__``) give the object the constructor gives: every field equal, the defaults where none is
-    given, equal as dataclasses, still frozen; a missing or an unknown field raises the constructor's TypeError."""
+    """``base.certificate``, ``local_observation``, ``control_decision`` and the dense QP's solution (the step's
+    dataclasses without the frozen dataclass's ``__init__``, ``base.frozen_maker``) give the object the constructor
+    gives: every field equal, the defaults where none is given, still frozen; a missing or an unknown field raises
+    the constructor's TypeError."""
     import dataclasses
+    import importlib
 
-    from rdlmpc.agents import base
+    def named(name: str):
+        module, attr = name.split(".")
+        return getattr(importlib.import_module(f"rdlmpc.agents.{module}"), attr)
 
-    make, cls = getattr(base, make), getattr(base, cls)
+    make, cls = named(make), named(cls)
     given = _given(cls, np.random.default_rng(9))
     got, want = make(**given), cls(**given)
     assert type(got) is cls
@@ -401,3 +408,36 @@ def test_z_ahead_is_predict_neighbours() -> None:
             assert np.array_equal(ctl.z_ahead(other_obs, H, dims), ahead[1:])
             assert ctl.z_ahead(other_obs, H, dims).base is not ahead
             assert ctl.z_ahead(obs, H - 1, dims).shape == (H - 1, 4)
+
+
+def test_the_scale_without_the_svd_is_the_scale() -> None:
+    """``AgentLMI._scale`` skips ``||E||_2`` when ``||x_hat||`` exceeds ``||E||_F`` (with its slack): the value is
+    still :func:`lmi._scale`'s, bit for bit, for estimates far above, just above, at and below ``||E||_2`` and
+    ``||E||_F`` (ties within an ulp), rank-one and zero ``E``, a NaN in either, and a 3 x 3 ``E``."""
+    ctrl = RDLMPCController(
+        CHAIN.nominal[1],
+        CHAIN.vertices[1],
+        np.array([1.0]),
+        RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"),
+    )
+    rng = np.random.default_rng(11)
+    Es = [rng.normal(size=(2, 2)) * 10.0 ** rng.integers(-6, 2) for _ in range(30)]
+    Es += [
+        np.outer([1.0, 2.0], [1.0, 2.0]),
+        np.zeros((2, 2)),
+        np.array([[np.nan, 0.0], [0.0, 1.0]]),
+        rng.normal(size=(3, 3)),
+    ]
+    for E in Es:
+        e2, ef = (float(np.linalg.norm(E, 2)), float(np.linalg.norm(E))) if all_finite(E) else (1.0, 1.0)
+        for r in (0.0, 0.5, e2, ef, ef * (1 + 1e-9), ef * (1 + 2e-9), 3.0 * ef, np.nan):
+            for t in (np.nextafter(r, 0.0), r, np.nextafter(r, np.inf)):
+                x = np.array([t, 0.0]) if E.shape == (2, 2) else np.array([0.0, t, 0.0])
+                if not all_finite(E):  # the SVD fails: both raise np.linalg's error
+                    with pytest.raises(np.linalg.LinAlgError), pytest.warns(RuntimeWarning, match="invalid value"):
+                        _scale(x, E)
+                    with pytest.raises(np.linalg.LinAlgError), pytest.warns(RuntimeWarning, match="invalid value"):
+                        ctrl.lmi._scale(x, E)  # lapack's direct call warns before np.linalg's raises (lapack.py)
+                    continue
+                got, want = ctrl.lmi._scale(x, E), _scale(x, E)
+                assert got == want or (np.isnan(got) and np.isnan(want)), (E, t)
