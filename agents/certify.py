@@ -380,6 +380,10 @@ def _dual_minimiser_scalar(
     d = []
     for i, (row, bi) in enumerate(zip(lam_H, bt2)):
         li = lam[i]
+        if len(row) == len(bi) and len(row) in _NEWTON_UNROLLED:  # the chain's links: the loop below written out
+            lam[i], di = _NEWTON_UNROLLED[len(row)](li, row, bi, tol, sb)
+            d.append(di)
+            continue
         for _ in range(NEWTON_STEPS):
             di = [li - e for e in row]
             n2 = row_sum([b / (x * x) for b, x in zip(bi, di)])
@@ -396,6 +400,52 @@ def _dual_minimiser_scalar(
         lam[i] = li
         d.append(di)
     return lam, d
+
+
+def _newton4(li: float, row: list[float], bi: list[float], tol: float, sb: float) -> tuple[float, list[float]]:
+    """One vertex's Newton iterations of :func:`_dual_minimiser_scalar` for four neighbour states: the same
+    operations in the same order (:func:`~rdlmpc.agents.lapack.row_sum`'s left-to-right sum of four terms), without
+    the lists and calls per iteration (``tests/test_certify.py``)."""
+    e0, e1, e2, e3 = row
+    b0, b1, b2, b3 = bi
+    for _ in range(NEWTON_STEPS):
+        x0, x1, x2, x3 = li - e0, li - e1, li - e2, li - e3
+        n2 = b0 / (x0 * x0) + b1 / (x1 * x1) + b2 / (x2 * x2) + b3 / (x3 * x3)
+        if not n2 > tol:
+            break
+        nz = math.sqrt(n2)
+        dn2 = -2.0 * (b0 / x0**3 + b1 / x1**3 + b2 / x2**3 + b3 / x3**3)
+        phi = 1.0 / nz - 1.0 / sb
+        dphi = -0.5 * dn2 / nz**3
+        step = -phi / (dphi if dphi > 0 else 1.0)
+        li = li + (step if not 0.0 > step else 0.0)
+    else:  # not converged: d at the last iterate
+        x0, x1, x2, x3 = li - e0, li - e1, li - e2, li - e3
+    return li, [x0, x1, x2, x3]
+
+
+def _newton2(li: float, row: list[float], bi: list[float], tol: float, sb: float) -> tuple[float, list[float]]:
+    """:func:`_newton4` for two neighbour states (the chain's end links)."""
+    e0, e1 = row
+    b0, b1 = bi
+    for _ in range(NEWTON_STEPS):
+        x0, x1 = li - e0, li - e1
+        n2 = b0 / (x0 * x0) + b1 / (x1 * x1)
+        if not n2 > tol:
+            break
+        nz = math.sqrt(n2)
+        dn2 = -2.0 * (b0 / x0**3 + b1 / x1**3)
+        phi = 1.0 / nz - 1.0 / sb
+        dphi = -0.5 * dn2 / nz**3
+        step = -phi / (dphi if dphi > 0 else 1.0)
+        li = li + (step if not 0.0 > step else 0.0)
+    else:  # not converged: d at the last iterate
+        x0, x1 = li - e0, li - e1
+    return li, [x0, x1]
+
+
+#: The written-out Newton iterations of :func:`_dual_minimiser_scalar` by the number of neighbour states.
+_NEWTON_UNROLLED = {2: _newton2, 4: _newton4}
 
 
 def _dual_minimiser_array(lam_H: Array, bt2: Array, beta: float) -> tuple[Array, Array]:

@@ -371,6 +371,32 @@ def test_scalar_dual_minimiser_returns_the_array_versions_bits() -> None:
     assert min(newton, at_left) >= 20
 
 
+@pytest.mark.parametrize("steps", [None, 1, 2])
+def test_written_out_newton_iterations_return_the_array_versions_bits(steps, monkeypatch) -> None:
+    """The dual's Newton iterations written out for two and four neighbour states (``certify._newton2``,
+    ``_newton4``) against the array version, bit for bit, on spectra and right-hand sides over many decades with
+    the hard case (``b = 0`` on the top eigenvalue); with the iterations cut to 1 and 2 the unconverged end (``d``
+    at the last iterate) is met too."""
+    from rdlmpc.agents import certify
+
+    if steps is not None:
+        monkeypatch.setattr(certify, "NEWTON_STEPS", steps)
+    rng = np.random.default_rng(12)
+    unconverged = 0
+    for trial in range(300):
+        L, p = int(rng.integers(1, 4)), (2, 4)[trial % 2]
+        lam_H = np.sort(rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-3, 3), axis=1)
+        bt2 = (rng.normal(size=(L, p)) * 10.0 ** rng.uniform(-6, 3)) ** 2
+        if trial % 7 == 0:
+            bt2[:, -1] = 0.0
+        beta = float(10.0 ** rng.uniform(-6, 4))
+        lam, d = certify._dual_minimiser_scalar(lam_H.tolist(), bt2.tolist(), beta)
+        ref_lam, ref_d = certify._dual_minimiser_array(lam_H, bt2, beta)
+        assert np.array(lam).tobytes() == ref_lam.tobytes() and np.array(d).tobytes() == ref_d.tobytes()
+        unconverged += int(np.sum(np.sum(bt2 / ref_d**2, axis=1) > beta * (1.0 + certify.NEWTON_RTOL)))
+    assert unconverged > 0 or steps is None
+
+
 def test_scalar_interval_ends_return_the_array_versions_bits() -> None:
     """The certified interval's ends on Python floats (``certinterval.interval_ends``, the chain's sizes) against
     the array version, bit for bit (exact equality: the QP's bounds, so the paper preset's pinned costs, rest on
