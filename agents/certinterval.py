@@ -120,11 +120,25 @@ def interval_ends_scalar(
             t = t if t >= 0.0 or t != t else 0.0  # an admissible multiplier
         else:
             t = 0.0
-        dl = [t - e for e in ll]
         rr = s0 - t * beta - CERT_SOC_MARGIN
-        A = gg[l] + R + row_sum([a * a / e for a, e in zip(y, dl)])
-        B = row_sum([a * b for a, b in zip(g, c)]) + row_sum([a * b / e for a, b, e in zip(y, yl, dl)])
-        C = row_sum([a * a for a in c]) + row_sum([a * a / e for a, e in zip(yl, dl)]) - rr
+        # the row sums of the array version, each left to right (row_sum's order), in one pass per kind of row
+        gc_ = cc = yy = yc_ = ycc = 0.0
+        first = True
+        for a, b in zip(g, c):
+            if first:
+                gc_, cc, first = a * b, b * b, False
+            else:
+                gc_, cc = gc_ + a * b, cc + b * b
+        first = True
+        for a, b, e in zip(y, yl, ll):
+            e = t - e
+            if first:
+                yy, yc_, ycc, first = a * a / e, a * b / e, b * b / e, False
+            else:
+                yy, yc_, ycc = yy + a * a / e, yc_ + a * b / e, ycc + b * b / e
+        A = gg[l] + R + yy
+        B = gc_ + yc_
+        C = cc + ycc - rr
         disc = B * B - A * C
         if not (fin(disc) and rr > 0 and disc >= 0):
             return np.inf, -np.inf
