@@ -171,6 +171,8 @@ def frozen_maker(cls: type) -> object:
     optional field's default, the default factories' zero-size arrays made once (they hold no entry, so sharing
     them shares nothing)."""
     fs = fields(cls)
+    if hasattr(cls, "__post_init__") or not cls.__dataclass_params__.frozen:  # its __init__ does more than set
+        raise TypeError(f"frozen_maker: {cls.__name__} is not a frozen dataclass without __post_init__")
     if any(f.default_factory is not MISSING and np.size(f.default_factory()) for f in fs):
         raise TypeError(f"frozen_maker: {cls.__name__} has a default factory whose value holds entries")
     defaults = {

@@ -441,3 +441,27 @@ def test_the_scale_without_the_svd_is_the_scale() -> None:
                     continue
                 got, want = ctrl.lmi._scale(x, E), _scale(x, E)
                 assert got == want or (np.isnan(got) and np.isnan(want)), (E, t)
+
+
+def test_a_maker_is_refused_for_a_dataclass_whose_init_does_more_than_set_its_fields() -> None:
+    """``base.frozen_maker`` skips ``__init__``: a ``__post_init__`` (a check, a derived field) or a mutable dataclass
+    would be silently skipped too, so it refuses them when the maker is made."""
+    import dataclasses
+
+    from rdlmpc.agents.base import frozen_maker
+
+    @dataclasses.dataclass(frozen=True)
+    class Checked:
+        x: float
+
+        def __post_init__(self) -> None:
+            if self.x < 0:
+                raise ValueError("x < 0")
+
+    @dataclasses.dataclass
+    class Mutable:
+        x: float
+
+    for cls in (Checked, Mutable):
+        with pytest.raises(TypeError, match="frozen_maker"):
+            frozen_maker(cls)
