@@ -33,6 +33,7 @@ from collections import deque
 import numpy as np
 
 from ..plant.topology import neighbours
+from ..protocol.codec import encode
 from ..protocol.config import RunConfig
 from ..protocol.heap import settle
 from ..protocol.keys import alive_all, link_key
@@ -74,6 +75,8 @@ LAST_SAMPLES_PAUSE = 0.2
 #: Messages queued that wake the plant's main thread to file them while it waits (TickInbox): a few wakes per
 #: tick of N = 64 instead of 64, and at most this many left to file once the last input is in.
 WAKE_BATCH = 16
+#: the transport's counter of the Measurements this node sent (``sent.<type>``)
+SENT_MEASUREMENT = f"sent.{Measurement.__name__}"
 
 
 def run_plant(
@@ -175,23 +178,21 @@ class _Ticks:
         self.links = [LinkInputs.start(us[i].stop - us[i].start) for i in range(self.N)]
         self.misses = 0
         self.aside = None  #: what takes a message that is not an input (plug and play's requests), or None
+        self.measurements = Measurements(tr, run, cfg.run.Ts, self.system.output_slices, measured)
 
     def tick(self, k: int, t_next: float, realtime: bool) -> float:
         """Tick ``k``; returns the next tick's start (real time) or this one's deadline (lockstep)."""
         tr, plant, system, N, run, Ts = self.tr, self.plant, self.system, self.N, self.run, self.cfg.run.Ts
-        ys, us = system.output_slices, system.input_slices
+        us = system.input_slices
         t_tick = time.monotonic()
         y = plant.measure()
         x = plant.x.copy()
         present = plant.topology.present
-        for i in sorted(present):
-            # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
-            # returns: the agent's answer cannot overtake it, however this process is scheduled.
-            self.measured[i] = k
-            tr.publish(Measurement.trusted(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
+        self.measurements.publish(k, y, sorted(present))
         # the truth after the measurements: the agents' deadlines run from y(k), the recorder's from nothing
         d = plant.disturbances
         tr.publish(PlantTruth.trusted(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
+        plant.prepare()  # the step's dynamics while the inputs are on their way, not after the last is in
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         waits = waits_for_every_input(k, realtime)  # real time: tick 0 only (policy: the first tick)
         tr.tick = k
@@ -250,6 +251,44 @@ class _Ticks:
             )
         )
         return t_next
+
+
+class Measurements:
+    """A tick's measurements ``y_i(k)`` on the wire, link after link: what every agent waits for.
+
+    Each payload is the bytes :meth:`Measurement.trusted(...).encode() <rdlmpc.protocol.wire.Message.encode>`
+    makes (tests/test_plant_measurements.py), written as the map they encode, on each link's publisher (found
+    once), and counted ``sent.Measurement`` once per tick: the message objects are built by nobody here, and
+    the last agent's measurement leaves a few microseconds per link sooner. A ``y`` that is not finite (a
+    diverged plant) takes the messages' own path, which refuses it with its one-line reason; so does a
+    transport that hands its messages to co-hosted subscribers (``bus``), which take message objects."""
+
+    def __init__(self, tr, run: str, Ts: float, slices, measured: list[int]) -> None:
+        self.tr, self.run, self.Ts, self.measured = tr, run, Ts, measured
+        #: per link, ``(start, stop)`` of its outputs in ``y``
+        self.slices = [(sl.start, sl.stop) for sl in slices]
+        self.direct = getattr(tr, "bus", None) is None and hasattr(tr, "publisher")
+        self.pubs = [tr.publisher(link_key(run, i, "measurement")) for i in range(len(slices))] if self.direct else []
+
+    def publish(self, k: int, y: np.ndarray, links: list[int]) -> None:
+        """``y_i(k)`` of each of ``links`` (in that order), ``y`` the whole output vector."""
+        tr, run, measured, t = self.tr, self.run, self.measured, k * self.Ts
+        if not self.direct or not np.isfinite(y).all():
+            for i in links:
+                # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
+                # returns: the agent's answer cannot overtake it, however this process is scheduled.
+                measured[i] = k
+                a, b = self.slices[i]
+                tr.publish(Measurement.trusted(run=run, k=k, link=i, y=y[a:b], t=t))
+            return
+        values = y.tolist()
+        schema, version, pubs, slices = Measurement.SCHEMA, Measurement.VERSION, self.pubs, self.slices
+        for i in links:
+            a, b = slices[i]
+            data = encode({"schema": schema, "v": version, "run": run, "k": k, "link": i, "y": values[a:b], "t": t})
+            measured[i] = k  # as above: before the put starts
+            pubs[i].put(data)
+        tr.count(SENT_MEASUREMENT, len(links))
 
 
 def late_window(cfg: RunConfig) -> int:

@@ -80,6 +80,19 @@ class SystemPlant:
         """``y(k)``, shape ``(n_outputs,)``."""
         return self.C @ self.x + self.disturbances.v[self.k]
 
+    def prepare(self) -> tuple[Array, Array]:
+        """The step's dynamics ``(Phi, Gamma)`` at ``lambda(k)``, made now if not yet (what :meth:`apply` uses):
+        the plant node asks for them while it waits for the inputs, so a new ``lambda`` (the exact ZOH of the
+        whole system) is not computed between the last input and the next measurement."""
+        lam = self.disturbances.weights[self.k]
+        key = lam.tobytes()
+        found = self._cache.get(key)
+        if found is None:
+            if len(self._cache) > _CACHE_SIZE:
+                self._cache.clear()
+            found = self._cache[key] = self.discrete.whole_at(lam)
+        return found
+
     def apply(self, u: Array) -> Array:
         """Saturate ``u(k)``, integrate to ``k + 1``; returns the input actually applied."""
         if self.done:
@@ -87,13 +100,7 @@ class SystemPlant:
         u = np.clip(np.where(np.isfinite(u), u, 0.0), -self.u_max, self.u_max)
         if self._absent is not None:  # an absent agent has no input (nor any dynamics)
             u = np.where(self._absent_u, 0.0, u)
-        lam = self.disturbances.weights[self.k]
-        key = lam.tobytes()
-        if key not in self._cache:
-            if len(self._cache) > _CACHE_SIZE:
-                self._cache.clear()
-            self._cache[key] = self.discrete.whole_at(lam)
-        Phi, Gam = self._cache[key]
+        Phi, Gam = self.prepare()
         self.x = Phi @ self.x + Gam @ u + self.disturbances.w[self.k]
         if self._absent is not None:
             self.x[self._absent] = 0.0
