@@ -5,9 +5,17 @@ stand-in transport: ``publish`` encodes (no put), and a stand-in agent thread an
 with one Control per link, ``--spacing`` seconds apart (the inputs' arrival spread over the tick), built before
 the timing. The figure is the process's CPU per tick (the tick's thread, the stand-in's puts and sleeps: the
 same on both sides), median over the ticks after the first five. What it leaves out is the Zenoh side: the puts,
-and the receiving thread's strict decode of every Control (``benchmarks/ab_runtime.py`` has the whole plant).
+and the receiving thread's strict decode of every Control.
+
+``--zenoh`` has them: a router in this process, the plant's tick on a real NodeTransport in a child process (the
+node's subscriptions and publishers), and stand-in agents in another (one session) answering each link's
+Measurement at once with a Control as an rd-lmpc agent sends it (the certificate's per-tick part). It prints the
+plant process's CPU per tick (every thread: the tick, Zenoh's receive and decode, the puts), and from the tick's
+start the last Measurement's put returning and its arrival at the stand-in agents (medians, ms); ``--realtime``
+ticks on the clock (``Ts``). ``benchmarks/ab_runtime.py`` has the whole run.
 
     python benchmarks/plant_tick.py --old-python OLD/.venv/bin/python --repeat 2
+    python benchmarks/plant_tick.py --zenoh --old-python OLD/.venv/bin/python --repeat 2 --duration 10
 """
 
 from __future__ import annotations
@@ -58,10 +66,19 @@ def _one(n: int, spacing: float, duration: float) -> float:
         def publish(self, msg) -> None:
             msg.encode()
             if isinstance(msg, Measurement):
-                self.sent += 1
-                if self.sent == n:
-                    self.sent = 0
-                    threading.Thread(target=answer, args=(msg.k,), daemon=True).start()
+                self.measured(msg.k)
+
+        def publisher(self, key: str) -> "Transport":
+            return self  # the tree that writes its Measurements' bytes on their publishers (no message objects)
+
+        def put(self, data: bytes) -> None:
+            self.measured(ticks.plant.k)
+
+        def measured(self, k: int) -> None:
+            self.sent += 1
+            if self.sent == n:
+                self.sent = 0
+                threading.Thread(target=answer, args=(k,), daemon=True).start()
 
     def answer(k: int) -> None:
         for i in range(n):
@@ -146,10 +163,12 @@ def _agents(endpoint: str, n: int, ticks: int) -> None:
 
 def _one_zenoh(
     n: int, duration: float, realtime: bool, endpoint: str, agents_python: str
-) -> tuple[float, float, float]:
+) -> tuple[float, float, float, float]:
     """The plant's CPU per tick [ms] (every thread of its process: the tick, Zenoh's receive and decode, the puts)
-    and, from the tick's start, the last Measurement's put returning and its arrival at the agents [ms], medians
-    over the ticks after the first five; over a router in another process, against the stand-in agents."""
+    and, from the tick's start, the last Measurement's put returning (median, p99) and its arrival at the agents
+    [ms], medians over the ticks after the first five; over a router in another process, against the stand-in
+    agents. The tick's start: in real time the scheduled one (the previous tick's deadline: what the last inputs
+    filed, the step and the stats take after it is on the path), in lockstep when it measures ``y(k)``."""
     from rdlmpc.plant import node as pn
     from rdlmpc.plant.plant import SystemPlant
     from rdlmpc.protocol.config import preset
@@ -167,6 +186,7 @@ def _one_zenoh(
         text=True,
     )
     t_start: list[float] = []
+    t_sched: list[float] = []
     t_put: list[float] = []
     with NodeTransport("plant", "r", [endpoint], n) as tr:
         tr.inbox = pn.TickInbox()
@@ -219,6 +239,8 @@ def _one_zenoh(
         for k in range(sc.n_ticks):
             current["k"] = k
             c0 = time.process_time()
+            if realtime:
+                t_sched.append(t_next)
             t_next = ticks.tick(k, t_next, realtime)
             cpu.append(time.process_time() - c0)
         misses = ticks.misses
@@ -226,9 +248,11 @@ def _one_zenoh(
     arrived = {int(a): float(b) for a, b in (p.split(":") for p in out.split())}
     if misses:
         print(f"  ({misses} deadline misses)", file=sys.stderr)
-    lat_put = [(p - s) * 1e3 for s, p in zip(t_start, t_put)][5:]
-    lat_in = [(arrived[k] - s) * 1e3 for k, s in enumerate(t_start) if k in arrived][5:]
-    return statistics.median(cpu[5:]) * 1e3, statistics.median(lat_put), statistics.median(lat_in)
+    start = t_sched if realtime else t_start
+    lat_put = [(p - s) * 1e3 for s, p in zip(start, t_put)][5:]
+    lat_in = [(arrived[k] - s) * 1e3 for k, s in enumerate(start) if k in arrived][5:]
+    p99 = statistics.quantiles(lat_put, n=100)[98]
+    return statistics.median(cpu[5:]) * 1e3, statistics.median(lat_put), p99, statistics.median(lat_in)
 
 
 def main() -> None:
@@ -250,8 +274,8 @@ def main() -> None:
         _agents(args.agents_at, args.agents, args.ticks)
         return
     if args.one and args.endpoint:
-        cpu, put, arrived = _one_zenoh(args.agents, args.duration, args.realtime, args.endpoint, args.agents_python)
-        print(f"{cpu:.3f} {put:.3f} {arrived:.3f}")
+        figures = _one_zenoh(args.agents, args.duration, args.realtime, args.endpoint, args.agents_python)
+        print(" ".join(f"{v:.3f}" for v in figures))
         return
     if args.one or not args.old_python:
         if not args.zenoh:
@@ -271,7 +295,7 @@ def main() -> None:
         router = EmbeddedRouter().open()
         common += ["--endpoint", router.endpoint, "--agents-python", sys.executable]
         common += ["--realtime"] if args.realtime else []
-        names = ["plant CPU", "last y put", "last y in"]
+        names = ["plant CPU", "last y put", "last y put p99", "last y in"]
     try:
         for side in order:
             load = os.getloadavg()[0]
