@@ -87,6 +87,8 @@ NICENESS_ENV = "RDLMPC_NICENESS"
 RESTARTS_ENV = "RDLMPC_RESTARTS"
 #: The turn of an agent alone in its process: no one to take turns with (agents/host.py).
 _ALONE = nullcontext()
+#: numpy's float64 dtype: an array's dtype is this instance when it is native float64 (protocol/builders.py's test)
+_F64 = np.dtype(np.float64)
 
 
 def restarts_from_env() -> int:
@@ -493,7 +495,7 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
         tr.count("nonfinite_input")
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
-    plan = input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
+    plan = _input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
     try:
         ctl, cert = decision_messages(
             st.issuer, run, k, link, d, u, status, step_time, plan, missing, st.iteration_note
@@ -509,6 +511,15 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
     if cert is not None:
         tr.publish(cert)
     return _next_tick(st, k)
+
+
+def _input_plan(d: ControlDecision, m: int) -> np.ndarray:
+    """:func:`~rdlmpc.agents.base.input_plan` of ``d`` (the array itself, as there, when it is a finite float64
+    plan of width ``m``), its finite check on the plan's few floats (:func:`_finite`) instead of numpy's."""
+    p = d.u_plan
+    if type(p) is np.ndarray and p.dtype is _F64 and p.ndim == 2 and p.shape[0] > 0 and p.shape[1] == m and _finite(p):
+        return p
+    return input_plan(d, m)
 
 
 def _finite(u: np.ndarray) -> bool:

@@ -21,10 +21,12 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 from .fields import (
+    INT64_MAX,
     RUN_PATTERN,
     SMALL_ARRAY,
     ArraySpec,
     BoolSpec,
+    CountersSpec,
     FloatSpec,
     IntSpec,
     Spec,
@@ -55,6 +57,16 @@ def _field_code(j: int, fname: str, spec: Spec, env: dict[str, Any]) -> list[str
         return ["if type(v) is not str:", f"    {slow}", f"d[{fname!r}] = v"]
     if type(spec) is BoolSpec:
         return ["if type(v) is not bool:", f"    {slow}", f"d[{fname!r}] = v"]
+    if type(spec) is CountersSpec:  # a node's counters: str names, int counts (a heartbeat's every 0.5 s)
+        return [
+            "if type(v) is dict and all(type(c) is int and 0 <= c <= INT64_MAX for c in v.values()) and all(",
+            "    type(n) is str and n for n in v",
+            "):",
+            "    v = dict(v)",
+            "else:",
+            f"    {slow}",
+            f"d[{fname!r}] = v",
+        ]
     if type(spec) is ArraySpec:
         env[f"nan_ok{j}"] = spec.nan_ok
         flat = "tolist" if spec._ndim == 1 else "ravel().tolist"  # type: ignore[attr-defined]
@@ -88,6 +100,7 @@ def builder(cls: type[Message]) -> Callable[[dict[str, Any]], Message]:
         "name_re": re.compile(RUN_PATTERN).fullmatch,
         "MISSING": _MISSING,
         "dims_of": cls._dims_of,
+        "INT64_MAX": INT64_MAX,
     }
     required = 0
     body = ["msg = new(cls)", "d = msg.__dict__", "given = 0"]

@@ -222,6 +222,7 @@ class NodeTransport:
         self._hb_stop = threading.Event()
         self._hb_job: Job | None = None
         self._hb_seq = 0
+        self._hb_pub: tuple[str, Any] | None = None  # the heartbeat's key and publisher, found once
         self._lost_since: float | None = None
         self._last_log: dict[str, float] = {}
         self.session: zenoh.Session | None = None
@@ -484,17 +485,21 @@ class NodeTransport:
         """``key``'s messages from the co-hosted agent that publishes it, handed over in process: no decode
         and no receipt check (built by this process's own code), the receiver's window as over Zenoh."""
 
+        reject = self._as_own(self.reject)  # a rejection logs: as this node, in the sender's thread
+
         def local(msg: Message) -> None:
             reason = window(msg.k) if window is not None else None
             if reason is not None:
-                self.reject(reason, f"{type(msg).__name__} k={msg.k}: {reason}", key)
+                reject(reason, f"{type(msg).__name__} k={msg.k}: {reason}", key)
                 return
             self.inbox.put(msg)
             cls = type(msg)
-            self.count(_IN_PROCESS.get(cls) or f"in_process.{cls.__name__}")
+            counter = _IN_PROCESS.get(cls) or f"in_process.{cls.__name__}"
+            with self._lock:
+                self.counters[counter] += 1
 
         assert self.bus is not None
-        self.bus.subscribe(key, self._as_own(local))
+        self.bus.subscribe(key, local)  # nothing else in it logs: no mark needed around the whole of it
 
     def _as_own(self, fn: Callable[..., None]) -> Callable[..., None]:
         """``fn`` with its thread marked as this node's while it runs, when hosted (Zenoh's threads serve
@@ -557,13 +562,15 @@ class NodeTransport:
             if self._hb_stop.is_set():
                 return False
             self.counters["sent.Heartbeat"] += 1
-            stats = {k: int(v) for k, v in self.counters.items()}
-        key = heartbeat_key(self.run, self.node)
+            stats = dict(self.counters)  # a count that is not an int: the constructor's int() (Message.trusted)
+        if self._hb_pub is None:
+            self._hb_pub = (heartbeat_key(self.run, self.node), self.publisher(heartbeat_key(self.run, self.node)))
+        key, pub = self._hb_pub
         beat = Heartbeat.trusted(
             run=self.run, k=max(0, int(self.tick)), node=self.node, seq=self._hb_seq, wall=time.time(), stats=stats
         )
         try:
-            self.publisher(key).put(beat.encode())
+            pub.put(beat.encode())
         except Exception as exc:  # a closing session must not kill the node from this thread
             log.debug("heartbeat stopped: %s", exc)
             return False

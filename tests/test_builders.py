@@ -10,6 +10,7 @@ generic one on the payloads each sender's arrays give.
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from test_protocol import SAMPLES
 
 from rdlmpc.protocol import builders, codec
 from rdlmpc.protocol.fields import ProtocolError
-from rdlmpc.protocol.messages import Control, Estimate
+from rdlmpc.protocol.messages import Control, Estimate, Heartbeat
 from rdlmpc.protocol.wire import Message
 
 
@@ -66,3 +67,26 @@ def test_control_defaults_are_filled_by_the_builder() -> None:
     built = builders.builder(Control)(dict(kw))
     assert built == Control(**kw) and built._dims == Control(**kw)._dims  # type: ignore[attr-defined]
     assert built.encode() == Control(**kw).encode()
+
+
+def test_the_counters_fast_path_is_the_constructors() -> None:
+    """A heartbeat's counters: a dict of str names and int counts is taken as it is (a copy); anything else (a
+    Counter, a numpy or bool count, out of range, an empty or non-str name) goes to the spec's own check, which
+    gives the constructor's message or its one-line error."""
+    kw = dict(run="r", k=3, node="agent-1", seq=2, wall=1.5)
+    build = builders.builder(Heartbeat)
+    for stats in ({}, {"sent.Estimate": 3, "rejected": 0}, {"big": 2**63 - 1}, Counter(a=1), {"a": np.int64(4)}):
+        built, ref = build({**kw, "stats": stats}), Heartbeat(**kw, stats=stats)
+        assert built == ref and type(built.stats) is dict and built.stats is not stats
+        assert built.encode() == ref.encode() and all(type(v) is int for v in built.stats.values())
+    for stats, why in (
+        ({"a": -1}, r"Heartbeat.stats\['a'\]: expected >= 0, got -1"),
+        ({"a": 2**63}, r"Heartbeat.stats\['a'\]: expected a 64-bit int"),
+        ({"a": True}, r"Heartbeat.stats\['a'\]: expected int, got bool"),
+        ({"a": 1.0}, r"Heartbeat.stats\['a'\]: expected int, got float"),
+        ({"": 1}, r"Heartbeat.stats: expected non-empty str keys"),
+        ({3: 1}, r"Heartbeat.stats: expected non-empty str keys"),
+    ):
+        for make in (lambda s: build({**kw, "stats": s}), lambda s: Heartbeat.trusted(**kw, stats=s)):
+            with pytest.raises(ProtocolError, match=why):
+                make(stats)
