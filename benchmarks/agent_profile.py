@@ -22,6 +22,7 @@ messages' parts unprofiled).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pstats
 import sys
@@ -184,6 +185,154 @@ def unprofiled_ab(args: argparse.Namespace) -> None:
         print(f"{label:56s} {o:8.1f} {n:8.1f} {n / o if o else float('nan'):8.2f} {cn[label] / nn:6.2f}")
 
 
+#: ``--sections``: the module run at the start of every node process (as ``sitecustomize``, from ``PYTHONPATH``):
+#: it wraps the parts below with the thread's CPU clock and writes each agent process's sums at its exit
+SECTIONS_HOOK = r"""
+import atexit, functools, json, os, threading, time
+
+_OUT = os.environ["RDLMPC_SECTIONS_OUT"]
+_TT = time.thread_time_ns
+_SPENT, _CALLS, _LOCK = {}, {}, threading.Lock()
+_LOOP = threading.local()
+
+
+def _add(label, ns):
+    with _LOCK:
+        _SPENT[label] = _SPENT.get(label, 0) + ns
+        _CALLS[label] = _CALLS.get(label, 0) + 1
+
+
+def _timed(label, fn):
+    @functools.wraps(fn)
+    def run(*a, **kw):
+        t0 = _TT()
+        try:
+            return fn(*a, **kw)
+        finally:
+            _add(label, _TT() - t0)
+    return run
+
+
+def _dump():
+    if _CALLS.get("maths: LinkAgent.commit"):
+        with _LOCK, open(os.path.join(_OUT, f"{os.getpid()}.json"), "w") as f:
+            json.dump({"spent": _SPENT, "calls": _CALLS}, f)
+
+
+def _install():
+    from rdlmpc.agents import agent, host, node, outbox
+    from rdlmpc.protocol import localbus, peers, periodic, transport, wire
+
+    for name in ("measure", "propose", "commit"):
+        setattr(agent.LinkAgent, name, _timed(f"maths: LinkAgent.{name}", getattr(agent.LinkAgent, name)))
+    for name in ("estimate_message", "decision_messages", "_take", "_finish", "_input_plan"):
+        if hasattr(node, name):
+            setattr(node, name, _timed(f"node: {name}", getattr(node, name)))
+    advance = node._advance
+
+    def _advance(*a, **kw):
+        if getattr(_LOOP, "t0", None) is None:
+            _LOOP.t0 = _TT()  # the loop's first tick: its session and subscriptions are made
+        t0 = _TT()
+        try:
+            return advance(*a, **kw)
+        finally:
+            _add("node: _advance", _TT() - t0)
+
+    node._advance = _advance
+    serve = node.serve_agent
+
+    def serve_agent(*a, **kw):
+        try:
+            return serve(*a, **kw)
+        finally:
+            if getattr(_LOOP, "t0", None) is not None:
+                _add("node: the main loop from its first tick", _TT() - _LOOP.t0)
+            _dump()
+
+    node.serve_agent = host.serve_agent = serve_agent
+    transport.NodeTransport.publish = _timed("publish (encode, put, local bus)", transport.NodeTransport.publish)
+    wire.Message.encode = _timed("Message.encode (every one: publish, heartbeat, log)", wire.Message.encode)
+    localbus.LocalBus.publish = _timed("  of which LocalBus.publish", localbus.LocalBus.publish)
+    transport.NodeTransport._heartbeat = _timed("periodic: heartbeat", transport.NodeTransport._heartbeat)
+    run = periodic.Job.run
+    periodic.Job.run = lambda job: run(job) if job.fn.__name__ == "_heartbeat" else _timed(
+        "periodic: peer checks", run)(job)
+    for mod, label in ((transport, "Zenoh callbacks: messages"), (peers, "Zenoh callbacks: heartbeats")):
+        direct = mod.direct
+        mod.direct = lambda cb, _d=direct, _l=label: _d(_timed(_l, cb))
+
+
+try:
+    _install()
+except ImportError:
+    pass
+atexit.register(_dump)
+"""
+
+
+#: the order ``--sections`` prints its rows in: the loop, the maths, the messages out, in, the periodic work
+SECTIONS_ORDER = (
+    "node: the main loop from its first tick",
+    "node: _advance",
+    "maths: LinkAgent.measure",
+    "maths: LinkAgent.propose",
+    "maths: LinkAgent.commit",
+    "node: estimate_message",
+    "node: _finish",
+    "node: decision_messages",
+    "node: _input_plan",
+    "publish (encode, put, local bus)",
+    "  of which LocalBus.publish",
+    "Message.encode (every one: publish, heartbeat, log)",
+    "node: _take",
+    "Zenoh callbacks: messages",
+    "Zenoh callbacks: heartbeats",
+    "periodic: heartbeat",
+    "periodic: peer checks",
+)
+
+
+def sections(args: argparse.Namespace, cfg) -> None:
+    """``--sections``: a real lockstep run (``--agents-per-process`` K) with each part of an agent's tick timed on
+    its thread's CPU clock in every agent process (:data:`SECTIONS_HOOK`), per agent-tick over all agents."""
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "sitecustomize.py").write_text(SECTIONS_HOOK)
+        out = Path(tmp) / "out"
+        out.mkdir()
+        saved = {k: os.environ.get(k) for k in ("PYTHONPATH", "RDLMPC_SECTIONS_OUT")}
+        os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (tmp, saved["PYTHONPATH"]) if p)
+        os.environ["RDLMPC_SECTIONS_OUT"] = str(out)
+        load = os.getloadavg()[0]
+        try:
+            res = launch(
+                cfg,
+                Path(tmp) / "run.mcap",
+                progress=False,
+                run=new_run_id(),
+                overwrite=True,
+                agents_per_process=args.agents_per_process,
+            )
+        finally:
+            for k, v in saved.items():
+                os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+        spent: dict[str, float] = defaultdict(float)
+        calls: dict[str, int] = defaultdict(int)
+        for f in out.glob("*.json"):
+            d = json.loads(f.read_text())
+            for k, v in d["spent"].items():
+                spent[k] += v
+                calls[k] += d["calls"][k]
+    n = max(calls["maths: LinkAgent.commit"], 1)
+    print(
+        f"N = {args.agents}, preset {args.preset}, lockstep, hosts of {args.agents_per_process}, {res.ticks} ticks "
+        f"({n} agent-ticks timed); load average {load:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
+    )
+    print(f"{'thread CPU per agent-tick':52s} {'us':>8s} {'calls':>7s}")
+    for label in sorted(spent, key=lambda s: SECTIONS_ORDER.index(s) if s in SECTIONS_ORDER else len(spent)):
+        print(f"{label:52s} {spent[label] / n / 1e3:8.1f} {calls[label] / n:7.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=16)
@@ -197,6 +346,9 @@ def main() -> None:
     ap.add_argument("--unprofiled", action="store_true", help="the parts without the profiler, in one process")
     ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="--unprofiled: the clock of the parts")
     ap.add_argument(
+        "--sections", action="store_true", help="a real run's parts of an agent-tick on its threads' CPU clocks"
+    )
+    ap.add_argument(
         "--ab",
         metavar="OLD_TREE",
         help="with --unprofiled: that source tree's parts and these, alternated tick by tick",
@@ -208,6 +360,9 @@ def main() -> None:
         return
     if args.unprofiled:
         unprofiled(cfg, args.clock)
+        return
+    if args.sections:
+        sections(args, cfg)
         return
     node = f"agent-{args.link}"
     with tempfile.TemporaryDirectory() as tmp:
