@@ -17,6 +17,12 @@ timed by ``perf_counter`` around each part, per agent-tick): the filter's parts 
 step; and the cost of one read of the profiler's clock (``time.thread_time``, read at every call and return), which
 is what inflates the rows above of code that makes many small calls (``benchmarks/wire_tick.py`` times the
 messages' parts unprofiled).
+
+``--sections``: a real lockstep run again, without the profiler: every agent process imports a ``sitecustomize``
+(from ``PYTHONPATH``) that wraps the parts of a tick (the maths, the node's helpers, ``publish``, the local bus,
+``encode``, the Zenoh callbacks, the heartbeats and peer checks) with the thread's CPU clock (one read of 1-2 µs at
+each end of a part), and prints each part per agent-tick over all the agents, with its calls per agent-tick. The
+clock leaves out the time a thread waits for a core or for the GIL.
 """
 
 from __future__ import annotations
