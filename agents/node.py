@@ -87,6 +87,8 @@ NICENESS_ENV = "RDLMPC_NICENESS"
 RESTARTS_ENV = "RDLMPC_RESTARTS"
 #: The turn of an agent alone in its process: no one to take turns with (agents/host.py).
 _ALONE = nullcontext()
+#: numpy's float64 dtype: an array's dtype is this instance when it is native float64 (protocol/builders.py's test)
+_F64 = np.dtype(np.float64)
 
 
 def restarts_from_env() -> int:
@@ -396,7 +398,10 @@ def _advance(
     In real time (``st.period`` set; in lockstep the plant waits, so no tick is ever too late) a tick
     whose successor's measurement is already in is done without the
     controller (:meth:`~rdlmpc.agents.agent.LinkAgent.coast`, counted ``coasted``): the plant is
-    applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead. A tick off this
+    applying this agent's last plan meanwhile, and the CPU goes to the newest tick instead. So is a tick whose
+    input would already be too late (:meth:`~rdlmpc.agents.tickstate.TickState.too_late`) when the agent's
+    neighbours' estimates are in and its turn comes (a host's agents take turns at their steps): in a burst of
+    late ticks the CPU goes to the next tick, not to inputs the plant no longer applies. A tick off this
     agent's schedule (``run.decide_every``) waits for the neighbours' estimates as any other, then coasts
     (counted ``scheduled_off``): its filter must see what the reference loop's does.
     """
@@ -438,6 +443,10 @@ def _advance(
             tr.count("scheduled_off")
             return _next_tick(st, k)
         with turn:
+            if st.too_late(k):  # the turn came past the deadline: the step would only delay the next tick
+                agent.coast({j: got.get(j) for j in agent.neighbours})
+                tr.count("coasted")
+                return _next_tick(st, k)
             agent.propose({j: got.get(j) for j in agent.neighbours}, solve_budget=st.solve_budget(k, time.monotonic()))
             d = agent.commit(late=st.too_late(k)) if iterations == 1 else None
         if d is not None:
@@ -493,7 +502,7 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
         tr.count("nonfinite_input")
         log.error("tick %d: non-finite input %s; sending 0", k, u.tolist())
         u, status = np.zeros_like(u), "nonfinite_input"
-    plan = input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
+    plan = _input_plan(d, u.shape[0]) if plans else np.zeros((0, u.shape[0]))
     try:
         ctl, cert = decision_messages(
             st.issuer, run, k, link, d, u, status, step_time, plan, missing, st.iteration_note
@@ -509,6 +518,15 @@ def _finish(st: TickState, agent, tr: NodeTransport, run: str, link: int, d: Con
     if cert is not None:
         tr.publish(cert)
     return _next_tick(st, k)
+
+
+def _input_plan(d: ControlDecision, m: int) -> np.ndarray:
+    """:func:`~rdlmpc.agents.base.input_plan` of ``d`` (the array itself, as there, when it is a finite float64
+    plan of width ``m``), its finite check on the plan's few floats (:func:`_finite`) instead of numpy's."""
+    p = d.u_plan
+    if type(p) is np.ndarray and p.dtype is _F64 and p.ndim == 2 and p.shape[0] > 0 and p.shape[1] == m and _finite(p):
+        return p
+    return input_plan(d, m)
 
 
 def _finite(u: np.ndarray) -> bool:
