@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from rdlmpc.plant.node import SENT_MEASUREMENT, Measurements
+from rdlmpc.protocol.fields import ProtocolError
 from rdlmpc.protocol.keys import link_key
 from rdlmpc.protocol.messages import Measurement
-from rdlmpc.protocol.wire import ProtocolError
 
 RUN = "r-meas"
 
