@@ -69,7 +69,7 @@ def _one(n: int, spacing: float, duration: float) -> float:
                 self.measured(msg.k)
 
         def publisher(self, key: str) -> "Transport":
-            return self  # the tree that writes its Measurements' bytes on their publishers (no message objects)
+            return self  # the tree that puts its Measurements on publishers found once
 
         def put(self, data: bytes) -> None:
             self.measured(ticks.plant.k)

@@ -32,7 +32,6 @@ from collections import deque
 import numpy as np
 
 from ..plant.topology import neighbours
-from ..protocol.codec import encode
 from ..protocol.config import RunConfig
 from ..protocol.heap import settle
 from ..protocol.keys import alive_all, link_key
@@ -256,12 +255,10 @@ class _Ticks:
 class Measurements:
     """A tick's measurements ``y_i(k)`` on the wire, link after link: what every agent waits for.
 
-    Each payload is the bytes :meth:`Measurement.trusted(...).encode() <rdlmpc.protocol.wire.Message.encode>`
-    makes (tests/test_plant_measurements.py), written as the map they encode, on each link's publisher (found
-    once), and counted ``sent.Measurement`` once per tick: the message objects are built by nobody here, and
-    the last agent's measurement leaves a few microseconds per link sooner. A ``y`` that is not finite (a
-    diverged plant) takes the messages' own path, which refuses it with its one-line reason; so does a
-    transport that hands its messages to co-hosted subscribers (``bus``), which take message objects."""
+    Each is the message's own encoding (:meth:`Measurement.trusted(...).encode()
+    <rdlmpc.protocol.wire.Message.encode>`) put on its link's publisher, found once, and counted ``sent.Measurement``
+    once per tick, not looked up and counted under the transport's lock per message. A transport that hands its
+    messages to co-hosted subscribers (``bus``) takes each one through ``publish``, as before."""
 
     def __init__(self, tr, run: str, Ts: float, slices, measured: list[int]) -> None:
         self.tr, self.run, self.Ts, self.measured = tr, run, Ts, measured
@@ -271,24 +268,25 @@ class Measurements:
         self.pubs = [tr.publisher(link_key(run, i, "measurement")) for i in range(len(slices))] if self.direct else []
 
     def publish(self, k: int, y: np.ndarray, links: list[int]) -> None:
-        """``y_i(k)`` of each of ``links`` (in that order), ``y`` the whole output vector."""
-        tr, run, measured, t = self.tr, self.run, self.measured, k * self.Ts
-        if not self.direct or not np.isfinite(y).all():
+        """``y_i(k)`` of each of ``links`` (in that order), ``y`` the whole output vector; a ``y`` that is not
+        finite (a diverged plant) is refused by the message, with its one-line reason, at the first such link."""
+        tr, run, measured, t, slices = self.tr, self.run, self.measured, k * self.Ts, self.slices
+        sent = 0
+        try:
             for i in links:
-                # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
+                a, b = slices[i]
+                # From here on a Control of link i for k can be genuine. Set before the put starts, not after it
                 # returns: the agent's answer cannot overtake it, however this process is scheduled.
                 measured[i] = k
-                a, b = self.slices[i]
-                tr.publish(Measurement.trusted(run=run, k=k, link=i, y=y[a:b], t=t))
-            return
-        values = y.tolist()
-        schema, version, pubs, slices = Measurement.SCHEMA, Measurement.VERSION, self.pubs, self.slices
-        for i in links:
-            a, b = slices[i]
-            data = encode({"schema": schema, "v": version, "run": run, "k": k, "link": i, "y": values[a:b], "t": t})
-            measured[i] = k  # as above: before the put starts
-            pubs[i].put(data)
-        tr.count(SENT_MEASUREMENT, len(links))
+                msg = Measurement.trusted(run=run, k=k, link=i, y=y[a:b], t=t)
+                if self.direct:
+                    self.pubs[i].put(msg.encode())
+                    sent += 1
+                else:
+                    tr.publish(msg)
+        finally:
+            if sent:
+                tr.count(SENT_MEASUREMENT, sent)
 
 
 def late_window(cfg: RunConfig) -> int:

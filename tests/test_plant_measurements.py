@@ -1,8 +1,6 @@
-"""The plant's measurements on the wire (plant/node.py ``Measurements``): the bytes of the messages' own path.
-
-The plant writes each ``y_i(k)`` payload as the map it encodes, without building the message: what is sent must
-be, byte for byte, what ``Measurement.trusted(...).encode()`` makes (the recorder, replay and every agent read
-it), and what that path refuses must still be refused, with its reason. Pure: a stand-in transport, no Zenoh.
+"""The plant's measurements on the wire (plant/node.py ``Measurements``): on publishers found once, counted once per
+tick, what ``NodeTransport.publish`` of each message would put (the recorder, replay and every agent read it), and
+what the message refuses still refused, with its reason. Pure: a stand-in transport, no Zenoh.
 """
 
 from __future__ import annotations
@@ -49,7 +47,7 @@ class _Transport:
 
 
 @pytest.mark.parametrize("ny", [(1, 1, 1), (2, 1, 3)])
-def test_the_measurements_are_the_bytes_of_the_messages_own_path(ny: tuple[int, ...]) -> None:
+def test_the_measurements_are_what_publishing_each_message_puts(ny: tuple[int, ...]) -> None:
     """Outputs of one and of several entries per link, over twenty decades, at ticks up to 10^6: every payload
     equal to the bit to ``Measurement.trusted(...).encode()`` (tolerance 0: the wire format must not change), on
     its link's key, in the order of ``links``, each counted once; ``measured`` set per link."""
