@@ -299,6 +299,18 @@ SECTIONS_ORDER = (
 )
 
 
+def _run(cfg, tmp: str, args):
+    """One lockstep run of ``cfg`` by the launcher, its recording in ``tmp``."""
+    return launch(
+        cfg,
+        Path(tmp) / "run.mcap",
+        progress=False,
+        run=new_run_id(),
+        overwrite=True,
+        agents_per_process=args.agents_per_process,
+    )
+
+
 def sections(args: argparse.Namespace, cfg) -> None:
     """``--sections``: a real lockstep run (``--agents-per-process`` K) with each part of an agent's tick timed on
     its thread's CPU clock in every agent process (:data:`SECTIONS_HOOK`), per agent-tick over all agents."""
@@ -311,14 +323,7 @@ def sections(args: argparse.Namespace, cfg) -> None:
         os.environ["RDLMPC_SECTIONS_OUT"] = str(out)
         load = os.getloadavg()[0]
         try:
-            res = launch(
-                cfg,
-                Path(tmp) / "run.mcap",
-                progress=False,
-                run=new_run_id(),
-                overwrite=True,
-                agents_per_process=args.agents_per_process,
-            )
+            res = _run(cfg, tmp, args)
         finally:
             for k, v in saved.items():
                 os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
@@ -374,14 +379,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         os.environ[PROFILE_ENV] = f"{tmp}:{node}"  # inherited by the nodes the launcher starts
         load = os.getloadavg()[0]
-        res = launch(
-            cfg,
-            Path(tmp) / "run.mcap",
-            progress=False,
-            run=new_run_id(),
-            overwrite=True,
-            agents_per_process=args.agents_per_process,
-        )
+        res = _run(cfg, tmp, args)
         os.environ.pop(PROFILE_ENV)
         stats = pstats.Stats(str(Path(tmp) / f"{node}.prof"))
         if args.top:

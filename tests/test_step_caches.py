@@ -90,16 +90,21 @@ def test_certifier_hit_equals_a_fresh_certifier_and_a_changed_x_or_P_is_recomput
     check(P, x, np.ones(1), (zc, 0.01))
 
 
-def test_error_bounds_and_the_scale_keep_their_values_per_covariance() -> None:
-    """``error_bounds`` (E, r_z) and the LMI's ``||E||_2`` kept per covariance pattern: each call equals the
-    uncached functions, a covariance moved by one ulp gives their value at it, and a cycle of patterns (the
-    converged filter's) is served from the cache with the same bits."""
-    ctrl = RDLMPCController(
+def _bare_controller() -> RDLMPCController:
+    """Link 1's controller without a QP (``horizon = 0``) nor the certified input: the pieces these tests call."""
+    return RDLMPCController(
         CHAIN.nominal[1],
         CHAIN.vertices[1],
         np.array([1.0]),
         RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"),
     )
+
+
+def test_error_bounds_and_the_scale_keep_their_values_per_covariance() -> None:
+    """``error_bounds`` (E, r_z) and the LMI's ``||E||_2`` kept per covariance pattern: each call equals the
+    uncached functions, a covariance moved by one ulp gives their value at it, and a cycle of patterns (the
+    converged filter's) is served from the cache with the same bits."""
+    ctrl = _bare_controller()
     rng = np.random.default_rng(2)
     covs = [(1e-6 * _spd(rng, 2), (1e-5 * _spd(rng, 2), 1e-5 * _spd(rng, 2))) for _ in range(2)]
     covs.append((_ulp(covs[0][0], (1, 1)), covs[0][1]))
@@ -389,12 +394,7 @@ def test_z_ahead_is_predict_neighbours() -> None:
 
     H, dims = 5, (2, 2)
     rng = np.random.default_rng(10)
-    ctl = RDLMPCController(  # z_ahead does not depend on the controller's QP: none built
-        CHAIN.nominal[1],
-        CHAIN.vertices[1],
-        np.array([1.0]),
-        RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"),
-    )
+    ctl = _bare_controller()  # z_ahead does not depend on the controller's QP
     for rows in (0, 1, 2, H - 1, H, H + 1, H + 3):
         for other in (np.zeros((0, 2)), rng.normal(size=(rows, 3)), rng.normal(size=(H + 2, 2))):
             obs = LocalObservation(k=0, x_hat=np.zeros(2), z_hat=rng.normal(size=4),
@@ -414,12 +414,7 @@ def test_the_scale_without_the_svd_is_the_scale() -> None:
     """``AgentLMI._scale`` skips ``||E||_2`` when ``||x_hat||`` exceeds ``||E||_F`` (with its slack): the value is
     still :func:`lmi._scale`'s, bit for bit, for estimates far above, just above, at and below ``||E||_2`` and
     ``||E||_F`` (ties within an ulp), rank-one and zero ``E``, a NaN in either, and a 3 x 3 ``E``."""
-    ctrl = RDLMPCController(
-        CHAIN.nominal[1],
-        CHAIN.vertices[1],
-        np.array([1.0]),
-        RDLMPCParams(backend="cvxpy", horizon=0, certify_input="off"),
-    )
+    ctrl = _bare_controller()
     rng = np.random.default_rng(11)
     Es = [rng.normal(size=(2, 2)) * 10.0 ** rng.integers(-6, 2) for _ in range(30)]
     Es += [
