@@ -74,6 +74,8 @@ LAST_SAMPLES_PAUSE = 0.2
 #: Messages queued that wake the plant's main thread to file them while it waits (TickInbox): a few wakes per
 #: tick of N = 64 instead of 64, and at most this many left to file once the last input is in.
 WAKE_BATCH = 16
+#: the transport's counter of the Measurements this node sent (``sent.<type>``)
+SENT_MEASUREMENT = f"sent.{Measurement.__name__}"
 
 
 def run_plant(
@@ -175,23 +177,21 @@ class _Ticks:
         self.links = [LinkInputs.start(us[i].stop - us[i].start) for i in range(self.N)]
         self.misses = 0
         self.aside = None  #: what takes a message that is not an input (plug and play's requests), or None
+        self.measurements = Measurements(tr, run, cfg.run.Ts, self.system.output_slices, measured)
 
     def tick(self, k: int, t_next: float, realtime: bool) -> float:
         """Tick ``k``; returns the next tick's start (real time) or this one's deadline (lockstep)."""
         tr, plant, system, N, run, Ts = self.tr, self.plant, self.system, self.N, self.run, self.cfg.run.Ts
-        ys, us = system.output_slices, system.input_slices
+        us = system.input_slices
         t_tick = time.monotonic()
         y = plant.measure()
         x = plant.x.copy()
         present = plant.topology.present
-        for i in sorted(present):
-            # From here on a Control of link i for k can be genuine. Set as the put starts, not after it
-            # returns: the agent's answer cannot overtake it, however this process is scheduled.
-            self.measured[i] = k
-            tr.publish(Measurement.trusted(run=run, k=k, link=i, y=y[ys[i]], t=k * Ts))
+        self.measurements.publish(k, y, sorted(present))
         # the truth after the measurements: the agents' deadlines run from y(k), the recorder's from nothing
         d = plant.disturbances
         tr.publish(PlantTruth.trusted(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
+        plant.prepare()  # the step's dynamics while the inputs are on their way, not after the last is in
         t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
         waits = waits_for_every_input(k, realtime)  # real time: tick 0 only (policy: the first tick)
         tr.tick = k
@@ -250,6 +250,43 @@ class _Ticks:
             )
         )
         return t_next
+
+
+class Measurements:
+    """A tick's measurements ``y_i(k)`` on the wire, link after link: what every agent waits for.
+
+    Each is the message's own encoding (:meth:`Measurement.trusted(...).encode()
+    <rdlmpc.protocol.wire.Message.encode>`) put on its link's publisher, found once, and counted ``sent.Measurement``
+    once per tick, not looked up and counted under the transport's lock per message. A transport that hands its
+    messages to co-hosted subscribers (``bus``) takes each one through ``publish``, as before."""
+
+    def __init__(self, tr, run: str, Ts: float, slices, measured: list[int]) -> None:
+        self.tr, self.run, self.Ts, self.measured = tr, run, Ts, measured
+        #: per link, ``(start, stop)`` of its outputs in ``y``
+        self.slices = [(sl.start, sl.stop) for sl in slices]
+        self.direct = getattr(tr, "bus", None) is None and hasattr(tr, "publisher")
+        self.pubs = [tr.publisher(link_key(run, i, "measurement")) for i in range(len(slices))] if self.direct else []
+
+    def publish(self, k: int, y: np.ndarray, links: list[int]) -> None:
+        """``y_i(k)`` of each of ``links`` (in that order), ``y`` the whole output vector; a ``y`` that is not
+        finite (a diverged plant) is refused by the message, with its one-line reason, at the first such link."""
+        tr, run, measured, t, slices = self.tr, self.run, self.measured, k * self.Ts, self.slices
+        sent = 0
+        try:
+            for i in links:
+                a, b = slices[i]
+                # From here on a Control of link i for k can be genuine. Set before the put starts, not after it
+                # returns: the agent's answer cannot overtake it, however this process is scheduled.
+                measured[i] = k
+                msg = Measurement.trusted(run=run, k=k, link=i, y=y[a:b], t=t)
+                if self.direct:
+                    self.pubs[i].put(msg.encode())
+                    sent += 1
+                else:
+                    tr.publish(msg)
+        finally:
+            if sent:
+                tr.count(SENT_MEASUREMENT, sent)
 
 
 def late_window(cfg: RunConfig) -> int:
