@@ -59,6 +59,7 @@ from .policy import (
     input_wait,
     last_decision,
     next_input,
+    period_start,
     waits_for_every_input,
 )
 
@@ -192,7 +193,16 @@ class _Ticks:
         d = plant.disturbances
         tr.publish(PlantTruth.trusted(run=run, k=k, x=x, weights=d.weights[k], w=d.w[k], v_noise=d.v[k], t=k * Ts))
         plant.prepare()  # the step's dynamics while the inputs are on their way, not after the last is in
-        t_next = (t_next + Ts) if realtime else t_tick + self.cfg.run.input_deadline
+        if realtime:
+            start = period_start(t_next, t_tick, Ts)
+            if start != t_next:  # the plant itself fell behind: its clock slips, the links keep a whole period
+                tr.count("clock_slipped")
+                log.warning(
+                    "tick %d: the plant began %.0f ms late; its clock slips by that much", k, (start - t_next) * 1e3
+                )
+            t_next = start + Ts
+        else:
+            t_next = t_tick + self.cfg.run.input_deadline
         waits = waits_for_every_input(k, realtime)  # real time: tick 0 only (policy: the first tick)
         tr.tick = k
         every = self.cfg.run.decide_every

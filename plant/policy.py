@@ -64,6 +64,8 @@ __all__ = [
     "waits_for_every_input",
     "input_wait",
     "FIRST_TICK_WAIT",
+    "period_start",
+    "CLOCK_SLIP",
 ]
 
 FRESH, SCHEDULED, LATE, PLANNED, HELD, ZEROED = "fresh", "scheduled", "late", "planned", "held", "zeroed"
@@ -90,6 +92,23 @@ def admit_control(k: int, current: int, measured: int, window: int) -> str | Non
     if k < current - window:
         return STALE
     return None
+
+
+#: Share of a period by which a real-time tick may begin after its scheduled start before the plant's clock slips
+#: to when it really began (:func:`period_start`).
+CLOCK_SLIP = 0.5
+
+
+def period_start(scheduled: float, began: float, Ts: float) -> float:
+    """When a real-time tick's period starts (monotonic [s]): at its schedule, ``scheduled``; or, when the plant
+    itself began the tick more than :data:`CLOCK_SLIP` of a period late (stopped, starved of CPU), at ``began``.
+
+    The plant is the run's clock. Kept on its schedule after falling behind by many periods, it would run the
+    ticks it owes back to back, each with its deadline already past, so every link would miss every one of them
+    until its plan ran out and its input was zeroed: an 8 s stop of the plant so turned the ``fast`` chain at
+    N = 64 into a divergence. Slipped, the period the controllers get after ``y(k)`` is a whole one again, and
+    the simulated time lags the wall clock by the stop."""
+    return began if began > scheduled + CLOCK_SLIP * Ts else scheduled
 
 
 def decides_at(k: int, link: int, every: int) -> bool:

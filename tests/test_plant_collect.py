@@ -108,7 +108,8 @@ class _Peers:
 def test_in_real_time_tick_0_waits_for_every_input_and_the_period_starts_after_it() -> None:
     """Tick 0 (plant/policy.py, the first tick): the period already over when y(0) goes out, every input of
     tick 0 is still fresh (the deadline is ``input_deadline``, an hour here: no timing), not a miss; tick 1
-    starts once they are in. At tick 1, the same past deadline is a miss for every link (the inputs never came)."""
+    starts once they are in. At tick 1, as far behind (the clock slips: a period to answer), no input comes: a miss
+    for every link."""
     from rdlmpc.plant.node import _Ticks
     from rdlmpc.plant.plant import SystemPlant
     from rdlmpc.protocol.config import preset
@@ -220,3 +221,47 @@ def test_the_plant_waits_longer_for_the_first_inputs_than_for_any_later_ones(mod
     assert waits[0] == 7.0 * FIRST_TICK_WAIT
     assert waits[1] == (7.0 if mode == "lockstep" else t_next + cfg.run.Ts - now)  # real time: its period's end
     assert ticks.misses == 0
+
+
+def test_a_period_starts_on_its_schedule_unless_the_plant_began_it_more_than_the_slip_late() -> None:
+    """plant/policy.py ``period_start``: on time, or late by up to ``CLOCK_SLIP`` of a period, the schedule holds
+    (the plant catches up within the period); later than that, the period starts when the tick began."""
+    from rdlmpc.plant.policy import CLOCK_SLIP, period_start
+
+    Ts = 0.1
+    assert period_start(10.0, 10.0, Ts) == 10.0
+    assert period_start(10.0, 9.9, Ts) == 10.0  # early (never in a run): the schedule
+    assert period_start(10.0, 10.0 + 0.99 * CLOCK_SLIP * Ts, Ts) == 10.0
+    assert period_start(10.0, 10.0 + 1.01 * CLOCK_SLIP * Ts, Ts) == 10.0 + 1.01 * CLOCK_SLIP * Ts
+    assert period_start(10.0, 18.0, Ts) == 18.0  # stopped for 8 s
+
+
+@pytest.mark.timeout(30)
+def test_a_real_time_plant_that_fell_behind_gives_the_links_a_whole_period_and_says_so(monkeypatch) -> None:
+    """The plant stopped for 8 s (the clock stands still at ``now``, its schedule 8 s behind): tick 1's inputs are
+    waited for until a period after the tick began, not until the deadline 8 s past, and the slip is counted
+    (``clock_slipped``); the next tick is scheduled a period later. ``_collect`` returns every input."""
+    from rdlmpc.plant import node as plant_node
+    from rdlmpc.plant.node import _Ticks
+    from rdlmpc.plant.plant import SystemPlant
+    from rdlmpc.protocol.config import preset
+
+    cfg = preset("paper").replace(run={"mode": "realtime", "duration": 0.5})
+    sc, N, Ts = cfg.scenario, cfg.n_agents, cfg.run.Ts
+    plant = SystemPlant(sc.system, Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+    now, deadlines = 100.0, []
+
+    def every_input(tr, k, n, deadline, **kw):
+        deadlines.append(deadline)
+        return {i: _control(k, i, 0.0) for i in range(n)}, {}
+
+    monkeypatch.setattr(plant_node, "_collect", every_input)
+    monkeypatch.setattr(plant_node, "time", types.SimpleNamespace(monotonic=lambda: now, sleep=lambda s: None))
+    tr = _Transport(N)
+    ticks = _Ticks(cfg, "r1", tr, plant, _Peers(), [-1] * N)
+    ticks.tick(0, now, realtime=True)
+    t_next = ticks.tick(1, now - 8.0, realtime=True)  # scheduled 8 s ago
+    assert deadlines[1] == now + Ts and t_next == now + Ts
+    assert tr.counters["clock_slipped"] == 1 and ticks.misses == 0
+    t_next = ticks.tick(2, now, realtime=True)  # on time: no slip
+    assert t_next == now + Ts and tr.counters["clock_slipped"] == 1
