@@ -82,7 +82,7 @@ PROBE_TICKS = 6
 #: CPU seconds per agent per tick outside its controller: its transport, messages and threads, and its
 #: share of the plant's, the recorder's and the router's: set where the real-time runs of
 #: ``benchmarks/runtime.py`` put it by this model's arithmetic (docs/performance.md, "Admission's model").
-OVERHEAD_PER_AGENT_S = 1.7e-3
+OVERHEAD_PER_AGENT_S = 1.1e-3
 #: messages an agent sends per tick with one plan per sample (estimate and control; the certificate only when
 #: its gains change): what :data:`OVERHEAD_PER_AGENT_S` was measured with.
 MESSAGES_PER_AGENT = 2

@@ -149,8 +149,10 @@ def test_the_probe_hears_every_neighbour_as_at_the_start_of_a_run(monkeypatch: p
 
 @pytest.mark.timeout(180)
 def test_strict_realtime_refuses_a_run_one_core_cannot_keep_in_one_line(tmp_path: Path) -> None:
-    """48 agents at Ts = 0.1 s on one core: the overhead alone (48 x 4.0 ms = 192 ms) exceeds the
-    80 ms budget. Refused before any node starts; without --strict-realtime it would only warn."""
+    """80 agents at Ts = 0.1 s on one core: the overhead alone (80 x OVERHEAD_PER_AGENT_S, plus the plant's) exceeds
+    the 80 ms budget whatever the probed maths. Refused before any node starts; without --strict-realtime it would
+    only warn."""
+    assert 80 * OVERHEAD_PER_AGENT_S + OVERHEAD_PER_TICK_S > 0.1 * UTILISATION
     if not hasattr(os, "sched_setaffinity"):
         pytest.skip("needs os.sched_setaffinity (Linux)")
     out = tmp_path / "rt.mcap"
@@ -163,7 +165,7 @@ def test_strict_realtime_refuses_a_run_one_core_cannot_keep_in_one_line(tmp_path
             "--preset",
             "fast",
             "--agents",
-            "48",
+            "80",
             "--mode",
             "realtime",
             "--duration",
