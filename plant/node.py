@@ -178,7 +178,24 @@ class _Ticks:
         self.links = [LinkInputs.start(us[i].stop - us[i].start) for i in range(self.N)]
         self.misses = 0
         self.aside = None  #: what takes a message that is not an input (plug and play's requests), or None
+        self._slow_said = False  #: whether the lockstep warning of a controller slower than the deadline was logged
         self.measurements = Measurements(tr, run, cfg.run.Ts, self.system.output_slices, measured)
+
+    def _live_missing(self, k: int, links: list[int]) -> None:
+        """Lockstep: no input of ``links`` by ``input_deadline`` while their controllers are up (liveliness token,
+        fresh heartbeat). Counted every tick; said once per run, with what to do: a controller slower than the
+        deadline makes the plant move on, so the run is no longer the reference loop's."""
+        self.tr.count("input_from_live_controller_missing", len(links))
+        if not self._slow_said:
+            self._slow_said = True
+            log.warning(
+                "tick %d: lockstep: no input from links %s within run.input_deadline = %g s while their controllers "
+                "are up: a controller slower than the deadline (or stopped less than a heartbeat timeout ago) makes "
+                "the plant hold its inputs, and the run is no longer the reference loop's; raise run.input_deadline",
+                k,
+                links,
+                self.cfg.run.input_deadline,
+            )
 
     def tick(self, k: int, t_next: float, realtime: bool) -> float:
         """Tick ``k``; returns the next tick's start (real time) or this one's deadline (lockstep)."""
@@ -221,9 +238,12 @@ class _Ticks:
             t_next = max(t_next, time.monotonic())
             time.sleep(max(0.0, t_next - time.monotonic()))
         if not due <= got.keys():
-            down = [i for i in due if i not in got and self.peers.is_down(controller_of(i, self.central))]
+            missing = [i for i in due if i not in got]
+            down = [i for i in missing if self.peers.is_down(controller_of(i, self.central))]
             if down:
                 tr.count("input_from_down_controller_missing", len(down))
+            if not realtime and len(down) < len(missing):
+                self._live_missing(k, [i for i in missing if i not in down])
         u = np.zeros(self.n_inputs)
         by: dict[str, list[int]] = {s_: [] for s_ in SOURCES}
         for i in sorted(present):  # an absent agent has no input (the plant zeroes it)

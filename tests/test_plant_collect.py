@@ -265,3 +265,37 @@ def test_a_real_time_plant_that_fell_behind_gives_the_links_a_whole_period_and_s
     assert tr.counters["clock_slipped"] == 1 and ticks.misses == 0
     t_next = ticks.tick(2, now, realtime=True)  # on time: no slip
     assert t_next == now + Ts and tr.counters["clock_slipped"] == 1
+
+
+@pytest.mark.timeout(30)
+def test_a_lockstep_controller_up_but_slower_than_the_deadline_is_counted_every_tick_and_said_once(
+    monkeypatch, caplog
+) -> None:
+    """Lockstep, no input of tick 1 or 2 by ``input_deadline`` while every controller is up (``_Peers``: none
+    down): each missing input is counted ``input_from_live_controller_missing``, and one warning per run says
+    what it means (the plant holds, the run leaves the reference loop) and what to raise. ``_collect`` is
+    replaced by one that returns every input of tick 0 and none later; the clock stands still."""
+    import logging
+
+    from rdlmpc.plant import node as plant_node
+    from rdlmpc.plant.node import _Ticks
+    from rdlmpc.plant.plant import SystemPlant
+    from rdlmpc.protocol.config import preset
+
+    cfg = preset("paper").replace(run={"duration": 0.5, "input_deadline": 2.5})
+    sc, N = cfg.scenario, cfg.n_agents
+    plant = SystemPlant(sc.system, cfg.run.Ts, sc.uncertainty, sc.noise, sc.n_ticks, sc.seed)
+
+    def inputs_of_tick_0(tr, k, n, deadline, **kw):
+        return ({i: _control(k, i, 0.0) for i in range(n)} if k == 0 else {}), {}
+
+    monkeypatch.setattr(plant_node, "_collect", inputs_of_tick_0)
+    monkeypatch.setattr(plant_node, "time", types.SimpleNamespace(monotonic=lambda: 100.0, sleep=lambda s: None))
+    tr = _Transport(N)
+    ticks = _Ticks(cfg, "r1", tr, plant, _Peers(), [-1] * N)
+    with caplog.at_level(logging.WARNING, logger="rdlmpc"):
+        for k in range(3):
+            ticks.tick(k, 100.0, realtime=False)
+    assert tr.counters["input_from_live_controller_missing"] == 2 * N
+    said = [r.getMessage() for r in caplog.records if "controllers are up" in r.getMessage()]
+    assert len(said) == 1 and "input_deadline = 2.5 s" in said[0] and said[0].startswith("tick 1: lockstep")
